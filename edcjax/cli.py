@@ -1,0 +1,87 @@
+"""The ``edcjax`` command.
+
+::
+
+    edcjax run CONFIG.toml --out DIR [--set key=value ...] [--fast]
+    edcjax simulate CONFIG.toml --out DIR      # alias: run, requiring kind = "simulate"
+    edcjax linear | compare | cpu-load ...     # the same for the other kinds
+
+Config errors (unknown keys, wrong types, out-of-range values, TOML syntax errors) are
+reported on one line naming the dotted key, with exit status 2 and no traceback, before
+anything is compiled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .config import ConfigError, apply_overrides, load_toml
+from .jobs import KINDS, job_module
+
+EXIT_CONFIG = 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="edcjax",
+        description="Event-driven motor control: spatial-domain JAX simulation and analysis.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in ("run", *KINDS):
+        help_text = (
+            "run any experiment config (dispatch on its `kind`)" if name == "run"
+            else f"run a kind = \"{name}\" config (alias of `run`)"
+        )
+        sp = sub.add_parser(name, help=help_text)
+        sp.add_argument("config", help="experiment config (TOML)")
+        sp.add_argument("--out", required=True, help="output directory")
+        sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set reference.speed_rad_s=300")
+        sp.add_argument("--fast", action="store_true",
+                        help="small sizes for a quick check (CI); same code paths")
+    return p
+
+
+def _fail(message: str) -> int:
+    print(f"edcjax: error: {message}", file=sys.stderr)
+    return EXIT_CONFIG
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        config = load_toml(args.config)
+        apply_overrides(config, args.set)
+        kind = config.get("kind", None if args.command == "run" else args.command)
+        if kind is None:
+            raise ConfigError("kind", f"is required (one of {sorted(KINDS)})")
+        if not isinstance(kind, str) or kind not in KINDS:
+            raise ConfigError("kind", f"must be one of {sorted(KINDS)}, got {kind!r}")
+        if args.command != "run" and kind != args.command:
+            raise ConfigError("kind", f"is {kind!r} but the command is `edcjax {args.command}`")
+        config["kind"] = kind
+        job = job_module(kind)
+        cfg = job.validate(config)
+    except ConfigError as exc:
+        return _fail(str(exc))
+
+    # Only now import jax (validation never compiles anything).
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .output import Output
+
+    out = Output(args.out, kind=kind, config=config)
+    try:
+        job.run(cfg, out, fast=args.fast)
+    except ConfigError as exc:  # a check that needs computed values (rare)
+        return _fail(str(exc))
+    out.finish(title=config.get("title") or None)
+    print(f"edcjax: {kind} written to {os.path.abspath(args.out)} (report.md)")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

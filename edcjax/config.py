@@ -1,0 +1,354 @@
+"""TOML experiment configs: loading and validation with one-line errors.
+
+Every error is a :class:`ConfigError` that names the dotted key and what is wrong, e.g.
+``motor.inertia_kgm2: must be > 0, got -1.0``. The CLI prints it on one line and exits
+with status 2, before anything is compiled.
+
+Validation is written with a few small helpers (:func:`get_float`, :func:`get_int`, …)
+that every experiment kind uses on its own tables; each helper records the keys it has
+read so that :meth:`Checker.reject_unknown` can refuse typos.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "Checker",
+    "load_toml",
+    "parse_override",
+    "apply_overrides",
+    "validate_scenario_spec",
+    "validate_simulation",
+]
+
+
+class ConfigError(ValueError):
+    """A config value is missing, of the wrong type, or out of range."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(f"{key}: {message}" if key else message)
+
+
+def load_toml(path: str | Path) -> dict:
+    """Read a TOML file; a syntax error becomes a ConfigError with line and column."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("", f"config file not found: {path}")
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        # tomllib's message already carries "(at line L, column C)".
+        raise ConfigError("", f"{path}: TOML syntax error: {exc}") from None
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``key.sub=value`` (value in TOML syntax; bare words are strings)."""
+    if "=" not in text:
+        raise ConfigError("--set", f"expected key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError("--set", f"empty key in {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
+    """Apply ``--set`` overrides in place (creating tables as needed) and return config."""
+    for text in overrides:
+        key, value = parse_override(text)
+        parts = key.split(".")
+        node = config
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(".".join(parts[: i + 1]), "is not a table; cannot set a sub-key")
+            node = child
+        node[parts[-1]] = value
+    return config
+
+
+class Checker:
+    """Reads values from one table, checking type and range, and remembers the keys."""
+
+    def __init__(self, table: Any, prefix: str):
+        if table is None:
+            table = {}
+        if not isinstance(table, dict):
+            raise ConfigError(prefix, f"must be a table, got {type(table).__name__}")
+        self.table = table
+        self.prefix = prefix
+        self.seen: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def has(self, name: str) -> bool:
+        return name in self.table
+
+    def raw(self, name: str, default: Any = None) -> Any:
+        self.seen.add(name)
+        return self.table.get(name, default)
+
+    def float(
+        self,
+        name: str,
+        default: float | None = None,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+        required: bool = False,
+    ) -> float | None:
+        self.seen.add(name)
+        if name not in self.table:
+            if required:
+                raise ConfigError(self.key(name), "is required")
+            return default
+        value = self.table[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(self.key(name), f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(self.key(name), f"must be finite, got {value}")
+        _check_range(self.key(name), value, gt, ge, lt, le)
+        return value
+
+    def int(
+        self,
+        name: str,
+        default: int | None = None,
+        *,
+        ge: int | None = None,
+        le: int | None = None,
+        required: bool = False,
+    ) -> int | None:
+        self.seen.add(name)
+        if name not in self.table:
+            if required:
+                raise ConfigError(self.key(name), "is required")
+            return default
+        value = self.table[name]
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(self.key(name), f"must be an integer, got {value!r}")
+        _check_range(self.key(name), value, None, ge, None, le)
+        return value
+
+    def bool(self, name: str, default: bool) -> bool:
+        self.seen.add(name)
+        value = self.table.get(name, default)
+        if not isinstance(value, bool):
+            raise ConfigError(self.key(name), f"must be true or false, got {value!r}")
+        return value
+
+    def str(self, name: str, default: str | None = None, *, choices: Iterable[str] | None = None,
+            required: bool = False) -> str | None:
+        self.seen.add(name)
+        if name not in self.table:
+            if required:
+                raise ConfigError(self.key(name), "is required")
+            return default
+        value = self.table[name]
+        if not isinstance(value, str):
+            raise ConfigError(self.key(name), f"must be a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise ConfigError(self.key(name), f"must be one of {sorted(choices)}, got {value!r}")
+        return value
+
+    def floats(self, name: str, *, required: bool = False, nonempty: bool = True) -> list[float] | None:
+        self.seen.add(name)
+        if name not in self.table:
+            if required:
+                raise ConfigError(self.key(name), "is required")
+            return None
+        value = self.table[name]
+        if not isinstance(value, list) or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) for v in value
+        ):
+            raise ConfigError(self.key(name), f"must be a list of numbers, got {value!r}")
+        if nonempty and not value:
+            raise ConfigError(self.key(name), "must not be empty")
+        if any(not math.isfinite(v) for v in value):
+            raise ConfigError(self.key(name), "must contain finite numbers only")
+        return [float(v) for v in value]
+
+    def tables(self, name: str) -> list[dict]:
+        self.seen.add(name)
+        value = self.table.get(name, [])
+        if isinstance(value, dict):
+            value = [value]
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise ConfigError(self.key(name), "must be an array of tables ([[...]])")
+        return value
+
+    def reject_unknown(self, allowed_extra: Iterable[str] = ()) -> None:
+        unknown = set(self.table) - self.seen - set(allowed_extra)
+        if unknown:
+            name = sorted(unknown)[0]
+            raise ConfigError(self.key(name), "unknown key")
+
+
+def _check_range(key, value, gt, ge, lt, le):
+    if gt is not None and not value > gt:
+        raise ConfigError(key, f"must be > {gt}, got {value}")
+    if ge is not None and not value >= ge:
+        raise ConfigError(key, f"must be >= {ge}, got {value}")
+    if lt is not None and not value < lt:
+        raise ConfigError(key, f"must be < {lt}, got {value}")
+    if le is not None and not value <= le:
+        raise ConfigError(key, f"must be <= {le}, got {value}")
+
+
+# --- the scenario tables shared by every experiment kind ------------------------------
+
+SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
+
+
+def validate_scenario_spec(config: dict) -> dict:
+    """Validate the scenario tables and return a normalised spec dict (defaults filled).
+
+    The returned dict is what :meth:`edcjax.Scenario.from_spec` and
+    :func:`edcjax.reference.simulate_reference` both accept.
+    """
+    spec: dict[str, Any] = {}
+    m = Checker(config.get("motor"), "motor")
+    spec["motor"] = {
+        "inertia_kgm2": m.float("inertia_kgm2", 1.83e-4, gt=0),
+        "torque_constant_Nm_per_A": m.float("torque_constant_Nm_per_A", 0.028, gt=0),
+        "resistance_ohm": m.float("resistance_ohm", 1.0, gt=0),
+        "damping_Nms_per_rad": m.float("damping_Nms_per_rad", 3.0e-5, ge=0),
+    }
+    m.reject_unknown()
+
+    e = Checker(config.get("encoder"), "encoder")
+    spec["encoder"] = {"ppr": e.int("ppr", 1, ge=1, le=100_000)}
+    e.reject_unknown()
+
+    r = Checker(config.get("reference"), "reference")
+    speed = r.float("speed_rad_s", required=True, gt=0)
+    spec["reference"] = {"speed_rad_s": speed}
+    r.reject_unknown()
+
+    c = Checker(config.get("controller"), "controller")
+    kind = c.str("type", "Hc2", choices=("Hc1", "Hc2", "tf"))
+    ctrl: dict[str, Any] = {
+        "type": kind,
+        "error_time_unit_s": c.float("error_time_unit_s", 1e-3, gt=0),
+        "schedule_speed_unit_rad_s": c.float("schedule_speed_unit_rad_s", 1000.0, gt=0),
+        "sign": c.float("sign", -1.0),
+    }
+    if ctrl["sign"] not in (-1.0, 1.0):
+        raise ConfigError("controller.sign", f"must be -1 or +1, got {ctrl['sign']}")
+    if kind == "tf":
+        num = c.floats("num", required=True)
+        den = c.floats("den", required=True)
+        if all(v == 0 for v in den):
+            raise ConfigError("controller.den", "must have a non-zero coefficient")
+        while len(num) > 1 and num[0] == 0:
+            num = num[1:]
+        while den and den[0] == 0:
+            den = den[1:]
+        if len(num) > len(den):
+            raise ConfigError(
+                "controller.num",
+                f"improper (non-causal) controller: deg num = {len(num) - 1} > deg den = {len(den) - 1}",
+            )
+        ctrl.update(num=num, den=den)
+    else:
+        ctrl["kp"] = c.float("kp", 1.0)
+        ctrl["kd"] = c.float("kd", 12.0)
+    kff = c.float("feedforward_gain_V_s_per_rad", None, ge=0)
+    if kff is not None:
+        ctrl["feedforward_gain_V_s_per_rad"] = kff
+    c.reject_unknown()
+    spec["controller"] = ctrl
+
+    d = Checker(config.get("disturbance"), "disturbance")
+    dist: dict[str, Any] = {"load_Nm": d.float("load_Nm", 0.0), "sine": [], "sheets": []}
+    for i, s in enumerate(d.tables("sine")):
+        sc = Checker(s, f"disturbance.sine[{i}]")
+        entry = {"amplitude_Nm": sc.float("amplitude_Nm", required=True)}
+        has_rad, has_cyc = sc.has("freq_rad_per_rad"), sc.has("freq_cycles_per_rad")
+        if has_rad == has_cyc:
+            raise ConfigError(
+                sc.key("freq_rad_per_rad"),
+                "give exactly one of freq_rad_per_rad or freq_cycles_per_rad",
+            )
+        if has_rad:
+            entry["freq_rad_per_rad"] = sc.float("freq_rad_per_rad", ge=0)
+        else:
+            entry["freq_cycles_per_rad"] = sc.float("freq_cycles_per_rad", ge=0)
+        entry["phase_rad"] = sc.float("phase_rad", 0.0)
+        sc.reject_unknown()
+        dist["sine"].append(entry)
+    for i, s in enumerate(d.tables("sheets")):
+        sc = Checker(s, f"disturbance.sheets[{i}]")
+        entry = {
+            "pages_per_min": sc.float("pages_per_min", required=True, gt=0),
+            "torque_Nm": sc.float("torque_Nm", required=True),
+            "nip_length_rad": sc.float("nip_length_rad", required=True, gt=0),
+            "entry_width_rad": sc.float("entry_width_rad", 2 * math.pi, gt=0),
+            "exit_width_rad": sc.float("exit_width_rad", 2 * math.pi, gt=0),
+            "first_sheet_rad": sc.float("first_sheet_rad", 0.0, ge=0),
+            "edge_shape": sc.str("edge_shape", "quintic", choices=("quintic", "cosine", "linear")),
+        }
+        pitch = speed * 60.0 / entry["pages_per_min"]
+        if entry["entry_width_rad"] > entry["nip_length_rad"]:
+            raise ConfigError(sc.key("entry_width_rad"), "must not exceed nip_length_rad")
+        if entry["nip_length_rad"] + entry["exit_width_rad"] > pitch:
+            raise ConfigError(
+                sc.key("nip_length_rad"),
+                f"nip_length_rad + exit_width_rad = {entry['nip_length_rad'] + entry['exit_width_rad']:.4g}"
+                f" exceeds the sheet pitch {pitch:.4g} rad (= speed_rad_s · 60 / pages_per_min)",
+            )
+        sc.reject_unknown()
+        dist["sheets"].append(entry)
+    d.reject_unknown()
+    spec["disturbance"] = dist
+    return spec
+
+
+def validate_simulation(config: dict, spec: dict) -> dict:
+    """Validate the ``[simulation]`` table of the spatial simulator; return it normalised."""
+    s = Checker(config.get("simulation"), "simulation")
+    ppr = spec["encoder"]["ppr"]
+    speed = spec["reference"]["speed_rad_s"]
+    pulses_per_s = speed * ppr / (2 * math.pi)
+    if s.has("print_s") or s.has("settle_s"):
+        if s.has("n_pulses") or s.has("settle_pulses"):
+            raise ConfigError(
+                "simulation.print_s", "give either print_s/settle_s or n_pulses/settle_pulses, not both"
+            )
+        print_s = s.float("print_s", required=True, gt=0)
+        settle_s = s.float("settle_s", 0.0, ge=0)
+        settle = int(math.ceil(settle_s * pulses_per_s))
+        n = settle + int(math.ceil(print_s * pulses_per_s))
+    else:
+        n = s.int("n_pulses", required=True, ge=1, le=100_000_000)
+        settle = s.int("settle_pulses", 0, ge=0)
+        if settle >= n:
+            raise ConfigError("simulation.settle_pulses", f"must be < n_pulses = {n}, got {settle}")
+    out = {
+        "n_pulses": n,
+        "settle_pulses": settle,
+        "substeps": s.int("substeps", 4, ge=1, le=1024),
+        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+        "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
+    }
+    w0 = s.float("initial_speed_rad_s", None, gt=0)
+    if w0 is not None:
+        out["initial_speed_rad_s"] = w0
+    s.reject_unknown()
+    return out

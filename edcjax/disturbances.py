@@ -1,0 +1,199 @@
+"""Disturbance torques as functions of the motor angle θ (paper section 3.1, DESIGN §6).
+
+In a printer most disturbances are tied to position, not time: eccentric rollers, gear
+meshing, and sheets entering and leaving nips. edcjax therefore writes every disturbance
+as ``d(θ)`` [N·m]. Because the spatial simulator's θ grid is known in advance, ``d`` is
+evaluated on the whole grid before the scan (no ``sin`` in the hot loop, DESIGN §2).
+
+A :class:`Disturbance` is the sum of
+
+- a constant mean load ``load_Nm`` (d_e of eq. 6),
+- spatial sinusoids ``amplitude_Nm · sin(ν θ + phase_rad)`` with ν in rad/rad,
+- trains of sheets passing a nip at a given pages-per-minute.
+
+**Sheet edges.** A sheet's leading and trailing edges would be discontinuities in θ, and a
+fixed-step integrator loses its order across a discontinuity. edcjax uses *smooth edges*:
+each edge is a ramp of configurable angular width with a C² quintic ("smootherstep")
+shape by default (C¹ "cosine" and C⁰ "linear" are available). With an edge at least as
+wide as one integrator sub-step the RK4 error stays at the level of the rest of the run;
+narrower edges still converge, but at a lower order.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Disturbance", "Sinusoids", "SheetTrain", "EDGE_SHAPES", "edge_ramp"]
+
+EDGE_SHAPES = ("quintic", "cosine", "linear")
+
+
+def edge_ramp(x, shape: str):
+    """A monotone ramp from 0 (x ≤ 0) to 1 (x ≥ 1) with the named shape."""
+    x = jnp.clip(x, 0.0, 1.0)
+    if shape == "quintic":
+        return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
+    if shape == "cosine":
+        return 0.5 - 0.5 * jnp.cos(jnp.pi * x)
+    if shape == "linear":
+        return x
+    raise ValueError(f"edge_shape must be one of {EDGE_SHAPES}, got {shape!r}")
+
+
+class Sinusoids(eqx.Module):
+    """A sum of spatial sinusoids Σ a_i sin(ν_i θ + φ_i). Arrays of shape (n,)."""
+
+    amplitude_Nm: jnp.ndarray
+    freq_rad_per_rad: jnp.ndarray
+    phase_rad: jnp.ndarray
+
+    def torque_Nm(self, theta_rad):
+        theta = jnp.asarray(theta_rad)[..., None]
+        terms = self.amplitude_Nm * jnp.sin(self.freq_rad_per_rad * theta + self.phase_rad)
+        return jnp.sum(terms, axis=-1)
+
+
+    def torque_on_grid_Nm(self, theta_start_rad, offsets_rad):
+        """Σ a_i sin(ν_i (θ_k + o_j) + φ_i) on the grid θ_k + o_j, shape (n, m).
+
+        Uses sin(x + y) = sin x cos y + cos x sin y, so only n + m sines and cosines are
+        evaluated per component instead of n · m (the grid is a product grid).
+        """
+        nu, amp = self.freq_rad_per_rad, self.amplitude_Nm
+        arg = nu * jnp.asarray(theta_start_rad)[:, None] + self.phase_rad  # (n, c)
+        off = nu * jnp.asarray(offsets_rad)[:, None]  # (m, c)
+        s_a, c_a = (amp * jnp.sin(arg))[:, None, :], (amp * jnp.cos(arg))[:, None, :]
+        # Broadcast-and-sum rather than a matmul: under vmap a (n, c) @ (c, m) product
+        # becomes a batched dot of tiny matrices, which XLA:CPU runs far slower than this
+        # fused elementwise form.
+        return jnp.sum(s_a * jnp.cos(off)[None] + c_a * jnp.sin(off)[None], axis=-1)
+
+
+class SheetTrain(eqx.Module):
+    """Sheets passing a nip, one entry per train (arrays of shape (n,)).
+
+    Sheet j of a train occupies the nip for θ in [θ0 + jP, θ0 + jP + L]; the torque rises
+    over ``entry_width_rad`` after the leading edge and falls over ``exit_width_rad``
+    after the trailing edge. The pitch P follows from the paper speed and the page rate:
+    P = ω_r · 60 / pages_per_min (291 rad at 388 rad/s and 80 pages/min).
+    """
+
+    torque_Nm: jnp.ndarray
+    pitch_rad: jnp.ndarray
+    nip_length_rad: jnp.ndarray
+    entry_width_rad: jnp.ndarray
+    exit_width_rad: jnp.ndarray
+    first_sheet_rad: jnp.ndarray
+    edge_shape: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def torque_Nm_at(self, theta_rad):
+        theta = jnp.asarray(theta_rad)
+        total = jnp.zeros_like(theta)
+        for i, shape in enumerate(self.edge_shape):
+            rel = theta - self.first_sheet_rad[i]
+            phi = jnp.mod(rel, self.pitch_rad[i])
+            bump = edge_ramp(phi / self.entry_width_rad[i], shape) * (
+                1.0 - edge_ramp((phi - self.nip_length_rad[i]) / self.exit_width_rad[i], shape)
+            )
+            total = total + jnp.where(rel >= 0.0, self.torque_Nm[i] * bump, 0.0)
+        return total
+
+
+def _arr(values, dtype=None):
+    return jnp.asarray(np.asarray(values, dtype=np.float64).reshape(-1), dtype=dtype)
+
+
+class Disturbance(eqx.Module):
+    """Total disturbance torque d(θ) [N·m]: constant load + sinusoids + sheet trains.
+
+    Build one with :meth:`Disturbance.build` (plain Python numbers) and evaluate it with
+    :meth:`torque_Nm`. Every numeric field is a JAX leaf, so batches of disturbances vmap.
+
+    Example:
+        >>> d = Disturbance.build(load_Nm=1e-3, sines=[dict(amplitude_Nm=5e-4,
+        ...     freq_rad_per_rad=8.0e-3)])
+        >>> round(float(d.torque_Nm(0.0)), 9)
+        0.001
+    """
+
+    load_Nm: jnp.ndarray
+    sines: Sinusoids
+    sheets: SheetTrain
+
+    @classmethod
+    def build(
+        cls,
+        *,
+        load_Nm: float = 0.0,
+        sines: Sequence[dict] = (),
+        sheets: Sequence[dict] = (),
+        speed_rad_s: float | None = None,
+    ) -> "Disturbance":
+        """Construct from plain numbers.
+
+        Args:
+            load_Nm: constant mean load torque d_e.
+            sines: dicts with ``amplitude_Nm``, exactly one of ``freq_rad_per_rad`` or
+                ``freq_cycles_per_rad``, and optionally ``phase_rad``.
+            sheets: dicts with ``pages_per_min``, ``torque_Nm``, ``nip_length_rad``,
+                ``entry_width_rad``, ``exit_width_rad`` and optionally ``first_sheet_rad``
+                and ``edge_shape``; ``pages_per_min`` needs ``speed_rad_s`` for the pitch.
+            speed_rad_s: reference speed, used only for the sheet pitch.
+        """
+        amp, freq, phase = [], [], []
+        for s in sines:
+            if ("freq_rad_per_rad" in s) == ("freq_cycles_per_rad" in s):
+                raise ValueError(
+                    "disturbance.sine needs exactly one of freq_rad_per_rad, freq_cycles_per_rad"
+                )
+            nu = s.get("freq_rad_per_rad", None)
+            if nu is None:
+                nu = 2.0 * math.pi * s["freq_cycles_per_rad"]
+            amp.append(s["amplitude_Nm"])
+            freq.append(nu)
+            phase.append(s.get("phase_rad", 0.0))
+        cols = {k: [] for k in ("torque", "pitch", "length", "w_in", "w_out", "first")}
+        shapes = []
+        for sh in sheets:
+            if speed_rad_s is None:
+                raise ValueError("disturbance.sheets needs the reference speed for the pitch")
+            pitch = speed_rad_s * 60.0 / sh["pages_per_min"]
+            cols["torque"].append(sh["torque_Nm"])
+            cols["pitch"].append(pitch)
+            cols["length"].append(sh["nip_length_rad"])
+            cols["w_in"].append(sh["entry_width_rad"])
+            cols["w_out"].append(sh["exit_width_rad"])
+            cols["first"].append(sh.get("first_sheet_rad", 0.0))
+            shapes.append(sh.get("edge_shape", "quintic"))
+        return cls(
+            load_Nm=jnp.asarray(float(load_Nm)),
+            sines=Sinusoids(_arr(amp), _arr(freq), _arr(phase)),
+            sheets=SheetTrain(
+                torque_Nm=_arr(cols["torque"]),
+                pitch_rad=_arr(cols["pitch"]),
+                nip_length_rad=_arr(cols["length"]),
+                entry_width_rad=_arr(cols["w_in"]),
+                exit_width_rad=_arr(cols["w_out"]),
+                first_sheet_rad=_arr(cols["first"]),
+                edge_shape=tuple(shapes),
+            ),
+        )
+
+    def torque_on_grid_Nm(self, theta_start_rad, offsets_rad):
+        """d on the product grid θ_k + o_j, shape (n, m): what the spatial scan consumes."""
+        theta = jnp.asarray(theta_start_rad)[:, None] + jnp.asarray(offsets_rad)[None, :]
+        return (
+            self.load_Nm
+            + self.sines.torque_on_grid_Nm(theta_start_rad, offsets_rad)
+            + self.sheets.torque_Nm_at(theta)
+        )
+
+    def torque_Nm(self, theta_rad):
+        """d(θ) [N·m] at any array of angles."""
+        theta = jnp.asarray(theta_rad)
+        return self.load_Nm + self.sines.torque_Nm(theta) + self.sheets.torque_Nm_at(theta)

@@ -1,0 +1,99 @@
+"""``kind = "simulate"``: one event-driven run in the spatial domain (issue: core).
+
+Writes ``trace.csv`` (columns ``pulse, theta_rad, t_s, omega_rad_s, u_V, time_error_s,
+position_error_rad``), ``summary.json``, ``figures/position_error.png`` (figs 6–7 style)
+and the common report layout.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ..config import Checker, validate_scenario_spec, validate_simulation
+from ..output import Output, atomic_write_text
+from ..scenario import Scenario
+from ..spatial import simulate
+from ..status import status_message
+
+TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
+             "disturbance", "simulation")
+
+
+def validate(config: dict) -> dict:
+    top = Checker(config, "")
+    for key in TOP_LEVEL:
+        top.raw(key)
+    top.reject_unknown()
+    spec = validate_scenario_spec(config)
+    spec["simulation"] = validate_simulation(config, spec)
+    spec["title"] = config.get("title", "")
+    return spec
+
+
+def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
+    from .. import plots
+
+    sim = cfg["simulation"]
+    n_pulses, settle = sim["n_pulses"], sim["settle_pulses"]
+    if fast:
+        settle = min(settle, 50)
+        n_pulses = min(n_pulses, settle + 100)
+    scenario = Scenario.from_spec(cfg)
+    if sim["dtype"] == "float32":
+        scenario = scenario.astype(jnp.float32)
+    res = simulate(
+        scenario,
+        n_pulses=n_pulses,
+        settle_pulses=settle,
+        substeps=sim["substeps"],
+        min_speed_fraction=sim["min_speed_fraction"],
+    )
+    jax.block_until_ready(res)
+    trace = res.trace_frame()
+    atomic_write_text(out.root / "trace.csv", trace.to_csv(index=False))
+    s = res.summary
+    status = int(s.status)
+    speed = cfg["reference"]["speed_rad_s"]
+    summary = {
+        "deviation_rad": float(s.deviation_rad),
+        "mean_position_error_rad": float(s.mean_position_error_rad),
+        "update_rate_Hz": float(s.update_rate_Hz),
+        "status": status,
+        "status_message": status_message(status),
+        "failed_at_pulse": int(s.failed_at_pulse),
+        "spec_rad": 0.25,
+        "spec_met": bool(status == 0 and float(s.deviation_rad) <= 0.25),
+        "n_pulses": n_pulses,
+        "settle_pulses": settle,
+        "speed_rad_s": speed,
+        "ppr": cfg["encoder"]["ppr"],
+        "controller": cfg["controller"]["type"],
+        "u_min_V": float(s.u_min_V),
+        "u_max_V": float(s.u_max_V),
+    }
+    for k, v in summary.items():
+        out.value(k, v)
+    import pandas as pd
+
+    out.text(
+        f"Event-driven controller {cfg['controller']['type']} at {speed:g} rad/s, "
+        f"{cfg['encoder']['ppr']} PPR; {n_pulses} pulses, the first {settle} excluded as settling.\n"
+    )
+    out.table(
+        "summary",
+        pd.DataFrame([summary]),
+        "Deviation = max |e_θ − mean e_θ| over the printing window (pulses after settling); "
+        "spec 0.25 rad (paper, section 2).",
+    )
+    t0 = float(trace["t_s"].iloc[settle]) if settle < len(trace) else None
+    fig, _ = plots.position_error_plot(
+        trace["t_s"], trace["position_error_rad"], window_start_s=t0,
+        title=f"Event-driven {cfg['controller']['type']}, {cfg['encoder']['ppr']} PPR, {speed:g} rad/s",
+    )
+    out.figure(
+        "position_error",
+        fig,
+        "Position error e_θ = −ω_r e_t (eq. 5) at each pulse against time, in the style of the "
+        "paper's figs 6–7; dotted line: start of the printing window.",
+    )

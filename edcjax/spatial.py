@@ -1,0 +1,354 @@
+"""The event-driven loop in the spatial domain: one fixed-step ``jax.lax.scan`` over pulses.
+
+In the spatial domain (eq. 3) the encoder pulses are equidistant, Δθ = 2π/PPR, so the
+event-driven controller, which updates at every pulse, becomes a fixed-step discrete loop:
+
+    for each pulse k = 1 … n:
+        integrate eq. (3) over [θ_{k−1}, θ_k] with u_{k−1} held (zero-order hold)
+        measure t_k; e_t = t_r(θ_k) − t_k (eq. 4); u_k = u_ff + sign · H(ẑ) e_t
+
+**State.** The carry holds the time error δt = t − t_r(θ) (so e_t = −δt) and the speed
+deviation Δω = ω − ω_r, never absolute time or absolute speed: t grows without bound and
+ω ≈ ω_r, so absolute values waste the float32 mantissa (DESIGN §2). The dynamics are
+
+    dδt/dθ = 1/ω − 1/ω_r = −Δω / (ω ω_r)
+    dΔω/dθ = (k u / R − d(θ)) / (J ω) − (k²/R + B) / J
+
+**Integrator.** Classical RK4 with ``substeps`` fixed sub-steps per pulse distance. The
+disturbance d(θ)/J is evaluated before the scan on the whole θ grid (pulse starts,
+half steps and ends), so the scan body has one reciprocal per RK4 stage and no
+transcendental calls. The time error is integrated with the same RK4 weights
+(a quadrature of the stage values of 1/ω), so it is fourth order too.
+
+**Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal)
+or the state turns non-finite, the scenario gets a :class:`~edcjax.status.Status`
+code, its state is frozen at the last good pulse, and the rest of the batch is
+untouched. 1/ω is evaluated at max(ω, ½ · threshold) so that no stage can produce inf
+on the way to a stall (which also keeps gradients finite).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .scenario import Scenario
+from .sharding import shard_batch
+from .status import Status
+
+__all__ = ["simulate", "EDCResult", "EDCSummary", "EDCTrace"]
+
+
+class EDCTrace(eqx.Module):
+    """Per-pulse trace, arrays of shape (..., n_pulses); row k is pulse k = 1 … n.
+
+    ``u_V`` is the voltage computed at the pulse and held until the next one.
+    """
+
+    pulse: jnp.ndarray
+    theta_rad: jnp.ndarray
+    t_s: jnp.ndarray
+    omega_rad_s: jnp.ndarray
+    u_V: jnp.ndarray
+    time_error_s: jnp.ndarray  # e_t = t_r − t_m, eq. (4)
+    position_error_rad: jnp.ndarray  # e_θ = −ω_r e_t, eq. (5)
+
+
+class EDCSummary(eqx.Module):
+    """Per-scenario summary over the printing window (pulses k > settle_pulses).
+
+    Attributes:
+        deviation_rad: max |e_θ − mean(e_θ)| over the window: the print-quality metric.
+        mean_position_error_rad: mean e_θ over the window (the constant offset, invisible
+            in print).
+        update_rate_Hz: average control-update (pulse) rate over the window.
+        status: :class:`~edcjax.status.Status` code (0 = ok).
+        failed_at_pulse: first pulse at which the scenario failed (-1 if it did not).
+        n_window_pulses: pulses that entered the window statistics.
+        u_min_V, u_max_V: extremes of the commanded voltage over the whole run.
+
+    For a failed scenario the statistics cover the window pulses before the failure;
+    they are finite, and the status says not to trust them.
+    """
+
+    deviation_rad: jnp.ndarray
+    mean_position_error_rad: jnp.ndarray
+    update_rate_Hz: jnp.ndarray
+    status: jnp.ndarray
+    failed_at_pulse: jnp.ndarray
+    n_window_pulses: jnp.ndarray
+    u_min_V: jnp.ndarray
+    u_max_V: jnp.ndarray
+
+
+class EDCResult(eqx.Module):
+    summary: EDCSummary
+    trace: EDCTrace | None
+
+    def summary_frame(self):
+        """The summary as a pandas DataFrame (one row per scenario)."""
+        import pandas as pd
+
+        from .status import status_message
+
+        cols = {
+            name: np.atleast_1d(np.asarray(getattr(self.summary, name)))
+            for name in EDCSummary.__dataclass_fields__
+        }
+        frame = pd.DataFrame(cols)
+        frame["status_message"] = status_message(frame["status"].to_numpy())
+        frame.index.name = "scenario"
+        return frame
+
+    def trace_frame(self, scenario: int | None = None):
+        """The trace as a pandas DataFrame with the CLI's columns (one scenario)."""
+        import pandas as pd
+
+        if self.trace is None:
+            raise ValueError("this result has no trace; simulate with trace=True")
+        arrays = {name: np.asarray(getattr(self.trace, name)) for name in EDCTrace.__dataclass_fields__}
+        if arrays["pulse"].ndim > 1:
+            if scenario is None:
+                raise ValueError("batched result: pass scenario=<index>")
+            arrays = {k: v[scenario] for k, v in arrays.items()}
+        return pd.DataFrame(arrays)
+
+
+def _control(b, a, sign, uff, unit_s, dt, e_hist, v_hist):
+    """u = u_ff + sign · H(ẑ) e_t, H in direct form (b over ẑ⁻¹ powers, a without a0)."""
+    e = dt * (-1.0 / unit_s)  # e_t = t_r − t_m = −δt, in controller time units
+    # Explicit sums over the (static, short) histories: under vmap a dot would become a
+    # batched matmul that XLA cannot fuse with the rest of the step.
+    v = b[0] * e
+    for i in range(len(e_hist)):
+        v = v + b[i + 1] * e_hist[i]
+    for i in range(len(v_hist)):
+        v = v - a[i] * v_hist[i]
+    u = uff + sign * v
+    e_hist = (e,) + tuple(e_hist[:-1]) if e_hist else ()
+    v_hist = (v,) + tuple(v_hist[:-1]) if v_hist else ()
+    return u, e_hist, v_hist
+
+
+def _simulate_one(
+    sc: Scenario,
+    n_pulses: int,
+    settle_pulses: int,
+    substeps: int,
+    trace: bool,
+    min_speed_fraction: float,
+):
+    dtype = jnp.result_type(sc.initial_speed_rad_s)
+    S = substeps
+    dth = 2.0 * math.pi / sc.ppr
+    h = dth / S
+    m = sc.motor
+    wr = jnp.asarray(sc.reference.speed_rad_s, dtype)
+    inv_wr = 1.0 / wr
+    J = m.inertia_kgm2
+
+    # The whole θ grid is known in advance: pulse starts, half steps and ends.
+    theta_start = jnp.arange(n_pulses, dtype=dtype) * jnp.asarray(dth, dtype)
+    offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
+    xs = (sc.disturbance.torque_on_grid_Nm(theta_start, offsets) / J).astype(dtype)
+
+    c_damp = (m.total_damping_Nms_per_rad / J).astype(dtype)
+    c_volt = (m.voltage_to_torque_Nm_per_V / J).astype(dtype)
+    b, a = sc.controller.coefficients(wr)
+    b, a = b.astype(dtype), a.astype(dtype)
+    sign = sc.controller.sign
+    unit_s = sc.controller.error_time_unit_s
+    uff = (sc.feedforward_gain_V_s_per_rad * wr).astype(dtype)
+    thr = min_speed_fraction * wr
+    floor = 0.5 * thr
+    h_ = jnp.asarray(h, dtype)
+    half = 0.5 * h_
+    sixth = h_ / 6.0
+
+    n_e, n_v = sc.controller.order
+    zero = jnp.zeros((), dtype)
+    dt0 = zero
+    dw0 = (sc.initial_speed_rad_s - wr).astype(dtype)
+    u0, e_hist0, v_hist0 = _control(b, a, sign, uff, unit_s, dt0, (zero,) * n_e, (zero,) * n_v)
+
+    def integrate(dt, dw, u, xd):
+        g = c_volt * u
+        tau = zero
+        for s in range(S):  # unrolled at trace time: S is static
+            d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
+            i1 = 1.0 / jnp.maximum(wr + dw, floor)
+            k1 = i1 * (g - d0) - c_damp
+            w2 = dw + half * k1
+            i2 = 1.0 / jnp.maximum(wr + w2, floor)
+            k2 = i2 * (g - dm) - c_damp
+            w3 = dw + half * k2
+            i3 = 1.0 / jnp.maximum(wr + w3, floor)
+            k3 = i3 * (g - dm) - c_damp
+            w4 = dw + h_ * k3
+            i4 = 1.0 / jnp.maximum(wr + w4, floor)
+            k4 = i4 * (g - d1) - c_damp
+            tau = tau + (dw * i1 + 2.0 * (w2 * i2 + w3 * i3) + w4 * i4)
+            dw = dw + sixth * (k1 + 2.0 * (k2 + k3) + k4)
+        return dt - inv_wr * sixth * tau, dw
+
+    def step(carry, x):
+        (dt, dw, e_hist, v_hist, u, status, failed_at, pulse,
+         s_sum, s_max, s_min, count, dt_first, u_min, u_max) = carry
+        xd = x
+        pulse = pulse + 1
+        dt_new, dw_new = integrate(dt, dw, u, xd)
+        finite = jnp.isfinite(dt_new) & jnp.isfinite(dw_new)
+        fast_enough = wr + dw_new > thr
+        still_ok = status == Status.OK
+        good = still_ok & finite & fast_enough
+        new_status = jnp.where(
+            still_ok & ~good,
+            jnp.where(finite, Status.STALLED, Status.NONFINITE),
+            status,
+        ).astype(status.dtype)
+        failed_at = jnp.where(still_ok & ~good, pulse, failed_at)
+        dt = jnp.where(good, dt_new, dt)
+        dw = jnp.where(good, dw_new, dw)
+        u_new, e_new, v_new = _control(b, a, sign, uff, unit_s, dt, e_hist, v_hist)
+        u = jnp.where(good, u_new, u)
+        e_hist = tuple(jnp.where(good, x, y) for x, y in zip(e_new, e_hist))
+        v_hist = tuple(jnp.where(good, x, y) for x, y in zip(v_new, v_hist))
+
+        e_theta = wr * dt  # e_θ = −ω_r e_t = ω_r δt, eq. (5)
+        in_window = good & (pulse > settle_pulses)
+        s_sum = s_sum + jnp.where(in_window, e_theta, 0.0)
+        s_max = jnp.where(in_window, jnp.maximum(s_max, e_theta), s_max)
+        s_min = jnp.where(in_window, jnp.minimum(s_min, e_theta), s_min)
+        dt_first = jnp.where(in_window & (count == 0), dt, dt_first)
+        count = count + in_window.astype(count.dtype)
+        u_min = jnp.where(good, jnp.minimum(u_min, u), u_min)
+        u_max = jnp.where(good, jnp.maximum(u_max, u), u_max)
+        carry = (dt, dw, e_hist, v_hist, u, new_status, failed_at, pulse,
+                 s_sum, s_max, s_min, count, dt_first, u_min, u_max)
+        return carry, ((dt, dw, u) if trace else None)
+
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    carry0 = (
+        dt0, dw0, e_hist0, v_hist0, u0,
+        jnp.asarray(Status.OK, jnp.int32), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
+        zero, -big, big, jnp.asarray(0, jnp.int32), zero, u0, u0,
+    )
+    carry, ys = jax.lax.scan(step, carry0, xs)
+    (dt, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
+     u_min, u_max) = carry
+
+    n = jnp.maximum(count, 1).astype(dtype)
+    mean = s_sum / n
+    deviation = jnp.where(count > 0, jnp.maximum(s_max - mean, mean - s_min), zero)
+    # Average pulse rate over the window: (count − 1) pulse distances in t_last − t_first.
+    span_s = (count - 1).astype(dtype) * dth * inv_wr + (dt - dt_first)
+    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0), zero)
+    summary = EDCSummary(
+        deviation_rad=deviation,
+        mean_position_error_rad=jnp.where(count > 0, mean, zero),
+        update_rate_Hz=rate,
+        status=status,
+        failed_at_pulse=failed_at,
+        n_window_pulses=count,
+        u_min_V=u_min,
+        u_max_V=u_max,
+    )
+    tr = None
+    if trace:
+        dts, dws, us = ys
+        pulses = jnp.arange(1, n_pulses + 1, dtype=jnp.int32)
+        theta = pulses.astype(dtype) * jnp.asarray(dth, dtype)
+        tr = EDCTrace(
+            pulse=pulses,
+            theta_rad=theta,
+            t_s=theta * inv_wr + dts,
+            omega_rad_s=wr + dws,
+            u_V=us,
+            time_error_s=-dts,
+            position_error_rad=wr * dts,
+        )
+    return EDCResult(summary=summary, trace=tr)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction", "batched")
+)
+def _simulate_jit(scenario, *, n_pulses, settle_pulses, substeps, trace, min_speed_fraction, batched):
+    fn = functools.partial(
+        _simulate_one,
+        n_pulses=n_pulses,
+        settle_pulses=settle_pulses,
+        substeps=substeps,
+        trace=trace,
+        min_speed_fraction=min_speed_fraction,
+    )
+    return jax.vmap(fn)(scenario) if batched else fn(scenario)
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    n_pulses: int,
+    settle_pulses: int = 0,
+    substeps: int = 4,
+    trace: bool = True,
+    min_speed_fraction: float = 0.1,
+) -> EDCResult:
+    """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
+
+    Args:
+        scenario: one :class:`~edcjax.scenario.Scenario`, or a batch (leaves with a
+            leading axis, e.g. from :func:`~edcjax.scenario.stack`), which is vmapped.
+        n_pulses: number of pulse intervals to simulate (pulses 1 … n).
+        settle_pulses: pulses excluded from the summary statistics (start-up/settling).
+        substeps: RK4 sub-steps per pulse distance.
+        trace: keep the per-pulse trace (set False for large batches: summaries only).
+        min_speed_fraction: stall threshold as a fraction of ω_r.
+
+    Returns:
+        :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
+
+    The computation runs in the dtype of the scenario's leaves; use
+    ``scenario.astype(jnp.float32)`` for the float32 path.
+
+    Example:
+        >>> from edcjax import Scenario, Disturbance
+        >>> sc = Scenario.build(speed_rad_s=388.0, disturbance=Disturbance.build(load_Nm=1e-3))
+        >>> res = simulate(sc, n_pulses=200, settle_pulses=150)
+        >>> round(float(res.summary.mean_position_error_rad), 4)
+        0.092
+    """
+    if int(n_pulses) < 1:
+        raise ValueError(f"simulation.n_pulses must be >= 1, got {n_pulses}")
+    if not 0 <= int(settle_pulses) < int(n_pulses):
+        raise ValueError(
+            f"simulation.settle_pulses must be in [0, n_pulses), got {settle_pulses}"
+        )
+    if int(substeps) < 1:
+        raise ValueError(f"simulation.substeps must be >= 1, got {substeps}")
+    if not 0.0 < float(min_speed_fraction) < 1.0:
+        raise ValueError(
+            f"simulation.min_speed_fraction must be in (0, 1), got {min_speed_fraction}"
+        )
+    batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
+    n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0]) if batched else 1
+    if batched:
+        # Spread the batch over every local device (a no-op with one device).
+        scenario, padded = shard_batch(scenario, n_batch)
+    result = _simulate_jit(
+        scenario,
+        n_pulses=int(n_pulses),
+        settle_pulses=int(settle_pulses),
+        substeps=int(substeps),
+        trace=bool(trace),
+        min_speed_fraction=float(min_speed_fraction),
+        batched=bool(batched),
+    )
+    if batched and padded != n_batch:
+        result = jax.tree.map(lambda x: x[:n_batch], result)
+    return result

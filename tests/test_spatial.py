@@ -1,0 +1,190 @@
+"""Properties of the spatial simulator: convergence order, batching, float32, failures."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import edcjax
+from edcjax import Disturbance, MotorParams, Scenario, Status, hc2, simulate
+from edcjax.controllers import DiscreteTF
+
+
+def _exact_open_loop_pulse_times(motor: MotorParams, u_V, w0, dtheta, n):
+    """Pulse times of eq. (1) with constant u, no load: θ(t) has a closed form; Newton."""
+    J, c = motor.inertia_kgm2, motor.total_damping_Nms_per_rad
+    w_ss = motor.voltage_to_torque_Nm_per_V * u_V / c
+    tau = J / c
+    theta_target = dtheta * np.arange(1, n + 1)
+    t = theta_target / w_ss
+    for _ in range(60):
+        e = np.exp(-t / tau)
+        f = w_ss * t + (w0 - w_ss) * tau * (1 - e) - theta_target
+        t = t - f / (w_ss + (w0 - w_ss) * e)
+    return t
+
+
+def test_integrator_convergence_order_is_four():
+    """Fit the log-log slope of the pulse-time error against the sub-step size.
+
+    Open loop (H = 0) with a constant voltage and a fast motor (J = 5e-5) started 50 %
+    above equilibrium, so the error is well above rounding for every step size tried,
+    and the steps are small enough to be in the asymptotic regime (h·λ ≤ 0.4).
+    """
+    motor = MotorParams(inertia_kgm2=5.0e-5)
+    speed, w0, n = 100.0, 150.0, 12
+    sc = Scenario.build(
+        speed_rad_s=speed,
+        motor=motor,
+        controller=DiscreteTF.from_polynomials([0.0], [1.0]),
+        initial_speed_rad_s=w0,
+    )
+    dtheta = 2 * np.pi
+    u = float(motor.feedforward_gain_V_s_per_rad) * speed
+    t_exact = _exact_open_loop_pulse_times(motor, u, w0, dtheta, n)
+    subs = np.array([2, 4, 8, 16])
+    errs = []
+    for s in subs:
+        res = simulate(sc, n_pulses=n, substeps=int(s))
+        errs.append(np.max(np.abs(np.asarray(res.trace.t_s) - t_exact)))
+    errs = np.array(errs)
+    assert np.all(errs > 1e-14), errs  # above rounding, so the fit means something
+    slope = np.polyfit(np.log(dtheta / subs), np.log(errs), 1)[0]
+    assert abs(slope - 4.0) < 0.2, (slope, errs)
+
+
+def _random_batch(n, seed=0):
+    rng = np.random.default_rng(seed)
+    scs = []
+    for i in range(n):
+        speed = rng.uniform(200, 500)
+        d = Disturbance.build(
+            load_Nm=rng.uniform(0, 2e-3),
+            sines=[dict(amplitude_Nm=rng.uniform(0, 1e-3), freq_rad_per_rad=8e-3, phase_rad=rng.uniform(0, 6))],
+            sheets=[dict(pages_per_min=80, torque_Nm=rng.uniform(0, 3e-3), nip_length_rad=0.4 * speed * 0.75,
+                         entry_width_rad=6.3, exit_width_rad=6.3, first_sheet_rad=rng.uniform(0, 50))],
+            speed_rad_s=speed,
+        )
+        motor = MotorParams(inertia_kgm2=1.83e-4 * rng.uniform(0.8, 1.2))
+        scs.append(Scenario.build(speed_rad_s=speed, motor=motor, disturbance=d,
+                                  feedforward_gain_V_s_per_rad=0.029))
+    return scs
+
+
+def test_scenario_alone_equals_scenario_in_batch_of_1000():
+    scs = _random_batch(1000)
+    batch = edcjax.stack(scs)
+    res_b = simulate(batch, n_pulses=120, settle_pulses=20, trace=False)
+    for i in (0, 1, 517, 999):
+        res_1 = simulate(scs[i], n_pulses=120, settle_pulses=20, trace=False)
+        for name in ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "status"):
+            a = np.asarray(getattr(res_1.summary, name))
+            b = np.asarray(getattr(res_b.summary, name))[i]
+            # Same program, same inputs: XLA may vectorise the batch differently, so allow
+            # a few ulps of difference (observed: bit-identical on x86-64 CPU).
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15, err_msg=name)
+
+
+def test_float32_deviation_within_1em4_of_float64():
+    scs = _random_batch(16, seed=3)
+    batch = edcjax.stack(scs)
+    r64 = simulate(batch, n_pulses=400, settle_pulses=100, trace=False)
+    r32 = simulate(batch.astype(jnp.float32), n_pulses=400, settle_pulses=100, trace=False)
+    assert r32.summary.deviation_rad.dtype == jnp.float32
+    d64 = np.asarray(r64.summary.deviation_rad)
+    d32 = np.asarray(r32.summary.deviation_rad, dtype=np.float64)
+    assert np.all(np.asarray(r64.summary.status) == 0)
+    assert np.max(np.abs(d32 - d64)) < 1e-4, np.max(np.abs(d32 - d64))
+    m32 = np.asarray(r32.summary.mean_position_error_rad, dtype=np.float64)
+    assert np.max(np.abs(m32 - np.asarray(r64.summary.mean_position_error_rad))) < 1e-4
+
+
+def test_stalled_motor_is_flagged_and_neighbours_unchanged():
+    scs = _random_batch(3, seed=5)
+    # Same pytree structure as its neighbours, with a load the motor cannot carry.
+    stall = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(1.0))
+    scs_with = [scs[0], stall, scs[2]]
+    res = simulate(edcjax.stack(scs_with), n_pulses=100, settle_pulses=10)
+    status = np.asarray(res.summary.status)
+    assert status.tolist() == [Status.OK, Status.STALLED, Status.OK]
+    assert int(res.summary.failed_at_pulse[1]) >= 1
+    assert np.all(np.isfinite(np.asarray(res.trace.position_error_rad)))
+    for name in ("deviation_rad", "mean_position_error_rad", "update_rate_Hz"):
+        assert np.all(np.isfinite(np.asarray(getattr(res.summary, name)))), name
+    for i in (0, 2):
+        alone = simulate(scs_with[i], n_pulses=100, settle_pulses=10)
+        np.testing.assert_allclose(
+            np.asarray(alone.trace.position_error_rad), np.asarray(res.trace.position_error_rad[i]),
+            rtol=1e-13, atol=1e-15,
+        )
+    frame = res.summary_frame()
+    assert frame.loc[1, "status_message"].startswith("stalled")
+    # The state is frozen: the trace stops changing after the failure.
+    k = int(res.summary.failed_at_pulse[1])
+    tail = np.asarray(res.trace.time_error_s[1, k - 1 :])
+    assert np.all(tail == tail[0])
+
+
+def test_nonfinite_parameter_is_flagged_not_propagated():
+    good = _random_batch(2, seed=7)
+    bad = eqx.tree_at(lambda s: s.disturbance.load_Nm, good[0], jnp.asarray(float("nan")))
+    res = simulate(edcjax.stack([good[0], bad, good[1]]), n_pulses=50, trace=False)
+    assert np.asarray(res.summary.status).tolist() == [0, int(Status.NONFINITE), 0]
+    assert np.all(np.isfinite(np.asarray(res.summary.deviation_rad)))
+
+
+def test_summary_matches_trace():
+    sc = _random_batch(1, seed=11)[0]
+    res = simulate(sc, n_pulses=300, settle_pulses=60)
+    e = np.asarray(res.trace.position_error_rad)[60:]
+    assert abs(float(res.summary.deviation_rad) - np.max(np.abs(e - e.mean()))) < 1e-12
+    assert abs(float(res.summary.mean_position_error_rad) - e.mean()) < 1e-12
+    t = np.asarray(res.trace.t_s)[60:]
+    assert abs(float(res.summary.update_rate_Hz) - (len(t) - 1) / (t[-1] - t[0])) < 1e-9
+    # eq. (5): e_θ = −ω_r e_t
+    np.testing.assert_allclose(
+        np.asarray(res.trace.position_error_rad),
+        -float(sc.speed_rad_s) * np.asarray(res.trace.time_error_s),
+        rtol=1e-14,
+    )
+
+
+def test_constant_load_gives_the_dc_position_error():
+    """Steady state: the PD supplies (R/k)·d_e, so e_t = (R/k) d_e / (−sign · H(1))."""
+    load = 1e-3
+    sc = Scenario.build(speed_rad_s=388.0, disturbance=Disturbance.build(load_Nm=load))
+    res = simulate(sc, n_pulses=400, settle_pulses=380)
+    b, _ = hc2().coefficients(388.0)
+    dc_gain_V_per_ms = float(jnp.sum(b))
+    e_t_ms = -(1.0 / 0.028) * load / dc_gain_V_per_ms
+    expected = -388.0 * e_t_ms * 1e-3
+    assert abs(float(res.summary.mean_position_error_rad) - expected) < 1e-9
+    assert float(res.summary.deviation_rad) < 1e-9
+
+
+def test_bad_arguments_raise_one_line_errors():
+    sc = Scenario.build(speed_rad_s=388.0)
+    with pytest.raises(ValueError, match="n_pulses"):
+        simulate(sc, n_pulses=0)
+    with pytest.raises(ValueError, match="settle_pulses"):
+        simulate(sc, n_pulses=10, settle_pulses=10)
+    with pytest.raises(ValueError, match="improper"):
+        DiscreteTF.from_polynomials([1.0, 2.0, 3.0], [1.0, 0.5])
+
+
+def test_jit_and_grad_compose():
+    """The loop is a differentiable lax.scan: d(deviation)/d(kd) exists and is finite."""
+
+    def dev(kd):
+        sc = Scenario.build(
+            speed_rad_s=388.0,
+            controller=edcjax.ScheduledPD(kp=1.0, kd=kd),
+            disturbance=Disturbance.build(sines=[dict(amplitude_Nm=1e-3, freq_rad_per_rad=0.05)]),
+        )
+        return simulate(sc, n_pulses=200, settle_pulses=50, trace=False).summary.deviation_rad
+
+    g = jax.grad(dev)(12.0)
+    assert np.isfinite(float(g))
+    fd = (dev(12.0 + 1e-4) - dev(12.0 - 1e-4)) / 2e-4
+    assert abs(float(g) - float(fd)) < 1e-4 * max(1.0, abs(float(fd)))

@@ -1,0 +1,106 @@
+"""The JAX spatial simulator against the independent scipy time-domain reference.
+
+Tolerances (float64), from the issue: pulse times 1e-9 s; position error and deviation
+1e-6 rad. The reference runs DOP853 at rtol = atol = 1e-12 with an event per pulse, so its
+own error is ~1e-13 s (checked against a closed form in test_reference_selfcheck.py); what
+is measured here is the JAX path's RK4 truncation error.
+
+The disturbances are smooth (sheet edges at least 2π rad wide, C² quintic or C¹ cosine
+ramps), and the simulator takes 16 RK4 sub-steps per revolution (h ≤ 0.39 rad, at least
+16 sub-steps per edge): the documented accuracy rule (README, "Accuracy"). Across an
+edge RK4 drops to about third order, which is why edges need that resolution.
+"""
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import edcjax
+from edcjax.config import validate_scenario_spec, validate_simulation
+from edcjax.reference import simulate_reference
+
+
+@st.composite
+def scenario_specs(draw):
+    ppr = draw(st.sampled_from([1, 2, 4, 12]))
+    speed = draw(st.floats(150.0, 600.0))
+    scale = lambda: draw(st.floats(0.7, 1.3))  # noqa: E731  ±30 % motor tolerance
+    motor = {
+        "inertia_kgm2": 1.83e-4 * scale(),
+        "torque_constant_Nm_per_A": 0.028 * scale(),
+        "resistance_ohm": 1.0 * scale(),
+        "damping_Nms_per_rad": 3.0e-5 * scale(),
+    }
+    # H_c1 is only stable at high speed (paper, fig. 2); a "tf" copy of a PD is the generic path.
+    kind = draw(st.sampled_from(["Hc2", "Hc2", "Hc1", "tf"]))
+    controller = {"type": kind}
+    if kind == "Hc1" and speed < 420.0:
+        controller = {"type": "Hc2"}
+    if kind == "tf":
+        w = speed / 1000.0
+        kd = draw(st.floats(8.0, 14.0))
+        controller = {"type": "tf", "num": [w * w * (1 + kd * w), -w * w * kd * w], "den": [1.0, 0.0]}
+    dist = {"load_Nm": draw(st.floats(-2e-3, 3e-3))}
+    if draw(st.booleans()):
+        nu = draw(st.floats(1e-3, 0.3))
+        dist["sine"] = [
+            {
+                "amplitude_Nm": draw(st.floats(0.0, 1e-3)),
+                "freq_rad_per_rad": nu,
+                "phase_rad": draw(st.floats(0.0, 2 * math.pi)),
+            }
+        ]
+    if draw(st.booleans()):
+        ppm = draw(st.floats(40.0, 120.0))
+        pitch = speed * 60.0 / ppm
+        w_in = draw(st.floats(2 * math.pi, 15.0))
+        w_out = draw(st.floats(2 * math.pi, 15.0))
+        length = w_in + draw(st.floats(0.1, 0.8)) * (pitch - w_in - w_out)
+        dist["sheets"] = [
+            {
+                "pages_per_min": ppm,
+                "torque_Nm": draw(st.floats(0.0, 3e-3)),
+                "nip_length_rad": length,
+                "entry_width_rad": w_in,
+                "exit_width_rad": w_out,
+                "first_sheet_rad": draw(st.floats(0.0, 50.0)),
+                "edge_shape": draw(st.sampled_from(["quintic", "cosine"])),
+            }
+        ]
+    revs = draw(st.integers(30, 160))
+    n = revs * ppr
+    config = {
+        "motor": motor,
+        "encoder": {"ppr": ppr},
+        "reference": {"speed_rad_s": speed},
+        "controller": controller,
+        "disturbance": dist,
+        "simulation": {"n_pulses": n, "settle_pulses": n // 4, "substeps": max(2, 16 // ppr)},
+    }
+    spec = validate_scenario_spec(config)
+    spec["simulation"] = validate_simulation(config, spec)
+    return spec
+
+
+@settings(max_examples=20)
+@given(scenario_specs())
+def test_jax_matches_scipy_reference(spec):
+    sim = spec["simulation"]
+    ref = simulate_reference(spec)
+    res = edcjax.simulate(
+        edcjax.Scenario.from_spec(spec),
+        n_pulses=sim["n_pulses"],
+        settle_pulses=sim["settle_pulses"],
+        substeps=sim["substeps"],
+    )
+    assert int(res.summary.status) == ref.status == 0
+    tr = res.trace
+    np.testing.assert_array_equal(np.asarray(tr.pulse), ref.pulse)
+    np.testing.assert_allclose(np.asarray(tr.t_s), ref.t_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.position_error_rad), ref.position_error_rad, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.u_V), ref.u_V, rtol=0, atol=1e-5)
+    assert abs(float(res.summary.deviation_rad) - ref.deviation_rad) < 1e-6
+    assert abs(float(res.summary.mean_position_error_rad) - ref.mean_position_error_rad) < 1e-6
+    assert abs(float(res.summary.update_rate_Hz) - ref.update_rate_Hz) < 1e-6 * ref.update_rate_Hz
