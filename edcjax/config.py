@@ -269,6 +269,15 @@ def validate_scenario_spec(config: dict) -> dict:
     else:
         ctrl["kp"] = c.float("kp", 1.0)
         ctrl["kd"] = c.float("kd", 12.0)
+    ctrl["delay_s"] = c.float("delay_s", 0.0, ge=0)
+    period_s = 2 * math.pi / (spec["encoder"]["ppr"] * speed)
+    if ctrl["delay_s"] >= period_s:
+        raise ConfigError(
+            "controller.delay_s",
+            f"must be shorter than the pulse period 2π/(ppr·speed) = {period_s:.6g} s, "
+            f"got {ctrl['delay_s']}",
+        )
+    ctrl["realisation"] = c.str("realisation", "direct", choices=("direct", "state_space"))
     kff = c.float("feedforward_gain_V_s_per_rad", None, ge=0)
     if kff is not None:
         ctrl["feedforward_gain_V_s_per_rad"] = kff

@@ -442,6 +442,10 @@ def simulate_reference(
     t_hi, t_lo = 0.0, 0.0
     omega = omega0
     u = u_ff + sign * controller_step(0.0)
+    u_old = u  # the voltage acting before pulse 0 (relevant with a delay)
+    delay = float(ctrl.get("delay_s", 0.0))
+    if not (math.isfinite(delay) and delay >= 0.0):
+        raise ValueError(f"controller.delay_s must be >= 0, got {delay}")
 
     for n in range(1, n_pulses + 1):
         if not (math.isfinite(omega) and math.isfinite(u)):
@@ -471,10 +475,30 @@ def simulate_reference(
         stall_event.terminal = True
         stall_event.direction = -1.0
 
+        if delay > 0.0:
+            # Computational delay: the u computed at the last pulse acts only `delay`
+            # seconds after it; until then the previous u still acts (lecture 6.2).
+            accel_old = gain * u_old
+
+            def rhs_old(_tau, y, theta_n=theta_n, accel_old=accel_old):
+                return [y[1], accel_old - damp * y[1] - d(theta_n + y[0]) / J]
+
+            first = solve_ivp(rhs_old, (0.0, delay), [0.0, omega], method=method, rtol=rtol,
+                              atol=atol, max_step=max_step, events=(pulse_event, stall_event))
+            nfev += int(first.nfev)
+            if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
+                status, message = (
+                    STATUS_STALLED if len(first.t_events[1]) else STATUS_NONFINITE,
+                    f"the delay did not end before pulse {n} (or the motor stalled)",
+                )
+                break
+            y_start, tau_offset = [float(first.y[0, -1]), float(first.y[1, -1])], delay
+        else:
+            y_start, tau_offset = [0.0, omega], 0.0
         sol = solve_ivp(
             rhs,
             (0.0, horizon),
-            [0.0, omega],
+            y_start,
             method=method,
             rtol=rtol,
             atol=atol,
@@ -502,17 +526,20 @@ def simulate_reference(
 
         tau = float(sol.t_events[0][0])
         omega = float(sol.y_events[0][0][1])
+        # compensated sum of the two parts of the interval
+        tau, tau_err = _two_sum(tau_offset, tau)
         if not (math.isfinite(tau) and math.isfinite(omega)):
             status, message = STATUS_NONFINITE, f"non-finite state at pulse {n}"
             break
         # compensated accumulation of the pulse time t_n = Σ τ
         t_hi, err = _two_sum(t_hi, tau)
-        t_lo += err
+        t_lo += err + tau_err
         t_hi, t_lo = _two_sum(t_hi, t_lo)
 
         theta = n * dtheta
         t_ref = theta / omega_r
         e_t = (t_ref - t_hi) - t_lo  # eq. (4)
+        u_old = u
         u = u_ff + sign * controller_step(e_t / err_unit)
         rows.append((n, theta, t_hi + t_lo, omega, u, e_t))
 

@@ -120,7 +120,11 @@ class EDCResult(eqx.Module):
 
 
 def _control(b, a, sign, uff, unit_s, dt, e_hist, v_hist):
-    """u = u_ff + sign · H(ẑ) e_t, H in direct form (b over ẑ⁻¹ powers, a without a0)."""
+    """u = u_ff + sign · H(ẑ) e_t, H in direct form (lecture 6.3.2).
+
+    ``b`` holds the numerator over powers of ẑ⁻¹, ``a`` the denominator without a0 = 1;
+    ``e_hist`` and ``v_hist`` are the past inputs and outputs (tuples, newest first).
+    """
     e = dt * (-1.0 / unit_s)  # e_t = t_r − t_m = −δt, in controller time units
     # Explicit sums over the (static, short) histories: under vmap a dot would become a
     # batched matmul that XLA cannot fuse with the rest of the step.
@@ -135,6 +139,28 @@ def _control(b, a, sign, uff, unit_s, dt, e_hist, v_hist):
     return u, e_hist, v_hist
 
 
+def _control_state_space(b, a, sign, uff, unit_s, dt, state, _unused=()):
+    """The same H(ẑ) as a state-space form that computes the output first (lecture 6.3.5).
+
+    Observable canonical form: v = b0 e + s1 is written at once (one multiplication and
+    one addition before the output), then s_i ← s_{i+1} + b_i e − a_i v updates the state.
+    """
+    e = dt * (-1.0 / unit_s)
+    n = len(state)
+    v = b[0] * e + (state[0] if n else 0.0)
+    u = uff + sign * v
+    new = []
+    for i in range(n):
+        bi = b[i + 1] if i + 1 < b.shape[0] else 0.0
+        ai = a[i] if i < a.shape[0] else 0.0
+        nxt = state[i + 1] if i + 1 < n else 0.0
+        new.append(nxt + bi * e - ai * v)
+    return u, tuple(new), ()
+
+
+REALISATIONS = ("direct", "state_space")
+
+
 def _simulate_one(
     sc: Scenario,
     n_pulses: int,
@@ -142,6 +168,8 @@ def _simulate_one(
     substeps: int,
     trace: bool,
     min_speed_fraction: float,
+    realisation: str = "direct",
+    delay_s=None,
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
@@ -153,9 +181,12 @@ def _simulate_one(
     J = m.inertia_kgm2
 
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
-    theta_start = jnp.arange(n_pulses, dtype=dtype) * jnp.asarray(dth, dtype)
-    offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
-    xs = (sc.disturbance.torque_on_grid_Nm(theta_start, offsets) / J).astype(dtype)
+    if delay_s is None:
+        theta_start = jnp.arange(n_pulses, dtype=dtype) * jnp.asarray(dth, dtype)
+        offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
+        xs = (sc.disturbance.torque_on_grid_Nm(theta_start, offsets) / J).astype(dtype)
+    else:
+        xs = None  # the split point is state dependent: d(θ) is evaluated in the scan
 
     c_damp = (m.total_damping_Nms_per_rad / J).astype(dtype)
     c_volt = (m.voltage_to_torque_Nm_per_V / J).astype(dtype)
@@ -174,9 +205,16 @@ def _simulate_one(
     zero = jnp.zeros((), dtype)
     dt0 = zero
     dw0 = (sc.initial_speed_rad_s - wr).astype(dtype)
-    u0, e_hist0, v_hist0 = _control(b, a, sign, uff, unit_s, dt0, (zero,) * n_e, (zero,) * n_v)
+    if realisation == "direct":
+        control = functools.partial(_control, b, a, sign, uff, unit_s)
+        hist0 = ((zero,) * n_e, (zero,) * n_v)
+    else:
+        control = functools.partial(_control_state_space, b, a, sign, uff, unit_s)
+        hist0 = ((zero,) * max(n_e, n_v), ())
+    u0, e_hist0, v_hist0 = control(dt0, *hist0)
 
-    def integrate(dt, dw, u, xd):
+    def integrate(dt, dw, u, xd, h_=h_, half=half, sixth=sixth):
+        """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles."""
         g = c_volt * u
         tau = zero
         for s in range(S):  # unrolled at trace time: S is static
@@ -196,12 +234,52 @@ def _simulate_one(
             dw = dw + sixth * (k1 + 2.0 * (k2 + k3) + k4)
         return dt - inv_wr * sixth * tau, dw
 
+    delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
+    dist = sc.disturbance
+
+    def delayed_interval(dt, dw, u_old, u_new, k_prev):
+        """One pulse interval when the u computed at pulse k−1 acts only τ later.
+
+        [t_{k−1}, t_{k−1} + τ]: u_old still acts. This part has a known *duration*, so it
+        is integrated in the time domain (RK4 in t, S sub-steps), giving the angle φ
+        covered during the delay. [θ_{k−1} + φ, θ_k]: u_new acts, integrated in the
+        spatial domain with S sub-steps of (Δθ − φ)/S. The split point depends on the
+        state; the number of steps is fixed. The disturbance is evaluated inside the
+        scan here, at the state-dependent angles.
+        """
+        theta0 = k_prev.astype(dtype) * dth
+        tau_t = delay / S
+        g_old = c_volt * u_old
+
+        def f_t(phi, w):  # time domain, eq. (1), in deviation form
+            d = dist.torque_Nm(theta0 + phi) / J
+            return wr + w, g_old - c_damp * (wr + w) - d
+
+        phi, w = zero, dw
+        for _ in range(S):
+            a1, b1 = f_t(phi, w)
+            a2, b2 = f_t(phi + 0.5 * tau_t * a1, w + 0.5 * tau_t * b1)
+            a3, b3 = f_t(phi + 0.5 * tau_t * a2, w + 0.5 * tau_t * b2)
+            a4, b4 = f_t(phi + tau_t * a3, w + tau_t * b3)
+            phi = phi + tau_t / 6.0 * (a1 + 2.0 * (a2 + a3) + a4)
+            w = w + tau_t / 6.0 * (b1 + 2.0 * (b2 + b3) + b4)
+        # The pulse must not arrive before the delay is over (validated: τ < period);
+        # clamp so that an overspeeding scenario stays finite.
+        phi = jnp.clip(phi, 0.0, dth)
+        dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
+        h2 = (dth - phi) / S
+        offs = jnp.arange(2 * S + 1, dtype=dtype) * (0.5 * h2)
+        xd = dist.torque_Nm(theta0 + phi + offs) / J
+        return integrate(dt, w, u_new, xd, h_=h2, half=0.5 * h2, sixth=h2 / 6.0)
+
     def step(carry, x):
-        (dt, dw, e_hist, v_hist, u, status, failed_at, pulse,
+        (dt, dw, e_hist, v_hist, u, u_prev, status, failed_at, pulse,
          s_sum, s_max, s_min, count, dt_first, u_min, u_max) = carry
-        xd = x
         pulse = pulse + 1
-        dt_new, dw_new = integrate(dt, dw, u, xd)
+        if delay is None:
+            dt_new, dw_new = integrate(dt, dw, u, x)
+        else:
+            dt_new, dw_new = delayed_interval(dt, dw, u_prev, u, pulse - 1)
         finite = jnp.isfinite(dt_new) & jnp.isfinite(dw_new)
         fast_enough = wr + dw_new > thr
         still_ok = status == Status.OK
@@ -214,7 +292,8 @@ def _simulate_one(
         failed_at = jnp.where(still_ok & ~good, pulse, failed_at)
         dt = jnp.where(good, dt_new, dt)
         dw = jnp.where(good, dw_new, dw)
-        u_new, e_new, v_new = _control(b, a, sign, uff, unit_s, dt, e_hist, v_hist)
+        u_new, e_new, v_new = control(dt, e_hist, v_hist)
+        u_prev = u
         u = jnp.where(good, u_new, u)
         e_hist = tuple(jnp.where(good, x, y) for x, y in zip(e_new, e_hist))
         v_hist = tuple(jnp.where(good, x, y) for x, y in zip(v_new, v_hist))
@@ -228,18 +307,18 @@ def _simulate_one(
         count = count + in_window.astype(count.dtype)
         u_min = jnp.where(good, jnp.minimum(u_min, u), u_min)
         u_max = jnp.where(good, jnp.maximum(u_max, u), u_max)
-        carry = (dt, dw, e_hist, v_hist, u, new_status, failed_at, pulse,
+        carry = (dt, dw, e_hist, v_hist, u, u_prev, new_status, failed_at, pulse,
                  s_sum, s_max, s_min, count, dt_first, u_min, u_max)
         return carry, ((dt, dw, u) if trace else None)
 
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
     carry0 = (
-        dt0, dw0, e_hist0, v_hist0, u0,
+        dt0, dw0, e_hist0, v_hist0, u0, u0,
         jnp.asarray(Status.OK, jnp.int32), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
         zero, -big, big, jnp.asarray(0, jnp.int32), zero, u0, u0,
     )
-    carry, ys = jax.lax.scan(step, carry0, xs)
-    (dt, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
+    carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses)
+    (dt, _, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
      u_min, u_max) = carry
 
     n = jnp.maximum(count, 1).astype(dtype)
@@ -276,9 +355,12 @@ def _simulate_one(
 
 
 @functools.partial(
-    jax.jit, static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction", "batched")
+    jax.jit,
+    static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
+                     "batched", "realisation"),
 )
-def _simulate_jit(scenario, *, n_pulses, settle_pulses, substeps, trace, min_speed_fraction, batched):
+def _simulate_jit(scenario, delay_s, *, n_pulses, settle_pulses, substeps, trace,
+                  min_speed_fraction, batched, realisation):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -286,6 +368,8 @@ def _simulate_jit(scenario, *, n_pulses, settle_pulses, substeps, trace, min_spe
         substeps=substeps,
         trace=trace,
         min_speed_fraction=min_speed_fraction,
+        realisation=realisation,
+        delay_s=delay_s,
     )
     return jax.vmap(fn)(scenario) if batched else fn(scenario)
 
@@ -298,6 +382,9 @@ def simulate(
     substeps: int = 4,
     trace: bool = True,
     min_speed_fraction: float = 0.1,
+    delay_s: float = 0.0,
+    realisation: str = "direct",
+    allow_delay_beyond_period: bool = False,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -309,6 +396,13 @@ def simulate(
         substeps: RK4 sub-steps per pulse distance.
         trace: keep the per-pulse trace (set False for large batches: summaries only).
         min_speed_fraction: stall threshold as a fraction of ω_r.
+        delay_s: computational delay τ (lecture 6.2): the u computed at a pulse takes
+            effect τ seconds later; until then the previous u acts. Must be smaller than
+            the nominal pulse period 2π/(PPR·ω_r).
+        realisation: ``"direct"`` (difference equation, lecture 6.3.2) or
+            ``"state_space"`` (output first, then the state update, lecture 6.3.5). The
+            closed loop is the same up to rounding; the operation counts differ
+            (:mod:`edcjax.realisation`).
 
     Returns:
         :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
@@ -335,6 +429,21 @@ def simulate(
         raise ValueError(
             f"simulation.min_speed_fraction must be in (0, 1), got {min_speed_fraction}"
         )
+    if realisation not in REALISATIONS:
+        raise ValueError(f"realisation must be one of {REALISATIONS}, got {realisation!r}")
+    delay_s = float(delay_s)
+    if not (math.isfinite(delay_s) and delay_s >= 0.0):
+        raise ValueError(f"delay_s must be >= 0, got {delay_s}")
+    if delay_s > 0.0:
+        speeds = np.asarray(scenario.reference.speed_rad_s, dtype=np.float64)
+        period_s = float(np.min(2.0 * np.pi / (scenario.ppr * speeds)))
+        if delay_s >= period_s:
+            # The split-step model needs the delay to end before the next pulse.
+            raise ValueError(
+                f"delay_s = {delay_s:g} s is not shorter than the pulse period {period_s:g} s"
+                + ("" if allow_delay_beyond_period else
+                   "; delays beyond one period are not modelled by the spatial loop")
+            )
     batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
     n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0]) if batched else 1
     if batched:
@@ -342,12 +451,14 @@ def simulate(
         scenario, padded = shard_batch(scenario, n_batch)
     result = _simulate_jit(
         scenario,
+        None if delay_s == 0.0 else jnp.asarray(delay_s),
         n_pulses=int(n_pulses),
         settle_pulses=int(settle_pulses),
         substeps=int(substeps),
         trace=bool(trace),
         min_speed_fraction=float(min_speed_fraction),
         batched=bool(batched),
+        realisation=realisation,
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)

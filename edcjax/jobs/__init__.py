@@ -18,6 +18,8 @@ KINDS = {
     "linear": "edcjax.jobs.linear",
     "compare": "edcjax.jobs.compare",
     "cpu-load": "edcjax.jobs.cpu_load",
+    "delay-sweep": "edcjax.jobs.delay_sweep",
+    "montecarlo": "edcjax.jobs.montecarlo",
 }
 
 

@@ -48,6 +48,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         settle_pulses=settle,
         substeps=sim["substeps"],
         min_speed_fraction=sim["min_speed_fraction"],
+        delay_s=cfg["controller"]["delay_s"],
+        realisation=cfg["controller"]["realisation"],
     )
     jax.block_until_ready(res)
     trace = res.trace_frame()
