@@ -96,7 +96,8 @@ class SheetTrain(eqx.Module):
         total = jnp.zeros_like(theta)
         for i, shape in enumerate(self.edge_shape):
             rel = theta - self.first_sheet_rad[i]
-            phi = jnp.mod(rel, self.pitch_rad[i])
+            # rel − P·floor(rel/P) rather than jnp.mod: it vectorises on XLA:CPU (fmod does not).
+            phi = rel - self.pitch_rad[i] * jnp.floor(rel / self.pitch_rad[i])
             bump = edge_ramp(phi / self.entry_width_rad[i], shape) * (
                 1.0 - edge_ramp((phi - self.nip_length_rad[i]) / self.exit_width_rad[i], shape)
             )

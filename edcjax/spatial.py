@@ -183,8 +183,13 @@ def _simulate_one(
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
     if delay_s is None:
         theta_start = jnp.arange(n_pulses, dtype=dtype) * jnp.asarray(dth, dtype)
-        offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
-        xs = (sc.disturbance.torque_on_grid_Nm(theta_start, offsets) / J).astype(dtype)
+        offsets = jnp.arange(2 * S, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
+        # Each pulse's last stage angle is the next pulse's first: evaluate d once per
+        # distinct angle and reuse it (2S + 1 values per pulse for 2S evaluations).
+        d = sc.disturbance.torque_on_grid_Nm(theta_start, offsets)  # (n, 2S)
+        d_final = sc.disturbance.torque_Nm(theta_start[-1:] + jnp.asarray(dth, dtype))
+        d_end = jnp.concatenate([d[1:, 0], d_final])
+        xs = (jnp.concatenate([d, d_end[:, None]], axis=1) / J).astype(dtype)
     else:
         xs = None  # the split point is state dependent: d(θ) is evaluated in the scan
 
