@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 
 KINDS = {
+    "paper": "edcjax.jobs.paper",
     "simulate": "edcjax.jobs.simulate",
     "linear": "edcjax.jobs.linear",
     "compare": "edcjax.jobs.compare",

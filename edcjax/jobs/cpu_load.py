@@ -1,0 +1,684 @@
+"""``kind = "cpu-load"``: CPU load of the event-driven controller vs the time-driven baseline
+(paper section 5, "a factor 5 less CPU load"; DESIGN §5; lecture 6.3 operation counts).
+
+CPU load = Σ over event types of event rate [1/s] × cycles per event / clock [Hz]
+(:mod:`edcjax.cpuload`). The job:
+
+1. **Event rates.** The event-driven rate is *simulated*: :func:`edcjax.simulate` runs the
+   paper scenario (the ``[motor]``, ``[disturbance]`` and ``[simulation]`` tables, the
+   schema of ``experiments/edc_388.toml``) at every speed, with the controller and PPR of
+   ``[cpu_load.edc]``, and ``summary.update_rate_Hz`` (pulses per second over the printing
+   window) is used. On average it equals the nominal PPR·ω/2π (a PD on the time error
+   keeps the error bounded, so the mean speed is ω_r); both columns are written. All
+   speeds run as one vmapped batch: the window is the largest ``settle`` and total pulse
+   count over the speeds (at least ``settle_s``/``print_s`` seconds at every speed). With
+   ``scale_pages_per_min_with_speed`` (default) the sheet rate scales with the speed so
+   that the sheet pitch in angle (ω·60/ppm) stays that of ``reference_speed_rad_s``: a
+   printer that runs slower prints fewer pages per minute. The baseline's rates are
+   nominal: 1/T_s sample interrupts (250 Hz) plus one time-stamping interrupt per
+   12 PPR pulse, 12·ω/2π per second (741/s at 388 rad/s).
+2. **Costs per event** from operation counts (:mod:`edcjax.realisation`) and the
+   ``[processor]`` model (every field of :class:`edcjax.cpuload.ProcessorModel`).
+3. Writes the tables ``cpu_load`` (loads and their ratio over speed), ``event_costs``,
+   ``assumptions``, ``factor_sensitivity`` (the ratio against each assumption, one at a
+   time), ``factor_five_conditions`` (the values at which the paper's factor 5 appears),
+   ``operation_counts`` (lecture 6.3.9/6.3.10 PID, H_c1, H_c2, the baseline's observer
+   and PD, computed by the realisations), the figures ``cpu_load_vs_speed`` and
+   ``ratio_vs_assumptions``, and headline values (``ratio_at_388``, …).
+
+**The factor 5 is not a consequence of the update rates.** 250 Hz / 61.75 Hz = 4.05 at
+388 rad/s; the ratio of the *loads* is 4.05·C_s/C_e + 12·C_p/C_e (C_e, C_s, C_p: cycles
+of one event-driven update, one baseline sample, one baseline pulse interrupt), so it
+depends entirely on the assumed costs. The report says which assumptions give 5.
+
+Config (every key optional except ``kind``; unknown keys are rejected)::
+
+    kind = "cpu-load"
+    [motor]          # scenario schema (validate_scenario_spec)
+    [disturbance]    # default: the paper scenario of experiments/edc_388.toml
+    [simulation]     # settle_s / print_s (or n_pulses / settle_pulses), substeps, dtype
+    [cpu_load]
+    speeds_rad_s = [200, 250, 300, 350, 388, 400, 450, 500]
+    factor_speed_rad_s = 388.0      # speed of the sensitivity / factor-5 tables
+    target_ratio = 5.0              # the paper's "factor 5"
+    rate_source = "simulated"       # or "nominal": which EDC rate the loads use
+    reference_speed_rad_s = 388.0   # speed at which [disturbance] sheets are specified
+    scale_pages_per_min_with_speed = true
+    [cpu_load.edc]
+    ppr = 1
+    controller = "Hc2"              # "Hc1" (eq. 8) or "Hc2" (eq. 9)
+    kp = 1.0
+    kd = 12.0
+    realisation = "direct"          # or "state_space" (lecture 6.3.5 improved form)
+    schedule_online = false         # H_c2's coefficients computed at every pulse
+    schedule_speed = "measured"     # or "reference"
+    [cpu_load.baseline]
+    sample_period_s = 0.004
+    ppr = 12
+    observer_cost_scale = 1.0
+    observer_extrapolate_with = "measured"   # or "estimate"
+    hardware_capture = false
+    [processor]
+    preset = "fixed"                # or "float" (software floating point)
+    clock_Hz = 20e6
+    arithmetic = "fixed"
+    cycles_per_add = 2.0            # ... every ProcessorModel field, units in the names
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import inspect
+import math
+
+import numpy as np
+
+from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
+from ..cpuload import (
+    DEFAULT_FACTORS,
+    EventDrivenSpec,
+    ProcessorModel,
+    TimeDrivenBaselineSpec,
+    assumptions,
+    baseline_controller_op_counts,
+    cpu_load,
+    factor_five_conditions,
+    factor_sensitivity,
+    load_table,
+    observer_op_counts,
+    pulse_rate_Hz,
+)
+from ..realisation import (
+    ControllerTF,
+    DirectForm,
+    OpCounts,
+    StateSpaceForm,
+    hc1_tf,
+    hc2_tf,
+    lecture_pid_state_space,
+    lecture_pid_tf,
+)
+
+__all__ = [
+    "DEFAULT_SPEEDS_RAD_S",
+    "PAPER_DISTURBANCE",
+    "PAPER_SIMULATION",
+    "UPDATE_RATE_ONLY_RATIO_NOTE",
+    "baseline_spec",
+    "edc_spec",
+    "operation_counts_table",
+    "processor_model",
+    "run",
+    "validate",
+]
+
+TOP_LEVEL = ("kind", "title", "motor", "disturbance", "simulation", "cpu_load", "processor")
+DEFAULT_SPEEDS_RAD_S = [200.0, 250.0, 300.0, 350.0, 388.0, 400.0, 450.0, 500.0]
+PAPER_RATIO = 5.0  # section 5: "a factor 5 less CPU load"
+FAST_SETTLE_S = 0.5
+FAST_PRINT_S = 1.0
+UPDATE_RATE_ONLY_RATIO_NOTE = (
+    "The update rates alone give 250 Hz / 61.75 Hz = 4.05 at 388 rad/s (4.03 with the "
+    "paper's 'approximately 62 Hz'): that is **not** the paper's factor 5."
+)
+
+# The paper scenario of experiments/edc_388.toml (the paper gives no torque magnitudes;
+# DESIGN §6): mean load, a component at 8.0e-3 rad^-1, sheets at 80 pages/min at 388 rad/s.
+PAPER_DISTURBANCE = {
+    "load_Nm": 1.0e-3,
+    "sine": [{"amplitude_Nm": 5.0e-4, "freq_rad_per_rad": 8.0e-3, "phase_rad": 0.3}],
+    "sheets": [{
+        "pages_per_min": 80.0, "torque_Nm": 2.0e-3, "nip_length_rad": 150.0,
+        "entry_width_rad": 6.3, "exit_width_rad": 6.3, "first_sheet_rad": 20.0,
+        "edge_shape": "quintic",
+    }],
+}
+PAPER_SIMULATION = {"settle_s": 2.0, "print_s": 5.0, "substeps": 16}
+
+
+# --------------------------------------------------------------------------- validation
+def _positive_speeds(chk: Checker, name: str, default: list[float]) -> list[float]:
+    values = chk.floats(name)  # rejects an empty list ("must not be empty") and non-numbers
+    if values is None:
+        return list(default)
+    for v in values:
+        if not v > 0:
+            raise ConfigError(chk.key(name), f"entries must be > 0 (eq. 3 needs ω > 0), got {v}")
+    return values
+
+
+def _validate_processor(table) -> dict:
+    p = Checker(table, "processor")
+    preset = p.str("preset", "fixed", choices=("fixed", "float"))
+    base = ProcessorModel.software_float() if preset == "float" else ProcessorModel.fixed_point()
+    out = {"preset": preset}
+    for f in dataclasses.fields(ProcessorModel):
+        if f.name == "arithmetic":
+            out[f.name] = p.str(f.name, base.arithmetic, choices=("fixed", "float"))
+        elif f.name == "clock_Hz":
+            out[f.name] = p.float(f.name, base.clock_Hz, gt=0)
+        else:
+            out[f.name] = p.float(f.name, getattr(base, f.name), ge=0)
+    p.reject_unknown()
+    return out
+
+
+def processor_model(pcfg: dict) -> ProcessorModel:
+    """The :class:`ProcessorModel` of a validated ``[processor]`` table."""
+    return ProcessorModel(**{k: v for k, v in pcfg.items() if k != "preset"})
+
+
+def _validate_edc(table) -> dict:
+    e = Checker(table, "cpu_load.edc")
+    out = {
+        "ppr": e.int("ppr", 1, ge=1, le=100_000),
+        "controller": e.str("controller", "Hc2", choices=("Hc1", "Hc2")),
+        "kp": e.float("kp", 1.0),
+        "kd": e.float("kd", 12.0),
+        "realisation": e.str("realisation", "direct", choices=("direct", "state_space")),
+        "schedule_online": e.bool("schedule_online", False),
+        "schedule_speed": e.str("schedule_speed", "measured", choices=("reference", "measured")),
+    }
+    e.reject_unknown()
+    if out["schedule_online"] and out["controller"] != "Hc2":
+        raise ConfigError("cpu_load.edc.schedule_online",
+                          "only H_c2 (eq. 9) is gain-scheduled; set controller = \"Hc2\"")
+    return out
+
+
+def _validate_baseline(table) -> dict:
+    b = Checker(table, "cpu_load.baseline")
+    out = {
+        "sample_period_s": b.float("sample_period_s", 4e-3, gt=0),
+        "ppr": b.int("ppr", 12, ge=1, le=100_000),
+        "observer_cost_scale": b.float("observer_cost_scale", 1.0, ge=0),
+        "observer_extrapolate_with": b.str("observer_extrapolate_with", "measured",
+                                           choices=("measured", "estimate")),
+        "hardware_capture": b.bool("hardware_capture", False),
+    }
+    b.reject_unknown()
+    return out
+
+
+def _scenario_config(config: dict, edc: dict, speed: float, ref_speed: float, scale_ppm: bool):
+    """The spec-form config of the paper scenario at one speed (sheets rescaled)."""
+    dist = copy.deepcopy(config.get("disturbance", PAPER_DISTURBANCE))
+    if scale_ppm and isinstance(dist, dict):
+        sheets = dist.get("sheets", [])
+        if isinstance(sheets, dict):
+            sheets = [sheets]
+        if isinstance(sheets, list):
+            for s in sheets:
+                ppm = s.get("pages_per_min") if isinstance(s, dict) else None
+                if isinstance(ppm, (int, float)) and not isinstance(ppm, bool):
+                    s["pages_per_min"] = float(ppm) * speed / ref_speed
+            dist["sheets"] = sheets
+    return {
+        "motor": config.get("motor"),
+        "encoder": {"ppr": edc["ppr"]},
+        "reference": {"speed_rad_s": speed},
+        "controller": {"type": edc["controller"], "kp": edc["kp"], "kd": edc["kd"]},
+        "disturbance": dist,
+        "simulation": config.get("simulation", PAPER_SIMULATION),
+    }
+
+
+def validate(config: dict) -> dict:
+    """Check a ``kind = "cpu-load"`` config; return it normalised (defaults filled).
+
+    Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
+    """
+    top = Checker(config, "")
+    top.str("kind", required=True, choices=("cpu-load",))
+    for name in TOP_LEVEL[1:]:
+        top.raw(name)
+    top.reject_unknown()
+    title = config.get("title")
+    if title is not None and not isinstance(title, str):
+        raise ConfigError("title", f"must be a string, got {title!r}")
+
+    c = Checker(config.get("cpu_load"), "cpu_load")
+    speeds = _positive_speeds(c, "speeds_rad_s", DEFAULT_SPEEDS_RAD_S)
+    lc = {
+        "speeds_rad_s": speeds,
+        "factor_speed_rad_s": c.float("factor_speed_rad_s", 388.0, gt=0),
+        "target_ratio": c.float("target_ratio", PAPER_RATIO, gt=0),
+        "rate_source": c.str("rate_source", "simulated", choices=("simulated", "nominal")),
+        "reference_speed_rad_s": c.float("reference_speed_rad_s", 388.0, gt=0),
+        "scale_pages_per_min_with_speed": c.bool("scale_pages_per_min_with_speed", True),
+    }
+    c.raw("edc")
+    c.raw("baseline")
+    c.reject_unknown()
+    lc["edc"] = _validate_edc(c.table.get("edc"))
+    lc["baseline"] = _validate_baseline(c.table.get("baseline"))
+    proc = _validate_processor(config.get("processor"))
+    # The speed list always contains the factor speed (the headline row).
+    all_speeds = sorted(set(speeds) | {lc["factor_speed_rad_s"]})
+    lc["table_speeds_rad_s"] = all_speeds
+
+    # The scenario at every speed (sheets are checked against each speed's pitch).
+    specs, sims = [], []
+    for w in all_speeds:
+        sc_cfg = _scenario_config(config, lc["edc"], w, lc["reference_speed_rad_s"],
+                                  lc["scale_pages_per_min_with_speed"])
+        try:
+            spec = validate_scenario_spec(sc_cfg)
+        except ConfigError as exc:
+            msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
+            raise ConfigError(exc.key, f"{msg} (at cpu_load speed {w:g} rad/s)") from None
+        sims.append(validate_simulation(sc_cfg, spec))
+        specs.append(spec)
+    sim = dict(sims[0])
+    sim["n_pulses"] = max(s["n_pulses"] for s in sims)
+    sim["settle_pulses"] = max(s["settle_pulses"] for s in sims)
+
+    # Check the cost model objects build (every range is already checked above).
+    try:
+        edc_spec(lc["edc"])
+        baseline_spec(lc["baseline"])
+        processor_model(proc)
+    except ValueError as exc:  # pragma: no cover - the Checkers enforce the ranges
+        raise ConfigError("cpu_load", str(exc).splitlines()[0]) from None
+    out = {"kind": "cpu-load", "cpu_load": lc, "processor": proc, "specs": specs,
+           "simulation": sim}
+    if title is not None:
+        out["title"] = title
+    return out
+
+
+# --------------------------------------------------------------------------- models
+def _edc_tf(edc: dict, speed_rad_s: float) -> ControllerTF:
+    if edc["controller"] == "Hc1":
+        return hc1_tf(edc["kp"], edc["kd"])
+    return hc2_tf(speed_rad_s, edc["kp"], edc["kd"])
+
+
+def _realised_ops(tf: ControllerTF, realisation: str) -> OpCounts:
+    if realisation == "direct":
+        return DirectForm(tf).op_counts()
+    return StateSpaceForm.from_tf(tf).op_counts()
+
+
+def edc_spec(edc: dict, speed_rad_s: float = 388.0) -> EventDrivenSpec:
+    """:class:`EventDrivenSpec` of a validated ``[cpu_load.edc]`` table.
+
+    The control-update operation count comes from the realisation of H_c1/H_c2 (at
+    ``speed_rad_s`` for H_c2; its coefficients are never 0 or ±1, so the count does not
+    depend on the speed).
+    """
+    ops = _realised_ops(_edc_tf(edc, speed_rad_s), edc["realisation"])
+    return EventDrivenSpec(ppr=edc["ppr"], controller_ops=ops,
+                           schedule_online=edc["schedule_online"],
+                           schedule_speed=edc["schedule_speed"])
+
+
+def baseline_spec(bl: dict) -> TimeDrivenBaselineSpec:
+    """:class:`TimeDrivenBaselineSpec` of a validated ``[cpu_load.baseline]`` table."""
+    return TimeDrivenBaselineSpec(
+        Ts_s=bl["sample_period_s"], ppr=bl["ppr"],
+        observer_ops=observer_op_counts(bl["observer_extrapolate_with"]),
+        observer_cost_scale=bl["observer_cost_scale"],
+        hardware_capture=bl["hardware_capture"],
+    )
+
+
+def _ops_row(name: str, realisation: str, ops: OpCounts, source: str) -> dict:
+    return {
+        "controller": name, "realisation": realisation,
+        "mul_before": ops.mul_before, "add_before": ops.add_before, "div_before": ops.div_before,
+        "mul_after": ops.mul_after, "add_after": ops.add_after, "div_after": ops.div_after,
+        "moves": ops.moves_total, "mul_total": ops.mul_total, "add_total": ops.add_total,
+        "div_total": ops.div_total, "source": source,
+    }
+
+
+def operation_counts_table(edc: dict | None = None, speed_rad_s: float = 388.0):
+    """Operation counts before/after the output write (lecture 6.3.9–6.3.10), computed by
+    the realisations of :mod:`edcjax.realisation` (never typed in).
+
+    Rows: the lecture's PID (6.3.8) in direct form (6.3.9) and in its printed state-space
+    form (6.3.10, improved version of 6.3.5); H_c1 (eq. 8) and H_c2 (eq. 9, scheduled at
+    ``speed_rad_s``) in direct and state-space form; the baseline's observer and PD
+    (:mod:`edcjax.cpuload`, our design).
+    """
+    import pandas as pd
+
+    edc = edc or {"kp": 1.0, "kd": 12.0}
+    kp, kd = edc.get("kp", 1.0), edc.get("kd", 12.0)
+    rows = [
+        _ops_row("lecture PID (6.3.8)", "direct", DirectForm(lecture_pid_tf()).op_counts(),
+                 "DirectForm(lecture_pid_tf())"),
+        _ops_row("lecture PID (6.3.8)", "state_space", lecture_pid_state_space().op_counts(),
+                 "lecture_pid_state_space() (matrices of 6.3.10)"),
+        _ops_row("lecture PID (6.3.8)", "state_space_from_tf",
+                 StateSpaceForm.from_tf(lecture_pid_tf()).op_counts(),
+                 "StateSpaceForm.from_tf(lecture_pid_tf()) (observable form)"),
+    ]
+    for name, tf in (("H_c1 (eq. 8)", hc1_tf(kp, kd)),
+                     (f"H_c2 (eq. 9) at {speed_rad_s:g} rad/s", hc2_tf(speed_rad_s, kp, kd))):
+        rows.append(_ops_row(name, "direct", DirectForm(tf).op_counts(), "DirectForm"))
+        rows.append(_ops_row(name, "state_space", StateSpaceForm.from_tf(tf).op_counts(),
+                             "StateSpaceForm.from_tf (improved, 6.3.5)"))
+    rows.append(_ops_row("baseline observer (measured speed)", "ours",
+                         observer_op_counts("measured"), "cpuload.observer_op_counts"))
+    rows.append(_ops_row("baseline observer (estimated speed)", "ours",
+                         observer_op_counts("estimate"), "cpuload.observer_op_counts"))
+    rows.append(_ops_row("baseline PD + feed-forward", "ours", baseline_controller_op_counts(),
+                         "cpuload.baseline_controller_op_counts"))
+    return pd.DataFrame(rows)
+
+
+def _cost_rows(events, processor: ProcessorModel) -> list[dict]:
+    rows = []
+    p = processor
+    for name, rate, cost in events:
+        extra = sum(w * p.op_cycles(o) for w, o in cost.weighted_ops)
+        rows.append({
+            "event": name, "rate_Hz": rate,
+            "mul": cost.ops.mul_total + sum(w * o.mul_total for w, o in cost.weighted_ops),
+            "add": cost.ops.add_total + sum(w * o.add_total for w, o in cost.weighted_ops),
+            "div": cost.ops.div_total + sum(w * o.div_total for w, o in cost.weighted_ops),
+            "moves": cost.ops.moves_total + sum(w * o.moves_total for w, o in cost.weighted_ops),
+            "interrupts": cost.interrupts, "timestamp_reads": cost.timestamp_reads,
+            "output_writes": cost.output_writes, "updates": cost.updates,
+            "arithmetic_cycles": p.op_cycles(cost.ops) + extra,
+            "cycles_per_event": cost.cycles(p),
+            "cycles_per_s": rate * cost.cycles(p),
+            "load_pct": 100.0 * rate * cost.cycles(p) / p.clock_Hz,
+        })
+    return rows
+
+
+# --------------------------------------------------------------------------- the run
+def _simulated_rates(cfg: dict, fast: bool):
+    """Simulate every speed in one vmapped batch; returns (rates, statuses, deviations)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..scenario import Scenario, stack
+    from ..spatial import simulate
+
+    sim = cfg["simulation"]
+    if sim["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
+        jax.config.update("jax_enable_x64", True)  # the CLI does this; direct callers may not
+    n, settle = sim["n_pulses"], sim["settle_pulses"]
+    if fast:
+        speeds = cfg["cpu_load"]["table_speeds_rad_s"]
+        ppr = cfg["cpu_load"]["edc"]["ppr"]
+        f_max = max(speeds) * ppr / (2 * math.pi)
+        settle = min(settle, math.ceil(FAST_SETTLE_S * f_max))
+        n = min(n, settle + math.ceil(FAST_PRINT_S * f_max))
+    scs = [Scenario.from_spec(s) for s in cfg["specs"]]
+    batch = stack(scs)
+    if sim["dtype"] == "float32":
+        batch = batch.astype(jnp.float32)
+    kw = {}
+    if "realisation" in inspect.signature(simulate).parameters:
+        kw["realisation"] = cfg["cpu_load"]["edc"]["realisation"]  # same loop up to rounding
+    res = simulate(batch, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
+                   trace=False, min_speed_fraction=sim["min_speed_fraction"], **kw)
+    jax.block_until_ready(res)
+    s = res.summary
+    return (np.asarray(s.update_rate_Hz, dtype=np.float64), np.asarray(s.status),
+            np.asarray(s.deviation_rad, dtype=np.float64), n, settle)
+
+
+def _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations):
+    import pandas as pd
+
+    from ..status import status_message
+
+    lc = cfg["cpu_load"]
+    speeds = lc["table_speeds_rad_s"]
+    nominal = load_table(speeds, edc, bl, proc)
+    ce = edc.pulse_cost().cycles(proc)
+    cs = bl.sample_cost().cycles(proc)
+    cp = bl.pulse_cost().cycles(proc)
+    rows = []
+    for i, w in enumerate(speeds):
+        nom = nominal.iloc[i]
+        ok = int(statuses[i]) == 0
+        r_sim = float(sim_rates[i]) if ok else math.nan
+        le_sim = cpu_load([("edc_pulse", r_sim, edc.pulse_cost())], proc) if ok else math.nan
+        lb = float(nom["baseline_load_pct"]) / 100.0
+        le_nom = float(nom["edc_load_pct"]) / 100.0
+        use_sim = lc["rate_source"] == "simulated"
+        le = le_sim if use_sim else le_nom
+        rows.append({
+            "speed_rad_s": w,
+            "edc_rate_simulated_Hz": r_sim,
+            "edc_rate_nominal_Hz": float(nom["edc_rate_Hz"]),
+            "edc_sim_status": status_message(int(statuses[i])),
+            "edc_sim_deviation_rad": float(deviations[i]),
+            "edc_cycles_per_pulse": ce,
+            "edc_load_pct": 100.0 * le,
+            "edc_load_nominal_rate_pct": 100.0 * le_nom,
+            "baseline_update_rate_Hz": bl.update_rate_Hz,
+            "baseline_interrupt_rate_Hz": float(nom["baseline_interrupt_rate_Hz"]),
+            "baseline_cycles_per_sample": cs,
+            "baseline_cycles_per_pulse": cp,
+            "baseline_load_pct": 100.0 * lb,
+            "update_rate_ratio": bl.update_rate_Hz / (r_sim if use_sim else float(nom["edc_rate_Hz"])),
+            "ratio": (lb / le if le > 0 else math.inf) if math.isfinite(le) else math.nan,
+            "ratio_nominal_rate": float(nom["ratio"]),
+        })
+    return pd.DataFrame(rows)
+
+
+def _plot_loads(frame, target, rate_source):
+    import matplotlib.pyplot as plt
+
+    from .. import plots  # noqa: F401  (selects the headless backend)
+
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10.0, 3.6))
+    w = frame["speed_rad_s"]
+    ax.plot(w, frame["baseline_load_pct"], "s-", color="C1",
+            label="time-driven baseline (12 PPR, 250 Hz)")
+    ax.plot(w, frame["edc_load_pct"], "o-", color="C0",
+            label=f"event-driven (1 PPR), {rate_source} rate")
+    ax.plot(w, frame["edc_load_nominal_rate_pct"], "x:", color="C0", alpha=0.7,
+            label="event-driven, nominal rate PPR·ω/2π")
+    ax.set_xlabel("speed ω [rad/s]")
+    ax.set_ylabel("CPU load [%]")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    ax.set_title("CPU load against speed")
+    ax2.plot(w, frame["ratio"], "o-", color="C2", label="load ratio baseline / event-driven")
+    ax2.plot(w, frame["update_rate_ratio"], "^--", color="0.4", label="update-rate ratio 250 Hz / f_e")
+    ax2.axhline(target, color="C3", ls="-.", lw=1.0, label=f"paper: factor {target:g}")
+    ax2.set_xlabel("speed ω [rad/s]")
+    ax2.set_ylabel("ratio [-]")
+    ax2.grid(True, alpha=0.3)
+    ax2.legend(fontsize=7)
+    ax2.set_title("Ratio")
+    fig.tight_layout()
+    return fig
+
+
+def _plot_sensitivity(sens, target, update_ratio):
+    import matplotlib.pyplot as plt
+
+    from .. import plots  # noqa: F401
+
+    factors = list(dict.fromkeys(sens["factor"]))
+    ncol = 3
+    nrow = math.ceil(len(factors) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(10.5, 2.7 * nrow), squeeze=False)
+    for ax, factor in zip(axes.ravel(), factors):
+        sub = sens[sens["factor"] == factor]
+        vals = list(sub["value"])
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
+        x = np.asarray(vals, dtype=float) if numeric else np.arange(len(vals))
+        ax.plot(x, sub["ratio"], "o-", color="C2")
+        d = sub["is_default"].to_numpy()
+        ax.plot(x[d], sub["ratio"].to_numpy()[d], "o", mfc="none", ms=11, color="k",
+                label="current")
+        if not numeric:
+            ax.set_xticks(x, [str(v) for v in vals])
+        elif np.all(x > 0) and x.max() / x.min() > 50:
+            ax.set_xscale("log")
+        elif np.any(x > 0) and x.max() > 50 * max(np.min(x[x > 0]), 1e-300):
+            ax.set_xscale("symlog", linthresh=float(np.min(x[x > 0])))
+        ax.axhline(target, color="C3", ls="-.", lw=0.9)
+        ax.axhline(update_ratio, color="0.4", ls="--", lw=0.9)
+        ax.set_title(factor, fontsize=8)
+        ax.set_ylabel("load ratio", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, alpha=0.3)
+    for ax in axes.ravel()[len(factors):]:
+        ax.set_visible(False)
+    fig.suptitle(f"Load ratio against each assumption (one at a time); dash-dot: factor "
+                 f"{target:g}, dashed: update-rate ratio {update_ratio:.2f}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def run(cfg: dict, out, *, fast: bool = False) -> None:
+    """Compute the CPU-load comparison and write its tables, figures and values."""
+    import pandas as pd
+
+    lc = cfg["cpu_load"]
+    w_f = lc["factor_speed_rad_s"]
+    target = lc["target_ratio"]
+    edc = edc_spec(lc["edc"], w_f)
+    bl = baseline_spec(lc["baseline"])
+    proc = processor_model(cfg["processor"])
+    tag = f"{w_f:g}"
+
+    # 1. event rates from the simulation, loads over speed ------------------------------
+    sim_rates, statuses, deviations, n, settle = _simulated_rates(cfg, fast)
+    frame = _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations)
+    row = frame[frame["speed_rad_s"] == w_f].iloc[0]
+    f_e = float(pulse_rate_Hz(w_f, edc.ppr))
+    rate_only = bl.update_rate_Hz / f_e
+
+    out.text(
+        "## CPU load: event-driven vs time-driven baseline (paper section 5)\n\n"
+        "CPU load = Σ over event types of rate [1/s] × cycles per event / clock [Hz]. "
+        f"Event-driven: {lc['edc']['controller']} (Kp = {lc['edc']['kp']:g}, Kd = "
+        f"{lc['edc']['kd']:g}) in {lc['edc']['realisation']} form, {edc.ppr} PPR, one pulse "
+        "interrupt + one control update per pulse; its rate is "
+        + ("simulated" if lc["rate_source"] == "simulated" else "nominal")
+        + f" (edcjax.simulate on the paper scenario at each speed, {n} pulses, the first "
+        f"{settle} excluded as settling; the nominal PPR·ω/2π is shown beside it). Baseline: "
+        f"{bl.update_rate_Hz:g} Hz observer + PD updates and "
+        + ("no pulse interrupts (hardware capture)" if bl.hardware_capture else
+           f"one time-stamping interrupt per {bl.ppr} PPR pulse ({bl.ppr}·ω/2π per second)")
+        + ".\n\n"
+        f"{UPDATE_RATE_ONLY_RATIO_NOTE} Here: {bl.update_rate_Hz:g} / {f_e:.2f} = "
+        f"{rate_only:.2f} at {tag} rad/s. The load ratio is "
+        f"{rate_only:.2f}·C_s/C_e + {bl.ppr / edc.ppr:g}·C_p/C_e "
+        f"(C_e = {edc.pulse_cost().cycles(proc):g}, C_s = {bl.sample_cost().cycles(proc):g}, "
+        f"C_p = {bl.pulse_cost().cycles(proc):g} cycles), so it is set by the assumed costs, "
+        f"not by the rates: with the assumptions below it is **{row['ratio']:.2f}** at "
+        f"{tag} rad/s."
+    )
+    out.table(
+        "cpu_load", frame,
+        "CPU load of both controllers against speed. edc_rate_simulated_Hz: update rate of the "
+        "simulated event-driven loop over the printing window (NaN if the run failed, see "
+        "edc_sim_status); edc_rate_nominal_Hz = PPR·ω/2π. edc_load_pct uses the "
+        f"{lc['rate_source']} rate; ratio = baseline_load_pct / edc_load_pct; "
+        "ratio_nominal_rate uses PPR·ω/2π; update_rate_ratio = 250 Hz / f_e (the rates alone).",
+    )
+
+    # 2. assumptions -------------------------------------------------------------------
+    lines = assumptions(edc, bl, proc)
+    lines.append(
+        "Event-driven rates: " + (
+            "simulated with edcjax.simulate (paper scenario; sheet rate scaled with the speed "
+            "so that the pitch in angle is fixed)" if lc["scale_pages_per_min_with_speed"]
+            else "simulated with edcjax.simulate (paper scenario, pages/min as configured)")
+        if lc["rate_source"] == "simulated" else "Event-driven rates: nominal PPR·ω/2π.")
+    lines.append("Baseline rates: nominal (1/T_s, and PPR·ω/2π pulse interrupts).")
+    out.text("### Assumptions\n\n" + "\n".join(f"- {s}" for s in lines))
+    out.table("assumptions", pd.DataFrame({"index": range(1, len(lines) + 1), "assumption": lines}),
+              "The CPU-load model's assumptions with the numbers in use (every processor number "
+              "is an assumption; the paper gives none).")
+    costs = pd.DataFrame(_cost_rows(edc.events(w_f) + bl.events(w_f), proc))
+    out.table("event_costs", costs,
+              f"Cost of each event type at {tag} rad/s (nominal rates): operation counts, fixed "
+              "per-event items and cycles under the processor model.")
+
+    # 3. sensitivity and factor 5 ---------------------------------------------------------
+    sens = factor_sensitivity(w_f, DEFAULT_FACTORS, edc, bl, proc)
+    out.table("factor_sensitivity", sens,
+              f"How the load ratio at {tag} rad/s (nominal rates) moves with each assumption, "
+              "one at a time around the configured model (is_default marks the value in use).")
+    scenarios = [
+        ("configured", edc, bl),
+        ("configured + hardware capture", edc, dataclasses.replace(bl, hardware_capture=True)),
+    ]
+    if lc["edc"]["controller"] == "Hc2":
+        scenarios.append((
+            "configured + hardware capture + H_c2 scheduled online (measured speed)",
+            dataclasses.replace(edc, schedule_online=True, schedule_speed="measured"),
+            dataclasses.replace(bl, hardware_capture=True)))
+    ff = factor_five_conditions(w_f, target, proc, scenarios)
+    out.table("factor_five_conditions", ff,
+              f"Under which assumptions the model gives the paper's factor {target:g} at {tag} "
+              "rad/s: for each scenario the ratio with the configured processor, and the value of "
+              "one factor (everything else unchanged) at which the ratio equals the target "
+              "(NaN: not reachable).")
+    reach = ff[np.isfinite(ff["value_for_ratio"])]
+    ff_lines = [f"- {r.scenario}: ratio {r.ratio_at_defaults:.2f}; {r.factor} = "
+                f"{r.value_for_ratio:.4g} gives {target:g}" for r in reach.itertuples()]
+    out.text(
+        f"### When does the factor {target:g} appear?\n\n"
+        f"With the configured assumptions the model gives {row['ratio']:.2f}, not {target:g}. "
+        "The factor appears only under the conditions below (one factor moved at a time); "
+        "each rests on an assumed cycle cost, so the paper's number cannot be derived from the "
+        "paper itself.\n\n" + ("\n".join(ff_lines) if ff_lines else "- (none within the search bounds)")
+    )
+
+    # 4. operation counts (lecture 6.3.9-6.3.10) -------------------------------------------
+    ops = operation_counts_table(lc["edc"], w_f)
+    out.table("operation_counts", ops,
+              "Operation counts before and after the output write (lecture rule: 0 coefficients "
+              "cost nothing, ±1 no multiplication, m terms m − 1 additions; moves = state copies), "
+              "computed by edcjax.realisation. The lecture states 8 mult + 7 add before the "
+              "output for the direct form, 2 + 2 before and 8 + 5 after for the state-space form.")
+
+    def ops_of(controller_prefix, realisation):
+        sel = ops[ops["controller"].str.startswith(controller_prefix) & (ops["realisation"] == realisation)]
+        return sel.iloc[0]
+
+    for key, (pref, real) in {
+        "lecture_pid_direct": ("lecture PID", "direct"),
+        "lecture_pid_state_space": ("lecture PID", "state_space"),
+        "hc1_direct": ("H_c1", "direct"),
+        "hc1_state_space": ("H_c1", "state_space"),
+        "hc2_direct": ("H_c2", "direct"),
+        "hc2_state_space": ("H_c2", "state_space"),
+    }.items():
+        r = ops_of(pref, real)
+        for col in ("mul_before", "add_before", "mul_after", "add_after"):
+            out.value(f"{key}_{col}", int(r[col]))
+
+    # 5. figures -------------------------------------------------------------------------
+    out.figure("cpu_load_vs_speed", _plot_loads(frame, target, lc["rate_source"]),
+               "Left: CPU load of both controllers against speed (log scale). Right: their ratio "
+               f"and the update-rate ratio 250 Hz / f_e; dash-dot: the paper's factor {target:g}.")
+    out.figure("ratio_vs_assumptions", _plot_sensitivity(sens, target, rate_only),
+               f"Load ratio at {tag} rad/s against each assumption, one at a time (open circle: "
+               "the value in use).")
+
+    # 6. headline values ---------------------------------------------------------------
+    out.value(f"ratio_at_{tag}", float(row["ratio"]))
+    out.value(f"ratio_nominal_rate_at_{tag}", float(row["ratio_nominal_rate"]))
+    out.value(f"update_rate_ratio_at_{tag}", rate_only)
+    out.value(f"edc_rate_simulated_Hz_at_{tag}", float(row["edc_rate_simulated_Hz"]))
+    out.value(f"edc_rate_nominal_Hz_at_{tag}", float(row["edc_rate_nominal_Hz"]))
+    out.value(f"edc_load_pct_at_{tag}", float(row["edc_load_pct"]))
+    out.value(f"baseline_load_pct_at_{tag}", float(row["baseline_load_pct"]))
+    out.value("edc_cycles_per_pulse", float(edc.pulse_cost().cycles(proc)))
+    out.value("baseline_cycles_per_sample", float(bl.sample_cost().cycles(proc)))
+    out.value("baseline_cycles_per_pulse", float(bl.pulse_cost().cycles(proc)))
+    out.value("target_ratio", target)
+    out.value("factor_five_reproduced_with_configured_assumptions",
+              bool(abs(float(row["ratio"]) - target) < 0.05 * target))
+    out.value("rate_source", lc["rate_source"])
+    out.value("all_simulations_ok", bool(np.all(statuses == 0)))
