@@ -1,0 +1,311 @@
+"""Independent scipy reference of the time-driven, observer-based baseline (numpy + scipy only).
+
+An oracle for :mod:`edcjax.timedriven`: it imports nothing from ``edcjax`` or ``jax`` and
+shares no code with the JAX path (not even with :mod:`edcjax.reference`). It favours
+clarity and accuracy over speed.
+
+Plant
+-----
+Eq. (1) of the paper in the time domain, with absolute θ and ω::
+
+    dθ/dt = ω
+    dω/dt = ( −(k²/R + B) ω + (k/R) u − d(θ) ) / J
+
+integrated with :func:`scipy.integrate.solve_ivp` (DOP853, rtol 1e-11) over each sample
+period [t_k, t_k + T_s] with u held. Every encoder pulse θ = n Δθ, Δθ = 2π/PPR, is a
+terminal event (the integration restarts at it), so each pulse is located to solver
+accuracy and time-stamped; the stamp is optionally rounded down to a multiple of the
+timer resolution.
+
+Controller (section 4 of the paper; our design, see :mod:`edcjax.observer` for the why)
+-------------------------------------------------------------------------------------
+At each sample instant t_k, with n pulses counted, the last one stamped t_p:
+
+* measured position  θ_m = n Δθ + ω̂⁻ (t_k − t_p)
+* correction         θ̂ = θ̂⁻ + ℓ_θ (θ_m − θ̂⁻),  ω̂ = ω̂⁻ + ℓ_ω (θ_m − θ̂⁻)
+* control            u_k = K_ff ω_r + K_p (ω_r t_k − θ̂) + K_d (ω_r − ω̂)
+* prediction         (θ̂⁻, ω̂⁻)(t_{k+1}) = expm(A_c T_s) applied to (θ̂, ω̂, u_k), with
+  A_c the continuous model dθ/dt = ω, dω/dt = −a ω + b u of the nominal motor (the
+  ``baseline.model`` table, default the ``motor`` table), a = (k²/R + B)/J, b = k/(R J).
+
+At t_0 = 0: θ = 0 (pulse 0, stamped at 0), ω = ω_0, θ̂⁻ = 0, ω̂⁻ = ω_r.
+
+Example
+-------
+>>> spec = {"reference": {"speed_rad_s": 388.0}, "simulation": {"n_samples": 20}}
+>>> res = simulate_timedriven_reference(spec)
+>>> res.status, len(res.sample), bool(abs(res.position_error_rad).max() < 1e-9)
+(0, 20, True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+__all__ = ["TimeDrivenReferenceResult", "disturbance_function", "simulate_timedriven_reference"]
+
+STATUS_OK, STATUS_STALLED, STATUS_NONFINITE = 0, 1, 2
+
+_MOTOR = {
+    "inertia_kgm2": 1.83e-4,
+    "torque_constant_Nm_per_A": 0.028,
+    "resistance_ohm": 1.0,
+    "damping_Nms_per_rad": 3.0e-5,
+}
+_BASELINE = {
+    "ppr": 12,
+    "sample_period_s": 0.004,
+    "timer_resolution_s": 0.0,
+    # Pole placement at T_s = 4 ms (edcjax.observer): controller ω_n = 8 rad/s, ζ = 0.7;
+    # observer ω_n = 60 rad/s, ζ = 0.7. Re-derived here from the closed forms below.
+    "observer_position_gain": None,
+    "observer_velocity_gain_per_s": None,
+    "kp_V_per_rad": None,
+    "kd_V_s_per_rad": None,
+}
+
+
+@dataclass
+class TimeDrivenReferenceResult:
+    """Per-sample trace (rows k = 1 … n_samples, shorter after a failure) and summary."""
+
+    sample: np.ndarray
+    t_s: np.ndarray
+    position_error_rad: np.ndarray  # ω_r t_k − θ(t_k)
+    omega_rad_s: np.ndarray
+    u_V: np.ndarray  # computed at t_k, held over [t_k, t_{k+1})
+    estimated_position_error_rad: np.ndarray  # ω_r t_k − θ̂
+    estimated_omega_rad_s: np.ndarray
+    pulse_count: np.ndarray
+    last_pulse_time_s: np.ndarray
+    pulse_times_s: np.ndarray  # every pulse's exact (unquantised) time, pulses 1, 2, …
+    deviation_rad: float = math.nan
+    mean_position_error_rad: float = math.nan
+    status: int = STATUS_OK
+    status_message: str = "ok"
+    extras: dict = field(default_factory=dict)
+
+
+def _motor(table: dict | None) -> tuple[float, float, float, float]:
+    m = {**_MOTOR, **(table or {})}
+    return tuple(float(m[k]) for k in _MOTOR)
+
+
+def _edge(x: float, shape: str) -> float:
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if shape == "quintic":
+        return x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+    if shape == "cosine":
+        return 0.5 - 0.5 * math.cos(math.pi * x)
+    if shape == "linear":
+        return x
+    raise ValueError(f"unknown edge_shape {shape!r}")
+
+
+def disturbance_function(spec: dict):
+    """(d(θ) [N·m], narrowest sheet feature [rad]) from ``spec["disturbance"]`` (DESIGN §6)."""
+    d = spec.get("disturbance", {}) or {}
+    speed = float(spec["reference"]["speed_rad_s"])
+    load = float(d.get("load_Nm", 0.0))
+    sines = []
+    for s in d.get("sine", []) or []:
+        nu = s["freq_rad_per_rad"] if "freq_rad_per_rad" in s else 2 * math.pi * s["freq_cycles_per_rad"]
+        sines.append((float(s["amplitude_Nm"]), float(nu), float(s.get("phase_rad", 0.0))))
+    sheets, narrowest = [], math.inf
+    for s in d.get("sheets", []) or []:
+        pitch = speed * 60.0 / float(s["pages_per_min"])
+        sheets.append((
+            float(s["torque_Nm"]), pitch, float(s.get("first_sheet_rad", 0.0)),
+            float(s["nip_length_rad"]), float(s["entry_width_rad"]), float(s["exit_width_rad"]),
+            s.get("edge_shape", "quintic"),
+        ))
+        narrowest = min(narrowest, float(s["entry_width_rad"]), float(s["exit_width_rad"]))
+
+    def torque(theta: float) -> float:
+        total = load
+        for amp, nu, ph in sines:
+            total += amp * math.sin(nu * theta + ph)
+        for tq, pitch, first, length, w_in, w_out, shape in sheets:
+            rel = theta - first
+            if rel < 0.0:
+                continue
+            phi = rel % pitch
+            total += tq * _edge(phi / w_in, shape) * (1.0 - _edge((phi - length) / w_out, shape))
+        return total
+
+    return torque, narrowest
+
+
+def _design_gains(model, T: float) -> dict:
+    """The default gains by pole placement, via characteristic-polynomial matching.
+
+    Controller: det(zI − Φ + Γ K) = z² + c₁ z + c₀; observer: det(zI − (I − L C)Φ) likewise.
+    Both are linear in the gains for this 2-state model, so each is a 2×2 solve.
+    """
+    J, k, R, B = model
+    a, b = (k * k / R + B) / J, k / (R * J)
+    E = math.exp(-a * T)
+    p1 = (1 - E) / a
+    p2 = (T - p1) / a
+    Phi = np.array([[1.0, p1], [0.0, E]])
+    G = b * np.array([p2, p1])
+
+    def target(wn, zeta):
+        r = math.exp(-zeta * wn * T)
+        return -2 * r * math.cos(wn * math.sqrt(1 - zeta * zeta) * T), r * r
+
+    def charpoly(M):
+        return -np.trace(M), np.linalg.det(M)
+
+    def solve(build, c):
+        base = np.array(charpoly(build(0.0, 0.0)))
+        cols = [np.array(charpoly(build(1.0, 0.0))) - base, np.array(charpoly(build(0.0, 1.0))) - base]
+        # charpoly is affine in each gain for these rank-one updates
+        return np.linalg.solve(np.column_stack(cols), np.array(c) - base)
+
+    kp, kd = solve(lambda x, y: Phi - np.outer(G, [x, y]), target(8.0, 0.7))
+    l1, l2 = solve(lambda x, y: (np.eye(2) - np.outer([x, y], [1.0, 0.0])) @ Phi, target(60.0, 0.7))
+    return {"kp_V_per_rad": kp, "kd_V_s_per_rad": kd,
+            "observer_position_gain": l1, "observer_velocity_gain_per_s": l2}
+
+
+def simulate_timedriven_reference(
+    spec: dict,
+    *,
+    rtol: float = 1e-11,
+    atol: float = 1e-12,
+    method: str = "DOP853",
+) -> TimeDrivenReferenceResult:
+    """Simulate the baseline described by ``spec`` (tables as :func:`edcjax.timedriven.baseline_from_spec`).
+
+    ``simulation.n_samples`` sample periods are simulated; the summary covers samples
+    k > ``simulation.settle_samples``.
+    """
+    J, k, R, B = _motor(spec.get("motor"))
+    speed = float(spec["reference"]["speed_rad_s"])
+    bl = {**_BASELINE, **(spec.get("baseline", {}) or {})}
+    model = _motor(bl.get("model", spec.get("motor")))
+    T = float(bl["sample_period_s"])
+    res_t = float(bl["timer_resolution_s"])
+    ppr = int(bl["ppr"])
+    dth = 2 * math.pi / ppr
+    gains = _design_gains(model, T)
+    for name in gains:
+        if bl.get(name) is not None:
+            gains[name] = float(bl[name])
+    l1, l2 = gains["observer_position_gain"], gains["observer_velocity_gain_per_s"]
+    kp, kd = gains["kp_V_per_rad"], gains["kd_V_s_per_rad"]
+    kff = bl.get("feedforward_gain_V_s_per_rad")
+    kff = k + B * R / k if kff is None else float(kff)  # eq. (6), the plant's own
+    u_ff = kff * speed
+
+    sim = spec.get("simulation", {}) or {}
+    n_samples = int(sim["n_samples"])
+    settle = int(sim.get("settle_samples", 0))
+    w_min = float(sim.get("min_speed_fraction", 0.1)) * speed
+    w0 = sim.get("initial_speed_rad_s")
+    w0 = speed if w0 is None else float(w0)
+
+    dist, narrowest = disturbance_function(spec)
+    max_step = 0.25 * narrowest / speed if math.isfinite(narrowest) else math.inf
+
+    Jm, km, Rm, Bm = model
+    am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
+    M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
+
+    damp, gain = (k * k / R + B) / J, (k / R) / J
+
+    # t_0: pulse 0 at θ = 0, t = 0; observer on the reference.
+    theta, omega = 0.0, w0
+    n, stamp = 0, 0.0
+    th_pr, w_pr = 0.0, speed
+
+    def control(t, th_pr, w_pr, n, stamp):
+        theta_m = n * dth + w_pr * (t - stamp)
+        innov = theta_m - th_pr
+        th_hat, w_hat = th_pr + l1 * innov, w_pr + l2 * innov
+        u = u_ff + kp * (speed * t - th_hat) + kd * (speed - w_hat)
+        pred = M @ np.array([th_hat, w_hat, u])
+        return u, th_hat, w_hat, pred[0], pred[1]
+
+    u, _, _, th_pr, w_pr = control(0.0, th_pr, w_pr, n, stamp)
+    rows, pulse_times = [], []
+    status, message = STATUS_OK, "ok"
+    for kk in range(1, n_samples + 1):
+        t_start = (kk - 1) * T
+        t_end = kk * T
+        # Local angle φ = θ − θ(t_k), so the tolerances act on small numbers.
+        tau, y = 0.0, [0.0, omega]
+        accel_u = gain * u
+
+        def rhs(_t, yy, theta0=theta, accel_u=accel_u):
+            return [yy[1], accel_u - damp * yy[1] - dist(theta0 + yy[0]) / J]
+
+        def stall(_t, yy):
+            return yy[1] - w_min
+
+        stall.terminal, stall.direction = True, -1.0
+        failed = False
+        while True:
+            target = (n + 1) * dth - theta
+
+            def pulse(_t, yy, target=target):
+                return yy[0] - target
+
+            pulse.terminal, pulse.direction = True, 1.0
+            sol = solve_ivp(rhs, (tau, T), y, method=method, rtol=rtol, atol=atol,
+                            max_step=max_step, events=(pulse, stall))
+            if sol.status == -1 or not np.all(np.isfinite(sol.y[:, -1])):
+                status, message, failed = STATUS_NONFINITE, f"solver failed in sample {kk}", True
+                break
+            if len(sol.t_events[1]):
+                status, message, failed = STATUS_STALLED, f"speed below {w_min:.6g} rad/s in sample {kk}", True
+                break
+            if len(sol.t_events[0]):
+                tau = float(sol.t_events[0][0])
+                y = [target, float(sol.y_events[0][0][1])]
+                n += 1
+                t_p = t_start + tau
+                pulse_times.append(t_p)
+                stamp = math.floor(t_p / res_t) * res_t if res_t > 0 else t_p
+                continue
+            y = [float(sol.y[0, -1]), float(sol.y[1, -1])]
+            break
+        if failed:
+            break
+        theta, omega = theta + y[0], y[1]
+        u, th_hat, w_hat, th_pr, w_pr = control(t_end, th_pr, w_pr, n, stamp)
+        rows.append((kk, t_end, speed * t_end - theta, omega, u, speed * t_end - th_hat, w_hat, n, stamp))
+
+    arr = np.array(rows, dtype=float).reshape(-1, 9)
+    e = arr[:, 2]
+    window = arr[:, 0] > settle
+    dev = mean = math.nan
+    if status == STATUS_OK and window.any():
+        mean = float(np.mean(e[window]))
+        dev = float(np.max(np.abs(e[window] - mean)))
+    return TimeDrivenReferenceResult(
+        sample=arr[:, 0].astype(int),
+        t_s=arr[:, 1],
+        position_error_rad=e,
+        omega_rad_s=arr[:, 3],
+        u_V=arr[:, 4],
+        estimated_position_error_rad=arr[:, 5],
+        estimated_omega_rad_s=arr[:, 6],
+        pulse_count=arr[:, 7].astype(int),
+        last_pulse_time_s=arr[:, 8],
+        pulse_times_s=np.array(pulse_times),
+        deviation_rad=dev,
+        mean_position_error_rad=mean,
+        status=status,
+        status_message=message,
+        extras={"gains": gains, "u_ff_V": u_ff},
+    )
