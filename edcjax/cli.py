@@ -14,6 +14,7 @@ anything is compiled.
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 
@@ -63,7 +64,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("kind", f"is {kind!r} but the command is `edcjax {args.command}`")
         config["kind"] = kind
         job = job_module(kind)
-        cfg = job.validate(config)
+        if "source_path" in inspect.signature(job.validate).parameters:
+            cfg = job.validate(config, source_path=args.config)  # resolves relative paths
+        else:
+            cfg = job.validate(config)
     except ConfigError as exc:
         return _fail(str(exc))
 
