@@ -12,6 +12,7 @@ from .controllers import hc1 as hc1
 from .controllers import hc2 as hc2
 from .disturbances import Disturbance as Disturbance
 from .motor import PAPER_MOTOR as PAPER_MOTOR
+from .observer import ObserverPD as ObserverPD
 from .motor import MotorParams as MotorParams
 from .scenario import ConstantSpeed as ConstantSpeed
 from .scenario import Scenario as Scenario
@@ -19,6 +20,9 @@ from .scenario import stack as stack
 from .spatial import EDCResult as EDCResult
 from .spatial import simulate as simulate
 from .status import Status as Status
+from .timedriven import TimeDrivenResult as TimeDrivenResult
+from .timedriven import baseline_scenario as baseline_scenario
+from .timedriven import simulate_timedriven as simulate_timedriven
 
 __version__ = "0.1.0"
 
@@ -28,12 +32,16 @@ __all__ = [
     "Disturbance",
     "EDCResult",
     "MotorParams",
+    "ObserverPD",
     "PAPER_MOTOR",
     "Scenario",
     "ScheduledPD",
     "Status",
+    "TimeDrivenResult",
+    "baseline_scenario",
     "hc1",
     "hc2",
     "simulate",
+    "simulate_timedriven",
     "stack",
 ]
