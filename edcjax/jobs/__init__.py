@@ -20,6 +20,7 @@ KINDS = {
     "compare": "edcjax.jobs.compare",
     "cpu-load": "edcjax.jobs.cpu_load",
     "delay-sweep": "edcjax.jobs.delay_sweep",
+    "montecarlo": "edcjax.jobs.montecarlo",
 }
 
 

@@ -1,0 +1,185 @@
+"""Monte Carlo sweep throughput against the bare simulator on one chunk.
+
+A script, not a timed test. Usage::
+
+    python benchmarks/bench_montecarlo.py [--n 100000] [--chunk 1024] [--devices 2]
+        [--sines 32] [--controllers Hc2] [--dtype float64] [--json out.json]
+
+The space: H_c2 at 388 rad/s (1 PPR), 2 s of settling and 5 s of printing (433 pulses,
+4 RK4 sub-steps), ±10 % inertia and resistance, a uniform mean load, a random spectrum of
+``--sines`` sinusoids (a peak at 8.0e-3 rad⁻¹ plus 1/f) and random sheets at 80
+pages/min. It reports
+
+- the **bare** rate: :func:`edcjax.simulate` alone on one pre-generated chunk (the median
+  of 10 runs after compilation, measured before and after the sweep because the machine
+  may be shared; the ratio uses their mean), in scenarios per second;
+- the **sweep**: :func:`edcjax.montecarlo.run_sweep` over all ``--n`` scenarios
+  (generation on the device, chunking, sharding, per-chunk Parquet files, table
+  collection), wall time and scenarios per second, and its ratio to the bare rate;
+- the peak resident memory of the process (``resource.getrusage``).
+
+On a CPU it exposes one XLA host device per core (``--devices``, default ``os.cpu_count()``)
+unless ``XLA_FLAGS`` is already set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# Benchmark the checkout this script lives in, whatever edcjax is installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _args():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=100_000, help="scenarios in the sweep")
+    ap.add_argument("--chunk", type=int, default=1024, help="chunk_size")
+    ap.add_argument("--devices", type=int, default=os.cpu_count() or 1,
+                    help="XLA host devices (ignored if XLA_FLAGS is set)")
+    ap.add_argument("--sines", type=int, default=32, help="sinusoids of the random spectrum")
+    ap.add_argument("--substeps", type=int, default=4)
+    ap.add_argument("--controllers", default="Hc2", help="comma-separated, e.g. Hc2,baseline")
+    ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    ap.add_argument("--out", default=None, help="sweep directory (default: a temporary one)")
+    ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    return ap.parse_args()
+
+
+def space_table(n: int, chunk: int, sines: int, substeps: int, controllers, dtype: str) -> dict:
+    return {
+        "n_scenarios": n,
+        "seed": 2024,
+        "chunk_size": chunk,
+        "worst_k": 0,
+        "controllers": controllers,
+        "progress": sys.stderr.isatty(),
+        "speed_rad_s": 388.0,
+        "load_Nm": {"distribution": "uniform", "min": 0.0, "max": 2.0e-3},
+        "simulation": {"settle_s": 2.0, "print_s": 5.0, "window_speed_rad_s": 388.0, "dtype": dtype},
+        "tolerance": {"inertia_kgm2": {"distribution": "uniform", "pct": 10.0},
+                      "resistance_ohm": {"distribution": "uniform", "pct": 10.0}},
+        "spectrum": {"n_sines": sines, "freq_min_rad_per_rad": 1.0e-3, "freq_max_rad_per_rad": 5.0e-2,
+                     "component": [
+                         {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3,
+                          "rms_Nm": 3.0e-4},
+                         {"shape": "power_law", "exponent": 1.0, "freq_lo_rad_per_rad": 1.0e-3,
+                          "freq_hi_rad_per_rad": 5.0e-2, "rms_Nm": 1.0e-4}]},
+        "sheets": {"pages_per_min": 80.0, "torque_Nm": {"distribution": "uniform", "min": 1.0e-3,
+                                                        "max": 3.0e-3},
+                   "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 100.0},
+                   "nip_length_rad": 140.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3},
+        "edc": {"substeps": substeps},
+    }
+
+
+def main() -> None:
+    args = _args()
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from edcjax import montecarlo as mc
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    space = mc.MonteCarloSpace.from_table(
+        space_table(args.n, args.chunk, args.sines, args.substeps, controllers, args.dtype))
+    n_pulses, settle = space.edc_window
+
+    # --- bare simulate on one chunk (before and after the sweep: the machine is shared) --
+    # The chunk exactly as the sweep generates it (same shapes and shardings, so the sweep
+    # reuses these compiled programs and its time is all execution).
+    ids = mc.chunk_ids(space, 0)
+    ids_dev = mc._device_ids(mc._pad_ids(ids, mc._padded_size(ids.size, space.chunk_size)))
+    _, chunk_sc = mc._generator(space, space.controllers)(ids_dev)
+
+    def bare_rates(repeats=10):
+        out = {}
+        for name, sc in chunk_sc.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(mc._simulate(space, sc, name, False))
+            first_s = time.perf_counter() - t0
+            runs = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(mc._simulate(space, sc, name, False))
+                runs.append(time.perf_counter() - t0)
+            batch = int(np.shape(sc.initial_speed_rad_s)[0])
+            out[name] = {"batch": batch, "first_call_s": first_s, "median_s": float(np.median(runs)),
+                         "scenarios_per_s": batch / float(np.median(runs))}
+        return out, 1.0 / sum(1.0 / b["scenarios_per_s"] for b in out.values())  # ids/s, all ctrls
+
+    bare, bare_rate_before = bare_rates()
+    # One-time costs (imports of pandas/pyarrow/tqdm and of the CPU-load model) out of the
+    # timed sweep: a one-chunk sweep of the same shapes first.
+    warm = mc.MonteCarloSpace.from_table(
+        {**space_table(space.chunk_size, args.chunk, args.sines, args.substeps, controllers,
+                       args.dtype), "progress": False})
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        mc.run_sweep(warm, tmp)
+        warmup_s = time.perf_counter() - t0
+
+    # --- the sweep -------------------------------------------------------------------------
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out or tmp
+        t0 = time.perf_counter()
+        res = mc.run_sweep(space, out, resume=False)
+        wall = time.perf_counter() - t0
+        n_rows = len(res.table)
+    _, bare_rate_after = bare_rates()
+    bare_rate = 0.5 * (bare_rate_before + bare_rate_after)
+    rss_MiB = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    sweep_rate = space.n_scenarios / wall
+    figures = {
+        "n_scenarios": space.n_scenarios,
+        "controllers": controllers,
+        "chunk_size": space.chunk_size,
+        "n_chunks": space.n_chunks,
+        "devices": jax.local_device_count(),
+        "dtype": args.dtype,
+        "n_pulses": n_pulses,
+        "settle_pulses": settle,
+        "substeps": args.substeps,
+        "n_sines": args.sines,
+        "bare": bare,
+        "bare_scenarios_per_s": bare_rate,
+        "bare_scenarios_per_s_before": bare_rate_before,
+        "bare_scenarios_per_s_after": bare_rate_after,
+        "sweep_wall_s": wall,
+        "warmup_one_chunk_sweep_s": warmup_s,
+        "sweep_scenarios_per_s": sweep_rate,
+        "sweep_loop_scenarios_per_s": res.scenarios_per_s,
+        "sweep_over_bare": sweep_rate / bare_rate,
+        "pulse_steps_per_s": sweep_rate * n_pulses * (len([c for c in controllers if c != "baseline"])
+                                                     / max(1, len(controllers))),
+        "rows": n_rows,
+        "peak_rss_MiB": rss_MiB,
+    }
+    print(f"space: {space.n_scenarios} scenarios × {controllers}, {n_pulses} pulses "
+          f"({settle} settling) × {args.substeps} RK4 sub-steps, {args.sines} sines, "
+          f"{jax.local_device_count()} device(s), {args.dtype}, chunk {space.chunk_size}")
+    for name, b in bare.items():
+        print(f"bare simulate ({name}, one chunk of {b['batch']}): {b['scenarios_per_s']:,.0f} "
+              f"scenarios/s (first call incl. compile {b['first_call_s']:.1f} s)")
+    print(f"bare rate, all controllers: {bare_rate_before:,.0f} (before) / {bare_rate_after:,.0f} "
+          f"(after the sweep) scenarios/s")
+    print(f"sweep: {wall:.1f} s wall, {sweep_rate:,.0f} scenarios/s "
+          f"({100 * sweep_rate / bare_rate:.0f} % of bare; loop only {res.scenarios_per_s:,.0f}/s), "
+          f"peak RSS {rss_MiB:.0f} MiB")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(figures, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

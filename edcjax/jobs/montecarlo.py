@@ -1,0 +1,296 @@
+"""``kind = "montecarlo"``: the Monte Carlo robustness analyser (:mod:`edcjax.montecarlo`).
+
+Runs every scenario id of the ``[montecarlo]`` space with every controller of
+``montecarlo.controllers`` (paired: the same plant and disturbance for each), chunk by
+chunk, and writes::
+
+    DIR/chunks/chunk_XXXXX.parquet   per-scenario rows of each finished chunk (atomic)
+    DIR/chunks/manifest.json         sweep hash, versions, seed, devices, x64
+    DIR/tables/scenarios.{parquet,csv}            one row per id × controller
+    DIR/tables/aggregates.{parquet,csv,md}        controller × speed bin
+    DIR/tables/worst.{csv,md}                     the worst_k valid scenarios per controller
+    DIR/traces/worst_<controller>.parquet         their full traces (re-run by id)
+    DIR/figures/*.png, report.md, summary.json, manifest.json
+
+**Resume.** ``montecarlo.resume = true`` (on the command line ``--set
+montecarlo.resume=true``, or the environment variable ``EDCJAX_RESUME=1``) continues a
+killed sweep from its finished chunks; it refuses (one-line ConfigError) if the sweep's
+config hash differs from the one in ``DIR/chunks/manifest.json``. Without it the sweep
+starts afresh and removes earlier chunk files.
+
+**Re-run one scenario.** ``montecarlo.rerun_id = i`` runs only scenario ``i`` (for every
+controller) with its full trace: ``tables/rerun.csv``, ``traces/rerun_<id>_<controller>.csv``
+and a figure. No chunks are touched.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+
+import numpy as np
+
+from ..config import Checker, ConfigError
+from ..output import Output, atomic_write_bytes, atomic_write_text
+
+__all__ = ["resume_requested", "run", "validate"]
+
+TOP_LEVEL = ("kind", "title", "montecarlo")
+RESUME_ENV = "EDCJAX_RESUME"
+
+
+def validate(config: dict) -> dict:
+    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
+    from .. import montecarlo as mc
+
+    top = Checker(config, "")
+    for key in TOP_LEVEL:
+        top.raw(key)
+    top.reject_unknown()
+    if "montecarlo" not in config:
+        raise ConfigError("montecarlo", "is required (the scenario space)")
+    title = config.get("title", "")
+    if not isinstance(title, str):
+        raise ConfigError("title", f"must be a string, got {title!r}")
+    return {"kind": "montecarlo", "title": title, "montecarlo": mc.validate_config(config["montecarlo"])}
+
+
+def resume_requested(cfg: dict) -> bool:
+    """``montecarlo.resume`` or the environment variable ``EDCJAX_RESUME`` (1/true/yes)."""
+    env = os.environ.get(RESUME_ENV, "").strip().lower()
+    if env not in ("", "0", "false", "no", "1", "true", "yes"):
+        raise ConfigError(RESUME_ENV, f"must be 1/true/yes or 0/false/no, got {env!r}")
+    return bool(cfg["montecarlo"]["resume"]) or env in ("1", "true", "yes")
+
+
+def _parquet(path, frame) -> None:
+    buf = io.BytesIO()
+    frame.to_parquet(buf, index=False)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _trace_frame(res, controller: str, sid: int):
+    frame = res.trace_frame()
+    frame.insert(0, "controller", controller)
+    frame.insert(0, "id", sid)
+    return frame
+
+
+def _trace_xy(frame):
+    """(t_s, e_θ) of a trace: both loops record the true position error at their updates."""
+    return frame["t_s"].to_numpy(), frame["position_error_rad"].to_numpy()
+
+
+def _window_start_s(space, controller: str, frame) -> float | None:
+    settle = space.baseline_window[1] if controller == "baseline" else space.edc_window[1]
+    t = frame["t_s"].to_numpy()
+    return float(t[settle]) if settle < len(t) else None
+
+
+def _run_rerun(space, out: Output, sid: int) -> None:
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from .. import montecarlo as mc
+    from .. import plots
+
+    rows = []
+
+    fig, axes = plt.subplots(len(space.controllers), 1, figsize=(7.0, 2.8 * len(space.controllers)),
+                             squeeze=False)
+    params = mc.sample_parameters(space, [sid])
+    for j, name in enumerate(space.controllers):
+        res = mc.rerun(space, sid, name, trace=True)
+        frame = _trace_frame(res, name, sid)
+        atomic_write_text(out.root / "traces" / f"rerun_{sid}_{name}.csv", frame.to_csv(index=False))
+        s = res.summary
+        row = {"id": sid, "controller": name}
+        row.update({k: float(np.asarray(params[k])[0]) for k in mc.PARAMETER_COLUMNS if k != "injected"})
+        row.update(deviation_rad=float(s.deviation_rad), mean_position_error_rad=float(
+            s.mean_position_error_rad), update_rate_Hz=float(s.update_rate_Hz), status=int(s.status))
+        rows.append(row)
+        t, e = _trace_xy(frame)
+        plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, frame),
+                                  spec_rad=space.config["spec_deviation_rad"],
+                                  title=f"scenario {sid}, {name}", ax=axes[j, 0])
+    table = pd.DataFrame(rows)
+    from ..status import status_message
+
+    table["status_message"] = [status_message(int(c)) for c in table["status"]]
+    out.text(f"Re-run of scenario **{sid}** of the sweep (hash `{space.sweep_hash[:12]}`) with "
+             "full traces; its randomness comes from `fold_in(key(seed), id)`, so it is the same "
+             "scenario as in the sweep.\n")
+    out.table("rerun", table, f"Scenario {sid}: sampled parameters and summary per controller.")
+    fig.tight_layout()
+    out.figure("rerun", fig, f"Position error e_θ of scenario {sid} per controller; dotted line: "
+                             "start of the printing window; dash-dotted: the spec band.")
+    for row in rows:
+        out.value(f"deviation_rad_{row['controller']}", row["deviation_rad"])
+        out.value(f"status_{row['controller']}", row["status"])
+    out.value("rerun_id", sid)
+
+
+def _figures(space, out: Output, table, agg) -> None:
+    import matplotlib.pyplot as plt
+
+    spec = space.config["spec_deviation_rad"]
+    valid = table[table["status"] == 0]
+    # Histogram of the deviation over valid scenarios.
+    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+    finite = valid["deviation_rad"].to_numpy()
+    hi = float(np.quantile(finite, 0.995)) if finite.size else 1.0
+    bins = np.linspace(0.0, max(hi, 1.2 * spec), 60)
+    for j, name in enumerate(space.controllers):
+        d = valid.loc[valid["controller"] == name, "deviation_rad"].to_numpy()
+        ax.hist(np.clip(d, 0, bins[-1]), bins=bins, histtype="step", lw=1.3, color=f"C{j}",
+                label=f"{name} ({d.size} valid)")
+    ax.axvline(spec, color="C3", ls="-.", lw=1.0, label=f"spec {spec:g} rad")
+    ax.set_xlabel("deviation max |e_θ − mean e_θ| [rad] (last bin: ≥)")
+    ax.set_ylabel("scenarios")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    out.figure("deviation_histogram", fig, "Histogram of the deviation over the valid scenarios "
+                                           "per controller; dash-dotted: the spec.")
+    binned = agg[agg["speed_bin"] != "all"]
+    # Worst case vs speed (scatter of all valid scenarios + max per bin).
+    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+    for j, name in enumerate(space.controllers):
+        v = valid[valid["controller"] == name]
+        ax.plot(v["speed_rad_s"], v["deviation_rad"], ".", ms=2, alpha=0.25, color=f"C{j}")
+        b = binned[(binned["controller"] == name) & np.isfinite(binned["deviation_max_rad"])]
+        mid = 0.5 * (b["speed_lo_rad_s"] + b["speed_hi_rad_s"])
+        ax.plot(mid, b["deviation_max_rad"], "o-", color=f"C{j}", label=f"{name}: max per bin")
+        ax.plot(mid, b["deviation_p99_rad"], "s--", ms=3, lw=0.8, color=f"C{j}", label=f"{name}: p99")
+    ax.axhline(spec, color="C3", ls="-.", lw=1.0, label="spec")
+    if len(valid) and (valid["deviation_rad"] > 0).all():
+        ax.set_yscale("log")
+    ax.set_xlabel("speed ω_r [rad/s]")
+    ax.set_ylabel("deviation [rad]")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    out.figure("worst_case_vs_speed", fig, "Deviation against speed: every valid scenario (dots), "
+                                           "the worst case and the 99th percentile per speed bin.")
+    # Pass rate vs speed.
+    fig, ax = plt.subplots(figsize=(7.0, 3.0))
+    for j, name in enumerate(space.controllers):
+        b = binned[binned["controller"] == name]
+        mid = 0.5 * (b["speed_lo_rad_s"] + b["speed_hi_rad_s"])
+        ax.plot(mid, 100 * b["pass_rate"], "o-", color=f"C{j}", label=name)
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel("speed ω_r [rad/s]")
+    ax.set_ylabel(f"pass rate [%] (≤ {spec:g} rad, failures fail)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    out.figure("pass_rate_vs_speed", fig, "Fraction of all scenarios per speed bin that are valid "
+                                          "and within the spec.")
+
+
+def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
+    import jax
+    import pandas as pd
+
+    from .. import montecarlo as mc
+
+    space = mc.MonteCarloSpace(cfg["montecarlo"], fast=fast)
+    (out.root / "traces").mkdir(exist_ok=True)
+    c = space.config
+    sid = c["rerun_id"]
+    if sid is not None:
+        _run_rerun(space, out, sid)
+        return
+    resume = resume_requested(cfg)
+    res = mc.run_sweep(space, out.root, resume=resume)
+    if res.table is None:  # another process of a multi-process run aggregates
+        out.text(f"Process {jax.process_index()}: chunks {res.chunks_computed} computed.\n")
+        return
+    table = res.table
+    agg = mc.aggregate(table, spec_deviation_rad=c["spec_deviation_rad"],
+                       speed_bin_edges_rad_s=space.speed_bin_edges(), controllers=space.controllers)
+    _parquet(out.root / "tables" / "scenarios.parquet", table)
+    atomic_write_text(out.root / "tables" / "scenarios.csv", table.to_csv(index=False))
+    _parquet(out.root / "tables" / "aggregates.parquet", agg)
+
+    n, settle = space.edc_window
+    nb, settle_b = space.baseline_window
+    out.text(
+        f"{space.n_scenarios} scenarios × {len(space.controllers)} controllers "
+        f"({', '.join(space.controllers)}), seed {c['seed']}, sweep hash `{space.sweep_hash[:12]}`; "
+        f"{space.n_chunks} chunks of {space.chunk_size} "
+        f"({len(res.chunks_computed)} computed now, {len(res.chunks_reused)} resumed), "
+        f"{jax.local_device_count()} local device(s), {c['simulation']['dtype']}. "
+        f"Event-driven window: {n} pulses, the first {settle} settling (a fixed angle: "
+        f"{c['simulation']['settle_s']:g} s + {c['simulation']['print_s']:g} s at "
+        f"{c['simulation']['window_speed_rad_s']:g} rad/s); baseline window: {nb} samples, "
+        f"the first {settle_b} settling. Plant = nominal motor perturbed; K_ff and the "
+        "observer model use the nominal motor.\n"
+    )
+    out.table(
+        "aggregates", agg,
+        f"Per controller × speed bin: deviation quantiles over the VALID scenarios "
+        f"(+inf: no valid scenario in the group), pass rate = share of all scenarios that are "
+        f"valid and ≤ {c['spec_deviation_rad']:g} rad, counts of valid and failed scenarios "
+        "and failures by status. Empty groups are dropped.",
+    )
+    worst_rows, traces = [], []
+    for name in space.controllers:
+        ids = mc.worst_ids(table, name, c["worst_k"])
+        if not ids:
+            continue
+        rr = mc.rerun(space, ids, name, trace=True)
+        for j, i in enumerate(ids):
+            one = jax.tree.map(lambda x, j=j: x[j], rr)
+            traces.append(_trace_frame(one, name, i))
+        sel = table[(table["controller"] == name) & table["id"].isin(ids)]
+        worst_rows.append(sel.sort_values("deviation_rad", ascending=False))
+    if worst_rows:
+        worst = pd.concat(worst_rows, ignore_index=True)
+        cols = ["controller", "id", "speed_rad_s", "deviation_rad", "mean_position_error_rad",
+                "load_Nm", "sheet_torque_Nm", "inertia_kgm2", "resistance_ohm", "cpu_load_pct"]
+        out.table("worst", worst[cols], f"The {c['worst_k']} valid scenarios with the largest "
+                                        "deviation per controller (full traces in traces/; "
+                                        "re-run one with montecarlo.rerun_id = ID).")
+        tr = pd.concat(traces, ignore_index=True)
+        for name in space.controllers:
+            part = tr[tr["controller"] == name]
+            if len(part):
+                _parquet(out.root / "traces" / f"worst_{name}.parquet", part)
+    failed = table[table["status"] != 0]
+    if len(failed):
+        out.table("failures", failed[["controller", "id", "speed_rad_s", "status_name", "failed_at_update",
+                                      "load_Nm", "injected"]].head(20),
+                  f"Failed scenarios (the first 20 of {len(failed)}; all of them are in "
+                  "tables/scenarios.*, with status_message saying why).")
+    _figures(space, out, table, agg)
+    import matplotlib.pyplot as plt
+
+    from .. import plots
+
+    if traces:
+        fig, axes = plt.subplots(len(space.controllers), 1, squeeze=False,
+                                 figsize=(7.0, 2.8 * len(space.controllers)))
+        for j, name in enumerate(space.controllers):
+            part = tr[tr["controller"] == name]
+            if not len(part):
+                continue
+            first = part[part["id"] == part["id"].iloc[0]]
+            t, e = _trace_xy(first)
+            plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, first),
+                                      spec_rad=c["spec_deviation_rad"], ax=axes[j, 0],
+                                      title=f"worst {name}: scenario {int(first['id'].iloc[0])}")
+        fig.tight_layout()
+        out.figure("worst_traces", fig, "Position error of the worst valid scenario per controller "
+                                        "(re-run by id with its full trace).")
+    everything = agg[agg["speed_bin"] == "all"]
+    for _, row in everything.iterrows():
+        name = row["controller"]
+        out.value(f"{name}.pass_rate", float(row["pass_rate"]))
+        out.value(f"{name}.deviation_max_rad", float(row["deviation_max_rad"]))
+        out.value(f"{name}.deviation_p99_rad", float(row["deviation_p99_rad"]))
+        out.value(f"{name}.n_valid", int(row["n_valid"]))
+        out.value(f"{name}.n_failed", int(row["n_failed"]))
+    out.value("n_scenarios", space.n_scenarios)
+    out.value("sweep_hash", space.sweep_hash)
+    out.value("chunks_computed", len(res.chunks_computed))
+    out.value("chunks_reused", len(res.chunks_reused))
+    out.value("scenarios_per_s", res.scenarios_per_s)
+    out.value("sweep_wall_s", res.wall_s)

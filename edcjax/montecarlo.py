@@ -1,0 +1,1486 @@
+"""Monte Carlo robustness analysis: scenario spaces, sampling on the device, sharded sweeps.
+
+A **scenario space** (the ``[montecarlo]`` table of a TOML config, see
+:func:`validate_config` for the schema) describes random plants, speeds and disturbances:
+motor tolerances around a nominal motor, the reference speed, the mean load, a random
+spatial disturbance spectrum, and random sheet passing. Every scenario id is run with
+every controller of ``controllers`` (H_c1, H_c2 and the observer-based baseline), on the
+*same* plant and disturbance (a paired comparison). Each controller's feed-forward K_ff
+(eq. 6) and the baseline's observer model use the **nominal** motor; the plant is the
+perturbed one.
+
+**Reproducibility.** Scenario ``i`` draws all of its randomness from
+``jax.random.fold_in(jax.random.key(seed), i)`` (each parameter from a further
+``fold_in`` with a fixed tag of its name), on the device. Results therefore do not
+depend on how the ids are cut into chunks, nor on the device count, and any scenario can
+be re-run alone (:func:`scenario`, :func:`rerun`). They are even *bit*-identical: every
+chunk is padded (by repeating its last id) to the same size, a multiple of
+``LANE_PAD · n_devices``, so each scenario is computed by the same vectorised machine
+code whatever its position in a chunk. (XLA:CPU may compute a batch of one, or the
+remainder of a vector loop, with other instructions, which changes the last bits; this
+was measured, and tests/test_montecarlo.py checks chunk sizes 1, 7, N and 1 vs 2 devices.)
+
+**Execution.** :func:`run_sweep` cuts the ids into chunks of ``chunk_size`` (memory stays
+bounded whatever ``n_scenarios``), generates each chunk on the device, runs it vmapped and
+sharded over all local devices (:func:`edcjax.sharding.shard_batch`, XLA SPMD), keeps
+only the per-scenario summaries, and writes each finished chunk atomically to
+``DIR/chunks/chunk_XXXXX.parquet``. A killed sweep resumes from its finished chunks
+(``resume=True``) and refuses to resume when the sweep's config hash differs from the one
+in ``DIR/chunks/manifest.json``.
+
+**Multi-host.** Call ``jax.distributed.initialize()`` in every process first, then
+:func:`run_sweep` with the same space and a *shared* directory in every process. Process
+``p`` of ``P`` (``jax.process_index()``, ``jax.process_count()``) runs chunks ``p::P`` on its
+own local devices; there is no communication between hosts except two barriers
+(``jax.experimental.multihost_utils.sync_global_devices``): after process 0 has prepared
+the chunk directory, and before process 0 reads all chunks and writes the tables.
+
+**Tables.** :func:`collect` concatenates the chunks into the per-scenario table (one row
+per id × controller) and :func:`aggregate` makes the per controller × speed-bin table:
+quantiles of the deviation over the *valid* scenarios, the pass rate against the spec,
+and counts of valid scenarios and of failures by status. Aggregates never contain NaN:
+empty groups are dropped, and a group without any valid scenario reports the deviation
+quantiles as ``QUANTILE_SENTINEL`` (+inf: every scenario of the group failed, so its
+deviation is unbounded).
+
+Example (``run_sweep(space, "results/mc")`` would run it; ``rerun(space, 3)`` re-runs id 3):
+    >>> space = MonteCarloSpace.from_table({"n_scenarios": 100, "chunk_size": 32,
+    ...     "controllers": ["Hc2", "baseline"], "simulation": {"settle_s": 0.2, "print_s": 0.3}})
+    >>> space.n_chunks, space.edc_window, space.baseline_window   # (pulses, settle), (samples, settle)
+    (4, (40, 16), (125, 50))
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import itertools
+import json
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import Checker, ConfigError
+from .disturbances import EDGE_SHAPES, Disturbance, SheetTrain, Sinusoids, edge_ramp
+from .output import atomic_write_bytes, atomic_write_text, config_hash, manifest
+from .status import Status, status_message
+
+__all__ = [
+    "CONTROLLERS",
+    "LANE_PAD",
+    "MAX_SCENARIOS",
+    "QUANTILE_SENTINEL",
+    "GridSpectrumDisturbance",
+    "MonteCarloSpace",
+    "SweepResult",
+    "aggregate",
+    "chunk_ids",
+    "chunks_for_process",
+    "collect",
+    "load_space",
+    "rerun",
+    "run_sweep",
+    "sample_parameters",
+    "scenario",
+    "scenario_spec",
+    "scenarios",
+    "validate_config",
+]
+
+CONTROLLERS = ("Hc2", "Hc1", "baseline")
+"""Controller names: the event-driven H_c2 (eq. 9) and H_c1 (eq. 8), and the observer-based
+time-driven baseline (:mod:`edcjax.observer`, :mod:`edcjax.timedriven`)."""
+
+MAX_SCENARIOS = 2**32
+"""Scenario ids are uint32 (the data type of ``jax.random.fold_in``)."""
+
+LANE_PAD = 16
+"""Chunks are padded to a multiple of ``LANE_PAD`` scenarios per device (see module doc)."""
+
+QUANTILE_SENTINEL = math.inf
+"""Deviation quantiles of a group without any valid scenario (all failed): +inf."""
+
+SPEC_DEVIATION_RAD = 0.25  # paper, section 2
+FAST_LIMITS = {"n_scenarios": 48, "chunk_size": 16, "worst_k": 2, "settle_s": 0.5, "print_s": 0.8}
+"""``fast`` (CI) caps: scenarios, chunk size, worst-k traces, window lengths [s]."""
+
+DISTRIBUTIONS = ("fixed", "uniform", "loguniform", "normal", "grid", "choice")
+MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
+NOMINAL_MOTOR = {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028,
+                 "resistance_ohm": 1.0, "damping_Nms_per_rad": 3.0e-5}
+SPECTRUM_SHAPES = ("band", "peak", "power_law")
+
+# Keys that do not change a single per-scenario row: excluded from the sweep hash, so a
+# sweep can be resumed with another progress setting or re-aggregated with another spec.
+_NOT_HASHED = ("resume", "rerun_id", "worst_k", "progress", "spec_deviation_rad",
+               "speed_bin_edges_rad_s", "n_speed_bins")
+
+# Test hook: called as hook(chunk_index) after each chunk file is written (None: nothing).
+_chunk_written_hook = None
+
+
+# =========================================================================== validation
+def _rv(c: Checker, name: str, default: Any, *, gt: float | None = None,
+        ge: float | None = None) -> dict:
+    """A scalar random variable: a number, or a table ``{distribution = ..., ...}``.
+
+    Forms (units are those of the parameter's name):
+
+    - ``x = 1.0``: fixed;
+    - ``{distribution = "uniform", min, max}`` and ``{distribution = "loguniform", min, max}``;
+    - ``{distribution = "normal", mean, std, truncate_sigma = 3}`` (truncated at ±t σ);
+    - ``{distribution = "grid", values = [...]}``: scenario i takes ``values[i % len]``;
+    - ``{distribution = "choice", values = [...]}``: a uniform random choice.
+
+    ``gt``/``ge`` bound the whole support (checked here, so no draw can leave it).
+    """
+    key = c.key(name)
+    raw = c.raw(name, default)
+    if isinstance(raw, bool) or raw is None:
+        raise ConfigError(key, f"must be a number or a distribution table, got {raw!r}")
+    if isinstance(raw, (int, float)):
+        raw = {"distribution": "fixed", "value": raw}
+    if not isinstance(raw, dict):
+        raise ConfigError(key, f"must be a number or a distribution table, got {raw!r}")
+    t = Checker(raw, key)
+    dist = t.str("distribution", required=True, choices=DISTRIBUTIONS)
+    out: dict[str, Any] = {"distribution": dist}
+    if dist == "fixed":
+        out["value"] = t.float("value", required=True)
+        lo = hi = out["value"]
+    elif dist in ("uniform", "loguniform"):
+        lo = t.float("min", required=True)
+        hi = t.float("max", required=True)
+        if not lo < hi:
+            raise ConfigError(t.key("min"), f"empty range: min = {lo:g} must be < max = {hi:g}")
+        if dist == "loguniform" and not lo > 0:
+            raise ConfigError(t.key("min"), f"loguniform needs min > 0, got {lo:g}")
+        out.update(min=lo, max=hi)
+    elif dist == "normal":
+        mean = t.float("mean", required=True)
+        std = t.float("std", required=True, ge=0)
+        trunc = t.float("truncate_sigma", 3.0, gt=0, le=10)
+        out.update(mean=mean, std=std, truncate_sigma=trunc)
+        lo, hi = mean - trunc * std, mean + trunc * std
+    else:
+        values = t.floats("values", required=True)
+        out["values"] = values
+        lo, hi = min(values), max(values)
+    t.reject_unknown()
+    what = "the support" if dist != "fixed" else "the value"
+    if gt is not None and not lo > gt:
+        raise ConfigError(key, f"{what} must be > {gt:g}, but it reaches {lo:g}")
+    if ge is not None and not lo >= ge:
+        raise ConfigError(key, f"{what} must be >= {ge:g}, but it reaches {lo:g}")
+    out["support"] = [lo, hi]
+    return out
+
+
+def _tolerance(c: Checker, name: str, nominal: float, positive: bool) -> dict:
+    """``name = {distribution = "uniform" | "normal", pct = x}`` (or ``abs = x``).
+
+    Uniform: plant = nominal + U(−δ, δ); normal: plant = nominal + δ · N(0, 1) truncated at
+    ±``truncate_sigma`` (3); δ = pct/100 · nominal or δ = abs (in the parameter's unit).
+    """
+    key = c.key(name)
+    raw = c.raw(name, None)
+    if raw is None:
+        return {"distribution": "fixed", "abs": 0.0, "truncate_sigma": 3.0}
+    if not isinstance(raw, dict):
+        raise ConfigError(key, f"must be a table {{distribution = ..., pct = ...}}, got {raw!r}")
+    t = Checker(raw, key)
+    dist = t.str("distribution", "uniform", choices=("uniform", "normal"))
+    if t.has("pct") == t.has("abs"):
+        raise ConfigError(t.key("pct"), "give exactly one of pct (percent of nominal) or abs")
+    if t.has("pct"):
+        pct = t.float("pct", ge=0)
+        delta = pct / 100.0 * nominal
+    else:
+        delta = t.float("abs", ge=0)
+    trunc = t.float("truncate_sigma", 3.0, gt=0, le=10)
+    t.reject_unknown()
+    reach = delta * (trunc if dist == "normal" else 1.0)
+    lowest = nominal - reach
+    if positive and not lowest > 0:
+        raise ConfigError(key, f"the plant value can reach {lowest:g}; it must stay > 0")
+    if not positive and not lowest >= 0:
+        raise ConfigError(key, f"the plant value can reach {lowest:g}; it must stay >= 0")
+    return {"distribution": dist, "abs": delta, "truncate_sigma": trunc}
+
+
+def _psd_integral(comp: dict, lo: float, hi: float) -> float:
+    """∫_lo^hi s(ν) dν of a component's unnormalised shape s (lo ≥ 0; may be inf)."""
+    shape = comp["shape"]
+    if shape == "band":
+        a, b = comp["center_rad_per_rad"] - comp["half_width_rad_per_rad"], (
+            comp["center_rad_per_rad"] + comp["half_width_rad_per_rad"])
+        return max(0.0, min(b, hi) - max(a, lo))
+    if shape == "peak":
+        c, s = comp["center_rad_per_rad"], comp["width_rad_per_rad"]
+        cdf = lambda x: 0.5 * math.erf((x - c) / (s * math.sqrt(2.0)))
+        top = 0.5 if math.isinf(hi) else cdf(hi)
+        return s * math.sqrt(2.0 * math.pi) * (top - cdf(max(lo, 0.0)))
+    a, b = max(lo, comp["freq_lo_rad_per_rad"]), min(hi, comp["freq_hi_rad_per_rad"])
+    if not b > a:
+        return 0.0
+    alpha = comp["exponent"]
+    if alpha == 1.0:
+        return math.log(b / a) if a > 0 else math.inf
+    if a == 0.0 and alpha > 1.0:
+        return math.inf
+    return (b ** (1.0 - alpha) - a ** (1.0 - alpha)) / (1.0 - alpha)
+
+
+def _psd_shape(comp: dict, nu: np.ndarray) -> np.ndarray:
+    shape = comp["shape"]
+    if shape == "band":
+        c, w = comp["center_rad_per_rad"], comp["half_width_rad_per_rad"]
+        return ((nu >= c - w) & (nu <= c + w)).astype(float)
+    if shape == "peak":
+        c, s = comp["center_rad_per_rad"], comp["width_rad_per_rad"]
+        return np.exp(-0.5 * ((nu - c) / s) ** 2)
+    lo, hi = comp["freq_lo_rad_per_rad"], comp["freq_hi_rad_per_rad"]
+    inside = (nu >= lo) & (nu <= hi) & (nu > 0)
+    return np.where(inside, np.power(np.where(nu > 0, nu, 1.0), -comp["exponent"]), 0.0)
+
+
+def frequency_grid(spectrum: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(ν_i, Δν_i) [rad/rad] of the spectrum's sinusoids: midpoints of n equal cells
+    (``grid = "linear"``) or of n log-equal cells (``"log"``) over [freq_min, freq_max]."""
+    n, lo, hi = spectrum["n_sines"], spectrum["freq_min_rad_per_rad"], spectrum["freq_max_rad_per_rad"]
+    if spectrum["grid"] == "linear":
+        edges = np.linspace(lo, hi, n + 1)
+        return 0.5 * (edges[1:] + edges[:-1]), np.diff(edges)
+    edges = np.geomspace(lo, hi, n + 1)
+    return np.sqrt(edges[1:] * edges[:-1]), np.diff(edges)
+
+
+def psd_Nm2_per_rad_per_rad(spectrum: dict, nu) -> np.ndarray:
+    """The one-sided PSD S(ν) [N²·m² per rad/rad] of the spectrum at ν (sum of components).
+
+    Component j contributes S_j(ν) = rms_j² · s_j(ν) / ∫₀^∞ s_j, so ∫ S_j dν = rms_j².
+    """
+    nu = np.asarray(nu, dtype=float)
+    total = np.zeros_like(nu)
+    for comp in spectrum["components"]:
+        total = total + comp["rms_Nm"] ** 2 * _psd_shape(comp, nu) / comp["shape_integral"]
+    return total
+
+
+def spectrum_amplitudes_Nm(spectrum: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(ν_i, a_i): the sinusoids realising the PSD, a_i = sqrt(2 S(ν_i) Δν_i)."""
+    nu, dnu = frequency_grid(spectrum)
+    return nu, np.sqrt(2.0 * psd_Nm2_per_rad_per_rad(spectrum, nu) * dnu)
+
+
+def _validate_spectrum(c: Checker, name: str) -> dict | None:
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    out = {
+        "n_sines": t.int("n_sines", 32, ge=1, le=4096),
+        "freq_min_rad_per_rad": t.float("freq_min_rad_per_rad", 1.0e-3, ge=0),
+        "freq_max_rad_per_rad": t.float("freq_max_rad_per_rad", 5.0e-2, gt=0),
+        "grid": t.str("grid", "linear", choices=("linear", "log")),
+    }
+    if not out["freq_min_rad_per_rad"] < out["freq_max_rad_per_rad"]:
+        raise ConfigError(t.key("freq_min_rad_per_rad"),
+                          f"empty frequency range: {out['freq_min_rad_per_rad']:g} must be < "
+                          f"freq_max_rad_per_rad = {out['freq_max_rad_per_rad']:g}")
+    if out["grid"] == "log" and not out["freq_min_rad_per_rad"] > 0:
+        raise ConfigError(t.key("freq_min_rad_per_rad"), "a log grid needs freq_min_rad_per_rad > 0")
+    out["level_scale"] = _rv(t, "level_scale", 1.0, ge=0)
+    comps = []
+    for j, raw_c in enumerate(t.tables("component")):
+        k = Checker(raw_c, f"{t.key('component')}[{j}]")
+        shape = k.str("shape", required=True, choices=SPECTRUM_SHAPES)
+        comp: dict[str, Any] = {"shape": shape, "rms_Nm": k.float("rms_Nm", required=True, ge=0)}
+        if shape == "band":
+            comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
+            comp["half_width_rad_per_rad"] = k.float("half_width_rad_per_rad", required=True, gt=0)
+            if comp["half_width_rad_per_rad"] > comp["center_rad_per_rad"]:
+                raise ConfigError(k.key("half_width_rad_per_rad"),
+                                  "the band must not reach below 0 rad/rad")
+        elif shape == "peak":
+            comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
+            comp["width_rad_per_rad"] = k.float("width_rad_per_rad", required=True, gt=0)
+        else:
+            comp["exponent"] = k.float("exponent", 1.0, ge=0)
+            comp["freq_lo_rad_per_rad"] = k.float("freq_lo_rad_per_rad", required=True, ge=0)
+            comp["freq_hi_rad_per_rad"] = k.float("freq_hi_rad_per_rad", required=True, gt=0)
+            if not comp["freq_lo_rad_per_rad"] < comp["freq_hi_rad_per_rad"]:
+                raise ConfigError(k.key("freq_lo_rad_per_rad"),
+                                  f"empty range: must be < freq_hi_rad_per_rad = "
+                                  f"{comp['freq_hi_rad_per_rad']:g}")
+        k.reject_unknown()
+        total = _psd_integral(comp, 0.0, math.inf)
+        if not math.isfinite(total):
+            raise ConfigError(
+                k.key("freq_lo_rad_per_rad"),
+                f"the PSD ν^-{comp['exponent']:g} is not integrable down to "
+                f"{comp['freq_lo_rad_per_rad']:g} rad/rad (∫ S dν diverges, so no finite rms_Nm "
+                "can define it); give freq_lo_rad_per_rad > 0 or an exponent < 1",
+            )
+        comp["shape_integral"] = total
+        comps.append((k, comp))
+    out["components"] = [comp for _, comp in comps]
+    # The grid must resolve each component: the discrete power Σ S(ν_i) Δν_i against the
+    # continuous power inside the grid's range.
+    nu, dnu = frequency_grid(out)
+    lo, hi = out["freq_min_rad_per_rad"], out["freq_max_rad_per_rad"]
+    for k, comp in comps:
+        inside = _psd_integral(comp, lo, hi) / comp["shape_integral"]
+        if inside < 1e-3:
+            raise ConfigError(k.key("shape"), f"the component lies outside the frequency grid "
+                                              f"[{lo:g}, {hi:g}] rad/rad (it has {100 * inside:.2g} % "
+                                              "of its power there)")
+        discrete = float(np.sum(_psd_shape(comp, nu) * dnu)) / comp["shape_integral"]
+        if not 0.5 <= discrete / inside <= 2.0:
+            raise ConfigError(
+                k.key("shape"),
+                f"the frequency grid is too coarse for this component: its {out['n_sines']} "
+                f"sinusoids carry {discrete / inside:.3g}× its power in [{lo:g}, {hi:g}] rad/rad; "
+                "raise n_sines or narrow the grid",
+            )
+        comp["power_fraction_realised"] = discrete
+    t.reject_unknown()
+    return out
+
+
+def _validate_sheets(c: Checker, name: str, speed_support: list[float]) -> dict | None:
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    if t.has("pages_per_min") == t.has("pitch_rad"):
+        raise ConfigError(t.key("pages_per_min"), "give exactly one of pages_per_min or pitch_rad")
+    out: dict[str, Any] = {
+        "pages_per_min": t.float("pages_per_min", None, gt=0),
+        "pitch_rad": t.float("pitch_rad", None, gt=0),
+        "torque_Nm": _rv(t, "torque_Nm", 2.0e-3),
+        "first_sheet_rad": _rv(t, "first_sheet_rad", 0.0, ge=0),
+        "nip_length_rad": t.float("nip_length_rad", required=True, gt=0),
+        "entry_width_rad": t.float("entry_width_rad", 2 * math.pi, gt=0),
+        "exit_width_rad": t.float("exit_width_rad", 2 * math.pi, gt=0),
+        "edge_shape": t.str("edge_shape", "quintic", choices=EDGE_SHAPES),
+    }
+    t.reject_unknown()
+    if out["entry_width_rad"] > out["nip_length_rad"]:
+        raise ConfigError(t.key("entry_width_rad"), "must not exceed nip_length_rad")
+    if out["pitch_rad"] is not None:
+        pitch, where = out["pitch_rad"], "pitch_rad"
+    else:
+        pitch = speed_support[0] * 60.0 / out["pages_per_min"]
+        where = f"the sheet pitch at the lowest speed, {speed_support[0]:g} · 60 / pages_per_min"
+    if out["nip_length_rad"] + out["exit_width_rad"] > pitch:
+        raise ConfigError(t.key("nip_length_rad"),
+                          f"nip_length_rad + exit_width_rad = "
+                          f"{out['nip_length_rad'] + out['exit_width_rad']:.4g} exceeds {where} = "
+                          f"{pitch:.4g} rad")
+    return out
+
+
+def _validate_edc(c: Checker, name: str) -> dict:
+    t = Checker(c.raw(name, None), c.key(name))
+    out: dict[str, Any] = {
+        "ppr": t.int("ppr", 1, ge=1, le=100_000),
+        "substeps": t.int("substeps", 4, ge=1, le=1024),
+        "error_time_unit_s": t.float("error_time_unit_s", 1e-3, gt=0),
+        "schedule_speed_unit_rad_s": t.float("schedule_speed_unit_rad_s", 1000.0, gt=0),
+        "sign": t.float("sign", -1.0),
+    }
+    if out["sign"] not in (-1.0, 1.0):
+        raise ConfigError(t.key("sign"), f"must be -1 or +1, got {out['sign']:g}")
+    for ctrl in ("hc1", "hc2"):
+        g = Checker(t.raw(ctrl, None), t.key(ctrl))
+        out[ctrl] = {"kp": g.float("kp", 1.0), "kd": g.float("kd", 12.0)}
+        g.reject_unknown()
+    t.reject_unknown()
+    return out
+
+
+def _validate_baseline(c: Checker, name: str, nominal: dict) -> dict:
+    from .motor import MotorParams
+    from .observer import ObserverPD
+
+    t = Checker(c.raw(name, None), c.key(name))
+    T = t.float("sample_period_s", 0.004, gt=0)
+    out: dict[str, Any] = {
+        "ppr": t.int("ppr", 12, ge=1, le=100_000),
+        "sample_period_s": T,
+        "substeps": t.int("substeps", 4, ge=1, le=1024),
+        "timer_resolution_s": t.float("timer_resolution_s", 0.0, ge=0, lt=T),
+    }
+    model = MotorParams(**nominal)
+    designed = ObserverPD.design(sample_period_s=T, model=model).tuning_parameters()
+    for key, default in designed.items():
+        out[key] = t.float(key, float(default))
+    t.reject_unknown()
+    ctrl = ObserverPD(**{k: out[k] for k in designed}, model=model, sample_period_s=T)
+    if not ctrl.observer_spectral_radius() < 1.0:
+        raise ConfigError(t.key("observer_velocity_gain_per_s"),
+                          f"observer unstable on the nominal motor (spectral radius "
+                          f"{ctrl.observer_spectral_radius():.4g} >= 1)")
+    if not ctrl.controller_spectral_radius() < 1.0:
+        raise ConfigError(t.key("kd_V_s_per_rad"),
+                          f"the PD does not stabilise the nominal motor (spectral radius "
+                          f"{ctrl.controller_spectral_radius():.4g} >= 1)")
+    return out
+
+
+def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
+    """Check a ``[montecarlo]`` table and return it normalised (defaults filled, JSON-able).
+
+    Every error is a one-line :class:`~edcjax.config.ConfigError` naming the dotted key,
+    raised before anything is compiled. The schema (units in the key names)::
+
+        [montecarlo]
+        n_scenarios = 10000          # ids 0 … n−1 (at most 2**32: ids are uint32)
+        seed = 0                     # base key jax.random.key(seed), 0 ≤ seed < 2**32
+        chunk_size = 1024            # scenarios per chunk (memory bound; padded, see LANE_PAD)
+        worst_k = 5                  # full traces of the k worst valid scenarios per controller
+        controllers = ["Hc2", "Hc1", "baseline"]
+        spec_deviation_rad = 0.25    # pass/fail threshold (paper, section 2)
+        speed_rad_s = {distribution = "uniform", min = 200.0, max = 500.0}
+        load_Nm = {distribution = "uniform", min = 0.0, max = 2.0e-3}   # mean load d_e
+        n_speed_bins = 6             # aggregation bins (or speed_bin_edges_rad_s = [...])
+        resume = false               # continue from DIR/chunks (also EDCJAX_RESUME=1)
+        rerun_id = 17                # optional: re-run only this id, with full traces
+        inject_stall_ids = [3, 11]   # optional test hook: these ids get a stalling load
+        inject_stall_load_Nm = 100.0  # N·m: stalls any scenario within a pulse or two
+        progress = true              # tqdm progress bar on stderr
+
+        [montecarlo.simulation]
+        settle_s = 2.0               # excluded start-up, at window_speed_rad_s (see below)
+        print_s = 5.0                # printing window
+        window_speed_rad_s = 500.0   # default: the highest speed of the space
+        dtype = "float64"            # or "float32"
+        min_speed_fraction = 0.1     # stall threshold, fraction of ω_r
+
+        [montecarlo.motor]           # nominal motor (eq. 1): what K_ff and the observer use
+        inertia_kgm2 = 1.83e-4       # … torque_constant_Nm_per_A, resistance_ohm,
+                                     #     damping_Nms_per_rad
+        [montecarlo.tolerance]       # plant = nominal + δ (any subset of the motor keys)
+        inertia_kgm2 = {distribution = "uniform", pct = 10.0}   # ±10 % of nominal
+        resistance_ohm = {distribution = "normal", abs = 0.05}  # σ in Ω, truncated at 3σ
+
+        [montecarlo.spectrum]        # random spatial spectrum, n_sines sinusoids
+        n_sines = 32                 # on a grid of cell midpoints ν_i, cell width Δν_i
+        freq_min_rad_per_rad = 1.0e-3
+        freq_max_rad_per_rad = 5.0e-2
+        grid = "linear"              # or "log"
+        level_scale = 1.0            # random variable: per-scenario factor on all a_i
+        [[montecarlo.spectrum.component]]   # S = Σ components; a_i = sqrt(2 S(ν_i) Δν_i)
+        shape = "peak"               # Gaussian: center_rad_per_rad, width_rad_per_rad (σ)
+        center_rad_per_rad = 8.0e-3  # "band": center_rad_per_rad, half_width_rad_per_rad
+        width_rad_per_rad = 1.0e-3   # "power_law": exponent (1 = 1/f), freq_lo/hi_rad_per_rad
+        rms_Nm = 3.0e-4              # RMS torque of the component, sqrt(∫ S dν)
+                                     # (phases: uniform in [0, 2π) per scenario and sinusoid)
+
+        [montecarlo.sheets]          # one random sheet train
+        pages_per_min = 80.0         # pitch = ω_r · 60 / ppm (or pitch_rad = 291.0)
+        torque_Nm = {distribution = "uniform", min = 1.0e-3, max = 3.0e-3}
+        first_sheet_rad = {distribution = "uniform", min = 0.0, max = 100.0}  # arrival jitter
+        nip_length_rad = 140.0
+        entry_width_rad = 6.3
+        exit_width_rad = 6.3
+        edge_shape = "quintic"
+
+        [montecarlo.edc]             # event-driven controllers (section 3, eqs. 8–9)
+        ppr = 1
+        substeps = 4                 # RK4 sub-steps per pulse
+        error_time_unit_s = 1e-3     # DESIGN §3 reconstruction
+        schedule_speed_unit_rad_s = 1000.0
+        sign = -1
+        hc1 = {kp = 1.0, kd = 12.0}
+        hc2 = {kp = 1.0, kd = 12.0}
+
+        [montecarlo.baseline]        # observer-based time-driven baseline (section 4)
+        ppr = 12
+        sample_period_s = 0.004
+        substeps = 4                 # RK4 sub-steps per sample
+        timer_resolution_s = 0.0
+        # observer_position_gain, observer_velocity_gain_per_s, kp_V_per_rad,
+        # kd_V_s_per_rad: default ObserverPD.design on the nominal motor
+
+    **Windows.** The event-driven window is a fixed *angle* (a fixed amount of paper): the
+    pulses that pass in ``settle_s`` and ``print_s`` at ``window_speed_rad_s`` (default the
+    highest speed, so every scenario prints for at least ``print_s``). The baseline's
+    window is ``settle_s`` and ``print_s`` of time. Both agree at ``window_speed_rad_s``.
+    """
+    c = Checker(table, prefix)
+    n = c.int("n_scenarios", required=True, ge=1)
+    if n > MAX_SCENARIOS:
+        raise ConfigError(c.key("n_scenarios"),
+                          f"{n} scenarios exceed the uint32 scenario ids (at most 2**32 = {MAX_SCENARIOS})")
+    cfg: dict[str, Any] = {
+        "n_scenarios": n,
+        "seed": c.int("seed", 0, ge=0, le=2**32 - 1),
+        "chunk_size": c.int("chunk_size", 1024, ge=1, le=1_000_000),
+        "worst_k": c.int("worst_k", 5, ge=0, le=1000),
+        "spec_deviation_rad": c.float("spec_deviation_rad", SPEC_DEVIATION_RAD, gt=0),
+        "resume": c.bool("resume", False),
+        "progress": c.bool("progress", True),
+        "rerun_id": c.int("rerun_id", None, ge=0),
+        "inject_stall_load_Nm": c.float("inject_stall_load_Nm", 100.0),
+    }
+    if cfg["rerun_id"] is not None and cfg["rerun_id"] >= n:
+        raise ConfigError(c.key("rerun_id"), f"must be < n_scenarios = {n}, got {cfg['rerun_id']}")
+    ctrls = c.raw("controllers", ["Hc2", "Hc1", "baseline"])
+    if (not isinstance(ctrls, list) or not ctrls
+            or any(not isinstance(x, str) or x not in CONTROLLERS for x in ctrls)):
+        raise ConfigError(c.key("controllers"),
+                          f"must be a non-empty list drawn from {list(CONTROLLERS)}, got {ctrls!r}")
+    if len(set(ctrls)) != len(ctrls):
+        raise ConfigError(c.key("controllers"), f"lists a controller twice: {ctrls!r}")
+    cfg["controllers"] = list(ctrls)
+    inject = c.raw("inject_stall_ids", [])
+    if not isinstance(inject, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in inject):
+        raise ConfigError(c.key("inject_stall_ids"), f"must be a list of integer ids, got {inject!r}")
+    bad = [v for v in inject if not 0 <= v < n]
+    if bad:
+        raise ConfigError(c.key("inject_stall_ids"), f"ids must be in [0, n_scenarios = {n}), got {bad[0]}")
+    cfg["inject_stall_ids"] = sorted(set(inject))
+
+    cfg["speed_rad_s"] = _rv(c, "speed_rad_s", {"distribution": "uniform", "min": 200.0, "max": 500.0},
+                             gt=0)
+    cfg["load_Nm"] = _rv(c, "load_Nm", 0.0)
+    speed_support = cfg["speed_rad_s"]["support"]
+
+    s = Checker(c.raw("simulation", None), c.key("simulation"))
+    sim = {
+        "settle_s": s.float("settle_s", 2.0, ge=0),
+        "print_s": s.float("print_s", 5.0, gt=0),
+        "window_speed_rad_s": s.float("window_speed_rad_s", speed_support[1], gt=0),
+        "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
+        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+    }
+    s.reject_unknown()
+    cfg["simulation"] = sim
+
+    m = Checker(c.raw("motor", None), c.key("motor"))
+    nominal = {k: m.float(k, v, **({"ge": 0} if k == "damping_Nms_per_rad" else {"gt": 0}))
+               for k, v in NOMINAL_MOTOR.items()}
+    m.reject_unknown()
+    cfg["motor"] = nominal
+    tol = Checker(c.raw("tolerance", None), c.key("tolerance"))
+    cfg["tolerance"] = {k: _tolerance(tol, k, nominal[k], positive=k != "damping_Nms_per_rad")
+                        for k in MOTOR_KEYS}
+    tol.reject_unknown()
+
+    cfg["spectrum"] = _validate_spectrum(c, "spectrum")
+    cfg["sheets"] = _validate_sheets(c, "sheets", speed_support)
+    cfg["edc"] = _validate_edc(c, "edc")
+    cfg["baseline"] = _validate_baseline(c, "baseline", nominal)
+
+    edges = c.floats("speed_bin_edges_rad_s")
+    nbins = c.int("n_speed_bins", 6, ge=1, le=1000)
+    if edges is not None and (len(edges) < 2 or any(b <= a for a, b in itertools.pairwise(edges))):
+        raise ConfigError(c.key("speed_bin_edges_rad_s"),
+                          "must hold at least 2 strictly increasing speeds")
+    cfg["speed_bin_edges_rad_s"] = edges
+    cfg["n_speed_bins"] = nbins
+    c.reject_unknown()
+    return cfg
+
+
+def _apply_fast(cfg: dict) -> dict:
+    cfg = json.loads(json.dumps(cfg))
+    if cfg["rerun_id"] is None:  # a re-run keeps its id: draws do not depend on n_scenarios
+        cfg["n_scenarios"] = min(cfg["n_scenarios"], FAST_LIMITS["n_scenarios"])
+    cfg["chunk_size"] = min(cfg["chunk_size"], FAST_LIMITS["chunk_size"])
+    cfg["worst_k"] = min(cfg["worst_k"], FAST_LIMITS["worst_k"])
+    sim = cfg["simulation"]
+    sim["settle_s"] = min(sim["settle_s"], FAST_LIMITS["settle_s"])
+    sim["print_s"] = min(sim["print_s"], FAST_LIMITS["print_s"])
+    cfg["inject_stall_ids"] = [i for i in cfg["inject_stall_ids"] if i < cfg["n_scenarios"]]
+    return cfg
+
+
+def _ceil(x: float) -> int:
+    return math.ceil(x - 1e-9)  # 5.0 / 0.004 must give 1250, not 1251
+
+
+# =========================================================================== the space
+class MonteCarloSpace:
+    """A validated scenario space (the normalised ``[montecarlo]`` table) and what follows.
+
+    Args:
+        config: the output of :func:`validate_config` (see :meth:`from_table` for a raw table).
+        fast: cap sizes for CI (:data:`FAST_LIMITS`); same code paths.
+
+    Attributes:
+        config: the normalised table (fast caps applied).
+        sweep_hash: SHA-256 of everything that determines a per-scenario row (the config
+            without :data:`_NOT_HASHED` keys); stored in ``DIR/chunks/manifest.json``.
+        edc_window, baseline_window: (n_updates, settle_updates) of each loop.
+    """
+
+    def __init__(self, config: dict, *, fast: bool = False):
+        cfg = config
+        self.config = _apply_fast(cfg) if fast else json.loads(json.dumps(cfg))
+        c = self.config
+        self.n_scenarios: int = c["n_scenarios"]
+        self.chunk_size: int = c["chunk_size"]
+        self.controllers: tuple[str, ...] = tuple(c["controllers"])
+        self.sweep_config = {k: v for k, v in c.items() if k not in _NOT_HASHED}
+        self.sweep_hash = config_hash(self.sweep_config)
+        sim = c["simulation"]
+        w = sim["window_speed_rad_s"]
+        f_p = w * c["edc"]["ppr"] / (2 * math.pi)
+        settle = _ceil(sim["settle_s"] * f_p)
+        self.edc_window = (settle + max(1, _ceil(sim["print_s"] * f_p)), settle)
+        T = c["baseline"]["sample_period_s"]
+        settle_b = _ceil(sim["settle_s"] / T)
+        self.baseline_window = (settle_b + max(1, _ceil(sim["print_s"] / T)), settle_b)
+        if c["spectrum"] is not None:
+            nu, amp = spectrum_amplitudes_Nm(c["spectrum"])
+        else:
+            nu, amp = np.zeros(0), np.zeros(0)
+        self.freq_rad_per_rad: tuple[float, ...] = tuple(float(v) for v in nu)
+        self.base_amplitude_Nm = amp
+        self._generators: dict = {}
+
+    @classmethod
+    def from_table(cls, table: dict, *, fast: bool = False) -> MonteCarloSpace:
+        """Validate a raw ``[montecarlo]`` table (:func:`validate_config`) and build the space."""
+        return cls(validate_config(table), fast=fast)
+
+    def __repr__(self) -> str:
+        return (f"MonteCarloSpace(n_scenarios={self.n_scenarios}, controllers={list(self.controllers)}, "
+                f"hash={self.sweep_hash[:12]})")
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_scenarios // self.chunk_size)
+
+    @property
+    def dtype(self):
+        return jnp.float32 if self.config["simulation"]["dtype"] == "float32" else jnp.float64
+
+    def speed_bin_edges(self) -> np.ndarray:
+        """Edges of the aggregation speed bins [rad/s] (grid speeds: one bin per value)."""
+        c = self.config
+        if c["speed_bin_edges_rad_s"] is not None:
+            return np.asarray(c["speed_bin_edges_rad_s"], float)
+        rv = c["speed_rad_s"]
+        if rv["distribution"] in ("grid", "choice", "fixed"):
+            vals = np.unique(rv["values"] if "values" in rv else [rv["value"]])
+            if vals.size == 1:
+                return np.array([vals[0] * (1 - 1e-9), vals[0] * (1 + 1e-9)])
+            mids = 0.5 * (vals[1:] + vals[:-1])
+            return np.concatenate([[vals[0] - (mids[0] - vals[0])], mids,
+                                   [vals[-1] + (vals[-1] - mids[-1])]])
+        lo, hi = rv["support"]
+        return np.linspace(lo, hi, c["n_speed_bins"] + 1)
+
+    # --- cpu load: linear in speed (every event rate is const + ∝ ω) -----------------
+    @functools.cached_property
+    def _cpu_load_coefficients(self) -> dict[str, tuple[float, float]]:
+        from .cpuload import EventDrivenSpec, TimeDrivenBaselineSpec, baseline_load, edc_load
+
+        out = {}
+        edc = EventDrivenSpec(ppr=self.config["edc"]["ppr"])
+        b = self.config["baseline"]
+        base = TimeDrivenBaselineSpec(Ts_s=b["sample_period_s"], ppr=b["ppr"])
+        for name in self.controllers:
+            f = (lambda w: edc_load(w, edc)) if name != "baseline" else (lambda w: baseline_load(w, base))
+            l0, l1 = f(0.0), f(1000.0)
+            out[name] = (100.0 * l0, 100.0 * (l1 - l0) / 1000.0)
+        return out
+
+    def cpu_load_pct(self, controller: str, speed_rad_s) -> np.ndarray:
+        """CPU load [%] of ``controller`` at the reference speeds (:mod:`edcjax.cpuload`)."""
+        a, b = self._cpu_load_coefficients[controller]
+        return a + b * np.asarray(speed_rad_s, dtype=np.float64)
+
+
+def load_space(path: str | Path, *, fast: bool = False) -> MonteCarloSpace:
+    """The scenario space of a TOML config file (its ``[montecarlo]`` table)."""
+    from .config import load_toml
+
+    cfg = load_toml(path)
+    return MonteCarloSpace.from_table(cfg.get("montecarlo"), fast=fast)
+
+
+# =========================================================================== disturbance
+class GridSpectrumDisturbance(eqx.Module):
+    """d(θ) = load + Σ_i a_i sin(ν_i θ + φ_i) + one sheet train, with a *static* ν grid.
+
+    The same torque as the equivalent :class:`~edcjax.disturbances.Disturbance`
+    (:meth:`to_disturbance`), evaluated faster on the simulator's θ grid: the frequencies
+    are static, so sin(ν_i θ) and cos(ν_i θ) on the grid do not depend on the scenario and
+    are computed once per batch; each scenario then contributes one coefficient vector
+    (a_i cos φ_i, a_i sin φ_i), and under ``vmap`` the sum becomes a single matrix
+    product over the whole batch (7× faster than per-scenario sines with 32 sinusoids).
+
+    Attributes (per scenario; arrays of shape (n_sines,) for amplitude and phase):
+        load_Nm: mean load d_e. amplitude_Nm, phase_rad: a_i, φ_i.
+        sheet_*: the sheet train (torque, pitch, nip length, entry/exit widths, first sheet
+            position), as in :class:`~edcjax.disturbances.SheetTrain`.
+        freq_rad_per_rad: ν_i (static). edge_shape: sheet edge shape, None without sheets.
+    """
+
+    load_Nm: jnp.ndarray
+    amplitude_Nm: jnp.ndarray
+    phase_rad: jnp.ndarray
+    sheet_torque_Nm: jnp.ndarray
+    sheet_pitch_rad: jnp.ndarray
+    sheet_nip_length_rad: jnp.ndarray
+    sheet_entry_width_rad: jnp.ndarray
+    sheet_exit_width_rad: jnp.ndarray
+    first_sheet_rad: jnp.ndarray
+    freq_rad_per_rad: tuple[float, ...] = eqx.field(static=True, default=())
+    edge_shape: str | None = eqx.field(static=True, default=None)
+
+    def _coefficients(self, dtype):
+        """(a_i cos φ_i, a_i sin φ_i): sin(ν θ + φ) = sin(ν θ) cos φ + cos(ν θ) sin φ."""
+        return ((self.amplitude_Nm * jnp.cos(self.phase_rad)).astype(dtype),
+                (self.amplitude_Nm * jnp.sin(self.phase_rad)).astype(dtype))
+
+    def _sines_on_shared_grid(self, theta):
+        """Σ a_i sin(ν_i θ + φ_i) for a θ grid that is the same for every scenario.
+
+        sin(ν_i θ) and cos(ν_i θ) do not depend on the scenario; the 2-D matrix-vector
+        product becomes one (N, 2c) × (2c, B) GEMM under vmap.
+        """
+        if not self.freq_rad_per_rad:
+            return jnp.zeros_like(theta)
+        nu = jnp.asarray(self.freq_rad_per_rad, theta.dtype)
+        arg = theta.reshape(-1)[:, None] * nu  # (N, c)
+        basis = jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+        cs, cc = self._coefficients(theta.dtype)
+        return (basis @ jnp.concatenate([cs, cc])).reshape(theta.shape)
+
+    def _sines(self, theta):
+        """Σ a_i sin(ν_i θ + φ_i) at angles that may differ per scenario (the baseline's stages).
+
+        On a linear frequency grid ν_i = ν_0 + i Δν the terms are rotated along with
+        z_i = exp(j ν_i θ) = z_0 · w^i, w = exp(j Δν θ): four trigonometric calls per angle
+        instead of one per sinusoid (the rounding error grows like i · eps).
+        """
+        nus = self.freq_rad_per_rad
+        if not nus:
+            return jnp.zeros_like(theta)
+        cs, cc = self._coefficients(theta.dtype)
+        step = (nus[-1] - nus[0]) / (len(nus) - 1) if len(nus) > 1 else 0.0
+        linear = len(nus) > 2 and all(
+            abs((nus[i + 1] - nus[i]) - step) <= 1e-9 * abs(step) for i in range(len(nus) - 1))
+        if not linear:
+            nu = jnp.asarray(nus, theta.dtype)
+            arg = theta[..., None] * nu
+            return jnp.sum(cs * jnp.sin(arg) + cc * jnp.cos(arg), axis=-1)
+        a0, a1 = nus[0] * theta, step * theta
+        re, im = jnp.cos(a0), jnp.sin(a0)
+        wr, wi = jnp.cos(a1), jnp.sin(a1)
+        acc = cs[..., 0] * im + cc[..., 0] * re
+        for i in range(1, len(nus)):  # static, unrolled: a chain of FMAs per scenario
+            re, im = re * wr - im * wi, re * wi + im * wr
+            acc = acc + cs[..., i] * im + cc[..., i] * re
+        return acc
+
+    def _sheets(self, theta):
+        if self.edge_shape is None:
+            return jnp.zeros_like(theta)
+        rel = theta - self.first_sheet_rad
+        # rel mod pitch via floor (cheaper than a floating-point remainder).
+        phi = rel - self.sheet_pitch_rad * jnp.floor(rel / self.sheet_pitch_rad)
+        bump = edge_ramp(phi / self.sheet_entry_width_rad, self.edge_shape) * (
+            1.0 - edge_ramp((phi - self.sheet_nip_length_rad) / self.sheet_exit_width_rad,
+                            self.edge_shape))
+        return jnp.where(rel >= 0.0, self.sheet_torque_Nm * bump, 0.0)
+
+    def torque_Nm(self, theta_rad):
+        """d(θ) [N·m] at any array of angles."""
+        theta = jnp.asarray(theta_rad)
+        return self.load_Nm + self._sines(theta) + self._sheets(theta)
+
+    def torque_on_grid_Nm(self, theta_start_rad, offsets_rad):
+        """d on the product grid θ_k + o_j, shape (n, m): what the spatial scan consumes.
+
+        The grid must be the same for every scenario of a batch (it is: the pulse grid).
+        """
+        theta = jnp.asarray(theta_start_rad)[:, None] + jnp.asarray(offsets_rad)[None, :]
+        return self.load_Nm + self._sines_on_shared_grid(theta) + self._sheets(theta)
+
+    def to_disturbance(self) -> Disturbance:
+        """The equivalent :class:`~edcjax.disturbances.Disturbance` (one unbatched scenario)."""
+        one = lambda x: jnp.reshape(jnp.asarray(x), (1,))
+        dtype = jnp.result_type(self.load_Nm)
+        if self.edge_shape is None:
+            e = jnp.zeros((0,), dtype)
+            sheets = SheetTrain(e, e, e, e, e, e, edge_shape=())
+        else:
+            sheets = SheetTrain(
+                torque_Nm=one(self.sheet_torque_Nm), pitch_rad=one(self.sheet_pitch_rad),
+                nip_length_rad=one(self.sheet_nip_length_rad),
+                entry_width_rad=one(self.sheet_entry_width_rad),
+                exit_width_rad=one(self.sheet_exit_width_rad),
+                first_sheet_rad=one(self.first_sheet_rad), edge_shape=(self.edge_shape,),
+            )
+        return Disturbance(
+            load_Nm=jnp.asarray(self.load_Nm),
+            sines=Sinusoids(jnp.asarray(self.amplitude_Nm),
+                            jnp.asarray(self.freq_rad_per_rad, dtype), jnp.asarray(self.phase_rad)),
+            sheets=sheets,
+        )
+
+
+# =========================================================================== sampling
+def _tag(name: str) -> int:
+    """A fixed 31-bit tag per parameter: adding a parameter never shifts the others' streams."""
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
+def _draw(rv: dict, key, i, dtype):
+    d = rv["distribution"]
+    if d == "fixed":
+        return jnp.asarray(rv["value"], dtype)
+    if d == "uniform":
+        return jax.random.uniform(key, (), dtype, rv["min"], rv["max"])
+    if d == "loguniform":
+        return jnp.exp(jax.random.uniform(key, (), dtype, math.log(rv["min"]), math.log(rv["max"])))
+    if d == "normal":
+        t = rv["truncate_sigma"]
+        return rv["mean"] + rv["std"] * jax.random.truncated_normal(key, -t, t, (), dtype)
+    values = jnp.asarray(rv["values"], dtype)
+    if d == "grid":
+        return values[i % values.shape[0]]
+    return values[jax.random.randint(key, (), 0, values.shape[0])]
+
+
+def _sample_one(cfg: dict, base_amp, base_key, i, dtype):
+    key = jax.random.fold_in(base_key, i)
+
+    def k(name):
+        return jax.random.fold_in(key, _tag(name))
+
+    p: dict[str, Any] = {"speed_rad_s": _draw(cfg["speed_rad_s"], k("speed_rad_s"), i, dtype)}
+    for name in MOTOR_KEYS:
+        tol = cfg["tolerance"][name]
+        nominal = jnp.asarray(cfg["motor"][name], dtype)
+        if tol["distribution"] == "uniform":
+            delta = jax.random.uniform(k("motor." + name), (), dtype, -1.0, 1.0)
+        elif tol["distribution"] == "normal":
+            t = tol["truncate_sigma"]
+            delta = jax.random.truncated_normal(k("motor." + name), -t, t, (), dtype)
+        else:
+            delta = jnp.zeros((), dtype)
+        p[name] = nominal + tol["abs"] * delta
+    if cfg["inject_stall_ids"]:
+        injected = jnp.any(i == jnp.asarray(np.asarray(cfg["inject_stall_ids"], np.uint32)))
+    else:
+        injected = jnp.zeros((), bool)
+    load = _draw(cfg["load_Nm"], k("load_Nm"), i, dtype)
+    p["load_Nm"] = jnp.where(injected, jnp.asarray(cfg["inject_stall_load_Nm"], dtype), load)
+    p["injected"] = injected
+    sh = cfg["sheets"]
+    if sh is not None:
+        p["sheet_torque_Nm"] = _draw(sh["torque_Nm"], k("sheets.torque_Nm"), i, dtype)
+        p["first_sheet_rad"] = _draw(sh["first_sheet_rad"], k("sheets.first_sheet_rad"), i, dtype)
+        p["sheet_pitch_rad"] = (jnp.asarray(sh["pitch_rad"], dtype) if sh["pitch_rad"] is not None
+                                else p["speed_rad_s"] * (60.0 / sh["pages_per_min"]))
+    else:
+        z = jnp.zeros((), dtype)
+        p.update(sheet_torque_Nm=z, first_sheet_rad=z, sheet_pitch_rad=z + 1.0)
+    sp = cfg["spectrum"]
+    if sp is not None:
+        scale = _draw(sp["level_scale"], k("spectrum.level_scale"), i, dtype)
+        p["spectrum_scale"] = scale
+        p["amplitude_Nm"] = scale * jnp.asarray(base_amp, dtype)
+        p["phase_rad"] = jax.random.uniform(k("spectrum.phase_rad"), (len(base_amp),), dtype,
+                                            0.0, 2.0 * math.pi)
+        p["spectrum_rms_Nm"] = scale * jnp.asarray(math.sqrt(0.5 * float(np.sum(base_amp ** 2))), dtype)
+    else:
+        z = jnp.zeros((), dtype)
+        p.update(spectrum_scale=z, amplitude_Nm=jnp.zeros((0,), dtype),
+                 phase_rad=jnp.zeros((0,), dtype), spectrum_rms_Nm=z)
+    return p
+
+
+def _generator(space: MonteCarloSpace, controllers: tuple[str, ...]):
+    """A jitted ``ids → (parameters, {controller: batched Scenario})`` for this space.
+
+    Everything is generated on the device; with several local devices the outputs are
+    constrained to the batch sharding, so the simulators' ``shard_batch`` moves nothing.
+    """
+    key = tuple(controllers)
+    if key not in space._generators:
+        cfg, amp = space.config, space.base_amplitude_Nm
+        n_dev = jax.local_device_count()
+
+        @jax.jit
+        def generate(ids):
+            dtype = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
+            base = jax.random.key(np.uint32(cfg["seed"]))
+            p = jax.vmap(lambda i: _sample_one(cfg, amp, base, i, dtype))(ids)
+            out = (p, {name: _build(space, p, name) for name in key})
+            if n_dev > 1:
+                from jax.sharding import NamedSharding, PartitionSpec
+
+                from .sharding import batch_mesh
+
+                out = jax.lax.with_sharding_constraint(
+                    out, NamedSharding(batch_mesh(), PartitionSpec("batch")))
+            return out
+
+        space._generators[key] = generate
+    return space._generators[key]
+
+
+def _padded_size(n: int, chunk_size: int) -> int:
+    n_dev = jax.local_device_count()
+    unit = LANE_PAD * n_dev
+    return -(-max(n, chunk_size, 1) // unit) * unit
+
+
+def _pad_ids(ids, size: int) -> np.ndarray:
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    if ids.size == 0:
+        raise ValueError("no scenario ids given")
+    out = np.empty(size, dtype=np.uint32)
+    out[: ids.size] = ids
+    out[ids.size:] = ids[-1]
+    return out
+
+
+def _device_ids(ids_u32: np.ndarray):
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from .sharding import batch_mesh
+
+    if jax.local_device_count() == 1:
+        return jnp.asarray(ids_u32)
+    return jax.device_put(ids_u32, NamedSharding(batch_mesh(), PartitionSpec("batch")))
+
+
+def sample_parameters(space: MonteCarloSpace, ids) -> dict[str, np.ndarray]:
+    """The sampled parameters of the given ids (host arrays), as in the per-scenario table."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    _check_ids(space, ids)
+    size = _padded_size(ids.size, 1)
+    p, _ = _generator(space, ())(_device_ids(_pad_ids(ids, size)))
+    return {k: np.asarray(v)[: ids.size] for k, v in p.items()}
+
+
+def _check_ids(space: MonteCarloSpace, ids: np.ndarray) -> None:
+    if ids.size and (ids.min() < 0 or ids.max() >= space.n_scenarios):
+        raise ValueError(f"scenario ids must be in [0, {space.n_scenarios}), got "
+                         f"{ids.min() if ids.min() < 0 else ids.max()}")
+
+
+def _broadcast(tree, n: int):
+    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
+
+
+def _build(space: MonteCarloSpace, p: dict, controller: str):
+    """A batched Scenario (leading axis = len of the sampled arrays) for one controller."""
+    from .controllers import hc1, hc2
+    from .motor import MotorParams
+    from .observer import ObserverPD
+    from .scenario import ConstantSpeed, Scenario
+
+    cfg = space.config
+    n = p["speed_rad_s"].shape[0]
+    dtype = p["speed_rad_s"].dtype
+    nominal = MotorParams(**cfg["motor"])
+    plant = MotorParams(**{k: p[k] for k in MOTOR_KEYS})
+    sh = cfg["sheets"] or {"nip_length_rad": 1.0, "entry_width_rad": 1.0, "exit_width_rad": 1.0,
+                           "edge_shape": None}
+    full = lambda v: jnp.full((n,), v, dtype)
+    dist = GridSpectrumDisturbance(
+        load_Nm=p["load_Nm"], amplitude_Nm=p["amplitude_Nm"], phase_rad=p["phase_rad"],
+        sheet_torque_Nm=p["sheet_torque_Nm"], sheet_pitch_rad=p["sheet_pitch_rad"],
+        sheet_nip_length_rad=full(sh["nip_length_rad"]),
+        sheet_entry_width_rad=full(sh["entry_width_rad"]),
+        sheet_exit_width_rad=full(sh["exit_width_rad"]),
+        first_sheet_rad=p["first_sheet_rad"],
+        freq_rad_per_rad=space.freq_rad_per_rad if cfg["spectrum"] is not None else (),
+        edge_shape=sh["edge_shape"],
+    )
+    if controller == "baseline":
+        b = cfg["baseline"]
+        ctrl = ObserverPD(
+            observer_position_gain=b["observer_position_gain"],
+            observer_velocity_gain_per_s=b["observer_velocity_gain_per_s"],
+            kp_V_per_rad=b["kp_V_per_rad"], kd_V_s_per_rad=b["kd_V_s_per_rad"],
+            model=nominal, sample_period_s=b["sample_period_s"],
+        )
+        ppr = b["ppr"]
+    else:
+        e = cfg["edc"]
+        conv = {k: e[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
+        make = hc1 if controller == "Hc1" else hc2
+        ctrl = make(e[controller.lower()]["kp"], e[controller.lower()]["kd"], **conv)
+        ppr = e["ppr"]
+    ctrl = _broadcast(jax.tree.map(lambda x: jnp.asarray(x, dtype), ctrl), n)
+    kff = jnp.full((n,), float(nominal.feedforward_gain_V_s_per_rad), dtype)
+    sc = Scenario(
+        motor=plant, controller=ctrl, disturbance=dist,
+        reference=ConstantSpeed(p["speed_rad_s"]),
+        feedforward_gain_V_s_per_rad=kff, initial_speed_rad_s=p["speed_rad_s"], ppr=ppr,
+    )
+    if space.config["simulation"]["dtype"] == "float32":
+        sc = sc.astype(jnp.float32)
+    return sc
+
+
+def _check_controller(space: MonteCarloSpace, controller: str) -> None:
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {list(CONTROLLERS)}, got {controller!r}")
+
+
+def scenarios(space: MonteCarloSpace, ids, controller: str = "Hc2"):
+    """The batched :class:`~edcjax.scenario.Scenario` of the given ids (leading axis)."""
+    _check_controller(space, controller)
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    _check_ids(space, ids)
+    _, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, _padded_size(ids.size, 1))))
+    return jax.tree.map(lambda x: x[: ids.size], scs[controller])
+
+
+def scenario(space: MonteCarloSpace, i: int, controller: str = "Hc2"):
+    """Scenario ``i`` alone (unbatched), exactly as the sweep samples it."""
+    return jax.tree.map(lambda x: x[0], scenarios(space, [int(i)], controller))
+
+
+def scenario_spec(space: MonteCarloSpace, i: int) -> dict:
+    """Scenario ``i`` as a spec dict for :meth:`Scenario.from_spec` and the scipy reference
+    (:func:`edcjax.reference.simulate_reference`), with controller H_c2 and the event-driven
+    window of the sweep. The feed-forward is the nominal motor's K_ff."""
+    p = sample_parameters(space, [i])
+    cfg = space.config
+    speed = float(p["speed_rad_s"][0])
+    sines = [{"amplitude_Nm": float(a), "freq_rad_per_rad": float(nu), "phase_rad": float(ph)}
+             for a, nu, ph in zip(p["amplitude_Nm"][0], space.freq_rad_per_rad, p["phase_rad"][0])]
+    sheets = []
+    if cfg["sheets"] is not None:
+        sh = cfg["sheets"]
+        sheets = [{"pages_per_min": speed * 60.0 / float(p["sheet_pitch_rad"][0]),
+                   "torque_Nm": float(p["sheet_torque_Nm"][0]),
+                   "nip_length_rad": sh["nip_length_rad"], "entry_width_rad": sh["entry_width_rad"],
+                   "exit_width_rad": sh["exit_width_rad"],
+                   "first_sheet_rad": float(p["first_sheet_rad"][0]), "edge_shape": sh["edge_shape"]}]
+    from .motor import MotorParams
+
+    e = cfg["edc"]
+    n, settle = space.edc_window
+    return {
+        "motor": {k: float(p[k][0]) for k in MOTOR_KEYS},
+        "encoder": {"ppr": e["ppr"]},
+        "reference": {"speed_rad_s": speed},
+        "controller": {"type": "Hc2", "kp": e["hc2"]["kp"], "kd": e["hc2"]["kd"],
+                       "error_time_unit_s": e["error_time_unit_s"],
+                       "schedule_speed_unit_rad_s": e["schedule_speed_unit_rad_s"], "sign": e["sign"],
+                       "feedforward_gain_V_s_per_rad":
+                           float(MotorParams(**cfg["motor"]).feedforward_gain_V_s_per_rad)},
+        "disturbance": {"load_Nm": float(p["load_Nm"][0]), "sine": sines, "sheets": sheets},
+        "simulation": {"n_pulses": n, "settle_pulses": settle, "substeps": e["substeps"],
+                       "min_speed_fraction": cfg["simulation"]["min_speed_fraction"]},
+    }
+
+
+# =========================================================================== running
+def _simulate(space: MonteCarloSpace, sc, controller: str, trace: bool):
+    """Dispatch one padded batch (asynchronously); returns the result pytree."""
+    from .sharding import shard_batch
+
+    sim = space.config["simulation"]
+    if controller == "baseline":
+        from .timedriven import simulate_timedriven
+
+        b = space.config["baseline"]
+        n, settle = space.baseline_window
+        sc, _ = shard_batch(sc, int(jnp.shape(sc.initial_speed_rad_s)[0]))
+        return simulate_timedriven(
+            sc, n_samples=n, settle_samples=settle, substeps=b["substeps"],
+            timer_resolution_s=b["timer_resolution_s"], trace=trace,
+            min_speed_fraction=sim["min_speed_fraction"],
+        )
+    from .spatial import simulate
+
+    n, settle = space.edc_window
+    return simulate(sc, n_pulses=n, settle_pulses=settle, substeps=space.config["edc"]["substeps"],
+                    trace=trace, min_speed_fraction=sim["min_speed_fraction"])
+
+
+def _check_x64(space: MonteCarloSpace) -> None:
+    if space.config["simulation"]["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ConfigError("montecarlo.simulation.dtype",
+                          'is "float64" but jax_enable_x64 is off; call '
+                          'jax.config.update("jax_enable_x64", True) first or use "float32"')
+
+
+def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool = True):
+    """Re-run scenarios by id, bit-identical to the sweep, optionally with full traces.
+
+    Args:
+        ids: one id (the result is then unbatched) or a sequence of ids.
+        controller: "Hc2", "Hc1" or "baseline".
+        trace: keep the per-pulse (per-sample for the baseline) trace.
+
+    Returns:
+        :class:`~edcjax.spatial.EDCResult` or :class:`~edcjax.timedriven.TimeDrivenResult`.
+    """
+    _check_controller(space, controller)
+    _check_x64(space)
+    single = np.ndim(ids) == 0
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    _check_ids(space, ids)
+    size = _padded_size(ids.size, 1)
+    _, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, size)))
+    res = _simulate(space, scs[controller], controller, trace)
+    res = jax.tree.map(lambda x: x[: ids.size], res)
+    return jax.tree.map(lambda x: x[0], res) if single else res
+
+
+def chunk_ids(space: MonteCarloSpace, chunk: int) -> np.ndarray:
+    """The ids of chunk ``chunk``: [chunk · chunk_size, min((chunk + 1) · chunk_size, n))."""
+    lo = chunk * space.chunk_size
+    return np.arange(lo, min(lo + space.chunk_size, space.n_scenarios), dtype=np.int64)
+
+
+def chunks_for_process(space: MonteCarloSpace, process_index: int = 0, process_count: int = 1):
+    """The chunks process ``process_index`` of ``process_count`` runs: chunks p::P."""
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process_index must be in [0, {process_count}), got {process_index}")
+    return list(range(process_index, space.n_chunks, process_count))
+
+
+_SUMMARY_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "status",
+                    "u_min_V", "u_max_V")
+PARAMETER_COLUMNS = ("speed_rad_s", *MOTOR_KEYS, "load_Nm", "sheet_torque_Nm", "first_sheet_rad",
+                     "spectrum_scale", "spectrum_rms_Nm", "injected")
+"""Sampled parameters in the per-scenario table (the phases are reproducible by id)."""
+
+
+_FLOAT_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "u_min_V", "u_max_V")
+
+
+def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
+    """The per-scenario rows of one chunk as a pyarrow Table (id-major: row k·C + c is id
+    k with the c-th configured controller)."""
+    import pyarrow as pa
+
+    n, names = ids.size, space.controllers
+    C = len(names)
+
+    def per_controller(get):  # (n, C) → id-major column
+        return np.stack([np.asarray(get(name))[:n] for name in names], axis=1).reshape(-1)
+
+    cols: dict[str, Any] = {"id": np.repeat(ids.astype(np.int64), C),
+                            "controller": np.tile(np.asarray(names, dtype=object), n)}
+    for k in PARAMETER_COLUMNS:
+        v = np.asarray(params[k])[:n]
+        cols[k] = np.repeat(v if k == "injected" else v.astype(np.float64), C)
+    for k in _FLOAT_COLUMNS:
+        cols[k] = per_controller(lambda c, k=k: getattr(results[c].summary, k)).astype(np.float64)
+    cols["status"] = per_controller(lambda c: results[c].summary.status).astype(np.int32)
+    is_b = lambda c: c == "baseline"
+    cols["failed_at_update"] = per_controller(lambda c: getattr(
+        results[c].summary, "failed_at_sample" if is_b(c) else "failed_at_pulse")).astype(np.int32)
+    cols["n_window_updates"] = per_controller(lambda c: getattr(
+        results[c].summary, "n_window_samples" if is_b(c) else "n_window_pulses")).astype(np.int32)
+    speed = np.asarray(params["speed_rad_s"])[:n].astype(np.float64)
+    cols["cpu_load_pct"] = per_controller(lambda c: space.cpu_load_pct(c, speed))
+    return pa.table(cols)
+
+
+def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
+    size = _padded_size(ids.size, space.chunk_size)
+    p, scs = _generator(space, space.controllers)(_device_ids(_pad_ids(ids, size)))
+    results = {name: _simulate(space, scs[name], name, False) for name in space.controllers}
+    return ids, p, results
+
+
+def _chunk_path(directory: Path, chunk: int) -> Path:
+    return directory / "chunks" / f"chunk_{chunk:05d}.parquet"
+
+
+def _write_parquet(path: Path, table) -> None:
+    """Write a pyarrow Table (or a DataFrame) atomically: a temporary file, then os.replace."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not isinstance(table, pa.Table):
+        table = pa.Table.from_pandas(table, preserve_index=False)
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _chunk_complete(path: Path, expected_rows: int) -> bool:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_metadata(path).num_rows == expected_rows
+    except (OSError, pa.ArrowException):  # unreadable (e.g. not ours): recompute it
+        return False
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did.
+
+    Attributes:
+        table: the per-scenario table (:func:`collect`), or None if chunks of other
+            processes are still missing (multi-process runs without ``jax.distributed``).
+        chunks_computed: chunks this call computed. chunks_reused: finished chunks found
+            on disk (resume) and not recomputed. wall_s: wall time of this call.
+        scenarios_per_s: scenario ids per second this call computed (× controllers runs).
+        missing_chunks: chunks not on disk at the end.
+    """
+
+    table: Any
+    chunks_computed: list[int] = field(default_factory=list)
+    chunks_reused: list[int] = field(default_factory=list)
+    wall_s: float = 0.0
+    scenarios_per_s: float = 0.0
+    missing_chunks: list[int] = field(default_factory=list)
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _remove_debris(chunks: Path) -> None:
+    """Temporary files of a process killed while writing a chunk (never renamed into place)."""
+    for tmp in chunks.glob(".chunk_*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+def _read_manifest(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _check_manifest(space: MonteCarloSpace, path: Path) -> None:
+    old = _read_manifest(path).get("config_hash")
+    if old != space.sweep_hash:
+        raise ConfigError(
+            "montecarlo.resume",
+            f"cannot resume: the sweep's config hash {space.sweep_hash[:12]}… differs from "
+            f"{str(old)[:12]}… of the first run in {path}; use the same config (or another "
+            "output directory)",
+        )
+
+
+def _prepare(space: MonteCarloSpace, directory: Path, resume: bool) -> None:
+    """Process 0: check (resume) or reset (fresh) ``directory/chunks`` and its manifest."""
+    chunks = directory / "chunks"
+    path = chunks / "manifest.json"
+    chunks.mkdir(parents=True, exist_ok=True)
+    _remove_debris(chunks)
+    if resume and path.exists():
+        _check_manifest(space, path)
+        return
+    # A fresh sweep: finished chunks of an earlier one must not be mixed in.
+    for old_chunk in chunks.glob("chunk_*.parquet"):
+        old_chunk.unlink()
+    m = manifest(space.sweep_config, kind="montecarlo", seed=space.config["seed"])
+    m.update(sweep_hash=space.sweep_hash, n_scenarios=space.n_scenarios, chunk_size=space.chunk_size,
+             n_chunks=space.n_chunks, controllers=list(space.controllers),
+             process_count=jax.process_count(), local_devices=[str(d) for d in jax.local_devices()])
+    atomic_write_text(path, json.dumps(m, indent=2) + "\n")
+
+
+def run_sweep(
+    space: MonteCarloSpace,
+    directory: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool | None = None,
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> SweepResult:
+    """Run (or resume) the whole sweep, chunk by chunk, into ``directory/chunks``.
+
+    Args:
+        space: the scenario space.
+        directory: output directory; chunk files go to ``directory/chunks``.
+        resume: keep finished chunks of an earlier run of the *same* sweep (same
+            ``space.sweep_hash``, else :class:`~edcjax.config.ConfigError`). Without it,
+            earlier chunk files are removed and the sweep starts afresh.
+        progress: tqdm progress bar (scenarios/s) on stderr; default the config's
+            ``progress``.
+        process_index, process_count: which chunks to run (p::P); default
+            ``jax.process_index()`` / ``jax.process_count()`` (see the module docstring
+            for multi-host runs).
+
+    Returns:
+        :class:`SweepResult`; its ``table`` is the per-scenario table once every chunk is
+        on disk.
+
+    Each chunk is generated on the device, run for every controller (vmapped and sharded
+    over the local devices), reduced to per-scenario rows and written atomically. Chunk
+    j + 1 is dispatched before chunk j is converted and written, so the host work overlaps
+    the device work; memory holds at most two chunks.
+    """
+    from tqdm.auto import tqdm
+
+    _check_x64(space)
+    directory = Path(directory)
+    pi = jax.process_index() if process_index is None else process_index
+    pc = jax.process_count() if process_count is None else process_count
+    t0 = time.perf_counter()
+    if pi == 0:
+        _prepare(space, directory, resume)
+    _barrier("edcjax.montecarlo.prepared")
+    if pi != 0:  # the other processes only check that they run the sweep process 0 prepared
+        path = directory / "chunks" / "manifest.json"
+        if not path.exists():
+            raise ConfigError("montecarlo.resume", f"no {path}: process 0 has not prepared the sweep")
+        _check_manifest(space, path)
+    mine = chunks_for_process(space, pi, pc)
+    per_row = len(space.controllers)
+    todo, reused = [], []
+    for ch in mine:
+        path = _chunk_path(directory, ch)
+        if resume and path.exists() and _chunk_complete(path, chunk_ids(space, ch).size * per_row):
+            reused.append(ch)
+        else:
+            todo.append(ch)
+    show = space.config["progress"] if progress is None else progress
+    total = sum(chunk_ids(space, ch).size for ch in mine)
+    done0 = sum(chunk_ids(space, ch).size for ch in reused)
+    bar = tqdm(total=total, initial=done0, unit="scenario", unit_scale=True, disable=not show,
+               desc="montecarlo", mininterval=1.0, smoothing=0.1)
+    computed, n_computed = [], 0
+    t_run = time.perf_counter()
+
+    # Chunk j + 1 is dispatched (asynchronously) before chunk j is converted and written,
+    # so the host work overlaps the device work; at most two chunks are alive. (A writer
+    # thread measured no faster: on a busy CPU the host work competes with XLA anyway.)
+    pending = None
+    try:
+        for j in range(len(todo) + 1):
+            nxt = None
+            if j < len(todo):
+                nxt = (todo[j], _dispatch_chunk(space, chunk_ids(space, todo[j])))
+            if pending is not None:
+                ch, (ids, p, results) = pending
+                _write_parquet(_chunk_path(directory, ch), _rows(space, ids, p, results))
+                computed.append(ch)
+                n_computed += ids.size
+                bar.update(ids.size)
+                if _chunk_written_hook is not None:
+                    _chunk_written_hook(ch)
+            pending = nxt
+    finally:
+        bar.close()
+    run_s = time.perf_counter() - t_run
+    _barrier("edcjax.montecarlo.finished")
+    missing = [ch for ch in range(space.n_chunks) if not _chunk_path(directory, ch).exists()]
+    table = collect(space, directory) if not missing and pi == 0 else None
+    return SweepResult(
+        table=table, chunks_computed=computed, chunks_reused=reused,
+        wall_s=time.perf_counter() - t0,
+        scenarios_per_s=n_computed / run_s if run_s > 0 and n_computed else 0.0,
+        missing_chunks=missing,
+    )
+
+
+def collect(space: MonteCarloSpace, directory: str | Path):
+    """The per-scenario table from all chunk files (sorted by id, then controller order).
+
+    Adds ``status_name``, ``status_message`` and ``passed`` (status ok and deviation within
+    ``spec_deviation_rad``). Raises ``FileNotFoundError`` naming the first missing chunk.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    directory = Path(directory)
+    frames = []
+    for ch in range(space.n_chunks):
+        path = _chunk_path(directory, ch)
+        if not path.exists():
+            raise FileNotFoundError(f"missing chunk {ch} of {space.n_chunks}: {path}")
+        frames.append(pq.read_table(path))
+    df = pa.concat_tables(frames).to_pandas()
+    codes = df["status"].to_numpy()
+    uniq = [int(c) for c in np.unique(codes)]
+    df["status_name"] = df["status"].map({c: Status(c).name.lower() for c in uniq})
+    df["status_message"] = df["status"].map({c: status_message(c) for c in uniq})
+    df["passed"] = (df["status"] == int(Status.OK)) & (df["deviation_rad"] <= space.config["spec_deviation_rad"])
+    return df
+
+
+# =========================================================================== aggregation
+def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bin_edges_rad_s=None,
+              controllers=None):
+    """Per controller × speed bin (plus an ``all`` row per controller) statistics.
+
+    Columns: controller, speed_bin (label), speed_lo_rad_s, speed_hi_rad_s, n_scenarios,
+    n_valid, n_failed, n_<status> for every failure status, pass_rate (fraction of *all*
+    scenarios of the group that are valid and within ``spec_deviation_rad``; failures fail),
+    deviation_p50_rad, deviation_p95_rad, deviation_p99_rad, deviation_max_rad (over the
+    valid scenarios; :data:`QUANTILE_SENTINEL` = +inf when the group has none),
+    mean_update_rate_Hz and mean_cpu_load_pct (valid scenarios; 0 when none).
+
+    Empty groups are dropped, so no column contains NaN. Speeds outside the edges are
+    counted in the ``all`` rows only.
+    """
+    import pandas as pd
+
+    edges = (np.asarray(speed_bin_edges_rad_s, float) if speed_bin_edges_rad_s is not None
+             else np.array([table["speed_rad_s"].min(), np.nextafter(table["speed_rad_s"].max(), np.inf)]))
+    controllers = list(dict.fromkeys(table["controller"])) if controllers is None else list(controllers)
+    failures = [s for s in Status if s != Status.OK]
+    speed = table["speed_rad_s"].to_numpy()
+    bins = np.digitize(speed, edges[1:-1], right=False)
+    inside = (speed >= edges[0]) & (speed <= edges[-1])
+    rows = []
+
+    def stats(group, label, lo, hi, name):
+        dev = group["deviation_rad"].to_numpy()
+        status = group["status"].to_numpy()
+        valid = status == int(Status.OK)
+        n, nv = len(group), int(valid.sum())
+        row = {"controller": name, "speed_bin": label, "speed_lo_rad_s": float(lo),
+               "speed_hi_rad_s": float(hi), "n_scenarios": n, "n_valid": nv, "n_failed": n - nv}
+        for s in failures:
+            row[f"n_{s.name.lower()}"] = int(np.sum(status == int(s)))
+        row["pass_rate"] = float(np.sum(valid & (dev <= spec_deviation_rad)) / n)
+        dv = dev[valid]
+        for q, key in ((0.5, "p50"), (0.95, "p95"), (0.99, "p99"), (1.0, "max")):
+            row[f"deviation_{key}_rad"] = float(np.quantile(dv, q)) if nv else QUANTILE_SENTINEL
+        row["mean_update_rate_Hz"] = float(group["update_rate_Hz"].to_numpy()[valid].mean()) if nv else 0.0
+        row["mean_cpu_load_pct"] = float(group["cpu_load_pct"].to_numpy()[valid].mean()) if nv else 0.0
+        return row
+
+    for name in controllers:
+        sel = (table["controller"] == name).to_numpy()
+        if not sel.any():
+            continue
+        for b in range(len(edges) - 1):
+            g = sel & inside & (bins == b)
+            if g.any():
+                rows.append(stats(table[g], f"{edges[b]:.4g}–{edges[b + 1]:.4g}", edges[b],
+                                  edges[b + 1], name))
+        rows.append(stats(table[sel], "all", speed[sel].min(), speed[sel].max(), name))
+    return pd.DataFrame(rows)
+
+
+def worst_ids(table, controller: str, k: int) -> list[int]:
+    """The ids of the k valid scenarios with the largest deviation for ``controller``."""
+    t = table[(table["controller"] == controller) & (table["status"] == int(Status.OK))]
+    return [int(i) for i in t.nlargest(k, "deviation_rad", keep="first")["id"]]
+
+
+__all__ += ["PARAMETER_COLUMNS", "frequency_grid", "psd_Nm2_per_rad_per_rad",
+            "spectrum_amplitudes_Nm", "worst_ids"]

@@ -1,0 +1,497 @@
+"""The Monte Carlo analyser: invariance to chunking and devices, resume after SIGKILL,
+failures as data, config errors, and the job end to end.
+
+The sweeps are small (20 scenarios, ~60 pulses) but go through every code path of a large
+one: generation on the device, padding, sharding, chunk files, collection, aggregation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edcjax import Scenario, Status, simulate
+from edcjax import montecarlo as mc
+from edcjax.config import ConfigError
+from edcjax.jobs import montecarlo as job
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# 20 scenarios, window 16 + 44 = 60 pulses at 500 rad/s (the highest speed), all three
+# controllers, every random ingredient, two injected stalls.
+TABLE = {
+    "n_scenarios": 20,
+    "seed": 7,
+    "chunk_size": 7,
+    "worst_k": 2,
+    "controllers": ["Hc2", "Hc1", "baseline"],
+    "progress": False,
+    "speed_rad_s": {"distribution": "uniform", "min": 200.0, "max": 500.0},
+    "load_Nm": {"distribution": "normal", "mean": 1.0e-3, "std": 3.0e-4},
+    "inject_stall_ids": [3, 11],
+    "simulation": {"settle_s": 0.2, "print_s": 0.55},
+    "baseline": {"substeps": 2},  # compiles faster; the deviation is within 1e-7 rad of 32
+    "tolerance": {
+        "inertia_kgm2": {"distribution": "uniform", "pct": 10.0},
+        "torque_constant_Nm_per_A": {"distribution": "normal", "pct": 2.0},
+        "resistance_ohm": {"distribution": "uniform", "abs": 0.05},
+        "damping_Nms_per_rad": {"distribution": "uniform", "pct": 30.0},
+    },
+    "spectrum": {
+        "n_sines": 16,
+        "level_scale": {"distribution": "uniform", "min": 0.5, "max": 1.5},
+        "component": [
+            {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3, "rms_Nm": 3.0e-4},
+            {"shape": "power_law", "freq_lo_rad_per_rad": 1.0e-3, "freq_hi_rad_per_rad": 5.0e-2,
+             "rms_Nm": 1.0e-4},
+        ],
+    },
+    "sheets": {
+        "pages_per_min": 80.0,
+        "torque_Nm": {"distribution": "uniform", "min": 1.0e-3, "max": 3.0e-3},
+        "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 50.0},
+        "nip_length_rad": 100.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3,
+    },
+}
+
+
+def _space(**changes) -> mc.MonteCarloSpace:
+    table = json.loads(json.dumps(TABLE))
+    table.update(changes)
+    return mc.MonteCarloSpace.from_table(table)
+
+
+def _env(devices: int, cache: Path) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    # Share compiled programs between the subprocesses of this test session.
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    return env
+
+
+SWEEP_SCRIPT = textwrap.dedent("""
+    import json, os, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from edcjax import montecarlo as mc
+    table, out, kill_at, resume = json.loads(sys.argv[1]), sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
+    if kill_at >= 0:
+        def hook(chunk):
+            if chunk == kill_at:
+                os.kill(os.getpid(), 9)  # SIGKILL: no cleanup, no flush
+        mc._chunk_written_hook = hook
+    res = mc.run_sweep(mc.MonteCarloSpace.from_table(table), out, resume=resume)
+    res.table.to_parquet(os.path.join(out, "table.parquet"))
+    print(json.dumps({"devices": jax.local_device_count(), "computed": res.chunks_computed,
+                      "reused": res.chunks_reused}))
+""")
+
+
+def _sweep_process(table: dict, out: Path, *, devices=1, kill_at=-1, resume=False, cache: Path):
+    return subprocess.Popen(
+        [sys.executable, "-c", SWEEP_SCRIPT, json.dumps(table), str(out), str(kill_at),
+         "1" if resume else "0"],
+        env=_env(devices, cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The sweep with chunk_size 20 (one chunk): the table every other run must match."""
+    space = _space(chunk_size=20)
+    res = mc.run_sweep(space, tmp_path_factory.mktemp("ref"))
+    return space, res.table
+
+
+# --------------------------------------------------------------------------- invariance
+@pytest.mark.parametrize("chunk_size", [1, 7])
+def test_rows_bit_identical_for_any_chunk_size(reference, chunk_size, tmp_path):
+    _, ref = reference
+    res = mc.run_sweep(_space(chunk_size=chunk_size), tmp_path)
+    assert len(res.chunks_computed) == math.ceil(20 / chunk_size)
+    pd.testing.assert_frame_equal(res.table, ref, check_exact=True)
+
+
+def test_rows_bit_identical_for_one_and_two_devices(reference, tmp_path, cache):
+    _, ref = reference
+    table = json.loads(json.dumps(TABLE))
+    procs = {d: _sweep_process(table, tmp_path / f"dev{d}", devices=d, cache=cache) for d in (1, 2)}
+    frames = {}
+    for d, p in procs.items():
+        stdout, stderr = p.communicate(timeout=300)
+        assert p.returncode == 0, stderr[-3000:]
+        assert json.loads(stdout.strip().splitlines()[-1])["devices"] == d
+        frames[d] = pd.read_parquet(tmp_path / f"dev{d}" / "table.parquet")
+    pd.testing.assert_frame_equal(frames[1], frames[2], check_exact=True)
+    pd.testing.assert_frame_equal(frames[1], ref, check_exact=True)
+
+
+def test_scenario_and_rerun_reproduce_the_sweep_by_id(reference):
+    space, ref = reference
+    for name in space.controllers:
+        for i in (0, 13):
+            row = ref[(ref["id"] == i) & (ref["controller"] == name)].iloc[0]
+            res = mc.rerun(space, i, name, trace=True)
+            assert float(res.summary.deviation_rad) == row["deviation_rad"]
+            assert int(res.summary.status) == row["status"]
+            assert res.trace is not None
+    # The id alone fixes the draws: another n_scenarios or chunk size changes nothing.
+    p = mc.sample_parameters(_space(n_scenarios=500, chunk_size=64), [13])
+    row = ref[(ref["id"] == 13)].iloc[0]
+    for k in ("speed_rad_s", "inertia_kgm2", "load_Nm", "first_sheet_rad", "spectrum_scale"):
+        assert p[k][0] == row[k], k
+    sc = mc.scenario(space, 13, "Hc2")
+    assert float(sc.reference.speed_rad_s) == row["speed_rad_s"]
+    assert sc.disturbance.phase_rad.shape == (16,)
+
+
+def test_grid_disturbance_and_spec_match_the_plain_scenario(reference):
+    """The fast GridSpectrumDisturbance is the same d(θ) as a plain Disturbance, and the
+    exported spec (nominal K_ff, perturbed plant) simulates to the same deviation."""
+    space, ref = reference
+    sc = mc.scenario(space, 5, "Hc2")
+    d = sc.disturbance
+    theta = np.linspace(0.0, 400.0, 2001)
+    plain = d.to_disturbance()
+    np.testing.assert_allclose(d.torque_Nm(theta), plain.torque_Nm(theta), rtol=0, atol=1e-15)
+    grid = d.torque_on_grid_Nm(theta[:50], np.linspace(0.0, 2 * np.pi, 9))
+    np.testing.assert_allclose(grid, plain.torque_Nm(theta[:50, None] + np.linspace(0.0, 2 * np.pi, 9)),
+                               rtol=0, atol=1e-15)
+    spec = mc.scenario_spec(space, 5)
+    plain_sc = Scenario.from_spec(spec)
+    sim = spec["simulation"]
+    res = simulate(plain_sc, n_pulses=sim["n_pulses"], settle_pulses=sim["settle_pulses"],
+                   substeps=sim["substeps"], trace=False)
+    row = ref[(ref["id"] == 5) & (ref["controller"] == "Hc2")].iloc[0]
+    assert abs(float(res.summary.deviation_rad) - row["deviation_rad"]) < 1e-12
+    assert float(plain_sc.feedforward_gain_V_s_per_rad) == pytest.approx(0.028 + 3e-5 / 0.028)
+    assert float(plain_sc.motor.inertia_kgm2) == row["inertia_kgm2"] != 1.83e-4
+
+
+def test_spectrum_amplitudes_realise_the_psd():
+    """a_i = sqrt(2 S(ν_i) Δν_i): Σ a_i²/2 equals ∫ S dν of a component inside the grid."""
+    cfg = mc.validate_config({**TABLE, "spectrum": {
+        "n_sines": 64, "freq_min_rad_per_rad": 1e-3, "freq_max_rad_per_rad": 2e-2,
+        "component": [{"shape": "peak", "center_rad_per_rad": 8e-3, "width_rad_per_rad": 1e-3,
+                       "rms_Nm": 3e-4}]}})
+    nu, a = mc.spectrum_amplitudes_Nm(cfg["spectrum"])
+    _, dnu = mc.frequency_grid(cfg["spectrum"])
+    np.testing.assert_allclose(dnu, (2e-2 - 1e-3) / 64)
+    assert math.sqrt(np.sum(a**2) / 2) == pytest.approx(3e-4, rel=1e-6)
+    assert nu[np.argmax(a)] == pytest.approx(8e-3, abs=dnu[0])
+
+
+def test_every_distribution_stays_in_its_support_and_grids_cycle_by_id():
+    space = mc.MonteCarloSpace.from_table({
+        "n_scenarios": 64, "controllers": ["Hc2"],
+        "speed_rad_s": {"distribution": "grid", "values": [200.0, 350.0, 500.0]},
+        "load_Nm": {"distribution": "choice", "values": [0.0, 1e-3]},
+        "tolerance": {"inertia_kgm2": {"distribution": "normal", "pct": 5.0, "truncate_sigma": 2.0}},
+        "sheets": {"pitch_rad": 140.0, "nip_length_rad": 60.0,
+                   "torque_Nm": {"distribution": "loguniform", "min": 1e-4, "max": 1e-2},
+                   "first_sheet_rad": {"distribution": "normal", "mean": 20.0, "std": 5.0}},
+    })
+    assert space.freq_rad_per_rad == ()  # no [spectrum]: no sinusoids
+    p = mc.sample_parameters(space, np.arange(64))
+    np.testing.assert_array_equal(p["speed_rad_s"], np.array([200.0, 350.0, 500.0])[np.arange(64) % 3])
+    assert set(np.unique(p["load_Nm"])) == {0.0, 1e-3}
+    dj = np.abs(p["inertia_kgm2"] / 1.83e-4 - 1)
+    assert dj.max() <= 0.1 and dj.max() > 0.03 and dj.std() > 0
+    assert p["sheet_torque_Nm"].min() >= 1e-4 and p["sheet_torque_Nm"].max() <= 1e-2
+    assert np.all(np.abs(p["first_sheet_rad"] - 20.0) <= 15.0)
+    np.testing.assert_array_equal(p["torque_constant_Nm_per_A"], 0.028)  # no tolerance: nominal
+    assert list(space.speed_bin_edges()) == [125.0, 275.0, 425.0, 575.0]
+    with pytest.raises(ValueError, match=r"ids must be in \[0, 64\)"):
+        mc.sample_parameters(space, [64])
+
+
+# --------------------------------------------------------------------------- failures
+def test_injected_stalls_are_flagged_and_aggregates_have_no_nan(reference):
+    space, ref = reference
+    inj = ref[ref["injected"]]
+    assert sorted(inj["id"].unique()) == [3, 11]
+    assert (inj["status"] != Status.OK).all() and (inj["status_name"] != "ok").all()
+    assert (inj["failed_at_update"] >= 1).all()
+    assert ref.loc[~ref["injected"] & (ref["controller"] == "Hc2"), "status"].eq(0).all()
+    assert np.isfinite(ref["deviation_rad"]).all()
+    agg = mc.aggregate(ref, speed_bin_edges_rad_s=space.speed_bin_edges(),
+                       controllers=space.controllers)
+    numeric = agg.select_dtypes("number")
+    assert not numeric.isna().any().any()
+    total = agg[agg["speed_bin"] == "all"].set_index("controller")
+    assert (total["n_scenarios"] == 20).all()
+    assert (total["n_valid"] + total["n_failed"] == 20).all()
+    assert (total["n_failed"] >= 2).all()
+    assert (total["n_stalled"] + total["n_nonfinite"] == total["n_failed"]).all()
+    hc2 = total.loc["Hc2"]
+    assert hc2["n_failed"] == 2 and hc2["pass_rate"] <= 18 / 20
+    binned = agg[agg["speed_bin"] != "all"]
+    assert binned.groupby("controller")["n_scenarios"].sum().eq(20).all()
+
+
+def test_aggregate_drops_empty_groups_and_marks_all_failed_groups():
+    t = pd.DataFrame({
+        "controller": ["Hc2"] * 4, "speed_rad_s": [210.0, 220.0, 480.0, 490.0],
+        "deviation_rad": [0.0, 0.0, 0.1, 0.3], "status": [1, 2, 0, 0],
+        "update_rate_Hz": [0.0, 0.0, 76.0, 78.0], "cpu_load_pct": [0.1, 0.1, 0.2, 0.2],
+    })
+    agg = mc.aggregate(t, spec_deviation_rad=0.25, speed_bin_edges_rad_s=[200, 300, 400, 500])
+    assert list(agg["speed_bin"]) == ["200–300", "400–500", "all"]  # 300–400 is empty: dropped
+    low = agg.iloc[0]
+    assert low["n_valid"] == 0 and low["n_stalled"] == 1 and low["n_nonfinite"] == 1
+    assert low["deviation_max_rad"] == mc.QUANTILE_SENTINEL == math.inf and low["pass_rate"] == 0
+    high = agg.iloc[1]
+    assert high["deviation_max_rad"] == 0.3 and high["pass_rate"] == 0.5
+    assert not agg.select_dtypes("number").isna().any().any()
+
+
+@settings(max_examples=40)
+@given(st.lists(st.tuples(st.sampled_from(["Hc2", "baseline"]), st.floats(200.0, 500.0),
+                          st.floats(0.0, 1.0), st.sampled_from([0, 0, 0, 1, 2])),
+                min_size=1, max_size=60))
+def test_aggregate_never_has_nan_and_counts_add_up(rows):
+    t = pd.DataFrame(rows, columns=["controller", "speed_rad_s", "deviation_rad", "status"])
+    t["update_rate_Hz"] = t["speed_rad_s"] / (2 * np.pi)
+    t["cpu_load_pct"] = 0.01
+    agg = mc.aggregate(t, speed_bin_edges_rad_s=[200.0, 300.0, 400.0, 500.0])
+    assert not agg.select_dtypes("number").isna().any().any()
+    assert (agg["n_scenarios"] > 0).all()
+    assert (agg["n_valid"] + agg["n_stalled"] + agg["n_nonfinite"] == agg["n_scenarios"]).all()
+    assert ((agg["pass_rate"] >= 0) & (agg["pass_rate"] <= 1)).all()
+    for _, g in agg[agg["speed_bin"] != "all"].groupby("controller"):
+        total = agg[(agg["speed_bin"] == "all") & (agg["controller"] == g["controller"].iloc[0])]
+        assert g["n_scenarios"].sum() == total["n_scenarios"].iloc[0]
+    valid = agg[agg["n_valid"] > 0]
+    assert (valid["deviation_p50_rad"] <= valid["deviation_p95_rad"]).all()
+    assert (valid["deviation_p99_rad"] <= valid["deviation_max_rad"]).all()
+    assert (agg.loc[agg["n_valid"] == 0, "deviation_max_rad"] == math.inf).all()
+
+
+# --------------------------------------------------------------------------- resume
+def test_resume_after_sigkill_at_several_points(reference, tmp_path, cache):
+    """Kill the sweep (3 chunks of 7) with SIGKILL after chunk 0, resume and kill after
+    chunk 1, resume to the end: the tables equal an uninterrupted run, nothing is
+    recomputed, no id is missing or duplicated."""
+    _, ref = reference
+    table = json.loads(json.dumps(TABLE))
+    out = tmp_path / "sweep"
+    chunks = out / "chunks"
+    p = _sweep_process(table, out, kill_at=0, cache=cache)
+    p.communicate(timeout=300)
+    assert p.returncode == -signal.SIGKILL
+    assert sorted(f.name for f in chunks.glob("chunk_*.parquet")) == ["chunk_00000.parquet"]
+    first = {f.name: f.stat().st_mtime_ns for f in chunks.glob("chunk_*.parquet")}
+    # Debris of a kill during a write must not matter.
+    (chunks / ".chunk_00002.parquet.abc.tmp").write_bytes(b"half a parquet file")
+
+    p = _sweep_process(table, out, kill_at=1, resume=True, cache=cache)
+    p.communicate(timeout=300)
+    assert p.returncode == -signal.SIGKILL
+    assert sorted(f.name for f in chunks.glob("chunk_*.parquet")) == [
+        "chunk_00000.parquet", "chunk_00001.parquet"]
+    second = {f.name: f.stat().st_mtime_ns for f in chunks.glob("chunk_*.parquet")}
+    assert second["chunk_00000.parquet"] == first["chunk_00000.parquet"]
+
+    p = _sweep_process(table, out, resume=True, cache=cache)
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr[-3000:]
+    info = json.loads(stdout.strip().splitlines()[-1])
+    assert info["reused"] == [0, 1] and info["computed"] == [2]
+    final = {f.name: f.stat().st_mtime_ns for f in chunks.glob("chunk_*.parquet")}
+    assert {k: final[k] for k in second} == second
+    assert not list(chunks.glob(".*.tmp"))
+    got = pd.read_parquet(out / "table.parquet")
+    pd.testing.assert_frame_equal(got, ref, check_exact=True)
+    assert not got.duplicated(["id", "controller"]).any()
+    assert sorted(got["id"].unique()) == list(range(20))
+    m = json.loads((chunks / "manifest.json").read_text())
+    assert m["config_hash"] == mc.MonteCarloSpace.from_table(table).sweep_hash
+    assert m["seed"] == 7 and m["x64"] is True and m["devices"] and m["versions"]["jax"]
+
+
+def test_resume_refuses_another_config_and_fresh_run_restarts(tmp_path):
+    space = _space(controllers=["Hc2"], chunk_size=10)
+    first = mc.run_sweep(space, tmp_path)
+    assert first.chunks_computed == [0, 1]
+    again = mc.run_sweep(space, tmp_path, resume=True)
+    assert again.chunks_computed == [] and again.chunks_reused == [0, 1]
+    pd.testing.assert_frame_equal(again.table, first.table, check_exact=True)
+    with pytest.raises(ConfigError) as err:
+        mc.run_sweep(_space(controllers=["Hc2"], chunk_size=10, seed=8), tmp_path, resume=True)
+    msg = str(err.value)
+    assert msg.startswith("montecarlo.resume: cannot resume") and "\n" not in msg
+    # Keys that do not change a row (spec, worst_k, progress) keep the hash.
+    assert _space(controllers=["Hc2"], chunk_size=10, spec_deviation_rad=0.2,
+                  worst_k=9).sweep_hash == space.sweep_hash
+    fresh = mc.run_sweep(_space(controllers=["Hc2"], chunk_size=10, seed=8), tmp_path)
+    assert fresh.chunks_computed == [0, 1] and not fresh.table.equals(first.table)
+
+
+def test_processes_take_interleaved_chunks(reference, tmp_path):
+    _, ref = reference
+    space = _space()
+    assert mc.chunks_for_process(space, 0, 2) == [0, 2] and mc.chunks_for_process(space, 1, 2) == [1]
+    a = mc.run_sweep(space, tmp_path, process_index=0, process_count=2)
+    assert a.chunks_computed == [0, 2] and a.table is None and a.missing_chunks == [1]
+    b = mc.run_sweep(space, tmp_path, process_index=1, process_count=2)
+    assert b.chunks_computed == [1] and b.table is None  # only process 0 collects
+    pd.testing.assert_frame_equal(mc.collect(space, tmp_path), ref, check_exact=True)
+
+
+# --------------------------------------------------------------------------- config
+def _with(path: str, value):
+    table = json.loads(json.dumps(TABLE))
+    node = table
+    keys = path.split(".")
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+    node[keys[-1]] = value
+    return {"kind": "montecarlo", "montecarlo": table}
+
+
+BAD = {
+    "empty speed range": (_with("speed_rad_s", {"distribution": "uniform", "min": 500.0, "max": 200.0}),
+                          "montecarlo.speed_rad_s.min: empty range"),
+    "speed range reaching 0": (_with("speed_rad_s", {"distribution": "normal", "mean": 100.0, "std": 50.0}),
+                               "montecarlo.speed_rad_s: the support must be > 0"),
+    "negative tolerance": (_with("tolerance.inertia_kgm2", {"distribution": "uniform", "pct": -5.0}),
+                           "montecarlo.tolerance.inertia_kgm2.pct: must be >= 0"),
+    "tolerance beyond nominal": (_with("tolerance.resistance_ohm", {"distribution": "normal", "pct": 40.0}),
+                                 "montecarlo.tolerance.resistance_ohm: the plant value can reach"),
+    "1/f down to 0": (_with("spectrum.component", [{"shape": "power_law", "freq_lo_rad_per_rad": 0.0,
+                                                    "freq_hi_rad_per_rad": 0.05, "rms_Nm": 1e-4}]),
+                      "montecarlo.spectrum.component[0].freq_lo_rad_per_rad: the PSD ν^-1 is not integrable"),
+    "grid too coarse": (_with("spectrum.component", [{"shape": "band", "center_rad_per_rad": 8e-3,
+                                                      "half_width_rad_per_rad": 1e-4, "rms_Nm": 1e-4}]),
+                        "montecarlo.spectrum.component[0].shape: the frequency grid is too coarse"),
+    "too many scenarios": (_with("n_scenarios", 2**32 + 1),
+                           "montecarlo.n_scenarios: 4294967297 scenarios exceed the uint32"),
+    "unknown top-level key": ({"kind": "montecarlo", "montecarlo": TABLE, "bogus": 1}, "bogus: unknown key"),
+    "unknown montecarlo key": (_with("n_scenario", 5), "montecarlo.n_scenario: unknown key"),
+    "unknown nested key": (_with("sheets.torque_nm", 1.0), "montecarlo.sheets.torque_nm: unknown key"),
+    "unknown distribution key": (_with("load_Nm", {"distribution": "uniform", "min": 0.0, "max": 1.0,
+                                                   "mode": 0.5}), "montecarlo.load_Nm.mode: unknown key"),
+    "unknown controller": (_with("controllers", ["Hc2", "PID"]), "montecarlo.controllers: must be"),
+    "injected id out of range": (_with("inject_stall_ids", [3, 20]), "montecarlo.inject_stall_ids: ids must"),
+    "rerun id out of range": (_with("rerun_id", 20), "montecarlo.rerun_id: must be < n_scenarios"),
+    "nip longer than the slowest pitch": (_with("sheets.nip_length_rad", 160.0),
+                                          "montecarlo.sheets.nip_length_rad: nip_length_rad + exit_width_rad"),
+    "chunk size zero": (_with("chunk_size", 0), "montecarlo.chunk_size: must be >= 1"),
+    "missing table": ({"kind": "montecarlo"}, "montecarlo: is required"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_config_is_one_line_config_error(case):
+    config, expected = BAD[case]
+    with pytest.raises(ConfigError) as err:
+        job.validate(config)
+    msg = str(err.value)
+    assert msg.startswith(expected), msg
+    assert "\n" not in msg
+
+
+def test_experiment_configs_validate():
+    from edcjax.config import load_toml
+
+    big = job.validate(load_toml(ROOT / "experiments" / "robustness.toml"))["montecarlo"]
+    assert big["n_scenarios"] >= 10_000
+    assert big["controllers"] == ["Hc2", "Hc1", "baseline"]
+    assert big["speed_rad_s"]["support"] == [200.0, 500.0]
+    smoke = job.validate(load_toml(ROOT / "experiments" / "robustness_smoke.toml"))["montecarlo"]
+    assert smoke["n_scenarios"] <= 100
+
+
+def test_cpu_load_column_follows_the_cpu_load_model(reference):
+    from edcjax.cpuload import EventDrivenSpec, TimeDrivenBaselineSpec, baseline_load, edc_load
+
+    _, ref = reference
+    for name, f in (("Hc2", lambda w: edc_load(w, EventDrivenSpec(ppr=1))),
+                    ("baseline", lambda w: baseline_load(w, TimeDrivenBaselineSpec(Ts_s=0.004, ppr=12)))):
+        rows = ref[ref["controller"] == name].head(3)
+        for w, load in zip(rows["speed_rad_s"], rows["cpu_load_pct"]):
+            assert load == pytest.approx(100 * f(w), rel=1e-12)
+
+
+# --------------------------------------------------------------------------- the job
+def test_job_writes_tables_figures_and_reruns_by_id(tmp_path, monkeypatch):
+    """``edcjax run robustness_smoke.toml``: every table, figure and the worst traces; then
+    ``montecarlo.rerun_id`` re-runs one scenario with its traces."""
+    from edcjax import cli
+    from edcjax.jobs import KINDS
+
+    monkeypatch.setitem(KINDS, "montecarlo", "edcjax.jobs.montecarlo")
+    cfg = ROOT / "experiments" / "robustness_smoke.toml"
+    out = tmp_path / "smoke"
+    assert cli.main(["run", str(cfg), "--out", str(out)]) == 0
+    for name in ("scenarios.parquet", "scenarios.csv", "aggregates.parquet", "aggregates.csv",
+                 "aggregates.md", "worst.md"):
+        assert (out / "tables" / name).is_file(), name
+    for name in ("deviation_histogram", "worst_case_vs_speed", "pass_rate_vs_speed", "worst_traces"):
+        assert (out / "figures" / f"{name}.png").is_file(), name
+    table = pd.read_parquet(out / "tables" / "scenarios.parquet")
+    for col in ("id", "speed_rad_s", "controller", "deviation_rad", "mean_position_error_rad",
+                "status", "status_message", "update_rate_Hz", "cpu_load_pct", "inertia_kgm2",
+                "load_Nm", "sheet_torque_Nm", "first_sheet_rad"):
+        assert col in table.columns, col
+    agg = pd.read_csv(out / "tables" / "aggregates.csv")
+    assert not agg.isna().any().any()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["chunks_computed"] >= 1 and summary["chunks_reused"] == 0
+    worst = pd.read_parquet(out / "traces" / "worst_Hc2.parquet")
+    assert worst["id"].nunique() == 2 and "position_error_rad" in worst.columns
+
+    # A resume through the environment recomputes nothing.
+    monkeypatch.setenv("EDCJAX_RESUME", "1")
+    assert cli.main(["run", str(cfg), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["chunks_computed"] == 0 and summary["chunks_reused"] >= 1
+    monkeypatch.delenv("EDCJAX_RESUME")
+
+    rerun_out = tmp_path / "rerun"
+    wid = int(worst["id"].iloc[0])
+    assert cli.main(["run", str(cfg), "--out", str(rerun_out), "--set", f"montecarlo.rerun_id={wid}"]) == 0
+    rr = pd.read_csv(rerun_out / "tables" / "rerun.csv")
+    row = table[(table["id"] == wid) & (table["controller"] == "Hc2")].iloc[0]
+    assert rr.loc[rr["controller"] == "Hc2", "deviation_rad"].iloc[0] == pytest.approx(
+        row["deviation_rad"], rel=1e-15)
+    assert (rerun_out / "traces" / f"rerun_{wid}_Hc2.csv").is_file()
+    assert not (rerun_out / "chunks").exists()
+
+
+def test_cli_bad_config_exits_2(tmp_path, monkeypatch, capsys):
+    from edcjax import cli
+    from edcjax.jobs import KINDS
+
+    monkeypatch.setitem(KINDS, "montecarlo", "edcjax.jobs.montecarlo")
+    text = (ROOT / "experiments" / "robustness_smoke.toml").read_text() + "\n[montecarlo.bogus]\nx = 1\n"
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "edcjax: error: montecarlo.bogus: unknown key"
+    assert not (tmp_path / "o").exists()
