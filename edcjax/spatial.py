@@ -181,16 +181,24 @@ def _simulate_one(
     J = m.inertia_kgm2
 
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
-    if delay_s is None:
+    streaming = delay_s is None and hasattr(sc.disturbance, "stream")
+    if streaming:
+        # d(θ)/J evaluated pulse by pulse inside the scan (Disturbance.stream): no stored
+        # grid, which is what limits the loop's speed on a CPU.
+        offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
+        d_state0, d_values, d_advance = sc.disturbance.stream(dth, offsets, dtype)
+        xs = None
+    elif delay_s is None:
+        # Disturbances without a stream method are evaluated on the whole θ grid first.
+        d_state0 = ()
         theta_start = jnp.arange(n_pulses, dtype=dtype) * jnp.asarray(dth, dtype)
-        offsets = jnp.arange(2 * S, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
-        # Each pulse's last stage angle is the next pulse's first: evaluate d once per
-        # distinct angle and reuse it (2S + 1 values per pulse for 2S evaluations).
-        d = sc.disturbance.torque_on_grid_Nm(theta_start, offsets)  # (n, 2S)
-        d_final = sc.disturbance.torque_Nm(theta_start[-1:] + jnp.asarray(dth, dtype))
-        d_end = jnp.concatenate([d[1:, 0], d_final])
-        xs = (jnp.concatenate([d, d_end[:, None]], axis=1) / J).astype(dtype)
+        offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
+        # Each pulse's last stage angle is also the next pulse's first; evaluating it twice
+        # is cheaper than stitching the grid together (measured: the concatenation costs
+        # a third of the scan's time on XLA:CPU).
+        xs = (sc.disturbance.torque_on_grid_Nm(theta_start, offsets) / J).astype(dtype)
     else:
+        d_state0 = ()
         xs = None  # the split point is state dependent: d(θ) is evaluated in the scan
 
     c_damp = (m.total_damping_Nms_per_rad / J).astype(dtype)
@@ -279,12 +287,15 @@ def _simulate_one(
 
     def step(carry, x):
         (dt, dw, e_hist, v_hist, u, u_prev, status, failed_at, pulse,
-         s_sum, s_max, s_min, count, dt_first, u_min, u_max) = carry
+         s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state) = carry
         pulse = pulse + 1
-        if delay is None:
+        if streaming:
+            dt_new, dw_new = integrate(dt, dw, u, d_values(d_state) / J)
+            d_state = d_advance(d_state)
+        elif delay is None:
             dt_new, dw_new = integrate(dt, dw, u, x)
         else:
-            dt_new, dw_new = delayed_interval(dt, dw, u_prev, u, pulse - 1)
+            dt_new, dw_new = delayed_interval(dt, dw, u_prev[0], u, pulse - 1)
         finite = jnp.isfinite(dt_new) & jnp.isfinite(dw_new)
         fast_enough = wr + dw_new > thr
         still_ok = status == Status.OK
@@ -298,7 +309,9 @@ def _simulate_one(
         dt = jnp.where(good, dt_new, dt)
         dw = jnp.where(good, dw_new, dw)
         u_new, e_new, v_new = control(dt, e_hist, v_hist)
-        u_prev = u
+        # The previous u is only needed while a delay keeps it acting into the next step;
+        # without a delay it is not carried at all (a dead loop value still costs).
+        u_prev = (u,) if delay is not None else ()
         u = jnp.where(good, u_new, u)
         e_hist = tuple(jnp.where(good, x, y) for x, y in zip(e_new, e_hist))
         v_hist = tuple(jnp.where(good, x, y) for x, y in zip(v_new, v_hist))
@@ -313,18 +326,18 @@ def _simulate_one(
         u_min = jnp.where(good, jnp.minimum(u_min, u), u_min)
         u_max = jnp.where(good, jnp.maximum(u_max, u), u_max)
         carry = (dt, dw, e_hist, v_hist, u, u_prev, new_status, failed_at, pulse,
-                 s_sum, s_max, s_min, count, dt_first, u_min, u_max)
+                 s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state)
         return carry, ((dt, dw, u) if trace else None)
 
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
     carry0 = (
-        dt0, dw0, e_hist0, v_hist0, u0, u0,
+        dt0, dw0, e_hist0, v_hist0, u0, (u0,) if delay is not None else (),
         jnp.asarray(Status.OK, jnp.int32), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
-        zero, -big, big, jnp.asarray(0, jnp.int32), zero, u0, u0,
+        zero, -big, big, jnp.asarray(0, jnp.int32), zero, u0, u0, d_state0,
     )
-    carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses)
+    carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses, unroll=4)
     (dt, _, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
-     u_min, u_max) = carry
+     u_min, u_max, _) = carry
 
     n = jnp.maximum(count, 1).astype(dtype)
     mean = s_sum / n
