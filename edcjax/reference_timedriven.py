@@ -30,6 +30,19 @@ At each sample instant t_k, with n pulses counted, the last one stamped t_p:
 
 At t_0 = 0: θ = 0 (pulse 0, stamped at 0), ω = ω_0, θ̂⁻ = 0, ω̂⁻ = ω_r.
 
+Real-time effects (lecture 6; optional spec keys)
+-------------------------------------------------
+* ``baseline.delay_s`` τ (0 ≤ τ < T_s): the u computed at t_k acts from t_k + τ: each
+  sample period is integrated as two solve_ivp segments, [t_k, t_k + τ] with the old u
+  and [t_k + τ, t_{k+1}] with the new one (the observer still predicts with u_k over
+  the whole period: the delay is not modelled by the controller).
+* ``motor.inductance_H`` L: third-order motor, state (θ, ω, i), di/dt = (u − R i − kω)/L,
+  dω/dt = (k i − B ω − d)/J; i(0) = (u_0 − k ω_0)/R.
+* ``baseline.voltage_limit_V``: u saturated at ±limit; the observer predicts with the
+  applied voltage (the PD has no integrator, so there is nothing to wind up).
+* ``baseline.slot_errors_rad`` (PPR values): pulse n occurs at θ = nΔθ + ε_{n mod PPR};
+  the observer still assumes nΔθ.
+
 Example
 -------
 >>> spec = {"reference": {"speed_rad_s": 388.0}, "simulation": {"n_samples": 20}}
@@ -222,67 +235,95 @@ def simulate_timedriven_reference(
     M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
 
     damp, gain = (k * k / R + B) / J, (k / R) / J
+    motor_tab = spec.get("motor", {}) or {}
+    L_H = motor_tab.get("inductance_H")
+    L_H = None if L_H is None else float(L_H)
+    delay = float(bl.get("delay_s", 0.0) or 0.0)
+    if not (0.0 <= delay < T):
+        raise ValueError(f"baseline.delay_s must be in [0, T_s), got {delay}")
+    vlim = bl.get("voltage_limit_V")
+    vlim = None if vlim is None else float(vlim)
+    eps = bl.get("slot_errors_rad")
+    eps = [0.0] * ppr if eps is None else [float(v) for v in eps]
 
     # t_0: pulse 0 at θ = 0, t = 0; observer on the reference.
     theta, omega = 0.0, w0
     n, stamp = 0, 0.0
     th_pr, w_pr = 0.0, speed
+    n_sat = 0
 
     def control(t, th_pr, w_pr, n, stamp):
         theta_m = n * dth + w_pr * (t - stamp)
         innov = theta_m - th_pr
         th_hat, w_hat = th_pr + l1 * innov, w_pr + l2 * innov
-        u = u_ff + kp * (speed * t - th_hat) + kd * (speed - w_hat)
-        pred = M @ np.array([th_hat, w_hat, u])
-        return u, th_hat, w_hat, pred[0], pred[1]
+        u_cmd = u_ff + kp * (speed * t - th_hat) + kd * (speed - w_hat)
+        u = u_cmd if vlim is None else min(max(u_cmd, -vlim), vlim)
+        pred = M @ np.array([th_hat, w_hat, u])  # the observer predicts with the applied u
+        return u, th_hat, w_hat, pred[0], pred[1], u != u_cmd
 
-    u, _, _, th_pr, w_pr = control(0.0, th_pr, w_pr, n, stamp)
+    u, _, _, th_pr, w_pr, _ = control(0.0, th_pr, w_pr, n, stamp)
+    # Third-order motor: the current starts where the 2nd-order model has it, (u − kω)/R.
+    current = (u - k * omega) / R
+    u_old = u
     rows, pulse_times = [], []
     status, message = STATUS_OK, "ok"
     for kk in range(1, n_samples + 1):
         t_start = (kk - 1) * T
         t_end = kk * T
         # Local angle φ = θ − θ(t_k), so the tolerances act on small numbers.
-        tau, y = 0.0, [0.0, omega]
-        accel_u = gain * u
+        y = [0.0, omega] + ([current] if L_H is not None else [])
 
-        def rhs(_t, yy, theta0=theta, accel_u=accel_u):
-            return [yy[1], accel_u - damp * yy[1] - dist(theta0 + yy[0]) / J]
+        def make_rhs(volt, theta0=theta):
+            if L_H is None:
+                accel_u = gain * volt
+                return lambda _t, yy: [yy[1], accel_u - damp * yy[1] - dist(theta0 + yy[0]) / J]
+            return lambda _t, yy: [yy[1], (k * yy[2] - B * yy[1] - dist(theta0 + yy[0])) / J,
+                                   (volt - R * yy[2] - k * yy[1]) / L_H]
 
         def stall(_t, yy):
             return yy[1] - w_min
 
         stall.terminal, stall.direction = True, -1.0
         failed = False
-        while True:
-            target = (n + 1) * dth - theta
+        # Two segments with a computational delay: [0, τ] the old u, [τ, T_s] the new one.
+        segments = [(0.0, delay, u_old), (delay, T, u)] if delay > 0 else [(0.0, T, u)]
+        for seg_lo, seg_hi, volt in segments:
+            rhs = make_rhs(volt)
+            tau = seg_lo
+            while True:
+                target = (n + 1) * dth + eps[(n + 1) % ppr] - theta
 
-            def pulse(_t, yy, target=target):
-                return yy[0] - target
+                def pulse(_t, yy, target=target):
+                    return yy[0] - target
 
-            pulse.terminal, pulse.direction = True, 1.0
-            sol = solve_ivp(rhs, (tau, T), y, method=method, rtol=rtol, atol=atol,
-                            max_step=max_step, events=(pulse, stall))
-            if sol.status == -1 or not np.all(np.isfinite(sol.y[:, -1])):
-                status, message, failed = STATUS_NONFINITE, f"solver failed in sample {kk}", True
+                pulse.terminal, pulse.direction = True, 1.0
+                sol = solve_ivp(rhs, (tau, seg_hi), y, method=method, rtol=rtol, atol=atol,
+                                max_step=max_step, events=(pulse, stall))
+                if sol.status == -1 or not np.all(np.isfinite(sol.y[:, -1])):
+                    status, message, failed = STATUS_NONFINITE, f"solver failed in sample {kk}", True
+                    break
+                if len(sol.t_events[1]):
+                    status, message, failed = STATUS_STALLED, f"speed below {w_min:.6g} rad/s in sample {kk}", True
+                    break
+                if len(sol.t_events[0]):
+                    tau = float(sol.t_events[0][0])
+                    y = [target] + [float(v) for v in sol.y_events[0][0][1:]]
+                    n += 1
+                    t_p = t_start + tau
+                    pulse_times.append(t_p)
+                    stamp = math.floor(t_p / res_t) * res_t if res_t > 0 else t_p
+                    continue
+                y = [float(v) for v in sol.y[:, -1]]
                 break
-            if len(sol.t_events[1]):
-                status, message, failed = STATUS_STALLED, f"speed below {w_min:.6g} rad/s in sample {kk}", True
+            if failed:
                 break
-            if len(sol.t_events[0]):
-                tau = float(sol.t_events[0][0])
-                y = [target, float(sol.y_events[0][0][1])]
-                n += 1
-                t_p = t_start + tau
-                pulse_times.append(t_p)
-                stamp = math.floor(t_p / res_t) * res_t if res_t > 0 else t_p
-                continue
-            y = [float(sol.y[0, -1]), float(sol.y[1, -1])]
-            break
         if failed:
             break
         theta, omega = theta + y[0], y[1]
-        u, th_hat, w_hat, th_pr, w_pr = control(t_end, th_pr, w_pr, n, stamp)
+        current = y[2] if L_H is not None else (u - k * omega) / R
+        u_old = u
+        u, th_hat, w_hat, th_pr, w_pr, sat = control(t_end, th_pr, w_pr, n, stamp)
+        n_sat += int(sat and kk > settle)
         rows.append((kk, t_end, speed * t_end - theta, omega, u, speed * t_end - th_hat, w_hat, n, stamp))
 
     arr = np.array(rows, dtype=float).reshape(-1, 9)
@@ -307,5 +348,6 @@ def simulate_timedriven_reference(
         mean_position_error_rad=mean,
         status=status,
         status_message=message,
-        extras={"gains": gains, "u_ff_V": u_ff},
+        extras={"gains": gains, "u_ff_V": u_ff,
+                "saturated_fraction": n_sat / max(int(window.sum()), 1)},
     )

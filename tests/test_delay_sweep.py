@@ -139,6 +139,10 @@ def test_end_to_end(tmp_path):
     # More delay, less gain margin, and (here) a larger deviation.
     assert table["max_stable_gain"].is_monotonic_decreasing
     assert table["deviation_rad"].iloc[-1] > table["deviation_rad"].iloc[0]
+    base = pd.read_csv(tmp_path / "tables" / "baseline_delay_sweep.csv")
+    assert list(base["delay_fraction"]) == pytest.approx([0.0, 0.5, 0.9])
+    assert (base["status"] == 0).all() and np.isfinite(base["deviation_rad"]).all()
+    assert (tmp_path / "figures" / "deviation_vs_delay_fraction_both.png").is_file()
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["nonlinear_delay_supported"] is True
     assert 1.0 < s["max_stable_delay_fraction_at_388"] < 10.0

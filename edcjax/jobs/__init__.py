@@ -21,6 +21,10 @@ KINDS = {
     "cpu-load": "edcjax.jobs.cpu_load",
     "delay-sweep": "edcjax.jobs.delay_sweep",
     "montecarlo": "edcjax.jobs.montecarlo",
+    "tune": "edcjax.jobs.tune",
+    "worstcase": "edcjax.jobs.worstcase",
+    "pwm": "edcjax.jobs.pwm",
+    "encoder-errors": "edcjax.jobs.encoder_errors",
 }
 
 

@@ -40,6 +40,14 @@ Config (scenario tables as for ``kind = "simulate"``; unknown keys are rejected)
     n_linear_points = 400              # grid of the ρ(τ) curve
     spec_deviation_rad = 0.25          # section 2
 
+**The time-driven baseline** (``include_baseline = true``, the default) is swept too: the
+observer-based PD of :mod:`edcjax.observer` (``[baseline]`` table as for
+``kind = "compare"``: ``ppr`` (12), ``sample_period_s``, ``substeps``, gains, …) on the
+same disturbance and time window, with the u computed at sample t_k acting from t_k + τ
+(:func:`edcjax.simulate_timedriven` with ``delay_s``). Its delays are the same
+*fractions*, of its own period T_s (with ``delays_s``, the same seconds, those ≥ T_s
+skipped). Table ``baseline_delay_sweep``; figure ``deviation_vs_delay_fraction_both``.
+
 With ``allow_delay_beyond_period = true`` the linear analysis covers τ ≥ T_pulse (m ≥ 1);
 the nonlinear sweep is attempted too and, if the simulator cannot apply a voltage more
 than one pulse late, the job stops with a one-line ConfigError saying so.
@@ -72,7 +80,7 @@ __all__ = [
 ]
 
 TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
-             "disturbance", "simulation", "delay_sweep")
+             "disturbance", "simulation", "delay_sweep", "baseline")
 DEFAULT_DELAY_FRACTIONS = [round(0.1 * i, 10) for i in range(10)]  # 0, 0.1, …, 0.9
 FAST_SETTLE_S = 1.0
 FAST_PRINT_S = 1.5
@@ -340,8 +348,16 @@ def validate(config: dict) -> dict:
                                                  le=100.0),
         "n_linear_points": d.int("n_linear_points", 400, ge=10, le=100_000),
         "spec_deviation_rad": d.float("spec_deviation_rad", 0.25, gt=0),
+        "include_baseline": d.bool("include_baseline", True),
     }
     d.reject_unknown()
+    baseline = None
+    if ds["include_baseline"]:
+        from .compare import _validate_baseline
+
+        baseline = _validate_baseline(config, base)
+    elif config.get("baseline") is not None:
+        raise ConfigError("baseline", "given, but delay_sweep.include_baseline = false")
 
     specs = []
     for w in speeds:
@@ -353,7 +369,8 @@ def validate(config: dict) -> dict:
             msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
             raise ConfigError(exc.key, f"{msg} (at delay_sweep speed {w:g} rad/s)") from None
         specs.append(spec)
-    out = {"kind": "delay-sweep", "delay_sweep": ds, "specs": specs, "spec": base}
+    out = {"kind": "delay-sweep", "delay_sweep": ds, "specs": specs, "spec": base,
+           "baseline": baseline}
     if title is not None:
         out["title"] = title
     return out
@@ -602,6 +619,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         out.value(f"max_stable_gain_at_{tag}_delay_fraction_{last['delay_fraction']:.3g}",
                   float(last["max_stable_gain"]))
         out.value(f"all_runs_ok_at_{tag}", bool((sub["status"] == 0).all()))
+    if cfg.get("baseline") is not None:
+        _baseline_sweep(cfg, out, frame, values, fast, sim_window)
+
     lines = []
     for lr in limit_rows:
         lim = lr["max_stable_delay_fraction"]
@@ -617,3 +637,100 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             f"{last['delay_fraction']:.3g}; deviation {first['deviation_rad']:.4g} → "
             f"{last['deviation_rad']:.4g} rad.")
     out.text("### Stability limit\n\n" + "\n".join(lines))
+
+
+def _baseline_sweep(cfg, out, edc_frame, values, fast, sim_window) -> None:
+    """Sweep the same delays (as fractions of T_s) on the time-driven baseline."""
+    import jax
+    import jax.numpy as jnp
+    import pandas as pd
+
+    from ..disturbances import Disturbance
+    from ..motor import MotorParams
+    from ..observer import ObserverPD
+    from ..status import status_message
+    from ..timedriven import baseline_scenario, simulate_timedriven
+
+    ds, bl = cfg["delay_sweep"], cfg["baseline"]
+    Ts = bl["sample_period_s"]
+    rows = []
+    for spec in cfg["specs"]:
+        w = spec["reference"]["speed_rad_s"]
+        n_p, settle_p = sim_window(spec)
+        T_p = pulse_period_s(w, spec["encoder"]["ppr"])
+        settle = math.ceil(settle_p * T_p / Ts - 1e-9)
+        n = max(settle + 1, math.ceil(n_p * T_p / Ts - 1e-9))
+        d = spec["disturbance"]
+        dist = Disturbance.build(load_Nm=d["load_Nm"], sines=d["sine"], sheets=d["sheets"],
+                                 speed_rad_s=w)
+        motor = MotorParams(**spec["motor"])
+        ctrl = ObserverPD(**{k: bl[k] for k in ObserverPD().tuning_parameters()}, model=motor,
+                          sample_period_s=Ts)
+        sc = baseline_scenario(w, controller=ctrl, motor=motor, disturbance=dist, ppr=bl["ppr"],
+                               feedforward_gain_V_s_per_rad=spec["controller"].get(
+                                   "feedforward_gain_V_s_per_rad"))
+        if spec["simulation"]["dtype"] == "float32":
+            sc = sc.astype(jnp.float32)
+        taus = ([v * Ts for v in values] if ds["mode"] == "fractions"
+                else [v for v in values if v < Ts])
+        dev0 = None
+        for tau in taus:
+            if tau >= Ts:
+                continue  # the split-step baseline needs τ < T_s
+            res = simulate_timedriven(sc, n_samples=n, settle_samples=settle,
+                                      substeps=bl["substeps"],
+                                      timer_resolution_s=bl["timer_resolution_s"], trace=False,
+                                      min_speed_fraction=spec["simulation"]["min_speed_fraction"],
+                                      delay_s=float(tau))
+            jax.block_until_ready(res)
+            s = res.summary
+            dev, status = float(s.deviation_rad), int(s.status)
+            if tau == 0.0 and status == 0:
+                dev0 = dev
+            rows.append({"speed_rad_s": w, "ppr": bl["ppr"], "sample_period_s": Ts,
+                         "delay_s": tau, "delay_fraction": tau / Ts, "deviation_rad": dev,
+                         "mean_position_error_rad": float(s.mean_position_error_rad),
+                         "status": status, "status_message": status_message(status),
+                         "spec_met": bool(status == 0 and dev <= ds["spec_deviation_rad"])})
+        for r in rows:
+            if r["speed_rad_s"] == w:
+                r["deviation_vs_no_delay"] = (r["deviation_rad"] / dev0 if dev0 else math.nan)
+    frame = pd.DataFrame(rows)
+    out.table("baseline_delay_sweep", frame,
+              f"Time-driven baseline (observer-based PD, {bl['ppr']} PPR, T_s = {Ts * 1e3:g} ms): "
+              "deviation over the same printing window with the u computed at t_k acting from "
+              "t_k + τ; τ/T_s as for the event-driven sweep's τ/T_pulse.")
+    out.figure("deviation_vs_delay_fraction_both", _plot_both(edc_frame, frame, ds["spec_deviation_rad"]),
+               "Deviation against the delay as a fraction of each controller's own update "
+               "period: T_pulse = 2π/(PPR·ω) for the event-driven loop, T_s for the baseline.")
+    for w, sub in frame.groupby("speed_rad_s"):
+        first, last = sub.iloc[0], sub.iloc[-1]
+        out.value(f"baseline_deviation_rad_at_{w:g}_delay_fraction_{first['delay_fraction']:.3g}",
+                  float(first["deviation_rad"]))
+        out.value(f"baseline_deviation_rad_at_{w:g}_delay_fraction_{last['delay_fraction']:.3g}",
+                  float(last["deviation_rad"]))
+        out.value(f"baseline_all_runs_ok_at_{w:g}", bool((sub["status"] == 0).all()))
+
+
+def _plot_both(edc, base, spec_rad):
+    import matplotlib.pyplot as plt
+
+    from .. import plots  # noqa: F401
+
+    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    for i, (w, sub) in enumerate(edc.groupby("speed_rad_s")):
+        ok = sub["status"] == 0
+        ax.plot(sub["delay_fraction"][ok], sub["deviation_rad"][ok], "o-", color=f"C{i}",
+                label=f"event-driven, {w:g} rad/s (τ/T_pulse)")
+    for i, (w, sub) in enumerate(base.groupby("speed_rad_s")):
+        ok = sub["status"] == 0
+        ax.plot(sub["delay_fraction"][ok], sub["deviation_rad"][ok], "s--", color=f"C{i}",
+                mfc="none", label=f"baseline, {w:g} rad/s (τ/T_s)")
+    ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad")
+    ax.set_xlabel("computational delay / own update period [-]")
+    ax.set_ylabel("deviation max|e_θ − mean| [rad]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Computational delay: event-driven vs time-driven baseline")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,285 @@
+"""Amplifier models: an H-bridge PWM drive with switching delays and supply saturation
+(lecture 6.4, DESIGN §5).
+
+**H-bridge** (lecture 6.4.1): two half-bridges ("legs"), left (Q1 high, Q2 low) and right
+(Q3 high, Q4 low); the motor voltage is V_m = V_left − V_right, each leg output being
+0 or V_s. The PWM period is T = 1/f_pwm, the duty cycle D = T_a/T.
+
+- **Bipolar drive (fast decay, 6.4.2)**: phase a (Q1, Q4 on) V_m = +V_s for D·T, phase b
+  (Q2, Q3 on) V_m = −V_s for the rest, so the average is V_s (2D − 1), D = (1 + u/V_s)/2.
+- **Unipolar drive (slow decay, 6.4.3)**: in the positive direction Q1 stays on, Q4 is
+  on for D·T (V_m = +V_s) and off for the rest (freewheeling through Q1 and the diode of
+  Q3, V_m = 0): average D·V_s, D = |u|/V_s; the negative direction is the mirror image.
+  If the current reverses against the direction of drive, the freewheel path is the
+  other diode and V_m = ±V_s for the whole off-phase: control is lost for that period.
+
+Each PWM period is edge-aligned: every commanded edge is at the period start or at D·T.
+
+**Switching delays** (TLE 6209 table of the lecture, 6.4.5). When a leg's switches are
+both off the output is fixed by the current direction: a leg that *sources* current
+(current flowing out of its output into the motor) is pulled low by its low-side
+diode; a leg that *sinks* current is pulled high by its high-side diode. Hence the
+output of a leg changes at the instant that depends on its current direction::
+
+    output rising,  sourcing: high side turns on   t_dONH + t_RISEH/2 (+ inserted dead time)
+    output rising,  sinking:  low side turns off   t_dOFFL + t_RISEL/2
+    output falling, sourcing: high side turns off  t_dOFFH + t_FALLH/2
+    output falling, sinking:  low side turns on    t_dONL + t_FALLL/2 (+ inserted dead time)
+
+(each ramp counted to its midpoint: the voltage–time area of a linear ramp). The rise and
+fall times are read as the output transitions caused by the named switch (datasheet
+figure 6). With the typical values a sourcing leg is high 4.2 µs less than commanded and
+a sinking leg 1.6 µs less, so in bipolar drive the average voltage carries the familiar
+dead-time error −sgn(I)·V_s·t_eff/T with t_eff = 2.6 µs (typ), growing with f_pwm: the
+upper limit on the switching frequency of 6.4.4.
+
+**Two models** of the same drive:
+
+- *averaged*: the motor sees the period average of the switched waveform
+  (:meth:`PWMDrive.average_voltage`: duty·V_s minus the dead-time effect, with the
+  current direction at the start of the segment), piecewise constant over the sample;
+- *switched*: every PWM period is resolved (:meth:`PWMDrive.period_segments`): the motor
+  voltage is piecewise constant between the up to 8 edges of a period and each piece is
+  integrated with its own RK4 sub-steps. This needs the armature inductance L (the
+  third-order motor) to show the current ripple; the current direction is taken at the
+  start of each PWM period.
+
+**Rule of thumb** (6.4.4): the PWM period must be short against the electric time
+constant, 10 T < τ_e = L/R, i.e. f_pwm > 10 R/L. :mod:`edcjax.jobs.pwm` sweeps f_pwm.
+
+Example:
+    >>> d = PWMDrive(supply_V=24.0, f_pwm_Hz=20e3, switching=SwitchingTimes.tle6209("typ"))
+    >>> round(d.switching.effective_dead_time_s() * 1e6, 3)
+    2.6
+    >>> round(float(d.average_voltage(12.0, 1.0)), 4)   # 12 V − 24 V · 2.6 µs / 50 µs
+    10.752
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+__all__ = [
+    "DRIVE_MODES",
+    "DRIVE_MODELS",
+    "PWMDrive",
+    "SwitchingTimes",
+    "TLE6209_TABLE",
+    "edge_delays",
+]
+
+DRIVE_MODES = ("bipolar", "unipolar")
+DRIVE_MODELS = ("averaged", "switched")
+
+# Lecture 6.4.5, Infineon TLE 6209, V_S = 13.2 V, 12 Ω resistive load: (typ, max) [s].
+TLE6209_TABLE = {
+    "t_don_high_s": (4.0e-6, 10.0e-6),
+    "t_doff_high_s": (0.6e-6, 1.0e-6),
+    "t_don_low_s": (2.0e-6, 3.5e-6),
+    "t_doff_low_s": (2.5e-6, 4.0e-6),
+    "t_rise_high_s": (1.8e-6, 3.5e-6),
+    "t_fall_high_s": (0.2e-6, 0.8e-6),
+    "t_rise_low_s": (6.5e-6, 11.0e-6),
+    "t_fall_low_s": (4.3e-6, 6.5e-6),
+}
+
+
+@dataclass(frozen=True)
+class SwitchingTimes:
+    """Output delay and switching times of the bridge's switches [s] (all ≥ 0)."""
+
+    t_don_high_s: float = 0.0
+    t_doff_high_s: float = 0.0
+    t_don_low_s: float = 0.0
+    t_doff_low_s: float = 0.0
+    t_rise_high_s: float = 0.0
+    t_fall_high_s: float = 0.0
+    t_rise_low_s: float = 0.0
+    t_fall_low_s: float = 0.0
+
+    @classmethod
+    def tle6209(cls, which: str = "typ") -> SwitchingTimes:
+        """The lecture's TLE 6209 table, ``"typ"`` or ``"max"`` column."""
+        if which not in ("typ", "max"):
+            raise ValueError(f"drive.preset must be 'typ' or 'max' of the TLE 6209 table, got {which!r}")
+        col = 0 if which == "typ" else 1
+        return cls(**{k: v[col] for k, v in TLE6209_TABLE.items()})
+
+    @classmethod
+    def ideal(cls) -> SwitchingTimes:
+        return cls()
+
+    def check(self, prefix: str = "drive") -> None:
+        for f in dataclasses.fields(self):
+            v = float(getattr(self, f.name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{prefix}.{f.name} must be finite and >= 0, got {v}")
+
+    def effective_dead_time_s(self, dead_time_s: float = 0.0) -> float:
+        """t_eff: the bipolar average-voltage error is −sgn(I)·V_s·t_eff/T (module docstring)."""
+        e = edge_delays(self, dead_time_s)
+        return (e["rise_source"] - e["fall_source"]) - (e["rise_sink"] - e["fall_sink"])
+
+    def longest_edge_delay_s(self, dead_time_s: float = 0.0) -> float:
+        return max(edge_delays(self, dead_time_s).values())
+
+
+def edge_delays(times: SwitchingTimes, dead_time_s: float = 0.0, *, unipolar: bool = False) -> dict:
+    """Delay from the commanded edge to the (ramp-midpoint) output edge of one leg [s].
+
+    Keys ``rise_source``, ``rise_sink``, ``fall_source``, ``fall_sink`` (module docstring).
+    The inserted dead time delays every turn-on; unipolar drive switches one transistor
+    per edge, so it inserts none.
+    """
+    dt = 0.0 if unipolar else float(dead_time_s)
+    t = times
+    return {
+        "rise_source": t.t_don_high_s + 0.5 * t.t_rise_high_s + dt,
+        "rise_sink": t.t_doff_low_s + 0.5 * t.t_rise_low_s,
+        "fall_source": t.t_doff_high_s + 0.5 * t.t_fall_high_s,
+        "fall_sink": t.t_don_low_s + 0.5 * t.t_fall_low_s + dt,
+    }
+
+
+@dataclass(frozen=True)
+class PWMDrive:
+    """An H-bridge PWM amplifier (module docstring).
+
+    Attributes:
+        supply_V: V_s; the commanded voltage saturates at ±V_s (duty 0 … 1).
+        f_pwm_Hz: switching frequency 1/T.
+        mode: ``"bipolar"`` (fast decay) or ``"unipolar"`` (slow decay).
+        model: ``"averaged"`` or ``"switched"`` (see the module docstring).
+        switching: the switches' delays (default ideal; ``SwitchingTimes.tle6209()``).
+        dead_time_s: dead time inserted by the PWM unit before every turn-on (bipolar).
+    """
+
+    supply_V: float = 24.0
+    f_pwm_Hz: float = 20e3
+    mode: str = "bipolar"
+    model: str = "averaged"
+    switching: SwitchingTimes = SwitchingTimes()
+    dead_time_s: float = 0.0
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / float(self.f_pwm_Hz)
+
+    def check(self, prefix: str = "drive") -> None:
+        """One-line ValueErrors naming the field."""
+        f = float(self.f_pwm_Hz)
+        if not (math.isfinite(f) and f > 0):
+            raise ValueError(f"{prefix}.f_pwm_Hz must be > 0, got {self.f_pwm_Hz}")
+        v = float(self.supply_V)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{prefix}.supply_V must be > 0, got {self.supply_V}")
+        if self.mode not in DRIVE_MODES:
+            raise ValueError(f"{prefix}.mode must be one of {DRIVE_MODES}, got {self.mode!r}")
+        if self.model not in DRIVE_MODELS:
+            raise ValueError(f"{prefix}.model must be one of {DRIVE_MODELS}, got {self.model!r}")
+        d = float(self.dead_time_s)
+        if not (math.isfinite(d) and d >= 0):
+            raise ValueError(f"{prefix}.dead_time_s must be >= 0, got {self.dead_time_s}")
+        T = self.period_s
+        if d >= T:
+            raise ValueError(
+                f"{prefix}.dead_time_s = {d:g} s is not shorter than the PWM period {T:g} s")
+        self.switching.check(prefix)
+        longest = self.switching.longest_edge_delay_s(d)
+        if longest >= 0.5 * T:
+            raise ValueError(
+                f"{prefix}.f_pwm_Hz = {f:g} Hz: the longest switching delay ({longest * 1e6:.3g} µs "
+                f"incl. dead time) is not shorter than half the PWM period ({0.5 * T * 1e6:.3g} µs)")
+
+    # --- the waveform of one period (jnp; used inside the simulator's scan) -------------
+    def _delays(self):
+        return edge_delays(self.switching, self.dead_time_s, unipolar=self.mode == "unipolar")
+
+    def leg_intervals(self, u, i_sign):
+        """The high intervals of both legs in one period, relative to its start.
+
+        Returns (left, right), each a pair of intervals ((a1, b1), (a2, b2)) with
+        0 ≤ a ≤ b ≤ T (empty when a = b). ``u`` is the commanded voltage (saturated here
+        at ±V_s), ``i_sign`` the current direction (+1: into the motor at the left leg).
+        """
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        u = jnp.clip(jnp.asarray(u), -Vs, Vs)
+        e = self._delays()
+        pos = jnp.asarray(i_sign) >= 0
+
+        def switched_leg(D, sourcing, always_low_when_off):
+            """A leg commanded low on [0, D T), high on [D T, T) (the 'right' leg pattern)."""
+            fall = jnp.where(sourcing, e["fall_source"], e["fall_sink"])
+            rise = jnp.where(sourcing, e["rise_source"], e["rise_sink"])
+            b1 = jnp.minimum(fall, T)
+            a2 = jnp.clip(D * T + rise, b1, T)
+            none = (jnp.zeros(()), jnp.zeros(()))
+            i1 = (jnp.zeros(()), jnp.where(D > 0, b1, T))
+            i2 = (jnp.where(D > 0, a2, T), T)
+            if always_low_when_off is not None:
+                # Unipolar, current against the drive direction: the leg's low-side diode
+                # conducts whenever the switch is off, so the output never goes high.
+                i1 = tuple(jnp.where(always_low_when_off, n, x) for n, x in zip(none, i1))
+                i2 = tuple(jnp.where(always_low_when_off, n, x) for n, x in zip(none, i2))
+            return i1, i2
+
+        if self.mode == "bipolar":
+            D = 0.5 * (1.0 + u / Vs)
+            # Right leg: commanded low on [0, DT); it sinks when the current is positive.
+            r1, r2 = switched_leg(D, ~pos, None)
+            # Left leg: commanded high on [0, DT): its edges are the right leg's with
+            # the delays of its own current role (sourcing when positive).
+            fall_L = jnp.where(pos, e["fall_source"], e["fall_sink"])
+            rise_L = jnp.where(pos, e["rise_source"], e["rise_sink"])
+            a = jnp.minimum(rise_L, T)
+            b = jnp.clip(D * T + fall_L, a, T)
+            left = (jnp.where(D >= 1, 0.0, jnp.where(D > 0, a, T)), jnp.where(D >= 1, T, jnp.where(D > 0, b, T)))
+            right1 = tuple(jnp.where(D >= 1, 0.0, x) for x in r1)
+            right2 = tuple(jnp.where(D >= 1, T, x) for x in r2)
+            return (left, (T, T)), (right1, right2)
+        # unipolar
+        D = jnp.abs(u) / Vs
+        fwd = u >= 0
+        # The switched leg is the right one when driving forwards, the left one backwards;
+        # it sinks current when the current flows in the drive direction.
+        along = jnp.where(fwd, pos, ~pos)
+        s1, s2 = switched_leg(D, ~along, ~along)
+        s1 = tuple(jnp.where(D >= 1, 0.0, x) for x in s1)
+        s2 = tuple(jnp.where(D >= 1, T, x) for x in s2)
+        high = ((jnp.zeros(()), T), (T, T))
+        switched = (s1, s2)
+        left = tuple(tuple(jnp.where(fwd, h, s) for h, s in zip(hh, ss)) for hh, ss in zip(high, switched))
+        right = tuple(tuple(jnp.where(fwd, s, h) for h, s in zip(hh, ss)) for hh, ss in zip(high, switched))
+        return left, right
+
+    def period_segments(self, u, i_sign):
+        """(durations (9,), voltages (9,)): V_m piecewise constant over one PWM period."""
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        left, right = self.leg_intervals(u, i_sign)
+        pts = [jnp.zeros(())] + [x for leg in (left, right) for iv in leg for x in iv] + [T]
+        pts = jnp.sort(jnp.clip(jnp.stack(jnp.broadcast_arrays(*pts)), 0.0, T))
+        mid = 0.5 * (pts[1:] + pts[:-1])
+
+        def high(leg, t):
+            return sum(((t >= a) & (t < b)).astype(mid.dtype) for a, b in leg)
+
+        V = Vs * (high(left, mid) - high(right, mid))
+        return pts[1:] - pts[:-1], V
+
+    def average_voltage(self, u, i_sign):
+        """Period average of the switched waveform (the averaged model's motor voltage)."""
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        left, right = self.leg_intervals(jnp.asarray(u, float), jnp.asarray(i_sign, float))
+        width = lambda leg: sum(b - a for a, b in leg)
+        return Vs * (width(left) - width(right)) / T
+
+    def ideal_average_voltage(self, u):
+        """duty·V_s without switching delays: u saturated at ±V_s."""
+        return jnp.clip(u, -self.supply_V, self.supply_V)
