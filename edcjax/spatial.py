@@ -170,6 +170,8 @@ def _simulate_one(
     min_speed_fraction: float,
     realisation: str = "direct",
     delay_s=None,
+    slot_errors_rad=None,
+    timer_resolution_s: float = 0.0,
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
@@ -181,8 +183,23 @@ def _simulate_one(
     J = m.inertia_kgm2
 
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
-    streaming = delay_s is None and hasattr(sc.disturbance, "stream")
-    if streaming:
+    slots = slot_errors_rad is not None
+    streaming = delay_s is None and not slots and hasattr(sc.disturbance, "stream")
+    if slots:
+        # Encoder slot errors: pulse k sits at θ_k = kΔθ + ε_(k mod PPR) − ε_0, so the
+        # pulse distances vary, but are known in advance: the step stays fixed in count,
+        # with a per-pulse sub-step h_k carried in xs together with d on the true grid.
+        eps = jnp.asarray(slot_errors_rad, dtype)
+        k_idx = jnp.arange(n_pulses + 1)
+        theta_true = k_idx.astype(dtype) * jnp.asarray(dth, dtype) + eps[k_idx % sc.ppr] - eps[0]
+        lengths = theta_true[1:] - theta_true[:-1]
+        hk = lengths / S
+        grid = theta_true[:-1, None] + jnp.arange(2 * S + 1, dtype=dtype)[None, :] * (0.5 * hk[:, None])
+        xs = ((sc.disturbance.torque_Nm(grid) / J).astype(dtype), hk,
+              (lengths - jnp.asarray(dth, dtype)) / jnp.asarray(sc.reference.speed_rad_s, dtype),
+              eps[k_idx[1:] % sc.ppr] - eps[0])
+        d_state0 = ()
+    elif streaming:
         # d(θ)/J evaluated pulse by pulse inside the scan (Disturbance.stream): no stored
         # grid, which is what limits the loop's speed on a CPU.
         offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
@@ -289,7 +306,11 @@ def _simulate_one(
         (dt, dw, e_hist, v_hist, u, u_prev, status, failed_at, pulse,
          s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state) = carry
         pulse = pulse + 1
-        if streaming:
+        if slots:
+            xd, hk, extra_dt, _ = x
+            dt_new, dw_new = integrate(dt, dw, u, xd, h_=hk, half=0.5 * hk, sixth=hk / 6.0)
+            dt_new = dt_new + extra_dt  # (true pulse distance − Δθ) / ω_r of the reference
+        elif streaming:
             dt_new, dw_new = integrate(dt, dw, u, d_values(d_state) / J)
             d_state = d_advance(d_state)
         elif delay is None:
@@ -308,7 +329,15 @@ def _simulate_one(
         failed_at = jnp.where(still_ok & ~good, pulse, failed_at)
         dt = jnp.where(good, dt_new, dt)
         dw = jnp.where(good, dw_new, dw)
-        u_new, e_new, v_new = control(dt, e_hist, v_hist)
+        if timer_resolution_s > 0.0:
+            # The pulse is time-stamped by a timer of finite resolution: the controller sees
+            # the quantised measured time t_m = res · round(t / res).
+            t_ref = pulse.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr
+            t_meas = timer_resolution_s * jnp.round((t_ref + dt) / timer_resolution_s)
+            dt_seen = t_meas - t_ref
+        else:
+            dt_seen = dt
+        u_new, e_new, v_new = control(dt_seen, e_hist, v_hist)
         # The previous u is only needed while a delay keeps it acting into the next step;
         # without a delay it is not carried at all (a dead loop value still costs).
         u_prev = (u,) if delay is not None else ()
@@ -317,6 +346,9 @@ def _simulate_one(
         v_hist = tuple(jnp.where(good, x, y) for x, y in zip(v_new, v_hist))
 
         e_theta = wr * dt  # e_θ = −ω_r e_t = ω_r δt, eq. (5)
+        if slots:
+            # The print sees the true position: subtract the slot's angular error.
+            e_theta = e_theta - jnp.where(good, x[3], 0.0)
         in_window = good & (pulse > settle_pulses)
         s_sum = s_sum + jnp.where(in_window, e_theta, 0.0)
         s_max = jnp.where(in_window, jnp.maximum(s_max, e_theta), s_max)
@@ -358,6 +390,7 @@ def _simulate_one(
     tr = None
     if trace:
         dts, dws, us = ys
+        slot_offset = xs[3] if slots else 0.0
         pulses = jnp.arange(1, n_pulses + 1, dtype=jnp.int32)
         theta = pulses.astype(dtype) * jnp.asarray(dth, dtype)
         tr = EDCTrace(
@@ -367,7 +400,7 @@ def _simulate_one(
             omega_rad_s=wr + dws,
             u_V=us,
             time_error_s=-dts,
-            position_error_rad=wr * dts,
+            position_error_rad=wr * dts - slot_offset,
         )
     return EDCResult(summary=summary, trace=tr)
 
@@ -375,10 +408,10 @@ def _simulate_one(
 @functools.partial(
     jax.jit,
     static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
-                     "batched", "realisation"),
+                     "batched", "realisation", "timer_resolution_s"),
 )
-def _simulate_jit(scenario, delay_s, *, n_pulses, settle_pulses, substeps, trace,
-                  min_speed_fraction, batched, realisation):
+def _simulate_jit(scenario, delay_s, slot_errors_rad, *, n_pulses, settle_pulses, substeps, trace,
+                  min_speed_fraction, batched, realisation, timer_resolution_s):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -388,8 +421,13 @@ def _simulate_jit(scenario, delay_s, *, n_pulses, settle_pulses, substeps, trace
         min_speed_fraction=min_speed_fraction,
         realisation=realisation,
         delay_s=delay_s,
+        timer_resolution_s=timer_resolution_s,
     )
-    return jax.vmap(fn)(scenario) if batched else fn(scenario)
+    if not batched:
+        return fn(scenario, slot_errors_rad=slot_errors_rad)
+    if slot_errors_rad is not None and jnp.ndim(slot_errors_rad) == 2:
+        return jax.vmap(lambda sc, e: fn(sc, slot_errors_rad=e))(scenario, slot_errors_rad)
+    return jax.vmap(lambda sc: fn(sc, slot_errors_rad=slot_errors_rad))(scenario)
 
 
 def simulate(
@@ -403,6 +441,8 @@ def simulate(
     delay_s: float = 0.0,
     realisation: str = "direct",
     allow_delay_beyond_period: bool = False,
+    slot_errors_rad=None,
+    timer_resolution_s: float = 0.0,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -421,6 +461,13 @@ def simulate(
             ``"state_space"`` (output first, then the state update, lecture 6.3.5). The
             closed loop is the same up to rounding; the operation counts differ
             (:mod:`edcjax.realisation`).
+        slot_errors_rad: encoder slot errors ε_j (shape (PPR,), or (batch, PPR) for one
+            encoder per scenario): pulse k sits at kΔθ + ε_(k mod PPR) − ε_0 while the
+            controller assumes kΔθ. The position error in the trace and the deviation are
+            the *true* ones (what the print sees). With 1 PPR the error is the same every
+            revolution and drops out. Eccentricity: ε_j = a sin(2πj/PPR + φ).
+        timer_resolution_s: resolution of the pulse time stamps (0 = exact); the
+            controller sees t_m rounded to a multiple of it.
 
     Returns:
         :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
@@ -462,14 +509,30 @@ def simulate(
                 + ("" if allow_delay_beyond_period else
                    "; delays beyond one period are not modelled by the spatial loop")
             )
+    timer_resolution_s = float(timer_resolution_s)
+    if not (math.isfinite(timer_resolution_s) and timer_resolution_s >= 0.0):
+        raise ValueError(f"timer_resolution_s must be >= 0, got {timer_resolution_s}")
+    if slot_errors_rad is not None:
+        eps = np.asarray(slot_errors_rad, dtype=np.float64)
+        if eps.shape[-1:] != (scenario.ppr,) or eps.ndim > 2:
+            raise ValueError(
+                f"slot_errors_rad must have shape ({scenario.ppr},) or (batch, {scenario.ppr}), "
+                f"got {eps.shape}")
+        if not np.all(np.isfinite(eps)) or np.any(np.abs(eps) >= 0.5 * 2 * np.pi / scenario.ppr):
+            raise ValueError("slot_errors_rad must be finite and smaller than half a pulse distance")
+        if delay_s > 0.0:
+            raise ValueError("slot_errors_rad cannot be combined with delay_s yet")
     batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
     n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0]) if batched else 1
     if batched:
         # Spread the batch over every local device (a no-op with one device).
         scenario, padded = shard_batch(scenario, n_batch)
+        if slot_errors_rad is not None and np.ndim(slot_errors_rad) == 2:
+            slot_errors_rad, _ = shard_batch(jnp.asarray(slot_errors_rad), n_batch)
     result = _simulate_jit(
         scenario,
         None if delay_s == 0.0 else jnp.asarray(delay_s),
+        None if slot_errors_rad is None else jnp.asarray(slot_errors_rad),
         n_pulses=int(n_pulses),
         settle_pulses=int(settle_pulses),
         substeps=int(substeps),
@@ -477,6 +540,7 @@ def simulate(
         min_speed_fraction=float(min_speed_fraction),
         batched=bool(batched),
         realisation=realisation,
+        timer_resolution_s=timer_resolution_s,
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)
