@@ -103,3 +103,15 @@ def test_simulate_writes_trace_summary_and_figure(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["kind"] == "simulate" and len(manifest["config_hash"]) == 64
     assert "position_error.png" in (out / "report.md").read_text()
+
+
+def test_readme_documents_every_kind():
+    from edcjax.jobs import KINDS
+
+    readme = (ROOT / "README.md").read_text()
+    for kind in KINDS:
+        assert f"`{kind}`" in readme, kind
+    # the two quick-start commands, and .ci/run runs the README's test command
+    assert "pip install -e . && edcjax run experiments/paper.toml --out results/paper" in readme
+    assert 'pip install -e ".[test]" && python -m pytest -q' in readme
+    assert "python -m pytest -q" in (ROOT / ".ci" / "run").read_text()

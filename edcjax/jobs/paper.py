@@ -19,7 +19,8 @@ import pandas as pd
 from ..config import Checker, ConfigError, load_toml
 from ..output import Output
 
-SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate")
+SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pwm", "encoder-errors",
+                 "montecarlo", "tune", "worstcase")
 
 
 class _SectionOutput:
@@ -210,7 +211,21 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
         rows.append(_row(key, "lecture §6.3.9–6.3.10", claim, paper,
                          None if m is None or a is None else f"{m} / {a}", "mul / add",
                          None if m is None or a is None else ("yes" if f"{m} / {a}" == paper else "no")))
+    enc = lambda k: _get(values, "encoder-errors", k)  # noqa: E731
+    r1, r12 = enc("edc_1ppr_deviation_vs_clean"), enc("edc_12ppr_deviation_vs_clean")
+    rows.append(_row("slot_errors_1ppr", "paper §3.2",
+                     "with 1 PPR, inaccurate slot positions no longer matter (same slot every revolution)",
+                     "deviation unchanged", _fmt(r1, 12), "deviation with slot errors / without (1 PPR)",
+                     None if r1 is None else ("yes" if abs(r1 - 1) < 1e-9 else "no"),
+                     "" if r12 is None else
+                     f"at 12 PPR the ratio is {r12:.6g}: the error shows in the measured position (a ±ε "
+                     "ripple) but the loop barely passes it to the true position on this scenario"))
+    pwm = lambda k: _get(values, "pwm", k)  # noqa: E731
+    rule, knee = pwm("rule_f_pwm_Hz"), pwm("knee_deviation_f_pwm_Hz_unipolar")
     rows.append(_row("pwm_rule_10T", "lecture §6.4.4", "PWM period rule of thumb 10T < τ_e = L/R",
-                     "10T < L/R", None, "", "not computed",
-                     "not reproduced yet: the PWM amplifier and armature-inductance model (issue 6) is not built"))
+                     None if rule is None else f"f_pwm > {rule:.4g} Hz",
+                     None if knee is None else f"knee at {knee:.4g} Hz", "Hz (unipolar drive, switched model)",
+                     None if rule is None or knee is None else ("yes" if rule / 3 <= knee <= 3 * rule else "no"),
+                     "the knee is the lowest f_pwm from which the switched model's deviation matches the "
+                     "averaged one (pwm section); agreement means within a factor 3 of 10 R/L"))
     return pd.DataFrame(rows)
