@@ -2,7 +2,7 @@
 
 A script, not a timed test. Usage::
 
-    python benchmarks/bench_core.py [--n 10000] [--pulses 600] [--substeps 4] [--ref-sample 4]
+    python benchmarks/bench_core.py [--n 10000] [--pulses 600] [--substeps 6] [--ref-sample 4]
 
 It builds N random paper-like scenarios (speeds 200–500 rad/s, mean load, a component at
 8.0e-3 rad^-1, sheets at 80 pages/min, ±20 % inertia), runs them through the JAX loop
@@ -74,7 +74,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--pulses", type=int, default=600)
-    ap.add_argument("--substeps", type=int, default=4)
+    ap.add_argument("--substeps", type=int, default=6)  # ≤ 1e-6 rad vs scipy on this set
     ap.add_argument("--ref-sample", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
