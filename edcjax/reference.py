@@ -441,11 +441,20 @@ def simulate_reference(
     # pulse 0: t = 0, θ = 0, e_t = 0
     t_hi, t_lo = 0.0, 0.0
     omega = omega0
-    u = u_ff + sign * controller_step(0.0)
+    v_limit = ctrl.get("voltage_limit_V")
+
+    def clip(u):
+        return u if v_limit is None else min(max(u, -float(v_limit)), float(v_limit))
+
+    u = clip(u_ff + sign * controller_step(0.0))
     u_old = u  # the voltage acting before pulse 0 (relevant with a delay)
     delay = float(ctrl.get("delay_s", 0.0))
     if not (math.isfinite(delay) and delay >= 0.0):
         raise ValueError(f"controller.delay_s must be >= 0, got {delay}")
+    inductance = _table(spec, "motor").get("inductance_H")
+    current = None if inductance is None else (u - k * omega0) / R  # electrical steady state
+    if inductance is not None and delay > 0.0:
+        raise ValueError("motor.inductance_H cannot be combined with controller.delay_s")
 
     for n in range(1, n_pulses + 1):
         if not (math.isfinite(omega) and math.isfinite(u)):
@@ -460,8 +469,12 @@ def simulate_reference(
         theta_n = (n - 1) * dtheta
         accel_u = gain * u
 
-        def rhs(_tau, y, theta_n=theta_n, accel_u=accel_u):
-            return [y[1], accel_u - damp * y[1] - d(theta_n + y[0]) / J]
+        def rhs(_tau, y, theta_n=theta_n, accel_u=accel_u, u_n=u):
+            if inductance is None:
+                return [y[1], accel_u - damp * y[1] - d(theta_n + y[0]) / J]
+            # third-order motor: torque k·i, di/dt = (u − R i − k ω) / L
+            return [y[1], (k * y[2] - B * y[1] - d(theta_n + y[0])) / J,
+                    (u_n - R * y[2] - k * y[1]) / float(inductance)]
 
         def pulse_event(_tau, y):
             return y[0] - dtheta
@@ -495,6 +508,8 @@ def simulate_reference(
             y_start, tau_offset = [float(first.y[0, -1]), float(first.y[1, -1])], delay
         else:
             y_start, tau_offset = [0.0, omega], 0.0
+            if inductance is not None:
+                y_start = [0.0, omega, current]
         sol = solve_ivp(
             rhs,
             (0.0, horizon),
@@ -526,6 +541,8 @@ def simulate_reference(
 
         tau = float(sol.t_events[0][0])
         omega = float(sol.y_events[0][0][1])
+        if inductance is not None:
+            current = float(sol.y_events[0][0][2])
         # compensated sum of the two parts of the interval
         tau, tau_err = _two_sum(tau_offset, tau)
         if not (math.isfinite(tau) and math.isfinite(omega)):
@@ -540,7 +557,7 @@ def simulate_reference(
         t_ref = theta / omega_r
         e_t = (t_ref - t_hi) - t_lo  # eq. (4)
         u_old = u
-        u = u_ff + sign * controller_step(e_t / err_unit)
+        u = clip(u_ff + sign * controller_step(e_t / err_unit))
         rows.append((n, theta, t_hi + t_lo, omega, u, e_t))
 
     arr = np.array(rows, dtype=float).reshape(-1, 6)

@@ -70,7 +70,8 @@ class EDCSummary(eqx.Module):
         status: :class:`~edcjax.status.Status` code (0 = ok).
         failed_at_pulse: first pulse at which the scenario failed (-1 if it did not).
         n_window_pulses: pulses that entered the window statistics.
-        u_min_V, u_max_V: extremes of the commanded voltage over the whole run.
+        u_min_V, u_max_V: extremes of the applied voltage over the whole run.
+        saturated_fraction: fraction of pulses at which the voltage limit clipped u.
 
     For a failed scenario the statistics cover the window pulses before the failure;
     they are finite, and the status says not to trust them.
@@ -84,6 +85,7 @@ class EDCSummary(eqx.Module):
     n_window_pulses: jnp.ndarray
     u_min_V: jnp.ndarray
     u_max_V: jnp.ndarray
+    saturated_fraction: jnp.ndarray
 
 
 class EDCResult(eqx.Module):
@@ -172,6 +174,8 @@ def _simulate_one(
     delay_s=None,
     slot_errors_rad=None,
     timer_resolution_s: float = 0.0,
+    inductance_H=None,
+    voltage_limit_V=None,
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
@@ -242,6 +246,7 @@ def _simulate_one(
         control = functools.partial(_control_state_space, b, a, sign, uff, unit_s)
         hist0 = ((zero,) * max(n_e, n_v), ())
     u0, e_hist0, v_hist0 = control(dt0, *hist0)
+    u0 = u0 if voltage_limit_V is None else jnp.clip(u0, -voltage_limit_V, voltage_limit_V)
 
     def integrate(dt, dw, u, xd, h_=h_, half=half, sixth=sixth):
         """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles."""
@@ -263,6 +268,46 @@ def _simulate_one(
             tau = tau + (dw * i1 + 2.0 * (w2 * i2 + w3 * i3) + w4 * i4)
             dw = dw + sixth * (k1 + 2.0 * (k2 + k3) + k4)
         return dt - inv_wr * sixth * tau, dw
+
+    has_L = inductance_H is not None
+    if has_L:
+        L = jnp.asarray(inductance_H, dtype)
+        k_t = m.torque_constant_Nm_per_A
+        c_cur = (k_t / J).astype(dtype)  # torque per amp / J
+        c_visc = (m.damping_Nms_per_rad / J).astype(dtype)
+        inv_L = 1.0 / L
+        R_ = m.resistance_ohm
+
+    def integrate_L(dt, dw, cur, u, xd, h_=h_, half=half, sixth=sixth):
+        """Third-order motor with armature inductance (issue 6), spatial form::
+
+            dΔω/dθ = (k i − B ω − d) / (J ω),   di/dθ = (u − R i − k ω) / (L ω)
+
+        RK4 on (Δω, i); the time error is integrated with the same stage values of 1/ω.
+        Explicit RK4 needs h · R/(L ω) < 2.7: :func:`simulate` checks the sub-step count.
+        """
+        tau = zero
+
+        def f(w, i, d):
+            inv = 1.0 / jnp.maximum(wr + w, floor)
+            return inv, inv * (c_cur * i - c_visc * (wr + w) - d), inv * inv_L * (u - R_ * i - k_t * (wr + w))
+
+        for s in range(S):
+            d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
+            i1, a1, b1 = f(dw, cur, d0)
+            w2, c2 = dw + half * a1, cur + half * b1
+            i2, a2, b2 = f(w2, c2, dm)
+            w3, c3 = dw + half * a2, cur + half * b2
+            i3, a3, b3 = f(w3, c3, dm)
+            w4, c4 = dw + h_ * a3, cur + h_ * b3
+            i4, a4, b4 = f(w4, c4, d1)
+            tau = tau + (dw * i1 + 2.0 * (w2 * i2 + w3 * i3) + w4 * i4)
+            dw = dw + sixth * (a1 + 2.0 * (a2 + a3) + a4)
+            cur = cur + sixth * (b1 + 2.0 * (b2 + b3) + b4)
+        return dt - inv_wr * sixth * tau, dw, cur
+
+    def saturate(u):
+        return u if voltage_limit_V is None else jnp.clip(u, -voltage_limit_V, voltage_limit_V)
 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
     dist = sc.disturbance
@@ -304,20 +349,30 @@ def _simulate_one(
 
     def step(carry, x):
         (dt, dw, e_hist, v_hist, u, u_prev, status, failed_at, pulse,
-         s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state) = carry
+         s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state, cur, n_sat) = carry
         pulse = pulse + 1
+        cur_new = cur
+        if has_L:
+            def integ(dt, dw, u, xd, **kw):
+                out = integrate_L(dt, dw, cur[0], u, xd, **kw)
+                return out[0], out[1], (out[2],)
+        else:
+            def integ(dt, dw, u, xd, **kw):
+                return integrate(dt, dw, u, xd, **kw) + (cur,)
         if slots:
             xd, hk, extra_dt, _ = x
-            dt_new, dw_new = integrate(dt, dw, u, xd, h_=hk, half=0.5 * hk, sixth=hk / 6.0)
+            dt_new, dw_new, cur_new = integ(dt, dw, u, xd, h_=hk, half=0.5 * hk, sixth=hk / 6.0)
             dt_new = dt_new + extra_dt  # (true pulse distance − Δθ) / ω_r of the reference
         elif streaming:
-            dt_new, dw_new = integrate(dt, dw, u, d_values(d_state) / J)
+            dt_new, dw_new, cur_new = integ(dt, dw, u, d_values(d_state) / J)
             d_state = d_advance(d_state)
         elif delay is None:
-            dt_new, dw_new = integrate(dt, dw, u, x)
+            dt_new, dw_new, cur_new = integ(dt, dw, u, x)
         else:
             dt_new, dw_new = delayed_interval(dt, dw, u_prev[0], u, pulse - 1)
         finite = jnp.isfinite(dt_new) & jnp.isfinite(dw_new)
+        for c_ in cur_new:
+            finite = finite & jnp.isfinite(c_)
         fast_enough = wr + dw_new > thr
         still_ok = status == Status.OK
         good = still_ok & finite & fast_enough
@@ -338,6 +393,12 @@ def _simulate_one(
         else:
             dt_seen = dt
         u_new, e_new, v_new = control(dt_seen, e_hist, v_hist)
+        cur = tuple(jnp.where(good, a_, b_) for a_, b_ in zip(cur_new, cur))
+        if voltage_limit_V is not None:
+            # Supply limit: the applied voltage is clipped; H_c1/H_c2 have no integrator,
+            # so nothing winds up (a generic tf keeps its unclipped internal state).
+            n_sat = n_sat + (good & (jnp.abs(u_new) > voltage_limit_V)).astype(n_sat.dtype)
+            u_new = saturate(u_new)
         # The previous u is only needed while a delay keeps it acting into the next step;
         # without a delay it is not carried at all (a dead loop value still costs).
         u_prev = (u,) if delay is not None else ()
@@ -358,7 +419,7 @@ def _simulate_one(
         u_min = jnp.where(good, jnp.minimum(u_min, u), u_min)
         u_max = jnp.where(good, jnp.maximum(u_max, u), u_max)
         carry = (dt, dw, e_hist, v_hist, u, u_prev, new_status, failed_at, pulse,
-                 s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state)
+                 s_sum, s_max, s_min, count, dt_first, u_min, u_max, d_state, cur, n_sat)
         return carry, ((dt, dw, u) if trace else None)
 
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
@@ -366,10 +427,13 @@ def _simulate_one(
         dt0, dw0, e_hist0, v_hist0, u0, (u0,) if delay is not None else (),
         jnp.asarray(Status.OK, jnp.int32), jnp.asarray(-1, jnp.int32), jnp.asarray(0, jnp.int32),
         zero, -big, big, jnp.asarray(0, jnp.int32), zero, u0, u0, d_state0,
+        # armature current at pulse 0: steady state of the electrical equation
+        ((u0 - m.torque_constant_Nm_per_A * sc.initial_speed_rad_s) / m.resistance_ohm,) if has_L else (),
+        jnp.asarray(0, jnp.int32),
     )
     carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses, unroll=4)
     (dt, _, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
-     u_min, u_max, _) = carry
+     u_min, u_max, _, _, n_sat) = carry
 
     n = jnp.maximum(count, 1).astype(dtype)
     mean = s_sum / n
@@ -386,6 +450,7 @@ def _simulate_one(
         n_window_pulses=count,
         u_min_V=u_min,
         u_max_V=u_max,
+        saturated_fraction=n_sat.astype(dtype) / n_pulses,
     )
     tr = None
     if trace:
@@ -408,10 +473,11 @@ def _simulate_one(
 @functools.partial(
     jax.jit,
     static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
-                     "batched", "realisation", "timer_resolution_s"),
+                     "batched", "realisation", "timer_resolution_s", "voltage_limit_V"),
 )
-def _simulate_jit(scenario, delay_s, slot_errors_rad, *, n_pulses, settle_pulses, substeps, trace,
-                  min_speed_fraction, batched, realisation, timer_resolution_s):
+def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses, settle_pulses,
+                  substeps, trace, min_speed_fraction, batched, realisation, timer_resolution_s,
+                  voltage_limit_V):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -422,6 +488,8 @@ def _simulate_jit(scenario, delay_s, slot_errors_rad, *, n_pulses, settle_pulses
         realisation=realisation,
         delay_s=delay_s,
         timer_resolution_s=timer_resolution_s,
+        inductance_H=inductance_H,
+        voltage_limit_V=voltage_limit_V,
     )
     if not batched:
         return fn(scenario, slot_errors_rad=slot_errors_rad)
@@ -443,6 +511,8 @@ def simulate(
     allow_delay_beyond_period: bool = False,
     slot_errors_rad=None,
     timer_resolution_s: float = 0.0,
+    inductance_H: float | None = None,
+    voltage_limit_V: float | None = None,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -468,6 +538,11 @@ def simulate(
             revolution and drops out. Eccentricity: ε_j = a sin(2πj/PPR + φ).
         timer_resolution_s: resolution of the pulse time stamps (0 = exact); the
             controller sees t_m rounded to a multiple of it.
+        inductance_H: armature inductance L; None (default) is the paper's second-order
+            model. With L the motor is third order and the RK4 sub-step must resolve the
+            electrical time constant: h · R / (L ω_min) ≤ 2.5 is required.
+        voltage_limit_V: supply limit; the applied voltage is clipped to ±limit and the
+            summary reports the saturated fraction of pulses.
 
     Returns:
         :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
@@ -509,6 +584,24 @@ def simulate(
                 + ("" if allow_delay_beyond_period else
                    "; delays beyond one period are not modelled by the spatial loop")
             )
+    if voltage_limit_V is not None:
+        voltage_limit_V = float(voltage_limit_V)
+        if not voltage_limit_V > 0.0:
+            raise ValueError(f"voltage_limit_V must be > 0, got {voltage_limit_V}")
+    if inductance_H is not None:
+        inductance_H = float(inductance_H)
+        if not (math.isfinite(inductance_H) and inductance_H > 0.0):
+            raise ValueError(f"inductance_H must be > 0 (or None for the 2nd-order model), got {inductance_H}")
+        if delay_s > 0.0:
+            raise ValueError("inductance_H cannot be combined with delay_s yet")
+        speeds = np.asarray(scenario.reference.speed_rad_s, dtype=np.float64)
+        R = np.asarray(scenario.motor.resistance_ohm, dtype=np.float64)
+        stiff = np.max((2 * np.pi / scenario.ppr / substeps) * R / (inductance_H * 0.5 * speeds))
+        if stiff > 2.5:
+            need = int(np.ceil(substeps * stiff / 2.5))
+            raise ValueError(
+                f"substeps = {substeps} is too few for the electrical time constant L/R: "
+                f"explicit RK4 needs h·R/(L·ω) ≤ 2.5; use substeps >= {need}")
     timer_resolution_s = float(timer_resolution_s)
     if not (math.isfinite(timer_resolution_s) and timer_resolution_s >= 0.0):
         raise ValueError(f"timer_resolution_s must be >= 0, got {timer_resolution_s}")
@@ -533,6 +626,7 @@ def simulate(
         scenario,
         None if delay_s == 0.0 else jnp.asarray(delay_s),
         None if slot_errors_rad is None else jnp.asarray(slot_errors_rad),
+        None if inductance_H is None else jnp.asarray(inductance_H),
         n_pulses=int(n_pulses),
         settle_pulses=int(settle_pulses),
         substeps=int(substeps),
@@ -541,6 +635,7 @@ def simulate(
         batched=bool(batched),
         realisation=realisation,
         timer_resolution_s=timer_resolution_s,
+        voltage_limit_V=voltage_limit_V,
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)

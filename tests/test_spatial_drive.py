@@ -1,0 +1,84 @@
+"""Armature inductance and voltage saturation in the spatial loop (issue 6), against scipy."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+import edcjax
+from edcjax.config import validate_scenario_spec, validate_simulation
+from edcjax.reference import simulate_reference
+
+
+def _spec(n=200):
+    config = {
+        "reference": {"speed_rad_s": 388.0},
+        "disturbance": {
+            "load_Nm": 1e-3,
+            "sine": [{"amplitude_Nm": 5e-4, "freq_rad_per_rad": 2e-2, "phase_rad": 0.3}],
+            "sheets": [{"pages_per_min": 80.0, "torque_Nm": 2e-3, "nip_length_rad": 150.0,
+                        "entry_width_rad": 2 * math.pi, "exit_width_rad": 2 * math.pi,
+                        "first_sheet_rad": 20.0}],
+        },
+        "simulation": {"n_pulses": n, "settle_pulses": 50, "substeps": 16},
+    }
+    spec = validate_scenario_spec(config)
+    spec["simulation"] = validate_simulation(config, spec)
+    return spec
+
+
+def _run(spec, **kw):
+    sim = spec["simulation"]
+    return edcjax.simulate(edcjax.Scenario.from_spec(spec), n_pulses=sim["n_pulses"],
+                           settle_pulses=sim["settle_pulses"], substeps=sim["substeps"], **kw)
+
+
+def test_inductance_matches_scipy_third_order_reference():
+    spec = _spec()
+    ref_spec = copy.deepcopy(spec)
+    ref_spec["motor"]["inductance_H"] = 1e-3
+    ref = simulate_reference(ref_spec)
+    res = _run(spec, inductance_H=1e-3)
+    assert ref.status == 0 and int(res.summary.status) == 0
+    np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.trace.t_s), ref.t_s, atol=1e-9)
+
+
+def test_inductance_to_zero_tends_to_the_second_order_model():
+    spec = _spec(n=150)
+    second = float(_run(spec).summary.deviation_rad)
+    gaps = []
+    for L, sub in ((2e-3, 16), (1e-3, 16), (5e-4, 32)):
+        s = copy.deepcopy(spec)
+        s["simulation"]["substeps"] = sub
+        gaps.append(abs(float(_run(s, inductance_H=L).summary.deviation_rad) - second))
+    assert gaps[0] > gaps[1] > gaps[2]
+    # first order in L: halving L roughly halves the gap
+    assert 1.6 < gaps[0] / gaps[1] < 2.5 and 1.6 < gaps[1] / gaps[2] < 2.5, gaps
+
+
+def test_saturation_is_engaged_reported_and_matches_scipy():
+    spec = _spec()
+    res0 = _run(spec)
+    lo, hi = float(res0.summary.u_min_V), float(res0.summary.u_max_V)
+    limit = lo + 0.8 * (hi - lo)  # clips the peaks of the sheet passing
+    res = _run(spec, voltage_limit_V=limit)
+    frac = float(res.summary.saturated_fraction)
+    assert 0.05 < frac < 0.95
+    assert float(res.summary.u_max_V) <= limit + 1e-12
+    ref_spec = copy.deepcopy(spec)
+    ref_spec["controller"]["voltage_limit_V"] = limit
+    ref = simulate_reference(ref_spec)
+    np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad, atol=1e-6)
+    assert float(res0.summary.saturated_fraction) == 0.0
+
+
+def test_bad_drive_arguments():
+    sc = edcjax.Scenario.build(speed_rad_s=388.0)
+    with pytest.raises(ValueError, match="inductance_H must be > 0"):
+        edcjax.simulate(sc, n_pulses=10, inductance_H=-1e-3)
+    with pytest.raises(ValueError, match="too few for the electrical time constant"):
+        edcjax.simulate(sc, n_pulses=10, inductance_H=1e-5, substeps=4)
+    with pytest.raises(ValueError, match="voltage_limit_V must be > 0"):
+        edcjax.simulate(sc, n_pulses=10, voltage_limit_V=0.0)
