@@ -20,6 +20,7 @@ from typing import Any
 __all__ = [
     "ConfigError",
     "Checker",
+    "check_top_level",
     "load_toml",
     "parse_override",
     "apply_overrides",
@@ -209,6 +210,15 @@ def _check_range(key, value, gt, ge, lt, le):
         raise ConfigError(key, f"must be < {lt}, got {value}")
     if le is not None and not value <= le:
         raise ConfigError(key, f"must be <= {le}, got {value}")
+
+
+def check_top_level(config: dict, allowed) -> str:
+    """Reject unknown top-level keys of a config; return its (validated) ``title``."""
+    top = Checker(config, "")
+    for key in allowed:
+        top.raw(key)
+    top.reject_unknown()
+    return top.str("title", "") or ""
 
 
 # --- the scenario tables shared by every experiment kind ------------------------------

@@ -30,7 +30,7 @@ import os
 
 import numpy as np
 
-from ..config import Checker, ConfigError
+from ..config import ConfigError, check_top_level
 from ..output import Output, atomic_write_bytes, atomic_write_text
 
 __all__ = ["resume_requested", "run", "validate"]
@@ -41,18 +41,19 @@ RESUME_ENV = "EDCJAX_RESUME"
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
+    title, space = validate_space(config, TOP_LEVEL)
+    return {"kind": "montecarlo", "title": title, "montecarlo": space}
+
+
+def validate_space(config: dict, top_level) -> tuple[str, dict]:
+    """The shared part of the kinds built on a scenario space (montecarlo, tune, worstcase):
+    top-level keys, the title, and the ``[montecarlo]`` table. Returns (title, space)."""
     from .. import montecarlo as mc
 
-    top = Checker(config, "")
-    for key in TOP_LEVEL:
-        top.raw(key)
-    top.reject_unknown()
+    title = check_top_level(config, top_level)
     if "montecarlo" not in config:
         raise ConfigError("montecarlo", "is required (the scenario space)")
-    title = config.get("title", "")
-    if not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
-    return {"kind": "montecarlo", "title": title, "montecarlo": mc.validate_config(config["montecarlo"])}
+    return title, mc.validate_config(config["montecarlo"])
 
 
 def resume_requested(cfg: dict) -> bool:

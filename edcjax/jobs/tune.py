@@ -37,6 +37,7 @@ import numpy as np
 
 from ..config import Checker, ConfigError
 from ..output import Output
+from .montecarlo import validate_space
 
 __all__ = ["run", "validate"]
 
@@ -102,18 +103,8 @@ def validate_objective(c: Checker) -> dict:
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    from .. import montecarlo as mc
 
-    top = Checker(config, "")
-    for key in TOP_LEVEL:
-        top.raw(key)
-    top.reject_unknown()
-    if "montecarlo" not in config:
-        raise ConfigError("montecarlo", "is required (the scenario space)")
-    title = config.get("title", "")
-    if not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
-    space_cfg = mc.validate_config(config["montecarlo"])
+    title, space_cfg = validate_space(config, TOP_LEVEL)
     c = Checker(config.get("tuning"), "tuning")
     t = {
         "n_train": c.int("n_train", 16, ge=1),

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..config import Checker, ConfigError
 from ..output import Output, atomic_write_text
+from .montecarlo import validate_space
 
 __all__ = ["run", "validate"]
 
@@ -32,19 +33,9 @@ SEARCHABLE = ("amplitude_Nm", "phase_rad", "motor", "load_Nm")
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    from .. import montecarlo as mc
     from ..tuning import NON_DIFFERENTIABLE
 
-    top = Checker(config, "")
-    for key in TOP_LEVEL:
-        top.raw(key)
-    top.reject_unknown()
-    if "montecarlo" not in config:
-        raise ConfigError("montecarlo", "is required (the scenario space)")
-    title = config.get("title", "")
-    if not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
-    space_cfg = mc.validate_config(config["montecarlo"])
+    title, space_cfg = validate_space(config, TOP_LEVEL)
     c = Checker(config.get("worstcase"), "worstcase")
     w = {
         "n_mc": c.int("n_mc", 256, ge=1),
