@@ -437,6 +437,61 @@ def _validate_baseline(c: Checker, name: str, nominal: dict) -> dict:
     return out
 
 
+SLOT_ERROR_TRUNCATE_SIGMA = 3.0
+"""The random slot errors are N(0, 1) truncated at ±3, so 3·rms + eccentricity bounds |ε|."""
+
+
+def _validate_encoder(c: Checker, name: str, cfg: dict) -> dict | None:
+    """``[montecarlo.encoder]``: static per-slot errors, drawn per scenario (DESIGN §5).
+
+    ε_j = rms · z_j + a · sin(2πj/PPR + φ), z_j ~ N(0, 1) truncated at ±3, j = 0 … PPR−1
+    (the model of :func:`edcjax.jobs.encoder_errors.slot_errors`). The event-driven encoder
+    (``edc.ppr``) and the baseline's (``baseline.ppr``) are two encoders with their own draws.
+    """
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    out: dict[str, Any] = {
+        "slot_error_rms_rad": t.float("slot_error_rms_rad", 0.0, ge=0),
+        "eccentricity_rad": t.float("eccentricity_rad", 0.0, ge=0),
+    }
+    phase = t.raw("eccentricity_phase_rad", "random")
+    if phase != "random" and (isinstance(phase, bool) or not isinstance(phase, (int, float))
+                              or not math.isfinite(phase)):
+        raise ConfigError(t.key("eccentricity_phase_rad"),
+                          f'must be a number [rad] or "random" (uniform in [0, 2π) per scenario), '
+                          f"got {phase!r}")
+    out["eccentricity_phase_rad"] = phase if phase == "random" else float(phase)
+    t.reject_unknown()
+    rms, ecc = out["slot_error_rms_rad"], out["eccentricity_rad"]
+    bound = SLOT_ERROR_TRUNCATE_SIGMA * rms + ecc
+    blame = t.key("eccentricity_rad" if ecc > SLOT_ERROR_TRUNCATE_SIGMA * rms else "slot_error_rms_rad")
+    encoders = []
+    if any(x != "baseline" for x in cfg["controllers"]):
+        encoders.append(("edc", cfg["edc"]["ppr"]))
+    if "baseline" in cfg["controllers"]:
+        encoders.append(("baseline", cfg["baseline"]["ppr"]))
+    for which, ppr in encoders:
+        dth = 2 * math.pi / ppr
+        if bound >= 0.25 * dth:
+            raise ConfigError(blame, f"errors up to {bound:g} rad (3 rms + eccentricity) are not "
+                                     f"below Δθ/4 = {0.25 * dth:g} rad of the {which} encoder "
+                                     f"({ppr} PPR)")
+    if "baseline" in cfg["controllers"] and bound > 0:
+        # simulate_timedriven checks at most two pulses per sub-step (at 1.5 ω_r).
+        b = cfg["baseline"]
+        dth = 2 * math.pi / b["ppr"]
+        w_max = cfg["speed_rad_s"]["support"][1]
+        if 1.5 * w_max * b["sample_period_s"] / b["substeps"] >= 2.0 * (dth - 2.0 * bound):
+            need = math.floor(1.5 * w_max * b["sample_period_s"] / (2.0 * (dth - 2.0 * bound))) + 1
+            raise ConfigError(c.key("baseline.substeps"),
+                              f"{b['substeps']} is too few with slot errors: a sub-step at 1.5 × "
+                              f"{w_max:g} rad/s must cover less than two pulse distances; use "
+                              f"substeps >= {need}")
+    return out
+
+
 def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
     """Check a ``[montecarlo]`` table and return it normalised (defaults filled, JSON-able).
 
@@ -512,10 +567,28 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         # observer_position_gain, observer_velocity_gain_per_s, kp_V_per_rad,
         # kd_V_s_per_rad: default ObserverPD.design on the nominal motor
 
+        [montecarlo.encoder]         # optional: static encoder slot errors per scenario
+        slot_error_rms_rad = 0.002   # ε_j = rms·z_j + a·sin(2πj/PPR + φ), z_j ~ N(0, 1)
+        eccentricity_rad = 0.001     #   truncated at ±3; a = eccentricity_rad
+        eccentricity_phase_rad = "random"   # φ [rad], or "random": uniform in [0, 2π)
+                                     # per scenario. Each encoder (edc.ppr, baseline.ppr)
+                                     # gets its own draws; 3·rms + a must stay below Δθ/4.
+                                     # Absent: ideal encoders (the fast path, unchanged).
+
     **Windows.** The event-driven window is a fixed *angle* (a fixed amount of paper): the
     pulses that pass in ``settle_s`` and ``print_s`` at ``window_speed_rad_s`` (default the
     highest speed, so every scenario prints for at least ``print_s``). The baseline's
     window is ``settle_s`` and ``print_s`` of time. Both agree at ``window_speed_rad_s``.
+
+    **Encoder slot errors.** With ``[montecarlo.encoder]``, scenario ``i`` draws its own
+    static ε per encoder (from ``fold_in`` streams tagged ``encoder.edc.*`` and
+    ``encoder.baseline.*``); pulse k of the event-driven loop sits at
+    kΔθ + ε_(k mod PPR) − ε_0 (:func:`edcjax.simulate`), pulse n of the baseline at
+    nΔθ + ε_(n mod PPR) (:func:`edcjax.timedriven.simulate_timedriven`). The table gains
+    ``slot_error_rms_rad``, ``slot_error_max_abs_rad``, ``eccentricity_phase_rad`` (the
+    event-driven encoder) and the same with a ``baseline_`` prefix. Only ``kind =
+    "montecarlo"`` simulates them (``tune`` and ``worstcase`` refuse the table), and
+    :func:`scenario_spec` leaves them out (the scipy reference has no slot errors).
     """
     c = Checker(table, prefix)
     n = c.int("n_scenarios", required=True, ge=1)
@@ -581,6 +654,9 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
     cfg["sheets"] = _validate_sheets(c, "sheets", speed_support)
     cfg["edc"] = _validate_edc(c, "edc")
     cfg["baseline"] = _validate_baseline(c, "baseline", nominal)
+    encoder = _validate_encoder(c, "encoder", cfg)
+    if encoder is not None:  # absent: no key at all, so the sweep hash of older configs stays
+        cfg["encoder"] = encoder
 
     edges = c.floats("speed_bin_edges_rad_s")
     nbins = c.int("n_speed_bins", 6, ge=1, le=1000)
@@ -648,6 +724,13 @@ class MonteCarloSpace:
             nu, amp = np.zeros(0), np.zeros(0)
         self.freq_rad_per_rad: tuple[float, ...] = tuple(float(v) for v in nu)
         self.base_amplitude_Nm = amp
+        enc = c.get("encoder")
+        self.slot_errors: bool = enc is not None and (
+            enc["slot_error_rms_rad"] > 0 or enc["eccentricity_rad"] > 0)
+        """Whether the simulators get drawn slot errors (else the ideal-encoder fast path)."""
+        self.parameter_columns: tuple[str, ...] = PARAMETER_COLUMNS + (
+            SLOT_ERROR_COLUMNS if enc is not None else ())
+        """The sampled-parameter columns of this space's per-scenario table."""
         self._generators: dict = {}
 
     @classmethod
@@ -904,7 +987,34 @@ def _sample_one(cfg: dict, base_amp, base_key, i, dtype):
         z = jnp.zeros((), dtype)
         p.update(spectrum_scale=z, amplitude_Nm=jnp.zeros((0,), dtype),
                  phase_rad=jnp.zeros((0,), dtype), spectrum_rms_Nm=z)
+    enc = cfg.get("encoder")
+    if enc is not None:
+        # Two encoders, two independent streams (tags encoder.edc.*, encoder.baseline.*).
+        for prefix, which in (("", "edc"), ("baseline_", "baseline")):
+            eps, phase = _slot_errors(enc, cfg[which]["ppr"], lambda n, w=which: k(f"encoder.{w}.{n}"),
+                                      dtype)
+            p[prefix + "slot_errors_rad"] = eps
+            p[prefix + "slot_error_rms_rad"] = jnp.sqrt(jnp.mean(eps * eps))
+            p[prefix + "slot_error_max_abs_rad"] = jnp.max(jnp.abs(eps))
+            p[prefix + "eccentricity_phase_rad"] = phase
     return p
+
+
+def _slot_errors(enc: dict, ppr: int, key, dtype):
+    """(ε (PPR,), φ): ε_j = rms·z_j + a·sin(2πj/PPR + φ), z_j ~ N(0, 1) truncated at ±3."""
+    rms, ecc, phase = enc["slot_error_rms_rad"], enc["eccentricity_rad"], enc["eccentricity_phase_rad"]
+    eps = jnp.zeros((ppr,), dtype)
+    if rms > 0:
+        t = SLOT_ERROR_TRUNCATE_SIGMA
+        eps = rms * jax.random.truncated_normal(key("slot_errors_rad"), -t, t, (ppr,), dtype)
+    if ecc > 0:
+        phi = (jax.random.uniform(key("eccentricity_phase_rad"), (), dtype, 0.0, 2.0 * math.pi)
+               if phase == "random" else jnp.asarray(phase, dtype))
+        j = jnp.arange(ppr, dtype=dtype)
+        eps = eps + ecc * jnp.sin((2.0 * math.pi / ppr) * j + phi)
+    else:
+        phi = jnp.zeros((), dtype)  # no eccentricity: its phase is moot
+    return eps, phi
 
 
 def _generator(space: MonteCarloSpace, controllers: tuple[str, ...]):
@@ -1056,7 +1166,13 @@ def scenario(space: MonteCarloSpace, i: int, controller: str = "Hc2"):
 def scenario_spec(space: MonteCarloSpace, i: int) -> dict:
     """Scenario ``i`` as a spec dict for :meth:`Scenario.from_spec` and the scipy reference
     (:func:`edcjax.reference.simulate_reference`), with controller H_c2 and the event-driven
-    window of the sweep. The feed-forward is the nominal motor's K_ff."""
+    window of the sweep. The feed-forward is the nominal motor's K_ff.
+
+    Encoder slot errors (``[montecarlo.encoder]``) are *not* in the spec: neither the
+    scenario schema (``encoder`` has only ``ppr``) nor the scipy reference
+    (:mod:`edcjax.reference`) model them. The scenario's drawn ε are
+    ``sample_parameters(space, [i])["slot_errors_rad"][0]`` (deterministic by id), to be
+    passed as ``simulate(..., slot_errors_rad=...)``."""
     p = sample_parameters(space, [i])
     cfg = space.config
     speed = float(p["speed_rad_s"][0])
@@ -1090,27 +1206,41 @@ def scenario_spec(space: MonteCarloSpace, i: int) -> dict:
 
 
 # =========================================================================== running
-def _simulate(space: MonteCarloSpace, sc, controller: str, trace: bool):
-    """Dispatch one padded batch (asynchronously); returns the result pytree."""
+def _slot_errors_of(space: MonteCarloSpace, p: dict, controller: str):
+    """The drawn per-scenario slot errors (batch, PPR) for ``controller``'s encoder, or None
+    (no ``[montecarlo.encoder]`` or only zero errors: the ideal-encoder path)."""
+    if not space.slot_errors:
+        return None
+    return p["baseline_slot_errors_rad" if controller == "baseline" else "slot_errors_rad"]
+
+
+def _simulate(space: MonteCarloSpace, sc, controller: str, trace: bool, slot_errors_rad=None):
+    """Dispatch one padded batch (asynchronously); returns the result pytree.
+
+    ``slot_errors_rad``: None, or (batch, PPR) per-scenario encoder slot errors."""
     from .sharding import shard_batch
 
     sim = space.config["simulation"]
+    kw = {} if slot_errors_rad is None else {"slot_errors_rad": slot_errors_rad}
     if controller == "baseline":
         from .timedriven import simulate_timedriven
 
         b = space.config["baseline"]
         n, settle = space.baseline_window
-        sc, _ = shard_batch(sc, int(jnp.shape(sc.initial_speed_rad_s)[0]))
+        n_batch = int(jnp.shape(sc.initial_speed_rad_s)[0])
+        sc, _ = shard_batch(sc, n_batch)
+        if slot_errors_rad is not None:
+            kw["slot_errors_rad"], _ = shard_batch(slot_errors_rad, n_batch)
         return simulate_timedriven(
             sc, n_samples=n, settle_samples=settle, substeps=b["substeps"],
             timer_resolution_s=b["timer_resolution_s"], trace=trace,
-            min_speed_fraction=sim["min_speed_fraction"],
+            min_speed_fraction=sim["min_speed_fraction"], **kw,
         )
     from .spatial import simulate
 
     n, settle = space.edc_window
     return simulate(sc, n_pulses=n, settle_pulses=settle, substeps=space.config["edc"]["substeps"],
-                    trace=trace, min_speed_fraction=sim["min_speed_fraction"])
+                    trace=trace, min_speed_fraction=sim["min_speed_fraction"], **kw)
 
 
 def _check_x64(space: MonteCarloSpace) -> None:
@@ -1137,8 +1267,8 @@ def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool =
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     _check_ids(space, ids)
     size = _padded_size(ids.size, 1)
-    _, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, size)))
-    res = _simulate(space, scs[controller], controller, trace)
+    p, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, size)))
+    res = _simulate(space, scs[controller], controller, trace, _slot_errors_of(space, p, controller))
     res = jax.tree.map(lambda x: x[: ids.size], res)
     return jax.tree.map(lambda x: x[0], res) if single else res
 
@@ -1161,6 +1291,14 @@ _SUMMARY_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz"
 PARAMETER_COLUMNS = ("speed_rad_s", *MOTOR_KEYS, "load_Nm", "sheet_torque_Nm", "first_sheet_rad",
                      "spectrum_scale", "spectrum_rms_Nm", "injected")
 """Sampled parameters in the per-scenario table (the phases are reproducible by id)."""
+SLOT_ERROR_COLUMNS = ("slot_error_rms_rad", "slot_error_max_abs_rad", "eccentricity_phase_rad",
+                      "baseline_slot_error_rms_rad", "baseline_slot_error_max_abs_rad",
+                      "baseline_eccentricity_phase_rad")
+"""Added after :data:`PARAMETER_COLUMNS` when the space has ``[montecarlo.encoder]``: the
+realised rms and max |ε| of each scenario's drawn slot errors and the eccentricity phase,
+for the event-driven encoder and (``baseline_``) the baseline's. The ε themselves are
+reproducible by id (:func:`sample_parameters`: ``slot_errors_rad``,
+``baseline_slot_errors_rad``)."""
 
 
 _FLOAT_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "u_min_V", "u_max_V")
@@ -1179,7 +1317,7 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
 
     cols: dict[str, Any] = {"id": np.repeat(ids.astype(np.int64), C),
                             "controller": np.tile(np.asarray(names, dtype=object), n)}
-    for k in PARAMETER_COLUMNS:
+    for k in space.parameter_columns:
         v = np.asarray(params[k])[:n]
         cols[k] = np.repeat(v if k == "injected" else v.astype(np.float64), C)
     for k in _FLOAT_COLUMNS:
@@ -1198,7 +1336,8 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
 def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
     size = _padded_size(ids.size, space.chunk_size)
     p, scs = _generator(space, space.controllers)(_device_ids(_pad_ids(ids, size)))
-    results = {name: _simulate(space, scs[name], name, False) for name in space.controllers}
+    results = {name: _simulate(space, scs[name], name, False, _slot_errors_of(space, p, name))
+               for name in space.controllers}
     return ids, p, results
 
 
@@ -1482,5 +1621,5 @@ def worst_ids(table, controller: str, k: int) -> list[int]:
     return [int(i) for i in t.nlargest(k, "deviation_rad", keep="first")["id"]]
 
 
-__all__ += ["PARAMETER_COLUMNS", "frequency_grid", "psd_Nm2_per_rad_per_rad",
+__all__ += ["PARAMETER_COLUMNS", "SLOT_ERROR_COLUMNS", "frequency_grid", "psd_Nm2_per_rad_per_rad",
             "spectrum_amplitudes_Nm", "worst_ids"]

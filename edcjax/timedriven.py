@@ -527,7 +527,10 @@ def _simulate_one(sc: Scenario, dyn: dict, st: _Static):
 def _simulate_jit(scenario, dyn, *, st, batched):
     fn = functools.partial(_simulate_one, st=st)
     if batched:
-        return jax.vmap(fn, in_axes=(0, None))(scenario, dyn)
+        # Per-scenario slot errors (batch, PPR) are mapped with the scenario; everything
+        # else in dyn is shared by the batch.
+        axes = {k: 0 if k == "slot_errors_rad" and jnp.ndim(v) == 2 else None for k, v in dyn.items()}
+        return jax.vmap(fn, in_axes=(0, axes))(scenario, dyn)
     return fn(scenario, dyn)
 
 
@@ -585,7 +588,9 @@ def simulate_timedriven(
         pwm_substeps: RK4 sub-steps per piece of a PWM period (switched model); default
             enough for h ≤ L/(4R).
         slot_errors_rad: per-slot angular errors ε_j (shape (PPR,)): pulse n occurs at
-            θ = nΔθ + ε_{n mod PPR}; the observer assumes nΔθ. Static per encoder.
+            θ = nΔθ + ε_{n mod PPR}; the observer assumes nΔθ. Static per encoder. For a
+            batched scenario also shape (batch, PPR): one encoder per scenario (row i for
+            scenario i), as the Monte Carlo sweep draws them.
         missed_pulse_probability: each pulse is missed (not counted, not stamped) with
             this probability, drawn from ``missed_pulse_seed`` by pulse index.
         missed_slots: boolean mask (PPR,): these slots never produce a pulse.
@@ -664,11 +669,19 @@ def simulate_timedriven(
     dth = 2.0 * math.pi / ppr
     if slot_errors_rad is not None:
         eps = np.asarray(slot_errors_rad, dtype=float)
-        if eps.shape != (ppr,):
+        if jnp.ndim(scenario.initial_speed_rad_s) > 0 and eps.ndim == 2:
+            n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0])
+            if eps.shape != (n_batch, ppr):
+                raise ValueError(f"encoder.slot_errors_rad must have shape ({ppr},) or (batch, {ppr}) = "
+                                 f"({n_batch}, {ppr}) (one encoder per scenario), got {eps.shape}")
+        elif eps.shape != (ppr,):
             raise ValueError(f"encoder.slot_errors_rad must have shape ({ppr},) (one per slot), got {eps.shape}")
         if not np.all(np.isfinite(eps)) or np.max(np.abs(eps)) >= 0.25 * dth:
             raise ValueError(f"encoder.slot_errors_rad must be finite and below Δθ/4 = {0.25 * dth:g} rad in magnitude")
-        dyn["slot_errors_rad"] = jnp.asarray(eps)
+        # Keep a device array where it is (a sharded batch stays sharded); the check above
+        # only needed its values.
+        dyn["slot_errors_rad"] = (slot_errors_rad if isinstance(slot_errors_rad, jax.Array)
+                                  else jnp.asarray(eps))
     missed = False
     p = float(missed_pulse_probability)
     if not (math.isfinite(p) and 0.0 <= p < 1.0):

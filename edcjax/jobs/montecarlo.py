@@ -53,7 +53,14 @@ def validate_space(config: dict, top_level) -> tuple[str, dict]:
     title = check_top_level(config, top_level)
     if "montecarlo" not in config:
         raise ConfigError("montecarlo", "is required (the scenario space)")
-    return title, mc.validate_config(config["montecarlo"])
+    space = mc.validate_config(config["montecarlo"])
+    kind = config.get("kind")
+    if "encoder" in space and kind != "montecarlo":
+        # tune and worstcase build their losses from the scenarios alone: they would
+        # silently run with ideal encoders.
+        raise ConfigError("montecarlo.encoder", f'slot errors are simulated by kind = "montecarlo" '
+                                                f"only; kind = {kind!r} would ignore them: remove it")
+    return title, space
 
 
 def resume_requested(cfg: dict) -> bool:
@@ -106,7 +113,7 @@ def _run_rerun(space, out: Output, sid: int) -> None:
         atomic_write_text(out.root / "traces" / f"rerun_{sid}_{name}.csv", frame.to_csv(index=False))
         s = res.summary
         row = {"id": sid, "controller": name}
-        row.update({k: float(np.asarray(params[k])[0]) for k in mc.PARAMETER_COLUMNS if k != "injected"})
+        row.update({k: float(np.asarray(params[k])[0]) for k in space.parameter_columns if k != "injected"})
         row.update(deviation_rad=float(s.deviation_rad), mean_position_error_rad=float(
             s.mean_position_error_rad), update_rate_Hz=float(s.update_rate_Hz), status=int(s.status))
         rows.append(row)
@@ -225,6 +232,16 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         f"the first {settle_b} settling. Plant = nominal motor perturbed; K_ff and the "
         "observer model use the nominal motor.\n"
     )
+    if "encoder" in c:
+        e = c["encoder"]
+        ph = e["eccentricity_phase_rad"]
+        out.text(
+            f"Encoder slot errors drawn per scenario and encoder (static): rms "
+            f"{e['slot_error_rms_rad']:g} rad (normal, truncated at ±3σ) plus eccentricity "
+            f"{e['eccentricity_rad']:g} rad at phase {ph if ph == 'random' else f'{ph:g} rad'}; "
+            f"event-driven encoder {c['edc']['ppr']} PPR, baseline encoder {c['baseline']['ppr']} "
+            "PPR. Realised per scenario: columns slot_error_rms_rad, baseline_slot_error_rms_rad.\n"
+        )
     out.table(
         "aggregates", agg,
         f"Per controller × speed bin: deviation quantiles over the VALID scenarios "
@@ -247,6 +264,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         worst = pd.concat(worst_rows, ignore_index=True)
         cols = ["controller", "id", "speed_rad_s", "deviation_rad", "mean_position_error_rad",
                 "load_Nm", "sheet_torque_Nm", "inertia_kgm2", "resistance_ohm", "cpu_load_pct"]
+        if "encoder" in c:
+            cols += ["slot_error_rms_rad", "baseline_slot_error_rms_rad"]
         out.table("worst", worst[cols], f"The {c['worst_k']} valid scenarios with the largest "
                                         "deviation per controller (full traces in traces/; "
                                         "re-run one with montecarlo.rerun_id = ID).")
