@@ -326,11 +326,11 @@ def validate_scenario_spec(config: dict) -> dict:
         pitch = speed * 60.0 / entry["pages_per_min"]
         if entry["entry_width_rad"] > entry["nip_length_rad"]:
             raise ConfigError(sc.key("entry_width_rad"), "must not exceed nip_length_rad")
-        if entry["nip_length_rad"] + entry["exit_width_rad"] > pitch:
+        if entry["nip_length_rad"] + entry["exit_width_rad"] >= pitch:
             raise ConfigError(
                 sc.key("nip_length_rad"),
                 f"nip_length_rad + exit_width_rad = {entry['nip_length_rad'] + entry['exit_width_rad']:.4g}"
-                f" exceeds the sheet pitch {pitch:.4g} rad (= speed_rad_s · 60 / pages_per_min)",
+                f" is not below the sheet pitch {pitch:.4g} rad (= speed_rad_s · 60 / pages_per_min)",
             )
         sc.reject_unknown()
         dist["sheets"].append(entry)

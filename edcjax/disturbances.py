@@ -164,6 +164,16 @@ class Disturbance(eqx.Module):
             if speed_rad_s is None:
                 raise ValueError("disturbance.sheets needs the reference speed for the pitch")
             pitch = speed_rad_s * 60.0 / sh["pages_per_min"]
+            # A sheet must be fully in the nip before its trailing edge arrives, and must
+            # have left before the next one enters (the streamed evaluation parks the phase
+            # in that torque-free gap before the first sheet).
+            if sh["entry_width_rad"] > sh["nip_length_rad"]:
+                raise ValueError("disturbance.sheets: entry_width_rad must not exceed nip_length_rad")
+            if sh["nip_length_rad"] + sh["exit_width_rad"] >= pitch:
+                raise ValueError(
+                    f"disturbance.sheets: nip_length_rad + exit_width_rad = "
+                    f"{sh['nip_length_rad'] + sh['exit_width_rad']:.4g} is not below the sheet pitch "
+                    f"{pitch:.4g} rad (a sheet must have left before the next one enters)")
             cols["torque"].append(sh["torque_Nm"])
             cols["pitch"].append(pitch)
             cols["length"].append(sh["nip_length_rad"])
@@ -222,8 +232,17 @@ class Disturbance(eqx.Module):
         w_in, w_out, torque = cast(sh.entry_width_rad), cast(sh.exit_width_rad), cast(sh.torque_Nm)
         rel0 = -cast(sh.first_sheet_rad)  # θ_0 − θ_first, θ_0 = 0
         inv_pitch = 1.0 / pitch
-        phi0 = rel0 - pitch * jnp.floor(rel0 * inv_pitch)
-        state0 = (amp * jnp.sin(phase), amp * jnp.cos(phase), rel0, phi0)
+        inv_w_in, inv_w_out = 1.0 / w_in, 1.0 / w_out
+        gap_start = length + w_out  # the torque is zero on [gap_start, pitch)
+
+        def carried_phase(rel, phi):
+            # Before the first sheet (rel < 0) the phase is parked in the torque-free gap
+            # just before a sheet entry (pitch + rel, or gap_start while further away), so
+            # values needs no per-point "has the first sheet come" test.
+            return jnp.where(rel < 0.0, jnp.maximum(pitch + rel, gap_start), phi)
+
+        wrap0 = rel0 - pitch * jnp.floor(rel0 * inv_pitch)
+        state0 = (amp * jnp.sin(phase), amp * jnp.cos(phase), rel0, carried_phase(rel0, wrap0))
         load = cast(self.load_Nm)
         n_sines = int(nu.shape[-1])
 
@@ -235,9 +254,9 @@ class Disturbance(eqx.Module):
             for i, shape in enumerate(sh.edge_shape):
                 p = phi[i] + off
                 p = p - pitch[i] * jnp.floor(p * inv_pitch[i])  # wrap into [0, pitch)
-                bump = edge_ramp(p / w_in[i], shape) * (
-                    1.0 - edge_ramp((p - length[i]) / w_out[i], shape))
-                total = total + jnp.where(rel[i] + off >= 0.0, torque[i] * bump, 0.0)
+                bump = edge_ramp(p * inv_w_in[i], shape) * (
+                    1.0 - edge_ramp((p - length[i]) * inv_w_out[i], shape))
+                total = total + torque[i] * bump
             return total
 
         def advance(state):
@@ -245,7 +264,8 @@ class Disturbance(eqx.Module):
             a_sin, a_cos = a_sin * rot_c + a_cos * rot_s, a_cos * rot_c - a_sin * rot_s
             phi = phi + dth
             phi = phi - pitch * jnp.floor(phi * inv_pitch)
-            return a_sin, a_cos, rel + dth, phi
+            rel = rel + dth
+            return a_sin, a_cos, rel, carried_phase(rel, phi)
 
         return state0, values, advance
 
