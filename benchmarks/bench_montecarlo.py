@@ -10,9 +10,12 @@ The space: H_c2 at 388 rad/s (1 PPR), 2 s of settling and 5 s of printing (433 p
 ``--sines`` sinusoids (a peak at 8.0e-3 rad⁻¹ plus 1/f) and random sheets at 80
 pages/min. It reports
 
-- the **bare** rate: :func:`edcjax.simulate` alone on one pre-generated chunk (the median
-  of 10 runs after compilation, measured before and after the sweep because the machine
-  may be shared; the ratio uses their mean), in scenarios per second;
+- the **bare** rate: the core simulator alone (``montecarlo._simulate``, i.e.
+  :func:`edcjax.simulate` on the sweep's shapes and shardings) on one pre-generated chunk,
+  dispatched back to back as the sweep dispatches its chunks (up to 20 times, one wait at
+  the end), measured before and after the sweep because the machine may be shared; the
+  ratio uses their mean. Counted per real scenario (the chunk's padding is overhead the
+  sweep pays too), in scenarios per second;
 - the **sweep**: :func:`edcjax.montecarlo.run_sweep` over all ``--n`` scenarios
   (generation on the device, chunking, sharding, per-chunk Parquet files, table
   collection), wall time and scenarios per second, and its ratio to the bare rate;
@@ -102,20 +105,23 @@ def main() -> None:
     ids_dev = mc._device_ids(mc._pad_ids(ids, mc._padded_size(ids.size, space.chunk_size)))
     _, chunk_sc = mc._generator(space, space.controllers)(ids_dev)
 
-    def bare_rates(repeats=10):
+    def bare_rates(n_chunks=None):
+        """The core simulator alone, pipelined as the sweep is: the same pre-generated chunk
+        dispatched back to back ``n_chunks`` times (asynchronously), then one wait."""
+        n_chunks = n_chunks or min(space.n_chunks, 20)
         out = {}
         for name, sc in chunk_sc.items():
             t0 = time.perf_counter()
             jax.block_until_ready(mc._simulate(space, sc, name, False))
             first_s = time.perf_counter() - t0
-            runs = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(mc._simulate(space, sc, name, False))
-                runs.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            for _ in range(n_chunks):
+                r = mc._simulate(space, sc, name, False)
+            jax.block_until_ready(r)
+            per_chunk = (time.perf_counter() - t0) / n_chunks
             batch = int(np.shape(sc.initial_speed_rad_s)[0])
-            out[name] = {"batch": batch, "first_call_s": first_s, "median_s": float(np.median(runs)),
-                         "scenarios_per_s": batch / float(np.median(runs))}
+            out[name] = {"batch": batch, "first_call_s": first_s, "per_chunk_s": per_chunk,
+                         "chunks_timed": n_chunks, "scenarios_per_s": space.chunk_size / per_chunk}
         return out, 1.0 / sum(1.0 / b["scenarios_per_s"] for b in out.values())  # ids/s, all ctrls
 
     bare, bare_rate_before = bare_rates()

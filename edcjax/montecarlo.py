@@ -1304,6 +1304,40 @@ reproducible by id (:func:`sample_parameters`: ``slot_errors_rad``,
 _FLOAT_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "u_min_V", "u_max_V")
 
 
+@jax.jit
+def _pack(tree):
+    """The leaves of ``tree`` (each with the batch axis first) as one (batch, k) float64
+    (or float32) matrix and one (batch, m) int32 matrix, in leaf order."""
+    leaves = [x.reshape(x.shape[0], -1) for x in jax.tree.leaves(tree)]
+    floats = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    ints = [x.astype(jnp.int32) for x in leaves if not jnp.issubdtype(x.dtype, jnp.floating)]
+    dtype = jnp.result_type(*floats) if floats else jnp.float32
+    n = leaves[0].shape[0]
+    return (jnp.concatenate([x.astype(dtype) for x in floats], axis=1) if floats else jnp.zeros((n, 0), dtype),
+            jnp.concatenate(ints, axis=1) if ints else jnp.zeros((n, 0), jnp.int32))
+
+
+def _to_host(*trees):
+    """Host (numpy) copies of pytrees of batched device arrays, in two transfers."""
+    leaves, treedef = jax.tree.flatten(trees)
+    f_mat, i_mat = jax.device_get(_pack(leaves))
+    out, fi, ii = [], 0, 0
+    for x in leaves:
+        width = int(np.prod(x.shape[1:], dtype=np.int64))
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            out.append(f_mat[:, fi:fi + width].astype(x.dtype).reshape(x.shape)); fi += width
+        else:
+            out.append(i_mat[:, ii:ii + width].astype(x.dtype).reshape(x.shape)); ii += width
+    return jax.tree.unflatten(treedef, out)
+
+
+class _Host:
+    """A host copy of a result's summary, with the attribute access of the result."""
+
+    def __init__(self, summary):
+        self.summary = summary
+
+
 def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
     """The per-scenario rows of one chunk as a pyarrow Table (id-major: row k·C + c is id
     k with the c-th configured controller)."""
@@ -1311,6 +1345,11 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
 
     n, names = ids.size, space.controllers
     C = len(names)
+    # Everything the rows need leaves the device as two packed arrays: a transfer per
+    # summary field costs a synchronisation each (4–5 ms per chunk of 1024, measured),
+    # host time that a 2-core machine takes from the simulation.
+    params, summaries = _to_host(params, {c: results[c].summary for c in names})
+    results = {c: _Host(summaries[c]) for c in names}
 
     def per_controller(get):  # (n, C) → id-major column
         return np.stack([np.asarray(get(name))[:n] for name in names], axis=1).reshape(-1)
@@ -1506,6 +1545,7 @@ def run_sweep(
     # so the host work overlaps the device work; at most two chunks are alive. (A writer
     # thread measured no faster: on a busy CPU the host work competes with XLA anyway.)
     pending = None
+    written: dict = {}  # this run's chunk tables, kept for the final table (no read-back)
     try:
         for j in range(len(todo) + 1):
             nxt = None
@@ -1513,7 +1553,8 @@ def run_sweep(
                 nxt = (todo[j], _dispatch_chunk(space, chunk_ids(space, todo[j])))
             if pending is not None:
                 ch, (ids, p, results) = pending
-                _write_parquet(_chunk_path(directory, ch), _rows(space, ids, p, results))
+                written[ch] = _rows(space, ids, p, results)
+                _write_parquet(_chunk_path(directory, ch), written[ch])
                 computed.append(ch)
                 n_computed += ids.size
                 bar.update(ids.size)
@@ -1525,7 +1566,7 @@ def run_sweep(
     run_s = time.perf_counter() - t_run
     _barrier("edcjax.montecarlo.finished")
     missing = [ch for ch in range(space.n_chunks) if not _chunk_path(directory, ch).exists()]
-    table = collect(space, directory) if not missing and pi == 0 else None
+    table = collect(space, directory, in_memory=written) if not missing and pi == 0 else None
     return SweepResult(
         table=table, chunks_computed=computed, chunks_reused=reused,
         wall_s=time.perf_counter() - t0,
@@ -1534,18 +1575,24 @@ def run_sweep(
     )
 
 
-def collect(space: MonteCarloSpace, directory: str | Path):
+def collect(space: MonteCarloSpace, directory: str | Path, *, in_memory: dict | None = None):
     """The per-scenario table from all chunk files (sorted by id, then controller order).
 
     Adds ``status_name``, ``status_message`` and ``passed`` (status ok and deviation within
     ``spec_deviation_rad``). Raises ``FileNotFoundError`` naming the first missing chunk.
+    ``in_memory`` maps chunk numbers to the tables :func:`run_sweep` has just written, so
+    they are not read back from disk (the files are there all the same).
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     directory = Path(directory)
+    in_memory = in_memory or {}
     frames = []
     for ch in range(space.n_chunks):
+        if ch in in_memory:
+            frames.append(in_memory[ch])
+            continue
         path = _chunk_path(directory, ch)
         if not path.exists():
             raise FileNotFoundError(f"missing chunk {ch} of {space.n_chunks}: {path}")
