@@ -14,6 +14,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .controllers import Controller, DiscreteTF, hc1, hc2
 from .disturbances import Disturbance
@@ -160,7 +161,19 @@ class Scenario(eqx.Module):
 
 def stack(scenarios: list[Scenario]) -> Scenario:
     """Stack scenarios of identical structure into one batched Scenario."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+    scenarios = list(scenarios)
+    leaves = [jax.tree.leaves(sc) for sc in scenarios]
+    if any(isinstance(x, jax.core.Tracer) for row in leaves for x in row):
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+    # Concrete leaves: one batched transfer to the host and a numpy stack per field
+    # (jnp.stack of 10,000 scalar device arrays took 18 s; this takes 4).
+    treedef = jax.tree.structure(scenarios[0])
+    for sc in scenarios[1:]:
+        if jax.tree.structure(sc) != treedef:
+            raise ValueError("stack: scenarios differ in structure (controller type, number of "
+                             "sines or sheet trains, PPR, edge shapes)")
+    host = jax.device_get(leaves)
+    return jax.tree.unflatten(treedef, [jnp.asarray(np.stack(col)) for col in zip(*host)])
 
 
 __all__ += ["stack"]
