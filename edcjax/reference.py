@@ -443,8 +443,17 @@ def simulate_reference(
     omega = omega0
     v_limit = ctrl.get("voltage_limit_V")
 
+    anti_windup = bool(ctrl.get("anti_windup", True))
+
     def clip(u):
-        return u if v_limit is None else min(max(u, -float(v_limit)), float(v_limit))
+        """The applied voltage; with anti-windup the controller's newest output v_n is
+        replaced by the one that was applied, sign · (u_applied − u_ff)."""
+        if v_limit is None:
+            return u
+        applied = min(max(u, -float(v_limit)), float(v_limit))
+        if anti_windup and applied != u:
+            v_hist[0] = sign * (applied - u_ff)
+        return applied
 
     u = clip(u_ff + sign * controller_step(0.0))
     u_old = u  # the voltage acting before pulse 0 (relevant with a delay)

@@ -176,6 +176,7 @@ def _simulate_one(
     timer_resolution_s: float = 0.0,
     inductance_H=None,
     voltage_limit_V=None,
+    anti_windup: bool = True,
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
@@ -245,8 +246,22 @@ def _simulate_one(
     else:
         control = functools.partial(_control_state_space, b, a, sign, uff, unit_s)
         hist0 = ((zero,) * max(n_e, n_v), ())
-    u0, e_hist0, v_hist0 = control(dt0, *hist0)
-    u0 = u0 if voltage_limit_V is None else jnp.clip(u0, -voltage_limit_V, voltage_limit_V)
+    def limit(u, e_h, v_h):
+        """Clip u to the supply; with anti-windup the controller remembers the *applied*
+        output: the direct form stores it as v_k, the state-space form corrects its state
+        by −a_i (v_applied − v), so an integrator (a pole at ẑ = 1) cannot wind up."""
+        if voltage_limit_V is None:
+            return u, e_h, v_h
+        u_clip = jnp.clip(u, -voltage_limit_V, voltage_limit_V)
+        if anti_windup:
+            dv = sign * (u_clip - u)  # v = sign (u − u_ff), sign = ±1
+            if realisation == "direct":
+                v_h = (v_h[0] + dv,) + tuple(v_h[1:]) if v_h else v_h
+            else:
+                e_h = tuple(s_ - a[i] * dv if i < a.shape[0] else s_ for i, s_ in enumerate(e_h))
+        return u_clip, e_h, v_h
+
+    u0, e_hist0, v_hist0 = limit(*control(dt0, *hist0))
 
     def integrate(dt, dw, u, xd, h_=h_, half=half, sixth=sixth):
         """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles."""
@@ -305,9 +320,6 @@ def _simulate_one(
             dw = dw + sixth * (a1 + 2.0 * (a2 + a3) + a4)
             cur = cur + sixth * (b1 + 2.0 * (b2 + b3) + b4)
         return dt - inv_wr * sixth * tau, dw, cur
-
-    def saturate(u):
-        return u if voltage_limit_V is None else jnp.clip(u, -voltage_limit_V, voltage_limit_V)
 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
     dist = sc.disturbance
@@ -395,10 +407,10 @@ def _simulate_one(
         u_new, e_new, v_new = control(dt_seen, e_hist, v_hist)
         cur = tuple(jnp.where(good, a_, b_) for a_, b_ in zip(cur_new, cur))
         if voltage_limit_V is not None:
-            # Supply limit: the applied voltage is clipped; H_c1/H_c2 have no integrator,
-            # so nothing winds up (a generic tf keeps its unclipped internal state).
+            # Supply limit: the applied voltage is clipped (H_c1/H_c2 have no integrator;
+            # a generic tf with one gets anti-windup, see limit()).
             n_sat = n_sat + (good & (jnp.abs(u_new) > voltage_limit_V)).astype(n_sat.dtype)
-            u_new = saturate(u_new)
+            u_new, e_new, v_new = limit(u_new, e_new, v_new)
         # The previous u is only needed while a delay keeps it acting into the next step;
         # without a delay it is not carried at all (a dead loop value still costs).
         u_prev = (u,) if delay is not None else ()
@@ -473,11 +485,12 @@ def _simulate_one(
 @functools.partial(
     jax.jit,
     static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
-                     "batched", "realisation", "timer_resolution_s", "voltage_limit_V"),
+                     "batched", "realisation", "timer_resolution_s", "voltage_limit_V",
+                     "anti_windup"),
 )
 def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses, settle_pulses,
                   substeps, trace, min_speed_fraction, batched, realisation, timer_resolution_s,
-                  voltage_limit_V):
+                  voltage_limit_V, anti_windup=True):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -490,6 +503,7 @@ def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses,
         timer_resolution_s=timer_resolution_s,
         inductance_H=inductance_H,
         voltage_limit_V=voltage_limit_V,
+        anti_windup=anti_windup,
     )
     if not batched:
         return fn(scenario, slot_errors_rad=slot_errors_rad)
@@ -513,6 +527,7 @@ def simulate(
     timer_resolution_s: float = 0.0,
     inductance_H: float | None = None,
     voltage_limit_V: float | None = None,
+    anti_windup: bool = True,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -543,6 +558,10 @@ def simulate(
             electrical time constant: h · R / (L ω_min) ≤ 2.5 is required.
         voltage_limit_V: supply limit; the applied voltage is clipped to ±limit and the
             summary reports the saturated fraction of pulses.
+        anti_windup: with a voltage limit, the controller keeps the applied (clipped)
+            output in its history, so a controller with an integrator does not wind up
+            (back-calculation for the realised difference equation). H_c1 and H_c2 have no
+            integrator and are unaffected.
 
     Returns:
         :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
@@ -636,6 +655,7 @@ def simulate(
         realisation=realisation,
         timer_resolution_s=timer_resolution_s,
         voltage_limit_V=voltage_limit_V,
+        anti_windup=bool(anti_windup),
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)

@@ -82,3 +82,33 @@ def test_bad_drive_arguments():
         edcjax.simulate(sc, n_pulses=10, inductance_H=1e-5, substeps=4)
     with pytest.raises(ValueError, match="voltage_limit_V must be > 0"):
         edcjax.simulate(sc, n_pulses=10, voltage_limit_V=0.0)
+
+
+@pytest.mark.parametrize("realisation", ["direct", "state_space"])
+def test_anti_windup_for_a_controller_with_an_integrator_matches_scipy(realisation):
+    # PD + a small integral action, H = [(kp+kd+ki) − (kp+2kd) ẑ⁻¹ + kd ẑ⁻²] / (1 − ẑ⁻¹):
+    # the pole at ẑ = 1 winds up while the supply clips the sheet's torque peak.
+    kp, kd, ki = 1.0, 12.0, 0.05
+    spec = _spec(n=260)
+    ctrl = {"type": "tf", "num": [kp + kd + ki, -(kp + 2 * kd), kd], "den": [1.0, -1.0, 0.0]}
+    config = {k: v for k, v in spec.items() if k in ("reference", "disturbance")}
+    config.update({"controller": ctrl,
+                   "simulation": {"n_pulses": 260, "settle_pulses": 50, "substeps": 16}})
+    spec = validate_scenario_spec(config)
+    spec["simulation"] = validate_simulation(config, spec)
+    free = _run(spec, realisation=realisation)
+    assert int(free.summary.status) == 0
+    lo, hi = float(free.summary.u_min_V), float(free.summary.u_max_V)
+    limit = lo + 0.7 * (hi - lo)
+    devs = {}
+    for aw in (True, False):
+        res = _run(spec, voltage_limit_V=limit, anti_windup=aw, realisation=realisation)
+        ref_spec = copy.deepcopy(spec)
+        ref_spec["controller"].update({"voltage_limit_V": limit, "anti_windup": aw})
+        ref = simulate_reference(ref_spec)
+        assert 0.02 < float(res.summary.saturated_fraction) < 0.9
+        np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad,
+                                   atol=1e-6)
+        devs[aw] = float(res.summary.deviation_rad)
+    # Without anti-windup the integrator overshoots after the clipped interval.
+    assert devs[True] < devs[False], devs
