@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -63,7 +65,8 @@ def random_scenario(rng):
                     phase_rad=rng.uniform(0, 2 * np.pi)),
                dict(amplitude_Nm=rng.uniform(0.0, 3e-4), freq_rad_per_rad=0.1,
                     phase_rad=rng.uniform(0, 2 * np.pi))],
-        sheets=[dict(pages_per_min=80, torque_Nm=rng.uniform(0.0, 5e-3), nip_length_rad=150.0,
+        sheets=[dict(pages_per_min=80, torque_Nm=rng.uniform(0.0, 5e-3),
+                     nip_length_rad=0.5 * speed * 60 / 80,  # half the sheet pitch
                      entry_width_rad=6.3, exit_width_rad=6.3,
                      first_sheet_rad=rng.uniform(0.0, 100.0))],
         speed_rad_s=speed)

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -88,7 +90,8 @@ def random_plants(rng, n):
             sines=[dict(amplitude_Nm=rng.uniform(0.0, 1e-3), freq_rad_per_rad=8e-3,
                         phase_rad=rng.uniform(0, 2 * np.pi))],
             sheets=[dict(pages_per_min=80, torque_Nm=rng.uniform(1e-3, 4e-3),
-                         nip_length_rad=150.0, entry_width_rad=6.3, exit_width_rad=6.3,
+                         nip_length_rad=0.5 * speed * 60 / 80,  # half the sheet pitch
+                         entry_width_rad=6.3, exit_width_rad=6.3,
                          first_sheet_rad=rng.uniform(0.0, 60.0))],
             speed_rad_s=speed)
         out.append((speed, motor, dist))
