@@ -11,6 +11,12 @@ through the scipy reference (edcjax.reference), and prints both rates, their rat
 JAX path's accuracy against scipy on the subsample. Ratios are measured in the same run.
 
 On a CPU it exposes one XLA host device per core (XLA_FLAGS) unless XLA_FLAGS is set.
+
+The module is also the scenario set of the benchmark suite (``benchmarks/suite.py``):
+:func:`random_specs` draws the spec dicts and :func:`batch_from_specs` turns them into one
+batched :class:`edcjax.Scenario` (vectorised; the same leaves as stacking
+``Scenario.from_spec`` per spec, which takes minutes at 100,000 scenarios). Importing it
+sets no environment variable and imports neither jax nor edcjax.
 """
 
 from __future__ import annotations
@@ -18,22 +24,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
+from pathlib import Path
 
-if "XLA_FLAGS" not in os.environ:
-    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+import numpy as np
 
-import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import edcjax  # noqa: E402
-from edcjax.reference import simulate_reference  # noqa: E402
+#: the controller, feed-forward and edge shape of every scenario of the set
+FEEDFORWARD_GAIN_V_S_PER_RAD = 0.029071
+EDGE_SHAPE = "quintic"
 
 
 def random_specs(n: int, seed: int, pulses: int, substeps: int) -> list[dict]:
+    """``n`` paper-like scenario specs (the spec dict of :meth:`edcjax.Scenario.from_spec` and
+    :func:`edcjax.reference.simulate_reference`). Prefix-stable: the first m specs of
+    ``random_specs(n, seed, ...)`` are ``random_specs(m, seed, ...)``."""
     rng = np.random.default_rng(seed)
     specs = []
     for _ in range(n):
@@ -44,21 +49,92 @@ def random_specs(n: int, seed: int, pulses: int, substeps: int) -> list[dict]:
                       "torque_constant_Nm_per_A": 0.028, "resistance_ohm": 1.0, "damping_Nms_per_rad": 3e-5},
             "encoder": {"ppr": 1},
             "reference": {"speed_rad_s": speed},
-            "controller": {"type": "Hc2", "kp": 1.0, "kd": 12.0, "feedforward_gain_V_s_per_rad": 0.029071},
+            "controller": {"type": "Hc2", "kp": 1.0, "kd": 12.0,
+                           "feedforward_gain_V_s_per_rad": FEEDFORWARD_GAIN_V_S_PER_RAD},
             "disturbance": {
                 "load_Nm": float(rng.uniform(0, 2e-3)),
                 "sine": [{"amplitude_Nm": float(rng.uniform(0, 1e-3)), "freq_rad_per_rad": 8e-3,
                           "phase_rad": float(rng.uniform(0, 2 * np.pi))}],
                 "sheets": [{"pages_per_min": 80.0, "torque_Nm": float(rng.uniform(0, 3e-3)),
                             "nip_length_rad": 0.5 * pitch, "entry_width_rad": 6.3, "exit_width_rad": 6.3,
-                            "first_sheet_rad": float(rng.uniform(0, 50)), "edge_shape": "quintic"}],
+                            "first_sheet_rad": float(rng.uniform(0, 50)), "edge_shape": EDGE_SHAPE}],
             },
             "simulation": {"n_pulses": pulses, "settle_pulses": pulses // 6, "substeps": substeps},
         })
     return specs
 
 
+def batch_from_specs(specs: list[dict]):
+    """One batched :class:`edcjax.Scenario` (leading axis = len(specs)) of :func:`random_specs`
+    specs, built column-wise in numpy.
+
+    The leaves equal ``edcjax.stack([Scenario.from_spec(s) for s in specs])`` (checked in
+    tests/test_bench_suite.py); only the structure :func:`random_specs` produces is accepted
+    (H_c2, 1 PPR, one sine, one sheet train, default unit/sign conventions, explicit K_ff).
+    """
+    import jax.numpy as jnp
+
+    from edcjax.controllers import ScheduledPD
+    from edcjax.disturbances import Disturbance, SheetTrain, Sinusoids
+    from edcjax.motor import MotorParams
+    from edcjax.scenario import ConstantSpeed, Scenario
+
+    if not specs:
+        raise ValueError("batch_from_specs needs at least one spec")
+    for s in specs:
+        c, d = s["controller"], s["disturbance"]
+        if (c.get("type") != "Hc2" or s.get("encoder", {}).get("ppr", 1) != 1
+                or len(d["sine"]) != 1 or len(d["sheets"]) != 1
+                or d["sheets"][0].get("edge_shape", "quintic") != EDGE_SHAPE
+                or any(k in c for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign"))
+                or "feedforward_gain_V_s_per_rad" not in c
+                or "initial_speed_rad_s" in s.get("simulation", {})):
+            raise ValueError("batch_from_specs takes random_specs() specs only; "
+                             "use edcjax.stack([Scenario.from_spec(s) ...]) for others")
+
+    def col(get):
+        return jnp.asarray(np.array([float(get(s)) for s in specs], dtype=np.float64))
+
+    def col2(get):
+        return col(get)[:, None]
+
+    speed = col(lambda s: s["reference"]["speed_rad_s"])
+    motor = MotorParams(
+        inertia_kgm2=col(lambda s: s["motor"]["inertia_kgm2"]),
+        torque_constant_Nm_per_A=col(lambda s: s["motor"]["torque_constant_Nm_per_A"]),
+        resistance_ohm=col(lambda s: s["motor"]["resistance_ohm"]),
+        damping_Nms_per_rad=col(lambda s: s["motor"]["damping_Nms_per_rad"]),
+    )
+    n = len(specs)
+    controller = ScheduledPD(
+        kp=col(lambda s: s["controller"]["kp"]), kd=col(lambda s: s["controller"]["kd"]),
+        gain_exponent=jnp.full((n,), 2.0, jnp.float64), kd_exponent=jnp.full((n,), 1.0, jnp.float64))
+    sine = lambda key: col2(lambda s: s["disturbance"]["sine"][0].get(key, 0.0))
+    sheet = lambda get: col2(lambda s: get(s["disturbance"]["sheets"][0]))
+    disturbance = Disturbance(
+        load_Nm=col(lambda s: s["disturbance"]["load_Nm"]),
+        sines=Sinusoids(sine("amplitude_Nm"), sine("freq_rad_per_rad"), sine("phase_rad")),
+        sheets=SheetTrain(
+            torque_Nm=sheet(lambda h: h["torque_Nm"]),
+            pitch_rad=speed[:, None] * 60.0 / sheet(lambda h: h["pages_per_min"]),
+            nip_length_rad=sheet(lambda h: h["nip_length_rad"]),
+            entry_width_rad=sheet(lambda h: h["entry_width_rad"]),
+            exit_width_rad=sheet(lambda h: h["exit_width_rad"]),
+            first_sheet_rad=sheet(lambda h: h.get("first_sheet_rad", 0.0)),
+            edge_shape=(EDGE_SHAPE,),
+        ),
+    )
+    return Scenario(
+        motor=motor, controller=controller, disturbance=disturbance,
+        reference=ConstantSpeed(speed),
+        feedforward_gain_V_s_per_rad=col(lambda s: s["controller"]["feedforward_gain_V_s_per_rad"]),
+        initial_speed_rad_s=speed, ppr=1,
+    )
+
+
 def timed(fn, repeats=3):
+    import jax
+
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn())
     first = time.perf_counter() - t0
@@ -80,8 +156,19 @@ def main():
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
     args = ap.parse_args()
 
+    if "XLA_FLAGS" not in os.environ:  # before jax is first imported
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's edcjax
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import edcjax
+    from edcjax.reference import simulate_reference
+
     specs = random_specs(args.n, args.seed, args.pulses, args.substeps)
-    batch = edcjax.stack([edcjax.Scenario.from_spec(s) for s in specs])
+    batch = batch_from_specs(specs)
     settle = args.pulses // 6
     steps = args.n * args.pulses
     results = {"n": args.n, "pulses": args.pulses, "substeps": args.substeps,
@@ -89,7 +176,7 @@ def main():
 
     for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
         b = batch.astype(dtype)
-        res, first, steady = timed(lambda: edcjax.simulate(
+        res, first, steady = timed(lambda b=b: edcjax.simulate(
             b, n_pulses=args.pulses, settle_pulses=settle, substeps=args.substeps, trace=False))
         results[name] = {"compile_and_first_run_s": first, "steady_s": steady,
                          "pulse_steps_per_s": steps / steady, "scenarios_per_s": args.n / steady,
@@ -103,7 +190,7 @@ def main():
     refs = [simulate_reference(specs[i]) for i in idx]
     ref_s = time.perf_counter() - t0
     ref_rate = args.ref_sample * args.pulses / ref_s
-    sub = edcjax.simulate(edcjax.stack([edcjax.Scenario.from_spec(specs[i]) for i in idx]),
+    sub = edcjax.simulate(batch_from_specs([specs[i] for i in idx]),
                           n_pulses=args.pulses, settle_pulses=settle, substeps=args.substeps)
     pos_err = max(float(np.max(np.abs(np.asarray(sub.trace.position_error_rad[j]) - r.position_error_rad)))
                   for j, r in enumerate(refs))

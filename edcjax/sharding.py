@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["batch_mesh", "shard_batch"]
+__all__ = ["batch_mesh", "shard_batch", "cpu_block_size", "CPU_BLOCK_PER_DEVICE"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -45,3 +45,20 @@ def shard_batch(tree, batch_size: int, devices=None):
         tree = jax.tree.map(_pad, tree)
     sharding = NamedSharding(batch_mesh(devices), PartitionSpec("batch"))
     return jax.device_put(tree, sharding), padded
+
+
+# Scenarios per device in one call of the simulator on a CPU. The loop's working set is a
+# few hundred arrays of batch length; above ~10^4 scenarios per device they fall out of the
+# caches and the rate halved (benchmarks/suite.py: 2.0e7 pulse-steps/s at 1,000 scenarios,
+# 9.4e6 at 100,000 in one call). 100,000 scenarios in blocks of 2,048 / 4,096 / 8,192 per
+# device (2 devices): 1.68e7 / 1.57e7 / 1.31e7 pulse-steps/s.
+CPU_BLOCK_PER_DEVICE = 2048
+
+
+def cpu_block_size(devices=None) -> int | None:
+    """The batch size of one simulator call on this platform: cache-sized blocks on a
+    CPU, None (the whole batch at once) on an accelerator, which wants the largest batch."""
+    devices = jax.local_devices() if devices is None else devices
+    if devices[0].platform != "cpu":
+        return None
+    return CPU_BLOCK_PER_DEVICE * len(devices)

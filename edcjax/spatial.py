@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .scenario import Scenario
-from .sharding import shard_batch
+from .sharding import cpu_block_size, shard_batch
 from .status import Status
 
 __all__ = ["simulate", "EDCResult", "EDCSummary", "EDCTrace"]
@@ -636,6 +636,25 @@ def simulate(
             raise ValueError("slot_errors_rad cannot be combined with delay_s yet")
     batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
     n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0]) if batched else 1
+    block = cpu_block_size()
+    if batched and block is not None and n_batch > block:
+        # Large batches on a CPU run as cache-sized blocks, dispatched back to back
+        # (asynchronously) and concatenated; the last block is padded to the same shape,
+        # so one compiled program serves them all.
+        per_row = slot_errors_rad is not None and np.ndim(slot_errors_rad) == 2
+        kw = dict(n_pulses=n_pulses, settle_pulses=settle_pulses, substeps=substeps, trace=trace,
+                  min_speed_fraction=min_speed_fraction, delay_s=delay_s, realisation=realisation,
+                  allow_delay_beyond_period=allow_delay_beyond_period,
+                  timer_resolution_s=timer_resolution_s, inductance_H=inductance_H,
+                  voltage_limit_V=voltage_limit_V, anti_windup=anti_windup)
+        parts = []
+        for start in range(0, n_batch, block):
+            idx = np.minimum(np.arange(start, start + block), n_batch - 1)
+            take = lambda x: jnp.asarray(x)[idx]  # noqa: E731
+            part = simulate(jax.tree.map(take, scenario),
+                            slot_errors_rad=take(slot_errors_rad) if per_row else slot_errors_rad, **kw)
+            parts.append(jax.tree.map(lambda x, n=min(block, n_batch - start): x[:n], part))
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
     if batched:
         # Spread the batch over every local device (a no-op with one device).
         scenario, padded = shard_batch(scenario, n_batch)

@@ -29,50 +29,21 @@ from edcjax.reference import simulate_reference
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "peers.py"
 
 
-def _load_peers():
-    name = "edcjax_bench_peers"
+def _load(name, path):
     if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, _PATH)
+        spec = importlib.util.spec_from_file_location(name, path)
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
         spec.loader.exec_module(mod)
     return sys.modules[name]
 
 
-peers = _load_peers()
+peers = _load("edcjax_bench_peers", _PATH)
+# bench_core sets XLA_FLAGS only in main(), so importing it leaves the session alone.
+random_specs = _load("edcjax_bench_core", _PATH.with_name("bench_core.py")).random_specs
 
 PULSES, SUBSTEPS = 600, 6
 SETTLE = PULSES // 6
-
-
-def random_specs(n, seed, pulses, substeps):
-    """A copy of benchmarks/bench_core.py ``random_specs`` (importing bench_core would set
-    XLA_FLAGS for the whole test session)."""
-    rng = np.random.default_rng(seed)
-    specs = []
-    for _ in range(n):
-        speed = float(rng.uniform(200, 500))
-        pitch = speed * 60 / 80
-        specs.append({
-            "motor": {"inertia_kgm2": 1.83e-4 * float(rng.uniform(0.8, 1.2)),
-                      "torque_constant_Nm_per_A": 0.028, "resistance_ohm": 1.0,
-                      "damping_Nms_per_rad": 3e-5},
-            "encoder": {"ppr": 1},
-            "reference": {"speed_rad_s": speed},
-            "controller": {"type": "Hc2", "kp": 1.0, "kd": 12.0,
-                           "feedforward_gain_V_s_per_rad": 0.029071},
-            "disturbance": {
-                "load_Nm": float(rng.uniform(0, 2e-3)),
-                "sine": [{"amplitude_Nm": float(rng.uniform(0, 1e-3)), "freq_rad_per_rad": 8e-3,
-                          "phase_rad": float(rng.uniform(0, 2 * np.pi))}],
-                "sheets": [{"pages_per_min": 80.0, "torque_Nm": float(rng.uniform(0, 3e-3)),
-                            "nip_length_rad": 0.5 * pitch, "entry_width_rad": 6.3,
-                            "exit_width_rad": 6.3, "first_sheet_rad": float(rng.uniform(0, 50)),
-                            "edge_shape": "quintic"}],
-            },
-            "simulation": {"n_pulses": pulses, "settle_pulses": pulses // 6, "substeps": substeps},
-        })
-    return specs
 
 
 def _max_diff(a, b):

@@ -188,3 +188,25 @@ def test_jit_and_grad_compose():
     assert np.isfinite(float(g))
     fd = (dev(12.0 + 1e-4) - dev(12.0 - 1e-4)) / 2e-4
     assert abs(float(g) - float(fd)) < 1e-4 * max(1.0, abs(float(fd)))
+
+
+def test_large_cpu_batches_run_in_cache_sized_blocks_with_the_same_results(monkeypatch):
+    import jax
+    import numpy as np
+
+    import edcjax
+    import edcjax.sharding as sharding
+
+    scs = [edcjax.Scenario.build(speed_rad_s=w, disturbance=edcjax.Disturbance.build(load_Nm=l))
+           for w, l in zip(np.linspace(250, 450, 21), np.linspace(0, 2e-3, 21))]
+    # one stalling scenario in the middle: its block neighbours must be unaffected
+    scs[10] = edcjax.Scenario.build(speed_rad_s=300.0, disturbance=edcjax.Disturbance.build(load_Nm=5.0))
+    batch = edcjax.stack(scs)
+    monkeypatch.setattr(sharding, "CPU_BLOCK_PER_DEVICE", 10_000)
+    whole = edcjax.simulate(batch, n_pulses=60, settle_pulses=20)
+    monkeypatch.setattr(sharding, "CPU_BLOCK_PER_DEVICE", 8 // jax.local_device_count() or 1)
+    blocks = edcjax.simulate(batch, n_pulses=60, settle_pulses=20)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocks)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+    assert int(blocks.summary.status[10]) != 0 and int(np.sum(np.asarray(blocks.summary.status) != 0)) == 1
