@@ -636,6 +636,12 @@ def simulate(
             raise ValueError("slot_errors_rad cannot be combined with delay_s yet")
     batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
     n_batch = int(jnp.shape(scenario.initial_speed_rad_s)[0]) if batched else 1
+    if slot_errors_rad is not None and np.ndim(slot_errors_rad) == 2:
+        if not batched or np.shape(slot_errors_rad)[0] != n_batch:
+            raise ValueError(
+                f"slot_errors_rad of shape {np.shape(slot_errors_rad)} needs a batch of "
+                f"{np.shape(slot_errors_rad)[0]} scenarios, got "
+                + (f"{n_batch}" if batched else "one unbatched scenario"))
     block = cpu_block_size()
     if batched and block is not None and n_batch > block:
         # Large batches on a CPU run as cache-sized blocks, dispatched back to back
@@ -647,6 +653,10 @@ def simulate(
                   allow_delay_beyond_period=allow_delay_beyond_period,
                   timer_resolution_s=timer_resolution_s, inductance_H=inductance_H,
                   voltage_limit_V=voltage_limit_V, anti_windup=anti_windup)
+        # Equal blocks (10,000 in blocks of 4,096 would compute 12,288 scenarios).
+        n_blocks = -(-n_batch // block)
+        unit = 8 * jax.local_device_count()
+        block = -(-(-(-n_batch // n_blocks)) // unit) * unit
         parts = []
         for start in range(0, n_batch, block):
             idx = np.minimum(np.arange(start, start + block), n_batch - 1)

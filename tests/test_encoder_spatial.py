@@ -86,3 +86,17 @@ def test_bad_encoder_arguments():
         edcjax.simulate(sc, n_pulses=10, slot_errors_rad=np.full(12, 0.3))
     with pytest.raises(ValueError, match="timer_resolution_s"):
         edcjax.simulate(sc, n_pulses=10, timer_resolution_s=-1.0)
+
+
+def test_per_scenario_slot_errors_must_match_the_batch():
+    import numpy as np
+    import pytest
+
+    import edcjax
+
+    one = edcjax.Scenario.build(speed_rad_s=388.0, ppr=4)
+    batch = edcjax.stack([one, one, one])
+    with pytest.raises(ValueError, match="needs a batch of 2 scenarios, got 3"):
+        edcjax.simulate(batch, n_pulses=8, slot_errors_rad=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="got one unbatched scenario"):
+        edcjax.simulate(one, n_pulses=8, slot_errors_rad=np.zeros((1, 4)))
