@@ -10,7 +10,8 @@ It builds N random paper-like scenarios (speeds 200–500 rad/s, mean load, a co
 through the scipy reference (edcjax.reference), and prints both rates, their ratio, and the
 JAX path's accuracy against scipy on the subsample. Ratios are measured in the same run.
 
-On a CPU it exposes one XLA host device per core (XLA_FLAGS) unless XLA_FLAGS is set.
+On a CPU it exposes one XLA host device per core, and the 512-bit vector width on an
+AVX-512 CPU (:func:`default_xla_flags`), unless XLA_FLAGS is set.
 
 The module is also the scenario set of the benchmark suite (``benchmarks/suite.py``):
 :func:`random_specs` draws the spec dicts and :func:`batch_from_specs` turns them into one
@@ -132,6 +133,21 @@ def batch_from_specs(specs: list[dict]):
     )
 
 
+def default_xla_flags(devices: int | None = None) -> str:
+    """The XLA_FLAGS the benchmarks set when the user has set none: one XLA host device per
+    core, and on a CPU with AVX-512 the 512-bit vector width (XLA:CPU prefers 256 bits;
+    512 measured +8 % on the EDC loop of this set, 2-core Xeon). Both are plain XLA
+    options a user sets the same way; the suite records them in bench.json."""
+    flags = f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            if " avx512f" in fh.read():
+                flags += " --xla_cpu_prefer_vector_width=512"
+    except OSError:
+        pass
+    return flags
+
+
 def timed(fn, repeats=3):
     import jax
 
@@ -157,7 +173,7 @@ def main():
     args = ap.parse_args()
 
     if "XLA_FLAGS" not in os.environ:  # before jax is first imported
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        os.environ["XLA_FLAGS"] = default_xla_flags()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's edcjax
     import jax
 

@@ -21,8 +21,8 @@ pages/min. It reports
   collection), wall time and scenarios per second, and its ratio to the bare rate;
 - the peak resident memory of the process (``resource.getrusage``).
 
-On a CPU it exposes one XLA host device per core (``--devices``, default ``os.cpu_count()``)
-unless ``XLA_FLAGS`` is already set.
+On a CPU it exposes one XLA host device per core (``--devices``, default ``os.cpu_count()``),
+with ``bench_core.default_xla_flags``, unless ``XLA_FLAGS`` is already set.
 """
 
 from __future__ import annotations
@@ -52,6 +52,8 @@ def _args():
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--out", default=None, help="sweep directory (default: a temporary one)")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="sweeps, each between two bare measurements (the ratio is their median)")
     return ap.parse_args()
 
 
@@ -85,7 +87,10 @@ def space_table(n: int, chunk: int, sines: int, substeps: int, controllers, dtyp
 def main() -> None:
     args = _args()
     if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_core import default_xla_flags
+
+        os.environ["XLA_FLAGS"] = default_xla_flags(args.devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -108,7 +113,7 @@ def main() -> None:
     def bare_rates(n_chunks=None):
         """The core simulator alone, pipelined as the sweep is: the same pre-generated chunk
         dispatched back to back ``n_chunks`` times (asynchronously), then one wait."""
-        n_chunks = n_chunks or min(space.n_chunks, 20)
+        n_chunks = n_chunks or min(space.n_chunks, 40)
         out = {}
         for name, sc in chunk_sc.items():
             t0 = time.perf_counter()
@@ -124,9 +129,8 @@ def main() -> None:
                          "chunks_timed": n_chunks, "scenarios_per_s": space.chunk_size / per_chunk}
         return out, 1.0 / sum(1.0 / b["scenarios_per_s"] for b in out.values())  # ids/s, all ctrls
 
-    bare, bare_rate_before = bare_rates()
-    # One-time costs (imports of pandas/pyarrow/tqdm and of the CPU-load model) out of the
-    # timed sweep: a one-chunk sweep of the same shapes first.
+    # One-time costs (imports of pandas/pyarrow/tqdm and of the CPU-load model, the compile
+    # of the chunk program) out of the timed sweep: a one-chunk sweep of the same shapes.
     warm = mc.MonteCarloSpace.from_table(
         {**space_table(space.chunk_size, args.chunk, args.sines, args.substeps, controllers,
                        args.dtype), "progress": False})
@@ -135,17 +139,29 @@ def main() -> None:
         mc.run_sweep(warm, tmp)
         warmup_s = time.perf_counter() - t0
 
-    # --- the sweep -------------------------------------------------------------------------
-    with tempfile.TemporaryDirectory() as tmp:
-        out = args.out or tmp
-        t0 = time.perf_counter()
-        res = mc.run_sweep(space, out, resume=False)
-        wall = time.perf_counter() - t0
-        n_rows = len(res.table)
-    _, bare_rate_after = bare_rates()
-    bare_rate = 0.5 * (bare_rate_before + bare_rate_after)
+    # --- sweeps between bare measurements ----------------------------------------------------
+    # The machine is shared and its speed drifts by up to 2× within a minute, so each sweep
+    # is compared with the bare rate measured just before and just after it, and the
+    # figure reported is the median over --repeats sweeps.
+    bare, bare_rate = bare_rates()
+    bare_series, sweeps = [bare_rate], []
+    for _ in range(max(1, args.repeats)):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = args.out or tmp
+            t0 = time.perf_counter()
+            res = mc.run_sweep(space, out, resume=False)
+            wall = time.perf_counter() - t0
+            n_rows = len(res.table)
+        _, bare_after = bare_rates()
+        bare_series.append(bare_after)
+        b = 0.5 * (bare_series[-2] + bare_series[-1])
+        sweeps.append({"wall_s": wall, "scenarios_per_s": space.n_scenarios / wall,
+                       "loop_scenarios_per_s": res.scenarios_per_s, "bare_scenarios_per_s": b,
+                       "sweep_over_bare": space.n_scenarios / wall / b})
     rss_MiB = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    sweep_rate = space.n_scenarios / wall
+    mid = sorted(sweeps, key=lambda r: r["sweep_over_bare"])[len(sweeps) // 2]
+    wall, sweep_rate, bare_rate = mid["wall_s"], mid["scenarios_per_s"], mid["bare_scenarios_per_s"]
+    bare_rate_before, bare_rate_after = bare_series[0], bare_series[-1]
     figures = {
         "n_scenarios": space.n_scenarios,
         "controllers": controllers,
@@ -164,8 +180,10 @@ def main() -> None:
         "sweep_wall_s": wall,
         "warmup_one_chunk_sweep_s": warmup_s,
         "sweep_scenarios_per_s": sweep_rate,
-        "sweep_loop_scenarios_per_s": res.scenarios_per_s,
-        "sweep_over_bare": sweep_rate / bare_rate,
+        "sweep_loop_scenarios_per_s": mid["loop_scenarios_per_s"],
+        "sweep_over_bare": mid["sweep_over_bare"],
+        "sweeps": sweeps,
+        "bare_series_scenarios_per_s": bare_series,
         "pulse_steps_per_s": sweep_rate * n_pulses * (len([c for c in controllers if c != "baseline"])
                                                      / max(1, len(controllers))),
         "rows": n_rows,
@@ -177,10 +195,13 @@ def main() -> None:
     for name, b in bare.items():
         print(f"bare simulate ({name}, one chunk of {b['batch']}): {b['scenarios_per_s']:,.0f} "
               f"scenarios/s (first call incl. compile {b['first_call_s']:.1f} s)")
-    print(f"bare rate, all controllers: {bare_rate_before:,.0f} (before) / {bare_rate_after:,.0f} "
-          f"(after the sweep) scenarios/s")
-    print(f"sweep: {wall:.1f} s wall, {sweep_rate:,.0f} scenarios/s "
-          f"({100 * sweep_rate / bare_rate:.0f} % of bare; loop only {res.scenarios_per_s:,.0f}/s), "
+    print("bare rate between the sweeps: " + " / ".join(f"{b:,.0f}" for b in bare_series)
+          + " scenarios/s")
+    for k, r in enumerate(sweeps):
+        print(f"sweep {k + 1}: {r['wall_s']:.1f} s wall, {r['scenarios_per_s']:,.0f} scenarios/s, "
+              f"{100 * r['sweep_over_bare']:.0f} % of the bare rate around it")
+    print(f"median: {wall:.1f} s wall, {sweep_rate:,.0f} scenarios/s "
+          f"({100 * mid['sweep_over_bare']:.0f} % of bare; loop only {mid['loop_scenarios_per_s']:,.0f}/s), "
           f"peak RSS {rss_MiB:.0f} MiB")
     if args.json:
         with open(args.json, "w") as fh:

@@ -31,7 +31,8 @@ a sine at 8.0e-3 rad⁻¹, quintic sheet edges at 80 pages/min, ±20 % inertia; 
 It writes ``bench.json`` (everything, plus machine facts), ``bench.md`` (tables and the
 targets, evaluated from the measured numbers) and ``scaling.png`` into ``--out``.
 
-On a CPU it exposes one XLA host device per core (XLA_FLAGS) unless XLA_FLAGS is set; on a
+On a CPU it exposes one XLA host device per core and, on an AVX-512 CPU, the 512-bit vector
+width (``bench_core.default_xla_flags``; recorded in bench.json) unless XLA_FLAGS is set; on a
 GPU it runs unchanged (the flag only concerns the host platform, the device kind is
 recorded). ``--quick`` runs N = 1, 100, 1,000; ``--smoke`` is the tiny mode of the tests.
 """
@@ -533,10 +534,12 @@ def plot_scaling(results: dict, path: Path) -> bool:
 # workers (child processes; each prints one JSON line)
 # =============================================================================================
 def _setup_worker():
-    if "XLA_FLAGS" not in os.environ:  # a worker started by hand
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
     sys.path.insert(0, str(ROOT))  # benchmark this checkout's edcjax
     sys.path.insert(0, str(HERE))
+    if "XLA_FLAGS" not in os.environ:  # a worker started by hand
+        from bench_core import default_xla_flags
+
+        os.environ["XLA_FLAGS"] = default_xla_flags()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -1110,7 +1113,9 @@ def main(argv=None) -> int:
     env = dict(os.environ)
     xla_set = "XLA_FLAGS" not in env
     if xla_set:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        from bench_core import default_xla_flags
+
+        env["XLA_FLAGS"] = default_xla_flags()
     env["PYTHONUNBUFFERED"] = "1"
     P, S, seed = mc["n_pulses"], mc["substeps"], args.seed
     notes, notes_by_key = [], {}

@@ -52,6 +52,7 @@ Example (``run_sweep(space, "results/mc")`` would run it; ``rerun(space, 3)`` re
 
 from __future__ import annotations
 
+import collections
 import functools
 import io
 import itertools
@@ -1243,6 +1244,72 @@ def _simulate(space: MonteCarloSpace, sc, controller: str, trace: bool, slot_err
                     trace=trace, min_speed_fraction=sim["min_speed_fraction"], **kw)
 
 
+def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool, slot_errors_rad=None):
+    """The simulator for one controller, traceable inside a jitted chunk program.
+
+    The compiled cores behind :func:`~edcjax.spatial.simulate` and
+    :func:`~edcjax.timedriven.simulate_timedriven` with the arguments :func:`_simulate` passes
+    them (their checks of those arguments are done once, by :func:`validate_config`); the
+    batch sharding comes from the generator's constraint, not from ``shard_batch``.
+    """
+    sim = space.config["simulation"]
+    if controller == "baseline":
+        from .timedriven import _simulate_jit as timedriven_core
+        from .timedriven import _Static
+
+        b = space.config["baseline"]
+        n, settle = space.baseline_window
+        st = _Static(n_samples=int(n), settle_samples=int(settle), substeps=int(b["substeps"]),
+                     timer_resolution_s=float(b["timer_resolution_s"]), trace=bool(trace),
+                     min_speed_fraction=float(sim["min_speed_fraction"]),
+                     slot_errors=slot_errors_rad is not None)
+        dyn = {} if slot_errors_rad is None else {"slot_errors_rad": slot_errors_rad}
+        return timedriven_core(sc, dyn, st=st, batched=True)
+    from .spatial import _simulate_jit as spatial_core
+
+    n, settle = space.edc_window
+    return spatial_core(sc, None, slot_errors_rad, None, n_pulses=int(n), settle_pulses=int(settle),
+                        substeps=int(space.config["edc"]["substeps"]), trace=bool(trace),
+                        min_speed_fraction=float(sim["min_speed_fraction"]), batched=True,
+                        realisation="direct", timer_resolution_s=0.0, voltage_limit_V=None,
+                        anti_windup=True)
+
+
+def _program(space: MonteCarloSpace, controllers: tuple[str, ...], trace: bool):
+    """A jitted ``ids → (parameters, {controller: result})``: generation and simulation of a
+    chunk in one XLA program, one dispatch per chunk.
+
+    Dispatching the generator and then each simulator separately cost 8–10 ms of host time
+    per chunk of 1,024 (argument flattening, ``shard_batch``, three dispatches), time a
+    2-core machine takes from the simulation. The sweep and :func:`rerun` run the same
+    program, so a re-run reproduces a row bit for bit.
+    """
+    # Cached per generation-relevant config, not per space object: a space that differs only
+    # in its scenario count or chunk size (a warm-up, a smoke run, a resumed sweep) reuses
+    # the compiled program instead of compiling it again (about 1 s).
+    key = (config_hash({k: v for k, v in space.sweep_config.items()
+                        if k not in ("n_scenarios", "chunk_size")}),
+           tuple(controllers), bool(trace), bool(jax.config.read("jax_enable_x64")),
+           jax.local_device_count())
+    if key not in _PROGRAMS:
+        generate = _generator(space, tuple(controllers))
+
+        @jax.jit
+        def program(ids):
+            p, scs = generate(ids)
+            return p, {name: _simulate_core(space, scs[name], name, trace,
+                                            _slot_errors_of(space, p, name))
+                       for name in controllers}
+
+        while len(_PROGRAMS) >= 16:  # bounded: a long session sweeps many configs
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[key] = program
+    return _PROGRAMS[key]
+
+
+_PROGRAMS: dict = {}
+
+
 def _check_x64(space: MonteCarloSpace) -> None:
     if space.config["simulation"]["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
         raise ConfigError("montecarlo.simulation.dtype",
@@ -1267,9 +1334,8 @@ def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool =
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     _check_ids(space, ids)
     size = _padded_size(ids.size, 1)
-    p, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, size)))
-    res = _simulate(space, scs[controller], controller, trace, _slot_errors_of(space, p, controller))
-    res = jax.tree.map(lambda x: x[: ids.size], res)
+    _, results = _program(space, (controller,), trace)(_device_ids(_pad_ids(ids, size)))
+    res = jax.tree.map(lambda x: x[: ids.size], results[controller])
     return jax.tree.map(lambda x: x[0], res) if single else res
 
 
@@ -1374,9 +1440,7 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
 
 def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
     size = _padded_size(ids.size, space.chunk_size)
-    p, scs = _generator(space, space.controllers)(_device_ids(_pad_ids(ids, size)))
-    results = {name: _simulate(space, scs[name], name, False, _slot_errors_of(space, p, name))
-               for name in space.controllers}
+    p, results = _program(space, space.controllers, False)(_device_ids(_pad_ids(ids, size)))
     return ids, p, results
 
 
@@ -1477,6 +1541,9 @@ def _prepare(space: MonteCarloSpace, directory: Path, resume: bool) -> None:
     atomic_write_text(path, json.dumps(m, indent=2) + "\n")
 
 
+_PIPELINE_DEPTH = 2  # chunks in flight ahead of the one being written (see run_sweep)
+
+
 def run_sweep(
     space: MonteCarloSpace,
     directory: str | Path,
@@ -1504,10 +1571,11 @@ def run_sweep(
         :class:`SweepResult`; its ``table`` is the per-scenario table once every chunk is
         on disk.
 
-    Each chunk is generated on the device, run for every controller (vmapped and sharded
-    over the local devices), reduced to per-scenario rows and written atomically. Chunk
-    j + 1 is dispatched before chunk j is converted and written, so the host work overlaps
-    the device work; memory holds at most two chunks.
+    Each chunk is generated and run for every controller in one jitted program on the
+    device (vmapped and sharded over the local devices), reduced to per-scenario rows and
+    written atomically. Chunks j + 1 and j + 2 are dispatched before chunk j is converted
+    and written, so the host work overlaps the device work; memory holds at most three
+    chunks.
     """
     from tqdm.auto import tqdm
 
@@ -1541,18 +1609,20 @@ def run_sweep(
     computed, n_computed = [], 0
     t_run = time.perf_counter()
 
-    # Chunk j + 1 is dispatched (asynchronously) before chunk j is converted and written,
-    # so the host work overlaps the device work; at most two chunks are alive. (A writer
-    # thread measured no faster: on a busy CPU the host work competes with XLA anyway.)
-    pending = None
+    # Chunks are dispatched (asynchronously) up to _PIPELINE_DEPTH ahead of the one being
+    # converted and written, so the device always has queued work while the host converts
+    # and writes; at most _PIPELINE_DEPTH + 1 chunks are alive. (100,000 scenarios: 88 % of
+    # the bare simulator's rate with two ahead, 80 % with one; a writer thread measured no
+    # faster in session 1, as the host work competes with XLA for the same cores.)
+    depth = _PIPELINE_DEPTH
+    pending: collections.deque = collections.deque()
     written: dict = {}  # this run's chunk tables, kept for the final table (no read-back)
     try:
-        for j in range(len(todo) + 1):
-            nxt = None
+        for j in range(len(todo) + depth):
             if j < len(todo):
-                nxt = (todo[j], _dispatch_chunk(space, chunk_ids(space, todo[j])))
-            if pending is not None:
-                ch, (ids, p, results) = pending
+                pending.append((todo[j], _dispatch_chunk(space, chunk_ids(space, todo[j]))))
+            if len(pending) > depth or (j >= len(todo) and pending):
+                ch, (ids, p, results) = pending.popleft()
                 written[ch] = _rows(space, ids, p, results)
                 _write_parquet(_chunk_path(directory, ch), written[ch])
                 computed.append(ch)
@@ -1560,7 +1630,6 @@ def run_sweep(
                 bar.update(ids.size)
                 if _chunk_written_hook is not None:
                     _chunk_written_hook(ch)
-            pending = nxt
     finally:
         bar.close()
     run_s = time.perf_counter() - t_run

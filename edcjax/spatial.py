@@ -163,6 +163,21 @@ def _control_state_space(b, a, sign, uff, unit_s, dt, state, _unused=()):
 REALISATIONS = ("direct", "state_space")
 
 
+@jax.custom_jvp
+def _recip(x):
+    """1/x, whose derivative −(1/x)² reuses the forward value: JAX's rule for a division
+    divides again, and a division is the costliest operation of the loop (lecture 6.3:
+    count the operations)."""
+    return 1.0 / x
+
+
+@_recip.defjvp
+def _recip_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    r = 1.0 / x
+    return r, -(r * r) * dx
+
+
 def _simulate_one(
     sc: Scenario,
     n_pulses: int,
@@ -264,25 +279,35 @@ def _simulate_one(
     u0, e_hist0, v_hist0 = limit(*control(dt0, *hist0))
 
     def integrate(dt, dw, u, xd, h_=h_, half=half, sixth=sixth):
-        """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles."""
+        """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles.
+
+        Classical RK4 on y = (Δω, τ), τ the running integral of Δω/ω (so that
+        δt_new = δt − τ/ω_r), written as a chain of partial sums a_j = y + h Σ_(i≤j) b_i k_i:
+        each stage input is a combination of the last two sums (y + h/2 k_1 = 3a_1 − 2y,
+        y + h/2 k_2 = y + 3/2 (a_2 − a_1), y + h k_3 = y + 3 (a_3 − a_2)). Algebraically
+        this is the textbook scheme; the point is the data flow. A stage value k_i is
+        used once, inside the kernel that forms a_i, so XLA:CPU computes a stage, its
+        reciprocal included, in one kernel over the batch instead of three (74 instead of
+        about 100 kernels per pulse at S = 6; 1.4× the throughput). The differences of
+        partial sums are rounded relative to |Δω|, like the increments they replace, not
+        relative to ω, so the float32 path keeps its accuracy.
+        """
         g = c_volt * u
-        tau = zero
+        third = 2.0 * sixth
+
+        def f(w, d):
+            i = _recip(jnp.maximum(wr + w, floor))
+            return jnp.stack([i * (g - d) - c_damp, w * i])
+
+        y = jnp.stack([dw, jnp.zeros_like(dw)])
         for s in range(S):  # unrolled at trace time: S is static
             d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
-            i1 = 1.0 / jnp.maximum(wr + dw, floor)
-            k1 = i1 * (g - d0) - c_damp
-            w2 = dw + half * k1
-            i2 = 1.0 / jnp.maximum(wr + w2, floor)
-            k2 = i2 * (g - dm) - c_damp
-            w3 = dw + half * k2
-            i3 = 1.0 / jnp.maximum(wr + w3, floor)
-            k3 = i3 * (g - dm) - c_damp
-            w4 = dw + h_ * k3
-            i4 = 1.0 / jnp.maximum(wr + w4, floor)
-            k4 = i4 * (g - d1) - c_damp
-            tau = tau + (dw * i1 + 2.0 * (w2 * i2 + w3 * i3) + w4 * i4)
-            dw = dw + sixth * (k1 + 2.0 * (k2 + k3) + k4)
-        return dt - inv_wr * sixth * tau, dw
+            y0 = y[0]
+            a1 = y + sixth * f(y0, d0)
+            a2 = a1 + third * f(3.0 * a1[0] - 2.0 * y0, dm)
+            a3 = a2 + third * f(y0 + 1.5 * (a2[0] - a1[0]), dm)
+            y = a3 + sixth * f(y0 + 3.0 * (a3[0] - a2[0]), d1)
+        return dt - inv_wr * y[1], y[0]
 
     has_L = inductance_H is not None
     if has_L:
@@ -443,7 +468,15 @@ def _simulate_one(
         ((u0 - m.torque_constant_Nm_per_A * sc.initial_speed_rad_s) / m.resistance_ohm,) if has_L else (),
         jnp.asarray(0, jnp.int32),
     )
-    carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses, unroll=4)
+    # jax.grad through the scan: the backward pass recomputes each pulse from its carry
+    # instead of storing every RK4 stage's residuals (about a hundred batch arrays per
+    # pulse, streamed through memory). 1,000 scenarios × 600 pulses: 1.25 s → 0.24 s per
+    # gradient. Saving the sub-step states or the disturbance values as well measured no
+    # faster. A no-op without differentiation.
+    step = jax.checkpoint(step, prevent_cse=False)
+    # unroll=1: unrolling pulses gained nothing on a CPU (1, 2, 4, 8 measured) and
+    # multiplies the compile time of the gradient.
+    carry, ys = jax.lax.scan(step, carry0, xs, length=n_pulses)
     (dt, _, _, _, _, _, status, failed_at, _, s_sum, s_max, s_min, count, dt_first,
      u_min, u_max, _, _, n_sat) = carry
 
@@ -528,6 +561,7 @@ def simulate(
     inductance_H: float | None = None,
     voltage_limit_V: float | None = None,
     anti_windup: bool = True,
+    _in_block: bool = False,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -643,7 +677,7 @@ def simulate(
                 f"{np.shape(slot_errors_rad)[0]} scenarios, got "
                 + (f"{n_batch}" if batched else "one unbatched scenario"))
     block = cpu_block_size()
-    if batched and block is not None and n_batch > block:
+    if batched and block is not None and n_batch > block and not _in_block:
         # Large batches on a CPU run as cache-sized blocks, dispatched back to back
         # (asynchronously) and concatenated; the last block is padded to the same shape,
         # so one compiled program serves them all.
@@ -652,7 +686,7 @@ def simulate(
                   min_speed_fraction=min_speed_fraction, delay_s=delay_s, realisation=realisation,
                   allow_delay_beyond_period=allow_delay_beyond_period,
                   timer_resolution_s=timer_resolution_s, inductance_H=inductance_H,
-                  voltage_limit_V=voltage_limit_V, anti_windup=anti_windup)
+                  voltage_limit_V=voltage_limit_V, anti_windup=anti_windup, _in_block=True)
         # Equal blocks (10,000 in blocks of 4,096 would compute 12,288 scenarios).
         n_blocks = -(-n_batch // block)
         unit = 8 * jax.local_device_count()

@@ -235,18 +235,16 @@ def test_spec_leaves_slot_errors_out_but_they_reproduce_by_id(reference):
 def test_absent_or_zero_section_keeps_the_ideal_encoder_fast_path(monkeypatch):
     """No ``[montecarlo.encoder]``: no new key, no new columns, and the simulators are called
     without slot errors (the fast path). An all-zero section only adds the columns."""
-    import edcjax.spatial
-    import edcjax.timedriven
-
     calls = []
-    for mod, name in ((edcjax.spatial, "simulate"), (edcjax.timedriven, "simulate_timedriven")):
-        real = getattr(mod, name)
+    real = mc._simulate_core
 
-        def spy(*a, _real=real, **kw):
-            calls.append("slot_errors_rad" in kw)
-            return _real(*a, **kw)
+    def spy(space, sc, controller, trace, slot_errors_rad=None):
+        calls.append(slot_errors_rad is not None)
+        return real(space, sc, controller, trace, slot_errors_rad)
 
-        monkeypatch.setattr(mod, name, spy)
+    # The chunk programs are traced (and the spy called) once per config: start empty.
+    monkeypatch.setattr(mc, "_PROGRAMS", {})
+    monkeypatch.setattr(mc, "_simulate_core", spy)
     plain = _space(encoder=None)
     assert "encoder" not in plain.config and not plain.slot_errors
     assert plain.parameter_columns == mc.PARAMETER_COLUMNS
