@@ -691,14 +691,19 @@ def simulate(
         n_blocks = -(-n_batch // block)
         unit = 8 * jax.local_device_count()
         block = -(-(-(-n_batch // n_blocks)) // unit) * unit
+        # Blocks are cut and joined on the host. Indexing or concatenating a batch-sharded
+        # array on the devices compiles to collectives (an all-reduce per gather); queued
+        # between the blocks' simulations they deadlocked XLA:CPU on a 2-core machine (a
+        # rendezvous timeout at 100,000 scenarios on 2 devices).
+        host = jax.tree.map(np.asarray, scenario)
+        slots_host = np.asarray(slot_errors_rad) if per_row else slot_errors_rad
         parts = []
         for start in range(0, n_batch, block):
             idx = np.minimum(np.arange(start, start + block), n_batch - 1)
-            take = lambda x: jnp.asarray(x)[idx]  # noqa: E731
-            part = simulate(jax.tree.map(take, scenario),
-                            slot_errors_rad=take(slot_errors_rad) if per_row else slot_errors_rad, **kw)
-            parts.append(jax.tree.map(lambda x, n=min(block, n_batch - start): x[:n], part))
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
+            parts.append(simulate(jax.tree.map(lambda x: x[idx], host),  # noqa: B023
+                                  slot_errors_rad=slots_host[idx] if per_row else slots_host, **kw))
+        parts = jax.device_get(parts)
+        return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=0)[:n_batch]), *parts)
     if batched:
         # Spread the batch over every local device (a no-op with one device).
         scenario, padded = shard_batch(scenario, n_batch)
