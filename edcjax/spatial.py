@@ -15,10 +15,14 @@ deviation Δω = ω − ω_r, never absolute time or absolute speed: t grows wit
     dΔω/dθ = (k u / R − d(θ)) / (J ω) − (k²/R + B) / J
 
 **Integrator.** Classical RK4 with ``substeps`` fixed sub-steps per pulse distance. The
-disturbance d(θ)/J is evaluated before the scan on the whole θ grid (pulse starts,
-half steps and ends), so the scan body has one reciprocal per RK4 stage and no
-transcendental calls. The time error is integrated with the same RK4 weights
-(a quadrature of the stage values of 1/ω), so it is fourth order too.
+disturbance d(θ)/J at the stage angles (pulse starts, half steps and ends) is streamed
+pulse by pulse (:meth:`~edcjax.disturbances.Disturbance.stream`: phasors and a carried sheet
+phase) or, for disturbances without a stream, evaluated before the scan on the whole θ
+grid, so the scan body has one reciprocal per RK4 stage and no transcendental calls. The time error is integrated with the same RK4 weights
+(a quadrature of the stage values of 1/ω), so it is fourth order too. The scheme is
+written as a chain of partial sums, one fused kernel per stage on XLA:CPU (see
+``integrate`` in :func:`_simulate_one`), and under ``jax.grad`` the scan is
+rematerialised pulse by pulse (``jax.checkpoint``) instead of storing every stage.
 
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal)
 or the state turns non-finite, the scenario gets a :class:`~edcjax.status.Status`

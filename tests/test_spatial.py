@@ -210,3 +210,48 @@ def test_large_cpu_batches_run_in_cache_sized_blocks_with_the_same_results(monke
         assert a.shape == b.shape
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
     assert int(blocks.summary.status[10]) != 0 and int(np.sum(np.asarray(blocks.summary.status) != 0)) == 1
+
+
+_TWO_DEVICE_BLOCKS = """
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+import edcjax, edcjax.sharding as sh
+assert jax.local_device_count() == 2
+scs = [edcjax.Scenario.build(speed_rad_s=w, disturbance=edcjax.Disturbance.build(load_Nm=1e-3))
+       for w in np.linspace(250.0, 450.0, 200)]
+batch, _ = sh.shard_batch(edcjax.stack(scs), 200)  # already sharded, as the suite passes it
+whole = edcjax.simulate(batch, n_pulses=40, settle_pulses=10, trace=False)
+sh.CPU_BLOCK_PER_DEVICE = 8  # 13 blocks of 16
+blocks = edcjax.simulate(batch, n_pulses=40, settle_pulses=10, trace=False)
+for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocks)):
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+print("ok")
+"""
+
+
+def test_blocks_of_a_sharded_batch_on_two_devices(tmp_path):
+    """Regression: with 2 XLA host devices a sharded batch was cut into blocks by device-side
+    gathers (all-reduces), which, queued between the blocks' simulations, deadlocked XLA:CPU
+    (a 40 s rendezvous timeout at 100,000 scenarios). The blocks are now cut on the host: no
+    compiled program contains a collective, and the blocked results equal the one-call
+    results bit for bit."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ)
+    dump = tmp_path / "hlo"
+    env["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count=2 --xla_dump_to={dump} "
+                        "--xla_dump_hlo_as_text")
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", _TWO_DEVICE_BLOCKS], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")
+    # No program of the run moves data between the devices.
+    texts = [f.read_text() for f in dump.glob("*after_optimizations.txt")]
+    assert texts
+    for op in ("all-reduce(", "all-gather(", "collective-permute(", "all-to-all("):
+        assert not any(op in t for t in texts), op
