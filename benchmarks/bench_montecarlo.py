@@ -3,7 +3,7 @@
 A script, not a timed test. Usage::
 
     python benchmarks/bench_montecarlo.py [--n 100000] [--chunk 1024] [--devices 2]
-        [--sines 32] [--controllers Hc2] [--dtype float64] [--json out.json]
+        [--sines 32] [--controllers Hc2] [--dtype float64] [--repeats 3] [--json out.json]
 
 The space: H_c2 at 388 rad/s (1 PPR), 2 s of settling and 5 s of printing (433 pulses,
 4 RK4 sub-steps), ±10 % inertia and resistance, a uniform mean load, a random spectrum of
@@ -12,13 +12,15 @@ pages/min. It reports
 
 - the **bare** rate: the core simulator alone (``montecarlo._simulate``, i.e.
   :func:`edcjax.simulate` on the sweep's shapes and shardings) on one pre-generated chunk,
-  dispatched back to back as the sweep dispatches its chunks (up to 20 times, one wait at
-  the end), measured before and after the sweep because the machine may be shared; the
-  ratio uses their mean. Counted per real scenario (the chunk's padding is overhead the
-  sweep pays too), in scenarios per second;
+  dispatched back to back as the sweep dispatches its chunks (up to 40 times, one wait at
+  the end). Counted per real scenario (the chunk's padding is overhead the sweep pays too),
+  in scenarios per second;
 - the **sweep**: :func:`edcjax.montecarlo.run_sweep` over all ``--n`` scenarios
   (generation on the device, chunking, sharding, per-chunk Parquet files, table
-  collection), wall time and scenarios per second, and its ratio to the bare rate;
+  collection), wall time and scenarios per second. It runs ``--repeats`` times (default 3),
+  each between two bare measurements; each sweep's ratio uses the mean of the two around
+  it, because the machine may be shared and its speed drifts, and the reported figure is
+  the median sweep;
 - the peak resident memory of the process (``resource.getrusage``).
 
 On a CPU it exposes one XLA host device per core (``--devices``, default ``os.cpu_count()``),
