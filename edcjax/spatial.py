@@ -296,6 +296,8 @@ def _simulate_one(
         partial sums are rounded relative to |Δω|, like the increments they replace, not
         relative to ω, so the float32 path keeps its accuracy.
         """
+        # Only the weights h/6 and h/3 enter; h_ and half are accepted for the signature
+        # that integrate_L shares (integ() passes the same keywords to both).
         g = c_volt * u
         third = 2.0 * sixth
 
