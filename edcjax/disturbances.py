@@ -205,31 +205,43 @@ class Disturbance(eqx.Module):
         )
 
     # --- streaming evaluation inside the spatial scan -----------------------------------
-    def stream(self, pulse_distance_rad: float, offsets_rad, dtype):
-        """Evaluate d on θ_k + o_j pulse by pulse inside a scan, without a stored grid.
+    def stream(self, pulse_distance_rad: float, offsets_rad, dtype, scale=1.0):
+        """Evaluate scale · d on θ_k + o_j pulse by pulse inside a scan, without a stored grid.
 
-        Returns ``(state0, values, advance)``: ``values(state)`` is d at θ_k + o_j (shape
-        (m,)) and ``advance(state)`` moves the state from θ_k to θ_{k+1} = θ_k + Δθ.
+        Returns ``(state0, values, advance)``: ``values(state)`` is a tuple of m arrays,
+        scale · d(θ_k + o_j) for each offset o_j, and ``advance(state)`` moves the state
+        from θ_k to θ_{k+1} = θ_k + Δθ. ``offsets_rad`` must be a static sequence (or a
+        concrete array) of m angles; ``scale`` (e.g. 1/J) is folded into the amplitudes, so
+        the loop does not multiply each value again.
 
         Sinusoids are carried as phasors (sin, cos of ν θ_k + φ) and rotated by ν Δθ each
         pulse: a few multiplications instead of a ``sin`` per stage (rounding grows like
         k · eps, 1e-13 relative after 1e3 pulses in float64). Sheet trains carry their phase
         within the pitch. The stored-grid alternative streams 2S + 1 numbers per pulse from
         memory, which measured 3× slower on a 2-core CPU.
+
+        **Why a tuple of scalars per offset.** The rotation constants cos(ν o_j), sin(ν o_j)
+        are kept as one scalar per (offset, sinusoid) pair. Under ``vmap`` each becomes its
+        own contiguous array over the batch; as one (c, m) table per scenario they became a
+        (batch, c, m) array whose column j XLA:CPU read with scalar strided loads in every
+        stage kernel: 1.35× slower for the whole loop (one sinusoid plus sheets, S = 6).
         """
-        off = jnp.asarray(offsets_rad, dtype)
+        m = len(offsets_rad)
+        off = [jnp.asarray(o, dtype) for o in np.asarray(offsets_rad, dtype=np.float64)]
         dth = jnp.asarray(pulse_distance_rad, dtype)
+        scale = jnp.asarray(scale, dtype)
         sn = self.sines
         nu = sn.freq_rad_per_rad.astype(dtype)
-        amp = sn.amplitude_Nm.astype(dtype)
+        amp = sn.amplitude_Nm.astype(dtype) * scale
         phase = sn.phase_rad.astype(dtype)
-        cos_off = jnp.cos(nu[:, None] * off[None, :])  # (c, m)
-        sin_off = jnp.sin(nu[:, None] * off[None, :])
+        n_sines = int(nu.shape[-1])
+        cos_off = [[jnp.cos(nu[i] * off[j]) for i in range(n_sines)] for j in range(m)]
+        sin_off = [[jnp.sin(nu[i] * off[j]) for i in range(n_sines)] for j in range(m)]
         rot_c, rot_s = jnp.cos(nu * dth), jnp.sin(nu * dth)
         sh = self.sheets
         cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
         pitch, length = cast(sh.pitch_rad), cast(sh.nip_length_rad)
-        w_in, w_out, torque = cast(sh.entry_width_rad), cast(sh.exit_width_rad), cast(sh.torque_Nm)
+        w_in, w_out, torque = cast(sh.entry_width_rad), cast(sh.exit_width_rad), cast(sh.torque_Nm) * scale
         rel0 = -cast(sh.first_sheet_rad)  # θ_0 − θ_first, θ_0 = 0
         inv_pitch = 1.0 / pitch
         inv_w_in, inv_w_out = 1.0 / w_in, 1.0 / w_out
@@ -243,21 +255,23 @@ class Disturbance(eqx.Module):
 
         wrap0 = rel0 - pitch * jnp.floor(rel0 * inv_pitch)
         state0 = (amp * jnp.sin(phase), amp * jnp.cos(phase), rel0, carried_phase(rel0, wrap0))
-        load = cast(self.load_Nm)
-        n_sines = int(nu.shape[-1])
+        load = cast(self.load_Nm) * scale
 
         def values(state):
             a_sin, a_cos, rel, phi = state
-            total = jnp.broadcast_to(load, off.shape)
-            for i in range(n_sines):  # static and short: unrolled multiply-adds
-                total = total + a_sin[i] * cos_off[i] + a_cos[i] * sin_off[i]
-            for i, shape in enumerate(sh.edge_shape):
-                p = phi[i] + off
-                p = p - pitch[i] * jnp.floor(p * inv_pitch[i])  # wrap into [0, pitch)
-                bump = edge_ramp(p * inv_w_in[i], shape) * (
-                    1.0 - edge_ramp((p - length[i]) * inv_w_out[i], shape))
-                total = total + torque[i] * bump
-            return total
+            out = []
+            for j in range(m):  # static and short: unrolled multiply-adds per offset
+                total = load
+                for i in range(n_sines):
+                    total = total + a_sin[i] * cos_off[j][i] + a_cos[i] * sin_off[j][i]
+                for i, shape in enumerate(sh.edge_shape):
+                    p = phi[i] + off[j]
+                    p = p - pitch[i] * jnp.floor(p * inv_pitch[i])  # wrap into [0, pitch)
+                    bump = edge_ramp(p * inv_w_in[i], shape) * (
+                        1.0 - edge_ramp((p - length[i]) * inv_w_out[i], shape))
+                    total = total + torque[i] * bump
+                out.append(total)
+            return tuple(out)
 
         def advance(state):
             a_sin, a_cos, rel, phi = state

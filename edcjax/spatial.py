@@ -226,8 +226,12 @@ def _simulate_one(
     elif streaming:
         # d(θ)/J evaluated pulse by pulse inside the scan (Disturbance.stream): no stored
         # grid, which is what limits the loop's speed on a CPU.
-        offsets = jnp.arange(2 * S + 1, dtype=dtype) * jnp.asarray(0.5 * h, dtype)
-        d_state0, d_values, d_advance = sc.disturbance.stream(dth, offsets, dtype)
+        # A pulse's last stage angle is the next pulse's first, so the scan carries that
+        # value and the stream evaluates the 2S new angles θ_k + j h/2, j = 1 … 2S.
+        inv_J = 1.0 / J
+        s0, d_values, d_advance = sc.disturbance.stream(
+            dth, [j * 0.5 * h for j in range(1, 2 * S + 1)], dtype, scale=inv_J)
+        d_state0 = (s0, (sc.disturbance.torque_Nm(0.0) * inv_J).astype(dtype))
         xs = None
     elif delay_s is None:
         # Disturbances without a stream method are evaluated on the whole θ grid first.
@@ -407,8 +411,10 @@ def _simulate_one(
             dt_new, dw_new, cur_new = integ(dt, dw, u, xd, h_=hk, half=0.5 * hk, sixth=hk / 6.0)
             dt_new = dt_new + extra_dt  # (true pulse distance − Δθ) / ω_r of the reference
         elif streaming:
-            dt_new, dw_new, cur_new = integ(dt, dw, u, d_values(d_state) / J)
-            d_state = d_advance(d_state)
+            s_state, d_first = d_state
+            xd = (d_first,) + d_values(s_state)
+            dt_new, dw_new, cur_new = integ(dt, dw, u, xd)
+            d_state = (d_advance(s_state), xd[-1])
         elif delay is None:
             dt_new, dw_new, cur_new = integ(dt, dw, u, x)
         else:

@@ -255,3 +255,36 @@ def test_blocks_of_a_sharded_batch_on_two_devices(tmp_path):
     assert texts
     for op in ("all-reduce(", "all-gather(", "collective-permute(", "all-to-all("):
         assert not any(op in t for t in texts), op
+
+
+@pytest.mark.parametrize("first_sheet_rad", [0.0, 40.0])
+def test_streamed_disturbance_equals_direct_evaluation(first_sheet_rad):
+    """Disturbance.stream (carried phasors and sheet phases, one scalar table per
+    offset) against torque_Nm evaluated directly at every stage angle of 400 pulses.
+
+    Tolerance 1e-12 of the largest torque: the phasor rotation rounds like k · eps
+    (k ≤ 400 pulses) and the sheet phase is wrapped by a floor each pulse; an error in
+    the offset bookkeeping would be of the order of the torque itself.
+    """
+    d = Disturbance.build(
+        load_Nm=1e-3,
+        sines=[dict(amplitude_Nm=5e-4, freq_rad_per_rad=8e-3, phase_rad=0.3),
+               dict(amplitude_Nm=2e-4, freq_rad_per_rad=1.7, phase_rad=-1.0)],
+        sheets=[dict(pages_per_min=80, torque_Nm=3e-3, nip_length_rad=120.0, entry_width_rad=6.3,
+                     exit_width_rad=3.0, first_sheet_rad=first_sheet_rad),
+                dict(pages_per_min=80, torque_Nm=1e-3, nip_length_rad=60.0, entry_width_rad=2.0,
+                     exit_width_rad=2.0, first_sheet_rad=first_sheet_rad + 25.0, edge_shape="cosine")],
+        speed_rad_s=388.0)
+    dth, S, n, scale = 2 * np.pi, 3, 400, 7.0
+    offsets = [j * 0.5 * dth / S for j in range(1, 2 * S + 1)]
+    state, values, advance = d.stream(dth, offsets, jnp.float64, scale=scale)
+    got = []
+    for _ in range(n):
+        got.append(np.asarray(values(state)))
+        state = advance(state)
+    got = np.stack(got)  # (n, 2S)
+    theta = np.arange(n)[:, None] * dth + np.asarray(offsets)[None, :]
+    want = scale * np.asarray(d.torque_Nm(jnp.asarray(theta)))
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    assert np.ptp(want[:, 0]) > 1e-3 * scale  # the sheets did enter the window

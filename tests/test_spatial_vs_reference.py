@@ -98,7 +98,12 @@ def test_jax_matches_scipy_reference(spec):
     assert int(res.summary.status) == ref.status == 0
     tr = res.trace
     np.testing.assert_array_equal(np.asarray(tr.pulse), ref.pulse)
-    np.testing.assert_allclose(np.asarray(tr.t_s), ref.t_s, rtol=0, atol=1e-9)
+    # t_s and e_θ carry the same δt (e_θ = ω_r δt), so the pulse times are held to the
+    # position bound of 1e-6 rad expressed in time, with a floor of 1e-9 s. (A fixed 1e-9 s
+    # was stricter than the position bound: a C¹ cosine sheet edge at 150 rad/s and
+    # S = 16 gives 1.1e-9 s = 1.7e-7 rad; RK4 is third order across such an edge.)
+    speed = float(spec["reference"]["speed_rad_s"])
+    np.testing.assert_allclose(np.asarray(tr.t_s), ref.t_s, rtol=0, atol=max(1e-9, 1e-6 / speed))
     np.testing.assert_allclose(np.asarray(tr.position_error_rad), ref.position_error_rad, rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(tr.u_V), ref.u_V, rtol=0, atol=1e-5)
     assert abs(float(res.summary.deviation_rad) - ref.deviation_rad) < 1e-6
