@@ -267,9 +267,13 @@ class Disturbance(eqx.Module):
                 for i, shape in enumerate(sh.edge_shape):
                     p = phi[i] + off[j]
                     p = p - pitch[i] * jnp.floor(p * inv_pitch[i])  # wrap into [0, pitch)
-                    bump = edge_ramp(p * inv_w_in[i], shape) * (
-                        1.0 - edge_ramp((p - length[i]) * inv_w_out[i], shape))
-                    total = total + torque[i] * bump
+                    # One ramp per point: the entry ramp has ended before the exit ramp
+                    # starts (entry_width ≤ nip_length, checked by build), so this equals
+                    # ramp_in · (1 − ramp_out) of torque_Nm_at exactly, at half the work.
+                    leaving = p >= length[i]
+                    r = edge_ramp(jnp.where(leaving, (p - length[i]) * inv_w_out[i],
+                                            p * inv_w_in[i]), shape)
+                    total = total + torque[i] * jnp.where(leaving, 1.0 - r, r)
                 out.append(total)
             return tuple(out)
 
