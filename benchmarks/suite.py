@@ -428,16 +428,22 @@ def render_markdown(results: dict) -> str:
         L.append("")
         L.append(_table(["pass", "first call s", "steady s", "ratio"],
                         [["forward", _f(g["forward_first_call_s"]), _f(g["forward_steady_s"]), "1"],
-                         ["jax.grad", _f(g["grad_first_call_s"]), _f(g["grad_steady_s"]),
+                         ["jax.grad, adjoint='discrete' (edcjax.adjoint; what edcjax.tuning uses)",
+                          _f(g["grad_first_call_s"]), _f(g["grad_steady_s"]),
                           _f(g["grad_over_forward"], "{:.2f}")]]
-                        + ([["jax.jacfwd (forward mode, for comparison)",
+                        + ([["jax.grad, adjoint='checkpoint' (JAX reverse mode, rematerialised scan)",
+                             _f(g["checkpoint_grad_first_call_s"]), _f(g["checkpoint_grad_steady_s"]),
+                             _f(g["checkpoint_grad_over_forward"], "{:.2f}")]]
+                           if "checkpoint_grad_steady_s" in g else [])
+                        + ([["jax.jacfwd, adjoint='checkpoint' (forward mode, for comparison)",
                              _f(g["jacfwd_first_call_s"]), _f(g["jacfwd_steady_s"]),
                              _f(g["jacfwd_over_forward"], "{:.2f}")]]
                            if "jacfwd_steady_s" in g else [])))
         L.append("")
         L.append(f"∂L/∂(kp, kd) = ({_f(g['grad'][0], '{:.4g}')}, {_f(g['grad'][1], '{:.4g}')}); "
                  f"central finite differences agree to {_f(g.get('fd_rel_error'), '{:.1e}')} "
-                 f"(relative). Peak RSS {_f(g.get('peak_rss_MiB'), '{:.0f}')} MiB.")
+                 f"(relative), the two reverse modes to "
+                 f"{_f(g.get('checkpoint_vs_discrete_rel_diff'), '{:.1e}')}. Peak RSS {_f(g.get('peak_rss_MiB'), '{:.0f}')} MiB.")
     else:
         L.append(f"not measured: {g.get('error', 'skipped')}")
 
@@ -902,17 +908,23 @@ def worker_grad(cfg):
     batch = batch_from_specs(random_specs(n, cfg["seed"], P, S))
     base = hc2()
 
-    def loss(theta):
+    def loss(theta, adjoint="discrete"):
         ctrl = base.__class__(kp=theta[0], kd=theta[1], gain_exponent=base.gain_exponent,
                               kd_exponent=base.kd_exponent)
         res = simulate(with_controller(batch, ctrl), n_pulses=P, settle_pulses=settle,
-                       substeps=S, trace=True)
+                       substeps=S, trace=True, adjoint=adjoint)
         e = res.trace.position_error_rad[:, settle:]
         return jnp.mean(soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm))
 
+    def loss_checkpoint(theta):
+        return loss(theta, "checkpoint")
+
     theta = jnp.asarray([float(base.kp), float(base.kd)], jnp.float64)
     fwd = jax.jit(loss)
+    # The headline: jax.grad with the hand-written adjoint (what edcjax.tuning uses); JAX's
+    # own reverse mode through the rematerialised scan is measured beside it.
     grd = jax.jit(jax.grad(loss))
+    grd_ck = jax.jit(jax.grad(loss_checkpoint))
     rss0 = _rss_MiB()
     load0 = _loadavg()
     v, f_first, f_runs = _measure(lambda: jax.block_until_ready(fwd(theta)), cfg["repeats"],
@@ -920,15 +932,22 @@ def worker_grad(cfg):
     g, g_first, g_runs = _measure(lambda: jax.block_until_ready(grd(theta)), cfg["repeats"],
                                   cfg["min_time_s"])
     g = np.asarray(g, np.float64)
-    extra = {}
+    gc, gc_first, gc_runs = _measure(lambda: jax.block_until_ready(grd_ck(theta)), cfg["repeats"],
+                                     cfg["min_time_s"])
+    gc = np.asarray(gc, np.float64)
+    extra = {"checkpoint_grad_first_call_s": gc_first, "checkpoint_grad_steady_s": _median(gc_runs),
+             "checkpoint_grad_runs_s": gc_runs,
+             "checkpoint_grad_over_forward": _median(gc_runs) / _median(f_runs),
+             "checkpoint_vs_discrete_rel_diff": float(np.max(np.abs(gc - g))
+                                                      / max(np.max(np.abs(g)), 1e-300))}
     if cfg.get("jacfwd"):
         # Forward mode, for comparison: two parameters, so two tangents instead of a reverse
-        # sweep over the stored scan (not the target's number).
-        jf = jax.jit(jax.jacfwd(loss))
+        # sweep over the stored scan (not the target's number; needs adjoint="checkpoint").
+        jf = jax.jit(jax.jacfwd(loss_checkpoint))
         gf, jf_first, jf_runs = _measure(lambda: jax.block_until_ready(jf(theta)), cfg["repeats"],
                                          cfg["min_time_s"])
         gf = np.asarray(gf, np.float64)
-        extra = {"jacfwd_first_call_s": jf_first, "jacfwd_steady_s": _median(jf_runs),
+        extra |= {"jacfwd_first_call_s": jf_first, "jacfwd_steady_s": _median(jf_runs),
                  "jacfwd_runs_s": jf_runs,
                  "jacfwd_over_forward": _median(jf_runs) / _median(f_runs),
                  "jacfwd_vs_grad_rel_diff": float(np.max(np.abs(gf - g))

@@ -20,9 +20,12 @@ pulse by pulse (:meth:`~edcjax.disturbances.Disturbance.stream`: phasors and a c
 phase) or, for disturbances without a stream, evaluated before the scan on the whole θ
 grid, so the scan body has one reciprocal per RK4 stage and no transcendental calls. The time error is integrated with the same RK4 weights
 (a quadrature of the stage values of 1/ω), so it is fourth order too. The scheme is
-written as a chain of partial sums, one fused kernel per stage on XLA:CPU (see
-``integrate`` in :func:`_simulate_one`), and under ``jax.grad`` the scan is
-rematerialised pulse by pulse (``jax.checkpoint``) instead of storing every stage.
+written as a chain of partial sums, one fused kernel per stage on XLA:CPU
+(:func:`edcjax.adjoint.rk4_pulse`), and under ``jax.grad`` the scan is rematerialised
+pulse by pulse (``jax.checkpoint``) instead of storing every stage. With
+``adjoint="discrete"`` each pulse's reverse mode is the hand-written adjoint of the RK4
+stages (:func:`edcjax.adjoint.rk4_pulse_adjoint`): 3.4× the forward pass for
+``jax.grad`` instead of 5.3×, but no forward mode.
 
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal)
 or the state turns non-finite, the scenario gets a :class:`~edcjax.status.Status`
@@ -41,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .adjoint import ADJOINTS, rk4_pulse, rk4_pulse_adjoint
 from .scenario import Scenario
 from .sharding import cpu_block_size, shard_batch
 from .status import Status
@@ -167,21 +171,6 @@ def _control_state_space(b, a, sign, uff, unit_s, dt, state, _unused=()):
 REALISATIONS = ("direct", "state_space")
 
 
-@jax.custom_jvp
-def _recip(x):
-    """1/x, whose derivative −(1/x)² reuses the forward value: JAX's rule for a division
-    divides again, and a division is the costliest operation of the loop (lecture 6.3:
-    count the operations)."""
-    return 1.0 / x
-
-
-@_recip.defjvp
-def _recip_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    r = 1.0 / x
-    return r, -(r * r) * dx
-
-
 def _simulate_one(
     sc: Scenario,
     n_pulses: int,
@@ -196,6 +185,7 @@ def _simulate_one(
     inductance_H=None,
     voltage_limit_V=None,
     anti_windup: bool = True,
+    adjoint: str = "checkpoint",
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
@@ -286,38 +276,20 @@ def _simulate_one(
 
     u0, e_hist0, v_hist0 = limit(*control(dt0, *hist0))
 
+    pulse_map = rk4_pulse_adjoint if adjoint == "discrete" else rk4_pulse
+
     def integrate(dt, dw, u, xd, h_=h_, half=half, sixth=sixth):
         """S RK4 sub-steps of size h_ in θ with u held; xd = d/J at the stage angles.
 
-        Classical RK4 on y = (Δω, τ), τ the running integral of Δω/ω (so that
-        δt_new = δt − τ/ω_r), written as a chain of partial sums a_j = y + h Σ_(i≤j) b_i k_i:
-        each stage input is a combination of the last two sums (y + h/2 k_1 = 3a_1 − 2y,
-        y + h/2 k_2 = y + 3/2 (a_2 − a_1), y + h k_3 = y + 3 (a_3 − a_2)). Algebraically
-        this is the textbook scheme; the point is the data flow. A stage value k_i is
-        used once, inside the kernel that forms a_i, so XLA:CPU computes a stage, its
-        reciprocal included, in one kernel over the batch instead of three (74 instead of
-        about 100 kernels per pulse at S = 6; 1.4× the throughput). The differences of
-        partial sums are rounded relative to |Δω|, like the increments they replace, not
-        relative to ω, so the float32 path keeps its accuracy.
+        :func:`~edcjax.adjoint.rk4_pulse` on y = (Δω, τ), τ the running integral of Δω/ω,
+        so that δt_new = δt − τ/ω_r. ``adjoint="discrete"`` swaps in the same map with the
+        hand-written adjoint as its reverse mode.
         """
-        # Only the weights h/6 and h/3 enter; h_ and half are accepted for the signature
-        # that integrate_L shares (integ() passes the same keywords to both).
-        g = c_volt * u
-        third = 2.0 * sixth
-
-        def f(w, d):
-            i = _recip(jnp.maximum(wr + w, floor))
-            return jnp.stack([i * (g - d) - c_damp, w * i])
-
-        y = jnp.stack([dw, jnp.zeros_like(dw)])
-        for s in range(S):  # unrolled at trace time: S is static
-            d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
-            y0 = y[0]
-            a1 = y + sixth * f(y0, d0)
-            a2 = a1 + third * f(3.0 * a1[0] - 2.0 * y0, dm)
-            a3 = a2 + third * f(y0 + 1.5 * (a2[0] - a1[0]), dm)
-            y = a3 + sixth * f(y0 + 3.0 * (a3[0] - a2[0]), d1)
-        return dt - inv_wr * y[1], y[0]
+        # Only the weight h/6 enters; h_ and half are accepted for the signature that
+        # integrate_L shares (integ() passes the same keywords to both).
+        dw_new, tau = pulse_map(dw, c_volt * u, tuple(xd[j] for j in range(2 * S + 1)),
+                                wr, floor, c_damp, sixth)
+        return dt - inv_wr * tau, dw_new
 
     has_L = inductance_H is not None
     if has_L:
@@ -531,11 +503,11 @@ def _simulate_one(
     jax.jit,
     static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
                      "batched", "realisation", "timer_resolution_s", "voltage_limit_V",
-                     "anti_windup"),
+                     "anti_windup", "adjoint"),
 )
 def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses, settle_pulses,
                   substeps, trace, min_speed_fraction, batched, realisation, timer_resolution_s,
-                  voltage_limit_V, anti_windup=True):
+                  voltage_limit_V, anti_windup=True, adjoint="checkpoint"):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -549,6 +521,7 @@ def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses,
         inductance_H=inductance_H,
         voltage_limit_V=voltage_limit_V,
         anti_windup=anti_windup,
+        adjoint=adjoint,
     )
     if not batched:
         return fn(scenario, slot_errors_rad=slot_errors_rad)
@@ -573,6 +546,7 @@ def simulate(
     inductance_H: float | None = None,
     voltage_limit_V: float | None = None,
     anti_windup: bool = True,
+    adjoint: str = "checkpoint",
     _in_block: bool = False,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
@@ -608,6 +582,12 @@ def simulate(
             output in its history, so a controller with an integrator does not wind up
             (back-calculation for the realised difference equation). H_c1 and H_c2 have no
             integrator and are unaffected.
+        adjoint: how ``jax.grad`` differentiates the loop. ``"checkpoint"`` (default): JAX's
+            reverse mode through the scan, each pulse rematerialised; forward mode
+            (``jax.jvp``, ``jax.jacfwd``) works too. ``"discrete"``: the hand-written
+            discrete adjoint of each pulse's RK4 map (:mod:`edcjax.adjoint`), the faster
+            reverse mode, but ``jax.jvp`` raises. The forward values are identical. The
+            third-order model (``inductance_H``) always uses ``"checkpoint"``.
 
     Returns:
         :class:`EDCResult` with ``summary`` and (optionally) ``trace``.
@@ -634,6 +614,8 @@ def simulate(
         raise ValueError(
             f"simulation.min_speed_fraction must be in (0, 1), got {min_speed_fraction}"
         )
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
     if realisation not in REALISATIONS:
         raise ValueError(f"realisation must be one of {REALISATIONS}, got {realisation!r}")
     delay_s = float(delay_s)
@@ -698,7 +680,8 @@ def simulate(
                   min_speed_fraction=min_speed_fraction, delay_s=delay_s, realisation=realisation,
                   allow_delay_beyond_period=allow_delay_beyond_period,
                   timer_resolution_s=timer_resolution_s, inductance_H=inductance_H,
-                  voltage_limit_V=voltage_limit_V, anti_windup=anti_windup, _in_block=True)
+                  voltage_limit_V=voltage_limit_V, anti_windup=anti_windup, adjoint=adjoint,
+                  _in_block=True)
         # Equal blocks (10,000 in blocks of 4,096 would compute 12,288 scenarios).
         n_blocks = -(-n_batch // block)
         unit = 8 * jax.local_device_count()
@@ -736,6 +719,7 @@ def simulate(
         timer_resolution_s=timer_resolution_s,
         voltage_limit_V=voltage_limit_V,
         anti_windup=bool(anti_windup),
+        adjoint=adjoint,
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)

@@ -312,8 +312,11 @@ def simulate_family(family: str, scenario, obj: Objective, *, trace: bool):
                                    trace=trace, min_speed_fraction=obj.min_speed_fraction)
     from .spatial import simulate
 
+    # The losses are differentiated in reverse mode only: the hand-written adjoint of the
+    # RK4 pulse map is the cheaper gradient (edcjax.adjoint).
     return simulate(scenario, n_pulses=obj.n_updates, settle_pulses=obj.settle_updates,
-                    substeps=obj.substeps, trace=trace, min_speed_fraction=obj.min_speed_fraction)
+                    substeps=obj.substeps, trace=trace, min_speed_fraction=obj.min_speed_fraction,
+                    adjoint="discrete")
 
 
 def safe_batch(scenario, ok):
@@ -693,7 +696,7 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
     def objective(x):
         sc = build(x)
         status = jax.lax.stop_gradient(simulate(sc, trace=False, **sim).summary.status)
-        res = simulate(safe_batch(sc, status == 0), trace=True, **sim)
+        res = simulate(safe_batch(sc, status == 0), trace=True, adjoint="discrete", **sim)
         e = res.trace.position_error_rad[:, settle:]
         val = soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm)
         ok = (status == 0).astype(val.dtype)
