@@ -594,6 +594,28 @@ def _measure(fn, repeats: int, min_time_s: float, max_runs: int = 200):
     return out, first, runs
 
 
+def _measure_interleaved(fns: dict, repeats: int, min_time_s: float, max_rounds: int = 200):
+    """:func:`_measure` for several functions whose times are compared: after each one's
+    first (compiling) call they run in rounds, one call of each per round, so that the
+    drift of a shared machine falls on all of them alike. Returns name -> (out, first, runs)."""
+    res = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        out = fn()
+        res[name] = (out, time.perf_counter() - t0, [])
+    first_name = next(iter(fns))
+    while True:
+        runs0 = res[first_name][2]
+        if len(runs0) >= max_rounds or (len(runs0) >= repeats and sum(runs0) >= min_time_s):
+            break
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            out = fn()
+            res[name][2].append(time.perf_counter() - t0)
+            res[name] = (out, res[name][1], res[name][2])
+    return res
+
+
 def _median(xs):
     xs = sorted(xs)
     n = len(xs)
@@ -927,13 +949,20 @@ def worker_grad(cfg):
     grd_ck = jax.jit(jax.grad(loss_checkpoint))
     rss0 = _rss_MiB()
     load0 = _loadavg()
-    v, f_first, f_runs = _measure(lambda: jax.block_until_ready(fwd(theta)), cfg["repeats"],
-                                  cfg["min_time_s"])
-    g, g_first, g_runs = _measure(lambda: jax.block_until_ready(grd(theta)), cfg["repeats"],
-                                  cfg["min_time_s"])
+    passes = {"forward": lambda: jax.block_until_ready(fwd(theta)),
+              "grad": lambda: jax.block_until_ready(grd(theta)),
+              "checkpoint": lambda: jax.block_until_ready(grd_ck(theta))}
+    if cfg.get("jacfwd"):
+        # Forward mode, for comparison: two parameters, so two tangents instead of a reverse
+        # sweep over the stored scan (not the target's number; needs adjoint="checkpoint").
+        jf = jax.jit(jax.jacfwd(loss_checkpoint))
+        passes["jacfwd"] = lambda: jax.block_until_ready(jf(theta))
+    # Interleaved rounds: every ratio below is between calls of the same rounds.
+    timed = _measure_interleaved(passes, cfg["repeats"], cfg["min_time_s"])
+    v, f_first, f_runs = timed["forward"]
+    g, g_first, g_runs = timed["grad"]
     g = np.asarray(g, np.float64)
-    gc, gc_first, gc_runs = _measure(lambda: jax.block_until_ready(grd_ck(theta)), cfg["repeats"],
-                                     cfg["min_time_s"])
+    gc, gc_first, gc_runs = timed["checkpoint"]
     gc = np.asarray(gc, np.float64)
     extra = {"checkpoint_grad_first_call_s": gc_first, "checkpoint_grad_steady_s": _median(gc_runs),
              "checkpoint_grad_runs_s": gc_runs,
@@ -941,11 +970,7 @@ def worker_grad(cfg):
              "checkpoint_vs_discrete_rel_diff": float(np.max(np.abs(gc - g))
                                                       / max(np.max(np.abs(g)), 1e-300))}
     if cfg.get("jacfwd"):
-        # Forward mode, for comparison: two parameters, so two tangents instead of a reverse
-        # sweep over the stored scan (not the target's number; needs adjoint="checkpoint").
-        jf = jax.jit(jax.jacfwd(loss_checkpoint))
-        gf, jf_first, jf_runs = _measure(lambda: jax.block_until_ready(jf(theta)), cfg["repeats"],
-                                         cfg["min_time_s"])
+        gf, jf_first, jf_runs = timed["jacfwd"]
         gf = np.asarray(gf, np.float64)
         extra |= {"jacfwd_first_call_s": jf_first, "jacfwd_steady_s": _median(jf_runs),
                  "jacfwd_runs_s": jf_runs,
