@@ -24,8 +24,8 @@ written as a chain of partial sums, one fused kernel per stage on XLA:CPU
 (:func:`edcjax.adjoint.rk4_pulse`), and under ``jax.grad`` the scan is rematerialised
 pulse by pulse (``jax.checkpoint``) instead of storing every stage. With
 ``adjoint="discrete"`` each pulse's reverse mode is the hand-written adjoint of the RK4
-stages (:func:`edcjax.adjoint.rk4_pulse_adjoint`): 3.4× the forward pass for
-``jax.grad`` instead of 5.3×, but no forward mode.
+stages (:func:`edcjax.adjoint.rk4_pulse_adjoint`): 3.75× the forward pass for
+``jax.grad`` instead of 5.9× (suite medians), but no forward mode.
 
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal)
 or the state turns non-finite, the scenario gets a :class:`~edcjax.status.Status`

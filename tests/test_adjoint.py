@@ -133,3 +133,18 @@ def test_adjoint_argument_is_checked_and_forward_mode_needs_checkpoint():
     jax.jvp(lambda v: f(v, "checkpoint"), (x,), (jnp.asarray(1.0),))  # forward mode works
     with pytest.raises(TypeError, match="custom_vjp"):
         jax.jvp(lambda v: f(v, "discrete"), (x,), (jnp.asarray(1.0),))
+
+
+def test_discrete_adjoint_in_float32():
+    """The float32 path: the cotangents keep the leaves' dtype, and the two reverse modes
+    agree to float32 rounding (1e-3 relative: a few hundred stages of 6e-8 each, through
+    a loss that subtracts the window mean)."""
+    batch = _batch(n=2, seed=5).astype(jnp.float32)
+    loss = _loss({})
+    g1 = jax.grad(loss)(batch, "checkpoint")
+    g2 = jax.grad(loss)(batch, "discrete")
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating) and a.size:
+            assert b.dtype == np.float32
+            assert np.max(np.abs(a - b)) <= 1e-3 * np.max(np.abs(a)) + 1e-30
