@@ -6,23 +6,44 @@ experimental validation of a sensor-based event-driven controller*: a DC motor w
 (angle) domain as a fixed-step ``jax.lax.scan``.
 """
 
-from .controllers import DiscreteTF as DiscreteTF
-from .controllers import ScheduledPD as ScheduledPD
-from .controllers import hc1 as hc1
-from .controllers import hc2 as hc2
-from .disturbances import Disturbance as Disturbance
-from .motor import PAPER_MOTOR as PAPER_MOTOR
-from .observer import ObserverPD as ObserverPD
-from .motor import MotorParams as MotorParams
-from .scenario import ConstantSpeed as ConstantSpeed
-from .scenario import Scenario as Scenario
-from .scenario import stack as stack
-from .spatial import EDCResult as EDCResult
-from .spatial import simulate as simulate
-from .status import Status as Status
-from .timedriven import TimeDrivenResult as TimeDrivenResult
-from .timedriven import baseline_scenario as baseline_scenario
-from .timedriven import simulate_timedriven as simulate_timedriven
+# The public names are imported lazily (PEP 562): ``edcjax.config`` and the CLI's
+# validation path must not import JAX, so that a bad config is answered in well under a
+# second. ``edcjax.simulate`` and friends import their module (and JAX) on first use.
+_LAZY = {
+    "ConstantSpeed": "scenario",
+    "DiscreteTF": "controllers",
+    "Disturbance": "disturbances",
+    "EDCResult": "spatial",
+    "MotorParams": "motor",
+    "ObserverPD": "observer",
+    "PAPER_MOTOR": "motor",
+    "Scenario": "scenario",
+    "ScheduledPD": "controllers",
+    "Status": "status",
+    "TimeDrivenResult": "timedriven",
+    "baseline_scenario": "timedriven",
+    "hc1": "controllers",
+    "hc2": "controllers",
+    "simulate": "spatial",
+    "simulate_timedriven": "timedriven",
+    "stack": "scenario",
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'edcjax' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # cache: the next access is a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __version__ = "0.1.0"
 

@@ -18,15 +18,25 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "EDGE_SHAPES",
     "ConfigError",
     "Checker",
+    "DEFAULT_LIMITS",
+    "check_budget",
     "check_top_level",
+    "set_limits",
+    "validate_limits",
     "load_toml",
     "parse_override",
     "apply_overrides",
     "validate_scenario_spec",
     "validate_simulation",
 ]
+
+
+EDGE_SHAPES = ("quintic", "cosine", "linear")
+"""Sheet-edge ramp shapes (:func:`edcjax.disturbances.edge_ramp`); here so that validation
+needs no JAX."""
 
 
 class ConfigError(ValueError):
@@ -221,6 +231,69 @@ def check_top_level(config: dict, allowed) -> str:
     return top.str("title", "") or ""
 
 
+# --- resource bounds, checked before anything is compiled -----------------------------
+
+DEFAULT_LIMITS = {"max_steps": 2.0e10, "max_trace_GiB": 2.0}
+"""What one run may compute and allocate (override in a config's ``[limits]`` table, or
+with ``--set limits.max_steps=...``):
+
+- ``max_steps``: integration work, RK4 sub-steps summed over every scenario and loop
+  (2e10 is about two minutes of the event-driven loop on a 2-core CPU);
+- ``max_trace_GiB``: memory of the per-step arrays the run keeps (traces), in GiB.
+"""
+
+_limits: dict = dict(DEFAULT_LIMITS)
+
+
+def validate_limits(config: dict) -> dict:
+    """Read and remove a config's optional ``[limits]`` table; return the limits in force."""
+    c = Checker(config.pop("limits", None), "limits")
+    out = {
+        "max_steps": c.float("max_steps", DEFAULT_LIMITS["max_steps"], gt=0),
+        "max_trace_GiB": c.float("max_trace_GiB", DEFAULT_LIMITS["max_trace_GiB"], gt=0),
+    }
+    c.reject_unknown()
+    return out
+
+
+def set_limits(limits: dict | None) -> dict:
+    """Set the limits that :func:`check_budget` enforces (None: the defaults); return the old."""
+    global _limits
+    old, _limits = _limits, dict(DEFAULT_LIMITS if limits is None else limits)
+    return old
+
+
+def check_budget(key: str, *, steps: float, batch: float = 1, substeps: float = 1,
+                 trace_steps: float = 0, trace_batch: float | None = None,
+                 trace_fields: int = 8, what: str = "") -> None:
+    """Refuse a run whose estimated work or trace memory is over the limits in force.
+
+    Args:
+        key: the dotted config key that made the run this large (named in the error).
+        steps: loop steps per scenario (pulses or samples).
+        batch: scenarios simulated (summed over controllers and sweep points).
+        substeps: integration sub-steps per loop step.
+        trace_steps: steps kept per traced scenario (0: no trace).
+        trace_batch: scenarios traced (default ``batch``).
+        trace_fields: arrays of 8 bytes kept per traced step.
+        what: a few words on where the steps come from, for the message.
+    """
+    work = float(steps) * float(batch) * float(substeps)
+    how = f" ({what})" if what else ""
+    if not math.isfinite(work) or work > _limits["max_steps"]:
+        raise ConfigError(
+            key, f"makes the run too large: {float(steps):.3g} steps{how} x {float(batch):.3g} "
+                 f"scenarios x {float(substeps):.3g} sub-steps = {work:.3g} integration steps, over "
+                 f"limits.max_steps = {_limits['max_steps']:.3g} (raise it with --set limits.max_steps=...)")
+    nb = float(batch if trace_batch is None else trace_batch)
+    gib = float(trace_steps) * nb * trace_fields * 8 / 2**30
+    if not math.isfinite(gib) or gib > _limits["max_trace_GiB"]:
+        raise ConfigError(
+            key, f"makes the trace too large: {float(trace_steps):.3g} steps{how} x {nb:.3g} scenarios x "
+                 f"{trace_fields} fields x 8 bytes = {gib:.3g} GiB, over limits.max_trace_GiB = "
+                 f"{_limits['max_trace_GiB']:.3g} (raise it with --set limits.max_trace_GiB=...)")
+
+
 # --- the scenario tables shared by every experiment kind ------------------------------
 
 SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
@@ -321,7 +394,7 @@ def validate_scenario_spec(config: dict) -> dict:
             "entry_width_rad": sc.float("entry_width_rad", 2 * math.pi, gt=0),
             "exit_width_rad": sc.float("exit_width_rad", 2 * math.pi, gt=0),
             "first_sheet_rad": sc.float("first_sheet_rad", 0.0, ge=0),
-            "edge_shape": sc.str("edge_shape", "quintic", choices=("quintic", "cosine", "linear")),
+            "edge_shape": sc.str("edge_shape", "quintic", choices=EDGE_SHAPES),
         }
         pitch = speed * 60.0 / entry["pages_per_min"]
         if entry["entry_width_rad"] > entry["nip_length_rad"]:

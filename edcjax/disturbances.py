@@ -30,7 +30,7 @@ import numpy as np
 
 __all__ = ["Disturbance", "Sinusoids", "SheetTrain", "EDGE_SHAPES", "edge_ramp"]
 
-EDGE_SHAPES = ("quintic", "cosine", "linear")
+from .config import EDGE_SHAPES  # noqa: E402  (jax-free, for validation)
 
 
 def edge_ramp(x, shape: str):

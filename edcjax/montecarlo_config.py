@@ -1,0 +1,613 @@
+"""The Monte Carlo scenario space as a config: validation of the ``[montecarlo]`` table.
+
+Pure Python and numpy, no JAX: the CLI validates a config (and answers a bad one in well
+under a second) before anything heavy is imported or compiled. :mod:`edcjax.montecarlo`
+re-exports everything here; the sampling and the sweep live there.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from .config import EDGE_SHAPES, Checker, ConfigError
+
+__all__ = [
+    "CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MOTOR_KEYS",
+    "NOMINAL_MOTOR", "QUANTILE_SENTINEL", "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES",
+    "SPEC_DEVIATION_RAD", "frequency_grid", "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm",
+    "validate_config",
+]
+
+CONTROLLERS = ("Hc2", "Hc1", "baseline")
+"""Controller names: the event-driven H_c2 (eq. 9) and H_c1 (eq. 8), and the observer-based
+time-driven baseline (:mod:`edcjax.observer`, :mod:`edcjax.timedriven`)."""
+
+MAX_SCENARIOS = 2**32
+"""Scenario ids are uint32 (the data type of ``jax.random.fold_in``)."""
+
+LANE_PAD = 16
+"""Chunks are padded to a multiple of ``LANE_PAD`` scenarios per device (see module doc)."""
+
+QUANTILE_SENTINEL = math.inf
+"""Deviation quantiles of a group without any valid scenario (all failed): +inf."""
+
+SPEC_DEVIATION_RAD = 0.25  # paper, section 2
+FAST_LIMITS = {"n_scenarios": 48, "chunk_size": 16, "worst_k": 2, "settle_s": 0.5, "print_s": 0.8}
+"""``fast`` (CI) caps: scenarios, chunk size, worst-k traces, window lengths [s]."""
+
+DISTRIBUTIONS = ("fixed", "uniform", "loguniform", "normal", "grid", "choice")
+MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
+NOMINAL_MOTOR = {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028,
+                 "resistance_ohm": 1.0, "damping_Nms_per_rad": 3.0e-5}
+SPECTRUM_SHAPES = ("band", "peak", "power_law")
+
+# Keys that do not change a single per-scenario row: excluded from the sweep hash, so a
+# sweep can be resumed with another progress setting or re-aggregated with another spec.
+_NOT_HASHED = ("resume", "rerun_id", "worst_k", "progress", "spec_deviation_rad",
+               "speed_bin_edges_rad_s", "n_speed_bins")
+
+
+
+# =========================================================================== validation
+def _rv(c: Checker, name: str, default: Any, *, gt: float | None = None,
+        ge: float | None = None) -> dict:
+    """A scalar random variable: a number, or a table ``{distribution = ..., ...}``.
+
+    Forms (units are those of the parameter's name):
+
+    - ``x = 1.0``: fixed;
+    - ``{distribution = "uniform", min, max}`` and ``{distribution = "loguniform", min, max}``;
+    - ``{distribution = "normal", mean, std, truncate_sigma = 3}`` (truncated at ±t σ);
+    - ``{distribution = "grid", values = [...]}``: scenario i takes ``values[i % len]``;
+    - ``{distribution = "choice", values = [...]}``: a uniform random choice.
+
+    ``gt``/``ge`` bound the whole support (checked here, so no draw can leave it).
+    """
+    key = c.key(name)
+    raw = c.raw(name, default)
+    if isinstance(raw, bool) or raw is None:
+        raise ConfigError(key, f"must be a number or a distribution table, got {raw!r}")
+    if isinstance(raw, (int, float)):
+        raw = {"distribution": "fixed", "value": raw}
+    if not isinstance(raw, dict):
+        raise ConfigError(key, f"must be a number or a distribution table, got {raw!r}")
+    t = Checker(raw, key)
+    dist = t.str("distribution", required=True, choices=DISTRIBUTIONS)
+    out: dict[str, Any] = {"distribution": dist}
+    if dist == "fixed":
+        out["value"] = t.float("value", required=True)
+        lo = hi = out["value"]
+    elif dist in ("uniform", "loguniform"):
+        lo = t.float("min", required=True)
+        hi = t.float("max", required=True)
+        if not lo < hi:
+            raise ConfigError(t.key("min"), f"empty range: min = {lo:g} must be < max = {hi:g}")
+        if dist == "loguniform" and not lo > 0:
+            raise ConfigError(t.key("min"), f"loguniform needs min > 0, got {lo:g}")
+        out.update(min=lo, max=hi)
+    elif dist == "normal":
+        mean = t.float("mean", required=True)
+        std = t.float("std", required=True, ge=0)
+        trunc = t.float("truncate_sigma", 3.0, gt=0, le=10)
+        out.update(mean=mean, std=std, truncate_sigma=trunc)
+        lo, hi = mean - trunc * std, mean + trunc * std
+    else:
+        values = t.floats("values", required=True)
+        out["values"] = values
+        lo, hi = min(values), max(values)
+    t.reject_unknown()
+    what = "the support" if dist != "fixed" else "the value"
+    if gt is not None and not lo > gt:
+        raise ConfigError(key, f"{what} must be > {gt:g}, but it reaches {lo:g}")
+    if ge is not None and not lo >= ge:
+        raise ConfigError(key, f"{what} must be >= {ge:g}, but it reaches {lo:g}")
+    out["support"] = [lo, hi]
+    return out
+
+
+def _tolerance(c: Checker, name: str, nominal: float, positive: bool) -> dict:
+    """``name = {distribution = "uniform" | "normal", pct = x}`` (or ``abs = x``).
+
+    Uniform: plant = nominal + U(−δ, δ); normal: plant = nominal + δ · N(0, 1) truncated at
+    ±``truncate_sigma`` (3); δ = pct/100 · nominal or δ = abs (in the parameter's unit).
+    """
+    key = c.key(name)
+    raw = c.raw(name, None)
+    if raw is None:
+        return {"distribution": "fixed", "abs": 0.0, "truncate_sigma": 3.0}
+    if not isinstance(raw, dict):
+        raise ConfigError(key, f"must be a table {{distribution = ..., pct = ...}}, got {raw!r}")
+    t = Checker(raw, key)
+    dist = t.str("distribution", "uniform", choices=("uniform", "normal"))
+    if t.has("pct") == t.has("abs"):
+        raise ConfigError(t.key("pct"), "give exactly one of pct (percent of nominal) or abs")
+    if t.has("pct"):
+        pct = t.float("pct", ge=0)
+        delta = pct / 100.0 * nominal
+    else:
+        delta = t.float("abs", ge=0)
+    trunc = t.float("truncate_sigma", 3.0, gt=0, le=10)
+    t.reject_unknown()
+    reach = delta * (trunc if dist == "normal" else 1.0)
+    lowest = nominal - reach
+    if positive and not lowest > 0:
+        raise ConfigError(key, f"the plant value can reach {lowest:g}; it must stay > 0")
+    if not positive and not lowest >= 0:
+        raise ConfigError(key, f"the plant value can reach {lowest:g}; it must stay >= 0")
+    return {"distribution": dist, "abs": delta, "truncate_sigma": trunc}
+
+
+def _psd_integral(comp: dict, lo: float, hi: float) -> float:
+    """∫_lo^hi s(ν) dν of a component's unnormalised shape s (lo ≥ 0; may be inf)."""
+    shape = comp["shape"]
+    if shape == "band":
+        a, b = comp["center_rad_per_rad"] - comp["half_width_rad_per_rad"], (
+            comp["center_rad_per_rad"] + comp["half_width_rad_per_rad"])
+        return max(0.0, min(b, hi) - max(a, lo))
+    if shape == "peak":
+        c, s = comp["center_rad_per_rad"], comp["width_rad_per_rad"]
+        cdf = lambda x: 0.5 * math.erf((x - c) / (s * math.sqrt(2.0)))
+        top = 0.5 if math.isinf(hi) else cdf(hi)
+        return s * math.sqrt(2.0 * math.pi) * (top - cdf(max(lo, 0.0)))
+    a, b = max(lo, comp["freq_lo_rad_per_rad"]), min(hi, comp["freq_hi_rad_per_rad"])
+    if not b > a:
+        return 0.0
+    alpha = comp["exponent"]
+    if alpha == 1.0:
+        return math.log(b / a) if a > 0 else math.inf
+    if a == 0.0 and alpha > 1.0:
+        return math.inf
+    return (b ** (1.0 - alpha) - a ** (1.0 - alpha)) / (1.0 - alpha)
+
+
+def _psd_shape(comp: dict, nu: np.ndarray) -> np.ndarray:
+    shape = comp["shape"]
+    if shape == "band":
+        c, w = comp["center_rad_per_rad"], comp["half_width_rad_per_rad"]
+        return ((nu >= c - w) & (nu <= c + w)).astype(float)
+    if shape == "peak":
+        c, s = comp["center_rad_per_rad"], comp["width_rad_per_rad"]
+        return np.exp(-0.5 * ((nu - c) / s) ** 2)
+    lo, hi = comp["freq_lo_rad_per_rad"], comp["freq_hi_rad_per_rad"]
+    inside = (nu >= lo) & (nu <= hi) & (nu > 0)
+    return np.where(inside, np.power(np.where(nu > 0, nu, 1.0), -comp["exponent"]), 0.0)
+
+
+def frequency_grid(spectrum: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(ν_i, Δν_i) [rad/rad] of the spectrum's sinusoids: midpoints of n equal cells
+    (``grid = "linear"``) or of n log-equal cells (``"log"``) over [freq_min, freq_max]."""
+    n, lo, hi = spectrum["n_sines"], spectrum["freq_min_rad_per_rad"], spectrum["freq_max_rad_per_rad"]
+    if spectrum["grid"] == "linear":
+        edges = np.linspace(lo, hi, n + 1)
+        return 0.5 * (edges[1:] + edges[:-1]), np.diff(edges)
+    edges = np.geomspace(lo, hi, n + 1)
+    return np.sqrt(edges[1:] * edges[:-1]), np.diff(edges)
+
+
+def psd_Nm2_per_rad_per_rad(spectrum: dict, nu) -> np.ndarray:
+    """The one-sided PSD S(ν) [N²·m² per rad/rad] of the spectrum at ν (sum of components).
+
+    Component j contributes S_j(ν) = rms_j² · s_j(ν) / ∫₀^∞ s_j, so ∫ S_j dν = rms_j².
+    """
+    nu = np.asarray(nu, dtype=float)
+    total = np.zeros_like(nu)
+    for comp in spectrum["components"]:
+        total = total + comp["rms_Nm"] ** 2 * _psd_shape(comp, nu) / comp["shape_integral"]
+    return total
+
+
+def spectrum_amplitudes_Nm(spectrum: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(ν_i, a_i): the sinusoids realising the PSD, a_i = sqrt(2 S(ν_i) Δν_i)."""
+    nu, dnu = frequency_grid(spectrum)
+    return nu, np.sqrt(2.0 * psd_Nm2_per_rad_per_rad(spectrum, nu) * dnu)
+
+
+def _validate_spectrum(c: Checker, name: str) -> dict | None:
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    out = {
+        "n_sines": t.int("n_sines", 32, ge=1, le=4096),
+        "freq_min_rad_per_rad": t.float("freq_min_rad_per_rad", 1.0e-3, ge=0),
+        "freq_max_rad_per_rad": t.float("freq_max_rad_per_rad", 5.0e-2, gt=0),
+        "grid": t.str("grid", "linear", choices=("linear", "log")),
+    }
+    if not out["freq_min_rad_per_rad"] < out["freq_max_rad_per_rad"]:
+        raise ConfigError(t.key("freq_min_rad_per_rad"),
+                          f"empty frequency range: {out['freq_min_rad_per_rad']:g} must be < "
+                          f"freq_max_rad_per_rad = {out['freq_max_rad_per_rad']:g}")
+    if out["grid"] == "log" and not out["freq_min_rad_per_rad"] > 0:
+        raise ConfigError(t.key("freq_min_rad_per_rad"), "a log grid needs freq_min_rad_per_rad > 0")
+    out["level_scale"] = _rv(t, "level_scale", 1.0, ge=0)
+    comps = []
+    for j, raw_c in enumerate(t.tables("component")):
+        k = Checker(raw_c, f"{t.key('component')}[{j}]")
+        shape = k.str("shape", required=True, choices=SPECTRUM_SHAPES)
+        comp: dict[str, Any] = {"shape": shape, "rms_Nm": k.float("rms_Nm", required=True, ge=0)}
+        if shape == "band":
+            comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
+            comp["half_width_rad_per_rad"] = k.float("half_width_rad_per_rad", required=True, gt=0)
+            if comp["half_width_rad_per_rad"] > comp["center_rad_per_rad"]:
+                raise ConfigError(k.key("half_width_rad_per_rad"),
+                                  "the band must not reach below 0 rad/rad")
+        elif shape == "peak":
+            comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
+            comp["width_rad_per_rad"] = k.float("width_rad_per_rad", required=True, gt=0)
+        else:
+            comp["exponent"] = k.float("exponent", 1.0, ge=0)
+            comp["freq_lo_rad_per_rad"] = k.float("freq_lo_rad_per_rad", required=True, ge=0)
+            comp["freq_hi_rad_per_rad"] = k.float("freq_hi_rad_per_rad", required=True, gt=0)
+            if not comp["freq_lo_rad_per_rad"] < comp["freq_hi_rad_per_rad"]:
+                raise ConfigError(k.key("freq_lo_rad_per_rad"),
+                                  f"empty range: must be < freq_hi_rad_per_rad = "
+                                  f"{comp['freq_hi_rad_per_rad']:g}")
+        k.reject_unknown()
+        total = _psd_integral(comp, 0.0, math.inf)
+        if not math.isfinite(total):
+            raise ConfigError(
+                k.key("freq_lo_rad_per_rad"),
+                f"the PSD ν^-{comp['exponent']:g} is not integrable down to "
+                f"{comp['freq_lo_rad_per_rad']:g} rad/rad (∫ S dν diverges, so no finite rms_Nm "
+                "can define it); give freq_lo_rad_per_rad > 0 or an exponent < 1",
+            )
+        comp["shape_integral"] = total
+        comps.append((k, comp))
+    out["components"] = [comp for _, comp in comps]
+    # The grid must resolve each component: the discrete power Σ S(ν_i) Δν_i against the
+    # continuous power inside the grid's range.
+    nu, dnu = frequency_grid(out)
+    lo, hi = out["freq_min_rad_per_rad"], out["freq_max_rad_per_rad"]
+    for k, comp in comps:
+        inside = _psd_integral(comp, lo, hi) / comp["shape_integral"]
+        if inside < 1e-3:
+            raise ConfigError(k.key("shape"), f"the component lies outside the frequency grid "
+                                              f"[{lo:g}, {hi:g}] rad/rad (it has {100 * inside:.2g} % "
+                                              "of its power there)")
+        discrete = float(np.sum(_psd_shape(comp, nu) * dnu)) / comp["shape_integral"]
+        if not 0.5 <= discrete / inside <= 2.0:
+            raise ConfigError(
+                k.key("shape"),
+                f"the frequency grid is too coarse for this component: its {out['n_sines']} "
+                f"sinusoids carry {discrete / inside:.3g}× its power in [{lo:g}, {hi:g}] rad/rad; "
+                "raise n_sines or narrow the grid",
+            )
+        comp["power_fraction_realised"] = discrete
+    t.reject_unknown()
+    return out
+
+
+def _validate_sheets(c: Checker, name: str, speed_support: list[float]) -> dict | None:
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    if t.has("pages_per_min") == t.has("pitch_rad"):
+        raise ConfigError(t.key("pages_per_min"), "give exactly one of pages_per_min or pitch_rad")
+    out: dict[str, Any] = {
+        "pages_per_min": t.float("pages_per_min", None, gt=0),
+        "pitch_rad": t.float("pitch_rad", None, gt=0),
+        "torque_Nm": _rv(t, "torque_Nm", 2.0e-3),
+        "first_sheet_rad": _rv(t, "first_sheet_rad", 0.0, ge=0),
+        "nip_length_rad": t.float("nip_length_rad", required=True, gt=0),
+        "entry_width_rad": t.float("entry_width_rad", 2 * math.pi, gt=0),
+        "exit_width_rad": t.float("exit_width_rad", 2 * math.pi, gt=0),
+        "edge_shape": t.str("edge_shape", "quintic", choices=EDGE_SHAPES),
+    }
+    t.reject_unknown()
+    if out["entry_width_rad"] > out["nip_length_rad"]:
+        raise ConfigError(t.key("entry_width_rad"), "must not exceed nip_length_rad")
+    if out["pitch_rad"] is not None:
+        pitch, where = out["pitch_rad"], "pitch_rad"
+    else:
+        pitch = speed_support[0] * 60.0 / out["pages_per_min"]
+        where = f"the sheet pitch at the lowest speed, {speed_support[0]:g} · 60 / pages_per_min"
+    if out["nip_length_rad"] + out["exit_width_rad"] > pitch:
+        raise ConfigError(t.key("nip_length_rad"),
+                          f"nip_length_rad + exit_width_rad = "
+                          f"{out['nip_length_rad'] + out['exit_width_rad']:.4g} exceeds {where} = "
+                          f"{pitch:.4g} rad")
+    return out
+
+
+def _validate_edc(c: Checker, name: str) -> dict:
+    t = Checker(c.raw(name, None), c.key(name))
+    out: dict[str, Any] = {
+        "ppr": t.int("ppr", 1, ge=1, le=100_000),
+        "substeps": t.int("substeps", 4, ge=1, le=1024),
+        "error_time_unit_s": t.float("error_time_unit_s", 1e-3, gt=0),
+        "schedule_speed_unit_rad_s": t.float("schedule_speed_unit_rad_s", 1000.0, gt=0),
+        "sign": t.float("sign", -1.0),
+    }
+    if out["sign"] not in (-1.0, 1.0):
+        raise ConfigError(t.key("sign"), f"must be -1 or +1, got {out['sign']:g}")
+    for ctrl in ("hc1", "hc2"):
+        g = Checker(t.raw(ctrl, None), t.key(ctrl))
+        out[ctrl] = {"kp": g.float("kp", 1.0), "kd": g.float("kd", 12.0)}
+        g.reject_unknown()
+    t.reject_unknown()
+    return out
+
+
+def _validate_baseline(c: Checker, name: str, nominal: dict) -> dict:
+    from .motor import MotorParams
+    from .observer import ObserverPD
+
+    t = Checker(c.raw(name, None), c.key(name))
+    T = t.float("sample_period_s", 0.004, gt=0)
+    out: dict[str, Any] = {
+        "ppr": t.int("ppr", 12, ge=1, le=100_000),
+        "sample_period_s": T,
+        "substeps": t.int("substeps", 4, ge=1, le=1024),
+        "timer_resolution_s": t.float("timer_resolution_s", 0.0, ge=0, lt=T),
+    }
+    model = MotorParams(**nominal)
+    designed = ObserverPD.design(sample_period_s=T, model=model).tuning_parameters()
+    for key, default in designed.items():
+        out[key] = t.float(key, float(default))
+    t.reject_unknown()
+    ctrl = ObserverPD(**{k: out[k] for k in designed}, model=model, sample_period_s=T)
+    if not ctrl.observer_spectral_radius() < 1.0:
+        raise ConfigError(t.key("observer_velocity_gain_per_s"),
+                          f"observer unstable on the nominal motor (spectral radius "
+                          f"{ctrl.observer_spectral_radius():.4g} >= 1)")
+    if not ctrl.controller_spectral_radius() < 1.0:
+        raise ConfigError(t.key("kd_V_s_per_rad"),
+                          f"the PD does not stabilise the nominal motor (spectral radius "
+                          f"{ctrl.controller_spectral_radius():.4g} >= 1)")
+    return out
+
+
+SLOT_ERROR_TRUNCATE_SIGMA = 3.0
+"""The random slot errors are N(0, 1) truncated at ±3, so 3·rms + eccentricity bounds |ε|."""
+
+
+def _validate_encoder(c: Checker, name: str, cfg: dict) -> dict | None:
+    """``[montecarlo.encoder]``: static per-slot errors, drawn per scenario (DESIGN §5).
+
+    ε_j = rms · z_j + a · sin(2πj/PPR + φ), z_j ~ N(0, 1) truncated at ±3, j = 0 … PPR−1
+    (the model of :func:`edcjax.jobs.encoder_errors.slot_errors`). The event-driven encoder
+    (``edc.ppr``) and the baseline's (``baseline.ppr``) are two encoders with their own draws.
+    """
+    raw = c.raw(name, None)
+    if raw is None:
+        return None
+    t = Checker(raw, c.key(name))
+    out: dict[str, Any] = {
+        "slot_error_rms_rad": t.float("slot_error_rms_rad", 0.0, ge=0),
+        "eccentricity_rad": t.float("eccentricity_rad", 0.0, ge=0),
+    }
+    phase = t.raw("eccentricity_phase_rad", "random")
+    if phase != "random" and (isinstance(phase, bool) or not isinstance(phase, (int, float))
+                              or not math.isfinite(phase)):
+        raise ConfigError(t.key("eccentricity_phase_rad"),
+                          f'must be a number [rad] or "random" (uniform in [0, 2π) per scenario), '
+                          f"got {phase!r}")
+    out["eccentricity_phase_rad"] = phase if phase == "random" else float(phase)
+    t.reject_unknown()
+    rms, ecc = out["slot_error_rms_rad"], out["eccentricity_rad"]
+    bound = SLOT_ERROR_TRUNCATE_SIGMA * rms + ecc
+    blame = t.key("eccentricity_rad" if ecc > SLOT_ERROR_TRUNCATE_SIGMA * rms else "slot_error_rms_rad")
+    encoders = []
+    if any(x != "baseline" for x in cfg["controllers"]):
+        encoders.append(("edc", cfg["edc"]["ppr"]))
+    if "baseline" in cfg["controllers"]:
+        encoders.append(("baseline", cfg["baseline"]["ppr"]))
+    for which, ppr in encoders:
+        dth = 2 * math.pi / ppr
+        if bound >= 0.25 * dth:
+            raise ConfigError(blame, f"errors up to {bound:g} rad (3 rms + eccentricity) are not "
+                                     f"below Δθ/4 = {0.25 * dth:g} rad of the {which} encoder "
+                                     f"({ppr} PPR)")
+    if "baseline" in cfg["controllers"] and bound > 0:
+        # simulate_timedriven checks at most two pulses per sub-step (at 1.5 ω_r).
+        b = cfg["baseline"]
+        dth = 2 * math.pi / b["ppr"]
+        w_max = cfg["speed_rad_s"]["support"][1]
+        if 1.5 * w_max * b["sample_period_s"] / b["substeps"] >= 2.0 * (dth - 2.0 * bound):
+            need = math.floor(1.5 * w_max * b["sample_period_s"] / (2.0 * (dth - 2.0 * bound))) + 1
+            raise ConfigError(c.key("baseline.substeps"),
+                              f"{b['substeps']} is too few with slot errors: a sub-step at 1.5 × "
+                              f"{w_max:g} rad/s must cover less than two pulse distances; use "
+                              f"substeps >= {need}")
+    return out
+
+
+def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
+    """Check a ``[montecarlo]`` table and return it normalised (defaults filled, JSON-able).
+
+    Every error is a one-line :class:`~edcjax.config.ConfigError` naming the dotted key,
+    raised before anything is compiled. The schema (units in the key names)::
+
+        [montecarlo]
+        n_scenarios = 10000          # ids 0 … n−1 (at most 2**32: ids are uint32)
+        seed = 0                     # base key jax.random.key(seed), 0 ≤ seed < 2**32
+        chunk_size = 1024            # scenarios per chunk (memory bound; padded, see LANE_PAD)
+        worst_k = 5                  # full traces of the k worst valid scenarios per controller
+        controllers = ["Hc2", "Hc1", "baseline"]
+        spec_deviation_rad = 0.25    # pass/fail threshold (paper, section 2)
+        speed_rad_s = {distribution = "uniform", min = 200.0, max = 500.0}
+        load_Nm = {distribution = "uniform", min = 0.0, max = 2.0e-3}   # mean load d_e
+        n_speed_bins = 6             # aggregation bins (or speed_bin_edges_rad_s = [...])
+        resume = false               # continue from DIR/chunks (also EDCJAX_RESUME=1)
+        rerun_id = 17                # optional: re-run only this id, with full traces
+        inject_stall_ids = [3, 11]   # optional test hook: these ids get a stalling load
+        inject_stall_load_Nm = 100.0  # N·m: stalls any scenario within a pulse or two
+        progress = true              # tqdm progress bar on stderr
+
+        [montecarlo.simulation]
+        settle_s = 2.0               # excluded start-up, at window_speed_rad_s (see below)
+        print_s = 5.0                # printing window
+        window_speed_rad_s = 500.0   # default: the highest speed of the space
+        dtype = "float64"            # or "float32"
+        min_speed_fraction = 0.1     # stall threshold, fraction of ω_r
+
+        [montecarlo.motor]           # nominal motor (eq. 1): what K_ff and the observer use
+        inertia_kgm2 = 1.83e-4       # … torque_constant_Nm_per_A, resistance_ohm,
+                                     #     damping_Nms_per_rad
+        [montecarlo.tolerance]       # plant = nominal + δ (any subset of the motor keys)
+        inertia_kgm2 = {distribution = "uniform", pct = 10.0}   # ±10 % of nominal
+        resistance_ohm = {distribution = "normal", abs = 0.05}  # σ in Ω, truncated at 3σ
+
+        [montecarlo.spectrum]        # random spatial spectrum, n_sines sinusoids
+        n_sines = 32                 # on a grid of cell midpoints ν_i, cell width Δν_i
+        freq_min_rad_per_rad = 1.0e-3
+        freq_max_rad_per_rad = 5.0e-2
+        grid = "linear"              # or "log"
+        level_scale = 1.0            # random variable: per-scenario factor on all a_i
+        [[montecarlo.spectrum.component]]   # S = Σ components; a_i = sqrt(2 S(ν_i) Δν_i)
+        shape = "peak"               # Gaussian: center_rad_per_rad, width_rad_per_rad (σ)
+        center_rad_per_rad = 8.0e-3  # "band": center_rad_per_rad, half_width_rad_per_rad
+        width_rad_per_rad = 1.0e-3   # "power_law": exponent (1 = 1/f), freq_lo/hi_rad_per_rad
+        rms_Nm = 3.0e-4              # RMS torque of the component, sqrt(∫ S dν)
+                                     # (phases: uniform in [0, 2π) per scenario and sinusoid)
+
+        [montecarlo.sheets]          # one random sheet train
+        pages_per_min = 80.0         # pitch = ω_r · 60 / ppm (or pitch_rad = 291.0)
+        torque_Nm = {distribution = "uniform", min = 1.0e-3, max = 3.0e-3}
+        first_sheet_rad = {distribution = "uniform", min = 0.0, max = 100.0}  # arrival jitter
+        nip_length_rad = 140.0
+        entry_width_rad = 6.3
+        exit_width_rad = 6.3
+        edge_shape = "quintic"
+
+        [montecarlo.edc]             # event-driven controllers (section 3, eqs. 8–9)
+        ppr = 1
+        substeps = 4                 # RK4 sub-steps per pulse
+        error_time_unit_s = 1e-3     # DESIGN §3 reconstruction
+        schedule_speed_unit_rad_s = 1000.0
+        sign = -1
+        hc1 = {kp = 1.0, kd = 12.0}
+        hc2 = {kp = 1.0, kd = 12.0}
+
+        [montecarlo.baseline]        # observer-based time-driven baseline (section 4)
+        ppr = 12
+        sample_period_s = 0.004
+        substeps = 4                 # RK4 sub-steps per sample
+        timer_resolution_s = 0.0
+        # observer_position_gain, observer_velocity_gain_per_s, kp_V_per_rad,
+        # kd_V_s_per_rad: default ObserverPD.design on the nominal motor
+
+        [montecarlo.encoder]         # optional: static encoder slot errors per scenario
+        slot_error_rms_rad = 0.002   # ε_j = rms·z_j + a·sin(2πj/PPR + φ), z_j ~ N(0, 1)
+        eccentricity_rad = 0.001     #   truncated at ±3; a = eccentricity_rad
+        eccentricity_phase_rad = "random"   # φ [rad], or "random": uniform in [0, 2π)
+                                     # per scenario. Each encoder (edc.ppr, baseline.ppr)
+                                     # gets its own draws; 3·rms + a must stay below Δθ/4.
+                                     # Absent: ideal encoders (the fast path, unchanged).
+
+    **Windows.** The event-driven window is a fixed *angle* (a fixed amount of paper): the
+    pulses that pass in ``settle_s`` and ``print_s`` at ``window_speed_rad_s`` (default the
+    highest speed, so every scenario prints for at least ``print_s``). The baseline's
+    window is ``settle_s`` and ``print_s`` of time. Both agree at ``window_speed_rad_s``.
+
+    **Encoder slot errors.** With ``[montecarlo.encoder]``, scenario ``i`` draws its own
+    static ε per encoder (from ``fold_in`` streams tagged ``encoder.edc.*`` and
+    ``encoder.baseline.*``); pulse k of the event-driven loop sits at
+    kΔθ + ε_(k mod PPR) − ε_0 (:func:`edcjax.simulate`), pulse n of the baseline at
+    nΔθ + ε_(n mod PPR) (:func:`edcjax.timedriven.simulate_timedriven`). The table gains
+    ``slot_error_rms_rad``, ``slot_error_max_abs_rad``, ``eccentricity_phase_rad`` (the
+    event-driven encoder) and the same with a ``baseline_`` prefix. Only ``kind =
+    "montecarlo"`` simulates them (``tune`` and ``worstcase`` refuse the table), and
+    :func:`scenario_spec` leaves them out (the scipy reference has no slot errors).
+    """
+    c = Checker(table, prefix)
+    n = c.int("n_scenarios", required=True, ge=1)
+    if n > MAX_SCENARIOS:
+        raise ConfigError(c.key("n_scenarios"),
+                          f"{n} scenarios exceed the uint32 scenario ids (at most 2**32 = {MAX_SCENARIOS})")
+    cfg: dict[str, Any] = {
+        "n_scenarios": n,
+        "seed": c.int("seed", 0, ge=0, le=2**32 - 1),
+        "chunk_size": c.int("chunk_size", 1024, ge=1, le=1_000_000),
+        "worst_k": c.int("worst_k", 5, ge=0, le=1000),
+        "spec_deviation_rad": c.float("spec_deviation_rad", SPEC_DEVIATION_RAD, gt=0),
+        "resume": c.bool("resume", False),
+        "progress": c.bool("progress", True),
+        "rerun_id": c.int("rerun_id", None, ge=0),
+        "inject_stall_load_Nm": c.float("inject_stall_load_Nm", 100.0),
+    }
+    if cfg["rerun_id"] is not None and cfg["rerun_id"] >= n:
+        raise ConfigError(c.key("rerun_id"), f"must be < n_scenarios = {n}, got {cfg['rerun_id']}")
+    ctrls = c.raw("controllers", ["Hc2", "Hc1", "baseline"])
+    if (not isinstance(ctrls, list) or not ctrls
+            or any(not isinstance(x, str) or x not in CONTROLLERS for x in ctrls)):
+        raise ConfigError(c.key("controllers"),
+                          f"must be a non-empty list drawn from {list(CONTROLLERS)}, got {ctrls!r}")
+    if len(set(ctrls)) != len(ctrls):
+        raise ConfigError(c.key("controllers"), f"lists a controller twice: {ctrls!r}")
+    cfg["controllers"] = list(ctrls)
+    inject = c.raw("inject_stall_ids", [])
+    if not isinstance(inject, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in inject):
+        raise ConfigError(c.key("inject_stall_ids"), f"must be a list of integer ids, got {inject!r}")
+    bad = [v for v in inject if not 0 <= v < n]
+    if bad:
+        raise ConfigError(c.key("inject_stall_ids"), f"ids must be in [0, n_scenarios = {n}), got {bad[0]}")
+    cfg["inject_stall_ids"] = sorted(set(inject))
+
+    cfg["speed_rad_s"] = _rv(c, "speed_rad_s", {"distribution": "uniform", "min": 200.0, "max": 500.0},
+                             gt=0)
+    cfg["load_Nm"] = _rv(c, "load_Nm", 0.0)
+    speed_support = cfg["speed_rad_s"]["support"]
+
+    s = Checker(c.raw("simulation", None), c.key("simulation"))
+    sim = {
+        "settle_s": s.float("settle_s", 2.0, ge=0),
+        "print_s": s.float("print_s", 5.0, gt=0),
+        "window_speed_rad_s": s.float("window_speed_rad_s", speed_support[1], gt=0),
+        "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
+        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+    }
+    s.reject_unknown()
+    cfg["simulation"] = sim
+
+    m = Checker(c.raw("motor", None), c.key("motor"))
+    nominal = {k: m.float(k, v, **({"ge": 0} if k == "damping_Nms_per_rad" else {"gt": 0}))
+               for k, v in NOMINAL_MOTOR.items()}
+    m.reject_unknown()
+    cfg["motor"] = nominal
+    tol = Checker(c.raw("tolerance", None), c.key("tolerance"))
+    cfg["tolerance"] = {k: _tolerance(tol, k, nominal[k], positive=k != "damping_Nms_per_rad")
+                        for k in MOTOR_KEYS}
+    tol.reject_unknown()
+
+    cfg["spectrum"] = _validate_spectrum(c, "spectrum")
+    cfg["sheets"] = _validate_sheets(c, "sheets", speed_support)
+    cfg["edc"] = _validate_edc(c, "edc")
+    cfg["baseline"] = _validate_baseline(c, "baseline", nominal)
+    encoder = _validate_encoder(c, "encoder", cfg)
+    if encoder is not None:  # absent: no key at all, so the sweep hash of older configs stays
+        cfg["encoder"] = encoder
+
+    edges = c.floats("speed_bin_edges_rad_s")
+    nbins = c.int("n_speed_bins", 6, ge=1, le=1000)
+    if edges is not None and (len(edges) < 2 or any(b <= a for a, b in itertools.pairwise(edges))):
+        raise ConfigError(c.key("speed_bin_edges_rad_s"),
+                          "must hold at least 2 strictly increasing speeds")
+    cfg["speed_bin_edges_rad_s"] = edges
+    cfg["n_speed_bins"] = nbins
+    c.reject_unknown()
+    return cfg
+
+
+def _apply_fast(cfg: dict) -> dict:
+    cfg = json.loads(json.dumps(cfg))
+    if cfg["rerun_id"] is None:  # a re-run keeps its id: draws do not depend on n_scenarios
+        cfg["n_scenarios"] = min(cfg["n_scenarios"], FAST_LIMITS["n_scenarios"])
+    cfg["chunk_size"] = min(cfg["chunk_size"], FAST_LIMITS["chunk_size"])
+    cfg["worst_k"] = min(cfg["worst_k"], FAST_LIMITS["worst_k"])
+    sim = cfg["simulation"]
+    sim["settle_s"] = min(sim["settle_s"], FAST_LIMITS["settle_s"])
+    sim["print_s"] = min(sim["print_s"], FAST_LIMITS["print_s"])
+    cfg["inject_stall_ids"] = [i for i in cfg["inject_stall_ids"] if i < cfg["n_scenarios"]]
+    return cfg
+
+
+def _ceil(x: float) -> int:
+    return math.ceil(x - 1e-9)  # 5.0 / 0.004 must give 1250, not 1251
+
