@@ -1,19 +1,60 @@
-"""Shared test setup: x64 on (unless a test is about float32), fixed hypothesis profile."""
+"""Shared test setup: x64 on (unless a test is about float32), hypothesis profiles.
+
+Profiles (pick one with ``--hypothesis-profile=NAME`` or ``HYPOTHESIS_PROFILE=NAME``):
+
+- ``ci`` (the default, and always under ``CI``): derandomized, so a failure is reproducible.
+  The examples it picks still change between hypothesis versions, so the strategies must
+  be such that *every* example is a valid case (physical ranges, no subnormal or
+  overflowing magnitudes): a test may not pass only because of which examples one
+  hypothesis version happens to draw.
+- ``random``: the same settings, not derandomized and without the example database, so
+  ``--hypothesis-seed=N`` picks the examples. Use it to check that the strategies do not
+  depend on the generator: ``for N in 0 1 2 …; do pytest … --hypothesis-profile=random
+  --hypothesis-seed=$N; done``.
+- ``dev``: random, with the example database (replays past failures first).
+
+Each test's own ``@settings`` fixes its ``max_examples``; ``HYPOTHESIS_EXAMPLES_FACTOR``
+(a positive number, default 1) multiplies it, to shake out rare corners now and then
+(e.g. ``HYPOTHESIS_EXAMPLES_FACTOR=10 … --hypothesis-profile=random``).
+"""
 
 import os
 
 import jax
+import pytest
 from hypothesis import HealthCheck, settings
 
 jax.config.update("jax_enable_x64", True)
 
-# CI runs with a fixed seed (derandomize) so that a failure is reproducible.
-settings.register_profile(
-    "ci",
-    derandomize=True,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-    print_blob=True,
-)
-settings.register_profile("dev", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# The JAX tests compile on their first example and run for seconds on a loaded machine:
+# no deadline, and the timing health checks off (they would fail by machine, not by code).
+_COMMON = {
+    "deadline": None,
+    "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large],
+    "print_blob": True,
+}
+settings.register_profile("ci", derandomize=True, **_COMMON)
+settings.register_profile("random", derandomize=False, database=None, **_COMMON)
+settings.register_profile("dev", derandomize=False, **_COMMON)
 settings.load_profile("ci" if os.environ.get("CI") else os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Scale each hypothesis test's max_examples by HYPOTHESIS_EXAMPLES_FACTOR (default 1)."""
+    factor = float(os.environ.get("HYPOTHESIS_EXAMPLES_FACTOR", "1"))
+    if factor <= 0:
+        raise pytest.UsageError(f"HYPOTHESIS_EXAMPLES_FACTOR must be > 0, got {factor}")
+    if factor == 1:
+        return
+    for item in items:
+        fn = getattr(item, "obj", None)
+        inner = getattr(getattr(fn, "hypothesis", None), "inner_test", None)
+        own = getattr(fn, "_hypothesis_internal_use_settings", None)
+        if inner is None:
+            continue
+        if own is None:  # hypothesis keeps a test's settings here (3.x to 6.175 at least)
+            raise pytest.UsageError("HYPOTHESIS_EXAMPLES_FACTOR: cannot find the settings "
+                                    f"of {item.nodeid} in this hypothesis version")
+        fn._hypothesis_internal_use_settings = settings(
+            own, max_examples=max(1, round(own.max_examples * factor))
+        )

@@ -40,7 +40,8 @@ edges, at the 2S + 1 stage angles θ_k + j h/2 of every pulse (or its work from 
 - numba (default ``sines="phasor"``): as ``Disturbance.stream`` in the JAX path, the sines are
   carried as phasors (a sin, a cos of ν θ_k + φ) rotated by ν Δθ per pulse and combined with
   per-scenario tables of cos(ν o_j), sin(ν o_j) (and of their integrals); each sheet train
-  carries its phase within the pitch. Stage angle j = 2S of pulse k is reused as j = 0 of pulse
+  carries its phase within the pitch (from the start of its entry ramp: the ramps are centred
+  on the nominal edges, and :func:`peer_inputs` passes the ramps' start angles). Stage angle j = 2S of pulse k is reused as j = 0 of pulse
   k + 1. The edge ramps (and their integrals) are evaluated only on the edges (branches), not
   on the flat parts. ``sines="direct"`` calls ``sin`` at every stage angle instead (speed form;
   measured slower, see the CLI).
@@ -95,10 +96,10 @@ INPUT_KEYS = (
     "sine_phase_rad",  # (N, n_sines)
     "sheet_torque_Nm",  # (N, n_sheets)
     "sheet_pitch_rad",  # (N, n_sheets)
-    "sheet_nip_length_rad",  # (N, n_sheets)
+    "sheet_exit_start_rad",  # (N, n_sheets) exit ramp start, from the entry ramp start
     "sheet_entry_width_rad",  # (N, n_sheets)
     "sheet_exit_width_rad",  # (N, n_sheets)
-    "sheet_first_rad",  # (N, n_sheets)
+    "sheet_entry_start_rad",  # (N, n_sheets) where the first sheet's entry ramp starts
     "sheet_edge_shape",  # (N, n_sheets) EDGE_CODES
 )
 
@@ -165,13 +166,18 @@ def peer_inputs(batch_scenario, *, n_sines: int | None = None, n_sheets: int | N
     out["sine_phase_rad"] = table(s.phase_rad, n_sines, 0.0)
     h = d.sheets
     n_sh = len(h.edge_shape)
+    # The edge ramps are centred on the nominal edges (edcjax.disturbances.sheet_profile):
+    # the loops take the ramps' start angles, entry over [start, start + w_in] from
+    # first − w_in/2, exit over [exit_start, exit_start + w_out] with exit_start =
+    # L + (w_in − w_out)/2 from the entry ramp's start.
+    w_in, w_out = f64(h.entry_width_rad), f64(h.exit_width_rad)
     for key, leaf, fill in (
         ("sheet_torque_Nm", h.torque_Nm, 0.0),
         ("sheet_pitch_rad", h.pitch_rad, 1.0e6),
-        ("sheet_nip_length_rad", h.nip_length_rad, 1.0),
-        ("sheet_entry_width_rad", h.entry_width_rad, 1.0),
-        ("sheet_exit_width_rad", h.exit_width_rad, 1.0),
-        ("sheet_first_rad", h.first_sheet_rad, 0.0),
+        ("sheet_exit_start_rad", f64(h.nip_length_rad) + 0.5 * (w_in - w_out), 1.0),
+        ("sheet_entry_width_rad", w_in, 1.0),
+        ("sheet_exit_width_rad", w_out, 1.0),
+        ("sheet_entry_start_rad", f64(h.first_sheet_rad) - 0.5 * w_in, 0.0),
     ):
         out[key] = table(f64(leaf).reshape(n, n_sh), n_sheets, fill)
     codes = np.array([EDGE_CODES[e] for e in h.edge_shape], dtype=np.float64)
@@ -260,8 +266,8 @@ def _disturbance_block_np(p, k0, kn, offsets, sines, cache, work):
         total += tmp
     span = offsets[-1]  # = Δθ, the last stage angle of a pulse
     for i in range(p["sheet_torque_Nm"].shape[1]):
-        pitch, first = p["sheet_pitch_rad"][:, i], p["sheet_first_rad"][:, i]
-        length = p["sheet_nip_length_rad"][:, i]
+        pitch, first = p["sheet_pitch_rad"][:, i], p["sheet_entry_start_rad"][:, i]
+        length = p["sheet_exit_start_rad"][:, i]  # ramps from their start angles
         w_in, w_out = p["sheet_entry_width_rad"][:, i], p["sheet_exit_width_rad"][:, i]
         tq = p["sheet_torque_Nm"][:, i] * invj
         code = p["sheet_edge_shape"][0, i]
@@ -917,8 +923,8 @@ def numba_kernel(dtype="float64", form="speed"):
 _ORDER = ("omega_r", "omega0", "pulse_distance_rad", "c_volt", "c_damp", "inv_inertia", "b", "a",
           "sign", "error_unit_s", "u_ff", "load_Nm", "sine_amplitude_Nm",
           "sine_freq_rad_per_rad", "sine_phase_rad", "sheet_torque_Nm", "sheet_pitch_rad",
-          "sheet_nip_length_rad", "sheet_entry_width_rad", "sheet_exit_width_rad",
-          "sheet_first_rad", "sheet_edge_shape")
+          "sheet_exit_start_rad", "sheet_entry_width_rad", "sheet_exit_width_rad",
+          "sheet_entry_start_rad", "sheet_edge_shape")
 
 
 def run_numba(inputs: dict, n_pulses: int, settle_pulses: int, substeps: int, trace: bool = False,

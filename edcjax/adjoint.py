@@ -37,11 +37,23 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["rk4_pulse", "rk4_pulse_adjoint", "ADJOINTS"]
+__all__ = ["rk4_pulse", "rk4_pulse_adjoint", "rk4_pulse_loop", "rk4_substep",
+           "rk4_substep_adjoint", "ADJOINTS", "SUBSTEP_UNROLL"]
 
 #: ``simulate(adjoint=...)``: "checkpoint" = JAX reverse mode through the rematerialised
 #: scan (forward mode works too); "discrete" = the hand-written adjoint (reverse mode only).
 ADJOINTS = ("checkpoint", "discrete")
+
+#: The largest sub-step count whose RK4 stages are unrolled into the pulse body
+#: (:func:`rk4_pulse`); above it a pulse is an inner ``jax.lax.scan`` over sub-steps
+#: (:func:`rk4_pulse_loop`), so the program, and the compile time, no longer grow with S.
+#: Measured (2-core CPU, N = 4,096, 600 pulses): the looped pulse runs within 10 % of the
+#: unrolled one from S = 4 up (S = 8, 12: equal within the noise), while unrolling adds
+#: about 0.6 s of compile time per sub-step to the forward pass and 1.2–1.5 s to
+#: ``jax.grad`` (S = 8: 4.6 s and 9–14 s of CPU time, against 2.5 s and 5 s looped).
+#: 6 keeps the defaults (S = 4 in ``simulate``, 6 in the benchmarks) on the unrolled
+#: programs, unchanged.
+SUBSTEP_UNROLL = 6
 
 
 @jax.custom_jvp
@@ -59,8 +71,10 @@ def _recip_jvp(primals, tangents):
     return r, -(r * r) * dx
 
 
-def _chain(dw, g, xd, wr, floor, c_damp, sixth):
-    """The RK4 chain of :func:`rk4_pulse`; also returns each stage's (input w_j, 1/ω_j)."""
+def _chain(dw, g, xd, wr, floor, c_damp, sixth, tau0=None):
+    """The RK4 chain of :func:`rk4_pulse`; also returns each stage's (input w_j, 1/ω_j).
+
+    ``tau0`` (the looped form, one sub-step at a time) starts τ at a carried value."""
     S = (len(xd) - 1) // 2
     third = 2.0 * sixth
     stages = []
@@ -70,7 +84,7 @@ def _chain(dw, g, xd, wr, floor, c_damp, sixth):
         stages.append((w, i))
         return jnp.stack([i * (g - d) - c_damp, w * i])
 
-    y = jnp.stack([dw, jnp.zeros_like(dw)])
+    y = jnp.stack([dw, jnp.zeros_like(dw) if tau0 is None else tau0])
     for s in range(S):  # unrolled at trace time: S is static
         d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
         y0 = y[0]
@@ -112,6 +126,13 @@ def _fwd(dw, g, xd, wr, floor, c_damp, sixth):
     return out, (g, xd, wr, floor, c_damp, sixth, stages)
 
 
+def _like(ct, x):
+    """Cotangents of broadcast (unbatched) inputs are summed back, in the input's dtype."""
+    x = jnp.asarray(x)
+    ct = jnp.sum(ct, axis=tuple(range(ct.ndim - x.ndim))) if ct.ndim > x.ndim else ct
+    return ct.astype(x.dtype)
+
+
 def _bwd(res, cts):
     g, xd, wr, floor, c_damp, sixth, stages = res
     ct_W, ct_T = cts
@@ -151,13 +172,77 @@ def _bwd(res, cts):
             ct_next = ct_w
         A = ct_Win
 
-    def like(ct, x):  # cotangents of broadcast (unbatched) inputs are summed back
-        x = jnp.asarray(x)
-        ct = jnp.sum(ct, axis=tuple(range(ct.ndim - x.ndim))) if ct.ndim > x.ndim else ct
-        return ct.astype(x.dtype)
-
-    return (A, like(ct_g, g), tuple(like(c, x) for c, x in zip(ct_d, xd)), like(ct_wr, wr),
-            like(ct_floor, floor), like(ct_c, c_damp), like(ct_sixth, sixth))
+    return (A, _like(ct_g, g), tuple(_like(c, x) for c, x in zip(ct_d, xd)), _like(ct_wr, wr),
+            _like(ct_floor, floor), _like(ct_c, c_damp), _like(ct_sixth, sixth))
 
 
 rk4_pulse_adjoint.defvjp(_fwd, _bwd)
+
+
+
+# --- the looped form: one sub-step per iteration of an inner scan --------------------------
+def rk4_substep(dw, tau, g, d, wr, floor, c_damp, sixth):
+    """One RK4 sub-step of :func:`rk4_pulse` that carries τ: (Δω, τ) → (Δω', τ').
+
+    ``d`` = (d_0, d_m, d_1), d/J at the sub-step's start, midpoint and end. The arithmetic
+    is that of one sub-step of the unrolled chain, so S of these in a row give the values
+    of :func:`rk4_pulse` (``tests/test_substep_loop.py``)."""
+    return _chain(dw, g, tuple(d), wr, floor, c_damp, sixth, tau0=tau)[0]
+
+
+@jax.custom_vjp
+def rk4_substep_adjoint(dw, tau, g, d, wr, floor, c_damp, sixth):
+    """:func:`rk4_substep` with the hand-written discrete adjoint of its four stages."""
+    return rk4_substep(dw, tau, g, d, wr, floor, c_damp, sixth)
+
+
+def _sub_fwd(dw, tau, g, d, wr, floor, c_damp, sixth):
+    d = tuple(d)
+    out, stages = _chain(dw, g, d, wr, floor, c_damp, sixth, tau0=tau)
+    return out, ((g, d, wr, floor, c_damp, sixth, stages), tau)
+
+
+def _sub_bwd(res, cts):
+    res, tau = res
+    ct = _bwd(res, cts)
+    # τ' = τ + (terms without τ): τ̄ = τ̄'.
+    return (ct[0], _like(cts[1], tau)) + ct[1:]
+
+
+rk4_substep_adjoint.defvjp(_sub_fwd, _sub_bwd)
+
+
+def rk4_pulse_loop(dw, g, stages, wr, floor, c_damp, sixth, substeps: int, *,
+                   discrete: bool = False):
+    """:func:`rk4_pulse` as an inner ``jax.lax.scan`` over the S sub-steps: O(1) program size.
+
+    ``stages = (state0, d_next)`` streams d/J over the pulse's 2S + 1 stage angles
+    θ_start + j h/2 in order: ``d_next(state, j)`` returns (d/J at stage j, the state for
+    stage j + 1), j a traced int32 (:mod:`edcjax.spatial` carries rotated sinusoid phasors
+    in the state). d is evaluated inside the loop, so nothing of size S is stored or
+    unrolled; the scan carries (Δω, τ), the stream state and the sub-step's end value, which
+    is the next one's start. Each iteration is :func:`rk4_substep` (``discrete``:
+    :func:`rk4_substep_adjoint`, whose reverse mode is the hand-written adjoint of the four
+    stages; JAX transposes the scan around it and differentiates the d stream). The values
+    equal :func:`rk4_pulse` on the same d to rounding: the same operations in the same order.
+
+    :mod:`edcjax.spatial` uses it for S > :data:`SUBSTEP_UNROLL`: unrolled, the pulse body
+    grows by one RK4 sub-step per S and XLA's compile time with it (S = 202: 107 s for
+    ``jax.grad``); looped, it stays at a few seconds for any S (benchmarks/suite.py,
+    compile-time figure). Below the threshold the unrolled chain is faster.
+    """
+    sub = rk4_substep_adjoint if discrete else rk4_substep
+    state0, d_next = stages
+    d0, state = d_next(state0, jnp.asarray(0, jnp.int32))
+
+    def body(carry, s):
+        w, t, d_start, st = carry
+        j = 2 * s
+        d_mid, st = d_next(st, j + 1)
+        d_end, st = d_next(st, j + 2)
+        w, t = sub(w, t, g, (d_start, d_mid, d_end), wr, floor, c_damp, sixth)
+        return (w, t, d_end, st), None
+
+    (w, t, _, _), _ = jax.lax.scan(body, (dw, jnp.zeros_like(dw), d0, state),
+                                   jnp.arange(substeps, dtype=jnp.int32))
+    return w, t

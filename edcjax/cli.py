@@ -18,7 +18,8 @@ import inspect
 import os
 import sys
 
-from .config import ConfigError, apply_overrides, load_toml
+from .config import (ConfigError, apply_overrides, check_encodable, load_toml, set_limits,
+                     validate_limits)
 from .jobs import KINDS, job_module
 
 EXIT_CONFIG = 2
@@ -50,11 +51,29 @@ def _fail(message: str) -> int:
     return EXIT_CONFIG
 
 
+def _probe_out(path: str) -> None:
+    """Make sure DIR can be created and written, before any work (one-line error if not)."""
+    import tempfile
+
+    out = os.path.abspath(path)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ConfigError("--out", f"{path} exists and is not a directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".edcjax-probe-"):
+            pass
+    except OSError as exc:
+        raise ConfigError("--out", f"{path} cannot be written ({exc.strerror or exc})") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         config = load_toml(args.config)
         apply_overrides(config, args.set)
+        check_encodable(config)
+        # [limits] applies to the whole run (every section of a paper config).
+        set_limits(validate_limits(config))
         kind = config.get("kind", None if args.command == "run" else args.command)
         if kind is None:
             raise ConfigError("kind", f"is required (one of {sorted(KINDS)})")
@@ -68,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = job.validate(config, source_path=args.config)  # resolves relative paths
         else:
             cfg = job.validate(config)
+        _probe_out(args.out)
     except ConfigError as exc:
         return _fail(str(exc))
 

@@ -19,10 +19,12 @@ from typing import Any
 
 __all__ = [
     "EDGE_SHAPES",
+    "FREQ_UNITS",
     "ConfigError",
     "Checker",
     "DEFAULT_LIMITS",
     "check_budget",
+    "check_encodable",
     "check_top_level",
     "set_limits",
     "validate_limits",
@@ -39,6 +41,10 @@ EDGE_SHAPES = ("quintic", "cosine", "linear")
 needs no JAX."""
 
 
+FREQ_UNITS = ("rad_per_rad", "cycles_per_rad")
+"""Units of a spatial frequency in the linear analysis (:mod:`edcjax.linear`)."""
+
+
 class ConfigError(ValueError):
     """A config value is missing, of the wrong type, or out of range."""
 
@@ -50,14 +56,44 @@ class ConfigError(ValueError):
 def load_toml(path: str | Path) -> dict:
     """Read a TOML file; a syntax error becomes a ConfigError with line and column."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError("", f"config file not found: {path}")
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        data = path.read_bytes()
+    except OSError as exc:  # a folder, no permission, a broken device
+        raise ConfigError("", f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # TOML is UTF-8 by definition
+        line = data[: exc.start].count(b"\n") + 1
+        raise ConfigError("", f"{path}: not valid UTF-8 (byte 0x{data[exc.start]:02x} on line "
+                              f"{line}); save the file as UTF-8") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         # tomllib's message already carries "(at line L, column C)".
         raise ConfigError("", f"{path}: TOML syntax error: {exc}") from None
+
+
+def check_encodable(config: Any, prefix: str = "") -> None:
+    """Refuse strings that cannot be written as UTF-8 (e.g. undecodable bytes in ``--set``).
+
+    Python maps undecodable command-line bytes to lone surrogates; they would pass
+    validation and fail only when the report is written, after the whole run.
+    """
+    if isinstance(config, dict):
+        for k, v in config.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            check_encodable(k, key)
+            check_encodable(v, key)
+    elif isinstance(config, list):
+        for i, v in enumerate(config):
+            check_encodable(v, f"{prefix}[{i}]")
+    elif isinstance(config, str):
+        try:
+            config.encode("utf-8")
+        except UnicodeEncodeError:
+            raise ConfigError(prefix, f"contains bytes that are not valid UTF-8: {config!a}") from None
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -228,10 +264,15 @@ def check_top_level(config: dict, allowed) -> str:
     for key in allowed:
         top.raw(key)
     top.reject_unknown()
+    if "seed" in allowed:
+        top.int("seed", None, ge=0, le=2**32 - 1)
     return top.str("title", "") or ""
 
 
 # --- resource bounds, checked before anything is compiled -----------------------------
+
+MAX_SPEED_RAD_S = 1.0e5
+"""Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
 
 DEFAULT_LIMITS = {"max_steps": 2.0e10, "max_trace_GiB": 2.0}
 """What one run may compute and allocate (override in a config's ``[limits]`` table, or
@@ -320,7 +361,7 @@ def validate_scenario_spec(config: dict) -> dict:
     e.reject_unknown()
 
     r = Checker(config.get("reference"), "reference")
-    speed = r.float("speed_rad_s", required=True, gt=0)
+    speed = r.float("speed_rad_s", required=True, gt=0, le=MAX_SPEED_RAD_S)
     spec["reference"] = {"speed_rad_s": speed}
     r.reject_unknown()
 
@@ -397,13 +438,24 @@ def validate_scenario_spec(config: dict) -> dict:
             "edge_shape": sc.str("edge_shape", "quintic", choices=EDGE_SHAPES),
         }
         pitch = speed * 60.0 / entry["pages_per_min"]
-        if entry["entry_width_rad"] > entry["nip_length_rad"]:
-            raise ConfigError(sc.key("entry_width_rad"), "must not exceed nip_length_rad")
-        if entry["nip_length_rad"] + entry["exit_width_rad"] >= pitch:
+        # Edge ramps are centred on the edges (edcjax.disturbances.sheet_profile): the entry
+        # ramp must end before the exit ramp starts, and a sheet must have left the nip
+        # before the next one's entry ramp starts.
+        half = 0.5 * (entry["entry_width_rad"] + entry["exit_width_rad"])
+        if half > entry["nip_length_rad"]:
+            raise ConfigError(
+                sc.key("entry_width_rad"),
+                f"(entry_width_rad + exit_width_rad)/2 = {half:.4g} exceeds nip_length_rad = "
+                f"{entry['nip_length_rad']:.4g} (the centred entry ramp must end before the exit "
+                f"ramp starts)",
+            )
+        if entry["nip_length_rad"] + half >= pitch:
             raise ConfigError(
                 sc.key("nip_length_rad"),
-                f"nip_length_rad + exit_width_rad = {entry['nip_length_rad'] + entry['exit_width_rad']:.4g}"
-                f" is not below the sheet pitch {pitch:.4g} rad (= speed_rad_s · 60 / pages_per_min)",
+                f"nip_length_rad + (entry_width_rad + exit_width_rad)/2 = "
+                f"{entry['nip_length_rad'] + half:.4g} is not below the sheet pitch {pitch:.4g} rad "
+                f"(= speed_rad_s · 60 / pages_per_min; a sheet must have left before the next one "
+                f"enters)",
             )
         sc.reject_unknown()
         dist["sheets"].append(entry)
@@ -412,8 +464,12 @@ def validate_scenario_spec(config: dict) -> dict:
     return spec
 
 
-def validate_simulation(config: dict, spec: dict) -> dict:
-    """Validate the ``[simulation]`` table of the spatial simulator; return it normalised."""
+def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool = True) -> dict:
+    """Validate the ``[simulation]`` table of the spatial simulator; return it normalised.
+
+    ``batch`` scenarios of this length will be simulated (``trace``: with a per-pulse
+    trace); the run is refused if that is over the limits (:func:`check_budget`).
+    """
     s = Checker(config.get("simulation"), "simulation")
     ppr = spec["encoder"]["ppr"]
     speed = spec["reference"]["speed_rad_s"]
@@ -432,11 +488,22 @@ def validate_simulation(config: dict, spec: dict) -> dict:
         settle = s.int("settle_pulses", 0, ge=0)
         if settle >= n:
             raise ConfigError("simulation.settle_pulses", f"must be < n_pulses = {n}, got {settle}")
+    substeps = s.int("substeps", 4, ge=1, le=1024)
+    if s.has("print_s"):
+        # The window came from seconds: blame the longer of the two.
+        key = "simulation.settle_s" if s.table.get("settle_s", 0.0) > s.table["print_s"] else "simulation.print_s"
+        what = f"settle_s + print_s at {pulses_per_s:.4g} pulses/s"
+    else:
+        key, what = "simulation.n_pulses", "n_pulses"
+    check_budget(key, steps=n, batch=batch, substeps=substeps, trace_steps=n if trace else 0,
+                 trace_fields=7, what=what)
     out = {
         "n_pulses": n,
         "settle_pulses": settle,
-        "substeps": s.int("substeps", 4, ge=1, le=1024),
+        "substeps": substeps,
         "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+        # over-speed (Status.OVERSPEED) above this multiple of ω_r
+        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
         "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
     }
     w0 = s.float("initial_speed_rad_s", None, gt=0)

@@ -48,11 +48,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import pandas as pd
-import scipy.optimize
+
+if TYPE_CHECKING:  # pandas is imported where a table is built (validation needs none)
+    import pandas as pd
 
 from .realisation import DirectForm, OpCounts, hc1_tf, hc2_schedule_op_counts, lincomb_op_counts
 
@@ -461,6 +462,8 @@ def load_table(
                 "ratio": lb / le if le > 0 else math.inf,
             }
         )
+    import pandas as pd  # here: validation imports this module and needs no pandas
+
     return pd.DataFrame(rows)
 
 
@@ -599,6 +602,8 @@ def factor_sensitivity(
                     "is_default": bool(v == current),
                 }
             )
+    import pandas as pd  # here: validation imports this module and needs no pandas
+
     return pd.DataFrame(rows)
 
 
@@ -628,6 +633,8 @@ def value_for_ratio(
         return float(lo)
     if not (np.isfinite(flo) and np.isfinite(fhi)) or flo * fhi > 0:
         return math.nan
+    import scipy.optimize
+
     return float(scipy.optimize.brentq(f, lo, hi, xtol=1e-9, rtol=1e-12))
 
 
@@ -678,4 +685,6 @@ def factor_five_conditions(
                     "target_ratio": target_ratio,
                 }
             )
+    import pandas as pd  # here: validation imports this module and needs no pandas
+
     return pd.DataFrame(rows)

@@ -17,6 +17,12 @@ each edge is a ramp of configurable angular width with a C² quintic ("smoothers
 shape by default (C¹ "cosine" and C⁰ "linear" are available). With an edge at least as
 wide as one integrator sub-step the RK4 error stays at the level of the rest of the run;
 narrower edges still converge, but at a lower order.
+
+Each ramp is *centred* on its nominal edge: a ramp of width w over [e − w/2, e + w/2].
+Every shape satisfies r(x) + r(1 − x) = 1, so the smooth sheet differs from the
+rectangular one of the configured nip length by an odd, zero-mean correction at each
+edge: its integral (the torque impulse) is exact and the rectangle is the limit w → 0 at
+O(w²) (a ramp over [e, e + w] would act like a step at e + w/2, an O(w) shift).
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Disturbance", "Sinusoids", "SheetTrain", "EDGE_SHAPES", "edge_ramp"]
+__all__ = ["EDGE_SHAPES", "Disturbance", "SheetTrain", "Sinusoids", "check_sheet_geometry",
+           "edge_ramp", "sheet_profile"]
 
 from .config import EDGE_SHAPES  # noqa: E402  (jax-free, for validation)
 
@@ -74,13 +81,32 @@ class Sinusoids(eqx.Module):
         return jnp.sum(s_a * jnp.cos(off)[None] + c_a * jnp.sin(off)[None], axis=-1)
 
 
+def sheet_profile(theta, torque, pitch, length, w_in, w_out, first, shape: str):
+    """The torque of one sheet train at θ (any broadcastable arrays; ``shape`` static).
+
+    Sheet j (j = 0, 1, …) has its nominal leading edge at θ_j = first + j·pitch and its
+    trailing edge at θ_j + length; the entry ramp runs over [θ_j − w_in/2, θ_j + w_in/2]
+    and the exit ramp over [θ_j + length − w_out/2, θ_j + length + w_out/2]. The train
+    starts with sheet 0: no torque before first − w_in/2 (with first < w_in/2 that is
+    before θ = 0, so the first sheet is already partly in the nip at θ = 0).
+    """
+    rel = theta - (first - 0.5 * w_in)  # from the start of sheet 0's entry ramp
+    # rel − P·floor(rel/P) rather than jnp.mod: it vectorises on XLA:CPU (fmod does not).
+    phi = rel - pitch * jnp.floor(rel / pitch)
+    exit_start = length + 0.5 * (w_in - w_out)
+    bump = edge_ramp(phi / w_in, shape) * (1.0 - edge_ramp((phi - exit_start) / w_out, shape))
+    return jnp.where(rel >= 0.0, torque * bump, 0.0)
+
+
 class SheetTrain(eqx.Module):
     """Sheets passing a nip, one entry per train (arrays of shape (n,)).
 
-    Sheet j of a train occupies the nip for θ in [θ0 + jP, θ0 + jP + L]; the torque rises
-    over ``entry_width_rad`` after the leading edge and falls over ``exit_width_rad``
-    after the trailing edge. The pitch P follows from the paper speed and the page rate:
-    P = ω_r · 60 / pages_per_min (291 rad at 388 rad/s and 80 pages/min).
+    Sheet j of a train occupies the nip for θ in [θ0 + jP, θ0 + jP + L] (θ0 =
+    ``first_sheet_rad``, L = ``nip_length_rad``); the torque rises over ``entry_width_rad``
+    centred on the leading edge and falls over ``exit_width_rad`` centred on the trailing
+    edge (:func:`sheet_profile`), so it starts at θ0 − w_in/2. The pitch P follows from
+    the paper speed and the page rate: P = ω_r · 60 / pages_per_min (291 rad at 388 rad/s
+    and 80 pages/min).
     """
 
     torque_Nm: jnp.ndarray
@@ -95,14 +121,30 @@ class SheetTrain(eqx.Module):
         theta = jnp.asarray(theta_rad)
         total = jnp.zeros_like(theta)
         for i, shape in enumerate(self.edge_shape):
-            rel = theta - self.first_sheet_rad[i]
-            # rel − P·floor(rel/P) rather than jnp.mod: it vectorises on XLA:CPU (fmod does not).
-            phi = rel - self.pitch_rad[i] * jnp.floor(rel / self.pitch_rad[i])
-            bump = edge_ramp(phi / self.entry_width_rad[i], shape) * (
-                1.0 - edge_ramp((phi - self.nip_length_rad[i]) / self.exit_width_rad[i], shape)
-            )
-            total = total + jnp.where(rel >= 0.0, self.torque_Nm[i] * bump, 0.0)
+            total = total + sheet_profile(
+                theta, self.torque_Nm[i], self.pitch_rad[i], self.nip_length_rad[i],
+                self.entry_width_rad[i], self.exit_width_rad[i], self.first_sheet_rad[i], shape)
         return total
+
+
+def check_sheet_geometry(length, w_in, w_out, pitch, where: str) -> None:
+    """Raise ValueError unless a sheet train's centred ramps fit (:func:`sheet_profile`).
+
+    The entry ramp must end before the exit ramp starts, w_in/2 + w_out/2 ≤ L (so that
+    :meth:`Disturbance.stream` evaluates one ramp per point), and a sheet must have left
+    before the next one's entry ramp starts, L + w_in/2 + w_out/2 < pitch.
+    """
+    half = 0.5 * (w_in + w_out)
+    if half > length:
+        raise ValueError(
+            f"{where}.entry_width_rad: (entry_width_rad + exit_width_rad)/2 = {half:.4g} exceeds "
+            f"nip_length_rad = {length:.4g} (the centred entry ramp must end before the exit "
+            f"ramp starts)")
+    if length + half >= pitch:
+        raise ValueError(
+            f"{where}.nip_length_rad: nip_length_rad + (entry_width_rad + exit_width_rad)/2 = "
+            f"{length + half:.4g} is not below the sheet pitch {pitch:.4g} rad (a sheet must "
+            f"have left before the next one enters)")
 
 
 def _arr(values, dtype=None):
@@ -160,20 +202,12 @@ class Disturbance(eqx.Module):
             phase.append(s.get("phase_rad", 0.0))
         cols = {k: [] for k in ("torque", "pitch", "length", "w_in", "w_out", "first")}
         shapes = []
-        for sh in sheets:
+        for i, sh in enumerate(sheets):
             if speed_rad_s is None:
                 raise ValueError("disturbance.sheets needs the reference speed for the pitch")
             pitch = speed_rad_s * 60.0 / sh["pages_per_min"]
-            # A sheet must be fully in the nip before its trailing edge arrives, and must
-            # have left before the next one enters (the streamed evaluation parks the phase
-            # in that torque-free gap before the first sheet).
-            if sh["entry_width_rad"] > sh["nip_length_rad"]:
-                raise ValueError("disturbance.sheets: entry_width_rad must not exceed nip_length_rad")
-            if sh["nip_length_rad"] + sh["exit_width_rad"] >= pitch:
-                raise ValueError(
-                    f"disturbance.sheets: nip_length_rad + exit_width_rad = "
-                    f"{sh['nip_length_rad'] + sh['exit_width_rad']:.4g} is not below the sheet pitch "
-                    f"{pitch:.4g} rad (a sheet must have left before the next one enters)")
+            check_sheet_geometry(sh["nip_length_rad"], sh["entry_width_rad"], sh["exit_width_rad"],
+                                 pitch, f"disturbance.sheets[{i}]")
             cols["torque"].append(sh["torque_Nm"])
             cols["pitch"].append(pitch)
             cols["length"].append(sh["nip_length_rad"])
@@ -217,8 +251,10 @@ class Disturbance(eqx.Module):
         Sinusoids are carried as phasors (sin, cos of ν θ_k + φ) and rotated by ν Δθ each
         pulse: a few multiplications instead of a ``sin`` per stage (rounding grows like
         k · eps, 1e-13 relative after 1e3 pulses in float64). Sheet trains carry their phase
-        within the pitch. The stored-grid alternative streams 2S + 1 numbers per pulse from
-        memory, which measured 3× slower on a 2-core CPU.
+        within the pitch, measured from the start of the train's first entry ramp; before it
+        the phase is carried unwrapped (negative), which is what masks the torque there.
+        The stored-grid alternative streams 2S + 1 numbers per pulse from memory, which
+        measured 3× slower on a 2-core CPU.
 
         **Why a tuple of scalars per offset.** The rotation constants cos(ν o_j), sin(ν o_j)
         are kept as one scalar per (offset, sinusoid) pair. Under ``vmap`` each becomes its
@@ -240,25 +276,28 @@ class Disturbance(eqx.Module):
         rot_c, rot_s = jnp.cos(nu * dth), jnp.sin(nu * dth)
         sh = self.sheets
         cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        pitch, length = cast(sh.pitch_rad), cast(sh.nip_length_rad)
-        w_in, w_out, torque = cast(sh.entry_width_rad), cast(sh.exit_width_rad), cast(sh.torque_Nm) * scale
-        rel0 = -cast(sh.first_sheet_rad)  # θ_0 − θ_first, θ_0 = 0
+        pitch, w_in, w_out = cast(sh.pitch_rad), cast(sh.entry_width_rad), cast(sh.exit_width_rad)
+        torque = cast(sh.torque_Nm) * scale
+        # Phases are measured from the start of sheet 0's entry ramp (sheet_profile): the
+        # entry ramp is [0, w_in], the exit ramp [exit_start, exit_start + w_out].
+        exit_start = cast(sh.nip_length_rad) + 0.5 * (w_in - w_out)
         inv_pitch = 1.0 / pitch
         inv_w_in, inv_w_out = 1.0 / w_in, 1.0 / w_out
-        gap_start = length + w_out  # the torque is zero on [gap_start, pitch)
 
-        def carried_phase(rel, phi):
-            # Before the first sheet (rel < 0) the phase is parked in the torque-free gap
-            # just before a sheet entry (pitch + rel, or gap_start while further away), so
-            # values needs no per-point "has the first sheet come" test.
-            return jnp.where(rel < 0.0, jnp.maximum(pitch + rel, gap_start), phi)
+        def wrap(p):
+            # p mod pitch for p ≥ 0; a negative p (before sheet 0) is left as it is, and
+            # gives zero torque below (it is neither leaving nor past the entry ramp start).
+            # The max is the whole "has the first sheet come" test, exact for any geometry
+            # (gaps shorter than a pulse, first sheets beyond the gap, pitches below Δθ).
+            return p - pitch * jnp.floor(jnp.maximum(p, 0.0) * inv_pitch)
 
-        wrap0 = rel0 - pitch * jnp.floor(rel0 * inv_pitch)
-        state0 = (amp * jnp.sin(phase), amp * jnp.cos(phase), rel0, carried_phase(rel0, wrap0))
+        # θ_0 = 0: the phase starts unwrapped at w_in/2 − first (negative until sheet 0).
+        phi0 = wrap(0.5 * w_in - cast(sh.first_sheet_rad))
+        state0 = (amp * jnp.sin(phase), amp * jnp.cos(phase), phi0)
         load = cast(self.load_Nm) * scale
 
         def values(state):
-            a_sin, a_cos, rel, phi = state
+            a_sin, a_cos, phi = state
             out = []
             for j in range(m):  # static and short: unrolled multiply-adds per offset
                 total = load
@@ -266,24 +305,22 @@ class Disturbance(eqx.Module):
                     total = total + a_sin[i] * cos_off[j][i] + a_cos[i] * sin_off[j][i]
                 for i, shape in enumerate(sh.edge_shape):
                     p = phi[i] + off[j]
-                    p = p - pitch[i] * jnp.floor(p * inv_pitch[i])  # wrap into [0, pitch)
+                    p = p - pitch[i] * jnp.floor(jnp.maximum(p, 0.0) * inv_pitch[i])
                     # One ramp per point: the entry ramp has ended before the exit ramp
-                    # starts (entry_width ≤ nip_length, checked by build), so this equals
-                    # ramp_in · (1 − ramp_out) of torque_Nm_at exactly, at half the work.
-                    leaving = p >= length[i]
-                    r = edge_ramp(jnp.where(leaving, (p - length[i]) * inv_w_out[i],
+                    # starts (w_in/2 + w_out/2 ≤ nip_length, checked by build), so this
+                    # equals ramp_in · (1 − ramp_out) of sheet_profile exactly, at half the
+                    # work; p < 0 gives ramp_in(p/w_in) = 0.
+                    leaving = p >= exit_start[i]
+                    r = edge_ramp(jnp.where(leaving, (p - exit_start[i]) * inv_w_out[i],
                                             p * inv_w_in[i]), shape)
                     total = total + torque[i] * jnp.where(leaving, 1.0 - r, r)
                 out.append(total)
             return tuple(out)
 
         def advance(state):
-            a_sin, a_cos, rel, phi = state
+            a_sin, a_cos, phi = state
             a_sin, a_cos = a_sin * rot_c + a_cos * rot_s, a_cos * rot_c - a_sin * rot_s
-            phi = phi + dth
-            phi = phi - pitch * jnp.floor(phi * inv_pitch)
-            rel = rel + dth
-            return a_sin, a_cos, rel, carried_phase(rel, phi)
+            return a_sin, a_cos, wrap(phi + dth)
 
         return state0, values, advance
 

@@ -61,7 +61,6 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-import jax.numpy as jnp
 
 __all__ = [
     "DRIVE_MODES",
@@ -206,6 +205,8 @@ class PWMDrive:
         0 ≤ a ≤ b ≤ T (empty when a = b). ``u`` is the commanded voltage (saturated here
         at ±V_s), ``i_sign`` the current direction (+1: into the motor at the left leg).
         """
+        import jax.numpy as jnp  # here, so that validation (check) needs no JAX
+
         T = jnp.asarray(self.period_s)
         Vs = jnp.asarray(self.supply_V)
         u = jnp.clip(jnp.asarray(u), -Vs, Vs)
@@ -259,6 +260,8 @@ class PWMDrive:
 
     def period_segments(self, u, i_sign):
         """(durations (9,), voltages (9,)): V_m piecewise constant over one PWM period."""
+        import jax.numpy as jnp  # here, so that validation (check) needs no JAX
+
         T = jnp.asarray(self.period_s)
         Vs = jnp.asarray(self.supply_V)
         left, right = self.leg_intervals(u, i_sign)
@@ -274,6 +277,8 @@ class PWMDrive:
 
     def average_voltage(self, u, i_sign):
         """Period average of the switched waveform (the averaged model's motor voltage)."""
+        import jax.numpy as jnp  # here, so that validation (check) needs no JAX
+
         T = jnp.asarray(self.period_s)
         Vs = jnp.asarray(self.supply_V)
         left, right = self.leg_intervals(jnp.asarray(u, float), jnp.asarray(i_sign, float))
@@ -282,4 +287,6 @@ class PWMDrive:
 
     def ideal_average_voltage(self, u):
         """duty·V_s without switching delays: u saturated at ±V_s."""
+        import jax.numpy as jnp
+
         return jnp.clip(u, -self.supply_V, self.supply_V)

@@ -89,7 +89,7 @@ __all__ = [
     "to_rad_per_rad",
 ]
 
-FREQ_UNITS = ("rad_per_rad", "cycles_per_rad")
+from .config import FREQ_UNITS  # noqa: E402  (shared with validation)
 _UNIT_TEXT = {"rad_per_rad": "rad/rad", "cycles_per_rad": "cycles/rad"}
 
 

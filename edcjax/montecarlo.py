@@ -26,7 +26,8 @@ sharded over all local devices (:func:`edcjax.sharding.shard_batch`, XLA SPMD), 
 only the per-scenario summaries, and writes each finished chunk atomically to
 ``DIR/chunks/chunk_XXXXX.parquet``. A killed sweep resumes from its finished chunks
 (``resume=True``) and refuses to resume when the sweep's config hash differs from the one
-in ``DIR/chunks/manifest.json``.
+in ``DIR/chunks/manifest.json``; a chunk file that fails its verification (see
+**Integrity** below) is recomputed.
 
 **Multi-host.** Call ``jax.distributed.initialize()`` in every process first, then
 :func:`run_sweep` with the same space and a *shared* directory in every process. Process
@@ -37,11 +38,19 @@ the chunk directory, and before process 0 reads all chunks and writes the tables
 
 **Tables.** :func:`collect` concatenates the chunks into the per-scenario table (one row
 per id × controller) and :func:`aggregate` makes the per controller × speed-bin table:
-quantiles of the deviation over the *valid* scenarios, the pass rate against the spec,
-and counts of valid scenarios and of failures by status. Aggregates never contain NaN:
-empty groups are dropped, and a group without any valid scenario reports the deviation
-quantiles as ``QUANTILE_SENTINEL`` (+inf: every scenario of the group failed, so its
-deviation is unbounded).
+quantiles of the deviation over the *valid* scenarios (status ok: every failure, a stall,
+an over-speed or a non-finite state, is left out, the same way for every controller), the
+pass rate against the spec, and counts of valid scenarios and of failures by status.
+Empty groups are dropped; a group without any valid scenario reports ``n_valid = 0`` and
+null deviation quantiles and means (:data:`QUANTILE_SENTINEL`, NaN in pandas: null in
+Parquet and JSON, an empty field in CSV, ``null`` in Markdown). No other column is ever
+null.
+
+**Integrity.** Every chunk file carries an integrity record in its Parquet key-value
+metadata (key ``edcjax.chunk``: id range, row count, sweep hash and the SHA-256 of its
+rows), written atomically with the rows. A resume verifies each chunk file and
+recomputes any that fails, with one line on stderr saying which and why; the final
+table is checked to hold every (id, controller) exactly once.
 
 Example (``run_sweep(space, "results/mc")`` would run it; ``rerun(space, 3)`` re-runs id 3):
     >>> space = MonteCarloSpace.from_table({"n_scenarios": 100, "chunk_size": 32,
@@ -54,10 +63,12 @@ from __future__ import annotations
 
 import collections
 import functools
+import hashlib
 import io
 import itertools
 import json
 import math
+import sys
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -70,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import Checker, ConfigError
-from .disturbances import Disturbance, SheetTrain, Sinusoids, edge_ramp
+from .disturbances import Disturbance, SheetTrain, Sinusoids, sheet_profile
 from .output import atomic_write_bytes, atomic_write_text, config_hash, manifest
 from .status import Status, status_message
 
@@ -126,18 +137,13 @@ class MonteCarloSpace:
         self.config = _apply_fast(cfg) if fast else json.loads(json.dumps(cfg))
         c = self.config
         self.n_scenarios: int = c["n_scenarios"]
-        self.chunk_size: int = c["chunk_size"]
+        # Capped at the scenario count: 24 scenarios are not padded to a chunk of 1,024.
+        # (The config keeps its chunk_size, so the sweep hash does not change.)
+        self.chunk_size: int = min(c["chunk_size"], c["n_scenarios"])
         self.controllers: tuple[str, ...] = tuple(c["controllers"])
         self.sweep_config = {k: v for k, v in c.items() if k not in _NOT_HASHED}
         self.sweep_hash = config_hash(self.sweep_config)
-        sim = c["simulation"]
-        w = sim["window_speed_rad_s"]
-        f_p = w * c["edc"]["ppr"] / (2 * math.pi)
-        settle = _ceil(sim["settle_s"] * f_p)
-        self.edc_window = (settle + max(1, _ceil(sim["print_s"] * f_p)), settle)
-        T = c["baseline"]["sample_period_s"]
-        settle_b = _ceil(sim["settle_s"] / T)
-        self.baseline_window = (settle_b + max(1, _ceil(sim["print_s"] / T)), settle_b)
+        self.edc_window, self.baseline_window = windows(c)
         if c["spectrum"] is not None:
             nu, amp = spectrum_amplitudes_Nm(c["spectrum"])
         else:
@@ -294,13 +300,10 @@ class GridSpectrumDisturbance(eqx.Module):
     def _sheets(self, theta):
         if self.edge_shape is None:
             return jnp.zeros_like(theta)
-        rel = theta - self.first_sheet_rad
-        # rel mod pitch via floor (cheaper than a floating-point remainder).
-        phi = rel - self.sheet_pitch_rad * jnp.floor(rel / self.sheet_pitch_rad)
-        bump = edge_ramp(phi / self.sheet_entry_width_rad, self.edge_shape) * (
-            1.0 - edge_ramp((phi - self.sheet_nip_length_rad) / self.sheet_exit_width_rad,
-                            self.edge_shape))
-        return jnp.where(rel >= 0.0, self.sheet_torque_Nm * bump, 0.0)
+        # The same centred-ramp profile as SheetTrain (edge ramps centred on the edges).
+        return sheet_profile(theta, self.sheet_torque_Nm, self.sheet_pitch_rad,
+                             self.sheet_nip_length_rad, self.sheet_entry_width_rad,
+                             self.sheet_exit_width_rad, self.first_sheet_rad, self.edge_shape)
 
     def torque_Nm(self, theta_rad):
         """d(θ) [N·m] at any array of angles."""
@@ -621,7 +624,8 @@ def scenario_spec(space: MonteCarloSpace, i: int) -> dict:
                            float(MotorParams(**cfg["motor"]).feedforward_gain_V_s_per_rad)},
         "disturbance": {"load_Nm": float(p["load_Nm"][0]), "sine": sines, "sheets": sheets},
         "simulation": {"n_pulses": n, "settle_pulses": settle, "substeps": e["substeps"],
-                       "min_speed_fraction": cfg["simulation"]["min_speed_fraction"]},
+                       "min_speed_fraction": cfg["simulation"]["min_speed_fraction"],
+                       "max_speed_fraction": cfg["simulation"]["max_speed_fraction"]},
     }
 
 
@@ -654,13 +658,15 @@ def _simulate(space: MonteCarloSpace, sc, controller: str, trace: bool, slot_err
         return simulate_timedriven(
             sc, n_samples=n, settle_samples=settle, substeps=b["substeps"],
             timer_resolution_s=b["timer_resolution_s"], trace=trace,
-            min_speed_fraction=sim["min_speed_fraction"], **kw,
+            min_speed_fraction=sim["min_speed_fraction"],
+            max_speed_fraction=sim["max_speed_fraction"], **kw,
         )
     from .spatial import simulate
 
     n, settle = space.edc_window
     return simulate(sc, n_pulses=n, settle_pulses=settle, substeps=space.config["edc"]["substeps"],
-                    trace=trace, min_speed_fraction=sim["min_speed_fraction"], **kw)
+                    trace=trace, min_speed_fraction=sim["min_speed_fraction"],
+                    max_speed_fraction=sim["max_speed_fraction"], **kw)
 
 
 def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool, slot_errors_rad=None):
@@ -681,6 +687,7 @@ def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool, slo
         st = _Static(n_samples=int(n), settle_samples=int(settle), substeps=int(b["substeps"]),
                      timer_resolution_s=float(b["timer_resolution_s"]), trace=bool(trace),
                      min_speed_fraction=float(sim["min_speed_fraction"]),
+                     max_speed_fraction=float(sim["max_speed_fraction"]),
                      slot_errors=slot_errors_rad is not None)
         dyn = {} if slot_errors_rad is None else {"slot_errors_rad": slot_errors_rad}
         return timedriven_core(sc, dyn, st=st, batched=True)
@@ -689,7 +696,8 @@ def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool, slo
     n, settle = space.edc_window
     return spatial_core(sc, None, slot_errors_rad, None, n_pulses=int(n), settle_pulses=int(settle),
                         substeps=int(space.config["edc"]["substeps"]), trace=bool(trace),
-                        min_speed_fraction=float(sim["min_speed_fraction"]), batched=True,
+                        min_speed_fraction=float(sim["min_speed_fraction"]),
+                        max_speed_fraction=float(sim["max_speed_fraction"]), batched=True,
                         realisation="direct", timer_resolution_s=0.0, voltage_limit_V=None,
                         anti_windup=True)
 
@@ -867,6 +875,97 @@ def _chunk_path(directory: Path, chunk: int) -> Path:
     return directory / "chunks" / f"chunk_{chunk:05d}.parquet"
 
 
+CHUNK_META_KEY = b"edcjax.chunk"
+"""Key of a chunk file's integrity record in its Parquet key-value (schema) metadata."""
+
+
+def _chunk_digest(table) -> str:
+    """SHA-256 of a chunk's content, independent of the file's encoding: every column in
+    name order, as its name, type, length and null count, then its values (the raw bytes
+    of a numeric column; a string column as its offsets from 0 and its UTF-8 bytes)."""
+    import pyarrow as pa
+
+    h = hashlib.sha256()
+    for name in sorted(table.column_names):
+        chunked = table.column(name)
+        col = chunked.chunk(0) if chunked.num_chunks == 1 else chunked.combine_chunks()
+        h.update(f"{name}\0{col.type}\0{len(col)}\0{col.null_count}\0".encode())
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            _, offsets, data = col.buffers()
+            width = np.int64 if pa.types.is_large_string(col.type) else np.int32
+            off = np.frombuffer(offsets, width)[col.offset:col.offset + len(col) + 1]
+            h.update((off - off[0]).astype(np.int64).tobytes())
+            h.update(b"" if data is None else data.to_pybytes()[off[0]:off[-1]])
+        else:
+            h.update(np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
+    return h.hexdigest()
+
+
+def _chunk_record(space: MonteCarloSpace, chunk: int, table) -> dict:
+    """The integrity record stored with a chunk: what it should hold and a checksum of
+    what it holds."""
+    ids = chunk_ids(space, chunk)
+    return {"format": 1, "chunk": int(chunk), "id_start": int(ids[0]), "id_stop": int(ids[-1]) + 1,
+            "n_rows": int(table.num_rows), "controllers": list(space.controllers),
+            "sweep_hash": space.sweep_hash, "sha256": _chunk_digest(table)}
+
+
+def _write_chunk(space: MonteCarloSpace, path: Path, chunk: int, table) -> None:
+    """Write a chunk's rows with its integrity record in the file's key-value metadata:
+    one file, one atomic rename, so the record and the rows cannot disagree."""
+    meta = dict(table.schema.metadata or {})
+    meta[CHUNK_META_KEY] = json.dumps(_chunk_record(space, chunk, table), sort_keys=True).encode()
+    _write_parquet(path, table.replace_schema_metadata(meta))
+
+
+def _verify_chunk(space: MonteCarloSpace, path: Path, chunk: int):
+    """(table, None) if ``path`` is chunk ``chunk`` of this sweep, intact; else (None, why).
+
+    Checked: the file reads (a read that raises fails the chunk; Parquet's optional page
+    CRCs are not relied on), its record names this sweep's config hash and the chunk's id
+    range and row count, the SHA-256 of the rows read equals the recorded one, and the
+    rows are the chunk's ids × the controllers, in order.
+    """
+    import pyarrow.parquet as pq
+
+    ids = chunk_ids(space, chunk)
+    lo, hi, C = int(ids[0]), int(ids[-1]) + 1, len(space.controllers)
+    try:
+        table = pq.read_table(path)
+    except FileNotFoundError:
+        return None, "is missing"
+    except Exception as exc:  # noqa: BLE001  (any failed read fails the chunk)
+        first = (str(exc).strip().splitlines() or [""])[0][:120]
+        return None, f"is unreadable ({type(exc).__name__}: {first})"
+    raw = (table.schema.metadata or {}).get(CHUNK_META_KEY)
+    if raw is None:
+        return None, "has no integrity record (written by an older edcjax, or not a chunk)"
+    try:
+        rec = json.loads(raw)
+        if not isinstance(rec, dict):
+            raise ValueError(rec)
+    except ValueError:
+        return None, "has an unreadable integrity record"
+    if rec.get("sweep_hash") != space.sweep_hash:
+        return None, (f"belongs to another sweep (config hash {str(rec.get('sweep_hash'))[:12]}…, "
+                      f"this sweep's is {space.sweep_hash[:12]}…)")
+    if (rec.get("id_start"), rec.get("id_stop")) != (lo, hi):
+        return None, (f"holds ids [{rec.get('id_start')}, {rec.get('id_stop')}) instead of "
+                      f"[{lo}, {hi}) (a chunk copied over another?)")
+    if rec.get("n_rows") != (hi - lo) * C or table.num_rows != (hi - lo) * C:
+        return None, (f"has {table.num_rows} rows (its record: {rec.get('n_rows')}), expected "
+                      f"{(hi - lo) * C}")
+    table = table.replace_schema_metadata(None)
+    if _chunk_digest(table) != rec.get("sha256"):
+        return None, "fails its content checksum (SHA-256 of the rows differs from its record)"
+    names = space.controllers
+    if not ({"id", "controller"} <= set(table.column_names)
+            and np.array_equal(table.column("id").to_numpy(), np.repeat(np.arange(lo, hi), C))
+            and table.column("controller").to_pylist() == list(names) * (hi - lo)):
+        return None, f"does not hold ids [{lo}, {hi}) × {list(names)} in order"
+    return table, None
+
+
 def _write_parquet(path: Path, table) -> None:
     """Write a pyarrow Table (or a DataFrame) atomically: a temporary file, then os.replace."""
     import pyarrow as pa
@@ -883,16 +982,6 @@ def _write_parquet(path: Path, table) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _chunk_complete(path: Path, expected_rows: int) -> bool:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    try:
-        return pq.read_metadata(path).num_rows == expected_rows
-    except (OSError, pa.ArrowException):  # unreadable (e.g. not ours): recompute it
-        return False
-
-
 @dataclass
 class SweepResult:
     """What :func:`run_sweep` did.
@@ -901,7 +990,10 @@ class SweepResult:
         table: the per-scenario table (:func:`collect`), or None if chunks of other
             processes are still missing (multi-process runs without ``jax.distributed``).
         chunks_computed: chunks this call computed. chunks_reused: finished chunks found
-            on disk (resume) and not recomputed. wall_s: wall time of this call.
+            on disk (resume), verified (:func:`_verify_chunk`) and not recomputed.
+        chunks_rejected: chunk → why, for the chunk files a resume found but did not trust
+            (unreadable, another sweep's, another chunk's ids, a failed checksum, ...);
+            they were recomputed. wall_s: wall time of this call.
         scenarios_per_s: scenario ids per second this call computed (× controllers runs).
         missing_chunks: chunks not on disk at the end.
     """
@@ -909,6 +1001,7 @@ class SweepResult:
     table: Any
     chunks_computed: list[int] = field(default_factory=list)
     chunks_reused: list[int] = field(default_factory=list)
+    chunks_rejected: dict[int, str] = field(default_factory=dict)
     wall_s: float = 0.0
     scenarios_per_s: float = 0.0
     missing_chunks: list[int] = field(default_factory=list)
@@ -1016,14 +1109,21 @@ def run_sweep(
             raise ConfigError("montecarlo.resume", f"no {path}: process 0 has not prepared the sweep")
         _check_manifest(space, path)
     mine = chunks_for_process(space, pi, pc)
-    per_row = len(space.controllers)
-    todo, reused = [], []
+    todo, reused, rejected = [], [], {}
+    kept: dict = {}  # verified chunk tables of an earlier run, kept for the final table
     for ch in mine:
         path = _chunk_path(directory, ch)
-        if resume and path.exists() and _chunk_complete(path, chunk_ids(space, ch).size * per_row):
-            reused.append(ch)
-        else:
-            todo.append(ch)
+        if resume and path.exists():
+            table, why = _verify_chunk(space, path, ch)
+            if why is None:
+                reused.append(ch)
+                kept[ch] = table
+                continue
+            rejected[ch] = why
+            ids = chunk_ids(space, ch)
+            print(f"edcjax montecarlo: resume: chunk {ch} (ids {ids[0]}–{ids[-1]}, {path.name}) "
+                  f"{why}; recomputing it", file=sys.stderr, flush=True)
+        todo.append(ch)
     show = space.config["progress"] if progress is None else progress
     total = sum(chunk_ids(space, ch).size for ch in mine)
     done0 = sum(chunk_ids(space, ch).size for ch in reused)
@@ -1047,7 +1147,7 @@ def run_sweep(
             if len(pending) > depth or (j >= len(todo) and pending):
                 ch, (ids, p, results) = pending.popleft()
                 written[ch] = _rows(space, ids, p, results)
-                _write_parquet(_chunk_path(directory, ch), written[ch])
+                _write_chunk(space, _chunk_path(directory, ch), ch, written[ch])
                 computed.append(ch)
                 n_computed += ids.size
                 bar.update(ids.size)
@@ -1058,9 +1158,10 @@ def run_sweep(
     run_s = time.perf_counter() - t_run
     _barrier("edcjax.montecarlo.finished")
     missing = [ch for ch in range(space.n_chunks) if not _chunk_path(directory, ch).exists()]
-    table = collect(space, directory, in_memory=written) if not missing and pi == 0 else None
+    table = (collect(space, directory, in_memory={**kept, **written})
+             if not missing and pi == 0 else None)
     return SweepResult(
-        table=table, chunks_computed=computed, chunks_reused=reused,
+        table=table, chunks_computed=computed, chunks_reused=reused, chunks_rejected=rejected,
         wall_s=time.perf_counter() - t0,
         scenarios_per_s=n_computed / run_s if run_s > 0 and n_computed else 0.0,
         missing_chunks=missing,
@@ -1071,25 +1172,32 @@ def collect(space: MonteCarloSpace, directory: str | Path, *, in_memory: dict | 
     """The per-scenario table from all chunk files (sorted by id, then controller order).
 
     Adds ``status_name``, ``status_message`` and ``passed`` (status ok and deviation within
-    ``spec_deviation_rad``). Raises ``FileNotFoundError`` naming the first missing chunk.
-    ``in_memory`` maps chunk numbers to the tables :func:`run_sweep` has just written, so
-    they are not read back from disk (the files are there all the same).
+    ``spec_deviation_rad``). Raises ``FileNotFoundError`` naming the first missing chunk,
+    and ``ValueError`` (one line) for a chunk file that fails its verification
+    (:func:`_verify_chunk`) or a final table that does not hold every (id, controller)
+    exactly once. ``in_memory`` maps chunk numbers to the tables :func:`run_sweep` has just
+    written or verified, so they are not read back from disk (the files are there all the
+    same).
     """
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     directory = Path(directory)
     in_memory = in_memory or {}
     frames = []
     for ch in range(space.n_chunks):
         if ch in in_memory:
-            frames.append(in_memory[ch])
+            frames.append(in_memory[ch].replace_schema_metadata(None))
             continue
         path = _chunk_path(directory, ch)
         if not path.exists():
             raise FileNotFoundError(f"missing chunk {ch} of {space.n_chunks}: {path}")
-        frames.append(pq.read_table(path))
+        table, why = _verify_chunk(space, path, ch)
+        if why is not None:
+            raise ValueError(f"chunk {ch} of {space.n_chunks} ({path}) {why}; resume the sweep "
+                             "(montecarlo.resume = true) to recompute it")
+        frames.append(table)
     df = pa.concat_tables(frames).to_pandas()
+    _check_complete(space, df)
     codes = df["status"].to_numpy()
     uniq = [int(c) for c in np.unique(codes)]
     df["status_name"] = df["status"].map({c: Status(c).name.lower() for c in uniq})
@@ -1098,20 +1206,39 @@ def collect(space: MonteCarloSpace, directory: str | Path, *, in_memory: dict | 
     return df
 
 
+def _check_complete(space: MonteCarloSpace, df) -> None:
+    """The per-scenario table must hold every (id, controller) exactly once, id-major."""
+    names = list(space.controllers)
+    n, C = space.n_scenarios, len(names)
+    ids = df["id"].to_numpy()
+    if (len(df) == n * C and np.array_equal(ids, np.repeat(np.arange(n), C))
+            and df["controller"].tolist() == names * n):
+        return
+    pairs = df[["id", "controller"]]
+    dup = int(pairs.duplicated().sum())
+    have = {(i, c) for i, c in zip(ids.tolist(), df["controller"].tolist())
+            if 0 <= i < n and c in names}
+    missing = n * C - len(have)
+    raise ValueError(f"the per-scenario table is not every (id, controller) exactly once: "
+                     f"{len(df)} rows for {n} ids × {C} controllers, {dup} duplicate, "
+                     f"{missing} missing")
+
+
 # =========================================================================== aggregation
 def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bin_edges_rad_s=None,
               controllers=None):
     """Per controller × speed bin (plus an ``all`` row per controller) statistics.
 
     Columns: controller, speed_bin (label), speed_lo_rad_s, speed_hi_rad_s, n_scenarios,
-    n_valid, n_failed, n_<status> for every failure status, pass_rate (fraction of *all*
-    scenarios of the group that are valid and within ``spec_deviation_rad``; failures fail),
-    deviation_p50_rad, deviation_p95_rad, deviation_p99_rad, deviation_max_rad (over the
-    valid scenarios; :data:`QUANTILE_SENTINEL` = +inf when the group has none),
-    mean_update_rate_Hz and mean_cpu_load_pct (valid scenarios; 0 when none).
+    n_valid, n_failed, n_<status> for every failure status (stalled, nonfinite,
+    overspeed), pass_rate (fraction of *all* scenarios of the group that are valid and
+    within ``spec_deviation_rad``; failures fail), deviation_p50_rad, deviation_p95_rad,
+    deviation_p99_rad, deviation_max_rad, mean_update_rate_Hz and mean_cpu_load_pct (over
+    the valid scenarios, status ok, the same rule for every controller; null,
+    :data:`QUANTILE_SENTINEL` = NaN, when the group has none).
 
-    Empty groups are dropped, so no column contains NaN. Speeds outside the edges are
-    counted in the ``all`` rows only.
+    Empty groups are dropped, so only those statistics of an all-failed group are ever
+    null. Speeds outside the edges are counted in the ``all`` rows only.
     """
     import pandas as pd
 
@@ -1137,8 +1264,10 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
         dv = dev[valid]
         for q, key in ((0.5, "p50"), (0.95, "p95"), (0.99, "p99"), (1.0, "max")):
             row[f"deviation_{key}_rad"] = float(np.quantile(dv, q)) if nv else QUANTILE_SENTINEL
-        row["mean_update_rate_Hz"] = float(group["update_rate_Hz"].to_numpy()[valid].mean()) if nv else 0.0
-        row["mean_cpu_load_pct"] = float(group["cpu_load_pct"].to_numpy()[valid].mean()) if nv else 0.0
+        row["mean_update_rate_Hz"] = (float(group["update_rate_Hz"].to_numpy()[valid].mean()) if nv
+                                      else QUANTILE_SENTINEL)
+        row["mean_cpu_load_pct"] = (float(group["cpu_load_pct"].to_numpy()[valid].mean()) if nv
+                                    else QUANTILE_SENTINEL)
         return row
 
     for name in controllers:

@@ -17,10 +17,10 @@ import numpy as np
 from .config import EDGE_SHAPES, Checker, ConfigError
 
 __all__ = [
-    "CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MOTOR_KEYS",
-    "NOMINAL_MOTOR", "QUANTILE_SENTINEL", "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES",
-    "SPEC_DEVIATION_RAD", "frequency_grid", "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm",
-    "validate_config",
+    "CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S",
+    "MIN_SAMPLE_PERIOD_S", "MOTOR_KEYS", "NOMINAL_MOTOR", "QUANTILE_SENTINEL",
+    "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES", "SPEC_DEVIATION_RAD", "frequency_grid",
+    "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm", "validate_config", "windows",
 ]
 
 CONTROLLERS = ("Hc2", "Hc1", "baseline")
@@ -33,8 +33,19 @@ MAX_SCENARIOS = 2**32
 LANE_PAD = 16
 """Chunks are padded to a multiple of ``LANE_PAD`` scenarios per device (see module doc)."""
 
-QUANTILE_SENTINEL = math.inf
-"""Deviation quantiles of a group without any valid scenario (all failed): +inf."""
+QUANTILE_SENTINEL = math.nan
+"""Deviation quantiles (and means) of a group without any valid scenario (all failed):
+null — NaN in pandas, null in Parquet and JSON, an empty field in CSV, ``null`` in Markdown.
+(Formerly +inf, which read as a real, if unbounded, deviation.)"""
+
+MAX_SPEED_RAD_S = 1.0e5
+"""Upper bound on every speed of the space [rad/s] (≈ 955,000 rpm: beyond any motor the
+model describes; the paper runs at 200–500 rad/s)."""
+
+MIN_SAMPLE_PERIOD_S = 1.0e-5
+"""Lower bound on the baseline's sample period [s]: 100 kHz, faster than the PWM period of
+any drive modelled here (the paper's baseline samples at 250 Hz). Below it the discretised
+observer and PD lose their meaning (and, at 1 ns, their numerical stability)."""
 
 SPEC_DEVIATION_RAD = 0.25  # paper, section 2
 FAST_LIMITS = {"n_scenarios": 48, "chunk_size": 16, "worst_k": 2, "settle_s": 0.5, "print_s": 0.8}
@@ -300,18 +311,25 @@ def _validate_sheets(c: Checker, name: str, speed_support: list[float]) -> dict 
         "edge_shape": t.str("edge_shape", "quintic", choices=EDGE_SHAPES),
     }
     t.reject_unknown()
-    if out["entry_width_rad"] > out["nip_length_rad"]:
-        raise ConfigError(t.key("entry_width_rad"), "must not exceed nip_length_rad")
+    # Edge ramps are centred on the edges (edcjax.disturbances.sheet_profile): the entry
+    # ramp must end before the exit ramp starts, and a sheet must have left the nip before
+    # the next one's entry ramp starts.
+    half = 0.5 * (out["entry_width_rad"] + out["exit_width_rad"])
+    if half > out["nip_length_rad"]:
+        raise ConfigError(t.key("entry_width_rad"),
+                          f"(entry_width_rad + exit_width_rad)/2 = {half:.4g} exceeds "
+                          f"nip_length_rad = {out['nip_length_rad']:.4g} (the centred entry ramp "
+                          f"must end before the exit ramp starts)")
     if out["pitch_rad"] is not None:
         pitch, where = out["pitch_rad"], "pitch_rad"
     else:
         pitch = speed_support[0] * 60.0 / out["pages_per_min"]
         where = f"the sheet pitch at the lowest speed, {speed_support[0]:g} · 60 / pages_per_min"
-    if out["nip_length_rad"] + out["exit_width_rad"] > pitch:
+    if out["nip_length_rad"] + half >= pitch:
         raise ConfigError(t.key("nip_length_rad"),
-                          f"nip_length_rad + exit_width_rad = "
-                          f"{out['nip_length_rad'] + out['exit_width_rad']:.4g} exceeds {where} = "
-                          f"{pitch:.4g} rad")
+                          f"nip_length_rad + (entry_width_rad + exit_width_rad)/2 = "
+                          f"{out['nip_length_rad'] + half:.4g} is not below {where} = "
+                          f"{pitch:.4g} rad (a sheet must have left before the next one enters)")
     return out
 
 
@@ -335,31 +353,40 @@ def _validate_edc(c: Checker, name: str) -> dict:
 
 
 def _validate_baseline(c: Checker, name: str, nominal: dict) -> dict:
-    from .motor import MotorParams
-    from .observer import ObserverPD
+    from .observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
+                                  spectral_radii)
 
     t = Checker(c.raw(name, None), c.key(name))
     T = t.float("sample_period_s", 0.004, gt=0)
+    if T < MIN_SAMPLE_PERIOD_S:  # before the design, which would blame a gain
+        raise ConfigError(t.key("sample_period_s"),
+                          f"{T:g} s is below {MIN_SAMPLE_PERIOD_S:g} s: a time-driven loop "
+                          f"sampled faster than {1 / MIN_SAMPLE_PERIOD_S / 1e3:g} kHz is faster "
+                          "than any drive's PWM period (the paper's baseline samples every 4 ms)")
     out: dict[str, Any] = {
         "ppr": t.int("ppr", 12, ge=1, le=100_000),
         "sample_period_s": T,
         "substeps": t.int("substeps", 4, ge=1, le=1024),
         "timer_resolution_s": t.float("timer_resolution_s", 0.0, ge=0, lt=T),
     }
-    model = MotorParams(**nominal)
-    designed = ObserverPD.design(sample_period_s=T, model=model).tuning_parameters()
+    designed = design_gains(
+        nominal, T,
+        controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
+        controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
+        observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
+        observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
     for key, default in designed.items():
         out[key] = t.float(key, float(default))
     t.reject_unknown()
-    ctrl = ObserverPD(**{k: out[k] for k in designed}, model=model, sample_period_s=T)
-    if not ctrl.observer_spectral_radius() < 1.0:
+    rho_o, rho_c = spectral_radii(out, nominal, T)
+    if not rho_o < 1.0:
         raise ConfigError(t.key("observer_velocity_gain_per_s"),
                           f"observer unstable on the nominal motor (spectral radius "
-                          f"{ctrl.observer_spectral_radius():.4g} >= 1)")
-    if not ctrl.controller_spectral_radius() < 1.0:
+                          f"{rho_o:.4g} >= 1)")
+    if not rho_c < 1.0:
         raise ConfigError(t.key("kd_V_s_per_rad"),
                           f"the PD does not stabilise the nominal motor (spectral radius "
-                          f"{ctrl.controller_spectral_radius():.4g} >= 1)")
+                          f"{rho_c:.4g} >= 1)")
     return out
 
 
@@ -427,14 +454,16 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         [montecarlo]
         n_scenarios = 10000          # ids 0 … n−1 (at most 2**32: ids are uint32)
         seed = 0                     # base key jax.random.key(seed), 0 ≤ seed < 2**32
-        chunk_size = 1024            # scenarios per chunk (memory bound; padded, see LANE_PAD)
+        chunk_size = 1024            # scenarios per chunk (memory bound; padded, see LANE_PAD;
+                                     #   capped at n_scenarios)
         worst_k = 5                  # full traces of the k worst valid scenarios per controller
         controllers = ["Hc2", "Hc1", "baseline"]
         spec_deviation_rad = 0.25    # pass/fail threshold (paper, section 2)
-        speed_rad_s = {distribution = "uniform", min = 200.0, max = 500.0}
+        speed_rad_s = {distribution = "uniform", min = 200.0, max = 500.0}   # ≤ 1e5 rad/s
         load_Nm = {distribution = "uniform", min = 0.0, max = 2.0e-3}   # mean load d_e
         n_speed_bins = 6             # aggregation bins (or speed_bin_edges_rad_s = [...])
-        resume = false               # continue from DIR/chunks (also EDCJAX_RESUME=1)
+        resume = false               # continue from DIR/chunks (also EDCJAX_RESUME=1); every
+                                     #   chunk file is verified, a failing one recomputed
         rerun_id = 17                # optional: re-run only this id, with full traces
         inject_stall_ids = [3, 11]   # optional test hook: these ids get a stalling load
         inject_stall_load_Nm = 100.0  # N·m: stalls any scenario within a pulse or two
@@ -446,6 +475,7 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         window_speed_rad_s = 500.0   # default: the highest speed of the space
         dtype = "float64"            # or "float32"
         min_speed_fraction = 0.1     # stall threshold, fraction of ω_r
+        max_speed_fraction = 3.0     # over-speed threshold, multiple of ω_r (> 1), both loops
 
         [montecarlo.motor]           # nominal motor (eq. 1): what K_ff and the observer use
         inertia_kgm2 = 1.83e-4       # … torque_constant_Nm_per_A, resistance_ohm,
@@ -487,7 +517,7 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
 
         [montecarlo.baseline]        # observer-based time-driven baseline (section 4)
         ppr = 12
-        sample_period_s = 0.004
+        sample_period_s = 0.004      # ≥ 1e-5 s
         substeps = 4                 # RK4 sub-steps per sample
         timer_resolution_s = 0.0
         # observer_position_gain, observer_velocity_gain_per_s, kp_V_per_rad,
@@ -505,6 +535,13 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
     pulses that pass in ``settle_s`` and ``print_s`` at ``window_speed_rad_s`` (default the
     highest speed, so every scenario prints for at least ``print_s``). The baseline's
     window is ``settle_s`` and ``print_s`` of time. Both agree at ``window_speed_rad_s``.
+
+**Limits.** Before anything is compiled, the work (pulses × scenarios × event-driven
+controllers × ``edc.substeps``, plus samples × scenarios × ``baseline.substeps``) and the
+per-step memory (the worst_k traces, a chunk's disturbance and sample grids) are checked
+against ``[limits]`` (:func:`edcjax.config.check_budget`); over a limit, one line names
+the key that made the run large (``simulation.print_s``, ``n_scenarios``,
+``baseline.sample_period_s``, ...), the estimate and the limit.
 
     **Encoder slot errors.** With ``[montecarlo.encoder]``, scenario ``i`` draws its own
     static ε per encoder (from ``fold_in`` streams tagged ``encoder.edc.*`` and
@@ -552,6 +589,7 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
 
     cfg["speed_rad_s"] = _rv(c, "speed_rad_s", {"distribution": "uniform", "min": 200.0, "max": 500.0},
                              gt=0)
+    _check_speed(c.key("speed_rad_s"), cfg["speed_rad_s"]["support"][1], "the support reaches")
     cfg["load_Nm"] = _rv(c, "load_Nm", 0.0)
     speed_support = cfg["speed_rad_s"]["support"]
 
@@ -562,8 +600,10 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         "window_speed_rad_s": s.float("window_speed_rad_s", speed_support[1], gt=0),
         "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
         "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
     }
     s.reject_unknown()
+    _check_speed(s.key("window_speed_rad_s"), sim["window_speed_rad_s"], "")
     cfg["simulation"] = sim
 
     m = Checker(c.raw("motor", None), c.key("motor"))
@@ -592,7 +632,98 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
     cfg["speed_bin_edges_rad_s"] = edges
     cfg["n_speed_bins"] = nbins
     c.reject_unknown()
+    _check_budgets(c, cfg, explicit_window_speed=s.has("window_speed_rad_s"))
     return cfg
+
+
+def _check_speed(key: str, speed: float, what: str) -> None:
+    if speed > MAX_SPEED_RAD_S:
+        raise ConfigError(key, f"{what + ' ' if what else ''}{speed:g} rad/s, above "
+                               f"{MAX_SPEED_RAD_S:g} rad/s (≈ 955,000 rpm, beyond any motor "
+                               "this models; the paper runs at 200–500 rad/s)")
+
+
+def windows(cfg: dict) -> tuple[tuple[int, int], tuple[int, int]]:
+    """((n_pulses, settle_pulses), (n_samples, settle_samples)) of a validated config.
+
+    The event-driven window is a fixed angle: the pulses that pass in ``settle_s`` and
+    ``print_s`` at ``window_speed_rad_s``; the baseline's is ``settle_s`` and ``print_s``
+    of time at its sample period.
+    """
+    sim = cfg["simulation"]
+    f_p = sim["window_speed_rad_s"] * cfg["edc"]["ppr"] / (2 * math.pi)
+    settle = _ceil(sim["settle_s"] * f_p)
+    T = cfg["baseline"]["sample_period_s"]
+    settle_b = _ceil(sim["settle_s"] / T)
+    return ((settle + max(1, _ceil(sim["print_s"] * f_p)), settle),
+            (settle_b + max(1, _ceil(sim["print_s"] / T)), settle_b))
+
+
+# Reference sizes for blaming one key when a run is over a limit: the key whose value is
+# the largest multiple of its reference (the defaults of the schema) made the run large.
+_REF = {"n_scenarios": 10_000, "time_s": 7.0, "window_speed_rad_s": 500.0, "ppr": 1,
+        "substeps": 4, "sample_period_s": 0.004, "worst_k": 5, "chunk_size": 1024}
+
+
+def _blame(*candidates: tuple[str, float]) -> str:
+    return max(candidates, key=lambda kv: kv[1])[0]
+
+
+def _check_budgets(c: Checker, cfg: dict, *, explicit_window_speed: bool) -> None:
+    """Bound the work and the per-step memory of the sweep before anything is compiled
+    (:func:`edcjax.config.check_budget`): integration steps summed over every scenario and
+    loop, the full traces kept (worst_k per controller, or the re-run), and the per-step
+    arrays a chunk holds (the disturbance on the θ grid of the event-driven loop, the
+    sample grid of the baseline). A config over a limit gets one line naming the key
+    that made it large, with the estimate and the limit."""
+    from .config import check_budget
+
+    sim, edc, b = cfg["simulation"], cfg["edc"], cfg["baseline"]
+    (n_edc, _), (n_base, _) = windows(cfg)
+    edc_ctrls = sum(x != "baseline" for x in cfg["controllers"])
+    has_base = "baseline" in cfg["controllers"]
+    rerun = cfg["rerun_id"] is not None
+    n = 1 if rerun else cfg["n_scenarios"]
+    chunk = LANE_PAD * -(-min(cfg["chunk_size"], n) // LANE_PAD)
+    traced = 1 if rerun else cfg["worst_k"]
+    time_s = sim["settle_s"] + sim["print_s"]
+    window_key = c.key("simulation." + ("print_s" if sim["print_s"] >= sim["settle_s"] else "settle_s"))
+    speed_key = c.key("simulation.window_speed_rad_s" if explicit_window_speed else "speed_rad_s")
+    ref = _REF
+    window = [(window_key, time_s / ref["time_s"])]
+    batch_key = (c.key("n_scenarios"), n / ref["n_scenarios"])
+    work = {}
+    if edc_ctrls:
+        edc_window = window + [(speed_key, sim["window_speed_rad_s"] / ref["window_speed_rad_s"]),
+                               (c.key("edc.ppr"), edc["ppr"] / ref["ppr"])]
+        key = _blame(*edc_window, batch_key, (c.key("edc.substeps"), edc["substeps"] / ref["substeps"]))
+        work[key] = float(n_edc) * n * edc_ctrls * edc["substeps"]
+        check_budget(key, steps=n_edc, batch=n * edc_ctrls, substeps=edc["substeps"],
+                     what="pulses of the event-driven window")
+        if traced:
+            check_budget(_blame(*edc_window, (c.key("worst_k"), traced / ref["worst_k"])),
+                         steps=0, trace_steps=n_edc, trace_batch=traced * edc_ctrls, trace_fields=7,
+                         what="pulses of the event-driven traces")
+        check_budget(_blame(*edc_window, (c.key("chunk_size"), chunk / ref["chunk_size"]),
+                            (c.key("edc.substeps"), edc["substeps"] / ref["substeps"])),
+                     steps=0, trace_steps=n_edc, trace_batch=chunk, trace_fields=2 * edc["substeps"] + 1,
+                     what="pulses of the disturbance grid of a chunk")
+    if has_base:
+        base_window = window + [(c.key("baseline.sample_period_s"),
+                                 ref["sample_period_s"] / b["sample_period_s"])]
+        key = _blame(*base_window, batch_key, (c.key("baseline.substeps"), b["substeps"] / ref["substeps"]))
+        work[key] = work.get(key, 0.0) + float(n_base) * n * b["substeps"]
+        check_budget(key, steps=n_base, batch=n, substeps=b["substeps"], what="samples of the baseline window")
+        if traced:
+            check_budget(_blame(*base_window, (c.key("worst_k"), traced / ref["worst_k"])),
+                         steps=0, trace_steps=n_base, trace_batch=traced, trace_fields=12,
+                         what="samples of the baseline traces")
+        check_budget(_blame(*base_window, (c.key("chunk_size"), chunk / ref["chunk_size"])),
+                     steps=0, trace_steps=n_base, trace_batch=chunk, trace_fields=4,
+                     what="samples of the sample grid of a chunk")
+    if len(work) > 1:  # each loop within the limit: both together too
+        check_budget(max(work, key=work.get), steps=sum(work.values()),
+                     what="integration steps of both loops together")
 
 
 def _apply_fast(cfg: dict) -> dict:

@@ -64,13 +64,18 @@ the event-driven H_c2 is calibrated to 0.150 rad (see :mod:`edcjax.jobs.compare`
 
 from __future__ import annotations
 
-import math
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .motor import MotorParams
+from .observer_design import (  # noqa: F401  (constants re-exported)
+    DEFAULT_CONTROLLER_POLES,
+    DEFAULT_OBSERVER_POLES,
+    DEFAULT_SAMPLE_PERIOD_S,
+    ackermann_gains,
+    design_gains,
+)
 
 __all__ = [
     "DEFAULT_CONTROLLER_POLES",
@@ -81,14 +86,6 @@ __all__ = [
     "zoh_model",
 ]
 
-DEFAULT_SAMPLE_PERIOD_S = 0.004
-"""T_s of the industrial controller: 250 Hz (paper, section 4)."""
-
-DEFAULT_CONTROLLER_POLES = {"natural_freq_rad_s": 8.0, "damping_ratio": 0.7}
-"""Continuous-time closed-loop pole pair of the PD (see the module docstring)."""
-
-DEFAULT_OBSERVER_POLES = {"natural_freq_rad_s": 60.0, "damping_ratio": 0.7}
-"""Continuous-time pole pair of the observer error (see the module docstring)."""
 
 
 def _model_constants(model: MotorParams):
@@ -111,28 +108,6 @@ def zoh_model(model: MotorParams, sample_period_s: float) -> tuple[np.ndarray, n
     a, b = (float(v) for v in _model_constants(model))
     E, phi1, phi2 = _zoh_coefficients(a, float(sample_period_s), np)
     return np.array([[1.0, phi1], [0.0, E]]), b * np.array([phi2, phi1])
-
-
-def _desired_polynomial(natural_freq_rad_s: float, damping_ratio: float, T: float):
-    """Coefficients (c1, c0) of z² + c1 z + c0 whose roots are exp(s T) of the s-pair."""
-    wn, zeta = float(natural_freq_rad_s), float(damping_ratio)
-    if not (wn > 0 and zeta > 0):
-        raise ValueError(f"poles need natural_freq_rad_s > 0 and damping_ratio > 0, got {wn}, {zeta}")
-    if zeta < 1.0:
-        r = math.exp(-zeta * wn * T)
-        return -2.0 * r * math.cos(wn * math.sqrt(1.0 - zeta * zeta) * T), r * r
-    s1 = -wn * (zeta - math.sqrt(zeta * zeta - 1.0))
-    s2 = -wn * (zeta + math.sqrt(zeta * zeta - 1.0))
-    z1, z2 = math.exp(s1 * T), math.exp(s2 * T)
-    return -(z1 + z2), z1 * z2
-
-
-def ackermann_gains(A: np.ndarray, B: np.ndarray, c1: float, c0: float) -> np.ndarray:
-    """K (2,) with eig(A − B Kᵀ) the roots of z² + c1 z + c0 (Ackermann's formula, SISO)."""
-    A, B = np.asarray(A, float), np.asarray(B, float).reshape(2)
-    W = np.column_stack([B, A @ B])
-    p = A @ A + c1 * A + c0 * np.eye(2)
-    return np.array([0.0, 1.0]) @ np.linalg.solve(W, p)
 
 
 class ObserverPD(eqx.Module):
@@ -184,19 +159,13 @@ class ObserverPD(eqx.Module):
         T = float(sample_period_s)
         if not T > 0:
             raise ValueError(f"baseline.sample_period_s must be > 0, got {T}")
-        Phi, Gam = zoh_model(model, T)
-        K = ackermann_gains(
-            Phi, Gam, *_desired_polynomial(controller_natural_freq_rad_s, controller_damping_ratio, T)
-        )
-        C = np.array([1.0, 0.0])
-        L = ackermann_gains(
-            Phi.T, Phi.T @ C, *_desired_polynomial(observer_natural_freq_rad_s, observer_damping_ratio, T)
-        )
+        gains = design_gains(
+            model, T, controller_natural_freq_rad_s=controller_natural_freq_rad_s,
+            controller_damping_ratio=controller_damping_ratio,
+            observer_natural_freq_rad_s=observer_natural_freq_rad_s,
+            observer_damping_ratio=observer_damping_ratio)
         return cls(
-            observer_position_gain=float(L[0]),
-            observer_velocity_gain_per_s=float(L[1]),
-            kp_V_per_rad=float(K[0]),
-            kd_V_s_per_rad=float(K[1]),
+            **gains,
             model=model,
             sample_period_s=T,
         )

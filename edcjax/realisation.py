@@ -50,8 +50,6 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 __all__ = [
     "ControllerTF",
@@ -382,6 +380,8 @@ class DirectForm:
             for n in range(y_seq.size):
                 out[n], state = self.step(state, y_seq[n], r_seq[n])
             return out
+        import scipy.signal  # here: validation imports this module
+
         u = -scipy.signal.lfilter(self.tf.S, self.tf.R, y_seq, axis=0)
         if self.tf.two_input:
             u = u + scipy.signal.lfilter(self.tf.T, self.tf.R, r_seq, axis=0)
@@ -537,6 +537,9 @@ class StateSpaceForm:
                     improved,
                 )
 
+            import scipy.linalg
+            import scipy.signal
+
             def ctrb(num):
                 # strictly proper num/R (deg num < l); tf2ss gives l states, D = 0
                 with warnings.catch_warnings():
@@ -559,6 +562,8 @@ class StateSpaceForm:
 
     def to_tf(self) -> ControllerTF:
         """The realised transfer function, as R u = T r − S y (via scipy.signal.ss2tf)."""
+        import scipy.signal
+
         n = self.n_states
         if n == 0:
             return ControllerTF([1.0], [-self.D], [self.Dc] if self.two_input else None)

@@ -277,8 +277,12 @@ def build_disturbance(spec: dict) -> tuple[Callable[[float], float], float]:
     * for each ``sine`` entry: amplitude_Nm · sin(ν θ + phase_rad), with
       ν = freq_rad_per_rad, or ν = 2π · freq_cycles_per_rad (exactly one given);
     * for each ``sheets`` entry (sheet passing with pitch P = ω_r · 60 / pages_per_min):
-      0 for θ < θ0, else with φ = (θ − θ0) mod P,
-      torque_Nm · r(φ / w_in) · (1 − r((φ − L) / w_out)).
+      sheet j = 0, 1, … has its nominal leading edge at θ_j = θ0 + j P (θ0 =
+      first_sheet_rad) and its trailing edge at θ_j + L; each edge ramp is centred on
+      its edge, so with x = θ − θ_j for the sheet whose entry ramp last started,
+      torque_Nm · r((x + w_in/2) / w_in) · (1 − r((x − L + w_out/2) / w_out)),
+      and 0 before θ0 − w_in/2 (the train starts with sheet 0; with θ0 < w_in/2 its
+      entry ramp starts before θ = 0). Widths of 0 give the rectangular sheet.
 
     Returns:
         (d, min_feature_rad): the scalar function d(θ) and the narrowest angular
@@ -332,13 +336,15 @@ def build_disturbance(spec: dict) -> tuple[Callable[[float], float], float]:
         for amp, nu, phase in sines:
             total += amp * math.sin(nu * theta + phase)
         for torque, pitch, theta0, nip, w_in, w_out, shape in sheets:
-            if theta < theta0:
-                continue
-            phi = math.fmod(theta - theta0, pitch)
+            # the sheet whose (centred) entry ramp started last: j = ⌊(θ − θ0 + w_in/2) / P⌋
+            j = math.floor((theta - theta0 + 0.5 * w_in) / pitch)
+            if j < 0:
+                continue  # before the train's first entry ramp
+            x = theta - (theta0 + j * pitch)  # from sheet j's nominal leading edge
             total += (
                 torque
-                * _scaled_ramp(phi, w_in, shape)
-                * (1.0 - _scaled_ramp(phi - nip, w_out, shape))
+                * _scaled_ramp(x + 0.5 * w_in, w_in, shape)
+                * (1.0 - _scaled_ramp(x - nip + 0.5 * w_out, w_out, shape))
             )
         return total
 

@@ -147,11 +147,15 @@ def disturbance_function(spec: dict):
         for amp, nu, ph in sines:
             total += amp * math.sin(nu * theta + ph)
         for tq, pitch, first, length, w_in, w_out, shape in sheets:
-            rel = theta - first
-            if rel < 0.0:
+            # Ramps centred on the nominal edges (sheet j's leading edge at first + j·pitch,
+            # trailing edge `length` later); the train starts with sheet 0's entry ramp at
+            # first − w_in/2, which may lie before θ = 0.
+            start = theta - first + 0.5 * w_in
+            if start < 0.0:
                 continue
-            phi = rel % pitch
-            total += tq * _edge(phi / w_in, shape) * (1.0 - _edge((phi - length) / w_out, shape))
+            x = start % pitch - 0.5 * w_in  # from the current sheet's leading edge
+            total += tq * _edge((x + 0.5 * w_in) / w_in, shape) * (
+                1.0 - _edge((x - length + 0.5 * w_out) / w_out, shape))
         return total
 
     return torque, narrowest

@@ -27,9 +27,11 @@ pulse by pulse (``jax.checkpoint``) instead of storing every stage. With
 stages (:func:`edcjax.adjoint.rk4_pulse_adjoint`): 3.75× the forward pass for
 ``jax.grad`` instead of 5.9× (suite medians), but no forward mode.
 
-**Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal)
-or the state turns non-finite, the scenario gets a :class:`~edcjax.status.Status`
-code, its state is frozen at the last good pulse, and the rest of the batch is
+**Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal:
+``STALLED``), rises above ``max_speed_fraction · ω_r`` (a runaway: ``OVERSPEED``; checked
+at every pulse, as the time-driven baseline checks at every sample) or the state turns
+non-finite, the scenario gets a :class:`~edcjax.status.Status` code, its state is
+frozen at the last good pulse, and the rest of the batch is
 untouched. 1/ω is evaluated at max(ω, ½ · threshold) so that no stage can produce inf
 on the way to a stall (which also keeps gradients finite).
 """
@@ -44,7 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .adjoint import ADJOINTS, rk4_pulse, rk4_pulse_adjoint
+from .adjoint import ADJOINTS, SUBSTEP_UNROLL, rk4_pulse, rk4_pulse_adjoint, rk4_pulse_loop
+from .disturbances import Disturbance
 from .scenario import Scenario
 from .sharding import cpu_block_size, shard_batch
 from .status import Status
@@ -186,9 +189,15 @@ def _simulate_one(
     voltage_limit_V=None,
     anti_windup: bool = True,
     adjoint: str = "checkpoint",
+    max_speed_fraction: float = 3.0,
+    substep_unroll: int | None = None,
 ):
     dtype = jnp.result_type(sc.initial_speed_rad_s)
     S = substeps
+    # Up to SUBSTEP_UNROLL sub-steps the RK4 stages are unrolled into the pulse body (the
+    # fastest form); beyond it each pulse is an inner scan over sub-steps with d(θ) evaluated
+    # inside it, so the program's size and compile time do not grow with S (edcjax.adjoint).
+    looped = S > (SUBSTEP_UNROLL if substep_unroll is None else substep_unroll)
     dth = 2.0 * math.pi / sc.ppr
     h = dth / S
     m = sc.motor
@@ -198,8 +207,20 @@ def _simulate_one(
 
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
     slots = slot_errors_rad is not None
-    streaming = delay_s is None and not slots and hasattr(sc.disturbance, "stream")
-    if slots:
+    streaming = (delay_s is None and not slots and not looped
+                 and hasattr(sc.disturbance, "stream"))
+    if slots and looped:
+        # As below, but the scan gets each pulse's true start angle instead of d on the grid
+        # (n × (2S + 1) values): d is evaluated inside the sub-step loop.
+        eps = jnp.asarray(slot_errors_rad, dtype)
+        k_idx = jnp.arange(n_pulses + 1)
+        theta_true = k_idx.astype(dtype) * jnp.asarray(dth, dtype) + eps[k_idx % sc.ppr] - eps[0]
+        lengths = theta_true[1:] - theta_true[:-1]
+        xs = (theta_true[:-1], lengths / S,
+              (lengths - jnp.asarray(dth, dtype)) / jnp.asarray(sc.reference.speed_rad_s, dtype),
+              eps[k_idx[1:] % sc.ppr] - eps[0])
+        d_state0 = ()
+    elif slots:
         # Encoder slot errors: pulse k sits at θ_k = kΔθ + ε_(k mod PPR) − ε_0, so the
         # pulse distances vary, but are known in advance: the step stays fixed in count,
         # with a per-pulse sub-step h_k carried in xs together with d on the true grid.
@@ -223,6 +244,9 @@ def _simulate_one(
             dth, [j * 0.5 * h for j in range(1, 2 * S + 1)], dtype, scale=inv_J)
         d_state0 = (s0, (sc.disturbance.torque_Nm(0.0) * inv_J).astype(dtype))
         xs = None
+    elif delay_s is None and looped:
+        d_state0 = ()
+        xs = None  # looped: d(θ) at the stage angles is evaluated inside the sub-step loop
     elif delay_s is None:
         # Disturbances without a stream method are evaluated on the whole θ grid first.
         d_state0 = ()
@@ -244,6 +268,7 @@ def _simulate_one(
     unit_s = sc.controller.error_time_unit_s
     uff = (sc.feedforward_gain_V_s_per_rad * wr).astype(dtype)
     thr = min_speed_fraction * wr
+    thr_hi = max_speed_fraction * wr  # over-speed: ω > max_speed_fraction · ω_r
     floor = 0.5 * thr
     h_ = jnp.asarray(h, dtype)
     half = 0.5 * h_
@@ -283,13 +308,76 @@ def _simulate_one(
 
         :func:`~edcjax.adjoint.rk4_pulse` on y = (Δω, τ), τ the running integral of Δω/ω,
         so that δt_new = δt − τ/ω_r. ``adjoint="discrete"`` swaps in the same map with the
-        hand-written adjoint as its reverse mode.
+        hand-written adjoint as its reverse mode. Looped (S > SUBSTEP_UNROLL), ``xd`` is the
+        stage stream of ``stages_at`` and the pulse is
+        :func:`~edcjax.adjoint.rk4_pulse_loop`.
         """
         # Only the weight h/6 enters; h_ and half are accepted for the signature that
         # integrate_L shares (integ() passes the same keywords to both).
-        dw_new, tau = pulse_map(dw, c_volt * u, tuple(xd[j] for j in range(2 * S + 1)),
-                                wr, floor, c_damp, sixth)
+        if looped:
+            dw_new, tau = rk4_pulse_loop(dw, c_volt * u, xd, wr, floor, c_damp, sixth, S,
+                                         discrete=adjoint == "discrete")
+        else:
+            dw_new, tau = pulse_map(dw, c_volt * u, tuple(xd[j] for j in range(2 * S + 1)),
+                                    wr, floor, c_damp, sixth)
         return dt - inv_wr * tau, dw_new
+
+    def sine_phasors(theta_start, step):
+        """Per sinusoid of a Disturbance: the phasor d/J · (sin, cos) of ν θ_start + φ, and
+        the rotation (cos, sin) of ν · step. One scalar each, not (c,) arrays: under vmap a
+        (batch, c) array and its sum measured 2× the cost of the looped pulse (as in
+        ``Disturbance.stream``)."""
+        sn = sc.disturbance.sines
+        phasors, rot = [], []
+        for i in range(int(jnp.shape(sn.freq_rad_per_rad)[-1])):
+            nu = jnp.asarray(sn.freq_rad_per_rad[..., i], dtype)
+            amp = jnp.asarray(sn.amplitude_Nm[..., i], dtype) / J
+            arg = nu * theta_start + jnp.asarray(sn.phase_rad[..., i], dtype)
+            phasors.append((amp * jnp.sin(arg), amp * jnp.cos(arg)))
+            rot.append((jnp.cos(nu * step), jnp.sin(nu * step)))
+        return tuple(phasors), tuple(rot)
+
+    def rotate(phasors, rot):
+        return tuple((a_sin * c + a_cos * s_, a_cos * c - a_sin * s_)
+                     for (a_sin, a_cos), (c, s_) in zip(phasors, rot))
+
+    def stages_at(theta_start, half_step, phasors=None, rot=None):
+        """Looped path: d/J at the stage angles θ_start + j · h/2, j = 0 … 2S, in order, as
+        ``(state0, d_next)`` for :func:`~edcjax.adjoint.rk4_pulse_loop` (j traced).
+
+        For a :class:`~edcjax.disturbances.Disturbance` the sinusoids are phasors, rotated by
+        ν h/2 per stage (a ``sin`` per stage measured 3× the cost of the rest of the looped
+        pulse; rounding: 2S rotations, reset every pulse). ``phasors`` at θ_start and ``rot``
+        are carried and precomputed on the streamed path (rotated by ν Δθ per pulse, as
+        ``Disturbance.stream`` does); otherwise they cost a sin and a cos per pulse. Load and
+        sheets are evaluated at the angle (``SheetTrain.torque_Nm_at``). Other disturbances:
+        ``torque_Nm`` at each angle.
+        """
+        dist = sc.disturbance
+        inv_J = 1.0 / J
+
+        def angle(j):  # the stored grid's angles: start + j · (h/2)
+            return theta_start + j.astype(dtype) * half_step
+
+        if type(dist) is not Disturbance:
+            return (), lambda st, j: ((dist.torque_Nm(angle(j)) * inv_J).astype(dtype), st)
+        if phasors is None:
+            phasors, rot = sine_phasors(theta_start, half_step)
+        load = jnp.asarray(dist.load_Nm, dtype) * inv_J
+
+        def d_next(phasors, j):
+            d = load + dist.sheets.torque_Nm_at(angle(j)) * inv_J
+            for a_sin, _ in phasors:
+                d = d + a_sin
+            return d.astype(dtype), rotate(phasors, rot)
+
+        return phasors, d_next
+
+    # The looped streamed path carries the sinusoid phasors at the pulse start.
+    carry_phasors = looped and not slots and delay_s is None and type(sc.disturbance) is Disturbance
+    if carry_phasors:
+        d_state0, rot_half = sine_phasors(zero, half)
+        rot_pulse = sine_phasors(zero, jnp.asarray(dth, dtype))[1]
 
     has_L = inductance_H is not None
     if has_L:
@@ -314,8 +402,7 @@ def _simulate_one(
             inv = 1.0 / jnp.maximum(wr + w, floor)
             return inv, inv * (c_cur * i - c_visc * (wr + w) - d), inv * inv_L * (u - R_ * i - k_t * (wr + w))
 
-        for s in range(S):
-            d0, dm, d1 = xd[2 * s], xd[2 * s + 1], xd[2 * s + 2]
+        def sub(dw, cur, tau, d0, dm, d1):
             i1, a1, b1 = f(dw, cur, d0)
             w2, c2 = dw + half * a1, cur + half * b1
             i2, a2, b2 = f(w2, c2, dm)
@@ -326,6 +413,24 @@ def _simulate_one(
             tau = tau + (dw * i1 + 2.0 * (w2 * i2 + w3 * i3) + w4 * i4)
             dw = dw + sixth * (a1 + 2.0 * (a2 + a3) + a4)
             cur = cur + sixth * (b1 + 2.0 * (b2 + b3) + b4)
+            return dw, cur, tau
+
+        if looped:  # xd = stages_at(...): one sub-step per iteration, d evaluated inside
+            st0, d_next = xd
+            d0, st0 = d_next(st0, jnp.asarray(0, jnp.int32))
+
+            def body(carry, s_):
+                dw, cur, tau, d0, st = carry
+                dm, st = d_next(st, 2 * s_ + 1)
+                d1, st = d_next(st, 2 * s_ + 2)
+                dw, cur, tau = sub(dw, cur, tau, d0, dm, d1)
+                return (dw, cur, tau, d1, st), None
+
+            (dw, cur, tau, _, _), _ = jax.lax.scan(
+                body, (dw, cur, jnp.zeros_like(dw), d0, st0), jnp.arange(S, dtype=jnp.int32))
+        else:
+            for s in range(S):
+                dw, cur, tau = sub(dw, cur, tau, xd[2 * s], xd[2 * s + 1], xd[2 * s + 2])
         return dt - inv_wr * sixth * tau, dw, cur
 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
@@ -349,21 +454,31 @@ def _simulate_one(
             d = dist.torque_Nm(theta0 + phi) / J
             return wr + w, g_old - c_damp * (wr + w) - d
 
-        phi, w = zero, dw
-        for _ in range(S):
+        def sub_t(phi, w):
             a1, b1 = f_t(phi, w)
             a2, b2 = f_t(phi + 0.5 * tau_t * a1, w + 0.5 * tau_t * b1)
             a3, b3 = f_t(phi + 0.5 * tau_t * a2, w + 0.5 * tau_t * b2)
             a4, b4 = f_t(phi + tau_t * a3, w + tau_t * b3)
             phi = phi + tau_t / 6.0 * (a1 + 2.0 * (a2 + a3) + a4)
             w = w + tau_t / 6.0 * (b1 + 2.0 * (b2 + b3) + b4)
+            return phi, w
+
+        phi, w = zero, dw
+        if looped:
+            phi, w = jax.lax.fori_loop(0, S, lambda _, c: sub_t(*c), (phi, w))
+        else:
+            for _ in range(S):
+                phi, w = sub_t(phi, w)
         # The pulse must not arrive before the delay is over (validated: τ < period);
         # clamp so that an overspeeding scenario stays finite.
         phi = jnp.clip(phi, 0.0, dth)
         dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
         h2 = (dth - phi) / S
-        offs = jnp.arange(2 * S + 1, dtype=dtype) * (0.5 * h2)
-        xd = dist.torque_Nm(theta0 + phi + offs) / J
+        if looped:
+            xd = stages_at(theta0 + phi, 0.5 * h2)
+        else:
+            offs = jnp.arange(2 * S + 1, dtype=dtype) * (0.5 * h2)
+            xd = dist.torque_Nm(theta0 + phi + offs) / J
         return integrate(dt, w, u_new, xd, h_=h2, half=0.5 * h2, sixth=h2 / 6.0)
 
     def step(carry, x):
@@ -380,6 +495,8 @@ def _simulate_one(
                 return integrate(dt, dw, u, xd, **kw) + (cur,)
         if slots:
             xd, hk, extra_dt, _ = x
+            if looped:  # xs holds the pulse's true start angle
+                xd = stages_at(xd, 0.5 * hk)
             dt_new, dw_new, cur_new = integ(dt, dw, u, xd, h_=hk, half=0.5 * hk, sixth=hk / 6.0)
             dt_new = dt_new + extra_dt  # (true pulse distance − Δθ) / ω_r of the reference
         elif streaming:
@@ -387,6 +504,13 @@ def _simulate_one(
             xd = (d_first,) + d_values(s_state)
             dt_new, dw_new, cur_new = integ(dt, dw, u, xd)
             d_state = (d_advance(s_state), xd[-1])
+        elif delay is None and looped:
+            theta0 = (pulse - 1).astype(dtype) * jnp.asarray(dth, dtype)
+            if carry_phasors:
+                dt_new, dw_new, cur_new = integ(dt, dw, u, stages_at(theta0, half, d_state, rot_half))
+                d_state = rotate(d_state, rot_pulse)
+            else:
+                dt_new, dw_new, cur_new = integ(dt, dw, u, stages_at(theta0, half))
         elif delay is None:
             dt_new, dw_new, cur_new = integ(dt, dw, u, x)
         else:
@@ -395,11 +519,13 @@ def _simulate_one(
         for c_ in cur_new:
             finite = finite & jnp.isfinite(c_)
         fast_enough = wr + dw_new > thr
+        not_too_fast = wr + dw_new <= thr_hi
         still_ok = status == Status.OK
-        good = still_ok & finite & fast_enough
+        good = still_ok & finite & fast_enough & not_too_fast
         new_status = jnp.where(
             still_ok & ~good,
-            jnp.where(finite, Status.STALLED, Status.NONFINITE),
+            jnp.where(finite, jnp.where(fast_enough, Status.OVERSPEED, Status.STALLED),
+                      Status.NONFINITE),
             status,
         ).astype(status.dtype)
         failed_at = jnp.where(still_ok & ~good, pulse, failed_at)
@@ -503,11 +629,12 @@ def _simulate_one(
     jax.jit,
     static_argnames=("n_pulses", "settle_pulses", "substeps", "trace", "min_speed_fraction",
                      "batched", "realisation", "timer_resolution_s", "voltage_limit_V",
-                     "anti_windup", "adjoint"),
+                     "anti_windup", "adjoint", "max_speed_fraction", "substep_unroll"),
 )
 def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses, settle_pulses,
                   substeps, trace, min_speed_fraction, batched, realisation, timer_resolution_s,
-                  voltage_limit_V, anti_windup=True, adjoint="checkpoint"):
+                  voltage_limit_V, anti_windup=True, adjoint="checkpoint", max_speed_fraction=3.0,
+                  substep_unroll=None):
     fn = functools.partial(
         _simulate_one,
         n_pulses=n_pulses,
@@ -522,6 +649,8 @@ def _simulate_jit(scenario, delay_s, slot_errors_rad, inductance_H, *, n_pulses,
         voltage_limit_V=voltage_limit_V,
         anti_windup=anti_windup,
         adjoint=adjoint,
+        max_speed_fraction=max_speed_fraction,
+        substep_unroll=substep_unroll,
     )
     if not batched:
         return fn(scenario, slot_errors_rad=slot_errors_rad)
@@ -538,6 +667,7 @@ def simulate(
     substeps: int = 4,
     trace: bool = True,
     min_speed_fraction: float = 0.1,
+    max_speed_fraction: float = 3.0,
     delay_s: float = 0.0,
     realisation: str = "direct",
     allow_delay_beyond_period: bool = False,
@@ -548,6 +678,7 @@ def simulate(
     anti_windup: bool = True,
     adjoint: str = "checkpoint",
     _in_block: bool = False,
+    _substep_unroll: int | None = None,
 ) -> EDCResult:
     """Simulate the event-driven loop in the spatial domain (eqs. 3–9).
 
@@ -556,9 +687,17 @@ def simulate(
             leading axis, e.g. from :func:`~edcjax.scenario.stack`), which is vmapped.
         n_pulses: number of pulse intervals to simulate (pulses 1 … n).
         settle_pulses: pulses excluded from the summary statistics (start-up/settling).
-        substeps: RK4 sub-steps per pulse distance.
+        substeps: RK4 sub-steps per pulse distance. Up to
+            :data:`~edcjax.adjoint.SUBSTEP_UNROLL` they are unrolled into the pulse body;
+            above, each pulse loops over them (bounded compile time, the same values to
+            rounding). ``_substep_unroll`` (private, for tests and benchmarks) moves that
+            threshold.
         trace: keep the per-pulse trace (set False for large batches: summaries only).
         min_speed_fraction: stall threshold as a fraction of ω_r.
+        max_speed_fraction: over-speed threshold as a multiple of ω_r (> 1): a scenario
+            whose speed exceeds it at a pulse gets ``Status.OVERSPEED`` and is frozen at
+            the last good pulse, as for a stall (the same meaning as in
+            :func:`~edcjax.timedriven.simulate_timedriven`).
         delay_s: computational delay τ (lecture 6.2): the u computed at a pulse takes
             effect τ seconds later; until then the previous u acts. Must be smaller than
             the nominal pulse period 2π/(PPR·ω_r).
@@ -613,6 +752,10 @@ def simulate(
     if not 0.0 < float(min_speed_fraction) < 1.0:
         raise ValueError(
             f"simulation.min_speed_fraction must be in (0, 1), got {min_speed_fraction}"
+        )
+    if not float(max_speed_fraction) > 1.0:  # NaN fails too; +inf switches the check off
+        raise ValueError(
+            f"simulation.max_speed_fraction must be > 1, got {max_speed_fraction}"
         )
     if adjoint not in ADJOINTS:
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
@@ -677,11 +820,12 @@ def simulate(
         # so one compiled program serves them all.
         per_row = slot_errors_rad is not None and np.ndim(slot_errors_rad) == 2
         kw = dict(n_pulses=n_pulses, settle_pulses=settle_pulses, substeps=substeps, trace=trace,
-                  min_speed_fraction=min_speed_fraction, delay_s=delay_s, realisation=realisation,
+                  min_speed_fraction=min_speed_fraction, max_speed_fraction=max_speed_fraction,
+                  delay_s=delay_s, realisation=realisation,
                   allow_delay_beyond_period=allow_delay_beyond_period,
                   timer_resolution_s=timer_resolution_s, inductance_H=inductance_H,
                   voltage_limit_V=voltage_limit_V, anti_windup=anti_windup, adjoint=adjoint,
-                  _in_block=True)
+                  _in_block=True, _substep_unroll=_substep_unroll)
         # Equal blocks (10,000 in blocks of 4,096 would compute 12,288 scenarios).
         n_blocks = -(-n_batch // block)
         unit = 8 * jax.local_device_count()
@@ -714,12 +858,14 @@ def simulate(
         substeps=int(substeps),
         trace=bool(trace),
         min_speed_fraction=float(min_speed_fraction),
+        max_speed_fraction=float(max_speed_fraction),
         batched=bool(batched),
         realisation=realisation,
         timer_resolution_s=timer_resolution_s,
         voltage_limit_V=voltage_limit_V,
         anti_windup=bool(anti_windup),
         adjoint=adjoint,
+        substep_unroll=None if _substep_unroll is None else int(_substep_unroll),
     )
     if batched and padded != n_batch:
         result = jax.tree.map(lambda x: x[:n_batch], result)

@@ -17,6 +17,7 @@ class Status(enum.IntEnum):
     OK = 0
     STALLED = 1
     NONFINITE = 2
+    OVERSPEED = 3
 
     @property
     def message(self) -> str:
@@ -30,6 +31,10 @@ _MESSAGES = {
         "the spatial model needs ω > 0, so the state was frozen at the last good pulse"
     ),
     Status.NONFINITE: "non-finite state (NaN or inf); the state was frozen at the last good pulse",
+    Status.OVERSPEED: (
+        "over-speed: the speed rose above simulation.max_speed_fraction × ω_r (a runaway the "
+        "controller did not hold); the state was frozen at the last good pulse"
+    ),
 }
 
 

@@ -28,7 +28,9 @@ method on that cubic, starting from the linear interpolant. The stamp is optiona
 quantised down to a multiple of ``timer_resolution_s`` (a free-running timer).
 
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` at a sub-step end (stall
-or reversal: the pulse counter assumes forward motion) or a state turns non-finite, the
+or reversal: the pulse counter assumes forward motion; ``STALLED``), rises above
+``max_speed_fraction · ω_r`` at a sample (a runaway: ``OVERSPEED``, checked at every update
+as the event-driven loop checks at every pulse) or a state turns non-finite, the
 scenario gets a :class:`~edcjax.status.Status` code and its whole state is frozen at the
 last good sample; the rest of a vmapped batch is untouched.
 """
@@ -197,6 +199,7 @@ class _Static(NamedTuple):
     pwm_substeps: int = 1  # RK4 sub-steps per piece of a PWM period
     slot_errors: bool = False
     missed: bool = False
+    max_speed_fraction: float = 3.0
 
 
 def _rk4_unrolled_or_loop(body, carry, count):
@@ -233,6 +236,7 @@ def _simulate_one(sc: Scenario, dyn: dict, st: _Static):
     L1, L2 = f(c.observer_position_gain), f(c.observer_velocity_gain_per_s)
     Kp, Kd = f(c.kp_V_per_rad), f(c.kd_V_s_per_rad)
     thr = st.min_speed_fraction * wr
+    thr_hi = st.max_speed_fraction * wr  # over-speed: ω > max_speed_fraction · ω_r
     dist: Disturbance = sc.disturbance
     L_H = f(dyn["inductance_H"]) if st.third_order else None
     delay = f(dyn["delay_s"]) if st.delayed else None
@@ -433,9 +437,16 @@ def _simulate_one(sc: Scenario, dyn: dict, st: _Static):
             eh_pr, dwh_pr, z, cnt_n, age_n, m_k, rho_k + wr * T_)
         finite = jnp.all(jnp.isfinite(jnp.stack([*x_n, eh_pr_n, dwh_pr_n, du_n, age_n, z_n])))
         still_ok = status == Status.OK
-        good = still_ok & finite & (w_min > thr)
+        fast_enough = w_min > thr
+        # A runaway is over-speed, checked at the update (the sample), as the event-driven
+        # loop checks at the pulse. Without it, a runaway braked back later by the PD was
+        # reported as the stall it ended in, or as ok.
+        good = still_ok & finite & fast_enough & (wr + x_n[1] <= thr_hi)
         status = jnp.where(
-            still_ok & ~good, jnp.where(finite, Status.STALLED, Status.NONFINITE), status
+            still_ok & ~good,
+            jnp.where(finite, jnp.where(fast_enough, Status.OVERSPEED, Status.STALLED),
+                      Status.NONFINITE),
+            status,
         ).astype(status.dtype)
         failed_at = jnp.where(still_ok & ~good, kk, failed_at)
         keep = lambda new, old: jnp.where(good, new, old)
@@ -543,6 +554,7 @@ def simulate_timedriven(
     timer_resolution_s: float = 0.0,
     trace: bool = True,
     min_speed_fraction: float = 0.1,
+    max_speed_fraction: float = 3.0,
     delay_s: float = 0.0,
     realisation: str = "direct",
     inductance_H: float | None = None,
@@ -569,6 +581,9 @@ def simulate_timedriven(
             (0 = exact time stamps).
         trace: keep the per-sample trace.
         min_speed_fraction: stall threshold as a fraction of ω_r.
+        max_speed_fraction: over-speed threshold as a multiple of ω_r (> 1): a scenario
+            whose speed exceeds it at a sample gets ``Status.OVERSPEED`` and is frozen at
+            the last good sample (the meaning of :func:`~edcjax.spatial.simulate`'s).
         delay_s: computational delay τ, 0 ≤ τ < T_s (lecture 6.2): the u computed at t_k
             acts from t_k + τ; the previous one stays on until then. The observer does
             not know about it (it predicts with u_k held over the whole period).
@@ -623,6 +638,8 @@ def simulate_timedriven(
         raise ValueError(f"baseline.timer_resolution_s must be >= 0, got {timer_resolution_s}")
     if not 0.0 < float(min_speed_fraction) < 1.0:
         raise ValueError(f"simulation.min_speed_fraction must be in (0, 1), got {min_speed_fraction}")
+    if not float(max_speed_fraction) > 1.0:  # NaN fails too; +inf switches the check off
+        raise ValueError(f"simulation.max_speed_fraction must be > 1, got {max_speed_fraction}")
     T = scenario.controller.sample_period_s
     if not T > 0:
         raise ValueError(f"baseline.sample_period_s must be > 0, got {T}")
@@ -712,6 +729,7 @@ def simulate_timedriven(
         delayed=delay_s > 0, third_order=inductance_H is not None,
         limited=voltage_limit_V is not None, drive=drive, pwm_periods=pwm_periods,
         pwm_substeps=q, slot_errors=slot_errors_rad is not None, missed=missed,
+        max_speed_fraction=float(max_speed_fraction),
     )
     batched = jnp.ndim(scenario.initial_speed_rad_s) > 0
     return _simulate_jit(scenario, dyn, st=st, batched=bool(batched))
@@ -761,7 +779,8 @@ def baseline_from_spec(spec: dict) -> tuple[Scenario, dict]:
     ``delay_s``, ``realisation``, ``voltage_limit_V``, ``slot_errors_rad`` and a ``model``
     table of motor keys, default the ``motor`` table; ``motor.inductance_H`` gives the
     third-order motor) and ``simulation``
-    (``n_samples``, ``settle_samples``, ``initial_speed_rad_s``, ``min_speed_fraction``).
+    (``n_samples``, ``settle_samples``, ``initial_speed_rad_s``, ``min_speed_fraction``,
+    ``max_speed_fraction``).
 
     Returns:
         (scenario, keywords for :func:`simulate_timedriven`).
@@ -802,6 +821,7 @@ def baseline_from_spec(spec: dict) -> tuple[Scenario, dict]:
         "substeps": int(bl.get("substeps", 8)),
         "timer_resolution_s": float(bl.get("timer_resolution_s", 0.0)),
         "min_speed_fraction": float(sim.get("min_speed_fraction", 0.1)),
+        "max_speed_fraction": float(sim.get("max_speed_fraction", 3.0)),
         "delay_s": float(bl.get("delay_s", 0.0) or 0.0),
         "realisation": str(bl.get("realisation", "direct")),
         "inductance_H": spec.get("motor", {}).get("inductance_H"),

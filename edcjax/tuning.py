@@ -130,18 +130,7 @@ class GainTablePD(_Convention):
 
 
 # Tunable names per controller family, and whether each is optimised in log space.
-FAMILIES: dict[str, dict[str, bool]] = {
-    "Hc2": {"kp": True, "kd": True, "gain_exponent": False, "kd_exponent": False},
-    "table": {"kp": True, "kd_knots": True, "gain_exponent": False, "kd_exponent": False},
-    "baseline": {"observer_position_gain": True, "observer_velocity_gain_per_s": True,
-                 "kp_V_per_rad": True, "kd_V_s_per_rad": True},
-}
-"""Family → {parameter: optimised in log space (positive gain)}."""
-
-NON_DIFFERENTIABLE = ("ppr", "substeps", "sample_period_s", "error_time_unit_s",
-                      "schedule_speed_unit_rad_s", "sign", "speed_knots_rad_s", "realisation",
-                      "n_pulses", "timer_resolution_s")
-"""Static / integer settings that cannot be tuned by gradient."""
+from .parameters import FAMILIES, NON_DIFFERENTIABLE  # noqa: E402  (jax-free vocabulary)
 
 
 @dataclass(frozen=True)
@@ -281,7 +270,7 @@ class Objective:
         rho_max, stability_weight, stability_speeds_rad_s: relu(ρ − ρ_max)² penalty.
         effort_weight, effort_scale_V: λ_u · (soft-peak |u − ū| / scale)².
         gain_weight: λ_g ‖z − z_ref‖² (log-gain regulariser towards the reference gains).
-        min_speed_fraction: stall threshold.
+        min_speed_fraction: stall threshold. max_speed_fraction: over-speed threshold.
     """
 
     n_updates: int
@@ -300,6 +289,7 @@ class Objective:
     effort_scale_V: float = 1.0
     gain_weight: float = 0.0
     min_speed_fraction: float = 0.1
+    max_speed_fraction: float = 3.0
 
 
 def simulate_family(family: str, scenario, obj: Objective, *, trace: bool):
@@ -309,14 +299,15 @@ def simulate_family(family: str, scenario, obj: Objective, *, trace: bool):
 
         return simulate_timedriven(scenario, n_samples=obj.n_updates,
                                    settle_samples=obj.settle_updates, substeps=obj.substeps,
-                                   trace=trace, min_speed_fraction=obj.min_speed_fraction)
+                                   trace=trace, min_speed_fraction=obj.min_speed_fraction,
+                                   max_speed_fraction=obj.max_speed_fraction)
     from .spatial import simulate
 
     # The losses are differentiated in reverse mode only: the hand-written adjoint of the
     # RK4 pulse map is the cheaper gradient (edcjax.adjoint).
     return simulate(scenario, n_pulses=obj.n_updates, settle_pulses=obj.settle_updates,
                     substeps=obj.substeps, trace=trace, min_speed_fraction=obj.min_speed_fraction,
-                    adjoint="discrete")
+                    max_speed_fraction=obj.max_speed_fraction, adjoint="discrete")
 
 
 def safe_batch(scenario, ok):
@@ -647,7 +638,8 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
     cfg = space.config
     n_pulses, settle = space.edc_window
     sim = dict(n_pulses=n_pulses, settle_pulses=settle, substeps=cfg["edc"]["substeps"],
-               min_speed_fraction=cfg["simulation"]["min_speed_fraction"])
+               min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
+               max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
     ids = np.asarray(ids, np.int64)
     sc_all = mc.scenarios(space, ids, "Hc2")
     if controller is not None:

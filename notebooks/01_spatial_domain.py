@@ -81,7 +81,8 @@ print(f"FAST={FAST}: n_pulses={N_PULSES}, reference pulses={N_REF}")
 # ## One run at 388 rad/s with a sheet disturbance
 #
 # Constant load, a slow spatial sinusoid and a sheet train at 80 pages/min (pitch
-# ω_r · 60 / 80 ≈ 291 rad), controlled by $H_{c2}$ with $K_p = 1$, $K_d = 12$.
+# ω_r · 60 / 80 ≈ 291 rad; each sheet 150 rad in the nip from 20 rad on, its edges 6.3 rad
+# ramps centred on the nominal edges), controlled by $H_{c2}$ with $K_p = 1$, $K_d = 12$.
 
 # %%
 SPEED = 388.0

@@ -23,7 +23,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from edcjax import Scenario, Status, simulate
@@ -240,17 +240,46 @@ def test_injected_stalls_are_flagged_and_aggregates_have_no_nan(reference):
     assert np.isfinite(ref["deviation_rad"]).all()
     agg = mc.aggregate(ref, speed_bin_edges_rad_s=space.speed_bin_edges(),
                        controllers=space.controllers)
-    numeric = agg.select_dtypes("number")
-    assert not numeric.isna().any().any()
+    # NaN (null) only in the valid-scenario statistics of groups without a valid scenario
+    # (H_c1 stalls in the slowest bins); never elsewhere.
+    assert not agg.drop(columns=list(VALID_STATS)).isna().any().any()
+    assert (agg[list(VALID_STATS)].isna().any(axis=1) == (agg["n_valid"] == 0)).all()
     total = agg[agg["speed_bin"] == "all"].set_index("controller")
     assert (total["n_scenarios"] == 20).all()
     assert (total["n_valid"] + total["n_failed"] == 20).all()
     assert (total["n_failed"] >= 2).all()
-    assert (total["n_stalled"] + total["n_nonfinite"] == total["n_failed"]).all()
+    assert (total["n_stalled"] + total["n_nonfinite"] + total["n_overspeed"] == total["n_failed"]).all()
     hc2 = total.loc["Hc2"]
     assert hc2["n_failed"] == 2 and hc2["pass_rate"] <= 18 / 20
     binned = agg[agg["speed_bin"] != "all"]
     assert binned.groupby("controller")["n_scenarios"].sum().eq(20).all()
+
+
+def test_injected_runaway_is_overspeed_for_every_controller(tmp_path):
+    """A −1000 N·m load (the hardening issue's runaway: H_c1 and H_c2 at ~7,700 updates/s
+    with status ok, the baseline "stalled") is OVERSPEED at the first update for all three
+    controllers in the sweep; its neighbours are the rows of a sweep without it."""
+    small = {"n_scenarios": 4, "chunk_size": 4, "controllers": ["Hc2", "Hc1", "baseline"],
+             "progress": False, "simulation": {"settle_s": 0.1, "print_s": 0.2},
+             "baseline": {"substeps": 2}}
+    space = mc.MonteCarloSpace.from_table({**small, "inject_stall_ids": [1],
+                                           "inject_stall_load_Nm": -1000.0})
+    t = mc.run_sweep(space, tmp_path / "runaway").table
+    run = t[t["id"] == 1]
+    assert (run["status"] == Status.OVERSPEED).all() and (run["status_name"] == "overspeed").all()
+    assert (run["failed_at_update"] == 1).all() and not run["passed"].any()
+    assert run["status_message"].str.contains("simulation.max_speed_fraction").all()
+    plain = mc.run_sweep(mc.MonteCarloSpace.from_table(small), tmp_path / "plain").table
+    others = t["id"] != 1
+    assert (t.loc[others, "status"] == Status.OK).all()
+    for col in ("deviation_rad", "update_rate_Hz", "mean_position_error_rad"):
+        np.testing.assert_array_equal(t.loc[others, col].to_numpy(), plain.loc[others, col].to_numpy())
+    agg = mc.aggregate(t, controllers=space.controllers)
+    total = agg[agg["speed_bin"] == "all"].set_index("controller")
+    assert (total["n_overspeed"] == 1).all() and (total["n_valid"] == 3).all()
+    for name in space.controllers:  # the quantiles are those of the three valid rows
+        valid = t[(t["controller"] == name) & others]["deviation_rad"]
+        assert total.loc[name, "deviation_max_rad"] == valid.max()
 
 
 def test_aggregate_drops_empty_groups_and_marks_all_failed_groups():
@@ -263,24 +292,56 @@ def test_aggregate_drops_empty_groups_and_marks_all_failed_groups():
     assert list(agg["speed_bin"]) == ["200–300", "400–500", "all"]  # 300–400 is empty: dropped
     low = agg.iloc[0]
     assert low["n_valid"] == 0 and low["n_stalled"] == 1 and low["n_nonfinite"] == 1
-    assert low["deviation_max_rad"] == mc.QUANTILE_SENTINEL == math.inf and low["pass_rate"] == 0
+    # No valid scenario: null statistics (not +inf, which reads as a deviation), count 0.
+    assert math.isnan(mc.QUANTILE_SENTINEL)
+    assert low[list(VALID_STATS)].isna().all() and low["pass_rate"] == 0
     high = agg.iloc[1]
     assert high["deviation_max_rad"] == 0.3 and high["pass_rate"] == 0.5
-    assert not agg.select_dtypes("number").isna().any().any()
+    assert not agg.drop(columns=list(VALID_STATS)).isna().any().any()
+    assert not agg.iloc[1:].isna().any().any()
 
 
-@settings(max_examples=40)
-@given(st.lists(st.tuples(st.sampled_from(["Hc2", "baseline"]), st.floats(200.0, 500.0),
-                          st.floats(0.0, 1.0), st.sampled_from([0, 0, 0, 1, 2])),
-                min_size=1, max_size=60))
+VALID_STATS = ("deviation_p50_rad", "deviation_p95_rad", "deviation_p99_rad", "deviation_max_rad",
+               "mean_update_rate_Hz", "mean_cpu_load_pct")
+"""The aggregate statistics over the valid scenarios: null exactly when a group has none."""
+
+
+# Speeds: the bin edges themselves (where a scenario could fall out of every bin, or into
+# two) or anywhere in 200 … 500 rad/s. Deviations: exactly 0, the 0.25 rad spec (pass is
+# <=) and 1 rad, or log-uniform over 1e-6 … 1 rad: never a subnormal (no physical
+# deviation is 1e-310 rad, and quantiles over such values only measure rounding).
+_SPEED_EDGES = [200.0, 300.0, 400.0, 500.0]
+_speeds = st.one_of(st.sampled_from(_SPEED_EDGES), st.floats(200.0, 500.0))
+def _deviation(e):  # not a lambda: old hypothesis versions read a lambda's source
+    return min(1.0, max(1e-6, 10.0**e))
+
+
+_deviations = st.one_of(st.sampled_from([0.0, 0.25, 1.0]), st.floats(-6.0, 0.0).map(_deviation))
+_rows = st.lists(st.tuples(st.sampled_from(["Hc2", "baseline"]), _speeds, _deviations,
+                           st.sampled_from([0, 0, 0, 1, 2, 3])),
+                 min_size=1, max_size=60)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rows=_rows)
+# Always run, whatever a hypothesis version draws: every edge, ties, a group with no valid
+# scenario (only failures), and a single row.
+@example(rows=[("Hc2", 200.0, 0.0, 0), ("Hc2", 300.0, 0.25, 0), ("Hc2", 400.0, 0.25, 0),
+               ("Hc2", 500.0, 1.0, 0), ("baseline", 500.0, 0.1, 1), ("baseline", 200.0, 0.0, 2)])
+@example(rows=[("baseline", 350.0, 1e-6, 0)])
 def test_aggregate_never_has_nan_and_counts_add_up(rows):
     t = pd.DataFrame(rows, columns=["controller", "speed_rad_s", "deviation_rad", "status"])
     t["update_rate_Hz"] = t["speed_rad_s"] / (2 * np.pi)
     t["cpu_load_pct"] = 0.01
     agg = mc.aggregate(t, speed_bin_edges_rad_s=[200.0, 300.0, 400.0, 500.0])
-    assert not agg.select_dtypes("number").isna().any().any()
+    # NaN only in the valid-scenario statistics, and there exactly for the groups without one.
+    assert not agg.drop(columns=list(VALID_STATS)).isna().any().any()
+    stats = agg[list(VALID_STATS)]
+    assert (stats.isna().all(axis=1) == (agg["n_valid"] == 0)).all()
+    assert (stats.isna().any(axis=1) == (agg["n_valid"] == 0)).all()
     assert (agg["n_scenarios"] > 0).all()
-    assert (agg["n_valid"] + agg["n_stalled"] + agg["n_nonfinite"] == agg["n_scenarios"]).all()
+    assert (agg["n_valid"] + agg["n_stalled"] + agg["n_nonfinite"] + agg["n_overspeed"]
+            == agg["n_scenarios"]).all()
     assert ((agg["pass_rate"] >= 0) & (agg["pass_rate"] <= 1)).all()
     for _, g in agg[agg["speed_bin"] != "all"].groupby("controller"):
         total = agg[(agg["speed_bin"] == "all") & (agg["controller"] == g["controller"].iloc[0])]
@@ -288,7 +349,93 @@ def test_aggregate_never_has_nan_and_counts_add_up(rows):
     valid = agg[agg["n_valid"] > 0]
     assert (valid["deviation_p50_rad"] <= valid["deviation_p95_rad"]).all()
     assert (valid["deviation_p99_rad"] <= valid["deviation_max_rad"]).all()
-    assert (agg.loc[agg["n_valid"] == 0, "deviation_max_rad"] == math.inf).all()
+    assert agg.loc[agg["n_valid"] == 0, "deviation_max_rad"].isna().all()
+
+
+def _failure_table(all_failed: str | None = None):
+    """Every controller gets the same rows: 3 valid, a stall, a non-finite state and a
+    runaway (over-speed, with the 134.7 rad it reached); ``all_failed`` fails every row."""
+    rows = []
+    for name in ("Hc2", "Hc1", "baseline"):
+        for k, (dev, status) in enumerate([(0.1, 0), (0.2, 0), (0.3, 0), (5.0, 1), (0.0, 2), (134.7, 3)]):
+            if name == all_failed:
+                status = (1, 2, 3)[k % 3]
+            rows.append({"controller": name, "id": k, "speed_rad_s": 250.0 + 40.0 * k,
+                         "deviation_rad": dev, "status": status,
+                         "update_rate_Hz": 7700.0 if status == 3 else 60.0, "cpu_load_pct": 0.1})
+    return pd.DataFrame(rows)
+
+
+def test_failed_rows_are_left_out_the_same_way_for_every_controller():
+    agg = mc.aggregate(_failure_table(), spec_deviation_rad=0.25, speed_bin_edges_rad_s=[200, 400, 600],
+                       controllers=["Hc2", "Hc1", "baseline"])
+    total = agg[agg["speed_bin"] == "all"].set_index("controller")
+    expected = np.quantile([0.1, 0.2, 0.3], [0.5, 0.95, 0.99, 1.0])
+    for name in ("Hc2", "Hc1", "baseline"):
+        row = total.loc[name]
+        got = row[["deviation_p50_rad", "deviation_p95_rad", "deviation_p99_rad", "deviation_max_rad"]]
+        np.testing.assert_allclose(got.to_numpy(float), expected, rtol=1e-15)  # not 134.7, not 5
+        assert (row["n_valid"], row["n_stalled"], row["n_nonfinite"], row["n_overspeed"]) == (3, 1, 1, 1)
+        assert row["pass_rate"] == pytest.approx(2 / 6)
+        assert row["mean_update_rate_Hz"] == 60.0  # the runaway's 7,700/s is not a valid rate
+    # The same numbers for every controller, bin by bin.
+    per = [agg[agg["controller"] == n].drop(columns="controller").reset_index(drop=True)
+           for n in ("Hc2", "Hc1", "baseline")]
+    pd.testing.assert_frame_equal(per[0], per[1])
+    pd.testing.assert_frame_equal(per[0], per[2])
+    # The upper bin (ids 4, 5: non-finite and over-speed) has no valid scenario: count 0, null.
+    high = agg[agg["speed_bin"] == "400–600"]
+    assert (high["n_valid"] == 0).all() and high[list(VALID_STATS)].isna().all().all()
+
+
+def test_an_all_failed_group_is_null_in_every_table_format(tmp_path):
+    from edcjax.output import Output
+
+    agg = mc.aggregate(_failure_table(all_failed="Hc1"), speed_bin_edges_rad_s=[200, 400, 600],
+                       controllers=["Hc2", "Hc1", "baseline"])
+    hc1 = (agg["controller"] == "Hc1").to_numpy()
+    assert (agg.loc[hc1, "n_valid"] == 0).all() and (agg.loc[hc1, "n_failed"] == [4, 2, 6]).all()
+    failed = (agg["n_valid"] == 0).to_numpy()  # all of H_c1's, and every upper bin
+    assert failed.sum() == 5 and failed[hc1].all()
+    out = Output(tmp_path, kind="montecarlo", config={})
+    job.write_aggregates(out, agg, 0.25)
+    job.aggregate_values(out, agg)
+    out.finish()
+    tables = tmp_path / "tables"
+    # Parquet: null (not NaN, not inf) exactly in the valid statistics of the failed groups.
+    pt = pq_read(tables / "aggregates.parquet")
+    for col in VALID_STATS:
+        assert pt.column(col).is_null().to_pylist() == failed.tolist(), col
+    assert sum(pt.column(c).null_count for c in pt.column_names if c not in VALID_STATS) == 0
+    # CSV: empty fields, read back as NaN; never "inf".
+    text = (tables / "aggregates.csv").read_text()
+    assert "inf" not in text and "null" not in text
+    header, *lines = text.splitlines()
+    cols = header.split(",")
+    for line, is_failed in zip(lines, failed):
+        cells = dict(zip(cols, line.split(",")))
+        assert all((cells[c] == "") == is_failed for c in VALID_STATS), line
+    back = pd.read_csv(tables / "aggregates.csv")
+    assert (back[list(VALID_STATS)].isna().any(axis=1).to_numpy() == failed).all()
+    # Markdown: "null" in those cells, "nan"/"inf" nowhere.
+    md = (tables / "aggregates.md").read_text()
+    assert "nan" not in md.lower().replace("nonfinite", "") and "inf" not in md
+    md_rows = [r for r in md.splitlines() if r.startswith(("| Hc2 |", "| Hc1 |", "| baseline |"))]
+    assert len(md_rows) == len(agg)
+    for r, is_failed in zip(md_rows, failed):
+        assert r.count("| null ") == (len(VALID_STATS) if is_failed else 0), r
+    # JSON: strict JSON (no NaN literal), null for the statistics, count 0.
+    summary = json.loads((tmp_path / "summary.json").read_text(),
+                         parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert summary["Hc1.deviation_max_rad"] is None and summary["Hc1.deviation_p99_rad"] is None
+    assert summary["Hc1.n_valid"] == 0 and summary["Hc1.n_overspeed"] == 2
+    assert summary["Hc2.deviation_max_rad"] == pytest.approx(0.3)
+
+
+def pq_read(path):
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path)
 
 
 # --------------------------------------------------------------------------- resume
@@ -399,8 +546,39 @@ BAD = {
     "injected id out of range": (_with("inject_stall_ids", [3, 20]), "montecarlo.inject_stall_ids: ids must"),
     "rerun id out of range": (_with("rerun_id", 20), "montecarlo.rerun_id: must be < n_scenarios"),
     "nip longer than the slowest pitch": (_with("sheets.nip_length_rad", 160.0),
-                                          "montecarlo.sheets.nip_length_rad: nip_length_rad + exit_width_rad"),
+                                          "montecarlo.sheets.nip_length_rad: nip_length_rad + "
+                                          "(entry_width_rad + exit_width_rad)/2 = 166.3 is not below"),
+    "nip shorter than its centred ramps": (_with("sheets.nip_length_rad", 5.0),
+                                           "montecarlo.sheets.entry_width_rad: (entry_width_rad + "
+                                           "exit_width_rad)/2 = 6.3 exceeds nip_length_rad = 5"),
     "chunk size zero": (_with("chunk_size", 0), "montecarlo.chunk_size: must be >= 1"),
+    # Sizes derived from other keys are bounded before anything is compiled (check_budget):
+    # the key that made the run large, the estimate and the limit.
+    "huge print window": (_with("simulation.print_s", 1e7),
+                          "montecarlo.simulation.print_s: makes the run too large: 7.96e+08 steps "
+                          "(pulses of the event-driven window) x 40 scenarios x 4 sub-steps"),
+    "huge settle window": (_with("simulation.settle_s", 1e6),
+                           "montecarlo.simulation.settle_s: makes the trace too large: 7.96e+07 steps "
+                           "(pulses of the event-driven traces) x 4 scenarios x 7 fields"),
+    "too many scenarios for the limit": (_with("n_scenarios", 200_000_000),
+                                         "montecarlo.n_scenarios: makes the run too large"),
+    "traces too large": (_with("worst_k", 1000) | {"montecarlo": {**_with("worst_k", 1000)["montecarlo"],
+                                                                  "simulation": {"settle_s": 0.2, "print_s": 3e4}}},
+                         "montecarlo.simulation.print_s: makes the trace too large"),
+    "absurd speed": (_with("speed_rad_s", {"distribution": "grid", "values": [1e9]}),
+                     "montecarlo.speed_rad_s: the support reaches 1e+09 rad/s, above 100000 rad/s"),
+    "absurd window speed": (_with("simulation.window_speed_rad_s", 2e5),
+                            "montecarlo.simulation.window_speed_rad_s: 200000 rad/s, above 100000 rad/s"),
+    "sample period 1 ns": (_with("baseline.sample_period_s", 1e-9),
+                           "montecarlo.baseline.sample_period_s: 1e-09 s is below 1e-05 s"),
+    "sample period 1 us": (_with("baseline.sample_period_s", 1e-6),
+                           "montecarlo.baseline.sample_period_s: 1e-06 s is below 1e-05 s"),
+    "baseline samples over the limit": (
+        {"kind": "montecarlo", "montecarlo": {**TABLE, "n_scenarios": 2_000_000, "controllers": ["baseline"],
+                                              "inject_stall_ids": [], "baseline": {"sample_period_s": 2e-5}}},
+        "montecarlo.baseline.sample_period_s: makes the run too large"),
+    "over-speed bound not above 1": (_with("simulation.max_speed_fraction", 1.0),
+                                     "montecarlo.simulation.max_speed_fraction: must be > 1"),
     "missing table": ({"kind": "montecarlo"}, "montecarlo: is required"),
 }
 
@@ -413,6 +591,15 @@ def test_bad_config_is_one_line_config_error(case):
     msg = str(err.value)
     assert msg.startswith(expected), msg
     assert "\n" not in msg
+
+
+def test_chunk_is_capped_at_the_scenario_count():
+    """24 scenarios are one chunk of 24 (padded to 32), not a chunk of 1,024; the config
+    (and so the sweep hash) keeps its chunk_size."""
+    space = _space(n_scenarios=24, chunk_size=1024, inject_stall_ids=[])
+    assert space.chunk_size == 24 and space.n_chunks == 1 and space.config["chunk_size"] == 1024
+    assert mc._padded_size(mc.chunk_ids(space, 0).size, space.chunk_size) == 32 * jax.local_device_count()
+    assert _space(n_scenarios=24, chunk_size=10, inject_stall_ids=[]).chunk_size == 10
 
 
 def test_experiment_configs_validate():

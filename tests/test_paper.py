@@ -71,3 +71,35 @@ def test_malformed_paper_config_exits_2(text, expected, tmp_path, capsys):
         cfg.unlink()
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and expected in err, err
+
+
+def test_sections_of_one_kind_do_not_overwrite_each_other(tmp_path):
+    """Two simulate sections (two traces) and two montecarlo sections (two chunk sets and
+    per-scenario tables) each write under sections/NAME/."""
+    exp = ROOT / "experiments"
+    for name, speed in (("slow", 300.0), ("fast", 450.0)):
+        text = (exp / "edc_388.toml").read_text().replace("speed_rad_s = 388.0", f"speed_rad_s = {speed}")
+        (tmp_path / f"sim_{name}.toml").write_text(text)
+    for seed in (1, 2):
+        text = (exp / "robustness_smoke.toml").read_text().replace("seed = 1", f"seed = {seed}")
+        text = text.replace("n_scenarios = 24", "n_scenarios = 8").replace("inject_stall_ids = [5]", "")
+        text = text.replace('controllers = ["Hc2", "baseline"]', 'controllers = ["Hc2"]')
+        (tmp_path / f"mc_{seed}.toml").write_text(text)
+    (tmp_path / "paper.toml").write_text(
+        'kind = "paper"\n'
+        + "".join(f'[[section]]\nname = "{n}"\nconfig = "{f}"\n' for n, f in (
+            ("sim_a", "sim_slow.toml"), ("sim_b", "sim_fast.toml"),
+            ("mc_a", "mc_1.toml"), ("mc_b", "mc_2.toml"))))
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "paper.toml"), "--out", str(out), "--fast"]) == 0
+    a = pd.read_csv(out / "sections" / "sim_a" / "trace.csv")
+    b = pd.read_csv(out / "sections" / "sim_b" / "trace.csv")
+    # ω_r is the speed of each section's own config.
+    assert a["omega_rad_s"].mean() == pytest.approx(300.0, rel=0.05)
+    assert b["omega_rad_s"].mean() == pytest.approx(450.0, rel=0.05)
+    assert not (out / "trace.csv").exists()
+    sa = pd.read_csv(out / "sections" / "mc_a" / "tables" / "scenarios.csv")
+    sb = pd.read_csv(out / "sections" / "mc_b" / "tables" / "scenarios.csv")
+    assert len(sa) == len(sb) == 8 and not sa["load_Nm"].equals(sb["load_Nm"])  # other seeds
+    assert sorted(p.name for p in (out / "sections" / "mc_a" / "chunks").iterdir())
+    assert (out / "sections" / "mc_b" / "chunks").is_dir()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import operator
 import re
 import shutil
 import subprocess
@@ -24,9 +26,9 @@ from edcjax.realisation import (
     lincomb_op_counts,
 )
 
-HYP = settings(
-    max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
-)
+# Whether the examples are derandomized is the profile's business (conftest.py): every
+# example the strategies below can draw is a valid, well-conditioned case.
+HYP = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 # --------------------------------------------------------------------------- helpers
@@ -57,8 +59,33 @@ def loop(real, y, r):
     return out
 
 
+def _log_uniform(lo, hi):
+    """Magnitudes spread evenly over the decades lo … hi (0 < lo < hi)."""
+
+    # A named function, not a lambda: old hypothesis versions read a lambda's source to
+    # describe it, which fails when the file changed since import.
+    def power_of_ten(e):
+        return min(hi, max(lo, 10.0**e))
+
+    return st.floats(math.log10(lo), math.log10(hi)).map(power_of_ten)
+
+
+# A controller coefficient. Exact 0 and ±1 matter: a zero term is dropped and a unit one
+# costs no multiplication (op counts, emitted C); a leading zero of S or T lowers its
+# degree below deg R, a trailing one is a factor z. Other magnitudes are log-uniform over 1e-3 … 10, the span
+# of real controller coefficients (lecture PID 0.024 … 20, H_c2 0.7 … 0.85), with either
+# sign: never 1e-198 (its products with a state underflow, and the relative tolerance of
+# assert_rel is then measured against rounding noise) nor near the overflow threshold.
 _special = st.sampled_from([0.0, 1.0, -1.0])
-_coef = st.one_of(_special, st.floats(-10, 10, allow_nan=False, allow_infinity=False))
+_coef = st.one_of(
+    _special, st.builds(operator.mul, st.sampled_from([1.0, -1.0]), _log_uniform(1e-3, 10.0))
+)
+# A pole's modulus: exactly 0 (a pole at z = 0, a pure delay: R has exact zero
+# coefficients) or log-uniform over 0.01 … 0.95. The bound 0.95 keeps every realisation
+# stable and well conditioned: over the 60 samples of test_realisations_agree the
+# output stays within ~1/(1 − 0.95)^4 = 1.6e5 of the input, so rounding (~1e-16 each
+# step) stays far below the relative tolerance 1e-9.
+_pole_radius = st.one_of(st.just(0.0), _log_uniform(0.01, 0.95))
 
 
 @st.composite
@@ -67,14 +94,17 @@ def stable_tfs(draw, two_input=None, max_order=4):
     l = draw(st.integers(0, max_order))
     roots = []
     while len(roots) < l:
-        rad = draw(st.floats(0.0, 0.95))
+        rad = draw(_pole_radius)
         if l - len(roots) >= 2 and draw(st.booleans()):
+            # angles kept 0.05 rad from the real axis, so a pair is two distinct poles
             ang = draw(st.floats(0.05, np.pi - 0.05))
             roots += [rad * np.exp(1j * ang), rad * np.exp(-1j * ang)]
         else:
             roots.append(rad * draw(st.sampled_from([1.0, -1.0])))
     R = np.real(np.poly(roots)) if roots else np.array([1.0])
-    R = R * draw(st.sampled_from([1.0, 2.0, -0.5]))  # not monic on input
+    # not monic on input; the leading coefficient stays ≥ 0.5 in modulus, so normalising
+    # by it (ControllerTF) scales everything by at most 2
+    R = R * draw(st.sampled_from([1.0, 2.0, -0.5]))
     degS = draw(st.integers(0, l))
     S = [draw(_coef) for _ in range(degS + 1)]
     if two_input is None:

@@ -316,15 +316,21 @@ def test_disturbance_profile():
     pitch = OMEGA_R * 60.0 / 60.0
 
     def expected_sheet(theta):
-        if theta < 10.0:
+        # ramps centred on the edges: entry over [9, 11], exit over [28, 32] (+ j·pitch)
+        if theta < 9.0:
             return 0.0
-        phi = (theta - 10.0) % pitch
-        rise = min(max(phi / 2.0, 0.0), 1.0)
-        fall = min(max((phi - 20.0) / 4.0, 0.0), 1.0)
+        x = (theta - 9.0) % pitch - 1.0  # from the sheet's nominal leading edge
+        rise = min(max((x + 1.0) / 2.0, 0.0), 1.0)
+        fall = min(max((x - 20.0 + 2.0) / 4.0, 0.0), 1.0)
         return 0.01 * rise * (1.0 - fall)
 
+    assert expected_sheet(10.0) == expected_sheet(30.0) == 0.005  # half at each edge
+    assert expected_sheet(8.99) == expected_sheet(32.0) == 0.0
     for theta in [
         0.0,
+        8.9,
+        9.0,
+        9.5,
         9.9,
         10.0,
         11.0,

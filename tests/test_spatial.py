@@ -126,6 +126,41 @@ def test_stalled_motor_is_flagged_and_neighbours_unchanged():
     assert np.all(tail == tail[0])
 
 
+@pytest.mark.parametrize("controller", ["Hc2", "Hc1"])
+def test_runaway_is_overspeed_frozen_and_neighbours_unchanged(controller):
+    """A −1000 N·m load drives the motor away (≈ 7,700 updates/s, 134.7 rad of deviation,
+    and status ok before the over-speed check): it must be OVERSPEED at the first pulse,
+    frozen there, and its neighbours must not notice."""
+    scs = _random_batch(3, seed=5)
+    if controller == "Hc1":
+        scs = [eqx.tree_at(lambda s: s.controller, sc, edcjax.hc1()) for sc in scs]
+    runaway = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(-1000.0))
+    scs_with = [scs[0], runaway, scs[2]]
+    res = simulate(edcjax.stack(scs_with), n_pulses=100, settle_pulses=10)
+    s = res.summary
+    assert np.asarray(s.status).tolist() == [Status.OK, Status.OVERSPEED, Status.OK]
+    assert int(s.failed_at_pulse[1]) == 1
+    wr = float(runaway.reference.speed_rad_s)
+    omega = np.asarray(res.trace.omega_rad_s[1])
+    assert np.all(omega <= 3.0 * wr)  # frozen at the last good pulse: never above the bound
+    assert np.all(omega == omega[0])
+    assert float(s.update_rate_Hz[1]) == 0.0  # no window pulse counted (not 7,700/s)
+    assert res.summary_frame().loc[1, "status_message"].startswith("over-speed")
+    assert "simulation.max_speed_fraction" in Status.OVERSPEED.message
+    for i in (0, 2):
+        alone = simulate(scs_with[i], n_pulses=100, settle_pulses=10)
+        np.testing.assert_allclose(np.asarray(alone.trace.position_error_rad),
+                                   np.asarray(res.trace.position_error_rad[i]), rtol=1e-13, atol=1e-15)
+        assert int(alone.summary.status) == Status.OK
+
+
+def test_max_speed_fraction_is_checked():
+    sc = _random_batch(1, seed=5)[0]
+    for bad in (1.0, 0.5, float("nan")):
+        with pytest.raises(ValueError, match="simulation.max_speed_fraction must be > 1"):
+            simulate(sc, n_pulses=10, max_speed_fraction=bad)
+
+
 def test_nonfinite_parameter_is_flagged_not_propagated():
     good = _random_batch(2, seed=7)
     bad = eqx.tree_at(lambda s: s.disturbance.load_Nm, good[0], jnp.asarray(float("nan")))

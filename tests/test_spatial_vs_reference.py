@@ -12,6 +12,7 @@ edge RK4 drops to about third order, which is why edges need that resolution.
 """
 
 import math
+import operator
 
 import numpy as np
 from hypothesis import given, settings
@@ -20,6 +21,33 @@ from hypothesis import strategies as st
 import edcjax
 from edcjax.config import validate_scenario_spec, validate_simulation
 from edcjax.reference import simulate_reference
+
+
+def _log_uniform(lo, hi):
+    """Magnitudes spread evenly over the decades lo … hi (0 < lo < hi)."""
+
+    # A named function, not a lambda: old hypothesis versions read a lambda's source to
+    # describe it, which fails when the file changed since import.
+    def power_of_ten(e):
+        return min(hi, max(lo, 10.0**e))
+
+    return st.floats(math.log10(lo), math.log10(hi)).map(power_of_ten)
+
+
+def _torque(lo, hi):
+    """A torque in [lo, hi] N·m (lo ≤ 0 < hi): exactly 0 (this disturbance off), or a
+    magnitude log-uniform over 1e-6 N·m (a thousandth of the paper's 1e-3 N·m load) … the
+    bound, of either sign where lo < 0. Never 1e-300 N·m or subnormal: no physical torque."""
+    pos = _log_uniform(1e-6, hi)
+    if lo >= 0.0:
+        return st.one_of(st.just(0.0), pos)
+    return st.one_of(st.just(0.0), pos, _log_uniform(1e-6, -lo).map(operator.neg))
+
+
+def _angle(lo, hi):
+    """A position or phase in rad: a plain bounded float, never subnormal (any value near 0
+    is as valid as 0 itself, and the tolerances are absolute)."""
+    return st.floats(lo, hi, allow_subnormal=False)
 
 
 @st.composite
@@ -42,14 +70,14 @@ def scenario_specs(draw):
         w = speed / 1000.0
         kd = draw(st.floats(8.0, 14.0))
         controller = {"type": "tf", "num": [w * w * (1 + kd * w), -w * w * kd * w], "den": [1.0, 0.0]}
-    dist = {"load_Nm": draw(st.floats(-2e-3, 3e-3))}
+    dist = {"load_Nm": draw(_torque(-2e-3, 3e-3))}
     if draw(st.booleans()):
         nu = draw(st.floats(1e-3, 0.3))
         dist["sine"] = [
             {
-                "amplitude_Nm": draw(st.floats(0.0, 1e-3)),
+                "amplitude_Nm": draw(_torque(0.0, 1e-3)),
                 "freq_rad_per_rad": nu,
-                "phase_rad": draw(st.floats(0.0, 2 * math.pi)),
+                "phase_rad": draw(_angle(0.0, 2 * math.pi)),
             }
         ]
     if draw(st.booleans()):
@@ -57,15 +85,16 @@ def scenario_specs(draw):
         pitch = speed * 60.0 / ppm
         w_in = draw(st.floats(2 * math.pi, 15.0))
         w_out = draw(st.floats(2 * math.pi, 15.0))
-        length = w_in + draw(st.floats(0.1, 0.8)) * (pitch - w_in - w_out)
+        half = 0.5 * (w_in + w_out)  # centred ramps: [−w_in/2, w_in/2], [L − w_out/2, L + w_out/2]
+        length = half + draw(st.floats(0.1, 0.8)) * (pitch - 2.0 * half)
         dist["sheets"] = [
             {
                 "pages_per_min": ppm,
-                "torque_Nm": draw(st.floats(0.0, 3e-3)),
+                "torque_Nm": draw(_torque(0.0, 3e-3)),
                 "nip_length_rad": length,
                 "entry_width_rad": w_in,
                 "exit_width_rad": w_out,
-                "first_sheet_rad": draw(st.floats(0.0, 50.0)),
+                "first_sheet_rad": draw(_angle(0.0, 50.0)),
                 "edge_shape": draw(st.sampled_from(["quintic", "cosine"])),
             }
         ]
@@ -84,7 +113,8 @@ def scenario_specs(draw):
     return spec
 
 
-@settings(max_examples=20)
+# Derandomized or not is the profile's choice (conftest.py); every drawn spec is valid.
+@settings(max_examples=20, deadline=None)
 @given(scenario_specs())
 def test_jax_matches_scipy_reference(spec):
     sim = spec["simulation"]
@@ -109,3 +139,40 @@ def test_jax_matches_scipy_reference(spec):
     assert abs(float(res.summary.deviation_rad) - ref.deviation_rad) < 1e-6
     assert abs(float(res.summary.mean_position_error_rad) - ref.mean_position_error_rad) < 1e-6
     assert abs(float(res.summary.update_rate_Hz) - ref.update_rate_Hz) < 1e-6 * ref.update_rate_Hz
+
+
+def _sheet_spec(width, shape, centred=True):
+    """The paper's sheet (150 rad in the nip from 20 rad, 2 mN·m, 80 pages/min at 388 rad/s)
+    with both edge ramps of the given width; ``centred=False`` moves both ramps to
+    [edge, edge + w], the pre-centring convention (the same as a first sheet w/2 later)."""
+    first = 20.0 if centred else 20.0 + 0.5 * width
+    return {"encoder": {"ppr": 1}, "reference": {"speed_rad_s": 388.0},
+            "controller": {"type": "Hc2"},
+            "disturbance": {"sheets": [{"pages_per_min": 80.0, "torque_Nm": 2e-3,
+                                        "nip_length_rad": 150.0, "entry_width_rad": width,
+                                        "exit_width_rad": width, "first_sheet_rad": first,
+                                        "edge_shape": shape}]},
+            "simulation": {"n_pulses": 60, "settle_pulses": 0}}
+
+
+def test_centred_edges_reach_the_rectangular_sheet_at_second_order():
+    """The rectangular sheet (widths 0 in the reference: hard steps) is the limit of the
+    smooth one at O(w²): max |e_θ(w) − e_θ(rect)| over 60 pulses (a whole sheet passes)
+    fitted against w = 6.3 … 1.575 rad has slope 2 for every shape (measured 2.000), and
+    6.4e-5 rad at the default 6.3 rad (quintic). Ramps over [edge, edge + w] converge at
+    O(w) only (slope 1.00, 6.6e-3 rad at 6.3 rad): the contrast shows the fit can tell."""
+    rect = simulate_reference(_sheet_spec(0.0, "quintic")).position_error_rad
+    widths = np.array([6.3, 3.15, 1.575])
+
+    def offsets(shape, centred):
+        return np.array([np.abs(simulate_reference(_sheet_spec(w, shape, centred))
+                                .position_error_rad - rect).max() for w in widths])
+
+    centred = {shape: offsets(shape, True) for shape in ("quintic", "cosine", "linear")}
+    for shape, err in centred.items():
+        order = np.polyfit(np.log(widths), np.log(err), 1)[0]
+        assert abs(order - 2.0) < 0.05, (shape, order, err)
+    assert centred["quintic"][0] < 1e-4
+    late = offsets("quintic", False)
+    assert abs(np.polyfit(np.log(widths), np.log(late), 1)[0] - 1.0) < 0.05
+    assert late[0] > 5e-3

@@ -8,6 +8,7 @@ leave two orders of margin.
 """
 
 import math
+import operator
 
 import equinox as eqx
 import jax
@@ -37,6 +38,33 @@ PAPER_DIST = dict(
 )
 
 
+def _log_uniform(lo, hi):
+    """Magnitudes spread evenly over the decades lo … hi (0 < lo < hi)."""
+
+    # A named function, not a lambda: old hypothesis versions read a lambda's source to
+    # describe it, which fails when the file changed since import.
+    def power_of_ten(e):
+        return min(hi, max(lo, 10.0**e))
+
+    return st.floats(math.log10(lo), math.log10(hi)).map(power_of_ten)
+
+
+def _torque(lo, hi):
+    """A torque in [lo, hi] N·m (lo ≤ 0 < hi): exactly 0 (this disturbance off), or a
+    magnitude log-uniform over 1e-6 N·m (a thousandth of the paper's 1e-3 N·m load) … the
+    bound, of either sign where lo < 0. Never 1e-300 N·m or subnormal: no physical torque."""
+    pos = _log_uniform(1e-6, hi)
+    if lo >= 0.0:
+        return st.one_of(st.just(0.0), pos)
+    return st.one_of(st.just(0.0), pos, _log_uniform(1e-6, -lo).map(operator.neg))
+
+
+def _angle(lo, hi):
+    """A position or phase in rad: a plain bounded float, never subnormal (any value near 0
+    is as valid as 0 itself, and the tolerances are absolute)."""
+    return st.floats(lo, hi, allow_subnormal=False)
+
+
 @st.composite
 def baseline_specs(draw):
     speed = draw(st.floats(250.0, 500.0))
@@ -44,17 +72,17 @@ def baseline_specs(draw):
     motor = {k: v * scale() for k, v in PAPER_MOTOR.items()}
     # Every scenario has one sine and one sheet train (so the compiled shapes repeat);
     # the mix varies through the amplitudes, each of which may be zero.
-    maybe = lambda hi: draw(st.one_of(st.just(0.0), st.floats(0.0, hi)))
+    maybe = lambda hi: draw(_torque(0.0, hi))
     ppm = draw(st.floats(60.0, 120.0))
     pitch = speed * 60.0 / ppm
     w_in = draw(st.floats(2 * math.pi, 12.0))
     w_out = draw(st.floats(2 * math.pi, 12.0))
     dist = {
-        "load_Nm": draw(st.floats(-1e-3, 3e-3)),
+        "load_Nm": draw(_torque(-1e-3, 3e-3)),
         "sine": [{
             "amplitude_Nm": maybe(1e-3),
             "freq_rad_per_rad": draw(st.floats(1e-3, 0.2)),
-            "phase_rad": draw(st.floats(0.0, 2 * math.pi)),
+            "phase_rad": draw(_angle(0.0, 2 * math.pi)),
         }],
         "sheets": [{
             "pages_per_min": ppm,
@@ -62,7 +90,7 @@ def baseline_specs(draw):
             "nip_length_rad": w_in + draw(st.floats(0.1, 0.8)) * (pitch - w_in - w_out),
             "entry_width_rad": w_in,
             "exit_width_rad": w_out,
-            "first_sheet_rad": draw(st.floats(0.0, 40.0)),
+            "first_sheet_rad": draw(_angle(0.0, 40.0)),
         }],
     }
     sim = {"n_samples": N_SAMPLES, "settle_samples": SETTLE}
@@ -82,7 +110,8 @@ def baseline_specs(draw):
     }
 
 
-@settings(max_examples=10, deadline=None, derandomize=True)
+# Derandomized or not is the profile's choice (conftest.py); every drawn spec is valid.
+@settings(max_examples=10, deadline=None)
 @given(baseline_specs())
 def test_jax_matches_scipy_reference(spec):
     ref = simulate_timedriven_reference(spec)
@@ -258,6 +287,44 @@ def test_stall_is_flagged_frozen_and_neighbours_unchanged():
     for j in (0, 2):
         alone = simulate_timedriven(scs[j], **WIN)
         np.testing.assert_allclose(np.asarray(res.trace.u_V[j]), np.asarray(alone.trace.u_V), rtol=1e-14)
+
+
+def test_runaway_is_overspeed_not_stalled_and_neighbours_unchanged():
+    """A −1000 N·m load drives the motor to ~20,000 rad/s within a sample; the PD then
+    brakes it with −37 kV until it stalls, which the loop used to report (STALLED at sample
+    139 of the default window, ok in a short one). It is OVERSPEED, at the first sample."""
+    scs = _batch(16)  # the batch shape of test_vmap_equals_python_loop: one compile for all
+    scs[1] = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(-1000.0))
+    res = simulate_timedriven(edcjax.stack(scs), **WIN)
+    status = np.asarray(res.summary.status)
+    assert status[1] == Status.OVERSPEED and np.all(np.delete(status, 1) == Status.OK)
+    assert int(res.summary.failed_at_sample[1]) == 1
+    wr = float(scs[1].reference.speed_rad_s)
+    omega = np.asarray(res.trace.omega_rad_s[1])
+    assert np.all(omega <= 3.0 * wr) and np.all(omega == omega[0])  # frozen at t_0
+    assert int(res.summary.n_window_samples[1]) == 0
+    assert res.summary_frame().loc[1, "status_message"].startswith("over-speed")
+    for j in (0, 2):
+        alone = simulate_timedriven(scs[j], **WIN)
+        np.testing.assert_allclose(np.asarray(res.trace.u_V[j]), np.asarray(alone.trace.u_V), rtol=1e-14)
+
+
+def test_overspeed_threshold_means_the_same_in_both_loops():
+    """ω > max_speed_fraction · ω_r at an update is over-speed in the event-driven loop
+    (checked at every pulse) and in the baseline (at every sample): a start at 2 ω_r is
+    over-speed for a bound of 1.5 in both, at the first update, and fine for the default 3."""
+    from edcjax import Scenario, simulate
+
+    wr = 388.0
+    edc = Scenario.build(speed_rad_s=wr, disturbance=_paper_dist(), initial_speed_rad_s=2 * wr)
+    base = baseline_scenario(wr, disturbance=_paper_dist(), initial_speed_rad_s=2 * wr)
+    for frac, expected, at in ((1.5, Status.OVERSPEED, 1), (3.0, Status.OK, -1)):
+        e = simulate(edc, n_pulses=60, settle_pulses=10, trace=False, max_speed_fraction=frac).summary
+        b = simulate_timedriven(base, **WIN, trace=False, max_speed_fraction=frac).summary
+        assert (int(e.status), int(e.failed_at_pulse)) == (expected, at), frac
+        assert (int(b.status), int(b.failed_at_sample)) == (expected, at), frac
+    with pytest.raises(ValueError, match="simulation.max_speed_fraction must be > 1"):
+        simulate_timedriven(base, **WIN, max_speed_fraction=1.0)
 
 
 def test_nonfinite_parameter_is_flagged():

@@ -35,15 +35,14 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
+from ..config import (Checker, ConfigError, check_budget, check_top_level, validate_scenario_spec,
+                      validate_simulation)
 
 __all__ = [
     "FAST_PRINT_S",
+    "baseline_budget",
     "FAST_SETTLE_S",
     "calibrate_scale",
     "run",
@@ -51,6 +50,9 @@ __all__ = [
     "validate",
     "window_sizes",
 ]
+
+MIN_SAMPLE_PERIOD_S = 1e-5
+"""Shortest baseline sample period accepted [s] (100 kHz)."""
 
 TOP_LEVEL = ("kind", "title", "motor", "encoder", "reference", "controller", "disturbance",
              "baseline", "simulation", "calibration", "comparison")
@@ -64,24 +66,33 @@ BASELINE_TUNING_PARAMETERS = 4  # two observer gains, K_p, K_d (section 5)
 
 # --------------------------------------------------------------------------- validation
 def _validate_baseline(config: dict, spec: dict) -> dict:
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
+    from ..observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
+                                   spectral_radii)
 
     b = Checker(config.get("baseline"), "baseline")
-    T = b.float("sample_period_s", 0.004, gt=0)
+    # 10 µs (100 kHz) to 1 s: beyond either end the pole placement and the simulation
+    # budget stop making sense, and the message should say so rather than blame a gain.
+    T = b.float("sample_period_s", 0.004, gt=0, le=1.0)
+    if T < MIN_SAMPLE_PERIOD_S:
+        raise ConfigError(b.key("sample_period_s"),
+                          f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled faster "
+                          f"is not this baseline), got {T:g}")
     out = {
         "ppr": b.int("ppr", 12, ge=1, le=100_000),
         "sample_period_s": T,
         "substeps": b.int("substeps", 8, ge=1, le=1024),
         "timer_resolution_s": b.float("timer_resolution_s", 0.0, ge=0, lt=T),
     }
-    model = MotorParams(**spec["motor"])
-    designed = ObserverPD.design(sample_period_s=T, model=model).tuning_parameters()
+    designed = design_gains(
+        spec["motor"], T,
+        controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
+        controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
+        observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
+        observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
     for name, default in designed.items():
         out[name] = b.float(name, float(default))
     b.reject_unknown()
-    ctrl = ObserverPD(**{k: out[k] for k in designed}, model=model, sample_period_s=T)
-    rho_o = ctrl.observer_spectral_radius()
+    rho_o, rho_c = spectral_radii(out, spec["motor"], T)
     if not rho_o < 1.0:
         l1 = out["observer_position_gain"]
         key = "observer_velocity_gain_per_s" if 0.0 < l1 < 2.0 else "observer_position_gain"
@@ -92,7 +103,6 @@ def _validate_baseline(config: dict, spec: dict) -> dict:
             f"{out['observer_velocity_gain_per_s']:g}; roughly 0 < ℓ_θ < 2 and "
             f"0 < ℓ_ω T_s < 4 − 2 ℓ_θ)",
         )
-    rho_c = ctrl.controller_spectral_radius()
     if not rho_c < 1.0:
         raise ConfigError(
             b.key("kd_V_s_per_rad" if out["kp_V_per_rad"] > 0 else "kp_V_per_rad"),
@@ -105,10 +115,7 @@ def _validate_baseline(config: dict, spec: dict) -> dict:
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    top = Checker(config, "")
-    for key in TOP_LEVEL:
-        top.raw(key)
-    top.reject_unknown()
+    title = check_top_level(config, TOP_LEVEL)
     spec = validate_scenario_spec(config)
     sim_table = config.get("simulation") or {}
     if isinstance(sim_table, dict):
@@ -152,9 +159,18 @@ def validate(config: dict) -> dict:
         "similar_ratio": p.float("similar_ratio", 1.3, ge=1),
     }
     p.reject_unknown()
+    # Budget: the calibration's bisection and the two event-driven runs (the swapped one at
+    # the baseline's PPR, which has the most pulses), then the two baseline runs.
+    speed = spec["reference"]["speed_rad_s"]
+    n_edc, _ = window_sizes(speed, print_s=print_s, settle_s=settle_s,
+                            ppr=max(spec["encoder"]["ppr"], baseline["ppr"]))
+    window_key = "simulation.settle_s" if settle_s > print_s else "simulation.print_s"
+    check_budget(window_key, steps=n_edc, batch=cal["max_iterations"] + 2, substeps=sim["substeps"],
+                 trace_steps=n_edc, trace_batch=2, trace_fields=7, what="event-driven pulses")
+    baseline_budget(baseline, print_s=print_s, settle_s=settle_s, batch=2, substeps=baseline["substeps"])
     return {
         "kind": "compare",
-        "title": config.get("title", ""),
+        "title": title,
         "spec": spec,
         "simulation": sim,
         "baseline": baseline,
@@ -164,6 +180,23 @@ def validate(config: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- building runs
+def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
+                    substeps: float, trace: bool = True, prefix: str = "") -> None:
+    """Refuse a baseline run over the limits (:func:`edcjax.config.check_budget`).
+
+    The number of samples is (settle_s + print_s)/T_s: the key blamed is the sample period
+    when it is further below its default (4 ms) than the window is above its (7 s).
+    """
+    T = baseline["sample_period_s"]
+    n, _ = window_sizes(1.0, print_s=print_s, settle_s=settle_s, ppr=1, sample_period_s=T)
+    if 0.004 / T > (settle_s + print_s) / 7.0:
+        key = f"{prefix}baseline.sample_period_s"
+    else:
+        key = f"{prefix}simulation.settle_s" if settle_s > print_s else f"{prefix}simulation.print_s"
+    check_budget(key, steps=n, batch=batch, substeps=substeps, trace_steps=n if trace else 0,
+                 trace_fields=8, what=f"baseline samples of {T:g} s")
+
+
 def window_sizes(speed_rad_s: float, *, print_s: float, settle_s: float, ppr: int,
                  sample_period_s: float | None = None) -> tuple[int, int]:
     """(n, settle) updates: pulses for the event-driven loop, or samples if T_s is given."""
@@ -181,6 +214,8 @@ def window_sizes(speed_rad_s: float, *, print_s: float, settle_s: float, ppr: in
 
 def scaled_disturbance(disturbance, scale, which: str = "sheets"):
     """The disturbance with the sheet torques and/or sine amplitudes multiplied by ``scale``."""
+    import equinox as eqx
+
     if which in ("sheets", "all"):
         disturbance = eqx.tree_at(
             lambda d: d.sheets.torque_Nm, disturbance, disturbance.sheets.torque_Nm * scale
@@ -203,6 +238,7 @@ def calibrate_scale(
     tolerance_rad: float = 1e-4,
     max_iterations: int = 60,
     min_speed_fraction: float = 0.1,
+    max_speed_fraction: float = 3.0,
 ) -> dict:
     """Bisect the factor on the ``which`` torques so the event-driven deviation hits the target.
 
@@ -210,6 +246,8 @@ def calibrate_scale(
     the upper end of the bracket is doubled from s = 1 until dev > target. Returns a dict
     with ``scale``, ``deviation_rad``, ``iterations`` and ``deviation_unscaled_rad``.
     """
+    import equinox as eqx
+
     from ..spatial import simulate
 
     base = scenario.disturbance
@@ -217,7 +255,8 @@ def calibrate_scale(
     def deviation(s):
         sc = eqx.tree_at(lambda x: x.disturbance, scenario, scaled_disturbance(base, s, which))
         res = simulate(sc, n_pulses=n_pulses, settle_pulses=settle_pulses, substeps=substeps,
-                       trace=False, min_speed_fraction=min_speed_fraction)
+                       trace=False, min_speed_fraction=min_speed_fraction,
+                       max_speed_fraction=max_speed_fraction)
         if int(res.summary.status) != 0:
             return math.inf
         return float(res.summary.deviation_rad)
@@ -253,6 +292,8 @@ def calibrate_scale(
 
 
 def _edc_scenario(cfg, disturbance, ppr):
+    import equinox as eqx
+
     from ..scenario import Scenario
 
     spec = dict(cfg["spec"])
@@ -288,12 +329,16 @@ def _baseline_scenario(cfg, disturbance, ppr):
 
 
 def _cast(sc, dtype):
+    import jax.numpy as jnp
+
     return sc.astype(jnp.float32) if dtype == "float32" else sc
 
 
 # --------------------------------------------------------------------------- the job
 def run(cfg: dict, out, *, fast: bool = False) -> None:
     """Run the comparison and write its tables, figures and verdict through ``out``."""
+    import jax
+
     import pandas as pd
 
     from .. import plots
@@ -326,6 +371,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             target_deviation_rad=cal["target_deviation_rad"], which=cal["scale"],
             tolerance_rad=cal["tolerance_rad"], max_iterations=cal["max_iterations"],
             min_speed_fraction=sim["min_speed_fraction"],
+            max_speed_fraction=sim["max_speed_fraction"],
         )
     else:
         calib = {"scale": 1.0, "deviation_rad": math.nan, "iterations": 0,
@@ -340,7 +386,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         n, settle = window_sizes(speed, print_s=print_s, settle_s=settle_s, ppr=ppr)
         sc = _cast(_edc_scenario(cfg, dist, ppr), sim["dtype"])
         res = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                       min_speed_fraction=sim["min_speed_fraction"])
+                       min_speed_fraction=sim["min_speed_fraction"],
+                       max_speed_fraction=sim["max_speed_fraction"])
         s = res.summary
         tr = res.trace
         runs.append({
@@ -358,7 +405,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         sc = _cast(_baseline_scenario(cfg, dist, ppr), sim["dtype"])
         res = simulate_timedriven(sc, n_samples=n, settle_samples=settle, substeps=bl["substeps"],
                                   timer_resolution_s=bl["timer_resolution_s"],
-                                  min_speed_fraction=sim["min_speed_fraction"])
+                                  min_speed_fraction=sim["min_speed_fraction"],
+                                  max_speed_fraction=sim["max_speed_fraction"])
         s = res.summary
         tr = res.trace
         runs.append({

@@ -234,9 +234,7 @@ def validate(config: dict) -> dict:
     for name in TOP_LEVEL[1:]:
         top.raw(name)
     top.reject_unknown()
-    title = config.get("title")
-    if title is not None and not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
+    title = top.str("title", None)
 
     c = Checker(config.get("cpu_load"), "cpu_load")
     speeds = _positive_speeds(c, "speeds_rad_s", DEFAULT_SPEEDS_RAD_S)
@@ -268,7 +266,7 @@ def validate(config: dict) -> dict:
         except ConfigError as exc:
             msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
             raise ConfigError(exc.key, f"{msg} (at cpu_load speed {w:g} rad/s)") from None
-        sims.append(validate_simulation(sc_cfg, spec))
+        sims.append(validate_simulation(sc_cfg, spec, batch=len(all_speeds), trace=False))
         specs.append(spec)
     sim = dict(sims[0])
     sim["n_pulses"] = max(s["n_pulses"] for s in sims)
@@ -418,7 +416,8 @@ def _simulated_rates(cfg: dict, fast: bool):
     if "realisation" in inspect.signature(simulate).parameters:
         kw["realisation"] = cfg["cpu_load"]["edc"]["realisation"]  # same loop up to rounding
     res = simulate(batch, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                   trace=False, min_speed_fraction=sim["min_speed_fraction"], **kw)
+                   trace=False, min_speed_fraction=sim["min_speed_fraction"],
+                   max_speed_fraction=sim["max_speed_fraction"], **kw)
     jax.block_until_ready(res)
     s = res.summary
     return (np.asarray(s.update_rate_Hz, dtype=np.float64), np.asarray(s.status),

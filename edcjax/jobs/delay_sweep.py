@@ -61,8 +61,6 @@ import itertools
 import math
 
 import numpy as np
-import scipy.linalg
-import scipy.optimize
 
 from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
 
@@ -99,6 +97,8 @@ def _zoh(A: np.ndarray, Bu: np.ndarray, angle: float) -> tuple[np.ndarray, np.nd
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = A
     M[:n, n] = Bu
+    import scipy.linalg  # here: validating a config imports this module, and needs no scipy
+
     E = scipy.linalg.expm(M * angle)
     return E[:n, :n], E[:n, n]
 
@@ -202,6 +202,8 @@ class DelayedLoop:
             return math.nan
         for k in ks:
             if f(k) >= 0:
+                import scipy.optimize
+
                 return float(scipy.optimize.brentq(f, lo, k, xtol=1e-10, rtol=1e-10))
             lo = k
         return math.inf
@@ -224,6 +226,8 @@ class DelayedLoop:
         taus = np.linspace(0.0, max_fraction * T, int(n_grid))
         for lo, hi in itertools.pairwise(taus):
             if f(hi) >= 0:
+                import scipy.optimize
+
                 tau = scipy.optimize.brentq(f, lo, hi, xtol=1e-12 * T, rtol=1e-12)
                 return float(tau), "first crossing of rho = 1"
         return math.inf, f"stable over the searched range (tau <= {max_fraction:g} T_pulse)"
@@ -296,9 +300,8 @@ def validate(config: dict) -> dict:
     for key in TOP_LEVEL[1:]:
         top.raw(key)
     top.reject_unknown()
-    title = config.get("title")
-    if title is not None and not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
+    title = top.str("title", None)
+    top.int("seed", None, ge=0, le=2**32 - 1)
     base = validate_scenario_spec(config)
     ppr = base["encoder"]["ppr"]
 
@@ -364,11 +367,19 @@ def validate(config: dict) -> dict:
         sc = _spec_at(config, w)
         try:
             spec = validate_scenario_spec(sc)
-            spec["simulation"] = validate_simulation(sc, spec)
+            spec["simulation"] = validate_simulation(sc, spec, batch=len(values), trace=False)
         except ConfigError as exc:
             msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
             raise ConfigError(exc.key, f"{msg} (at delay_sweep speed {w:g} rad/s)") from None
         specs.append(spec)
+    if baseline is not None:
+        from .compare import baseline_budget
+
+        sim0 = specs[0]["simulation"]
+        n0, s0 = sim0["n_pulses"], sim0["settle_pulses"]
+        f0 = speeds[0] * ppr / (2 * math.pi)  # the baseline runs the same seconds
+        baseline_budget(baseline, print_s=(n0 - s0) / f0, settle_s=s0 / f0,
+                        batch=len(values) * len(speeds), substeps=baseline["substeps"], trace=False)
     out = {"kind": "delay-sweep", "delay_sweep": ds, "specs": specs, "spec": base,
            "baseline": baseline}
     if title is not None:
@@ -490,7 +501,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         n, settle = sim_window(spec)
         kw = {"delay_s": float(tau)} if supported else {}
         res = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                       trace=False, min_speed_fraction=sim["min_speed_fraction"], **kw)
+                       trace=False, min_speed_fraction=sim["min_speed_fraction"],
+                       max_speed_fraction=sim["max_speed_fraction"], **kw)
         jax.block_until_ready(res)
         return res.summary
 
@@ -681,6 +693,7 @@ def _baseline_sweep(cfg, out, edc_frame, values, fast, sim_window) -> None:
                                       substeps=bl["substeps"],
                                       timer_resolution_s=bl["timer_resolution_s"], trace=False,
                                       min_speed_fraction=spec["simulation"]["min_speed_fraction"],
+                                      max_speed_fraction=spec["simulation"]["max_speed_fraction"],
                                       delay_s=float(tau))
             jax.block_until_ready(res)
             s = res.summary

@@ -56,8 +56,9 @@ def validate(config: dict) -> dict:
     e = Checker(config.get("encoder_errors"), "encoder_errors")
     pprs = e.raw("pprs", [1, 12])
     if (not isinstance(pprs, list) or not pprs
-            or any(isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in pprs)):
-        raise ConfigError("encoder_errors.pprs", f"must be a non-empty list of integers >= 1, got {pprs!r}")
+            or any(isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= 100_000 for p in pprs)):
+        raise ConfigError("encoder_errors.pprs",
+                          f"must be a non-empty list of integers in [1, 100000], got {pprs!r}")
     ee = {
         "pprs": pprs,
         "slot_error_rms_rad": e.float("slot_error_rms_rad", 0.005, ge=0),
@@ -77,6 +78,15 @@ def validate(config: dict) -> dict:
             raise ConfigError("encoder_errors.slot_error_rms_rad",
                               f"errors up to {bound:g} rad (3 rms + eccentricity) are not below "
                               f"Δθ/4 = {0.25 * dth:g} rad at {p} PPR")
+    if ee["include_event_driven"]:
+        from ..config import check_budget
+        from .compare import window_sizes
+
+        sim = out["simulation"]
+        n, _ = window_sizes(out["spec"]["reference"]["speed_rad_s"], print_s=sim["print_s"],
+                            settle_s=sim["settle_s"], ppr=max(pprs))
+        check_budget("simulation.settle_s" if sim["settle_s"] > sim["print_s"] else "simulation.print_s",
+                     steps=n, batch=2 * len(pprs), substeps=16, what=f"event-driven pulses at {max(pprs)} PPR")
     out["encoder_errors"] = ee
     return out
 
@@ -107,7 +117,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         sub = max(bl["substeps"], math.ceil(1.5 * sc.reference.speed_rad_s * bl["sample_period_s"]
                                             / (2 * math.pi / ppr - 2 * np.max(np.abs(eps)))) + 1)
         kw = dict(n_samples=n, settle_samples=settle, substeps=sub,
-                  min_speed_fraction=cfg["simulation"]["min_speed_fraction"])
+                  min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
+                  max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
         for label, extra in (("clean", {}),
                              ("slot errors", {"slot_errors_rad": eps,
                                               "timer_resolution_s": ee["timer_resolution_s"],
@@ -148,7 +159,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                               phase_rad=ee["eccentricity_phase_rad"], seed=ee["seed"])
             devs = {}
             for label, extra in (("clean", {}), ("slot errors", {"slot_errors_rad": eps})):
-                s = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=16, trace=False, **extra).summary
+                s = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=16, trace=False,
+                             min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
+                             max_speed_fraction=cfg["simulation"]["max_speed_fraction"], **extra).summary
                 devs[label] = float(s.deviation_rad)
                 frame.loc[len(frame)] = {"controller": "event-driven", "ppr": ppr, "case": label,
                                          "max_abs_slot_error_rad": float(np.max(np.abs(eps))) if extra else 0.0,

@@ -32,10 +32,7 @@ import math
 
 import numpy as np
 
-from .. import linear as lin
-from ..config import Checker, ConfigError, validate_scenario_spec
-from ..controllers import DiscreteTF, hc1, hc2
-from ..motor import MotorParams
+from ..config import FREQ_UNITS, Checker, ConfigError, validate_scenario_spec
 from ..output import atomic_write_text
 
 __all__ = ["DEFAULTS", "run", "validate"]
@@ -89,6 +86,8 @@ def _positive_list(chk: Checker, name: str, default: list[float]) -> list[float]
 
 
 def _build_controller(ctrl: dict):
+    from ..controllers import DiscreteTF, hc1, hc2
+
     conv = {k: ctrl[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
     if ctrl["type"] == "Hc1":
         return hc1(ctrl["kp"], ctrl["kd"], **conv)
@@ -107,9 +106,7 @@ def validate(config: dict) -> dict:
     for name in ("motor", "controller", "linear", "title"):
         top.raw(name)
     top.reject_unknown()
-    title = config.get("title")
-    if title is not None and not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
+    title = top.str("title", None)
 
     c = Checker(config.get("linear"), "linear")
     speeds = _positive_list(c, "speeds_rad_s", DEFAULTS["speeds_rad_s"])
@@ -119,7 +116,7 @@ def validate(config: dict) -> dict:
                                            DEFAULTS["sensitivity_speed_rad_s"], gt=0),
         "ppr": c.int("ppr", DEFAULTS["ppr"], ge=1, le=100_000),
         "load_Nm": c.float("load_Nm", DEFAULTS["load_Nm"]),
-        "freq_unit": c.str("freq_unit", DEFAULTS["freq_unit"], choices=lin.FREQ_UNITS),
+        "freq_unit": c.str("freq_unit", DEFAULTS["freq_unit"], choices=FREQ_UNITS),
         "probe_freq": c.float("probe_freq", DEFAULTS["probe_freq"], gt=0),
         "n_gains": c.int("n_gains", DEFAULTS["n_gains"], ge=10, le=100_000),
     }
@@ -151,16 +148,9 @@ def validate(config: dict) -> dict:
     ctrl = spec["controller"]
     if ctrl["type"] == "tf" and all(v == 0 for v in ctrl["num"]):
         raise ConfigError("controller.num", "all coefficients are zero: there is no controller to analyse")
-    try:
-        controller = _build_controller(ctrl)
-        for w in sorted(set(speeds) | {lcfg["sensitivity_speed_rad_s"]}):
-            lin.controller_coefficients(controller, w)
-    except ValueError as exc:
-        raise ConfigError("controller", str(exc).splitlines()[0]) from None
-    try:
-        MotorParams(**spec["motor"]).check()
-    except ValueError as exc:  # pragma: no cover - Checker already enforces the ranges
-        raise ConfigError("motor", str(exc).splitlines()[0]) from None
+    # The controller itself is built (and its coefficients checked at every speed) at the
+    # start of run(): that needs JAX, and validation answers without it. The checks above
+    # (causal, non-zero) are what could fail for a validated [controller] table.
     out = {"kind": "linear", "motor": spec["motor"], "controller": ctrl, "linear": lcfg}
     if title is not None:
         out["title"] = title
@@ -185,11 +175,20 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     """Run the linear analysis and write its tables, figures and claims through ``out``."""
     import pandas as pd
 
+    from .. import linear as lin
+    from ..controllers import hc1, hc2
+    from ..motor import MotorParams
+
     L = cfg["linear"]
     motor = MotorParams(**cfg["motor"])
     cc = cfg["controller"]
     conv = {k: cc[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
-    configured = _build_controller(cc)
+    try:
+        configured = _build_controller(cc)
+        for w in sorted(set(L["speeds_rad_s"]) | {L["sensitivity_speed_rad_s"]}):
+            lin.controller_coefficients(configured, w)
+    except ValueError as exc:  # before any analysis: the CLI prints it as a config error
+        raise ConfigError("controller", str(exc).splitlines()[0]) from None
     cname = f"configured: {_describe(cc)}"
     controllers = {"Hc1": hc1(**conv), "Hc2": hc2(**conv), cname: configured}
     ppr = L["ppr"]
@@ -351,6 +350,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
 
 
 def _claims(motor, c1, c2, *, n_freq: int) -> list[dict]:
+    from .. import linear as lin
+
     r1 = {w: lin.spectral_radius(motor, c1, w) for w in PAPER_SPEEDS_RAD_S}
     dense = np.linspace(200.0, 500.0, 61)
     r2 = np.array([lin.spectral_radius(motor, c2, w) for w in dense])

@@ -15,8 +15,14 @@ chunk, and writes::
 **Resume.** ``montecarlo.resume = true`` (on the command line ``--set
 montecarlo.resume=true``, or the environment variable ``EDCJAX_RESUME=1``) continues a
 killed sweep from its finished chunks; it refuses (one-line ConfigError) if the sweep's
-config hash differs from the one in ``DIR/chunks/manifest.json``. Without it the sweep
-starts afresh and removes earlier chunk files.
+config hash differs from the one in ``DIR/chunks/manifest.json``. Each chunk file found
+is verified against the integrity record written with it (id range, row count, sweep
+hash, SHA-256 of its rows); one that fails is recomputed, with one line on stderr saying
+which and why. Without resume the sweep starts afresh and removes earlier chunk files.
+
+**Null statistics.** An aggregate group without a valid scenario has ``n_valid = 0`` and
+null deviation quantiles and means: null in ``aggregates.parquet`` and ``summary.json``,
+an empty field in ``aggregates.csv``, ``null`` in ``aggregates.md`` and the report.
 
 **Re-run one scenario.** ``montecarlo.rerun_id = i`` runs only scenario ``i`` (for every
 controller) with its full trace: ``tables/rerun.csv``, ``traces/rerun_<id>_<controller>.csv``
@@ -33,7 +39,7 @@ import numpy as np
 from ..config import ConfigError, check_top_level
 from ..output import Output, atomic_write_bytes, atomic_write_text
 
-__all__ = ["resume_requested", "run", "validate"]
+__all__ = ["aggregate_values", "resume_requested", "run", "validate", "write_aggregates"]
 
 TOP_LEVEL = ("kind", "title", "montecarlo")
 RESUME_ENV = "EDCJAX_RESUME"
@@ -48,7 +54,7 @@ def validate(config: dict) -> dict:
 def validate_space(config: dict, top_level) -> tuple[str, dict]:
     """The shared part of the kinds built on a scenario space (montecarlo, tune, worstcase):
     top-level keys, the title, and the ``[montecarlo]`` table. Returns (title, space)."""
-    from .. import montecarlo as mc
+    from .. import montecarlo_config as mc  # no JAX: validation answers in milliseconds
 
     title = check_top_level(config, top_level)
     if "montecarlo" not in config:
@@ -69,6 +75,49 @@ def resume_requested(cfg: dict) -> bool:
     if env not in ("", "0", "false", "no", "1", "true", "yes"):
         raise ConfigError(RESUME_ENV, f"must be 1/true/yes or 0/false/no, got {env!r}")
     return bool(cfg["montecarlo"]["resume"]) or env in ("1", "true", "yes")
+
+
+def _null_md(frame):
+    """The frame for the Markdown table (and the report): NaN cells as the text ``null``."""
+    out = frame.copy()
+    for col in out.columns:
+        if out[col].dtype.kind == "f" and out[col].isna().any():
+            out[col] = [("null" if v != v else float(v)) for v in out[col]]
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if x == x else None  # NaN (no valid scenario): null in summary.json
+
+
+def write_aggregates(out: Output, agg, spec_deviation_rad: float) -> None:
+    """``tables/aggregates.{parquet,csv,md}`` and the report's table. A group without a
+    valid scenario has null statistics: null in Parquet, an empty CSV field, ``null`` in
+    Markdown."""
+    _parquet(out.root / "tables" / "aggregates.parquet", agg)
+    out.table(
+        "aggregates", _null_md(agg),
+        f"Per controller × speed bin: deviation quantiles over the VALID scenarios (status ok; "
+        f"stalled, over-speed and non-finite runs are left out, for every controller alike; "
+        f"null: no valid scenario in the group), pass rate = share of all scenarios that are "
+        f"valid and ≤ {spec_deviation_rad:g} rad, counts of valid and failed scenarios "
+        "and failures by status. Empty groups are dropped.",
+    )
+    # The CSV with empty fields for null (what CSV readers take for missing), not "null".
+    atomic_write_text(out.root / "tables" / "aggregates.csv", agg.to_csv(index=False))
+
+
+def aggregate_values(out: Output, agg) -> None:
+    """The per-controller headline numbers of summary.json (null: no valid scenario)."""
+    for _, row in agg[agg["speed_bin"] == "all"].iterrows():
+        name = row["controller"]
+        out.value(f"{name}.pass_rate", float(row["pass_rate"]))
+        out.value(f"{name}.deviation_max_rad", _finite_or_none(row["deviation_max_rad"]))
+        out.value(f"{name}.deviation_p99_rad", _finite_or_none(row["deviation_p99_rad"]))
+        out.value(f"{name}.n_valid", int(row["n_valid"]))
+        out.value(f"{name}.n_failed", int(row["n_failed"]))
+        for s in ("stalled", "nonfinite", "overspeed"):
+            out.value(f"{name}.n_{s}", int(row[f"n_{s}"]))
 
 
 def _parquet(path, frame) -> None:
@@ -216,7 +265,6 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
                        speed_bin_edges_rad_s=space.speed_bin_edges(), controllers=space.controllers)
     _parquet(out.root / "tables" / "scenarios.parquet", table)
     atomic_write_text(out.root / "tables" / "scenarios.csv", table.to_csv(index=False))
-    _parquet(out.root / "tables" / "aggregates.parquet", agg)
 
     n, settle = space.edc_window
     nb, settle_b = space.baseline_window
@@ -232,6 +280,9 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         f"the first {settle_b} settling. Plant = nominal motor perturbed; K_ff and the "
         "observer model use the nominal motor.\n"
     )
+    if res.chunks_rejected:
+        out.text("Resume: chunk files that failed their verification and were recomputed: "
+                 + "; ".join(f"chunk {k} {v}" for k, v in sorted(res.chunks_rejected.items())) + ".\n")
     if "encoder" in c:
         e = c["encoder"]
         ph = e["eccentricity_phase_rad"]
@@ -242,13 +293,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
             f"event-driven encoder {c['edc']['ppr']} PPR, baseline encoder {c['baseline']['ppr']} "
             "PPR. Realised per scenario: columns slot_error_rms_rad, baseline_slot_error_rms_rad.\n"
         )
-    out.table(
-        "aggregates", agg,
-        f"Per controller × speed bin: deviation quantiles over the VALID scenarios "
-        f"(+inf: no valid scenario in the group), pass rate = share of all scenarios that are "
-        f"valid and ≤ {c['spec_deviation_rad']:g} rad, counts of valid and failed scenarios "
-        "and failures by status. Empty groups are dropped.",
-    )
+    write_aggregates(out, agg, c["spec_deviation_rad"])
     worst_rows, traces = [], []
     for name in space.controllers:
         ids = mc.worst_ids(table, name, c["worst_k"])
@@ -300,17 +345,11 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         fig.tight_layout()
         out.figure("worst_traces", fig, "Position error of the worst valid scenario per controller "
                                         "(re-run by id with its full trace).")
-    everything = agg[agg["speed_bin"] == "all"]
-    for _, row in everything.iterrows():
-        name = row["controller"]
-        out.value(f"{name}.pass_rate", float(row["pass_rate"]))
-        out.value(f"{name}.deviation_max_rad", float(row["deviation_max_rad"]))
-        out.value(f"{name}.deviation_p99_rad", float(row["deviation_p99_rad"]))
-        out.value(f"{name}.n_valid", int(row["n_valid"]))
-        out.value(f"{name}.n_failed", int(row["n_failed"]))
+    aggregate_values(out, agg)
     out.value("n_scenarios", space.n_scenarios)
     out.value("sweep_hash", space.sweep_hash)
     out.value("chunks_computed", len(res.chunks_computed))
     out.value("chunks_reused", len(res.chunks_reused))
+    out.value("chunks_rejected", {str(k): v for k, v in res.chunks_rejected.items()})
     out.value("scenarios_per_s", res.scenarios_per_s)
     out.value("sweep_wall_s", res.wall_s)

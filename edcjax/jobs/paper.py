@@ -4,7 +4,9 @@
 kind (linear analysis, the side-by-side comparison, the CPU-load model, the delay sweep),
 given by path relative to paper.toml. Every section is validated before anything runs,
 then run into one output directory with its tables and figures prefixed by the section
-name. Finally ``tables/claims.csv`` puts each claim of the paper and the lecture beside the
+name; the files a section writes itself (a trace, Monte Carlo chunks and per-scenario
+tables) go under ``sections/NAME/``. A ``[limits]`` table applies to every section; a
+section's own ``[limits]`` to that section. Finally ``tables/claims.csv`` puts each claim of the paper and the lecture beside the
 value this run computed, with a verdict and the reason where they disagree.
 """
 
@@ -12,11 +14,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
+if TYPE_CHECKING:
+    import pandas as pd
 
-from ..config import Checker, ConfigError, load_toml
+from ..config import Checker, ConfigError, load_toml, set_limits, validate_limits
 from ..output import Output
 
 SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pwm", "encoder-errors",
@@ -24,11 +27,18 @@ SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pw
 
 
 class _SectionOutput:
-    """A view of the shared Output that prefixes names and keeps the section's values."""
+    """A view of the shared Output that prefixes names and keeps the section's values.
+
+    Tables and figures go to the shared ``tables/`` and ``figures/`` with the section name
+    as prefix; every file a section writes itself (a trace, Monte Carlo chunks, the
+    per-scenario table) goes under ``sections/NAME/``, so two sections of the same kind
+    never overwrite each other.
+    """
 
     def __init__(self, out: Output, prefix: str):
         self._out, self.prefix, self.values, self.tables = out, prefix, {}, {}
-        self.root = out.root
+        self.root = out.root / "sections" / prefix
+        (self.root / "tables").mkdir(parents=True, exist_ok=True)
 
     def text(self, markdown: str) -> None:
         self._out.text(markdown)
@@ -77,7 +87,14 @@ def validate(config: dict, *, source_path: str | None = None) -> dict:
         if kind not in SECTION_KINDS:
             raise ConfigError(c.key("config"), f"{path}: kind must be one of {list(SECTION_KINDS)}, got {kind!r}")
         try:
-            sub_cfg = job_module(kind).validate(sub)
+            # A section's own [limits] apply to it; otherwise the paper's (set by the CLI).
+            own = validate_limits(sub) if "limits" in sub else None
+            saved = set_limits(own) if own is not None else None
+            try:
+                sub_cfg = job_module(kind).validate(sub)
+            finally:
+                if saved is not None:
+                    set_limits(saved)
         except ConfigError as exc:
             raise ConfigError(c.key("config"), f"{path}: {exc}") from None
         out.append({"name": name, "kind": kind, "path": str(sub_path), "cfg": sub_cfg, "raw": sub})
@@ -96,7 +113,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         out.text(f"## {sec['name']} (`{sec['kind']}`, {Path(sec['path']).name})\n")
         view = _SectionOutput(out, sec["name"])
         job_module(sec["kind"]).run(sec["cfg"], view, fast=fast)
-        values[sec["kind"]] = dict(view.values, _tables=view.tables)
+        # The claims read the first section of each kind (a later one is extra material).
+        values.setdefault(sec["kind"], dict(view.values, _tables=view.tables))
     claims = claims_table(values)
     out.text("## Claims\n")
     out.table(
@@ -142,6 +160,8 @@ def _tuning_parameter_counts(tables) -> tuple[int | None, int | None]:
 
 def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
     """Build the claims table from the values the sections recorded (never typed in)."""
+    import pandas as pd
+
     rows = []
     lin = lambda k: _get(values, "linear", k)  # noqa: E731
     rho200, rho300 = lin("spectral_radius.Hc1.200rad_s"), lin("spectral_radius.Hc1.300rad_s")

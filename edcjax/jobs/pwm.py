@@ -60,9 +60,8 @@ def validate_common(config: dict, kind: str, extra_top: tuple[str, ...]) -> dict
     for key in TOP_LEVEL[1:] + extra_top:
         top.raw(key)
     top.reject_unknown()
-    title = config.get("title")
-    if title is not None and not isinstance(title, str):
-        raise ConfigError("title", f"must be a string, got {title!r}")
+    title = top.str("title", None)
+    top.int("seed", None, ge=0, le=2**32 - 1)
     cfg = copy.deepcopy(config)
     motor = cfg.get("motor")
     L = None
@@ -80,8 +79,14 @@ def validate_common(config: dict, kind: str, extra_top: tuple[str, ...]) -> dict
         "settle_s": s.float("settle_s", 1.0, ge=0),
         "print_s": s.float("print_s", 2.0, gt=0),
         "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
     }
     s.reject_unknown()
+    from .compare import baseline_budget
+
+    # One run per check here; the kinds multiply by their own run counts below.
+    baseline_budget(baseline, print_s=sim["print_s"], settle_s=sim["settle_s"], batch=1,
+                    substeps=baseline["substeps"])
     return {"kind": kind, "title": title, "spec": spec, "baseline": baseline,
             "simulation": sim, "inductance_H": L}
 
@@ -123,6 +128,16 @@ def validate(config: dict) -> dict:
             msg = str(exc)
             key = msg.split(" ", 1)[0]
             raise ConfigError(key, msg[len(key):].strip()) from None
+    from .compare import baseline_budget
+
+    # Work: each (mode, f_pwm, model) run, the switched model resolving every PWM period in
+    # a few segments per sample (about 4 f_pwm T_s sub-steps), the averaged one with
+    # T_s / (τ_e/4) sub-steps.
+    tau_e = out["inductance_H"] / out["spec"]["motor"]["resistance_ohm"]
+    sub = max(out["baseline"]["substeps"], math.ceil(Ts / (0.25 * tau_e)), 4 * max(freqs) * Ts)
+    baseline_budget(out["baseline"], print_s=out["simulation"]["print_s"],
+                    settle_s=out["simulation"]["settle_s"], batch=2 * len(modes) * len(freqs) + 1,
+                    substeps=sub, trace=False)
     out["pwm"] = {
         "supply_V": Vs, "modes": list(modes), "f_pwm_Hz": sorted(freqs), "switching": sw,
         "dead_time_s": dead, "knee_tolerance": p.float("knee_tolerance", 0.05, gt=0, lt=1),
@@ -212,6 +227,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     sc, n, settle = build_baseline(cfg)
     base_kw = dict(n_samples=n, settle_samples=settle, timer_resolution_s=bl["timer_resolution_s"],
                    trace=False, min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
+                   max_speed_fraction=cfg["simulation"]["max_speed_fraction"],
                    inductance_H=L)
     # The averaged runs need h below τ_e: sub-steps per sample.
     sub_avg = max(bl["substeps"], math.ceil(bl["sample_period_s"] / (0.25 * tau_e)))

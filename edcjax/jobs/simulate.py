@@ -7,32 +7,29 @@ and the common report layout.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
-from ..config import Checker, validate_scenario_spec, validate_simulation
+from ..config import check_top_level, validate_scenario_spec, validate_simulation
 from ..output import Output, atomic_write_text
-from ..scenario import Scenario
-from ..spatial import simulate
-from ..status import status_message
 
 TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
              "disturbance", "simulation")
 
 
 def validate(config: dict) -> dict:
-    top = Checker(config, "")
-    for key in TOP_LEVEL:
-        top.raw(key)
-    top.reject_unknown()
+    title = check_top_level(config, TOP_LEVEL)
     spec = validate_scenario_spec(config)
     spec["simulation"] = validate_simulation(config, spec)
-    spec["title"] = config.get("title", "")
+    spec["title"] = title
     return spec
 
 
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
+    import jax
+    import jax.numpy as jnp
+
     from .. import plots
+    from ..scenario import Scenario
+    from ..spatial import simulate
+    from ..status import status_message
 
     sim = cfg["simulation"]
     n_pulses, settle = sim["n_pulses"], sim["settle_pulses"]
@@ -48,6 +45,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         settle_pulses=settle,
         substeps=sim["substeps"],
         min_speed_fraction=sim["min_speed_fraction"],
+        max_speed_fraction=sim["max_speed_fraction"],
         delay_s=cfg["controller"]["delay_s"],
         realisation=cfg["controller"]["realisation"],
     )

@@ -48,7 +48,7 @@ DEFAULT_PARAMETERS = {"Hc2": ["kp", "kd"],
 
 
 def _parameters(c: Checker) -> dict:
-    from ..tuning import FAMILIES, NON_DIFFERENTIABLE
+    from ..parameters import FAMILIES, NON_DIFFERENTIABLE
 
     raw = c.raw("parameters", None)
     if raw is None:
@@ -101,6 +101,31 @@ def validate_objective(c: Checker) -> dict:
     return out
 
 
+GRADIENT_COST = 5.0
+"""A gradient costs about this many forward passes (4.0× measured for the discrete adjoint,
+6× for JAX's reverse mode; README, Benchmarks): the budget counts each step at it."""
+
+
+def _check_budget(space_cfg: dict, t: dict) -> None:
+    """Refuse a tuning run over the limits: each family's steps × n_train gradients, then
+    the held-out evaluation, on the event-driven window (the baseline's when tuned)."""
+    from ..config import check_budget
+    from ..montecarlo_config import windows
+
+    (n_edc, _), (n_base, _) = windows(space_cfg)
+    edc_fams = sum(f != "baseline" for f in t["parameters"])
+    for loop, n_steps, substeps, fams in (
+            ("event-driven", n_edc, space_cfg["edc"]["substeps"], edc_fams),
+            ("baseline", n_base, space_cfg["baseline"]["substeps"], int("baseline" in t["parameters"]))):
+        if not fams:
+            continue
+        per_family = (t["steps"] + 1) * t["n_train"] * GRADIENT_COST + 2 * t["n_heldout"]
+        key = "tuning.steps" if t["steps"] * t["n_train"] > 40 * 16 * 10 else "montecarlo.simulation.print_s"
+        check_budget(key, steps=n_steps, batch=fams * per_family, substeps=substeps,
+                     what=f"{loop} updates per scenario; batch = families x (steps x n_train "
+                          f"gradients at {GRADIENT_COST:g} passes + held-out)")
+
+
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
 
@@ -124,6 +149,7 @@ def validate(config: dict) -> dict:
     if need > space_cfg["n_scenarios"]:
         raise ConfigError("tuning.n_heldout", f"n_train + n_heldout = {need} exceeds "
                                               f"montecarlo.n_scenarios = {space_cfg['n_scenarios']}")
+    _check_budget(space_cfg, t)
     return {"kind": "tune", "title": title, "montecarlo": space_cfg, "tuning": t}
 
 
@@ -164,7 +190,8 @@ def _objective(space, ocfg, family):
     kw["rho_max"] = rho
     return Objective(n_updates=n, settle_updates=s, substeps=sub,
                      stability_speeds_rad_s=tuple(ocfg["stability_speeds_rad_s"]),
-                     min_speed_fraction=space.config["simulation"]["min_speed_fraction"], **kw)
+                     min_speed_fraction=space.config["simulation"]["min_speed_fraction"],
+                     max_speed_fraction=space.config["simulation"]["max_speed_fraction"], **kw)
 
 
 def _rho_row(family, ctrl, motor, speeds):

@@ -33,7 +33,7 @@ SEARCHABLE = ("amplitude_Nm", "phase_rad", "motor", "load_Nm")
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    from ..tuning import NON_DIFFERENTIABLE
+    from ..parameters import NON_DIFFERENTIABLE
 
     title, space_cfg = validate_space(config, TOP_LEVEL)
     c = Checker(config.get("worstcase"), "worstcase")
@@ -60,6 +60,16 @@ def validate(config: dict) -> dict:
     if w["n_mc"] > space_cfg["n_scenarios"]:
         raise ConfigError("worstcase.n_mc", f"{w['n_mc']} exceeds montecarlo.n_scenarios = "
                                             f"{space_cfg['n_scenarios']}")
+    from ..config import check_budget
+    from ..montecarlo_config import windows
+    from .tune import GRADIENT_COST
+
+    (n_edc, _), _ = windows(space_cfg)
+    ascent = w["k"] * (w["steps"] + 1) * GRADIENT_COST
+    key = "worstcase.steps" if ascent > w["n_mc"] and w["steps"] > 30 else (
+        "worstcase.n_mc" if w["n_mc"] > ascent else "worstcase.k")
+    check_budget(key, steps=n_edc, batch=w["n_mc"] + ascent, substeps=space_cfg["edc"]["substeps"],
+                 what="event-driven pulses; batch = n_mc + k x steps gradients")
     return {"kind": "worstcase", "title": title, "montecarlo": space_cfg, "worstcase": w}
 
 
@@ -98,7 +108,9 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     sim = spec["simulation"]
     rerun = float(simulate(Scenario.from_spec(spec), n_pulses=sim["n_pulses"],
                            settle_pulses=sim["settle_pulses"], substeps=sim["substeps"],
-                           min_speed_fraction=sim["min_speed_fraction"], trace=False).summary.deviation_rad)
+                           min_speed_fraction=sim["min_speed_fraction"],
+                           max_speed_fraction=sim["max_speed_fraction"],
+                           trace=False).summary.deviation_rad)
     gain = res.worst_deviation_rad / res.mc_max_deviation_rad
     out.text(
         f"Monte Carlo: {res.n_mc_simulations} scenarios, maximum deviation "
