@@ -149,7 +149,7 @@ def manifest(config: dict, *, kind: str, wall_s: float | None = None, seed: int 
     import importlib.metadata as md
 
     versions = {}
-    for pkg in ("edcjax", "jax", "jaxlib", "numpy", "scipy", "diffrax", "equinox", "optax",
+    for pkg in ("edcjax", "jax", "jaxlib", "numpy", "scipy", "equinox", "optax",
                 "control", "pandas", "matplotlib"):
         try:
             versions[pkg] = md.version(pkg)
