@@ -26,7 +26,10 @@ a sine at 8.0e-3 rad⁻¹, quintic sheet edges at 80 pages/min, ±20 % inertia; 
   own child process (``--worker``), which prints one JSON line;
 - ``jax.grad`` of a smooth loss with respect to the H_c2 gains (kp, kd) through 1,000
   scenarios against the forward pass of the same function;
-- scaling of time and peak memory against N and against n_pulses (log–log plot).
+- scaling of time and peak memory against N and against n_pulses (log–log plot);
+- compile time against the RK4 sub-step count S (4 … 1,000) of the EDC loop, its
+  ``jax.grad`` and the time-driven loop (``jax.jit(f).lower(...).compile()``, one process
+  per S, ``jax.clear_caches()`` between the programs).
 
 It writes ``bench.json`` (everything, plus machine facts), ``bench.md`` (tables and the
 targets, evaluated from the measured numbers) and ``scaling.png`` into ``--out``.
@@ -68,6 +71,12 @@ ACCURACY_TARGET_RAD = 1e-6
 IMPLS = ("jax", "baseline", "numpy", "numba", "scipy")
 DTYPES = ("float64", "float32")
 
+#: the compile-time figure: sub-step counts, and the programs compiled at each
+COMPILE_SUBSTEPS = (4, 6, 16, 64, 256, 1000)
+COMPILE_PROGRAMS = ("edc", "edc_grad", "baseline")
+COMPILE_TARGET_S = 5.0
+COMPILE_N = 8  # scenarios: the compile time hardly depends on N
+
 MODES = {
     "default": {
         "n_list": [1, 100, 10_000, 100_000],
@@ -81,6 +90,7 @@ MODES = {
         "ref_sample": 8, "ref_pool": 10_000, "ref_repeats": 3, "baseline_ref_sample": 2,
         "grad_n": 1_000, "repeats": 3, "min_time_s": 0.5, "numba_dtypes": list(DTYPES),
         "baseline_dtypes": list(DTYPES),
+        "compile_substeps": list(COMPILE_SUBSTEPS), "compile_programs": list(COMPILE_PROGRAMS),
     },
     "quick": {
         "n_list": [1, 100, 1_000],
@@ -94,6 +104,7 @@ MODES = {
         "ref_sample": 4, "ref_pool": 1_000, "ref_repeats": 3, "baseline_ref_sample": 1,
         "grad_n": 1_000, "repeats": 3, "min_time_s": 0.3, "numba_dtypes": list(DTYPES),
         "baseline_dtypes": list(DTYPES),
+        "compile_substeps": list(COMPILE_SUBSTEPS), "compile_programs": list(COMPILE_PROGRAMS),
     },
     "smoke": {  # the tests: every kind of measurement once, tiny
         "n_list": [8],
@@ -109,6 +120,7 @@ MODES = {
         "repeats": 3, "min_time_s": 0.0, "numba_dtypes": ["float64"],
         "baseline_dtypes": ["float64"],
         "numba_n": [],  # numba compiles per process (~7 s): only its accuracy worker runs
+        "compile_substeps": [64], "compile_programs": list(COMPILE_PROGRAMS),
     },
 }
 
@@ -125,6 +137,12 @@ TARGETS = {
                           "grad_over_forward", "<=", 4.0, "×"),
     "compile": ("compile (first call − steady run) ≤ 5 s",
                 "compile_s", "<=", 5.0, "s"),
+}
+#: evaluated only when the suite ran the compile sweep (``compile_vs_substeps`` in bench.json)
+SWEEP_TARGETS = {
+    "compile_vs_substeps": ((f"compile ≤ {COMPILE_TARGET_S:g} s for S ≤ 1000 (EDC loop, "
+                             "trace + lower + XLA compile)"),
+                            "compile_substeps_max_s", "<=", COMPILE_TARGET_S, "s"),
 }
 
 
@@ -144,7 +162,10 @@ def evaluate_targets(headline: dict) -> list[dict]:
     configuration (``accuracy_position_rad``) to be ≤ 1e-6 rad.
     """
     rows = []
-    for tid, (text, key, cmp, thr, unit) in TARGETS.items():
+    targets = dict(TARGETS)
+    targets.update({tid: spec for tid, spec in SWEEP_TARGETS.items()
+                    if spec[1] in headline or f"{spec[1]}_note" in headline})
+    for tid, (text, key, cmp, thr, unit) in targets.items():
         value = headline.get(key)
         note = ""
         if not _finite(value):
@@ -162,7 +183,9 @@ def evaluate_targets(headline: dict) -> list[dict]:
                 if met is not None:
                     met = bool(met and acc <= ACCURACY_TARGET_RAD)
         where = {"grad_over_forward": "grad_n"}.get(tid, "headline_n")
-        if tid != "compile" and headline.get(where) is not None:
+        if tid == "compile_vs_substeps" and headline.get("compile_substeps_note_S"):
+            note = (note + "; " if note else "") + headline["compile_substeps_note_S"]
+        elif not tid.startswith("compile") and headline.get(where) is not None:
             note = (note + "; " if note else "") + f"N = {headline[where]:,}"
         rows.append({"id": tid, "target": text, "quantity": key, "comparison": cmp,
                      "threshold": thr, "unit": unit, "value": value, "met": met, "note": note})
@@ -232,7 +255,37 @@ def headline_numbers(results: dict) -> dict:
     comp = [r["compile_s"] for r in _runs(results, impl="jax", **main) if _finite(r.get("compile_s"))]
     if comp:
         h["compile_s"] = max(comp)
+    if "compile_vs_substeps" in results:
+        rows = compile_table(results)
+        edc = [(r["substeps"], r["edc_s"]) for r in rows
+               if r["substeps"] <= 1000 and _finite(r["edc_s"])]
+        if edc:
+            S_max, t_max = max(edc, key=lambda x: x[1])
+            h["compile_substeps_max_s"] = t_max
+            h["compile_substeps_note_S"] = (f"worst S = {S_max} of "
+                                            f"{', '.join(str(r['substeps']) for r in rows)}")
+        else:
+            h["compile_substeps_max_s_note"] = "compile sweep not measured"
     return h
+
+
+def compile_table(results: dict) -> list[dict]:
+    """One row per sub-step count of the compile sweep: seconds (trace + lower + XLA
+    compile, wall) and CPU seconds per program, sorted by S."""
+    rows = []
+    for rec in results.get("compile_vs_substeps") or []:
+        if not rec.get("ok"):
+            rows.append({"substeps": rec.get("substeps"), "ok": False, "error": rec.get("error"),
+                         **{f"{p}_s": None for p in COMPILE_PROGRAMS}})
+            continue
+        row = {"substeps": rec["substeps"], "ok": True, "form": rec.get("form"),
+               "loadavg_start": rec.get("loadavg_start"), "loadavg_end": rec.get("loadavg_end")}
+        for p in COMPILE_PROGRAMS:
+            m = (rec.get("programs") or {}).get(p) or {}
+            row[f"{p}_s"] = m.get("total_s")
+            row[f"{p}_cpu_s"] = m.get("cpu_s")
+        rows.append(row)
+    return sorted(rows, key=lambda r: r["substeps"] if r["substeps"] is not None else -1)
 
 
 def derived_tables(results: dict) -> dict:
@@ -400,6 +453,28 @@ def render_markdown(results: dict) -> str:
              _f(r["compile_s"]), _f(r["steady_s"])] for r in d["rates"]
             if r["impl"] in ("jax", "baseline", "numba")]
     L.append(_table(["impl", "loop", "dtype", "N", "first call s", "compile s", "steady s"], rows))
+    crow = compile_table(results)
+    if crow:
+        unroll = next((r.get("substep_unroll") for r in results.get("compile_vs_substeps", [])
+                       if r.get("ok")), None)
+        L += ["", "### Compile time against sub-steps", "",
+              f"`jax.jit(f).lower(...).compile()` (trace + lowering + XLA), wall seconds (CPU "
+              f"seconds in parentheses), N = {COMPILE_N}, {s['n_pulses']} pulses, one process per "
+              f"S, `jax.clear_caches()` between the programs: the EDC loop (`simulate`), "
+              f"`jax.grad` of the tuning loss through it (`adjoint='discrete'`) and the "
+              f"time-driven loop with S sub-steps per sample. Up to S = {unroll} the RK4 stages "
+              "are unrolled into the pulse body, above it each pulse loops over its sub-steps "
+              "(`edcjax.adjoint.SUBSTEP_UNROLL`). The target row is the EDC loop's worst S.", ""]
+        rows = []
+        for r in crow:
+            if not r["ok"]:
+                rows.append([r["substeps"], "—", "failed", "", "", (r.get("error") or "")[:80]])
+                continue
+            rows.append([r["substeps"], r.get("form") or "—"]
+                        + [f"{_f(r[f'{p}_s'])} ({_f(r[f'{p}_cpu_s'])})" for p in COMPILE_PROGRAMS]
+                        + [f"{_f(r.get('loadavg_start'), '{:.1f}')}→{_f(r.get('loadavg_end'), '{:.1f}')}"])
+        L.append(_table(["S", "pulse body", "EDC loop s", "jax.grad s", "time-driven s", "load"],
+                        rows))
 
     L += ["", "## Peak memory", "",
           "ru_maxrss of the child process of each configuration (interpreter, imports, inputs, "
@@ -998,8 +1073,71 @@ def worker_grad(cfg):
             "loadavg_start": load0, "loadavg_end": _loadavg()}
 
 
+def worker_compile(cfg):
+    """Compile time at one sub-step count S: ``jax.jit(f).lower(args).compile()`` for the EDC
+    loop (``simulate``, trace=False), ``jax.grad`` of the tuning loss through it
+    (``adjoint="discrete"``, trace=True) and the time-driven loop (``simulate_timedriven``,
+    S sub-steps per sample), each after ``jax.clear_caches()``; wall and CPU seconds of the
+    trace + lowering and of XLA's compilation. Nothing is run."""
+    jax = _setup_worker()
+    import jax.numpy as jnp
+    from bench_core import batch_from_specs, random_specs
+
+    from edcjax import simulate
+    from edcjax.adjoint import SUBSTEP_UNROLL
+    from edcjax.controllers import hc2
+    from edcjax.sharding import shard_batch
+    from edcjax.timedriven import simulate_timedriven
+    from edcjax.tuning import soft_peak, with_controller
+
+    S, n, P = int(cfg["substeps"]), int(cfg["n"]), int(cfg["n_pulses"])
+    settle = P // 6
+    batch, _ = shard_batch(batch_from_specs(random_specs(n, cfg["seed"], P, S)), n)
+    base = hc2()
+
+    def edc(b):
+        return simulate(b, n_pulses=P, settle_pulses=settle, substeps=S, trace=False).summary
+
+    def loss(theta, b):
+        ctrl = base.__class__(kp=theta[0], kd=theta[1], gain_exponent=base.gain_exponent,
+                              kd_exponent=base.kd_exponent)
+        res = simulate(with_controller(b, ctrl), n_pulses=P, settle_pulses=settle, substeps=S,
+                       trace=True, adjoint="discrete")
+        e = res.trace.position_error_rad[:, settle:]
+        return jnp.mean(soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=8.0))
+
+    n_s, settle_s = _baseline_window(P)
+    bl, _ = shard_batch(_baseline_batch(batch_from_specs(random_specs(n, cfg["seed"], P, S))), n)
+
+    def baseline(sc):
+        return simulate_timedriven(sc, n_samples=n_s, settle_samples=settle_s, substeps=S,
+                                   trace=False).summary
+
+    theta = jnp.asarray([float(base.kp), float(base.kd)], jnp.float64)
+    programs = {"edc": (edc, (batch,)), "edc_grad": (jax.grad(loss), (theta, batch)),
+                "baseline": (baseline, (bl,))}
+    jax.jit(lambda x: x + 1.0).lower(1.0).compile()  # the backend is up before timing
+    out = {"substeps": S, "n": n, "n_pulses": P, "substep_unroll": SUBSTEP_UNROLL,
+           "form": "unrolled" if S <= SUBSTEP_UNROLL else "looped", "programs": {},
+           "loadavg_start": _loadavg()}
+    for name in cfg.get("compile_programs", COMPILE_PROGRAMS):
+        fn, args = programs[name]
+        jax.clear_caches()
+        t0, c0 = time.perf_counter(), time.process_time()
+        lowered = jax.jit(fn).lower(*args)
+        t1 = time.perf_counter()
+        lowered.compile()
+        t2, c2 = time.perf_counter(), time.process_time()
+        out["programs"][name] = {"trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
+                                 "total_s": t2 - t0, "cpu_s": c2 - c0}
+    out["loadavg_end"] = _loadavg()
+    out["peak_rss_MiB"] = _rss_MiB()
+    return out
+
+
 WORKERS = {"facts": worker_facts, "edc": worker_timing, "baseline": worker_timing,
-           "scipy": worker_scipy, "accuracy": worker_accuracy, "grad": worker_grad}
+           "scipy": worker_scipy, "accuracy": worker_accuracy, "grad": worker_grad,
+           "compile": worker_compile}
 
 
 def run_worker(cfg: dict) -> int:
@@ -1225,6 +1363,10 @@ def main(argv=None) -> int:
                      "substeps": mc.get("grad_substeps") or S, "repeats": mc["repeats"],
                      "jacfwd": mode != "smoke",
                      "min_time_s": mc["min_time_s"]})
+    if "jax" in impls:
+        for s_ in mc.get("compile_substeps", []):
+            plan.append({"task": "compile", "seed": seed, "n": COMPILE_N, "n_pulses": P,
+                         "substeps": int(s_), "compile_programs": mc["compile_programs"]})
     if args.jobs > 1:  # the long ones first, so that they do not run alone at the end
         plan.sort(key=lambda c: (c["task"] != "grad", c.get("impl") != "numba"))
     if "baseline" in impls and not accelerator and mode == "default":
@@ -1236,6 +1378,11 @@ def main(argv=None) -> int:
         rec = _spawn(cfg, env, args.timeout)
         rec.update({k_: v for k_, v in cfg.items() if k_ not in ("traces_path",)})
         rec["label"] = _label(cfg)
+        if rec.get("ok") and rec["task"] == "compile":
+            log(f"[{i + 1}/{len(plan)}] {rec['label']}: compile "
+                + ", ".join(f"{k} {v['total_s']:.2f} s" for k, v in rec["programs"].items())
+                + f" ({rec.get('process_wall_s', 0):.1f} s)")
+            return rec
         status = (f"{rec.get('steady_s', float('nan')):.4g} s steady, "
                   f"{rec.get('steps_per_s', float('nan')):.3g} steps/s, "
                   f"{rec.get('peak_rss_MiB', float('nan')):.0f} MiB"
@@ -1250,9 +1397,11 @@ def main(argv=None) -> int:
     else:
         recs = [one(x) for x in enumerate(plan)]
 
-    runs, grad = [], None
+    runs, grad, compiles = [], None, []
     for rec in recs:
-        if rec["task"] == "accuracy":
+        if rec["task"] == "compile":
+            compiles.append(rec)
+        elif rec["task"] == "accuracy":
             if rec.get("ok"):
                 for key, v in rec.items():
                     if isinstance(v, dict):
@@ -1306,6 +1455,9 @@ def main(argv=None) -> int:
         "notes": notes,
         "notes_by_key": notes_by_key,
     }
+    if "jax" in impls and mc.get("compile_substeps"):
+        results["compile_vs_substeps"] = compiles
+        results["suite"]["compile_substeps"] = mc["compile_substeps"]
     results["derived"] = derived_tables(results)
     results["headline"] = headline_numbers(results)
     results["targets"] = evaluate_targets(results["headline"])

@@ -30,6 +30,12 @@ and weights e = h/6 · (1, 2, 2, 1): given the output cotangents (W̄', T̄'),
 and the parameters collect ḡ = Σ k̄_j,w i_j, d̄_j = −k̄_j,w i_j, c̄ = −Σ k̄_j,w,
 ω̄_r = −Σ ī_j i_j² [·], floor̄ = −Σ ī_j i_j² [not ·], and h̄/6 from the weights and steps.
 ``tests/test_adjoint.py`` checks it against JAX's own reverse mode.
+
+**The looped form.** Above :data:`SUBSTEP_UNROLL` sub-steps the unrolled chain makes the
+program, and XLA's compile time, grow with S; :func:`rk4_pulse_loop` runs the same chain one
+sub-step per iteration of an inner ``jax.lax.scan`` (:func:`rk4_substep`, τ carried), and
+its discrete adjoint is this adjoint with S = 1 per iteration
+(:func:`rk4_substep_adjoint`), transposed around the scan by JAX.
 """
 
 from __future__ import annotations
@@ -47,12 +53,13 @@ ADJOINTS = ("checkpoint", "discrete")
 #: The largest sub-step count whose RK4 stages are unrolled into the pulse body
 #: (:func:`rk4_pulse`); above it a pulse is an inner ``jax.lax.scan`` over sub-steps
 #: (:func:`rk4_pulse_loop`), so the program, and the compile time, no longer grow with S.
-#: Measured (2-core CPU, N = 4,096, 600 pulses): the looped pulse runs within 10 % of the
-#: unrolled one from S = 4 up (S = 8, 12: equal within the noise), while unrolling adds
-#: about 0.6 s of compile time per sub-step to the forward pass and 1.2–1.5 s to
-#: ``jax.grad`` (S = 8: 4.6 s and 9–14 s of CPU time, against 2.5 s and 5 s looped).
-#: 6 keeps the defaults (S = 4 in ``simulate``, 6 in the benchmarks) on the unrolled
-#: programs, unchanged.
+#: Measured (2-core CPU, N = 4,096, 600 pulses, interleaved): the looped pulse runs 10 %
+#: below the unrolled one at S = 6, 7 % at S = 8 and 5 % at S = 16, while unrolling costs
+#: compile time: 3.0 s at S = 6, 3.4 s at 8, 5.4 s at 16 and 21 s at 64 for the forward
+#: pass, against 1.6–1.7 s looped at any S (``jax.grad``: 5.7 s at S = 6, 6.3 s at 8,
+#: against 3.5–3.9 s). 6 keeps the defaults (S = 4 in ``simulate``, 6 in the benchmarks)
+#: on the unrolled programs, unchanged. The delayed split step (``simulate(delay_s > 0)``)
+#: loops at any S: unrolled it compiled in 14 s at S = 4 and ran at half the looped rate.
 SUBSTEP_UNROLL = 6
 
 
@@ -177,7 +184,6 @@ def _bwd(res, cts):
 
 
 rk4_pulse_adjoint.defvjp(_fwd, _bwd)
-
 
 
 # --- the looped form: one sub-step per iteration of an inner scan --------------------------

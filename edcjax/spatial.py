@@ -27,6 +27,15 @@ pulse by pulse (``jax.checkpoint``) instead of storing every stage. With
 stages (:func:`edcjax.adjoint.rk4_pulse_adjoint`): 3.75× the forward pass for
 ``jax.grad`` instead of 5.9× (suite medians), but no forward mode.
 
+**Sub-steps: unrolled, then looped.** Up to :data:`~edcjax.adjoint.SUBSTEP_UNROLL` (6)
+sub-steps the RK4 stages are unrolled into the pulse body, as above. Unrolled, the program
+grows with S and XLA's compile time with it (S = 202: 107 s), so above the threshold each
+pulse is an inner ``jax.lax.scan`` over its sub-steps (:func:`edcjax.adjoint.rk4_pulse_loop`,
+the discrete adjoint per sub-step) with d(θ) evaluated inside it: sinusoid phasors rotated
+by ν h/2 per stage, sheets at the stage angle, nothing of size S stored (the slot-error
+path keeps only each pulse's true start angle). Compile time then stays at 2–3 s for any S
+(benchmarks/suite.py). The delayed split step loops at any S.
+
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal:
 ``STALLED``), rises above ``max_speed_fraction · ω_r`` (a runaway: ``OVERSPEED``; checked
 at every pulse, as the time-driven baseline checks at every sample) or the state turns
@@ -197,7 +206,12 @@ def _simulate_one(
     # Up to SUBSTEP_UNROLL sub-steps the RK4 stages are unrolled into the pulse body (the
     # fastest form); beyond it each pulse is an inner scan over sub-steps with d(θ) evaluated
     # inside it, so the program's size and compile time do not grow with S (edcjax.adjoint).
-    looped = S > (SUBSTEP_UNROLL if substep_unroll is None else substep_unroll)
+    if substep_unroll is None:
+        # The delayed split step evaluates d(θ) at state-dependent angles in the time-domain
+        # part: unrolled, it compiled slowest (S = 4: 14 s, S = 6: 28 s) and ran at half the
+        # looped rate (S = 4, N = 4,096), so it loops at any S.
+        substep_unroll = 0 if delay_s is not None else SUBSTEP_UNROLL
+    looped = S > substep_unroll
     dth = 2.0 * math.pi / sc.ppr
     h = dth / S
     m = sc.motor
@@ -374,7 +388,8 @@ def _simulate_one(
         return phasors, d_next
 
     # The looped streamed path carries the sinusoid phasors at the pulse start.
-    carry_phasors = looped and not slots and delay_s is None and type(sc.disturbance) is Disturbance
+    carry_phasors = (looped and not slots and delay_s is None
+                     and type(sc.disturbance) is Disturbance)
     if carry_phasors:
         d_state0, rot_half = sine_phasors(zero, half)
         rot_pulse = sine_phasors(zero, jnp.asarray(dth, dtype))[1]
@@ -507,7 +522,8 @@ def _simulate_one(
         elif delay is None and looped:
             theta0 = (pulse - 1).astype(dtype) * jnp.asarray(dth, dtype)
             if carry_phasors:
-                dt_new, dw_new, cur_new = integ(dt, dw, u, stages_at(theta0, half, d_state, rot_half))
+                stages = stages_at(theta0, half, d_state, rot_half)
+                dt_new, dw_new, cur_new = integ(dt, dw, u, stages)
                 d_state = rotate(d_state, rot_pulse)
             else:
                 dt_new, dw_new, cur_new = integ(dt, dw, u, stages_at(theta0, half))
@@ -688,10 +704,10 @@ def simulate(
         n_pulses: number of pulse intervals to simulate (pulses 1 … n).
         settle_pulses: pulses excluded from the summary statistics (start-up/settling).
         substeps: RK4 sub-steps per pulse distance. Up to
-            :data:`~edcjax.adjoint.SUBSTEP_UNROLL` they are unrolled into the pulse body;
-            above, each pulse loops over them (bounded compile time, the same values to
-            rounding). ``_substep_unroll`` (private, for tests and benchmarks) moves that
-            threshold.
+            :data:`~edcjax.adjoint.SUBSTEP_UNROLL` (6) they are unrolled into the pulse
+            body; above (with ``delay_s``: always), each pulse loops over them, so the
+            compile time does not grow with S; the values are the same to rounding.
+            ``_substep_unroll`` (private, for tests and benchmarks) sets that threshold.
         trace: keep the per-pulse trace (set False for large batches: summaries only).
         min_speed_fraction: stall threshold as a fraction of ω_r.
         max_speed_fraction: over-speed threshold as a multiple of ω_r (> 1): a scenario

@@ -75,10 +75,10 @@ class _GridOnly(eqx.Module):
         return self.inner.torque_on_grid_Nm(start, offsets)
 
 
-@pytest.mark.parametrize("path", ["stream", "grid", "slots", "delay"])
-def test_discrete_adjoint_equals_jax_reverse_mode_for_every_leaf(path):
+def _path_loss(path, kw):
+    """(parameters, loss(parameters, adjoint)) for one path of the spatial loop."""
     batch = _batch()
-    kw = {}
+    kw = dict(kw)
     if path == "grid":
         batch = eqx.tree_at(lambda s: s.disturbance, batch, _GridOnly(batch.disturbance))
     if path == "slots":
@@ -95,10 +95,35 @@ def test_discrete_adjoint_equals_jax_reverse_mode_for_every_leaf(path):
             return full(eqx.tree_at(lambda s: (s.motor, s.controller, s.disturbance,
                                                s.initial_speed_rad_s), whole, p), adjoint)
         batch = (whole.motor, whole.controller, whole.disturbance, whole.initial_speed_rad_s)
+    return batch, loss
+
+
+@pytest.mark.parametrize("path", ["stream", "grid", "slots", "delay"])
+def test_discrete_adjoint_equals_jax_reverse_mode_for_every_leaf(path):
+    batch, loss = _path_loss(path, {})
     v1, g1 = jax.value_and_grad(loss)(batch, "checkpoint")
     v2, g2 = jax.value_and_grad(loss)(batch, "discrete")
     assert float(v1) == float(v2)  # the forward values are the same computation
     _assert_same_gradients(g1, g2)
+
+
+@pytest.mark.parametrize("path", ["stream", "grid", "slots", "delay"])
+def test_discrete_adjoint_on_the_looped_substeps(path):
+    """Above SUBSTEP_UNROLL sub-steps (the delay path: always) a pulse is an inner scan
+    (edcjax.adjoint.rk4_pulse_loop) whose iterations carry the hand-written adjoint of one
+    sub-step. Both forms are forced here at S = 3 (``_substep_unroll``): the looped discrete
+    gradient equals JAX's reverse mode through the unrolled pulse, leaf for leaf; for the
+    stream path also JAX's reverse mode through the loop."""
+    batch, loss_unrolled = _path_loss(path, {"_substep_unroll": 64})
+    _, loss_looped = _path_loss(path, {"_substep_unroll": 0})
+    v1, g1 = jax.value_and_grad(loss_unrolled)(batch, "checkpoint")
+    v2, g2 = jax.value_and_grad(loss_looped)(batch, "discrete")
+    np.testing.assert_allclose(float(v2), float(v1), rtol=1e-12)
+    _assert_same_gradients(g1, g2)
+    if path == "stream":
+        v3, g3 = jax.value_and_grad(loss_looped)(batch, "checkpoint")
+        assert float(v3) == float(v2)
+        _assert_same_gradients(g1, g3)
 
 
 def test_pulse_map_vjp_with_the_speed_floor_active():

@@ -86,21 +86,21 @@ def _assert_same(r1, r2, rtol=RTOL):
     np.testing.assert_array_equal(np.asarray(r1.summary.status), np.asarray(r2.summary.status))
 
 
-@pytest.mark.parametrize("path", list(PATHS))
-@pytest.mark.parametrize("S", [SUBSTEP_UNROLL, SUBSTEP_UNROLL + 1])
+# The delay path loops at any S (simulate): S = 3 keeps its unrolled compile short.
+CASES = [(path, 3 if path == "delay" else SUBSTEP_UNROLL + 1) for path in PATHS] + [
+    ("stream", SUBSTEP_UNROLL), ("slots", SUBSTEP_UNROLL)]
+
+
+@pytest.mark.parametrize(("path", "S"), CASES)
 def test_looped_equals_unrolled_to_rounding(path, S):
-    """At the threshold (unrolled by default, looped by force) and just above it (looped by
-    default, unrolled by force)."""
+    """Just above the threshold (looped by default, unrolled by force) on every path, and at
+    it (unrolled by default, looped by force); the delay path is looped at any S."""
     batch = _scenario(path)
     kw = dict(n_pulses=P, settle_pulses=20, substeps=S, **PATHS[path])
-    unrolled = simulate(batch, _substep_unroll=S, **kw)
-    looped = simulate(batch, _substep_unroll=S - 1, **kw)
     default = simulate(batch, **kw)
-    _assert_same(unrolled, looped)
-    same_as = unrolled if S <= SUBSTEP_UNROLL else looped
-    for name in ("t_s", "position_error_rad"):  # the default is one of the two, bit for bit
-        np.testing.assert_array_equal(np.asarray(getattr(default.trace, name)),
-                                      np.asarray(getattr(same_as.trace, name)))
+    looped_by_default = S > SUBSTEP_UNROLL or path == "delay"
+    forced = simulate(batch, _substep_unroll=S if looped_by_default else 0, **kw)
+    _assert_same(default, forced)
 
 
 def test_looped_float32_path():
@@ -115,11 +115,11 @@ def test_looped_float32_path():
     scale = float(jnp.max(jnp.abs(ref)))
     err = [float(jnp.max(jnp.abs(r.astype(jnp.float64) - ref))) / scale for r in r32]
     assert err[1] <= max(4.0 * err[0], 1e-5), err
-    assert float(jnp.max(jnp.abs(r32[0] - r32[1]))) <= 1e-4 * scale
+    assert float(jnp.max(jnp.abs(r32[0] - r32[1]))) <= 2e-5 * scale  # measured 8e-7
 
 
 def test_large_substep_counts_run_and_converge():
-    """S = 1,000 (looped) agrees with S = 64 to RK4 accuracy; nothing is unrolled."""
+    """S = 1,000 (looped) agrees with S = 64 to RK4 accuracy (measured 3e-11)."""
     batch = _batch(n=2)
     kw = dict(n_pulses=60, settle_pulses=10, trace=True)
     a = simulate(batch, substeps=64, **kw).trace.position_error_rad
@@ -145,16 +145,16 @@ def _n_eqns(jaxpr) -> int:
 def test_program_size_does_not_grow_with_substeps(path):
     batch = _scenario(path)
 
-    def size(S, grad=False):
+    def size(S, grad=False, unroll=None):
         def f(inertia):
             b = eqx.tree_at(lambda s: s.motor.inertia_kgm2, batch, inertia)
             res = simulate(b, n_pulses=50, substeps=S, adjoint="discrete" if grad else "checkpoint",
-                           **PATHS[path])
+                           _substep_unroll=unroll, **PATHS[path])
             return jnp.sum(res.trace.position_error_rad ** 2)
         return _n_eqns(jax.make_jaxpr(jax.grad(f) if grad else f)(batch.motor.inertia_kgm2).jaxpr)
 
     assert size(SUBSTEP_UNROLL + 1) == size(1000)
-    assert size(SUBSTEP_UNROLL) > size(SUBSTEP_UNROLL - 1)  # unrolled: grows (a sanity check)
+    assert size(4, unroll=64) > size(3, unroll=64)  # unrolled, it grows (a sanity check)
     if path in ("stream", "slots"):
         assert size(SUBSTEP_UNROLL + 1, grad=True) == size(1000, grad=True)
 
@@ -167,10 +167,12 @@ def test_looped_gradients_jvp_and_pulse_map():
 
     def f(speed, unroll):
         s = eqx.tree_at(lambda q: q.reference.speed_rad_s, sc, speed)
-        return simulate(s, n_pulses=30, substeps=8, _substep_unroll=unroll).summary.mean_position_error_rad
+        res = simulate(s, n_pulses=30, substeps=8, _substep_unroll=unroll)
+        return res.summary.mean_position_error_rad
 
     x, t = jnp.asarray(388.0), jnp.asarray(1.0)
-    (v0, d0), (v1, d1) = jax.jvp(lambda v: f(v, 64), (x,), (t,)), jax.jvp(lambda v: f(v, 0), (x,), (t,))
+    v0, d0 = jax.jvp(lambda v: f(v, 64), (x,), (t,))
+    v1, d1 = jax.jvp(lambda v: f(v, 0), (x,), (t,))
     np.testing.assert_allclose(float(v1), float(v0), rtol=RTOL)
     np.testing.assert_allclose(float(d1), float(d0), rtol=1e-9)
 
@@ -184,3 +186,49 @@ def test_looped_gradients_jvp_and_pulse_map():
     for discrete in (False, True):
         out = rk4_pulse_loop(*args, stages, *rest, S, discrete=discrete)
         np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-14, atol=0)
+
+
+# ----------------------------------------------------- the suite's compile-time figure (plumbing)
+def _suite():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    key = "edcjax_bench_suite"
+    if key not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / "suite.py"
+        spec = importlib.util.spec_from_file_location(key, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[key] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[key]
+
+
+def test_suite_compile_target_follows_the_sweep():
+    """benchmarks/suite.py: the "compile ≤ 5 s for S ≤ 1000" row is the EDC loop's worst S of
+    the compile sweep, judged only when the sweep ran; the Markdown has its table."""
+    suite = _suite()
+
+    def rec(S, edc, ok=True):
+        progs = {p: {"total_s": edc * k, "cpu_s": edc * k, "trace_lower_s": 0.1,
+                     "xla_compile_s": 0.1} for p, k in zip(suite.COMPILE_PROGRAMS, (1.0, 2.0, 1.5))}
+        return {"ok": ok, "task": "compile", "substeps": S, "programs": progs, "substep_unroll": 6,
+                "form": "unrolled" if S <= 6 else "looped"}
+
+    res = {"compile_vs_substeps": [rec(1000, 2.5), rec(4, 3.0), rec(64, 2.0)], "runs": [],
+           "suite": {"n_pulses": 600, "substeps": 6}}
+    h = suite.headline_numbers(res)
+    assert h["compile_substeps_max_s"] == 3.0 and "S = 4" in h["compile_substeps_note_S"]
+    row = next(t for t in suite.evaluate_targets(h) if t["id"] == "compile_vs_substeps")
+    assert row["met"] is True and row["threshold"] == 5.0
+    res["compile_vs_substeps"].append(rec(256, 6.0))
+    row = next(t for t in suite.evaluate_targets(suite.headline_numbers(res))
+               if t["id"] == "compile_vs_substeps")
+    assert row["met"] is False and row["value"] == 6.0
+    assert [r["substeps"] for r in suite.compile_table(res)] == [4, 64, 256, 1000]
+    # without a sweep there is no row; with a failed sweep it is "not measured"
+    assert all(t["id"] != "compile_vs_substeps" for t in suite.evaluate_targets({}))
+    res["compile_vs_substeps"] = [{"ok": False, "substeps": 64, "error": "boom"}]
+    row = next(t for t in suite.evaluate_targets(suite.headline_numbers(res))
+               if t["id"] == "compile_vs_substeps")
+    assert row["met"] is None
