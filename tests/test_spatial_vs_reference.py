@@ -12,42 +12,15 @@ edge RK4 drops to about third order, which is why edges need that resolution.
 """
 
 import math
-import operator
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from physical_strategies import angle, torque
 
 import edcjax
 from edcjax.config import validate_scenario_spec, validate_simulation
 from edcjax.reference import simulate_reference
-
-
-def _log_uniform(lo, hi):
-    """Magnitudes spread evenly over the decades lo … hi (0 < lo < hi)."""
-
-    # A named function, not a lambda: old hypothesis versions read a lambda's source to
-    # describe it, which fails when the file changed since import.
-    def power_of_ten(e):
-        return min(hi, max(lo, 10.0**e))
-
-    return st.floats(math.log10(lo), math.log10(hi)).map(power_of_ten)
-
-
-def _torque(lo, hi):
-    """A torque in [lo, hi] N·m (lo ≤ 0 < hi): exactly 0 (this disturbance off), or a
-    magnitude log-uniform over 1e-6 N·m (a thousandth of the paper's 1e-3 N·m load) … the
-    bound, of either sign where lo < 0. Never 1e-300 N·m or subnormal: no physical torque."""
-    pos = _log_uniform(1e-6, hi)
-    if lo >= 0.0:
-        return st.one_of(st.just(0.0), pos)
-    return st.one_of(st.just(0.0), pos, _log_uniform(1e-6, -lo).map(operator.neg))
-
-
-def _angle(lo, hi):
-    """A position or phase in rad: a plain bounded float, never subnormal (any value near 0
-    is as valid as 0 itself, and the tolerances are absolute)."""
-    return st.floats(lo, hi, allow_subnormal=False)
 
 
 @st.composite
@@ -70,14 +43,14 @@ def scenario_specs(draw):
         w = speed / 1000.0
         kd = draw(st.floats(8.0, 14.0))
         controller = {"type": "tf", "num": [w * w * (1 + kd * w), -w * w * kd * w], "den": [1.0, 0.0]}
-    dist = {"load_Nm": draw(_torque(-2e-3, 3e-3))}
+    dist = {"load_Nm": draw(torque(-2e-3, 3e-3))}
     if draw(st.booleans()):
         nu = draw(st.floats(1e-3, 0.3))
         dist["sine"] = [
             {
-                "amplitude_Nm": draw(_torque(0.0, 1e-3)),
+                "amplitude_Nm": draw(torque(0.0, 1e-3)),
                 "freq_rad_per_rad": nu,
-                "phase_rad": draw(_angle(0.0, 2 * math.pi)),
+                "phase_rad": draw(angle(0.0, 2 * math.pi)),
             }
         ]
     if draw(st.booleans()):
@@ -90,11 +63,11 @@ def scenario_specs(draw):
         dist["sheets"] = [
             {
                 "pages_per_min": ppm,
-                "torque_Nm": draw(_torque(0.0, 3e-3)),
+                "torque_Nm": draw(torque(0.0, 3e-3)),
                 "nip_length_rad": length,
                 "entry_width_rad": w_in,
                 "exit_width_rad": w_out,
-                "first_sheet_rad": draw(_angle(0.0, 50.0)),
+                "first_sheet_rad": draw(angle(0.0, 50.0)),
                 "edge_shape": draw(st.sampled_from(["quintic", "cosine"])),
             }
         ]

@@ -8,7 +8,6 @@ leave two orders of margin.
 """
 
 import math
-import operator
 
 import equinox as eqx
 import jax
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from physical_strategies import angle, torque
 
 import edcjax
 from edcjax import Disturbance, MotorParams, Status
@@ -38,31 +38,6 @@ PAPER_DIST = dict(
 )
 
 
-def _log_uniform(lo, hi):
-    """Magnitudes spread evenly over the decades lo … hi (0 < lo < hi)."""
-
-    # A named function, not a lambda: old hypothesis versions read a lambda's source to
-    # describe it, which fails when the file changed since import.
-    def power_of_ten(e):
-        return min(hi, max(lo, 10.0**e))
-
-    return st.floats(math.log10(lo), math.log10(hi)).map(power_of_ten)
-
-
-def _torque(lo, hi):
-    """A torque in [lo, hi] N·m (lo ≤ 0 < hi): exactly 0 (this disturbance off), or a
-    magnitude log-uniform over 1e-6 N·m (a thousandth of the paper's 1e-3 N·m load) … the
-    bound, of either sign where lo < 0. Never 1e-300 N·m or subnormal: no physical torque."""
-    pos = _log_uniform(1e-6, hi)
-    if lo >= 0.0:
-        return st.one_of(st.just(0.0), pos)
-    return st.one_of(st.just(0.0), pos, _log_uniform(1e-6, -lo).map(operator.neg))
-
-
-def _angle(lo, hi):
-    """A position or phase in rad: a plain bounded float, never subnormal (any value near 0
-    is as valid as 0 itself, and the tolerances are absolute)."""
-    return st.floats(lo, hi, allow_subnormal=False)
 
 
 @st.composite
@@ -72,17 +47,17 @@ def baseline_specs(draw):
     motor = {k: v * scale() for k, v in PAPER_MOTOR.items()}
     # Every scenario has one sine and one sheet train (so the compiled shapes repeat);
     # the mix varies through the amplitudes, each of which may be zero.
-    maybe = lambda hi: draw(_torque(0.0, hi))
+    maybe = lambda hi: draw(torque(0.0, hi))
     ppm = draw(st.floats(60.0, 120.0))
     pitch = speed * 60.0 / ppm
     w_in = draw(st.floats(2 * math.pi, 12.0))
     w_out = draw(st.floats(2 * math.pi, 12.0))
     dist = {
-        "load_Nm": draw(_torque(-1e-3, 3e-3)),
+        "load_Nm": draw(torque(-1e-3, 3e-3)),
         "sine": [{
             "amplitude_Nm": maybe(1e-3),
             "freq_rad_per_rad": draw(st.floats(1e-3, 0.2)),
-            "phase_rad": draw(_angle(0.0, 2 * math.pi)),
+            "phase_rad": draw(angle(0.0, 2 * math.pi)),
         }],
         "sheets": [{
             "pages_per_min": ppm,
@@ -90,7 +65,7 @@ def baseline_specs(draw):
             "nip_length_rad": w_in + draw(st.floats(0.1, 0.8)) * (pitch - w_in - w_out),
             "entry_width_rad": w_in,
             "exit_width_rad": w_out,
-            "first_sheet_rad": draw(_angle(0.0, 40.0)),
+            "first_sheet_rad": draw(angle(0.0, 40.0)),
         }],
     }
     sim = {"n_samples": N_SAMPLES, "settle_samples": SETTLE}
