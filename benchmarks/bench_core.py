@@ -16,8 +16,12 @@ AVX-512 CPU (:func:`default_xla_flags`), unless XLA_FLAGS is set.
 The module is also the scenario set of the benchmark suite (``benchmarks/suite.py``):
 :func:`random_specs` draws the spec dicts and :func:`batch_from_specs` turns them into one
 batched :class:`edcjax.Scenario` (vectorised; the same leaves as stacking
-``Scenario.from_spec`` per spec, which takes minutes at 100,000 scenarios). Importing it
-sets no environment variable and imports neither jax nor edcjax.
+``edcjax.scenario_from_spec`` per spec, which takes minutes at 100,000 scenarios). Importing
+it sets no environment variable and imports neither jax nor edcjax.
+
+The batches run through :func:`edcjax.simulate_batch` with the :class:`edcjax.EventDriven`
+loop (summaries only): on a CPU it cuts a large batch into cache-sized blocks and shards each
+over the host devices, as the 0.1 ``simulate`` did by itself.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ EDGE_SHAPE = "quintic"
 
 
 def random_specs(n: int, seed: int, pulses: int, substeps: int) -> list[dict]:
-    """``n`` paper-like scenario specs (the spec dict of :meth:`edcjax.Scenario.from_spec` and
+    """``n`` paper-like scenario specs (the spec dict of :func:`edcjax.scenario_from_spec` and
     :func:`edcjax.reference.simulate_reference`). Prefix-stable: the first m specs of
     ``random_specs(n, seed, ...)`` are ``random_specs(m, seed, ...)``."""
     rng = np.random.default_rng(seed)
@@ -69,7 +73,7 @@ def batch_from_specs(specs: list[dict]):
     """One batched :class:`edcjax.Scenario` (leading axis = len(specs)) of :func:`random_specs`
     specs, built column-wise in numpy.
 
-    The leaves equal ``edcjax.stack([Scenario.from_spec(s) for s in specs])`` (checked in
+    The leaves equal ``edcjax.stack([scenario_from_spec(s) for s in specs])`` (checked in
     tests/test_bench_suite.py); only the structure :func:`random_specs` produces is accepted
     (H_c2, 1 PPR, one sine, one sheet train, default unit/sign conventions, explicit K_ff).
     """
@@ -78,7 +82,7 @@ def batch_from_specs(specs: list[dict]):
     from edcjax.controllers import ScheduledPD
     from edcjax.disturbances import Disturbance, SheetTrain, Sinusoids
     from edcjax.motor import MotorParams
-    from edcjax.scenario import ConstantSpeed, Scenario
+    from edcjax.scenario import ConstantSpeed, Encoder, Plant, Scenario
 
     if not specs:
         raise ValueError("batch_from_specs needs at least one spec")
@@ -91,7 +95,7 @@ def batch_from_specs(specs: list[dict]):
                 or "feedforward_gain_V_s_per_rad" not in c
                 or "initial_speed_rad_s" in s.get("simulation", {})):
             raise ValueError("batch_from_specs takes random_specs() specs only; "
-                             "use edcjax.stack([Scenario.from_spec(s) ...]) for others")
+                             "use edcjax.stack([edcjax.scenario_from_spec(s) ...]) for others")
 
     def col(get):
         return jnp.asarray(np.array([float(get(s)) for s in specs], dtype=np.float64))
@@ -109,7 +113,8 @@ def batch_from_specs(specs: list[dict]):
     n = len(specs)
     controller = ScheduledPD(
         kp=col(lambda s: s["controller"]["kp"]), kd=col(lambda s: s["controller"]["kd"]),
-        gain_exponent=jnp.full((n,), 2.0, jnp.float64), kd_exponent=jnp.full((n,), 1.0, jnp.float64))
+        gain_exponent=jnp.full((n,), 2.0, jnp.float64), kd_exponent=jnp.full((n,), 1.0, jnp.float64),
+        feedforward_gain_V_s_per_rad=col(lambda s: s["controller"]["feedforward_gain_V_s_per_rad"]))
     sine = lambda key: col2(lambda s: s["disturbance"]["sine"][0].get(key, 0.0))
     sheet = lambda get: col2(lambda s: get(s["disturbance"]["sheets"][0]))
     disturbance = Disturbance(
@@ -126,10 +131,8 @@ def batch_from_specs(specs: list[dict]):
         ),
     )
     return Scenario(
-        motor=motor, controller=controller, disturbance=disturbance,
-        reference=ConstantSpeed(speed),
-        feedforward_gain_V_s_per_rad=col(lambda s: s["controller"]["feedforward_gain_V_s_per_rad"]),
-        initial_speed_rad_s=speed, ppr=1,
+        plant=Plant(motor=motor, initial_speed_rad_s=speed), encoder=Encoder(ppr=1),
+        controller=controller, disturbance=disturbance, reference=ConstantSpeed(speed),
     )
 
 
@@ -190,10 +193,13 @@ def main():
     results = {"n": args.n, "pulses": args.pulses, "substeps": args.substeps,
                "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count()}
 
+    loop = edcjax.EventDriven(substeps=args.substeps)
+    window = edcjax.Window.of(args.pulses, settle)
     for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
         b = batch.astype(dtype)
-        res, first, steady = timed(lambda b=b: edcjax.simulate(
-            b, n_pulses=args.pulses, settle_pulses=settle, substeps=args.substeps, trace=False))
+        # simulate_batch: cache-sized, sharded blocks on a CPU (what the 0.1 simulate did)
+        res, first, steady = timed(lambda b=b: edcjax.simulate_batch(
+            b, loop, window, saveat=edcjax.SaveAt(trace=False)))
         results[name] = {"compile_and_first_run_s": first, "steady_s": steady,
                          "pulse_steps_per_s": steps / steady, "scenarios_per_s": args.n / steady,
                          "deviation_rad": np.asarray(res.summary.deviation_rad, dtype=np.float64)}
@@ -206,8 +212,7 @@ def main():
     refs = [simulate_reference(specs[i]) for i in idx]
     ref_s = time.perf_counter() - t0
     ref_rate = args.ref_sample * args.pulses / ref_s
-    sub = edcjax.simulate(batch_from_specs([specs[i] for i in idx]),
-                          n_pulses=args.pulses, settle_pulses=settle, substeps=args.substeps)
+    sub = edcjax.simulate(batch_from_specs([specs[i] for i in idx]), loop, window)
     pos_err = max(float(np.max(np.abs(np.asarray(sub.trace.position_error_rad[j]) - r.position_error_rad)))
                   for j, r in enumerate(refs))
     t_err = max(float(np.max(np.abs(np.asarray(sub.trace.t_s[j]) - r.t_s))) for j, r in enumerate(refs))

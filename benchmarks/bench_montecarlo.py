@@ -10,7 +10,7 @@ The space: H_c2 at 388 rad/s (1 PPR), 2 s of settling and 5 s of printing (433 p
 ``--sines`` sinusoids (a peak at 8.0e-3 rad⁻¹ plus 1/f) and random sheets at 80
 pages/min. It reports
 
-- the **bare** rate: the core simulator alone (``montecarlo._simulate``, i.e.
+- the **bare** rate: the core simulator alone (:func:`bare_simulate`, i.e.
   :func:`edcjax.simulate` on the sweep's shapes and shardings) on one pre-generated chunk,
   dispatched back to back as the sweep dispatches its chunks (up to 40 times, one wait at
   the end). Counted per real scenario (the chunk's padding is overhead the sweep pays too),
@@ -86,6 +86,24 @@ def space_table(n: int, chunk: int, sines: int, substeps: int, controllers, dtyp
     }
 
 
+def bare_simulate(space, sc, controller: str, trace: bool = False):
+    """One padded batch of ``controller`` through the public simulator (dispatched
+    asynchronously), with the loop and window the sweep's chunk program uses
+    (``space.loop``, ``space.window``; ``edcjax.montecarlo.sweep._simulate_core``): the bare
+    rate's reference. The EDC batch goes through :func:`edcjax.simulate_batch` (sharded, in
+    cache-sized blocks on a CPU, as the 0.1 ``simulate`` ran it); the baseline is sharded
+    once and run as one :func:`edcjax.simulate` call (as the 0.1 ``simulate_timedriven``)."""
+    from edcjax import SaveAt, simulate, simulate_batch
+    from edcjax.sharding import shard_batch
+
+    loop, window = space.loop(controller), space.window(controller)
+    saveat = SaveAt(trace=bool(trace))
+    if controller == "baseline":
+        sc, _ = shard_batch(sc, sc.batch_shape[0])
+        return simulate(sc, loop, window, saveat=saveat)
+    return simulate_batch(sc, loop, window, saveat=saveat)
+
+
 def main() -> None:
     args = _args()
     if "XLA_FLAGS" not in os.environ:
@@ -96,9 +114,9 @@ def main() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
 
     from edcjax import montecarlo as mc
+    from edcjax.montecarlo import sampling
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     space = mc.MonteCarloSpace.from_table(
@@ -109,8 +127,9 @@ def main() -> None:
     # The chunk exactly as the sweep generates it (same shapes and shardings, so the sweep
     # reuses these compiled programs and its time is all execution).
     ids = mc.chunk_ids(space, 0)
-    ids_dev = mc._device_ids(mc._pad_ids(ids, mc._padded_size(ids.size, space.chunk_size)))
-    _, chunk_sc = mc._generator(space, space.controllers)(ids_dev)
+    ids_dev = sampling._device_ids(sampling._pad_ids(ids, sampling._padded_size(ids.size,
+                                                                                space.chunk_size)))
+    _, chunk_sc = sampling._generator(space, space.controllers)(ids_dev)
 
     def bare_rates(n_chunks=None):
         """The core simulator alone, pipelined as the sweep is: the same pre-generated chunk
@@ -119,14 +138,14 @@ def main() -> None:
         out = {}
         for name, sc in chunk_sc.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(mc._simulate(space, sc, name, False))
+            jax.block_until_ready(bare_simulate(space, sc, name))
             first_s = time.perf_counter() - t0
             t0 = time.perf_counter()
             for _ in range(n_chunks):
-                r = mc._simulate(space, sc, name, False)
+                r = bare_simulate(space, sc, name)
             jax.block_until_ready(r)
             per_chunk = (time.perf_counter() - t0) / n_chunks
-            batch = int(np.shape(sc.initial_speed_rad_s)[0])
+            batch = int(sc.batch_shape[0])
             out[name] = {"batch": batch, "first_call_s": first_s, "per_chunk_s": per_chunk,
                          "chunks_timed": n_chunks, "scenarios_per_s": space.chunk_size / per_chunk}
         return out, 1.0 / sum(1.0 / b["scenarios_per_s"] for b in out.values())  # ids/s, all ctrls

@@ -1,8 +1,9 @@
 """Peer implementations of the spatial event-driven loop, for the benchmarks to compare against.
 
-The same physics and the same step count as :func:`edcjax.simulate` (``edcjax/spatial.py``,
-``_simulate_one``, direct realisation, no delay/slot errors/inductance/voltage limit), written
-without JAX and without importing ``edcjax.spatial``:
+The same physics and the same step count as :func:`edcjax.simulate` with the
+:class:`edcjax.EventDriven` loop (``edcjax/spatial.py``, ``event_driven``, direct realisation,
+no delay/slot errors/timer resolution/inductance/voltage limit), written without JAX and
+without importing ``edcjax.spatial``:
 
 - :func:`run_numpy`: a Python loop over pulses, numpy-vectorised over scenarios;
 - :func:`run_numba`: ``numba.njit(parallel=True, fastmath=False)`` with ``prange`` over
@@ -41,7 +42,8 @@ edges, at the 2S + 1 stage angles θ_k + j h/2 of every pulse (or its work from 
   carried as phasors (a sin, a cos of ν θ_k + φ) rotated by ν Δθ per pulse and combined with
   per-scenario tables of cos(ν o_j), sin(ν o_j) (and of their integrals); each sheet train
   carries its phase within the pitch (from the start of its entry ramp: the ramps are centred
-  on the nominal edges, and :func:`peer_inputs` passes the ramps' start angles). Stage angle j = 2S of pulse k is reused as j = 0 of pulse
+  on the nominal edges, and :func:`peer_inputs` passes the ramps' start angles). Stage angle
+  j = 2S of pulse k is reused as j = 0 of pulse
   k + 1. The edge ramps (and their integrals) are evaluated only on the edges (branches), not
   on the flat parts. ``sines="direct"`` calls ``sin`` at every stage angle instead (speed form;
   measured slower, see the CLI).
@@ -107,6 +109,24 @@ INPUT_KEYS = (
 # --------------------------------------------------------------------------------------
 # inputs
 # --------------------------------------------------------------------------------------
+def _check_modelled(sc) -> None:
+    """Refuse a scenario with an effect the peers do not model (they would silently drop it)."""
+    present = [name for name, value in (
+        ("plant.inductance_H", sc.plant.inductance_H),
+        ("encoder.slot_errors_rad", sc.encoder.slot_errors_rad),
+        ("encoder.timer_resolution_s", sc.encoder.timer_resolution_s),
+        ("encoder.missed_pulse_probability", sc.encoder.missed_pulse_probability),
+        ("encoder.missed_slots", sc.encoder.missed_slots),
+        ("actuator.voltage_limit_V", sc.actuator.voltage_limit_V),
+        ("actuator.delay_s", sc.actuator.delay_s),
+        ("actuator.drive", sc.actuator.drive)) if value is not None]
+    if getattr(sc.controller, "realisation", "direct") != "direct":
+        present.append("controller.realisation")
+    if present:
+        raise ValueError("the peers model the ideal event-driven loop only (direct realisation, "
+                         f"no delay, limit, inductance or encoder errors); got {', '.join(present)}")
+
+
 def peer_inputs(batch_scenario, *, n_sines: int | None = None, n_sheets: int | None = None) -> dict:
     """Everything the peer loops need, from a batched (or single) :class:`edcjax.Scenario`.
 
@@ -119,7 +139,8 @@ def peer_inputs(batch_scenario, *, n_sines: int | None = None, n_sheets: int | N
     import jax.numpy as jnp
 
     sc = batch_scenario
-    if jnp.ndim(sc.initial_speed_rad_s) == 0:
+    _check_modelled(sc)
+    if not sc.batch_shape:
         sc = jax.tree.map(lambda x: jnp.asarray(x)[None], sc)
 
     def f64(x):
@@ -140,7 +161,7 @@ def peer_inputs(batch_scenario, *, n_sines: int | None = None, n_sheets: int | N
     ctrl = sc.controller
     out = {
         "omega_r": wr.copy(),
-        "omega0": col(sc.initial_speed_rad_s),
+        "omega0": col(sc.plant.initial_speed_rad_s),
         "pulse_distance_rad": np.full(n, 2.0 * math.pi / sc.ppr),
         "c_volt": (k / R) / J,
         "c_damp": (k * k / R + B) / J,
@@ -149,7 +170,7 @@ def peer_inputs(batch_scenario, *, n_sines: int | None = None, n_sheets: int | N
         "a": a,
         "sign": np.full(n, float(ctrl.sign)),
         "error_unit_s": np.full(n, float(ctrl.error_time_unit_s)),
-        "u_ff": col(sc.feedforward_gain_V_s_per_rad) * wr,
+        "u_ff": col(sc.controller.feedforward_gain_V_s_per_rad) * wr,
     }
     d = sc.disturbance
     out["load_Nm"] = col(d.load_Nm)
@@ -1004,7 +1025,7 @@ def _main(argv=None):
     # edcjax.stack (jnp.stack over 10,000 device arrays per leaf) takes minutes; stacking the
     # leaves in numpy gives the same batch
     batch = jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])),
-                         *[edcjax.Scenario.from_spec(s) for s in specs])
+                         *[edcjax.scenario_from_spec(s) for s in specs])
     inputs = peer_inputs(batch)
     P, S = args.pulses, args.substeps
     settle = P // 6
@@ -1065,8 +1086,8 @@ def _main(argv=None):
 
     if args.check:
         m = min(args.check, args.n)
-        jx = edcjax.simulate(jax.tree.map(lambda x: x[:m], batch), n_pulses=P,
-                             settle_pulses=settle, substeps=S, trace=False)
+        jx = edcjax.simulate(jax.tree.map(lambda x: x[:m], batch), edcjax.EventDriven(substeps=S),
+                             edcjax.Window.of(P, settle), saveat=edcjax.SaveAt(trace=False))
         dj = np.asarray(jx.summary.deviation_rad)
         res["check"] = {"scenarios": m}
         for form in forms:

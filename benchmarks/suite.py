@@ -9,10 +9,11 @@ On one fixed scenario set (:func:`bench_core.random_specs`: H_c2 at 200–500 ra
 a sine at 8.0e-3 rad⁻¹, quintic sheet edges at 80 pages/min, ±20 % inertia; 600 pulses,
 6 RK4 sub-steps per pulse) it measures
 
-- the event-driven (EDC) loop, :func:`edcjax.simulate` (``trace=False``), in float64 and
+- the event-driven (EDC) loop, :func:`edcjax.simulate_batch` with :class:`edcjax.EventDriven`
+  (summaries only; on a CPU a large batch runs in cache-sized, sharded blocks), in float64 and
   float32 at N = 1, 100, (1,000,) 10,000 and 100,000 scenarios: compile (first call) and
   steady-state time (median of ≥ 3 runs), scenario-pulse-steps/s, scenarios/s;
-- the time-driven observer-based baseline, :func:`edcjax.timedriven.simulate_timedriven`
+- the time-driven observer-based baseline, :func:`edcjax.simulate` with :class:`edcjax.TimeDriven`
   with :class:`edcjax.observer.ObserverPD` (12 PPR, 250 Hz, 8 RK4 sub-steps per sample) on
   the same plants and disturbances over the same simulated time at the centre speed
   (350 rad/s); its steps are counted as samples × scenarios;
@@ -518,7 +519,8 @@ def render_markdown(results: dict) -> str:
         L.append(f"∂L/∂(kp, kd) = ({_f(g['grad'][0], '{:.4g}')}, {_f(g['grad'][1], '{:.4g}')}); "
                  f"central finite differences agree to {_f(g.get('fd_rel_error'), '{:.1e}')} "
                  f"(relative), the two reverse modes to "
-                 f"{_f(g.get('checkpoint_vs_discrete_rel_diff'), '{:.1e}')}. Peak RSS {_f(g.get('peak_rss_MiB'), '{:.0f}')} MiB.")
+                 f"{_f(g.get('checkpoint_vs_discrete_rel_diff'), '{:.1e}')}. "
+                 f"Peak RSS {_f(g.get('peak_rss_MiB'), '{:.0f}')} MiB.")
     else:
         L.append(f"not measured: {g.get('error', 'skipped')}")
 
@@ -706,20 +708,36 @@ def _baseline_window(n_pulses: int) -> tuple[int, int]:
 def _baseline_batch(batch):
     """The baseline scenario on the plants and disturbances of an EDC batch (ObserverPD with
     its default design on the nominal motor, 12 PPR, the nominal K_ff)."""
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
     from edcjax.observer import ObserverPD
-    from edcjax.scenario import Scenario
+    from edcjax.scenario import Encoder, Scenario
 
-    n = int(jnp.shape(batch.initial_speed_rad_s)[0])
+    (n,) = batch.batch_shape
     ctrl = ObserverPD(sample_period_s=BASELINE_SAMPLE_PERIOD_S)
     ctrl = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (n,) + jnp.shape(x)),
                         ctrl)
-    return Scenario(motor=batch.motor, controller=ctrl, disturbance=batch.disturbance,
-                    reference=batch.reference,
-                    feedforward_gain_V_s_per_rad=batch.feedforward_gain_V_s_per_rad,
-                    initial_speed_rad_s=batch.initial_speed_rad_s, ppr=BASELINE_PPR)
+    ctrl = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, ctrl,
+                       batch.controller.feedforward_gain_V_s_per_rad, is_leaf=lambda x: x is None)
+    return Scenario(plant=batch.plant, encoder=Encoder(ppr=BASELINE_PPR), controller=ctrl,
+                    disturbance=batch.disturbance, reference=batch.reference)
+
+
+def _baseline_loop(substeps: int = BASELINE_SUBSTEPS):
+    from edcjax import TimeDriven
+
+    return TimeDriven(sample_period_s=BASELINE_SAMPLE_PERIOD_S, substeps=substeps)
+
+
+def _sharded_in_trace(sc, n: int):
+    """``shard_batch`` of a batch built inside a traced function (a sharding constraint on
+    the device mesh), as the 0.1 ``simulate`` placed every batch itself; the new, pure
+    ``simulate`` leaves the placement to its caller. Returns ``(sc, padded)``."""
+    from edcjax.sharding import shard_batch
+
+    return shard_batch(sc, n)
 
 
 def _baseline_spec(spec: dict, n_samples: int, settle: int) -> dict:
@@ -784,33 +802,35 @@ def worker_timing(cfg):
         from edcjax.sharding import shard_batch
 
         ndev = jax.local_device_count()
-        if impl == "baseline":
-            from edcjax.timedriven import simulate_timedriven
+        from edcjax import EventDriven, SaveAt, Window, simulate, simulate_batch
 
+        if impl == "baseline":
             n_s, settle_s = _baseline_window(P)
             sc = _baseline_batch(batch).astype(jnp.dtype(dtype))
-            sc, padded = shard_batch(sc, n)  # simulate_timedriven does not shard itself
+            sc, padded = shard_batch(sc, n)  # placed once; simulate itself does not shard
+            loop, window = _baseline_loop(), Window.of(n_s, settle_s)
 
             def call():
-                return jax.block_until_ready(simulate_timedriven(
-                    sc, n_samples=n_s, settle_samples=settle_s, substeps=BASELINE_SUBSTEPS,
-                    trace=False))
+                # one call, unblocked (as the 0.1 simulate_timedriven ran it)
+                return jax.block_until_ready(simulate(sc, loop, window,
+                                                      saveat=SaveAt(trace=False)))
 
             steps_per_scenario = n_s
             rec.update(loop="timedriven", step_unit="sample", n_samples=n_s, settle_samples=settle_s,
                        baseline_substeps=BASELINE_SUBSTEPS, padded_batch=padded)
             sim_s = n * n_s * BASELINE_SAMPLE_PERIOD_S
         else:
-            from edcjax import simulate
-
-            # Pad and place the batch once (simulate would pad and re-shard it on every call,
-            # which costs more than the run at small N); the padded rows are not counted.
+            # Pad and place the batch once (simulate_batch would pad and re-shard it on every
+            # call, which costs more than the run at small N); the padded rows are not counted.
             sc, padded = shard_batch(batch.astype(jnp.dtype(dtype)), n)
             rec["padded_batch"] = padded
+            loop, window = EventDriven(substeps=S), Window.of(P, settle)
 
             def call():
-                return jax.block_until_ready(simulate(sc, n_pulses=P, settle_pulses=settle,
-                                                      substeps=S, trace=False))
+                # simulate_batch: cache-sized blocks on a CPU above CPU_BLOCK_PER_DEVICE per
+                # device, as the 0.1 simulate blocked by itself
+                return jax.block_until_ready(simulate_batch(sc, loop, window,
+                                                            saveat=SaveAt(trace=False)))
 
             steps_per_scenario = P
             sim_s = _sim_seconds(specs, P)
@@ -931,11 +951,11 @@ def worker_accuracy(cfg):
     impl = cfg["impl"]
     out = {}
     if impl == "jax":
-        from edcjax import simulate
+        from edcjax import EventDriven, SaveAt, Window, simulate
 
         def run(dtype, s):
-            res = simulate(batch.astype(jnp.dtype(dtype)), n_pulses=P, settle_pulses=settle,
-                           substeps=s, trace=True)
+            res = simulate(batch.astype(jnp.dtype(dtype)), EventDriven(substeps=s),
+                           Window.of(P, settle), saveat=SaveAt(trace=True))
             return _compare(ref, res.trace.position_error_rad, res.summary.deviation_rad,
                             res.summary.status, res.trace.t_s)
 
@@ -957,8 +977,8 @@ def worker_accuracy(cfg):
             out[f"{impl}_{dtype}"] = {**_compare(ref, r["position_error_rad"], r["deviation_rad"],
                                                  r["status"]), "substeps": S}
     elif impl == "baseline":
+        from edcjax import SaveAt, Window, simulate
         from edcjax.reference_timedriven import simulate_timedriven_reference
-        from edcjax.timedriven import simulate_timedriven
 
         n_s, settle_s = _baseline_window(P)
         k = int(cfg["baseline_ref_sample"])
@@ -976,8 +996,8 @@ def worker_accuracy(cfg):
                                      "sample_steps_per_s": k * n_s / wall}
         bsc = _baseline_batch(batch_from_specs(sub[:k]))
         for dtype in cfg["dtypes"]:
-            res = simulate_timedriven(bsc.astype(jnp.dtype(dtype)), n_samples=n_s,
-                                      settle_samples=settle_s, substeps=BASELINE_SUBSTEPS, trace=True)
+            res = simulate(bsc.astype(jnp.dtype(dtype)), _baseline_loop(), Window.of(n_s, settle_s),
+                           saveat=SaveAt(trace=True))
             out[f"baseline_{dtype}"] = {**_compare(bref, res.trace.position_error_rad,
                                                    res.summary.deviation_rad, res.summary.status),
                                         "substeps": BASELINE_SUBSTEPS,
@@ -995,7 +1015,7 @@ def worker_grad(cfg):
     import numpy as np
     from bench_core import batch_from_specs, random_specs
 
-    from edcjax import simulate
+    from edcjax import EventDriven, SaveAt, Window, simulate
     from edcjax.controllers import hc2
     from edcjax.tuning import soft_peak, with_controller
 
@@ -1004,13 +1024,14 @@ def worker_grad(cfg):
     p_norm = 8.0
     batch = batch_from_specs(random_specs(n, cfg["seed"], P, S))
     base = hc2()
+    loop, window = EventDriven(substeps=S), Window.of(P, settle)
 
     def loss(theta, adjoint="discrete"):
         ctrl = base.__class__(kp=theta[0], kd=theta[1], gain_exponent=base.gain_exponent,
                               kd_exponent=base.kd_exponent)
-        res = simulate(with_controller(batch, ctrl), n_pulses=P, settle_pulses=settle,
-                       substeps=S, trace=True, adjoint=adjoint)
-        e = res.trace.position_error_rad[:, settle:]
+        sc, _ = _sharded_in_trace(with_controller(batch, ctrl), n)
+        res = simulate(sc, loop, window, saveat=SaveAt(trace=True), adjoint=adjoint)
+        e = res.trace.position_error_rad[:n, settle:]
         return jnp.mean(soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm))
 
     def loss_checkpoint(theta):
@@ -1060,7 +1081,8 @@ def worker_grad(cfg):
     fd = np.asarray(fd)
     f_st, g_st = _median(f_runs), _median(g_runs)
     return {"loss": (f"L(kp, kd) = mean over scenarios of the p-norm (p = {p_norm:g}) of the window "
-                     "position error minus its mean (edcjax.tuning.soft_peak), simulate(trace=True) "
+                     "position error minus its mean (edcjax.tuning.soft_peak), "
+                     "simulate(EventDriven, saveat=SaveAt(trace=True)) "
                      "on edcjax.tuning.with_controller(batch, H_c2(kp, kd))"),
             "n": n, "n_pulses": P, "substeps": S, "dtype": "float64", "value": float(v),
             "grad": [float(x) for x in g], "grad_finite": bool(np.all(np.isfinite(g))),
@@ -1075,19 +1097,18 @@ def worker_grad(cfg):
 
 def worker_compile(cfg):
     """Compile time at one sub-step count S: ``jax.jit(f).lower(args).compile()`` for the EDC
-    loop (``simulate``, trace=False), ``jax.grad`` of the tuning loss through it
-    (``adjoint="discrete"``, trace=True) and the time-driven loop (``simulate_timedriven``,
+    loop (``simulate`` with ``EventDriven``, summaries only), ``jax.grad`` of the tuning loss
+    through it (``adjoint="discrete"``, with the trace) and the time-driven loop (``TimeDriven``,
     S sub-steps per sample), each after ``jax.clear_caches()``; wall and CPU seconds of the
     trace + lowering and of XLA's compilation. Nothing is run."""
     jax = _setup_worker()
     import jax.numpy as jnp
     from bench_core import batch_from_specs, random_specs
 
-    from edcjax import simulate
+    from edcjax import EventDriven, SaveAt, Window, simulate
     from edcjax.adjoint import SUBSTEP_UNROLL
     from edcjax.controllers import hc2
     from edcjax.sharding import shard_batch
-    from edcjax.timedriven import simulate_timedriven
     from edcjax.tuning import soft_peak, with_controller
 
     S, n, P = int(cfg["substeps"]), int(cfg["n"]), int(cfg["n_pulses"])
@@ -1095,23 +1116,25 @@ def worker_compile(cfg):
     batch, _ = shard_batch(batch_from_specs(random_specs(n, cfg["seed"], P, S)), n)
     base = hc2()
 
+    loop, window = EventDriven(substeps=S), Window.of(P, settle)
+
     def edc(b):
-        return simulate(b, n_pulses=P, settle_pulses=settle, substeps=S, trace=False).summary
+        return simulate(b, loop, window, saveat=SaveAt(trace=False)).summary
 
     def loss(theta, b):
         ctrl = base.__class__(kp=theta[0], kd=theta[1], gain_exponent=base.gain_exponent,
                               kd_exponent=base.kd_exponent)
-        res = simulate(with_controller(b, ctrl), n_pulses=P, settle_pulses=settle, substeps=S,
-                       trace=True, adjoint="discrete")
-        e = res.trace.position_error_rad[:, settle:]
+        sc, _ = _sharded_in_trace(with_controller(b, ctrl), n)
+        res = simulate(sc, loop, window, saveat=SaveAt(trace=True), adjoint="discrete")
+        e = res.trace.position_error_rad[:n, settle:]
         return jnp.mean(soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=8.0))
 
     n_s, settle_s = _baseline_window(P)
     bl, _ = shard_batch(_baseline_batch(batch_from_specs(random_specs(n, cfg["seed"], P, S))), n)
 
     def baseline(sc):
-        return simulate_timedriven(sc, n_samples=n_s, settle_samples=settle_s, substeps=S,
-                                   trace=False).summary
+        return simulate(sc, _baseline_loop(S), Window.of(n_s, settle_s),
+                        saveat=SaveAt(trace=False)).summary
 
     theta = jnp.asarray([float(base.kp), float(base.kd)], jnp.float64)
     programs = {"edc": (edc, (batch,)), "edc_grad": (jax.grad(loss), (theta, batch)),

@@ -14,7 +14,7 @@ per pulse against 24 forward). The adjoint below works on plain arrays and takes
 stage's reciprocal from the forward pass as a residual: 84 backward kernels per pulse,
 and ``jax.grad`` of the benchmark suite's tuning loss at 3.75× the forward pass instead
 of 5.9×. The price is forward mode: a ``custom_vjp`` function cannot be
-``jax.jvp``'d, so :func:`edcjax.spatial.simulate` takes ``adjoint="discrete"`` only on
+``jax.jvp``'d, so :func:`edcjax.simulate` takes ``adjoint="discrete"`` only on
 request (as diffrax's ``RecursiveCheckpointAdjoint`` is reverse-mode only).
 
 The adjoint of one RK4 sub-step (the classical form; the forward's chain of partial
@@ -46,8 +46,9 @@ import jax.numpy as jnp
 __all__ = ["rk4_pulse", "rk4_pulse_adjoint", "rk4_pulse_loop", "rk4_substep",
            "rk4_substep_adjoint", "ADJOINTS", "SUBSTEP_UNROLL"]
 
-#: ``simulate(adjoint=...)``: "checkpoint" = JAX reverse mode through the rematerialised
-#: scan (forward mode works too); "discrete" = the hand-written adjoint (reverse mode only).
+#: ``simulate(scenario, loop, window, adjoint=...)``: "checkpoint" = JAX reverse mode through
+#: the rematerialised scan (forward mode works too); "discrete" = the hand-written adjoint
+#: (reverse mode only).
 ADJOINTS = ("checkpoint", "discrete")
 
 #: The largest sub-step count whose RK4 stages are unrolled into the pulse body
@@ -57,9 +58,10 @@ ADJOINTS = ("checkpoint", "discrete")
 #: below the unrolled one at S = 6, 7 % at S = 8 and 5 % at S = 16, while unrolling costs
 #: compile time: 3.0 s at S = 6, 3.4 s at 8, 5.4 s at 16 and 21 s at 64 for the forward
 #: pass, against 1.6–1.7 s looped at any S (``jax.grad``: 5.7 s at S = 6, 6.3 s at 8,
-#: against 3.5–3.9 s). 6 keeps the defaults (S = 4 in ``simulate``, 6 in the benchmarks)
-#: on the unrolled programs, unchanged. The delayed split step (``simulate(delay_s > 0)``)
-#: loops at any S: unrolled it compiled in 14 s at S = 4 and ran at half the looped rate.
+#: against 3.5–3.9 s). 6 keeps the defaults (``EventDriven(substeps=4)``, 6 in the
+#: benchmarks) on the unrolled programs, unchanged; ``EventDriven(substep_unroll=k)`` moves
+#: the threshold. The delayed split step (a scenario with ``actuator.delay_s``) loops at any
+#: S: unrolled it compiled in 14 s at S = 4 and ran at half the looped rate.
 SUBSTEP_UNROLL = 6
 
 

@@ -14,7 +14,6 @@ anything is compiled.
 from __future__ import annotations
 
 import argparse
-import inspect
 import os
 import sys
 
@@ -83,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("kind", f"is {kind!r} but the command is `edcjax {args.command}`")
         config["kind"] = kind
         job = job_module(kind)
-        if "source_path" in inspect.signature(job.validate).parameters:
-            cfg = job.validate(config, source_path=args.config)  # resolves relative paths
+        if kind == "paper":  # its sections name configs relative to this file
+            cfg = job.validate(config, source_path=args.config)
         else:
             cfg = job.validate(config)
         _probe_out(args.out)

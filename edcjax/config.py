@@ -18,11 +18,14 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "BASELINE_EXPERIMENT_TABLES",
     "EDGE_SHAPES",
     "FREQ_UNITS",
+    "MIN_SAMPLE_PERIOD_S",
     "ConfigError",
     "Checker",
     "DEFAULT_LIMITS",
+    "baseline_budget",
     "check_budget",
     "check_encodable",
     "check_top_level",
@@ -31,8 +34,12 @@ __all__ = [
     "load_toml",
     "parse_override",
     "apply_overrides",
+    "pulse_period_s",
+    "validate_baseline",
+    "validate_baseline_experiment",
     "validate_scenario_spec",
     "validate_simulation",
+    "window_sizes",
 ]
 
 
@@ -343,7 +350,7 @@ SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
 def validate_scenario_spec(config: dict) -> dict:
     """Validate the scenario tables and return a normalised spec dict (defaults filled).
 
-    The returned dict is what :meth:`edcjax.Scenario.from_spec` and
+    The returned dict is what :func:`edcjax.builder.scenario_from_spec` and
     :func:`edcjax.reference.simulate_reference` both accept.
     """
     spec: dict[str, Any] = {}
@@ -511,3 +518,156 @@ def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool
         out["initial_speed_rad_s"] = w0
     s.reject_unknown()
     return out
+
+
+# --- windows in seconds, and the time-driven baseline's table -------------------------
+
+MIN_SAMPLE_PERIOD_S = 1.0e-5
+"""Shortest baseline sample period accepted [s]: 100 kHz, faster than the PWM period of
+any drive modelled here (the paper's baseline samples at 250 Hz). Below it the discretised
+observer and PD lose their meaning (and, at 1 ns, their numerical stability)."""
+
+
+def pulse_period_s(speed_rad_s: float, ppr: int = 1) -> float:
+    """T_pulse = 2π / (PPR · ω) [s]: 16.2 ms at 388 rad/s and 1 PPR."""
+    return 2.0 * math.pi / (int(ppr) * float(speed_rad_s))
+
+
+def window_sizes(speed_rad_s: float, *, print_s: float, settle_s: float, ppr: int,
+                 sample_period_s: float | None = None) -> tuple[int, int]:
+    """(n, settle) updates of a window of ``settle_s`` then ``print_s`` seconds: pulses of
+    the event-driven loop (f_p = ω · PPR / 2π), or samples if T_s is given."""
+
+    def ceil(x):  # 5.0 / 0.004 must give 1250, not 1251
+        return math.ceil(x - 1e-9)
+
+    if sample_period_s is None:
+        rate = speed_rad_s * ppr / (2 * math.pi)
+        settle = ceil(settle_s * rate)
+        return settle + ceil(print_s * rate), settle
+    settle = ceil(settle_s / sample_period_s)
+    return settle + ceil(print_s / sample_period_s), settle
+
+
+def validate_baseline(config: dict, spec: dict) -> dict:
+    """Validate the ``[baseline]`` table of the time-driven observer-based PD (paper section
+    4, :mod:`edcjax.observer`); return it normalised.
+
+    Gains not given are designed by pole placement at the given sample period
+    (:func:`edcjax.observer_design.design_gains`); the observer and the PD are then checked
+    to be stable on the nominal motor ``spec["motor"]``.
+    """
+    from .observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
+                                  spectral_radii)
+
+    b = Checker(config.get("baseline"), "baseline")
+    # 10 µs (100 kHz) to 1 s: beyond either end the pole placement and the simulation
+    # budget stop making sense, and the message should say so rather than blame a gain.
+    T = b.float("sample_period_s", 0.004, gt=0, le=1.0)
+    if T < MIN_SAMPLE_PERIOD_S:
+        raise ConfigError(b.key("sample_period_s"),
+                          f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled "
+                          f"faster is not this baseline), got {T:g}")
+    out = {
+        "ppr": b.int("ppr", 12, ge=1, le=100_000),
+        "sample_period_s": T,
+        "substeps": b.int("substeps", 8, ge=1, le=1024),
+        "timer_resolution_s": b.float("timer_resolution_s", 0.0, ge=0, lt=T),
+    }
+    designed = design_gains(
+        spec["motor"], T,
+        controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
+        controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
+        observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
+        observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
+    for name, default in designed.items():
+        out[name] = b.float(name, float(default))
+    b.reject_unknown()
+    rho_o, rho_c = spectral_radii(out, spec["motor"], T)
+    if not rho_o < 1.0:
+        l1 = out["observer_position_gain"]
+        key = "observer_velocity_gain_per_s" if 0.0 < l1 < 2.0 else "observer_position_gain"
+        raise ConfigError(
+            b.key(key),
+            f"observer unstable at sample_period_s = {T:g}: spectral radius of (I − L C) Φ is "
+            f"{rho_o:.4g} ≥ 1 (observer_position_gain = {l1:g}, observer_velocity_gain_per_s = "
+            f"{out['observer_velocity_gain_per_s']:g}; roughly 0 < ℓ_θ < 2 and "
+            f"0 < ℓ_ω T_s < 4 − 2 ℓ_θ)",
+        )
+    if not rho_c < 1.0:
+        raise ConfigError(
+            b.key("kd_V_s_per_rad" if out["kp_V_per_rad"] > 0 else "kp_V_per_rad"),
+            f"the PD does not stabilise the nominal motor at sample_period_s = {T:g}: spectral "
+            f"radius of Φ − Γ K is {rho_c:.4g} ≥ 1 (kp_V_per_rad = {out['kp_V_per_rad']:g}, "
+            f"kd_V_s_per_rad = {out['kd_V_s_per_rad']:g})",
+        )
+    return out
+
+
+def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
+                    substeps: float, trace: bool = True) -> None:
+    """Refuse a baseline run over the limits (:func:`check_budget`).
+
+    The number of samples is (settle_s + print_s)/T_s: the key blamed is the sample period
+    when it is further below its default (4 ms) than the window is above its (7 s).
+    """
+    T = baseline["sample_period_s"]
+    n, _ = window_sizes(1.0, print_s=print_s, settle_s=settle_s, ppr=1, sample_period_s=T)
+    if 0.004 / T > (settle_s + print_s) / 7.0:
+        key = "baseline.sample_period_s"
+    else:
+        key = "simulation.settle_s" if settle_s > print_s else "simulation.print_s"
+    check_budget(key, steps=n, batch=batch, substeps=substeps, trace_steps=n if trace else 0,
+                 trace_fields=8, what=f"baseline samples of {T:g} s")
+
+
+BASELINE_EXPERIMENT_TABLES = ("kind", "title", "seed", "motor", "encoder", "reference",
+                              "controller", "disturbance", "baseline", "simulation")
+"""Top-level keys of the kinds built on the time-driven baseline (``pwm``,
+``encoder-errors``); each kind adds its own table."""
+
+
+def validate_baseline_experiment(config: dict, kind: str, extra_top: tuple[str, ...] = ()) -> dict:
+    """The shared part of the kinds built on the time-driven baseline (``pwm``,
+    ``encoder-errors``): the top level (:data:`BASELINE_EXPERIMENT_TABLES` and
+    ``extra_top``), the scenario tables (``motor.inductance_H`` allowed), ``[baseline]``
+    and a ``[simulation]`` window in seconds.
+
+    Returns ``{"kind", "title", "spec", "baseline", "simulation", "inductance_H"}``:
+    ``spec`` without the inductance (``None`` if not given), ``simulation`` with
+    ``settle_s``, ``print_s``, ``min_speed_fraction`` and ``max_speed_fraction``. The budget
+    is checked for one baseline run; the kinds multiply by their own run counts.
+    """
+    import copy
+
+    top = Checker(config, "")
+    top.str("kind", required=True, choices=(kind,))
+    for key in BASELINE_EXPERIMENT_TABLES[1:] + tuple(extra_top):
+        top.raw(key)
+    top.reject_unknown()
+    title = top.str("title", None)
+    top.int("seed", None, ge=0, le=2**32 - 1)
+    cfg = copy.deepcopy(config)
+    motor = cfg.get("motor")
+    L = None
+    if isinstance(motor, dict) and "inductance_H" in motor:
+        v = motor.pop("inductance_H")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError("motor.inductance_H", f"must be a number, got {v!r}")
+        if not v > 0:
+            raise ConfigError("motor.inductance_H", f"must be > 0, got {v}")
+        L = float(v)
+    spec = validate_scenario_spec(cfg)
+    baseline = validate_baseline(cfg, spec)
+    s = Checker(cfg.get("simulation"), "simulation")
+    sim = {
+        "settle_s": s.float("settle_s", 1.0, ge=0),
+        "print_s": s.float("print_s", 2.0, gt=0),
+        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
+        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
+    }
+    s.reject_unknown()
+    baseline_budget(baseline, print_s=sim["print_s"], settle_s=sim["settle_s"], batch=1,
+                    substeps=baseline["substeps"])
+    return {"kind": kind, "title": title, "spec": spec, "baseline": baseline,
+            "simulation": sim, "inductance_H": L}

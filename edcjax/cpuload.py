@@ -55,7 +55,9 @@ import numpy as np
 if TYPE_CHECKING:  # pandas is imported where a table is built (validation needs none)
     import pandas as pd
 
-from .realisation import DirectForm, OpCounts, hc1_tf, hc2_schedule_op_counts, lincomb_op_counts
+from .realisation import (ControllerTF, DirectForm, OpCounts, StateSpaceForm, hc1_tf, hc2_tf,
+                          hc2_schedule_op_counts, lecture_pid_state_space, lecture_pid_tf,
+                          lincomb_op_counts)
 
 __all__ = [
     "EventCost",
@@ -65,12 +67,17 @@ __all__ = [
     "assumptions",
     "baseline_controller_op_counts",
     "baseline_load",
+    "baseline_spec",
     "cpu_load",
     "edc_load",
+    "edc_spec",
+    "event_cost_table",
     "factor_five_conditions",
     "factor_sensitivity",
     "load_table",
     "observer_op_counts",
+    "operation_counts_table",
+    "processor_model",
     "pulse_rate_Hz",
     "value_for_ratio",
 ]
@@ -488,7 +495,8 @@ def assumptions(
         else "precomputed (constant reference speed)"
     )
     return [
-        "CPU load = sum over event types of rate [1/s] x cycles per event / clock [Hz]; no caching, pipeline or bus effects.",
+        "CPU load = sum over event types of rate [1/s] x cycles per event / clock [Hz]; "
+        "no caching, pipeline or bus effects.",
         (
             f"Processor (ASSUMED, not measured): {p.arithmetic} point at {p.clock_Hz:g} Hz; add {p.cycles_per_add:g}, "
             f"mul {p.cycles_per_mul:g}, div {p.cycles_per_div:g}, move {p.cycles_per_move:g}, interrupt entry+exit "
@@ -511,10 +519,12 @@ def assumptions(
         + (
             "pulses counted and time-stamped by hardware capture (no CPU cost)."
             if baseline.hardware_capture
-            else f"one time-stamping interrupt per encoder pulse, rate {baseline.ppr}*w/(2 pi): {cp:g} cycles per pulse."
+            else f"one time-stamping interrupt per encoder pulse, rate {baseline.ppr}*w/(2 pi): "
+            f"{cp:g} cycles per pulse."
         ),
         (
-            "The paper gives no processor data and does not describe its observer; its 'factor 5' cannot be derived from "
+            "The paper gives no processor data and does not describe its observer; "
+            "its 'factor 5' cannot be derived from "
             "it. Update rates alone give 250/61.75 = 4.05 at 388 rad/s; ratio = 4.05*C_s/C_e + 12*C_p/C_e."
         ),
     ]
@@ -685,6 +695,131 @@ def factor_five_conditions(
                     "target_ratio": target_ratio,
                 }
             )
+    import pandas as pd  # here: validation imports this module and needs no pandas
+
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- from config tables
+
+
+def processor_model(pcfg: dict) -> ProcessorModel:
+    """The :class:`ProcessorModel` of a validated ``[processor]`` table (``kind = "cpu-load"``;
+    its ``preset`` only chose the defaults)."""
+    return ProcessorModel(**{k: v for k, v in pcfg.items() if k != "preset"})
+
+
+def _edc_tf(edc: dict, speed_rad_s: float) -> ControllerTF:
+    if edc["controller"] == "Hc1":
+        return hc1_tf(edc["kp"], edc["kd"])
+    return hc2_tf(speed_rad_s, edc["kp"], edc["kd"])
+
+
+def _realised_ops(tf: ControllerTF, realisation: str) -> OpCounts:
+    if realisation == "direct":
+        return DirectForm(tf).op_counts()
+    return StateSpaceForm.from_tf(tf).op_counts()
+
+
+def edc_spec(edc: dict, speed_rad_s: float = 388.0) -> EventDrivenSpec:
+    """:class:`EventDrivenSpec` of a validated ``[cpu_load.edc]`` table.
+
+    The control-update operation count comes from the realisation of H_c1 (eq. 8) or H_c2
+    (eq. 9, at ``speed_rad_s``; its coefficients are never 0 or ±1, so the count does not
+    depend on the speed) in the table's ``realisation`` (direct or state-space form).
+    """
+    ops = _realised_ops(_edc_tf(edc, speed_rad_s), edc["realisation"])
+    return EventDrivenSpec(ppr=edc["ppr"], controller_ops=ops,
+                           schedule_online=edc["schedule_online"],
+                           schedule_speed=edc["schedule_speed"])
+
+
+def baseline_spec(bl: dict) -> TimeDrivenBaselineSpec:
+    """:class:`TimeDrivenBaselineSpec` of a validated ``[cpu_load.baseline]`` table."""
+    return TimeDrivenBaselineSpec(
+        Ts_s=bl["sample_period_s"], ppr=bl["ppr"],
+        observer_ops=observer_op_counts(bl["observer_extrapolate_with"]),
+        observer_cost_scale=bl["observer_cost_scale"],
+        hardware_capture=bl["hardware_capture"],
+    )
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _ops_row(name: str, realisation: str, ops: OpCounts, source: str) -> dict:
+    return {
+        "controller": name, "realisation": realisation,
+        "mul_before": ops.mul_before, "add_before": ops.add_before, "div_before": ops.div_before,
+        "mul_after": ops.mul_after, "add_after": ops.add_after, "div_after": ops.div_after,
+        "moves": ops.moves_total, "mul_total": ops.mul_total, "add_total": ops.add_total,
+        "div_total": ops.div_total, "source": source,
+    }
+
+
+def operation_counts_table(kp: float = 1.0, kd: float = 12.0,
+                           speed_rad_s: float = 388.0) -> pd.DataFrame:
+    """Operation counts before/after the output write (lecture 6.3.9–6.3.10), computed by
+    the realisations of :mod:`edcjax.realisation` (never typed in).
+
+    Rows: the lecture's PID (6.3.8) in direct form (6.3.9) and in its printed state-space
+    form (6.3.10, improved version of 6.3.5); H_c1 (eq. 8) and H_c2 (eq. 9, scheduled at
+    ``speed_rad_s``) with gains ``kp``, ``kd`` in direct and state-space form; the
+    baseline's observer and PD (:func:`observer_op_counts`,
+    :func:`baseline_controller_op_counts`, our design).
+
+    Example:
+        >>> t = operation_counts_table()
+        >>> hc1_rows = t[t["controller"].str.startswith("H_c1")]
+        >>> hc1_rows[["realisation", "mul_before"]].values.tolist()
+        [['direct', 2], ['state_space', 1]]
+    """
+    rows = [
+        _ops_row("lecture PID (6.3.8)", "direct", DirectForm(lecture_pid_tf()).op_counts(),
+                 "DirectForm(lecture_pid_tf())"),
+        _ops_row("lecture PID (6.3.8)", "state_space", lecture_pid_state_space().op_counts(),
+                 "lecture_pid_state_space() (matrices of 6.3.10)"),
+        _ops_row("lecture PID (6.3.8)", "state_space_from_tf",
+                 StateSpaceForm.from_tf(lecture_pid_tf()).op_counts(),
+                 "StateSpaceForm.from_tf(lecture_pid_tf()) (observable form)"),
+    ]
+    for name, tf in (("H_c1 (eq. 8)", hc1_tf(kp, kd)),
+                     (f"H_c2 (eq. 9) at {speed_rad_s:g} rad/s", hc2_tf(speed_rad_s, kp, kd))):
+        rows.append(_ops_row(name, "direct", DirectForm(tf).op_counts(), "DirectForm"))
+        rows.append(_ops_row(name, "state_space", StateSpaceForm.from_tf(tf).op_counts(),
+                             "StateSpaceForm.from_tf (improved, 6.3.5)"))
+    rows.append(_ops_row("baseline observer (measured speed)", "ours",
+                         observer_op_counts("measured"), "cpuload.observer_op_counts"))
+    rows.append(_ops_row("baseline observer (estimated speed)", "ours",
+                         observer_op_counts("estimate"), "cpuload.observer_op_counts"))
+    rows.append(_ops_row("baseline PD + feed-forward", "ours", baseline_controller_op_counts(),
+                         "cpuload.baseline_controller_op_counts"))
+    import pandas as pd  # here: validation imports this module and needs no pandas
+
+    return pd.DataFrame(rows)
+
+
+def event_cost_table(events, processor: ProcessorModel) -> pd.DataFrame:
+    """The cost of each event in ``events`` = [(name, rate [1/s], :class:`EventCost`)]
+    under ``processor``: operation counts (the weighted ones, e.g. the scaled observer,
+    included), fixed per-event items, cycles per event and per second, and the load [%]."""
+    rows = []
+    p = processor
+    for name, rate, cost in events:
+        extra = sum(w * p.op_cycles(o) for w, o in cost.weighted_ops)
+        rows.append({
+            "event": name, "rate_Hz": rate,
+            "mul": cost.ops.mul_total + sum(w * o.mul_total for w, o in cost.weighted_ops),
+            "add": cost.ops.add_total + sum(w * o.add_total for w, o in cost.weighted_ops),
+            "div": cost.ops.div_total + sum(w * o.div_total for w, o in cost.weighted_ops),
+            "moves": cost.ops.moves_total + sum(w * o.moves_total for w, o in cost.weighted_ops),
+            "interrupts": cost.interrupts, "timestamp_reads": cost.timestamp_reads,
+            "output_writes": cost.output_writes, "updates": cost.updates,
+            "arithmetic_cycles": p.op_cycles(cost.ops) + extra,
+            "cycles_per_event": cost.cycles(p),
+            "cycles_per_s": rate * cost.cycles(p),
+            "load_pct": 100.0 * rate * cost.cycles(p) / p.clock_Hz,
+        })
     import pandas as pd  # here: validation imports this module and needs no pandas
 
     return pd.DataFrame(rows)

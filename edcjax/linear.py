@@ -25,6 +25,8 @@ The chain, each step a function here:
    [θ_k, θ_{k+1}]. With the defaults (sign −1, ms) this is Δu = K H(ẑ) Δt / 1e-3.
 4. Root locus (figs 2, 3), the largest stable gain, the sensitivity from Δd to Δu_d
    (figs 4, 5) and stability maps over (ω_e, Kp, Kd, PPR).
+5. :class:`DelayedLoop` — the same loop with a computational delay τ (lecture 6.2): the
+   voltage computed at pulse k acts from t_k + τ on (below).
 
 **Sensitivity (fig. 4).** Δu_d = Δd − (k/R) Δu is the net disturbance after the summing
 junction in front of 1/(J ω_e). Since B_d = −(R/k) B_u, Δd enters the plant exactly
@@ -39,12 +41,29 @@ read as MATLAB's default rad per unit of the independent variable, DESIGN §3) m
 ẑ = exp(j ν Δθ); ``'cycles_per_rad'`` is ν / 2π. Every function that takes or returns a
 frequency names its unit.
 
+**Computational delay (lecture 6.2).** The voltage computed at pulse k is written τ
+seconds later, and the previous one stays on until then. To first order the motor turns
+through α = ω_e τ' while the old voltage is still on, where τ = m·T_pulse + τ' with
+T_pulse = 2π/(PPR·ω_e) (:func:`pulse_period_s`) and 0 ≤ τ' < T_pulse. Over one pulse
+distance Δθ the input is therefore u_{k−m−1} on [θ_k, θ_k + α] and u_{k−m} on
+[θ_k + α, θ_{k+1}], and the ZOH of step 2 (:func:`discretise`) splits into two exact
+sub-intervals::
+
+    x_{k+1} = Φ2 (Φ1 x_k + Γ1 u_{k−m−1}) + Γ2 u_{k−m}
+    Φ1, Γ1 = ZOH over α;   Φ2, Γ2 = ZOH over Δθ − α
+
+closed with H(ẑ) in direct form (DESIGN §3): e_k = −Δt_k / error_time_unit_s,
+v_k = Σ b_i e_{k−i} − Σ a_i v_{k−i}, Δu_k = sign · K · v_k. The state is (Δt, Δω, past
+errors, past v, the m + 1 voltages not yet applied). With τ = 0 it has the poles of
+:func:`closed_loop`.
+
 numpy, scipy and python-control do the analysis; jax only appears in
 :func:`linearise_jacfwd` and in the differentiable :func:`spectral_radius_jax`.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -59,6 +78,7 @@ from .motor import MotorParams
 __all__ = [
     "FREQ_UNITS",
     "ClosedLoop",
+    "DelayedLoop",
     "DiscretePlant",
     "RootLocus",
     "SensitivityResponse",
@@ -67,6 +87,8 @@ __all__ = [
     "closed_loop_poles",
     "controller_coefficients",
     "controller_transfer_function",
+    "delayed_closed_loop_matrix",
+    "delayed_spectral_radius",
     "discretise",
     "discretise_plant",
     "freq_axis_label",
@@ -74,11 +96,14 @@ __all__ = [
     "gain_grid",
     "linearise",
     "linearise_jacfwd",
+    "max_stable_delay_s",
     "max_stable_gain",
+    "max_stable_gain_with_delay",
     "plot_root_locus",
     "plot_sensitivity",
     "plot_stability_map",
     "plot_stability_ppr",
+    "pulse_period_s",
     "root_locus",
     "sensitivity_metrics",
     "sensitivity_response",
@@ -89,7 +114,7 @@ __all__ = [
     "to_rad_per_rad",
 ]
 
-from .config import FREQ_UNITS  # noqa: E402  (shared with validation)
+from .config import FREQ_UNITS, pulse_period_s  # noqa: E402  (shared with validation)
 _UNIT_TEXT = {"rad_per_rad": "rad/rad", "cycles_per_rad": "cycles/rad"}
 
 
@@ -920,7 +945,183 @@ def stability_map(
 
 
 # --------------------------------------------------------------------------------------
-# 7. differentiable spectral radius (for gradient-based tuning)
+# 7. computational delay (lecture 6.2): the ZOH split at θ_k + ω_e τ
+# --------------------------------------------------------------------------------------
+def _split_delay(delay_s: float, period_s: float) -> tuple[int, float]:
+    """(m, τ'/T) with τ = (m + τ'/T)·T, 0 ≤ τ'/T < 1 (robust to rounding at integers)."""
+    r = float(delay_s) / period_s
+    m = math.floor(r)
+    frac = r - m
+    if frac > 1.0 - 1e-12:
+        m, frac = m + 1, 0.0
+    return m, max(frac, 0.0)
+
+
+class DelayedLoop:
+    """The linearised loop with a computational delay τ at one (motor, controller, ω_e,
+    PPR): the ZOH plant of eq. (7) with the input switched at θ_k + ω_e τ (module docstring).
+
+    The linearisation and H's coefficients are computed once, so that sweeps over τ and
+    the gain multiplier K are cheap.
+
+    Example:
+        >>> loop = DelayedLoop(MotorParams(), hc2(), 388.0)
+        >>> round(loop.spectral_radius(0.0), 3)
+        0.929
+    """
+
+    def __init__(self, motor: MotorParams, controller, speed_rad_s: float, *, ppr: int = 1):
+        self.linearisation = linearise(motor, speed_rad_s)
+        self.speed_rad_s = self.linearisation.speed_rad_s
+        self.ppr = int(ppr)
+        self.pulse_distance_rad = _pulse_distance_rad(ppr)
+        self.period_s = pulse_period_s(speed_rad_s, ppr)
+        self.b, self.a = controller_coefficients(controller, speed_rad_s)
+        self.sign, self.error_time_unit_s = _convention(controller)
+
+    def _zoh_u(self, angle_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """(Φ, Γ_u) of :func:`discretise` over ``angle_rad`` ≥ 0 (identity and 0 at 0)."""
+        if angle_rad == 0.0:  # τ' = 0: the old voltage is never on
+            return np.eye(2), np.zeros(2)
+        plant = discretise(self.linearisation, angle_rad)
+        return plant.Phi, plant.Gamma_u
+
+    def matrix(self, delay_s: float, gain: float = 1.0) -> np.ndarray:
+        """Closed-loop matrix M of X_{k+1} = M X_k.
+
+        X = (Δt [s], Δω [rad/s], e_{k−1}…, v_{k−1}…, u_{k−1}, …, u_{k−m−1}).
+        """
+        if not (math.isfinite(float(delay_s)) and float(delay_s) >= 0):
+            raise ValueError(f"delay_s must be finite and >= 0, got {delay_s}")
+        dth = self.pulse_distance_rad
+        m, frac = _split_delay(delay_s, self.period_s)
+        alpha = frac * dth
+        Phi1, Gam1 = self._zoh_u(alpha)
+        Phi2, Gam2 = self._zoh_u(dth - alpha)
+        b, a = self.b, self.a
+        ne, na, nq = b.size - 1, a.size, m + 1
+        ie, iv, iq = 2, 2 + ne, 2 + ne + na
+        n = iq + nq
+        row_e = np.zeros(n)
+        row_e[0] = -1.0 / self.error_time_unit_s  # e_k = t_r − t_m = −Δt_k (eq. 4)
+        row_v = b[0] * row_e
+        for i in range(ne):
+            row_v[ie + i] += b[i + 1]
+        for i in range(na):
+            row_v[iv + i] -= a[i]
+        row_u = self.sign * gain * row_v
+
+        M = np.zeros((n, n))
+        M[:2, :2] = Phi2 @ Phi1
+        M[:2, iq + m] += Phi2 @ Gam1  # u_{k−m−1} acts over the first α rad
+        if m == 0:
+            M[:2, :] += np.outer(Gam2, row_u)  # u_k itself, from θ_k + α on
+        else:
+            M[:2, iq + m - 1] += Gam2  # u_{k−m}
+        if ne:
+            M[ie] = row_e
+            for i in range(1, ne):
+                M[ie + i, ie + i - 1] = 1.0
+        if na:
+            M[iv] = row_v
+            for i in range(1, na):
+                M[iv + i, iv + i - 1] = 1.0
+        M[iq] = row_u
+        for j in range(1, nq):
+            M[iq + j, iq + j - 1] = 1.0
+        return M
+
+    def spectral_radius(self, delay_s: float, gain: float = 1.0) -> float:
+        """max |eig M|; the loop is stable iff < 1."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.matrix(delay_s, gain)))))
+
+    def max_stable_gain(self, delay_s: float, *, gain_max: float = 100.0,
+                        n_grid: int = 400) -> float:
+        """The largest loop-gain multiplier K such that the loop is stable for every gain in
+        (0, K): the gain margin the delay leaves.
+
+        M(K) is affine in K (only the rows fed by Δu scale), so it is assembled twice.
+        Returns NaN if unstable at small K, inf if stable up to ``gain_max``.
+        """
+        M0 = self.matrix(delay_s, 0.0)
+        dM = self.matrix(delay_s, 1.0) - M0
+
+        def f(k):
+            return float(np.max(np.abs(np.linalg.eigvals(M0 + k * dM)))) - 1.0
+
+        ks = np.linspace(0.0, gain_max, int(n_grid))[1:]
+        lo = ks[0] * 1e-3
+        if f(lo) >= 0:
+            return math.nan
+        for k in ks:
+            if f(k) >= 0:
+                return float(scipy.optimize.brentq(f, lo, k, xtol=1e-10, rtol=1e-10))
+            lo = k
+        return math.inf
+
+    def max_stable_delay_s(self, *, max_fraction: float = 10.0, n_grid: int = 400,
+                           gain: float = 1.0) -> tuple[float, str]:
+        """The largest τ such that the loop is stable for every delay in [0, τ).
+
+        Scans ρ(τ) on ``n_grid`` points of [0, max_fraction·T_pulse] and refines the
+        first crossing of ρ = 1 with brentq. Returns (τ [s], note): τ = 0 with note
+        "unstable without delay" if ρ(0) ≥ 1; τ = inf if ρ < 1 over the whole range.
+        """
+        T = self.period_s
+
+        def f(tau):
+            return self.spectral_radius(tau, gain) - 1.0
+
+        if f(0.0) >= 0:
+            return 0.0, "unstable without delay"
+        taus = np.linspace(0.0, max_fraction * T, int(n_grid))
+        for lo, hi in itertools.pairwise(taus):
+            if f(hi) >= 0:
+                tau = scipy.optimize.brentq(f, lo, hi, xtol=1e-12 * T, rtol=1e-12)
+                return float(tau), "first crossing of rho = 1"
+        return math.inf, f"stable over the searched range (tau <= {max_fraction:g} T_pulse)"
+
+
+def delayed_closed_loop_matrix(motor: MotorParams, controller, speed_rad_s: float,
+                               delay_s: float, *, ppr: int = 1, gain: float = 1.0) -> np.ndarray:
+    """Closed-loop matrix X_{k+1} = M X_k of the linearised loop with computational delay τ.
+
+    X = (Δt [s], Δω [rad/s], e_{k−1}…, v_{k−1}…, u_{k−1}, …, u_{k−m−1}); see the module
+    docstring for the model. ``controller`` is any object with ``coefficients(ω)`` and the
+    ``sign`` / ``error_time_unit_s`` convention (``hc1()``, ``hc2()``, ``DiscreteTF``).
+
+    Example:
+        >>> M = delayed_closed_loop_matrix(MotorParams(), hc2(), 388.0, 0.0)
+        >>> round(float(max(abs(np.linalg.eigvals(M)))), 3)
+        0.929
+    """
+    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).matrix(delay_s, gain)
+
+
+def delayed_spectral_radius(motor: MotorParams, controller, speed_rad_s: float, delay_s: float,
+                            *, ppr: int = 1, gain: float = 1.0) -> float:
+    """max |eig| of :func:`delayed_closed_loop_matrix`; stable iff < 1."""
+    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).spectral_radius(delay_s, gain)
+
+
+def max_stable_gain_with_delay(motor: MotorParams, controller, speed_rad_s: float,
+                               delay_s: float, *, ppr: int = 1, gain_max: float = 100.0,
+                               n_grid: int = 400) -> float:
+    """:meth:`DelayedLoop.max_stable_gain`."""
+    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).max_stable_gain(
+        delay_s, gain_max=gain_max, n_grid=n_grid)
+
+
+def max_stable_delay_s(motor: MotorParams, controller, speed_rad_s: float, *, ppr: int = 1,
+                       max_fraction: float = 10.0, n_grid: int = 400,
+                       gain: float = 1.0) -> tuple[float, str]:
+    """:meth:`DelayedLoop.max_stable_delay_s`."""
+    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).max_stable_delay_s(
+        max_fraction=max_fraction, n_grid=n_grid, gain=gain)
+
+
+# --------------------------------------------------------------------------------------
+# 8. differentiable spectral radius (for gradient-based tuning)
 # --------------------------------------------------------------------------------------
 def spectral_radius_jax(motor: MotorParams, controller, speed_rad_s, *, ppr: int = 1, gain=1.0):
     """Closed-loop spectral radius as a differentiable JAX function.
@@ -962,7 +1163,7 @@ def spectral_radius_jax(motor: MotorParams, controller, speed_rad_s, *, ppr: int
 
 
 # --------------------------------------------------------------------------------------
-# 8. plots (figs 2, 3, 5 and stability heat maps)
+# 9. plots (figs 2, 3, 5 and stability heat maps)
 # --------------------------------------------------------------------------------------
 def _pyplot():
     import matplotlib

@@ -59,7 +59,8 @@ s² + 2 ζ ω_n s + ω_n² with Ackermann's formula.
 
 With these defaults the baseline meets the 0.25 rad spec at 388 rad/s on the paper-like
 disturbance of ``experiments/paper_comparison.toml``: 0.141 rad over the 5 s window, where
-the event-driven H_c2 is calibrated to 0.150 rad (see :mod:`edcjax.jobs.compare`).
+the event-driven H_c2 is calibrated to 0.150 rad (:mod:`edcjax.calibration`, in the
+``compare`` job).
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .controllers import Command, Controller, ControlLaw, Measurement, OperatingPoint
 from .motor import MotorParams
 from .observer_design import (  # noqa: F401  (constants re-exported)
     DEFAULT_CONTROLLER_POLES,
@@ -78,6 +80,7 @@ from .observer_design import (  # noqa: F401  (constants re-exported)
 )
 
 __all__ = [
+    "ObserverLaw",
     "DEFAULT_CONTROLLER_POLES",
     "DEFAULT_OBSERVER_POLES",
     "DEFAULT_SAMPLE_PERIOD_S",
@@ -110,7 +113,7 @@ def zoh_model(model: MotorParams, sample_period_s: float) -> tuple[np.ndarray, n
     return np.array([[1.0, phi1], [0.0, E]]), b * np.array([phi2, phi1])
 
 
-class ObserverPD(eqx.Module):
+class ObserverPD(Controller):
     """The observer-based time-driven PD baseline (module docstring; paper section 4).
 
     Attributes:
@@ -119,7 +122,10 @@ class ObserverPD(eqx.Module):
         kp_V_per_rad: K_p, volts per rad of estimated position error θ_r − θ̂.
         kd_V_s_per_rad: K_d, volts per rad/s of estimated speed error ω_r − ω̂.
         model: the nominal motor the observer predicts with (may differ from the plant).
-        sample_period_s: T_s (static; default 4 ms = 250 Hz).
+        sample_period_s: T_s (static; default 4 ms = 250 Hz): the period the gains are
+            designed for and the observer predicts over. A
+            :class:`~edcjax.loops.TimeDriven` loop must sample at it; in an
+            :class:`~edcjax.loops.EventDriven` loop it should be the nominal pulse period.
 
     The defaults come from :meth:`design` with :data:`DEFAULT_CONTROLLER_POLES` and
     :data:`DEFAULT_OBSERVER_POLES` at T_s = 4 ms on the paper motor.
@@ -130,6 +136,20 @@ class ObserverPD(eqx.Module):
         (0.4127, 11.068)
         >>> round(c.observer_spectral_radius(), 4)
         0.8454
+
+        The baseline of the paper: 12 PPR, sampled by the :class:`~edcjax.loops.TimeDriven`
+        loop at the controller's T_s, under a constant load of 1 mN·m:
+
+        >>> from edcjax import Disturbance, Scenario, TimeDriven, Window, simulate
+        >>> sc = Scenario.build(speed_rad_s=388.0, controller=c, ppr=12,
+        ...                     disturbance=Disturbance.build(load_Nm=1e-3))
+        >>> res = simulate(sc, TimeDriven(sample_period_s=c.sample_period_s), Window.of(1000, 900))
+        >>> res.loop, round(float(res.summary.mean_position_error_rad), 4)
+        ('time_driven', 0.0998)
+
+        (R/k) d / K_p alone would be 0.0865 rad: the observer has no load model, so under
+        the load its speed estimate is biased by ≈ +0.11 rad/s and K_d adds to the offset
+        (module docstring).
     """
 
     observer_position_gain: float = 0.27254828281768306
@@ -242,3 +262,86 @@ class ObserverPD(eqx.Module):
         b = jnp.asarray(b, dtype)
         E, phi1, phi2 = _zoh_coefficients(a, jnp.asarray(self.sample_period_s, dtype))
         return E, phi1, phi2, a, b
+
+    def law(self, op: OperatingPoint, dtype=None) -> ObserverLaw:
+        """The observer + PD at ω_r with the ZOH prediction over T_s (module docstring)."""
+        dtype = jnp.result_type(op.speed_rad_s) if dtype is None else dtype
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        E, phi1, phi2, a_m, b_m = self.prediction_coefficients(dtype)
+        uff, wr = f(op.feedforward_V), f(op.speed_rad_s)
+        return ObserverLaw(
+            L1=f(self.observer_position_gain), L2=f(self.observer_velocity_gain_per_s),
+            Kp=f(self.kp_V_per_rad), Kd=f(self.kd_V_s_per_rad), E=E, phi1=phi1, phi2=phi2,
+            b_m=b_m, c0_m=b_m * uff - a_m * wr, feedforward_V=uff, speed_rad_s=wr,
+            realisation=self.realisation)
+
+
+class ObserverLaw(ControlLaw):
+    """The observer + PD of :class:`ObserverPD` as one update (module docstring).
+
+    State (ê⁻, Δω̂⁻, z): the predicted position error θ_r − θ̂⁻ and speed deviation
+    ω̂⁻ − ω_r (deviations, as the loops carry), and, for the output-first form, the
+    precomputed part z = C x_c of the next output. Measurement y = θ_r − θ_m with
+    θ_m = n Δθ + ω̂⁻ · (t_k − t_p): the newest pulse extrapolated with the predicted speed.
+
+    ``"direct"``: correct, control, (write), predict — the equations in their order.
+    ``"state_space"`` (lecture 6.3.5): Δu = z + D y is written first, then
+    x_c⁺ = F x_c + G y + H Δu_applied + c and z⁺ = C x_c⁺. The same loop up to rounding.
+    The observer always predicts with the voltage actually applied (after the limit).
+    """
+
+    L1: jnp.ndarray
+    L2: jnp.ndarray
+    Kp: jnp.ndarray
+    Kd: jnp.ndarray
+    E: jnp.ndarray
+    phi1: jnp.ndarray
+    phi2: jnp.ndarray
+    b_m: jnp.ndarray
+    c0_m: jnp.ndarray
+    feedforward_V: jnp.ndarray
+    speed_rad_s: jnp.ndarray
+    realisation: str = eqx.field(static=True)
+
+    def init(self):
+        zero = jnp.zeros((), self.feedforward_V.dtype)
+        return (zero, zero, zero)
+
+    def _saturate(self, du, limit):
+        if limit is None:
+            return du
+        return limit(self.feedforward_V + du) - self.feedforward_V
+
+    def step(self, state, measurement: Measurement, limit):
+        L1, L2, Kp, Kd = self.L1, self.L2, self.Kp, self.Kd
+        E, phi1, phi2, b_m, c0_m = self.E, self.phi1, self.phi2, self.b_m, self.c0_m
+        uff = self.feedforward_V
+        eh_pr, dwh_pr, z = state
+        y = (measurement.reference_minus_pulse_rad
+             - (self.speed_rad_s + dwh_pr) * measurement.pulse_age_s)
+        if self.realisation == "direct":
+            innov = eh_pr - y  # θ_m − θ̂⁻
+            eh = eh_pr - L1 * innov
+            dwh = dwh_pr + L2 * innov
+            du_cmd = Kp * eh - Kd * dwh
+            du = self._saturate(du_cmd, limit)  # the observer predicts with the voltage applied
+            cm = b_m * du + c0_m
+            state = (eh - phi1 * dwh - phi2 * cm, E * dwh + phi1 * cm, z)
+        else:
+            Cc = (Kp * (1.0 - L1) - Kd * L2, -Kd)
+            Dc = Kp * L1 + Kd * L2
+            F = ((1.0 - L1) - phi1 * L2, -phi1, E * L2, E)
+            G = (L1 + phi1 * L2, -E * L2)
+            H = (-phi2 * b_m, phi1 * b_m)
+            cst = (-phi2 * c0_m, phi1 * c0_m)
+            du_cmd = z + Dc * y
+            du = self._saturate(du_cmd, limit)
+            # --- after the output write
+            eh_pr_n = F[0] * eh_pr + F[1] * dwh_pr + G[0] * y + H[0] * du + cst[0]
+            dwh_pr_n = F[2] * eh_pr + F[3] * dwh_pr + G[1] * y + H[1] * du + cst[1]
+            z_n = Cc[0] * eh_pr_n + Cc[1] * dwh_pr_n
+            innov = eh_pr - y  # the corrected estimates, for the trace only
+            eh, dwh = eh_pr - L1 * innov, dwh_pr + L2 * innov
+            state = (eh_pr_n, dwh_pr_n, z_n)
+        aux = {"estimated_position_error_rad": eh, "estimated_speed_error_rad_s": dwh}
+        return Command(uff + du_cmd, uff + du, du), state, aux

@@ -6,7 +6,7 @@ against these names before anything heavy is imported (:mod:`edcjax.tuning` uses
 
 from __future__ import annotations
 
-__all__ = ["FAMILIES", "NON_DIFFERENTIABLE"]
+__all__ = ["FAMILIES", "GRADIENT_COST", "NON_DIFFERENTIABLE"]
 
 FAMILIES: dict[str, dict[str, bool]] = {
     "Hc2": {"kp": True, "kd": True, "gain_exponent": False, "kd_exponent": False},
@@ -20,3 +20,8 @@ NON_DIFFERENTIABLE = ("ppr", "substeps", "sample_period_s", "error_time_unit_s",
                       "schedule_speed_unit_rad_s", "sign", "speed_knots_rad_s", "realisation",
                       "n_pulses", "timer_resolution_s")
 """Static / integer settings that cannot be tuned by gradient."""
+
+GRADIENT_COST = 5.0
+"""A gradient of the loss with respect to these parameters costs about this many forward
+passes (4.0× measured for the discrete adjoint, 6× for JAX's reverse mode; README,
+Benchmarks): the budgets of ``kind = "tune"`` and ``"worstcase"`` count each step at it."""

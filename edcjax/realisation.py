@@ -264,7 +264,8 @@ class ControllerTF:
         return self.T is not None
 
     def __repr__(self) -> str:
-        return f"ControllerTF(R={self.R.tolist()}, S={self.S.tolist()}, T={None if self.T is None else self.T.tolist()})"
+        T = None if self.T is None else self.T.tolist()
+        return f"ControllerTF(R={self.R.tolist()}, S={self.S.tolist()}, T={T})"
 
     def allclose(self, other: ControllerTF, rtol=1e-9, atol=1e-12) -> bool:
         """Coefficient-wise equality (same order assumed)."""

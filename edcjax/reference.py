@@ -468,8 +468,6 @@ def simulate_reference(
         raise ValueError(f"controller.delay_s must be >= 0, got {delay}")
     inductance = _table(spec, "motor").get("inductance_H")
     current = None if inductance is None else (u - k * omega0) / R  # electrical steady state
-    if inductance is not None and delay > 0.0:
-        raise ValueError("motor.inductance_H cannot be combined with controller.delay_s")
 
     for n in range(1, n_pulses + 1):
         if not (math.isfinite(omega) and math.isfinite(u)):
@@ -508,10 +506,14 @@ def simulate_reference(
             # seconds after it; until then the previous u still acts (lecture 6.2).
             accel_old = gain * u_old
 
-            def rhs_old(_tau, y, theta_n=theta_n, accel_old=accel_old):
-                return [y[1], accel_old - damp * y[1] - d(theta_n + y[0]) / J]
+            def rhs_old(_tau, y, theta_n=theta_n, accel_old=accel_old, u_o=u_old):
+                if inductance is None:
+                    return [y[1], accel_old - damp * y[1] - d(theta_n + y[0]) / J]
+                return [y[1], (k * y[2] - B * y[1] - d(theta_n + y[0])) / J,
+                        (u_o - R * y[2] - k * y[1]) / float(inductance)]
 
-            first = solve_ivp(rhs_old, (0.0, delay), [0.0, omega], method=method, rtol=rtol,
+            y0 = [0.0, omega] if inductance is None else [0.0, omega, current]
+            first = solve_ivp(rhs_old, (0.0, delay), y0, method=method, rtol=rtol,
                               atol=atol, max_step=max_step, events=(pulse_event, stall_event))
             nfev += int(first.nfev)
             if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
@@ -520,7 +522,7 @@ def simulate_reference(
                     f"the delay did not end before pulse {n} (or the motor stalled)",
                 )
                 break
-            y_start, tau_offset = [float(first.y[0, -1]), float(first.y[1, -1])], delay
+            y_start, tau_offset = [float(v) for v in first.y[:, -1]], delay
         else:
             y_start, tau_offset = [0.0, omega], 0.0
             if inductance is not None:

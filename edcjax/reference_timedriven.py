@@ -1,6 +1,7 @@
 """Independent scipy reference of the time-driven, observer-based baseline (numpy + scipy only).
 
-An oracle for :mod:`edcjax.timedriven`: it imports nothing from ``edcjax`` or ``jax`` and
+An oracle for the :class:`~edcjax.loops.TimeDriven` loop (:mod:`edcjax.timedriven`) with an
+:class:`~edcjax.observer.ObserverPD`: it imports nothing from ``edcjax`` or ``jax`` and
 shares no code with the JAX path (not even with :mod:`edcjax.reference`). It favours
 clarity and accuracy over speed.
 
@@ -201,10 +202,15 @@ def simulate_timedriven_reference(
     atol: float = 1e-12,
     method: str = "DOP853",
 ) -> TimeDrivenReferenceResult:
-    """Simulate the baseline described by ``spec`` (tables as :func:`edcjax.timedriven.baseline_from_spec`).
+    """Simulate the baseline described by ``spec``.
+
+    The spec is the one the JAX path reads with its own builder (:mod:`edcjax.builder`)::
+
+        simulate(scenario_from_spec(spec, "baseline"), loop_from_spec(spec, "baseline"),
+                 window_from_spec(spec, "baseline"))
 
     ``simulation.n_samples`` sample periods are simulated; the summary covers samples
-    k > ``simulation.settle_samples``.
+    k > ``simulation.settle_samples`` (``saturated_fraction`` in ``extras`` too).
     """
     J, k, R, B = _motor(spec.get("motor"))
     speed = float(spec["reference"]["speed_rad_s"])

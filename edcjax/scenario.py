@@ -1,37 +1,92 @@
-"""A scenario: the plant, the controller, the disturbance and the reference of one run.
+"""A scenario: everything that can differ between two runs, as one pytree.
 
-A :class:`Scenario` is an equinox Module (a pytree): a batch of scenarios is a Scenario
-whose numeric leaves carry a leading batch axis, and ``jax.vmap`` runs them in one call.
+A :class:`Scenario` is an equinox Module of six parts, each a Module of its own::
 
-The *spec* form (a nested dict with the tables ``motor``, ``encoder``, ``reference``,
-``controller``, ``disturbance``) is the same structure as the TOML config; see
-:func:`Scenario.from_spec`. The scipy reference (:mod:`edcjax.reference`) reads the same
-spec dict with its own, independent code.
+    Scenario(plant=Plant(...),            # the motor (eq. 1), optional armature inductance
+             encoder=Encoder(...),        # PPR, slot errors, timer resolution, missed pulses
+             controller=hc2(),            # any Controller (edcjax.controllers, edcjax.observer)
+             actuator=Actuator(...),      # voltage limit, PWM drive, computational delay
+             disturbance=Disturbance.build(...),
+             reference=ConstantSpeed(388.0))
+
+Every float is a leaf: ``jax.vmap`` runs a batch (leaves with a leading axis, e.g. from
+:func:`stack`), ``jax.grad`` differentiates with respect to any of them, and a Monte Carlo
+sweep can draw any of them. Optional effects are ``None`` when absent: that is part of the
+pytree's *structure* (as are the PPR, the controller's type and realisation, the number of
+sines and sheet trains), so a batch groups scenarios of one structure, and a scenario
+without a delay, a limit or an inductance costs nothing for them. How a scenario is
+*solved* (the loop, its sub-steps, the window) is not part of it: see :func:`edcjax.simulate`.
+
+The constructors check what they can (``__check_init__``) and raise one-line
+``ValueError``s naming the field; values that are traced (inside ``jit``/``grad``) are
+checked when the scenario is built outside.
+
+The *spec* form (a nested dict with the TOML tables ``motor``, ``encoder``, ``reference``,
+``controller``, ``baseline``, ``actuator``, ``disturbance``, ``simulation``) is read by the
+one builder :func:`edcjax.builder.scenario_from_spec`. The scipy references
+(:mod:`edcjax.reference`) read the same dicts with their own, independent code.
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers import Controller, DiscreteTF, hc1, hc2
+from .controllers import Controller, hc2
 from .disturbances import Disturbance
+from .drive import PWMDrive
 from .motor import MotorParams
 
-__all__ = ["Scenario", "ConstantSpeed"]
+__all__ = ["Actuator", "ConstantSpeed", "Encoder", "Plant", "Scenario", "stack"]
+
+
+def _concrete(x):
+    """``x`` as a float64 numpy array, or None if it is traced (checked later, outside)."""
+    if x is None:
+        return None
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x)):
+        return None
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def _require(cond, message):
+    if not cond:
+        raise ValueError(message)
+
+
+def _check_positive(name, x, *, allow_zero=False):
+    v = _concrete(x)
+    if v is None:
+        return
+    ok = np.isfinite(v) & ((v >= 0) if allow_zero else (v > 0))
+    if not np.all(ok):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, "
+                         f"got {v.ravel()[~ok.ravel()][0]:g}")
+
+
+def _leaf(x):
+    return None if x is None else jnp.asarray(x)
 
 
 class ConstantSpeed(eqx.Module):
     """Constant reference speed ω_r: t_r(θ) = θ / ω_r.
 
-    The simulators only ask the reference for ``speed_rad_s`` at the pulses and for the
-    reference time advance over a pulse distance, ``time_advance_s``, so a speed profile
-    ω_r(θ) can be added as another class with the same two methods.
+    The loops only ask the reference for ``speed_rad_s`` and for the reference time
+    advance over a pulse distance, ``time_advance_s``, so a speed profile ω_r(θ) can be
+    added as another class with the same methods.
     """
 
-    speed_rad_s: float
+    speed_rad_s: jnp.ndarray
+
+    def __check_init__(self):
+        _check_positive("reference.speed_rad_s", self.speed_rad_s)
 
     def speed_at(self, theta_rad):
         return jnp.broadcast_to(jnp.asarray(self.speed_rad_s), jnp.shape(theta_rad))
@@ -45,35 +100,189 @@ class ConstantSpeed(eqx.Module):
         return (jnp.asarray(theta_to_rad) - theta_from_rad) / self.speed_rad_s
 
 
-class Scenario(eqx.Module):
-    """One event-driven control scenario.
+class Plant(eqx.Module):
+    """The motor of eq. (1), optionally with its armature inductance (third order).
 
     Attributes:
-        motor: the plant (eq. 1). May differ from the nominal motor the controller assumes.
-        controller: H(ẑ), e.g. :func:`~edcjax.controllers.hc2`.
-        disturbance: d(θ).
-        reference: the reference speed (constant for now).
-        feedforward_gain_V_s_per_rad: K_ff of eq. (6); u_ff = K_ff ω_r. Defaults to the
-            plant's own k + BR/k.
-        initial_speed_rad_s: ω at θ = 0, t = 0 (default ω_r).
-        ppr: encoder pulses per revolution (static); pulse distance 2π / ppr.
+        motor: J, k, R, B (:class:`~edcjax.motor.MotorParams`). May differ from the nominal
+            motor a controller assumes.
+        inductance_H: L; ``None`` is the paper's second-order model. With L the current is
+            a state, di/dt = (u − R i − k ω)/L, and the integrator must resolve L/R.
+        initial_speed_rad_s: ω at θ = 0, t = 0; ``None`` means ω_r (filled in by
+            :class:`Scenario`).
     """
 
-    motor: MotorParams
-    controller: Controller
-    disturbance: Disturbance
-    reference: ConstantSpeed
-    feedforward_gain_V_s_per_rad: jnp.ndarray
-    initial_speed_rad_s: jnp.ndarray
+    motor: MotorParams = MotorParams()
+    inductance_H: jnp.ndarray | None = None
+    initial_speed_rad_s: jnp.ndarray | None = None
+
+    def __check_init__(self):
+        _check_positive("motor.inductance_H", self.inductance_H)
+        _check_positive("simulation.initial_speed_rad_s", self.initial_speed_rad_s)
+        for name in ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm"):
+            _check_positive(f"motor.{name}", getattr(self.motor, name))
+        _check_positive("motor.damping_Nms_per_rad", self.motor.damping_Nms_per_rad,
+                        allow_zero=True)
+
+    @property
+    def third_order(self) -> bool:
+        return self.inductance_H is not None
+
+
+class Encoder(eqx.Module):
+    """The encoder and the timer that stamps its pulses.
+
+    Attributes:
+        ppr: pulses per revolution (static); pulse distance Δθ = 2π / ppr.
+        slot_errors_rad: ε_j, shape (ppr,): pulse n sits at n Δθ + ε_(n mod ppr) (the
+            event-driven loop takes the angles relative to ε_0) while the controller
+            assumes n Δθ. Eccentricity: ε_j = a sin(2πj/PPR + φ). ``None``: a perfect disc.
+        timer_resolution_s: the pulse time stamps are quantised to multiples of this
+            (event-driven: rounded; time-driven: a free-running timer, floored). ``None``
+            or 0: exact stamps.
+        missed_pulse_probability: each pulse is lost (not counted, not stamped) with this
+            probability, drawn from ``missed_pulse_seed`` by pulse index (time-driven loop).
+        missed_pulse_seed: the seed of those draws (an integer leaf).
+        missed_slots: boolean mask (ppr,) of slots that never produce a pulse.
+    """
+
     ppr: int = eqx.field(static=True, default=1)
+    slot_errors_rad: jnp.ndarray | None = None
+    timer_resolution_s: jnp.ndarray | None = None
+    missed_pulse_probability: jnp.ndarray | None = None
+    missed_pulse_seed: jnp.ndarray | None = None
+    missed_slots: jnp.ndarray | None = None
+
+    def __check_init__(self):
+        _require(isinstance(self.ppr, int | np.integer) and self.ppr >= 1,
+                 f"encoder.ppr must be an integer >= 1, got {self.ppr!r}")
+        eps = _concrete(self.slot_errors_rad)
+        if eps is not None:
+            _require(eps.shape[-1:] == (self.ppr,),
+                     f"encoder.slot_errors_rad must have shape ({self.ppr},) (one per slot), "
+                     f"got {eps.shape}")
+            _require(bool(np.all(np.isfinite(eps)))
+                     and float(np.max(np.abs(eps), initial=0.0)) < math.pi / self.ppr,
+                     "encoder.slot_errors_rad must be finite and smaller than half a pulse "
+                     "distance")
+        _check_positive("encoder.timer_resolution_s", self.timer_resolution_s, allow_zero=True)
+        p = _concrete(self.missed_pulse_probability)
+        if p is not None:
+            _require(bool(np.all(np.isfinite(p) & (p >= 0) & (p < 1))),
+                     f"encoder.missed_pulse_probability must be in [0, 1), got {p}")
+        if self.missed_slots is not None and not isinstance(self.missed_slots, jax.core.Tracer):
+            shape = np.shape(self.missed_slots)
+            _require(shape[-1:] == (self.ppr,),
+                     f"encoder.missed_slots must have shape ({self.ppr},), got {shape}")
 
     @property
     def pulse_distance_rad(self) -> float:
-        return 2.0 * jnp.pi / self.ppr
+        return 2.0 * math.pi / self.ppr
+
+    @property
+    def counts_missed_pulses(self) -> bool:
+        return self.missed_pulse_probability is not None or self.missed_slots is not None
+
+
+class Actuator(eqx.Module):
+    """Between the controller's output and the motor's terminals.
+
+    Attributes:
+        voltage_limit_V: supply limit; the applied voltage is clipped to ±limit (``None``:
+            no limit; with a ``drive``, its supply voltage).
+        delay_s: computational delay τ (lecture 6.2): the u computed at an update acts τ
+            later; until then the previous u acts. ``None``: no delay (τ = 0 costs the
+            delayed path's extra work, so leave it ``None`` when there is none).
+        drive: a :class:`~edcjax.drive.PWMDrive` H-bridge (static: its mode and model are
+            structure), or ``None`` for an ideal voltage source. Modelled by the
+            time-driven loop.
+    """
+
+    voltage_limit_V: jnp.ndarray | None = None
+    delay_s: jnp.ndarray | None = None
+    drive: PWMDrive | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        _check_positive("actuator.voltage_limit_V", self.voltage_limit_V)
+        _check_positive("actuator.delay_s", self.delay_s, allow_zero=True)
+        if self.drive is not None:
+            self.drive.check("actuator.drive")
+
+    def limit_V(self):
+        """The effective supply limit: ``voltage_limit_V``, else the drive's supply, else None."""
+        if self.voltage_limit_V is not None:
+            return self.voltage_limit_V
+        if self.drive is not None:
+            return jnp.asarray(float(self.drive.supply_V))
+        return None
+
+
+class Scenario(eqx.Module):
+    """One closed-loop scenario (module docstring): plant, encoder, controller, actuator,
+    disturbance and reference.
+
+    ``controller.feedforward_gain_V_s_per_rad`` (K_ff of eq. 6) defaults to the plant's
+    own k + BR/k and ``plant.initial_speed_rad_s`` to ω_r; both are filled in here, so
+    that every leaf of a built scenario is a number.
+
+    Example:
+        >>> sc = Scenario.build(speed_rad_s=388.0, delay_s=1e-4, voltage_limit_V=24.0)
+        >>> sc.encoder.ppr, float(sc.actuator.delay_s), sc.plant.third_order
+        (1, 0.0001, False)
+    """
+
+    plant: Plant
+    encoder: Encoder
+    controller: Controller
+    actuator: Actuator
+    disturbance: Disturbance
+    reference: ConstantSpeed
+
+    def __init__(self, *, plant: Plant | None = None, encoder: Encoder | None = None,
+                 controller: Controller | None = None, actuator: Actuator | None = None,
+                 disturbance=None, reference: ConstantSpeed):
+        plant = Plant() if plant is None else plant
+        controller = hc2() if controller is None else controller
+        if not isinstance(controller, Controller):
+            raise ValueError("scenario.controller must be an edcjax Controller (hc1, hc2, "
+                             f"DiscreteTF, GainTablePD, ObserverPD), got {type(controller).__name__}")
+        if controller.feedforward_gain_V_s_per_rad is None:
+            controller = eqx.tree_at(
+                lambda c: c.feedforward_gain_V_s_per_rad, controller,
+                jnp.asarray(plant.motor.feedforward_gain_V_s_per_rad),
+                is_leaf=lambda x: x is None)
+        if plant.initial_speed_rad_s is None:
+            plant = eqx.tree_at(lambda p: p.initial_speed_rad_s, plant,
+                                jnp.asarray(reference.speed_rad_s) + 0.0,
+                                is_leaf=lambda x: x is None)
+        self.plant = plant
+        self.encoder = Encoder() if encoder is None else encoder
+        self.controller = controller
+        self.actuator = Actuator() if actuator is None else actuator
+        self.disturbance = Disturbance.build() if disturbance is None else disturbance
+        self.reference = reference
+
+    # --- conveniences ------------------------------------------------------------------
+    @property
+    def motor(self) -> MotorParams:
+        return self.plant.motor
+
+    @property
+    def ppr(self) -> int:
+        return self.encoder.ppr
+
+    @property
+    def pulse_distance_rad(self) -> float:
+        return self.encoder.pulse_distance_rad
 
     @property
     def speed_rad_s(self):
         return self.reference.speed_rad_s
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """() for one scenario, (n,) for a batch of n (the reference speed's shape)."""
+        return tuple(jnp.shape(self.reference.speed_rad_s))
 
     @classmethod
     def build(
@@ -86,70 +295,56 @@ class Scenario(eqx.Module):
         ppr: int = 1,
         feedforward_gain_V_s_per_rad: float | None = None,
         initial_speed_rad_s: float | None = None,
-    ) -> "Scenario":
-        """Convenience constructor with the paper's defaults (H_c2, paper motor, 1 PPR)."""
+        inductance_H: float | None = None,
+        slot_errors_rad=None,
+        timer_resolution_s: float | None = None,
+        missed_pulse_probability: float | None = None,
+        missed_pulse_seed: int | None = None,
+        missed_slots=None,
+        voltage_limit_V: float | None = None,
+        delay_s: float | None = None,
+        drive: PWMDrive | None = None,
+    ) -> Scenario:
+        """One scenario from flat keywords, with the paper's defaults (H_c2, paper motor,
+        1 PPR, no delay, no limit). ``delay_s = 0`` and ``timer_resolution_s = 0`` mean
+        none (``None``), so that the fast paths are taken."""
         motor = MotorParams() if motor is None else motor
         controller = hc2() if controller is None else controller
-        disturbance = Disturbance.build() if disturbance is None else disturbance
-        kff = motor.feedforward_gain_V_s_per_rad if feedforward_gain_V_s_per_rad is None else (
-            feedforward_gain_V_s_per_rad
-        )
-        w0 = speed_rad_s if initial_speed_rad_s is None else initial_speed_rad_s
+        if feedforward_gain_V_s_per_rad is not None:
+            controller = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, controller,
+                                     jnp.asarray(float(feedforward_gain_V_s_per_rad)),
+                                     is_leaf=lambda x: x is None)
+        if missed_slots is not None and not np.any(np.asarray(missed_slots)):
+            missed_slots = None
+        if missed_pulse_probability is not None and float(missed_pulse_probability) == 0.0:
+            missed_pulse_probability = None
         return cls(
-            motor=jax.tree.map(jnp.asarray, motor),
+            plant=Plant(motor=jax.tree.map(jnp.asarray, motor), inductance_H=_leaf(inductance_H),
+                        initial_speed_rad_s=None if initial_speed_rad_s is None
+                        else jnp.asarray(float(initial_speed_rad_s))),
+            encoder=Encoder(
+                ppr=int(ppr), slot_errors_rad=_leaf(slot_errors_rad),
+                timer_resolution_s=None if not timer_resolution_s else _leaf(timer_resolution_s),
+                missed_pulse_probability=_leaf(missed_pulse_probability),
+                missed_pulse_seed=None if missed_pulse_probability is None else
+                jnp.asarray(0 if missed_pulse_seed is None else int(missed_pulse_seed), jnp.int32),
+                missed_slots=None if missed_slots is None else jnp.asarray(missed_slots, bool)),
             controller=controller,
-            disturbance=disturbance,
+            actuator=Actuator(voltage_limit_V=_leaf(voltage_limit_V),
+                              delay_s=None if not delay_s else _leaf(float(delay_s)), drive=drive),
+            disturbance=Disturbance.build() if disturbance is None else disturbance,
             reference=ConstantSpeed(jnp.asarray(float(speed_rad_s))),
-            feedforward_gain_V_s_per_rad=jnp.asarray(kff),
-            initial_speed_rad_s=jnp.asarray(float(w0)),
-            ppr=int(ppr),
         )
 
-    @classmethod
-    def from_spec(cls, spec: dict) -> "Scenario":
-        """Build from a validated spec dict (the TOML tables; see the README's schema)."""
-        m = spec.get("motor", {})
-        motor = MotorParams(
-            inertia_kgm2=float(m.get("inertia_kgm2", 1.83e-4)),
-            torque_constant_Nm_per_A=float(m.get("torque_constant_Nm_per_A", 0.028)),
-            resistance_ohm=float(m.get("resistance_ohm", 1.0)),
-            damping_Nms_per_rad=float(m.get("damping_Nms_per_rad", 3.0e-5)),
-        )
-        speed = float(spec["reference"]["speed_rad_s"])
-        c = dict(spec.get("controller", {}))
-        conv = {
-            "error_time_unit_s": float(c.get("error_time_unit_s", 1e-3)),
-            "schedule_speed_unit_rad_s": float(c.get("schedule_speed_unit_rad_s", 1000.0)),
-            "sign": float(c.get("sign", -1.0)),
-        }
-        kind = c.get("type", "Hc2")
-        if kind == "Hc1":
-            controller = hc1(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
-        elif kind == "Hc2":
-            controller = hc2(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
-        elif kind == "tf":
-            controller = DiscreteTF.from_polynomials(c["num"], c["den"], **conv)
-        else:
-            raise ValueError(f"controller.type must be 'Hc1', 'Hc2' or 'tf', got {kind!r}")
-        d = spec.get("disturbance", {})
-        disturbance = Disturbance.build(
-            load_Nm=float(d.get("load_Nm", 0.0)),
-            sines=d.get("sine", ()),
-            sheets=d.get("sheets", ()),
-            speed_rad_s=speed,
-        )
-        sim = spec.get("simulation", {})
-        return cls.build(
-            speed_rad_s=speed,
-            motor=motor,
-            controller=controller,
-            disturbance=disturbance,
-            ppr=int(spec.get("encoder", {}).get("ppr", 1)),
-            feedforward_gain_V_s_per_rad=c.get("feedforward_gain_V_s_per_rad"),
-            initial_speed_rad_s=sim.get("initial_speed_rad_s"),
-        )
+    def replace(self, **leaves) -> Scenario:
+        """A copy with parts replaced: ``sc.replace(actuator=Actuator(delay_s=1e-4))``."""
+        sc = self
+        for name, value in leaves.items():
+            sc = eqx.tree_at(lambda s, n=name: getattr(s, n), sc, value,
+                             is_leaf=lambda x: x is None)
+        return sc
 
-    def astype(self, dtype) -> "Scenario":
+    def astype(self, dtype) -> Scenario:
         """The same scenario with every floating leaf cast to ``dtype`` (e.g. float32)."""
 
         def cast(x):
@@ -170,10 +365,8 @@ def stack(scenarios: list[Scenario]) -> Scenario:
     treedef = jax.tree.structure(scenarios[0])
     for sc in scenarios[1:]:
         if jax.tree.structure(sc) != treedef:
-            raise ValueError("stack: scenarios differ in structure (controller type, number of "
-                             "sines or sheet trains, PPR, edge shapes)")
+            raise ValueError("stack: scenarios differ in structure (controller type or "
+                             "realisation, number of sines or sheet trains, PPR, edge shapes, "
+                             "or an effect present in one and None in another)")
     host = jax.device_get(leaves)
     return jax.tree.unflatten(treedef, [jnp.asarray(np.stack(col)) for col in zip(*host)])
-
-
-__all__ += ["stack"]

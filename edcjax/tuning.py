@@ -1,9 +1,9 @@
 """Differentiating the loop: robust gain tuning and worst-case search (optax).
 
-Both :func:`edcjax.simulate` (a ``lax.scan`` of smooth arithmetic) and
-:func:`edcjax.simulate_timedriven` are differentiable, so ``jax.grad`` flows through the
-whole closed loop to any controller leaf and to any scenario leaf (disturbance amplitudes,
-phases, frequencies, motor parameters).
+:func:`edcjax.simulate` is differentiable through both loops (:class:`~edcjax.EventDriven`,
+a ``lax.scan`` of smooth arithmetic, and :class:`~edcjax.TimeDriven`), so ``jax.grad``
+flows through the whole closed loop to any controller leaf and to any scenario leaf
+(disturbance amplitudes, phases, frequencies, motor parameters).
 
 **Robust objective** (:func:`make_loss`)::
 
@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers import ScheduledPD, _Convention, hc2
+from .controllers import GainTablePD
 from .motor import MotorParams
 
 __all__ = [
@@ -75,58 +75,6 @@ __all__ = [
     "tune",
     "with_controller",
 ]
-
-
-# =========================================================================== controllers
-class GainTablePD(_Convention):
-    """H_c2 (eq. 9) with K_d read from a per-speed table, linearly interpolated::
-
-        H(ẑ) = w^p ((Kp + Kd(ω_e) w^q) ẑ − Kd(ω_e) w^q) / ẑ,  w = ω_e / schedule_speed_unit_rad_s
-
-    ``kd_knots`` (leaves) are K_d at the static ``speed_knots_rad_s`` (held constant outside).
-    With every knot at 12 it is exactly :func:`~edcjax.controllers.hc2`.
-
-    Example:
-        >>> c = GainTablePD.from_pd(hc2(), (200.0, 500.0))
-        >>> [round(float(x), 4) for x in c.coefficients(388.0)[0]]
-        [0.8515, -0.7009]
-    """
-
-    kp: Any = 1.0
-    kd_knots: Any = (12.0, 12.0)
-    gain_exponent: Any = 2.0
-    kd_exponent: Any = 1.0
-    speed_knots_rad_s: tuple[float, ...] = eqx.field(static=True, default=(200.0, 500.0))
-
-    @classmethod
-    def from_pd(cls, pd: ScheduledPD, speed_knots_rad_s: Sequence[float]) -> GainTablePD:
-        knots = tuple(float(s) for s in speed_knots_rad_s)
-        if len(knots) < 1 or any(b <= a for a, b in zip(knots, knots[1:])):
-            raise ValueError("speed_knots_rad_s must be a non-empty increasing list")
-        return cls(kp=jnp.asarray(pd.kp, float), kd_knots=jnp.full((len(knots),), float(pd.kd)),
-                   gain_exponent=jnp.asarray(pd.gain_exponent, float),
-                   kd_exponent=jnp.asarray(pd.kd_exponent, float), speed_knots_rad_s=knots,
-                   error_time_unit_s=pd.error_time_unit_s,
-                   schedule_speed_unit_rad_s=pd.schedule_speed_unit_rad_s, sign=pd.sign)
-
-    def kd_at(self, speed_rad_s):
-        s = jnp.asarray(speed_rad_s)
-        knots = jnp.asarray(self.speed_knots_rad_s, jnp.result_type(self.kd_knots))
-        return jnp.interp(s, knots, jnp.asarray(self.kd_knots))
-
-    def coefficients(self, speed_rad_s):
-        w = jnp.asarray(speed_rad_s) / self.schedule_speed_unit_rad_s
-        gain = w**self.gain_exponent
-        kd = self.kd_at(speed_rad_s) * w**self.kd_exponent
-        b = jnp.stack([gain * (self.kp + kd), -gain * kd])
-        return b, jnp.zeros((0,), dtype=b.dtype)
-
-    @property
-    def order(self) -> tuple[int, int]:
-        return 1, 0
-
-    def tuning_parameters(self) -> dict:
-        return {"kp": self.kp, "kd_knots": self.kd_knots}
 
 
 # Tunable names per controller family, and whether each is optimised in log space.
@@ -176,12 +124,25 @@ class Parameterisation:
 
 
 def with_controller(scenario, controller):
-    """The batched scenario with every row's controller replaced by ``controller``."""
-    n = int(jnp.shape(scenario.initial_speed_rad_s)[0])
-    dtype = jnp.result_type(scenario.initial_speed_rad_s)
+    """The batched scenario with every row's controller replaced by ``controller``.
+
+    A ``controller`` without a feed-forward gain (``feedforward_gain_V_s_per_rad=None``, as
+    :func:`~edcjax.controllers.hc2` builds it) keeps each row's own K_ff (e.g. the nominal
+    motor's, as the Monte Carlo sweep sets it); an explicit one replaces it in every row.
+    """
+    (n,) = scenario.batch_shape
+    dtype = jnp.result_type(scenario.reference.speed_rad_s)
+    if controller.feedforward_gain_V_s_per_rad is None:
+        controller = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, controller,
+                                 jnp.zeros((), dtype), is_leaf=lambda x: x is None)
+        kff = scenario.controller.feedforward_gain_V_s_per_rad
+    else:
+        kff = None
     ctrl = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,) + jnp.shape(x)),
                         controller)
-    return eqx.tree_at(lambda s: s.controller, scenario, ctrl)
+    if kff is not None:
+        ctrl = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, ctrl, kff)
+    return scenario.replace(controller=ctrl)
 
 
 # =========================================================================== objective
@@ -292,22 +253,34 @@ class Objective:
     max_speed_fraction: float = 3.0
 
 
-def simulate_family(family: str, scenario, obj: Objective, *, trace: bool):
-    """Run the event-driven loop (families Hc2, table) or the baseline on a batch."""
-    if family == "baseline":
-        from .timedriven import simulate_timedriven
+def _objective_loop(family: str, scenario, obj: Objective):
+    """The loop of ``family`` with the objective's sub-steps and speed thresholds:
+    :class:`~edcjax.loops.TimeDriven` at the controller's sample period for the baseline,
+    :class:`~edcjax.loops.EventDriven` otherwise."""
+    from .loops import EventDriven, TimeDriven
 
-        return simulate_timedriven(scenario, n_samples=obj.n_updates,
-                                   settle_samples=obj.settle_updates, substeps=obj.substeps,
-                                   trace=trace, min_speed_fraction=obj.min_speed_fraction,
-                                   max_speed_fraction=obj.max_speed_fraction)
-    from .spatial import simulate
+    fractions = dict(min_speed_fraction=obj.min_speed_fraction,
+                     max_speed_fraction=obj.max_speed_fraction)
+    if family == "baseline":
+        return TimeDriven(sample_period_s=scenario.controller.sample_period_s,
+                          substeps=obj.substeps, **fractions)
+    return EventDriven(substeps=obj.substeps, **fractions)
+
+
+def simulate_family(family: str, scenario, obj: Objective, *, trace: bool):
+    """Run the event-driven loop (families Hc2, table) or the baseline on a batch.
+
+    Pure (:func:`edcjax.simulate`, no blocking): it is called inside the traced loss."""
+    from .loops import Window
+    from .result import SaveAt
+    from .simulation import simulate
 
     # The losses are differentiated in reverse mode only: the hand-written adjoint of the
-    # RK4 pulse map is the cheaper gradient (edcjax.adjoint).
-    return simulate(scenario, n_pulses=obj.n_updates, settle_pulses=obj.settle_updates,
-                    substeps=obj.substeps, trace=trace, min_speed_fraction=obj.min_speed_fraction,
-                    max_speed_fraction=obj.max_speed_fraction, adjoint="discrete")
+    # RK4 pulse map is the cheaper gradient (edcjax.adjoint). The time-driven loop has JAX's
+    # reverse mode only.
+    return simulate(scenario, _objective_loop(family, scenario, obj),
+                    Window.of(obj.n_updates, obj.settle_updates), saveat=SaveAt(trace=trace),
+                    adjoint="checkpoint" if family == "baseline" else "discrete")
 
 
 def safe_batch(scenario, ok):
@@ -387,7 +360,7 @@ def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj:
     motor = MotorParams() if nominal_motor is None else nominal_motor
     z_ref = param.to_z(base_controller)
     speeds = jnp.asarray(obj.stability_speeds_rad_s)
-    n = int(jnp.shape(scenario.initial_speed_rad_s)[0])
+    (n,) = scenario.batch_shape
 
     def rho_of(ctrl):
         if family == "baseline":
@@ -632,19 +605,29 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
        support; speed and sheets stay those of the sample. The true deviation is tracked.
     """
     from . import montecarlo as mc
-    from .spatial import simulate
+    from .loops import EventDriven, Window
+    from .result import SaveAt
+    from .scenario import Encoder
+    from .simulation import simulate, simulate_batch
 
     t0 = time.perf_counter()
     cfg = space.config
     n_pulses, settle = space.edc_window
-    sim = dict(n_pulses=n_pulses, settle_pulses=settle, substeps=cfg["edc"]["substeps"],
-               min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-               max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
+    loop = EventDriven(substeps=cfg["edc"]["substeps"],
+                       min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
+                       max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
+    window = Window.of(n_pulses, settle)
     ids = np.asarray(ids, np.int64)
     sc_all = mc.scenarios(space, ids, "Hc2")
+    if sc_all.encoder.slot_errors_rad is not None:
+        # The worst case is exported as a simulate spec, which has no slot errors
+        # (mc.scenario_spec): search the ideal encoder, so that the spec re-runs to the
+        # deviation found (as in 0.1, where the slot errors were a simulate() argument).
+        sc_all = sc_all.replace(encoder=Encoder(ppr=sc_all.encoder.ppr))
     if controller is not None:
         sc_all = with_controller(sc_all, controller)
-    s = simulate(sc_all, trace=False, **sim).summary
+    # On the host, outside any trace: a large id set runs in cache-sized, sharded blocks.
+    s = simulate_batch(sc_all, loop, window, saveat=SaveAt(trace=False)).summary
     dev = np.asarray(s.deviation_rad)
     valid = np.asarray(s.status) == 0
     order = np.argsort(np.where(valid, -dev, np.inf))
@@ -668,7 +651,7 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
         hi["phase_rad"] = jnp.full_like(d.phase_rad, 2 * math.pi)
     if "motor" in search:
         for name, (a, b) in boxes.items():
-            v = getattr(base.motor, name)
+            v = getattr(base.plant.motor, name)
             x0[name], lo[name], hi[name] = v, jnp.full_like(v, a), jnp.full_like(v, b)
     if "load_Nm" in search:
         a, b = cfg["load_Nm"]["support"]
@@ -679,7 +662,7 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
         sc = base
         for name in boxes:
             if name in x:
-                sc = eqx.tree_at(lambda q, n=name: getattr(q.motor, n), sc, x[name])
+                sc = eqx.tree_at(lambda q, n=name: getattr(q.plant.motor, n), sc, x[name])
         for name in ("amplitude_Nm", "phase_rad", "load_Nm"):
             if name in x:
                 sc = eqx.tree_at(lambda q, n=name: getattr(q.disturbance, n), sc, x[name])
@@ -687,8 +670,10 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
 
     def objective(x):
         sc = build(x)
-        status = jax.lax.stop_gradient(simulate(sc, trace=False, **sim).summary.status)
-        res = simulate(safe_batch(sc, status == 0), trace=True, adjoint="discrete", **sim)
+        status = jax.lax.stop_gradient(
+            simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary.status)
+        res = simulate(safe_batch(sc, status == 0), loop, window, saveat=SaveAt(trace=True),
+                       adjoint="discrete")
         e = res.trace.position_error_rad[:, settle:]
         val = soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm)
         ok = (status == 0).astype(val.dtype)
@@ -719,6 +704,9 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
     if controller is not None:
         spec["controller"]["kp"] = float(controller.kp)
         spec["controller"]["kd"] = float(controller.kd)
+        if controller.feedforward_gain_V_s_per_rad is not None:
+            spec["controller"]["feedforward_gain_V_s_per_rad"] = float(
+                controller.feedforward_gain_V_s_per_rad)
     return WorstCaseResult(
         table=table, mc_max_deviation_rad=float(dev[valid].max()),
         worst_deviation_rad=float(best.max()), n_mc_simulations=int(ids.size),

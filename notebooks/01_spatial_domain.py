@@ -53,8 +53,21 @@
 # (eq. 4) $e_t = t_r(\theta_k) - t_m(\theta_k)$, with the position error
 # $e_\theta = -\omega_r e_t$ (eq. 5).
 #
-# That is what `edcjax.simulate` does: one `jax.lax.scan` over pulses, RK4 in θ within a
-# pulse, `vmap` over scenarios.
+# That is what `edcjax.simulate` does with the `EventDriven` loop: one `jax.lax.scan` over
+# pulses, RK4 in θ within a pulse, `vmap` over scenarios.
+#
+# ## The API in one call
+#
+# edcjax 0.2 has the shape of `diffrax.diffeqsolve`: *what* is simulated is data, *how*
+# is an argument.
+#
+# - a `Scenario` (a pytree: plant, encoder, controller, actuator, disturbance, reference);
+#   `Scenario.build(...)` fills it from flat keywords with the paper's defaults;
+# - a loop: `EventDriven(substeps=...)` (update at every pulse, the paper's controller) or
+#   `TimeDriven(sample_period_s=...)` (the sampled baseline);
+# - a `Window`: `Window.of(n_updates, settle_updates)` or `Window.from_seconds(...)`;
+# - `simulate(scenario, loop, window)` returns a `Result`; `res.to_pandas()` is the
+#   summary, `res.to_pandas("trace")` the per-pulse trace.
 
 # %%
 # %matplotlib inline
@@ -69,6 +82,7 @@ import numpy as np
 import pandas as pd
 
 import edcjax
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.reference import simulate_reference
 
 FAST = os.environ.get("EDCJAX_NOTEBOOK_FAST", "0") == "1"
@@ -96,11 +110,11 @@ dist = edcjax.Disturbance.build(
 )
 sc = edcjax.Scenario.build(speed_rad_s=SPEED, controller=edcjax.hc2(kp=1.0, kd=12.0),
                            disturbance=dist, ppr=1)
-res = edcjax.simulate(sc, n_pulses=N_PULSES, settle_pulses=SETTLE, substeps=16)
-res.summary_frame()
+res = edcjax.simulate(sc, edcjax.EventDriven(substeps=16), edcjax.Window.of(N_PULSES, SETTLE))
+res.to_pandas()
 
 # %%
-tr = res.trace_frame()
+tr = res.to_pandas("trace")
 theta = tr["theta_rad"].to_numpy()
 fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
 axes[0].plot(tr["t_s"], tr["position_error_rad"], ".-", ms=3)
@@ -125,7 +139,8 @@ fig.tight_layout()
 #
 # `edcjax.reference.simulate_reference` is an independent implementation: it
 # integrates eq. (1) in **time** with `solve_ivp` (DOP853, tolerances 1e-12) and finds
-# each pulse with an event function. It reads the same spec dict as the TOML config.
+# each pulse with an event function. It reads the same spec dict as the TOML config;
+# `edcjax.builder` turns that dict into the scenario, the loop and the window.
 
 # %%
 spec = {
@@ -142,9 +157,8 @@ spec = {
     "simulation": {"n_pulses": N_REF, "settle_pulses": N_REF // 4, "substeps": 16},
 }
 ref = simulate_reference(spec)
-jx = edcjax.simulate(edcjax.Scenario.from_spec(spec), n_pulses=N_REF,
-                     settle_pulses=N_REF // 4, substeps=16)
-jt = jx.trace_frame()
+jx = edcjax.simulate(scenario_from_spec(spec), loop_from_spec(spec), window_from_spec(spec))
+jt = jx.to_pandas("trace")
 diff_t = np.abs(jt["t_s"].to_numpy() - ref.t_s)
 diff_e = np.abs(jt["position_error_rad"].to_numpy() - ref.position_error_rad)
 pd.DataFrame({

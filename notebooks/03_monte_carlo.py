@@ -23,7 +23,11 @@
 # $\max|e_\theta - \overline{e_\theta}| \le 0.25$ rad.
 #
 # The batch is built with the public API only: `edcjax.Scenario.build` per scenario,
-# then `edcjax.stack` into one Scenario with a leading batch axis.
+# then `edcjax.stack` into one Scenario with a leading batch axis (every leaf of the
+# pytree gains that axis; `batch.batch_shape` is `(N,)`). `simulate` vmaps over it; with
+# `saveat=edcjax.SaveAt(trace=False)` only the per-scenario summary is kept. (For very
+# large batches, `edcjax.simulate_batch` runs the same call in cache-sized blocks, sharded
+# over the devices; the Monte Carlo job, `edcjax.montecarlo`, uses it.)
 
 # %%
 # %matplotlib inline
@@ -79,20 +83,23 @@ def random_scenario(rng):
 samples = [random_scenario(rng) for _ in range(N_SCEN)]
 batch = edcjax.stack([s for s, _ in samples])
 params = pd.DataFrame([p for _, p in samples])
-print("batch leading axis:", batch.initial_speed_rad_s.shape)
+print("batch shape:", batch.batch_shape)
 
 # %%
+LOOP = edcjax.EventDriven(substeps=8)
+WINDOW = edcjax.Window.of(N_PULSES, SETTLE)
+SUMMARY_ONLY = edcjax.SaveAt(trace=False)
 t0 = time.perf_counter()
-res = edcjax.simulate(batch, n_pulses=N_PULSES, settle_pulses=SETTLE, substeps=8, trace=False)
+res = edcjax.simulate(batch, LOOP, WINDOW, saveat=SUMMARY_ONLY)
 jax.block_until_ready(res.summary.deviation_rad)
 t_first = time.perf_counter() - t0
 t0 = time.perf_counter()
-res = edcjax.simulate(batch, n_pulses=N_PULSES, settle_pulses=SETTLE, substeps=8, trace=False)
+res = edcjax.simulate(batch, LOOP, WINDOW, saveat=SUMMARY_ONLY)
 jax.block_until_ready(res.summary.deviation_rad)
 t_second = time.perf_counter() - t0
 print(f"first call (with compilation) {t_first:.2f} s, second call {t_second * 1e3:.1f} ms")
 
-table = pd.concat([params, res.summary_frame()], axis=1)
+table = pd.concat([params, res.to_pandas()], axis=1)
 table["pass"] = (table["status"] == 0) & (table["deviation_rad"] <= SPEC_RAD)
 table.head(10)
 

@@ -112,15 +112,20 @@ test = random_plants(rng, N_TEST)
 
 # %% [markdown]
 # ## Loss and its gradient
+#
+# The gains are leaves of the `Scenario` pytree (its `controller`), so `jax.grad` reaches
+# them through `simulate(scenario, loop, window)`; the loop (`EventDriven(substeps=4)`)
+# and the window (`Window.of(n, settle)`) are static: how to solve, not what.
 
 # %%
 motor0 = edcjax.MotorParams()
+LOOP = edcjax.EventDriven(substeps=4)
+WINDOW = edcjax.Window.of(N_PULSES, SETTLE)
 
 
 def soft_deviation(log_gains, plants):
     kp, kd = jnp.exp(log_gains)
-    res = edcjax.simulate(make_batch(plants, kp, kd), n_pulses=N_PULSES,
-                          settle_pulses=SETTLE, substeps=4, trace=True)
+    res = edcjax.simulate(make_batch(plants, kp, kd), LOOP, WINDOW)  # keeps the trace
     e = res.trace.position_error_rad[:, SETTLE:]
     x = e - jnp.mean(e, axis=1, keepdims=True)
     return jnp.mean(jnp.mean(jnp.abs(x) ** P_NORM, axis=1) ** (1.0 / P_NORM))
@@ -187,9 +192,9 @@ kp_opt, kd_opt = (float(v) for v in np.exp(np.asarray(x)))
 
 
 def held_out(kp, kd):
-    res = edcjax.simulate(make_batch(test, kp, kd), n_pulses=N_PULSES, settle_pulses=SETTLE,
-                          substeps=4, trace=False)
-    return res.summary_frame()
+    res = edcjax.simulate(make_batch(test, kp, kd), LOOP, WINDOW,
+                          saveat=edcjax.SaveAt(trace=False))
+    return res.to_pandas()
 
 
 before = held_out(1.0, 12.0)

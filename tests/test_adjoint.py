@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edcjax import Disturbance, Scenario, simulate
+from edcjax import Actuator, Disturbance, Encoder, EventDriven, Scenario, Window, simulate
 from edcjax.adjoint import rk4_pulse, rk4_pulse_adjoint
 
 RTOL = 1e-9
@@ -54,10 +54,10 @@ def _assert_same_gradients(g1, g2):
     assert checked >= 10  # motor, controller, disturbance and speed leaves all carry a gradient
 
 
-def _loss(kw):
+def _loss(substep_unroll=None):
     def loss(batch, adjoint):
-        res = simulate(batch, n_pulses=60, settle_pulses=10, substeps=3, trace=True,
-                       adjoint=adjoint, **kw)
+        res = simulate(batch, EventDriven(substeps=3, substep_unroll=substep_unroll),
+                       Window.of(60, 10), adjoint=adjoint)
         e = res.trace.position_error_rad
         return jnp.sum((e - jnp.mean(e, axis=1, keepdims=True)) ** 2) + 1e-3 * jnp.sum(res.trace.omega_rad_s)
     return loss
@@ -75,32 +75,42 @@ class _GridOnly(eqx.Module):
         return self.inner.torque_on_grid_Nm(start, offsets)
 
 
-def _path_loss(path, kw):
+def _path_loss(path, substep_unroll=None):
     """(parameters, loss(parameters, adjoint)) for one path of the spatial loop."""
     batch = _batch()
-    kw = dict(kw)
+    n = batch.batch_shape[0]
     if path == "grid":
         batch = eqx.tree_at(lambda s: s.disturbance, batch, _GridOnly(batch.disturbance))
     if path == "slots":
-        kw["slot_errors_rad"] = np.asarray([0.0])  # 1 PPR: a constant offset, drops out
+        # 1 PPR: a constant offset, drops out (one encoder per scenario: a batched leaf).
+        batch = batch.replace(encoder=Encoder(1, slot_errors_rad=jnp.zeros((n, 1))))
     if path == "delay":
-        kw["delay_s"] = 2e-3  # the split point depends on the state: h is differentiated
-    loss = _loss(kw)
-    if path == "delay":
-        # simulate checks the delay against the pulse period on concrete speeds, so the
-        # speed is held fixed here and every other leaf is differentiated.
+        # the split point depends on the state: h is differentiated
+        batch = batch.replace(actuator=Actuator(delay_s=jnp.full((n,), 2e-3)))
+    loss = _loss(substep_unroll)
+    if path in ("slots", "delay"):
+        # Held fixed, as in 0.1 (where they were keywords of simulate, not leaves): the slot
+        # errors (at 1 PPR their exact gradient is 0, and both modes give rounding noise of
+        # 1e-16 that a relative tolerance cannot judge) and, with the delay, the reference
+        # speed (the two decide whether the delay fits in a pulse period). Every other leaf
+        # is differentiated, the delay included.
+        if path == "slots":
+            def parts(s):
+                return s.plant, s.controller, s.disturbance, s.reference
+        else:
+            def parts(s):
+                return s.plant, s.controller, s.actuator, s.disturbance
         full, whole = loss, batch
 
         def loss(p, adjoint):
-            return full(eqx.tree_at(lambda s: (s.motor, s.controller, s.disturbance,
-                                               s.initial_speed_rad_s), whole, p), adjoint)
-        batch = (whole.motor, whole.controller, whole.disturbance, whole.initial_speed_rad_s)
+            return full(eqx.tree_at(parts, whole, p), adjoint)
+        batch = parts(whole)
     return batch, loss
 
 
 @pytest.mark.parametrize("path", ["stream", "grid", "slots", "delay"])
 def test_discrete_adjoint_equals_jax_reverse_mode_for_every_leaf(path):
-    batch, loss = _path_loss(path, {})
+    batch, loss = _path_loss(path)
     v1, g1 = jax.value_and_grad(loss)(batch, "checkpoint")
     v2, g2 = jax.value_and_grad(loss)(batch, "discrete")
     assert float(v1) == float(v2)  # the forward values are the same computation
@@ -111,11 +121,11 @@ def test_discrete_adjoint_equals_jax_reverse_mode_for_every_leaf(path):
 def test_discrete_adjoint_on_the_looped_substeps(path):
     """Above SUBSTEP_UNROLL sub-steps (the delay path: always) a pulse is an inner scan
     (edcjax.adjoint.rk4_pulse_loop) whose iterations carry the hand-written adjoint of one
-    sub-step. Both forms are forced here at S = 3 (``_substep_unroll``): the looped discrete
+    sub-step. Both forms are forced here at S = 3 (``substep_unroll``): the looped discrete
     gradient equals JAX's reverse mode through the unrolled pulse, leaf for leaf; for the
     stream path also JAX's reverse mode through the loop."""
-    batch, loss_unrolled = _path_loss(path, {"_substep_unroll": 64})
-    _, loss_looped = _path_loss(path, {"_substep_unroll": 0})
+    batch, loss_unrolled = _path_loss(path, substep_unroll=64)
+    _, loss_looped = _path_loss(path, substep_unroll=0)
     v1, g1 = jax.value_and_grad(loss_unrolled)(batch, "checkpoint")
     v2, g2 = jax.value_and_grad(loss_looped)(batch, "discrete")
     np.testing.assert_allclose(float(v2), float(v1), rtol=1e-12)
@@ -148,11 +158,12 @@ def test_pulse_map_vjp_with_the_speed_floor_active():
 def test_adjoint_argument_is_checked_and_forward_mode_needs_checkpoint():
     sc = Scenario.build(speed_rad_s=388.0)
     with pytest.raises(ValueError, match="adjoint must be one of"):
-        simulate(sc, n_pulses=10, adjoint="backsolve")
+        simulate(sc, EventDriven(), Window.of(10), adjoint="backsolve")
 
     def f(speed, adjoint):
         s = eqx.tree_at(lambda q: q.reference.speed_rad_s, sc, speed)
-        return simulate(s, n_pulses=10, adjoint=adjoint).summary.mean_position_error_rad
+        return simulate(s, EventDriven(), Window.of(10),
+                        adjoint=adjoint).summary.mean_position_error_rad
 
     x = jnp.asarray(388.0)
     jax.jvp(lambda v: f(v, "checkpoint"), (x,), (jnp.asarray(1.0),))  # forward mode works
@@ -165,7 +176,7 @@ def test_discrete_adjoint_in_float32():
     agree to float32 rounding (1e-3 relative: a few hundred stages of 6e-8 each, through
     a loss that subtracts the window mean)."""
     batch = _batch(n=2, seed=5).astype(jnp.float32)
-    loss = _loss({})
+    loss = _loss()
     g1 = jax.grad(loss)(batch, "checkpoint")
     g2 = jax.grad(loss)(batch, "discrete")
     for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):

@@ -54,8 +54,8 @@ def _max_diff(a, b):
 def bench_set():
     """Three bench_core scenarios: peer inputs, simulate, the reference, simulate's form."""
     specs = random_specs(3, 7, PULSES, SUBSTEPS)
-    batch = edcjax.stack([edcjax.Scenario.from_spec(s) for s in specs])
-    jx = edcjax.simulate(batch, n_pulses=PULSES, settle_pulses=SETTLE, substeps=SUBSTEPS)
+    batch = edcjax.stack([edcjax.scenario_from_spec(s) for s in specs])
+    jx = edcjax.simulate(batch, edcjax.EventDriven(substeps=SUBSTEPS), edcjax.Window.of(PULSES, SETTLE))
     refs = [simulate_reference(s) for s in specs]
     assert all(r.status == 0 for r in refs)
     inputs = peers.peer_inputs(batch)
@@ -175,15 +175,15 @@ def test_peers_generic_paths_match_simulate(bench_set, peer):
         pytest.importorskip("numba")
     n, settle, S = 300, 60, 4
     batch = _generic_batch()
-    jx = edcjax.simulate(batch, n_pulses=n, settle_pulses=settle, substeps=S)
+    jx = edcjax.simulate(batch, edcjax.EventDriven(substeps=S), edcjax.Window.of(n, settle))
     inputs = peers.peer_inputs(batch)
     assert inputs["a"].shape == (3, 2) and inputs["pulse_distance_rad"][0] == math.pi
     run = peers.run_numpy if peer == "numpy" else peers.run_numba
     out = run(inputs, n, settle, S, trace=True, form=bench_set["form"])
     np.testing.assert_array_equal(out["status"], np.asarray(jx.summary.status))
     assert out["status"].tolist() == [0, 1, 0] and out["failed_at_pulse"][1] > settle
-    np.testing.assert_array_equal(out["failed_at_pulse"], np.asarray(jx.summary.failed_at_pulse))
-    np.testing.assert_array_equal(out["n_window_pulses"], np.asarray(jx.summary.n_window_pulses))
+    np.testing.assert_array_equal(out["failed_at_pulse"], np.asarray(jx.summary.failed_at_update))
+    np.testing.assert_array_equal(out["n_window_pulses"], np.asarray(jx.summary.n_window_updates))
     np.testing.assert_allclose(out["position_error_rad"], np.asarray(jx.trace.position_error_rad),
                                rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["deviation_rad"], np.asarray(jx.summary.deviation_rad),
@@ -200,6 +200,18 @@ def test_peer_inputs_accepts_one_scenario():
     for key in one:
         assert one[key].shape[0] == 1, key
         np.testing.assert_array_equal(one[key], stacked[key])
+
+
+def test_peer_inputs_refuse_unmodelled_effects():
+    """The peers model the ideal loop; a scenario that carries a delay, a limit, an
+    inductance, encoder errors or the state-space realisation is refused, not run without it."""
+    for kw, name in (({"delay_s": 1e-4}, "actuator.delay_s"),
+                     ({"voltage_limit_V": 24.0}, "actuator.voltage_limit_V"),
+                     ({"inductance_H": 1e-3}, "plant.inductance_H"),
+                     ({"timer_resolution_s": 1e-6}, "encoder.timer_resolution_s"),
+                     ({"controller": edcjax.hc2(realisation="state_space")}, "controller.realisation")):
+        with pytest.raises(ValueError, match=name):
+            peers.peer_inputs(edcjax.Scenario.build(speed_rad_s=388.0, **kw))
 
 
 def test_bad_arguments_raise(bench_set):

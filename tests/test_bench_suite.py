@@ -48,7 +48,7 @@ def test_batch_from_specs_equals_stacked_from_spec():
 
     specs = bench_core.random_specs(5, 11, 600, 6)
     a = bench_core.batch_from_specs(specs)
-    b = edcjax.stack([edcjax.Scenario.from_spec(s) for s in specs])
+    b = edcjax.stack([edcjax.scenario_from_spec(s) for s in specs])
     la, ta = jax.tree.flatten(a)
     lb, tb = jax.tree.flatten(b)
     assert ta == tb

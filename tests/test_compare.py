@@ -8,13 +8,11 @@ import matplotlib.image
 import pandas as pd
 import pytest
 
-from edcjax import Disturbance, Scenario, simulate
+from edcjax import Disturbance, EventDriven, ObserverPD, Scenario, TimeDriven, Window, simulate
 from edcjax.cli import main
 from edcjax.config import ConfigError, load_toml
 from edcjax.jobs import compare
-from edcjax.observer import ObserverPD
 from edcjax.output import Output
-from edcjax.timedriven import baseline_scenario, simulate_timedriven
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "experiments" / "paper_comparison.toml"
@@ -145,7 +143,7 @@ def test_fast_job_writes_table_and_figures_matching_direct_simulator_calls(tmp_p
     for ppr in (1, 12):
         n, settle = _sizes(speed, print_s, settle_s, ppr=ppr)
         edc = simulate(Scenario.build(speed_rad_s=speed, disturbance=d, ppr=ppr),
-                       n_pulses=n, settle_pulses=settle, substeps=16).summary
+                       EventDriven(substeps=16), Window.of(n, settle)).summary
         row = rows[(True, ppr)]
         assert row.deviation_rad == pytest.approx(float(edc.deviation_rad), rel=1e-9)
         assert row.update_rate_Hz == pytest.approx(float(edc.update_rate_Hz), rel=1e-9)
@@ -153,8 +151,9 @@ def test_fast_job_writes_table_and_figures_matching_direct_simulator_calls(tmp_p
         assert bool(row.spec_met) == (float(edc.deviation_rad) <= 0.25)
 
         n, settle = _sizes(speed, print_s, settle_s, T=0.004)
-        bl = simulate_timedriven(baseline_scenario(speed, disturbance=d, ppr=ppr),
-                                 n_samples=n, settle_samples=settle, substeps=8).summary
+        bl = simulate(Scenario.build(speed_rad_s=speed, controller=ObserverPD(), disturbance=d,
+                                     ppr=ppr),
+                      TimeDriven(sample_period_s=0.004, substeps=8), Window.of(n, settle)).summary
         row = rows[(False, ppr)]
         assert row.deviation_rad == pytest.approx(float(bl.deviation_rad), rel=1e-9)
         assert row.update_rate_Hz == 250.0 and row.tuning_parameters == 4

@@ -61,7 +61,8 @@ SET_CASES = [
     ("sim set into a value", "edc_388.toml", ["title.x=1"], "title: is not a table"),
     # --- compare
     ("compare sample period zero", "paper_comparison.toml", ["baseline.sample_period_s=0"], "baseline.sample_period_s"),
-    ("compare sample period 1 ns", "paper_comparison.toml", ["baseline.sample_period_s=1e-9"], "baseline.sample_period_s"),
+    ("compare sample period 1 ns", "paper_comparison.toml", ["baseline.sample_period_s=1e-9"],
+     "baseline.sample_period_s"),
     ("compare huge print_s", "paper_comparison.toml", ["simulation.print_s=1e8"], "simulation.print_s"),
     ("compare baseline ppr", "paper_comparison.toml", ["baseline.ppr=0"], "baseline.ppr"),
     ("compare baseline unknown", "paper_comparison.toml", ["baseline.typo=1"], "baseline.typo: unknown key"),
@@ -100,7 +101,8 @@ SET_CASES = [
     ("linear title as table", "linear_paper.toml", ["title={a=1}"], "title: must be a string"),
     # --- montecarlo
     ("mc zero scenarios", "robustness_smoke.toml", ["montecarlo.n_scenarios=0"], "montecarlo.n_scenarios"),
-    ("mc huge print_s", "robustness_smoke.toml", ["montecarlo.simulation.print_s=1e7"], "montecarlo.simulation.print_s"),
+    ("mc huge print_s", "robustness_smoke.toml", ["montecarlo.simulation.print_s=1e7"],
+     "montecarlo.simulation.print_s"),
     ("mc absurd speed grid", "robustness_smoke.toml",
      ['montecarlo.speed_rad_s={distribution="grid", values=[1e9]}'], "montecarlo.speed_rad_s"),
     ("mc sample period 1 ns", "robustness_smoke.toml", ["montecarlo.baseline.sample_period_s=1e-9"],

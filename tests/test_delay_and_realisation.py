@@ -2,10 +2,13 @@
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import edcjax
+from edcjax import Actuator, EventDriven, Window
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.config import validate_scenario_spec, validate_simulation
 from edcjax.reference import simulate_reference
 
@@ -33,11 +36,10 @@ def _spec(delay_fraction, ppr=1, speed=388.0, kind="Hc2"):
 @pytest.mark.parametrize("ppr,fraction", [(1, 0.3), (4, 0.3), (1, 0.7)])
 def test_delay_matches_scipy_reference(ppr, fraction):
     spec = _spec(fraction, ppr=ppr)
-    sim = spec["simulation"]
     ref = simulate_reference(spec)
-    res = edcjax.simulate(edcjax.Scenario.from_spec(spec), n_pulses=sim["n_pulses"],
-                          settle_pulses=sim["settle_pulses"], substeps=sim["substeps"],
-                          delay_s=spec["controller"]["delay_s"])
+    sc = scenario_from_spec(spec)  # the delay is the actuator's now, read from the spec
+    assert float(sc.actuator.delay_s) == spec["controller"]["delay_s"]
+    res = edcjax.simulate(sc, loop_from_spec(spec), window_from_spec(spec))
     assert ref.status == 0 and int(res.summary.status) == 0
     np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad,
                                rtol=0, atol=1e-6)
@@ -47,10 +49,16 @@ def test_delay_matches_scipy_reference(ppr, fraction):
 
 def test_delay_changes_the_response_and_zero_delay_is_the_plain_loop():
     spec = _spec(0.0)
-    sc = edcjax.Scenario.from_spec(spec)
-    base = edcjax.simulate(sc, n_pulses=300, settle_pulses=50, substeps=16)
-    tiny = edcjax.simulate(sc, n_pulses=300, settle_pulses=50, substeps=16, delay_s=1e-12)
-    late = edcjax.simulate(sc, n_pulses=300, settle_pulses=50, substeps=16, delay_s=0.5 * 2 * math.pi / 388)
+    sc = scenario_from_spec(spec)
+    assert sc.actuator.delay_s is None  # delay_s = 0: no delay, the plain loop
+
+    def delayed(d):
+        return sc.replace(actuator=Actuator(delay_s=jnp.asarray(d)))
+
+    loop, window = EventDriven(substeps=16), Window.of(300, 50)
+    base = edcjax.simulate(sc, loop, window)
+    tiny = edcjax.simulate(delayed(1e-12), loop, window)
+    late = edcjax.simulate(delayed(0.5 * 2 * math.pi / 388), loop, window)
     # the delayed code path with a negligible delay reproduces the undelayed loop
     np.testing.assert_allclose(np.asarray(tiny.trace.position_error_rad),
                                np.asarray(base.trace.position_error_rad), atol=1e-8)
@@ -58,11 +66,19 @@ def test_delay_changes_the_response_and_zero_delay_is_the_plain_loop():
 
 
 def test_delay_validation():
+    # The sign check moved from simulate(delay_s=...) to the Actuator constructor; the check
+    # against the pulse period is the event-driven loop's, in simulate.
+    with pytest.raises(ValueError, match="actuator.delay_s must be >= 0"):
+        Actuator(delay_s=jnp.asarray(-1e-3))
+    with pytest.raises(ValueError, match="actuator.delay_s must be >= 0"):
+        edcjax.Scenario.build(speed_rad_s=388.0, delay_s=-1e-3)
     sc = edcjax.Scenario.build(speed_rad_s=388.0)
-    with pytest.raises(ValueError, match="delay_s must be >= 0"):
-        edcjax.simulate(sc, n_pulses=10, delay_s=-1e-3)
-    with pytest.raises(ValueError, match="pulse period"):
-        edcjax.simulate(sc, n_pulses=10, delay_s=0.02)
+    # Built with the delay, or given it later with Scenario.replace (which runs no check).
+    for late in (edcjax.Scenario.build(speed_rad_s=388.0, delay_s=0.02),
+                 sc.replace(actuator=Actuator(delay_s=jnp.asarray(0.02)))):
+        with pytest.raises(ValueError, match="actuator.delay_s = 0.02 s is not shorter than the "
+                                             "pulse period"):
+            edcjax.simulate(late, EventDriven(), Window.of(10))
 
 
 @pytest.mark.parametrize("num,den", [
@@ -72,10 +88,10 @@ def test_delay_validation():
 ])
 def test_direct_and_state_space_realisations_give_the_same_closed_loop(num, den):
     d = edcjax.Disturbance.build(load_Nm=1e-3, sines=[dict(amplitude_Nm=5e-4, freq_rad_per_rad=0.02)])
-    sc = edcjax.Scenario.build(speed_rad_s=388.0, controller=edcjax.DiscreteTF.from_polynomials(num, den),
-                               disturbance=d)
-    a = edcjax.simulate(sc, n_pulses=200, realisation="direct")
-    b = edcjax.simulate(sc, n_pulses=200, realisation="state_space")
+    a, b = (edcjax.simulate(
+        edcjax.Scenario.build(speed_rad_s=388.0, disturbance=d,
+                              controller=edcjax.DiscreteTF.from_polynomials(num, den, realisation=r)),
+        EventDriven(), Window.of(200)) for r in ("direct", "state_space"))
     np.testing.assert_allclose(np.asarray(a.trace.u_V), np.asarray(b.trace.u_V), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.asarray(a.trace.position_error_rad), np.asarray(b.trace.position_error_rad),
                                rtol=1e-10, atol=1e-12)

@@ -1,116 +1,23 @@
-"""The ``delay-sweep`` job: the exact linear model of the delayed loop (against
-edcjax.linear and an independent solve_ivp integration), the job end to end, and
-one-line ConfigErrors naming the key."""
+"""The ``delay-sweep`` job end to end, and one-line ConfigErrors naming the key. (Its linear
+model, :class:`edcjax.linear.DelayedLoop`, is tested in tests/test_linear.py.)"""
 
 from __future__ import annotations
 
 import copy
-import inspect
 import json
-import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-import scipy.integrate
 
-import edcjax
-from edcjax import MotorParams, hc1, hc2
-from edcjax import linear as lin
 from edcjax.config import ConfigError
 from edcjax.jobs import delay_sweep as job
 from edcjax.output import Output
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = tomllib.loads((ROOT / "experiments" / "delay_sweep.toml").read_text())
-MOTOR = MotorParams()
-
-
-def _needs_delay():
-    # simulate has the delay_s keyword; fail loudly (not skip) if it ever disappears.
-    assert "delay_s" in inspect.signature(edcjax.simulate).parameters
-
-
-# --------------------------------------------------------------------------- linear model
-@pytest.mark.parametrize("ctrl, speed", [(hc1, 200.0), (hc1, 388.0), (hc2, 200.0),
-                                         (hc2, 388.0), (hc2, 500.0)])
-def test_zero_delay_is_the_undelayed_closed_loop(ctrl, speed):
-    rho = job.delayed_spectral_radius(MOTOR, ctrl(), speed, 0.0)
-    assert rho == pytest.approx(lin.closed_loop(MOTOR, ctrl(), speed).spectral_radius, rel=1e-10)
-
-
-def test_design_table_numbers_at_zero_delay():
-    # DESIGN §3: H_c1 at 200 rad/s rho = 2.115; H_c2 at 388 rad/s rho = 0.929, K_max = 23.5.
-    assert job.delayed_spectral_radius(MOTOR, hc1(), 200.0, 0.0) == pytest.approx(2.115, abs=5e-4)
-    loop = job.DelayedLoop(MOTOR, hc2(), 388.0)
-    assert loop.spectral_radius(0.0) == pytest.approx(0.929, abs=5e-4)
-    assert loop.max_stable_gain(0.0) == pytest.approx(23.5, abs=0.05)
-
-
-def test_continuous_across_one_pulse_period():
-    loop = job.DelayedLoop(MOTOR, hc2(), 388.0)
-    T = loop.period_s
-    below, at = loop.spectral_radius(T * (1 - 1e-9)), loop.spectral_radius(T)
-    assert below == pytest.approx(at, rel=1e-6)
-
-
-def _ivp_pulse_times(delay_fraction, n_pulses, x0):
-    """Independent: integrate eq. (7) with solve_ivp, u switched at θ_k + ω_e τ'."""
-    speed, ctrl = 388.0, hc2()
-    L = lin.linearise(MOTOR, speed)
-    A, Bu = L.A, L.B_u
-    b, _ = lin.controller_coefficients(ctrl, speed)
-    dth = 2 * math.pi
-    m = math.floor(delay_fraction)
-    alpha = (delay_fraction - m) * dth
-    x = np.array(x0, dtype=float)
-    e_prev = 0.0
-    u_hist = [0.0] * (m + 2)  # u_{k-1}, u_{k-2}, ... (zero before the start)
-    out = []
-    for _ in range(n_pulses):
-        e = -x[0] / 1e-3
-        u = -(b[0] * e + b[1] * e_prev)  # sign -1, e in ms
-        e_prev = e
-        u_hist = [u] + u_hist[:-1]  # u_hist[j] = u_{k-j}
-        u_first, u_second = u_hist[m + 1], u_hist[m]
-        for lo, hi, uu in ((0.0, alpha, u_first), (alpha, dth, u_second)):
-            if hi > lo:
-                sol = scipy.integrate.solve_ivp(lambda th, y, uu=uu: A @ y + Bu * uu, (lo, hi),
-                                                x, rtol=1e-12, atol=1e-16, method="DOP853")
-                x = sol.y[:, -1]
-        out.append(x.copy())
-    return np.array(out)
-
-
-@pytest.mark.parametrize("delay_fraction", [0.0, 0.35, 0.9, 1.5])
-def test_delayed_model_matches_independent_integration(delay_fraction):
-    loop = job.DelayedLoop(MOTOR, hc2(), 388.0)
-    M = loop.matrix(delay_fraction * loop.period_s)
-    x0 = [2e-4, -0.3]
-    X = np.zeros(M.shape[0])
-    X[:2] = x0
-    states = []
-    for _ in range(12):
-        X = M @ X
-        states.append(X[:2].copy())
-    ref = _ivp_pulse_times(delay_fraction, 12, x0)
-    np.testing.assert_allclose(np.array(states), ref, rtol=1e-8, atol=1e-13)
-
-
-def test_stability_limit_is_a_crossing_of_one():
-    loop = job.DelayedLoop(MOTOR, hc2(), 388.0)
-    tau, note = loop.max_stable_delay_s(max_fraction=10.0, n_grid=120)
-    assert note == "first crossing of rho = 1"
-    assert 1.0 < tau / loop.period_s < 10.0
-    assert loop.spectral_radius(tau) == pytest.approx(1.0, abs=1e-9)
-    assert loop.spectral_radius(0.99 * tau) < 1.0
-    # H_c1 at 388 rad/s has little gain margin (K_max 1.56): a fraction of a period.
-    tau1, _ = job.DelayedLoop(MOTOR, hc1(), 388.0).max_stable_delay_s(max_fraction=2.0, n_grid=60)
-    assert 0.0 < tau1 < loop.period_s
-    # Unstable without delay: H_c1 at 200 rad/s.
-    assert job.max_stable_delay_s(MOTOR, hc1(), 200.0, n_grid=20) == (0.0, "unstable without delay")
 
 
 # --------------------------------------------------------------------------- the job
@@ -122,7 +29,6 @@ def _config(**delay_sweep) -> dict:
 
 
 def test_end_to_end(tmp_path):
-    _needs_delay()
     cfg = _config(delay_fractions=[0.0, 0.5, 0.9], n_linear_points=60,
                   stability_search_max_fraction=10.0)
     out = Output(tmp_path, kind="delay-sweep", config=cfg)
@@ -144,13 +50,11 @@ def test_end_to_end(tmp_path):
     assert (base["status"] == 0).all() and np.isfinite(base["deviation_rad"]).all()
     assert (tmp_path / "figures" / "deviation_vs_delay_fraction_both.png").is_file()
     s = json.loads((tmp_path / "summary.json").read_text())
-    assert s["nonlinear_delay_supported"] is True
     assert 1.0 < s["max_stable_delay_fraction_at_388"] < 10.0
     assert s["rho_no_delay_at_388"] == pytest.approx(0.929, abs=5e-4)
 
 
 def test_beyond_period_is_refused_by_the_simulator(tmp_path):
-    _needs_delay()
     cfg = _config(delay_fractions=[0.0, 1.5], allow_delay_beyond_period=True)
     checked = job.validate(cfg)  # allowed by the config...
     out = Output(tmp_path, kind="delay-sweep", config=cfg)

@@ -118,8 +118,10 @@ def test_stream_issue_reproducer():
                                        exit_width_rad=6.3, first_sheet_rad=20.0)],
                           speed_rad_s=388.0)
     sc = edcjax.Scenario.build(speed_rad_s=388.0, disturbance=d)
-    a = edcjax.simulate(sc, n_pulses=60, substeps=16)  # streamed
-    b = edcjax.simulate(sc, n_pulses=60, substeps=16, slot_errors_rad=np.zeros(1))  # grid
+    loop, window = edcjax.EventDriven(substeps=16), edcjax.Window.of(60)
+    a = edcjax.simulate(sc, loop, window)  # streamed
+    grid = sc.replace(encoder=edcjax.Encoder(1, slot_errors_rad=jnp.zeros(1)))  # d on the θ grid
+    b = edcjax.simulate(grid, loop, window)
     np.testing.assert_allclose(np.asarray(a.trace.position_error_rad),
                                np.asarray(b.trace.position_error_rad), rtol=0, atol=1e-12)
     assert float(d.torque_Nm(20.0 - 1.0 - 1e-9)) == 0.0  # before the first entry ramp

@@ -11,12 +11,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from edcjax import Disturbance
+from edcjax import Actuator, Disturbance, ObserverPD, SaveAt, Scenario, TimeDriven, Window, simulate
 from edcjax.config import ConfigError
-from edcjax.drive import PWMDrive, SwitchingTimes, TLE6209_TABLE
+from edcjax.drive import TLE6209_TABLE, PWMDrive, SwitchingTimes
 from edcjax.jobs import pwm as job
 from edcjax.output import Output
-from edcjax.timedriven import baseline_scenario, simulate_timedriven
 
 jax.config.update("jax_enable_x64", True)
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,27 +61,38 @@ def test_bad_drive_is_refused(kw, match):
     with pytest.raises(ValueError, match=match) as exc:
         PWMDrive(**kw).check()
     assert "\n" not in str(exc.value)
+    # ... and the Actuator that holds it checks it too, naming the field
+    with pytest.raises(ValueError, match=match.replace("^drive.", "^actuator.drive.")) as exc:
+        Actuator(drive=PWMDrive(**kw))
+    assert "\n" not in str(exc.value)
 
 
 def test_averaged_vs_switched_at_high_f_pwm_within_one_percent():
     dist = Disturbance.build(load_Nm=1e-3, sines=[dict(amplitude_Nm=5e-4, freq_rad_per_rad=8e-3, phase_rad=0.3)],
                              speed_rad_s=388.0)
-    sc = baseline_scenario(388.0, disturbance=dist)
-    kw = dict(n_samples=300, settle_samples=100, trace=False, inductance_H=1e-3, substeps=16)
+    def baseline(**kw):
+        return Scenario.build(speed_rad_s=388.0, controller=ObserverPD(), ppr=12, disturbance=dist,
+                              **kw)
+
+    loop, window = TimeDriven(substeps=16), Window.of(300, 100)
     out = {}
     for model in ("averaged", "switched"):
         # Ideal switches: with the TLE delays the dead-time offset (−2.6 µs·V_s·f_pwm) sets
         # off a slow transient that a short window would count as deviation.
         drv = PWMDrive(supply_V=24.0, f_pwm_Hz=20e3, model=model)
-        out[model] = simulate_timedriven(sc, drive=drv, **kw).summary
+        sc = baseline(inductance_H=1e-3, drive=drv)
+        assert float(sc.actuator.limit_V()) == 24.0  # the drive's supply is the limit
+        out[model] = simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary
     a, s = float(out["averaged"].deviation_rad), float(out["switched"].deviation_rad)
     assert abs(s / a - 1.0) < 0.01, (a, s)
     assert float(out["switched"].current_ripple_A) > 0.05  # the ripple is resolved
     assert float(out["averaged"].current_ripple_A) == 0.0
-    with pytest.raises(ValueError, match="needs motor.inductance_H"):
-        simulate_timedriven(sc, n_samples=5, drive=PWMDrive(model="switched"))
+    # 0.1 refused these in simulate_timedriven; 0.2 in simulate (check_scenario)
+    with pytest.raises(ValueError, match="needs plant.inductance_H"):
+        simulate(baseline(drive=PWMDrive(model="switched")), TimeDriven(), Window.of(5))
     with pytest.raises(ValueError, match="whole number of PWM periods"):
-        simulate_timedriven(sc, n_samples=5, inductance_H=1e-3, drive=PWMDrive(f_pwm_Hz=1100.0, model="switched"))
+        simulate(baseline(inductance_H=1e-3, drive=PWMDrive(f_pwm_Hz=1100.0, model="switched")),
+                 TimeDriven(), Window.of(5))
 
 
 def _small():

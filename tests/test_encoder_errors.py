@@ -10,22 +10,25 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from edcjax import Disturbance
+from edcjax import Disturbance, ObserverPD, SaveAt, Scenario, TimeDriven, Window, simulate
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.config import ConfigError
 from edcjax.jobs import encoder_errors as job
 from edcjax.output import Output
 from edcjax.reference_timedriven import simulate_timedriven_reference
-from edcjax.timedriven import baseline_from_spec, baseline_scenario, simulate_timedriven
 
 jax.config.update("jax_enable_x64", True)
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = tomllib.loads((ROOT / "experiments" / "encoder_errors.toml").read_text())
-KW = dict(n_samples=600, settle_samples=400, substeps=8, trace=False)
+LOOP = TimeDriven(sample_period_s=0.004, substeps=8)
+WINDOW = Window.of(600, 400)
 
 
 def _dev(ppr, eps=None, **extra):
-    sc = baseline_scenario(388.0, disturbance=Disturbance.build(load_Nm=1e-3), ppr=ppr)
-    return simulate_timedriven(sc, **KW, slot_errors_rad=eps, **extra).summary
+    sc = Scenario.build(speed_rad_s=388.0, controller=ObserverPD(),
+                        disturbance=Disturbance.build(load_Nm=1e-3), ppr=ppr, slot_errors_rad=eps,
+                        **extra)
+    return simulate(sc, LOOP, WINDOW, saveat=SaveAt(trace=False)).summary
 
 
 def test_one_ppr_slot_error_is_an_invisible_offset_twelve_ppr_shows():
@@ -45,8 +48,8 @@ def test_slot_errors_match_scipy_reference():
             "simulation": {"n_samples": 150, "settle_samples": 20},
             "baseline": {"ppr": 12, "substeps": 8, "slot_errors_rad": eps}}
     ref = simulate_timedriven_reference(spec)
-    sc, kw = baseline_from_spec(spec)
-    tr = simulate_timedriven(sc, **kw).trace
+    tr = simulate(scenario_from_spec(spec, "baseline"), loop_from_spec(spec, "baseline"),
+                  window_from_spec(spec, "baseline")).trace
     np.testing.assert_allclose(np.asarray(tr.position_error_rad), ref.position_error_rad, atol=1e-7, rtol=0)
     np.testing.assert_array_equal(np.asarray(tr.pulse_count), ref.pulse_count)
 

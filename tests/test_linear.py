@@ -3,7 +3,8 @@
 References: scipy.signal.cont2discrete and python-control (sample_system, feedback,
 frequency response) for the discretisation and the loop; jax.jacfwd of the nonlinear
 eq. (3) for the linearisation; edcjax.simulate (nonlinear, RK4) for a small load step;
-the table of DESIGN §3 for the reproduced numbers.
+the table of DESIGN §3 for the reproduced numbers; scipy.integrate.solve_ivp for the
+loop with a computational delay (DelayedLoop).
 """
 
 import math
@@ -12,10 +13,12 @@ import control
 import jax
 import numpy as np
 import pytest
+import scipy.integrate
 import scipy.optimize
 import scipy.signal
 
-from edcjax import DiscreteTF, Disturbance, MotorParams, Scenario, hc1, hc2, simulate
+from edcjax import (DiscreteTF, Disturbance, EventDriven, MotorParams, Scenario, Window, hc1, hc2,
+                    simulate)
 from edcjax import linear as lin
 from edcjax.config import ConfigError
 from edcjax.jobs import linear as job
@@ -176,7 +179,7 @@ def test_sensitivity_metrics_reproduce_design():
 def test_linear_matches_nonlinear_small_step(ctrl, speed):
     load, n = 1e-5, 150
     sc = Scenario.build(speed_rad_s=speed, controller=ctrl, disturbance=Disturbance.build(load_Nm=load))
-    res = simulate(sc, n_pulses=n, substeps=8)
+    res = simulate(sc, EventDriven(substeps=8), Window.of(n))
     dt_nonlinear = -np.asarray(res.trace.time_error_s)  # Δt = δt = −e_t at pulses 1 … n
     dt_linear = lin.closed_loop(MOTOR, ctrl, speed).disturbance_response(np.full(n, load))["dt_s"]
     peak = np.max(np.abs(dt_linear))
@@ -208,6 +211,86 @@ def test_stability_map_shapes_and_values():
     assert row.spectral_radius == pytest.approx(lin.spectral_radius(MOTOR, hc2(), 388.0), rel=1e-12)
     r4 = f[(f.ppr == 4) & (f.kp == 1.0)].iloc[0]
     assert r4.spectral_radius_per_rev == pytest.approx(r4.spectral_radius**4)
+
+
+# --- computational delay (lecture 6.2): DelayedLoop, against closed_loop and solve_ivp -----
+@pytest.mark.parametrize("ctrl, speed", [(hc1, 200.0), (hc1, 388.0), (hc2, 200.0),
+                                         (hc2, 388.0), (hc2, 500.0)])
+def test_zero_delay_is_the_undelayed_closed_loop(ctrl, speed):
+    rho = lin.delayed_spectral_radius(MOTOR, ctrl(), speed, 0.0)
+    assert rho == pytest.approx(lin.closed_loop(MOTOR, ctrl(), speed).spectral_radius, rel=1e-10)
+
+
+def test_design_table_numbers_at_zero_delay():
+    # DESIGN §3: H_c1 at 200 rad/s rho = 2.115; H_c2 at 388 rad/s rho = 0.929, K_max = 23.5.
+    assert lin.delayed_spectral_radius(MOTOR, hc1(), 200.0, 0.0) == pytest.approx(2.115, abs=5e-4)
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    assert loop.spectral_radius(0.0) == pytest.approx(0.929, abs=5e-4)
+    assert loop.max_stable_gain(0.0) == pytest.approx(23.5, abs=0.05)
+
+
+def test_continuous_across_one_pulse_period():
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    T = loop.period_s
+    below, at = loop.spectral_radius(T * (1 - 1e-9)), loop.spectral_radius(T)
+    assert below == pytest.approx(at, rel=1e-6)
+
+
+def _ivp_pulse_times(delay_fraction, n_pulses, x0):
+    """Independent: integrate eq. (7) with solve_ivp, u switched at θ_k + ω_e τ'."""
+    speed, ctrl = 388.0, hc2()
+    L = lin.linearise(MOTOR, speed)
+    A, Bu = L.A, L.B_u
+    b, _ = lin.controller_coefficients(ctrl, speed)
+    dth = 2 * math.pi
+    m = math.floor(delay_fraction)
+    alpha = (delay_fraction - m) * dth
+    x = np.array(x0, dtype=float)
+    e_prev = 0.0
+    u_hist = [0.0] * (m + 2)  # u_{k-1}, u_{k-2}, ... (zero before the start)
+    out = []
+    for _ in range(n_pulses):
+        e = -x[0] / 1e-3
+        u = -(b[0] * e + b[1] * e_prev)  # sign -1, e in ms
+        e_prev = e
+        u_hist = [u] + u_hist[:-1]  # u_hist[j] = u_{k-j}
+        u_first, u_second = u_hist[m + 1], u_hist[m]
+        for lo, hi, uu in ((0.0, alpha, u_first), (alpha, dth, u_second)):
+            if hi > lo:
+                sol = scipy.integrate.solve_ivp(lambda th, y, uu=uu: A @ y + Bu * uu, (lo, hi),
+                                                x, rtol=1e-12, atol=1e-16, method="DOP853")
+                x = sol.y[:, -1]
+        out.append(x.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("delay_fraction", [0.0, 0.35, 0.9, 1.5])
+def test_delayed_model_matches_independent_integration(delay_fraction):
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    M = loop.matrix(delay_fraction * loop.period_s)
+    x0 = [2e-4, -0.3]
+    X = np.zeros(M.shape[0])
+    X[:2] = x0
+    states = []
+    for _ in range(12):
+        X = M @ X
+        states.append(X[:2].copy())
+    ref = _ivp_pulse_times(delay_fraction, 12, x0)
+    np.testing.assert_allclose(np.array(states), ref, rtol=1e-8, atol=1e-13)
+
+
+def test_stability_limit_is_a_crossing_of_one():
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    tau, note = loop.max_stable_delay_s(max_fraction=10.0, n_grid=120)
+    assert note == "first crossing of rho = 1"
+    assert 1.0 < tau / loop.period_s < 10.0
+    assert loop.spectral_radius(tau) == pytest.approx(1.0, abs=1e-9)
+    assert loop.spectral_radius(0.99 * tau) < 1.0
+    # H_c1 at 388 rad/s has little gain margin (K_max 1.56): a fraction of a period.
+    tau1, _ = lin.DelayedLoop(MOTOR, hc1(), 388.0).max_stable_delay_s(max_fraction=2.0, n_grid=60)
+    assert 0.0 < tau1 < loop.period_s
+    # Unstable without delay: H_c1 at 200 rad/s.
+    assert lin.max_stable_delay_s(MOTOR, hc1(), 200.0, n_grid=20) == (0.0, "unstable without delay")
 
 
 # --- job ------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from edcjax import montecarlo as mc
+from edcjax.montecarlo import aggregation, chunks
 
 TABLE = {
     "n_scenarios": 12,
@@ -94,14 +95,14 @@ def test_clean_resume_reuses_every_chunk_silently(clean, tmp_path, capsys):
     res, lines = _resume(space, out, capsys)
     assert res.chunks_reused == [0, 1, 2] and res.chunks_computed == [] and lines == []
     pd.testing.assert_frame_equal(res.table, ref, check_exact=True)
-    rec = json.loads(pq.read_schema(mc._chunk_path(out, 1)).metadata[mc.CHUNK_META_KEY])
+    rec = json.loads(pq.read_schema(chunks._chunk_path(out, 1)).metadata[mc.CHUNK_META_KEY])
     assert rec["id_start"] == 4 and rec["id_stop"] == 8 and rec["n_rows"] == 8
     assert rec["sweep_hash"] == space.sweep_hash and len(rec["sha256"]) == 64
 
 
 def test_flipped_bytes_are_caught_by_the_checksum(clean, tmp_path, capsys):
     space, out, ref = _copy(clean, tmp_path)
-    path = mc._chunk_path(out, 1)
+    path = chunks._chunk_path(out, 1)
     data = bytearray(path.read_bytes())
     row = ref[(ref["id"] == 5) & (ref["controller"] == "Hc2")].iloc[0]
     raw = struct.pack("<d", row["deviation_rad"])
@@ -119,7 +120,7 @@ def test_flipped_bytes_are_caught_by_the_checksum(clean, tmp_path, capsys):
 
 def test_a_chunk_copied_over_another_is_caught_by_its_id_range(clean, tmp_path, capsys):
     space, out, ref = _copy(clean, tmp_path)
-    shutil.copyfile(mc._chunk_path(out, 0), mc._chunk_path(out, 1))  # same row count
+    shutil.copyfile(chunks._chunk_path(out, 0), chunks._chunk_path(out, 1))  # same row count
     with pytest.raises(ValueError, match=r"chunk 1 of 3 .* holds ids \[0, 4\) instead of \[4, 8\)"):
         mc.collect(space, out)  # collecting without a resume refuses it too
     res, lines = _resume(space, out, capsys)
@@ -128,7 +129,7 @@ def test_a_chunk_copied_over_another_is_caught_by_its_id_range(clean, tmp_path, 
 
 def test_a_truncated_chunk_is_recomputed(clean, tmp_path, capsys):
     space, out, ref = _copy(clean, tmp_path)
-    path = mc._chunk_path(out, 2)
+    path = chunks._chunk_path(out, 2)
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     res, lines = _resume(space, out, capsys)
     _check_recomputed(space, out, capsys, res, lines, 2, "is unreadable", ref)
@@ -140,11 +141,11 @@ def test_a_chunk_of_another_config_is_recomputed(clean, tmp_path, capsys):
     space, out, ref = _copy(clean, tmp_path)
     other = _space(seed=4)
     assert other.sweep_hash != space.sweep_hash
-    table = pq.read_table(mc._chunk_path(out, 0)).replace_schema_metadata(None)
+    table = pq.read_table(chunks._chunk_path(out, 0)).replace_schema_metadata(None)
     dev = table.column("deviation_rad").to_numpy() * 3.0 + 0.01  # other results
     table = table.set_column(table.schema.get_field_index("deviation_rad"), "deviation_rad",
                              [dev])
-    mc._write_chunk(other, mc._chunk_path(out, 0), 0, table)
+    chunks._write_chunk(other, chunks._chunk_path(out, 0), 0, table)
     res, lines = _resume(space, out, capsys)
     _check_recomputed(space, out, capsys, res, lines, 0, "belongs to another sweep", ref)
 
@@ -152,20 +153,20 @@ def test_a_chunk_of_another_config_is_recomputed(clean, tmp_path, capsys):
 def test_a_chunk_without_a_record_is_recomputed(clean, tmp_path, capsys):
     """A chunk of an older edcjax (rows only): trusted by nothing but its row count before."""
     space, out, ref = _copy(clean, tmp_path)
-    table = pq.read_table(mc._chunk_path(out, 2)).replace_schema_metadata(None)
-    mc._write_parquet(mc._chunk_path(out, 2), table)
+    table = pq.read_table(chunks._chunk_path(out, 2)).replace_schema_metadata(None)
+    chunks._write_parquet(chunks._chunk_path(out, 2), table)
     res, lines = _resume(space, out, capsys)
     _check_recomputed(space, out, capsys, res, lines, 2, "has no integrity record", ref)
 
 
 def test_the_final_table_holds_every_id_and_controller_once(clean):
     space, _, ref = clean
-    mc._check_complete(space, ref)
+    aggregation._check_complete(space, ref)
     # Chunk 0's rows in place of chunk 1's: 8 duplicate rows, 8 (id, controller) missing.
     bad = pd.concat([ref.iloc[:8], ref.iloc[:8], ref.iloc[16:]], ignore_index=True)
     with pytest.raises(ValueError, match="not every \\(id, controller\\) exactly once: "
                                          "24 rows for 12 ids × 2 controllers, 8 duplicate, 8 missing"):
-        mc._check_complete(space, bad)
+        aggregation._check_complete(space, bad)
     with pytest.raises(ValueError, match="16 rows .* 0 duplicate, 8 missing"):
-        mc._check_complete(space, ref.iloc[:16])
+        aggregation._check_complete(space, ref.iloc[:16])
     assert np.array_equal(ref["id"].to_numpy(), np.repeat(np.arange(12), 2))

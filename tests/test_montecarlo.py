@@ -26,10 +26,12 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from edcjax import Scenario, Status, simulate
+from edcjax import SaveAt, Status, scenario_from_spec, simulate
+from edcjax.builder import loop_from_spec, window_from_spec
 from edcjax import montecarlo as mc
 from edcjax.config import ConfigError
 from edcjax.jobs import montecarlo as job
+from edcjax.montecarlo import sampling
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,12 +95,13 @@ SWEEP_SCRIPT = textwrap.dedent("""
     import jax
     jax.config.update("jax_enable_x64", True)
     from edcjax import montecarlo as mc
+    from edcjax.montecarlo import sweep
     table, out, kill_at, resume = json.loads(sys.argv[1]), sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
     if kill_at >= 0:
         def hook(chunk):
             if chunk == kill_at:
                 os.kill(os.getpid(), 9)  # SIGKILL: no cleanup, no flush
-        mc._chunk_written_hook = hook
+        sweep._chunk_written_hook = hook
     res = mc.run_sweep(mc.MonteCarloSpace.from_table(table), out, resume=resume)
     res.table.to_parquet(os.path.join(out, "table.parquet"))
     print(json.dumps({"devices": jax.local_device_count(), "computed": res.chunks_computed,
@@ -182,13 +185,11 @@ def test_grid_disturbance_and_spec_match_the_plain_scenario(reference):
     np.testing.assert_allclose(grid, plain.torque_Nm(theta[:50, None] + np.linspace(0.0, 2 * np.pi, 9)),
                                rtol=0, atol=1e-15)
     spec = mc.scenario_spec(space, 5)
-    plain_sc = Scenario.from_spec(spec)
-    sim = spec["simulation"]
-    res = simulate(plain_sc, n_pulses=sim["n_pulses"], settle_pulses=sim["settle_pulses"],
-                   substeps=sim["substeps"], trace=False)
+    plain_sc = scenario_from_spec(spec)
+    res = simulate(plain_sc, loop_from_spec(spec), window_from_spec(spec), saveat=SaveAt(trace=False))
     row = ref[(ref["id"] == 5) & (ref["controller"] == "Hc2")].iloc[0]
     assert abs(float(res.summary.deviation_rad) - row["deviation_rad"]) < 1e-12
-    assert float(plain_sc.feedforward_gain_V_s_per_rad) == pytest.approx(0.028 + 3e-5 / 0.028)
+    assert float(plain_sc.controller.feedforward_gain_V_s_per_rad) == pytest.approx(0.028 + 3e-5 / 0.028)
     assert float(plain_sc.motor.inertia_kgm2) == row["inertia_kgm2"] != 1.83e-4
 
 
@@ -598,7 +599,7 @@ def test_chunk_is_capped_at_the_scenario_count():
     (and so the sweep hash) keeps its chunk_size."""
     space = _space(n_scenarios=24, chunk_size=1024, inject_stall_ids=[])
     assert space.chunk_size == 24 and space.n_chunks == 1 and space.config["chunk_size"] == 1024
-    assert mc._padded_size(mc.chunk_ids(space, 0).size, space.chunk_size) == 32 * jax.local_device_count()
+    assert sampling._padded_size(mc.chunk_ids(space, 0).size, space.chunk_size) == 32 * jax.local_device_count()
     assert _space(n_scenarios=24, chunk_size=10, inject_stall_ids=[]).chunk_size == 10
 
 

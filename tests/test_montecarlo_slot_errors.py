@@ -11,7 +11,9 @@ from __future__ import annotations
 import json
 import math
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 jax.config.update("jax_enable_x64", True)
 
@@ -19,11 +21,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from edcjax import Scenario, simulate
+from edcjax import SaveAt, TimeDriven, Window, scenario_from_spec, simulate
+from edcjax.builder import loop_from_spec, window_from_spec
 from edcjax import montecarlo as mc
 from edcjax.config import ConfigError
 from edcjax.jobs import montecarlo as job
-from edcjax.timedriven import simulate_timedriven
+from edcjax.montecarlo import sweep
 
 N = 9
 ENCODER = {"slot_error_rms_rad": 0.005, "eccentricity_rad": 0.005, "eccentricity_phase_rad": "random"}
@@ -152,22 +155,25 @@ def test_one_ppr_deviation_is_unchanged_twelve_ppr_increases():
 
 
 def test_baseline_gets_its_own_per_scenario_errors():
-    """simulate_timedriven with (batch, PPR) slot errors: row i is scenario i's encoder."""
+    """A batched time-driven scenario with (batch, PPR) slot errors: row i is scenario i's encoder."""
     space = _space()
     ids = np.arange(5)
     sc = mc.scenarios(space, ids, "baseline")
     eps = mc.sample_parameters(space, ids)["baseline_slot_errors_rad"]
-    n, settle = space.baseline_window
-    kw = {"n_samples": n, "settle_samples": settle, "substeps": 4, "trace": False}
-    batch = simulate_timedriven(sc, slot_errors_rad=eps, **kw).summary
+    np.testing.assert_array_equal(np.asarray(sc.encoder.slot_errors_rad), eps)
+    loop, window = TimeDriven(substeps=4), mc.MonteCarloSpace.window(space, "baseline")
+    kw = {"saveat": SaveAt(trace=False)}
+    batch = simulate(sc, loop, window, **kw).summary
     for i in ids:
         one = jax.tree.map(lambda x, i=i: x[i], sc)
-        alone = simulate_timedriven(one, slot_errors_rad=eps[i], **kw).summary
+        alone = simulate(one, loop, window, **kw).summary
         assert float(alone.deviation_rad) == pytest.approx(float(batch.deviation_rad[i]), rel=1e-12, abs=1e-15)
         assert float(alone.mean_position_error_rad) == pytest.approx(
             float(batch.mean_position_error_rad[i]), rel=1e-12, abs=1e-15)
-    # One shared encoder (the old (PPR,) form) is another result for every other scenario.
-    shared = simulate_timedriven(sc, slot_errors_rad=eps[0], **kw).summary
+    # One shared encoder for every scenario is another result for every other scenario.
+    shared_sc = eqx.tree_at(lambda s: s.encoder.slot_errors_rad, sc,
+                            jnp.broadcast_to(jnp.asarray(eps[0]), eps.shape))
+    shared = simulate(shared_sc, loop, window, **kw).summary
     assert float(shared.deviation_rad[0]) == pytest.approx(float(batch.deviation_rad[0]), rel=1e-12)
     assert np.all(np.asarray(shared.deviation_rad[1:]) != np.asarray(batch.deviation_rad[1:]))
     # The sweep's baseline is this batched call.
@@ -178,13 +184,17 @@ def test_baseline_gets_its_own_per_scenario_errors():
 def test_timedriven_rejects_misshapen_per_scenario_errors():
     space = _space()
     sc = mc.scenarios(space, np.arange(3), "baseline")
-    kw = {"n_samples": 20, "settle_samples": 5, "substeps": 4, "trace": False}
-    with pytest.raises(ValueError, match=r"^encoder.slot_errors_rad must have shape \(12,\) or \(batch, 12\)"):
-        simulate_timedriven(sc, slot_errors_rad=np.zeros((4, 12)), **kw)
+    loop, window = TimeDriven(substeps=4), Window.of(20, 5)
+
+    def with_eps(s, eps):
+        return eqx.tree_at(lambda s: s.encoder.slot_errors_rad, s, jnp.asarray(eps))
+
+    with pytest.raises(ValueError, match=r"^scenario.encoder.slot_errors_rad has shape \(4, 12\), but the batch has 3"):
+        simulate(with_eps(sc, np.zeros((4, 12))), loop, window)
     with pytest.raises(ValueError, match=r"^encoder.slot_errors_rad must have shape \(12,\) \(one per slot\)"):
-        simulate_timedriven(jax.tree.map(lambda x: x[0], sc), slot_errors_rad=np.zeros((1, 12)), **kw)
-    with pytest.raises(ValueError, match=r"^encoder.slot_errors_rad must be finite and below"):
-        simulate_timedriven(sc, slot_errors_rad=np.full((3, 12), 0.2), **kw)
+        simulate(with_eps(jax.tree.map(lambda x: x[0], sc), np.zeros((1, 12))), loop, window)
+    with pytest.raises(ValueError, match=r"^encoder.slot_errors_rad must be below Δθ/4"):
+        simulate(with_eps(sc, np.full((3, 12), 0.2)), loop, window)
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -225,9 +235,9 @@ def test_spec_leaves_slot_errors_out_but_they_reproduce_by_id(reference):
     spec = mc.scenario_spec(space, 4)
     assert spec["encoder"] == {"ppr": 4}
     eps = mc.sample_parameters(space, [4])["slot_errors_rad"][0]
-    sim = spec["simulation"]
-    res = simulate(Scenario.from_spec(spec), n_pulses=sim["n_pulses"], settle_pulses=sim["settle_pulses"],
-                   substeps=sim["substeps"], trace=False, slot_errors_rad=eps)
+    sc = scenario_from_spec(spec)
+    sc = eqx.tree_at(lambda s: s.encoder.slot_errors_rad, sc, jnp.asarray(eps), is_leaf=lambda x: x is None)
+    res = simulate(sc, loop_from_spec(spec), window_from_spec(spec), saveat=SaveAt(trace=False))
     row = ref[(ref["id"] == 4) & (ref["controller"] == "Hc2")].iloc[0]
     assert abs(float(res.summary.deviation_rad) - row["deviation_rad"]) < 1e-12
 
@@ -236,15 +246,15 @@ def test_absent_or_zero_section_keeps_the_ideal_encoder_fast_path(monkeypatch):
     """No ``[montecarlo.encoder]``: no new key, no new columns, and the simulators are called
     without slot errors (the fast path). An all-zero section only adds the columns."""
     calls = []
-    real = mc._simulate_core
+    real = sweep._simulate_core
 
-    def spy(space, sc, controller, trace, slot_errors_rad=None):
-        calls.append(slot_errors_rad is not None)
-        return real(space, sc, controller, trace, slot_errors_rad)
+    def spy(space, sc, controller, trace):
+        calls.append(sc.encoder.slot_errors_rad is not None)
+        return real(space, sc, controller, trace)
 
     # The chunk programs are traced (and the spy called) once per config: start empty.
-    monkeypatch.setattr(mc, "_PROGRAMS", {})
-    monkeypatch.setattr(mc, "_simulate_core", spy)
+    monkeypatch.setattr(sweep, "_PROGRAMS", {})
+    monkeypatch.setattr(sweep, "_simulate_core", spy)
     plain = _space(encoder=None)
     assert "encoder" not in plain.config and not plain.slot_errors
     assert plain.parameter_columns == mc.PARAMETER_COLUMNS

@@ -6,7 +6,6 @@ are committed without outputs. Executed copies are written to a temporary direct
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -7,8 +7,19 @@ import numpy as np
 import pytest
 
 import edcjax
-from edcjax import Disturbance, MotorParams, Scenario, Status, hc2, simulate
+from edcjax import (
+    Disturbance,
+    EventDriven,
+    MotorParams,
+    SaveAt,
+    Scenario,
+    Status,
+    Window,
+    hc2,
+    simulate,
+)
 from edcjax.controllers import DiscreteTF
+from edcjax.simulation import simulate_batch
 
 
 def _exact_open_loop_pulse_times(motor: MotorParams, u_V, w0, dtheta, n):
@@ -46,7 +57,7 @@ def test_integrator_convergence_order_is_four():
     subs = np.array([2, 4, 8, 16])
     errs = []
     for s in subs:
-        res = simulate(sc, n_pulses=n, substeps=int(s))
+        res = simulate(sc, EventDriven(substeps=int(s)), Window.of(n))
         errs.append(np.max(np.abs(np.asarray(res.trace.t_s) - t_exact)))
     errs = np.array(errs)
     assert np.all(errs > 1e-14), errs  # above rounding, so the fit means something
@@ -57,7 +68,7 @@ def test_integrator_convergence_order_is_four():
 def _random_batch(n, seed=0):
     rng = np.random.default_rng(seed)
     scs = []
-    for i in range(n):
+    for _ in range(n):
         speed = rng.uniform(200, 500)
         d = Disturbance.build(
             load_Nm=rng.uniform(0, 2e-3),
@@ -75,9 +86,9 @@ def _random_batch(n, seed=0):
 def test_scenario_alone_equals_scenario_in_batch_of_1000():
     scs = _random_batch(1000)
     batch = edcjax.stack(scs)
-    res_b = simulate(batch, n_pulses=120, settle_pulses=20, trace=False)
+    res_b = simulate(batch, EventDriven(), Window.of(120, 20), saveat=SaveAt(trace=False))
     for i in (0, 1, 517, 999):
-        res_1 = simulate(scs[i], n_pulses=120, settle_pulses=20, trace=False)
+        res_1 = simulate(scs[i], EventDriven(), Window.of(120, 20), saveat=SaveAt(trace=False))
         for name in ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "status"):
             a = np.asarray(getattr(res_1.summary, name))
             b = np.asarray(getattr(res_b.summary, name))[i]
@@ -89,8 +100,9 @@ def test_scenario_alone_equals_scenario_in_batch_of_1000():
 def test_float32_deviation_within_1em4_of_float64():
     scs = _random_batch(16, seed=3)
     batch = edcjax.stack(scs)
-    r64 = simulate(batch, n_pulses=400, settle_pulses=100, trace=False)
-    r32 = simulate(batch.astype(jnp.float32), n_pulses=400, settle_pulses=100, trace=False)
+    r64 = simulate(batch, EventDriven(), Window.of(400, 100), saveat=SaveAt(trace=False))
+    r32 = simulate(batch.astype(jnp.float32), EventDriven(), Window.of(400, 100),
+                   saveat=SaveAt(trace=False))
     assert r32.summary.deviation_rad.dtype == jnp.float32
     d64 = np.asarray(r64.summary.deviation_rad)
     d32 = np.asarray(r32.summary.deviation_rad, dtype=np.float64)
@@ -105,15 +117,15 @@ def test_stalled_motor_is_flagged_and_neighbours_unchanged():
     # Same pytree structure as its neighbours, with a load the motor cannot carry.
     stall = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(1.0))
     scs_with = [scs[0], stall, scs[2]]
-    res = simulate(edcjax.stack(scs_with), n_pulses=100, settle_pulses=10)
+    res = simulate(edcjax.stack(scs_with), EventDriven(), Window.of(100, 10))
     status = np.asarray(res.summary.status)
     assert status.tolist() == [Status.OK, Status.STALLED, Status.OK]
-    assert int(res.summary.failed_at_pulse[1]) >= 1
+    assert int(res.summary.failed_at_update[1]) >= 1
     assert np.all(np.isfinite(np.asarray(res.trace.position_error_rad)))
     for name in ("deviation_rad", "mean_position_error_rad", "update_rate_Hz"):
         assert np.all(np.isfinite(np.asarray(getattr(res.summary, name)))), name
     for i in (0, 2):
-        alone = simulate(scs_with[i], n_pulses=100, settle_pulses=10)
+        alone = simulate(scs_with[i], EventDriven(), Window.of(100, 10))
         np.testing.assert_allclose(
             np.asarray(alone.trace.position_error_rad), np.asarray(res.trace.position_error_rad[i]),
             rtol=1e-13, atol=1e-15,
@@ -121,7 +133,7 @@ def test_stalled_motor_is_flagged_and_neighbours_unchanged():
     frame = res.summary_frame()
     assert frame.loc[1, "status_message"].startswith("stalled")
     # The state is frozen: the trace stops changing after the failure.
-    k = int(res.summary.failed_at_pulse[1])
+    k = int(res.summary.failed_at_update[1])
     tail = np.asarray(res.trace.time_error_s[1, k - 1 :])
     assert np.all(tail == tail[0])
 
@@ -133,13 +145,15 @@ def test_runaway_is_overspeed_frozen_and_neighbours_unchanged(controller):
     frozen there, and its neighbours must not notice."""
     scs = _random_batch(3, seed=5)
     if controller == "Hc1":
-        scs = [eqx.tree_at(lambda s: s.controller, sc, edcjax.hc1()) for sc in scs]
+        # K_ff (a controller field now) is kept: the scenarios were built with 0.029.
+        scs = [eqx.tree_at(lambda s: s.controller, sc, edcjax.hc1(
+            feedforward_gain_V_s_per_rad=sc.controller.feedforward_gain_V_s_per_rad)) for sc in scs]
     runaway = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(-1000.0))
     scs_with = [scs[0], runaway, scs[2]]
-    res = simulate(edcjax.stack(scs_with), n_pulses=100, settle_pulses=10)
+    res = simulate(edcjax.stack(scs_with), EventDriven(), Window.of(100, 10))
     s = res.summary
     assert np.asarray(s.status).tolist() == [Status.OK, Status.OVERSPEED, Status.OK]
-    assert int(s.failed_at_pulse[1]) == 1
+    assert int(s.failed_at_update[1]) == 1
     wr = float(runaway.reference.speed_rad_s)
     omega = np.asarray(res.trace.omega_rad_s[1])
     assert np.all(omega <= 3.0 * wr)  # frozen at the last good pulse: never above the bound
@@ -148,30 +162,30 @@ def test_runaway_is_overspeed_frozen_and_neighbours_unchanged(controller):
     assert res.summary_frame().loc[1, "status_message"].startswith("over-speed")
     assert "simulation.max_speed_fraction" in Status.OVERSPEED.message
     for i in (0, 2):
-        alone = simulate(scs_with[i], n_pulses=100, settle_pulses=10)
+        alone = simulate(scs_with[i], EventDriven(), Window.of(100, 10))
         np.testing.assert_allclose(np.asarray(alone.trace.position_error_rad),
                                    np.asarray(res.trace.position_error_rad[i]), rtol=1e-13, atol=1e-15)
         assert int(alone.summary.status) == Status.OK
 
 
 def test_max_speed_fraction_is_checked():
-    sc = _random_batch(1, seed=5)[0]
     for bad in (1.0, 0.5, float("nan")):
         with pytest.raises(ValueError, match="simulation.max_speed_fraction must be > 1"):
-            simulate(sc, n_pulses=10, max_speed_fraction=bad)
+            EventDriven(max_speed_fraction=bad)
 
 
 def test_nonfinite_parameter_is_flagged_not_propagated():
     good = _random_batch(2, seed=7)
     bad = eqx.tree_at(lambda s: s.disturbance.load_Nm, good[0], jnp.asarray(float("nan")))
-    res = simulate(edcjax.stack([good[0], bad, good[1]]), n_pulses=50, trace=False)
+    res = simulate(edcjax.stack([good[0], bad, good[1]]), EventDriven(), Window.of(50),
+                   saveat=SaveAt(trace=False))
     assert np.asarray(res.summary.status).tolist() == [0, int(Status.NONFINITE), 0]
     assert np.all(np.isfinite(np.asarray(res.summary.deviation_rad)))
 
 
 def test_summary_matches_trace():
     sc = _random_batch(1, seed=11)[0]
-    res = simulate(sc, n_pulses=300, settle_pulses=60)
+    res = simulate(sc, EventDriven(), Window.of(300, 60))
     e = np.asarray(res.trace.position_error_rad)[60:]
     assert abs(float(res.summary.deviation_rad) - np.max(np.abs(e - e.mean()))) < 1e-12
     assert abs(float(res.summary.mean_position_error_rad) - e.mean()) < 1e-12
@@ -189,7 +203,7 @@ def test_constant_load_gives_the_dc_position_error():
     """Steady state: the PD supplies (R/k)·d_e, so e_t = (R/k) d_e / (−sign · H(1))."""
     load = 1e-3
     sc = Scenario.build(speed_rad_s=388.0, disturbance=Disturbance.build(load_Nm=load))
-    res = simulate(sc, n_pulses=400, settle_pulses=380)
+    res = simulate(sc, EventDriven(), Window.of(400, 380))
     b, _ = hc2().coefficients(388.0)
     dc_gain_V_per_ms = float(jnp.sum(b))
     e_t_ms = -(1.0 / 0.028) * load / dc_gain_V_per_ms
@@ -199,11 +213,15 @@ def test_constant_load_gives_the_dc_position_error():
 
 
 def test_bad_arguments_raise_one_line_errors():
-    sc = Scenario.build(speed_rad_s=388.0)
-    with pytest.raises(ValueError, match="n_pulses"):
-        simulate(sc, n_pulses=0)
-    with pytest.raises(ValueError, match="settle_pulses"):
-        simulate(sc, n_pulses=10, settle_pulses=10)
+    # The window's checks moved from simulate(n_pulses=, settle_pulses=) to Window.
+    with pytest.raises(ValueError, match="window.print_updates must be an integer >= 1"):
+        Window(print_updates=0)
+    with pytest.raises(ValueError, match="n_updates = 0"):
+        Window.of(0)
+    with pytest.raises(ValueError, match=r"settle_updates must be in \[0, n_updates = 10\)"):
+        Window.of(10, 10)
+    with pytest.raises(ValueError, match="a window is required"):
+        simulate(Scenario.build(speed_rad_s=388.0), EventDriven())
     with pytest.raises(ValueError, match="improper"):
         DiscreteTF.from_polynomials([1.0, 2.0, 3.0], [1.0, 0.5])
 
@@ -217,7 +235,8 @@ def test_jit_and_grad_compose():
             controller=edcjax.ScheduledPD(kp=1.0, kd=kd),
             disturbance=Disturbance.build(sines=[dict(amplitude_Nm=1e-3, freq_rad_per_rad=0.05)]),
         )
-        return simulate(sc, n_pulses=200, settle_pulses=50, trace=False).summary.deviation_rad
+        return simulate(sc, EventDriven(), Window.of(200, 50),
+                        saveat=SaveAt(trace=False)).summary.deviation_rad
 
     g = jax.grad(dev)(12.0)
     assert np.isfinite(float(g))
@@ -238,9 +257,10 @@ def test_large_cpu_batches_run_in_cache_sized_blocks_with_the_same_results(monke
     scs[10] = edcjax.Scenario.build(speed_rad_s=300.0, disturbance=edcjax.Disturbance.build(load_Nm=5.0))
     batch = edcjax.stack(scs)
     monkeypatch.setattr(sharding, "CPU_BLOCK_PER_DEVICE", 10_000)
-    whole = edcjax.simulate(batch, n_pulses=60, settle_pulses=20)
+    loop, window, saveat = edcjax.EventDriven(), edcjax.Window.of(60, 20), edcjax.SaveAt(trace=True)
+    whole = simulate_batch(batch, loop, window, saveat=saveat)
     monkeypatch.setattr(sharding, "CPU_BLOCK_PER_DEVICE", 8 // jax.local_device_count() or 1)
-    blocks = edcjax.simulate(batch, n_pulses=60, settle_pulses=20)
+    blocks = simulate_batch(batch, loop, window, saveat=saveat)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocks)):
         assert a.shape == b.shape
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
@@ -251,13 +271,15 @@ _TWO_DEVICE_BLOCKS = """
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import edcjax, edcjax.sharding as sh
+from edcjax.simulation import simulate_batch
 assert jax.local_device_count() == 2
 scs = [edcjax.Scenario.build(speed_rad_s=w, disturbance=edcjax.Disturbance.build(load_Nm=1e-3))
        for w in np.linspace(250.0, 450.0, 200)]
 batch, _ = sh.shard_batch(edcjax.stack(scs), 200)  # already sharded, as the suite passes it
-whole = edcjax.simulate(batch, n_pulses=40, settle_pulses=10, trace=False)
+loop, window = edcjax.EventDriven(), edcjax.Window.of(40, 10)
+whole = simulate_batch(batch, loop, window)
 sh.CPU_BLOCK_PER_DEVICE = 8  # 13 blocks of 16
-blocks = edcjax.simulate(batch, n_pulses=40, settle_pulses=10, trace=False)
+blocks = simulate_batch(batch, loop, window)
 for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocks)):
     assert a.shape == b.shape
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

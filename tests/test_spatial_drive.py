@@ -3,10 +3,13 @@
 import copy
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import edcjax
+from edcjax import Actuator, EventDriven, Plant, Window
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.config import validate_scenario_spec, validate_simulation
 from edcjax.reference import simulate_reference
 
@@ -28,10 +31,24 @@ def _spec(n=200):
     return spec
 
 
-def _run(spec, **kw):
-    sim = spec["simulation"]
-    return edcjax.simulate(edcjax.Scenario.from_spec(spec), n_pulses=sim["n_pulses"],
-                           settle_pulses=sim["settle_pulses"], substeps=sim["substeps"], **kw)
+def _run(spec, inductance_H=None, voltage_limit_V=None, anti_windup=None, realisation=None):
+    """Simulate ``spec`` with the inductance (plant), the voltage limit (actuator), and the
+    anti-windup and realisation (controller) set in its tables, as the reference reads them."""
+    spec = copy.deepcopy(spec)
+    if inductance_H is not None:
+        spec["motor"]["inductance_H"] = inductance_H
+    for key, value in (("voltage_limit_V", voltage_limit_V), ("anti_windup", anti_windup),
+                       ("realisation", realisation)):
+        if value is not None:
+            spec["controller"][key] = value
+    sc = scenario_from_spec(spec)
+    assert sc.plant.inductance_H is None if inductance_H is None else \
+        float(sc.plant.inductance_H) == inductance_H
+    assert sc.actuator.voltage_limit_V is None if voltage_limit_V is None else \
+        float(sc.actuator.voltage_limit_V) == voltage_limit_V
+    assert sc.controller.anti_windup == (True if anti_windup is None else anti_windup)
+    assert sc.controller.realisation == (realisation or "direct")
+    return edcjax.simulate(sc, loop_from_spec(spec), window_from_spec(spec))
 
 
 def test_inductance_matches_scipy_third_order_reference():
@@ -67,6 +84,10 @@ def test_saturation_is_engaged_reported_and_matches_scipy():
     frac = float(res.summary.saturated_fraction)
     assert 0.05 < frac < 0.95
     assert float(res.summary.u_max_V) <= limit + 1e-12
+    # saturated_fraction is over the printing window (0.2; 0.1 counted every pulse): the
+    # window's pulses (after settle_pulses = 50) whose applied voltage sits at the limit.
+    u = np.asarray(res.trace.u_V)[spec["simulation"]["settle_pulses"]:]
+    assert frac == pytest.approx(np.mean(np.abs(u) >= limit * (1 - 1e-12)), abs=1e-12)
     ref_spec = copy.deepcopy(spec)
     ref_spec["controller"]["voltage_limit_V"] = limit
     ref = simulate_reference(ref_spec)
@@ -75,13 +96,18 @@ def test_saturation_is_engaged_reported_and_matches_scipy():
 
 
 def test_bad_drive_arguments():
-    sc = edcjax.Scenario.build(speed_rad_s=388.0)
-    with pytest.raises(ValueError, match="inductance_H must be > 0"):
-        edcjax.simulate(sc, n_pulses=10, inductance_H=-1e-3)
-    with pytest.raises(ValueError, match="too few for the electrical time constant"):
-        edcjax.simulate(sc, n_pulses=10, inductance_H=1e-5, substeps=4)
-    with pytest.raises(ValueError, match="voltage_limit_V must be > 0"):
-        edcjax.simulate(sc, n_pulses=10, voltage_limit_V=0.0)
+    # The value checks moved to the constructors; the loop-specific one is simulate's.
+    with pytest.raises(ValueError, match="motor.inductance_H must be > 0"):
+        Plant(inductance_H=jnp.asarray(-1e-3))
+    with pytest.raises(ValueError, match="motor.inductance_H must be > 0"):
+        edcjax.Scenario.build(speed_rad_s=388.0, inductance_H=-1e-3)
+    stiff = edcjax.Scenario.build(speed_rad_s=388.0, inductance_H=1e-5)
+    with pytest.raises(ValueError, match="substeps = 4 is too few for the electrical time constant"):
+        edcjax.simulate(stiff, EventDriven(substeps=4), Window.of(10))
+    with pytest.raises(ValueError, match="actuator.voltage_limit_V must be > 0"):
+        Actuator(voltage_limit_V=jnp.asarray(0.0))
+    with pytest.raises(ValueError, match="actuator.voltage_limit_V must be > 0"):
+        edcjax.Scenario.build(speed_rad_s=388.0, voltage_limit_V=0.0)
 
 
 @pytest.mark.parametrize("realisation", ["direct", "state_space"])

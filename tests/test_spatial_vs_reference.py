@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from physical_strategies import angle, torque
 
 import edcjax
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.config import validate_scenario_spec, validate_simulation
 from edcjax.reference import simulate_reference
 
@@ -90,17 +91,12 @@ def scenario_specs(draw):
 @settings(max_examples=20, deadline=None)
 @given(scenario_specs())
 def test_jax_matches_scipy_reference(spec):
-    sim = spec["simulation"]
     ref = simulate_reference(spec)
-    res = edcjax.simulate(
-        edcjax.Scenario.from_spec(spec),
-        n_pulses=sim["n_pulses"],
-        settle_pulses=sim["settle_pulses"],
-        substeps=sim["substeps"],
-    )
+    res = edcjax.simulate(scenario_from_spec(spec), loop_from_spec(spec), window_from_spec(spec))
+    assert res.loop == "event_driven" and loop_from_spec(spec).substeps == spec["simulation"]["substeps"]
     assert int(res.summary.status) == ref.status == 0
     tr = res.trace
-    np.testing.assert_array_equal(np.asarray(tr.pulse), ref.pulse)
+    np.testing.assert_array_equal(np.asarray(tr.update), ref.pulse)  # Trace.pulse is Trace.update
     # t_s and e_θ carry the same δt (e_θ = ω_r δt), so the pulse times are held to the
     # position bound of 1e-6 rad expressed in time, with a floor of 1e-9 s. (A fixed 1e-9 s
     # was stricter than the position bound: a C¹ cosine sheet edge at 150 rad/s and

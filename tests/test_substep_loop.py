@@ -2,7 +2,7 @@
 
 Above :data:`edcjax.adjoint.SUBSTEP_UNROLL` sub-steps each pulse is an inner scan over
 sub-steps (:func:`edcjax.adjoint.rk4_pulse_loop`) with d(θ) evaluated inside it, so that the
-program, and XLA's compile time, do not grow with S. ``simulate(_substep_unroll=k)`` moves
+program, and XLA's compile time, do not grow with S. ``EventDriven(substep_unroll=k)`` moves
 the threshold, so both forms run on the same scenario at the same S: they compute the same
 RK4 steps on the same stage angles and may differ by rounding only (the sinusoids are
 rotated phasors in the loop, products of precomputed rotations in the stream). 1e-12
@@ -20,14 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edcjax import Disturbance, Scenario, simulate
+from edcjax import Disturbance, EventDriven, Scenario, Window, hc2, simulate
 from edcjax.adjoint import SUBSTEP_UNROLL, rk4_pulse, rk4_pulse_loop
 
 RTOL = 1e-12
 P = 120
 
 
-def _batch(n=3, seed=0, ppr=1):
+def _batch(n=3, seed=0, ppr=1, **build):
     rng = np.random.default_rng(seed)
     scs = []
     for _ in range(n):
@@ -42,7 +42,8 @@ def _batch(n=3, seed=0, ppr=1):
                          first_sheet_rad=float(rng.uniform(0, 30)))],
             speed_rad_s=speed)
         scs.append(Scenario.build(speed_rad_s=speed, disturbance=d, ppr=ppr,
-                                  initial_speed_rad_s=speed * float(rng.uniform(0.97, 1.03))))
+                                  initial_speed_rad_s=speed * float(rng.uniform(0.97, 1.03)),
+                                  **build))
     return jax.tree.map(lambda *xs: jnp.stack(xs), *scs)
 
 
@@ -59,18 +60,19 @@ class _GridOnly(eqx.Module):
         return self.inner.torque_on_grid_Nm(start, offsets)
 
 
+# Each path's Scenario.build keywords (every scenario of the batch gets the same values).
 PATHS = {
     "stream": {},
     "grid": {},
     "slots": {"slot_errors_rad": np.asarray([0.0, 2e-3, -1e-3, 1.5e-3])},
     "delay": {"delay_s": 2e-3},
     "inductance": {"inductance_H": 1e-2},
-    "limit": {"voltage_limit_V": 13.0, "realisation": "state_space"},
+    "limit": {"voltage_limit_V": 13.0, "controller": hc2(realisation="state_space")},
 }
 
 
 def _scenario(path):
-    batch = _batch(ppr=4 if path == "slots" else 1)
+    batch = _batch(ppr=4 if path == "slots" else 1, **PATHS[path])
     if path == "grid":
         batch = eqx.tree_at(lambda s: s.disturbance, batch, _GridOnly(batch.disturbance))
     return batch
@@ -96,10 +98,11 @@ def test_looped_equals_unrolled_to_rounding(path, S):
     """Just above the threshold (looped by default, unrolled by force) on every path, and at
     it (unrolled by default, looped by force); the delay path is looped at any S."""
     batch = _scenario(path)
-    kw = dict(n_pulses=P, settle_pulses=20, substeps=S, **PATHS[path])
-    default = simulate(batch, **kw)
+    window = Window.of(P, 20)
+    default = simulate(batch, EventDriven(substeps=S), window)
     looped_by_default = S > SUBSTEP_UNROLL or path == "delay"
-    forced = simulate(batch, _substep_unroll=S if looped_by_default else 0, **kw)
+    forced = simulate(batch, EventDriven(substeps=S, substep_unroll=S if looped_by_default else 0),
+                      window)
     _assert_same(default, forced)
 
 
@@ -107,9 +110,10 @@ def test_looped_float32_path():
     """float32: the two forms agree to float32 rounding, and the looped one keeps the
     accuracy of the unrolled one against float64."""
     batch = _batch()
-    kw = dict(n_pulses=P, settle_pulses=20, substeps=SUBSTEP_UNROLL + 2)
-    ref = simulate(batch, **kw).trace.position_error_rad
-    r32 = [simulate(batch.astype(jnp.float32), _substep_unroll=k, **kw).trace.position_error_rad
+    S, window = SUBSTEP_UNROLL + 2, Window.of(P, 20)
+    ref = simulate(batch, EventDriven(substeps=S), window).trace.position_error_rad
+    r32 = [simulate(batch.astype(jnp.float32), EventDriven(substeps=S, substep_unroll=k),
+                    window).trace.position_error_rad
            for k in (64, 0)]
     assert all(r.dtype == jnp.float32 for r in r32)
     scale = float(jnp.max(jnp.abs(ref)))
@@ -121,9 +125,9 @@ def test_looped_float32_path():
 def test_large_substep_counts_run_and_converge():
     """S = 1,000 (looped) agrees with S = 64 to RK4 accuracy (measured 3e-11)."""
     batch = _batch(n=2)
-    kw = dict(n_pulses=60, settle_pulses=10, trace=True)
-    a = simulate(batch, substeps=64, **kw).trace.position_error_rad
-    b = simulate(batch, substeps=1000, **kw).trace.position_error_rad
+    window = Window.of(60, 10)
+    a = simulate(batch, EventDriven(substeps=64), window).trace.position_error_rad
+    b = simulate(batch, EventDriven(substeps=1000), window).trace.position_error_rad
     assert float(jnp.max(jnp.abs(a - b))) <= 1e-9 * float(jnp.max(jnp.abs(a)))
 
 
@@ -147,9 +151,9 @@ def test_program_size_does_not_grow_with_substeps(path):
 
     def size(S, grad=False, unroll=None):
         def f(inertia):
-            b = eqx.tree_at(lambda s: s.motor.inertia_kgm2, batch, inertia)
-            res = simulate(b, n_pulses=50, substeps=S, adjoint="discrete" if grad else "checkpoint",
-                           _substep_unroll=unroll, **PATHS[path])
+            b = eqx.tree_at(lambda s: s.plant.motor.inertia_kgm2, batch, inertia)
+            res = simulate(b, EventDriven(substeps=S, substep_unroll=unroll), Window.of(50),
+                           adjoint="discrete" if grad else "checkpoint")
             return jnp.sum(res.trace.position_error_rad ** 2)
         return _n_eqns(jax.make_jaxpr(jax.grad(f) if grad else f)(batch.motor.inertia_kgm2).jaxpr)
 
@@ -167,7 +171,7 @@ def test_looped_gradients_jvp_and_pulse_map():
 
     def f(speed, unroll):
         s = eqx.tree_at(lambda q: q.reference.speed_rad_s, sc, speed)
-        res = simulate(s, n_pulses=30, substeps=8, _substep_unroll=unroll)
+        res = simulate(s, EventDriven(substeps=8, substep_unroll=unroll), Window.of(30))
         return res.summary.mean_position_error_rad
 
     x, t = jnp.asarray(388.0), jnp.asarray(1.0)

@@ -7,6 +7,7 @@ at 8 RK4 sub-steps per 4 ms sample is ~1e-9 rad and ~1e-9 V, so the issue's tole
 leave two orders of margin.
 """
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -19,15 +20,28 @@ from hypothesis import strategies as st
 from physical_strategies import angle, torque
 
 import edcjax
-from edcjax import Disturbance, MotorParams, Status
+from edcjax import (
+    Disturbance,
+    EventDriven,
+    MotorParams,
+    SaveAt,
+    Scenario,
+    Status,
+    TimeDriven,
+    Window,
+    simulate,
+)
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
 from edcjax.observer import DEFAULT_SAMPLE_PERIOD_S, ObserverPD, zoh_model
 from edcjax.reference_timedriven import simulate_timedriven_reference
-from edcjax.timedriven import baseline_from_spec, baseline_scenario, simulate_timedriven
 
-# One window for (almost) every test, so the compiled simulator is shared between tests.
+# One loop and one window for (almost) every test, so the compiled simulator is shared
+# between tests.
 N_SAMPLES = 100  # 0.4 s at 4 ms: ≥ 6 pulses at 1 PPR, ≥ 300 at 12 PPR
 SETTLE = 20
-WIN = dict(n_samples=N_SAMPLES, settle_samples=SETTLE)
+LOOP = TimeDriven()  # T_s = 4 ms, 8 sub-steps: the ObserverPD default
+WIN = Window.of(N_SAMPLES, SETTLE)
+NO_TRACE = SaveAt(trace=False)
 PAPER_MOTOR = {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028,
                "resistance_ohm": 1.0, "damping_Nms_per_rad": 3.0e-5}
 PAPER_DIST = dict(
@@ -38,6 +52,17 @@ PAPER_DIST = dict(
 )
 
 
+def baseline(speed_rad_s, **kw):
+    """The baseline scenario: an ObserverPD on a 12 PPR encoder (0.1's baseline_scenario)."""
+    kw.setdefault("controller", ObserverPD())
+    kw.setdefault("ppr", 12)
+    return Scenario.build(speed_rad_s=speed_rad_s, **kw)
+
+
+def from_spec(spec):
+    """(scenario, loop, window) of a spec's baseline (0.1's baseline_from_spec)."""
+    return (scenario_from_spec(spec, "baseline"), loop_from_spec(spec, "baseline"),
+            window_from_spec(spec, "baseline"))
 
 
 @st.composite
@@ -91,11 +116,11 @@ def baseline_specs(draw):
 def test_jax_matches_scipy_reference(spec):
     ref = simulate_timedriven_reference(spec)
     assert ref.status == 0, ref.status_message
-    sc, kw = baseline_from_spec(spec)
-    res = simulate_timedriven(sc, **kw)
+    res = simulate(*from_spec(spec))
+    assert res.loop == "time_driven"
     assert int(res.summary.status) == 0
     tr = res.trace
-    np.testing.assert_array_equal(np.asarray(tr.sample), ref.sample)
+    np.testing.assert_array_equal(np.asarray(tr.update), ref.sample)
     np.testing.assert_allclose(np.asarray(tr.position_error_rad), ref.position_error_rad, rtol=0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(tr.u_V), ref.u_V, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(tr.pulse_count), ref.pulse_count)
@@ -153,8 +178,8 @@ def _paper_dist(scale=1.0, load_Nm=1e-3):
 
 
 def test_no_disturbance_tracks_exactly():
-    sc = baseline_scenario(388.0, disturbance=_paper_dist(0.0, 0.0))
-    res = simulate_timedriven(sc, **WIN)
+    sc = baseline(388.0, disturbance=_paper_dist(0.0, 0.0))
+    res = simulate(sc, LOOP, WIN)
     tr = res.trace
     assert np.max(np.abs(np.asarray(tr.position_error_rad))) < 1e-12
     np.testing.assert_allclose(np.asarray(tr.u_V), 0.029071428571428571 * 388.0, rtol=1e-12)
@@ -180,12 +205,12 @@ def test_integrator_converges_with_order_four():
     """
     spec = _paper_spec()
     ref = simulate_timedriven_reference(spec)
-    sc, kw = baseline_from_spec(spec)
+    sc, loop, window = from_spec(spec)
     subs = np.array([1, 2, 4])
     errs = []
     for s in subs:
-        kw["substeps"] = int(s)
-        e = np.asarray(simulate_timedriven(sc, **kw).trace.position_error_rad)
+        loop = dataclasses.replace(loop, substeps=int(s))
+        e = np.asarray(simulate(sc, loop, window).trace.position_error_rad)
         errs.append(np.max(np.abs(e - ref.position_error_rad)))
     errs = np.array(errs)
     assert np.all(errs > 1e-9), errs
@@ -197,8 +222,7 @@ def test_timer_quantisation_rounds_stamps_down():
     res_s = 5e-5
     spec = _paper_spec(timer_resolution_s=res_s)
     ref = simulate_timedriven_reference(spec)
-    sc, kw = baseline_from_spec(spec)
-    tr = simulate_timedriven(sc, **kw).trace
+    tr = simulate(*from_spec(spec)).trace
     stamps = np.asarray(tr.last_pulse_time_s)
     np.testing.assert_allclose(stamps / res_s, np.round(stamps / res_s), atol=1e-6)
     np.testing.assert_allclose(stamps, ref.last_pulse_time_s, atol=1e-9)
@@ -208,8 +232,8 @@ def test_timer_quantisation_rounds_stamps_down():
 
 
 def test_spec_holds_at_388_with_default_gains():
-    res = simulate_timedriven(baseline_scenario(388.0, disturbance=_paper_dist()), n_samples=1750,
-                              settle_samples=500, trace=False)
+    res = simulate(baseline(388.0, disturbance=_paper_dist()), LOOP, Window.of(1750, 500),
+                   saveat=NO_TRACE)
     assert int(res.summary.status) == 0
     assert float(res.summary.deviation_rad) < 0.25
     assert float(res.summary.max_observer_error_rad) < 0.02
@@ -229,17 +253,17 @@ def _batch(n, seed=0):
                          nip_length_rad=0.3 * speed * 0.75)],
             speed_rad_s=speed,
         )
-        scs.append(baseline_scenario(speed, disturbance=d,
-                                     motor=MotorParams(inertia_kgm2=1.83e-4 * float(rng.uniform(0.8, 1.2)))))
+        scs.append(baseline(speed, disturbance=d,
+                            motor=MotorParams(inertia_kgm2=1.83e-4 * float(rng.uniform(0.8, 1.2)))))
     return scs
 
 
 def test_vmap_equals_python_loop():
     scs = _batch(16)
     batch = edcjax.stack(scs)
-    rb = simulate_timedriven(batch, **WIN)
+    rb = simulate(batch, LOOP, WIN)
     for i in (0, 7, 15):
-        r1 = simulate_timedriven(scs[i], **WIN)
+        r1 = simulate(scs[i], LOOP, WIN)
         for name in ("deviation_rad", "mean_position_error_rad", "u_max_V", "pulse_rate_Hz"):
             assert float(getattr(rb.summary, name)[i]) == pytest.approx(
                 float(getattr(r1.summary, name)), rel=1e-12, abs=1e-15), name
@@ -251,16 +275,16 @@ def test_stall_is_flagged_frozen_and_neighbours_unchanged():
     scs = _batch(16)  # the batch shape of test_vmap_equals_python_loop: one compile for both
     # 5 N·m of load stops the motor within ~15 ms, long before the PD can respond
     scs[1] = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(5.0))
-    res = simulate_timedriven(edcjax.stack(scs), **WIN)
+    res = simulate(edcjax.stack(scs), LOOP, WIN)
     status = np.asarray(res.summary.status)
     assert status[1] == Status.STALLED and np.all(np.delete(status, 1) == Status.OK)
-    k = int(res.summary.failed_at_sample[1])
+    k = int(res.summary.failed_at_update[1])
     assert 1 <= k <= N_SAMPLES
     e = np.asarray(res.trace.position_error_rad[1])
     assert np.all(np.isfinite(e)) and np.all(e[k - 1:] == e[k - 1])  # frozen at the last good sample
     assert np.all(np.isfinite(np.asarray(res.summary.deviation_rad)))
     for j in (0, 2):
-        alone = simulate_timedriven(scs[j], **WIN)
+        alone = simulate(scs[j], LOOP, WIN)
         np.testing.assert_allclose(np.asarray(res.trace.u_V[j]), np.asarray(alone.trace.u_V), rtol=1e-14)
 
 
@@ -270,17 +294,17 @@ def test_runaway_is_overspeed_not_stalled_and_neighbours_unchanged():
     139 of the default window, ok in a short one). It is OVERSPEED, at the first sample."""
     scs = _batch(16)  # the batch shape of test_vmap_equals_python_loop: one compile for all
     scs[1] = eqx.tree_at(lambda s: s.disturbance.load_Nm, scs[1], jnp.asarray(-1000.0))
-    res = simulate_timedriven(edcjax.stack(scs), **WIN)
+    res = simulate(edcjax.stack(scs), LOOP, WIN)
     status = np.asarray(res.summary.status)
     assert status[1] == Status.OVERSPEED and np.all(np.delete(status, 1) == Status.OK)
-    assert int(res.summary.failed_at_sample[1]) == 1
+    assert int(res.summary.failed_at_update[1]) == 1
     wr = float(scs[1].reference.speed_rad_s)
     omega = np.asarray(res.trace.omega_rad_s[1])
     assert np.all(omega <= 3.0 * wr) and np.all(omega == omega[0])  # frozen at t_0
-    assert int(res.summary.n_window_samples[1]) == 0
+    assert int(res.summary.n_window_updates[1]) == 0
     assert res.summary_frame().loc[1, "status_message"].startswith("over-speed")
     for j in (0, 2):
-        alone = simulate_timedriven(scs[j], **WIN)
+        alone = simulate(scs[j], LOOP, WIN)
         np.testing.assert_allclose(np.asarray(res.trace.u_V[j]), np.asarray(alone.trace.u_V), rtol=1e-14)
 
 
@@ -288,44 +312,44 @@ def test_overspeed_threshold_means_the_same_in_both_loops():
     """ω > max_speed_fraction · ω_r at an update is over-speed in the event-driven loop
     (checked at every pulse) and in the baseline (at every sample): a start at 2 ω_r is
     over-speed for a bound of 1.5 in both, at the first update, and fine for the default 3."""
-    from edcjax import Scenario, simulate
-
     wr = 388.0
     edc = Scenario.build(speed_rad_s=wr, disturbance=_paper_dist(), initial_speed_rad_s=2 * wr)
-    base = baseline_scenario(wr, disturbance=_paper_dist(), initial_speed_rad_s=2 * wr)
+    base = baseline(wr, disturbance=_paper_dist(), initial_speed_rad_s=2 * wr)
     for frac, expected, at in ((1.5, Status.OVERSPEED, 1), (3.0, Status.OK, -1)):
-        e = simulate(edc, n_pulses=60, settle_pulses=10, trace=False, max_speed_fraction=frac).summary
-        b = simulate_timedriven(base, **WIN, trace=False, max_speed_fraction=frac).summary
-        assert (int(e.status), int(e.failed_at_pulse)) == (expected, at), frac
-        assert (int(b.status), int(b.failed_at_sample)) == (expected, at), frac
-    with pytest.raises(ValueError, match="simulation.max_speed_fraction must be > 1"):
-        simulate_timedriven(base, **WIN, max_speed_fraction=1.0)
+        e = simulate(edc, EventDriven(max_speed_fraction=frac), Window.of(60, 10),
+                     saveat=NO_TRACE).summary
+        b = simulate(base, TimeDriven(max_speed_fraction=frac), WIN, saveat=NO_TRACE).summary
+        assert (int(e.status), int(e.failed_at_update)) == (expected, at), frac
+        assert (int(b.status), int(b.failed_at_update)) == (expected, at), frac
+    for loop in (EventDriven, TimeDriven):
+        with pytest.raises(ValueError, match="simulation.max_speed_fraction must be > 1"):
+            loop(max_speed_fraction=1.0)
 
 
 def test_nonfinite_parameter_is_flagged():
-    sc = baseline_scenario(388.0, disturbance=_paper_dist())
+    sc = baseline(388.0, disturbance=_paper_dist())
     sc = eqx.tree_at(lambda s: s.controller.kp_V_per_rad, sc, jnp.nan)
-    res = simulate_timedriven(sc, **WIN)
+    res = simulate(sc, LOOP, WIN)
     assert int(res.summary.status) == Status.NONFINITE
     assert np.isfinite(float(res.summary.deviation_rad))
 
 
 def test_float32_close_to_float64():
-    sc = baseline_scenario(388.0, disturbance=_paper_dist(4.0))
-    r64 = simulate_timedriven(sc, **WIN)
-    r32 = simulate_timedriven(sc.astype(jnp.float32), **WIN)
+    sc = baseline(388.0, disturbance=_paper_dist(4.0))
+    r64 = simulate(sc, LOOP, WIN)
+    r32 = simulate(sc.astype(jnp.float32), LOOP, WIN)
     assert r32.summary.deviation_rad.dtype == jnp.float32
     assert float(r32.summary.deviation_rad) == pytest.approx(float(r64.summary.deviation_rad), abs=1e-4)
 
 
 def test_derivative_through_the_loop_matches_finite_differences():
     """Forward-mode derivative of the deviation w.r.t. K_p (jax.jvp; grad is its transpose)."""
-    sc = baseline_scenario(388.0, disturbance=_paper_dist(4.0))
+    sc = baseline(388.0, disturbance=_paper_dist(4.0))
 
     def dev(kp):  # 2 sub-steps and 50 samples keep the compile short
         s = eqx.tree_at(lambda x: x.controller.kp_V_per_rad, sc, kp)
-        return simulate_timedriven(s, n_samples=50, settle_samples=10, substeps=2,
-                                   trace=False).summary.deviation_rad
+        return simulate(s, TimeDriven(substeps=2), Window.of(50, 10),
+                        saveat=NO_TRACE).summary.deviation_rad
 
     kp, eps = 0.41266907668305625, 1e-5
     value, g = jax.jvp(dev, (kp,), (1.0,))
@@ -334,29 +358,50 @@ def test_derivative_through_the_loop_matches_finite_differences():
 
 
 def test_trace_and_summary_frames():
-    res = simulate_timedriven(baseline_scenario(388.0, disturbance=_paper_dist()), **WIN)
+    res = simulate(baseline(388.0, disturbance=_paper_dist()), LOOP, WIN)
     tr = res.trace_frame()
-    assert len(tr) == N_SAMPLES and {"t_s", "position_error_rad", "u_V", "pulse_count"} <= set(tr.columns)
+    assert len(tr) == N_SAMPLES and {"sample", "t_s", "position_error_rad", "u_V",
+                                     "pulse_count"} <= set(tr.columns)
+    assert res.to_pandas("trace").equals(tr)
     e = tr["position_error_rad"].to_numpy()[SETTLE:]
     assert float(res.summary.deviation_rad) == pytest.approx(np.max(np.abs(e - e.mean())), rel=1e-12)
     assert res.summary_frame().loc[0, "status_message"] == "ok"
+    assert res.to_pandas().equals(res.summary_frame())
 
 
+# 0.1 checked these keywords in simulate_timedriven; 0.2 checks them where the value
+# lives: the Window, the TimeDriven loop, the Encoder (all constructors).
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "build, match",
     [
-        (dict(n_samples=0), "n_samples"),
-        (dict(n_samples=10, settle_samples=10), "settle_samples"),
-        (dict(n_samples=10, substeps=0), "substeps"),
-        (dict(n_samples=10, timer_resolution_s=-1e-6), "timer_resolution_s"),
+        (lambda: Window.of(0), r"^window: settle_updates must be in \[0, n_updates = 0\)"),
+        (lambda: Window(print_updates=0), r"^window.print_updates must be an integer >= 1"),
+        (lambda: Window.of(10, 10), r"^window: settle_updates must be in \[0, n_updates = 10\)"),
+        (lambda: TimeDriven(substeps=0), r"^baseline.substeps must be an integer >= 1"),
+        (lambda: baseline(388.0, timer_resolution_s=-1e-6),
+         r"^encoder.timer_resolution_s must be >= 0"),
     ],
+    ids=["n_samples", "print_samples", "settle_samples", "substeps", "timer_resolution_s"],
 )
-def test_bad_arguments_raise_one_line_errors(kwargs, match):
+def test_bad_arguments_raise_one_line_errors(build, match):
     with pytest.raises(ValueError, match=match) as exc:
-        simulate_timedriven(baseline_scenario(388.0), **kwargs)
+        build()
     assert "\n" not in str(exc.value)
 
 
-def test_event_driven_scenario_is_refused():
-    with pytest.raises(ValueError, match="ObserverPD"):
-        simulate_timedriven(edcjax.Scenario.build(speed_rad_s=388.0), n_samples=10)
+def test_controller_the_loop_cannot_run_is_refused():
+    """0.1 refused an event-driven scenario (an H_c2 controller) in simulate_timedriven. In
+    0.2 every controller runs through both loops (the controller contract), so what is
+    left to refuse is a controller that is not one, and an ObserverPD designed for
+    another sample period than the loop's."""
+    with pytest.raises(ValueError, match="must be an edcjax Controller") as exc:
+        Scenario.build(speed_rad_s=388.0, controller="ObserverPD")
+    assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match=r"^controller.sample_period_s = 0.004 s differs .*ObserverPD") as exc:
+        simulate(baseline(388.0), TimeDriven(sample_period_s=2e-3), Window.of(10))
+    assert "\n" not in str(exc.value)
+    # ... and one designed at the loop's period runs
+    c = ObserverPD.design(sample_period_s=2e-3)
+    res = simulate(baseline(388.0, controller=c), TimeDriven(sample_period_s=2e-3), Window.of(10),
+                   saveat=NO_TRACE)
+    assert int(res.summary.status) == Status.OK

@@ -19,7 +19,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edcjax import Disturbance, MotorParams, Scenario, montecarlo as mc
+from edcjax import (
+    Disturbance,
+    EventDriven,
+    MotorParams,
+    SaveAt,
+    Scenario,
+    Window,
+    scenario_from_spec,
+    simulate,
+)
+from edcjax import montecarlo as mc
 from edcjax import tuning as T
 from edcjax.config import ConfigError
 from edcjax.controllers import hc2
@@ -52,6 +62,23 @@ def objective(space):
     return T.Objective(n_updates=n, settle_updates=s)
 
 
+def test_with_controller_keeps_each_rows_feedforward(space):
+    """A controller without K_ff (hc2()) takes over every row but keeps the rows' own K_ff
+    (the Monte Carlo sweep's nominal one): the loss sees the scenarios the sweep sees. An
+    explicit K_ff replaces it."""
+    sc = mc.scenarios(space, np.arange(4), "Hc2")
+    out = T.with_controller(sc, hc2(1.5, 10.0))
+    assert jax.tree.structure(out) == jax.tree.structure(sc)
+    np.testing.assert_array_equal(np.asarray(out.controller.feedforward_gain_V_s_per_rad),
+                                  np.asarray(sc.controller.feedforward_gain_V_s_per_rad))
+    np.testing.assert_array_equal(np.asarray(out.controller.kp), np.full(4, 1.5))
+    np.testing.assert_array_equal(np.asarray(out.controller.kd), np.full(4, 10.0))
+    explicit = T.with_controller(sc, eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, hc2(),
+                                                 0.03, is_leaf=lambda x: x is None))
+    np.testing.assert_array_equal(np.asarray(explicit.controller.feedforward_gain_V_s_per_rad),
+                                  np.full(4, 0.03))
+
+
 def test_gradient_matches_finite_differences(space, objective):
     """jax.grad of the full robust objective (CVaR of p-norms + ρ-penalty) vs central FD.
 
@@ -65,15 +92,15 @@ def test_gradient_matches_finite_differences(space, objective):
                                 ("table", ["kd_knots"], T.GainTablePD.from_pd(hc2(), (200.0, 350.0, 500.0)))]:
         L = T.make_loss(family, sc, ctrl, names, obj)
         z = {k: v + 0.05 for k, v in L.z_ref.items()}
-        g = jax.jit(jax.grad(lambda z: L(z)[0]))(z)
-        fd = T.finite_difference_gradient(jax.jit(lambda z: L(z)[0]), z, h=1e-5)
+        g = jax.jit(jax.grad(lambda z, L=L: L(z)[0]))(z)
+        fd = T.finite_difference_gradient(jax.jit(lambda z, L=L: L(z)[0]), z, h=1e-5)
         for k in names:
             np.testing.assert_allclose(np.asarray(g[k]), fd[k], rtol=1e-4, atol=1e-12, err_msg=k)
 
 
 @pytest.mark.slow  # ~20 s: compiling the time-driven loop and its adjoint
 def test_baseline_gradient_matches_finite_differences(space):
-    """The 4 ObserverPD gains, through simulate_timedriven and the sampled-loop ρ."""
+    """The 4 ObserverPD gains, through simulate(TimeDriven) and the sampled-loop ρ."""
     from edcjax.observer import ObserverPD
 
     sc = mc.scenarios(space, np.arange(2), "baseline")
@@ -86,7 +113,8 @@ def test_baseline_gradient_matches_finite_differences(space):
 
 
 def test_gradient_finite_with_divergent_scenario(space, objective):
-    """One scenario of the batch stalls (a 100 N·m load, as montecarlo.inject_stall_load_Nm): the loss and gradient are finite
+    """One scenario of the batch stalls (a 100 N·m load, as montecarlo.inject_stall_load_Nm): the loss and gradient
+    are finite
     and equal those of the batch without it (it is masked by a stop-gradient status mask
     and replaced by a healthy row before the differentiated pass)."""
     sc = mc.scenarios(space, np.arange(6), "Hc2")
@@ -94,9 +122,8 @@ def test_gradient_finite_with_divergent_scenario(space, objective):
     bad = eqx.tree_at(lambda s: s.disturbance.load_Nm, sc, loads)
     keep = np.array([0, 1, 3, 4, 5])
     good = jax.tree.map(lambda x: x[keep], sc)
-    from edcjax import simulate
-
-    st = np.asarray(simulate(bad, n_pulses=objective.n_updates, trace=False).summary.status)
+    st = np.asarray(simulate(bad, EventDriven(), Window.of(objective.n_updates),
+                             saveat=SaveAt(trace=False)).summary.status)
     assert st[2] != 0 and np.all(st[keep] == 0)
     vals = []
     for batch in (bad, good):
@@ -148,12 +175,11 @@ def test_worst_case_single_sinusoid_matches_linear_prediction():
     settle, n = 150, 1150
     f0 = jnp.array([0.007, 0.013, 0.019])
     base = _sine_scenarios(np.asarray(f0), [0.3, 1.0, 2.0], amp)
-    from edcjax import simulate
 
     def objective(x):
         sc = eqx.tree_at(lambda s: (s.disturbance.sines.freq_rad_per_rad, s.disturbance.sines.phase_rad),
                          base, (x["freq"], x["phase"]))
-        res = simulate(sc, n_pulses=n, settle_pulses=settle)
+        res = simulate(sc, EventDriven(), Window.of(n, settle))
         e = res.trace.position_error_rad[:, settle:]
         return T.soft_peak(e - e.mean(axis=1, keepdims=True), p=16.0), res.summary.deviation_rad
 
@@ -186,12 +212,11 @@ def test_mc_worst_case_beats_monte_carlo(space):
     assert res.worst_deviation_rad > res.mc_max_deviation_rad
     cfg = tomllib.loads(T.spec_to_toml(res.worst_spec))
     spec = simjob.validate(cfg)
-    sc = Scenario.from_spec(spec)
-    from edcjax import simulate
-
+    sc = scenario_from_spec(spec)
     sim = spec["simulation"]
-    d = float(simulate(sc, n_pulses=sim["n_pulses"], settle_pulses=sim["settle_pulses"],
-                       substeps=sim["substeps"], trace=False).summary.deviation_rad)
+    d = float(simulate(sc, EventDriven(substeps=sim["substeps"]),
+                       Window.of(sim["n_pulses"], sim["settle_pulses"]),
+                       saveat=SaveAt(trace=False)).summary.deviation_rad)
     assert d == pytest.approx(res.worst_deviation_rad, rel=1e-6)
 
 

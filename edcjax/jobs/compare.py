@@ -12,8 +12,8 @@ What the job does:
    controller (``[encoder]`` PPR, ``[controller]``, :func:`edcjax.simulate`) deviates by
    ``calibration.target_deviation_rad`` (0.15 rad) over the printing window: the torque
    of the ``calibration.scale`` component(s) is multiplied by a factor found by
-   bisection (:func:`calibrate_scale`), which the report records.
-2. Run the **baseline** (:func:`edcjax.timedriven.simulate_timedriven`,
+   bisection (:func:`edcjax.calibration.calibrate_scale`), which the report records.
+2. Run the **baseline** (:func:`edcjax.simulate` with :class:`edcjax.TimeDriven`,
    :class:`edcjax.observer.ObserverPD`, ``[baseline]``) on the *same* calibrated
    disturbance, with its own gains (not tuned to it).
 3. Run each controller at the other's encoder resolution (event-driven at the baseline's
@@ -37,82 +37,22 @@ import math
 
 import numpy as np
 
-from ..config import (Checker, ConfigError, check_budget, check_top_level, validate_scenario_spec,
-                      validate_simulation)
+from ..calibration import SCALE_CHOICES, calibrate_scale, scaled_disturbance
+from ..config import (Checker, ConfigError, baseline_budget, check_budget, check_top_level,
+                      validate_baseline, validate_scenario_spec, validate_simulation, window_sizes)
 
-__all__ = [
-    "FAST_PRINT_S",
-    "baseline_budget",
-    "FAST_SETTLE_S",
-    "calibrate_scale",
-    "run",
-    "scaled_disturbance",
-    "validate",
-    "window_sizes",
-]
-
-MIN_SAMPLE_PERIOD_S = 1e-5
-"""Shortest baseline sample period accepted [s] (100 kHz)."""
+__all__ = ["FAST_PRINT_S", "FAST_SETTLE_S", "run", "validate"]
 
 TOP_LEVEL = ("kind", "title", "motor", "encoder", "reference", "controller", "disturbance",
              "baseline", "simulation", "calibration", "comparison")
 FAST_PRINT_S = 1.5
 FAST_SETTLE_S = 1.0
-SCALE_CHOICES = ("sheets", "sines", "all")
 PAPER_DEVIATION_RAD = 0.15  # section 4: "for both controllers about 0.15 rad"
 EDC_TUNING_PARAMETERS = 2  # K_p, K_d (section 5)
 BASELINE_TUNING_PARAMETERS = 4  # two observer gains, K_p, K_d (section 5)
 
 
 # --------------------------------------------------------------------------- validation
-def _validate_baseline(config: dict, spec: dict) -> dict:
-    from ..observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
-                                   spectral_radii)
-
-    b = Checker(config.get("baseline"), "baseline")
-    # 10 µs (100 kHz) to 1 s: beyond either end the pole placement and the simulation
-    # budget stop making sense, and the message should say so rather than blame a gain.
-    T = b.float("sample_period_s", 0.004, gt=0, le=1.0)
-    if T < MIN_SAMPLE_PERIOD_S:
-        raise ConfigError(b.key("sample_period_s"),
-                          f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled faster "
-                          f"is not this baseline), got {T:g}")
-    out = {
-        "ppr": b.int("ppr", 12, ge=1, le=100_000),
-        "sample_period_s": T,
-        "substeps": b.int("substeps", 8, ge=1, le=1024),
-        "timer_resolution_s": b.float("timer_resolution_s", 0.0, ge=0, lt=T),
-    }
-    designed = design_gains(
-        spec["motor"], T,
-        controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
-        controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
-        observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
-        observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
-    for name, default in designed.items():
-        out[name] = b.float(name, float(default))
-    b.reject_unknown()
-    rho_o, rho_c = spectral_radii(out, spec["motor"], T)
-    if not rho_o < 1.0:
-        l1 = out["observer_position_gain"]
-        key = "observer_velocity_gain_per_s" if 0.0 < l1 < 2.0 else "observer_position_gain"
-        raise ConfigError(
-            b.key(key),
-            f"observer unstable at sample_period_s = {T:g}: spectral radius of (I − L C) Φ is "
-            f"{rho_o:.4g} ≥ 1 (observer_position_gain = {l1:g}, observer_velocity_gain_per_s = "
-            f"{out['observer_velocity_gain_per_s']:g}; roughly 0 < ℓ_θ < 2 and "
-            f"0 < ℓ_ω T_s < 4 − 2 ℓ_θ)",
-        )
-    if not rho_c < 1.0:
-        raise ConfigError(
-            b.key("kd_V_s_per_rad" if out["kp_V_per_rad"] > 0 else "kp_V_per_rad"),
-            f"the PD does not stabilise the nominal motor at sample_period_s = {T:g}: spectral "
-            f"radius of Φ − Γ K is {rho_c:.4g} ≥ 1 (kp_V_per_rad = {out['kp_V_per_rad']:g}, "
-            f"kd_V_s_per_rad = {out['kd_V_s_per_rad']:g})",
-        )
-    return out
-
-
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
     title = check_top_level(config, TOP_LEVEL)
@@ -132,7 +72,7 @@ def validate(config: dict) -> dict:
     sim = validate_simulation({"simulation": {**sim_table, "print_s": print_s,
                                               "settle_s": settle_s}}, spec)
     sim.update(print_s=print_s, settle_s=settle_s)
-    baseline = _validate_baseline(config, spec)
+    baseline = validate_baseline(config, spec)
 
     c = Checker(config.get("calibration"), "calibration")
     cal = {
@@ -180,158 +120,16 @@ def validate(config: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- building runs
-def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
-                    substeps: float, trace: bool = True, prefix: str = "") -> None:
-    """Refuse a baseline run over the limits (:func:`edcjax.config.check_budget`).
-
-    The number of samples is (settle_s + print_s)/T_s: the key blamed is the sample period
-    when it is further below its default (4 ms) than the window is above its (7 s).
-    """
-    T = baseline["sample_period_s"]
-    n, _ = window_sizes(1.0, print_s=print_s, settle_s=settle_s, ppr=1, sample_period_s=T)
-    if 0.004 / T > (settle_s + print_s) / 7.0:
-        key = f"{prefix}baseline.sample_period_s"
-    else:
-        key = f"{prefix}simulation.settle_s" if settle_s > print_s else f"{prefix}simulation.print_s"
-    check_budget(key, steps=n, batch=batch, substeps=substeps, trace_steps=n if trace else 0,
-                 trace_fields=8, what=f"baseline samples of {T:g} s")
-
-
-def window_sizes(speed_rad_s: float, *, print_s: float, settle_s: float, ppr: int,
-                 sample_period_s: float | None = None) -> tuple[int, int]:
-    """(n, settle) updates: pulses for the event-driven loop, or samples if T_s is given."""
-
-    def ceil(x):  # 5.0 / 0.004 must give 1250, not 1251
-        return math.ceil(x - 1e-9)
-
-    if sample_period_s is None:
-        rate = speed_rad_s * ppr / (2 * math.pi)
-        settle = ceil(settle_s * rate)
-        return settle + ceil(print_s * rate), settle
-    settle = ceil(settle_s / sample_period_s)
-    return settle + ceil(print_s / sample_period_s), settle
-
-
-def scaled_disturbance(disturbance, scale, which: str = "sheets"):
-    """The disturbance with the sheet torques and/or sine amplitudes multiplied by ``scale``."""
-    import equinox as eqx
-
-    if which in ("sheets", "all"):
-        disturbance = eqx.tree_at(
-            lambda d: d.sheets.torque_Nm, disturbance, disturbance.sheets.torque_Nm * scale
-        )
-    if which in ("sines", "all"):
-        disturbance = eqx.tree_at(
-            lambda d: d.sines.amplitude_Nm, disturbance, disturbance.sines.amplitude_Nm * scale
-        )
-    return disturbance
-
-
-def calibrate_scale(
-    scenario,
-    *,
-    n_pulses: int,
-    settle_pulses: int,
-    substeps: int,
-    target_deviation_rad: float,
-    which: str = "sheets",
-    tolerance_rad: float = 1e-4,
-    max_iterations: int = 60,
-    min_speed_fraction: float = 0.1,
-    max_speed_fraction: float = 3.0,
-) -> dict:
-    """Bisect the factor on the ``which`` torques so the event-driven deviation hits the target.
-
-    The deviation is a continuous function of the factor s with dev(0) < target (checked);
-    the upper end of the bracket is doubled from s = 1 until dev > target. Returns a dict
-    with ``scale``, ``deviation_rad``, ``iterations`` and ``deviation_unscaled_rad``.
-    """
-    import equinox as eqx
-
-    from ..spatial import simulate
-
-    base = scenario.disturbance
-
-    def deviation(s):
-        sc = eqx.tree_at(lambda x: x.disturbance, scenario, scaled_disturbance(base, s, which))
-        res = simulate(sc, n_pulses=n_pulses, settle_pulses=settle_pulses, substeps=substeps,
-                       trace=False, min_speed_fraction=min_speed_fraction,
-                       max_speed_fraction=max_speed_fraction)
-        if int(res.summary.status) != 0:
-            return math.inf
-        return float(res.summary.deviation_rad)
-
-    dev1 = deviation(1.0)
-    dev0 = deviation(0.0)
-    if not dev0 < target_deviation_rad:
-        raise ConfigError(
-            "calibration.target_deviation_rad",
-            f"the disturbance without its {which} already deviates by {dev0:.4g} rad ≥ the target "
-            f"{target_deviation_rad:g}; scaling the {which} cannot reach it",
-        )
-    lo, hi, dev_hi = 0.0, 1.0, dev1
-    iterations = 2
-    while dev_hi < target_deviation_rad:
-        lo, hi = hi, 2.0 * hi
-        dev_hi = deviation(hi)
-        iterations += 1
-        if hi > 1e6:
-            raise ConfigError("calibration.target_deviation_rad",
-                              f"not reached by scaling the {which} up to 1e6")
-    s, dev = hi, dev_hi
-    while abs(dev - target_deviation_rad) > tolerance_rad and iterations < max_iterations:
-        s = 0.5 * (lo + hi)
-        dev = deviation(s)
-        iterations += 1
-        if dev < target_deviation_rad:
-            lo = s
-        else:
-            hi = s
-    return {"scale": s, "deviation_rad": dev, "iterations": iterations,
-            "deviation_unscaled_rad": dev1}
-
-
-def _edc_scenario(cfg, disturbance, ppr):
-    import equinox as eqx
-
-    from ..scenario import Scenario
-
-    spec = dict(cfg["spec"])
-    spec["encoder"] = {"ppr": int(ppr)}
-    sim = cfg["simulation"]
-    if "initial_speed_rad_s" in sim:
-        spec["simulation"] = {"initial_speed_rad_s": sim["initial_speed_rad_s"]}
-    sc = Scenario.from_spec(spec)
-    return eqx.tree_at(lambda x: x.disturbance, sc, disturbance)
-
-
-def _baseline_scenario(cfg, disturbance, ppr):
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
-    from ..timedriven import baseline_scenario
-
-    spec, bl = cfg["spec"], cfg["baseline"]
-    motor = MotorParams(**spec["motor"])
-    ctrl = ObserverPD(
-        **{k: bl[k] for k in ObserverPD().tuning_parameters()},
-        model=motor,
-        sample_period_s=bl["sample_period_s"],
-    )
-    return baseline_scenario(
-        spec["reference"]["speed_rad_s"],
-        controller=ctrl,
-        motor=motor,
-        disturbance=disturbance,
-        ppr=int(ppr),
-        feedforward_gain_V_s_per_rad=spec["controller"].get("feedforward_gain_V_s_per_rad"),
-        initial_speed_rad_s=cfg["simulation"].get("initial_speed_rad_s"),
-    )
-
-
-def _cast(sc, dtype):
-    import jax.numpy as jnp
-
-    return sc.astype(jnp.float32) if dtype == "float32" else sc
+def _spec(cfg: dict, ppr: int) -> dict:
+    """The spec dict of both controllers at encoder resolution ``ppr``: the scenario tables,
+    ``simulation`` and ``baseline`` (with the shared K_ff), for :mod:`edcjax.builder`."""
+    spec = {**cfg["spec"], "encoder": {"ppr": int(ppr)}, "simulation": cfg["simulation"]}
+    bl = {**cfg["baseline"], "ppr": int(ppr)}
+    kff = cfg["spec"]["controller"].get("feedforward_gain_V_s_per_rad")
+    if kff is not None:  # both controllers share u_ff = K_ff ω_r (eq. 6)
+        bl["feedforward_gain_V_s_per_rad"] = kff
+    spec["baseline"] = bl
+    return spec
 
 
 # --------------------------------------------------------------------------- the job
@@ -342,10 +140,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     import pandas as pd
 
     from .. import plots
-    from ..disturbances import Disturbance
-    from ..spatial import simulate
+    from ..builder import loop_from_spec, scenario_from_spec
+    from ..loops import Window
+    from ..simulation import simulate
     from ..status import status_message
-    from ..timedriven import simulate_timedriven
 
     if cfg["simulation"]["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)  # the CLI does this; direct callers may not
@@ -359,19 +157,18 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     T = bl["sample_period_s"]
     spec_rad = cmp_["spec_deviation_rad"]
     d = spec["disturbance"]
-    base_dist = Disturbance.build(load_Nm=d["load_Nm"], sines=d["sine"], sheets=d["sheets"],
-                                  speed_rad_s=speed)
+    dtype = "float32" if sim["dtype"] == "float32" else None
+    edc_spec = _spec(cfg, edc_ppr)
+    edc_loop = loop_from_spec(edc_spec)
+    base_dist = scenario_from_spec(edc_spec).disturbance
 
     # 1. calibration on the event-driven controller at its own resolution
-    n_edc, settle_edc = window_sizes(speed, print_s=print_s, settle_s=settle_s, ppr=edc_ppr)
-    sc_edc = _cast(_edc_scenario(cfg, base_dist, edc_ppr), sim["dtype"])
     if cal["enabled"]:
         calib = calibrate_scale(
-            sc_edc, n_pulses=n_edc, settle_pulses=settle_edc, substeps=sim["substeps"],
+            scenario_from_spec(edc_spec, disturbance=base_dist, dtype=dtype), edc_loop,
+            Window.of(*window_sizes(speed, print_s=print_s, settle_s=settle_s, ppr=edc_ppr)),
             target_deviation_rad=cal["target_deviation_rad"], which=cal["scale"],
             tolerance_rad=cal["tolerance_rad"], max_iterations=cal["max_iterations"],
-            min_speed_fraction=sim["min_speed_fraction"],
-            max_speed_fraction=sim["max_speed_fraction"],
         )
     else:
         calib = {"scale": 1.0, "deviation_rad": math.nan, "iterations": 0,
@@ -384,10 +181,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
 
     def run_edc(ppr, setup):
         n, settle = window_sizes(speed, print_s=print_s, settle_s=settle_s, ppr=ppr)
-        sc = _cast(_edc_scenario(cfg, dist, ppr), sim["dtype"])
-        res = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                       min_speed_fraction=sim["min_speed_fraction"],
-                       max_speed_fraction=sim["max_speed_fraction"])
+        sp = _spec(cfg, ppr)
+        res = simulate(scenario_from_spec(sp, disturbance=dist, dtype=dtype), loop_from_spec(sp),
+                       Window.of(n, settle))
         s = res.summary
         tr = res.trace
         runs.append({
@@ -402,11 +198,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     def run_baseline(ppr, setup):
         n, settle = window_sizes(speed, print_s=print_s, settle_s=settle_s, ppr=ppr,
                                  sample_period_s=T)
-        sc = _cast(_baseline_scenario(cfg, dist, ppr), sim["dtype"])
-        res = simulate_timedriven(sc, n_samples=n, settle_samples=settle, substeps=bl["substeps"],
-                                  timer_resolution_s=bl["timer_resolution_s"],
-                                  min_speed_fraction=sim["min_speed_fraction"],
-                                  max_speed_fraction=sim["max_speed_fraction"])
+        sp = _spec(cfg, ppr)
+        res = simulate(scenario_from_spec(sp, "baseline", disturbance=dist, dtype=dtype),
+                       loop_from_spec(sp, "baseline"), Window.of(n, settle))
         s = res.summary
         tr = res.trace
         runs.append({
@@ -522,7 +316,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
          f"error e_θ = −ω_r e_t (eq. 5) at the pulses during printing (deviation "
          f"{edc['deviation_rad']:.4f} rad). Same axes as fig. 6."),
     )
-    for r, (tw, ew), name, caption in zip(main, wins, names, captions):
+    for r, (tw, ew), name, caption in zip(main, wins, names, captions, strict=True):
         fig, ax = plots.position_error_plot(
             tw, ew, window_start_s=0.0, spec_rad=spec_rad,
             title=f"{r['controller']}, {r['ppr']} PPR, {speed:g} rad/s",
@@ -592,7 +386,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.value("calibration_iterations", calib["iterations"])
     out.value("print_s", print_s)
     out.value("settle_s", settle_s)
-    for r, row in zip(runs, rows):
+    for r, row in zip(runs, rows, strict=True):
         tag = ("edc" if "event" in r["controller"] else "baseline") + f"_{r['ppr']}ppr"
         out.value(f"{tag}_deviation_rad", row["deviation_rad"])
         out.value(f"{tag}_spec_met", row["spec_met"])

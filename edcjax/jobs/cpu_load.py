@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import inspect
 import math
 
 import numpy as np
@@ -77,27 +76,18 @@ import numpy as np
 from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
 from ..cpuload import (
     DEFAULT_FACTORS,
-    EventDrivenSpec,
     ProcessorModel,
-    TimeDrivenBaselineSpec,
     assumptions,
-    baseline_controller_op_counts,
+    baseline_spec,
     cpu_load,
+    edc_spec,
+    event_cost_table,
     factor_five_conditions,
     factor_sensitivity,
     load_table,
-    observer_op_counts,
+    operation_counts_table,
+    processor_model,
     pulse_rate_Hz,
-)
-from ..realisation import (
-    ControllerTF,
-    DirectForm,
-    OpCounts,
-    StateSpaceForm,
-    hc1_tf,
-    hc2_tf,
-    lecture_pid_state_space,
-    lecture_pid_tf,
 )
 
 __all__ = [
@@ -105,10 +95,6 @@ __all__ = [
     "PAPER_DISTURBANCE",
     "PAPER_SIMULATION",
     "UPDATE_RATE_ONLY_RATIO_NOTE",
-    "baseline_spec",
-    "edc_spec",
-    "operation_counts_table",
-    "processor_model",
     "run",
     "validate",
 ]
@@ -162,11 +148,6 @@ def _validate_processor(table) -> dict:
             out[f.name] = p.float(f.name, getattr(base, f.name), ge=0)
     p.reject_unknown()
     return out
-
-
-def processor_model(pcfg: dict) -> ProcessorModel:
-    """The :class:`ProcessorModel` of a validated ``[processor]`` table."""
-    return ProcessorModel(**{k: v for k, v in pcfg.items() if k != "preset"})
 
 
 def _validate_edc(table) -> dict:
@@ -286,117 +267,16 @@ def validate(config: dict) -> dict:
     return out
 
 
-# --------------------------------------------------------------------------- models
-def _edc_tf(edc: dict, speed_rad_s: float) -> ControllerTF:
-    if edc["controller"] == "Hc1":
-        return hc1_tf(edc["kp"], edc["kd"])
-    return hc2_tf(speed_rad_s, edc["kp"], edc["kd"])
-
-
-def _realised_ops(tf: ControllerTF, realisation: str) -> OpCounts:
-    if realisation == "direct":
-        return DirectForm(tf).op_counts()
-    return StateSpaceForm.from_tf(tf).op_counts()
-
-
-def edc_spec(edc: dict, speed_rad_s: float = 388.0) -> EventDrivenSpec:
-    """:class:`EventDrivenSpec` of a validated ``[cpu_load.edc]`` table.
-
-    The control-update operation count comes from the realisation of H_c1/H_c2 (at
-    ``speed_rad_s`` for H_c2; its coefficients are never 0 or ±1, so the count does not
-    depend on the speed).
-    """
-    ops = _realised_ops(_edc_tf(edc, speed_rad_s), edc["realisation"])
-    return EventDrivenSpec(ppr=edc["ppr"], controller_ops=ops,
-                           schedule_online=edc["schedule_online"],
-                           schedule_speed=edc["schedule_speed"])
-
-
-def baseline_spec(bl: dict) -> TimeDrivenBaselineSpec:
-    """:class:`TimeDrivenBaselineSpec` of a validated ``[cpu_load.baseline]`` table."""
-    return TimeDrivenBaselineSpec(
-        Ts_s=bl["sample_period_s"], ppr=bl["ppr"],
-        observer_ops=observer_op_counts(bl["observer_extrapolate_with"]),
-        observer_cost_scale=bl["observer_cost_scale"],
-        hardware_capture=bl["hardware_capture"],
-    )
-
-
-def _ops_row(name: str, realisation: str, ops: OpCounts, source: str) -> dict:
-    return {
-        "controller": name, "realisation": realisation,
-        "mul_before": ops.mul_before, "add_before": ops.add_before, "div_before": ops.div_before,
-        "mul_after": ops.mul_after, "add_after": ops.add_after, "div_after": ops.div_after,
-        "moves": ops.moves_total, "mul_total": ops.mul_total, "add_total": ops.add_total,
-        "div_total": ops.div_total, "source": source,
-    }
-
-
-def operation_counts_table(edc: dict | None = None, speed_rad_s: float = 388.0):
-    """Operation counts before/after the output write (lecture 6.3.9–6.3.10), computed by
-    the realisations of :mod:`edcjax.realisation` (never typed in).
-
-    Rows: the lecture's PID (6.3.8) in direct form (6.3.9) and in its printed state-space
-    form (6.3.10, improved version of 6.3.5); H_c1 (eq. 8) and H_c2 (eq. 9, scheduled at
-    ``speed_rad_s``) in direct and state-space form; the baseline's observer and PD
-    (:mod:`edcjax.cpuload`, our design).
-    """
-    import pandas as pd
-
-    edc = edc or {"kp": 1.0, "kd": 12.0}
-    kp, kd = edc.get("kp", 1.0), edc.get("kd", 12.0)
-    rows = [
-        _ops_row("lecture PID (6.3.8)", "direct", DirectForm(lecture_pid_tf()).op_counts(),
-                 "DirectForm(lecture_pid_tf())"),
-        _ops_row("lecture PID (6.3.8)", "state_space", lecture_pid_state_space().op_counts(),
-                 "lecture_pid_state_space() (matrices of 6.3.10)"),
-        _ops_row("lecture PID (6.3.8)", "state_space_from_tf",
-                 StateSpaceForm.from_tf(lecture_pid_tf()).op_counts(),
-                 "StateSpaceForm.from_tf(lecture_pid_tf()) (observable form)"),
-    ]
-    for name, tf in (("H_c1 (eq. 8)", hc1_tf(kp, kd)),
-                     (f"H_c2 (eq. 9) at {speed_rad_s:g} rad/s", hc2_tf(speed_rad_s, kp, kd))):
-        rows.append(_ops_row(name, "direct", DirectForm(tf).op_counts(), "DirectForm"))
-        rows.append(_ops_row(name, "state_space", StateSpaceForm.from_tf(tf).op_counts(),
-                             "StateSpaceForm.from_tf (improved, 6.3.5)"))
-    rows.append(_ops_row("baseline observer (measured speed)", "ours",
-                         observer_op_counts("measured"), "cpuload.observer_op_counts"))
-    rows.append(_ops_row("baseline observer (estimated speed)", "ours",
-                         observer_op_counts("estimate"), "cpuload.observer_op_counts"))
-    rows.append(_ops_row("baseline PD + feed-forward", "ours", baseline_controller_op_counts(),
-                         "cpuload.baseline_controller_op_counts"))
-    return pd.DataFrame(rows)
-
-
-def _cost_rows(events, processor: ProcessorModel) -> list[dict]:
-    rows = []
-    p = processor
-    for name, rate, cost in events:
-        extra = sum(w * p.op_cycles(o) for w, o in cost.weighted_ops)
-        rows.append({
-            "event": name, "rate_Hz": rate,
-            "mul": cost.ops.mul_total + sum(w * o.mul_total for w, o in cost.weighted_ops),
-            "add": cost.ops.add_total + sum(w * o.add_total for w, o in cost.weighted_ops),
-            "div": cost.ops.div_total + sum(w * o.div_total for w, o in cost.weighted_ops),
-            "moves": cost.ops.moves_total + sum(w * o.moves_total for w, o in cost.weighted_ops),
-            "interrupts": cost.interrupts, "timestamp_reads": cost.timestamp_reads,
-            "output_writes": cost.output_writes, "updates": cost.updates,
-            "arithmetic_cycles": p.op_cycles(cost.ops) + extra,
-            "cycles_per_event": cost.cycles(p),
-            "cycles_per_s": rate * cost.cycles(p),
-            "load_pct": 100.0 * rate * cost.cycles(p) / p.clock_Hz,
-        })
-    return rows
-
-
 # --------------------------------------------------------------------------- the run
 def _simulated_rates(cfg: dict, fast: bool):
     """Simulate every speed in one vmapped batch; returns (rates, statuses, deviations)."""
     import jax
-    import jax.numpy as jnp
 
-    from ..scenario import Scenario, stack
-    from ..spatial import simulate
+    from ..builder import loop_from_spec, scenario_from_spec
+    from ..loops import Window
+    from ..result import SaveAt
+    from ..scenario import stack
+    from ..simulation import simulate
 
     sim = cfg["simulation"]
     if sim["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
@@ -408,16 +288,13 @@ def _simulated_rates(cfg: dict, fast: bool):
         f_max = max(speeds) * ppr / (2 * math.pi)
         settle = min(settle, math.ceil(FAST_SETTLE_S * f_max))
         n = min(n, settle + math.ceil(FAST_PRINT_S * f_max))
-    scs = [Scenario.from_spec(s) for s in cfg["specs"]]
-    batch = stack(scs)
-    if sim["dtype"] == "float32":
-        batch = batch.astype(jnp.float32)
-    kw = {}
-    if "realisation" in inspect.signature(simulate).parameters:
-        kw["realisation"] = cfg["cpu_load"]["edc"]["realisation"]  # same loop up to rounding
-    res = simulate(batch, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                   trace=False, min_speed_fraction=sim["min_speed_fraction"],
-                   max_speed_fraction=sim["max_speed_fraction"], **kw)
+    realisation = cfg["cpu_load"]["edc"]["realisation"]  # same loop up to rounding
+    dtype = "float32" if sim["dtype"] == "float32" else None
+    specs = [{**s, "controller": {**s["controller"], "realisation": realisation}}
+             for s in cfg["specs"]]
+    batch = stack([scenario_from_spec(s, dtype=dtype) for s in specs])
+    res = simulate(batch, loop_from_spec({**specs[0], "simulation": sim}), Window.of(n, settle),
+                   saveat=SaveAt(trace=False))
     jax.block_until_ready(res)
     s = res.summary
     return (np.asarray(s.update_rate_Hz, dtype=np.float64), np.asarray(s.status),
@@ -506,7 +383,7 @@ def _plot_sensitivity(sens, target, update_ratio):
     ncol = 3
     nrow = math.ceil(len(factors) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(10.5, 2.7 * nrow), squeeze=False)
-    for ax, factor in zip(axes.ravel(), factors):
+    for ax, factor in zip(axes.ravel(), factors, strict=False):  # spare axes hidden below
         sub = sens[sens["factor"] == factor]
         vals = list(sub["value"])
         numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
@@ -597,7 +474,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.table("assumptions", pd.DataFrame({"index": range(1, len(lines) + 1), "assumption": lines}),
               "The CPU-load model's assumptions with the numbers in use (every processor number "
               "is an assumption; the paper gives none).")
-    costs = pd.DataFrame(_cost_rows(edc.events(w_f) + bl.events(w_f), proc))
+    costs = event_cost_table(edc.events(w_f) + bl.events(w_f), proc)
     out.table("event_costs", costs,
               f"Cost of each event type at {tag} rad/s (nominal rates): operation counts, fixed "
               "per-event items and cycles under the processor model.")
@@ -634,7 +511,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     )
 
     # 4. operation counts (lecture 6.3.9-6.3.10) -------------------------------------------
-    ops = operation_counts_table(lc["edc"], w_f)
+    ops = operation_counts_table(lc["edc"]["kp"], lc["edc"]["kd"], w_f)
     out.table("operation_counts", ops,
               "Operation counts before and after the output write (lecture rule: 0 coefficients "
               "cost nothing, ±1 no multiplication, m terms m − 1 additions; moves = state copies), "

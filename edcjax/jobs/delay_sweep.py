@@ -12,21 +12,9 @@ the paper scenario (the scenario tables of ``experiments/edc_388.toml``), and re
   stable delay**: the smallest τ > 0 at which ρ reaches 1 (the loop is stable for every
   smaller delay).
 
-**Exact linear model of the delayed loop.** Around the steady state (eq. 6) the plant is
-eq. (7), d/dθ [Δt, Δω] = A [Δt, Δω] + B_u Δu with
-A = [[0, −1/ω_e²], [0, −(k²/R + B)/(J ω_e)]], B_u = [0, (k/R)/(J ω_e)]. To first order the
-motor turns through α = ω_e τ' while the old voltage is still on, where τ = m·T_pulse + τ'
-(m = 0 for τ < T_pulse). Over one pulse distance Δθ the input is therefore u_{k−m−1} on
-[θ_k, θ_k + α] and u_{k−m} on [θ_k + α, θ_{k+1}], and the ZOH splits into two exact
-sub-intervals (scipy.linalg.expm of the augmented matrix)::
-
-    x_{k+1} = Φ2 (Φ1 x_k + Γ1 u_{k−m−1}) + Γ2 u_{k−m}
-    Φ1, Γ1 = ZOH over α;   Φ2, Γ2 = ZOH over Δθ − α
-
-closed with the controller of :mod:`edcjax.controllers` in direct form (DESIGN §3):
-e_k = −Δt_k / error_time_unit_s, v_k = Σ b_i e_{k−i} − Σ a_i v_{k−i}, Δu_k = sign · K · v_k.
-The state is (Δt, Δω, past errors, past v, the m + 1 voltages not yet applied). With
-τ = 0 this is exactly :func:`edcjax.linear.closed_loop`.
+The linear model is :class:`edcjax.linear.DelayedLoop`: the ZOH plant of eq. (7) with
+its input switched at θ_k + ω_e τ, closed with the controller in direct form; with τ = 0
+it has the poles of :func:`edcjax.linear.closed_loop`.
 
 Config (scenario tables as for ``kind = "simulate"``; unknown keys are rejected)::
 
@@ -44,7 +32,7 @@ Config (scenario tables as for ``kind = "simulate"``; unknown keys are rejected)
 observer-based PD of :mod:`edcjax.observer` (``[baseline]`` table as for
 ``kind = "compare"``: ``ppr`` (12), ``sample_period_s``, ``substeps``, gains, …) on the
 same disturbance and time window, with the u computed at sample t_k acting from t_k + τ
-(:func:`edcjax.simulate_timedriven` with ``delay_s``). Its delays are the same
+(:func:`edcjax.simulate` with :class:`edcjax.TimeDriven` and ``delay_s``). Its delays are the same
 *fractions*, of its own period T_s (with ``delays_s``, the same seconds, those ≥ T_s
 skipped). Table ``baseline_delay_sweep``; figure ``deviation_vs_delay_fraction_both``.
 
@@ -56,26 +44,14 @@ than one pulse late, the job stops with a one-line ConfigError saying so.
 from __future__ import annotations
 
 import copy
-import inspect
-import itertools
 import math
 
 import numpy as np
 
-from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
+from ..config import (Checker, ConfigError, baseline_budget, pulse_period_s, validate_baseline,
+                      validate_scenario_spec, validate_simulation)
 
-__all__ = [
-    "DEFAULT_DELAY_FRACTIONS",
-    "DelayedLoop",
-    "delayed_closed_loop_matrix",
-    "delayed_spectral_radius",
-    "max_stable_delay_s",
-    "max_stable_gain_with_delay",
-    "pulse_period_s",
-    "run",
-    "simulator_supports_delay",
-    "validate",
-]
+__all__ = ["DEFAULT_DELAY_FRACTIONS", "run", "validate"]
 
 TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
              "disturbance", "simulation", "delay_sweep", "baseline")
@@ -83,200 +59,6 @@ DEFAULT_DELAY_FRACTIONS = [round(0.1 * i, 10) for i in range(10)]  # 0, 0.1, …
 FAST_SETTLE_S = 1.0
 FAST_PRINT_S = 1.5
 FAST_N_DELAYS = 4
-
-
-# --------------------------------------------------------------------------- linear model
-def pulse_period_s(speed_rad_s: float, ppr: int = 1) -> float:
-    """T_pulse = 2π / (PPR · ω) [s]: 16.2 ms at 388 rad/s and 1 PPR."""
-    return 2.0 * math.pi / (int(ppr) * float(speed_rad_s))
-
-
-def _zoh(A: np.ndarray, Bu: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
-    """(Φ, Γ) = exact ZOH of d/dθ x = A x + B_u u over ``angle`` rad."""
-    n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = A
-    M[:n, n] = Bu
-    import scipy.linalg  # here: validating a config imports this module, and needs no scipy
-
-    E = scipy.linalg.expm(M * angle)
-    return E[:n, :n], E[:n, n]
-
-
-def _split_delay(delay_s: float, period_s: float) -> tuple[int, float]:
-    """(m, τ'/T) with τ = (m + τ'/T)·T, 0 ≤ τ'/T < 1 (robust to rounding at integers)."""
-    r = float(delay_s) / period_s
-    m = math.floor(r)
-    frac = r - m
-    if frac > 1.0 - 1e-12:
-        m, frac = m + 1, 0.0
-    return m, max(frac, 0.0)
-
-
-class DelayedLoop:
-    """The linearised delayed loop of one (motor, controller, speed, PPR), with the plant
-    (eq. 7) and H's coefficients computed once so that sweeps over τ and K are cheap.
-
-    Example:
-        >>> from edcjax import MotorParams, hc2
-        >>> loop = DelayedLoop(MotorParams(), hc2(), 388.0)
-        >>> round(loop.spectral_radius(0.0), 3)
-        0.929
-    """
-
-    def __init__(self, motor, controller, speed_rad_s: float, *, ppr: int = 1):
-        from .. import linear as lin
-
-        plant = lin.linearise(motor, speed_rad_s)
-        self.A, self.B_u = plant.A, plant.B_u
-        self.speed_rad_s = float(speed_rad_s)
-        self.ppr = int(ppr)
-        self.pulse_distance_rad = 2.0 * math.pi / self.ppr
-        self.period_s = pulse_period_s(speed_rad_s, ppr)
-        self.b, self.a = lin.controller_coefficients(controller, speed_rad_s)
-        self.sign = float(getattr(controller, "sign", -1.0))
-        self.unit = float(getattr(controller, "error_time_unit_s", 1e-3))
-
-    def matrix(self, delay_s: float, gain: float = 1.0) -> np.ndarray:
-        """Closed-loop matrix M: X_{k+1} = M X_k (see the module docstring)."""
-        if not (math.isfinite(float(delay_s)) and float(delay_s) >= 0):
-            raise ValueError(f"delay_s must be finite and >= 0, got {delay_s}")
-        dth = self.pulse_distance_rad
-        m, frac = _split_delay(delay_s, self.period_s)
-        alpha = frac * dth
-        Phi1, Gam1 = _zoh(self.A, self.B_u, alpha)
-        Phi2, Gam2 = _zoh(self.A, self.B_u, dth - alpha)
-        b, a = self.b, self.a
-        ne, na, nq = b.size - 1, a.size, m + 1
-        ie, iv, iq = 2, 2 + ne, 2 + ne + na
-        n = iq + nq
-        row_e = np.zeros(n)
-        row_e[0] = -1.0 / self.unit  # e_k = t_r − t_m = −Δt_k, in controller time units
-        row_v = b[0] * row_e
-        for i in range(ne):
-            row_v[ie + i] += b[i + 1]
-        for i in range(na):
-            row_v[iv + i] -= a[i]
-        row_u = self.sign * gain * row_v
-
-        M = np.zeros((n, n))
-        M[:2, :2] = Phi2 @ Phi1
-        M[:2, iq + m] += Phi2 @ Gam1  # u_{k−m−1} acts over the first α rad
-        if m == 0:
-            M[:2, :] += np.outer(Gam2, row_u)  # u_k itself, from θ_k + α on
-        else:
-            M[:2, iq + m - 1] += Gam2  # u_{k−m}
-        if ne:
-            M[ie] = row_e
-            for i in range(1, ne):
-                M[ie + i, ie + i - 1] = 1.0
-        if na:
-            M[iv] = row_v
-            for i in range(1, na):
-                M[iv + i, iv + i - 1] = 1.0
-        M[iq] = row_u
-        for j in range(1, nq):
-            M[iq + j, iq + j - 1] = 1.0
-        return M
-
-    def spectral_radius(self, delay_s: float, gain: float = 1.0) -> float:
-        """max |eig M|; the loop is stable iff < 1."""
-        return float(np.max(np.abs(np.linalg.eigvals(self.matrix(delay_s, gain)))))
-
-    def max_stable_gain(self, delay_s: float, *, gain_max: float = 100.0,
-                        n_grid: int = 400) -> float:
-        """The largest loop-gain multiplier K such that the loop is stable for every gain in
-        (0, K): the gain margin the delay leaves. M(K) is affine in K (only the rows fed by
-        Δu scale), so it is assembled twice. NaN if unstable at small K, inf if stable up
-        to ``gain_max``.
-        """
-        M0 = self.matrix(delay_s, 0.0)
-        dM = self.matrix(delay_s, 1.0) - M0
-
-        def f(k):
-            return float(np.max(np.abs(np.linalg.eigvals(M0 + k * dM)))) - 1.0
-
-        ks = np.linspace(0.0, gain_max, int(n_grid))[1:]
-        lo = ks[0] * 1e-3
-        if f(lo) >= 0:
-            return math.nan
-        for k in ks:
-            if f(k) >= 0:
-                import scipy.optimize
-
-                return float(scipy.optimize.brentq(f, lo, k, xtol=1e-10, rtol=1e-10))
-            lo = k
-        return math.inf
-
-    def max_stable_delay_s(self, *, max_fraction: float = 10.0, n_grid: int = 400,
-                           gain: float = 1.0) -> tuple[float, str]:
-        """The largest τ such that the loop is stable for every delay in [0, τ).
-
-        Scans ρ(τ) on ``n_grid`` points of [0, max_fraction·T_pulse] and refines the
-        first crossing of ρ = 1 with brentq. Returns (τ [s], note): τ = 0 with note
-        "unstable without delay" if ρ(0) ≥ 1; τ = inf if ρ < 1 over the whole range.
-        """
-        T = self.period_s
-
-        def f(tau):
-            return self.spectral_radius(tau, gain) - 1.0
-
-        if f(0.0) >= 0:
-            return 0.0, "unstable without delay"
-        taus = np.linspace(0.0, max_fraction * T, int(n_grid))
-        for lo, hi in itertools.pairwise(taus):
-            if f(hi) >= 0:
-                import scipy.optimize
-
-                tau = scipy.optimize.brentq(f, lo, hi, xtol=1e-12 * T, rtol=1e-12)
-                return float(tau), "first crossing of rho = 1"
-        return math.inf, f"stable over the searched range (tau <= {max_fraction:g} T_pulse)"
-
-
-def delayed_closed_loop_matrix(motor, controller, speed_rad_s: float, delay_s: float, *,
-                               ppr: int = 1, gain: float = 1.0) -> np.ndarray:
-    """Closed-loop matrix X_{k+1} = M X_k of the linearised loop with computational delay.
-
-    X = (Δt [s], Δω [rad/s], e_{k−1}…, v_{k−1}…, u_{k−1}, …, u_{k−m−1}); see the module
-    docstring for the model. ``controller`` is any object with ``coefficients(ω)`` and the
-    ``sign`` / ``error_time_unit_s`` convention (``hc1()``, ``hc2()``, ``DiscreteTF``).
-
-    Example:
-        >>> from edcjax import MotorParams, hc2
-        >>> M = delayed_closed_loop_matrix(MotorParams(), hc2(), 388.0, 0.0)
-        >>> round(float(max(abs(np.linalg.eigvals(M)))), 3)
-        0.929
-    """
-    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).matrix(delay_s, gain)
-
-
-def delayed_spectral_radius(motor, controller, speed_rad_s: float, delay_s: float, *,
-                            ppr: int = 1, gain: float = 1.0) -> float:
-    """max |eig| of :func:`delayed_closed_loop_matrix`; stable iff < 1."""
-    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).spectral_radius(delay_s, gain)
-
-
-def max_stable_gain_with_delay(motor, controller, speed_rad_s: float, delay_s: float, *,
-                               ppr: int = 1, gain_max: float = 100.0,
-                               n_grid: int = 400) -> float:
-    """:meth:`DelayedLoop.max_stable_gain`."""
-    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).max_stable_gain(
-        delay_s, gain_max=gain_max, n_grid=n_grid)
-
-
-def max_stable_delay_s(motor, controller, speed_rad_s: float, *, ppr: int = 1,
-                       max_fraction: float = 10.0, n_grid: int = 400,
-                       gain: float = 1.0) -> tuple[float, str]:
-    """:meth:`DelayedLoop.max_stable_delay_s`."""
-    return DelayedLoop(motor, controller, speed_rad_s, ppr=ppr).max_stable_delay_s(
-        max_fraction=max_fraction, n_grid=n_grid, gain=gain)
-
-
-def simulator_supports_delay() -> bool:
-    """Whether :func:`edcjax.simulate` has the ``delay_s`` keyword."""
-    from ..spatial import simulate
-
-    return "delay_s" in inspect.signature(simulate).parameters
 
 
 # --------------------------------------------------------------------------- validation
@@ -356,9 +138,7 @@ def validate(config: dict) -> dict:
     d.reject_unknown()
     baseline = None
     if ds["include_baseline"]:
-        from .compare import _validate_baseline
-
-        baseline = _validate_baseline(config, base)
+        baseline = validate_baseline(config, base)
     elif config.get("baseline") is not None:
         raise ConfigError("baseline", "given, but delay_sweep.include_baseline = false")
 
@@ -373,8 +153,6 @@ def validate(config: dict) -> dict:
             raise ConfigError(exc.key, f"{msg} (at delay_sweep speed {w:g} rad/s)") from None
         specs.append(spec)
     if baseline is not None:
-        from .compare import baseline_budget
-
         sim0 = specs[0]["simulation"]
         n0, s0 = sim0["n_pulses"], sim0["settle_pulses"]
         f0 = speeds[0] * ppr / (2 * math.pi)  # the baseline runs the same seconds
@@ -472,15 +250,16 @@ def _plot_rho(curve, frame, limits):
 def run(cfg: dict, out, *, fast: bool = False) -> None:
     """Sweep the computational delay and write tables, figures and values through ``out``."""
     import jax
-    import jax.numpy as jnp
     import pandas as pd
 
-    from ..scenario import Scenario
-    from ..spatial import simulate
+    from ..builder import loop_from_spec, scenario_from_spec
+    from ..linear import DelayedLoop
+    from ..loops import Window
+    from ..result import SaveAt
+    from ..simulation import simulate
     from ..status import status_message
 
     ds = cfg["delay_sweep"]
-    supported = simulator_supports_delay()
     dtype = cfg["specs"][0]["simulation"]["dtype"]
     if dtype == "float64" and not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)  # the CLI does this; direct callers may not
@@ -496,30 +275,28 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             n = min(n, settle + math.ceil(FAST_PRINT_S * f_p))
         return n, settle
 
-    def run_sim(sc, spec, tau):
-        sim = spec["simulation"]
-        n, settle = sim_window(spec)
-        kw = {"delay_s": float(tau)} if supported else {}
-        res = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=sim["substeps"],
-                       trace=False, min_speed_fraction=sim["min_speed_fraction"],
-                       max_speed_fraction=sim["max_speed_fraction"], **kw)
+    def scenario_at(spec, tau, dtype=dtype):
+        """The scenario of ``spec`` with the computational delay τ (the sweep's, not the
+        ``controller.delay_s`` of the config)."""
+        spec = {**spec, "controller": {**spec["controller"], "delay_s": float(tau)}}
+        return scenario_from_spec(spec, dtype="float32" if dtype == "float32" else None)
+
+    def run_sim(spec, tau):
+        res = simulate(scenario_at(spec, tau), loop_from_spec(spec), Window.of(*sim_window(spec)),
+                       saveat=SaveAt(trace=False))
         jax.block_until_ready(res)
         return res.summary
 
     # τ ≥ T_pulse: refuse before the sweep if the simulator cannot apply it.
-    scenarios = []
     for spec in cfg["specs"]:
-        sc = Scenario.from_spec(spec)
-        scenarios.append(sc.astype(jnp.float32) if dtype == "float32" else sc)
-    for spec, sc in zip(cfg["specs"], scenarios):
         w, ppr = spec["reference"]["speed_rad_s"], spec["encoder"]["ppr"]
         T = pulse_period_s(w, ppr)
         taus = [v * T for v in values] if ds["mode"] == "fractions" else values
         big = [t for t in taus if t >= T]
-        if big and supported:
+        if big:
             try:
-                simulate(sc, n_pulses=3, settle_pulses=0, substeps=spec["simulation"]["substeps"],
-                         trace=False, delay_s=float(max(big)))
+                simulate(scenario_at(spec, max(big)), loop_from_spec(spec), Window.of(3, 0),
+                         saveat=SaveAt(trace=False))
             except (ValueError, NotImplementedError) as exc:
                 raise ConfigError(
                     "delay_sweep.allow_delay_beyond_period",
@@ -527,9 +304,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                     f"{T:g} s at {w:g} rad/s): {str(exc).splitlines()[0]}") from None
 
     rows, curve_rows, limit_rows = [], [], []
-    for spec, sc in zip(cfg["specs"], scenarios):
+    for spec in cfg["specs"]:
         w, ppr = spec["reference"]["speed_rad_s"], spec["encoder"]["ppr"]
-        sc64 = Scenario.from_spec(spec)  # the linear analysis is float64 numpy
+        sc64 = scenario_at(spec, 0.0, dtype="float64")  # the linear analysis is float64 numpy
         loop = DelayedLoop(sc64.motor, sc64.controller, w, ppr=ppr)
         T = loop.period_s
         taus = [v * T for v in values] if ds["mode"] == "fractions" else list(values)
@@ -540,13 +317,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         for tau in taus:
             rho = loop.spectral_radius(tau)
             kmax = loop.max_stable_gain(tau, n_grid=100 if fast else 400)
-            if supported or tau == 0.0:
-                s = run_sim(sc, spec, tau)
-                dev, status = float(s.deviation_rad), int(s.status)
-                mean_err = float(s.mean_position_error_rad)
-                rate = float(s.update_rate_Hz)
-            else:
-                dev, status, mean_err, rate = math.nan, -1, math.nan, math.nan
+            s = run_sim(spec, tau)
+            dev, status = float(s.deviation_rad), int(s.status)
+            mean_err = float(s.mean_position_error_rad)
+            rate = float(s.update_rate_Hz)
             if tau == 0.0 and status == 0:
                 dev0 = dev
             rows.append({
@@ -557,8 +331,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                 "deviation_rad": dev,
                 "mean_position_error_rad": mean_err, "update_rate_Hz": rate,
                 "status": status,
-                "status_message": (status_message(status) if status >= 0 else
-                                   "not simulated: edcjax.simulate has no delay_s"),
+                "status_message": status_message(status),
                 "spec_met": bool(status == 0 and dev <= ds["spec_deviation_rad"]),
             })
         for r in rows:
@@ -593,9 +366,6 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         f"For scale: under the default CPU-load model (edcjax.cpuload, assumed 20 MHz MCU) the "
         f"work before the output write is ≈ {cyc:g} cycles = {tau_cpu * 1e6:.1f} µs, i.e. "
         f"τ/T_pulse ≈ {tau_cpu / T_ref:.1e} at {ds['speeds_rad_s'][0]:g} rad/s."
-        + ("" if supported else
-           "\n\n**edcjax.simulate has no `delay_s` keyword yet: only τ = 0 was simulated; the "
-           "nonlinear columns of the other delays are NaN. The linear analysis is complete.**")
     )
     out.table("delay_sweep", frame,
               "Per speed and delay: τ, τ/T_pulse (T_pulse = 2π/(PPR·ω)), ω·τ, ρ of the "
@@ -614,7 +384,6 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "Spectral radius of the linearised delayed loop against τ/T_pulse (dots: the "
                "sweep's delays; dotted: stability limit; dashed: one pulse period).")
 
-    out.value("nonlinear_delay_supported", supported)
     for lr in limit_rows:
         tag = f"{lr['speed_rad_s']:g}"
         out.value(f"max_stable_delay_s_at_{tag}", lr["max_stable_delay_s"])
@@ -632,7 +401,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                   float(last["max_stable_gain"]))
         out.value(f"all_runs_ok_at_{tag}", bool((sub["status"] == 0).all()))
     if cfg.get("baseline") is not None:
-        _baseline_sweep(cfg, out, frame, values, fast, sim_window)
+        _baseline_sweep(cfg, out, frame, values, sim_window)
 
     lines = []
     for lr in limit_rows:
@@ -651,17 +420,18 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.text("### Stability limit\n\n" + "\n".join(lines))
 
 
-def _baseline_sweep(cfg, out, edc_frame, values, fast, sim_window) -> None:
+def _baseline_sweep(cfg, out, edc_frame, values, sim_window) -> None:
     """Sweep the same delays (as fractions of T_s) on the time-driven baseline."""
     import jax
     import jax.numpy as jnp
     import pandas as pd
 
-    from ..disturbances import Disturbance
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
+    from ..builder import loop_from_spec, scenario_from_spec
+    from ..loops import Window
+    from ..result import SaveAt
+    from ..scenario import Actuator
+    from ..simulation import simulate
     from ..status import status_message
-    from ..timedriven import baseline_scenario, simulate_timedriven
 
     ds, bl = cfg["delay_sweep"], cfg["baseline"]
     Ts = bl["sample_period_s"]
@@ -672,29 +442,27 @@ def _baseline_sweep(cfg, out, edc_frame, values, fast, sim_window) -> None:
         T_p = pulse_period_s(w, spec["encoder"]["ppr"])
         settle = math.ceil(settle_p * T_p / Ts - 1e-9)
         n = max(settle + 1, math.ceil(n_p * T_p / Ts - 1e-9))
-        d = spec["disturbance"]
-        dist = Disturbance.build(load_Nm=d["load_Nm"], sines=d["sine"], sheets=d["sheets"],
-                                 speed_rad_s=w)
-        motor = MotorParams(**spec["motor"])
-        ctrl = ObserverPD(**{k: bl[k] for k in ObserverPD().tuning_parameters()}, model=motor,
-                          sample_period_s=Ts)
-        sc = baseline_scenario(w, controller=ctrl, motor=motor, disturbance=dist, ppr=bl["ppr"],
-                               feedforward_gain_V_s_per_rad=spec["controller"].get(
-                                   "feedforward_gain_V_s_per_rad"))
-        if spec["simulation"]["dtype"] == "float32":
-            sc = sc.astype(jnp.float32)
+        bspec = {**spec, "baseline": dict(bl)}
+        kff = spec["controller"].get("feedforward_gain_V_s_per_rad")
+        if kff is not None:  # both controllers share u_ff = K_ff ω_r (eq. 6)
+            bspec["baseline"]["feedforward_gain_V_s_per_rad"] = kff
+        loop = loop_from_spec(bspec, "baseline")
+        sc0 = scenario_from_spec(bspec, "baseline")
         taus = ([v * Ts for v in values] if ds["mode"] == "fractions"
                 else [v for v in values if v < Ts])
         dev0 = None
         for tau in taus:
             if tau >= Ts:
                 continue  # the split-step baseline needs τ < T_s
-            res = simulate_timedriven(sc, n_samples=n, settle_samples=settle,
-                                      substeps=bl["substeps"],
-                                      timer_resolution_s=bl["timer_resolution_s"], trace=False,
-                                      min_speed_fraction=spec["simulation"]["min_speed_fraction"],
-                                      max_speed_fraction=spec["simulation"]["max_speed_fraction"],
-                                      delay_s=float(tau))
+            # The delay is set on the built scenario: Scenario's constructor bounds it by
+            # the pulse period (the event-driven limit); the time-driven loop checks τ < T_s.
+            act = sc0.actuator
+            sc = sc0 if tau == 0.0 else sc0.replace(actuator=Actuator(
+                voltage_limit_V=act.voltage_limit_V, delay_s=jnp.asarray(float(tau)),
+                drive=act.drive))
+            if spec["simulation"]["dtype"] == "float32":
+                sc = sc.astype(jnp.float32)
+            res = simulate(sc, loop, Window.of(n, settle), saveat=SaveAt(trace=False))
             jax.block_until_ready(res)
             s = res.summary
             dev, status = float(s.deviation_rad), int(s.status)

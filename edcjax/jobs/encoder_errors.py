@@ -10,8 +10,8 @@ deviation. With 12 PPR the error pattern repeats 12 times per revolution and, sa
 the stamps and missed pulses (probability, fixed seed) are optional.
 
 For each PPR the baseline runs clean and with the errors; table ``encoder_errors``, figure
-``encoder_errors_traces``. If :func:`edcjax.simulate` has a ``slot_errors_rad`` keyword
-the event-driven controller is run the same way at 1 PPR (``include_event_driven``).
+``encoder_errors_traces``. With ``include_event_driven`` the event-driven controller is run
+the same way at every PPR (:func:`edcjax.simulate` with ``slot_errors_rad``).
 
 Config::
 
@@ -31,14 +31,17 @@ Config::
 from __future__ import annotations
 
 import copy
-import inspect
 import math
 
 import numpy as np
 
-from ..config import Checker, ConfigError
+from ..config import (Checker, ConfigError, check_budget, validate_baseline_experiment,
+                      window_sizes)
 
 __all__ = ["run", "slot_errors", "validate"]
+
+FAST_SETTLE_S = 0.5
+FAST_PRINT_S = 0.5
 
 
 def slot_errors(ppr: int, *, rms_rad: float, eccentricity_rad: float, phase_rad: float,
@@ -50,9 +53,7 @@ def slot_errors(ppr: int, *, rms_rad: float, eccentricity_rad: float, phase_rad:
 
 
 def validate(config: dict) -> dict:
-    from .pwm import validate_common
-
-    out = validate_common(config, "encoder-errors", ("encoder_errors",))
+    out = validate_baseline_experiment(config, "encoder-errors", ("encoder_errors",))
     e = Checker(config.get("encoder_errors"), "encoder_errors")
     pprs = e.raw("pprs", [1, 12])
     if (not isinstance(pprs, list) or not pprs
@@ -79,9 +80,6 @@ def validate(config: dict) -> dict:
                               f"errors up to {bound:g} rad (3 rms + eccentricity) are not below "
                               f"Δθ/4 = {0.25 * dth:g} rad at {p} PPR")
     if ee["include_event_driven"]:
-        from ..config import check_budget
-        from .compare import window_sizes
-
         sim = out["simulation"]
         n, _ = window_sizes(out["spec"]["reference"]["speed_rad_s"], print_s=sim["print_s"],
                             settle_s=sim["settle_s"], ppr=max(pprs))
@@ -91,44 +89,65 @@ def validate(config: dict) -> dict:
     return out
 
 
+def _fast(cfg: dict) -> dict:
+    cfg = copy.deepcopy(cfg)
+    cfg["simulation"]["settle_s"] = min(cfg["simulation"]["settle_s"], FAST_SETTLE_S)
+    cfg["simulation"]["print_s"] = min(cfg["simulation"]["print_s"], FAST_PRINT_S)
+    return cfg
+
+
+def _baseline_spec(cfg: dict, ppr: int, errors: dict) -> dict:
+    """The spec dict of the baseline at ``ppr`` with the encoder ``errors`` (slot errors,
+    timer resolution, missed pulses; none for the clean encoder), for :mod:`edcjax.builder`."""
+    spec = cfg["spec"]
+    bl = {**cfg["baseline"], "ppr": int(ppr), "timer_resolution_s": 0.0, **errors}
+    kff = spec["controller"].get("feedforward_gain_V_s_per_rad")
+    if kff is not None:
+        bl["feedforward_gain_V_s_per_rad"] = kff
+    return {**spec, "baseline": bl}
+
+
 def run(cfg: dict, out, *, fast: bool = False) -> None:
     import jax
     import matplotlib.pyplot as plt
     import pandas as pd
 
     from .. import plots  # noqa: F401
+    from ..builder import scenario_from_spec
+    from ..loops import EventDriven, TimeDriven, Window
+    from ..result import SaveAt
+    from ..simulation import simulate
     from ..status import status_message
-    from ..timedriven import simulate_timedriven
-    from .pwm import _fast, build_baseline
 
     if not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)
     if fast:
         cfg = _fast(cfg)
-    ee, bl = cfg["encoder_errors"], cfg["baseline"]
+    ee, bl, sim = cfg["encoder_errors"], cfg["baseline"], cfg["simulation"]
+    w = cfg["spec"]["reference"]["speed_rad_s"]
+    fractions = {"min_speed_fraction": sim["min_speed_fraction"],
+                 "max_speed_fraction": sim["max_speed_fraction"]}
     rows, traces = [], {}
     for ppr in ee["pprs"]:
-        c = copy.deepcopy(cfg)
-        c["baseline"]["ppr"] = ppr
-        sc, n, settle = build_baseline(c)
+        n, settle = window_sizes(w, print_s=sim["print_s"], settle_s=sim["settle_s"], ppr=ppr,
+                                 sample_period_s=bl["sample_period_s"])
         eps = slot_errors(ppr, rms_rad=ee["slot_error_rms_rad"], eccentricity_rad=ee["eccentricity_rad"],
                           phase_rad=ee["eccentricity_phase_rad"], seed=ee["seed"])
         # enough sub-steps for the two-candidate pulse search
-        sub = max(bl["substeps"], math.ceil(1.5 * sc.reference.speed_rad_s * bl["sample_period_s"]
+        sub = max(bl["substeps"], math.ceil(1.5 * w * bl["sample_period_s"]
                                             / (2 * math.pi / ppr - 2 * np.max(np.abs(eps)))) + 1)
-        kw = dict(n_samples=n, settle_samples=settle, substeps=sub,
-                  min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-                  max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
-        for label, extra in (("clean", {}),
-                             ("slot errors", {"slot_errors_rad": eps,
-                                              "timer_resolution_s": ee["timer_resolution_s"],
-                                              "missed_pulse_probability": ee["missed_pulse_probability"],
-                                              "missed_pulse_seed": ee["seed"]})):
-            r = simulate_timedriven(sc, **kw, **extra)
+        loop = TimeDriven(sample_period_s=bl["sample_period_s"], substeps=sub, **fractions)
+        for label, errors in (("clean", {}),
+                              ("slot errors", {"slot_errors_rad": eps,
+                                               "timer_resolution_s": ee["timer_resolution_s"],
+                                               "missed_pulse_probability": ee["missed_pulse_probability"],
+                                               "missed_pulse_seed": ee["seed"]})):
+            sc = scenario_from_spec(_baseline_spec(cfg, ppr, errors), "baseline")
+            r = simulate(sc, loop, Window.of(n, settle))
             s = r.summary
             traces[(ppr, label)] = (np.asarray(r.trace.t_s)[settle:], np.asarray(r.trace.position_error_rad)[settle:])
             rows.append({"controller": "baseline", "ppr": ppr, "case": label,
-                         "max_abs_slot_error_rad": float(np.max(np.abs(eps))) if extra else 0.0,
+                         "max_abs_slot_error_rad": float(np.max(np.abs(eps))) if errors else 0.0,
                          "deviation_rad": float(s.deviation_rad),
                          "mean_position_error_rad": float(s.mean_position_error_rad),
                          "missed_pulses": int(s.missed_pulses),
@@ -139,32 +158,23 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         clean = float(sub.loc[sub["case"] == "clean", "deviation_rad"].iloc[0])
         frame.loc[sub.index, "deviation_vs_clean"] = sub["deviation_rad"] / clean
 
-    from ..spatial import simulate
-
-    edc_note = "edcjax.simulate has no slot_errors_rad keyword yet: event-driven runs skipped."
-    if ee["include_event_driven"] and "slot_errors_rad" in inspect.signature(simulate).parameters:
-        edc_note = "Event-driven runs: edcjax.simulate(slot_errors_rad=...)."
-        # The core simulator's keyword; left to its owner's semantics (ε per slot).
-        from ..scenario import Scenario
-        from .compare import window_sizes
-
-        spec = copy.deepcopy(cfg["spec"])
+    edc_note = "Event-driven runs skipped (encoder_errors.include_event_driven = false)."
+    if ee["include_event_driven"]:
+        edc_note = "Event-driven runs: edcjax.simulate with Encoder(slot_errors_rad=...)."
+        loop = EventDriven(substeps=16, **fractions)
         for ppr in ee["pprs"]:
-            spec["encoder"] = {"ppr": ppr}
-            sc = Scenario.from_spec(spec)
-            w = spec["reference"]["speed_rad_s"]
-            n, settle = window_sizes(w, print_s=cfg["simulation"]["print_s"],
-                                     settle_s=cfg["simulation"]["settle_s"], ppr=ppr)
+            n, settle = window_sizes(w, print_s=sim["print_s"], settle_s=sim["settle_s"], ppr=ppr)
             eps = slot_errors(ppr, rms_rad=ee["slot_error_rms_rad"], eccentricity_rad=ee["eccentricity_rad"],
                               phase_rad=ee["eccentricity_phase_rad"], seed=ee["seed"])
             devs = {}
-            for label, extra in (("clean", {}), ("slot errors", {"slot_errors_rad": eps})):
-                s = simulate(sc, n_pulses=n, settle_pulses=settle, substeps=16, trace=False,
-                             min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-                             max_speed_fraction=cfg["simulation"]["max_speed_fraction"], **extra).summary
+            for label, encoder in (("clean", {"ppr": ppr}),
+                                   ("slot errors", {"ppr": ppr, "slot_errors_rad": eps})):
+                sc = scenario_from_spec({**cfg["spec"], "encoder": encoder})
+                s = simulate(sc, loop, Window.of(n, settle), saveat=SaveAt(trace=False)).summary
                 devs[label] = float(s.deviation_rad)
                 frame.loc[len(frame)] = {"controller": "event-driven", "ppr": ppr, "case": label,
-                                         "max_abs_slot_error_rad": float(np.max(np.abs(eps))) if extra else 0.0,
+                                         "max_abs_slot_error_rad": float(np.max(np.abs(eps)))
+                                         if label != "clean" else 0.0,
                                          "deviation_rad": devs[label],
                                          "mean_position_error_rad": float(s.mean_position_error_rad),
                                          "missed_pulses": 0, "status": status_message(int(s.status)),
@@ -181,7 +191,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "Deviation and mean position error per controller, PPR and case; "
               "deviation_vs_clean = deviation with the errors / deviation without.")
     fig, axes = plt.subplots(len(ee["pprs"]), 1, figsize=(7.0, 2.4 * len(ee["pprs"])), squeeze=False)
-    for ax, ppr in zip(axes[:, 0], ee["pprs"]):
+    for ax, ppr in zip(axes[:, 0], ee["pprs"], strict=True):
         for label, color in (("clean", "C0"), ("slot errors", "C1")):
             t, e = traces[(ppr, label)]
             ax.plot(t, e - np.mean(e), color=color, lw=0.8, label=label)

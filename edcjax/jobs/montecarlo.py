@@ -36,7 +36,8 @@ import os
 
 import numpy as np
 
-from ..config import ConfigError, check_top_level
+from ..config import ConfigError
+from ..montecarlo.config import validate_space
 from ..output import Output, atomic_write_bytes, atomic_write_text
 
 __all__ = ["aggregate_values", "resume_requested", "run", "validate", "write_aggregates"]
@@ -49,24 +50,6 @@ def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
     title, space = validate_space(config, TOP_LEVEL)
     return {"kind": "montecarlo", "title": title, "montecarlo": space}
-
-
-def validate_space(config: dict, top_level) -> tuple[str, dict]:
-    """The shared part of the kinds built on a scenario space (montecarlo, tune, worstcase):
-    top-level keys, the title, and the ``[montecarlo]`` table. Returns (title, space)."""
-    from .. import montecarlo_config as mc  # no JAX: validation answers in milliseconds
-
-    title = check_top_level(config, top_level)
-    if "montecarlo" not in config:
-        raise ConfigError("montecarlo", "is required (the scenario space)")
-    space = mc.validate_config(config["montecarlo"])
-    kind = config.get("kind")
-    if "encoder" in space and kind != "montecarlo":
-        # tune and worstcase build their losses from the scenarios alone: they would
-        # silently run with ideal encoders.
-        raise ConfigError("montecarlo.encoder", f'slot errors are simulated by kind = "montecarlo" '
-                                                f"only; kind = {kind!r} would ignore them: remove it")
-    return title, space
 
 
 def resume_requested(cfg: dict) -> bool:

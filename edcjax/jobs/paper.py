@@ -6,7 +6,8 @@ given by path relative to paper.toml. Every section is validated before anything
 then run into one output directory with its tables and figures prefixed by the section
 name; the files a section writes itself (a trace, Monte Carlo chunks and per-scenario
 tables) go under ``sections/NAME/``. A ``[limits]`` table applies to every section; a
-section's own ``[limits]`` to that section. Finally ``tables/claims.csv`` puts each claim of the paper and the lecture beside the
+section's own ``[limits]`` to that section. Finally ``tables/claims.csv`` puts each claim of the
+paper and the lecture beside the
 value this run computed, with a verdict and the reason where they disagree.
 """
 
@@ -222,9 +223,12 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                      None if ne is None or nb is None else f"{ne} / {nb}", "count",
                      None if ne is None or nb is None else ("yes" if (ne, nb) == (2, 4) else "no")))
     for key, claim, paper in (
-        ("lecture_pid_direct_before", "direct form of the PID example: 8 multiplications and 7 additions before the output", "8 / 7"),
-        ("lecture_pid_state_space_before", "state-space form: 2 multiplications and 2 additions before the output", "2 / 2"),
-        ("lecture_pid_state_space_after", "state-space form: 8 multiplications and 5 additions after the output", "8 / 5"),
+        ("lecture_pid_direct_before",
+         "direct form of the PID example: 8 multiplications and 7 additions before the output", "8 / 7"),
+        ("lecture_pid_state_space_before",
+         "state-space form: 2 multiplications and 2 additions before the output", "2 / 2"),
+        ("lecture_pid_state_space_after",
+         "state-space form: 8 multiplications and 5 additions after the output", "8 / 5"),
     ):
         stem, when = key.rsplit("_", 1)
         m, a = cpu(f"{stem}_mul_{when}"), cpu(f"{stem}_add_{when}")

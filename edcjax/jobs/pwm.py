@@ -3,7 +3,7 @@
 The motor gets an armature inductance L (third order, τ_e = L/R) and is fed by an
 H-bridge (:mod:`edcjax.drive`) at f_pwm with supply V_s, bipolar or unipolar drive and
 the switching delays of the lecture's TLE 6209 table. For every f_pwm of the sweep the
-baseline (:func:`edcjax.simulate_timedriven`) runs with
+baseline (:func:`edcjax.simulate`, :class:`edcjax.TimeDriven`) runs with
 
 - the **averaged** drive model (duty·V_s minus the dead-time effect, the third-order
   motor), and
@@ -40,62 +40,20 @@ import math
 
 import numpy as np
 
-from ..config import Checker, ConfigError, validate_scenario_spec
+from ..config import (Checker, ConfigError, baseline_budget, validate_baseline_experiment,
+                      window_sizes)
 
-__all__ = ["build_baseline", "run", "validate", "validate_common"]
-
-TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
-             "disturbance", "baseline", "simulation")
+__all__ = ["run", "validate"]
 FAST_SETTLE_S = 0.5
 FAST_PRINT_S = 0.5
 FAST_N_FREQUENCIES = 4
-
-
-def validate_common(config: dict, kind: str, extra_top: tuple[str, ...]) -> dict:
-    """Top level, scenario tables (motor.inductance_H allowed), baseline, simulation window."""
-    from .compare import _validate_baseline
-
-    top = Checker(config, "")
-    top.str("kind", required=True, choices=(kind,))
-    for key in TOP_LEVEL[1:] + extra_top:
-        top.raw(key)
-    top.reject_unknown()
-    title = top.str("title", None)
-    top.int("seed", None, ge=0, le=2**32 - 1)
-    cfg = copy.deepcopy(config)
-    motor = cfg.get("motor")
-    L = None
-    if isinstance(motor, dict) and "inductance_H" in motor:
-        v = motor.pop("inductance_H")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError("motor.inductance_H", f"must be a number, got {v!r}")
-        if not v > 0:
-            raise ConfigError("motor.inductance_H", f"must be > 0, got {v}")
-        L = float(v)
-    spec = validate_scenario_spec(cfg)
-    baseline = _validate_baseline(cfg, spec)
-    s = Checker(cfg.get("simulation"), "simulation")
-    sim = {
-        "settle_s": s.float("settle_s", 1.0, ge=0),
-        "print_s": s.float("print_s", 2.0, gt=0),
-        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
-        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
-    }
-    s.reject_unknown()
-    from .compare import baseline_budget
-
-    # One run per check here; the kinds multiply by their own run counts below.
-    baseline_budget(baseline, print_s=sim["print_s"], settle_s=sim["settle_s"], batch=1,
-                    substeps=baseline["substeps"])
-    return {"kind": kind, "title": title, "spec": spec, "baseline": baseline,
-            "simulation": sim, "inductance_H": L}
 
 
 def validate(config: dict) -> dict:
     """Check a ``kind = "pwm"`` config (one-line ConfigError naming the key)."""
     from ..drive import DRIVE_MODES, PWMDrive, SwitchingTimes
 
-    out = validate_common(config, "pwm", ("pwm",))
+    out = validate_baseline_experiment(config, "pwm", ("pwm",))
     if out["inductance_H"] is None:
         raise ConfigError("motor.inductance_H", "is required (the switched model needs L)")
     p = Checker(config.get("pwm"), "pwm")
@@ -128,8 +86,6 @@ def validate(config: dict) -> dict:
             msg = str(exc)
             key = msg.split(" ", 1)[0]
             raise ConfigError(key, msg[len(key):].strip()) from None
-    from .compare import baseline_budget
-
     # Work: each (mode, f_pwm, model) run, the switched model resolving every PWM period in
     # a few segments per sample (about 4 f_pwm T_s sub-steps), the averaged one with
     # T_s / (τ_e/4) sub-steps.
@@ -146,27 +102,15 @@ def validate(config: dict) -> dict:
     return out
 
 
-def build_baseline(cfg: dict):
-    """(scenario, n_samples, settle_samples, substeps) of the baseline from a validated cfg."""
-    from ..disturbances import Disturbance
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
-    from ..timedriven import baseline_scenario
-    from .compare import window_sizes
-
-    spec, bl, sim = cfg["spec"], cfg["baseline"], cfg["simulation"]
-    w = spec["reference"]["speed_rad_s"]
-    d = spec["disturbance"]
-    dist = Disturbance.build(load_Nm=d["load_Nm"], sines=d["sine"], sheets=d["sheets"], speed_rad_s=w)
-    motor = MotorParams(**spec["motor"])
-    ctrl = ObserverPD(**{k: bl[k] for k in ObserverPD().tuning_parameters()}, model=motor,
-                      sample_period_s=bl["sample_period_s"])
-    sc = baseline_scenario(w, controller=ctrl, motor=motor, disturbance=dist, ppr=bl["ppr"],
-                           feedforward_gain_V_s_per_rad=spec["controller"].get(
-                               "feedforward_gain_V_s_per_rad"))
-    n, settle = window_sizes(w, print_s=sim["print_s"], settle_s=sim["settle_s"], ppr=bl["ppr"],
-                             sample_period_s=bl["sample_period_s"])
-    return sc, n, settle
+def _baseline_spec(cfg: dict) -> dict:
+    """The spec dict of the baseline on the third-order motor, for :mod:`edcjax.builder`."""
+    spec = cfg["spec"]
+    bl = dict(cfg["baseline"])
+    kff = spec["controller"].get("feedforward_gain_V_s_per_rad")
+    if kff is not None:
+        bl["feedforward_gain_V_s_per_rad"] = kff
+    return {**spec, "motor": {**spec["motor"], "inductance_H": cfg["inductance_H"]},
+            "baseline": bl}
 
 
 def _fast(cfg):
@@ -206,9 +150,13 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     import pandas as pd
 
     from .. import plots  # noqa: F401
+    from ..builder import scenario_from_spec
     from ..drive import PWMDrive, SwitchingTimes, TLE6209_TABLE, edge_delays
+    from ..loops import TimeDriven, Window
+    from ..result import SaveAt
+    from ..scenario import Actuator
+    from ..simulation import simulate
     from ..status import status_message
-    from ..timedriven import simulate_timedriven
 
     if not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)
@@ -224,15 +172,24 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         idx = np.unique(np.round(np.linspace(0, len(freqs) - 1, FAST_N_FREQUENCIES)).astype(int))
         freqs = [freqs[i] for i in idx]
     times = SwitchingTimes.ideal() if p["switching"] == "ideal" else SwitchingTimes.tle6209(p["switching"])
-    sc, n, settle = build_baseline(cfg)
-    base_kw = dict(n_samples=n, settle_samples=settle, timer_resolution_s=bl["timer_resolution_s"],
-                   trace=False, min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-                   max_speed_fraction=cfg["simulation"]["max_speed_fraction"],
-                   inductance_H=L)
+    spec = _baseline_spec(cfg)
+    sim = cfg["simulation"]
+    window = Window.of(*window_sizes(spec["reference"]["speed_rad_s"], print_s=sim["print_s"],
+                                     settle_s=sim["settle_s"], ppr=bl["ppr"],
+                                     sample_period_s=bl["sample_period_s"]))
+
+    def loop(substeps):
+        return TimeDriven(sample_period_s=bl["sample_period_s"], substeps=substeps,
+                          min_speed_fraction=sim["min_speed_fraction"],
+                          max_speed_fraction=sim["max_speed_fraction"])
+
     # The averaged runs need h below τ_e: sub-steps per sample.
     sub_avg = max(bl["substeps"], math.ceil(bl["sample_period_s"] / (0.25 * tau_e)))
 
-    ideal = simulate_timedriven(sc, substeps=sub_avg, voltage_limit_V=p["supply_V"], **base_kw).summary
+    ideal_spec = {**spec, "baseline": {**spec["baseline"], "voltage_limit_V": p["supply_V"]}}
+    ideal = simulate(scenario_from_spec(ideal_spec, "baseline"), loop(sub_avg), window,
+                     saveat=SaveAt(trace=False)).summary
+    sc = scenario_from_spec(spec, "baseline")
     rows = []
     for mode in p["modes"]:
         for f in freqs:
@@ -240,8 +197,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             for model in ("averaged", "switched"):
                 drv = PWMDrive(supply_V=p["supply_V"], f_pwm_Hz=f, mode=mode, model=model,
                                switching=times, dead_time_s=p["dead_time_s"])
-                s = simulate_timedriven(sc, substeps=sub_avg if model == "averaged" else 2,
-                                        drive=drv, **base_kw).summary
+                s = simulate(sc.replace(actuator=Actuator(drive=drv)),
+                             loop(sub_avg if model == "averaged" else 2), window,
+                             saveat=SaveAt(trace=False)).summary
                 jax.block_until_ready(s)
                 res[model] = s
             a, sw = res["averaged"], res["switched"]

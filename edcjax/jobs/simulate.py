@@ -12,6 +12,9 @@ from ..output import Output, atomic_write_text
 
 TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
              "disturbance", "simulation")
+TRACE_COLUMNS = ("pulse", "theta_rad", "t_s", "omega_rad_s", "u_V", "time_error_s",
+                 "position_error_rad")
+"""The columns of ``trace.csv``, in this order."""
 
 
 def validate(config: dict) -> dict:
@@ -24,11 +27,11 @@ def validate(config: dict) -> dict:
 
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     import jax
-    import jax.numpy as jnp
 
     from .. import plots
-    from ..scenario import Scenario
-    from ..spatial import simulate
+    from ..builder import loop_from_spec, scenario_from_spec
+    from ..loops import Window
+    from ..simulation import simulate
     from ..status import status_message
 
     sim = cfg["simulation"]
@@ -36,21 +39,12 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     if fast:
         settle = min(settle, 50)
         n_pulses = min(n_pulses, settle + 100)
-    scenario = Scenario.from_spec(cfg)
-    if sim["dtype"] == "float32":
-        scenario = scenario.astype(jnp.float32)
-    res = simulate(
-        scenario,
-        n_pulses=n_pulses,
-        settle_pulses=settle,
-        substeps=sim["substeps"],
-        min_speed_fraction=sim["min_speed_fraction"],
-        max_speed_fraction=sim["max_speed_fraction"],
-        delay_s=cfg["controller"]["delay_s"],
-        realisation=cfg["controller"]["realisation"],
-    )
+    # The controller table's delay_s and realisation are part of the scenario.
+    scenario = scenario_from_spec(cfg, dtype="float32" if sim["dtype"] == "float32" else None)
+    res = simulate(scenario, loop_from_spec(cfg), Window.of(n_pulses, settle))
     jax.block_until_ready(res)
     trace = res.trace_frame()
+    trace = trace[list(TRACE_COLUMNS) + [c for c in trace.columns if c not in TRACE_COLUMNS]]
     atomic_write_text(out.root / "trace.csv", trace.to_csv(index=False))
     s = res.summary
     status = int(s.status)
@@ -61,7 +55,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         "update_rate_Hz": float(s.update_rate_Hz),
         "status": status,
         "status_message": status_message(status),
-        "failed_at_pulse": int(s.failed_at_pulse),
+        "failed_at_update": int(s.failed_at_update),
         "spec_rad": 0.25,
         "spec_met": bool(status == 0 and float(s.deviation_rad) <= 0.25),
         "n_pulses": n_pulses,

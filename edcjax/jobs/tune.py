@@ -31,13 +31,15 @@ hence disjoint keys ``fold_in(key, i)``). Schema::
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
 
 from ..config import Checker, ConfigError
+from ..montecarlo.config import validate_space
 from ..output import Output
-from .montecarlo import validate_space
+from ..parameters import GRADIENT_COST
 
 __all__ = ["run", "validate"]
 
@@ -101,16 +103,11 @@ def validate_objective(c: Checker) -> dict:
     return out
 
 
-GRADIENT_COST = 5.0
-"""A gradient costs about this many forward passes (4.0× measured for the discrete adjoint,
-6× for JAX's reverse mode; README, Benchmarks): the budget counts each step at it."""
-
-
 def _check_budget(space_cfg: dict, t: dict) -> None:
     """Refuse a tuning run over the limits: each family's steps × n_train gradients, then
     the held-out evaluation, on the event-driven window (the baseline's when tuned)."""
     from ..config import check_budget
-    from ..montecarlo_config import windows
+    from ..montecarlo.config import windows
 
     (n_edc, _), (n_base, _) = windows(space_cfg)
     edc_fams = sum(f != "baseline" for f in t["parameters"])
@@ -142,7 +139,7 @@ def validate(config: dict) -> dict:
         "objective": validate_objective(c),
     }
     knots = t["table_speed_knots_rad_s"]
-    if any(b <= a for a, b in zip(knots, knots[1:])) or knots[0] <= 0:
+    if any(b <= a for a, b in itertools.pairwise(knots)) or knots[0] <= 0:
         raise ConfigError(c.key("table_speed_knots_rad_s"), "must be positive and strictly increasing")
     c.reject_unknown()
     need = t["n_train"] + t["n_heldout"]
@@ -260,7 +257,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         hist[family] = res.history
         held_loss = T.make_loss(family, mc.scenarios(space, held_ids, mcname), base, names, obj,
                                 nominal_motor=motor)
-        hl = jax.jit(lambda z: held_loss(z)[0])
+        hl = jax.jit(lambda z, held=held_loss: held(z)[0])  # binds this iteration's loss (ruff B023)
         before, after = float(hl(held_loss.z_ref)), float(hl(res.z))
         start = "paper" if family != "baseline" else "designed"
         if family != "table":  # the table starts at the paper H_c2: one row for both

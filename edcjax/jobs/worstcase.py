@@ -22,8 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import Checker, ConfigError
+from ..montecarlo.config import validate_space
 from ..output import Output, atomic_write_text
-from .montecarlo import validate_space
+from ..parameters import GRADIENT_COST
 
 __all__ = ["run", "validate"]
 
@@ -61,8 +62,7 @@ def validate(config: dict) -> dict:
         raise ConfigError("worstcase.n_mc", f"{w['n_mc']} exceeds montecarlo.n_scenarios = "
                                             f"{space_cfg['n_scenarios']}")
     from ..config import check_budget
-    from ..montecarlo_config import windows
-    from .tune import GRADIENT_COST
+    from ..montecarlo.config import windows
 
     (n_edc, _), _ = windows(space_cfg)
     ascent = w["k"] * (w["steps"] + 1) * GRADIENT_COST
@@ -78,9 +78,11 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
 
     from .. import montecarlo as mc
     from .. import tuning as T
+    from ..builder import loop_from_spec, scenario_from_spec, window_from_spec
     from ..controllers import hc2
-    from ..scenario import Scenario
-    from ..spatial import simulate
+    from ..result import SaveAt
+    from ..simulation import simulate
+    from . import job_module
 
     space = mc.MonteCarloSpace(cfg["montecarlo"], fast=fast)
     w = dict(cfg["worstcase"])
@@ -95,22 +97,17 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     res = T.mc_worst_case(space, np.arange(n_mc), k=w["k"], steps=w["steps"],
                           learning_rate=w["learning_rate"], p_norm=w["p_norm"], controller=ctrl,
                           search=w["search"])
+    worst_id = int(res.table["id"].iloc[int(np.argmax(res.table["found_deviation_rad"]))])
     toml = T.spec_to_toml(res.worst_spec, title="worst case found by edcjax worstcase",
-                          comment=f"Found from MC id {int(res.table['id'].iloc[int(np.argmax(res.table['found_deviation_rad']))])} "
+                          comment=f"Found from MC id {worst_id} "
                                   f"of sweep {space.sweep_hash[:12]}; deviation {res.worst_deviation_rad:.6g} rad.")
     atomic_write_text(out.root / "worst_scenario.toml", toml)
-    # Re-run the written config through the simulate job's own validation.
+    # Re-run the written config as kind = "simulate" would: its validation, the builder.
     import tomllib
 
-    from . import simulate as simjob
-
-    spec = simjob.validate(tomllib.loads(toml))
-    sim = spec["simulation"]
-    rerun = float(simulate(Scenario.from_spec(spec), n_pulses=sim["n_pulses"],
-                           settle_pulses=sim["settle_pulses"], substeps=sim["substeps"],
-                           min_speed_fraction=sim["min_speed_fraction"],
-                           max_speed_fraction=sim["max_speed_fraction"],
-                           trace=False).summary.deviation_rad)
+    spec = job_module("simulate").validate(tomllib.loads(toml))
+    rerun = float(simulate(scenario_from_spec(spec), loop_from_spec(spec), window_from_spec(spec),
+                           saveat=SaveAt(trace=False)).summary.deviation_rad)
     gain = res.worst_deviation_rad / res.mc_max_deviation_rad
     out.text(
         f"Monte Carlo: {res.n_mc_simulations} scenarios, maximum deviation "

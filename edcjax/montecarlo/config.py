@@ -1,8 +1,14 @@
-"""The Monte Carlo scenario space as a config: validation of the ``[montecarlo]`` table.
+"""The ``[montecarlo]`` schema: validation of the table, and the constants it is checked against.
 
-Pure Python and numpy, no JAX: the CLI validates a config (and answers a bad one in well
-under a second) before anything heavy is imported or compiled. :mod:`edcjax.montecarlo`
-re-exports everything here; the sampling and the sweep live there.
+:func:`validate_config` turns a raw table into the normalised, JSON-able config every
+other module of the package reads; :func:`windows` converts its seconds into pulses and
+samples; :func:`frequency_grid`, :func:`psd_Nm2_per_rad_per_rad` and
+:func:`spectrum_amplitudes_Nm` realise its random spectrum as sinusoids.
+
+Why a module of its own: it is pure Python and numpy, no JAX, so the CLI validates a
+config (and answers a bad one in well under a second) before anything heavy is imported
+or compiled (tests/test_config_errors.py runs the CLI under an import hook that refuses
+JAX). Every public name here is also ``edcjax.montecarlo.<name>``.
 """
 
 from __future__ import annotations
@@ -14,13 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from .config import EDGE_SHAPES, Checker, ConfigError
+from ..config import EDGE_SHAPES, MIN_SAMPLE_PERIOD_S, Checker, ConfigError, check_top_level
 
 __all__ = [
     "CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S",
     "MIN_SAMPLE_PERIOD_S", "MOTOR_KEYS", "NOMINAL_MOTOR", "QUANTILE_SENTINEL",
     "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES", "SPEC_DEVIATION_RAD", "frequency_grid",
-    "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm", "validate_config", "windows",
+    "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm", "validate_config", "validate_space",
+    "windows",
 ]
 
 CONTROLLERS = ("Hc2", "Hc1", "baseline")
@@ -42,11 +49,6 @@ MAX_SPEED_RAD_S = 1.0e5
 """Upper bound on every speed of the space [rad/s] (≈ 955,000 rpm: beyond any motor the
 model describes; the paper runs at 200–500 rad/s)."""
 
-MIN_SAMPLE_PERIOD_S = 1.0e-5
-"""Lower bound on the baseline's sample period [s]: 100 kHz, faster than the PWM period of
-any drive modelled here (the paper's baseline samples at 250 Hz). Below it the discretised
-observer and PD lose their meaning (and, at 1 ns, their numerical stability)."""
-
 SPEC_DEVIATION_RAD = 0.25  # paper, section 2
 FAST_LIMITS = {"n_scenarios": 48, "chunk_size": 16, "worst_k": 2, "settle_s": 0.5, "print_s": 0.8}
 """``fast`` (CI) caps: scenarios, chunk size, worst-k traces, window lengths [s]."""
@@ -61,7 +63,6 @@ SPECTRUM_SHAPES = ("band", "peak", "power_law")
 # sweep can be resumed with another progress setting or re-aggregated with another spec.
 _NOT_HASHED = ("resume", "rerun_id", "worst_k", "progress", "spec_deviation_rad",
                "speed_bin_edges_rad_s", "n_speed_bins")
-
 
 
 # =========================================================================== validation
@@ -353,7 +354,7 @@ def _validate_edc(c: Checker, name: str) -> dict:
 
 
 def _validate_baseline(c: Checker, name: str, nominal: dict) -> dict:
-    from .observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
+    from ..observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
                                   spectral_radii)
 
     t = Checker(c.raw(name, None), c.key(name))
@@ -432,7 +433,7 @@ def _validate_encoder(c: Checker, name: str, cfg: dict) -> dict | None:
                                      f"below Δθ/4 = {0.25 * dth:g} rad of the {which} encoder "
                                      f"({ppr} PPR)")
     if "baseline" in cfg["controllers"] and bound > 0:
-        # simulate_timedriven checks at most two pulses per sub-step (at 1.5 ω_r).
+        # The time-driven loop checks at most two pulses per sub-step (at 1.5 ω_r).
         b = cfg["baseline"]
         dth = 2 * math.pi / b["ppr"]
         w_max = cfg["speed_rad_s"]["support"][1]
@@ -547,7 +548,7 @@ the key that made the run large (``simulation.print_s``, ``n_scenarios``,
     static ε per encoder (from ``fold_in`` streams tagged ``encoder.edc.*`` and
     ``encoder.baseline.*``); pulse k of the event-driven loop sits at
     kΔθ + ε_(k mod PPR) − ε_0 (:func:`edcjax.simulate`), pulse n of the baseline at
-    nΔθ + ε_(n mod PPR) (:func:`edcjax.timedriven.simulate_timedriven`). The table gains
+    nΔθ + ε_(n mod PPR) (the :class:`~edcjax.loops.TimeDriven` loop). The table gains
     ``slot_error_rms_rad``, ``slot_error_max_abs_rad``, ``eccentricity_phase_rad`` (the
     event-driven encoder) and the same with a ``baseline_`` prefix. Only ``kind =
     "montecarlo"`` simulates them (``tune`` and ``worstcase`` refuse the table), and
@@ -636,6 +637,22 @@ the key that made the run large (``simulation.print_s``, ``n_scenarios``,
     return cfg
 
 
+def validate_space(config: dict, top_level) -> tuple[str, dict]:
+    """The shared part of the kinds built on a scenario space (montecarlo, tune, worstcase):
+    top-level keys, the title, and the ``[montecarlo]`` table. Returns (title, space)."""
+    title = check_top_level(config, top_level)
+    if "montecarlo" not in config:
+        raise ConfigError("montecarlo", "is required (the scenario space)")
+    space = validate_config(config["montecarlo"])
+    kind = config.get("kind")
+    if "encoder" in space and kind != "montecarlo":
+        # tune and worstcase build their losses from the scenarios alone: they would
+        # silently run with ideal encoders.
+        raise ConfigError("montecarlo.encoder", f'slot errors are simulated by kind = "montecarlo" '
+                                                f"only; kind = {kind!r} would ignore them: remove it")
+    return title, space
+
+
 def _check_speed(key: str, speed: float, what: str) -> None:
     if speed > MAX_SPEED_RAD_S:
         raise ConfigError(key, f"{what + ' ' if what else ''}{speed:g} rad/s, above "
@@ -676,7 +693,7 @@ def _check_budgets(c: Checker, cfg: dict, *, explicit_window_speed: bool) -> Non
     arrays a chunk holds (the disturbance on the θ grid of the event-driven loop, the
     sample grid of the baseline). A config over a limit gets one line naming the key
     that made it large, with the estimate and the limit."""
-    from .config import check_budget
+    from ..config import check_budget
 
     sim, edc, b = cfg["simulation"], cfg["edc"], cfg["baseline"]
     (n_edc, _), (n_base, _) = windows(cfg)
@@ -741,4 +758,3 @@ def _apply_fast(cfg: dict) -> dict:
 
 def _ceil(x: float) -> int:
     return math.ceil(x - 1e-9)  # 5.0 / 0.004 must give 1250, not 1251
-

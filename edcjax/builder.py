@@ -1,0 +1,138 @@
+"""The one builder: a validated spec dict (the TOML tables) to a Scenario, a loop, a window.
+
+A spec holds the tables ``motor``, ``encoder``, ``reference``, ``controller``,
+``disturbance`` and ``simulation`` (:func:`edcjax.config.validate_scenario_spec` and
+:func:`~edcjax.config.validate_simulation` fill the defaults), and for the observer-based
+baseline a ``baseline`` table. ``controller="edc"`` builds the event-driven controller of
+the ``controller`` table; ``controller="baseline"`` the :class:`~edcjax.observer.ObserverPD`
+of the ``baseline`` table (its encoder, gains, sample period, delay, limit …). The scipy
+references read the same dicts with their own code.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .controllers import DiscreteTF, hc1, hc2
+from .disturbances import Disturbance
+from .loops import EventDriven, TimeDriven, Window
+from .motor import MotorParams
+from .observer import ObserverPD
+from .scenario import Scenario
+
+__all__ = ["controller_from_spec", "loop_from_spec", "motor_from_table", "scenario_from_spec",
+           "window_from_spec"]
+
+_MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
+
+
+def motor_from_table(table: dict | None) -> MotorParams:
+    """:class:`~edcjax.motor.MotorParams` from a ``motor`` table (paper motor defaults)."""
+    default = MotorParams()
+    table = table or {}
+    return MotorParams(**{k: float(table.get(k, getattr(default, k))) for k in _MOTOR_KEYS})
+
+
+def controller_from_spec(spec: dict, controller: str = "edc"):
+    """The controller of ``spec``: the ``controller`` table (``"edc"``: H_c1, H_c2 or a ẑ
+    transfer function) or the ``baseline`` table (``"baseline"``: an ObserverPD)."""
+    if controller == "baseline":
+        bl = dict(spec.get("baseline", {}))
+        default = ObserverPD()
+        return ObserverPD(
+            **{name: float(bl.get(name, getattr(default, name)))
+               for name in default.tuning_parameters()},
+            model=motor_from_table(bl.get("model", spec.get("motor", {}))),
+            sample_period_s=float(bl.get("sample_period_s", default.sample_period_s)),
+            realisation=str(bl.get("realisation", "direct")),
+        )
+    if controller != "edc":
+        raise ValueError(f"controller must be 'edc' or 'baseline', got {controller!r}")
+    c = dict(spec.get("controller", {}))
+    conv = {
+        "error_time_unit_s": float(c.get("error_time_unit_s", 1e-3)),
+        "schedule_speed_unit_rad_s": float(c.get("schedule_speed_unit_rad_s", 1000.0)),
+        "sign": float(c.get("sign", -1.0)),
+        "realisation": str(c.get("realisation", "direct")),
+        "anti_windup": bool(c.get("anti_windup", True)),
+    }
+    kind = c.get("type", "Hc2")
+    if kind == "Hc1":
+        return hc1(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
+    if kind == "Hc2":
+        return hc2(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
+    if kind == "tf":
+        return DiscreteTF.from_polynomials(c["num"], c["den"], **conv)
+    raise ValueError(f"controller.type must be 'Hc1', 'Hc2' or 'tf', got {kind!r}")
+
+
+def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
+                       dtype=None) -> Scenario:
+    """Build the :class:`~edcjax.scenario.Scenario` of a validated spec dict.
+
+    Args:
+        spec: the tables (module docstring).
+        controller: ``"edc"`` (the ``controller`` table, the ``encoder`` table's PPR) or
+            ``"baseline"`` (the ``baseline`` table: its PPR, default 12, and its actuator).
+        disturbance: a :class:`~edcjax.disturbances.Disturbance` (or any disturbance) to use
+            instead of the ``disturbance`` table.
+        dtype: cast every floating leaf (e.g. ``jnp.float32``); default: as built (float64
+            with x64 on).
+    """
+    speed = float(spec["reference"]["speed_rad_s"])
+    ctrl = controller_from_spec(spec, controller)
+    if disturbance is None:
+        d = spec.get("disturbance", {})
+        disturbance = Disturbance.build(load_Nm=float(d.get("load_Nm", 0.0)), sines=d.get("sine", ()),
+                                        sheets=d.get("sheets", ()), speed_rad_s=speed)
+    motor_table = spec.get("motor", {})
+    sim = spec.get("simulation", {})
+    if controller == "baseline":
+        table = dict(spec.get("baseline", {}))
+        ppr = int(table.get("ppr", 12))
+        encoder = table
+    else:
+        table = dict(spec.get("controller", {}))
+        encoder = dict(spec.get("encoder", {}))
+        ppr = int(encoder.get("ppr", 1))
+    sc = Scenario.build(
+        speed_rad_s=speed,
+        motor=motor_from_table(motor_table),
+        controller=ctrl,
+        disturbance=disturbance,
+        ppr=ppr,
+        feedforward_gain_V_s_per_rad=table.get("feedforward_gain_V_s_per_rad"),
+        initial_speed_rad_s=sim.get("initial_speed_rad_s"),
+        inductance_H=motor_table.get("inductance_H"),
+        slot_errors_rad=encoder.get("slot_errors_rad"),
+        timer_resolution_s=encoder.get("timer_resolution_s"),
+        missed_pulse_probability=encoder.get("missed_pulse_probability"),
+        missed_pulse_seed=encoder.get("missed_pulse_seed"),
+        missed_slots=encoder.get("missed_slots"),
+        voltage_limit_V=table.get("voltage_limit_V"),
+        delay_s=table.get("delay_s"),
+    )
+    return sc if dtype is None else sc.astype(jnp.dtype(dtype))
+
+
+def loop_from_spec(spec: dict, controller: str = "edc"):
+    """:class:`~edcjax.loops.EventDriven` from ``simulation`` (``"edc"``), or
+    :class:`~edcjax.loops.TimeDriven` from ``baseline`` and ``simulation`` (``"baseline"``)."""
+    sim = spec.get("simulation", {})
+    fractions = {"min_speed_fraction": float(sim.get("min_speed_fraction", 0.1)),
+                 "max_speed_fraction": float(sim.get("max_speed_fraction", 3.0))}
+    if controller == "baseline":
+        bl = spec.get("baseline", {})
+        return TimeDriven(sample_period_s=float(bl.get("sample_period_s", 4e-3)),
+                          substeps=int(bl.get("substeps", 8)),
+                          pwm_substeps=bl.get("pwm_substeps"), **fractions)
+    return EventDriven(substeps=int(sim.get("substeps", 4)), **fractions)
+
+
+def window_from_spec(spec: dict, controller: str = "edc") -> Window:
+    """The :class:`~edcjax.loops.Window` of the ``simulation`` table: ``n_pulses`` and
+    ``settle_pulses`` (``"edc"``) or ``n_samples`` and ``settle_samples`` (``"baseline"``)."""
+    sim = spec["simulation"]
+    if controller == "baseline":
+        return Window.of(int(sim["n_samples"]), int(sim.get("settle_samples", 0)))
+    return Window.of(int(sim["n_pulses"]), int(sim.get("settle_pulses", 0)))

@@ -1,0 +1,72 @@
+"""Monte Carlo robustness analysis: scenario spaces, sampling on the device, sharded sweeps.
+
+A **scenario space** (the ``[montecarlo]`` table of a TOML config, see
+:func:`validate_config` for the schema) describes random plants, speeds and disturbances:
+motor tolerances around a nominal motor, the reference speed, the mean load, a random
+spatial disturbance spectrum, and random sheet passing. Every scenario id is run with
+every controller of ``controllers`` (H_c1, H_c2 and the observer-based baseline), on the
+*same* plant and disturbance (a paired comparison). Each controller's feed-forward K_ff
+(eq. 6) and the baseline's observer model use the **nominal** motor; the plant is the
+perturbed one.
+
+The package follows a sweep from its config to its tables; each module's docstring says
+more:
+
+- :mod:`~edcjax.montecarlo.config`: the ``[montecarlo]`` schema and its validation
+  (numpy only: the CLI checks a config without importing JAX), the spectrum, the windows;
+- :mod:`~edcjax.montecarlo.space`: :class:`MonteCarloSpace`, the validated space and what
+  follows from it (sweep hash, windows, speed bins, CPU load);
+- :mod:`~edcjax.montecarlo.sampling`: each id's parameters, drawn on the device and
+  reproducible by id, and the batched scenarios built from them;
+- :mod:`~edcjax.montecarlo.chunks`: the chunks of ids and their Parquet files with
+  integrity records;
+- :mod:`~edcjax.montecarlo.sweep`: the jitted chunk program, dispatch, resume, multi-host
+  (:func:`run_sweep`) and :func:`rerun`;
+- :mod:`~edcjax.montecarlo.aggregation`: the per-scenario table (:func:`collect`) and the
+  per controller × speed-bin table (:func:`aggregate`).
+
+Every public name of these modules is importable from here (``edcjax.montecarlo.run_sweep``).
+They are imported lazily (PEP 562, as in :mod:`edcjax`): importing this package, or
+``edcjax.montecarlo.config``, does not import JAX.
+
+Example (``run_sweep(space, "results/mc")`` would run it; ``rerun(space, 3)`` re-runs id 3):
+    >>> from edcjax.montecarlo import MonteCarloSpace
+    >>> space = MonteCarloSpace.from_table({"n_scenarios": 100, "chunk_size": 32,
+    ...     "controllers": ["Hc2", "baseline"], "simulation": {"settle_s": 0.2, "print_s": 0.3}})
+    >>> space.n_chunks, space.edc_window, space.baseline_window   # (pulses, settle), (samples, settle)
+    (4, (40, 16), (125, 50))
+"""
+
+_LAZY = {
+    **dict.fromkeys(
+        ("CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS",
+         "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "MOTOR_KEYS", "NOMINAL_MOTOR",
+         "QUANTILE_SENTINEL", "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES",
+         "SPEC_DEVIATION_RAD", "frequency_grid", "psd_Nm2_per_rad_per_rad",
+         "spectrum_amplitudes_Nm", "validate_config", "windows"), "config"),
+    **dict.fromkeys(("PARAMETER_COLUMNS", "SLOT_ERROR_COLUMNS", "MonteCarloSpace", "load_space"),
+                    "space"),
+    **dict.fromkeys(("GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec",
+                     "scenarios"), "sampling"),
+    **dict.fromkeys(("CHUNK_META_KEY", "chunk_ids", "chunks_for_process"), "chunks"),
+    **dict.fromkeys(("SweepResult", "rerun", "run_sweep"), "sweep"),
+    **dict.fromkeys(("aggregate", "collect", "worst_ids"), "aggregation"),
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # cache: the next access is a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
+
+__all__ = sorted(_LAZY)

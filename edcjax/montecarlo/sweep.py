@@ -1,0 +1,382 @@
+"""The sweep: one jitted program per chunk, dispatched ahead, written as it finishes, resumable.
+
+**Execution.** :func:`run_sweep` cuts the ids into chunks of ``chunk_size`` (memory stays
+bounded whatever ``n_scenarios``), generates each chunk on the device, runs it vmapped and
+sharded over all local devices (XLA SPMD), keeps only the per-scenario summaries
+(:func:`_rows`), and writes each finished chunk atomically to
+``DIR/chunks/chunk_XXXXX.parquet`` (:mod:`edcjax.montecarlo.chunks`). Generation and
+simulation of a chunk are one XLA program (:func:`_program`); :func:`_simulate_core` is the
+one place that calls the simulators. A killed sweep resumes from its finished chunks
+(``resume=True``) and refuses to resume when the sweep's config hash differs from the one
+in ``DIR/chunks/manifest.json``; a chunk file that fails its verification is recomputed.
+:func:`rerun` runs the same program on any ids, so a re-run reproduces a row bit for bit.
+
+**Multi-host.** Call ``jax.distributed.initialize()`` in every process first, then
+:func:`run_sweep` with the same space and a *shared* directory in every process. Process
+``p`` of ``P`` (``jax.process_index()``, ``jax.process_count()``) runs chunks ``p::P`` on its
+own local devices; there is no communication between hosts except two barriers
+(``jax.experimental.multihost_utils.sync_global_devices``): after process 0 has prepared
+the chunk directory, and before process 0 reads all chunks and writes the tables.
+
+Why a module of its own: this is the only part that runs the simulators and owns the
+output directory; the space, the draws, the file format and the tables do not depend on it.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import ConfigError
+from ..output import atomic_write_text, config_hash, manifest
+from .aggregation import collect
+from .chunks import _chunk_path, _verify_chunk, _write_chunk, chunk_ids, chunks_for_process
+from .sampling import (
+    _check_controller, _check_ids, _device_ids, _generator, _pad_ids, _padded_size,
+)
+from .space import MonteCarloSpace
+
+__all__ = ["SweepResult", "rerun", "run_sweep"]
+
+# Test hook: called as hook(chunk_index) after each chunk file is written (None: nothing).
+_chunk_written_hook = None
+
+
+def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool):
+    """The simulator for one controller, traced inside a jitted chunk program.
+
+    :func:`edcjax.simulate` (pure, so it traces into the chunk program) with this space's
+    loop and window; the batch sharding comes from the generator's constraint, not from
+    :func:`~edcjax.simulate_batch`. The one place the package calls a simulator.
+    """
+    from ..result import SaveAt
+    from ..simulation import simulate
+
+    return simulate(sc, space.loop(controller), space.window(controller),
+                    saveat=SaveAt(trace=bool(trace)))
+
+
+def _program(space: MonteCarloSpace, controllers: tuple[str, ...], trace: bool):
+    """A jitted ``ids → (parameters, {controller: result})``: generation and simulation of a
+    chunk in one XLA program, one dispatch per chunk.
+
+    Dispatching the generator and then each simulator separately cost 8–10 ms of host time
+    per chunk of 1,024 (argument flattening, ``shard_batch``, three dispatches), time a
+    2-core machine takes from the simulation. The sweep and :func:`rerun` run the same
+    program, so a re-run reproduces a row bit for bit.
+    """
+    # Cached per generation-relevant config, not per space object: a space that differs only
+    # in its scenario count or chunk size (a warm-up, a smoke run, a resumed sweep) reuses
+    # the compiled program instead of compiling it again (about 1 s).
+    key = (config_hash({k: v for k, v in space.sweep_config.items()
+                        if k not in ("n_scenarios", "chunk_size")}),
+           tuple(controllers), bool(trace), bool(jax.config.read("jax_enable_x64")),
+           jax.local_device_count())
+    if key not in _PROGRAMS:
+        generate = _generator(space, tuple(controllers))
+
+        @jax.jit
+        def program(ids):
+            p, scs = generate(ids)
+            return p, {name: _simulate_core(space, scs[name], name, trace)
+                       for name in controllers}
+
+        while len(_PROGRAMS) >= 16:  # bounded: a long session sweeps many configs
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[key] = program
+    return _PROGRAMS[key]
+
+
+_PROGRAMS: dict = {}
+
+
+def _check_x64(space: MonteCarloSpace) -> None:
+    if space.config["simulation"]["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ConfigError("montecarlo.simulation.dtype",
+                          'is "float64" but jax_enable_x64 is off; call '
+                          'jax.config.update("jax_enable_x64", True) first or use "float32"')
+
+
+def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool = True):
+    """Re-run scenarios by id, bit-identical to the sweep, optionally with full traces.
+
+    Args:
+        ids: one id (the result is then unbatched) or a sequence of ids.
+        controller: "Hc2", "Hc1" or "baseline".
+        trace: keep the per-pulse (per-sample for the baseline) trace.
+
+    Returns:
+        :class:`~edcjax.result.Result` (``loop`` says which).
+    """
+    _check_controller(space, controller)
+    _check_x64(space)
+    single = np.ndim(ids) == 0
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    _check_ids(space, ids)
+    size = _padded_size(ids.size, 1)
+    _, results = _program(space, (controller,), trace)(_device_ids(_pad_ids(ids, size)))
+    res = jax.tree.map(lambda x: x[: ids.size], results[controller])
+    return jax.tree.map(lambda x: x[0], res) if single else res
+
+
+_FLOAT_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "u_min_V", "u_max_V")
+
+
+@jax.jit
+def _pack(tree):
+    """The leaves of ``tree`` (each with the batch axis first) as one (batch, k) float64
+    (or float32) matrix and one (batch, m) int32 matrix, in leaf order."""
+    leaves = [x.reshape(x.shape[0], -1) for x in jax.tree.leaves(tree)]
+    floats = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    ints = [x.astype(jnp.int32) for x in leaves if not jnp.issubdtype(x.dtype, jnp.floating)]
+    dtype = jnp.result_type(*floats) if floats else jnp.float32
+    n = leaves[0].shape[0]
+    return (jnp.concatenate([x.astype(dtype) for x in floats], axis=1) if floats else jnp.zeros((n, 0), dtype),
+            jnp.concatenate(ints, axis=1) if ints else jnp.zeros((n, 0), jnp.int32))
+
+
+def _to_host(*trees):
+    """Host (numpy) copies of pytrees of batched device arrays, in two transfers."""
+    leaves, treedef = jax.tree.flatten(trees)
+    f_mat, i_mat = jax.device_get(_pack(leaves))
+    out, fi, ii = [], 0, 0
+    for x in leaves:
+        width = int(np.prod(x.shape[1:], dtype=np.int64))
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            out.append(f_mat[:, fi:fi + width].astype(x.dtype).reshape(x.shape))
+            fi += width
+        else:
+            out.append(i_mat[:, ii:ii + width].astype(x.dtype).reshape(x.shape))
+            ii += width
+    return jax.tree.unflatten(treedef, out)
+
+
+def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
+    """The per-scenario rows of one chunk as a pyarrow Table (id-major: row k·C + c is id
+    k with the c-th configured controller)."""
+    import pyarrow as pa
+
+    n, names = ids.size, space.controllers
+    C = len(names)
+    # Everything the rows need leaves the device as two packed arrays: a transfer per
+    # summary field costs a synchronisation each (4–5 ms per chunk of 1024, measured),
+    # host time that a 2-core machine takes from the simulation.
+    params, summaries = _to_host(params, {c: results[c].summary for c in names})
+
+    def per_controller(get):  # (n, C) → id-major column
+        return np.stack([np.asarray(get(name))[:n] for name in names], axis=1).reshape(-1)
+
+    cols: dict[str, Any] = {"id": np.repeat(ids.astype(np.int64), C),
+                            "controller": np.tile(np.asarray(names, dtype=object), n)}
+    for k in space.parameter_columns:
+        v = np.asarray(params[k])[:n]
+        cols[k] = np.repeat(v if k == "injected" else v.astype(np.float64), C)
+    for k in _FLOAT_COLUMNS:
+        cols[k] = per_controller(lambda c, k=k: getattr(summaries[c], k)).astype(np.float64)
+    cols["status"] = per_controller(lambda c: summaries[c].status).astype(np.int32)
+    cols["failed_at_update"] = per_controller(lambda c: summaries[c].failed_at_update).astype(np.int32)
+    cols["n_window_updates"] = per_controller(lambda c: summaries[c].n_window_updates).astype(np.int32)
+    speed = np.asarray(params["speed_rad_s"])[:n].astype(np.float64)
+    cols["cpu_load_pct"] = per_controller(lambda c: space.cpu_load_pct(c, speed))
+    return pa.table(cols)
+
+
+def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
+    size = _padded_size(ids.size, space.chunk_size)
+    p, results = _program(space, space.controllers, False)(_device_ids(_pad_ids(ids, size)))
+    return ids, p, results
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did.
+
+    Attributes:
+        table: the per-scenario table (:func:`collect`), or None if chunks of other
+            processes are still missing (multi-process runs without ``jax.distributed``).
+        chunks_computed: chunks this call computed. chunks_reused: finished chunks found
+            on disk (resume), verified (:func:`_verify_chunk`) and not recomputed.
+        chunks_rejected: chunk → why, for the chunk files a resume found but did not trust
+            (unreadable, another sweep's, another chunk's ids, a failed checksum, ...);
+            they were recomputed. wall_s: wall time of this call.
+        scenarios_per_s: scenario ids per second this call computed (× controllers runs).
+        missing_chunks: chunks not on disk at the end.
+    """
+
+    table: Any
+    chunks_computed: list[int] = field(default_factory=list)
+    chunks_reused: list[int] = field(default_factory=list)
+    chunks_rejected: dict[int, str] = field(default_factory=dict)
+    wall_s: float = 0.0
+    scenarios_per_s: float = 0.0
+    missing_chunks: list[int] = field(default_factory=list)
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _remove_debris(chunks: Path) -> None:
+    """Temporary files of a process killed while writing a chunk (never renamed into place)."""
+    for tmp in chunks.glob(".chunk_*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+def _read_manifest(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _check_manifest(space: MonteCarloSpace, path: Path) -> None:
+    old = _read_manifest(path).get("config_hash")
+    if old != space.sweep_hash:
+        raise ConfigError(
+            "montecarlo.resume",
+            f"cannot resume: the sweep's config hash {space.sweep_hash[:12]}… differs from "
+            f"{str(old)[:12]}… of the first run in {path}; use the same config (or another "
+            "output directory)",
+        )
+
+
+def _prepare(space: MonteCarloSpace, directory: Path, resume: bool) -> None:
+    """Process 0: check (resume) or reset (fresh) ``directory/chunks`` and its manifest."""
+    chunks = directory / "chunks"
+    path = chunks / "manifest.json"
+    chunks.mkdir(parents=True, exist_ok=True)
+    _remove_debris(chunks)
+    if resume and path.exists():
+        _check_manifest(space, path)
+        return
+    # A fresh sweep: finished chunks of an earlier one must not be mixed in.
+    for old_chunk in chunks.glob("chunk_*.parquet"):
+        old_chunk.unlink()
+    m = manifest(space.sweep_config, kind="montecarlo", seed=space.config["seed"])
+    m.update(sweep_hash=space.sweep_hash, n_scenarios=space.n_scenarios, chunk_size=space.chunk_size,
+             n_chunks=space.n_chunks, controllers=list(space.controllers),
+             process_count=jax.process_count(), local_devices=[str(d) for d in jax.local_devices()])
+    atomic_write_text(path, json.dumps(m, indent=2) + "\n")
+
+
+_PIPELINE_DEPTH = 2  # chunks in flight ahead of the one being written (see run_sweep)
+
+
+def run_sweep(
+    space: MonteCarloSpace,
+    directory: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool | None = None,
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> SweepResult:
+    """Run (or resume) the whole sweep, chunk by chunk, into ``directory/chunks``.
+
+    Args:
+        space: the scenario space.
+        directory: output directory; chunk files go to ``directory/chunks``.
+        resume: keep finished chunks of an earlier run of the *same* sweep (same
+            ``space.sweep_hash``, else :class:`~edcjax.config.ConfigError`). Without it,
+            earlier chunk files are removed and the sweep starts afresh.
+        progress: tqdm progress bar (scenarios/s) on stderr; default the config's
+            ``progress``.
+        process_index, process_count: which chunks to run (p::P); default
+            ``jax.process_index()`` / ``jax.process_count()`` (see the module docstring
+            for multi-host runs).
+
+    Returns:
+        :class:`SweepResult`; its ``table`` is the per-scenario table once every chunk is
+        on disk.
+
+    Each chunk is generated and run for every controller in one jitted program on the
+    device (vmapped and sharded over the local devices), reduced to per-scenario rows and
+    written atomically. Chunks j + 1 and j + 2 are dispatched before chunk j is converted
+    and written, so the host work overlaps the device work; memory holds at most three
+    chunks.
+    """
+    from tqdm.auto import tqdm
+
+    _check_x64(space)
+    directory = Path(directory)
+    pi = jax.process_index() if process_index is None else process_index
+    pc = jax.process_count() if process_count is None else process_count
+    t0 = time.perf_counter()
+    if pi == 0:
+        _prepare(space, directory, resume)
+    _barrier("edcjax.montecarlo.prepared")
+    if pi != 0:  # the other processes only check that they run the sweep process 0 prepared
+        path = directory / "chunks" / "manifest.json"
+        if not path.exists():
+            raise ConfigError("montecarlo.resume", f"no {path}: process 0 has not prepared the sweep")
+        _check_manifest(space, path)
+    mine = chunks_for_process(space, pi, pc)
+    todo, reused, rejected = [], [], {}
+    kept: dict = {}  # verified chunk tables of an earlier run, kept for the final table
+    for ch in mine:
+        path = _chunk_path(directory, ch)
+        if resume and path.exists():
+            table, why = _verify_chunk(space, path, ch)
+            if why is None:
+                reused.append(ch)
+                kept[ch] = table
+                continue
+            rejected[ch] = why
+            ids = chunk_ids(space, ch)
+            print(f"edcjax montecarlo: resume: chunk {ch} (ids {ids[0]}–{ids[-1]}, {path.name}) "
+                  f"{why}; recomputing it", file=sys.stderr, flush=True)
+        todo.append(ch)
+    show = space.config["progress"] if progress is None else progress
+    total = sum(chunk_ids(space, ch).size for ch in mine)
+    done0 = sum(chunk_ids(space, ch).size for ch in reused)
+    bar = tqdm(total=total, initial=done0, unit="scenario", unit_scale=True, disable=not show,
+               desc="montecarlo", mininterval=1.0, smoothing=0.1)
+    computed, n_computed = [], 0
+    t_run = time.perf_counter()
+
+    # Chunks are dispatched (asynchronously) up to _PIPELINE_DEPTH ahead of the one being
+    # converted and written, so the device always has queued work while the host converts
+    # and writes; at most _PIPELINE_DEPTH + 1 chunks are alive. (100,000 scenarios: 88 % of
+    # the bare simulator's rate with two ahead, 80 % with one; a writer thread measured no
+    # faster in session 1, as the host work competes with XLA for the same cores.)
+    depth = _PIPELINE_DEPTH
+    pending: collections.deque = collections.deque()
+    written: dict = {}  # this run's chunk tables, kept for the final table (no read-back)
+    try:
+        for j in range(len(todo) + depth):
+            if j < len(todo):
+                pending.append((todo[j], _dispatch_chunk(space, chunk_ids(space, todo[j]))))
+            if len(pending) > depth or (j >= len(todo) and pending):
+                ch, (ids, p, results) = pending.popleft()
+                written[ch] = _rows(space, ids, p, results)
+                _write_chunk(space, _chunk_path(directory, ch), ch, written[ch])
+                computed.append(ch)
+                n_computed += ids.size
+                bar.update(ids.size)
+                if _chunk_written_hook is not None:
+                    _chunk_written_hook(ch)
+    finally:
+        bar.close()
+    run_s = time.perf_counter() - t_run
+    _barrier("edcjax.montecarlo.finished")
+    missing = [ch for ch in range(space.n_chunks) if not _chunk_path(directory, ch).exists()]
+    table = (collect(space, directory, in_memory={**kept, **written})
+             if not missing and pi == 0 else None)
+    return SweepResult(
+        table=table, chunks_computed=computed, chunks_reused=reused, chunks_rejected=rejected,
+        wall_s=time.perf_counter() - t0,
+        scenarios_per_s=n_computed / run_s if run_s > 0 and n_computed else 0.0,
+        missing_chunks=missing,
+    )

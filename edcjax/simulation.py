@@ -1,0 +1,262 @@
+"""One entry point: ``simulate(scenario, loop, window)``, in the shape of ``diffeqsolve``.
+
+What varies is data (the :class:`~edcjax.scenario.Scenario`, a pytree); how it is solved
+is an argument (the loop, :mod:`edcjax.loops`); what is kept is ``saveat``. The same
+scenario runs through both loops::
+
+    result = simulate(scenario, EventDriven(substeps=4), Window.from_seconds(print_s=5, settle_s=2))
+    result = simulate(scenario, TimeDriven(sample_period_s=4e-3), window)
+    result.to_pandas()            # the summary; result.to_pandas("trace", scenario=0)
+
+:func:`simulate` is pure: under ``jax.jit``, ``jax.vmap`` and ``jax.grad`` it is one
+traced program. A batch (leaves with a leading axis, :func:`~edcjax.scenario.stack`) is
+vmapped inside it. The checks of values (a delay shorter than the update period, an
+integrator that resolves L/R, …) run on the host when the values are concrete and are
+skipped when they are traced; the structural checks always run.
+
+:func:`simulate_batch` is the host helper for large batches: it cuts the batch into
+cache-sized blocks on a CPU and shards each block over the local devices
+(:mod:`edcjax.sharding`). The Monte Carlo sweep uses it too.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .adjoint import ADJOINTS
+from .loops import EventDriven, TimeDriven, Window
+from .observer import ObserverPD
+from .result import Result, SaveAt
+from .scenario import Scenario, _concrete
+from .sharding import cpu_block_size, shard_batch
+from .spatial import event_driven
+from .timedriven import time_driven
+
+__all__ = ["simulate", "simulate_batch", "check_scenario"]
+
+Loop = EventDriven | TimeDriven
+
+
+def _max(x) -> float | None:
+    v = _concrete(x)
+    return None if v is None else float(np.max(v))
+
+
+def _min(x) -> float | None:
+    v = _concrete(x)
+    return None if v is None else float(np.min(v))
+
+
+def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
+    """Check that ``loop`` can solve ``scenario``; one-line ``ValueError`` naming the key.
+
+    Returns the loop with defaults that depend on the scenario filled in (the switched
+    PWM model's sub-steps). Concrete values are checked; traced ones are skipped.
+    """
+    enc, act, plant = scenario.encoder, scenario.actuator, scenario.plant
+    ppr = enc.ppr
+    dth = 2.0 * math.pi / ppr
+    w_max = _max(scenario.reference.speed_rad_s)
+    if isinstance(loop, EventDriven):
+        if act.drive is not None:
+            raise ValueError("actuator.drive (the PWM amplifier) is modelled by the TimeDriven "
+                             "loop only; use voltage_limit_V for the supply limit")
+        if enc.counts_missed_pulses:
+            raise ValueError("encoder missed pulses are modelled by the TimeDriven loop only")
+        speeds, delay = _concrete(scenario.reference.speed_rad_s), _concrete(act.delay_s)
+        if speeds is not None and delay is not None:
+            period = 2.0 * np.pi / (ppr * speeds)
+            if np.any(np.broadcast_to(delay, np.broadcast_shapes(delay.shape, period.shape)) >= period):
+                # The split-step model needs the delay to end before the next pulse.
+                raise ValueError(
+                    f"actuator.delay_s = {np.max(delay):g} s is not shorter than the pulse period "
+                    f"{np.min(period):g} s; delays beyond one pulse period are not modelled by the "
+                    "EventDriven loop")
+        if act.delay_s is not None and enc.slot_errors_rad is not None:
+            raise ValueError("actuator.delay_s cannot be combined with encoder.slot_errors_rad in "
+                             "the EventDriven loop yet")
+        L, R = _concrete(plant.inductance_H), _concrete(plant.motor.resistance_ohm)
+        speeds = _concrete(scenario.reference.speed_rad_s)
+        if L is not None and R is not None and speeds is not None:
+            stiff = float(np.max((dth / loop.substeps) * R / (L * 0.5 * speeds)))
+            if stiff > 2.5:
+                need = int(np.ceil(loop.substeps * stiff / 2.5))
+                raise ValueError(
+                    f"substeps = {loop.substeps} is too few for the electrical time constant "
+                    f"L/R: explicit RK4 needs h·R/(L·ω) ≤ 2.5; use substeps >= {need}")
+        return loop
+    if not isinstance(loop, TimeDriven):
+        raise ValueError(f"loop must be EventDriven(...) or TimeDriven(...), got {loop!r}")
+    T = float(loop.sample_period_s)
+    c = scenario.controller
+    if isinstance(c, ObserverPD) and not math.isclose(c.sample_period_s, T, rel_tol=1e-9):
+        raise ValueError(
+            f"controller.sample_period_s = {c.sample_period_s:g} s differs from the loop's "
+            f"sample_period_s = {T:g} s: design the ObserverPD at the loop's period "
+            "(ObserverPD.design(sample_period_s=...))")
+    d = _max(act.delay_s)
+    if d is not None and not d < T:
+        raise ValueError(f"actuator.delay_s must be in [0, T_s = {T:g} s), got {d:g}")
+    drive = act.drive
+    if drive is not None and drive.model == "switched":
+        if plant.inductance_H is None:
+            raise ValueError("drive.model = 'switched' needs plant.inductance_H (the current ripple)")
+        ratio = drive.f_pwm_Hz * T
+        periods = int(round(ratio))
+        if periods < 1 or abs(ratio - periods) > 1e-6 * max(ratio, 1.0):
+            raise ValueError(
+                f"drive.f_pwm_Hz = {drive.f_pwm_Hz:g} Hz: the switched model needs a whole number "
+                f"of PWM periods per sample (f_pwm·T_s = {ratio:g})")
+        if loop.pwm_substeps is None:
+            L, R = _min(plant.inductance_H), _min(plant.motor.resistance_ohm)
+            if L is None or R is None:
+                raise ValueError("TimeDriven.pwm_substeps must be given when the inductance or "
+                                 "the resistance is traced")
+            q = max(1, math.ceil(drive.period_s / (0.25 * L / R)))
+            loop = TimeDriven(sample_period_s=loop.sample_period_s, substeps=loop.substeps,
+                              pwm_substeps=q, min_speed_fraction=loop.min_speed_fraction,
+                              max_speed_fraction=loop.max_speed_fraction)
+    eps = _concrete(enc.slot_errors_rad)
+    if eps is not None and not float(np.max(np.abs(eps))) < 0.25 * dth:
+        raise ValueError(f"encoder.slot_errors_rad must be below Δθ/4 = {0.25 * dth:g} rad in "
+                         "magnitude for the TimeDriven loop")
+    if (enc.slot_errors_rad is not None or enc.counts_missed_pulses) and w_max is not None:
+        e_max = 0.0 if eps is None else float(np.max(np.abs(eps)))
+        if 1.5 * w_max * T / loop.substeps >= 2.0 * (dth - 2.0 * e_max):
+            # Two candidate pulses are checked per sub-step.
+            raise ValueError(
+                f"baseline.substeps = {loop.substeps}: with slot errors or missed pulses a "
+                "sub-step (at 1.5 ω_r) must cover less than two pulse distances; raise substeps")
+    return loop
+
+
+def _check_batch_axes(scenario: Scenario, shape: tuple[int, ...]) -> None:
+    """Every leaf of a batch has the batch's leading axis; the slot errors are (PPR,) per
+    scenario. Catches a mixed-up batch with a line naming the leaf, not a vmap error."""
+    eps = scenario.encoder.slot_errors_rad
+    if eps is not None and jnp.ndim(eps) != len(shape) + 1:
+        raise ValueError(
+            f"encoder.slot_errors_rad must have shape {shape + (scenario.encoder.ppr,)} "
+            + ("(one per slot) for one scenario" if not shape else "(batch, PPR)")
+            + f", got {tuple(jnp.shape(eps))}")
+    if not shape:
+        return
+    for path, leaf in jax.tree_util.tree_leaves_with_path(scenario):
+        if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != shape[0]:
+            name = "".join(str(p) for p in path).lstrip(".")
+            raise ValueError(
+                f"scenario.{name} has shape {tuple(jnp.shape(leaf))}, but the batch has "
+                f"{shape[0]} scenarios (every leaf needs that leading axis; see edcjax.stack)")
+
+
+@functools.partial(jax.jit, static_argnames=("loop", "n", "settle", "trace", "adjoint", "batched"))
+def _solve(scenario, *, loop, n, settle, trace, adjoint, batched):
+    if isinstance(loop, EventDriven):
+        fn = functools.partial(event_driven, loop=loop, n_pulses=n, settle_pulses=settle,
+                               trace=trace, adjoint=adjoint)
+    else:
+        fn = functools.partial(time_driven, loop=loop, n_samples=n, settle_samples=settle,
+                               trace=trace)
+    return jax.vmap(fn)(scenario) if batched else fn(scenario)
+
+
+def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None = None, *,
+             saveat: SaveAt | None = None, adjoint: str = "checkpoint") -> Result:
+    """Simulate ``scenario`` (one, or a batch) with ``loop`` over ``window``.
+
+    Args:
+        scenario: a :class:`~edcjax.scenario.Scenario`, or a batch of them (every leaf with
+            a leading axis of the same length, e.g. from :func:`~edcjax.scenario.stack`),
+            which is vmapped: the delay, the voltage limit, the timer resolution, the
+            inductance, the gains, the motor, the disturbance … may all differ per scenario.
+        loop: :class:`~edcjax.loops.EventDriven` (default; updates at every pulse, solved in
+            the spatial domain, eqs. 3–9) or :class:`~edcjax.loops.TimeDriven` (updates every
+            T_s, solved in time with every pulse located, paper section 4).
+        window: :class:`~edcjax.loops.Window`: the settling and printing updates (or
+            seconds, :meth:`~edcjax.loops.Window.from_seconds`).
+        saveat: :class:`~edcjax.result.SaveAt`: keep the per-update trace (default,
+            ``None``) or only the summary (``SaveAt(trace=False)``, for large batches).
+        adjoint: how ``jax.grad`` differentiates the event-driven loop. ``"checkpoint"``
+            (default): JAX's reverse mode through the scan, each pulse rematerialised;
+            forward mode works too. ``"discrete"``: the hand-written discrete adjoint of each
+            pulse's RK4 map (:mod:`edcjax.adjoint`), the faster reverse mode, but ``jax.jvp``
+            raises. The forward values are identical. The third-order plant, the delayed
+            loop and the time-driven loop always use ``"checkpoint"``.
+
+    Returns:
+        :class:`~edcjax.result.Result` (``summary``, ``trace``, ``to_pandas()``).
+
+    The computation runs in the dtype of the scenario's leaves; ``scenario.astype(jnp.float32)``
+    gives the float32 path.
+
+    Example:
+        >>> from edcjax import Disturbance, EventDriven, Scenario, Window
+        >>> sc = Scenario.build(speed_rad_s=388.0, disturbance=Disturbance.build(load_Nm=1e-3))
+        >>> res = simulate(sc, EventDriven(substeps=4), Window(print_updates=50, settle_updates=150))
+        >>> round(float(res.summary.mean_position_error_rad), 4)
+        0.092
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"simulate: scenario must be a Scenario, got {type(scenario).__name__}")
+    loop = EventDriven() if loop is None else loop
+    saveat = SaveAt() if saveat is None else saveat
+    if window is None:
+        raise ValueError("simulate: a window is required, e.g. Window(print_updates=1000) or "
+                         "Window.from_seconds(print_s=5, settle_s=2)")
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
+    loop = check_scenario(scenario, loop)
+    n, settle = window.updates(loop, scenario)
+    shape = scenario.batch_shape
+    if len(shape) > 1:
+        raise ValueError(f"simulate: a batch has one leading axis, got shape {shape}")
+    _check_batch_axes(scenario, shape)
+    return _solve(scenario, loop=loop, n=int(n), settle=int(settle), trace=bool(saveat.trace),
+                  adjoint=adjoint, batched=bool(shape))
+
+
+def simulate_batch(scenario: Scenario, loop: Loop | None = None, window: Window | None = None,
+                   *, saveat: SaveAt | None = None, adjoint: str = "checkpoint",
+                   block_size: int | None = None) -> Result:
+    """:func:`simulate` for a large batch, on the host: cache-sized blocks, sharded.
+
+    On a CPU the batch runs as blocks of :data:`~edcjax.sharding.CPU_BLOCK_PER_DEVICE`
+    scenarios per device (the loop's working set falls out of the caches above that),
+    dispatched back to back and joined; on an accelerator (``block_size=None`` there) as one
+    call. Every block is sharded over the local devices. The last block is padded with
+    copies of the last scenario, so one compiled program serves them all; the padded rows
+    are dropped. Not traceable (it moves data between host and devices).
+    """
+    shape = scenario.batch_shape
+    if not shape:
+        return simulate(scenario, loop, window, saveat=saveat, adjoint=adjoint)
+    n_batch = shape[0]
+    block = cpu_block_size() if block_size is None else int(block_size)
+    if block is None or n_batch <= block:
+        sharded, padded = shard_batch(scenario, n_batch)
+        res = simulate(sharded, loop, window, saveat=saveat, adjoint=adjoint)
+        return res if padded == n_batch else jax.tree.map(lambda x: x[:n_batch], res)
+    # Equal blocks (10,000 in blocks of 4,096 would compute 12,288 scenarios).
+    n_blocks = -(-n_batch // block)
+    unit = 8 * jax.local_device_count()
+    per_block = -(-n_batch // n_blocks)  # ceil division
+    block = -(-per_block // unit) * unit
+    # Blocks are cut and joined on the host. Indexing or concatenating a batch-sharded array
+    # on the devices compiles to collectives (an all-reduce per gather); queued between the
+    # blocks' simulations they deadlocked XLA:CPU on a 2-core machine (a rendezvous timeout
+    # at 100,000 scenarios on 2 devices).
+    host = jax.tree.map(np.asarray, scenario)
+    parts = []
+    for start in range(0, n_batch, block):
+        idx = np.minimum(np.arange(start, start + block), n_batch - 1)
+        part = jax.tree.map(lambda x: x[idx], host)  # noqa: B023
+        sharded, padded = shard_batch(part, block)
+        res = simulate(sharded, loop, window, saveat=saveat, adjoint=adjoint)
+        parts.append(res if padded == block else jax.tree.map(lambda x: x[:block], res))
+    parts = jax.device_get(parts)
+    return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=0)[:n_batch]), *parts)
