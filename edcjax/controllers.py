@@ -35,6 +35,13 @@ expose ``coefficients(speed_rad_s) -> (b, a)``: H in powers of ẑ⁻¹,
 omitted), realised by :class:`TransferFunctionLaw` in the direct form (lecture 6.3.2) or
 the output-first state-space form (lecture 6.3.5). The observer-based PD of the
 baseline (:class:`~edcjax.observer.ObserverPD`) has its own law.
+
+**In the other loop.** In the time-driven loop a ẑ-domain controller steps at every sample
+with the newest pulse's time error: between two pulses it sees the same e_t again, so its
+ẑ⁻¹ is a sample, not a pulse (a D term then differentiates across one sample only at the
+sample after a pulse). In the event-driven loop the observer-based PD updates at every
+pulse with the pulse's own position (age 0) and predicts over its ``sample_period_s``:
+design it at the nominal pulse period 2π/(PPR ω_r).
 """
 
 from __future__ import annotations

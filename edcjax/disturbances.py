@@ -190,6 +190,10 @@ class Disturbance(eqx.Module):
         """
         amp, freq, phase = [], [], []
         for s in sines:
+            unknown = set(s) - {"amplitude_Nm", "freq_rad_per_rad", "freq_cycles_per_rad", "phase_rad"}
+            if unknown:
+                raise ValueError(f"disturbance.sine: unknown key(s) {sorted(unknown)}; the keys are "
+                                 "amplitude_Nm, freq_rad_per_rad or freq_cycles_per_rad, phase_rad")
             if ("freq_rad_per_rad" in s) == ("freq_cycles_per_rad" in s):
                 raise ValueError(
                     "disturbance.sine needs exactly one of freq_rad_per_rad, freq_cycles_per_rad"

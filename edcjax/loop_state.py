@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from .status import Status
 
-__all__ = ["WindowStats", "check_update", "freeze"]
+__all__ = ["WindowStats", "check_update", "freeze", "initial_status"]
 
 
 class WindowStats(NamedTuple):
@@ -85,6 +85,28 @@ def check_update(status, finite, fast_enough, not_too_fast):
         status,
     ).astype(status.dtype)
     return good, new_status
+
+
+def initial_status(scenario, max_delay_s):
+    """``Status.OK``, or ``Status.INVALID`` if a leaf is out of range.
+
+    The constructors and :func:`edcjax.simulate` check concrete values on the host; under
+    ``jit``/``grad`` the values are traced, so the same ranges are checked here, in the
+    program, and an invalid scenario is frozen before its first update (failure as data:
+    its neighbours in a batch run on). ``max_delay_s``: the loop's limit on the delay (the
+    pulse period, or T_s).
+    """
+    ok = jnp.asarray(scenario.reference.speed_rad_s) > 0
+    act, enc, plant = scenario.actuator, scenario.encoder, scenario.plant
+    if act.delay_s is not None:
+        ok = ok & (act.delay_s >= 0) & (act.delay_s < max_delay_s)
+    if act.voltage_limit_V is not None:
+        ok = ok & (act.voltage_limit_V > 0)
+    if plant.inductance_H is not None:
+        ok = ok & (plant.inductance_H > 0)
+    if enc.timer_resolution_s is not None:
+        ok = ok & (enc.timer_resolution_s >= 0)
+    return jnp.where(ok, Status.OK, Status.INVALID).astype(jnp.int32)
 
 
 def freeze(good, new, old):

@@ -128,6 +128,9 @@ class Window(eqx.Module):
 
     @classmethod
     def from_seconds(cls, print_s: float, settle_s: float = 0.0) -> Window:
+        """``settle_s`` of settling, then a printing window of ``print_s`` [s]; turned into
+        updates by :meth:`updates` (pulses at the fastest reference speed of a batch, or
+        samples at T_s), rounding up."""
         return cls(print_s=float(print_s), settle_s=float(settle_s))
 
     @classmethod

@@ -29,6 +29,7 @@ one builder :func:`edcjax.builder.scenario_from_spec`. The scipy references
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -75,7 +76,14 @@ def _leaf(x):
     return None if x is None else jnp.asarray(x)
 
 
-class ConstantSpeed(eqx.Module):
+class _Part(eqx.Module):
+    def replace(self, **changes):
+        """A copy with fields changed (the constructor's checks run again):
+        ``sc.actuator.replace(delay_s=jnp.asarray(2e-3))`` keeps the voltage limit."""
+        return dataclasses.replace(self, **changes)
+
+
+class ConstantSpeed(_Part):
     """Constant reference speed ω_r: t_r(θ) = θ / ω_r.
 
     The loops only ask the reference for ``speed_rad_s`` and for the reference time
@@ -100,7 +108,7 @@ class ConstantSpeed(eqx.Module):
         return (jnp.asarray(theta_to_rad) - theta_from_rad) / self.speed_rad_s
 
 
-class Plant(eqx.Module):
+class Plant(_Part):
     """The motor of eq. (1), optionally with its armature inductance (third order).
 
     Attributes:
@@ -129,7 +137,7 @@ class Plant(eqx.Module):
         return self.inductance_H is not None
 
 
-class Encoder(eqx.Module):
+class Encoder(_Part):
     """The encoder and the timer that stamps its pulses.
 
     Attributes:
@@ -184,7 +192,7 @@ class Encoder(eqx.Module):
         return self.missed_pulse_probability is not None or self.missed_slots is not None
 
 
-class Actuator(eqx.Module):
+class Actuator(_Part):
     """Between the controller's output and the motor's terminals.
 
     Attributes:
@@ -336,13 +344,24 @@ class Scenario(eqx.Module):
             reference=ConstantSpeed(jnp.asarray(float(speed_rad_s))),
         )
 
-    def replace(self, **leaves) -> Scenario:
-        """A copy with parts replaced: ``sc.replace(actuator=Actuator(delay_s=1e-4))``."""
-        sc = self
-        for name, value in leaves.items():
-            sc = eqx.tree_at(lambda s, n=name: getattr(s, n), sc, value,
-                             is_leaf=lambda x: x is None)
-        return sc
+    def replace(self, **parts) -> Scenario:
+        """A copy with whole parts replaced, through the constructor (so a new controller's
+        K_ff is filled in and the checks run)::
+
+            sc.replace(controller=hc2(kd=10.0))
+            sc.replace(actuator=sc.actuator.replace(delay_s=jnp.asarray(2e-3)))  # one leaf
+
+        To move leaves inside a traced function, ``eqx.tree_at`` works on any of them:
+        ``eqx.tree_at(lambda s: (s.actuator.delay_s, s.controller.kd), sc, (d, kd))``.
+        ``plant.initial_speed_rad_s`` is kept when only the reference changes.
+        """
+        unknown = set(parts) - {"plant", "encoder", "controller", "actuator", "disturbance",
+                                "reference"}
+        if unknown:
+            raise ValueError(f"Scenario.replace: unknown part(s) {sorted(unknown)}; the parts are "
+                             "plant, encoder, controller, actuator, disturbance, reference (a leaf "
+                             "inside one: sc.replace(actuator=sc.actuator.replace(delay_s=...)))")
+        return dataclasses.replace(self, **parts)
 
     def astype(self, dtype) -> Scenario:
         """The same scenario with every floating leaf cast to ``dtype`` (e.g. float32)."""
@@ -363,10 +382,28 @@ def stack(scenarios: list[Scenario]) -> Scenario:
     # Concrete leaves: one batched transfer to the host and a numpy stack per field
     # (jnp.stack of 10,000 scalar device arrays took 18 s; this takes 4).
     treedef = jax.tree.structure(scenarios[0])
-    for sc in scenarios[1:]:
+    for i, sc in enumerate(scenarios[1:], start=1):
         if jax.tree.structure(sc) != treedef:
-            raise ValueError("stack: scenarios differ in structure (controller type or "
-                             "realisation, number of sines or sheet trains, PPR, edge shapes, "
-                             "or an effect present in one and None in another)")
+            raise ValueError(f"stack: scenario {i} differs in structure from scenario 0 "
+                             f"({_first_difference(scenarios[0], sc)}); a batch needs one "
+                             "controller type and realisation, PPR, number of sines and sheet "
+                             "trains, and the same effects present (None in both or in neither)")
     host = jax.device_get(leaves)
     return jax.tree.unflatten(treedef, [jnp.asarray(np.stack(col)) for col in zip(*host)])
+
+
+def _first_difference(a, b) -> str:
+    """The first field at which two scenarios' structures differ, for error messages."""
+    for name in ("plant", "encoder", "controller", "actuator", "disturbance", "reference"):
+        pa, pb = getattr(a, name), getattr(b, name)
+        if jax.tree.structure(pa) == jax.tree.structure(pb):
+            continue
+        if type(pa) is not type(pb):
+            return f"{name}: {type(pa).__name__} vs {type(pb).__name__}"
+        for f in getattr(pa, "__dataclass_fields__", {}):
+            va, vb = getattr(pa, f, None), getattr(pb, f, None)
+            if jax.tree.structure(va) != jax.tree.structure(vb) or (
+                    not jax.tree.leaves(va) and va != vb):
+                return f"{name}.{f}"
+        return name
+    return "unknown"

@@ -1,11 +1,17 @@
-"""The event-driven loop in the spatial domain: one fixed-step ``jax.lax.scan`` over pulses.
+"""The event-driven loop (:class:`~edcjax.loops.EventDriven`) in the spatial domain: one
+fixed-step ``jax.lax.scan`` over pulses.
+
+:func:`event_driven` is the kernel of one scenario; :func:`edcjax.simulate` checks, vmaps
+and jits it. The controller is any of the contract (:mod:`edcjax.controllers`): at each
+pulse its law steps with the pulse's time error; the scenario's actuator, encoder and plant
+say whether a delay, a supply limit, a timer resolution, slot errors or an inductance act.
 
 In the spatial domain (eq. 3) the encoder pulses are equidistant, Δθ = 2π/PPR, so the
 event-driven controller, which updates at every pulse, becomes a fixed-step discrete loop:
 
     for each pulse k = 1 … n:
         integrate eq. (3) over [θ_{k−1}, θ_k] with u_{k−1} held (zero-order hold)
-        measure t_k; e_t = t_r(θ_k) − t_k (eq. 4); u_k = u_ff + sign · H(ẑ) e_t
+        measure t_k; e_t = t_r(θ_k) − t_k (eq. 4); u_k = u_ff + sign · H(ẑ) e_t (eqs. 6–9)
 
 **State.** The carry holds the time error δt = t − t_r(θ) (so e_t = −δt) and the speed
 deviation Δω = ω − ω_r, never absolute time or absolute speed: t grows without bound and
@@ -57,7 +63,7 @@ import jax.numpy as jnp
 from .adjoint import SUBSTEP_UNROLL, rk4_pulse, rk4_pulse_adjoint, rk4_pulse_loop
 from .controllers import Measurement, OperatingPoint
 from .disturbances import Disturbance
-from .loop_state import WindowStats, check_update, freeze
+from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import EventDriven
 from .result import Result, Summary, Trace
 from .scenario import Scenario
@@ -187,7 +193,10 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
     c_damp = (m.total_damping_Nms_per_rad / J).astype(dtype)
     c_volt = (m.voltage_to_torque_Nm_per_V / J).astype(dtype)
-    uff = (sc.controller.feedforward_gain_V_s_per_rad * wr).astype(dtype)
+    kff = sc.controller.feedforward_gain_V_s_per_rad
+    if kff is None:  # a controller swapped in with eqx.tree_at: the plant's own k + BR/k
+        kff = m.feedforward_gain_V_s_per_rad
+    uff = (kff * wr).astype(dtype)
     thr = min_speed_fraction * wr
     thr_hi = max_speed_fraction * wr  # over-speed: ω > max_speed_fraction · ω_r
     floor = 0.5 * thr
@@ -313,7 +322,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             dΔω/dθ = (k i − B ω − d) / (J ω),   di/dθ = (u − R i − k ω) / (L ω)
 
         RK4 on (Δω, i); the time error is integrated with the same stage values of 1/ω.
-        Explicit RK4 needs h · R/(L ω) < 2.7: :func:`simulate` checks the sub-step count.
+        Explicit RK4 needs h · R/(L ω) < 2.7: :func:`edcjax.simulate` checks the sub-step count.
         """
         tau = zero
 
@@ -492,9 +501,10 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                    aux.get("estimated_position_error_rad"), aux.get("estimated_speed_error_rad_s"))
         return new, out
 
+    status0 = initial_status(sc, jnp.asarray(dth, dtype) * inv_wr)
     state0 = EDCState(
         dt=dt0, dw=dw0, control=ctrl0, u=u0, u_prev=(u0,) if delay is not None else (),
-        status=jnp.asarray(Status.OK, jnp.int32), failed_at=jnp.asarray(-1, jnp.int32),
+        status=status0, failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
         pulse=jnp.asarray(0, jnp.int32), stats=WindowStats.start(u0, dtype), dt_first=zero,
         disturbance=d_state0,
         # armature current at pulse 0: steady state of the electrical equation

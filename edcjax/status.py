@@ -18,6 +18,7 @@ class Status(enum.IntEnum):
     STALLED = 1
     NONFINITE = 2
     OVERSPEED = 3
+    INVALID = 4
 
     @property
     def message(self) -> str:
@@ -34,6 +35,10 @@ _MESSAGES = {
     Status.OVERSPEED: (
         "over-speed: the speed rose above simulation.max_speed_fraction × ω_r (a runaway the "
         "controller did not hold); the state was frozen at the last good pulse"
+    ),
+    Status.INVALID: (
+        "invalid scenario: a leaf traced under jit/grad (delay, voltage limit, inductance, "
+        "timer resolution, speed) is outside its valid range; nothing was simulated"
     ),
 }
 

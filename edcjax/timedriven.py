@@ -1,13 +1,20 @@
-"""The time-driven loop of the industrial baseline: one ``jax.lax.scan`` over sample periods.
+"""The time-driven loop (:class:`~edcjax.loops.TimeDriven`): one ``jax.lax.scan`` over samples.
 
 The baseline of the paper's section 4 samples at a fixed T_s (4 ms, 250 Hz) and reads a
 12 PPR encoder whose pulses are counted and time-stamped asynchronously. Its controller
-(:class:`~edcjax.observer.ObserverPD`) is an observer plus a PD. The loop is::
+(:class:`~edcjax.observer.ObserverPD`) is an observer plus a PD; any controller of the
+contract (:mod:`edcjax.controllers`) runs here, fed the newest pulse's reading. The loop
+is::
 
     for each sample k = 0 … n−1, with u_k held over [t_k, t_{k+1}) (zero-order hold):
-        integrate eq. (1) over T_s (RK4, ``substeps`` sub-steps), d = d(θ) at the stages
+        integrate eq. (1) over T_s (RK4, ``loop.substeps`` sub-steps), d = d(θ) at the stages
         locate every encoder pulse θ = n Δθ crossed (Δθ = 2π/PPR) and time-stamp the last
-        at t_{k+1}: observer update from (count, last stamp), then u_{k+1} (ObserverPD)
+        at t_{k+1}: the controller law's step with (count, last stamp), then u_{k+1}
+
+:func:`time_driven` is the kernel of one scenario; :func:`edcjax.simulate` checks, vmaps
+and jits it. The scenario supplies every effect (``actuator.delay_s``, ``actuator.drive``,
+``plant.inductance_H``, ``encoder.timer_resolution_s``, slot errors, missed pulses), the
+loop the sample period, the sub-steps and the speed thresholds.
 
 **State.** Like the spatial simulator (:mod:`edcjax.spatial`, DESIGN §2) the carry holds
 deviations from the reference, never absolute values: the position error
@@ -25,7 +32,7 @@ before the scan, so pulse detection only ever compares small numbers.
 Hermite polynomial through θ and ω = dθ/dt at both ends (exact to O(h⁴), the order of the
 integrator), and the crossing of the last grid angle n Δθ passed is found with Newton's
 method on that cubic, starting from the linear interpolant. The stamp is optionally
-quantised down to a multiple of ``timer_resolution_s`` (a free-running timer).
+quantised down to a multiple of ``encoder.timer_resolution_s`` (a free-running timer).
 
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` at a sub-step end (stall
 or reversal: the pulse counter assumes forward motion; ``STALLED``), rises above
@@ -45,7 +52,7 @@ import jax.numpy as jnp
 
 from .controllers import Measurement, OperatingPoint
 from .disturbances import Disturbance
-from .loop_state import WindowStats, check_update, freeze
+from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import TimeDriven
 from .result import Result, Summary, Trace
 from .scenario import Scenario
@@ -141,7 +148,10 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     c_volt = f(m.voltage_to_torque_Nm_per_V) / J
     b_damp = f(m.damping_Nms_per_rad) / J
     k_J = k_t / J
-    uff = f(sc.controller.feedforward_gain_V_s_per_rad) * wr
+    kff = sc.controller.feedforward_gain_V_s_per_rad
+    if kff is None:  # a controller swapped in with eqx.tree_at: the plant's own k + BR/k
+        kff = m.feedforward_gain_V_s_per_rad
+    uff = f(kff) * wr
     acc0 = c_volt * uff - c_damp * wr
     i0 = (uff - k_t * wr) / R  # the current of the 2nd-order model at u_ff, ω_r
     thr = loop.min_speed_fraction * wr
@@ -369,10 +379,12 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     # The 3rd-order motor starts with the current the 2nd-order one has: (u_0 − k ω_0)/R.
     di0 = (du0 - k_t * dw0) / R if third_order else zero
     est0 = tuple(aux0[k] for k in _ESTIMATES if k in aux0)
+    status0 = initial_status(sc, T_)
     state0 = TimeDrivenState(
         x=(zero, dw0, di0), n=i0_, cnt=i0_, age=zero, control=ctrl0, du=du0, du_prev=du0,
-        estimate=est0, status=jnp.asarray(Status.OK, jnp.int32),
-        failed_at=jnp.asarray(-1, jnp.int32), sample=i0_, stats=WindowStats.start(uff + du0, dtype),
+        estimate=est0, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32), sample=i0_,
+        stats=WindowStats.start(uff + du0, dtype),
         observer_error_max=(zero,) if est0 else (), n_settle=i0_, ripple_max=zero)
     final, ys = jax.lax.scan(step, state0, xs)
 

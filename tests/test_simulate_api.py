@@ -262,3 +262,48 @@ def test_clear_errors():
         EventDriven(substeps=0)
     with pytest.raises(ValueError, match=r"^window: settle_updates must be in \[0, n_updates"):
         Window.of(10, 10)
+
+
+def test_traced_values_out_of_range_are_an_invalid_status_not_a_result():
+    """Under jit the host checks cannot see a value: a negative or too long delay, a zero
+    limit … is ``Status.INVALID`` from update 0, and its neighbours in the batch run on."""
+    from edcjax import Status
+
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, voltage_limit_V=12.0)
+
+    @jax.jit
+    def run(delay, limit):
+        act = sc.actuator.replace(delay_s=delay, voltage_limit_V=limit)
+        return simulate(sc.replace(actuator=act), EventDriven(), Window.of(60, 10),
+                        saveat=SaveAt(trace=False)).summary
+
+    for delay, limit, expected in ((1e-3, 12.0, Status.OK), (-1e-3, 12.0, Status.INVALID),
+                                   (0.02, 12.0, Status.INVALID), (1e-3, 0.0, Status.INVALID)):
+        s = run(jnp.asarray(delay), jnp.asarray(limit))
+        assert int(s.status) == expected, (delay, limit)
+        if expected == Status.INVALID:
+            assert int(s.failed_at_update) == 0 and int(s.n_window_updates) == 0
+    batch = jax.vmap(run)(jnp.asarray([1e-3, -1e-3, 2e-3]), jnp.asarray([12.0, 12.0, 12.0]))
+    assert list(np.asarray(batch.status)) == [0, Status.INVALID, 0]
+    alone = run(jnp.asarray(2e-3), jnp.asarray(12.0))
+    assert float(batch.deviation_rad[2]) == pytest.approx(float(alone.deviation_rad), rel=1e-13)
+
+
+def test_replacing_a_part_or_one_leaf():
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, voltage_limit_V=12.0)
+    swapped = sc.replace(controller=hc2(kd=10.0))
+    assert float(swapped.controller.feedforward_gain_V_s_per_rad) == pytest.approx(0.028 + 3e-5 / 0.028)
+    one = sc.replace(actuator=sc.actuator.replace(delay_s=jnp.asarray(2e-3)))
+    assert float(one.actuator.voltage_limit_V) == 12.0 and float(one.actuator.delay_s) == 2e-3
+    with pytest.raises(ValueError, match=r"unknown part\(s\) \['delay_s'\]"):
+        sc.replace(delay_s=2e-3)
+    with pytest.raises(ValueError,
+                       match=r"^stack: scenario 1 differs in structure from scenario 0 \(actuator.delay_s\)"):
+        stack([sc, one])
+    with pytest.raises(ValueError, match=r"^disturbance.sine: unknown key\(s\) \['freq'\]"):
+        Disturbance.build(sines=[{"amplitude_Nm": 5e-4, "freq": 8e-3}])
+    # A controller put in with eqx.tree_at (no constructor) uses the plant's own K_ff.
+    raw = eqx.tree_at(lambda s: s.controller, sc, hc2(kd=10.0))
+    a = simulate(raw, EventDriven(), Window.of(60, 10)).summary.deviation_rad
+    b = simulate(swapped, EventDriven(), Window.of(60, 10)).summary.deviation_rad
+    assert float(a) == float(b)
