@@ -18,6 +18,7 @@ Each test's own ``@settings`` fixes its ``max_examples``; ``HYPOTHESIS_EXAMPLES_
 (e.g. ``HYPOTHESIS_EXAMPLES_FACTOR=10 … --hypothesis-profile=random``).
 """
 
+import gc
 import os
 
 import jax
@@ -37,6 +38,23 @@ settings.register_profile("ci", derandomize=True, **_COMMON)
 settings.register_profile("random", derandomize=False, database=None, **_COMMON)
 settings.register_profile("dev", derandomize=False, **_COMMON)
 settings.load_profile("ci" if os.environ.get("CI") else os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module.
+
+    One pytest process compiles many hundreds of XLA programs (every loop structure, window
+    and batch shape of the suite), and each keeps its JIT-compiled code mapped. Late in a
+    full run, XLA:CPU's compiler crashed (a segfault, then an abort, both while compiling
+    the delayed time-driven loop in tests/test_timedriven_delay.py after ~500 earlier
+    tests; the same file alone, or with its neighbours, passes). Modules rarely share a
+    program, so releasing them per module costs little compile time and keeps the process
+    as a fresh one would be.
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def pytest_collection_modifyitems(config, items):
