@@ -32,6 +32,7 @@ __all__ = [
     "set_limits",
     "validate_limits",
     "load_toml",
+    "resolve_data_paths",
     "parse_override",
     "apply_overrides",
     "pulse_period_s",
@@ -76,10 +77,32 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError("", f"{path}: not valid UTF-8 (byte 0x{data[exc.start]:02x} on line "
                               f"{line}); save the file as UTF-8") from None
     try:
-        return tomllib.loads(text)
+        config = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         # tomllib's message already carries "(at line L, column C)".
         raise ConfigError("", f"{path}: TOML syntax error: {exc}") from None
+    return resolve_data_paths(config, path.resolve().parent)
+
+
+def resolve_data_paths(config: dict, base_dir: str | Path) -> dict:
+    """Make the data-file paths of a config absolute, relative to ``base_dir`` (the config
+    file's folder), in place: ``disturbance.measured_csv`` and the ``csv`` of
+    ``montecarlo.spectrum.component`` entries (:mod:`edcjax.measured`). A config then runs
+    from any working directory; ``--set`` values, applied later, stay relative to it.
+    Values of the wrong type are left for validation to report."""
+    base = Path(base_dir)
+
+    def fix(table, key):
+        if isinstance(table, dict) and isinstance(table.get(key), str) and table[key]:
+            table[key] = str(base / Path(table[key]).expanduser())
+
+    fix(config.get("disturbance"), "measured_csv")
+    mc = config.get("montecarlo")
+    spectrum = mc.get("spectrum") if isinstance(mc, dict) else None
+    comps = spectrum.get("component") if isinstance(spectrum, dict) else None
+    for comp in [comps] if isinstance(comps, dict) else comps if isinstance(comps, list) else []:
+        fix(comp, "csv")
+    return config
 
 
 def check_encodable(config: Any, prefix: str = "") -> None:
@@ -466,6 +489,12 @@ def validate_scenario_spec(config: dict) -> dict:
             )
         sc.reject_unknown()
         dist["sheets"].append(entry)
+    if d.has("measured_csv"):  # a logged torque: fitted load + sinusoids (edcjax.measured)
+        from .measured import disturbance_entries_from_config
+
+        disturbance_entries_from_config(d, dist)
+    elif stray := sorted(k for k in d.table if str(k).startswith("measured_")):
+        raise ConfigError(d.key(stray[0]), "needs disturbance.measured_csv (the CSV it describes)")
     d.reject_unknown()
     spec["disturbance"] = dist
     return spec

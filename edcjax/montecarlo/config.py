@@ -57,7 +57,10 @@ DISTRIBUTIONS = ("fixed", "uniform", "loguniform", "normal", "grid", "choice")
 MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
 NOMINAL_MOTOR = {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028,
                  "resistance_ohm": 1.0, "damping_Nms_per_rad": 3.0e-5}
-SPECTRUM_SHAPES = ("band", "peak", "power_law")
+SPECTRUM_SHAPES = ("band", "peak", "power_law", "table", "measured")
+TABLE_SHAPES = ("table", "measured")
+"""Spectrum components given as a PSD table (ν_k, S_k), linearly interpolated and 0 outside:
+inline (``table``) or the Welch estimate of a measured CSV (``measured``, :mod:`edcjax.measured`)."""
 
 # Keys that do not change a single per-scenario row: excluded from the sweep hash, so a
 # sweep can be resumed with another progress setting or re-aggregated with another spec.
@@ -157,6 +160,13 @@ def _tolerance(c: Checker, name: str, nominal: float, positive: bool) -> dict:
 def _psd_integral(comp: dict, lo: float, hi: float) -> float:
     """∫_lo^hi s(ν) dν of a component's unnormalised shape s (lo ≥ 0; may be inf)."""
     shape = comp["shape"]
+    if shape in TABLE_SHAPES:  # the piecewise-linear table, exactly (trapezoids)
+        f, p = np.asarray(comp["freq_rad_per_rad"]), np.asarray(comp["psd_Nm2_per_rad_per_rad"])
+        a, b = max(lo, float(f[0])), min(hi, float(f[-1]))
+        if not b > a:
+            return 0.0
+        x = np.concatenate([[a], f[(f > a) & (f < b)], [b]])
+        return float(np.trapezoid(np.interp(x, f, p), x))
     if shape == "band":
         a, b = comp["center_rad_per_rad"] - comp["half_width_rad_per_rad"], (
             comp["center_rad_per_rad"] + comp["half_width_rad_per_rad"])
@@ -179,6 +189,8 @@ def _psd_integral(comp: dict, lo: float, hi: float) -> float:
 
 def _psd_shape(comp: dict, nu: np.ndarray) -> np.ndarray:
     shape = comp["shape"]
+    if shape in TABLE_SHAPES:
+        return np.interp(nu, comp["freq_rad_per_rad"], comp["psd_Nm2_per_rad_per_rad"], left=0.0, right=0.0)
     if shape == "band":
         c, w = comp["center_rad_per_rad"], comp["half_width_rad_per_rad"]
         return ((nu >= c - w) & (nu <= c + w)).astype(float)
@@ -241,7 +253,10 @@ def _validate_spectrum(c: Checker, name: str) -> dict | None:
     for j, raw_c in enumerate(t.tables("component")):
         k = Checker(raw_c, f"{t.key('component')}[{j}]")
         shape = k.str("shape", required=True, choices=SPECTRUM_SHAPES)
-        comp: dict[str, Any] = {"shape": shape, "rms_Nm": k.float("rms_Nm", required=True, ge=0)}
+        if shape in TABLE_SHAPES:
+            comp = _table_component(k, shape)
+        else:
+            comp = {"shape": shape, "rms_Nm": k.float("rms_Nm", required=True, ge=0)}
         if shape == "band":
             comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
             comp["half_width_rad_per_rad"] = k.float("half_width_rad_per_rad", required=True, gt=0)
@@ -251,7 +266,7 @@ def _validate_spectrum(c: Checker, name: str) -> dict | None:
         elif shape == "peak":
             comp["center_rad_per_rad"] = k.float("center_rad_per_rad", required=True, gt=0)
             comp["width_rad_per_rad"] = k.float("width_rad_per_rad", required=True, gt=0)
-        else:
+        elif shape == "power_law":
             comp["exponent"] = k.float("exponent", 1.0, ge=0)
             comp["freq_lo_rad_per_rad"] = k.float("freq_lo_rad_per_rad", required=True, ge=0)
             comp["freq_hi_rad_per_rad"] = k.float("freq_hi_rad_per_rad", required=True, gt=0)
@@ -269,6 +284,8 @@ def _validate_spectrum(c: Checker, name: str) -> dict | None:
                 "can define it); give freq_lo_rad_per_rad > 0 or an exponent < 1",
             )
         comp["shape_integral"] = total
+        if shape in TABLE_SHAPES:
+            _finish_table(k, comp, out)
         comps.append((k, comp))
     out["components"] = [comp for _, comp in comps]
     # The grid must resolve each component: the discrete power Σ S(ν_i) Δν_i against the
@@ -292,6 +309,47 @@ def _validate_spectrum(c: Checker, name: str) -> dict | None:
         comp["power_fraction_realised"] = discrete
     t.reject_unknown()
     return out
+
+
+def _table_component(k: Checker, shape: str) -> dict:
+    """A PSD table component: inline ``freq_rad_per_rad``/``psd_Nm2_per_rad_per_rad`` lists
+    (``table``), or the Welch PSD of a CSV (``measured``: keys of
+    :func:`edcjax.measured.spectrum_component_from_config`); ``rms_Nm`` optional."""
+    if shape == "measured":
+        from ..measured import spectrum_component_from_config
+
+        comp = spectrum_component_from_config(k)
+    else:
+        comp = {"shape": shape, "freq_rad_per_rad": k.floats("freq_rad_per_rad", required=True),
+                "psd_Nm2_per_rad_per_rad": k.floats("psd_Nm2_per_rad_per_rad", required=True)}
+        f, p = comp["freq_rad_per_rad"], comp["psd_Nm2_per_rad_per_rad"]
+        if len(f) != len(p) or len(f) < 2:
+            raise ConfigError(k.key("psd_Nm2_per_rad_per_rad"),
+                              f"needs one value per frequency and at least 2 ({len(p)} for {len(f)})")
+        if f[0] < 0 or any(b <= a for a, b in itertools.pairwise(f)):
+            raise ConfigError(k.key("freq_rad_per_rad"), "must be >= 0 and strictly increasing")
+        if any(v < 0 for v in p):
+            raise ConfigError(k.key("psd_Nm2_per_rad_per_rad"), "a PSD must be >= 0")
+    comp["rms_Nm"] = k.float("rms_Nm", None, ge=0)
+    return comp
+
+
+def _finish_table(k: Checker, comp: dict, grid: dict) -> None:
+    """A table's RMS (given, or the table's own sqrt(∫ S dν)); a measured table is cut to
+    the grid's range (one bin beyond each end, for the interpolation): the rest is never
+    evaluated and would only bloat the normalised config."""
+    total = comp["shape_integral"]
+    if not total > 0:
+        raise ConfigError(k.key("psd_Nm2_per_rad_per_rad" if comp["shape"] == "table" else "csv"),
+                          "the PSD is zero everywhere")
+    if comp["rms_Nm"] is None:
+        comp["rms_Nm"] = math.sqrt(total)
+    if comp["shape"] == "measured":
+        f = np.asarray(comp["freq_rad_per_rad"])
+        i0 = max(int(np.searchsorted(f, grid["freq_min_rad_per_rad"], side="right")) - 1, 0)
+        i1 = min(int(np.searchsorted(f, grid["freq_max_rad_per_rad"], side="left")) + 1, f.size)
+        comp["freq_rad_per_rad"] = comp["freq_rad_per_rad"][i0:i1]
+        comp["psd_Nm2_per_rad_per_rad"] = comp["psd_Nm2_per_rad_per_rad"][i0:i1]
 
 
 def _validate_sheets(c: Checker, name: str, speed_support: list[float]) -> dict | None:
@@ -497,6 +555,12 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         width_rad_per_rad = 1.0e-3   # "power_law": exponent (1 = 1/f), freq_lo/hi_rad_per_rad
         rms_Nm = 3.0e-4              # RMS torque of the component, sqrt(∫ S dν)
                                      # (phases: uniform in [0, 2π) per scenario and sinusoid)
+        # "table": freq_rad_per_rad = [...], psd_Nm2_per_rad_per_rad = [...] (S_k [N²m² per
+        #   rad/rad], interpolated linearly, 0 outside); "measured": the Welch PSD of a CSV log,
+        #   csv = "data/x.csv" (relative to the config), angle_column = "theta_rad" or
+        #   time_column + speed_rad_s, torque_column = "torque_Nm", segment_rad (Welch
+        #   segment; default 8 half-overlapping). For both rms_Nm is optional (default: the
+        #   table's own level). See docs/measured_disturbance.md and edcjax.measured.
 
         [montecarlo.sheets]          # one random sheet train
         pages_per_min = 80.0         # pitch = ω_r · 60 / ppm (or pitch_rad = 291.0)
