@@ -1,5 +1,6 @@
-"""Encoder imperfections in the time-driven baseline: slot errors (1 PPR: a constant offset,
-invisible; 12 PPR: visible), missed pulses, the encoder-errors job and its config errors."""
+"""Encoder imperfections: slot errors in the time-driven baseline (1 PPR: a constant offset,
+invisible; 12 PPR: visible), missed pulses; the encoder-errors job's 1 PPR / 12 PPR contrast
+for the event-driven H_c2 (paper §3.2), its analytic check, the claim's grade and config errors."""
 
 import copy
 import tomllib
@@ -66,19 +67,92 @@ def test_missed_pulses_counted_and_seeded():
         _dev(12, np.zeros(3))
 
 
-def test_job_end_to_end(tmp_path):
-    cfg = copy.deepcopy(CONFIG)
-    cfg["disturbance"] = {"load_Nm": 1e-3}
-    cfg["simulation"] = {"settle_s": 1.6, "print_s": 0.8}  # the 1 PPR offset step settles
-    out = Output(tmp_path, kind="encoder-errors", config=cfg)
-    job.run(job.validate(cfg), out, fast=False)
+@pytest.fixture(scope="module")
+def fast_job(tmp_path_factory):
+    """The job as configured, in --fast form (settle 0.5 s, print 0.5 s), run once."""
+    out_dir = tmp_path_factory.mktemp("encoder-errors")
+    out = Output(out_dir, kind="encoder-errors", config=CONFIG)
+    cfg = job.validate(copy.deepcopy(CONFIG))
+    job.run(cfg, out, fast=True)
     out.finish()
-    t = pd.read_csv(tmp_path / "tables" / "encoder_errors.csv")
-    b = t[t["controller"] == "baseline"].set_index(["ppr", "case"])
-    d1 = abs(b.loc[(1, "slot errors"), "deviation_rad"] - b.loc[(1, "clean"), "deviation_rad"])
-    d12 = b.loc[(12, "slot errors"), "deviation_rad"] - b.loc[(12, "clean"), "deviation_rad"]
-    assert d12 > 1e-4 and d1 < 0.05 * d12
-    assert (tmp_path / "figures" / "encoder_errors_traces.png").is_file()
+    table = pd.read_csv(out_dir / "tables" / "encoder_errors.csv").set_index(["ppr", "case"])
+    return cfg, out_dir, table, out.summary
+
+
+def test_one_ppr_slot_errors_change_nothing_the_controller_sees(fast_job):
+    """Paper §3.2: at 1 PPR the same slot every revolution, ε_k − ε_k−1 = 0. The slot path
+    integrates on its own θ grid, so equality is to rounding only: 1e-9 relative is six orders
+    below the 12 PPR effect (tens of per cent) and ~1000× the measured ≤ 1.1e-12."""
+    _, _, t, _ = fast_job
+    slot = t.loc[(1, "slot errors")]
+    assert slot["max_abs_slot_error_rad"] > 1e-3  # the errors are there
+    for key in ("deviation_vs_clean", "interval_error_rms_vs_clean", "u_step_rms_vs_clean"):
+        assert abs(slot[key] - 1.0) < 1e-9, key
+    # e_t and the interval: 1e-12 s is 1e-6 of the 12 PPR change (µs)
+    assert slot["time_error_change_rms_s"] < 1e-12
+    assert slot["slot_interval_error_rms_s"] < 1e-12
+
+
+def test_twelve_ppr_slot_errors_show_in_the_measured_interval_and_the_voltage(fast_job):
+    _, _, t, s = fast_job
+    slot = t.loc[(12, "slot errors")]
+    # the criterion of the claim (job.INTERVAL_RATIO_CRITERION = √2: slot power above disturbance
+    # power in the D term's input); measured 1.79 (fast) and 1.87 (full window)
+    assert slot["interval_error_rms_vs_clean"] > job.INTERVAL_RATIO_CRITERION
+    # control-effort ripple: the D gain K_d·PPR turns a µs interval error into tens of mV a
+    # pulse, against the clean 0.4 mV; measured ×97 (fast), ×103 (full); 10 is a wide floor
+    assert slot["u_step_rms_vs_clean"] > 10.0
+    # at this bandwidth the print does not see the 741 Hz pattern: deviation within 1 %
+    assert abs(slot["deviation_vs_clean"] - 1.0) < 0.01
+    assert s["edc_12ppr_interval_error_rms_vs_clean"] == pytest.approx(slot["interval_error_rms_vs_clean"])
+
+
+def test_slot_induced_signals_match_the_analytic_estimate(fast_job):
+    """Independent of the simulator: a slot error ε_k makes the pulse measured ε_k/ω_r late, so
+    the interval changes by (ε_k − ε_k−1)/ω_r and, through eq. (9) coded here with numpy, the
+    voltage step by −(v_k − v_k−1), v = ω²[(Kp + Kd ω) e_k − Kd ω e_k−1] (ω in rad/ms, e in
+    ms, e_slot = −(ε_k − mean ε)/ω_r: the PD keeps the mean of the measured error, which the
+    load sets). 2 %: the loop's own reaction to the ripple, measured 0.3 % on the interval and
+    0.2 % on the voltage."""
+    cfg, _, t, _ = fast_job
+    ee = cfg["encoder_errors"]
+    eps = job.slot_errors(12, rms_rad=ee["slot_error_rms_rad"], eccentricity_rad=ee["eccentricity_rad"],
+                          phase_rad=ee["eccentricity_phase_rad"], seed=ee["seed"])
+    wr = 388.0
+    slot = t.loc[(12, "slot errors")]
+    d_eps = eps - np.concatenate([eps[-1:], eps[:-1]])
+    assert slot["slot_interval_error_rms_s"] == pytest.approx(np.sqrt(np.mean(d_eps ** 2)) / wr, rel=0.02)
+    assert slot["time_error_change_rms_s"] == pytest.approx(np.std(eps) / wr, rel=0.02)
+    w, kp, kd = wr / 1000.0, CONFIG["controller"]["kp"], CONFIG["controller"]["kd"] * 12
+    assert slot["kd"] == kd
+    e_ms = -(eps - eps.mean()) / wr * 1e3
+    v = w ** 2 * ((kp + kd * w) * e_ms - kd * w * np.concatenate([e_ms[-1:], e_ms[:-1]]))
+    du = v - np.concatenate([v[-1:], v[:-1]])
+    assert slot["slot_u_step_rms_V"] == pytest.approx(np.sqrt(np.mean(du ** 2)), rel=0.02)
+
+
+def test_job_writes_the_contrast_figure_and_the_baseline_table(fast_job):
+    _, out_dir, _, s = fast_job
+    assert (out_dir / "figures" / "encoder_errors_contrast.png").is_file()
+    b = pd.read_csv(out_dir / "tables" / "encoder_errors_baseline.csv").set_index(["ppr", "case"])
+    assert set(b.index) == {(1, "clean"), (1, "slot errors"), (12, "clean"), (12, "slot errors")}
+    assert (b["status"] == "ok").all()
+    # 1 PPR baseline: the constant slot error moves the mean position error by about ε_0
+    assert abs(s["baseline_1ppr_mean_error_shift_rad"]) > 0.5 * abs(b.loc[(1, "slot errors"),
+                                                                        "max_abs_slot_error_rad"])
+
+
+def test_claim_row_is_graded_from_the_computed_contrast(fast_job):
+    from edcjax.jobs.paper import _slot_errors_row
+
+    _, _, _, s = fast_job
+    assert _slot_errors_row(s.get)["agrees"] == "yes"
+    # the grade follows the numbers: no 12 PPR contrast -> partly; 1 PPR changed -> no
+    weak = {**s, "edc_12ppr_interval_error_rms_vs_clean": 1.2}
+    assert _slot_errors_row(weak.get)["agrees"] == "partly"
+    broken = {**s, "edc_1ppr_interval_error_rms_vs_clean": 1.0 + 1e-6}
+    assert _slot_errors_row(broken.get)["agrees"] == "no"
+    assert _slot_errors_row({}.get)["agrees"] == "not computed"
 
 
 @pytest.mark.parametrize("key, value, match", [
@@ -87,6 +161,9 @@ def test_job_end_to_end(tmp_path):
     ("slot_error_rms_rad", 0.05, r"^encoder_errors.slot_error_rms_rad: errors up to"),
     ("missed_pulse_probability", 1.0, r"^encoder_errors.missed_pulse_probability: must be < 1"),
     ("bogus", 1, r"^encoder_errors.bogus: unknown key"),
+    ("pprs", [12, 12], r"^encoder_errors.pprs: must not repeat a PPR"),
+    ("zoom_s", 0.0, r"^encoder_errors.zoom_s: must be > 0"),
+    ("scale_kd_with_ppr", "yes", r"^encoder_errors.scale_kd_with_ppr: must be"),
 ])
 def test_bad_config_is_one_line_error(key, value, match):
     cfg = copy.deepcopy(CONFIG)

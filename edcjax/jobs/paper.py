@@ -145,6 +145,40 @@ def _fmt(x, nd=4):
     return None if x is None else (f"{x:.{nd}g}" if isinstance(x, float) else str(x))
 
 
+def _slot_errors_row(enc) -> dict:
+    """The ``slot_errors_1ppr`` claim (paper §3.2) from the encoder-errors section's values.
+
+    "yes" needs both halves of the contrast: at 1 PPR the slot errors change neither the
+    deviation nor the measured pulse interval nor the voltage ripple (ratios within 1e-9 of 1:
+    numerical precision; the slot path integrates on its own θ grid, measured differences
+    ≤ 1.1e-12 relative), and at 12 PPR they raise the RMS of the measured pulse-interval
+    error (the D term's input) by more than the section's criterion (√2: more slot power
+    than disturbance power in it). 1 PPR changed: "no"; 1 PPR unchanged but no 12 PPR contrast: "partly".
+    """
+    r1, i1, u1 = (enc(f"edc_1ppr_{k}_vs_clean") for k in ("deviation", "interval_error_rms", "u_step_rms"))
+    d12, i12, u12 = (enc(f"edc_12ppr_{k}_vs_clean") for k in ("deviation", "interval_error_rms", "u_step_rms"))
+    crit = enc("interval_ratio_criterion")
+    vals = (r1, i1, u1, d12, i12, u12, crit)
+    value = verdict = None
+    note = ""
+    if all(v is not None for v in vals):
+        value = f"1 PPR: deviation ×{r1:.12g}; 12 PPR: interval-error RMS ×{i12:.4g}"
+        one_unchanged = all(abs(v - 1) < 1e-9 for v in (r1, i1, u1))
+        twelve_worse = i12 > crit
+        verdict = "yes" if one_unchanged and twelve_worse else ("partly" if one_unchanged else "no")
+        note = (f"1 PPR: deviation, measured-interval RMS and voltage-step RMS ratios "
+                f"{r1:.12g}, {i1:.12g}, {u1:.12g} (unchanged: within 1e-9 of 1"
+                f"{'' if one_unchanged else ', NOT met'}); 12 PPR (K_d·PPR): measured pulse-interval "
+                f"error RMS ×{i12:.4g} (criterion > {crit:.4g}{'' if twelve_worse else ', NOT met'}), "
+                f"voltage pulse-to-pulse step RMS ×{u12:.4g}, but the true deviation ×{d12:.6g}: at this "
+                "loop bandwidth the slot pattern (12 × the rotation frequency) reaches the measurement and the "
+                "voltage, not the print")
+    return _row("slot_errors_1ppr", "paper §3.2",
+                "with 1 PPR, inaccurate slot positions no longer matter (same slot every revolution)",
+                "unchanged at 1 PPR (worse at 12 PPR)", value,
+                "with slot errors / without (event-driven H_c2)", verdict, note)
+
+
 def _tuning_parameter_counts(tables) -> tuple[int | None, int | None]:
     """(event-driven, baseline) tuning-parameter counts from the comparison table."""
     for frame in tables.values():
@@ -236,14 +270,7 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                          None if m is None or a is None else f"{m} / {a}", "mul / add",
                          None if m is None or a is None else ("yes" if f"{m} / {a}" == paper else "no")))
     enc = lambda k: _get(values, "encoder-errors", k)  # noqa: E731
-    r1, r12 = enc("edc_1ppr_deviation_vs_clean"), enc("edc_12ppr_deviation_vs_clean")
-    rows.append(_row("slot_errors_1ppr", "paper §3.2",
-                     "with 1 PPR, inaccurate slot positions no longer matter (same slot every revolution)",
-                     "deviation unchanged", _fmt(r1, 12), "deviation with slot errors / without (1 PPR)",
-                     None if r1 is None else ("yes" if abs(r1 - 1) < 1e-9 else "no"),
-                     "" if r12 is None else
-                     f"at 12 PPR the ratio is {r12:.6g}: the error shows in the measured position (a ±ε "
-                     "ripple) but the loop barely passes it to the true position on this scenario"))
+    rows.append(_slot_errors_row(enc))
     pwm = lambda k: _get(values, "pwm", k)  # noqa: E731
     rule, knee = pwm("rule_f_pwm_Hz"), pwm("knee_deviation_f_pwm_Hz_unipolar")
     rows.append(_row("pwm_rule_10T", "lecture §6.4.4", "PWM period rule of thumb 10T < τ_e = L/R",
