@@ -130,9 +130,22 @@ fig.suptitle("H_c2 at 388 rad/s with a sheet train (one point per encoder pulse)
 fig.tight_layout()
 
 # %% [markdown]
-# The controller only acts at the pulses; the position error jumps when a sheet enters
-# or leaves the nip, and the printing metric is the **deviation**
+# The controller only acts at the pulses, and the sheet's torque switches on and off
+# within one pulse distance, yet the position error does not jump: the torque acts
+# through the inertia (torque → speed → angle), so $e_\theta$ rises smoothly while a
+# sheet is in the nip and falls after it leaves. At each sheet edge it is the *slope* of
+# the error that turns, over a few pulses. The largest change from one pulse to the next
+# (below) is a small fraction of the printing metric, the **deviation**
 # $\max |e_\theta - \overline{e_\theta}|$ after settling.
+
+# %%
+e_print = tr["position_error_rad"].to_numpy()[SETTLE:]
+step_max = np.abs(np.diff(e_print)).max()
+deviation = float(res.summary.deviation_rad)
+print(f"deviation {deviation:.4f} rad; largest change of e_θ between two pulses "
+      f"{step_max:.4f} rad ({step_max / deviation:.0%} of the deviation)")
+# A jump at a sheet edge would move e_θ by a good part of the deviation in one pulse.
+assert step_max < 0.2 * deviation
 
 # %% [markdown]
 # ## Agreement with the scipy time-domain reference
