@@ -115,7 +115,6 @@ __all__ = [
 ]
 
 from .config import FREQ_UNITS, pulse_period_s  # noqa: E402  (shared with validation)
-_UNIT_TEXT = {"rad_per_rad": "rad/rad", "cycles_per_rad": "cycles/rad"}
 
 
 # --------------------------------------------------------------------------------------
@@ -1163,169 +1162,36 @@ def spectral_radius_jax(motor: MotorParams, controller, speed_rad_s, *, ppr: int
 
 
 # --------------------------------------------------------------------------------------
-# 9. plots (figs 2, 3, 5 and stability heat maps)
+# 9. plots (figs 2, 3, 5 and stability heat maps): drawn by edcjax.plots
 # --------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
+def plot_root_locus(locus: RootLocus, *, ax=None, title: str | None = None, window=None,
+                    inset="auto"):
+    """Root locus in the style of figs 2 and 3 (:func:`edcjax.plots.root_locus_plot`)."""
+    from .plots import root_locus_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_root_locus(locus: RootLocus, *, ax=None, title: str | None = None,
-                    lim: float | None = None):
-    """Root locus in the style of figs 2 and 3: unit circle, one locus per speed, '+' at K = 1.
-
-    Returns (fig, ax). The axes are limited to ±``lim`` (default: 1.5, widened to show
-    every '+' marker) so the unit circle stays legible; branches that leave the window
-    are clipped.
-    """
-    plt = _pyplot()
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(5.6, 5.2))
-    else:
-        fig = ax.figure
-    th = np.linspace(0, 2 * np.pi, 400)
-    ax.plot(np.cos(th), np.sin(th), color="0.4", lw=0.8, ls="--", label="unit circle")
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    i1 = int(np.argmin(np.abs(locus.gains - 1.0)))
-    if lim is None:
-        lim = max(1.5, 1.1 * float(np.max(np.abs(locus.poles[:, i1, :]))))
-    for s, w in enumerate(locus.speeds_rad_s):
-        c = colors[s % len(colors)]
-        p = locus.poles[s]
-        for j in range(p.shape[1]):
-            ax.plot(p[:, j].real, p[:, j].imag, color=c, lw=1.2,
-                    label=f"ω_e = {w:g} rad/s (ρ = {locus.spectral_radius[s, i1]:.3f} at K=1)"
-                    if j == 0 else None)
-        ax.plot(p[0].real, p[0].imag, "x", color=c, ms=5)
-        ax.plot(p[i1].real, p[i1].imag, "+", color=c, ms=12, mew=2)
-    ax.axhline(0, color="0.8", lw=0.5)
-    ax.axvline(0, color="0.8", lw=0.5)
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.set_xlabel("Re ẑ")
-    ax.set_ylabel("Im ẑ")
-    g = locus.gains
-    ax.set_title(title or f"Root locus, {locus.label}, K ∈ [{g[0]:g}, {g[-1]:g}] "
-                 f"('x' K={g[0]:g}, '+' K={locus.gains[i1]:g})", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
-    return fig, ax
+    return root_locus_plot(locus, ax=ax, title=title, window=window, inset=inset)
 
 
 def plot_sensitivity(responses, *, ax=None, db: bool = True, title: str | None = None,
-                     marks: Sequence[float] = (8.0e-3,)):
-    """Bode magnitude of S = Δu_d/Δd against spatial frequency (fig. 5), log frequency axis.
+                     marks: Sequence[float] = (8.0e-3,), **markers):
+    """Bode magnitude of S = Δu_d/Δd (fig. 5; :func:`edcjax.plots.sensitivity_plot`,
+    which also takes ``crossover``, ``probe`` and ``paper_bandwidth``)."""
+    from .plots import sensitivity_plot
 
-    ``responses``: one :class:`SensitivityResponse` or a list (same ``freq_unit``).
-    ``db``: magnitude in dB (else linear). ``marks``: vertical lines, in the responses'
-    unit (default the paper's 8.0e-3). Returns (fig, ax).
-    """
-    plt = _pyplot()
-    if isinstance(responses, SensitivityResponse):
-        responses = [responses]
-    units = {r.freq_unit for r in responses}
-    if len(units) != 1:
-        raise ValueError(f"responses have mixed frequency units {sorted(units)}")
-    unit = units.pop()
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    else:
-        fig = ax.figure
-    for r in responses:
-        y = r.magnitude_dB if db else r.magnitude
-        ax.semilogx(r.freq, y, label=r.label or f"ω_e = {r.speed_rad_s:g} rad/s")
-    ax.axhline(0.0 if db else 1.0, color="0.4", lw=0.8, ls="--", label="|S| = 1")
-    for f in marks:
-        ax.axvline(f, color="C3", lw=0.8, ls=":", label=f"{f:g} {_UNIT_TEXT[unit]}")
-    ax.set_xlabel(freq_axis_label(unit))
-    ax.set_ylabel("|S| = |Δu_d/Δd| [dB]" if db else "|S| = |Δu_d/Δd|")
-    ax.set_title(title or "Sensitivity from Δd to Δu_d (discretised, spatial domain)", fontsize=9)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    return fig, ax
+    first = responses if isinstance(responses, SensitivityResponse) else responses[0]
+    markers.setdefault("freq_axis_label", freq_axis_label(first.freq_unit))
+    return sensitivity_plot(responses, ax=ax, db=db, title=title, marks=marks, **markers)
 
 
 def plot_stability_map(frame, *, value: str = "spectral_radius", title: str | None = None):
-    """Heat maps over (Kp, Kd): one panel per (PPR row, ω_e column); '×' marks ρ ≥ 1.
+    """Heat maps over (Kp, Kd) (:func:`edcjax.plots.stability_map_plot`)."""
+    from .plots import stability_map_plot
 
-    ``frame`` is one controller's :func:`stability_map` table. ``value`` is the column
-    shown: ``'spectral_radius'`` (per pulse) or ``'spectral_radius_per_rev'`` (ρ^PPR,
-    the decay per revolution, comparable across encoder resolutions; same stability
-    verdict). Returns (fig, axes).
-    """
-    plt = _pyplot()
-    from matplotlib.colors import TwoSlopeNorm
-
-    pprs = sorted(frame["ppr"].unique())
-    speeds = sorted(frame["speed_rad_s"].unique())
-    kps = np.sort(frame["kp"].unique())
-    kds = np.sort(frame["kd"].unique())
-    vals = frame[value].to_numpy(dtype=float)
-    norm = TwoSlopeNorm(vmin=min(float(np.nanmin(vals)), 0.999), vcenter=1.0,
-                        vmax=max(min(float(np.nanmax(vals)), 2.0), 1.001))
-    fig, axes = plt.subplots(len(pprs), len(speeds), squeeze=False,
-                             figsize=(2.6 * len(speeds) + 1.0, 2.3 * len(pprs) + 0.6),
-                             sharex=True, sharey=True)
-    im = None
-    for i, ppr in enumerate(pprs):
-        for j, w in enumerate(speeds):
-            ax = axes[i, j]
-            sub = frame[(frame["ppr"] == ppr) & (frame["speed_rad_s"] == w)]
-            grid = sub.pivot(index="kd", columns="kp", values=value).reindex(
-                index=kds, columns=kps).to_numpy()
-            rho = sub.pivot(index="kd", columns="kp", values="spectral_radius").reindex(
-                index=kds, columns=kps).to_numpy()
-            im = ax.imshow(np.clip(grid, None, 2.0), origin="lower", aspect="auto", cmap="RdBu_r",
-                           norm=norm)
-            # A contour of ρ = 1 is noisy on a coarse grid with marginal points (Kp = 0
-            # keeps the pole at ẑ = 1), so unstable or marginal cells are marked instead.
-            for (ii, jj), r in np.ndenumerate(rho):
-                if not r < 1.0 - 1e-12:
-                    ax.text(jj, ii, "×", ha="center", va="center", fontsize=7, color="k")
-            ax.set_xticks(range(len(kps)), [f"{v:g}" for v in kps], fontsize=6, rotation=90)
-            ax.set_yticks(range(len(kds)), [f"{v:g}" for v in kds], fontsize=6)
-            if i == 0:
-                ax.set_title(f"ω_e = {w:g} rad/s", fontsize=8)
-            if j == 0:
-                ax.set_ylabel(f"PPR {ppr}\nKd", fontsize=8)
-            if i == len(pprs) - 1:
-                ax.set_xlabel("Kp", fontsize=8)
-    what = "ρ^PPR (per revolution)" if value == "spectral_radius_per_rev" else "spectral radius ρ"
-    fig.colorbar(im, ax=axes, shrink=0.8, label=f"{what}, clipped at 2; ×: ρ ≥ 1")
-    label = frame["controller"].iloc[0] if len(frame) else ""
-    fig.suptitle(title or f"Closed-loop {what}, {label}", fontsize=10)
-    return fig, axes
+    return stability_map_plot(frame, value=value, title=title)
 
 
 def plot_stability_ppr(frame, *, title: str | None = None):
-    """Heat map of ρ over (ω_e, PPR), one panel per controller. ``frame`` columns:
-    controller, ppr, speed_rad_s, spectral_radius. Returns (fig, axes)."""
-    plt = _pyplot()
-    from matplotlib.colors import TwoSlopeNorm
+    """Heat map of ρ over (ω_e, PPR) (:func:`edcjax.plots.stability_ppr_plot`)."""
+    from .plots import stability_ppr_plot
 
-    ctrls = list(dict.fromkeys(frame["controller"]))
-    rmax = float(np.nanmax(frame["spectral_radius"]))
-    rmin = float(np.nanmin(frame["spectral_radius"]))
-    norm = TwoSlopeNorm(vmin=min(rmin, 0.999), vcenter=1.0, vmax=max(min(rmax, 2.0), 1.001))
-    fig, axes = plt.subplots(1, len(ctrls), squeeze=False, figsize=(3.6 * len(ctrls) + 1, 3.2))
-    im = None
-    for j, c in enumerate(ctrls):
-        ax = axes[0, j]
-        sub = frame[frame["controller"] == c]
-        grid = sub.pivot(index="ppr", columns="speed_rad_s", values="spectral_radius")
-        im = ax.imshow(np.clip(grid.to_numpy(), None, 2.0), origin="lower", aspect="auto",
-                       cmap="RdBu_r", norm=norm)
-        for (ii, jj), v in np.ndenumerate(grid.to_numpy()):
-            ax.text(jj, ii, f"{v:.3f}", ha="center", va="center", fontsize=6)
-        ax.set_xticks(range(grid.shape[1]), [f"{v:g}" for v in grid.columns], fontsize=7)
-        ax.set_yticks(range(grid.shape[0]), [f"{v:g}" for v in grid.index], fontsize=7)
-        ax.set_xlabel("ω_e [rad/s]", fontsize=8)
-        ax.set_ylabel("PPR", fontsize=8)
-        ax.set_title(str(c), fontsize=8)
-    fig.colorbar(im, ax=axes, shrink=0.8, label="spectral radius ρ (clipped at 2)")
-    fig.suptitle(title or "Spectral radius at gain 1 against encoder resolution", fontsize=10)
-    return fig, axes
+    return stability_ppr_plot(frame, title=title)

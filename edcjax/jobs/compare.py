@@ -132,6 +132,39 @@ def _spec(cfg: dict, ppr: int) -> dict:
     return spec
 
 
+# --------------------------------------------------------------------------- figures
+def sheet_passages_s(sheets, t_s, position_error_rad, speed_rad_s: float):
+    """Times at which each sheet's leading and trailing edges pass the nip, for figs 6–7.
+
+    ``sheets`` is the :class:`edcjax.disturbances.SheetTrain` the run used: sheet j of a
+    train enters at θ_j = first_sheet_rad + j · pitch_rad and leaves at θ_j +
+    nip_length_rad (the centres of its entry and exit ramps). The motor angle at update k
+    is θ_k = ω_r t_k − e_θ,k (e_θ = θ_r − θ with θ_r = ω_r t, eq. 5), so an edge's time is
+    θ_k → t_k interpolated at the edge angle (θ_k increases: ω > 0 throughout a run).
+
+    Returns ``(entry_s, exit_s)``, paired, sorted by entry, for every sheet in the nip at
+    some time of the trace; an edge outside the trace's angle range is ∓inf.
+    """
+    t = np.asarray(t_s, dtype=float)
+    theta = speed_rad_s * t - np.asarray(position_error_rad, dtype=float)
+    lo, hi = float(theta[0]), float(theta[-1])
+    entries, exits = [], []
+    for first, pitch, length in zip(np.atleast_1d(np.asarray(sheets.first_sheet_rad, dtype=float)),
+                                    np.atleast_1d(np.asarray(sheets.pitch_rad, dtype=float)),
+                                    np.atleast_1d(np.asarray(sheets.nip_length_rad, dtype=float)),
+                                    strict=True):
+        j0 = max(0, math.floor((lo - first - length) / pitch))
+        j1 = math.ceil((hi - first) / pitch)
+        j = np.arange(j0, j1 + 1)
+        a, b = first + j * pitch, first + j * pitch + length
+        keep = (b >= lo) & (a <= hi)
+        entries.append(np.interp(a[keep], theta, t, left=-np.inf, right=np.inf))
+        exits.append(np.interp(b[keep], theta, t, left=-np.inf, right=np.inf))
+    entry, exit_ = np.concatenate(entries), np.concatenate(exits)
+    order = np.argsort(entry, kind="stable")
+    return entry[order], exit_[order]
+
+
 # --------------------------------------------------------------------------- the job
 def run(cfg: dict, out, *, fast: bool = False) -> None:
     """Run the comparison and write its tables, figures and verdict through ``out``."""
@@ -294,9 +327,14 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         f"4 vs 2 tuning parameters.",
     )
 
-    # figures: same axes for fig 6 and fig 7
+    # figures: same axes for fig 6 and fig 7, with the sheets' passages through the nip
     def window(r):  # rows after the settling updates, time measured from settle_s
         return r["t"][r["settle"]:] - settle_s, r["e"][r["settle"]:]
+
+    def passages(r):  # sheet entry/exit times of this run, from the start of printing
+        t, e = r["t"][r["settle"]:], r["e"][r["settle"]:]
+        entry, exit_ = sheet_passages_s(dist.sheets, t, e, speed)
+        return entry - settle_s, exit_ - settle_s
 
     main = [runs[1], runs[0]]  # fig 6 = baseline, fig 7 = event-driven (paper's order)
     wins = [window(r) for r in main]
@@ -308,32 +346,43 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     pad = 0.05 * (hi - lo)
     ylim, xlim = (lo - pad, hi + pad), (0.0, print_s)
     names = ("fig6_baseline", "fig7_event_driven")
+    sheet_text = (f" Shaded: a sheet in the nip ({d['sheets'][0]['pages_per_min']:g} pages/min; "
+                  "solid line: entry of its leading edge, dashed: exit of its trailing edge, "
+                  "from the disturbance's sheet schedule and the run's own angle)."
+                  if d["sheets"] else "")
     captions = (
-        (f"Fig. 6 analogue: observer-based baseline, {bl_ppr} PPR, {1 / T:g} Hz — position "
+        (f"Paper fig. 6 analogue: observer-based baseline, {bl_ppr} PPR, {1 / T:g} Hz — position "
          f"error e_θ = θ_r − θ at the sample instants during printing (deviation "
-         f"{base['deviation_rad']:.4f} rad)."),
-        (f"Fig. 7 analogue: event-driven {spec['controller']['type']}, {edc_ppr} PPR — position "
+         f"{base['deviation_rad']:.4f} rad).{sheet_text}"),
+        (f"Paper fig. 7 analogue: event-driven {spec['controller']['type']}, {edc_ppr} PPR — position "
          f"error e_θ = −ω_r e_t (eq. 5) at the pulses during printing (deviation "
-         f"{edc['deviation_rad']:.4f} rad). Same axes as fig. 6."),
+         f"{edc['deviation_rad']:.4f} rad). Same axes as fig. 6.{sheet_text}"),
     )
-    for r, (tw, ew), name, caption in zip(main, wins, names, captions, strict=True):
+    fig_refs = ("Paper fig. 6", "Paper fig. 7")
+    for r, (tw, ew), name, caption, ref in zip(main, wins, names, captions, fig_refs, strict=True):
         fig, ax = plots.position_error_plot(
             tw, ew, window_start_s=0.0, spec_rad=spec_rad,
-            title=f"{r['controller']}, {r['ppr']} PPR, {speed:g} rad/s",
+            title=f"{ref} analogue: {r['controller']}, {r['ppr']} PPR, {speed:g} rad/s",
         )
         ax.set_xlim(*xlim)
         ax.set_ylim(*ylim)
         ax.set_xlabel("time since the start of printing [s]")
+        if d["sheets"]:
+            plots.mark_sheet_passages(ax, *passages(r))
         out.figure(name, fig, caption)
     fig, ax = plots.position_error_plot(wins[0][0], wins[0][1], window_start_s=0.0, spec_rad=None,
                                         label=f"baseline, {bl_ppr} PPR, {1 / T:g} Hz", color="C0")
     plots.position_error_plot(wins[1][0], wins[1][1], window_start_s=0.0, spec_rad=None, ax=ax,
                               label=f"event-driven, {edc_ppr} PPR", color="C1",
-                              title=f"Figs 6–7 overlaid, {speed:g} rad/s")
+                              title=f"Paper figs 6–7 overlaid, {speed:g} rad/s")
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_xlabel("time since the start of printing [s]")
-    out.figure("fig6_7_overlay", fig, "Both position-error traces on one axis.")
+    if d["sheets"]:
+        plots.mark_sheet_passages(ax, *passages(runs[0]))
+    out.figure("fig6_7_overlay", fig, "Both position-error traces on one axis (dashed: each "
+               "trace's mean over the window; band: mean ± deviation)." + (
+                   sheet_text.replace("the run's own angle", "the event-driven run's angle")))
 
     # verdict
     both_ok = edc["spec_met"] and base["spec_met"]

@@ -345,10 +345,11 @@ def _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations):
 
 def _plot_loads(frame, target, rate_source):
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     from .. import plots  # noqa: F401  (selects the headless backend)
 
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10.0, 3.6))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10.5, 3.8))
     w = frame["speed_rad_s"]
     ax.plot(w, frame["baseline_load_pct"], "s-", color="C1",
             label="time-driven baseline (12 PPR, 250 Hz)")
@@ -356,22 +357,50 @@ def _plot_loads(frame, target, rate_source):
             label=f"event-driven (1 PPR), {rate_source} rate")
     ax.plot(w, frame["edc_load_nominal_rate_pct"], "x:", color="C0", alpha=0.7,
             label="event-driven, nominal rate PPR·ω/2π")
-    ax.set_xlabel("speed ω [rad/s]")
-    ax.set_ylabel("CPU load [%]")
+    ax.set_xlabel("motor speed ω [rad/s]")
+    ax.set_ylabel("CPU load [% of the processor]")
     ax.set_yscale("log")
+    ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(ticker.NullFormatter())
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    ax.set_title("CPU load against speed")
+    ax.set_title("CPU load against speed (log scale)", fontsize=9)
     ax2.plot(w, frame["ratio"], "o-", color="C2", label="load ratio baseline / event-driven")
     ax2.plot(w, frame["update_rate_ratio"], "^--", color="0.4", label="update-rate ratio 250 Hz / f_e")
     ax2.axhline(target, color="C3", ls="-.", lw=1.0, label=f"paper: factor {target:g}")
-    ax2.set_xlabel("speed ω [rad/s]")
+    ax2.set_xlabel("motor speed ω [rad/s]")
     ax2.set_ylabel("ratio [-]")
     ax2.grid(True, alpha=0.3)
     ax2.legend(fontsize=7)
-    ax2.set_title("Ratio")
+    ax2.set_title("Ratio of the two loads", fontsize=9)
+    fig.suptitle(f"Paper §5 (\"a factor {target:g} less CPU load\"): CPU load of both controllers, "
+                 "under the assumed processor model", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+# x-axis name and unit of each swept assumption (cpuload.DEFAULT_FACTORS), and a scale
+# for the tick values: the axis says what was varied and in what unit.
+_FACTOR_AXES = {
+    "Ts_s": ("baseline sample period T_s [ms]", 1e3),
+    "observer_cost_scale": ("observer cost scale [× the counted observer operations]", 1.0),
+    "preset": ("arithmetic preset [category]", 1.0),
+    "hardware_capture": ("pulses time-stamped by a capture unit [category]", 1.0),
+    "schedule_online": ("H_c2 coefficients computed at every pulse [category]", 1.0),
+}
+
+
+def _factor_axis(factor: str) -> tuple[str, float]:
+    """(label with unit, scale) for a factor 'where.field'. Fields named cycles_per_X are
+    counts of processor cycles per X; the others are listed in _FACTOR_AXES."""
+    field = factor.partition(".")[2]
+    if field in _FACTOR_AXES:
+        return _FACTOR_AXES[field]
+    if field.startswith("cycles_per_"):
+        what = field.removeprefix("cycles_per_").replace("_", " ")
+        return f"cost of one {what} [processor cycles]", 1.0
+    return f"{field} [as configured]", 1.0
 
 
 def _plot_sensitivity(sens, target, update_ratio):
@@ -382,32 +411,47 @@ def _plot_sensitivity(sens, target, update_ratio):
     factors = list(dict.fromkeys(sens["factor"]))
     ncol = 3
     nrow = math.ceil(len(factors) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(10.5, 2.7 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(11.0, 3.0 * nrow), squeeze=False)
     for ax, factor in zip(axes.ravel(), factors, strict=False):  # spare axes hidden below
         sub = sens[sens["factor"] == factor]
         vals = list(sub["value"])
-        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
-        x = np.asarray(vals, dtype=float) if numeric else np.arange(len(vals))
-        ax.plot(x, sub["ratio"], "o-", color="C2")
+        ratio = sub["ratio"].to_numpy(dtype=float)
         d = sub["is_default"].to_numpy()
-        ax.plot(x[d], sub["ratio"].to_numpy()[d], "o", mfc="none", ms=11, color="k",
-                label="current")
-        if not numeric:
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
+        label, scale = _factor_axis(factor)
+        if numeric:
+            # A numeric sweep: points joined in order of the value.
+            x = np.asarray(vals, dtype=float) * scale
+            ax.plot(x, ratio, "o-", color="C2", label="load ratio")
+            ax.plot(x[d], ratio[d], "o", mfc="none", ms=11, color="k", label="value in use")
+            if np.all(x > 0) and x.max() / x.min() > 50:
+                ax.set_xscale("log")
+            elif np.any(x > 0) and x.max() > 50 * max(np.min(x[x > 0]), 1e-300):
+                ax.set_xscale("symlog", linthresh=float(np.min(x[x > 0])))
+        else:
+            # Categories have no order: one bar each, nothing joined.
+            x = np.arange(len(vals))
+            bars = ax.bar(x, ratio, width=0.5, color=np.where(d, "C2", "0.75"), edgecolor="k",
+                          lw=0.6)
+            for bar, name in zip(bars, vals, strict=True):
+                bar.set_gid(f"category={name}")
+            for xi, r in zip(x, ratio, strict=True):
+                ax.text(xi, r, f"{r:.1f}", ha="center", va="bottom", fontsize=7)
             ax.set_xticks(x, [str(v) for v in vals])
-        elif np.all(x > 0) and x.max() / x.min() > 50:
-            ax.set_xscale("log")
-        elif np.any(x > 0) and x.max() > 50 * max(np.min(x[x > 0]), 1e-300):
-            ax.set_xscale("symlog", linthresh=float(np.min(x[x > 0])))
+            ax.set_xlim(-0.75, len(vals) - 0.25)
         ax.axhline(target, color="C3", ls="-.", lw=0.9)
         ax.axhline(update_ratio, color="0.4", ls="--", lw=0.9)
         ax.set_title(factor, fontsize=8)
-        ax.set_ylabel("load ratio", fontsize=8)
+        ax.set_xlabel(label, fontsize=7)
+        ax.set_ylabel("load ratio [-]", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
     for ax in axes.ravel()[len(factors):]:
         ax.set_visible(False)
-    fig.suptitle(f"Load ratio against each assumption (one at a time); dash-dot: factor "
-                 f"{target:g}, dashed: update-rate ratio {update_ratio:.2f}", fontsize=9)
+    fig.suptitle(f"Paper §5 (\"factor {target:g}\"): load ratio baseline / event-driven against each "
+                 f"assumption, one at a time\n(dash-dot: the paper's factor {target:g}; dashed: "
+                 f"update-rate ratio {update_ratio:.2f}; open circle / green bar: value in use)",
+                 fontsize=9)
     fig.tight_layout()
     return fig
 

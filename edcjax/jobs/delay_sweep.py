@@ -188,17 +188,30 @@ def _processor_delay_s() -> tuple[float, float]:
     return cycles, cycles / p.clock_Hz
 
 
+def _delay_ms_axis(ax, frame, column="pulse_period_s"):
+    """A top axis in milliseconds when every point shares one update period (one speed):
+    τ [ms] = (τ/T) · T."""
+    periods = np.unique(np.asarray(frame[column], dtype=float)) if column in frame else []
+    if len(periods) != 1 or not math.isfinite(periods[0]):
+        return None
+    T_ms = 1e3 * float(periods[0])
+    top = ax.secondary_xaxis("top", functions=(lambda f: f * T_ms, lambda ms: ms / T_ms))
+    top.set_xlabel(f"computational delay τ [ms]  (T = {T_ms:.3g} ms)", fontsize=8)
+    top.tick_params(labelsize=7)
+    return top
+
+
 def _plot_deviation(frame, limits, spec_rad):
     import matplotlib.pyplot as plt
 
     from .. import plots  # noqa: F401  (selects the headless backend)
 
-    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    fig, ax = plt.subplots(figsize=(7.0, 3.9))
     notes = []
     for i, (w, sub) in enumerate(frame.groupby("speed_rad_s")):
         ok = sub["status"] == 0
         ax.plot(sub["delay_fraction"][ok], sub["deviation_rad"][ok], "o-", color=f"C{i}",
-                label=f"{w:g} rad/s (nonlinear sim)")
+                label=f"{w:g} rad/s (nonlinear simulation)")
         bad = ~ok & np.isfinite(sub["deviation_rad"])
         if bad.any():
             ax.plot(sub["delay_fraction"][bad], sub["deviation_rad"][bad], "x", color=f"C{i}",
@@ -206,18 +219,21 @@ def _plot_deviation(frame, limits, spec_rad):
         lim = limits.loc[limits["speed_rad_s"] == w, "max_stable_delay_fraction"].iloc[0]
         x_max = float(np.nanmax(frame["delay_fraction"])) if len(frame) else 1.0
         if math.isfinite(lim) and lim <= 1.5 * max(x_max, 1e-12):
-            ax.axvline(lim, color=f"C{i}", ls=":", lw=1.0)
+            ax.axvline(lim, color=f"C{i}", ls=":", lw=1.0,
+                       label=f"{w:g} rad/s: linear stability limit τ/T = {lim:.3g}")
         else:
-            notes.append(f"{w:g} rad/s: linear limit τ/T = {lim:.3g}")
-    ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad")
+            notes.append(f"{w:g} rad/s: linear stability limit τ/T = {lim:.3g}")
+    ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad (paper §2)")
     if notes:
-        ax.text(0.98, 0.03, "; ".join(notes) + " (off the axis)", transform=ax.transAxes,
+        ax.text(0.98, 0.03, "; ".join(notes) + " (beyond the axis)", transform=ax.transAxes,
                 va="bottom", ha="right", fontsize=7)
     ax.set_xlabel("computational delay τ / T_pulse [-]")
     ax.set_ylabel("deviation max|e_θ − mean| [rad]")
+    _delay_ms_axis(ax, frame)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title("Deviation against computational delay (dotted: linear stability limit)")
+    ax.set_title("Lecture §6.2 (not in the paper): deviation of the event-driven loop against "
+                 "computational delay", fontsize=9)
     fig.tight_layout()
     return fig
 
@@ -227,22 +243,26 @@ def _plot_rho(curve, frame, limits):
 
     from .. import plots  # noqa: F401
 
-    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    fig, ax = plt.subplots(figsize=(7.0, 3.9))
     for i, (w, sub) in enumerate(curve.groupby("speed_rad_s")):
         ax.plot(sub["delay_fraction"], sub["spectral_radius"], "-", color=f"C{i}",
-                label=f"{w:g} rad/s")
+                label=f"{w:g} rad/s, linearised delayed loop")
         pts = frame[frame["speed_rad_s"] == w]
-        ax.plot(pts["delay_fraction"], pts["spectral_radius"], "o", color=f"C{i}", ms=4)
+        ax.plot(pts["delay_fraction"], pts["spectral_radius"], "o", color=f"C{i}", ms=4,
+                label=f"{w:g} rad/s, delays of the nonlinear sweep")
         lim = limits.loc[limits["speed_rad_s"] == w, "max_stable_delay_fraction"].iloc[0]
         if math.isfinite(lim):
-            ax.axvline(lim, color=f"C{i}", ls=":", lw=1.0)
-    ax.axhline(1.0, color="C3", ls="-.", lw=0.9, label="ρ = 1")
-    ax.axvline(1.0, color="0.5", ls="--", lw=0.8)
+            ax.axvline(lim, color=f"C{i}", ls=":", lw=1.0,
+                       label=f"{w:g} rad/s: ρ = 1 at τ/T = {lim:.3g}")
+    ax.axhline(1.0, color="C3", ls="-.", lw=0.9, label="ρ = 1 (stability limit)")
+    ax.axvline(1.0, color="0.5", ls="--", lw=0.8, label="τ = T_pulse (simulator's limit)")
     ax.set_xlabel("computational delay τ / T_pulse [-]")
     ax.set_ylabel("spectral radius ρ [-]")
+    _delay_ms_axis(ax, frame)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title("Linearised delayed loop: spectral radius against delay")
+    ax.set_title("Lecture §6.2 (not in the paper): spectral radius of the linearised delayed loop",
+                 fontsize=9)
     fig.tight_layout()
     return fig
 
@@ -507,11 +527,12 @@ def _plot_both(edc, base, spec_rad):
         ok = sub["status"] == 0
         ax.plot(sub["delay_fraction"][ok], sub["deviation_rad"][ok], "s--", color=f"C{i}",
                 mfc="none", label=f"baseline, {w:g} rad/s (τ/T_s)")
-    ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad")
-    ax.set_xlabel("computational delay / own update period [-]")
+    ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad (paper §2)")
+    ax.set_xlabel("computational delay / the loop's own update period [-]")
     ax.set_ylabel("deviation max|e_θ − mean| [rad]")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title("Computational delay: event-driven vs time-driven baseline")
+    ax.set_title("Lecture §6.2 (not in the paper): computational delay, event-driven vs "
+                 "time-driven baseline", fontsize=9)
     fig.tight_layout()
     return fig

@@ -176,6 +176,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     import pandas as pd
 
     from .. import linear as lin
+    from .. import plots
     from ..controllers import hc1, hc2
     from ..motor import MotorParams
 
@@ -247,16 +248,22 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
 
     # --- root loci (figs 2, 3) ---------------------------------------------------------
     locus_frames = []
-    fig_names = {"Hc1": ("root_locus_hc1", "fig. 2"), "Hc2": ("root_locus_hc2", "fig. 3"),
-                 cname: ("root_locus_configured", "configured controller")}
+    fig_names = {"Hc1": ("root_locus_hc1", "Paper fig. 2"), "Hc2": ("root_locus_hc2", "Paper fig. 3"),
+                 cname: ("root_locus_configured", "Configured controller (not a paper figure)")}
     for name, ctrl in controllers.items():
-        rl = lin.root_locus(motor, ctrl, L["speeds_rad_s"], gains, ppr=ppr, label=name)
+        rl = _root_locus_refined(motor, ctrl, L["speeds_rad_s"], gains, ppr=ppr, label=name)
         locus_frames.append(rl.to_pandas())
-        fig, _ = lin.plot_root_locus(rl)
         fname, ref = fig_names[name]
-        out.figure(fname, fig, f"Root locus of {name} ({ref} style): closed-loop poles for "
-                   f"K ∈ [{gains[0]:g}, {gains[-1]:g}], 'x' at K = {gains[0]:g}, '+' at K = 1; "
-                   f"PPR = {ppr}.")
+        what = f"{name} (Kp = 1, Kd = 12)" if name in ("Hc1", "Hc2") else _describe(cc)
+        fig, _ = plots.root_locus_plot(
+            rl, title=f"{ref}: root locus of {what} × K, K ∈ [{gains[0]:g}, {gains[-1]:g}], "
+                      f"PPR = {ppr}")
+        out.figure(fname, fig, f"{ref}: root locus of {name} — closed-loop poles in the ẑ-plane "
+                   f"for K ∈ [{gains[0]:g}, {gains[-1]:g}] times the controller, 'x' at "
+                   f"K = {gains[0]:g}, '+' at K = 1; PPR = {ppr}. The window takes in the unit "
+                   "circle and every branch off the real axis; real-axis branches running "
+                   "further are clipped, and the note in the corner gives their end at the "
+                   "largest K. Where the K = 1 poles crowd, an inset zooms on them.")
     atomic_write_text(out.root / "tables" / "root_locus_data.csv",
                       pd.concat(locus_frames).to_csv(index=False))
     out.text("Root-locus data (all gains, tracked branches): [csv](tables/root_locus_data.csv).")
@@ -285,9 +292,13 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "frequency where |S| rises through 1 and through −3 dB, |S| at the probe "
               f"frequency ({L['probe_freq']:g} {unit}, converted), and the peak up to the "
               "spatial Nyquist frequency π/Δθ.")
-    fig, _ = lin.plot_sensitivity(responses, marks=(L["probe_freq"],))
-    out.figure("sensitivity", fig, f"Bode magnitude of S = Δu_d/Δd (fig. 5 style) at "
-               f"ω_e = {ws:g} rad/s, PPR = {ppr}, against spatial frequency in {unit}.")
+    fig, m2, paper_bw = _sensitivity_figure(responses, srows, unit, ws, ppr)
+    out.figure("sensitivity", fig, f"Paper fig. 5: Bode magnitude of S = Δu_d/Δd at "
+               f"ω_e = {ws:g} rad/s, PPR = {ppr}, against spatial frequency in {unit}. Markers "
+               f"(H_c2): the computed |S| = 1 crossing ({m2['crossover_unity']:.4g} {unit}), the "
+               f"main disturbance component ({m2['probe_freq']:g} {unit}, |S| = "
+               f"{m2['magnitude_at_probe']:.3f}) and the paper's bandwidth 0.01 rad⁻¹ "
+               f"({paper_bw:.4g} {unit}).")
     atomic_write_text(out.root / "tables" / "sensitivity_response.csv",
                       pd.concat([r.to_pandas().assign(controller=r.label) for r in responses])
                       .to_csv(index=False))
@@ -306,7 +317,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         frame = lin.stability_map(motor, fam, L["speeds_rad_s"], L["kp_values"], L["kd_values"],
                                   ppr_values=L["ppr_values"], label=fam_name)
         maps.append(frame)
-        fig, _ = lin.plot_stability_map(frame, value="spectral_radius_per_rev")
+        fig, _ = plots.stability_map_plot(
+            frame, value="spectral_radius_per_rev",
+            title=f"Extension (not in the paper): decay per revolution ρ^PPR of the {fam_name} "
+                  "family over (Kp, Kd)")
         out.figure(f"stability_map_{fam_name.lower()}", fig,
                    f"Closed-loop decay per revolution ρ^PPR of the {fam_name} family over "
                    "(Kp, Kd), one panel per PPR (rows) and ω_e (columns), the same H per pulse; "
@@ -337,7 +351,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.table("stability_ppr", pframe,
               "Spectral radius at gain 1 against encoder resolution (the same H per pulse, "
               "Δθ = 2π/PPR); ρ^PPR is the decay per revolution.")
-    fig, _ = lin.plot_stability_ppr(pframe)
+    fig, _ = plots.stability_ppr_plot(
+        pframe, title="Extension (not in the paper): spectral radius at gain 1 against encoder "
+                      "resolution (the same H per pulse)")
     out.figure("stability_ppr", fig, "Spectral radius at gain 1 over (ω_e, PPR) per controller.")
 
     # --- claims ------------------------------------------------------------------------
@@ -347,6 +363,52 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "1 PPR, the [controller] convention; DESIGN §3 rows are our own reconstruction).")
     out.value("claims.n_agree", sum(c["verdict"].startswith("agrees") for c in claims))
     out.value("claims.n_total", len(claims))
+
+
+def _sensitivity_figure(responses, srows: list[dict], unit: str, speed_rad_s: float, ppr: int):
+    """Fig. 5 with its markers, all taken from the H_c2 row of ``srows``
+    (:func:`edcjax.linear.sensitivity_metrics` in ``unit``): the |S| = 1 crossing, |S| at
+    the probe (the main disturbance component) and the paper's bandwidth 0.01 rad⁻¹
+    converted to ``unit``. Returns (fig, that row, the bandwidth in ``unit``)."""
+    from .. import linear as lin
+    from .. import plots
+
+    m2 = next(r for r in srows if r["controller"] == "Hc2" and r["freq_unit"] == unit)
+    paper_bw = float(lin.from_rad_per_rad(PAPER_BANDWIDTH_RAD_PER_RAD, unit))
+    fig, _ = plots.sensitivity_plot(
+        responses, crossover=m2["crossover_unity"],
+        probe=(m2["probe_freq"], m2["magnitude_at_probe"]), paper_bandwidth=paper_bw,
+        freq_axis_label=lin.freq_axis_label(unit),
+        title=f"Paper fig. 5: sensitivity S = Δu_d/Δd of H_c2 (Kp = 1, Kd = 12) at "
+              f"ω_e = {speed_rad_s:g} rad/s, PPR = {ppr}")
+    return fig, m2, paper_bw
+
+
+def _root_locus_refined(motor, ctrl, speeds, gains, *, ppr: int, label: str,
+                        n_insert: int = 12, passes: int = 3):
+    """:func:`edcjax.linear.root_locus` on ``gains`` plus extra gains where a branch meets
+    or leaves the real axis.
+
+    A conjugate pair meets the real axis at a double pole, where the poles move like
+    √(K − K_b): between two grid gains the branch jumps, and the figure would show the
+    break-in point (e.g. Re ẑ ≈ −2.3 for H_c1 at 200 rad/s) as a gap. Each pass inserts
+    ``n_insert`` gains into every grid interval in which some branch changes between real
+    and complex, shrinking that interval ``n_insert + 1`` times.
+    """
+    from .. import linear as lin
+
+    g = np.asarray(gains, dtype=float)
+    for _ in range(passes):
+        rl = lin.root_locus(motor, ctrl, speeds, g, ppr=ppr, label=label)
+        tol = 1e-9 * max(1.0, float(np.max(np.abs(rl.poles[:, :2]))))
+        real = np.abs(rl.poles.imag) <= tol                    # (speeds, gains, poles)
+        change = np.any(real[:, 1:] != real[:, :-1], axis=(0, 2))  # per grid interval
+        idx = np.nonzero(change)[0]
+        if idx.size == 0:
+            return rl
+        extra = [np.linspace(g[i], g[i + 1], n_insert + 2)[1:-1] for i in idx]
+        g = np.unique(np.concatenate([g, *extra]))
+    return lin.root_locus(motor, ctrl, speeds, g, ppr=ppr, label=label)
 
 
 def _claims(motor, c1, c2, *, n_freq: int) -> list[dict]:
