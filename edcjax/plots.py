@@ -288,11 +288,12 @@ def sensitivity_plot(responses, *, ax=None, db: bool = True, title: str | None =
       ``crossover_unity``), drawn as a point on the |S| = 1 line with its value;
     - ``probe``: (frequency, |S|) of the main disturbance component (8.0e-3 rad⁻¹ in
       section 3.1), a vertical line and a point with the value of |S|;
-    - ``paper_bandwidth``: the paper's bandwidth (0.01 rad⁻¹, fig. 5), a vertical line;
+    - ``paper_bandwidth``: the paper's bandwidth (0.01 rad⁻¹, fig. 5), a vertical line; or
+      (frequency, |S|) to mark |S| there too;
     - ``marks``: further plain vertical lines.
 
-    Returns (fig, ax). Artists carry ``gid`` ``'crossover'``, ``'probe'`` and
-    ``'paper_bandwidth'``.
+    Returns (fig, ax). Artists carry ``gid`` ``'crossover'``, ``'probe'``,
+    ``'paper_bandwidth'`` and ``'paper_bandwidth_value'``.
     """
     if not isinstance(responses, (list, tuple)):
         responses = [responses]
@@ -316,8 +317,12 @@ def sensitivity_plot(responses, *, ax=None, db: bool = True, title: str | None =
     for f in marks:
         ax.axvline(f, color="0.5", lw=0.8, ls=":", label=f"{f:g} {ut}")
     if paper_bandwidth is not None:
-        ax.axvline(paper_bandwidth, color="C2", lw=1.0, ls="-.", gid="paper_bandwidth",
-                   label=f"paper's bandwidth (fig. 5): {paper_bandwidth:g} {ut}")
+        f_bw, m_bw = (paper_bandwidth, None) if np.ndim(paper_bandwidth) == 0 else paper_bandwidth
+        ax.axvline(f_bw, color="C2", lw=1.0, ls="-.", gid="paper_bandwidth",
+                   label=f"paper's bandwidth (fig. 5): {f_bw:g} {ut}")
+        if m_bw is not None:
+            ax.plot([f_bw], [to_y(m_bw)], "s", color="C2", ms=5, gid="paper_bandwidth_value",
+                    label=f"|S| at the paper's bandwidth: {m_bw:.3f}")
     if probe is not None:
         f, m = float(probe[0]), float(probe[1])
         ax.axvline(f, color="C3", lw=0.8, ls=":")

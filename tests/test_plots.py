@@ -24,8 +24,8 @@ MOTOR = MotorParams()
 SPEEDS = [200.0, 300.0, 400.0, 500.0]  # the root-locus speeds of figs 2 and 3
 
 
-def _lines(ax, gid_prefix):
-    return [a for a in ax.get_lines() if (a.get_gid() or "").startswith(gid_prefix)]
+def _lines(ax, gid):
+    return [a for a in ax.get_lines() if a.get_gid() == gid]
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,8 @@ def test_sensitivity_markers_sit_at_the_computed_values(unit):
     probe = float(lin.from_rad_per_rad(8.0e-3, unit))
     m = lin.sensitivity_metrics(MOTOR, hc2(), 388.0, freq_unit=unit, probe_freq=probe, n=2000)
     resp = [lin.sensitivity_response(MOTOR, hc2(), 388.0, freq_unit=unit, n=200, label="Hc2")]
-    fig, m2, bw = linear_job._sensitivity_figure(resp, [{"controller": "Hc2", **m}], unit, 388.0, 1)
+    fig, m2, bw = linear_job._sensitivity_figure(resp, [{"controller": "Hc2", **m}], unit, 388.0, 1,
+                                                 MOTOR, hc2())
     ax = fig.axes[0]
     (cross,) = _lines(ax, "crossover")
     assert cross.get_xdata()[0] == m["crossover_unity"] and cross.get_ydata()[0] == 0.0
@@ -117,6 +118,9 @@ def test_sensitivity_markers_sit_at_the_computed_values(unit):
     (bw_line,) = _lines(ax, "paper_bandwidth")
     assert bw_line.get_xdata()[0] == pytest.approx(float(lin.from_rad_per_rad(0.01, unit)), rel=1e-12)
     assert bw == bw_line.get_xdata()[0]
+    (bw_point,) = _lines(ax, "paper_bandwidth_value")  # |S| there, from the closed loop itself
+    s_bw = abs(lin.closed_loop(MOTOR, hc2(), 388.0).sensitivity(0.01))  # 0.01 rad/rad in either unit
+    assert bw_point.get_ydata()[0] == pytest.approx(20 * math.log10(s_bw), rel=1e-12)
     # The crossing really is where the drawn |S| passes 0 dB (a check independent of the
     # metrics: brentq on the closed loop's own sensitivity).
     cl = lin.closed_loop(MOTOR, hc2(), 388.0)

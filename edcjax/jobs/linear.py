@@ -292,7 +292,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "frequency where |S| rises through 1 and through −3 dB, |S| at the probe "
               f"frequency ({L['probe_freq']:g} {unit}, converted), and the peak up to the "
               "spatial Nyquist frequency π/Δθ.")
-    fig, m2, paper_bw = _sensitivity_figure(responses, srows, unit, ws, ppr)
+    fig, m2, paper_bw = _sensitivity_figure(responses, srows, unit, ws, ppr, motor, controllers["Hc2"])
     out.figure("sensitivity", fig, f"Paper fig. 5: Bode magnitude of S = Δu_d/Δd at "
                f"ω_e = {ws:g} rad/s, PPR = {ppr}, against spatial frequency in {unit}. Markers "
                f"(H_c2): the computed |S| = 1 crossing ({m2['crossover_unity']:.4g} {unit}), the "
@@ -365,19 +365,23 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.value("claims.n_total", len(claims))
 
 
-def _sensitivity_figure(responses, srows: list[dict], unit: str, speed_rad_s: float, ppr: int):
-    """Fig. 5 with its markers, all taken from the H_c2 row of ``srows``
-    (:func:`edcjax.linear.sensitivity_metrics` in ``unit``): the |S| = 1 crossing, |S| at
-    the probe (the main disturbance component) and the paper's bandwidth 0.01 rad⁻¹
-    converted to ``unit``. Returns (fig, that row, the bandwidth in ``unit``)."""
+def _sensitivity_figure(responses, srows: list[dict], unit: str, speed_rad_s: float, ppr: int,
+                        motor, hc2_controller):
+    """Fig. 5 with its markers: the |S| = 1 crossing and |S| at the probe (the main
+    disturbance component) from the H_c2 row of ``srows``
+    (:func:`edcjax.linear.sensitivity_metrics` in ``unit``), and |S| of H_c2 at the
+    paper's bandwidth 0.01 rad⁻¹ converted to ``unit``. Returns (fig, that row, the
+    bandwidth in ``unit``)."""
     from .. import linear as lin
     from .. import plots
 
     m2 = next(r for r in srows if r["controller"] == "Hc2" and r["freq_unit"] == unit)
     paper_bw = float(lin.from_rad_per_rad(PAPER_BANDWIDTH_RAD_PER_RAD, unit))
+    s_bw = float(lin.sensitivity_response(motor, hc2_controller, speed_rad_s, ppr=ppr, freq=[paper_bw],
+                                          freq_unit=unit).magnitude[0])
     fig, _ = plots.sensitivity_plot(
         responses, crossover=m2["crossover_unity"],
-        probe=(m2["probe_freq"], m2["magnitude_at_probe"]), paper_bandwidth=paper_bw,
+        probe=(m2["probe_freq"], m2["magnitude_at_probe"]), paper_bandwidth=(paper_bw, s_bw),
         freq_axis_label=lin.freq_axis_label(unit),
         title=f"Paper fig. 5: sensitivity S = Δu_d/Δd of H_c2 (Kp = 1, Kd = 12) at "
               f"ω_e = {speed_rad_s:g} rad/s, PPR = {ppr}")
