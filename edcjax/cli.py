@@ -2,9 +2,16 @@
 
 ::
 
-    edcjax run CONFIG.toml --out DIR [--set key=value ...] [--fast]
-    edcjax simulate CONFIG.toml --out DIR      # alias: run, requiring kind = "simulate"
+    edcjax run CONFIG.toml [--out DIR] [--set key=value ...] [--fast] [--quiet]
+    edcjax simulate CONFIG.toml [--out DIR]    # alias: run, requiring kind = "simulate"
     edcjax linear | compare | cpu-load ...     # the same for the other kinds
+    edcjax --version
+
+``--out`` defaults to ``results/<config stem>`` (relative to the working directory); the
+command prints where it wrote. ``--set`` reaches entries of arrays of tables by index
+(``--set disturbance.sheets[0].pages_per_min=60``, :func:`edcjax.config.apply_overrides`).
+Progress goes to stderr (:mod:`edcjax.progress`: a bar on a terminal, timestamped lines
+otherwise); ``--quiet`` silences it.
 
 Config errors (unknown keys, wrong types, out-of-range values, TOML syntax errors) are
 reported on one line naming the dotted key, with exit status 2 and no traceback, before
@@ -16,9 +23,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 from .config import (ConfigError, apply_overrides, check_encodable, load_toml, set_limits,
                      validate_limits)
+from . import __version__, progress
 from .jobs import KINDS, job_module
 
 EXIT_CONFIG = 2
@@ -29,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="edcjax",
         description="Event-driven motor control: spatial-domain JAX simulation and analysis.",
     )
+    p.add_argument("--version", action="version", version=f"edcjax {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for name in ("run", *KINDS):
         help_text = (
@@ -37,17 +47,25 @@ def _parser() -> argparse.ArgumentParser:
         )
         sp = sub.add_parser(name, help=help_text)
         sp.add_argument("config", help="experiment config (TOML)")
-        sp.add_argument("--out", required=True, help="output directory")
+        sp.add_argument("--out", default=None,
+                        help="output directory (default: results/<config file name without .toml>)")
         sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set reference.speed_rad_s=300")
         sp.add_argument("--fast", action="store_true",
                         help="small sizes for a quick check (CI); same code paths")
+        sp.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (errors and the final line still print)")
     return p
 
 
 def _fail(message: str) -> int:
     print(f"edcjax: error: {message}", file=sys.stderr)
     return EXIT_CONFIG
+
+
+def default_out(config_path: str) -> str:
+    """``results/<config stem>``: where a run writes without ``--out``."""
+    return os.path.join("results", Path(config_path).stem)
 
 
 def _probe_out(path: str) -> None:
@@ -67,6 +85,9 @@ def _probe_out(path: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.out is None:
+        args.out = default_out(args.config)
+    progress.configure(quiet=args.quiet)
     try:
         config = load_toml(args.config)
         apply_overrides(config, args.set)

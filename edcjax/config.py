@@ -11,7 +11,9 @@ read so that :meth:`Checker.reject_unknown` can refuse typos.
 
 from __future__ import annotations
 
+import difflib
 import math
+import re
 import tomllib
 from collections.abc import Iterable
 from pathlib import Path
@@ -32,6 +34,7 @@ __all__ = [
     "set_limits",
     "validate_limits",
     "load_toml",
+    "parse_key_path",
     "parse_override",
     "apply_overrides",
     "pulse_period_s",
@@ -118,19 +121,94 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+_SEGMENT = re.compile(r"([^.\[\]]+)((?:\[[^\]]*\])*)")
+_INDEX = re.compile(r"\[([^\]]*)\]")
+
+
+def parse_key_path(key: str) -> list[str | int]:
+    """Split a ``--set`` key into table keys and array indices.
+
+    ``disturbance.sheets[0].pages_per_min`` → ``["disturbance", "sheets", 0, "pages_per_min"]``;
+    several indices may follow a name (``a[0][1]``). An index is a non-negative integer.
+    """
+    path: list[str | int] = []
+    for part in key.split("."):
+        m = _SEGMENT.fullmatch(part.strip())
+        if m is None:
+            raise ConfigError("--set", f"cannot read the key {key!r} (expected name.name[0].name, "
+                                       f"got the part {part!r})")
+        path.append(m.group(1).strip())
+        for idx in _INDEX.findall(m.group(2)):
+            if not idx.strip().isdigit():
+                raise ConfigError("--set", f"{key}: the index [{idx}] must be a non-negative integer")
+            path.append(int(idx))
+    return path
+
+
+def _dotted(path: list[str | int]) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else p)
+    return out
+
+
+def _suggest(name: str, valid: Iterable[str], prefix: str) -> str:
+    """`` (did you mean PREFIX.KEY?)`` for the valid key closest to ``name``, or ``""``."""
+    close = difflib.get_close_matches(name, sorted(str(v) for v in valid), n=1)
+    if not close:
+        return ""
+    return f" (did you mean {prefix + '.' if prefix else ''}{close[0]}?)"
+
+
 def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
-    """Apply ``--set`` overrides in place (creating tables as needed) and return config."""
+    """Apply ``--set`` overrides in place (creating tables as needed) and return config.
+
+    A key is dotted, with ``[i]`` to pick entry i of an array (of tables or of values):
+    ``--set disturbance.sheets[0].pages_per_min=60``. An index reaches only an entry the
+    config has (one-line error otherwise, naming the array and its length); a missing key
+    before an index is an error that suggests the closest key at that level.
+    """
     for text in overrides:
         key, value = parse_override(text)
-        parts = key.split(".")
-        node = config
-        for i, part in enumerate(parts[:-1]):
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(".".join(parts[: i + 1]), "is not a table; cannot set a sub-key")
+        path = parse_key_path(key)
+        node: Any = config
+        for i, part in enumerate(path[:-1]):
+            here, nxt = _dotted(path[: i + 1]), path[i + 1]
+            if isinstance(part, int):
+                child = _index(node, part, _dotted(path[:i]))
+            else:
+                if part not in node and isinstance(nxt, int):
+                    raise ConfigError(here, f"is not in the config, so it has no entry [{nxt}]"
+                                            + _suggest(part, node, _dotted(path[:i])))
+                child = node.setdefault(part, {})
+            if isinstance(nxt, int):
+                if not isinstance(child, list):
+                    raise ConfigError(here, f"is not an array ({_type_name(child)}); cannot index [{nxt}]")
+            elif isinstance(child, list):
+                rest = _dotted([0, *path[i + 1:]])
+                raise ConfigError(here, f"is an array; pick an entry by index, e.g. {here}{rest}")
+            elif not isinstance(child, dict):
+                raise ConfigError(here, f"is not a table ({_type_name(child)}); cannot set a sub-key")
             node = child
-        node[parts[-1]] = value
+        last = path[-1]
+        if isinstance(last, int):
+            _index(node, last, _dotted(path[:-1]))
+        node[last] = value
     return config
+
+
+def _index(array: list, i: int, where: str) -> Any:
+    if i >= len(array):
+        have = "it is empty" if not array else (
+            f"it has {len(array)} entr{'y' if len(array) == 1 else 'ies'}, [0]"
+            + (f" to [{len(array) - 1}]" if len(array) > 1 else ""))
+        raise ConfigError(f"{where}[{i}]", f"index out of range ({where} is an array and {have})")
+    return array[i]
+
+
+def _type_name(value: Any) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "an array", dict: "a table"}.get(type(value), type(value).__name__)
 
 
 class Checker:
@@ -248,10 +326,11 @@ class Checker:
         return value
 
     def reject_unknown(self, allowed_extra: Iterable[str] = ()) -> None:
-        unknown = set(self.table) - self.seen - set(allowed_extra)
+        valid = self.seen | set(allowed_extra)
+        unknown = set(self.table) - valid
         if unknown:
             name = sorted(unknown)[0]
-            raise ConfigError(self.key(name), "unknown key")
+            raise ConfigError(self.key(name), "unknown key" + _suggest(name, valid, self.prefix))
 
 
 def _check_range(key, value, gt, ge, lt, le):

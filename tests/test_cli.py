@@ -1,6 +1,8 @@
 """The CLI: the main job runs, and malformed configs exit 2 with one line naming the key."""
 
+import io
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -116,3 +118,257 @@ def test_readme_documents_every_kind():
     assert "pip install -e . && edcjax run experiments/paper.toml --out results/paper" in readme
     assert 'pip install -e ".[test]" && python -m pytest -q' in readme
     assert "python -m pytest -q" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_quick_start_states_python_and_venv_above_exactly_two_commands():
+    import tomllib
+
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start\n", 1)[1].split("\n## ", 1)[0]
+    intro, block = quick.split("```bash\n", 1)
+    commands = [x for x in block.split("```", 1)[0].splitlines() if x.strip()]
+    assert len(commands) == 2, commands
+    line = intro.strip()
+    assert len(line.splitlines()) == 1 and "Python ≥ 3.11" in line and "venv" in line, line
+    assert tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"] == ">=3.11"
+    assert ".venv" in (ROOT / ".gitignore").read_text().split()
+
+
+# --- --version, the default --out ----------------------------------------------------------
+
+def test_version_prints_the_package_version(capsys):
+    import tomllib
+
+    import edcjax
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert capsys.readouterr().out.strip() == f"edcjax {version}" == f"edcjax {edcjax.__version__}"
+
+
+def test_out_defaults_to_results_config_stem(tmp_path, monkeypatch, capsys):
+    from edcjax.cli import default_out
+
+    assert Path(default_out("experiments/edc_388.toml")) == Path("results/edc_388")
+    # The default is used (and probed) before anything runs: a file named results/ in the
+    # working directory makes it unwritable, and the error names it.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "results").write_text("not a folder")
+    assert main(["simulate", str(ROOT / "experiments" / "edc_388.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("edcjax: error: --out: ") and "edc_388" in err, err
+
+
+# --- --set: indices into arrays, suggestions for unknown keys ------------------------------
+
+def test_set_index_reaches_entries_of_arrays_of_tables():
+    from edcjax.config import apply_overrides, load_toml, parse_key_path
+
+    assert parse_key_path("disturbance.sheets[0].pages_per_min") == ["disturbance", "sheets", 0, "pages_per_min"]
+    assert parse_key_path("a.b[2][1]") == ["a", "b", 2, 1]
+    cfg = load_toml(ROOT / "experiments" / "edc_388.toml")
+    before = dict(cfg["disturbance"]["sheets"][0])
+    apply_overrides(cfg, ["disturbance.sheets[0].pages_per_min=60", "disturbance.sine[0].phase_rad=0.5"])
+    assert cfg["disturbance"]["sheets"][0] == {**before, "pages_per_min": 60}
+    assert cfg["disturbance"]["sine"][0]["phase_rad"] == 0.5
+    # nested: an array of tables inside an entry, and an entry of an array of numbers
+    nested = {"a": [{"b": [{"c": 1}, {"c": 2}]}], "v": {"xs": [1.0, 2.0, 3.0]}}
+    apply_overrides(nested, ["a[0].b[1].c=5", "v.xs[2]=7.5"])
+    assert nested == {"a": [{"b": [{"c": 1}, {"c": 5}]}], "v": {"xs": [1.0, 2.0, 7.5]}}
+    # a whole entry, as a TOML inline table
+    apply_overrides(nested, ["a[0].b[0]={c = 9}"])
+    assert nested["a"][0]["b"][0] == {"c": 9}
+
+
+def test_set_index_changes_the_run(tmp_path):
+    """The overridden entry is what the job validates (the sheet pitch follows pages_per_min)."""
+    from edcjax.config import ConfigError, apply_overrides, load_toml
+    from edcjax.jobs import simulate
+
+    cfg = apply_overrides(load_toml(ROOT / "experiments" / "edc_388.toml"), ["disturbance.sheets[0].pages_per_min=60"])
+    assert simulate.validate(cfg)["disturbance"]["sheets"][0]["pages_per_min"] == 60.0
+    # at 2000 pages/min the pitch (11.6 rad) is shorter than the nip: the error names the entry
+    cfg = apply_overrides(load_toml(ROOT / "experiments" / "edc_388.toml"),
+                          ["disturbance.sheets[0].pages_per_min=2000"])
+    with pytest.raises(ConfigError, match=r"^disturbance\.sheets\[0\]\.nip_length_rad: "):
+        simulate.validate(cfg)
+
+
+SET_ERRORS = {
+    "index out of range": ("disturbance.sheets[3].pages_per_min=60",
+                           "disturbance.sheets[3]: index out of range (disturbance.sheets is an array and it has "
+                           "1 entry, [0])"),
+    "index into a number": ("encoder.ppr[0]=1", "encoder.ppr: is not an array (an integer); cannot index [0]"),
+    "index into a table": ("motor[0].x=1", "motor: is not an array (a table); cannot index [0]"),
+    "no index into an array": ("disturbance.sheets.pages_per_min=60",
+                               "disturbance.sheets: is an array; pick an entry by index, e.g. "
+                               "disturbance.sheets[0].pages_per_min"),
+    "negative index": ("disturbance.sheets[-1].torque_Nm=1", "the index [-1] must be a non-negative integer"),
+    "missing array": ("disturbance.sheet[0].torque_Nm=1",
+                      "disturbance.sheet: is not in the config, so it has no entry [0] (did you mean "
+                      "disturbance.sheets?)"),
+    "unknown key, suggestion": ("disturbance.sheet=1",
+                                "disturbance.sheet: unknown key (did you mean disturbance.sheets?)"),
+    "unknown key in an entry": ("disturbance.sheets[0].pages_per_minute=60",
+                                "disturbance.sheets[0].pages_per_minute: unknown key (did you mean "
+                                "disturbance.sheets[0].pages_per_min?)"),
+    "unknown motor key": ("motor.inertia=1", "motor.inertia: unknown key (did you mean motor.inertia_kgm2?)"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SET_ERRORS))
+def test_set_errors_are_one_line_exit_2(case, tmp_path, capsys):
+    override, expected = SET_ERRORS[case]
+    code = main(["simulate", str(ROOT / "experiments" / "edc_388.toml"), "--out", str(tmp_path / "o"),
+                 "--set", override])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1, err
+    assert expected in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_key_far_from_any_has_no_suggestion(tmp_path, capsys):
+    code = main(["simulate", str(ROOT / "experiments" / "edc_388.toml"), "--out", str(tmp_path / "o"),
+                 "--set", "motor.zzzz=1"])
+    assert code == 2
+    assert capsys.readouterr().err.strip() == "edcjax: error: motor.zzzz: unknown key"
+
+
+def test_set_index_error_in_subprocess_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "edcjax", "simulate", str(ROOT / "experiments" / "edc_388.toml"),
+                           "--out", str(tmp_path / "o"), "--set", "disturbance.sheets[1].torque_Nm=1"],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == ("edcjax: error: disturbance.sheets[1]: index out of range (disturbance.sheets "
+                                   "is an array and it has 1 entry, [0])")
+
+
+# --- progress: a bar on a terminal, timestamped lines otherwise, nothing with --quiet ----------
+
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool):
+        super().__init__()
+        self._tty = tty
+
+    def isatty(self):
+        return self._tty
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture
+def progress_to():
+    """Point edcjax.progress at a fake stream and clock; restore the settings afterwards."""
+    from edcjax import progress
+
+    saved = []
+
+    def setup(tty, **kw):
+        stream, clock = _Stream(tty), _Clock()
+        saved.append(progress.configure(stream=stream, clock=clock, **kw))
+        return stream, clock
+
+    yield setup
+    for old in reversed(saved):
+        progress.configure(**old)
+
+
+LINE = re.compile(r"^\[ *\d+\.\d s\] ")
+
+
+def test_progress_log_lines_when_not_a_terminal(progress_to):
+    from edcjax.progress import track
+
+    stream, clock = progress_to(False, min_interval_s=10.0)
+    for name in track(["linear", "compare"], "paper", unit="section", label=str, log_each=True):
+        clock.t += 2.0
+        for _ in track(range(30), "delay sweep", unit="delay"):
+            clock.t += 1.0  # 30 s of inner work: lines at most every 10 s
+        clock.t += 0.5
+        assert name
+    lines = stream.getvalue().splitlines()
+    assert all(LINE.match(x) for x in lines), lines
+    assert lines[0] == "[    0.0 s] paper: section 1/2 linear ..."
+    assert lines[-1] == "[   65.0 s] paper: section 2/2 compare done in 32.5 s"
+    inner = [x for x in lines if "delay sweep" in x]
+    assert all(x.split("] ", 1)[1].startswith("  delay sweep: ") for x in inner)  # indented below its parent
+    # per inner loop: the start line, throttled lines (10 s apart) and the last one
+    first = inner[:inner.index(next(x for x in inner if "30/30" in x)) + 1]
+    assert first[0].endswith("delay sweep: 0/30 delays")
+    assert [x.split("delay sweep: ")[1].split(" ")[0] for x in first[1:]] == ["10/30", "20/30", "30/30"]
+    assert first[1].endswith("10/30 delays (33 %), 1 s/delay, ~20.0 s left")
+    assert first[-1].endswith("30/30 delays (100 %), 1 s/delay in 30.0 s")
+    assert "\r" not in stream.getvalue()  # no carriage returns in a log
+
+
+def test_progress_bar_on_a_terminal(progress_to):
+    from edcjax.progress import Progress, track
+
+    stream, clock = progress_to(True)
+    for _ in track(["a", "b", "c"], "paper", unit="section", label=str, log_each=True):
+        clock.t += 1.0
+    with Progress("montecarlo", 1000, unit="scenario", unit_scale=True) as bar:
+        bar.update(400)
+        bar.update(600)
+    text = stream.getvalue()
+    assert "\r" in text and "paper" in text and "3/3" in text and "c" in text  # tqdm's bar, redrawn in place
+    assert "montecarlo" in text and "1.00k/1.00k" in text
+    assert not any(LINE.match(x) for x in text.replace("\r", "\n").splitlines())  # no log lines
+
+
+def test_progress_quiet_and_disabled_show_nothing(progress_to):
+    from edcjax.progress import Progress, track
+
+    for tty in (True, False):
+        stream, _ = progress_to(tty, quiet=True)
+        assert list(track(range(5), "x", unit="step", log_each=True)) == list(range(5))
+        assert stream.getvalue() == ""
+    stream, _ = progress_to(False, quiet=False)
+    with Progress("montecarlo", 10, disable=True) as bar:
+        bar.update(10)
+    assert stream.getvalue() == ""
+
+
+def test_cli_quiet_flag_silences_the_paper_job(tmp_path, monkeypatch, capsys):
+    """The wiring: --quiet reaches the paper's section loop and a loop inside a section.
+
+    The section's job is replaced by a stand-in that only runs a tracked loop, so that the
+    test checks the command line and the log format, not a simulation (the jobs' own tests
+    run them)."""
+    from edcjax.jobs import simulate
+    from edcjax.progress import track
+
+    def fake_run(cfg, out, *, fast=False):
+        for _ in track(range(3), "stand-in", unit="step"):
+            pass
+
+    monkeypatch.setattr(simulate, "run", fake_run)
+    paper = _write(tmp_path, f'kind = "paper"\n[[section]]\nname = "one"\nconfig = "{ROOT}/experiments/edc_388.toml"\n',
+                   "paper.toml")
+    from edcjax import progress
+
+    saved = progress.configure()
+    try:
+        assert main(["run", str(paper), "--out", str(tmp_path / "loud")]) == 0
+        err = capsys.readouterr().err.splitlines()  # capsys: stderr is not a terminal
+        assert len(err) == 4 and all(LINE.match(x) for x in err), err
+        msgs = [LINE.sub("", x) for x in err]
+        assert msgs[0] == "paper: section 1/1 one ..."
+        assert msgs[1] == "  stand-in: 0/3 steps"
+        assert msgs[2].startswith("  stand-in: 3/3 steps (100 %)")
+        assert msgs[3].startswith("paper: section 1/1 one done in ")
+        assert main(["run", str(paper), "--out", str(tmp_path / "quiet"), "--quiet"]) == 0
+        captured = capsys.readouterr()
+        assert captured.err == ""
+        assert "written to" in captured.out
+    finally:
+        progress.configure(**saved)

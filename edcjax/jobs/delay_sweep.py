@@ -50,6 +50,7 @@ import numpy as np
 
 from ..config import (Checker, ConfigError, baseline_budget, pulse_period_s, validate_baseline,
                       validate_scenario_spec, validate_simulation)
+from ..progress import track
 
 __all__ = ["DEFAULT_DELAY_FRACTIONS", "run", "validate"]
 
@@ -314,7 +315,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                                               n_grid=n_lin)
         rho0 = loop.spectral_radius(0.0)
         dev0 = None
-        for tau in taus:
+        for tau in track(taus, f"delay sweep {w:g} rad/s", unit="delay"):
             rho = loop.spectral_radius(tau)
             kmax = loop.max_stable_gain(tau, n_grid=100 if fast else 400)
             s = run_sim(spec, tau)
@@ -451,7 +452,7 @@ def _baseline_sweep(cfg, out, edc_frame, values, sim_window) -> None:
         taus = ([v * Ts for v in values] if ds["mode"] == "fractions"
                 else [v for v in values if v < Ts])
         dev0 = None
-        for tau in taus:
+        for tau in track(taus, f"delay sweep, baseline {w:g} rad/s", unit="delay"):
             if tau >= Ts:
                 continue  # the split-step baseline needs τ < T_s
             # The delay is set on the built scenario: Scenario's constructor bounds it by

@@ -103,14 +103,11 @@ def validate(config: dict, *, source_path: str | None = None) -> dict:
 
 
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
+    from ..progress import track
     from . import job_module
 
-    from tqdm.auto import tqdm
-
     values: dict[str, dict[str, Any]] = {}
-    bar = tqdm(cfg["sections"], desc="edcjax paper", unit="section", disable=None)
-    for sec in bar:
-        bar.set_postfix_str(sec["name"])
+    for sec in track(cfg["sections"], "paper", unit="section", label=lambda s: s["name"], log_each=True):
         out.text(f"## {sec['name']} (`{sec['kind']}`, {Path(sec['path']).name})\n")
         view = _SectionOutput(out, sec["name"])
         job_module(sec["kind"]).run(sec["cfg"], view, fast=fast)

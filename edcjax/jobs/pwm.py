@@ -42,6 +42,7 @@ import numpy as np
 
 from ..config import (Checker, ConfigError, baseline_budget, validate_baseline_experiment,
                       window_sizes)
+from ..progress import track
 
 __all__ = ["run", "validate"]
 FAST_SETTLE_S = 0.5
@@ -192,7 +193,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     sc = scenario_from_spec(spec, "baseline")
     rows = []
     for mode in p["modes"]:
-        for f in freqs:
+        for f in track(freqs, f"pwm {mode}", unit="frequency"):
             res = {}
             for model in ("averaged", "switched"):
                 drv = PWMDrive(supply_V=p["supply_V"], f_pwm_Hz=f, mode=mode, model=model,

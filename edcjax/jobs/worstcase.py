@@ -19,6 +19,8 @@ worst scenario as a re-runnable ``worst_scenario.toml`` (``kind = "simulate"``).
 
 from __future__ import annotations
 
+import shlex
+
 import numpy as np
 
 from ..config import Checker, ConfigError
@@ -109,14 +111,18 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     rerun = float(simulate(scenario_from_spec(spec), loop_from_spec(spec), window_from_spec(spec),
                            saveat=SaveAt(trace=False)).summary.deviation_rad)
     gain = res.worst_deviation_rad / res.mc_max_deviation_rad
+    # The command as it runs from the directory this job ran in (out.root is --out as given).
+    path = out.root / "worst_scenario.toml"
+    command = f"edcjax simulate {shlex.quote(str(path))} --out {shlex.quote(str(out.root / 'worst_scenario'))}"
     out.text(
         f"Monte Carlo: {res.n_mc_simulations} scenarios, maximum deviation "
         f"**{res.mc_max_deviation_rad:.4g} rad**. Projected gradient ascent from the {len(res.table)} "
         f"worst, {w['steps']} steps over {w['search']}: **{res.worst_deviation_rad:.4g} rad** "
         f"({100 * (gain - 1):+.1f} % vs the MC maximum) for {res.n_search_simulations} further "
         f"scenario runs (each step: a status pass and a differentiated pass per start), "
-        f"{res.wall_s:.1f} s in all. The worst scenario is written to `worst_scenario.toml` "
-        f"(`edcjax run worst_scenario.toml`); re-run from that file: {rerun:.6g} rad.\n")
+        f"{res.wall_s:.1f} s in all. The worst scenario is written to `worst_scenario.toml`; "
+        f"re-run it (from the directory this job ran in) with\n\n```bash\n{command}\n```\n\n"
+        f"Re-run from that file here: {rerun:.6g} rad.\n")
     out.table("starts", res.table, "Per start: MC deviation and the deviation found by the search [rad].")
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
     h = np.where(np.isfinite(res.history), res.history, np.nan)

@@ -291,8 +291,8 @@ def run_sweep(
         resume: keep finished chunks of an earlier run of the *same* sweep (same
             ``space.sweep_hash``, else :class:`~edcjax.config.ConfigError`). Without it,
             earlier chunk files are removed and the sweep starts afresh.
-        progress: tqdm progress bar (scenarios/s) on stderr; default the config's
-            ``progress``.
+        progress: progress on stderr (:mod:`edcjax.progress`: a tqdm bar on a terminal, log
+            lines otherwise); default the config's ``progress``.
         process_index, process_count: which chunks to run (p::P); default
             ``jax.process_index()`` / ``jax.process_count()`` (see the module docstring
             for multi-host runs).
@@ -307,7 +307,7 @@ def run_sweep(
     and written, so the host work overlaps the device work; memory holds at most three
     chunks.
     """
-    from tqdm.auto import tqdm
+    from ..progress import Progress
 
     _check_x64(space)
     directory = Path(directory)
@@ -341,8 +341,7 @@ def run_sweep(
     show = space.config["progress"] if progress is None else progress
     total = sum(chunk_ids(space, ch).size for ch in mine)
     done0 = sum(chunk_ids(space, ch).size for ch in reused)
-    bar = tqdm(total=total, initial=done0, unit="scenario", unit_scale=True, disable=not show,
-               desc="montecarlo", mininterval=1.0, smoothing=0.1)
+    bar = Progress("montecarlo", total, initial=done0, unit="scenario", unit_scale=True, disable=not show)
     computed, n_computed = [], 0
     t_run = time.perf_counter()
 
