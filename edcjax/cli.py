@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", True)
     from .output import Output
 
-    out = Output(args.out, kind=kind, config=config)
+    # The manifest hashes the config with its resolved form, --fast and the --set overrides.
+    out = Output(args.out, kind=kind, config=config, resolved=cfg, fast=args.fast, overrides=args.set,
+                 argv=sys.argv[1:] if argv is None else list(argv))
     try:
         job.run(cfg, out, fast=args.fast)
     except ConfigError as exc:  # a check that needs computed values (rare)

@@ -3,11 +3,13 @@
 ::
 
     DIR/
-      manifest.json   config, config hash, versions, seed, devices, wall time
+      manifest.json   config, resolved config, flags (--fast), --set overrides, their
+                      hash, versions, seed, devices, wall time
       summary.json    the headline numbers of the run
       tables/         NAME.csv and NAME.md for every table
       figures/        NAME.png for every figure
-      report.md       links every table and figure with its caption
+      report.md       run facts, then every table (short ones inline, long ones linked)
+                      and figure with its caption
 
 Files are written atomically (a temporary file, then ``os.replace``), so an interrupted
 run never leaves a half-written table behind.
@@ -15,16 +17,23 @@ run never leaves a half-written table behind.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import platform
+import re
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Output", "atomic_write_bytes", "atomic_write_text", "config_hash"]
+__all__ = ["INLINE_MAX_ROWS", "Output", "atomic_write_bytes", "atomic_write_text", "config_hash",
+           "github_anchor", "heading_anchors", "run_identity"]
+
+INLINE_MAX_ROWS = 25
+"""Tables longer than this go only to ``tables/`` and are linked from report.md with their
+row count: a 400-row table inline buries the text around it (issue 17)."""
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -61,13 +70,80 @@ def _jsonable(x: Any) -> Any:
         return [_jsonable(v) for v in x]
     if isinstance(x, Path):
         return str(x)
-    return x
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, (set, frozenset)):
+        return sorted((_jsonable(v) for v in x), key=repr)
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    if hasattr(x, "__array__"):  # a JAX array
+        import numpy as np
+
+        return _jsonable(np.asarray(x))
+    # Anything else (an object in a resolved config): its type, never an address, so that
+    # the manifest is always written and its hash stays reproducible.
+    return f"<{type(x).__module__}.{type(x).__qualname__}>"
 
 
 def config_hash(config: dict) -> str:
     """SHA-256 of the canonical JSON form of a config (order of keys does not matter)."""
     blob = json.dumps(_jsonable(config), sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
+
+
+def run_identity(config: dict, *, resolved: Any = None, flags: dict | None = None,
+                 overrides: list[str] | None = None) -> dict:
+    """What determines a run's results, the object the manifest's ``config_hash`` covers.
+
+    ``config``: the TOML as loaded, with the ``--set`` overrides applied; ``resolved``: the
+    job's validated config (defaults filled in; for ``kind = "paper"`` every section's own
+    config, resolved); ``flags``: the command-line flags that change the computation
+    (``fast``); ``overrides``: the ``--set KEY=VALUE`` strings, in order. A full and a
+    ``--fast`` run of one config therefore have different hashes, and so do two runs that
+    differ by an override.
+    """
+    return {"config": config, "resolved": resolved, "flags": dict(flags or {}),
+            "overrides": list(overrides or [])}
+
+
+def github_anchor(heading: str) -> str:
+    """The anchor GitHub gives a Markdown heading: lower case, punctuation removed (letters,
+    digits, ``_``, ``-`` and spaces kept), spaces turned into ``-``. Repeats get ``-1``,
+    ``-2``, … (:func:`heading_anchors`)."""
+    text = re.sub(r"[`*]", "", heading.strip().lower())
+    text = re.sub(r"[^\w\- ]", "", text)
+    return text.replace(" ", "-")
+
+
+def heading_anchors(markdown: str) -> list[tuple[int, str, str]]:
+    """(level, text, anchor) of every ATX heading of ``markdown`` outside code fences, with
+    GitHub's numbering of repeated anchors."""
+    seen: dict[str, int] = {}
+    out = []
+    fence = False
+    for line in markdown.splitlines():
+        if line.lstrip().startswith("```"):
+            fence = not fence
+            continue
+        m = None if fence else re.match(r"^(#{1,6})\s+(.*?)\s*#*\s*$", line)
+        if m is None:
+            continue
+        base = github_anchor(m.group(2))
+        n = seen.get(base, 0)
+        seen[base] = n + 1
+        out.append((len(m.group(1)), m.group(2), base if n == 0 else f"{base}-{n}"))
+    return out
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(round(seconds), 60)
+    if m < 60:
+        return f"{m} min {s:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
 
 
 def _frame_to_markdown(frame, floatfmt: str = ".6g") -> str:
@@ -88,30 +164,64 @@ def _frame_to_markdown(frame, floatfmt: str = ".6g") -> str:
 class Output:
     """Collects tables, figures and text of one run and writes the report at the end."""
 
-    def __init__(self, root: str | Path, *, kind: str, config: dict):
+    def __init__(self, root: str | Path, *, kind: str, config: dict, resolved: Any = None,
+                 fast: bool = False, flags: dict | None = None, overrides: list[str] | None = None,
+                 argv: list[str] | None = None):
+        """``config``: the config as loaded (with the overrides applied); ``resolved``: the
+        job's validated config; ``fast`` and the other ``flags``, the ``--set`` strings
+        ``overrides`` and the command line ``argv`` are recorded in manifest.json (all but
+        ``argv`` enter its hash, :func:`run_identity`)."""
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "tables").mkdir(exist_ok=True)
         (self.root / "figures").mkdir(exist_ok=True)
         self.kind = kind
         self.config = config
+        self.resolved = resolved
+        self.flags = {"fast": bool(fast), **(flags or {})}
+        self.overrides = list(overrides or [])
+        self.argv = None if argv is None else list(argv)
         self.sections: list[str] = []
+        self.front: list[str] = []
         self.summary: dict[str, Any] = {}
         self.t0 = time.time()
+
+    @property
+    def fast(self) -> bool:
+        return bool(self.flags.get("fast"))
 
     def text(self, markdown: str) -> None:
         """Add a paragraph or heading to report.md."""
         self.sections.append(markdown.rstrip() + "\n")
 
-    def table(self, name: str, frame, caption: str, *, floatfmt: str = ".6g") -> Path:
-        """Write ``tables/NAME.csv`` and ``tables/NAME.md`` and link them in the report."""
+    def front_text(self, markdown: str) -> None:
+        """Add text to the top of report.md, right after the title and the run facts (a
+        summary; written by the job at its end, shown first)."""
+        self.front.append(markdown.rstrip() + "\n")
+
+    def table(self, name: str, frame, caption: str, *, floatfmt: str = ".6g",
+              inline: bool | int | None = None) -> Path:
+        """Write ``tables/NAME.csv`` and ``tables/NAME.md`` and link them in the report.
+
+        The table is shown in report.md too if it has at most ``inline`` rows (``None``:
+        :data:`INLINE_MAX_ROWS`; ``True``: always; ``False``: never); a longer one is only
+        linked, with its row count.
+        """
         csv_path = self.root / "tables" / f"{name}.csv"
         atomic_write_text(csv_path, frame.to_csv(index=False))
         md = _frame_to_markdown(frame, floatfmt)
         atomic_write_text(self.root / "tables" / f"{name}.md", f"{caption}\n\n{md}")
-        self.sections.append(
-            f"**Table `{name}`** ([csv](tables/{name}.csv)). {caption}\n\n{md}"
-        )
+        limit = INLINE_MAX_ROWS if inline is None else inline
+        show = limit if isinstance(limit, bool) else len(frame) <= int(limit)
+        if show:
+            self.sections.append(
+                f"**Table `{name}`** ([csv](tables/{name}.csv)). {caption}\n\n{md}"
+            )
+        else:
+            self.sections.append(
+                f"**Table `{name}`** ({len(frame)} rows × {len(frame.columns)} columns, not shown "
+                f"here: [csv](tables/{name}.csv), [md](tables/{name}.md)). {caption}\n"
+            )
         return csv_path
 
     def figure(self, name: str, fig, caption: str, *, dpi: int = 130) -> Path:
@@ -134,18 +244,36 @@ class Output:
 
     def finish(self, title: str | None = None) -> None:
         """Write summary.json, manifest.json and report.md."""
+        wall_s = time.time() - self.t0
         atomic_write_text(self.root / "summary.json", json.dumps(self.summary, indent=2) + "\n")
-        atomic_write_text(
-            self.root / "manifest.json",
-            json.dumps(manifest(self.config, kind=self.kind, wall_s=time.time() - self.t0), indent=2)
-            + "\n",
-        )
-        head = f"# {title or 'edcjax ' + self.kind + ' report'}\n\n"
-        atomic_write_text(self.root / "report.md", head + "\n".join(self.sections))
+        m = manifest(self.config, kind=self.kind, wall_s=wall_s, resolved=self.resolved,
+                     flags=self.flags, overrides=self.overrides)
+        if self.argv is not None:
+            m["argv"] = self.argv
+        atomic_write_text(self.root / "manifest.json", json.dumps(m, indent=2) + "\n")
+        head = f"# {title or 'edcjax ' + self.kind + ' report'}\n\n{self.run_facts(wall_s, m)}\n"
+        atomic_write_text(self.root / "report.md", head + "\n".join(self.front + self.sections))
+
+    def run_facts(self, wall_s: float, m: dict) -> str:
+        """The report's first line: fast or full, overrides, wall time, version, hash."""
+        mode = ("**fast** (`--fast`: shortened windows and sweeps, a check of the code paths, "
+                "not the numbers to quote)" if self.fast else "**full** (no `--fast`)")
+        sets = (" · overrides: " + ", ".join(f"`--set {o}`" for o in self.overrides)
+                if self.overrides else "")
+        return (f"Run: {mode}{sets} · wall time {_duration(wall_s)} · edcjax "
+                f"{m['versions'].get('edcjax')} · config hash `{m['config_hash'][:12]}` "
+                "([manifest.json](manifest.json))\n")
 
 
-def manifest(config: dict, *, kind: str, wall_s: float | None = None, seed: int | None = None) -> dict:
-    """Provenance of a run: config and its hash, versions, devices, x64 flag, wall time."""
+def manifest(config: dict, *, kind: str, wall_s: float | None = None, seed: int | None = None,
+             resolved: Any = None, flags: dict | None = None,
+             overrides: list[str] | None = None) -> dict:
+    """Provenance of a run: config and its hash, versions, devices, x64 flag, wall time.
+
+    Without ``resolved``, ``flags`` and ``overrides`` the hash is that of ``config`` alone
+    (a Monte Carlo sweep's chunk manifest); with any of them it covers
+    :func:`run_identity`, all recorded here too.
+    """
     import importlib.metadata as md
 
     versions = {}
@@ -164,10 +292,18 @@ def manifest(config: dict, *, kind: str, wall_s: float | None = None, seed: int 
         devices, x64 = [], None
     if seed is None:
         seed = config.get("seed") if isinstance(config, dict) else None
+    extra = {}
+    hashed = config
+    if resolved is not None or flags is not None or overrides is not None:
+        ident = run_identity(config, resolved=resolved, flags=flags, overrides=overrides)
+        hashed = ident
+        extra = {"flags": _jsonable(ident["flags"]), "fast": bool(ident["flags"].get("fast", False)),
+                 "overrides": ident["overrides"], "resolved": _jsonable(resolved)}
     return {
         "kind": kind,
         "config": _jsonable(config),
-        "config_hash": config_hash(config),
+        **extra,
+        "config_hash": config_hash(hashed),
         "versions": versions,
         "python": platform.python_version(),
         "platform": platform.platform(),

@@ -89,6 +89,7 @@ from ..cpuload import (
     processor_model,
     pulse_rate_Hz,
 )
+from .compare import FAST_PRINT_S, FAST_SETTLE_S
 
 __all__ = [
     "DEFAULT_SPEEDS_RAD_S",
@@ -102,8 +103,8 @@ __all__ = [
 TOP_LEVEL = ("kind", "title", "motor", "disturbance", "simulation", "cpu_load", "processor")
 DEFAULT_SPEEDS_RAD_S = [200.0, 250.0, 300.0, 350.0, 388.0, 400.0, 450.0, 500.0]
 PAPER_RATIO = 5.0  # section 5: "a factor 5 less CPU load"
-FAST_SETTLE_S = 0.5
-FAST_PRINT_S = 1.0
+# --fast uses the comparison's shortened window (FAST_SETTLE_S, FAST_PRINT_S, imported
+# above), so that the fast 388 rad/s run is the compare section's scenario too.
 UPDATE_RATE_ONLY_RATIO_NOTE = (
     "The update rates alone give 250 Hz / 61.75 Hz = 4.05 at 388 rad/s (4.03 with the "
     "paper's 'approximately 62 Hz'): that is **not** the paper's factor 5."
@@ -247,11 +248,14 @@ def validate(config: dict) -> dict:
         except ConfigError as exc:
             msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
             raise ConfigError(exc.key, f"{msg} (at cpu_load speed {w:g} rad/s)") from None
-        sims.append(validate_simulation(sc_cfg, spec, batch=len(all_speeds), trace=False))
+        sims.append(validate_simulation(sc_cfg, spec, batch=len(all_speeds), trace=True))
         specs.append(spec)
     sim = dict(sims[0])
     sim["n_pulses"] = max(s["n_pulses"] for s in sims)
     sim["settle_pulses"] = max(s["settle_pulses"] for s in sims)
+    # Each speed's own window (settle_s, print_s at its pulse rate): the statistics of a speed
+    # cover exactly its window, as a run of that speed alone would (the batch runs to the longest).
+    sim["windows"] = [[s["n_pulses"], s["settle_pulses"]] for s in sims]
 
     # Check the cost model objects build (every range is already checked above).
     try:
@@ -269,39 +273,52 @@ def validate(config: dict) -> dict:
 
 # --------------------------------------------------------------------------- the run
 def _simulated_rates(cfg: dict, fast: bool):
-    """Simulate every speed in one vmapped batch; returns (rates, statuses, deviations)."""
+    """Simulate every speed in one vmapped batch; returns (rates, statuses, deviations,
+    windows) with the statistics of each speed over its own window (n, settle) in pulses."""
     import jax
 
     from ..builder import loop_from_spec, scenario_from_spec
     from ..loops import Window
-    from ..result import SaveAt
     from ..scenario import stack
     from ..simulation import simulate
 
     sim = cfg["simulation"]
     if sim["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)  # the CLI does this; direct callers may not
-    n, settle = sim["n_pulses"], sim["settle_pulses"]
+    speeds = cfg["cpu_load"]["table_speeds_rad_s"]
+    ppr = cfg["cpu_load"]["edc"]["ppr"]
+    windows = [tuple(w) for w in sim.get("windows", [[sim["n_pulses"], sim["settle_pulses"]]] * len(speeds))]
     if fast:
-        speeds = cfg["cpu_load"]["table_speeds_rad_s"]
-        ppr = cfg["cpu_load"]["edc"]["ppr"]
-        f_max = max(speeds) * ppr / (2 * math.pi)
-        settle = min(settle, math.ceil(FAST_SETTLE_S * f_max))
-        n = min(n, settle + math.ceil(FAST_PRINT_S * f_max))
+        short = []
+        for w, (n, settle) in zip(speeds, windows, strict=True):
+            f_p = w * ppr / (2 * math.pi)
+            settle = min(settle, math.ceil(FAST_SETTLE_S * f_p - 1e-9))
+            short.append((min(n, settle + math.ceil(FAST_PRINT_S * f_p - 1e-9)), settle))
+        windows = short
+    n_all = max(n for n, _ in windows)
     realisation = cfg["cpu_load"]["edc"]["realisation"]  # same loop up to rounding
     dtype = "float32" if sim["dtype"] == "float32" else None
     specs = [{**s, "controller": {**s["controller"], "realisation": realisation}}
              for s in cfg["specs"]]
     batch = stack([scenario_from_spec(s, dtype=dtype) for s in specs])
-    res = simulate(batch, loop_from_spec({**specs[0], "simulation": sim}), Window.of(n, settle),
-                   saveat=SaveAt(trace=False))
+    res = simulate(batch, loop_from_spec({**specs[0], "simulation": sim}),
+                   Window.of(n_all, min(settle for _, settle in windows)))
     jax.block_until_ready(res)
-    s = res.summary
-    return (np.asarray(s.update_rate_Hz, dtype=np.float64), np.asarray(s.status),
-            np.asarray(s.deviation_rad, dtype=np.float64), n, settle)
+    # Per speed, over its own window (pulses settle+1 … n, rows settle … n−1 of the trace):
+    # deviation max |e_θ − mean| and the pulse rate (count − 1) / (t_last − t_first), as the
+    # simulator's summary defines them.
+    t_s = np.asarray(res.trace.t_s, dtype=np.float64)
+    e = np.asarray(res.trace.position_error_rad, dtype=np.float64)
+    rates, deviations = [], []
+    for i, (n, settle) in enumerate(windows):
+        ew = e[i, settle:n]
+        mean = float(np.mean(ew))
+        deviations.append(max(float(np.max(ew)) - mean, mean - float(np.min(ew))))
+        rates.append((n - settle - 1) / (t_s[i, n - 1] - t_s[i, settle]))
+    return (np.asarray(rates), np.asarray(res.summary.status), np.asarray(deviations), windows)
 
 
-def _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations):
+def _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations, windows):
     import pandas as pd
 
     from ..status import status_message
@@ -328,6 +345,8 @@ def _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations):
             "edc_rate_nominal_Hz": float(nom["edc_rate_Hz"]),
             "edc_sim_status": status_message(int(statuses[i])),
             "edc_sim_deviation_rad": float(deviations[i]),
+            "edc_sim_settle_pulses": int(windows[i][1]),
+            "edc_sim_window_pulses": int(windows[i][0] - windows[i][1]),
             "edc_cycles_per_pulse": ce,
             "edc_load_pct": 100.0 * le,
             "edc_load_nominal_rate_pct": 100.0 * le_nom,
@@ -425,8 +444,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     tag = f"{w_f:g}"
 
     # 1. event rates from the simulation, loads over speed ------------------------------
-    sim_rates, statuses, deviations, n, settle = _simulated_rates(cfg, fast)
-    frame = _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations)
+    sim_rates, statuses, deviations, windows = _simulated_rates(cfg, fast)
+    frame = _load_frame(cfg, edc, bl, proc, sim_rates, statuses, deviations, windows)
+    n, settle = windows[cfg["cpu_load"]["table_speeds_rad_s"].index(w_f)]
+    f_w = w_f * edc.ppr / (2 * math.pi)
     row = frame[frame["speed_rad_s"] == w_f].iloc[0]
     f_e = float(pulse_rate_Hz(w_f, edc.ppr))
     rate_only = bl.update_rate_Hz / f_e
@@ -438,8 +459,11 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         f"{lc['edc']['kd']:g}) in {lc['edc']['realisation']} form, {edc.ppr} PPR, one pulse "
         "interrupt + one control update per pulse; its rate is "
         + ("simulated" if lc["rate_source"] == "simulated" else "nominal")
-        + f" (edcjax.simulate on the paper scenario at each speed, {n} pulses, the first "
-        f"{settle} excluded as settling; the nominal PPR·ω/2π is shown beside it). Baseline: "
+        + f" (edcjax.simulate on the paper scenario at each speed, over that speed's own window: "
+        f"at {tag} rad/s {settle} pulses ({settle / f_w:.3g} s) of settling, then {n - settle} pulses "
+        f"({(n - settle) / f_w:.3g} s) of printing{' (shortened by --fast)' if fast else ''}, "
+        f"{cfg['simulation']['substeps']} RK4 sub-steps per pulse; the nominal PPR·ω/2π is shown "
+        "beside it). Baseline: "
         f"{bl.update_rate_Hz:g} Hz observer + PD updates and "
         + ("no pulse interrupts (hardware capture)" if bl.hardware_capture else
            f"one time-stamping interrupt per {bl.ppr} PPR pulse ({bl.ppr}·ω/2π per second)")
@@ -456,7 +480,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         "cpu_load", frame,
         "CPU load of both controllers against speed. edc_rate_simulated_Hz: update rate of the "
         "simulated event-driven loop over the printing window (NaN if the run failed, see "
-        "edc_sim_status); edc_rate_nominal_Hz = PPR·ω/2π. edc_load_pct uses the "
+        "edc_sim_status); edc_sim_settle_pulses, edc_sim_window_pulses: that speed's window; "
+        "edc_rate_nominal_Hz = PPR·ω/2π. edc_load_pct uses the "
         f"{lc['rate_source']} rate; ratio = baseline_load_pct / edc_load_pct; "
         "ratio_nominal_rate uses PPR·ω/2π; update_rate_ratio = 250 Hz / f_e (the rates alone).",
     )

@@ -303,7 +303,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                     f"the spatial simulator cannot handle τ ≥ T_pulse ({max(big):g} s ≥ "
                     f"{T:g} s at {w:g} rad/s): {str(exc).splitlines()[0]}") from None
 
-    rows, curve_rows, limit_rows = [], [], []
+    rows, curve_rows, limit_rows, windows = [], [], [], []
     for spec in cfg["specs"]:
         w, ppr = spec["reference"]["speed_rad_s"], spec["encoder"]["ppr"]
         sc64 = scenario_at(spec, 0.0, dtype="float64")  # the linear analysis is float64 numpy
@@ -314,6 +314,11 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                                               n_grid=n_lin)
         rho0 = loop.spectral_radius(0.0)
         dev0 = None
+        n_w, settle_w = sim_window(spec)  # recorded: the paper job compares windows across sections
+        out.value(f"window_at_{w:g}", {"n_updates": n_w, "settle_updates": settle_w})
+        f_p = w * ppr / (2 * math.pi)
+        windows.append(f"{w:g} rad/s: {settle_w / f_p:.3g} s of settling ({settle_w} pulses), then "
+                       f"{(n_w - settle_w) / f_p:.3g} s of printing ({n_w - settle_w} pulses)")
         for tau in taus:
             rho = loop.spectral_radius(tau)
             kmax = loop.max_stable_gain(tau, n_grid=100 if fast else 400)
@@ -363,6 +368,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         "spectral radius ρ of the linearised loop (eq. 7) whose ZOH is split exactly at "
         "θ_k + ω_e τ into two sub-intervals (Φ1, Γ1 over ω_e τ with the old voltage; Φ2, Γ2 "
         "over Δθ − ω_e τ with the new one).\n\n"
+        f"Window of the deviation{' (shortened by --fast)' if fast else ''}: " + "; ".join(windows)
+        + f"; {cfg['specs'][0]['simulation']['substeps']} RK4 sub-steps per pulse.\n\n"
         f"For scale: under the default CPU-load model (edcjax.cpuload, assumed 20 MHz MCU) the "
         f"work before the output write is ≈ {cyc:g} cycles = {tau_cpu * 1e6:.1f} µs, i.e. "
         f"τ/T_pulse ≈ {tau_cpu / T_ref:.1e} at {ds['speeds_rad_s'][0]:g} rad/s."
