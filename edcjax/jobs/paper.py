@@ -250,8 +250,11 @@ def _calibrated_section(sec: dict, calib: dict | None) -> dict:
     return {**sec, "raw": raw, "cfg": cfg, "calibrated_by": calib}
 
 
-def _meta(sec: dict) -> str:
+def _meta(sec: dict, source: str | None = None) -> str:
     line = f"*Section `{sec['name']}`: `kind = \"{sec['kind']}\"`, {sec['config']}."
+    if sec["name"] == source:
+        line += (" Its calibrated disturbance is the scenario of every later section with the same "
+                 "`[disturbance]` (`[scenario] calibration_from` of the paper config).")
     calib = sec.get("calibrated_by")
     if calib is not None:
         line += (f" Disturbance: the paper scenario as calibrated in section `{calib['section']}` "
@@ -400,7 +403,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     for sec in bar:
         bar.set_postfix_str(sec["name"])
         sec = _calibrated_section(sec, calib)
-        view = _SectionOutput(out, sec["name"], _meta(sec))
+        view = _SectionOutput(out, sec["name"], _meta(sec, cfg.get("calibration_from")))
         job_module(sec["kind"]).run(sec["cfg"], view, fast=fast)
         view._ensure_heading()
         views.append((sec, view))
@@ -424,7 +427,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         bad = scen[~scen["consistent"]]
         out.text(
             f"## {scen_heading}\n\n"
-            f"Every section below that runs the event-driven controller ({int(ref['ppr'])} PPR, no delay, "
+            f"Every section of this report that runs the event-driven controller ({int(ref['ppr'])} PPR, no delay, "
             f"clean encoder) on the paper scenario at {ref['speed_rad_s']:g} rad/s, with the deviation it gets "
             f"and what defines that number. The reference is section `{ref['section']}` (the paper's "
             f"experiment: {ref['settle_s']:.3g} s of settling, then {ref['print_s']:.3g} s of printing"
