@@ -102,8 +102,28 @@ def run_identity(config: dict, *, resolved: Any = None, flags: dict | None = Non
     ``--fast`` run of one config therefore have different hashes, and so do two runs that
     differ by an override.
     """
-    return {"config": config, "resolved": resolved, "flags": dict(flags or {}),
-            "overrides": list(overrides or [])}
+    return {"config": _data_files_by_content(config), "resolved": _data_files_by_content(resolved),
+            "flags": dict(flags or {}), "overrides": list(overrides or [])}
+
+
+# Keys whose value is a data file read by the run (edcjax.measured): config.resolve_data_paths
+# makes them absolute, so the hash would depend on where the checkout sits and not on what the
+# file holds. For the hash they are replaced by the file's name and the SHA-256 of its bytes.
+DATA_FILE_KEYS = ("measured_csv", "csv")
+
+
+def _data_files_by_content(x: Any) -> Any:
+    if isinstance(x, dict):
+        out = {}
+        for k, v in x.items():
+            if k in DATA_FILE_KEYS and isinstance(v, (str, Path)) and Path(v).is_file():
+                out[k] = {"file": Path(v).name, "sha256": hashlib.sha256(Path(v).read_bytes()).hexdigest()}
+            else:
+                out[k] = _data_files_by_content(v)
+        return out
+    if isinstance(x, (list, tuple)):
+        return [_data_files_by_content(v) for v in x]
+    return x
 
 
 def github_anchor(heading: str) -> str:

@@ -330,3 +330,24 @@ def test_example_config_runs_and_matches_the_known_disturbance(tmp_path, monkeyp
                              speed_rad_s=spec["reference"]["speed_rad_s"])
     known = simulate(scenario_from_spec(spec, disturbance=true), loop_from_spec(spec), window).summary
     assert float(fitted.deviation_rad) == pytest.approx(float(known.deviation_rad), rel=0.02)
+
+
+def test_config_hash_covers_the_data_file_not_its_location(tmp_path):
+    """The manifest hash of a config with a measured CSV is that of the file's bytes: the same
+    file in two checkouts hashes the same, an edited file hashes differently."""
+    import shutil
+
+    from edcjax.output import config_hash, run_identity
+
+    src = Path(__file__).resolve().parents[1] / "experiments" / "data" / "measured_torque.csv"
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+        shutil.copy(src, d / "log.csv")
+
+    def digest(d):
+        return config_hash(run_identity({"disturbance": {"measured_csv": str(d / "log.csv")}}, flags={}))
+
+    assert digest(a) == digest(b)
+    (b / "log.csv").write_text((b / "log.csv").read_text() + "0.0,0.0\n")
+    assert digest(a) != digest(b)
