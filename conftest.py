@@ -18,14 +18,33 @@ Each test's own ``@settings`` fixes its ``max_examples``; ``HYPOTHESIS_EXAMPLES_
 (e.g. ``HYPOTHESIS_EXAMPLES_FACTOR=10 … --hypothesis-profile=random``).
 """
 
+import atexit
 import gc
 import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
 
 jax.config.update("jax_enable_x64", True)
+
+# Compile each XLA program once per session: the suite's cost is compiling (about 80 % of a
+# module's time is XLA:CPU compiling the loops), and the same program is compiled again after
+# every module's release below, or under another static argument that lowers to the same
+# program (e.g. EventDriven(substeps=3) and EventDriven(substeps=3, substep_unroll=64)).
+# JAX's persistent cache keys an entry by the program text, the compile options and the
+# jax/XLA versions, so a hit is the executable a compile would have produced. Only programs
+# that took >= 0.5 s to compile are written (reading back a small one costs more than
+# compiling it). The cache is a temporary directory, removed at exit, unless
+# JAX_COMPILATION_CACHE_DIR names one (then a rerun reuses it: README "Tests").
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _cache_dir = tempfile.mkdtemp(prefix="edcjax-tests-xla-")
+    atexit.register(shutil.rmtree, _cache_dir, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", _cache_dir)
+if not os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # The JAX tests compile on their first example and run for seconds on a loaded machine:
 # no deadline, and the timing health checks off (they would fail by machine, not by code).
