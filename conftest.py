@@ -30,10 +30,10 @@ from hypothesis import HealthCheck, settings
 
 jax.config.update("jax_enable_x64", True)
 
-# Compile each XLA program once per session: the suite's cost is compiling (about 80 % of a
-# module's time is XLA:CPU compiling the loops), and the same program is compiled again after
-# every module's release below, or under another static argument that lowers to the same
-# program (e.g. EventDriven(substeps=3) and EventDriven(substeps=3, substep_unroll=64)).
+# Compile each XLA program once per session: the suite's cost is compiling (XLA:CPU compiling
+# the loops is 3/4 or more of a simulating module's time), and the same program was compiled
+# again after every module's release below, or under another static argument that lowers to
+# the same program (e.g. EventDriven(substeps=3) and EventDriven(substeps=3, substep_unroll=64)).
 # JAX's persistent cache keys an entry by the program text, the compile options and the
 # jax/XLA versions, so a hit is the executable a compile would have produced. Only programs
 # that took >= 0.5 s to compile are written (reading back a small one costs more than
@@ -67,9 +67,9 @@ def _release_compiled_programs():
     and batch shape of the suite), and each keeps its JIT-compiled code mapped. Late in a
     full run, XLA:CPU's compiler crashed (a segfault, then an abort, both while compiling
     the delayed time-driven loop in tests/test_timedriven_delay.py after ~500 earlier
-    tests; the same file alone, or with its neighbours, passes). Modules rarely share a
-    program, so releasing them per module costs little compile time and keeps the process
-    as a fresh one would be.
+    tests; the same file alone, or with its neighbours, passes). A program that a later module needs
+    again is read back from the session's compilation cache (above), not recompiled, so
+    releasing them per module costs little and keeps the process as a fresh one would be.
     """
     yield
     jax.clear_caches()
