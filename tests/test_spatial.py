@@ -335,11 +335,17 @@ def test_streamed_disturbance_equals_direct_evaluation(first_sheet_rad):
     dth, S, n, scale = 2 * np.pi, 3, 400, 7.0
     offsets = [j * 0.5 * dth / S for j in range(1, 2 * S + 1)]
     state, values, advance = d.stream(dth, offsets, jnp.float64, scale=scale)
-    got = []
-    for _ in range(n):
-        got.append(np.asarray(values(state)))
-        state = advance(state)
-    got = np.stack(got)  # (n, 2S)
+
+    @jax.jit
+    def run(state):
+        # The pulses as one scan, as simulate carries the stream (400 steps op by op took
+        # ~10 s of dispatch); row k is values(state_k), then the state advances a pulse.
+        def step(s, _):
+            return advance(s), jnp.stack(values(s))
+
+        return jax.lax.scan(step, state, None, length=n)[1]
+
+    got = np.asarray(run(state))  # (n, 2S)
     theta = np.arange(n)[:, None] * dth + np.asarray(offsets)[None, :]
     want = scale * np.asarray(d.torque_Nm(jnp.asarray(theta)))
     assert got.shape == want.shape
