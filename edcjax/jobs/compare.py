@@ -427,7 +427,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     lines.append(
         f"Mismatch with the paper's text: at 80 pages/min, {print_s:g} s of printing passes "
         f"{n_sheets:.2f} sheet pitches, while section 4 speaks of 5 sheets in 5 s."
-        if d["sheets"] else ""
+        if d["sheets"] and not fast else ""  # a --fast window is short on purpose
     )
     out.text("\n\n".join(x for x in lines if x) + "\n")
 

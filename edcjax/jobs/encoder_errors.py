@@ -359,7 +359,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             f"Static slot errors: random, rms {ee['slot_error_rms_rad']:g} rad (seed {ee['seed']}), plus "
             f"eccentricity {ee['eccentricity_rad']:g} rad at phase {ee['eccentricity_phase_rad']:g} rad "
             "(a cheap disc with a 10 mm slot track: ≈ 10 µm slot placement, ≈ 20 µm run-out). "
-            f"Window: {window}; disturbance as configured (not the compare section's calibrated one). ")
+            f"Window: {window}. ")
     if ee["include_event_driven"]:
         scaled = " K_d scaled by PPR (the same derivative per radian)." if ee["scale_kd_with_ppr"] else ""
         text += ("The event-driven controller differentiates the measured time error, so a slot error "

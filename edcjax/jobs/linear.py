@@ -264,9 +264,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                    "circle and every branch off the real axis; real-axis branches running "
                    "further are clipped, and the note in the corner gives their end at the "
                    "largest K. Where the K = 1 poles crowd, an inset zooms on them.")
-    atomic_write_text(out.root / "tables" / "root_locus_data.csv",
-                      pd.concat(locus_frames).to_csv(index=False))
-    out.text("Root-locus data (all gains, tracked branches): [csv](tables/root_locus_data.csv).")
+    # Through the shared table writer (linked, not inlined: it is long), so that the link is
+    # right in a paper run too, where a section's own root is sections/NAME/.
+    out.table("root_locus_data", pd.concat(locus_frames, ignore_index=True),
+              "Root-locus data: every gain of every tracked branch.", inline=False)
 
     # --- sensitivity (figs 4, 5) -------------------------------------------------------
     ws = L["sensitivity_speed_rad_s"]
@@ -326,7 +327,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                    "(Kp, Kd), one panel per PPR (rows) and ω_e (columns), the same H per pulse; "
                    "×: unstable or marginal (ρ ≥ 1; Kp = 0 keeps the pole at ẑ = 1).")
     smap = pd.concat(maps, ignore_index=True)
-    atomic_write_text(out.root / "tables" / "stability_map_data.csv", smap.to_csv(index=False))
+    out.table("stability_map_data", smap, "Stability map: every (Kp, Kd, PPR, ω_e) grid point.", inline=False)
     summ = (smap.groupby(["controller", "ppr", "speed_rad_s"])
             .agg(n_points=("stable", "size"), n_stable=("stable", "sum"),
                  min_spectral_radius=("spectral_radius", "min"),
@@ -337,8 +338,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     summ["kd_at_min"] = best["kd"].to_numpy()
     out.table("stability_map", summ,
               f"Stability map summary over Kp ∈ {L['kp_values']}, Kd ∈ {L['kd_values']}: number "
-              "of stable grid points and the smallest spectral radius with its gains. "
-              "Full grid: [csv](tables/stability_map_data.csv).")
+              "of stable grid points and the smallest spectral radius with its gains "
+              "(the full grid: table `stability_map_data`).")
     ppr_rows = []
     for name, ctrl in controllers.items():
         for p in L["ppr_values"]:

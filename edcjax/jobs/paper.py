@@ -321,12 +321,16 @@ def _nominal_rows(sec: dict, view: _SectionOutput, fast: bool) -> list[dict]:
         need = {"controller", "ppr", "case", "deviation_rad"}
         if need <= set(frame.columns):
             for ppr in cfg["encoder_errors"]["pprs"]:
-                hit = frame[(frame["controller"] == "event-driven") & (frame["ppr"] == ppr)
+                # the job labels its rows "event-driven <controller type>"
+                hit = frame[frame["controller"].astype(str).str.startswith("event-driven") & (frame["ppr"] == ppr)
                             & (frame["case"] == "clean")]
                 if len(hit):
                     n, settle = window_sizes(spec["reference"]["speed_rad_s"], print_s=print_s,
                                              settle_s=settle_s, ppr=ppr)
-                    row({**spec, "encoder": {"ppr": ppr}}, spec["controller"], hit["deviation_rad"].iloc[0],
+                    ctrl = dict(spec["controller"])
+                    if cfg["encoder_errors"].get("scale_kd_with_ppr") and ppr != 1 and "kd" in ctrl:
+                        ctrl["kd"] = ctrl["kd"] * ppr  # as the job runs it: the same derivative per radian
+                    row({**spec, "encoder": {"ppr": ppr}}, ctrl, hit["deviation_rad"].iloc[0],
                         n, settle, _ENCODER_EDC_SUBSTEPS, "clean encoder")
     return rows
 
@@ -481,7 +485,7 @@ def _summary(out, claims, counts, views, scen_heading) -> None:
     def link(text):
         return f"[{text}](#{anchors[text]})" if text in anchors else text
 
-    compact = claims[["claim", "paper_value", "edcjax_value", "agrees"]].rename(
+    compact = claims[["claim", "paper_value", "edcjax_value", "unit", "agrees"]].rename(
         columns={"paper_value": "paper", "edcjax_value": "edcjax", "agrees": "verdict"})
     counted = " · ".join(f"{n} {k}" for k, n in counts.items())
     sections = " · ".join(link(v.heading) for _, v in views if v.heading)

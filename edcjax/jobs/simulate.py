@@ -7,6 +7,8 @@ and the common report layout.
 
 from __future__ import annotations
 
+import math
+
 from ..config import check_top_level, validate_scenario_spec, validate_simulation
 from ..output import Output, atomic_write_text
 
@@ -80,6 +82,20 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         "Deviation = max |e_θ − mean e_θ| over the printing window (pulses after settling); "
         "spec 0.25 rad (paper, section 2).",
     )
+    measured = cfg["disturbance"].get("measured")
+    if measured is not None:  # a logged torque: show what the fit made of it
+        rows = [{"component": "load", "amplitude_Nm": cfg["disturbance"]["load_Nm"],
+                 "freq_rad_per_rad": 0.0, "phase_rad": 0.0}]
+        rows += [{"component": f"sine {i}", "amplitude_Nm": e["amplitude_Nm"],
+                  "freq_rad_per_rad": e.get("freq_rad_per_rad", 2 * math.pi * e.get("freq_cycles_per_rad", 0.0)),
+                  "phase_rad": e.get("phase_rad", 0.0)}
+                 for i, e in enumerate(cfg["disturbance"]["sine"])]
+        out.table("measured_disturbance", pd.DataFrame(rows),
+                  f"The disturbance fitted to the torque log `{measured.get('csv')}` "
+                  f"({measured.get('n_sines')} lines, reconstruction error "
+                  f"{measured.get('rms_error_Nm', float('nan')):.3g} N·m RMS): its mean load and spatial "
+                  "sinusoids a·sin(νθ + φ), plus any [[disturbance.sine]] entries of the config "
+                  "(docs/measured_disturbance.md).")
     t0 = float(trace["t_s"].iloc[settle]) if settle < len(trace) else None
     fig, _ = plots.position_error_plot(
         trace["t_s"], trace["position_error_rad"], window_start_s=t0,
