@@ -1,7 +1,7 @@
-"""Event-driven controllers in the spatial ẑ-domain (paper eqs. 6, 8, 9; DESIGN §3–4).
+"""Event-driven controllers in the spatial ẑ-domain (paper eqs. 6, 8, 9; docs/modelling.md §3–4).
 
 **Unit and sign convention** (the paper states none; this is our reconstruction,
-DESIGN §3, and it is configurable on every controller):
+docs/modelling.md §3, and it is configurable on every controller):
 
 - the controller input is the time error e_t = t_r − t_m (eq. 4) expressed in units of
   ``error_time_unit_s`` (default 1e-3: milliseconds);

@@ -1,4 +1,4 @@
-"""CPU-load model: Σ over event types of event rate × cost per event / clock (DESIGN §5).
+"""CPU-load model: Σ over event types of event rate × cost per event / clock (docs/modelling.md §5).
 
     load = Σ_e  rate_e [1/s] · cycles_e [cycles] / clock_Hz [cycles/s]
 
@@ -207,7 +207,7 @@ class EventCost:
 
 def observer_op_counts(extrapolate_with: Literal["measured", "estimate"] = "measured") -> OpCounts:
     """Operation count of the baseline's observer, one 250 Hz sample (our design; the
-    paper does not describe it, DESIGN §4).
+    paper does not describe it, docs/modelling.md §4).
 
     A 2-state (θ, ω) Luenberger observer on the ZOH-discretised motor (1) with T_s fixed
     (Φ, Γ constant), whose measurement is the position at the sample instant,
@@ -285,7 +285,7 @@ def _default_edc_controller_ops() -> OpCounts:
 
 @dataclass(frozen=True)
 class EventDrivenSpec:
-    """The event-driven controller's per-pulse work (paper §3; DESIGN §5).
+    """The event-driven controller's per-pulse work (paper §3; docs/modelling.md §5).
 
     - ``ppr``: encoder pulses per revolution (1).
     - ``controller_ops``: one control update, default the direct form of H_c1 (eq. 8)
@@ -328,7 +328,7 @@ class EventDrivenSpec:
 
 @dataclass(frozen=True)
 class TimeDrivenBaselineSpec:
-    """The observer-based time-driven baseline (paper §4; DESIGN §4–5).
+    """The observer-based time-driven baseline (paper §4; docs/modelling.md §4–5).
 
     - ``Ts_s``: sample period [s] (4 ms → 250 Hz).
     - ``ppr``: encoder pulses per revolution (12).
@@ -390,7 +390,7 @@ class TimeDrivenBaselineSpec:
 
 
 def pulse_rate_Hz(speed_rad_s, ppr: int = 1):
-    """Encoder pulse rate PPR·ω/(2π) [1/s]; 388 rad/s, 1 PPR → 61.75 /s (DESIGN §2)."""
+    """Encoder pulse rate PPR·ω/(2π) [1/s]; 388 rad/s, 1 PPR → 61.75 /s (docs/modelling.md §2)."""
     if int(ppr) != ppr or ppr < 1:
         raise ValueError(f"ppr must be a positive integer, got {ppr!r}")
     w = np.asarray(speed_rad_s, dtype=np.float64)

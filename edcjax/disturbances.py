@@ -1,9 +1,9 @@
-"""Disturbance torques as functions of the motor angle θ (paper section 3.1, DESIGN §6).
+"""Disturbance torques as functions of the motor angle θ (paper section 3.1, docs/modelling.md §6).
 
 In a printer most disturbances are tied to position, not time: eccentric rollers, gear
 meshing, and sheets entering and leaving nips. edcjax therefore writes every disturbance
 as ``d(θ)`` [N·m]. Because the spatial simulator's θ grid is known in advance, ``d`` is
-evaluated on the whole grid before the scan (no ``sin`` in the hot loop, DESIGN §2).
+evaluated on the whole grid before the scan (no ``sin`` in the hot loop, docs/modelling.md §2).
 
 A :class:`Disturbance` is the sum of
 

@@ -16,7 +16,7 @@ The chain, each step a function here:
    python-control as a ``StateSpace`` with ``dt = Δθ``.
 3. :func:`closed_loop` — the loop closed with any ẑ-domain controller (``H_c1`` eq. 8,
    ``H_c2`` eq. 9, or a :class:`~edcjax.controllers.DiscreteTF`), using the controller
-   convention of :mod:`edcjax.controllers` (DESIGN §3)::
+   convention of :mod:`edcjax.controllers` (docs/modelling.md §3)::
 
        e_k  = −Δt_k / error_time_unit_s             (e_t = t_r − t_m = −δt, eq. 4)
        Δu_k = sign · K · H(ẑ) e_k                   (K: root-locus gain multiplier)
@@ -37,7 +37,7 @@ like −(R/k) Δu, so with Δd piecewise constant per pulse (like Δu)::
 where P_u(ẑ) = C (ẑI − Φ)⁻¹ Γ_u is the discretised plant from Δu to Δt.
 
 **Spatial frequency.** A spatial frequency ν [rad/rad] (angular; "rad⁻¹" in the paper,
-read as MATLAB's default rad per unit of the independent variable, DESIGN §3) maps to
+read as MATLAB's default rad per unit of the independent variable, docs/modelling.md §3) maps to
 ẑ = exp(j ν Δθ); ``'cycles_per_rad'`` is ν / 2π. Every function that takes or returns a
 frequency names its unit.
 
@@ -52,7 +52,7 @@ sub-intervals::
     x_{k+1} = Φ2 (Φ1 x_k + Γ1 u_{k−m−1}) + Γ2 u_{k−m}
     Φ1, Γ1 = ZOH over α;   Φ2, Γ2 = ZOH over Δθ − α
 
-closed with H(ẑ) in direct form (DESIGN §3): e_k = −Δt_k / error_time_unit_s,
+closed with H(ẑ) in direct form (docs/modelling.md §3): e_k = −Δt_k / error_time_unit_s,
 v_k = Σ b_i e_{k−i} − Σ a_i v_{k−i}, Δu_k = sign · K · v_k. The state is (Δt, Δω, past
 errors, past v, the m + 1 voltages not yet applied). With τ = 0 it has the poles of
 :func:`closed_loop`.
@@ -439,7 +439,7 @@ class ClosedLoop:
     Attributes:
         plant: the :class:`DiscretePlant`.
         b, a: H's coefficients at ω_e (powers of ẑ⁻¹).
-        sign, error_time_unit_s: the controller convention (DESIGN §3).
+        sign, error_time_unit_s: the controller convention (docs/modelling.md §3).
         gain: the loop-gain multiplier K that scales H (1 = the nominal controller).
     """
 
@@ -536,7 +536,7 @@ def closed_loop(
     plant: DiscretePlant | None = None,
     coefficients: tuple | None = None,
 ) -> ClosedLoop:
-    """Close the loop of the ZOH plant (eq. 7) with H(ẑ) at ω_e (eqs. 8, 9; DESIGN §3).
+    """Close the loop of the ZOH plant (eq. 7) with H(ẑ) at ω_e (eqs. 8, 9; docs/modelling.md §3).
 
     Args:
         motor: the plant parameters.

@@ -2,7 +2,7 @@
 
 A printer's disturbance is best known from a measurement: the motor current times k_t (or a
 torque sensor) logged while the paper path runs at constant speed. This module turns such a
-log into the two forms edcjax simulates (DESIGN §6, paper section 3.1: every disturbance is
+log into the two forms edcjax simulates (docs/modelling.md §6, paper section 3.1: every disturbance is
 a function of the angle θ):
 
 - :func:`disturbance_from_samples`: a deterministic :class:`~edcjax.disturbances.Disturbance`
@@ -15,7 +15,7 @@ a function of the angle θ):
 
 **Units and conventions.** Angles in rad, torque in N·m, time in s; spatial frequencies are
 *angular*, ν in rad/rad (a sinusoid sin(ν θ) has period 2π/ν rad), as everywhere in edcjax
-(DESIGN §3: the paper's Bode axis in rad⁻¹ read as rad/rad). The PSD is one-sided in ν:
+(docs/modelling.md §3: the paper's Bode axis in rad⁻¹ read as rad/rad). The PSD is one-sided in ν:
 ∫₀^∞ S(ν) dν is the variance of the torque about its mean.
 
 **Why a sum of fitted sinusoids (and not an FFT table or a periodic table).** The loops

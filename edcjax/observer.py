@@ -4,7 +4,7 @@ The paper compares its event-driven controller with "the originally implemented
 observer-based controller", which "operates with an encoder having a resolution of 12 PPR
 and at a sample frequency of 250 Hz" (section 4), and which has four tuning parameters
 (section 5). It does not describe that observer (it is in Sandee's thesis, ref. [1]), so
-this module designs one that a practitioner would recognise (DESIGN §4), in the family of
+this module designs one that a practitioner would recognise (docs/modelling.md §4), in the family of
 the asynchronous-measurement observers of the paper's introduction (refs. [3, 8, 9]).
 
 **Measurement.** The encoder hardware counts pulses and time-stamps each one (pulse n is
@@ -31,7 +31,7 @@ The four tuning parameters (paper, section 5: "4 instead of 2") are the observer
 ℓ_θ [rad/rad] and ℓ_ω [(rad/s)/rad = 1/s] and the PD gains K_p [V/rad] and K_d [V·s/rad].
 The PD acts on the position error θ_r − θ̂ and on its derivative ω_r − ω̂ (the observer
 provides the velocity, so nothing is differenced). Like the event-driven PD (section 3.2,
-DESIGN §4) it has no integrator: a constant load leaves a constant position error, which
+docs/modelling.md §4) it has no integrator: a constant load leaves a constant position error, which
 is invisible in print. The observer has no load model either, so under a constant load
 d its speed estimate carries a constant bias (+0.11 rad/s for d = 1 mN·m with the
 defaults) and the offset is 0.0997 rad rather than (R/k) d / K_p = 0.0865 rad; again
@@ -46,7 +46,7 @@ s² + 2 ζ ω_n s + ω_n² with Ackermann's formula.
 - *Controller poles*, ω_n = 8.0 rad/s, ζ = 0.7. Section 3.1 says the industrial design
   took its bandwidth from the main disturbance at 8.0e-3 rad⁻¹ "in combination with the
   maximum velocity": 8.0e-3 × 388 = 3.10 rad/s. The event-driven H_c2 attenuates that
-  component to |S| = 0.30 (DESIGN §3). ω_n = 8.0, ζ = 0.7 gives the baseline the same
+  component to |S| = 0.30 (docs/modelling.md §3). ω_n = 8.0, ζ = 0.7 gives the baseline the same
   |S| = 0.30 at 3.10 rad/s (:meth:`ObserverPD.sensitivity`: the sampled loop with its
   observer, nominal plant), so the two controllers are designed to the same
   disturbance-rejection requirement and differ in how they measure and how often they

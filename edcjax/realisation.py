@@ -1,4 +1,4 @@
-"""Realisations of a discrete controller, operation counts and C code (lecture 6.3; DESIGN §5).
+"""Realisations of a discrete controller, operation counts and C code (lecture 6.3; docs/modelling.md §5).
 
 A two-input, one-output controller as in lecture 6.3.2::
 
@@ -8,7 +8,7 @@ with R, S, T polynomials in z given in DESCENDING powers (scipy's convention), R
 monic, and deg S, deg T ≤ deg R (causality). The single-input case (T = None) is the
 error-driven controller u = −S(z)/R(z) y; feeding y = e_t = t_r − t_m with S/R = H(ẑ)
 gives the paper's u_fb = −H(ẑ) e_t, i.e. the sign convention of
-:mod:`edcjax.controllers` (DESIGN §3).
+:mod:`edcjax.controllers` (docs/modelling.md §3).
 
 Two realisations, both pure (state in, state out) and numpy-only:
 
@@ -736,7 +736,7 @@ def lecture_pid_state_space() -> StateSpaceForm:
 def hc1_tf(kp: float = 1.0, kd: float = 12.0) -> ControllerTF:
     """Paper eq. (8), H_c1(ẑ) = ((Kp + Kd) ẑ − Kd)/ẑ, as the single-input S/R (T = None).
 
-    Fed with y = e_t (in ms, DESIGN §3) the realisation outputs u_fb = −H_c1 e_t.
+    Fed with y = e_t (in ms, docs/modelling.md §3) the realisation outputs u_fb = −H_c1 e_t.
     Direct form: ``u = -13*e + 12*e1`` → 2 mult, 1 add before the write, 1 move after.
     """
     return ControllerTF([1.0, 0.0], [kp + kd, -kd], None)
@@ -749,7 +749,7 @@ def hc2_tf(
     schedule_speed_unit_rad_s: float = 1000.0,
 ) -> ControllerTF:
     """Paper eq. (9), H_c2(ẑ) = w² ((Kp + Kd w) ẑ − Kd w)/ẑ with w = ω_e /
-    ``schedule_speed_unit_rad_s`` (default rad/ms, DESIGN §3), as single-input S/R.
+    ``schedule_speed_unit_rad_s`` (default rad/ms, docs/modelling.md §3), as single-input S/R.
 
     Same structure as H_c1, so the same operation counts per update; computing the
     two coefficients online is counted by :func:`hc2_schedule_op_counts`.

@@ -125,7 +125,7 @@ def _edge(x: float, shape: str) -> float:
 
 
 def disturbance_function(spec: dict):
-    """(d(θ) [N·m], narrowest sheet feature [rad]) from ``spec["disturbance"]`` (DESIGN §6)."""
+    """(d(θ) [N·m], narrowest sheet feature [rad]) from ``spec["disturbance"]`` (docs/modelling.md §6)."""
     d = spec.get("disturbance", {}) or {}
     speed = float(spec["reference"]["speed_rad_s"])
     load = float(d.get("load_Nm", 0.0))

@@ -15,7 +15,7 @@ event-driven controller, which updates at every pulse, becomes a fixed-step disc
 
 **State.** The carry holds the time error δt = t − t_r(θ) (so e_t = −δt) and the speed
 deviation Δω = ω − ω_r, never absolute time or absolute speed: t grows without bound and
-ω ≈ ω_r, so absolute values waste the float32 mantissa (DESIGN §2). The dynamics are
+ω ≈ ω_r, so absolute values waste the float32 mantissa (docs/modelling.md §2). The dynamics are
 
     dδt/dθ = 1/ω − 1/ω_r = −Δω / (ω ω_r)
     dΔω/dθ = (k u / R − d(θ)) / (J ω) − (k²/R + B) / J

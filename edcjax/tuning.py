@@ -12,7 +12,7 @@ flows through the whole closed loop to any controller leaf and to any scenario l
 
 - s_i is a smooth soft maximum of |e_θ − mean e_θ| over the printing window of scenario i
   (``p``-norm, ``(mean |x|^p)^(1/p)``, or log-sum-exp at a ``temperature``): a surrogate of
-  the print metric max |e_θ − mean e_θ| (DESIGN §2);
+  the print metric max |e_θ − mean e_θ| (docs/modelling.md §2);
 - agg is CVaR_α (mean of the worst α fraction), a normalised soft-max or the mean, over
   the scenarios that did not fail;
 - ρ(ω) is the spectral radius of the linearised loop on the nominal motor over a speed

@@ -3,7 +3,7 @@
 References: scipy.signal.cont2discrete and python-control (sample_system, feedback,
 frequency response) for the discretisation and the loop; jax.jacfwd of the nonlinear
 eq. (3) for the linearisation; edcjax.simulate (nonlinear, RK4) for a small load step;
-the table of DESIGN §3 for the reproduced numbers; scipy.integrate.solve_ivp for the
+the table of docs/modelling.md §3 for the reproduced numbers; scipy.integrate.solve_ivp for the
 loop with a computational delay (DelayedLoop).
 """
 
@@ -113,7 +113,7 @@ def test_disturbance_response_matches_control_forced_response():
     np.testing.assert_allclose(ours["du_V"], resp.outputs[1][1:], rtol=1e-10, atol=1e-15)
 
 
-# --- DESIGN §3 table ------------------------------------------------------------------
+# --- docs/modelling.md §3 table ------------------------------------------------------------------
 # (ω_e, ρ Hc1, max gain Hc1, ρ Hc2, max gain Hc2), printed with 3–4 digits for ρ and
 # 2–3 significant digits for the gains.
 DESIGN_TABLE = [
@@ -132,7 +132,7 @@ def test_design_table(speed, rho1, k1, rho2, k2):
         kmax = lin.max_stable_gain(MOTOR, ctrl, speed)
         # The table prints 2–3 significant digits: 0.22 carries ±0.005 (2 %) of rounding,
         # 22.6 ±0.05. atol 0.01 + rtol 1 % covers that rounding at both ends of the range
-        # (we get 22.547 at 300 rad/s, which DESIGN rounds to 22.6: a 0.23 % difference).
+        # (we get 22.547 at 300 rad/s, which docs/modelling.md rounds to 22.6: a 0.23 % difference).
         assert math.isclose(kmax, ref, rel_tol=0.01, abs_tol=0.01), (speed, kmax, ref)
         # and it is the crossing itself: stable just below, unstable just above
         assert lin.spectral_radius(MOTOR, ctrl, speed, gain=kmax * (1 - 1e-6)) < 1
@@ -156,7 +156,7 @@ def test_root_locus_consistent():
 # --- sensitivity (fig. 5) -------------------------------------------------------------
 def test_sensitivity_metrics_reproduce_design():
     m = lin.sensitivity_metrics(MOTOR, hc2(), 388.0, freq_unit="rad_per_rad")
-    # DESIGN §3: |S| < 1 up to ≈ 0.019 rad/rad, |S(8e-3)| = 0.30, peak ≈ 1.23.
+    # docs/modelling.md §3: |S| < 1 up to ≈ 0.019 rad/rad, |S(8e-3)| = 0.30, peak ≈ 1.23.
     assert abs(m["crossover_unity"] - 0.019) < 5e-4
     assert abs(m["magnitude_at_probe"] - 0.30) < 5e-3
     assert abs(m["peak_magnitude"] - 1.23) < 5e-3
@@ -222,7 +222,7 @@ def test_zero_delay_is_the_undelayed_closed_loop(ctrl, speed):
 
 
 def test_design_table_numbers_at_zero_delay():
-    # DESIGN §3: H_c1 at 200 rad/s rho = 2.115; H_c2 at 388 rad/s rho = 0.929, K_max = 23.5.
+    # docs/modelling.md §3: H_c1 at 200 rad/s rho = 2.115; H_c2 at 388 rad/s rho = 0.929, K_max = 23.5.
     assert lin.delayed_spectral_radius(MOTOR, hc1(), 200.0, 0.0) == pytest.approx(2.115, abs=5e-4)
     loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
     assert loop.spectral_radius(0.0) == pytest.approx(0.929, abs=5e-4)

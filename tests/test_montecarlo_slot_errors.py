@@ -1,4 +1,4 @@
-"""Encoder slot errors drawn per Monte Carlo scenario (``[montecarlo.encoder]``, DESIGN §5).
+"""Encoder slot errors drawn per Monte Carlo scenario (``[montecarlo.encoder]``, docs/modelling.md §5).
 
 Per-slot angular errors ε_j = rms·z_j + a·sin(2πj/PPR + φ), static for each encoder and
 drawn per scenario id from tagged ``fold_in`` streams (one for the event-driven encoder, one
@@ -131,7 +131,7 @@ def test_draws_are_deterministic_by_id_and_differ_per_scenario_and_encoder():
 
 # --------------------------------------------------------------------------- physics
 def test_one_ppr_deviation_is_unchanged_twelve_ppr_increases():
-    """The paper's argument for 1 PPR, scenario by scenario (DESIGN §5).
+    """The paper's argument for 1 PPR, scenario by scenario (docs/modelling.md §5).
 
     1 PPR: the same slot every revolution, the error is a constant and drops out: the H_c2
     deviation of every scenario equals the one without slot errors to rounding, while the

@@ -1,5 +1,5 @@
 """``kind = "cpu-load"``: CPU load of the event-driven controller vs the time-driven baseline
-(paper section 5, "a factor 5 less CPU load"; DESIGN §5; lecture 6.3 operation counts).
+(paper section 5, "a factor 5 less CPU load"; docs/modelling.md §5; lecture 6.3 operation counts).
 
 CPU load = Σ over event types of event rate [1/s] × cycles per event / clock [Hz]
 (:mod:`edcjax.cpuload`). The job:
@@ -111,7 +111,7 @@ UPDATE_RATE_ONLY_RATIO_NOTE = (
 )
 
 # The paper scenario of experiments/edc_388.toml (the paper gives no torque magnitudes;
-# DESIGN §6): mean load, a component at 8.0e-3 rad^-1, sheets at 80 pages/min at 388 rad/s.
+# docs/modelling.md §6): mean load, a component at 8.0e-3 rad^-1, sheets at 80 pages/min at 388 rad/s.
 PAPER_DISTURBANCE = {
     "load_Nm": 1.0e-3,
     "sine": [{"amplitude_Nm": 5.0e-4, "freq_rad_per_rad": 8.0e-3, "phase_rad": 0.3}],

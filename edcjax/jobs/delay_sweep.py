@@ -1,5 +1,5 @@
 """``kind = "delay-sweep"``: how a computational delay τ degrades the event-driven loop
-(lecture 6.2 "timing and computational delay"; DESIGN §5).
+(lecture 6.2 "timing and computational delay"; docs/modelling.md §5).
 
 The voltage computed at pulse k does not act at the pulse: it is written τ seconds later,
 at t_k + τ, and the previous voltage stays on until then. The job sweeps τ from 0 to a

@@ -1,5 +1,5 @@
 """``kind = "encoder-errors"``: encoder slot errors at 1 PPR against 12 PPR (paper §3.2,
-DESIGN §5: "with 1 PPR ... we do not have to deal anymore with inaccurate sensor
+docs/modelling.md §5: "with 1 PPR ... we do not have to deal anymore with inaccurate sensor
 distributions").
 
 **Slot errors.** Pulse j of a revolution occurs at θ = jΔθ + ε_j, ε_j static per encoder:
@@ -355,7 +355,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                  "max_speed_fraction": sim["max_speed_fraction"]}
     window = (f"settle {sim['settle_s']:g} s, print {sim['print_s']:g} s"
               + (" (--fast: shortened from the config's window)" if fast else ""))
-    text = ("## Encoder slot errors: 1 PPR against 12 PPR (paper §3.2, DESIGN §5)\n\n"
+    text = ("## Encoder slot errors: 1 PPR against 12 PPR (paper §3.2, docs/modelling.md §5)\n\n"
             f"Static slot errors: random, rms {ee['slot_error_rms_rad']:g} rad (seed {ee['seed']}), plus "
             f"eccentricity {ee['eccentricity_rad']:g} rad at phase {ee['eccentricity_phase_rad']:g} rad "
             "(a cheap disc with a 10 mm slot track: ≈ 10 µm slot placement, ≈ 20 µm run-out). "

@@ -22,7 +22,7 @@ Config (every key optional except ``kind``; unknown keys are rejected)::
 
 The paper comparison (tables, figs 2 and 3, claims) always uses H_c1 and H_c2 at the
 paper's gains Kp = 1, Kd = 12, with the unit/sign convention of ``[controller]`` (the
-defaults are the DESIGN §3 reconstruction), beside the configured controller. The claims
+defaults are the docs/modelling.md §3 reconstruction), beside the configured controller. The claims
 table is evaluated at 1 PPR, as in the paper.
 """
 
@@ -204,7 +204,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         f"Plant: eq. (7) at d_e = {L['load_Nm']:g} N·m, discretised exactly (ZOH) over "
         f"Δθ = 2π/{ppr} rad. Controller convention: e = −Δt / {conv['error_time_unit_s']:g} s, "
         f"Δu = {conv['sign']:+g} · K · H(ẑ) e, H_c2 scheduled on ω_e / "
-        f"{conv['schedule_speed_unit_rad_s']:g} rad/s (DESIGN §3 reconstruction by default). "
+        f"{conv['schedule_speed_unit_rad_s']:g} rad/s (docs/modelling.md §3 reconstruction by default). "
         "The paper controllers are H_c1 and H_c2 at Kp = 1, Kd = 12."
     )
 
@@ -239,7 +239,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         wide[f"{short}_rho"] = sub.loc[speeds, "spectral_radius"].to_numpy()
         wide[f"{short}_max_stable_gain"] = sub.loc[speeds, "max_stable_gain"].to_numpy()
     out.table("spectral_radius_max_gain", pd.DataFrame(wide),
-              "Spectral radius at gain 1 and largest stable gain (the DESIGN §3 table; "
+              "Spectral radius at gain 1 and largest stable gain (the docs/modelling.md §3 table; "
               f"configured = {_describe(cc)}).", floatfmt=".4g")
     for r in rows:
         short = "configured" if r["controller"] == cname else r["controller"]
@@ -361,7 +361,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     claims = _claims(motor, controllers["Hc1"], controllers["Hc2"], n_freq=n_freq)
     out.table("claims", pd.DataFrame(claims),
               "Each paper claim beside the value reproduced here (H_c1/H_c2 at Kp = 1, Kd = 12, "
-              "1 PPR, the [controller] convention; DESIGN §3 rows are our own reconstruction).")
+              "1 PPR, the [controller] convention; docs/modelling.md §3 rows are our own reconstruction).")
     out.value("claims.n_agree", sum(c["verdict"].startswith("agrees") for c in claims))
     out.value("claims.n_total", len(claims))
 
@@ -490,7 +490,7 @@ def _claims(motor, c1, c2, *, n_freq: int) -> list[dict]:
             ),
         },
         {
-            "source": "DESIGN §3",
+            "source": "docs/modelling.md §3",
             "claim": "rad/rad reading: |S| < 1 up to ≈ 0.019, |S(8e-3)| = 0.30, peak ≈ 1.23",
             "paper": "(not stated in the paper)",
             "reproduced": f"{m_rad['crossover_unity']:.4f}, {m_rad['magnitude_at_probe']:.3f}, "

@@ -454,7 +454,7 @@ SLOT_ERROR_TRUNCATE_SIGMA = 3.0
 
 
 def _validate_encoder(c: Checker, name: str, cfg: dict) -> dict | None:
-    """``[montecarlo.encoder]``: static per-slot errors, drawn per scenario (DESIGN §5).
+    """``[montecarlo.encoder]``: static per-slot errors, drawn per scenario (docs/modelling.md §5).
 
     ε_j = rms · z_j + a · sin(2πj/PPR + φ), z_j ~ N(0, 1) truncated at ±3, j = 0 … PPR−1
     (the model of :func:`edcjax.jobs.encoder_errors.slot_errors`). The event-driven encoder
@@ -574,7 +574,7 @@ def validate_config(table: dict, *, prefix: str = "montecarlo") -> dict:
         [montecarlo.edc]             # event-driven controllers (section 3, eqs. 8–9)
         ppr = 1
         substeps = 4                 # RK4 sub-steps per pulse
-        error_time_unit_s = 1e-3     # DESIGN §3 reconstruction
+        error_time_unit_s = 1e-3     # docs/modelling.md §3 reconstruction
         schedule_speed_unit_rad_s = 1000.0
         sign = -1
         hc1 = {kp = 1.0, kd = 12.0}
