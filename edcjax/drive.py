@@ -8,10 +8,13 @@
 - **Bipolar drive (fast decay, 6.4.2)**: phase a (Q1, Q4 on) V_m = +V_s for D·T, phase b
   (Q2, Q3 on) V_m = −V_s for the rest, so the average is V_s (2D − 1), D = (1 + u/V_s)/2.
 - **Unipolar drive (slow decay, 6.4.3)**: in the positive direction Q1 stays on, Q4 is
-  on for D·T (V_m = +V_s) and off for the rest (freewheeling through Q1 and the diode of
-  Q3, V_m = 0): average D·V_s, D = |u|/V_s; the negative direction is the mirror image.
-  If the current reverses against the direction of drive, the freewheel path is the
-  other diode and V_m = ±V_s for the whole off-phase: control is lost for that period.
+  on for D·T (V_m = +V_s) and off for the rest. Off, the right leg floats and its diodes
+  clamp it: a positive current freewheels through Q1 and the diode of Q3 (V_m = 0), a
+  negative one (against the drive) flows through the diode of Q4 (V_m = +V_s). Neither
+  lets the current change sign: once it reaches zero the leg floats, i stays 0 and
+  V_m = e_b = K ω — discontinuous conduction (DCM, :func:`freewheel`), which raises the
+  average voltage above D·V_s. With τ_e = L/R not long against T it is the normal case
+  at light load. The negative direction is the mirror image.
 
 Each PWM period is edge-aligned: every commanded edge is at the period start or at D·T.
 
@@ -35,14 +38,27 @@ upper limit on the switching frequency of 6.4.4.
 
 **Two models** of the same drive:
 
-- *averaged*: the motor sees the period average of the switched waveform
-  (:meth:`PWMDrive.average_voltage`: duty·V_s minus the dead-time effect, with the
-  current direction at the start of the segment), piecewise constant over the sample;
-- *switched*: every PWM period is resolved (:meth:`PWMDrive.period_segments`): the motor
-  voltage is piecewise constant between the up to 8 edges of a period and each piece is
-  integrated with its own RK4 sub-steps. This needs the armature inductance L (the
-  third-order motor) to show the current ripple; the current direction is taken at the
-  start of each PWM period.
+- *averaged*: the motor sees the period average of the switched waveform for its mean
+  current (:meth:`PWMDrive.mean_voltage`: duty·V_s, the dead-time effect of each edge with
+  the current direction there from the small-ripple triangle, and the DCM voltage of
+  unipolar drive after Sun et al. 2001), evaluated at every RK4 stage;
+- *switched*: every PWM period is resolved, and the current direction is read where it
+  acts. Bipolar (:meth:`PWMDrive.bipolar_pieces`): the output edges after each commanded
+  edge (at 0 and at D·T) take the delays of the current direction *at that edge*, so a
+  current that reverses within the period gets the right dead-time error at each edge.
+  Unipolar (:meth:`PWMDrive.unipolar_pieces`): freewheel, on, freewheel; in a freewheel
+  piece the diode voltage holds until the analytic zero crossing of the first-order
+  current (:func:`freewheel`), then DCM. Each piece is integrated with its own RK4 sub-steps.
+  This needs the armature inductance L (the third-order motor). The independent
+  reference is :mod:`edcjax.pwm_reference` (switch-level scipy events, analytic ripple).
+  Its residual: the reference reads the current direction at every instant and lets the
+  current rest at zero inside the µs dead intervals; where the bipolar ripple's minimum
+  sits at zero at an edge (the "sticking point", e.g. 8 kHz near u_ff here) the period
+  currents differ by up to 0.1 A (tests/test_pwm_reference.py).
+
+The averaged model is an approximation where the ripple is not small (T not ≪ τ_e): its
+ripple triangle and DCM durations are the straight-line limit of the exponential pieces,
+and a mean current cannot show the ripple itself. :mod:`edcjax.pwm_reference` measures it.
 
 **Rule of thumb** (6.4.4): the PWM period must be short against the electric time
 constant, 10 T < τ_e = L/R, i.e. f_pwm > 10 R/L. :mod:`edcjax.jobs.pwm` sweeps f_pwm.
@@ -69,6 +85,7 @@ __all__ = [
     "SwitchingTimes",
     "TLE6209_TABLE",
     "edge_delays",
+    "freewheel",
 ]
 
 DRIVE_MODES = ("bipolar", "unipolar")
@@ -275,6 +292,73 @@ class PWMDrive:
         V = Vs * (high(left, mid) - high(right, mid))
         return pts[1:] - pts[:-1], V
 
+    # --- the switched model: current direction at every edge, diode freewheel (DCM) ----
+    def commanded_edge_s(self, u):
+        """D·T, the second commanded edge of a period (the first is at its start)."""
+        import jax.numpy as jnp
+
+        Vs = jnp.asarray(self.supply_V)
+        u = jnp.clip(jnp.asarray(u), -Vs, Vs)
+        D = 0.5 * (1.0 + u / Vs) if self.mode == "bipolar" else jnp.abs(u) / Vs
+        return D * jnp.asarray(self.period_s)
+
+    def bipolar_pieces(self, u, sign_a, sign_b):
+        """Breakpoints (6,) and motor voltages (5,) of one bipolar period (lecture 6.4.2).
+
+        The output edges that follow the commanded edge at 0 are timed for the current
+        direction ``sign_a`` at that instant, those that follow D·T for ``sign_b`` at D·T
+        (6.4.5: a leg's delay depends on whether it sources or sinks the current *at its
+        edge*). Over [0, D·T) the voltage depends on ``sign_a`` only, so the simulator can
+        integrate up to D·T, read the current there and then ask for the rest.
+        """
+        import jax.numpy as jnp
+
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        e = self._delays()
+        DT = self.commanded_edge_s(u)
+        D = DT / T
+        pa, pb = jnp.asarray(sign_a) >= 0, jnp.asarray(sign_b) >= 0
+        # Left leg, commanded high on [0, DT): it sources a positive current.
+        la = jnp.where(pa, e["rise_source"], e["rise_sink"])
+        lb = DT + jnp.where(pb, e["fall_source"], e["fall_sink"])
+        # Right leg, commanded low on [0, DT): it sinks a positive current.
+        ra = jnp.where(pa, e["fall_sink"], e["fall_source"])
+        rb = DT + jnp.where(pb, e["rise_sink"], e["rise_source"])
+        full, none = D >= 1, D <= 0  # saturated: no edges at all in the period
+        la, ra = (jnp.where(full, 0.0, jnp.where(none, T, jnp.minimum(a, T))) for a in (la, ra))
+        lb = jnp.where(full, T, jnp.where(none, T, jnp.clip(lb, la, T)))
+        rb = jnp.where(full, T, jnp.where(none, T, jnp.clip(rb, ra, T)))
+        pts = jnp.sort(jnp.stack(jnp.broadcast_arrays(jnp.zeros(()), la, lb, ra, rb, T)))
+        mid = 0.5 * (pts[1:] + pts[:-1])
+        left_high = (mid >= la) & (mid < lb)
+        right_high = ~((mid >= ra) & (mid < rb))
+        return pts, Vs * (left_high.astype(mid.dtype) - right_high.astype(mid.dtype))
+
+    def unipolar_pieces(self, u):
+        """One unipolar period (lecture 6.4.3) as three pieces: freewheel, on, freewheel.
+
+        Returns (durations (3,), v_on, v_lo, v_hi). On the middle piece the switched leg
+        conducts (V_m = ±V_s); on the outer ones its transistors are off and its diodes
+        clamp the output (:func:`freewheel`), so V_m ∈ [v_lo, v_hi]. The edges carry the
+        delays of a leg that sinks the drive-direction current; if the current runs the
+        other way at an edge the leg's diode already holds the output where the switch
+        puts it, so that edge changes nothing and the direction at the edge never matters.
+        """
+        import jax.numpy as jnp
+
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        e = self._delays()
+        DT = self.commanded_edge_s(u)
+        D = DT / T
+        a = jnp.where(D >= 1, 0.0, jnp.where(D > 0, jnp.minimum(e["fall_sink"], T), T))
+        b = jnp.where(D >= 1, T, jnp.where(D > 0, jnp.clip(DT + e["rise_sink"], a, T), T))
+        fwd = jnp.asarray(u) >= 0
+        zero = jnp.zeros_like(Vs)
+        return (jnp.stack([a, b - a, T - b]), jnp.where(fwd, Vs, -Vs),
+                jnp.where(fwd, zero, -Vs), jnp.where(fwd, Vs, zero))
+
     def average_voltage(self, u, i_sign):
         """Period average of the switched waveform (the averaged model's motor voltage)."""
         import jax.numpy as jnp  # here, so that validation (check) needs no JAX
@@ -285,8 +369,96 @@ class PWMDrive:
         width = lambda leg: sum(b - a for a, b in leg)
         return Vs * (width(left) - width(right)) / T
 
+    def mean_voltage(self, u, current_A, emf_V, resistance_ohm, inductance_H):
+        """The averaged model's motor voltage: the period average for the mean current ``current_A``.
+
+        Unlike :meth:`average_voltage` (one current direction for the whole period) it accounts
+        for the ripple, from the small-ripple (T ≪ τ_e) triangle of the current:
+
+        - *bipolar*: the current is lowest at the commanded edge at 0 and highest at D·T, with
+          half-ripple h = V_s D (1 − D) T / L, so the edges take the directions of i − h and
+          i + h (:meth:`bipolar_pieces`); between them the dead-time errors of the two edges
+          cancel, where one direction per period gives ∓V_s t_eff / T.
+          (h from the on-phase slope (V_s − e_b − R i)/L: V_s D (1 − D) T / L in steady state.)
+        - *unipolar*: discontinuous conduction by the averaged DCM model of Sun et al. (IEEE
+          Trans. Power Electron. 16(4), 2001): with on time d₁T (the on piece of
+          :meth:`unipolar_pieces`) the freewheel lasts d₂T, d₂ = min(2 L i / (d₁ T (V_s − e_b − R i)) − d₁,
+          1 − d₁) (the triangle's slopes with the resistive drop at the mean current, which Sun et al.
+          neglect: it matters here, where R i is 10 % of V_s − e_b), and V_m = e_b for the rest:
+          V̄ = d₁ V_s + (1 − d₁ − d₂) e_b (forwards; mirrored backwards). d₂ = 1 − d₁ is
+          continuous conduction. A current against the drive direction flows through the
+          other diode for the whole off phase.
+
+        DCM makes the current stiff: d₂ grows with i, an extra resistance
+        2 L e_b / (d₁ T (V_s − e_b − R i)) (≈ 20 Ω at d₁ ≈ 0.4, 4 kHz here), so RK4 needs steps
+        well below L/R there (the pwm job picks them).
+
+        Without an inductance (``inductance_H`` None, the second-order motor) it is
+        :meth:`average_voltage` with the direction of ``current_A``.
+        """
+        import jax.numpy as jnp
+
+        T = jnp.asarray(self.period_s)
+        Vs = jnp.asarray(self.supply_V)
+        i = jnp.asarray(current_A)
+        if inductance_H is None:
+            return self.average_voltage(u, jnp.where(i >= 0, 1.0, -1.0))
+        L = jnp.asarray(inductance_H)
+        u = jnp.clip(jnp.asarray(u), -Vs, Vs)
+        if self.mode == "bipolar":
+            D = self.commanded_edge_s(u) / T
+            # Half the rise over the on phase, slope (V_s − e_b − R i)/L (2 V_s D(1 − D) T/(2L)
+            # in steady state).
+            h = jnp.maximum(Vs - emf_V - resistance_ohm * i, 0.0) * D * T / (2.0 * L)
+            pts, V = self.bipolar_pieces(u, jnp.where(i - h >= 0, 1.0, -1.0), jnp.where(i + h >= 0, 1.0, -1.0))
+            return jnp.sum((pts[1:] - pts[:-1]) * V) / T
+        durs, v_on, _, _ = self.unipolar_pieces(u)
+        d1 = durs[1] / T
+        fwd = u >= 0
+        sgn = jnp.where(fwd, 1.0, -1.0)
+        i_f, e_f = sgn * i, sgn * jnp.asarray(emf_V)  # in the drive direction
+        room = Vs - e_f - resistance_ohm * i_f  # L × the current's slope while on
+        ok = (i_f > 0) & (room > 0) & (d1 > 0)
+        d2 = jnp.where(ok, 2.0 * L * i_f / jnp.where(ok, d1 * T * room, 1.0) - d1, 1.0 - d1)
+        d2 = jnp.clip(d2, 0.0, 1.0 - d1)
+        v_fwd = d1 * Vs + (1.0 - d1 - d2) * e_f
+        against = self.average_voltage(u, -sgn)  # current against the drive: the other diode
+        return jnp.where(i_f >= 0, sgn * v_fwd, against)
+
     def ideal_average_voltage(self, u):
         """duty·V_s without switching delays: u saturated at ±V_s."""
         import jax.numpy as jnp
 
         return jnp.clip(u, -self.supply_V, self.supply_V)
+
+
+def freewheel(current_A, emf_V, v_lo, v_hi, resistance_ohm, inductance_H, duration_s):
+    """The freewheel (off) phase of unipolar drive, with discontinuous conduction.
+
+    Lecture 6.4.3: driving forwards, Q1 stays on and Q4 is off, so the right leg floats
+    and its diodes clamp it: a positive current (the leg sinks it) flows up through the
+    diode of Q3, V_m = 0 = v_lo; a negative one flows through the diode of Q4, V_m = V_s =
+    v_hi. Neither lets the current change sign: once it reaches zero the leg floats at
+    V_s − e_b, V_m = e_b (the back-EMF K ω) and i stays 0 — discontinuous conduction
+    (DCM) — as long as v_lo ≤ e_b ≤ v_hi. Backwards is the mirror image (v_lo = −V_s,
+    v_hi = 0).
+
+    Returns (v1, t_zero_s): V_m until the current reaches zero at t_zero (≤ duration),
+    DCM after. t_zero is the first-order RL solution at constant back-EMF,
+    i(t) = i_∞ + (i₀ − i_∞) e^{−t R/L}, i_∞ = (v1 − e_b)/R, so t_zero = (L/R) ln((i₀ − i_∞)/(−i_∞));
+    the speed changes by a fraction T/τ_m of its deviation over a period, which the
+    simulator absorbs by setting i = 0 at t_zero. With i₀ = 0 and e_b in range, t_zero = 0
+    (DCM throughout); with e_b out of range the current leaves zero the way the diode lets it.
+    """
+    import jax.numpy as jnp
+
+    i = jnp.asarray(current_A)
+    v1 = jnp.where(i > 0, v_lo, jnp.where(i < 0, v_hi, jnp.where(emf_V < v_lo, v_lo, v_hi)))
+    i_inf = (v1 - emf_V) / resistance_ohm
+    crosses = i * i_inf < 0
+    safe = jnp.where(crosses, -i_inf, 1.0)
+    ratio = jnp.where(crosses, (i - i_inf) / safe, 1.0)
+    t_zero = jnp.where(crosses, (inductance_H / resistance_ohm) * jnp.log(jnp.maximum(ratio, 1.0)), duration_s)
+    floating = (i == 0) & (emf_V >= v_lo) & (emf_V <= v_hi)
+    t_zero = jnp.where(floating, 0.0, jnp.clip(t_zero, 0.0, duration_s))
+    return v1, t_zero

@@ -34,6 +34,12 @@ integrator), and the crossing of the last grid angle n Δθ passed is found with
 method on that cubic, starting from the linear interpolant. The stamp is optionally
 quantised down to a multiple of ``encoder.timer_resolution_s`` (a free-running timer).
 
+**Switched drive** (``actuator.drive.model = "switched"``, :mod:`edcjax.drive`): every PWM
+period of a sample is integrated piece by piece. Bipolar: up to D·T with the edge delays of
+the current direction at 0, then the rest with those of the direction at D·T. Unipolar: the
+diode-clamped freewheel pieces are split at the analytic zero crossing of the current; after
+it the current is set to 0 and held there (V_m = R i + k ω at every RK4 stage: DCM).
+
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` at a sub-step end (stall
 or reversal: the pulse counter assumes forward motion; ``STALLED``), rises above
 ``max_speed_fraction · ω_r`` at a sample (a runaway: ``OVERSPEED``, checked at every update
@@ -51,6 +57,7 @@ import jax
 import jax.numpy as jnp
 
 from .controllers import Measurement, OperatingPoint
+from .drive import freewheel
 from .disturbances import Disturbance
 from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import TimeDriven
@@ -62,6 +69,20 @@ __all__ = ["TimeDrivenState", "time_driven"]
 
 _NEWTON_ITERATIONS = 3
 _ESTIMATES = ("estimated_position_error_rad", "estimated_speed_error_rad_s")
+
+
+class _Averaged(NamedTuple):
+    """The averaged drive's input: the command u and u − u_ff (for the 2nd-order current)."""
+
+    u: jnp.ndarray
+    du: jnp.ndarray
+
+
+class _Floating(NamedTuple):
+    """A motor voltage dV (− u_ff), or, where ``floating``, the DCM voltage R i + k ω."""
+
+    dV: jnp.ndarray
+    floating: jnp.ndarray
 
 
 class TimeDrivenState(NamedTuple):
@@ -186,12 +207,16 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
 
     # ---------------------------------------------------------------- the plant
     def deriv(x, tau, dV, theta_rk):
-        """d/dt of (e_θ, Δω, Δi); dV = motor voltage − u_ff (piecewise constant), or a
-        pair (for i ≥ 0, for i < 0): the averaged drive's voltage by current direction."""
+        """d/dt of (e_θ, Δω, Δi); dV = motor voltage − u_ff (piecewise constant), the
+        averaged drive's command (its voltage for the current and speed at the stage), or
+        a DCM-capable piece (:class:`_Floating`)."""
         e, dw, di = x
-        if isinstance(dV, tuple):
-            i_now = i0 + di if third_order else i0 + (dV[2] - k_t * dw) / R
-            dV = jnp.where(i_now >= 0, dV[0], dV[1])
+        if isinstance(dV, _Averaged):
+            i_now = i0 + di if third_order else i0 + (dV.du - k_t * dw) / R
+            dV = drive.mean_voltage(dV.u, i_now, k_t * (wr + dw), R, L_H).astype(dtype) - uff
+        elif isinstance(dV, _Floating):
+            # DCM: the floating leg makes V_m = R i + k ω, so di/dt = 0 (i held at 0).
+            dV = jnp.where(dV.floating, R * di + k_t * dw, dV.dV)
         d = dist.torque_Nm(theta_rk + wr * tau - e) / J
         if third_order:
             # di/dt = (u − R i − k ω)/L, torque k i, in deviations from (i0, ω_r, u_ff).
@@ -268,10 +293,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         """dV for an averaged (or ideal) amplifier given the applied command u_ff + du_app."""
         if drive is None:
             return du_app
-        # The dead-time effect follows the current direction at every RK4 stage.
-        u = uff + du_app
-        return (drive.average_voltage(u, 1.0).astype(dtype) - uff,
-                drive.average_voltage(u, -1.0).astype(dtype) - uff, du_app)
+        # The period average for the current at every RK4 stage (drive.mean_voltage).
+        return _Averaged(uff + du_app, du_app)
 
     def sample_interval(x, du_old, du_new, n, cnt, xk):
         """Integrate [t_k, t_k + T_s]; the new u acts from t_k + τ (τ = 0: at once)."""
@@ -281,19 +304,60 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         ripple = jnp.zeros((), dtype)
         if drive is not None and drive.model == "switched":
             Tp = f(drive.period_s)
+            zero_dv = jnp.zeros((), dtype)
             n_old = jnp.ceil(delay / Tp - 1e-9) if delayed else 0.0
+
+            q = loop.pwm_substeps
+
+            def run_pieces(cc, durs, V, i_lo, i_hi):
+                for p in range(durs.shape[0]):
+                    cc = segment(cc, durs[p], V[p] - uff, q, xk)
+                    i_now = current(cc[0], V[p] - uff)
+                    i_lo, i_hi = jnp.minimum(i_lo, i_now), jnp.maximum(i_hi, i_now)
+                return cc, i_lo, i_hi
+
+            def bipolar_period(cc, u):
+                # The current direction is read at each commanded edge (0 and D·T): the
+                # output edges after it are timed for it (drive.bipolar_pieces).
+                i_a = current(cc[0], u - uff)
+                t_b = drive.commanded_edge_s(u).astype(dtype)
+                pts, V = drive.bipolar_pieces(u, jnp.sign(i_a), jnp.sign(i_a))
+                pts, V = pts.astype(dtype), V.astype(dtype)
+                durs = jnp.clip(pts[1:], 0.0, t_b) - jnp.clip(pts[:-1], 0.0, t_b)
+                cc, i_lo, i_hi = run_pieces(cc, durs, V, i_a, i_a)
+                i_b = current(cc[0], u - uff)
+                pts, V = drive.bipolar_pieces(u, jnp.sign(i_a), jnp.sign(i_b))
+                pts, V = pts.astype(dtype), V.astype(dtype)
+                durs = jnp.clip(pts[1:], t_b, Tp) - jnp.clip(pts[:-1], t_b, Tp)
+                return run_pieces(cc, durs, V, i_lo, i_hi)
+
+            def freewheel_piece(cc, duration, v_lo, v_hi, i_lo, i_hi):
+                # Diode-clamped off phase: V_m = v_lo or v_hi until the current reaches
+                # zero (analytic first-order crossing), then DCM: i = 0, V_m = e_b.
+                x = cc[0]
+                v1, t_z = freewheel(i0 + x[2], k_t * (wr + x[1]), v_lo, v_hi, R, L_H, duration)
+                cc, i_lo, i_hi = run_pieces(cc, t_z[None], v1[None], i_lo, i_hi)
+                x = cc[0]
+                dcm = t_z < duration
+                x = (x[0], x[1], jnp.where(dcm, -i0, x[2]))
+                cc = (x, *cc[1:])
+                cc = segment(cc, duration - t_z, _Floating(zero_dv, dcm), q, xk)
+                i_now = current(cc[0], zero_dv)
+                return cc, jnp.minimum(i_lo, i_now), jnp.maximum(i_hi, i_now)
+
+            def unipolar_period(cc, u):
+                i_a = current(cc[0], u - uff)
+                durs, v_on, v_lo, v_hi = (a.astype(dtype) for a in drive.unipolar_pieces(u))
+                cc, i_lo, i_hi = freewheel_piece(cc, durs[0], v_lo, v_hi, i_a, i_a)
+                cc, i_lo, i_hi = run_pieces(cc, durs[1:2], v_on[None], i_lo, i_hi)
+                return freewheel_piece(cc, durs[2], v_lo, v_hi, i_lo, i_hi)
+
+            one_period = bipolar_period if drive.mode == "bipolar" else unipolar_period
 
             def period(j, state):
                 cc, rip = state
                 du = jnp.where(j < n_old, du_old, du_new) if delayed else du_new
-                i_start = current(cc[0], du)
-                durs, V = drive.period_segments(uff + du, jnp.sign(i_start))
-                durs, V = durs.astype(dtype), V.astype(dtype)
-                i_lo = i_hi = i_start
-                for p in range(durs.shape[0]):
-                    cc = segment(cc, durs[p], V[p] - uff, loop.pwm_substeps, xk)
-                    i_now = current(cc[0], V[p] - uff)
-                    i_lo, i_hi = jnp.minimum(i_lo, i_now), jnp.maximum(i_hi, i_now)
+                cc, i_lo, i_hi = one_period(cc, uff + du)
                 return cc, jnp.maximum(rip, i_hi - i_lo)
 
             carry, ripple = jax.lax.fori_loop(0, pwm_periods, period, (carry, ripple))

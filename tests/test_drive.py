@@ -112,6 +112,11 @@ def test_job_end_to_end(tmp_path):
     assert list(t["f_pwm_Hz"]) == [1000.0, 40000.0]
     assert t["current_ripple_A"].iloc[0] > 10 * t["current_ripple_A"].iloc[1]  # ripple ∝ T
     assert abs(t["switched_vs_averaged"].iloc[1]) < 0.01
+    # The analytic reference at the operating point: DCM at 1 kHz (unipolar, T = τ_e), not at 40 kHz,
+    # where the loop's ripple is the constant-duty one (its command moves by a few 0.1 V: < 5 %).
+    assert list(t["dcm_reference"]) == [True, False]
+    assert t["current_ripple_A"].iloc[1] == pytest.approx(t["ripple_reference_A"].iloc[1], rel=0.05)
+    assert t["ripple_plateau_A"].iloc[0] < 24.0  # DCM: (V_s − e_b)/R, not V_s/R
     for name in ("ripple_vs_fpwm", "deviation_vs_fpwm"):
         assert (tmp_path / "figures" / f"{name}.png").is_file()
     s = json.loads((tmp_path / "summary.json").read_text())
@@ -147,3 +152,33 @@ def test_example_config_validates():
     cfg = job.validate(copy.deepcopy(CONFIG))
     assert cfg["inductance_H"] == 1e-3 and cfg["pwm"]["f_pwm_Hz"][-1] == 40000.0
     assert not math.isnan(cfg["baseline"]["kp_V_per_rad"])
+
+
+def _sweep(dev_ratio, ripple):
+    f = [250.0, 1000.0, 8000.0, 16000.0, 40000.0]
+    return pd.DataFrame({"mode": "unipolar", "f_pwm_Hz": f, "switched_vs_averaged": dev_ratio,
+                         "current_ripple_A": ripple, "ripple_plateau_A": 10.0})
+
+
+def test_rule_grading_criteria_and_verdict():
+    ripple = [8.0, 3.0, 1.2, 0.6, 0.2]  # plateau 10 A: 10 % = 1 A, met from 16 kHz
+    frame, g = job.grade_rule(_sweep([0.5, 0.2, 0.01, 0.01, 0.0], ripple), 10000.0, 0.05, 0.1)
+    assert list(frame["fast_enough"]) == [False, False, False, True, True]
+    assert g == {"holds_above": True, "fails_below": True, "verdict": "yes"}
+    # the deviation criterion fails above the rule: no
+    _, g = job.grade_rule(_sweep([0.5, 0.2, 0.01, 0.06, 0.0], ripple), 10000.0, 0.05, 0.1)
+    assert g["verdict"] == "no" and g["holds_above"] is False
+    # fast enough everywhere: the rule is sufficient but does not separate: partly
+    _, g = job.grade_rule(_sweep([0.0] * 5, [0.1] * 5), 10000.0, 0.05, 0.1)
+    assert g["verdict"] == "partly" and g["fails_below"] is False
+    # and the paper's claims row takes the verdict from these recorded values, never typed in
+    from edcjax.jobs.paper import claims_table
+
+    vals = {"pwm": {"rule_f_pwm_Hz": 1e4, "rule_10T_holds_above": True, "rule_10T_fails_below": False,
+                    "rule_10T_deviation_tolerance": 0.05, "rule_10T_ripple_fraction": 0.1,
+                    "knee_fast_enough_f_pwm_Hz_unipolar": 250.0}}
+    row = claims_table(vals).set_index("claim_id").loc["pwm_rule_10T"]
+    assert row["agrees"] == "partly" and "unipolar 250 Hz" in row["edcjax_value"]
+    vals["pwm"]["rule_10T_holds_above"] = False
+    assert claims_table(vals).set_index("claim_id").loc["pwm_rule_10T", "agrees"] == "no"
+    assert claims_table({}).set_index("claim_id").loc["pwm_rule_10T", "agrees"] == "not computed"

@@ -245,11 +245,20 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                      f"at 12 PPR the ratio is {r12:.6g}: the error shows in the measured position (a ±ε "
                      "ripple) but the loop barely passes it to the true position on this scenario"))
     pwm = lambda k: _get(values, "pwm", k)  # noqa: E731
-    rule, knee = pwm("rule_f_pwm_Hz"), pwm("knee_deviation_f_pwm_Hz_unipolar")
+    rule = pwm("rule_f_pwm_Hz")
+    above, below = pwm("rule_10T_holds_above"), pwm("rule_10T_fails_below")
+    knees = {m: pwm(f"knee_fast_enough_f_pwm_Hz_{m}") for m in ("bipolar", "unipolar")}
+    x_tol, y_frac = pwm("rule_10T_deviation_tolerance"), pwm("rule_10T_ripple_fraction")
+    graded = None not in (rule, above, below, x_tol, y_frac)
     rows.append(_row("pwm_rule_10T", "lecture §6.4.4", "PWM period rule of thumb 10T < τ_e = L/R",
                      None if rule is None else f"f_pwm > {rule:.4g} Hz",
-                     None if knee is None else f"knee at {knee:.4g} Hz", "Hz (unipolar drive, switched model)",
-                     None if rule is None or knee is None else ("yes" if rule / 3 <= knee <= 3 * rule else "no"),
-                     "the knee is the lowest f_pwm from which the switched model's deviation matches the "
-                     "averaged one (pwm section); agreement means within a factor 3 of 10 R/L"))
+                     None if not graded else "fast enough from " + ", ".join(
+                         f"{m} {'none swept' if k is None else f'{k:.4g} Hz'}" for m, k in knees.items()),
+                     "Hz (switched vs averaged model, both drive modes)",
+                     None if not graded else ("yes" if above and below else "partly" if above else "no"),
+                     "" if not graded else
+                     f"an f_pwm is fast enough when the switched deviation is within {x_tol:.0%} of the averaged "
+                     f"one and the current ripple below {y_frac:.0%} of its T → ∞ plateau (pwm section); the rule "
+                     f"holds if every swept f_pwm ≥ 10 R/L is fast enough (here: {above}) and some f_pwm below "
+                     f"is not ({below}); partly if it is fast enough below as well"))
     return pd.DataFrame(rows)
