@@ -56,6 +56,10 @@ upper limit on the switching frequency of 6.4.4.
   sits at zero at an edge (the "sticking point", e.g. 8 kHz near u_ff here) the period
   currents differ by up to 0.1 A (tests/test_pwm_reference.py).
 
+*averaged_small_ripple* is the T ≪ τ_e limit of the averaged model: one current direction
+for the whole period (:meth:`PWMDrive.average_voltage`), no DCM — the linear amplifier with
+the dead-time error that the rule 10 T < τ_e promises (the pwm job grades the rule against it).
+
 The averaged model is an approximation where the ripple is not small (T not ≪ τ_e): its
 ripple triangle and DCM durations are the straight-line limit of the exponential pieces,
 and a mean current cannot show the ripple itself. :mod:`edcjax.pwm_reference` measures it.
@@ -89,7 +93,7 @@ __all__ = [
 ]
 
 DRIVE_MODES = ("bipolar", "unipolar")
-DRIVE_MODELS = ("averaged", "switched")
+DRIVE_MODELS = ("averaged", "averaged_small_ripple", "switched")
 
 # Lecture 6.4.5, Infineon TLE 6209, V_S = 13.2 V, 12 Ω resistive load: (typ, max) [s].
 TLE6209_TABLE = {
@@ -169,7 +173,7 @@ class PWMDrive:
         supply_V: V_s; the commanded voltage saturates at ±V_s (duty 0 … 1).
         f_pwm_Hz: switching frequency 1/T.
         mode: ``"bipolar"`` (fast decay) or ``"unipolar"`` (slow decay).
-        model: ``"averaged"`` or ``"switched"`` (see the module docstring).
+        model: ``"averaged"``, ``"averaged_small_ripple"`` or ``"switched"`` (module docstring).
         switching: the switches' delays (default ideal; ``SwitchingTimes.tle6209()``).
         dead_time_s: dead time inserted by the PWM unit before every turn-on (bipolar).
     """

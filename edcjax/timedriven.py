@@ -213,7 +213,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         e, dw, di = x
         if isinstance(dV, _Averaged):
             i_now = i0 + di if third_order else i0 + (dV.du - k_t * dw) / R
-            dV = drive.mean_voltage(dV.u, i_now, k_t * (wr + dw), R, L_H).astype(dtype) - uff
+            ripple_L = L_H if drive.model == "averaged" else None  # small-ripple limit: no L
+            dV = drive.mean_voltage(dV.u, i_now, k_t * (wr + dw), R, ripple_L).astype(dtype) - uff
         elif isinstance(dV, _Floating):
             # DCM: the floating leg makes V_m = R i + k ω, so di/dt = 0 (i held at 0).
             dV = jnp.where(dV.floating, R * di + k_t * dw, dV.dV)

@@ -156,7 +156,7 @@ def test_example_config_validates():
 
 def _sweep(dev_ratio, ripple):
     f = [250.0, 1000.0, 8000.0, 16000.0, 40000.0]
-    return pd.DataFrame({"mode": "unipolar", "f_pwm_Hz": f, "switched_vs_averaged": dev_ratio,
+    return pd.DataFrame({"mode": "unipolar", "f_pwm_Hz": f, "switched_vs_small_ripple": dev_ratio,
                          "current_ripple_A": ripple, "ripple_plateau_A": 10.0})
 
 

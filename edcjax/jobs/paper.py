@@ -254,11 +254,12 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                      None if rule is None else f"f_pwm > {rule:.4g} Hz",
                      None if not graded else "fast enough from " + ", ".join(
                          f"{m} {'none swept' if k is None else f'{k:.4g} Hz'}" for m, k in knees.items()),
-                     "Hz (switched vs averaged model, both drive modes)",
+                     "Hz (switched model vs its small-ripple limit, both drive modes)",
                      None if not graded else ("yes" if above and below else "partly" if above else "no"),
                      "" if not graded else
-                     f"an f_pwm is fast enough when the switched deviation is within {x_tol:.0%} of the averaged "
-                     f"one and the current ripple below {y_frac:.0%} of its T → ∞ plateau (pwm section); the rule "
+                     f"an f_pwm is fast enough when the switched deviation is within {x_tol:.0%} of the small-"
+                     f"ripple limit's (one current direction per period, no DCM) and the current ripple below "
+                     f"{y_frac:.0%} of its T → ∞ plateau (pwm section); the rule "
                      f"holds if every swept f_pwm ≥ 10 R/L is fast enough (here: {above}) and some f_pwm below "
                      f"is not ({below}); partly if it is fast enough below as well"))
     return pd.DataFrame(rows)

@@ -37,7 +37,9 @@ Config::
     ripple_fraction = 0.1               # rule criterion Y: ripple ≤ Y · plateau
 
 **The rule graded** (:func:`grade_rule`): an f_pwm is *fast enough* when the switched
-deviation is within X = ``knee_tolerance`` of the averaged one and the ripple is below
+deviation is within X = ``knee_tolerance`` of the small-ripple limit's (the averaged model
+with one current direction per period and no DCM: what 10 T < τ_e promises the amplifier
+acts as) and the ripple is below
 Y = ``ripple_fraction`` of its T → ∞ plateau. X = 5 %: the two models differ only in the
 resolved switching, and 5 % of the ≈ 0.12 rad deviation is 0.006 rad, 2.4 % of the 0.25 rad
 spec: a difference no reader of the deviation would act on. Y = 10 %: the current's slope
@@ -145,9 +147,9 @@ def _fast(cfg):
 
 
 def _knee_deviation(sub, tol):
-    """Lowest f_pwm from which on the switched deviation is within tol of the averaged one."""
+    """Lowest f_pwm from which on the switched deviation is within tol of the small-ripple limit's."""
     f = sub["f_pwm_Hz"].to_numpy()
-    ok = (np.abs(sub["deviation_switched_rad"] / sub["deviation_averaged_rad"] - 1.0) <= tol).to_numpy()
+    ok = (np.abs(sub["deviation_switched_rad"] / sub["deviation_small_ripple_rad"] - 1.0) <= tol).to_numpy()
     knee = math.nan
     for i in range(len(f) - 1, -1, -1):
         if not ok[i]:
@@ -205,8 +207,9 @@ def grade_rule(frame, f_rule, deviation_tolerance, ripple_fraction):
 
     At each (mode, f_pwm) the PWM counts as *fast enough* when both hold:
 
-    - the switched model's deviation is within ``deviation_tolerance`` of the averaged one (the
-      loop behaves as if the amplifier were the linear one the controller was designed for), and
+    - the switched model's deviation is within ``deviation_tolerance`` of the small-ripple
+      limit's (``averaged_small_ripple``: the linear amplifier with its dead-time error that
+      the rule promises; the ripple-aware averaged model would follow DCM too), and
     - the current ripple is below ``ripple_fraction`` of its T → ∞ plateau (the current is
       nearly constant over a period: the premise of averaging).
 
@@ -216,7 +219,7 @@ def grade_rule(frame, f_rule, deviation_tolerance, ripple_fraction):
     the rule not fast enough: ``no``. Returns (frame with a ``fast_enough`` column, dict).
     """
     frame = frame.copy()
-    dev_ok = (frame["switched_vs_averaged"].abs() <= deviation_tolerance)
+    dev_ok = (frame["switched_vs_small_ripple"].abs() <= deviation_tolerance)
     rip_ok = frame["current_ripple_A"] <= ripple_fraction * frame["ripple_plateau_A"]
     frame["deviation_ok"], frame["ripple_ok"] = dev_ok, rip_ok
     frame["fast_enough"] = dev_ok & rip_ok
@@ -296,22 +299,25 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         for f in freqs:
             res = {}
             ref = reference(mode, f)
-            for model in ("averaged", "switched"):
+            for model in ("averaged", "averaged_small_ripple", "switched"):
                 drv = PWMDrive(supply_V=p["supply_V"], f_pwm_Hz=f, mode=mode, model=model,
                                switching=times, dead_time_s=p["dead_time_s"])
                 s = simulate(sc.replace(actuator=Actuator(drive=drv)),
-                             loop(_averaged_substeps(ref, sub_avg, bl["sample_period_s"], f, p["supply_V"], R, L,
-                                                     emf, i_op) if model == "averaged" else 2), window,
+                             loop(2 if model == "switched" else sub_avg if model != "averaged" else
+                                  _averaged_substeps(ref, sub_avg, bl["sample_period_s"], f, p["supply_V"], R, L,
+                                                     emf, i_op)), window,
                              saveat=SaveAt(trace=False)).summary
                 jax.block_until_ready(s)
                 res[model] = s
-            a, sw = res["averaged"], res["switched"]
+            a, sw, lim = res["averaged"], res["switched"], res["averaged_small_ripple"]
             rows.append({
                 "mode": mode, "f_pwm_Hz": f, "pwm_period_s": 1.0 / f,
                 "tau_e_over_T": tau_e * f, "rule_10T_lt_tau_e": bool(10.0 / f < tau_e),
                 "deviation_averaged_rad": float(a.deviation_rad),
                 "deviation_switched_rad": float(sw.deviation_rad),
                 "switched_vs_averaged": float(sw.deviation_rad) / float(a.deviation_rad) - 1.0,
+                "deviation_small_ripple_rad": float(lim.deviation_rad),
+                "switched_vs_small_ripple": float(sw.deviation_rad) / float(lim.deviation_rad) - 1.0,
                 "current_ripple_A": float(sw.current_ripple_A),
                 "ripple_reference_A": ref["ripple_A"],
                 "ripple_plateau_A": plateau[mode],
@@ -371,15 +377,15 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "(for positive current), and the rule criteria.")
     out.table("pwm_knee", knee_frame,
               f"The knee against the rule 10 T < τ_e (f_pwm > {f_rule:g} Hz): the lowest f_pwm from "
-              f"which on the switched deviation is within {p['knee_tolerance']:.0%} of the averaged "
-              "one; where the ripple has fallen to half its plateau (the T → ∞ ripple at the "
+              f"which on the switched deviation is within {p['knee_tolerance']:.0%} of the small-ripple "
+              "limit's; where the ripple has fallen to half its plateau (the T → ∞ ripple at the "
               "operating point: 2 V_s/R bipolar, (V_s − e_b)/R unipolar, which is in DCM there); "
               "and the lowest f_pwm from which both rule criteria hold.")
     out.table("switching_times", pd.DataFrame(trow),
               "The lecture's TLE 6209 table and the output-edge delays derived from it.")
     out.text(
         f"**Rule 10 T < τ_e graded.** An f_pwm counts as fast enough when the switched deviation is "
-        f"within {p['knee_tolerance']:.0%} of the averaged one and the ripple is below "
+        f"within {p['knee_tolerance']:.0%} of the small-ripple limit's and the ripple is below "
         f"{p['ripple_fraction']:.0%} of its plateau. Every swept f_pwm ≥ {f_rule:g} Hz fast enough: "
         f"{grade['holds_above']}; some f_pwm below not: {grade['fails_below']}; verdict: "
         f"**{grade['verdict']}**.")
@@ -407,7 +413,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     for i, (mode, sub) in enumerate(frame.groupby("mode", sort=False)):
         ax.loglog(sub["f_pwm_Hz"], sub["deviation_switched_rad"], "o-", color=f"C{i}", label=f"{mode}, switched")
         ax.loglog(sub["f_pwm_Hz"], sub["deviation_averaged_rad"], "s--", color=f"C{i}", mfc="none",
-                  label=f"{mode}, averaged")
+                  label=f"{mode}, averaged (ripple, DCM)")
+        ax.loglog(sub["f_pwm_Hz"], sub["deviation_small_ripple_rad"], "^:", color=f"C{i}", mfc="none", alpha=0.7,
+                  label=f"{mode}, small-ripple limit")
     ax.axhline(0.25, color="k", ls="--", lw=1.0, label="spec 0.25 rad")
     ax.axvline(f_rule, color="C3", ls=":", label="10 T = τ_e")
     ax.set_xlabel("PWM frequency f_pwm [Hz]")
@@ -416,7 +424,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     ax.legend(fontsize=7)
     fig.tight_layout()
     out.figure("deviation_vs_fpwm", fig, "Position deviation over the printing window against f_pwm, "
-               "switched and averaged drive model; dashed: the paper's 0.25 rad spec; dotted: f_pwm = 10 R/L.")
+               "switched and averaged drive model and the averaged model's small-ripple limit (the rule's "
+               "criterion compares against it); dashed black: the paper's 0.25 rad spec; dotted red: f_pwm = 10 R/L.")
 
     out.value("tau_e_s", tau_e)
     out.value("rule_f_pwm_Hz", f_rule)
