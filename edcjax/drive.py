@@ -1,5 +1,5 @@
 """Amplifier models: an H-bridge PWM drive with switching delays and supply saturation
-(lecture 6.4, DESIGN §5).
+(lecture 6.4, docs/modelling.md §5).
 
 **H-bridge** (lecture 6.4.1): two half-bridges ("legs"), left (Q1 high, Q2 low) and right
 (Q3 high, Q4 low); the motor voltage is V_m = V_left − V_right, each leg output being

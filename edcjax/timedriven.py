@@ -16,7 +16,7 @@ and jits it. The scenario supplies every effect (``actuator.delay_s``, ``actuato
 ``plant.inductance_H``, ``encoder.timer_resolution_s``, slot errors, missed pulses), the
 loop the sample period, the sub-steps and the speed thresholds.
 
-**State.** Like the spatial simulator (:mod:`edcjax.spatial`, DESIGN §2) the carry holds
+**State.** Like the spatial simulator (:mod:`edcjax.spatial`, docs/modelling.md §2) the carry holds
 deviations from the reference, never absolute values: the position error
 e_θ = θ_r − θ with θ_r = ω_r t (eq. 5's e_θ, the print-quality signal) and Δω = ω − ω_r;
 the observer likewise carries ê = θ_r − θ̂ and Δω̂ = ω̂ − ω_r. The dynamics (eq. 1) are::

@@ -582,7 +582,7 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                      "stable (ρ < 1)", _fmt(rho300), "spectral radius",
                      None if rho300 is None else ("yes" if rho300 < 1 else "no"),
                      "" if rho300 is None or rho300 < 1 else
-                     "under the DESIGN §3 unit reconstruction H_c1 is also unstable at 300 rad/s"))
+                     "under the docs/modelling.md §3 unit reconstruction H_c1 is also unstable at 300 rad/s"))
     hc2 = [lin(f"spectral_radius.Hc2.{w}rad_s") for w in (200, 300, 400, 500)]
     hc2_max = None if any(v is None for v in hc2) else max(hc2)
     rows.append(_row("hc2_stable_200_500", "paper fig. 3", "H_c2 (Kp=1, Kd=12) is stable over 200–500 rad/s",
@@ -599,7 +599,7 @@ def claims_table(values: dict[str, dict[str, Any]]) -> pd.DataFrame:
                      None if bw is None else ("partly" if bw >= 0.01 else "no"),
                      "" if bw is None else
                      f"|S| < 1 up to {bw:.4g} rad/rad: 0.01 is attenuated, but the crossing is "
-                     f"{bw / 0.01:.2g}× the paper's figure (axis read as rad/rad, DESIGN §3)"))
+                     f"{bw / 0.01:.2g}× the paper's figure (axis read as rad/rad, docs/modelling.md §3)"))
     cmp_ = lambda k: _get(values, "compare", k)  # noqa: E731
     calibrated = bool(values.get("compare", {}).get("_calibrated"))
     for who, key, label in (("edc", "edc_1ppr_deviation_rad", "event-driven (1 PPR, H_c2)"),
