@@ -111,3 +111,17 @@ def test_python_api_example_runs_and_says_what_it_computes(monkeypatch):
     assert float(ns["sc_designed"].controller.feedforward_gain_V_s_per_rad) == pytest.approx(kff_motor, rel=1e-15)
     assert float(ns["sc_warm"].controller.feedforward_gain_V_s_per_rad) == pytest.approx(kff_nominal, rel=1e-15)
     assert float(ns["sc_warm"].plant.motor.resistance_ohm) == 1.2
+
+
+def test_readme_schema_blocks_are_the_job_docstrings():
+    """Each "schema (from edcjax/jobs/X.py)" block of the README is that module's docstring,
+    so the README's config reference cannot fall behind the code it copies."""
+    import importlib
+
+    text = README.read_text(encoding="utf-8")
+    blocks = re.findall(r"<summary>schema \(from <code>edcjax/jobs/(\w+)\.py</code>\)</summary>\n\n"
+                        r"```text\n(.*?)\n```\n", text, re.S)
+    assert len(blocks) >= 9
+    stale = [name for name, body in blocks
+             if body.strip() != importlib.import_module(f"edcjax.jobs.{name}").__doc__.strip()]
+    assert not stale, f"README schema blocks out of date: {stale} (copy the module docstrings)"
