@@ -1,0 +1,534 @@
+"""The scenario tables of a config, declared once: ``[motor]``, ``[encoder]``, ``[reference]``,
+``[controller]``, ``[baseline]``, ``[disturbance]``, ``[simulation]``, ``[limits]``.
+
+Every kind that simulates reads these same tables at the top level of its TOML and adds
+its own table on top (``[montecarlo]``, ``[tuning]``, ``[cpu_load]`` …). Each field states
+its unit, default, bounds and a one-line description here and nowhere else: the
+validation in :mod:`edcjax.config`, the README's config reference
+(:mod:`edcjax.schema.reference`) and the random-variable bounds of the sweeps
+(:mod:`edcjax.schema.variables`) all read them.
+
+Checks between fields of one table are in that table's :meth:`~edcjax.schema.base.Table.check`;
+checks between tables (a delay shorter than the pulse period 2π/(PPR·ω_r), a sheet that
+leaves the nip before the next one arrives, the baseline's stability on the nominal motor)
+are in :class:`ScenarioConfig` and :meth:`Baseline.resolve`, which know the reference
+speed and the motor.
+
+Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import field_validator
+
+from .base import Table, key, option, quantity
+
+__all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
+           "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
+           "Sheet", "Simulation", "Sine", "TABLES", "config_error"]
+
+MAX_SPEED_RAD_S = 1.0e5
+"""Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
+
+MIN_SAMPLE_PERIOD_S = 1.0e-5
+"""Shortest baseline sample period accepted [s]: 100 kHz, faster than the PWM period of
+any drive modelled here (the paper's baseline samples at 250 Hz). Below it the discretised
+observer and PD lose their meaning (and, at 1 ns, their numerical stability)."""
+
+EDGE_SHAPES = ("quintic", "cosine", "linear")
+"""Sheet-edge ramp shapes (:func:`edcjax.disturbances.edge_ramp`); here so that validation
+needs no JAX."""
+
+
+def config_error(where: str, what: str) -> Exception:
+    """A :class:`edcjax.config.ConfigError` (imported at call time: config imports this module)."""
+    from ..config import ConfigError
+
+    return ConfigError(where, what)
+
+
+def _as_list(value: Any) -> Any:
+    """A single ``[disturbance.sine]`` table is one entry (TOML's ``[[...]]`` is the list)."""
+    return [value] if isinstance(value, dict) else value
+
+
+# --- the plant and its sensor ----------------------------------------------------------
+
+class Motor(Table):
+    """The DC motor of eq. (1): J dω/dt = k i − B ω − d, u = R i + k ω (+ L di/dt)."""
+
+    inertia_kgm2: float = quantity(1.83e-4, unit="kg·m²", gt=0,
+                                   description="J = J_m + J_l, motor and load inertia (eq. 1)")
+    torque_constant_Nm_per_A: float = quantity(0.028, unit="N·m/A", gt=0,
+                                               description="k, torque and back-emf constant (eq. 1)")
+    resistance_ohm: float = quantity(1.0, unit="Ω", gt=0, description="R, armature resistance (eq. 1)")
+    damping_Nms_per_rad: float = quantity(3.0e-5, unit="N·m·s/rad", ge=0,
+                                          description="B, viscous friction (eq. 1)")
+    inductance_H: float | None = quantity(
+        None, unit="H", gt=0,
+        description="L, armature inductance; absent: the paper's first-order motor (L = 0)")
+
+
+class Encoder(Table):
+    """The incremental encoder of the event-driven controller (its pulses are the events)."""
+
+    ppr: int = quantity(1, unit="pulses/rev", ge=1, le=100_000,
+                        description="encoder resolution; the event-driven controller runs once per pulse")
+    timer_resolution_s: float | None = quantity(
+        None, unit="s", ge=0,
+        description="tick of the timer that stamps the pulses (< pulse period); absent: exact")
+
+
+class Reference(Table):
+    """The constant speed reference."""
+
+    speed_rad_s: float = quantity(..., unit="rad/s", gt=0, le=MAX_SPEED_RAD_S,
+                                  description="ω_r, constant reference speed")
+
+
+# --- the controllers -------------------------------------------------------------------
+
+class Controller(Table):
+    """The event-driven controller (section 3): H_c1 (eq. 8), H_c2 (eq. 9) or a transfer
+    function in ẑ, with the feed-forward of eq. (6) and the actuator it drives."""
+
+    type: Literal["Hc1", "Hc2", "tf"] = option(
+        "Hc2", description='"Hc1" (eq. 8), "Hc2" (eq. 9, speed-scheduled) or "tf" (num/den in ẑ)')
+    kp: float | None = quantity(None, unit="1", description="K_p of H_c1/H_c2 (default 1.0; not for tf)")
+    kd: float | None = quantity(None, unit="1", description="K_d of H_c1/H_c2 (default 12.0; not for tf)")
+    num: list[float] | None = option(
+        None, min_length=1, description="H(ẑ) numerator, descending powers of ẑ (tf: required)")
+    den: list[float] | None = option(
+        None, min_length=1, description="H(ẑ) denominator, descending powers of ẑ; causal (tf: required)")
+    error_time_unit_s: float = quantity(1e-3, unit="s", gt=0,
+                                        description="unit of the time error e_t at the controller input")
+    schedule_speed_unit_rad_s: float = quantity(1000.0, unit="rad/s", gt=0,
+                                                description="unit of ω_e in the schedule of H_c2")
+    sign: float = quantity(-1.0, unit="1", description="±1: u = u_ff + sign · H(ẑ) · e_t")
+    delay_s: float | None = quantity(
+        None, unit="s", ge=0,
+        description="computational delay τ (< pulse period); default 0; exclusive with delay_fraction")
+    delay_fraction: float | None = quantity(
+        None, unit="1", ge=0, lt=1,
+        description="the delay as a fraction of the pulse period 2π/(PPR·ω_r); exclusive with delay_s")
+    realisation: Literal["direct", "state_space"] = option(
+        "direct", description='"direct" or "state_space" (output first, lecture 6.3.5)')
+    feedforward_gain_V_s_per_rad: float | None = quantity(
+        None, unit="V·s/rad", ge=0, description="K_ff of eq. (6); absent: k + BR/k of [motor]")
+    voltage_limit_V: float | None = quantity(
+        None, unit="V", gt=0, description="supply limit: |u| ≤ voltage_limit_V; absent: unlimited")
+
+    def check(self, prefix: str) -> None:
+        if self.sign not in (-1.0, 1.0):
+            raise config_error(key(prefix, "sign"), f"must be -1 or +1, got {self.sign}")
+        if self.type == "tf":
+            for name in ("kp", "kd"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), 'is not used by type = "tf" (give num and den)')
+            for name in ("num", "den"):
+                if getattr(self, name) is None:
+                    raise config_error(key(prefix, name), "is required")
+            if all(v == 0 for v in self.den):
+                raise config_error(key(prefix, "den"), "must have a non-zero coefficient")
+            num, den = self.polynomials()
+            if len(num) > len(den):
+                raise config_error(
+                    key(prefix, "num"),
+                    f"improper (non-causal) controller: deg num = {len(num) - 1} > deg den = {len(den) - 1}")
+        else:
+            for name in ("num", "den"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), f'is used by type = "tf" only, not {self.type!r}')
+        if self.given("delay_s") and self.given("delay_fraction"):
+            raise config_error(key(prefix, "delay_fraction"), "give either delay_s or delay_fraction, not both")
+
+    def polynomials(self) -> tuple[list[float], list[float]]:
+        """(num, den) of a ``tf`` controller with leading zeros stripped."""
+        num, den = list(self.num or []), list(self.den or [])
+        while len(num) > 1 and num[0] == 0:
+            num = num[1:]
+        while den and den[0] == 0:
+            den = den[1:]
+        return num, den
+
+    def check_delay(self, prefix: str, period_s: float) -> None:
+        """A delay below the pulse period T_p = 2π/(PPR·ω_r) (the next pulse must find the
+        previous update applied)."""
+        if self.delay_s is not None and self.delay_s >= period_s:
+            raise config_error(
+                key(prefix, "delay_s"),
+                f"must be shorter than the pulse period 2π/(ppr·speed) = {period_s:.6g} s, got {self.delay_s}")
+
+    def spec(self, period_s: float) -> dict:
+        """The normalised spec table (``validate_scenario_spec``'s ``"controller"``):
+        ``delay_s`` in seconds at the reference speed (from ``delay_fraction`` if given)."""
+        out: dict[str, Any] = {"type": self.type, "error_time_unit_s": self.error_time_unit_s,
+                               "schedule_speed_unit_rad_s": self.schedule_speed_unit_rad_s,
+                               "sign": self.sign}
+        if self.type == "tf":
+            out["num"], out["den"] = self.polynomials()
+        else:
+            out["kp"] = 1.0 if self.kp is None else self.kp
+            out["kd"] = 12.0 if self.kd is None else self.kd
+        if self.delay_fraction is not None:
+            out["delay_s"] = self.delay_fraction * period_s
+            out["delay_fraction"] = self.delay_fraction
+        else:
+            out["delay_s"] = 0.0 if self.delay_s is None else self.delay_s
+        out["realisation"] = self.realisation
+        for name in ("feedforward_gain_V_s_per_rad", "voltage_limit_V"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
+
+
+GAIN_NAMES = ("observer_position_gain", "observer_velocity_gain_per_s", "kp_V_per_rad", "kd_V_s_per_rad")
+"""The baseline's tuning parameters, in the order of :func:`edcjax.observer_design.design_gains`."""
+
+
+class Baseline(Table):
+    """The industrial time-driven baseline (paper section 4): an observer-based PD sampled
+    every T_s on its own encoder (:mod:`edcjax.observer`). Gains not given are designed by
+    pole placement at T_s on the nominal motor (:func:`edcjax.observer_design.design_gains`)."""
+
+    ppr: int = quantity(12, unit="pulses/rev", ge=1, le=100_000, description="the baseline's encoder resolution")
+    sample_period_s: float = quantity(0.004, unit="s", gt=0, le=1.0,
+                                      description="T_s, sample period (≥ 1e-5 s; 250 Hz in the paper)")
+    substeps: int = quantity(8, unit="1", ge=1, le=1024, description="RK4 sub-steps per sample")
+    timer_resolution_s: float = quantity(0.0, unit="s", ge=0,
+                                         description="tick of the timer that stamps the pulses (< T_s)")
+    observer_position_gain: float | None = quantity(
+        None, unit="1", description="ℓ_θ of the observer; absent: pole placement (ω_n = 60 rad/s, ζ = 0.7)")
+    observer_velocity_gain_per_s: float | None = quantity(
+        None, unit="1/s", description="ℓ_ω of the observer; absent: pole placement (ω_n = 60 rad/s, ζ = 0.7)")
+    kp_V_per_rad: float | None = quantity(
+        None, unit="V/rad", description="K_p of the PD; absent: pole placement (ω_n = 8 rad/s, ζ = 0.7)")
+    kd_V_s_per_rad: float | None = quantity(
+        None, unit="V·s/rad", description="K_d of the PD; absent: pole placement (ω_n = 8 rad/s, ζ = 0.7)")
+    delay_s: float | None = quantity(
+        None, unit="s", ge=0, description="computational delay (< T_s); default 0; exclusive with delay_fraction")
+    delay_fraction: float | None = quantity(
+        None, unit="1", ge=0, lt=1, description="the delay as a fraction of T_s; exclusive with delay_s")
+    voltage_limit_V: float | None = quantity(
+        None, unit="V", gt=0, description="supply limit: |u| ≤ voltage_limit_V; absent: unlimited")
+    feedforward_gain_V_s_per_rad: float | None = quantity(
+        None, unit="V·s/rad", ge=0, description="K_ff of eq. (6); absent: k + BR/k of [motor]")
+    realisation: Literal["direct", "state_space"] | None = option(
+        None, description='"direct" (default) or "state_space" form of the observer-PD')
+    pwm_substeps: int | None = quantity(
+        None, unit="1", ge=1, le=100_000,
+        description="RK4 sub-steps per piece of a PWM period (switched drive); absent: from L/R")
+
+    def check(self, prefix: str) -> None:
+        T = self.sample_period_s
+        if T < MIN_SAMPLE_PERIOD_S:
+            raise config_error(key(prefix, "sample_period_s"),
+                               f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled "
+                               f"faster is not this baseline), got {T:g}")
+        if not self.timer_resolution_s < T:
+            raise config_error(key(prefix, "timer_resolution_s"), f"must be < {T}, got {self.timer_resolution_s}")
+        if self.given("delay_s") and self.given("delay_fraction"):
+            raise config_error(key(prefix, "delay_fraction"), "give either delay_s or delay_fraction, not both")
+        if self.delay_s is not None and not self.delay_s < T:
+            raise config_error(key(prefix, "delay_s"),
+                               f"must be shorter than the sample period sample_period_s = {T:g} s, "
+                               f"got {self.delay_s}")
+
+    def resolve(self, motor: dict, prefix: str = "baseline") -> dict:
+        """The normalised table (``validate_baseline``'s result): the gains not given designed
+        on ``motor`` (the nominal motor's spec dict), then the observer and the PD checked to
+        be stable on it (spectral radii of (I − LC)Φ and Φ − ΓK below 1)."""
+        from ..observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
+                                       spectral_radii)
+
+        T = self.sample_period_s
+        out: dict[str, Any] = {"ppr": self.ppr, "sample_period_s": T, "substeps": self.substeps,
+                               "timer_resolution_s": self.timer_resolution_s}
+        designed = design_gains(
+            motor, T,
+            controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
+            controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
+            observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
+            observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
+        for name, default in designed.items():
+            given = getattr(self, name)
+            out[name] = float(default) if given is None else given
+        if self.delay_fraction is not None:
+            out["delay_s"] = self.delay_fraction * T
+            out["delay_fraction"] = self.delay_fraction
+        for name in ("delay_s", "voltage_limit_V", "feedforward_gain_V_s_per_rad", "realisation",
+                     "pwm_substeps"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        rho_o, rho_c = spectral_radii(out, motor, T)
+        if not rho_o < 1.0:
+            l1 = out["observer_position_gain"]
+            name = "observer_velocity_gain_per_s" if 0.0 < l1 < 2.0 else "observer_position_gain"
+            raise config_error(
+                key(prefix, name),
+                f"observer unstable at sample_period_s = {T:g}: spectral radius of (I − L C) Φ is "
+                f"{rho_o:.4g} ≥ 1 (observer_position_gain = {l1:g}, observer_velocity_gain_per_s = "
+                f"{out['observer_velocity_gain_per_s']:g}; roughly 0 < ℓ_θ < 2 and "
+                f"0 < ℓ_ω T_s < 4 − 2 ℓ_θ)")
+        if not rho_c < 1.0:
+            raise config_error(
+                key(prefix, "kd_V_s_per_rad" if out["kp_V_per_rad"] > 0 else "kp_V_per_rad"),
+                f"the PD does not stabilise the nominal motor at sample_period_s = {T:g}: spectral "
+                f"radius of Φ − Γ K is {rho_c:.4g} ≥ 1 (kp_V_per_rad = {out['kp_V_per_rad']:g}, "
+                f"kd_V_s_per_rad = {out['kd_V_s_per_rad']:g})")
+        return out
+
+
+# --- the disturbance -------------------------------------------------------------------
+
+class Sine(Table):
+    """One sinusoid of the spatial disturbance: a·sin(νθ + φ)."""
+
+    amplitude_Nm: float = quantity(..., unit="N·m", description="a, amplitude")
+    freq_rad_per_rad: float | None = quantity(
+        None, unit="rad/rad", ge=0, description="ν, spatial frequency (or freq_cycles_per_rad: exactly one)")
+    freq_cycles_per_rad: float | None = quantity(
+        None, unit="cycles/rad", ge=0, description="ν/2π (or freq_rad_per_rad: exactly one)")
+    phase_rad: float = quantity(0.0, unit="rad", description="φ, phase")
+
+    def check(self, prefix: str) -> None:
+        if (self.freq_rad_per_rad is None) == (self.freq_cycles_per_rad is None):
+            raise config_error(key(prefix, "freq_rad_per_rad"),
+                               "give exactly one of freq_rad_per_rad or freq_cycles_per_rad")
+
+    def spec(self) -> dict:
+        out: dict[str, Any] = {"amplitude_Nm": self.amplitude_Nm}
+        for name in ("freq_rad_per_rad", "freq_cycles_per_rad"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        out["phase_rad"] = self.phase_rad
+        return out
+
+
+class Sheet(Table):
+    """A train of sheets through the nip: a torque while a sheet is in it, with smooth
+    entry and exit ramps centred on its edges (:func:`edcjax.disturbances.sheet_profile`)."""
+
+    pages_per_min: float = quantity(..., unit="1/min", gt=0,
+                                    description="sheet rate; pitch = ω_r · 60 / pages_per_min [rad]")
+    torque_Nm: float = quantity(..., unit="N·m", description="torque while a sheet is in the nip")
+    nip_length_rad: float = quantity(..., unit="rad", gt=0,
+                                     description="motor angle during which a sheet is in the nip")
+    entry_width_rad: float = quantity(2 * math.pi, unit="rad", gt=0,
+                                      description="width of the entry ramp, centred on the edge")
+    exit_width_rad: float = quantity(2 * math.pi, unit="rad", gt=0,
+                                     description="width of the exit ramp, centred on the edge")
+    first_sheet_rad: float = quantity(0.0, unit="rad", ge=0,
+                                      description="nominal leading edge of the first sheet (no sheet before it)")
+    edge_shape: Literal["quintic", "cosine", "linear"] = option(
+        "quintic", description='ramp shape: "quintic" (C²), "cosine" (C¹) or "linear" (C⁰)')
+
+    def half_widths_rad(self) -> float:
+        return 0.5 * (self.entry_width_rad + self.exit_width_rad)
+
+    def check(self, prefix: str) -> None:
+        # Edge ramps are centred on the edges (edcjax.disturbances.sheet_profile): the entry
+        # ramp must end before the exit ramp starts.
+        half = self.half_widths_rad()
+        if half > self.nip_length_rad:
+            raise config_error(
+                key(prefix, "entry_width_rad"),
+                f"(entry_width_rad + exit_width_rad)/2 = {half:.4g} exceeds nip_length_rad = "
+                f"{self.nip_length_rad:.4g} (the centred entry ramp must end before the exit ramp starts)")
+
+    def check_pitch(self, prefix: str, speed_rad_s: float) -> None:
+        """A sheet must have left the nip before the next one's entry ramp starts."""
+        pitch = speed_rad_s * 60.0 / self.pages_per_min
+        extent = self.nip_length_rad + self.half_widths_rad()
+        if extent >= pitch:
+            raise config_error(
+                key(prefix, "nip_length_rad"),
+                f"nip_length_rad + (entry_width_rad + exit_width_rad)/2 = {extent:.4g} is not below the "
+                f"sheet pitch {pitch:.4g} rad (= speed_rad_s · 60 / pages_per_min at speed_rad_s = "
+                f"{speed_rad_s:g} rad/s; a sheet must have left before the next one enters)")
+
+    def spec(self) -> dict:
+        return self.model_dump()
+
+
+MEASURED_KEYS = ("measured_csv", "measured_angle_column", "measured_time_column", "measured_speed_rad_s",
+                 "measured_torque_column", "measured_n_sines", "measured_max_freq_rad_per_rad",
+                 "measured_false_alarm")
+
+
+class Disturbance(Table):
+    """The load torque d(θ) of eq. (1), a function of the motor angle: a mean load, sinusoids,
+    sheets, or a logged torque fitted by :mod:`edcjax.measured`."""
+
+    load_Nm: float | None = quantity(None, unit="N·m", description="d_e, constant mean load (default 0)")
+    sine: list[Sine] = option(default_factory=list, description="[[disturbance.sine]] entries")
+    sheets: list[Sheet] = option(default_factory=list, description="[[disturbance.sheets]] entries")
+    measured_csv: str | None = option(
+        None, description="a logged torque (CSV, relative to the config file): mean load + fitted sines "
+                          "(docs/measured_disturbance.md); load_Nm is then refused")
+    measured_angle_column: str | None = option(None, description='the motor-angle column [rad] (default "theta_rad")')
+    measured_time_column: str | None = option(
+        None, description="or a time column [s], with measured_speed_rad_s (θ = ω·t)")
+    measured_speed_rad_s: float | None = quantity(None, unit="rad/s", gt=0,
+                                                  description="the constant speed of a time-stamped log")
+    measured_torque_column: str = option("torque_Nm", description="the torque column [N·m]")
+    measured_n_sines: int = quantity(16, unit="1", ge=0, le=256,
+                                     description="at most this many fitted lines; fewer when the rest is noise")
+    measured_max_freq_rad_per_rad: float | None = quantity(
+        None, unit="rad/rad", gt=0, description="highest fitted spatial frequency; absent: the log's Nyquist")
+    measured_false_alarm: float = quantity(1e-3, unit="1", gt=0, lt=1,
+                                           description="significance of a fitted line (Schuster's test)")
+
+    @field_validator("sine", "sheets", mode="before")
+    @classmethod
+    def _one_entry(cls, value: Any) -> Any:
+        return _as_list(value)
+
+    def check(self, prefix: str) -> None:
+        if self.measured_csv is None:
+            stray = sorted(k for k in self.model_fields_set if k.startswith("measured_"))
+            if stray:
+                raise config_error(key(prefix, stray[0]), f"needs {key(prefix, 'measured_csv')} (the CSV it describes)")
+
+    def spec(self, prefix: str = "disturbance") -> dict:
+        dist: dict[str, Any] = {"load_Nm": 0.0 if self.load_Nm is None else self.load_Nm,
+                                "sine": [s.spec() for s in self.sine],
+                                "sheets": [s.spec() for s in self.sheets]}
+        if self.measured_csv is not None:
+            from ..measured import disturbance_entries_from_config
+
+            disturbance_entries_from_config(_Fields(self, prefix), dist)
+        return dist
+
+
+class _Fields:
+    """The reading interface :func:`edcjax.measured.disturbance_entries_from_config` expects
+    (``has``, ``key``, ``str``, ``float``, ``int``), over an already validated table: the
+    types and bounds were checked by the model, so this only returns the values."""
+
+    def __init__(self, table: Table, prefix: str):
+        self._t, self._p = table, prefix
+
+    def key(self, name: str) -> str:
+        return key(self._p, name)
+
+    def has(self, name: str) -> bool:
+        return name in type(self._t).model_fields and self._t.given(name)
+
+    def _get(self, name: str, default: Any = None, required: bool = False, **_bounds) -> Any:
+        value = getattr(self._t, name, None)
+        if value is None and required:
+            raise config_error(self.key(name), "is required")
+        return default if value is None else value
+
+    str = float = int = raw = _get
+
+
+# --- the run ---------------------------------------------------------------------------
+
+class Simulation(Table):
+    """The simulated window and the loop's numerics. The window is given in pulses
+    (``n_pulses``, ``settle_pulses``) or in seconds (``print_s``, ``settle_s``; converted at
+    ω_r, or for the time-driven baseline at T_s); the kinds say which they take."""
+
+    n_pulses: int | None = quantity(None, unit="pulses", ge=1, le=100_000_000,
+                                    description="pulses to simulate (or print_s/settle_s)")
+    settle_pulses: int | None = quantity(None, unit="pulses", ge=0,
+                                         description="first pulses excluded from the statistics (default 0)")
+    print_s: float | None = quantity(None, unit="s", gt=0,
+                                     description="printing window (or n_pulses); the paper's is 5 s")
+    settle_s: float | None = quantity(None, unit="s", ge=0,
+                                      description="start-up excluded from the statistics; the paper's is 2 s")
+    substeps: int = quantity(4, unit="1", ge=1, le=1024, description="RK4 sub-steps per pulse distance")
+    min_speed_fraction: float = quantity(0.1, unit="1", gt=0, lt=1,
+                                         description="stall threshold, fraction of ω_r")
+    max_speed_fraction: float = quantity(3.0, unit="1", gt=1, le=1e6,
+                                         description="over-speed threshold, multiple of ω_r")
+    dtype: Literal["float64", "float32"] = option("float64", description='"float64" or "float32"')
+    initial_speed_rad_s: float | None = quantity(None, unit="rad/s", gt=0,
+                                                 description="speed at θ = 0; absent: ω_r")
+    window_speed_rad_s: float | None = quantity(
+        None, unit="rad/s", gt=0, le=MAX_SPEED_RAD_S,
+        description="sweeps over speed: the speed at which the window in seconds becomes pulses "
+                    "(default: the highest speed)")
+
+    def seconds_form(self) -> bool:
+        return self.given("print_s") or self.given("settle_s")
+
+    def check(self, prefix: str) -> None:
+        pulses = self.given("n_pulses") or self.given("settle_pulses")
+        if self.seconds_form() and pulses:
+            raise config_error(key(prefix, "print_s"),
+                               "give either print_s/settle_s or n_pulses/settle_pulses, not both")
+        if (self.n_pulses is not None and self.settle_pulses is not None
+                and self.settle_pulses >= self.n_pulses):
+            raise config_error(key(prefix, "settle_pulses"),
+                               f"must be < n_pulses = {self.n_pulses}, got {self.settle_pulses}")
+
+    def refuse(self, names, prefix: str, why: str) -> None:
+        """Refuse the keys ``names`` that this kind does not read (like an unknown key)."""
+        for name in names:
+            if self.given(name):
+                raise config_error(key(prefix, name), f"unknown key ({why})")
+
+
+class Limits(Table):
+    """What one run may compute and keep (checked before anything is compiled)."""
+
+    max_steps: float = quantity(2.0e10, unit="1", gt=0,
+                                description="RK4 sub-steps of the whole run (2e10: about two minutes of the "
+                                            "event-driven loop on a 2-core CPU)")
+    max_trace_GiB: float = quantity(2.0, unit="GiB", gt=0, description="memory of the per-step arrays kept")
+
+
+# --- the scenario as a whole -----------------------------------------------------------
+
+SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
+"""The tables of :class:`ScenarioConfig` (what ``validate_scenario_spec`` reads)."""
+
+
+class ScenarioConfig(Table):
+    """The scenario tables of a config, and the checks between them."""
+
+    motor: Motor = option(default_factory=Motor, description="the motor (eq. 1)")
+    encoder: Encoder = option(default_factory=Encoder, description="the event-driven controller's encoder")
+    reference: Reference = option(..., description="the speed reference")
+    controller: Controller = option(default_factory=Controller, description="the event-driven controller")
+    disturbance: Disturbance = option(default_factory=Disturbance, description="the load torque d(θ)")
+
+    def pulse_period_s(self) -> float:
+        """T_p = 2π/(PPR·ω_r) [s]."""
+        return 2 * math.pi / (self.encoder.ppr * self.reference.speed_rad_s)
+
+    def check(self, prefix: str) -> None:
+        period = self.pulse_period_s()
+        self.controller.check(key(prefix, "controller"))  # its own checks first (parents run first)
+        self.controller.check_delay(key(prefix, "controller"), period)
+        res = self.encoder.timer_resolution_s
+        if res is not None and not res < period:
+            raise config_error(key(prefix, "encoder.timer_resolution_s"),
+                               f"must be shorter than the pulse period 2π/(ppr·speed) = {period:.6g} s, got {res}")
+        for i, sheet in enumerate(self.disturbance.sheets):
+            where = key(key(prefix, "disturbance.sheets"), i)
+            sheet.check(where)
+            sheet.check_pitch(where, self.reference.speed_rad_s)
+
+    def spec(self) -> dict:
+        """The normalised spec dict (:func:`edcjax.config.validate_scenario_spec`)."""
+        motor = self.motor.model_dump(exclude_none=True)
+        encoder = self.encoder.model_dump(exclude_none=True)
+        return {"motor": motor, "encoder": encoder,
+                "reference": {"speed_rad_s": self.reference.speed_rad_s},
+                "controller": self.controller.spec(self.pulse_period_s()),
+                "disturbance": self.disturbance.spec("disturbance")}
+
+
+TABLES: dict[str, type[Table]] = {
+    "motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
+    "baseline": Baseline, "disturbance": Disturbance, "disturbance.sine": Sine,
+    "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
+}
+"""Every scenario table by its dotted name (the config reference lists them in this order)."""
