@@ -2,11 +2,19 @@
 
 Every error is a :class:`ConfigError` that names the dotted key and what is wrong, e.g.
 ``motor.inertia_kgm2: must be > 0, got -1.0``. The CLI prints it on one line and exits
-with status 2, before anything is compiled.
+with status 2, before anything is compiled (and before JAX is imported).
 
-Validation is written with a few small helpers (:func:`get_float`, :func:`get_int`, …)
-that every experiment kind uses on its own tables; each helper records the keys it has
-read so that :meth:`Checker.reject_unknown` can refuse typos.
+The scenario tables every kind shares (``[motor]``, ``[encoder]``, ``[reference]``,
+``[controller]``, ``[baseline]``, ``[disturbance]``, ``[simulation]``, ``[limits]``) are
+declared once, as pydantic models, in :mod:`edcjax.schema.scenario`; the functions here
+validate a config's tables with them and return the normalised dicts that the builder
+(:mod:`edcjax.builder`) and the scipy references read: :func:`validate_scenario_spec`,
+:func:`validate_simulation`, :func:`validate_baseline`, :func:`validate_baseline_experiment`,
+:func:`validate_limits`, and the top level of a kind, :func:`validate_top_level`.
+:func:`check_budget` refuses a run over the limits before it is compiled.
+
+:class:`Checker` (hand-written reading of a table) is the older way, still used by some
+kinds' own tables.
 """
 
 from __future__ import annotations
@@ -19,11 +27,18 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from .schema.base import validate
+from .schema.scenario import (EDGE_SHAPES, MAX_SPEED_RAD_S, MIN_SAMPLE_PERIOD_S, SCENARIO_TABLES,
+                              Baseline, Limits, ScenarioConfig, Simulation, TopLevel)
+
 __all__ = [
     "BASELINE_EXPERIMENT_TABLES",
     "EDGE_SHAPES",
     "FREQ_UNITS",
+    "MAX_SPEED_RAD_S",
     "MIN_SAMPLE_PERIOD_S",
+    "SCENARIO_TABLES",
+    "TOP_SCENARIO_TABLES",
     "ConfigError",
     "Checker",
     "DEFAULT_LIMITS",
@@ -39,17 +54,18 @@ __all__ = [
     "parse_override",
     "apply_overrides",
     "pulse_period_s",
+    "scenario_config",
     "validate_baseline",
     "validate_baseline_experiment",
     "validate_scenario_spec",
     "validate_simulation",
+    "validate_top_level",
     "window_sizes",
 ]
 
-
-EDGE_SHAPES = ("quintic", "cosine", "linear")
-"""Sheet-edge ramp shapes (:func:`edcjax.disturbances.edge_ramp`); here so that validation
-needs no JAX."""
+TOP_SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "simulation")
+"""The scenario tables a simulating kind accepts at the top level by default
+(:func:`validate_top_level`); a kind that runs the baseline adds ``"baseline"``."""
 
 
 FREQ_UNITS = ("rad_per_rad", "cycles_per_rad")
@@ -90,9 +106,9 @@ def load_toml(path: str | Path) -> dict:
 def resolve_data_paths(config: dict, base_dir: str | Path) -> dict:
     """Make the data-file paths of a config absolute, relative to ``base_dir`` (the config
     file's folder), in place: ``disturbance.measured_csv`` and the ``csv`` of
-    ``montecarlo.spectrum.component`` entries (:mod:`edcjax.measured`). A config then runs
-    from any working directory; ``--set`` values, applied later, stay relative to it.
-    Values of the wrong type are left for validation to report."""
+    ``disturbance.spectrum.component`` (and ``montecarlo.spectrum.component``) entries
+    (:mod:`edcjax.measured`). A config then runs from any working directory; ``--set``
+    values, applied later, stay relative to it. Values of the wrong type are left for validation to report."""
     base = Path(base_dir)
 
     def fix(table, key):
@@ -101,10 +117,12 @@ def resolve_data_paths(config: dict, base_dir: str | Path) -> dict:
 
     fix(config.get("disturbance"), "measured_csv")
     mc = config.get("montecarlo")
-    spectrum = mc.get("spectrum") if isinstance(mc, dict) else None
-    comps = spectrum.get("component") if isinstance(spectrum, dict) else None
-    for comp in [comps] if isinstance(comps, dict) else comps if isinstance(comps, list) else []:
-        fix(comp, "csv")
+    # [disturbance.spectrum] (the new place), [montecarlo.spectrum] (until the sweeps move)
+    for table in (config.get("disturbance"), mc):
+        spectrum = table.get("spectrum") if isinstance(table, dict) else None
+        comps = spectrum.get("component") if isinstance(spectrum, dict) else None
+        for comp in [comps] if isinstance(comps, dict) else comps if isinstance(comps, list) else []:
+            fix(comp, "csv")
     return config
 
 
@@ -367,21 +385,46 @@ def _check_range(key, value, gt, ge, lt, le):
         raise ConfigError(key, f"must be <= {le}, got {value}")
 
 
+def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[str] = (), *,
+                       scenario_tables: Iterable[str] = TOP_SCENARIO_TABLES,
+                       title_default: str | None = "") -> dict:
+    """The top level of a config of ``kind``: ``kind`` (required, and this kind; ``None``:
+    not checked), ``title``, ``seed``, and no other keys than the scenario tables
+    (``scenario_tables``) and the kind's own (``extra_tables``: its table, ``"baseline"`` …).
+    An unknown key is refused with the closest valid one (did-you-mean).
+
+    Returns ``{"kind", "title", "seed"}`` (``title``: ``title_default`` when absent; ``seed``:
+    ``None`` when absent). ``[limits]`` is read by the CLI before (:func:`validate_limits`).
+    """
+    if not isinstance(config, dict):
+        raise ConfigError("", f"a config must be a table, got {type(config).__name__}")
+    allowed = {"kind", "title", "seed", *scenario_tables, *extra_tables}
+    unknown = sorted(str(k) for k in config if k not in allowed)
+    if unknown:
+        raise ConfigError(unknown[0], "unknown key" + _suggest(unknown[0], allowed, ""))
+    top = validate(TopLevel, {k: config[k] for k in ("kind", "title", "seed") if k in config})
+    if kind is not None:
+        if top.kind is None:
+            raise ConfigError("kind", "is required")
+        if top.kind != kind:
+            raise ConfigError("kind", f"must be one of {[kind]}, got {top.kind!r}")
+    return {"kind": top.kind, "title": title_default if top.title is None else top.title,
+            "seed": top.seed}
+
+
 def check_top_level(config: dict, allowed) -> str:
-    """Reject unknown top-level keys of a config; return its (validated) ``title``."""
-    top = Checker(config, "")
-    for key in allowed:
-        top.raw(key)
-    top.reject_unknown()
-    if "seed" in allowed:
-        top.int("seed", None, ge=0, le=2**32 - 1)
-    return top.str("title", "") or ""
+    """Reject unknown top-level keys of a config; return its (validated) ``title``.
+
+    ``allowed``: every top-level key the kind reads (``kind``, ``title``, its tables; ``seed``
+    only if listed). See :func:`validate_top_level` for the form that knows the scenario tables.
+    """
+    allowed = tuple(allowed)
+    if "seed" not in allowed and "seed" in config:
+        raise ConfigError("seed", "unknown key" + _suggest("seed", allowed, ""))
+    return validate_top_level(config, None, allowed, scenario_tables=())["title"] or ""
 
 
 # --- resource bounds, checked before anything is compiled -----------------------------
-
-MAX_SPEED_RAD_S = 1.0e5
-"""Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
 
 DEFAULT_LIMITS = {"max_steps": 2.0e10, "max_trace_GiB": 2.0}
 """What one run may compute and allocate (override in a config's ``[limits]`` table, or
@@ -397,13 +440,7 @@ _limits: dict = dict(DEFAULT_LIMITS)
 
 def validate_limits(config: dict) -> dict:
     """Read and remove a config's optional ``[limits]`` table; return the limits in force."""
-    c = Checker(config.pop("limits", None), "limits")
-    out = {
-        "max_steps": c.float("max_steps", DEFAULT_LIMITS["max_steps"], gt=0),
-        "max_trace_GiB": c.float("max_trace_GiB", DEFAULT_LIMITS["max_trace_GiB"], gt=0),
-    }
-    c.reject_unknown()
-    return out
+    return validate(Limits, config.pop("limits", None), "limits").model_dump()
 
 
 def set_limits(limits: dict | None) -> dict:
@@ -445,196 +482,70 @@ def check_budget(key: str, *, steps: float, batch: float = 1, substeps: float = 
 
 
 # --- the scenario tables shared by every experiment kind ------------------------------
+# Declared once in edcjax.schema.scenario; the functions below return the normalised dicts
+# that edcjax.builder.scenario_from_spec and the scipy references read.
 
-SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
+def scenario_config(config: dict) -> ScenarioConfig:
+    """The validated :class:`~edcjax.schema.scenario.ScenarioConfig` of a config's scenario
+    tables (:data:`SCENARIO_TABLES`; other top-level keys are not looked at)."""
+    raw = {name: config[name] for name in SCENARIO_TABLES if config.get(name) is not None}
+    raw.setdefault("reference", {})  # so that a missing table names reference.speed_rad_s
+    return validate(ScenarioConfig, raw)
 
 
 def validate_scenario_spec(config: dict) -> dict:
     """Validate the scenario tables and return a normalised spec dict (defaults filled).
 
     The returned dict is what :func:`edcjax.builder.scenario_from_spec` and
-    :func:`edcjax.reference.simulate_reference` both accept.
+    :func:`edcjax.reference.simulate_reference` both accept: ``motor`` (with
+    ``inductance_H`` if given), ``encoder`` (``ppr``; ``timer_resolution_s`` if given),
+    ``reference``, ``controller`` (``delay_s`` in seconds; with ``delay_fraction`` given,
+    ``delay_s`` is that fraction of the pulse period at ``reference.speed_rad_s`` and
+    ``delay_fraction`` is kept; ``feedforward_gain_V_s_per_rad`` and ``voltage_limit_V`` if
+    given) and ``disturbance`` (``load_Nm``, ``sine``, ``sheets``; ``measured`` with a log).
     """
-    spec: dict[str, Any] = {}
-    m = Checker(config.get("motor"), "motor")
-    spec["motor"] = {
-        "inertia_kgm2": m.float("inertia_kgm2", 1.83e-4, gt=0),
-        "torque_constant_Nm_per_A": m.float("torque_constant_Nm_per_A", 0.028, gt=0),
-        "resistance_ohm": m.float("resistance_ohm", 1.0, gt=0),
-        "damping_Nms_per_rad": m.float("damping_Nms_per_rad", 3.0e-5, ge=0),
-    }
-    m.reject_unknown()
-
-    e = Checker(config.get("encoder"), "encoder")
-    spec["encoder"] = {"ppr": e.int("ppr", 1, ge=1, le=100_000)}
-    e.reject_unknown()
-
-    r = Checker(config.get("reference"), "reference")
-    speed = r.float("speed_rad_s", required=True, gt=0, le=MAX_SPEED_RAD_S)
-    spec["reference"] = {"speed_rad_s": speed}
-    r.reject_unknown()
-
-    c = Checker(config.get("controller"), "controller")
-    kind = c.str("type", "Hc2", choices=("Hc1", "Hc2", "tf"))
-    ctrl: dict[str, Any] = {
-        "type": kind,
-        "error_time_unit_s": c.float("error_time_unit_s", 1e-3, gt=0),
-        "schedule_speed_unit_rad_s": c.float("schedule_speed_unit_rad_s", 1000.0, gt=0),
-        "sign": c.float("sign", -1.0),
-    }
-    if ctrl["sign"] not in (-1.0, 1.0):
-        raise ConfigError("controller.sign", f"must be -1 or +1, got {ctrl['sign']}")
-    if kind == "tf":
-        num = c.floats("num", required=True)
-        den = c.floats("den", required=True)
-        if all(v == 0 for v in den):
-            raise ConfigError("controller.den", "must have a non-zero coefficient")
-        while len(num) > 1 and num[0] == 0:
-            num = num[1:]
-        while den and den[0] == 0:
-            den = den[1:]
-        if len(num) > len(den):
-            raise ConfigError(
-                "controller.num",
-                f"improper (non-causal) controller: deg num = {len(num) - 1} > deg den = {len(den) - 1}",
-            )
-        ctrl.update(num=num, den=den)
-    else:
-        ctrl["kp"] = c.float("kp", 1.0)
-        ctrl["kd"] = c.float("kd", 12.0)
-    ctrl["delay_s"] = c.float("delay_s", 0.0, ge=0)
-    period_s = 2 * math.pi / (spec["encoder"]["ppr"] * speed)
-    if ctrl["delay_s"] >= period_s:
-        raise ConfigError(
-            "controller.delay_s",
-            f"must be shorter than the pulse period 2π/(ppr·speed) = {period_s:.6g} s, "
-            f"got {ctrl['delay_s']}",
-        )
-    ctrl["realisation"] = c.str("realisation", "direct", choices=("direct", "state_space"))
-    kff = c.float("feedforward_gain_V_s_per_rad", None, ge=0)
-    if kff is not None:
-        ctrl["feedforward_gain_V_s_per_rad"] = kff
-    c.reject_unknown()
-    spec["controller"] = ctrl
-
-    d = Checker(config.get("disturbance"), "disturbance")
-    dist: dict[str, Any] = {"load_Nm": d.float("load_Nm", 0.0), "sine": [], "sheets": []}
-    for i, s in enumerate(d.tables("sine")):
-        sc = Checker(s, f"disturbance.sine[{i}]")
-        entry = {"amplitude_Nm": sc.float("amplitude_Nm", required=True)}
-        has_rad, has_cyc = sc.has("freq_rad_per_rad"), sc.has("freq_cycles_per_rad")
-        if has_rad == has_cyc:
-            raise ConfigError(
-                sc.key("freq_rad_per_rad"),
-                "give exactly one of freq_rad_per_rad or freq_cycles_per_rad",
-            )
-        if has_rad:
-            entry["freq_rad_per_rad"] = sc.float("freq_rad_per_rad", ge=0)
-        else:
-            entry["freq_cycles_per_rad"] = sc.float("freq_cycles_per_rad", ge=0)
-        entry["phase_rad"] = sc.float("phase_rad", 0.0)
-        sc.reject_unknown()
-        dist["sine"].append(entry)
-    for i, s in enumerate(d.tables("sheets")):
-        sc = Checker(s, f"disturbance.sheets[{i}]")
-        entry = {
-            "pages_per_min": sc.float("pages_per_min", required=True, gt=0),
-            "torque_Nm": sc.float("torque_Nm", required=True),
-            "nip_length_rad": sc.float("nip_length_rad", required=True, gt=0),
-            "entry_width_rad": sc.float("entry_width_rad", 2 * math.pi, gt=0),
-            "exit_width_rad": sc.float("exit_width_rad", 2 * math.pi, gt=0),
-            "first_sheet_rad": sc.float("first_sheet_rad", 0.0, ge=0),
-            "edge_shape": sc.str("edge_shape", "quintic", choices=EDGE_SHAPES),
-        }
-        pitch = speed * 60.0 / entry["pages_per_min"]
-        # Edge ramps are centred on the edges (edcjax.disturbances.sheet_profile): the entry
-        # ramp must end before the exit ramp starts, and a sheet must have left the nip
-        # before the next one's entry ramp starts.
-        half = 0.5 * (entry["entry_width_rad"] + entry["exit_width_rad"])
-        if half > entry["nip_length_rad"]:
-            raise ConfigError(
-                sc.key("entry_width_rad"),
-                f"(entry_width_rad + exit_width_rad)/2 = {half:.4g} exceeds nip_length_rad = "
-                f"{entry['nip_length_rad']:.4g} (the centred entry ramp must end before the exit "
-                f"ramp starts)",
-            )
-        if entry["nip_length_rad"] + half >= pitch:
-            raise ConfigError(
-                sc.key("nip_length_rad"),
-                f"nip_length_rad + (entry_width_rad + exit_width_rad)/2 = "
-                f"{entry['nip_length_rad'] + half:.4g} is not below the sheet pitch {pitch:.4g} rad "
-                f"(= speed_rad_s · 60 / pages_per_min; a sheet must have left before the next one "
-                f"enters)",
-            )
-        sc.reject_unknown()
-        dist["sheets"].append(entry)
-    if d.has("measured_csv"):  # a logged torque: fitted load + sinusoids (edcjax.measured)
-        from .measured import disturbance_entries_from_config
-
-        disturbance_entries_from_config(d, dist)
-    elif stray := sorted(k for k in d.table if str(k).startswith("measured_")):
-        raise ConfigError(d.key(stray[0]), "needs disturbance.measured_csv (the CSV it describes)")
-    d.reject_unknown()
-    spec["disturbance"] = dist
-    return spec
+    return scenario_config(config).spec()
 
 
 def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool = True) -> dict:
     """Validate the ``[simulation]`` table of the spatial simulator; return it normalised.
 
-    ``batch`` scenarios of this length will be simulated (``trace``: with a per-pulse
-    trace); the run is refused if that is over the limits (:func:`check_budget`).
+    The window is ``n_pulses`` (+ ``settle_pulses``), or ``print_s`` (+ ``settle_s``, default
+    0) converted at f_p = ω_r · PPR / 2π. ``batch`` scenarios of this length will be
+    simulated (``trace``: with a per-pulse trace); the run is refused if that is over the
+    limits (:func:`check_budget`).
     """
-    s = Checker(config.get("simulation"), "simulation")
+    s = validate(Simulation, config.get("simulation"), "simulation")
+    s.refuse(("window_speed_rad_s",), "simulation", "a sweep's key; here the window is at reference.speed_rad_s")
     ppr = spec["encoder"]["ppr"]
     speed = spec["reference"]["speed_rad_s"]
     pulses_per_s = speed * ppr / (2 * math.pi)
-    if s.has("print_s") or s.has("settle_s"):
-        if s.has("n_pulses") or s.has("settle_pulses"):
-            raise ConfigError(
-                "simulation.print_s", "give either print_s/settle_s or n_pulses/settle_pulses, not both"
-            )
-        print_s = s.float("print_s", required=True, gt=0)
-        settle_s = s.float("settle_s", 0.0, ge=0)
+    if s.seconds_form():
+        if s.print_s is None:
+            raise ConfigError("simulation.print_s", "is required")
+        settle_s = 0.0 if s.settle_s is None else s.settle_s
         settle = int(math.ceil(settle_s * pulses_per_s))
-        n = settle + int(math.ceil(print_s * pulses_per_s))
-    else:
-        n = s.int("n_pulses", required=True, ge=1, le=100_000_000)
-        settle = s.int("settle_pulses", 0, ge=0)
-        if settle >= n:
-            raise ConfigError("simulation.settle_pulses", f"must be < n_pulses = {n}, got {settle}")
-    substeps = s.int("substeps", 4, ge=1, le=1024)
-    if s.has("print_s"):
+        n = settle + int(math.ceil(s.print_s * pulses_per_s))
         # The window came from seconds: blame the longer of the two.
-        key = "simulation.settle_s" if s.table.get("settle_s", 0.0) > s.table["print_s"] else "simulation.print_s"
+        key = "simulation.settle_s" if settle_s > s.print_s else "simulation.print_s"
         what = f"settle_s + print_s at {pulses_per_s:.4g} pulses/s"
     else:
+        if s.n_pulses is None:
+            raise ConfigError("simulation.n_pulses", "is required")
+        n, settle = s.n_pulses, 0 if s.settle_pulses is None else s.settle_pulses
         key, what = "simulation.n_pulses", "n_pulses"
-    check_budget(key, steps=n, batch=batch, substeps=substeps, trace_steps=n if trace else 0,
+    check_budget(key, steps=n, batch=batch, substeps=s.substeps, trace_steps=n if trace else 0,
                  trace_fields=7, what=what)
-    out = {
-        "n_pulses": n,
-        "settle_pulses": settle,
-        "substeps": substeps,
-        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
-        # over-speed (Status.OVERSPEED) above this multiple of ω_r
-        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
-        "dtype": s.str("dtype", "float64", choices=("float64", "float32")),
-    }
-    w0 = s.float("initial_speed_rad_s", None, gt=0)
-    if w0 is not None:
-        out["initial_speed_rad_s"] = w0
-    s.reject_unknown()
+    out = {"n_pulses": n, "settle_pulses": settle, "substeps": s.substeps,
+           "min_speed_fraction": s.min_speed_fraction,
+           # over-speed (Status.OVERSPEED) above this multiple of ω_r
+           "max_speed_fraction": s.max_speed_fraction, "dtype": s.dtype}
+    if s.initial_speed_rad_s is not None:
+        out["initial_speed_rad_s"] = s.initial_speed_rad_s
     return out
 
 
 # --- windows in seconds, and the time-driven baseline's table -------------------------
-
-MIN_SAMPLE_PERIOD_S = 1.0e-5
-"""Shortest baseline sample period accepted [s]: 100 kHz, faster than the PWM period of
-any drive modelled here (the paper's baseline samples at 250 Hz). Below it the discretised
-observer and PD lose their meaning (and, at 1 ns, their numerical stability)."""
-
 
 def pulse_period_s(speed_rad_s: float, ppr: int = 1) -> float:
     """T_pulse = 2π / (PPR · ω) [s]: 16.2 ms at 388 rad/s and 1 PPR."""
@@ -663,53 +574,12 @@ def validate_baseline(config: dict, spec: dict) -> dict:
 
     Gains not given are designed by pole placement at the given sample period
     (:func:`edcjax.observer_design.design_gains`); the observer and the PD are then checked
-    to be stable on the nominal motor ``spec["motor"]``.
+    to be stable on the nominal motor ``spec["motor"]`` (:meth:`Baseline.resolve
+    <edcjax.schema.scenario.Baseline.resolve>`). ``delay_s`` (or ``delay_fraction`` of T_s,
+    then also ``delay_s``), ``voltage_limit_V``, ``feedforward_gain_V_s_per_rad``,
+    ``realisation`` and ``pwm_substeps`` are in the result when given.
     """
-    from .observer_design import (DEFAULT_CONTROLLER_POLES, DEFAULT_OBSERVER_POLES, design_gains,
-                                  spectral_radii)
-
-    b = Checker(config.get("baseline"), "baseline")
-    # 10 µs (100 kHz) to 1 s: beyond either end the pole placement and the simulation
-    # budget stop making sense, and the message should say so rather than blame a gain.
-    T = b.float("sample_period_s", 0.004, gt=0, le=1.0)
-    if T < MIN_SAMPLE_PERIOD_S:
-        raise ConfigError(b.key("sample_period_s"),
-                          f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled "
-                          f"faster is not this baseline), got {T:g}")
-    out = {
-        "ppr": b.int("ppr", 12, ge=1, le=100_000),
-        "sample_period_s": T,
-        "substeps": b.int("substeps", 8, ge=1, le=1024),
-        "timer_resolution_s": b.float("timer_resolution_s", 0.0, ge=0, lt=T),
-    }
-    designed = design_gains(
-        spec["motor"], T,
-        controller_natural_freq_rad_s=DEFAULT_CONTROLLER_POLES["natural_freq_rad_s"],
-        controller_damping_ratio=DEFAULT_CONTROLLER_POLES["damping_ratio"],
-        observer_natural_freq_rad_s=DEFAULT_OBSERVER_POLES["natural_freq_rad_s"],
-        observer_damping_ratio=DEFAULT_OBSERVER_POLES["damping_ratio"])
-    for name, default in designed.items():
-        out[name] = b.float(name, float(default))
-    b.reject_unknown()
-    rho_o, rho_c = spectral_radii(out, spec["motor"], T)
-    if not rho_o < 1.0:
-        l1 = out["observer_position_gain"]
-        key = "observer_velocity_gain_per_s" if 0.0 < l1 < 2.0 else "observer_position_gain"
-        raise ConfigError(
-            b.key(key),
-            f"observer unstable at sample_period_s = {T:g}: spectral radius of (I − L C) Φ is "
-            f"{rho_o:.4g} ≥ 1 (observer_position_gain = {l1:g}, observer_velocity_gain_per_s = "
-            f"{out['observer_velocity_gain_per_s']:g}; roughly 0 < ℓ_θ < 2 and "
-            f"0 < ℓ_ω T_s < 4 − 2 ℓ_θ)",
-        )
-    if not rho_c < 1.0:
-        raise ConfigError(
-            b.key("kd_V_s_per_rad" if out["kp_V_per_rad"] > 0 else "kp_V_per_rad"),
-            f"the PD does not stabilise the nominal motor at sample_period_s = {T:g}: spectral "
-            f"radius of Φ − Γ K is {rho_c:.4g} ≥ 1 (kp_V_per_rad = {out['kp_V_per_rad']:g}, "
-            f"kd_V_s_per_rad = {out['kd_V_s_per_rad']:g})",
-        )
-    return out
+    return validate(Baseline, config.get("baseline"), "baseline").resolve(spec["motor"])
 
 
 def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
@@ -738,44 +608,28 @@ BASELINE_EXPERIMENT_TABLES = ("kind", "title", "seed", "motor", "encoder", "refe
 def validate_baseline_experiment(config: dict, kind: str, extra_top: tuple[str, ...] = ()) -> dict:
     """The shared part of the kinds built on the time-driven baseline (``pwm``,
     ``encoder-errors``): the top level (:data:`BASELINE_EXPERIMENT_TABLES` and
-    ``extra_top``), the scenario tables (``motor.inductance_H`` allowed), ``[baseline]``
-    and a ``[simulation]`` window in seconds.
+    ``extra_top``), the scenario tables, ``[baseline]`` and a ``[simulation]`` window in
+    seconds.
 
     Returns ``{"kind", "title", "spec", "baseline", "simulation", "inductance_H"}``:
-    ``spec`` without the inductance (``None`` if not given), ``simulation`` with
-    ``settle_s``, ``print_s``, ``min_speed_fraction`` and ``max_speed_fraction``. The budget
-    is checked for one baseline run; the kinds multiply by their own run counts.
+    ``spec`` without the inductance (``motor.inductance_H`` is returned on its own, ``None``
+    if not given: these kinds decide where the inductance is modelled), ``simulation`` with
+    ``settle_s`` (default 1), ``print_s`` (default 2), ``min_speed_fraction`` and
+    ``max_speed_fraction``. The budget is checked for one baseline run; the kinds multiply
+    by their own run counts.
     """
-    import copy
-
-    top = Checker(config, "")
-    top.str("kind", required=True, choices=(kind,))
-    for key in BASELINE_EXPERIMENT_TABLES[1:] + tuple(extra_top):
-        top.raw(key)
-    top.reject_unknown()
-    title = top.str("title", None)
-    top.int("seed", None, ge=0, le=2**32 - 1)
-    cfg = copy.deepcopy(config)
-    motor = cfg.get("motor")
-    L = None
-    if isinstance(motor, dict) and "inductance_H" in motor:
-        v = motor.pop("inductance_H")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError("motor.inductance_H", f"must be a number, got {v!r}")
-        if not v > 0:
-            raise ConfigError("motor.inductance_H", f"must be > 0, got {v}")
-        L = float(v)
-    spec = validate_scenario_spec(cfg)
-    baseline = validate_baseline(cfg, spec)
-    s = Checker(cfg.get("simulation"), "simulation")
-    sim = {
-        "settle_s": s.float("settle_s", 1.0, ge=0),
-        "print_s": s.float("print_s", 2.0, gt=0),
-        "min_speed_fraction": s.float("min_speed_fraction", 0.1, gt=0, lt=1),
-        "max_speed_fraction": s.float("max_speed_fraction", 3.0, gt=1, le=1e6),
-    }
-    s.reject_unknown()
+    top = validate_top_level(config, kind, BASELINE_EXPERIMENT_TABLES[3:] + tuple(extra_top),
+                             scenario_tables=(), title_default=None)
+    spec = validate_scenario_spec(config)
+    L = spec["motor"].pop("inductance_H", None)
+    baseline = validate_baseline(config, spec)
+    s = validate(Simulation, config.get("simulation"), "simulation")
+    s.refuse(("n_pulses", "settle_pulses", "substeps", "dtype", "initial_speed_rad_s", "window_speed_rad_s"),
+             "simulation", "this kind's window is settle_s and print_s, its sub-steps baseline.substeps")
+    sim = {"settle_s": 1.0 if s.settle_s is None else s.settle_s,
+           "print_s": 2.0 if s.print_s is None else s.print_s,
+           "min_speed_fraction": s.min_speed_fraction, "max_speed_fraction": s.max_speed_fraction}
     baseline_budget(baseline, print_s=sim["print_s"], settle_s=sim["settle_s"], batch=1,
                     substeps=baseline["substeps"])
-    return {"kind": kind, "title": title, "spec": spec, "baseline": baseline,
+    return {"kind": kind, "title": top["title"], "spec": spec, "baseline": baseline,
             "simulation": sim, "inductance_H": L}

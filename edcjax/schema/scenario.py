@@ -28,7 +28,7 @@ from .base import Table, key, option, quantity
 
 __all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
            "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
-           "Sheet", "Simulation", "Sine", "TABLES", "config_error"]
+           "Sheet", "Simulation", "Sine", "TABLES", "TopLevel", "config_error"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
@@ -125,12 +125,12 @@ class Controller(Table):
         if self.sign not in (-1.0, 1.0):
             raise config_error(key(prefix, "sign"), f"must be -1 or +1, got {self.sign}")
         if self.type == "tf":
-            for name in ("kp", "kd"):
-                if self.given(name):
-                    raise config_error(key(prefix, name), 'is not used by type = "tf" (give num and den)')
             for name in ("num", "den"):
                 if getattr(self, name) is None:
                     raise config_error(key(prefix, name), "is required")
+            for name in ("kp", "kd"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), 'is not used by type = "tf" (give num and den)')
             if all(v == 0 for v in self.den):
                 raise config_error(key(prefix, "den"), "must have a non-zero coefficient")
             num, den = self.polynomials()
@@ -482,6 +482,15 @@ class Limits(Table):
                                 description="RK4 sub-steps of the whole run (2e10: about two minutes of the "
                                             "event-driven loop on a 2-core CPU)")
     max_trace_GiB: float = quantity(2.0, unit="GiB", gt=0, description="memory of the per-step arrays kept")
+
+
+class TopLevel(Table):
+    """The keys at the top of every config (beside the tables)."""
+
+    kind: str | None = option(None, description="the experiment kind (edcjax run dispatches on it)")
+    title: str | None = option(None, description="report title")
+    seed: int | None = quantity(None, unit="1", ge=0, le=2**32 - 1,
+                                description="base of every random draw, jax.random.key(seed)")
 
 
 # --- the scenario as a whole -----------------------------------------------------------
