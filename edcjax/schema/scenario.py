@@ -97,8 +97,8 @@ class Controller(Table):
 
     type: Literal["Hc1", "Hc2", "tf"] = option(
         "Hc2", description='"Hc1" (eq. 8), "Hc2" (eq. 9, speed-scheduled) or "tf" (num/den in ẑ)')
-    kp: float | None = quantity(None, unit="1", description="K_p of H_c1/H_c2 (default 1.0; not for tf)")
-    kd: float | None = quantity(None, unit="1", description="K_d of H_c1/H_c2 (default 12.0; not for tf)")
+    kp: float = quantity(1.0, unit="1", description="K_p of H_c1/H_c2 (not for tf)")
+    kd: float = quantity(12.0, unit="1", description="K_d of H_c1/H_c2 (not for tf)")
     num: list[float] | None = option(
         None, min_length=1, description="H(ẑ) numerator, descending powers of ẑ (tf: required)")
     den: list[float] | None = option(
@@ -108,9 +108,8 @@ class Controller(Table):
     schedule_speed_unit_rad_s: float = quantity(1000.0, unit="rad/s", gt=0,
                                                 description="unit of ω_e in the schedule of H_c2")
     sign: float = quantity(-1.0, unit="1", description="±1: u = u_ff + sign · H(ẑ) · e_t")
-    delay_s: float | None = quantity(
-        None, unit="s", ge=0,
-        description="computational delay τ (< pulse period); default 0; exclusive with delay_fraction")
+    delay_s: float = quantity(
+        0.0, unit="s", ge=0, description="computational delay τ (< pulse period); exclusive with delay_fraction")
     delay_fraction: float | None = quantity(
         None, unit="1", ge=0, lt=1,
         description="the delay as a fraction of the pulse period 2π/(PPR·ω_r); exclusive with delay_s")
@@ -157,7 +156,7 @@ class Controller(Table):
     def check_delay(self, prefix: str, period_s: float) -> None:
         """A delay below the pulse period T_p = 2π/(PPR·ω_r) (the next pulse must find the
         previous update applied)."""
-        if self.delay_s is not None and self.delay_s >= period_s:
+        if self.delay_s >= period_s:
             raise config_error(
                 key(prefix, "delay_s"),
                 f"must be shorter than the pulse period 2π/(ppr·speed) = {period_s:.6g} s, got {self.delay_s}")
@@ -171,13 +170,12 @@ class Controller(Table):
         if self.type == "tf":
             out["num"], out["den"] = self.polynomials()
         else:
-            out["kp"] = 1.0 if self.kp is None else self.kp
-            out["kd"] = 12.0 if self.kd is None else self.kd
+            out["kp"], out["kd"] = self.kp, self.kd
         if self.delay_fraction is not None:
             out["delay_s"] = self.delay_fraction * period_s
             out["delay_fraction"] = self.delay_fraction
         else:
-            out["delay_s"] = 0.0 if self.delay_s is None else self.delay_s
+            out["delay_s"] = self.delay_s
         out["realisation"] = self.realisation
         for name in ("feedforward_gain_V_s_per_rad", "voltage_limit_V"):
             if getattr(self, name) is not None:
@@ -363,7 +361,7 @@ class Disturbance(Table):
     """The load torque d(θ) of eq. (1), a function of the motor angle: a mean load, sinusoids,
     sheets, or a logged torque fitted by :mod:`edcjax.measured`."""
 
-    load_Nm: float | None = quantity(None, unit="N·m", description="d_e, constant mean load (default 0)")
+    load_Nm: float = quantity(0.0, unit="N·m", description="d_e, constant mean load")
     sine: list[Sine] = option(default_factory=list, description="[[disturbance.sine]] entries")
     sheets: list[Sheet] = option(default_factory=list, description="[[disturbance.sheets]] entries")
     measured_csv: str | None = option(
@@ -394,7 +392,7 @@ class Disturbance(Table):
                 raise config_error(key(prefix, stray[0]), f"needs {key(prefix, 'measured_csv')} (the CSV it describes)")
 
     def spec(self, prefix: str = "disturbance") -> dict:
-        dist: dict[str, Any] = {"load_Nm": 0.0 if self.load_Nm is None else self.load_Nm,
+        dist: dict[str, Any] = {"load_Nm": self.load_Nm,
                                 "sine": [s.spec() for s in self.sine],
                                 "sheets": [s.spec() for s in self.sheets]}
         if self.measured_csv is not None:

@@ -1,0 +1,246 @@
+"""The README's config reference, generated from the schema (:mod:`edcjax.schema.scenario`).
+
+::
+
+    python -m edcjax.schema.reference                    # print the Markdown
+    python -m edcjax.schema.reference --write README.md  # replace it between the markers
+    python -m edcjax.schema.reference --check README.md  # exit 1 if README.md is out of date
+
+The text replaces what lies between ``<!-- config-reference:start -->`` and
+``<!-- config-reference:end -->`` in the README; ``tests/test_config_reference.py`` fails
+when the README's copy differs from :func:`render`. Per table: key, type, unit, default,
+bounds and the one-line description, each from the field's declaration (nothing here is
+typed twice). The random-variable forms of the sweeps are described once, after the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
+
+from .base import Table
+from .scenario import TABLES, TopLevel
+
+__all__ = ["END", "START", "render", "replace_between_markers", "table_markdown"]
+
+START = "<!-- config-reference:start -->"
+END = "<!-- config-reference:end -->"
+
+_INTRO = """\
+Generated from the schema (`edcjax/schema/scenario.py`) by `python -m edcjax.schema.reference
+--write README.md`; `tests/test_config_reference.py` fails when this copy is out of date.
+
+Every kind that simulates reads these scenario tables at the top level of its TOML and adds
+its own table (the kinds' sections below). Every key is checked before anything is compiled,
+and without importing JAX: an unknown key (with the closest valid one), a wrong type, an
+out-of-range value or two keys that contradict each other exit with status 2 and one line
+naming the dotted key, e.g. `edcjax: error: motor.inertia_kgm2: must be > 0, got -1.0`. Any
+key can be overridden from the command line with `--set key=value` (TOML syntax; `[i]` picks
+an entry of an array of tables: `--set disturbance.sheets[0].pages_per_min=60`).
+`tests/test_config_errors.py` holds the malformed configs across every kind that check this.
+
+Types: *number* (an integer is accepted), *integer*, *string*, *true/false*, a list, or one of
+the quoted names. A default "—" means absent (the description says what that means); "required"
+must be given. Checks between keys: `controller.delay_s` (or `delay_fraction`) below the pulse
+period 2π/(PPR·ω_r), `encoder.timer_resolution_s` below it too; the baseline's delay and timer
+below T_s, its gains stable on the nominal motor; a sheet's ramps within its nip, and the nip
+plus ramps below the sheet pitch ω_r·60/pages_per_min; either the pulse or the seconds form of
+the window.
+
+**Limits.** Before anything is compiled, every kind estimates the integration sub-steps of the
+whole run and the memory of the per-step arrays it keeps; over a limit the run exits 2 with one
+line naming the key that made it large, the estimate and the limit (`[limits]`, below; in a
+`paper` config it applies to every section, a section's own `[limits]` to that section).
+"""
+
+_RANDOM_VARIABLES = """\
+### Random variables (kinds `montecarlo`, `tune`, `worstcase`)
+
+Any numeric key of the tables above may be given as a random variable instead of a number,
+a table with `distribution = ...`:
+
+| form | keys | nominal |
+| --- | --- | --- |
+| `fixed` | `value` | `value` |
+| `uniform` | `min`, `max` | the midpoint (or `nominal`) |
+| `loguniform` | `min`, `max` (> 0) | the geometric mean (or `nominal`) |
+| `normal` | `mean`, `std`, `truncate_sigma` (3) | `mean` |
+| `choice` | `values = [...]`, optional `weights` | `values[0]` |
+| `grid` | `values = [...]` (scenario i takes `values[i % n]`) | `values[0]` |
+| tolerance | `"uniform"` or `"normal"`, `pct` or `abs`, opt. `nominal` | `nominal` (default: the key's default) |
+
+The nominal config (every variable replaced by its nominal) is what the tables above validate,
+and what the controllers are designed on (K_ff of eq. 6, the observer's model). A support that
+the key's bounds refuse is an error naming the key (`motor.inertia_kgm2: the distribution
+reaches -1e-05, must be > 0`). The structural keys `encoder.ppr`, `baseline.ppr`,
+`simulation.substeps`, `baseline.substeps`, `controller.type` and `disturbance.spectrum.n_sines`
+may take a list of values instead: each value is a grid axis, simulated as its own compiled
+group. Scenario i draws key P from `fold_in(fold_in(key(seed), i), crc32(P))`, so adding a
+random key never changes the draws of the others. Every drawn key is a column of the
+per-scenario table, named by its dotted path.
+"""
+
+
+def _number(value: float) -> str:
+    """A float as written in a TOML file: ``1.83e-4``, ``2e10``, ``0.004``, ``2π``."""
+    if math.isclose(value, 2 * math.pi, rel_tol=1e-12):
+        return "2π"
+    text = f"{value:.6g}"
+    if "e" in text:
+        mantissa, exponent = text.split("e")
+        text = f"{mantissa}e{int(exponent)}"
+    return text
+
+
+def _markdown(doc: str) -> str:
+    """A docstring's reST roles and literals as Markdown code."""
+    doc = re.sub(r":(?:mod|func|class|meth|data|attr):`~?([^`]+)`", r"`\1`", doc)
+    return doc.replace("``", "`")
+
+
+def _words(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return _number(value)
+    if isinstance(value, str):
+        return f'`"{value}"`'
+    if isinstance(value, list):
+        return "[" + ", ".join(_words(v) for v in value) + "]"
+    return str(value)
+
+
+def _type(annotation: Any) -> str:
+    """The TOML type of an annotation, in words."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Union or isinstance(annotation, types.UnionType):
+        parts = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return " or ".join(_type(a) for a in parts)
+    if origin is Literal:
+        return " or ".join(f'`"{v}"`' for v in typing.get_args(annotation))
+    if origin is list:
+        (inner,) = typing.get_args(annotation)
+        if isinstance(inner, type) and issubclass(inner, Table):
+            return "array of tables"
+        return f"list of {_type(inner)}s"
+    return {float: "number", int: "integer", str: "string", bool: "true/false"}.get(annotation, "table")
+
+
+def _default(info: FieldInfo) -> str:
+    if info.is_required():
+        return "required"
+    if info.default_factory is not None:
+        value = info.default_factory()
+        return "[]" if value == [] else "(table)"
+    if info.default is None or info.default is PydanticUndefined:
+        return "—"
+    return _words(info.default)
+
+
+def _bounds(info: FieldInfo) -> str:
+    ops = {"gt": ">", "ge": "≥", "lt": "<", "le": "≤"}
+    out = []
+    for meta in info.metadata:
+        for name, op in ops.items():
+            bound = getattr(meta, name, None)
+            if bound is not None:
+                out.append(f"{op} {_number(bound) if isinstance(bound, float) else bound}")
+        if getattr(meta, "min_length", None):
+            out.append("not empty")
+    return ", ".join(out)
+
+
+def _unit(info: FieldInfo) -> str:
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    unit = extra.get("unit", "")
+    return "" if unit == "1" else str(unit)
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def table_markdown(model: type[Table], name: str) -> str:
+    """One table's reference: a heading, the model's docstring line, and a row per key."""
+    doc = _markdown(" ".join((model.__doc__ or "").split()))
+    rows = [f"### `{name}`", "", doc, "",
+            "| key | type | unit | default | bounds | description |",
+            "| --- | --- | --- | --- | --- | --- |"]
+    for field, info in model.model_fields.items():
+        if _type(info.annotation) == "array of tables" or (
+                isinstance(info.annotation, type) and issubclass(info.annotation, Table)):
+            continue  # its own section
+        rows.append("| " + " | ".join(_cell(c) for c in (
+            f"`{field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
+            _markdown(info.description or ""))) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def _heading(name: str) -> str:
+    return f"[[{name}]]" if name in ("disturbance.sine", "disturbance.sheets") else f"[{name}]"
+
+
+def _variables_section() -> str:
+    """The random-variable forms: from :mod:`edcjax.schema.variables` when it documents
+    them (``reference_markdown()``), else the summary here."""
+    try:
+        from . import variables  # type: ignore[attr-defined]
+    except ImportError:
+        return _RANDOM_VARIABLES
+    render_rv = getattr(variables, "reference_markdown", None)
+    return render_rv() if callable(render_rv) else _RANDOM_VARIABLES
+
+
+def render() -> str:
+    """The whole config reference (Markdown), between and excluding the markers."""
+    parts = [_INTRO, table_markdown(TopLevel, "top level").replace("### `top level`", "### Top level")]
+    for name, model in TABLES.items():
+        parts.append(table_markdown(model, _heading(name)))
+    parts.append(_variables_section())
+    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
+
+
+def replace_between_markers(text: str, body: str) -> str:
+    """``text`` with what lies between :data:`START` and :data:`END` replaced by ``body``."""
+    if text.count(START) != 1 or text.count(END) != 1 or text.index(START) > text.index(END):
+        raise ValueError(f"expected one {START} before one {END}")
+    head, rest = text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{START}\n{body.rstrip()}\n{END}{tail}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m edcjax.schema.reference", description=__doc__.splitlines()[0])
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--write", metavar="README", help="replace the reference between the markers of this file")
+    g.add_argument("--check", metavar="README", help="exit 1 if this file's reference is out of date")
+    args = p.parse_args(argv)
+    body = render()
+    if args.write is None and args.check is None:
+        sys.stdout.write(body)
+        return 0
+    path = Path(args.write or args.check)
+    text = path.read_text(encoding="utf-8")
+    new = replace_between_markers(text, body)
+    if args.check is not None:
+        if new != text:
+            print(f"{path}: the config reference is out of date; run python -m edcjax.schema.reference "
+                  f"--write {path}", file=sys.stderr)
+            return 1
+        return 0
+    if new != text:
+        path.write_text(new, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
