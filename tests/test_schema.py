@@ -227,8 +227,6 @@ def test_out_of_range_values_name_the_dotted_key(data):
     table, prefix, field, op, bound, is_int = data.draw(st.sampled_from(BOUNDED))
     value = data.draw(_violation(op, bound, is_int))
     config = _base_config()
-    if (table, field) == ("simulation", "settle_pulses"):
-        pass
     _set(config, table, field, value)
     with pytest.raises(ConfigError) as err:
         _validate_all(config)

@@ -145,6 +145,10 @@ def _message(model: type[BaseModel], err: dict, prefix: str) -> tuple[str, str]:
         op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
               "less_than_equal": "<="}[kind]
         bound = next(iter(ctx.values())) if ctx else "?"
+        # pydantic casts a bound to the field's type (gt=0 of a float field is 0.0); write
+        # it as declared, so that the message reads "must be > 0" as documented above.
+        if isinstance(bound, float) and bound.is_integer() and abs(bound) < 1e15:
+            bound = int(bound)
         return where, f"must be {op} {bound}, got {value!r}"
     if kind == "finite_number":
         return where, f"must be finite, got {value!r}"
