@@ -386,19 +386,20 @@ def _check_range(key, value, gt, ge, lt, le):
 
 
 def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[str] = (), *,
-                       scenario_tables: Iterable[str] = TOP_SCENARIO_TABLES,
+                       scenario_tables: Iterable[str] = TOP_SCENARIO_TABLES, seed: bool = True,
                        title_default: str | None = "") -> dict:
     """The top level of a config of ``kind``: ``kind`` (required, and this kind; ``None``:
-    not checked), ``title``, ``seed``, and no other keys than the scenario tables
-    (``scenario_tables``) and the kind's own (``extra_tables``: its table, ``"baseline"`` …).
-    An unknown key is refused with the closest valid one (did-you-mean).
+    not checked), ``title``, ``seed`` (``seed=False``: a kind that draws nothing refuses it),
+    and no other keys than the scenario tables (``scenario_tables``) and the kind's own
+    (``extra_tables``: its table, ``"baseline"`` …). An unknown key is refused with the
+    closest valid one (did-you-mean).
 
     Returns ``{"kind", "title", "seed"}`` (``title``: ``title_default`` when absent; ``seed``:
     ``None`` when absent). ``[limits]`` is read by the CLI before (:func:`validate_limits`).
     """
     if not isinstance(config, dict):
         raise ConfigError("", f"a config must be a table, got {type(config).__name__}")
-    allowed = {"kind", "title", "seed", *scenario_tables, *extra_tables}
+    allowed = {"kind", "title", *(("seed",) if seed else ()), *scenario_tables, *extra_tables}
     unknown = sorted(str(k) for k in config if k not in allowed)
     if unknown:
         raise ConfigError(unknown[0], "unknown key" + _suggest(unknown[0], allowed, ""))
@@ -419,9 +420,7 @@ def check_top_level(config: dict, allowed) -> str:
     only if listed). See :func:`validate_top_level` for the form that knows the scenario tables.
     """
     allowed = tuple(allowed)
-    if "seed" not in allowed and "seed" in config:
-        raise ConfigError("seed", "unknown key" + _suggest("seed", allowed, ""))
-    return validate_top_level(config, None, allowed, scenario_tables=())["title"] or ""
+    return validate_top_level(config, None, allowed, scenario_tables=(), seed="seed" in allowed)["title"] or ""
 
 
 # --- resource bounds, checked before anything is compiled -----------------------------

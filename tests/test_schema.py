@@ -286,6 +286,8 @@ def test_top_level_checks():
         with pytest.raises(ConfigError) as err:
             validate_top_level(config, kind, extra)
         assert str(err.value).startswith(text), (config, str(err.value))
+    with pytest.raises(ConfigError, match=r"^seed: unknown key"):
+        validate_top_level({"kind": "compare", "seed": 1}, "compare", seed=False)
     assert validate_top_level({"kind": "compare", "baseline": {}}, "compare", ("baseline",))["seed"] is None
     # the older form: the caller lists every key; seed only where listed
     assert check_top_level({"kind": "simulate", "title": "x"}, ("kind", "title")) == "x"
@@ -467,3 +469,19 @@ def test_validation_imports_no_jax():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_leaf_declarations_for_the_sweeps():
+    """What a random variable on a leaf needs: its unit, default (the nominal of a tolerance)
+    and bounds (its support must stay inside), through entries of arrays too."""
+    inertia = S.leaf("motor.inertia_kgm2")
+    assert (inertia.unit, inertia.default, inertia.bounds, inertia.integer) == ("kg·m²", 1.83e-4, {"gt": 0}, False)
+    assert inertia.violation(-1e-5) == "must be > 0" and inertia.violation(1e-4) is None
+    frac = S.leaf("controller.delay_fraction")
+    assert frac.default is None and frac.violation(1.0) == "must be < 1" and frac.violation(0.6) is None
+    assert S.leaf("disturbance.sheets[3].first_sheet_rad").violation(-1.0) == "must be >= 0"
+    assert S.leaf("reference.speed_rad_s").default is ...
+    assert S.leaf("encoder.ppr").integer and S.leaf("baseline.timer_resolution_s").default == 0.0
+    for bad in ("motor.inertia", "controller.type", "nothing.x", "disturbance.sheets"):
+        with pytest.raises(ConfigError, match=f"^{bad.replace('.', '[.]')}: is not a numeric key"):
+            S.leaf(bad)

@@ -9,18 +9,16 @@ from __future__ import annotations
 
 import math
 
-from ..config import check_top_level, validate_scenario_spec, validate_simulation
+from ..config import validate_scenario_spec, validate_simulation, validate_top_level
 from ..output import Output, atomic_write_text
 
-TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
-             "disturbance", "simulation")
 TRACE_COLUMNS = ("pulse", "theta_rad", "t_s", "omega_rad_s", "u_V", "time_error_s",
                  "position_error_rad")
 """The columns of ``trace.csv``, in this order."""
 
 
 def validate(config: dict) -> dict:
-    title = check_top_level(config, TOP_LEVEL)
+    title = validate_top_level(config, "simulate")["title"]
     spec = validate_scenario_spec(config)
     spec["simulation"] = validate_simulation(config, spec)
     spec["title"] = title

@@ -20,6 +20,8 @@ Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
 from __future__ import annotations
 
 import math
+import re
+import typing
 from typing import Any, Literal
 
 from pydantic import field_validator
@@ -28,7 +30,8 @@ from .base import Table, key, option, quantity
 
 __all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
            "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
-           "Sheet", "Simulation", "Sine", "TABLES", "TopLevel", "config_error"]
+           "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "TopLevel",
+           "config_error", "leaf"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
@@ -539,3 +542,62 @@ TABLES: dict[str, type[Table]] = {
     "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
 }
 """Every scenario table by its dotted name (the config reference lists them in this order)."""
+
+
+STRUCTURAL_LEAVES = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
+                     "controller.type", "disturbance.spectrum.n_sines")
+"""Leaves that change the compiled program: in a sweep they take a list of values, each a
+grid axis and its own compiled group (HELPERS / issue 19)."""
+
+
+class Leaf(typing.NamedTuple):
+    """One numeric leaf of the scenario tables, as declared (for the sweeps' random variables)."""
+
+    path: str            # dotted, entries by index: "disturbance.sheets[0].torque_Nm"
+    table: type[Table]
+    name: str
+    unit: str
+    default: Any         # None: optional (absent); ...: required
+    bounds: dict         # {"gt": 0.0, ...} as declared
+    integer: bool
+
+    def violation(self, value: float) -> str | None:
+        """``"must be > 0"`` if ``value`` is outside the bounds, else None."""
+        ops = {"gt": (">", lambda v, b: v > b), "ge": (">=", lambda v, b: v >= b),
+               "lt": ("<", lambda v, b: v < b), "le": ("<=", lambda v, b: v <= b)}
+        for op, bound in self.bounds.items():
+            sign, ok = ops[op]
+            if not ok(value, bound):
+                shown = int(bound) if float(bound).is_integer() and abs(bound) < 1e15 else bound
+                return f"must be {sign} {shown}"
+        return None
+
+
+_PATH_TABLE = {"motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
+               "baseline": Baseline, "disturbance": Disturbance, "simulation": Simulation, "limits": Limits}
+
+
+def leaf(path: str) -> Leaf:
+    """The declaration of the numeric leaf at ``path`` (``"motor.inertia_kgm2"``,
+    ``"disturbance.sheets[2].torque_Nm"``); ConfigError naming ``path`` if there is none."""
+    parts = path.split(".")
+    model: type[Table] | None = _PATH_TABLE.get(parts[0])
+    for part in parts[1:-1]:
+        if model is None:
+            break
+        info = model.model_fields.get(re.sub(r"\[\d+\]$", "", part))
+        inner = [a for a in typing.get_args(info.annotation)
+                 if isinstance(a, type) and issubclass(a, Table)] if info is not None else []
+        model = inner[0] if inner else None
+    name = re.sub(r"\[\d+\]$", "", parts[-1]) if len(parts) > 1 else ""
+    info = model.model_fields.get(name) if model is not None else None
+    kinds = [a for a in (typing.get_args(info.annotation) or (info.annotation,)) if a in (float, int)] \
+        if info is not None else []
+    if not kinds:
+        raise config_error(path, "is not a numeric key of the scenario tables")
+    bounds = {op: getattr(m, op) for m in info.metadata for op in ("gt", "ge", "lt", "le")
+              if getattr(m, op, None) is not None}
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    return Leaf(path=path, table=model, name=name, unit=str(extra.get("unit", "")),
+                default=... if info.is_required() else info.default, bounds=bounds,
+                integer=kinds[0] is int)
