@@ -84,7 +84,10 @@ the key's bounds refuse is an error naming the key (`motor.inertia_kgm2: the dis
 reaches -1e-05, must be > 0`). The structural keys `encoder.ppr`, `baseline.ppr`,
 `simulation.substeps`, `baseline.substeps`, `controller.type` and `disturbance.spectrum.n_sines`
 may take a list of values instead: each value is a grid axis, simulated as its own compiled
-group. Scenario i draws key P from `fold_in(fold_in(key(seed), i), crc32(P))`, so adding a
+group. The generators are random variables of the same kind: `[disturbance.spectrum]` (a random
+spatial spectrum: amplitudes and phases drawn per scenario), `[[disturbance.sheets]]` entries
+whose keys are random variables, and the encoder slot errors `encoder.slot_errors` /
+`baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from `fold_in(fold_in(key(seed), i), crc32(P))`, so adding a
 random key never changes the draws of the others. Every drawn key is a column of the
 per-scenario table, named by its dotted path.
 """

@@ -324,7 +324,7 @@ class Sheet(Table):
                                      description="width of the exit ramp, centred on the edge")
     first_sheet_rad: float = quantity(0.0, unit="rad", ge=0,
                                       description="nominal leading edge of the first sheet (no sheet before it)")
-    edge_shape: Literal["quintic", "cosine", "linear"] = option(
+    edge_shape: Literal[EDGE_SHAPES] = option(
         "quintic", description='ramp shape: "quintic" (C²), "cosine" (C¹) or "linear" (C⁰)')
 
     def half_widths_rad(self) -> float:
