@@ -87,8 +87,10 @@ may take a list of values instead: each value is a grid axis, simulated as its o
 group. The generators are random variables of the same kind: `[disturbance.spectrum]` (a random
 spatial spectrum: amplitudes and phases drawn per scenario), `[[disturbance.sheets]]` entries
 whose keys are random variables, and the encoder slot errors `encoder.slot_errors` /
-`baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from `fold_in(fold_in(key(seed), i), crc32(P))`, so adding a
-random key never changes the draws of the others. Every drawn key is a column of the
+`baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from
+`fold_in(fold_in(key(seed), i), crc32(name))`, the name being P's dotted path (the leaves
+of earlier versions keep their stream names, so that their sweeps draw the same values):
+adding a random key never changes the draws of the others. Every drawn key is a column of the
 per-scenario table, named by its dotted path.
 """
 
