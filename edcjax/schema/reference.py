@@ -62,12 +62,14 @@ line naming the key that made it large, the estimate and the limit (`[limits]`, 
 `paper` config it applies to every section, a section's own `[limits]` to that section).
 """
 
-_RANDOM_VARIABLES = """\
+_RV_HEAD = """\
 ### Random variables (kinds `montecarlo`, `tune`, `worstcase`)
 
 Any numeric key of the tables above may be given as a random variable instead of a number,
 a table with `distribution = ...`:
+"""
 
+_RV_FORMS = """\
 | form | keys | nominal |
 | --- | --- | --- |
 | `fixed` | `value` | `value` |
@@ -77,7 +79,9 @@ a table with `distribution = ...`:
 | `choice` | `values = [...]`, optional `weights` | `values[0]` |
 | `grid` | `values = [...]` (scenario i takes `values[i % n]`) | `values[0]` |
 | tolerance | `"uniform"` or `"normal"`, `pct` or `abs`, opt. `nominal` | `nominal` (default: the key's default) |
+"""
 
+_RV_PROSE = """\
 The nominal config (every variable replaced by its nominal) is what the tables above validate,
 and what the controllers are designed on (K_ff of eq. 6, the observer's model). A support that
 the key's bounds refuse is an error naming the key (`motor.inertia_kgm2: the distribution
@@ -92,6 +96,7 @@ whose keys are random variables, and the encoder slot errors `encoder.slot_error
 of earlier versions keep their stream names, so that their sweeps draw the same values):
 adding a random key never changes the draws of the others. Every drawn key is a column of the
 per-scenario table, named by its dotted path.
+
 """
 
 
@@ -167,25 +172,28 @@ def _bounds(info: FieldInfo) -> str:
 def _unit(info: FieldInfo) -> str:
     extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
     unit = extra.get("unit", "")
-    return "" if unit == "1" else str(unit)
+    return {"1": "", "leaf": "the key's"}.get(unit, str(unit))
 
 
 def _cell(text: str) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
-def table_markdown(model: type[Table], name: str) -> str:
-    """One table's reference: a heading, the model's docstring line, and a row per key."""
+def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
+    """One table's reference: a heading, the model's docstring line, and a row per key
+    (by the name a config writes: a field's alias if it has one)."""
     doc = _markdown(" ".join((model.__doc__ or "").split()))
-    rows = [f"### `{name}`", "", doc, "",
+    rows = [f"{'#' * level} `{name}`", "", doc, "",
             "| key | type | unit | default | bounds | description |",
             "| --- | --- | --- | --- | --- | --- |"]
     for field, info in model.model_fields.items():
         if _type(info.annotation) == "array of tables" or (
                 isinstance(info.annotation, type) and issubclass(info.annotation, Table)):
             continue  # its own section
+        if info.description == "internal":
+            continue  # filled by the code, not a config key
         rows.append("| " + " | ".join(_cell(c) for c in (
-            f"`{field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
+            f"`{info.alias or field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
             _markdown(info.description or ""))) + " |")
     return "\n".join(rows) + "\n"
 
@@ -194,15 +202,29 @@ def _heading(name: str) -> str:
     return f"[[{name}]]" if name in ("disturbance.sine", "disturbance.sheets") else f"[{name}]"
 
 
+_RV_MODELS = (("Fixed", '`distribution = "fixed"`'), ("Uniform", '`distribution = "uniform"`'),
+              ("LogUniform", '`distribution = "loguniform"`'), ("Normal", '`distribution = "normal"`'),
+              ("Choice", '`distribution = "choice"`'), ("Grid", '`distribution = "grid"`'),
+              ("Tolerance", "a tolerance around the nominal (`pct` or `abs`)"),
+              ("SlotErrors", '`distribution = "slot_errors"` (`encoder.slot_errors`, `baseline.slot_errors`)'),
+              ("Spectrum", "`[disturbance.spectrum]`"), ("Component", "`[[disturbance.spectrum.component]]`"))
+"""The random-variable and generator models of :mod:`edcjax.schema.variables`, in the
+order the reference lists them, with their headings."""
+
+
 def _variables_section() -> str:
-    """The random-variable forms: from :mod:`edcjax.schema.variables` when it documents
-    them (``reference_markdown()``), else the summary here."""
+    """The random-variable forms: the models of :mod:`edcjax.schema.variables` (a table
+    each, from their declarations) when that module is there, else the summary here."""
     try:
         from . import variables  # type: ignore[attr-defined]
     except ImportError:
-        return _RANDOM_VARIABLES
-    render_rv = getattr(variables, "reference_markdown", None)
-    return render_rv() if callable(render_rv) else _RANDOM_VARIABLES
+        return "\n".join((_RV_HEAD, _RV_FORMS, _RV_PROSE))
+    parts = [_RV_HEAD, _RV_PROSE]
+    for name, heading in _RV_MODELS:
+        model = getattr(variables, name, None)
+        if isinstance(model, type) and issubclass(model, Table):
+            parts.append(table_markdown(model, heading, level=4).replace(f"#### `{heading}`", f"#### {heading}"))
+    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 
 def render() -> str:
