@@ -183,7 +183,7 @@ def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
     """One table's reference: a heading, the model's docstring line, and a row per key
     (by the name a config writes: a field's alias if it has one)."""
     doc = _markdown(" ".join((model.__doc__ or "").split()))
-    rows = [f"{'#' * level} `{name}`", "", doc, "",
+    rows = [f"{'#' * level} `{name}`", "", *((doc, "") if doc else ()),
             "| key | type | unit | default | bounds | description |",
             "| --- | --- | --- | --- | --- | --- |"]
     for field, info in model.model_fields.items():
