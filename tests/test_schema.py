@@ -87,8 +87,11 @@ def _old_config_module():
 
 OLD = _old_config_module()
 needs_old = pytest.mark.skipif(OLD is None, reason=f"git or commit {OLD_COMMIT} not available")
+# The kinds whose scenario tables are plain numbers (the sweeps' may hold random variables,
+# which the old validate_scenario_spec never saw: their tables were under [montecarlo]).
 SCENARIO_CONFIGS = sorted(p.name for p in EXP.glob("*.toml")
-                          if "reference" in load_toml(p) and load_toml(p).get("kind") != "pwm")
+                          if "reference" in load_toml(p)
+                          and load_toml(p).get("kind") not in ("pwm", "montecarlo", "tune", "worstcase"))
 
 
 @needs_old
