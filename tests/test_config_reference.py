@@ -63,3 +63,17 @@ def test_every_field_is_listed_with_unit_default_and_bounds():
     assert "| `max_steps` | number |  | 2e10 | > 0 |" in text
     # a description with |u| keeps the Markdown table intact
     assert "\\|u\\| ≤ voltage_limit_V" in text
+
+
+def test_write_copies_the_job_docstrings():
+    """--write also refreshes the kinds' "schema (from edcjax/jobs/X.py)" blocks, which
+    tests/test_readme_snippets.py compares with the module docstrings."""
+    from edcjax.jobs import simulate
+
+    stale = ("<summary>schema (from <code>edcjax/jobs/simulate.py</code>)</summary>\n\n"
+             "```text\nold words\n```\n")
+    fresh = reference.sync_job_blocks(stale)
+    assert "old words" not in fresh and simulate.__doc__.strip() in fresh
+    assert reference.sync_job_blocks(fresh) == fresh
+    text = README.read_text(encoding="utf-8")
+    assert reference.sync_job_blocks(text) == text

@@ -7,10 +7,12 @@
     python -m edcjax.schema.reference --check README.md  # exit 1 if README.md is out of date
 
 The text replaces what lies between ``<!-- config-reference:start -->`` and
-``<!-- config-reference:end -->`` in the README; ``tests/test_config_reference.py`` fails
-when the README's copy differs from :func:`render`. Per table: key, type, unit, default,
-bounds and the one-line description, each from the field's declaration (nothing here is
-typed twice). The random-variable forms of the sweeps are described once, after the tables.
+``<!-- config-reference:end -->`` in the README (``--write`` also copies the kinds' module
+docstrings into their "schema (from edcjax/jobs/X.py)" blocks, :func:`sync_job_blocks`);
+``tests/test_config_reference.py`` fails when the README's copy differs from :func:`render`.
+Per table: key, type, unit, default, bounds and the one-line description, each from the
+field's declaration (nothing here is typed twice). The random-variable forms of the sweeps
+are described once, after the tables.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from pydantic_core import PydanticUndefined
 from .base import Table
 from .scenario import TABLES, TopLevel
 
-__all__ = ["END", "START", "render", "replace_between_markers", "table_markdown"]
+__all__ = ["END", "START", "render", "replace_between_markers", "sync_job_blocks", "table_markdown"]
 
 START = "<!-- config-reference:start -->"
 END = "<!-- config-reference:end -->"
@@ -245,6 +247,23 @@ def replace_between_markers(text: str, body: str) -> str:
     return f"{head}{START}\n{body.rstrip()}\n{END}{tail}"
 
 
+_JOB_BLOCK = re.compile(r"(<summary>schema \(from <code>edcjax/jobs/(\w+)\.py</code>\)</summary>\n\n"
+                        r"```text\n)(.*?)(\n```\n)", re.S)
+
+
+def sync_job_blocks(text: str) -> str:
+    """``text`` with each README block "schema (from edcjax/jobs/X.py)" replaced by that
+    module's docstring (what ``tests/test_readme_snippets.py`` checks): the kinds' own
+    tables are documented in their modules, and copied, never retyped."""
+    import importlib
+
+    def body(m: re.Match) -> str:
+        doc = importlib.import_module(f"edcjax.jobs.{m.group(2)}").__doc__ or ""
+        return f"{m.group(1)}{doc.strip()}{m.group(4)}"
+
+    return _JOB_BLOCK.sub(body, text)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m edcjax.schema.reference", description=__doc__.splitlines()[0])
     g = p.add_mutually_exclusive_group()
@@ -257,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     path = Path(args.write or args.check)
     text = path.read_text(encoding="utf-8")
-    new = replace_between_markers(text, body)
+    new = sync_job_blocks(replace_between_markers(text, body))
     if args.check is not None:
         if new != text:
             print(f"{path}: the config reference is out of date; run python -m edcjax.schema.reference "
