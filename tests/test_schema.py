@@ -419,7 +419,7 @@ def test_baseline_checks():
             validate_baseline({"baseline": table}, spec)
         return str(err.value)
 
-    assert error({"sample_period_s": 1e-6}).startswith("baseline.sample_period_s: must be >= 1e-05 s")
+    assert error({"sample_period_s": 1e-6}) == "baseline.sample_period_s: must be >= 1e-05, got 1e-06"
     assert error({"timer_resolution_s": 0.004}) == "baseline.timer_resolution_s: must be < 0.004, got 0.004"
     assert error({"delay_s": 0.004}).startswith("baseline.delay_s: must be shorter than the sample period")
     assert error({"delay_s": 1e-3, "delay_fraction": 0.1}).startswith("baseline.delay_fraction: give either")

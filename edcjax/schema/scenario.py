@@ -196,8 +196,9 @@ class Baseline(Table):
     pole placement at T_s on the nominal motor (:func:`edcjax.observer_design.design_gains`)."""
 
     ppr: int = quantity(12, unit="pulses/rev", ge=1, le=100_000, description="the baseline's encoder resolution")
-    sample_period_s: float = quantity(0.004, unit="s", gt=0, le=1.0,
-                                      description="T_s, sample period (≥ 1e-5 s; 250 Hz in the paper)")
+    sample_period_s: float = quantity(
+        0.004, unit="s", ge=MIN_SAMPLE_PERIOD_S, le=1.0,
+        description="T_s, sample period (250 Hz in the paper; faster than 100 kHz is not this baseline)")
     substeps: int = quantity(8, unit="1", ge=1, le=1024, description="RK4 sub-steps per sample")
     timer_resolution_s: float = quantity(0.0, unit="s", ge=0,
                                          description="tick of the timer that stamps the pulses (< T_s)")
@@ -225,10 +226,6 @@ class Baseline(Table):
 
     def check(self, prefix: str) -> None:
         T = self.sample_period_s
-        if T < MIN_SAMPLE_PERIOD_S:
-            raise config_error(key(prefix, "sample_period_s"),
-                               f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled "
-                               f"faster is not this baseline), got {T:g}")
         if not self.timer_resolution_s < T:
             raise config_error(key(prefix, "timer_resolution_s"), f"must be < {T}, got {self.timer_resolution_s}")
         if self.given("delay_s") and self.given("delay_fraction"):
