@@ -11,10 +11,14 @@ references read the same dicts with their own code.
 
 from __future__ import annotations
 
+import math
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .controllers import DiscreteTF, hc1, hc2
-from .disturbances import Disturbance
+from .disturbances import Disturbance, GridSpectrumDisturbance
 from .loops import EventDriven, TimeDriven, Window
 from .motor import MotorParams
 from .observer import ObserverPD
@@ -26,11 +30,28 @@ __all__ = ["controller_from_spec", "loop_from_spec", "motor_from_table", "scenar
 _MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
 
 
+def _num(x):
+    """A numeric leaf as it may come: a Python number (→ float), or a numpy/JAX array or a
+    tracer (kept: the Monte Carlo space and the tuner build scenarios under ``vmap``/``grad``)."""
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)) or isinstance(x, jax.core.Tracer):
+        return x
+    return float(x)
+
+
+def _off_if_zero(x):
+    """None for an absent or concrete zero (the fast paths), else the (possibly traced) leaf."""
+    if x is None:
+        return None
+    if isinstance(x, jax.core.Tracer):
+        return x
+    return None if not np.any(np.asarray(x)) else x
+
+
 def motor_from_table(table: dict | None) -> MotorParams:
     """:class:`~edcjax.motor.MotorParams` from a ``motor`` table (paper motor defaults)."""
     default = MotorParams()
     table = table or {}
-    return MotorParams(**{k: float(table.get(k, getattr(default, k))) for k in _MOTOR_KEYS})
+    return MotorParams(**{k: _num(table.get(k, getattr(default, k))) for k in _MOTOR_KEYS})
 
 
 def controller_from_spec(spec: dict, controller: str = "edc"):
@@ -40,7 +61,7 @@ def controller_from_spec(spec: dict, controller: str = "edc"):
         bl = dict(spec.get("baseline", {}))
         default = ObserverPD()
         return ObserverPD(
-            **{name: float(bl.get(name, getattr(default, name)))
+            **{name: _num(bl.get(name, getattr(default, name)))
                for name in default.tuning_parameters()},
             model=motor_from_table(bl.get("model", spec.get("motor", {}))),
             sample_period_s=float(bl.get("sample_period_s", default.sample_period_s)),
@@ -57,10 +78,13 @@ def controller_from_spec(spec: dict, controller: str = "edc"):
         "anti_windup": bool(c.get("anti_windup", True)),
     }
     kind = c.get("type", "Hc2")
-    if kind == "Hc1":
-        return hc1(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
-    if kind == "Hc2":
-        return hc2(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)), **conv)
+    if kind in ("Hc1", "Hc2"):
+        ctrl = (hc1 if kind == "Hc1" else hc2)(_num(c.get("kp", 1.0)), _num(c.get("kd", 12.0)), **conv)
+        # The H_c2 exponents (eq. 9) are leaves too (tune may set them).
+        for name in ("gain_exponent", "kd_exponent"):
+            if name in c:
+                ctrl = ctrl.replace(**{name: _num(c[name])})
+        return ctrl
     if kind == "tf":
         return DiscreteTF.from_polynomials(c["num"], c["den"], **conv)
     raise ValueError(f"controller.type must be 'Hc1', 'Hc2' or 'tf', got {kind!r}")
@@ -79,10 +103,13 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         dtype: cast every floating leaf (e.g. ``jnp.float32``); default: as built (float64
             with x64 on).
     """
-    speed = float(spec["reference"]["speed_rad_s"])
+    speed = _num(spec["reference"]["speed_rad_s"])
     ctrl = controller_from_spec(spec, controller)
-    if disturbance is None:
-        d = spec.get("disturbance", {})
+    d = spec.get("disturbance", {})
+    if disturbance is None and "spectrum" in d:
+        # A drawn spectrum (the Monte Carlo space): the static-grid disturbance, fast under vmap.
+        disturbance = GridSpectrumDisturbance.from_spec(d, speed)
+    elif disturbance is None:
         disturbance = Disturbance.build(load_Nm=float(d.get("load_Nm", 0.0)), sines=d.get("sine", ()),
                                         sheets=d.get("sheets", ()), speed_rad_s=speed)
     motor_table = spec.get("motor", {})
@@ -91,10 +118,19 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         table = dict(spec.get("baseline", {}))
         ppr = int(table.get("ppr", 12))
         encoder = table
+        period = lambda: float(table.get("sample_period_s", 4e-3))  # noqa: E731
     else:
         table = dict(spec.get("controller", {}))
         encoder = dict(spec.get("encoder", {}))
         ppr = int(encoder.get("ppr", 1))
+        period = lambda: (2.0 * math.pi / ppr) / jnp.asarray(speed)  # noqa: E731
+    delay = table.get("delay_s")
+    if table.get("delay_fraction") is not None:
+        # The delay as a fraction of the update period: of the pulse period 2π/(PPR·ω_r)
+        # (event-driven) or of T_s (baseline); traced, as the speed may be drawn.
+        f = table["delay_fraction"]
+        delay = None if not isinstance(f, jax.core.Tracer) and not np.any(np.asarray(f)) else (
+            jnp.asarray(f) * period())
     sc = Scenario.build(
         speed_rad_s=speed,
         motor=motor_from_table(motor_table),
@@ -105,12 +141,12 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         initial_speed_rad_s=sim.get("initial_speed_rad_s"),
         inductance_H=motor_table.get("inductance_H"),
         slot_errors_rad=encoder.get("slot_errors_rad"),
-        timer_resolution_s=encoder.get("timer_resolution_s"),
+        timer_resolution_s=_off_if_zero(encoder.get("timer_resolution_s")),
         missed_pulse_probability=encoder.get("missed_pulse_probability"),
         missed_pulse_seed=encoder.get("missed_pulse_seed"),
         missed_slots=encoder.get("missed_slots"),
         voltage_limit_V=table.get("voltage_limit_V"),
-        delay_s=table.get("delay_s"),
+        delay_s=_off_if_zero(delay),
     )
     return sc if dtype is None else sc.astype(jnp.dtype(dtype))
 

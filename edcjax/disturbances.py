@@ -34,7 +34,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["EDGE_SHAPES", "Disturbance", "SheetTrain", "Sinusoids", "check_sheet_geometry",
+__all__ = ["EDGE_SHAPES", "Disturbance", "GridSpectrumDisturbance", "SheetTrain", "Sinusoids", "check_sheet_geometry",
            "edge_ramp", "sheet_profile"]
 
 from .config import EDGE_SHAPES  # noqa: E402  (jax-free, for validation)
@@ -332,3 +332,163 @@ class Disturbance(eqx.Module):
         """d(θ) [N·m] at any array of angles."""
         theta = jnp.asarray(theta_rad)
         return self.load_Nm + self.sines.torque_Nm(theta) + self.sheets.torque_Nm_at(theta)
+
+
+class GridSpectrumDisturbance(eqx.Module):
+    """d(θ) = load + Σ_i a_i sin(ν_i θ + φ_i) + one sheet train, with a *static* ν grid.
+
+    The same torque as the equivalent :class:`~edcjax.disturbances.Disturbance`
+    (:meth:`to_disturbance`), evaluated faster on the simulator's θ grid: the frequencies
+    are static, so sin(ν_i θ) and cos(ν_i θ) on the grid do not depend on the scenario and
+    are computed once per batch; each scenario then contributes one coefficient vector
+    (a_i cos φ_i, a_i sin φ_i), and under ``vmap`` the sum becomes a single matrix
+    product over the whole batch (7× faster than per-scenario sines with 32 sinusoids).
+
+    Attributes (per scenario; arrays of shape (n_sines,) for amplitude and phase):
+        load_Nm: mean load d_e. amplitude_Nm, phase_rad: a_i, φ_i.
+        sheet_*: the sheet train (torque, pitch, nip length, entry/exit widths, first sheet
+            position), as in :class:`~edcjax.disturbances.SheetTrain`.
+        freq_rad_per_rad: ν_i (static). edge_shape: sheet edge shape, None without sheets.
+    """
+
+    load_Nm: jnp.ndarray
+    amplitude_Nm: jnp.ndarray
+    phase_rad: jnp.ndarray
+    sheet_torque_Nm: jnp.ndarray
+    sheet_pitch_rad: jnp.ndarray
+    sheet_nip_length_rad: jnp.ndarray
+    sheet_entry_width_rad: jnp.ndarray
+    sheet_exit_width_rad: jnp.ndarray
+    first_sheet_rad: jnp.ndarray
+    freq_rad_per_rad: tuple[float, ...] = eqx.field(static=True, default=())
+    edge_shape: str | None = eqx.field(static=True, default=None)
+
+    @classmethod
+    def from_spec(cls, dist: dict, speed_rad_s) -> GridSpectrumDisturbance:
+        """From a spec's ``disturbance`` table with a realised ``spectrum`` (``freq_rad_per_rad``
+        static, ``amplitude_Nm`` and ``phase_rad`` arrays, any of them traced), its fixed
+        ``sine`` entries (appended to the grid) and at most one ``sheets`` entry; the leaves
+        may be traced (the Monte Carlo space builds its scenarios this way under ``vmap``).
+        The sheet pitch is ω_r · (60 / pages_per_min)."""
+        sp = dist.get("spectrum") or {}
+        freqs = tuple(float(v) for v in sp.get("freq_rad_per_rad", ()))
+        dtype = jnp.result_type(float)
+        amp = [jnp.reshape(jnp.asarray(sp["amplitude_Nm"]), (-1,))] if freqs else []
+        phase = [jnp.reshape(jnp.asarray(sp["phase_rad"]), (-1,))] if freqs else []
+        for s in dist.get("sine", ()):
+            nu = s.get("freq_rad_per_rad")
+            nu = 2.0 * math.pi * s["freq_cycles_per_rad"] if nu is None else nu
+            freqs = freqs + (float(nu),)
+            amp.append(jnp.reshape(jnp.asarray(s["amplitude_Nm"], dtype), (1,)))
+            phase.append(jnp.reshape(jnp.asarray(s.get("phase_rad", 0.0), dtype), (1,)))
+        sheets = list(dist.get("sheets", ()))
+        if len(sheets) > 1:
+            raise ValueError("GridSpectrumDisturbance takes at most one sheet train")
+        speed = jnp.asarray(speed_rad_s)
+        if sheets:
+            sh = sheets[0]
+            sheet = {"sheet_torque_Nm": sh["torque_Nm"],
+                     "sheet_pitch_rad": speed * (60.0 / sh["pages_per_min"]),
+                     "sheet_nip_length_rad": sh["nip_length_rad"],
+                     "sheet_entry_width_rad": sh.get("entry_width_rad", 2 * math.pi),
+                     "sheet_exit_width_rad": sh.get("exit_width_rad", 2 * math.pi),
+                     "first_sheet_rad": sh.get("first_sheet_rad", 0.0)}
+            edge = sh.get("edge_shape", "quintic")
+        else:
+            sheet = {"sheet_torque_Nm": 0.0, "sheet_pitch_rad": 1.0, "sheet_nip_length_rad": 1.0,
+                     "sheet_entry_width_rad": 1.0, "sheet_exit_width_rad": 1.0, "first_sheet_rad": 0.0}
+            edge = None
+        cat = lambda xs: jnp.concatenate(xs) if xs else jnp.zeros((0,), dtype)  # noqa: E731
+        return cls(load_Nm=jnp.asarray(dist.get("load_Nm", 0.0), dtype), amplitude_Nm=cat(amp),
+                   phase_rad=cat(phase),
+                   **{k: jnp.asarray(v, dtype) for k, v in sheet.items()},
+                   freq_rad_per_rad=freqs, edge_shape=edge)
+
+    def _coefficients(self, dtype):
+        """(a_i cos φ_i, a_i sin φ_i): sin(ν θ + φ) = sin(ν θ) cos φ + cos(ν θ) sin φ."""
+        return ((self.amplitude_Nm * jnp.cos(self.phase_rad)).astype(dtype),
+                (self.amplitude_Nm * jnp.sin(self.phase_rad)).astype(dtype))
+
+    def _sines_on_shared_grid(self, theta):
+        """Σ a_i sin(ν_i θ + φ_i) for a θ grid that is the same for every scenario.
+
+        sin(ν_i θ) and cos(ν_i θ) do not depend on the scenario; the 2-D matrix-vector
+        product becomes one (N, 2c) × (2c, B) GEMM under vmap.
+        """
+        if not self.freq_rad_per_rad:
+            return jnp.zeros_like(theta)
+        nu = jnp.asarray(self.freq_rad_per_rad, theta.dtype)
+        arg = theta.reshape(-1)[:, None] * nu  # (N, c)
+        basis = jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+        cs, cc = self._coefficients(theta.dtype)
+        return (basis @ jnp.concatenate([cs, cc])).reshape(theta.shape)
+
+    def _sines(self, theta):
+        """Σ a_i sin(ν_i θ + φ_i) at angles that may differ per scenario (the baseline's stages).
+
+        On a linear frequency grid ν_i = ν_0 + i Δν the terms are rotated along with
+        z_i = exp(j ν_i θ) = z_0 · w^i, w = exp(j Δν θ): four trigonometric calls per angle
+        instead of one per sinusoid (the rounding error grows like i · eps).
+        """
+        nus = self.freq_rad_per_rad
+        if not nus:
+            return jnp.zeros_like(theta)
+        cs, cc = self._coefficients(theta.dtype)
+        step = (nus[-1] - nus[0]) / (len(nus) - 1) if len(nus) > 1 else 0.0
+        linear = len(nus) > 2 and all(
+            abs((nus[i + 1] - nus[i]) - step) <= 1e-9 * abs(step) for i in range(len(nus) - 1))
+        if not linear:
+            nu = jnp.asarray(nus, theta.dtype)
+            arg = theta[..., None] * nu
+            return jnp.sum(cs * jnp.sin(arg) + cc * jnp.cos(arg), axis=-1)
+        a0, a1 = nus[0] * theta, step * theta
+        re, im = jnp.cos(a0), jnp.sin(a0)
+        wr, wi = jnp.cos(a1), jnp.sin(a1)
+        acc = cs[..., 0] * im + cc[..., 0] * re
+        for i in range(1, len(nus)):  # static, unrolled: a chain of FMAs per scenario
+            re, im = re * wr - im * wi, re * wi + im * wr
+            acc = acc + cs[..., i] * im + cc[..., i] * re
+        return acc
+
+    def _sheets(self, theta):
+        if self.edge_shape is None:
+            return jnp.zeros_like(theta)
+        # The same centred-ramp profile as SheetTrain (edge ramps centred on the edges).
+        return sheet_profile(theta, self.sheet_torque_Nm, self.sheet_pitch_rad,
+                             self.sheet_nip_length_rad, self.sheet_entry_width_rad,
+                             self.sheet_exit_width_rad, self.first_sheet_rad, self.edge_shape)
+
+    def torque_Nm(self, theta_rad):
+        """d(θ) [N·m] at any array of angles."""
+        theta = jnp.asarray(theta_rad)
+        return self.load_Nm + self._sines(theta) + self._sheets(theta)
+
+    def torque_on_grid_Nm(self, theta_start_rad, offsets_rad):
+        """d on the product grid θ_k + o_j, shape (n, m): what the spatial scan consumes.
+
+        The grid must be the same for every scenario of a batch (it is: the pulse grid).
+        """
+        theta = jnp.asarray(theta_start_rad)[:, None] + jnp.asarray(offsets_rad)[None, :]
+        return self.load_Nm + self._sines_on_shared_grid(theta) + self._sheets(theta)
+
+    def to_disturbance(self) -> Disturbance:
+        """The equivalent :class:`~edcjax.disturbances.Disturbance` (one unbatched scenario)."""
+        one = lambda x: jnp.reshape(jnp.asarray(x), (1,))
+        dtype = jnp.result_type(self.load_Nm)
+        if self.edge_shape is None:
+            e = jnp.zeros((0,), dtype)
+            sheets = SheetTrain(e, e, e, e, e, e, edge_shape=())
+        else:
+            sheets = SheetTrain(
+                torque_Nm=one(self.sheet_torque_Nm), pitch_rad=one(self.sheet_pitch_rad),
+                nip_length_rad=one(self.sheet_nip_length_rad),
+                entry_width_rad=one(self.sheet_entry_width_rad),
+                exit_width_rad=one(self.sheet_exit_width_rad),
+                first_sheet_rad=one(self.first_sheet_rad), edge_shape=(self.edge_shape,),
+            )
+        return Disturbance(
+            load_Nm=jnp.asarray(self.load_Nm),
+            sines=Sinusoids(jnp.asarray(self.amplitude_Nm),
+                            jnp.asarray(self.freq_rad_per_rad, dtype), jnp.asarray(self.phase_rad)),
+            sheets=sheets,
+        )

@@ -76,6 +76,22 @@ def _leaf(x):
     return None if x is None else jnp.asarray(x)
 
 
+def _num(x):
+    """A leaf as a JAX array: arrays and tracers as they are, Python numbers via float()."""
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)) or isinstance(x, jax.core.Tracer):
+        return jnp.asarray(x)
+    return jnp.asarray(float(x))
+
+
+def _is_concrete_zero(x) -> bool:
+    """None, or a concrete all-zero value (the "none" of an optional effect); a traced
+    value is never taken for zero (it is drawn or tuned)."""
+    if x is None:
+        return True
+    v = _concrete(x)
+    return v is not None and not np.any(v)
+
+
 class _Part(eqx.Module):
     def replace(self, **changes):
         """A copy with fields changed (the constructor's checks run again):
@@ -318,30 +334,34 @@ class Scenario(eqx.Module):
         none (``None``), so that the fast paths are taken."""
         motor = MotorParams() if motor is None else motor
         controller = hc2() if controller is None else controller
+        # Numeric leaves may be traced (built under vmap or grad): no float() on them.
         if feedforward_gain_V_s_per_rad is not None:
             controller = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, controller,
-                                     jnp.asarray(float(feedforward_gain_V_s_per_rad)),
+                                     _num(feedforward_gain_V_s_per_rad),
                                      is_leaf=lambda x: x is None)
-        if missed_slots is not None and not np.any(np.asarray(missed_slots)):
+        if missed_slots is not None and _concrete(missed_slots) is not None and not np.any(
+                np.asarray(missed_slots)):
             missed_slots = None
-        if missed_pulse_probability is not None and float(missed_pulse_probability) == 0.0:
+        if _is_concrete_zero(missed_pulse_probability):
             missed_pulse_probability = None
         return cls(
             plant=Plant(motor=jax.tree.map(jnp.asarray, motor), inductance_H=_leaf(inductance_H),
                         initial_speed_rad_s=None if initial_speed_rad_s is None
-                        else jnp.asarray(float(initial_speed_rad_s))),
+                        else _num(initial_speed_rad_s)),
             encoder=Encoder(
                 ppr=int(ppr), slot_errors_rad=_leaf(slot_errors_rad),
-                timer_resolution_s=None if not timer_resolution_s else _leaf(timer_resolution_s),
+                timer_resolution_s=None if _is_concrete_zero(timer_resolution_s)
+                else _leaf(timer_resolution_s),
                 missed_pulse_probability=_leaf(missed_pulse_probability),
                 missed_pulse_seed=None if missed_pulse_probability is None else
                 jnp.asarray(0 if missed_pulse_seed is None else int(missed_pulse_seed), jnp.int32),
                 missed_slots=None if missed_slots is None else jnp.asarray(missed_slots, bool)),
             controller=controller,
             actuator=Actuator(voltage_limit_V=_leaf(voltage_limit_V),
-                              delay_s=None if not delay_s else _leaf(float(delay_s)), drive=drive),
+                              delay_s=None if _is_concrete_zero(delay_s) else _leaf(delay_s),
+                              drive=drive),
             disturbance=Disturbance.build() if disturbance is None else disturbance,
-            reference=ConstantSpeed(jnp.asarray(float(speed_rad_s))),
+            reference=ConstantSpeed(_num(speed_rad_s)),
         )
 
     def replace(self, **parts) -> Scenario:

@@ -1,13 +1,15 @@
 """``kind = "montecarlo"``: the Monte Carlo robustness analyser (:mod:`edcjax.montecarlo`).
 
-Runs every scenario id of the ``[montecarlo]`` space with every controller of
-``montecarlo.controllers`` (paired: the same plant and disturbance for each), chunk by
-chunk, and writes::
+Runs every scenario id of the space (the scenario tables at the top level, any numeric
+leaf a random variable, and ``[montecarlo]``) with every controller of
+``montecarlo.controllers`` (paired: the same plant and disturbance for each) in every
+structural group it reads, chunk by chunk, and writes::
 
     DIR/chunks/chunk_XXXXX.parquet   per-scenario rows of each finished chunk (atomic)
     DIR/chunks/manifest.json         sweep hash, versions, seed, devices, x64
-    DIR/tables/scenarios.{parquet,csv}            one row per id × controller
-    DIR/tables/aggregates.{parquet,csv,md}        controller × speed bin
+    DIR/tables/scenarios.{parquet,csv}            one row per id × (controller, group),
+                                                  a column per drawn leaf (dotted path)
+    DIR/tables/aggregates.{parquet,csv,md}        (controller, group) × speed bin
     DIR/tables/worst.{csv,md}                     the worst_k valid scenarios per controller
     DIR/traces/worst_<controller>.parquet         their full traces (re-run by id)
     DIR/figures/*.png, report.md, summary.json, manifest.json
@@ -38,6 +40,7 @@ import numpy as np
 
 from ..config import ConfigError
 from ..montecarlo.config import validate_space
+from ..montecarlo.space import SPEED
 from ..output import Output, atomic_write_bytes, atomic_write_text
 
 __all__ = ["aggregate_values", "resume_requested", "run", "validate", "write_aggregates"]
@@ -47,9 +50,11 @@ RESUME_ENV = "EDCJAX_RESUME"
 
 
 def validate(config: dict) -> dict:
-    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
+    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it
+    (``space``: the space config :class:`~edcjax.montecarlo.MonteCarloSpace` takes)."""
     title, space = validate_space(config, TOP_LEVEL)
-    return {"kind": "montecarlo", "title": title, "montecarlo": space}
+    return {"kind": "montecarlo", "title": title, "space": space,
+            "montecarlo": space["montecarlo"]}
 
 
 def resume_requested(cfg: dict) -> bool:
@@ -57,7 +62,7 @@ def resume_requested(cfg: dict) -> bool:
     env = os.environ.get(RESUME_ENV, "").strip().lower()
     if env not in ("", "0", "false", "no", "1", "true", "yes"):
         raise ConfigError(RESUME_ENV, f"must be 1/true/yes or 0/false/no, got {env!r}")
-    return bool(cfg["montecarlo"]["resume"]) or env in ("1", "true", "yes")
+    return bool(cfg["montecarlo"].get("resume", False)) or env in ("1", "true", "yes")
 
 
 def _null_md(frame):
@@ -92,8 +97,9 @@ def write_aggregates(out: Output, agg, spec_deviation_rad: float) -> None:
 
 def aggregate_values(out: Output, agg) -> None:
     """The per-controller headline numbers of summary.json (null: no valid scenario)."""
+    n_groups = agg["group"].nunique() if "group" in agg.columns else 1
     for _, row in agg[agg["speed_bin"] == "all"].iterrows():
-        name = row["controller"]
+        name = row["controller"] if n_groups == 1 else f"{row['controller']}_g{int(row['group'])}"
         out.value(f"{name}.pass_rate", float(row["pass_rate"]))
         out.value(f"{name}.deviation_max_rad", _finite_or_none(row["deviation_max_rad"]))
         out.value(f"{name}.deviation_p99_rad", _finite_or_none(row["deviation_p99_rad"]))
@@ -121,8 +127,9 @@ def _trace_xy(frame):
     return frame["t_s"].to_numpy(), frame["position_error_rad"].to_numpy()
 
 
-def _window_start_s(space, controller: str, frame) -> float | None:
-    settle = space.baseline_window[1] if controller == "baseline" else space.edc_window[1]
+def _window_start_s(space, controller: str, frame, group: int = 0) -> float | None:
+    edc, base = space.windows(group)
+    settle = base[1] if controller == "baseline" else edc[1]
     t = frame["t_s"].to_numpy()
     return float(t[settle]) if settle < len(t) else None
 
@@ -136,23 +143,24 @@ def _run_rerun(space, out: Output, sid: int) -> None:
 
     rows = []
 
-    fig, axes = plt.subplots(len(space.controllers), 1, figsize=(7.0, 2.8 * len(space.controllers)),
-                             squeeze=False)
-    params = mc.sample_parameters(space, [sid])
-    for j, name in enumerate(space.controllers):
-        res = mc.rerun(space, sid, name, trace=True)
+    keys = space.row_keys
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7.0, 2.8 * len(keys)), squeeze=False)
+    for j, (name, g) in enumerate(keys):
+        params = mc.sample_parameters(space, [sid], g)
+        res = mc.rerun(space, sid, name, group=g, trace=True)
         frame = _trace_frame(res, name, sid)
-        atomic_write_text(out.root / "traces" / f"rerun_{sid}_{name}.csv", frame.to_csv(index=False))
+        tag = name if len(space.groups) == 1 else f"{name}_g{g}"
+        atomic_write_text(out.root / "traces" / f"rerun_{sid}_{tag}.csv", frame.to_csv(index=False))
         s = res.summary
-        row = {"id": sid, "controller": name}
+        row = {"id": sid, "controller": name, "group": g}
         row.update({k: float(np.asarray(params[k])[0]) for k in space.parameter_columns if k != "injected"})
         row.update(deviation_rad=float(s.deviation_rad), mean_position_error_rad=float(
             s.mean_position_error_rad), update_rate_Hz=float(s.update_rate_Hz), status=int(s.status))
         rows.append(row)
         t, e = _trace_xy(frame)
-        plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, frame),
+        plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, frame, g),
                                   spec_rad=space.config["spec_deviation_rad"],
-                                  title=f"scenario {sid}, {name}", ax=axes[j, 0])
+                                  title=f"scenario {sid}, {_label(space, name, g)}", ax=axes[j, 0])
     table = pd.DataFrame(rows)
     from ..status import status_message
 
@@ -165,9 +173,33 @@ def _run_rerun(space, out: Output, sid: int) -> None:
     out.figure("rerun", fig, f"Position error e_θ of scenario {sid} per controller; dotted line: "
                              "start of the printing window; dash-dotted: the spec band.")
     for row in rows:
-        out.value(f"deviation_rad_{row['controller']}", row["deviation_rad"])
-        out.value(f"status_{row['controller']}", row["status"])
+        tag = _tag(space, row["controller"], row["group"])
+        out.value(f"deviation_rad_{tag}", row["deviation_rad"])
+        out.value(f"status_{tag}", row["status"])
     out.value("rerun_id", sid)
+
+
+def _label(space, name: str, group: int) -> str:
+    """``Hc2``, or ``Hc2 (encoder.ppr=4)`` when the space has structural groups."""
+    axes = space.axes_of(name)
+    if not axes:
+        return name
+    vals = space.groups[group].values
+    return f"{name} (" + ", ".join(f"{a}={vals[a]}" for a in axes) + ")"
+
+
+def _tag(space, name: str, group: int) -> str:
+    """A key-safe name: ``Hc2``, or ``Hc2_g3`` with structural groups."""
+    return name if len(space.groups) == 1 else f"{name}_g{group}"
+
+
+def _series(space, table):
+    """(label, rows of table) per (controller, group) of the sweep."""
+    for name, g in space.row_keys:
+        sel = table["controller"] == name
+        if "group" in table.columns:
+            sel = sel & (table["group"] == g)
+        yield _label(space, name, g), sel
 
 
 def _figures(space, out: Output, table, agg) -> None:
@@ -180,8 +212,8 @@ def _figures(space, out: Output, table, agg) -> None:
     finite = valid["deviation_rad"].to_numpy()
     hi = float(np.quantile(finite, 0.995)) if finite.size else 1.0
     bins = np.linspace(0.0, max(hi, 1.2 * spec), 60)
-    for j, name in enumerate(space.controllers):
-        d = valid.loc[valid["controller"] == name, "deviation_rad"].to_numpy()
+    for j, (name, sel) in enumerate(_series(space, valid)):
+        d = valid.loc[sel, "deviation_rad"].to_numpy()
         ax.hist(np.clip(d, 0, bins[-1]), bins=bins, histtype="step", lw=1.3, color=f"C{j}",
                 label=f"{name} ({d.size} valid)")
     ax.axvline(spec, color="C3", ls="-.", lw=1.0, label=f"spec {spec:g} rad")
@@ -194,10 +226,11 @@ def _figures(space, out: Output, table, agg) -> None:
     binned = agg[agg["speed_bin"] != "all"]
     # Worst case vs speed (scatter of all valid scenarios + max per bin).
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
-    for j, name in enumerate(space.controllers):
-        v = valid[valid["controller"] == name]
-        ax.plot(v["speed_rad_s"], v["deviation_rad"], ".", ms=2, alpha=0.25, color=f"C{j}")
-        b = binned[(binned["controller"] == name) & np.isfinite(binned["deviation_max_rad"])]
+    for j, ((name, sel), (c, g)) in enumerate(zip(_series(space, valid), space.row_keys, strict=True)):
+        v = valid[sel]
+        ax.plot(v[SPEED], v["deviation_rad"], ".", ms=2, alpha=0.25, color=f"C{j}")
+        b = binned[(binned["controller"] == c) & (binned["group"] == g)
+                   & np.isfinite(binned["deviation_max_rad"])]
         mid = 0.5 * (b["speed_lo_rad_s"] + b["speed_hi_rad_s"])
         ax.plot(mid, b["deviation_max_rad"], "o-", color=f"C{j}", label=f"{name}: max per bin")
         ax.plot(mid, b["deviation_p99_rad"], "s--", ms=3, lw=0.8, color=f"C{j}", label=f"{name}: p99")
@@ -212,10 +245,10 @@ def _figures(space, out: Output, table, agg) -> None:
                                            "the worst case and the 99th percentile per speed bin.")
     # Pass rate vs speed.
     fig, ax = plt.subplots(figsize=(7.0, 3.0))
-    for j, name in enumerate(space.controllers):
-        b = binned[binned["controller"] == name]
+    for j, (c, g) in enumerate(space.row_keys):
+        b = binned[(binned["controller"] == c) & (binned["group"] == g)]
         mid = 0.5 * (b["speed_lo_rad_s"] + b["speed_hi_rad_s"])
-        ax.plot(mid, 100 * b["pass_rate"], "o-", color=f"C{j}", label=name)
+        ax.plot(mid, 100 * b["pass_rate"], "o-", color=f"C{j}", label=_label(space, c, g))
     ax.set_ylim(-3, 103)
     ax.set_xlabel("speed ω_r [rad/s]")
     ax.set_ylabel(f"pass rate [%] (≤ {spec:g} rad, failures fail)")
@@ -231,7 +264,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
 
     from .. import montecarlo as mc
 
-    space = mc.MonteCarloSpace(cfg["montecarlo"], fast=fast)
+    space = mc.MonteCarloSpace(cfg["space"], fast=fast)
     (out.root / "traces").mkdir(exist_ok=True)
     c = space.config
     sid = c["rerun_id"]
@@ -245,7 +278,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         return
     table = res.table
     agg = mc.aggregate(table, spec_deviation_rad=c["spec_deviation_rad"],
-                       speed_bin_edges_rad_s=space.speed_bin_edges(), controllers=space.controllers)
+                       speed_bin_edges_rad_s=space.speed_bin_edges(), controllers=space.controllers,
+                       speed_column=SPEED)
     _parquet(out.root / "tables" / "scenarios.parquet", table)
     atomic_write_text(out.root / "tables" / "scenarios.csv", table.to_csv(index=False))
 
@@ -253,7 +287,9 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     nb, settle_b = space.baseline_window
     out.text(
         f"{space.n_scenarios} scenarios × {len(space.controllers)} controllers "
-        f"({', '.join(space.controllers)}), seed {c['seed']}, sweep hash `{space.sweep_hash[:12]}`; "
+        f"({', '.join(space.controllers)})"
+        + (f" × {len(space.groups)} structural groups ({', '.join(space.axes)})" if space.axes else "")
+        + f", seed {c['seed']}, sweep hash `{space.sweep_hash[:12]}`; "
         f"{space.n_chunks} chunks of {space.chunk_size} "
         f"({len(res.chunks_computed)} computed now, {len(res.chunks_reused)} resumed), "
         f"{jax.local_device_count()} local device(s), {c['simulation']['dtype']}. "
@@ -261,41 +297,44 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         f"{c['simulation']['settle_s']:g} s + {c['simulation']['print_s']:g} s at "
         f"{c['simulation']['window_speed_rad_s']:g} rad/s); baseline window: {nb} samples, "
         f"the first {settle_b} settling. Plant = nominal motor perturbed; K_ff and the "
-        "observer model use the nominal motor.\n"
+        "observer model use the nominal motor. Drawn leaves: "
+        + ", ".join(f"`{v.path}`" for v in space.variables if not v.structural) + ".\n"
     )
     if res.chunks_rejected:
         out.text("Resume: chunk files that failed their verification and were recomputed: "
                  + "; ".join(f"chunk {k} {v}" for k, v in sorted(res.chunks_rejected.items())) + ".\n")
-    if "encoder" in c:
-        e = c["encoder"]
+    for which, e in space.slot_error_generators.items():
         ph = e["eccentricity_phase_rad"]
+        ppr = ", ".join(str(spec[which]["ppr"]) for spec in space.specs)
         out.text(
-            f"Encoder slot errors drawn per scenario and encoder (static): rms "
-            f"{e['slot_error_rms_rad']:g} rad (normal, truncated at ±3σ) plus eccentricity "
+            f"Slot errors of the {which} encoder ({ppr} PPR) drawn per scenario (static): rms "
+            f"{e['rms_rad']:g} rad (normal, truncated at ±3σ) plus eccentricity "
             f"{e['eccentricity_rad']:g} rad at phase {ph if ph == 'random' else f'{ph:g} rad'}; "
-            f"event-driven encoder {c['edc']['ppr']} PPR, baseline encoder {c['baseline']['ppr']} "
-            "PPR. Realised per scenario: columns slot_error_rms_rad, baseline_slot_error_rms_rad.\n"
+            "realised per scenario: columns "
+            + ("slot_error_rms_rad" if which == "encoder" else "baseline_slot_error_rms_rad") + ".\n"
         )
     write_aggregates(out, agg, c["spec_deviation_rad"])
     worst_rows, traces = [], []
-    for name in space.controllers:
-        ids = mc.worst_ids(table, name, c["worst_k"])
+    for name, g in space.row_keys:
+        ids = mc.worst_ids(table, name, c["worst_k"], group=g)
         if not ids:
             continue
-        rr = mc.rerun(space, ids, name, trace=True)
+        rr = mc.rerun(space, ids, name, group=g, trace=True)
         for j, i in enumerate(ids):
             one = jax.tree.map(lambda x, j=j: x[j], rr)
-            traces.append(_trace_frame(one, name, i))
-        sel = table[(table["controller"] == name) & table["id"].isin(ids)]
+            frame = _trace_frame(one, name, i)
+            frame.insert(2, "group", g)
+            traces.append(frame)
+        sel = table[(table["controller"] == name) & (table["group"] == g) & table["id"].isin(ids)]
         worst_rows.append(sel.sort_values("deviation_rad", ascending=False))
     if worst_rows:
         worst = pd.concat(worst_rows, ignore_index=True)
-        cols = ["controller", "id", "speed_rad_s", "deviation_rad", "mean_position_error_rad",
-                "load_Nm", "sheet_torque_Nm", "inertia_kgm2", "resistance_ohm", "cpu_load_pct"]
-        if "encoder" in c:
-            cols += ["slot_error_rms_rad", "baseline_slot_error_rms_rad"]
+        cols = ["controller", "group", *space.axes, "id", SPEED, "deviation_rad",
+                "mean_position_error_rad"]
+        cols += [k for k in space.parameter_columns if k not in cols and k != "injected"]
+        cols.append("cpu_load_pct")
         out.table("worst", worst[cols], f"The {c['worst_k']} valid scenarios with the largest "
-                                        "deviation per controller (full traces in traces/; "
+                                        "deviation per controller and group (full traces in traces/; "
                                         "re-run one with montecarlo.rerun_id = ID).")
         tr = pd.concat(traces, ignore_index=True)
         for name in space.controllers:
@@ -304,8 +343,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
                 _parquet(out.root / "traces" / f"worst_{name}.parquet", part)
     failed = table[table["status"] != 0]
     if len(failed):
-        out.table("failures", failed[["controller", "id", "speed_rad_s", "status_name", "failed_at_update",
-                                      "load_Nm", "injected"]].head(20),
+        out.table("failures", failed[["controller", "group", "id", SPEED, "status_name", "failed_at_update",
+                                      "disturbance.load_Nm", "injected"]].head(20),
                   f"Failed scenarios (the first 20 of {len(failed)}; all of them are in "
                   "tables/scenarios.*, with status_message saying why).")
     _figures(space, out, table, agg)
@@ -314,17 +353,18 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     from .. import plots
 
     if traces:
-        fig, axes = plt.subplots(len(space.controllers), 1, squeeze=False,
-                                 figsize=(7.0, 2.8 * len(space.controllers)))
-        for j, name in enumerate(space.controllers):
-            part = tr[tr["controller"] == name]
+        keys = space.row_keys
+        fig, axes = plt.subplots(len(keys), 1, squeeze=False, figsize=(7.0, 2.8 * len(keys)))
+        for j, (name, g) in enumerate(keys):
+            part = tr[(tr["controller"] == name) & (tr["group"] == g)]
             if not len(part):
                 continue
             first = part[part["id"] == part["id"].iloc[0]]
             t, e = _trace_xy(first)
-            plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, first),
+            plots.position_error_plot(t, e, window_start_s=_window_start_s(space, name, first, g),
                                       spec_rad=c["spec_deviation_rad"], ax=axes[j, 0],
-                                      title=f"worst {name}: scenario {int(first['id'].iloc[0])}")
+                                      title=f"worst {_label(space, name, g)}: scenario "
+                                            f"{int(first['id'].iloc[0])}")
         fig.tight_layout()
         out.figure("worst_traces", fig, "Position error of the worst valid scenario per controller "
                                         "(re-run by id with its full trace).")

@@ -39,15 +39,14 @@ Example (``run_sweep(space, "results/mc")`` would run it; ``rerun(space, 3)`` re
 
 _LAZY = {
     **dict.fromkeys(
-        ("CONTROLLERS", "DISTRIBUTIONS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS",
-         "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "MOTOR_KEYS", "NOMINAL_MOTOR",
-         "QUANTILE_SENTINEL", "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES",
-         "SPEC_DEVIATION_RAD", "frequency_grid", "psd_Nm2_per_rad_per_rad",
-         "spectrum_amplitudes_Nm", "validate_config", "windows"), "config"),
-    **dict.fromkeys(("PARAMETER_COLUMNS", "SLOT_ERROR_COLUMNS", "MonteCarloSpace", "load_space"),
-                    "space"),
+        ("CONTROLLERS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S",
+         "QUANTILE_SENTINEL", "SCENARIO_TABLES", "SLOT_ERROR_TRUNCATE_SIGMA", "SPECTRUM_SHAPES",
+         "SPEC_DEVIATION_RAD", "STRUCTURAL", "Group", "MonteCarloTable", "Variable", "derive",
+         "frequency_grid", "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm", "stream_name",
+         "validate_space", "windows"), "config"),
+    **dict.fromkeys(("SLOT_ERROR_COLUMNS", "SPEED", "MonteCarloSpace", "load_space"), "space"),
     **dict.fromkeys(("GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec",
-                     "scenarios"), "sampling"),
+                     "scenarios", "scenarios_from_values"), "sampling"),
     **dict.fromkeys(("CHUNK_META_KEY", "chunk_ids", "chunks_for_process"), "chunks"),
     **dict.fromkeys(("SweepResult", "rerun", "run_sweep"), "sweep"),
     **dict.fromkeys(("aggregate", "collect", "worst_ids"), "aggregation"),

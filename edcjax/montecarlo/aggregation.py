@@ -1,7 +1,7 @@
-"""The tables: a finished sweep's per-scenario table and its per controller × speed-bin summary.
+"""The tables: a finished sweep's per-scenario table and its per (controller, group) × speed-bin summary.
 
 :func:`collect` concatenates the chunk files into the per-scenario table (one row per
-id × controller, verified to hold each exactly once) and adds ``status_name``,
+id × (controller, group), verified to hold each exactly once) and adds ``status_name``,
 ``status_message`` and ``passed``. :func:`aggregate` makes the per controller × speed-bin
 table: quantiles of the deviation over the *valid* scenarios (status ok: every failure, a
 stall, an over-speed or a non-finite state, is left out, the same way for every
@@ -25,7 +25,7 @@ import numpy as np
 from ..status import Status, status_message
 from .chunks import _chunk_path, _verify_chunk
 from .config import QUANTILE_SENTINEL, SPEC_DEVIATION_RAD
-from .space import MonteCarloSpace
+from .space import SPEED, MonteCarloSpace
 
 __all__ = ["aggregate", "collect", "worst_ids"]
 
@@ -69,28 +69,32 @@ def collect(space: MonteCarloSpace, directory: str | Path, *, in_memory: dict | 
 
 
 def _check_complete(space: MonteCarloSpace, df) -> None:
-    """The per-scenario table must hold every (id, controller) exactly once, id-major."""
-    names = list(space.controllers)
-    n, C = space.n_scenarios, len(names)
+    """The per-scenario table must hold every (id, controller, group) exactly once, id-major."""
+    names = [c for c, _ in space.row_keys]
+    groups = [g for _, g in space.row_keys]
+    n, C = space.n_scenarios, len(space.row_keys)
     ids = df["id"].to_numpy()
     if (len(df) == n * C and np.array_equal(ids, np.repeat(np.arange(n), C))
-            and df["controller"].tolist() == names * n):
+            and df["controller"].tolist() == names * n and df["group"].tolist() == groups * n):
         return
-    pairs = df[["id", "controller"]]
+    pairs = df[["id", "controller", "group"]]
     dup = int(pairs.duplicated().sum())
-    have = {(i, c) for i, c in zip(ids.tolist(), df["controller"].tolist(), strict=True)
-            if 0 <= i < n and c in names}
+    keys = set(space.row_keys)
+    have = {(i, c, g) for i, c, g in zip(ids.tolist(), df["controller"].tolist(), df["group"].tolist(),
+                                         strict=True) if 0 <= i < n and (c, g) in keys}
     missing = n * C - len(have)
-    raise ValueError(f"the per-scenario table is not every (id, controller) exactly once: "
-                     f"{len(df)} rows for {n} ids × {C} controllers, {dup} duplicate, "
+    raise ValueError(f"the per-scenario table is not every (id, controller, group) exactly once: "
+                     f"{len(df)} rows for {n} ids × {C} (controller, group), {dup} duplicate, "
                      f"{missing} missing")
 
 
 def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bin_edges_rad_s=None,
-              controllers=None):
-    """Per controller × speed bin (plus an ``all`` row per controller) statistics.
+              controllers=None, speed_column: str = SPEED):
+    """Per (controller, group) × speed bin (plus an ``all`` row per (controller, group)) statistics.
 
-    Columns: controller, speed_bin (label), speed_lo_rad_s, speed_hi_rad_s, n_scenarios,
+    The speed is ``speed_column`` (default ``reference.speed_rad_s``); a table without a
+    ``group`` column is one group (0). Columns: controller, group, speed_bin (label),
+    speed_lo_rad_s, speed_hi_rad_s, n_scenarios,
     n_valid, n_failed, n_<status> for every failure status (stalled, nonfinite,
     overspeed), pass_rate (fraction of *all* scenarios of the group that are valid and
     within ``spec_deviation_rad``; failures fail), deviation_p50_rad, deviation_p95_rad,
@@ -103,21 +107,23 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
     """
     import pandas as pd
 
+    sp = table[speed_column]
     edges = (np.asarray(speed_bin_edges_rad_s, float) if speed_bin_edges_rad_s is not None
-             else np.array([table["speed_rad_s"].min(), np.nextafter(table["speed_rad_s"].max(), np.inf)]))
+             else np.array([sp.min(), np.nextafter(sp.max(), np.inf)]))
     controllers = list(dict.fromkeys(table["controller"])) if controllers is None else list(controllers)
     failures = [s for s in Status if s != Status.OK]
-    speed = table["speed_rad_s"].to_numpy()
+    speed = sp.to_numpy()
+    group = table["group"].to_numpy() if "group" in table.columns else np.zeros(len(table), np.int64)
     bins = np.digitize(speed, edges[1:-1], right=False)
     inside = (speed >= edges[0]) & (speed <= edges[-1])
     rows = []
 
-    def stats(group, label, lo, hi, name):
+    def stats(group, label, lo, hi, name, g):
         dev = group["deviation_rad"].to_numpy()
         status = group["status"].to_numpy()
         valid = status == int(Status.OK)
         n, nv = len(group), int(valid.sum())
-        row = {"controller": name, "speed_bin": label, "speed_lo_rad_s": float(lo),
+        row = {"controller": name, "group": int(g), "speed_bin": label, "speed_lo_rad_s": float(lo),
                "speed_hi_rad_s": float(hi), "n_scenarios": n, "n_valid": nv, "n_failed": n - nv}
         for s in failures:
             row[f"n_{s.name.lower()}"] = int(np.sum(status == int(s)))
@@ -132,19 +138,23 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
         return row
 
     for name in controllers:
-        sel = (table["controller"] == name).to_numpy()
-        if not sel.any():
-            continue
-        for b in range(len(edges) - 1):
-            g = sel & inside & (bins == b)
-            if g.any():
-                rows.append(stats(table[g], f"{edges[b]:.4g}–{edges[b + 1]:.4g}", edges[b],
-                                  edges[b + 1], name))
-        rows.append(stats(table[sel], "all", speed[sel].min(), speed[sel].max(), name))
+        mine = (table["controller"] == name).to_numpy()
+        for gi in dict.fromkeys(group[mine].tolist()):
+            sel = mine & (group == gi)
+            for b in range(len(edges) - 1):
+                g = sel & inside & (bins == b)
+                if g.any():
+                    rows.append(stats(table[g], f"{edges[b]:.4g}–{edges[b + 1]:.4g}", edges[b],
+                                      edges[b + 1], name, gi))
+            rows.append(stats(table[sel], "all", speed[sel].min(), speed[sel].max(), name, gi))
     return pd.DataFrame(rows)
 
 
-def worst_ids(table, controller: str, k: int) -> list[int]:
-    """The ids of the k valid scenarios with the largest deviation for ``controller``."""
-    t = table[(table["controller"] == controller) & (table["status"] == int(Status.OK))]
+def worst_ids(table, controller: str, k: int, group: int | None = None) -> list[int]:
+    """The ids of the k valid scenarios with the largest deviation for ``controller`` (in
+    ``group``; None: any group)."""
+    sel = (table["controller"] == controller) & (table["status"] == int(Status.OK))
+    if group is not None and "group" in table.columns:
+        sel = sel & (table["group"] == group)
+    t = table[sel]
     return [int(i) for i in t.nlargest(k, "deviation_rad", keep="first")["id"]]

@@ -79,6 +79,7 @@ def _chunk_record(space: MonteCarloSpace, chunk: int, table) -> dict:
     ids = chunk_ids(space, chunk)
     return {"format": 1, "chunk": int(chunk), "id_start": int(ids[0]), "id_stop": int(ids[-1]) + 1,
             "n_rows": int(table.num_rows), "controllers": list(space.controllers),
+            "row_keys": [list(k) for k in space.row_keys],
             "sweep_hash": space.sweep_hash, "sha256": _chunk_digest(table)}
 
 
@@ -101,7 +102,7 @@ def _verify_chunk(space: MonteCarloSpace, path: Path, chunk: int):
     import pyarrow.parquet as pq
 
     ids = chunk_ids(space, chunk)
-    lo, hi, C = int(ids[0]), int(ids[-1]) + 1, len(space.controllers)
+    lo, hi, C = int(ids[0]), int(ids[-1]) + 1, len(space.row_keys)
     try:
         table = pq.read_table(path)
     except FileNotFoundError:
@@ -130,11 +131,13 @@ def _verify_chunk(space: MonteCarloSpace, path: Path, chunk: int):
     table = table.replace_schema_metadata(None)
     if _chunk_digest(table) != rec.get("sha256"):
         return None, "fails its content checksum (SHA-256 of the rows differs from its record)"
-    names = space.controllers
-    if not ({"id", "controller"} <= set(table.column_names)
+    names = [c for c, _ in space.row_keys]
+    groups = [g for _, g in space.row_keys]
+    if not ({"id", "controller", "group"} <= set(table.column_names)
             and np.array_equal(table.column("id").to_numpy(), np.repeat(np.arange(lo, hi), C))
-            and table.column("controller").to_pylist() == list(names) * (hi - lo)):
-        return None, f"does not hold ids [{lo}, {hi}) × {list(names)} in order"
+            and table.column("controller").to_pylist() == names * (hi - lo)
+            and table.column("group").to_pylist() == groups * (hi - lo)):
+        return None, f"does not hold ids [{lo}, {hi}) × {[list(k) for k in space.row_keys]} in order"
     return table, None
 
 

@@ -1,172 +1,76 @@
-"""Drawing the scenarios: each id's parameters, sampled on the device, and its batched Scenario.
+"""Drawing the scenarios: each id's leaves, sampled on the device, and its batched Scenario.
 
-:func:`sample_parameters` draws the parameters of any ids, :func:`scenarios` /
+:func:`sample_parameters` draws the random leaves of any ids, :func:`scenarios` /
 :func:`scenario` build the batched (or single) :class:`~edcjax.scenario.Scenario` of one
-controller from them (:func:`_build`), and :func:`scenario_spec` writes one as a spec dict
-for the scipy reference. :class:`GridSpectrumDisturbance` is the disturbance those
-scenarios carry: the spectrum on a static frequency grid, fast under ``vmap``.
+(controller, group) from them, and :func:`scenarios_from_values` builds them with given
+leaf values in place of the drawn ones (traceable in those values: the hook of ``tune``
+and ``worstcase``). There is ONE builder: each scenario is the nominal spec of its
+(controller, group) with the drawn leaves substituted, built by
+:func:`edcjax.builder.scenario_from_spec` under ``vmap`` over the ids. A drawn spectrum is
+realised on its static frequency grid (:class:`~edcjax.disturbances.GridSpectrumDisturbance`,
+fast under ``vmap``).
 
-**Reproducibility.** Scenario ``i`` draws all of its randomness from
-``jax.random.fold_in(jax.random.key(seed), i)`` (each parameter from a further
-``fold_in`` with a fixed tag of its name, :func:`_tag`), on the device. Results therefore
-do not depend on how the ids are cut into chunks, nor on the device count, and any
-scenario can be re-run alone (:func:`scenario`, :func:`edcjax.montecarlo.rerun`). They
-are even *bit*-identical: every batch of ids is padded (by repeating its last id,
-:func:`_pad_ids`) to the same size, a multiple of ``LANE_PAD · n_devices``
-(:func:`_padded_size`), so each scenario is computed by the same vectorised machine code
-whatever its position in a chunk. (XLA:CPU may compute a batch of one, or the remainder
-of a vector loop, with other instructions, which changes the last bits; this was
-measured, and tests/test_montecarlo.py checks chunk sizes 1, 7, N and 1 vs 2 devices.)
+**Reproducibility.** Scenario ``i`` draws leaf ``P`` from
+``fold_in(fold_in(key(seed), i), crc32(stream_name(P)))`` (:func:`_tag`,
+:func:`~edcjax.montecarlo.config.stream_name`), on the device: adding a leaf never changes
+the draws of the others, and the leaves that 0.1/0.2 drew keep their stream names, so
+today's sweeps reproduce their draws. Results do not depend on how the ids are cut into
+chunks, nor on the device count, and any scenario can be re-run alone (:func:`scenario`,
+:func:`edcjax.montecarlo.rerun`). They are even *bit*-identical: every batch of ids is
+padded (by repeating its last id, :func:`_pad_ids`) to the same size, a multiple of
+``LANE_PAD · n_devices`` (:func:`_padded_size`), so each scenario is computed by the same
+vectorised machine code whatever its position in a chunk. (XLA:CPU may compute a batch of
+one, or the remainder of a vector loop, with other instructions, which changes the last
+bits; tests/test_montecarlo.py checks chunk sizes 1, 7, N and 1 vs 2 devices.)
 
 Why a module of its own: what a scenario *is* (its draws and its pytree) is independent
 of how many are run and where their rows go; the tuner and the worst-case search build
-their batches from :func:`scenarios` without any sweep.
+their batches from :func:`scenarios` / :func:`scenarios_from_values` without any sweep.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import zlib
-from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..disturbances import Disturbance, SheetTrain, Sinusoids, sheet_profile
-from .config import CONTROLLERS, LANE_PAD, MOTOR_KEYS, SLOT_ERROR_TRUNCATE_SIGMA
-from .space import MonteCarloSpace
+from ..config import parse_key_path
+from ..disturbances import GridSpectrumDisturbance
+from .config import CONTROLLERS, LANE_PAD, SLOT_ERROR_TRUNCATE_SIGMA, _get
+from .space import SPEED, MonteCarloSpace
 
-__all__ = ["GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec", "scenarios"]
+__all__ = ["GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec", "scenarios",
+           "scenarios_from_values"]
 
-
-class GridSpectrumDisturbance(eqx.Module):
-    """d(θ) = load + Σ_i a_i sin(ν_i θ + φ_i) + one sheet train, with a *static* ν grid.
-
-    The same torque as the equivalent :class:`~edcjax.disturbances.Disturbance`
-    (:meth:`to_disturbance`), evaluated faster on the simulator's θ grid: the frequencies
-    are static, so sin(ν_i θ) and cos(ν_i θ) on the grid do not depend on the scenario and
-    are computed once per batch; each scenario then contributes one coefficient vector
-    (a_i cos φ_i, a_i sin φ_i), and under ``vmap`` the sum becomes a single matrix
-    product over the whole batch (7× faster than per-scenario sines with 32 sinusoids).
-
-    Attributes (per scenario; arrays of shape (n_sines,) for amplitude and phase):
-        load_Nm: mean load d_e. amplitude_Nm, phase_rad: a_i, φ_i.
-        sheet_*: the sheet train (torque, pitch, nip length, entry/exit widths, first sheet
-            position), as in :class:`~edcjax.disturbances.SheetTrain`.
-        freq_rad_per_rad: ν_i (static). edge_shape: sheet edge shape, None without sheets.
-    """
-
-    load_Nm: jnp.ndarray
-    amplitude_Nm: jnp.ndarray
-    phase_rad: jnp.ndarray
-    sheet_torque_Nm: jnp.ndarray
-    sheet_pitch_rad: jnp.ndarray
-    sheet_nip_length_rad: jnp.ndarray
-    sheet_entry_width_rad: jnp.ndarray
-    sheet_exit_width_rad: jnp.ndarray
-    first_sheet_rad: jnp.ndarray
-    freq_rad_per_rad: tuple[float, ...] = eqx.field(static=True, default=())
-    edge_shape: str | None = eqx.field(static=True, default=None)
-
-    def _coefficients(self, dtype):
-        """(a_i cos φ_i, a_i sin φ_i): sin(ν θ + φ) = sin(ν θ) cos φ + cos(ν θ) sin φ."""
-        return ((self.amplitude_Nm * jnp.cos(self.phase_rad)).astype(dtype),
-                (self.amplitude_Nm * jnp.sin(self.phase_rad)).astype(dtype))
-
-    def _sines_on_shared_grid(self, theta):
-        """Σ a_i sin(ν_i θ + φ_i) for a θ grid that is the same for every scenario.
-
-        sin(ν_i θ) and cos(ν_i θ) do not depend on the scenario; the 2-D matrix-vector
-        product becomes one (N, 2c) × (2c, B) GEMM under vmap.
-        """
-        if not self.freq_rad_per_rad:
-            return jnp.zeros_like(theta)
-        nu = jnp.asarray(self.freq_rad_per_rad, theta.dtype)
-        arg = theta.reshape(-1)[:, None] * nu  # (N, c)
-        basis = jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
-        cs, cc = self._coefficients(theta.dtype)
-        return (basis @ jnp.concatenate([cs, cc])).reshape(theta.shape)
-
-    def _sines(self, theta):
-        """Σ a_i sin(ν_i θ + φ_i) at angles that may differ per scenario (the baseline's stages).
-
-        On a linear frequency grid ν_i = ν_0 + i Δν the terms are rotated along with
-        z_i = exp(j ν_i θ) = z_0 · w^i, w = exp(j Δν θ): four trigonometric calls per angle
-        instead of one per sinusoid (the rounding error grows like i · eps).
-        """
-        nus = self.freq_rad_per_rad
-        if not nus:
-            return jnp.zeros_like(theta)
-        cs, cc = self._coefficients(theta.dtype)
-        step = (nus[-1] - nus[0]) / (len(nus) - 1) if len(nus) > 1 else 0.0
-        linear = len(nus) > 2 and all(
-            abs((nus[i + 1] - nus[i]) - step) <= 1e-9 * abs(step) for i in range(len(nus) - 1))
-        if not linear:
-            nu = jnp.asarray(nus, theta.dtype)
-            arg = theta[..., None] * nu
-            return jnp.sum(cs * jnp.sin(arg) + cc * jnp.cos(arg), axis=-1)
-        a0, a1 = nus[0] * theta, step * theta
-        re, im = jnp.cos(a0), jnp.sin(a0)
-        wr, wi = jnp.cos(a1), jnp.sin(a1)
-        acc = cs[..., 0] * im + cc[..., 0] * re
-        for i in range(1, len(nus)):  # static, unrolled: a chain of FMAs per scenario
-            re, im = re * wr - im * wi, re * wi + im * wr
-            acc = acc + cs[..., i] * im + cc[..., i] * re
-        return acc
-
-    def _sheets(self, theta):
-        if self.edge_shape is None:
-            return jnp.zeros_like(theta)
-        # The same centred-ramp profile as SheetTrain (edge ramps centred on the edges).
-        return sheet_profile(theta, self.sheet_torque_Nm, self.sheet_pitch_rad,
-                             self.sheet_nip_length_rad, self.sheet_entry_width_rad,
-                             self.sheet_exit_width_rad, self.first_sheet_rad, self.edge_shape)
-
-    def torque_Nm(self, theta_rad):
-        """d(θ) [N·m] at any array of angles."""
-        theta = jnp.asarray(theta_rad)
-        return self.load_Nm + self._sines(theta) + self._sheets(theta)
-
-    def torque_on_grid_Nm(self, theta_start_rad, offsets_rad):
-        """d on the product grid θ_k + o_j, shape (n, m): what the spatial scan consumes.
-
-        The grid must be the same for every scenario of a batch (it is: the pulse grid).
-        """
-        theta = jnp.asarray(theta_start_rad)[:, None] + jnp.asarray(offsets_rad)[None, :]
-        return self.load_Nm + self._sines_on_shared_grid(theta) + self._sheets(theta)
-
-    def to_disturbance(self) -> Disturbance:
-        """The equivalent :class:`~edcjax.disturbances.Disturbance` (one unbatched scenario)."""
-        one = lambda x: jnp.reshape(jnp.asarray(x), (1,))
-        dtype = jnp.result_type(self.load_Nm)
-        if self.edge_shape is None:
-            e = jnp.zeros((0,), dtype)
-            sheets = SheetTrain(e, e, e, e, e, e, edge_shape=())
-        else:
-            sheets = SheetTrain(
-                torque_Nm=one(self.sheet_torque_Nm), pitch_rad=one(self.sheet_pitch_rad),
-                nip_length_rad=one(self.sheet_nip_length_rad),
-                entry_width_rad=one(self.sheet_entry_width_rad),
-                exit_width_rad=one(self.sheet_exit_width_rad),
-                first_sheet_rad=one(self.first_sheet_rad), edge_shape=(self.edge_shape,),
-            )
-        return Disturbance(
-            load_Nm=jnp.asarray(self.load_Nm),
-            sines=Sinusoids(jnp.asarray(self.amplitude_Nm),
-                            jnp.asarray(self.freq_rad_per_rad, dtype), jnp.asarray(self.phase_rad)),
-            sheets=sheets,
-        )
+_LEVEL = "disturbance.spectrum.level_scale"
+_PHASE = "disturbance.spectrum.phase_rad"
+_AMPLITUDE = "disturbance.spectrum.amplitude_Nm"
+_LOAD = "disturbance.load_Nm"
 
 
 def _tag(name: str) -> int:
-    """A fixed 31-bit tag per parameter: adding a parameter never shifts the others' streams."""
+    """A fixed 31-bit tag per stream: adding a leaf never shifts the others' streams."""
     return zlib.crc32(name.encode()) & 0x7FFFFFFF
 
 
+def _dtype():
+    return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
+
+
 def _draw(rv: dict, key, i, dtype):
+    """One draw of a normalised random variable (:mod:`edcjax.schema.variables`)."""
     d = rv["distribution"]
+    if "delta" in rv:  # tolerance: nominal + δ·U(−1, 1) or nominal + δ·N(0, 1) truncated
+        if d == "uniform":
+            z = jax.random.uniform(key, (), dtype, -1.0, 1.0)
+        else:
+            t = rv["truncate_sigma"]
+            z = jax.random.truncated_normal(key, -t, t, (), dtype)
+        return jnp.asarray(rv["nominal"], dtype) + rv["delta"] * z
     if d == "fixed":
         return jnp.asarray(rv["value"], dtype)
     if d == "uniform":
@@ -179,71 +83,15 @@ def _draw(rv: dict, key, i, dtype):
     values = jnp.asarray(rv["values"], dtype)
     if d == "grid":
         return values[i % values.shape[0]]
+    if rv.get("weights") is not None:
+        w = np.asarray(rv["weights"], np.float64)
+        return values[jax.random.choice(key, values.shape[0], (), p=jnp.asarray(w / w.sum(), dtype))]
     return values[jax.random.randint(key, (), 0, values.shape[0])]
 
 
-def _sample_one(cfg: dict, base_amp, base_key, i, dtype):
-    key = jax.random.fold_in(base_key, i)
-
-    def k(name):
-        return jax.random.fold_in(key, _tag(name))
-
-    p: dict[str, Any] = {"speed_rad_s": _draw(cfg["speed_rad_s"], k("speed_rad_s"), i, dtype)}
-    for name in MOTOR_KEYS:
-        tol = cfg["tolerance"][name]
-        nominal = jnp.asarray(cfg["motor"][name], dtype)
-        if tol["distribution"] == "uniform":
-            delta = jax.random.uniform(k("motor." + name), (), dtype, -1.0, 1.0)
-        elif tol["distribution"] == "normal":
-            t = tol["truncate_sigma"]
-            delta = jax.random.truncated_normal(k("motor." + name), -t, t, (), dtype)
-        else:
-            delta = jnp.zeros((), dtype)
-        p[name] = nominal + tol["abs"] * delta
-    if cfg["inject_stall_ids"]:
-        injected = jnp.any(i == jnp.asarray(np.asarray(cfg["inject_stall_ids"], np.uint32)))
-    else:
-        injected = jnp.zeros((), bool)
-    load = _draw(cfg["load_Nm"], k("load_Nm"), i, dtype)
-    p["load_Nm"] = jnp.where(injected, jnp.asarray(cfg["inject_stall_load_Nm"], dtype), load)
-    p["injected"] = injected
-    sh = cfg["sheets"]
-    if sh is not None:
-        p["sheet_torque_Nm"] = _draw(sh["torque_Nm"], k("sheets.torque_Nm"), i, dtype)
-        p["first_sheet_rad"] = _draw(sh["first_sheet_rad"], k("sheets.first_sheet_rad"), i, dtype)
-        p["sheet_pitch_rad"] = (jnp.asarray(sh["pitch_rad"], dtype) if sh["pitch_rad"] is not None
-                                else p["speed_rad_s"] * (60.0 / sh["pages_per_min"]))
-    else:
-        z = jnp.zeros((), dtype)
-        p.update(sheet_torque_Nm=z, first_sheet_rad=z, sheet_pitch_rad=z + 1.0)
-    sp = cfg["spectrum"]
-    if sp is not None:
-        scale = _draw(sp["level_scale"], k("spectrum.level_scale"), i, dtype)
-        p["spectrum_scale"] = scale
-        p["amplitude_Nm"] = scale * jnp.asarray(base_amp, dtype)
-        p["phase_rad"] = jax.random.uniform(k("spectrum.phase_rad"), (len(base_amp),), dtype,
-                                            0.0, 2.0 * math.pi)
-        p["spectrum_rms_Nm"] = scale * jnp.asarray(math.sqrt(0.5 * float(np.sum(base_amp ** 2))), dtype)
-    else:
-        z = jnp.zeros((), dtype)
-        p.update(spectrum_scale=z, amplitude_Nm=jnp.zeros((0,), dtype),
-                 phase_rad=jnp.zeros((0,), dtype), spectrum_rms_Nm=z)
-    enc = cfg.get("encoder")
-    if enc is not None:
-        # Two encoders, two independent streams (tags encoder.edc.*, encoder.baseline.*).
-        for prefix, which in (("", "edc"), ("baseline_", "baseline")):
-            eps, phase = _slot_errors(enc, cfg[which]["ppr"], lambda n, w=which: k(f"encoder.{w}.{n}"),
-                                      dtype)
-            p[prefix + "slot_errors_rad"] = eps
-            p[prefix + "slot_error_rms_rad"] = jnp.sqrt(jnp.mean(eps * eps))
-            p[prefix + "slot_error_max_abs_rad"] = jnp.max(jnp.abs(eps))
-            p[prefix + "eccentricity_phase_rad"] = phase
-    return p
-
-
-def _slot_errors(enc: dict, ppr: int, key, dtype):
+def _slot_errors(gen: dict, ppr: int, key, dtype):
     """(ε (PPR,), φ): ε_j = rms·z_j + a·sin(2πj/PPR + φ), z_j ~ N(0, 1) truncated at ±3."""
-    rms, ecc, phase = enc["slot_error_rms_rad"], enc["eccentricity_rad"], enc["eccentricity_phase_rad"]
+    rms, ecc, phase = gen["rms_rad"], gen["eccentricity_rad"], gen["eccentricity_phase_rad"]
     eps = jnp.zeros((ppr,), dtype)
     if rms > 0:
         t = SLOT_ERROR_TRUNCATE_SIGMA
@@ -258,23 +106,109 @@ def _slot_errors(enc: dict, ppr: int, key, dtype):
     return eps, phi
 
 
-def _generator(space: MonteCarloSpace, controllers: tuple[str, ...]):
-    """A jitted ``ids → (parameters, {controller: batched Scenario})`` for this space.
+def _draw_one(space: MonteCarloSpace, group: int, i, dtype, base_key):
+    """(leaves, derived): scenario ``i``'s drawn leaves by spec path, and derived columns."""
+    key = jax.random.fold_in(base_key, i)
+
+    def k(name):
+        return jax.random.fold_in(key, _tag(name))
+
+    spec = space.specs[group]
+    leaves, derived = {}, {}
+    for v in space.variables:
+        if v.structural:
+            continue
+        if v.path in ("encoder.slot_errors", "baseline.slot_errors"):
+            which = v.path.split(".")[0]
+            if not (v.rv["rms_rad"] > 0 or v.rv["eccentricity_rad"] > 0):
+                continue  # all zero: the ideal encoder (the fast path)
+            eps, phase = _slot_errors(v.rv, spec[which]["ppr"], lambda n, s=v.stream: k(f"{s}.{n}"), dtype)
+            leaves[f"{which}.slot_errors_rad"] = eps
+            prefix = "" if which == "encoder" else "baseline_"
+            derived[prefix + "slot_error_rms_rad"] = jnp.sqrt(jnp.mean(eps * eps))
+            derived[prefix + "slot_error_max_abs_rad"] = jnp.max(jnp.abs(eps))
+            derived[prefix + "eccentricity_phase_rad"] = phase
+            continue
+        leaves[v.path] = _draw(v.rv, k(v.stream), i, dtype)
+    for path in (SPEED, _LOAD):
+        if path not in leaves:
+            leaves[path] = jnp.asarray(_get(spec, path), dtype)
+    c = space.config
+    if c["inject_stall_ids"]:
+        injected = jnp.any(i == jnp.asarray(np.asarray(c["inject_stall_ids"], np.uint32)))
+    else:
+        injected = jnp.zeros((), bool)
+    leaves[_LOAD] = jnp.where(injected, jnp.asarray(c["inject_stall_load_Nm"], dtype), leaves[_LOAD])
+    sp = space.spectra[group]
+    if sp is not None:
+        base = np.asarray(spec["disturbance"]["spectrum"]["base_amplitude_Nm"])
+        leaves[_PHASE] = jax.random.uniform(k("spectrum.phase_rad"), (base.size,), dtype, 0.0, 2.0 * math.pi)
+        scale = leaves.get(_LEVEL, jnp.asarray(sp["level_scale"]["nominal"], dtype))
+        derived["spectrum_rms_Nm"] = scale * jnp.asarray(math.sqrt(0.5 * float(np.sum(base ** 2))), dtype)
+    derived["injected"] = injected
+    return leaves, derived
+
+
+def _set(tree, path: str, value) -> None:
+    parts = parse_key_path(path)
+    node = tree
+    for part in parts[:-1]:
+        node = node[part]
+    node[parts[-1]] = value
+
+
+def _build_one(space: MonteCarloSpace, controller: str, group: int, leaves: dict, dtype):
+    """One scenario: the nominal spec of (controller, group) with ``leaves`` substituted,
+    built by the one builder (leaves may be traced)."""
+    from ..builder import scenario_from_spec
+
+    spec = copy.deepcopy(space.specs[group])
+    if controller != "baseline":
+        spec["controller"]["type"] = controller
+    for path, value in leaves.items():
+        if path not in (_LEVEL, _PHASE, _AMPLITUDE):
+            _set(spec, path, value)
+    sp = spec["disturbance"]["spectrum"]
+    if _AMPLITUDE in leaves:
+        amp = leaves[_AMPLITUDE]
+    elif _LEVEL in leaves:
+        amp = leaves[_LEVEL] * jnp.asarray(sp["base_amplitude_Nm"], dtype)
+    else:
+        amp = jnp.asarray(sp["amplitude_Nm"], dtype)
+    sp["amplitude_Nm"] = amp
+    sp["phase_rad"] = leaves.get(_PHASE, jnp.asarray(sp["phase_rad"], dtype))
+    sc = scenario_from_spec(spec, "baseline" if controller == "baseline" else "edc")
+    if space.config["simulation"]["dtype"] == "float32":
+        sc = sc.astype(jnp.float32)
+    return sc
+
+
+def _generator(space: MonteCarloSpace, pairs: tuple, groups: tuple = ()):
+    """A jitted ``ids → ({group: parameters}, {(controller, group): batched Scenario})``.
 
     Everything is generated on the device; with several local devices the outputs are
     constrained to the batch sharding, so the simulators' ``shard_batch`` moves nothing.
     """
-    key = tuple(controllers)
+    pairs = tuple(pairs)
+    groups = tuple(sorted(set(groups) | {g for _, g in pairs}))
+    key = (pairs, groups)
     if key not in space._generators:
-        cfg, amp = space.config, space.base_amplitude_Nm
         n_dev = jax.local_device_count()
+        seed = np.uint32(space.config["seed"])
 
         @jax.jit
         def generate(ids):
-            dtype = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
-            base = jax.random.key(np.uint32(cfg["seed"]))
-            p = jax.vmap(lambda i: _sample_one(cfg, amp, base, i, dtype))(ids)
-            out = (p, {name: _build(space, p, name) for name in key})
+            dtype = _dtype()
+            base = jax.random.key(seed)
+            params, scs = {}, {}
+            for g in groups:
+                leaves, derived = jax.vmap(lambda i, g=g: _draw_one(space, g, i, dtype, base))(ids)
+                params[g] = {**leaves, **derived}
+                for name, gg in pairs:
+                    if gg == g:
+                        scs[(name, g)] = jax.vmap(
+                            lambda lv, name=name, g=g: _build_one(space, name, g, lv, dtype))(leaves)
+            out = (params, scs)
             if n_dev > 1:
                 from jax.sharding import NamedSharding, PartitionSpec
 
@@ -314,84 +248,19 @@ def _device_ids(ids_u32: np.ndarray):
     return jax.device_put(ids_u32, NamedSharding(batch_mesh(), PartitionSpec("batch")))
 
 
-def sample_parameters(space: MonteCarloSpace, ids) -> dict[str, np.ndarray]:
-    """The sampled parameters of the given ids (host arrays), as in the per-scenario table."""
-    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-    _check_ids(space, ids)
-    size = _padded_size(ids.size, 1)
-    p, _ = _generator(space, ())(_device_ids(_pad_ids(ids, size)))
-    return {k: np.asarray(v)[: ids.size] for k, v in p.items()}
-
-
 def _check_ids(space: MonteCarloSpace, ids: np.ndarray) -> None:
     if ids.size and (ids.min() < 0 or ids.max() >= space.n_scenarios):
         raise ValueError(f"scenario ids must be in [0, {space.n_scenarios}), got "
                          f"{ids.min() if ids.min() < 0 else ids.max()}")
 
 
-def _broadcast(tree, n: int):
-    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
-
-
-def _build(space: MonteCarloSpace, p: dict, controller: str):
-    """A batched Scenario (leading axis = len of the sampled arrays) for one controller."""
-    from ..controllers import hc1, hc2
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
-    from ..scenario import ConstantSpeed, Encoder, Plant, Scenario
-
-    cfg = space.config
-    n = p["speed_rad_s"].shape[0]
-    dtype = p["speed_rad_s"].dtype
-    nominal = MotorParams(**cfg["motor"])
-    plant = MotorParams(**{k: p[k] for k in MOTOR_KEYS})
-    sh = cfg["sheets"] or {"nip_length_rad": 1.0, "entry_width_rad": 1.0, "exit_width_rad": 1.0,
-                           "edge_shape": None}
-    full = lambda v: jnp.full((n,), v, dtype)
-    dist = GridSpectrumDisturbance(
-        load_Nm=p["load_Nm"], amplitude_Nm=p["amplitude_Nm"], phase_rad=p["phase_rad"],
-        sheet_torque_Nm=p["sheet_torque_Nm"], sheet_pitch_rad=p["sheet_pitch_rad"],
-        sheet_nip_length_rad=full(sh["nip_length_rad"]),
-        sheet_entry_width_rad=full(sh["entry_width_rad"]),
-        sheet_exit_width_rad=full(sh["exit_width_rad"]),
-        first_sheet_rad=p["first_sheet_rad"],
-        freq_rad_per_rad=space.freq_rad_per_rad if cfg["spectrum"] is not None else (),
-        edge_shape=sh["edge_shape"],
-    )
-    if controller == "baseline":
-        b = cfg["baseline"]
-        ctrl = ObserverPD(
-            observer_position_gain=b["observer_position_gain"],
-            observer_velocity_gain_per_s=b["observer_velocity_gain_per_s"],
-            kp_V_per_rad=b["kp_V_per_rad"], kd_V_s_per_rad=b["kd_V_s_per_rad"],
-            model=nominal, sample_period_s=b["sample_period_s"],
-        )
-        ppr = b["ppr"]
-    else:
-        e = cfg["edc"]
-        conv = {k: e[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
-        make = hc1 if controller == "Hc1" else hc2
-        ctrl = make(e[controller.lower()]["kp"], e[controller.lower()]["kd"], **conv)
-        ppr = e["ppr"]
-    # The feed-forward is the nominal motor's K_ff (what the controller was designed with).
-    ctrl = eqx.tree_at(lambda c: c.feedforward_gain_V_s_per_rad, ctrl,
-                       float(nominal.feedforward_gain_V_s_per_rad), is_leaf=lambda x: x is None)
-    ctrl = _broadcast(jax.tree.map(lambda x: jnp.asarray(x, dtype), ctrl), n)
-    # Drawn slot errors (batch, PPR) are the encoder's; none (or all zero): the ideal encoder.
-    eps = None
-    if space.slot_errors:
-        eps = p["baseline_slot_errors_rad" if controller == "baseline" else "slot_errors_rad"]
-    res = None
-    if controller == "baseline" and float(cfg["baseline"]["timer_resolution_s"]) > 0:
-        res = full(float(cfg["baseline"]["timer_resolution_s"]))
-    sc = Scenario(
-        plant=Plant(motor=plant, initial_speed_rad_s=p["speed_rad_s"]),
-        encoder=Encoder(ppr=ppr, slot_errors_rad=eps, timer_resolution_s=res),
-        controller=ctrl, disturbance=dist, reference=ConstantSpeed(p["speed_rad_s"]),
-    )
-    if space.config["simulation"]["dtype"] == "float32":
-        sc = sc.astype(jnp.float32)
-    return sc
+def _check_group(space: MonteCarloSpace, controller: str | None, group: int) -> None:
+    if not 0 <= int(group) < len(space.groups):
+        raise ValueError(f"group must be in [0, {len(space.groups)}), got {group}")
+    if controller is not None and int(group) not in space.groups_of(controller):
+        raise ValueError(f"{controller} does not run group {group} (its groups: "
+                         f"{list(space.groups_of(controller))}: it does not read "
+                         f"{[p for p in space.axes if p not in space.axes_of(controller)]})")
 
 
 def _check_controller(space: MonteCarloSpace, controller: str) -> None:
@@ -399,59 +268,112 @@ def _check_controller(space: MonteCarloSpace, controller: str) -> None:
         raise ValueError(f"controller must be one of {list(CONTROLLERS)}, got {controller!r}")
 
 
-def scenarios(space: MonteCarloSpace, ids, controller: str = "Hc2"):
-    """The batched :class:`~edcjax.scenario.Scenario` of the given ids (leading axis)."""
-    _check_controller(space, controller)
+def _ids(space: MonteCarloSpace, ids) -> np.ndarray:
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     _check_ids(space, ids)
-    _, scs = _generator(space, (controller,))(_device_ids(_pad_ids(ids, _padded_size(ids.size, 1))))
-    return jax.tree.map(lambda x: x[: ids.size], scs[controller])
+    return ids
 
 
-def scenario(space: MonteCarloSpace, i: int, controller: str = "Hc2"):
+def sample_parameters(space: MonteCarloSpace, ids, group: int = 0) -> dict[str, np.ndarray]:
+    """The drawn leaves (by dotted path: ``reference.speed_rad_s``, ``motor.inertia_kgm2``,
+    ``disturbance.spectrum.phase_rad`` (n, n_sines), ``encoder.slot_errors_rad`` (n, PPR) …)
+    and the derived columns (``spectrum_rms_Nm``, ``slot_error_rms_rad``, ``injected`` …) of
+    the given ids in ``group`` (host arrays)."""
+    ids = _ids(space, ids)
+    _check_group(space, None, group)
+    size = _padded_size(ids.size, 1)
+    p, _ = _generator(space, (), (int(group),))(_device_ids(_pad_ids(ids, size)))
+    return {k: np.asarray(v)[: ids.size] for k, v in p[int(group)].items()}
+
+
+def scenarios(space: MonteCarloSpace, ids, controller: str = "Hc2", group: int = 0):
+    """The batched :class:`~edcjax.scenario.Scenario` of the given ids (leading axis)."""
+    _check_controller(space, controller)
+    ids = _ids(space, ids)
+    _check_group(space, controller, group)
+    pair = (controller, int(group))
+    _, scs = _generator(space, (pair,))(_device_ids(_pad_ids(ids, _padded_size(ids.size, 1))))
+    return jax.tree.map(lambda x: x[: ids.size], scs[pair])
+
+
+def scenario(space: MonteCarloSpace, i: int, controller: str = "Hc2", group: int = 0):
     """Scenario ``i`` alone (unbatched), exactly as the sweep samples it."""
-    return jax.tree.map(lambda x: x[0], scenarios(space, [int(i)], controller))
+    return jax.tree.map(lambda x: x[0], scenarios(space, [int(i)], controller, group))
 
 
-def scenario_spec(space: MonteCarloSpace, i: int) -> dict:
-    """Scenario ``i`` as a spec dict for :func:`~edcjax.builder.scenario_from_spec` and the scipy reference
-    (:func:`edcjax.reference.simulate_reference`), with controller H_c2 and the event-driven
-    window of the sweep. The feed-forward is the nominal motor's K_ff.
+def scenarios_from_values(space: MonteCarloSpace, ids, controller: str, values: dict,
+                          group: int = 0):
+    """The batched Scenario of ``ids`` with the given leaf values replacing the drawn (or
+    nominal) ones: ``values`` maps dotted spec paths (``controller.kd``,
+    ``controller.delay_fraction``, ``disturbance.spectrum.phase_rad`` (n, n_sines), …) to
+    arrays with the ids' axis first. Traceable in ``values`` (``jax.grad`` flows through
+    the scenario's leaves): the hook of ``tune`` (decision variables) and ``worstcase``
+    (adversarial variables). The other leaves are the sweep's draws of those ids.
+    """
+    _check_controller(space, controller)
+    ids = _ids(space, ids)
+    _check_group(space, controller, group)
+    size = _padded_size(ids.size, 1)
+    p, _ = _generator(space, (), (int(group),))(_device_ids(_pad_ids(ids, size)))
+    drawn = {k: v[: ids.size] for k, v in p[int(group)].items()}
+    spec = space.specs[int(group)]
+    leaves = {k: v for k, v in drawn.items()
+              if k in (_LEVEL, _PHASE) or "." in k}  # leaves by spec path (not derived columns)
+    for path, value in values.items():
+        if path not in leaves and path not in (_AMPLITUDE,) and not _in_spec(spec, path):
+            raise ValueError(f"{path!r} is not a leaf of this space's scenario spec")
+        value = jnp.asarray(value)
+        if value.shape[:1] != (ids.size,):
+            raise ValueError(f"values[{path!r}] must have the ids' axis first (shape ({ids.size}, ...)), "
+                             f"got {value.shape}")
+        leaves[path] = value
+    dtype = _dtype()
+    return jax.vmap(lambda lv: _build_one(space, controller, int(group), lv, dtype))(leaves)
 
-    Encoder slot errors (``[montecarlo.encoder]``) are *not* in the spec: neither the
-    scenario schema (``encoder`` has only ``ppr``) nor the scipy reference
-    (:mod:`edcjax.reference`) model them. The scenario's drawn ε are
-    ``sample_parameters(space, [i])["slot_errors_rad"][0]`` (deterministic by id), to be
-    set as the scenario's ``encoder.slot_errors_rad``."""
-    p = sample_parameters(space, [i])
-    cfg = space.config
-    speed = float(p["speed_rad_s"][0])
-    sines = [{"amplitude_Nm": float(a), "freq_rad_per_rad": float(nu), "phase_rad": float(ph)}
-             for a, nu, ph in zip(p["amplitude_Nm"][0], space.freq_rad_per_rad, p["phase_rad"][0],
-                                  strict=True)]
-    sheets = []
-    if cfg["sheets"] is not None:
-        sh = cfg["sheets"]
-        sheets = [{"pages_per_min": speed * 60.0 / float(p["sheet_pitch_rad"][0]),
-                   "torque_Nm": float(p["sheet_torque_Nm"][0]),
-                   "nip_length_rad": sh["nip_length_rad"], "entry_width_rad": sh["entry_width_rad"],
-                   "exit_width_rad": sh["exit_width_rad"],
-                   "first_sheet_rad": float(p["first_sheet_rad"][0]), "edge_shape": sh["edge_shape"]}]
-    from ..motor import MotorParams
 
-    e = cfg["edc"]
-    n, settle = space.edc_window
-    return {
-        "motor": {k: float(p[k][0]) for k in MOTOR_KEYS},
-        "encoder": {"ppr": e["ppr"]},
-        "reference": {"speed_rad_s": speed},
-        "controller": {"type": "Hc2", "kp": e["hc2"]["kp"], "kd": e["hc2"]["kd"],
-                       "error_time_unit_s": e["error_time_unit_s"],
-                       "schedule_speed_unit_rad_s": e["schedule_speed_unit_rad_s"], "sign": e["sign"],
-                       "feedforward_gain_V_s_per_rad":
-                           float(MotorParams(**cfg["motor"]).feedforward_gain_V_s_per_rad)},
-        "disturbance": {"load_Nm": float(p["load_Nm"][0]), "sine": sines, "sheets": sheets},
-        "simulation": {"n_pulses": n, "settle_pulses": settle, "substeps": e["substeps"],
-                       "min_speed_fraction": cfg["simulation"]["min_speed_fraction"],
-                       "max_speed_fraction": cfg["simulation"]["max_speed_fraction"]},
-    }
+_OPTIONAL_LEAVES = ("controller.gain_exponent", "controller.kd_exponent", "controller.voltage_limit_V",
+                    "controller.delay_fraction", "controller.delay_s", "motor.inductance_H",
+                    "encoder.timer_resolution_s", "baseline.delay_s", "baseline.delay_fraction",
+                    "baseline.voltage_limit_V", "baseline.timer_resolution_s")
+"""Leaves the builder reads when present, so a value may be given even if the nominal
+config leaves them out."""
+
+
+def _in_spec(spec: dict, path: str) -> bool:
+    if path in _OPTIONAL_LEAVES:
+        return True
+    try:
+        _get(spec, path)
+    except (KeyError, IndexError, TypeError):
+        return False
+    return True
+
+
+def scenario_spec(space: MonteCarloSpace, i: int, controller: str = "Hc2", group: int = 0) -> dict:
+    """Scenario ``i`` as a plain spec dict (numbers) for
+    :func:`~edcjax.builder.scenario_from_spec` and the scipy reference
+    (:func:`edcjax.reference.simulate_reference`), with the event-driven window of the
+    sweep. The spectrum is written as ``disturbance.sine`` entries; the feed-forward is
+    the nominal motor's K_ff. Drawn slot errors are *not* in the spec (the scipy reference
+    has none): they are ``sample_parameters(space, [i])["encoder.slot_errors_rad"][0]``."""
+    p = sample_parameters(space, [i], group)
+    spec = copy.deepcopy(space.specs[int(group)])
+    if controller != "baseline":
+        spec["controller"]["type"] = controller
+    for path, v in p.items():
+        if "." in path and path not in (_LEVEL, _PHASE) and not path.endswith("slot_errors_rad"):
+            _set(spec, path, float(np.asarray(v)[0]))
+    sp = spec["disturbance"].pop("spectrum")
+    scale = float(p[_LEVEL][0]) if _LEVEL in p else space.spectra[int(group)]["level_scale"]["nominal"] \
+        if space.spectra[int(group)] is not None else 1.0
+    if sp["freq_rad_per_rad"]:
+        amp = scale * np.asarray(sp["base_amplitude_Nm"])
+        spec["disturbance"]["sine"] = list(spec["disturbance"]["sine"]) + [
+            {"amplitude_Nm": float(a), "freq_rad_per_rad": float(nu), "phase_rad": float(ph)}
+            for a, nu, ph in zip(amp, sp["freq_rad_per_rad"], p[_PHASE][0], strict=True)]
+    n, settle = space.windows(int(group))[0]
+    sim = spec["simulation"]
+    spec["simulation"] = {"n_pulses": n, "settle_pulses": settle, "substeps": sim["substeps"],
+                          "min_speed_fraction": sim["min_speed_fraction"],
+                          "max_speed_fraction": sim["max_speed_fraction"]}
+    return spec

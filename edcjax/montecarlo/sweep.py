@@ -41,9 +41,9 @@ from ..output import atomic_write_text, config_hash, manifest
 from .aggregation import collect
 from .chunks import _chunk_path, _verify_chunk, _write_chunk, chunk_ids, chunks_for_process
 from .sampling import (
-    _check_controller, _check_ids, _device_ids, _generator, _pad_ids, _padded_size,
+    _check_controller, _check_group, _check_ids, _device_ids, _generator, _pad_ids, _padded_size,
 )
-from .space import MonteCarloSpace
+from .space import SPEED, MonteCarloSpace
 
 __all__ = ["SweepResult", "rerun", "run_sweep"]
 
@@ -51,7 +51,7 @@ __all__ = ["SweepResult", "rerun", "run_sweep"]
 _chunk_written_hook = None
 
 
-def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool):
+def _simulate_core(space: MonteCarloSpace, sc, controller: str, group: int, trace: bool):
     """The simulator for one controller, traced inside a jitted chunk program.
 
     :func:`edcjax.simulate` (pure, so it traces into the chunk program) with this space's
@@ -61,13 +61,14 @@ def _simulate_core(space: MonteCarloSpace, sc, controller: str, trace: bool):
     from ..result import SaveAt
     from ..simulation import simulate
 
-    return simulate(sc, space.loop(controller), space.window(controller),
+    return simulate(sc, space.loop(controller, group), space.window(controller, group),
                     saveat=SaveAt(trace=bool(trace)))
 
 
-def _program(space: MonteCarloSpace, controllers: tuple[str, ...], trace: bool):
-    """A jitted ``ids → (parameters, {controller: result})``: generation and simulation of a
-    chunk in one XLA program, one dispatch per chunk.
+def _program(space: MonteCarloSpace, pairs: tuple[tuple[str, int], ...], trace: bool):
+    """A jitted ``ids → ({group: parameters}, {(controller, group): result})``: generation
+    and simulation of a chunk in one XLA program, one dispatch per chunk. Each (controller,
+    group) is its own computation in it (its own loop, window and static structure).
 
     Dispatching the generator and then each simulator separately cost 8–10 ms of host time
     per chunk of 1,024 (argument flattening, ``shard_batch``, three dispatches), time a
@@ -77,18 +78,18 @@ def _program(space: MonteCarloSpace, controllers: tuple[str, ...], trace: bool):
     # Cached per generation-relevant config, not per space object: a space that differs only
     # in its scenario count or chunk size (a warm-up, a smoke run, a resumed sweep) reuses
     # the compiled program instead of compiling it again (about 1 s).
-    key = (config_hash({k: v for k, v in space.sweep_config.items()
-                        if k not in ("n_scenarios", "chunk_size")}),
-           tuple(controllers), bool(trace), bool(jax.config.read("jax_enable_x64")),
+    sweep = {**space.sweep_config, "montecarlo": {k: v for k, v in space.sweep_config["montecarlo"].items()
+                                                  if k not in ("n_scenarios", "chunk_size")}}
+    key = (config_hash(sweep), tuple(pairs), bool(trace), bool(jax.config.read("jax_enable_x64")),
            jax.local_device_count())
     if key not in _PROGRAMS:
-        generate = _generator(space, tuple(controllers))
+        generate = _generator(space, tuple(pairs))
 
         @jax.jit
         def program(ids):
             p, scs = generate(ids)
-            return p, {name: _simulate_core(space, scs[name], name, trace)
-                       for name in controllers}
+            return p, {pair: _simulate_core(space, scs[pair], pair[0], pair[1], trace)
+                       for pair in pairs}
 
         while len(_PROGRAMS) >= 16:  # bounded: a long session sweeps many configs
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
@@ -101,17 +102,19 @@ _PROGRAMS: dict = {}
 
 def _check_x64(space: MonteCarloSpace) -> None:
     if space.config["simulation"]["dtype"] == "float64" and not jax.config.read("jax_enable_x64"):
-        raise ConfigError("montecarlo.simulation.dtype",
+        raise ConfigError("simulation.dtype",
                           'is "float64" but jax_enable_x64 is off; call '
                           'jax.config.update("jax_enable_x64", True) first or use "float32"')
 
 
-def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool = True):
+def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, group: int = 0,
+          trace: bool = True):
     """Re-run scenarios by id, bit-identical to the sweep, optionally with full traces.
 
     Args:
         ids: one id (the result is then unbatched) or a sequence of ids.
         controller: "Hc2", "Hc1" or "baseline".
+        group: the structural group (:attr:`MonteCarloSpace.groups`).
         trace: keep the per-pulse (per-sample for the baseline) trace.
 
     Returns:
@@ -122,9 +125,11 @@ def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, trace: bool =
     single = np.ndim(ids) == 0
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     _check_ids(space, ids)
+    _check_group(space, controller, group)
     size = _padded_size(ids.size, 1)
-    _, results = _program(space, (controller,), trace)(_device_ids(_pad_ids(ids, size)))
-    res = jax.tree.map(lambda x: x[: ids.size], results[controller])
+    pair = (controller, int(group))
+    _, results = _program(space, (pair,), trace)(_device_ids(_pad_ids(ids, size)))
+    res = jax.tree.map(lambda x: x[: ids.size], results[pair])
     return jax.tree.map(lambda x: x[0], res) if single else res
 
 
@@ -161,38 +166,47 @@ def _to_host(*trees):
 
 
 def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
-    """The per-scenario rows of one chunk as a pyarrow Table (id-major: row k·C + c is id
-    k with the c-th configured controller)."""
+    """The per-scenario rows of one chunk as a pyarrow Table (id-major: row k·R + r is id
+    k with the r-th (controller, group) of :attr:`MonteCarloSpace.row_keys`)."""
     import pyarrow as pa
 
-    n, names = ids.size, space.controllers
-    C = len(names)
+    n, keys = ids.size, space.row_keys
+    R = len(keys)
     # Everything the rows need leaves the device as two packed arrays: a transfer per
     # summary field costs a synchronisation each (4–5 ms per chunk of 1024, measured),
     # host time that a 2-core machine takes from the simulation.
-    params, summaries = _to_host(params, {c: results[c].summary for c in names})
+    groups = sorted({g for _, g in keys})
+    params = {g: {k: v for k, v in params[g].items() if k in space.parameter_columns} for g in groups}
+    params, summaries = _to_host(params, {k: results[k].summary for k in keys})
 
-    def per_controller(get):  # (n, C) → id-major column
-        return np.stack([np.asarray(get(name))[:n] for name in names], axis=1).reshape(-1)
+    def per_row(get):  # (n, R) → id-major column
+        return np.stack([np.asarray(get(key))[:n] for key in keys], axis=1).reshape(-1)
 
-    cols: dict[str, Any] = {"id": np.repeat(ids.astype(np.int64), C),
-                            "controller": np.tile(np.asarray(names, dtype=object), n)}
+    cols: dict[str, Any] = {"id": np.repeat(ids.astype(np.int64), R),
+                            "controller": np.tile(np.asarray([c for c, _ in keys], dtype=object), n),
+                            "group": np.tile(np.asarray([g for _, g in keys], dtype=np.int32), n)}
+    for axis in space.axes:  # structural values; NaN for a controller that does not read it
+        vals = [float(space.groups[g].values[axis]) if axis in space.axes_of(c) else np.nan
+                for c, g in keys]
+        cols[axis] = np.tile(np.asarray(vals, np.float64), n)
     for k in space.parameter_columns:
-        v = np.asarray(params[k])[:n]
-        cols[k] = np.repeat(v if k == "injected" else v.astype(np.float64), C)
+        if k == "injected":
+            cols[k] = per_row(lambda key: params[key[1]]["injected"])
+        else:
+            cols[k] = per_row(lambda key, k=k: params[key[1]][k]).astype(np.float64)
     for k in _FLOAT_COLUMNS:
-        cols[k] = per_controller(lambda c, k=k: getattr(summaries[c], k)).astype(np.float64)
-    cols["status"] = per_controller(lambda c: summaries[c].status).astype(np.int32)
-    cols["failed_at_update"] = per_controller(lambda c: summaries[c].failed_at_update).astype(np.int32)
-    cols["n_window_updates"] = per_controller(lambda c: summaries[c].n_window_updates).astype(np.int32)
-    speed = np.asarray(params["speed_rad_s"])[:n].astype(np.float64)
-    cols["cpu_load_pct"] = per_controller(lambda c: space.cpu_load_pct(c, speed))
+        cols[k] = per_row(lambda key, k=k: getattr(summaries[key], k)).astype(np.float64)
+    cols["status"] = per_row(lambda key: summaries[key].status).astype(np.int32)
+    cols["failed_at_update"] = per_row(lambda key: summaries[key].failed_at_update).astype(np.int32)
+    cols["n_window_updates"] = per_row(lambda key: summaries[key].n_window_updates).astype(np.int32)
+    cols["cpu_load_pct"] = per_row(
+        lambda key: space.cpu_load_pct(key[0], np.asarray(params[key[1]][SPEED])[:n], key[1]))
     return pa.table(cols)
 
 
 def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
     size = _padded_size(ids.size, space.chunk_size)
-    p, results = _program(space, space.controllers, False)(_device_ids(_pad_ids(ids, size)))
+    p, results = _program(space, space.row_keys, False)(_device_ids(_pad_ids(ids, size)))
     return ids, p, results
 
 
@@ -267,6 +281,7 @@ def _prepare(space: MonteCarloSpace, directory: Path, resume: bool) -> None:
     m = manifest(space.sweep_config, kind="montecarlo", seed=space.config["seed"])
     m.update(sweep_hash=space.sweep_hash, n_scenarios=space.n_scenarios, chunk_size=space.chunk_size,
              n_chunks=space.n_chunks, controllers=list(space.controllers),
+             row_keys=[list(k) for k in space.row_keys],
              process_count=jax.process_count(), local_devices=[str(d) for d in jax.local_devices()])
     atomic_write_text(path, json.dumps(m, indent=2) + "\n")
 
