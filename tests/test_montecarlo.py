@@ -36,47 +36,60 @@ from edcjax.montecarlo import sampling
 ROOT = Path(__file__).resolve().parents[1]
 
 # 20 scenarios, window 16 + 44 = 60 pulses at 500 rad/s (the highest speed), all three
-# controllers, every random ingredient, two injected stalls.
-TABLE = {
+# controllers, every random ingredient, two injected stalls. The scenario tables are at
+# the top level (the shared schema); [montecarlo] holds the sweep's own keys.
+MONTECARLO = {
     "n_scenarios": 20,
     "seed": 7,
     "chunk_size": 7,
     "worst_k": 2,
     "controllers": ["Hc2", "Hc1", "baseline"],
     "progress": False,
-    "speed_rad_s": {"distribution": "uniform", "min": 200.0, "max": 500.0},
-    "load_Nm": {"distribution": "normal", "mean": 1.0e-3, "std": 3.0e-4},
     "inject_stall_ids": [3, 11],
-    "simulation": {"settle_s": 0.2, "print_s": 0.55},
+}
+CONFIG = {
+    "montecarlo": MONTECARLO,
+    "reference": {"speed_rad_s": {"distribution": "uniform", "min": 200.0, "max": 500.0}},
+    "simulation": {"settle_s": 0.2, "print_s": 0.55, "substeps": 4},
     "baseline": {"substeps": 2},  # compiles faster; the deviation is within 1e-7 rad of 32
-    "tolerance": {
+    "motor": {
         "inertia_kgm2": {"distribution": "uniform", "pct": 10.0},
         "torque_constant_Nm_per_A": {"distribution": "normal", "pct": 2.0},
         "resistance_ohm": {"distribution": "uniform", "abs": 0.05},
         "damping_Nms_per_rad": {"distribution": "uniform", "pct": 30.0},
     },
-    "spectrum": {
-        "n_sines": 16,
-        "level_scale": {"distribution": "uniform", "min": 0.5, "max": 1.5},
-        "component": [
-            {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3, "rms_Nm": 3.0e-4},
-            {"shape": "power_law", "freq_lo_rad_per_rad": 1.0e-3, "freq_hi_rad_per_rad": 5.0e-2,
-             "rms_Nm": 1.0e-4},
-        ],
-    },
-    "sheets": {
-        "pages_per_min": 80.0,
-        "torque_Nm": {"distribution": "uniform", "min": 1.0e-3, "max": 3.0e-3},
-        "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 50.0},
-        "nip_length_rad": 100.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3,
+    "disturbance": {
+        "load_Nm": {"distribution": "normal", "mean": 1.0e-3, "std": 3.0e-4},
+        "spectrum": {
+            "n_sines": 16,
+            "level_scale": {"distribution": "uniform", "min": 0.5, "max": 1.5},
+            "component": [
+                {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3,
+                 "rms_Nm": 3.0e-4},
+                {"shape": "power_law", "freq_lo_rad_per_rad": 1.0e-3, "freq_hi_rad_per_rad": 5.0e-2,
+                 "rms_Nm": 1.0e-4},
+            ],
+        },
+        "sheets": [{
+            "pages_per_min": 80.0,
+            "torque_Nm": {"distribution": "uniform", "min": 1.0e-3, "max": 3.0e-3},
+            "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 50.0},
+            "nip_length_rad": 100.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3,
+        }],
     },
 }
+SPEED = "reference.speed_rad_s"
+
+
+def _config(**changes) -> dict:
+    """CONFIG with ``[montecarlo]`` keys changed."""
+    cfg = json.loads(json.dumps(CONFIG))
+    cfg["montecarlo"].update(changes)
+    return cfg
 
 
 def _space(**changes) -> mc.MonteCarloSpace:
-    table = json.loads(json.dumps(TABLE))
-    table.update(changes)
-    return mc.MonteCarloSpace.from_table(table)
+    return mc.MonteCarloSpace.from_config(_config(**changes))
 
 
 def _env(devices: int, cache: Path) -> dict:
@@ -102,7 +115,7 @@ SWEEP_SCRIPT = textwrap.dedent("""
             if chunk == kill_at:
                 os.kill(os.getpid(), 9)  # SIGKILL: no cleanup, no flush
         sweep._chunk_written_hook = hook
-    res = mc.run_sweep(mc.MonteCarloSpace.from_table(table), out, resume=resume)
+    res = mc.run_sweep(mc.MonteCarloSpace.from_config(table), out, resume=resume)
     res.table.to_parquet(os.path.join(out, "table.parquet"))
     print(json.dumps({"devices": jax.local_device_count(), "computed": res.chunks_computed,
                       "reused": res.chunks_reused}))
@@ -141,7 +154,7 @@ def test_rows_bit_identical_for_any_chunk_size(reference, chunk_size, tmp_path):
 
 def test_rows_bit_identical_for_one_and_two_devices(reference, tmp_path, cache):
     _, ref = reference
-    table = json.loads(json.dumps(TABLE))
+    table = _config()
     procs = {d: _sweep_process(table, tmp_path / f"dev{d}", devices=d, cache=cache) for d in (1, 2)}
     frames = {}
     for d, p in procs.items():
@@ -165,10 +178,11 @@ def test_scenario_and_rerun_reproduce_the_sweep_by_id(reference):
     # The id alone fixes the draws: another n_scenarios or chunk size changes nothing.
     p = mc.sample_parameters(_space(n_scenarios=500, chunk_size=64), [13])
     row = ref[(ref["id"] == 13)].iloc[0]
-    for k in ("speed_rad_s", "inertia_kgm2", "load_Nm", "first_sheet_rad", "spectrum_scale"):
+    for k in (SPEED, "motor.inertia_kgm2", "disturbance.load_Nm", "disturbance.sheets[0].first_sheet_rad",
+              "disturbance.spectrum.level_scale"):
         assert p[k][0] == row[k], k
     sc = mc.scenario(space, 13, "Hc2")
-    assert float(sc.reference.speed_rad_s) == row["speed_rad_s"]
+    assert float(sc.reference.speed_rad_s) == row[SPEED]
     assert sc.disturbance.phase_rad.shape == (16,)
 
 
@@ -190,41 +204,48 @@ def test_grid_disturbance_and_spec_match_the_plain_scenario(reference):
     row = ref[(ref["id"] == 5) & (ref["controller"] == "Hc2")].iloc[0]
     assert abs(float(res.summary.deviation_rad) - row["deviation_rad"]) < 1e-12
     assert float(plain_sc.controller.feedforward_gain_V_s_per_rad) == pytest.approx(0.028 + 3e-5 / 0.028)
-    assert float(plain_sc.motor.inertia_kgm2) == row["inertia_kgm2"] != 1.83e-4
+    assert float(plain_sc.motor.inertia_kgm2) == row["motor.inertia_kgm2"] != 1.83e-4
 
 
 def test_spectrum_amplitudes_realise_the_psd():
     """a_i = sqrt(2 S(ν_i) Δν_i): Σ a_i²/2 equals ∫ S dν of a component inside the grid."""
-    cfg = mc.validate_config({**TABLE, "spectrum": {
+    cfg = _config()
+    cfg["disturbance"]["spectrum"] = {
         "n_sines": 64, "freq_min_rad_per_rad": 1e-3, "freq_max_rad_per_rad": 2e-2,
         "component": [{"shape": "peak", "center_rad_per_rad": 8e-3, "width_rad_per_rad": 1e-3,
-                       "rms_Nm": 3e-4}]}})
-    nu, a = mc.spectrum_amplitudes_Nm(cfg["spectrum"])
-    _, dnu = mc.frequency_grid(cfg["spectrum"])
+                       "rms_Nm": 3e-4}]}
+    spectrum = mc.derive(cfg).spectra[0]
+    nu, a = mc.spectrum_amplitudes_Nm(spectrum)
+    _, dnu = mc.frequency_grid(spectrum)
     np.testing.assert_allclose(dnu, (2e-2 - 1e-3) / 64)
     assert math.sqrt(np.sum(a**2) / 2) == pytest.approx(3e-4, rel=1e-6)
     assert nu[np.argmax(a)] == pytest.approx(8e-3, abs=dnu[0])
 
 
 def test_every_distribution_stays_in_its_support_and_grids_cycle_by_id():
-    space = mc.MonteCarloSpace.from_table({
-        "n_scenarios": 64, "controllers": ["Hc2"],
-        "speed_rad_s": {"distribution": "grid", "values": [200.0, 350.0, 500.0]},
-        "load_Nm": {"distribution": "choice", "values": [0.0, 1e-3]},
-        "tolerance": {"inertia_kgm2": {"distribution": "normal", "pct": 5.0, "truncate_sigma": 2.0}},
-        "sheets": {"pitch_rad": 140.0, "nip_length_rad": 60.0,
-                   "torque_Nm": {"distribution": "loguniform", "min": 1e-4, "max": 1e-2},
-                   "first_sheet_rad": {"distribution": "normal", "mean": 20.0, "std": 5.0}},
+    space = mc.MonteCarloSpace.from_config({
+        "montecarlo": {"n_scenarios": 64, "controllers": ["Hc2"]},
+        "reference": {"speed_rad_s": {"distribution": "grid", "values": [200.0, 350.0, 500.0]}},
+        "motor": {"inertia_kgm2": {"distribution": "normal", "pct": 5.0, "truncate_sigma": 2.0}},
+        "disturbance": {
+            "load_Nm": {"distribution": "choice", "values": [0.0, 1e-3]},
+            "sheets": [{"pages_per_min": 150.0, "nip_length_rad": 60.0,
+                        "torque_Nm": {"distribution": "loguniform", "min": 1e-4, "max": 1e-2},
+                        "first_sheet_rad": {"distribution": "normal", "mean": 20.0, "std": 5.0}}]},
     })
-    assert space.freq_rad_per_rad == ()  # no [spectrum]: no sinusoids
+    assert space.specs[0]["disturbance"]["spectrum"]["freq_rad_per_rad"] == []  # no spectrum: no sinusoids
     p = mc.sample_parameters(space, np.arange(64))
-    np.testing.assert_array_equal(p["speed_rad_s"], np.array([200.0, 350.0, 500.0])[np.arange(64) % 3])
-    assert set(np.unique(p["load_Nm"])) == {0.0, 1e-3}
-    dj = np.abs(p["inertia_kgm2"] / 1.83e-4 - 1)
+    np.testing.assert_array_equal(p[SPEED], np.array([200.0, 350.0, 500.0])[np.arange(64) % 3])
+    assert set(np.unique(p["disturbance.load_Nm"])) == {0.0, 1e-3}
+    dj = np.abs(p["motor.inertia_kgm2"] / 1.83e-4 - 1)
     assert dj.max() <= 0.1 and dj.max() > 0.03 and dj.std() > 0
-    assert p["sheet_torque_Nm"].min() >= 1e-4 and p["sheet_torque_Nm"].max() <= 1e-2
-    assert np.all(np.abs(p["first_sheet_rad"] - 20.0) <= 15.0)
-    np.testing.assert_array_equal(p["torque_constant_Nm_per_A"], 0.028)  # no tolerance: nominal
+    torque = p["disturbance.sheets[0].torque_Nm"]
+    assert torque.min() >= 1e-4 and torque.max() <= 1e-2
+    assert np.all(np.abs(p["disturbance.sheets[0].first_sheet_rad"] - 20.0) <= 15.0)
+    # No random variable: the nominal leaf, not drawn and no column.
+    assert "motor.torque_constant_Nm_per_A" not in p
+    sc = mc.scenarios(space, np.arange(4), "Hc2")
+    np.testing.assert_array_equal(sc.motor.torque_constant_Nm_per_A, 0.028)
     assert list(space.speed_bin_edges()) == [125.0, 275.0, 425.0, 575.0]
     with pytest.raises(ValueError, match=r"ids must be in \[0, 64\)"):
         mc.sample_parameters(space, [64])
@@ -260,17 +281,17 @@ def test_injected_runaway_is_overspeed_for_every_controller(tmp_path):
     """A −1000 N·m load (the hardening issue's runaway: H_c1 and H_c2 at ~7,700 updates/s
     with status ok, the baseline "stalled") is OVERSPEED at the first update for all three
     controllers in the sweep; its neighbours are the rows of a sweep without it."""
-    small = {"n_scenarios": 4, "chunk_size": 4, "controllers": ["Hc2", "Hc1", "baseline"],
-             "progress": False, "simulation": {"settle_s": 0.1, "print_s": 0.2},
-             "baseline": {"substeps": 2}}
-    space = mc.MonteCarloSpace.from_table({**small, "inject_stall_ids": [1],
-                                           "inject_stall_load_Nm": -1000.0})
+    small = {"montecarlo": {"n_scenarios": 4, "chunk_size": 4, "controllers": ["Hc2", "Hc1", "baseline"],
+                            "progress": False},
+             "simulation": {"settle_s": 0.1, "print_s": 0.2}, "baseline": {"substeps": 2}}
+    space = mc.MonteCarloSpace.from_config({**small, "montecarlo": {
+        **small["montecarlo"], "inject_stall_ids": [1], "inject_stall_load_Nm": -1000.0}})
     t = mc.run_sweep(space, tmp_path / "runaway").table
     run = t[t["id"] == 1]
     assert (run["status"] == Status.OVERSPEED).all() and (run["status_name"] == "overspeed").all()
     assert (run["failed_at_update"] == 1).all() and not run["passed"].any()
     assert run["status_message"].str.contains("simulation.max_speed_fraction").all()
-    plain = mc.run_sweep(mc.MonteCarloSpace.from_table(small), tmp_path / "plain").table
+    plain = mc.run_sweep(mc.MonteCarloSpace.from_config(small), tmp_path / "plain").table
     others = t["id"] != 1
     assert (t.loc[others, "status"] == Status.OK).all()
     for col in ("deviation_rad", "update_rate_Hz", "mean_position_error_rad"):
@@ -285,7 +306,7 @@ def test_injected_runaway_is_overspeed_for_every_controller(tmp_path):
 
 def test_aggregate_drops_empty_groups_and_marks_all_failed_groups():
     t = pd.DataFrame({
-        "controller": ["Hc2"] * 4, "speed_rad_s": [210.0, 220.0, 480.0, 490.0],
+        "controller": ["Hc2"] * 4, SPEED: [210.0, 220.0, 480.0, 490.0],
         "deviation_rad": [0.0, 0.0, 0.1, 0.3], "status": [1, 2, 0, 0],
         "update_rate_Hz": [0.0, 0.0, 76.0, 78.0], "cpu_load_pct": [0.1, 0.1, 0.2, 0.2],
     })
@@ -331,8 +352,8 @@ _rows = st.lists(st.tuples(st.sampled_from(["Hc2", "baseline"]), _speeds, _devia
                ("Hc2", 500.0, 1.0, 0), ("baseline", 500.0, 0.1, 1), ("baseline", 200.0, 0.0, 2)])
 @example(rows=[("baseline", 350.0, 1e-6, 0)])
 def test_aggregate_never_has_nan_and_counts_add_up(rows):
-    t = pd.DataFrame(rows, columns=["controller", "speed_rad_s", "deviation_rad", "status"])
-    t["update_rate_Hz"] = t["speed_rad_s"] / (2 * np.pi)
+    t = pd.DataFrame(rows, columns=["controller", SPEED, "deviation_rad", "status"])
+    t["update_rate_Hz"] = t[SPEED] / (2 * np.pi)
     t["cpu_load_pct"] = 0.01
     agg = mc.aggregate(t, speed_bin_edges_rad_s=[200.0, 300.0, 400.0, 500.0])
     # NaN only in the valid-scenario statistics, and there exactly for the groups without one.
@@ -361,7 +382,7 @@ def _failure_table(all_failed: str | None = None):
         for k, (dev, status) in enumerate([(0.1, 0), (0.2, 0), (0.3, 0), (5.0, 1), (0.0, 2), (134.7, 3)]):
             if name == all_failed:
                 status = (1, 2, 3)[k % 3]
-            rows.append({"controller": name, "id": k, "speed_rad_s": 250.0 + 40.0 * k,
+            rows.append({"controller": name, "id": k, SPEED: 250.0 + 40.0 * k,
                          "deviation_rad": dev, "status": status,
                          "update_rate_Hz": 7700.0 if status == 3 else 60.0, "cpu_load_pct": 0.1})
     return pd.DataFrame(rows)
@@ -445,7 +466,7 @@ def test_resume_after_sigkill_at_several_points(reference, tmp_path, cache):
     chunk 1, resume to the end: the tables equal an uninterrupted run, nothing is
     recomputed, no id is missing or duplicated."""
     _, ref = reference
-    table = json.loads(json.dumps(TABLE))
+    table = _config()
     out = tmp_path / "sweep"
     chunks = out / "chunks"
     p = _sweep_process(table, out, kill_at=0, cache=cache)
@@ -474,10 +495,10 @@ def test_resume_after_sigkill_at_several_points(reference, tmp_path, cache):
     assert not list(chunks.glob(".*.tmp"))
     got = pd.read_parquet(out / "table.parquet")
     pd.testing.assert_frame_equal(got, ref, check_exact=True)
-    assert not got.duplicated(["id", "controller"]).any()
+    assert not got.duplicated(["id", "controller", "group"]).any()
     assert sorted(got["id"].unique()) == list(range(20))
     m = json.loads((chunks / "manifest.json").read_text())
-    assert m["config_hash"] == mc.MonteCarloSpace.from_table(table).sweep_hash
+    assert m["config_hash"] == mc.MonteCarloSpace.from_config(table).sweep_hash
     assert m["seed"] == 7 and m["x64"] is True and m["devices"] and m["versions"]["jax"]
 
 
@@ -512,74 +533,85 @@ def test_processes_take_interleaved_chunks(reference, tmp_path):
 
 # --------------------------------------------------------------------------- config
 def _with(path: str, value):
-    table = json.loads(json.dumps(TABLE))
-    node = table
-    keys = path.split(".")
+    """The job config (kind, [montecarlo], the scenario tables) with one dotted key set."""
+    from edcjax.config import parse_key_path
+
+    cfg = {"kind": "montecarlo", **_config()}
+    node = cfg
+    keys = parse_key_path(path)
     for k in keys[:-1]:
-        node = node.setdefault(k, {})
+        node = node.setdefault(k, {}) if isinstance(k, str) else node[k]
     node[keys[-1]] = value
-    return {"kind": "montecarlo", "montecarlo": table}
+    return cfg
 
 
 BAD = {
-    "empty speed range": (_with("speed_rad_s", {"distribution": "uniform", "min": 500.0, "max": 200.0}),
-                          "montecarlo.speed_rad_s.min: empty range"),
-    "speed range reaching 0": (_with("speed_rad_s", {"distribution": "normal", "mean": 100.0, "std": 50.0}),
-                               "montecarlo.speed_rad_s: the support must be > 0"),
-    "negative tolerance": (_with("tolerance.inertia_kgm2", {"distribution": "uniform", "pct": -5.0}),
-                           "montecarlo.tolerance.inertia_kgm2.pct: must be >= 0"),
-    "tolerance beyond nominal": (_with("tolerance.resistance_ohm", {"distribution": "normal", "pct": 40.0}),
-                                 "montecarlo.tolerance.resistance_ohm: the plant value can reach"),
-    "1/f down to 0": (_with("spectrum.component", [{"shape": "power_law", "freq_lo_rad_per_rad": 0.0,
-                                                    "freq_hi_rad_per_rad": 0.05, "rms_Nm": 1e-4}]),
-                      "montecarlo.spectrum.component[0].freq_lo_rad_per_rad: the PSD ν^-1 is not integrable"),
-    "grid too coarse": (_with("spectrum.component", [{"shape": "band", "center_rad_per_rad": 8e-3,
-                                                      "half_width_rad_per_rad": 1e-4, "rms_Nm": 1e-4}]),
-                        "montecarlo.spectrum.component[0].shape: the frequency grid is too coarse"),
-    "too many scenarios": (_with("n_scenarios", 2**32 + 1),
+    "empty speed range": (_with(SPEED, {"distribution": "uniform", "min": 500.0, "max": 200.0}),
+                          "reference.speed_rad_s.min: empty range"),
+    "speed range reaching 0": (_with(SPEED, {"distribution": "normal", "mean": 300.0, "std": 150.0}),
+                               "reference.speed_rad_s: the distribution reaches -150, must be > 0"),
+    "negative tolerance": (_with("motor.inertia_kgm2", {"distribution": "uniform", "pct": -5.0}),
+                           "motor.inertia_kgm2.pct: must be >= 0"),
+    "tolerance beyond nominal": (_with("motor.resistance_ohm", {"distribution": "normal", "pct": 40.0}),
+                                 "motor.resistance_ohm: the distribution reaches -0.2, must be > 0"),
+    "1/f down to 0": (_with("disturbance.spectrum.component", [
+        {"shape": "power_law", "freq_lo_rad_per_rad": 0.0, "freq_hi_rad_per_rad": 0.05, "rms_Nm": 1e-4}]),
+        "disturbance.spectrum.component[0].freq_lo_rad_per_rad: the PSD ν^-1 is not integrable"),
+    "grid too coarse": (_with("disturbance.spectrum.component", [
+        {"shape": "band", "center_rad_per_rad": 8e-3, "half_width_rad_per_rad": 1e-4, "rms_Nm": 1e-4}]),
+        "disturbance.spectrum.component[0].shape: the frequency grid is too coarse"),
+    "too many scenarios": (_with("montecarlo.n_scenarios", 2**32 + 1),
                            "montecarlo.n_scenarios: 4294967297 scenarios exceed the uint32"),
-    "unknown top-level key": ({"kind": "montecarlo", "montecarlo": TABLE, "bogus": 1}, "bogus: unknown key"),
-    "unknown montecarlo key": (_with("n_scenario", 5), "montecarlo.n_scenario: unknown key"),
-    "unknown nested key": (_with("sheets.torque_nm", 1.0), "montecarlo.sheets.torque_nm: unknown key"),
-    "unknown distribution key": (_with("load_Nm", {"distribution": "uniform", "min": 0.0, "max": 1.0,
-                                                   "mode": 0.5}), "montecarlo.load_Nm.mode: unknown key"),
-    "unknown controller": (_with("controllers", ["Hc2", "PID"]), "montecarlo.controllers: must be"),
-    "injected id out of range": (_with("inject_stall_ids", [3, 20]), "montecarlo.inject_stall_ids: ids must"),
-    "rerun id out of range": (_with("rerun_id", 20), "montecarlo.rerun_id: must be < n_scenarios"),
-    "nip longer than the slowest pitch": (_with("sheets.nip_length_rad", 160.0),
-                                          "montecarlo.sheets.nip_length_rad: nip_length_rad + "
+    "unknown top-level key": ({**_with("montecarlo.seed", 7), "bogus": 1}, "bogus: unknown key"),
+    "unknown montecarlo key": (_with("montecarlo.n_scenario", 5), "montecarlo.n_scenario: unknown key"),
+    "old montecarlo sub-table": (_with("montecarlo.tolerance", {}), "montecarlo.tolerance: unknown key"),
+    "unknown nested key": (_with("disturbance.sheets[0].torque_nm", 1.0),
+                           "disturbance.sheets[0].torque_nm: unknown key"),
+    "unknown distribution key": (_with("disturbance.load_Nm", {"distribution": "uniform", "min": 0.0,
+                                                               "max": 1.0, "mode": 0.5}),
+                                 "disturbance.load_Nm.mode: unknown key"),
+    "unknown controller": (_with("montecarlo.controllers", ["Hc2", "PID"]), "montecarlo.controllers: must be"),
+    "injected id out of range": (_with("montecarlo.inject_stall_ids", [3, 20]),
+                                 "montecarlo.inject_stall_ids: ids must"),
+    "rerun id out of range": (_with("montecarlo.rerun_id", 20), "montecarlo.rerun_id: must be < n_scenarios"),
+    "nip longer than the slowest pitch": (_with("disturbance.sheets[0].nip_length_rad", 160.0),
+                                          "disturbance.sheets[0].nip_length_rad: nip_length_rad + "
                                           "(entry_width_rad + exit_width_rad)/2 = 166.3 is not below"),
-    "nip shorter than its centred ramps": (_with("sheets.nip_length_rad", 5.0),
-                                           "montecarlo.sheets.entry_width_rad: (entry_width_rad + "
+    "nip shorter than its centred ramps": (_with("disturbance.sheets[0].nip_length_rad", 5.0),
+                                           "disturbance.sheets[0].entry_width_rad: (entry_width_rad + "
                                            "exit_width_rad)/2 = 6.3 exceeds nip_length_rad = 5"),
-    "chunk size zero": (_with("chunk_size", 0), "montecarlo.chunk_size: must be >= 1"),
+    "chunk size zero": (_with("montecarlo.chunk_size", 0), "montecarlo.chunk_size: must be >= 1"),
     # Sizes derived from other keys are bounded before anything is compiled (check_budget):
     # the key that made the run large, the estimate and the limit.
     "huge print window": (_with("simulation.print_s", 1e7),
-                          "montecarlo.simulation.print_s: makes the run too large: 7.96e+08 steps "
+                          "simulation.print_s: makes the run too large: 7.96e+08 steps "
                           "(pulses of the event-driven window) x 40 scenarios x 4 sub-steps"),
     "huge settle window": (_with("simulation.settle_s", 1e6),
-                           "montecarlo.simulation.settle_s: makes the trace too large: 7.96e+07 steps "
+                           "simulation.settle_s: makes the trace too large: 7.96e+07 steps "
                            "(pulses of the event-driven traces) x 4 scenarios x 7 fields"),
-    "too many scenarios for the limit": (_with("n_scenarios", 200_000_000),
+    "too many scenarios for the limit": (_with("montecarlo.n_scenarios", 200_000_000),
                                          "montecarlo.n_scenarios: makes the run too large"),
-    "traces too large": (_with("worst_k", 1000) | {"montecarlo": {**_with("worst_k", 1000)["montecarlo"],
-                                                                  "simulation": {"settle_s": 0.2, "print_s": 3e4}}},
-                         "montecarlo.simulation.print_s: makes the trace too large"),
-    "absurd speed": (_with("speed_rad_s", {"distribution": "grid", "values": [1e9]}),
-                     "montecarlo.speed_rad_s: the support reaches 1e+09 rad/s, above 100000 rad/s"),
-    "absurd window speed": (_with("simulation.window_speed_rad_s", 2e5),
-                            "montecarlo.simulation.window_speed_rad_s: 200000 rad/s, above 100000 rad/s"),
+    "traces too large": ({**_with("montecarlo.worst_k", 1000),
+                          "simulation": {"settle_s": 0.2, "print_s": 3e4}},
+                         "simulation.print_s: makes the trace too large"),
+    "absurd speed": (_with(SPEED, {"distribution": "grid", "values": [300.0, 1e9]}),
+                     "reference.speed_rad_s: the distribution reaches 1e+09, must be <= 100000"),
+    "absurd window speed": (_with("montecarlo.window_speed_rad_s", 2e5),
+                            "montecarlo.window_speed_rad_s: 200000 rad/s, above 100000 rad/s"),
     "sample period 1 ns": (_with("baseline.sample_period_s", 1e-9),
-                           "montecarlo.baseline.sample_period_s: 1e-09 s is below 1e-05 s"),
+                           "baseline.sample_period_s: must be >= 1e-05 s"),
     "sample period 1 us": (_with("baseline.sample_period_s", 1e-6),
-                           "montecarlo.baseline.sample_period_s: 1e-06 s is below 1e-05 s"),
+                           "baseline.sample_period_s: must be >= 1e-05 s"),
     "baseline samples over the limit": (
-        {"kind": "montecarlo", "montecarlo": {**TABLE, "n_scenarios": 2_000_000, "controllers": ["baseline"],
-                                              "inject_stall_ids": [], "baseline": {"sample_period_s": 2e-5}}},
-        "montecarlo.baseline.sample_period_s: makes the run too large"),
+        {**_with("montecarlo.n_scenarios", 2_000_000),
+         "montecarlo": {**MONTECARLO, "n_scenarios": 2_000_000, "controllers": ["baseline"],
+                        "inject_stall_ids": []},
+         "baseline": {"sample_period_s": 2e-5}},
+        "baseline.sample_period_s: makes the run too large"),
     "over-speed bound not above 1": (_with("simulation.max_speed_fraction", 1.0),
-                                     "montecarlo.simulation.max_speed_fraction: must be > 1"),
+                                     "simulation.max_speed_fraction: must be > 1"),
+    "static leaf drawn": (_with("controller.sign", {"distribution": "choice", "values": [-1.0, 1.0]}),
+                          "controller.sign: cannot be drawn"),
     "missing table": ({"kind": "montecarlo"}, "montecarlo: is required"),
 }
 
@@ -606,10 +638,10 @@ def test_chunk_is_capped_at_the_scenario_count():
 def test_experiment_configs_validate():
     from edcjax.config import load_toml
 
-    big = job.validate(load_toml(ROOT / "experiments" / "robustness.toml"))["montecarlo"]
-    assert big["n_scenarios"] >= 10_000
-    assert big["controllers"] == ["Hc2", "Hc1", "baseline"]
-    assert big["speed_rad_s"]["support"] == [200.0, 500.0]
+    big = mc.MonteCarloSpace(job.validate(load_toml(ROOT / "experiments" / "robustness.toml"))["space"])
+    assert big.n_scenarios >= 10_000
+    assert big.controllers == ("Hc2", "Hc1", "baseline")
+    assert big.variable(SPEED).support == (200.0, 500.0)
     smoke = job.validate(load_toml(ROOT / "experiments" / "robustness_smoke.toml"))["montecarlo"]
     assert smoke["n_scenarios"] <= 100
 
@@ -621,7 +653,7 @@ def test_cpu_load_column_follows_the_cpu_load_model(reference):
     for name, f in (("Hc2", lambda w: edc_load(w, EventDrivenSpec(ppr=1))),
                     ("baseline", lambda w: baseline_load(w, TimeDrivenBaselineSpec(Ts_s=0.004, ppr=12)))):
         rows = ref[ref["controller"] == name].head(3)
-        for w, load in zip(rows["speed_rad_s"], rows["cpu_load_pct"]):
+        for w, load in zip(rows[SPEED], rows["cpu_load_pct"]):
             assert load == pytest.approx(100 * f(w), rel=1e-12)
 
 
@@ -642,9 +674,10 @@ def test_job_writes_tables_figures_and_reruns_by_id(tmp_path, monkeypatch):
     for name in ("deviation_histogram", "worst_case_vs_speed", "pass_rate_vs_speed", "worst_traces"):
         assert (out / "figures" / f"{name}.png").is_file(), name
     table = pd.read_parquet(out / "tables" / "scenarios.parquet")
-    for col in ("id", "speed_rad_s", "controller", "deviation_rad", "mean_position_error_rad",
-                "status", "status_message", "update_rate_Hz", "cpu_load_pct", "inertia_kgm2",
-                "load_Nm", "sheet_torque_Nm", "first_sheet_rad"):
+    for col in ("id", SPEED, "controller", "group", "deviation_rad", "mean_position_error_rad",
+                "status", "status_message", "update_rate_Hz", "cpu_load_pct", "motor.inertia_kgm2",
+                "disturbance.load_Nm", "disturbance.sheets[0].torque_Nm",
+                "disturbance.sheets[0].first_sheet_rad"):
         assert col in table.columns, col
     agg = pd.read_csv(out / "tables" / "aggregates.csv")
     assert not agg.isna().any().any()

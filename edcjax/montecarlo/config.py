@@ -419,8 +419,10 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
                 _set(stripped, p, v[0])
         try:
             spec0 = _validate_nominal(stripped)
-        except ConfigError:
-            spec0 = {}
+        except ConfigError as exc:
+            if exc.key in need_default:  # a required field: no default to take
+                raise ConfigError(f"{exc.key}.nominal", "is required (the field has no default)") from None
+            raise
         for p in need_default:
             if not _has(spec0, p):
                 raise ConfigError(f"{p}.nominal", "is required (the field has no default)")
