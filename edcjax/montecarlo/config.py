@@ -524,7 +524,8 @@ def _check_slot_errors(d: SpaceDerivation) -> None:
             dth = 2 * math.pi / ppr
             if bound >= 0.25 * dth:
                 raise ConfigError(blame, f"errors up to {bound:g} rad (3 rms + eccentricity) are not "
-                                         f"below Δθ/4 = {0.25 * dth:g} rad of the {which} encoder "
+                                         f"below Δθ/4 = {0.25 * dth:g} rad of the "
+                                         f"{'event-driven' if which == 'encoder' else 'baseline'} encoder "
                                          f"({ppr} PPR)")
             if which == "baseline" and bound > 0:
                 # The time-driven loop checks at most two pulses per sub-step (at 1.5 ω_r).
@@ -638,5 +639,12 @@ def validate_space(config: dict, top_level) -> tuple[str | None, dict]:
     if "montecarlo" not in config:
         raise ConfigError("montecarlo", "is required (the scenario space)")
     space = {k: copy.deepcopy(config[k]) for k in ("montecarlo", *SCENARIO_TABLES) if k in config}
-    derive(space)
+    d = derive(space)
+    kind = config.get("kind")
+    if d.slot_errors and kind != "montecarlo":
+        # tune and worstcase build their losses from the scenarios alone: they would
+        # silently run with ideal encoders.
+        which = sorted(d.slot_errors)[0]
+        raise ConfigError(f"{which}.slot_errors", f'slot errors are simulated by kind = "montecarlo" '
+                                                  f"only; kind = {kind!r} would ignore them: remove it")
     return title, json.loads(json.dumps(space))

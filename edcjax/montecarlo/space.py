@@ -186,7 +186,7 @@ class MonteCarloSpace:
         """The drawn-leaf and derived columns of the per-scenario table (after id,
         controller, group and the structural columns): every drawn scalar leaf by its
         dotted path (and always the speed and the mean load), ``spectrum_rms_Nm`` with a
-        spectrum, the slot-error columns with slot errors, and ``injected``."""
+        spectrum, ``injected``, then the slot-error columns with slot errors."""
         cols = [SPEED, "disturbance.load_Nm"]
         for v in self.variables:
             if v.structural or v.path.endswith("slot_errors") or v.path in cols:
@@ -194,10 +194,10 @@ class MonteCarloSpace:
             cols.append(v.column)
         if self.spectra[0] is not None:
             cols.append("spectrum_rms_Nm")
+        cols.append("injected")
         for which in ("encoder", "baseline"):
             if which in self.slot_error_generators:
                 cols.extend(SLOT_ERROR_COLUMNS[which])
-        cols.append("injected")
         return tuple(cols)
 
     def speed_bin_edges(self) -> np.ndarray:

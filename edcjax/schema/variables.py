@@ -203,8 +203,15 @@ class SlotErrors(Table):
     distribution: Literal["slot_errors"] = option(description="static per-slot errors")
     rms_rad: float = quantity(0.0, unit="rad", ge=0, description="rms of the random part")
     eccentricity_rad: float = quantity(0.0, unit="rad", ge=0, description="eccentricity amplitude a")
-    eccentricity_phase_rad: float | Literal["random"] = option(
+    eccentricity_phase_rad: Any = option(
         "random", description='φ [rad], or "random": uniform in [0, 2π) per scenario')
+
+    def check(self, prefix: str) -> None:
+        ph = self.eccentricity_phase_rad
+        if ph != "random" and (isinstance(ph, bool) or not isinstance(ph, (int, float))
+                               or not math.isfinite(ph)):
+            raise _err(key(prefix, "eccentricity_phase_rad"),
+                       f'must be a number [rad] or "random" (uniform in [0, 2π) per scenario), got {ph!r}')
 
     @property
     def bound_rad(self) -> float:
