@@ -364,7 +364,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
     dist = sc.disturbance
 
-    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev):
+    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev, theta0=None, length=None):
         """One pulse interval when the u computed at pulse k−1 acts only τ later.
 
         [t_{k−1}, t_{k−1} + τ]: u_old still acts. This part has a known *duration*, so it
@@ -374,8 +374,12 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         state; the number of steps is fixed. The disturbance is evaluated inside the
         scan here, at the state-dependent angles. With the third-order plant the current
         is a third state of both parts (``cur``: (i,) or ()); returns (δt, Δω, cur).
+        With encoder slot errors the interval starts at the pulse's true angle ``theta0``
+        and has its true ``length`` (default: kΔθ and Δθ).
         """
-        theta0 = k_prev.astype(dtype) * dth
+        if theta0 is None:
+            theta0 = k_prev.astype(dtype) * dth
+        span = dth if length is None else length
         tau_t = delay / S
         g_old = c_volt * u_old
 
@@ -407,9 +411,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                 phi, w, i = sub_t(phi, w, i)
         # The pulse must not arrive before the delay is over (validated: τ < period);
         # clamp so that an overspeeding scenario stays finite.
-        phi = jnp.clip(phi, 0.0, dth)
+        phi = jnp.clip(phi, 0.0, span)
         dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
-        h2 = (dth - phi) / S
+        h2 = (span - phi) / S
         if looped:
             xd = stages_at(theta0 + phi, 0.5 * h2)
         else:
@@ -432,7 +436,14 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             def integ(dt, dw, u, xd, **kw):
                 return integrate(dt, dw, u, xd, **kw) + (cur,)
-        if slots:
+        if slots and delay is not None:
+            # Slot errors with a delay (always looped): the delayed split step over the
+            # pulse's true interval [θ_{k−1}, θ_k], then the same reference correction.
+            theta_start, hk, extra_dt, _ = x
+            dt_new, dw_new, cur_new = delayed_interval(dt, dw, cur, state.u_prev[0], u, pulse - 1,
+                                                       theta0=theta_start, length=hk * S)
+            dt_new = dt_new + extra_dt
+        elif slots:
             xd, hk, extra_dt, _ = x
             if looped:  # xs holds the pulse's true start angle
                 xd = stages_at(xd, 0.5 * hk)

@@ -252,3 +252,30 @@ def test_support_outside_the_bounds_is_a_one_line_error_naming_the_leaf(case):
     msg = str(err.value)
     assert msg.startswith(expected), msg
     assert "\n" not in msg
+
+
+# --------------------------------------------------------------------------- delay + slots
+def test_event_driven_delay_with_slot_errors_joins_both_limits():
+    """The delayed split step over the true pulse intervals (slot errors), checked against
+    the two paths it joins: ε = 0 gives the plain delayed loop, τ → 0 the plain slot-error
+    loop (scenario of the acceptance: H_c2 at 4 PPR with a load and a sine)."""
+    from edcjax import Disturbance, EventDriven, SaveAt, Scenario, Window, simulate
+
+    dist = Disturbance.build(load_Nm=1e-3, sines=[{"amplitude_Nm": 3e-4, "freq_rad_per_rad": 8e-3}])
+    eps = np.array([0.0, 2e-3, -1.5e-3, 1e-3])
+    loop, window = EventDriven(substeps=4), Window.of(300, 100)
+
+    def dev(**kw):
+        sc = Scenario.build(speed_rad_s=350.0, ppr=4, disturbance=dist, **kw)
+        return float(simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary.deviation_rad)
+
+    tau = 0.3 * 2 * math.pi / (4 * 350.0)
+    both, delay_only = dev(delay_s=tau, slot_errors_rad=eps), dev(delay_s=tau)
+    slots_only = dev(slot_errors_rad=eps)
+    # ε = 0: the pulse intervals are Δθ up to rounding (1e-16 rel.), the same split step.
+    assert abs(dev(delay_s=tau, slot_errors_rad=np.zeros(4)) - delay_only) < 1e-12
+    # τ → 0: the time-domain part vanishes; what is left is the slot-error loop (the
+    # difference is O(τ): 1e-9 s of delay moves the deviation by ~1e-9 of it).
+    assert abs(dev(delay_s=1e-9, slot_errors_rad=eps) - slots_only) < 1e-8 * slots_only
+    # Both effects act: the combination differs from each alone.
+    assert abs(both - delay_only) > 1e-5 and abs(both - slots_only) > 1e-5

@@ -22,7 +22,6 @@ that refuses JAX). Every public name here is also ``edcjax.montecarlo.<name>``.
 from __future__ import annotations
 
 import copy
-import functools
 import itertools
 import json
 import math
@@ -247,67 +246,16 @@ def _walk(node, prefix: str, found: list, axes: list):
             _walk(v, path, found, axes)
 
 
-# --- leaves the shared schema may not know yet (added minimally here) -----------------
-class _Extra(Table):
-    inductance_H: float | None = quantity(None, unit="H", gt=0, description="armature inductance")
-    timer_resolution_s: float | None = quantity(None, unit="s", ge=0, description="timer resolution")
-    voltage_limit_V: float | None = quantity(None, unit="V", gt=0, description="supply limit")
-    delay_fraction: float | None = quantity(None, unit="1", ge=0, lt=1,
-                                            description="computational delay / update period")
-    delay_s: float | None = quantity(None, unit="s", ge=0, description="computational delay")
-
-
-_EXTRA = {"motor": ("inductance_H",), "encoder": ("timer_resolution_s",),
-          "controller": ("voltage_limit_V", "delay_fraction"),
-          "baseline": ("delay_s", "delay_fraction", "voltage_limit_V")}
-
-
-@functools.cache
-def _schema_knows(table: str, name: str) -> bool:
-    """Whether the shared schema validates ``table.name`` itself (i19-schema adds the new
-    leaves); else this module validates it (:class:`_Extra`)."""
-    from ..config import validate_baseline, validate_scenario_spec
-
-    value = {"inductance_H": 1e-3, "timer_resolution_s": 0.0, "voltage_limit_V": 24.0,
-             "delay_fraction": 0.1, "delay_s": 0.0}[name]
-    cfg = {"reference": {"speed_rad_s": 300.0}, table: {name: value}}
-    try:
-        spec = validate_scenario_spec({k: v for k, v in cfg.items() if k != "baseline"})
-        if table == "baseline":
-            validate_baseline(cfg, spec)
-    except ConfigError as exc:
-        return exc.key != f"{table}.{name}"
-    return True
-
-
 def _validate_nominal(tables: dict, *, batch: int = 1) -> dict:
-    """The validated spec of a nominal config (numbers only): the shared schema, plus the
-    new leaves it does not know yet."""
+    """The validated spec of a nominal config (numbers only): the shared schema
+    (:func:`edcjax.config.validate_scenario_spec`, ``validate_simulation``,
+    ``validate_baseline``)."""
     from ..config import validate_baseline, validate_scenario_spec, validate_simulation
 
-    cfg = copy.deepcopy(tables)
-    extras: dict[str, dict] = {}
-    for table, names in _EXTRA.items():
-        t = cfg.get(table)
-        if not isinstance(t, dict):
-            continue
-        for name in names:
-            if name in t and not _schema_knows(table, name):
-                extras.setdefault(table, {})[name] = t.pop(name)
-    for table, vals in extras.items():
-        m = validate(_Extra, vals, table)
-        if m.delay_fraction is not None and (m.delay_s is not None or "delay_s" in cfg.get(table, {})):
-            raise ConfigError(f"{table}.delay_fraction", "give either delay_s or delay_fraction, not both")
-        extras[table] = {k: v for k, v in m.model_dump().items() if v is not None}
-    scen = {k: v for k, v in cfg.items() if k not in ("baseline", "simulation")}
+    scen = {k: v for k, v in tables.items() if k not in ("baseline", "simulation")}
     spec = validate_scenario_spec(scen)
-    spec["simulation"] = validate_simulation(cfg, spec, batch=batch, trace=False)
-    spec["baseline"] = validate_baseline(cfg, spec)
-    for table, vals in extras.items():
-        spec[table].update(vals)
-    c = spec["controller"]
-    if "delay_fraction" in c and c.get("delay_s"):
-        raise ConfigError("controller.delay_fraction", "give either delay_s or delay_fraction, not both")
+    spec["simulation"] = validate_simulation(tables, spec, batch=batch, trace=False)
+    spec["baseline"] = validate_baseline(tables, spec)
     return spec
 
 
@@ -349,6 +297,10 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
     for k in SCENARIO_TABLES:
         if k in tables and not isinstance(tables[k], dict):
             raise ConfigError(k, f"must be a table, got {type(tables[k]).__name__}")
+    if isinstance(tables.get("controller", {}).get("type"), list):
+        raise ConfigError("controller.type", "the loop kinds of a sweep are montecarlo.controllers "
+                                             '(e.g. ["Hc2", "Hc1", "baseline"]), each its own '
+                                             "compiled program: list them there")
     tables.setdefault("reference", {}).setdefault("speed_rad_s", copy.deepcopy(_DEFAULT_SPEED))
     sim = _simulation(tables, mc)
     if fast:

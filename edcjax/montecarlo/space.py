@@ -242,8 +242,7 @@ class MonteCarloSpace:
 
 def load_space(path: str | Path, *, fast: bool = False) -> MonteCarloSpace:
     """The scenario space of a TOML config file (its ``[montecarlo]`` and scenario tables)."""
-    from ..config import load_toml, resolve_data_paths
+    from ..config import load_toml
 
     cfg = load_toml(path)
-    resolve_data_paths(cfg, Path(path).parent)
     return MonteCarloSpace.from_config(cfg, fast=fast)
