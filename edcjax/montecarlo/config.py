@@ -35,7 +35,7 @@ from ..schema.variables import (
 )
 
 __all__ = [
-    "CONTROLLERS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S",
+    "CONTROLLERS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S", "MOTOR_KEYS",
     "MonteCarloTable", "QUANTILE_SENTINEL", "SCENARIO_TABLES", "SLOT_ERROR_TRUNCATE_SIGMA",
     "SPECTRUM_SHAPES", "SPEC_DEVIATION_RAD", "STRUCTURAL", "Group", "SpaceDerivation", "Variable",
     "derive", "frequency_grid", "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm",
@@ -60,6 +60,9 @@ MAX_SPEED_RAD_S = 1.0e5
 SPEC_DEVIATION_RAD = 0.25  # paper, section 2
 FAST_LIMITS = {"n_scenarios": 48, "chunk_size": 16, "worst_k": 2, "settle_s": 0.5, "print_s": 0.8}
 """``fast`` (CI) caps: scenarios, chunk size, worst-k traces, window lengths [s]."""
+
+MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
+"""The motor parameters of eq. (1) (``motor.<key>``)."""
 
 SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "baseline", "disturbance",
                    "simulation")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..output import config_hash
-from .config import _NOT_HASHED, READS, Group, Variable, derive, spectrum_amplitudes_Nm, windows
+from .config import _NOT_HASHED, MOTOR_KEYS, READS, Group, Variable, derive, spectrum_amplitudes_Nm, windows
 
 __all__ = ["SLOT_ERROR_COLUMNS", "SPEED", "MonteCarloSpace", "load_space"]
 
@@ -112,9 +112,7 @@ class MonteCarloSpace:
         kff = k + b * r / k
         spec["controller"].setdefault("feedforward_gain_V_s_per_rad", kff)
         spec["baseline"].setdefault("feedforward_gain_V_s_per_rad", kff)
-        spec["baseline"].setdefault("model", {name: m[name] for name in
-                                              ("inertia_kgm2", "torque_constant_Nm_per_A",
-                                               "resistance_ohm", "damping_Nms_per_rad")})
+        spec["baseline"].setdefault("model", {name: m[name] for name in MOTOR_KEYS})
         if spectrum is not None:
             nu, amp = spectrum_amplitudes_Nm(spectrum)
             scale = spectrum["level_scale"]["nominal"]
