@@ -374,12 +374,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         state; the number of steps is fixed. The disturbance is evaluated inside the
         scan here, at the state-dependent angles. With the third-order plant the current
         is a third state of both parts (``cur``: (i,) or ()); returns (δt, Δω, cur).
+
         With encoder slot errors the interval starts at the pulse's true angle ``theta0``
-        and has its true ``length`` (default: kΔθ and Δθ).
+        and is ``length`` long (θ_k − θ_{k−1} of the true grid) instead of (k−1)Δθ and Δθ;
+        the caller adds (length − Δθ)/ω_r to δt, as for the undelayed interval.
         """
         if theta0 is None:
             theta0 = k_prev.astype(dtype) * dth
-        span = dth if length is None else length
+        if length is None:
+            length = jnp.asarray(dth, dtype)
         tau_t = delay / S
         g_old = c_volt * u_old
 
@@ -411,9 +414,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                 phi, w, i = sub_t(phi, w, i)
         # The pulse must not arrive before the delay is over (validated: τ < period);
         # clamp so that an overspeeding scenario stays finite.
-        phi = jnp.clip(phi, 0.0, span)
+        phi = jnp.clip(phi, 0.0, length)
         dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
-        h2 = (span - phi) / S
+        h2 = (length - phi) / S
         if looped:
             xd = stages_at(theta0 + phi, 0.5 * h2)
         else:
@@ -437,8 +440,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             def integ(dt, dw, u, xd, **kw):
                 return integrate(dt, dw, u, xd, **kw) + (cur,)
         if slots and delay is not None:
-            # Slot errors with a delay (always looped): the delayed split step over the
-            # pulse's true interval [θ_{k−1}, θ_k], then the same reference correction.
+            # Delay and slot errors: the delayed split step over the true pulse interval
+            # (a delay makes the loop looped, so xs holds the true start angle).
             theta_start, hk, extra_dt, _ = x
             dt_new, dw_new, cur_new = delayed_interval(dt, dw, cur, state.u_prev[0], u, pulse - 1,
                                                        theta0=theta_start, length=hk * S)
