@@ -599,9 +599,9 @@ BAD = {
     "absurd window speed": (_with("montecarlo.window_speed_rad_s", 2e5),
                             "montecarlo.window_speed_rad_s: 200000 rad/s, above 100000 rad/s"),
     "sample period 1 ns": (_with("baseline.sample_period_s", 1e-9),
-                           "baseline.sample_period_s: must be >= 1e-05 s"),
+                           "baseline.sample_period_s: must be >= 1e-05"),
     "sample period 1 us": (_with("baseline.sample_period_s", 1e-6),
-                           "baseline.sample_period_s: must be >= 1e-05 s"),
+                           "baseline.sample_period_s: must be >= 1e-05"),
     "baseline samples over the limit": (
         {**_with("montecarlo.n_scenarios", 2_000_000),
          "montecarlo": {**MONTECARLO, "n_scenarios": 2_000_000, "controllers": ["baseline"],

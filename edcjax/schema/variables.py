@@ -219,14 +219,21 @@ class SlotErrors(Table):
         return SLOT_ERROR_TRUNCATE_SIGMA * self.rms_rad + self.eccentricity_rad
 
     @property
+    def nominal(self) -> float:
+        """ε = 0 for every slot: the ideal encoder (what the nominal config has)."""
+        return 0.0
+
+    @property
+    def support(self) -> tuple[float, float]:
+        """The range of every ε_j [rad]."""
+        return (-self.bound_rad, self.bound_rad)
+
+    @property
     def active(self) -> bool:
         return self.rms_rad > 0 or self.eccentricity_rad > 0
 
     def as_dict(self) -> dict:
-        out = self.model_dump()
-        out["nominal"] = None
-        out["support"] = None
-        return out
+        return self.model_dump()
 
 
 def parse_rv(raw: dict, prefix: str, default: float | None = None):
@@ -297,6 +304,19 @@ class Spectrum(Table):
     grid: Literal["linear", "log"] = option("linear", description="equal or log-equal cells")
     level_scale: float | dict = option(1.0, description="per-scenario factor on every a_i (an RV)")
     component: list[dict] = option(default_factory=list, description="the PSD components")
+
+    @property
+    def nominal(self) -> float:
+        """The nominal level scale (the spectrum's amplitudes at their PSD's level)."""
+        scale = self.level_scale
+        return float(scale) if not isinstance(scale, dict) else parse_rv(scale, "level_scale", 1.0).nominal
+
+    @property
+    def support(self) -> tuple[float, float]:
+        """The support of the level scale (the phases are uniform in [0, 2π))."""
+        scale = self.level_scale
+        return ((float(scale),) * 2 if not isinstance(scale, dict)
+                else parse_rv(scale, "level_scale", 1.0).support)
 
     def check(self, prefix: str) -> None:
         if not self.freq_min_rad_per_rad < self.freq_max_rad_per_rad:
