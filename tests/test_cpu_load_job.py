@@ -147,13 +147,15 @@ BAD = {
     "negative speed": (("cpu_load", "speeds_rad_s", [-1.0]), "cpu_load.speeds_rad_s: entries must be > 0"),
     "unknown cpu_load key": (("cpu_load", "speedz", [1.0]), "cpu_load.speedz: unknown key"),
     "bad rate source": (("cpu_load", "rate_source", "guess"), "cpu_load.rate_source: must be one of"),
-    "unknown edc key": (("cpu_load.edc", "pprr", 1), "cpu_load.edc.pprr: unknown key"),
-    "edc ppr zero": (("cpu_load.edc", "ppr", 0), "cpu_load.edc.ppr: must be >= 1"),
-    "edc controller": (("cpu_load.edc", "controller", "PID"), "cpu_load.edc.controller: must be one of"),
-    "baseline period": (("cpu_load.baseline", "sample_period_s", -0.004),
-                        "cpu_load.baseline.sample_period_s: must be > 0"),
-    "observer scale": (("cpu_load.baseline", "observer_cost_scale", -1.0),
-                       "cpu_load.baseline.observer_cost_scale: must be >= 0"),
+    # The event-driven loop and the baseline are the shared scenario tables.
+    "unknown encoder key": (("encoder", "pprr", 1), "encoder.pprr: unknown key"),
+    "edc ppr zero": (("encoder", "ppr", 0), "encoder.ppr: must be >= 1"),
+    "edc controller": (("controller", "type", "PID"), "controller.type: must be one of"),
+    "baseline period": (("baseline", "sample_period_s", -0.004), "baseline.sample_period_s: must be > 0"),
+    "baseline unknown key": (("baseline", "pprr", 12), "baseline.pprr: unknown key"),
+    "old edc table": (("cpu_load", "edc", {"ppr": 1}), "cpu_load.edc: unknown key"),
+    "observer scale": (("cpu_load", "observer_cost_scale", -1.0),
+                       "cpu_load.observer_cost_scale: must be >= 0"),
     "unknown top-level": (("", "bogus", 1), "bogus: unknown key"),
     "sheets do not fit": (("cpu_load", "scale_pages_per_min_with_speed", False),
                           "disturbance.sheets[0].nip_length_rad"),
@@ -173,6 +175,17 @@ def test_bad_input_is_one_line_config_error_naming_the_key(case):
     msg = str(exc.value)
     assert expected in msg, msg
     assert "\n" not in msg
+
+
+def test_cost_model_counts_hc1_and_hc2_only():
+    cfg = copy.deepcopy(CONFIG)
+    cfg["controller"] = {"type": "tf", "num": [1.0], "den": [1.0, 0.0]}
+    with pytest.raises(ConfigError, match=r"^controller.type: the CPU-load model counts"):
+        job.validate(cfg)
+    cfg["controller"] = {"type": "Hc1", "kp": 1.0, "kd": 12.0}
+    cfg["cpu_load"]["schedule_online"] = True
+    with pytest.raises(ConfigError, match=r"^cpu_load.schedule_online: only H_c2"):
+        job.validate(cfg)
 
 
 def test_cli_reports_config_error_on_one_line(tmp_path, capsys):

@@ -5,9 +5,9 @@ CPU load = Σ over event types of event rate [1/s] × cycles per event / clock [
 (:mod:`edcjax.cpuload`). The job:
 
 1. **Event rates.** The event-driven rate is *simulated*: :func:`edcjax.simulate` runs the
-   paper scenario (the ``[motor]``, ``[disturbance]`` and ``[simulation]`` tables, the
-   schema of ``experiments/edc_388.toml``) at every speed, with the controller and PPR of
-   ``[cpu_load.edc]``, and ``summary.update_rate_Hz`` (pulses per second over the printing
+   paper scenario (the shared scenario tables ``[motor]``, ``[encoder]``, ``[controller]``,
+   ``[disturbance]`` and ``[simulation]``, as in ``experiments/edc_388.toml``) at every
+   speed, and ``summary.update_rate_Hz`` (pulses per second over the printing
    window) is used. On average it equals the nominal PPR·ω/2π (a PD on the time error
    keeps the error bounded, so the mean speed is ω_r); both columns are written. All
    speeds run as one vmapped batch: the window is the largest ``settle`` and total pulse
@@ -15,8 +15,9 @@ CPU load = Σ over event types of event rate [1/s] × cycles per event / clock [
    ``scale_pages_per_min_with_speed`` (default) the sheet rate scales with the speed so
    that the sheet pitch in angle (ω·60/ppm) stays that of ``reference_speed_rad_s``: a
    printer that runs slower prints fewer pages per minute. The baseline's rates are
-   nominal: 1/T_s sample interrupts (250 Hz) plus one time-stamping interrupt per
-   12 PPR pulse, 12·ω/2π per second (741/s at 388 rad/s).
+   nominal (the shared ``[baseline]`` table's ``sample_period_s`` and ``ppr``): 1/T_s
+   sample interrupts (250 Hz) plus one time-stamping interrupt per 12 PPR pulse,
+   12·ω/2π per second (741/s at 388 rad/s).
 2. **Costs per event** from operation counts (:mod:`edcjax.realisation`) and the
    ``[processor]`` model (every field of :class:`edcjax.cpuload.ProcessorModel`).
 3. Writes the tables ``cpu_load`` (loads and their ratio over speed), ``event_costs``,
@@ -34,9 +35,11 @@ depends entirely on the assumed costs. The report says which assumptions give 5.
 Config (every key optional except ``kind``; unknown keys are rejected)::
 
     kind = "cpu-load"
-    [motor]          # scenario schema (validate_scenario_spec)
-    [disturbance]    # default: the paper scenario of experiments/edc_388.toml
-    [simulation]     # settle_s / print_s (or n_pulses / settle_pulses), substeps, dtype
+    [motor] [encoder] [controller] [disturbance] [simulation]   # the shared scenario tables
+                     # default [disturbance]: the paper scenario of experiments/edc_388.toml;
+                     # [encoder] ppr and [controller] (type "Hc1" | "Hc2", kp, kd,
+                     # realisation) are the event-driven loop whose update is counted
+    [baseline]       # the shared baseline table: sample_period_s (0.004) and ppr (12) set its rates
     [cpu_load]
     speeds_rad_s = [200, 250, 300, 350, 388, 400, 450, 500]
     factor_speed_rad_s = 388.0      # speed of the sensitivity / factor-5 tables
@@ -44,20 +47,11 @@ Config (every key optional except ``kind``; unknown keys are rejected)::
     rate_source = "simulated"       # or "nominal": which EDC rate the loads use
     reference_speed_rad_s = 388.0   # speed at which [disturbance] sheets are specified
     scale_pages_per_min_with_speed = true
-    [cpu_load.edc]
-    ppr = 1
-    controller = "Hc2"              # "Hc1" (eq. 8) or "Hc2" (eq. 9)
-    kp = 1.0
-    kd = 12.0
-    realisation = "direct"          # or "state_space" (lecture 6.3.5 improved form)
     schedule_online = false         # H_c2's coefficients computed at every pulse
     schedule_speed = "measured"     # or "reference"
-    [cpu_load.baseline]
-    sample_period_s = 0.004
-    ppr = 12
-    observer_cost_scale = 1.0
+    observer_cost_scale = 1.0       # the baseline observer's cost, × its counted operations
     observer_extrapolate_with = "measured"   # or "estimate"
-    hardware_capture = false
+    hardware_capture = false        # baseline pulses time-stamped by a capture unit
     [processor]
     preset = "fixed"                # or "float" (software floating point)
     clock_Hz = 20e6
@@ -70,10 +64,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from typing import Literal
 
 import numpy as np
 
-from ..config import Checker, ConfigError, validate_scenario_spec, validate_simulation
+from pydantic import create_model
+
+from ..config import ConfigError, validate_baseline, validate_scenario_spec, validate_simulation
 from ..cpuload import (
     DEFAULT_FACTORS,
     ProcessorModel,
@@ -89,6 +86,9 @@ from ..cpuload import (
     processor_model,
     pulse_rate_Hz,
 )
+from ..schema import Table, option, quantity
+from ..schema import validate as validate_table
+from .common import check_kind_top_level, check_positive_speeds
 from .compare import FAST_PRINT_S, FAST_SETTLE_S
 
 __all__ = [
@@ -100,7 +100,8 @@ __all__ = [
     "validate",
 ]
 
-TOP_LEVEL = ("kind", "title", "motor", "disturbance", "simulation", "cpu_load", "processor")
+TOP_LEVEL = ("kind", "title", "motor", "encoder", "controller", "disturbance", "baseline",
+             "simulation", "cpu_load", "processor")
 DEFAULT_SPEEDS_RAD_S = [200.0, 250.0, 300.0, 350.0, 388.0, 400.0, 450.0, 500.0]
 PAPER_RATIO = 5.0  # section 5: "a factor 5 less CPU load"
 # --fast uses the comparison's shortened window (FAST_SETTLE_S, FAST_PRINT_S, imported
@@ -125,66 +126,93 @@ PAPER_SIMULATION = {"settle_s": 2.0, "print_s": 5.0, "substeps": 16}
 
 
 # --------------------------------------------------------------------------- validation
-def _positive_speeds(chk: Checker, name: str, default: list[float]) -> list[float]:
-    values = chk.floats(name)  # rejects an empty list ("must not be empty") and non-numbers
-    if values is None:
-        return list(default)
-    for v in values:
-        if not v > 0:
-            raise ConfigError(chk.key(name), f"entries must be > 0 (eq. 3 needs ω > 0), got {v}")
-    return values
+class CpuLoadTable(Table):
+    """``[cpu_load]``: the speeds, the target and the cost assumptions of the two loops.
+
+    The controllers themselves are the shared scenario tables: ``[encoder]`` and
+    ``[controller]`` (the event-driven loop whose rate is simulated and whose update is
+    counted), ``[baseline]`` (the time-driven observer PD: its T_s and PPR set its rates).
+    """
+
+    speeds_rad_s: list[float] | None = option(
+        None, description="speeds ω [rad/s] of the load table (default 200 … 500 rad/s)")
+    factor_speed_rad_s: float = quantity(
+        388.0, unit="rad/s", gt=0, description="speed of the sensitivity and factor-5 tables")
+    target_ratio: float = quantity(
+        PAPER_RATIO, unit="1", gt=0, description="the load ratio claimed (section 5: 5)")
+    rate_source: Literal["simulated", "nominal"] = option(
+        "simulated", description="event-driven rate of the loads: simulated, or PPR·ω/2π")
+    reference_speed_rad_s: float = quantity(
+        388.0, unit="rad/s", gt=0, description="speed at which the [disturbance] sheets are given")
+    scale_pages_per_min_with_speed: bool = option(
+        True, description="scale pages/min with the speed (fixed sheet pitch in angle)")
+    schedule_online: bool = option(
+        False, description="H_c2's coefficients computed at every pulse (counted), not precomputed")
+    schedule_speed: Literal["reference", "measured"] = option(
+        "measured", description="speed H_c2 is scheduled on when schedule_online (cost only)")
+    observer_cost_scale: float = quantity(
+        1.0, unit="1", ge=0, description="baseline observer cost × the counted operations")
+    observer_extrapolate_with: Literal["measured", "estimate"] = option(
+        "measured", description="baseline observer extrapolates with the measured or estimated speed")
+    hardware_capture: bool = option(
+        False, description="baseline pulses time-stamped by a capture unit (no interrupt)")
+
+    def check(self, prefix: str) -> None:
+        check_positive_speeds(self.speeds_rad_s, prefix, "speeds_rad_s")
 
 
-def _validate_processor(table) -> dict:
-    p = Checker(table, "processor")
-    preset = p.str("preset", "fixed", choices=("fixed", "float"))
-    base = ProcessorModel.software_float() if preset == "float" else ProcessorModel.fixed_point()
-    out = {"preset": preset}
+def _processor_fields() -> dict:
+    """One optional field per :class:`ProcessorModel` field: the default is the preset's."""
+    fields: dict = {}
     for f in dataclasses.fields(ProcessorModel):
         if f.name == "arithmetic":
-            out[f.name] = p.str(f.name, base.arithmetic, choices=("fixed", "float"))
+            fields[f.name] = (Literal["fixed", "float"] | None, option(
+                None, description="arithmetic label (default: the preset's)"))
         elif f.name == "clock_Hz":
-            out[f.name] = p.float(f.name, base.clock_Hz, gt=0)
+            fields[f.name] = (float | None, quantity(
+                None, unit="Hz", gt=0, description="CPU clock (default: the preset's, 20 MHz)"))
         else:
-            out[f.name] = p.float(f.name, getattr(base, f.name), ge=0)
-    p.reject_unknown()
+            what = f.name.removeprefix("cycles_per_").replace("_", " ")
+            fields[f.name] = (float | None, quantity(
+                None, unit="cycles", ge=0, description=f"cycles of one {what} (default: the preset's)"))
+    return fields
+
+
+ProcessorTable = create_model(
+    "ProcessorTable", __base__=Table,
+    __doc__="``[processor]``: the ASSUMED cycle costs (:class:`edcjax.cpuload.ProcessorModel`).",
+    preset=(Literal["fixed", "float"], option(
+        "fixed", description="defaults of the fields: fixed point, or software floating point")),
+    **_processor_fields())
+
+
+def _processor(table) -> dict:
+    p = validate_table(ProcessorTable, table, "processor")
+    base = ProcessorModel.software_float() if p.preset == "float" else ProcessorModel.fixed_point()
+    out = {"preset": p.preset}
+    for f in dataclasses.fields(ProcessorModel):
+        v = getattr(p, f.name)
+        out[f.name] = getattr(base, f.name) if v is None else v
     return out
 
 
-def _validate_edc(table) -> dict:
-    e = Checker(table, "cpu_load.edc")
-    out = {
-        "ppr": e.int("ppr", 1, ge=1, le=100_000),
-        "controller": e.str("controller", "Hc2", choices=("Hc1", "Hc2")),
-        "kp": e.float("kp", 1.0),
-        "kd": e.float("kd", 12.0),
-        "realisation": e.str("realisation", "direct", choices=("direct", "state_space")),
-        "schedule_online": e.bool("schedule_online", False),
-        "schedule_speed": e.str("schedule_speed", "measured", choices=("reference", "measured")),
-    }
-    e.reject_unknown()
-    if out["schedule_online"] and out["controller"] != "Hc2":
-        raise ConfigError("cpu_load.edc.schedule_online",
-                          "only H_c2 (eq. 9) is gain-scheduled; set controller = \"Hc2\"")
-    return out
+def _edc(spec: dict, lc: CpuLoadTable) -> dict:
+    """The event-driven loop of the cost model: the shared [encoder] and [controller]."""
+    ctrl = spec["controller"]
+    if ctrl["type"] not in ("Hc1", "Hc2"):
+        raise ConfigError("controller.type", "the CPU-load model counts the operations of H_c1 "
+                                             f"(eq. 8) or H_c2 (eq. 9), got {ctrl['type']!r}")
+    if lc.schedule_online and ctrl["type"] != "Hc2":
+        raise ConfigError("cpu_load.schedule_online",
+                          "only H_c2 (eq. 9) is gain-scheduled; set controller.type = \"Hc2\"")
+    return {"ppr": spec["encoder"]["ppr"], "controller": ctrl["type"], "kp": ctrl["kp"],
+            "kd": ctrl["kd"], "realisation": ctrl["realisation"],
+            "schedule_online": lc.schedule_online, "schedule_speed": lc.schedule_speed}
 
 
-def _validate_baseline(table) -> dict:
-    b = Checker(table, "cpu_load.baseline")
-    out = {
-        "sample_period_s": b.float("sample_period_s", 4e-3, gt=0),
-        "ppr": b.int("ppr", 12, ge=1, le=100_000),
-        "observer_cost_scale": b.float("observer_cost_scale", 1.0, ge=0),
-        "observer_extrapolate_with": b.str("observer_extrapolate_with", "measured",
-                                           choices=("measured", "estimate")),
-        "hardware_capture": b.bool("hardware_capture", False),
-    }
-    b.reject_unknown()
-    return out
-
-
-def _scenario_config(config: dict, edc: dict, speed: float, ref_speed: float, scale_ppm: bool):
-    """The spec-form config of the paper scenario at one speed (sheets rescaled)."""
+def _scenario_config(config: dict, speed: float, ref_speed: float, scale_ppm: bool):
+    """The scenario tables of ``config`` at one speed (sheets rescaled); the paper
+    scenario's disturbance and window where the config gives none."""
     dist = copy.deepcopy(config.get("disturbance", PAPER_DISTURBANCE))
     if scale_ppm and isinstance(dist, dict):
         sheets = dist.get("sheets", [])
@@ -196,14 +224,11 @@ def _scenario_config(config: dict, edc: dict, speed: float, ref_speed: float, sc
                 if isinstance(ppm, (int, float)) and not isinstance(ppm, bool):
                     s["pages_per_min"] = float(ppm) * speed / ref_speed
             dist["sheets"] = sheets
-    return {
-        "motor": config.get("motor"),
-        "encoder": {"ppr": edc["ppr"]},
-        "reference": {"speed_rad_s": speed},
-        "controller": {"type": edc["controller"], "kp": edc["kp"], "kd": edc["kd"]},
-        "disturbance": dist,
-        "simulation": config.get("simulation", PAPER_SIMULATION),
-    }
+    out = {k: copy.deepcopy(config[k]) for k in ("motor", "encoder", "controller", "baseline")
+           if k in config}
+    out.update(reference={"speed_rad_s": speed}, disturbance=dist,
+               simulation=copy.deepcopy(config.get("simulation", PAPER_SIMULATION)))
+    return out
 
 
 def validate(config: dict) -> dict:
@@ -211,29 +236,18 @@ def validate(config: dict) -> dict:
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    top = Checker(config, "")
-    top.str("kind", required=True, choices=("cpu-load",))
-    for name in TOP_LEVEL[1:]:
-        top.raw(name)
-    top.reject_unknown()
-    title = top.str("title", None)
-
-    c = Checker(config.get("cpu_load"), "cpu_load")
-    speeds = _positive_speeds(c, "speeds_rad_s", DEFAULT_SPEEDS_RAD_S)
+    title = check_kind_top_level(config, "cpu-load", TOP_LEVEL)
+    lct = validate_table(CpuLoadTable, config.get("cpu_load"), "cpu_load")
+    proc = _processor(config.get("processor"))
+    speeds = list(DEFAULT_SPEEDS_RAD_S) if lct.speeds_rad_s is None else lct.speeds_rad_s
     lc = {
         "speeds_rad_s": speeds,
-        "factor_speed_rad_s": c.float("factor_speed_rad_s", 388.0, gt=0),
-        "target_ratio": c.float("target_ratio", PAPER_RATIO, gt=0),
-        "rate_source": c.str("rate_source", "simulated", choices=("simulated", "nominal")),
-        "reference_speed_rad_s": c.float("reference_speed_rad_s", 388.0, gt=0),
-        "scale_pages_per_min_with_speed": c.bool("scale_pages_per_min_with_speed", True),
+        "factor_speed_rad_s": lct.factor_speed_rad_s,
+        "target_ratio": lct.target_ratio,
+        "rate_source": lct.rate_source,
+        "reference_speed_rad_s": lct.reference_speed_rad_s,
+        "scale_pages_per_min_with_speed": lct.scale_pages_per_min_with_speed,
     }
-    c.raw("edc")
-    c.raw("baseline")
-    c.reject_unknown()
-    lc["edc"] = _validate_edc(c.table.get("edc"))
-    lc["baseline"] = _validate_baseline(c.table.get("baseline"))
-    proc = _validate_processor(config.get("processor"))
     # The speed list always contains the factor speed (the headline row).
     all_speeds = sorted(set(speeds) | {lc["factor_speed_rad_s"]})
     lc["table_speeds_rad_s"] = all_speeds
@@ -241,7 +255,7 @@ def validate(config: dict) -> dict:
     # The scenario at every speed (sheets are checked against each speed's pitch).
     specs, sims = [], []
     for w in all_speeds:
-        sc_cfg = _scenario_config(config, lc["edc"], w, lc["reference_speed_rad_s"],
+        sc_cfg = _scenario_config(config, w, lc["reference_speed_rad_s"],
                                   lc["scale_pages_per_min_with_speed"])
         try:
             spec = validate_scenario_spec(sc_cfg)
@@ -250,6 +264,14 @@ def validate(config: dict) -> dict:
             raise ConfigError(exc.key, f"{msg} (at cpu_load speed {w:g} rad/s)") from None
         sims.append(validate_simulation(sc_cfg, spec, batch=len(all_speeds), trace=True))
         specs.append(spec)
+    lc["edc"] = _edc(specs[0], lct)
+    # The time-driven baseline: the shared [baseline] table (its rates are nominal, 1/T_s and
+    # PPR·ω/2π, so only its sample period and PPR enter the loads).
+    bl = validate_baseline(config, specs[0])
+    lc["baseline"] = {"sample_period_s": bl["sample_period_s"], "ppr": bl["ppr"],
+                      "observer_cost_scale": lct.observer_cost_scale,
+                      "observer_extrapolate_with": lct.observer_extrapolate_with,
+                      "hardware_capture": lct.hardware_capture}
     sim = dict(sims[0])
     sim["n_pulses"] = max(s["n_pulses"] for s in sims)
     sim["settle_pulses"] = max(s["settle_pulses"] for s in sims)
@@ -262,7 +284,7 @@ def validate(config: dict) -> dict:
         edc_spec(lc["edc"])
         baseline_spec(lc["baseline"])
         processor_model(proc)
-    except ValueError as exc:  # pragma: no cover - the Checkers enforce the ranges
+    except ValueError as exc:  # pragma: no cover - the tables enforce the ranges
         raise ConfigError("cpu_load", str(exc).splitlines()[0]) from None
     out = {"kind": "cpu-load", "cpu_load": lc, "processor": proc, "specs": specs,
            "simulation": sim}
