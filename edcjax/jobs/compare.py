@@ -34,12 +34,16 @@ f_p = ω_r · PPR / 2π (as :func:`edcjax.config.validate_simulation`); the base
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 
 from ..calibration import SCALE_CHOICES, calibrate_scale, scaled_disturbance
-from ..config import (Checker, ConfigError, baseline_budget, check_budget, check_top_level,
-                      validate_baseline, validate_scenario_spec, validate_simulation, window_sizes)
+from ..config import (ConfigError, baseline_budget, check_budget, validate_baseline,
+                      validate_scenario_spec, validate_simulation, window_sizes)
+from ..schema import Table, option, quantity
+from ..schema import validate as validate_table
+from .common import check_kind_top_level
 
 __all__ = ["FAST_PRINT_S", "FAST_SETTLE_S", "run", "validate"]
 
@@ -53,36 +57,52 @@ BASELINE_TUNING_PARAMETERS = 4  # two observer gains, K_p, K_d (section 5)
 
 
 # --------------------------------------------------------------------------- validation
+class CalibrationTable(Table):
+    """``[calibration]``: the disturbance scale that makes the event-driven deviation the
+    paper's (:func:`edcjax.calibration.calibrate_scale`, bisection)."""
+
+    enabled: bool = option(True, description="calibrate (false: the disturbance as given)")
+    target_deviation_rad: float = quantity(
+        PAPER_DEVIATION_RAD, unit="rad", gt=0,
+        description="event-driven deviation to calibrate to (section 4: about 0.15 rad)")
+    scale: Literal[SCALE_CHOICES] = option(  # type: ignore[valid-type]
+        "sheets", description="what is scaled: the sheet torques, the sine amplitudes or all")
+    tolerance_rad: float = quantity(1e-4, unit="rad", gt=0, description="bisection tolerance")
+    max_iterations: int = quantity(60, unit="1", ge=1, le=1000, description="bisection steps at most")
+
+
+class ComparisonTable(Table):
+    """``[comparison]``: how the two controllers are compared."""
+
+    spec_deviation_rad: float = quantity(0.25, unit="rad", gt=0,
+                                         description="the deviation spec (section 2)")
+    swap_resolutions: bool = option(
+        True, description="also run each controller at the other's encoder resolution")
+    similar_ratio: float = quantity(1.3, unit="1", ge=1,
+                                    description="deviations within this ratio are 'similar'")
+
+
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    title = check_top_level(config, TOP_LEVEL)
+    title = check_kind_top_level(config, "compare", TOP_LEVEL)
     spec = validate_scenario_spec(config)
-    sim_table = config.get("simulation") or {}
+    sim_table = config.get("simulation")
     if isinstance(sim_table, dict):
-        for key in ("n_pulses", "settle_pulses"):
-            if key in sim_table:
+        for name in ("n_pulses", "settle_pulses"):
+            if name in sim_table:
                 raise ConfigError(
-                    f"simulation.{key}",
+                    f"simulation.{name}",
                     "the comparison runs both controllers on the same time window: "
                     "give print_s and settle_s",
                 )
-    s = Checker(sim_table, "simulation")
-    print_s = s.float("print_s", 5.0, gt=0)
-    settle_s = s.float("settle_s", 2.0, ge=0)
-    sim = validate_simulation({"simulation": {**sim_table, "print_s": print_s,
-                                              "settle_s": settle_s}}, spec)
+        # The paper's window (section 4: 2 s of settling, 5 s of printing) where not given.
+        sim_table = {"print_s": 5.0, "settle_s": 2.0, **sim_table}
+    sim = validate_simulation({"simulation": sim_table}, spec)
+    print_s, settle_s = float(sim_table["print_s"]), float(sim_table["settle_s"])
     sim.update(print_s=print_s, settle_s=settle_s)
     baseline = validate_baseline(config, spec)
 
-    c = Checker(config.get("calibration"), "calibration")
-    cal = {
-        "enabled": c.bool("enabled", True),
-        "target_deviation_rad": c.float("target_deviation_rad", PAPER_DEVIATION_RAD, gt=0),
-        "scale": c.str("scale", "sheets", choices=SCALE_CHOICES),
-        "tolerance_rad": c.float("tolerance_rad", 1e-4, gt=0),
-        "max_iterations": c.int("max_iterations", 60, ge=1, le=1000),
-    }
-    c.reject_unknown()
+    cal = validate_table(CalibrationTable, config.get("calibration"), "calibration").model_dump()
     dist = spec["disturbance"]
     if cal["enabled"]:
         need = {"sheets": ("sheets",), "sines": ("sine",), "all": ("sheets", "sine")}[cal["scale"]]
@@ -92,13 +112,7 @@ def validate(config: dict) -> dict:
                 f"{cal['scale']!r} needs at least one disturbance.{' or disturbance.'.join(need)} entry",
             )
 
-    p = Checker(config.get("comparison"), "comparison")
-    comparison = {
-        "spec_deviation_rad": p.float("spec_deviation_rad", 0.25, gt=0),
-        "swap_resolutions": p.bool("swap_resolutions", True),
-        "similar_ratio": p.float("similar_ratio", 1.3, ge=1),
-    }
-    p.reject_unknown()
+    comparison = validate_table(ComparisonTable, config.get("comparison"), "comparison").model_dump()
     # Budget: the calibration's bisection and the two event-driven runs (the swapped one at
     # the baseline's PPR, which has the most pulses), then the two baseline runs.
     speed = spec["reference"]["speed_rad_s"]

@@ -48,9 +48,12 @@ import math
 
 import numpy as np
 
-from ..config import (Checker, ConfigError, baseline_budget, pulse_period_s, validate_baseline,
+from ..config import (ConfigError, baseline_budget, pulse_period_s, validate_baseline,
                       validate_scenario_spec, validate_simulation)
 from ..progress import track
+from ..schema import Table, key, option, quantity
+from ..schema import validate as validate_table
+from .common import check_kind_top_level, check_nonempty, check_positive_speeds
 
 __all__ = ["DEFAULT_DELAY_FRACTIONS", "run", "validate"]
 
@@ -73,37 +76,48 @@ def _spec_at(config: dict, speed: float) -> dict:
     return {k: v for k, v in c.items() if v is not None}
 
 
+class DelaySweepTable(Table):
+    """``[delay_sweep]``: the speeds and delays of the sweep, and the linear search."""
+
+    speeds_rad_s: list[float] | None = option(
+        None, description="speeds ω [rad/s] of the sweep (default: [reference.speed_rad_s])")
+    delay_fractions: list[float] | None = option(
+        None, description="delays τ as fractions of T_pulse = 2π/(PPR·ω) (default 0, 0.1, …, 0.9)")
+    delays_s: list[float] | None = option(
+        None, description="or the delays τ in seconds (exclusive with delay_fractions)")
+    allow_delay_beyond_period: bool = option(
+        False, description="analyse τ ≥ T_pulse too (refused otherwise)")
+    stability_search_max_fraction: float = quantity(
+        10.0, unit="T_pulse", gt=0, le=100.0, description="range of the ρ < 1 search")
+    n_linear_points: int = quantity(400, unit="1", ge=10, le=100_000,
+                                    description="grid of the ρ(τ) curve")
+    spec_deviation_rad: float = quantity(0.25, unit="rad", gt=0,
+                                         description="the deviation spec (section 2)")
+    include_baseline: bool = option(True, description="sweep the time-driven baseline too")
+
+    def check(self, prefix: str) -> None:
+        check_positive_speeds(self.speeds_rad_s, prefix, "speeds_rad_s")
+        if self.delay_fractions is not None and self.delays_s is not None:
+            raise ConfigError(key(prefix, "delays_s"), "give either delay_fractions or delays_s, not both")
+        check_nonempty(self.delay_fractions, prefix, "delay_fractions")
+        check_nonempty(self.delays_s, prefix, "delays_s")
+
+
 def validate(config: dict) -> dict:
     """Check a ``kind = "delay-sweep"`` config; return it normalised (defaults filled).
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    top = Checker(config, "")
-    top.str("kind", required=True, choices=("delay-sweep",))
-    for key in TOP_LEVEL[1:]:
-        top.raw(key)
-    top.reject_unknown()
-    title = top.str("title", None)
-    top.int("seed", None, ge=0, le=2**32 - 1)
+    title = check_kind_top_level(config, "delay-sweep", TOP_LEVEL)
     base = validate_scenario_spec(config)
     ppr = base["encoder"]["ppr"]
 
-    d = Checker(config.get("delay_sweep"), "delay_sweep")
-    speeds = d.floats("speeds_rad_s")
-    if speeds is None:
-        speeds = [base["reference"]["speed_rad_s"]]
-    for w in speeds:
-        if not w > 0:
-            raise ConfigError("delay_sweep.speeds_rad_s",
-                              f"entries must be > 0 (eq. 3 needs ω > 0), got {w}")
-    allow = d.bool("allow_delay_beyond_period", False)
-    has_frac, has_s = d.has("delay_fractions"), d.has("delays_s")
-    if has_frac and has_s:
-        raise ConfigError("delay_sweep.delays_s", "give either delay_fractions or delays_s, not both")
+    d = validate_table(DelaySweepTable, config.get("delay_sweep"), "delay_sweep")
+    speeds = [base["reference"]["speed_rad_s"]] if d.speeds_rad_s is None else d.speeds_rad_s
+    allow = d.allow_delay_beyond_period
     min_period = min(pulse_period_s(w, ppr) for w in speeds)
-    if has_s:
-        delays = d.floats("delays_s")
-        for v in delays:
+    if d.delays_s is not None:
+        for v in d.delays_s:
             if v < 0:
                 raise ConfigError("delay_sweep.delays_s", f"a delay must be >= 0, got {v}")
             if v >= min_period and not allow:
@@ -112,10 +126,9 @@ def validate(config: dict) -> dict:
                     f"τ = {v:g} s is not shorter than the pulse period {min_period:g} s "
                     f"(2π/(PPR·ω) at {max(speeds):g} rad/s); set "
                     "delay_sweep.allow_delay_beyond_period = true to analyse it")
-        mode, values = "seconds", delays
+        mode, values = "seconds", d.delays_s
     else:
-        fr = d.floats("delay_fractions")
-        fr = list(DEFAULT_DELAY_FRACTIONS) if fr is None else fr
+        fr = list(DEFAULT_DELAY_FRACTIONS) if d.delay_fractions is None else d.delay_fractions
         for v in fr:
             if v < 0:
                 raise ConfigError("delay_sweep.delay_fractions", f"a delay must be >= 0, got {v}")
@@ -130,13 +143,11 @@ def validate(config: dict) -> dict:
         "mode": mode,
         "values": values,
         "allow_delay_beyond_period": allow,
-        "stability_search_max_fraction": d.float("stability_search_max_fraction", 10.0, gt=0,
-                                                 le=100.0),
-        "n_linear_points": d.int("n_linear_points", 400, ge=10, le=100_000),
-        "spec_deviation_rad": d.float("spec_deviation_rad", 0.25, gt=0),
-        "include_baseline": d.bool("include_baseline", True),
+        "stability_search_max_fraction": d.stability_search_max_fraction,
+        "n_linear_points": d.n_linear_points,
+        "spec_deviation_rad": d.spec_deviation_rad,
+        "include_baseline": d.include_baseline,
     }
-    d.reject_unknown()
     baseline = None
     if ds["include_baseline"]:
         baseline = validate_baseline(config, base)

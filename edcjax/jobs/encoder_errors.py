@@ -58,8 +58,9 @@ import math
 
 import numpy as np
 
-from ..config import (Checker, ConfigError, check_budget, validate_baseline_experiment,
-                      window_sizes)
+from ..config import ConfigError, check_budget, validate_baseline_experiment, window_sizes
+from ..schema import Table, option, quantity
+from ..schema import validate as validate_table
 
 __all__ = ["INTERVAL_RATIO_CRITERION", "interval_error_s", "predicted_slot_interval_rms_s", "run",
            "slot_errors", "validate"]
@@ -96,30 +97,45 @@ def interval_error_s(time_error_s: np.ndarray) -> np.ndarray:
     return -np.diff(np.asarray(time_error_s, float))
 
 
+class EncoderErrorsTable(Table):
+    """``[encoder_errors]``: the encoder resolutions compared and the slot errors of the disc."""
+
+    pprs: list = option(default_factory=lambda: [1, 12],
+                        description="encoder resolutions compared (each its own runs)")
+    slot_error_rms_rad: float = quantity(1.0e-3, unit="rad", ge=0,
+                                         description="RMS of the random static error of each slot")
+    eccentricity_rad: float = quantity(2.0e-3, unit="rad", ge=0,
+                                       description="a of ε_j = a·sin(2πj/PPR + φ): run-out over track radius")
+    eccentricity_phase_rad: float = quantity(0.7, unit="rad", description="φ of the eccentricity")
+    seed: int = quantity(1, unit="1", ge=0, description="seed of the random slot errors")
+    timer_resolution_s: float = quantity(0.0, unit="s", ge=0,
+                                         description="the baseline's timer tick (< baseline.sample_period_s)")
+    missed_pulse_probability: float = quantity(0.0, unit="1", ge=0, lt=1,
+                                               description="probability that the baseline misses a pulse")
+    include_event_driven: bool = option(True, description="run the event-driven loop too")
+    scale_kd_with_ppr: bool = option(True, description="event-driven K_d · PPR at PPR > 1")
+    zoom_s: float = quantity(0.25, unit="s", gt=0,
+                             description="the figure's short window, from the start of printing")
+
+    def check(self, prefix: str) -> None:
+        pprs = self.pprs
+        if (not pprs or any(isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= 100_000
+                            for p in pprs)):
+            raise ConfigError(f"{prefix}.pprs",
+                              f"must be a non-empty list of integers in [1, 100000], got {pprs!r}")
+        if len(set(pprs)) != len(pprs):
+            raise ConfigError(f"{prefix}.pprs", f"must not repeat a PPR, got {pprs!r}")
+
+
 def validate(config: dict) -> dict:
     out = validate_baseline_experiment(config, "encoder-errors", ("encoder_errors", "controller"))
-    e = Checker(config.get("encoder_errors"), "encoder_errors")
-    pprs = e.raw("pprs", [1, 12])
-    if (not isinstance(pprs, list) or not pprs
-            or any(isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= 100_000 for p in pprs)):
-        raise ConfigError("encoder_errors.pprs",
-                          f"must be a non-empty list of integers in [1, 100000], got {pprs!r}")
-    if len(set(pprs)) != len(pprs):
-        raise ConfigError("encoder_errors.pprs", f"must not repeat a PPR, got {pprs!r}")
-    ee = {
-        "pprs": pprs,
-        "slot_error_rms_rad": e.float("slot_error_rms_rad", 1.0e-3, ge=0),
-        "eccentricity_rad": e.float("eccentricity_rad", 2.0e-3, ge=0),
-        "eccentricity_phase_rad": e.float("eccentricity_phase_rad", 0.7),
-        "seed": e.int("seed", 1, ge=0),
-        "timer_resolution_s": e.float("timer_resolution_s", 0.0, ge=0,
-                                      lt=out["baseline"]["sample_period_s"]),
-        "missed_pulse_probability": e.float("missed_pulse_probability", 0.0, ge=0, lt=1),
-        "include_event_driven": e.bool("include_event_driven", True),
-        "scale_kd_with_ppr": e.bool("scale_kd_with_ppr", True),
-        "zoom_s": e.float("zoom_s", 0.25, gt=0),
-    }
-    e.reject_unknown()
+    e = validate_table(EncoderErrorsTable, config.get("encoder_errors"), "encoder_errors")
+    Ts = out["baseline"]["sample_period_s"]
+    if not e.timer_resolution_s < Ts:
+        raise ConfigError("encoder_errors.timer_resolution_s",
+                          f"must be < {Ts}, got {e.timer_resolution_s}")
+    ee = e.model_dump()
+    pprs = ee["pprs"]
     for p in pprs:
         dth = 2 * math.pi / p
         bound = 3.0 * ee["slot_error_rms_rad"] + ee["eccentricity_rad"]

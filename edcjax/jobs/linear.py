@@ -29,11 +29,15 @@ table is evaluated at 1 PPR, as in the paper.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 
-from ..config import FREQ_UNITS, Checker, ConfigError, validate_scenario_spec
+from ..config import FREQ_UNITS, ConfigError, validate_scenario_spec
 from ..output import atomic_write_text
+from ..schema import Table, key, option, quantity
+from ..schema import validate as validate_table
+from .common import check_kind_top_level, check_nonempty, check_positive_speeds
 
 __all__ = ["DEFAULTS", "run", "validate"]
 
@@ -60,29 +64,45 @@ PAPER_BANDWIDTH_RAD_PER_RAD = 0.01
 # --------------------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------------------
-def _ints(chk: Checker, name: str, default: list[int], *, ge: int, le: int) -> list[int]:
-    chk.seen.add(name)
-    if name not in chk.table:
-        return list(default)
-    value = chk.table[name]
-    if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-        raise ConfigError(chk.key(name), f"must be a list of integers, got {value!r}")
-    if not value:
-        raise ConfigError(chk.key(name), "must not be empty")
-    for v in value:
-        if not ge <= v <= le:
-            raise ConfigError(chk.key(name), f"entries must be in [{ge}, {le}], got {v}")
-    return list(value)
+class LinearTable(Table):
+    """``[linear]``: the speeds, gains and frequencies of the linear analysis (eqs. 6–9)."""
 
+    speeds_rad_s: list[float] = option(
+        default_factory=lambda: list(DEFAULTS["speeds_rad_s"]),
+        description="root-locus and table speeds ω_e [rad/s]")
+    sensitivity_speed_rad_s: float = quantity(
+        DEFAULTS["sensitivity_speed_rad_s"], unit="rad/s", gt=0,
+        description="speed of the sensitivity function (fig. 5)")
+    ppr: int = quantity(DEFAULTS["ppr"], unit="pulses/rev", ge=1, le=100_000,
+                        description="Δθ = 2π/PPR of the tables, loci and sensitivity")
+    load_Nm: float = quantity(DEFAULTS["load_Nm"], unit="N·m",
+                              description="d_e: moves u_e only (eq. 7 does not depend on it)")
+    freq_unit: Literal[FREQ_UNITS] = option(  # type: ignore[valid-type]
+        DEFAULTS["freq_unit"], description='"rad_per_rad" or "cycles_per_rad"')
+    probe_freq: float = quantity(DEFAULTS["probe_freq"], unit="freq_unit", gt=0,
+                                 description="|S| is reported at this spatial frequency")
+    n_gains: int = quantity(DEFAULTS["n_gains"], unit="1", ge=10, le=100_000,
+                            description="gains of the root locus")
+    gain_range: list[float] = option(
+        default_factory=lambda: list(DEFAULTS["gain_range"]),
+        description="[lo, hi]: root-locus gains K and the max-stable-gain search")
+    kp_values: list[float] = option(default_factory=lambda: list(DEFAULTS["kp_values"]),
+                                    description="K_p grid of the stability map")
+    kd_values: list[float] = option(default_factory=lambda: list(DEFAULTS["kd_values"]),
+                                    description="K_d grid of the stability map")
+    ppr_values: list[int] = option(default_factory=lambda: list(DEFAULTS["ppr_values"]),
+                                   description="PPR values of the stability map")
 
-def _positive_list(chk: Checker, name: str, default: list[float]) -> list[float]:
-    values = chk.floats(name)
-    if values is None:
-        return list(default)
-    for v in values:
-        if not v > 0:
-            raise ConfigError(chk.key(name), f"entries must be > 0 (eq. 3 needs ω > 0), got {v}")
-    return values
+    def check(self, prefix: str) -> None:
+        check_positive_speeds(self.speeds_rad_s, prefix, "speeds_rad_s")
+        gr = self.gain_range
+        if len(gr) != 2 or not (0.0 <= gr[0] < gr[1]):
+            raise ConfigError(key(prefix, "gain_range"), f"must be [lo, hi] with 0 <= lo < hi, got {gr}")
+        for name in ("kp_values", "kd_values", "ppr_values"):
+            check_nonempty(getattr(self, name), prefix, name)
+        for v in self.ppr_values:
+            if not 1 <= v <= 100_000:
+                raise ConfigError(key(prefix, "ppr_values"), f"entries must be in [1, 100000], got {v}")
 
 
 def _build_controller(ctrl: dict):
@@ -101,37 +121,9 @@ def validate(config: dict) -> dict:
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    top = Checker(config, "")
-    top.str("kind", required=True, choices=("linear",))
-    for name in ("motor", "controller", "linear", "title"):
-        top.raw(name)
-    top.reject_unknown()
-    title = top.str("title", None)
-
-    c = Checker(config.get("linear"), "linear")
-    speeds = _positive_list(c, "speeds_rad_s", DEFAULTS["speeds_rad_s"])
-    lcfg = {
-        "speeds_rad_s": speeds,
-        "sensitivity_speed_rad_s": c.float("sensitivity_speed_rad_s",
-                                           DEFAULTS["sensitivity_speed_rad_s"], gt=0),
-        "ppr": c.int("ppr", DEFAULTS["ppr"], ge=1, le=100_000),
-        "load_Nm": c.float("load_Nm", DEFAULTS["load_Nm"]),
-        "freq_unit": c.str("freq_unit", DEFAULTS["freq_unit"], choices=FREQ_UNITS),
-        "probe_freq": c.float("probe_freq", DEFAULTS["probe_freq"], gt=0),
-        "n_gains": c.int("n_gains", DEFAULTS["n_gains"], ge=10, le=100_000),
-    }
-    gr = c.floats("gain_range")
-    if gr is None:
-        gr = list(DEFAULTS["gain_range"])
-    if len(gr) != 2 or not (0.0 <= gr[0] < gr[1]):
-        raise ConfigError("linear.gain_range", f"must be [lo, hi] with 0 <= lo < hi, got {gr}")
-    lcfg["gain_range"] = gr
-    kp = c.floats("kp_values")
-    kd = c.floats("kd_values")
-    lcfg["kp_values"] = list(DEFAULTS["kp_values"]) if kp is None else kp
-    lcfg["kd_values"] = list(DEFAULTS["kd_values"]) if kd is None else kd
-    lcfg["ppr_values"] = _ints(c, "ppr_values", DEFAULTS["ppr_values"], ge=1, le=100_000)
-    c.reject_unknown()
+    title = check_kind_top_level(config, "linear", ("kind", "title", "motor", "controller", "linear"))
+    lcfg = validate_table(LinearTable, config.get("linear"), "linear").model_dump()
+    speeds = lcfg["speeds_rad_s"]
 
     # Motor and controller tables: the spatial simulator's schema, so that one
     # [controller] table serves both kinds. The linear analysis linearises around u_e,

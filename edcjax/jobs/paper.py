@@ -33,13 +33,18 @@ import copy
 import math
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
     import pandas as pd
 
-from ..config import Checker, ConfigError, load_toml, set_limits, validate_limits
+from pydantic import field_validator
+
+from ..config import ConfigError, load_toml, set_limits, validate_limits
 from ..output import Output
+from ..schema import Table, option
+from ..schema import key as dotted_key
+from ..schema import validate as validate_table
 
 SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pwm", "encoder-errors",
                  "montecarlo", "tune", "worstcase")
@@ -142,49 +147,78 @@ def _validate_section(sub: dict, kind: str, own_limits: dict | None, key: str, p
             set_limits(saved)
 
 
+class SectionTable(Table):
+    """One ``[[section]]``: an experiment config of another kind, run as part of the report."""
+
+    name: str = option(..., description="the section's name: prefix of its tables and figures")
+    config: str = option(..., description="the section's config file, relative to this one")
+
+    def check(self, prefix: str) -> None:
+        if not self.name.isidentifier():
+            raise ConfigError(dotted_key(prefix, "name"),
+                              f"must be an identifier (letters, digits, _), got {self.name!r}")
+
+
+class ScenarioTable(Table):
+    """``[scenario]``: the paper's one scenario across the sections."""
+
+    calibration_from: str | None = option(
+        None, description="a compare section whose calibrated disturbance the later sections use")
+
+
+class PaperConfig(Table):
+    """The top level of ``kind = "paper"``."""
+
+    kind: Literal["paper"] = option("paper", description='"paper"')
+    title: str = option("edcjax: reproduction of Sandee et al. and KTH lecture 6",
+                        description="the report's title")
+    section: list[SectionTable] = option(default_factory=list, description="the [[section]] entries")
+    scenario: ScenarioTable = option(default_factory=ScenarioTable, description="[scenario]")
+
+    @field_validator("section", mode="before")
+    @classmethod
+    def _one_entry(cls, value: Any) -> Any:
+        if isinstance(value, dict):  # a single [section] table is one entry
+            return [value]
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise ValueError("must be an array of tables ([[...]])")
+        return value
+
+
 def validate(config: dict, *, source_path: str | None = None) -> dict:
-    top = Checker(config, "")
-    top.str("kind")
-    title = top.str("title", "edcjax: reproduction of Sandee et al. and KTH lecture 6")
-    sections = top.tables("section")
-    top.raw("scenario")
-    top.reject_unknown()
+    top = validate_table(PaperConfig, config)
+    title, sections = top.title, top.section
     if not sections:
         raise ConfigError("section", "at least one [[section]] is required")
     base = Path(source_path).parent if source_path else Path.cwd()
     out = []
     names = set()
     for i, sec in enumerate(sections):
-        c = Checker(sec, f"section[{i}]")
-        name = c.str("name", required=True)
-        path = c.str("config", required=True)
-        c.reject_unknown()
-        if not name.isidentifier():
-            raise ConfigError(c.key("name"), f"must be an identifier (letters, digits, _), got {name!r}")
+        where = dotted_key("section", i)
+        name, path = sec.name, sec.config
         if name in names:
-            raise ConfigError(c.key("name"), f"duplicate section name {name!r}")
+            raise ConfigError(dotted_key(where, "name"), f"duplicate section name {name!r}")
         names.add(name)
         sub_path = (base / path).resolve()
         try:
             sub = load_toml(sub_path)
         except ConfigError as exc:
-            raise ConfigError(c.key("config"), str(exc)) from None
+            raise ConfigError(dotted_key(where, "config"), str(exc)) from None
         kind = sub.get("kind")
         if kind not in SECTION_KINDS:
-            raise ConfigError(c.key("config"), f"{path}: kind must be one of {list(SECTION_KINDS)}, got {kind!r}")
+            raise ConfigError(dotted_key(where, "config"),
+                              f"{path}: kind must be one of {list(SECTION_KINDS)}, got {kind!r}")
         # A section's own [limits] apply to it; otherwise the paper's (set by the CLI).
         try:
             own = validate_limits(sub) if "limits" in sub else None
         except ConfigError as exc:
-            raise ConfigError(c.key("config"), f"{path}: {exc}") from None
-        sub_cfg = _validate_section(sub, kind, own, c.key("config"), path)
+            raise ConfigError(dotted_key(where, "config"), f"{path}: {exc}") from None
+        sub_cfg = _validate_section(sub, kind, own, dotted_key(where, "config"), path)
         # No absolute path here: the manifest hashes this, and a checkout elsewhere is the same run.
         out.append({"name": name, "kind": kind, "config": path, "cfg": sub_cfg, "raw": sub,
                     "limits": own})
 
-    s = Checker(config.get("scenario"), "scenario")
-    source = s.str("calibration_from", None)
-    s.reject_unknown()
+    source = top.scenario.calibration_from
     if source is not None:
         src = next((sec for sec in out if sec["name"] == source), None)
         if src is None or src["kind"] != "compare":

@@ -62,12 +62,14 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Literal
 
 import numpy as np
 
-from ..config import (Checker, ConfigError, baseline_budget, validate_baseline_experiment,
-                      window_sizes)
+from ..config import ConfigError, baseline_budget, validate_baseline_experiment, window_sizes
 from ..progress import track
+from ..schema import Table, option, quantity
+from ..schema import validate as validate_table
 
 __all__ = ["run", "validate"]
 FAST_SETTLE_S = 0.5
@@ -75,32 +77,55 @@ FAST_PRINT_S = 0.5
 FAST_N_FREQUENCIES = 4
 
 
+DEFAULT_F_PWM_HZ = [250.0 * m for m in (1, 2, 4, 8, 16, 32, 64, 160)]
+
+
+class PwmTable(Table):
+    """``[pwm]``: the H-bridge (:mod:`edcjax.drive`) and the f_pwm sweep."""
+
+    supply_V: float = quantity(24.0, unit="V", gt=0, description="V_s, the bridge's supply")
+    modes: list = option(default_factory=lambda: ["bipolar", "unipolar"],
+                         description='drive modes swept: "bipolar" and/or "unipolar"')
+    f_pwm_Hz: list[float] = option(default_factory=lambda: list(DEFAULT_F_PWM_HZ),
+                                   description="PWM frequencies swept, each a whole number of periods per T_s")
+    switching: Literal["typ", "max", "ideal"] = option(
+        "typ", description='switching delays: TLE 6209 column "typ" | "max", or "ideal"')
+    dead_time_s: float = quantity(0.0, unit="s", ge=0,
+                                  description="dead time inserted before every turn-on (bipolar)")
+    knee_tolerance: float = quantity(0.05, unit="1", gt=0, lt=1,
+                                     description="rule criterion X: |switched/averaged − 1| ≤ X")
+    ripple_fraction: float = quantity(0.1, unit="1", gt=0, lt=1,
+                                      description="rule criterion Y: ripple ≤ Y · plateau")
+
+    def check(self, prefix: str) -> None:
+        from ..drive import DRIVE_MODES
+
+        modes = self.modes
+        if not modes or any(m not in DRIVE_MODES for m in modes):
+            raise ConfigError(f"{prefix}.modes", f"must be a non-empty list of {list(DRIVE_MODES)}, got {modes!r}")
+        if not self.f_pwm_Hz:
+            raise ConfigError(f"{prefix}.f_pwm_Hz", "must not be empty")
+        for f in self.f_pwm_Hz:
+            if not f > 0:
+                raise ConfigError(f"{prefix}.f_pwm_Hz", f"entries must be > 0, got {f}")
+
+
 def validate(config: dict) -> dict:
     """Check a ``kind = "pwm"`` config (one-line ConfigError naming the key)."""
-    from ..drive import DRIVE_MODES, PWMDrive, SwitchingTimes
+    from ..drive import PWMDrive, SwitchingTimes
 
     out = validate_baseline_experiment(config, "pwm", ("pwm",))
     if out["inductance_H"] is None:
         raise ConfigError("motor.inductance_H", "is required (the switched model needs L)")
-    p = Checker(config.get("pwm"), "pwm")
-    Vs = p.float("supply_V", 24.0, gt=0)
-    modes = p.raw("modes", ["bipolar", "unipolar"])
-    if not isinstance(modes, list) or not modes or any(m not in DRIVE_MODES for m in modes):
-        raise ConfigError("pwm.modes", f"must be a non-empty list of {list(DRIVE_MODES)}, got {modes!r}")
-    freqs = p.floats("f_pwm_Hz")
-    if freqs is None:
-        freqs = [250.0 * m for m in (1, 2, 4, 8, 16, 32, 64, 160)]
+    p = validate_table(PwmTable, config.get("pwm"), "pwm")
+    Vs, freqs, sw, dead = p.supply_V, p.f_pwm_Hz, p.switching, p.dead_time_s
     Ts = out["baseline"]["sample_period_s"]
     for f in freqs:
-        if not f > 0:
-            raise ConfigError("pwm.f_pwm_Hz", f"entries must be > 0, got {f}")
         r = f * Ts
         if abs(r - round(r)) > 1e-6 * max(r, 1.0) or round(r) < 1:
             raise ConfigError("pwm.f_pwm_Hz", f"{f:g} Hz is not a whole number of PWM periods "
                               f"per sample (T_s = {Ts:g} s)")
-    sw = p.str("switching", "typ", choices=("typ", "max", "ideal"))
     times = SwitchingTimes.ideal() if sw == "ideal" else SwitchingTimes.tle6209(sw)
-    dead = p.float("dead_time_s", 0.0, ge=0)
     for f in freqs:
         if dead >= 1.0 / f:
             raise ConfigError("pwm.dead_time_s", f"{dead:g} s is longer than the PWM period "
@@ -110,22 +135,20 @@ def validate(config: dict) -> dict:
             PWMDrive(supply_V=Vs, f_pwm_Hz=f, switching=times, dead_time_s=dead).check("pwm")
         except ValueError as exc:
             msg = str(exc)
-            key = msg.split(" ", 1)[0]
-            raise ConfigError(key, msg[len(key):].strip()) from None
+            name = msg.split(" ", 1)[0]
+            raise ConfigError(name, msg[len(name):].strip()) from None
     # Work: each (mode, f_pwm, model) run, the switched model resolving every PWM period in
     # a few segments per sample (about 4 f_pwm T_s sub-steps), the averaged one with
     # T_s / (τ_e/4) sub-steps.
     tau_e = out["inductance_H"] / out["spec"]["motor"]["resistance_ohm"]
     sub = max(out["baseline"]["substeps"], math.ceil(Ts / (0.25 * tau_e)), 4 * max(freqs) * Ts)
     baseline_budget(out["baseline"], print_s=out["simulation"]["print_s"],
-                    settle_s=out["simulation"]["settle_s"], batch=2 * len(modes) * len(freqs) + 1,
+                    settle_s=out["simulation"]["settle_s"], batch=2 * len(p.modes) * len(freqs) + 1,
                     substeps=sub, trace=False)
     out["pwm"] = {
-        "supply_V": Vs, "modes": list(modes), "f_pwm_Hz": sorted(freqs), "switching": sw,
-        "dead_time_s": dead, "knee_tolerance": p.float("knee_tolerance", 0.05, gt=0, lt=1),
-        "ripple_fraction": p.float("ripple_fraction", 0.1, gt=0, lt=1),
+        "supply_V": Vs, "modes": list(p.modes), "f_pwm_Hz": sorted(freqs), "switching": sw,
+        "dead_time_s": dead, "knee_tolerance": p.knee_tolerance, "ripple_fraction": p.ripple_fraction,
     }
-    p.reject_unknown()
     return out
 
 
