@@ -10,8 +10,8 @@ a function of the angle θ):
   a_i sin(ν_i θ + φ_i), the representation both jitted loops already evaluate (phasors in the
   event-driven scan, :meth:`Disturbance.stream`).
 - :func:`spectrum_from_samples`: the record's one-sided PSD S(ν) [N²·m² per rad/rad], Welch's
-  estimate in the spatial domain, as a ``[montecarlo.spectrum]`` table, so a sweep draws
-  random-phase realisations with the measured PSD (:mod:`edcjax.montecarlo.config`).
+  estimate in the spatial domain, as a ``[disturbance.spectrum]`` table, so a sweep draws
+  random-phase realisations with the measured PSD (:mod:`edcjax.montecarlo`).
 
 **Units and conventions.** Angles in rad, torque in N·m, time in s; spatial frequencies are
 *angular*, ν in rad/rad (a sinusoid sin(ν θ) has period 2π/ν rad), as everywhere in edcjax
@@ -45,9 +45,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from .schema import Table, key, option, quantity
 
-__all__ = ["MIN_SAMPLES", "MeasuredDataError", "SineFit", "disturbance_from_samples", "fit_sines",
-           "load_torque_csv", "spectrum_from_samples", "uniform_resample", "welch_psd"]
+__all__ = ["MIN_SAMPLES", "MeasuredDataError", "MeasuredLog", "SineFit", "disturbance_entries_from_table",
+           "disturbance_from_samples", "fit_sines", "load_torque_csv", "spectrum_component_from_table",
+           "spectrum_from_samples", "uniform_resample", "welch_psd"]
 
 MIN_SAMPLES = 16
 """Fewest samples a record may have: below this neither a sinusoid nor a Welch segment of
@@ -383,16 +385,16 @@ def welch_psd(theta_rad, torque_Nm, *, segment_rad: float | None = None,
 def spectrum_from_samples(theta_rad, torque_Nm, *, segment_rad: float | None = None, n_segments: int = 8,
                           freq_min_rad_per_rad: float | None = None,
                           freq_max_rad_per_rad: float | None = None) -> dict:
-    """The record's Welch PSD as a raw ``[montecarlo.spectrum]`` table (TOML-able dict).
+    """The record's Welch PSD as a raw ``[disturbance.spectrum]`` table (TOML-able dict).
 
     One ``shape = "table"`` component holds the Welch bins (ν_k, S_k) (:func:`welch_psd`)
-    from the first bin above 0 (the mean is the load, ``montecarlo.load_Nm``) up to the
+    from the first bin above 0 (the mean is the load, ``disturbance.load_Nm``) up to the
     Nyquist frequency, or within [``freq_min_rad_per_rad``, ``freq_max_rad_per_rad``]; the
     grid has one sinusoid per bin, centred on it (``grid = "linear"``, cells of the Welch
     spacing Δν), so the sweep's sinusoid i has amplitude sqrt(2 S_k Δν) and a uniform random
     phase: its variance Σ S_k Δν is the Welch estimate of the record's variance in that band.
 
-    Pass it as ``validate_config({..., "spectrum": table})`` or write it into a config; the
+    Write it into a config as ``[disturbance.spectrum]``; the
     ``shape = "measured"`` component of a config computes the same S(ν) from a CSV.
     """
     nu, s = welch_psd(theta_rad, torque_Nm, segment_rad=segment_rad, n_segments=n_segments)
@@ -421,51 +423,67 @@ def spectrum_from_samples(theta_rad, torque_Nm, *, segment_rad: float | None = N
 
 
 # ------------------------------------------------------------------ config hook-ups
-def _read_config_csv(c, prefix: str = ""):
-    """(θ, d, path) of the CSV named by a config table read with ``c`` (a
-    :class:`~edcjax.config.Checker`); key names carry ``prefix`` (``"measured_"`` in
-    ``[disturbance]``). Errors are ConfigErrors naming the key."""
+# The config tables are declared once, as pydantic models: the ``measured_*`` keys of
+# ``[disturbance]`` in :class:`edcjax.schema.scenario.Disturbance`, a ``shape = "measured"``
+# spectrum component's keys here (:class:`MeasuredLog`). The hooks below read an already
+# validated table by attribute; they only add what a model cannot check: the file itself.
+class MeasuredLog(Table):
+    """The keys of a logged torque (a CSV of torque against angle or time), as a spectrum
+    component ``shape = "measured"`` names them (a component model subclasses it and adds its
+    own keys, e.g. ``rms_Nm``)."""
+
+    csv: str = option(..., description="the log (CSV; relative to the config file)")
+    angle_column: str | None = option(None, description='the motor-angle column [rad] (default "theta_rad")')
+    time_column: str | None = option(None, description="or a time column [s], with speed_rad_s (θ = ω·t)")
+    speed_rad_s: float | None = quantity(None, unit="rad/s", gt=0,
+                                         description="the constant speed of a time-stamped log")
+    torque_column: str = option("torque_Nm", description="the torque column [N·m]")
+    segment_rad: float | None = quantity(
+        None, unit="rad", gt=0, description="Welch segment length; default 8 half-overlapping segments")
+
+
+def _read_log(prefix: str, names: str, *, csv: str, angle_column: str | None, time_column: str | None,
+              torque_column: str, speed_rad_s: float | None):
+    """(θ, d, path) of a log; a MeasuredDataError becomes a ConfigError naming the key
+    ``prefix.names + key`` (``names``: the key prefix, ``"measured_"`` in ``[disturbance]``)."""
     from .config import ConfigError
 
-    path = c.str(prefix + "csv", required=True)
-    angle = c.str(prefix + "angle_column", None)
-    time = c.str(prefix + "time_column", None)
-    torque = c.str(prefix + "torque_column", "torque_Nm")
-    speed = c.float(prefix + "speed_rad_s", None, gt=0)
     try:
-        theta, d = load_torque_csv(path, angle_column=angle, time_column=time, torque_column=torque,
-                                   speed_rad_s=speed)
+        theta, d = load_torque_csv(csv, angle_column=angle_column, time_column=time_column,
+                                   torque_column=torque_column, speed_rad_s=speed_rad_s)
     except MeasuredDataError as exc:
-        raise ConfigError(c.key(prefix + exc.key), str(exc)) from None
-    return theta, d, path
+        raise ConfigError(key(prefix, names + exc.key), str(exc)) from None
+    return theta, d, csv
 
 
-def disturbance_entries_from_config(c, dist: dict) -> None:
+def disturbance_entries_from_table(table, dist: dict, prefix: str = "disturbance") -> None:
     """``[disturbance] measured_csv = ...``: add the fitted load and sinusoids to ``dist``.
 
-    Keys (``c`` reads the ``[disturbance]`` table): ``measured_csv`` (path; relative paths in a
-    config file are relative to that file, :func:`edcjax.config.load_toml`),
-    ``measured_angle_column`` or ``measured_time_column`` with ``measured_speed_rad_s``,
-    ``measured_torque_column`` (default ``"torque_Nm"``), ``measured_n_sines`` (16),
-    ``measured_max_freq_rad_per_rad`` (default: the record's Nyquist frequency),
-    ``measured_false_alarm`` (1e-3). The record's mean becomes ``load_Nm`` (so ``load_Nm``
-    itself is refused: it would be counted twice); ``[[disturbance.sine]]`` and
+    ``table`` is the validated ``[disturbance]`` table (:class:`edcjax.schema.scenario.Disturbance`:
+    ``measured_csv``, ``measured_angle_column`` or ``measured_time_column`` with
+    ``measured_speed_rad_s``, ``measured_torque_column``, ``measured_n_sines``,
+    ``measured_max_freq_rad_per_rad`` (absent: the record's Nyquist frequency),
+    ``measured_false_alarm``). The record's mean becomes ``load_Nm`` (so ``load_Nm`` itself
+    is refused: it would be counted twice); ``[[disturbance.sine]]`` and
     ``[[disturbance.sheets]]`` entries add to the fitted ones. ``dist["measured"]`` records
     the file, the fitted line count and the reconstruction error.
     """
     from .config import ConfigError
 
-    if c.has("load_Nm"):
-        raise ConfigError(c.key("load_Nm"), "cannot be given with measured_csv: the measured "
-                                            "record's mean is the load")
-    theta, d, path = _read_config_csv(c, "measured_")
-    n_sines = c.int("measured_n_sines", 16, ge=0, le=256)
-    nu_max = c.float("measured_max_freq_rad_per_rad", None, gt=0)
-    alarm = c.float("measured_false_alarm", 1e-3, gt=0, lt=1)
+    if table.given("load_Nm"):
+        raise ConfigError(key(prefix, "load_Nm"), "cannot be given with measured_csv: the measured "
+                                                  "record's mean is the load")
+    theta, d, path = _read_log(prefix, "measured_", csv=table.measured_csv,
+                               angle_column=table.measured_angle_column,
+                               time_column=table.measured_time_column,
+                               torque_column=table.measured_torque_column,
+                               speed_rad_s=table.measured_speed_rad_s)
     try:
-        fit = fit_sines(theta, d, n_sines=n_sines, max_freq_rad_per_rad=nu_max, false_alarm=alarm)
+        fit = fit_sines(theta, d, n_sines=table.measured_n_sines,
+                        max_freq_rad_per_rad=table.measured_max_freq_rad_per_rad,
+                        false_alarm=table.measured_false_alarm)
     except MeasuredDataError as exc:
-        raise ConfigError(c.key("measured_" + exc.key), str(exc)) from None
+        raise ConfigError(key(prefix, "measured_" + exc.key), str(exc)) from None
     dist["load_Nm"] = fit.load_Nm
     dist["sine"] = fit.sines() + dist["sine"]
     dist["measured"] = {"csv": Path(path).name, "n_samples": fit.n_samples, "span_rad": fit.span_rad,
@@ -473,21 +491,46 @@ def disturbance_entries_from_config(c, dist: dict) -> None:
                         "record_rms_Nm": fit.record_rms_Nm}
 
 
-def spectrum_component_from_config(k) -> dict:
-    """A ``shape = "measured"`` component of ``[montecarlo.spectrum]``: the Welch PSD of a CSV.
-
-    Keys (``k`` reads the component table): ``csv``, ``angle_column`` or ``time_column``
-    with ``speed_rad_s``, ``torque_column``, ``segment_rad`` (Welch segment length; default
-    8 half-overlapping segments), ``rms_Nm`` (optional: rescale the PSD to this RMS; default
-    the measured level). Returns the normalised component: the Welch table (ν, S(ν)).
-    """
+def spectrum_component_from_table(table: MeasuredLog, prefix: str) -> dict:
+    """A ``shape = "measured"`` spectrum component: the Welch PSD of the CSV of ``table``
+    (a validated :class:`MeasuredLog`). Returns the normalised component: the Welch table
+    (ν, S(ν)); the caller rescales it to its ``rms_Nm`` if given."""
     from .config import ConfigError
 
-    theta, d, path = _read_config_csv(k)
-    segment = k.float("segment_rad", None, gt=0)
+    theta, d, path = _read_log(prefix, "", csv=table.csv, angle_column=table.angle_column,
+                               time_column=table.time_column, torque_column=table.torque_column,
+                               speed_rad_s=table.speed_rad_s)
     try:
-        nu, s = welch_psd(theta, d, segment_rad=segment)
+        nu, s = welch_psd(theta, d, segment_rad=table.segment_rad)
     except MeasuredDataError as exc:
-        raise ConfigError(k.key(exc.key), str(exc)) from None
+        raise ConfigError(key(prefix, exc.key), str(exc)) from None
     return {"shape": "measured", "source": Path(path).name,
             "freq_rad_per_rad": [float(v) for v in nu], "psd_Nm2_per_rad_per_rad": [float(v) for v in s]}
+
+
+def disturbance_entries_from_config(c, dist: dict) -> None:
+    """:func:`disturbance_entries_from_table` for a caller that passes a reader (``has``,
+    ``key``, ``str``, ``float``, ``int`` over the validated ``[disturbance]`` table);
+    the defaults are :class:`edcjax.schema.scenario.Disturbance`'s."""
+    from .schema import validate
+    from .schema.scenario import Disturbance
+
+    prefix = _prefix_of(c)
+    names = [n for n in Disturbance.model_fields if n.startswith("measured_")] + ["load_Nm"]
+    table = validate(Disturbance, {n: c.raw(n) for n in names if c.has(n)}, prefix)
+    disturbance_entries_from_table(table, dist, prefix)
+
+
+def spectrum_component_from_config(k) -> dict:
+    """:func:`spectrum_component_from_table` for a caller that passes a reader (``has``,
+    ``key``, ``raw``) over the component table."""
+    from .schema import validate
+
+    prefix = _prefix_of(k)
+    table = validate(MeasuredLog, {n: k.raw(n) for n in MeasuredLog.model_fields if k.has(n)}, prefix)
+    return spectrum_component_from_table(table, prefix)
+
+
+def _prefix_of(reader) -> str:
+    """The dotted prefix of a reader's table (``reader.key("x")`` is ``prefix.x``)."""
+    return reader.key("x")[:-2]
