@@ -20,6 +20,8 @@ Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
 from __future__ import annotations
 
 import math
+import re
+import typing
 from typing import Any, Literal
 
 from pydantic import field_validator
@@ -28,7 +30,8 @@ from .base import Table, key, option, quantity
 
 __all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
            "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
-           "Sheet", "Simulation", "Sine", "TABLES", "config_error"]
+           "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "TopLevel",
+           "config_error", "leaf"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
@@ -97,8 +100,8 @@ class Controller(Table):
 
     type: Literal["Hc1", "Hc2", "tf"] = option(
         "Hc2", description='"Hc1" (eq. 8), "Hc2" (eq. 9, speed-scheduled) or "tf" (num/den in ẑ)')
-    kp: float | None = quantity(None, unit="1", description="K_p of H_c1/H_c2 (default 1.0; not for tf)")
-    kd: float | None = quantity(None, unit="1", description="K_d of H_c1/H_c2 (default 12.0; not for tf)")
+    kp: float = quantity(1.0, unit="1", description="K_p of H_c1/H_c2 (not for tf)")
+    kd: float = quantity(12.0, unit="1", description="K_d of H_c1/H_c2 (not for tf)")
     num: list[float] | None = option(
         None, min_length=1, description="H(ẑ) numerator, descending powers of ẑ (tf: required)")
     den: list[float] | None = option(
@@ -108,9 +111,8 @@ class Controller(Table):
     schedule_speed_unit_rad_s: float = quantity(1000.0, unit="rad/s", gt=0,
                                                 description="unit of ω_e in the schedule of H_c2")
     sign: float = quantity(-1.0, unit="1", description="±1: u = u_ff + sign · H(ẑ) · e_t")
-    delay_s: float | None = quantity(
-        None, unit="s", ge=0,
-        description="computational delay τ (< pulse period); default 0; exclusive with delay_fraction")
+    delay_s: float = quantity(
+        0.0, unit="s", ge=0, description="computational delay τ (< pulse period); exclusive with delay_fraction")
     delay_fraction: float | None = quantity(
         None, unit="1", ge=0, lt=1,
         description="the delay as a fraction of the pulse period 2π/(PPR·ω_r); exclusive with delay_s")
@@ -125,12 +127,12 @@ class Controller(Table):
         if self.sign not in (-1.0, 1.0):
             raise config_error(key(prefix, "sign"), f"must be -1 or +1, got {self.sign}")
         if self.type == "tf":
-            for name in ("kp", "kd"):
-                if self.given(name):
-                    raise config_error(key(prefix, name), 'is not used by type = "tf" (give num and den)')
             for name in ("num", "den"):
                 if getattr(self, name) is None:
                     raise config_error(key(prefix, name), "is required")
+            for name in ("kp", "kd"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), 'is not used by type = "tf" (give num and den)')
             if all(v == 0 for v in self.den):
                 raise config_error(key(prefix, "den"), "must have a non-zero coefficient")
             num, den = self.polynomials()
@@ -157,7 +159,7 @@ class Controller(Table):
     def check_delay(self, prefix: str, period_s: float) -> None:
         """A delay below the pulse period T_p = 2π/(PPR·ω_r) (the next pulse must find the
         previous update applied)."""
-        if self.delay_s is not None and self.delay_s >= period_s:
+        if self.delay_s >= period_s:
             raise config_error(
                 key(prefix, "delay_s"),
                 f"must be shorter than the pulse period 2π/(ppr·speed) = {period_s:.6g} s, got {self.delay_s}")
@@ -171,13 +173,12 @@ class Controller(Table):
         if self.type == "tf":
             out["num"], out["den"] = self.polynomials()
         else:
-            out["kp"] = 1.0 if self.kp is None else self.kp
-            out["kd"] = 12.0 if self.kd is None else self.kd
+            out["kp"], out["kd"] = self.kp, self.kd
         if self.delay_fraction is not None:
             out["delay_s"] = self.delay_fraction * period_s
             out["delay_fraction"] = self.delay_fraction
         else:
-            out["delay_s"] = 0.0 if self.delay_s is None else self.delay_s
+            out["delay_s"] = self.delay_s
         out["realisation"] = self.realisation
         for name in ("feedforward_gain_V_s_per_rad", "voltage_limit_V"):
             if getattr(self, name) is not None:
@@ -323,7 +324,7 @@ class Sheet(Table):
                                      description="width of the exit ramp, centred on the edge")
     first_sheet_rad: float = quantity(0.0, unit="rad", ge=0,
                                       description="nominal leading edge of the first sheet (no sheet before it)")
-    edge_shape: Literal["quintic", "cosine", "linear"] = option(
+    edge_shape: Literal[EDGE_SHAPES] = option(
         "quintic", description='ramp shape: "quintic" (C²), "cosine" (C¹) or "linear" (C⁰)')
 
     def half_widths_rad(self) -> float:
@@ -363,7 +364,7 @@ class Disturbance(Table):
     """The load torque d(θ) of eq. (1), a function of the motor angle: a mean load, sinusoids,
     sheets, or a logged torque fitted by :mod:`edcjax.measured`."""
 
-    load_Nm: float | None = quantity(None, unit="N·m", description="d_e, constant mean load (default 0)")
+    load_Nm: float = quantity(0.0, unit="N·m", description="d_e, constant mean load")
     sine: list[Sine] = option(default_factory=list, description="[[disturbance.sine]] entries")
     sheets: list[Sheet] = option(default_factory=list, description="[[disturbance.sheets]] entries")
     measured_csv: str | None = option(
@@ -394,7 +395,7 @@ class Disturbance(Table):
                 raise config_error(key(prefix, stray[0]), f"needs {key(prefix, 'measured_csv')} (the CSV it describes)")
 
     def spec(self, prefix: str = "disturbance") -> dict:
-        dist: dict[str, Any] = {"load_Nm": 0.0 if self.load_Nm is None else self.load_Nm,
+        dist: dict[str, Any] = {"load_Nm": self.load_Nm,
                                 "sine": [s.spec() for s in self.sine],
                                 "sheets": [s.spec() for s in self.sheets]}
         if self.measured_csv is not None:
@@ -484,6 +485,15 @@ class Limits(Table):
     max_trace_GiB: float = quantity(2.0, unit="GiB", gt=0, description="memory of the per-step arrays kept")
 
 
+class TopLevel(Table):
+    """The keys at the top of every config (beside the tables)."""
+
+    kind: str | None = option(None, description="the experiment kind (edcjax run dispatches on it)")
+    title: str | None = option(None, description="report title")
+    seed: int | None = quantity(None, unit="1", ge=0, le=2**32 - 1,
+                                description="base of every random draw, jax.random.key(seed)")
+
+
 # --- the scenario as a whole -----------------------------------------------------------
 
 SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
@@ -532,3 +542,62 @@ TABLES: dict[str, type[Table]] = {
     "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
 }
 """Every scenario table by its dotted name (the config reference lists them in this order)."""
+
+
+STRUCTURAL_LEAVES = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
+                     "controller.type", "disturbance.spectrum.n_sines")
+"""Leaves that change the compiled program: in a sweep they take a list of values, each a
+grid axis and its own compiled group (HELPERS / issue 19)."""
+
+
+class Leaf(typing.NamedTuple):
+    """One numeric leaf of the scenario tables, as declared (for the sweeps' random variables)."""
+
+    path: str            # dotted, entries by index: "disturbance.sheets[0].torque_Nm"
+    table: type[Table]
+    name: str
+    unit: str
+    default: Any         # None: optional (absent); ...: required
+    bounds: dict         # {"gt": 0.0, ...} as declared
+    integer: bool
+
+    def violation(self, value: float) -> str | None:
+        """``"must be > 0"`` if ``value`` is outside the bounds, else None."""
+        ops = {"gt": (">", lambda v, b: v > b), "ge": (">=", lambda v, b: v >= b),
+               "lt": ("<", lambda v, b: v < b), "le": ("<=", lambda v, b: v <= b)}
+        for op, bound in self.bounds.items():
+            sign, ok = ops[op]
+            if not ok(value, bound):
+                shown = int(bound) if float(bound).is_integer() and abs(bound) < 1e15 else bound
+                return f"must be {sign} {shown}"
+        return None
+
+
+_PATH_TABLE = {"motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
+               "baseline": Baseline, "disturbance": Disturbance, "simulation": Simulation, "limits": Limits}
+
+
+def leaf(path: str) -> Leaf:
+    """The declaration of the numeric leaf at ``path`` (``"motor.inertia_kgm2"``,
+    ``"disturbance.sheets[2].torque_Nm"``); ConfigError naming ``path`` if there is none."""
+    parts = path.split(".")
+    model: type[Table] | None = _PATH_TABLE.get(parts[0])
+    for part in parts[1:-1]:
+        if model is None:
+            break
+        info = model.model_fields.get(re.sub(r"\[\d+\]$", "", part))
+        inner = [a for a in typing.get_args(info.annotation)
+                 if isinstance(a, type) and issubclass(a, Table)] if info is not None else []
+        model = inner[0] if inner else None
+    name = re.sub(r"\[\d+\]$", "", parts[-1]) if len(parts) > 1 else ""
+    info = model.model_fields.get(name) if model is not None else None
+    kinds = [a for a in (typing.get_args(info.annotation) or (info.annotation,)) if a in (float, int)] \
+        if info is not None else []
+    if not kinds:
+        raise config_error(path, "is not a numeric key of the scenario tables")
+    bounds = {op: getattr(m, op) for m in info.metadata for op in ("gt", "ge", "lt", "le")
+              if getattr(m, op, None) is not None}
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    return Leaf(path=path, table=model, name=name, unit=str(extra.get("unit", "")),
+                default=... if info.is_required() else info.default, bounds=bounds,
+                integer=kinds[0] is int)
