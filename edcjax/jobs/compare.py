@@ -40,15 +40,12 @@ import numpy as np
 
 from ..calibration import SCALE_CHOICES, calibrate_scale, scaled_disturbance
 from ..config import (ConfigError, baseline_budget, check_budget, validate_baseline,
-                      validate_scenario_spec, validate_simulation, window_sizes)
+                      validate_scenario_spec, validate_simulation, validate_top_level, window_sizes)
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
-from .common import check_kind_top_level
 
 __all__ = ["FAST_PRINT_S", "FAST_SETTLE_S", "run", "validate"]
 
-TOP_LEVEL = ("kind", "title", "motor", "encoder", "reference", "controller", "disturbance",
-             "baseline", "simulation", "calibration", "comparison")
 FAST_PRINT_S = 1.5
 FAST_SETTLE_S = 1.0
 PAPER_DEVIATION_RAD = 0.15  # section 4: "for both controllers about 0.15 rad"
@@ -84,7 +81,8 @@ class ComparisonTable(Table):
 
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    title = check_kind_top_level(config, "compare", TOP_LEVEL)
+    title = validate_top_level(config, "compare", ("baseline", "calibration", "comparison"),
+                               seed=False)["title"]
     spec = validate_scenario_spec(config)
     sim_table = config.get("simulation")
     if isinstance(sim_table, dict):

@@ -70,7 +70,8 @@ import numpy as np
 
 from pydantic import create_model
 
-from ..config import ConfigError, validate_baseline, validate_scenario_spec, validate_simulation
+from ..config import (ConfigError, validate_baseline, validate_scenario_spec, validate_simulation,
+                      validate_top_level)
 from ..cpuload import (
     DEFAULT_FACTORS,
     ProcessorModel,
@@ -88,7 +89,7 @@ from ..cpuload import (
 )
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
-from .common import check_kind_top_level, check_positive_speeds
+from .common import check_positive_speeds
 from .compare import FAST_PRINT_S, FAST_SETTLE_S
 
 __all__ = [
@@ -100,8 +101,9 @@ __all__ = [
     "validate",
 ]
 
-TOP_LEVEL = ("kind", "title", "motor", "encoder", "controller", "disturbance", "baseline",
-             "simulation", "cpu_load", "processor")
+# The shared scenario tables it reads (the speeds are [cpu_load]'s, so no [reference]) and its own.
+SCENARIO_TABLES = ("motor", "encoder", "controller", "disturbance", "simulation")
+OWN_TABLES = ("baseline", "cpu_load", "processor")
 DEFAULT_SPEEDS_RAD_S = [200.0, 250.0, 300.0, 350.0, 388.0, 400.0, 450.0, 500.0]
 PAPER_RATIO = 5.0  # section 5: "a factor 5 less CPU load"
 # --fast uses the comparison's shortened window (FAST_SETTLE_S, FAST_PRINT_S, imported
@@ -236,7 +238,8 @@ def validate(config: dict) -> dict:
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    title = check_kind_top_level(config, "cpu-load", TOP_LEVEL)
+    title = validate_top_level(config, "cpu-load", OWN_TABLES, scenario_tables=SCENARIO_TABLES,
+                               seed=False, title_default=None)["title"]
     lct = validate_table(CpuLoadTable, config.get("cpu_load"), "cpu_load")
     proc = _processor(config.get("processor"))
     speeds = list(DEFAULT_SPEEDS_RAD_S) if lct.speeds_rad_s is None else lct.speeds_rad_s

@@ -49,16 +49,14 @@ import math
 import numpy as np
 
 from ..config import (ConfigError, baseline_budget, pulse_period_s, validate_baseline,
-                      validate_scenario_spec, validate_simulation)
+                      validate_scenario_spec, validate_simulation, validate_top_level)
 from ..progress import track
 from ..schema import Table, key, option, quantity
 from ..schema import validate as validate_table
-from .common import check_kind_top_level, check_nonempty, check_positive_speeds
+from .common import check_nonempty, check_positive_speeds
 
 __all__ = ["DEFAULT_DELAY_FRACTIONS", "run", "validate"]
 
-TOP_LEVEL = ("kind", "title", "seed", "motor", "encoder", "reference", "controller",
-             "disturbance", "simulation", "delay_sweep", "baseline")
 DEFAULT_DELAY_FRACTIONS = [round(0.1 * i, 10) for i in range(10)]  # 0, 0.1, …, 0.9
 FAST_SETTLE_S = 1.0
 FAST_PRINT_S = 1.5
@@ -108,7 +106,8 @@ def validate(config: dict) -> dict:
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    title = check_kind_top_level(config, "delay-sweep", TOP_LEVEL)
+    title = validate_top_level(config, "delay-sweep", ("delay_sweep", "baseline"),
+                               title_default=None)["title"]
     base = validate_scenario_spec(config)
     ppr = base["encoder"]["ppr"]
 

@@ -33,11 +33,11 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import FREQ_UNITS, ConfigError, validate_scenario_spec
+from ..config import FREQ_UNITS, ConfigError, validate_scenario_spec, validate_top_level
 from ..output import atomic_write_text
 from ..schema import Table, key, option, quantity
 from ..schema import validate as validate_table
-from .common import check_kind_top_level, check_nonempty, check_positive_speeds
+from .common import check_nonempty, check_positive_speeds
 
 __all__ = ["DEFAULTS", "run", "validate"]
 
@@ -121,7 +121,8 @@ def validate(config: dict) -> dict:
 
     Raises :class:`ConfigError` (one line, naming the dotted key) on any problem.
     """
-    title = check_kind_top_level(config, "linear", ("kind", "title", "motor", "controller", "linear"))
+    title = validate_top_level(config, "linear", ("linear",), scenario_tables=("motor", "controller"),
+                               seed=False, title_default=None)["title"]
     lcfg = validate_table(LinearTable, config.get("linear"), "linear").model_dump()
     speeds = lcfg["speeds_rad_s"]
 

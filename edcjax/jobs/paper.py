@@ -33,14 +33,14 @@ import copy
 import math
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import pandas as pd
 
 from pydantic import field_validator
 
-from ..config import ConfigError, load_toml, set_limits, validate_limits
+from ..config import ConfigError, load_toml, set_limits, validate_limits, validate_top_level
 from ..output import Output
 from ..schema import Table, option
 from ..schema import key as dotted_key
@@ -166,12 +166,9 @@ class ScenarioTable(Table):
         None, description="a compare section whose calibrated disturbance the later sections use")
 
 
-class PaperConfig(Table):
-    """The top level of ``kind = "paper"``."""
+class PaperTables(Table):
+    """The tables of ``kind = "paper"`` (the top level is :func:`edcjax.config.validate_top_level`)."""
 
-    kind: Literal["paper"] = option("paper", description='"paper"')
-    title: str = option("edcjax: reproduction of Sandee et al. and KTH lecture 6",
-                        description="the report's title")
     section: list[SectionTable] = option(default_factory=list, description="the [[section]] entries")
     scenario: ScenarioTable = option(default_factory=ScenarioTable, description="[scenario]")
 
@@ -185,9 +182,14 @@ class PaperConfig(Table):
         return value
 
 
+DEFAULT_TITLE = "edcjax: reproduction of Sandee et al. and KTH lecture 6"
+
+
 def validate(config: dict, *, source_path: str | None = None) -> dict:
-    top = validate_table(PaperConfig, config)
-    title, sections = top.title, top.section
+    title = validate_top_level(config, "paper", ("section", "scenario"), scenario_tables=(), seed=False,
+                               title_default=DEFAULT_TITLE)["title"]
+    top = validate_table(PaperTables, {k: config[k] for k in ("section", "scenario") if k in config})
+    sections = top.section
     if not sections:
         raise ConfigError("section", "at least one [[section]] is required")
     base = Path(source_path).parent if source_path else Path.cwd()
