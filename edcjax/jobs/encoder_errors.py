@@ -31,12 +31,15 @@ interval error rms((ε_k − ε_k−1))/ω_r beside the simulated one. Figure
 ``encoder_errors_contrast``: these signals at 1 PPR and 12 PPR, clean against slot errors.
 The time-driven observer baseline (12 PPR, 250 Hz) runs the same way at every PPR: table
 ``encoder_errors_baseline`` (its observer filters the pulse stamps before its D term).
-Timer quantisation and missed pulses (probability, fixed seed) act on the baseline only.
+Timer quantisation (``baseline.timer_resolution_s``) and missed pulses (probability, fixed seed)
+act on the baseline only.
 
 Config::
 
     kind = "encoder-errors"
     [motor] [reference] [disturbance] [baseline] [simulation]   # as for kind = "pwm"
+                                  # baseline.timer_resolution_s: the timer tick of its erroneous
+                                  # runs (its clean runs stamp exactly)
     [controller]                  # the event-driven controller (default H_c2, Kp 1, Kd 12)
     [encoder_errors]
     pprs = [1, 12]
@@ -44,7 +47,6 @@ Config::
     eccentricity_rad = 2.0e-3
     eccentricity_phase_rad = 0.7
     seed = 1
-    timer_resolution_s = 0.0
     missed_pulse_probability = 0.0
     include_event_driven = true
     scale_kd_with_ppr = true      # event-driven K_d · PPR at PPR > 1
@@ -108,8 +110,6 @@ class EncoderErrorsTable(Table):
                                        description="a of ε_j = a·sin(2πj/PPR + φ): run-out over track radius")
     eccentricity_phase_rad: float = quantity(0.7, unit="rad", description="φ of the eccentricity")
     seed: int = quantity(1, unit="1", ge=0, description="seed of the random slot errors")
-    timer_resolution_s: float = quantity(0.0, unit="s", ge=0,
-                                         description="the baseline's timer tick (< baseline.sample_period_s)")
     missed_pulse_probability: float = quantity(0.0, unit="1", ge=0, lt=1,
                                                description="probability that the baseline misses a pulse")
     include_event_driven: bool = option(True, description="run the event-driven loop too")
@@ -130,10 +130,6 @@ class EncoderErrorsTable(Table):
 def validate(config: dict) -> dict:
     out = validate_baseline_experiment(config, "encoder-errors", ("encoder_errors", "controller"))
     e = validate_table(EncoderErrorsTable, config.get("encoder_errors"), "encoder_errors")
-    Ts = out["baseline"]["sample_period_s"]
-    if not e.timer_resolution_s < Ts:
-        raise ConfigError("encoder_errors.timer_resolution_s",
-                          f"must be < {Ts}, got {e.timer_resolution_s}")
     ee = e.model_dump()
     pprs = ee["pprs"]
     for p in pprs:
@@ -212,7 +208,7 @@ def _baseline_rows(cfg: dict, fractions: dict) -> list[dict]:
         clean = None
         for label, errors in (("clean", {}),
                               ("slot errors", {"slot_errors_rad": eps,
-                                               "timer_resolution_s": ee["timer_resolution_s"],
+                                               "timer_resolution_s": bl["timer_resolution_s"],
                                                "missed_pulse_probability": ee["missed_pulse_probability"],
                                                "missed_pulse_seed": ee["seed"]})):
             sc = scenario_from_spec(_baseline_spec(cfg, ppr, errors), "baseline")
@@ -407,7 +403,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         out.text(text + "Event-driven runs skipped (encoder_errors.include_event_driven = false).")
     base = pd.DataFrame(_baseline_rows(cfg, fractions))
     out.text("The time-driven baseline runs the same encoders (its observer filters the pulse stamps "
-             f"before its D term; timer resolution {ee['timer_resolution_s']:g} s, missed-pulse "
+             f"before its D term; timer resolution {cfg['baseline']['timer_resolution_s']:g} s, missed-pulse "
              f"probability {ee['missed_pulse_probability']:g}).")
     out.table("encoder_errors_baseline", base,
               "Time-driven observer baseline per PPR, clean and with the encoder errors; u_step_rms_V: "
