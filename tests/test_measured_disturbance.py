@@ -137,7 +137,7 @@ def test_welch_psd_of_white_noise_has_the_level_sigma2_h_over_pi():
 
 
 def test_spectrum_table_realises_the_welch_variance_in_the_sweep():
-    """spectrum_from_samples → [montecarlo.spectrum] → the sweep's sinusoids: one per Welch bin,
+    """spectrum_from_samples → [disturbance.spectrum] → the sweep's sinusoids: one per Welch bin,
     a_i = sqrt(2 S_k Δν), so Σ a_i²/2 is the Welch variance in the band (exact up to
     rounding); a scenario the sweep draws has that variance over a long record (random phases:
     the cross terms average out to O(1/(ν_min L)) = 1 %, tolerance 3 %)."""
@@ -150,10 +150,11 @@ def test_spectrum_table_realises_the_welch_variance_in_the_sweep():
     nu, s = welch_psd(theta, d)
     band = (nu > 0) & (nu <= 0.2)
     welch_var = float(np.sum(s[band]) * (nu[1] - nu[0]))
-    space = MonteCarloSpace.from_table({"n_scenarios": 4, "controllers": ["Hc2"], "spectrum": table,
-                                        "speed_rad_s": 388.0})
-    np.testing.assert_allclose(space.freq_rad_per_rad, nu[band], rtol=1e-12)
-    assert 0.5 * np.sum(space.base_amplitude_Nm ** 2) == pytest.approx(welch_var, rel=1e-9)
+    space = MonteCarloSpace.from_config({"montecarlo": {"n_scenarios": 4, "controllers": ["Hc2"]},
+                                         "reference": {"speed_rad_s": 388.0}, "disturbance": {"spectrum": table}})
+    realised = space.specs[0]["disturbance"]["spectrum"]
+    np.testing.assert_allclose(realised["freq_rad_per_rad"], nu[band], rtol=1e-12)
+    assert 0.5 * np.sum(np.asarray(realised["base_amplitude_Nm"]) ** 2) == pytest.approx(welch_var, rel=1e-9)
     theta_long = np.arange(0.0, 2e5, 5.0)
     for i in range(2):
         dist = scenario(space, i).disturbance
@@ -162,7 +163,7 @@ def test_spectrum_table_realises_the_welch_variance_in_the_sweep():
 
 
 def test_measured_component_in_a_montecarlo_config(tmp_path):
-    """``shape = "measured"`` in [montecarlo.spectrum]: the CSV's Welch PSD on the config's own
+    """``shape = "measured"`` in [disturbance.spectrum]: the CSV's Welch PSD on the config's own
     grid. Its realised variance is the midpoint rule of ∫ S over the grid (the validation's
     own check keeps it within [0.5, 2] of the integral; here, with 48 cells of 1.0e-3 rad/rad
     over a PSD sampled every 1.2e-3, within 10 %), and the strongest sinusoid is the cell of the
@@ -172,36 +173,41 @@ def test_measured_component_in_a_montecarlo_config(tmp_path):
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "log.csv").write_bytes(EXAMPLE_CSV.read_bytes())
     cfg_path.write_text(
-        'kind = "montecarlo"\n[montecarlo]\nn_scenarios = 4\ncontrollers = ["Hc2"]\nspeed_rad_s = 388.0\n'
-        "[montecarlo.spectrum]\nn_sines = 48\nfreq_min_rad_per_rad = 1.0e-3\nfreq_max_rad_per_rad = 4.9e-2\n"
-        '[[montecarlo.spectrum.component]]\nshape = "measured"\ncsv = "../data/log.csv"\n')
-    from edcjax.montecarlo import MonteCarloSpace, psd_Nm2_per_rad_per_rad
-    from edcjax.montecarlo.config import _psd_integral
+        'kind = "montecarlo"\n[montecarlo]\nn_scenarios = 4\ncontrollers = ["Hc2"]\n'
+        "[reference]\nspeed_rad_s = 388.0\n"
+        "[disturbance.spectrum]\nn_sines = 48\nfreq_min_rad_per_rad = 1.0e-3\nfreq_max_rad_per_rad = 4.9e-2\n"
+        '[[disturbance.spectrum.component]]\nshape = "measured"\ncsv = "../data/log.csv"\n')
+    from edcjax.montecarlo import MonteCarloSpace, psd_Nm2_per_rad_per_rad, spectrum_amplitudes_Nm
+    from edcjax.schema.variables import _psd_integral
 
     config = load_toml(cfg_path)  # the csv path is relative to the config file
-    space = MonteCarloSpace.from_table(config["montecarlo"])
-    comp = space.config["spectrum"]["components"][0]
+    space = MonteCarloSpace.from_config(config)
+    spectrum = space.spectra[0]
+    comp = spectrum["components"][0]
     assert comp["source"] == "log.csv" and len(comp["freq_rad_per_rad"]) < 50  # cut to the grid
     nu, s = welch_psd(*load_torque_csv(EXAMPLE_CSV))
-    grid_nu = np.asarray(space.freq_rad_per_rad)
-    np.testing.assert_allclose(psd_Nm2_per_rad_per_rad(space.config["spectrum"], grid_nu),
+    grid_nu, amp = spectrum_amplitudes_Nm(spectrum)
+    np.testing.assert_allclose(psd_Nm2_per_rad_per_rad(spectrum, grid_nu),
                                np.interp(grid_nu, nu, s), rtol=1e-12)
     integral = _psd_integral(comp, 1.0e-3, 4.9e-2)
-    assert 0.5 * np.sum(space.base_amplitude_Nm ** 2) == pytest.approx(integral, rel=0.10)
-    assert abs(grid_nu[np.argmax(space.base_amplitude_Nm)] - 8.0e-3) <= 1.0e-3
+    assert 0.5 * np.sum(amp ** 2) == pytest.approx(integral, rel=0.10)
+    assert abs(grid_nu[np.argmax(amp)] - 8.0e-3) <= 1.0e-3
     # rms_Nm rescales the measured level
-    config["montecarlo"]["spectrum"]["component"][0]["rms_Nm"] = 2 * comp["rms_Nm"]
-    doubled = MonteCarloSpace.from_table(config["montecarlo"])
-    np.testing.assert_allclose(doubled.base_amplitude_Nm, 2 * space.base_amplitude_Nm, rtol=1e-12)
+    config["disturbance"]["spectrum"]["component"][0]["rms_Nm"] = 2 * comp["rms_Nm"]
+    doubled = MonteCarloSpace.from_config(config)
+    np.testing.assert_allclose(spectrum_amplitudes_Nm(doubled.spectra[0])[1], 2 * amp, rtol=1e-12)
 
 
 def test_inline_table_component_is_validated():
-    from edcjax.montecarlo import validate_config
+    from edcjax.montecarlo import derive
 
-    base = {"n_scenarios": 2, "controllers": ["Hc2"], "speed_rad_s": 388.0}
-    ok = validate_config({**base, "spectrum": {"component": [
-        {"shape": "table", "freq_rad_per_rad": [0.0, 0.1], "psd_Nm2_per_rad_per_rad": [1e-6, 1e-6]}]}})
-    comp = ok["spectrum"]["components"][0]
+    def space(spectrum):
+        return {"montecarlo": {"n_scenarios": 2, "controllers": ["Hc2"]}, "reference": {"speed_rad_s": 388.0},
+                "disturbance": {"spectrum": spectrum}}
+
+    ok = derive(space({"component": [
+        {"shape": "table", "freq_rad_per_rad": [0.0, 0.1], "psd_Nm2_per_rad_per_rad": [1e-6, 1e-6]}]}))
+    comp = ok.spectra[0]["components"][0]
     assert comp["rms_Nm"] == pytest.approx(math.sqrt(1e-7))
     for bad, key in (({"freq_rad_per_rad": [0.1, 0.05], "psd_Nm2_per_rad_per_rad": [1.0, 1.0]},
                       "component[0].freq_rad_per_rad"),
@@ -210,8 +216,8 @@ def test_inline_table_component_is_validated():
                      ({"freq_rad_per_rad": [0.0, 0.1], "psd_Nm2_per_rad_per_rad": [0.0, 0.0]},
                       "component[0].psd_Nm2_per_rad_per_rad")):
         with pytest.raises(ConfigError) as exc:
-            validate_config({**base, "spectrum": {"component": [{"shape": "table", **bad}]}})
-        assert exc.value.key == f"montecarlo.spectrum.{key}"
+            derive(space({"component": [{"shape": "table", **bad}]}))
+        assert exc.value.key == f"disturbance.spectrum.{key}"
 
 
 # ------------------------------------------------------------------------------ the CSV
