@@ -44,9 +44,9 @@ def test_missing_gains_are_designed_at_the_given_sample_period():
 
 BAD = {
     "zero sample period": (("sample_period_s = 0.004", "sample_period_s = 0.0"),
-                           "baseline.sample_period_s: must be > 0"),
+                           "baseline.sample_period_s: must be >= 1e-05"),
     "negative sample period": (("sample_period_s = 0.004", "sample_period_s = -0.004"),
-                               "baseline.sample_period_s: must be > 0"),
+                               "baseline.sample_period_s: must be >= 1e-05"),
     "unstable observer (velocity gain)": (
         ("observer_velocity_gain_per_s = 11.068241029871364", "observer_velocity_gain_per_s = 2000.0"),
         "baseline.observer_velocity_gain_per_s: observer unstable"),

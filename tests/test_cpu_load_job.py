@@ -151,7 +151,7 @@ BAD = {
     "unknown encoder key": (("encoder", "pprr", 1), "encoder.pprr: unknown key"),
     "edc ppr zero": (("encoder", "ppr", 0), "encoder.ppr: must be >= 1"),
     "edc controller": (("controller", "type", "PID"), "controller.type: must be one of"),
-    "baseline period": (("baseline", "sample_period_s", -0.004), "baseline.sample_period_s: must be > 0"),
+    "baseline period": (("baseline", "sample_period_s", -0.004), "baseline.sample_period_s: must be >= 1e-05"),
     "baseline unknown key": (("baseline", "pprr", 12), "baseline.pprr: unknown key"),
     "old edc table": (("cpu_load", "edc", {"ppr": 1}), "cpu_load.edc: unknown key"),
     "observer scale": (("cpu_load", "observer_cost_scale", -1.0),
