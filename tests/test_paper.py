@@ -110,7 +110,7 @@ def test_sections_of_one_kind_do_not_overwrite_each_other(tmp_path):
     assert not (out / "trace.csv").exists()
     sa = pd.read_csv(out / "sections" / "mc_a" / "tables" / "scenarios.csv")
     sb = pd.read_csv(out / "sections" / "mc_b" / "tables" / "scenarios.csv")
-    assert len(sa) == len(sb) == 8 and not sa["load_Nm"].equals(sb["load_Nm"])  # other seeds
+    assert len(sa) == len(sb) == 8 and not sa["disturbance.load_Nm"].equals(sb["disturbance.load_Nm"])  # other seeds
     assert sorted(p.name for p in (out / "sections" / "mc_a" / "chunks").iterdir())
     assert (out / "sections" / "mc_b" / "chunks").is_dir()
 
