@@ -77,50 +77,187 @@ __all__ = [
 ]
 
 
-# Tunable names per controller family, and whether each is optimised in log space.
-from .parameters import FAMILIES, NON_DIFFERENTIABLE  # noqa: E402  (jax-free vocabulary)
+from .parameters import (  # noqa: E402  (jax-free vocabulary)
+    CONTROLLER_OF,
+    FAMILIES,
+    NON_DIFFERENTIABLE,
+    TABLE_ONLY,
+    DecisionVariable,
+    resolve_variable,
+)
+
+
+def _float_dtype():
+    return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
 
 
 @dataclass(frozen=True)
 class Parameterisation:
-    """Named controller leaves ↔ the unconstrained vector z (a dict of arrays).
+    """Decision variables (leaf paths) ↔ the unconstrained vector z (a dict path → array).
 
-    Positive gains are optimised as z = log(g) (``log[i]``); exponents as themselves.
+    Each :class:`~edcjax.parameters.DecisionVariable` keeps its leaf feasible whatever z is:
+    ``log``: v = exp(z) > 0; ``box``: v = lo + (hi − lo)·σ(z) ∈ (lo, hi); ``none``: v = z.
     """
 
     family: str
-    names: tuple[str, ...]
+    variables: tuple[DecisionVariable, ...]
 
-    def __post_init__(self):
-        if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {sorted(FAMILIES)}, got {self.family!r}")
-        if not self.names:
+    @classmethod
+    def of(cls, family: str, variables: Sequence) -> Parameterisation:
+        """From path strings, ``{path, transform, min, max}`` dicts or DecisionVariables."""
+        if family not in FAMILIES:
+            raise ValueError(f"family must be one of {list(FAMILIES)}, got {family!r}")
+        if not variables:
             raise ValueError("the parameter set is empty")
-        for n in self.names:
-            if n in NON_DIFFERENTIABLE:
-                raise ValueError(f"{n!r} is not differentiable (static or integer)")
-            if n not in FAMILIES[self.family]:
-                raise ValueError(f"{n!r} is not a tunable parameter of {self.family!r}; "
-                                 f"choose from {sorted(FAMILIES[self.family])}")
+        out = tuple(resolve_variable(family, v) for v in variables)
+        paths = [v.path for v in out]
+        if len(set(paths)) != len(paths):
+            raise ValueError(f"a decision variable is listed twice: {paths}")
+        return cls(family, out)
 
-    def is_log(self, name: str) -> bool:
-        return FAMILIES[self.family][name]
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(v.path for v in self.variables)
 
-    def to_z(self, controller) -> dict:
+    def to_z(self, values: dict) -> dict:
+        """z of the leaf values; a ``box`` value must lie strictly inside its interval."""
         out = {}
-        for n in self.names:
-            v = jnp.asarray(getattr(controller, n), jnp.float64 if jax.config.read(
-                "jax_enable_x64") else jnp.float32)
-            out[n] = jnp.log(v) if self.is_log(n) else v
+        for v in self.variables:
+            x = jnp.asarray(values[v.path], _float_dtype())
+            if v.transform == "log":
+                if not bool(jnp.all(x > 0)):
+                    raise ValueError(f"{v.path}: the starting value {np.asarray(x)} must be > 0 "
+                                     "for the log transform")
+                out[v.path] = jnp.log(x)
+            elif v.transform == "box":
+                if not bool(jnp.all((x > v.lower) & (x < v.upper))):
+                    raise ValueError(f"{v.path}: the starting value {np.asarray(x)} is not inside "
+                                     f"({v.lower:g}, {v.upper:g})")
+                u = (x - v.lower) / (v.upper - v.lower)
+                out[v.path] = jnp.log(u) - jnp.log1p(-u)
+            else:
+                out[v.path] = x
         return out
 
     def values(self, z: dict) -> dict:
-        return {n: (jnp.exp(z[n]) if self.is_log(n) else z[n]) for n in self.names}
+        out = {}
+        for v in self.variables:
+            if v.transform == "log":
+                out[v.path] = jnp.exp(z[v.path])
+            elif v.transform == "box":
+                out[v.path] = v.lower + (v.upper - v.lower) * jax.nn.sigmoid(z[v.path])
+            else:
+                out[v.path] = z[v.path]
+        return out
 
-    def apply(self, controller, z: dict):
-        vals = self.values(z)
-        return eqx.tree_at(lambda c: [getattr(c, n) for n in self.names], controller,
-                           [vals[n] for n in self.names])
+
+@dataclass
+class Problem:
+    """What a loss evaluates: ``build(values) -> batched Scenario`` for the decision values.
+
+    Attributes:
+        family: the tuning family (:data:`~edcjax.parameters.FAMILIES`).
+        build: leaf values (path → scalar or the table's knot vector) → the batch; pure
+            and traceable in the values.
+        initial: the starting leaf values (path → array); also the regulariser's reference.
+        batch_size: scenarios per evaluation.
+    """
+
+    family: str
+    build: Callable
+    initial: dict
+    batch_size: int
+
+    @classmethod
+    def on_controller(cls, family: str, scenario, base_controller, paths: Sequence[str]) -> Problem:
+        """The leaves ``<table>.<attr>`` of ``base_controller`` (any of its array fields:
+        gains, exponents, K_d knots, K_ff) set on every row of the batched ``scenario``
+        (:func:`with_controller`); the rest of each row is kept."""
+        (n,) = scenario.batch_shape
+        paths = [p.path if isinstance(p, DecisionVariable) else (p if isinstance(p, str) else p["path"])
+                 for p in paths]
+        initial = {}
+        for p in paths:
+            attr = p.rsplit(".", 1)[-1]
+            v = getattr(base_controller, attr)
+            if v is None:  # K_ff left to the rows (the nominal motor's): start from row 0's
+                v = getattr(scenario.controller, attr)[0]
+            initial[p] = jnp.asarray(v, _float_dtype())
+
+        def build(values):
+            ctrl = eqx.tree_at(lambda c: [getattr(c, p.rsplit(".", 1)[-1]) for p in paths],
+                               base_controller, [values[p] for p in paths],
+                               is_leaf=lambda x: x is None)
+            return with_controller(scenario, ctrl)
+
+        return cls(family, build, initial, n)
+
+    @classmethod
+    def on_space(cls, family: str, space, ids, paths: Sequence[str], *, group: int = 0,
+                 table_speed_knots_rad_s: Sequence[float] = (200.0, 300.0, 400.0, 500.0),
+                 fixed: dict | None = None) -> Problem:
+        """The scenarios ``ids`` of ``space`` for the family's controller, built by
+        :func:`edcjax.montecarlo.scenarios_from_values` with the decision values (and
+        ``fixed`` leaf values) replacing the nominal ones: the draws of every other leaf
+        stay those of the sweep. ``table`` builds H_c2, then swaps in a
+        :class:`GainTablePD` at ``table_speed_knots_rad_s`` with K_d from
+        ``controller.kd_knots``."""
+        from . import montecarlo as mc
+
+        ids = np.asarray(ids, np.int64)
+        controller = CONTROLLER_OF[family]
+        paths = [p.path if isinstance(p, DecisionVariable) else (p if isinstance(p, str) else p["path"])
+                 for p in paths]
+        fixed = dict(fixed or {})
+        drawn = {v.path for v in space.variables}
+        for p in paths:
+            if p in drawn:
+                raise ValueError(f"{p} is drawn in this space; a decision variable must be a fixed "
+                                 "leaf (drop its distribution)")
+        knots = tuple(float(s) for s in table_speed_knots_rad_s)
+        initial = {}
+        for p in paths:
+            if p in TABLE_ONLY:
+                kd = _nominal_leaf(space, "controller.kd")
+                initial[p] = jnp.full((len(knots),), kd, _float_dtype())
+            else:
+                initial[p] = jnp.asarray(_nominal_leaf(space, p), _float_dtype())
+        n = int(ids.size)
+
+        def build(values):
+            leaf_values = {p: jnp.broadcast_to(jnp.asarray(v), (n,))
+                           for p, v in {**fixed, **values}.items() if p not in TABLE_ONLY}
+            sc = mc.scenarios_from_values(space, ids, controller, leaf_values, group=group)
+            if family == "table":
+                c = sc.controller
+                kd = values.get("controller.kd_knots")
+                if kd is None:
+                    kd = jnp.broadcast_to(c.kd[:, None], (n, len(knots)))
+                else:
+                    kd = jnp.broadcast_to(kd, (n, len(knots)))
+                table = GainTablePD(kp=c.kp, kd_knots=kd, gain_exponent=c.gain_exponent,
+                                    kd_exponent=c.kd_exponent, speed_knots_rad_s=knots,
+                                    error_time_unit_s=c.error_time_unit_s,
+                                    schedule_speed_unit_rad_s=c.schedule_speed_unit_rad_s,
+                                    sign=c.sign, realisation=c.realisation,
+                                    anti_windup=c.anti_windup,
+                                    feedforward_gain_V_s_per_rad=c.feedforward_gain_V_s_per_rad)
+                sc = sc.replace(controller=table)
+            return sc
+
+        return cls(family, build, initial, n)
+
+
+def _nominal_leaf(space, path: str):
+    """The nominal value of a leaf path in the space's validated nominal spec."""
+    node = space.nominal_spec
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise ValueError(f"{path} is not a leaf of the scenario config")
+        node = node[part]
+    if node is None:
+        raise ValueError(f"{path} is not set in the config (give it a value to tune it from)")
+    return node
 
 
 def with_controller(scenario, controller):
@@ -309,11 +446,12 @@ class LossFunction:
     Attributes:
         batch_size: scenarios per evaluation; ``simulations_per_call``: scenario runs per
             evaluation (a status pass and a differentiated pass per scenario).
+        problem: the :class:`Problem` (its ``build`` gives the batch of any values).
     """
 
     fn: Callable
     parameterisation: Parameterisation
-    base_controller: Any
+    problem: Problem
     batch_size: int
     z_ref: dict
 
@@ -324,8 +462,17 @@ class LossFunction:
     def __call__(self, z):
         return self.fn(z)
 
+    def values(self, z) -> dict:
+        """The leaf values (path → array) of z."""
+        return self.parameterisation.values(z)
+
+    def scenario(self, z):
+        """The batch the loss simulates at z."""
+        return self.problem.build(self.values(z))
+
     def controller(self, z):
-        return self.parameterisation.apply(self.base_controller, z)
+        """The (unbatched) controller at z: row 0 of the batch's controllers."""
+        return jax.tree.map(lambda x: x[0], self.scenario(z).controller)
 
 
 def _window_terms(res, obj: Objective, family: str):
@@ -339,39 +486,49 @@ def _window_terms(res, obj: Objective, family: str):
     return dev, act
 
 
-def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj: Objective, *,
+def make_loss(problem: Problem, variables: Sequence, obj: Objective, *,
               nominal_motor: MotorParams | None = None) -> LossFunction:
-    """The robust objective J(z) of ``family`` on the batched ``scenario``.
+    """The robust objective J(z) of ``problem.family`` over its batch (module docstring).
 
     Args:
-        family: ``"Hc2"`` (a :class:`ScheduledPD`), ``"table"`` (a :class:`GainTablePD`) or
-            ``"baseline"`` (an :class:`~edcjax.observer.ObserverPD`, time-driven loop).
-        scenario: a batched Scenario (e.g. :func:`edcjax.montecarlo.scenarios`); its
-            controllers are replaced by ``base_controller`` with the tuned leaves.
-        base_controller: the unbatched starting controller; also z_ref of the regulariser.
-        names: the tuned leaves (:data:`FAMILIES`).
+        problem: the batch as a function of the decision values (:meth:`Problem.on_space`:
+            scenarios of a Monte Carlo space; :meth:`Problem.on_controller`: the leaves of a
+            controller on a given batch). Families ``"Hc2"``/``"Hc1"`` (ScheduledPD),
+            ``"table"`` (:class:`GainTablePD`): the event-driven loop; ``"baseline"``
+            (ObserverPD): the time-driven loop.
+        variables: the decision variables (paths, ``{path, transform, min, max}`` dicts or
+            :class:`~edcjax.parameters.DecisionVariable`); z starts at ``problem.initial``,
+            which is also z_ref of the regulariser.
         obj: the :class:`Objective`.
         nominal_motor: the motor of the stability penalty (default: the paper motor).
 
     Returns a :class:`LossFunction`; ``aux`` holds ``performance``, ``effort``,
     ``stability_penalty``, ``max_rho``, ``n_failed``, ``deviation_max``.
-    """
-    param = Parameterisation(family, tuple(names))
-    motor = MotorParams() if nominal_motor is None else nominal_motor
-    z_ref = param.to_z(base_controller)
-    speeds = jnp.asarray(obj.stability_speeds_rad_s)
-    (n,) = scenario.batch_shape
 
-    def rho_of(ctrl):
+    The stability penalty uses each row's controller (the tuned leaves and any drawn ones)
+    on the nominal motor at the batch's PPR; its maximum over the rows and the speed grid
+    enters relu(ρ − ρ_max)².
+    """
+    family = problem.family
+    param = Parameterisation.of(family, variables)
+    missing = [p for p in param.names if p not in problem.initial]
+    if missing:
+        raise ValueError(f"the problem has no starting value for {missing}")
+    motor = MotorParams() if nominal_motor is None else nominal_motor
+    z_ref = param.to_z(problem.initial)
+    speeds = jnp.asarray(obj.stability_speeds_rad_s)
+
+    def rho_of(sc):
         if family == "baseline":
-            return baseline_spectral_radius_jax(ctrl)[None]
+            return jax.vmap(baseline_spectral_radius_jax)(sc.controller)
         from .linear import spectral_radius_jax
 
-        return jax.vmap(lambda w: spectral_radius_jax(motor, ctrl, w))(speeds)
+        ppr = sc.encoder.ppr
+        per_row = lambda c: jax.vmap(lambda w: spectral_radius_jax(motor, c, w, ppr=ppr))(speeds)
+        return jax.vmap(per_row)(sc.controller)
 
     def loss(z):
-        ctrl = param.apply(base_controller, z)
-        sc = with_controller(scenario, ctrl)
+        sc = problem.build(param.values(z))
         status = jax.lax.stop_gradient(simulate_family(family, sc, obj, trace=False).summary.status)
         res = simulate_family(family, safe_batch(sc, status == 0), obj, trace=True)
         ok = (status == 0) & (jax.lax.stop_gradient(res.summary.status) == 0)
@@ -379,7 +536,9 @@ def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj:
         agg = dict(kind=obj.aggregate, alpha=obj.cvar_alpha, temperature=obj.aggregate_temperature)
         perf = aggregate_scenarios(dev, ok, **agg)
         effort = aggregate_scenarios(act, ok, **agg)
-        rho = rho_of(ctrl)
+        # ρ of every row, but the rows are identical unless a controller leaf is drawn:
+        # the max over rows is then the max over the speed grid, as before.
+        rho = jnp.max(rho_of(sc), axis=0)
         pen = obj.stability_weight * jnp.sum(jnp.maximum(rho - obj.rho_max, 0.0) ** 2)
         reg = sum(jnp.sum((z[k] - jax.lax.stop_gradient(z_ref[k])) ** 2) for k in param.names)
         total = (perf + pen + obj.effort_weight * (effort / obj.effort_scale_V) ** 2
@@ -390,8 +549,8 @@ def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj:
                "deviation_max": jnp.max(res.summary.deviation_rad * okf)}
         return total, aux
 
-    return LossFunction(fn=loss, parameterisation=param, base_controller=base_controller,
-                        batch_size=n, z_ref=z_ref)
+    return LossFunction(fn=loss, parameterisation=param, problem=problem,
+                        batch_size=problem.batch_size, z_ref=z_ref)
 
 
 def finite_difference_gradient(f: Callable, z: dict, *, h: float = 1e-5) -> dict:
@@ -564,6 +723,8 @@ class WorstCaseResult:
         mc_max_deviation_rad, worst_deviation_rad: the MC maximum and the searched maximum.
         n_mc_simulations, n_search_simulations: scenario runs of each phase.
         worst_spec: the worst scenario as a ``kind = "simulate"`` spec dict.
+        found_values: the searched leaves' values of the worst case (path → value);
+            ``variables``: the searched leaf paths.
         history: per-step found deviation of each start (array (steps + 1, k)).
         wall_s: total time.
     """
@@ -577,57 +738,111 @@ class WorstCaseResult:
     history: np.ndarray
     wall_s: float
     mc_deviation_rad: np.ndarray = field(repr=False, default=None)
+    found_values: dict = field(repr=False, default=None)
+    variables: tuple = ()
 
 
-def _motor_box(space) -> dict:
-    from .montecarlo import MOTOR_KEYS
+_CONTINUOUS = ("uniform", "loguniform", "normal")
 
-    cfg = space.config
-    out = {}
-    for k in MOTOR_KEYS:
-        tol = cfg["tolerance"][k]
-        reach = tol["abs"] * (tol["truncate_sigma"] if tol["distribution"] == "normal" else 1.0)
-        if tol["distribution"] == "fixed":
-            reach = 0.0
-        out[k] = (cfg["motor"][k] - reach, cfg["motor"][k] + reach)
-    return out
+
+def adversarial_variables(space, search: Sequence[str]) -> list:
+    """The drawn leaves of ``space`` that ``search`` names: leaf paths or today's group
+    names (:data:`~edcjax.parameters.SEARCH_GROUPS`: ``motor``, ``spectrum``, ``sheets``,
+    ``load_Nm``, ``phase_rad``). Each must be drawn from a continuous distribution with a
+    bounded support (a truncated normal's ±truncate_sigma·std, a uniform's [min, max]);
+    a group keeps the members that are. Raises ``ValueError`` naming the entry."""
+    from .parameters import SEARCH_GROUPS
+
+    by_path = {v.path: v for v in space.variables}
+    out: dict[str, Any] = {}
+    for entry in search:
+        if entry in SEARCH_GROUPS:
+            hits = [v for v in space.variables if any(v.path.startswith(p) for p in SEARCH_GROUPS[entry])
+                    and _searchable(v) is None]
+            if not hits:
+                raise ValueError(f"{entry!r}: no drawn continuous leaf of this group in the space")
+            out.update({v.path: v for v in hits})
+            continue
+        if entry in NON_DIFFERENTIABLE:
+            raise ValueError(f"{entry!r} is not differentiable (structural, static or quantising)")
+        v = by_path.get(entry)
+        if v is None:
+            raise ValueError(f"{entry!r} is not a drawn leaf of this space; drawn: "
+                             f"{sorted(by_path)} or a group {sorted(SEARCH_GROUPS)}")
+        why = _searchable(v)
+        if why is not None:
+            raise ValueError(f"{entry!r} {why}")
+        out[v.path] = v
+    return list(out.values())
+
+
+def _searchable(v) -> str | None:
+    if v.structural:
+        return "is structural (a grid axis), not a continuous variable"
+    dist = (v.rv or {}).get("distribution")
+    if dist not in _CONTINUOUS and not (v.path.endswith("phase_rad") and v.support is not None):
+        return f"is drawn from a {dist!r} distribution; only {list(_CONTINUOUS)} can be ascended"
+    if v.support is None or not all(math.isfinite(float(s)) for s in v.support):
+        return "has an unbounded support"
+    return None
+
+
+def _periodic(v) -> bool:
+    """A phase drawn over a full turn: it wraps instead of clipping."""
+    lo, hi = (float(s) for s in v.support)
+    return v.path.endswith("phase_rad") and abs((hi - lo) - 2 * math.pi) < 1e-9
 
 
 def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: float = 0.05,
-                  p_norm: float = 16.0, controller=None, search: Sequence[str] = (
-                      "amplitude_Nm", "phase_rad", "motor", "load_Nm")) -> WorstCaseResult:
+                  p_norm: float = 16.0, controller: str = "Hc2", group: int = 0,
+                  fixed: dict | None = None,
+                  search: Sequence[str] = ("spectrum", "motor", "load_Nm")) -> WorstCaseResult:
     """Worst-case search from the worst Monte Carlo samples of ``space`` (event-driven loop).
 
-    1. Run the ids with ``controller`` (default H_c2 of the space) and take the k worst
-       valid ones. 2. Projected gradient ascent of the soft deviation (p-norm, ``p_norm``)
-       over the spectrum amplitudes a_i ∈ [0, a_i · max level_scale], the phases (free,
-       periodic), the motor parameters inside their tolerance box and the mean load in its
-       support; speed and sheets stay those of the sample. The true deviation is tracked.
+    1. Run the ids with ``controller`` (``fixed``: leaf values replacing the config's, e.g.
+       tuned gains) and take the k worst valid ones. 2. Projected gradient ascent
+       (:func:`projected_ascent`) of the soft deviation (p-norm, ``p_norm``) over the drawn
+       leaves ``search`` (:func:`adversarial_variables`) in support-normalised coordinates
+       s = (x − lo)/(hi − lo) ∈ [0, 1], clipped after each step, so every candidate lies in
+       its distribution's support (full-turn phases wrap). Every other leaf keeps its draw
+       (:func:`edcjax.montecarlo.scenarios_from_values`). The true deviation is tracked.
+
+    Drawn encoder slot errors are left out of the search (the ideal encoder): the worst case
+    is exported as a ``kind = "simulate"`` spec, whose encoder has no slot errors, so that it
+    re-runs to the deviation found.
     """
     from . import montecarlo as mc
     from .loops import EventDriven, Window
     from .result import SaveAt
-    from .scenario import Encoder
     from .simulation import simulate, simulate_batch
 
+    if controller == "baseline":
+        raise ValueError("the worst-case search runs the event-driven loop (Hc2 or Hc1)")
     t0 = time.perf_counter()
-    cfg = space.config
+    variables = adversarial_variables(space, search)
+    spec0 = space.nominal_spec
+    sim = spec0["simulation"]
+    loop = EventDriven(substeps=int(sim["substeps"]), min_speed_fraction=sim["min_speed_fraction"],
+                       max_speed_fraction=sim["max_speed_fraction"])
     n_pulses, settle = space.edc_window
-    loop = EventDriven(substeps=cfg["edc"]["substeps"],
-                       min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-                       max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
     window = Window.of(n_pulses, settle)
     ids = np.asarray(ids, np.int64)
-    sc_all = mc.scenarios(space, ids, "Hc2")
-    if sc_all.encoder.slot_errors_rad is not None:
-        # The worst case is exported as a simulate spec, which has no slot errors
-        # (mc.scenario_spec): search the ideal encoder, so that the spec re-runs to the
-        # deviation found (as in 0.1, where the slot errors were a simulate() argument).
-        sc_all = sc_all.replace(encoder=Encoder(ppr=sc_all.encoder.ppr))
-    if controller is not None:
-        sc_all = with_controller(sc_all, controller)
+    fixed = {p: jnp.asarray(v) for p, v in (fixed or {}).items()}
+
+    def build(sel_ids, x):
+        n = len(sel_ids)
+        vals = {p: jnp.broadcast_to(v, (n,) + jnp.shape(v)) for p, v in fixed.items()}
+        sc = mc.scenarios_from_values(space, sel_ids, controller, {**vals, **x}, group=group)
+        if sc.encoder.slot_errors_rad is not None:
+            sc = sc.replace(encoder=eqx.tree_at(lambda e: e.slot_errors_rad, sc.encoder, None,
+                                                is_leaf=lambda q: q is None))
+        return sc
+
+    drawn = mc.sample_parameters(space, ids, group=group)
+    cols = {v.path: v.column for v in variables}
+    x_all = {p: jnp.asarray(drawn[c]) for p, c in cols.items()}
     # On the host, outside any trace: a large id set runs in cache-sized, sharded blocks.
-    s = simulate_batch(sc_all, loop, window, saveat=SaveAt(trace=False)).summary
+    s = simulate_batch(build(ids, x_all), loop, window, saveat=SaveAt(trace=False)).summary
     dev = np.asarray(s.deviation_rad)
     valid = np.asarray(s.status) == 0
     order = np.argsort(np.where(valid, -dev, np.inf))
@@ -636,40 +851,15 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
         raise ValueError("no valid Monte Carlo scenario to start the worst-case search from")
     top = order[:k]
     top_ids = ids[top]
-    base = jax.tree.map(lambda x: x[top], sc_all)
-    d = base.disturbance
-    boxes = _motor_box(space)
-    x0, lo, hi = {}, {}, {}
-    if "amplitude_Nm" in search and d.amplitude_Nm.shape[-1] > 0:
-        scale_hi = (cfg["spectrum"]["level_scale"]["support"][1] if cfg["spectrum"] else 1.0)
-        amax = jnp.asarray(space.base_amplitude_Nm * scale_hi)
-        x0["amplitude_Nm"], lo["amplitude_Nm"] = d.amplitude_Nm, jnp.zeros_like(d.amplitude_Nm)
-        hi["amplitude_Nm"] = jnp.broadcast_to(amax, d.amplitude_Nm.shape)
-    if "phase_rad" in search and d.phase_rad.shape[-1] > 0:
-        x0["phase_rad"] = jnp.mod(d.phase_rad, 2 * math.pi)
-        lo["phase_rad"] = jnp.zeros_like(d.phase_rad)
-        hi["phase_rad"] = jnp.full_like(d.phase_rad, 2 * math.pi)
-    if "motor" in search:
-        for name, (a, b) in boxes.items():
-            v = getattr(base.plant.motor, name)
-            x0[name], lo[name], hi[name] = v, jnp.full_like(v, a), jnp.full_like(v, b)
-    if "load_Nm" in search:
-        a, b = cfg["load_Nm"]["support"]
-        x0["load_Nm"] = d.load_Nm
-        lo["load_Nm"], hi["load_Nm"] = jnp.full_like(d.load_Nm, a), jnp.full_like(d.load_Nm, b)
-
-    def build(x):
-        sc = base
-        for name in boxes:
-            if name in x:
-                sc = eqx.tree_at(lambda q, n=name: getattr(q.plant.motor, n), sc, x[name])
-        for name in ("amplitude_Nm", "phase_rad", "load_Nm"):
-            if name in x:
-                sc = eqx.tree_at(lambda q, n=name: getattr(q.disturbance, n), sc, x[name])
-        return sc
+    x0 = {p: v[top] for p, v in x_all.items()}
+    lo = {v.path: jnp.full_like(x0[v.path], float(v.support[0])) for v in variables}
+    hi = {v.path: jnp.full_like(x0[v.path], float(v.support[1])) for v in variables}
+    periodic = tuple(v.path for v in variables if _periodic(v))
+    for p in periodic:
+        x0[p] = lo[p] + jnp.mod(x0[p] - lo[p], 2 * math.pi)
 
     def objective(x):
-        sc = build(x)
+        sc = build(top_ids, x)
         status = jax.lax.stop_gradient(
             simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary.status)
         res = simulate(safe_batch(sc, status == 0), loop, window, saveat=SaveAt(trace=True),
@@ -682,36 +872,63 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
         return val * ok, jnp.where(status == 0, res.summary.deviation_rad, -jnp.inf)
 
     xb, best, hist, n_eval = projected_ascent(objective, x0, lo, hi, steps=steps,
-                                              learning_rate=learning_rate, periodic=("phase_rad",))
+                                              learning_rate=learning_rate, periodic=periodic)
     best = np.asarray(best)
     import pandas as pd
 
-    table = pd.DataFrame({"id": top_ids, "speed_rad_s": np.asarray(base.reference.speed_rad_s),
-                          "mc_deviation_rad": dev[top], "found_deviation_rad": best,
+    table = pd.DataFrame({"id": top_ids, "mc_deviation_rad": dev[top], "found_deviation_rad": best,
                           "ratio": best / dev[top]})
+    for v in variables:
+        a0, ab = np.asarray(x0[v.path]), np.asarray(xb[v.path])
+        if a0.ndim == 1:
+            table[f"{v.path} (MC)"] = a0
+            table[f"{v.path} (found)"] = ab
     j = int(np.argmax(best))
-    spec = mc.scenario_spec(space, int(top_ids[j]))
-    for name in boxes:
-        if name in xb:
-            spec["motor"][name] = float(np.asarray(xb[name])[j])
-    if "load_Nm" in xb:
-        spec["disturbance"]["load_Nm"] = float(np.asarray(xb["load_Nm"])[j])
-    for i, sine in enumerate(spec["disturbance"]["sine"]):
-        if "amplitude_Nm" in xb:
-            sine["amplitude_Nm"] = float(np.asarray(xb["amplitude_Nm"])[j, i])
-        if "phase_rad" in xb:
-            sine["phase_rad"] = float(np.asarray(xb["phase_rad"])[j, i])
-    if controller is not None:
-        spec["controller"]["kp"] = float(controller.kp)
-        spec["controller"]["kd"] = float(controller.kd)
-        if controller.feedforward_gain_V_s_per_rad is not None:
-            spec["controller"]["feedforward_gain_V_s_per_rad"] = float(
-                controller.feedforward_gain_V_s_per_rad)
+    found = {p: np.asarray(x)[j] for p, x in xb.items()}
+    spec = worst_spec(space, int(top_ids[j]), controller,
+                      {**{p: np.asarray(v) for p, v in fixed.items()}, **found}, group=group,
+                      drawn={p: np.asarray(x)[top[j]] for p, x in x_all.items()})
     return WorstCaseResult(
         table=table, mc_max_deviation_rad=float(dev[valid].max()),
         worst_deviation_rad=float(best.max()), n_mc_simulations=int(ids.size),
         n_search_simulations=int(2 * k * n_eval), worst_spec=spec, history=np.stack(hist),
-        wall_s=time.perf_counter() - t0, mc_deviation_rad=dev)
+        wall_s=time.perf_counter() - t0, mc_deviation_rad=dev, found_values=found,
+        variables=tuple(v.path for v in variables))
+
+
+def worst_spec(space, i: int, controller: str, values: dict, *, group: int = 0,
+               drawn: dict | None = None) -> dict:
+    """Scenario ``i`` of ``space`` as a ``kind = "simulate"`` spec dict with the leaf
+    ``values`` (path → value) replacing its draws (the found worst case).
+
+    The spectrum is written out as its sines (:func:`edcjax.montecarlo.scenario_spec`):
+    ``disturbance.spectrum.phase_rad`` sets each sine's phase and
+    ``disturbance.spectrum.level_scale`` rescales their amplitudes by found / drawn
+    (``drawn``: the drawn values, path → value)."""
+    import re
+
+    from . import montecarlo as mc
+
+    spec = mc.scenario_spec(space, i, controller=controller, group=group)
+    drawn = drawn or {}
+    for path, v in values.items():
+        v = np.asarray(v, np.float64)
+        if path == "disturbance.spectrum.phase_rad":
+            for sine, ph in zip(spec["disturbance"]["sine"], v.reshape(-1), strict=True):
+                sine["phase_rad"] = float(ph)
+            continue
+        if path == "disturbance.spectrum.level_scale":
+            ratio = float(v) / float(np.asarray(drawn[path]))
+            for sine in spec["disturbance"]["sine"]:
+                sine["amplitude_Nm"] = float(sine["amplitude_Nm"]) * ratio
+            continue
+        node = spec
+        parts = path.split(".")
+        for part in parts[:-1]:
+            m = re.fullmatch(r"(\w+)\[(\d+)\]", part)
+            node = node[m.group(1)][int(m.group(2))] if m else node.setdefault(part, {})
+        node[parts[-1]] = float(v) if v.ndim == 0 else v.tolist()
+    return spec
 
 
 # =========================================================================== TOML

@@ -33,179 +33,178 @@ from __future__ import annotations
 
 import itertools
 import time
+from typing import Any, Literal
 
 import numpy as np
 
-from ..config import Checker, ConfigError
-from ..montecarlo.config import validate_space
+from ..config import ConfigError
 from ..output import Output
-from ..parameters import GRADIENT_COST
+from ..parameters import DEFAULT_VARIABLES, FAMILIES, GRADIENT_COST, resolve_variable
+from ..schema.base import Table, key, option, quantity, validate as validate_table
 
-__all__ = ["run", "validate"]
+__all__ = ["Objective", "Tuning", "VariableEntry", "run", "validate"]
 
-TOP_LEVEL = ("kind", "title", "montecarlo", "tuning")
-DEFAULT_PARAMETERS = {"Hc2": ["kp", "kd"],
-                      "baseline": ["observer_position_gain", "observer_velocity_gain_per_s",
-                                   "kp_V_per_rad", "kd_V_s_per_rad"]}
-
-
-def _parameters(c: Checker) -> dict:
-    from ..parameters import FAMILIES, NON_DIFFERENTIABLE
-
-    raw = c.raw("parameters", None)
-    if raw is None:
-        return {k: list(v) for k, v in DEFAULT_PARAMETERS.items()}
-    p = Checker(raw, c.key("parameters"))
-    if not raw:
-        raise ConfigError(p.prefix, "is empty: name at least one family, e.g. Hc2 = [\"kp\", \"kd\"]")
-    out = {}
-    for fam in raw:
-        key = p.key(fam)
-        if fam not in FAMILIES:
-            raise ConfigError(key, f"unknown controller family; choose from {sorted(FAMILIES)}")
-        names = p.raw(fam)
-        if not isinstance(names, list) or any(not isinstance(n, str) for n in names):
-            raise ConfigError(key, f"must be a list of parameter names, got {names!r}")
-        if not names:
-            raise ConfigError(key, "the parameter set is empty")
-        for n in names:
-            if n in NON_DIFFERENTIABLE:
-                raise ConfigError(key, f"{n!r} is not differentiable (static or integer); "
-                                       f"choose from {sorted(FAMILIES[fam])}")
-            if n not in FAMILIES[fam]:
-                raise ConfigError(key, f"unknown parameter {n!r}; choose from {sorted(FAMILIES[fam])}")
-        if len(set(names)) != len(names):
-            raise ConfigError(key, f"lists a parameter twice: {names!r}")
-        out[fam] = list(names)
-    p.reject_unknown()
-    return out
+KIND_TABLE = "tuning"
+STABILITY_SPEEDS_RAD_S = [200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0]
 
 
-def validate_objective(c: Checker) -> dict:
-    o = Checker(c.raw("objective", None), c.key("objective"))
-    out = {
-        "p_norm": o.float("p_norm", 8.0, ge=2.0),
-        "aggregate": o.str("aggregate", "cvar", choices=("cvar", "softmax", "mean", "max")),
-        "cvar_alpha": o.float("cvar_alpha", 0.25, gt=0.0, le=1.0),
-        "aggregate_temperature": o.float("aggregate_temperature", 50.0, gt=0.0),
-        "rho_max": o.float("rho_max", 0.95, gt=0.0),
-        "baseline_rho_max": o.float("baseline_rho_max", 0.95, gt=0.0),
-        "stability_weight": o.float("stability_weight", 100.0, ge=0.0),
-        "stability_speeds_rad_s": o.floats("stability_speeds_rad_s")
-        or [200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0],
-        "effort_weight": o.float("effort_weight", 0.0, ge=0.0),
-        "effort_scale_V": o.float("effort_scale_V", 1.0, gt=0.0),
-        "gain_weight": o.float("gain_weight", 1e-3, ge=0.0),
-    }
-    if any(w <= 0 for w in out["stability_speeds_rad_s"]):
-        raise ConfigError(o.key("stability_speeds_rad_s"), "speeds must be > 0")
-    o.reject_unknown()
-    return out
+class VariableEntry(Table):
+    """One decision variable written as a table (a plain string is its path alone)."""
+
+    path: str = option(description="leaf path of the scenario config, e.g. controller.kd")
+    transform: Literal["log", "box", "none"] | None = option(
+        None, description='feasibility transform (default: "box" with min/max, "log" for a positive leaf, else "none")')
+    min: float | None = quantity(None, unit="leaf", description="lower end of the box (transform box)")
+    max: float | None = quantity(None, unit="leaf", description="upper end of the box (transform box)")
 
 
-def _check_budget(space_cfg: dict, t: dict) -> None:
+class Objective(Table):
+    """The robust objective (:class:`edcjax.tuning.Objective`, module docstring of edcjax.tuning)."""
+
+    p_norm: float = quantity(8.0, unit="1", ge=2.0, description="p of the soft maximum of |e − mean e| over the window")
+    aggregate: Literal["cvar", "softmax", "mean", "max"] = option(
+        "cvar", description="aggregate over the scenarios of the batch")
+    cvar_alpha: float = quantity(0.25, unit="1", gt=0.0, le=1.0, description="CVaR: the worst fraction averaged")
+    aggregate_temperature: float = quantity(50.0, unit="1/rad", gt=0.0, description="softmax aggregate: temperature β")
+    rho_max: float = quantity(0.95, unit="1", gt=0.0, description="event-driven: allowed spectral radius of the nominal loop")
+    baseline_rho_max: float = quantity(0.95, unit="1", gt=0.0, description="baseline: allowed spectral radius of its sampled loop")
+    stability_weight: float = quantity(100.0, unit="1", ge=0.0, description="weight of relu(ρ − ρ_max)²")
+    stability_speeds_rad_s: list[float] = option(
+        default_factory=lambda: list(STABILITY_SPEEDS_RAD_S), min_length=1,
+        description="speeds [rad/s] of the stability penalty")
+    effort_weight: float = quantity(0.0, unit="1", ge=0.0, description="weight of (soft-peak |u − ū| / scale)²")
+    effort_scale_V: float = quantity(1.0, unit="V", gt=0.0, description="scale of the effort term")
+    gain_weight: float = quantity(1e-3, unit="1", ge=0.0, description="weight of ‖z − z_ref‖² (regulariser towards the start)")
+
+    def check(self, prefix: str) -> None:
+        if any(not w > 0 for w in self.stability_speeds_rad_s):
+            raise ConfigError(key(prefix, "stability_speeds_rad_s"), "speeds must be > 0")
+
+
+class Tuning(Table):
+    """``[tuning]``: the robust tuning run (module docstring)."""
+
+    n_train: int = quantity(16, unit="scenarios", ge=1, description="training scenarios (ids 0 … n_train − 1)")
+    n_heldout: int = quantity(64, unit="scenarios", ge=1, description="held-out scenarios (the next ids)")
+    optimizer: Literal["adam", "lbfgs"] = option("adam", description="optax optimiser")
+    steps: int = quantity(40, unit="1", ge=0, le=100_000, description="optimiser steps")
+    learning_rate: float = quantity(0.05, unit="1", gt=0.0, description="Adam step in z (lbfgs: 1.0 = its line search)")
+    table_speed_knots_rad_s: list[float] = option(
+        default_factory=lambda: [200.0, 300.0, 400.0, 500.0], min_length=1,
+        description="speed knots [rad/s] of the table family's K_d table")
+    group: int = quantity(0, unit="1", ge=0, description="the structural group (grid point) tuned on")
+    variables: dict[str, list[Any]] | None = option(
+        None, description="family (Hc2, Hc1, table, baseline) → decision variables: leaf paths or "
+                          "{path, transform, min, max} tables (default: Hc2 kp, kd and the baseline's 4 gains)")
+    objective: Objective = option(default_factory=Objective, description="the robust objective")
+
+    def check(self, prefix: str) -> None:
+        knots = self.table_speed_knots_rad_s
+        if knots[0] <= 0 or any(b <= a for a, b in itertools.pairwise(knots)):
+            raise ConfigError(key(prefix, "table_speed_knots_rad_s"), "must be positive and strictly increasing")
+        if self.variables is None:
+            return
+        vk = key(prefix, "variables")
+        if not self.variables:
+            raise ConfigError(vk, 'is empty: name at least one family, e.g. Hc2 = ["controller.kp", "controller.kd"]')
+        for fam, entries in self.variables.items():
+            fk = key(vk, fam)
+            if fam not in FAMILIES:
+                raise ConfigError(fk, f"unknown controller family; choose from {list(FAMILIES)}")
+            if not entries:
+                raise ConfigError(fk, "the parameter set is empty")
+            paths = []
+            for i, entry in enumerate(entries):
+                ek = key(fk, i)
+                if isinstance(entry, dict):
+                    entry = validate_table(VariableEntry, entry, ek).model_dump()
+                elif not isinstance(entry, str):
+                    raise ConfigError(ek, f"must be a leaf path or a {{path, transform, min, max}} table, got {entry!r}")
+                try:
+                    paths.append(resolve_variable(fam, entry).path)
+                except ValueError as exc:
+                    raise ConfigError(ek, str(exc)) from None
+            if len(set(paths)) != len(paths):
+                raise ConfigError(fk, f"lists a leaf twice: {paths!r}")
+
+    def resolved(self) -> dict[str, list]:
+        """family → list of DecisionVariable (the defaults when none are given)."""
+        raw = self.variables if self.variables is not None else DEFAULT_VARIABLES
+        return {fam: [resolve_variable(fam, e) for e in entries] for fam, entries in raw.items()}
+
+
+def _check_budget(space: dict, t: dict) -> None:
     """Refuse a tuning run over the limits: each family's steps × n_train gradients, then
     the held-out evaluation, on the event-driven window (the baseline's when tuned)."""
     from ..config import check_budget
-    from ..montecarlo.config import windows
 
-    (n_edc, _), (n_base, _) = windows(space_cfg)
-    edc_fams = sum(f != "baseline" for f in t["parameters"])
-    for loop, n_steps, substeps, fams in (
-            ("event-driven", n_edc, space_cfg["edc"]["substeps"], edc_fams),
-            ("baseline", n_base, space_cfg["baseline"]["substeps"], int("baseline" in t["parameters"]))):
-        if not fams:
+    fams = list(t["variables"])
+    edc_fams = sum(f != "baseline" for f in fams)
+    for loop, n_steps, substeps, n in (
+            ("event-driven", space["edc_window"][0], space["edc_substeps"], edc_fams),
+            ("baseline", space["baseline_window"][0], space["baseline_substeps"], int("baseline" in fams))):
+        if not n:
             continue
         per_family = (t["steps"] + 1) * t["n_train"] * GRADIENT_COST + 2 * t["n_heldout"]
-        key = "tuning.steps" if t["steps"] * t["n_train"] > 40 * 16 * 10 else "montecarlo.simulation.print_s"
-        check_budget(key, steps=n_steps, batch=fams * per_family, substeps=substeps,
+        k = "tuning.steps" if t["steps"] * t["n_train"] > 40 * 16 * 10 else "simulation.print_s"
+        check_budget(k, steps=n_steps, batch=n * per_family, substeps=substeps,
                      what=f"{loop} updates per scenario; batch = families x (steps x n_train "
                           f"gradients at {GRADIENT_COST:g} passes + held-out)")
 
 
 def validate(config: dict) -> dict:
-    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
+    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it.
 
-    title, space_cfg = validate_space(config, TOP_LEVEL)
-    c = Checker(config.get("tuning"), "tuning")
-    t = {
-        "n_train": c.int("n_train", 16, ge=1),
-        "n_heldout": c.int("n_heldout", 64, ge=1),
-        "optimizer": c.str("optimizer", "adam", choices=("adam", "lbfgs")),
-        "steps": c.int("steps", 40, ge=0, le=100_000),
-        "learning_rate": c.float("learning_rate", 0.05, gt=0.0),
-        "table_speed_knots_rad_s": c.floats("table_speed_knots_rad_s") or [200.0, 300.0, 400.0, 500.0],
-        "parameters": _parameters(c),
-        "objective": validate_objective(c),
-    }
-    knots = t["table_speed_knots_rad_s"]
-    if any(b <= a for a, b in itertools.pairwise(knots)) or knots[0] <= 0:
-        raise ConfigError(c.key("table_speed_knots_rad_s"), "must be positive and strictly increasing")
-    c.reject_unknown()
-    need = t["n_train"] + t["n_heldout"]
-    if need > space_cfg["n_scenarios"]:
+    The scenario tables and ``[montecarlo]`` are the space's (:func:`edcjax.montecarlo.
+    validate_space_config`); ``[tuning]`` is :class:`Tuning`."""
+    from ..montecarlo.config import validate_space_config
+
+    space = validate_space_config(config, kind_tables=(KIND_TABLE,))
+    t = validate_table(Tuning, config.get(KIND_TABLE), KIND_TABLE)
+    tcfg = t.model_dump()
+    tcfg["variables"] = {fam: [v.__dict__ for v in vs] for fam, vs in t.resolved().items()}
+    need = tcfg["n_train"] + tcfg["n_heldout"]
+    if need > space["n_scenarios"]:
         raise ConfigError("tuning.n_heldout", f"n_train + n_heldout = {need} exceeds "
-                                              f"montecarlo.n_scenarios = {space_cfg['n_scenarios']}")
-    _check_budget(space_cfg, t)
-    return {"kind": "tune", "title": title, "montecarlo": space_cfg, "tuning": t}
-
-
-def _families(space, tcfg):
-    """(family, base controller, mc controller name, tuned names) per family."""
-    from ..controllers import hc2
-    from ..motor import MotorParams
-    from ..observer import ObserverPD
-    from ..tuning import GainTablePD
-
-    e, b = space.config["edc"], space.config["baseline"]
-    conv = {k: e[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
-    paper = hc2(e["hc2"]["kp"], e["hc2"]["kd"], **conv)
-    out = []
-    for fam, names in tcfg["parameters"].items():
-        if fam == "Hc2":
-            out.append((fam, paper, "Hc2", names))
-        elif fam == "table":
-            out.append((fam, GainTablePD.from_pd(paper, tcfg["table_speed_knots_rad_s"]), "Hc2", names))
-        else:
-            ctrl = ObserverPD(**{k: b[k] for k in DEFAULT_PARAMETERS["baseline"]},
-                              model=MotorParams(**space.config["motor"]),
-                              sample_period_s=b["sample_period_s"])
-            out.append((fam, ctrl, "baseline", names))
-    return paper, out
+                                              f"montecarlo.n_scenarios = {space['n_scenarios']}")
+    _check_budget(space, tcfg)
+    return {"kind": "tune", "title": config.get("title", ""), "config": config, KIND_TABLE: tcfg}
 
 
 def _objective(space, ocfg, family):
-    from ..tuning import Objective
+    from ..tuning import Objective as Obj
 
+    sim = space.nominal_spec["simulation"]
     if family == "baseline":
         n, s = space.baseline_window
-        sub, rho = space.config["baseline"]["substeps"], ocfg["baseline_rho_max"]
+        sub, rho = space.nominal_spec["baseline"]["substeps"], ocfg["baseline_rho_max"]
     else:
         n, s = space.edc_window
-        sub, rho = space.config["edc"]["substeps"], ocfg["rho_max"]
+        sub, rho = sim["substeps"], ocfg["rho_max"]
     kw = {k: v for k, v in ocfg.items() if k not in ("baseline_rho_max", "stability_speeds_rad_s")}
     kw["rho_max"] = rho
-    return Objective(n_updates=n, settle_updates=s, substeps=sub,
-                     stability_speeds_rad_s=tuple(ocfg["stability_speeds_rad_s"]),
-                     min_speed_fraction=space.config["simulation"]["min_speed_fraction"],
-                     max_speed_fraction=space.config["simulation"]["max_speed_fraction"], **kw)
+    return Obj(n_updates=n, settle_updates=s, substeps=sub,
+               stability_speeds_rad_s=tuple(ocfg["stability_speeds_rad_s"]),
+               min_speed_fraction=sim["min_speed_fraction"],
+               max_speed_fraction=sim["max_speed_fraction"], **kw)
 
 
-def _rho_row(family, ctrl, motor, speeds):
+def _rho_row(family, ctrl, motor, speeds, ppr):
     from .. import linear
     from ..tuning import baseline_spectral_radius_jax
 
     if family == "baseline":
         r = float(baseline_spectral_radius_jax(ctrl))
         return {f"rho_{int(w)}": r for w in speeds}
-    return {f"rho_{int(w)}": float(linear.spectral_radius_jax(motor, ctrl, float(w))) for w in speeds}
+    return {f"rho_{int(w)}": float(linear.spectral_radius_jax(motor, ctrl, float(w), ppr=ppr))
+            for w in speeds}
 
 
-def _gains_text(ctrl, names):
+def _values_text(values: dict) -> str:
     parts = []
-    for n in names:
-        v = np.asarray(getattr(ctrl, n), float).reshape(-1)
-        parts.append(f"{n}=" + ("/".join(f"{x:.4g}" for x in v)))
+    for p, v in values.items():
+        v = np.asarray(v, float).reshape(-1)
+        parts.append(f"{p}=" + ("/".join(f"{x:.4g}" for x in v)))
     return ", ".join(parts)
 
 
@@ -216,11 +215,12 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
 
     from .. import montecarlo as mc
     from .. import tuning as T
-    from ..motor import MotorParams
+    from ..builder import motor_from_table
+    from ..parameters import DecisionVariable
 
     t0 = time.perf_counter()
-    space = mc.MonteCarloSpace(cfg["montecarlo"], fast=fast)
-    tcfg = dict(cfg["tuning"])
+    space = mc.MonteCarloSpace.from_config(cfg["config"], fast=fast)
+    tcfg = dict(cfg[KIND_TABLE])
     if fast:
         tcfg.update(n_train=min(tcfg["n_train"], 4), n_heldout=min(tcfg["n_heldout"], 8),
                     steps=min(tcfg["steps"], 3))
@@ -229,62 +229,79 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         ntr = max(1, space.n_scenarios // 3)
         nho = space.n_scenarios - ntr
     train_ids, held_ids = np.arange(ntr), np.arange(ntr, ntr + nho)
-    motor = MotorParams(**space.config["motor"])
+    group = tcfg["group"]
+    motor = motor_from_table(space.nominal_spec["motor"])
     speeds = [200.0, 300.0, 388.0, 400.0, 500.0]
-    spec = space.config["spec_deviation_rad"]
-    paper, families = _families(space, tcfg)
+    spec = space.spec_deviation_rad
     rows, rho_rows, hist = [], [], {}
+    knots = tcfg["table_speed_knots_rad_s"]
 
-    def evaluate(label, family, mcname, ctrl, names, obj, extra):
-        held = T.with_controller(mc.scenarios(space, held_ids, mcname), ctrl)
-        s = T.simulate_family(family, held, obj, trace=False).summary
+    def evaluate(label, family, loss, z, extra):
+        sc = loss.scenario(z)
+        s = T.simulate_family(family, sc, loss_obj[family], trace=False).summary
         d, st = np.asarray(s.deviation_rad), np.asarray(s.status)
         ok = d[st == 0]
         q = np.quantile(ok, [0.5, 0.9, 1.0]) if ok.size else [np.inf] * 3
-        r = _rho_row(family, ctrl, motor, speeds)
-        rows.append({"controller": label, "gains": _gains_text(ctrl, names),
+        ctrl = jax.tree.map(lambda x: x[0], sc.controller)
+        r = _rho_row(family, ctrl, motor, speeds, sc.encoder.ppr)
+        rows.append({"controller": label, "values": _values_text(loss.values(z)),
                      "heldout_q50_rad": q[0], "heldout_q90_rad": q[1], "heldout_max_rad": q[2],
                      "pass_rate": float(np.mean(ok <= spec)) if ok.size else 0.0,
                      "n_failed": int(np.sum(st != 0)), "max_rho": max(r.values()), **extra})
         rho_rows.append({"controller": label, **r})
+        return q
 
-    for family, base, mcname, names in families:
-        obj = _objective(space, tcfg["objective"], family)
-        train = mc.scenarios(space, train_ids, mcname)
-        loss = T.make_loss(family, train, base, names, obj, nominal_motor=motor)
+    loss_obj = {}
+    for family, variables in tcfg["variables"].items():
+        variables = [DecisionVariable(**v) for v in variables]
+        paths = [v.path for v in variables]
+        obj = loss_obj[family] = _objective(space, tcfg["objective"], family)
+        problem = lambda ids, family=family, paths=paths: T.Problem.on_space(
+            family, space, ids, paths, group=group, table_speed_knots_rad_s=knots)
+        loss = T.make_loss(problem(train_ids), variables, obj, nominal_motor=motor)
         res = T.tune(loss, steps=tcfg["steps"], learning_rate=tcfg["learning_rate"],
                      optimizer=tcfg["optimizer"])
         hist[family] = res.history
-        held_loss = T.make_loss(family, mc.scenarios(space, held_ids, mcname), base, names, obj,
-                                nominal_motor=motor)
+        held_loss = T.make_loss(problem(held_ids), variables, obj, nominal_motor=motor)
         hl = jax.jit(lambda z, held=held_loss: held(z)[0])  # binds this iteration's loss (ruff B023)
         before, after = float(hl(held_loss.z_ref)), float(hl(res.z))
         start = "paper" if family != "baseline" else "designed"
+        q0 = None
         if family != "table":  # the table starts at the paper H_c2: one row for both
-            evaluate(f"{family} {start}", family, mcname, base, names, obj,
-                     {"heldout_objective": before, "n_simulations": 0, "tune_wall_s": 0.0})
-        evaluate(f"{family} tuned", family, mcname, res.controller, names, obj,
-                 {"heldout_objective": after, "n_simulations": res.n_simulations,
-                  "tune_wall_s": res.wall_s})
+            q0 = evaluate(f"{family} {start}", family, held_loss, held_loss.z_ref,
+                          {"heldout_objective": before, "n_simulations": 0, "tune_wall_s": 0.0})
+        q1 = evaluate(f"{family} tuned", family, held_loss, res.z,
+                      {"heldout_objective": after, "n_simulations": res.n_simulations,
+                       "tune_wall_s": res.wall_s})
+        out.value(f"{family}_start", {k: np.asarray(v).tolist() for k, v in problem(train_ids).initial.items()})
         out.value(f"{family}_tuned", {k: np.asarray(v).tolist() for k, v in res.values.items()})
         out.value(f"{family}_heldout_objective", {"start": before, "tuned": after})
+        if q0 is not None:
+            out.value(f"{family}_heldout_max_deviation_rad", {"start": float(q0[2]), "tuned": float(q1[2])})
+            out.value(f"{family}_heldout_q90_deviation_rad", {"start": float(q0[1]), "tuned": float(q1[1])})
         out.value(f"{family}_n_simulations", res.n_simulations)
         out.value(f"{family}_wall_s", res.wall_s)
 
+    drawn = ", ".join(f"`{v.path}`" for v in space.variables) or "none"
     out.text(
         f"Tuned on {ntr} training scenarios (ids 0–{ntr - 1}) and evaluated on {nho} held-out "
         f"scenarios (ids {ntr}–{ntr + nho - 1}, disjoint keys) of the sweep space "
-        f"(hash `{space.sweep_hash[:12]}`), optimizer {tcfg['optimizer']}, {tcfg['steps']} steps.\n\n"
+        f"(hash `{space.sweep_hash[:12]}`, group {group}), optimizer {tcfg['optimizer']}, "
+        f"{tcfg['steps']} steps. Drawn leaves: {drawn}. Decision variables: "
+        + "; ".join(f"{fam}: " + ", ".join(f"`{v['path']}` ({v['transform']})" for v in vs)
+                    for fam, vs in tcfg["variables"].items()) + ".\n\n"
         "**Known issue.** Without a voltage limit, encoder noise or quantisation, more gain "
         "always lowers the deviation until the loop nears instability, so unregularised gains "
-        "grow until only the stability penalty relu(ρ − ρ_max)² stops them. The objective "
+        "grow until only the stability penalty relu(ρ − ρ_max)² stops them (a drawn voltage "
+        "limit and computational delay, as in experiments/tune_implementation.toml, put a "
+        "price on gain inside the simulated loop). The objective "
         f"therefore includes ρ_max = {tcfg['objective']['rho_max']:g} on the nominal loop over "
-        f"{tcfg['objective']['stability_speeds_rad_s']} rad/s, a log-gain regulariser "
+        f"{tcfg['objective']['stability_speeds_rad_s']} rad/s, a regulariser towards the start "
         f"(weight {tcfg['objective']['gain_weight']:g}) and an effort term (weight "
         f"{tcfg['objective']['effort_weight']:g}); read tuned gains as 'as high as the margin "
         "allows', not as an optimum of a complete model.\n")
     out.table("comparison", pd.DataFrame(rows),
-              "Paper/designed vs tuned gains on the same held-out scenarios: deviation "
+              "Paper/designed vs tuned values on the same held-out scenarios: deviation "
               "quantiles over valid scenarios [rad], pass rate against the spec, max spectral "
               "radius over 200–500 rad/s (baseline: its sampled loop), scenario runs and time.")
     out.table("spectral_radius", pd.DataFrame(rho_rows),
@@ -299,5 +316,5 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     ax.legend()
     out.figure("loss_history", fig, "Training objective per step, normalised by its initial value.")
     all_hist = pd.concat([h.assign(family=f) for f, h in hist.items()], ignore_index=True)
-    out.table("history", all_hist, "Loss history: objective terms and parameter values per step.")
+    out.table("history", all_hist, "Loss history: objective terms and decision values per step.")
     out.value("wall_s", time.perf_counter() - t0)

@@ -1,78 +1,99 @@
 """``kind = "worstcase"``: gradient-based worst-case search (:func:`edcjax.tuning.mc_worst_case`).
 
-Runs ``n_mc`` Monte Carlo scenarios (ids ``[0, n_mc)`` of the ``[montecarlo]`` space) with
-H_c2, takes the ``k`` worst valid ones and ascends the deviation by projected gradient
-over the spectrum amplitudes and phases, the motor parameters inside their tolerance box
-and the mean load in its support. Writes a table per start, the ascent history and the
-worst scenario as a re-runnable ``worst_scenario.toml`` (``kind = "simulate"``). Schema::
+Runs ``n_mc`` Monte Carlo scenarios (ids ``[0, n_mc)`` of the space the scenario tables
+describe) with the event-driven controller, takes the ``k`` worst valid ones and ascends
+the deviation by projected gradient over the drawn leaves named in ``search`` (leaf paths,
+or the groups ``motor``, ``spectrum``, ``sheets``, ``load_Nm``, ``phase_rad``), each kept
+inside its distribution's support (ascent in support-normalised coordinates, clipped;
+full-turn phases wrap). Reports the MC maximum, the found worst and whether it is worse;
+writes a table per start, the ascent history and the worst scenario as a re-runnable
+``worst_scenario.toml`` (``kind = "simulate"``). Schema::
 
     [worstcase]
     n_mc = 256
     k = 4
     steps = 30
-    learning_rate = 0.05          # Adam step in box-normalised coordinates
+    learning_rate = 0.05          # Adam step in support-normalised coordinates
     p_norm = 16.0                 # the smooth surrogate that is ascended
-    search = ["amplitude_Nm", "phase_rad", "motor", "load_Nm"]
-    kp = 1.0                      # optional: H_c2 gains (default montecarlo.edc.hc2)
-    kd = 12.0
+    controller = "Hc2"            # or "Hc1"; its gains are [controller]'s
+    search = ["controller.delay_fraction", "controller.voltage_limit_V", "disturbance.spectrum.phase_rad"]
 """
 
 from __future__ import annotations
 
 import shlex
+from typing import Literal
 
 import numpy as np
 
-from ..config import Checker, ConfigError
-from ..montecarlo.config import validate_space
+from ..config import ConfigError
 from ..output import Output, atomic_write_text
-from ..parameters import GRADIENT_COST
+from ..parameters import GRADIENT_COST, NON_DIFFERENTIABLE, SEARCH_GROUPS
+from ..schema.base import Table, key, option, quantity, validate as validate_table
 
-__all__ = ["run", "validate"]
+__all__ = ["Worstcase", "run", "validate"]
 
-TOP_LEVEL = ("kind", "title", "montecarlo", "worstcase")
-SEARCHABLE = ("amplitude_Nm", "phase_rad", "motor", "load_Nm")
+KIND_TABLE = "worstcase"
+DEFAULT_SEARCH = ["spectrum", "motor", "load_Nm"]
+
+
+class Worstcase(Table):
+    """``[worstcase]``: the search (module docstring)."""
+
+    n_mc: int = quantity(256, unit="scenarios", ge=1, description="Monte Carlo scenarios run first (ids 0 … n_mc − 1)")
+    k: int = quantity(4, unit="starts", ge=1, le=1024, description="worst MC scenarios the ascent starts from")
+    steps: int = quantity(30, unit="1", ge=0, le=100_000, description="ascent steps")
+    learning_rate: float = quantity(0.05, unit="1", gt=0.0,
+                                    description="Adam step in support-normalised coordinates")
+    p_norm: float = quantity(16.0, unit="1", ge=2.0, description="p of the soft deviation that is ascended")
+    controller: Literal["Hc2", "Hc1"] = option("Hc2", description="the event-driven controller searched")
+    group: int = quantity(0, unit="1", ge=0, description="the structural group (grid point) searched")
+    search: list[str] = option(default_factory=lambda: list(DEFAULT_SEARCH),
+                               description="drawn leaf paths, or the groups motor, spectrum, sheets, load_Nm, phase_rad")
+
+    def check(self, prefix: str) -> None:
+        k = key(prefix, "search")
+        if not self.search:
+            raise ConfigError(k, "the parameter set is empty")
+        for s in self.search:
+            if s in NON_DIFFERENTIABLE:
+                raise ConfigError(k, f"{s!r} is not differentiable (structural, static or quantising)")
+            if s not in SEARCH_GROUPS and "." not in s:
+                raise ConfigError(k, f"{s!r} is unknown: a drawn leaf path (e.g. controller.delay_fraction) "
+                                     f"or a group {list(SEARCH_GROUPS)}")
 
 
 def validate(config: dict) -> dict:
-    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
-    from ..parameters import NON_DIFFERENTIABLE
+    """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it.
 
-    title, space_cfg = validate_space(config, TOP_LEVEL)
-    c = Checker(config.get("worstcase"), "worstcase")
-    w = {
-        "n_mc": c.int("n_mc", 256, ge=1),
-        "k": c.int("k", 4, ge=1, le=1024),
-        "steps": c.int("steps", 30, ge=0, le=100_000),
-        "learning_rate": c.float("learning_rate", 0.05, gt=0.0),
-        "p_norm": c.float("p_norm", 16.0, ge=2.0),
-        "kp": c.float("kp", None, gt=0.0),
-        "kd": c.float("kd", None, gt=0.0),
-    }
-    search = c.raw("search", list(SEARCHABLE))
-    if not isinstance(search, list) or any(not isinstance(s, str) for s in search):
-        raise ConfigError(c.key("search"), f"must be a list of names, got {search!r}")
-    if not search:
-        raise ConfigError(c.key("search"), "the parameter set is empty")
-    for s in search:
-        if s in NON_DIFFERENTIABLE or s not in SEARCHABLE:
-            why = "is not differentiable" if s in NON_DIFFERENTIABLE else "is unknown"
-            raise ConfigError(c.key("search"), f"{s!r} {why}; choose from {list(SEARCHABLE)}")
-    w["search"] = list(dict.fromkeys(search))
-    c.reject_unknown()
-    if w["n_mc"] > space_cfg["n_scenarios"]:
+    That each ``search`` entry is a drawn, continuous, bounded leaf of the space is checked
+    against the space's variables (``worstcase.search``)."""
+    from ..montecarlo.config import validate_space_config
+
+    space = validate_space_config(config, kind_tables=(KIND_TABLE,))
+    w = validate_table(Worstcase, config.get(KIND_TABLE), KIND_TABLE).model_dump()
+    w["search"] = list(dict.fromkeys(w["search"]))
+    drawn = {v["path"]: v for v in space["variables"]}
+    for s in w["search"]:
+        if s in SEARCH_GROUPS:
+            if not any(p.startswith(pre) for p in drawn for pre in SEARCH_GROUPS[s]):
+                raise ConfigError("worstcase.search", f"{s!r}: no drawn leaf of this group in the space")
+        elif s not in drawn:
+            raise ConfigError("worstcase.search", f"{s!r} is not a drawn leaf of the space; drawn: "
+                                                  f"{sorted(drawn)}")
+        elif drawn[s].get("structural"):
+            raise ConfigError("worstcase.search", f"{s!r} is structural (a grid axis), not continuous")
+    if w["n_mc"] > space["n_scenarios"]:
         raise ConfigError("worstcase.n_mc", f"{w['n_mc']} exceeds montecarlo.n_scenarios = "
-                                            f"{space_cfg['n_scenarios']}")
+                                            f"{space['n_scenarios']}")
     from ..config import check_budget
-    from ..montecarlo.config import windows
 
-    (n_edc, _), _ = windows(space_cfg)
     ascent = w["k"] * (w["steps"] + 1) * GRADIENT_COST
-    key = "worstcase.steps" if ascent > w["n_mc"] and w["steps"] > 30 else (
+    k = "worstcase.steps" if ascent > w["n_mc"] and w["steps"] > 30 else (
         "worstcase.n_mc" if w["n_mc"] > ascent else "worstcase.k")
-    check_budget(key, steps=n_edc, batch=w["n_mc"] + ascent, substeps=space_cfg["edc"]["substeps"],
-                 what="event-driven pulses; batch = n_mc + k x steps gradients")
-    return {"kind": "worstcase", "title": title, "montecarlo": space_cfg, "worstcase": w}
+    check_budget(k, steps=space["edc_window"][0], batch=w["n_mc"] + ascent,
+                 substeps=space["edc_substeps"], what="event-driven pulses; batch = n_mc + k x steps gradients")
+    return {"kind": "worstcase", "title": config.get("title", ""), "config": config, KIND_TABLE: w}
 
 
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
@@ -81,24 +102,18 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     from .. import montecarlo as mc
     from .. import tuning as T
     from ..builder import loop_from_spec, scenario_from_spec, window_from_spec
-    from ..controllers import hc2
     from ..result import SaveAt
     from ..simulation import simulate
     from . import job_module
 
-    space = mc.MonteCarloSpace(cfg["montecarlo"], fast=fast)
-    w = dict(cfg["worstcase"])
+    space = mc.MonteCarloSpace.from_config(cfg["config"], fast=fast)
+    w = dict(cfg[KIND_TABLE])
     if fast:
         w.update(n_mc=min(w["n_mc"], 48), k=min(w["k"], 2), steps=min(w["steps"], 3))
     n_mc = min(w["n_mc"], space.n_scenarios)
-    e = space.config["edc"]
-    ctrl = None
-    if w["kp"] is not None or w["kd"] is not None:
-        conv = {k: e[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign")}
-        ctrl = hc2(w["kp"] or e["hc2"]["kp"], w["kd"] or e["hc2"]["kd"], **conv)
     res = T.mc_worst_case(space, np.arange(n_mc), k=w["k"], steps=w["steps"],
-                          learning_rate=w["learning_rate"], p_norm=w["p_norm"], controller=ctrl,
-                          search=w["search"])
+                          learning_rate=w["learning_rate"], p_norm=w["p_norm"],
+                          controller=w["controller"], group=w["group"], search=w["search"])
     worst_id = int(res.table["id"].iloc[int(np.argmax(res.table["found_deviation_rad"]))])
     toml = T.spec_to_toml(res.worst_spec, title="worst case found by edcjax worstcase",
                           comment=f"Found from MC id {worst_id} "
@@ -114,11 +129,17 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     # The command as it runs from the directory this job ran in (out.root is --out as given).
     path = out.root / "worst_scenario.toml"
     command = f"edcjax simulate {shlex.quote(str(path))} --out {shlex.quote(str(out.root / 'worst_scenario'))}"
+    worse = bool(res.worst_deviation_rad > res.mc_max_deviation_rad)
+    found = ", ".join(f"`{p}` = " + np.array2string(np.asarray(v), precision=4)
+                      for p, v in res.found_values.items())
     out.text(
         f"Monte Carlo: {res.n_mc_simulations} scenarios, maximum deviation "
         f"**{res.mc_max_deviation_rad:.4g} rad**. Projected gradient ascent from the {len(res.table)} "
-        f"worst, {w['steps']} steps over {w['search']}: **{res.worst_deviation_rad:.4g} rad** "
-        f"({100 * (gain - 1):+.1f} % vs the MC maximum) for {res.n_search_simulations} further "
+        f"worst, {w['steps']} steps over {list(res.variables)} (each inside its distribution's "
+        f"support): **{res.worst_deviation_rad:.4g} rad** "
+        f"({100 * (gain - 1):+.1f} % vs the MC maximum: "
+        f"**{'worse than' if worse else 'not worse than'} the Monte Carlo maximum**) at {found}, "
+        f"for {res.n_search_simulations} further "
         f"scenario runs (each step: a status pass and a differentiated pass per start), "
         f"{res.wall_s:.1f} s in all. The worst scenario is written to `worst_scenario.toml`; "
         f"re-run it (from the directory this job ran in) with\n\n```bash\n{command}\n```\n\n"
@@ -137,6 +158,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     out.value("mc_max_deviation_rad", res.mc_max_deviation_rad)
     out.value("worst_deviation_rad", res.worst_deviation_rad)
     out.value("worst_over_mc", gain)
+    out.value("worse_than_mc", worse)
+    out.value("found_values", {p: np.asarray(v).tolist() for p, v in res.found_values.items()})
     out.value("n_mc_simulations", res.n_mc_simulations)
     out.value("n_search_simulations", res.n_search_simulations)
     out.value("rerun_deviation_rad", rerun)
