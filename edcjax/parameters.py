@@ -21,9 +21,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["CONTROLLER_OF", "DEFAULT_VARIABLES", "FAMILIES", "GRADIENT_COST", "NON_DIFFERENTIABLE",
-           "POSITIVE_LEAVES", "SEARCH_GROUPS", "TABLE_ONLY", "TRANSFORMS", "DecisionVariable",
-           "resolve_variable"]
+__all__ = ["CONTROLLER_OBJECT_LEAVES", "CONTROLLER_OF", "DEFAULT_VARIABLES", "FAMILIES", "GRADIENT_COST",
+           "NON_DIFFERENTIABLE", "POSITIVE_LEAVES", "SEARCH_GROUPS", "TABLE_ONLY", "TRANSFORMS",
+           "DecisionVariable", "leaf_bounds", "resolve_variable"]
 
 TRANSFORMS = ("log", "box", "none")
 
@@ -36,6 +36,11 @@ FAMILIES = tuple(CONTROLLER_OF)
 
 TABLE_ONLY = ("controller.kd_knots",)
 """Decision variables that exist only in the ``table`` family (a vector, one per knot)."""
+
+CONTROLLER_OBJECT_LEAVES = ("controller.gain_exponent", "controller.kd_exponent", "controller.kd_knots")
+"""Leaves of the H_c1/H_c2 controller object that the scenario config does not have (the
+exponents p, q of eq. 9 are fixed by ``controller.type``; the K_d table is the tune-side
+``table`` family): tune sets them on the built controller (:meth:`edcjax.tuning.Problem.on_space`)."""
 
 POSITIVE_LEAVES = frozenset({
     "controller.kp", "controller.kd", "controller.kd_knots", "controller.feedforward_gain_V_s_per_rad",
@@ -88,6 +93,36 @@ passes (4.0× measured for the discrete adjoint, 6× for JAX's reverse mode; REA
 Benchmarks): the budgets of ``kind = "tune"`` and ``"worstcase"`` count each step at it."""
 
 
+def leaf_bounds(path: str) -> tuple[float | None, float | None, bool]:
+    """(lower, upper, lower is strict) of a continuous leaf of the scenario tables, from its
+    schema declaration (:data:`edcjax.schema.scenario.TABLES`); ``ValueError`` if ``path``
+    is not a number leaf there (a list entry is written ``disturbance.sheets[0].torque_Nm``)."""
+    import re
+
+    from .schema.scenario import TABLES
+
+    table, _, leaf = path.rpartition(".")
+    table = re.sub(r"\[\d+\]", "", table)
+    model = TABLES.get(table)
+    info = None if model is None else model.model_fields.get(leaf)
+    ann = "" if info is None else str(info.annotation)
+    if info is None or "float" not in ann or "list" in ann:
+        raise ValueError(f"{path!r} is not a continuous leaf of the scenario tables "
+                         f"({', '.join(SCENARIO_TABLES)}), e.g. 'controller.kd'")
+    lo = hi = None
+    strict = False
+    for m in info.metadata:
+        if getattr(m, "gt", None) is not None:
+            lo, strict = float(m.gt), True
+        if getattr(m, "ge", None) is not None:
+            lo = float(m.ge)
+        if getattr(m, "lt", None) is not None:
+            hi = float(m.lt)
+        if getattr(m, "le", None) is not None:
+            hi = float(m.le)
+    return lo, hi, strict
+
+
 @dataclass(frozen=True)
 class DecisionVariable:
     """A leaf path and its feasibility transform (module docstring).
@@ -112,8 +147,10 @@ def resolve_variable(family: str, entry) -> DecisionVariable:
     """A :class:`DecisionVariable` from a path string or a ``{path, transform, min, max}``
     dict; raises ``ValueError`` with what is wrong (the job adds the dotted key).
 
-    Default transform: ``"box"`` when min and max are given, ``"log"`` for a positive leaf
-    (:data:`POSITIVE_LEAVES`), ``"none"`` otherwise."""
+    The path must be a continuous leaf of the scenario schema (:func:`leaf_bounds`) read by
+    the family's controller. Default transform: ``"box"`` when min and max are given,
+    ``"log"`` for a positive leaf (:data:`POSITIVE_LEAVES`, or a schema bound > 0),
+    ``"none"`` otherwise. A box must stay inside the leaf's schema bounds."""
     if isinstance(entry, DecisionVariable):
         return entry
     if isinstance(entry, str):
@@ -124,27 +161,35 @@ def resolve_variable(family: str, entry) -> DecisionVariable:
         raise ValueError(f"unknown controller family {family!r}; choose from {list(FAMILIES)}")
     if path in NON_DIFFERENTIABLE:
         raise ValueError(f"{path!r} is not differentiable (structural, static or quantising)")
-    table = path.split(".", 1)[0]
-    if table not in SCENARIO_TABLES or "." not in path:
-        raise ValueError(f"{path!r} is not a leaf path of the scenario tables "
-                         f"({', '.join(SCENARIO_TABLES)}), e.g. 'controller.kd'")
+    if path in TABLE_ONLY:
+        bounds = (0.0, None, True)
+    elif path in CONTROLLER_OBJECT_LEAVES:
+        bounds = (None, None, False)
+    else:
+        bounds = leaf_bounds(path)  # raises for a path that is no continuous leaf
     if path in TABLE_ONLY and family != "table":
         raise ValueError(f"{path!r} is a leaf of the 'table' family only")
+    if path in CONTROLLER_OBJECT_LEAVES and family == "baseline":
+        raise ValueError(f"{path!r} is not read by the baseline controller (zero gradient)")
     loop = "baseline" if family == "baseline" else "event_driven"
     if any(path.startswith(p) for p in NOT_READ[loop]):
         raise ValueError(f"{path!r} is not read by the {family} controller (zero gradient)")
+    positive = path in POSITIVE_LEAVES or (bounds[0] == 0.0 and bounds[2])
     if transform is None:
-        transform = "box" if (lo is not None and hi is not None) else (
-            "log" if path in POSITIVE_LEAVES else "none")
+        transform = "box" if (lo is not None and hi is not None) else ("log" if positive else "none")
     if transform not in TRANSFORMS:
         raise ValueError(f"transform must be one of {list(TRANSFORMS)}, got {transform!r}")
     if transform == "box":
         if lo is None or hi is None or not hi > lo:
             raise ValueError(f"{path!r}: a box transform needs min < max, got min={lo}, max={hi}")
+        blo, bhi, _ = bounds
+        if (blo is not None and lo < blo) or (bhi is not None and hi > bhi):
+            raise ValueError(f"{path!r}: the box [{lo:g}, {hi:g}] leaves the leaf's bounds "
+                             f"[{blo}, {bhi}]")
     elif lo is not None or hi is not None:
         raise ValueError(f"{path!r}: min/max go with transform = \"box\" (the {transform!r} "
                          "transform is unbounded)")
-    if transform == "log" and path not in POSITIVE_LEAVES and table != "motor":
+    if transform == "log" and not (positive or (bounds[0] is not None and bounds[0] >= 0)):
         raise ValueError(f"{path!r} is not a positive leaf: use transform \"box\" or \"none\"")
     return DecisionVariable(path, transform, None if lo is None else float(lo),
                             None if hi is None else float(hi))

@@ -199,12 +199,16 @@ class Problem:
         """The scenarios ``ids`` of ``space`` for the family's controller, built by
         :func:`edcjax.montecarlo.scenarios_from_values` with the decision values (and
         ``fixed`` leaf values) replacing the nominal ones: the draws of every other leaf
-        stay those of the sweep. ``table`` builds H_c2, then swaps in a
-        :class:`GainTablePD` at ``table_speed_knots_rad_s`` with K_d from
-        ``controller.kd_knots``."""
+        stay those of the sweep. The controller-object leaves that the config has not
+        (:data:`~edcjax.parameters.CONTROLLER_OBJECT_LEAVES`: H_c2's exponents) are then
+        set on the built controller; ``table`` swaps in a :class:`GainTablePD` at
+        ``table_speed_knots_rad_s`` with K_d from ``controller.kd_knots`` (start: K_d at
+        every knot). A decision variable must not be drawn in the space."""
         from . import montecarlo as mc
+        from .parameters import CONTROLLER_OBJECT_LEAVES
 
         ids = np.asarray(ids, np.int64)
+        n = int(ids.size)
         controller = CONTROLLER_OF[family]
         paths = [p.path if isinstance(p, DecisionVariable) else (p if isinstance(p, str) else p["path"])
                  for p in paths]
@@ -215,48 +219,60 @@ class Problem:
                 raise ValueError(f"{p} is drawn in this space; a decision variable must be a fixed "
                                  "leaf (drop its distribution)")
         knots = tuple(float(s) for s in table_speed_knots_rad_s)
-        initial = {}
-        for p in paths:
-            if p in TABLE_ONLY:
-                kd = _nominal_leaf(space, "controller.kd")
-                initial[p] = jnp.full((len(knots),), kd, _float_dtype())
-            else:
-                initial[p] = jnp.asarray(_nominal_leaf(space, p), _float_dtype())
-        n = int(ids.size)
+        obj_paths = [p for p in paths if p in CONTROLLER_OBJECT_LEAVES]
 
         def build(values):
             leaf_values = {p: jnp.broadcast_to(jnp.asarray(v), (n,))
-                           for p, v in {**fixed, **values}.items() if p not in TABLE_ONLY}
+                           for p, v in {**fixed, **values}.items() if p not in CONTROLLER_OBJECT_LEAVES}
             sc = mc.scenarios_from_values(space, ids, controller, leaf_values, group=group)
+            c = sc.controller
             if family == "table":
-                c = sc.controller
                 kd = values.get("controller.kd_knots")
-                if kd is None:
-                    kd = jnp.broadcast_to(c.kd[:, None], (n, len(knots)))
-                else:
-                    kd = jnp.broadcast_to(kd, (n, len(knots)))
-                table = GainTablePD(kp=c.kp, kd_knots=kd, gain_exponent=c.gain_exponent,
-                                    kd_exponent=c.kd_exponent, speed_knots_rad_s=knots,
-                                    error_time_unit_s=c.error_time_unit_s,
-                                    schedule_speed_unit_rad_s=c.schedule_speed_unit_rad_s,
-                                    sign=c.sign, realisation=c.realisation,
-                                    anti_windup=c.anti_windup,
-                                    feedforward_gain_V_s_per_rad=c.feedforward_gain_V_s_per_rad)
-                sc = sc.replace(controller=table)
-            return sc
+                kd = (jnp.broadcast_to(c.kd[:, None], (n, len(knots))) if kd is None
+                      else jnp.broadcast_to(kd, (n, len(knots))))
+                c = GainTablePD(kp=c.kp, kd_knots=kd, gain_exponent=c.gain_exponent,
+                                kd_exponent=c.kd_exponent, speed_knots_rad_s=knots,
+                                error_time_unit_s=c.error_time_unit_s,
+                                schedule_speed_unit_rad_s=c.schedule_speed_unit_rad_s,
+                                sign=c.sign, realisation=c.realisation, anti_windup=c.anti_windup,
+                                feedforward_gain_V_s_per_rad=c.feedforward_gain_V_s_per_rad)
+            rest = [p for p in obj_paths if p not in TABLE_ONLY]
+            if rest:
+                c = eqx.tree_at(lambda q: [getattr(q, p.rsplit(".", 1)[-1]) for p in rest], c,
+                                [jnp.broadcast_to(jnp.asarray(values[p], jnp.result_type(c.kp)), (n,))
+                                 for p in rest])
+            return sc.replace(controller=c)
 
+        # Starting values: the nominal config's; where it has none (K_ff: the nominal motor's,
+        # the exponents: the controller type's), the built controller's.
+        built = jax.tree.map(lambda x: x[0], mc.scenarios(space, ids[:1], controller, group=group).controller)
+        initial = {}
+        for p in paths:
+            if p in TABLE_ONLY:
+                initial[p] = jnp.full((len(knots),), float(built.kd), _float_dtype())
+                continue
+            v = None if p in CONTROLLER_OBJECT_LEAVES else _nominal_leaf(space, p)
+            if v is None and p.split(".", 1)[0] in ("controller", "baseline"):
+                v = getattr(built, p.rsplit(".", 1)[-1], None)
+            if v is None:
+                raise ValueError(f"{p} is not set in the config (give it a value to tune it from)")
+            initial[p] = jnp.asarray(v, _float_dtype())
         return cls(family, build, initial, n)
 
 
 def _nominal_leaf(space, path: str):
-    """The nominal value of a leaf path in the space's validated nominal spec."""
+    """The nominal value of a leaf path in the space's nominal spec (None where unset)."""
+    import re
+
     node = space.nominal_spec
     for part in path.split("."):
-        if not isinstance(node, dict) or part not in node:
-            raise ValueError(f"{path} is not a leaf of the scenario config")
-        node = node[part]
-    if node is None:
-        raise ValueError(f"{path} is not set in the config (give it a value to tune it from)")
+        m = re.fullmatch(r"(\w+)\[(\d+)\]", part)
+        if m:
+            node = node.get(m.group(1), [])[int(m.group(2))] if isinstance(node, dict) else None
+        else:
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is None:
+            return None
     return node
 
 
