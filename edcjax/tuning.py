@@ -761,7 +761,30 @@ class WorstCaseResult:
 _CONTINUOUS = ("uniform", "loguniform", "normal")
 
 
-def adversarial_variables(space, search: Sequence[str]) -> list:
+@dataclass(frozen=True)
+class _Drawn:
+    """A drawn leaf the space lists apart from its variables (the spectrum's phases)."""
+
+    path: str
+    rv: dict
+    support: tuple
+    structural: bool = False
+    column: str = ""
+
+
+def _drawn_leaves(space, group: int = 0) -> list:
+    """The space's variables, plus the spectrum's phases (uniform on [0, 2π) per sine)."""
+    out = list(space.variables)
+    if space.spectra[group] is not None and all(v.path != _PHASE for v in out):
+        out.append(_Drawn(_PHASE, {"distribution": "uniform", "min": 0.0, "max": 2 * math.pi},
+                          (0.0, 2 * math.pi), False, _PHASE))
+    return out
+
+
+_PHASE = "disturbance.spectrum.phase_rad"
+
+
+def adversarial_variables(space, search: Sequence[str], group: int = 0) -> list:
     """The drawn leaves of ``space`` that ``search`` names: leaf paths or today's group
     names (:data:`~edcjax.parameters.SEARCH_GROUPS`: ``motor``, ``spectrum``, ``sheets``,
     ``load_Nm``, ``phase_rad``). Each must be drawn from a continuous distribution with a
@@ -769,11 +792,12 @@ def adversarial_variables(space, search: Sequence[str]) -> list:
     a group keeps the members that are. Raises ``ValueError`` naming the entry."""
     from .parameters import SEARCH_GROUPS
 
-    by_path = {v.path: v for v in space.variables}
+    drawn = _drawn_leaves(space, group)
+    by_path = {v.path: v for v in drawn}
     out: dict[str, Any] = {}
     for entry in search:
         if entry in SEARCH_GROUPS:
-            hits = [v for v in space.variables if any(v.path.startswith(p) for p in SEARCH_GROUPS[entry])
+            hits = [v for v in drawn if any(v.path.startswith(p) for p in SEARCH_GROUPS[entry])
                     and _searchable(v) is None]
             if not hits:
                 raise ValueError(f"{entry!r}: no drawn continuous leaf of this group in the space")
@@ -835,7 +859,7 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
     if controller == "baseline":
         raise ValueError("the worst-case search runs the event-driven loop (Hc2 or Hc1)")
     t0 = time.perf_counter()
-    variables = adversarial_variables(space, search)
+    variables = adversarial_variables(space, search, group)
     spec0 = space.nominal_spec
     sim = spec0["simulation"]
     loop = EventDriven(substeps=int(sim["substeps"]), min_speed_fraction=sim["min_speed_fraction"],
@@ -927,15 +951,18 @@ def worst_spec(space, i: int, controller: str, values: dict, *, group: int = 0,
 
     spec = mc.scenario_spec(space, i, controller=controller, group=group)
     drawn = drawn or {}
+    n_spec = len(space.specs[group]["disturbance"]["spectrum"]["freq_rad_per_rad"])
     for path, v in values.items():
         v = np.asarray(v, np.float64)
-        if path == "disturbance.spectrum.phase_rad":
-            for sine, ph in zip(spec["disturbance"]["sine"], v.reshape(-1), strict=True):
+        # The spectrum's sines are the last n_sines entries (after any [[disturbance.sine]]).
+        spectral = spec["disturbance"]["sine"][len(spec["disturbance"]["sine"]) - n_spec:]
+        if path == _PHASE:
+            for sine, ph in zip(spectral, v.reshape(-1), strict=True):
                 sine["phase_rad"] = float(ph)
             continue
         if path == "disturbance.spectrum.level_scale":
             ratio = float(v) / float(np.asarray(drawn[path]))
-            for sine in spec["disturbance"]["sine"]:
+            for sine in spectral:
                 sine["amplitude_Nm"] = float(sine["amplitude_Nm"]) * ratio
             continue
         node = spec
@@ -967,7 +994,10 @@ def spec_to_toml(spec: dict, *, title: str = "", comment: str = "") -> str:
     lines = [f"# {c}" for c in comment.splitlines()] if comment else []
     lines += ['kind = "simulate"', f"title = {_toml_value(title)}", ""]
     for table in ("motor", "encoder", "reference", "controller", "simulation"):
-        body = {k: v for k, v in spec.get(table, {}).items() if v is not None}
+        body = {k: v for k, v in spec.get(table, {}).items()
+                if v is not None and not isinstance(v, dict)}
+        if body.get("delay_fraction") is not None:
+            body.pop("delay_s", None)  # the fraction is the leaf; delay_s was derived from it
         lines.append(f"[{table}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
         lines.append("")

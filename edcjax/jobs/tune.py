@@ -66,15 +66,18 @@ class Objective(Table):
         "cvar", description="aggregate over the scenarios of the batch")
     cvar_alpha: float = quantity(0.25, unit="1", gt=0.0, le=1.0, description="CVaR: the worst fraction averaged")
     aggregate_temperature: float = quantity(50.0, unit="1/rad", gt=0.0, description="softmax aggregate: temperature β")
-    rho_max: float = quantity(0.95, unit="1", gt=0.0, description="event-driven: allowed spectral radius of the nominal loop")
-    baseline_rho_max: float = quantity(0.95, unit="1", gt=0.0, description="baseline: allowed spectral radius of its sampled loop")
+    rho_max: float = quantity(0.95, unit="1", gt=0.0,
+                              description="event-driven: allowed spectral radius of the nominal loop")
+    baseline_rho_max: float = quantity(0.95, unit="1", gt=0.0,
+                                       description="baseline: allowed spectral radius of its sampled loop")
     stability_weight: float = quantity(100.0, unit="1", ge=0.0, description="weight of relu(ρ − ρ_max)²")
     stability_speeds_rad_s: list[float] = option(
         default_factory=lambda: list(STABILITY_SPEEDS_RAD_S), min_length=1,
         description="speeds [rad/s] of the stability penalty")
     effort_weight: float = quantity(0.0, unit="1", ge=0.0, description="weight of (soft-peak |u − ū| / scale)²")
     effort_scale_V: float = quantity(1.0, unit="V", gt=0.0, description="scale of the effort term")
-    gain_weight: float = quantity(1e-3, unit="1", ge=0.0, description="weight of ‖z − z_ref‖² (regulariser towards the start)")
+    gain_weight: float = quantity(1e-3, unit="1", ge=0.0,
+                                  description="weight of ‖z − z_ref‖² (regulariser towards the start)")
 
     def check(self, prefix: str) -> None:
         if any(not w > 0 for w in self.stability_speeds_rad_s):
@@ -119,7 +122,8 @@ class Tuning(Table):
                 if isinstance(entry, dict):
                     entry = validate_table(VariableEntry, entry, ek).model_dump()
                 elif not isinstance(entry, str):
-                    raise ConfigError(ek, f"must be a leaf path or a {{path, transform, min, max}} table, got {entry!r}")
+                    raise ConfigError(ek, "must be a leaf path or a {path, transform, min, max} table, "
+                                          f"got {entry!r}")
                 try:
                     paths.append(resolve_variable(fam, entry).path)
                 except ValueError as exc:
@@ -152,23 +156,52 @@ def _check_budget(space: dict, t: dict) -> None:
                           f"gradients at {GRADIENT_COST:g} passes + held-out)")
 
 
+def space_summary(config: dict, kind_table: str) -> tuple[str | None, dict, dict]:
+    """(title, space config, summary) of a kind built on a scenario space: the top level,
+    the scenario tables and ``[montecarlo]`` validated by
+    :func:`edcjax.montecarlo.config.validate_space` (no JAX); the summary has what the kind
+    tables are checked against (scenario count, the drawn leaves, windows, sub-steps)."""
+    import math
+
+    from ..montecarlo.config import derive, validate_space, windows
+
+    title, space = validate_space(config, ("kind", "title", kind_table))
+    d = derive(space)
+    variables = [{"path": v.path, "structural": v.structural, "support": v.support,
+                  "distribution": (v.rv or {}).get("distribution")} for v in d.variables]
+    if d.spectra[0] is not None:  # the spectrum's phases: uniform on [0, 2π) per sine
+        variables.append({"path": "disturbance.spectrum.phase_rad", "structural": False,
+                          "support": (0.0, 2 * math.pi), "distribution": "uniform"})
+    edc, base = windows(d.simulation, d.specs[0])
+    spec = d.specs[0]
+    return title, space, {"n_scenarios": d.montecarlo["n_scenarios"], "variables": variables,
+                          "edc_window": edc, "baseline_window": base,
+                          "edc_substeps": spec["simulation"]["substeps"],
+                          "baseline_substeps": spec["baseline"]["substeps"]}
+
+
 def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it.
 
-    The scenario tables and ``[montecarlo]`` are the space's (:func:`edcjax.montecarlo.
-    validate_space_config`); ``[tuning]`` is :class:`Tuning`."""
-    from ..montecarlo.config import validate_space_config
-
-    space = validate_space_config(config, kind_tables=(KIND_TABLE,))
+    The scenario tables and ``[montecarlo]`` are the space's (:func:`space_summary`);
+    ``[tuning]`` is :class:`Tuning`. A decision variable must not be drawn."""
+    title, space_cfg, space = space_summary(config, KIND_TABLE)
     t = validate_table(Tuning, config.get(KIND_TABLE), KIND_TABLE)
     tcfg = t.model_dump()
     tcfg["variables"] = {fam: [v.__dict__ for v in vs] for fam, vs in t.resolved().items()}
+    drawn = {v["path"] for v in space["variables"]}
+    for fam, vs in tcfg["variables"].items():
+        for i, v in enumerate(vs):
+            if v["path"] in drawn:
+                raise ConfigError(f"tuning.variables.{fam}[{i}]",
+                                  f"{v['path']} is drawn in this space; a decision variable must be a "
+                                  "fixed leaf (drop its distribution)")
     need = tcfg["n_train"] + tcfg["n_heldout"]
     if need > space["n_scenarios"]:
         raise ConfigError("tuning.n_heldout", f"n_train + n_heldout = {need} exceeds "
                                               f"montecarlo.n_scenarios = {space['n_scenarios']}")
     _check_budget(space, tcfg)
-    return {"kind": "tune", "title": config.get("title", ""), "config": config, KIND_TABLE: tcfg}
+    return {"kind": "tune", "title": title, "space": space_cfg, KIND_TABLE: tcfg}
 
 
 def _objective(space, ocfg, family):
@@ -219,7 +252,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     from ..parameters import DecisionVariable
 
     t0 = time.perf_counter()
-    space = mc.MonteCarloSpace.from_config(cfg["config"], fast=fast)
+    space = mc.MonteCarloSpace(cfg["space"], fast=fast)
     tcfg = dict(cfg[KIND_TABLE])
     if fast:
         tcfg.update(n_train=min(tcfg["n_train"], 4), n_heldout=min(tcfg["n_heldout"], 8),

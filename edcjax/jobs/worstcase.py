@@ -47,9 +47,10 @@ class Worstcase(Table):
                                     description="Adam step in support-normalised coordinates")
     p_norm: float = quantity(16.0, unit="1", ge=2.0, description="p of the soft deviation that is ascended")
     controller: Literal["Hc2", "Hc1"] = option("Hc2", description="the event-driven controller searched")
-    group: int = quantity(0, unit="1", ge=0, description="the structural group (grid point) searched")
+    group: int = quantity(0, unit="1", ge=0,
+                          description="the structural group (grid point) searched")
     search: list[str] = option(default_factory=lambda: list(DEFAULT_SEARCH),
-                               description="drawn leaf paths, or the groups motor, spectrum, sheets, load_Nm, phase_rad")
+                               description="drawn leaf paths, or groups: motor, spectrum, sheets, load_Nm, phase_rad")
 
     def check(self, prefix: str) -> None:
         k = key(prefix, "search")
@@ -68,9 +69,9 @@ def validate(config: dict) -> dict:
 
     That each ``search`` entry is a drawn, continuous, bounded leaf of the space is checked
     against the space's variables (``worstcase.search``)."""
-    from ..montecarlo.config import validate_space_config
+    from .tune import space_summary
 
-    space = validate_space_config(config, kind_tables=(KIND_TABLE,))
+    title, space_cfg, space = space_summary(config, KIND_TABLE)
     w = validate_table(Worstcase, config.get(KIND_TABLE), KIND_TABLE).model_dump()
     w["search"] = list(dict.fromkeys(w["search"]))
     drawn = {v["path"]: v for v in space["variables"]}
@@ -81,7 +82,7 @@ def validate(config: dict) -> dict:
         elif s not in drawn:
             raise ConfigError("worstcase.search", f"{s!r} is not a drawn leaf of the space; drawn: "
                                                   f"{sorted(drawn)}")
-        elif drawn[s].get("structural"):
+        elif drawn[s]["structural"]:
             raise ConfigError("worstcase.search", f"{s!r} is structural (a grid axis), not continuous")
     if w["n_mc"] > space["n_scenarios"]:
         raise ConfigError("worstcase.n_mc", f"{w['n_mc']} exceeds montecarlo.n_scenarios = "
@@ -93,7 +94,7 @@ def validate(config: dict) -> dict:
         "worstcase.n_mc" if w["n_mc"] > ascent else "worstcase.k")
     check_budget(k, steps=space["edc_window"][0], batch=w["n_mc"] + ascent,
                  substeps=space["edc_substeps"], what="event-driven pulses; batch = n_mc + k x steps gradients")
-    return {"kind": "worstcase", "title": config.get("title", ""), "config": config, KIND_TABLE: w}
+    return {"kind": "worstcase", "title": title, "space": space_cfg, KIND_TABLE: w}
 
 
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
@@ -106,7 +107,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     from ..simulation import simulate
     from . import job_module
 
-    space = mc.MonteCarloSpace.from_config(cfg["config"], fast=fast)
+    space = mc.MonteCarloSpace(cfg["space"], fast=fast)
     w = dict(cfg[KIND_TABLE])
     if fast:
         w.update(n_mc=min(w["n_mc"], 48), k=min(w["k"], 2), steps=min(w["steps"], 3))
