@@ -175,6 +175,8 @@ def resolve_variable(family: str, entry) -> DecisionVariable:
     if any(path.startswith(p) for p in NOT_READ[loop]):
         raise ValueError(f"{path!r} is not read by the {family} controller (zero gradient)")
     positive = path in POSITIVE_LEAVES or (bounds[0] == 0.0 and bounds[2])
+    if (lo is None) != (hi is None):
+        raise ValueError(f"{path!r}: a box needs both min and max, got min={lo}, max={hi}")
     if transform is None:
         transform = "box" if (lo is not None and hi is not None) else ("log" if positive else "none")
     if transform not in TRANSFORMS:

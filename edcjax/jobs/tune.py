@@ -165,7 +165,7 @@ def space_summary(config: dict, kind_table: str) -> tuple[str | None, dict, dict
 
     from ..montecarlo.config import derive, validate_space, windows
 
-    title, space = validate_space(config, ("kind", "title", kind_table))
+    title, space = validate_space(config, ("kind", "title", "montecarlo", kind_table))
     d = derive(space)
     variables = [{"path": v.path, "structural": v.structural, "support": v.support,
                   "distribution": (v.rv or {}).get("distribution")} for v in d.variables]
