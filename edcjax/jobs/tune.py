@@ -265,7 +265,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     group = tcfg["group"]
     motor = motor_from_table(space.nominal_spec["motor"])
     speeds = [200.0, 300.0, 388.0, 400.0, 500.0]
-    spec = space.spec_deviation_rad
+    spec = space.config["spec_deviation_rad"]
     rows, rho_rows, hist = [], [], {}
     knots = tcfg["table_speed_knots_rad_s"]
 
