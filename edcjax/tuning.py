@@ -33,8 +33,20 @@ in a first, non-differentiated pass), and its loss is multiplied by a stop-gradi
 0. So no NaN or inf can reach the gradient through the failed branch, and the gradient
 equals that of the batch without the failed scenarios.
 
-Parameters are a dict of named controller leaves, optimised in log space when positive
-(:class:`Parameterisation`); :class:`GainTablePD` is H_c2 with a per-speed K_d table.
+**Decision variables** are leaves of the scenario config, by dotted path
+(``controller.kp``, ``controller.kd``, ``baseline.kp_V_per_rad``,
+``controller.feedforward_gain_V_s_per_rad`` …; :mod:`edcjax.parameters`), each with a
+feasibility transform (:class:`Parameterisation`: log for a positive leaf, a sigmoid box
+for a bounded one). A :class:`Problem` says how a batch is built from their values:
+:meth:`Problem.on_space` through :func:`edcjax.montecarlo.scenarios_from_values` (every
+other leaf keeps the sweep's draw of that id; traceable, so ``jax.grad`` reaches the
+leaf), :meth:`Problem.on_controller` by setting leaves of a controller object on a given
+batch. H_c2's exponents (``controller.gain_exponent``, ``controller.kd_exponent``) and the
+K_d table of :class:`GainTablePD` (family ``table``, ``controller.kd_knots``) are leaves of
+the controller object, not of the config; both problems set them on the built controller.
+
+**Adversarial variables** (:func:`mc_worst_case`) are drawn leaves of the space, searched
+by projected ascent inside their distribution's support.
 """
 
 from __future__ import annotations
@@ -60,8 +72,10 @@ __all__ = [
     "LossFunction",
     "Objective",
     "Parameterisation",
+    "Problem",
     "TuneResult",
     "WorstCaseResult",
+    "adversarial_variables",
     "aggregate_scenarios",
     "baseline_spectral_radius_jax",
     "finite_difference_gradient",
@@ -74,6 +88,7 @@ __all__ = [
     "spec_to_toml",
     "tune",
     "with_controller",
+    "worst_spec",
 ]
 
 
