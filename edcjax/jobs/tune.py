@@ -1,21 +1,27 @@
 """``kind = "tune"``: gradient-based robust tuning through the simulators (:mod:`edcjax.tuning`).
 
-Tunes, on a training batch of Monte Carlo scenarios (ids ``[0, n_train)`` of the
-``[montecarlo]`` space), each controller family named in ``[tuning.parameters]`` —
-``Hc2`` (ScheduledPD leaves), ``table`` (H_c2 with a per-speed K_d table) and
-``baseline`` (the 4 ObserverPD gains, time-driven loop) — and evaluates paper/designed
-and tuned gains on held-out scenarios ``[n_train, n_train + n_heldout)`` (disjoint ids,
-hence disjoint keys ``fold_in(key, i)``). Schema::
+Tunes, on a training batch of scenarios (ids ``[0, n_train)`` of the space that the shared
+scenario tables and ``[montecarlo]`` describe), the decision variables of each controller
+family named in ``[tuning.variables]`` — ``Hc2``/``Hc1`` (the event-driven controller of
+``[controller]``), ``table`` (H_c2 with a per-speed K_d table) and ``baseline`` (the
+time-driven loop of ``[baseline]``) — and evaluates the starting (paper/designed) and the
+tuned values on held-out scenarios ``[n_train, n_train + n_heldout)`` (disjoint ids, hence
+disjoint keys ``fold_in(key, i)``). A decision variable is a continuous leaf of the
+scenario tables (by its dotted path) with a transform that keeps it feasible; it starts at
+the config's value and must not be drawn. Schema::
 
     [tuning]
     n_train = 16
     n_heldout = 64
     optimizer = "adam"            # or "lbfgs"
     steps = 40
-    learning_rate = 0.05          # Adam step in log-gain (lbfgs: 1.0 = its line search)
+    learning_rate = 0.05          # Adam step in z (lbfgs: 1.0 = its line search)
     table_speed_knots_rad_s = [200.0, 300.0, 400.0, 500.0]
-    [tuning.parameters]           # family = [tuned leaves]; default Hc2 = ["kp", "kd"] and
-    Hc2 = ["kp", "kd"]            # baseline = all four gains
+    group = 0                     # the structural group tuned on (a grid of PPR …)
+    [tuning.variables]            # family = [leaf paths or {path, transform, min, max}]
+    Hc2 = ["controller.kp", { path = "controller.kd", min = 4.0, max = 40.0 }]
+    baseline = ["baseline.kp_V_per_rad", "baseline.kd_V_s_per_rad"]
+    # default: Hc2 = controller.kp, controller.kd; baseline = its four gains (log transform)
     [tuning.objective]            # edcjax.tuning.Objective
     p_norm = 8.0
     aggregate = "cvar"            # "softmax", "mean", "max"
@@ -26,7 +32,13 @@ hence disjoint keys ``fold_in(key, i)``). Schema::
     stability_speeds_rad_s = [200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0]
     effort_weight = 0.0
     effort_scale_V = 1.0
-    gain_weight = 1e-3
+    gain_weight = 1e-3            # ‖z − z_start‖² (log-gain regulariser)
+
+Transforms (:mod:`edcjax.parameters`): ``log`` (v = e^z, default for a positive leaf),
+``box`` (v = lo + (hi − lo)·σ(z), default when min and max are given; inside the leaf's
+schema bounds), ``none``. H_c2's exponents ``controller.gain_exponent`` /
+``controller.kd_exponent`` are leaves of the controller object (the config fixes them by
+``controller.type``), tunable too.
 """
 
 from __future__ import annotations
