@@ -400,6 +400,11 @@ class Objective:
         effort_weight, effort_scale_V: λ_u · (soft-peak |u − ū| / scale)².
         gain_weight: λ_g ‖z − z_ref‖² (log-gain regulariser towards the reference gains).
         min_speed_fraction: stall threshold. max_speed_fraction: over-speed threshold.
+        max_saturated_fraction: a scenario whose voltage is at the limit in more than this
+            fraction of the window's updates is left out of the objective like a failed one
+            (1.0: none is). Such a supply cannot drive the reference (V_lim below
+            K_ff·ω_r): no gain changes its deviation (a ramp), so it would only shift a
+            CVaR by a constant and dilute its gradient.
     """
 
     n_updates: int
@@ -419,6 +424,7 @@ class Objective:
     gain_weight: float = 0.0
     min_speed_fraction: float = 0.1
     max_speed_fraction: float = 3.0
+    max_saturated_fraction: float = 1.0
 
 
 def _objective_loop(family: str, scenario, obj: Objective):
@@ -560,9 +566,10 @@ def make_loss(problem: Problem, variables: Sequence, obj: Objective, *,
 
     def loss(z):
         sc = problem.build(param.values(z))
-        status = jax.lax.stop_gradient(simulate_family(family, sc, obj, trace=False).summary.status)
-        res = simulate_family(family, safe_batch(sc, status == 0), obj, trace=True)
-        ok = (status == 0) & (jax.lax.stop_gradient(res.summary.status) == 0)
+        first = jax.lax.stop_gradient(simulate_family(family, sc, obj, trace=False).summary)
+        usable = (first.status == 0) & (first.saturated_fraction <= obj.max_saturated_fraction)
+        res = simulate_family(family, safe_batch(sc, usable), obj, trace=True)
+        ok = usable & (jax.lax.stop_gradient(res.summary.status) == 0)
         dev, act = _window_terms(res, obj, family)
         agg = dict(kind=obj.aggregate, alpha=obj.cvar_alpha, temperature=obj.aggregate_temperature)
         perf = aggregate_scenarios(dev, ok, **agg)
@@ -577,6 +584,8 @@ def make_loss(problem: Problem, variables: Sequence, obj: Objective, *,
         okf = ok.astype(res.summary.deviation_rad.dtype)
         aux = {"performance": perf, "effort": effort, "stability_penalty": pen,
                "max_rho": jnp.max(rho), "n_failed": jnp.sum(1 - ok.astype(jnp.int32)),
+               "n_saturated": jnp.sum(((first.status == 0)
+                                       & (first.saturated_fraction > obj.max_saturated_fraction)).astype(jnp.int32)),
                "deviation_max": jnp.max(res.summary.deviation_rad * okf)}
         return total, aux
 

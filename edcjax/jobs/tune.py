@@ -32,6 +32,7 @@ the config's value and must not be drawn. Schema::
     stability_speeds_rad_s = [200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0]
     effort_weight = 0.0
     effort_scale_V = 1.0
+    max_saturated_fraction = 1.0  # < 1: leave out scenarios the supply cannot drive
     gain_weight = 1e-3            # ‖z − z_start‖² (log-gain regulariser)
 
 Transforms (:mod:`edcjax.parameters`): ``log`` (v = e^z, default for a positive leaf),
@@ -88,6 +89,9 @@ class Objective(Table):
         description="speeds [rad/s] of the stability penalty")
     effort_weight: float = quantity(0.0, unit="1", ge=0.0, description="weight of (soft-peak |u − ū| / scale)²")
     effort_scale_V: float = quantity(1.0, unit="V", gt=0.0, description="scale of the effort term")
+    max_saturated_fraction: float = quantity(
+        1.0, unit="1", ge=0.0, le=1.0,
+        description="leave out scenarios at the voltage limit in more than this fraction of the window")
     gain_weight: float = quantity(1e-3, unit="1", ge=0.0,
                                   description="weight of ‖z − z_ref‖² (regulariser towards the start)")
 
@@ -289,12 +293,18 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         q = np.quantile(ok, [0.5, 0.9, 1.0]) if ok.size else [np.inf] * 3
         ctrl = jax.tree.map(lambda x: x[0], sc.controller)
         r = _rho_row(family, ctrl, motor, speeds, sc.encoder.ppr)
+        # Scenarios at the voltage limit for most of the window (the objective's
+        # max_saturated_fraction) are counted apart: no gain can drive them.
+        sat = np.asarray(s.saturated_fraction) > loss_obj[family].max_saturated_fraction
+        drivable = d[(st == 0) & ~sat]
         rows.append({"controller": label, "values": _values_text(loss.values(z)),
                      "heldout_q50_rad": q[0], "heldout_q90_rad": q[1], "heldout_max_rad": q[2],
+                     "heldout_max_drivable_rad": float(drivable.max()) if drivable.size else np.inf,
                      "pass_rate": float(np.mean(ok <= spec)) if ok.size else 0.0,
-                     "n_failed": int(np.sum(st != 0)), "max_rho": max(r.values()), **extra})
+                     "n_failed": int(np.sum(st != 0)), "n_saturated": int(np.sum(sat & (st == 0))),
+                     "max_rho": max(r.values()), **extra})
         rho_rows.append({"controller": label, **r})
-        return q
+        return q, (float(drivable.max()) if drivable.size else np.inf)
 
     loss_obj = {}
     for family, variables in tcfg["variables"].items():
@@ -322,8 +332,11 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         out.value(f"{family}_tuned", {k: np.asarray(v).tolist() for k, v in res.values.items()})
         out.value(f"{family}_heldout_objective", {"start": before, "tuned": after})
         if q0 is not None:
+            (q0, m0), (q1, m1) = q0, q1
             out.value(f"{family}_heldout_max_deviation_rad", {"start": float(q0[2]), "tuned": float(q1[2])})
             out.value(f"{family}_heldout_q90_deviation_rad", {"start": float(q0[1]), "tuned": float(q1[1])})
+            out.value(f"{family}_heldout_q50_deviation_rad", {"start": float(q0[0]), "tuned": float(q1[0])})
+            out.value(f"{family}_heldout_max_drivable_deviation_rad", {"start": m0, "tuned": m1})
         out.value(f"{family}_n_simulations", res.n_simulations)
         out.value(f"{family}_wall_s", res.wall_s)
 
