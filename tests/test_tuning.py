@@ -247,6 +247,27 @@ def test_transforms_keep_decision_variables_feasible(space, objective):
     assert np.ptp(kd) > 1.0  # it did move, far
 
 
+def test_saturated_scenario_left_out_like_a_failure(impl_space):
+    """A supply that cannot drive the reference (V_lim = 3 V, below K_ff·ω_r ≈ 6–15 V) keeps
+    the voltage at its limit; with max_saturated_fraction = 0.5 that scenario is left out of
+    the objective exactly like a failed one: value and gradient equal those of the batch
+    without it (rel 1e-10, as for a divergent scenario), and aux counts it."""
+    n, s = impl_space.edc_window
+    obj = T.Objective(n_updates=n, settle_updates=s, max_saturated_fraction=0.5)
+    paths = ["controller.kp", "controller.kd"]
+    out = []
+    for ids, vlim in ((np.array([0, 1, 2, 3]), [24.0, 24.0, 3.0, 24.0]), (np.array([0, 1, 3]), [24.0] * 3)):
+        prob = T.Problem.on_space("Hc2", impl_space, ids, paths,
+                                  fixed={"controller.voltage_limit_V": jnp.asarray(vlim)})
+        L = T.make_loss(prob, paths, obj)
+        (v, aux), g = jax.jit(jax.value_and_grad(L.fn, has_aux=True))(L.z_ref)
+        out.append((float(v), {k: float(x) for k, x in g.items()}, int(aux["n_saturated"])))
+    assert out[0][2] == 1 and out[1][2] == 0
+    assert out[0][0] == pytest.approx(out[1][0], rel=1e-10)
+    for k in paths:
+        assert out[0][1][k] == pytest.approx(out[1][1][k], rel=1e-10)
+
+
 def _sine_scenarios(freqs, phases, amp):
     return stack([Scenario.build(speed_rad_s=388.0, disturbance=Disturbance.build(
         sines=[dict(amplitude_Nm=amp, freq_rad_per_rad=f, phase_rad=p)])) for f, p in zip(freqs, phases)])
