@@ -764,7 +764,8 @@ class WorstCaseResult:
         n_mc_simulations, n_search_simulations: scenario runs of each phase.
         worst_spec: the worst scenario as a ``kind = "simulate"`` spec dict.
         found_values: the searched leaves' values of the worst case (path → value);
-            ``variables``: the searched leaf paths.
+            ``variables``: the searched leaf paths. ``n_mc_saturated``: MC scenarios left
+            out for being at the voltage limit (``max_saturated_fraction``).
         history: per-step found deviation of each start (array (steps + 1, k)).
         wall_s: total time.
     """
@@ -780,6 +781,7 @@ class WorstCaseResult:
     mc_deviation_rad: np.ndarray = field(repr=False, default=None)
     found_values: dict = field(repr=False, default=None)
     variables: tuple = ()
+    n_mc_saturated: int = 0
 
 
 _CONTINUOUS = ("uniform", "loguniform", "normal")
@@ -859,7 +861,7 @@ def _periodic(v) -> bool:
 
 def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: float = 0.05,
                   p_norm: float = 16.0, controller: str = "Hc2", group: int = 0,
-                  fixed: dict | None = None,
+                  fixed: dict | None = None, max_saturated_fraction: float = 1.0,
                   search: Sequence[str] = ("spectrum", "motor", "load_Nm")) -> WorstCaseResult:
     """Worst-case search from the worst Monte Carlo samples of ``space`` (event-driven loop).
 
@@ -870,6 +872,11 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
        s = (x − lo)/(hi − lo) ∈ [0, 1], clipped after each step, so every candidate lies in
        its distribution's support (full-turn phases wrap). Every other leaf keeps its draw
        (:func:`edcjax.montecarlo.scenarios_from_values`). The true deviation is tracked.
+
+    ``max_saturated_fraction`` < 1: a scenario at the voltage limit in more than this
+    fraction of the window (a supply that cannot drive the reference, whose deviation is a
+    ramp) is not counted as a worst case, in the Monte Carlo maximum or in the search,
+    like a failed one (:class:`Objective`).
 
     Drawn encoder slot errors are left out of the search (the ideal encoder): the worst case
     is exported as a ``kind = "simulate"`` spec, whose encoder has no slot errors, so that it
@@ -908,7 +915,7 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
     # On the host, outside any trace: a large id set runs in cache-sized, sharded blocks.
     s = simulate_batch(build(ids, x_all), loop, window, saveat=SaveAt(trace=False)).summary
     dev = np.asarray(s.deviation_rad)
-    valid = np.asarray(s.status) == 0
+    valid = (np.asarray(s.status) == 0) & (np.asarray(s.saturated_fraction) <= max_saturated_fraction)
     order = np.argsort(np.where(valid, -dev, np.inf))
     k = int(min(k, int(valid.sum())))
     if k < 1:
@@ -924,16 +931,16 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
 
     def objective(x):
         sc = build(top_ids, x)
-        status = jax.lax.stop_gradient(
-            simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary.status)
-        res = simulate(safe_batch(sc, status == 0), loop, window, saveat=SaveAt(trace=True),
+        first = jax.lax.stop_gradient(simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary)
+        good = (first.status == 0) & (first.saturated_fraction <= max_saturated_fraction)
+        res = simulate(safe_batch(sc, good), loop, window, saveat=SaveAt(trace=True),
                        adjoint="discrete")
         e = res.trace.position_error_rad[:, settle:]
         val = soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm)
-        ok = (status == 0).astype(val.dtype)
+        ok = good.astype(val.dtype)
         # A failed (stalled) candidate is infinitely bad for printing but useless as a
         # config; it is not counted as a worst case.
-        return val * ok, jnp.where(status == 0, res.summary.deviation_rad, -jnp.inf)
+        return val * ok, jnp.where(good, res.summary.deviation_rad, -jnp.inf)
 
     xb, best, hist, n_eval = projected_ascent(objective, x0, lo, hi, steps=steps,
                                               learning_rate=learning_rate, periodic=periodic)
@@ -957,7 +964,9 @@ def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: flo
         worst_deviation_rad=float(best.max()), n_mc_simulations=int(ids.size),
         n_search_simulations=int(2 * k * n_eval), worst_spec=spec, history=np.stack(hist),
         wall_s=time.perf_counter() - t0, mc_deviation_rad=dev, found_values=found,
-        variables=tuple(v.path for v in variables))
+        variables=tuple(v.path for v in variables),
+        n_mc_saturated=int(np.sum((np.asarray(s.status) == 0)
+                                  & (np.asarray(s.saturated_fraction) > max_saturated_fraction))))
 
 
 def worst_spec(space, i: int, controller: str, values: dict, *, group: int = 0,

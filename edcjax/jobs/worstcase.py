@@ -16,6 +16,7 @@ writes a table per start, the ascent history and the worst scenario as a re-runn
     learning_rate = 0.05          # Adam step in support-normalised coordinates
     p_norm = 16.0                 # the smooth surrogate that is ascended
     controller = "Hc2"            # or "Hc1"; its gains are [controller]'s
+    max_saturated_fraction = 1.0  # < 1: a scenario the supply cannot drive is no worst case
     search = ["controller.delay_fraction", "controller.voltage_limit_V", "disturbance.spectrum.phase_rad"]
 """
 
@@ -47,6 +48,9 @@ class Worstcase(Table):
                                     description="Adam step in support-normalised coordinates")
     p_norm: float = quantity(16.0, unit="1", ge=2.0, description="p of the soft deviation that is ascended")
     controller: Literal["Hc2", "Hc1"] = option("Hc2", description="the event-driven controller searched")
+    max_saturated_fraction: float = quantity(
+        1.0, unit="1", ge=0.0, le=1.0,
+        description="a scenario at the voltage limit in more than this fraction of the window is no worst case")
     group: int = quantity(0, unit="1", ge=0,
                           description="the structural group (grid point) searched")
     search: list[str] = option(default_factory=lambda: list(DEFAULT_SEARCH),
@@ -114,7 +118,8 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     n_mc = min(w["n_mc"], space.n_scenarios)
     res = T.mc_worst_case(space, np.arange(n_mc), k=w["k"], steps=w["steps"],
                           learning_rate=w["learning_rate"], p_norm=w["p_norm"],
-                          controller=w["controller"], group=w["group"], search=w["search"])
+                          controller=w["controller"], group=w["group"], search=w["search"],
+                          max_saturated_fraction=w["max_saturated_fraction"])
     worst_id = int(res.table["id"].iloc[int(np.argmax(res.table["found_deviation_rad"]))])
     toml = T.spec_to_toml(res.worst_spec, title="worst case found by edcjax worstcase",
                           comment=f"Found from MC id {worst_id} "
@@ -134,7 +139,11 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     found = ", ".join(f"`{p}` = " + np.array2string(np.asarray(v), precision=4)
                       for p, v in res.found_values.items())
     out.text(
-        f"Monte Carlo: {res.n_mc_simulations} scenarios, maximum deviation "
+        f"Monte Carlo: {res.n_mc_simulations} scenarios"
+        + (f" ({res.n_mc_saturated} at the voltage limit in more than "
+           f"{w['max_saturated_fraction']:g} of the window, a supply below the feed-forward "
+           "voltage: not counted as worst cases)" if w["max_saturated_fraction"] < 1 else "")
+        + ", maximum deviation "
         f"**{res.mc_max_deviation_rad:.4g} rad**. Projected gradient ascent from the {len(res.table)} "
         f"worst, {w['steps']} steps over {list(res.variables)} (each inside its distribution's "
         f"support): **{res.worst_deviation_rad:.4g} rad** "
@@ -162,6 +171,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     out.value("worse_than_mc", worse)
     out.value("found_values", {p: np.asarray(v).tolist() for p, v in res.found_values.items()})
     out.value("n_mc_simulations", res.n_mc_simulations)
+    out.value("n_mc_saturated", res.n_mc_saturated)
     out.value("n_search_simulations", res.n_search_simulations)
     out.value("rerun_deviation_rad", rerun)
     out.value("wall_s", res.wall_s)
