@@ -87,8 +87,11 @@ def _old_config_module():
 
 OLD = _old_config_module()
 needs_old = pytest.mark.skipif(OLD is None, reason=f"git or commit {OLD_COMMIT} not available")
+# The kinds whose scenario tables are plain numbers (the sweeps' may hold random variables,
+# which the old validate_scenario_spec never saw: their tables were under [montecarlo]).
 SCENARIO_CONFIGS = sorted(p.name for p in EXP.glob("*.toml")
-                          if "reference" in load_toml(p) and load_toml(p).get("kind") != "pwm")
+                          if "reference" in load_toml(p)
+                          and load_toml(p).get("kind") not in ("pwm", "montecarlo", "tune", "worstcase"))
 
 
 @needs_old
@@ -227,8 +230,6 @@ def test_out_of_range_values_name_the_dotted_key(data):
     table, prefix, field, op, bound, is_int = data.draw(st.sampled_from(BOUNDED))
     value = data.draw(_violation(op, bound, is_int))
     config = _base_config()
-    if (table, field) == ("simulation", "settle_pulses"):
-        pass
     _set(config, table, field, value)
     with pytest.raises(ConfigError) as err:
         _validate_all(config)
@@ -288,6 +289,8 @@ def test_top_level_checks():
         with pytest.raises(ConfigError) as err:
             validate_top_level(config, kind, extra)
         assert str(err.value).startswith(text), (config, str(err.value))
+    with pytest.raises(ConfigError, match=r"^seed: unknown key"):
+        validate_top_level({"kind": "compare", "seed": 1}, "compare", seed=False)
     assert validate_top_level({"kind": "compare", "baseline": {}}, "compare", ("baseline",))["seed"] is None
     # the older form: the caller lists every key; seed only where listed
     assert check_top_level({"kind": "simulate", "title": "x"}, ("kind", "title")) == "x"
@@ -416,7 +419,7 @@ def test_baseline_checks():
             validate_baseline({"baseline": table}, spec)
         return str(err.value)
 
-    assert error({"sample_period_s": 1e-6}).startswith("baseline.sample_period_s: must be >= 1e-05 s")
+    assert error({"sample_period_s": 1e-6}) == "baseline.sample_period_s: must be >= 1e-05, got 1e-06"
     assert error({"timer_resolution_s": 0.004}) == "baseline.timer_resolution_s: must be < 0.004, got 0.004"
     assert error({"delay_s": 0.004}).startswith("baseline.delay_s: must be shorter than the sample period")
     assert error({"delay_s": 1e-3, "delay_fraction": 0.1}).startswith("baseline.delay_fraction: give either")
@@ -469,3 +472,19 @@ def test_validation_imports_no_jax():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_leaf_declarations_for_the_sweeps():
+    """What a random variable on a leaf needs: its unit, default (the nominal of a tolerance)
+    and bounds (its support must stay inside), through entries of arrays too."""
+    inertia = S.leaf("motor.inertia_kgm2")
+    assert (inertia.unit, inertia.default, inertia.bounds, inertia.integer) == ("kg·m²", 1.83e-4, {"gt": 0}, False)
+    assert inertia.violation(-1e-5) == "must be > 0" and inertia.violation(1e-4) is None
+    frac = S.leaf("controller.delay_fraction")
+    assert frac.default is None and frac.violation(1.0) == "must be < 1" and frac.violation(0.6) is None
+    assert S.leaf("disturbance.sheets[3].first_sheet_rad").violation(-1.0) == "must be >= 0"
+    assert S.leaf("reference.speed_rad_s").default is ...
+    assert S.leaf("encoder.ppr").integer and S.leaf("baseline.timer_resolution_s").default == 0.0
+    for bad in ("motor.inertia", "controller.type", "nothing.x", "disturbance.sheets"):
+        with pytest.raises(ConfigError, match=f"^{bad.replace('.', '[.]')}: is not a numeric key"):
+            S.leaf(bad)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..output import config_hash
-from .config import _NOT_HASHED, READS, Group, Variable, derive, spectrum_amplitudes_Nm, windows
+from .config import _NOT_HASHED, MOTOR_KEYS, READS, Group, Variable, derive, spectrum_amplitudes_Nm, windows
 
 __all__ = ["SLOT_ERROR_COLUMNS", "SPEED", "MonteCarloSpace", "load_space"]
 
@@ -112,9 +112,7 @@ class MonteCarloSpace:
         kff = k + b * r / k
         spec["controller"].setdefault("feedforward_gain_V_s_per_rad", kff)
         spec["baseline"].setdefault("feedforward_gain_V_s_per_rad", kff)
-        spec["baseline"].setdefault("model", {name: m[name] for name in
-                                              ("inertia_kgm2", "torque_constant_Nm_per_A",
-                                               "resistance_ohm", "damping_Nms_per_rad")})
+        spec["baseline"].setdefault("model", {name: m[name] for name in MOTOR_KEYS})
         if spectrum is not None:
             nu, amp = spectrum_amplitudes_Nm(spectrum)
             scale = spectrum["level_scale"]["nominal"]
@@ -186,7 +184,7 @@ class MonteCarloSpace:
         """The drawn-leaf and derived columns of the per-scenario table (after id,
         controller, group and the structural columns): every drawn scalar leaf by its
         dotted path (and always the speed and the mean load), ``spectrum_rms_Nm`` with a
-        spectrum, the slot-error columns with slot errors, and ``injected``."""
+        spectrum, ``injected``, then the slot-error columns with slot errors."""
         cols = [SPEED, "disturbance.load_Nm"]
         for v in self.variables:
             if v.structural or v.path.endswith("slot_errors") or v.path in cols:
@@ -194,10 +192,10 @@ class MonteCarloSpace:
             cols.append(v.column)
         if self.spectra[0] is not None:
             cols.append("spectrum_rms_Nm")
+        cols.append("injected")
         for which in ("encoder", "baseline"):
             if which in self.slot_error_generators:
                 cols.extend(SLOT_ERROR_COLUMNS[which])
-        cols.append("injected")
         return tuple(cols)
 
     def speed_bin_edges(self) -> np.ndarray:
@@ -242,8 +240,7 @@ class MonteCarloSpace:
 
 def load_space(path: str | Path, *, fast: bool = False) -> MonteCarloSpace:
     """The scenario space of a TOML config file (its ``[montecarlo]`` and scenario tables)."""
-    from ..config import load_toml, resolve_data_paths
+    from ..config import load_toml
 
     cfg = load_toml(path)
-    resolve_data_paths(cfg, Path(path).parent)
     return MonteCarloSpace.from_config(cfg, fast=fast)

@@ -7,10 +7,12 @@
     python -m edcjax.schema.reference --check README.md  # exit 1 if README.md is out of date
 
 The text replaces what lies between ``<!-- config-reference:start -->`` and
-``<!-- config-reference:end -->`` in the README; ``tests/test_config_reference.py`` fails
-when the README's copy differs from :func:`render`. Per table: key, type, unit, default,
-bounds and the one-line description, each from the field's declaration (nothing here is
-typed twice). The random-variable forms of the sweeps are described once, after the tables.
+``<!-- config-reference:end -->`` in the README (``--write`` also copies the kinds' module
+docstrings into their "schema (from edcjax/jobs/X.py)" blocks, :func:`sync_job_blocks`);
+``tests/test_config_reference.py`` fails when the README's copy differs from :func:`render`.
+Per table: key, type, unit, default, bounds and the one-line description, each from the
+field's declaration (nothing here is typed twice). The random-variable forms of the sweeps
+are described once, after the tables.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from pydantic_core import PydanticUndefined
 from .base import Table
 from .scenario import TABLES, TopLevel
 
-__all__ = ["END", "START", "render", "replace_between_markers", "table_markdown"]
+__all__ = ["END", "START", "render", "replace_between_markers", "sync_job_blocks", "table_markdown"]
 
 START = "<!-- config-reference:start -->"
 END = "<!-- config-reference:end -->"
@@ -62,12 +64,14 @@ line naming the key that made it large, the estimate and the limit (`[limits]`, 
 `paper` config it applies to every section, a section's own `[limits]` to that section).
 """
 
-_RANDOM_VARIABLES = """\
+_RV_HEAD = """\
 ### Random variables (kinds `montecarlo`, `tune`, `worstcase`)
 
 Any numeric key of the tables above may be given as a random variable instead of a number,
 a table with `distribution = ...`:
+"""
 
+_RV_FORMS = """\
 | form | keys | nominal |
 | --- | --- | --- |
 | `fixed` | `value` | `value` |
@@ -77,16 +81,24 @@ a table with `distribution = ...`:
 | `choice` | `values = [...]`, optional `weights` | `values[0]` |
 | `grid` | `values = [...]` (scenario i takes `values[i % n]`) | `values[0]` |
 | tolerance | `"uniform"` or `"normal"`, `pct` or `abs`, opt. `nominal` | `nominal` (default: the key's default) |
+"""
 
+_RV_PROSE = """\
 The nominal config (every variable replaced by its nominal) is what the tables above validate,
 and what the controllers are designed on (K_ff of eq. 6, the observer's model). A support that
 the key's bounds refuse is an error naming the key (`motor.inertia_kgm2: the distribution
 reaches -1e-05, must be > 0`). The structural keys `encoder.ppr`, `baseline.ppr`,
 `simulation.substeps`, `baseline.substeps`, `controller.type` and `disturbance.spectrum.n_sines`
 may take a list of values instead: each value is a grid axis, simulated as its own compiled
-group. Scenario i draws key P from `fold_in(fold_in(key(seed), i), crc32(P))`, so adding a
-random key never changes the draws of the others. Every drawn key is a column of the
+group. The generators are random variables of the same kind: `[disturbance.spectrum]` (a random
+spatial spectrum: amplitudes and phases drawn per scenario), `[[disturbance.sheets]]` entries
+whose keys are random variables, and the encoder slot errors `encoder.slot_errors` /
+`baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from
+`fold_in(fold_in(key(seed), i), crc32(name))`, the name being P's dotted path (the leaves
+of earlier versions keep their stream names, so that their sweeps draw the same values):
+adding a random key never changes the draws of the others. Every drawn key is a column of the
 per-scenario table, named by its dotted path.
+
 """
 
 
@@ -162,25 +174,28 @@ def _bounds(info: FieldInfo) -> str:
 def _unit(info: FieldInfo) -> str:
     extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
     unit = extra.get("unit", "")
-    return "" if unit == "1" else str(unit)
+    return {"1": "", "leaf": "the key's"}.get(unit, str(unit))
 
 
 def _cell(text: str) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
-def table_markdown(model: type[Table], name: str) -> str:
-    """One table's reference: a heading, the model's docstring line, and a row per key."""
+def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
+    """One table's reference: a heading, the model's docstring line, and a row per key
+    (by the name a config writes: a field's alias if it has one)."""
     doc = _markdown(" ".join((model.__doc__ or "").split()))
-    rows = [f"### `{name}`", "", doc, "",
+    rows = [f"{'#' * level} `{name}`", "", *((doc, "") if doc else ()),
             "| key | type | unit | default | bounds | description |",
             "| --- | --- | --- | --- | --- | --- |"]
     for field, info in model.model_fields.items():
         if _type(info.annotation) == "array of tables" or (
                 isinstance(info.annotation, type) and issubclass(info.annotation, Table)):
             continue  # its own section
+        if info.description == "internal":
+            continue  # filled by the code, not a config key
         rows.append("| " + " | ".join(_cell(c) for c in (
-            f"`{field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
+            f"`{info.alias or field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
             _markdown(info.description or ""))) + " |")
     return "\n".join(rows) + "\n"
 
@@ -189,15 +204,29 @@ def _heading(name: str) -> str:
     return f"[[{name}]]" if name in ("disturbance.sine", "disturbance.sheets") else f"[{name}]"
 
 
+_RV_MODELS = (("Fixed", '`distribution = "fixed"`'), ("Uniform", '`distribution = "uniform"`'),
+              ("LogUniform", '`distribution = "loguniform"`'), ("Normal", '`distribution = "normal"`'),
+              ("Choice", '`distribution = "choice"`'), ("Grid", '`distribution = "grid"`'),
+              ("Tolerance", "a tolerance around the nominal (`pct` or `abs`)"),
+              ("SlotErrors", '`distribution = "slot_errors"` (`encoder.slot_errors`, `baseline.slot_errors`)'),
+              ("Spectrum", "`[disturbance.spectrum]`"), ("Component", "`[[disturbance.spectrum.component]]`"))
+"""The random-variable and generator models of :mod:`edcjax.schema.variables`, in the
+order the reference lists them, with their headings."""
+
+
 def _variables_section() -> str:
-    """The random-variable forms: from :mod:`edcjax.schema.variables` when it documents
-    them (``reference_markdown()``), else the summary here."""
+    """The random-variable forms: the models of :mod:`edcjax.schema.variables` (a table
+    each, from their declarations) when that module is there, else the summary here."""
     try:
         from . import variables  # type: ignore[attr-defined]
     except ImportError:
-        return _RANDOM_VARIABLES
-    render_rv = getattr(variables, "reference_markdown", None)
-    return render_rv() if callable(render_rv) else _RANDOM_VARIABLES
+        return "\n".join((_RV_HEAD, _RV_FORMS, _RV_PROSE))
+    parts = [_RV_HEAD, _RV_PROSE]
+    for name, heading in _RV_MODELS:
+        model = getattr(variables, name, None)
+        if isinstance(model, type) and issubclass(model, Table):
+            parts.append(table_markdown(model, heading, level=4).replace(f"#### `{heading}`", f"#### {heading}"))
+    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 
 def render() -> str:
@@ -218,6 +247,23 @@ def replace_between_markers(text: str, body: str) -> str:
     return f"{head}{START}\n{body.rstrip()}\n{END}{tail}"
 
 
+_JOB_BLOCK = re.compile(r"(<summary>schema \(from <code>edcjax/jobs/(\w+)\.py</code>\)</summary>\n\n"
+                        r"```text\n)(.*?)(\n```\n)", re.S)
+
+
+def sync_job_blocks(text: str) -> str:
+    """``text`` with each README block "schema (from edcjax/jobs/X.py)" replaced by that
+    module's docstring (what ``tests/test_readme_snippets.py`` checks): the kinds' own
+    tables are documented in their modules, and copied, never retyped."""
+    import importlib
+
+    def body(m: re.Match) -> str:
+        doc = importlib.import_module(f"edcjax.jobs.{m.group(2)}").__doc__ or ""
+        return f"{m.group(1)}{doc.strip()}{m.group(4)}"
+
+    return _JOB_BLOCK.sub(body, text)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m edcjax.schema.reference", description=__doc__.splitlines()[0])
     g = p.add_mutually_exclusive_group()
@@ -230,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     path = Path(args.write or args.check)
     text = path.read_text(encoding="utf-8")
-    new = replace_between_markers(text, body)
+    new = sync_job_blocks(replace_between_markers(text, body))
     if args.check is not None:
         if new != text:
             print(f"{path}: the config reference is out of date; run python -m edcjax.schema.reference "

@@ -20,6 +20,8 @@ Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
 from __future__ import annotations
 
 import math
+import re
+import typing
 from typing import Any, Literal
 
 from pydantic import field_validator
@@ -28,7 +30,8 @@ from .base import Table, key, option, quantity
 
 __all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
            "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
-           "Sheet", "Simulation", "Sine", "TABLES", "TopLevel", "config_error"]
+           "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "TopLevel",
+           "config_error", "leaf"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
@@ -193,8 +196,9 @@ class Baseline(Table):
     pole placement at T_s on the nominal motor (:func:`edcjax.observer_design.design_gains`)."""
 
     ppr: int = quantity(12, unit="pulses/rev", ge=1, le=100_000, description="the baseline's encoder resolution")
-    sample_period_s: float = quantity(0.004, unit="s", gt=0, le=1.0,
-                                      description="T_s, sample period (≥ 1e-5 s; 250 Hz in the paper)")
+    sample_period_s: float = quantity(
+        0.004, unit="s", ge=MIN_SAMPLE_PERIOD_S, le=1.0,
+        description="T_s, sample period (250 Hz in the paper; faster than 100 kHz is not this baseline)")
     substeps: int = quantity(8, unit="1", ge=1, le=1024, description="RK4 sub-steps per sample")
     timer_resolution_s: float = quantity(0.0, unit="s", ge=0,
                                          description="tick of the timer that stamps the pulses (< T_s)")
@@ -222,10 +226,6 @@ class Baseline(Table):
 
     def check(self, prefix: str) -> None:
         T = self.sample_period_s
-        if T < MIN_SAMPLE_PERIOD_S:
-            raise config_error(key(prefix, "sample_period_s"),
-                               f"must be >= {MIN_SAMPLE_PERIOD_S:g} s (100 kHz; a controller sampled "
-                               f"faster is not this baseline), got {T:g}")
         if not self.timer_resolution_s < T:
             raise config_error(key(prefix, "timer_resolution_s"), f"must be < {T}, got {self.timer_resolution_s}")
         if self.given("delay_s") and self.given("delay_fraction"):
@@ -321,7 +321,7 @@ class Sheet(Table):
                                      description="width of the exit ramp, centred on the edge")
     first_sheet_rad: float = quantity(0.0, unit="rad", ge=0,
                                       description="nominal leading edge of the first sheet (no sheet before it)")
-    edge_shape: Literal["quintic", "cosine", "linear"] = option(
+    edge_shape: Literal[EDGE_SHAPES] = option(
         "quintic", description='ramp shape: "quintic" (C²), "cosine" (C¹) or "linear" (C⁰)')
 
     def half_widths_rad(self) -> float:
@@ -539,3 +539,62 @@ TABLES: dict[str, type[Table]] = {
     "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
 }
 """Every scenario table by its dotted name (the config reference lists them in this order)."""
+
+
+STRUCTURAL_LEAVES = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
+                     "controller.type", "disturbance.spectrum.n_sines")
+"""Leaves that change the compiled program: in a sweep they take a list of values, each a
+grid axis and its own compiled group (HELPERS / issue 19)."""
+
+
+class Leaf(typing.NamedTuple):
+    """One numeric leaf of the scenario tables, as declared (for the sweeps' random variables)."""
+
+    path: str            # dotted, entries by index: "disturbance.sheets[0].torque_Nm"
+    table: type[Table]
+    name: str
+    unit: str
+    default: Any         # None: optional (absent); ...: required
+    bounds: dict         # {"gt": 0.0, ...} as declared
+    integer: bool
+
+    def violation(self, value: float) -> str | None:
+        """``"must be > 0"`` if ``value`` is outside the bounds, else None."""
+        ops = {"gt": (">", lambda v, b: v > b), "ge": (">=", lambda v, b: v >= b),
+               "lt": ("<", lambda v, b: v < b), "le": ("<=", lambda v, b: v <= b)}
+        for op, bound in self.bounds.items():
+            sign, ok = ops[op]
+            if not ok(value, bound):
+                shown = int(bound) if float(bound).is_integer() and abs(bound) < 1e15 else bound
+                return f"must be {sign} {shown}"
+        return None
+
+
+_PATH_TABLE = {"motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
+               "baseline": Baseline, "disturbance": Disturbance, "simulation": Simulation, "limits": Limits}
+
+
+def leaf(path: str) -> Leaf:
+    """The declaration of the numeric leaf at ``path`` (``"motor.inertia_kgm2"``,
+    ``"disturbance.sheets[2].torque_Nm"``); ConfigError naming ``path`` if there is none."""
+    parts = path.split(".")
+    model: type[Table] | None = _PATH_TABLE.get(parts[0])
+    for part in parts[1:-1]:
+        if model is None:
+            break
+        info = model.model_fields.get(re.sub(r"\[\d+\]$", "", part))
+        inner = [a for a in typing.get_args(info.annotation)
+                 if isinstance(a, type) and issubclass(a, Table)] if info is not None else []
+        model = inner[0] if inner else None
+    name = re.sub(r"\[\d+\]$", "", parts[-1]) if len(parts) > 1 else ""
+    info = model.model_fields.get(name) if model is not None else None
+    kinds = [a for a in (typing.get_args(info.annotation) or (info.annotation,)) if a in (float, int)] \
+        if info is not None else []
+    if not kinds:
+        raise config_error(path, "is not a numeric key of the scenario tables")
+    bounds = {op: getattr(m, op) for m in info.metadata for op in ("gt", "ge", "lt", "le")
+              if getattr(m, op, None) is not None}
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    return Leaf(path=path, table=model, name=name, unit=str(extra.get("unit", "")),
+                default=... if info.is_required() else info.default, bounds=bounds,
+                integer=kinds[0] is int)
