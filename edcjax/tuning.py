@@ -540,7 +540,9 @@ def make_loss(problem: Problem, variables: Sequence, obj: Objective, *,
         nominal_motor: the motor of the stability penalty (default: the paper motor).
 
     Returns a :class:`LossFunction`; ``aux`` holds ``performance``, ``effort``,
-    ``stability_penalty``, ``max_rho``, ``n_failed``, ``deviation_max``.
+    ``stability_penalty``, ``max_rho``, ``n_failed`` (scenarios left out of the objective:
+    failed, or at the voltage limit beyond ``obj.max_saturated_fraction``), ``n_saturated``
+    (those of them at the limit) and ``deviation_max``.
 
     The stability penalty uses each row's controller (the tuned leaves and any drawn ones)
     on the nominal motor at the batch's PPR; its maximum over the rows and the speed grid
