@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -160,3 +160,73 @@ summary.to_frame("value")
 # where in the 200–500 rad/s range the worst cases sit. Every number came from one
 # vmapped `simulate` call; after compilation a rerun of the whole batch takes
 # milliseconds.
+
+# %% [markdown]
+# ## The same study from a config: a Monte Carlo space
+#
+# The `montecarlo` kind (`edcjax run experiments/robustness.toml`) draws such printers
+# from a config. Its scenario tables are the ones every kind reads (`[motor]`,
+# `[reference]`, `[controller]`, `[disturbance]`, …), and **any numeric leaf may be a
+# random variable** instead of a number: a distribution table, or a `pct`/`abs` tolerance
+# around a nominal (here the paper's motor, the keys' defaults). A structural leaf such as
+# `encoder.ppr` may be a list: each value is its own compiled group, in the same tables.
+# Here: the ±10 % motor, the speed, a computational delay up to 0.6 of the pulse period,
+# and 1 or 2 PPR. Scenario i draws leaf P from `fold_in(fold_in(key(seed), i), crc32(P))`,
+# so the draws of one leaf do not depend on which other leaves are drawn, and each id is
+# reproducible alone. The controller is designed on the nominal motor (K_ff of eq. 6).
+
+# %%
+from edcjax.montecarlo import MonteCarloSpace, sample_parameters, scenarios  # noqa: E402
+
+uniform = {"distribution": "uniform"}
+space = MonteCarloSpace.from_config({
+    "montecarlo": {"n_scenarios": N_SCEN, "seed": 2024, "controllers": ["Hc2"]},
+    "reference": {"speed_rad_s": {**uniform, "min": 200.0, "max": 500.0}},
+    "motor": {k: {**uniform, "pct": 10.0} for k in
+              ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")},
+    "encoder": {"ppr": [1, 2]},
+    "controller": {"delay_fraction": {**uniform, "min": 0.0, "max": 0.6}},
+    "disturbance": {
+        "load_Nm": {**uniform, "min": 0.0, "max": 2e-3},
+        "sine": [{"amplitude_Nm": {**uniform, "min": 0.0, "max": 1e-3}, "freq_rad_per_rad": 8e-3,
+                  "phase_rad": {**uniform, "min": 0.0, "max": 2 * np.pi}}],
+        "sheets": [{"pages_per_min": 80.0, "nip_length_rad": 120.0,
+                    "torque_Nm": {**uniform, "min": 0.0, "max": 5e-3},
+                    "first_sheet_rad": {**uniform, "min": 0.0, "max": 100.0}}],
+    },
+    "simulation": {"settle_s": 0.2 if FAST else 2.0, "print_s": 0.4 if FAST else 5.0, "substeps": 8},
+})
+print(space)
+pd.DataFrame([(v.path, v.rv["distribution"], v.support, v.structural) for v in space.variables],
+             columns=["leaf", "distribution", "support", "structural"])
+
+# %% [markdown]
+# One vmapped `simulate` per group; the per-scenario table has a column per drawn leaf,
+# named by its dotted path. Both groups see the same draws (a paired comparison).
+
+# %%
+ids = np.arange(space.n_scenarios)
+rows = []
+for g in space.groups_of("Hc2"):
+    drawn = pd.DataFrame(sample_parameters(space, ids, group=g))
+    r = edcjax.simulate(scenarios(space, ids, "Hc2", group=g), space.loop("Hc2", g),
+                        space.window("Hc2", g), saveat=SUMMARY_ONLY)
+    rows.append(pd.concat([drawn.assign(**space.groups[g].values), r.to_pandas()], axis=1))
+mc = pd.concat(rows, ignore_index=True)
+mc["pass"] = (mc["status"] == 0) & (mc["deviation_rad"] <= SPEC_RAD)
+speeds = [part["reference.speed_rad_s"].to_numpy() for _, part in mc.groupby("encoder.ppr")]
+assert all(np.array_equal(speeds[0], s) for s in speeds)  # paired: the same draws in every group
+mc.groupby("encoder.ppr").agg(scenarios=("deviation_rad", "size"),
+                              median_deviation_rad=("deviation_rad", "median"),
+                              worst_deviation_rad=("deviation_rad", "max"),
+                              pass_rate=("pass", "mean"))
+
+# %%
+fig, ax = plt.subplots(figsize=(7, 3.5))
+for ppr, part in mc.groupby("encoder.ppr"):
+    ax.scatter(part["controller.delay_fraction"], part["deviation_rad"], s=10, label=f"{ppr} PPR")
+ax.axhline(SPEC_RAD, color="C3", ls="--", label="spec")
+ax.set_xlabel("computational delay [fraction of the pulse period]")
+ax.set_ylabel("deviation [rad]")
+ax.legend(fontsize=8)
+fig.tight_layout()
