@@ -33,8 +33,20 @@ in a first, non-differentiated pass), and its loss is multiplied by a stop-gradi
 0. So no NaN or inf can reach the gradient through the failed branch, and the gradient
 equals that of the batch without the failed scenarios.
 
-Parameters are a dict of named controller leaves, optimised in log space when positive
-(:class:`Parameterisation`); :class:`GainTablePD` is H_c2 with a per-speed K_d table.
+**Decision variables** are leaves of the scenario config, by dotted path
+(``controller.kp``, ``controller.kd``, ``baseline.kp_V_per_rad``,
+``controller.feedforward_gain_V_s_per_rad`` …; :mod:`edcjax.parameters`), each with a
+feasibility transform (:class:`Parameterisation`: log for a positive leaf, a sigmoid box
+for a bounded one). A :class:`Problem` says how a batch is built from their values:
+:meth:`Problem.on_space` through :func:`edcjax.montecarlo.scenarios_from_values` (every
+other leaf keeps the sweep's draw of that id; traceable, so ``jax.grad`` reaches the
+leaf), :meth:`Problem.on_controller` by setting leaves of a controller object on a given
+batch. H_c2's exponents (``controller.gain_exponent``, ``controller.kd_exponent``) and the
+K_d table of :class:`GainTablePD` (family ``table``, ``controller.kd_knots``) are leaves of
+the controller object, not of the config; both problems set them on the built controller.
+
+**Adversarial variables** (:func:`mc_worst_case`) are drawn leaves of the space, searched
+by projected ascent inside their distribution's support.
 """
 
 from __future__ import annotations
@@ -60,8 +72,10 @@ __all__ = [
     "LossFunction",
     "Objective",
     "Parameterisation",
+    "Problem",
     "TuneResult",
     "WorstCaseResult",
+    "adversarial_variables",
     "aggregate_scenarios",
     "baseline_spectral_radius_jax",
     "finite_difference_gradient",
@@ -74,53 +88,207 @@ __all__ = [
     "spec_to_toml",
     "tune",
     "with_controller",
+    "worst_spec",
 ]
 
 
-# Tunable names per controller family, and whether each is optimised in log space.
-from .parameters import FAMILIES, NON_DIFFERENTIABLE  # noqa: E402  (jax-free vocabulary)
+from .parameters import (  # noqa: E402  (jax-free vocabulary)
+    CONTROLLER_OF,
+    FAMILIES,
+    NON_DIFFERENTIABLE,
+    TABLE_ONLY,
+    DecisionVariable,
+    resolve_variable,
+)
+
+
+def _float_dtype():
+    return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
 
 
 @dataclass(frozen=True)
 class Parameterisation:
-    """Named controller leaves ↔ the unconstrained vector z (a dict of arrays).
+    """Decision variables (leaf paths) ↔ the unconstrained vector z (a dict path → array).
 
-    Positive gains are optimised as z = log(g) (``log[i]``); exponents as themselves.
+    Each :class:`~edcjax.parameters.DecisionVariable` keeps its leaf feasible whatever z is:
+    ``log``: v = exp(z) > 0; ``box``: v = lo + (hi − lo)·σ(z) ∈ (lo, hi); ``none``: v = z.
     """
 
     family: str
-    names: tuple[str, ...]
+    variables: tuple[DecisionVariable, ...]
 
-    def __post_init__(self):
-        if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {sorted(FAMILIES)}, got {self.family!r}")
-        if not self.names:
+    @classmethod
+    def of(cls, family: str, variables: Sequence) -> Parameterisation:
+        """From path strings, ``{path, transform, min, max}`` dicts or DecisionVariables."""
+        if family not in FAMILIES:
+            raise ValueError(f"family must be one of {list(FAMILIES)}, got {family!r}")
+        if not variables:
             raise ValueError("the parameter set is empty")
-        for n in self.names:
-            if n in NON_DIFFERENTIABLE:
-                raise ValueError(f"{n!r} is not differentiable (static or integer)")
-            if n not in FAMILIES[self.family]:
-                raise ValueError(f"{n!r} is not a tunable parameter of {self.family!r}; "
-                                 f"choose from {sorted(FAMILIES[self.family])}")
+        out = tuple(resolve_variable(family, v) for v in variables)
+        paths = [v.path for v in out]
+        if len(set(paths)) != len(paths):
+            raise ValueError(f"a decision variable is listed twice: {paths}")
+        return cls(family, out)
 
-    def is_log(self, name: str) -> bool:
-        return FAMILIES[self.family][name]
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(v.path for v in self.variables)
 
-    def to_z(self, controller) -> dict:
+    def to_z(self, values: dict) -> dict:
+        """z of the leaf values; a ``box`` value must lie strictly inside its interval."""
         out = {}
-        for n in self.names:
-            v = jnp.asarray(getattr(controller, n), jnp.float64 if jax.config.read(
-                "jax_enable_x64") else jnp.float32)
-            out[n] = jnp.log(v) if self.is_log(n) else v
+        for v in self.variables:
+            x = jnp.asarray(values[v.path], _float_dtype())
+            if v.transform == "log":
+                if not bool(jnp.all(x > 0)):
+                    raise ValueError(f"{v.path}: the starting value {np.asarray(x)} must be > 0 "
+                                     "for the log transform")
+                out[v.path] = jnp.log(x)
+            elif v.transform == "box":
+                if not bool(jnp.all((x > v.lower) & (x < v.upper))):
+                    raise ValueError(f"{v.path}: the starting value {np.asarray(x)} is not inside "
+                                     f"({v.lower:g}, {v.upper:g})")
+                u = (x - v.lower) / (v.upper - v.lower)
+                out[v.path] = jnp.log(u) - jnp.log1p(-u)
+            else:
+                out[v.path] = x
         return out
 
     def values(self, z: dict) -> dict:
-        return {n: (jnp.exp(z[n]) if self.is_log(n) else z[n]) for n in self.names}
+        out = {}
+        for v in self.variables:
+            if v.transform == "log":
+                out[v.path] = jnp.exp(z[v.path])
+            elif v.transform == "box":
+                out[v.path] = v.lower + (v.upper - v.lower) * jax.nn.sigmoid(z[v.path])
+            else:
+                out[v.path] = z[v.path]
+        return out
 
-    def apply(self, controller, z: dict):
-        vals = self.values(z)
-        return eqx.tree_at(lambda c: [getattr(c, n) for n in self.names], controller,
-                           [vals[n] for n in self.names])
+
+@dataclass
+class Problem:
+    """What a loss evaluates: ``build(values) -> batched Scenario`` for the decision values.
+
+    Attributes:
+        family: the tuning family (:data:`~edcjax.parameters.FAMILIES`).
+        build: leaf values (path → scalar or the table's knot vector) → the batch; pure
+            and traceable in the values.
+        initial: the starting leaf values (path → array); also the regulariser's reference.
+        batch_size: scenarios per evaluation.
+    """
+
+    family: str
+    build: Callable
+    initial: dict
+    batch_size: int
+
+    @classmethod
+    def on_controller(cls, family: str, scenario, base_controller, paths: Sequence[str]) -> Problem:
+        """The leaves ``<table>.<attr>`` of ``base_controller`` (any of its array fields:
+        gains, exponents, K_d knots, K_ff) set on every row of the batched ``scenario``
+        (:func:`with_controller`); the rest of each row is kept."""
+        (n,) = scenario.batch_shape
+        paths = [p.path if isinstance(p, DecisionVariable) else (p if isinstance(p, str) else p["path"])
+                 for p in paths]
+        initial = {}
+        for p in paths:
+            attr = p.rsplit(".", 1)[-1]
+            v = getattr(base_controller, attr)
+            if v is None:  # K_ff left to the rows (the nominal motor's): start from row 0's
+                v = getattr(scenario.controller, attr)[0]
+            initial[p] = jnp.asarray(v, _float_dtype())
+
+        def build(values):
+            ctrl = eqx.tree_at(lambda c: [getattr(c, p.rsplit(".", 1)[-1]) for p in paths],
+                               base_controller, [values[p] for p in paths],
+                               is_leaf=lambda x: x is None)
+            return with_controller(scenario, ctrl)
+
+        return cls(family, build, initial, n)
+
+    @classmethod
+    def on_space(cls, family: str, space, ids, paths: Sequence[str], *, group: int = 0,
+                 table_speed_knots_rad_s: Sequence[float] = (200.0, 300.0, 400.0, 500.0),
+                 fixed: dict | None = None) -> Problem:
+        """The scenarios ``ids`` of ``space`` for the family's controller, built by
+        :func:`edcjax.montecarlo.scenarios_from_values` with the decision values (and
+        ``fixed`` leaf values) replacing the nominal ones: the draws of every other leaf
+        stay those of the sweep. The controller-object leaves that the config has not
+        (:data:`~edcjax.parameters.CONTROLLER_OBJECT_LEAVES`: H_c2's exponents) are then
+        set on the built controller; ``table`` swaps in a :class:`GainTablePD` at
+        ``table_speed_knots_rad_s`` with K_d from ``controller.kd_knots`` (start: K_d at
+        every knot). A decision variable must not be drawn in the space."""
+        from . import montecarlo as mc
+        from .parameters import CONTROLLER_OBJECT_LEAVES
+
+        ids = np.asarray(ids, np.int64)
+        n = int(ids.size)
+        controller = CONTROLLER_OF[family]
+        paths = [p.path if isinstance(p, DecisionVariable) else (p if isinstance(p, str) else p["path"])
+                 for p in paths]
+        fixed = dict(fixed or {})
+        drawn = {v.path for v in space.variables}
+        for p in paths:
+            if p in drawn:
+                raise ValueError(f"{p} is drawn in this space; a decision variable must be a fixed "
+                                 "leaf (drop its distribution)")
+        knots = tuple(float(s) for s in table_speed_knots_rad_s)
+        obj_paths = [p for p in paths if p in CONTROLLER_OBJECT_LEAVES]
+
+        def build(values):
+            leaf_values = {p: jnp.broadcast_to(jnp.asarray(v), (n,))
+                           for p, v in {**fixed, **values}.items() if p not in CONTROLLER_OBJECT_LEAVES}
+            sc = mc.scenarios_from_values(space, ids, controller, leaf_values, group=group)
+            c = sc.controller
+            if family == "table":
+                kd = values.get("controller.kd_knots")
+                kd = (jnp.broadcast_to(c.kd[:, None], (n, len(knots))) if kd is None
+                      else jnp.broadcast_to(kd, (n, len(knots))))
+                c = GainTablePD(kp=c.kp, kd_knots=kd, gain_exponent=c.gain_exponent,
+                                kd_exponent=c.kd_exponent, speed_knots_rad_s=knots,
+                                error_time_unit_s=c.error_time_unit_s,
+                                schedule_speed_unit_rad_s=c.schedule_speed_unit_rad_s,
+                                sign=c.sign, realisation=c.realisation, anti_windup=c.anti_windup,
+                                feedforward_gain_V_s_per_rad=c.feedforward_gain_V_s_per_rad)
+            rest = [p for p in obj_paths if p not in TABLE_ONLY]
+            if rest:
+                c = eqx.tree_at(lambda q: [getattr(q, p.rsplit(".", 1)[-1]) for p in rest], c,
+                                [jnp.broadcast_to(jnp.asarray(values[p], jnp.result_type(c.kp)), (n,))
+                                 for p in rest])
+            return sc.replace(controller=c)
+
+        # Starting values: the nominal config's; where it has none (K_ff: the nominal motor's,
+        # the exponents: the controller type's), the built controller's.
+        built = jax.tree.map(lambda x: x[0], mc.scenarios(space, ids[:1], controller, group=group).controller)
+        initial = {}
+        for p in paths:
+            if p in TABLE_ONLY:
+                initial[p] = jnp.full((len(knots),), float(built.kd), _float_dtype())
+                continue
+            v = None if p in CONTROLLER_OBJECT_LEAVES else _nominal_leaf(space, p)
+            if v is None and p.split(".", 1)[0] in ("controller", "baseline"):
+                v = getattr(built, p.rsplit(".", 1)[-1], None)
+            if v is None:
+                raise ValueError(f"{p} is not set in the config (give it a value to tune it from)")
+            initial[p] = jnp.asarray(v, _float_dtype())
+        return cls(family, build, initial, n)
+
+
+def _nominal_leaf(space, path: str):
+    """The nominal value of a leaf path in the space's nominal spec (None where unset)."""
+    import re
+
+    node = space.nominal_spec
+    for part in path.split("."):
+        m = re.fullmatch(r"(\w+)\[(\d+)\]", part)
+        if m:
+            node = node.get(m.group(1), [])[int(m.group(2))] if isinstance(node, dict) else None
+        else:
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is None:
+            return None
+    return node
 
 
 def with_controller(scenario, controller):
@@ -232,6 +400,11 @@ class Objective:
         effort_weight, effort_scale_V: λ_u · (soft-peak |u − ū| / scale)².
         gain_weight: λ_g ‖z − z_ref‖² (log-gain regulariser towards the reference gains).
         min_speed_fraction: stall threshold. max_speed_fraction: over-speed threshold.
+        max_saturated_fraction: a scenario whose voltage is at the limit in more than this
+            fraction of the window's updates is left out of the objective like a failed one
+            (1.0: none is). Such a supply cannot drive the reference (V_lim below
+            K_ff·ω_r): no gain changes its deviation (a ramp), so it would only shift a
+            CVaR by a constant and dilute its gradient.
     """
 
     n_updates: int
@@ -251,6 +424,7 @@ class Objective:
     gain_weight: float = 0.0
     min_speed_fraction: float = 0.1
     max_speed_fraction: float = 3.0
+    max_saturated_fraction: float = 1.0
 
 
 def _objective_loop(family: str, scenario, obj: Objective):
@@ -309,11 +483,12 @@ class LossFunction:
     Attributes:
         batch_size: scenarios per evaluation; ``simulations_per_call``: scenario runs per
             evaluation (a status pass and a differentiated pass per scenario).
+        problem: the :class:`Problem` (its ``build`` gives the batch of any values).
     """
 
     fn: Callable
     parameterisation: Parameterisation
-    base_controller: Any
+    problem: Problem
     batch_size: int
     z_ref: dict
 
@@ -324,8 +499,17 @@ class LossFunction:
     def __call__(self, z):
         return self.fn(z)
 
+    def values(self, z) -> dict:
+        """The leaf values (path → array) of z."""
+        return self.parameterisation.values(z)
+
+    def scenario(self, z):
+        """The batch the loss simulates at z."""
+        return self.problem.build(self.values(z))
+
     def controller(self, z):
-        return self.parameterisation.apply(self.base_controller, z)
+        """The (unbatched) controller at z: row 0 of the batch's controllers."""
+        return jax.tree.map(lambda x: x[0], self.scenario(z).controller)
 
 
 def _window_terms(res, obj: Objective, family: str):
@@ -339,47 +523,62 @@ def _window_terms(res, obj: Objective, family: str):
     return dev, act
 
 
-def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj: Objective, *,
+def make_loss(problem: Problem, variables: Sequence, obj: Objective, *,
               nominal_motor: MotorParams | None = None) -> LossFunction:
-    """The robust objective J(z) of ``family`` on the batched ``scenario``.
+    """The robust objective J(z) of ``problem.family`` over its batch (module docstring).
 
     Args:
-        family: ``"Hc2"`` (a :class:`ScheduledPD`), ``"table"`` (a :class:`GainTablePD`) or
-            ``"baseline"`` (an :class:`~edcjax.observer.ObserverPD`, time-driven loop).
-        scenario: a batched Scenario (e.g. :func:`edcjax.montecarlo.scenarios`); its
-            controllers are replaced by ``base_controller`` with the tuned leaves.
-        base_controller: the unbatched starting controller; also z_ref of the regulariser.
-        names: the tuned leaves (:data:`FAMILIES`).
+        problem: the batch as a function of the decision values (:meth:`Problem.on_space`:
+            scenarios of a Monte Carlo space; :meth:`Problem.on_controller`: the leaves of a
+            controller on a given batch). Families ``"Hc2"``/``"Hc1"`` (ScheduledPD),
+            ``"table"`` (:class:`GainTablePD`): the event-driven loop; ``"baseline"``
+            (ObserverPD): the time-driven loop.
+        variables: the decision variables (paths, ``{path, transform, min, max}`` dicts or
+            :class:`~edcjax.parameters.DecisionVariable`); z starts at ``problem.initial``,
+            which is also z_ref of the regulariser.
         obj: the :class:`Objective`.
         nominal_motor: the motor of the stability penalty (default: the paper motor).
 
     Returns a :class:`LossFunction`; ``aux`` holds ``performance``, ``effort``,
-    ``stability_penalty``, ``max_rho``, ``n_failed``, ``deviation_max``.
-    """
-    param = Parameterisation(family, tuple(names))
-    motor = MotorParams() if nominal_motor is None else nominal_motor
-    z_ref = param.to_z(base_controller)
-    speeds = jnp.asarray(obj.stability_speeds_rad_s)
-    (n,) = scenario.batch_shape
+    ``stability_penalty``, ``max_rho``, ``n_failed`` (scenarios left out of the objective:
+    failed, or at the voltage limit beyond ``obj.max_saturated_fraction``), ``n_saturated``
+    (those of them at the limit) and ``deviation_max``.
 
-    def rho_of(ctrl):
+    The stability penalty uses each row's controller (the tuned leaves and any drawn ones)
+    on the nominal motor at the batch's PPR; its maximum over the rows and the speed grid
+    enters relu(ρ − ρ_max)².
+    """
+    family = problem.family
+    param = Parameterisation.of(family, variables)
+    missing = [p for p in param.names if p not in problem.initial]
+    if missing:
+        raise ValueError(f"the problem has no starting value for {missing}")
+    motor = MotorParams() if nominal_motor is None else nominal_motor
+    z_ref = param.to_z(problem.initial)
+    speeds = jnp.asarray(obj.stability_speeds_rad_s)
+
+    def rho_of(sc):
         if family == "baseline":
-            return baseline_spectral_radius_jax(ctrl)[None]
+            return jax.vmap(baseline_spectral_radius_jax)(sc.controller)
         from .linear import spectral_radius_jax
 
-        return jax.vmap(lambda w: spectral_radius_jax(motor, ctrl, w))(speeds)
+        ppr = sc.encoder.ppr
+        per_row = lambda c: jax.vmap(lambda w: spectral_radius_jax(motor, c, w, ppr=ppr))(speeds)
+        return jax.vmap(per_row)(sc.controller)
 
     def loss(z):
-        ctrl = param.apply(base_controller, z)
-        sc = with_controller(scenario, ctrl)
-        status = jax.lax.stop_gradient(simulate_family(family, sc, obj, trace=False).summary.status)
-        res = simulate_family(family, safe_batch(sc, status == 0), obj, trace=True)
-        ok = (status == 0) & (jax.lax.stop_gradient(res.summary.status) == 0)
+        sc = problem.build(param.values(z))
+        first = jax.lax.stop_gradient(simulate_family(family, sc, obj, trace=False).summary)
+        usable = (first.status == 0) & (first.saturated_fraction <= obj.max_saturated_fraction)
+        res = simulate_family(family, safe_batch(sc, usable), obj, trace=True)
+        ok = usable & (jax.lax.stop_gradient(res.summary.status) == 0)
         dev, act = _window_terms(res, obj, family)
         agg = dict(kind=obj.aggregate, alpha=obj.cvar_alpha, temperature=obj.aggregate_temperature)
         perf = aggregate_scenarios(dev, ok, **agg)
         effort = aggregate_scenarios(act, ok, **agg)
-        rho = rho_of(ctrl)
+        # ρ of every row, but the rows are identical unless a controller leaf is drawn:
+        # the max over rows is then the max over the speed grid, as before.
+        rho = jnp.max(rho_of(sc), axis=0)
         pen = obj.stability_weight * jnp.sum(jnp.maximum(rho - obj.rho_max, 0.0) ** 2)
         reg = sum(jnp.sum((z[k] - jax.lax.stop_gradient(z_ref[k])) ** 2) for k in param.names)
         total = (perf + pen + obj.effort_weight * (effort / obj.effort_scale_V) ** 2
@@ -387,11 +586,13 @@ def make_loss(family: str, scenario, base_controller, names: Sequence[str], obj:
         okf = ok.astype(res.summary.deviation_rad.dtype)
         aux = {"performance": perf, "effort": effort, "stability_penalty": pen,
                "max_rho": jnp.max(rho), "n_failed": jnp.sum(1 - ok.astype(jnp.int32)),
+               "n_saturated": jnp.sum(((first.status == 0)
+                                       & (first.saturated_fraction > obj.max_saturated_fraction)).astype(jnp.int32)),
                "deviation_max": jnp.max(res.summary.deviation_rad * okf)}
         return total, aux
 
-    return LossFunction(fn=loss, parameterisation=param, base_controller=base_controller,
-                        batch_size=n, z_ref=z_ref)
+    return LossFunction(fn=loss, parameterisation=param, problem=problem,
+                        batch_size=problem.batch_size, z_ref=z_ref)
 
 
 def finite_difference_gradient(f: Callable, z: dict, *, h: float = 1e-5) -> dict:
@@ -564,6 +765,9 @@ class WorstCaseResult:
         mc_max_deviation_rad, worst_deviation_rad: the MC maximum and the searched maximum.
         n_mc_simulations, n_search_simulations: scenario runs of each phase.
         worst_spec: the worst scenario as a ``kind = "simulate"`` spec dict.
+        found_values: the searched leaves' values of the worst case (path → value);
+            ``variables``: the searched leaf paths. ``n_mc_saturated``: MC scenarios left
+            out for being at the voltage limit (``max_saturated_fraction``).
         history: per-step found deviation of each start (array (steps + 1, k)).
         wall_s: total time.
     """
@@ -577,141 +781,232 @@ class WorstCaseResult:
     history: np.ndarray
     wall_s: float
     mc_deviation_rad: np.ndarray = field(repr=False, default=None)
+    found_values: dict = field(repr=False, default=None)
+    variables: tuple = ()
+    n_mc_saturated: int = 0
 
 
-def _motor_box(space) -> dict:
-    from .montecarlo import MOTOR_KEYS
+_CONTINUOUS = ("uniform", "loguniform", "normal")
 
-    cfg = space.config
-    out = {}
-    for k in MOTOR_KEYS:
-        tol = cfg["tolerance"][k]
-        reach = tol["abs"] * (tol["truncate_sigma"] if tol["distribution"] == "normal" else 1.0)
-        if tol["distribution"] == "fixed":
-            reach = 0.0
-        out[k] = (cfg["motor"][k] - reach, cfg["motor"][k] + reach)
+
+@dataclass(frozen=True)
+class _Drawn:
+    """A drawn leaf the space lists apart from its variables (the spectrum's phases)."""
+
+    path: str
+    rv: dict
+    support: tuple
+    structural: bool = False
+    column: str = ""
+
+
+def _drawn_leaves(space, group: int = 0) -> list:
+    """The space's variables, plus the spectrum's phases (uniform on [0, 2π) per sine)."""
+    out = list(space.variables)
+    if space.spectra[group] is not None and all(v.path != _PHASE for v in out):
+        out.append(_Drawn(_PHASE, {"distribution": "uniform", "min": 0.0, "max": 2 * math.pi},
+                          (0.0, 2 * math.pi), False, _PHASE))
     return out
 
 
+_PHASE = "disturbance.spectrum.phase_rad"
+
+
+def adversarial_variables(space, search: Sequence[str], group: int = 0) -> list:
+    """The drawn leaves of ``space`` that ``search`` names: leaf paths or today's group
+    names (:data:`~edcjax.parameters.SEARCH_GROUPS`: ``motor``, ``spectrum``, ``sheets``,
+    ``load_Nm``, ``phase_rad``). Each must be drawn from a continuous distribution with a
+    bounded support (a truncated normal's ±truncate_sigma·std, a uniform's [min, max]);
+    a group keeps the members that are. Raises ``ValueError`` naming the entry."""
+    from .parameters import SEARCH_GROUPS
+
+    drawn = _drawn_leaves(space, group)
+    by_path = {v.path: v for v in drawn}
+    out: dict[str, Any] = {}
+    for entry in search:
+        if entry in SEARCH_GROUPS:
+            hits = [v for v in drawn if any(v.path.startswith(p) for p in SEARCH_GROUPS[entry])
+                    and _searchable(v) is None]
+            if not hits:
+                raise ValueError(f"{entry!r}: no drawn continuous leaf of this group in the space")
+            out.update({v.path: v for v in hits})
+            continue
+        if entry in NON_DIFFERENTIABLE:
+            raise ValueError(f"{entry!r} is not differentiable (structural, static or quantising)")
+        v = by_path.get(entry)
+        if v is None:
+            raise ValueError(f"{entry!r} is not a drawn leaf of this space; drawn: "
+                             f"{sorted(by_path)} or a group {sorted(SEARCH_GROUPS)}")
+        why = _searchable(v)
+        if why is not None:
+            raise ValueError(f"{entry!r} {why}")
+        out[v.path] = v
+    return list(out.values())
+
+
+def _searchable(v) -> str | None:
+    if v.structural:
+        return "is structural (a grid axis), not a continuous variable"
+    dist = (v.rv or {}).get("distribution")
+    if dist not in _CONTINUOUS and not (v.path.endswith("phase_rad") and v.support is not None):
+        return f"is drawn from a {dist!r} distribution; only {list(_CONTINUOUS)} can be ascended"
+    if v.support is None or not all(math.isfinite(float(s)) for s in v.support):
+        return "has an unbounded support"
+    return None
+
+
+def _periodic(v) -> bool:
+    """A phase drawn over a full turn: it wraps instead of clipping."""
+    lo, hi = (float(s) for s in v.support)
+    return v.path.endswith("phase_rad") and abs((hi - lo) - 2 * math.pi) < 1e-9
+
+
 def mc_worst_case(space, ids, *, k: int = 4, steps: int = 30, learning_rate: float = 0.05,
-                  p_norm: float = 16.0, controller=None, search: Sequence[str] = (
-                      "amplitude_Nm", "phase_rad", "motor", "load_Nm")) -> WorstCaseResult:
+                  p_norm: float = 16.0, controller: str = "Hc2", group: int = 0,
+                  fixed: dict | None = None, max_saturated_fraction: float = 1.0,
+                  search: Sequence[str] = ("spectrum", "motor", "load_Nm")) -> WorstCaseResult:
     """Worst-case search from the worst Monte Carlo samples of ``space`` (event-driven loop).
 
-    1. Run the ids with ``controller`` (default H_c2 of the space) and take the k worst
-       valid ones. 2. Projected gradient ascent of the soft deviation (p-norm, ``p_norm``)
-       over the spectrum amplitudes a_i ∈ [0, a_i · max level_scale], the phases (free,
-       periodic), the motor parameters inside their tolerance box and the mean load in its
-       support; speed and sheets stay those of the sample. The true deviation is tracked.
+    1. Run the ids with ``controller`` (``fixed``: leaf values replacing the config's, e.g.
+       tuned gains) and take the k worst valid ones. 2. Projected gradient ascent
+       (:func:`projected_ascent`) of the soft deviation (p-norm, ``p_norm``) over the drawn
+       leaves ``search`` (:func:`adversarial_variables`) in support-normalised coordinates
+       s = (x − lo)/(hi − lo) ∈ [0, 1], clipped after each step, so every candidate lies in
+       its distribution's support (full-turn phases wrap). Every other leaf keeps its draw
+       (:func:`edcjax.montecarlo.scenarios_from_values`). The true deviation is tracked.
+
+    ``max_saturated_fraction`` < 1: a scenario at the voltage limit in more than this
+    fraction of the window (a supply that cannot drive the reference, whose deviation is a
+    ramp) is not counted as a worst case, in the Monte Carlo maximum or in the search,
+    like a failed one (:class:`Objective`).
+
+    Drawn encoder slot errors are left out of the search (the ideal encoder): the worst case
+    is exported as a ``kind = "simulate"`` spec, whose encoder has no slot errors, so that it
+    re-runs to the deviation found.
     """
     from . import montecarlo as mc
     from .loops import EventDriven, Window
     from .result import SaveAt
-    from .scenario import Encoder
     from .simulation import simulate, simulate_batch
 
+    if controller == "baseline":
+        raise ValueError("the worst-case search runs the event-driven loop (Hc2 or Hc1)")
     t0 = time.perf_counter()
-    cfg = space.config
+    variables = adversarial_variables(space, search, group)
+    spec0 = space.nominal_spec
+    sim = spec0["simulation"]
+    loop = EventDriven(substeps=int(sim["substeps"]), min_speed_fraction=sim["min_speed_fraction"],
+                       max_speed_fraction=sim["max_speed_fraction"])
     n_pulses, settle = space.edc_window
-    loop = EventDriven(substeps=cfg["edc"]["substeps"],
-                       min_speed_fraction=cfg["simulation"]["min_speed_fraction"],
-                       max_speed_fraction=cfg["simulation"]["max_speed_fraction"])
     window = Window.of(n_pulses, settle)
     ids = np.asarray(ids, np.int64)
-    sc_all = mc.scenarios(space, ids, "Hc2")
-    if sc_all.encoder.slot_errors_rad is not None:
-        # The worst case is exported as a simulate spec, which has no slot errors
-        # (mc.scenario_spec): search the ideal encoder, so that the spec re-runs to the
-        # deviation found (as in 0.1, where the slot errors were a simulate() argument).
-        sc_all = sc_all.replace(encoder=Encoder(ppr=sc_all.encoder.ppr))
-    if controller is not None:
-        sc_all = with_controller(sc_all, controller)
+    fixed = {p: jnp.asarray(v) for p, v in (fixed or {}).items()}
+
+    def build(sel_ids, x):
+        n = len(sel_ids)
+        vals = {p: jnp.broadcast_to(v, (n,) + jnp.shape(v)) for p, v in fixed.items()}
+        sc = mc.scenarios_from_values(space, sel_ids, controller, {**vals, **x}, group=group)
+        if sc.encoder.slot_errors_rad is not None:
+            sc = sc.replace(encoder=eqx.tree_at(lambda e: e.slot_errors_rad, sc.encoder, None,
+                                                is_leaf=lambda q: q is None))
+        return sc
+
+    drawn = mc.sample_parameters(space, ids, group=group)
+    cols = {v.path: v.column for v in variables}
+    x_all = {p: jnp.asarray(drawn[c]) for p, c in cols.items()}
     # On the host, outside any trace: a large id set runs in cache-sized, sharded blocks.
-    s = simulate_batch(sc_all, loop, window, saveat=SaveAt(trace=False)).summary
+    s = simulate_batch(build(ids, x_all), loop, window, saveat=SaveAt(trace=False)).summary
     dev = np.asarray(s.deviation_rad)
-    valid = np.asarray(s.status) == 0
+    valid = (np.asarray(s.status) == 0) & (np.asarray(s.saturated_fraction) <= max_saturated_fraction)
     order = np.argsort(np.where(valid, -dev, np.inf))
     k = int(min(k, int(valid.sum())))
     if k < 1:
         raise ValueError("no valid Monte Carlo scenario to start the worst-case search from")
     top = order[:k]
     top_ids = ids[top]
-    base = jax.tree.map(lambda x: x[top], sc_all)
-    d = base.disturbance
-    boxes = _motor_box(space)
-    x0, lo, hi = {}, {}, {}
-    if "amplitude_Nm" in search and d.amplitude_Nm.shape[-1] > 0:
-        scale_hi = (cfg["spectrum"]["level_scale"]["support"][1] if cfg["spectrum"] else 1.0)
-        amax = jnp.asarray(space.base_amplitude_Nm * scale_hi)
-        x0["amplitude_Nm"], lo["amplitude_Nm"] = d.amplitude_Nm, jnp.zeros_like(d.amplitude_Nm)
-        hi["amplitude_Nm"] = jnp.broadcast_to(amax, d.amplitude_Nm.shape)
-    if "phase_rad" in search and d.phase_rad.shape[-1] > 0:
-        x0["phase_rad"] = jnp.mod(d.phase_rad, 2 * math.pi)
-        lo["phase_rad"] = jnp.zeros_like(d.phase_rad)
-        hi["phase_rad"] = jnp.full_like(d.phase_rad, 2 * math.pi)
-    if "motor" in search:
-        for name, (a, b) in boxes.items():
-            v = getattr(base.plant.motor, name)
-            x0[name], lo[name], hi[name] = v, jnp.full_like(v, a), jnp.full_like(v, b)
-    if "load_Nm" in search:
-        a, b = cfg["load_Nm"]["support"]
-        x0["load_Nm"] = d.load_Nm
-        lo["load_Nm"], hi["load_Nm"] = jnp.full_like(d.load_Nm, a), jnp.full_like(d.load_Nm, b)
-
-    def build(x):
-        sc = base
-        for name in boxes:
-            if name in x:
-                sc = eqx.tree_at(lambda q, n=name: getattr(q.plant.motor, n), sc, x[name])
-        for name in ("amplitude_Nm", "phase_rad", "load_Nm"):
-            if name in x:
-                sc = eqx.tree_at(lambda q, n=name: getattr(q.disturbance, n), sc, x[name])
-        return sc
+    x0 = {p: v[top] for p, v in x_all.items()}
+    lo = {v.path: jnp.full_like(x0[v.path], float(v.support[0])) for v in variables}
+    hi = {v.path: jnp.full_like(x0[v.path], float(v.support[1])) for v in variables}
+    periodic = tuple(v.path for v in variables if _periodic(v))
+    for p in periodic:
+        x0[p] = lo[p] + jnp.mod(x0[p] - lo[p], 2 * math.pi)
 
     def objective(x):
-        sc = build(x)
-        status = jax.lax.stop_gradient(
-            simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary.status)
-        res = simulate(safe_batch(sc, status == 0), loop, window, saveat=SaveAt(trace=True),
+        sc = build(top_ids, x)
+        first = jax.lax.stop_gradient(simulate(sc, loop, window, saveat=SaveAt(trace=False)).summary)
+        good = (first.status == 0) & (first.saturated_fraction <= max_saturated_fraction)
+        res = simulate(safe_batch(sc, good), loop, window, saveat=SaveAt(trace=True),
                        adjoint="discrete")
         e = res.trace.position_error_rad[:, settle:]
         val = soft_peak(e - jnp.mean(e, axis=1, keepdims=True), p=p_norm)
-        ok = (status == 0).astype(val.dtype)
+        ok = good.astype(val.dtype)
         # A failed (stalled) candidate is infinitely bad for printing but useless as a
         # config; it is not counted as a worst case.
-        return val * ok, jnp.where(status == 0, res.summary.deviation_rad, -jnp.inf)
+        return val * ok, jnp.where(good, res.summary.deviation_rad, -jnp.inf)
 
     xb, best, hist, n_eval = projected_ascent(objective, x0, lo, hi, steps=steps,
-                                              learning_rate=learning_rate, periodic=("phase_rad",))
+                                              learning_rate=learning_rate, periodic=periodic)
     best = np.asarray(best)
     import pandas as pd
 
-    table = pd.DataFrame({"id": top_ids, "speed_rad_s": np.asarray(base.reference.speed_rad_s),
-                          "mc_deviation_rad": dev[top], "found_deviation_rad": best,
+    table = pd.DataFrame({"id": top_ids, "mc_deviation_rad": dev[top], "found_deviation_rad": best,
                           "ratio": best / dev[top]})
+    for v in variables:
+        a0, ab = np.asarray(x0[v.path]), np.asarray(xb[v.path])
+        if a0.ndim == 1:
+            table[f"{v.path} (MC)"] = a0
+            table[f"{v.path} (found)"] = ab
     j = int(np.argmax(best))
-    spec = mc.scenario_spec(space, int(top_ids[j]))
-    for name in boxes:
-        if name in xb:
-            spec["motor"][name] = float(np.asarray(xb[name])[j])
-    if "load_Nm" in xb:
-        spec["disturbance"]["load_Nm"] = float(np.asarray(xb["load_Nm"])[j])
-    for i, sine in enumerate(spec["disturbance"]["sine"]):
-        if "amplitude_Nm" in xb:
-            sine["amplitude_Nm"] = float(np.asarray(xb["amplitude_Nm"])[j, i])
-        if "phase_rad" in xb:
-            sine["phase_rad"] = float(np.asarray(xb["phase_rad"])[j, i])
-    if controller is not None:
-        spec["controller"]["kp"] = float(controller.kp)
-        spec["controller"]["kd"] = float(controller.kd)
-        if controller.feedforward_gain_V_s_per_rad is not None:
-            spec["controller"]["feedforward_gain_V_s_per_rad"] = float(
-                controller.feedforward_gain_V_s_per_rad)
+    found = {p: np.asarray(x)[j] for p, x in xb.items()}
+    spec = worst_spec(space, int(top_ids[j]), controller,
+                      {**{p: np.asarray(v) for p, v in fixed.items()}, **found}, group=group,
+                      drawn={p: np.asarray(x)[top[j]] for p, x in x_all.items()})
     return WorstCaseResult(
         table=table, mc_max_deviation_rad=float(dev[valid].max()),
         worst_deviation_rad=float(best.max()), n_mc_simulations=int(ids.size),
         n_search_simulations=int(2 * k * n_eval), worst_spec=spec, history=np.stack(hist),
-        wall_s=time.perf_counter() - t0, mc_deviation_rad=dev)
+        wall_s=time.perf_counter() - t0, mc_deviation_rad=dev, found_values=found,
+        variables=tuple(v.path for v in variables),
+        n_mc_saturated=int(np.sum((np.asarray(s.status) == 0)
+                                  & (np.asarray(s.saturated_fraction) > max_saturated_fraction))))
+
+
+def worst_spec(space, i: int, controller: str, values: dict, *, group: int = 0,
+               drawn: dict | None = None) -> dict:
+    """Scenario ``i`` of ``space`` as a ``kind = "simulate"`` spec dict with the leaf
+    ``values`` (path → value) replacing its draws (the found worst case).
+
+    The spectrum is written out as its sines (:func:`edcjax.montecarlo.scenario_spec`):
+    ``disturbance.spectrum.phase_rad`` sets each sine's phase and
+    ``disturbance.spectrum.level_scale`` rescales their amplitudes by found / drawn
+    (``drawn``: the drawn values, path → value)."""
+    import re
+
+    from . import montecarlo as mc
+
+    spec = mc.scenario_spec(space, i, controller=controller, group=group)
+    drawn = drawn or {}
+    n_spec = len(space.specs[group]["disturbance"]["spectrum"]["freq_rad_per_rad"])
+    for path, v in values.items():
+        v = np.asarray(v, np.float64)
+        # The spectrum's sines are the last n_sines entries (after any [[disturbance.sine]]).
+        spectral = spec["disturbance"]["sine"][len(spec["disturbance"]["sine"]) - n_spec:]
+        if path == _PHASE:
+            for sine, ph in zip(spectral, v.reshape(-1), strict=True):
+                sine["phase_rad"] = float(ph)
+            continue
+        if path == "disturbance.spectrum.level_scale":
+            ratio = float(v) / float(np.asarray(drawn[path]))
+            for sine in spectral:
+                sine["amplitude_Nm"] = float(sine["amplitude_Nm"]) * ratio
+            continue
+        node = spec
+        parts = path.split(".")
+        for part in parts[:-1]:
+            m = re.fullmatch(r"(\w+)\[(\d+)\]", part)
+            node = node[m.group(1)][int(m.group(2))] if m else node.setdefault(part, {})
+        node[parts[-1]] = float(v) if v.ndim == 0 else v.tolist()
+    return spec
 
 
 # =========================================================================== TOML
@@ -734,7 +1029,10 @@ def spec_to_toml(spec: dict, *, title: str = "", comment: str = "") -> str:
     lines = [f"# {c}" for c in comment.splitlines()] if comment else []
     lines += ['kind = "simulate"', f"title = {_toml_value(title)}", ""]
     for table in ("motor", "encoder", "reference", "controller", "simulation"):
-        body = {k: v for k, v in spec.get(table, {}).items() if v is not None}
+        body = {k: v for k, v in spec.get(table, {}).items()
+                if v is not None and not isinstance(v, dict)}
+        if body.get("delay_fraction") is not None:
+            body.pop("delay_s", None)  # the fraction is the leaf; delay_s was derived from it
         lines.append(f"[{table}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
         lines.append("")
