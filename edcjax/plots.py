@@ -21,6 +21,7 @@ from matplotlib import ticker  # noqa: E402
 from matplotlib.colors import ListedColormap, Normalize, TwoSlopeNorm  # noqa: E402
 
 __all__ = [
+    "deviation_vs_delay_plot",
     "mark_sheet_passages",
     "position_error_plot",
     "rho_colour_scale",
@@ -453,4 +454,92 @@ def stability_ppr_plot(frame, *, title: str | None = None, clip: float = 2.0):
         ax.set_title(str(c), fontsize=8)
     _rho_colorbar(fig, im, axes, ticks, extend, f"spectral radius ρ [-] (clipped at {clip:g})")
     fig.suptitle(title or "Spectral radius at gain 1 against encoder resolution", fontsize=10)
+    return fig, axes
+
+
+# --------------------------------------------------------------------------------------
+# Monte Carlo: deviation against the computational delay (issue 19's acceptance)
+# --------------------------------------------------------------------------------------
+def _binned_max(x, y, edges):
+    """(bin centres, max of y per bin) over the non-empty bins of ``edges``."""
+    idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
+    mids, tops = [], []
+    for k in range(len(edges) - 1):
+        sel = idx == k
+        if np.any(sel):
+            mids.append(0.5 * (edges[k] + edges[k + 1]))
+            tops.append(float(np.max(y[sel])))
+    return np.asarray(mids), np.asarray(tops)
+
+
+def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = "Hc2",
+                            baseline: str = "baseline", n_bins: int = 6,
+                            title: str | None = None):
+    """Deviation against the computational delay, coloured by encoder resolution (PPR).
+
+    ``frame``: :func:`edcjax.montecarlo.by_leaf.delay_frame` (columns controller, ppr,
+    delay_fraction, delay_ms, deviation_rad, ok). Two panels: the delay as a fraction of
+    the update period (the pulse period 2π/(PPR·ω_r) for the event-driven controller, T_s
+    for the baseline), and in ms. Every valid scenario is a dot, the event-driven
+    controller's coloured by its PPR group, the baseline's grey; a line per group joins
+    the largest deviation in each of ``n_bins`` equal delay bins (the worst case the
+    dots hide); the spec (``spec_rad``) is the dash-dotted red line. Failed scenarios
+    (stalled, over-speed, non-finite) have no deviation: they are drawn as crosses on the
+    top edge, and counted in the legend. Log deviation axis when every deviation is > 0.
+    Artists carry gids ``dots_<series>``, ``max_<series>``, ``failed_<series>`` (series:
+    the baseline's name, or ``<controller>_ppr<P>``) and ``spec``. Returns (fig, axes).
+    """
+    ok = frame["ok"].to_numpy(dtype=bool)
+    dev_ok = frame["deviation_rad"].to_numpy(dtype=float)[ok]
+    log = dev_ok.size > 0 and bool(np.all(dev_ok > 0))
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), sharey=True)
+    edc = frame[frame["controller"] == controller]
+    pprs = sorted(int(p) for p in edc["ppr"].unique())
+    colours = {p: plt.get_cmap("viridis")(0.85 * k / max(1, len(pprs) - 1)) for k, p in enumerate(pprs)}
+    series = [(baseline, frame[frame["controller"] == baseline], "0.55", f"{baseline} (T_s)",
+               baseline)]
+    series += [(controller, edc[edc["ppr"] == p], colours[p], f"{controller}, {p} PPR",
+                f"{controller}_ppr{p}") for p in pprs]
+    top = (float(np.max(dev_ok)) if dev_ok.size else 1.0)
+    top = max(top, spec_rad) * (1.6 if log else 1.08)
+    for ax, col, xlabel in (
+            (axes[0], "delay_fraction", "computational delay / update period [-]\n"
+                                        "(event-driven: 2π/(PPR·ω_r); baseline: T_s)"),
+            (axes[1], "delay_ms", "computational delay [ms]")):
+        for name, part, colour, label, gid in series:
+            if not len(part):
+                continue
+            good = part["ok"].to_numpy(dtype=bool)
+            x = part[col].to_numpy(dtype=float)
+            y = part["deviation_rad"].to_numpy(dtype=float)
+            n_bad = int((~good).sum())
+            is_base = name == baseline
+            ax.plot(x[good], y[good], ".", ms=2.5 if is_base else 3.0, alpha=0.35 if is_base else 0.5,
+                    color=colour, zorder=1 if is_base else 2, rasterized=True, gid=f"dots_{gid}")
+            if good.sum() >= 2:
+                xs = x[good]
+                edges = np.linspace(float(np.min(xs)), float(np.max(xs)) + 1e-12, n_bins + 1)
+                mids, tops = _binned_max(xs, y[good], edges)
+                ax.plot(mids, tops, "-o", ms=3.5, lw=1.3, color=colour, zorder=3, gid=f"max_{gid}",
+                        label=f"{label}: max per delay bin"
+                              + (f" ({n_bad} failed: ×)" if n_bad else ""))
+            elif n_bad:
+                ax.plot([], [], "-o", color=colour, label=f"{label} ({n_bad} failed: ×)")
+            if n_bad:
+                ax.plot(x[~good], np.full(n_bad, top), "x", ms=5, color=colour, zorder=4,
+                        clip_on=False, gid=f"failed_{gid}")
+        ax.axhline(spec_rad, color="C3", ls="-.", lw=1.1, label=f"spec {spec_rad:g} rad", zorder=5,
+                   gid="spec")
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.grid(True, alpha=0.3, which="both")
+    if log:
+        axes[0].set_yscale("log")
+    axes[0].set_ylim(top=top * (1.15 if log else 1.02))
+    axes[0].set_ylabel("deviation max |e_θ − mean e_θ| [rad]", fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=7,
+               frameon=False)
+    fig.suptitle(title or f"Deviation against the computational delay: {controller} by encoder "
+                          f"resolution, {baseline} in grey", fontsize=10)
+    fig.tight_layout()
     return fig, axes

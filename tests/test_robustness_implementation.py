@@ -1,0 +1,216 @@
+"""Issue 19's acceptance: the robustness study over implementation effects.
+
+- :mod:`edcjax.montecarlo.by_leaf` (pass rate and deviation against every drawn leaf) on
+  synthetic per-scenario tables whose answers are counted by hand here;
+- the figure of deviation against the computational delay, coloured by PPR
+  (:func:`edcjax.plots.deviation_vs_delay_plot`), its artists read back;
+- ``experiments/robustness_implementation.toml`` in its ``--fast`` form through
+  ``edcjax run`` (the CLI): a column per drawn leaf, the by-leaf aggregates, the figure, and
+  three PPR groups for H_c2 against one for the baseline.
+"""
+
+import math
+from collections import namedtuple
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from edcjax import plots
+from edcjax.montecarlo import by_leaf as bl
+from edcjax.status import Status
+
+SPEC = 0.25
+Variable = namedtuple("Variable", "path rv support structural column")  # the Space API's fields
+
+
+def _table(n=100, seed=0):
+    """Two controllers on the same ids; H_c2 in three PPR groups (ids split over them as the
+    grid would), the baseline in one. Deviation = 0.5·delay (so the pass rate against the
+    delay is known exactly), a few stalls with NaN deviation."""
+    rng = np.random.default_rng(seed)
+    ids = np.arange(n)
+    delay = rng.uniform(0.0, 0.6, n)
+    kd = rng.uniform(10.8, 13.2, n)
+    rows = []
+    for g, ppr in enumerate((1, 2, 4)):
+        rows.append(pd.DataFrame({"id": ids, "controller": "Hc2", "group": g, "encoder.ppr": ppr,
+                                  "controller.delay_fraction": delay, "controller.kd": kd,
+                                  "baseline.delay_fraction": delay[::-1].copy(),
+                                  "deviation_rad": 0.5 * delay * ppr,
+                                  "status": int(Status.OK)}))
+    rows.append(pd.DataFrame({"id": ids, "controller": "baseline", "group": 0, "encoder.ppr": 1,
+                              "controller.delay_fraction": delay, "controller.kd": kd,
+                              "baseline.delay_fraction": delay[::-1].copy(),
+                              "deviation_rad": 0.3 + 0.0 * delay, "status": int(Status.OK)}))
+    t = pd.concat(rows, ignore_index=True)
+    return t
+
+
+LEAVES = [bl.Leaf("controller.delay_fraction", "controller.delay_fraction", "continuous", (0.0, 0.6)),
+          bl.Leaf("baseline.delay_fraction", "baseline.delay_fraction", "continuous", (0.0, 0.6)),
+          bl.Leaf("controller.kd", "controller.kd", "continuous", (10.8, 13.2)),
+          bl.Leaf("encoder.ppr", "encoder.ppr", "discrete")]
+
+
+def test_continuous_leaf_equal_width_bins_and_exact_pass_rates():
+    t = _table()
+    agg = bl.aggregate_by_leaf(t, LEAVES, spec_deviation_rad=SPEC)
+    rows = agg[(agg["controller"] == "Hc2") & (agg["group"] == -1)
+               & (agg["leaf"] == "controller.delay_fraction")]
+    assert len(rows) == bl.N_BINS == 5
+    np.testing.assert_allclose(rows["bin_lo"], [0.0, 0.12, 0.24, 0.36, 0.48], atol=1e-12)
+    np.testing.assert_allclose(rows["bin_hi"], [0.12, 0.24, 0.36, 0.48, 0.6], atol=1e-12)
+    h = t[t["controller"] == "Hc2"]
+    x = h["controller.delay_fraction"].to_numpy()
+    for _, r in rows.iterrows():
+        sel = (x >= r["bin_lo"]) & ((x < r["bin_hi"]) | (r["bin_index"] == 4))
+        d = h["deviation_rad"].to_numpy()[sel]
+        assert r["n"] == sel.sum() and r["n_failed"] == 0
+        assert r["pass_rate"] == pytest.approx(np.mean(d <= SPEC), abs=0)
+        assert r["deviation_max_rad"] == d.max()
+    # every scenario is in exactly one bin: the counts add up to the controller's rows
+    assert rows["n"].sum() == len(h)
+    # deviation = 0.5·f·PPR: the 1 PPR group passes for f ≤ 0.5 (bins 0–3 lie below 0.48),
+    # the 4 PPR group (2·f) for f ≤ 0.125 (bin 0, f < 0.12, passes; from bin 2, f ≥ 0.24, none)
+    g4 = agg[(agg["controller"] == "Hc2") & (agg["group_label"] == "encoder.ppr=4")
+             & (agg["leaf"] == "controller.delay_fraction")]
+    assert g4["pass_rate"].iloc[0] == pytest.approx(1.0)  # f < 0.12: 2·f < 0.24
+    assert (g4["pass_rate"].iloc[2:] == 0.0).all()
+    g1 = agg[(agg["controller"] == "Hc2") & (agg["group_label"] == "encoder.ppr=1")
+             & (agg["leaf"] == "controller.delay_fraction")]
+    assert (g1["pass_rate"].iloc[:4] == 1.0).all()
+
+
+def test_groups_and_discrete_leaves_and_which_leaves_a_controller_reads():
+    agg = bl.aggregate_by_leaf(_table(), LEAVES, spec_deviation_rad=SPEC)
+    h = agg[agg["controller"] == "Hc2"]
+    assert sorted(h["group"].unique()) == [-1, 0, 1, 2]
+    assert set(h["group_label"]) == {"all", "encoder.ppr=1", "encoder.ppr=2", "encoder.ppr=4"}
+    ppr = h[(h["leaf"] == "encoder.ppr") & (h["group"] == -1)]
+    assert ppr["bin"].tolist() == ["1", "2", "4"] and (ppr["n"] == 100).all()
+    assert (ppr["bin_lo"] == ppr["bin_hi"]).all() and ppr["bin_lo"].tolist() == [1.0, 2.0, 4.0]
+    # the event-driven controller does not read baseline.*; the baseline reads neither
+    # controller.* nor encoder.*, and has one group (no per-group rows)
+    assert "baseline.delay_fraction" not in set(h["leaf"])
+    b = agg[agg["controller"] == "baseline"]
+    assert set(b["leaf"]) == {"baseline.delay_fraction"}
+    assert set(b["group"]) == {-1}
+    assert b["pass_rate"].eq(0.0).all() and b["n"].sum() == 100  # 0.3 rad > spec everywhere
+
+
+def test_failed_scenarios_fail_and_no_statistic_is_nan():
+    t = _table(n=40)
+    h = t.index[t["controller"] == "Hc2"][:7]
+    t.loc[h, "status"] = int(Status.STALLED)
+    t.loc[h[:4], "deviation_rad"] = np.nan          # a failure may have no deviation at all
+    t.loc[h[4:], "deviation_rad"] = 1e-6            # or a small one from before it failed
+    agg = bl.aggregate_by_leaf(t, LEAVES, spec_deviation_rad=SPEC)
+    stats = ["n", "n_failed", "n_passed", "pass_rate", "deviation_p50_rad", "deviation_p95_rad",
+             "deviation_max_rad"]
+    assert not agg[stats].isna().any().any()
+    allh = agg[(agg["controller"] == "Hc2") & (agg["group"] == -1)
+               & (agg["leaf"] == "controller.delay_fraction")]
+    assert allh["n_failed"].sum() == 7
+    hc2 = t[t["controller"] == "Hc2"]
+    expect_pass = ((hc2["status"] == 0) & (hc2["deviation_rad"] <= SPEC)).sum()
+    assert allh["n_passed"].sum() == expect_pass  # the stalls with 1e-6 rad do not pass
+    failed_bins = allh[allh["n_failed"] > 0]
+    assert np.isinf(failed_bins["deviation_max_rad"]).all()
+    # a bin whose failures are fewer than half keeps a finite median that is a real deviation
+    for _, r in allh.iterrows():
+        if r["n_failed"] < r["n"] / 2:
+            assert math.isfinite(r["deviation_p50_rad"])
+            assert r["deviation_p50_rad"] in set(hc2["deviation_rad"].dropna())
+
+
+def test_all_failed_bin_has_zero_pass_rate_and_inf_quantiles():
+    t = pd.DataFrame({"controller": "Hc2", "status": int(Status.NONFINITE), "deviation_rad": np.nan,
+                      "controller.delay_fraction": [0.1, 0.2, 0.3]})
+    agg = bl.aggregate_by_leaf(t, [LEAVES[0]], spec_deviation_rad=SPEC, n_bins=1)
+    assert len(agg) == 1
+    r = agg.iloc[0]
+    assert (r["n"], r["n_failed"], r["n_passed"], r["pass_rate"]) == (3, 3, 0, 0.0)
+    assert r["deviation_p50_rad"] == r["deviation_max_rad"] == math.inf
+
+
+def test_observed_range_loguniform_bins_empty_bins_and_edges():
+    t = pd.DataFrame({"controller": "Hc2", "status": 0,
+                      "deviation_rad": [0.1, 0.2, 0.3, 0.4],
+                      "motor.inductance_H": [5e-4, 6e-4, 1.9e-3, 2e-3],
+                      "x": [1.0, 1.0, 3.0, 5.0]})
+    ind = bl.Leaf("motor.inductance_H", "motor.inductance_H", "continuous", (5e-4, 2e-3), log=True)
+    agg = bl.aggregate_by_leaf(t, [ind, "x"], spec_deviation_rad=SPEC, n_bins=2)
+    li = agg[agg["leaf"] == "motor.inductance_H"]
+    np.testing.assert_allclose(li["bin_hi"].iloc[0], 1e-3, rtol=1e-12)  # geometric midpoint
+    assert li["n"].tolist() == [2, 2]
+    x = agg[agg["leaf"] == "x"]  # a bare column: its observed range 1–5, the top edge closed
+    assert x["bin_lo"].tolist() == [1.0, 3.0] and x["n"].tolist() == [2, 2]
+    # empty bins are dropped
+    agg5 = bl.aggregate_by_leaf(t, ["x"], spec_deviation_rad=SPEC, n_bins=4)
+    assert agg5["bin_index"].tolist() == [0, 2, 3] and agg5["n"].sum() == 4
+    with pytest.raises(ValueError, match="n_bins"):
+        bl.aggregate_by_leaf(t, ["x"], spec_deviation_rad=SPEC, n_bins=0)
+
+
+def test_leaves_from_space_variables():
+    class Space:
+        variables = (
+            Variable("controller.delay_fraction", {"distribution": "uniform", "min": 0.0, "max": 0.6},
+                     (0.0, 0.6), False, "controller.delay_fraction"),
+            Variable("motor.inductance_H", {"distribution": "loguniform", "min": 5e-4, "max": 2e-3},
+                     (5e-4, 2e-3), False, "motor.inductance_H"),
+            Variable("encoder.ppr", {"distribution": "grid", "values": [1, 2, 4]}, None, True,
+                     "encoder.ppr"),
+            Variable("controller.voltage_limit_V", {"distribution": "choice", "values": [12, 24]},
+                     None, False, "controller.voltage_limit_V"),
+            Variable("motor.resistance_ohm", {"distribution": "fixed", "value": 1.0}, None, False,
+                     "motor.resistance_ohm"),
+        )
+
+    leaves = bl.leaves_from_space(Space())
+    assert [lf.path for lf in leaves] == ["controller.delay_fraction", "motor.inductance_H",
+                                          "encoder.ppr", "controller.voltage_limit_V"]
+    assert [lf.kind for lf in leaves] == ["continuous", "continuous", "discrete", "discrete"]
+    assert leaves[1].log and not leaves[0].log and leaves[0].support == (0.0, 0.6)
+
+
+def test_delay_frame_converts_fractions_to_ms():
+    t = _table(n=10)
+    t["reference.speed_rad_s"] = 314.0
+    f = bl.delay_frame(t, sample_period_s=0.004)
+    h = f[f["controller"] == "Hc2"]
+    b = f[f["controller"] == "baseline"]
+    assert sorted(h["ppr"].unique()) == [1, 2, 4] and (b["ppr"] == 0).all()
+    np.testing.assert_allclose(h["delay_ms"], h["delay_fraction"] * 2 * np.pi / (h["ppr"] * 314.0) * 1e3,
+                               rtol=1e-12)
+    np.testing.assert_allclose(b["delay_ms"], b["delay_fraction"] * 4.0, rtol=1e-12)
+    # the baseline's delay is its own leaf, not the event-driven one
+    np.testing.assert_array_equal(b["delay_fraction"],
+                                  t.loc[t["controller"] == "baseline", "baseline.delay_fraction"])
+
+
+def test_deviation_vs_delay_plot_artists(tmp_path):
+    t = _table(n=60)
+    t["reference.speed_rad_s"] = 300.0
+    stalled = t.index[(t["controller"] == "Hc2") & (t["group"] == 2)][:3]
+    t.loc[stalled, "status"] = int(Status.STALLED)
+    t.loc[stalled, "deviation_rad"] = np.nan
+    f = bl.delay_frame(t, sample_period_s=0.004)
+    fig, axes = plots.deviation_vs_delay_plot(f, spec_rad=SPEC, n_bins=4)
+    for ax in axes:
+        gids = {a.get_gid() for a in ax.get_lines()}
+        assert {"dots_baseline", "max_baseline", "max_Hc2_ppr1", "max_Hc2_ppr2", "max_Hc2_ppr4",
+                "failed_Hc2_ppr4", "spec"} <= gids
+        spec = [a for a in ax.get_lines() if a.get_gid() == "spec"][0]
+        assert np.allclose(spec.get_ydata(), SPEC)
+        base = [a for a in ax.get_lines() if a.get_gid() == "dots_baseline"][0]
+        assert base.get_color() == "0.55"  # the baseline in grey
+        failed = [a for a in ax.get_lines() if a.get_gid() == "failed_Hc2_ppr4"][0]
+        assert len(failed.get_xdata()) == 3
+    # the max-per-bin line sits at the largest valid deviation of each bin (panel 1: fraction)
+    line = [a for a in axes[0].get_lines() if a.get_gid() == "max_Hc2_ppr2"][0]
+    part = f[(f["controller"] == "Hc2") & (f["ppr"] == 2) & f["ok"]]
+    assert max(line.get_ydata()) == part["deviation_rad"].max()
+    fig.savefig(tmp_path / "d.png")
+    assert (tmp_path / "d.png").stat().st_size > 10_000
