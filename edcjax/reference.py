@@ -377,7 +377,11 @@ def simulate_reference(
     φ = Δθ (next pulse, direction +1) or ω = min_speed_fraction · ω_r (stall,
     direction −1). At each pulse the time error e_t = t_r − t_m (eq. 4) is fed
     through H(ẑ) (eq. 8, eq. 9 or an explicit tf) to give u = u_ff + sign · v with
-    u_ff = K_ff ω_r (eq. 6); the position error is e_θ = −ω_r e_t (eq. 5).
+    u_ff = K_ff ω_r (eq. 6); the position error is e_θ = −ω_r e_t (eq. 5). With encoder
+    slot errors (``encoder.slot_errors_rad``, one per slot) pulse n sits at
+    n Δθ + ε_(n mod PPR) − ε_0 and the event is that true angle; the reference time stays
+    n Δθ / ω_r, so e_θ here is the timing error alone (:mod:`edcjax.spatial` also subtracts
+    the slot's angular error for the print).
 
     Args:
         spec: configuration dict (tables motor, encoder, reference, controller,
@@ -402,6 +406,16 @@ def simulate_reference(
     if ppr < 1:
         raise ValueError(f"encoder.ppr must be >= 1, got {ppr}")
     dtheta = 2.0 * math.pi / ppr
+    # Static encoder slot errors ε_j (encoder.slot_errors_rad, one per slot): pulse n sits at
+    # n Δθ + ε_(n mod PPR) − ε_0, while the controller still takes n Δθ / ω_r for its
+    # reference time (as edcjax.spatial does).
+    eps = _table(spec, "encoder").get("slot_errors_rad")
+    eps = None if eps is None else [float(v) for v in np.asarray(eps, dtype=float).reshape(-1)]
+    if eps is not None and len(eps) != ppr:
+        raise ValueError(f"encoder.slot_errors_rad must have {ppr} values (one per slot), got {len(eps)}")
+
+    def true_angle(n: int) -> float:
+        return n * dtheta + (eps[n % ppr] - eps[0] if eps is not None else 0.0)
 
     ctrl = {**_CONTROLLER_DEFAULTS, **_table(spec, "controller")}
     err_unit = float(ctrl["error_time_unit_s"])
@@ -479,7 +493,8 @@ def simulate_reference(
                 f"speed {omega:.6g} rad/s below minimum before pulse {n}",
             )
             break
-        theta_n = (n - 1) * dtheta
+        theta_n = true_angle(n - 1)
+        length_n = true_angle(n) - theta_n  # Δθ, or the true pulse distance with slot errors
         accel_u = gain * u
 
         def rhs(_tau, y, theta_n=theta_n, accel_u=accel_u, u_n=u):
@@ -489,8 +504,8 @@ def simulate_reference(
             return [y[1], (k * y[2] - B * y[1] - d(theta_n + y[0])) / J,
                     (u_n - R * y[2] - k * y[1]) / float(inductance)]
 
-        def pulse_event(_tau, y):
-            return y[0] - dtheta
+        def pulse_event(_tau, y, length_n=length_n):
+            return y[0] - length_n
 
         pulse_event.terminal = True
         pulse_event.direction = 1.0

@@ -71,15 +71,18 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
         speeds, delay = _concrete(scenario.reference.speed_rad_s), _concrete(act.delay_s)
         if speeds is not None and delay is not None:
             period = 2.0 * np.pi / (ppr * speeds)
+            eps = _concrete(enc.slot_errors_rad)
+            if eps is not None:
+                # Slot errors make some pulse intervals shorter than Δθ: the delay must end
+                # before the shortest, Δθ + ε_(j+1) − ε_j, at the reference speed.
+                shortest = np.min(dth + np.roll(eps, -1, axis=-1) - eps, axis=-1)
+                period = shortest / speeds
             if np.any(np.broadcast_to(delay, np.broadcast_shapes(delay.shape, period.shape)) >= period):
                 # The split-step model needs the delay to end before the next pulse.
                 raise ValueError(
                     f"actuator.delay_s = {np.max(delay):g} s is not shorter than the pulse period "
                     f"{np.min(period):g} s; delays beyond one pulse period are not modelled by the "
                     "EventDriven loop")
-        if act.delay_s is not None and enc.slot_errors_rad is not None:
-            raise ValueError("actuator.delay_s cannot be combined with encoder.slot_errors_rad in "
-                             "the EventDriven loop yet")
         L, R = _concrete(plant.inductance_H), _concrete(plant.motor.resistance_ohm)
         speeds = _concrete(scenario.reference.speed_rad_s)
         if L is not None and R is not None and speeds is not None:

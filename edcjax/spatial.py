@@ -364,7 +364,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
     dist = sc.disturbance
 
-    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev):
+    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev, theta0=None, length=None):
         """One pulse interval when the u computed at pulse k−1 acts only τ later.
 
         [t_{k−1}, t_{k−1} + τ]: u_old still acts. This part has a known *duration*, so it
@@ -374,8 +374,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         state; the number of steps is fixed. The disturbance is evaluated inside the
         scan here, at the state-dependent angles. With the third-order plant the current
         is a third state of both parts (``cur``: (i,) or ()); returns (δt, Δω, cur).
+
+        With encoder slot errors the interval starts at the pulse's true angle ``theta0``
+        and is ``length`` long (θ_k − θ_{k−1} of the true grid) instead of (k−1)Δθ and Δθ;
+        the caller adds (length − Δθ)/ω_r to δt, as for the undelayed interval.
         """
-        theta0 = k_prev.astype(dtype) * dth
+        if theta0 is None:
+            theta0 = k_prev.astype(dtype) * dth
+        if length is None:
+            length = jnp.asarray(dth, dtype)
         tau_t = delay / S
         g_old = c_volt * u_old
 
@@ -407,9 +414,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                 phi, w, i = sub_t(phi, w, i)
         # The pulse must not arrive before the delay is over (validated: τ < period);
         # clamp so that an overspeeding scenario stays finite.
-        phi = jnp.clip(phi, 0.0, dth)
+        phi = jnp.clip(phi, 0.0, length)
         dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
-        h2 = (dth - phi) / S
+        h2 = (length - phi) / S
         if looped:
             xd = stages_at(theta0 + phi, 0.5 * h2)
         else:
@@ -432,7 +439,14 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             def integ(dt, dw, u, xd, **kw):
                 return integrate(dt, dw, u, xd, **kw) + (cur,)
-        if slots:
+        if slots and delay is not None:
+            # Delay and slot errors: the delayed split step over the true pulse interval
+            # (a delay makes the loop looped, so xs holds the true start angle).
+            theta_start, hk, extra_dt, _ = x
+            dt_new, dw_new, cur_new = delayed_interval(dt, dw, cur, state.u_prev[0], u, pulse - 1,
+                                                       theta0=theta_start, length=hk * S)
+            dt_new = dt_new + extra_dt
+        elif slots:
             xd, hk, extra_dt, _ = x
             if looped:  # xs holds the pulse's true start angle
                 xd = stages_at(xd, 0.5 * hk)

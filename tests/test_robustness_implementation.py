@@ -214,3 +214,68 @@ def test_deviation_vs_delay_plot_artists(tmp_path):
     assert max(line.get_ydata()) == part["deviation_rad"].max()
     fig.savefig(tmp_path / "d.png")
     assert (tmp_path / "d.png").stat().st_size > 10_000
+
+
+# --- the event-driven loop with a computational delay AND encoder slot errors ----------------
+# The acceptance config draws both for H_c2; until issue 19 the EventDriven loop refused the
+# combination. The oracle is the scipy reference (edcjax.reference), which integrates each
+# true pulse interval (Δθ + ε_n − ε_(n−1)) with the delayed voltage switch as an event-free
+# two-part solve at rtol = atol = 1e-12; tolerances as tests/test_delay_and_realisation.py
+# (1e-6 rad, 1e-9 s: the RK4 error at 16 sub-steps per pulse).
+def _delay_slots_spec(fraction, eps, ppr, speed=388.0):
+    import math
+
+    from edcjax.config import validate_scenario_spec, validate_simulation
+
+    period = 2 * math.pi / (ppr * speed)
+    config = {
+        "encoder": {"ppr": ppr},
+        "reference": {"speed_rad_s": speed},
+        "controller": {"type": "Hc2", "delay_s": fraction * period},
+        "disturbance": {
+            "load_Nm": 1e-3,
+            "sine": [{"amplitude_Nm": 5e-4, "freq_rad_per_rad": 2e-2, "phase_rad": 0.3}],
+            "sheets": [{"pages_per_min": 80.0, "torque_Nm": 2e-3, "nip_length_rad": 150.0,
+                        "entry_width_rad": 2 * math.pi, "exit_width_rad": 2 * math.pi,
+                        "first_sheet_rad": 20.0}],
+        },
+        "simulation": {"n_pulses": 200 * ppr, "settle_pulses": 50 * ppr, "substeps": 16},
+    }
+    spec = validate_scenario_spec(config)
+    spec["simulation"] = validate_simulation(config, spec)
+    spec["encoder"]["slot_errors_rad"] = list(eps)
+    return spec
+
+
+@pytest.mark.parametrize("ppr,fraction,eps", [(4, 0.3, (0.0, 0.02, -0.015, 0.01)),
+                                              (2, 0.55, (0.004, -0.01))])
+def test_delay_with_slot_errors_matches_scipy_reference(ppr, fraction, eps):
+    import edcjax
+    from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
+    from edcjax.reference import simulate_reference
+
+    spec = _delay_slots_spec(fraction, eps, ppr)
+    ref = simulate_reference(spec)
+    sc = scenario_from_spec(spec)
+    assert sc.actuator.delay_s is not None and sc.encoder.slot_errors_rad is not None
+    res = edcjax.simulate(sc, loop_from_spec(spec), window_from_spec(spec))
+    assert ref.status == 0 and int(res.summary.status) == 0
+    np.testing.assert_allclose(np.asarray(res.trace.t_s), ref.t_s, rtol=0, atol=1e-9)
+    # the print sees the true position: the loop's e_θ is the timing error minus the slot's
+    # angular error ε_n − ε_0 (the reference reports the timing error ω_r δt alone)
+    n = np.asarray(ref.pulse)
+    slot = np.asarray(eps)[n % ppr] - eps[0]
+    np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad - slot,
+                               rtol=0, atol=1e-6)
+
+
+def test_delay_with_zero_slot_errors_is_the_delayed_loop():
+    import edcjax
+    from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
+
+    spec = _delay_slots_spec(0.4, (0.0, 0.0), 2)
+    plain = dict(spec, encoder={k: v for k, v in spec["encoder"].items() if k != "slot_errors_rad"})
+    a = edcjax.simulate(scenario_from_spec(spec), loop_from_spec(spec), window_from_spec(spec))
+    b = edcjax.simulate(scenario_from_spec(plain), loop_from_spec(plain), window_from_spec(plain))
+    np.testing.assert_allclose(np.asarray(a.trace.position_error_rad),
+                               np.asarray(b.trace.position_error_rad), rtol=0, atol=1e-12)
