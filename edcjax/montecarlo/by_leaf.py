@@ -10,7 +10,10 @@ drawn leaf, splits each controller's scenarios by the leaf's value:
   ``loguniform`` leaf into bins of equal width in log (equal probability mass, as for a
   uniform leaf);
 - a *discrete* leaf (``choice``, ``grid``, and every structural list leaf such as
-  ``encoder.ppr``) into one bin per value,
+  ``encoder.ppr``) into one bin per value;
+- a slot-error generator (``encoder.slot_errors``, ``baseline.slot_errors``) by its
+  realised columns: the rms over the slots (``slot_error_rms_rad``, binned over the
+  observed range) and, when drawn, the eccentricity phase (over [0, 2π)),
 
 and reports per (controller, group, leaf, bin) the number of scenarios ``n``, ``n_failed``
 (status not ok), ``n_passed``, the ``pass_rate`` against ``spec_deviation_rad`` and the
@@ -51,9 +54,11 @@ __all__ = [
     "DISCRETE_DISTRIBUTIONS",
     "Leaf",
     "N_BINS",
+    "SLOT_ERROR_COLUMNS",
     "aggregate_by_leaf",
     "by_leaf_for_space",
     "delay_frame",
+    "delay_frame_for_space",
     "leaves_from_space",
     "reads_leaf",
 ]
@@ -61,9 +66,9 @@ __all__ = [
 #: default number of equal-width bins of a continuous leaf
 N_BINS = 5
 #: distributions whose draws take a continuum of values (binned)
-CONTINUOUS_DISTRIBUTIONS = frozenset({"uniform", "loguniform", "normal", "slot_errors"})
-#: distributions whose draws take a few values (one bin per value)
-DISCRETE_DISTRIBUTIONS = frozenset({"choice", "grid"})
+CONTINUOUS_DISTRIBUTIONS = frozenset({"uniform", "loguniform", "normal"})
+#: distributions whose draws take a few values (one bin per value); "axis": a structural list
+DISCRETE_DISTRIBUTIONS = frozenset({"choice", "grid", "axis"})
 
 #: the baseline's name in ``montecarlo.controllers`` (the one time-driven controller)
 BASELINE = "baseline"
@@ -93,9 +98,39 @@ def _get(obj, name, default=None):
     return obj.get(name, default) if isinstance(obj, dict) else getattr(obj, name, default)
 
 
+#: the slot-error generator of an encoder (its path's table) → the realised per-scenario
+#: columns the sweep writes for it: the rms over the slots, and the eccentricity's phase
+#: when it is drawn (``eccentricity_phase_rad = "random"``, uniform on [0, 2π))
+SLOT_ERROR_COLUMNS = {"encoder": ("slot_error_rms_rad", "eccentricity_phase_rad"),
+                      "baseline": ("baseline_slot_error_rms_rad", "baseline_eccentricity_phase_rad")}
+
+
+def _slot_error_leaves(path: str, rv: dict) -> list[Leaf]:
+    """A slot-error generator draws a vector per scenario: it is aggregated against its
+    realised rms (observed range) and, when random, its eccentricity phase."""
+    cols = SLOT_ERROR_COLUMNS.get(path.split(".", 1)[0])
+    if cols is None:
+        return []
+    out = [Leaf(column=cols[0], path=f"{path}.rms_rad", kind="continuous")]
+    if rv.get("eccentricity_phase_rad") == "random" and float(rv.get("eccentricity_rad", 0.0)) > 0:
+        out.append(Leaf(column=cols[1], path=f"{path}.eccentricity_phase_rad", kind="continuous",
+                        support=(0.0, 2.0 * math.pi)))
+    return out
+
+
+def _leaves_from_variable(var) -> list[Leaf]:
+    """The :class:`Leaf` objects of a space's ``Variable`` (path, rv, support, structural,
+    column): one, none for a leaf that is not drawn (``fixed``), the realised columns of a
+    slot-error generator."""
+    path = str(_get(var, "path"))
+    rv = _get(var, "rv", None) or {}
+    if isinstance(rv, dict) and rv.get("distribution") == "slot_errors":
+        return _slot_error_leaves(path, rv)
+    leaf = _leaf_from_variable(var)
+    return [] if leaf is None else [leaf]
+
+
 def _leaf_from_variable(var) -> Leaf | None:
-    """A :class:`Leaf` from a space's ``Variable`` (path, rv, support, structural, column);
-    None for a leaf that is not drawn (``fixed``)."""
     path = str(_get(var, "path"))
     column = str(_get(var, "column", None) or path)
     rv = _get(var, "rv", None) or {}
@@ -118,9 +153,7 @@ def leaves_from_space(space) -> list[Leaf]:
     in the space's order; ``fixed`` leaves are left out."""
     out = []
     for var in space.variables:
-        leaf = _leaf_from_variable(var)
-        if leaf is not None:
-            out.append(leaf)
+        out += _leaves_from_variable(var)
     return out
 
 
@@ -132,9 +165,7 @@ def _as_leaves(leaves) -> list[Leaf]:
         elif isinstance(item, str):  # a bare column name: binned over its observed range
             out.append(Leaf(column=item, path=item, kind="continuous"))
         else:
-            leaf = _leaf_from_variable(item)
-            if leaf is not None:
-                out.append(leaf)
+            out += _leaves_from_variable(item)
     return out
 
 
@@ -276,6 +307,7 @@ def by_leaf_for_space(space, table, *, n_bins: int = N_BINS):
 def delay_frame(table, *, sample_period_s: float, controller: str = "Hc2",
                 baseline: str = BASELINE, speed_column: str = "reference.speed_rad_s",
                 ppr_column: str = "encoder.ppr", nominal_ppr: int = 1,
+                nominal_speed_rad_s: float | None = None,
                 edc_delay_column: str = "controller.delay_fraction",
                 baseline_delay_column: str = "baseline.delay_fraction"):
     """The computational delay of every row of ``controller`` and ``baseline``, as a
@@ -283,7 +315,8 @@ def delay_frame(table, *, sample_period_s: float, controller: str = "Hc2",
 
     Event-driven: the update period is the pulse period 2π/(PPR·ω_r) (the delay's reference
     in ``controller.delay_fraction``), so delay_ms = f·2π/(PPR·ω_r)·1e3, with the row's own
-    speed and PPR (``nominal_ppr`` where the table has no PPR column). Baseline: the sample
+    speed and PPR (``nominal_speed_rad_s`` / ``nominal_ppr`` where the speed or the PPR
+    is not drawn and so has no column). Baseline: the sample
     period T_s (``sample_period_s``), delay_ms = f·T_s·1e3. Columns: controller, group, id,
     ppr (the event-driven encoder's; the baseline's rows carry 0: it has its own encoder),
     delay_fraction, delay_ms, deviation_rad, status, ok.
@@ -302,7 +335,13 @@ def delay_frame(table, *, sample_period_s: float, controller: str = "Hc2",
         else:
             ppr = (part[ppr_column].to_numpy().astype(int) if ppr_column in part.columns
                    else np.full(f.shape, int(nominal_ppr)))
-            period_s = 2.0 * np.pi / (ppr * part[speed_column].to_numpy(dtype=float))
+            if speed_column in part.columns:
+                speed = part[speed_column].to_numpy(dtype=float)
+            elif nominal_speed_rad_s is not None:
+                speed = np.full(f.shape, float(nominal_speed_rad_s))
+            else:
+                raise ValueError(f"no column {speed_column!r}: give nominal_speed_rad_s")
+            period_s = 2.0 * np.pi / (ppr * speed)
         status = part["status"].to_numpy()
         frames.append(pd.DataFrame({
             "controller": name,
@@ -314,3 +353,18 @@ def delay_frame(table, *, sample_period_s: float, controller: str = "Hc2",
         raise ValueError(f"no rows of {controller!r} or {baseline!r} with their delay columns "
                          f"({edc_delay_column}, {baseline_delay_column})")
     return pd.concat(frames, ignore_index=True)
+
+
+def delay_frame_for_space(space, table):
+    """:func:`delay_frame` for a sweep: the first event-driven controller of the space, the
+    baseline, the nominal speed, PPR and T_s where they are not drawn. None when the space
+    draws no delay (neither ``controller.delay_fraction`` nor ``baseline.delay_fraction``
+    is a column), so the job draws the figure only for spaces that vary the delay."""
+    cols = ("controller.delay_fraction", "baseline.delay_fraction")
+    if not any(c in table.columns for c in cols):
+        return None
+    spec = space.nominal_spec
+    edc = [c for c in space.controllers if c != BASELINE]
+    return delay_frame(table, sample_period_s=float(spec["baseline"]["sample_period_s"]),
+                       controller=edc[0] if edc else "", nominal_ppr=int(spec["encoder"]["ppr"]),
+                       nominal_speed_rad_s=float(spec["reference"]["speed_rad_s"]))
