@@ -59,34 +59,33 @@ def _args():
     return ap.parse_args()
 
 
-def space_table(n: int, chunk: int, sines: int, substeps: int, controllers, dtype: str) -> dict:
+def space_config(n: int, chunk: int, sines: int, substeps: int, controllers, dtype: str) -> dict:
+    """The benchmark's config in the shared scenario schema (issue 19): the sweep's own keys
+    in ``[montecarlo]``, the random leaves in the scenario tables."""
     return {
-        "n_scenarios": n,
-        "seed": 2024,
-        "chunk_size": chunk,
-        "worst_k": 0,
-        "controllers": controllers,
-        "progress": sys.stderr.isatty(),
-        "speed_rad_s": 388.0,
-        "load_Nm": {"distribution": "uniform", "min": 0.0, "max": 2.0e-3},
-        "simulation": {"settle_s": 2.0, "print_s": 5.0, "window_speed_rad_s": 388.0, "dtype": dtype},
-        "tolerance": {"inertia_kgm2": {"distribution": "uniform", "pct": 10.0},
-                      "resistance_ohm": {"distribution": "uniform", "pct": 10.0}},
-        "spectrum": {"n_sines": sines, "freq_min_rad_per_rad": 1.0e-3, "freq_max_rad_per_rad": 5.0e-2,
-                     "component": [
-                         {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3,
-                          "rms_Nm": 3.0e-4},
-                         {"shape": "power_law", "exponent": 1.0, "freq_lo_rad_per_rad": 1.0e-3,
-                          "freq_hi_rad_per_rad": 5.0e-2, "rms_Nm": 1.0e-4}]},
-        "sheets": {"pages_per_min": 80.0, "torque_Nm": {"distribution": "uniform", "min": 1.0e-3,
-                                                        "max": 3.0e-3},
-                   "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 100.0},
-                   "nip_length_rad": 140.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3},
-        "edc": {"substeps": substeps},
+        "montecarlo": {"n_scenarios": n, "seed": 2024, "chunk_size": chunk, "worst_k": 0,
+                       "controllers": controllers, "progress": sys.stderr.isatty(),
+                       "window_speed_rad_s": 388.0},
+        "reference": {"speed_rad_s": 388.0},
+        "simulation": {"settle_s": 2.0, "print_s": 5.0, "dtype": dtype, "substeps": substeps},
+        "motor": {"inertia_kgm2": {"distribution": "uniform", "pct": 10.0, "nominal": 1.83e-4},
+                  "resistance_ohm": {"distribution": "uniform", "pct": 10.0, "nominal": 1.0}},
+        "disturbance": {
+            "load_Nm": {"distribution": "uniform", "min": 0.0, "max": 2.0e-3},
+            "spectrum": {"n_sines": sines, "freq_min_rad_per_rad": 1.0e-3, "freq_max_rad_per_rad": 5.0e-2,
+                         "component": [
+                             {"shape": "peak", "center_rad_per_rad": 8.0e-3, "width_rad_per_rad": 2.0e-3,
+                              "rms_Nm": 3.0e-4},
+                             {"shape": "power_law", "exponent": 1.0, "freq_lo_rad_per_rad": 1.0e-3,
+                              "freq_hi_rad_per_rad": 5.0e-2, "rms_Nm": 1.0e-4}]},
+            "sheets": [{"pages_per_min": 80.0,
+                        "torque_Nm": {"distribution": "uniform", "min": 1.0e-3, "max": 3.0e-3},
+                        "first_sheet_rad": {"distribution": "uniform", "min": 0.0, "max": 100.0},
+                        "nip_length_rad": 140.0, "entry_width_rad": 6.3, "exit_width_rad": 6.3}]},
     }
 
 
-def bare_simulate(space, sc, controller: str, trace: bool = False):
+def bare_simulate(space, sc, controller: str, trace: bool = False, group: int = 0):
     """One padded batch of ``controller`` through the public simulator (dispatched
     asynchronously), with the loop and window the sweep's chunk program uses
     (``space.loop``, ``space.window``; ``edcjax.montecarlo.sweep._simulate_core``): the bare
@@ -96,7 +95,7 @@ def bare_simulate(space, sc, controller: str, trace: bool = False):
     from edcjax import SaveAt, simulate, simulate_batch
     from edcjax.sharding import shard_batch
 
-    loop, window = space.loop(controller), space.window(controller)
+    loop, window = space.loop(controller, group), space.window(controller, group)
     saveat = SaveAt(trace=bool(trace))
     if controller == "baseline":
         sc, _ = shard_batch(sc, sc.batch_shape[0])
@@ -119,9 +118,9 @@ def main() -> None:
     from edcjax.montecarlo import sampling
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    space = mc.MonteCarloSpace.from_table(
-        space_table(args.n, args.chunk, args.sines, args.substeps, controllers, args.dtype))
-    n_pulses, settle = space.edc_window
+    space = mc.MonteCarloSpace.from_config(
+        space_config(args.n, args.chunk, args.sines, args.substeps, controllers, args.dtype))
+    (n_pulses, settle), _ = space.windows()
 
     # --- bare simulate on one chunk (before and after the sweep: the machine is shared) --
     # The chunk exactly as the sweep generates it (same shapes and shardings, so the sweep
@@ -129,20 +128,20 @@ def main() -> None:
     ids = mc.chunk_ids(space, 0)
     ids_dev = sampling._device_ids(sampling._pad_ids(ids, sampling._padded_size(ids.size,
                                                                                 space.chunk_size)))
-    _, chunk_sc = sampling._generator(space, space.controllers)(ids_dev)
+    _, chunk_sc = sampling._generator(space, space.row_keys)(ids_dev)
 
     def bare_rates(n_chunks=None):
         """The core simulator alone, pipelined as the sweep is: the same pre-generated chunk
         dispatched back to back ``n_chunks`` times (asynchronously), then one wait."""
         n_chunks = n_chunks or min(space.n_chunks, 40)
         out = {}
-        for name, sc in chunk_sc.items():
+        for (name, g), sc in chunk_sc.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(bare_simulate(space, sc, name))
+            jax.block_until_ready(bare_simulate(space, sc, name, group=g))
             first_s = time.perf_counter() - t0
             t0 = time.perf_counter()
             for _ in range(n_chunks):
-                r = bare_simulate(space, sc, name)
+                r = bare_simulate(space, sc, name, group=g)
             jax.block_until_ready(r)
             per_chunk = (time.perf_counter() - t0) / n_chunks
             batch = int(sc.batch_shape[0])
@@ -152,9 +151,10 @@ def main() -> None:
 
     # One-time costs (imports of pandas/pyarrow/tqdm and of the CPU-load model, the compile
     # of the chunk program) out of the timed sweep: a one-chunk sweep of the same shapes.
-    warm = mc.MonteCarloSpace.from_table(
-        {**space_table(space.chunk_size, args.chunk, args.sines, args.substeps, controllers,
-                       args.dtype), "progress": False})
+    warm_cfg = space_config(space.chunk_size, args.chunk, args.sines, args.substeps, controllers,
+                            args.dtype)
+    warm_cfg["montecarlo"]["progress"] = False
+    warm = mc.MonteCarloSpace.from_config(warm_cfg)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         mc.run_sweep(warm, tmp)

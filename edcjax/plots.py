@@ -460,16 +460,17 @@ def stability_ppr_plot(frame, *, title: str | None = None, clip: float = 2.0):
 # --------------------------------------------------------------------------------------
 # Monte Carlo: deviation against the computational delay (issue 19's acceptance)
 # --------------------------------------------------------------------------------------
-def _binned_max(x, y, edges):
-    """(bin centres, max of y per bin) over the non-empty bins of ``edges``."""
+def _binned_quantiles(x, y, edges, qs):
+    """(bin centres, [q-quantile of y per bin for q in qs]) over the non-empty bins."""
     idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
-    mids, tops = [], []
+    mids, out = [], [[] for _ in qs]
     for k in range(len(edges) - 1):
         sel = idx == k
         if np.any(sel):
             mids.append(0.5 * (edges[k] + edges[k + 1]))
-            tops.append(float(np.max(y[sel])))
-    return np.asarray(mids), np.asarray(tops)
+            for j, q in enumerate(qs):
+                out[j].append(float(np.quantile(y[sel], q, method="inverted_cdf")))
+    return np.asarray(mids), [np.asarray(o) for o in out]
 
 
 def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = "Hc2",
@@ -481,18 +482,25 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
     delay_fraction, delay_ms, deviation_rad, ok). Two panels: the delay as a fraction of
     the update period (the pulse period 2π/(PPR·ω_r) for the event-driven controller, T_s
     for the baseline), and in ms. Every valid scenario is a dot, the event-driven
-    controller's coloured by its PPR group, the baseline's grey; a line per group joins
-    the largest deviation in each of ``n_bins`` equal delay bins (the worst case the
-    dots hide); the spec (``spec_rad``) is the dash-dotted red line. Failed scenarios
-    (stalled, over-speed, non-finite) have no deviation: they are drawn as crosses on the
-    top edge, and counted in the legend. Log deviation axis when every deviation is > 0.
-    Artists carry gids ``dots_<series>``, ``max_<series>``, ``failed_<series>`` (series:
-    the baseline's name, or ``<controller>_ppr<P>``) and ``spec``. Returns (fig, axes).
+    controller's coloured by its PPR group, the baseline's grey. Per group and per each of
+    ``n_bins`` equal delay bins, the median deviation (solid line) and the 90th percentile
+    (dashed; both sample values, over the valid scenarios of the bin); the spec
+    (``spec_rad``) is the dash-dotted red line.
+
+    The axis ends at 3 × spec or 1.3 × the 90th percentile of the valid deviations,
+    whichever is larger: a few runaway scenarios (a supply limit below the back-EMF at the
+    reference speed loses the speed, and the deviation grows by tens of radians) would
+    otherwise squash the rest. Deviations above it are drawn as triangles on the top
+    edge, failed scenarios (stalled, over-speed, non-finite: no deviation) as crosses there;
+    the legend counts both. Log deviation axis when every deviation is > 0.
+    Artists carry gids ``dots_<series>``, ``median_<series>``, ``p90_<series>``,
+    ``offscale_<series>``, ``failed_<series>`` (series: the baseline's name, or
+    ``<controller>_ppr<P>``) and ``spec``. Returns (fig, axes).
     """
     ok = frame["ok"].to_numpy(dtype=bool)
     dev_ok = frame["deviation_rad"].to_numpy(dtype=float)[ok]
     log = dev_ok.size > 0 and bool(np.all(dev_ok > 0))
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0), sharey=True)
     edc = frame[frame["controller"] == controller]
     pprs = sorted(int(p) for p in edc["ppr"].unique())
     colours = {p: plt.get_cmap("viridis")(0.85 * k / max(1, len(pprs) - 1)) for k, p in enumerate(pprs)}
@@ -500,8 +508,8 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
                baseline)]
     series += [(controller, edc[edc["ppr"] == p], colours[p], f"{controller}, {p} PPR",
                 f"{controller}_ppr{p}") for p in pprs]
-    top = (float(np.max(dev_ok)) if dev_ok.size else 1.0)
-    top = max(top, spec_rad) * (1.6 if log else 1.08)
+    q90 = float(np.quantile(dev_ok, 0.9)) if dev_ok.size else spec_rad
+    top = max(3.0 * spec_rad, 1.3 * q90)
     for ax, col, xlabel in (
             (axes[0], "delay_fraction", "computational delay / update period [-]\n"
                                         "(event-driven: 2π/(PPR·ω_r); baseline: T_s)"),
@@ -512,19 +520,28 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
             good = part["ok"].to_numpy(dtype=bool)
             x = part[col].to_numpy(dtype=float)
             y = part["deviation_rad"].to_numpy(dtype=float)
-            n_bad = int((~good).sum())
+            off = good & (y > top)
+            inside = good & ~off
+            n_bad, n_off = int((~good).sum()), int(off.sum())
             is_base = name == baseline
-            ax.plot(x[good], y[good], ".", ms=2.5 if is_base else 3.0, alpha=0.35 if is_base else 0.5,
+            ax.plot(x[inside], y[inside], ".", ms=2.5 if is_base else 3.0, alpha=0.35 if is_base else 0.5,
                     color=colour, zorder=1 if is_base else 2, rasterized=True, gid=f"dots_{gid}")
+            notes = [f"{n_off} above the axis: ▲" if n_off else "", f"{n_bad} failed: ×" if n_bad else ""]
+            note = "; ".join(t for t in notes if t)
             if good.sum() >= 2:
                 xs = x[good]
                 edges = np.linspace(float(np.min(xs)), float(np.max(xs)) + 1e-12, n_bins + 1)
-                mids, tops = _binned_max(xs, y[good], edges)
-                ax.plot(mids, tops, "-o", ms=3.5, lw=1.3, color=colour, zorder=3, gid=f"max_{gid}",
-                        label=f"{label}: max per delay bin"
-                              + (f" ({n_bad} failed: ×)" if n_bad else ""))
-            elif n_bad:
-                ax.plot([], [], "-o", color=colour, label=f"{label} ({n_bad} failed: ×)")
+                mids, (med, p90) = _binned_quantiles(xs, y[good], edges, (0.5, 0.9))
+                ax.plot(mids, np.minimum(med, top), "-o", ms=3.5, lw=1.4, color=colour, zorder=3,
+                        gid=f"median_{gid}", label=f"{label}: median per delay bin"
+                                                   + (f" ({note})" if note else ""))
+                ax.plot(mids, np.minimum(p90, top), "--", lw=1.0, color=colour, zorder=3,
+                        gid=f"p90_{gid}", label=f"{label}: 90th percentile")
+            elif note:
+                ax.plot([], [], "-o", color=colour, label=f"{label} ({note})")
+            if n_off:
+                ax.plot(x[off], np.full(n_off, top), "^", ms=5, color=colour, zorder=4, clip_on=False,
+                        gid=f"offscale_{gid}")
             if n_bad:
                 ax.plot(x[~good], np.full(n_bad, top), "x", ms=5, color=colour, zorder=4,
                         clip_on=False, gid=f"failed_{gid}")
@@ -534,10 +551,10 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
         ax.grid(True, alpha=0.3, which="both")
     if log:
         axes[0].set_yscale("log")
-    axes[0].set_ylim(top=top * (1.15 if log else 1.02))
+    axes[0].set_ylim(top=top)
     axes[0].set_ylabel("deviation max |e_θ − mean e_θ| [rad]", fontsize=8)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=7,
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.02), ncol=2, fontsize=7,
                frameon=False)
     fig.suptitle(title or f"Deviation against the computational delay: {controller} by encoder "
                           f"resolution, {baseline} in grey", fontsize=10)

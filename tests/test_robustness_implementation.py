@@ -196,22 +196,35 @@ def test_deviation_vs_delay_plot_artists(tmp_path):
     stalled = t.index[(t["controller"] == "Hc2") & (t["group"] == 2)][:3]
     t.loc[stalled, "status"] = int(Status.STALLED)
     t.loc[stalled, "deviation_rad"] = np.nan
+    runaway = t.index[(t["controller"] == "Hc2") & (t["group"] == 0)][:2]
+    t.loc[runaway, "deviation_rad"] = 150.0  # a voltage-limited runaway: off the axis
     f = bl.delay_frame(t, sample_period_s=0.004)
     fig, axes = plots.deviation_vs_delay_plot(f, spec_rad=SPEC, n_bins=4)
+
+    def line(ax, gid):
+        (a,) = [a for a in ax.get_lines() if a.get_gid() == gid]
+        return a
+
+    top = axes[0].get_ylim()[1]
+    assert top < 150.0 and top >= 3 * SPEC
     for ax in axes:
-        gids = {a.get_gid() for a in ax.get_lines()}
-        assert {"dots_baseline", "max_baseline", "max_Hc2_ppr1", "max_Hc2_ppr2", "max_Hc2_ppr4",
-                "failed_Hc2_ppr4", "spec"} <= gids
-        spec = [a for a in ax.get_lines() if a.get_gid() == "spec"][0]
-        assert np.allclose(spec.get_ydata(), SPEC)
-        base = [a for a in ax.get_lines() if a.get_gid() == "dots_baseline"][0]
-        assert base.get_color() == "0.55"  # the baseline in grey
-        failed = [a for a in ax.get_lines() if a.get_gid() == "failed_Hc2_ppr4"][0]
-        assert len(failed.get_xdata()) == 3
-    # the max-per-bin line sits at the largest valid deviation of each bin (panel 1: fraction)
-    line = [a for a in axes[0].get_lines() if a.get_gid() == "max_Hc2_ppr2"][0]
+        assert np.allclose(line(ax, "spec").get_ydata(), SPEC)
+        assert line(ax, "dots_baseline").get_color() == "0.55"  # the baseline in grey
+        for s in ("baseline", "Hc2_ppr1", "Hc2_ppr2", "Hc2_ppr4"):
+            line(ax, f"median_{s}"), line(ax, f"p90_{s}")
+        assert len(line(ax, "failed_Hc2_ppr4").get_xdata()) == 3
+        off = line(ax, "offscale_Hc2_ppr1")
+        assert len(off.get_xdata()) == 2 and np.allclose(off.get_ydata(), top)
+        assert max(line(ax, "dots_Hc2_ppr1").get_ydata()) <= top
+    # the median line per bin (panel 1: delay fraction) is the median of the valid
+    # deviations in that bin: deviation = f·PPR/2 here, so it rises with the delay
     part = f[(f["controller"] == "Hc2") & (f["ppr"] == 2) & f["ok"]]
-    assert max(line.get_ydata()) == part["deviation_rad"].max()
+    x, y = part["delay_fraction"].to_numpy(), part["deviation_rad"].to_numpy()
+    edges = np.linspace(x.min(), x.max() + 1e-12, 5)
+    idx = np.clip(np.digitize(x, edges[1:-1]), 0, 3)
+    want = [np.quantile(y[idx == k], 0.5, method="inverted_cdf") for k in range(4)]
+    np.testing.assert_allclose(line(axes[0], "median_Hc2_ppr2").get_ydata(), want, rtol=1e-12)
+    assert np.all(np.diff(want) > 0)
     fig.savefig(tmp_path / "d.png")
     assert (tmp_path / "d.png").stat().st_size > 10_000
 
@@ -279,3 +292,81 @@ def test_delay_with_zero_slot_errors_is_the_delayed_loop():
     b = edcjax.simulate(scenario_from_spec(plain), loop_from_spec(plain), window_from_spec(plain))
     np.testing.assert_allclose(np.asarray(a.trace.position_error_rad),
                                np.asarray(b.trace.position_error_rad), rtol=0, atol=1e-12)
+
+
+# --- the acceptance config through the CLI ------------------------------------------------------
+CONFIG = __import__("pathlib").Path(__file__).resolve().parents[1] / "experiments" / "robustness_implementation.toml"
+
+#: what issue 19 asks the config to draw: leaf path → its support
+DRAWN = {
+    "controller.delay_fraction": (0.0, 0.6), "baseline.delay_fraction": (0.0, 0.6),
+    "controller.voltage_limit_V": (12.0, 24.0), "baseline.voltage_limit_V": (12.0, 24.0),
+    "motor.inductance_H": (0.5e-3, 2.0e-3),
+    "encoder.timer_resolution_s": (0.0, 50e-6), "baseline.timer_resolution_s": (0.0, 50e-6),
+    "controller.kd": (10.8, 13.2), "reference.speed_rad_s": (200.0, 500.0),
+}
+
+
+@pytest.mark.slow  # ~4 min on 2 cores: 3 PPR groups + the baseline compiled, with traces
+def test_robustness_implementation_fast_through_the_cli(tmp_path):
+    from edcjax import montecarlo as mc
+    from edcjax.cli import main
+
+    out = tmp_path / "ri"
+    assert main(["run", str(CONFIG), "--fast", "--out", str(out), "--quiet"]) == 0
+    space = mc.load_space(CONFIG, fast=True)
+    table = pd.read_parquet(out / "tables" / "scenarios.parquet")
+
+    # the space draws what the issue asks, over the supports it asks
+    var = {v.path: v for v in space.variables}
+    for path, (lo, hi) in DRAWN.items():
+        assert var[path].support == pytest.approx((lo, hi), rel=1e-12), path
+    for path in ("encoder.slot_errors", "baseline.slot_errors"):
+        assert var[path].rv["distribution"] == "slot_errors"
+    assert var["encoder.ppr"].structural and list(var["encoder.ppr"].rv["values"]) == [1, 2, 4]
+    for k in ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad"):
+        assert f"motor.{k}" in var
+
+    # a column per drawn leaf (generators: their realised columns), values inside the supports
+    for v in space.variables:
+        if v.rv.get("distribution") == "slot_errors":
+            continue
+        assert v.column in table.columns, v.column
+    for c in ("slot_error_rms_rad", "baseline_slot_error_rms_rad", "spectrum_rms_Nm"):
+        assert c in table.columns and (table[c] > 0).all(), c
+    for path, (lo, hi) in DRAWN.items():
+        x = table[path].to_numpy()
+        assert (x >= lo).all() and (x <= hi).all(), path
+
+    # three PPR groups for H_c2, one for the baseline, every id in each
+    h = table[table["controller"] == "Hc2"]
+    assert sorted(h.groupby("group")["encoder.ppr"].first().astype(int)) == [1, 2, 4]
+    assert (h.groupby("group").size() == space.n_scenarios).all()
+    b = table[table["controller"] == "baseline"]
+    assert b["group"].nunique() == 1 and len(b) == space.n_scenarios
+
+    # the by-leaf aggregates: written, a block per drawn leaf, and what by_leaf computes
+    # from the per-scenario table (the file is not a stale or partial copy)
+    agg = pd.read_parquet(out / "tables" / "by_leaf.parquet")
+    assert (out / "tables" / "by_leaf.csv").exists()
+    want = {lf.path for lf in bl.leaves_from_space(space)}
+    assert want >= set(DRAWN) | {"encoder.ppr", "encoder.slot_errors.rms_rad", "baseline.slot_errors.rms_rad"}
+    assert set(agg["leaf"]) == want
+    again = bl.by_leaf_for_space(space, table)
+    pd.testing.assert_frame_equal(agg.reset_index(drop=True), again.reset_index(drop=True))
+    stats = ["n", "n_failed", "pass_rate", "deviation_p50_rad", "deviation_max_rad"]
+    assert not agg[stats].isna().any().any()
+    # every controller's scenarios are all in the bins of each of its leaves (pooled groups)
+    pooled = agg[agg["group"] == -1].groupby(["controller", "leaf"])["n"].sum()
+    for (ctrl, _), n in pooled.items():
+        assert n == (table["controller"] == ctrl).sum()
+    # H_c2 per PPR group against the delay; the baseline against its own delay only
+    hd = agg[(agg["controller"] == "Hc2") & (agg["leaf"] == "controller.delay_fraction")]
+    assert set(hd["group_label"]) == {"all", "encoder.ppr=1", "encoder.ppr=2", "encoder.ppr=4"}
+    bd = agg[agg["controller"] == "baseline"]
+    assert "baseline.delay_fraction" in set(bd["leaf"]) and "controller.delay_fraction" not in set(bd["leaf"])
+
+    # the figure
+    png = out / "figures" / "deviation_vs_delay.png"
+    assert png.stat().st_size > 20_000
+    assert "deviation_vs_delay" in (out / "report.md").read_text()
