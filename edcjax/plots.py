@@ -551,6 +551,10 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
         ax.grid(True, alpha=0.3, which="both")
     if log:
         axes[0].set_yscale("log")
+        plain = ticker.FuncFormatter(lambda v, _: f"{v:g}")  # 0.2, not 2 × 10⁻¹
+        axes[0].yaxis.set_major_formatter(plain)
+        axes[0].yaxis.set_minor_formatter(plain)
+        axes[0].tick_params(axis="y", which="minor", labelsize=6)
     axes[0].set_ylim(top=top)
     axes[0].set_ylabel("deviation max |e_θ − mean e_θ| [rad]", fontsize=8)
     handles, labels = axes[0].get_legend_handles_labels()
