@@ -370,3 +370,33 @@ def test_robustness_implementation_fast_through_the_cli(tmp_path):
     png = out / "figures" / "deviation_vs_delay.png"
     assert png.stat().st_size > 20_000
     assert "deviation_vs_delay" in (out / "report.md").read_text()
+
+
+# --- the before/after throughput benchmark's verdict (benchmarks/bench_before_after.py) --------
+def test_before_after_verdict_flips_at_ten_percent():
+    import importlib.util
+
+    path = CONFIG.parents[1] / "benchmarks" / "bench_before_after.py"
+    spec = importlib.util.spec_from_file_location("bench_before_after", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def sweeps(before, after, cpu_factor):
+        return {"before": [{"scenarios_per_s": b, "scenarios_per_cpu_s": 2 * b} for b in before],
+                "after": [{"scenarios_per_s": a, "scenarios_per_cpu_s": 2 * a * cpu_factor} for a in after]}
+
+    ok = bench.evaluate(sweeps([100, 120, 110], [95, 150, 100], 1.0))
+    assert ok["met"] and ok["verdict_ratio"] == pytest.approx(0.95)  # median of 0.95, 1.25, 0.91
+    assert ok["wall"]["paired_ratios"] == pytest.approx([0.95, 1.25, 100 / 110])
+    assert ok["wall"]["ratio_of_best"] == pytest.approx(150 / 120)
+    # the verdict is on the CPU rate: a wall-rate ratio above 1 does not save a CPU ratio of 0.89
+    bad = bench.evaluate(sweeps([100, 100, 100], [110, 110, 110], 0.89 / 1.1))
+    assert not bad["met"] and bad["verdict_ratio"] == pytest.approx(0.89)
+    md = bench.markdown({"setup": {"n": 8, "chunk": 8, "settle_s": None, "print_s": 1.0,
+                                   "before_config": "a.toml", "after_config": "b.toml"},
+                         "machine": {"cpu": "cpu", "cores": 2, "date": "today"},
+                         "workers": {s: {"controllers": ["Hc2"], "edc_window": [10, 2],
+                                         "baseline_window": [20, 4], "devices": 1, "commit": "0" * 40,
+                                         "dirty": False, "format": "new"} for s in ("before", "after")},
+                         "sweeps": sweeps([100, 100, 100], [110, 110, 110], 0.89 / 1.1), "result": bad})
+    assert "**NOT met**" in md and "0.890" in md
