@@ -279,3 +279,19 @@ def test_event_driven_delay_with_slot_errors_joins_both_limits():
     assert abs(dev(delay_s=1e-9, slot_errors_rad=eps) - slots_only) < 1e-8 * slots_only
     # Both effects act: the combination differs from each alone.
     assert abs(both - delay_only) > 1e-5 and abs(both - slots_only) > 1e-5
+
+
+def test_a_drawn_inductance_too_stiff_for_the_substeps_is_refused_before_the_sweep():
+    """With L drawn down to 0.5 mH, 1 PPR at 200 rad/s and 4 sub-steps, h·R/(L·ω/2) ≈ 63:
+    the fixed-step RK4 would blow up and the sweep would report it as controller failures
+    (over-speed within a few pulses). The space refuses it naming the key and the fix; the
+    same space with enough sub-steps is accepted."""
+    L = {"distribution": "uniform", "min": 0.5e-3, "max": 2e-3}
+    cfg = _config(**{"motor.inductance_H": L, "simulation.substeps": 4})
+    with pytest.raises(ConfigError, match=r"^simulation\.substeps: 4 is too few .* use substeps >= (\d+)"):
+        mc.MonteCarloSpace.from_config(cfg)
+    ok = _config(**{"motor.inductance_H": L, "simulation.substeps": 64, "baseline.substeps": 8})
+    mc.MonteCarloSpace.from_config(ok)
+    stiff_baseline = _config(**{"motor.inductance_H": L, "simulation.substeps": 64, "baseline.substeps": 1})
+    with pytest.raises(ConfigError, match=r"^baseline\.substeps: 1 is too few"):
+        mc.MonteCarloSpace.from_config(stiff_baseline)

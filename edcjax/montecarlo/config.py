@@ -450,6 +450,7 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
         if len(spec["disturbance"]["sheets"]) > 1:
             raise ConfigError("disturbance.sheets", "a Monte Carlo space takes at most one sheet train")
     _check_slot_errors(d)
+    _check_stiffness(d)
     _check_budgets(d, explicit_window_speed=mcd["window_speed_rad_s"] is not None)
     return d
 
@@ -492,6 +493,52 @@ def _check_slot_errors(d: SpaceDerivation) -> None:
                                       f"{b['substeps']} is too few with slot errors: a sub-step at 1.5 × "
                                       f"{w_max:g} rad/s must cover less than two pulse distances; use "
                                       f"substeps >= {need}")
+
+
+def _support(d: SpaceDerivation, path: str, spec: dict) -> tuple[float, float] | None:
+    """(lo, hi) of a drawn leaf, or (v, v) of its nominal value, or None if absent."""
+    v = next((v for v in d.variables if v.path == path and v.support is not None), None)
+    if v is not None:
+        return float(v.support[0]), float(v.support[1])
+    if not _has(spec, path):
+        return None
+    x = _get(spec, path)
+    return None if x is None else (float(x), float(x))
+
+
+def _check_stiffness(d: SpaceDerivation) -> None:
+    """Refuse a space whose armature inductance makes the fixed-step RK4 unstable somewhere
+    in its support (the check :func:`edcjax.simulate` makes for one scenario, over the whole
+    space: smallest L, largest R, lowest speed). Without it the sweep would report RK4
+    blow-ups as controller failures (over-speed within a few pulses)."""
+    ctrls = d.montecarlo["controllers"]
+    for spec in d.specs:
+        L = _support(d, "motor.inductance_H", spec)
+        R = _support(d, "motor.resistance_ohm", spec)
+        if L is None or R is None or L[0] <= 0:
+            continue
+        if any(c != "baseline" for c in ctrls):
+            w = _support(d, "reference.speed_rad_s", spec)
+            substeps = int(spec["simulation"]["substeps"])
+            dth = 2 * math.pi / int(spec["encoder"]["ppr"])
+            # h_t = Δθ / (substeps · ω) with ω down to half the reference (start-up, dips).
+            stiff = (dth / substeps) * R[1] / (L[0] * 0.5 * w[0])
+            if stiff > 2.5:
+                need = math.ceil(substeps * stiff / 2.5)
+                raise ConfigError("simulation.substeps",
+                                  f"{substeps} is too few for the electrical time constant L/R down to "
+                                  f"{L[0] / R[1]:.3g} s at {w[0]:g} rad/s and {spec['encoder']['ppr']} PPR: "
+                                  f"explicit RK4 needs h·R/(L·ω/2) <= 2.5; use substeps >= {need}")
+        if "baseline" in ctrls:
+            b = spec["baseline"]
+            h = float(b["sample_period_s"]) / int(b["substeps"])
+            stiff = h * R[1] / L[0]
+            if stiff > 2.5:
+                need = math.ceil(int(b["substeps"]) * stiff / 2.5)
+                raise ConfigError("baseline.substeps",
+                                  f"{b['substeps']} is too few for the electrical time constant L/R down to "
+                                  f"{L[0] / R[1]:.3g} s: explicit RK4 needs h·R/L <= 2.5 with "
+                                  f"h = sample_period_s / substeps; use substeps >= {need}")
 
 
 def _speed_max(d: SpaceDerivation) -> float:
