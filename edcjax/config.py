@@ -13,8 +13,8 @@ validate a config's tables with them and return the normalised dicts that the bu
 :func:`validate_limits`, and the top level of a kind, :func:`validate_top_level`.
 :func:`check_budget` refuses a run over the limits before it is compiled.
 
-:class:`Checker` (hand-written reading of a table) is the older way, still used by some
-kinds' own tables.
+A kind's own table is a :class:`~edcjax.schema.base.Table` of its module, validated with
+:func:`edcjax.schema.validate` on top of these.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ __all__ = [
     "SCENARIO_TABLES",
     "TOP_SCENARIO_TABLES",
     "ConfigError",
-    "Checker",
     "DEFAULT_LIMITS",
     "baseline_budget",
     "check_budget",
@@ -250,139 +249,6 @@ def _index(array: list, i: int, where: str) -> Any:
 def _type_name(value: Any) -> str:
     return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
             list: "an array", dict: "a table"}.get(type(value), type(value).__name__)
-
-
-class Checker:
-    """Reads values from one table, checking type and range, and remembers the keys."""
-
-    def __init__(self, table: Any, prefix: str):
-        if table is None:
-            table = {}
-        if not isinstance(table, dict):
-            raise ConfigError(prefix, f"must be a table, got {type(table).__name__}")
-        self.table = table
-        self.prefix = prefix
-        self.seen: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.prefix}.{name}" if self.prefix else name
-
-    def has(self, name: str) -> bool:
-        return name in self.table
-
-    def raw(self, name: str, default: Any = None) -> Any:
-        self.seen.add(name)
-        return self.table.get(name, default)
-
-    def float(
-        self,
-        name: str,
-        default: float | None = None,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        lt: float | None = None,
-        le: float | None = None,
-        required: bool = False,
-    ) -> float | None:
-        self.seen.add(name)
-        if name not in self.table:
-            if required:
-                raise ConfigError(self.key(name), "is required")
-            return default
-        value = self.table[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(self.key(name), f"must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(self.key(name), f"must be finite, got {value}")
-        _check_range(self.key(name), value, gt, ge, lt, le)
-        return value
-
-    def int(
-        self,
-        name: str,
-        default: int | None = None,
-        *,
-        ge: int | None = None,
-        le: int | None = None,
-        required: bool = False,
-    ) -> int | None:
-        self.seen.add(name)
-        if name not in self.table:
-            if required:
-                raise ConfigError(self.key(name), "is required")
-            return default
-        value = self.table[name]
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(self.key(name), f"must be an integer, got {value!r}")
-        _check_range(self.key(name), value, None, ge, None, le)
-        return value
-
-    def bool(self, name: str, default: bool) -> bool:
-        self.seen.add(name)
-        value = self.table.get(name, default)
-        if not isinstance(value, bool):
-            raise ConfigError(self.key(name), f"must be true or false, got {value!r}")
-        return value
-
-    def str(self, name: str, default: str | None = None, *, choices: Iterable[str] | None = None,
-            required: bool = False) -> str | None:
-        self.seen.add(name)
-        if name not in self.table:
-            if required:
-                raise ConfigError(self.key(name), "is required")
-            return default
-        value = self.table[name]
-        if not isinstance(value, str):
-            raise ConfigError(self.key(name), f"must be a string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise ConfigError(self.key(name), f"must be one of {sorted(choices)}, got {value!r}")
-        return value
-
-    def floats(self, name: str, *, required: bool = False, nonempty: bool = True) -> list[float] | None:
-        self.seen.add(name)
-        if name not in self.table:
-            if required:
-                raise ConfigError(self.key(name), "is required")
-            return None
-        value = self.table[name]
-        if not isinstance(value, list) or any(
-            isinstance(v, bool) or not isinstance(v, (int, float)) for v in value
-        ):
-            raise ConfigError(self.key(name), f"must be a list of numbers, got {value!r}")
-        if nonempty and not value:
-            raise ConfigError(self.key(name), "must not be empty")
-        if any(not math.isfinite(v) for v in value):
-            raise ConfigError(self.key(name), "must contain finite numbers only")
-        return [float(v) for v in value]
-
-    def tables(self, name: str) -> list[dict]:
-        self.seen.add(name)
-        value = self.table.get(name, [])
-        if isinstance(value, dict):
-            value = [value]
-        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-            raise ConfigError(self.key(name), "must be an array of tables ([[...]])")
-        return value
-
-    def reject_unknown(self, allowed_extra: Iterable[str] = ()) -> None:
-        valid = self.seen | set(allowed_extra)
-        unknown = set(self.table) - valid
-        if unknown:
-            name = sorted(unknown)[0]
-            raise ConfigError(self.key(name), "unknown key" + _suggest(name, valid, self.prefix))
-
-
-def _check_range(key, value, gt, ge, lt, le):
-    if gt is not None and not value > gt:
-        raise ConfigError(key, f"must be > {gt}, got {value}")
-    if ge is not None and not value >= ge:
-        raise ConfigError(key, f"must be >= {ge}, got {value}")
-    if lt is not None and not value < lt:
-        raise ConfigError(key, f"must be < {lt}, got {value}")
-    if le is not None and not value <= le:
-        raise ConfigError(key, f"must be <= {le}, got {value}")
 
 
 def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[str] = (), *,

@@ -506,31 +506,3 @@ def spectrum_component_from_table(table: MeasuredLog, prefix: str) -> dict:
         raise ConfigError(key(prefix, exc.key), str(exc)) from None
     return {"shape": "measured", "source": Path(path).name,
             "freq_rad_per_rad": [float(v) for v in nu], "psd_Nm2_per_rad_per_rad": [float(v) for v in s]}
-
-
-def disturbance_entries_from_config(c, dist: dict) -> None:
-    """:func:`disturbance_entries_from_table` for a caller that passes a reader (``has``,
-    ``key``, ``str``, ``float``, ``int`` over the validated ``[disturbance]`` table);
-    the defaults are :class:`edcjax.schema.scenario.Disturbance`'s."""
-    from .schema import validate
-    from .schema.scenario import Disturbance
-
-    prefix = _prefix_of(c)
-    names = [n for n in Disturbance.model_fields if n.startswith("measured_")] + ["load_Nm"]
-    table = validate(Disturbance, {n: c.raw(n) for n in names if c.has(n)}, prefix)
-    disturbance_entries_from_table(table, dist, prefix)
-
-
-def spectrum_component_from_config(k) -> dict:
-    """:func:`spectrum_component_from_table` for a caller that passes a reader (``has``,
-    ``key``, ``raw``) over the component table."""
-    from .schema import validate
-
-    prefix = _prefix_of(k)
-    table = validate(MeasuredLog, {n: k.raw(n) for n in MeasuredLog.model_fields if k.has(n)}, prefix)
-    return spectrum_component_from_table(table, prefix)
-
-
-def _prefix_of(reader) -> str:
-    """The dotted prefix of a reader's table (``reader.key("x")`` is ``prefix.x``)."""
-    return reader.key("x")[:-2]

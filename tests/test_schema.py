@@ -2,8 +2,8 @@
 built on it (edcjax.config): dotted-key errors, did-you-mean, paper defaults, cross-field
 checks, and the spec dicts of the existing experiments unchanged.
 
-The "unchanged" reference is the validation before the schema (commit 3a83620, hand-written
-``Checker`` code): its outputs for ``experiments/edc_388.toml`` and
+The "unchanged" reference is the validation before the schema (commit 3a83620,
+hand-written validation code): its outputs for ``experiments/edc_388.toml`` and
 ``experiments/paper_comparison.toml`` are recorded below as explicit dicts, and where git
 and that commit are at hand the old module itself is run on every experiment config too.
 """
@@ -68,21 +68,42 @@ def test_spec_dicts_of_the_paper_configs_are_unchanged(name):
         assert validate_baseline(config, spec) == OLD_BASELINE
 
 
-def _old_config_module():
-    """edcjax/config.py of commit 3a83620 as a module of the package (its relative imports
-    of observer_design and measured resolve to today's), or None without git/the commit."""
+def _old_module(path: str, name: str, package: str):
+    """``path`` of commit 3a83620 executed as the module ``package.name``, or None."""
     try:
-        source = subprocess.run(["git", "show", f"{OLD_COMMIT}:edcjax/config.py"], cwd=ROOT,
+        source = subprocess.run(["git", "show", f"{OLD_COMMIT}:{path}"], cwd=ROOT,
                                 capture_output=True, text=True, timeout=30)
     except (OSError, subprocess.TimeoutExpired):
         return None
     if source.returncode != 0:
         return None
-    spec = importlib.util.spec_from_loader("edcjax._config_before_schema", loader=None)
+    spec = importlib.util.spec_from_loader(f"{package}.{name}", loader=None)
     module = importlib.util.module_from_spec(spec)
-    module.__package__ = "edcjax"
-    exec(compile(source.stdout, f"{OLD_COMMIT}:edcjax/config.py", "exec"), module.__dict__)
+    module.__package__ = package
+    sys.modules[f"{package}.{name}"] = module
+    exec(compile(source.stdout, f"{OLD_COMMIT}:{path}", "exec"), module.__dict__)
     return module
+
+
+def _old_config_module():
+    """edcjax/config.py of commit 3a83620, with the measured module of the same commit (the
+    two read each other), in a package of their own whose other imports (observer_design,
+    disturbances) resolve to today's modules; or None without git/the commit."""
+    import types
+
+    import edcjax.disturbances
+    import edcjax.observer_design
+
+    package = "edcjax._before_schema"
+    pkg = types.ModuleType(package)
+    pkg.__path__ = []
+    sys.modules[package] = pkg
+    sys.modules[f"{package}.observer_design"] = edcjax.observer_design
+    sys.modules[f"{package}.disturbances"] = edcjax.disturbances
+    config = _old_module("edcjax/config.py", "config", package)
+    if config is None or _old_module("edcjax/measured.py", "measured", package) is None:
+        return None
+    return config
 
 
 OLD = _old_config_module()

@@ -119,6 +119,8 @@ def test_any_leaf_can_be_drawn_and_reaches_the_scenario_leaf():
         "baseline.delay_fraction": {"distribution": "uniform", "min": 0.0, "max": 0.6},
         "baseline.voltage_limit_V": {"distribution": "choice", "values": [12.0, 24.0]},
         "baseline.kd_V_s_per_rad": {"distribution": "uniform", "pct": 5.0},
+        # enough RK4 sub-steps for L/R down to 0.5 ms (the space refuses fewer)
+        "simulation.substeps": 64, "baseline.substeps": 8,
     })
     ids = np.arange(16)
     p = mc.sample_parameters(space, ids)

@@ -88,9 +88,10 @@ The nominal config (every variable replaced by its nominal) is what the tables a
 and what the controllers are designed on (K_ff of eq. 6, the observer's model). A support that
 the key's bounds refuse is an error naming the key (`motor.inertia_kgm2: the distribution
 reaches -1e-05, must be > 0`). The structural keys `encoder.ppr`, `baseline.ppr`,
-`simulation.substeps`, `baseline.substeps`, `controller.type` and `disturbance.spectrum.n_sines`
+`simulation.substeps`, `baseline.substeps` and `disturbance.spectrum.n_sines`
 may take a list of values instead: each value is a grid axis, simulated as its own compiled
-group. The generators are random variables of the same kind: `[disturbance.spectrum]` (a random
+group (the loop kinds themselves are listed in `montecarlo.controllers`). The generators are
+random variables of the same kind: `[disturbance.spectrum]` (a random
 spatial spectrum: amplitudes and phases drawn per scenario), `[[disturbance.sheets]]` entries
 whose keys are random variables, and the encoder slot errors `encoder.slot_errors` /
 `baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from
@@ -152,7 +153,9 @@ def _default(info: FieldInfo) -> str:
         return "required"
     if info.default_factory is not None:
         value = info.default_factory()
-        return "[]" if value == [] else "(table)"
+        if isinstance(value, list) and all(isinstance(v, (str, int, float, bool)) for v in value):
+            return _words(value)
+        return "(table)"
     if info.default is None or info.default is PydanticUndefined:
         return "—"
     return _words(info.default)
@@ -195,7 +198,9 @@ def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
         if info.description == "internal":
             continue  # filled by the code, not a config key
         rows.append("| " + " | ".join(_cell(c) for c in (
-            f"`{info.alias or field}`", _type(info.annotation), _unit(info), _default(info), _bounds(info),
+            f"`{info.alias or field}`",
+            (info.json_schema_extra or {}).get("toml_type") or _type(info.annotation),
+            _unit(info), _default(info), _bounds(info),
             _markdown(info.description or ""))) + " |")
     return "\n".join(rows) + "\n"
 
@@ -229,12 +234,50 @@ def _variables_section() -> str:
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 
+_KIND_TABLES = (
+    # (module, model, heading, the kinds that read it)
+    ("edcjax.montecarlo.config", "MonteCarloTable", "[montecarlo]", "montecarlo, tune, worstcase"),
+    ("edcjax.jobs.tune", "Tuning", "[tuning]", "tune"),
+    ("edcjax.jobs.tune", "Objective", "[tuning.objective]", "tune"),
+    ("edcjax.jobs.tune", "VariableEntry", "[tuning.variables] entry (a table form)", "tune"),
+    ("edcjax.jobs.worstcase", "Worstcase", "[worstcase]", "worstcase"),
+    ("edcjax.jobs.cpu_load", "CpuLoadTable", "[cpu_load]", "cpu-load"),
+    ("edcjax.jobs.cpu_load", "ProcessorTable", "[processor]", "cpu-load"),
+    ("edcjax.jobs.delay_sweep", "DelaySweepTable", "[delay_sweep]", "delay-sweep"),
+    ("edcjax.jobs.compare", "ComparisonTable", "[comparison]", "compare"),
+    ("edcjax.jobs.compare", "CalibrationTable", "[calibration]", "compare"),
+    ("edcjax.jobs.linear", "LinearTable", "[linear]", "linear"),
+    ("edcjax.jobs.encoder_errors", "EncoderErrorsTable", "[encoder_errors]", "encoder-errors"),
+    ("edcjax.jobs.pwm", "PwmTable", "[pwm]", "pwm"),
+    ("edcjax.jobs.paper", "ScenarioTable", "[scenario] (paper)", "paper"),
+    ("edcjax.jobs.paper", "SectionTable", "[[section]]", "paper"),
+)
+"""The kinds' own tables, generated from their models like the scenario tables (none of
+these modules imports JAX)."""
+
+
+def _kinds_section() -> str:
+    import importlib
+
+    parts = ["### The kinds' own tables\n\nEach kind adds one table (or a few) on top of the "
+             "scenario tables; the module docstrings (below, per kind) show them in a full config.\n"]
+    for module, name, heading, kinds in _KIND_TABLES:
+        model = getattr(importlib.import_module(module), name, None)
+        if not (isinstance(model, type) and issubclass(model, Table)):
+            raise RuntimeError(f"{module}.{name} is not a schema Table (update _KIND_TABLES)")
+        text = table_markdown(model, heading, level=4).replace(f"#### `{heading}`", f"#### `{heading}`"
+                                                               f" — kind {kinds}")
+        parts.append(text)
+    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
+
+
 def render() -> str:
     """The whole config reference (Markdown), between and excluding the markers."""
     parts = [_INTRO, table_markdown(TopLevel, "top level").replace("### `top level`", "### Top level")]
     for name, model in TABLES.items():
         parts.append(table_markdown(model, _heading(name)))
     parts.append(_variables_section())
+    parts.append(_kinds_section())
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 

@@ -396,33 +396,10 @@ class Disturbance(Table):
                                 "sine": [s.spec() for s in self.sine],
                                 "sheets": [s.spec() for s in self.sheets]}
         if self.measured_csv is not None:
-            from ..measured import disturbance_entries_from_config
+            from ..measured import disturbance_entries_from_table
 
-            disturbance_entries_from_config(_Fields(self, prefix), dist)
+            disturbance_entries_from_table(self, dist, prefix)
         return dist
-
-
-class _Fields:
-    """The reading interface :func:`edcjax.measured.disturbance_entries_from_config` expects
-    (``has``, ``key``, ``str``, ``float``, ``int``), over an already validated table: the
-    types and bounds were checked by the model, so this only returns the values."""
-
-    def __init__(self, table: Table, prefix: str):
-        self._t, self._p = table, prefix
-
-    def key(self, name: str) -> str:
-        return key(self._p, name)
-
-    def has(self, name: str) -> bool:
-        return name in type(self._t).model_fields and self._t.given(name)
-
-    def _get(self, name: str, default: Any = None, required: bool = False, **_bounds) -> Any:
-        value = getattr(self._t, name, None)
-        if value is None and required:
-            raise config_error(self.key(name), "is required")
-        return default if value is None else value
-
-    str = float = int = raw = _get
 
 
 # --- the run ---------------------------------------------------------------------------
@@ -542,7 +519,7 @@ TABLES: dict[str, type[Table]] = {
 
 
 STRUCTURAL_LEAVES = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
-                     "controller.type", "disturbance.spectrum.n_sines")
+                     "disturbance.spectrum.n_sines")
 """Leaves that change the compiled program: in a sweep they take a list of values, each a
 grid axis and its own compiled group (HELPERS / issue 19)."""
 

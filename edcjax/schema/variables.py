@@ -105,6 +105,8 @@ class Uniform(_RV):
 
 class LogUniform(Uniform):
     distribution: Literal["loguniform"] = option(description="log-uniform on [min, max], min > 0")
+    nominal_value: float | None = quantity(None, unit="leaf", alias="nominal",
+                                           description="nominal (default: the geometric mean)")
 
     def check(self, prefix: str) -> None:
         super().check(prefix)
@@ -204,7 +206,8 @@ class SlotErrors(Table):
     rms_rad: float = quantity(0.0, unit="rad", ge=0, description="rms of the random part")
     eccentricity_rad: float = quantity(0.0, unit="rad", ge=0, description="eccentricity amplitude a")
     eccentricity_phase_rad: Any = option(
-        "random", description='φ [rad], or "random": uniform in [0, 2π) per scenario')
+        "random", description='φ [rad], or "random": uniform in [0, 2π) per scenario',
+        json_schema_extra={"toml_type": 'number or `"random"`'})
 
     def check(self, prefix: str) -> None:
         ph = self.eccentricity_phase_rad
@@ -258,7 +261,9 @@ def parse_rv(raw: dict, prefix: str, default: float | None = None):
 class Component(Table):
     """One component of the spectrum's PSD (S = Σ components, a_i = sqrt(2 S(ν_i) Δν_i))."""
 
-    shape: Literal["band", "peak", "power_law", "table"] = option(description="the PSD's shape")
+    shape: Literal["band", "peak", "power_law", "table"] = option(
+        description='the PSD\'s shape (or "measured": the Welch PSD of a logged torque, with the keys '
+                    "of edcjax.measured.MeasuredLog and an optional rms_Nm)")
     rms_Nm: float | None = quantity(None, unit="N·m", ge=0, description="RMS torque sqrt(∫ S dν)")
     center_rad_per_rad: float | None = quantity(None, unit="rad/rad", gt=0, description="centre (band, peak)")
     half_width_rad_per_rad: float | None = quantity(None, unit="rad/rad", gt=0, description="band half width")
@@ -291,6 +296,26 @@ class Component(Table):
                 raise _err(key(prefix, "freq_rad_per_rad"), "must be >= 0 and strictly increasing")
             if any(v < 0 for v in p):
                 raise _err(key(prefix, "psd_Nm2_per_rad_per_rad"), "a PSD must be >= 0")
+
+
+def _measured_component_model():
+    """A ``shape = "measured"`` component: the log's keys (:class:`edcjax.measured.MeasuredLog`)
+    plus the shape and an optional RMS to rescale to. Built on first use: edcjax.measured
+    imports numpy/pandas, which a config without a measured component never needs."""
+    global _MEASURED_COMPONENT
+    if _MEASURED_COMPONENT is None:
+        from ..measured import MeasuredLog
+
+        class MeasuredComponent(MeasuredLog):
+            shape: Literal["measured"] = option(description="a logged torque's Welch PSD")
+            rms_Nm: float | None = quantity(None, unit="N·m", ge=0,
+                                            description="rescale the PSD to this RMS (default: as logged)")
+
+        _MEASURED_COMPONENT = MeasuredComponent
+    return _MEASURED_COMPONENT
+
+
+_MEASURED_COMPONENT = None
 
 
 class Spectrum(Table):
@@ -330,8 +355,6 @@ class Spectrum(Table):
 def validate_spectrum(raw: dict, prefix: str) -> dict:
     """Validate ``[disturbance.spectrum]`` (with ``n_sines`` possibly already one group's value)
     and return it normalised: components with their shape integrals (JSON-able)."""
-    from ..config import Checker
-
     sp = validate(Spectrum, raw, prefix)
     out: dict[str, Any] = {"n_sines": sp.n_sines, "freq_min_rad_per_rad": sp.freq_min_rad_per_rad,
                            "freq_max_rad_per_rad": sp.freq_max_rad_per_rad, "grid": sp.grid}
@@ -346,13 +369,11 @@ def validate_spectrum(raw: dict, prefix: str) -> dict:
     for j, raw_c in enumerate(sp.component):
         k = key(key(prefix, "component"), j)
         if isinstance(raw_c, dict) and raw_c.get("shape") == "measured":
-            from ..measured import spectrum_component_from_config
+            from ..measured import spectrum_component_from_table
 
-            c = Checker(raw_c, k)
-            c.str("shape")
-            comp = spectrum_component_from_config(c)
-            comp["rms_Nm"] = c.float("rms_Nm", None, ge=0)
-            c.reject_unknown()
+            m = validate(_measured_component_model(), raw_c, k)
+            comp = spectrum_component_from_table(m, k)
+            comp["rms_Nm"] = m.rms_Nm
         else:
             m = validate(Component, raw_c, k)
             comp = {name: v for name, v in m.model_dump().items() if v is not None}
