@@ -307,14 +307,21 @@ DRAWN = {
 }
 
 
-@pytest.mark.slow  # ~4 min on 2 cores: 3 PPR groups + the baseline compiled, with traces
+# The issue's acceptance run, in CI: the --fast form through the CLI, with 16 scenarios and
+# no worst-case trace re-runs (compiling the traced programs of 4 groups would double the
+# time; the traces are tested in test_montecarlo.py). Every group is still compiled and run.
+CI_OVERRIDES = ["montecarlo.n_scenarios=16", "montecarlo.worst_k=0"]
+
+
 def test_robustness_implementation_fast_through_the_cli(tmp_path):
     from edcjax import montecarlo as mc
     from edcjax.cli import main
+    from edcjax.config import apply_overrides, load_toml
 
     out = tmp_path / "ri"
-    assert main(["run", str(CONFIG), "--fast", "--out", str(out), "--quiet"]) == 0
-    space = mc.load_space(CONFIG, fast=True)
+    sets = [a for o in CI_OVERRIDES for a in ("--set", o)]
+    assert main(["run", str(CONFIG), "--fast", "--out", str(out), "--quiet", *sets]) == 0
+    space = mc.MonteCarloSpace.from_config(apply_overrides(load_toml(CONFIG), CI_OVERRIDES), fast=True)
     table = pd.read_parquet(out / "tables" / "scenarios.parquet")
 
     # the space draws what the issue asks, over the supports it asks

@@ -78,6 +78,29 @@ def test_adding_a_random_leaf_does_not_change_the_other_draws():
     assert not np.any(after["controller.kd"] / 12.0 == before["motor.inertia_kgm2"] / 1.83e-4)
 
 
+def test_a_named_stream_ties_leaves_and_leaves_the_other_draws_alone():
+    """One printer, one supply: ``stream = "supply_V"`` on both voltage limits draws them from
+    the same stream, so each scenario's two limits are equal; without it they are
+    independent; the other leaves' draws do not move either way."""
+    ids = np.arange(32)
+    rv = {"distribution": "uniform", "min": 12.0, "max": 24.0}
+    free = mc.sample_parameters(_space(**{"controller.voltage_limit_V": rv,
+                                          "baseline.voltage_limit_V": rv}), ids)
+    tied_rv = dict(rv, stream="supply_V")
+    tied = mc.sample_parameters(_space(**{"controller.voltage_limit_V": tied_rv,
+                                          "baseline.voltage_limit_V": tied_rv}), ids)
+    assert not np.any(free["controller.voltage_limit_V"] == free["baseline.voltage_limit_V"])
+    np.testing.assert_array_equal(tied["controller.voltage_limit_V"], tied["baseline.voltage_limit_V"])
+    assert tied["controller.voltage_limit_V"].std() > 1.0  # drawn, not a constant
+    for key in (SPEED, "motor.inertia_kgm2", "disturbance.load_Nm"):
+        np.testing.assert_array_equal(tied[key], free[key], err_msg=key)
+    space = _space(**{"controller.voltage_limit_V": tied_rv})
+    sc = mc.scenarios(space, ids[:4], "Hc2")
+    np.testing.assert_array_equal(sc.actuator.voltage_limit_V, tied["controller.voltage_limit_V"][:4])
+    with pytest.raises(ConfigError, match=r"^controller\.voltage_limit_V\.stream: "):
+        mc.MonteCarloSpace.from_config(_config(**{"controller.voltage_limit_V": dict(rv, stream="")}))
+
+
 # Drawn with the code of commit 3a83620 (experiments/robustness.toml of that commit, the
 # [montecarlo.*] format), ids 0, 1, 7 and 9999: the draws the rewritten config must keep.
 LEGACY = {

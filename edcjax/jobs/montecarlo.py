@@ -314,6 +314,11 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
             + ("slot_error_rms_rad" if which == "encoder" else "baseline_slot_error_rms_rad") + ".\n"
         )
     write_aggregates(out, agg, c["spec_deviation_rad"])
+    from ..montecarlo.by_leaf import by_leaf_for_space, delay_frame_for_space
+    by_leaf = by_leaf_for_space(space, table)
+    _parquet(out.root / "tables" / "by_leaf.parquet", by_leaf)
+    out.table("by_leaf", by_leaf, f"Pass rate (≤ {c['spec_deviation_rad']:g} rad; failures fail) and deviation "
+              "quantiles (failures as +inf) per controller, group and bin of each drawn leaf.", inline=False)
     worst_rows, traces = [], []
     for name, g in space.row_keys:
         ids = mc.worst_ids(table, name, c["worst_k"], group=g)
@@ -351,6 +356,10 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     import matplotlib.pyplot as plt
 
     from .. import plots
+
+    if (frame := delay_frame_for_space(space, table)) is not None:
+        out.figure("deviation_vs_delay", plots.deviation_vs_delay_plot(frame, spec_rad=c["spec_deviation_rad"])[0],
+                   "Deviation against the computational delay, coloured by PPR; baseline in grey; dash-dotted: spec.")
 
     if traces:
         keys = space.row_keys

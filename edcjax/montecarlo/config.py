@@ -418,7 +418,10 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
                     _validate_nominal(trial)
                 except ConfigError as exc:
                     raise _support_error(exc, path, end) from None
-        variables.append(Variable(path, rv.as_dict(), (lo, hi), False, path, stream_name(path)))
+        # A named stream ties leaves together (the same draws: one printer's supply for both
+        # controllers); it is prefixed so that it can never collide with a leaf's own stream.
+        stream = stream_name(path) if rv.stream is None else f"stream:{rv.stream}"
+        variables.append(Variable(path, rv.as_dict(), (lo, hi), False, path, stream))
     if spectrum_raw is not None:
         ls = spectra[0]["level_scale"]
         if ls["distribution"] != "fixed":

@@ -58,8 +58,15 @@ def is_random(value: Any) -> bool:
 class _RV(Table):
     """Common interface: ``nominal``, ``support`` and the normalised dict ``as_dict()``."""
 
+    stream: str | None = option(
+        None, description="draw from this named stream instead of the key's own: keys with the same "
+                          "stream and distribution get the same value in a scenario (one supply "
+                          "voltage for both controllers)", min_length=1)
+
     def as_dict(self) -> dict:
         out = self.model_dump()
+        if out.get("stream") is None:
+            out.pop("stream", None)
         out["nominal"] = self.nominal
         out["support"] = list(self.support)
         return out
