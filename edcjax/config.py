@@ -381,7 +381,6 @@ def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool
     limits (:func:`check_budget`).
     """
     s = validate(Simulation, config.get("simulation"), "simulation")
-    s.refuse(("window_speed_rad_s",), "simulation", "a sweep's key; here the window is at reference.speed_rad_s")
     ppr = spec["encoder"]["ppr"]
     speed = spec["reference"]["speed_rad_s"]
     pulses_per_s = speed * ppr / (2 * math.pi)
@@ -489,7 +488,7 @@ def validate_baseline_experiment(config: dict, kind: str, extra_top: tuple[str, 
     L = spec["motor"].pop("inductance_H", None)
     baseline = validate_baseline(config, spec)
     s = validate(Simulation, config.get("simulation"), "simulation")
-    s.refuse(("n_pulses", "settle_pulses", "substeps", "dtype", "initial_speed_rad_s", "window_speed_rad_s"),
+    s.refuse(("n_pulses", "settle_pulses", "substeps", "dtype", "initial_speed_rad_s"),
              "simulation", "this kind's window is settle_s and print_s, its sub-steps baseline.substeps")
     sim = {"settle_s": 1.0 if s.settle_s is None else s.settle_s,
            "print_s": 2.0 if s.print_s is None else s.print_s,

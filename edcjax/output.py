@@ -296,8 +296,12 @@ def manifest(config: dict, *, kind: str, wall_s: float | None = None, seed: int 
     """
     import importlib.metadata as md
 
-    versions = {}
-    for pkg in ("edcjax", "jax", "jaxlib", "numpy", "scipy", "equinox", "optax",
+    from . import __version__
+
+    # edcjax's own version from the code that runs, not the installed metadata (an editable
+    # install keeps the version of its last `pip install`).
+    versions = {"edcjax": __version__}
+    for pkg in ("jax", "jaxlib", "numpy", "scipy", "equinox", "optax", "pydantic",
                 "control", "pandas", "matplotlib"):
         try:
             versions[pkg] = md.version(pkg)

@@ -320,3 +320,34 @@ def test_a_drawn_inductance_too_stiff_for_the_substeps_is_refused_before_the_swe
     stiff_baseline = _config(**{"motor.inductance_H": L, "simulation.substeps": 64, "baseline.substeps": 1})
     with pytest.raises(ConfigError, match=r"^baseline\.substeps: 1 is too few"):
         mc.MonteCarloSpace.from_config(stiff_baseline)
+
+
+@pytest.mark.parametrize("leaves, message", [
+    # a typo is named first, with the closest key a config writes (an alias, not a field name)
+    ({"controller.kd": {"distribution": "uniform", "min": 1.0, "mxa": 2.0}},
+     r"^controller\.kd\.mxa: unknown key \(did you mean controller\.kd\.max\?\)"),
+    ({"controller.kd": {"distribution": "uniform", "min": 1.0, "max": 20.0, "nominl": 3.0}},
+     r"^controller\.kd\.nominl: unknown key \(did you mean controller\.kd\.nominal\?\)"),
+    # the internal field of a tolerance is not a config key
+    ({"controller.kd": {"pct": 10.0, "default_nominal": 50.0}}, r"^controller\.kd\.default_nominal: unknown key"),
+    ({"controller.kd": {"distribution": "uniform", "min": 10.0, "max": 14.0, "nominal": 20.0}},
+     r"^controller\.kd\.nominal: 20 lies outside the distribution's support \[10, 14\]"),
+    ({"controller.kd": {"distrib": "uniform", "min": 1.0, "max": 2.0}},
+     r"^controller\.kd: must be a number, got a table .*a random variable needs distribution"),
+    ({"encoder.ppr": {"distribution": "choice", "values": [1, 2, 4]}},
+     r"^encoder\.ppr: is structural .* give a list of values"),
+    ({"controller.voltage_limit_V": {"distribution": "uniform", "min": 12.0, "max": 24.0, "stream": "s"},
+      "baseline.voltage_limit_V": {"distribution": "normal", "mean": 18.0, "std": 1.0, "stream": "s"}},
+     r"^baseline\.voltage_limit_V\.stream: 's' is also the stream of controller\.voltage_limit_V"),
+    ({"simulation.window_speed_rad_s": 300.0}, r"^simulation\.window_speed_rad_s: unknown key .*montecarlo\.window"),
+])
+def test_a_wrong_random_variable_is_one_line_naming_the_key(leaves, message):
+    with pytest.raises(ConfigError, match=message):
+        mc.MonteCarloSpace.from_config(_config(**leaves))
+
+
+def test_a_tolerance_without_distribution_is_uniform():
+    """``kd = {pct = 10}``: a uniform tolerance around the key's default (12), as documented."""
+    space = _space(**{"controller.kd": {"pct": 10.0}})
+    kd = {v.path: v for v in space.variables}["controller.kd"]
+    assert kd.rv["distribution"] == "uniform" and kd.support == pytest.approx((10.8, 13.2))

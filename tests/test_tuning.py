@@ -8,6 +8,7 @@ a minute on 2 cores; the jobs end to end are marked slow.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -418,6 +419,19 @@ def test_worstcase_config_errors(patch, key):
     with pytest.raises(ConfigError) as exc:
         worstcase.validate(cfg)
     assert str(exc.value).startswith(key)
+
+
+def test_worstcase_over_a_discrete_leaf_is_a_config_error_not_a_traceback():
+    """A choice leaf cannot be ascended: refused at validation (exit 2, one line), before
+    anything is compiled, rather than as a ValueError from the ascent."""
+    from edcjax.jobs import worstcase
+
+    cfg = {"kind": "worstcase", **json.loads(json.dumps(CONFIG)),
+           "worstcase": {"search": ["controller.voltage_limit_V"]}}
+    cfg.setdefault("controller", {})["voltage_limit_V"] = {"distribution": "choice", "values": [12.0, 24.0]}
+    with pytest.raises(ConfigError, match=r"^worstcase\.search: 'controller\.voltage_limit_V' is drawn "
+                                          r"from a 'choice' distribution"):
+        worstcase.validate(cfg)
 
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"

@@ -34,6 +34,8 @@ from ..schema.base import Table, key, option, quantity, validate as validate_tab
 
 __all__ = ["Worstcase", "run", "validate"]
 
+CONTINUOUS = ("uniform", "loguniform", "normal")
+"""Distributions whose leaves the ascent moves (a tolerance is one of the first three)."""
 KIND_TABLE = "worstcase"
 DEFAULT_SEARCH = ["spectrum", "motor", "load_Nm"]
 
@@ -88,6 +90,14 @@ def validate(config: dict) -> dict:
                                                   f"{sorted(drawn)}")
         elif drawn[s]["structural"]:
             raise ConfigError("worstcase.search", f"{s!r} is structural (a grid axis), not continuous")
+        else:
+            # What the ascent can move (edcjax.tuning._searchable, checked here without JAX):
+            # a continuous distribution with a bounded support, or a phase over its turn.
+            v = drawn[s]
+            dist = v.get("distribution")
+            if dist not in CONTINUOUS and not (s.endswith("phase_rad") and v["support"] is not None):
+                raise ConfigError("worstcase.search", f"{s!r} is drawn from a {dist!r} distribution; only "
+                                                      f"{list(CONTINUOUS)} leaves can be ascended")
     if w["n_mc"] > space["n_scenarios"]:
         raise ConfigError("worstcase.n_mc", f"{w['n_mc']} exceeds montecarlo.n_scenarios = "
                                             f"{space['n_scenarios']}")

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 from ..config import ConfigError, parse_key_path
 from ..schema.base import Table, option, quantity, validate
+from ..schema.scenario import STRUCTURAL_LEAVES
 from ..schema.variables import (
     SLOT_ERROR_TRUNCATE_SIGMA, SPECTRUM_SHAPES, SlotErrors, frequency_grid, is_random, parse_rv,
     psd_Nm2_per_rad_per_rad, spectrum_amplitudes_Nm, validate_spectrum,
@@ -305,6 +306,9 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
                                              '(e.g. ["Hc2", "Hc1", "baseline"]), each its own '
                                              "compiled program: list them there")
     tables.setdefault("reference", {}).setdefault("speed_rad_s", copy.deepcopy(_DEFAULT_SPEED))
+    if isinstance(tables.get("simulation"), dict) and "window_speed_rad_s" in tables["simulation"]:
+        raise ConfigError("simulation.window_speed_rad_s", "unknown key (the sweep's window speed is "
+                                                           "montecarlo.window_speed_rad_s)")
     sim = _simulation(tables, mc)
     if fast:
         if mcd["rerun_id"] is None:  # a re-run keeps its id: draws do not depend on n_scenarios
@@ -353,6 +357,9 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
     for path, raw in found:
         if path in STATIC_LEAVES:
             raise ConfigError(path, "cannot be drawn: it is compiled into the program (static)")
+        if path in STRUCTURAL_LEAVES:
+            raise ConfigError(path, "is structural (compiled into the program): it is not drawn; give a "
+                                    "list of values instead, each a group of its own (e.g. ppr = [1, 2, 4])")
         if isinstance(raw, dict) and raw.get("distribution") == "slot_errors":
             raise ConfigError(path, "slot_errors is the generator of encoder.slot_errors and "
                                     "baseline.slot_errors only")
@@ -384,6 +391,24 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
             defaults[p] = float(_get(spec0, p))
     for path, raw in found:
         rvs[path] = parse_rv(raw, path, defaults.get(path))
+        lo, hi = rvs[path].support
+        nominal = rvs[path].nominal
+        if not lo <= nominal <= hi:
+            raise ConfigError(f"{path}.nominal", f"{nominal:g} lies outside the distribution's support "
+                                                 f"[{lo:g}, {hi:g}]")
+    # A named stream ties leaves: the same random numbers, so the same distribution is
+    # required (otherwise two "same supply" leaves would differ, perfectly correlated).
+    first: dict = {}
+    for path, _ in found:
+        rv = rvs[path]
+        if rv.stream is None:
+            continue
+        here = {k: v for k, v in rv.as_dict().items() if k != "stream"}
+        if rv.stream in first and first[rv.stream][1] != here:
+            raise ConfigError(f"{path}.stream", f"{rv.stream!r} is also the stream of {first[rv.stream][0]}, "
+                                                f"with another distribution: tied leaves must draw the same "
+                                                f"distribution ({first[rv.stream][1]})")
+        first.setdefault(rv.stream, (path, here))
 
     # Groups: the product of the structural axes.
     axis_paths = [p for p, _ in axes]

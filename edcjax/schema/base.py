@@ -137,7 +137,9 @@ def _message(model: type[BaseModel], err: dict, prefix: str) -> tuple[str, str]:
     where = dotted(loc, prefix)
     if kind == "extra_forbidden":
         holder = _model_at(model, loc[:-1])
-        valid = holder.model_fields if holder is not None else ()
+        # The names a config writes (a field's alias if it has one), not internal fields.
+        valid = [info.alias or name for name, info in holder.model_fields.items()
+                 if info.description != "internal"] if holder is not None else ()
         return where, "unknown key" + suggest(str(loc[-1]), valid, dotted(loc[:-1], prefix))
     if kind == "missing":
         return where, "is required"
@@ -154,6 +156,10 @@ def _message(model: type[BaseModel], err: dict, prefix: str) -> tuple[str, str]:
         return where, f"must be finite, got {value!r}"
     if kind == "literal_error":
         return where, f"must be one of {ctx.get('expected', '?')}, got {value!r}"
+    if kind in ("float_type", "int_type") and isinstance(value, dict):
+        return where, (f"must be a number, got a table {value!r} (a random variable needs "
+                       "distribution = ..., or pct/abs for a tolerance, and only the kinds montecarlo, "
+                       "tune and worstcase draw them)")
     if kind in ("too_short", "too_long"):
         return where, err["msg"].replace("List should", "must").replace("Value should", "must")
     word = _type_word(kind)
@@ -181,7 +187,11 @@ def validate(model: type[Table], data: Any, prefix: str = "") -> Table:
     try:
         out = model.model_validate(data)
     except ValidationError as exc:
-        where, what = _message(model, exc.errors()[0], prefix)
+        errors = exc.errors()
+        # A typo first: "unknown key (did you mean max?)" explains the "max: is required"
+        # that pydantic reports before it.
+        first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
+        where, what = _message(model, first, prefix)
         raise ConfigError(where, what) from None
     _check_tree(out, prefix)
     return out

@@ -67,8 +67,11 @@ line naming the key that made it large, the estimate and the limit (`[limits]`, 
 _RV_HEAD = """\
 ### Random variables (kinds `montecarlo`, `tune`, `worstcase`)
 
-Any numeric key of the tables above may be given as a random variable instead of a number,
-a table with `distribution = ...`:
+Any numeric key of the tables above may be given as a random variable instead of a number:
+a table with `distribution = ...` (or `pct`/`abs`, a tolerance, uniform unless `distribution`
+says otherwise), in one of the forms below. Every form may also name a `stream`: keys with the
+same stream (and the same distribution, or the config is refused) take the same value in a
+scenario, e.g. one supply voltage for both controllers.
 """
 
 _RV_FORMS = """\
@@ -94,7 +97,9 @@ group (the loop kinds themselves are listed in `montecarlo.controllers`). The ge
 random variables of the same kind: `[disturbance.spectrum]` (a random
 spatial spectrum: amplitudes and phases drawn per scenario), `[[disturbance.sheets]]` entries
 whose keys are random variables, and the encoder slot errors `encoder.slot_errors` /
-`baseline.slot_errors` (`distribution = "slot_errors"`). Scenario i draws key P from
+`baseline.slot_errors` (`distribution = "slot_errors"`). The spectrum's phases are the leaf
+`disturbance.spectrum.phase_rad` (one per sinusoid, uniform on [0, 2π)), which
+`worstcase.search` may ascend like any drawn key. Scenario i draws key P from
 `fold_in(fold_in(key(seed), i), crc32(name))`, the name being P's dotted path (the leaves
 of earlier versions keep their stream names, so that their sweeps draw the same values):
 adding a random key never changes the draws of the others. Every drawn key is a column of the
@@ -184,9 +189,9 @@ def _cell(text: str) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
-def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
+def table_markdown(model: type[Table], name: str, level: int = 3, skip: tuple[str, ...] = ()) -> str:
     """One table's reference: a heading, the model's docstring line, and a row per key
-    (by the name a config writes: a field's alias if it has one)."""
+    (by the name a config writes: a field's alias if it has one; not the fields in ``skip``)."""
     doc = _markdown(" ".join((model.__doc__ or "").split()))
     rows = [f"{'#' * level} `{name}`", "", *((doc, "") if doc else ()),
             "| key | type | unit | default | bounds | description |",
@@ -195,8 +200,8 @@ def table_markdown(model: type[Table], name: str, level: int = 3) -> str:
         if _type(info.annotation) == "array of tables" or (
                 isinstance(info.annotation, type) and issubclass(info.annotation, Table)):
             continue  # its own section
-        if info.description == "internal":
-            continue  # filled by the code, not a config key
+        if info.description == "internal" or field in skip:
+            continue  # filled by the code, not a config key (or said once, elsewhere)
         rows.append("| " + " | ".join(_cell(c) for c in (
             f"`{info.alias or field}`",
             (info.json_schema_extra or {}).get("toml_type") or _type(info.annotation),
@@ -230,7 +235,8 @@ def _variables_section() -> str:
     for name, heading in _RV_MODELS:
         model = getattr(variables, name, None)
         if isinstance(model, type) and issubclass(model, Table):
-            parts.append(table_markdown(model, heading, level=4).replace(f"#### `{heading}`", f"#### {heading}"))
+            parts.append(table_markdown(model, heading, level=4, skip=("stream",))
+                         .replace(f"#### `{heading}`", f"#### {heading}"))
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 

@@ -425,10 +425,6 @@ class Simulation(Table):
     dtype: Literal["float64", "float32"] = option("float64", description='"float64" or "float32"')
     initial_speed_rad_s: float | None = quantity(None, unit="rad/s", gt=0,
                                                  description="speed at θ = 0; absent: ω_r")
-    window_speed_rad_s: float | None = quantity(
-        None, unit="rad/s", gt=0, le=MAX_SPEED_RAD_S,
-        description="sweeps over speed: the speed at which the window in seconds becomes pulses "
-                    "(default: the highest speed)")
 
     def seconds_form(self) -> bool:
         return self.given("print_s") or self.given("settle_s")

@@ -51,8 +51,9 @@ def _err(where: str, msg: str):
 
 
 def is_random(value: Any) -> bool:
-    """Whether a raw leaf is a random variable (a table with ``distribution``)."""
-    return isinstance(value, dict) and "distribution" in value
+    """Whether a raw leaf is a random variable: a table with ``distribution``, or a tolerance
+    (``pct`` or ``abs``, uniform unless ``distribution`` says otherwise)."""
+    return isinstance(value, dict) and ("distribution" in value or "pct" in value or "abs" in value)
 
 
 class _RV(Table):
@@ -251,6 +252,9 @@ def parse_rv(raw: dict, prefix: str, default: float | None = None):
     dist = raw.get("distribution")
     if "pct" in raw or "abs" in raw:
         model = Tolerance
+        if "default_nominal" in raw:  # filled here, never by a config
+            raise _err(key(prefix, "default_nominal"), "unknown key (did you mean "
+                                                       f"{key(prefix, 'nominal')}?)")
         raw = {**raw, "default_nominal": default}
         if "default_nominal" in raw and raw["default_nominal"] is not None:
             raw["default_nominal"] = float(raw["default_nominal"])
