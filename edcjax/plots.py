@@ -460,13 +460,14 @@ def stability_ppr_plot(frame, *, title: str | None = None, clip: float = 2.0):
 # --------------------------------------------------------------------------------------
 # Monte Carlo: deviation against the computational delay (issue 19's acceptance)
 # --------------------------------------------------------------------------------------
-def _binned_quantiles(x, y, edges, qs):
-    """(bin centres, [q-quantile of y per bin for q in qs]) over the non-empty bins."""
+def _binned_quantiles(x, y, edges, qs, min_count: int = 1):
+    """(bin centres, [q-quantile of y per bin for q in qs]) over the bins with at least
+    ``min_count`` points (values outside the edges go into the end bins)."""
     idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
     mids, out = [], [[] for _ in qs]
     for k in range(len(edges) - 1):
         sel = idx == k
-        if np.any(sel):
+        if np.count_nonzero(sel) >= max(1, min_count):
             mids.append(0.5 * (edges[k] + edges[k + 1]))
             for j, q in enumerate(qs):
                 out[j].append(float(np.quantile(y[sel], q, method="inverted_cdf")))
@@ -475,7 +476,8 @@ def _binned_quantiles(x, y, edges, qs):
 
 def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = "Hc2",
                             baseline: str = "baseline", n_bins: int = 6,
-                            title: str | None = None):
+                            title: str | None = None, support: dict | None = None,
+                            min_bin_count: int = 5):
     """Deviation against the computational delay, coloured by encoder resolution (PPR).
 
     ``frame``: :func:`edcjax.montecarlo.by_leaf.delay_frame` (columns controller, ppr,
@@ -484,8 +486,16 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
     for the baseline), and in ms. Every valid scenario is a dot, the event-driven
     controller's coloured by its PPR group, the baseline's grey. Per group and per each of
     ``n_bins`` equal delay bins, the median deviation (solid line) and the 90th percentile
-    (dashed; both sample values, over the valid scenarios of the bin); the spec
-    (``spec_rad``) is the dash-dotted red line.
+    (dashed; both sample values, over the valid scenarios of the bin), drawn only for bins
+    with at least ``min_bin_count`` (5) valid scenarios; the spec (``spec_rad``) is the
+    dash-dotted red line.
+
+    **Bins.** Over the delay's support where it is known: ``support`` maps a column
+    (``"delay_fraction"``, ``"delay_ms"``) to (lo, hi) for every series, or to a dict series
+    → (lo, hi) (series as in the gids below);
+    :func:`edcjax.montecarlo.by_leaf.delay_frame_for_space` puts the space's in
+    ``frame.attrs["support"]``, used when ``support`` is None. A series without a support
+    is binned over its own valid data range.
 
     The axis ends at 3 × spec or 1.3 × the 90th percentile of the valid deviations,
     whichever is larger: a few runaway scenarios (a supply limit below the back-EMF at the
@@ -497,6 +507,18 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
     ``offscale_<series>``, ``failed_<series>`` (series: the baseline's name, or
     ``<controller>_ppr<P>``) and ``spec``. Returns (fig, axes).
     """
+    if support is None:
+        support = frame.attrs.get("support") or {}
+
+    def _support(col, gid):
+        sup = support.get(col)
+        if isinstance(sup, dict):
+            sup = sup.get(gid)
+        if sup is None:
+            return None
+        lo, hi = float(sup[0]), float(sup[1])
+        return (lo, hi) if np.isfinite(lo) and np.isfinite(hi) and hi > lo else None
+
     ok = frame["ok"].to_numpy(dtype=bool)
     dev_ok = frame["deviation_rad"].to_numpy(dtype=float)[ok]
     log = dev_ok.size > 0 and bool(np.all(dev_ok > 0))
@@ -528,12 +550,16 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
                     color=colour, zorder=1 if is_base else 2, rasterized=True, gid=f"dots_{gid}")
             notes = [f"{n_off} above the axis: ▲" if n_off else "", f"{n_bad} failed: ×" if n_bad else ""]
             note = "; ".join(t for t in notes if t)
-            if good.sum() >= 2:
+            sup = _support(col, gid)
+            if good.sum() >= 2 or (sup is not None and good.any()):
                 xs = x[good]
-                edges = np.linspace(float(np.min(xs)), float(np.max(xs)) + 1e-12, n_bins + 1)
-                mids, (med, p90) = _binned_quantiles(xs, y[good], edges, (0.5, 0.9))
+                lo, hi = sup if sup is not None else (float(np.min(xs)), float(np.max(xs)) + 1e-12)
+                edges = np.linspace(lo, hi, n_bins + 1)
+                mids, (med, p90) = _binned_quantiles(xs, y[good], edges, (0.5, 0.9),
+                                                     min_count=min_bin_count)
                 ax.plot(mids, np.minimum(med, top), "-o", ms=3.5, lw=1.4, color=colour, zorder=3,
-                        gid=f"median_{gid}", label=f"{label}: median per delay bin"
+                        gid=f"median_{gid}", label=f"{label}: median per delay bin "
+                                                   f"(bins with ≥ {min_bin_count} scenarios)"
                                                    + (f" ({note})" if note else ""))
                 ax.plot(mids, np.minimum(p90, top), "--", lw=1.0, color=colour, zorder=3,
                         gid=f"p90_{gid}", label=f"{label}: 90th percentile")
@@ -554,7 +580,8 @@ def deviation_vs_delay_plot(frame, *, spec_rad: float = 0.25, controller: str = 
         plain = ticker.FuncFormatter(lambda v, _: f"{v:g}")  # 0.2, not 2 × 10⁻¹
         axes[0].yaxis.set_major_formatter(plain)
         axes[0].yaxis.set_minor_formatter(plain)
-        axes[0].tick_params(axis="y", which="minor", labelsize=6)
+    for ax in axes:  # one tick label size for both panels, both axes, major and minor ticks
+        ax.tick_params(axis="both", which="both", labelsize=7)
     axes[0].set_ylim(top=top)
     axes[0].set_ylabel("deviation max |e_θ − mean e_θ| [rad]", fontsize=8)
     handles, labels = axes[0].get_legend_handles_labels()

@@ -99,6 +99,18 @@ def test_groups_and_discrete_leaves_and_which_leaves_a_controller_reads():
     assert b["pass_rate"].eq(0.0).all() and b["n"].sum() == 100  # 0.3 rad > spec everywhere
 
 
+def test_a_per_group_block_has_no_row_for_its_own_structural_leaf():
+    agg = bl.aggregate_by_leaf(_table(), LEAVES, spec_deviation_rad=SPEC)
+    h = agg[agg["controller"] == "Hc2"]
+    assert set(h.loc[h["group"] == -1, "leaf"]) >= {"encoder.ppr", "controller.delay_fraction"}
+    for g in (0, 1, 2):
+        assert "encoder.ppr" not in set(h.loc[h["group"] == g, "leaf"])
+        assert "controller.delay_fraction" in set(h.loc[h["group"] == g, "leaf"])
+    # the pooled rows count each id once per group: 3 groups × 100 ids
+    pooled = h[(h["group"] == -1) & (h["leaf"] == "controller.delay_fraction")]
+    assert pooled["n"].sum() == 300
+
+
 def test_failed_scenarios_fail_and_no_statistic_is_nan():
     t = _table(n=40)
     h = t.index[t["controller"] == "Hc2"][:7]
@@ -227,6 +239,52 @@ def test_deviation_vs_delay_plot_artists(tmp_path):
     assert np.all(np.diff(want) > 0)
     fig.savefig(tmp_path / "d.png")
     assert (tmp_path / "d.png").stat().st_size > 10_000
+    # one tick label size on both panels, both axes
+    sizes = {t.get_fontsize() for ax in axes for axis in (ax.xaxis, ax.yaxis)
+             for t in axis.get_ticklabels(which="both") if t.get_text()}
+    assert len(sizes) == 1
+
+
+def test_deviation_vs_delay_bins_over_the_support_and_skip_sparse_bins():
+    t = _table(n=60)
+    t["reference.speed_rad_s"] = 300.0
+    f = bl.delay_frame(t, sample_period_s=0.004)
+    # a support wider than the data (0–1.2 against draws in 0–0.6): 4 bins of 0.3, so the
+    # draws fill the first two; a bin edge is never a series' own min/max
+    fig, axes = plots.deviation_vs_delay_plot(f, spec_rad=SPEC, n_bins=4,
+                                              support={"delay_fraction": (0.0, 1.2)})
+    (med,) = [a for a in axes[0].get_lines() if a.get_gid() == "median_Hc2_ppr2"]
+    np.testing.assert_allclose(med.get_xdata(), [0.15, 0.45], atol=1e-12)
+    part = f[(f["controller"] == "Hc2") & (f["ppr"] == 2)]
+    x, y = part["delay_fraction"].to_numpy(), part["deviation_rad"].to_numpy()
+    want = [np.quantile(y[(x >= lo) & (x < lo + 0.3)], 0.5, method="inverted_cdf") for lo in (0.0, 0.3)]
+    np.testing.assert_allclose(med.get_ydata(), want, rtol=1e-12)
+    assert any("≥ 5 scenarios" in lbl for lbl in axes[0].get_legend_handles_labels()[1])
+    # a bin with fewer than 5 valid scenarios gets no median / 90th percentile point
+    hi = f.index[(f["controller"] == "Hc2") & (f["delay_fraction"] >= 0.3)]
+    few = f.drop(index=hi[(f.loc[hi, "ppr"] == 2).to_numpy()][3:])  # 3 left above 0.3 for 2 PPR
+    fig, axes = plots.deviation_vs_delay_plot(few, spec_rad=SPEC, n_bins=2,
+                                              support={"delay_fraction": (0.0, 0.6)})
+    n_hi = int(((few["controller"] == "Hc2") & (few["ppr"] == 2) & (few["delay_fraction"] >= 0.3)).sum())
+    assert n_hi < 5
+    (med,) = [a for a in axes[0].get_lines() if a.get_gid() == "median_Hc2_ppr2"]
+    np.testing.assert_allclose(med.get_xdata(), [0.15], atol=1e-12)
+    # the space's supports travel with delay_frame_for_space's frame
+    class Space:
+        controllers = ("Hc2", "baseline")
+        nominal_spec = {"baseline": {"sample_period_s": 0.004}, "encoder": {"ppr": 1},
+                        "reference": {"speed_rad_s": 300.0}}
+
+        def variable(self, path):
+            sup = {"controller.delay_fraction": (0.0, 0.6), "baseline.delay_fraction": (0.0, 0.6),
+                   "reference.speed_rad_s": (200.0, 500.0)}.get(path)
+            return None if sup is None else Variable(path, {}, sup, False, path)
+
+    sf = bl.delay_frame_for_space(Space(), t)
+    sup = sf.attrs["support"]
+    assert sup["delay_fraction"]["Hc2_ppr4"] == (0.0, 0.6)
+    assert sup["delay_ms"]["baseline"] == pytest.approx((0.0, 2.4))
+    assert sup["delay_ms"]["Hc2_ppr2"] == pytest.approx((0.0, 0.6 * 2 * np.pi / (2 * 200.0) * 1e3))
 
 
 # --- the event-driven loop with a computational delay AND encoder slot errors ----------------
@@ -372,6 +430,26 @@ def test_robustness_implementation_fast_through_the_cli(tmp_path):
     assert set(hd["group_label"]) == {"all", "encoder.ppr=1", "encoder.ppr=2", "encoder.ppr=4"}
     bd = agg[agg["controller"] == "baseline"]
     assert "baseline.delay_fraction" in set(bd["leaf"]) and "controller.delay_fraction" not in set(bd["leaf"])
+
+    # the headline table in report.md per controller × group, with readable group labels,
+    # and the same labels in summary.json's keys
+    import json
+
+    report = (out / "report.md").read_text()
+    head = pd.read_csv(out / "tables" / "headline.csv")
+    assert head["group"].tolist() == ["encoder.ppr=1", "encoder.ppr=2", "encoder.ppr=4", "—"]
+    assert head["controller"].tolist() == ["Hc2"] * 3 + ["baseline"]
+    assert (head["n"] == space.n_scenarios).all()
+    assert "| encoder.ppr=4 |" in report.replace("  ", " ") or "encoder.ppr=4" in report
+    assert "Slot errors of the event-driven encoder (1, 2, 4 PPR)" in report
+    assert "encoder encoder" not in report and "12, 12, 12" not in report
+    assert "encoder.ppr=4: " in report  # the event-driven window per PPR group
+    summary = json.loads((out / "summary.json").read_text())
+    assert not [k for k in summary if "_g0" in k or "_g1" in k]
+    for _, r in head.iterrows():
+        key = r["controller"] if r["group"] == "—" else f"{r['controller']}[{r['group']}]"
+        assert summary[f"{key}.pass_rate"] == pytest.approx(r["pass_rate"])
+        assert summary[f"{key}.n_failed"] == r["n_failed"]
 
     # the figure
     png = out / "figures" / "deviation_vs_delay.png"

@@ -47,6 +47,8 @@ __all__ = ["aggregate_values", "resume_requested", "run", "validate", "write_agg
 
 TOP_LEVEL = ("kind", "title", "montecarlo")
 RESUME_ENV = "EDCJAX_RESUME"
+#: the group label of a controller that reads no structural axis (or a space without groups)
+NO_GROUP = "—"
 
 
 def validate(config: dict) -> dict:
@@ -95,11 +97,22 @@ def write_aggregates(out: Output, agg, spec_deviation_rad: float) -> None:
     atomic_write_text(out.root / "tables" / "aggregates.csv", agg.to_csv(index=False))
 
 
-def aggregate_values(out: Output, agg) -> None:
-    """The per-controller headline numbers of summary.json (null: no valid scenario)."""
+def aggregate_values(out: Output, agg, labels: dict | None = None) -> None:
+    """The per-controller headline numbers of summary.json (null: no valid scenario).
+
+    Keys ``<controller>.<stat>``; with several groups ``<controller>[<label>].<stat>``
+    where ``labels`` maps (controller, group) to a readable label such as
+    ``encoder.ppr=4`` (else ``<controller>_g<group>``); a controller that reads no
+    structural axis (label "—") keeps the plain ``<controller>.<stat>``."""
     n_groups = agg["group"].nunique() if "group" in agg.columns else 1
     for _, row in agg[agg["speed_bin"] == "all"].iterrows():
-        name = row["controller"] if n_groups == 1 else f"{row['controller']}_g{int(row['group'])}"
+        c, g = row["controller"], int(row["group"]) if "group" in agg.columns else 0
+        if n_groups == 1:
+            name = c
+        elif labels is not None and (c, g) in labels:
+            name = c if labels[(c, g)] == NO_GROUP else f"{c}[{labels[(c, g)]}]"
+        else:
+            name = f"{c}_g{g}"
         out.value(f"{name}.pass_rate", float(row["pass_rate"]))
         out.value(f"{name}.deviation_max_rad", _finite_or_none(row["deviation_max_rad"]))
         out.value(f"{name}.deviation_p99_rad", _finite_or_none(row["deviation_p99_rad"]))
@@ -188,9 +201,41 @@ def _label(space, name: str, group: int) -> str:
     return f"{name} (" + ", ".join(f"{a}={vals[a]}" for a in axes) + ")"
 
 
+def _group_label(space, name: str, group: int) -> str:
+    """``encoder.ppr=4`` (the structural axes ``name`` reads, at ``group``'s values), or
+    "—" when the space has no groups or the controller reads none of its axes."""
+    axes = space.axes_of(name)
+    if not axes:
+        return NO_GROUP
+    vals = space.groups[group].values
+    return ", ".join(f"{a}={vals[a]}" for a in axes)
+
+
 def _tag(space, name: str, group: int) -> str:
-    """A key-safe name: ``Hc2``, or ``Hc2_g3`` with structural groups."""
-    return name if len(space.groups) == 1 else f"{name}_g{group}"
+    """A summary key prefix: ``Hc2``, or ``Hc2[encoder.ppr=4]`` with structural groups."""
+    label = _group_label(space, name, group)
+    return name if label == NO_GROUP else f"{name}[{label}]"
+
+
+def _headline(space, table):
+    """Per controller × group: n, pass rate, median / 95th pct / max deviation (failures
+    as +inf, as in tables/by_leaf) and the simulation failures (status ≠ ok)."""
+    import pandas as pd
+
+    from ..montecarlo.by_leaf import _stats
+
+    spec = float(space.config["spec_deviation_rad"])
+    rows = []
+    for name, g in space.row_keys:
+        part = table[(table["controller"] == name) & (table["group"] == g)]
+        if not len(part):
+            continue
+        st = _stats(part["deviation_rad"].to_numpy(dtype=float), part["status"].to_numpy() == 0, spec)
+        rows.append({"controller": name, "group": _group_label(space, name, g), "n": st["n"],
+                     "pass_rate": st["pass_rate"], "deviation_p50_rad": st["deviation_p50_rad"],
+                     "deviation_p95_rad": st["deviation_p95_rad"],
+                     "deviation_max_rad": st["deviation_max_rad"], "n_failed": st["n_failed"]})
+    return pd.DataFrame(rows)
 
 
 def _series(space, table):
@@ -283,8 +328,17 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     _parquet(out.root / "tables" / "scenarios.parquet", table)
     atomic_write_text(out.root / "tables" / "scenarios.csv", table.to_csv(index=False))
 
-    n, settle = space.edc_window
     nb, settle_b = space.baseline_window
+    # The event-driven window is a fixed angle: its pulse count differs per PPR group.
+    edc = next((name for name in space.controllers if name != "baseline"), None)
+    wins = ({g: space.windows(g)[0] for g in space.groups_of(edc)} if edc is not None
+            else {0: space.edc_window})
+    if len(set(wins.values())) == 1:
+        n, settle = next(iter(wins.values()))
+        edc_window = f"{n} pulses, the first {settle} settling"
+    else:
+        edc_window = "; ".join(f"{_group_label(space, edc, g)}: {w[0]} pulses, the first {w[1]} "
+                               "settling" for g, w in wins.items())
     out.text(
         f"{space.n_scenarios} scenarios × {len(space.controllers)} controllers "
         f"({', '.join(space.controllers)})"
@@ -293,7 +347,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         f"{space.n_chunks} chunks of {space.chunk_size} "
         f"({len(res.chunks_computed)} computed now, {len(res.chunks_reused)} resumed), "
         f"{jax.local_device_count()} local device(s), {c['simulation']['dtype']}. "
-        f"Event-driven window: {n} pulses, the first {settle} settling (a fixed angle: "
+        f"Event-driven window: {edc_window} (a fixed angle: "
         f"{c['simulation']['settle_s']:g} s + {c['simulation']['print_s']:g} s at "
         f"{c['simulation']['window_speed_rad_s']:g} rad/s); baseline window: {nb} samples, "
         f"the first {settle_b} settling. Plant = nominal motor perturbed; K_ff and the "
@@ -303,11 +357,17 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     if res.chunks_rejected:
         out.text("Resume: chunk files that failed their verification and were recomputed: "
                  + "; ".join(f"chunk {k} {v}" for k, v in sorted(res.chunks_rejected.items())) + ".\n")
+    out.table("headline", _headline(space, table),
+              f"Headline per controller × group (— : no structural group): n scenarios, pass rate "
+              f"(valid and ≤ {c['spec_deviation_rad']:g} rad), median / 95th percentile / max deviation "
+              "[rad] (sample values; simulation failures count as +inf), n_failed = simulation "
+              "failures (status ≠ ok; stalled, over-speed, non-finite).", inline=True)
     for which, e in space.slot_error_generators.items():
         ph = e["eccentricity_phase_rad"]
-        ppr = ", ".join(str(spec[which]["ppr"]) for spec in space.specs)
+        ppr = ", ".join(str(p) for p in dict.fromkeys(spec[which]["ppr"] for spec in space.specs))
+        enc = "event-driven" if which == "encoder" else "baseline's"
         out.text(
-            f"Slot errors of the {which} encoder ({ppr} PPR) drawn per scenario (static): rms "
+            f"Slot errors of the {enc} encoder ({ppr} PPR) drawn per scenario (static): rms "
             f"{e['rms_rad']:g} rad (normal, truncated at ±3σ) plus eccentricity "
             f"{e['eccentricity_rad']:g} rad at phase {ph if ph == 'random' else f'{ph:g} rad'}; "
             "realised per scenario: columns "
@@ -318,7 +378,12 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     by_leaf = by_leaf_for_space(space, table)
     _parquet(out.root / "tables" / "by_leaf.parquet", by_leaf)
     out.table("by_leaf", by_leaf, f"Pass rate (≤ {c['spec_deviation_rad']:g} rad; failures fail) and deviation "
-              "quantiles (failures as +inf) per controller, group and bin of each drawn leaf.", inline=False)
+              "quantiles (failures as +inf) per controller, group and bin of each drawn leaf. "
+              "n_failed = simulation failures (status ≠ ok); all scenarios that do not pass "
+              "(out of spec or failed) = n − n_passed. The group_label \"all\" rows pool the "
+              "groups: each scenario is counted once per group it runs in (n = n_scenarios × "
+              "the controller's groups). A per-group block has no rows for the structural leaf "
+              "that defines the group.", inline=False)
     worst_rows, traces = [], []
     for name, g in space.row_keys:
         ids = mc.worst_ids(table, name, c["worst_k"], group=g)
@@ -358,8 +423,13 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     from .. import plots
 
     if (frame := delay_frame_for_space(space, table)) is not None:
-        out.figure("deviation_vs_delay", plots.deviation_vs_delay_plot(frame, spec_rad=c["spec_deviation_rad"])[0],
-                   "Deviation against the computational delay, coloured by PPR; baseline in grey; dash-dotted: spec.")
+        fig = plots.deviation_vs_delay_plot(frame, spec_rad=c["spec_deviation_rad"],
+                                            support=frame.attrs.get("support"))[0]
+        out.figure("deviation_vs_delay", fig,
+                   "Deviation against the computational delay, coloured by PPR; baseline in grey; "
+                   "dash-dotted: spec. Median (solid) and 90th percentile (dashed) per delay bin, "
+                   "the bins equal-width over the delay's distribution support, drawn for bins "
+                   "with ≥ 5 scenarios.")
 
     if traces:
         keys = space.row_keys
@@ -377,7 +447,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         fig.tight_layout()
         out.figure("worst_traces", fig, "Position error of the worst valid scenario per controller "
                                         "(re-run by id with its full trace).")
-    aggregate_values(out, agg)
+    aggregate_values(out, agg, {(n, g): _group_label(space, n, g) for n, g in space.row_keys})
     out.value("n_scenarios", space.n_scenarios)
     out.value("sweep_hash", space.sweep_hash)
     out.value("chunks_computed", len(res.chunks_computed))

@@ -16,7 +16,7 @@ drawn leaf, splits each controller's scenarios by the leaf's value:
   observed range) and, when drawn, the eccentricity phase (over [0, 2π)),
 
 and reports per (controller, group, leaf, bin) the number of scenarios ``n``, ``n_failed``
-(status not ok), ``n_passed``, the ``pass_rate`` against ``spec_deviation_rad`` and the
+(simulation failures: status not ok), ``n_passed``, the ``pass_rate`` against ``spec_deviation_rad`` and the
 median, 95th percentile and maximum of the deviation.
 
 **Failures.** A failed scenario (stalled, over-speed, non-finite) fails the spec and, for the
@@ -28,7 +28,14 @@ deviation (NaN or a number from before the failure) is never averaged in.
 **Groups.** Structural leaves make compiled groups (e.g. ``encoder.ppr = [1, 2, 4]``):
 every controller gets rows pooled over its groups (``group = -1``, ``group_label =
 "all"``) and, when it has more than one group, rows per group (``group_label`` such as
-``"encoder.ppr=4"``), so the pass rate against the delay can be read per PPR.
+``"encoder.ppr=4"``), so the pass rate against the delay can be read per PPR. The pooled
+rows count each scenario once per group it runs in (an id of a three-PPR sweep is three
+rows of "all"), so their ``n`` is n_scenarios × the controller's groups. A per-group block
+has no rows for the leaf that defines the group (its one value is the group itself).
+
+**Counts.** ``n_failed`` counts simulation failures (status ≠ ok: stalled, over-speed,
+non-finite); scenarios that ran but are out of spec are ``n − n_passed − n_failed``, all
+that do not pass ``n − n_passed``.
 
 **Which leaves a controller reads.** A row is only made for leaves that act on the
 controller: the time-driven baseline reads ``baseline.*`` and not ``controller.*`` /
@@ -59,6 +66,7 @@ __all__ = [
     "by_leaf_for_space",
     "delay_frame",
     "delay_frame_for_space",
+    "delay_support",
     "leaves_from_space",
     "reads_leaf",
 ]
@@ -280,6 +288,8 @@ def aggregate_by_leaf(table, leaves: Iterable, *, spec_deviation_rad: float,
             for leaf in leaves:
                 if leaf.column not in part.columns or not reads(name, leaf.path):
                     continue
+                if g != -1 and leaf.column in structural and part[leaf.column].nunique() <= 1:
+                    continue  # the group's own structural value: one bin, the group itself
                 values = part[leaf.column].to_numpy()
                 if values.dtype == object:
                     values = np.asarray([v if v is not None else math.nan for v in values], dtype=object)
@@ -365,6 +375,45 @@ def delay_frame_for_space(space, table):
         return None
     spec = space.nominal_spec
     edc = [c for c in space.controllers if c != BASELINE]
-    return delay_frame(table, sample_period_s=float(spec["baseline"]["sample_period_s"]),
-                       controller=edc[0] if edc else "", nominal_ppr=int(spec["encoder"]["ppr"]),
-                       nominal_speed_rad_s=float(spec["reference"]["speed_rad_s"]))
+    ts = float(spec["baseline"]["sample_period_s"])
+    frame = delay_frame(table, sample_period_s=ts,
+                        controller=edc[0] if edc else "", nominal_ppr=int(spec["encoder"]["ppr"]),
+                        nominal_speed_rad_s=float(spec["reference"]["speed_rad_s"]))
+    frame.attrs["support"] = delay_support(space, frame, controller=edc[0] if edc else "")
+    return frame
+
+
+def _variable_support(space, path: str):
+    var = space.variable(path) if hasattr(space, "variable") else None
+    sup = _get(var, "support", None) if var is not None else None
+    if sup is None:
+        return None
+    lo, hi = float(sup[0]), float(sup[1])
+    return (lo, hi) if math.isfinite(lo) and math.isfinite(hi) and hi > lo else None
+
+
+def delay_support(space, frame, *, controller: str, baseline: str = BASELINE) -> dict:
+    """The supports of the delay for :func:`edcjax.plots.deviation_vs_delay_plot`, from the
+    space's distributions (not the drawn values): ``{"delay_fraction": {series: (lo, hi)},
+    "delay_ms": {series: (lo, hi)}}`` with series ``baseline`` and ``<controller>_ppr<P>``.
+    In ms: the fraction's support times the update period, T_s for the baseline and
+    2π/(PPR·ω_r) over the speed's support (the nominal speed where it is not drawn) for
+    the event-driven controller. A leaf without a finite support is left out (the plot
+    bins that series over its data)."""
+    frac, ms = {}, {}
+    base = _variable_support(space, "baseline.delay_fraction")
+    if base is not None:
+        ts = float(space.nominal_spec["baseline"]["sample_period_s"])
+        frac[baseline], ms[baseline] = base, (base[0] * ts * 1e3, base[1] * ts * 1e3)
+    edc = _variable_support(space, "controller.delay_fraction")
+    if edc is not None:
+        speed = _variable_support(space, "reference.speed_rad_s")
+        if speed is None:
+            w = float(space.nominal_spec["reference"]["speed_rad_s"])
+            speed = (w, w)
+        part = frame[frame["controller"] == controller]
+        for p in sorted({int(v) for v in part["ppr"].unique()}):
+            frac[f"{controller}_ppr{p}"] = edc
+            ms[f"{controller}_ppr{p}"] = (edc[0] * 2 * math.pi / (p * speed[1]) * 1e3,
+                                          edc[1] * 2 * math.pi / (p * speed[0]) * 1e3)
+    return {"delay_fraction": frac, "delay_ms": ms}
