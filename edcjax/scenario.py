@@ -3,9 +3,11 @@
 A :class:`Scenario` is an equinox Module of six parts, each a Module of its own::
 
     Scenario(plant=Plant(...),            # the motor (eq. 1), optional armature inductance
-             encoder=Encoder(...),        # PPR, slot errors, timer resolution, missed pulses
+             encoder=Encoder(...),        # PPR, slot errors, timer resolution/wrap, clock drift,
+                                          #   missed pulses, pulse faults (edcjax.timing)
              controller=hc2(),            # any Controller (edcjax.controllers, edcjax.observer)
-             actuator=Actuator(...),      # voltage limit, PWM drive, computational delay
+             actuator=Actuator(...),      # voltage limit, PWM drive, computational delay or
+                                          #   the update timing (edcjax.timing.UpdateTiming)
              disturbance=Disturbance.build(...),
              reference=ConstantSpeed(388.0))
 
@@ -41,6 +43,7 @@ from .controllers import Controller, hc2
 from .disturbances import Disturbance
 from .drive import PWMDrive
 from .motor import MotorParams
+from .timing import PulseFaults, UpdateTiming
 
 __all__ = ["Actuator", "ConstantSpeed", "Encoder", "Plant", "Scenario", "stack"]
 
@@ -168,6 +171,19 @@ class Encoder(_Part):
             probability, drawn from ``missed_pulse_seed`` by pulse index (time-driven loop).
         missed_pulse_seed: the seed of those draws (an integer leaf).
         missed_slots: boolean mask (ppr,) of slots that never produce a pulse.
+        clock_drift_ppm: ρ, the controller clock's rate error: c(t) = (1 + ρ·10⁻⁶)·t (issue 20,
+            Semantics 5). Pulses are stamped on c, the reference time t_r(θ) = θ/ω_r and the
+            baseline's sample instants k·T_s are on c; execution times, fixed delays and task
+            periods stay true seconds. The reported e_θ is the TRUE one, so with drift it ramps
+            by ρ·10⁻⁶·ω_r·t. ``None`` or 0: a perfect clock.
+        timer_wrap_s: W = 2^bits·timer_resolution_s: the software sees the stamps modulo W and
+            unwraps by adding (stamp_j − stamp_(j−1)) mod W. Must exceed the pulse interval
+            2π/(PPR·ω_r) at the reference speed (else every interval loses whole wraps).
+            ``None``: a timer that never wraps.
+        faults: :class:`~edcjax.timing.PulseFaults` (missed and spurious pulses, plausibility
+            window; both loops, Semantics 6), or ``None``. The older
+            ``missed_pulse_probability``/``missed_slots`` above stay the time-driven loop's
+            encoder-errors model.
     """
 
     ppr: int = eqx.field(static=True, default=1)
@@ -176,6 +192,9 @@ class Encoder(_Part):
     missed_pulse_probability: jnp.ndarray | None = None
     missed_pulse_seed: jnp.ndarray | None = None
     missed_slots: jnp.ndarray | None = None
+    clock_drift_ppm: jnp.ndarray | None = None
+    timer_wrap_s: jnp.ndarray | None = None
+    faults: PulseFaults | None = None
 
     def __check_init__(self):
         _require(isinstance(self.ppr, int | np.integer) and self.ppr >= 1,
@@ -198,6 +217,19 @@ class Encoder(_Part):
             shape = np.shape(self.missed_slots)
             _require(shape[-1:] == (self.ppr,),
                      f"encoder.missed_slots must have shape ({self.ppr},), got {shape}")
+        rho = _concrete(self.clock_drift_ppm)
+        if rho is not None:
+            # |ρ| < 10⁶ keeps the clock running forwards; real crystals are within ±100 ppm.
+            _require(bool(np.all(np.isfinite(rho) & (np.abs(rho) < 1e6))),
+                     f"encoder.clock_drift_ppm must be finite and within ±1e6, got {rho.ravel()[0]:g}")
+        _check_positive("encoder.timer_wrap_s", self.timer_wrap_s)
+        wrap, res = _concrete(self.timer_wrap_s), _concrete(self.timer_resolution_s)
+        if wrap is not None and res is not None:
+            _require(bool(np.all(wrap > res)),
+                     "encoder.timer_wrap_s must exceed encoder.timer_resolution_s (2^timer_bits "
+                     "ticks with timer_bits >= 1)")
+        _require(self.faults is None or isinstance(self.faults, PulseFaults),
+                 f"encoder.faults must be a PulseFaults or None, got {type(self.faults).__name__}")
 
     @property
     def pulse_distance_rad(self) -> float:
@@ -220,15 +252,25 @@ class Actuator(_Part):
         drive: a :class:`~edcjax.drive.PWMDrive` H-bridge (static: its mode and model are
             structure), or ``None`` for an ideal voltage source. Modelled by the
             time-driven loop.
+        timing: the update timing (:class:`~edcjax.timing.UpdateTiming`: a per-update
+            execution time, competing tasks, the "asap"/"fixed" output policy of lecture
+            6.2/6.2.3, overruns), or ``None``. Exclusive with ``delay_s``: a constant
+            execution time τ with policy "asap" and no tasks is ``delay_s = τ``.
     """
 
     voltage_limit_V: jnp.ndarray | None = None
     delay_s: jnp.ndarray | None = None
     drive: PWMDrive | None = eqx.field(static=True, default=None)
+    timing: UpdateTiming | None = None
 
     def __check_init__(self):
         _check_positive("actuator.voltage_limit_V", self.voltage_limit_V)
         _check_positive("actuator.delay_s", self.delay_s, allow_zero=True)
+        _require(self.timing is None or isinstance(self.timing, UpdateTiming),
+                 f"actuator.timing must be an UpdateTiming or None, got {type(self.timing).__name__}")
+        _require(self.timing is None or self.delay_s is None,
+                 "actuator.delay_s and actuator.timing are exclusive (controller.delay_s/delay_fraction "
+                 "and [controller.timing]): a constant execution time with policy \"asap\" is the delay")
         if self.drive is not None:
             self.drive.check("actuator.drive")
 
@@ -285,6 +327,12 @@ class Scenario(eqx.Module):
         self.actuator = Actuator() if actuator is None else actuator
         self.disturbance = Disturbance.build() if disturbance is None else disturbance
         self.reference = reference
+        wrap, speed = _concrete(self.encoder.timer_wrap_s), _concrete(reference.speed_rad_s)
+        if wrap is not None and speed is not None:
+            interval = 2.0 * math.pi / (self.encoder.ppr * speed)
+            _require(bool(np.all(wrap > interval)),
+                     f"encoder.timer_wrap_s ({float(np.min(wrap)):g} s) must exceed the pulse interval "
+                     f"2π/(PPR·ω_r) = {float(np.max(interval)):g} s, or the unwrapped time loses whole wraps")
 
     # --- conveniences ------------------------------------------------------------------
     @property
@@ -328,10 +376,16 @@ class Scenario(eqx.Module):
         voltage_limit_V: float | None = None,
         delay_s: float | None = None,
         drive: PWMDrive | None = None,
+        timing: UpdateTiming | None = None,
+        clock_drift_ppm: float | None = None,
+        timer_wrap_s: float | None = None,
+        faults: PulseFaults | None = None,
     ) -> Scenario:
         """One scenario from flat keywords, with the paper's defaults (H_c2, paper motor,
-        1 PPR, no delay, no limit). ``delay_s = 0`` and ``timer_resolution_s = 0`` mean
-        none (``None``), so that the fast paths are taken."""
+        1 PPR, no delay, no limit). ``delay_s = 0``, ``timer_resolution_s = 0`` and
+        ``clock_drift_ppm = 0`` (concrete) mean none (``None``), so that the fast paths are
+        taken. ``timing`` (an :class:`~edcjax.timing.UpdateTiming`) and ``delay_s`` are
+        exclusive; ``faults`` is a :class:`~edcjax.timing.PulseFaults`."""
         motor = MotorParams() if motor is None else motor
         controller = hc2() if controller is None else controller
         # Numeric leaves may be traced (built under vmap or grad): no float() on them.
@@ -355,11 +409,13 @@ class Scenario(eqx.Module):
                 missed_pulse_probability=_leaf(missed_pulse_probability),
                 missed_pulse_seed=None if missed_pulse_probability is None else
                 jnp.asarray(0 if missed_pulse_seed is None else int(missed_pulse_seed), jnp.int32),
-                missed_slots=None if missed_slots is None else jnp.asarray(missed_slots, bool)),
+                missed_slots=None if missed_slots is None else jnp.asarray(missed_slots, bool),
+                clock_drift_ppm=None if _is_concrete_zero(clock_drift_ppm) else _leaf(clock_drift_ppm),
+                timer_wrap_s=_leaf(timer_wrap_s), faults=faults),
             controller=controller,
             actuator=Actuator(voltage_limit_V=_leaf(voltage_limit_V),
                               delay_s=None if _is_concrete_zero(delay_s) else _leaf(delay_s),
-                              drive=drive),
+                              drive=drive, timing=timing),
             disturbance=Disturbance.build() if disturbance is None else disturbance,
             reference=ConstantSpeed(_num(speed_rad_s)),
         )
