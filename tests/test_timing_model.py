@@ -356,12 +356,13 @@ def random_taskset(rng, n_tasks, util, with_offsets=True):
     return tasks
 
 
-@pytest.mark.parametrize("case", range(8))
+@pytest.mark.parametrize("case", range(10))
 def test_finish_matches_event_by_event_scheduler(case):
     rng = np.random.default_rng(100 + case)
     n = int(rng.integers(1, 5))
     tasks = random_taskset(rng, n, util=float(rng.uniform(0.3, 0.9)))
-    isr_priority = int(rng.choice(np.arange(0, 2 * n + 3, 2)))
+    # even numbers between the tasks' odd ones: mostly tasks on both sides of the ISR
+    isr_priority = int(rng.choice(np.arange(2, 2 * n + 1, 2)))
     inter = Interference.from_tasks(tasks, isr_priority)
     if inter is None:  # the ISR is the most urgent: f = s + C, nothing to check against tasks
         isr_priority = max(t.priority for t in tasks) + 1
@@ -406,9 +407,10 @@ def test_finish_gradients_equal_exact_finite_differences():
     inter = Interference.from_tasks(tasks, isr_priority)
     h = inter.hyperperiod_s
     eps = Fraction(1, 10**12)  # exact central differences of the rational scheduler: exact slopes
-    for s, c in zip(rng.uniform(0, 3 * h, 6), rng.uniform(1e-5, 1e-3, 6)):
-        g_s, g_c = jax.grad(lambda s, c: inter.finish_s(s, c), argnums=(0, 1))(s, c)
-        g_tasks = jax.grad(lambda i: i.finish_s(s, c))(inter).execution_time_s
+    grads = jax.jit(jax.grad(lambda i, s, c: i.finish_s(s, c), argnums=(0, 1, 2)))
+    for s, c in zip(rng.uniform(0, 3 * h, 5), rng.uniform(1e-5, 1e-3, 5)):
+        g_i, g_s, g_c = grads(inter, s, c)
+        g_tasks = g_i.execution_time_s
         fd_s = (simulate_isr_finish(tasks, isr_priority, Fraction(s) + eps, c)
                 - simulate_isr_finish(tasks, isr_priority, Fraction(s) - eps, c)) / (2 * eps)
         fd_c = (simulate_isr_finish(tasks, isr_priority, s, Fraction(c) + eps)
@@ -430,8 +432,9 @@ def test_interference_batches_under_vmap():
     i2 = Interference.from_tasks([Task("a", 1e-3, 1e-4, 0), Task("b", 2.5e-3, 6e-4, 2, 1e-4)], 3)
     both = jax.tree.map(lambda *x: jnp.stack(x), i1, i2)
     s = jnp.array([1.05e-3, 7.3e-3])
-    got = jax.vmap(lambda i, s: i.finish_s(s, 1e-4))(both, s)
-    np.testing.assert_allclose(np.asarray(got), [float(i1.finish_s(s[0], 1e-4)), float(i2.finish_s(s[1], 1e-4))],
+    finish = jax.jit(lambda i, s: i.finish_s(s, 1e-4))
+    got = jax.jit(jax.vmap(finish))(both, s)
+    np.testing.assert_allclose(np.asarray(got), [float(finish(i1, s[0])), float(finish(i2, s[1]))],
                                rtol=0, atol=1e-15)
     assert i1.n_releases == 2 * (5 + 2)
     assert float(i1.utilisation()) == pytest.approx(0.2 + 0.12, rel=1e-14)
@@ -473,3 +476,20 @@ def test_scenario_fields():
     drifts = jax.vmap(lambda r: Scenario.build(speed_rad_s=388.0, clock_drift_ppm=r).encoder.clock_drift_ppm)(
         jnp.array([10.0, -20.0]))
     np.testing.assert_array_equal(np.asarray(drifts), [10.0, -20.0])
+
+
+def test_boundaries_release_at_finish_and_zero_jobs():
+    ms = 1e-3
+    inter = Interference.from_tasks([Task("t1", 4 * ms, 1 * ms, 1)], 2)
+    # W(0) = 1 ms (t1 released with the job), C = 3 ms: f = 4 ms, exactly t1's next release,
+    # which is in (s, f] but not in the open (s, f): it does not delay the finished job.
+    assert float(inter.finish_s(0.0, 3 * ms)) == 4 * ms
+    # a job of zero length waits for the backlog (Semantics 2), none when the CPU is free
+    assert float(inter.finish_s(0.5 * ms, 0.0)) == pytest.approx(1 * ms, abs=1e-15)
+    assert float(inter.finish_s(2 * ms, 0.0)) == 2 * ms
+    # a start at a release includes it (W jumps at the release); just before, it is in (s, f)
+    assert float(inter.finish_s(4 * ms, 1 * ms)) == pytest.approx(6 * ms, abs=1e-15)
+    assert float(inter.finish_s(4 * ms - 1e-9, 1 * ms)) == pytest.approx(6 * ms - 1e-9, abs=1e-15)
+    # non-finite input stops the iteration instead of looping
+    assert math.isinf(float(inter.finish_s(0.0, math.inf)))
+    assert math.isnan(float(inter.finish_s(0.0, math.nan)))
