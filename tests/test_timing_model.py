@@ -146,6 +146,7 @@ def test_sample_gradients_are_pathwise():
     (dict(base_s=-1e-6), r"^controller\.timing\.execution_time_s must be >= 0"),
     (dict(spread_s=-1e-6, distribution="uniform"), r"^controller\.timing\.execution_spread_s must be >= 0"),
     (dict(base_s=float("nan")), r"^controller\.timing\.execution_time_s must be >= 0 and finite"),
+    (dict(base_s=1e-5, spread_s=1e-6), r"^controller\.timing\.execution_spread_s must be 0 with .*constant"),
     (dict(distribution="gamma"), r"^controller\.timing\.execution_distribution must be one of"),
     (dict(distribution="discrete"), r"^controller\.timing\.execution_values_s is required"),
     (dict(distribution="sequence", values_s=jnp.array([1e-5, -1e-5])),
@@ -176,6 +177,9 @@ def test_execution_time_from_cpuload_reproduces_the_load(processor):
     cb = execution_time_from_cpuload("baseline", processor)
     hw = TimeDrivenBaselineSpec(hardware_capture=True)  # the sample interrupt alone
     assert cb / hw.Ts_s == pytest.approx(baseline_load(388.0, hw, processor), rel=1e-14)
+    et = ExecutionTime.from_cpuload("event_driven", processor, spread_s=1e-6)
+    assert et.distribution == "uniform" and float(et.base_s) == execution_time_from_cpuload("event_driven", processor)
+    assert ExecutionTime.from_cpuload("baseline", processor).distribution == "constant"
     with pytest.raises(ValueError, match="kind must be"):
         execution_time_from_cpuload("observer", processor)
 

@@ -55,7 +55,8 @@ class ExecutionTime(eqx.Module):
     Attributes:
         base_s: b ≥ 0 (a leaf): the constant, the lower end (uniform, exponential) or the
             centre (normal). Not used by "discrete"/"sequence" (0 there by default).
-        spread_s: s ≥ 0 (a leaf): width (uniform), σ (normal), mean excess (exponential).
+        spread_s: s ≥ 0 (a leaf): width (uniform), σ (normal), mean excess (exponential);
+            0 for "constant" (refused otherwise), not used by "discrete"/"sequence".
         distribution: one of :data:`DISTRIBUTIONS` (static: it is structure).
         values_s: the atoms ("discrete") or the sequence ("sequence"), shape (m,), ≥ 0;
             ``None`` for the other forms.
@@ -82,6 +83,11 @@ class ExecutionTime(eqx.Module):
                 f"got {self.distribution!r}")
         check_nonneg(f"{w}.execution_time_s", self.base_s)
         check_nonneg(f"{w}.execution_spread_s", self.spread_s)
+        if self.distribution == "constant":
+            sp = concrete(self.spread_s)
+            require(sp is None or not np.any(sp),
+                    f"{w}.execution_spread_s must be 0 with execution_distribution = \"constant\" "
+                    "(choose uniform, normal or exponential for a spread)")
         needs_values = self.distribution in ("discrete", "sequence")
         if needs_values:
             require(self.values_s is not None,
@@ -107,6 +113,17 @@ class ExecutionTime(eqx.Module):
             if v is not None:
                 require(bool(np.all(v.sum(axis=-1) > 0)),
                         f"{w}.execution_weights must not all be 0")
+
+    @classmethod
+    def from_cpuload(cls, kind: str, processor=None, *, spread_s=0.0, distribution: str | None = None,
+                     spec=None, ppr: int | None = None, where: str = "timing") -> ExecutionTime:
+        """b from the CPU-load model (:func:`execution_time_from_cpuload`) plus a random part of
+        spread s: ``distribution`` defaults to "constant" without a spread, else "uniform"."""
+        base = execution_time_from_cpuload(kind, processor, spec=spec, ppr=ppr)
+        if distribution is None:
+            sp = concrete(spread_s)
+            distribution = "constant" if sp is not None and not np.any(sp) else "uniform"
+        return cls(base_s=base, spread_s=spread_s, distribution=distribution, where=where)
 
     # --- sampling ---------------------------------------------------------------------
     def _normalised_weights(self):

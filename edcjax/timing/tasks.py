@@ -348,6 +348,10 @@ class Interference(eqx.Module):
         s + W(s) + C + A(s, f) with the releases in (s, f) held, which is exact and carries
         the derivatives (df/dC = 1, df/dC_i = the number of task i's jobs counted, df/ds =
         1 − [W(s) > 0]), valid almost everywhere (not where f meets a release).
+
+        ``tables``: :meth:`tables`, to compute them once for many calls (e.g. outside a scan).
+        To jit, pass the Interference as an argument (``jax.jit(lambda i, s, c: i.finish_s(s, c))``)
+        or use ``eqx.filter_jit``: a bound method is not a hashable static argument.
         """
         dtype = jnp.result_type(start_s, exec_s, float)
         tbl = self.tables(dtype) if tables is None else tables
