@@ -64,6 +64,7 @@ def _reference_sample(dist, b, s, u, values=None, weights=None):
 @pytest.mark.parametrize("dist", ["constant", "uniform", "normal", "exponential"])
 @pytest.mark.parametrize("b, s", [(2e-5, 1e-5), (1e-5, 1e-5), (0.0, 3e-4)])
 def test_sample_matches_semantics(dist, b, s):
+    s = 0.0 if dist == "constant" else s  # a constant has no spread (refused otherwise)
     et = ExecutionTime(base_s=b, spread_s=s, distribution=dist)
     got = np.asarray(et.sample(jnp.asarray(U_GRID)))
     want = _reference_sample(dist, b, s, U_GRID)
