@@ -41,7 +41,18 @@ class Summary(eqx.Module):
         pulse_rate_Hz: encoder pulses per second over the window (time-driven loop).
         max_observer_error_rad: max |ê − e_θ| over the window (controllers with an observer).
         current_ripple_A: largest peak-to-peak current within a sample (switched PWM drive).
-        missed_pulses: pulses that were not counted (time-driven loop).
+        missed_pulses: pulses that were not counted (time-driven loop; event-driven loop
+            with pulse faults: the true pulses that produced no event).
+        overruns: updates that were still running at the next release (whole run;
+            update timing, issue 20).
+        skipped_updates: releases that ran no law step: skipped, aborted or lost from the
+            queue (whole run).
+        late_outputs: outputs after t_j + fixed_delay_s (``policy="fixed"``; whole run).
+        mean_delay_s, max_delay_s: release → output over the window's updates that
+            produced an output (update timing).
+        spurious_pulses: spurious events the encoder produced (whole run).
+        rejected_pulses: events the plausibility window rejected (pulse-fault detection).
+        corrected_pulses: count corrections by the detection (missed pulses assumed).
 
     For a failed scenario the statistics cover the window updates before the failure;
     they are finite, and the status says not to trust them.
@@ -60,6 +71,14 @@ class Summary(eqx.Module):
     max_observer_error_rad: jnp.ndarray | None = None
     current_ripple_A: jnp.ndarray | None = None
     missed_pulses: jnp.ndarray | None = None
+    overruns: jnp.ndarray | None = None
+    skipped_updates: jnp.ndarray | None = None
+    late_outputs: jnp.ndarray | None = None
+    mean_delay_s: jnp.ndarray | None = None
+    max_delay_s: jnp.ndarray | None = None
+    spurious_pulses: jnp.ndarray | None = None
+    rejected_pulses: jnp.ndarray | None = None
+    corrected_pulses: jnp.ndarray | None = None
 
 
 class Trace(eqx.Module):
@@ -82,6 +101,9 @@ class Trace(eqx.Module):
         pulse_count, last_pulse_time_s, new_pulse: the encoder reading (time-driven).
         u_command_V: the controller's output before the limit.
         current_A: the armature current at t_k (time-driven).
+        delay_s: release → output of update k (0 where it produced no output; update
+            timing, issue 20).
+        overrun: update k was still running at the next release (update timing).
     """
 
     update: jnp.ndarray
@@ -98,6 +120,8 @@ class Trace(eqx.Module):
     new_pulse: jnp.ndarray | None = None
     u_command_V: jnp.ndarray | None = None
     current_A: jnp.ndarray | None = None
+    delay_s: jnp.ndarray | None = None
+    overrun: jnp.ndarray | None = None
 
 
 def _columns(module) -> dict[str, np.ndarray]:
