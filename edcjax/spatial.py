@@ -364,33 +364,21 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
     delay = None if delay_s is None else jnp.asarray(delay_s, dtype)
     dist = sc.disturbance
 
-    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev, theta0=None, length=None):
-        """One pulse interval when the u computed at pulse k−1 acts only τ later.
+    def time_segment(phi, w, i, u, duration, theta0):
+        """S RK4 sub-steps in *time* of ``duration``/S with u held, from the angle θ0 + φ.
 
-        [t_{k−1}, t_{k−1} + τ]: u_old still acts. This part has a known *duration*, so it
-        is integrated in the time domain (RK4 in t, S sub-steps), giving the angle φ
-        covered during the delay. [θ_{k−1} + φ, θ_k]: u_new acts, integrated in the
-        spatial domain with S sub-steps of (Δθ − φ)/S. The split point depends on the
-        state; the number of steps is fixed. The disturbance is evaluated inside the
-        scan here, at the state-dependent angles. With the third-order plant the current
-        is a third state of both parts (``cur``: (i,) or ()); returns (δt, Δω, cur).
-
-        With encoder slot errors the interval starts at the pulse's true angle ``theta0``
-        and is ``length`` long (θ_k − θ_{k−1} of the true grid) instead of (k−1)Δθ and Δθ;
-        the caller adds (length − Δθ)/ω_r to δt, as for the undelayed interval.
+        Eq. (1) in deviation form, (φ, Δω, (i,) or ()); the part of a pulse interval whose
+        end is a known time (an output switch), not a known angle. The disturbance is
+        evaluated at the state-dependent angles. Returns (φ, Δω, cur) at the end.
         """
-        if theta0 is None:
-            theta0 = k_prev.astype(dtype) * dth
-        if length is None:
-            length = jnp.asarray(dth, dtype)
-        tau_t = delay / S
-        g_old = c_volt * u_old
+        tau_t = duration / S
+        g_old = c_volt * u
 
         def f_t(phi, w, i):  # time domain, eq. (1), in deviation form
             d = dist.torque_Nm(theta0 + phi) / J
             if has_L:  # torque k i, di/dt = (u − R i − k ω)/L
                 return (wr + w, c_cur * i[0] - c_visc * (wr + w) - d,
-                        (inv_L * (u_old - R_ * i[0] - k_t * (wr + w)),))
+                        (inv_L * (u - R_ * i[0] - k_t * (wr + w)),))
             return wr + w, g_old - c_damp * (wr + w) - d, ()
 
         def sub_t(phi, w, i):
@@ -406,16 +394,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                       for x, p, q, r, t in zip(i, c1, c2, c3, c4))
             return phi, w, i
 
-        phi, w, i = zero, dw, cur
         if looped:
-            phi, w, i = jax.lax.fori_loop(0, S, lambda _, c: sub_t(*c), (phi, w, i))
-        else:
-            for _ in range(S):
-                phi, w, i = sub_t(phi, w, i)
-        # The pulse must not arrive before the delay is over (validated: τ < period);
-        # clamp so that an overspeeding scenario stays finite.
-        phi = jnp.clip(phi, 0.0, length)
-        dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
+            return jax.lax.fori_loop(0, S, lambda _, c: sub_t(*c), (phi, w, i))
+        for _ in range(S):
+            phi, w, i = sub_t(phi, w, i)
+        return phi, w, i
+
+    def spatial_rest(dt, w, i, u, theta0, phi, length):
+        """[θ0 + φ, θ0 + length] in the spatial domain with u held: S sub-steps of
+        (length − φ)/S, d(θ) evaluated at the stage angles. Returns (δt, Δω, cur)."""
         h2 = (length - phi) / S
         if looped:
             xd = stages_at(theta0 + phi, 0.5 * h2)
@@ -423,10 +410,36 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             offs = jnp.arange(2 * S + 1, dtype=dtype) * (0.5 * h2)
             xd = dist.torque_Nm(theta0 + phi + offs) / J
         if has_L:
-            dt, w, i_new = integrate_L(dt, w, i[0], u_new, xd, h_=h2, half=0.5 * h2,
+            dt, w, i_new = integrate_L(dt, w, i[0], u, xd, h_=h2, half=0.5 * h2,
                                        sixth=h2 / 6.0)
             return dt, w, (i_new,)
-        return integrate(dt, w, u_new, xd, h_=h2, half=0.5 * h2, sixth=h2 / 6.0) + ((),)
+        return integrate(dt, w, u, xd, h_=h2, half=0.5 * h2, sixth=h2 / 6.0) + ((),)
+
+    def delayed_interval(dt, dw, cur, u_old, u_new, k_prev, theta0=None, length=None):
+        """One pulse interval when the u computed at pulse k−1 acts only τ later.
+
+        [t_{k−1}, t_{k−1} + τ]: u_old still acts. This part has a known *duration*, so it
+        is integrated in the time domain (:func:`time_segment`), giving the angle φ
+        covered during the delay. [θ_{k−1} + φ, θ_k]: u_new acts, integrated in the
+        spatial domain with S sub-steps of (Δθ − φ)/S (:func:`spatial_rest`). The split
+        point depends on the state; the number of steps is fixed. With the third-order
+        plant the current is a third state of both parts (``cur``: (i,) or ()); returns
+        (δt, Δω, cur).
+
+        With encoder slot errors the interval starts at the pulse's true angle ``theta0``
+        and is ``length`` long (θ_k − θ_{k−1} of the true grid) instead of (k−1)Δθ and Δθ;
+        the caller adds (length − Δθ)/ω_r to δt, as for the undelayed interval.
+        """
+        if theta0 is None:
+            theta0 = k_prev.astype(dtype) * dth
+        if length is None:
+            length = jnp.asarray(dth, dtype)
+        phi, w, i = time_segment(zero, dw, cur, u_old, delay, theta0)
+        # The pulse must not arrive before the delay is over (validated: τ < period);
+        # clamp so that an overspeeding scenario stays finite.
+        phi = jnp.clip(phi, 0.0, length)
+        dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
+        return spatial_rest(dt, w, i, u_new, theta0, phi, length)
 
     def step(state: EDCState, x):
         dt, dw, u, d_state, cur = state.dt, state.dw, state.u, state.disturbance, state.current
