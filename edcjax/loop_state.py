@@ -8,7 +8,10 @@ in common, written once:
   window, and the voltage extremes and saturation count;
 - :func:`check_update`: the status of an update (stall, over-speed, non-finite state) and
   the mask that freezes a failed scenario at its last good update, so that its neighbours
-  in a vmapped batch are untouched and no NaN reaches an aggregate.
+  in a vmapped batch are untouched and no NaN reaches an aggregate;
+- :class:`Jobs` and :func:`release_update`: the controller's update jobs under per-update
+  timing (issue 20; HELPERS semantics items 2–4): start, finish and output instant of each
+  release, overruns and the skip / abort / queue policies, the same for both loops.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import jax.numpy as jnp
 
 from .status import Status
 
-__all__ = ["WindowStats", "check_update", "freeze", "initial_status"]
+__all__ = ["Jobs", "WindowStats", "check_update", "freeze", "initial_status", "release_update"]
 
 
 class WindowStats(NamedTuple):
@@ -106,7 +109,95 @@ def initial_status(scenario, max_delay_s):
         ok = ok & (plant.inductance_H > 0)
     if enc.timer_resolution_s is not None:
         ok = ok & (enc.timer_resolution_s >= 0)
+    timing = getattr(act, "timing", None)
+    if timing is not None:
+        ex = timing.execution
+        ok = ok & (ex.base_s >= 0) & (ex.spread_s >= 0)
+        if timing.fixed_delay_s is not None:
+            ok = ok & (timing.fixed_delay_s >= 0)
+    wrap = getattr(enc, "timer_wrap_s", None)
+    if wrap is not None:
+        ok = ok & (wrap > 0)
     return jnp.where(ok, Status.OK, Status.INVALID).astype(jnp.int32)
+
+
+class Jobs(NamedTuple):
+    """The update jobs' state at the current instant (issue 20); times are seconds
+    RELATIVE to that instant (so nothing grows with the run's length; :meth:`advance`
+    moves them on).
+
+    Attributes:
+        busy_finish_s: finish of the last accepted job (≤ 0: the processor is idle).
+        busy_start_s: its start (> 0: it is still waiting, ``queue`` only).
+        prev_finish_s: finish of the job released at the previous release.
+        prev_ran: whether that release ran (was not skipped or lost).
+        overruns, skipped, late: counters over the whole run (int32).
+    """
+
+    busy_finish_s: jnp.ndarray
+    busy_start_s: jnp.ndarray
+    prev_finish_s: jnp.ndarray
+    prev_ran: jnp.ndarray
+    overruns: jnp.ndarray
+    skipped: jnp.ndarray
+    late: jnp.ndarray
+
+    @classmethod
+    def start(cls, dtype) -> Jobs:
+        z, i0 = jnp.zeros((), dtype), jnp.asarray(0, jnp.int32)
+        return cls(z, z, z, jnp.asarray(False), i0, i0, i0)
+
+    def advance(self, elapsed_s) -> Jobs:
+        """The same jobs ``elapsed_s`` later."""
+        return self._replace(busy_finish_s=self.busy_finish_s - elapsed_s,
+                             busy_start_s=self.busy_start_s - elapsed_s,
+                             prev_finish_s=self.prev_finish_s - elapsed_s)
+
+
+def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay_s, finish):
+    """A release of the controller's update at the current instant (relative time 0).
+
+    HELPERS semantics items 2–4: the job released at the previous release overran iff it
+    has not finished now. ``overrun="skip"``: a busy processor runs no update;
+    ``"abort"``: the busy job is killed now (the caller drops its output and restores the
+    law's state) and the new one runs; ``"queue"``: the release waits for the busy job
+    (one pending bit), and is lost if one is already waiting. ``finish(start_s, exec_s)``
+    gives the finish (relative) of a job starting at ``start_s`` (competing tasks:
+    :meth:`edcjax.timing.Interference.finish_s`). Output: ``"asap"`` at the finish,
+    ``"fixed"`` at max(fixed_delay_s, finish) (later than the fixed instant: *late*).
+
+    Returns (jobs, run, aborted, output_s, overran): whether the update runs (its law
+    step and output count), whether the busy job was aborted, its output instant
+    (relative), and whether the previous release's job overran (found unfinished now).
+    """
+    overran = jobs.prev_ran & (jobs.prev_finish_s > 0)
+    busy = jobs.busy_finish_s > 0
+    zero = jnp.zeros_like(jobs.busy_finish_s)
+    if overrun == "skip":
+        run, aborted, start = ~busy, jnp.asarray(False), zero
+    elif overrun == "abort":
+        run, aborted, start = jnp.asarray(True), busy, zero
+    elif overrun == "queue":
+        run, aborted = ~(busy & (jobs.busy_start_s > 0)), jnp.asarray(False)
+        start = jnp.where(busy, jobs.busy_finish_s, zero)
+    else:
+        raise ValueError(f"timing.overrun must be 'skip', 'abort' or 'queue', got {overrun!r}")
+    f = finish(start, exec_s)
+    if policy == "asap":
+        out, late = f, jnp.asarray(False)
+    elif policy == "fixed":
+        out, late = jnp.maximum(fixed_delay_s, f), run & (f > fixed_delay_s)
+    else:
+        raise ValueError(f"timing.policy must be 'asap' or 'fixed', got {policy!r}")
+    i32 = jnp.int32
+    jobs = Jobs(
+        busy_finish_s=jnp.where(run, f, jobs.busy_finish_s),
+        busy_start_s=jnp.where(run, start, jobs.busy_start_s),
+        prev_finish_s=f, prev_ran=run,
+        overruns=jobs.overruns + overran.astype(i32),
+        skipped=jobs.skipped + ((~run) | aborted).astype(i32),
+        late=jobs.late + late.astype(i32))
+    return jobs, run, aborted, out, overran
 
 
 def freeze(good, new, old):

@@ -54,6 +54,7 @@ on the way to a stall (which also keeps gradients finite).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -63,13 +64,13 @@ import jax.numpy as jnp
 from .adjoint import SUBSTEP_UNROLL, rk4_pulse, rk4_pulse_adjoint, rk4_pulse_loop
 from .controllers import Measurement, OperatingPoint
 from .disturbances import Disturbance
-from .loop_state import WindowStats, check_update, freeze, initial_status
+from .loop_state import Jobs, WindowStats, check_update, freeze, initial_status, release_update
 from .loops import EventDriven
 from .result import Result, Summary, Trace
 from .scenario import Scenario
 from .status import Status
 
-__all__ = ["EDCState", "event_driven"]
+__all__ = ["EDCState", "ExtState", "event_driven"]
 
 
 class EDCState(NamedTuple):
@@ -88,6 +89,7 @@ class EDCState(NamedTuple):
         disturbance: the streamed disturbance's state (phasors, sheet phase), or ().
         current: (armature current,) for the third-order plant, else ().
         observer_error_max: max |ê − e_θ| over the window, for controllers with an observer.
+        ext: :class:`ExtState` on the update-timing / pulse-fault / clock path, else ().
     """
 
     dt: jnp.ndarray
@@ -103,6 +105,49 @@ class EDCState(NamedTuple):
     disturbance: tuple
     current: tuple
     observer_error_max: tuple
+    ext: tuple = ()
+
+
+class ExtState(NamedTuple):
+    """The extra carry of the update-timing / pulse-fault / clock path (issue 20).
+
+    Times are seconds relative to the current instant or to the reference time of a
+    pulse index k (k Δθ/ω_r), never absolute, as for δt.
+
+    Attributes:
+        slots: pending outputs, each (r: seconds from now to its output instant, value,
+            valid, release → output delay), in the order they will act; () without delay.
+        jobs: :class:`~edcjax.loop_state.Jobs` (update timing) or ().
+        ctrl_before: the law's state before the busy job (``overrun="abort"``) or ().
+        u_out: the output of the latest update that ran (what the trace's ``u_V`` shows).
+        delays: (sum, max, count) of release → output over the window's outputs, or ().
+        clock: (stamp, k, unwrap offset) of the last event, timer wrap only, or ().
+        count: the controller's pulse count (pulse faults) or ().
+        accepted: (software time, k) of the last accepted event (detection) or ().
+        update: the update counter j over arriving events (timing with faults) or ().
+        faults: (missed, spurious, rejected, corrected) counters, or ().
+    """
+
+    slots: tuple
+    jobs: tuple
+    ctrl_before: tuple
+    u_out: jnp.ndarray
+    delays: tuple
+    clock: tuple
+    count: tuple
+    accepted: tuple
+    update: tuple
+    faults: tuple
+
+
+def _execution_times(execution, uniforms, n: int):
+    """C_j, j = 1 … n (HELPERS semantics item 1): ``sequence`` cycles through the values
+    (no draw), every other distribution maps the uniforms u_j through
+    :meth:`~edcjax.timing.ExecutionTime.sample`."""
+    if execution.distribution == "sequence":
+        v = jnp.asarray(execution.values_s)
+        return v[jnp.arange(n) % v.shape[-1]]
+    return execution.sample(uniforms)
 
 
 def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: int,
@@ -120,6 +165,13 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
     voltage_limit_V = sc.actuator.limit_V()
     dtype = jnp.result_type(sc.plant.initial_speed_rad_s)
     S = substeps
+    # Issue 20: per-update timing, pulse faults, clock drift and timer wrap. All None: the
+    # paths below are the ones without them, untouched.
+    timing = getattr(sc.actuator, "timing", None)
+    faults = getattr(sc.encoder, "faults", None)
+    drift_ppm = getattr(sc.encoder, "clock_drift_ppm", None)
+    wrap_s = getattr(sc.encoder, "timer_wrap_s", None)
+    extended = not (timing is None and faults is None and drift_ppm is None and wrap_s is None)
     # Up to SUBSTEP_UNROLL sub-steps the RK4 stages are unrolled into the pulse body (the
     # fastest form); beyond it each pulse is an inner scan over sub-steps with d(θ) evaluated
     # inside it, so the program's size and compile time do not grow with S (edcjax.adjoint).
@@ -127,7 +179,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         # The delayed split step evaluates d(θ) at state-dependent angles in the time-domain
         # part: unrolled, it compiled slowest (S = 4: 14 s, S = 6: 28 s) and ran at half the
         # looped rate (S = 4, N = 4,096), so it loops at any S.
-        substep_unroll = 0 if delay_s is not None else SUBSTEP_UNROLL
+        substep_unroll = 0 if delay_s is not None or extended else SUBSTEP_UNROLL
     looped = S > substep_unroll
     dth = 2.0 * math.pi / sc.ppr
     h = dth / S
@@ -138,7 +190,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
     # The whole θ grid is known in advance: pulse starts, half steps and ends.
     slots = slot_errors_rad is not None
-    streaming = (delay_s is None and not slots and not looped
+    streaming = (delay_s is None and not slots and not looped and not extended
                  and hasattr(sc.disturbance, "stream"))
     if slots and looped:
         # As below, but the scan gets each pulse's true start angle instead of d on the grid
@@ -301,7 +353,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         return phasors, d_next
 
     # The looped streamed path carries the sinusoid phasors at the pulse start.
-    carry_phasors = (looped and not slots and delay_s is None
+    carry_phasors = (looped and not slots and delay_s is None and not extended
                      and type(sc.disturbance) is Disturbance)
     if carry_phasors:
         d_state0, rot_half = sine_phasors(zero, half)
@@ -441,7 +493,298 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         dt = dt + delay - phi * inv_wr  # δt advances by τ − φ/ω_r over the delay
         return spatial_rest(dt, w, i, u_new, theta0, phi, length)
 
+    # --- issue 20: update timing, pulse faults, clock drift and timer wrap ---------------
+    # One scan step is one TRUE pulse interval; with spurious events it is two segments
+    # (HELPERS semantics item 6): [θ_{k−1}, θ_{k−1} + α(θ_k − θ_{k−1})] ending in the
+    # spurious event (zero length when there is none: an exact no-op) and the rest ending
+    # at the true pulse (no event when it is missed). An interval is integrated with up to
+    # ``n_slots`` output switches inside it (switched_interval), each a time-domain
+    # segment as in the delayed split step.
+    t_nom = jnp.asarray(dth, dtype) * inv_wr  # T_e = 2π/(PPR ω_r): the nominal pulse period
+    if extended:
+        if timing is not None:
+            exec_src = timing.execution
+            policy, overrun_policy = timing.policy, timing.overrun
+            fixed_delay = (None if timing.fixed_delay_s is None
+                           else jnp.asarray(timing.fixed_delay_s, dtype))
+            interference = timing.interference
+        elif delay_s is not None:
+            # actuator.delay_s on this path: the constant execution time τ, asap (the
+            # deterministic limit, HELPERS semantics item 3).
+            exec_src, policy, overrun_policy = None, "asap", "skip"
+            fixed_delay, interference = None, None
+        else:
+            exec_src = policy = overrun_policy = fixed_delay = interference = None
+        has_jobs = exec_src is not None or delay_s is not None
+        # asap with skip or abort: one job at a time, so at most one output per interval
+        # and in flight; fixed delays and the queue: two (HELPERS semantics item 4).
+        n_slots = 0 if not has_jobs else (1 if policy == "asap" and overrun_policy != "queue"
+                                          else 2)
+        has_faults = faults is not None
+        has_spurious = has_faults and (bool(faults.spurious_pulses)
+                                       or faults.spurious_probability is not None)
+        detect = has_faults and faults.window is not None
+        n_events = n_pulses * (2 if has_spurious else 1)  # ≥ the number of updates
+        if exec_src is not None:
+            c_all = _execution_times(exec_src, timing.uniforms(n_events, dtype), n_events)
+            c_all = jnp.asarray(c_all, dtype)
+        elif delay_s is not None:
+            c_all = jnp.full((n_events,), delay, dtype)
+        else:
+            c_all = None
+        ext_xs = {}
+        if slots:
+            ext_xs["theta0"], ext_xs["length"] = theta_true[:-1], lengths
+            ext_xs["extra_dt"] = (lengths - jnp.asarray(dth, dtype)) * inv_wr
+            ext_xs["slot_offset"] = eps[k_idx[1:] % sc.ppr] - eps[0]
+        if c_all is not None and not has_faults:
+            ext_xs["exec_s"] = c_all  # update j is pulse j
+        if has_faults:
+            missed_d, spur_d, alpha_d = faults.draws(n_pulses + 1, dtype)
+            k_true = jnp.arange(1, n_pulses + 1)
+            missed = jnp.asarray(missed_d[:n_pulses], bool)
+            if faults.missed_pulses:
+                missed = missed | jnp.isin(k_true, jnp.asarray(faults.missed_pulses))
+            ext_xs["missed"] = missed
+            if has_spurious:
+                spur = jnp.asarray(spur_d[:n_pulses], bool)
+                if faults.spurious_pulses:
+                    spur = spur | jnp.isin(k_true - 1, jnp.asarray(faults.spurious_pulses))
+                alpha = jnp.asarray(alpha_d[:n_pulses], dtype)
+                if faults.position_fraction is not None:
+                    alpha = jnp.broadcast_to(jnp.asarray(faults.position_fraction, dtype),
+                                             (n_pulses,))
+                ext_xs["spurious"], ext_xs["alpha"] = spur, alpha
+        rho = None if drift_ppm is None else jnp.asarray(drift_ppm, dtype) * 1e-6
+        wrap = None if wrap_s is None else jnp.asarray(wrap_s, dtype)
+        if detect:
+            win_lo = jnp.asarray(faults.window[0], dtype) * t_nom
+            win_hi = jnp.asarray(faults.window[1], dtype) * t_nom
+        cap_factor = 1.0 / floor  # an interval lasts at most length/floor (stall check)
+
+    def stamp(t_ref, rel):
+        """The timer's stamp of a pulse at reference time t_ref + rel, as (stamp − t_ref):
+        res · round(t / res) (res = 0: exact), eq. (4)'s t_m."""
+        res = jnp.asarray(timer_resolution_s, dtype)
+        t_meas = res * jnp.round((t_ref + rel) / jnp.where(res > 0, res, 1.0))
+        return jnp.where(res > 0, t_meas - t_ref, rel)
+
+    empty_slot = (zero, zero, jnp.asarray(False), zero)
+
+    def tree_where(c, a, b):
+        return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+    def shift(slots, flag):
+        """Drop the first slot where ``flag``: the others move up, an empty one enters."""
+        return tuple(tree_where(flag, slots[i + 1] if i + 1 < len(slots) else empty_slot,
+                                slots[i]) for i in range(len(slots)))
+
+    def record(delays, d, on):
+        if not delays:
+            return delays
+        total, mx, n = delays
+        on = on & (d >= 0)  # the initial pseudo-output (ext0) has d = −1
+        return (total + jnp.where(on, d, 0.0), jnp.where(on, jnp.maximum(mx, d), mx),
+                n + on.astype(jnp.int32))
+
+    def switched_interval(dt, dw, cur, u_act, slots, theta0, length):
+        """A pulse interval [θ0, θ0 + length] with the pending outputs ``slots`` (times
+        from its start; HELPERS semantics item 3, zero-order hold between outputs).
+
+        Each pending output's time-domain segment (as :func:`delayed_interval`'s) is
+        integrated from the last switch; if its angle reaches the interval's end, the
+        switch lies beyond the next event: this and the later ones are not taken and the
+        voltage acting stays (jnp.where selects; the spatial rest is done once, from the
+        selected start point). Returns (δt, Δω, cur, u, fired flags, elapsed seconds).
+        """
+        phi, w, i, dtc, t_at, u, on = zero, dw, cur, dt, zero, u_act, jnp.asarray(True)
+        cap = length * cap_factor
+        fired = []
+        for r, p, v, _ in slots:
+            dur = r - t_at
+            ok = on & v & (dur <= cap)
+            dur_c = jnp.where(ok, jnp.clip(dur, 0.0, cap), zero)
+            phi2, w2, i2 = time_segment(phi, w, i, u, dur_c, theta0)
+            hit = ok & (phi2 < length)
+            phi2 = jnp.clip(phi2, 0.0, length)
+            dtc = jnp.where(hit, dtc + dur_c - (phi2 - phi) * inv_wr, dtc)
+            phi, w, i = tree_where(hit, (phi2, w2, i2), (phi, w, i))
+            t_at, u, on = jnp.where(hit, r, t_at), jnp.where(hit, p, u), hit
+            fired.append(hit)
+        dt_e, w_e, i_e = spatial_rest(dtc, w, i, u, theta0, phi, length)
+        return dt_e, w_e, i_e, u, fired, length * inv_wr + (dt_e - dt)
+
+    def segment(dt, dw, cur, u_act, es, theta0, length, in_window):
+        """Integrate one segment and move the pending outputs and jobs on: fired outputs
+        leave, the others' times shrink by the elapsed time, and an output that is due at
+        the segment's end (r ≤ 0 by rounding) acts from there."""
+        if not es.slots:
+            dt, dw, cur = spatial_rest(dt, dw, cur, u_act, theta0, zero, length)
+            return dt, dw, cur, u_act, es
+        dt, dw, cur, u_act, fired, elapsed = switched_interval(dt, dw, cur, u_act, es.slots,
+                                                               theta0, length)
+        slots, delays = es.slots, es.delays
+        for n_, f in enumerate(fired):
+            delays = record(delays, es.slots[n_][3], f & in_window)
+        for f in fired:
+            slots = shift(slots, f)
+        slots = tuple((r - elapsed, p, v, d) for r, p, v, d in slots)
+        for _ in range(len(slots)):
+            r, p, v, d = slots[0]
+            due = v & (r <= 0)
+            u_act = jnp.where(due, p, u_act)
+            delays = record(delays, d, due & in_window)
+            slots = shift(slots, due)
+        return dt, dw, cur, u_act, es._replace(slots=slots, delays=delays,
+                                               jobs=es.jobs.advance(elapsed) if es.jobs else ())
+
+    def event(es, ctrl, u_act, is_event, base_k, rel, exec_s):
+        """A possible event at true time base_k·T_e + rel: its stamp on the controller's
+        clock (drift, resolution, wrap: item 5), the detection window and the count
+        (item 6), and, if accepted, the release of an update (items 2–4).
+
+        Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran)."""
+        t_ref = base_k.astype(dtype) * t_nom
+        c_rel = rel if rho is None else rel + rho * (t_ref + rel)  # c(t) = (1 + ρ) t
+        st = c_rel if timer_resolution_s is None else stamp(t_ref, c_rel)
+        clock = es.clock
+        if wrap is not None:
+            # The software sees stamps mod W and adds (stamp_j − stamp_{j−1}) mod W.
+            st_last, k_last, off = clock
+            delta = (base_k - k_last).astype(dtype) * t_nom + (st - st_last)
+            off_new = off - wrap * jnp.floor(delta / wrap)
+            st = st + off_new
+            clock = tree_where(is_event, (st - off_new, base_k, off_new), clock)
+        count, acc, fcnt = es.count, es.accepted, es.faults
+        accepted, inc = is_event, 1
+        if detect:
+            t_acc, k_acc = acc
+            dm = (base_k - k_acc).astype(dtype) * t_nom + (st - t_acc)
+            rejected = dm < win_lo
+            corrected = dm > win_hi
+            inc = jnp.where(corrected, jnp.round(dm / t_nom).astype(jnp.int32), 1)
+            accepted = is_event & ~rejected
+            acc = tree_where(accepted, (st, base_k), acc)
+            fcnt = (fcnt[0], fcnt[1], fcnt[2] + (is_event & rejected).astype(jnp.int32),
+                    fcnt[3] + jnp.where(accepted & corrected, inc - 1, 0))
+        if has_faults:
+            count = count + jnp.where(accepted, inc, 0)
+            # e_t = count·Δθ/ω_r − t_m (eq. 4 with the controller's count)
+            dt_seen = st - (count - base_k).astype(dtype) * t_nom
+        else:
+            dt_seen = st
+        update = es.update
+        if update and exec_s is None:
+            update = update + is_event.astype(jnp.int32)
+            exec_s = c_all[jnp.clip(update - 1, 0, n_events - 1)]
+        jobs, slots, ctrl_before = es.jobs, es.slots, es.ctrl_before
+        overran = jnp.asarray(False)
+        if jobs:
+            t_now = t_ref + rel
+
+            def finish(start, c):
+                if interference is None:
+                    return start + c
+                return interference.finish_s(t_now + start, c) - t_now
+
+            jobs_r, run, aborted, out, overran = release_update(
+                jobs, exec_s, overrun=overrun_policy, policy=policy,
+                fixed_delay_s=fixed_delay, finish=finish)
+            jobs = tree_where(accepted, jobs_r, jobs)
+            run, aborted, overran = accepted & run, accepted & aborted, accepted & overran
+            if overrun_policy == "abort":
+                # the busy job is killed: its output (the last pending one) never comes
+                # and the law's state is as before it
+                valid = [v for _, _, v, _ in slots]
+                last = [valid[n_] & ~valid[n_ + 1] if n_ + 1 < len(valid) else valid[n_]
+                        for n_ in range(len(valid))]
+                slots = tuple((r, p, v & ~(aborted & lst), d)
+                              for (r, p, v, d), lst in zip(slots, last))
+                ctrl = tree_where(aborted, ctrl_before, ctrl)
+            cmd, ctrl_step, aux = control(dt_seen, ctrl)
+            new = (out, cmd.u_applied_V, jnp.asarray(True), out)
+            free = jnp.asarray(True)
+            pushed = []
+            for r, p, v, d in slots:  # into the first free slot (outputs come in order)
+                put = run & free & ~v
+                pushed.append(tree_where(put, new, (r, p, v, d)))
+                free = free & v
+            slots = tuple(pushed)
+            if overrun_policy == "abort":
+                ctrl_before = tree_where(run, ctrl, ctrl_before)
+            delay_out = jnp.where(run, out, zero)
+        else:
+            cmd, ctrl_step, aux = control(dt_seen, ctrl)
+            run, delay_out = accepted, zero
+            u_act = jnp.where(run, cmd.u_applied_V, u_act)
+        ctrl = tree_where(run, ctrl_step, ctrl)
+        es = es._replace(slots=slots, jobs=jobs, ctrl_before=ctrl_before, clock=clock,
+                         count=count, accepted=acc, update=update, faults=fcnt,
+                         u_out=jnp.where(run, cmd.u_applied_V, es.u_out))
+        return es, ctrl, u_act, cmd, aux, run, delay_out, overran
+
+    def ext_step(state: EDCState, x):
+        pulse = state.pulse + 1
+        es = state.ext
+        in_window = pulse > settle_pulses
+        if slots:
+            theta0, length = x["theta0"], x["length"]
+        else:
+            theta0, length = (pulse - 1).astype(dtype) * jnp.asarray(dth, dtype), jnp.asarray(dth, dtype)
+        dt, dw, cur, u_act, ctrl = state.dt, state.dw, state.current, state.u, state.control
+        overran = jnp.asarray(False)
+        if has_spurious:
+            spur = x["spurious"]
+            la = jnp.where(spur, x["alpha"] * length, zero)
+            dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, la, in_window)
+            es, ctrl, u_act, _, _, _, _, ov = event(es, ctrl, u_act, spur, pulse - 1,
+                                                    dt + la * inv_wr, None)
+            overran = overran | ov
+            es = es._replace(faults=(es.faults[0], es.faults[1] + spur.astype(jnp.int32))
+                             + es.faults[2:])
+            theta0, length = theta0 + la, length - la
+        dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, length, in_window)
+        if slots:
+            dt = dt + x["extra_dt"]
+        is_event = ~x["missed"] if has_faults else jnp.asarray(True)
+        if has_faults:
+            es = es._replace(faults=(es.faults[0] + x["missed"].astype(jnp.int32),)
+                             + es.faults[1:])
+        es, ctrl, u_act, cmd, aux, run, delay_out, ov = event(
+            es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"))
+        overran = overran | ov
+        finite = jnp.isfinite(dt) & jnp.isfinite(dw)
+        for c_ in cur:
+            finite = finite & jnp.isfinite(c_)
+        good, new_status = check_update(state.status, finite, wr + dw > thr, wr + dw <= thr_hi)
+        failed_at = jnp.where((state.status == Status.OK) & ~good, pulse, state.failed_at)
+        dt, dw, cur, u_act, ctrl, es = freeze(
+            good, (dt, dw, cur, u_act, ctrl, es),
+            (state.dt, state.dw, state.current, state.u, state.control, state.ext))
+        e_theta = wr * dt  # the TRUE e_θ = ω_r δt (eq. 5), whatever the controller saw
+        if slots:
+            e_theta = e_theta - jnp.where(good, x["slot_offset"], 0.0)
+        in_win = good & in_window
+        saturated = (cmd.u_applied_V != cmd.u_command_V) & run if limit is not None else False
+        dt_first = jnp.where(in_win & (state.stats.count == 0), dt, state.dt_first)
+        stats = state.stats.update(good, in_win, e_theta, es.u_out, saturated)
+        obs = state.observer_error_max
+        if has_observer:
+            eh = aux["estimated_position_error_rad"]
+            obs = (jnp.where(in_win & run, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        new = EDCState(dt=dt, dw=dw, control=ctrl, u=u_act, u_prev=(), status=new_status,
+                       failed_at=failed_at, pulse=pulse, stats=stats, dt_first=dt_first,
+                       disturbance=(), current=cur, observer_error_max=obs, ext=es)
+        out = None
+        if trace:
+            out = (dt, dw, es.u_out, jnp.where(run, cmd.u_command_V, es.u_out),
+                   aux.get("estimated_position_error_rad"), aux.get("estimated_speed_error_rad_s"),
+                   jnp.where(good & run, delay_out, zero), good & overran)
+        return new, out
+
     def step(state: EDCState, x):
+        if extended:
+            return ext_step(state, x)
         dt, dw, u, d_state, cur = state.dt, state.dw, state.u, state.disturbance, state.current
         pulse = state.pulse + 1
         cur_new = cur
@@ -529,8 +872,31 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         return new, out
 
     status0 = initial_status(sc, jnp.asarray(dth, dtype) * inv_wr)
+    ext0 = ()
+    if extended:
+        xs = ext_xs
+        i0 = jnp.asarray(0, jnp.int32)
+        slots0 = (empty_slot,) * n_slots
+        if n_slots:
+            # u0 "switches" to itself after C_1: physically nothing, numerically the same
+            # split of the first interval as the delayed path's (u_prev = u = u0), so that
+            # the deterministic limit matches it on the same sub-steps. Its delay −1 keeps
+            # it out of the delay statistics.
+            slots0 = ((c_all[0], u0, jnp.asarray(True), -jnp.ones((), dtype)),) + slots0[1:]
+        ext0 = ExtState(
+            slots=slots0,
+            jobs=Jobs.start(dtype) if has_jobs else (),
+            ctrl_before=ctrl0 if overrun_policy == "abort" else (),
+            u_out=u0,
+            delays=(zero, zero, i0) if timing is not None else (),
+            clock=(zero, i0, zero) if wrap is not None else (),
+            count=i0 if has_faults else (),
+            accepted=(zero, i0) if detect else (),
+            update=i0 if (c_all is not None and has_faults) else (),
+            faults=(i0, i0, i0, i0) if has_faults else ())
     state0 = EDCState(
-        dt=dt0, dw=dw0, control=ctrl0, u=u0, u_prev=(u0,) if delay is not None else (),
+        dt=dt0, dw=dw0, control=ctrl0, u=u0,
+        u_prev=(u0,) if delay is not None and not extended else (),
         status=status0, failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
         pulse=jnp.asarray(0, jnp.int32), stats=WindowStats.start(u0, dtype), dt_first=zero,
         disturbance=d_state0,
@@ -538,6 +904,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         current=((u0 - m.torque_constant_Nm_per_A * sc.plant.initial_speed_rad_s)
                  / m.resistance_ohm,) if has_L else (),
         observer_error_max=(zero,) if has_observer else (),
+        ext=ext0,
     )
     # jax.grad through the scan: the backward pass recomputes each pulse from its carry
     # instead of storing every RK4 stage's residuals (about a hundred batch arrays per
@@ -566,10 +933,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         saturated_fraction=stats.saturated_fraction(),
         max_observer_error_rad=final.observer_error_max[0] if has_observer else None,
     )
+    if extended:
+        summary = _ext_summary(summary, final.ext, timing is not None, has_faults, dtype)
     tr = None
     if trace:
-        dts, dws, us, ucs, ehs, dwhs = ys
-        slot_offset = xs[3] if slots else 0.0
+        dts, dws, us, ucs, ehs, dwhs = ys[:6]
+        if extended:
+            slot_offset = xs["slot_offset"] if slots else 0.0
+        else:
+            slot_offset = xs[3] if slots else 0.0
         pulses = jnp.arange(1, n_pulses + 1, dtype=jnp.int32)
         theta = pulses.astype(dtype) * jnp.asarray(dth, dtype)
         tr = Trace(
@@ -583,5 +955,25 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             u_command_V=ucs if limit is not None else None,
             estimated_position_error_rad=ehs if has_observer else None,
             estimated_omega_rad_s=wr + dwhs if has_observer else None,
+            delay_s=ys[6] if extended and timing is not None else None,
+            overrun=ys[7] if extended and timing is not None else None,
         )
     return Result(summary=summary, trace=tr, loop="event_driven")
+
+
+def _ext_summary(summary: Summary, es: ExtState, has_timing: bool, has_faults: bool,
+                 dtype) -> Summary:
+    """The issue-20 fields of :class:`~edcjax.result.Summary` from the final carry."""
+    fields = {}
+    if has_timing:
+        total, mx, n = es.delays
+        has = n > 0
+        fields.update(overruns=es.jobs.overruns, skipped_updates=es.jobs.skipped,
+                      late_outputs=es.jobs.late,
+                      mean_delay_s=jnp.where(has, total / jnp.maximum(n, 1).astype(dtype), 0.0),
+                      max_delay_s=jnp.where(has, mx, 0.0))
+    if has_faults:
+        missed, spurious, rejected, corrected = es.faults
+        fields.update(missed_pulses=missed, spurious_pulses=spurious, rejected_pulses=rejected,
+                      corrected_pulses=corrected)
+    return dataclasses.replace(summary, **fields)
