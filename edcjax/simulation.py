@@ -68,6 +68,7 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
                              "loop only; use voltage_limit_V for the supply limit")
         if enc.counts_missed_pulses:
             raise ValueError("encoder missed pulses are modelled by the TimeDriven loop only")
+        _check_timing(scenario)
         speeds, delay = _concrete(scenario.reference.speed_rad_s), _concrete(act.delay_s)
         if speeds is not None and delay is not None:
             period = 2.0 * np.pi / (ppr * speeds)
@@ -136,6 +137,48 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
                 f"baseline.substeps = {loop.substeps}: with slot errors or missed pulses a "
                 "sub-step (at 1.5 ω_r) must cover less than two pulse distances; raise substeps")
     return loop
+
+
+def _check_timing(scenario: Scenario) -> None:
+    """The event-driven loop's checks of the update timing and the pulse faults (issue 20)."""
+    act, enc = scenario.actuator, scenario.encoder
+    timing = getattr(act, "timing", None)
+    faults = getattr(enc, "faults", None)
+    if timing is not None:
+        if act.delay_s is not None:
+            raise ValueError("actuator.timing and actuator.delay_s are exclusive: the timing's "
+                             "execution time is the delay (a constant one is delay_s)")
+        if timing.policy == "fixed" and timing.fixed_delay_s is None:
+            raise ValueError("actuator.timing.policy = 'fixed' needs fixed_delay_s")
+        speeds, fixed = _concrete(scenario.reference.speed_rad_s), _concrete(timing.fixed_delay_s)
+        if speeds is not None and fixed is not None:
+            period = float(np.min(2.0 * np.pi / (enc.ppr * speeds)))
+            d = float(np.max(fixed))
+            if d < 0:
+                raise ValueError(f"actuator.timing.fixed_delay_s must be >= 0, got {d:g}")
+            # The permission (config: allow_beyond_period) is checked where it lives: on
+            # the timing if it carries it, else by the config schema.
+            if d > period and not getattr(timing, "allow_beyond_period", True):
+                raise ValueError(
+                    f"actuator.timing.fixed_delay_s = {d:g} s is beyond the pulse period "
+                    f"{period:g} s; set allow_beyond_period = true to model it")
+            if d >= 2.0 * period:
+                # Two outputs in flight at most (HELPERS semantics item 4).
+                raise ValueError(
+                    f"actuator.timing.fixed_delay_s = {d:g} s is not shorter than two pulse "
+                    f"periods ({2.0 * period:g} s): at most two outputs are in flight")
+        for name in ("base_s", "spread_s"):
+            v = _min(getattr(timing.execution, name))
+            if v is not None and v < 0:
+                raise ValueError(f"actuator.timing.execution.{name} must be >= 0, got {v:g}")
+    if faults is not None and faults.window is not None:
+        lo, hi = (_concrete(x) for x in faults.window)
+        if lo is not None and hi is not None and not (np.all(lo > 0) and np.all(lo < hi)):
+            raise ValueError(f"encoder.faults.window = ({np.min(lo):g}, {np.max(hi):g}) needs "
+                             "0 < lo < hi (multiples of the pulse period)")
+    wrap = _min(getattr(enc, "timer_wrap_s", None))
+    if wrap is not None and not wrap > 0:
+        raise ValueError(f"encoder.timer_wrap_s must be > 0, got {wrap:g}")
 
 
 def _check_batch_axes(scenario: Scenario, shape: tuple[int, ...]) -> None:

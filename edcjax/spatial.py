@@ -140,16 +140,6 @@ class ExtState(NamedTuple):
     faults: tuple
 
 
-def _execution_times(execution, uniforms, n: int):
-    """C_j, j = 1 … n (HELPERS semantics item 1): ``sequence`` cycles through the values
-    (no draw), every other distribution maps the uniforms u_j through
-    :meth:`~edcjax.timing.ExecutionTime.sample`."""
-    if execution.distribution == "sequence":
-        v = jnp.asarray(execution.values_s)
-        return v[jnp.arange(n) % v.shape[-1]]
-    return execution.sample(uniforms)
-
-
 def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: int,
                  trace: bool, adjoint: str = "checkpoint") -> Result:
     """The event-driven loop of one scenario (module docstring); :func:`edcjax.simulate`
@@ -521,13 +511,12 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         n_slots = 0 if not has_jobs else (1 if policy == "asap" and overrun_policy != "queue"
                                           else 2)
         has_faults = faults is not None
-        has_spurious = has_faults and (bool(faults.spurious_pulses)
-                                       or faults.spurious_probability is not None)
-        detect = has_faults and faults.window is not None
+        has_spurious = has_faults and faults.has_spurious
+        detect = has_faults and faults.detects
         n_events = n_pulses * (2 if has_spurious else 1)  # ≥ the number of updates
         if exec_src is not None:
-            c_all = _execution_times(exec_src, timing.uniforms(n_events, dtype), n_events)
-            c_all = jnp.asarray(c_all, dtype)
+            # C_j by the update counter j (HELPERS semantics item 1; "sequence" cycles)
+            c_all = jnp.asarray(timing.execution_times_s(n_events, dtype), dtype)
         elif delay_s is not None:
             c_all = jnp.full((n_events,), delay, dtype)
         else:
@@ -540,21 +529,13 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if c_all is not None and not has_faults:
             ext_xs["exec_s"] = c_all  # update j is pulse j
         if has_faults:
-            missed_d, spur_d, alpha_d = faults.draws(n_pulses + 1, dtype)
-            k_true = jnp.arange(1, n_pulses + 1)
-            missed = jnp.asarray(missed_d[:n_pulses], bool)
-            if faults.missed_pulses:
-                missed = missed | jnp.isin(k_true, jnp.asarray(faults.missed_pulses))
-            ext_xs["missed"] = missed
+            # step k (interval θ_{k−1} → θ_k): true pulse k missed (index k − 1), a spurious
+            # event after true pulse k − 1 at the fraction α_{k−1} (index k − 1)
+            missed_d, spur_d, alpha_d = faults.draws(n_pulses, dtype)
+            ext_xs["missed"] = jnp.asarray(missed_d, bool)
             if has_spurious:
-                spur = jnp.asarray(spur_d[:n_pulses], bool)
-                if faults.spurious_pulses:
-                    spur = spur | jnp.isin(k_true - 1, jnp.asarray(faults.spurious_pulses))
-                alpha = jnp.asarray(alpha_d[:n_pulses], dtype)
-                if faults.position_fraction is not None:
-                    alpha = jnp.broadcast_to(jnp.asarray(faults.position_fraction, dtype),
-                                             (n_pulses,))
-                ext_xs["spurious"], ext_xs["alpha"] = spur, alpha
+                ext_xs["spurious"] = jnp.asarray(spur_d, bool)
+                ext_xs["alpha"] = jnp.asarray(alpha_d, dtype)
         rho = None if drift_ppm is None else jnp.asarray(drift_ppm, dtype) * 1e-6
         wrap = None if wrap_s is None else jnp.asarray(wrap_s, dtype)
         if detect:
@@ -583,7 +564,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if not delays:
             return delays
         total, mx, n = delays
-        on = on & (d >= 0)  # the initial pseudo-output (ext0) has d = −1
+        on = on & (d >= 0)  # d < 0: released before the window, or ext0's pseudo-output
         return (total + jnp.where(on, d, 0.0), jnp.where(on, jnp.maximum(mx, d), mx),
                 n + on.astype(jnp.int32))
 
@@ -614,7 +595,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         dt_e, w_e, i_e = spatial_rest(dtc, w, i, u, theta0, phi, length)
         return dt_e, w_e, i_e, u, fired, length * inv_wr + (dt_e - dt)
 
-    def segment(dt, dw, cur, u_act, es, theta0, length, in_window):
+    def segment(dt, dw, cur, u_act, es, theta0, length):
         """Integrate one segment and move the pending outputs and jobs on: fired outputs
         leave, the others' times shrink by the elapsed time, and an output that is due at
         the segment's end (r ≤ 0 by rounding) acts from there."""
@@ -625,7 +606,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                                                                theta0, length)
         slots, delays = es.slots, es.delays
         for n_, f in enumerate(fired):
-            delays = record(delays, es.slots[n_][3], f & in_window)
+            delays = record(delays, es.slots[n_][3], f)
         for f in fired:
             slots = shift(slots, f)
         slots = tuple((r - elapsed, p, v, d) for r, p, v, d in slots)
@@ -633,12 +614,12 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             r, p, v, d = slots[0]
             due = v & (r <= 0)
             u_act = jnp.where(due, p, u_act)
-            delays = record(delays, d, due & in_window)
+            delays = record(delays, d, due)
             slots = shift(slots, due)
         return dt, dw, cur, u_act, es._replace(slots=slots, delays=delays,
                                                jobs=es.jobs.advance(elapsed) if es.jobs else ())
 
-    def event(es, ctrl, u_act, is_event, base_k, rel, exec_s):
+    def event(es, ctrl, u_act, is_event, base_k, rel, exec_s, in_window):
         """A possible event at true time base_k·T_e + rel: its stamp on the controller's
         clock (drift, resolution, wrap: item 5), the detection window and the count
         (item 6), and, if accepted, the release of an update (items 2–4).
@@ -702,7 +683,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                               for (r, p, v, d), lst in zip(slots, last))
                 ctrl = tree_where(aborted, ctrl_before, ctrl)
             cmd, ctrl_step, aux = control(dt_seen, ctrl)
-            new = (out, cmd.u_applied_V, jnp.asarray(True), out)
+            # the delay enters the statistics when the output acts, if it was released
+            # in the window (d < 0: not counted)
+            new = (out, cmd.u_applied_V, jnp.asarray(True), jnp.where(in_window, out, -1.0))
             free = jnp.asarray(True)
             pushed = []
             for r, p, v, d in slots:  # into the first free slot (outputs come in order)
@@ -736,14 +719,14 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if has_spurious:
             spur = x["spurious"]
             la = jnp.where(spur, x["alpha"] * length, zero)
-            dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, la, in_window)
+            dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, la)
             es, ctrl, u_act, _, _, _, _, ov = event(es, ctrl, u_act, spur, pulse - 1,
-                                                    dt + la * inv_wr, None)
+                                                    dt + la * inv_wr, None, in_window)
             overran = overran | ov
             es = es._replace(faults=(es.faults[0], es.faults[1] + spur.astype(jnp.int32))
                              + es.faults[2:])
             theta0, length = theta0 + la, length - la
-        dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, length, in_window)
+        dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, length)
         if slots:
             dt = dt + x["extra_dt"]
         is_event = ~x["missed"] if has_faults else jnp.asarray(True)
@@ -751,7 +734,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             es = es._replace(faults=(es.faults[0] + x["missed"].astype(jnp.int32),)
                              + es.faults[1:])
         es, ctrl, u_act, cmd, aux, run, delay_out, ov = event(
-            es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"))
+            es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"), in_window)
         overran = overran | ov
         finite = jnp.isfinite(dt) & jnp.isfinite(dw)
         for c_ in cur:
@@ -878,11 +861,13 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         i0 = jnp.asarray(0, jnp.int32)
         slots0 = (empty_slot,) * n_slots
         if n_slots:
-            # u0 "switches" to itself after C_1: physically nothing, numerically the same
+            # u0 "switches" to itself at update 1's output instant: physically nothing,
+            # numerically the same
             # split of the first interval as the delayed path's (u_prev = u = u0), so that
             # the deterministic limit matches it on the same sub-steps. Its delay −1 keeps
             # it out of the delay statistics.
-            slots0 = ((c_all[0], u0, jnp.asarray(True), -jnp.ones((), dtype)),) + slots0[1:]
+            r0 = c_all[0] if policy == "asap" else jnp.maximum(fixed_delay, c_all[0])
+            slots0 = ((r0, u0, jnp.asarray(True), -jnp.ones((), dtype)),) + slots0[1:]
         ext0 = ExtState(
             slots=slots0,
             jobs=Jobs.start(dtype) if has_jobs else (),
