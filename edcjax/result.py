@@ -101,9 +101,10 @@ class Trace(eqx.Module):
         pulse_count, last_pulse_time_s, new_pulse: the encoder reading (time-driven).
         u_command_V: the controller's output before the limit.
         current_A: the armature current at t_k (time-driven).
-        delay_s: release → output of update k (0 where it produced no output; update
-            timing, issue 20).
-        overrun: update k was still running at the next release (update timing).
+        delay_s: release → output of update k (0 where it produced no output: skipped,
+            aborted or lost; update timing, issue 20).
+        overrun: at update k's release the previous update was still running: True in the
+            row AFTER the update that overran (known only then; update timing).
     """
 
     update: jnp.ndarray

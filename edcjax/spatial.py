@@ -43,6 +43,32 @@ by ν h/2 per stage, sheets at the stage angle, nothing of size S stored (the sl
 path keeps only each pulse's true start angle). Compile time then stays at 2–3 s for any S
 (benchmarks/suite.py). The delayed split step loops at any S.
 
+**Update timing, pulse faults, clocks (issue 20).** With ``actuator.timing``,
+``encoder.faults``, ``encoder.clock_drift_ppm`` or ``encoder.timer_wrap_s`` set, the step is
+:func:`ext_step` (all ``None``: the paths above, bit for bit). One scan step is still one
+true pulse interval. Each release j (an arriving, accepted event) draws C_j by the update
+counter (:meth:`~edcjax.timing.UpdateTiming.execution_times_s`; ``sequence`` feeds given
+values), starts, finishes (:meth:`~edcjax.timing.Interference.finish_s` at the release's true
+time k Δθ/ω_r + δt with competing tasks) and schedules its output (``asap``: at the finish;
+``fixed``: at max(t_j + D, f_j), lecture 6.2.3) under the ``skip`` / ``abort`` / ``queue``
+overrun policy (:func:`~edcjax.loop_state.release_update`). Pending outputs are carried
+with their time from the current instant; an interval is integrated by
+``switched_interval``: for each pending output (at most two) a time-domain RK4 segment up
+to its instant, as in the delayed split step; if that segment's angle reaches the
+interval's end the switch lies beyond the next event, so the pure spatial integration
+with the voltage acting is selected (``jnp.where``) and the output is carried on with its
+remaining time; the spatial rest is integrated once from the selected start. Constant
+C = τ, asap, no tasks is the delayed split step's arithmetic: the deterministic limit
+equals ``actuator.delay_s = τ`` bit for bit (tests/test_spatial_timing.py). The pulses
+are stamped on the controller's clock c(t) = (1 + ρ·10⁻⁶)t, quantised, seen mod W and
+unwrapped; e_θ is reported TRUE. Pulse faults: a missed true pulse ends its step without
+an event; with spurious events each step is two segments, the first ending at the
+spurious angle θ_{k−1} + α(θ_k − θ_{k−1}) (zero length, an exact no-op, when there is none);
+the plausibility window rejects or corrects the count, and e_t = count·Δθ/ω_r − t_m.
+Measured (2 shared CPU cores, 256 scenarios × 1,000 pulses, S = 4, float64): asap with a
+uniform C ran at about 2× the time of the constant ``delay_s`` path, ``fixed`` + ``queue``
+(two pending outputs, two time-domain segments per pulse) at about 5×.
+
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` (stall or reversal:
 ``STALLED``), rises above ``max_speed_fraction · ω_r`` (a runaway: ``OVERSPEED``; checked
 at every pulse, as the time-driven baseline checks at every sample) or the state turns
@@ -118,7 +144,8 @@ class ExtState(NamedTuple):
         slots: pending outputs, each (r: seconds from now to its output instant, value,
             valid, release → output delay), in the order they will act; () without delay.
         jobs: :class:`~edcjax.loop_state.Jobs` (update timing) or ().
-        ctrl_before: the law's state before the busy job (``overrun="abort"``) or ().
+        ctrl_before: (the law's state before the busy job, the trace row of its release)
+            (``overrun="abort"``; row 0: not in the trace) or ().
         u_out: the output of the latest update that ran (what the trace's ``u_V`` shows).
         delays: (sum, max, count) of release → output over the window's outputs, or ().
         clock: (stamp, k, unwrap offset) of the last event, timer wrap only, or ().
@@ -506,6 +533,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             exec_src = policy = overrun_policy = fixed_delay = interference = None
         has_jobs = exec_src is not None or delay_s is not None
+        # the release table's cumulative work, once per scenario, not per pulse
+        itables = None if interference is None else interference.tables(dtype)
         # asap with skip or abort: one job at a time, so at most one output per interval
         # and in flight; fixed delays and the queue: two (HELPERS semantics item 4).
         n_slots = 0 if not has_jobs else (1 if policy == "asap" and overrun_policy != "queue"
@@ -521,6 +550,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             c_all = jnp.full((n_events,), delay, dtype)
         else:
             c_all = None
+        counts_updates = c_all is not None and has_faults  # else update j is pulse j
         ext_xs = {}
         if slots:
             ext_xs["theta0"], ext_xs["length"] = theta_true[:-1], lengths
@@ -619,12 +649,13 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         return dt, dw, cur, u_act, es._replace(slots=slots, delays=delays,
                                                jobs=es.jobs.advance(elapsed) if es.jobs else ())
 
-    def event(es, ctrl, u_act, is_event, base_k, rel, exec_s, in_window):
+    def event(es, ctrl, u_act, is_event, base_k, rel, exec_s, in_window, row):
         """A possible event at true time base_k·T_e + rel: its stamp on the controller's
         clock (drift, resolution, wrap: item 5), the detection window and the count
         (item 6), and, if accepted, the release of an update (items 2–4).
 
-        Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran)."""
+        Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran, killed): killed is
+        the trace row (pulse) of an update aborted here, 0 if none."""
         t_ref = base_k.astype(dtype) * t_nom
         c_rel = rel if rho is None else rel + rho * (t_ref + rel)  # c(t) = (1 + ρ) t
         st = c_rel if timer_resolution_s is None else stamp(t_ref, c_rel)
@@ -655,18 +686,18 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             dt_seen = st
         update = es.update
-        if update and exec_s is None:
+        if counts_updates and exec_s is None:
             update = update + is_event.astype(jnp.int32)
             exec_s = c_all[jnp.clip(update - 1, 0, n_events - 1)]
         jobs, slots, ctrl_before = es.jobs, es.slots, es.ctrl_before
-        overran = jnp.asarray(False)
+        overran, killed = jnp.asarray(False), jnp.asarray(0, jnp.int32)
         if jobs:
             t_now = t_ref + rel
 
             def finish(start, c):
                 if interference is None:
                     return start + c
-                return interference.finish_s(t_now + start, c) - t_now
+                return interference.finish_s(t_now + start, c, tables=itables) - t_now
 
             jobs_r, run, aborted, out, overran = release_update(
                 jobs, exec_s, overrun=overrun_policy, policy=policy,
@@ -681,7 +712,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                         for n_ in range(len(valid))]
                 slots = tuple((r, p, v & ~(aborted & lst), d)
                               for (r, p, v, d), lst in zip(slots, last))
-                ctrl = tree_where(aborted, ctrl_before, ctrl)
+                ctrl = tree_where(aborted, ctrl_before[0], ctrl)
+                killed = jnp.where(aborted, ctrl_before[1], 0)
             cmd, ctrl_step, aux = control(dt_seen, ctrl)
             # the delay enters the statistics when the output acts, if it was released
             # in the window (d < 0: not counted)
@@ -694,7 +726,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                 free = free & v
             slots = tuple(pushed)
             if overrun_policy == "abort":
-                ctrl_before = tree_where(run, ctrl, ctrl_before)
+                ctrl_before = tree_where(run, (ctrl, jnp.asarray(row, jnp.int32)), ctrl_before)
             delay_out = jnp.where(run, out, zero)
         else:
             cmd, ctrl_step, aux = control(dt_seen, ctrl)
@@ -704,7 +736,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         es = es._replace(slots=slots, jobs=jobs, ctrl_before=ctrl_before, clock=clock,
                          count=count, accepted=acc, update=update, faults=fcnt,
                          u_out=jnp.where(run, cmd.u_applied_V, es.u_out))
-        return es, ctrl, u_act, cmd, aux, run, delay_out, overran
+        return es, ctrl, u_act, cmd, aux, run, delay_out, overran, killed
 
     def ext_step(state: EDCState, x):
         pulse = state.pulse + 1
@@ -715,13 +747,14 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             theta0, length = (pulse - 1).astype(dtype) * jnp.asarray(dth, dtype), jnp.asarray(dth, dtype)
         dt, dw, cur, u_act, ctrl = state.dt, state.dw, state.current, state.u, state.control
-        overran = jnp.asarray(False)
+        overran, killed_a = jnp.asarray(False), jnp.asarray(0, jnp.int32)
         if has_spurious:
             spur = x["spurious"]
             la = jnp.where(spur, x["alpha"] * length, zero)
             dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, la)
-            es, ctrl, u_act, _, _, _, _, ov = event(es, ctrl, u_act, spur, pulse - 1,
-                                                    dt + la * inv_wr, None, in_window)
+            # a spurious event's update has no trace row of its own (row 0)
+            es, ctrl, u_act, _, _, _, _, ov, killed_a = event(
+                es, ctrl, u_act, spur, pulse - 1, dt + la * inv_wr, None, in_window, 0)
             overran = overran | ov
             es = es._replace(faults=(es.faults[0], es.faults[1] + spur.astype(jnp.int32))
                              + es.faults[2:])
@@ -733,8 +766,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if has_faults:
             es = es._replace(faults=(es.faults[0] + x["missed"].astype(jnp.int32),)
                              + es.faults[1:])
-        es, ctrl, u_act, cmd, aux, run, delay_out, ov = event(
-            es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"), in_window)
+        es, ctrl, u_act, cmd, aux, run, delay_out, ov, killed = event(
+            es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"), in_window, pulse)
         overran = overran | ov
         finite = jnp.isfinite(dt) & jnp.isfinite(dw)
         for c_ in cur:
@@ -762,7 +795,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if trace:
             out = (dt, dw, es.u_out, jnp.where(run, cmd.u_command_V, es.u_out),
                    aux.get("estimated_position_error_rad"), aux.get("estimated_speed_error_rad_s"),
-                   jnp.where(good & run, delay_out, zero), good & overran)
+                   jnp.where(good & run, delay_out, zero), good & overran,
+                   jnp.where(good, killed_a, 0), jnp.where(good, killed, 0))
         return new, out
 
     def step(state: EDCState, x):
@@ -871,13 +905,13 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         ext0 = ExtState(
             slots=slots0,
             jobs=Jobs.start(dtype) if has_jobs else (),
-            ctrl_before=ctrl0 if overrun_policy == "abort" else (),
+            ctrl_before=(ctrl0, i0) if overrun_policy == "abort" else (),
             u_out=u0,
             delays=(zero, zero, i0) if timing is not None else (),
             clock=(zero, i0, zero) if wrap is not None else (),
             count=i0 if has_faults else (),
             accepted=(zero, i0) if detect else (),
-            update=i0 if (c_all is not None and has_faults) else (),
+            update=i0 if counts_updates else (),
             faults=(i0, i0, i0, i0) if has_faults else ())
     state0 = EDCState(
         dt=dt0, dw=dw0, control=ctrl0, u=u0,
@@ -940,10 +974,20 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             u_command_V=ucs if limit is not None else None,
             estimated_position_error_rad=ehs if has_observer else None,
             estimated_omega_rad_s=wr + dwhs if has_observer else None,
-            delay_s=ys[6] if extended and timing is not None else None,
+            delay_s=_without_killed(ys[6], ys[8:], n_pulses) if extended and timing is not None
+            else None,
             overrun=ys[7] if extended and timing is not None else None,
         )
     return Result(summary=summary, trace=tr, loop="event_driven")
+
+
+def _without_killed(delays, killed_rows, n: int):
+    """The trace's release → output delays with those of aborted updates set to 0 (they
+    produced no output; the abort is known only at a later release, hence after the scan).
+    ``killed_rows``: per row, the pulses (1 … n; 0 = none) whose update was killed there."""
+    for rows in killed_rows:
+        delays = delays.at[jnp.where(rows > 0, rows - 1, n)].set(0.0, mode="drop")
+    return delays
 
 
 def _ext_summary(summary: Summary, es: ExtState, has_timing: bool, has_faults: bool,

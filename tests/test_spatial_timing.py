@@ -123,9 +123,15 @@ def test_overrun_counts_on_a_constructed_sequence(overrun, skipped, max_delay_pe
     assert int(s.skipped_updates) == skipped
     assert int(np.sum(np.asarray(res.trace.overrun))) == 50
     np.testing.assert_allclose(float(s.max_delay_s), max_delay_periods * PERIOD, rtol=1e-9)
+    d = np.asarray(res.trace.delay_s)
+    if overrun == "abort":
+        assert np.all(d[1::4] == 0.0)  # rows of the killed updates j = 2, 6, …: no output
+    else:
+        np.testing.assert_allclose(d[1::4], 1.5 * PERIOD, rtol=1e-12)
+    if overrun == "skip":
+        assert np.all(d[2::4] == 0.0)  # the skipped updates j = 3, 7, …
     if overrun == "queue":
         # the queued update waits 1.5 T − T_interval and then runs 0.2 T: 0.7 T after its release
-        d = np.asarray(res.trace.delay_s)
         np.testing.assert_allclose(d[2::4], 0.7 * PERIOD, rtol=2e-3)  # rows: update j = 3, 7, …
 
 
@@ -246,3 +252,44 @@ def test_simulate_refuses_bad_timing_before_compiling():
                         EventDriven(substeps=4), WINDOW)
     with pytest.raises(ValueError, match="exclusive"):
         Actuator(delay_s=jnp.asarray(1e-3), timing=_timing(1e-3))
+
+
+def test_competing_task_delays_each_update_by_its_response_time():
+    # HELPERS item 2: one task more urgent than the ISR (period 7 ms, 2 ms of work); each
+    # update's release → output delay is Interference.finish_s at the release's TRUE time
+    from edcjax.timing import Interference, Task
+
+    inter = Interference.from_tasks([Task("comms", 7e-3, 2e-3, priority=0)], isr_priority=1)
+    c = 1e-3
+    timing = UpdateTiming(execution=ExecutionTime(base_s=c, spread_s=0.0), interference=inter)
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, timing=timing)
+    res = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW)
+    t = np.asarray(res.trace.t_s)
+    expected = np.asarray(inter.finish_s(jnp.asarray(t), jnp.full(t.shape, c))) - t
+    # 1e-12 s: the loop evaluates finish_s at base + rel instead of t (rounding of the sum)
+    np.testing.assert_allclose(np.asarray(res.trace.delay_s), expected, rtol=0, atol=1e-12)
+    assert expected.max() > c + 1e-3  # the task does preempt some updates
+    assert int(res.summary.overruns) == 0
+
+
+@pytest.mark.parametrize("overrun,policy", [("abort", "asap"), ("queue", "fixed")])
+def test_everything_at_once_in_float32(overrun, policy):
+    # timing with a competing task, drift, resolution, wrap and random faults with detection:
+    # one program, float32 carry types consistent, counts equal to the fault draws
+    from edcjax.timing import Interference, Task
+
+    inter = Interference.from_tasks([Task("comms", 7e-3, 2e-3, priority=0)], isr_priority=1)
+    timing = UpdateTiming(execution=ExecutionTime(base_s=1e-3, spread_s=14e-3, distribution="uniform"),
+                          interference=inter, policy=policy,
+                          fixed_delay_s=4e-3 if policy == "fixed" else None, overrun=overrun)
+    faults = PulseFaults(missed_probability=0.02, spurious_probability=0.02, window=(0.5, 1.5))
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, timing=timing, clock_drift_ppm=50.0,
+                        timer_resolution_s=1e-6, timer_wrap_s=2 ** 16 * 1e-6, faults=faults)
+    res = edcjax.simulate(sc.astype(jnp.float32), EventDriven(substeps=4), WINDOW)
+    s = res.summary
+    assert s.deviation_rad.dtype == jnp.float32 and int(s.status) == 0
+    missed, spurious, _ = faults.draws(200, jnp.float32)  # the loop draws in its dtype
+    assert int(s.missed_pulses) == int(np.sum(missed))
+    assert int(s.spurious_pulses) == int(np.sum(spurious))
+    assert int(s.overruns) > 0  # C up to 15 ms + 2 ms of the task against T = 16.2 ms
+    assert np.all(np.isfinite(np.asarray(res.trace.position_error_rad)))
