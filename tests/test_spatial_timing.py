@@ -293,3 +293,19 @@ def test_everything_at_once_in_float32(overrun, policy):
     assert int(s.spurious_pulses) == int(np.sum(spurious))
     assert int(s.overruns) > 0  # C up to 15 ms + 2 ms of the task against T = 16.2 ms
     assert np.all(np.isfinite(np.asarray(res.trace.position_error_rad)))
+
+
+def test_queue_loses_a_release_that_finds_one_running_and_one_waiting():
+    # C cycles (2.5, 0.1, 0.1, 0.1) T: update 1 runs to 2.5 T, update 2 waits for it (to
+    # 2.6 T), update 3 at 2 T finds both and is lost, update 4 at 3 T finds the CPU idle.
+    # Per block of four: 2 overruns (updates 1 and 2), 1 lost; 200 updates = 50 blocks.
+    seq = np.array([2.5, 0.1, 0.1, 0.1]) * PERIOD
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, timing=_sequence(seq, overrun="queue"))
+    res = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW)
+    s = res.summary
+    assert int(s.status) == 0
+    assert (int(s.overruns), int(s.skipped_updates)) == (100, 50)
+    d = np.asarray(res.trace.delay_s)
+    np.testing.assert_allclose(d[0::4], 2.5 * PERIOD, rtol=1e-12)
+    np.testing.assert_allclose(d[1::4], 1.6 * PERIOD, rtol=2e-3)  # waits 1.5 T, runs 0.1 T
+    assert np.all(d[2::4] == 0.0)
