@@ -167,6 +167,9 @@ class ExtState(NamedTuple):
     faults: tuple
 
 
+PSEUDO = -2.0  # the delay marking ext0's pseudo-output (any d < 0 stays out of the statistics)
+
+
 def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: int,
                  trace: bool, adjoint: str = "checkpoint") -> Result:
     """The event-driven loop of one scenario (module docstring); :func:`edcjax.simulate`
@@ -646,6 +649,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             u_act = jnp.where(due, p, u_act)
             delays = record(delays, d, due)
             slots = shift(slots, due)
+        # the pseudo-output of ext0 only splits the first segment: beyond it, it would
+        # occupy the slot update 1 needs (its value is u0, which acts anyway)
+        slots = shift(slots, slots[0][2] & (slots[0][3] == PSEUDO))
         return dt, dw, cur, u_act, es._replace(slots=slots, delays=delays,
                                                jobs=es.jobs.advance(elapsed) if es.jobs else ())
 
@@ -896,12 +902,12 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         slots0 = (empty_slot,) * n_slots
         if n_slots:
             # u0 "switches" to itself at update 1's output instant: physically nothing,
-            # numerically the same
-            # split of the first interval as the delayed path's (u_prev = u = u0), so that
-            # the deterministic limit matches it on the same sub-steps. Its delay −1 keeps
-            # it out of the delay statistics.
+            # numerically the same split of the first interval as the delayed path's
+            # (u_prev = u = u0), so that the deterministic limit matches it on the same
+            # sub-steps. Its delay PSEUDO keeps it out of the statistics; segment() drops it
+            # after the first segment.
             r0 = c_all[0] if policy == "asap" else jnp.maximum(fixed_delay, c_all[0])
-            slots0 = ((r0, u0, jnp.asarray(True), -jnp.ones((), dtype)),) + slots0[1:]
+            slots0 = ((r0, u0, jnp.asarray(True), jnp.asarray(PSEUDO, dtype)),) + slots0[1:]
         ext0 = ExtState(
             slots=slots0,
             jobs=Jobs.start(dtype) if has_jobs else (),
@@ -953,7 +959,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         max_observer_error_rad=final.observer_error_max[0] if has_observer else None,
     )
     if extended:
-        summary = _ext_summary(summary, final.ext, timing is not None, has_faults, dtype)
+        es = final.ext
+        if es.delays:
+            # outputs still pending at the end act after the run: their updates (released
+            # in the window) produced an output too
+            delays = es.delays
+            for _, _, v, d in es.slots:
+                delays = record(delays, d, v)
+            es = es._replace(delays=delays)
+        summary = _ext_summary(summary, es, timing is not None, has_faults, dtype)
     tr = None
     if trace:
         dts, dws, us, ucs, ehs, dwhs = ys[:6]

@@ -309,3 +309,18 @@ def test_queue_loses_a_release_that_finds_one_running_and_one_waiting():
     np.testing.assert_allclose(d[0::4], 2.5 * PERIOD, rtol=1e-12)
     np.testing.assert_allclose(d[1::4], 1.6 * PERIOD, rtol=2e-3)  # waits 1.5 T, runs 0.1 T
     assert np.all(d[2::4] == 0.0)
+
+
+def test_first_update_beyond_the_period_under_skip():
+    # C_1 = 1.5 T: update 1's output acts after pulse 2 (update 2 skipped); the same blocks
+    # of four as above, shifted by one update
+    seq = np.array([1.5, 0.2, 0.2, 0.2]) * PERIOD
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST, timing=_sequence(seq))
+    res = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW)
+    assert (int(res.summary.overruns), int(res.summary.skipped_updates)) == (50, 50)
+    d = np.asarray(res.trace.delay_s)
+    np.testing.assert_allclose(d[0::4], 1.5 * PERIOD, rtol=1e-12)
+    assert np.all(d[1::4] == 0.0)
+    # the window's outputs: updates 101 … 200, the last one's acting after the run included
+    np.testing.assert_allclose(float(res.summary.mean_delay_s),
+                               np.mean(d[100:][d[100:] > 0]), rtol=1e-12)
