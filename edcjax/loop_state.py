@@ -129,14 +129,13 @@ class Jobs(NamedTuple):
     Attributes:
         busy_finish_s: finish of the last accepted job (≤ 0: the processor is idle).
         busy_start_s: its start (> 0: it is still waiting, ``queue`` only).
-        prev_finish_s: finish of the job released at the previous release.
-        prev_ran: whether that release ran (was not skipped or lost).
+        prev_ran: whether the previous release ran (was not skipped or lost); if it did,
+            its job is the last accepted one.
         overruns, skipped, late: counters over the whole run (int32).
     """
 
     busy_finish_s: jnp.ndarray
     busy_start_s: jnp.ndarray
-    prev_finish_s: jnp.ndarray
     prev_ran: jnp.ndarray
     overruns: jnp.ndarray
     skipped: jnp.ndarray
@@ -145,13 +144,12 @@ class Jobs(NamedTuple):
     @classmethod
     def start(cls, dtype) -> Jobs:
         z, i0 = jnp.zeros((), dtype), jnp.asarray(0, jnp.int32)
-        return cls(z, z, z, jnp.asarray(False), i0, i0, i0)
+        return cls(z, z, jnp.asarray(False), i0, i0, i0)
 
     def advance(self, elapsed_s) -> Jobs:
         """The same jobs ``elapsed_s`` later."""
         return self._replace(busy_finish_s=self.busy_finish_s - elapsed_s,
-                             busy_start_s=self.busy_start_s - elapsed_s,
-                             prev_finish_s=self.prev_finish_s - elapsed_s)
+                             busy_start_s=self.busy_start_s - elapsed_s)
 
 
 def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay_s, finish):
@@ -170,8 +168,8 @@ def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay
     step and output count), whether the busy job was aborted, its output instant
     (relative), and whether the previous release's job overran (found unfinished now).
     """
-    overran = jobs.prev_ran & (jobs.prev_finish_s > 0)
     busy = jobs.busy_finish_s > 0
+    overran = jobs.prev_ran & busy
     zero = jnp.zeros_like(jobs.busy_finish_s)
     if overrun == "skip":
         run, aborted, start = ~busy, jnp.asarray(False), zero
@@ -193,7 +191,7 @@ def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay
     jobs = Jobs(
         busy_finish_s=jnp.where(run, f, jobs.busy_finish_s),
         busy_start_s=jnp.where(run, start, jobs.busy_start_s),
-        prev_finish_s=f, prev_ran=run,
+        prev_ran=run,
         overruns=jobs.overruns + overran.astype(i32),
         skipped=jobs.skipped + ((~run) | aborted).astype(i32),
         late=jobs.late + late.astype(i32))

@@ -576,10 +576,11 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             win_hi = jnp.asarray(faults.window[1], dtype) * t_nom
         cap_factor = 1.0 / floor  # an interval lasts at most length/floor (stall check)
 
-    def stamp(t_ref, rel):
-        """The timer's stamp of a pulse at reference time t_ref + rel, as (stamp − t_ref):
-        res · round(t / res) (res = 0: exact), eq. (4)'s t_m."""
+    def stamp(k, rel):
+        """The timer's stamp of a pulse at time t_ref + rel, t_ref = k Δθ/ω_r, as
+        (stamp − t_ref): res · round(t / res) (res = 0: exact), eq. (4)'s t_m."""
         res = jnp.asarray(timer_resolution_s, dtype)
+        t_ref = k.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr
         t_meas = res * jnp.round((t_ref + rel) / jnp.where(res > 0, res, 1.0))
         return jnp.where(res > 0, t_meas - t_ref, rel)
 
@@ -662,9 +663,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
         Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran, killed): killed is
         the trace row (pulse) of an update aborted here, 0 if none."""
-        t_ref = base_k.astype(dtype) * t_nom
+        t_ref = base_k.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr  # as the plain path's
         c_rel = rel if rho is None else rel + rho * (t_ref + rel)  # c(t) = (1 + ρ) t
-        st = c_rel if timer_resolution_s is None else stamp(t_ref, c_rel)
+        st = c_rel if timer_resolution_s is None else stamp(base_k, c_rel)
         clock = es.clock
         if wrap is not None:
             # The software sees stamps mod W and adds (stamp_j − stamp_{j−1}) mod W.
@@ -859,10 +860,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if timer_resolution_s is not None:
             # The pulse is time-stamped by a timer of finite resolution: the controller sees
             # the quantised measured time t_m = res · round(t / res) (res = 0: exact).
-            res = jnp.asarray(timer_resolution_s, dtype)
-            t_ref = pulse.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr
-            t_meas = res * jnp.round((t_ref + dt) / jnp.where(res > 0, res, 1.0))
-            dt_seen = jnp.where(res > 0, t_meas - t_ref, dt)
+            dt_seen = stamp(pulse, dt)
         else:
             dt_seen = dt
         cmd, ctrl_new, aux = control(dt_seen, state.control)
