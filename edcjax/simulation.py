@@ -220,6 +220,11 @@ def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None
             a leading axis of the same length, e.g. from :func:`~edcjax.scenario.stack`),
             which is vmapped: the delay, the voltage limit, the timer resolution, the
             inductance, the gains, the motor, the disturbance … may all differ per scenario.
+            The update timing (``actuator.timing``: execution times, competing tasks,
+            asap/fixed outputs, overruns), the pulse faults (``encoder.faults``), the clock
+            drift and the timer wrap (issue 20) are modelled by both loops; the summary
+            then reports overruns, skipped updates, late outputs, the delays and the fault
+            counts (:class:`~edcjax.result.Summary`).
         loop: :class:`~edcjax.loops.EventDriven` (default; updates at every pulse, solved in
             the spatial domain, eqs. 3–9) or :class:`~edcjax.loops.TimeDriven` (updates every
             T_s, solved in time with every pulse located, paper section 4).
