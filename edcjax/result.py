@@ -85,7 +85,8 @@ class Trace(eqx.Module):
     """Per-update trace, arrays of shape (..., n_updates); row k is update k = 1 … n.
 
     ``u_V`` is the voltage applied from update k (after the limit) until update k + 1
-    (from t_k + τ with a computational delay).
+    (from t_k + τ with a computational delay; with update timing, the output of the latest
+    update that ran by pulse k, acting from its output instant).
 
     Attributes:
         update: k = 1 … n (a pulse index for the event-driven loop, a sample index for the
@@ -95,7 +96,9 @@ class Trace(eqx.Module):
         omega_rad_s: ω at update k.
         u_V: the applied voltage.
         theta_rad: the nominal pulse angle k Δθ (event-driven).
-        time_error_s: e_t = t_r − t_m at the pulse (eq. 4; event-driven).
+        time_error_s: e_t = t_r − t_m at the pulse (eq. 4; event-driven). The true one
+            (t_m = t): with clock drift, timer effects or pulse faults the controller's e_t
+            differs.
         estimated_position_error_rad, estimated_omega_rad_s: the observer's corrected
             estimates at t_k (controllers with an observer).
         pulse_count, last_pulse_time_s, new_pulse: the encoder reading (time-driven).
