@@ -324,3 +324,21 @@ def test_first_update_beyond_the_period_under_skip():
     # the window's outputs: updates 101 … 200, the last one's acting after the run included
     np.testing.assert_allclose(float(res.summary.mean_delay_s),
                                np.mean(d[100:][d[100:] > 0]), rtol=1e-12)
+
+
+def test_gradients_with_respect_to_the_fixed_delay_and_a_task_execution_time_are_finite():
+    import equinox as eqx
+
+    from edcjax.timing import Interference, Task
+
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST)
+    inter = Interference.from_tasks([Task("comms", 7e-3, 2e-3, priority=0)], isr_priority=1)
+
+    def deviation(fixed_s, task_s):
+        tasks = eqx.tree_at(lambda m: m.execution_time_s, inter, jnp.reshape(task_s, (1,)))
+        t = UpdateTiming(execution=ExecutionTime(base_s=1e-3, spread_s=2e-3, distribution="uniform"),
+                         interference=tasks, policy="fixed", fixed_delay_s=fixed_s)
+        return edcjax.simulate(_with(sc, t), EventDriven(substeps=4), WINDOW).summary.deviation_rad
+
+    g = jax.grad(deviation, argnums=(0, 1))(jnp.asarray(4e-3), jnp.asarray(2e-3))
+    assert all(np.isfinite(float(x)) for x in g) and float(g[0]) != 0.0
