@@ -41,7 +41,18 @@ class Summary(eqx.Module):
         pulse_rate_Hz: encoder pulses per second over the window (time-driven loop).
         max_observer_error_rad: max |ê − e_θ| over the window (controllers with an observer).
         current_ripple_A: largest peak-to-peak current within a sample (switched PWM drive).
-        missed_pulses: pulses that were not counted (time-driven loop).
+        missed_pulses: pulses that were not counted (time-driven loop; event-driven loop
+            with pulse faults: the true pulses that produced no event).
+        overruns: updates that were still running at the next release (whole run;
+            update timing, issue 20).
+        skipped_updates: releases that ran no law step: skipped, aborted or lost from the
+            queue (whole run).
+        late_outputs: outputs after t_j + fixed_delay_s (``policy="fixed"``; whole run).
+        mean_delay_s, max_delay_s: release → output over the window's updates that
+            produced an output (update timing).
+        spurious_pulses: spurious events the encoder produced (whole run).
+        rejected_pulses: events the plausibility window rejected (pulse-fault detection).
+        corrected_pulses: count corrections by the detection (missed pulses assumed).
 
     For a failed scenario the statistics cover the window updates before the failure;
     they are finite, and the status says not to trust them.
@@ -60,13 +71,22 @@ class Summary(eqx.Module):
     max_observer_error_rad: jnp.ndarray | None = None
     current_ripple_A: jnp.ndarray | None = None
     missed_pulses: jnp.ndarray | None = None
+    overruns: jnp.ndarray | None = None
+    skipped_updates: jnp.ndarray | None = None
+    late_outputs: jnp.ndarray | None = None
+    mean_delay_s: jnp.ndarray | None = None
+    max_delay_s: jnp.ndarray | None = None
+    spurious_pulses: jnp.ndarray | None = None
+    rejected_pulses: jnp.ndarray | None = None
+    corrected_pulses: jnp.ndarray | None = None
 
 
 class Trace(eqx.Module):
     """Per-update trace, arrays of shape (..., n_updates); row k is update k = 1 … n.
 
     ``u_V`` is the voltage applied from update k (after the limit) until update k + 1
-    (from t_k + τ with a computational delay).
+    (from t_k + τ with a computational delay; with update timing, the output of the latest
+    update that ran by pulse k, acting from its output instant).
 
     Attributes:
         update: k = 1 … n (a pulse index for the event-driven loop, a sample index for the
@@ -76,12 +96,18 @@ class Trace(eqx.Module):
         omega_rad_s: ω at update k.
         u_V: the applied voltage.
         theta_rad: the nominal pulse angle k Δθ (event-driven).
-        time_error_s: e_t = t_r − t_m at the pulse (eq. 4; event-driven).
+        time_error_s: e_t = t_r − t_m at the pulse (eq. 4; event-driven). The true one
+            (t_m = t): with clock drift, timer effects or pulse faults the controller's e_t
+            differs.
         estimated_position_error_rad, estimated_omega_rad_s: the observer's corrected
             estimates at t_k (controllers with an observer).
         pulse_count, last_pulse_time_s, new_pulse: the encoder reading (time-driven).
         u_command_V: the controller's output before the limit.
         current_A: the armature current at t_k (time-driven).
+        delay_s: release → output of update k (0 where it produced no output: skipped,
+            aborted or lost; update timing, issue 20).
+        overrun: at update k's release the previous update was still running: True in the
+            row AFTER the update that overran (known only then; update timing).
     """
 
     update: jnp.ndarray
@@ -98,6 +124,8 @@ class Trace(eqx.Module):
     new_pulse: jnp.ndarray | None = None
     u_command_V: jnp.ndarray | None = None
     current_A: jnp.ndarray | None = None
+    delay_s: jnp.ndarray | None = None
+    overrun: jnp.ndarray | None = None
 
 
 def _columns(module) -> dict[str, np.ndarray]:
