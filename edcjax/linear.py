@@ -27,6 +27,9 @@ The chain, each step a function here:
    (figs 4, 5) and stability maps over (ω_e, Kp, Kd, PPR).
 5. :class:`DelayedLoop` — the same loop with a computational delay τ (lecture 6.2): the
    voltage computed at pulse k acts from t_k + τ on (below).
+6. :class:`JumpLinearLoop` (:mod:`edcjax.jitter`, re-exported here) — i.i.d. random delays
+   τ_k per pulse (execution-time jitter): mean-square stability, stationary variance of e_θ
+   under white or sinusoidal disturbances, and the jitter margin.
 
 **Sensitivity (fig. 4).** Δu_d = Δd − (k/R) Δu is the net disturbance after the summing
 junction in front of 1/(J ω_e). Since B_d = −(R/k) B_u, Δd enters the plant exactly
@@ -79,7 +82,9 @@ __all__ = [
     "FREQ_UNITS",
     "ClosedLoop",
     "DelayedLoop",
+    "DelayDistribution",
     "DiscretePlant",
+    "JumpLinearLoop",
     "RootLocus",
     "SensitivityResponse",
     "SpatialLinearisation",
@@ -94,6 +99,8 @@ __all__ = [
     "freq_axis_label",
     "from_rad_per_rad",
     "gain_grid",
+    "jitter_analysis",
+    "jitter_margin_s",
     "linearise",
     "linearise_jacfwd",
     "max_stable_delay_s",
@@ -1195,3 +1202,11 @@ def plot_stability_ppr(frame, *, title: str | None = None):
     from .plots import stability_ppr_plot
 
     return stability_ppr_plot(frame, title=title)
+
+
+# --------------------------------------------------------------------------------------
+# 10. random delays (issue 20): the jump-linear loop, in its own module
+# --------------------------------------------------------------------------------------
+# edcjax.jitter uses DelayedLoop above, importing it at call time, so this import has no
+# cycle whichever module is imported first.
+from .jitter import DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s  # noqa: E402
