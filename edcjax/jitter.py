@@ -83,6 +83,7 @@ class DelayDistribution:
     delays_s: np.ndarray
     probabilities: np.ndarray
     label: str = "discrete"
+    bounds_s: tuple[float, float] | None = None  # the continuous law's support, for a grid
 
     def __post_init__(self):
         d = np.atleast_1d(np.asarray(self.delays_s, dtype=np.float64)).reshape(-1)
@@ -126,7 +127,7 @@ class DelayDistribution:
             return cls.constant(lo)
         edges = np.linspace(lo, hi, n + 1)
         mass = np.diff(np.asarray(cdf(edges), dtype=np.float64))
-        return cls(0.5 * (edges[:-1] + edges[1:]), np.maximum(mass, 0.0), label)
+        return cls(0.5 * (edges[:-1] + edges[1:]), np.maximum(mass, 0.0), label, (lo, hi))
 
     @classmethod
     def uniform(cls, low_s: float, high_s: float, n: int = 64) -> DelayDistribution:
@@ -159,8 +160,7 @@ class DelayDistribution:
             out = cls.discrete(np.asarray(vals), None if w is None else np.asarray(w))
             return cls(out.delays_s, out.probabilities, "discrete")
         if kind == "uniform":
-            out = cls.uniform(b, b + s, n_grid)
-            return cls(out.delays_s, out.probabilities, "uniform")
+            return cls.uniform(b, b + s, n_grid)
         if kind == "normal":
             lo_t, hi_t = b - 3.0 * s, b + 3.0 * s
             z = scipy.special.ndtr(np.array([-3.0, 3.0]))
@@ -173,7 +173,7 @@ class DelayDistribution:
             d, p = g.delays_s, g.probabilities * (1.0 - float(cdf(lo)))
             if lo > lo_t:  # max(0, ·): the mass below 0 sits at exactly 0
                 d, p = np.concatenate([[0.0], d]), np.concatenate([[float(cdf(lo))], p])
-            return cls(d, p, "normal")
+            return cls(d, p, "normal", (lo, hi_t))
         if kind == "exponential":
             top = 1.0 - math.exp(-10.0)
             return cls.grid(lambda x: np.clip((1.0 - np.exp(-(np.asarray(x) - b) / s)) / top, 0.0, 1.0),
@@ -192,7 +192,13 @@ class DelayDistribution:
         return float(math.sqrt(max(self.probabilities @ (self.delays_s - m) ** 2, 0.0)))
 
     def support_s(self) -> tuple[float, float]:
+        """(min, max) of the atoms: what the analysis sees."""
         return float(self.delays_s.min()), float(self.delays_s.max())
+
+    def law_support_s(self) -> tuple[float, float]:
+        """The support of the law itself: a grid's continuous [low, high] (its atoms are the
+        cell midpoints, inside it), else the atoms' range."""
+        return self.support_s() if self.bounds_s is None else tuple(map(float, self.bounds_s))
 
     def __len__(self) -> int:
         return int(self.delays_s.size)
@@ -221,7 +227,8 @@ def _from_update_timing(timing, n_grid: int) -> DelayDistribution:
     if str(timing.policy) == "fixed":
         D = float(np.asarray(timing.fixed_delay_s))
         d = np.maximum(dist.delays_s, D)
-        return DelayDistribution(d, dist.probabilities, "fixed")
+        b = None if dist.bounds_s is None else tuple(max(x, D) for x in dist.bounds_s)
+        return DelayDistribution(d, dist.probabilities, "fixed", b)
     return dist
 
 
@@ -253,9 +260,12 @@ class JumpLinearLoop:
     """
 
     def __init__(self, motor: MotorParams, controller, speed_rad_s: float, delays, *, ppr: int = 1,
-                 gain: float = 1.0, n_grid: int = 64):
+                 gain: float = 1.0, n_grid: int = 64, loop=None):
         from .linear import DelayedLoop  # at call time: edcjax.linear re-exports this module
-        self.loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
+
+        # ``loop``: a DelayedLoop of the same (motor, controller, ω_e, PPR), reused in sweeps
+        # (its linearisation and H's coefficients are the costly part of the construction).
+        self.loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr) if loop is None else loop
         self.distribution = _as_distribution(delays, n_grid)
         self.speed_rad_s = self.loop.speed_rad_s
         self.period_s = self.loop.period_s
@@ -394,16 +404,17 @@ def _family(family: str, base_s: float, spread_s: float, n_grid: int) -> DelayDi
 
 def jitter_margin_s(motor: MotorParams, controller, speed_rad_s: float, *, base_s: float = 0.0,
                     family: str = "uniform", criterion: str = "mean_square", ppr: int = 1,
-                    gain: float = 1.0, n_grid: int = 32, n_scan: int = 64,
-                    tol_fraction: float = 1e-9) -> tuple[float, str]:
+                    gain: float = 1.0, n_grid: int = 32, n_scan: int = 24,
+                    tol_fraction: float = 1e-9, loop=None) -> tuple[float, str]:
     """The jitter margin: the largest spread s such that the delay law of ``family`` on
     [base, base + s] (``"uniform"``: uniform; ``"two_point"``: τ = base or base + s, ½ each)
     is stable for every spread in [0, s).
 
     ``criterion``: ``"mean_square"`` (ρ(𝒜) < 1, the margin) or ``"mean"`` (ρ(Ā) < 1, the
     first-moment radius, always ≥ the mean-square one). Scans s over [0, T − base) on
-    ``n_scan`` points (T the pulse period, the admissible range) and bisects the first
-    crossing of ρ = 1 to ``tol_fraction``·T. Returns (s [s], note): 0 with
+    ``n_scan`` points (T the pulse period, the admissible range; a stable pocket narrower than
+    T/n_scan beyond an unstable one is not looked for) and refines the first crossing of
+    ρ = 1 by brentq to ``tol_fraction``·T. Returns (s [s], note): 0 with
     "unstable at zero spread" if the loop is unstable at τ = base; inf with a note if stable
     over the whole admissible range.
     """
@@ -412,7 +423,8 @@ def jitter_margin_s(motor: MotorParams, controller, speed_rad_s: float, *, base_
     from .linear import DelayedLoop
 
     _family(family, 0.0, 0.0, 1)  # validate the name before any work
-    loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
+    if loop is None:  # ``loop``: a DelayedLoop of the same arguments, reused in sweeps
+        loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
     T = loop.period_s
     base = float(base_s)
     if not (math.isfinite(base) and 0.0 <= base < T):
@@ -420,7 +432,8 @@ def jitter_margin_s(motor: MotorParams, controller, speed_rad_s: float, *, base_
     top = (T - base) * (1.0 - 1e-9)
 
     def f(s):
-        jl = JumpLinearLoop(motor, controller, speed_rad_s, _family(family, base, s, n_grid), ppr=ppr, gain=gain)
+        jl = JumpLinearLoop(motor, controller, speed_rad_s, _family(family, base, s, n_grid), gain=gain,
+                            loop=loop)
         r = jl.ms_spectral_radius() if criterion == "mean_square" else jl.mean_spectral_radius()
         return r - 1.0
 
@@ -449,9 +462,10 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
     rho_constant_mean_delay (ρ(A(E τ))), ms_stable, e_theta_std_rad (stationary, under
     ``sines``/``torque_variance_Nm2``; NaN without a disturbance, inf if MS unstable),
     e_theta_std_constant_rad (the same at the constant mean delay), and with ``margins``
-    jitter_margin_ms_s / jitter_margin_mean_s (uniform family from the law's lower end) and
-    jitter_margin_ms_two_point_s. A speed whose pulse period the support reaches gets
-    NaNs and ``note`` says why (it is data, not an error, so that a sweep runs through).
+    jitter_margin_ms_s / jitter_margin_mean_s (uniform family from the law's lower end,
+    :meth:`DelayDistribution.law_support_s`) and jitter_margin_ms_two_point_s. A speed whose
+    pulse period the support reaches gets NaNs and ``note`` says why (it is data, not an
+    error, so that a sweep runs through).
     """
     import pandas as pd
 
@@ -464,13 +478,15 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
     has_dist = bool(sines) or float(torque_variance_Nm2) > 0
     for w in speeds:
         w = float(w)
-        T = DelayedLoop(motor, controller, w, ppr=ppr).period_s
+        loop = DelayedLoop(motor, controller, w, ppr=ppr)
+        T = loop.period_s
         lo, hi = dist.support_s()
+        base = dist.law_support_s()[0]
         row = {"controller": name, "speed_rad_s": w, "ppr": int(ppr), "pulse_period_s": T,
                "distribution": dist.label, "n_atoms": len(dist), "delay_mean_s": dist.mean_s(),
                "delay_std_s": dist.std_s(), "delay_min_s": lo, "delay_max_s": hi}
         try:
-            jl = JumpLinearLoop(motor, controller, w, dist, ppr=ppr)
+            jl = JumpLinearLoop(motor, controller, w, dist, loop=loop)
         except ValueError as exc:
             row.update(rho_ms=math.nan, rho_mean=math.nan, rho_constant_mean_delay=math.nan,
                        ms_stable=False, e_theta_std_rad=math.nan, e_theta_std_constant_rad=math.nan,
@@ -486,15 +502,15 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
         if has_dist:
             kw = {"sines": tuple(sines), "torque_variance_Nm2": torque_variance_Nm2}
             row["e_theta_std_rad"] = jl.position_error_std_rad(**kw)
-            const = JumpLinearLoop(motor, controller, w, DelayDistribution.constant(dist.mean_s()), ppr=ppr)
+            const = JumpLinearLoop(motor, controller, w, DelayDistribution.constant(dist.mean_s()), loop=loop)
             row["e_theta_std_constant_rad"] = const.position_error_std_rad(**kw)
         else:
             row["e_theta_std_rad"] = row["e_theta_std_constant_rad"] = math.nan
         row["note"] = "" if rms < 1.0 else "mean-square unstable"
         if margins:
-            ms, _ = jitter_margin_s(motor, controller, w, base_s=lo, ppr=ppr)
-            mean, _ = jitter_margin_s(motor, controller, w, base_s=lo, ppr=ppr, criterion="mean")
-            two, _ = jitter_margin_s(motor, controller, w, base_s=lo, ppr=ppr, family="two_point")
+            ms, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop)
+            mean, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop, criterion="mean")
+            two, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop, family="two_point")
             row.update(jitter_margin_ms_s=ms, jitter_margin_mean_s=mean, jitter_margin_ms_two_point_s=two)
         rows.append(row)
     return pd.DataFrame(rows)
