@@ -69,6 +69,7 @@ __all__ = [
     "JumpLinearLoop",
     "jitter_analysis",
     "jitter_margin_s",
+    "jitter_stability_map",
 ]
 
 
@@ -514,3 +515,36 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
             row.update(jitter_margin_ms_s=ms, jitter_margin_mean_s=mean, jitter_margin_ms_two_point_s=two)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def jitter_stability_map(motor: MotorParams, controller, speeds_rad_s, spread_fractions, *,
+                         base_fraction: float = 0.0, family: str = "uniform", gains=(1.0,),
+                         ppr: int = 1, n_grid: int = 32, label: str | None = None):
+    """ρ(𝒜) and ρ(Ā) over (speed, gain multiplier K, spread) for the delay family ``family`` on
+    [base, base + spread], base and spread given as fractions of each speed's pulse period
+    (so one grid serves every speed; base + spread must stay < 1). A long pandas table:
+    controller, speed_rad_s, gain, pulse_period_s, base_s, spread_s, spread_fraction, rho_ms,
+    rho_mean, ms_stable, mean_stable — the mean-square stability boundary is the contour
+    rho_ms = 1 (for a figure: spread against speed or gain)."""
+    import pandas as pd
+
+    from .linear import DelayedLoop
+
+    _family(family, 0.0, 0.0, 1)
+    fr = np.asarray(spread_fractions, dtype=np.float64).reshape(-1)
+    if not (0.0 <= base_fraction and np.all(fr >= 0) and np.all(base_fraction + fr < 1.0)):
+        raise ValueError(f"spread_fractions: base_fraction + spread must lie in [0, 1) of the pulse period, got "
+                         f"base {base_fraction} and spreads {fr.min():g} … {fr.max():g}")
+    rows = []
+    for w in np.atleast_1d(np.asarray(speeds_rad_s, dtype=np.float64)):
+        loop = DelayedLoop(motor, controller, float(w), ppr=ppr)
+        T = loop.period_s
+        for g in gains:
+            for f in fr:
+                jl = JumpLinearLoop(motor, controller, float(w), _family(family, base_fraction * T, f * T, n_grid),
+                                    gain=float(g), loop=loop)
+                r_ms, r_m = jl.ms_spectral_radius(), jl.mean_spectral_radius()
+                rows.append((label or type(controller).__name__, float(w), float(g), T, base_fraction * T,
+                             float(f) * T, float(f), r_ms, r_m, r_ms < 1.0, r_m < 1.0))
+    return pd.DataFrame(rows, columns=["controller", "speed_rad_s", "gain", "pulse_period_s", "base_s", "spread_s",
+                                       "spread_fraction", "rho_ms", "rho_mean", "ms_stable", "mean_stable"])

@@ -101,6 +101,7 @@ __all__ = [
     "gain_grid",
     "jitter_analysis",
     "jitter_margin_s",
+    "jitter_stability_map",
     "linearise",
     "linearise_jacfwd",
     "max_stable_delay_s",
@@ -1209,4 +1210,5 @@ def plot_stability_ppr(frame, *, title: str | None = None):
 # --------------------------------------------------------------------------------------
 # edcjax.jitter uses DelayedLoop above, importing it at call time, so this import has no
 # cycle whichever module is imported first.
-from .jitter import DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s  # noqa: E402
+from .jitter import (DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s,  # noqa: E402
+                     jitter_stability_map)

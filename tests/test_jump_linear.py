@@ -16,7 +16,8 @@ import scipy.integrate
 
 from edcjax import MotorParams, hc1, hc2
 from edcjax import linear as lin
-from edcjax.jitter import DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s
+from edcjax.jitter import (DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s,
+                           jitter_stability_map)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -323,3 +324,15 @@ def test_jitter_analysis_frame():
     assert m.jitter_margin_ms_s == pytest.approx(jitter_margin_s(MOTOR, hc1(), 388.0, base_s=1e-3)[0])
     assert m.jitter_margin_ms_s <= m.jitter_margin_mean_s
     assert m.ms_stable and m.jitter_margin_ms_s > 6e-3  # 6 ms of spread, inside the ≈ 9.1 ms margin
+
+
+def test_stability_map_matches_margin():
+    """The map's boundary (ρ(𝒜) = 1 along the spread axis) sits at the jitter margin."""
+    T = _period(388.0)
+    s_ms, _ = jitter_margin_s(MOTOR, hc1(), 388.0)
+    df = jitter_stability_map(MOTOR, hc1(), [388.0], [0.0, 0.5 * s_ms / T, 0.99 * s_ms / T, 1.01 * s_ms / T],
+                              label="Hc1")
+    assert list(df.ms_stable) == [True, True, True, False]
+    assert (df.rho_ms >= df.rho_mean**2 * (1 - 1e-12)).all() and set(df.controller) == {"Hc1"}
+    with pytest.raises(ValueError, match="spread_fractions"):
+        jitter_stability_map(MOTOR, hc1(), [388.0], [0.5], base_fraction=0.6)
