@@ -280,6 +280,34 @@ def test_execution_time_grid_moments(et):
         assert d.delays_s[0] == 0.0 and d.probabilities[0] == pytest.approx(np.mean(c == 0.0), abs=1e-5)
 
 
+@pytest.mark.parametrize("kw", [dict(distribution="uniform", base_s=1e-3, spread_s=4e-3),
+                                dict(distribution="normal", base_s=1e-3, spread_s=1e-3),
+                                dict(distribution="exponential", base_s=5e-4, spread_s=1e-3),
+                                dict(distribution="discrete", values_s=[1e-3, 4e-3], weights=[3.0, 1.0]),
+                                dict(distribution="constant", base_s=2e-3)],
+                         ids=["uniform", "normal-clipped", "exponential", "discrete", "constant"])
+def test_real_execution_time_and_update_timing(kw):
+    """edcjax.timing.ExecutionTime → atoms: the mean matches ExecutionTime.mean_s (exact for
+    atoms, O(h²) for a grid) and the support lies inside support_s()."""
+    import jax.numpy as jnp
+
+    from edcjax.timing import ExecutionTime, UpdateTiming
+    kw = {k: (jnp.asarray(v) if isinstance(v, list) else v) for k, v in kw.items()}
+    et = ExecutionTime(**kw)
+    d = DelayDistribution.from_execution_time(et, n_grid=256)
+    # A midpoint atom vs the cell's conditional mean differs by h²/12 · |f'/f| (h the cell):
+    # exponential h = 10 s/256, f'/f = −1/s: 1.3e-4 s = 8.5e-5 of this mean; uniform/atoms: exact.
+    assert d.mean_s() == pytest.approx(et.mean_s(), rel=1.5e-4, abs=1e-12)
+    lo, hi = et.support_s()
+    assert lo - 1e-15 <= d.support_s()[0] and d.support_s()[1] <= hi + 1e-15
+    # the same through an UpdateTiming (asap), and the jump-linear loop accepts either
+    ut = UpdateTiming(execution=et)
+    np.testing.assert_array_equal(JumpLinearLoop(MOTOR, hc2(), 388.0, ut, n_grid=256).delays_s, d.delays_s)
+    # fixed policy: τ = max(D, C) — every delay at least D
+    fixed = JumpLinearLoop(MOTOR, hc2(), 388.0, UpdateTiming(execution=et, policy="fixed", fixed_delay_s=3e-3))
+    assert fixed.delays_s.min() == pytest.approx(max(3e-3, float(d.delays_s.min())))
+
+
 def test_execution_time_discrete_constant_sequence():
     d = DelayDistribution.from_execution_time(_ET("discrete", 0.0, 0.0, [1e-3, 2e-3, 3e-3], [1.0, 1.0, 2.0]))
     np.testing.assert_allclose(d.probabilities, [0.25, 0.25, 0.5])
@@ -336,3 +364,67 @@ def test_stability_map_matches_margin():
     assert (df.rho_ms >= df.rho_mean**2 * (1 - 1e-12)).all() and set(df.controller) == {"Hc1"}
     with pytest.raises(ValueError, match="spread_fractions"):
         jitter_stability_map(MOTOR, hc1(), [388.0], [0.5], base_fraction=0.6)
+
+
+# --- THE ACCEPTANCE TEST: the MS analysis against the NONLINEAR simulator's Monte Carlo ------
+def test_ms_variance_matches_nonlinear_monte_carlo():
+    """Issue 20 acceptance: at 250, 388 and 500 rad/s (H_c2, 1 PPR), 10,000 scenarios each of the
+    nonlinear event-driven loop (edcjax.simulate, vmapped) with a per-update execution time
+    C_j ~ uniform[0.05 T, 0.90 T] drawn through actuator.timing (asap: the voltage computed at
+    pulse j acts from t_j + C_j; seed per scenario) and a small torque sinusoid a sin(νθ + φ),
+    φ uniform per scenario: the mean over scenarios of the per-scenario window mean square of
+    e_θ agrees with the stationary E e_θ² of the jump-linear analysis within 3 standard errors.
+
+    SE: each scenario yields one number, m_j = (1/W) Σ_window e_θ,k² (its window mean square);
+    the scenarios are i.i.d. (independent delay streams and phases), so the estimate is mean(m_j)
+    with SE = std(m_j, ddof=1)/√N. (The pulses within one scenario are correlated; averaging
+    them first and treating only the scenarios as samples makes that irrelevant.) With a
+    stationary start this estimator is unbiased for E e_θ² in the linear model.
+
+    Bias budget, far below the SE (≈ 1.5e-3 of the value): RK4 with 2 sub-steps per pulse,
+    measured against the exact ZOH at constant delay 1.2e-4 relative (4 sub-steps: 7e-6); the
+    64… 128-cell grid of the uniform law 2.5e-5; the transient after 100 settling pulses
+    ρ(𝒜)^100 ≤ 0.88^100 ≈ 3e-6; nonlinearity: a = 1e-4 N·m gives e_θ ≈ 1e-4 rad, Δω/ω ≈ 1e-6.
+    The test can fail: the constant-delay analysis at the mean delay (jitter ignored) lies
+    250–300 SE away (checked below at 20 SE). Measured (seeded, fixed): z = −0.26, +0.13, −0.28
+    (another seed: +0.31, −1.49, +0.73); 37 s on 2 shared cores, half of it compiling.
+    """
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from edcjax import Disturbance, EventDriven, Scenario, Window, simulate
+    from edcjax.timing import ExecutionTime, UpdateTiming
+
+    a, nu = 1e-4, 0.3
+    lo_frac, hi_frac = 0.05, 0.90
+    N, settle, win = 10_000, 100, 200
+    sine = dict(amplitude_Nm=a, freq_rad_per_rad=nu)
+    rng = np.random.default_rng(2020)
+
+    def const_value(speed):
+        return JumpLinearLoop(MOTOR, hc2(), speed, 0.5 * (lo_frac + hi_frac) * _period(speed)
+                              ).position_error_variance_rad2(sines=[sine])
+
+    for i_speed, speed in enumerate((250.0, 388.0, 500.0)):
+        T = _period(speed)
+        sc = Scenario.build(
+            speed_rad_s=speed, controller=hc2(), disturbance=Disturbance.build(sines=[sine]),
+            timing=UpdateTiming(execution=ExecutionTime(base_s=lo_frac * T, spread_s=(hi_frac - lo_frac) * T,
+                                                        distribution="uniform")))
+        batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), sc)
+        batch = eqx.tree_at(lambda s: s.disturbance.sines.phase_rad, batch,
+                            jnp.asarray(rng.uniform(0.0, 2 * math.pi, (N, 1))))
+        batch = eqx.tree_at(lambda s: s.actuator.timing.seed, batch,
+                            jnp.arange(N, dtype=jnp.int32) + i_speed * N)
+        res = simulate(batch, EventDriven(substeps=2), Window(print_updates=win, settle_updates=settle))
+        assert int(np.sum(np.asarray(res.summary.status))) == 0 and int(np.sum(res.summary.overruns)) == 0
+        e = np.asarray(res.trace.position_error_rad)[:, settle:]
+        assert e.shape == (N, win)
+        ms = np.mean(e**2, axis=1)
+        mc, se = float(ms.mean()), float(ms.std(ddof=1) / math.sqrt(N))
+        jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(lo_frac * T, hi_frac * T, 128))
+        want = jl.position_error_variance_rad2(sines=[sine])
+        print(f"{speed:g} rad/s: MC {mc:.6e} ± {se:.2e} (SE), MS analysis {want:.6e}, z = {(mc - want) / se:+.2f}, "
+              f"constant mean delay {(mc - const_value(speed)) / se:+.1f} SE")
+        assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
+        assert abs(mc - const_value(speed)) > 20 * se
