@@ -217,12 +217,18 @@ def test_moments_match_linear_jump_monte_carlo():
 
 
 # --- jitter margin -----------------------------------------------------------------------
-def test_jitter_margin_hc1_388():
+@pytest.fixture(scope="module")
+def hc1_margin_s():
+    """H_c1's MS jitter margin at 388 rad/s (uniform on [0, s]), computed once for the tests."""
+    return jitter_margin_s(MOTOR, hc1(), 388.0)
+
+
+def test_jitter_margin_hc1_388(hc1_margin_s):
     """H_c1 at 388 rad/s tolerates a constant delay up to 0.35 T_pulse; a uniform delay on
     [0, s] is MS stable up to s ≈ 0.68 T (mean 0.34 T: the jitter costs little here), the
     mean (first-moment) radius allows more, and at the margin ρ(𝒜) = 1."""
     T = _period(388.0)
-    s_ms, note = jitter_margin_s(MOTOR, hc1(), 388.0)
+    s_ms, note = hc1_margin_s
     s_mean, _ = jitter_margin_s(MOTOR, hc1(), 388.0, criterion="mean")
     s_two, _ = jitter_margin_s(MOTOR, hc1(), 388.0, family="two_point")
     assert note == "first crossing of rho = 1"
@@ -354,10 +360,10 @@ def test_jitter_analysis_frame():
     assert m.ms_stable and m.jitter_margin_ms_s > 6e-3  # 6 ms of spread, inside the ≈ 9.1 ms margin
 
 
-def test_stability_map_matches_margin():
+def test_stability_map_matches_margin(hc1_margin_s):
     """The map's boundary (ρ(𝒜) = 1 along the spread axis) sits at the jitter margin."""
     T = _period(388.0)
-    s_ms, _ = jitter_margin_s(MOTOR, hc1(), 388.0)
+    s_ms, _ = hc1_margin_s
     df = jitter_stability_map(MOTOR, hc1(), [388.0], [0.0, 0.5 * s_ms / T, 0.99 * s_ms / T, 1.01 * s_ms / T],
                               label="Hc1")
     assert list(df.ms_stable) == [True, True, True, False]
