@@ -337,6 +337,24 @@ class JumpLinearLoop:
         """ρ(Ā): mean (first-moment) stable iff < 1; ρ(Ā)² ≤ ρ(𝒜)."""
         return _spectral_radius(self.mean_matrix())
 
+    def moment_spectral_radius(self, order: int) -> float:
+        """ρ(Σ p_i A_i^{⊗order}): the decay rate of the order-th moments of X (1: ρ(Ā), 2:
+        ρ(𝒜)). ``order = 4`` says whether a Monte Carlo's standard error means anything: the
+        variance of a window mean square is a fourth moment, so an MS-stable loop with
+        ρ₄ ≥ 1 has per-scenario mean squares of unbounded variance (heavy tails; near the MS
+        boundary), and "within 3 SE" is then no test. Refused above n^order = 4096."""
+        order = int(order)
+        if order < 1 or self.n_states ** order > 4096:
+            raise ValueError(f"order must be >= 1 with n_states**order <= 4096, got {order} "
+                             f"(n_states = {self.n_states})")
+        total = 0.0
+        for p, A in zip(self.probabilities, self.A):
+            K = A
+            for _ in range(order - 1):
+                K = np.kron(K, A)
+            total = total + p * K
+        return _spectral_radius(np.asarray(total))
+
     def constant_delay_spectral_radius(self, delay_s: float | None = None) -> float:
         """ρ(A(τ)) of the constant-delay loop, at the mean delay by default (the analysis that
         ignores the jitter)."""
@@ -375,6 +393,41 @@ class JumpLinearLoop:
         vecP = np.linalg.solve(np.eye(n * n) - Aop, Q.reshape(-1, order="F"))
         P = vecP.reshape((n, n), order="F")
         return 0.5 * (P + P.T)
+
+    def second_moment_trajectory(self, n_pulses: int, *, torque_variance_Nm2: float = 0.0,
+                                 sines: Sequence[dict] = ()) -> np.ndarray:
+        """E e_θ,k² [rad²] at pulses k = 1 … n_pulses from rest (X_0 = 0: the simulator's start
+        at the operating point, with the sinusoid at its random phase from θ = 0): the
+        transient the settling window must outlast, by the moment recursions of the
+        module docstring run forward instead of solved for the fixed point."""
+        n = self.n_states
+        P = np.zeros((n, n))
+        parts = []
+        for sine in sines:
+            F, R = self.sine_input(float(sine["freq_rad_per_rad"]))
+            parts.append((F, R, 0.5 * float(sine["amplitude_Nm"]) ** 2 * np.eye(2), np.zeros((n, 2))))
+        Qw = float(torque_variance_Nm2) * np.outer(self.E, self.E)
+        Abar = self.mean_matrix()
+        out = np.empty(int(n_pulses))
+        for k in range(int(n_pulses)):
+            Pn = Qw + sum(p * A @ P @ A.T for p, A in zip(self.probabilities, self.A))
+            new_parts = []
+            for F, R, Poo, Pxo in parts:
+                for p, A, Fi in zip(self.probabilities, self.A, F):
+                    cross = A @ Pxo @ Fi.T
+                    Pn = Pn + p * (cross + cross.T + Fi @ Poo @ Fi.T)
+                Fbar = np.tensordot(self.probabilities, F, axes=1)
+                new_parts.append((F, R, Poo, (Abar @ Pxo + Fbar @ Poo) @ R.T))
+            P, parts = 0.5 * (Pn + Pn.T), new_parts
+            out[k] = self.speed_rad_s ** 2 * P[0, 0]
+        return out
+
+    def expected_window_mean_square_rad2(self, settle_pulses: int, window_pulses: int, **disturbance) -> float:
+        """E of (1/W) Σ e_θ,k² over pulses settle + 1 … settle + W from rest: what a Monte
+        Carlo of the simulator with ``Window(print_updates=W, settle_updates=settle)``
+        estimates, transient included."""
+        traj = self.second_moment_trajectory(int(settle_pulses) + int(window_pulses), **disturbance)
+        return float(np.mean(traj[int(settle_pulses):]))
 
     def position_error_variance_rad2(self, **disturbance) -> float:
         """Stationary E e_θ² [rad²], e_θ = ω_e Δt (eq. 5), under

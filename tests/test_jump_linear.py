@@ -170,6 +170,42 @@ def test_zero_jitter_sine_variance_matches_ivp(ctrl, speed, frac, nu):
     np.testing.assert_allclose(sq, got, rtol=1e-7)
 
 
+def test_trajectory_from_rest_matches_ivp_and_tends_to_stationary():
+    """The transient second moment from rest at constant delay: E_φ e_θ,k² = ½(e_θ,k(0)² +
+    e_θ,k(π/2)²) at EVERY pulse from rest (the quadrature pair, as above), against the
+    independent solve_ivp loop; and the trajectory's end is the stationary solution."""
+    a, nu, speed = 1e-4, 0.3, 250.0
+    tau = 0.45 * _period(speed)
+    sq = 0.0
+    for phase in (0.0, 0.5 * math.pi):
+        dt = _ivp_loop(hc2(), speed, tau, 40, torque=lambda th, p=phase: a * math.sin(nu * th + p))
+        sq = sq + 0.5 * (speed * dt) ** 2
+    jl = JumpLinearLoop(MOTOR, hc2(), speed, tau)
+    sine = [dict(amplitude_Nm=a, freq_rad_per_rad=nu)]
+    np.testing.assert_allclose(jl.second_moment_trajectory(40, sines=sine), sq, rtol=1e-7)  # solve_ivp's error
+    # with jitter and white noise: ρ(𝒜)^600 ≈ 1e-38, so the end is the fixed point to rounding
+    jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(0.0, 0.8 * _period(speed), 8))
+    kw = dict(sines=sine, torque_variance_Nm2=1e-12)
+    assert jl.second_moment_trajectory(600, **kw)[-1] == pytest.approx(jl.position_error_variance_rad2(**kw),
+                                                                       rel=1e-10)
+    assert jl.expected_window_mean_square_rad2(0, 1, **kw) == pytest.approx(jl.second_moment_trajectory(1, **kw)[0])
+
+
+def test_moment_radii():
+    """ρ₁ = ρ(Ā), ρ₂ = ρ(𝒜); Jensen (E|x|⁴ ≥ (E|x|²)²) gives ρ₄ ≥ ρ₂². Near the MS boundary
+    ρ₄ > 1 while ρ₂ < 1: the case in which a Monte Carlo's SE is meaningless (see the
+    acceptance test)."""
+    T = _period(388.0)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, DelayDistribution.discrete(np.array([0.05, 0.6]) * T))
+    assert jl.moment_spectral_radius(1) == jl.mean_spectral_radius()
+    assert jl.moment_spectral_radius(2) == pytest.approx(jl.ms_spectral_radius(), rel=1e-13)
+    r4 = jl.moment_spectral_radius(4)
+    assert r4 >= jl.ms_spectral_radius() ** 2 * (1 - 1e-12)
+    assert jl.ms_spectral_radius() < 1 < r4  # measured 0.991 and 1.075
+    with pytest.raises(ValueError, match="order"):
+        jl.moment_spectral_radius(7)
+
+
 def test_sines_and_white_noise_add():
     speed = 388.0
     jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(0.0, 0.8 * _period(speed), 16))
@@ -391,7 +427,8 @@ def test_ms_variance_matches_nonlinear_monte_carlo():
     measured against the exact ZOH at constant delay 1.2e-4 relative (4 sub-steps: 7e-6); the
     64… 128-cell grid of the uniform law 2.5e-5; the transient after 100 settling pulses
     ρ(𝒜)^100 ≤ 0.88^100 ≈ 3e-6; nonlinearity: a = 1e-4 N·m gives e_θ ≈ 1e-4 rad, Δω/ω ≈ 1e-6.
-    The test can fail: the constant-delay analysis at the mean delay (jitter ignored) lies
+    The SE means something: ρ₄ (the fourth-moment radius, the variance of m_j) < 1 here
+    (asserted). The test can fail: the constant-delay analysis at the mean delay (jitter ignored) lies
     250–300 SE away (checked below at 20 SE). Measured (seeded, fixed): z = −0.26, +0.13, −0.28
     (another seed: +0.31, −1.49, +0.73); 37 s on 2 shared cores, half of it compiling.
     """
@@ -430,7 +467,46 @@ def test_ms_variance_matches_nonlinear_monte_carlo():
         mc, se = float(ms.mean()), float(ms.std(ddof=1) / math.sqrt(N))
         jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(lo_frac * T, hi_frac * T, 128))
         want = jl.position_error_variance_rad2(sines=[sine])
+        assert jl.moment_spectral_radius(4) < 1
+        assert jl.expected_window_mean_square_rad2(settle, win, sines=[sine]) == pytest.approx(want, rel=1e-5)
         print(f"{speed:g} rad/s: MC {mc:.6e} ± {se:.2e} (SE), MS analysis {want:.6e}, z = {(mc - want) / se:+.2f}, "
               f"constant mean delay {(mc - const_value(speed)) / se:+.1f} SE")
         assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
         assert abs(mc - const_value(speed)) > 20 * se
+
+
+@pytest.mark.slow
+def test_discrete_two_point_hc1_matches_nonlinear_monte_carlo_with_transient():
+    """The same comparison for a discrete law (two atoms {0.05 T, 0.40 T}, ½ each) and H_c1 at
+    388 and 500 rad/s (ρ(𝒜) = 0.90 and 0.85, ρ₄ = 0.86 and 0.72), after only 50 settling
+    pulses: the reference is the expected window mean square from rest
+    (:meth:`expected_window_mean_square_rad2`, transient included), not the stationary value.
+    Measured: z = −1.05, −1.01 (17 s). Slow: the fast acceptance test covers the path; this adds
+    the discrete law, H_c1 and the transient. (At {0.05, 0.60} T, 388 rad/s, ρ(𝒜) = 0.991 but
+    ρ₄ = 1.07: the per-scenario mean squares are heavy-tailed and the MC is no test there.)"""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from edcjax import Disturbance, EventDriven, Scenario, Window, simulate
+    from edcjax.timing import ExecutionTime, UpdateTiming
+
+    a, nu, N, settle, win = 1e-4, 0.3, 10_000, 50, 200
+    sine = dict(amplitude_Nm=a, freq_rad_per_rad=nu)
+    fr = np.array([0.05, 0.4])
+    rng = np.random.default_rng(5)
+    for speed in (388.0, 500.0):
+        T = _period(speed)
+        et = ExecutionTime(distribution="discrete", values_s=jnp.asarray(fr * T), weights=jnp.asarray([1.0, 1.0]))
+        sc = Scenario.build(speed_rad_s=speed, controller=hc1(), timing=UpdateTiming(execution=et),
+                            disturbance=Disturbance.build(sines=[sine]))
+        b = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), sc)
+        b = eqx.tree_at(lambda s: s.disturbance.sines.phase_rad, b, jnp.asarray(rng.uniform(0, 2 * math.pi, (N, 1))))
+        b = eqx.tree_at(lambda s: s.actuator.timing.seed, b, jnp.arange(N, dtype=jnp.int32) + 7 * N)
+        res = simulate(b, EventDriven(substeps=2), Window(print_updates=win, settle_updates=settle))
+        assert int(np.sum(np.asarray(res.summary.status))) == 0
+        ms = np.mean(np.asarray(res.trace.position_error_rad)[:, settle:] ** 2, axis=1)
+        mc, se = float(ms.mean()), float(ms.std(ddof=1) / math.sqrt(N))
+        jl = JumpLinearLoop(MOTOR, hc1(), speed, et)
+        assert jl.moment_spectral_radius(4) < 1
+        want = jl.expected_window_mean_square_rad2(settle, win, sines=[sine])
+        assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
