@@ -20,7 +20,9 @@ drawn anew (execution-time jitter, the "shorter but unknown" delay of lecture 6.
   with a uniformly random phase φ, an undamped oscillator in θ, o_{k+1} = R o_k.
   ``F(τ)`` comes from the exact matrix exponential of the augmented (plant + oscillator + held
   voltage) system over the two sub-intervals [0, α] and [α, Δθ], α = ω_e τ, so the variation
-  of the sine inside the interval is exact (not a ZOH of the sine).
+  of the sine inside the interval is exact (not a ZOH of the sine). (In the linear model the
+  split moves only the voltage, so F(τ) is the same for every τ to rounding, 5e-16 measured;
+  it is built per atom all the same, so the construction does not rely on it.)
 
 Moments (τ_k is independent of X_k, o_k and w_k; mean-square stability of jump-linear
 systems: Costa, Fragoso & Marques, *Discrete-Time Markov Jump Linear Systems*, 2005, ch. 3;
@@ -38,16 +40,27 @@ the same second-moment recursion JitterTime/Jitterbug solve for the cost):
   P = Σ p_i [A_i P A_iᵀ + A_i P_xo F_iᵀ + F_i P_xoᵀ A_iᵀ + F_i (a²/2) F_iᵀ] + σ² E Eᵀ
   (needs ρ(𝒜) < 1). Independent sinusoids and the white noise add.
 
-e_θ = ω_e Δt (eq. 5), so its stationary variance is ω_e² P[0, 0] [rad²].
+e_θ = ω_e Δt (eq. 5), so its stationary variance is ω_e² P[0, 0] [rad²]. The same recursions
+run forward from rest give the transient (:meth:`JumpLinearLoop.second_moment_trajectory`),
+and ρ₄ = ρ(Σ p_i A_i^{⊗4}) (:meth:`JumpLinearLoop.moment_spectral_radius`) says whether a
+Monte Carlo's standard error of a mean square is finite (ρ₄ < 1); near the MS boundary it
+is not (ρ(𝒜) < 1 < ρ₄).
+
+Validated (tests/test_jump_linear.py) against the constant-delay DelayedLoop (one atom: ρ(𝒜) =
+ρ(A)² to 1e-12), an independent solve_ivp loop (zero jitter, white and sinusoidal torque), a
+numpy Monte Carlo of the jump system, and the nonlinear simulator's Monte Carlo with per-update
+execution times (10,000 scenarios at each of 250, 388, 500 rad/s: within 3 SE).
 
 A continuous delay distribution is discretised on n cells of its support: one atom at each
 cell's midpoint carrying the CDF mass of the cell (:meth:`DelayDistribution.grid`), so the
 analysis of the grid converges to that of the continuous law as n grows (O(1/n²) for smooth
 ρ(τ); tested).
 
-Not modelled: competing tasks (interrupt latency: the delay is the execution time alone, the
-"asap" policy without :class:`~edcjax.timing.Interference`), overruns, correlated delays
-(a ``sequence`` execution time is deterministic and periodic, not i.i.d.: refused).
+Delays: τ = C (policy "asap"), or τ = max(D, C) (policy "fixed" with fixed delay D < T).
+Not modelled: competing tasks (interrupt latency makes the delays correlated from pulse to
+pulse: an :class:`~edcjax.timing.Interference` is refused), overruns, correlated delays (a
+``sequence`` execution time is deterministic and periodic, not i.i.d.: refused), the
+time-driven baseline (whose delay acts on a time grid, not on the pulse grid).
 """
 
 from __future__ import annotations
