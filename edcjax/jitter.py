@@ -83,6 +83,7 @@ __all__ = [
     "jitter_analysis",
     "jitter_margin_s",
     "jitter_stability_map",
+    "ms_gain_margin",
 ]
 
 
@@ -512,6 +513,51 @@ def jitter_margin_s(motor: MotorParams, controller, speed_rad_s: float, *, base_
             s = scipy.optimize.brentq(f, lo, hi, xtol=tol_fraction * T, rtol=1e-12)
             return float(s), "first crossing of rho = 1"
     return math.inf, "stable for every spread below the pulse period"
+
+
+def ms_gain_margin(motor: MotorParams, controller, speed_rad_s: float, delays, *, ppr: int = 1,
+                   gain_max: float = 100.0, n_grid: int = 400, n_atoms: int = 32,
+                   loop=None) -> tuple[float, float]:
+    """The largest loop-gain multiplier K of H (as the root loci of figs 2–3) such that the
+    jump-linear loop with i.i.d. delays ``delays`` is mean-square stable for every gain in
+    (0, K), and the same for the first moment: (K_ms, K_mean), K_ms ≤ K_mean.
+
+    The jitter counterpart of :meth:`DelayedLoop.max_stable_gain` (same scan: ``n_grid``
+    points of (0, gain_max], brentq on the first crossing; one atom gives its K for both):
+    each A_i(K) = M0_i + K dM_i is affine in K (only the rows fed by Δu scale), so every atom
+    is assembled twice. NaN if unstable at small K, inf if stable up to ``gain_max``.
+    ``n_atoms``: cells for a continuous execution-time law.
+    """
+    from .linear import DelayedLoop
+
+    if loop is None:
+        loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
+    jl0 = JumpLinearLoop(motor, controller, speed_rad_s, delays, gain=0.0, n_grid=n_atoms, loop=loop)
+    M0 = jl0.A
+    dM = JumpLinearLoop(motor, controller, speed_rad_s, jl0.distribution, gain=1.0, loop=loop).A - M0
+    p = jl0.probabilities
+
+    def rho_ms(k):
+        return _spectral_radius(sum(pi * np.kron(a, a) for pi, a in zip(p, M0 + k * dM))) - 1.0
+
+    def rho_mean(k):
+        return _spectral_radius(np.tensordot(p, M0 + k * dM, axes=1)) - 1.0
+
+    ks = np.linspace(0.0, float(gain_max), int(n_grid))[1:]
+    out = []
+    for f in (rho_ms, rho_mean):
+        lo = ks[0] * 1e-3  # K → 0: the plant's integrator pole at 1; start just above it
+        if f(lo) >= 0:
+            out.append(math.nan)
+            continue
+        k_out = math.inf
+        for k in ks:
+            if f(k) >= 0:
+                k_out = float(scipy.optimize.brentq(f, lo, k, xtol=1e-10, rtol=1e-10))
+                break
+            lo = k
+        out.append(k_out)
+    return out[0], out[1]
 
 
 # --------------------------------------------------------------------------------------

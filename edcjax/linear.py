@@ -107,6 +107,7 @@ __all__ = [
     "max_stable_delay_s",
     "max_stable_gain",
     "max_stable_gain_with_delay",
+    "ms_gain_margin",
     "plot_root_locus",
     "plot_sensitivity",
     "plot_stability_map",
@@ -1211,4 +1212,4 @@ def plot_stability_ppr(frame, *, title: str | None = None):
 # edcjax.jitter uses DelayedLoop above, importing it at call time, so this import has no
 # cycle whichever module is imported first.
 from .jitter import (DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s,  # noqa: E402
-                     jitter_stability_map)
+                     jitter_stability_map, ms_gain_margin)

@@ -17,7 +17,7 @@ import scipy.integrate
 from edcjax import MotorParams, hc1, hc2
 from edcjax import linear as lin
 from edcjax.jitter import (DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s,
-                           jitter_stability_map)
+                           jitter_stability_map, ms_gain_margin)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -510,3 +510,17 @@ def test_discrete_two_point_hc1_matches_nonlinear_monte_carlo_with_transient():
         assert jl.moment_spectral_radius(4) < 1
         want = jl.expected_window_mean_square_rad2(settle, win, sines=[sine])
         assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
+
+
+def test_ms_gain_margin():
+    """One atom: K_ms = K_mean = DelayedLoop.max_stable_gain (ρ(𝒜) = ρ² crosses 1 where ρ
+    does; same scan). With jitter: K_ms ≤ K_mean, and jitter at equal mean costs gain."""
+    T = _period(388.0)
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    k_ms, k_mean = ms_gain_margin(MOTOR, hc2(), 388.0, 0.3 * T)
+    k_ref = loop.max_stable_gain(0.3 * T)
+    assert k_ms == pytest.approx(k_ref, rel=1e-9) and k_mean == pytest.approx(k_ref, rel=1e-9)
+    k_ms_j, k_mean_j = ms_gain_margin(MOTOR, hc2(), 388.0, DelayDistribution.uniform(0.0, 0.6 * T, 16), loop=loop)
+    assert k_ms_j <= k_mean_j and k_ms_j < k_ref  # measured 15.42 (K_mean 15.89) against 15.52 at 0.3 T
+    jl = JumpLinearLoop(MOTOR, hc2(), 388.0, DelayDistribution.uniform(0.0, 0.6 * T, 16), gain=k_ms_j)
+    assert jl.ms_spectral_radius() == pytest.approx(1.0, abs=1e-8)
