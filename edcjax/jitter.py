@@ -250,6 +250,16 @@ def _from_update_timing(timing, n_grid: int) -> DelayDistribution:
 # --------------------------------------------------------------------------------------
 # the jump-linear loop
 # --------------------------------------------------------------------------------------
+def _check_sines(sines) -> None:
+    for sine in sines:
+        unknown = set(sine) - {"amplitude_Nm", "freq_rad_per_rad", "phase_rad"}
+        missing = {"amplitude_Nm", "freq_rad_per_rad"} - set(sine)
+        if unknown or missing:
+            what = (f"unknown key(s) {sorted(unknown)}" if unknown else f"missing key(s) {sorted(missing)}")
+            raise ValueError(f"sines: {what}; the keys are amplitude_Nm and freq_rad_per_rad "
+                             "(the phase is uniformly random)")
+
+
 def _spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
 
@@ -384,16 +394,13 @@ class JumpLinearLoop:
         Returns an all-inf matrix if the loop is not mean-square stable (ρ(𝒜) ≥ 1).
         """
         n = self.n_states
+        _check_sines(sines)
         Aop = self.second_moment_operator()
         if _spectral_radius(Aop) >= 1.0:
             return np.full((n, n), np.inf)
         Q = float(torque_variance_Nm2) * np.outer(self.E, self.E)
         Abar = self.mean_matrix()
         for sine in sines:
-            unknown = set(sine) - {"amplitude_Nm", "freq_rad_per_rad", "phase_rad"}
-            if unknown:
-                raise ValueError(f"sines: unknown key(s) {sorted(unknown)} (amplitude_Nm, freq_rad_per_rad; "
-                                 "the phase is uniformly random)")
             a2 = float(sine["amplitude_Nm"]) ** 2
             F, R = self.sine_input(float(sine["freq_rad_per_rad"]))
             Poo = 0.5 * a2 * np.eye(2)
@@ -415,6 +422,7 @@ class JumpLinearLoop:
         transient the settling window must outlast, by the moment recursions of the
         module docstring run forward instead of solved for the fixed point."""
         n = self.n_states
+        _check_sines(sines)
         P = np.zeros((n, n))
         parts = []
         for sine in sines:

@@ -369,6 +369,14 @@ def test_support_beyond_the_pulse_period_is_refused():
         jitter_margin_s(MOTOR, hc2(), 500.0, family="triangle")
     with pytest.raises(ValueError, match="delays_s must be finite"):
         DelayDistribution.discrete([-1e-3])
+    with pytest.raises(ValueError, match="criterion"):
+        jitter_margin_s(MOTOR, hc2(), 500.0, criterion="median")
+    with pytest.raises(ValueError, match=r"base_s must be in \[0, T"):
+        jitter_margin_s(MOTOR, hc2(), 500.0, base_s=T)
+    with pytest.raises(ValueError, match="sines: unknown key"):
+        JumpLinearLoop(MOTOR, hc2(), 500.0, 0.0).stationary_covariance(sines=[dict(amplitude_Nm=1.0, freq=0.3)])
+    with pytest.raises(ValueError, match="probabilities must be"):
+        DelayDistribution.discrete([1e-3, 2e-3], [0.0, 0.0])
 
 
 def test_ms_unstable_stationary_covariance_is_inf():
