@@ -379,6 +379,32 @@ class JumpLinearLoop:
             total = total + p * K
         return _spectral_radius(np.asarray(total))
 
+    def lyapunov_exponent(self, n_pulses: int = 20_000, *, seed: int = 0, n_paths: int = 8) -> float:
+        """The top Lyapunov exponent λ [per pulse] of the random product A(τ_k) … A(τ_1),
+        estimated by ``n_paths`` renormalised products of ``n_pulses`` i.i.d. draws (after
+        n_pulses/10 uncounted ones; numpy, seeded): the loop is *almost surely* stable iff
+        λ < 0. Always λ ≤ ½ log ρ(𝒜) (Jensen), so an MS-unstable loop may still have almost
+        every sample path decay: a Monte Carlo that counts diverged runs measures λ, not
+        ρ(𝒜). One atom: log ρ(A).
+        Statistical error ≈ std/√(n_pulses·n_paths); not for a 1e-12 comparison."""
+        rng = np.random.default_rng(int(seed))
+        n, n_pulses = self.n_states, int(n_pulses)
+        # The state's units differ by orders of magnitude (s, rad/s, V), so the start vector's
+        # projection is far from the top direction: the first tenth of the product only
+        # aligns it and is not counted (otherwise a log-of-constant/n bias remains).
+        burn = n_pulses // 10
+        X = rng.standard_normal((int(n_paths), n))
+        X /= np.linalg.norm(X, axis=1, keepdims=True)
+        log_growth = np.zeros(int(n_paths))
+        for k in range(burn + n_pulses):
+            idx = rng.choice(len(self.probabilities), size=int(n_paths), p=self.probabilities)
+            X = np.einsum("pij,pj->pi", self.A[idx], X)
+            norm = np.linalg.norm(X, axis=1)
+            if k >= burn:
+                log_growth += np.log(norm)
+            X /= norm[:, None]
+        return float(np.mean(log_growth) / n_pulses)
+
     def constant_delay_spectral_radius(self, delay_s: float | None = None) -> float:
         """ρ(A(τ)) of the constant-delay loop, at the mean delay by default (the analysis that
         ignores the jitter)."""
@@ -573,7 +599,7 @@ def ms_gain_margin(motor: MotorParams, controller, speed_rad_s: float, delays, *
 # --------------------------------------------------------------------------------------
 def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, ppr: int = 1,
                     n_grid: int = 64, sines: Sequence[dict] = (), torque_variance_Nm2: float = 0.0,
-                    margins: bool = True, label: str | None = None):
+                    margins: bool = True, almost_sure: bool = False, label: str | None = None):
     """The jump-linear analysis of the loop with per-pulse execution time ``execution`` (an
     :class:`edcjax.timing.ExecutionTime`, an :class:`edcjax.timing.UpdateTiming` or a
     :class:`DelayDistribution`) at each speed, as a pandas DataFrame, one row per speed:
@@ -584,7 +610,10 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
     ``sines``/``torque_variance_Nm2``; NaN without a disturbance, inf if MS unstable),
     e_theta_std_constant_rad (the same at the constant mean delay), and with ``margins``
     jitter_margin_ms_s / jitter_margin_mean_s (uniform family from the law's lower end,
-    :meth:`DelayDistribution.law_support_s`) and jitter_margin_ms_two_point_s. A speed whose
+    :meth:`DelayDistribution.law_support_s`) and jitter_margin_ms_two_point_s, and with
+    ``almost_sure`` lyapunov_per_pulse (:meth:`JumpLinearLoop.lyapunov_exponent`, 5,000 pulses ×
+    8 paths: λ < 0 ⇔ almost surely stable; the column a Monte Carlo of divergences checks). A
+    speed whose
     pulse period the support reaches gets NaNs and ``note`` says why (it is data, not an
     error, so that a sweep runs through).
     """
@@ -628,6 +657,8 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
         else:
             row["e_theta_std_rad"] = row["e_theta_std_constant_rad"] = math.nan
         row["note"] = "" if rms < 1.0 else "mean-square unstable"
+        if almost_sure:
+            row["lyapunov_per_pulse"] = jl.lyapunov_exponent(5_000)
         if margins:
             ms, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop)
             mean, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop, criterion="mean")

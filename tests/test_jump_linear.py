@@ -398,7 +398,8 @@ def test_jitter_analysis_frame():
     bad = df[df.speed_rad_s == 1000].iloc[0]
     assert math.isnan(bad.rho_ms) and "pulse period" in bad.note
     # margins: H_c1 at 388 rad/s from the law's lower end (1 ms)
-    m = jitter_analysis(MOTOR, hc1(), [388.0], et, n_grid=16).iloc[0]
+    m = jitter_analysis(MOTOR, hc1(), [388.0], et, n_grid=16, almost_sure=True).iloc[0]
+    assert m.lyapunov_per_pulse < 0.5 * math.log(m.rho_ms) < 0
     assert m.jitter_margin_ms_s == pytest.approx(jitter_margin_s(MOTOR, hc1(), 388.0, base_s=1e-3)[0])
     assert m.jitter_margin_ms_s <= m.jitter_margin_mean_s
     assert m.ms_stable and m.jitter_margin_ms_s > 6e-3  # 6 ms of spread, inside the ≈ 9.1 ms margin
@@ -532,3 +533,20 @@ def test_ms_gain_margin():
     assert k_ms_j <= k_mean_j and k_ms_j < k_ref  # measured 15.42 (K_mean 15.89) against 15.52 at 0.3 T
     jl = JumpLinearLoop(MOTOR, hc2(), 388.0, DelayDistribution.uniform(0.0, 0.6 * T, 16), gain=k_ms_j)
     assert jl.ms_spectral_radius() == pytest.approx(1.0, abs=1e-8)
+
+
+def test_lyapunov_exponent_almost_sure_vs_mean_square():
+    """One atom: λ = log ρ(A). With jitter λ ≤ ½ log ρ(𝒜) (Jensen), and there are loops between
+    the two margins: H_c1 at 388 rad/s with τ uniform on [0, 0.72 T] is MS unstable (ρ(𝒜) =
+    1.015) yet almost surely stable (λ ≈ −0.008 per pulse, 4 seeds within ±7e-4): a Monte
+    Carlo counting diverged runs does not see the MS boundary."""
+    T = _period(388.0)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, 0.2 * T)
+    # O(1/n) with a complex dominant pair (the norm oscillates): measured 3.4e-5 at n = 20,000
+    assert jl.lyapunov_exponent(20_000) == pytest.approx(math.log(jl.constant_delay_spectral_radius(0.2 * T)),
+                                                         abs=2e-4)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, DelayDistribution.uniform(0.0, 0.72 * T, 32))
+    lam = jl.lyapunov_exponent(5_000, seed=1)
+    assert lam < -0.004 and 0.5 * math.log(jl.ms_spectral_radius()) > 0.005
+    jl = JumpLinearLoop(MOTOR, hc2(), 500.0, DelayDistribution.two_point(0.0, 0.9 * _period(500.0)))
+    assert jl.lyapunov_exponent(5_000) < 0.5 * math.log(jl.ms_spectral_radius())
