@@ -44,7 +44,14 @@ e_θ = ω_e Δt (eq. 5), so its stationary variance is ω_e² P[0, 0] [rad²]. T
 run forward from rest give the transient (:meth:`JumpLinearLoop.second_moment_trajectory`),
 and ρ₄ = ρ(Σ p_i A_i^{⊗4}) (:meth:`JumpLinearLoop.moment_spectral_radius`) says whether a
 Monte Carlo's standard error of a mean square is finite (ρ₄ < 1); near the MS boundary it
-is not (ρ(𝒜) < 1 < ρ₄).
+is not (ρ(𝒜) < 1 < ρ₄). Almost-sure stability is weaker: the top Lyapunov exponent
+λ ≤ ½ log ρ(𝒜) (:meth:`JumpLinearLoop.lyapunov_exponent`) can be < 0 for an MS-unstable loop,
+so counting diverged Monte Carlo runs tests λ, not the MS boundary.
+
+Margins: :func:`jitter_margin_s` (the largest spread, uniform or two-point family, MS or mean
+criterion), :func:`ms_gain_margin` (the largest gain multiplier K under a given law) and
+:func:`jitter_stability_map` (ρ over speed × K × spread); :func:`jitter_analysis` is the
+one-row-per-speed table for the ``timing`` kind.
 
 Validated (tests/test_jump_linear.py) against the constant-delay DelayedLoop (one atom: ρ(𝒜) =
 ρ(A)² to 1e-12), an independent solve_ivp loop (zero jitter, white and sinusoidal torque), a
