@@ -67,7 +67,7 @@ def test_ms_radius_bounds(seed):
     assert r_ms <= sum(p * np.linalg.norm(A, 2) ** 2 for p, A in zip(jl.probabilities, jl.A)) * (1 + 1e-12)
 
 
-def test_jitter_costs_second_moment_decay_but_not_the_mean_rate_bound():
+def test_jitter_is_worse_than_its_mean_delay():
     """At equal mean delay, the jittered loop's ρ(𝒜) ≥ ρ(Ā)², and for H_c1 at 388 rad/s (a loop
     near its constant-delay limit) the jitter makes ρ(𝒜) exceed the squared radius of the
     constant-delay loop at the mean delay: jitter is worse than its mean."""
