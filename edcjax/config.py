@@ -62,7 +62,7 @@ __all__ = [
     "window_sizes",
 ]
 
-TOP_SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "simulation")
+TOP_SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "simulation", "processor")
 """The scenario tables a simulating kind accepts at the top level by default
 (:func:`validate_top_level`); a kind that runs the baseline adds ``"baseline"``."""
 
@@ -443,7 +443,8 @@ def validate_baseline(config: dict, spec: dict) -> dict:
     then also ``delay_s``), ``voltage_limit_V``, ``feedforward_gain_V_s_per_rad``,
     ``realisation`` and ``pwm_substeps`` are in the result when given.
     """
-    return validate(Baseline, config.get("baseline"), "baseline").resolve(spec["motor"])
+    return validate(Baseline, config.get("baseline"), "baseline").resolve(spec["motor"],
+                                                                         processor=spec.get("processor"))
 
 
 def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
@@ -464,7 +465,7 @@ def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: i
 
 
 BASELINE_EXPERIMENT_TABLES = ("kind", "title", "seed", "motor", "encoder", "reference",
-                              "controller", "disturbance", "baseline", "simulation")
+                              "controller", "disturbance", "baseline", "simulation", "processor")
 """Top-level keys of the kinds built on the time-driven baseline (``pwm``,
 ``encoder-errors``); each kind adds its own table."""
 

@@ -68,13 +68,11 @@ from typing import Literal
 
 import numpy as np
 
-from pydantic import create_model
 
 from ..config import (ConfigError, validate_baseline, validate_scenario_spec, validate_simulation,
                       validate_top_level)
 from ..cpuload import (
     DEFAULT_FACTORS,
-    ProcessorModel,
     assumptions,
     baseline_spec,
     cpu_load,
@@ -89,6 +87,7 @@ from ..cpuload import (
 )
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
+from ..schema.scenario import Processor
 from .common import check_positive_speeds
 from .compare import FAST_PRINT_S, FAST_SETTLE_S
 
@@ -163,39 +162,19 @@ class CpuLoadTable(Table):
         check_positive_speeds(self.speeds_rad_s, prefix, "speeds_rad_s")
 
 
-def _processor_fields() -> dict:
-    """One optional field per :class:`ProcessorModel` field: the default is the preset's."""
-    fields: dict = {}
-    for f in dataclasses.fields(ProcessorModel):
-        if f.name == "arithmetic":
-            fields[f.name] = (Literal["fixed", "float"] | None, option(
-                None, description="arithmetic label (default: the preset's)"))
-        elif f.name == "clock_Hz":
-            fields[f.name] = (float | None, quantity(
-                None, unit="Hz", gt=0, description="CPU clock (default: the preset's, 20 MHz)"))
-        else:
-            what = f.name.removeprefix("cycles_per_").replace("_", " ")
-            fields[f.name] = (float | None, quantity(
-                None, unit="cycles", ge=0, description=f"cycles of one {what} (default: the preset's)"))
-    return fields
-
-
-ProcessorTable = create_model(
-    "ProcessorTable", __base__=Table,
-    __doc__="``[processor]``: the ASSUMED cycle costs (:class:`edcjax.cpuload.ProcessorModel`).",
-    preset=(Literal["fixed", "float"], option(
-        "fixed", description="defaults of the fields: fixed point, or software floating point")),
-    **_processor_fields())
+ProcessorTable = Processor
+"""``[processor]``: the shared table of :mod:`edcjax.schema.scenario` (its cycle costs are this
+kind's assumptions; its ``[[processor.tasks]]`` are the competing tasks of ``[controller.timing]``)."""
 
 
 def _processor(table) -> dict:
-    p = validate_table(ProcessorTable, table, "processor")
-    base = ProcessorModel.software_float() if p.preset == "float" else ProcessorModel.fixed_point()
-    out = {"preset": p.preset}
-    for f in dataclasses.fields(ProcessorModel):
-        v = getattr(p, f.name)
-        out[f.name] = getattr(base, f.name) if v is None else v
-    return out
+    p = validate_table(Processor, table, "processor")
+    if p.tasks:
+        # The loads here are the controllers' own (an update's cycles × its rate); the tasks'
+        # utilisation is the timing kind's (edcjax.timing.response_time_analysis).
+        raise ConfigError("processor.tasks", 'is not read by kind = "cpu-load" (its loads are the two '
+                                             "controllers' own); the competing tasks are kind timing's")
+    return p.costs()
 
 
 def _edc(spec: dict, lc: CpuLoadTable) -> dict:

@@ -52,11 +52,14 @@ class Table(BaseModel):
 
 def quantity(default: Any = ..., *, unit: str, description: str, gt: float | None = None,
              ge: float | None = None, lt: float | None = None, le: float | None = None,
-             **kwargs) -> Any:
+             toml_type: str | None = None, **kwargs) -> Any:
     """A numeric field: its unit (``"rad/s"``, ``"1"`` for dimensionless), default, bounds and
-    a one-line description. ``default=...``: required; ``None``: optional (absent)."""
+    a one-line description. ``default=...``: required; ``None``: optional (absent).
+    ``toml_type``: the type as the reference writes it, where a field takes more than its
+    annotation says (``number or "cpuload"``)."""
+    extra = {"unit": unit, **({"toml_type": toml_type} if toml_type else {})}
     return Field(default, description=description, gt=gt, ge=ge, lt=lt, le=le,
-                 json_schema_extra={"unit": unit}, **kwargs)
+                 json_schema_extra=extra, **kwargs)
 
 
 def option(default: Any = ..., *, description: str, **kwargs) -> Any:

@@ -211,7 +211,7 @@ def table_markdown(model: type[Table], name: str, level: int = 3, skip: tuple[st
 
 
 def _heading(name: str) -> str:
-    return f"[[{name}]]" if name in ("disturbance.sine", "disturbance.sheets") else f"[{name}]"
+    return f"[[{name}]]" if name in ("disturbance.sine", "disturbance.sheets", "processor.tasks") else f"[{name}]"
 
 
 _RV_MODELS = (("Fixed", '`distribution = "fixed"`'), ("Uniform", '`distribution = "uniform"`'),
@@ -248,7 +248,6 @@ _KIND_TABLES = (
     ("edcjax.jobs.tune", "VariableEntry", "[tuning.variables] entry (a table form)", "tune"),
     ("edcjax.jobs.worstcase", "Worstcase", "[worstcase]", "worstcase"),
     ("edcjax.jobs.cpu_load", "CpuLoadTable", "[cpu_load]", "cpu-load"),
-    ("edcjax.jobs.cpu_load", "ProcessorTable", "[processor]", "cpu-load"),
     ("edcjax.jobs.delay_sweep", "DelaySweepTable", "[delay_sweep]", "delay-sweep"),
     ("edcjax.jobs.compare", "ComparisonTable", "[comparison]", "compare"),
     ("edcjax.jobs.compare", "CalibrationTable", "[calibration]", "compare"),

@@ -19,22 +19,33 @@ Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import typing
 from typing import Any, Literal
 
-from pydantic import field_validator
+from pydantic import PrivateAttr, field_validator, model_validator
 
 from .base import Table, key, option, quantity
 
-__all__ = ["EDGE_SHAPES", "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline",
-           "Controller", "Disturbance", "Encoder", "Limits", "Motor", "Reference", "ScenarioConfig",
-           "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "TopLevel",
-           "config_error", "leaf"]
+__all__ = ["EDGE_SHAPES", "EXECUTION_DISTRIBUTIONS", "FAULT_KEYS", "MAX_CLOCK_DRIFT_PPM", "MAX_SEED",
+           "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline", "Controller",
+           "Disturbance", "Encoder", "EncoderFaults", "Limits", "Motor", "Processor", "Reference",
+           "ScenarioConfig", "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "Task",
+           "Timing", "TopLevel", "config_error", "cpuload_execution_s", "execution_max_s", "execution_mean_s",
+           "leaf", "releases_per_hyperperiod", "validate_processor"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
+
+MAX_CLOCK_DRIFT_PPM = 1.0e4
+"""Largest controller-clock drift accepted [ppm] (1 %: an uncalibrated RC oscillator; a
+crystal is below 100 ppm). The loops neglect the drift of execution times and task periods
+(HELPERS "Semantics" 5), which is only right while ρ·1e-6 is small."""
+
+MAX_SEED = 2**31 - 1
+"""Seeds of the per-update and per-pulse draws are int32 leaves of the scenario."""
 
 MIN_SAMPLE_PERIOD_S = 1.0e-5
 """Shortest baseline sample period accepted [s]: 100 kHz, faster than the PWM period of
@@ -75,9 +86,89 @@ class Motor(Table):
         description="L, armature inductance; absent: the paper's first-order motor (L = 0)")
 
 
-class Encoder(Table):
-    """The incremental encoder of the event-driven controller (its pulses are the events)."""
+class EncoderFaults(Table):
+    """The keys of the controller's clock, timer wrap-around and pulse faults (issue 20;
+    HELPERS "Semantics" 5 and 6), shared by ``[encoder]`` (the event-driven controller's
+    encoder) and ``[baseline]`` (the baseline's own encoder). Not a table of its own: its
+    fields are declared here once and inherited by both."""
 
+    timer_bits: int | None = quantity(
+        None, unit="bits", ge=1, le=63,
+        description="width of the stamping timer: stamps wrap at 2^timer_bits · timer_resolution_s; "
+                    "absent: no wrap")
+    clock_drift_ppm: float | None = quantity(
+        None, unit="ppm", ge=-MAX_CLOCK_DRIFT_PPM, le=MAX_CLOCK_DRIFT_PPM,
+        description="ρ: the controller's clock runs at (1 + ρ·1e-6)·t (its timer, its reference time, its "
+                    "samples); absent: exact")
+    missed_pulses: list[int] | None = option(
+        None, description="true pulses k = 1, 2, … that produce no event (not counted, not stamped)")
+    missed_pulse_probability: float | None = quantity(
+        None, unit="1", ge=0, lt=1, description="each true pulse is missed with this probability (drawn)")
+    spurious_pulses: list[int] | None = option(
+        None, description="k = 0, 1, …: a spurious event in the interval after true pulse k")
+    spurious_pulse_probability: float | None = quantity(
+        None, unit="1", ge=0, lt=1, description="a spurious event after each true pulse with this probability")
+    spurious_position_fraction: float | None = quantity(
+        None, unit="1", gt=0, lt=1,
+        description="α: a spurious event at θ_k + α(θ_k+1 − θ_k); absent: α drawn per pulse")
+    pulse_check_window: list[float] | None = option(
+        None, description="[lo, hi] × the nominal pulse interval: shorter rejected, longer corrected "
+                          "(round(Δ/T_e) pulses); absent: no detection")
+    fault_seed: int = quantity(0, unit="1", ge=0, le=MAX_SEED,
+                               description="seed of the per-pulse fault draws (montecarlo: per scenario)")
+
+    def has_faults(self) -> bool:
+        """Whether the pulse-fault model is on (a fault or the detection given)."""
+        return any(getattr(self, name) is not None for name in FAULT_KEYS)
+
+    def check_faults(self, prefix: str, resolution_s: float | None) -> None:
+        for name, lo in (("missed_pulses", 1), ("spurious_pulses", 0)):
+            ks = getattr(self, name)
+            if ks is None:
+                continue
+            bad = [k for k in ks if k < lo]
+            if bad:
+                raise config_error(key(prefix, name), f"pulse numbers must be >= {lo}, got {bad[0]}")
+            if len(set(ks)) != len(ks):
+                raise config_error(key(prefix, name), f"lists a pulse twice: {ks!r}")
+        if self.spurious_position_fraction is not None and (
+                self.spurious_pulses is None and self.spurious_pulse_probability is None):
+            raise config_error(key(prefix, "spurious_position_fraction"),
+                               "needs spurious_pulses or spurious_pulse_probability (the events it places)")
+        w = self.pulse_check_window
+        if w is not None:
+            if len(w) != 2:
+                raise config_error(key(prefix, "pulse_check_window"),
+                                   f"must be [lo, hi] (2 numbers), got {len(w)} entries")
+            lo, hi = w
+            if not lo > 0:
+                raise config_error(key(prefix, "pulse_check_window"), f"lo must be > 0, got {lo}")
+            if not lo < hi:
+                raise config_error(key(prefix, "pulse_check_window"), f"lo must be < hi, got [{lo}, {hi}]")
+        if self.timer_bits is not None and not (resolution_s or 0.0) > 0:
+            raise config_error(key(prefix, "timer_bits"),
+                               "needs timer_resolution_s > 0 (the wrap is 2^timer_bits · timer_resolution_s)")
+
+    def fault_spec(self, resolution_s: float | None) -> dict:
+        """The keys given, as the builder reads them (``timer_bits`` → also ``timer_wrap_s``)."""
+        out: dict[str, Any] = {}
+        for name in (*FAULT_KEYS, "clock_drift_ppm", "timer_bits"):
+            v = getattr(self, name)
+            if v is not None:
+                out[name] = list(v) if isinstance(v, list) else v
+        if self.has_faults():
+            out["fault_seed"] = self.fault_seed
+        if self.timer_bits is not None:
+            out["timer_wrap_s"] = float(2 ** self.timer_bits) * float(resolution_s)
+        return out
+
+
+FAULT_KEYS = ("missed_pulses", "missed_pulse_probability", "spurious_pulses", "spurious_pulse_probability",
+              "spurious_position_fraction", "pulse_check_window")
+"""The keys of :class:`EncoderFaults` that switch the pulse-fault model on (a ``PulseFaults``)."""
+
+
+class _EncoderCore(Table):
     ppr: int = quantity(1, unit="pulses/rev", ge=1, le=100_000,
                         description="encoder resolution; the event-driven controller runs once per pulse")
     timer_resolution_s: float | None = quantity(
@@ -85,11 +176,375 @@ class Encoder(Table):
         description="tick of the timer that stamps the pulses (< pulse period); absent: exact")
 
 
+class Encoder(EncoderFaults, _EncoderCore):
+    """The incremental encoder of the event-driven controller (its pulses are the events),
+    its timer and the controller's clock."""
+
+    def check(self, prefix: str) -> None:
+        self.check_faults(prefix, self.timer_resolution_s)
+
+    def spec(self) -> dict:
+        out: dict[str, Any] = {"ppr": self.ppr}
+        if self.timer_resolution_s is not None:
+            out["timer_resolution_s"] = self.timer_resolution_s
+        out.update(self.fault_spec(self.timer_resolution_s))
+        return out
+
+
 class Reference(Table):
     """The constant speed reference."""
 
     speed_rad_s: float = quantity(..., unit="rad/s", gt=0, le=MAX_SPEED_RAD_S,
                                   description="ω_r, constant reference speed")
+
+
+# --- the processor and the controllers' update timing (issue 20) ------------------------
+
+EXECUTION_DISTRIBUTIONS = ("constant", "uniform", "normal", "exponential", "discrete", "sequence")
+"""Forms of the per-update execution time C_j (HELPERS "Semantics" 1; ``edcjax.timing.ExecutionTime``)."""
+
+MAX_RELEASES_PER_HYPERPERIOD = 1_000_000
+"""A task set whose hyperperiod (periods rationalised to 1 µs) holds more releases is refused
+(``edcjax.timing.TaskSet.hyperperiod_s`` refuses it too: its release table is static)."""
+
+_PROCESSOR_COSTS = ("cycles_per_add", "cycles_per_mul", "cycles_per_div", "cycles_per_move",
+                    "cycles_per_interrupt", "cycles_per_timestamp_read", "cycles_per_output_write",
+                    "cycles_per_update_overhead")
+
+
+class Task(Table):
+    """``[[processor.tasks]]``: a periodic task on the controller's processor (fixed priority,
+    preemptive; TrueTime's convention: a lower number is more urgent). A task whose priority is
+    below the controller interrupt's (``controller.timing.priority``) preempts it; the others
+    never delay it. Every job of a task takes ``execution_time_s`` (caches, DMA and bus
+    contention are not modelled)."""
+
+    name: str | None = option(None, description="its name in the tables (default task<i>)")
+    period_s: float = quantity(..., unit="s", gt=0, description="T_i, release period (rationalised to 1 µs)")
+    execution_time_s: float = quantity(..., unit="s", ge=0,
+                                       description="C_i, execution time of every job (a leaf: drawable)")
+    priority: int = quantity(..., unit="1", ge=0, description="fixed priority; lower = more urgent (distinct)")
+    offset_s: float = quantity(0.0, unit="s", ge=0, description="first release (then every period_s)")
+
+    def check(self, prefix: str) -> None:
+        if round(self.period_s * 1e6) < 1:
+            raise config_error(key(prefix, "period_s"),
+                               f"must be at least 1 µs (periods are rationalised to 1 µs), got {self.period_s}")
+
+    def spec(self, i: int) -> dict:
+        return {"name": self.name or f"task{i}", "period_s": self.period_s,
+                "execution_time_s": self.execution_time_s, "priority": self.priority,
+                "offset_s": self.offset_s}
+
+
+class Processor(Table):
+    """``[processor]``: the controller's processor, shared by every kind: the ASSUMED cycle
+    costs of :class:`edcjax.cpuload.ProcessorModel` (kind ``cpu-load``; ``execution_time_s =
+    "cpuload"`` of ``[controller.timing]``) and the periodic tasks that compete with the
+    controller's interrupt."""
+
+    preset: Literal["fixed", "float"] = option(
+        "fixed", description="defaults of the costs: fixed point, or software floating point")
+    clock_Hz: float | None = quantity(None, unit="Hz", gt=0, description="CPU clock (default: the preset's, 20 MHz)")
+    arithmetic: Literal["fixed", "float"] | None = option(None, description="arithmetic label (default: the preset's)")
+    cycles_per_add: float | None = quantity(None, unit="cycles", ge=0,
+                                            description="cycles of one add (default: the preset's)")
+    cycles_per_mul: float | None = quantity(None, unit="cycles", ge=0,
+                                            description="cycles of one mul (default: the preset's)")
+    cycles_per_div: float | None = quantity(None, unit="cycles", ge=0,
+                                            description="cycles of one div (default: the preset's)")
+    cycles_per_move: float | None = quantity(None, unit="cycles", ge=0,
+                                             description="cycles of one move (default: the preset's)")
+    cycles_per_interrupt: float | None = quantity(None, unit="cycles", ge=0,
+                                                  description="cycles of one interrupt (default: the preset's)")
+    cycles_per_timestamp_read: float | None = quantity(
+        None, unit="cycles", ge=0, description="cycles of one timestamp read (default: the preset's)")
+    cycles_per_output_write: float | None = quantity(
+        None, unit="cycles", ge=0, description="cycles of one output write (default: the preset's)")
+    cycles_per_update_overhead: float | None = quantity(
+        None, unit="cycles", ge=0, description="cycles of one update overhead (default: the preset's)")
+    tasks: list[Task] = option(default_factory=list, description="[[processor.tasks]] entries")
+
+    @field_validator("tasks", mode="before")
+    @classmethod
+    def _one_task(cls, value: Any) -> Any:
+        return _as_list(value)
+
+    def check(self, prefix: str) -> None:
+        names = [t.name or f"task{i}" for i, t in enumerate(self.tasks)]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise config_error(key(key(key(prefix, "tasks"), i), "name"),
+                                   f"{name!r} is also task {names.index(name)}")
+        prios = [t.priority for t in self.tasks]
+        for i, p in enumerate(prios):
+            if p in prios[:i]:
+                raise config_error(key(key(key(prefix, "tasks"), i), "priority"),
+                                   f"{p} is also the priority of task {names[prios.index(p)]!r} "
+                                   "(priorities are distinct)")
+        if self.tasks:
+            releases, hyper_us = releases_per_hyperperiod([t.period_s for t in self.tasks])
+            if releases > MAX_RELEASES_PER_HYPERPERIOD:
+                raise config_error(key(prefix, "tasks"),
+                                   f"the hyperperiod of the periods (rationalised to 1 µs) is {hyper_us * 1e-6:.6g} s "
+                                   f"with {releases:.3g} releases, over {MAX_RELEASES_PER_HYPERPERIOD:.0e}: choose "
+                                   "periods with a shorter common multiple")
+
+    def costs(self) -> dict:
+        """The cost model as :func:`edcjax.cpuload.processor_model` takes it (preset filled in)."""
+        from ..cpuload import ProcessorModel
+
+        base = ProcessorModel.software_float() if self.preset == "float" else ProcessorModel.fixed_point()
+        out: dict[str, Any] = {"preset": self.preset}
+        for f in dataclasses.fields(ProcessorModel):
+            v = getattr(self, f.name)
+            out[f.name] = getattr(base, f.name) if v is None else v
+        return out
+
+    def spec(self) -> dict:
+        """The normalised table: the costs (preset filled in) and ``tasks`` (names filled in)."""
+        return {**self.costs(), "tasks": [t.spec(i) for i, t in enumerate(self.tasks)]}
+
+
+def releases_per_hyperperiod(periods_s: list[float]) -> tuple[float, int]:
+    """(releases in one hyperperiod, the hyperperiod [µs]) of periods rationalised to 1 µs."""
+    ticks = [max(1, round(T * 1e6)) for T in periods_s]
+    hyper = 1
+    for t in ticks:
+        hyper = hyper * t // math.gcd(hyper, t)
+        if hyper > 10**15:  # beyond any table: stop before the integers grow further
+            break
+    return float(sum(hyper / t for t in ticks)), hyper
+
+
+def _normal_mean(b: float, s: float) -> float:
+    """E[max(0, b + s·Z)], Z standard normal truncated at ±3 (HELPERS "Semantics" 1)."""
+    if s == 0:
+        return max(b, 0.0)
+
+    def phi(z):
+        return math.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+
+    def Phi(z):
+        return 0.5 * (1 + math.erf(z / math.sqrt(2)))
+
+    lo = max(-b / s, -3.0)
+    if lo >= 3.0:
+        return 0.0
+    return (b * (Phi(3.0) - Phi(lo)) + s * (phi(lo) - phi(3.0))) / (Phi(3.0) - Phi(-3.0))
+
+
+def execution_mean_s(distribution: str, base_s: float, spread_s: float, values_s=None, weights=None) -> float:
+    """The mean of the execution time C (HELPERS "Semantics" 1), in plain Python: the
+    utilisation check runs before JAX is imported."""
+    b, s = float(base_s), float(spread_s)
+    if distribution == "constant":
+        return b
+    if distribution == "uniform":
+        return b + 0.5 * s
+    if distribution == "normal":
+        return _normal_mean(b, s)
+    if distribution == "exponential":
+        # C = b − s·log(1 − u(1 − e⁻¹⁰)): s times Exp(1) truncated at 10.
+        e = math.exp(-10.0)
+        return b + s * (1.0 - 10.0 * e / (1.0 - e))
+    v = [float(x) for x in values_s]
+    if distribution == "discrete":
+        w = [1.0] * len(v) if weights is None else [float(x) for x in weights]
+        return sum(a * c for a, c in zip(v, w, strict=True)) / sum(w)
+    return sum(v) / len(v)  # sequence: the values cycle
+
+
+def execution_max_s(distribution: str, base_s: float, spread_s: float, values_s=None) -> float:
+    """The largest execution time C can take (the support's upper end)."""
+    b, s = float(base_s), float(spread_s)
+    if distribution == "constant":
+        return b
+    if distribution == "uniform":
+        return b + s
+    if distribution == "normal":
+        return max(0.0, b + 3.0 * s)
+    if distribution == "exponential":
+        return b + 10.0 * s
+    return max(float(x) for x in values_s)
+
+
+class Timing(Table):
+    """``[controller.timing]`` / ``[baseline.timing]``: the controller's update timing
+    (issue 20; lecture 6.2): the execution time C_j of every update, drawn per update; when
+    the output is applied (``asap``: at the finish, a variable delay; ``fixed``: held to
+    the release + a fixed delay, lecture 6.2.3); the interrupt's priority among
+    ``[[processor.tasks]]``; and what an overrun (an update still running at the next
+    release) does. Exclusive with the constant ``delay_s`` / ``delay_fraction``."""
+
+    execution_time_s: float = quantity(
+        0.0, unit="s", ge=0, toml_type='number or `"cpuload"`',
+        description='b, base execution time; "cpuload": the update\'s cycles on [processor] (edcjax.cpuload)')
+    execution_spread_s: float = quantity(0.0, unit="s", ge=0,
+                                         description="s, the random part's scale (uniform: width; normal: σ; "
+                                                     "exponential: mean)")
+    execution_distribution: Literal[EXECUTION_DISTRIBUTIONS] = option(
+        "uniform", description="C = b (constant), b + s·u (uniform), max(0, b + s·z), z ~ N(0,1) within ±3 "
+                               "(normal), b + s·Exp(1) within 10 s (exponential), atoms (discrete), cycled "
+                               "values (sequence)")
+    execution_values_s: list[float] | None = option(
+        None, min_length=1, description="the atoms (discrete) or the per-update sequence (sequence) [s]")
+    execution_weights: list[float] | None = option(
+        None, min_length=1, description="the atoms' weights (discrete; default equal, normalised)")
+    policy: Literal["asap", "fixed"] = option(
+        "asap", description='"asap": output at the finish; "fixed": held to the release + the fixed delay')
+    fixed_delay_s: float | None = quantity(
+        None, unit="s", ge=0, description='the fixed delay of policy = "fixed" (or fixed_delay_fraction)')
+    fixed_delay_fraction: float | None = quantity(
+        None, unit="1", ge=0, description="the fixed delay as a fraction of the update period (2π/(PPR·ω_r) or T_s)")
+    allow_beyond_period: bool = option(False, description="allow a fixed delay longer than the update period")
+    overrun: Literal["skip", "abort", "queue"] = option(
+        "skip", description="an update still running at the next release: skip the next, abort this, or queue")
+    priority: int = quantity(1, unit="1", ge=0,
+                             description="the interrupt's priority among [[processor.tasks]] (lower = more urgent)")
+    seed: int = quantity(0, unit="1", ge=0, le=MAX_SEED,
+                         description="seed of the per-update draws (montecarlo: folded into each scenario's key)")
+    _from_cpuload: bool = PrivateAttr(False)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _cpuload(cls, data: Any, handler) -> Any:
+        # "cpuload" is resolved against [processor] and the controller by ScenarioConfig /
+        # Baseline (they know both); here it only marks the table.
+        cpuload = isinstance(data, dict) and data.get("execution_time_s") == "cpuload"
+        out = handler({**data, "execution_time_s": 0.0} if cpuload else data)
+        out._from_cpuload = cpuload
+        return out
+
+    @field_validator("execution_time_s", mode="before")
+    @classmethod
+    def _number_or_cpuload(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            raise ValueError(f'must be a number [s] >= 0 or "cpuload", got {value!r}')
+        return value
+
+    def check(self, prefix: str) -> None:
+        d = self.execution_distribution
+        if d in ("discrete", "sequence"):
+            if self.execution_values_s is None:
+                raise config_error(key(prefix, "execution_values_s"), f"is required by execution_distribution = {d!r}")
+            bad = [v for v in self.execution_values_s if not v >= 0]
+            if bad:
+                raise config_error(key(prefix, "execution_values_s"), f"execution times must be >= 0, got {bad[0]}")
+            for name in ("execution_time_s", "execution_spread_s"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), f"is not used by execution_distribution = {d!r} "
+                                                          "(execution_values_s are the execution times)")
+        elif self.execution_values_s is not None:
+            raise config_error(key(prefix, "execution_values_s"),
+                               f'is used by execution_distribution = "discrete" or "sequence" only, not {d!r}')
+        if self.execution_weights is not None:
+            w = self.execution_weights
+            if d != "discrete":
+                raise config_error(key(prefix, "execution_weights"),
+                                   f'is used by execution_distribution = "discrete" only, not {d!r}')
+            if len(w) != len(self.execution_values_s):
+                raise config_error(key(prefix, "execution_weights"),
+                                   f"has {len(w)} entries for {len(self.execution_values_s)} execution_values_s")
+            if any(not x >= 0 for x in w) or not sum(w) > 0:
+                raise config_error(key(prefix, "execution_weights"), f"must be >= 0 with a positive sum, got {w}")
+        if d == "constant" and self.execution_spread_s != 0:
+            raise config_error(key(prefix, "execution_spread_s"),
+                               'is not used by execution_distribution = "constant" (C = execution_time_s)')
+        if self.given("fixed_delay_s") and self.given("fixed_delay_fraction"):
+            raise config_error(key(prefix, "fixed_delay_fraction"),
+                               "give either fixed_delay_s or fixed_delay_fraction, not both")
+        if self.policy == "fixed":
+            if self.fixed_delay_s is None and self.fixed_delay_fraction is None:
+                raise config_error(key(prefix, "policy"),
+                                   '"fixed" needs a fixed delay: fixed_delay_s or fixed_delay_fraction')
+        else:
+            for name in ("fixed_delay_s", "fixed_delay_fraction"):
+                if getattr(self, name) is not None:
+                    raise config_error(key(prefix, name), f'is used by policy = "fixed" only, not {self.policy!r}')
+
+    def base_s(self, cpuload_s: float | None) -> float:
+        return float(cpuload_s) if self._from_cpuload else self.execution_time_s
+
+    def mean_s(self, cpuload_s: float | None = None) -> float:
+        """The mean execution time [s] (the ISR's share of the utilisation)."""
+        return execution_mean_s(self.execution_distribution, self.base_s(cpuload_s), self.execution_spread_s,
+                                self.execution_values_s, self.execution_weights)
+
+    def check_period(self, prefix: str, period_s: float, what: str) -> None:
+        """The fixed delay within the update period ``period_s`` (``what`` says which) unless
+        ``allow_beyond_period``."""
+        if self.allow_beyond_period:
+            return
+        if self.fixed_delay_s is not None and self.fixed_delay_s > period_s:
+            raise config_error(key(prefix, "fixed_delay_s"),
+                               f"{self.fixed_delay_s:g} s is beyond the update period {what} = {period_s:.6g} s "
+                               "(set allow_beyond_period = true to allow it)")
+        if self.fixed_delay_fraction is not None and self.fixed_delay_fraction > 1.0:
+            raise config_error(key(prefix, "fixed_delay_fraction"),
+                               f"{self.fixed_delay_fraction:g} is beyond the update period {what} (fraction > 1; "
+                               "set allow_beyond_period = true to allow it)")
+
+    def check_processor(self, prefix: str, processor: Processor, period_s: float, where: str,
+                        cpuload_s: float | None) -> None:
+        """Distinct priorities (the interrupt's among the tasks'), and the utilisation of the
+        task set with the interrupt at its mean execution time, at the update rate 1/period_s
+        (the highest reference speed, for the event-driven controller), at most 1."""
+        for i, t in enumerate(processor.tasks):
+            if t.priority == self.priority:
+                raise config_error(key(prefix, "priority"),
+                                   f"{self.priority} is also the priority of processor.tasks[{i}] "
+                                   f"({t.name or f'task{i}'!r}); priorities are distinct")
+        tasks_u = sum(t.execution_time_s / t.period_s for t in processor.tasks)
+        mean = self.mean_s(cpuload_s)
+        isr_u = mean / period_s
+        if tasks_u + isr_u > 1.0:
+            blame = "processor.tasks" if tasks_u >= isr_u else key(prefix, "execution_time_s")
+            raise config_error(blame, f"the task-set utilisation is {tasks_u + isr_u:.4g} > 1: tasks {tasks_u:.4g} + "
+                                      f"the controller's interrupt {mean:.4g} s (mean) every {period_s:.6g} s "
+                                      f"({where}) = {isr_u:.4g}")
+
+    def spec(self, period_s: float, cpuload_s: float | None = None) -> dict:
+        """The normalised table: ``execution_time_s`` in seconds (from the CPU-load model for
+        ``"cpuload"``, ``execution_source`` says which), ``fixed_delay_s`` (from
+        ``fixed_delay_fraction`` × the update period at the reference speed; the fraction is
+        kept, and the builder re-derives the delay from it, traced in the speed)."""
+        out: dict[str, Any] = {
+            "execution_time_s": self.base_s(cpuload_s), "execution_spread_s": self.execution_spread_s,
+            "execution_distribution": self.execution_distribution,
+            "execution_source": "cpuload" if self._from_cpuload else "config",
+            "policy": self.policy, "allow_beyond_period": self.allow_beyond_period,
+            "overrun": self.overrun, "priority": self.priority, "seed": self.seed}
+        for name in ("execution_values_s", "execution_weights"):
+            if getattr(self, name) is not None:
+                out[name] = list(getattr(self, name))
+        if self.fixed_delay_fraction is not None:
+            out["fixed_delay_fraction"] = self.fixed_delay_fraction
+            out["fixed_delay_s"] = self.fixed_delay_fraction * period_s
+        elif self.fixed_delay_s is not None:
+            out["fixed_delay_s"] = self.fixed_delay_s
+        return out
+
+
+def cpuload_execution_s(processor: Processor, controller: dict | None = None, baseline: dict | None = None,
+                        speed_rad_s: float = 388.0) -> float:
+    """The execution time [s] of one update from the CPU-load model (:mod:`edcjax.cpuload`,
+    numpy only): the cycles of one event-driven pulse update (``controller``: its
+    type, gains, realisation; H_c1 or H_c2) or of one baseline sample (``baseline``: its T_s
+    and PPR) on ``processor``, over its clock."""
+    from ..cpuload import baseline_spec, edc_spec, processor_model
+
+    proc = processor_model(processor.costs())
+    if baseline is not None:
+        cost = baseline_spec({"sample_period_s": baseline["sample_period_s"], "ppr": baseline["ppr"],
+                              "observer_extrapolate_with": "measured", "observer_cost_scale": 1.0,
+                              "hardware_capture": False}).sample_cost()
+    else:
+        c = controller
+        cost = edc_spec({"ppr": c["ppr"], "controller": c["type"], "kp": c["kp"], "kd": c["kd"],
+                         "realisation": c["realisation"], "schedule_online": False,
+                         "schedule_speed": "measured"}, speed_rad_s).pulse_cost()
+    return float(cost.cycles(proc)) / float(proc.clock_Hz)
 
 
 # --- the controllers -------------------------------------------------------------------
@@ -122,8 +577,16 @@ class Controller(Table):
         None, unit="V·s/rad", ge=0, description="K_ff of eq. (6); absent: k + BR/k of [motor]")
     voltage_limit_V: float | None = quantity(
         None, unit="V", gt=0, description="supply limit: |u| ≤ voltage_limit_V; absent: unlimited")
+    timing: Timing | None = option(
+        None, description="[controller.timing]: the update's execution time, output policy and priority; "
+                          "absent: the constant delay_s")
 
     def check(self, prefix: str) -> None:
+        if self.timing is not None:
+            for name in ("delay_s", "delay_fraction"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), f"give either {key(prefix, name)} or "
+                                                          f"[{key(prefix, 'timing')}], not both")
         if self.sign not in (-1.0, 1.0):
             raise config_error(key(prefix, "sign"), f"must be -1 or +1, got {self.sign}")
         if self.type == "tf":
@@ -190,10 +653,7 @@ GAIN_NAMES = ("observer_position_gain", "observer_velocity_gain_per_s", "kp_V_pe
 """The baseline's tuning parameters, in the order of :func:`edcjax.observer_design.design_gains`."""
 
 
-class Baseline(Table):
-    """The industrial time-driven baseline (paper section 4): an observer-based PD sampled
-    every T_s on its own encoder (:mod:`edcjax.observer`). Gains not given are designed by
-    pole placement at T_s on the nominal motor (:func:`edcjax.observer_design.design_gains`)."""
+class _BaselineCore(Table):
 
     ppr: int = quantity(12, unit="pulses/rev", ge=1, le=100_000, description="the baseline's encoder resolution")
     sample_period_s: float = quantity(
@@ -278,6 +738,53 @@ class Baseline(Table):
                 f"radius of Φ − Γ K is {rho_c:.4g} ≥ 1 (kp_V_per_rad = {out['kp_V_per_rad']:g}, "
                 f"kd_V_s_per_rad = {out['kd_V_s_per_rad']:g})")
         return out
+
+
+class Baseline(EncoderFaults, _BaselineCore):
+    """The industrial time-driven baseline (paper section 4): an observer-based PD sampled
+    every T_s on its own encoder (:mod:`edcjax.observer`). Gains not given are designed by
+    pole placement at T_s on the nominal motor (:func:`edcjax.observer_design.design_gains`).
+    Its encoder's clock, timer wrap and pulse faults are the keys of ``[encoder]``; its
+    update timing is ``[baseline.timing]``."""
+
+    timing: Timing | None = option(
+        None, description="[baseline.timing]: the sample's execution time, output policy and priority; "
+                          "absent: the constant delay_s")
+
+    def check(self, prefix: str) -> None:
+        super().check(prefix)
+        self.check_faults(prefix, self.timer_resolution_s)
+        if self.timing is not None:
+            for name in ("delay_s", "delay_fraction"):
+                if self.given(name):
+                    raise config_error(key(prefix, name), f"give either {key(prefix, name)} or "
+                                                          f"[{key(prefix, 'timing')}], not both")
+
+    def resolve(self, motor: dict, prefix: str = "baseline", processor: dict | None = None) -> dict:
+        """:meth:`_BaselineCore.resolve` plus the encoder's clock, wrap and faults, and the
+        update timing checked against T_s and ``processor`` (the validated ``[processor]``
+        table's spec; None: no tasks, the default costs)."""
+        out = super().resolve(motor, prefix)
+        out.update(self.fault_spec(self.timer_resolution_s))
+        if self.timing is not None:
+            T = self.sample_period_s
+            proc = validate_processor(processor)
+            t = self.timing
+            cpuload_s = cpuload_execution_s(proc, baseline=out) if t._from_cpuload else None
+            where = key(prefix, "timing")
+            t.check_period(where, T, "sample_period_s")
+            t.check_processor(where, proc, T, f"the sample period {key(prefix, 'sample_period_s')}", cpuload_s)
+            out["timing"] = t.spec(T, cpuload_s)
+        return out
+
+
+def validate_processor(processor: dict | None) -> Processor:
+    """The :class:`Processor` of a normalised ``processor`` spec (or None: the defaults)."""
+    if processor is None:
+        return Processor()
+    raw = {k: v for k, v in processor.items() if k not in ("tasks",) and k in Processor.model_fields}
+    raw["tasks"] = [{k: v for k, v in t.items()} for t in processor.get("tasks", [])]
+    return Processor.model_validate(raw)
 
 
 # --- the disturbance -------------------------------------------------------------------
@@ -466,7 +973,7 @@ class TopLevel(Table):
 
 # --- the scenario as a whole -----------------------------------------------------------
 
-SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance")
+SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "processor")
 """The tables of :class:`ScenarioConfig` (what ``validate_scenario_spec`` reads)."""
 
 
@@ -478,6 +985,8 @@ class ScenarioConfig(Table):
     reference: Reference = option(..., description="the speed reference")
     controller: Controller = option(default_factory=Controller, description="the event-driven controller")
     disturbance: Disturbance = option(default_factory=Disturbance, description="the load torque d(θ)")
+    processor: Processor = option(default_factory=Processor,
+                                  description="the controller's processor: cycle costs and competing tasks")
 
     def pulse_period_s(self) -> float:
         """T_p = 2π/(PPR·ω_r) [s]."""
@@ -495,21 +1004,48 @@ class ScenarioConfig(Table):
             where = key(key(prefix, "disturbance.sheets"), i)
             sheet.check(where)
             sheet.check_pitch(where, self.reference.speed_rad_s)
+        t = self.controller.timing
+        if t is not None:
+            where = key(prefix, "controller.timing")
+            # Its own checks and the processor's first (children are checked after parents).
+            t.check(where)
+            self.processor.check(key(prefix, "processor"))
+            t.check_period(where, period, "2π/(ppr·speed)")
+            t.check_processor(where, self.processor, period,
+                              f"the pulse period at reference.speed_rad_s = {self.reference.speed_rad_s:g} rad/s",
+                              self._cpuload_s())
+
+    def _cpuload_s(self) -> float | None:
+        t = self.controller.timing
+        if t is None or not t._from_cpuload:
+            return None
+        if self.controller.type == "tf":
+            raise config_error("controller.timing.execution_time_s",
+                               '"cpuload" counts the operations of H_c1 (eq. 8) or H_c2 (eq. 9), not type = "tf"')
+        c = {"ppr": self.encoder.ppr, "type": self.controller.type, "kp": self.controller.kp,
+             "kd": self.controller.kd, "realisation": self.controller.realisation}
+        return cpuload_execution_s(self.processor, controller=c, speed_rad_s=self.reference.speed_rad_s)
 
     def spec(self) -> dict:
         """The normalised spec dict (:func:`edcjax.config.validate_scenario_spec`)."""
         motor = self.motor.model_dump(exclude_none=True)
-        encoder = self.encoder.model_dump(exclude_none=True)
-        return {"motor": motor, "encoder": encoder,
-                "reference": {"speed_rad_s": self.reference.speed_rad_s},
-                "controller": self.controller.spec(self.pulse_period_s()),
-                "disturbance": self.disturbance.spec("disturbance")}
+        controller = self.controller.spec(self.pulse_period_s())
+        if self.controller.timing is not None:
+            controller["timing"] = self.controller.timing.spec(self.pulse_period_s(), self._cpuload_s())
+        out = {"motor": motor, "encoder": self.encoder.spec(),
+               "reference": {"speed_rad_s": self.reference.speed_rad_s},
+               "controller": controller,
+               "disturbance": self.disturbance.spec("disturbance")}
+        if self.given("processor"):  # absent: the spec (and a sweep's hash) as before issue 20
+            out["processor"] = self.processor.spec()
+        return out
 
 
 TABLES: dict[str, type[Table]] = {
     "motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
-    "baseline": Baseline, "disturbance": Disturbance, "disturbance.sine": Sine,
-    "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
+    "controller.timing": Timing, "baseline": Baseline, "baseline.timing": Timing,
+    "processor": Processor, "processor.tasks": Task, "disturbance": Disturbance,
+    "disturbance.sine": Sine, "disturbance.sheets": Sheet, "simulation": Simulation, "limits": Limits,
 }
 """Every scenario table by its dotted name (the config reference lists them in this order)."""
 
@@ -544,7 +1080,8 @@ class Leaf(typing.NamedTuple):
 
 
 _PATH_TABLE = {"motor": Motor, "encoder": Encoder, "reference": Reference, "controller": Controller,
-               "baseline": Baseline, "disturbance": Disturbance, "simulation": Simulation, "limits": Limits}
+               "baseline": Baseline, "disturbance": Disturbance, "simulation": Simulation, "limits": Limits,
+               "processor": Processor}
 
 
 def leaf(path: str) -> Leaf:
