@@ -188,7 +188,9 @@ def _bounded_fields():
     where = {"motor": "motor", "encoder": "encoder", "reference": "reference",
              "controller": "controller", "baseline": "baseline", "disturbance": "disturbance",
              "disturbance.sine": "disturbance.sine[0]", "disturbance.sheets": "disturbance.sheets[0]",
-             "simulation": "simulation", "limits": "limits"}
+             "simulation": "simulation", "limits": "limits", "controller.timing": "controller.timing",
+             "baseline.timing": "baseline.timing", "processor": "processor",
+             "processor.tasks": "processor.tasks[0]"}
     out = []
     for table, model in S.TABLES.items():
         for field, info in model.model_fields.items():
@@ -234,6 +236,11 @@ def _set(config: dict, table: str, field: str, value) -> None:
         config["disturbance"]["sheets"][0][field] = value
     elif table == "disturbance" and field.startswith("measured_"):
         config["disturbance"] = {"measured_csv": "x.csv", field: value}
+    elif table in ("controller.timing", "baseline.timing"):
+        config.setdefault(table.split(".")[0], {}).setdefault("timing", {})[field] = value
+    elif table == "processor.tasks":
+        task = {"period_s": 1e-3, "execution_time_s": 1e-5, "priority": 0}
+        config.setdefault("processor", {})["tasks"] = [{**task, field: value}]
     else:
         config.setdefault(table, {})[field] = value
 

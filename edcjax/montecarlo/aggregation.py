@@ -9,7 +9,9 @@ controller), the pass rate against the spec, and counts of valid scenarios and o
 failures by status. Empty groups are dropped; a group without any valid scenario reports
 ``n_valid = 0`` and null deviation quantiles and means
 (:data:`~edcjax.montecarlo.config.QUANTILE_SENTINEL`, NaN in pandas: null in Parquet and
-JSON, an empty field in CSV, ``null`` in Markdown). No other column is ever null.
+JSON, an empty field in CSV, ``null`` in Markdown). No other column is ever null, except
+the per-scenario timing delays (``mean_delay_s``, ``max_delay_s``) of a loop without the
+timing model (:data:`~edcjax.montecarlo.sweep.TIMING_DELAY_COLUMNS`).
 :func:`worst_ids` picks the scenarios whose traces the job re-runs.
 
 Why a module of its own: aggregation is host-side pandas on a table, no JAX; a sweep can

@@ -25,6 +25,7 @@ import copy
 import itertools
 import json
 import math
+import re
 from dataclasses import dataclass
 
 from ..config import ConfigError, parse_key_path
@@ -66,7 +67,7 @@ MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "dam
 """The motor parameters of eq. (1) (``motor.<key>``)."""
 
 SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "baseline", "disturbance",
-                   "simulation")
+                   "simulation", "processor")
 """The shared scenario tables a space reads (the top level of the TOML)."""
 
 STRUCTURAL = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
@@ -82,6 +83,25 @@ STATIC_LEAVES = ("controller.error_time_unit_s", "controller.schedule_speed_unit
                  "controller.sign", "baseline.sample_period_s", "simulation.min_speed_fraction",
                  "simulation.max_speed_fraction")
 """Numeric leaves the builder compiles into the program (static fields): never drawn."""
+
+STATIC_TIMING_LEAVES = ("controller.timing.priority", "baseline.timing.priority", "controller.timing.seed",
+                        "baseline.timing.seed", "encoder.fault_seed", "baseline.fault_seed",
+                        "encoder.timer_bits", "baseline.timer_bits")
+"""Integer keys of the timing model that are not drawn: the priority orders the release table
+(static), the seeds are drawn per scenario from its key anyway (:data:`PER_SCENARIO_SEEDS`),
+the timer width is a power of two."""
+
+DRAWABLE_PROCESSOR_LEAF = re.compile(r"^processor\.tasks\[\d+\]\.execution_time_s$")
+"""The only drawn keys of ``[processor]``: a task's execution time (a leaf of the
+``Interference``). Its periods, offsets and priorities make the static release table, and its
+cycle costs are turned into ``execution_time_s = "cpuload"`` before anything is drawn."""
+
+PER_SCENARIO_SEEDS = ("controller.timing.seed", "baseline.timing.seed", "encoder.fault_seed",
+                      "baseline.fault_seed")
+"""Seeds of the per-update (execution times) and per-pulse (faults) draws. In a sweep each
+scenario gets its own, drawn from its key on the stream of that name with the config's seed
+folded in (:func:`edcjax.montecarlo.sampling._draw_one`): scenarios differ, and each is
+reproducible by id."""
 
 GENERATORS = ("encoder.slot_errors", "baseline.slot_errors", "disturbance.spectrum")
 
@@ -357,6 +377,13 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
     for path, raw in found:
         if path in STATIC_LEAVES:
             raise ConfigError(path, "cannot be drawn: it is compiled into the program (static)")
+        if path in STATIC_TIMING_LEAVES:
+            raise ConfigError(path, "cannot be drawn: an integer of the timing model (the seeds are drawn per "
+                                    "scenario from its key; priorities and the timer width are static)")
+        if path.startswith("processor.") and not DRAWABLE_PROCESSOR_LEAF.match(path):
+            raise ConfigError(path, "cannot be drawn: of [processor] only processor.tasks[i].execution_time_s is "
+                                    "a scenario leaf (periods, offsets and priorities make the static release "
+                                    "table; the cycle costs are resolved before the draws)")
         if path in STRUCTURAL_LEAVES:
             raise ConfigError(path, "is structural (compiled into the program): it is not drawn; give a "
                                     "list of values instead, each a group of its own (e.g. ppr = [1, 2, 4])")
@@ -478,6 +505,7 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
         if len(spec["disturbance"]["sheets"]) > 1:
             raise ConfigError("disturbance.sheets", "a Monte Carlo space takes at most one sheet train")
     _check_slot_errors(d)
+    _check_timing_corner(d, tables, found, rvs)
     _check_stiffness(d)
     _check_budgets(d, explicit_window_speed=mcd["window_speed_rad_s"] is not None)
     return d
@@ -521,6 +549,34 @@ def _check_slot_errors(d: SpaceDerivation) -> None:
                                       f"{b['substeps']} is too few with slot errors: a sub-step at 1.5 × "
                                       f"{w_max:g} rad/s must cover less than two pulse distances; use "
                                       f"substeps >= {need}")
+
+
+_TIMING_PREFIXES = ("controller.timing.", "baseline.timing.", "processor.tasks[")
+
+
+def _check_timing_corner(d: SpaceDerivation, tables: dict, found: list, rvs: dict) -> None:
+    """The utilisation and the fixed delay at the worst corner of the space: every drawn
+    execution time, spread, fixed delay and task execution time at the top of its support,
+    and the speed at its top (the highest update rate), together. Each is monotone in all of
+    them, so the corner bounds every scenario; the support ends of one leaf at a time
+    (:func:`derive`) do not."""
+    paths = [p for p, _ in found if p.startswith(_TIMING_PREFIXES)]
+    if not paths:
+        return
+    speed = [p for p, _ in found if p == "reference.speed_rad_s"]
+    corner = paths + speed
+    if len(corner) < 2:
+        return  # one leaf alone: its ends are checked already
+    for group in d.groups:
+        trial = _nominal_tables(tables, found, group.values, rvs)
+        for p in corner:
+            _set(trial, p, rvs[p].support[1])
+        try:
+            _validate_nominal(trial)
+        except ConfigError as exc:
+            msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
+            raise ConfigError(exc.key, f"{msg} (with {', '.join(corner)} at the top of their "
+                                       "distributions, together)") from None
 
 
 def _support(d: SpaceDerivation, path: str, spec: dict) -> tuple[float, float] | None:

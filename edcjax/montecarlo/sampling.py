@@ -14,7 +14,11 @@ fast under ``vmap``).
 ``fold_in(fold_in(key(seed), i), crc32(stream_name(P)))`` (:func:`_tag`,
 :func:`~edcjax.montecarlo.config.stream_name`), on the device: adding a leaf never changes
 the draws of the others, and the leaves that 0.1/0.2 drew keep their stream names, so
-today's sweeps reproduce their draws. Results do not depend on how the ids are cut into
+today's sweeps reproduce their draws. The seeds of the per-update execution times and the
+per-pulse faults (``controller.timing.seed``, ``encoder.fault_seed``, … when the spec has
+them, :data:`~edcjax.montecarlo.config.PER_SCENARIO_SEEDS`) are drawn the same way, on the
+stream of their path with the config's seed folded in, so that every scenario has its own
+timing. Results do not depend on how the ids are cut into
 chunks, nor on the device count, and any scenario can be re-run alone (:func:`scenario`,
 :func:`edcjax.montecarlo.rerun`). They are even *bit*-identical: every batch of ids is
 padded (by repeating its last id, :func:`_pad_ids`) to the same size, a multiple of
@@ -40,7 +44,8 @@ import numpy as np
 
 from ..config import parse_key_path
 from ..disturbances import GridSpectrumDisturbance
-from .config import CONTROLLERS, LANE_PAD, SLOT_ERROR_TRUNCATE_SIGMA, _get
+from ..schema.scenario import MAX_SEED
+from .config import CONTROLLERS, LANE_PAD, PER_SCENARIO_SEEDS, SLOT_ERROR_TRUNCATE_SIGMA, _get, _has
 from .space import SPEED, MonteCarloSpace
 
 __all__ = ["GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec", "scenarios",
@@ -133,6 +138,12 @@ def _draw_one(space: MonteCarloSpace, group: int, i, dtype, base_key):
     for path in (SPEED, _LOAD):
         if path not in leaves:
             leaves[path] = jnp.asarray(_get(spec, path), dtype)
+    for path in PER_SCENARIO_SEEDS:
+        # The per-update / per-pulse draws of each scenario: its own seed from its key (so
+        # scenarios differ), the config's seed folded in (so changing it changes every draw).
+        if _has(spec, path):
+            sk = jax.random.fold_in(k(path), np.uint32(_get(spec, path)))
+            leaves[path] = jax.random.randint(sk, (), 0, MAX_SEED, dtype=jnp.int32)
     c = space.config
     if c["inject_stall_ids"]:
         injected = jnp.any(i == jnp.asarray(np.asarray(c["inject_stall_ids"], np.uint32)))
@@ -362,7 +373,8 @@ def scenario_spec(space: MonteCarloSpace, i: int, controller: str = "Hc2", group
         spec["controller"]["type"] = controller
     for path, v in p.items():
         if "." in path and path not in (_LEVEL, _PHASE) and not path.endswith("slot_errors_rad"):
-            _set(spec, path, float(np.asarray(v)[0]))
+            x = np.asarray(v)[0]
+            _set(spec, path, int(x) if np.issubdtype(x.dtype, np.integer) else float(x))
     sp = spec["disturbance"].pop("spectrum")
     scale = float(p[_LEVEL][0]) if _LEVEL in p else space.spectra[int(group)]["level_scale"]["nominal"] \
         if space.spectra[int(group)] is not None else 1.0

@@ -135,6 +135,21 @@ def rerun(space: MonteCarloSpace, ids, controller: str = "Hc2", *, group: int = 
 
 _FLOAT_COLUMNS = ("deviation_rad", "mean_position_error_rad", "update_rate_Hz", "u_min_V", "u_max_V")
 
+TIMING_COUNT_COLUMNS = ("overruns", "skipped_updates", "late_outputs", "spurious_pulses", "rejected_pulses",
+                        "corrected_pulses")
+TIMING_DELAY_COLUMNS = ("mean_delay_s", "max_delay_s")
+"""The Summary fields of the timing model (issue 20; :class:`edcjax.result.Summary`), per-scenario
+columns when some row of the sweep has them: a count is 0 in a row whose loop has no timing
+model (a constant delay below the period never overruns; without faults there are no spurious,
+rejected or corrected pulses), a delay is NaN there (not measured)."""
+
+
+def _timing_columns(summaries: dict) -> tuple[str, ...]:
+    """The timing columns some (controller, group) of the chunk fills (a pytree structure:
+    the same for every chunk of a sweep)."""
+    return tuple(k for k in (*TIMING_COUNT_COLUMNS, *TIMING_DELAY_COLUMNS)
+                 if any(getattr(s, k, None) is not None for s in summaries.values()))
+
 
 @jax.jit
 def _pack(tree):
@@ -201,6 +216,14 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
     cols["n_window_updates"] = per_row(lambda key: summaries[key].n_window_updates).astype(np.int32)
     cols["cpu_load_pct"] = per_row(
         lambda key: space.cpu_load_pct(key[0], np.asarray(params[key[1]][SPEED])[:n], key[1]))
+    for k in _timing_columns(summaries):
+        absent = 0.0 if k in TIMING_COUNT_COLUMNS else np.nan
+
+        def get(key, k=k, absent=absent):
+            v = getattr(summaries[key], k, None)
+            return np.full(n, absent) if v is None else v
+
+        cols[k] = per_row(get).astype(np.float64)
     return pa.table(cols)
 
 
