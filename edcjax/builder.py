@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,8 +25,8 @@ from .motor import MotorParams
 from .observer import ObserverPD
 from .scenario import Scenario
 
-__all__ = ["controller_from_spec", "loop_from_spec", "motor_from_table", "scenario_from_spec",
-           "window_from_spec"]
+__all__ = ["controller_from_spec", "faults_from_table", "loop_from_spec", "motor_from_table",
+           "scenario_from_spec", "timing_from_table", "window_from_spec"]
 
 _MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
 
@@ -52,6 +53,97 @@ def motor_from_table(table: dict | None) -> MotorParams:
     default = MotorParams()
     table = table or {}
     return MotorParams(**{k: _num(table.get(k, getattr(default, k))) for k in _MOTOR_KEYS})
+
+
+def _int_leaf(x):
+    """An integer leaf (a seed): a Python int stays one; an array or tracer (drawn per scenario
+    by the Monte Carlo space) is kept."""
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)) or isinstance(x, jax.core.Tracer):
+        return x
+    return int(x)
+
+
+def timing_from_table(timing: dict, period_s, processor: dict | None = None, *,
+                      where: str = "controller.timing"):
+    """The :class:`~edcjax.timing.UpdateTiming` of a normalised ``[controller.timing]`` /
+    ``[baseline.timing]`` table (:meth:`edcjax.schema.scenario.Timing.spec`).
+
+    ``period_s``: a callable giving the update period (the pulse period 2π/(PPR·ω_r),
+    traced in a drawn speed, or T_s), for ``fixed_delay_fraction`` (lecture 6.2.3: "exactly
+    one sample delay" is fraction 1). ``processor``: the normalised ``[processor]`` table;
+    its tasks more urgent than ``priority`` make the :class:`~edcjax.timing.Interference`.
+    The execution times (``execution_time_s``, ``execution_spread_s``, each task's) are
+    leaves, possibly traced: the release table is built from the static periods, offsets
+    and priorities, and the tasks' execution times are put in afterwards.
+    """
+    from .timing import ExecutionTime, Interference, Task, UpdateTiming
+
+    dist = timing["execution_distribution"]
+    values = timing.get("execution_values_s")
+    weights = timing.get("execution_weights")
+    execution = ExecutionTime(
+        base_s=_num(timing.get("execution_time_s", 0.0)), spread_s=_num(timing.get("execution_spread_s", 0.0)),
+        distribution=dist, values_s=None if values is None else jnp.asarray(values, float),
+        weights=None if weights is None else jnp.asarray(weights, float), where=where)
+    interference = None
+    tasks = (processor or {}).get("tasks") or []
+    priority = int(timing.get("priority", 1))
+    if tasks:
+        # Concrete placeholders for the (possibly traced) execution times: from_tasks builds
+        # the static release table; the leaves are set below.
+        placeholders = [Task(name=str(t["name"]), period_s=float(t["period_s"]), execution_time_s=0.0,
+                             priority=int(t["priority"]), offset_s=float(t.get("offset_s", 0.0)))
+                        for t in tasks]
+        interference = Interference.from_tasks(placeholders, priority)
+        if interference is not None:
+            hp = [t for t in tasks if int(t["priority"]) < priority]
+            c = jnp.stack([jnp.asarray(_num(t["execution_time_s"]), float) for t in hp])
+            interference = eqx.tree_at(lambda i: i.execution_time_s, interference, c)
+    policy = timing.get("policy", "asap")
+    fixed = None
+    if policy == "fixed":
+        if timing.get("fixed_delay_fraction") is not None:
+            fixed = jnp.asarray(_num(timing["fixed_delay_fraction"])) * period_s()
+        else:
+            fixed = _num(timing["fixed_delay_s"])
+    return UpdateTiming(execution=execution, interference=interference, policy=policy, fixed_delay_s=fixed,
+                        overrun=timing.get("overrun", "skip"), seed=_int_leaf(timing.get("seed", 0)),
+                        where=where)
+
+
+_FAULT_KEYS = ("missed_pulses", "spurious_pulses", "spurious_pulse_probability", "spurious_position_fraction",
+               "pulse_check_window")
+
+
+def faults_from_table(table: dict, *, where: str = "encoder"):
+    """The :class:`~edcjax.timing.PulseFaults` of an ``[encoder]`` / ``[baseline]`` table's
+    fault keys (HELPERS "Semantics" 6), or None if it has none.
+
+    ``missed_pulse_probability`` is a fault key here unless the table also has
+    ``missed_pulse_seed``: that pair is the earlier missed-pulse model of the time-driven
+    loop (``Scenario.build(missed_pulse_probability=, missed_pulse_seed=)``, kind
+    ``encoder-errors``), which a validated config never writes.
+    """
+    from .timing import PulseFaults
+
+    legacy = "missed_pulse_seed" in table
+    has = any(table.get(k) is not None for k in _FAULT_KEYS) or (
+        not legacy and table.get("missed_pulse_probability") is not None)
+    if not has:
+        return None
+    window = table.get("pulse_check_window")
+
+    def opt(name):
+        return None if table.get(name) is None else _num(table[name])
+
+    return PulseFaults(
+        missed_pulses=tuple(table.get("missed_pulses") or ()),
+        missed_probability=None if legacy else opt("missed_pulse_probability"),
+        spurious_pulses=tuple(table.get("spurious_pulses") or ()),
+        spurious_probability=opt("spurious_pulse_probability"),
+        position_fraction=opt("spurious_position_fraction"),
+        window=None if window is None else (_num(window[0]), _num(window[1])),
+        seed=_int_leaf(table.get("fault_seed", 0)), where=where)
 
 
 def controller_from_spec(spec: dict, controller: str = "edc"):
@@ -124,6 +216,13 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         encoder = dict(spec.get("encoder", {}))
         ppr = int(encoder.get("ppr", 1))
         period = lambda: (2.0 * math.pi / ppr) / jnp.asarray(speed)  # noqa: E731
+    where = "baseline" if controller == "baseline" else "encoder"
+    timing = None
+    if table.get("timing") is not None:
+        timing = timing_from_table(table["timing"], period, spec.get("processor"),
+                                   where=("baseline" if controller == "baseline" else "controller") + ".timing")
+    faults = faults_from_table(encoder, where=where)
+    legacy_missed = "missed_pulse_seed" in encoder
     delay = table.get("delay_s")
     if table.get("delay_fraction") is not None:
         # The delay as a fraction of the update period: of the pulse period 2π/(PPR·ω_r)
@@ -142,11 +241,15 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         inductance_H=motor_table.get("inductance_H"),
         slot_errors_rad=encoder.get("slot_errors_rad"),
         timer_resolution_s=_off_if_zero(encoder.get("timer_resolution_s")),
-        missed_pulse_probability=encoder.get("missed_pulse_probability"),
+        missed_pulse_probability=encoder.get("missed_pulse_probability") if legacy_missed else None,
         missed_pulse_seed=encoder.get("missed_pulse_seed"),
         missed_slots=encoder.get("missed_slots"),
         voltage_limit_V=table.get("voltage_limit_V"),
-        delay_s=_off_if_zero(delay),
+        delay_s=None if timing is not None else _off_if_zero(delay),
+        timing=timing,
+        clock_drift_ppm=_off_if_zero(encoder.get("clock_drift_ppm")),
+        timer_wrap_s=None if encoder.get("timer_wrap_s") is None else _num(encoder["timer_wrap_s"]),
+        faults=faults,
     )
     return sc if dtype is None else sc.astype(jnp.dtype(dtype))
 
