@@ -7,6 +7,16 @@ baseline a ``baseline`` table. ``controller="edc"`` builds the event-driven cont
 the ``controller`` table; ``controller="baseline"`` the :class:`~edcjax.observer.ObserverPD`
 of the ``baseline`` table (its encoder, gains, sample period, delay, limit …). The scipy
 references read the same dicts with their own code.
+
+The real-time timing of issue 20 (HELPERS "Semantics"): a ``timing`` table in ``controller``
+or ``baseline`` becomes the actuator's :class:`~edcjax.timing.UpdateTiming`
+(:func:`timing_from_table`: its :class:`~edcjax.timing.ExecutionTime`, the
+:class:`~edcjax.timing.Interference` of the ``processor`` table's more urgent tasks, the
+fixed delay, the overrun policy, the seed); the encoder's (or baseline's) fault keys its
+:class:`~edcjax.timing.PulseFaults` (:func:`faults_from_table`), ``clock_drift_ppm`` and
+``timer_bits`` the encoder's clock drift and timer wrap 2^bits·timer_resolution_s. Without
+them every one of these is ``None`` and the scenario is the one built before issue 20 (the
+fast paths).
 """
 
 from __future__ import annotations
@@ -182,6 +192,14 @@ def controller_from_spec(spec: dict, controller: str = "edc"):
     raise ValueError(f"controller.type must be 'Hc1', 'Hc2' or 'tf', got {kind!r}")
 
 
+def _timer_wrap_s(encoder: dict):
+    """W = 2^timer_bits · timer_resolution_s (HELPERS "Semantics" 5), or None (no wrap)."""
+    bits = encoder.get("timer_bits")
+    if bits is None:
+        return None
+    return float(2 ** int(bits)) * _num(encoder["timer_resolution_s"])
+
+
 def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
                        dtype=None) -> Scenario:
     """Build the :class:`~edcjax.scenario.Scenario` of a validated spec dict.
@@ -248,7 +266,7 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         delay_s=None if timing is not None else _off_if_zero(delay),
         timing=timing,
         clock_drift_ppm=_off_if_zero(encoder.get("clock_drift_ppm")),
-        timer_wrap_s=None if encoder.get("timer_wrap_s") is None else _num(encoder["timer_wrap_s"]),
+        timer_wrap_s=_timer_wrap_s(encoder),
         faults=faults,
     )
     return sc if dtype is None else sc.astype(jnp.dtype(dtype))

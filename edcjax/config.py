@@ -443,8 +443,8 @@ def validate_baseline(config: dict, spec: dict) -> dict:
     then also ``delay_s``), ``voltage_limit_V``, ``feedforward_gain_V_s_per_rad``,
     ``realisation`` and ``pwm_substeps`` are in the result when given.
     """
-    return validate(Baseline, config.get("baseline"), "baseline").resolve(spec["motor"],
-                                                                         processor=spec.get("processor"))
+    return validate(Baseline, config.get("baseline"), "baseline").resolve(
+        spec["motor"], processor=spec.get("processor"), speed_rad_s=spec["reference"]["speed_rad_s"])
 
 
 def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,

@@ -69,6 +69,15 @@ SET_CASES = [
     ("sim negative inductance", "edc_388.toml", ["motor.inductance_H=-1e-3"], "motor.inductance_H: must be > 0"),
     ("sim timer beyond period", "edc_388.toml", ["encoder.timer_resolution_s=1.0"], "encoder.timer_resolution_s"),
     ("sim window speed", "edc_388.toml", ["simulation.window_speed_rad_s=300.0"], "simulation.window_speed_rad_s"),
+    # issue 20's acceptance examples (tests/test_timing_config.py has every timing error)
+    ("sim negative execution time", "edc_388.toml", ["controller.timing.execution_time_s=-1e-5"],
+     "controller.timing.execution_time_s: must be >= 0"),
+    ("sim task set over-utilised", "edc_388.toml",
+     ["processor.tasks=[{period_s=1e-3, execution_time_s=9.99e-4, priority=0}]",
+      "controller.timing.execution_time_s=1e-4"], "processor.tasks: the task-set utilisation is 1.005 > 1"),
+    ("sim fixed delay beyond the pulse period", "edc_388.toml",
+     ['controller.timing.policy="fixed"', "controller.timing.fixed_delay_s=0.02"],
+     "controller.timing.fixed_delay_s: 0.02 s is beyond the update period"),
     # --- compare
     ("compare sample period zero", "paper_comparison.toml", ["baseline.sample_period_s=0"], "baseline.sample_period_s"),
     ("compare sample period 1 ns", "paper_comparison.toml", ["baseline.sample_period_s=1e-9"],

@@ -149,8 +149,24 @@ class EncoderFaults(Table):
             raise config_error(key(prefix, "timer_bits"),
                                "needs timer_resolution_s > 0 (the wrap is 2^timer_bits · timer_resolution_s)")
 
-    def fault_spec(self, resolution_s: float | None) -> dict:
-        """The keys given, as the builder reads them (``timer_bits`` → also ``timer_wrap_s``)."""
+    def check_wrap(self, prefix: str, resolution_s: float | None, ppr: int, speed_rad_s: float) -> None:
+        """The wrap W = 2^timer_bits · timer_resolution_s longer than the pulse interval
+        2π/(PPR·ω_r): the software unwraps by the stamp differences mod W (HELPERS
+        "Semantics" 5), which loses whole wraps otherwise."""
+        if self.timer_bits is None or not (resolution_s or 0.0) > 0:
+            return
+        wrap = float(2 ** self.timer_bits) * float(resolution_s)
+        interval = 2 * math.pi / (ppr * speed_rad_s)
+        if not wrap > interval:
+            raise config_error(key(prefix, "timer_bits"),
+                               f"the timer wraps at 2^{self.timer_bits} · timer_resolution_s = {wrap:.6g} s, not "
+                               f"beyond the pulse interval 2π/(ppr·speed) = {interval:.6g} s at {speed_rad_s:g} rad/s "
+                               "(the unwrapped time would lose whole wraps): use more bits")
+
+    def fault_spec(self) -> dict:
+        """The keys given, as the builder reads them (config keys only, so that a spec can be
+        written back as a config; the builder derives timer_wrap_s = 2^timer_bits ·
+        timer_resolution_s)."""
         out: dict[str, Any] = {}
         for name in (*FAULT_KEYS, "clock_drift_ppm", "timer_bits"):
             v = getattr(self, name)
@@ -158,8 +174,6 @@ class EncoderFaults(Table):
                 out[name] = list(v) if isinstance(v, list) else v
         if self.has_faults():
             out["fault_seed"] = self.fault_seed
-        if self.timer_bits is not None:
-            out["timer_wrap_s"] = float(2 ** self.timer_bits) * float(resolution_s)
         return out
 
 
@@ -187,7 +201,7 @@ class Encoder(EncoderFaults, _EncoderCore):
         out: dict[str, Any] = {"ppr": self.ppr}
         if self.timer_resolution_s is not None:
             out["timer_resolution_s"] = self.timer_resolution_s
-        out.update(self.fault_spec(self.timer_resolution_s))
+        out.update(self.fault_spec())
         return out
 
 
@@ -482,8 +496,8 @@ class Timing(Table):
                                "(set allow_beyond_period = true to allow it)")
         if self.fixed_delay_fraction is not None and self.fixed_delay_fraction > 1.0:
             raise config_error(key(prefix, "fixed_delay_fraction"),
-                               f"{self.fixed_delay_fraction:g} is beyond the update period {what} (fraction > 1; "
-                               "set allow_beyond_period = true to allow it)")
+                               f"{self.fixed_delay_fraction:g} × the update period {what} is beyond the update "
+                               "period (set allow_beyond_period = true to allow it)")
 
     def check_processor(self, prefix: str, processor: Processor, period_s: float, where: str,
                         cpuload_s: float | None) -> None:
@@ -760,12 +774,16 @@ class Baseline(EncoderFaults, _BaselineCore):
                     raise config_error(key(prefix, name), f"give either {key(prefix, name)} or "
                                                           f"[{key(prefix, 'timing')}], not both")
 
-    def resolve(self, motor: dict, prefix: str = "baseline", processor: dict | None = None) -> dict:
-        """:meth:`_BaselineCore.resolve` plus the encoder's clock, wrap and faults, and the
-        update timing checked against T_s and ``processor`` (the validated ``[processor]``
-        table's spec; None: no tasks, the default costs)."""
+    def resolve(self, motor: dict, prefix: str = "baseline", processor: dict | None = None,
+                speed_rad_s: float | None = None) -> dict:
+        """:meth:`_BaselineCore.resolve` plus the encoder's clock, wrap (checked against the
+        pulse interval at ``speed_rad_s``) and faults, and the update timing checked against
+        T_s and ``processor`` (the validated ``[processor]`` table's spec; None: no tasks,
+        the default costs)."""
         out = super().resolve(motor, prefix)
-        out.update(self.fault_spec(self.timer_resolution_s))
+        if speed_rad_s is not None:
+            self.check_wrap(prefix, self.timer_resolution_s, self.ppr, speed_rad_s)
+        out.update(self.fault_spec())
         if self.timing is not None:
             T = self.sample_period_s
             proc = validate_processor(processor)
@@ -997,6 +1015,7 @@ class ScenarioConfig(Table):
         self.controller.check(key(prefix, "controller"))  # its own checks first (parents run first)
         self.controller.check_delay(key(prefix, "controller"), period)
         res = self.encoder.timer_resolution_s
+        self.encoder.check_wrap(key(prefix, "encoder"), res, self.encoder.ppr, self.reference.speed_rad_s)
         if res is not None and not res < period:
             raise config_error(key(prefix, "encoder.timer_resolution_s"),
                                f"must be shorter than the pulse period 2π/(ppr·speed) = {period:.6g} s, got {res}")
