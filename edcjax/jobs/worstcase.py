@@ -3,7 +3,9 @@
 Runs ``n_mc`` Monte Carlo scenarios (ids ``[0, n_mc)`` of the space the scenario tables
 describe) with the event-driven controller, takes the ``k`` worst valid ones and ascends
 the deviation by projected gradient over the drawn leaves named in ``search`` (leaf paths,
-or the groups ``motor``, ``spectrum``, ``sheets``, ``load_Nm``, ``phase_rad``), each kept
+or the groups ``motor``, ``spectrum``, ``sheets``, ``load_Nm``, ``phase_rad``; the timing
+leaves too: ``controller.timing.execution_time_s`` / ``execution_spread_s``, the tasks'
+``processor.tasks[i].execution_time_s``, each when drawn from a continuous distribution), each kept
 inside its distribution's support (ascent in support-normalised coordinates, clipped;
 full-turn phases wrap). Reports the MC maximum, the found worst and whether it is worse;
 writes a table per start, the ascent history and the worst scenario as a re-runnable

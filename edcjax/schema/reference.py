@@ -56,7 +56,16 @@ must be given. Checks between keys: `controller.delay_s` (or `delay_fraction`) b
 period 2π/(PPR·ω_r), `encoder.timer_resolution_s` below it too; the baseline's delay and timer
 below T_s, its gains stable on the nominal motor; a sheet's ramps within its nip, and the nip
 plus ramps below the sheet pitch ω_r·60/pages_per_min; either the pulse or the seconds form of
-the window.
+the window. The update timing (`[controller.timing]`, `[baseline.timing]`, issue 20): exclusive
+with `delay_s`/`delay_fraction`; `policy = "fixed"` needs `fixed_delay_s` or
+`fixed_delay_fraction`, within the update period (2π/(PPR·ω_r), or T_s) unless
+`allow_beyond_period`; `execution_time_s = "cpuload"` is the update's cycles on `[processor]`
+(H_c1/H_c2, or the baseline's sample) over its clock; priorities distinct (the interrupt's among
+`[[processor.tasks]]`); the utilisation of the tasks plus the interrupt at its mean execution
+time, at the reference speed (in a sweep: at the top of the speed and of every drawn timing key,
+together), at most 1; the periods' hyperperiod on a 1 µs grid at most 10⁶ releases. The
+encoder's `pulse_check_window = [lo, hi]` needs 0 < lo < hi, `timer_bits` a
+`timer_resolution_s` and a wrap 2^bits·resolution beyond the pulse interval.
 
 **Limits.** Before anything is compiled, every kind estimates the integration sub-steps of the
 whole run and the memory of the per-step arrays it keeps; over a limit the run exits 2 with one
@@ -103,7 +112,13 @@ whose keys are random variables, and the encoder slot errors `encoder.slot_error
 `fold_in(fold_in(key(seed), i), crc32(name))`, the name being P's dotted path (the leaves
 of earlier versions keep their stream names, so that their sweeps draw the same values):
 adding a random key never changes the draws of the others. Every drawn key is a column of the
-per-scenario table, named by its dotted path.
+per-scenario table, named by its dotted path. The timing keys are leaves like any other
+(`controller.timing.execution_spread_s`, `processor.tasks[0].execution_time_s`,
+`encoder.clock_drift_ppm`, …; not the priorities, seeds, `timer_bits`, or the `[processor]`
+costs and periods); the seeds of the per-update and per-pulse draws (`controller.timing.seed`,
+`baseline.timing.seed`, `encoder.fault_seed`, `baseline.fault_seed`) are drawn per scenario
+from its key on the stream of that name, the config's seed folded in, so that every scenario
+has its own execution times and faults.
 
 """
 
