@@ -101,6 +101,8 @@ class TimeDrivenState(NamedTuple):
         observer_error_max: (max |ê − e_θ| over the window,) with an observer, else ().
         n_settle: the pulse count at the end of the settling (for the pulse rate).
         ripple_max: the largest current ripple within a sample over the window.
+        timed: the update-timing, clock and pulse-fault state (:class:`_Timed`), or ()
+            when the scenario has none of them (then the scan is exactly today's).
     """
 
     x: tuple
@@ -118,6 +120,54 @@ class TimeDrivenState(NamedTuple):
     observer_error_max: tuple
     n_settle: jnp.ndarray
     ripple_max: jnp.ndarray
+    timed: tuple = ()
+
+
+class _Events(NamedTuple):
+    """The pulse-event state of the timed loop, carried through a sample's sub-steps.
+
+    ``last`` is the newest accepted event's stamp on the controller clock, relative to the
+    sample's start c(t_k) (so −age at the start); ``loss`` what the timer unwrapping has
+    lost so far (a multiple of the wrap W); ``spurious_done``: the spurious event of the
+    interval after the last true pulse has occurred; then the counters (whole run).
+    """
+
+    last: jnp.ndarray
+    loss: jnp.ndarray
+    spurious_done: jnp.ndarray
+    missed: jnp.ndarray
+    spurious: jnp.ndarray
+    rejected: jnp.ndarray
+    corrected: jnp.ndarray
+
+
+class _Timed(NamedTuple):
+    """The state the timed loop adds (issue 20), from one sample to the next.
+
+    Attributes:
+        du_app: u − u_ff acting at the start of the sample (zero-order hold).
+        pend_a, pend_du, pend_valid: the outputs in flight, oldest first (at most two):
+            instant (true s after the sample's start), value, present.
+        f_last, s_last: finish and start of the last admitted job, relative to the
+            sample's start (true s; ≤ 0 once done/started).
+        overruns, skipped, late: counts over the whole run (HELPERS item 4, 3).
+        delay_sum, delay_max, n_delay: release → output over the window's outputs.
+        events: the :class:`_Events` counters and unwrap loss (its ``last`` unused here).
+    """
+
+    du_app: jnp.ndarray
+    pend_a: jnp.ndarray
+    pend_du: jnp.ndarray
+    pend_valid: jnp.ndarray
+    f_last: jnp.ndarray
+    s_last: jnp.ndarray
+    overruns: jnp.ndarray
+    skipped: jnp.ndarray
+    late: jnp.ndarray
+    delay_sum: jnp.ndarray
+    delay_max: jnp.ndarray
+    n_delay: jnp.ndarray
+    events: _Events
 
 
 def _hermite_crossing(phi0, phi1, slope0, slope1, level):
@@ -193,6 +243,30 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     ppr = sc.ppr
     res = None if enc.timer_resolution_s is None else f(enc.timer_resolution_s)
 
+    # ------------------------------------------------ issue 20: timing, clock, pulse faults
+    # Entered only when the scenario has one of them (None is structure): otherwise the
+    # scan below is exactly the one before issue 20, bit for bit.
+    timing = getattr(act, "timing", None)
+    faults = getattr(enc, "faults", None)
+    drifting = getattr(enc, "clock_drift_ppm", None) is not None
+    wrapping = getattr(enc, "timer_wrap_s", None) is not None
+    timed = timing is not None or faults is not None or drifting or wrapping
+    if timed and drive is not None and drive.model == "switched" and (
+            timing is not None or drifting):
+        raise ValueError("actuator.drive.model = 'switched' is not modelled with update timing "
+                         "or clock drift by the TimeDriven loop; use drive.model = 'averaged'")
+    # Per-event processing (a wrapped timer unwraps at every event, detection judges every
+    # event): the candidate-pulse path, extended by the spurious events.
+    events = timed and (slot_errors or missed or faults is not None or wrapping)
+    spurious = faults is not None and (bool(faults.spurious_pulses)
+                                       or faults.spurious_probability is not None)
+    detect = faults is not None and faults.window is not None
+    clk = 1.0 + f(enc.clock_drift_ppm) * 1e-6 if drifting else None  # c(t) = clk·t
+    Tt = T_ / clk if drifting else T_  # the true sample period: k T_s on the controller clock
+    W = f(enc.timer_wrap_s) if wrapping else None
+    # The nominal pulse period the detection compares with [controller s].
+    Te = dth / wr if detect else None
+
     # The sample grid is known in advance: θ_r(t_k) = m_k Δθ + ρ_k, 0 ≤ ρ_k < Δθ.
     k = jnp.arange(n_samples, dtype=dtype)
     t_k = k * T_
@@ -204,6 +278,30 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     q_k = (jnp.mod(t_k, jnp.where(res > 0, res, 1.0)) * (res > 0) if res is not None
            else jnp.zeros_like(t_k))
     xs = (m_k.astype(jnp.int32), rho_k, theta_rk, q_k)
+    if timed:
+        # True sample instants t_k = k T_s / clk (the controller's k T_s, HELPERS item 5):
+        # the plant and θ_r(t) = ω_r t run in true time, the stamps and the controller's
+        # reference on its own clock.
+        t_k = k * Tt
+        theta_rk = wr * t_k
+        m_k = jnp.floor(theta_rk / dth)
+        rho_k = theta_rk - m_k * dth
+        c_k = k * T_  # the same instants on the controller clock: the timer's phase
+        q_k = (jnp.mod(c_k, jnp.where(res > 0, res, 1.0)) * (res > 0) if res is not None
+               else jnp.zeros_like(t_k))
+        # The controller's θ_r(c_{k+1}) − m_k Δθ: ω_r (k+1) T_s, i.e. the true one plus
+        # ω_r (c − t) at t_{k+1} (the drift it locks to).
+        ref_k = rho_k + wr * Tt
+        if drifting:
+            ref_k = ref_k + wr * ((k + 1.0) * (T_ - Tt))
+        t_rel = (k + 1.0) * Tt  # the true release instant of update k + 1
+        if timing is not None:
+            # C_j of update j = k + 1 from u_j = uniforms(n)[j − 1] (HELPERS item 1).
+            C_k = timing.execution.sample(timing.uniforms(n_samples, dtype),
+                                          index=jnp.arange(n_samples)).astype(dtype)
+        else:
+            C_k = jnp.zeros_like(t_k)
+        xs = (m_k.astype(jnp.int32), rho_k, theta_rk, q_k, ref_k, t_rel, C_k)
 
     # ---------------------------------------------------------------- the plant
     def deriv(x, tau, dV, theta_rk):
@@ -240,9 +338,117 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             out = out | (jax.random.uniform(key, (), dtype) < enc.missed_pulse_probability)
         return out
 
-    def substep(carry, h, dV, theta_rk, m_k, rho_k):
+    # ---------------------------------------------------------------- timed: the encoder
+    def stamp(tau, q_k):
+        """The controller's stamp of an event at tau (true s after t_k), relative to
+        c(t_k) = k T_s: c advances clk per true second (HELPERS item 5), floored to the
+        free-running timer's resolution as today."""
+        tc = tau * clk if drifting else tau
+        if res is not None:
+            tq = jnp.floor((q_k + tc) / jnp.where(res > 0, res, 1.0)) * res - q_k
+            tc = jnp.where(res > 0, tq, tc)
+        return tc
+
+    def level(idx, m_k):
+        """Angle of true pulse idx past the grid point m_k Δθ (slot errors included)."""
+        lev = (idx - m_k).astype(dtype) * dth
+        if slot_errors:
+            lev = lev + eps[jnp.mod(idx, ppr)]
+        return lev
+
+    if faults is not None:
+        # One draw per pulse index (HELPERS item 6): missed[k − 1], spurious[k], alpha[k].
+        # The index bound is static: 8 revolutions per sample (12,566 rad/s at 4 ms) is far
+        # beyond max_speed_fraction · ω_r, which stops the run first.
+        n_draw = int(n_samples) * ppr * 8 + 2
+        draw_missed, draw_spur, draw_alpha = faults.draws(n_draw, dtype)
+        missed_list = tuple(int(p) for p in faults.missed_pulses)
+        spur_list = tuple(int(p) for p in faults.spurious_pulses)
+
+    def fault_missed(idx):
+        out = jnp.zeros((), bool)
+        for p in missed_list:
+            out = out | (idx == p)
+        if faults.missed_probability is not None:
+            out = out | draw_missed[jnp.clip(idx - 1, 0, n_draw - 1)]
+        return out
+
+    def spurious_after(idx):
+        out = jnp.zeros((), bool)
+        for p in spur_list:
+            out = out | (idx == p)
+        if faults.spurious_probability is not None:
+            out = out | draw_spur[jnp.clip(idx, 0, n_draw - 1)]
+        return out
+
+    def alpha_after(idx):
+        if faults.position_fraction is not None:
+            return f(faults.position_fraction)
+        return draw_alpha[jnp.clip(idx, 0, n_draw - 1)]
+
+    def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, m_k, q_k):
+        """Every event of one sub-step in order (HELPERS items 5, 6): the true pulses (at
+        most two per sub-step, as the candidate path), each missed or not, and the spurious
+        event of each pulse interval; each accepted event's stamp and count."""
+        last, loss, sp_done, n_mis, n_sp, n_rej, n_cor = ev
+        one = jnp.ones((), jnp.int32)
+        for _ in range(4 if spurious else 2):
+            idx = n + 1
+            lev_next = level(idx, m_k)
+            if spurious:
+                lev_n = level(n, m_k)
+                is_sp = spurious_after(n) & ~sp_done
+                lev = jnp.where(is_sp, lev_n + alpha_after(n) * (lev_next - lev_n), lev_next)
+            else:
+                is_sp = jnp.zeros((), bool)
+                lev = lev_next
+            crossed = ph1 >= lev
+            true_pulse = crossed & ~is_sp
+            lost = jnp.zeros((), bool)
+            if missed:
+                lost = is_missed(idx)
+            if faults is not None:
+                lost = lost | fault_missed(idx)
+            lost = true_pulse & lost
+            event = crossed & ~lost
+            sl = _hermite_crossing(ph0, ph1, s0, s1, lev)
+            qs = stamp(tau0 + sl * h, q_k)
+            delta = qs - last  # the true interval since the last accepted event [ctrl s]
+            if wrapping:
+                # The software sees stamps mod W and unwraps by the interval mod W: an
+                # interval of W or more loses whole wraps (HELPERS item 5).
+                d_meas = jnp.mod(delta, W)
+                lose = delta - d_meas
+            else:
+                d_meas = delta
+            inc = one
+            rej = jnp.zeros((), bool)
+            cor = jnp.zeros((), bool)
+            if detect:
+                lo, hi = faults.window
+                rej = event & (d_meas < f(lo) * Te)
+                cor = event & (d_meas > f(hi) * Te)
+                inc = jnp.where(cor, jnp.round(d_meas / Te).astype(jnp.int32), one)
+            acc = event & ~rej
+            cnt = jnp.where(acc, cnt + inc, cnt)
+            last = jnp.where(acc, qs, last)
+            tau_p = jnp.where(acc, qs, tau_p)
+            got = got | acc
+            if wrapping:
+                loss = jnp.where(acc, loss + lose, loss)
+            n = jnp.where(true_pulse, idx, n)
+            if spurious:
+                sp_done = jnp.where(true_pulse, False, sp_done | (crossed & is_sp))
+                n_sp = n_sp + (crossed & is_sp).astype(jnp.int32)
+            n_mis = n_mis + lost.astype(jnp.int32)
+            n_rej = n_rej + rej.astype(jnp.int32)
+            n_cor = n_cor + jnp.where(cor & acc, inc - 1, 0)
+        return n, cnt, got, tau_p, _Events(last, loss, sp_done, n_mis, n_sp, n_rej, n_cor)
+
+    def substep(carry, h, dV, theta_rk, m_k, rho_k, q_k=None):
         """One RK4 sub-step of length h with the motor voltage u_ff + dV; pulse detection."""
-        x, tau0, n, cnt, got, tau_p, w_min = carry
+        x, tau0, n, cnt, got, tau_p, w_min = carry[:7]
+        extra = carry[7:]  # the pulse-event state of the timed loop (_Events), else ()
         half = 0.5 * h
         k1 = deriv(x, tau0, dV, theta_rk)
         x2 = tuple(a + half * b for a, b in zip(x, k1))
@@ -259,7 +465,11 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         ph0 = rho_k + wr * tau0 - e
         ph1 = rho_k + wr * (tau0 + h) - e_new
         s0, s1 = h * (wr + dw), h * (wr + dw_new)
-        if not (slot_errors or missed):
+        if events:
+            n, cnt, got, tau_p, extra = pulse_events(
+                ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, extra[0], m_k, q_k)
+            extra = (extra,)
+        elif not (slot_errors or missed):
             j = jnp.floor(ph1 / dth)
             idx = m_k + j.astype(jnp.int32)
             crossed = idx > n
@@ -282,13 +492,13 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
                 got = got | detected
                 n = jnp.where(crossed, idx, n)
         w_min = jnp.minimum(w_min, wr + dw_new)
-        return (xn, tau0 + h, n, cnt, got, tau_p, w_min)
+        return (xn, tau0 + h, n, cnt, got, tau_p, w_min, *extra)
 
     def segment(carry, duration, dV, count, xk):
-        _, rho, th, _ = xk
+        _, rho, th, q = xk[:4]
         m_ = xk[0]
         h = duration / count
-        return _rk4_unrolled_or_loop(lambda cc: substep(cc, h, dV, th, m_, rho), carry, count)
+        return _rk4_unrolled_or_loop(lambda cc: substep(cc, h, dV, th, m_, rho, q), carry, count)
 
     def motor_voltage(du_app, x):
         """dV for an averaged (or ideal) amplifier given the applied command u_ff + du_app."""
@@ -297,11 +507,38 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         # The period average for the current at every RK4 stage (drive.mean_voltage).
         return _Averaged(uff + du_app, du_app)
 
-    def sample_interval(x, du_old, du_new, n, cnt, xk):
-        """Integrate [t_k, t_k + T_s]; the new u acts from t_k + τ (τ = 0: at once)."""
+    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
+    # one job runs at a time and its output lands in one interval; a queued job can finish
+    # in the same interval as the one before it.
+    n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
+
+    def switches(carry, pend, Ts, xk):
+        """[t_k, t_k + T_s] with the held u switched at the outputs in flight that land in
+        it (lecture 6.2: the delayed path's two segments, at per-sample instants): segment
+        p runs S sub-steps from the previous switch to output p (or to the sample's end)."""
+        pend_a, pend_du, pend_valid, du_cur = pend
+        t_prev = jnp.zeros((), dtype)
+        hits = []
+        for p in range(n_switch):
+            hit = pend_valid[p] & (pend_a[p] < Ts)
+            t_sw = jnp.where(hit, jnp.clip(pend_a[p], t_prev, Ts), Ts)
+            carry = segment(carry, t_sw - t_prev, motor_voltage(du_cur, carry[0]), S, xk)
+            du_cur = jnp.where(hit, pend_du[p], du_cur)
+            t_prev = t_sw
+            hits.append(hit)
+        carry = segment(carry, Ts - t_prev, motor_voltage(du_cur, carry[0]), S, xk)
+        hits += [jnp.zeros((), bool)] * (2 - n_switch)
+        return carry, (du_cur, hits[0], hits[1])
+
+    def sample_interval(x, du_old, du_new, n, cnt, xk, extra=(), Ts=T_, pend=None):
+        """Integrate [t_k, t_k + T_s]; the new u acts from t_k + τ (τ = 0: at once).
+
+        Timed loop only: ``extra`` is the pulse-event state carried through the sub-steps,
+        ``Ts`` the true sample period, ``pend`` the outputs in flight (:func:`switches`)."""
         q_k = xk[3]
         carry = (x, jnp.zeros((), dtype), n, cnt, jnp.zeros((), bool), jnp.zeros((), dtype),
-                 wr + x[1])
+                 wr + x[1], *extra)
+        switched_at = None
         ripple = jnp.zeros((), dtype)
         if drive is not None and drive.model == "switched":
             Tp = f(drive.period_s)
@@ -362,12 +599,18 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
                 return cc, jnp.maximum(rip, i_hi - i_lo)
 
             carry, ripple = jax.lax.fori_loop(0, pwm_periods, period, (carry, ripple))
+        elif pend is not None:
+            carry, switched_at = switches(carry, pend, Ts, xk)
         elif delayed:
             carry = segment(carry, delay, motor_voltage(du_old, x), S, xk)
-            carry = segment(carry, T_ - delay, motor_voltage(du_new, carry[0]), S, xk)
+            carry = segment(carry, Ts - delay, motor_voltage(du_new, carry[0]), S, xk)
         else:
-            carry = segment(carry, T_, motor_voltage(du_new, x), S, xk)
-        x, _, n, cnt, got, tau_p, w_min = carry
+            carry = segment(carry, Ts, motor_voltage(du_new, x), S, xk)
+        x, _, n, cnt, got, tau_p, w_min = carry[:7]
+        if timed:
+            # The events path stamps each event as it is found (controller clock, quantised).
+            tau_c = tau_p if events else stamp(tau_p, q_k)
+            return x, n, cnt, got, tau_c, w_min, ripple, carry[7:], switched_at
         if res is not None:
             # Stamp = floor(t / res)·res, written relative to t_k: q_k = t_k mod res.
             tau_q = jnp.floor((q_k + tau_p) / jnp.where(res > 0, res, 1.0)) * res - q_k
@@ -434,6 +677,120 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age, got & good, n)
         return new, out
 
+    def release(tm, du_n, C, t_abs, hits):
+        """Update j released at t_j = t_abs with execution time C (HELPERS items 2–4):
+        whether it runs, its finish and output instant, overrun/skip/late; and the outputs
+        in flight moved to the next sample (relative to t_j)."""
+        du_end, hit0, hit1 = hits
+        pa, pdu, pv = tm.pend_a, tm.pend_du, tm.pend_valid
+        # Drop the outputs that switched in this sample (oldest first), shift the rest.
+        v0 = jnp.where(hit0, pv[1] & ~hit1, pv[0])
+        a0 = jnp.where(hit0, pa[1], pa[0]) - Tt
+        d0 = jnp.where(hit0, pdu[1], pdu[0])
+        v1 = pv[1] & ~hit0
+        a1, d1 = pa[1] - Tt, pdu[1]
+        f_prev, s_prev = tm.f_last - Tt, tm.s_last - Tt
+        running = f_prev > 0
+        zero_t = jnp.zeros((), dtype)
+        if timing.overrun == "skip":
+            run, start = ~running, zero_t
+        elif timing.overrun == "abort":
+            run, start = jnp.ones((), bool), zero_t  # the running job was killed at t_j
+        else:  # queue: one pending bit; a release finding one running, one waiting is lost
+            run = ~(s_prev > 0)
+            start = jnp.where(running, f_prev, zero_t)
+        if timing.interference is not None:
+            fin = timing.interference.finish_s(t_abs + start, C).astype(dtype) - t_abs
+        else:
+            fin = start + C
+        over = run & (fin > Tt)
+        aborted = over if timing.overrun == "abort" else jnp.zeros((), bool)
+        produce = run & ~aborted
+        if timing.policy == "fixed":
+            D = f(timing.fixed_delay_s)
+            a_new = jnp.maximum(D, fin)
+            late = produce & (fin > D)
+        else:
+            a_new = fin
+            late = jnp.zeros((), bool)
+        put0 = produce & ~v0
+        put1 = produce & v0  # a third output in flight (not reachable, HELPERS item 4) replaces the newer
+        pend_a = jnp.stack([jnp.where(put0, a_new, a0), jnp.where(put1, a_new, a1)])
+        pend_du = jnp.stack([jnp.where(put0, du_n, d0), jnp.where(put1, du_n, d1)])
+        pend_valid = jnp.stack([v0 | put0, v1 | put1])
+        f_last = jnp.where(run, jnp.where(aborted, Tt, fin), f_prev)
+        s_last = jnp.where(run, start, s_prev)
+        i32 = lambda b: b.astype(jnp.int32)  # noqa: E731
+        tm = tm._replace(du_app=du_end, pend_a=pend_a, pend_du=pend_du, pend_valid=pend_valid,
+                         f_last=f_last, s_last=s_last, overruns=tm.overruns + i32(over),
+                         skipped=tm.skipped + i32(~produce), late=tm.late + i32(late))
+        return tm, produce, over, jnp.where(produce, a_new, zero_t)
+
+    def step_timed(state: TimeDrivenState, xk):
+        """:func:`step` of the timed loop (module docstring, "Timing")."""
+        m_k, rho_k, _, _, ref_k, t_abs, C = xk
+        kk = state.sample + 1
+        x, tm = state.x, state.timed
+        ev0 = ()
+        if events:
+            ev0 = (tm.events._replace(last=-state.age),)
+        pend = None
+        if timing is not None:
+            pend = (tm.pend_a, tm.pend_du, tm.pend_valid, tm.du_app)
+        x_n, n_n, cnt_n, got, tau_c, w_min, ripple, ev_n, hits = sample_interval(
+            x, state.du_prev, state.du, state.n, state.cnt, xk, ev0, Tt, pend)
+        ev_n = ev_n[0] if events else tm.events
+        # The stamps and the age are on the controller clock; a wrapped timer's lost wraps
+        # make the software's pulse time older than it is.
+        age_n = jnp.where(got, T_ - tau_c, state.age + T_)
+        age_meas = age_n + ev_n.loss if wrapping else age_n
+        cmd, ctrl_n, aux = control(state.control, cnt_n, age_meas, m_k, ref_k)
+        du_n = cmd.du_applied_V
+        tm_n = tm._replace(events=ev_n)
+        if timing is not None:
+            tm_n, produce, over, delay_k = release(tm_n, du_n, C, t_abs, hits)
+            # skip/abort/lost: no law step (the law's state stays), no output.
+            ctrl_n = jax.tree.map(lambda a, b: jnp.where(produce, a, b), ctrl_n, state.control)
+            du_n = jnp.where(produce, du_n, state.du)
+        else:
+            produce, over, delay_k = jnp.ones((), bool), jnp.zeros((), bool), jnp.zeros((), dtype)
+        finite = jnp.all(jnp.isfinite(jnp.stack(
+            [*x_n, *jax.tree.leaves(ctrl_n), du_n, age_n])))
+        good, status = check_update(state.status, finite, w_min > thr, wr + x_n[1] <= thr_hi)
+        failed_at = jnp.where((state.status == Status.OK) & ~good, kk, state.failed_at)
+        in_window = good & (kk > settle)
+        with_output = in_window & produce
+        tm_n = tm_n._replace(
+            delay_sum=tm.delay_sum + jnp.where(with_output, delay_k, 0.0),
+            delay_max=jnp.where(with_output, jnp.maximum(tm.delay_max, delay_k), tm.delay_max),
+            n_delay=tm.n_delay + with_output.astype(jnp.int32))
+        keep = lambda new, old: freeze(good, new, old)  # noqa: E731
+        du_prev = keep(state.du, state.du_prev)
+        x = keep(x_n, x)
+        n, cnt, age = keep(n_n, state.n), keep(cnt_n, state.cnt), keep(age_n, state.age)
+        ctrl, du = keep(ctrl_n, state.control), keep(du_n, state.du)
+        est = keep(tuple(aux[k] for k in _ESTIMATES if k in aux), state.estimate)
+        tm = keep(tm_n, tm)
+        e = x[0]
+        u = uff + du
+        saturated = (produce & (cmd.u_applied_V != cmd.u_command_V)) if limited else False
+        stats = state.stats.update(good, in_window, e, u, saturated)
+        obs_max = state.observer_error_max
+        if est:
+            obs_max = (jnp.where(in_window, jnp.maximum(obs_max[0], jnp.abs(est[0] - e)),
+                                 obs_max[0]),)
+        rip_max = jnp.where(in_window, jnp.maximum(state.ripple_max, ripple), state.ripple_max)
+        n_settle = jnp.where(good & (kk == settle), cnt, state.n_settle)
+        new = TimeDrivenState(x=x, n=n, cnt=cnt, age=age, control=ctrl, du=du, du_prev=du_prev,
+                              estimate=est, status=status, failed_at=failed_at, sample=kk,
+                              stats=stats, observer_error_max=obs_max, n_settle=n_settle,
+                              ripple_max=rip_max, timed=tm)
+        out = None
+        if trace:
+            out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age, got & good, n,
+                   jnp.where(good, delay_k, 0.0), good & over)
+        return new, out
+
     settle = settle_samples
     zero = jnp.zeros((), dtype)
     i0_ = jnp.zeros((), jnp.int32)
@@ -451,17 +808,39 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32), sample=i0_,
         stats=WindowStats.start(uff + du0, dtype),
         observer_error_max=(zero,) if est0 else (), n_settle=i0_, ripple_max=zero)
-    final, ys = jax.lax.scan(step, state0, xs)
+    if timed:
+        z_i = jnp.zeros((), jnp.int32)
+        ev_init = _Events(last=zero, loss=zero, spurious_done=jnp.zeros((), bool), missed=z_i,
+                          spurious=z_i, rejected=z_i, corrected=z_i)
+        state0 = state0._replace(timed=_Timed(
+            du_app=du0, pend_a=jnp.zeros((2,), dtype), pend_du=jnp.zeros((2,), dtype),
+            pend_valid=jnp.zeros((2,), bool), f_last=zero, s_last=zero, overruns=z_i,
+            skipped=z_i, late=z_i, delay_sum=zero, delay_max=zero, n_delay=z_i,
+            events=ev_init))
+    final, ys = jax.lax.scan(step_timed if timed else step, state0, xs)
 
     stats = final.stats
     count = stats.count
     cnt_f = count.astype(dtype)
     mean, deviation = stats.mean_and_deviation()
     has = count > 0
+    T_rate = Tt if timed else T_  # true seconds per sample
+    extra = {}
+    if timed:
+        tm, ev = final.timed, final.timed.events
+        if timing is not None:
+            n_out = jnp.maximum(tm.n_delay, 1).astype(dtype)
+            extra.update(overruns=tm.overruns, skipped_updates=tm.skipped,
+                         late_outputs=tm.late if timing.policy == "fixed" else None,
+                         mean_delay_s=jnp.where(tm.n_delay > 0, tm.delay_sum / n_out, zero),
+                         max_delay_s=tm.delay_max)
+        if faults is not None:
+            extra.update(spurious_pulses=ev.spurious, rejected_pulses=ev.rejected,
+                         corrected_pulses=ev.corrected)
     summary = Summary(
         deviation_rad=deviation,
         mean_position_error_rad=mean,
-        update_rate_Hz=jnp.where(has, 1.0 / T_, zero),
+        update_rate_Hz=jnp.where(has, 1.0 / T_rate, zero),
         status=final.status,
         failed_at_update=final.failed_at,
         n_window_updates=count,
@@ -469,16 +848,22 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         u_max_V=stats.u_max,
         saturated_fraction=stats.saturated_fraction(),
         pulse_rate_Hz=jnp.where(has, (final.cnt - final.n_settle).astype(dtype)
-                                / (jnp.maximum(cnt_f, 1.0) * T_), zero),
+                                / (jnp.maximum(cnt_f, 1.0) * T_rate), zero),
         max_observer_error_rad=final.observer_error_max[0] if est0 else None,
         current_ripple_A=final.ripple_max,
-        missed_pulses=final.n - final.cnt,
+        missed_pulses=final.timed.events.missed if events else final.n - final.cnt,
+        **extra,
     )
     tr = None
     if trace:
-        es, dws, us, ucs, cur, ests, ns, ages, news, _ = ys
+        es, dws, us, ucs, cur, ests, ns, ages, news = ys[:9]
         samples = jnp.arange(1, n_samples + 1, dtype=jnp.int32)
-        t = samples.astype(dtype) * T_
+        t = samples.astype(dtype) * T_rate
+        if drifting:
+            ages = ages / clk  # the stamped pulse's true time
+        trace_extra = {}
+        if timing is not None:
+            trace_extra = dict(delay_s=ys[10], overrun=ys[11])
         tr = Trace(
             update=samples,
             t_s=t,
@@ -493,5 +878,6 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             u_command_V=ucs,
             current_A=cur,
             time_error_s=None,
+            **trace_extra,
         )
     return Result(summary=summary, trace=tr, loop="time_driven")
