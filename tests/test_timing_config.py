@@ -457,3 +457,90 @@ def test_drawn_task_execution_time_reaches_the_interference():
     c = np.asarray(scenarios(space, np.arange(4)).actuator.timing.interference.execution_time_s)
     assert c.shape == (4, 1) and len(set(c[:, 0].tolist())) == 4
     assert np.all((c >= 1e-5) & (c <= 2e-4))
+
+
+def test_timing_columns_are_the_summary_fields_some_row_has():
+    """The per-scenario table's timing columns: the Summary fields that some (controller,
+    group) of the sweep fills (a pytree structure, the same for every chunk)."""
+    from types import SimpleNamespace
+
+    from edcjax.montecarlo.sweep import TIMING_COUNT_COLUMNS, TIMING_DELAY_COLUMNS, _timing_columns
+
+    plain = SimpleNamespace(deviation_rad=0.0)
+    timed = SimpleNamespace(overruns=1, skipped_updates=0, late_outputs=0, mean_delay_s=1e-3, max_delay_s=2e-3)
+    faulty = SimpleNamespace(spurious_pulses=2, rejected_pulses=1, corrected_pulses=0)
+    assert _timing_columns({("Hc2", 0): plain, ("baseline", 0): plain}) == ()
+    assert _timing_columns({("Hc2", 0): timed, ("baseline", 0): plain}) == (
+        "overruns", "skipped_updates", "late_outputs", "mean_delay_s", "max_delay_s")
+    assert set(_timing_columns({("Hc2", 0): timed, ("baseline", 0): faulty})) == {
+        *TIMING_COUNT_COLUMNS, *TIMING_DELAY_COLUMNS}
+
+
+@pytest.mark.slow
+def test_sweep_writes_the_timing_columns_per_scenario(tmp_path):
+    """End to end (about 30 s on 2 cores, mostly compiling the timed loop; the columns' choice
+    is covered fast above): a sweep drawing the execution-time spread writes each scenario's
+    overruns and delays. With C = b + s·u, u ∈ [0, 1), and no competing tasks, every delay lies
+    in [b, b + s) (asap: output at the finish), and no update overruns while b + s is below
+    the pulse period (the spread's top, 2e-3 + 8e-3 s, is below 2π/500 = 12.6 ms)."""
+    from edcjax.montecarlo import MonteCarloSpace, run_sweep
+
+    cfg = {"montecarlo": {"n_scenarios": 4, "chunk_size": 4, "seed": 1, "controllers": ["Hc2"],
+                          "progress": False, "worst_k": 0},
+           "reference": {"speed_rad_s": {"distribution": "uniform", "min": 300.0, "max": 500.0}},
+           "controller": {"timing": {"execution_time_s": 2e-3, "execution_spread_s": {
+               "distribution": "uniform", "min": 0.0, "max": 8e-3}}},
+           "simulation": {"settle_s": 0.05, "print_s": 0.1}}
+    df = run_sweep(MonteCarloSpace.from_config(cfg), tmp_path / "mc").table
+    s = df["controller.timing.execution_spread_s"].to_numpy()
+    assert len(set(s.tolist())) == 4
+    assert np.all(df["overruns"] == 0) and np.all(df["skipped_updates"] == 0) and np.all(df["late_outputs"] == 0)
+    lo, mean, hi = 2e-3, df["mean_delay_s"].to_numpy(), df["max_delay_s"].to_numpy()
+    assert np.all((mean >= lo) & (mean <= hi) & (hi < lo + s)), df[["mean_delay_s", "max_delay_s"]]
+    assert np.all(df["status"] == 0)
+
+
+def test_worstcase_hook_sets_the_timing_leaves():
+    """``scenarios_from_values`` (the hook of worstcase and tune) puts given values of the
+    timing leaves into the scenarios, and gradients flow from them to the Scenario's leaves."""
+    from edcjax.montecarlo import scenarios_from_values
+
+    space = _space({"controller": {"timing": {"execution_time_s": 1e-5, "priority": 2, "execution_spread_s": {
+        "distribution": "uniform", "min": 0.0, "max": 1e-4}}},
+        "processor": {"tasks": [{"period_s": 1e-3, "priority": 0, "execution_time_s": {
+            "distribution": "uniform", "min": 1e-5, "max": 2e-4}}]}})
+    ids = np.arange(2)
+    vals = {"controller.timing.execution_spread_s": jnp.asarray([3e-5, 7e-5]),
+            "controller.timing.execution_time_s": jnp.asarray([1e-5, 2e-5]),
+            "processor.tasks[0].execution_time_s": jnp.asarray([5e-5, 6e-5])}
+    t = scenarios_from_values(space, ids, "Hc2", vals).actuator.timing
+    np.testing.assert_array_equal(np.asarray(t.execution.spread_s), [3e-5, 7e-5])
+    np.testing.assert_array_equal(np.asarray(t.execution.base_s), [1e-5, 2e-5])
+    np.testing.assert_array_equal(np.asarray(t.interference.execution_time_s)[:, 0], [5e-5, 6e-5])
+
+    def mean_execution(s):
+        tt = scenarios_from_values(space, ids, "Hc2", {**vals, "controller.timing.execution_spread_s": s})
+        return jnp.sum(jax.vmap(lambda x: x.execution.mean_s())(tt.actuator.timing))
+
+    # uniform: mean = b + s/2, so d(Σ mean)/ds_i = 1/2 exactly.
+    np.testing.assert_allclose(np.asarray(jax.grad(mean_execution)(vals["controller.timing.execution_spread_s"])),
+                               [0.5, 0.5], rtol=1e-12)
+
+
+@pytest.mark.parametrize("dist, b, s, values, weights", [
+    ("constant", 2e-5, 0.0, None, None), ("uniform", 2e-5, 1e-5, None, None),
+    ("normal", 2e-5, 1e-5, None, None), ("normal", 1e-5, 2e-5, None, None),  # max(0, ·) cuts
+    ("normal", 0.0, 1e-5, None, None), ("exponential", 1e-5, 3e-5, None, None),
+    ("discrete", 0.0, 0.0, [1e-5, 4e-5, 9e-5], [1.0, 2.0, 1.0]), ("discrete", 0.0, 0.0, [1e-5, 4e-5], None),
+    ("sequence", 0.0, 0.0, [1e-5, 2e-5, 6e-5], None)])
+def test_schema_mean_is_the_data_models(dist, b, s, values, weights):
+    """The utilisation check's mean execution time (plain Python, before JAX) is
+    ``ExecutionTime.mean_s()`` of the data model, to rounding (rtol 1e-12: two evaluations
+    of the same closed forms)."""
+    from edcjax.schema.scenario import execution_mean_s
+    from edcjax.timing import ExecutionTime
+
+    et = ExecutionTime(base_s=b, spread_s=s, distribution=dist,
+                       values_s=None if values is None else jnp.asarray(values),
+                       weights=None if weights is None else jnp.asarray(weights))
+    assert execution_mean_s(dist, b, s, values, weights) == pytest.approx(float(et.mean_s()), rel=1e-12, abs=1e-20)

@@ -19,7 +19,9 @@ CPU load = Σ over event types of event rate [1/s] × cycles per event / clock [
    sample interrupts (250 Hz) plus one time-stamping interrupt per 12 PPR pulse,
    12·ω/2π per second (741/s at 388 rad/s).
 2. **Costs per event** from operation counts (:mod:`edcjax.realisation`) and the
-   ``[processor]`` model (every field of :class:`edcjax.cpuload.ProcessorModel`).
+   ``[processor]`` model (every field of :class:`edcjax.cpuload.ProcessorModel`; the shared
+   table of :mod:`edcjax.schema.scenario`, whose ``[[processor.tasks]]`` this kind refuses:
+   its loads are the two controllers' own).
 3. Writes the tables ``cpu_load`` (loads and their ratio over speed), ``event_costs``,
    ``assumptions``, ``factor_sensitivity`` (the ratio against each assumption, one at a
    time), ``factor_five_conditions`` (the values at which the paper's factor 5 appears),
