@@ -544,3 +544,24 @@ def test_schema_mean_is_the_data_models(dist, b, s, values, weights):
                        values_s=None if values is None else jnp.asarray(values),
                        weights=None if weights is None else jnp.asarray(weights))
     assert execution_mean_s(dist, b, s, values, weights) == pytest.approx(float(et.mean_s()), rel=1e-12, abs=1e-20)
+
+
+def test_entries_of_the_window_and_the_atoms_may_be_drawn():
+    """``encoder.pulse_check_window[0]`` and ``controller.timing.execution_values_s[1]`` are
+    leaves: each entry drawn on its own stream, checked at its support's ends (lo < hi)."""
+    from edcjax.montecarlo import MonteCarloSpace, scenarios
+
+    space = _space({"encoder": {"pulse_check_window": [{"distribution": "uniform", "min": 0.3, "max": 0.7}, 1.5]},
+                    "controller": {"timing": {"execution_distribution": "discrete", "execution_values_s": [
+                        1e-5, {"distribution": "uniform", "min": 2e-5, "max": 5e-5}]}}})
+    assert {"encoder.pulse_check_window[0]", "controller.timing.execution_values_s[1]"} <= {
+        v.path for v in space.variables}
+    sc = scenarios(space, np.arange(4))
+    lo = np.asarray(sc.encoder.faults.window[0])
+    v = np.asarray(sc.actuator.timing.execution.values_s)
+    assert lo.shape == (4,) and np.all((lo >= 0.3) & (lo <= 0.7)) and len(set(lo.tolist())) == 4
+    assert v.shape == (4, 2) and np.all(v[:, 0] == 1e-5) and len(set(v[:, 1].tolist())) == 4
+    bad = {"montecarlo": {"n_scenarios": 4}, "encoder": {"pulse_check_window": [
+        {"distribution": "uniform", "min": 0.5, "max": 2.0}, 1.5]}}
+    with pytest.raises(ConfigError, match=r"^encoder\.pulse_check_window: lo must be < hi.*an end of its distribution"):
+        MonteCarloSpace.from_config(bad)

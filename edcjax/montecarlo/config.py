@@ -103,6 +103,12 @@ scenario gets its own, drawn from its key on the stream of that name with the co
 folded in (:func:`edcjax.montecarlo.sampling._draw_one`): scenarios differ, and each is
 reproducible by id."""
 
+ELEMENT_LEAVES = ("encoder.pulse_check_window", "baseline.pulse_check_window",
+                  "controller.timing.execution_values_s", "baseline.timing.execution_values_s",
+                  "controller.timing.execution_weights", "baseline.timing.execution_weights")
+"""Lists of numbers whose entries are leaves (``encoder.pulse_check_window[0]`` may be a random
+variable, each entry drawn on its own stream)."""
+
 GENERATORS = ("encoder.slot_errors", "baseline.slot_errors", "disturbance.spectrum")
 
 # Keys of [montecarlo] that do not change a single per-scenario row: excluded from the
@@ -267,6 +273,8 @@ def _walk(node, prefix: str, found: list, axes: list):
         elif isinstance(v, dict):
             _walk(v, path, found, axes)
         elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            _walk(v, path, found, axes)
+        elif path in ELEMENT_LEAVES and isinstance(v, list):
             _walk(v, path, found, axes)
 
 
