@@ -219,16 +219,20 @@ class MonteCarloSpace:
     # --- cpu load: linear in speed (every event rate is const + ∝ ω) -----------------
     @functools.lru_cache(maxsize=None)  # noqa: B019  (a space lives as long as its sweep)
     def _cpu_load_coefficients(self, controller: str, group: int) -> tuple[float, float]:
-        from ..cpuload import EventDrivenSpec, TimeDrivenBaselineSpec, baseline_load, edc_load
+        from ..cpuload import EventDrivenSpec, TimeDrivenBaselineSpec, baseline_load, edc_load, processor_model
 
         spec = self.specs[group]
+        # The space's [processor] costs when it gives the table (else the model's defaults, as
+        # before issue 20); its tasks are not the controllers' load.
+        proc = spec.get("processor")
+        proc = None if proc is None else processor_model({k: v for k, v in proc.items() if k != "tasks"})
         if controller == "baseline":
             base = TimeDrivenBaselineSpec(Ts_s=spec["baseline"]["sample_period_s"],
                                           ppr=spec["baseline"]["ppr"])
-            f = lambda w: baseline_load(w, base)  # noqa: E731
+            f = lambda w: baseline_load(w, base, proc)  # noqa: E731
         else:
             edc = EventDrivenSpec(ppr=spec["encoder"]["ppr"])
-            f = lambda w: edc_load(w, edc)  # noqa: E731
+            f = lambda w: edc_load(w, edc, proc)  # noqa: E731
         l0, l1 = f(0.0), f(1000.0)
         return 100.0 * l0, 100.0 * (l1 - l0) / 1000.0
 
