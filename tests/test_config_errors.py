@@ -162,6 +162,13 @@ SET_CASES = [
     ("paper section of bad kind", "paper.toml", ['section=[{name="p", config="paper.toml"}]'], "section[0].config"),
 ]
 
+if (EXP / "timing.toml").exists():  # kind "timing" (issue 20), where its branch is merged
+    SET_CASES += [
+        ("timing unknown top-level", "timing.toml", ["bogus=1"], "bogus: unknown key"),
+        ("timing negative spread", "timing.toml", ["controller.timing.execution_spread_s=-1e-5"],
+         "controller.timing.execution_spread_s: must be >= 0"),
+    ]
+
 # (case id, file name, file bytes, extra CLI arguments, expected text). "{tmp}" is the case's folder.
 FILE_CASES = [
     ("file not UTF-8", "cfg.toml", b'kind = "simulate"\ntitle = "caf\xe9"\n', [], "not valid UTF-8"),
