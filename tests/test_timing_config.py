@@ -565,3 +565,21 @@ def test_entries_of_the_window_and_the_atoms_may_be_drawn():
         {"distribution": "uniform", "min": 0.5, "max": 2.0}, 1.5]}}
     with pytest.raises(ConfigError, match=r"^encoder\.pulse_check_window: lo must be < hi.*an end of its distribution"):
         MonteCarloSpace.from_config(bad)
+
+
+def test_worst_scenario_file_keeps_the_timing():
+    """worstcase's ``worst_scenario.toml`` (a ``kind = "simulate"`` config) carries the
+    scenario's ``[controller.timing]`` and ``[processor]``: validated again it gives the same
+    timing spec (the re-run simulates the same scenario)."""
+    import tomllib
+
+    from edcjax.jobs import job_module
+    from edcjax.jobs.worstcase import timing_toml
+    from edcjax.tuning import spec_to_toml
+
+    cfg = {k: v for k, v in FULL.items() if k != "baseline"}
+    spec = _spec(cfg)
+    text = spec_to_toml(spec, title="t").rstrip("\n") + "\n\n" + timing_toml(spec)
+    again = job_module("simulate").validate(tomllib.loads(text))
+    assert again["controller"]["timing"] == spec["controller"]["timing"]
+    assert again["processor"] == spec["processor"] and again["encoder"] == spec["encoder"]

@@ -34,7 +34,7 @@ from ..output import Output, atomic_write_text
 from ..parameters import GRADIENT_COST, NON_DIFFERENTIABLE, SEARCH_GROUPS
 from ..schema.base import Table, key, option, quantity, validate as validate_table
 
-__all__ = ["Worstcase", "run", "validate"]
+__all__ = ["Worstcase", "run", "timing_toml", "validate"]
 
 CONTINUOUS = ("uniform", "loguniform", "normal")
 """Distributions whose leaves the ascent moves (a tolerance is one of the first three)."""
@@ -113,6 +113,29 @@ def validate(config: dict) -> dict:
     return {"kind": "worstcase", "title": title, "space": space_cfg, KIND_TABLE: w}
 
 
+def timing_toml(spec: dict) -> str:
+    """The ``[controller.timing]`` and ``[processor]`` tables of a scenario spec as TOML, for
+    the worst scenario's file (:func:`edcjax.tuning.spec_to_toml` writes the flat tables only):
+    config keys, the found values in place (``execution_source`` dropped: the base is a number;
+    ``fixed_delay_s`` dropped where ``fixed_delay_fraction`` is the leaf), the scenario's own
+    timing seed kept, so that the re-run draws the same execution times."""
+    from ..tuning import _toml_value
+
+    lines: list[str] = []
+    timing = (spec.get("controller") or {}).get("timing")
+    if timing is not None:
+        body = {k: v for k, v in timing.items() if k != "execution_source" and v is not None}
+        if "fixed_delay_fraction" in body:
+            body.pop("fixed_delay_s", None)
+        lines += ["[controller.timing]", *(f"{k} = {_toml_value(v)}" for k, v in body.items()), ""]
+    proc = spec.get("processor")
+    if proc is not None:
+        lines += ["[processor]", *(f"{k} = {_toml_value(v)}" for k, v in proc.items() if k != "tasks"), ""]
+        for task in proc.get("tasks", []):
+            lines += ["[[processor.tasks]]", *(f"{k} = {_toml_value(v)}" for k, v in task.items()), ""]
+    return "\n".join(lines)
+
+
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     import matplotlib.pyplot as plt
 
@@ -136,6 +159,9 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     toml = T.spec_to_toml(res.worst_spec, title="worst case found by edcjax worstcase",
                           comment=f"Found from MC id {worst_id} "
                                   f"of sweep {space.sweep_hash[:12]}; deviation {res.worst_deviation_rad:.6g} rad.")
+    extra = timing_toml(res.worst_spec)
+    if extra:
+        toml = toml.rstrip("\n") + "\n\n" + extra
     atomic_write_text(out.root / "worst_scenario.toml", toml)
     # Re-run the written config as kind = "simulate" would: its validation, the builder.
     import tomllib

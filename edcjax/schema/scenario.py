@@ -1050,6 +1050,8 @@ class ScenarioConfig(Table):
         motor = self.motor.model_dump(exclude_none=True)
         controller = self.controller.spec(self.pulse_period_s())
         if self.controller.timing is not None:
+            # The timing replaces the constant delay (exclusive): no delay_s in the spec.
+            controller.pop("delay_s", None)
             controller["timing"] = self.controller.timing.spec(self.pulse_period_s(), self._cpuload_s())
         out = {"motor": motor, "encoder": self.encoder.spec(),
                "reference": {"speed_rad_s": self.reference.speed_rad_s},
