@@ -474,6 +474,10 @@ def test_timing_columns_are_the_summary_fields_some_row_has():
         "overruns", "skipped_updates", "late_outputs", "mean_delay_s", "max_delay_s")
     assert set(_timing_columns({("Hc2", 0): timed, ("baseline", 0): faulty})) == {
         *TIMING_COUNT_COLUMNS, *TIMING_DELAY_COLUMNS}
+    # missed_pulses (the time-driven loop always fills it) only where the space has faults.
+    counted = SimpleNamespace(missed_pulses=0)
+    assert _timing_columns({("baseline", 0): counted}) == ()
+    assert _timing_columns({("baseline", 0): counted}, faults=True) == ("missed_pulses",)
 
 
 @pytest.mark.slow

@@ -141,14 +141,24 @@ TIMING_DELAY_COLUMNS = ("mean_delay_s", "max_delay_s")
 """The Summary fields of the timing model (issue 20; :class:`edcjax.result.Summary`), per-scenario
 columns when some row of the sweep has them: a count is 0 in a row whose loop has no timing
 model (a constant delay below the period never overruns; without faults there are no spurious,
-rejected or corrected pulses), a delay is NaN there (not measured)."""
+rejected or corrected pulses), a delay is NaN there (not measured). With pulse faults in
+the space, ``missed_pulses`` too."""
 
 
-def _timing_columns(summaries: dict) -> tuple[str, ...]:
+def _timing_columns(summaries: dict, faults: bool = False) -> tuple[str, ...]:
     """The timing columns some (controller, group) of the chunk fills (a pytree structure:
-    the same for every chunk of a sweep)."""
-    return tuple(k for k in (*TIMING_COUNT_COLUMNS, *TIMING_DELAY_COLUMNS)
-                 if any(getattr(s, k, None) is not None for s in summaries.values()))
+    the same for every chunk of a sweep); with pulse faults in the space (``faults``) also
+    ``missed_pulses`` (which the time-driven loop fills anyway: a column only where faults
+    make it news, so that the tables of earlier sweeps keep their columns)."""
+    names = (*TIMING_COUNT_COLUMNS, *TIMING_DELAY_COLUMNS, *(("missed_pulses",) if faults else ()))
+    return tuple(k for k in names if any(getattr(s, k, None) is not None for s in summaries.values()))
+
+
+def _has_faults(space: MonteCarloSpace) -> bool:
+    from ..schema.scenario import FAULT_KEYS
+
+    return any(spec[t].get(k) is not None for spec in space.specs for t in ("encoder", "baseline")
+               for k in FAULT_KEYS)
 
 
 @jax.jit
@@ -216,8 +226,8 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
     cols["n_window_updates"] = per_row(lambda key: summaries[key].n_window_updates).astype(np.int32)
     cols["cpu_load_pct"] = per_row(
         lambda key: space.cpu_load_pct(key[0], np.asarray(params[key[1]][SPEED])[:n], key[1]))
-    for k in _timing_columns(summaries):
-        absent = 0.0 if k in TIMING_COUNT_COLUMNS else np.nan
+    for k in _timing_columns(summaries, _has_faults(space)):
+        absent = np.nan if k in TIMING_DELAY_COLUMNS else 0.0
 
         def get(key, k=k, absent=absent):
             v = getattr(summaries[key], k, None)
