@@ -5,7 +5,8 @@ Every error is a :class:`ConfigError` that names the dotted key and what is wron
 with status 2, before anything is compiled (and before JAX is imported).
 
 The scenario tables every kind shares (``[motor]``, ``[encoder]``, ``[reference]``,
-``[controller]``, ``[baseline]``, ``[disturbance]``, ``[simulation]``, ``[limits]``) are
+``[controller]`` (with ``[controller.timing]``), ``[baseline]`` (with ``[baseline.timing]``),
+``[processor]``, ``[disturbance]``, ``[simulation]``, ``[limits]``) are
 declared once, as pydantic models, in :mod:`edcjax.schema.scenario`; the functions here
 validate a config's tables with them and return the normalised dicts that the builder
 (:mod:`edcjax.builder`) and the scipy references read: :func:`validate_scenario_spec`,
@@ -368,6 +369,12 @@ def validate_scenario_spec(config: dict) -> dict:
     ``delay_s`` is that fraction of the pulse period at ``reference.speed_rad_s`` and
     ``delay_fraction`` is kept; ``feedforward_gain_V_s_per_rad`` and ``voltage_limit_V`` if
     given) and ``disturbance`` (``load_Nm``, ``sine``, ``sheets``; ``measured`` with a log).
+
+    Issue 20: ``controller.timing`` (:meth:`edcjax.schema.scenario.Timing.spec`: the execution
+    time in seconds, ``"cpuload"`` resolved on ``[processor]``; then no ``delay_s``),
+    ``processor`` (its costs with the preset filled in and ``tasks``, only when the config
+    gives ``[processor]``) and the encoder's ``clock_drift_ppm``, ``timer_bits`` and fault keys
+    when given (``fault_seed`` with a fault).
     """
     return scenario_config(config).spec()
 
