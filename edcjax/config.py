@@ -271,6 +271,13 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
     if unknown:
         raise ConfigError(unknown[0], "unknown key" + _suggest(unknown[0], allowed, ""))
     top = validate(TopLevel, {k: config[k] for k in ("kind", "title", "seed") if k in config})
+    proc = config.get("processor")
+    if "processor" in scenario_tables and isinstance(proc, dict) and proc.get("tasks"):
+        # The tasks delay an update only through its timing: without one they would be ignored.
+        if not any(isinstance(config.get(t), dict) and config[t].get("timing") is not None
+                   for t in ("controller", "baseline")):
+            raise ConfigError("processor.tasks", "compete with the controller's interrupt only when it has an "
+                                                 "execution time: give [controller.timing] (or [baseline.timing])")
     if kind is not None:
         if top.kind is None:
             raise ConfigError("kind", "is required")

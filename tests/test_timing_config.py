@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
 
 TASK = "{period_s=1e-3, execution_time_s=1e-4, priority=0}"
+TIMED = "controller.timing.execution_time_s=1e-5"  # the tasks are read with a timed update only
 
 # (case id, base config in experiments/, --set overrides, text the one-line error must contain)
 ERROR_CASES = [
@@ -56,12 +57,12 @@ ERROR_CASES = [
      ['controller.timing.execution_distribution="sequence"', "controller.timing.execution_values_s=[1e-5, -1e-5]"],
      "controller.timing.execution_values_s: execution times must be >= 0"),
     ("negative task execution time", "edc_388.toml",
-     ["processor.tasks=[{period_s=1e-3, execution_time_s=-1e-4, priority=0}]"],
+     [TIMED, "processor.tasks=[{period_s=1e-3, execution_time_s=-1e-4, priority=0}]"],
      "processor.tasks[0].execution_time_s: must be >= 0"),
-    ("zero task period", "edc_388.toml", ["processor.tasks=[{period_s=0.0, execution_time_s=1e-4, priority=0}]"],
+    ("zero task period", "edc_388.toml", [TIMED, "processor.tasks=[{period_s=0.0, execution_time_s=1e-4, priority=0}]"],
      "processor.tasks[0].period_s: must be > 0"),
     ("negative task offset", "edc_388.toml",
-     ["processor.tasks=[{period_s=1e-3, execution_time_s=1e-4, priority=0, offset_s=-1e-4}]"],
+     [TIMED, "processor.tasks=[{period_s=1e-3, execution_time_s=1e-4, priority=0, offset_s=-1e-4}]"],
      "processor.tasks[0].offset_s: must be >= 0"),
     ("baseline negative execution time", "paper_comparison.toml", ["baseline.timing.execution_time_s=-1.0"],
      "baseline.timing.execution_time_s: must be >= 0"),
@@ -121,7 +122,7 @@ ERROR_CASES = [
      "baseline.delay_s: give either baseline.delay_s or [baseline.timing]"),
     # --- duplicate priorities
     ("tasks share a priority", "edc_388.toml",
-     [f"processor.tasks=[{TASK}, {{period_s=2e-3, execution_time_s=1e-4, priority=0}}]"],
+     [TIMED, f"processor.tasks=[{TASK}, {{period_s=2e-3, execution_time_s=1e-4, priority=0}}]"],
      "processor.tasks[1].priority: 0 is also the priority of task 'task0'"),
     ("interrupt shares a task's priority", "edc_388.toml",
      [f"processor.tasks=[{TASK}]", "controller.timing.priority=0"],
@@ -166,9 +167,11 @@ ERROR_CASES = [
     ("timing typo", "edc_388.toml", ["controller.timing.execution_time=1e-5"],
      "controller.timing.execution_time: unknown key (did you mean controller.timing.execution_time_s?)"),
     ("hyperperiod too long", "edc_388.toml",
-     ["processor.tasks=[{period_s=1e-6, execution_time_s=0.0, priority=0}, "
+     [TIMED, "processor.tasks=[{period_s=1e-6, execution_time_s=0.0, priority=0}, "
       "{period_s=1.000003, execution_time_s=0.0, priority=2}]"],
      "processor.tasks: the hyperperiod of the periods"),
+    ("tasks without a timed update", "edc_388.toml", [f"processor.tasks=[{TASK}]"],
+     "processor.tasks: compete with the controller's interrupt only when it has an execution time"),
     ("cpu-load does not read tasks", "cpu_load.toml", [f"processor.tasks=[{TASK}]"],
      'processor.tasks: is not read by kind = "cpu-load"'),
     # --- what a sweep may draw
