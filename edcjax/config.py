@@ -5,7 +5,8 @@ Every error is a :class:`ConfigError` that names the dotted key and what is wron
 with status 2, before anything is compiled (and before JAX is imported).
 
 The scenario tables every kind shares (``[motor]``, ``[encoder]``, ``[reference]``,
-``[controller]``, ``[baseline]``, ``[disturbance]``, ``[simulation]``, ``[limits]``) are
+``[controller]`` (with ``[controller.timing]``), ``[baseline]`` (with ``[baseline.timing]``),
+``[processor]``, ``[disturbance]``, ``[simulation]``, ``[limits]``) are
 declared once, as pydantic models, in :mod:`edcjax.schema.scenario`; the functions here
 validate a config's tables with them and return the normalised dicts that the builder
 (:mod:`edcjax.builder`) and the scipy references read: :func:`validate_scenario_spec`,
@@ -62,7 +63,7 @@ __all__ = [
     "window_sizes",
 ]
 
-TOP_SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "simulation")
+TOP_SCENARIO_TABLES = ("motor", "encoder", "reference", "controller", "disturbance", "simulation", "processor")
 """The scenario tables a simulating kind accepts at the top level by default
 (:func:`validate_top_level`); a kind that runs the baseline adds ``"baseline"``."""
 
@@ -270,6 +271,13 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
     if unknown:
         raise ConfigError(unknown[0], "unknown key" + _suggest(unknown[0], allowed, ""))
     top = validate(TopLevel, {k: config[k] for k in ("kind", "title", "seed") if k in config})
+    proc = config.get("processor")
+    if "processor" in scenario_tables and isinstance(proc, dict) and proc.get("tasks"):
+        # The tasks delay an update only through its timing: without one they would be ignored.
+        if not any(isinstance(config.get(t), dict) and config[t].get("timing") is not None
+                   for t in ("controller", "baseline")):
+            raise ConfigError("processor.tasks", "compete with the controller's interrupt only when it has an "
+                                                 "execution time: give [controller.timing] (or [baseline.timing])")
     if kind is not None:
         if top.kind is None:
             raise ConfigError("kind", "is required")
@@ -368,6 +376,12 @@ def validate_scenario_spec(config: dict) -> dict:
     ``delay_s`` is that fraction of the pulse period at ``reference.speed_rad_s`` and
     ``delay_fraction`` is kept; ``feedforward_gain_V_s_per_rad`` and ``voltage_limit_V`` if
     given) and ``disturbance`` (``load_Nm``, ``sine``, ``sheets``; ``measured`` with a log).
+
+    Issue 20: ``controller.timing`` (:meth:`edcjax.schema.scenario.Timing.spec`: the execution
+    time in seconds, ``"cpuload"`` resolved on ``[processor]``; then no ``delay_s``),
+    ``processor`` (its costs with the preset filled in and ``tasks``, only when the config
+    gives ``[processor]``) and the encoder's ``clock_drift_ppm``, ``timer_bits`` and fault keys
+    when given (``fault_seed`` with a fault).
     """
     return scenario_config(config).spec()
 
@@ -443,7 +457,8 @@ def validate_baseline(config: dict, spec: dict) -> dict:
     then also ``delay_s``), ``voltage_limit_V``, ``feedforward_gain_V_s_per_rad``,
     ``realisation`` and ``pwm_substeps`` are in the result when given.
     """
-    return validate(Baseline, config.get("baseline"), "baseline").resolve(spec["motor"])
+    return validate(Baseline, config.get("baseline"), "baseline").resolve(
+        spec["motor"], processor=spec.get("processor"), speed_rad_s=spec["reference"]["speed_rad_s"])
 
 
 def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,
@@ -464,7 +479,7 @@ def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: i
 
 
 BASELINE_EXPERIMENT_TABLES = ("kind", "title", "seed", "motor", "encoder", "reference",
-                              "controller", "disturbance", "baseline", "simulation")
+                              "controller", "disturbance", "baseline", "simulation", "processor")
 """Top-level keys of the kinds built on the time-driven baseline (``pwm``,
 ``encoder-errors``); each kind adds its own table."""
 
