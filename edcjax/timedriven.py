@@ -246,10 +246,10 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     # ------------------------------------------------ issue 20: timing, clock, pulse faults
     # Entered only when the scenario has one of them (None is structure): otherwise the
     # scan below is exactly the one before issue 20, bit for bit.
-    timing = getattr(act, "timing", None)
-    faults = getattr(enc, "faults", None)
-    drifting = getattr(enc, "clock_drift_ppm", None) is not None
-    wrapping = getattr(enc, "timer_wrap_s", None) is not None
+    timing = act.timing
+    faults = enc.faults
+    drifting = enc.clock_drift_ppm is not None
+    wrapping = enc.timer_wrap_s is not None
     timed = timing is not None or faults is not None or drifting or wrapping
     if timed and drive is not None and drive.model == "switched" and (
             timing is not None or drifting):
