@@ -65,7 +65,7 @@ from .result import Result, Summary, Trace
 from .scenario import Scenario
 from .status import Status
 
-__all__ = ["TimeDrivenState", "time_driven"]
+__all__ = ["TimeDrivenState", "pulse_draw_count", "time_driven"]
 
 _NEWTON_ITERATIONS = 3
 _ESTIMATES = ("estimated_position_error_rad", "estimated_speed_error_rad_s")
@@ -191,6 +191,18 @@ def _hermite_crossing(phi0, phi1, slope0, slope1, level):
     return s
 
 
+def pulse_draw_count(n_samples: int, ppr: int) -> int:
+    """The n of ``PulseFaults.draws(n)`` in a run of ``n_samples`` samples at ``ppr``.
+
+    ``draws(n)`` depends on n (one ``jax.random.uniform`` of shape (n,)), so a reference that
+    replays the time-driven loop's random pulse faults calls ``faults.draws`` with this n.
+    The bound is static (ω_r may be traced): 8 revolutions per sample (12,566 rad/s at
+    T_s = 4 ms), far beyond ``max_speed_fraction · ω_r``, which stops a run first; pulse
+    indices beyond it reuse the last draw.
+    """
+    return int(n_samples) * int(ppr) * 8 + 2
+
+
 def _rk4_unrolled_or_loop(body, carry, count):
     """``count`` applications of ``body``: a fori_loop (one compiled body) unless count is 1."""
     if count <= 1:
@@ -255,6 +267,10 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             timing is not None or drifting):
         raise ValueError("actuator.drive.model = 'switched' is not modelled with update timing "
                          "or clock drift by the TimeDriven loop; use drive.model = 'averaged'")
+    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
+    # one job runs at a time and its output lands in one interval; a queued job can finish
+    # in the same interval as the one before it.
+    n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
     # Per-event processing (a wrapped timer unwraps at every event, detection judges every
     # event): the candidate-pulse path, extended by the spurious events.
     events = timed and (slot_errors or missed or faults is not None or wrapping)
@@ -358,35 +374,57 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
 
     if faults is not None:
         # One draw per pulse index (HELPERS item 6): missed[k − 1], spurious[k], alpha[k].
-        # The index bound is static: 8 revolutions per sample (12,566 rad/s at 4 ms) is far
-        # beyond max_speed_fraction · ω_r, which stops the run first.
-        n_draw = int(n_samples) * ppr * 8 + 2
+        n_draw = pulse_draw_count(n_samples, ppr)
         draw_missed, draw_spur, draw_alpha = faults.draws(n_draw, dtype)
         missed_list = tuple(int(p) for p in faults.missed_pulses)
         spur_list = tuple(int(p) for p in faults.spurious_pulses)
+        # The drawn arrays, as opposed to the lists, are read through a per-sample window
+        # starting at the last pulse index of the previous sample: the candidate path
+        # passes at most 2 true pulses per sub-step, so 2 per sub-step of the sample (+2)
+        # bound the indices a sample can reach. Gathering from the whole (batch × n_draw)
+        # arrays in every sub-step was 5–25 × slower.
+        sub_per_sample = S * ((n_switch + 1) if timing is not None else (2 if delayed else 1))
+        n_win = min(n_draw, 2 * sub_per_sample + 2)
+        windowed = drive is None or drive.model != "switched"
+        drawn = (faults.missed_probability is not None, faults.spurious_probability is not None,
+                 faults.position_fraction is None)
 
-    def fault_missed(idx):
+    def draw_window(n0):
+        """(base, missed, spurious, alpha) windows of the draws from pulse index n0."""
+        if not (windowed and any(drawn)):
+            return ()
+        base = jnp.clip(n0, 0, n_draw - n_win)
+        cut = lambda a, on: jax.lax.dynamic_slice(a, (base,), (n_win,)) if on else None  # noqa: E731
+        return (base, *(cut(a, on) for a, on in zip((draw_missed, draw_spur, draw_alpha), drawn)))
+
+    def drawn_at(win, which, i):
+        """Draw ``which`` (0 missed, 1 spurious, 2 alpha) at index i (≥ the window base)."""
+        if win:
+            return win[1 + which][jnp.clip(i - win[0], 0, n_win - 1)]
+        return (draw_missed, draw_spur, draw_alpha)[which][jnp.clip(i, 0, n_draw - 1)]
+
+    def fault_missed(idx, win):
         out = jnp.zeros((), bool)
         for p in missed_list:
             out = out | (idx == p)
         if faults.missed_probability is not None:
-            out = out | draw_missed[jnp.clip(idx - 1, 0, n_draw - 1)]
+            out = out | drawn_at(win, 0, idx - 1)
         return out
 
-    def spurious_after(idx):
+    def spurious_after(idx, win):
         out = jnp.zeros((), bool)
         for p in spur_list:
             out = out | (idx == p)
         if faults.spurious_probability is not None:
-            out = out | draw_spur[jnp.clip(idx, 0, n_draw - 1)]
+            out = out | drawn_at(win, 1, idx)
         return out
 
-    def alpha_after(idx):
+    def alpha_after(idx, win):
         if faults.position_fraction is not None:
             return f(faults.position_fraction)
-        return draw_alpha[jnp.clip(idx, 0, n_draw - 1)]
+        return drawn_at(win, 2, idx)
 
-    def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, m_k, q_k):
+    def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, win, m_k, q_k):
         """Every event of one sub-step in order (HELPERS items 5, 6): the true pulses (at
         most two per sub-step, as the candidate path), each missed or not, and the spurious
         event of each pulse interval; each accepted event's stamp and count."""
@@ -397,8 +435,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             lev_next = level(idx, m_k)
             if spurious:
                 lev_n = level(n, m_k)
-                is_sp = spurious_after(n) & ~sp_done
-                lev = jnp.where(is_sp, lev_n + alpha_after(n) * (lev_next - lev_n), lev_next)
+                is_sp = spurious_after(n, win) & ~sp_done
+                lev = jnp.where(is_sp, lev_n + alpha_after(n, win) * (lev_next - lev_n), lev_next)
             else:
                 is_sp = jnp.zeros((), bool)
                 lev = lev_next
@@ -408,7 +446,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             if missed:
                 lost = is_missed(idx)
             if faults is not None:
-                lost = lost | fault_missed(idx)
+                lost = lost | fault_missed(idx, win)
             lost = true_pulse & lost
             event = crossed & ~lost
             sl = _hermite_crossing(ph0, ph1, s0, s1, lev)
@@ -467,8 +505,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         s0, s1 = h * (wr + dw), h * (wr + dw_new)
         if events:
             n, cnt, got, tau_p, extra = pulse_events(
-                ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, extra[0], m_k, q_k)
-            extra = (extra,)
+                ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, extra[0], extra[1], m_k, q_k)
+            extra = (extra, carry[8])
         elif not (slot_errors or missed):
             j = jnp.floor(ph1 / dth)
             idx = m_k + j.astype(jnp.int32)
@@ -507,10 +545,6 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         # The period average for the current at every RK4 stage (drive.mean_voltage).
         return _Averaged(uff + du_app, du_app)
 
-    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
-    # one job runs at a time and its output lands in one interval; a queued job can finish
-    # in the same interval as the one before it.
-    n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
 
     def switches(carry, pend, Ts, xk):
         """[t_k, t_k + T_s] with the held u switched at the outputs in flight that land in
@@ -733,7 +767,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         x, tm = state.x, state.timed
         ev0 = ()
         if events:
-            ev0 = (tm.events._replace(last=-state.age),)
+            win = draw_window(state.n) if faults is not None else ()
+            ev0 = (tm.events._replace(last=-state.age), win)
         pend = None
         if timing is not None:
             pend = (tm.pend_a, tm.pend_du, tm.pend_valid, tm.du_app)

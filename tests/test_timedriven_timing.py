@@ -15,6 +15,7 @@ import pytest
 from edcjax import Disturbance, ObserverPD, SaveAt, Scenario, TimeDriven, Window, simulate, stack
 from edcjax.controllers import Command, ControlLaw, Controller
 from edcjax.drive import PWMDrive
+from edcjax.timedriven import pulse_draw_count
 from edcjax.timing import ExecutionTime, Interference, PulseFaults, Task, UpdateTiming
 
 jax.config.update("jax_enable_x64", True)
@@ -308,3 +309,23 @@ def test_switched_drive_with_timing_is_refused_in_one_line():
     with pytest.raises(ValueError, match=r"^actuator.drive.model = 'switched' is not modelled") as exc:
         simulate(sc, TimeDriven(sample_period_s=T_S, substeps=8), WINDOW)
     assert "\n" not in str(exc.value)
+
+
+def test_random_faults_are_the_documented_draws():
+    """missed[k − 1] of PulseFaults.draws(pulse_draw_count(n, PPR)) for every true pulse k
+    passed: the per-sample draw window reads the same numbers as the whole array. The
+    trace's pulse_count is the controller's count: true pulses − missed + spurious."""
+    faults = PulseFaults(missed_probability=0.05, seed=7)
+    res = _run(_sc(faults=faults))
+    n = res.trace.update.shape[0]
+    missed, _, _ = faults.draws(pulse_draw_count(n, PPR))
+    n_missed = int(res.summary.missed_pulses)
+    last = int(res.trace.pulse_count[-1]) + n_missed  # the last true pulse passed
+    assert n_missed == int(np.sum(np.asarray(missed)[:last])) > 0
+    faults = PulseFaults(spurious_probability=0.05, seed=7)
+    res = _run(_sc(faults=faults))
+    _, spur, _ = faults.draws(pulse_draw_count(n, PPR))
+    n_spur = int(res.summary.spurious_pulses)
+    last = int(res.trace.pulse_count[-1]) - n_spur
+    # the interval after the last pulse may or may not have reached its spurious event
+    assert 0 < int(np.sum(np.asarray(spur)[:last])) <= n_spur <= int(np.sum(np.asarray(spur)[:last + 1]))
