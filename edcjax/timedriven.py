@@ -53,6 +53,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -191,16 +192,31 @@ def _hermite_crossing(phi0, phi1, slope0, slope1, level):
     return s
 
 
-def pulse_draw_count(n_samples: int, ppr: int) -> int:
-    """The n of ``PulseFaults.draws(n)`` in a run of ``n_samples`` samples at ``ppr``.
+def _substeps_per_sample(sc: Scenario, loop: TimeDriven) -> int | None:
+    """RK4 sub-steps per sample of the non-switched paths (None for the switched drive)."""
+    drive = sc.actuator.drive
+    if drive is not None and drive.model == "switched":
+        return None
+    timing = sc.actuator.timing
+    if timing is not None:
+        return loop.substeps * (3 if timing.overrun == "queue" else 2)
+    return loop.substeps * (2 if sc.actuator.delay_s is not None else 1)
 
-    ``draws(n)`` depends on n (one ``jax.random.uniform`` of shape (n,)), so a reference that
-    replays the time-driven loop's random pulse faults calls ``faults.draws`` with this n.
-    The bound is static (ω_r may be traced): 8 revolutions per sample (12,566 rad/s at
-    T_s = 4 ms), far beyond ``max_speed_fraction · ω_r``, which stops a run first; pulse
-    indices beyond it reuse the last draw.
+
+def pulse_draw_count(sc: Scenario, loop: TimeDriven, n_samples: int) -> int:
+    """The n of ``PulseFaults.draws(n)`` the time-driven loop uses for ``n_samples``.
+
+    The candidate-pulse path passes at most two true pulses per sub-step, so no run reaches
+    a pulse index above 2 × (sub-steps per sample) × n_samples: that is n (+2), static
+    while ω_r may be traced. With JAX's partitionable threefry (the default since 0.5) the
+    draws are prefix-consistent (``draws(m)[:k] == draws(k)``), so a reference may replay
+    them with any n that covers its pulses. The switched drive's pieces are not bounded
+    this way: 8 revolutions per sample there.
     """
-    return int(n_samples) * int(ppr) * 8 + 2
+    sub = _substeps_per_sample(sc, loop)
+    if sub is None:
+        return int(n_samples) * sc.ppr * 8 + 2
+    return int(n_samples) * 2 * sub + 2
 
 
 def _rk4_unrolled_or_loop(body, carry, count):
@@ -374,18 +390,21 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
 
     if faults is not None:
         # One draw per pulse index (HELPERS item 6): missed[k − 1], spurious[k], alpha[k].
-        n_draw = pulse_draw_count(n_samples, ppr)
-        draw_missed, draw_spur, draw_alpha = faults.draws(n_draw, dtype)
+        n_draw = pulse_draw_count(sc, loop, n_samples)
+        # (no spurious events: no alpha draws; they were a third of the cost of the draws)
+        draw_missed, draw_spur, draw_alpha = (faults if spurious else eqx.tree_at(
+            lambda fa: fa.position_fraction, faults, jnp.asarray(0.5, dtype),
+            is_leaf=lambda v: v is None)).draws(n_draw, dtype)
         missed_list = tuple(int(p) for p in faults.missed_pulses)
         spur_list = tuple(int(p) for p in faults.spurious_pulses)
         # The drawn arrays, as opposed to the lists, are read through a per-sample window
         # starting at the last pulse index of the previous sample: the candidate path
         # passes at most 2 true pulses per sub-step, so 2 per sub-step of the sample (+2)
         # bound the indices a sample can reach. Gathering from the whole (batch × n_draw)
-        # arrays in every sub-step was 5–25 × slower.
-        sub_per_sample = S * ((n_switch + 1) if timing is not None else (2 if delayed else 1))
-        n_win = min(n_draw, 2 * sub_per_sample + 2)
-        windowed = drive is None or drive.model != "switched"
+        # arrays in every sub-step took 2.2 × as long (64 scenarios × 500 samples, CPU).
+        sub_per_sample = _substeps_per_sample(sc, loop)
+        windowed = sub_per_sample is not None
+        n_win = min(n_draw, 2 * sub_per_sample + 2) if windowed else n_draw
         drawn = (faults.missed_probability is not None, faults.spurious_probability is not None,
                  faults.position_fraction is None)
 
@@ -866,7 +885,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         if timing is not None:
             n_out = jnp.maximum(tm.n_delay, 1).astype(dtype)
             extra.update(overruns=tm.overruns, skipped_updates=tm.skipped,
-                         late_outputs=tm.late if timing.policy == "fixed" else None,
+                         late_outputs=tm.late,  # 0 under asap: no fixed instant to miss
                          mean_delay_s=jnp.where(tm.n_delay > 0, tm.delay_sum / n_out, zero),
                          max_delay_s=tm.delay_max)
         if faults is not None:

@@ -71,7 +71,7 @@ def test_constant_execution_time_asap_is_the_constant_delay(ppr, frac, drive):
     s = timed.summary
     assert int(s.overruns) == 0 and int(s.skipped_updates) == 0
     assert float(s.mean_delay_s) == pytest.approx(tau, rel=1e-12)
-    assert s.late_outputs is None  # asap: no fixed instant to be late for
+    assert int(s.late_outputs) == 0  # asap: no fixed instant to be late for
 
 
 # ------------------------------------------------------------------ fixed policy
@@ -312,19 +312,19 @@ def test_switched_drive_with_timing_is_refused_in_one_line():
 
 
 def test_random_faults_are_the_documented_draws():
-    """missed[k − 1] of PulseFaults.draws(pulse_draw_count(n, PPR)) for every true pulse k
+    """missed[k − 1] of PulseFaults.draws(pulse_draw_count(...)) for every true pulse k
     passed: the per-sample draw window reads the same numbers as the whole array. The
     trace's pulse_count is the controller's count: true pulses − missed + spurious."""
     faults = PulseFaults(missed_probability=0.05, seed=7)
     res = _run(_sc(faults=faults))
     n = res.trace.update.shape[0]
-    missed, _, _ = faults.draws(pulse_draw_count(n, PPR))
+    missed, _, _ = faults.draws(pulse_draw_count(_sc(faults=faults), LOOP, n))
     n_missed = int(res.summary.missed_pulses)
     last = int(res.trace.pulse_count[-1]) + n_missed  # the last true pulse passed
     assert n_missed == int(np.sum(np.asarray(missed)[:last])) > 0
     faults = PulseFaults(spurious_probability=0.05, seed=7)
     res = _run(_sc(faults=faults))
-    _, spur, _ = faults.draws(pulse_draw_count(n, PPR))
+    _, spur, _ = faults.draws(pulse_draw_count(_sc(faults=faults), LOOP, n))
     n_spur = int(res.summary.spurious_pulses)
     last = int(res.trace.pulse_count[-1]) - n_spur
     # the interval after the last pulse may or may not have reached its spurious event
