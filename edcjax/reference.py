@@ -52,6 +52,7 @@ True
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -391,9 +392,15 @@ def simulate_reference(
         max_step: largest solver step [s]; by default half the narrowest sheet
             feature at the reference speed (unbounded without sheets).
 
+    With ``controller.timing`` (per-update execution times, competing tasks, overrun
+    policy) or the encoder's clock, timer and fault keys, the loop of :func:`_simulate_timed`
+    runs instead (HELPERS.md, issue 20, items 1–6); without them this plain loop, unchanged.
+
     Returns:
         A :class:`ReferenceResult`.
     """
+    if _uses_timing(spec):
+        return _simulate_timed(spec, rtol=rtol, atol=atol, method=method, max_step=max_step)
     m = _motor(spec)
     J, k, R, B = (
         m["inertia_kgm2"],
@@ -626,4 +633,571 @@ def simulate_reference(
         status_message=message,
         n_rhs_evals=nfev,
         extras={"u_ff_V": u_ff, "dtheta_rad": dtheta, "b": b, "a": a},
+    )
+
+
+# ----------------------------------------------------------------------------------
+# real-time timing, clock and pulse faults (issue 20)
+# ----------------------------------------------------------------------------------
+_TIMING_KEYS = {"execution_sequence_s", "policy", "fixed_delay_s", "overrun", "tasks", "priority"}
+_ENCODER_TIMING_KEYS = ("clock_drift_ppm", "timer_wrap_s", "timer_resolution_s", "missed_pulses",
+                        "spurious_pulses", "pulse_check_window")
+
+
+def _float(value, where: str, *, lo: float | None = None, strict: bool = False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{where} must be finite, got {x}")
+    if lo is not None and (x <= lo if strict else x < lo):
+        raise ValueError(f"{where} must be {'>' if strict else '>='} {lo}, got {x}")
+    return x
+
+
+def _timing(ctrl: dict) -> dict | None:
+    """The validated ``controller.timing`` table, or None when absent."""
+    tab = ctrl.get("timing")
+    if tab is None:
+        return None
+    if not isinstance(tab, dict):
+        raise TypeError(f"controller.timing must be a table/dict, got {type(tab).__name__}")
+    unknown = set(tab) - _TIMING_KEYS
+    if unknown:
+        raise ValueError(f"controller.timing: unknown key(s) {sorted(unknown)}")
+    seq = [_float(v, "controller.timing.execution_sequence_s[]", lo=0.0)
+           for v in np.atleast_1d(np.asarray(tab.get("execution_sequence_s", [0.0]), dtype=float))]
+    if not seq:
+        raise ValueError("controller.timing.execution_sequence_s must not be empty")
+    policy = str(tab.get("policy", "asap"))
+    if policy not in ("asap", "fixed"):
+        raise ValueError(f'controller.timing.policy must be "asap" or "fixed", got {policy!r}')
+    fixed = tab.get("fixed_delay_s")
+    if policy == "fixed":
+        if fixed is None:
+            raise ValueError('controller.timing.policy "fixed" needs fixed_delay_s')
+        fixed = _float(fixed, "controller.timing.fixed_delay_s", lo=0.0)
+    overrun = str(tab.get("overrun", "skip"))
+    if overrun not in ("skip", "abort", "queue"):
+        raise ValueError(f'controller.timing.overrun must be "skip", "abort" or "queue", got {overrun!r}')
+    tasks = []
+    for i, task in enumerate(tab.get("tasks", []) or []):
+        where = f"controller.timing.tasks[{i}]"
+        tasks.append({
+            "name": str(task.get("name", f"task{i}")),
+            "period_s": _float(task.get("period_s"), f"{where}.period_s", lo=0.0, strict=True),
+            "execution_time_s": _float(task.get("execution_time_s"), f"{where}.execution_time_s", lo=0.0),
+            "priority": int(task.get("priority")),
+            "offset_s": _float(task.get("offset_s", 0.0), f"{where}.offset_s", lo=0.0),
+        })
+    priority = tab.get("priority")
+    if tasks and priority is None:
+        raise ValueError("controller.timing.priority (the ISR's) is needed with tasks")
+    prios = [t["priority"] for t in tasks] + ([int(priority)] if priority is not None else [])
+    if len(set(prios)) != len(prios):
+        raise ValueError(f"controller.timing: duplicate priorities {prios}")
+    # Tasks with a lower priority number than the ISR preempt it (TrueTime's convention); the
+    # others never delay it and are dropped here.
+    hp = [t for t in tasks if t["priority"] < int(priority)] if tasks else []
+    if sum(t["execution_time_s"] / t["period_s"] for t in hp) >= 1.0:
+        raise ValueError("controller.timing.tasks: the tasks preempting the ISR use >= 100 % of the CPU")
+    return {"sequence": seq, "policy": policy, "fixed_delay_s": fixed, "overrun": overrun,
+            "preempting": [(t["offset_s"], t["period_s"], t["execution_time_s"]) for t in hp]}
+
+
+class _PreemptingWork:
+    """The work of the higher-priority tasks, simulated release by release (HELPERS item 2).
+
+    W(t) is the pending higher-priority work at true time t: it jumps by C_i at each release
+    offset_i + n·period_i (n ≥ 0, a release at exactly t included) and drains at rate 1 while
+    positive. A job of the ISR starting at s with execution time C runs only while W = 0, so
+    it finishes at the least f ≥ s with W(s) + C + (work released in (s, f)) = f − s.
+    Releases are enumerated from t = 0 in time order (a merge of the tasks' release streams);
+    nothing is taken modulo a hyperperiod, so the first hyperperiod's empty start is exact.
+    """
+
+    def __init__(self, tasks: list[tuple[float, float, float]]):
+        self._tasks = tasks
+        self._next_n = [0] * len(tasks)
+        self._heap = [(offset, i) for i, (offset, _, _) in enumerate(tasks)]
+        self._heapq = heapq
+        heapq.heapify(self._heap)
+        self._times: list[float] = []  # all releases generated so far, in time order
+        self._work: list[float] = []
+        # backlog walk: backlog _bw just after the releases at _bt, next release index _bi
+        self._bt, self._bw, self._bi = 0.0, 0.0, 0
+
+    def _generate(self, t: float) -> None:
+        """Generate every release at time ≤ t."""
+        heap, hq = self._heap, self._heapq
+        while heap and heap[0][0] <= t:
+            r, i = hq.heappop(heap)
+            self._times.append(r)
+            self._work.append(self._tasks[i][2])
+            self._next_n[i] += 1
+            offset, period, _ = self._tasks[i]
+            hq.heappush(heap, (offset + self._next_n[i] * period, i))
+
+    def backlog(self, t: float) -> tuple[float, int]:
+        """(W(t), index of the first release after t); queries must not go back in time."""
+        if t < self._bt:  # not needed by the loops (starts are non-decreasing): restart
+            self._bt, self._bw, self._bi = 0.0, 0.0, 0
+        self._generate(t)
+        while self._bi < len(self._times) and self._times[self._bi] <= t:
+            r = self._times[self._bi]
+            self._bw = max(0.0, self._bw - (r - self._bt)) + self._work[self._bi]
+            self._bt = r
+            self._bi += 1
+        self._bw = max(0.0, self._bw - (t - self._bt))
+        self._bt = t
+        return self._bw, self._bi
+
+    def finish(self, s: float, c: float) -> float:
+        """Finish time of an ISR job of execution time c starting at s."""
+        if not self._tasks:
+            return s + c
+        w, i = self.backlog(s)
+        t, rem = s, c
+        while True:
+            done = t + w + rem  # finish if nothing more is released before it
+            self._generate(done)
+            if i >= len(self._times) or self._times[i] >= done:
+                return done  # a release at exactly f does not delay the job: (s, f) is open
+            r = self._times[i]
+            elapsed = r - t
+            if elapsed >= w:
+                rem -= elapsed - w
+                w = 0.0
+            else:
+                w -= elapsed
+            t = r
+            while i < len(self._times) and self._times[i] == r:
+                w += self._work[i]
+                i += 1
+
+
+def _pair_add(p: tuple[float, float], x: float) -> tuple[float, float]:
+    """(hi, lo) + x, renormalised (compensated time keeping)."""
+    hi, err = _two_sum(p[0], x)
+    return _two_sum(hi, p[1] + err)
+
+
+def _pair_sub(p: tuple[float, float], q: tuple[float, float]) -> float:
+    return (p[0] - q[0]) + (p[1] - q[1])
+
+
+def _encoder_timing(enc: dict, n_pulses: int) -> dict:
+    """Validated clock, timer and pulse-fault keys of the event-driven encoder (HELPERS items 5, 6)."""
+    drift = _float(enc.get("clock_drift_ppm", 0.0) or 0.0, "encoder.clock_drift_ppm")
+    wrap = enc.get("timer_wrap_s")
+    wrap = None if wrap is None else _float(wrap, "encoder.timer_wrap_s", lo=0.0, strict=True)
+    res = _float(enc.get("timer_resolution_s", 0.0) or 0.0, "encoder.timer_resolution_s", lo=0.0)
+    missed = set()
+    for k in enc.get("missed_pulses", []) or []:
+        if int(k) != k or k < 1:
+            raise ValueError(f"encoder.missed_pulses: pulse indices are integers >= 1, got {k!r}")
+        missed.add(int(k))
+    spurious: dict[int, float] = {}
+    for item in enc.get("spurious_pulses", []) or []:
+        k, alpha = item
+        if int(k) != k or k < 0:
+            raise ValueError(f"encoder.spurious_pulses: k must be an integer >= 0, got {k!r}")
+        alpha = _float(alpha, "encoder.spurious_pulses alpha")
+        if not 0.0 < alpha < 1.0:
+            raise ValueError(f"encoder.spurious_pulses: alpha must be in (0, 1), got {alpha}")
+        spurious[int(k)] = alpha
+    window = enc.get("pulse_check_window")
+    if window is not None:
+        lo, hi = (_float(v, "encoder.pulse_check_window") for v in window)
+        if not 0.0 < lo < hi:
+            raise ValueError(f"encoder.pulse_check_window needs 0 < lo < hi, got {window!r}")
+        window = (lo, hi)
+    return {"drift": drift, "wrap": wrap, "res": res, "missed": missed, "spurious": spurious,
+            "window": window}
+
+
+def _uses_timing(spec: dict) -> bool:
+    enc = _table(spec, "encoder")
+    return (_table(spec, "controller").get("timing") is not None
+            or any(enc.get(key) not in (None, [], (), 0, 0.0) for key in _ENCODER_TIMING_KEYS))
+
+
+def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
+                    max_step: float | None) -> ReferenceResult:
+    """The event-driven loop with update timing, clock and pulse faults (HELPERS items 1–6).
+
+    Time domain, as :func:`simulate_reference`, but the solver is stopped at every *time*
+    event too: each stretch is integrated with ``solve_ivp`` up to the next job finish or
+    output instant, with a terminal event at the next pulse angle (true or spurious), so a
+    voltage switch anywhere (also beyond the next pulse) is exact.
+
+    What happens, in order of true time:
+
+    * **An encoder event** (true pulse k at θ_k unless k is missed; a spurious one at
+      θ_k + α(θ_{k+1} − θ_k)) is captured: stamped on the controller clock
+      c = (1 + ρ·10⁻⁶)·t, quantised res·round(c/res), seen modulo the timer wrap W and
+      unwrapped by adding (seen_j − seen_{j−1}) mod W to the running time t_m (over
+      consecutive events, so it is exact whenever those intervals are < W); the plausibility
+      window (if any) then rejects it, counts it once, or counts round(Δm/T_e) pulses, and
+      the count and t_m are the measurement of update j. Capture, unwrap and count are
+      hardware/top-half work: they happen for every event, whatever the CPU is doing.
+      Every arriving event, rejected or not, takes the next execution time of the sequence
+      (update j = the j-th interrupt, C_j = v[(j − 1) mod m]); a rejected event is then
+      neglected (no update, not a release: it cannot overrun, skip or abort anything).
+    * **A release** (an accepted event) starts a job at s = t_j (or waits, ``queue``), with
+      finish f from :class:`_PreemptingWork`; a release while a job runs is skipped (``skip``),
+      kills the running job (``abort``), or waits (``queue``: one pending slot, a further
+      release is lost).
+    * **A job finish** steps the law with the measurement of its release and schedules the
+      output at a = f (``asap``) or max(t_j + D, f) (``fixed``; f > t_j + D is a late output).
+    * **An output** switches the applied voltage (zero-order hold from a to the next output).
+
+    Overruns are counted afterwards by the definition: a job that started overruns iff its
+    finish f_j lies after the next release t_{j+1}.
+    """
+    m = _motor(spec)
+    J, k_t, R, B = (m["inertia_kgm2"], m["torque_constant_Nm_per_A"], m["resistance_ohm"],
+                    m["damping_Nms_per_rad"])
+    omega_r = _reference_speed(spec)
+    enc = _table(spec, "encoder")
+    ppr = int(enc.get("ppr", _DEFAULT_PPR))
+    if ppr < 1:
+        raise ValueError(f"encoder.ppr must be >= 1, got {ppr}")
+    dtheta = 2.0 * math.pi / ppr
+    eps = enc.get("slot_errors_rad")
+    eps = None if eps is None else [float(v) for v in np.asarray(eps, dtype=float).reshape(-1)]
+    if eps is not None and len(eps) != ppr:
+        raise ValueError(f"encoder.slot_errors_rad must have {ppr} values (one per slot), got {len(eps)}")
+
+    def true_angle(n: int) -> float:
+        return n * dtheta + (eps[n % ppr] - eps[0] if eps is not None else 0.0)
+
+    ctrl = {**_CONTROLLER_DEFAULTS, **_table(spec, "controller")}
+    timing = _timing(ctrl)
+    if timing is not None and ctrl.get("delay_s") not in (None, 0.0):
+        raise ValueError("controller.timing and controller.delay_s are exclusive")
+    if timing is None:  # the plain loop's delay (or none) as a constant execution time
+        delay = _float(ctrl.get("delay_s", 0.0) or 0.0, "controller.delay_s", lo=0.0)
+        timing = {"sequence": [delay], "policy": "asap", "fixed_delay_s": None, "overrun": "skip",
+                  "preempting": []}
+    seq, policy, fixed_delay = timing["sequence"], timing["policy"], timing["fixed_delay_s"]
+    overrun_policy = timing["overrun"]
+    work = _PreemptingWork(timing["preempting"])
+
+    sim = {**_SIM_DEFAULTS, **_table(spec, "simulation")}
+    n_pulses = int(sim["n_pulses"])
+    settle = int(sim["settle_pulses"])
+    omega_min = float(sim["min_speed_fraction"]) * omega_r
+    omega0 = sim.get("initial_speed_rad_s")
+    omega0 = omega_r if omega0 is None else float(omega0)
+    clk = _encoder_timing(enc, n_pulses)
+    rho = clk["drift"] * 1e-6
+    wrap, res, window = clk["wrap"], clk["res"], clk["window"]
+    t_e = dtheta / omega_r  # the nominal pulse period (controller clock), for the window
+
+    err_unit, sign = float(ctrl["error_time_unit_s"]), float(ctrl["sign"])
+    b, a = controller_coefficients(spec)
+    u_ff = feedforward_gain(spec) * omega_r
+    d, min_feature = build_disturbance(spec)
+    if max_step is None:
+        max_step = 0.5 * min_feature / omega_r if math.isfinite(min_feature) else math.inf
+    horizon = dtheta / max(omega_min, 1e-3 * omega_r) * 1.5
+    damp, gain = (k_t * k_t / R + B) / J, (k_t / R) / J
+    inductance = _table(spec, "motor").get("inductance_H")
+
+    order = len(a)
+    e_hist, v_hist = [0.0] * order, [0.0] * order
+    v_limit = ctrl.get("voltage_limit_V")
+    anti_windup = bool(ctrl.get("anti_windup", True))
+
+    def law(e: float) -> float:
+        """One step of H(ẑ) and the voltage limit (as simulate_reference)."""
+        e_hist.insert(0, e)
+        e_hist.pop()
+        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(a[j] * v_hist[j - 1] for j in range(1, order))
+        v_hist.insert(0, v)
+        v_hist.pop()
+        u = u_ff + sign * v
+        if v_limit is None:
+            return u
+        applied = min(max(u, -float(v_limit)), float(v_limit))
+        if anti_windup and applied != u:
+            v_hist[0] = sign * (applied - u_ff)
+        return applied
+
+    # Angle events in order: (absolute true angle, kind, true pulse index k).
+    angles: list[tuple[float, str, int]] = []
+    for kk in range(1, n_pulses + 1):
+        if kk - 1 in clk["spurious"]:
+            lo_a, hi_a = true_angle(kk - 1), true_angle(kk)
+            angles.append((lo_a + clk["spurious"][kk - 1] * (hi_a - lo_a), "spurious", kk - 1))
+        angles.append((true_angle(kk), "pulse", kk))
+
+    # state
+    t = (0.0, 0.0)  # true time, compensated
+    theta_a, phi = 0.0, 0.0  # last angle event's angle and the angle covered since
+    omega = omega0
+    u_applied = law(0.0)  # pulse 0: the law's first step with e_t = 0 acts from t = 0
+    current = None if inductance is None else (u_applied - k_t * omega0) / R
+    # controller-side capture state
+    t_m = (0.0, 0.0)  # unwrapped measured time (controller clock)
+    seen_prev = 0.0
+    t_m_accepted = (0.0, 0.0)
+    count = 0
+    j_event = 0
+    # jobs: dicts with release t, C, measurement e, start s, finish f, output a, fate
+    jobs: list[dict] = []
+    running: dict | None = None
+    waiting: dict | None = None
+    time_events: list[tuple[tuple[float, float], int, str, Any]] = []  # (time, seq, kind, payload)
+    seq_no = 0
+    counts = {"missed_pulses": 0, "spurious_pulses": 0, "rejected_pulses": 0, "corrected_pulses": 0,
+              "late_outputs": 0}
+    rows: list[tuple] = []
+    status, message, nfev = STATUS_OK, "ok", 0
+
+    def push(time: tuple[float, float], kind: str, payload) -> None:
+        nonlocal seq_no
+        time_events.append((time, seq_no, kind, payload))
+        seq_no += 1
+        time_events.sort(key=lambda ev: (ev[0][0] + ev[0][1], ev[1]))
+
+    def start(job: dict, s: tuple[float, float]) -> None:
+        nonlocal running
+        job["s"] = s
+        s_f = s[0] + s[1]
+        job["f"] = _pair_add(s, work.finish(s_f, job["C"]) - s_f)
+        running = job
+        if job["f"] == s:  # zero duration: finishes at once
+            finish(job)
+        else:
+            push(job["f"], "finish", job)
+
+    def finish(job: dict) -> None:
+        nonlocal running, waiting, u_applied
+        job["u"] = law(job["e"] / err_unit)
+        job["fate"] = "output"
+        f = job["f"]
+        if policy == "fixed":
+            due = _pair_add(job["t"], fixed_delay)
+            if _pair_sub(f, due) > 0.0:
+                counts["late_outputs"] += 1
+                due = f
+        else:
+            due = f
+        job["a"] = due
+        push(due, "output", job)  # due == now: applied before the solver moves on
+        running = None
+        if waiting is not None:
+            nxt, waiting = waiting, None
+            start(nxt, f)
+
+    def release(job: dict) -> None:
+        nonlocal running, waiting
+        jobs.append(job)
+        if running is not None:
+            if overrun_policy == "skip":
+                job["fate"] = "skipped"
+                return
+            if overrun_policy == "abort":
+                running["fate"] = "aborted"
+                time_events[:] = [ev for ev in time_events if ev[3] is not running]
+                running = None
+            elif waiting is None:
+                job["fate"] = "waiting"
+                waiting = job
+                return
+            else:
+                job["fate"] = "lost"
+                return
+        start(job, job["t"])
+
+    def capture(kind: str, k: int) -> None:
+        """An encoder event at true time t (docstring): stamp, unwrap, count, release."""
+        nonlocal t_m, seen_prev, t_m_accepted, count, j_event
+        j_event += 1
+        c_exec = seq[(j_event - 1) % len(seq)]
+        c = _pair_add(t, (t[0] + t[1]) * rho) if rho else t
+        if res > 0.0:
+            c = (res * round((c[0] + c[1]) / res), 0.0)
+        if wrap is not None:
+            seen = (math.fmod(c[0], wrap) + c[1]) % wrap
+            t_m = _pair_add(t_m, (seen - seen_prev) % wrap)
+            seen_prev = seen
+        else:
+            t_m = c
+        if kind == "spurious":
+            counts["spurious_pulses"] += 1
+        if window is not None:
+            dm = _pair_sub(t_m, t_m_accepted)
+            if dm < window[0] * t_e:
+                counts["rejected_pulses"] += 1
+                return
+            if dm > window[1] * t_e:
+                counts["corrected_pulses"] += 1
+                count += round(dm / t_e)
+            else:
+                count += 1
+            t_m_accepted = t_m
+        else:
+            count += 1
+        e_t = ((count * dtheta) / omega_r - t_m[0]) - t_m[1]  # eq. (4) with the controller's count
+        release({"j": j_event, "k": k, "kind": kind, "t": t, "C": c_exec, "e": e_t, "count": count,
+                 "t_m": t_m[0] + t_m[1], "fate": "running", "s": None, "f": None, "a": None})
+
+    def make_rhs(u_v: float, theta0: float):
+        if inductance is None:
+            accel_u = gain * u_v
+            return lambda _tau, y: [y[1], accel_u - damp * y[1] - d(theta0 + y[0]) / J]
+        L = float(inductance)
+        return lambda _tau, y: [y[1], (k_t * y[2] - B * y[1] - d(theta0 + y[0])) / J,
+                                (u_v - R * y[2] - k_t * y[1]) / L]
+
+    def stall_event(_tau, y):
+        return y[1] - omega_min
+
+    stall_event.terminal, stall_event.direction = True, -1.0
+
+    ai = 0
+    while ai < len(angles):
+        if not (math.isfinite(omega) and math.isfinite(u_applied)):
+            status, message = STATUS_NONFINITE, f"non-finite state before pulse {angles[ai][2]}"
+            break
+        if omega < omega_min:
+            status, message = STATUS_STALLED, f"speed {omega:.6g} rad/s below minimum"
+            break
+        if time_events:
+            due = _pair_sub(time_events[0][0], t)
+            if due <= 0.0:  # a time event now
+                time, _, kind, job = time_events.pop(0)
+                t = time if _pair_sub(time, t) > 0 else t
+                if kind == "finish":
+                    finish(job)
+                else:
+                    u_applied = job["u"]
+                    job["applied_at"] = t
+                continue
+        else:
+            due = math.inf
+        target = (angles[ai][0] - theta_a) - phi
+
+        def pulse_event(_tau, y, target=target):
+            return y[0] - target
+
+        pulse_event.terminal, pulse_event.direction = True, 1.0
+        span = min(due, horizon)
+        y0 = [0.0, omega] + ([current] if inductance is not None else [])
+        sol = solve_ivp(make_rhs(u_applied, theta_a + phi), (0.0, span), y0, method=method,
+                        rtol=rtol, atol=atol, max_step=max_step, events=(pulse_event, stall_event))
+        nfev += int(sol.nfev)
+        if sol.status == -1 or not np.all(np.isfinite(sol.y[:, -1])):
+            status, message = STATUS_NONFINITE, f"solver failed before pulse {angles[ai][2]}"
+            break
+        if len(sol.t_events[1]) and (not len(sol.t_events[0]) or sol.t_events[1][0] <= sol.t_events[0][0]):
+            status, message = STATUS_STALLED, f"speed fell below {omega_min:.6g} rad/s"
+            break
+        if len(sol.t_events[0]):
+            tau = float(sol.t_events[0][0])
+            y = sol.y_events[0][0]
+            t = _pair_add(t, tau)
+            omega = float(y[1])
+            current = float(y[2]) if inductance is not None else None
+            ang, kind, kk = angles[ai]
+            theta_a, phi = ang, 0.0
+            ai += 1
+            if kind == "pulse":
+                e_t = ((kk * dtheta) / omega_r - t[0]) - t[1]
+                rows.append([kk, kk * dtheta, t[0] + t[1], omega, math.nan, e_t])
+                if kk in clk["missed"]:
+                    counts["missed_pulses"] += 1
+                    continue
+            capture(kind, kk)
+            if kind == "pulse":
+                job = jobs[-1] if jobs and jobs[-1]["k"] == kk and jobs[-1]["kind"] == "pulse" else None
+                rows[-1][4] = job["u"] if job is not None and "u" in job else math.nan
+            continue
+        if span < due:  # neither the pulse nor a time event within the horizon
+            status, message = STATUS_STALLED, f"pulse {angles[ai][2]} not reached within {horizon:.6g} s"
+            break
+        # reached the time event: advance exactly to it
+        t = time_events[0][0]
+        phi += float(sol.y[0, -1])
+        omega = float(sol.y[1, -1])
+        current = float(sol.y[2, -1]) if inductance is not None else None
+
+    # overruns by the definition: f_j > the next release t_{j+1}
+    releases = jobs
+    overruns = 0
+    for i, job in enumerate(releases):
+        job["overrun"] = False
+        if job["f"] is not None and i + 1 < len(releases):
+            if _pair_sub(job["f"], releases[i + 1]["t"]) > 0.0:
+                job["overrun"] = True
+                overruns += 1
+    skipped = sum(job["fate"] in ("skipped", "aborted", "lost") for job in releases)
+
+    arr = np.array([r[:6] for r in rows], dtype=float).reshape(-1, 6)
+    pulse = arr[:, 0].astype(int)
+    e_t = arr[:, 5]
+    e_theta = -omega_r * e_t
+    deviation = mean_err = rate = math.nan
+    if status == STATUS_OK:
+        win = pulse > settle
+        if win.any():
+            ew = e_theta[win]
+            mean_err = float(np.mean(ew))
+            deviation = float(np.max(np.abs(ew - mean_err)))
+            tw = arr[win, 2]
+            if len(tw) >= 2 and tw[-1] > tw[0]:
+                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+
+    def col(fn):
+        return np.array([fn(job) for job in releases], dtype=float)
+
+    def tsum(p):
+        return math.nan if p is None else p[0] + p[1]
+
+    output = [job["fate"] == "output" and job.get("applied_at") is not None for job in releases]
+    delays = np.array([_pair_sub(job["a"], job["t"]) if out else math.nan
+                       for job, out in zip(releases, output)])
+    updates = {
+        "update": np.array([job["j"] for job in releases], dtype=int),
+        "pulse": np.array([job["k"] for job in releases], dtype=int),
+        "spurious": np.array([job["kind"] == "spurious" for job in releases], dtype=bool),
+        "release_s": col(lambda jb: tsum(jb["t"])),
+        "start_s": col(lambda jb: tsum(jb["s"])),
+        "finish_s": col(lambda jb: tsum(jb["f"])),
+        "response_s": np.array([_pair_sub(jb["f"], jb["t"]) if jb["f"] is not None else math.nan
+                                for jb in releases]),
+        "output_s": np.array([tsum(jb["a"]) if out else math.nan for jb, out in zip(releases, output)]),
+        "delay_s": delays,
+        "execution_s": col(lambda jb: jb["C"]),
+        "count": np.array([job["count"] for job in releases], dtype=int),
+        "measured_time_s": col(lambda jb: jb["t_m"]),
+        "overrun": np.array([job["overrun"] for job in releases], dtype=bool),
+        "fate": [job["fate"] for job in releases],
+    }
+    in_window = [job["k"] > settle for job in releases]
+    wd = delays[np.array(in_window, dtype=bool) & np.isfinite(delays)] if len(delays) else delays
+    summary = {"overruns": overruns, "skipped_updates": skipped, **counts,
+               "mean_delay_s": float(np.mean(wd)) if len(wd) else math.nan,
+               "max_delay_s": float(np.max(wd)) if len(wd) else math.nan,
+               "events": j_event}
+    return ReferenceResult(
+        pulse=pulse,
+        theta_rad=arr[:, 1].copy(),
+        t_s=arr[:, 2].copy(),
+        omega_rad_s=arr[:, 3].copy(),
+        u_V=arr[:, 4].copy(),
+        time_error_s=e_t.copy(),
+        position_error_rad=e_theta,
+        deviation_rad=deviation,
+        mean_position_error_rad=mean_err,
+        update_rate_Hz=rate,
+        status=status,
+        status_message=message,
+        n_rhs_evals=nfev,
+        extras={"u_ff_V": u_ff, "dtheta_rad": dtheta, "b": b, "a": a, "updates": updates,
+                "timing": summary},
     )
