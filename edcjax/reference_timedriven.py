@@ -211,7 +211,15 @@ def simulate_timedriven_reference(
 
     ``simulation.n_samples`` sample periods are simulated; the summary covers samples
     k > ``simulation.settle_samples`` (``saturated_fraction`` in ``extras`` too).
+
+    With ``baseline.timing`` (execution-time sequence, policy, tasks, overrun) or the
+    baseline encoder's ``clock_drift_ppm``, ``timer_wrap_s``, ``missed_pulses``,
+    ``spurious_pulses`` or ``pulse_check_window``, :func:`_simulate_timed_baseline` runs
+    instead (issue 20); ``extras["updates"]`` and ``extras["timing"]`` then hold the
+    per-update delays and the overrun/skip/fault counts.
     """
+    if _has_timing(spec.get("baseline", {}) or {}):
+        return _simulate_timed_baseline(spec, rtol=rtol, atol=atol, method=method)
     J, k, R, B = _motor(spec.get("motor"))
     speed = float(spec["reference"]["speed_rad_s"])
     bl = {**_BASELINE, **(spec.get("baseline", {}) or {})}
@@ -360,4 +368,424 @@ def simulate_timedriven_reference(
         status_message=message,
         extras={"gains": gains, "u_ff_V": u_ff,
                 "saturated_fraction": n_sat / max(int(window.sum()), 1)},
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Update timing, clock and pulse faults of the baseline (issue 20; HELPERS.md Semantics 1–6)
+# ---------------------------------------------------------------------------------------------
+_TIMING_KEYS = ("execution_sequence_s", "policy", "fixed_delay_s", "overrun", "tasks", "priority")
+_CLOCK_KEYS = ("clock_drift_ppm", "timer_wrap_s", "missed_pulses", "spurious_pulses", "pulse_check_window")
+
+
+def _has_timing(bl: dict) -> bool:
+    return bl.get("timing") is not None or any(bl.get(key) not in (None, [], (), 0, 0.0)
+                                               for key in _CLOCK_KEYS)
+
+
+class _HigherPriorityLoad:
+    """The preempting tasks' demand, written as the two formulas of HELPERS item 2.
+
+    Deliberately not the release-by-release walk of :mod:`edcjax.reference` (whose loop this
+    module shares no code with): here the backlog is Reich's formula over the release list,
+    W(s) = max(0, max over releases r ≤ s of [A[r, s] − (s − r)]) with A the work released
+    in the closed interval, and the finish time is the response-time fixed point
+    f = s + W(s) + C + A(s, f) (releases strictly inside (s, f)), iterated upwards from
+    f = s + W(s) + C, which converges to the least solution when the load is < 1.
+    """
+
+    def __init__(self, tasks: list[dict], isr_priority):
+        self.tasks = [(t["offset_s"], t["period_s"], t["execution_time_s"]) for t in tasks
+                      if t["priority"] < isr_priority]
+        self.horizon = -1.0
+        self.r = np.zeros(0)
+        self.c = np.zeros(0)
+
+    def _cover(self, t: float) -> None:
+        if t <= self.horizon:
+            return
+        self.horizon = max(2.0 * t, 1e-3)
+        times, works = [], []
+        for offset, period, work in self.tasks:
+            n = np.arange(int(math.floor((self.horizon - offset) / period)) + 1)
+            times.append(offset + n * period)
+            works.append(np.full(n.size, work))
+        if times:
+            self.r = np.concatenate(times)
+            order = np.argsort(self.r, kind="stable")
+            self.r, self.c = self.r[order], np.concatenate(works)[order]
+        self.cum = np.concatenate([[0.0], np.cumsum(self.c)])  # cum[i] = work of releases < i
+
+    def backlog(self, s: float) -> float:
+        self._cover(s)
+        m = int(np.searchsorted(self.r, s, side="right"))  # releases at ≤ s
+        if m == 0:
+            return 0.0
+        demand = (self.cum[m] - self.cum[:m]) - (s - self.r[:m])
+        return max(0.0, float(demand.max()))
+
+    def released(self, lo: float, hi: float) -> float:
+        """Work released in the open interval (lo, hi)."""
+        self._cover(hi)
+        i = int(np.searchsorted(self.r, lo, side="right"))
+        j = int(np.searchsorted(self.r, hi, side="left"))
+        return float(self.cum[j] - self.cum[i]) if j > i else 0.0
+
+    def finish(self, s: float, work: float) -> float:
+        if not self.tasks:
+            return s + work
+        base = s + self.backlog(s) + work
+        f = base
+        for _ in range(100000):
+            f_new = base + self.released(s, f)
+            if f_new == f:
+                return f
+            f = f_new
+        raise RuntimeError("response-time iteration did not converge")
+
+
+def _baseline_timing(bl: dict) -> dict:
+    """The validated ``baseline.timing`` and encoder clock/fault keys."""
+    tab = bl.get("timing") or {}
+    bad = set(tab) - set(_TIMING_KEYS)
+    if bad:
+        raise ValueError(f"baseline.timing: unknown key(s) {sorted(bad)}")
+    seq = [float(v) for v in np.atleast_1d(np.asarray(tab.get("execution_sequence_s", [0.0]), dtype=float))]
+    if not seq or min(seq) < 0 or not all(math.isfinite(v) for v in seq):
+        raise ValueError("baseline.timing.execution_sequence_s must be non-empty, finite and >= 0")
+    policy = tab.get("policy", "asap")
+    if policy not in ("asap", "fixed"):
+        raise ValueError(f"baseline.timing.policy must be asap or fixed, got {policy!r}")
+    fixed = tab.get("fixed_delay_s")
+    if policy == "fixed" and (fixed is None or not float(fixed) >= 0):
+        raise ValueError("baseline.timing.policy fixed needs fixed_delay_s >= 0")
+    overrun = tab.get("overrun", "skip")
+    if overrun not in ("skip", "abort", "queue"):
+        raise ValueError(f"baseline.timing.overrun must be skip, abort or queue, got {overrun!r}")
+    tasks = [{"offset_s": float(t.get("offset_s", 0.0)), "period_s": float(t["period_s"]),
+              "execution_time_s": float(t["execution_time_s"]), "priority": int(t["priority"])}
+             for t in tab.get("tasks", []) or []]
+    prio = tab.get("priority")
+    if tasks and prio is None:
+        raise ValueError("baseline.timing.priority (the ISR's) is needed with tasks")
+    if any(t["period_s"] <= 0 or t["execution_time_s"] < 0 or t["offset_s"] < 0 for t in tasks):
+        raise ValueError("baseline.timing.tasks: period_s > 0, execution_time_s >= 0, offset_s >= 0")
+    load = _HigherPriorityLoad(tasks, int(prio) if prio is not None else 0)
+    if sum(c / p for _, p, c in load.tasks) >= 1.0:
+        raise ValueError("baseline.timing.tasks: the tasks preempting the ISR use >= 100 % of the CPU")
+    window = bl.get("pulse_check_window")
+    if window is not None:
+        window = (float(window[0]), float(window[1]))
+        if not 0.0 < window[0] < window[1]:
+            raise ValueError(f"baseline.pulse_check_window needs 0 < lo < hi, got {window}")
+    wrap = bl.get("timer_wrap_s")
+    if wrap is not None and not float(wrap) > 0:
+        raise ValueError(f"baseline.timer_wrap_s must be > 0, got {wrap}")
+    spurious = {}
+    for k, alpha in bl.get("spurious_pulses", []) or []:
+        if not (int(k) == k and k >= 0 and 0.0 < float(alpha) < 1.0):
+            raise ValueError(f"baseline.spurious_pulses: (k >= 0, 0 < alpha < 1), got {(k, alpha)}")
+        spurious[int(k)] = float(alpha)
+    return {"seq": seq, "policy": policy, "fixed": None if fixed is None else float(fixed),
+            "overrun": overrun, "load": load, "window": window,
+            "wrap": None if wrap is None else float(wrap),
+            "drift": float(bl.get("clock_drift_ppm", 0.0) or 0.0) * 1e-6,
+            "missed": {int(k) for k in bl.get("missed_pulses", []) or []}, "spurious": spurious}
+
+
+def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: str):
+    """The baseline with update timing, clock and pulse faults (HELPERS.md Semantics 1–6).
+
+    Updates are the samples k = 1 … n, released at the true instants k·T_s / (1 + ρ·10⁻⁶)
+    (the sample clock is the controller's). Update k's job (execution time
+    C_k = v[(k − 1) mod m], preempted by the higher-priority tasks of
+    :class:`_HigherPriorityLoad`) reads its measurement at the release (count n, stamp t_p,
+    controller time k·T_s) and, at its finish, corrects and predicts the observer with it
+    and computes u_k; u_k acts from a_k = f_k (``asap``) or max(t_k + D, f_k) (``fixed``).
+    A release while a job runs is skipped (no observer step at all: the prediction stays the
+    one made for an earlier sample), kills the running job (``abort``) or waits (``queue``,
+    one slot; a further release is lost). The time line is cut at every release, finish and
+    output instant and at every encoder event (terminal solver events), so the voltage
+    switches are exact.
+
+    The encoder (its own, PPR of the baseline): true pulse n at nΔθ + ε_(n mod PPR) is
+    missed if n ∈ missed_pulses; a spurious event lies at θ_q + α(θ_{q+1} − θ_q) after true
+    pulse q (θ_0 = 0). Every event is captured by hardware: stamped on the controller clock
+    c = (1 + ρ·10⁻⁶)·t, floored to the timer resolution, seen modulo the wrap W and unwrapped
+    by adding (seen − seen_prev) mod W over consecutive events; the plausibility window on
+    the interval since the last accepted event rejects it (no count, no new stamp), counts
+    round(Δm/T_e), or counts 1. The reported e_θ = ω_r t − θ(t) at the true sample instant.
+    """
+    J, k, R, B = _motor(spec.get("motor"))
+    speed = float(spec["reference"]["speed_rad_s"])
+    bl = {**_BASELINE, **(spec.get("baseline", {}) or {})}
+    if bl.get("delay_s") and bl.get("timing") is not None:
+        raise ValueError("baseline.timing and baseline.delay_s are exclusive")
+    tm = _baseline_timing(bl)
+    if bl.get("timing") is None:  # the plain delay as a constant execution time
+        tm["seq"] = [float(bl.get("delay_s", 0.0) or 0.0)]
+    model = _motor(bl.get("model", spec.get("motor")))
+    T = float(bl["sample_period_s"])
+    res_t = float(bl["timer_resolution_s"])
+    ppr = int(bl["ppr"])
+    dth = 2 * math.pi / ppr
+    t_e = dth / speed
+    gains = _design_gains(model, T)
+    for name in gains:
+        if bl.get(name) is not None:
+            gains[name] = float(bl[name])
+    l1, l2 = gains["observer_position_gain"], gains["observer_velocity_gain_per_s"]
+    kp, kd = gains["kp_V_per_rad"], gains["kd_V_s_per_rad"]
+    kff = bl.get("feedforward_gain_V_s_per_rad")
+    kff = k + B * R / k if kff is None else float(kff)
+    u_ff = kff * speed
+    sim = spec.get("simulation", {}) or {}
+    n_samples = int(sim["n_samples"])
+    settle = int(sim.get("settle_samples", 0))
+    w_min = float(sim.get("min_speed_fraction", 0.1)) * speed
+    w0 = sim.get("initial_speed_rad_s")
+    w0 = speed if w0 is None else float(w0)
+    dist, narrowest = disturbance_function(spec)
+    max_step = 0.25 * narrowest / speed if math.isfinite(narrowest) else math.inf
+    Jm, km, Rm, Bm = model
+    am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
+    M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
+    damp, gain = (k * k / R + B) / J, (k / R) / J
+    L_H = (spec.get("motor", {}) or {}).get("inductance_H")
+    L_H = None if L_H is None else float(L_H)
+    vlim = bl.get("voltage_limit_V")
+    vlim = None if vlim is None else float(vlim)
+    eps = bl.get("slot_errors_rad")
+    eps = [0.0] * ppr if eps is None else [float(v) for v in eps]
+    rho, wrap, window = tm["drift"], tm["wrap"], tm["window"]
+
+    def pulse_angle(q: int) -> float:
+        return 0.0 if q == 0 else q * dth + eps[q % ppr]
+
+    obs = {"th": 0.0, "w": speed}  # the observer's prediction for the next sample
+
+    def control(t_c, n_c, stamp):
+        theta_m = n_c * dth + obs["w"] * (t_c - stamp)
+        innov = theta_m - obs["th"]
+        th_hat, w_hat = obs["th"] + l1 * innov, obs["w"] + l2 * innov
+        u_cmd = u_ff + kp * (speed * t_c - th_hat) + kd * (speed - w_hat)
+        u = u_cmd if vlim is None else min(max(u_cmd, -vlim), vlim)
+        pred = M @ np.array([th_hat, w_hat, u])
+        obs["th"], obs["w"] = float(pred[0]), float(pred[1])
+        return u, th_hat, w_hat, u != u_cmd
+
+    # plant and time
+    theta, omega, t_now = 0.0, w0, 0.0
+    u_applied = control(0.0, 0, 0.0)[0]
+    current = (u_applied - k * omega) / R
+    # encoder capture
+    cap = {"n": 0, "stamp": 0.0, "t_m": 0.0, "seen": 0.0, "acc": 0.0}
+    true_next = 1  # the next true pulse
+    spur_done: set[int] = set()
+    stats = {"missed_pulses": 0, "spurious_pulses": 0, "rejected_pulses": 0, "corrected_pulses": 0,
+             "late_outputs": 0}
+    pulse_times = []
+    rows: list[list] = []
+    jobs: list[dict] = []
+    events: list = []  # (time, order, kind, payload), kept sorted
+    order = [0]
+    cpu = {"run": None, "wait": None}
+    n_sat = 0
+    status, message = STATUS_OK, "ok"
+
+    def schedule(time, kind, payload):
+        order[0] += 1
+        events.append((time, order[0], kind, payload))
+        events.sort(key=lambda e: (e[0], e[1]))
+
+    def begin(job, s):
+        job["s"] = s
+        job["f"] = tm["load"].finish(s, job["C"])
+        cpu["run"] = job
+        schedule(job["f"], "finish", job)
+
+    def complete(job):
+        nonlocal n_sat
+        u, th_hat, w_hat, sat = control(job["t_c"], job["n"], job["stamp"])
+        job.update(u=u, fate="output")
+        row = rows[job["k"] - 1]
+        row[4], row[5], row[6] = u, speed * job["t_c"] - th_hat, w_hat
+        n_sat += int(sat and job["k"] > settle)
+        due = job["f"]
+        if tm["policy"] == "fixed":
+            due = job["t"] + tm["fixed"]
+            if job["f"] > due:
+                stats["late_outputs"] += 1
+                due = job["f"]
+        job["a"] = due
+        schedule(due, "output", job)
+        cpu["run"] = None
+        if cpu["wait"] is not None:
+            nxt, cpu["wait"] = cpu["wait"], None
+            begin(nxt, job["f"])
+
+    def release(kk, t_true):
+        job = {"k": kk, "t": t_true, "t_c": kk * T, "C": tm["seq"][(kk - 1) % len(tm["seq"])],
+               "n": cap["n"], "stamp": cap["stamp"], "s": None, "f": None, "a": None, "fate": "running"}
+        jobs.append(job)
+        if cpu["run"] is not None:
+            if tm["overrun"] == "skip":
+                job["fate"] = "skipped"
+                return
+            if tm["overrun"] == "abort":
+                cpu["run"]["fate"] = "aborted"
+                events[:] = [e for e in events if e[3] is not cpu["run"]]
+                cpu["run"] = None
+            else:
+                if cpu["wait"] is None:
+                    cpu["wait"] = job
+                    job["fate"] = "waiting"
+                else:
+                    job["fate"] = "lost"
+                return
+        begin(job, t_true)
+
+    def arrive(t_p, spurious):
+        c = t_p * (1.0 + rho)
+        stamp = math.floor(c / res_t) * res_t if res_t > 0 else c
+        if wrap is not None:
+            seen = math.fmod(stamp, wrap)
+            cap["t_m"] += (seen - cap["seen"]) % wrap
+            cap["seen"] = seen
+        else:
+            cap["t_m"] = stamp
+        stats["spurious_pulses"] += int(spurious)
+        if window is not None:
+            dm = cap["t_m"] - cap["acc"]
+            if dm < window[0] * t_e:
+                stats["rejected_pulses"] += 1
+                return
+            if dm > window[1] * t_e:
+                stats["corrected_pulses"] += 1
+                cap["n"] += round(dm / t_e)
+            else:
+                cap["n"] += 1
+            cap["acc"] = cap["t_m"]
+        else:
+            cap["n"] += 1
+        cap["stamp"] = cap["t_m"]
+
+    def rhs_for(volt, theta0):
+        if L_H is None:
+            accel_u = gain * volt
+            return lambda _t, yy: [yy[1], accel_u - damp * yy[1] - dist(theta0 + yy[0]) / J]
+        return lambda _t, yy: [yy[1], (k * yy[2] - B * yy[1] - dist(theta0 + yy[0])) / J,
+                               (volt - R * yy[2] - k * yy[1]) / L_H]
+
+    def stall(_t, yy):
+        return yy[1] - w_min
+
+    stall.terminal, stall.direction = True, -1.0
+    schedule(1 * T / (1.0 + rho), "sample", 1)
+    done = False
+    while not done:
+        t_ev, _, kind, payload = events[0]
+        # integrate [t_now, t_ev] with the applied voltage, stopping at every encoder event
+        while t_ev > t_now:
+            q = true_next - 1  # the interval after true pulse q
+            spur = q in tm["spurious"] and q not in spur_done
+            lo_a = pulse_angle(q)
+            target = (lo_a + tm["spurious"][q] * (pulse_angle(q + 1) - lo_a) if spur
+                      else pulse_angle(true_next)) - theta
+
+            def hit(_t, yy, target=target):
+                return yy[0] - target
+
+            hit.terminal, hit.direction = True, 1.0
+            y = [0.0, omega] + ([current] if L_H is not None else [])
+            sol = solve_ivp(rhs_for(u_applied, theta), (0.0, t_ev - t_now), y, method=method,
+                            rtol=rtol, atol=atol, max_step=max_step, events=(hit, stall))
+            if sol.status == -1 or not np.all(np.isfinite(sol.y[:, -1])):
+                status, message = STATUS_NONFINITE, f"solver failed before t = {t_ev:.6g} s"
+                break
+            if len(sol.t_events[1]):
+                status, message = STATUS_STALLED, f"speed below {w_min:.6g} rad/s before t = {t_ev:.6g} s"
+                break
+            if len(sol.t_events[0]):
+                yy = sol.y_events[0][0]
+                t_now += float(sol.t_events[0][0])
+                theta += target
+                omega = float(yy[1])
+                current = float(yy[2]) if L_H is not None else current
+                if spur:
+                    spur_done.add(q)
+                    arrive(t_now, True)
+                else:
+                    pulse_times.append(t_now)
+                    if true_next in tm["missed"]:
+                        stats["missed_pulses"] += 1
+                    else:
+                        arrive(t_now, False)
+                    true_next += 1
+                continue
+            theta += float(sol.y[0, -1])
+            omega = float(sol.y[1, -1])
+            current = float(sol.y[2, -1]) if L_H is not None else (u_applied - k * omega) / R
+            t_now = t_ev
+        if status != STATUS_OK:
+            break
+        events.pop(0)
+        if kind == "sample":
+            rows.append([payload, t_ev, speed * t_ev - theta, omega, math.nan, math.nan, math.nan,
+                         cap["n"], cap["stamp"]])
+            release(payload, t_ev)
+            if payload == n_samples:
+                done = True
+            else:
+                schedule((payload + 1) * T / (1.0 + rho), "sample", payload + 1)
+        elif kind == "finish":
+            complete(payload)
+        else:
+            u_applied = payload["u"]
+            payload["applied"] = t_ev
+    # the jobs still running at the end finish without the plant (their u fills the trace)
+    while status == STATUS_OK and events:
+        _, _, kind, payload = events.pop(0)
+        if kind == "finish":
+            complete(payload)
+
+    overruns = 0
+    for i, job in enumerate(jobs):
+        job["overrun"] = bool(job["f"] is not None and i + 1 < len(jobs) and job["f"] > jobs[i + 1]["t"])
+        overruns += job["overrun"]
+    arr = np.array(rows, dtype=float).reshape(-1, 9)
+    e = arr[:, 2]
+    win = arr[:, 0] > settle
+    dev = mean = math.nan
+    if status == STATUS_OK and win.any():
+        mean = float(np.mean(e[win]))
+        dev = float(np.max(np.abs(e[win] - mean)))
+    output = np.array([job.get("a") is not None and job.get("applied") is not None for job in jobs], dtype=bool)
+    delay = np.array([job["a"] - job["t"] if job.get("a") is not None else math.nan for job in jobs])
+    wd = delay[output & np.array([job["k"] > settle for job in jobs], dtype=bool)]
+    updates = {
+        "sample": np.array([job["k"] for job in jobs], dtype=int),
+        "release_s": np.array([job["t"] for job in jobs]),
+        "start_s": np.array([math.nan if job["s"] is None else job["s"] for job in jobs]),
+        "finish_s": np.array([math.nan if job["f"] is None else job["f"] for job in jobs]),
+        "response_s": np.array([math.nan if job["f"] is None else job["f"] - job["t"] for job in jobs]),
+        "output_s": np.array([math.nan if job["a"] is None else job["a"] for job in jobs]),
+        "delay_s": delay,
+        "applied": output,
+        "overrun": np.array([job["overrun"] for job in jobs], dtype=bool),
+        "fate": [job["fate"] for job in jobs],
+    }
+    summary = {"overruns": overruns,
+               "skipped_updates": sum(job["fate"] in ("skipped", "aborted", "lost") for job in jobs),
+               **stats,
+               "mean_delay_s": float(np.mean(wd)) if wd.size else math.nan,
+               "max_delay_s": float(np.max(wd)) if wd.size else math.nan}
+    return TimeDrivenReferenceResult(
+        sample=arr[:, 0].astype(int), t_s=arr[:, 1], position_error_rad=e, omega_rad_s=arr[:, 3],
+        u_V=arr[:, 4], estimated_position_error_rad=arr[:, 5], estimated_omega_rad_s=arr[:, 6],
+        pulse_count=arr[:, 7].astype(int), last_pulse_time_s=arr[:, 8],
+        pulse_times_s=np.array(pulse_times), deviation_rad=dev, mean_position_error_rad=mean,
+        status=status, status_message=message,
+        extras={"gains": gains, "u_ff_V": u_ff, "saturated_fraction": n_sat / max(int(win.sum()), 1),
+                "updates": updates, "timing": summary},
     )
