@@ -1115,7 +1115,7 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
             capture(kind, kk)
             if kind == "pulse":
                 job = jobs[-1] if jobs and jobs[-1]["k"] == kk and jobs[-1]["kind"] == "pulse" else None
-                rows[-1][4] = job["u"] if job is not None and "u" in job else math.nan
+                rows[-1].append(job)  # its u_V is filled in once the run is over
             continue
         if span < due:  # neither the pulse nor a time event within the horizon
             status, message = STATUS_STALLED, f"pulse {angles[ai][2]} not reached within {horizon:.6g} s"
@@ -1126,6 +1126,15 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
         omega = float(sol.y[1, -1])
         current = float(sol.y[2, -1]) if inductance is not None else None
 
+    # The jobs still running at the last pulse finish without the plant (their outputs and
+    # delays are known; those due after the last pulse are not applied within the run).
+    while status == STATUS_OK and time_events:
+        time, _, kind, job = time_events.pop(0)
+        if kind == "finish":
+            finish(job)
+        elif _pair_sub(time, t) <= 0.0:
+            u_applied = job["u"]
+            job["applied_at"] = t
     # overruns by the definition: f_j > the next release t_{j+1}
     releases = jobs
     overruns = 0
@@ -1137,6 +1146,9 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
                 overruns += 1
     skipped = sum(job["fate"] in ("skipped", "aborted", "lost") for job in releases)
 
+    for r in rows:  # u_V: the output of the update released at the pulse (NaN: none)
+        if len(r) > 6 and r[6] is not None and r[6].get("u") is not None:
+            r[4] = r[6]["u"]
     arr = np.array([r[:6] for r in rows], dtype=float).reshape(-1, 6)
     pulse = arr[:, 0].astype(int)
     e_t = arr[:, 5]
@@ -1158,7 +1170,7 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
     def tsum(p):
         return math.nan if p is None else p[0] + p[1]
 
-    output = [job["fate"] == "output" and job.get("applied_at") is not None for job in releases]
+    output = [job["fate"] == "output" for job in releases]  # a job that ran to its end
     delays = np.array([_pair_sub(job["a"], job["t"]) if out else math.nan
                        for job, out in zip(releases, output)])
     updates = {
@@ -1172,6 +1184,7 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
                                 for jb in releases]),
         "output_s": np.array([tsum(jb["a"]) if out else math.nan for jb, out in zip(releases, output)]),
         "delay_s": delays,
+        "applied": np.array([job.get("applied_at") is not None for job in releases], dtype=bool),
         "execution_s": col(lambda jb: jb["C"]),
         "count": np.array([job["count"] for job in releases], dtype=int),
         "measured_time_s": col(lambda jb: jb["t_m"]),

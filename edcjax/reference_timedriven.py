@@ -760,7 +760,8 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
     if status == STATUS_OK and win.any():
         mean = float(np.mean(e[win]))
         dev = float(np.max(np.abs(e[win] - mean)))
-    output = np.array([job.get("a") is not None and job.get("applied") is not None for job in jobs], dtype=bool)
+    output = np.array([job.get("a") is not None for job in jobs], dtype=bool)  # ran to its end
+    applied = np.array([job.get("applied") is not None for job in jobs], dtype=bool)
     delay = np.array([job["a"] - job["t"] if job.get("a") is not None else math.nan for job in jobs])
     wd = delay[output & np.array([job["k"] > settle for job in jobs], dtype=bool)]
     updates = {
@@ -771,7 +772,7 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
         "response_s": np.array([math.nan if job["f"] is None else job["f"] - job["t"] for job in jobs]),
         "output_s": np.array([math.nan if job["a"] is None else job["a"] for job in jobs]),
         "delay_s": delay,
-        "applied": output,
+        "applied": applied,  # the output acted within the run
         "overrun": np.array([job["overrun"] for job in jobs], dtype=bool),
         "fate": [job["fate"] for job in jobs],
     }

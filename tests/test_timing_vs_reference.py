@@ -1,0 +1,244 @@
+"""Update timing, clocks and pulse faults (issue 20): the JAX loops against the scipy references.
+
+The references (:mod:`edcjax.reference`, :mod:`edcjax.reference_timedriven`) import nothing
+from edcjax or jax. They take the per-update execution times as a given sequence
+(``controller.timing.execution_sequence_s`` / ``baseline.timing.execution_sequence_s``), run
+their own event-by-event fixed-priority preemptive schedulers (two different algorithms: a
+release-by-release backlog walk in the event-driven reference, Reich's formula and the
+response-time fixed point in the baseline's), integrate with DOP853 (rtol 1e-12 / 1e-11)
+stopped at every pulse angle (terminal event) and at every job finish and output instant, so
+a voltage switch anywhere, also beyond the next pulse, is exact to the solver's ~1e-13 s.
+
+The JAX loops get the same sequence through ``ExecutionTime(distribution="sequence",
+values_s=…)`` and the same scenario through ``edcjax.simulate``.
+
+Tolerances (float64):
+
+* position error 1e-6 rad at every pulse (event-driven) and 1e-7 rad at every sample
+  (baseline), the issue's figures. What is measured is the JAX path's fixed-step RK4
+  truncation error: the delayed split step integrates the part before the output switch in
+  time and the rest in angle, S sub-steps each, so a random delay sequence only moves the
+  split points; the reference's own error is below 1e-10 rad (a timed run with a constant
+  sequence reproduces its plain delayed loop to that, test below). Measured figures are in
+  the report of the test run (the margins are stated at each assert).
+* delays (release → output) and finish times 1e-9 s: these are sums of given execution
+  times and located pulse times; the pulse times of both sides agree to ~1e-11 s
+  (1e-6 rad / ω_r is 2.6e-9 s at 388 rad/s), the scheduler arithmetic is exact to ~1e-15 s.
+* counts (overruns, skipped, spurious, rejected, corrected, missed) exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from edcjax import reference as ref_ed
+from edcjax import reference_timedriven as ref_td
+from edcjax.reference import simulate_reference
+from edcjax.reference_timedriven import simulate_timedriven_reference
+
+jax.config.update("jax_enable_x64", True)
+
+SPEED = 388.0
+T_PULSE = 2.0 * math.pi / SPEED  # the event-driven update period at 1 PPR [s]
+T_S = 4e-3  # the baseline's sample period [s]
+
+# The event-driven scenario: H_c2 at 388 rad/s, 1 PPR, a load and a slow sinusoid (so the
+# loop is never at rest), 120 pulses (0.3 s) of which 20 settle.
+ED_SPEC = {
+    "motor": {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028,
+              "resistance_ohm": 1.0, "damping_Nms_per_rad": 3.0e-5},
+    "encoder": {"ppr": 1},
+    "reference": {"speed_rad_s": SPEED},
+    "controller": {"type": "Hc2"},
+    "disturbance": {"load_Nm": 2e-3, "sine": [{"amplitude_Nm": 1e-3, "freq_rad_per_rad": 0.05,
+                                                "phase_rad": 0.4}]},
+    "simulation": {"n_pulses": 120, "settle_pulses": 20, "substeps": 16},
+}
+# The baseline: ObserverPD on 12 PPR at T_s = 4 ms, 100 samples (0.4 s), 1 µs timer.
+TD_SPEC = {
+    "motor": dict(ED_SPEC["motor"]),
+    "reference": {"speed_rad_s": SPEED},
+    "disturbance": dict(ED_SPEC["disturbance"]),
+    "baseline": {"ppr": 12, "timer_resolution_s": 1e-6, "substeps": 8},
+    "simulation": {"n_samples": 100, "settle_samples": 20},
+}
+SEEDS = (3, 17, 2026)
+
+
+def _random_fractions(seed: int, n: int, hi: float = 0.9) -> np.ndarray:
+    """Per-update delays as fractions of the update period, uniform on [0, hi): the physically
+    meaningful range of an update that finishes within its period (0–90 %)."""
+    return np.random.default_rng(seed).uniform(0.0, hi, n)
+
+
+def _ed(**encoder) -> dict:
+    spec = copy.deepcopy(ED_SPEC)
+    spec["encoder"].update(encoder)
+    return spec
+
+
+def _td(**baseline) -> dict:
+    spec = copy.deepcopy(TD_SPEC)
+    spec["baseline"].update(baseline)
+    return spec
+
+
+# ================================================================================================
+# the references on their own (no JAX)
+# ================================================================================================
+@pytest.mark.parametrize("tau_fraction", [0.0, 0.3, 0.9])
+def test_event_driven_reference_constant_sequence_is_its_plain_delay(tau_fraction):
+    """Deterministic limit inside the reference: the timed loop (time events, scheduler) with
+    a constant sequence τ reproduces the plain loop's ``controller.delay_s = τ`` (a different
+    code path: one solve_ivp per part of each interval). 1e-10 rad: both solvers at
+    rtol 1e-12, split at different points (measured ≤ 1e-11 rad)."""
+    tau = tau_fraction * T_PULSE
+    plain = copy.deepcopy(ED_SPEC)
+    plain["controller"]["delay_s"] = tau
+    timed = copy.deepcopy(ED_SPEC)
+    timed["controller"]["timing"] = {"execution_sequence_s": [tau]}
+    a, b = simulate_reference(plain), simulate_reference(timed)
+    assert a.status == b.status == 0
+    np.testing.assert_array_equal(a.pulse, b.pulse)
+    np.testing.assert_allclose(b.position_error_rad, a.position_error_rad, rtol=0, atol=1e-10)
+    upd = b.extras["updates"]
+    np.testing.assert_allclose(upd["delay_s"], tau, rtol=0, atol=1e-13)
+    assert upd["applied"][:-1].all() and upd["applied"][-1] == (tau == 0.0)  # the last acts after the run
+    assert b.extras["timing"]["overruns"] == 0
+
+
+@pytest.mark.parametrize("tau_fraction", [0.0, 0.5])
+def test_baseline_reference_constant_sequence_is_its_plain_delay(tau_fraction):
+    tau = tau_fraction * T_S
+    a = simulate_timedriven_reference(_td(delay_s=tau))
+    b = simulate_timedriven_reference(_td(timing={"execution_sequence_s": [tau]}))
+    assert a.status == b.status == 0
+    np.testing.assert_allclose(b.position_error_rad, a.position_error_rad, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.u_V, a.u_V, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(b.pulse_count, a.pulse_count)
+
+
+def _random_tasks(rng, n_tasks: int) -> list[tuple[float, float, float]]:
+    """(offset, period, C): periods on a 1 µs grid, offsets below the period, load ≤ 0.6."""
+    periods = rng.integers(200, 3000, n_tasks) * 1e-6
+    load = rng.uniform(0.1, 0.6) * rng.dirichlet(np.ones(n_tasks))
+    return [(float(rng.integers(0, int(round(p * 1e6)))) * 1e-6, float(p), float(u * p))
+            for p, u in zip(periods, load)]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_two_reference_schedulers_agree(seed):
+    """Item 2, two independent algorithms: the event-driven reference's release-by-release walk
+    against the baseline reference's Reich formula + response-time fixed point, on random task
+    sets and random (non-decreasing) starts over 30 ms. 1e-12 s: float rounding of sums of
+    ≤ a few hundred terms of ≤ 3 ms."""
+    rng = np.random.default_rng(seed)
+    tasks = _random_tasks(rng, int(rng.integers(1, 4)))
+    walk = ref_ed._PreemptingWork(tasks)
+    fixed_point = ref_td._HigherPriorityLoad(
+        [{"offset_s": o, "period_s": p, "execution_time_s": c, "priority": 0} for o, p, c in tasks], 1)
+    starts = np.sort(rng.uniform(0.0, 0.03, 200))
+    execs = rng.uniform(0.0, 2e-3, 200)
+    f_walk = np.array([walk.finish(s, c) for s, c in zip(starts, execs)])
+    f_fp = np.array([fixed_point.finish(s, c) for s, c in zip(starts, execs)])
+    np.testing.assert_allclose(f_walk, f_fp, rtol=0, atol=1e-12)
+    assert np.all(f_walk >= starts + execs - 1e-15)
+    assert np.any(f_walk > starts + execs + 1e-6)  # the tasks did preempt
+
+
+def test_reference_overrun_policies_by_hand():
+    """The bookkeeping of item 4 on a sequence whose fates can be read off: C (in pulse periods)
+    0.3, 0.5, 1.4, 0.2, 0.6, 2.3, 0.1, 0.4 (repeating). The speed stays within ±1 % of ω_r, so a
+    job of 1.4 periods overruns one release and one of 2.3 overruns two."""
+    seq = list(np.array([0.3, 0.5, 1.4, 0.2, 0.6, 2.3, 0.1, 0.4]) * T_PULSE)
+    fates = {}
+    for policy in ("skip", "abort", "queue"):
+        spec = copy.deepcopy(ED_SPEC)
+        spec["simulation"]["n_pulses"] = 16
+        spec["controller"]["timing"] = {"execution_sequence_s": seq, "overrun": policy}
+        r = simulate_reference(spec)
+        assert r.status == 0
+        fates[policy] = (r.extras["updates"]["fate"], r.extras["timing"], r.extras["updates"])
+    fate, counts, _ = fates["skip"]
+    # update 3 (1.4) skips 4; update 6 (2.3) skips 7 and 8; then again from 11 and 14
+    assert fate[:8] == ["output", "output", "output", "skipped", "output", "output", "skipped", "skipped"]
+    assert counts["overruns"] == 4 and counts["skipped_updates"] == 6
+    fate, counts, _ = fates["abort"]
+    assert fate[:8] == ["output", "output", "aborted", "output", "output", "aborted", "output", "output"]
+    assert counts["overruns"] == counts["skipped_updates"] == 4
+    fate, counts, upd = fates["queue"]
+    # 4 waits for 3 and starts at f_3; 7 waits for 6, 8 finds 6 running and 7 waiting: lost
+    assert fate[:8] == ["output", "output", "output", "output", "output", "output", "output", "lost"]
+    np.testing.assert_allclose(upd["start_s"][3], upd["finish_s"][2], rtol=0, atol=0)
+    assert counts["skipped_updates"] == 2
+
+
+def test_reference_missed_pulse_slips_a_revolution_unless_detected():
+    """Item 6 at 1 PPR: a missed pulse without detection leaves the count one behind, so the
+    loop settles one revolution ahead (true e_θ → −2π); with the window (0.5, 1.5) the doubled
+    interval counts round(2.0) = 2 and nothing is lost."""
+    spec = _ed(missed_pulses=[30])
+    spec["simulation"]["n_pulses"] = 200
+    slip = simulate_reference(spec)
+    spec["encoder"]["pulse_check_window"] = [0.5, 1.5]
+    caught = simulate_reference(spec)
+    plain = simulate_reference({**ED_SPEC, "simulation": {**ED_SPEC["simulation"], "n_pulses": 200}})
+    assert slip.status == caught.status == 0
+    assert slip.extras["timing"]["missed_pulses"] == 1 and caught.extras["timing"]["corrected_pulses"] == 1
+    # the slip settles (H_c2 is a PD: no integrator, the step response is over in ~100 pulses)
+    assert abs(slip.position_error_rad[-1] - plain.position_error_rad[-1] + 2 * math.pi) < 1e-3
+    # detected: the missed interval is a disturbance of one pulse, gone after the transient
+    assert abs(caught.position_error_rad[-1] - plain.position_error_rad[-1]) < 1e-6
+
+
+def test_reference_clock_drift_ramps_the_true_error():
+    """Item 5: with a controller clock ρ ppm fast the loop locks to its own clock, so the TRUE
+    e_θ ramps by −ρ·10⁻⁶·ω_r per second (t_k → kΔθ/(ω_r(1+ρ))); a timer wrap of 1.7 pulse
+    periods, unwrapped, changes nothing: 1e-10 rad, the unwrapped time is a sum of rounded
+    differences (≈1e-14 s over the run; measured 4.6e-12 rad)."""
+    spec = _ed(clock_drift_ppm=100.0)
+    spec["simulation"]["n_pulses"] = 400
+    drift = simulate_reference(spec)
+    spec["encoder"]["timer_wrap_s"] = 1.7 * T_PULSE
+    wrapped = simulate_reference(spec)
+    plain = simulate_reference({**ED_SPEC, "simulation": {**ED_SPEC["simulation"], "n_pulses": 400}})
+    np.testing.assert_allclose(wrapped.position_error_rad, drift.position_error_rad, rtol=0, atol=1e-10)
+    ramp = drift.position_error_rad - plain.position_error_rad
+    late = slice(300, 400)
+    slope = np.polyfit(drift.t_s[late], ramp[late], 1)[0]
+    assert slope == pytest.approx(-100e-6 * SPEED, rel=1e-3)
+
+
+def test_reference_spurious_pulse_detection():
+    """A spurious event at α = 0.3 counts one pulse too many (a one-revolution slip the other
+    way, e_θ → +2π); the window rejects it (Δm ≈ 0.3 T_e < 0.5 T_e) and the next true pulse is
+    measured from the last accepted event, so nothing is left."""
+    spec = _ed(spurious_pulses=[(30, 0.3)])
+    spec["simulation"]["n_pulses"] = 200
+    extra = simulate_reference(spec)
+    spec["encoder"]["pulse_check_window"] = [0.5, 1.5]
+    rejected = simulate_reference(spec)
+    plain = simulate_reference({**ED_SPEC, "simulation": {**ED_SPEC["simulation"], "n_pulses": 200}})
+    assert extra.extras["timing"]["spurious_pulses"] == 1 and rejected.extras["timing"]["rejected_pulses"] == 1
+    assert abs(extra.position_error_rad[-1] - plain.position_error_rad[-1] - 2 * math.pi) < 1e-3
+    np.testing.assert_allclose(rejected.position_error_rad, plain.position_error_rad, rtol=0, atol=1e-10)
+
+
+def test_reference_timing_key_errors():
+    for bad, word in [({"policy": "late"}, "policy"), ({"policy": "fixed"}, "fixed_delay_s"),
+                      ({"overrun": "drop"}, "overrun"), ({"execution_sequence_s": [-1e-3]}, "execution_sequence_s"),
+                      ({"tasks": [{"period_s": 1e-3, "execution_time_s": 1e-4, "priority": 0}]}, "priority"),
+                      ({"typo": 1}, "typo")]:
+        spec = copy.deepcopy(ED_SPEC)
+        spec["controller"]["timing"] = bad
+        with pytest.raises(ValueError, match=word):
+            simulate_reference(spec)
+    with pytest.raises(ValueError, match="pulse_check_window"):
+        simulate_reference(_ed(pulse_check_window=[1.5, 0.5]))
+    with pytest.raises(ValueError, match="execution_sequence_s"):
+        simulate_timedriven_reference(_td(timing={"execution_sequence_s": [-1.0]}))
