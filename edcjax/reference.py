@@ -1191,8 +1191,10 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
         "overrun": np.array([job["overrun"] for job in releases], dtype=bool),
         "fate": [job["fate"] for job in releases],
     }
-    in_window = [job["k"] > settle for job in releases]
-    wd = delays[np.array(in_window, dtype=bool) & np.isfinite(delays)] if len(delays) else delays
+    # mean/max delay: the updates released in the window whose output acted within the run
+    in_window = np.array([job["k"] > settle and job.get("applied_at") is not None
+                          for job in releases], dtype=bool)
+    wd = delays[in_window] if len(delays) else delays
     summary = {"overruns": overruns, "skipped_updates": skipped, **counts,
                "mean_delay_s": float(np.mean(wd)) if len(wd) else math.nan,
                "max_delay_s": float(np.max(wd)) if len(wd) else math.nan,

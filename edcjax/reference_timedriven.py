@@ -760,10 +760,10 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
     if status == STATUS_OK and win.any():
         mean = float(np.mean(e[win]))
         dev = float(np.max(np.abs(e[win] - mean)))
-    output = np.array([job.get("a") is not None for job in jobs], dtype=bool)  # ran to its end
     applied = np.array([job.get("applied") is not None for job in jobs], dtype=bool)
     delay = np.array([job["a"] - job["t"] if job.get("a") is not None else math.nan for job in jobs])
-    wd = delay[output & np.array([job["k"] > settle for job in jobs], dtype=bool)]
+    # mean/max delay: the updates released in the window whose output acted within the run
+    wd = delay[applied & np.array([job["k"] > settle for job in jobs], dtype=bool)]
     updates = {
         "sample": np.array([job["k"] for job in jobs], dtype=int),
         "release_s": np.array([job["t"] for job in jobs]),
