@@ -30,16 +30,21 @@ Tolerances (float64):
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import edcjax
 from edcjax import reference as ref_ed
 from edcjax import reference_timedriven as ref_td
 from edcjax.reference import simulate_reference
 from edcjax.reference_timedriven import simulate_timedriven_reference
+from edcjax.builder import loop_from_spec, scenario_from_spec, window_from_spec
+from edcjax.timing import ExecutionTime, Interference, PulseFaults, Task, UpdateTiming
 
 jax.config.update("jax_enable_x64", True)
 
@@ -242,3 +247,151 @@ def test_reference_timing_key_errors():
         simulate_reference(_ed(pulse_check_window=[1.5, 0.5]))
     with pytest.raises(ValueError, match="execution_sequence_s"):
         simulate_timedriven_reference(_td(timing={"execution_sequence_s": [-1.0]}))
+
+
+# ================================================================================================
+# the JAX loops against the references
+# ================================================================================================
+def _case(spec: dict, controller: str, *, seq=None, policy="asap", fixed_delay_s=None, overrun="skip",
+          tasks=None, priority=None, drift_ppm=None, wrap_s=None, missed=(), spurious=(),
+          alpha=None, window=None):
+    """The same case twice: the reference's spec dict and the JAX (scenario, loop, window).
+
+    ``tasks``: (name, period_s, execution_time_s, priority, offset_s) tuples; ``spurious``:
+    true pulse indices k (one spurious event after each, at the fraction ``alpha``)."""
+    ref_spec = copy.deepcopy(spec)
+    table = ref_spec["controller"] if controller == "edc" else ref_spec["baseline"]
+    enc = ref_spec["encoder"] if controller == "edc" else ref_spec["baseline"]
+    if seq is not None:
+        timing = {"execution_sequence_s": [float(c) for c in seq], "policy": policy, "overrun": overrun}
+        if fixed_delay_s is not None:
+            timing["fixed_delay_s"] = fixed_delay_s
+        if tasks:
+            timing["tasks"] = [dict(zip(("name", "period_s", "execution_time_s", "priority", "offset_s"), t))
+                               for t in tasks]
+            timing["priority"] = priority
+        table["timing"] = timing
+    for key, value in (("clock_drift_ppm", drift_ppm), ("timer_wrap_s", wrap_s),
+                       ("missed_pulses", list(missed)), ("spurious_pulses", [(k, alpha) for k in spurious]),
+                       ("pulse_check_window", window)):
+        if value not in (None, []):
+            enc[key] = value
+
+    sc = scenario_from_spec(spec, controller)
+    act, encoder = sc.actuator, sc.encoder
+    if seq is not None:
+        act = dataclasses.replace(act, timing=UpdateTiming(
+            execution=ExecutionTime(distribution="sequence", values_s=jnp.asarray(seq, float)),
+            interference=None if not tasks else Interference.from_tasks([Task(*t) for t in tasks], priority),
+            policy=policy, fixed_delay_s=fixed_delay_s, overrun=overrun))
+    faults = None
+    if missed or spurious or window is not None:
+        faults = PulseFaults(missed_pulses=tuple(missed), spurious_pulses=tuple(spurious),
+                             position_fraction=alpha, window=window)
+    encoder = dataclasses.replace(encoder, clock_drift_ppm=drift_ppm, timer_wrap_s=wrap_s, faults=faults)
+    sc = dataclasses.replace(sc, actuator=act, encoder=encoder)
+    return ref_spec, (sc, loop_from_spec(spec, controller), window_from_spec(spec, controller))
+
+
+def _compare_ed(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipped_updates")):
+    """Position error at every true pulse (1e-6 rad), the delay of each true pulse's update
+    that produced an output (1e-9 s) and the named counts (exactly). Returns the measured
+    max |Δe_θ| [rad] and max |Δdelay| [s]."""
+    ref = simulate_reference(ref_spec)
+    res = edcjax.simulate(*jax_args)
+    assert ref.status == 0 and int(res.summary.status) == 0, ref.status_message
+    tr = res.trace
+    np.testing.assert_array_equal(np.asarray(tr.update), ref.pulse)
+    e_err = np.abs(np.asarray(tr.position_error_rad) - ref.position_error_rad)
+    assert e_err.max() < atol_rad, (e_err.max(), int(e_err.argmax()) + 1)
+    upd = ref.extras["updates"]
+    # the updates of the true pulses (the trace has one row per true pulse) that ran to an output
+    d_ref = np.full(len(ref.pulse), np.nan)
+    for k, spur, fate, d in zip(upd["pulse"], upd["spurious"], upd["fate"], upd["delay_s"]):
+        if not spur and fate == "output":
+            d_ref[k - 1] = d
+    has = np.isfinite(d_ref)
+    if tr.delay_s is None:  # no update timing: every output at its release
+        np.testing.assert_array_equal(d_ref[has], 0.0)
+        d_err = np.zeros(1)
+    else:
+        d_err = np.abs(np.asarray(tr.delay_s)[has] - d_ref[has]) if has.any() else np.zeros(1)
+    assert d_err.max() < 1e-9, (d_err.max(), np.flatnonzero(has)[int(d_err.argmax())] + 1)
+    summary = ref.extras["timing"]
+    for name in counts:
+        got = getattr(res.summary, name)
+        got = 0 if got is None else int(got)  # None: not modelled by this scenario (no timing)
+        assert got == summary[name], (name, got, summary[name])
+    return float(e_err.max()), float(d_err.max()), ref, res
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_event_driven_random_delays_asap(seed):
+    """Random per-update delays, 0–90 % of the pulse period, asap: no overruns."""
+    seq = _random_fractions(seed, ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
+    e, d, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq))
+    assert ref.extras["timing"]["overruns"] == 0
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_event_driven_random_delays_fixed(seed):
+    """Fixed delay D = 0.5 pulse period (lecture 6.2.3) with execution times 0–90 %: about
+    half the outputs are late (at f_j instead of t_j + D)."""
+    seq = _random_fractions(seed, ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
+    _, _, ref, res = _compare_ed(*_case(ED_SPEC, "edc", seq=seq, policy="fixed", fixed_delay_s=0.5 * T_PULSE),
+                                 counts=("overruns", "skipped_updates", "late_outputs"))
+    assert 30 < ref.extras["timing"]["late_outputs"] < 90
+
+
+@pytest.mark.parametrize("overrun", ["skip", "abort", "queue"])
+def test_event_driven_overrun_policies(overrun):
+    """Execution times 0–160 % of the pulse period (random, seed fixed): about a third of the
+    updates overrun; each policy's trajectory, delays and counts against the reference."""
+    seq = _random_fractions(5, 40, hi=1.6) * T_PULSE
+    _, _, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq, overrun=overrun))
+    assert ref.extras["timing"]["overruns"] > 10
+
+
+@pytest.mark.parametrize("timed", [False, True])
+@pytest.mark.parametrize("detect", [False, True])
+def test_event_driven_missed_pulses(detect, timed):
+    """Missed pulses 30 and 61, without update timing and with random delays (0–90 %): without
+    detection each one is a revolution of slip; with the window (0.5, 1.5) the doubled
+    interval counts 2."""
+    seq = _random_fractions(11, 130) * T_PULSE if timed else None
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, missed=(30, 61), window=(0.5, 1.5) if detect else None),
+                counts=("overruns", "skipped_updates", "missed_pulses")
+                + (("corrected_pulses",) if detect else ()))
+
+
+@pytest.mark.parametrize("timed", [False, True])
+@pytest.mark.parametrize("detect", [False, True])
+def test_event_driven_spurious_pulse(detect, timed):
+    """A spurious event at α = 0.3 after pulses 30 and 70, without update timing and with
+    random delays of 0–25 % (so the update of the spurious event itself does not overrun
+    into the next true pulse)."""
+    seq = _random_fractions(13, 130, hi=0.25) * T_PULSE if timed else None
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, spurious=(30, 70), alpha=0.3,
+                       window=(0.5, 1.5) if detect else None),
+                counts=("overruns", "skipped_updates", "spurious_pulses")
+                + (("rejected_pulses",) if detect else ()))
+
+
+@pytest.mark.parametrize("drift_ppm", [100.0, -100.0])
+def test_event_driven_clock_drift_and_timer_wrap(drift_ppm):
+    """±100 ppm controller clock and a timer that wraps every 1.7 pulse periods, random delays."""
+    seq = _random_fractions(17, 120) * T_PULSE
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, drift_ppm=drift_ppm, wrap_s=1.7 * T_PULSE))
+
+
+def test_event_driven_competing_tasks():
+    """Two tasks preempt the ISR (priorities 1 and 2 < 3), one does not (priority 4); execution
+    times 0–40 % of the pulse period. The reference's scheduler gives the finish times, the
+    JAX loop its delays: 1e-9 s (both the exact semantics; float rounding only)."""
+    tasks = [("fast", 1e-3, 1.5e-4, 1, 0.0), ("medium", 2.5e-3, 6e-4, 2, 3e-4),
+             ("background", 7e-3, 3e-3, 4, 0.0)]
+    seq = _random_fractions(19, 120, hi=0.4) * T_PULSE
+    _, _, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq, tasks=tasks, priority=3))
+    upd = ref.extras["updates"]
+    preempted = upd["response_s"] - upd["execution_s"]
+    assert preempted.max() > 1e-4  # the tasks did delay the ISR
