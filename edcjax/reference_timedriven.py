@@ -374,7 +374,8 @@ def simulate_timedriven_reference(
 # ---------------------------------------------------------------------------------------------
 # Update timing, clock and pulse faults of the baseline (issue 20; HELPERS.md Semantics 1–6)
 # ---------------------------------------------------------------------------------------------
-_TIMING_KEYS = ("execution_sequence_s", "policy", "fixed_delay_s", "overrun", "tasks", "priority")
+_TIMING_KEYS = ("execution_sequence_s", "policy", "fixed_delay_s", "overrun", "tasks", "priority",
+                "held_state")
 _CLOCK_KEYS = ("clock_drift_ppm", "timer_wrap_s", "missed_pulses", "spurious_pulses", "pulse_check_window")
 
 
@@ -486,7 +487,11 @@ def _baseline_timing(bl: dict) -> dict:
         if not (int(k) == k and k >= 0 and 0.0 < float(alpha) < 1.0):
             raise ValueError(f"baseline.spurious_pulses: (k >= 0, 0 < alpha < 1), got {(k, alpha)}")
         spurious[int(k)] = float(alpha)
+    held = tab.get("held_state", "tracking_error")
+    if held not in ("tracking_error", "absolute"):
+        raise ValueError(f"baseline.timing.held_state must be tracking_error or absolute, got {held!r}")
     return {"seq": seq, "policy": policy, "fixed": None if fixed is None else float(fixed),
+            "held": held,
             "overrun": overrun, "load": load, "window": window,
             "wrap": None if wrap is None else float(wrap),
             "drift": float(bl.get("clock_drift_ppm", 0.0) or 0.0) * 1e-6,
@@ -502,11 +507,16 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
     :class:`_HigherPriorityLoad`) reads its measurement at the release (count n, stamp t_p,
     controller time k·T_s) and, at its finish, corrects and predicts the observer with it
     and computes u_k; u_k acts from a_k = f_k (``asap``) or max(t_k + D, f_k) (``fixed``).
-    A release while a job runs is skipped (no observer step at all: the prediction stays the
-    one made for an earlier sample), kills the running job (``abort``) or waits (``queue``,
-    one slot; a further release is lost). The time line is cut at every release, finish and
-    output instant and at every encoder event (terminal solver events), so the voltage
-    switches are exact.
+    A release while a job runs is skipped, kills the running job (``abort``) or waits
+    (``queue``, one slot; a further release is lost). A sample whose update produces no
+    law step leaves the observer's state as it was, read (``baseline.timing.held_state``)
+    as the estimated tracking error ω_r t − θ̂⁻ and ω̂⁻ (``"tracking_error"``, default: θ̂⁻
+    moves on with the reference, ω_r T_s per sample without a step) or as the absolute
+    prediction θ̂⁻, ω̂⁻ made for an earlier sample (``"absolute"``: stale by ω T_s, a large
+    innovation at the next step). An update overruns iff its finish lies after the next
+    sample instant (after the last sample: the instant of sample n + 1). The time line is
+    cut at every release, finish and output instant and at every encoder event (terminal
+    solver events), so the voltage switches are exact.
 
     The encoder (its own, PPR of the baseline): true pulse n at nΔθ + ε_(n mod PPR) is
     missed if n ∈ missed_pulses; a spurious event lies at θ_q + α(θ_{q+1} − θ_q) after true
@@ -604,8 +614,15 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
         cpu["run"] = job
         schedule(job["f"], "finish", job)
 
+    last_step = [0]  # the sample of the last law step (0: the initial one at t = 0)
+
     def complete(job):
         nonlocal n_sat
+        if tm["held"] == "tracking_error":
+            # The samples since the last law step ran none: the observer's state held as the
+            # estimated tracking error ω_r t − θ̂⁻ (and ω̂⁻), i.e. θ̂⁻ moves with the reference.
+            obs["th"] += speed * T * (job["k"] - last_step[0] - 1)
+        last_step[0] = job["k"]
         u, th_hat, w_hat, sat = control(job["t_c"], job["n"], job["stamp"])
         job.update(u=u, fate="output")
         row = rows[job["k"] - 1]
@@ -751,8 +768,12 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
 
     overruns = 0
     for i, job in enumerate(jobs):
-        job["overrun"] = bool(job["f"] is not None and i + 1 < len(jobs) and job["f"] > jobs[i + 1]["t"])
+        # the next release; after the last sample it is the (known) instant of sample n + 1
+        t_next = jobs[i + 1]["t"] if i + 1 < len(jobs) else (job["k"] + 1) * T / (1.0 + rho)
+        job["overrun"] = bool(job["f"] is not None and job["f"] > t_next)
         overruns += job["overrun"]
+        if job["overrun"] and tm["overrun"] == "abort" and job["fate"] == "output":
+            job["fate"] = "aborted"  # the last one, killed at sample n + 1 (after the run)
     arr = np.array(rows, dtype=float).reshape(-1, 9)
     e = arr[:, 2]
     win = arr[:, 0] > settle

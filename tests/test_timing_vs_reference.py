@@ -345,11 +345,23 @@ def test_event_driven_random_delays_fixed(seed):
 
 @pytest.mark.parametrize("overrun", ["skip", "abort", "queue"])
 def test_event_driven_overrun_policies(overrun):
-    """Execution times 0–160 % of the pulse period (random, seed fixed): about a third of the
-    updates overrun; each policy's trajectory, delays and counts against the reference."""
+    """Execution times 0–160 % of the pulse period (random, seed fixed): about a quarter of
+    the updates overrun; each policy's trajectory, delays and counts against the reference.
+    C_1 is set to half a period here: a first update beyond the period is the next test."""
     seq = _random_fractions(5, 40, hi=1.6) * T_PULSE
+    seq[0] = 0.5 * T_PULSE
     _, _, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq, overrun=overrun))
     assert ref.extras["timing"]["overruns"] > 10
+
+
+@pytest.mark.parametrize("overrun", ["skip", "abort", "queue"])
+def test_event_driven_first_update_beyond_the_period(overrun):
+    """C_1 = 1.29 pulse periods (the same random sequence, seed 5, as drawn): update 1 overruns
+    pulse 2. Under ``skip`` its output acts at t_1 + C_1, in the interval after pulse 2, and
+    update 2 is skipped; under ``abort`` it is killed at t_2; under ``queue`` update 2 waits."""
+    seq = _random_fractions(5, 40, hi=1.6) * T_PULSE
+    assert seq[0] > T_PULSE
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, overrun=overrun))
 
 
 @pytest.mark.parametrize("timed", [False, True])
@@ -395,3 +407,99 @@ def test_event_driven_competing_tasks():
     upd = ref.extras["updates"]
     preempted = upd["response_s"] - upd["execution_s"]
     assert preempted.max() > 1e-4  # the tasks did delay the ISR
+
+
+def _compare_td(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipped_updates"),
+                stamps=True):
+    """The baseline: position error at every sample (1e-6 rad), the pulse count (exactly),
+    the last stamp (1e-9 s; ``stamps=False``: not compared, see the stamp test), the delay of
+    each update that produced an output (1e-9 s) and the named counts (exactly)."""
+    ref = simulate_timedriven_reference(ref_spec)
+    res = edcjax.simulate(*jax_args)
+    assert ref.status == 0 and int(res.summary.status) == 0, ref.status_message
+    tr = res.trace
+    np.testing.assert_array_equal(np.asarray(tr.update), ref.sample)
+    e_err = np.abs(np.asarray(tr.position_error_rad) - ref.position_error_rad)
+    assert e_err.max() < atol_rad, (e_err.max(), int(e_err.argmax()) + 1)
+    np.testing.assert_array_equal(np.asarray(tr.pulse_count), ref.pulse_count)
+    if stamps:
+        np.testing.assert_allclose(np.asarray(tr.last_pulse_time_s), ref.last_pulse_time_s, rtol=0, atol=1e-9)
+    upd = ref.extras["updates"]
+    out = np.array([fate == "output" for fate in upd["fate"]])
+    if tr.delay_s is None:
+        np.testing.assert_array_equal(upd["delay_s"][out], 0.0)
+        d_err = np.zeros(1)
+    else:
+        d_err = np.abs(np.asarray(tr.delay_s)[out] - upd["delay_s"][out]) if out.any() else np.zeros(1)
+        assert d_err.max() < 1e-9, (d_err.max(), np.flatnonzero(out)[int(d_err.argmax())] + 1)
+    summary = ref.extras["timing"]
+    for name in counts:
+        got = getattr(res.summary, name)
+        got = 0 if got is None else int(got)
+        assert got == summary[name], (name, got, summary[name])
+    return float(e_err.max()), float(d_err.max()), ref, res
+
+
+N_TD = TD_SPEC["simulation"]["n_samples"]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_baseline_random_delays_asap(seed):
+    """Random per-sample delays, 0–90 % of T_s, asap."""
+    seq = _random_fractions(seed, N_TD) * T_S
+    _compare_td(*_case(TD_SPEC, "baseline", seq=seq))
+
+
+def test_baseline_random_delays_fixed():
+    """Fixed delay D = T_s/2 with execution times 0–90 % of T_s: late outputs counted."""
+    seq = _random_fractions(23, N_TD) * T_S
+    _, _, ref, _ = _compare_td(*_case(TD_SPEC, "baseline", seq=seq, policy="fixed", fixed_delay_s=0.5 * T_S),
+                               counts=("overruns", "skipped_updates", "late_outputs"))
+    assert ref.extras["timing"]["late_outputs"] > 20
+
+
+@pytest.mark.parametrize("overrun", ["skip", "abort", "queue"])
+def test_baseline_overrun_policies(overrun):
+    """Execution times 0–160 % of T_s (random, seed fixed; C_1 < T_s): overruns under each policy."""
+    seq = _random_fractions(29, N_TD, hi=1.6) * T_S
+    _, _, ref, _ = _compare_td(*_case(TD_SPEC, "baseline", seq=seq, overrun=overrun))
+    assert ref.extras["timing"]["overruns"] > 20
+
+
+@pytest.mark.parametrize("timed", [False, True])
+@pytest.mark.parametrize("detect", [False, True])
+def test_baseline_missed_and_spurious_pulses(detect, timed):
+    """The baseline's own 12 PPR encoder: pulses 100 and 201 missed, a spurious event at
+    α = 0.3 after pulse 150; without update timing and with random delays (0–90 % of T_s)."""
+    seq = _random_fractions(31, N_TD) * T_S if timed else None
+    counts = ("overruns", "skipped_updates", "missed_pulses", "spurious_pulses")
+    if detect:
+        counts += ("rejected_pulses", "corrected_pulses")
+    _compare_td(*_case(TD_SPEC, "baseline", seq=seq, missed=(100, 201), spurious=(150,), alpha=0.3,
+                       window=(0.5, 1.5) if detect else None), counts=counts)
+
+
+@pytest.mark.parametrize("drift_ppm", [100.0, -100.0])
+def test_baseline_clock_drift_and_timer_wrap(drift_ppm):
+    """±100 ppm and a timer wrapping every 2.9 ms (2.1 pulse intervals at 12 PPR), random
+    delays. The trace's stamps are compared in the test below (a convention apart)."""
+    seq = _random_fractions(37, N_TD) * T_S
+    _compare_td(*_case(TD_SPEC, "baseline", seq=seq, drift_ppm=drift_ppm, wrap_s=2.9e-3), stamps=False)
+
+
+def test_baseline_trace_stamp_is_on_the_controller_clock():
+    """Semantics item 5: a pulse at true time t is stamped c(t) = (1 + ρ·10⁻⁶)·t (floored to
+    the 1 µs timer): the encoder reading ``last_pulse_time_s`` is what the software sees, so
+    with drift it is the controller-clock stamp (the reference's), not true time."""
+    _compare_td(*_case(TD_SPEC, "baseline", drift_ppm=100.0))
+
+
+def test_baseline_competing_tasks():
+    """The task set of the event-driven test against the sampled controller (priority 3),
+    execution times 0–40 % of T_s: finish times from the reference's scheduler."""
+    tasks = [("fast", 1e-3, 1.5e-4, 1, 0.0), ("medium", 2.5e-3, 6e-4, 2, 3e-4),
+             ("background", 7e-3, 3e-3, 4, 0.0)]
+    seq = _random_fractions(41, N_TD, hi=0.4) * T_S
+    _, _, ref, _ = _compare_td(*_case(TD_SPEC, "baseline", seq=seq, tasks=tasks, priority=3))
+    upd = ref.extras["updates"]
+    assert (upd["response_s"] - seq).max() > 1e-4
