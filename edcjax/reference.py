@@ -1191,9 +1191,9 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
         "overrun": np.array([job["overrun"] for job in releases], dtype=bool),
         "fate": [job["fate"] for job in releases],
     }
-    # mean/max delay: the updates released in the window whose output acted within the run
-    in_window = np.array([job["k"] > settle and job.get("applied_at") is not None
-                          for job in releases], dtype=bool)
+    # mean/max delay: the updates released in the window that produced an output (also
+    # one that acts after the last pulse)
+    in_window = np.array([job["k"] > settle and out for job, out in zip(releases, output)], dtype=bool)
     wd = delays[in_window] if len(delays) else delays
     summary = {"overruns": overruns, "skipped_updates": skipped, **counts,
                "mean_delay_s": float(np.mean(wd)) if len(wd) else math.nan,

@@ -783,8 +783,9 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
         dev = float(np.max(np.abs(e[win] - mean)))
     applied = np.array([job.get("applied") is not None for job in jobs], dtype=bool)
     delay = np.array([job["a"] - job["t"] if job.get("a") is not None else math.nan for job in jobs])
-    # mean/max delay: the updates released in the window whose output acted within the run
-    wd = delay[applied & np.array([job["k"] > settle for job in jobs], dtype=bool)]
+    # mean/max delay: the updates released in the window that produced an output (also
+    # one that acts after the last sample)
+    wd = delay[np.array([job["k"] > settle and job["fate"] == "output" for job in jobs], dtype=bool)]
     updates = {
         "sample": np.array([job["k"] for job in jobs], dtype=int),
         "release_s": np.array([job["t"] for job in jobs]),

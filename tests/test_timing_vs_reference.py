@@ -293,10 +293,12 @@ def _case(spec: dict, controller: str, *, seq=None, policy="asap", fixed_delay_s
     return ref_spec, (sc, loop_from_spec(spec, controller), window_from_spec(spec, controller))
 
 
-def _compare_ed(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipped_updates")):
+def _compare_ed(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipped_updates"),
+                delay_summary=False):
     """Position error at every true pulse (1e-6 rad), the delay of each true pulse's update
-    that produced an output (1e-9 s) and the named counts (exactly). Returns the measured
-    max |Δe_θ| [rad] and max |Δdelay| [s]."""
+    that produced an output (1e-9 s) and the named counts (exactly); ``delay_summary``: the
+    summary's mean/max delay too (its own test below). Returns the measured max |Δe_θ| [rad]
+    and max |Δdelay| [s], the reference's and the JAX result."""
     ref = simulate_reference(ref_spec)
     res = edcjax.simulate(*jax_args)
     assert ref.status == 0 and int(res.summary.status) == 0, ref.status_message
@@ -322,7 +324,20 @@ def _compare_ed(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipp
         got = getattr(res.summary, name)
         got = 0 if got is None else int(got)  # None: not modelled by this scenario (no timing)
         assert got == summary[name], (name, got, summary[name])
+    if delay_summary:
+        _compare_delay_summary(res, summary)
     return float(e_err.max()), float(d_err.max()), ref, res
+
+
+def _compare_delay_summary(res, summary):
+    """mean/max release → output delay over the window's updates that produced an output
+    (Results, HELPERS): 1e-12 s, sums of at most a few hundred delays of ≤ 10 ms."""
+    if res.summary.mean_delay_s is None:
+        return
+    assert abs(float(res.summary.mean_delay_s) - summary["mean_delay_s"]) < 1e-12, (
+        "mean_delay_s", float(res.summary.mean_delay_s), summary["mean_delay_s"])
+    assert abs(float(res.summary.max_delay_s) - summary["max_delay_s"]) < 1e-12, (
+        "max_delay_s", float(res.summary.max_delay_s), summary["max_delay_s"])
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -331,6 +346,15 @@ def test_event_driven_random_delays_asap(seed):
     seq = _random_fractions(seed, ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
     e, d, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq))
     assert ref.extras["timing"]["overruns"] == 0
+
+
+def test_event_driven_delay_summary_over_the_window_updates():
+    """Results: mean/max delay over the window's updates (released at a pulse k > settle)
+    that produced an output, the last pulse's included (its output acts after the run), the
+    one released at pulse ``settle`` not (its output acts inside the window). The baseline
+    tests check the same definition."""
+    seq = _random_fractions(SEEDS[0], ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq), delay_summary=True)
 
 
 @pytest.mark.parametrize("seed", SEEDS[:2])
@@ -437,6 +461,7 @@ def _compare_td(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipp
         got = getattr(res.summary, name)
         got = 0 if got is None else int(got)
         assert got == summary[name], (name, got, summary[name])
+    _compare_delay_summary(res, summary)
     return float(e_err.max()), float(d_err.max()), ref, res
 
 
