@@ -14,17 +14,21 @@ values_s=…)`` and the same scenario through ``edcjax.simulate``.
 
 Tolerances (float64):
 
-* position error 1e-6 rad at every pulse (event-driven) and 1e-7 rad at every sample
-  (baseline), the issue's figures. What is measured is the JAX path's fixed-step RK4
-  truncation error: the delayed split step integrates the part before the output switch in
-  time and the rest in angle, S sub-steps each, so a random delay sequence only moves the
-  split points; the reference's own error is below 1e-10 rad (a timed run with a constant
-  sequence reproduces its plain delayed loop to that, test below). Measured figures are in
-  the report of the test run (the margins are stated at each assert).
-* delays (release → output) and finish times 1e-9 s: these are sums of given execution
-  times and located pulse times; the pulse times of both sides agree to ~1e-11 s
-  (1e-6 rad / ω_r is 2.6e-9 s at 388 rad/s), the scheduler arithmetic is exact to ~1e-15 s.
-* counts (overruns, skipped, spurious, rejected, corrected, missed) exactly.
+* position error 1e-6 rad at every true pulse (event-driven) and at every sample (baseline),
+  the issue's figure. What it bounds is the JAX path's fixed-step RK4 truncation error: the
+  event-driven loop integrates each part of a pulse interval up to an output switch in time
+  and the rest in angle, S = 16 sub-steps each (h ≤ 0.39 rad at 1 PPR, ≤ 0.25 ms), the
+  baseline 8 sub-steps per 4 ms sample cut at the switches; a random delay sequence only
+  moves the cut points. The reference's own error is ≤ 1e-10 rad (its timed loop with a
+  constant sequence reproduces its plain delayed loop to that, test below). Measured
+  (2026-12-17, x64): event-driven ≤ 7.7e-12 rad on every timed case, 1.3e-10 rad with the
+  2π slips of the missed pulses; baseline ≤ 1.1e-12 rad. The bound has 4 orders of margin
+  for the integrator; the timing itself is held by the delays below.
+* delays (release → output) 1e-9 s: sums of given execution times, the hp tasks' work and
+  located pulse times (1e-6 rad / ω_r = 2.6e-9 s at 388 rad/s); measured ≤ 1.4e-14 s with
+  competing tasks, ≤ 1.1e-16 s without.
+* counts (overruns, skipped, late, spurious, rejected, corrected, missed) exactly; the
+  summary's mean/max delay 1e-12 s.
 """
 
 from __future__ import annotations
@@ -415,9 +419,10 @@ def test_event_driven_spurious_pulse(detect, timed):
 
 @pytest.mark.parametrize("drift_ppm", [100.0, -100.0])
 def test_event_driven_clock_drift_and_timer_wrap(drift_ppm):
-    """±100 ppm controller clock and a timer that wraps every 1.7 pulse periods, random delays."""
+    """±100 ppm controller clock, a 1 µs timer (stamps res·round(c/res)) that wraps every
+    1.7 pulse periods, random delays."""
     seq = _random_fractions(17, 120) * T_PULSE
-    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, drift_ppm=drift_ppm, wrap_s=1.7 * T_PULSE))
+    _compare_ed(*_case(_ed(timer_resolution_s=1e-6), "edc", seq=seq, drift_ppm=drift_ppm, wrap_s=1.7 * T_PULSE))
 
 
 def test_event_driven_competing_tasks():
