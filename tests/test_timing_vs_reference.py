@@ -160,6 +160,28 @@ def test_the_two_reference_schedulers_agree(seed):
     assert np.any(f_walk > starts + execs + 1e-6)  # the tasks did preempt
 
 
+@pytest.mark.parametrize("seed", SEEDS)
+def test_reference_scheduler_against_the_model_interference(seed):
+    """The reference's scheduler against :meth:`edcjax.timing.Interference.finish_s` (the
+    loops' exact finish time, folded modulo the hyperperiod after the first one), on starts
+    over 6 hyperperiods. 1e-12 s: float rounding only (both are the exact semantics)."""
+    rng = np.random.default_rng(seed)
+    n_tasks = int(rng.integers(1, 4))
+    # periods with a short hyperperiod (≤ 10 ms), offsets on the 1 µs grid below the period
+    periods = rng.choice([200, 250, 400, 500, 1000, 1250, 2000, 2500], n_tasks, replace=False) * 1e-6
+    load = rng.uniform(0.1, 0.6) * rng.dirichlet(np.ones(n_tasks))
+    tasks = [(float(rng.integers(0, int(round(p * 1e6)))) * 1e-6, float(p), float(u * p))
+             for p, u in zip(periods, load)]
+    model = Interference.from_tasks([Task(f"t{i}", p, c, i, o) for i, (o, p, c) in enumerate(tasks)],
+                                    len(tasks))
+    walk = ref_ed._PreemptingWork(tasks)
+    starts = np.sort(rng.uniform(0.0, 6.0 * model.hyperperiod_s, 300))
+    execs = rng.uniform(0.0, 2e-3, 300)
+    f_ref = np.array([walk.finish(s, c) for s, c in zip(starts, execs)])
+    f_jax = np.asarray(model.finish_s(jnp.asarray(starts), jnp.asarray(execs)))
+    np.testing.assert_allclose(f_jax, f_ref, rtol=0, atol=1e-12)
+
+
 def test_reference_overrun_policies_by_hand():
     """The bookkeeping of item 4 on a sequence whose fates can be read off: C (in pulse periods)
     0.3, 0.5, 1.4, 0.2, 0.6, 2.3, 0.1, 0.4 (repeating). The speed stays within ±1 % of ω_r, so a
