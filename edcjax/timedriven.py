@@ -841,8 +841,10 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
                               ripple_max=rip_max, timed=tm)
         out = None
         if trace:
-            out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age, got & good, n,
-                   jnp.where(good, delay_k, 0.0), good & over)
+            # the encoder reading as the software sees it: its age includes lost wraps
+            age_seen = age + tm.events.loss if wrapping else age
+            out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age_seen, got & good,
+                   n, jnp.where(good, delay_k, 0.0), good & over)
         return new, out
 
     settle = settle_samples
@@ -913,8 +915,6 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         es, dws, us, ucs, cur, ests, ns, ages, news = ys[:9]
         samples = jnp.arange(1, n_samples + 1, dtype=jnp.int32)
         t = samples.astype(dtype) * T_rate
-        if drifting:
-            ages = ages / clk  # the stamped pulse's true time
         trace_extra = {}
         if timing is not None:
             trace_extra = dict(delay_s=ys[10], overrun=ys[11])
@@ -927,7 +927,9 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             estimated_position_error_rad=ests[0] if est0 else None,
             estimated_omega_rad_s=wr + ests[1] if est0 else None,
             pulse_count=ns,
-            last_pulse_time_s=t - ages,
+            # The encoder reading is the software's (HELPERS item 5): the stamp on the
+            # controller clock, c(t_k) − age with c(t_k) = k T_s, while t_s is true time.
+            last_pulse_time_s=samples.astype(dtype) * T_ - ages if timed else t - ages,
             new_pulse=news,
             u_command_V=ucs,
             current_A=cur,
