@@ -40,6 +40,40 @@ the current direction at 0, then the rest with those of the direction at D·T. U
 diode-clamped freewheel pieces are split at the analytic zero crossing of the current; after
 it the current is set to 0 and held there (V_m = R i + k ω at every RK4 stage: DCM).
 
+**Timing** (issue 20; HELPERS Semantics 1–6; entered only when the scenario has
+``actuator.timing``, ``encoder.faults``, ``encoder.clock_drift_ppm`` or
+``encoder.timer_wrap_s``: with all four ``None`` the scan is the one above, op for op). The
+update of sample k is released at the sample instant, k T_s on the controller clock, i.e.
+t_k = k T_s/(1 + ρ·10⁻⁶) in true time; it reads the encoder as of t_k and needs C_k
+(:class:`~edcjax.timing.ExecutionTime`, drawn from ``UpdateTiming.uniforms(n)[k − 1]``),
+preempted by the more urgent tasks (``Interference.finish_s``). Its output acts from
+a_k = f_k (``asap``: a variable delay, lecture 6.2) or max(t_k + D, f_k) (``fixed``: "exactly
+one sample delay" for D = T_s, lecture 6.2.3; f_k > t_k + D is a late output). As
+durations are known at the release, so are f_k, the overrun f_k > t_{k+1} and the policy's
+verdict (``skip``: the releases while it runs are not run; ``abort``: no law step, no
+output; ``queue``: one pending release starts at the finish, a second is lost). The
+outputs in flight (at most two) switch the held u inside the next sample interval: the
+delayed path's two S-sub-step segments with the switch at a per-sample instant (three
+segments under ``queue``, where two outputs can land in one interval); an output beyond
+the interval is carried to the next. A constant C = τ with ``asap`` integrates on exactly
+the sub-steps of ``actuator.delay_s = τ``.
+
+Clock and timer: the stamps are c(t) = (1 + ρ·10⁻⁶) t, floored to the resolution as
+today; with a wrap W the software sees them mod W and unwraps by (stamp − previous) mod W
+at every accepted event, so an interval of W or more loses whole wraps (the measured
+pulse age grows by them). The reported e_θ is the true one (it ramps by ρ·10⁻⁶·ω_r·t as
+the loop locks to its own clock).
+
+Pulse faults (:class:`~edcjax.timing.PulseFaults`) and a wrapping timer run the
+candidate-pulse path of the slot errors event by event: true pulse k is missed per the
+list or its draw; a spurious event of the interval after pulse k sits at θ_k + α_k Δθ_k
+(one more crossing level per interval); with a window (lo, hi) each event's measured
+interval Δm since the last accepted one is compared with T_e = 2π/(PPR ω_r): below
+lo·T_e it is rejected, above hi·T_e it counts round(Δm/T_e). The draws are
+``PulseFaults.draws(pulse_draw_count(...))``, read per sample through a window from the
+last pulse. The switched PWM drive is not modelled with update timing or clock drift
+(refused in one line).
+
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` at a sub-step end (stall
 or reversal: the pulse counter assumes forward motion; ``STALLED``), rises above
 ``max_speed_fraction · ω_r`` at a sample (a runaway: ``OVERSPEED``, checked at every update
