@@ -40,6 +40,40 @@ the current direction at 0, then the rest with those of the direction at D·T. U
 diode-clamped freewheel pieces are split at the analytic zero crossing of the current; after
 it the current is set to 0 and held there (V_m = R i + k ω at every RK4 stage: DCM).
 
+**Timing** (issue 20; HELPERS Semantics 1–6; entered only when the scenario has
+``actuator.timing``, ``encoder.faults``, ``encoder.clock_drift_ppm`` or
+``encoder.timer_wrap_s``: with all four ``None`` the scan is the one above, op for op). The
+update of sample k is released at the sample instant, k T_s on the controller clock, i.e.
+t_k = k T_s/(1 + ρ·10⁻⁶) in true time; it reads the encoder as of t_k and needs C_k
+(:class:`~edcjax.timing.ExecutionTime`, drawn from ``UpdateTiming.uniforms(n)[k − 1]``),
+preempted by the more urgent tasks (``Interference.finish_s``). Its output acts from
+a_k = f_k (``asap``: a variable delay, lecture 6.2) or max(t_k + D, f_k) (``fixed``: "exactly
+one sample delay" for D = T_s, lecture 6.2.3; f_k > t_k + D is a late output). As
+durations are known at the release, so are f_k, the overrun f_k > t_{k+1} and the policy's
+verdict (``skip``: the releases while it runs are not run; ``abort``: no law step, no
+output; ``queue``: one pending release starts at the finish, a second is lost). The
+outputs in flight (at most two) switch the held u inside the next sample interval: the
+delayed path's two S-sub-step segments with the switch at a per-sample instant (three
+segments under ``queue``, where two outputs can land in one interval); an output beyond
+the interval is carried to the next. A constant C = τ with ``asap`` integrates on exactly
+the sub-steps of ``actuator.delay_s = τ``.
+
+Clock and timer: the stamps are c(t) = (1 + ρ·10⁻⁶) t, floored to the resolution as
+today; with a wrap W the software sees them mod W and unwraps by (stamp − previous) mod W
+at every accepted event, so an interval of W or more loses whole wraps (the measured
+pulse age grows by them). The reported e_θ is the true one (it ramps by ρ·10⁻⁶·ω_r·t as
+the loop locks to its own clock).
+
+Pulse faults (:class:`~edcjax.timing.PulseFaults`) and a wrapping timer run the
+candidate-pulse path of the slot errors event by event: true pulse k is missed per the
+list or its draw; a spurious event of the interval after pulse k sits at θ_k + α_k Δθ_k
+(one more crossing level per interval); with a window (lo, hi) each event's measured
+interval Δm since the last accepted one is compared with T_e = 2π/(PPR ω_r): below
+lo·T_e it is rejected, above hi·T_e it counts round(Δm/T_e). The draws are
+``PulseFaults.draws(pulse_draw_count(...))``, read per sample through a window from the
+last pulse. The switched PWM drive is not modelled with update timing or clock drift
+(refused in one line).
+
 **Failure as data.** If ω falls below ``min_speed_fraction · ω_r`` at a sub-step end (stall
 or reversal: the pulse counter assumes forward motion; ``STALLED``), rises above
 ``max_speed_fraction · ω_r`` at a sample (a runaway: ``OVERSPEED``, checked at every update
@@ -53,6 +87,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -65,7 +100,7 @@ from .result import Result, Summary, Trace
 from .scenario import Scenario
 from .status import Status
 
-__all__ = ["TimeDrivenState", "time_driven"]
+__all__ = ["TimeDrivenState", "pulse_draw_count", "time_driven"]
 
 _NEWTON_ITERATIONS = 3
 _ESTIMATES = ("estimated_position_error_rad", "estimated_speed_error_rad_s")
@@ -191,6 +226,33 @@ def _hermite_crossing(phi0, phi1, slope0, slope1, level):
     return s
 
 
+def _substeps_per_sample(sc: Scenario, loop: TimeDriven) -> int | None:
+    """RK4 sub-steps per sample of the non-switched paths (None for the switched drive)."""
+    drive = sc.actuator.drive
+    if drive is not None and drive.model == "switched":
+        return None
+    timing = sc.actuator.timing
+    if timing is not None:
+        return loop.substeps * (3 if timing.overrun == "queue" else 2)
+    return loop.substeps * (2 if sc.actuator.delay_s is not None else 1)
+
+
+def pulse_draw_count(sc: Scenario, loop: TimeDriven, n_samples: int) -> int:
+    """The n of ``PulseFaults.draws(n)`` the time-driven loop uses for ``n_samples``.
+
+    The candidate-pulse path passes at most two true pulses per sub-step, so no run reaches
+    a pulse index above 2 × (sub-steps per sample) × n_samples: that is n (+2), static
+    while ω_r may be traced. With JAX's partitionable threefry (the default since 0.5) the
+    draws are prefix-consistent (``draws(m)[:k] == draws(k)``), so a reference may replay
+    them with any n that covers its pulses. The switched drive's pieces are not bounded
+    this way: 8 revolutions per sample there.
+    """
+    sub = _substeps_per_sample(sc, loop)
+    if sub is None:
+        return int(n_samples) * sc.ppr * 8 + 2
+    return int(n_samples) * 2 * sub + 2
+
+
 def _rk4_unrolled_or_loop(body, carry, count):
     """``count`` applications of ``body``: a fori_loop (one compiled body) unless count is 1."""
     if count <= 1:
@@ -246,15 +308,19 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     # ------------------------------------------------ issue 20: timing, clock, pulse faults
     # Entered only when the scenario has one of them (None is structure): otherwise the
     # scan below is exactly the one before issue 20, bit for bit.
-    timing = getattr(act, "timing", None)
-    faults = getattr(enc, "faults", None)
-    drifting = getattr(enc, "clock_drift_ppm", None) is not None
-    wrapping = getattr(enc, "timer_wrap_s", None) is not None
+    timing = act.timing
+    faults = enc.faults
+    drifting = enc.clock_drift_ppm is not None
+    wrapping = enc.timer_wrap_s is not None
     timed = timing is not None or faults is not None or drifting or wrapping
     if timed and drive is not None and drive.model == "switched" and (
             timing is not None or drifting):
         raise ValueError("actuator.drive.model = 'switched' is not modelled with update timing "
                          "or clock drift by the TimeDriven loop; use drive.model = 'averaged'")
+    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
+    # one job runs at a time and its output lands in one interval; a queued job can finish
+    # in the same interval as the one before it.
+    n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
     # Per-event processing (a wrapped timer unwraps at every event, detection judges every
     # event): the candidate-pulse path, extended by the spurious events.
     events = timed and (slot_errors or missed or faults is not None or wrapping)
@@ -358,35 +424,60 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
 
     if faults is not None:
         # One draw per pulse index (HELPERS item 6): missed[k − 1], spurious[k], alpha[k].
-        # The index bound is static: 8 revolutions per sample (12,566 rad/s at 4 ms) is far
-        # beyond max_speed_fraction · ω_r, which stops the run first.
-        n_draw = int(n_samples) * ppr * 8 + 2
-        draw_missed, draw_spur, draw_alpha = faults.draws(n_draw, dtype)
+        n_draw = pulse_draw_count(sc, loop, n_samples)
+        # (no spurious events: no alpha draws; they were a third of the cost of the draws)
+        draw_missed, draw_spur, draw_alpha = (faults if spurious else eqx.tree_at(
+            lambda fa: fa.position_fraction, faults, jnp.asarray(0.5, dtype),
+            is_leaf=lambda v: v is None)).draws(n_draw, dtype)
         missed_list = tuple(int(p) for p in faults.missed_pulses)
         spur_list = tuple(int(p) for p in faults.spurious_pulses)
+        # The drawn arrays, as opposed to the lists, are read through a per-sample window
+        # starting at the last pulse index of the previous sample: the candidate path
+        # passes at most 2 true pulses per sub-step, so 2 per sub-step of the sample (+2)
+        # bound the indices a sample can reach. Gathering from the whole (batch × n_draw)
+        # arrays in every sub-step took 2.2 × as long (64 scenarios × 500 samples, CPU).
+        sub_per_sample = _substeps_per_sample(sc, loop)
+        windowed = sub_per_sample is not None
+        n_win = min(n_draw, 2 * sub_per_sample + 2) if windowed else n_draw
+        drawn = (faults.missed_probability is not None, faults.spurious_probability is not None,
+                 faults.position_fraction is None)
 
-    def fault_missed(idx):
+    def draw_window(n0):
+        """(base, missed, spurious, alpha) windows of the draws from pulse index n0."""
+        if not (windowed and any(drawn)):
+            return ()
+        base = jnp.clip(n0, 0, n_draw - n_win)
+        cut = lambda a, on: jax.lax.dynamic_slice(a, (base,), (n_win,)) if on else None  # noqa: E731
+        return (base, *(cut(a, on) for a, on in zip((draw_missed, draw_spur, draw_alpha), drawn)))
+
+    def drawn_at(win, which, i):
+        """Draw ``which`` (0 missed, 1 spurious, 2 alpha) at index i (≥ the window base)."""
+        if win:
+            return win[1 + which][jnp.clip(i - win[0], 0, n_win - 1)]
+        return (draw_missed, draw_spur, draw_alpha)[which][jnp.clip(i, 0, n_draw - 1)]
+
+    def fault_missed(idx, win):
         out = jnp.zeros((), bool)
         for p in missed_list:
             out = out | (idx == p)
         if faults.missed_probability is not None:
-            out = out | draw_missed[jnp.clip(idx - 1, 0, n_draw - 1)]
+            out = out | drawn_at(win, 0, idx - 1)
         return out
 
-    def spurious_after(idx):
+    def spurious_after(idx, win):
         out = jnp.zeros((), bool)
         for p in spur_list:
             out = out | (idx == p)
         if faults.spurious_probability is not None:
-            out = out | draw_spur[jnp.clip(idx, 0, n_draw - 1)]
+            out = out | drawn_at(win, 1, idx)
         return out
 
-    def alpha_after(idx):
+    def alpha_after(idx, win):
         if faults.position_fraction is not None:
             return f(faults.position_fraction)
-        return draw_alpha[jnp.clip(idx, 0, n_draw - 1)]
+        return drawn_at(win, 2, idx)
 
-    def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, m_k, q_k):
+    def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, win, m_k, q_k):
         """Every event of one sub-step in order (HELPERS items 5, 6): the true pulses (at
         most two per sub-step, as the candidate path), each missed or not, and the spurious
         event of each pulse interval; each accepted event's stamp and count."""
@@ -397,8 +488,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             lev_next = level(idx, m_k)
             if spurious:
                 lev_n = level(n, m_k)
-                is_sp = spurious_after(n) & ~sp_done
-                lev = jnp.where(is_sp, lev_n + alpha_after(n) * (lev_next - lev_n), lev_next)
+                is_sp = spurious_after(n, win) & ~sp_done
+                lev = jnp.where(is_sp, lev_n + alpha_after(n, win) * (lev_next - lev_n), lev_next)
             else:
                 is_sp = jnp.zeros((), bool)
                 lev = lev_next
@@ -408,7 +499,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             if missed:
                 lost = is_missed(idx)
             if faults is not None:
-                lost = lost | fault_missed(idx)
+                lost = lost | fault_missed(idx, win)
             lost = true_pulse & lost
             event = crossed & ~lost
             sl = _hermite_crossing(ph0, ph1, s0, s1, lev)
@@ -467,8 +558,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         s0, s1 = h * (wr + dw), h * (wr + dw_new)
         if events:
             n, cnt, got, tau_p, extra = pulse_events(
-                ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, extra[0], m_k, q_k)
-            extra = (extra,)
+                ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, extra[0], extra[1], m_k, q_k)
+            extra = (extra, carry[8])
         elif not (slot_errors or missed):
             j = jnp.floor(ph1 / dth)
             idx = m_k + j.astype(jnp.int32)
@@ -507,10 +598,6 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         # The period average for the current at every RK4 stage (drive.mean_voltage).
         return _Averaged(uff + du_app, du_app)
 
-    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
-    # one job runs at a time and its output lands in one interval; a queued job can finish
-    # in the same interval as the one before it.
-    n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
 
     def switches(carry, pend, Ts, xk):
         """[t_k, t_k + T_s] with the held u switched at the outputs in flight that land in
@@ -733,7 +820,8 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         x, tm = state.x, state.timed
         ev0 = ()
         if events:
-            ev0 = (tm.events._replace(last=-state.age),)
+            win = draw_window(state.n) if faults is not None else ()
+            ev0 = (tm.events._replace(last=-state.age), win)
         pend = None
         if timing is not None:
             pend = (tm.pend_a, tm.pend_du, tm.pend_valid, tm.du_app)
@@ -787,8 +875,10 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
                               ripple_max=rip_max, timed=tm)
         out = None
         if trace:
-            out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age, got & good, n,
-                   jnp.where(good, delay_k, 0.0), good & over)
+            # the encoder reading as the software sees it: its age includes lost wraps
+            age_seen = age + tm.events.loss if wrapping else age
+            out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age_seen, got & good,
+                   n, jnp.where(good, delay_k, 0.0), good & over)
         return new, out
 
     settle = settle_samples
@@ -831,7 +921,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         if timing is not None:
             n_out = jnp.maximum(tm.n_delay, 1).astype(dtype)
             extra.update(overruns=tm.overruns, skipped_updates=tm.skipped,
-                         late_outputs=tm.late if timing.policy == "fixed" else None,
+                         late_outputs=tm.late,  # 0 under asap: no fixed instant to miss
                          mean_delay_s=jnp.where(tm.n_delay > 0, tm.delay_sum / n_out, zero),
                          max_delay_s=tm.delay_max)
         if faults is not None:
@@ -859,8 +949,6 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         es, dws, us, ucs, cur, ests, ns, ages, news = ys[:9]
         samples = jnp.arange(1, n_samples + 1, dtype=jnp.int32)
         t = samples.astype(dtype) * T_rate
-        if drifting:
-            ages = ages / clk  # the stamped pulse's true time
         trace_extra = {}
         if timing is not None:
             trace_extra = dict(delay_s=ys[10], overrun=ys[11])
@@ -873,7 +961,9 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             estimated_position_error_rad=ests[0] if est0 else None,
             estimated_omega_rad_s=wr + ests[1] if est0 else None,
             pulse_count=ns,
-            last_pulse_time_s=t - ages,
+            # The encoder reading is the software's (HELPERS item 5): the stamp on the
+            # controller clock, c(t_k) − age with c(t_k) = k T_s, while t_s is true time.
+            last_pulse_time_s=samples.astype(dtype) * T_ - ages if timed else t - ages,
             new_pulse=news,
             u_command_V=ucs,
             current_A=cur,
