@@ -41,6 +41,20 @@ times are accumulated with a compensated (Neumaier) sum, and the time error is
 formed from the compensated sum, so pulse times stay accurate to ~1e-14 s over
 many seconds of simulated time.
 
+Real-time timing (issue 20, HELPERS.md Semantics 1–6)
+-----------------------------------------------------
+With ``controller.timing`` (``execution_sequence_s``: the given execution time of each
+update, cycled; ``policy`` "asap"/"fixed" with ``fixed_delay_s``; ``overrun``
+"skip"/"abort"/"queue"; ``tasks`` (name, period_s, execution_time_s, priority, offset_s)
+and the ISR's ``priority``) or the encoder's ``clock_drift_ppm``, ``timer_wrap_s``,
+``timer_resolution_s``, ``missed_pulses``, ``spurious_pulses`` ((k, α) pairs) and
+``pulse_check_window``, the loop of :func:`_simulate_timed` runs: the solver is stopped at
+every pulse angle (true and spurious) and at every job finish and output instant, its own
+release-by-release scheduler (:class:`_PreemptingWork`) gives the finish times, and
+``extras["updates"]`` / ``extras["timing"]`` hold the per-update release, start, finish,
+output, delay and fate and the overrun/skip/late/fault counts. The rows stay one per true
+pulse (missed ones included: the motor still passes the angle), e_θ the true one.
+
 Example
 -------
 >>> res = simulate_reference({"simulation": {"n_pulses": 5, "settle_pulses": 0}})
@@ -656,6 +670,12 @@ def _float(value, where: str, *, lo: float | None = None, strict: bool = False) 
     return x
 
 
+def _priority(value, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{where} must be an integer, got {value!r}")
+    return int(value)
+
+
 def _timing(ctrl: dict) -> dict | None:
     """The validated ``controller.timing`` table, or None when absent."""
     tab = ctrl.get("timing")
@@ -688,12 +708,14 @@ def _timing(ctrl: dict) -> dict | None:
             "name": str(task.get("name", f"task{i}")),
             "period_s": _float(task.get("period_s"), f"{where}.period_s", lo=0.0, strict=True),
             "execution_time_s": _float(task.get("execution_time_s"), f"{where}.execution_time_s", lo=0.0),
-            "priority": int(task.get("priority")),
+            "priority": _priority(task.get("priority"), f"{where}.priority"),
             "offset_s": _float(task.get("offset_s", 0.0), f"{where}.offset_s", lo=0.0),
         })
     priority = tab.get("priority")
     if tasks and priority is None:
         raise ValueError("controller.timing.priority (the ISR's) is needed with tasks")
+    if priority is not None:
+        priority = _priority(priority, "controller.timing.priority")
     prios = [t["priority"] for t in tasks] + ([int(priority)] if priority is not None else [])
     if len(set(prios)) != len(prios):
         raise ValueError(f"controller.timing: duplicate priorities {prios}")

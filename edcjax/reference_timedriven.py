@@ -44,6 +44,13 @@ Real-time effects (lecture 6; optional spec keys)
 * ``baseline.slot_errors_rad`` (PPR values): pulse n occurs at θ = nΔθ + ε_{n mod PPR};
   the observer still assumes nΔθ.
 
+* ``baseline.timing`` (issue 20: ``execution_sequence_s``, ``policy``, ``fixed_delay_s``,
+  ``overrun``, ``tasks``, ``priority``, ``held_state``) and the baseline encoder's
+  ``clock_drift_ppm``, ``timer_wrap_s``, ``missed_pulses``, ``spurious_pulses``,
+  ``pulse_check_window``: :func:`_simulate_timed_baseline` (HELPERS.md Semantics 1–6), with
+  its own scheduler (:class:`_HigherPriorityLoad`, a different algorithm from
+  :mod:`edcjax.reference`'s).
+
 Example
 -------
 >>> spec = {"reference": {"speed_rad_s": 388.0}, "simulation": {"n_samples": 20}}
@@ -463,9 +470,13 @@ def _baseline_timing(bl: dict) -> dict:
     overrun = tab.get("overrun", "skip")
     if overrun not in ("skip", "abort", "queue"):
         raise ValueError(f"baseline.timing.overrun must be skip, abort or queue, got {overrun!r}")
-    tasks = [{"offset_s": float(t.get("offset_s", 0.0)), "period_s": float(t["period_s"]),
-              "execution_time_s": float(t["execution_time_s"]), "priority": int(t["priority"])}
-             for t in tab.get("tasks", []) or []]
+    tasks = []
+    for i, t in enumerate(tab.get("tasks", []) or []):
+        missing = [key for key in ("period_s", "execution_time_s", "priority") if key not in t]
+        if missing:
+            raise ValueError(f"baseline.timing.tasks[{i}] needs {', '.join(missing)}")
+        tasks.append({"offset_s": float(t.get("offset_s", 0.0)), "period_s": float(t["period_s"]),
+                      "execution_time_s": float(t["execution_time_s"]), "priority": int(t["priority"])})
     prio = tab.get("priority")
     if tasks and prio is None:
         raise ValueError("baseline.timing.priority (the ISR's) is needed with tasks")
