@@ -1057,7 +1057,8 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
                 counts["rejected_pulses"] += 1
                 return
             if dm > window[1] * t_e:
-                counts["corrected_pulses"] += 1
+                # corrected_pulses: the pulses the detection assumed missed, round(Δm/T_e) − 1
+                counts["corrected_pulses"] += round(dm / t_e) - 1
                 count += round(dm / t_e)
             else:
                 count += 1

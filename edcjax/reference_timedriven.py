@@ -689,7 +689,8 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
                 stats["rejected_pulses"] += 1
                 return
             if dm > window[1] * t_e:
-                stats["corrected_pulses"] += 1
+                # corrected_pulses: the pulses the detection assumed missed, round(Δm/T_e) − 1
+                stats["corrected_pulses"] += round(dm / t_e) - 1
                 cap["n"] += round(dm / t_e)
             else:
                 cap["n"] += 1

@@ -439,6 +439,17 @@ def test_event_driven_spurious_pulse(detect, timed):
                 + (("rejected_pulses",) if detect else ()))
 
 
+def test_consecutive_missed_pulses_are_corrected_as_two():
+    """Two missed pulses in a row: with detection the interval of 3 T_e counts 3, and
+    ``corrected_pulses`` counts the 2 pulses the detection assumed missed (both loops)."""
+    _, _, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", missed=(30, 31), window=(0.5, 1.5)),
+                               counts=("missed_pulses", "corrected_pulses"))
+    assert ref.extras["timing"]["corrected_pulses"] == 2
+    _, _, ref, _ = _compare_td(*_case(TD_SPEC, "baseline", missed=(100, 101), window=(0.5, 1.5)),
+                               counts=("missed_pulses", "corrected_pulses"))
+    assert ref.extras["timing"]["corrected_pulses"] == 2
+
+
 @pytest.mark.parametrize("drift_ppm", [100.0, -100.0])
 def test_event_driven_clock_drift_and_timer_wrap(drift_ppm):
     """±100 ppm controller clock, a 1 µs timer (stamps res·round(c/res)) that wraps every
