@@ -374,13 +374,54 @@ def test_event_driven_random_delays_asap(seed):
     assert ref.extras["timing"]["overruns"] == 0
 
 
-def test_event_driven_delay_summary_over_the_window_updates():
+def test_event_driven_run_statistics_count_the_updates_released_in_the_run():
     """Results: mean/max delay over the window's updates (released at a pulse k > settle)
     that produced an output, the last pulse's included (its output acts after the run), the
-    one released at pulse ``settle`` not (its output acts inside the window). The baseline
-    tests check the same definition."""
+    one released at pulse ``settle`` not (its output acts inside the window); a late output
+    is counted for every update released in the run, also the last one whose finish lies
+    after the last pulse. The baseline tests check the same definitions."""
     seq = _random_fractions(SEEDS[0], ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
     _compare_ed(*_case(ED_SPEC, "edc", seq=seq), delay_summary=True)
+    seq = _random_fractions(47, 120, hi=1.6) * T_PULSE
+    seq[0] = 0.5 * T_PULSE
+    _compare_ed(*_case(ED_SPEC, "edc", seq=seq, policy="fixed", fixed_delay_s=0.5 * T_PULSE, overrun="queue"),
+                counts=("late_outputs",))
+
+
+@pytest.mark.parametrize("overrun", ["skip", "queue"])
+def test_event_driven_fixed_delay_beyond_the_period(overrun):
+    """D = 1.3 pulse periods (allow_beyond_period): every output acts after the next pulse,
+    two outputs in flight; execution times 0–90 % (skip) or 0–160 % (queue: overruns, late
+    outputs, a waiting release; C_1 < T_e, see the first-update test). The late count is in
+    the run-statistics test (the last update's finish lies after the run)."""
+    hi = 0.9 if overrun == "skip" else 1.6
+    seq = _random_fractions(43, 120, hi=hi) * T_PULSE
+    seq[0] = 0.5 * T_PULSE
+    _, _, ref, _ = _compare_ed(*_case(ED_SPEC, "edc", seq=seq, policy="fixed", fixed_delay_s=1.3 * T_PULSE,
+                                      overrun=overrun))
+    assert np.nanmin(ref.extras["updates"]["delay_s"]) >= 1.3 * T_PULSE - 1e-15
+
+
+def test_event_driven_inductance_and_slot_errors():
+    """The third-order motor (L = 1 mH) with random delays and a detected missed pulse; and a
+    4 PPR encoder with slot errors (pulse distances vary) with random delays of 0–90 % of the
+    nominal pulse period. The reference's e_θ is the timing error alone, the loop's the print's
+    (minus the slot's ε_n − ε_0), as in test_robustness_implementation."""
+    spec = copy.deepcopy(ED_SPEC)
+    spec["motor"]["inductance_H"] = 1e-3
+    _compare_ed(*_case(spec, "edc", seq=_random_fractions(43, 120) * T_PULSE, missed=(40,), window=(0.5, 1.5)),
+                counts=("overruns", "missed_pulses", "corrected_pulses"))
+    eps = np.array([0.0, 0.02, -0.015, 0.01])
+    spec = copy.deepcopy(ED_SPEC)
+    spec["encoder"] = {"ppr": 4, "slot_errors_rad": list(eps)}
+    spec["simulation"] = {"n_pulses": 240, "settle_pulses": 40, "substeps": 8}
+    ref_spec, args = _case(spec, "edc", seq=_random_fractions(53, 240) * T_PULSE / 4)
+    ref, res = simulate_reference(ref_spec), edcjax.simulate(*args)
+    slot = eps[ref.pulse % 4] - eps[0]
+    np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad - slot,
+                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.trace.delay_s)[:-1], ref.extras["updates"]["delay_s"][:-1],
+                               rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("seed", SEEDS[:2])
@@ -519,6 +560,15 @@ def test_baseline_random_delays_fixed():
     _, _, ref, _ = _compare_td(*_case(TD_SPEC, "baseline", seq=seq, policy="fixed", fixed_delay_s=0.5 * T_S),
                                counts=("overruns", "skipped_updates", "late_outputs"))
     assert ref.extras["timing"]["late_outputs"] > 20
+
+
+@pytest.mark.parametrize("overrun", ["skip", "queue"])
+def test_baseline_fixed_delay_beyond_the_period(overrun):
+    """D = 1.3 T_s: two outputs in flight; 0–90 % (skip) or 0–160 % of T_s (queue, overruns)."""
+    hi = 0.9 if overrun == "skip" else 1.6
+    seq = _random_fractions(47, N_TD, hi=hi) * T_S
+    _compare_td(*_case(TD_SPEC, "baseline", seq=seq, policy="fixed", fixed_delay_s=1.3 * T_S, overrun=overrun),
+                counts=("overruns", "skipped_updates", "late_outputs"))
 
 
 @pytest.mark.parametrize("overrun", ["skip", "abort", "queue"])
