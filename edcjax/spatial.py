@@ -167,6 +167,9 @@ class ExtState(NamedTuple):
     faults: tuple
 
 
+PSEUDO = -2.0  # the delay marking ext0's pseudo-output (any d < 0 stays out of the statistics)
+
+
 def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: int,
                  trace: bool, adjoint: str = "checkpoint") -> Result:
     """The event-driven loop of one scenario (module docstring); :func:`edcjax.simulate`
@@ -573,10 +576,11 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             win_hi = jnp.asarray(faults.window[1], dtype) * t_nom
         cap_factor = 1.0 / floor  # an interval lasts at most length/floor (stall check)
 
-    def stamp(t_ref, rel):
-        """The timer's stamp of a pulse at reference time t_ref + rel, as (stamp − t_ref):
-        res · round(t / res) (res = 0: exact), eq. (4)'s t_m."""
+    def stamp(k, rel):
+        """The timer's stamp of a pulse at time t_ref + rel, t_ref = k Δθ/ω_r, as
+        (stamp − t_ref): res · round(t / res) (res = 0: exact), eq. (4)'s t_m."""
         res = jnp.asarray(timer_resolution_s, dtype)
+        t_ref = k.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr
         t_meas = res * jnp.round((t_ref + rel) / jnp.where(res > 0, res, 1.0))
         return jnp.where(res > 0, t_meas - t_ref, rel)
 
@@ -646,6 +650,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             u_act = jnp.where(due, p, u_act)
             delays = record(delays, d, due)
             slots = shift(slots, due)
+        # the pseudo-output of ext0 only splits the first segment: beyond it, it would
+        # occupy the slot update 1 needs (its value is u0, which acts anyway)
+        slots = shift(slots, slots[0][2] & (slots[0][3] == PSEUDO))
         return dt, dw, cur, u_act, es._replace(slots=slots, delays=delays,
                                                jobs=es.jobs.advance(elapsed) if es.jobs else ())
 
@@ -656,9 +663,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
         Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran, killed): killed is
         the trace row (pulse) of an update aborted here, 0 if none."""
-        t_ref = base_k.astype(dtype) * t_nom
+        t_ref = base_k.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr  # as the plain path's
         c_rel = rel if rho is None else rel + rho * (t_ref + rel)  # c(t) = (1 + ρ) t
-        st = c_rel if timer_resolution_s is None else stamp(t_ref, c_rel)
+        st = c_rel if timer_resolution_s is None else stamp(base_k, c_rel)
         clock = es.clock
         if wrap is not None:
             # The software sees stamps mod W and adds (stamp_j − stamp_{j−1}) mod W.
@@ -853,10 +860,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if timer_resolution_s is not None:
             # The pulse is time-stamped by a timer of finite resolution: the controller sees
             # the quantised measured time t_m = res · round(t / res) (res = 0: exact).
-            res = jnp.asarray(timer_resolution_s, dtype)
-            t_ref = pulse.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr
-            t_meas = res * jnp.round((t_ref + dt) / jnp.where(res > 0, res, 1.0))
-            dt_seen = jnp.where(res > 0, t_meas - t_ref, dt)
+            dt_seen = stamp(pulse, dt)
         else:
             dt_seen = dt
         cmd, ctrl_new, aux = control(dt_seen, state.control)
@@ -896,12 +900,12 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         slots0 = (empty_slot,) * n_slots
         if n_slots:
             # u0 "switches" to itself at update 1's output instant: physically nothing,
-            # numerically the same
-            # split of the first interval as the delayed path's (u_prev = u = u0), so that
-            # the deterministic limit matches it on the same sub-steps. Its delay −1 keeps
-            # it out of the delay statistics.
+            # numerically the same split of the first interval as the delayed path's
+            # (u_prev = u = u0), so that the deterministic limit matches it on the same
+            # sub-steps. Its delay PSEUDO keeps it out of the statistics; segment() drops it
+            # after the first segment.
             r0 = c_all[0] if policy == "asap" else jnp.maximum(fixed_delay, c_all[0])
-            slots0 = ((r0, u0, jnp.asarray(True), -jnp.ones((), dtype)),) + slots0[1:]
+            slots0 = ((r0, u0, jnp.asarray(True), jnp.asarray(PSEUDO, dtype)),) + slots0[1:]
         ext0 = ExtState(
             slots=slots0,
             jobs=Jobs.start(dtype) if has_jobs else (),
@@ -953,7 +957,15 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         max_observer_error_rad=final.observer_error_max[0] if has_observer else None,
     )
     if extended:
-        summary = _ext_summary(summary, final.ext, timing is not None, has_faults, dtype)
+        es = final.ext
+        if es.delays:
+            # outputs still pending at the end act after the run: their updates (released
+            # in the window) produced an output too
+            delays = es.delays
+            for _, _, v, d in es.slots:
+                delays = record(delays, d, v)
+            es = es._replace(delays=delays)
+        summary = _ext_summary(summary, es, timing is not None, has_faults, dtype)
     tr = None
     if trace:
         dts, dws, us, ucs, ehs, dwhs = ys[:6]
