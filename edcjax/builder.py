@@ -8,7 +8,7 @@ the ``controller`` table; ``controller="baseline"`` the :class:`~edcjax.observer
 of the ``baseline`` table (its encoder, gains, sample period, delay, limit …). The scipy
 references read the same dicts with their own code.
 
-The real-time timing of issue 20 (HELPERS "Semantics"): a ``timing`` table in ``controller``
+The real-time timing of issue 20 (docs/timing.md §1–§6): a ``timing`` table in ``controller``
 or ``baseline`` becomes the actuator's :class:`~edcjax.timing.UpdateTiming`
 (:func:`timing_from_table`: its :class:`~edcjax.timing.ExecutionTime`, the
 :class:`~edcjax.timing.Interference` of the ``processor`` table's more urgent tasks, the
@@ -116,9 +116,15 @@ def timing_from_table(timing: dict, period_s, processor: dict | None = None, *,
             fixed = jnp.asarray(_num(timing["fixed_delay_fraction"])) * period_s()
         else:
             fixed = _num(timing["fixed_delay_s"])
+    extra = {}
+    # The loop side adds the static field UpdateTiming.allow_beyond_period (a fixed delay
+    # beyond the update period, docs/timing.md §3) on its own branch: pass the config's flag
+    # only where the field exists, so that this builder works before and after that merge.
+    if "allow_beyond_period" in UpdateTiming.__dataclass_fields__:
+        extra["allow_beyond_period"] = bool(timing.get("allow_beyond_period", False))
     return UpdateTiming(execution=execution, interference=interference, policy=policy, fixed_delay_s=fixed,
                         overrun=timing.get("overrun", "skip"), seed=_int_leaf(timing.get("seed", 0)),
-                        where=where)
+                        where=where, **extra)
 
 
 _FAULT_KEYS = ("missed_pulses", "spurious_pulses", "spurious_pulse_probability", "spurious_position_fraction",
@@ -127,7 +133,7 @@ _FAULT_KEYS = ("missed_pulses", "spurious_pulses", "spurious_pulse_probability",
 
 def faults_from_table(table: dict, *, where: str = "encoder"):
     """The :class:`~edcjax.timing.PulseFaults` of an ``[encoder]`` / ``[baseline]`` table's
-    fault keys (HELPERS "Semantics" 6), or None if it has none.
+    fault keys (docs/timing.md §6), or None if it has none.
 
     ``missed_pulse_probability`` is a fault key here unless the table also has
     ``missed_pulse_seed``: that pair is the earlier missed-pulse model of the time-driven
@@ -193,7 +199,7 @@ def controller_from_spec(spec: dict, controller: str = "edc"):
 
 
 def _timer_wrap_s(encoder: dict):
-    """W = 2^timer_bits · timer_resolution_s (HELPERS "Semantics" 5), or None (no wrap)."""
+    """W = 2^timer_bits · timer_resolution_s (docs/timing.md §5), or None (no wrap)."""
     bits = encoder.get("timer_bits")
     if bits is None:
         return None

@@ -29,11 +29,12 @@ from pathlib import Path
 from typing import Any
 
 from .schema.base import validate
-from .schema.scenario import (EDGE_SHAPES, MAX_SPEED_RAD_S, MIN_SAMPLE_PERIOD_S, SCENARIO_TABLES,
+from .schema.scenario import (EDGE_SHAPES, FAULT_KEYS, MAX_SPEED_RAD_S, MIN_SAMPLE_PERIOD_S, SCENARIO_TABLES,
                               Baseline, Limits, ScenarioConfig, Simulation, TopLevel)
 
 __all__ = [
     "BASELINE_EXPERIMENT_TABLES",
+    "CLOCK_AND_FAULT_KEYS",
     "EDGE_SHAPES",
     "FREQ_UNITS",
     "MAX_SPEED_RAD_S",
@@ -54,6 +55,7 @@ __all__ = [
     "parse_override",
     "apply_overrides",
     "pulse_period_s",
+    "refuse_unmodelled",
     "scenario_config",
     "validate_baseline",
     "validate_baseline_experiment",
@@ -295,6 +297,41 @@ def check_top_level(config: dict, allowed) -> str:
     """
     allowed = tuple(allowed)
     return validate_top_level(config, None, allowed, scenario_tables=(), seed="seed" in allowed)["title"] or ""
+
+
+CLOCK_AND_FAULT_KEYS = ("timer_bits", "clock_drift_ppm", *FAULT_KEYS, "fault_seed")
+"""The keys of issue 20 in ``[encoder]`` and ``[baseline]``: the controller's clock, the timer
+wrap-around and the pulse faults (docs/timing.md §5, §6)."""
+
+
+def refuse_unmodelled(config: dict, kind: str, *, timing: Iterable[str] = (), encoders: Iterable[str] = (),
+                      use: str = "kind 'timing' or 'montecarlo'") -> None:
+    """Refuse the timing keys of docs/timing.md §9 that ``kind`` would accept but not use.
+
+    ``timing``: the tables (``"controller"``, ``"baseline"``) whose ``timing`` sub-table the kind
+    does not model; when every timed table the config could have is refused, so are
+    ``[[processor.tasks]]`` (they act only through an update's timing, §2). ``encoders``: the
+    tables (``"encoder"``, ``"baseline"``) whose clock, wrap and fault keys
+    (:data:`CLOCK_AND_FAULT_KEYS`) the kind does not model. One-line :class:`ConfigError`
+    naming the key and the kinds that do model it; a kind that builds its scenarios through
+    :func:`edcjax.builder.scenario_from_spec` keeps them (there they act).
+    """
+    timing = tuple(timing)
+    for t in timing:
+        table = config.get(t)
+        if isinstance(table, dict) and table.get("timing") is not None:
+            raise ConfigError(f"{t}.timing", f"kind {kind!r} does not model update timing; use {use}")
+    proc = config.get("processor")
+    if {"controller", "baseline"} <= set(timing) and isinstance(proc, dict) and proc.get("tasks"):
+        raise ConfigError("processor.tasks", f"kind {kind!r} does not model competing tasks; use {use}")
+    for e in encoders:
+        table = config.get(e)
+        if not isinstance(table, dict):
+            continue
+        for name in CLOCK_AND_FAULT_KEYS:
+            if table.get(name) is not None:
+                raise ConfigError(f"{e}.{name}", f"kind {kind!r} does not model the controller's clock, timer "
+                                                 f"wrap or pulse faults; use {use}")
 
 
 # --- resource bounds, checked before anything is compiled -----------------------------

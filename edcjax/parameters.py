@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 __all__ = ["CONTROLLER_OBJECT_LEAVES", "CONTROLLER_OF", "DEFAULT_VARIABLES", "FAMILIES", "GRADIENT_COST",
            "NON_DIFFERENTIABLE", "POSITIVE_LEAVES", "SEARCH_GROUPS", "TABLE_ONLY", "TRANSFORMS",
-           "DecisionVariable", "leaf_bounds", "resolve_variable"]
+           "DecisionVariable", "in_search_group", "leaf_bounds", "resolve_variable"]
 
 TRANSFORMS = ("log", "box", "none")
 
@@ -84,8 +84,27 @@ SEARCH_GROUPS: dict[str, tuple[str, ...]] = {
     "sheets": ("disturbance.sheets",),
     "load_Nm": ("disturbance.load_Nm",),
     "phase_rad": ("disturbance.spectrum.phase_rad",),
+    # docs/timing.md §1, §2: the execution times of the updates and of the competing tasks (a
+    # task's period, offset and priority are static: they shape the release table).
+    "timing": ("controller.timing.execution_time_s", "controller.timing.execution_spread_s", "baseline.timing.",
+               "processor.tasks[*].execution_time_s"),
 }
-"""``worstcase.search`` group names (today's) → the drawn leaf paths they stand for."""
+"""``worstcase.search`` group names → the drawn leaf paths they stand for: prefixes, where
+``[*]`` stands for any list index (:func:`in_search_group`)."""
+
+
+def in_search_group(path: str, group: str) -> bool:
+    """Whether the drawn leaf ``path`` belongs to the :data:`SEARCH_GROUPS` entry ``group``:
+    it starts with one of the group's prefixes, ``[*]`` matching any index ``[i]``."""
+    import re
+
+    for pre in SEARCH_GROUPS[group]:
+        if "[*]" not in pre:
+            if path.startswith(pre):
+                return True
+        elif re.match(re.escape(pre).replace(re.escape("[*]"), r"\[\d+\]"), path):
+            return True
+    return False
 
 GRADIENT_COST = 5.0
 """A gradient of the loss with respect to these parameters costs about this many forward

@@ -815,18 +815,17 @@ _PHASE = "disturbance.spectrum.phase_rad"
 def adversarial_variables(space, search: Sequence[str], group: int = 0) -> list:
     """The drawn leaves of ``space`` that ``search`` names: leaf paths or today's group
     names (:data:`~edcjax.parameters.SEARCH_GROUPS`: ``motor``, ``spectrum``, ``sheets``,
-    ``load_Nm``, ``phase_rad``). Each must be drawn from a continuous distribution with a
+    ``load_Nm``, ``phase_rad``, ``timing``). Each must be drawn from a continuous distribution with a
     bounded support (a truncated normal's ±truncate_sigma·std, a uniform's [min, max]);
     a group keeps the members that are. Raises ``ValueError`` naming the entry."""
-    from .parameters import SEARCH_GROUPS
+    from .parameters import SEARCH_GROUPS, in_search_group
 
     drawn = _drawn_leaves(space, group)
     by_path = {v.path: v for v in drawn}
     out: dict[str, Any] = {}
     for entry in search:
         if entry in SEARCH_GROUPS:
-            hits = [v for v in drawn if any(v.path.startswith(p) for p in SEARCH_GROUPS[entry])
-                    and _searchable(v) is None]
+            hits = [v for v in drawn if in_search_group(v.path, entry) and _searchable(v) is None]
             if not hits:
                 raise ValueError(f"{entry!r}: no drawn continuous leaf of this group in the space")
             out.update({v.path: v for v in hits})
@@ -1024,18 +1023,54 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
-def spec_to_toml(spec: dict, *, title: str = "", comment: str = "") -> str:
-    """A ``kind = "simulate"`` TOML of a scenario spec (README "Config reference")."""
+def _timing_lines(name: str, timing: dict | None) -> list[str]:
+    """A normalised ``[controller.timing]`` / ``[baseline.timing]`` table
+    (:meth:`edcjax.schema.scenario.Timing.spec`) as config lines: the values in place
+    (``execution_source`` dropped: the base is a number, the one ``"cpuload"`` resolved to;
+    ``fixed_delay_s`` dropped where ``fixed_delay_fraction`` is the leaf, as the builder
+    derives the delay from it), the seed kept, so that a re-run draws the same execution times."""
+    if timing is None:
+        return []
+    body = {k: v for k, v in timing.items() if k != "execution_source" and v is not None}
+    if "fixed_delay_fraction" in body:
+        body.pop("fixed_delay_s", None)
+    return [f"[{name}]", *(f"{k} = {_toml_value(v)}" for k, v in body.items()), ""]
+
+
+def _flat(table: dict) -> dict:
+    body = {k: v for k, v in table.items() if v is not None and not isinstance(v, dict)}
+    if body.get("delay_fraction") is not None:
+        body.pop("delay_s", None)  # the fraction is the leaf; delay_s was derived from it
+    return body
+
+
+def spec_to_toml(spec: dict, *, title: str = "", comment: str = "", kind: str = "simulate",
+                 baseline: bool = False) -> str:
+    """A config of ``kind`` (default ``"simulate"``) that re-runs the scenario of ``spec``
+    (README "Config reference"): the flat tables, ``[controller.timing]``, ``[processor]``
+    with its ``[[processor.tasks]]`` (docs/timing.md §9), the encoder's clock and fault keys
+    (flat keys of ``[encoder]``) and the disturbance's entries. ``baseline``: write
+    ``[baseline]`` and ``[baseline.timing]`` too, for a kind that runs the baseline
+    (``kind = "simulate"`` refuses the table). Round trip: the written config, validated
+    again, builds the same scenario (tests/test_tuning.py, tests/test_timing_config.py)."""
     lines = [f"# {c}" for c in comment.splitlines()] if comment else []
-    lines += ['kind = "simulate"', f"title = {_toml_value(title)}", ""]
+    lines += [f"kind = {_toml_value(kind)}", f"title = {_toml_value(title)}", ""]
     for table in ("motor", "encoder", "reference", "controller", "simulation"):
-        body = {k: v for k, v in spec.get(table, {}).items()
-                if v is not None and not isinstance(v, dict)}
-        if body.get("delay_fraction") is not None:
-            body.pop("delay_s", None)  # the fraction is the leaf; delay_s was derived from it
         lines.append(f"[{table}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in _flat(spec.get(table, {})).items()]
         lines.append("")
+        if table == "controller":
+            lines += _timing_lines("controller.timing", spec.get("controller", {}).get("timing"))
+    if baseline and spec.get("baseline") is not None:
+        lines += ["[baseline]", *(f"{k} = {_toml_value(v)}" for k, v in _flat(spec["baseline"]).items()), ""]
+        lines += _timing_lines("baseline.timing", spec["baseline"].get("timing"))
+    proc = spec.get("processor")
+    if proc is not None:
+        lines += ["[processor]", *(f"{k} = {_toml_value(v)}" for k, v in proc.items()
+                                   if k != "tasks" and v is not None), ""]
+        for task in proc.get("tasks") or []:
+            lines += ["[[processor.tasks]]", *(f"{k} = {_toml_value(v)}" for k, v in task.items()
+                                               if v is not None), ""]
     dist = spec.get("disturbance", {})
     lines.append("[disturbance]")
     lines.append(f"load_Nm = {_toml_value(float(dist.get('load_Nm', 0.0)))}")

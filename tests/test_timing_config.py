@@ -1,8 +1,8 @@
-"""The timing config of issue 20 (HELPERS "Config"): ``[controller.timing]``,
+"""The timing config of issue 20 (docs/timing.md §9): ``[controller.timing]``,
 ``[baseline.timing]``, the shared ``[processor]`` with ``[[processor.tasks]]``, the encoder's
 clock / wrap / fault keys (and the same in ``[baseline]``).
 
-1. Every error HELPERS lists is a one-line exit 2 through the real CLI, answered without
+1. Every error docs/timing.md §9 lists is a one-line exit 2 through the real CLI, answered without
    importing JAX (the runner of tests/test_config_errors.py: an import hook refuses JAX), and
    a good timing config of each kind gets past validation (it reaches the hook).
 2. A config round trip: config → validated spec → :func:`edcjax.builder.scenario_from_spec`
@@ -174,6 +174,34 @@ ERROR_CASES = [
      "processor.tasks: compete with the controller's interrupt only when it has an execution time"),
     ("cpu-load does not read tasks", "cpu_load.toml", [f"processor.tasks=[{TASK}]"],
      'processor.tasks: is not read by kind = "cpu-load"'),
+    # --- kinds that would accept a timing key without using it refuse it (the others build
+    # their scenarios through edcjax.builder.scenario_from_spec, where it acts)
+    ("linear refuses controller.timing", "linear_paper.toml", [TIMED],
+     "controller.timing: kind 'linear' does not model update timing; use kind 'timing' or 'montecarlo'"),
+    ("delay-sweep refuses controller.timing", "delay_sweep.toml", [TIMED],
+     "controller.timing: kind 'delay-sweep' does not model update timing; use kind 'timing' or 'montecarlo'"),
+    ("delay-sweep refuses baseline.timing", "delay_sweep.toml",
+     ["delay_sweep.include_baseline=true", "baseline.timing.execution_time_s=1e-5"],
+     "baseline.timing: kind 'delay-sweep' does not model update timing"),
+    ("pwm refuses baseline.timing", "pwm.toml", ["baseline.timing.execution_time_s=1e-5"],
+     "baseline.timing: kind 'pwm' does not model update timing; use kind 'timing' or 'montecarlo'"),
+    ("pwm refuses controller.timing", "pwm.toml", [TIMED], "controller.timing: kind 'pwm' does not model"),
+    ("pwm refuses tasks", "pwm.toml", [f"processor.tasks=[{TASK}]"],
+     "processor.tasks: kind 'pwm' does not model competing tasks; use kind 'timing' or 'montecarlo'"),
+    ("pwm refuses the event-driven encoder's drift", "pwm.toml", ["encoder.clock_drift_ppm=50.0"],
+     "encoder.clock_drift_ppm: kind 'pwm' does not model the controller's clock, timer wrap or pulse faults"),
+    ("encoder-errors refuses encoder faults", "encoder_errors.toml", ["encoder.missed_pulses=[3]"],
+     "encoder.missed_pulses: kind 'encoder-errors' does not model the controller's clock"),
+    ("encoder-errors refuses baseline faults", "encoder_errors.toml", ["baseline.spurious_pulse_probability=0.01"],
+     "baseline.spurious_pulse_probability: kind 'encoder-errors' does not model"),
+    ("compare refuses encoder drift", "paper_comparison.toml", ["encoder.clock_drift_ppm=50.0"],
+     "encoder.clock_drift_ppm: kind 'compare' does not model the controller's clock"),
+    ("compare refuses the timer wrap", "paper_comparison.toml",
+     ["encoder.timer_resolution_s=1e-6", "encoder.timer_bits=20"], "encoder.timer_bits: kind 'compare'"),
+    ("cpu-load refuses baseline.timing", "cpu_load.toml", ["baseline.timing.execution_time_s=1e-5"],
+     "baseline.timing: kind 'cpu-load' does not model update timing"),
+    ("cpu-load refuses baseline faults", "cpu_load.toml", ["baseline.missed_pulses=[2]"],
+     "baseline.missed_pulses: kind 'cpu-load' does not model"),
     # --- what a sweep may draw
     ("drawn priority", "robustness_smoke.toml",
      ["controller.timing.execution_time_s=1e-5", 'controller.timing.priority={distribution="choice", values=[1, 2]}'],
@@ -204,6 +232,15 @@ GOOD_CASES = [
      ['controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=1e-4}',
       "processor.tasks=[{period_s=1e-3, execution_time_s={distribution=\"uniform\", min=1e-5, max=2e-4}, "
       "priority=0}]", 'encoder.clock_drift_ppm={distribution="uniform", min=-100.0, max=100.0}']),
+    # kinds whose scenarios are the builder's: there the timing keys act
+    ("compare with timings and baseline faults", "paper_comparison.toml",
+     [TIMED, "baseline.timing.execution_time_s=1e-5", f"processor.tasks=[{TASK}]",
+      "baseline.missed_pulses=[5]", "baseline.clock_drift_ppm=20.0"]),
+    ("encoder-errors with timings", "encoder_errors.toml", [TIMED, "baseline.timing.execution_time_s=1e-5"]),
+    ("cpu-load with the controller's timing and encoder keys", "cpu_load.toml",
+     ['controller.timing.execution_time_s="cpuload"', "encoder.clock_drift_ppm=20.0"]),
+    ("delay-sweep with encoder faults", "delay_sweep.toml", ["encoder.missed_pulses=[5]"]),
+    ("pwm with baseline faults", "pwm.toml", ["baseline.missed_pulses=[5]", "baseline.clock_drift_ppm=20.0"]),
     ("worstcase over the timing", "worstcase.toml",
      ["controller.timing.execution_time_s=1e-5",
       'controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=1e-4}',
@@ -574,19 +611,87 @@ def test_entries_of_the_window_and_the_atoms_may_be_drawn():
         MonteCarloSpace.from_config(bad)
 
 
-def test_worst_scenario_file_keeps_the_timing():
-    """worstcase's ``worst_scenario.toml`` (a ``kind = "simulate"`` config) carries the
-    scenario's ``[controller.timing]`` and ``[processor]``: validated again it gives the same
-    timing spec (the re-run simulates the same scenario)."""
+def test_written_config_keeps_the_timing():
+    """:func:`edcjax.tuning.spec_to_toml` (worstcase's ``worst_scenario.toml``, a ``kind =
+    "simulate"`` config) carries the scenario's ``[controller.timing]``, ``[processor]`` with its
+    ``[[processor.tasks]]`` and the encoder's clock and fault keys: validated again it gives the
+    same spec (the re-run simulates the same scenario)."""
     import tomllib
 
     from edcjax.jobs import job_module
-    from edcjax.jobs.worstcase import timing_toml
     from edcjax.tuning import spec_to_toml
 
     cfg = {k: v for k, v in FULL.items() if k != "baseline"}
     spec = _spec(cfg)
-    text = spec_to_toml(spec, title="t").rstrip("\n") + "\n\n" + timing_toml(spec)
+    text = spec_to_toml(spec, title="t")
+    assert "[controller.timing]" in text and "[[processor.tasks]]" in text
     again = job_module("simulate").validate(tomllib.loads(text))
     assert again["controller"]["timing"] == spec["controller"]["timing"]
     assert again["processor"] == spec["processor"] and again["encoder"] == spec["encoder"]
+    assert again["controller"] == spec["controller"]
+
+
+def test_written_config_keeps_the_baseline_timing():
+    """With ``baseline=True`` the file carries ``[baseline]`` and ``[baseline.timing]``; validated
+    again it is the same baseline table. The one difference is ``execution_source``: the
+    "cpuload" base is written as the number it resolved to, so the re-read says "config"."""
+    import tomllib
+
+    from edcjax.tuning import spec_to_toml
+
+    spec = _spec(FULL, baseline=True)
+    assert spec["baseline"]["timing"]["execution_source"] == "cpuload"
+    cfg = tomllib.loads(spec_to_toml(spec, kind="compare", baseline=True))
+    again = validate_scenario_spec(cfg)
+    bl = validate_baseline(cfg, again)
+    assert bl["timing"] == {**spec["baseline"]["timing"], "execution_source": "config"}
+    assert {k: v for k, v in bl.items() if k != "timing"} == {
+        k: v for k, v in spec["baseline"].items() if k != "timing"}
+    assert "[baseline]" not in spec_to_toml(spec)  # kind "simulate" refuses the table
+
+
+def test_timing_search_group():
+    """``worstcase.search = ["timing"]`` stands for the drawn timing leaves, as ``["motor"]``
+    for the motor's: the continuous ones are searched, the others (and the motor's) are not;
+    a space that draws none of them is refused at validation."""
+    from edcjax.jobs import worstcase
+    from edcjax.parameters import in_search_group
+    from edcjax.tuning import adversarial_variables
+
+    space = _space({"controller": {"timing": {"execution_time_s": {"distribution": "uniform", "min": 1e-6,
+                                                                   "max": 1e-5}, "priority": 2,
+                                              "execution_spread_s": {"distribution": "uniform", "min": 0.0,
+                                                                     "max": 1e-4}}},
+                    "motor": {"inertia_kgm2": {"distribution": "uniform", "pct": 10.0}},
+                    "processor": {"tasks": [{"period_s": 1e-3, "priority": 0, "execution_time_s": {
+                        "distribution": "uniform", "min": 1e-5, "max": 2e-4}}]}})
+    paths = [v.path for v in adversarial_variables(space, ["timing"])]
+    assert sorted(paths) == ["controller.timing.execution_spread_s", "controller.timing.execution_time_s",
+                             "processor.tasks[0].execution_time_s"]
+    assert [v.path for v in adversarial_variables(space, ["motor"])] == ["motor.inertia_kgm2"]
+    assert in_search_group("baseline.timing.execution_spread_s", "timing")
+    assert not in_search_group("processor.tasks[0].period_s", "timing")
+    assert not in_search_group("controller.timing.priority", "timing")
+    base = {"kind": "worstcase", "montecarlo": {"n_scenarios": 16, "controllers": ["Hc2"]},
+            "reference": {"speed_rad_s": 388.0}, "simulation": {"settle_s": 0.2, "print_s": 0.3},
+            "worstcase": {"search": ["timing"], "n_mc": 16, "k": 1, "steps": 1}}
+    with pytest.raises(ConfigError, match=r"^worstcase\.search: 'timing': no drawn leaf of this group"):
+        worstcase.validate(base)
+    ok = worstcase.validate({**base, "controller": {"timing": {"execution_spread_s": {
+        "distribution": "uniform", "min": 0.0, "max": 1e-4}}}})
+    assert ok["worstcase"]["search"] == ["timing"]
+
+
+def test_builder_passes_allow_beyond_period():
+    """The config's ``allow_beyond_period`` reaches ``UpdateTiming.allow_beyond_period`` where
+    the loop side has the field (docs/timing.md §3); without it the builder still builds."""
+    from edcjax.timing import UpdateTiming
+
+    cfg = {"reference": {"speed_rad_s": 388.0}, "controller": {"timing": {
+        "policy": "fixed", "fixed_delay_s": 0.02, "allow_beyond_period": True}}}
+    t = scenario_from_spec(_spec(cfg)).actuator.timing
+    if "allow_beyond_period" not in UpdateTiming.__dataclass_fields__:
+        pytest.skip("UpdateTiming has no allow_beyond_period yet (the loop side adds it)")
+    assert t.allow_beyond_period is True
+    cfg["controller"]["timing"].update(fixed_delay_s=1e-3, allow_beyond_period=False)
+    assert scenario_from_spec(_spec(cfg)).actuator.timing.allow_beyond_period is False

@@ -337,6 +337,42 @@ def test_mc_worst_case_beats_monte_carlo(space):
     assert d == pytest.approx(res.worst_deviation_rad, rel=1e-6)
 
 
+def test_spec_to_toml_with_timing_reruns_to_the_same_numbers():
+    """A written config (:func:`edcjax.tuning.spec_to_toml`, as worstcase writes its worst
+    scenario) of a space with ``[controller.timing]`` (a drawn spread, fixed delay, tasks) and
+    encoder faults re-runs, as ``kind = "simulate"``, to the same numbers: bit for bit (the same
+    leaves, the same seeds, the same compiled loop), overrun and fault counts included."""
+    import tomllib
+
+    from edcjax.jobs import simulate as simjob
+
+    cfg = {"montecarlo": {"n_scenarios": 4, "seed": 5, "controllers": ["Hc2"], "progress": False},
+           "reference": {"speed_rad_s": {"distribution": "uniform", "min": 300.0, "max": 450.0}},
+           "encoder": {"ppr": 2, "missed_pulses": [9], "spurious_pulse_probability": 0.05, "fault_seed": 4,
+                       "pulse_check_window": [0.5, 1.5], "clock_drift_ppm": 30.0},
+           "controller": {"timing": {"execution_time_s": 1e-4, "priority": 2, "seed": 11, "overrun": "queue",
+                                     "execution_spread_s": {"distribution": "uniform", "min": 0.0, "max": 4e-3}}},
+           "processor": {"tasks": [{"period_s": 1e-3, "priority": 0, "execution_time_s": {
+               "distribution": "uniform", "min": 1e-5, "max": 2e-4}}]},
+           "simulation": {"settle_s": 0.05, "print_s": 0.15}}
+    space = mc.MonteCarloSpace.from_config(cfg)
+    spec = T.worst_spec(space, 2, "Hc2", {"controller.timing.execution_spread_s": 3e-3})
+    text = T.spec_to_toml(spec)
+    assert "[controller.timing]" in text and "[[processor.tasks]]" in text and "missed_pulses = [9]" in text
+    again = simjob.validate(tomllib.loads(text))
+
+    def run(sp):
+        sim = sp["simulation"]
+        return simulate(scenario_from_spec(sp), EventDriven(substeps=sim["substeps"]),
+                        Window.of(sim["n_pulses"], sim["settle_pulses"]), saveat=SaveAt(trace=False)).summary
+
+    a, b = run(spec), run(again)
+    assert int(a.overruns) > 0 or int(a.skipped_updates) > 0 or int(a.spurious_pulses) > 0  # the timing acts
+    for name in ("deviation_rad", "mean_position_error_rad", "overruns", "skipped_updates", "spurious_pulses",
+                 "mean_delay_s", "max_delay_s"):
+        assert float(getattr(a, name)) == float(getattr(b, name)), name
+
+
 def test_worstcase_stays_inside_the_support(impl_space):
     """The adversarial leaves (delay fraction, voltage limit, spectrum phases) stay inside
     their distributions' supports, even with a step (lr = 2 in support-normalised

@@ -29,6 +29,11 @@ event-driven window is ⌈settle_s · f_p⌉ pulses, then ⌈print_s · f_p⌉ p
 f_p = ω_r · PPR / 2π (as :func:`edcjax.config.validate_simulation`); the baseline's is
 ⌈settle_s / T_s⌉ samples, then ⌈print_s / T_s⌉ samples. ``fast`` shortens both to
 ``FAST_SETTLE_S`` and ``FAST_PRINT_S``.
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]``,
+``[[processor.tasks]]`` and ``[baseline]``'s clock and fault keys act (both controllers are
+built by :func:`edcjax.builder.scenario_from_spec`). ``[encoder]``'s clock and fault keys are
+refused: the event-driven runs rebuild the encoder at each PPR.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ from typing import Literal
 import numpy as np
 
 from ..calibration import SCALE_CHOICES, calibrate_scale, scaled_disturbance
-from ..config import (ConfigError, baseline_budget, check_budget, validate_baseline,
+from ..config import (ConfigError, baseline_budget, check_budget, refuse_unmodelled, validate_baseline,
                       validate_scenario_spec, validate_simulation, validate_top_level, window_sizes)
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
@@ -83,6 +88,10 @@ def validate(config: dict) -> dict:
     """Check the whole config (one-line :class:`ConfigError` naming the key); normalise it."""
     title = validate_top_level(config, "compare", ("baseline", "calibration", "comparison"),
                                seed=False)["title"]
+    # The event-driven runs rebuild [encoder] at each PPR (its own and the baseline's): the
+    # clock and fault keys of the configured encoder would be dropped. The update timings and
+    # the baseline's own encoder keys act (both controllers are built by the builder).
+    refuse_unmodelled(config, "compare", encoders=("encoder",))
     spec = validate_scenario_spec(config)
     sim_table = config.get("simulation")
     if isinstance(sim_table, dict):

@@ -59,6 +59,12 @@ Config (every key optional except ``kind``; unknown keys are rejected)::
     clock_Hz = 20e6
     arithmetic = "fixed"
     cycles_per_add = 2.0            # ... every ProcessorModel field, units in the names
+
+Timing (docs/timing.md §9): ``[controller.timing]`` and ``[encoder]``'s clock and fault
+keys act in the simulated event-driven runs (built by
+:func:`edcjax.builder.scenario_from_spec`; ``"cpuload"`` resolves on ``[processor]``).
+``[baseline.timing]`` and ``[baseline]``'s clock and fault keys are refused: the baseline
+enters through its nominal rates only.
 """
 
 from __future__ import annotations
@@ -71,8 +77,8 @@ from typing import Literal
 import numpy as np
 
 
-from ..config import (ConfigError, validate_baseline, validate_scenario_spec, validate_simulation,
-                      validate_top_level)
+from ..config import (ConfigError, refuse_unmodelled, validate_baseline, validate_scenario_spec,
+                      validate_simulation, validate_top_level)
 from ..cpuload import (
     DEFAULT_FACTORS,
     assumptions,
@@ -207,7 +213,8 @@ def _scenario_config(config: dict, speed: float, ref_speed: float, scale_ppm: bo
                 if isinstance(ppm, (int, float)) and not isinstance(ppm, bool):
                     s["pages_per_min"] = float(ppm) * speed / ref_speed
             dist["sheets"] = sheets
-    out = {k: copy.deepcopy(config[k]) for k in ("motor", "encoder", "controller", "baseline")
+    # [processor] too: an execution_time_s = "cpuload" resolves on it (docs/timing.md §1).
+    out = {k: copy.deepcopy(config[k]) for k in ("motor", "encoder", "controller", "baseline", "processor")
            if k in config}
     out.update(reference={"speed_rad_s": speed}, disturbance=dist,
                simulation=copy.deepcopy(config.get("simulation", PAPER_SIMULATION)))
@@ -221,6 +228,10 @@ def validate(config: dict) -> dict:
     """
     title = validate_top_level(config, "cpu-load", OWN_TABLES, scenario_tables=SCENARIO_TABLES,
                                seed=False, title_default=None)["title"]
+    # The baseline enters through its nominal rates only (it is not simulated): its timing and
+    # its encoder's clock and fault keys would be ignored. The event-driven controller's timing
+    # and encoder keys act (its runs go through the builder).
+    refuse_unmodelled(config, "cpu-load", timing=("baseline",), encoders=("baseline",))
     lct = validate_table(CpuLoadTable, config.get("cpu_load"), "cpu_load")
     proc = _processor(config.get("processor"))
     speeds = list(DEFAULT_SPEEDS_RAD_S) if lct.speeds_rad_s is None else lct.speeds_rad_s

@@ -39,6 +39,11 @@ skipped). Table ``baseline_delay_sweep``; figure ``deviation_vs_delay_fraction_b
 With ``allow_delay_beyond_period = true`` the linear analysis covers τ ≥ T_pulse (m ≥ 1);
 the nonlinear sweep is attempted too and, if the simulator cannot apply a voltage more
 than one pulse late, the job stops with a one-line ConfigError saying so.
+
+Timing (docs/timing.md §9): ``[controller.timing]`` and ``[baseline.timing]`` are refused
+(the sweep sets the delay itself; kind ``timing`` sweeps execution times). The clock and
+fault keys of ``[encoder]`` and ``[baseline]`` act in the simulations (built by
+:func:`edcjax.builder.scenario_from_spec`); the linear predictions do not include them.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ import math
 
 import numpy as np
 
-from ..config import (ConfigError, baseline_budget, pulse_period_s, validate_baseline,
+from ..config import (ConfigError, baseline_budget, pulse_period_s, refuse_unmodelled, validate_baseline,
                       validate_scenario_spec, validate_simulation, validate_top_level)
 from ..progress import track
 from ..schema import Table, key, option, quantity
@@ -108,6 +113,10 @@ def validate(config: dict) -> dict:
     """
     title = validate_top_level(config, "delay-sweep", ("delay_sweep", "baseline"),
                                title_default=None)["title"]
+    # The sweep sets the computational delay itself (controller.delay_s per point, the baseline's
+    # actuator delay): an update timing would replace it in the builder, and the sweep would
+    # show nothing. The encoder's clock and fault keys act (the runs go through the builder).
+    refuse_unmodelled(config, "delay-sweep", timing=("controller", "baseline"))
     base = validate_scenario_spec(config)
     ppr = base["encoder"]["ppr"]
 

@@ -51,6 +51,11 @@ Config::
     include_event_driven = true
     scale_kd_with_ppr = true      # event-driven K_d · PPR at PPR > 1
     zoom_s = 0.25                 # the figure's short window, from the start of printing
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]`` and
+``[[processor.tasks]]`` act (the runs are built by :func:`edcjax.builder.scenario_from_spec`).
+The clock and fault keys of ``[encoder]`` and ``[baseline]`` are refused: each case builds its
+own encoder.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ import math
 
 import numpy as np
 
-from ..config import ConfigError, check_budget, validate_baseline_experiment, window_sizes
+from ..config import ConfigError, check_budget, refuse_unmodelled, validate_baseline_experiment, window_sizes
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
 
@@ -129,6 +134,10 @@ class EncoderErrorsTable(Table):
 
 def validate(config: dict) -> dict:
     out = validate_baseline_experiment(config, "encoder-errors", ("encoder_errors", "controller"))
+    # Each case builds its own encoder (clean, slot errors, quantisation, missed pulses) at each
+    # PPR: the configured encoders' clock and fault keys would be dropped or mixed into the
+    # cases. The update timings act (the controller and baseline tables go to the builder).
+    refuse_unmodelled(config, "encoder-errors", encoders=("encoder", "baseline"))
     e = validate_table(EncoderErrorsTable, config.get("encoder_errors"), "encoder_errors")
     ee = e.model_dump()
     pprs = ee["pprs"]

@@ -24,6 +24,9 @@ The paper comparison (tables, figs 2 and 3, claims) always uses H_c1 and H_c2 at
 paper's gains Kp = 1, Kd = 12, with the unit/sign convention of ``[controller]`` (the
 defaults are the docs/modelling.md §3 reconstruction), beside the configured controller. The claims
 table is evaluated at 1 PPR, as in the paper.
+
+Timing (docs/timing.md §9): ``[controller.timing]`` is refused: this is the constant-delay
+analysis; the random-delay (jump-linear) analysis of §8 is kind ``timing``'s.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import FREQ_UNITS, ConfigError, validate_scenario_spec, validate_top_level
+from ..config import FREQ_UNITS, ConfigError, refuse_unmodelled, validate_scenario_spec, validate_top_level
 from ..output import atomic_write_text
 from ..schema import Table, key, option, quantity
 from ..schema import validate as validate_table
@@ -123,6 +126,9 @@ def validate(config: dict) -> dict:
     """
     title = validate_top_level(config, "linear", ("linear",), scenario_tables=("motor", "controller"),
                                seed=False, title_default=None)["title"]
+    # The analysis is of the constant-delay loop (eq. 7); the random delays of an update's
+    # timing are edcjax.linear's jump-linear analysis (docs/timing.md §8), run by kind timing.
+    refuse_unmodelled(config, "linear", timing=("controller",))
     lcfg = validate_table(LinearTable, config.get("linear"), "linear").model_dump()
     speeds = lcfg["speeds_rad_s"]
 

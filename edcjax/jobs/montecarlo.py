@@ -29,6 +29,11 @@ an empty field in ``aggregates.csv``, ``null`` in ``aggregates.md`` and the repo
 **Re-run one scenario.** ``montecarlo.rerun_id = i`` runs only scenario ``i`` (for every
 controller) with its full trace: ``tables/rerun.csv``, ``traces/rerun_<id>_<controller>.csv``
 and a figure. No chunks are touched.
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]``,
+``[[processor.tasks]]`` and the clock and fault keys of ``[encoder]`` and ``[baseline]`` act,
+and their numeric leaves may be drawn: every scenario is the builder's
+(:func:`edcjax.builder.scenario_from_spec`, under ``vmap``).
 """
 
 from __future__ import annotations

@@ -56,6 +56,10 @@ discontinuously (DCM), and a static estimate of the shift of the mean position e
 DCM causes under the PD loop, Δu/K_p (the loop needs a smaller command, having no integrator).
 The averaged model is an approximation where the ripple is not small: its ripple triangle
 and DCM durations are the straight-line limit of the exponential pieces.
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]``, the tasks and
+``[encoder]``'s clock and fault keys are refused (the drive replaces the baseline's actuator;
+the event-driven controller is not run). ``[baseline]``'s clock and fault keys act.
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import ConfigError, baseline_budget, validate_baseline_experiment, window_sizes
+from ..config import ConfigError, baseline_budget, refuse_unmodelled, validate_baseline_experiment, window_sizes
 from ..progress import track
 from ..schema import Table, option, quantity
 from ..schema import validate as validate_table
@@ -115,6 +119,10 @@ def validate(config: dict) -> dict:
     from ..drive import PWMDrive, SwitchingTimes
 
     out = validate_baseline_experiment(config, "pwm", ("pwm",))
+    # The PWM runs replace the baseline's actuator by the drive (its delay and timing with it),
+    # and the event-driven controller is not run: its timing and encoder keys would be ignored.
+    # The baseline's own clock and fault keys act (its encoder is the builder's).
+    refuse_unmodelled(config, "pwm", timing=("controller", "baseline"), encoders=("encoder",))
     if out["inductance_H"] is None:
         raise ConfigError("motor.inductance_H", "is required (the switched model needs L)")
     p = validate_table(PwmTable, config.get("pwm"), "pwm")

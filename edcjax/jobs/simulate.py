@@ -3,6 +3,10 @@
 Writes ``trace.csv`` (columns ``pulse, theta_rad, t_s, omega_rad_s, u_V, time_error_s,
 position_error_rad``), ``summary.json``, ``figures/position_error.png`` (figs 6–7 style)
 and the common report layout.
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[[processor.tasks]]`` and the
+``[encoder]`` clock and fault keys act: the scenario is the builder's
+(:func:`edcjax.builder.scenario_from_spec`).
 """
 
 from __future__ import annotations

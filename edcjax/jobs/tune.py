@@ -40,6 +40,11 @@ Transforms (:mod:`edcjax.parameters`): ``log`` (v = e^z, default for a positive 
 schema bounds), ``none``. H_c2's exponents ``controller.gain_exponent`` /
 ``controller.kd_exponent`` are leaves of the controller object (the config fixes them by
 ``controller.type``), tunable too.
+
+Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]``,
+``[[processor.tasks]]`` and the clock and fault keys of ``[encoder]`` and ``[baseline]`` act
+(drawn or not): the space's scenarios are the builder's
+(:func:`edcjax.builder.scenario_from_spec`).
 """
 
 from __future__ import annotations

@@ -3,9 +3,10 @@
 Runs ``n_mc`` Monte Carlo scenarios (ids ``[0, n_mc)`` of the space the scenario tables
 describe) with the event-driven controller, takes the ``k`` worst valid ones and ascends
 the deviation by projected gradient over the drawn leaves named in ``search`` (leaf paths,
-or the groups ``motor``, ``spectrum``, ``sheets``, ``load_Nm``, ``phase_rad``; the timing
-leaves too: ``controller.timing.execution_time_s`` / ``execution_spread_s``, the tasks'
-``processor.tasks[i].execution_time_s``, each when drawn from a continuous distribution), each kept
+or the groups ``motor``, ``spectrum``, ``sheets``, ``load_Nm``, ``phase_rad``, ``timing``; the
+timing leaves: ``controller.timing.execution_time_s`` / ``execution_spread_s``, ``baseline.timing.*``,
+the tasks' ``processor.tasks[i].execution_time_s``, each when drawn from a continuous
+distribution; the group ``timing`` is all of them), each kept
 inside its distribution's support (ascent in support-normalised coordinates, clipped;
 full-turn phases wrap). Reports the MC maximum, the found worst and whether it is worse;
 writes a table per start, the ascent history and the worst scenario as a re-runnable
@@ -20,6 +21,10 @@ writes a table per start, the ascent history and the worst scenario as a re-runn
     controller = "Hc2"            # or "Hc1"; its gains are [controller]'s
     max_saturated_fraction = 1.0  # < 1: a scenario the supply cannot drive is no worst case
     search = ["controller.delay_fraction", "controller.voltage_limit_V", "disturbance.spectrum.phase_rad"]
+
+Timing (docs/timing.md §9): the timing tables and the encoder's clock and fault keys act
+(the space's scenarios are the builder's, :func:`edcjax.builder.scenario_from_spec`); the
+worst scenario's file carries them (:func:`edcjax.tuning.spec_to_toml`).
 """
 
 from __future__ import annotations
@@ -31,10 +36,10 @@ import numpy as np
 
 from ..config import ConfigError
 from ..output import Output, atomic_write_text
-from ..parameters import GRADIENT_COST, NON_DIFFERENTIABLE, SEARCH_GROUPS
+from ..parameters import GRADIENT_COST, NON_DIFFERENTIABLE, SEARCH_GROUPS, in_search_group
 from ..schema.base import Table, key, option, quantity, validate as validate_table
 
-__all__ = ["Worstcase", "run", "timing_toml", "validate"]
+__all__ = ["Worstcase", "run", "validate"]
 
 CONTINUOUS = ("uniform", "loguniform", "normal")
 """Distributions whose leaves the ascent moves (a tolerance is one of the first three)."""
@@ -58,7 +63,8 @@ class Worstcase(Table):
     group: int = quantity(0, unit="1", ge=0,
                           description="the structural group (grid point) searched")
     search: list[str] = option(default_factory=lambda: list(DEFAULT_SEARCH),
-                               description="drawn leaf paths, or groups: motor, spectrum, sheets, load_Nm, phase_rad")
+                               description="drawn leaf paths, or groups: motor, spectrum, sheets, load_Nm, "
+                                           "phase_rad, timing")
 
     def check(self, prefix: str) -> None:
         k = key(prefix, "search")
@@ -85,7 +91,7 @@ def validate(config: dict) -> dict:
     drawn = {v["path"]: v for v in space["variables"]}
     for s in w["search"]:
         if s in SEARCH_GROUPS:
-            if not any(p.startswith(pre) for p in drawn for pre in SEARCH_GROUPS[s]):
+            if not any(in_search_group(p, s) for p in drawn):
                 raise ConfigError("worstcase.search", f"{s!r}: no drawn leaf of this group in the space")
         elif s not in drawn:
             raise ConfigError("worstcase.search", f"{s!r} is not a drawn leaf of the space; drawn: "
@@ -113,29 +119,6 @@ def validate(config: dict) -> dict:
     return {"kind": "worstcase", "title": title, "space": space_cfg, KIND_TABLE: w}
 
 
-def timing_toml(spec: dict) -> str:
-    """The ``[controller.timing]`` and ``[processor]`` tables of a scenario spec as TOML, for
-    the worst scenario's file (:func:`edcjax.tuning.spec_to_toml` writes the flat tables only):
-    config keys, the found values in place (``execution_source`` dropped: the base is a number;
-    ``fixed_delay_s`` dropped where ``fixed_delay_fraction`` is the leaf), the scenario's own
-    timing seed kept, so that the re-run draws the same execution times."""
-    from ..tuning import _toml_value
-
-    lines: list[str] = []
-    timing = (spec.get("controller") or {}).get("timing")
-    if timing is not None:
-        body = {k: v for k, v in timing.items() if k != "execution_source" and v is not None}
-        if "fixed_delay_fraction" in body:
-            body.pop("fixed_delay_s", None)
-        lines += ["[controller.timing]", *(f"{k} = {_toml_value(v)}" for k, v in body.items()), ""]
-    proc = spec.get("processor")
-    if proc is not None:
-        lines += ["[processor]", *(f"{k} = {_toml_value(v)}" for k, v in proc.items() if k != "tasks"), ""]
-        for task in proc.get("tasks", []):
-            lines += ["[[processor.tasks]]", *(f"{k} = {_toml_value(v)}" for k, v in task.items()), ""]
-    return "\n".join(lines)
-
-
 def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     import matplotlib.pyplot as plt
 
@@ -159,9 +142,6 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     toml = T.spec_to_toml(res.worst_spec, title="worst case found by edcjax worstcase",
                           comment=f"Found from MC id {worst_id} "
                                   f"of sweep {space.sweep_hash[:12]}; deviation {res.worst_deviation_rad:.6g} rad.")
-    extra = timing_toml(res.worst_spec)
-    if extra:
-        toml = toml.rstrip("\n") + "\n\n" + extra
     atomic_write_text(out.root / "worst_scenario.toml", toml)
     # Re-run the written config as kind = "simulate" would: its validation, the builder.
     import tomllib

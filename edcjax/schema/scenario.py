@@ -42,7 +42,7 @@ MAX_SPEED_RAD_S = 1.0e5
 MAX_CLOCK_DRIFT_PPM = 1.0e4
 """Largest controller-clock drift accepted [ppm] (1 %: an uncalibrated RC oscillator; a
 crystal is below 100 ppm). The loops neglect the drift of execution times and task periods
-(HELPERS "Semantics" 5), which is only right while ρ·1e-6 is small."""
+(docs/timing.md §5), which is only right while ρ·1e-6 is small."""
 
 MAX_SEED = 2**31 - 1
 """Seeds of the per-update and per-pulse draws are int32 leaves of the scenario."""
@@ -88,7 +88,7 @@ class Motor(Table):
 
 class EncoderFaults(Table):
     """The keys of the controller's clock, timer wrap-around and pulse faults (issue 20;
-    HELPERS "Semantics" 5 and 6), shared by ``[encoder]`` (the event-driven controller's
+    docs/timing.md §5 and §6), shared by ``[encoder]`` (the event-driven controller's
     encoder) and ``[baseline]`` (the baseline's own encoder). Not a table of its own: its
     fields are declared here once and inherited by both."""
 
@@ -151,8 +151,8 @@ class EncoderFaults(Table):
 
     def check_wrap(self, prefix: str, resolution_s: float | None, ppr: int, speed_rad_s: float) -> None:
         """The wrap W = 2^timer_bits · timer_resolution_s longer than the pulse interval
-        2π/(PPR·ω_r): the software unwraps by the stamp differences mod W (HELPERS
-        "Semantics" 5), which loses whole wraps otherwise."""
+        2π/(PPR·ω_r): the software unwraps by the stamp differences mod W
+        (docs/timing.md §5), which loses whole wraps otherwise."""
         if self.timer_bits is None or not (resolution_s or 0.0) > 0:
             return
         wrap = float(2 ** self.timer_bits) * float(resolution_s)
@@ -215,7 +215,7 @@ class Reference(Table):
 # --- the processor and the controllers' update timing (issue 20) ------------------------
 
 EXECUTION_DISTRIBUTIONS = ("constant", "uniform", "normal", "exponential", "discrete", "sequence")
-"""Forms of the per-update execution time C_j (HELPERS "Semantics" 1; ``edcjax.timing.ExecutionTime``)."""
+"""Forms of the per-update execution time C_j (docs/timing.md §1; ``edcjax.timing.ExecutionTime``)."""
 
 MAX_RELEASES_PER_HYPERPERIOD = 1_000_000
 """A task set whose hyperperiod (periods rationalised to 1 µs) holds more releases is refused
@@ -332,7 +332,7 @@ def releases_per_hyperperiod(periods_s: list[float]) -> tuple[float, int]:
 
 
 def _normal_mean(b: float, s: float) -> float:
-    """E[max(0, b + s·Z)], Z standard normal truncated at ±3 (HELPERS "Semantics" 1)."""
+    """E[max(0, b + s·Z)], Z standard normal truncated at ±3 (docs/timing.md §1)."""
     if s == 0:
         return max(b, 0.0)
 
@@ -349,7 +349,7 @@ def _normal_mean(b: float, s: float) -> float:
 
 
 def execution_mean_s(distribution: str, base_s: float, spread_s: float, values_s=None, weights=None) -> float:
-    """The mean of the execution time C (HELPERS "Semantics" 1), in plain Python: the
+    """The mean of the execution time C (docs/timing.md §1), in plain Python: the
     utilisation check runs before JAX is imported."""
     b, s = float(base_s), float(spread_s)
     if distribution == "constant":
@@ -1074,7 +1074,7 @@ TABLES: dict[str, type[Table]] = {
 STRUCTURAL_LEAVES = ("encoder.ppr", "baseline.ppr", "simulation.substeps", "baseline.substeps",
                      "disturbance.spectrum.n_sines")
 """Leaves that change the compiled program: in a sweep they take a list of values, each a
-grid axis and its own compiled group (HELPERS / issue 19)."""
+grid axis and its own compiled group (issue 19)."""
 
 
 class Leaf(typing.NamedTuple):
