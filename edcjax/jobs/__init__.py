@@ -25,6 +25,7 @@ KINDS = {
     "worstcase": "edcjax.jobs.worstcase",
     "pwm": "edcjax.jobs.pwm",
     "encoder-errors": "edcjax.jobs.encoder_errors",
+    "timing": "edcjax.jobs.timing",
 }
 
 
