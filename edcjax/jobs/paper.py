@@ -47,7 +47,7 @@ from ..schema import key as dotted_key
 from ..schema import validate as validate_table
 
 SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pwm", "encoder-errors",
-                 "montecarlo", "tune", "worstcase")
+                 "montecarlo", "tune", "worstcase", "timing")
 
 VERDICTS = {
     "yes": "reproduced: the computed value meets the claim (within the band in the claim or the note)",

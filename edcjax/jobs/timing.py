@@ -430,16 +430,13 @@ def _scenario_rows(summary, base: dict, sl: slice, seed_list: list[int]) -> list
 
 
 def _parquet(out, name: str, frame) -> None:
-    """``tables/NAME.parquet`` beside the csv that :meth:`Output.table` writes."""
+    """``tables/NAME.parquet`` beside the csv and md that :meth:`Output.table` writes (in a
+    paper section: under ``sections/NAME/tables/``, as the section's own files)."""
     from ..output import atomic_write_bytes
 
-    root = getattr(out, "root", None)
-    if root is None:
-        return
     buf = io.BytesIO()
     frame.to_parquet(buf, index=False)
-    prefix = getattr(out, "prefix", None)
-    atomic_write_bytes(root / "tables" / f"{prefix + '_' if prefix else ''}{name}.parquet", buf.getvalue())
+    atomic_write_bytes(out.root / "tables" / f"{name}.parquet", buf.getvalue())
 
 
 def _table(out, name: str, frame, caption: str, **kw) -> None:
