@@ -150,32 +150,45 @@ def fault_traces_plot(traces: dict, labels: dict, spec_rad: float):
     return fig
 
 
-def jitter_margin_plot(margin, checks, labels: dict):
-    """Item 5: the jitter margin (ms) against speed per controller, with the Monte Carlo
-    check points (o: all runs stable, x: some diverged)."""
-    fig, ax = plt.subplots(figsize=(7.0, 3.9))
-    ctrls = _controllers(margin, labels)
-    for i, c in enumerate(ctrls):
-        g = margin[margin["controller"] == c]
-        y = 1e3 * g["jitter_margin_s"].to_numpy(dtype=float)
-        ax.plot(g["speed_rad_s"], y, "-", color=f"C{i}", label=f"{labels.get(c, c)}: jitter margin")
-        ax.plot(g["speed_rad_s"], 1e3 * g["update_period_s"], ":", color=f"C{i}", lw=0.9,
-                label=f"{labels.get(c, c)}: update period")
-        if len(checks):
-            ch = checks[checks["controller"] == c]
-            ok = ch["all_stable"].to_numpy(dtype=bool)
-            ax.plot(ch["speed_rad_s"][ok], 1e3 * ch["spread_s"][ok], "o", color=f"C{i}", mfc="none", ms=7,
-                    label="Monte Carlo: all stable" if i == 0 else None)
-            ax.plot(ch["speed_rad_s"][~ok], 1e3 * ch["spread_s"][~ok], "x", color=f"C{i}", ms=8,
-                    label="Monte Carlo: some diverged" if i == 0 else None)
-    if not ctrls or not np.isfinite(margin["jitter_margin_s"].to_numpy(dtype=float)).any():
-        ax.text(0.5, 0.5, "no jitter margin computed (see the table's note)", transform=ax.transAxes,
-                ha="center", fontsize=8)
-    ax.set_xlabel("speed ω_r [rad/s]")
-    ax.set_ylabel("execution-time spread s [ms]")
+def jitter_margin_plot(margin, boundary, checks, labels: dict):
+    """Item 5: left, the largest mean-square-stable loop gain K against the spread per speed
+    (the boundary in the gain–jitter plane; K = 1 the design) with the Monte Carlo check
+    points; right, the jitter margin against speed per K (inf drawn at the pulse period)."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    if len(boundary):
+        for i, (w, g) in enumerate(boundary.groupby("speed_rad_s")):
+            ax.plot(g["spread_fraction"], g["gain_margin_ms"], "o-", color=f"C{i}", ms=4,
+                    label=f"{w:g} rad/s: mean-square")
+            ax.plot(g["spread_fraction"], g["gain_margin_constant_mean_delay"], ":", color=f"C{i}", lw=0.9,
+                    label=f"{w:g} rad/s: constant delay b + s/2")
+            if len(checks):
+                ch = checks[checks["speed_rad_s"] == w]
+                ok = ch["all_stable"].to_numpy(dtype=bool)
+                ax.plot(ch["spread_fraction"][ok], ch["gain"][ok], "o", color=f"C{i}", mfc="none", ms=9)
+                ax.plot(ch["spread_fraction"][~ok], ch["gain"][~ok], "x", color=f"C{i}", ms=9, mew=2)
+        ax.axhline(1.0, color="k", lw=0.9, ls="-.", label="K = 1 (the design)")
+    else:
+        ax.text(0.5, 0.5, "event-driven loop not in this run", transform=ax.transAxes, ha="center")
+    ax.set_xlabel("execution-time spread s / pulse period [-]")
+    ax.set_ylabel("largest stable loop gain K [-]")
     ax.set_yscale("log")
     ax.grid(True, alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    ax.set_title("Mean-square stability boundary (jump-linear model, uniform C = b + s·u, asap)", fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    ax.set_title("MS stability boundary in the gain–jitter plane (o/x: Monte Carlo)", fontsize=9)
+    if len(margin):
+        for i, (K, g) in enumerate(margin.groupby("gain")):
+            y = g["jitter_margin_fraction"].to_numpy(dtype=float)
+            cap = np.where(np.isfinite(y), y, 1.0)
+            bx.plot(g["speed_rad_s"], cap, "o-", color=f"C{i}", ms=4, label=f"K = {K:g}")
+            inf = ~np.isfinite(y)
+            if inf.any():
+                bx.plot(g["speed_rad_s"][inf], cap[inf], "^", color=f"C{i}", ms=8)
+        bx.axhline(1.0, color="0.4", ls=":", lw=0.9, label="pulse period (▲: stable up to it)")
+    bx.set_xlabel("speed ω_r [rad/s]")
+    bx.set_ylabel("jitter margin s / pulse period [-]")
+    bx.set_ylim(0, 1.08)
+    bx.grid(True, alpha=0.3)
+    bx.legend(fontsize=7)
+    bx.set_title("Jitter margin (uniform C = b + s·u, asap) against speed", fontsize=9)
     fig.tight_layout()
     return fig

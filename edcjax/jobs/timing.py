@@ -42,11 +42,16 @@ overruns and is skipped, aborted or queued). At every speed of ``timing.speeds_r
    offset the mean Δe over the last fifth of the window (at 1 PPR an uncounted pulse is
    a one-revolution slip, 2π rad; at 12 PPR π/6); recovery the time after the fault until
    |Δe − offset| stays below ``RECOVERY_FRACTION`` of the peak.
-5. **Mean-square stability boundary** (tables ``jitter_margin``, ``jitter_margin_checks``,
-   figure ``jitter_margin``): the jitter margin (the largest uniform spread s with which the
-   jump-linear model of :mod:`edcjax.linear` is mean-square stable) against speed, with
-   Monte Carlo check points of the nonlinear simulator at ``mc_check_fractions`` × the
-   margin.
+5. **Mean-square stability boundary** of the event-driven loop (tables ``jitter_margin``,
+   ``ms_gain_boundary``, ``jitter_margin_checks``, figure ``jitter_margin``), from the
+   jump-linear model of :mod:`edcjax.linear` (i.i.d. delays τ_k = C_k < T_pulse): the jitter
+   margin (the largest uniform spread s that is mean-square stable,
+   :func:`edcjax.linear.jitter_margin_s`) against speed at the loop-gain multipliers K of
+   ``margin_gains`` (K = 1: the design; at K = 1 H_c2 is MS stable for every spread up to the
+   pulse period, so the margin is only finite at larger K), and the largest MS-stable K
+   against the spread (:func:`ms_gain_margin`), with Monte Carlo check points of the
+   nonlinear simulator at ``mc_check_gain_multiples`` × that K. The baseline has no
+   jump-linear model here (time-driven).
 
 Config (scenario tables as for ``kind = "compare"``, plus the timing tables of the
 scenario; unknown keys are rejected)::
@@ -139,26 +144,44 @@ class TimingTable(Table):
     spec_deviation_rad: float = quantity(0.25, unit="rad", gt=0, description="the deviation spec (paper §2)")
     margin_speeds: int = quantity(7, unit="1", ge=2, le=1000,
                                   description="speeds of the jitter-margin curve, lowest to highest")
-    mc_check_fractions: list[float] = option(
-        default_factory=lambda: [0.5, 1.5],
-        description="Monte Carlo check points of the margin, in units of the margin")
+    margin_gains: list[float] = option(
+        default_factory=lambda: [1.0, 12.0, 16.0, 20.0],
+        description="loop-gain multipliers K of H (1: the design) of the jitter-margin curves")
+    margin_spread_fractions: list[float] = option(
+        default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 0.95],
+        description="spreads of the MS gain boundary, in the admissible range T − b")
+    analysis_grid: int = quantity(16, unit="1", ge=2, le=1024,
+                                  description="atoms of the uniform delay law in the jump-linear analysis")
+    mc_check_gain_multiples: list[float] = option(
+        default_factory=lambda: [0.8, 1.2],
+        description="Monte Carlo check points: gains at these multiples of the MS gain margin")
     mc_check_batch: int = quantity(64, unit="1", ge=2, le=100_000,
                                    description="scenarios per Monte Carlo check point")
 
     def check(self, prefix: str) -> None:
         check_positive_speeds(self.speeds_rad_s, prefix, "speeds_rad_s")
         for name in ("controllers", "spread_fractions", "task_loads", "overrun_spread_fractions",
-                     "overrun_task_loads", "overrun_policies", "mc_check_fractions"):
+                     "overrun_task_loads", "overrun_policies", "margin_gains", "margin_spread_fractions",
+                     "mc_check_gain_multiples"):
             check_nonempty(getattr(self, name), prefix, name)
         check_nonempty(self.isr_priorities, prefix, "isr_priorities")
         for name in ("controllers", "overrun_policies", "isr_priorities"):
             values = getattr(self, name) or []
             if len(set(values)) != len(values):
                 raise ConfigError(key(prefix, name), f"must not repeat an entry, got {values!r}")
-        for name in ("spread_fractions", "overrun_spread_fractions", "mc_check_fractions"):
+        for name in ("spread_fractions", "overrun_spread_fractions"):
             for v in getattr(self, name):
                 if not v >= 0:
                     raise ConfigError(key(prefix, name), f"entries must be >= 0, got {v}")
+        for name in ("margin_gains", "mc_check_gain_multiples"):
+            for v in getattr(self, name):
+                if not v > 0:
+                    raise ConfigError(key(prefix, name), f"entries must be > 0, got {v}")
+        for v in self.margin_spread_fractions:
+            if not 0 <= v < 1:
+                raise ConfigError(key(prefix, "margin_spread_fractions"),
+                                  f"entries must be in [0, 1) (the jump-linear model needs every delay below "
+                                  f"the pulse period), got {v}")
         for name in ("task_loads", "overrun_task_loads"):
             for v in getattr(self, name):
                 if not 0 <= v < 1:
@@ -235,7 +258,7 @@ def validate(config: dict) -> dict:
 
     specs = {}
     for w in sorted(set(speeds) | {trace_speed} | set(margin_grid(speeds, t.margin_speeds))
-                    | set(margin_grid(speeds, min(t.margin_speeds, FAST_POINTS)))):
+                    | set(margin_grid(speeds, 2))):
         sc = _spec_at(config, w)
         try:
             spec = validate_scenario_spec(sc)
@@ -257,7 +280,7 @@ def validate(config: dict) -> dict:
     # pulse rate) for each, checked before anything is compiled.
     n_points = (len(t.spread_fractions) + len(t.task_loads) * len(prios)
                 + len(t.overrun_policies) * (len(t.overrun_spread_fractions) + len(t.overrun_task_loads)))
-    scen = n_points * t.batch * len(speeds) + len(t.mc_check_fractions) * t.mc_check_batch * t.margin_speeds
+    scen = n_points * t.batch * len(speeds) + len(t.mc_check_gain_multiples) * t.mc_check_batch * 3
     n_edc, _ = window_sizes(max(speeds), print_s=print_s, settle_s=settle_s, ppr=ppr)
     if "edc" in t.controllers:
         check_budget("timing.batch", steps=n_edc, batch=scen, substeps=base.get("simulation", {}).get(
@@ -549,20 +572,32 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "6–7): clean run, the fault without detection, with detection; dotted: the fault.")
 
     # 5. the mean-square stability boundary
-    margin, checks = _jitter_margin(cfg, st, ctrls, fast)
+    margin, boundary, checks = _jitter_margin(cfg, st, ctrls, fast)
     _table(out, "jitter_margin", margin,
-           "Item 5. Jitter margin: the largest uniform execution-time spread s (C = b + s·u, asap) for which the "
-           "jump-linear model of edcjax.linear is mean-square stable, against speed.")
+           "Item 5. Jitter margin of the event-driven loop: the largest uniform spread s (C = b + s·u, asap, no "
+           "tasks) for which the jump-linear model (edcjax.linear.jitter_margin_s) is mean-square stable, against "
+           "speed, at each loop-gain multiplier K of H (1 = the design); inf: stable for every spread up to the "
+           "pulse period (beyond it an update overruns, outside the model).")
+    _table(out, "ms_gain_boundary", boundary,
+           "Item 5. The MS stability boundary in the gain–jitter plane: the largest K with ρ(Σ p_i A_i ⊗ A_i) < 1 "
+           "(gain_margin_ms), with ρ(Ā) < 1 (gain_margin_mean) and for the constant delay at the mean "
+           "(DelayedLoop.max_stable_gain), against the spread (fraction of the pulse period).")
     _table(out, "jitter_margin_checks", checks,
-           "Item 5. Monte Carlo check points of the nonlinear simulator at multiples of the margin.")
-    out.figure("jitter_margin", pt.jitter_margin_plot(margin, checks, CONTROLLER_LABEL),
-               "Mean-square stability boundary: the jitter margin against speed (line: jump-linear analysis); "
-               "markers: Monte Carlo check points (o: every run stable, x: some diverged).")
+           "Item 5. Monte Carlo check points of the nonlinear simulator at gains below and above the MS gain "
+           "margin (the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0).")
+    out.figure("jitter_margin", pt.jitter_margin_plot(margin, boundary, checks, CONTROLLER_LABEL),
+               "Mean-square stability boundary of the event-driven loop (jump-linear analysis). Left: the largest "
+               "MS-stable loop gain K against the spread, per speed (K = 1: the design), with the Monte Carlo "
+               "check points (o: every run stable, x: some diverged). Right: the jitter margin against speed per "
+               "K (top of the axis: stable up to the pulse period).")
+    if "baseline" in ctrls:
+        out.text("The jump-linear analysis (edcjax.linear) covers the event-driven loop; the time-driven "
+                 "baseline's jitter is shown by the Monte Carlo sweeps above only.")
 
     scen = pd.DataFrame(scen_rows)
     _parquet(out, "scenarios", scen)
     out.value("n_scenarios", len(scen))
-    _values(out, spread, pl, ov, faults, margin, speeds, ctrls)
+    _values(out, spread, pl, ov, faults, margin, boundary, speeds, ctrls)
 
 
 def _base_exec_s(cfg: dict, which: str) -> float:
@@ -735,62 +770,125 @@ def _pulse_faults(cfg, st, ctrls, speeds, fast):
     return pd.DataFrame(rows), traces
 
 
+def ms_gain_margin(motor, controller, speed_rad_s: float, delays, *, ppr: int = 1, gain_max: float = 100.0,
+                   rtol: float = 1e-6) -> tuple[float, float]:
+    """The largest loop-gain multiplier K (of H, as the root loci of figs 2–3) for which the
+    jump-linear loop with i.i.d. delays ``delays`` (an :class:`edcjax.linear.DelayDistribution`)
+    is mean-square stable for every gain in (0, K), and the same for the first moment:
+    (K_ms, K_mean).
+
+    :class:`edcjax.linear.DelayedLoop`'s matrix is affine in K (``M(τ, K) = M0(τ) + K·dM(τ)``,
+    only the rows fed by Δu scale), so each atom's matrix is assembled twice and
+    ρ(Σ p_i A_i(K) ⊗ A_i(K)) (Costa, Fragoso & Marques 2005, ch. 3; the operator of
+    :meth:`edcjax.linear.JumpLinearLoop.second_moment_operator`) is bisected in K.
+    inf if stable up to ``gain_max``, NaN if unstable at small K.
+    """
+    import scipy.optimize
+
+    from ..linear import DelayedLoop
+
+    loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
+    p = np.asarray(delays.probabilities, dtype=float)
+    M0 = np.stack([loop.matrix(float(tau), 0.0) for tau in delays.delays_s])
+    dM = np.stack([loop.matrix(float(tau), 1.0) for tau in delays.delays_s]) - M0
+
+    def rho_ms(k):
+        A = M0 + k * dM
+        op = sum(pi * np.kron(a, a) for pi, a in zip(p, A, strict=True))
+        return float(np.max(np.abs(np.linalg.eigvals(op)))) - 1.0
+
+    def rho_mean(k):
+        return float(np.max(np.abs(np.linalg.eigvals(np.tensordot(p, M0 + k * dM, axes=1))))) - 1.0
+
+    out = []
+    for f in (rho_ms, rho_mean):
+        # K → 0: the plant's integrator pole at 1; start the geometric scan just above it.
+        grid = np.geomspace(1e-3, gain_max, 60)
+        if f(grid[0]) >= 0:
+            out.append(math.nan)
+            continue
+        k_out = math.inf
+        for lo, hi in zip(grid[:-1], grid[1:], strict=True):
+            if f(hi) >= 0:
+                k_out = float(scipy.optimize.brentq(f, lo, hi, rtol=rtol))
+                break
+        out.append(k_out)
+    return out[0], out[1]
+
+
 def _jitter_margin(cfg, st, ctrls, fast):
-    """Item 5: the jump-linear jitter margin against speed, and Monte Carlo check points."""
+    """Item 5: the mean-square stability boundary of the event-driven loop (jump-linear
+    model, edcjax.linear): the jitter margin against speed at each loop gain of
+    ``margin_gains``, the MS gain margin against the spread, and Monte Carlo check points of
+    the nonlinear simulator on both sides of that boundary."""
     import pandas as pd
 
-    from .. import linear
+    from ..controllers import hc1, hc2
+    from ..linear import DelayDistribution, DelayedLoop, jitter_margin_s
+    from ..motor import MotorParams
 
     t = cfg["timing"]
-    grid = margin_grid(t["speeds_rad_s"], min(t["margin_speeds"], FAST_POINTS) if fast else t["margin_speeds"])
-    rows, checks = [], []
+    margin_rows, boundary_rows, checks = [], [], []
+    if "edc" not in ctrls:
+        return pd.DataFrame(margin_rows), pd.DataFrame(boundary_rows), pd.DataFrame(checks)
+    spec0 = cfg["spec"]
+    m = spec0["motor"]
+    motor = MotorParams(**{k: float(m[k]) for k in ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm",
+                                                    "damping_Nms_per_rad") if k in m})
+    c = spec0["controller"]
+    conv = {k: c[k] for k in ("error_time_unit_s", "schedule_speed_unit_rad_s", "sign") if k in c}
+    controller = (hc2 if c.get("type", "Hc2") == "Hc2" else hc1)(float(c.get("kp", 1.0)), float(c.get("kd", 12.0)),
+                                                                 **conv)
+    grid = margin_grid(t["speeds_rad_s"], 2 if fast else t["margin_speeds"])
+    n_grid = min(t["analysis_grid"], 8) if fast else t["analysis_grid"]
+    n_scan = 8 if fast else 32
+    b = _base_exec_s(cfg, "edc")
+    fr = _fast_subset(t["margin_spread_fractions"]) if fast else list(t["margin_spread_fractions"])
+    for w in grid:
+        T = st.period_s("edc", w)
+        for K in t["margin_gains"]:
+            s, note = jitter_margin_s(motor, controller, w, base_s=b, gain=K, ppr=st.ppr, n_grid=n_grid,
+                                      n_scan=n_scan)
+            margin_rows.append({"controller": "edc", "speed_rad_s": w, "gain": K, "update_period_s": T,
+                                "base_s": b, "jitter_margin_s": s, "jitter_margin_fraction": s / T, "note": note})
+        for f in fr:
+            spread = f * (T - b)  # the admissible range: every delay b + s·u below T
+            d = DelayDistribution.uniform(b, b + spread, n_grid) if spread > 0 else DelayDistribution.constant(b)
+            k_ms, k_mean = ms_gain_margin(motor, controller, w, d, ppr=st.ppr)
+            k_const = DelayedLoop(motor, controller, w, ppr=st.ppr).max_stable_gain(b + 0.5 * spread)
+            boundary_rows.append({"controller": "edc", "speed_rad_s": w, "update_period_s": T, "base_s": b,
+                                  "spread_s": spread, "spread_fraction": spread / T, "gain_margin_ms": k_ms,
+                                  "gain_margin_mean": k_mean, "gain_margin_constant_mean_delay": k_const})
+    margin, boundary = pd.DataFrame(margin_rows), pd.DataFrame(boundary_rows)
+
+    # Monte Carlo check points: at the ends of the speed grid and the largest spread, the
+    # nonlinear loop with H scaled by K = multiple × K_ms (kp and kd scaled: H_c1/H_c2 are
+    # linear in them), policy asap, no tasks.
     mc_batch = min(t["mc_check_batch"], FAST_MC_BATCH) if fast else t["mc_check_batch"]
     mc_seeds = seeds(10_000, mc_batch)  # not the sweeps' seeds
-    fn = getattr(linear, "jitter_margin", None)
-    for c in ctrls:
-        for w in grid:
-            w = float(w)
-            T = st.period_s(c, w)
-            b = _base_exec_s(cfg, c)
-            if fn is None:
-                margin, note = math.nan, "edcjax.linear.jitter_margin is not available"
-            else:
-                margin, note = _margin_of(fn, st, c, w, b)
-            rows.append({"controller": c, "speed_rad_s": w, "update_period_s": T, "base_s": b,
-                         "jitter_margin_s": margin, "jitter_margin_fraction": margin / T, "note": note})
-        # Check points at the ends of the curve (and its middle): speeds of the grid.
-        for w in _fast_subset(grid, 2 if fast else 3):
-            margin = next(r["jitter_margin_s"] for r in rows if r["controller"] == c and r["speed_rad_s"] == w)
-            if not math.isfinite(margin):
-                continue
-            T = st.period_s(c, w)
-            specs = [st.spec(c, w, timing={"execution_spread_s": f * margin, "policy": "asap"}, tasks=[])
-                     for f in t["mc_check_fractions"]]
-            res, n, _ = st.run_batch(c, w, specs, mc_seeds)
-            for i, f in enumerate(t["mc_check_fractions"]):
-                sl = slice(i * mc_batch, (i + 1) * mc_batch)
-                s = _point_stats(res.summary, sl, n)
-                checks.append({"controller": c, "speed_rad_s": w, "margin_multiple": f,
-                               "spread_s": f * margin, "spread_fraction": f * margin / T,
-                               "predicted_ms_stable": bool(f < 1.0), **s,
-                               "all_stable": bool(s["n_failed"] == 0)})
-    return pd.DataFrame(rows), pd.DataFrame(checks)
+    for w in _fast_subset(grid, 2 if fast else 3):
+        row = boundary[(boundary["speed_rad_s"] == w)].iloc[-1]
+        k_ms = float(row["gain_margin_ms"])
+        if not math.isfinite(k_ms):
+            continue
+        specs = []
+        for mult in t["mc_check_gain_multiples"]:
+            sp = st.spec("edc", w, timing={"execution_spread_s": float(row["spread_s"]), "policy": "asap"}, tasks=[])
+            sp["controller"] = {**sp["controller"], "kp": float(c.get("kp", 1.0)) * mult * k_ms,
+                                "kd": float(c.get("kd", 12.0)) * mult * k_ms}
+            specs.append(sp)
+        res, n, _ = st.run_batch("edc", w, specs, mc_seeds)
+        for i, mult in enumerate(t["mc_check_gain_multiples"]):
+            sl = slice(i * mc_batch, (i + 1) * mc_batch)
+            stats = _point_stats(res.summary, sl, n)
+            checks.append({"controller": "edc", "speed_rad_s": w, "spread_s": float(row["spread_s"]),
+                           "spread_fraction": float(row["spread_fraction"]), "gain_multiple_of_margin": mult,
+                           "gain": mult * k_ms, "predicted_ms_stable": bool(mult < 1.0), **stats,
+                           "all_stable": bool(stats["n_failed"] == 0)})
+    return margin, boundary, pd.DataFrame(checks)
 
 
-def _margin_of(fn, st, which, w, base_s):
-    """Call edcjax.linear.jitter_margin on the nominal scenario at ``w``: (margin [s], note)."""
-    spec = st.spec(which, w, timing={"execution_spread_s": 0.0}, tasks=[])
-    sc = st.scenario(which, spec)
-    try:
-        res = fn(sc, base_s=base_s) if which == "edc" else fn(sc, base_s=base_s, sample_period_s=st.T_s)
-    except (TypeError, NotImplementedError, ValueError) as exc:
-        return math.nan, f"not analysed: {str(exc).splitlines()[0]}"
-    if isinstance(res, tuple):
-        return float(res[0]), str(res[1])
-    return float(res), ""
-
-
-def _values(out, spread, pl, ov, faults, margin, speeds, ctrls) -> None:
+def _values(out, spread, pl, ov, faults, margin, boundary, speeds, ctrls) -> None:
     for c in ctrls:
         for w in speeds:
             sub = spread[(spread["controller"] == c) & (spread["speed_rad_s"] == w)]
@@ -809,6 +907,10 @@ def _values(out, spread, pl, ov, faults, margin, speeds, ctrls) -> None:
                 tag = f"{c}.{r['fault']}_{'detected' if r['detection'] else 'undetected'}_at_{r['speed_rad_s']:g}"
                 out.value(f"{tag}.permanent_offset_rad", float(r["permanent_offset_rad"]))
                 out.value(f"{tag}.peak_error_rad", float(r["peak_error_rad"]))
-        if len(margin):
-            for _, r in margin[margin["controller"] == c].iterrows():
-                out.value(f"{c}.jitter_margin_s_at_{r['speed_rad_s']:g}", float(r["jitter_margin_s"]))
+        if len(margin) and c == "edc":
+            for _, r in margin.iterrows():
+                out.value(f"edc.jitter_margin_s_at_{r['speed_rad_s']:g}_gain_{r['gain']:g}",
+                          float(r["jitter_margin_s"]))
+            for w, g in boundary.groupby("speed_rad_s"):
+                out.value(f"edc.ms_gain_margin_at_{w:g}_spread_{g.iloc[-1]['spread_fraction']:.3g}",
+                          float(g.iloc[-1]["gain_margin_ms"]))
