@@ -313,7 +313,20 @@ def seeds(base_seed: int, n: int) -> list[int]:
 
 # --------------------------------------------------------------------------- building
 class _Study:
-    """The scenarios of the study: specs per controller and speed, built by the builder."""
+    """The scenarios of the study: specs per controller and speed, built by the builder.
+
+    **Windows.** The event-driven loop runs the same number of pulses at every speed (the
+    same angle, so the same sheets pass): ``settle_s`` then ``print_s`` converted at the
+    reference speed's pulse rate; the baseline runs ``settle_s`` then ``print_s`` seconds.
+    One window per controller makes every scenario of one structure one batch, one
+    compilation (:class:`_Plan`).
+
+    **Competing tasks.** Every scenario carries the whole ``[[processor.tasks]]`` set with the
+    ISR below all of them; a task that does not preempt the ISR at the priority studied (or a
+    scenario without competing load) has execution time 0. A task with no work delays
+    nothing, so this is the semantics of the priority studied exactly (HELPERS "Semantics" 2),
+    while the release table, a static part of the scenario, stays one.
+    """
 
     def __init__(self, cfg: dict, fast: bool):
         self.cfg, self.fast = cfg, fast
@@ -321,26 +334,36 @@ class _Study:
         self.print_s = min(cfg["print_s"], FAST_PRINT_S) if fast else cfg["print_s"]
         self.settle_s = min(cfg["settle_s"], FAST_SETTLE_S) if fast else cfg["settle_s"]
         self.ppr = cfg["ppr"]
+        self.ref_speed = cfg["spec"]["reference"]["speed_rad_s"]
         bl = cfg.get("baseline") or {}
         self.T_s = bl.get("sample_period_s", 4e-3)
-        self.dtype = cfg["spec"].get("simulation", {}).get("dtype") or next(
-            iter(cfg["specs"].values()))["simulation"]["dtype"]
+        self.bl_ppr = int(bl.get("ppr", 12))
+        self.dtype = next(iter(cfg["specs"].values()))["simulation"]["dtype"]
+        self.lowest = max([int(tk["priority"]) for tk in cfg["tasks"]], default=0) + 1
 
     def period_s(self, which: str, w: float) -> float:
         return update_period_s(which, w, self.ppr, self.T_s)
 
-    def window(self, which: str, w: float) -> tuple[int, int]:
+    def window(self, which: str, w: float | None = None) -> tuple[int, int]:
+        """(n, settle) updates; the same at every speed (class docstring)."""
         if which == "edc":
-            return window_sizes(w, print_s=self.print_s, settle_s=self.settle_s, ppr=self.ppr)
-        return window_sizes(w, print_s=self.print_s, settle_s=self.settle_s, ppr=1,
-                            sample_period_s=self.T_s)
+            return window_sizes(self.ref_speed, print_s=self.print_s, settle_s=self.settle_s, ppr=self.ppr)
+        return window_sizes(1.0, print_s=self.print_s, settle_s=self.settle_s, ppr=1, sample_period_s=self.T_s)
 
-    def spec(self, which: str, w: float, *, timing: dict | None = None, tasks: list[dict] | None = None,
-             faults: dict | None = None) -> dict:
-        """The spec at speed ``w`` with the ISR's timing table updated by ``timing``, the
-        competing tasks ``tasks`` ([] = none) and the encoder fault keys ``faults``."""
+    def tasks_at(self, load: float, isr_priority: int | None) -> list[dict]:
+        """The task set at total utilisation ``load``; the tasks that do not preempt an ISR
+        at ``isr_priority`` (None: none does) with execution time 0 (class docstring)."""
+        f = load / self.cfg["task_utilisation"] if self.cfg["tasks"] else 0.0
+        return [{**tk, "execution_time_s": float(tk["execution_time_s"]) * f
+                 if isr_priority is not None and int(tk["priority"]) < isr_priority else 0.0}
+                for tk in self.cfg["tasks"]]
+
+    def spec(self, which: str, w: float, *, timing: dict | None = None, load: float = 0.0,
+             isr_priority: int | None = None, faults: dict | None = None) -> dict:
+        """The spec at speed ``w``: the ISR's timing table updated by ``timing``, the competing
+        tasks at ``load`` preempting an ISR at ``isr_priority`` and the encoder fault keys."""
         spec = copy.deepcopy(self.cfg["specs"][w])
-        tt = {**self.cfg["timing_tables"][which], **(timing or {})}
+        tt = {**self.cfg["timing_tables"][which], **(timing or {}), "priority": self.lowest}
         if which == "edc":
             spec["controller"] = {**spec["controller"], "timing": tt}
             if faults:
@@ -351,15 +374,8 @@ class _Study:
             if kff is not None:  # both controllers share u_ff = K_ff ω_r (eq. 6)
                 bl["feedforward_gain_V_s_per_rad"] = kff
             spec["baseline"] = {**bl, "timing": tt, **(faults or {})}
-        proc = dict(spec.get("processor") or {})
-        proc["tasks"] = [dict(x) for x in (self.cfg["tasks"] if tasks is None else tasks)]
-        spec["processor"] = proc
+        spec["processor"] = {**(spec.get("processor") or {}), "tasks": self.tasks_at(load, isr_priority)}
         return spec
-
-    def scaled_tasks(self, load: float) -> list[dict]:
-        """The competing tasks with every execution time scaled to total utilisation ``load``."""
-        f = load / self.cfg["task_utilisation"]
-        return [{**tk, "execution_time_s": float(tk["execution_time_s"]) * f} for tk in self.cfg["tasks"]]
 
     def scenario(self, which: str, spec: dict):
         from ..builder import scenario_from_spec
@@ -371,34 +387,72 @@ class _Study:
 
         return loop_from_spec(spec, which)
 
-    def batch(self, which: str, w: float, specs: list[dict], seed_list: list[int]):
-        """One batched Scenario: every spec (same structure) × every seed, spec-major."""
+
+SUMMARY_FIELDS = ("deviation_rad", "status", "overruns", "skipped_updates", "late_outputs", "mean_delay_s",
+                  "max_delay_s", "missed_pulses", "spurious_pulses", "rejected_pulses", "corrected_pulses")
+
+
+class _Plan:
+    """Every simulation of the study, run as few batches as there are scenario structures.
+
+    :meth:`add` records specs × seeds and returns a handle; :meth:`execute` builds every
+    scenario (the builder), groups those of one structure (pytree structure, window, loop,
+    trace) into one stacked batch with the seeds as the leaf ``actuator.timing.seed``, and
+    runs each with :func:`edcjax.simulate_batch`: one compilation per group, however many
+    speeds and grid points it holds. :meth:`result` gives a handle's summary columns (numpy,
+    spec-major then seed) and its trace (t_s, position_error_rad) if asked for.
+    """
+
+    def __init__(self, st: _Study):
+        self.st, self.items, self.results = st, [], {}
+
+    def add(self, which: str, w: float, specs: list[dict], seed_list: list[int], *, trace: bool = False) -> int:
+        self.items.append({"which": which, "w": w, "specs": specs, "seeds": list(seed_list), "trace": trace})
+        return len(self.items) - 1
+
+    def execute(self, progress=None) -> int:
         import equinox as eqx
-        import jax.numpy as jnp
-
-        from ..scenario import stack
-
-        scs = []
-        for sp in specs:
-            sc = self.scenario(which, sp)
-            scs += [sc] * len(seed_list)
-        big = stack(scs)
-        seed_arr = jnp.asarray(np.tile(np.asarray(seed_list, dtype=np.int32), len(specs)))
-        return eqx.tree_at(lambda s: s.actuator.timing.seed, big, seed_arr)
-
-    def run_batch(self, which: str, w: float, specs: list[dict], seed_list: list[int], *, trace=False):
-        """Simulate ``specs`` × ``seed_list`` at speed ``w``; the summary as numpy arrays."""
         import jax
+        import jax.numpy as jnp
 
         from ..loops import Window
         from ..result import SaveAt
+        from ..scenario import stack
         from ..simulation import simulate_batch
 
-        n, settle = self.window(which, w)
-        res = simulate_batch(self.batch(which, w, specs, seed_list), self.loop(which, specs[0]),
-                             Window.of(n, settle), saveat=SaveAt(trace=trace))
-        res = jax.device_get(res)
-        return res, n, settle
+        groups: dict = {}
+        for i, it in enumerate(self.items):
+            scs = [self.st.scenario(it["which"], sp) for sp in it["specs"]]
+            loop = self.st.loop(it["which"], it["specs"][0])
+            k = (it["which"], self.st.window(it["which"]), jax.tree.structure(scs[0]), repr(loop), it["trace"])
+            groups.setdefault(k, {"loop": loop, "members": []})["members"].append((i, scs))
+        for n_done, ((_which, (n, settle), _, _, trace), g) in enumerate(groups.items()):
+            if progress is not None:
+                progress(n_done, len(groups))
+            scs, seed_all = [], []
+            for i, members in g["members"]:
+                for sc in members:
+                    scs += [sc] * len(self.items[i]["seeds"])
+                    seed_all += self.items[i]["seeds"]
+            big = eqx.tree_at(lambda s: s.actuator.timing.seed, stack(scs),
+                              jnp.asarray(np.asarray(seed_all, dtype=np.int32)))
+            res = jax.device_get(simulate_batch(big, g["loop"], Window.of(n, settle), saveat=SaveAt(trace=trace)))
+            cols = {f: np.asarray(getattr(res.summary, f), dtype=float).reshape(len(scs))
+                    for f in SUMMARY_FIELDS if getattr(res.summary, f, None) is not None}
+            tr = None if res.trace is None else {"t_s": np.asarray(res.trace.t_s),
+                                                 "position_error_rad": np.asarray(res.trace.position_error_rad)}
+            start = 0
+            for i, members in g["members"]:
+                m = len(members) * len(self.items[i]["seeds"])
+                sl = slice(start, start + m)
+                self.results[i] = {"summary": {f: v[sl] for f, v in cols.items()},
+                                   "trace": None if tr is None else {f: v[sl] for f, v in tr.items()},
+                                   "n": n, "settle": settle}
+                start += m
+        return len(groups)
+
+    def result(self, handle: int) -> dict:
+        return self.results[handle]
 
 
 def _fast_subset(values: list, k: int = FAST_POINTS) -> list:
@@ -408,47 +462,39 @@ def _fast_subset(values: list, k: int = FAST_POINTS) -> list:
     return [values[i] for i in idx]
 
 
-def _field(summary, name: str, n: int) -> np.ndarray:
-    v = getattr(summary, name, None)
-    return np.full(n, np.nan) if v is None else np.asarray(v, dtype=float).reshape(n)
-
-
-def _point_stats(summary, sl: slice, n_updates: int) -> dict:
-    """Batch statistics of one point (rows ``sl`` of a batched summary)."""
-    dev = np.asarray(summary.deviation_rad, dtype=float)[sl]
-    status = np.asarray(summary.status)[sl]
-    ok = status == 0
+def _point_stats(summary: dict, sl: slice, n_updates: int) -> dict:
+    """Batch statistics of one point (rows ``sl`` of a result's summary columns)."""
+    dev = summary["deviation_rad"][sl]
+    ok = summary["status"][sl] == 0
     good = dev[ok]
-    nb = len(dev)
+
+    def col(name):
+        v = summary.get(name)
+        return np.full(len(dev), np.nan) if v is None else v[sl]
 
     def stat(f, x):
         return float(f(x)) if len(x) else math.nan
 
-    over = _field(summary, "overruns", len(np.asarray(summary.status)))[sl]
-    skipped = _field(summary, "skipped_updates", len(np.asarray(summary.status)))[sl]
-    mean_d = _field(summary, "mean_delay_s", len(np.asarray(summary.status)))[sl]
-    max_d = _field(summary, "max_delay_s", len(np.asarray(summary.status)))[sl]
+    def mean(x):
+        return float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
+
+    max_d = col("max_delay_s")
     return {
-        "n_scenarios": nb, "n_failed": int(nb - ok.sum()),
+        "n_scenarios": len(dev), "n_failed": int(len(dev) - ok.sum()),
         "deviation_mean_rad": stat(np.mean, good), "deviation_q99_rad": stat(lambda x: np.quantile(x, 0.99), good),
         "deviation_max_rad": stat(np.max, good),
-        "mean_delay_s": float(np.nanmean(mean_d)) if np.isfinite(mean_d).any() else math.nan,
+        "mean_delay_s": mean(col("mean_delay_s")),
         "max_delay_s": float(np.nanmax(max_d)) if np.isfinite(max_d).any() else math.nan,
-        "overrun_rate": float(np.nanmean(over) / n_updates) if np.isfinite(over).any() else math.nan,
-        "skipped_rate": float(np.nanmean(skipped) / n_updates) if np.isfinite(skipped).any() else math.nan,
+        "overrun_rate": mean(col("overruns")) / n_updates, "skipped_rate": mean(col("skipped_updates")) / n_updates,
+        "late_output_rate": mean(col("late_outputs")) / n_updates,
     }
 
 
-def _scenario_rows(summary, base: dict, sl: slice, seed_list: list[int]) -> list[dict]:
-    status = np.asarray(summary.status)
-    nb = len(status)
+def _scenario_rows(summary: dict, base: dict, sl: slice, seed_list: list[int]) -> list[dict]:
     rows = []
     for j, i in enumerate(range(sl.start, sl.stop)):
-        r = {**base, "seed": seed_list[j], "deviation_rad": float(np.asarray(summary.deviation_rad)[i]),
-             "status": int(status[i])}
-        for name in ("overruns", "skipped_updates", "late_outputs", "mean_delay_s", "max_delay_s"):
-            r[name] = float(_field(summary, name, nb)[i])
-        rows.append(r)
+        rows.append({**base, "seed": seed_list[j],
+                     **{f: (int(v[i]) if f == "status" else float(v[i])) for f, v in summary.items()}})
     return rows
 
 
@@ -467,17 +513,30 @@ def _table(out, name: str, frame, caption: str, **kw) -> None:
     _parquet(out, name, frame)
 
 
+def _base_exec_s(cfg: dict, which: str) -> float:
+    return float(cfg["timing_tables"][which].get("execution_time_s", 0.0))
+
+
+def _spread_s(cfg: dict, which: str) -> float:
+    return float(cfg["timing_tables"][which].get("execution_spread_s", 0.0))
+
+
 # --------------------------------------------------------------------------- the run
 def run(cfg: dict, out, *, fast: bool = False) -> None:
     """Run the five studies of the module docstring and write their tables and figures."""
+    import time
+
     import jax
+    import pandas as pd
 
     if cfg["specs"][next(iter(cfg["specs"]))]["simulation"]["dtype"] == "float64" \
             and not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)  # the CLI does this; direct callers may not
     from .. import plots_timing as pt
 
+    t0 = time.perf_counter()
     st = _Study(cfg, fast)
+    plan = _Plan(st)
     t = cfg["timing"]
     speeds = _fast_subset(t["speeds_rad_s"], 2) if fast else list(t["speeds_rad_s"])
     batch = min(t["batch"], FAST_BATCH) if fast else t["batch"]
@@ -485,44 +544,50 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     spec_rad = t["spec_deviation_rad"]
     ctrls = list(t["controllers"])
 
+    # Record every simulation first (one batch per structure), then run them all.
+    todo = {"spread": _add_spread(cfg, st, plan, ctrls, speeds, seed_list, fast),
+            "load": _add_priority_load(cfg, st, plan, ctrls, speeds, seed_list, fast),
+            "overrun": _add_overruns(cfg, st, plan, ctrls, speeds, seed_list, fast),
+            "faults": _add_pulse_faults(cfg, st, plan, ctrls, speeds, fast)}
+    t_analysis = time.perf_counter()
+    margin, boundary, mc_add = _jitter_analysis(cfg, st, ctrls, fast)
+    todo["mc"] = mc_add(plan)
+    t_analysis = time.perf_counter() - t_analysis
+    t_sim = time.perf_counter()
+    n_groups = plan.execute()
+    t_sim = time.perf_counter() - t_sim
+
+    scen_rows: list[dict] = []
+    spread = pd.DataFrame(_collect(plan, todo["spread"], scen_rows, "spread"))
+    pl = pd.DataFrame(_collect(plan, todo["load"], scen_rows, "priority_load"))
+    ov = pd.DataFrame(_collect(plan, todo["overrun"], scen_rows, "overrun"))
+    checks = pd.DataFrame(_collect(plan, todo["mc"], scen_rows, "mc_check"))
+    if len(checks):
+        checks["all_stable"] = checks["n_failed"] == 0
+    faults, traces = _fault_results(cfg, st, plan, todo["faults"])
+    rta, rta_sum = _rta_tables(cfg, st, pl, ctrls, speeds, fast)
+
     wins = []
     for c in ctrls:
-        for w in speeds:
-            n, settle = st.window(c, w)
-            wins.append(f"{CONTROLLER_LABEL[c]} at {w:g} rad/s: {settle} + {n - settle} updates")
+        n, settle = st.window(c)
+        wins.append(f"{CONTROLLER_LABEL[c]}: {settle} + {n - settle} " + ("pulses" if c == "edc" else "samples"))
     out.text(
         "## Real-time timing (issue 20; lecture 6.2)\n\n"
         "Each update of the controller takes an execution time C_j = b + s·u_j (u_j uniform, drawn "
         "per update) and competes with the other tasks of the controller board under fixed "
         "priorities; the output is written when the update finishes (policy asap: a variable "
-        "delay, lecture 6.2.3). Deviation: max |e_θ − mean e_θ| over the printing window, "
-        f"{st.settle_s:g} s of settling then {st.print_s:g} s of printing"
-        f"{' (shortened by --fast)' if fast else ''}; {batch} scenarios (seeds "
-        f"{seed_list[0]}…{seed_list[-1]}, the same at every point) per point. Windows: "
-        + "; ".join(wins) + ".\n\nModelled: execution-time distribution, preemption by "
-        "higher-priority periodic tasks, overruns (skip/abort/queue), missed and spurious "
-        "encoder pulses. Not modelled: caches, pipelines, DMA and bus contention, interrupt "
-        "entry/exit beyond C_j, blocking on shared resources.")
+        "delay, lecture 6.2.3). Deviation: max |e_θ − mean e_θ| over the printing window; "
+        f"{batch} scenarios (seeds {seed_list[0]}…{seed_list[-1]}, the same at every point) per point. "
+        f"Windows{' (shortened by --fast)' if fast else ''}: " + "; ".join(wins)
+        + f" (the event-driven loop runs the same pulses, the same angle, at every speed: {st.settle_s:g} s of "
+        f"settling then {st.print_s:g} s of printing at {st.ref_speed:g} rad/s; the baseline those seconds). "
+        f"{len(plan.items)} batches of scenarios ran as {n_groups} compiled programs in {t_sim:.1f} s; the "
+        f"jump-linear analysis took {t_analysis:.1f} s.\n\n"
+        "Modelled: the execution-time distribution, preemption by higher-priority periodic tasks "
+        "(fixed priorities, lower number = more urgent), overruns (skip/abort/queue), missed and "
+        "spurious encoder pulses with an optional plausibility window. Not modelled: caches, pipelines, "
+        "DMA and bus contention, interrupt entry/exit beyond C_j, blocking on shared resources.")
 
-    # 1. deviation against the spread
-    spread_rows, scen_rows = [], []
-    for c in ctrls:
-        fr = _fast_subset(t["spread_fractions"]) if fast else list(t["spread_fractions"])
-        for w in speeds:
-            T = st.period_s(c, w)
-            specs = [st.spec(c, w, timing={"execution_spread_s": f * T, "policy": "asap"}, tasks=[])
-                     for f in fr]
-            res, n, _ = st.run_batch(c, w, specs, seed_list)
-            for i, f in enumerate(fr):
-                sl = slice(i * batch, (i + 1) * batch)
-                base = {"controller": c, "speed_rad_s": w, "update_period_s": T, "spread_fraction": f,
-                        "spread_s": f * T,
-                        "execution_time_s": _base_exec_s(cfg, c)}
-                spread_rows.append({**base, **_point_stats(res.summary, sl, n)})
-                scen_rows += [{"study": "spread", **r} for r in _scenario_rows(res.summary, base, sl, seed_list)]
-    import pandas as pd
-
-    spread = pd.DataFrame(spread_rows)
     _table(out, "spread_sweep", spread,
            "Item 1. Per controller, speed and execution-time spread s (uniform C = b + s·u, asap, no "
            "competing tasks): deviation over the batch (mean, 99 % quantile, max over the scenarios "
@@ -532,47 +597,36 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "Deviation against the execution-time spread as a fraction of each loop's own update "
                "period (line: mean over the batch; band: up to the maximum; dashed: 99 % quantile); "
                "dash-dot: the spec.")
-
-    # 2. priority and load, with the response-time analysis
-    rta_rows, rta_sum, pl_rows = _priority_load(cfg, st, out, ctrls, speeds, seed_list, batch, fast, scen_rows)
-    rta = pd.DataFrame(rta_rows)
-    pl = pd.DataFrame(pl_rows)
     _table(out, "response_time_analysis", rta,
            "Item 2. Response-time analysis (edcjax.timing.response_time_analysis: R = C + Σ_hp ⌈R/T⌉·C, "
            "deadline = period) of every task and the ISR (worst case b + s, period the update period at the "
            "speed) at each competing load and ISR priority.")
-    _table(out, "rta_summary", pd.DataFrame(rta_sum),
-           "Item 2. Per point: the ISR's worst-case response time, feasibility of the whole set, the total "
-           "utilisation, beside the largest release→output delay the simulation met (≤ WCRT).")
+    _table(out, "rta_summary", rta_sum,
+           "Item 2. Per point: the ISR's worst-case response time, its feasibility and the whole set's, the "
+           "total utilisation, beside the largest release→output delay the simulation met (≤ WCRT).")
     _table(out, "priority_load", pl,
            "Item 2. Deviation against the competing tasks' load and the ISR's priority (lower number = more "
-           "urgent), with the nominal execution time of [controller.timing]/[baseline.timing].")
+           "urgent), with the nominal execution time of [controller.timing] / [baseline.timing].")
     out.figure("deviation_vs_load", pt.deviation_vs_load_plot(pl, spec_rad, CONTROLLER_LABEL),
                "Deviation (mean over the batch; bars: up to the maximum) against the competing tasks' total "
                "utilisation, one line per ISR priority, per controller and speed.")
-
-    # 3. overruns
-    ov = pd.DataFrame(_overruns(cfg, st, ctrls, speeds, seed_list, batch, fast, scen_rows))
     _table(out, "overrun", ov,
            "Item 3. Overruns per release, skipped (incl. aborted and lost) updates per release and the "
            "deviation, per overrun policy, against the spread (no tasks) and against the competing load "
-           "(the ISR below every task).")
+           "(the ISR below every task, its nominal execution time).")
     out.figure("overrun_rate", pt.overrun_plot(ov, CONTROLLER_LABEL),
-               "Overrun rate (overruns per release; mean over the batch) against the spread and the competing "
-               "load, per policy, at the highest speed; markers: the deviation does not fit the axis.")
-
-    # 4. pulse faults
-    faults, traces = _pulse_faults(cfg, st, ctrls, speeds, fast)
+               "Overrun rate (overruns per release, mean over the batch; faint: skipped updates per release) "
+               "against the spread and the competing load, per policy, at the highest speed.")
     _table(out, "pulse_faults", faults,
-           "Item 4. A missed and a spurious pulse, without and with the plausibility window: Δe = e_θ,fault − "
-           "e_θ,clean after the fault; peak max|Δe|; permanent offset (mean Δe over the last fifth of the "
-           f"window); recovery time (|Δe − offset| < {RECOVERY_FRACTION:.0%} of the peak from then on).")
+           "Item 4. A missed and a spurious pulse, without and with the plausibility window "
+           f"{t['detection_window']} (nominal periods): Δe = e_θ,fault − e_θ,clean after the fault; peak "
+           "max|Δe|; permanent offset (mean Δe over the last fifth of the window); recovery time "
+           f"(|Δe − offset| < {RECOVERY_FRACTION:.0%} of the peak from then on). No execution-time jitter "
+           "(C = b), no competing load: the fault's own effect.")
     out.figure("pulse_fault_traces", pt.fault_traces_plot(traces, CONTROLLER_LABEL, spec_rad),
                f"Position error around the fault at {t['trace_speed_rad_s']:g} rad/s (style of the paper's figs "
-               "6–7): clean run, the fault without detection, with detection; dotted: the fault.")
-
-    # 5. the mean-square stability boundary
-    margin, boundary, checks = _jitter_margin(cfg, st, ctrls, fast)
+               "6–7): clean run, the fault without detection, with detection; dotted: the fault; dash-dot: the "
+               "spec band about the clean run's mean.")
     _table(out, "jitter_margin", margin,
            "Item 5. Jitter margin of the event-driven loop: the largest uniform spread s (C = b + s·u, asap, no "
            "tasks) for which the jump-linear model (edcjax.linear.jitter_margin_s) is mean-square stable, against "
@@ -584,12 +638,12 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
            "(DelayedLoop.max_stable_gain), against the spread (fraction of the pulse period).")
     _table(out, "jitter_margin_checks", checks,
            "Item 5. Monte Carlo check points of the nonlinear simulator at gains below and above the MS gain "
-           "margin (the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0).")
+           "margin (at the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0).")
     out.figure("jitter_margin", pt.jitter_margin_plot(margin, boundary, checks, CONTROLLER_LABEL),
                "Mean-square stability boundary of the event-driven loop (jump-linear analysis). Left: the largest "
                "MS-stable loop gain K against the spread, per speed (K = 1: the design), with the Monte Carlo "
                "check points (o: every run stable, x: some diverged). Right: the jitter margin against speed per "
-               "K (top of the axis: stable up to the pulse period).")
+               "K (▲ at 1: stable up to the pulse period).")
     if "baseline" in ctrls:
         out.text("The jump-linear analysis (edcjax.linear) covers the event-driven loop; the time-driven "
                  "baseline's jitter is shown by the Monte Carlo sweeps above only.")
@@ -597,120 +651,123 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     scen = pd.DataFrame(scen_rows)
     _parquet(out, "scenarios", scen)
     out.value("n_scenarios", len(scen))
+    out.value("n_compiled_programs", n_groups)
+    out.value("wall_s", time.perf_counter() - t0)
     _values(out, spread, pl, ov, faults, margin, boundary, speeds, ctrls)
+    out.text(_headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad))
 
 
-def _base_exec_s(cfg: dict, which: str) -> float:
-    b = cfg["timing_tables"][which].get("execution_time_s", 0.0)
-    return math.nan if isinstance(b, str) else float(b)
-
-
-def _isr_wcet_s(cfg: dict, which: str, spread_s: float | None = None) -> float:
-    tt = cfg["timing_tables"][which]
-    s = float(tt.get("execution_spread_s", 0.0)) if spread_s is None else spread_s
-    return _base_exec_s(cfg, which) + s
-
-
-def _priority_load(cfg, st, out, ctrls, speeds, seed_list, batch, fast, scen_rows):
-    from ..timing import Task, response_time_analysis
-
-    t = cfg["timing"]
-    loads = _fast_subset(t["task_loads"]) if fast else list(t["task_loads"])
-    rta_rows, rta_sum, pl_rows = [], [], []
-    for c in ctrls:
-        for w in speeds:
-            T = st.period_s(c, w)
-            for p in t["isr_priorities"]:
-                specs = [st.spec(c, w, timing={"priority": p}, tasks=st.scaled_tasks(L)) for L in loads]
-                res, n, _ = st.run_batch(c, w, specs, seed_list)
-                for i, L in enumerate(loads):
-                    sl = slice(i * batch, (i + 1) * batch)
-                    stats = _point_stats(res.summary, sl, n)
-                    base = {"controller": c, "speed_rad_s": w, "isr_priority": p, "task_load": L}
-                    pl_rows.append({**base, **stats})
-                    scen_rows += [{"study": "priority_load", **r}
-                                  for r in _scenario_rows(res.summary, base, sl, seed_list)]
-                    tasks = [Task(name=str(tk.get("name", f"task{j}")), period_s=float(tk["period_s"]),
-                                  execution_time_s=float(tk["execution_time_s"]), priority=int(tk["priority"]),
-                                  offset_s=float(tk.get("offset_s", 0.0)))
-                             for j, tk in enumerate(st.scaled_tasks(L))]
-                    frame, total_u = _rta(response_time_analysis, tasks, T, _isr_wcet_s(cfg, c), p)
-                    for r in frame.to_dict("records"):
-                        rta_rows.append({**base, **r})
-                    isr = frame[frame["name"] == "ISR"] if "ISR" in set(frame["name"]) else frame.iloc[[-1]]
-                    rta_sum.append({**base, "isr_wcrt_s": float(isr["wcrt_s"].iloc[0]),
-                                    "isr_deadline_s": float(isr["deadline_s"].iloc[0]),
-                                    "isr_feasible": bool(isr["feasible"].iloc[0]),
-                                    "all_feasible": bool(frame["feasible"].all()),
-                                    "total_utilisation": total_u,
-                                    "simulated_max_delay_s": stats["max_delay_s"]})
-    return rta_rows, rta_sum, pl_rows
-
-
-def _rta(fn, tasks, isr_period_s, isr_wcet_s, isr_priority):
-    """:func:`edcjax.timing.response_time_analysis` and its total utilisation."""
-    res = fn(tasks, isr_period_s, isr_wcet_s, isr_priority)
-    frame = res[0] if isinstance(res, tuple) else res
-    total = (res[1] if isinstance(res, tuple) else frame.attrs.get("total_utilisation",
-             float(frame["utilisation"].sum())))
-    return frame, float(total)
-
-
-def _overruns(cfg, st, ctrls, speeds, seed_list, batch, fast, scen_rows):
-    t = cfg["timing"]
+def _collect(plan: _Plan, items: list, scen_rows: list, study: str) -> list[dict]:
+    """Rows of a study: per recorded point its batch statistics (and its scenarios)."""
     rows = []
-    w_list = speeds[-1:] if fast else speeds
-    fr = _fast_subset(t["overrun_spread_fractions"]) if fast else list(t["overrun_spread_fractions"])
-    loads = _fast_subset(t["overrun_task_loads"], 2) if fast else list(t["overrun_task_loads"])
-    lowest = max([int(tk["priority"]) for tk in cfg["tasks"]], default=0) + 1
-    for c in ctrls:
-        for w in w_list:
-            T = st.period_s(c, w)
-            for pol in t["overrun_policies"]:
-                specs = [st.spec(c, w, timing={"execution_spread_s": f * T, "overrun": pol}, tasks=[])
-                         for f in fr]
-                res, n, _ = st.run_batch(c, w, specs, seed_list)
-                for i, f in enumerate(fr):
-                    sl = slice(i * batch, (i + 1) * batch)
-                    base = {"controller": c, "speed_rad_s": w, "policy": pol, "axis": "spread",
-                            "spread_fraction": f, "spread_s": f * T, "task_load": 0.0}
-                    rows.append({**base, **_point_stats(res.summary, sl, n)})
-                    scen_rows += [{"study": "overrun", **r} for r in _scenario_rows(res.summary, base, sl, seed_list)]
-                if cfg["tasks"]:
-                    specs = [st.spec(c, w, timing={"overrun": pol, "priority": lowest}, tasks=st.scaled_tasks(L))
-                             for L in loads]
-                    res, n, _ = st.run_batch(c, w, specs, seed_list)
-                    s_nom = float(cfg["timing_tables"][c].get("execution_spread_s", 0.0))
-                    for i, L in enumerate(loads):
-                        sl = slice(i * batch, (i + 1) * batch)
-                        base = {"controller": c, "speed_rad_s": w, "policy": pol, "axis": "load",
-                                "spread_fraction": s_nom / T, "spread_s": s_nom, "task_load": L}
-                        rows.append({**base, **_point_stats(res.summary, sl, n)})
-                        scen_rows += [{"study": "overrun", **r}
-                                      for r in _scenario_rows(res.summary, base, sl, seed_list)]
+    for handle, points in items:
+        r = plan.result(handle)
+        per = len(r["summary"]["deviation_rad"]) // len(points)
+        for i, (base, seed_list) in enumerate(points):
+            sl = slice(i * per, (i + 1) * per)
+            rows.append({**base, **_point_stats(r["summary"], sl, r["n"]), "window_updates": r["n"] - r["settle"],
+                         "settle_updates": r["settle"]})
+            scen_rows += [{"study": study, **x} for x in _scenario_rows(r["summary"], base, sl, seed_list)]
     return rows
 
 
-def _fault_pulse(st, which: str, w: float) -> int:
-    """True pulse k at ``fault_after_s`` into the printing window (the loop's own encoder)."""
-    ppr = st.ppr if which == "edc" else int(st.cfg["baseline"]["ppr"])
-    return int(round((st.settle_s + st.cfg["timing"]["fault_after_s"]) * w * ppr / (2 * math.pi)))
+def _add_spread(cfg, st, plan, ctrls, speeds, seed_list, fast):
+    """Item 1: asap, uniform C = b + s·u, no competing load."""
+    items = []
+    fr = _fast_subset(cfg["timing"]["spread_fractions"]) if fast else list(cfg["timing"]["spread_fractions"])
+    for c in ctrls:
+        for w in speeds:
+            T = st.period_s(c, w)
+            specs = [st.spec(c, w, timing={"execution_spread_s": f * T, "policy": "asap"}) for f in fr]
+            points = [({"controller": c, "speed_rad_s": w, "update_period_s": T, "spread_fraction": f,
+                        "spread_s": f * T, "execution_time_s": _base_exec_s(cfg, c)}, seed_list) for f in fr]
+            items.append((plan.add(c, w, specs, seed_list), points))
+    return items
 
 
-FAULT_CASES = (("clean", None, False), ("missed", "missed", False), ("missed", "missed", True),
-               ("spurious", "spurious", False), ("spurious", "spurious", True))
+def _add_priority_load(cfg, st, plan, ctrls, speeds, seed_list, fast):
+    """Item 2: the task set scaled to each load, the ISR at each priority."""
+    t = cfg["timing"]
+    loads = _fast_subset(t["task_loads"]) if fast else list(t["task_loads"])
+    items = []
+    for c in ctrls:
+        for w in speeds:
+            specs, points = [], []
+            for p in t["isr_priorities"]:
+                for L in loads:
+                    specs.append(st.spec(c, w, load=L, isr_priority=p))
+                    points.append(({"controller": c, "speed_rad_s": w, "isr_priority": p, "task_load": L,
+                                    "execution_time_s": _base_exec_s(cfg, c), "spread_s": _spread_s(cfg, c)},
+                                   seed_list))
+            items.append((plan.add(c, w, specs, seed_list), points))
+    return items
 
 
-def _fault_keys(case: str | None, k: int, detect: bool, t: dict) -> dict:
+def _add_overruns(cfg, st, plan, ctrls, speeds, seed_list, fast):
+    """Item 3: per policy, against the spread (no load) and the load (ISR below every task)."""
+    t = cfg["timing"]
+    fr = _fast_subset(t["overrun_spread_fractions"]) if fast else list(t["overrun_spread_fractions"])
+    loads = _fast_subset(t["overrun_task_loads"], 2) if fast else list(t["overrun_task_loads"])
+    items = []
+    for c in ctrls:
+        for w in (speeds[-1:] if fast else speeds):
+            T = st.period_s(c, w)
+            for pol in t["overrun_policies"]:
+                specs = [st.spec(c, w, timing={"execution_spread_s": f * T, "overrun": pol}) for f in fr]
+                points = [({"controller": c, "speed_rad_s": w, "policy": pol, "axis": "spread",
+                            "spread_fraction": f, "spread_s": f * T, "task_load": 0.0}, seed_list) for f in fr]
+                if cfg["tasks"]:
+                    specs += [st.spec(c, w, timing={"overrun": pol}, load=L, isr_priority=st.lowest) for L in loads]
+                    points += [({"controller": c, "speed_rad_s": w, "policy": pol, "axis": "load",
+                                 "spread_fraction": _spread_s(cfg, c) / T, "spread_s": _spread_s(cfg, c),
+                                 "task_load": L}, seed_list) for L in loads]
+                items.append((plan.add(c, w, specs, seed_list), points))
+    return items
+
+
+def _fault_pulse(st: _Study, which: str, w: float) -> int:
+    """True pulse k ``fault_after_s`` into the printing window (on the loop's own encoder;
+    the event-driven window is in pulses at the reference speed, the baseline's in seconds)."""
+    after = st.cfg["timing"]["fault_after_s"]
+    if which == "edc":
+        return st.window("edc")[1] + int(round(after * st.ref_speed * st.ppr / (2 * math.pi)))
+    return int(round((st.settle_s + after) * w * st.bl_ppr / (2 * math.pi)))
+
+
+FAULT_CASES = (("clean", False), ("missed", False), ("missed", True), ("spurious", False), ("spurious", True))
+
+ACCEPT_ALL_WINDOW = [1e-9, 1e9]
+"""The plausibility window of a fault run *without* detection: every interval is accepted and
+counts 1, exactly the semantics of no detection (HELPERS "Semantics" 6), while the run keeps
+the structure of the run with detection (one compilation for both)."""
+
+
+def _fault_keys(case: str, k: int, detect: bool, t: dict) -> dict:
     keys: dict = {}
     if case == "missed":
         keys["missed_pulses"] = [k]
     elif case == "spurious":
         keys["spurious_pulses"] = [k]
         keys["spurious_position_fraction"] = t["spurious_position_fraction"]
-    if detect:
-        keys["pulse_check_window"] = list(t["detection_window"])
+    if case != "clean":
+        keys["pulse_check_window"] = list(t["detection_window"]) if detect else list(ACCEPT_ALL_WINDOW)
     return keys
+
+
+def _add_pulse_faults(cfg, st, plan, ctrls, speeds, fast):
+    """Item 4: the clean run and the four fault runs, deterministic (C = b, no load), traced."""
+    t = cfg["timing"]
+    items = []
+    ws = [t["trace_speed_rad_s"]] + ([] if fast else [w for w in speeds if w != t["trace_speed_rad_s"]])
+    for c in ctrls:
+        for w in ws:
+            k = _fault_pulse(st, c, w)
+            handles = {}
+            for case, detect in FAULT_CASES:
+                spec = st.spec(c, w, timing={"execution_spread_s": 0.0}, faults=_fault_keys(case, k, detect, t))
+                handles[(case, detect)] = plan.add(c, w, [spec], [0], trace=True)
+            items.append((c, w, k, handles))
+    return items
 
 
 def fault_metrics(t_clean, e_clean, t_fault, e_fault, t_f: float, t_end: float) -> dict:
@@ -721,53 +778,80 @@ def fault_metrics(t_clean, e_clean, t_fault, e_fault, t_f: float, t_end: float) 
     after = t_clean >= t_f
     tt, dd = t_clean[after], de[after]
     if not len(dd):
-        return {"peak_error_rad": math.nan, "permanent_offset_rad": math.nan, "recovery_s": math.nan}
+        return {"peak_error_rad": math.nan, "permanent_offset_rad": math.nan, "recovery_s": math.nan,
+                "recovered": False}
     peak = float(np.max(np.abs(dd)))
     tail = tt >= t_f + 0.8 * (t_end - t_f)
     offset = float(np.mean(dd[tail])) if tail.any() else float(dd[-1])
-    band = max(RECOVERY_FRACTION * peak, 1e-9)
+    band = max(RECOVERY_FRACTION * peak, 1e-12)
     outside = np.nonzero(np.abs(dd - offset) > band)[0]
     rec = 0.0 if not len(outside) else float(tt[min(outside[-1] + 1, len(tt) - 1)] - t_f)
     return {"peak_error_rad": peak, "permanent_offset_rad": offset, "recovery_s": rec,
             "recovered": bool(abs(offset) < PERMANENT_OFFSET_RAD)}
 
 
-def _pulse_faults(cfg, st, ctrls, speeds, fast):
+def _fault_results(cfg, st, plan, items):
     import pandas as pd
 
     t = cfg["timing"]
     rows, traces = [], {}
-    ws = [t["trace_speed_rad_s"]] + ([] if fast else [w for w in speeds if w != t["trace_speed_rad_s"]])
-    for c in ctrls:
-        for w in ws:
-            k = _fault_pulse(st, c, w)
-            runs = {}
-            for name, case, detect in FAULT_CASES:
-                # No execution-time jitter here: the fault's own effect, deterministic.
-                spec = st.spec(c, w, timing={"execution_spread_s": 0.0}, tasks=[],
-                               faults=_fault_keys(case, k, detect, t))
-                res, n, settle = st.run_batch(c, w, [spec], [0], trace=True)
-                tr = res.trace
-                runs[(name, detect)] = (np.asarray(tr.t_s)[0], np.asarray(tr.position_error_rad)[0], res.summary)
-            t_c, e_c, _ = runs[("clean", False)]
-            t_f = st.settle_s + t["fault_after_s"]
-            t_end = float(t_c[-1])
-            for (name, detect), (tf, ef, s) in runs.items():
-                if name == "clean":
-                    continue
-                m = fault_metrics(t_c, e_c, tf, ef, t_f, t_end)
-                nb = len(np.asarray(s.status))
-                rows.append({"controller": c, "speed_rad_s": w, "fault": name, "pulse": k,
-                             "detection": detect, **m,
-                             "deviation_rad": float(np.asarray(s.deviation_rad)[0]),
-                             "clean_deviation_rad": float(np.asarray(runs[("clean", False)][2].deviation_rad)[0]),
-                             "status": int(np.asarray(s.status)[0]),
-                             **{f: float(_field(s, f, nb)[0]) for f in
-                                ("missed_pulses", "spurious_pulses", "rejected_pulses", "corrected_pulses")}})
-            if w == t["trace_speed_rad_s"]:
-                traces[c] = {"runs": {kk: (v[0], v[1]) for kk, v in runs.items()}, "t_fault_s": t_f,
-                             "settle_s": st.settle_s, "speed_rad_s": w, "pulse": k}
+    for c, w, k, handles in items:
+        runs = {}
+        for case, h in handles.items():
+            r = plan.result(h)
+            runs[case] = (r["trace"]["t_s"][0], r["trace"]["position_error_rad"][0], r["summary"])
+        t_c, e_c, s_c = runs[("clean", False)]
+        ppr = st.ppr if c == "edc" else st.bl_ppr
+        t_f = k * 2 * math.pi / (ppr * w)  # true pulse k at the nominal speed
+        for (case, detect), (tf, ef, s) in runs.items():
+            if case == "clean":
+                continue
+            rows.append({"controller": c, "speed_rad_s": w, "fault": case, "pulse": k, "fault_time_s": t_f,
+                         "detection": detect, **fault_metrics(t_c, e_c, tf, ef, t_f, float(t_c[-1])),
+                         "deviation_rad": float(s["deviation_rad"][0]),
+                         "clean_deviation_rad": float(s_c["deviation_rad"][0]), "status": int(s["status"][0]),
+                         **{f: float(s[f][0]) if f in s else math.nan
+                            for f in ("missed_pulses", "spurious_pulses", "rejected_pulses", "corrected_pulses")}})
+        if w == t["trace_speed_rad_s"]:
+            traces[c] = {"runs": {kk: (v[0], v[1]) for kk, v in runs.items()}, "t_fault_s": t_f,
+                         "settle_s": float(t_c[plan.result(handles[("clean", False)])["settle"] - 1]),
+                         "speed_rad_s": w, "pulse": k}
     return pd.DataFrame(rows), traces
+
+
+def _rta_tables(cfg, st, pl, ctrls, speeds, fast):
+    """Item 2's response-time analysis at every (controller, speed, priority, load) point."""
+    import pandas as pd
+
+    from ..timing import Task, response_time_analysis
+
+    rta_rows, sums = [], []
+    for _, r in pl.iterrows():
+        c, w, p, L = r["controller"], float(r["speed_rad_s"]), int(r["isr_priority"]), float(r["task_load"])
+        f = L / cfg["task_utilisation"] if cfg["tasks"] else 0.0
+        tasks = [Task(name=str(tk["name"]), period_s=float(tk["period_s"]),
+                      execution_time_s=float(tk["execution_time_s"]) * f, priority=int(tk["priority"]),
+                      offset_s=float(tk.get("offset_s", 0.0))) for tk in cfg["tasks"]]
+        frame, total_u = _rta(response_time_analysis, tasks, st.period_s(c, w),
+                              _base_exec_s(cfg, c) + _spread_s(cfg, c), p)
+        base = {"controller": c, "speed_rad_s": w, "isr_priority": p, "task_load": L}
+        rta_rows += [{**base, **x} for x in frame.to_dict("records")]
+        isr = frame.iloc[[int(np.nonzero(frame["priority"].to_numpy() == p)[0][0])]] \
+            if (frame["priority"] == p).any() else frame.iloc[[-1]]
+        sums.append({**base, "isr_wcrt_s": float(isr["wcrt_s"].iloc[0]),
+                     "isr_deadline_s": float(isr["deadline_s"].iloc[0]),
+                     "isr_feasible": bool(isr["feasible"].iloc[0]), "all_feasible": bool(frame["feasible"].all()),
+                     "total_utilisation": total_u, "simulated_max_delay_s": float(r["max_delay_s"])})
+    return pd.DataFrame(rta_rows), pd.DataFrame(sums)
+
+
+def _rta(fn, tasks, isr_period_s, isr_wcet_s, isr_priority):
+    """:func:`edcjax.timing.response_time_analysis` and its total utilisation."""
+    res = fn(tasks, isr_period_s, isr_wcet_s, isr_priority)
+    frame = res[0] if isinstance(res, tuple) else res
+    total = (res[1] if isinstance(res, tuple) else frame.attrs.get("total_utilisation",
+             float(frame["utilisation"].sum())))
+    return frame, float(total)
 
 
 def ms_gain_margin(motor, controller, speed_rad_s: float, delays, *, ppr: int = 1, gain_max: float = 100.0,
@@ -816,11 +900,11 @@ def ms_gain_margin(motor, controller, speed_rad_s: float, delays, *, ppr: int = 
     return out[0], out[1]
 
 
-def _jitter_margin(cfg, st, ctrls, fast):
+def _jitter_analysis(cfg, st, ctrls, fast):
     """Item 5: the mean-square stability boundary of the event-driven loop (jump-linear
     model, edcjax.linear): the jitter margin against speed at each loop gain of
-    ``margin_gains``, the MS gain margin against the spread, and Monte Carlo check points of
-    the nonlinear simulator on both sides of that boundary."""
+    ``margin_gains`` and the MS gain margin against the spread; returns the two tables and a
+    function that records the Monte Carlo check points on a :class:`_Plan`."""
     import pandas as pd
 
     from ..controllers import hc1, hc2
@@ -828,9 +912,9 @@ def _jitter_margin(cfg, st, ctrls, fast):
     from ..motor import MotorParams
 
     t = cfg["timing"]
-    margin_rows, boundary_rows, checks = [], [], []
+    margin_rows, boundary_rows = [], []
     if "edc" not in ctrls:
-        return pd.DataFrame(margin_rows), pd.DataFrame(boundary_rows), pd.DataFrame(checks)
+        return pd.DataFrame(), pd.DataFrame(), lambda plan: []
     spec0 = cfg["spec"]
     m = spec0["motor"]
     motor = MotorParams(**{k: float(m[k]) for k in ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm",
@@ -858,34 +942,73 @@ def _jitter_margin(cfg, st, ctrls, fast):
             k_const = DelayedLoop(motor, controller, w, ppr=st.ppr).max_stable_gain(b + 0.5 * spread)
             boundary_rows.append({"controller": "edc", "speed_rad_s": w, "update_period_s": T, "base_s": b,
                                   "spread_s": spread, "spread_fraction": spread / T, "gain_margin_ms": k_ms,
-                                  "gain_margin_mean": k_mean, "gain_margin_constant_mean_delay": k_const})
+                                  "gain_margin_mean": k_mean, "gain_margin_constant_mean_delay": k_const,
+                                  "analysis_atoms": len(d)})
     margin, boundary = pd.DataFrame(margin_rows), pd.DataFrame(boundary_rows)
 
-    # Monte Carlo check points: at the ends of the speed grid and the largest spread, the
-    # nonlinear loop with H scaled by K = multiple × K_ms (kp and kd scaled: H_c1/H_c2 are
-    # linear in them), policy asap, no tasks.
-    mc_batch = min(t["mc_check_batch"], FAST_MC_BATCH) if fast else t["mc_check_batch"]
-    mc_seeds = seeds(10_000, mc_batch)  # not the sweeps' seeds
-    for w in _fast_subset(grid, 2 if fast else 3):
-        row = boundary[(boundary["speed_rad_s"] == w)].iloc[-1]
-        k_ms = float(row["gain_margin_ms"])
-        if not math.isfinite(k_ms):
-            continue
-        specs = []
-        for mult in t["mc_check_gain_multiples"]:
-            sp = st.spec("edc", w, timing={"execution_spread_s": float(row["spread_s"]), "policy": "asap"}, tasks=[])
-            sp["controller"] = {**sp["controller"], "kp": float(c.get("kp", 1.0)) * mult * k_ms,
-                                "kd": float(c.get("kd", 12.0)) * mult * k_ms}
-            specs.append(sp)
-        res, n, _ = st.run_batch("edc", w, specs, mc_seeds)
-        for i, mult in enumerate(t["mc_check_gain_multiples"]):
-            sl = slice(i * mc_batch, (i + 1) * mc_batch)
-            stats = _point_stats(res.summary, sl, n)
-            checks.append({"controller": "edc", "speed_rad_s": w, "spread_s": float(row["spread_s"]),
-                           "spread_fraction": float(row["spread_fraction"]), "gain_multiple_of_margin": mult,
-                           "gain": mult * k_ms, "predicted_ms_stable": bool(mult < 1.0), **stats,
-                           "all_stable": bool(stats["n_failed"] == 0)})
-    return margin, boundary, pd.DataFrame(checks)
+    def add_checks(plan):
+        # At the ends of the speed grid and the largest spread: the nonlinear loop with H
+        # scaled by K = multiple × K_ms (kp and kd scaled: H_c1/H_c2 are linear in them).
+        mc_batch = min(t["mc_check_batch"], FAST_MC_BATCH) if fast else t["mc_check_batch"]
+        mc_seeds = seeds(10_000, mc_batch)  # not the sweeps' seeds
+        items = []
+        for w in _fast_subset(grid, 2 if fast else 3):
+            row = boundary[boundary["speed_rad_s"] == w].iloc[-1]
+            k_ms = float(row["gain_margin_ms"])
+            if not math.isfinite(k_ms):
+                continue
+            specs, points = [], []
+            for mult in t["mc_check_gain_multiples"]:
+                sp = st.spec("edc", w, timing={"execution_spread_s": float(row["spread_s"]), "policy": "asap"})
+                sp["controller"] = {**sp["controller"], "kp": float(c.get("kp", 1.0)) * mult * k_ms,
+                                    "kd": float(c.get("kd", 12.0)) * mult * k_ms}
+                specs.append(sp)
+                points.append(({"controller": "edc", "speed_rad_s": w, "spread_s": float(row["spread_s"]),
+                                "spread_fraction": float(row["spread_fraction"]), "gain_multiple_of_margin": mult,
+                                "gain": mult * k_ms, "predicted_ms_stable": bool(mult < 1.0)}, mc_seeds))
+            items.append((plan.add("edc", w, specs, mc_seeds), points))
+        return items
+
+    return margin, boundary, add_checks
+
+
+def _headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad) -> str:
+    """The section's closing paragraph: the headline numbers, read from the tables."""
+    lines = ["### Headline numbers", ""]
+    for c in ctrls:
+        s = spread[spread["controller"] == c]
+        if len(s):
+            worst = s.loc[s["deviation_max_rad"].idxmax()]
+            lines.append(f"- {CONTROLLER_LABEL[c]}: deviation {s['deviation_mean_rad'].min():.4g}–"
+                         f"{s['deviation_mean_rad'].max():.4g} rad (batch mean) over the spreads swept; worst "
+                         f"{worst['deviation_max_rad']:.4g} rad at s = {worst['spread_fraction']:.2g} T, "
+                         f"{worst['speed_rad_s']:g} rad/s (spec {spec_rad:g} rad).")
+        o = ov[(ov["controller"] == c) & (ov["axis"] == "spread")] if len(ov) else ov
+        if len(o):
+            top = o[o["spread_fraction"] == o["spread_fraction"].max()]
+            lines.append(f"  Overruns per release at s = {top['spread_fraction'].iloc[0]:.2g} T: "
+                         + ", ".join(f"{r['policy']} {r['overrun_rate']:.3g}" for _, r in top.iterrows()) + ".")
+        f = faults[faults["controller"] == c] if len(faults) else faults
+        for _, r in f.iterrows():
+            lines.append(f"  {r['fault']} pulse {'with' if r['detection'] else 'without'} detection at "
+                         f"{r['speed_rad_s']:g} rad/s: peak {r['peak_error_rad']:.4g} rad, permanent offset "
+                         f"{r['permanent_offset_rad']:.4g} rad, recovery {r['recovery_s']:.3g} s.")
+    if len(boundary):
+        for w, g in boundary.groupby("speed_rad_s"):
+            lines.append(f"- Event-driven MS gain margin at {w:g} rad/s: K = {g['gain_margin_ms'].iloc[0]:.4g} without "
+                         f"jitter, {g['gain_margin_ms'].iloc[-1]:.4g} at s = {g['spread_fraction'].iloc[-1]:.2g} T "
+                         f"(the design is K = 1).")
+        m1 = margin[margin["gain"] == 1.0] if len(margin) else margin
+        if len(m1):
+            finite = np.isfinite(m1["jitter_margin_s"].to_numpy(dtype=float))
+            lines.append("- Jitter margin at the design gain: " + (
+                "mean-square stable for every spread up to the pulse period at every speed analysed."
+                if not finite.any() else ", ".join(f"{r['speed_rad_s']:g} rad/s: {r['jitter_margin_fraction']:.3g} T"
+                                                   for _, r in m1.iterrows()) + "."))
+    if len(checks):
+        agree = int((checks["all_stable"] == checks["predicted_ms_stable"]).sum())
+        lines.append(f"- Monte Carlo check points agreeing with the jump-linear prediction: {agree} of {len(checks)}.")
+    return "\n".join(lines)
 
 
 def _values(out, spread, pl, ov, faults, margin, boundary, speeds, ctrls) -> None:
