@@ -96,8 +96,12 @@ def test_spread_sweep_numbers_equal_direct_simulate_calls(fast_run):
     w = float(row["speed_rad_s"])
     spec = copy.deepcopy(cfg["specs"][w])
     spec["processor"] = {**spec.get("processor", {}), "tasks": []}
-    n, settle = job.window_sizes(w, print_s=min(cfg["print_s"], job.FAST_PRINT_S),
-                                 settle_s=min(cfg["settle_s"], job.FAST_SETTLE_S), ppr=cfg["ppr"])
+    # The event-driven window is the same pulses at every speed (the reference speed's
+    # seconds), recorded in the table; and it is what --fast makes of the config's.
+    settle, n = int(row["settle_updates"]), int(row["settle_updates"] + row["window_updates"])
+    assert (n, settle) == job.window_sizes(cfg["spec"]["reference"]["speed_rad_s"],
+                                           print_s=min(cfg["print_s"], job.FAST_PRINT_S),
+                                           settle_s=min(cfg["settle_s"], job.FAST_SETTLE_S), ppr=cfg["ppr"])
     devs = []
     for seed in job.seeds(0, int(row["n_scenarios"])):
         spec["controller"]["timing"] = {**spec["controller"]["timing"], "execution_spread_s": float(row["spread_s"]),

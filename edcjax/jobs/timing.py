@@ -91,7 +91,8 @@ CONTROLLER_LABEL = {"edc": "event-driven H_c2 (1 PPR)", "baseline": "observer-ba
 POLICIES = ("skip", "abort", "queue")
 
 FAST_SETTLE_S = 0.5
-FAST_PRINT_S = 1.0
+FAST_PRINT_S = 1.5
+FAST_FAULT_AFTER_S = 0.25  # the fault early in the short window: 1.25 s to settle after it
 FAST_BATCH = 8
 FAST_POINTS = 3  # points of each grid under --fast (its ends and middle)
 FAST_MC_BATCH = 16
@@ -340,6 +341,8 @@ class _Study:
         self.bl_ppr = int(bl.get("ppr", 12))
         self.dtype = next(iter(cfg["specs"].values()))["simulation"]["dtype"]
         self.lowest = max([int(tk["priority"]) for tk in cfg["tasks"]], default=0) + 1
+        self.fault_after_s = (min(self.t["fault_after_s"], FAST_FAULT_AFTER_S) if fast
+                              else self.t["fault_after_s"])
 
     def period_s(self, which: str, w: float) -> float:
         return update_period_s(which, w, self.ppr, self.T_s)
@@ -407,7 +410,9 @@ class _Plan:
         self.st, self.items, self.results = st, [], {}
 
     def add(self, which: str, w: float, specs: list[dict], seed_list: list[int], *, trace: bool = False) -> int:
-        self.items.append({"which": which, "w": w, "specs": specs, "seeds": list(seed_list), "trace": trace})
+        # Traces are kept for every batch: the clean runs of item 4 then share the sweeps'
+        # program (a trace is a static choice, a second compilation), at a few MB.
+        self.items.append({"which": which, "w": w, "specs": specs, "seeds": list(seed_list), "trace": True})
         return len(self.items) - 1
 
     def execute(self, progress=None) -> int:
@@ -563,7 +568,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     ov = pd.DataFrame(_collect(plan, todo["overrun"], scen_rows, "overrun"))
     checks = pd.DataFrame(_collect(plan, todo["mc"], scen_rows, "mc_check"))
     if len(checks):
-        checks["all_stable"] = checks["n_failed"] == 0
+        checks["second_moment_growth"] = _growth(plan, todo["mc"])
+        checks["all_stable"] = (checks["n_failed"] == 0) & (checks["second_moment_growth"] < MS_GROWTH_LIMIT)
     faults, traces = _fault_results(cfg, st, plan, todo["faults"])
     rta, rta_sum = _rta_tables(cfg, st, pl, ctrls, speeds, fast)
 
@@ -657,6 +663,29 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.text(_headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad))
 
 
+MS_GROWTH_LIMIT = 4.0
+"""A Monte Carlo check point counts as diverging when a run failed (status ≠ 0) or the
+batch's second moment of e_θ − mean over the last third of the printing window is more than
+4× that over the first third (RMS doubled): a mean-square stable loop driven by the same
+stationary disturbance keeps it near 1, an MS-unstable one grows it geometrically."""
+
+
+def _growth(plan: _Plan, items: list) -> list[float]:
+    """Per check point: E(e_θ − ē)² over the window's last third / over its first third."""
+    out = []
+    for handle, points in items:
+        r = plan.result(handle)
+        e = r["trace"]["position_error_rad"][:, r["settle"]:]
+        e = e - np.mean(e, axis=1, keepdims=True)
+        third = max(1, e.shape[1] // 3)
+        per = e.shape[0] // len(points)
+        for i in range(len(points)):
+            blk = e[i * per:(i + 1) * per]
+            first, last = np.mean(blk[:, :third] ** 2), np.mean(blk[:, -third:] ** 2)
+            out.append(float(last / first) if first > 0 else math.inf)
+    return out
+
+
 def _collect(plan: _Plan, items: list, scen_rows: list, study: str) -> list[dict]:
     """Rows of a study: per recorded point its batch statistics (and its scenarios)."""
     rows = []
@@ -728,7 +757,7 @@ def _add_overruns(cfg, st, plan, ctrls, speeds, seed_list, fast):
 def _fault_pulse(st: _Study, which: str, w: float) -> int:
     """True pulse k ``fault_after_s`` into the printing window (on the loop's own encoder;
     the event-driven window is in pulses at the reference speed, the baseline's in seconds)."""
-    after = st.cfg["timing"]["fault_after_s"]
+    after = st.fault_after_s
     if which == "edc":
         return st.window("edc")[1] + int(round(after * st.ref_speed * st.ppr / (2 * math.pi)))
     return int(round((st.settle_s + after) * w * st.bl_ppr / (2 * math.pi)))
