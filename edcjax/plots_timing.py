@@ -18,7 +18,19 @@ import numpy as np  # noqa: E402
 __all__ = ["deviation_vs_load_plot", "deviation_vs_spread_plot", "fault_traces_plot", "jitter_margin_plot",
            "overrun_plot"]
 
-_POLICY_STYLE = {"skip": ("o", "-"), "abort": ("s", "--"), "queue": ("^", ":")}
+_POLICY_STYLE = {"skip": ("o", "-", "C0"), "abort": ("s", "--", "C1"), "queue": ("^", ":", "C2")}
+
+
+def _spec_line(ax, spec_rad: float, values) -> None:
+    """The spec as a dash-dot line if it is near the data, else as a note: a line far above
+    would squash the curves into a flat band."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if len(v) and spec_rad <= 1.5 * float(np.max(v)):
+        ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad")
+    else:
+        ax.text(0.02, 0.97, f"spec {spec_rad:g} rad: above the axis", transform=ax.transAxes, va="top",
+                fontsize=7, color="C3")
 
 
 def _controllers(frame, labels):
@@ -30,7 +42,7 @@ def deviation_vs_spread_plot(frame, spec_rad: float, labels: dict):
     """Item 1: deviation (mean, band to the max, q99 dashed) against s / update period,
     one panel per controller, one colour per speed."""
     ctrls = _controllers(frame, labels) or list(labels)[:1]
-    fig, axes = plt.subplots(1, len(ctrls), figsize=(5.2 * len(ctrls), 3.9), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, len(ctrls), figsize=(5.2 * len(ctrls), 3.9), squeeze=False)
     for ax, c in zip(axes[0], ctrls, strict=True):
         sub = frame[frame["controller"] == c]
         for i, (w, g) in enumerate(sub.groupby("speed_rad_s")):
@@ -39,12 +51,13 @@ def deviation_vs_spread_plot(frame, spec_rad: float, labels: dict):
             ax.fill_between(x, g["deviation_mean_rad"], g["deviation_max_rad"], color=f"C{i}", alpha=0.15,
                             lw=0)
             ax.plot(x, g["deviation_q99_rad"], "--", color=f"C{i}", lw=0.9)
-        ax.axhline(spec_rad, color="C3", ls="-.", lw=0.9, label=f"spec {spec_rad:g} rad")
+        _spec_line(ax, spec_rad, sub["deviation_max_rad"])
         ax.set_title(labels.get(c, c), fontsize=9)
         ax.set_xlabel("execution-time spread s / update period [-]")
         ax.grid(True, alpha=0.3)
     axes[0][0].set_ylabel("deviation max|e_θ − mean| [rad]")
-    axes[0][-1].legend(fontsize=7, loc="best")
+    for ax in axes[0]:
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle("Deviation against execution-time jitter (C = b + s·u, asap, no competing tasks)", fontsize=10)
     fig.tight_layout()
     return fig
@@ -65,7 +78,7 @@ def deviation_vs_load_plot(frame, spec_rad: float, labels: dict):
                 y, top = g["deviation_mean_rad"].to_numpy(), g["deviation_max_rad"].to_numpy()
                 ax.errorbar(g["task_load"], y, yerr=[np.zeros_like(y), np.maximum(top - y, 0)], fmt="o-",
                             color=f"C{i}", ms=4, capsize=2, lw=1.0, label=f"ISR priority {p}")
-            ax.axhline(spec_rad, color="C3", ls="-.", lw=0.8)
+            _spec_line(ax, spec_rad, sub["deviation_max_rad"])
             ax.set_title(f"{labels.get(c, c)}, {w:g} rad/s", fontsize=8)
             ax.grid(True, alpha=0.3)
             if r == len(ctrls) - 1:
@@ -92,10 +105,10 @@ def overrun_plot(frame, labels: dict):
             ax = axes[r][k]
             g0 = sub[sub["axis"] == axis]
             for pol, g in g0.groupby("policy"):
-                m, ls = _POLICY_STYLE.get(pol, ("o", "-"))
-                ax.plot(g[xcol], g["overrun_rate"], marker=m, ls=ls, ms=4, label=f"{pol}: overruns")
-                ax.plot(g[xcol], g["skipped_rate"], marker=m, ls=ls, ms=3, alpha=0.45, mfc="none",
-                        label=f"{pol}: skipped")
+                m, ls, col = _POLICY_STYLE.get(pol, ("o", "-", "C3"))
+                ax.plot(g[xcol], g["overrun_rate"], marker=m, ls=ls, ms=5, color=col, label=f"{pol}: overruns")
+                ax.plot(g[xcol], g["skipped_rate"], marker=m, ls=ls, ms=4, color=col, alpha=0.4, mfc="none",
+                        lw=0.8, label=f"{pol}: skipped")
             ax.set_title(f"{labels.get(c, c)}, {w:g} rad/s", fontsize=8)
             ax.set_xlabel(xlabel)
             ax.set_ylabel("per release [-]")

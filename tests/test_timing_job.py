@@ -213,3 +213,31 @@ def test_fault_metrics_on_a_known_signal():
     # 0.8·exp(−x/0.1) = 0.05 → x = 0.1·ln 16 = 0.277 s (to the 1 ms grid)
     assert m["recovery_s"] == pytest.approx(0.1 * math.log(16), abs=2e-3)
     assert not m["recovered"]
+
+
+def test_monte_carlo_check_points_agree_with_the_jump_linear_analysis(fast_run):
+    """Below the MS gain margin no run diverges; above it some do (seeds fixed, so this is
+    deterministic; one-sided as the table's caption says)."""
+    out, _ = fast_run
+    ch = _table(out, "jitter_margin_checks")
+    assert len(ch) >= 4
+    assert ch["agrees_with_analysis"].all(), ch[["speed_rad_s", "gain_multiple_of_margin", "n_failed"]]
+
+
+def test_ms_gain_margin_is_where_the_second_moment_radius_crosses_one():
+    """job.ms_gain_margin (the affine-in-K bisection) against edcjax.linear.JumpLinearLoop's own
+    second-moment operator at that gain: ρ = 1 to 1e-6 (the bisection's rtol on K moves ρ by
+    less); with one atom it is the constant-delay gain margin (DelayedLoop.max_stable_gain, to
+    1e-6 relative: two bisections)."""
+    from edcjax.controllers import hc2
+    from edcjax.linear import DelayDistribution, DelayedLoop, JumpLinearLoop
+    from edcjax.motor import MotorParams
+
+    m, c, w = MotorParams(), hc2(1.0, 12.0), 300.0
+    T = 2 * math.pi / w
+    d = DelayDistribution.uniform(2e-5, 2e-5 + 0.6 * T, 8)
+    k_ms, k_mean = job.ms_gain_margin(m, c, w, d)
+    assert 1.0 < k_ms <= k_mean  # ρ(𝒜) ≥ ρ(Ā)²: the mean-square margin is the smaller
+    assert JumpLinearLoop(m, c, w, d, gain=k_ms).ms_spectral_radius() == pytest.approx(1.0, abs=1e-6)
+    k1, _ = job.ms_gain_margin(m, c, w, DelayDistribution.constant(0.3 * T))
+    assert k1 == pytest.approx(DelayedLoop(m, c, w).max_stable_gain(0.3 * T), rel=1e-6)

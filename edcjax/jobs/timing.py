@@ -569,7 +569,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     checks = pd.DataFrame(_collect(plan, todo["mc"], scen_rows, "mc_check"))
     if len(checks):
         checks["second_moment_growth"] = _growth(plan, todo["mc"])
-        checks["all_stable"] = (checks["n_failed"] == 0) & (checks["second_moment_growth"] < MS_GROWTH_LIMIT)
+        checks["all_stable"] = checks["n_failed"] == 0
+        checks["agrees_with_analysis"] = checks["all_stable"] == checks["predicted_ms_stable"]
     faults, traces = _fault_results(cfg, st, plan, todo["faults"])
     rta, rta_sum = _rta_tables(cfg, st, pl, ctrls, speeds, fast)
 
@@ -644,7 +645,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
            "(DelayedLoop.max_stable_gain), against the spread (fraction of the pulse period).")
     _table(out, "jitter_margin_checks", checks,
            "Item 5. Monte Carlo check points of the nonlinear simulator at gains below and above the MS gain "
-           "margin (at the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0).")
+           "margin (at the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0: "
+           "the speed left [0.1, 3]·ω_r); a point agrees with the analysis when no run diverged below the margin "
+           "and some did above it (one-sided: a mean-square unstable loop need not diverge within the window). "
+           "second_moment_growth: E(e_θ − ē)² over the last third of the window / over the first third.")
     out.figure("jitter_margin", pt.jitter_margin_plot(margin, boundary, checks, CONTROLLER_LABEL),
                "Mean-square stability boundary of the event-driven loop (jump-linear analysis). Left: the largest "
                "MS-stable loop gain K against the spread, per speed (K = 1: the design), with the Monte Carlo "
@@ -663,15 +667,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.text(_headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad))
 
 
-MS_GROWTH_LIMIT = 4.0
-"""A Monte Carlo check point counts as diverging when a run failed (status ≠ 0) or the
-batch's second moment of e_θ − mean over the last third of the printing window is more than
-4× that over the first third (RMS doubled): a mean-square stable loop driven by the same
-stationary disturbance keeps it near 1, an MS-unstable one grows it geometrically."""
-
-
 def _growth(plan: _Plan, items: list) -> list[float]:
-    """Per check point: E(e_θ − ē)² over the window's last third / over its first third."""
+    """Per check point: E(e_θ − ē)² over the window's last third / over its first third
+    (information beside the verdict: the paper scenario's disturbance is not stationary, its
+    sheets pass at some instants, so this ratio moves for a stable loop too)."""
     out = []
     for handle, points in items:
         r = plan.result(handle)
