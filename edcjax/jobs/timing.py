@@ -63,9 +63,20 @@ scenario; unknown keys are rejected)::
     [baseline] [baseline.timing]
     [timing]                 # TimingTable below
 
-The printing window is ``simulation.settle_s`` then ``simulation.print_s`` at every speed
-(pulses at ω·PPR/2π, samples at 1/T_s); ``--fast`` shortens it (``FAST_SETTLE_S``,
-``FAST_PRINT_S``) and takes the ends of every grid (``FAST_*``).
+**Windows.** The event-driven loop runs the same pulses at every speed (the same angle, so
+the same sheets): ``simulation.settle_s`` then ``simulation.print_s`` converted at the
+reference speed's pulse rate; the baseline runs those seconds (samples at 1/T_s). Every table
+row records its window (``settle_updates``, ``window_updates``). ``--fast`` shortens the
+window (``FAST_SETTLE_S``, ``FAST_PRINT_S``; the fault ``FAST_FAULT_AFTER_S`` into it), takes
+the ends and middle of every grid and ``FAST_BATCH`` seeds per point.
+
+**One compilation per structure.** Every simulation is recorded first and run by
+:class:`_Plan` as one batch per scenario structure (loop, window, static options: the overrun
+policy, the fault pulses), whatever speeds and grid points it holds: the timing path of the
+loops takes seconds to compile, the batch milliseconds to run. "No competing tasks" and an
+ISR priority are expressed as tasks whose work is zero (:class:`_Study`), which is the
+semantics exactly and keeps one release table; "no detection" as the window
+:data:`ACCEPT_ALL_WINDOW`, ditto. The report says how many programs ran and how long.
 """
 
 from __future__ import annotations
@@ -100,6 +111,10 @@ FAST_MC_BATCH = 16
 RECOVERY_FRACTION = 0.05
 """The fault has been recovered from when |Δe − permanent offset| stays below this
 fraction of the peak |Δe| (a 5 % band, as a settling time is usually defined)."""
+
+RECOVERY_FLOOR_RAD = 1e-3
+"""…but never a band below 1 mrad (0.4 % of the spec): a fault the detection all but removes
+(a peak of a few mrad) has recovered once Δe is that small, not when its rounding settles."""
 
 PERMANENT_OFFSET_RAD = 0.01
 """A permanent offset above this (4 % of the 0.25 rad spec) counts as a permanent one."""
@@ -391,6 +406,9 @@ class _Study:
         return loop_from_spec(spec, which)
 
 
+TRACE_ALL_UPDATES = 2_000_000
+"""Up to this many updates in the whole study (≈ 0.2 GB of trace) every batch keeps its trace."""
+
 SUMMARY_FIELDS = ("deviation_rad", "status", "overruns", "skipped_updates", "late_outputs", "mean_delay_s",
                   "max_delay_s", "missed_pulses", "spurious_pulses", "rejected_pulses", "corrected_pulses")
 
@@ -410,9 +428,7 @@ class _Plan:
         self.st, self.items, self.results = st, [], {}
 
     def add(self, which: str, w: float, specs: list[dict], seed_list: list[int], *, trace: bool = False) -> int:
-        # Traces are kept for every batch: the clean runs of item 4 then share the sweeps'
-        # program (a trace is a static choice, a second compilation), at a few MB.
-        self.items.append({"which": which, "w": w, "specs": specs, "seeds": list(seed_list), "trace": True})
+        self.items.append({"which": which, "w": w, "specs": specs, "seeds": list(seed_list), "trace": trace})
         return len(self.items) - 1
 
     def execute(self, progress=None) -> int:
@@ -425,8 +441,13 @@ class _Plan:
         from ..scenario import stack
         from ..simulation import simulate_batch
 
+        # A small study keeps every trace: the clean runs of item 4 then share the sweeps'
+        # program (keeping a trace is a static choice: a second compilation otherwise).
+        total = sum(len(it["specs"]) * len(it["seeds"]) * self.st.window(it["which"])[0] for it in self.items)
+        trace_all = total <= TRACE_ALL_UPDATES
         groups: dict = {}
         for i, it in enumerate(self.items):
+            it["trace"] = it["trace"] or trace_all
             scs = [self.st.scenario(it["which"], sp) for sp in it["specs"]]
             loop = self.st.loop(it["which"], it["specs"][0])
             k = (it["which"], self.st.window(it["which"]), jax.tree.structure(scs[0]), repr(loop), it["trace"])
@@ -811,7 +832,7 @@ def fault_metrics(t_clean, e_clean, t_fault, e_fault, t_f: float, t_end: float) 
     peak = float(np.max(np.abs(dd)))
     tail = tt >= t_f + 0.8 * (t_end - t_f)
     offset = float(np.mean(dd[tail])) if tail.any() else float(dd[-1])
-    band = max(RECOVERY_FRACTION * peak, 1e-12)
+    band = max(RECOVERY_FRACTION * peak, RECOVERY_FLOOR_RAD)
     outside = np.nonzero(np.abs(dd - offset) > band)[0]
     rec = 0.0 if not len(outside) else float(tt[min(outside[-1] + 1, len(tt) - 1)] - t_f)
     return {"peak_error_rad": peak, "permanent_offset_rad": offset, "recovery_s": rec,
@@ -953,7 +974,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
                                                                  **conv)
     grid = margin_grid(t["speeds_rad_s"], 2 if fast else t["margin_speeds"])
     n_grid = min(t["analysis_grid"], 8) if fast else t["analysis_grid"]
-    n_scan = 8 if fast else 32
+    n_scan = 8 if fast else 16
     b = _base_exec_s(cfg, "edc")
     fr = _fast_subset(t["margin_spread_fractions"]) if fast else list(t["margin_spread_fractions"])
     for w in grid:
@@ -994,7 +1015,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
                 points.append(({"controller": "edc", "speed_rad_s": w, "spread_s": float(row["spread_s"]),
                                 "spread_fraction": float(row["spread_fraction"]), "gain_multiple_of_margin": mult,
                                 "gain": mult * k_ms, "predicted_ms_stable": bool(mult < 1.0)}, mc_seeds))
-            items.append((plan.add("edc", w, specs, mc_seeds), points))
+            items.append((plan.add("edc", w, specs, mc_seeds, trace=True), points))
         return items
 
     return margin, boundary, add_checks
