@@ -20,7 +20,9 @@ drawn anew (execution-time jitter, the "shorter but unknown" delay of lecture 6.
   with a uniformly random phase φ, an undamped oscillator in θ, o_{k+1} = R o_k.
   ``F(τ)`` comes from the exact matrix exponential of the augmented (plant + oscillator + held
   voltage) system over the two sub-intervals [0, α] and [α, Δθ], α = ω_e τ, so the variation
-  of the sine inside the interval is exact (not a ZOH of the sine).
+  of the sine inside the interval is exact (not a ZOH of the sine). (In the linear model the
+  split moves only the voltage, so F(τ) is the same for every τ to rounding, 5e-16 measured;
+  it is built per atom all the same, so the construction does not rely on it.)
 
 Moments (τ_k is independent of X_k, o_k and w_k; mean-square stability of jump-linear
 systems: Costa, Fragoso & Marques, *Discrete-Time Markov Jump Linear Systems*, 2005, ch. 3;
@@ -38,16 +40,34 @@ the same second-moment recursion JitterTime/Jitterbug solve for the cost):
   P = Σ p_i [A_i P A_iᵀ + A_i P_xo F_iᵀ + F_i P_xoᵀ A_iᵀ + F_i (a²/2) F_iᵀ] + σ² E Eᵀ
   (needs ρ(𝒜) < 1). Independent sinusoids and the white noise add.
 
-e_θ = ω_e Δt (eq. 5), so its stationary variance is ω_e² P[0, 0] [rad²].
+e_θ = ω_e Δt (eq. 5), so its stationary variance is ω_e² P[0, 0] [rad²]. The same recursions
+run forward from rest give the transient (:meth:`JumpLinearLoop.second_moment_trajectory`),
+and ρ₄ = ρ(Σ p_i A_i^{⊗4}) (:meth:`JumpLinearLoop.moment_spectral_radius`) says whether a
+Monte Carlo's standard error of a mean square is finite (ρ₄ < 1); near the MS boundary it
+is not (ρ(𝒜) < 1 < ρ₄). Almost-sure stability is weaker: the top Lyapunov exponent
+λ ≤ ½ log ρ(𝒜) (:meth:`JumpLinearLoop.lyapunov_exponent`) can be < 0 for an MS-unstable loop,
+so counting diverged Monte Carlo runs tests λ, not the MS boundary.
+
+Margins: :func:`jitter_margin_s` (the largest spread, uniform or two-point family, MS or mean
+criterion), :func:`ms_gain_margin` (the largest gain multiplier K under a given law) and
+:func:`jitter_stability_map` (ρ over speed × K × spread); :func:`jitter_analysis` is the
+one-row-per-speed table for the ``timing`` kind.
+
+Validated (tests/test_jump_linear.py) against the constant-delay DelayedLoop (one atom: ρ(𝒜) =
+ρ(A)² to 1e-12), an independent solve_ivp loop (zero jitter, white and sinusoidal torque), a
+numpy Monte Carlo of the jump system, and the nonlinear simulator's Monte Carlo with per-update
+execution times (10,000 scenarios at each of 250, 388, 500 rad/s: within 3 SE).
 
 A continuous delay distribution is discretised on n cells of its support: one atom at each
 cell's midpoint carrying the CDF mass of the cell (:meth:`DelayDistribution.grid`), so the
 analysis of the grid converges to that of the continuous law as n grows (O(1/n²) for smooth
 ρ(τ); tested).
 
-Not modelled: competing tasks (interrupt latency: the delay is the execution time alone, the
-"asap" policy without :class:`~edcjax.timing.Interference`), overruns, correlated delays
-(a ``sequence`` execution time is deterministic and periodic, not i.i.d.: refused).
+Delays: τ = C (policy "asap"), or τ = max(D, C) (policy "fixed" with fixed delay D < T).
+Not modelled: competing tasks (interrupt latency makes the delays correlated from pulse to
+pulse: an :class:`~edcjax.timing.Interference` is refused), overruns, correlated delays (a
+``sequence`` execution time is deterministic and periodic, not i.i.d.: refused), the
+time-driven baseline (whose delay acts on a time grid, not on the pulse grid).
 """
 
 from __future__ import annotations
@@ -70,6 +90,7 @@ __all__ = [
     "jitter_analysis",
     "jitter_margin_s",
     "jitter_stability_map",
+    "ms_gain_margin",
 ]
 
 
@@ -236,6 +257,16 @@ def _from_update_timing(timing, n_grid: int) -> DelayDistribution:
 # --------------------------------------------------------------------------------------
 # the jump-linear loop
 # --------------------------------------------------------------------------------------
+def _check_sines(sines) -> None:
+    for sine in sines:
+        unknown = set(sine) - {"amplitude_Nm", "freq_rad_per_rad", "phase_rad"}
+        missing = {"amplitude_Nm", "freq_rad_per_rad"} - set(sine)
+        if unknown or missing:
+            what = (f"unknown key(s) {sorted(unknown)}" if unknown else f"missing key(s) {sorted(missing)}")
+            raise ValueError(f"sines: {what}; the keys are amplitude_Nm and freq_rad_per_rad "
+                             "(the phase is uniformly random)")
+
+
 def _spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
 
@@ -337,6 +368,50 @@ class JumpLinearLoop:
         """ρ(Ā): mean (first-moment) stable iff < 1; ρ(Ā)² ≤ ρ(𝒜)."""
         return _spectral_radius(self.mean_matrix())
 
+    def moment_spectral_radius(self, order: int) -> float:
+        """ρ(Σ p_i A_i^{⊗order}): the decay rate of the order-th moments of X (1: ρ(Ā), 2:
+        ρ(𝒜)). ``order = 4`` says whether a Monte Carlo's standard error means anything: the
+        variance of a window mean square is a fourth moment, so an MS-stable loop with
+        ρ₄ ≥ 1 has per-scenario mean squares of unbounded variance (heavy tails; near the MS
+        boundary), and "within 3 SE" is then no test. Refused above n^order = 4096."""
+        order = int(order)
+        if order < 1 or self.n_states ** order > 4096:
+            raise ValueError(f"order must be >= 1 with n_states**order <= 4096, got {order} "
+                             f"(n_states = {self.n_states})")
+        total = 0.0
+        for p, A in zip(self.probabilities, self.A):
+            K = A
+            for _ in range(order - 1):
+                K = np.kron(K, A)
+            total = total + p * K
+        return _spectral_radius(np.asarray(total))
+
+    def lyapunov_exponent(self, n_pulses: int = 20_000, *, seed: int = 0, n_paths: int = 8) -> float:
+        """The top Lyapunov exponent λ [per pulse] of the random product A(τ_k) … A(τ_1),
+        estimated by ``n_paths`` renormalised products of ``n_pulses`` i.i.d. draws (after
+        n_pulses/10 uncounted ones; numpy, seeded): the loop is *almost surely* stable iff
+        λ < 0. Always λ ≤ ½ log ρ(𝒜) (Jensen), so an MS-unstable loop may still have almost
+        every sample path decay: a Monte Carlo that counts diverged runs measures λ, not
+        ρ(𝒜). One atom: log ρ(A).
+        Statistical error ≈ std/√(n_pulses·n_paths); not for a 1e-12 comparison."""
+        rng = np.random.default_rng(int(seed))
+        n, n_pulses = self.n_states, int(n_pulses)
+        # The state's units differ by orders of magnitude (s, rad/s, V), so the start vector's
+        # projection is far from the top direction: the first tenth of the product only
+        # aligns it and is not counted (otherwise a log-of-constant/n bias remains).
+        burn = n_pulses // 10
+        X = rng.standard_normal((int(n_paths), n))
+        X /= np.linalg.norm(X, axis=1, keepdims=True)
+        log_growth = np.zeros(int(n_paths))
+        for k in range(burn + n_pulses):
+            idx = rng.choice(len(self.probabilities), size=int(n_paths), p=self.probabilities)
+            X = np.einsum("pij,pj->pi", self.A[idx], X)
+            norm = np.linalg.norm(X, axis=1)
+            if k >= burn:
+                log_growth += np.log(norm)
+            X /= norm[:, None]
+        return float(np.mean(log_growth) / n_pulses)
+
     def constant_delay_spectral_radius(self, delay_s: float | None = None) -> float:
         """ρ(A(τ)) of the constant-delay loop, at the mean delay by default (the analysis that
         ignores the jitter)."""
@@ -352,16 +427,13 @@ class JumpLinearLoop:
         Returns an all-inf matrix if the loop is not mean-square stable (ρ(𝒜) ≥ 1).
         """
         n = self.n_states
+        _check_sines(sines)
         Aop = self.second_moment_operator()
         if _spectral_radius(Aop) >= 1.0:
             return np.full((n, n), np.inf)
         Q = float(torque_variance_Nm2) * np.outer(self.E, self.E)
         Abar = self.mean_matrix()
         for sine in sines:
-            unknown = set(sine) - {"amplitude_Nm", "freq_rad_per_rad", "phase_rad"}
-            if unknown:
-                raise ValueError(f"sines: unknown key(s) {sorted(unknown)} (amplitude_Nm, freq_rad_per_rad; "
-                                 "the phase is uniformly random)")
             a2 = float(sine["amplitude_Nm"]) ** 2
             F, R = self.sine_input(float(sine["freq_rad_per_rad"]))
             Poo = 0.5 * a2 * np.eye(2)
@@ -375,6 +447,42 @@ class JumpLinearLoop:
         vecP = np.linalg.solve(np.eye(n * n) - Aop, Q.reshape(-1, order="F"))
         P = vecP.reshape((n, n), order="F")
         return 0.5 * (P + P.T)
+
+    def second_moment_trajectory(self, n_pulses: int, *, torque_variance_Nm2: float = 0.0,
+                                 sines: Sequence[dict] = ()) -> np.ndarray:
+        """E e_θ,k² [rad²] at pulses k = 1 … n_pulses from rest (X_0 = 0: the simulator's start
+        at the operating point, with the sinusoid at its random phase from θ = 0): the
+        transient the settling window must outlast, by the moment recursions of the
+        module docstring run forward instead of solved for the fixed point."""
+        n = self.n_states
+        _check_sines(sines)
+        P = np.zeros((n, n))
+        parts = []
+        for sine in sines:
+            F, R = self.sine_input(float(sine["freq_rad_per_rad"]))
+            parts.append((F, R, 0.5 * float(sine["amplitude_Nm"]) ** 2 * np.eye(2), np.zeros((n, 2))))
+        Qw = float(torque_variance_Nm2) * np.outer(self.E, self.E)
+        Abar = self.mean_matrix()
+        out = np.empty(int(n_pulses))
+        for k in range(int(n_pulses)):
+            Pn = Qw + sum(p * A @ P @ A.T for p, A in zip(self.probabilities, self.A))
+            new_parts = []
+            for F, R, Poo, Pxo in parts:
+                for p, A, Fi in zip(self.probabilities, self.A, F):
+                    cross = A @ Pxo @ Fi.T
+                    Pn = Pn + p * (cross + cross.T + Fi @ Poo @ Fi.T)
+                Fbar = np.tensordot(self.probabilities, F, axes=1)
+                new_parts.append((F, R, Poo, (Abar @ Pxo + Fbar @ Poo) @ R.T))
+            P, parts = 0.5 * (Pn + Pn.T), new_parts
+            out[k] = self.speed_rad_s ** 2 * P[0, 0]
+        return out
+
+    def expected_window_mean_square_rad2(self, settle_pulses: int, window_pulses: int, **disturbance) -> float:
+        """E of (1/W) Σ e_θ,k² over pulses settle + 1 … settle + W from rest: what a Monte
+        Carlo of the simulator with ``Window(print_updates=W, settle_updates=settle)``
+        estimates, transient included."""
+        traj = self.second_moment_trajectory(int(settle_pulses) + int(window_pulses), **disturbance)
+        return float(np.mean(traj[int(settle_pulses):]))
 
     def position_error_variance_rad2(self, **disturbance) -> float:
         """Stationary E e_θ² [rad²], e_θ = ω_e Δt (eq. 5), under
@@ -448,12 +556,57 @@ def jitter_margin_s(motor: MotorParams, controller, speed_rad_s: float, *, base_
     return math.inf, "stable for every spread below the pulse period"
 
 
+def ms_gain_margin(motor: MotorParams, controller, speed_rad_s: float, delays, *, ppr: int = 1,
+                   gain_max: float = 100.0, n_grid: int = 400, n_atoms: int = 32,
+                   loop=None) -> tuple[float, float]:
+    """The largest loop-gain multiplier K of H (as the root loci of figs 2–3) such that the
+    jump-linear loop with i.i.d. delays ``delays`` is mean-square stable for every gain in
+    (0, K), and the same for the first moment: (K_ms, K_mean), K_ms ≤ K_mean.
+
+    The jitter counterpart of :meth:`DelayedLoop.max_stable_gain` (same scan: ``n_grid``
+    points of (0, gain_max], brentq on the first crossing; one atom gives its K for both):
+    each A_i(K) = M0_i + K dM_i is affine in K (only the rows fed by Δu scale), so every atom
+    is assembled twice. NaN if unstable at small K, inf if stable up to ``gain_max``.
+    ``n_atoms``: cells for a continuous execution-time law.
+    """
+    from .linear import DelayedLoop
+
+    if loop is None:
+        loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
+    jl0 = JumpLinearLoop(motor, controller, speed_rad_s, delays, gain=0.0, n_grid=n_atoms, loop=loop)
+    M0 = jl0.A
+    dM = JumpLinearLoop(motor, controller, speed_rad_s, jl0.distribution, gain=1.0, loop=loop).A - M0
+    p = jl0.probabilities
+
+    def rho_ms(k):
+        return _spectral_radius(sum(pi * np.kron(a, a) for pi, a in zip(p, M0 + k * dM))) - 1.0
+
+    def rho_mean(k):
+        return _spectral_radius(np.tensordot(p, M0 + k * dM, axes=1)) - 1.0
+
+    ks = np.linspace(0.0, float(gain_max), int(n_grid))[1:]
+    out = []
+    for f in (rho_ms, rho_mean):
+        lo = ks[0] * 1e-3  # K → 0: the plant's integrator pole at 1; start just above it
+        if f(lo) >= 0:
+            out.append(math.nan)
+            continue
+        k_out = math.inf
+        for k in ks:
+            if f(k) >= 0:
+                k_out = float(scipy.optimize.brentq(f, lo, k, xtol=1e-10, rtol=1e-10))
+                break
+            lo = k
+        out.append(k_out)
+    return out[0], out[1]
+
+
 # --------------------------------------------------------------------------------------
 # pandas-friendly front end (for the `timing` kind)
 # --------------------------------------------------------------------------------------
 def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, ppr: int = 1,
                     n_grid: int = 64, sines: Sequence[dict] = (), torque_variance_Nm2: float = 0.0,
-                    margins: bool = True, label: str | None = None):
+                    margins: bool = True, almost_sure: bool = False, label: str | None = None):
     """The jump-linear analysis of the loop with per-pulse execution time ``execution`` (an
     :class:`edcjax.timing.ExecutionTime`, an :class:`edcjax.timing.UpdateTiming` or a
     :class:`DelayDistribution`) at each speed, as a pandas DataFrame, one row per speed:
@@ -464,7 +617,10 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
     ``sines``/``torque_variance_Nm2``; NaN without a disturbance, inf if MS unstable),
     e_theta_std_constant_rad (the same at the constant mean delay), and with ``margins``
     jitter_margin_ms_s / jitter_margin_mean_s (uniform family from the law's lower end,
-    :meth:`DelayDistribution.law_support_s`) and jitter_margin_ms_two_point_s. A speed whose
+    :meth:`DelayDistribution.law_support_s`) and jitter_margin_ms_two_point_s, and with
+    ``almost_sure`` lyapunov_per_pulse (:meth:`JumpLinearLoop.lyapunov_exponent`, 5,000 pulses ×
+    8 paths: λ < 0 ⇔ almost surely stable; the column a Monte Carlo of divergences checks). A
+    speed whose
     pulse period the support reaches gets NaNs and ``note`` says why (it is data, not an
     error, so that a sweep runs through).
     """
@@ -508,6 +664,8 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
         else:
             row["e_theta_std_rad"] = row["e_theta_std_constant_rad"] = math.nan
         row["note"] = "" if rms < 1.0 else "mean-square unstable"
+        if almost_sure:
+            row["lyapunov_per_pulse"] = jl.lyapunov_exponent(5_000)
         if margins:
             ms, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop)
             mean, _ = jitter_margin_s(motor, controller, w, base_s=base, ppr=ppr, loop=loop, criterion="mean")

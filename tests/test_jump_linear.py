@@ -17,7 +17,7 @@ import scipy.integrate
 from edcjax import MotorParams, hc1, hc2
 from edcjax import linear as lin
 from edcjax.jitter import (DelayDistribution, JumpLinearLoop, jitter_analysis, jitter_margin_s,
-                           jitter_stability_map)
+                           jitter_stability_map, ms_gain_margin)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -67,7 +67,7 @@ def test_ms_radius_bounds(seed):
     assert r_ms <= sum(p * np.linalg.norm(A, 2) ** 2 for p, A in zip(jl.probabilities, jl.A)) * (1 + 1e-12)
 
 
-def test_jitter_costs_second_moment_decay_but_not_the_mean_rate_bound():
+def test_jitter_is_worse_than_its_mean_delay():
     """At equal mean delay, the jittered loop's ρ(𝒜) ≥ ρ(Ā)², and for H_c1 at 388 rad/s (a loop
     near its constant-delay limit) the jitter makes ρ(𝒜) exceed the squared radius of the
     constant-delay loop at the mean delay: jitter is worse than its mean."""
@@ -168,6 +168,42 @@ def test_zero_jitter_sine_variance_matches_ivp(ctrl, speed, frac, nu):
     # Every window pulse separately (the quadrature sum is constant once the transient, ρ^300
     # ≤ 1e-9 of it, has gone); 1e-7: solve_ivp's accumulated error, measured ≈ 1e-9.
     np.testing.assert_allclose(sq, got, rtol=1e-7)
+
+
+def test_trajectory_from_rest_matches_ivp_and_tends_to_stationary():
+    """The transient second moment from rest at constant delay: E_φ e_θ,k² = ½(e_θ,k(0)² +
+    e_θ,k(π/2)²) at EVERY pulse from rest (the quadrature pair, as above), against the
+    independent solve_ivp loop; and the trajectory's end is the stationary solution."""
+    a, nu, speed = 1e-4, 0.3, 250.0
+    tau = 0.45 * _period(speed)
+    sq = 0.0
+    for phase in (0.0, 0.5 * math.pi):
+        dt = _ivp_loop(hc2(), speed, tau, 40, torque=lambda th, p=phase: a * math.sin(nu * th + p))
+        sq = sq + 0.5 * (speed * dt) ** 2
+    jl = JumpLinearLoop(MOTOR, hc2(), speed, tau)
+    sine = [dict(amplitude_Nm=a, freq_rad_per_rad=nu)]
+    np.testing.assert_allclose(jl.second_moment_trajectory(40, sines=sine), sq, rtol=1e-7)  # solve_ivp's error
+    # with jitter and white noise: ρ(𝒜)^600 ≈ 1e-38, so the end is the fixed point to rounding
+    jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(0.0, 0.8 * _period(speed), 8))
+    kw = dict(sines=sine, torque_variance_Nm2=1e-12)
+    assert jl.second_moment_trajectory(600, **kw)[-1] == pytest.approx(jl.position_error_variance_rad2(**kw),
+                                                                       rel=1e-10)
+    assert jl.expected_window_mean_square_rad2(0, 1, **kw) == pytest.approx(jl.second_moment_trajectory(1, **kw)[0])
+
+
+def test_moment_radii():
+    """ρ₁ = ρ(Ā), ρ₂ = ρ(𝒜); Jensen (E|x|⁴ ≥ (E|x|²)²) gives ρ₄ ≥ ρ₂². Near the MS boundary
+    ρ₄ > 1 while ρ₂ < 1: the case in which a Monte Carlo's SE is meaningless (see the
+    acceptance test)."""
+    T = _period(388.0)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, DelayDistribution.discrete(np.array([0.05, 0.6]) * T))
+    assert jl.moment_spectral_radius(1) == jl.mean_spectral_radius()
+    assert jl.moment_spectral_radius(2) == pytest.approx(jl.ms_spectral_radius(), rel=1e-13)
+    r4 = jl.moment_spectral_radius(4)
+    assert r4 >= jl.ms_spectral_radius() ** 2 * (1 - 1e-12)
+    assert jl.ms_spectral_radius() < 1 < r4  # measured 0.991 and 1.075
+    with pytest.raises(ValueError, match="order"):
+        jl.moment_spectral_radius(7)
 
 
 def test_sines_and_white_noise_add():
@@ -333,6 +369,14 @@ def test_support_beyond_the_pulse_period_is_refused():
         jitter_margin_s(MOTOR, hc2(), 500.0, family="triangle")
     with pytest.raises(ValueError, match="delays_s must be finite"):
         DelayDistribution.discrete([-1e-3])
+    with pytest.raises(ValueError, match="criterion"):
+        jitter_margin_s(MOTOR, hc2(), 500.0, criterion="median")
+    with pytest.raises(ValueError, match=r"base_s must be in \[0, T"):
+        jitter_margin_s(MOTOR, hc2(), 500.0, base_s=T)
+    with pytest.raises(ValueError, match="sines: unknown key"):
+        JumpLinearLoop(MOTOR, hc2(), 500.0, 0.0).stationary_covariance(sines=[dict(amplitude_Nm=1.0, freq=0.3)])
+    with pytest.raises(ValueError, match="probabilities must be"):
+        DelayDistribution.discrete([1e-3, 2e-3], [0.0, 0.0])
 
 
 def test_ms_unstable_stationary_covariance_is_inf():
@@ -354,7 +398,8 @@ def test_jitter_analysis_frame():
     bad = df[df.speed_rad_s == 1000].iloc[0]
     assert math.isnan(bad.rho_ms) and "pulse period" in bad.note
     # margins: H_c1 at 388 rad/s from the law's lower end (1 ms)
-    m = jitter_analysis(MOTOR, hc1(), [388.0], et, n_grid=16).iloc[0]
+    m = jitter_analysis(MOTOR, hc1(), [388.0], et, n_grid=16, almost_sure=True).iloc[0]
+    assert m.lyapunov_per_pulse < 0.5 * math.log(m.rho_ms) < 0
     assert m.jitter_margin_ms_s == pytest.approx(jitter_margin_s(MOTOR, hc1(), 388.0, base_s=1e-3)[0])
     assert m.jitter_margin_ms_s <= m.jitter_margin_mean_s
     assert m.ms_stable and m.jitter_margin_ms_s > 6e-3  # 6 ms of spread, inside the ≈ 9.1 ms margin
@@ -391,7 +436,8 @@ def test_ms_variance_matches_nonlinear_monte_carlo():
     measured against the exact ZOH at constant delay 1.2e-4 relative (4 sub-steps: 7e-6); the
     64… 128-cell grid of the uniform law 2.5e-5; the transient after 100 settling pulses
     ρ(𝒜)^100 ≤ 0.88^100 ≈ 3e-6; nonlinearity: a = 1e-4 N·m gives e_θ ≈ 1e-4 rad, Δω/ω ≈ 1e-6.
-    The test can fail: the constant-delay analysis at the mean delay (jitter ignored) lies
+    The SE means something: ρ₄ (the fourth-moment radius, the variance of m_j) < 1 here
+    (asserted). The test can fail: the constant-delay analysis at the mean delay (jitter ignored) lies
     250–300 SE away (checked below at 20 SE). Measured (seeded, fixed): z = −0.26, +0.13, −0.28
     (another seed: +0.31, −1.49, +0.73); 37 s on 2 shared cores, half of it compiling.
     """
@@ -430,7 +476,77 @@ def test_ms_variance_matches_nonlinear_monte_carlo():
         mc, se = float(ms.mean()), float(ms.std(ddof=1) / math.sqrt(N))
         jl = JumpLinearLoop(MOTOR, hc2(), speed, DelayDistribution.uniform(lo_frac * T, hi_frac * T, 128))
         want = jl.position_error_variance_rad2(sines=[sine])
+        assert jl.moment_spectral_radius(4) < 1
+        assert jl.expected_window_mean_square_rad2(settle, win, sines=[sine]) == pytest.approx(want, rel=1e-5)
         print(f"{speed:g} rad/s: MC {mc:.6e} ± {se:.2e} (SE), MS analysis {want:.6e}, z = {(mc - want) / se:+.2f}, "
               f"constant mean delay {(mc - const_value(speed)) / se:+.1f} SE")
         assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
         assert abs(mc - const_value(speed)) > 20 * se
+
+
+@pytest.mark.slow
+def test_discrete_two_point_hc1_matches_nonlinear_monte_carlo_with_transient():
+    """The same comparison for a discrete law (two atoms {0.05 T, 0.40 T}, ½ each) and H_c1 at
+    388 and 500 rad/s (ρ(𝒜) = 0.90 and 0.85, ρ₄ = 0.86 and 0.72), after only 50 settling
+    pulses: the reference is the expected window mean square from rest
+    (:meth:`expected_window_mean_square_rad2`, transient included), not the stationary value.
+    Measured: z = −1.05, −1.01 (17 s). Slow: the fast acceptance test covers the path; this adds
+    the discrete law, H_c1 and the transient. (At {0.05, 0.60} T, 388 rad/s, ρ(𝒜) = 0.991 but
+    ρ₄ = 1.07: the per-scenario mean squares are heavy-tailed and the MC is no test there.)"""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from edcjax import Disturbance, EventDriven, Scenario, Window, simulate
+    from edcjax.timing import ExecutionTime, UpdateTiming
+
+    a, nu, N, settle, win = 1e-4, 0.3, 10_000, 50, 200
+    sine = dict(amplitude_Nm=a, freq_rad_per_rad=nu)
+    fr = np.array([0.05, 0.4])
+    rng = np.random.default_rng(5)
+    for speed in (388.0, 500.0):
+        T = _period(speed)
+        et = ExecutionTime(distribution="discrete", values_s=jnp.asarray(fr * T), weights=jnp.asarray([1.0, 1.0]))
+        sc = Scenario.build(speed_rad_s=speed, controller=hc1(), timing=UpdateTiming(execution=et),
+                            disturbance=Disturbance.build(sines=[sine]))
+        b = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), sc)
+        b = eqx.tree_at(lambda s: s.disturbance.sines.phase_rad, b, jnp.asarray(rng.uniform(0, 2 * math.pi, (N, 1))))
+        b = eqx.tree_at(lambda s: s.actuator.timing.seed, b, jnp.arange(N, dtype=jnp.int32) + 7 * N)
+        res = simulate(b, EventDriven(substeps=2), Window(print_updates=win, settle_updates=settle))
+        assert int(np.sum(np.asarray(res.summary.status))) == 0
+        ms = np.mean(np.asarray(res.trace.position_error_rad)[:, settle:] ** 2, axis=1)
+        mc, se = float(ms.mean()), float(ms.std(ddof=1) / math.sqrt(N))
+        jl = JumpLinearLoop(MOTOR, hc1(), speed, et)
+        assert jl.moment_spectral_radius(4) < 1
+        want = jl.expected_window_mean_square_rad2(settle, win, sines=[sine])
+        assert abs(mc - want) < 3 * se, (speed, mc, want, se, (mc - want) / se)
+
+
+def test_ms_gain_margin():
+    """One atom: K_ms = K_mean = DelayedLoop.max_stable_gain (ρ(𝒜) = ρ² crosses 1 where ρ
+    does; same scan). With jitter: K_ms ≤ K_mean, and jitter at equal mean costs gain."""
+    T = _period(388.0)
+    loop = lin.DelayedLoop(MOTOR, hc2(), 388.0)
+    k_ms, k_mean = ms_gain_margin(MOTOR, hc2(), 388.0, 0.3 * T)
+    k_ref = loop.max_stable_gain(0.3 * T)
+    assert k_ms == pytest.approx(k_ref, rel=1e-9) and k_mean == pytest.approx(k_ref, rel=1e-9)
+    k_ms_j, k_mean_j = ms_gain_margin(MOTOR, hc2(), 388.0, DelayDistribution.uniform(0.0, 0.6 * T, 16), loop=loop)
+    assert k_ms_j <= k_mean_j and k_ms_j < k_ref  # measured 15.42 (K_mean 15.89) against 15.52 at 0.3 T
+    jl = JumpLinearLoop(MOTOR, hc2(), 388.0, DelayDistribution.uniform(0.0, 0.6 * T, 16), gain=k_ms_j)
+    assert jl.ms_spectral_radius() == pytest.approx(1.0, abs=1e-8)
+
+
+def test_lyapunov_exponent_almost_sure_vs_mean_square():
+    """One atom: λ = log ρ(A). With jitter λ ≤ ½ log ρ(𝒜) (Jensen), and there are loops between
+    the two margins: H_c1 at 388 rad/s with τ uniform on [0, 0.72 T] is MS unstable (ρ(𝒜) =
+    1.015) yet almost surely stable (λ ≈ −0.008 per pulse, 4 seeds within ±7e-4): a Monte
+    Carlo counting diverged runs does not see the MS boundary."""
+    T = _period(388.0)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, 0.2 * T)
+    # O(1/n) with a complex dominant pair (the norm oscillates): measured 3.4e-5 at n = 20,000
+    assert jl.lyapunov_exponent(20_000) == pytest.approx(math.log(jl.constant_delay_spectral_radius(0.2 * T)),
+                                                         abs=2e-4)
+    jl = JumpLinearLoop(MOTOR, hc1(), 388.0, DelayDistribution.uniform(0.0, 0.72 * T, 32))
+    lam = jl.lyapunov_exponent(5_000, seed=1)
+    assert lam < -0.004 and 0.5 * math.log(jl.ms_spectral_radius()) > 0.005
+    jl = JumpLinearLoop(MOTOR, hc2(), 500.0, DelayDistribution.two_point(0.0, 0.9 * _period(500.0)))
+    assert jl.lyapunov_exponent(5_000) < 0.5 * math.log(jl.ms_spectral_radius())
