@@ -452,7 +452,10 @@ class _Plan:
             loop = self.st.loop(it["which"], it["specs"][0])
             k = (it["which"], self.st.window(it["which"]), jax.tree.structure(scs[0]), repr(loop), it["trace"])
             groups.setdefault(k, {"loop": loop, "members": []})["members"].append((i, scs))
-        for n_done, ((_which, (n, settle), _, _, trace), g) in enumerate(groups.items()):
+        from ..progress import track
+
+        for n_done, ((_which, (n, settle), _, _, trace), g) in enumerate(
+                track(list(groups.items()), "timing: batches (one compiled program each)", unit="batch")):
             if progress is not None:
                 progress(n_done, len(groups))
             scs, seed_all = [], []
@@ -977,7 +980,9 @@ def _jitter_analysis(cfg, st, ctrls, fast):
     n_scan = 8 if fast else 16
     b = _base_exec_s(cfg, "edc")
     fr = _fast_subset(t["margin_spread_fractions"]) if fast else list(t["margin_spread_fractions"])
-    for w in grid:
+    from ..progress import track
+
+    for w in track(grid, "timing: jump-linear analysis", unit="speed"):
         T = st.period_s("edc", w)
         for K in t["margin_gains"]:
             s, note = jitter_margin_s(motor, controller, w, base_s=b, gain=K, ppr=st.ppr, n_grid=n_grid,
