@@ -115,6 +115,47 @@ def test_spread_sweep_numbers_equal_direct_simulate_calls(fast_run):
     assert row["deviation_q99_rad"] == pytest.approx(np.quantile(devs, 0.99), abs=1e-9)
 
 
+def test_priority_load_numbers_equal_direct_simulate_calls_with_the_real_priority(fast_run):
+    """The job runs every priority as the whole task set with the non-preempting tasks' work
+    zeroed (one release table, one program); here the row of the middle priority at the
+    largest load is re-run as the config would state it: the tasks at their scaled execution
+    times and [controller.timing] priority = p (the builder then keeps only the tasks that
+    preempt). Same semantics, so the same numbers; 1e-9 rad as above (different release
+    tables sum the same work in a different order: rounding only)."""
+    import jax
+
+    from edcjax.builder import loop_from_spec, scenario_from_spec
+    from edcjax.loops import Window
+    from edcjax.result import SaveAt
+    from edcjax.simulation import simulate
+
+    jax.config.update("jax_enable_x64", True)
+    out, _ = fast_run
+    tab = _table(out, "priority_load")
+    sub = tab[(tab["controller"] == "edc") & (tab["isr_priority"] == 2)]
+    row = sub.sort_values(["task_load", "speed_rad_s"]).iloc[-1]
+    assert row["task_load"] > 0
+    cfg = job.validate(copy.deepcopy(CONFIG))
+    spec = copy.deepcopy(cfg["specs"][float(row["speed_rad_s"])])
+    f = row["task_load"] / cfg["task_utilisation"]
+    spec["processor"] = {**spec.get("processor", {}),
+                         "tasks": [{**tk, "execution_time_s": tk["execution_time_s"] * f} for tk in cfg["tasks"]]}
+    settle, n = int(row["settle_updates"]), int(row["settle_updates"] + row["window_updates"])
+    devs, delays = [], []
+    for seed in job.seeds(0, int(row["n_scenarios"])):
+        spec["controller"]["timing"] = {**spec["controller"]["timing"], "priority": 2, "seed": seed}
+        res = simulate(scenario_from_spec(spec), loop_from_spec(spec), Window.of(n, settle),
+                       saveat=SaveAt(trace=False))
+        devs.append(float(res.summary.deviation_rad))
+        delays.append(float(res.summary.max_delay_s))
+    assert row["deviation_mean_rad"] == pytest.approx(np.mean(devs), abs=1e-9)
+    assert row["deviation_max_rad"] == pytest.approx(np.max(devs), abs=1e-9)
+    assert row["max_delay_s"] == pytest.approx(np.max(delays), abs=1e-12)
+    # the communication task (priority 1) preempts: the largest delay exceeds the largest C = b + s
+    assert row["max_delay_s"] > cfg["timing_tables"]["edc"]["execution_time_s"] + \
+        cfg["timing_tables"]["edc"]["execution_spread_s"]
+
+
 def test_missed_pulse_at_1ppr_is_a_revolution_slip_unless_detected(fast_run):
     """HELPERS "Semantics" 6: without detection an uncounted pulse at 1 PPR shifts the count by
     one revolution, a permanent e_θ offset of ∓2π rad; the plausibility window restores the

@@ -688,7 +688,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.value("n_compiled_programs", n_groups)
     out.value("wall_s", time.perf_counter() - t0)
     _values(out, spread, pl, ov, faults, margin, boundary, speeds, ctrls)
-    out.text(_headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad))
+    out.text(_headline(spread, pl, ov, faults, margin, boundary, checks, ctrls, spec_rad))
 
 
 def _growth(plan: _Plan, items: list) -> list[float]:
@@ -1026,7 +1026,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
     return margin, boundary, add_checks
 
 
-def _headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad) -> str:
+def _headline(spread, pl, ov, faults, margin, boundary, checks, ctrls, spec_rad) -> str:
     """The section's closing paragraph: the headline numbers, read from the tables."""
     lines = ["### Headline numbers", ""]
     for c in ctrls:
@@ -1037,12 +1037,25 @@ def _headline(spread, ov, faults, margin, boundary, checks, ctrls, spec_rad) -> 
                          f"{s['deviation_mean_rad'].max():.4g} rad (batch mean) over the spreads swept; worst "
                          f"{worst['deviation_max_rad']:.4g} rad at s = {worst['spread_fraction']:.2g} T, "
                          f"{worst['speed_rad_s']:g} rad/s (spec {spec_rad:g} rad).")
+        q = pl[pl["controller"] == c] if len(pl) else pl
+        if len(q):
+            lo_p, hi_l = q["isr_priority"].max(), q["task_load"].max()
+            a = q[(q["isr_priority"] == lo_p) & (q["task_load"] == hi_l)]
+            b = q[(q["isr_priority"] == lo_p) & (q["task_load"] == q["task_load"].min())]
+            change = (a["deviation_mean_rad"].to_numpy() / b["deviation_mean_rad"].to_numpy() - 1.0) * 100
+            lines.append(f"  Competing load {hi_l:g} with the ISR at priority {lo_p} (below every task): deviation "
+                         f"{np.min(change):+.3g} % to {np.max(change):+.3g} % over the speeds, largest delay "
+                         f"{1e3 * a['max_delay_s'].max():.3g} ms, overruns per release up to "
+                         f"{a['overrun_rate'].max():.3g}.")
         o = ov[(ov["controller"] == c) & (ov["axis"] == "spread")] if len(ov) else ov
         if len(o):
-            top = o[o["spread_fraction"] == o["spread_fraction"].max()]
-            lines.append(f"  Overruns per release at s = {top['spread_fraction'].iloc[0]:.2g} T: "
+            top = o[(o["spread_fraction"] == o["spread_fraction"].max()) & (o["speed_rad_s"] == o["speed_rad_s"].max())]
+            lines.append(f"  Overruns per release at s = {top['spread_fraction'].iloc[0]:.2g} T, "
+                         f"{top['speed_rad_s'].iloc[0]:g} rad/s: "
                          + ", ".join(f"{r['policy']} {r['overrun_rate']:.3g}" for _, r in top.iterrows()) + ".")
         f = faults[faults["controller"] == c] if len(faults) else faults
+        if len(f):
+            f = f[f["speed_rad_s"] == f["speed_rad_s"].iloc[0]]  # the trace speed (all speeds: the table)
         for _, r in f.iterrows():
             lines.append(f"  {r['fault']} pulse {'with' if r['detection'] else 'without'} detection at "
                          f"{r['speed_rad_s']:g} rad/s: peak {r['peak_error_rad']:.4g} rad, permanent offset "
