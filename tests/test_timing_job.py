@@ -265,20 +265,26 @@ def test_monte_carlo_check_points_agree_with_the_jump_linear_analysis(fast_run):
     assert ch["agrees_with_analysis"].all(), ch[["speed_rad_s", "gain_multiple_of_margin", "n_failed"]]
 
 
-def test_ms_gain_margin_is_where_the_second_moment_radius_crosses_one():
-    """job.ms_gain_margin (the affine-in-K bisection) against edcjax.linear.JumpLinearLoop's own
-    second-moment operator at that gain: ρ = 1 to 1e-6 (the bisection's rtol on K moves ρ by
-    less); with one atom it is the constant-delay gain margin (DelayedLoop.max_stable_gain, to
-    1e-6 relative: two bisections)."""
+def test_ms_gain_boundary_table_against_the_jump_linear_model(fast_run):
+    """The boundary table's K_ms: at zero spread the constant-delay gain margin
+    (DelayedLoop.max_stable_gain at τ = b; 1e-6 relative: two root searches), at the largest
+    spread the gain where edcjax.linear.JumpLinearLoop's second-moment radius ρ(𝒜) is 1
+    (to 1e-6: brentq's tolerance on K moves ρ by less), with K_ms ≤ K_mean (ρ(𝒜) ≥ ρ(Ā)²)."""
     from edcjax.controllers import hc2
     from edcjax.linear import DelayDistribution, DelayedLoop, JumpLinearLoop
     from edcjax.motor import MotorParams
 
-    m, c, w = MotorParams(), hc2(1.0, 12.0), 300.0
-    T = 2 * math.pi / w
-    d = DelayDistribution.uniform(2e-5, 2e-5 + 0.6 * T, 8)
-    k_ms, k_mean = job.ms_gain_margin(m, c, w, d)
-    assert 1.0 < k_ms <= k_mean  # ρ(𝒜) ≥ ρ(Ā)²: the mean-square margin is the smaller
-    assert JumpLinearLoop(m, c, w, d, gain=k_ms).ms_spectral_radius() == pytest.approx(1.0, abs=1e-6)
-    k1, _ = job.ms_gain_margin(m, c, w, DelayDistribution.constant(0.3 * T))
-    assert k1 == pytest.approx(DelayedLoop(m, c, w).max_stable_gain(0.3 * T), rel=1e-6)
+    out, _ = fast_run
+    tab = _table(out, "ms_gain_boundary")
+    m, c = MotorParams(), hc2(1.0, 12.0)
+    for w, g in tab.groupby("speed_rad_s"):
+        g = g.sort_values("spread_fraction")
+        first, last = g.iloc[0], g.iloc[-1]
+        assert first["spread_s"] == 0.0
+        assert first["gain_margin_ms"] == pytest.approx(DelayedLoop(m, c, w).max_stable_gain(first["base_s"]), rel=1e-6)
+        d = DelayDistribution.uniform(last["base_s"], last["base_s"] + last["spread_s"], int(last["analysis_atoms"]))
+        rho = JumpLinearLoop(m, c, w, d, gain=last["gain_margin_ms"]).ms_spectral_radius()
+        assert rho == pytest.approx(1.0, abs=1e-6)
+        assert (g["gain_margin_ms"] <= g["gain_margin_mean"] + 1e-9).all()
+        # jitter costs gain margin: the boundary falls with the spread
+        assert g["gain_margin_ms"].is_monotonic_decreasing

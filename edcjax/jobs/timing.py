@@ -49,7 +49,7 @@ overruns and is skipped, aborted or queued). At every speed of ``timing.speeds_r
    :func:`edcjax.linear.jitter_margin_s`) against speed at the loop-gain multipliers K of
    ``margin_gains`` (K = 1: the design; at K = 1 H_c2 is MS stable for every spread up to the
    pulse period, so the margin is only finite at larger K), and the largest MS-stable K
-   against the spread (:func:`ms_gain_margin`), with Monte Carlo check points of the
+   against the spread (:func:`edcjax.linear.ms_gain_margin`), with Monte Carlo check points of the
    nonlinear simulator at ``mc_check_gain_multiples`` × that K. The baseline has no
    jump-linear model here (time-driven).
 
@@ -906,52 +906,6 @@ def _rta(fn, tasks, isr_period_s, isr_wcet_s, isr_priority):
     return frame, float(total)
 
 
-def ms_gain_margin(motor, controller, speed_rad_s: float, delays, *, ppr: int = 1, gain_max: float = 100.0,
-                   rtol: float = 1e-6) -> tuple[float, float]:
-    """The largest loop-gain multiplier K (of H, as the root loci of figs 2–3) for which the
-    jump-linear loop with i.i.d. delays ``delays`` (an :class:`edcjax.linear.DelayDistribution`)
-    is mean-square stable for every gain in (0, K), and the same for the first moment:
-    (K_ms, K_mean).
-
-    :class:`edcjax.linear.DelayedLoop`'s matrix is affine in K (``M(τ, K) = M0(τ) + K·dM(τ)``,
-    only the rows fed by Δu scale), so each atom's matrix is assembled twice and
-    ρ(Σ p_i A_i(K) ⊗ A_i(K)) (Costa, Fragoso & Marques 2005, ch. 3; the operator of
-    :meth:`edcjax.linear.JumpLinearLoop.second_moment_operator`) is bisected in K.
-    inf if stable up to ``gain_max``, NaN if unstable at small K.
-    """
-    import scipy.optimize
-
-    from ..linear import DelayedLoop
-
-    loop = DelayedLoop(motor, controller, speed_rad_s, ppr=ppr)
-    p = np.asarray(delays.probabilities, dtype=float)
-    M0 = np.stack([loop.matrix(float(tau), 0.0) for tau in delays.delays_s])
-    dM = np.stack([loop.matrix(float(tau), 1.0) for tau in delays.delays_s]) - M0
-
-    def rho_ms(k):
-        A = M0 + k * dM
-        op = sum(pi * np.kron(a, a) for pi, a in zip(p, A, strict=True))
-        return float(np.max(np.abs(np.linalg.eigvals(op)))) - 1.0
-
-    def rho_mean(k):
-        return float(np.max(np.abs(np.linalg.eigvals(np.tensordot(p, M0 + k * dM, axes=1))))) - 1.0
-
-    out = []
-    for f in (rho_ms, rho_mean):
-        # K → 0: the plant's integrator pole at 1; start the geometric scan just above it.
-        grid = np.geomspace(1e-3, gain_max, 60)
-        if f(grid[0]) >= 0:
-            out.append(math.nan)
-            continue
-        k_out = math.inf
-        for lo, hi in zip(grid[:-1], grid[1:], strict=True):
-            if f(hi) >= 0:
-                k_out = float(scipy.optimize.brentq(f, lo, hi, rtol=rtol))
-                break
-        out.append(k_out)
-    return out[0], out[1]
-
-
 def _jitter_analysis(cfg, st, ctrls, fast):
     """Item 5: the mean-square stability boundary of the event-driven loop (jump-linear
     model, edcjax.linear): the jitter margin against speed at each loop gain of
@@ -960,7 +914,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
     import pandas as pd
 
     from ..controllers import hc1, hc2
-    from ..linear import DelayDistribution, DelayedLoop, jitter_margin_s
+    from ..linear import DelayDistribution, DelayedLoop, jitter_margin_s, ms_gain_margin
     from ..motor import MotorParams
 
     t = cfg["timing"]
@@ -992,7 +946,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
         for f in fr:
             spread = f * (T - b)  # the admissible range: every delay b + s·u below T
             d = DelayDistribution.uniform(b, b + spread, n_grid) if spread > 0 else DelayDistribution.constant(b)
-            k_ms, k_mean = ms_gain_margin(motor, controller, w, d, ppr=st.ppr)
+            k_ms, k_mean = ms_gain_margin(motor, controller, w, d, ppr=st.ppr, n_grid=100 if fast else 400)
             k_const = DelayedLoop(motor, controller, w, ppr=st.ppr).max_stable_gain(b + 0.5 * spread)
             boundary_rows.append({"controller": "edc", "speed_rad_s": w, "update_period_s": T, "base_s": b,
                                   "spread_s": spread, "spread_fraction": spread / T, "gain_margin_ms": k_ms,
