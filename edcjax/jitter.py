@@ -11,7 +11,7 @@ drawn anew (execution-time jitter, the "shorter but unknown" delay of lecture 6.
   u_{k−1} acts on [θ_k, θ_k + ω_e τ_k], the voltage computed at pulse k from there to θ_{k+1}).
   The delay of pulse k decides where in [θ_k, θ_{k+1}] the voltage switches, so only
   0 ≤ τ < T_pulse = 2π/(PPR ω_e) is a jump-linear model of the simulator: an execution time
-  beyond the pulse period is an overrun (HELPERS semantics, item 4), and two outputs could
+  beyond the pulse period is an overrun (docs/timing.md §4), and two outputs could
   then switch inside one interval. Such a support is refused (ValueError), not padded.
 * ``w_k``: a white torque disturbance [N·m], piecewise constant over [θ_k, θ_{k+1}], variance
   σ² [N²·m²]; ``E`` is the torque column of the ZOH over Δθ (independent of τ: the torque
@@ -160,7 +160,7 @@ class DelayDistribution:
     @classmethod
     def from_execution_time(cls, execution, n_grid: int = 64) -> DelayDistribution:
         """The delay law of an :class:`edcjax.timing.ExecutionTime` (asap policy, no competing
-        tasks: τ = C), from its sampling formulas (HELPERS semantics, item 1).
+        tasks: τ = C), from its sampling formulas (docs/timing.md §1).
 
         constant → one atom b; discrete → its atoms and normalised weights; uniform,
         normal (truncated at ±3σ, clipped at 0: the clipped mass is an atom at 0) and

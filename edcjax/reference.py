@@ -41,7 +41,7 @@ times are accumulated with a compensated (Neumaier) sum, and the time error is
 formed from the compensated sum, so pulse times stay accurate to ~1e-14 s over
 many seconds of simulated time.
 
-Real-time timing (issue 20, HELPERS.md Semantics 1–6)
+Real-time timing (issue 20, docs/timing.md §1–§6)
 -----------------------------------------------------
 With ``controller.timing`` (``execution_sequence_s``: the given execution time of each
 update, cycled; ``policy`` "asap"/"fixed" with ``fixed_delay_s``; ``overrun``
@@ -408,7 +408,7 @@ def simulate_reference(
 
     With ``controller.timing`` (per-update execution times, competing tasks, overrun
     policy) or the encoder's clock, timer and fault keys, the loop of :func:`_simulate_timed`
-    runs instead (HELPERS.md, issue 20, items 1–6); without them this plain loop, unchanged.
+    runs instead (docs/timing.md §1–§6, issue 20); without them this plain loop, unchanged.
 
     Returns:
         A :class:`ReferenceResult`.
@@ -729,7 +729,7 @@ def _timing(ctrl: dict) -> dict | None:
 
 
 class _PreemptingWork:
-    """The work of the higher-priority tasks, simulated release by release (HELPERS item 2).
+    """The work of the higher-priority tasks, simulated release by release (docs/timing.md §2).
 
     W(t) is the pending higher-priority work at true time t: it jumps by C_i at each release
     offset_i + n·period_i (n ≥ 0, a release at exactly t included) and drains at rate 1 while
@@ -810,7 +810,7 @@ def _pair_sub(p: tuple[float, float], q: tuple[float, float]) -> float:
 
 
 def _encoder_timing(enc: dict, n_pulses: int) -> dict:
-    """Validated clock, timer and pulse-fault keys of the event-driven encoder (HELPERS items 5, 6)."""
+    """Validated clock, timer and pulse-fault keys of the event-driven encoder (docs/timing.md §5, §6)."""
     drift = _float(enc.get("clock_drift_ppm", 0.0) or 0.0, "encoder.clock_drift_ppm")
     wrap = enc.get("timer_wrap_s")
     wrap = None if wrap is None else _float(wrap, "encoder.timer_wrap_s", lo=0.0, strict=True)
@@ -847,7 +847,7 @@ def _uses_timing(spec: dict) -> bool:
 
 def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
                     max_step: float | None) -> ReferenceResult:
-    """The event-driven loop with update timing, clock and pulse faults (HELPERS items 1–6).
+    """The event-driven loop with update timing, clock and pulse faults (docs/timing.md §1–§6).
 
     Time domain, as :func:`simulate_reference`, but the solver is stopped at every *time*
     event too: each stretch is integrated with ``solve_ivp`` up to the next job finish or

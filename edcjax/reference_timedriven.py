@@ -47,7 +47,7 @@ Real-time effects (lecture 6; optional spec keys)
 * ``baseline.timing`` (issue 20: ``execution_sequence_s``, ``policy``, ``fixed_delay_s``,
   ``overrun``, ``tasks``, ``priority``, ``held_state``) and the baseline encoder's
   ``clock_drift_ppm``, ``timer_wrap_s``, ``missed_pulses``, ``spurious_pulses``,
-  ``pulse_check_window``: :func:`_simulate_timed_baseline` (HELPERS.md Semantics 1–6), with
+  ``pulse_check_window``: :func:`_simulate_timed_baseline` (docs/timing.md §1–§6), with
   its own scheduler (:class:`_HigherPriorityLoad`, a different algorithm from
   :mod:`edcjax.reference`'s).
 
@@ -379,7 +379,7 @@ def simulate_timedriven_reference(
 
 
 # ---------------------------------------------------------------------------------------------
-# Update timing, clock and pulse faults of the baseline (issue 20; HELPERS.md Semantics 1–6)
+# Update timing, clock and pulse faults of the baseline (issue 20; docs/timing.md §1–§6)
 # ---------------------------------------------------------------------------------------------
 _TIMING_KEYS = ("execution_sequence_s", "policy", "fixed_delay_s", "overrun", "tasks", "priority",
                 "held_state")
@@ -392,7 +392,7 @@ def _has_timing(bl: dict) -> bool:
 
 
 class _HigherPriorityLoad:
-    """The preempting tasks' demand, written as the two formulas of HELPERS item 2.
+    """The preempting tasks' demand, written as the two formulas of docs/timing.md §2.
 
     Deliberately not the release-by-release walk of :mod:`edcjax.reference` (whose loop this
     module shares no code with): here the backlog is Reich's formula over the release list,
@@ -510,7 +510,7 @@ def _baseline_timing(bl: dict) -> dict:
 
 
 def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: str):
-    """The baseline with update timing, clock and pulse faults (HELPERS.md Semantics 1–6).
+    """The baseline with update timing, clock and pulse faults (docs/timing.md §1–§6).
 
     Updates are the samples k = 1 … n, released at the true instants k·T_s / (1 + ρ·10⁻⁶)
     (the sample clock is the controller's). Update k's job (execution time

@@ -295,7 +295,7 @@ class _ET:
 
 
 def _sample(et, u):
-    """HELPERS item 1, written out in numpy (reference for the grids)."""
+    """docs/timing.md §1, written out in numpy (reference for the grids)."""
     from scipy.special import ndtr, ndtri
     b, s = et.base_s, et.spread_s
     if et.distribution == "uniform":

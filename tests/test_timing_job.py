@@ -157,7 +157,7 @@ def test_priority_load_numbers_equal_direct_simulate_calls_with_the_real_priorit
 
 
 def test_missed_pulse_at_1ppr_is_a_revolution_slip_unless_detected(fast_run):
-    """HELPERS "Semantics" 6: without detection an uncounted pulse at 1 PPR shifts the count by
+    """docs/timing.md §6: without detection an uncounted pulse at 1 PPR shifts the count by
     one revolution, a permanent e_θ offset of ∓2π rad; the plausibility window restores the
     count (offset below PERMANENT_OFFSET_RAD). 5 % on 2π: the loop's own residual transient
     at the end of the (short, --fast) window."""

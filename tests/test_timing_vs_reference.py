@@ -357,7 +357,7 @@ def _compare_ed(ref_spec, jax_args, *, atol_rad=1e-6, counts=("overruns", "skipp
 
 def _compare_delay_summary(res, summary):
     """mean/max release → output delay over the window's updates that produced an output
-    (Results, HELPERS): 1e-12 s, sums of at most a few hundred delays of ≤ 10 ms."""
+    (docs/timing.md §4, the Summary fields): 1e-12 s, sums of at most a few hundred delays of ≤ 10 ms."""
     if res.summary.mean_delay_s is None:
         return
     assert abs(float(res.summary.mean_delay_s) - summary["mean_delay_s"]) < 1e-12, (

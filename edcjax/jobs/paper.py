@@ -40,7 +40,8 @@ if TYPE_CHECKING:
 
 from pydantic import field_validator
 
-from ..config import ConfigError, load_toml, set_limits, validate_limits, validate_top_level
+from ..config import (ConfigError, apply_overrides, load_toml, set_limits, validate_limits,
+                      validate_top_level)
 from ..output import Output
 from ..schema import Table, option
 from ..schema import key as dotted_key
@@ -152,6 +153,9 @@ class SectionTable(Table):
 
     name: str = option(..., description="the section's name: prefix of its tables and figures")
     config: str = option(..., description="the section's config file, relative to this one")
+    set: list[str] = option(
+        default_factory=list,
+        description='overrides of the section\'s config, as `--set` takes them (["timing.batch=16"])')
 
     def check(self, prefix: str) -> None:
         if not self.name.isidentifier():
@@ -206,6 +210,12 @@ def validate(config: dict, *, source_path: str | None = None) -> dict:
             sub = load_toml(sub_path)
         except ConfigError as exc:
             raise ConfigError(dotted_key(where, "config"), str(exc)) from None
+        # The report may run a section at other sizes than its config file (a lighter grid in
+        # the main job): the overrides are applied as `--set` applies them, before validation.
+        try:
+            apply_overrides(sub, sec.set)
+        except ConfigError as exc:
+            raise ConfigError(dotted_key(where, "set"), str(exc)) from None
         kind = sub.get("kind")
         if kind not in SECTION_KINDS:
             raise ConfigError(dotted_key(where, "config"),

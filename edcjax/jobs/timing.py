@@ -5,7 +5,7 @@ The event-driven controller (H_c2, eq. 9, 1 PPR) runs in the encoder's interrupt
 observer-based baseline (paper §4: 12 PPR, 250 Hz) in a periodic one. On the controller
 board each update takes an execution time C_j that varies from update to update, and
 competes with other periodic tasks under fixed priorities (the semantics are those of
-``edcjax.timing``, HELPERS "Semantics" 1–6: C_j = b + s·u_j with u_j ~ U[0, 1) drawn per
+``edcjax.timing``, docs/timing.md §1–§6: C_j = b + s·u_j with u_j ~ U[0, 1) drawn per
 update from the scenario's seed; the output is written when the update finishes, ``asap``,
 lecture 6.2.3 "shorter but unknown" delay; an update not finished at the next release
 overruns and is skipped, aborted or queued). At every speed of ``timing.speeds_rad_s``
@@ -37,7 +37,7 @@ overruns and is skipped, aborted or queued). At every speed of ``timing.speeds_r
    ``pulse_fault_traces`` in the style of the paper's figs 6–7): true pulse k (the one
    ``fault_after_s`` into the printing window) missed, or a spurious event at fraction
    ``spurious_position_fraction`` of the interval after it; without detection and with the
-   plausibility window ``detection_window`` (HELPERS "Semantics" 6). Against the clean run of
+   plausibility window ``detection_window`` (docs/timing.md §6). Against the clean run of
    the same scenario: Δe = e_θ,fault − e_θ,clean; peak max|Δe| after the fault; permanent
    offset the mean Δe over the last fifth of the window (at 1 PPR an uncounted pulse is
    a one-revolution slip, 2π rad; at 12 PPR π/6); recovery the time after the fault until
@@ -340,7 +340,7 @@ class _Study:
     **Competing tasks.** Every scenario carries the whole ``[[processor.tasks]]`` set with the
     ISR below all of them; a task that does not preempt the ISR at the priority studied (or a
     scenario without competing load) has execution time 0. A task with no work delays
-    nothing, so this is the semantics of the priority studied exactly (HELPERS "Semantics" 2),
+    nothing, so this is the semantics of the priority studied exactly (docs/timing.md §2),
     while the release table, a static part of the scenario, stays one.
     """
 
@@ -790,7 +790,7 @@ FAULT_CASES = (("clean", False), ("missed", False), ("missed", True), ("spurious
 
 ACCEPT_ALL_WINDOW = [1e-9, 1e9]
 """The plausibility window of a fault run *without* detection: every interval is accepted and
-counts 1, exactly the semantics of no detection (HELPERS "Semantics" 6), while the run keeps
+counts 1, exactly the semantics of no detection (docs/timing.md §6), while the run keeps
 the structure of the run with detection (one compilation for both)."""
 
 

@@ -269,6 +269,7 @@ _KIND_TABLES = (
     ("edcjax.jobs.linear", "LinearTable", "[linear]", "linear"),
     ("edcjax.jobs.encoder_errors", "EncoderErrorsTable", "[encoder_errors]", "encoder-errors"),
     ("edcjax.jobs.pwm", "PwmTable", "[pwm]", "pwm"),
+    ("edcjax.jobs.timing", "TimingTable", "[timing]", "timing"),
     ("edcjax.jobs.paper", "ScenarioTable", "[scenario] (paper)", "paper"),
     ("edcjax.jobs.paper", "SectionTable", "[[section]]", "paper"),
 )
