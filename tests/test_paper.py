@@ -71,6 +71,10 @@ def test_paper_report_links_the_paper_figures(paper_run):
     ('kind = "paper"\n[[section]]\nname = "a"\nconfig = "linear_paper.toml"\nextra = 1\n',
      "section[0].extra: unknown key"),
     ('kind = "paper"\n[[section]]\nname = "a b"\nconfig = "linear_paper.toml"\n', "must be an identifier"),
+    ('kind = "paper"\n[[section]]\nname = "a"\nconfig = "timing.toml"\nset = ["timing.batch"]\n',
+     "section[0].set"),
+    ('kind = "paper"\n[[section]]\nname = "a"\nconfig = "timing.toml"\nset = ["timing.batch=0"]\n',
+     "timing.batch"),
 ])
 def test_malformed_paper_config_exits_2(text, expected, tmp_path, capsys):
     cfg = ROOT / "experiments" / "_tmp_bad_paper.toml"
@@ -81,6 +85,17 @@ def test_malformed_paper_config_exits_2(text, expected, tmp_path, capsys):
         cfg.unlink()
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and expected in err, err
+
+
+def test_section_overrides_reach_the_section_config():
+    """A [[section]]'s ``set`` is applied to its config as ``--set`` would be, before it is
+    validated: the main job runs timing.toml at 16 draws per point, the file says 64."""
+    cfg = load_toml(ROOT / "experiments" / "paper.toml")
+    sections = {s["name"]: s for s in paper.validate(
+        cfg, source_path=str(ROOT / "experiments" / "paper.toml"))["sections"]}
+    assert load_toml(ROOT / "experiments" / "timing.toml")["timing"]["batch"] == 64
+    assert sections["timing"]["raw"]["timing"]["batch"] == 16
+    assert sections["timing"]["cfg"]["timing"]["batch"] == 16
 
 
 def test_sections_of_one_kind_do_not_overwrite_each_other(tmp_path):
