@@ -10,7 +10,7 @@ in common, written once:
   the mask that freezes a failed scenario at its last good update, so that its neighbours
   in a vmapped batch are untouched and no NaN reaches an aggregate;
 - :class:`Jobs` and :func:`release_update`: the controller's update jobs under per-update
-  timing (issue 20; HELPERS semantics items 2–4): start, finish and output instant of each
+  timing (issue 20; docs/timing.md §2–§4): start, finish and output instant of each
   release, overruns and the skip / abort / queue policies, the same for both loops.
 """
 
@@ -132,6 +132,9 @@ class Jobs(NamedTuple):
         prev_ran: whether the previous release ran (was not skipped or lost); if it did,
             its job is the last accepted one.
         overruns, skipped, late: counters over the whole run (int32).
+        busy_late: whether the last accepted job finishes after its fixed instant (it was
+            counted in ``late``; an abort of it takes the count back: docs/timing.md §3–§4
+            count only outputs that happen).
     """
 
     busy_finish_s: jnp.ndarray
@@ -140,11 +143,12 @@ class Jobs(NamedTuple):
     overruns: jnp.ndarray
     skipped: jnp.ndarray
     late: jnp.ndarray
+    busy_late: jnp.ndarray
 
     @classmethod
     def start(cls, dtype) -> Jobs:
         z, i0 = jnp.zeros((), dtype), jnp.asarray(0, jnp.int32)
-        return cls(z, z, jnp.asarray(False), i0, i0, i0)
+        return cls(z, z, jnp.asarray(False), i0, i0, i0, jnp.asarray(False))
 
     def advance(self, elapsed_s) -> Jobs:
         """The same jobs ``elapsed_s`` later."""
@@ -155,7 +159,7 @@ class Jobs(NamedTuple):
 def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay_s, finish):
     """A release of the controller's update at the current instant (relative time 0).
 
-    HELPERS semantics items 2–4: the job released at the previous release overran iff it
+    docs/timing.md §2–§4: the job released at the previous release overran iff it
     has not finished now. ``overrun="skip"``: a busy processor runs no update;
     ``"abort"``: the busy job is killed now (the caller drops its output and restores the
     law's state) and the new one runs; ``"queue"``: the release waits for the busy job
@@ -163,6 +167,10 @@ def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay
     gives the finish (relative) of a job starting at ``start_s`` (competing tasks:
     :meth:`edcjax.timing.Interference.finish_s`). Output: ``"asap"`` at the finish,
     ``"fixed"`` at max(fixed_delay_s, finish) (later than the fixed instant: *late*).
+    A late output is counted when its job is accepted and uncounted if that job is aborted:
+    an aborted job is still running (its finish, hence its output, lies after the abort),
+    so ``late`` counts exactly the late outputs that are applied or pending at the end, as
+    the time-driven loop and the references do (§3).
 
     Returns (jobs, run, aborted, output_s, overran): whether the update runs (its law
     step and output count), whether the busy job was aborted, its output instant
@@ -187,6 +195,8 @@ def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay
         out, late = jnp.maximum(fixed_delay_s, f), run & (f > fixed_delay_s)
     else:
         raise ValueError(f"timing.policy must be 'asap' or 'fixed', got {policy!r}")
+    # the killed job's output never comes: take back its late count (busy ⇒ not yet output)
+    unlate = aborted & jobs.busy_late
     i32 = jnp.int32
     jobs = Jobs(
         busy_finish_s=jnp.where(run, f, jobs.busy_finish_s),
@@ -194,7 +204,8 @@ def release_update(jobs: Jobs, exec_s, *, overrun: str, policy: str, fixed_delay
         prev_ran=run,
         overruns=jobs.overruns + overran.astype(i32),
         skipped=jobs.skipped + ((~run) | aborted).astype(i32),
-        late=jobs.late + late.astype(i32))
+        late=jobs.late + late.astype(i32) - unlate.astype(i32),
+        busy_late=jnp.where(run, late, jobs.busy_late))
     return jobs, run, aborted, out, overran
 
 

@@ -143,6 +143,26 @@ def test_late_outputs_under_the_fixed_policy():
     assert (int(s.overruns), int(s.skipped_updates), int(s.late_outputs)) == (50, 50, 50)
 
 
+def test_late_outputs_count_only_outputs_that_happen_under_fixed_and_abort():
+    # docs/timing.md §3–§4: C cycles (0.2, 1.5, 0.7, 0.2) T with D = 0.5 T and abort. Update
+    # j ≡ 2 (mod 4) finishes after t_j + D (late) but is killed at t_{j+1}: no output, so it
+    # is not a late output. Update j + 1 (0.7 T, started at once after the abort) is late and
+    # its output acts at 0.7 T. Per block of four: 1 overrun, 1 aborted, 1 late; 50 blocks.
+    # (The late count at the release, before this fix, gave 100.)
+    seq = np.array([0.2, 1.5, 0.7, 0.2]) * PERIOD
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST,
+                        timing=_sequence(seq, policy="fixed", fixed_delay_s=0.5 * PERIOD,
+                                         overrun="abort"))
+    res = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW)
+    s = res.summary
+    assert int(s.status) == 0
+    assert (int(s.overruns), int(s.skipped_updates), int(s.late_outputs)) == (50, 50, 50)
+    d = np.asarray(res.trace.delay_s)
+    assert np.all(d[1::4] == 0.0)  # the killed updates: no output
+    np.testing.assert_allclose(d[2::4], 0.7 * PERIOD, rtol=1e-12)  # the late ones that act
+    np.testing.assert_allclose(d[0::4], 0.5 * PERIOD, rtol=1e-12)  # on time: at t_j + D
+
+
 def test_missed_pulse_at_1ppr_slips_one_revolution_unless_detected():
     sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST)
     loop, win = EventDriven(substeps=4), Window(print_updates=300, settle_updates=100)
