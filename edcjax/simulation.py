@@ -68,7 +68,9 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
                              "loop only; use voltage_limit_V for the supply limit")
         if enc.counts_missed_pulses:
             raise ValueError("encoder missed pulses are modelled by the TimeDriven loop only")
-        _check_timing(scenario)
+        w = _concrete(scenario.reference.speed_rad_s)
+        _check_timing(scenario, None if w is None else float(np.min(2.0 * np.pi / (ppr * w))),
+                      "the pulse period 2π/(PPR·ω_r) at the highest speed", "pulse periods")
         speeds, delay = _concrete(scenario.reference.speed_rad_s), _concrete(act.delay_s)
         if speeds is not None and delay is not None:
             period = 2.0 * np.pi / (ppr * speeds)
@@ -103,6 +105,7 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
             f"controller.sample_period_s = {c.sample_period_s:g} s differs from the loop's "
             f"sample_period_s = {T:g} s: design the ObserverPD at the loop's period "
             "(ObserverPD.design(sample_period_s=...))")
+    _check_timing(scenario, T, "T_s", "sample periods")
     d = _max(act.delay_s)
     if d is not None and not d < T:
         raise ValueError(f"actuator.delay_s must be in [0, T_s = {T:g} s), got {d:g}")
@@ -129,18 +132,29 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
     if eps is not None and not float(np.max(np.abs(eps))) < 0.25 * dth:
         raise ValueError(f"encoder.slot_errors_rad must be below Δθ/4 = {0.25 * dth:g} rad in "
                          "magnitude for the TimeDriven loop")
-    if (enc.slot_errors_rad is not None or enc.counts_missed_pulses) and w_max is not None:
+    # The candidate-pulse path (slot errors, missed pulses, and the timed path's pulse faults
+    # and timer wrap, which process every event) checks two candidate pulses per sub-step.
+    candidates = (enc.slot_errors_rad is not None or enc.counts_missed_pulses
+                  or getattr(enc, "faults", None) is not None
+                  or getattr(enc, "timer_wrap_s", None) is not None)
+    if candidates and w_max is not None:
         e_max = 0.0 if eps is None else float(np.max(np.abs(eps)))
         if 1.5 * w_max * T / loop.substeps >= 2.0 * (dth - 2.0 * e_max):
-            # Two candidate pulses are checked per sub-step.
             raise ValueError(
-                f"baseline.substeps = {loop.substeps}: with slot errors or missed pulses a "
-                "sub-step (at 1.5 ω_r) must cover less than two pulse distances; raise substeps")
+                f"baseline.substeps = {loop.substeps}: with slot errors, missed pulses, pulse "
+                "faults or a timer wrap a sub-step (at 1.5 ω_r) must cover less than two pulse "
+                "distances; raise substeps")
     return loop
 
 
-def _check_timing(scenario: Scenario) -> None:
-    """The event-driven loop's checks of the update timing and the pulse faults (issue 20)."""
+def _check_timing(scenario: Scenario, period_s: float | None, period_name: str,
+                  periods: str) -> None:
+    """Both loops' checks of the update timing and the pulse faults (issue 20).
+
+    ``period_s``: the update period the fixed delay is measured against (event-driven: the
+    pulse period at the highest speed of the batch; time-driven: T_s), None if traced;
+    ``period_name`` says which in the message, ``periods`` names two of them.
+    """
     act, enc = scenario.actuator, scenario.encoder
     timing = getattr(act, "timing", None)
     faults = getattr(enc, "faults", None)
@@ -150,23 +164,24 @@ def _check_timing(scenario: Scenario) -> None:
                              "execution time is the delay (a constant one is delay_s)")
         if timing.policy == "fixed" and timing.fixed_delay_s is None:
             raise ValueError("actuator.timing.policy = 'fixed' needs fixed_delay_s")
-        speeds, fixed = _concrete(scenario.reference.speed_rad_s), _concrete(timing.fixed_delay_s)
-        if speeds is not None and fixed is not None:
-            period = float(np.min(2.0 * np.pi / (enc.ppr * speeds)))
+        fixed = _concrete(timing.fixed_delay_s)
+        if fixed is not None:
             d = float(np.max(fixed))
-            if d < 0:
-                raise ValueError(f"actuator.timing.fixed_delay_s must be >= 0, got {d:g}")
-            # The permission (config: allow_beyond_period) is checked where it lives: on
-            # the timing if it carries it, else by the config schema.
-            if d > period and not getattr(timing, "allow_beyond_period", True):
+            if float(np.min(fixed)) < 0:
+                raise ValueError(f"actuator.timing.fixed_delay_s must be >= 0, got {np.min(fixed):g}")
+            if period_s is not None and d > period_s and not timing.allow_beyond_period:
+                # docs/timing.md §3: a delay beyond the update period needs the permission
+                # (config: allow_beyond_period).
                 raise ValueError(
-                    f"actuator.timing.fixed_delay_s = {d:g} s is beyond the pulse period "
-                    f"{period:g} s; set allow_beyond_period = true to model it")
-            if d >= 2.0 * period:
-                # Two outputs in flight at most (HELPERS semantics item 4).
+                    f"actuator.timing.fixed_delay_s = {d:g} s is beyond the update period "
+                    f"({period_name} = {period_s:g} s); set UpdateTiming(allow_beyond_period=True) "
+                    "to model it")
+            if period_s is not None and d >= 2.0 * period_s:
+                # A model limit, not a permission: both loops hold two outputs in flight at
+                # most (docs/timing.md §4); a third would replace one.
                 raise ValueError(
-                    f"actuator.timing.fixed_delay_s = {d:g} s is not shorter than two pulse "
-                    f"periods ({2.0 * period:g} s): at most two outputs are in flight")
+                    f"actuator.timing.fixed_delay_s = {d:g} s is not shorter than two {periods} "
+                    f"({2.0 * period_s:g} s): at most two outputs are in flight")
         for name in ("base_s", "spread_s"):
             v = _min(getattr(timing.execution, name))
             if v is not None and v < 0:

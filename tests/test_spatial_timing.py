@@ -1,6 +1,6 @@
 """Per-update timing, pulse faults and clocks in the event-driven spatial loop (issue 20).
 
-HELPERS semantics items 1–6 as implemented by :func:`edcjax.spatial.event_driven`: the
+docs/timing.md §1–§6 as implemented by :func:`edcjax.spatial.event_driven`: the
 deterministic limit against today's constant computational delay (lecture 6.2), the fixed
 delay of lecture 6.2.3, overruns on a constructed sequence of execution times, a missed and a
 spurious pulse at 1 PPR with and without the plausibility window, clock drift, failure as
@@ -49,7 +49,7 @@ def _with(sc, timing=None, **encoder):
 
 
 def _close(a, b):
-    """Deviation and whole trace (e_θ, ω, u) agree to 1e-12 rad (HELPERS item 3: same
+    """Deviation and whole trace (e_θ, ω, u) agree to 1e-12 rad (docs/timing.md §3: same
     sub-steps, so only rounding separates them; the paths measured bit-identical)."""
     np.testing.assert_allclose(float(a.summary.deviation_rad), float(b.summary.deviation_rad),
                                rtol=0, atol=1e-12)
@@ -267,15 +267,40 @@ def test_plain_paths_report_no_timing_fields():
 
 def test_simulate_refuses_bad_timing_before_compiling():
     sc = Scenario.build(speed_rad_s=SPEED)
+    # the model limit (two outputs in flight, docs/timing.md §4) holds even with the permission
     with pytest.raises(ValueError, match="two pulse periods"):
-        edcjax.simulate(_with(sc, _timing(1e-3, policy="fixed", fixed_delay_s=2.5 * PERIOD)),
+        edcjax.simulate(_with(sc, _timing(1e-3, policy="fixed", fixed_delay_s=2.5 * PERIOD,
+                                          allow_beyond_period=True)),
                         EventDriven(substeps=4), WINDOW)
     with pytest.raises(ValueError, match="exclusive"):
         Actuator(delay_s=jnp.asarray(1e-3), timing=_timing(1e-3))
 
 
+def test_fixed_delay_beyond_the_pulse_period_needs_allow_beyond_period():
+    # docs/timing.md §3: D > 2π/(PPR ω_r) at the batch's highest speed is refused (one line,
+    # before compiling) unless UpdateTiming(allow_beyond_period=True)
+    def timing(allow):
+        return _timing(1e-3, policy="fixed", fixed_delay_s=1.2 * PERIOD, allow_beyond_period=allow)
+
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST)
+    with pytest.raises(ValueError, match=r"^actuator\.timing\.fixed_delay_s = .* beyond the update "
+                                         r"period .*allow_beyond_period=True") as exc:
+        edcjax.simulate(_with(sc, timing(False)), EventDriven(substeps=4), WINDOW)
+    assert "\n" not in str(exc.value)
+    # 1.2 T is within the period of a speed 1.25 × lower: the batch's fastest scenario decides
+    slow = Scenario.build(speed_rad_s=SPEED / 1.25, disturbance=DIST)
+    edcjax.simulate(_with(slow, timing(False)), EventDriven(substeps=4), WINDOW)
+    with pytest.raises(ValueError, match="beyond the update period"):
+        edcjax.simulate(stack([_with(slow, timing(False)), _with(sc, timing(False))]),
+                        EventDriven(substeps=4), WINDOW)
+    # permitted: it runs, every output 1.2 T after its release (C = 1 ms < D: none late)
+    res = edcjax.simulate(_with(sc, timing(True)), EventDriven(substeps=4), WINDOW)
+    assert int(res.summary.status) == 0 and int(res.summary.late_outputs) == 0
+    np.testing.assert_allclose(np.asarray(res.trace.delay_s), 1.2 * PERIOD, rtol=1e-12)
+
+
 def test_competing_task_delays_each_update_by_its_response_time():
-    # HELPERS item 2: one task more urgent than the ISR (period 7 ms, 2 ms of work); each
+    # docs/timing.md §2: one task more urgent than the ISR (period 7 ms, 2 ms of work); each
     # update's release → output delay is Interference.finish_s at the release's TRUE time
     from edcjax.timing import Interference, Task
 

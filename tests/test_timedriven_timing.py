@@ -311,6 +311,43 @@ def test_switched_drive_with_timing_is_refused_in_one_line():
     assert "\n" not in str(exc.value)
 
 
+def test_fixed_delay_beyond_t_s_needs_allow_beyond_period():
+    """docs/timing.md §3: the baseline's update period is T_s. D = 1.5 T_s is refused in one
+    line before compiling unless allow_beyond_period=True; D ≥ 2 T_s is refused even then
+    (two outputs in flight at most, §4)."""
+    def timing(d, allow):
+        return UpdateTiming(execution=ExecutionTime(base_s=3e-4), policy="fixed", fixed_delay_s=d,
+                            allow_beyond_period=allow)
+
+    with pytest.raises(ValueError, match=r"^actuator\.timing\.fixed_delay_s = .* beyond the update "
+                                         r"period \(T_s = 0\.004 s\)") as exc:
+        simulate(_sc(timing=timing(1.5 * T_S, False)), LOOP, WINDOW)
+    assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match="not shorter than two sample periods"):
+        simulate(_sc(timing=timing(2.0 * T_S, True)), LOOP, WINDOW)
+    res = _run(_sc(timing=timing(1.5 * T_S, True)))
+    assert int(res.summary.status) == 0 and int(res.summary.late_outputs) == 0
+    # every output 1.5 T_s after its release (1e-12 s: rounding of the relative times)
+    np.testing.assert_allclose(np.asarray(res.trace.delay_s), 1.5 * T_S, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("encoder", [dict(faults=PulseFaults(missed_pulses=(5,))),
+                                     dict(faults=PulseFaults(spurious_probability=0.01)),
+                                     dict(timer_resolution_s=1e-6, timer_wrap_s=2 ** 16 * 1e-6)])
+def test_pulse_faults_and_timer_wrap_need_substeps_covering_under_two_pulses(encoder):
+    """The timed path's per-event processing checks two candidate pulses per sub-step, as the
+    slot-error path: 2 sub-steps of T_s at 1.5 ω_r cover 1.5·388·2e-3 = 1.16 rad ≥ 2Δθ =
+    1.05 rad at 12 PPR, refused in one line naming baseline.substeps; 3 sub-steps pass."""
+    sc = _sc(**encoder)
+    with pytest.raises(ValueError, match=r"^baseline\.substeps = 2: .* less than two pulse "
+                                         r"distances") as exc:
+        simulate(sc, TimeDriven(sample_period_s=T_S, substeps=2), WINDOW)
+    assert "\n" not in str(exc.value)
+    from edcjax.simulation import check_scenario
+    check_scenario(sc, TimeDriven(sample_period_s=T_S, substeps=3))
+    check_scenario(_sc(), TimeDriven(sample_period_s=T_S, substeps=2))  # the plain path: no limit
+
+
 def test_random_faults_are_the_documented_draws():
     """missed[k − 1] of PulseFaults.draws(pulse_draw_count(...)) for every true pulse k
     passed: the per-sample draw window reads the same numbers as the whole array. The

@@ -199,12 +199,23 @@ def test_uniforms_and_update_timing_checks():
     batched = jax.vmap(lambda s: UpdateTiming(execution=et, seed=s).uniforms(4))(seeds)
     np.testing.assert_array_equal(np.asarray(batched[1]), np.asarray(UpdateTiming(execution=et, seed=2).uniforms(4)))
     UpdateTiming(execution=et, policy="fixed", fixed_delay_s=1e-3, overrun="queue")
+    # the permission for a fixed delay beyond the update period (docs/timing.md §3): static,
+    # off by default, the config's key name
+    assert t.allow_beyond_period is False
+    allowed = UpdateTiming(execution=et, policy="fixed", fixed_delay_s=1e-3, allow_beyond_period=True)
+    plain = UpdateTiming(execution=et, policy="fixed", fixed_delay_s=1e-3)
+    assert allowed.allow_beyond_period is True
+    # static: no extra leaf, a different tree structure (so a different compiled program)
+    assert len(jax.tree.leaves(allowed)) == len(jax.tree.leaves(plain))
+    assert jax.tree.structure(allowed) != jax.tree.structure(plain)
     for kw, match in [(dict(policy="fixed"), r'^baseline\.timing\.policy = "fixed" needs fixed_delay_s'),
                       (dict(fixed_delay_s=1e-3), r"^baseline\.timing\.fixed_delay_s is only used by"),
                       (dict(policy="fixed", fixed_delay_s=-1e-3), r"^baseline\.timing\.fixed_delay_s must be >= 0"),
                       (dict(policy="late"), r"^baseline\.timing\.policy must be one of asap, fixed"),
                       (dict(overrun="drop"), r"^baseline\.timing\.overrun must be one of skip, abort, queue"),
-                      (dict(seed=1.5), r"seed must be an integer")]:
+                      (dict(seed=1.5), r"seed must be an integer"),
+                      (dict(allow_beyond_period="yes"),
+                       r"^baseline\.timing\.allow_beyond_period must be true or false")]:
         with pytest.raises(ValueError, match=match):
             UpdateTiming(execution=et, where="baseline.timing", **kw)
 

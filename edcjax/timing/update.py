@@ -51,6 +51,9 @@ class UpdateTiming(eqx.Module):
             output, law state unchanged) or "queue" (one pending release waits). Static.
         seed: the int32 leaf of the execution-time draws.
         where: the config table named in error messages (static).
+        allow_beyond_period: permit a ``fixed_delay_s`` longer than the update period (the
+            pulse period 2π/(PPR ω_r), or T_s); :func:`edcjax.simulate` refuses one without
+            it (docs/timing.md §3; config key ``allow_beyond_period``). Static.
 
     Deterministic limit: ``ExecutionTime(base_s=τ)`` (constant), no interference, "asap" ≡
     ``Actuator(delay_s=τ)``.
@@ -63,9 +66,12 @@ class UpdateTiming(eqx.Module):
     overrun: str = eqx.field(static=True, default="skip")
     seed: jnp.ndarray = eqx.field(converter=_seed, default=0)
     where: str = eqx.field(static=True, default="timing")
+    allow_beyond_period: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         w = self.where
+        require(isinstance(self.allow_beyond_period, bool | np.bool_),
+                f"{w}.allow_beyond_period must be true or false, got {self.allow_beyond_period!r}")
         require(isinstance(self.execution, ExecutionTime),
                 f"{w}: execution must be an ExecutionTime, got {type(self.execution).__name__}")
         require(self.interference is None or isinstance(self.interference, Interference),
