@@ -172,7 +172,7 @@ class Encoder(_Part):
         missed_pulse_seed: the seed of those draws (an integer leaf).
         missed_slots: boolean mask (ppr,) of slots that never produce a pulse.
         clock_drift_ppm: ρ, the controller clock's rate error: c(t) = (1 + ρ·10⁻⁶)·t (issue 20,
-            Semantics 5). Pulses are stamped on c, the reference time t_r(θ) = θ/ω_r and the
+            docs/timing.md §5). Pulses are stamped on c, the reference time t_r(θ) = θ/ω_r and the
             baseline's sample instants k·T_s are on c; execution times, fixed delays and task
             periods stay true seconds. The reported e_θ is the TRUE one, so with drift it ramps
             by ρ·10⁻⁶·ω_r·t. ``None`` or 0: a perfect clock.
@@ -181,7 +181,7 @@ class Encoder(_Part):
             2π/(PPR·ω_r) at the reference speed (else every interval loses whole wraps).
             ``None``: a timer that never wraps.
         faults: :class:`~edcjax.timing.PulseFaults` (missed and spurious pulses, plausibility
-            window; both loops, Semantics 6), or ``None``. The older
+            window; both loops, docs/timing.md §6), or ``None``. The older
             ``missed_pulse_probability``/``missed_slots`` above stay the time-driven loop's
             encoder-errors model.
     """

@@ -515,7 +515,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
     # --- issue 20: update timing, pulse faults, clock drift and timer wrap ---------------
     # One scan step is one TRUE pulse interval; with spurious events it is two segments
-    # (HELPERS semantics item 6): [θ_{k−1}, θ_{k−1} + α(θ_k − θ_{k−1})] ending in the
+    # (docs/timing.md §6): [θ_{k−1}, θ_{k−1} + α(θ_k − θ_{k−1})] ending in the
     # spurious event (zero length when there is none: an exact no-op) and the rest ending
     # at the true pulse (no event when it is missed). An interval is integrated with up to
     # ``n_slots`` output switches inside it (switched_interval), each a time-domain
@@ -530,7 +530,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             interference = timing.interference
         elif delay_s is not None:
             # actuator.delay_s on this path: the constant execution time τ, asap (the
-            # deterministic limit, HELPERS semantics item 3).
+            # deterministic limit, docs/timing.md §3).
             exec_src, policy, overrun_policy = None, "asap", "skip"
             fixed_delay, interference = None, None
         else:
@@ -539,7 +539,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         # the release table's cumulative work, once per scenario, not per pulse
         itables = None if interference is None else interference.tables(dtype)
         # asap with skip or abort: one job at a time, so at most one output per interval
-        # and in flight; fixed delays and the queue: two (HELPERS semantics item 4).
+        # and in flight; fixed delays and the queue: two (docs/timing.md §4).
         n_slots = 0 if not has_jobs else (1 if policy == "asap" and overrun_policy != "queue"
                                           else 2)
         has_faults = faults is not None
@@ -547,7 +547,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         detect = has_faults and faults.detects
         n_events = n_pulses * (2 if has_spurious else 1)  # ≥ the number of updates
         if exec_src is not None:
-            # C_j by the update counter j (HELPERS semantics item 1; "sequence" cycles)
+            # C_j by the update counter j (docs/timing.md §1; "sequence" cycles)
             c_all = jnp.asarray(timing.execution_times_s(n_events, dtype), dtype)
         elif delay_s is not None:
             c_all = jnp.full((n_events,), delay, dtype)
@@ -604,7 +604,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
 
     def switched_interval(dt, dw, cur, u_act, slots, theta0, length):
         """A pulse interval [θ0, θ0 + length] with the pending outputs ``slots`` (times
-        from its start; HELPERS semantics item 3, zero-order hold between outputs).
+        from its start; docs/timing.md §3, zero-order hold between outputs).
 
         Each pending output's time-domain segment (as :func:`delayed_interval`'s) is
         integrated from the last switch; if its angle reaches the interval's end, the

@@ -40,7 +40,7 @@ the current direction at 0, then the rest with those of the direction at D·T. U
 diode-clamped freewheel pieces are split at the analytic zero crossing of the current; after
 it the current is set to 0 and held there (V_m = R i + k ω at every RK4 stage: DCM).
 
-**Timing** (issue 20; HELPERS Semantics 1–6; entered only when the scenario has
+**Timing** (issue 20; docs/timing.md §1–§6; entered only when the scenario has
 ``actuator.timing``, ``encoder.faults``, ``encoder.clock_drift_ppm`` or
 ``encoder.timer_wrap_s``: with all four ``None`` the scan is the one above, op for op). The
 update of sample k is released at the sample instant, k T_s on the controller clock, i.e.
@@ -185,7 +185,7 @@ class _Timed(NamedTuple):
             instant (true s after the sample's start), value, present.
         f_last, s_last: finish and start of the last admitted job, relative to the
             sample's start (true s; ≤ 0 once done/started).
-        overruns, skipped, late: counts over the whole run (HELPERS item 4, 3).
+        overruns, skipped, late: counts over the whole run (docs/timing.md §4, §3).
         delay_sum, delay_max, n_delay: release → output over the window's outputs.
         events: the :class:`_Events` counters and unwrap loss (its ``last`` unused here).
     """
@@ -317,7 +317,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             timing is not None or drifting):
         raise ValueError("actuator.drive.model = 'switched' is not modelled with update timing "
                          "or clock drift by the TimeDriven loop; use drive.model = 'averaged'")
-    # Outputs that can switch within one sample (HELPERS item 4): with skip or abort only
+    # Outputs that can switch within one sample (docs/timing.md §4): with skip or abort only
     # one job runs at a time and its output lands in one interval; a queued job can finish
     # in the same interval as the one before it.
     n_switch = 2 if timing is not None and timing.overrun == "queue" else 1
@@ -345,7 +345,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
            else jnp.zeros_like(t_k))
     xs = (m_k.astype(jnp.int32), rho_k, theta_rk, q_k)
     if timed:
-        # True sample instants t_k = k T_s / clk (the controller's k T_s, HELPERS item 5):
+        # True sample instants t_k = k T_s / clk (the controller's k T_s, docs/timing.md §5):
         # the plant and θ_r(t) = ω_r t run in true time, the stamps and the controller's
         # reference on its own clock.
         t_k = k * Tt
@@ -362,7 +362,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             ref_k = ref_k + wr * ((k + 1.0) * (T_ - Tt))
         t_rel = (k + 1.0) * Tt  # the true release instant of update k + 1
         if timing is not None:
-            # C_j of update j = k + 1 from u_j = uniforms(n)[j − 1] (HELPERS item 1).
+            # C_j of update j = k + 1 from u_j = uniforms(n)[j − 1] (docs/timing.md §1).
             C_k = timing.execution.sample(timing.uniforms(n_samples, dtype),
                                           index=jnp.arange(n_samples)).astype(dtype)
         else:
@@ -407,7 +407,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
     # ---------------------------------------------------------------- timed: the encoder
     def stamp(tau, q_k):
         """The controller's stamp of an event at tau (true s after t_k), relative to
-        c(t_k) = k T_s: c advances clk per true second (HELPERS item 5), floored to the
+        c(t_k) = k T_s: c advances clk per true second (docs/timing.md §5), floored to the
         free-running timer's resolution as today."""
         tc = tau * clk if drifting else tau
         if res is not None:
@@ -423,7 +423,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         return lev
 
     if faults is not None:
-        # One draw per pulse index (HELPERS item 6): missed[k − 1], spurious[k], alpha[k].
+        # One draw per pulse index (docs/timing.md §6): missed[k − 1], spurious[k], alpha[k].
         n_draw = pulse_draw_count(sc, loop, n_samples)
         # (no spurious events: no alpha draws; they were a third of the cost of the draws)
         draw_missed, draw_spur, draw_alpha = (faults if spurious else eqx.tree_at(
@@ -478,7 +478,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         return drawn_at(win, 2, idx)
 
     def pulse_events(ph0, ph1, s0, s1, tau0, h, n, cnt, got, tau_p, ev, win, m_k, q_k):
-        """Every event of one sub-step in order (HELPERS items 5, 6): the true pulses (at
+        """Every event of one sub-step in order (docs/timing.md §5, §6): the true pulses (at
         most two per sub-step, as the candidate path), each missed or not, and the spurious
         event of each pulse interval; each accepted event's stamp and count."""
         last, loss, sp_done, n_mis, n_sp, n_rej, n_cor = ev
@@ -507,7 +507,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             delta = qs - last  # the true interval since the last accepted event [ctrl s]
             if wrapping:
                 # The software sees stamps mod W and unwraps by the interval mod W: an
-                # interval of W or more loses whole wraps (HELPERS item 5).
+                # interval of W or more loses whole wraps (docs/timing.md §5).
                 d_meas = jnp.mod(delta, W)
                 lose = delta - d_meas
             else:
@@ -765,7 +765,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         return new, out
 
     def release(tm, du_n, C, t_abs, hits):
-        """Update j released at t_j = t_abs with execution time C (HELPERS items 2–4):
+        """Update j released at t_j = t_abs with execution time C (docs/timing.md §2–§4):
         whether it runs, its finish and output instant, overrun/skip/late; and the outputs
         in flight moved to the next sample (relative to t_j)."""
         du_end, hit0, hit1 = hits
@@ -801,7 +801,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             a_new = fin
             late = jnp.zeros((), bool)
         put0 = produce & ~v0
-        put1 = produce & v0  # a third output in flight (not reachable, HELPERS item 4) replaces the newer
+        put1 = produce & v0  # a third output in flight (not reachable, docs/timing.md §4) replaces the newer
         pend_a = jnp.stack([jnp.where(put0, a_new, a0), jnp.where(put1, a_new, a1)])
         pend_du = jnp.stack([jnp.where(put0, du_n, d0), jnp.where(put1, du_n, d1)])
         pend_valid = jnp.stack([v0 | put0, v1 | put1])
@@ -961,7 +961,7 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             estimated_position_error_rad=ests[0] if est0 else None,
             estimated_omega_rad_s=wr + ests[1] if est0 else None,
             pulse_count=ns,
-            # The encoder reading is the software's (HELPERS item 5): the stamp on the
+            # The encoder reading is the software's (docs/timing.md §5): the stamp on the
             # controller clock, c(t_k) − age with c(t_k) = k T_s, while t_s is true time.
             last_pulse_time_s=samples.astype(dtype) * T_ - ages if timed else t - ages,
             new_pulse=news,

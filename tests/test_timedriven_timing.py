@@ -1,4 +1,4 @@
-"""The time-driven baseline under real-time timing (issue 20, HELPERS Semantics 1–6).
+"""The time-driven baseline under real-time timing (issue 20, docs/timing.md §1–§6).
 
 Per-sample execution times with asap/fixed outputs (lecture 6.2, 6.2.3) and the overrun
 policies, clock drift and timer wrap, missed/spurious pulses with and without detection.
@@ -54,7 +54,7 @@ def _e(res):
 @pytest.mark.parametrize("ppr, frac, drive", [(12, 0.3, None), (12, 0.9, None), (1, 0.5, None),
                                               (12, 0.3, "averaged")])
 def test_constant_execution_time_asap_is_the_constant_delay(ppr, frac, drive):
-    """HELPERS item 3: constant C = τ, no tasks, asap ≡ actuator.delay_s = τ. Same sub-steps
+    """docs/timing.md §3: constant C = τ, no tasks, asap ≡ actuator.delay_s = τ. Same sub-steps
     (S from the sample start to τ, S from τ to T_s), so the tolerance 1e-12 rad is rounding
     (the acceptance criterion of issue 20)."""
     tau = frac * T_S
@@ -120,7 +120,7 @@ def test_fixed_one_sample_delay_is_the_shifted_controller():
 
 
 def test_fixed_policy_counts_late_outputs():
-    """a_j = max(t_j + D, f_j); f_j > t_j + D is late (HELPERS item 3)."""
+    """a_j = max(t_j + D, f_j); f_j > t_j + D is late (docs/timing.md §3)."""
     D = 0.5 * T_S
     res = _run(_sc(timing=_timing([0.3 * T_S, 0.7 * T_S], policy="fixed", fixed_delay_s=D)))
     n = res.trace.delay_s.shape[0]
@@ -131,7 +131,7 @@ def test_fixed_policy_counts_late_outputs():
 
 # ------------------------------------------------------------------ overruns
 def _overruns_by_hand(C, T, policy):
-    """HELPERS item 4 in plain Python (no edcjax): per release j, (overrun, produced, delay)."""
+    """docs/timing.md §4 in plain Python (no edcjax): per release j, (overrun, produced, delay)."""
     f_last, s_last = 0.0, 0.0  # finish and start of the last admitted job (absolute)
     out = []
     for j, c in enumerate(C, start=1):
@@ -223,7 +223,7 @@ def test_grad_wrt_execution_spread_is_finite_and_matches_finite_differences():
 
 # ------------------------------------------------------------------ clock and timer
 def test_clock_drift_locks_to_the_controller_clock():
-    """HELPERS item 5: the loop tracks ω_r on its own clock, so the TRUE e_θ ramps by
+    """docs/timing.md §5: the loop tracks ω_r on its own clock, so the TRUE e_θ ramps by
     ρ·1e-6·ω_r per second (θ runs ahead of θ_r(t) for ρ > 0)."""
     rho = 200.0
     window = Window(print_updates=400, settle_updates=100)
@@ -258,7 +258,7 @@ def _settled_offset(res, plain, tail=50):
 
 
 def test_spurious_pulse_without_detection_is_a_permanent_extra_count():
-    """An extra counted event (HELPERS item 6) makes the controller believe θ is one Δθ
+    """An extra counted event (docs/timing.md §6) makes the controller believe θ is one Δθ
     further: the true e_θ settles one pulse distance higher, for good."""
     window = Window(print_updates=300, settle_updates=50)
     plain = _run(_sc(), window)

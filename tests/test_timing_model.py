@@ -1,6 +1,6 @@
-"""The timing data model of issue 20 (edcjax.timing; HELPERS.md "Semantics" 1, 2, 6 and "Data model").
+"""The timing data model of issue 20 (edcjax.timing; docs/timing.md §1, §2, §6).
 
-- ExecutionTime: every form's sample(u) equals the formula of Semantics 1 written here in numpy/scipy;
+- ExecutionTime: every form's sample(u) equals the formula of docs/timing.md §1 written here in numpy/scipy;
   its draws stay in support_s() and average to mean_s() (checked against quadrature where the floor
   bites); gradients with respect to base_s/spread_s are the pathwise ones; bad parameters are
   one-line ValueErrors naming the key. execution_time_from_cpuload reproduces cpuload's loads.
@@ -10,7 +10,7 @@
   tasks, random starts over five hyperperiods, jobs longer than a hyperperiod): equal to 1e-12 s.
   At the synchronous release (critical instant) it equals the RTA's WCRT, and no start exceeds it.
   Its derivatives equal the exact finite differences of the scheduler; vmap and jit agree.
-- UpdateTiming.uniforms and PulseFaults.draws exactly as Semantics 1 and 6.
+- UpdateTiming.uniforms and PulseFaults.draws exactly as docs/timing.md §1 and §6.
 - The new Scenario fields: defaults None (the plain paths' structure is unchanged), zero drift is
   None, delay_s and timing exclusive, the wrap checked against the pulse interval.
 """
@@ -42,7 +42,7 @@ U_GRID = np.array([0.0, 1e-9, 0.1, 0.25, 0.5, 0.75, 0.9, 0.999, 1.0 - 2.0**-53])
 
 
 def _reference_sample(dist, b, s, u, values=None, weights=None):
-    """Semantics 1, written independently in numpy/scipy."""
+    """docs/timing.md §1, written independently in numpy/scipy."""
     if dist == "constant":
         return np.full_like(u, b)
     if dist == "uniform":
@@ -500,7 +500,7 @@ def test_boundaries_release_at_finish_and_zero_jobs():
     # W(0) = 1 ms (t1 released with the job), C = 3 ms: f = 4 ms, exactly t1's next release,
     # which is in (s, f] but not in the open (s, f): it does not delay the finished job.
     assert float(inter.finish_s(0.0, 3 * ms)) == 4 * ms
-    # a job of zero length waits for the backlog (Semantics 2), none when the CPU is free
+    # a job of zero length waits for the backlog (docs/timing.md §2), none when the CPU is free
     assert float(inter.finish_s(0.5 * ms, 0.0)) == pytest.approx(1 * ms, abs=1e-15)
     assert float(inter.finish_s(2 * ms, 0.0)) == 2 * ms
     # a start at a release includes it (W jumps at the release); just before, it is in (s, f)

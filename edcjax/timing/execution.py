@@ -1,4 +1,4 @@
-"""Execution time C_j of one controller update (HELPERS/issue 20, Semantics item 1).
+"""Execution time C_j of one controller update (docs/timing.md §1).
 
 Lecture 6.2: the computational delay is "shorter but unknown"; here it is a random variable
 drawn once per update from a uniform u_j ∈ [0, 1) by inverse-CDF sampling, so that a draw is

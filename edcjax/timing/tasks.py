@@ -1,4 +1,4 @@
-"""Competing periodic tasks under fixed-priority preemptive scheduling (Semantics item 2).
+"""Competing periodic tasks under fixed-priority preemptive scheduling (docs/timing.md §2).
 
 The controller's interrupt (the ISR) shares the CPU with periodic tasks, as TrueTime's kernel
 blocks model it: each task i is released at offset_i + n·period_i (n ≥ 0, from the simulation
@@ -211,7 +211,7 @@ def response_time_analysis(tasks, isr_period_s: float, isr_wcet_s: float, isr_pr
 
 
 class Interference(eqx.Module):
-    """The tasks that preempt the ISR, in the form the loops use (Semantics item 2).
+    """The tasks that preempt the ISR, in the form the loops use (docs/timing.md §2).
 
     The release table (times and task index, sorted) covers two hyperperiods from t = 0 and is
     static (part of the structure, not a leaf); the tasks' ``execution_time_s`` are leaves

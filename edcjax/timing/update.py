@@ -1,4 +1,4 @@
-"""The update timing of one controller and the pulse faults of one encoder (Semantics 3, 4, 6).
+"""The update timing of one controller and the pulse faults of one encoder (docs/timing.md §3, §4, §6).
 
 - :class:`UpdateTiming`: execution time, interference, output policy (lecture 6.2: "as soon as
   possible" gives a variable delay; 6.2.3: a *fixed* delay, the output held back to the release
@@ -38,7 +38,7 @@ def _opt_leaf(x):
 
 
 class UpdateTiming(eqx.Module):
-    """When the controller's update j runs and when its output acts (Semantics 1–4).
+    """When the controller's update j runs and when its output acts (docs/timing.md §1–§4).
 
     Attributes:
         execution: :class:`ExecutionTime`, drawn per update from ``uniforms``.
@@ -89,7 +89,7 @@ class UpdateTiming(eqx.Module):
         check_nonneg(f"{w}.fixed_delay_s", self.fixed_delay_s)
 
     def uniforms(self, n: int, dtype=None):
-        """u_1 … u_n: ``jax.random.uniform(jax.random.key(seed), (n,), dtype)`` (Semantics 1)."""
+        """u_1 … u_n: ``jax.random.uniform(jax.random.key(seed), (n,), dtype)`` (docs/timing.md §1)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return jax.random.uniform(jax.random.key(self.seed), (int(n),), dtype)
 
@@ -99,7 +99,7 @@ class UpdateTiming(eqx.Module):
 
 
 class PulseFaults(eqx.Module):
-    """Missed and spurious encoder pulses, and the plausibility window (Semantics 6).
+    """Missed and spurious encoder pulses, and the plausibility window (docs/timing.md §6).
 
     True pulse k (k = 1, 2, …) is missed if k ∈ ``missed_pulses`` or its draw is below
     ``missed_probability``. A spurious event occurs after true pulse k (k ≥ 0), at the fraction
@@ -183,7 +183,7 @@ class PulseFaults(eqx.Module):
         return bool(self.spurious_pulses) or self.spurious_probability is not None
 
     def draws(self, n: int, dtype=None):
-        """(missed, spurious, alpha), each shape (n,) (Semantics 6):
+        """(missed, spurious, alpha), each shape (n,) (docs/timing.md §6):
 
         - ``missed[k − 1]``: true pulse k (k = 1 … n) is missed;
         - ``spurious[k]``: a spurious event after true pulse k (k = 0 … n − 1);
