@@ -1,6 +1,6 @@
 """Per-update timing, pulse faults and clocks in the event-driven spatial loop (issue 20).
 
-HELPERS semantics items 1–6 as implemented by :func:`edcjax.spatial.event_driven`: the
+docs/timing.md §1–§6 as implemented by :func:`edcjax.spatial.event_driven`: the
 deterministic limit against today's constant computational delay (lecture 6.2), the fixed
 delay of lecture 6.2.3, overruns on a constructed sequence of execution times, a missed and a
 spurious pulse at 1 PPR with and without the plausibility window, clock drift, failure as
@@ -49,7 +49,7 @@ def _with(sc, timing=None, **encoder):
 
 
 def _close(a, b):
-    """Deviation and whole trace (e_θ, ω, u) agree to 1e-12 rad (HELPERS item 3: same
+    """Deviation and whole trace (e_θ, ω, u) agree to 1e-12 rad (docs/timing.md §3: same
     sub-steps, so only rounding separates them; the paths measured bit-identical)."""
     np.testing.assert_allclose(float(a.summary.deviation_rad), float(b.summary.deviation_rad),
                                rtol=0, atol=1e-12)
@@ -141,6 +141,26 @@ def test_late_outputs_under_the_fixed_policy():
                         timing=_sequence(SEQ, policy="fixed", fixed_delay_s=0.5 * PERIOD))
     s = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW).summary
     assert (int(s.overruns), int(s.skipped_updates), int(s.late_outputs)) == (50, 50, 50)
+
+
+def test_late_outputs_count_only_outputs_that_happen_under_fixed_and_abort():
+    # docs/timing.md §3–§4: C cycles (0.2, 1.5, 0.7, 0.2) T with D = 0.5 T and abort. Update
+    # j ≡ 2 (mod 4) finishes after t_j + D (late) but is killed at t_{j+1}: no output, so it
+    # is not a late output. Update j + 1 (0.7 T, started at once after the abort) is late and
+    # its output acts at 0.7 T. Per block of four: 1 overrun, 1 aborted, 1 late; 50 blocks.
+    # (The late count at the release, before this fix, gave 100.)
+    seq = np.array([0.2, 1.5, 0.7, 0.2]) * PERIOD
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST,
+                        timing=_sequence(seq, policy="fixed", fixed_delay_s=0.5 * PERIOD,
+                                         overrun="abort"))
+    res = edcjax.simulate(sc, EventDriven(substeps=4), WINDOW)
+    s = res.summary
+    assert int(s.status) == 0
+    assert (int(s.overruns), int(s.skipped_updates), int(s.late_outputs)) == (50, 50, 50)
+    d = np.asarray(res.trace.delay_s)
+    assert np.all(d[1::4] == 0.0)  # the killed updates: no output
+    np.testing.assert_allclose(d[2::4], 0.7 * PERIOD, rtol=1e-12)  # the late ones that act
+    np.testing.assert_allclose(d[0::4], 0.5 * PERIOD, rtol=1e-12)  # on time: at t_j + D
 
 
 def test_missed_pulse_at_1ppr_slips_one_revolution_unless_detected():
@@ -247,15 +267,40 @@ def test_plain_paths_report_no_timing_fields():
 
 def test_simulate_refuses_bad_timing_before_compiling():
     sc = Scenario.build(speed_rad_s=SPEED)
+    # the model limit (two outputs in flight, docs/timing.md §4) holds even with the permission
     with pytest.raises(ValueError, match="two pulse periods"):
-        edcjax.simulate(_with(sc, _timing(1e-3, policy="fixed", fixed_delay_s=2.5 * PERIOD)),
+        edcjax.simulate(_with(sc, _timing(1e-3, policy="fixed", fixed_delay_s=2.5 * PERIOD,
+                                          allow_beyond_period=True)),
                         EventDriven(substeps=4), WINDOW)
     with pytest.raises(ValueError, match="exclusive"):
         Actuator(delay_s=jnp.asarray(1e-3), timing=_timing(1e-3))
 
 
+def test_fixed_delay_beyond_the_pulse_period_needs_allow_beyond_period():
+    # docs/timing.md §3: D > 2π/(PPR ω_r) at the batch's highest speed is refused (one line,
+    # before compiling) unless UpdateTiming(allow_beyond_period=True)
+    def timing(allow):
+        return _timing(1e-3, policy="fixed", fixed_delay_s=1.2 * PERIOD, allow_beyond_period=allow)
+
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST)
+    with pytest.raises(ValueError, match=r"^actuator\.timing\.fixed_delay_s = .* beyond the update "
+                                         r"period .*allow_beyond_period=True") as exc:
+        edcjax.simulate(_with(sc, timing(False)), EventDriven(substeps=4), WINDOW)
+    assert "\n" not in str(exc.value)
+    # 1.2 T is within the period of a speed 1.25 × lower: the batch's fastest scenario decides
+    slow = Scenario.build(speed_rad_s=SPEED / 1.25, disturbance=DIST)
+    edcjax.simulate(_with(slow, timing(False)), EventDriven(substeps=4), WINDOW)
+    with pytest.raises(ValueError, match="beyond the update period"):
+        edcjax.simulate(stack([_with(slow, timing(False)), _with(sc, timing(False))]),
+                        EventDriven(substeps=4), WINDOW)
+    # permitted: it runs, every output 1.2 T after its release (C = 1 ms < D: none late)
+    res = edcjax.simulate(_with(sc, timing(True)), EventDriven(substeps=4), WINDOW)
+    assert int(res.summary.status) == 0 and int(res.summary.late_outputs) == 0
+    np.testing.assert_allclose(np.asarray(res.trace.delay_s), 1.2 * PERIOD, rtol=1e-12)
+
+
 def test_competing_task_delays_each_update_by_its_response_time():
-    # HELPERS item 2: one task more urgent than the ISR (period 7 ms, 2 ms of work); each
+    # docs/timing.md §2: one task more urgent than the ISR (period 7 ms, 2 ms of work); each
     # update's release → output delay is Interference.finish_s at the release's TRUE time
     from edcjax.timing import Interference, Task
 
