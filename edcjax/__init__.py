@@ -66,6 +66,6 @@ def __dir__():
     return sorted(set(globals()) | set(_LAZY))
 
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 
 __all__ = sorted(_LAZY)

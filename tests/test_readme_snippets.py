@@ -125,3 +125,18 @@ def test_readme_schema_blocks_are_the_job_docstrings():
     stale = [name for name, body in blocks
              if body.strip() != importlib.import_module(f"edcjax.jobs.{name}").__doc__.strip()]
     assert not stale, f"README schema blocks out of date: {stale} (copy the module docstrings)"
+
+
+def test_timing_example_says_what_it_computes(monkeypatch):
+    """The update-timing example's comments state its mean and largest delay (ms, to the
+    digits written) and its counts."""
+    found = [b for b in BLOCKS if "UpdateTiming" in b[1]]
+    assert len(found) == 1, "the README's update-timing example is missing"
+    line, source = found[0]
+    rt = _run(line, source, monkeypatch)["rt"]
+    mean_ms, max_ms = (float(x) for x in _stated(source, "1e3 * rt.mean_delay_s"))
+    assert round(1e3 * float(rt.mean_delay_s), 3) == mean_ms
+    assert round(1e3 * float(rt.max_delay_s), 3) == max_ms
+    comment = next(ln for ln in source.splitlines() if "rt.overruns" in ln).split("#", 1)[1]
+    overruns, corrected = (int(x) for x in re.findall(r"\d+", comment)[:2])
+    assert (int(rt.overruns), int(rt.corrected_pulses)) == (overruns, corrected)
