@@ -278,6 +278,9 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
         # The tasks delay an update only through its timing: without one they would be ignored.
         if not any(isinstance(config.get(t), dict) and config[t].get("timing") is not None
                    for t in ("controller", "baseline")):
+            # A misspelt table ([controller.timming]) is the likelier mistake: its unknown-key
+            # error, with the did-you-mean, comes first.
+            _refuse_unknown_scenario_keys(config, scenario_tables)
             raise ConfigError("processor.tasks", "compete with the controller's interrupt only when it has an "
                                                  "execution time: give [controller.timing] (or [baseline.timing])")
     if kind is not None:
@@ -287,6 +290,22 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
             raise ConfigError("kind", f"must be one of {[kind]}, got {top.kind!r}")
     return {"kind": top.kind, "title": title_default if top.title is None else top.title,
             "seed": top.seed}
+
+
+def _refuse_unknown_scenario_keys(config: dict, scenario_tables: Iterable[str]) -> None:
+    """Raise the first unknown-key error of the scenario tables (and ``[baseline]``), if any;
+    other errors are left to the kinds' own validation, in its order."""
+    checks = [lambda: scenario_config(config)]
+    if isinstance(config.get("baseline"), dict):
+        checks.append(lambda: validate(Baseline, config.get("baseline"), "baseline"))
+    for check in checks:
+        try:
+            check()
+        except ConfigError as exc:
+            if str(exc).split(": ", 1)[-1].startswith("unknown key"):
+                raise
+        except ValueError:  # another one-line error: reported later, where it belongs
+            pass
 
 
 def check_top_level(config: dict, allowed) -> str:

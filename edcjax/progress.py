@@ -80,6 +80,8 @@ def _is_tty(stream: TextIO) -> bool:
 def _plural(unit: str) -> str:
     if unit.endswith("s"):
         return unit
+    if unit.endswith(("x", "z", "ch", "sh")):  # batch → batches, not "batchs"
+        return unit + "es"
     if unit.endswith("y") and unit[-2:-1] not in "aeiou":
         return unit[:-1] + "ies"
     return unit + "s"

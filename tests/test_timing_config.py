@@ -78,7 +78,12 @@ ERROR_CASES = [
      "processor.tasks: the task-set utilisation is 1.005 > 1"),
     ("interrupt alone over-utilised", "edc_388.toml",
      ["controller.timing.execution_time_s=0.01", "controller.timing.execution_spread_s=0.013"],
-     "controller.timing.execution_time_s: the task-set utilisation is 1.019 > 1"),
+     # the base alone fits (0.01 s every 0.0162 s): the spread pushed it over 1, so it is named
+     "controller.timing.execution_spread_s: the task-set utilisation is 1.019 > 1"),
+    ("the base alone over-utilised", "edc_388.toml",
+     ["controller.timing.execution_time_s=0.017", "controller.timing.execution_spread_s=1e-3"],
+     "controller.timing.execution_time_s: the task-set utilisation is 1.081 > 1: tasks 0 + the controller's "
+     "interrupt 0.0175 s (mean: execution_time_s 0.017 s plus the share of execution_spread_s 0.001 s, uniform)"),
     ("baseline over-utilised", "paper_comparison.toml",
      ["processor.tasks=[{period_s=1e-3, execution_time_s=5e-4, priority=0}]",
       "baseline.timing.execution_time_s=2.1e-3"],
@@ -169,7 +174,22 @@ ERROR_CASES = [
     ("hyperperiod too long", "edc_388.toml",
      [TIMED, "processor.tasks=[{period_s=1e-6, execution_time_s=0.0, priority=0}, "
       "{period_s=1.000003, execution_time_s=0.0, priority=2}]"],
-     "processor.tasks: the hyperperiod of the periods"),
+     # the count exactly, so that it does not read as equal to the limit (1e+06 vs 1e+06)
+     "processor.tasks: the hyperperiod of the periods (rationalised to 1 µs) is 1 s with 1,000,004 releases "
+     "> 1,000,000"),
+    ("task offset beyond its period", "edc_388.toml",
+     [TIMED, "processor.tasks=[{period_s=0.01, execution_time_s=1e-4, priority=0, offset_s=0.5}]"],
+     "processor.tasks[0].offset_s: 0.5 s must be below its period_s (0.01 s)"),
+    ("task offset equal to its period", "edc_388.toml",
+     [TIMED, f"processor.tasks=[{TASK}, {{period_s=2e-3, execution_time_s=1e-4, priority=2, offset_s=2e-3}}]"],
+     "processor.tasks[1].offset_s: 0.002 s must be below its period_s (0.002 s)"),
+    # a misspelt timing table with tasks: the typo, not "tasks need a timed update"
+    ("misspelt timing table with tasks", "edc_388.toml",
+     ["controller.timming.execution_time_s=1e-5", f"processor.tasks=[{TASK}]"],
+     "controller.timming: unknown key (did you mean controller.timing?)"),
+    ("misspelt baseline timing table with tasks", "paper_comparison.toml",
+     ["baseline.timng.execution_time_s=1e-5", f"processor.tasks=[{TASK}]"],
+     "baseline.timng: unknown key (did you mean baseline.timing?)"),
     ("tasks without a timed update", "edc_388.toml", [f"processor.tasks=[{TASK}]"],
      "processor.tasks: compete with the controller's interrupt only when it has an execution time"),
     ("cpu-load does not read tasks", "cpu_load.toml", [f"processor.tasks=[{TASK}]"],

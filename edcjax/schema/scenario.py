@@ -244,6 +244,10 @@ class Task(Table):
         if round(self.period_s * 1e6) < 1:
             raise config_error(key(prefix, "period_s"),
                                f"must be at least 1 µs (periods are rationalised to 1 µs), got {self.period_s}")
+        if self.offset_s >= self.period_s:  # edcjax.timing.Task: 0 ≤ offset < period
+            raise config_error(key(prefix, "offset_s"),
+                               f"{self.offset_s:g} s must be below its period_s ({self.period_s:g} s): "
+                               "a release pattern repeats with the period")
 
     def spec(self, i: int) -> dict:
         return {"name": self.name or f"task{i}", "period_s": self.period_s,
@@ -301,7 +305,7 @@ class Processor(Table):
             if releases > MAX_RELEASES_PER_HYPERPERIOD:
                 raise config_error(key(prefix, "tasks"),
                                    f"the hyperperiod of the periods (rationalised to 1 µs) is {hyper_us * 1e-6:.6g} s "
-                                   f"with {releases:.3g} releases, over {MAX_RELEASES_PER_HYPERPERIOD:.0e}: choose "
+                                   f"with {round(releases):,} releases > {MAX_RELEASES_PER_HYPERPERIOD:,}: choose "
                                    "periods with a shorter common multiple")
 
     def costs(self) -> dict:
@@ -399,8 +403,8 @@ class Timing(Table):
                                                      "exponential: mean)")
     execution_distribution: Literal[EXECUTION_DISTRIBUTIONS] = option(
         "uniform", description="C = b (constant), b + s·u (uniform), max(0, b + s·z), z ~ N(0,1) within ±3 "
-                               "(normal), b + s·Exp(1) within 10 s (exponential), atoms (discrete), cycled "
-                               "values (sequence)")
+                               "(normal), b + s·Exp(1) truncated at 10·s, s = execution_spread_s (exponential), "
+                               "atoms (discrete), cycled values (sequence)")
     execution_values_s: list[float] | None = option(
         None, min_length=1, description="the atoms (discrete) or the per-update sequence (sequence) [s]")
     execution_weights: list[float] | None = option(
@@ -513,9 +517,20 @@ class Timing(Table):
         mean = self.mean_s(cpuload_s)
         isr_u = mean / period_s
         if tasks_u + isr_u > 1.0:
-            blame = "processor.tasks" if tasks_u >= isr_u else key(prefix, "execution_time_s")
+            # The mean with no spread: when that alone fits, the spread is what pushed the
+            # utilisation over 1, so the message names execution_spread_s (and the base).
+            mean0 = execution_mean_s(self.execution_distribution, self.base_s(cpuload_s), 0.0,
+                                     self.execution_values_s, self.execution_weights)
+            by_spread = self.execution_spread_s > 0 and tasks_u + mean0 / period_s <= 1.0
+            if tasks_u >= isr_u:
+                blame = "processor.tasks"
+            else:
+                blame = key(prefix, "execution_spread_s" if by_spread else "execution_time_s")
+            how = (f": execution_time_s {self.base_s(cpuload_s):.4g} s plus the share of "
+                   f"execution_spread_s {self.execution_spread_s:.4g} s, {self.execution_distribution}"
+                   if self.execution_spread_s > 0 else "")
             raise config_error(blame, f"the task-set utilisation is {tasks_u + isr_u:.4g} > 1: tasks {tasks_u:.4g} + "
-                                      f"the controller's interrupt {mean:.4g} s (mean) every {period_s:.6g} s "
+                                      f"the controller's interrupt {mean:.4g} s (mean{how}) every {period_s:.6g} s "
                                       f"({where}) = {isr_u:.4g}")
 
     def spec(self, period_s: float, cpuload_s: float | None = None) -> dict:
