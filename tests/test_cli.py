@@ -106,6 +106,43 @@ def test_simulate_writes_trace_summary_and_figure(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["kind"] == "simulate" and len(manifest["config_hash"]) == 64
     assert "position_error.png" in (out / "report.md").read_text()
+    assert "overruns" not in summary and "mean_delay_s" not in summary  # no timing model: no timing numbers
+    assert "Real-time effects" not in (out / "report.md").read_text()
+
+
+def test_simulate_reports_the_timing_results(tmp_path):
+    """summary.json and the report carry Result.summary's timing fields (docs/timing.md §4, §6)
+    and say which real-time effects were active."""
+    assert GOOD.count("ppr = 1\n") == 1
+    text = (GOOD.replace("ppr = 1\n", "ppr = 1\nmissed_pulses = [40]\nclock_drift_ppm = 50.0\n")
+            + "\n[controller.timing]\nexecution_time_s = 1.0e-3\nexecution_spread_s = 2.0e-3\n")
+    cfg = _write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["simulate", str(cfg), "--out", str(out), "--set", "simulation.substeps=4",
+                 "--set", "simulation.settle_s=0.5", "--set", "simulation.print_s=1.0"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for k in ("overruns", "skipped_updates", "late_outputs", "mean_delay_s", "max_delay_s", "missed_pulses",
+              "spurious_pulses", "rejected_pulses", "corrected_pulses"):
+        assert k in summary, k
+    # C ~ U[1, 3) ms, far below the 16.2 ms pulse period: no overrun, nothing skipped or late.
+    assert summary["overruns"] == summary["skipped_updates"] == summary["late_outputs"] == 0
+    n = summary["n_pulses"] - summary["settle_pulses"]
+    # The mean of n ≈ 60 uniform draws: 2 ms ± 0.58 ms/√n ≈ ±0.075 ms; 0.4 ms is > 5 σ.
+    assert abs(summary["mean_delay_s"] - 2.0e-3) < 4e-4, (summary["mean_delay_s"], n)
+    # The largest of them within the support and (0.75^60 ≈ 3e-8 otherwise) above 2.5 ms.
+    assert 2.5e-3 < summary["max_delay_s"] <= 3.0e-3
+    assert summary["missed_pulses"] == 1 and summary["spurious_pulses"] == 0
+    # No plausibility window: nothing rejected or corrected, the missed pulse is a slip of one
+    # revolution at 1 PPR (docs/timing.md §6), far outside the 0.25 rad spec.
+    assert summary["rejected_pulses"] == summary["corrected_pulses"] == 0
+    assert summary["deviation_rad"] > 2.0 and not summary["spec_met"]
+    report = (out / "report.md").read_text()
+    assert "Real-time effects active" in report
+    for words in ("update timing ([controller.timing]: uniform execution time", "pulse faults (encoder.missed_pulses",
+                  "clock effects (encoder.clock_drift_ppm = 50.0)", "Table `timing`", "| mean_delay_s |"):
+        assert words in report, words
+    table = pd.read_csv(out / "tables" / "timing.csv")
+    assert dict(zip(table["quantity"], table["value"], strict=True))["missed_pulses"] == 1
 
 
 def test_readme_documents_every_kind():
@@ -372,3 +409,11 @@ def test_cli_quiet_flag_silences_the_paper_job(tmp_path, monkeypatch, capsys):
         assert "written to" in captured.out
     finally:
         progress.configure(**saved)
+
+
+@pytest.mark.parametrize("unit, plural", [("batch", "batches"), ("chunk", "chunks"), ("delay", "delays"),
+                                          ("scenario", "scenarios"), ("pass", "pass"), ("query", "queries")])
+def test_progress_units_in_the_plural(unit, plural):
+    from edcjax.progress import _plural
+
+    assert _plural(unit) == plural

@@ -21,6 +21,52 @@ TRACE_COLUMNS = ("pulse", "theta_rad", "t_s", "omega_rad_s", "u_V", "time_error_
 """The columns of ``trace.csv``, in this order."""
 
 
+TIMING_FIELDS = ("overruns", "skipped_updates", "late_outputs", "mean_delay_s", "max_delay_s",
+                 "missed_pulses", "spurious_pulses", "rejected_pulses", "corrected_pulses")
+"""The :class:`edcjax.result.Summary` fields of the timing model (issue 20) that summary.json
+and the report's ``timing`` table carry when the loop filled them (None: not modelled)."""
+
+TIMING_CAPTION = (
+    "Update timing and pulse faults (docs/timing.md §4, §6): overruns = updates still running at the next "
+    "release, skipped_updates = releases that ran no law step (skipped, aborted or lost), late_outputs = "
+    "outputs after the fixed delay (whole run); mean_delay_s / max_delay_s = release → output over the "
+    "printing window's updates that produced an output; missed/spurious pulses = the encoder's faults, "
+    "rejected/corrected pulses = what the plausibility window did with them (whole run; counts).")
+
+
+def timing_summary(summary) -> dict:
+    """The timing fields of a :class:`~edcjax.result.Summary` the loop filled, as plain
+    numbers (counts as int, delays in seconds as float)."""
+    out: dict = {}
+    for k in TIMING_FIELDS:
+        v = getattr(summary, k, None)
+        if v is not None:
+            out[k] = float(v) if k.endswith("_s") else int(v)
+    return out
+
+
+def active_timing_effects(cfg: dict) -> list[str]:
+    """Which real-time effects of issue 20 the scenario has, in words for the report."""
+    from ..schema.scenario import FAULT_KEYS
+
+    active = []
+    t = cfg["controller"].get("timing")
+    if t is not None:
+        tasks = (cfg.get("processor") or {}).get("tasks") or []
+        active.append(f"update timing ([controller.timing]: {t['execution_distribution']} execution time, "
+                      f"base {t['execution_time_s']:.4g} s, spread {t['execution_spread_s']:.4g} s, "
+                      f"policy {t['policy']}, overrun {t['overrun']}"
+                      + (f", {len(tasks)} competing task(s)" if tasks else "") + ")")
+    enc = cfg["encoder"]
+    faults = [k for k in FAULT_KEYS if enc.get(k) is not None]
+    if faults:
+        active.append("pulse faults (" + ", ".join(f"encoder.{k} = {enc[k]}" for k in faults) + ")")
+    clock = [k for k in ("clock_drift_ppm", "timer_bits") if enc.get(k) is not None]
+    if clock:
+        active.append("clock effects (" + ", ".join(f"encoder.{k} = {enc[k]}" for k in clock) + ")")
+    return active
+
+
 def validate(config: dict) -> dict:
     title = validate_top_level(config, "simulate")["title"]
     spec = validate_scenario_spec(config)
@@ -70,20 +116,27 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
         "u_min_V": float(s.u_min_V),
         "u_max_V": float(s.u_max_V),
     }
+    timing = timing_summary(s)
+    summary.update(timing)
     for k, v in summary.items():
         out.value(k, v)
     import pandas as pd
 
+    active = active_timing_effects(cfg)
     out.text(
         f"Event-driven controller {cfg['controller']['type']} at {speed:g} rad/s, "
         f"{cfg['encoder']['ppr']} PPR; {n_pulses} pulses, the first {settle} excluded as settling.\n"
+        + (f"\nReal-time effects active (docs/timing.md): {'; '.join(active)}.\n" if active else "")
     )
     out.table(
         "summary",
-        pd.DataFrame([summary]),
+        pd.DataFrame([{k: v for k, v in summary.items() if k not in timing}]),
         "Deviation = max |e_θ − mean e_θ| over the printing window (pulses after settling); "
         "spec 0.25 rad (paper, section 2).",
     )
+    if timing:
+        out.table("timing", pd.DataFrame([{"quantity": k, "value": v} for k, v in timing.items()]),
+                  TIMING_CAPTION, inline=True)
     measured = cfg["disturbance"].get("measured")
     if measured is not None:  # a logged torque: show what the fit made of it
         rows = [{"component": "load", "amplitude_Nm": cfg["disturbance"]["load_Nm"],
