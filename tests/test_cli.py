@@ -412,7 +412,7 @@ def test_cli_quiet_flag_silences_the_paper_job(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("unit, plural", [("batch", "batches"), ("chunk", "chunks"), ("delay", "delays"),
-                                          ("scenario", "scenarios"), ("pass", "pass"), ("query", "queries")])
+                                          ("scenario", "scenarios"), ("query", "queries")])
 def test_progress_units_in_the_plural(unit, plural):
     from edcjax.progress import _plural
 

@@ -716,3 +716,65 @@ def test_cli_bad_config_exits_2(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip()
     assert err == "edcjax: error: montecarlo.bogus: unknown key"
     assert not (tmp_path / "o").exists()
+
+
+def test_aggregate_timing_statistics_are_null_safe():
+    """With update timing in the sweep the aggregates carry the overrun rate per release, the
+    skipped fraction, the mean of the mean delays, the largest max delay and the update's own
+    utilisation, over the valid scenarios; a loop without timing (NaN utilisation and delays)
+    gets null there, and no statistic is a NaN from the arithmetic (docs/timing.md §4)."""
+    nan = float("nan")
+    t = pd.DataFrame({
+        "controller": ["Hc2"] * 4 + ["baseline"] * 2, SPEED: [300.0, 320.0, 340.0, 360.0, 300.0, 320.0],
+        "deviation_rad": [0.1, 0.2, 0.3, 9.0, 0.1, 0.1], "status": [0, 0, 0, 1, 0, 0],
+        "update_rate_Hz": [50.0] * 6, "cpu_load_pct": [0.125] * 6,  # binary-exact: means compare with ==
+        "n_releases": [100, 100, 100, 100, 50, 50],
+        "overruns": [2, 0, 4, 50, 0, 0], "skipped_updates": [1, 0, 1, 50, 0, 0],
+        # the third scenario produced no output in its window: no delay measured (NaN)
+        "mean_delay_s": [1e-3, 2e-3, nan, 9.0, nan, nan], "max_delay_s": [3e-3, 5e-3, nan, 9.0, nan, nan],
+        "update_utilisation_pct": [1.0, 2.0, 3.0, 99.0, nan, nan],
+    })
+    agg = mc.aggregate(t, speed_bin_edges_rad_s=[250.0, 400.0]).set_index(["controller", "speed_bin"])
+    hc2 = agg.loc[("Hc2", "all")]
+    # the stalled fourth scenario is left out, as for the deviation statistics
+    assert hc2["overrun_rate_per_release"] == 6 / 300 and hc2["skipped_fraction"] == 2 / 300
+    assert hc2["mean_delay_s"] == 1.5e-3 and hc2["max_delay_s"] == 5e-3
+    assert hc2["mean_update_utilisation_pct"] == 2.0 and hc2["mean_cpu_load_pct"] == 0.125
+    assert not agg.loc["Hc2"].isna().any().any()
+    base = agg.loc[("baseline", "all")]
+    assert base[list(mc.TIMING_AGGREGATE_COLUMNS)].isna().all()  # no timing: null, not 0
+    assert not base.drop(list(mc.TIMING_AGGREGATE_COLUMNS)).isna().any()
+    # a sweep without timing keeps its columns as before
+    plain = mc.aggregate(t.drop(columns=["n_releases", "update_utilisation_pct"]))
+    assert not set(mc.TIMING_AGGREGATE_COLUMNS) & set(plain.columns) - {"mean_delay_s", "max_delay_s"}
+    assert "mean_delay_s" not in plain.columns
+
+
+def test_update_utilisation_is_the_mean_execution_time_times_the_rate():
+    """update_utilisation_pct = mean C × update rate × 100 (docs/timing.md §1: uniform mean
+    b + s/2; normal: the ±3σ-truncated, clipped mean), the drawn spread per scenario; NaN for a
+    loop without timing. cpu_load_pct (the CPU-load model) does not read the timing."""
+    from edcjax.montecarlo.sweep import update_utilisation_pct
+    from edcjax.schema.scenario import execution_mean_s
+
+    cfg = {"montecarlo": {"n_scenarios": 8, "chunk_size": 8, "seed": 1, "controllers": ["Hc2", "baseline"],
+                          "progress": False},
+           "reference": {"speed_rad_s": {"distribution": "uniform", "min": 300.0, "max": 400.0}},
+           "controller": {"timing": {"execution_time_s": 2e-5, "execution_spread_s": {
+               "distribution": "uniform", "min": 0.0, "max": 1e-4}}},
+           "simulation": {"settle_s": 0.1, "print_s": 0.1}}
+    space = mc.MonteCarloSpace.from_config(cfg)
+    params = mc.sample_parameters(space, np.arange(8))
+    rate = np.linspace(50.0, 60.0, 8)
+    s = np.asarray(params["controller.timing.execution_spread_s"])
+    assert len(set(s.tolist())) == 8
+    np.testing.assert_allclose(update_utilisation_pct(space, "Hc2", 0, params, rate),
+                               100.0 * (2e-5 + 0.5 * s) * rate, rtol=1e-14)  # two roundings apart
+    assert np.isnan(update_utilisation_pct(space, "baseline", 0, params, rate)).all()
+    cfg["controller"]["timing"] = {"execution_time_s": 2e-5, "execution_spread_s": 1e-5,
+                                   "execution_distribution": "normal"}
+    normal = mc.MonteCarloSpace.from_config(cfg)
+    np.testing.assert_allclose(update_utilisation_pct(normal, "Hc2", 0, mc.sample_parameters(normal, np.arange(8)),
+                                                      rate),
+                               100.0 * execution_mean_s("normal", 2e-5, 1e-5) * rate, rtol=1e-14)
+    np.testing.assert_array_equal(space.cpu_load_pct("Hc2", rate), normal.cpu_load_pct("Hc2", rate))

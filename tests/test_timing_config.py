@@ -547,7 +547,7 @@ def test_sweep_writes_the_timing_columns_per_scenario(tmp_path):
     overruns and delays. With C = b + s·u, u ∈ [0, 1), and no competing tasks, every delay lies
     in [b, b + s) (asap: output at the finish), and no update overruns while b + s is below
     the pulse period (the spread's top, 2e-3 + 8e-3 s, is below 2π/500 = 12.6 ms)."""
-    from edcjax.montecarlo import MonteCarloSpace, run_sweep
+    from edcjax.montecarlo import MonteCarloSpace, aggregate, run_sweep
 
     cfg = {"montecarlo": {"n_scenarios": 4, "chunk_size": 4, "seed": 1, "controllers": ["Hc2"],
                           "progress": False, "worst_k": 0},
@@ -562,6 +562,18 @@ def test_sweep_writes_the_timing_columns_per_scenario(tmp_path):
     lo, mean, hi = 2e-3, df["mean_delay_s"].to_numpy(), df["max_delay_s"].to_numpy()
     assert np.all((mean >= lo) & (mean <= hi) & (hi < lo + s)), df[["mean_delay_s", "max_delay_s"]]
     assert np.all(df["status"] == 0)
+    # The update's own CPU share: mean C = b + s/2 (uniform) × the measured update rate.
+    np.testing.assert_allclose(df["update_utilisation_pct"], 100.0 * (lo + 0.5 * s) * df["update_rate_Hz"],
+                               rtol=1e-12)  # float64 throughout; a few roundings apart
+    assert (df["n_releases"] > 0).all()
+    agg = aggregate(df)
+    total = agg[agg["speed_bin"] == "all"].iloc[0]
+    assert total["overrun_rate_per_release"] == 0.0 and total["skipped_fraction"] == 0.0
+    assert total["max_delay_s"] == df["max_delay_s"].max()
+    np.testing.assert_allclose(total["mean_delay_s"], df["mean_delay_s"].mean(), rtol=1e-15)
+    np.testing.assert_allclose(total["mean_update_utilisation_pct"], df["update_utilisation_pct"].mean(),
+                               rtol=1e-15)
+    assert not agg.isna().any().any()
 
 
 def test_worstcase_hook_sets_the_timing_leaves():

@@ -59,7 +59,7 @@ _LAZY = {
                      "scenarios", "scenarios_from_values"), "sampling"),
     **dict.fromkeys(("CHUNK_META_KEY", "chunk_ids", "chunks_for_process"), "chunks"),
     **dict.fromkeys(("SweepResult", "rerun", "run_sweep"), "sweep"),
-    **dict.fromkeys(("aggregate", "collect", "worst_ids"), "aggregation"),
+    **dict.fromkeys(("TIMING_AGGREGATE_COLUMNS", "aggregate", "collect", "worst_ids"), "aggregation"),
 }
 
 

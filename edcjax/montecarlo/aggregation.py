@@ -10,8 +10,10 @@ failures by status. Empty groups are dropped; a group without any valid scenario
 ``n_valid = 0`` and null deviation quantiles and means
 (:data:`~edcjax.montecarlo.config.QUANTILE_SENTINEL`, NaN in pandas: null in Parquet and
 JSON, an empty field in CSV, ``null`` in Markdown). No other column is ever null, except
-the per-scenario timing delays (``mean_delay_s``, ``max_delay_s``) of a loop without the
-timing model (:data:`~edcjax.montecarlo.sweep.TIMING_DELAY_COLUMNS`).
+the per-scenario timing delays (``mean_delay_s``, ``max_delay_s``) and
+``update_utilisation_pct`` of a loop without the timing model
+(:data:`~edcjax.montecarlo.sweep.TIMING_DELAY_COLUMNS`), and the aggregate timing statistics
+of such a loop (:data:`TIMING_AGGREGATE_COLUMNS`).
 :func:`worst_ids` picks the scenarios whose traces the job re-runs.
 
 Why a module of its own: aggregation is host-side pandas on a table, no JAX; a sweep can
@@ -29,7 +31,7 @@ from .chunks import _chunk_path, _verify_chunk
 from .config import QUANTILE_SENTINEL, SPEC_DEVIATION_RAD
 from .space import SPEED, MonteCarloSpace
 
-__all__ = ["aggregate", "collect", "worst_ids"]
+__all__ = ["TIMING_AGGREGATE_COLUMNS", "aggregate", "collect", "worst_ids"]
 
 
 def collect(space: MonteCarloSpace, directory: str | Path, *, in_memory: dict | None = None):
@@ -104,8 +106,15 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
     the valid scenarios, status ok, the same rule for every controller; null,
     :data:`QUANTILE_SENTINEL` = NaN, when the group has none).
 
-    Empty groups are dropped, so only those statistics of an all-failed group are ever
-    null. Speeds outside the edges are counted in the ``all`` rows only.
+    With update timing in the sweep (columns ``n_releases`` and ``update_utilisation_pct``),
+    also ``overrun_rate_per_release``, ``skipped_fraction``, ``mean_delay_s`` (mean of the
+    scenarios' mean delays), ``max_delay_s`` (the largest) and ``mean_update_utilisation_pct``
+    (:func:`_timing_stats`): null where the (controller, group) has no update timing or no
+    valid scenario.
+
+    Empty groups are dropped, so only those statistics of an all-failed group (and the timing
+    statistics of a loop without timing) are ever null. Speeds outside the edges are counted
+    in the ``all`` rows only.
     """
     import pandas as pd
 
@@ -119,6 +128,9 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
     bins = np.digitize(speed, edges[1:-1], right=False)
     inside = (speed >= edges[0]) & (speed <= edges[-1])
     rows = []
+    # The timing statistics when the sweep has update timing (the per-scenario n_releases and
+    # update_utilisation_pct columns, :func:`edcjax.montecarlo.sweep._rows`).
+    timed = {"n_releases", "update_utilisation_pct", "overruns"} <= set(table.columns)
 
     def stats(group, label, lo, hi, name, g):
         dev = group["deviation_rad"].to_numpy()
@@ -137,6 +149,8 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
                                       else QUANTILE_SENTINEL)
         row["mean_cpu_load_pct"] = (float(group["cpu_load_pct"].to_numpy()[valid].mean()) if nv
                                     else QUANTILE_SENTINEL)
+        if timed:
+            row.update(_timing_stats(group, valid))
         return row
 
     for name in controllers:
@@ -150,6 +164,41 @@ def aggregate(table, *, spec_deviation_rad: float = SPEC_DEVIATION_RAD, speed_bi
                                       edges[b + 1], name, gi))
             rows.append(stats(table[sel], "all", speed[sel].min(), speed[sel].max(), name, gi))
     return pd.DataFrame(rows)
+
+
+TIMING_AGGREGATE_COLUMNS = ("overrun_rate_per_release", "skipped_fraction", "mean_delay_s", "max_delay_s",
+                            "mean_update_utilisation_pct")
+"""The aggregate columns of update timing (docs/timing.md §1–§4). ``mean_update_utilisation_pct``
+is the update's own CPU share from its execution time; ``mean_cpu_load_pct`` (always there) is
+the CPU-load model's estimate, which does not read ``[controller.timing]``."""
+
+
+def _timing_stats(group, valid) -> dict:
+    """The timing statistics of one aggregate row, over its valid scenarios whose loop has
+    update timing (``update_utilisation_pct`` finite; a controller without timing has NaN there):
+    ``overrun_rate_per_release`` = Σ overruns / Σ n_releases, ``skipped_fraction`` = Σ
+    skipped_updates / Σ n_releases (both over the whole run), ``mean_delay_s`` = the mean of
+    the scenarios' mean delays, ``max_delay_s`` = the largest max delay (over the scenarios
+    with a measured delay), ``mean_update_utilisation_pct`` = the mean of the update's own CPU
+    share. Null (:data:`QUANTILE_SENTINEL`) where no scenario has them; never a NaN from the
+    arithmetic (an unmeasured delay is left out, not averaged)."""
+    util = group["update_utilisation_pct"].to_numpy(np.float64)
+    timed = valid & np.isfinite(util)
+    releases = group["n_releases"].to_numpy(np.float64)[timed]
+    out = dict.fromkeys(TIMING_AGGREGATE_COLUMNS, QUANTILE_SENTINEL)
+    if not timed.any() or releases.sum() <= 0:
+        return out
+    out["overrun_rate_per_release"] = float(group["overruns"].to_numpy(np.float64)[timed].sum() / releases.sum())
+    if "skipped_updates" in group.columns:
+        out["skipped_fraction"] = float(group["skipped_updates"].to_numpy(np.float64)[timed].sum() / releases.sum())
+    for col, reduce in (("mean_delay_s", np.mean), ("max_delay_s", np.max)):
+        if col in group.columns:
+            d = group[col].to_numpy(np.float64)[timed]
+            d = d[np.isfinite(d)]
+            if d.size:
+                out[col] = float(reduce(d))
+    out["mean_update_utilisation_pct"] = float(util[timed].mean())
+    return out
 
 
 def worst_ids(table, controller: str, k: int, group: int | None = None) -> list[int]:

@@ -142,7 +142,11 @@ TIMING_DELAY_COLUMNS = ("mean_delay_s", "max_delay_s")
 columns when some row of the sweep has them: a count is 0 in a row whose loop has no timing
 model (a constant delay below the period never overruns; without faults there are no spurious,
 rejected or corrected pulses), a delay is NaN there (not measured). With pulse faults in
-the space, ``missed_pulses`` too."""
+the space, ``missed_pulses`` too. With update timing in the space, also ``n_releases`` (the
+run's releases: the loop's whole window of pulses or samples) and ``update_utilisation_pct`` =
+mean execution time × update_rate_Hz × 100, the update's own CPU share (NaN for a loop without
+timing); the ``cpu_load_pct`` column stays the CPU-load model's (:mod:`edcjax.cpuload`), which
+does not read ``[controller.timing]``: the two are different numbers."""
 
 
 def _timing_columns(summaries: dict, faults: bool = False) -> tuple[str, ...]:
@@ -234,7 +238,47 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
             return np.full(n, absent) if v is None else v
 
         cols[k] = per_row(get).astype(np.float64)
+    if any(timing_table(space, c, g) is not None for c, g in keys):
+        # The run's releases: the loop's whole window (pulses, or baseline samples), the
+        # denominator of the aggregates' overrun rate and skipped fraction.
+        cols["n_releases"] = per_row(lambda key: np.full(
+            n, int(space.windows(key[1])[1 if key[0] == "baseline" else 0][0]), np.int64))
+        cols["update_utilisation_pct"] = per_row(lambda key: update_utilisation_pct(
+            space, key[0], key[1], params[key[1]], np.asarray(summaries[key].update_rate_Hz)[:n]))
     return pa.table(cols)
+
+
+def timing_table(space: MonteCarloSpace, controller: str, group: int) -> dict | None:
+    """The normalised ``[controller.timing]`` (``[baseline.timing]`` for the baseline) of
+    ``group``, or None when that loop has no update timing."""
+    table = space.specs[group].get("baseline" if controller == "baseline" else "controller") or {}
+    return table.get("timing")
+
+
+def update_utilisation_pct(space: MonteCarloSpace, controller: str, group: int, params: dict,
+                           update_rate_Hz) -> np.ndarray:
+    """The controller update's own CPU share [%] per scenario: its mean execution time
+    (docs/timing.md §1; the drawn base and spread where the space draws them) × the measured
+    update rate × 100. NaN where the loop has no update timing. Not ``cpu_load_pct``, the
+    CPU-load model's estimate of the whole controller software (:mod:`edcjax.cpuload`), which
+    does not read ``[controller.timing]``."""
+    from ..schema.scenario import execution_mean_s
+
+    rate = np.asarray(update_rate_Hz, np.float64)
+    t = timing_table(space, controller, group)
+    if t is None:
+        return np.full(rate.shape, np.nan)
+    prefix = "baseline.timing." if controller == "baseline" else "controller.timing."
+
+    def leaf(name):
+        v = params.get(prefix + name)
+        x = np.asarray(t[name] if v is None else v, np.float64)
+        return np.broadcast_to(x[: rate.size] if x.ndim else x, rate.shape)  # drawn: padded to the chunk
+
+    mean = np.vectorize(lambda b, s_: execution_mean_s(
+        t["execution_distribution"], b, s_, t.get("execution_values_s"), t.get("execution_weights")),
+        otypes=[np.float64])(leaf("execution_time_s"), leaf("execution_spread_s"))
+    return 100.0 * mean * rate
 
 
 def _dispatch_chunk(space: MonteCarloSpace, ids: np.ndarray):
