@@ -91,6 +91,11 @@ ERROR_CASES = [
     ("utilisation at the top of a speed grid", "robustness_smoke.toml",
      ["controller.timing.execution_time_s=1.3e-2", 'controller.timing.execution_distribution="constant"'],
      "controller.timing.execution_time_s: the task-set utilisation is 1.035 > 1"),
+    ("utilisation pushed over by a drawn spread", "robustness_smoke.toml",
+     ["controller.timing.execution_time_s=1e-2",
+      'controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=6e-3}'],
+     # the base alone fits at 500 rad/s (0.01 s every 0.0126 s): the drawn spread is named
+     "controller.timing.execution_spread_s: the task-set utilisation is 1.035 > 1"),
     ("utilisation at the worst corner", "worstcase.toml",
      ["controller.timing.execution_time_s=1e-2",
       'controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=6e-3}'],
