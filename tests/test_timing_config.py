@@ -78,7 +78,12 @@ ERROR_CASES = [
      "processor.tasks: the task-set utilisation is 1.005 > 1"),
     ("interrupt alone over-utilised", "edc_388.toml",
      ["controller.timing.execution_time_s=0.01", "controller.timing.execution_spread_s=0.013"],
-     "controller.timing.execution_time_s: the task-set utilisation is 1.019 > 1"),
+     # the base alone fits (0.01 s every 0.0162 s): the spread pushed it over 1, so it is named
+     "controller.timing.execution_spread_s: the task-set utilisation is 1.019 > 1"),
+    ("the base alone over-utilised", "edc_388.toml",
+     ["controller.timing.execution_time_s=0.017", "controller.timing.execution_spread_s=1e-3"],
+     "controller.timing.execution_time_s: the task-set utilisation is 1.081 > 1: tasks 0 + the controller's "
+     "interrupt 0.0175 s (mean: execution_time_s 0.017 s plus the share of execution_spread_s 0.001 s, uniform)"),
     ("baseline over-utilised", "paper_comparison.toml",
      ["processor.tasks=[{period_s=1e-3, execution_time_s=5e-4, priority=0}]",
       "baseline.timing.execution_time_s=2.1e-3"],
@@ -86,6 +91,11 @@ ERROR_CASES = [
     ("utilisation at the top of a speed grid", "robustness_smoke.toml",
      ["controller.timing.execution_time_s=1.3e-2", 'controller.timing.execution_distribution="constant"'],
      "controller.timing.execution_time_s: the task-set utilisation is 1.035 > 1"),
+    ("utilisation pushed over by a drawn spread", "robustness_smoke.toml",
+     ["controller.timing.execution_time_s=1e-2",
+      'controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=6e-3}'],
+     # the base alone fits at 500 rad/s (0.01 s every 0.0126 s): the drawn spread is named
+     "controller.timing.execution_spread_s: the task-set utilisation is 1.035 > 1"),
     ("utilisation at the worst corner", "worstcase.toml",
      ["controller.timing.execution_time_s=1e-2",
       'controller.timing.execution_spread_s={distribution="uniform", min=0.0, max=6e-3}'],
@@ -169,7 +179,22 @@ ERROR_CASES = [
     ("hyperperiod too long", "edc_388.toml",
      [TIMED, "processor.tasks=[{period_s=1e-6, execution_time_s=0.0, priority=0}, "
       "{period_s=1.000003, execution_time_s=0.0, priority=2}]"],
-     "processor.tasks: the hyperperiod of the periods"),
+     # the count exactly, so that it does not read as equal to the limit (1e+06 vs 1e+06)
+     "processor.tasks: the hyperperiod of the periods (rationalised to 1 µs) is 1 s with 1,000,004 releases "
+     "> 1,000,000"),
+    ("task offset beyond its period", "edc_388.toml",
+     [TIMED, "processor.tasks=[{period_s=0.01, execution_time_s=1e-4, priority=0, offset_s=0.5}]"],
+     "processor.tasks[0].offset_s: 0.5 s must be below its period_s (0.01 s)"),
+    ("task offset equal to its period", "edc_388.toml",
+     [TIMED, f"processor.tasks=[{TASK}, {{period_s=2e-3, execution_time_s=1e-4, priority=2, offset_s=2e-3}}]"],
+     "processor.tasks[1].offset_s: 0.002 s must be below its period_s (0.002 s)"),
+    # a misspelt timing table with tasks: the typo, not "tasks need a timed update"
+    ("misspelt timing table with tasks", "edc_388.toml",
+     ["controller.timming.execution_time_s=1e-5", f"processor.tasks=[{TASK}]"],
+     "controller.timming: unknown key (did you mean controller.timing?)"),
+    ("misspelt baseline timing table with tasks", "paper_comparison.toml",
+     ["baseline.timng.execution_time_s=1e-5", f"processor.tasks=[{TASK}]"],
+     "baseline.timng: unknown key (did you mean baseline.timing?)"),
     ("tasks without a timed update", "edc_388.toml", [f"processor.tasks=[{TASK}]"],
      "processor.tasks: compete with the controller's interrupt only when it has an execution time"),
     ("cpu-load does not read tasks", "cpu_load.toml", [f"processor.tasks=[{TASK}]"],
@@ -527,7 +552,7 @@ def test_sweep_writes_the_timing_columns_per_scenario(tmp_path):
     overruns and delays. With C = b + s·u, u ∈ [0, 1), and no competing tasks, every delay lies
     in [b, b + s) (asap: output at the finish), and no update overruns while b + s is below
     the pulse period (the spread's top, 2e-3 + 8e-3 s, is below 2π/500 = 12.6 ms)."""
-    from edcjax.montecarlo import MonteCarloSpace, run_sweep
+    from edcjax.montecarlo import MonteCarloSpace, aggregate, run_sweep
 
     cfg = {"montecarlo": {"n_scenarios": 4, "chunk_size": 4, "seed": 1, "controllers": ["Hc2"],
                           "progress": False, "worst_k": 0},
@@ -542,6 +567,18 @@ def test_sweep_writes_the_timing_columns_per_scenario(tmp_path):
     lo, mean, hi = 2e-3, df["mean_delay_s"].to_numpy(), df["max_delay_s"].to_numpy()
     assert np.all((mean >= lo) & (mean <= hi) & (hi < lo + s)), df[["mean_delay_s", "max_delay_s"]]
     assert np.all(df["status"] == 0)
+    # The update's own CPU share: mean C = b + s/2 (uniform) × the measured update rate.
+    np.testing.assert_allclose(df["update_utilisation_pct"], 100.0 * (lo + 0.5 * s) * df["update_rate_Hz"],
+                               rtol=1e-12)  # float64 throughout; a few roundings apart
+    assert (df["n_releases"] > 0).all()
+    agg = aggregate(df)
+    total = agg[agg["speed_bin"] == "all"].iloc[0]
+    assert total["overrun_rate_per_release"] == 0.0 and total["skipped_fraction"] == 0.0
+    assert total["max_delay_s"] == df["max_delay_s"].max()
+    np.testing.assert_allclose(total["mean_delay_s"], df["mean_delay_s"].mean(), rtol=1e-15)
+    np.testing.assert_allclose(total["mean_update_utilisation_pct"], df["update_utilisation_pct"].mean(),
+                               rtol=1e-15)
+    assert not agg.isna().any().any()
 
 
 def test_worstcase_hook_sets_the_timing_leaves():
