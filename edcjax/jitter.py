@@ -612,8 +612,10 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
     :class:`DelayDistribution`) at each speed, as a pandas DataFrame, one row per speed:
 
     controller, speed_rad_s, ppr, pulse_period_s, distribution, n_atoms, delay_mean_s,
-    delay_std_s, delay_min_s, delay_max_s, rho_ms (ρ(𝒜)), rho_mean (ρ(Ā)),
-    rho_constant_mean_delay (ρ(A(E τ))), ms_stable, e_theta_std_rad (stationary, under
+    delay_std_s, delay_min_s, delay_max_s, rho_ms (ρ(𝒜) = ρ(Σ p_i A_i ⊗ A_i), the radius of the
+    second moment: a SQUARED-radius quantity), rho_ms_root (√ρ(𝒜), the per-pulse growth of the
+    RMS state, the one to compare with the next two), rho_mean (ρ(Ā)),
+    rho_constant_mean_delay (ρ(A(E τ))), ms_stable (ρ(𝒜) < 1 ⇔ √ρ(𝒜) < 1), e_theta_std_rad (stationary, under
     ``sines``/``torque_variance_Nm2``; NaN without a disturbance, inf if MS unstable),
     e_theta_std_constant_rad (the same at the constant mean delay), and with ``margins``
     jitter_margin_ms_s / jitter_margin_mean_s (uniform family from the law's lower end,
@@ -645,7 +647,7 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
         try:
             jl = JumpLinearLoop(motor, controller, w, dist, loop=loop)
         except ValueError as exc:
-            row.update(rho_ms=math.nan, rho_mean=math.nan, rho_constant_mean_delay=math.nan,
+            row.update(rho_ms=math.nan, rho_ms_root=math.nan, rho_mean=math.nan, rho_constant_mean_delay=math.nan,
                        ms_stable=False, e_theta_std_rad=math.nan, e_theta_std_constant_rad=math.nan,
                        note=str(exc))
             if margins:
@@ -654,7 +656,7 @@ def jitter_analysis(motor: MotorParams, controller, speeds_rad_s, execution, *, 
             rows.append(row)
             continue
         rms = jl.ms_spectral_radius()
-        row.update(rho_ms=rms, rho_mean=jl.mean_spectral_radius(),
+        row.update(rho_ms=rms, rho_ms_root=math.sqrt(rms), rho_mean=jl.mean_spectral_radius(),
                    rho_constant_mean_delay=jl.constant_delay_spectral_radius(), ms_stable=rms < 1.0)
         if has_dist:
             kw = {"sines": tuple(sines), "torque_variance_Nm2": torque_variance_Nm2}
@@ -681,8 +683,9 @@ def jitter_stability_map(motor: MotorParams, controller, speeds_rad_s, spread_fr
     """ρ(𝒜) and ρ(Ā) over (speed, gain multiplier K, spread) for the delay family ``family`` on
     [base, base + spread], base and spread given as fractions of each speed's pulse period
     (so one grid serves every speed; base + spread must stay < 1). A long pandas table:
-    controller, speed_rad_s, gain, pulse_period_s, base_s, spread_s, spread_fraction, rho_ms,
-    rho_mean, ms_stable, mean_stable — the mean-square stability boundary is the contour
+    controller, speed_rad_s, gain, pulse_period_s, base_s, spread_s, spread_fraction (s / T), rho_ms
+    (ρ(𝒜), squared-radius), rho_ms_root (√ρ(𝒜), comparable with rho_mean), rho_mean, ms_stable,
+    mean_stable — the mean-square stability boundary is the contour
     rho_ms = 1 (for a figure: spread against speed or gain)."""
     import pandas as pd
 
@@ -703,6 +706,7 @@ def jitter_stability_map(motor: MotorParams, controller, speeds_rad_s, spread_fr
                                     gain=float(g), loop=loop)
                 r_ms, r_m = jl.ms_spectral_radius(), jl.mean_spectral_radius()
                 rows.append((label or type(controller).__name__, float(w), float(g), T, base_fraction * T,
-                             float(f) * T, float(f), r_ms, r_m, r_ms < 1.0, r_m < 1.0))
+                             float(f) * T, float(f), r_ms, math.sqrt(r_ms), r_m, r_ms < 1.0, r_m < 1.0))
     return pd.DataFrame(rows, columns=["controller", "speed_rad_s", "gain", "pulse_period_s", "base_s", "spread_s",
-                                       "spread_fraction", "rho_ms", "rho_mean", "ms_stable", "mean_stable"])
+                                       "spread_fraction", "rho_ms", "rho_ms_root", "rho_mean", "ms_stable",
+                                       "mean_stable"])

@@ -393,10 +393,14 @@ def test_jitter_analysis_frame():
     assert list(df.speed_rad_s) == [250.0, 388.0, 500.0, 1000.0]
     ok = df[df.speed_rad_s < 1000]
     assert ok.ms_stable.all() and (ok.rho_ms >= ok.rho_mean**2).all()
+    # rho_ms_root = √ρ(𝒜) is the radius comparable with ρ(Ā): never below it (Jensen), and
+    # ρ(𝒜) < 1 ⇔ √ρ(𝒜) < 1 (1e-15: float64 rounding of a sqrt)
+    assert np.allclose(ok.rho_ms_root**2, ok.rho_ms, rtol=1e-15, atol=0)
+    assert (ok.rho_ms_root >= ok.rho_mean).all() and (ok.rho_ms_root < 1).all()
     assert (ok.e_theta_std_rad > ok.e_theta_std_constant_rad).all()  # jitter costs here
     # at 1000 rad/s T = 6.3 ms < 7 ms: the support reaches the period, a row of NaNs with a note
     bad = df[df.speed_rad_s == 1000].iloc[0]
-    assert math.isnan(bad.rho_ms) and "pulse period" in bad.note
+    assert math.isnan(bad.rho_ms) and math.isnan(bad.rho_ms_root) and "pulse period" in bad.note
     # margins: H_c1 at 388 rad/s from the law's lower end (1 ms)
     m = jitter_analysis(MOTOR, hc1(), [388.0], et, n_grid=16, almost_sure=True).iloc[0]
     assert m.lyapunov_per_pulse < 0.5 * math.log(m.rho_ms) < 0
@@ -413,6 +417,7 @@ def test_stability_map_matches_margin(hc1_margin_s):
                               label="Hc1")
     assert list(df.ms_stable) == [True, True, True, False]
     assert (df.rho_ms >= df.rho_mean**2 * (1 - 1e-12)).all() and set(df.controller) == {"Hc1"}
+    assert list(df.rho_ms_root < 1) == list(df.ms_stable)  # the root carries the same verdict
     with pytest.raises(ValueError, match="spread_fractions"):
         jitter_stability_map(MOTOR, hc1(), [388.0], [0.5], base_fraction=0.6)
 

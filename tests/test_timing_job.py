@@ -209,6 +209,8 @@ BAD = {
     "fault outside": ({"fault_after_s": 10.0}, "timing.fault_after_s: must be inside the printing window"),
     "batch too small": ({"batch": 1}, "timing.batch: must be >= 2"),
     "bad policy": ({"overrun_policies": ["drop"]}, "timing.overrun_policies[0]"),
+    "margin spread reaches T": ({"margin_spread_fractions": [0.9999]},
+                                "timing.margin_spread_fractions: entry 0.9999: b + s"),
 }
 
 
@@ -251,9 +253,42 @@ def test_fault_metrics_on_a_known_signal():
     m = job.fault_metrics(t, clean, t, clean + de, 1.0, 5.0)
     assert m["peak_error_rad"] == pytest.approx(1.0, abs=1e-3)
     assert m["permanent_offset_rad"] == pytest.approx(0.2, abs=1e-6)
-    # 0.8·exp(−x/0.1) = 0.05 → x = 0.1·ln 16 = 0.277 s (to the 1 ms grid)
-    assert m["recovery_s"] == pytest.approx(0.1 * math.log(16), abs=2e-3)
-    assert not m["recovered"]
+    # a permanent offset (0.2 rad ≥ PERMANENT_OFFSET_RAD): not recovered, so no recovery time
+    assert not m["recovered"] and math.isnan(m["recovery_s"]) and "permanent offset" in m["note"]
+    # the same decay to 0: recovered; 0.8·exp(−x/0.1) = 0.04 (5 % of the 0.8 peak) → x = 0.1·ln 20
+    # = 0.300 s (2e-3: the 1 ms grid of t)
+    de0 = np.where(t >= 1, 0.8 * np.exp(-(t - 1) / 0.1), 0.0)
+    m = job.fault_metrics(t, clean, t, clean + de0, 1.0, 5.0)
+    assert m["recovered"] and m["recovery_s"] == pytest.approx(0.1 * math.log(20), abs=2e-3) and m["note"] == ""
+    # a 1.2 mrad peak (the detected missed pulse at 1 PPR) is below RECOVERY_MIN_PEAK_RAD: NaN, with a note
+    m = job.fault_metrics(t, clean, t, clean + 1.5e-3 * de0, 1.0, 5.0)
+    assert m["recovered"] and math.isnan(m["recovery_s"]) and "peak below" in m["note"]
+
+
+def test_report_tables_mark_infeasible_points_and_use_one_spread_definition(fast_run):
+    """Every point of priority_load and overrun carries rta_feasible / overruns_occur; a point
+    with overruns is never called feasible-without-overruns; the baseline at the lowest ISR
+    priority and load 0.6 is infeasible (WCRT 4.66 ms > T_s = 4 ms: 0.6 + 0.04 of load leaves too
+    little) and the headline says so; the boundary's spread_fraction is s / T exactly (1e-12:
+    rounding); pulse-fault times are from the start of printing (inside the printing window)."""
+    out, _ = fast_run
+    pl, ov = _table(out, "priority_load"), _table(out, "overrun")
+    for tab in (pl, ov):
+        assert {"rta_feasible", "overruns_occur"} <= set(tab.columns)
+        assert (tab["overruns_occur"] == (tab["overrun_rate"] > 0)).all()
+    bad = pl[(pl["controller"] == "baseline") & (pl["isr_priority"] == pl["isr_priority"].max())
+             & (pl["task_load"] == 0.6)]
+    assert len(bad) and not bad["rta_feasible"].any() and bad["overruns_occur"].all()
+    report = (out / "report.md").read_text()
+    assert "**Infeasible**: ISR priority 4, load 0.6" in report
+    assert "overruns per release up to 0.\n" not in report and "Item " not in report
+    b = _table(out, "ms_gain_boundary")
+    assert np.allclose(b["spread_fraction"], b["spread_s"] / b["update_period_s"], rtol=1e-12, atol=0)
+    assert set(np.round(b["spread_fraction"], 12)) <= set(CONFIG["timing"]["margin_spread_fractions"])
+    f = _table(out, "pulse_faults")
+    assert ((f["fault_time_s"] > 0) & (f["fault_time_s"] < job.FAST_PRINT_S)).all()
+    assert (f.loc[~f["recovered"], "recovery_s"].isna()).all()
+    assert "| task_set" not in report and "Table `task_set` in milliseconds" in report
 
 
 def test_monte_carlo_check_points_agree_with_the_jump_linear_analysis(fast_run):

@@ -41,7 +41,9 @@ overruns and is skipped, aborted or queued). At every speed of ``timing.speeds_r
    the same scenario: Δe = e_θ,fault − e_θ,clean; peak max|Δe| after the fault; permanent
    offset the mean Δe over the last fifth of the window (at 1 PPR an uncounted pulse is
    a one-revolution slip, 2π rad; at 12 PPR π/6); recovery the time after the fault until
-   |Δe − offset| stays below ``RECOVERY_FRACTION`` of the peak.
+   |Δe − offset| stays below ``RECOVERY_FRACTION`` of the peak, given only when there is no
+   permanent offset (``recovered``) and the peak is at least ``RECOVERY_MIN_PEAK_RAD``
+   (else NaN and ``note``). ``fault_time_s`` is from the start of printing, as in the figure.
 5. **Mean-square stability boundary** of the event-driven loop (tables ``jitter_margin``,
    ``ms_gain_boundary``, ``jitter_margin_checks``, figure ``jitter_margin``), from the
    jump-linear model of :mod:`edcjax.linear` (i.i.d. delays τ_k = C_k < T_pulse): the jitter
@@ -112,6 +114,11 @@ RECOVERY_FRACTION = 0.05
 """The fault has been recovered from when |Δe − permanent offset| stays below this
 fraction of the peak |Δe| (a 5 % band, as a settling time is usually defined)."""
 
+RECOVERY_MIN_PEAK_RAD = 1e-2
+"""A recovery time is only given for a peak |Δe| of at least 10 mrad (4 % of the 0.25 rad
+spec): below it the fault is immaterial and a 5 %-of-peak band (≤ 0.5 mrad) measures the
+rounding of the trace, not a recovery (``recovery_s`` NaN, ``note`` says so)."""
+
 RECOVERY_FLOOR_RAD = 1e-3
 """…but never a band below 1 mrad (0.4 % of the spec): a fault the detection all but removes
 (a peak of a few mrad) has recovered once Δe is that small, not when its rounding settles."""
@@ -165,7 +172,7 @@ class TimingTable(Table):
         description="loop-gain multipliers K of H (1: the design) of the jitter-margin curves")
     margin_spread_fractions: list[float] = option(
         default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 0.95],
-        description="spreads of the MS gain boundary, in the admissible range T − b")
+        description="spreads s of the MS gain boundary, as s / pulse period T (b + s < T at every speed)")
     analysis_grid: int = quantity(16, unit="1", ge=2, le=1024,
                                   description="atoms of the uniform delay law in the jump-linear analysis")
     mc_check_gain_multiples: list[float] = option(
@@ -271,6 +278,14 @@ def validate(config: dict) -> dict:
                         key("timing", name),
                         f"load {load:g} with the {CONTROLLER_LABEL[c]} ISR's mean utilisation "
                         f"{u_isr:.3g} at {max(speeds):g} rad/s is over 1")
+    if "edc" in t.controllers:  # the jump-linear model needs every delay b + s·u below T
+        T_min = pulse_period_s(max(speeds), ppr)
+        b_edc = float(timing["edc"].get("execution_time_s", 0.0))
+        for v in t.margin_spread_fractions:
+            if not b_edc + v * T_min < T_min:
+                raise ConfigError("timing.margin_spread_fractions",
+                                  f"entry {v:g}: b + s = {1e3 * (b_edc + v * T_min):.4g} ms reaches the pulse "
+                                  f"period {1e3 * T_min:.4g} ms at {max(speeds):g} rad/s (s / T must be < 1 − b/T)")
 
     specs = {}
     for w in sorted(set(speeds) | {trace_speed} | set(margin_grid(speeds, t.margin_speeds))
@@ -537,9 +552,51 @@ def _parquet(out, name: str, frame) -> None:
     atomic_write_bytes(out.root / "tables" / f"{name}.parquet", buf.getvalue())
 
 
-def _table(out, name: str, frame, caption: str, **kw) -> None:
-    out.table(name, frame, caption, **kw)
+def _table(out, name: str, frame, caption: str, *, ms: bool = False, **kw) -> None:
+    """The table's csv/md/parquet in SI units; with ``ms`` the report shows it with every
+    ``*_s`` column in milliseconds (``*_ms``) instead (the files keep seconds)."""
+    if not ms or not len(frame):
+        out.table(name, frame, caption, **kw)
+        _parquet(out, name, frame)
+        return
+    out.table(name, frame, caption, inline=False)
     _parquet(out, name, frame)
+    out.text(f"Table `{name}` in milliseconds:\n\n" + _md(_in_ms(frame)))
+
+
+def _in_ms(frame):
+    """A copy of ``frame`` with every ``*_s`` column as ``*_ms`` (×1e3), for the report."""
+    f = frame.copy()
+    for col in list(f.columns):
+        if col.endswith("_s") and not col.endswith(("rad_s", "per_s")) and np.issubdtype(f[col].dtype, np.number):
+            f[col] = f[col] * 1e3
+            f = f.rename(columns={col: col[:-2] + "_ms"})
+    return f
+
+
+def _md(frame) -> str:
+    from ..output import _frame_to_markdown
+
+    return _frame_to_markdown(frame, ".4g")
+
+
+def _task_set(cfg, st, ctrls, speeds):
+    """The task set of the report: the competing tasks at their configured (nominal) execution
+    times, and each controller's ISR with its nominal b, s and update period."""
+    import pandas as pd
+
+    rows = [{"name": str(tk["name"]), "period_s": float(tk["period_s"]),
+             "execution_time_s": float(tk["execution_time_s"]), "spread_s": 0.0, "priority": int(tk["priority"]),
+             "utilisation": float(tk["execution_time_s"]) / float(tk["period_s"])} for tk in cfg["tasks"]]
+    for c in ctrls:
+        b, sp = _base_exec_s(cfg, c), _spread_s(cfg, c)
+        for w in (speeds if c == "edc" else speeds[:1]):
+            T = st.period_s(c, w)
+            rows.append({"name": f"{c} ISR" + (f" at {w:g} rad/s" if c == "edc" else ""), "period_s": T,
+                         "execution_time_s": b, "spread_s": sp,
+                         "priority": int(cfg["timing_tables"][c].get("priority", st.lowest)),
+                         "utilisation": (b + 0.5 * sp) / T})
+    return pd.DataFrame(rows)
 
 
 def _base_exec_s(cfg: dict, which: str) -> float:
@@ -597,6 +654,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         checks["agrees_with_analysis"] = checks["all_stable"] == checks["predicted_ms_stable"]
     faults, traces = _fault_results(cfg, st, plan, todo["faults"])
     rta, rta_sum = _rta_tables(cfg, st, pl, ctrls, speeds, fast)
+    _mark_feasibility(cfg, st, pl, priority_col="isr_priority")
+    _mark_feasibility(cfg, st, ov)
 
     wins = []
     for c in ctrls:
@@ -617,10 +676,19 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         "Modelled: the execution-time distribution, preemption by higher-priority periodic tasks "
         "(fixed priorities, lower number = more urgent), overruns (skip/abort/queue), missed and "
         "spurious encoder pulses with an optional plausibility window. Not modelled: caches, pipelines, "
-        "DMA and bus contention, interrupt entry/exit beyond C_j, blocking on shared resources.")
+        "DMA and bus contention, interrupt entry/exit beyond C_j, blocking on shared resources.\n\n"
+        "Nominal update timing (the sweeps vary s, the load and the priority): "
+        + "; ".join(f"{CONTROLLER_LABEL[c]}: b = {1e3 * _base_exec_s(cfg, c):.4g} ms, s = "
+                    f"{1e3 * _spread_s(cfg, c):.4g} ms (C = b + s·u, u ~ U[0, 1))" for c in ctrls) + ".")
+    _table(out, "task_set", _task_set(cfg, st, ctrls, speeds),
+           "Task set: the competing tasks of [[processor.tasks]] at their configured execution times (the "
+           "load sweeps scale every C so that the tasks' total utilisation is each load; priority: smaller "
+           "number = more urgent, a task with a smaller number than the ISR preempts it) and each "
+           "controller's ISR at its nominal timing (its utilisation with the mean C = b + s/2; the "
+           "event-driven ISR's period is the pulse period 2π/ω).", ms=True)
 
     _table(out, "spread_sweep", spread,
-           "Item 1. Per controller, speed and execution-time spread s (uniform C = b + s·u, asap, no "
+           "Execution-time jitter. Per controller, speed and execution-time spread s (uniform C = b + s·u, asap, no "
            "competing tasks): deviation over the batch (mean, 99 % quantile, max over the scenarios "
            "with status 0), the release→output delay (mean over the batch of each run's mean; the "
            "largest), overruns per release.")
@@ -629,46 +697,53 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "period (line: mean over the batch; band: up to the maximum; dashed: 99 % quantile); "
                "dash-dot: the spec.")
     _table(out, "response_time_analysis", rta,
-           "Item 2. Response-time analysis (edcjax.timing.response_time_analysis: R = C + Σ_hp ⌈R/T⌉·C, "
+           "Interrupt latency: response-time analysis (edcjax.timing.response_time_analysis: R = C + Σ_hp ⌈R/T⌉·C, "
            "deadline = period) of every task and the ISR (worst case b + s, period the update period at the "
            "speed) at each competing load and ISR priority.")
     _table(out, "rta_summary", rta_sum,
-           "Item 2. Per point: the ISR's worst-case response time, its feasibility and the whole set's, the "
-           "total utilisation, beside the largest release→output delay the simulation met (≤ WCRT).")
+           "Interrupt latency: per point the ISR's worst-case response time, its feasibility and the whole set's, the "
+           "total utilisation, beside the largest release→output delay the simulation met (≤ WCRT).", ms=True)
     _table(out, "priority_load", pl,
-           "Item 2. Deviation against the competing tasks' load and the ISR's priority (lower number = more "
-           "urgent), with the nominal execution time of [controller.timing] / [baseline.timing].")
+           "Interrupt latency. Deviation against the competing tasks' load and the ISR's priority (a task with a "
+           "smaller priority number, more urgent, preempts the ISR), with the nominal execution time of "
+           "[controller.timing] / [baseline.timing]. rta_feasible: the ISR's worst-case response time (C = b + s) "
+           "is within its period by the response-time analysis; overruns_occur: the simulation met an overrun "
+           "(an infeasible point skips updates, its deviation is that of a loop that drops samples).")
     out.figure("deviation_vs_load", pt.deviation_vs_load_plot(pl, spec_rad, CONTROLLER_LABEL),
                "Deviation (mean over the batch; bars: up to the maximum) against the competing tasks' total "
                "utilisation, one line per ISR priority, per controller and speed.")
     _table(out, "overrun", ov,
-           "Item 3. Overruns per release, skipped (incl. aborted and lost) updates per release and the "
+           "Overruns. Overruns per release, skipped (incl. aborted and lost) updates per release and the "
            "deviation, per overrun policy, against the spread (no tasks) and against the competing load "
-           "(the ISR below every task, its nominal execution time).")
+           "(the ISR below every task, its nominal execution time); rta_feasible / overruns_occur as in "
+           "priority_load.")
     out.figure("overrun_rate", pt.overrun_plot(ov, CONTROLLER_LABEL),
                "Overrun rate (overruns per release, mean over the batch; faint: skipped updates per release) "
                "against the spread and the competing load, per policy, at the highest speed.")
     _table(out, "pulse_faults", faults,
-           "Item 4. A missed and a spurious pulse, without and with the plausibility window "
+           "Pulse faults. A missed and a spurious pulse, without and with the plausibility window "
            f"{t['detection_window']} (nominal periods): Δe = e_θ,fault − e_θ,clean after the fault; peak "
            "max|Δe|; permanent offset (mean Δe over the last fifth of the window); recovery time "
-           f"(|Δe − offset| < {RECOVERY_FRACTION:.0%} of the peak from then on). No execution-time jitter "
-           "(C = b), no competing load: the fault's own effect.")
+           f"(|Δe − offset| < {RECOVERY_FRACTION:.0%} of the peak, at least {1e3 * RECOVERY_FLOOR_RAD:g} mrad, from "
+           f"then on), given only without a permanent offset (recovered) and for a peak of at least "
+           f"{1e3 * RECOVERY_MIN_PEAK_RAD:g} mrad, else NaN (note). fault_time_s: from the start of printing, as in "
+           "the figure. No execution-time jitter (C = b), no competing load: the fault's own effect.", ms=True)
     out.figure("pulse_fault_traces", pt.fault_traces_plot(traces, CONTROLLER_LABEL, spec_rad),
                f"Position error around the fault at {t['trace_speed_rad_s']:g} rad/s (style of the paper's figs "
                "6–7): clean run, the fault without detection, with detection; dotted: the fault; dash-dot: the "
                "spec band about the clean run's mean.")
     _table(out, "jitter_margin", margin,
-           "Item 5. Jitter margin of the event-driven loop: the largest uniform spread s (C = b + s·u, asap, no "
+           "Jitter margin. Jitter margin of the event-driven loop: the largest uniform spread s (C = b + s·u, asap, no "
            "tasks) for which the jump-linear model (edcjax.linear.jitter_margin_s) is mean-square stable, against "
            "speed, at each loop-gain multiplier K of H (1 = the design); inf: stable for every spread up to the "
            "pulse period (beyond it an update overruns, outside the model).")
     _table(out, "ms_gain_boundary", boundary,
-           "Item 5. The MS stability boundary in the gain–jitter plane: the largest K with ρ(Σ p_i A_i ⊗ A_i) < 1 "
-           "(gain_margin_ms), with ρ(Ā) < 1 (gain_margin_mean) and for the constant delay at the mean "
-           "(DelayedLoop.max_stable_gain), against the spread (fraction of the pulse period).")
+           "Jitter margin. The MS stability boundary in the gain–jitter plane: the largest K with ρ(Σ p_i A_i ⊗ A_i) "
+           "< 1 (gain_margin_ms), with ρ(Ā) < 1 (gain_margin_mean) and for the constant delay at the mean "
+           "(DelayedLoop.max_stable_gain), against the spread; spread_fraction = s / pulse period T, as in every "
+           "table of this report (the config grid margin_spread_fractions is the same s / T).")
     _table(out, "jitter_margin_checks", checks,
-           "Item 5. Monte Carlo check points of the nonlinear simulator at gains below and above the MS gain "
+           "Jitter margin. Monte Carlo check points of the nonlinear simulator at gains below and above the MS gain "
            "margin (at the largest spread of the boundary table): n_failed = scenarios that diverged (status ≠ 0: "
            "the speed left [0.1, 3]·ω_r); a point agrees with the analysis when no run diverged below the margin "
            "and some did above it (one-sided: a mean-square unstable loop need not diverge within the window). "
@@ -831,15 +906,21 @@ def fault_metrics(t_clean, e_clean, t_fault, e_fault, t_f: float, t_end: float) 
     tt, dd = t_clean[after], de[after]
     if not len(dd):
         return {"peak_error_rad": math.nan, "permanent_offset_rad": math.nan, "recovery_s": math.nan,
-                "recovered": False}
+                "recovered": False, "note": "no samples after the fault"}
     peak = float(np.max(np.abs(dd)))
     tail = tt >= t_f + 0.8 * (t_end - t_f)
     offset = float(np.mean(dd[tail])) if tail.any() else float(dd[-1])
     band = max(RECOVERY_FRACTION * peak, RECOVERY_FLOOR_RAD)
     outside = np.nonzero(np.abs(dd - offset) > band)[0]
     rec = 0.0 if not len(outside) else float(tt[min(outside[-1] + 1, len(tt) - 1)] - t_f)
-    return {"peak_error_rad": peak, "permanent_offset_rad": offset, "recovery_s": rec,
-            "recovered": bool(abs(offset) < PERMANENT_OFFSET_RAD)}
+    recovered = bool(abs(offset) < PERMANENT_OFFSET_RAD)
+    note = ""
+    if not recovered:
+        rec, note = math.nan, f"permanent offset (|offset| >= {PERMANENT_OFFSET_RAD:g} rad): no recovery"
+    elif peak < RECOVERY_MIN_PEAK_RAD:
+        rec, note = math.nan, f"peak below {RECOVERY_MIN_PEAK_RAD:g} rad: immaterial, no recovery time"
+    return {"peak_error_rad": peak, "permanent_offset_rad": offset, "recovery_s": rec, "recovered": recovered,
+            "note": note}
 
 
 def _fault_results(cfg, st, plan, items):
@@ -855,10 +936,12 @@ def _fault_results(cfg, st, plan, items):
         t_c, e_c, s_c = runs[("clean", False)]
         ppr = st.ppr if c == "edc" else st.bl_ppr
         t_f = k * 2 * math.pi / (ppr * w)  # true pulse k at the nominal speed
+        t_print = float(t_c[plan.result(handles[("clean", False)])["settle"] - 1])  # the figure's origin
         for (case, detect), (tf, ef, s) in runs.items():
             if case == "clean":
                 continue
-            rows.append({"controller": c, "speed_rad_s": w, "fault": case, "pulse": k, "fault_time_s": t_f,
+            rows.append({"controller": c, "speed_rad_s": w, "fault": case, "pulse": k,
+                         "fault_time_s": t_f - t_print,
                          "detection": detect, **fault_metrics(t_c, e_c, tf, ef, t_f, float(t_c[-1])),
                          "deviation_rad": float(s["deviation_rad"][0]),
                          "clean_deviation_rad": float(s_c["deviation_rad"][0]), "status": int(s["status"][0]),
@@ -875,26 +958,50 @@ def _rta_tables(cfg, st, pl, ctrls, speeds, fast):
     """Item 2's response-time analysis at every (controller, speed, priority, load) point."""
     import pandas as pd
 
-    from ..timing import Task, response_time_analysis
-
     rta_rows, sums = [], []
     for _, r in pl.iterrows():
         c, w, p, L = r["controller"], float(r["speed_rad_s"]), int(r["isr_priority"]), float(r["task_load"])
-        f = L / cfg["task_utilisation"] if cfg["tasks"] else 0.0
-        tasks = [Task(name=str(tk["name"]), period_s=float(tk["period_s"]),
-                      execution_time_s=float(tk["execution_time_s"]) * f, priority=int(tk["priority"]),
-                      offset_s=float(tk.get("offset_s", 0.0))) for tk in cfg["tasks"]]
-        frame, total_u = _rta(response_time_analysis, tasks, st.period_s(c, w),
-                              _base_exec_s(cfg, c) + _spread_s(cfg, c), p)
+        frame, total_u, isr = _isr_rta(cfg, st, c, w, p, L, _base_exec_s(cfg, c) + _spread_s(cfg, c))
         base = {"controller": c, "speed_rad_s": w, "isr_priority": p, "task_load": L}
         rta_rows += [{**base, **x} for x in frame.to_dict("records")]
-        isr = frame.iloc[[int(np.nonzero(frame["priority"].to_numpy() == p)[0][0])]] \
-            if (frame["priority"] == p).any() else frame.iloc[[-1]]
         sums.append({**base, "isr_wcrt_s": float(isr["wcrt_s"].iloc[0]),
                      "isr_deadline_s": float(isr["deadline_s"].iloc[0]),
                      "isr_feasible": bool(isr["feasible"].iloc[0]), "all_feasible": bool(frame["feasible"].all()),
                      "total_utilisation": total_u, "simulated_max_delay_s": float(r["max_delay_s"])})
     return pd.DataFrame(rta_rows), pd.DataFrame(sums)
+
+
+def _isr_rta(cfg, st, c, w, p, load, wcet_s):
+    """The response-time analysis of the task set at ``load`` with the ISR of controller ``c``
+    at priority ``p``, worst-case execution time ``wcet_s``, period the update period at ``w``:
+    (the whole table, the total utilisation, the ISR's row as a one-row frame)."""
+    from ..timing import Task, response_time_analysis
+
+    f = load / cfg["task_utilisation"] if cfg["tasks"] else 0.0
+    tasks = [Task(name=str(tk["name"]), period_s=float(tk["period_s"]),
+                  execution_time_s=float(tk["execution_time_s"]) * f, priority=int(tk["priority"]),
+                  offset_s=float(tk.get("offset_s", 0.0))) for tk in cfg["tasks"]]
+    frame, total_u = _rta(response_time_analysis, tasks, st.period_s(c, w), wcet_s, p)
+    isr = frame.iloc[[int(np.nonzero(frame["priority"].to_numpy() == p)[0][0])]] \
+        if (frame["priority"] == p).any() else frame.iloc[[-1]]
+    return frame, total_u, isr
+
+
+def _mark_feasibility(cfg, st, frame, *, priority_col: str | None = None) -> None:
+    """Add ``rta_feasible`` (the ISR's worst-case response time ≤ its period by the
+    response-time analysis, worst case C = b + s) and ``overruns_occur`` (the simulation met
+    an overrun) to a table of points (controller, speed_rad_s, task_load, spread_s)."""
+    if not len(frame):
+        return
+    feas = []
+    for _, r in frame.iterrows():
+        c = r["controller"]
+        p = int(r[priority_col]) if priority_col else st.lowest
+        wcet = _base_exec_s(cfg, c) + float(r["spread_s"])
+        feas.append(bool(_isr_rta(cfg, st, c, float(r["speed_rad_s"]), p, float(r["task_load"]), wcet)[2]
+                         ["feasible"].iloc[0]))
+    frame["rta_feasible"] = feas
+    frame["overruns_occur"] = frame["overrun_rate"].to_numpy(dtype=float) > 0
 
 
 def _rta(fn, tasks, isr_period_s, isr_wcet_s, isr_priority):
@@ -944,7 +1051,7 @@ def _jitter_analysis(cfg, st, ctrls, fast):
             margin_rows.append({"controller": "edc", "speed_rad_s": w, "gain": K, "update_period_s": T,
                                 "base_s": b, "jitter_margin_s": s, "jitter_margin_fraction": s / T, "note": note})
         for f in fr:
-            spread = f * (T - b)  # the admissible range: every delay b + s·u below T
+            spread = f * T  # s / T, as every spread of the study (validate: b + s < T)
             d = DelayDistribution.uniform(b, b + spread, n_grid) if spread > 0 else DelayDistribution.constant(b)
             k_ms, k_mean = ms_gain_margin(motor, controller, w, d, ppr=st.ppr, n_grid=100 if fast else 400)
             k_const = DelayedLoop(motor, controller, w, ppr=st.ppr).max_stable_gain(b + 0.5 * spread)
@@ -997,23 +1104,46 @@ def _headline(spread, pl, ov, faults, margin, boundary, checks, ctrls, spec_rad)
             a = q[(q["isr_priority"] == lo_p) & (q["task_load"] == hi_l)]
             b = q[(q["isr_priority"] == lo_p) & (q["task_load"] == q["task_load"].min())]
             change = (a["deviation_mean_rad"].to_numpy() / b["deviation_mean_rad"].to_numpy() - 1.0) * 100
+            top_ov = float(a["overrun_rate"].max())
             lines.append(f"  Competing load {hi_l:g} with the ISR at priority {lo_p} (below every task): deviation "
-                         f"{np.min(change):+.3g} % to {np.max(change):+.3g} % over the speeds, largest delay "
-                         f"{1e3 * a['max_delay_s'].max():.3g} ms, overruns per release up to "
-                         f"{a['overrun_rate'].max():.3g}.")
+                         f"{np.min(change):+.3g} % to {np.max(change):+.3g} % over the speeds relative to the same "
+                         f"ISR priority without competing load, largest delay "
+                         f"{1e3 * a['max_delay_s'].max():.3g} ms, "
+                         + ("no overruns." if top_ov == 0 else f"overruns per release up to {top_ov:.3g}."))
+            if "rta_feasible" in q:
+                bad = q[~q["rta_feasible"].astype(bool) | q["overruns_occur"].astype(bool)]
+                for _, r in bad.iterrows():
+                    lines.append(f"  **Infeasible**: ISR priority {int(r['isr_priority'])}, load {r['task_load']:g}, "
+                                 f"{r['speed_rad_s']:g} rad/s: "
+                                 + ("the response-time analysis' WCRT exceeds the period"
+                                    if not r["rta_feasible"] else "feasible by the analysis, but overruns occur")
+                                 + f"; {100 * r['skipped_rate']:.3g} % of the updates skipped "
+                                   f"(deviation {r['deviation_mean_rad']:.4g} rad).")
+                if len(bad):
+                    lines.append("  Such points show a LOWER deviation than the feasible ones, as do skip and abort "
+                                 "at large spreads or loads in the overrun table: the drop follows the fraction "
+                                 "of updates skipped (queue, which skips few, stays near the feasible value), "
+                                 "not the delay, but why fewer updates give less deviation is not explained "
+                                 "by this study (not investigated: fewer noisy updates, or the deviation's "
+                                 "statistics over fewer executed updates); read these points as infeasible, "
+                                 "not as better.")
         o = ov[(ov["controller"] == c) & (ov["axis"] == "spread")] if len(ov) else ov
         if len(o):
             top = o[(o["spread_fraction"] == o["spread_fraction"].max()) & (o["speed_rad_s"] == o["speed_rad_s"].max())]
             lines.append(f"  Overruns per release at s = {top['spread_fraction'].iloc[0]:.2g} T, "
                          f"{top['speed_rad_s'].iloc[0]:g} rad/s: "
-                         + ", ".join(f"{r['policy']} {r['overrun_rate']:.3g}" for _, r in top.iterrows()) + ".")
+                         + ", ".join(f"{r['policy']} {r['overrun_rate']:.3g}" if r["overrun_rate"] > 0
+                                     else f"{r['policy']} none" for _, r in top.iterrows()) + ".")
         f = faults[faults["controller"] == c] if len(faults) else faults
         if len(f):
             f = f[f["speed_rad_s"] == f["speed_rad_s"].iloc[0]]  # the trace speed (all speeds: the table)
         for _, r in f.iterrows():
+            rec = (f"recovery {1e3 * r['recovery_s']:.3g} ms" if math.isfinite(r["recovery_s"])
+                   else f"no recovery time ({r['note']})")
             lines.append(f"  {r['fault']} pulse {'with' if r['detection'] else 'without'} detection at "
-                         f"{r['speed_rad_s']:g} rad/s: peak {r['peak_error_rad']:.4g} rad, permanent offset "
-                         f"{r['permanent_offset_rad']:.4g} rad, recovery {r['recovery_s']:.3g} s.")
+                         f"{r['speed_rad_s']:g} rad/s ({1e3 * r['fault_time_s']:.4g} ms after the start of "
+                         f"printing): peak {r['peak_error_rad']:.4g} rad, permanent offset "
+                         f"{r['permanent_offset_rad']:.4g} rad, {rec}.")
     if len(boundary):
         for w, g in boundary.groupby("speed_rad_s"):
             lines.append(f"- Event-driven MS gain margin at {w:g} rad/s: K = {g['gain_margin_ms'].iloc[0]:.4g} without "
