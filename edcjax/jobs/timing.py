@@ -711,7 +711,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
            "(an infeasible point skips updates, its deviation is that of a loop that drops samples).")
     out.figure("deviation_vs_load", pt.deviation_vs_load_plot(pl, spec_rad, CONTROLLER_LABEL),
                "Deviation (mean over the batch; bars: up to the maximum) against the competing tasks' total "
-               "utilisation, one line per ISR priority, per controller and speed.")
+               "utilisation, one line per ISR priority, per controller and speed; red ring: infeasible by the "
+               "response-time analysis or overruns occurred; each panel has its own y-scale.")
     _table(out, "overrun", ov,
            "Overruns. Overruns per release, skipped (incl. aborted and lost) updates per release and the "
            "deviation, per overrun policy, against the spread (no tasks) and against the competing load "
@@ -719,7 +720,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
            "priority_load.")
     out.figure("overrun_rate", pt.overrun_plot(ov, CONTROLLER_LABEL),
                "Overrun rate (overruns per release, mean over the batch; faint: skipped updates per release) "
-               "against the spread and the competing load, per policy, at the highest speed.")
+               "against the spread and the competing load, per policy, at the highest speed; red ring: infeasible "
+               "by the response-time analysis or overruns occurred; a panel without any overrun says so.")
     _table(out, "pulse_faults", faults,
            "Pulse faults. A missed and a spurious pulse, without and with the plausibility window "
            f"{t['detection_window']} (nominal periods): Δe = e_θ,fault − e_θ,clean after the fault; peak "
