@@ -228,9 +228,9 @@ _PROCESSOR_COSTS = ("cycles_per_add", "cycles_per_mul", "cycles_per_div", "cycle
 
 class Task(Table):
     """``[[processor.tasks]]``: a periodic task on the controller's processor (fixed priority,
-    preemptive; TrueTime's convention: a lower number is more urgent). A task whose priority is
-    below the controller interrupt's (``controller.timing.priority``) preempts it; the others
-    never delay it. Every job of a task takes ``execution_time_s`` (caches, DMA and bus
+    preemptive; TrueTime's convention: a lower number is more urgent). A task with a smaller
+    priority number than the controller interrupt's (``controller.timing.priority``), i.e. more
+    urgent, preempts it; the others never delay it. Every job of a task takes ``execution_time_s`` (caches, DMA and bus
     contention are not modelled)."""
 
     name: str | None = option(None, description="its name in the tables (default task<i>)")
