@@ -104,10 +104,14 @@ class Trace(eqx.Module):
         pulse_count, last_pulse_time_s, new_pulse: the encoder reading (time-driven).
         u_command_V: the controller's output before the limit.
         current_A: the armature current at t_k (time-driven).
-        delay_s: release → output of update k (0 where it produced no output: skipped,
-            aborted or lost; update timing, issue 20).
-        overrun: at update k's release the previous update was still running: True in the
-            row AFTER the update that overran (known only then; update timing).
+        delay_s: release → output of update k; NaN where it produced no output (skipped,
+            aborted, lost, or a row frozen after a failure; update timing, issue 20). The
+            summary's mean/max delay count only the updates with an output, so stay finite.
+        overrun: True at update k when update k overran: it was still running at the
+            next release (f_k > t_(k+1), docs/timing.md §4), in both loops. The event-driven
+            loop learns it only at that release and puts it back on row k after the scan.
+            Event-driven: a spurious event's update has no row, so its overrun is counted
+            in ``Summary.overruns`` but not flagged in the trace.
     """
 
     update: jnp.ndarray

@@ -44,20 +44,10 @@ from .disturbances import Disturbance
 from .drive import PWMDrive
 from .motor import MotorParams
 from .timing import PulseFaults, UpdateTiming
+# One host-side "concrete or traced" test for the whole package (the timing modules' checks).
+from .timing._checks import concrete as _concrete
 
 __all__ = ["Actuator", "ConstantSpeed", "Encoder", "Plant", "Scenario", "stack"]
-
-
-def _concrete(x):
-    """``x`` as a float64 numpy array, or None if it is traced (checked later, outside)."""
-    if x is None:
-        return None
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x)):
-        return None
-    try:
-        return np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None
 
 
 def _require(cond, message):
@@ -174,8 +164,8 @@ class Encoder(_Part):
         clock_drift_ppm: ρ, the controller clock's rate error: c(t) = (1 + ρ·10⁻⁶)·t (issue 20,
             docs/timing.md §5). Pulses are stamped on c, the reference time t_r(θ) = θ/ω_r and the
             baseline's sample instants k·T_s are on c; execution times, fixed delays and task
-            periods stay true seconds. The reported e_θ is the TRUE one, so with drift it ramps
-            by ρ·10⁻⁶·ω_r·t. ``None`` or 0: a perfect clock.
+            periods stay true seconds. The reported e_θ = θ_r − θ is the TRUE one, so with drift it
+            ramps by −ρ·10⁻⁶·ω_r·t (the motor runs fast by ρ when ρ > 0). ``None`` or 0: a perfect clock.
         timer_wrap_s: W = 2^bits·timer_resolution_s: the software sees the stamps modulo W and
             unwraps by adding (stamp_j − stamp_(j−1)) mod W. Must exceed the pulse interval
             2π/(PPR·ω_r) at the reference speed (else every interval loses whole wraps).

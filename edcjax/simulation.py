@@ -196,6 +196,39 @@ def _check_timing(scenario: Scenario, period_s: float | None, period_name: str,
         raise ValueError(f"encoder.timer_wrap_s must be > 0, got {wrap:g}")
 
 
+def _check_pulse_indices(scenario: Scenario, loop: Loop, n: int) -> None:
+    """Refuse ``encoder.faults`` pulse indices the run never reaches (docs/timing.md §6): a
+    listed fault that cannot happen is a mistake in the input, not a fault-free run.
+
+    Event-driven: the window has true pulses 1 … n, so missed k ≤ n and spurious k ≤ n − 1
+    (the interval after pulse k is simulated before pulse k + 1). Time-driven: the motor
+    turns at most max_speed_fraction·ω_r (faster is OVERSPEED, frozen at the next sample),
+    so the window reaches at most (n + 1)·T_s·max_speed_fraction·ω_r,max·PPR/2π pulses (one
+    sample of slack for the sample that detects the over-speed); skipped when ω_r is traced.
+    """
+    faults = getattr(scenario.encoder, "faults", None)
+    if faults is None or not (faults.missed_pulses or faults.spurious_pulses):
+        return
+    if isinstance(loop, EventDriven):
+        bound_missed, bound_spurious = n, n - 1
+        what = f"the window's {n} pulses"
+    else:
+        w_max = _max(scenario.reference.speed_rad_s)
+        if w_max is None:
+            return
+        reach = (n + 1) * float(loop.sample_period_s) * loop.max_speed_fraction * w_max \
+            * scenario.encoder.ppr / (2.0 * math.pi)
+        bound_missed = bound_spurious = math.ceil(reach)
+        what = (f"the {bound_missed} pulses the window can reach ((n_samples + 1)·T_s·"
+                f"max_speed_fraction·ω_r·PPR/2π with n_samples = {n})")
+    for key, ks, bound in (("missed_pulses", faults.missed_pulses, bound_missed),
+                           ("spurious_pulses", faults.spurious_pulses, bound_spurious)):
+        beyond = [int(k) for k in ks if int(k) > bound]
+        if beyond:
+            raise ValueError(f"encoder.faults.{key}: pulse {beyond[0]} is beyond {what} "
+                             f"(at most {bound}); the run never reaches it")
+
+
 def _check_batch_axes(scenario: Scenario, shape: tuple[int, ...]) -> None:
     """Every leaf of a batch has the batch's leading axis; the slot errors are (PPR,) per
     scenario. Catches a mixed-up batch with a line naming the leaf, not a vmap error."""
@@ -278,6 +311,7 @@ def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
     loop = check_scenario(scenario, loop)
     n, settle = window.updates(loop, scenario)
+    _check_pulse_indices(scenario, loop, int(n))
     shape = scenario.batch_shape
     if len(shape) > 1:
         raise ValueError(f"simulate: a batch has one leading axis, got shape {shape}")

@@ -153,6 +153,9 @@ class ExtState(NamedTuple):
         accepted: (software time, k) of the last accepted event (detection) or ().
         update: the update counter j over arriving events (timing with faults) or ().
         faults: (missed, spurious, rejected, corrected) counters, or ().
+        prev_row: the trace row of the latest accepted release (0: a spurious event's, not
+            in the trace), so that an overrun found at the next release is put on the row
+            of the update that overran (docs/timing.md §4); traced update timing only, or ().
     """
 
     slots: tuple
@@ -165,6 +168,7 @@ class ExtState(NamedTuple):
     accepted: tuple
     update: tuple
     faults: tuple
+    prev_row: tuple = ()
 
 
 PSEUDO = -2.0  # the delay marking ext0's pseudo-output (any d < 0 stays out of the statistics)
@@ -661,8 +665,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         clock (drift, resolution, wrap: item 5), the detection window and the count
         (item 6), and, if accepted, the release of an update (items 2–4).
 
-        Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran, killed): killed is
-        the trace row (pulse) of an update aborted here, 0 if none."""
+        Returns (es, ctrl, u_act, cmd, aux, run, output delay, overran, killed): overran is
+        the trace row of the previous update if this release found it still running (it
+        overran), killed the row of an update aborted here; 0 if none (or not traced)."""
         t_ref = base_k.astype(dtype) * jnp.asarray(dth, dtype) * inv_wr  # as the plain path's
         c_rel = rel if rho is None else rel + rho * (t_ref + rel)  # c(t) = (1 + ρ) t
         st = c_rel if timer_resolution_s is None else stamp(base_k, c_rel)
@@ -697,7 +702,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             update = update + is_event.astype(jnp.int32)
             exec_s = c_all[jnp.clip(update - 1, 0, n_events - 1)]
         jobs, slots, ctrl_before = es.jobs, es.slots, es.ctrl_before
-        overran, killed = jnp.asarray(False), jnp.asarray(0, jnp.int32)
+        overran, killed = jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32)
+        prev_row = es.prev_row
         if jobs:
             t_now = t_ref + rel
 
@@ -711,6 +717,9 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
                 fixed_delay_s=fixed_delay, finish=finish)
             jobs = tree_where(accepted, jobs_r, jobs)
             run, aborted, overran = accepted & run, accepted & aborted, accepted & overran
+            if trace:
+                overran = jnp.where(overran, prev_row, 0)
+                prev_row = jnp.where(accepted, jnp.asarray(row, jnp.int32), prev_row)
             if overrun_policy == "abort":
                 # the busy job is killed: its output (the last pending one) never comes
                 # and the law's state is as before it
@@ -742,7 +751,7 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         ctrl = tree_where(run, ctrl_step, ctrl)
         es = es._replace(slots=slots, jobs=jobs, ctrl_before=ctrl_before, clock=clock,
                          count=count, accepted=acc, update=update, faults=fcnt,
-                         u_out=jnp.where(run, cmd.u_applied_V, es.u_out))
+                         u_out=jnp.where(run, cmd.u_applied_V, es.u_out), prev_row=prev_row)
         return es, ctrl, u_act, cmd, aux, run, delay_out, overran, killed
 
     def ext_step(state: EDCState, x):
@@ -754,15 +763,14 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         else:
             theta0, length = (pulse - 1).astype(dtype) * jnp.asarray(dth, dtype), jnp.asarray(dth, dtype)
         dt, dw, cur, u_act, ctrl = state.dt, state.dw, state.current, state.u, state.control
-        overran, killed_a = jnp.asarray(False), jnp.asarray(0, jnp.int32)
+        overran_a, killed_a = jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32)
         if has_spurious:
             spur = x["spurious"]
             la = jnp.where(spur, x["alpha"] * length, zero)
             dt, dw, cur, u_act, es = segment(dt, dw, cur, u_act, es, theta0, la)
             # a spurious event's update has no trace row of its own (row 0)
-            es, ctrl, u_act, _, _, _, _, ov, killed_a = event(
+            es, ctrl, u_act, _, _, _, _, overran_a, killed_a = event(
                 es, ctrl, u_act, spur, pulse - 1, dt + la * inv_wr, None, in_window, 0)
-            overran = overran | ov
             es = es._replace(faults=(es.faults[0], es.faults[1] + spur.astype(jnp.int32))
                              + es.faults[2:])
             theta0, length = theta0 + la, length - la
@@ -773,9 +781,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if has_faults:
             es = es._replace(faults=(es.faults[0] + x["missed"].astype(jnp.int32),)
                              + es.faults[1:])
-        es, ctrl, u_act, cmd, aux, run, delay_out, ov, killed = event(
+        es, ctrl, u_act, cmd, aux, run, delay_out, overran, killed = event(
             es, ctrl, u_act, is_event, pulse, dt, x.get("exec_s"), in_window, pulse)
-        overran = overran | ov
         finite = jnp.isfinite(dt) & jnp.isfinite(dw)
         for c_ in cur:
             finite = finite & jnp.isfinite(c_)
@@ -802,7 +809,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
         if trace:
             out = (dt, dw, es.u_out, jnp.where(run, cmd.u_command_V, es.u_out),
                    aux.get("estimated_position_error_rad"), aux.get("estimated_speed_error_rad_s"),
-                   jnp.where(good & run, delay_out, zero), good & overran,
+                   jnp.where(good & run, delay_out, jnp.nan),
+                   (jnp.where(good, overran_a, 0), jnp.where(good, overran, 0)),
                    jnp.where(good, killed_a, 0), jnp.where(good, killed, 0))
         return new, out
 
@@ -916,7 +924,8 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             count=i0 if has_faults else (),
             accepted=(zero, i0) if detect else (),
             update=i0 if counts_updates else (),
-            faults=(i0, i0, i0, i0) if has_faults else ())
+            faults=(i0, i0, i0, i0) if has_faults else (),
+            prev_row=i0 if has_jobs and trace else ())
     state0 = EDCState(
         dt=dt0, dw=dw0, control=ctrl0, u=u0,
         u_prev=(u0,) if delay is not None and not extended else (),
@@ -988,17 +997,28 @@ def event_driven(sc: Scenario, loop: EventDriven, n_pulses: int, settle_pulses: 
             estimated_omega_rad_s=wr + dwhs if has_observer else None,
             delay_s=_without_killed(ys[6], ys[8:], n_pulses) if extended and timing is not None
             else None,
-            overrun=ys[7] if extended and timing is not None else None,
+            overrun=_rows_flagged(ys[7], n_pulses) if extended and timing is not None
+            else None,
         )
     return Result(summary=summary, trace=tr, loop="event_driven")
 
 
+def _rows_flagged(flag_rows, n: int):
+    """The trace's overrun column: True on the rows (1 … n; 0 = none) named in
+    ``flag_rows`` (per step, the row of an update found overrun there; the overrun is known
+    only at the next release, hence placed after the scan, docs/timing.md §4)."""
+    flags = jnp.zeros((n,), bool)
+    for rows in flag_rows:
+        flags = flags.at[jnp.where(rows > 0, rows - 1, n)].set(True, mode="drop")
+    return flags
+
+
 def _without_killed(delays, killed_rows, n: int):
-    """The trace's release → output delays with those of aborted updates set to 0 (they
+    """The trace's release → output delays with those of aborted updates set to NaN (they
     produced no output; the abort is known only at a later release, hence after the scan).
     ``killed_rows``: per row, the pulses (1 … n; 0 = none) whose update was killed there."""
     for rows in killed_rows:
-        delays = delays.at[jnp.where(rows > 0, rows - 1, n)].set(0.0, mode="drop")
+        delays = delays.at[jnp.where(rows > 0, rows - 1, n)].set(jnp.nan, mode="drop")
     return delays
 
 

@@ -61,8 +61,8 @@ the sub-steps of ``actuator.delay_s = τ``.
 Clock and timer: the stamps are c(t) = (1 + ρ·10⁻⁶) t, floored to the resolution as
 today; with a wrap W the software sees them mod W and unwraps by (stamp − previous) mod W
 at every accepted event, so an interval of W or more loses whole wraps (the measured
-pulse age grows by them). The reported e_θ is the true one (it ramps by ρ·10⁻⁶·ω_r·t as
-the loop locks to its own clock).
+pulse age grows by them). The reported e_θ = θ_r − θ is the true one (it ramps by −ρ·10⁻⁶·ω_r·t as
+the loop locks to its own clock: the motor runs fast by ρ when ρ > 0).
 
 Pulse faults (:class:`~edcjax.timing.PulseFaults`) and a wrapping timer run the
 candidate-pulse path of the slot errors event by event: true pulse k is missed per the
@@ -721,6 +721,46 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
                            reference_minus_pulse_rad=ref_minus_pulse, pulse_age_s=age)
         return law.step(state, meas, limit if limited else None)
 
+    def advance(state, kk, good, status, failed_at, x_n, n_n, cnt_n, age_n, ctrl_n, du_n, aux,
+                cmd, ripple, timed=None):
+        """The new state after update kk, for both steps: a failed update freezes the old
+        one (docs: "a diverging scenario is data"), then the window statistics.
+
+        ``timed``: the timed step's (new timing state, in_window, produce): its in_window
+        is computed before (the delay statistics need it) and a skipped update's command
+        is not counted as saturated. None on the plain step, whose operations (and so its
+        program and numbers) are exactly those it had before this helper.
+        Returns (new state, (x, n, cnt, age, du, est, e, u)) for the trace."""
+        keep = lambda new, old: freeze(good, new, old)  # noqa: E731
+        du_prev = keep(state.du, state.du_prev)
+        x = keep(x_n, state.x)
+        n, cnt, age = keep(n_n, state.n), keep(cnt_n, state.cnt), keep(age_n, state.age)
+        ctrl, du = keep(ctrl_n, state.control), keep(du_n, state.du)
+        est = keep(tuple(aux[k] for k in _ESTIMATES if k in aux), state.estimate)
+        extra = {}
+        if timed is not None:
+            tm_n, in_window, produce = timed
+            extra["timed"] = keep(tm_n, state.timed)
+        e = x[0]
+        if timed is None:
+            in_window = good & (kk > settle)
+        u = uff + du
+        saturated = (cmd.u_applied_V != cmd.u_command_V) if limited else False
+        if timed is not None and limited:
+            saturated = produce & saturated
+        stats = state.stats.update(good, in_window, e, u, saturated)
+        obs_max = state.observer_error_max
+        if est:
+            obs_max = (jnp.where(in_window, jnp.maximum(obs_max[0], jnp.abs(est[0] - e)),
+                                 obs_max[0]),)
+        rip_max = jnp.where(in_window, jnp.maximum(state.ripple_max, ripple), state.ripple_max)
+        n_settle = jnp.where(good & (kk == settle), cnt, state.n_settle)
+        new = TimeDrivenState(x=x, n=n, cnt=cnt, age=age, control=ctrl, du=du, du_prev=du_prev,
+                              estimate=est, status=status, failed_at=failed_at, sample=kk,
+                              stats=stats, observer_error_max=obs_max, n_settle=n_settle,
+                              ripple_max=rip_max, **extra)
+        return new, (x, n, cnt, age, du, est, e, u)
+
     def step(state: TimeDrivenState, xk):
         m_k, rho_k, _, _ = xk
         kk = state.sample + 1
@@ -737,28 +777,9 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
         # reported as the stall it ended in, or as ok.
         good, status = check_update(state.status, finite, w_min > thr, wr + x_n[1] <= thr_hi)
         failed_at = jnp.where((state.status == Status.OK) & ~good, kk, state.failed_at)
-        keep = lambda new, old: freeze(good, new, old)  # noqa: E731
-        du_prev = keep(du, state.du_prev)
-        x = keep(x_n, x)
-        n, cnt, age = keep(n_n, state.n), keep(cnt_n, state.cnt), keep(age_n, state.age)
-        ctrl, du = keep(ctrl_n, state.control), keep(du_n, du)
-        est = keep(tuple(aux[k] for k in _ESTIMATES if k in aux), state.estimate)
-        e = x[0]
-
-        in_window = good & (kk > settle)
-        u = uff + du
-        saturated = (cmd.u_applied_V != cmd.u_command_V) if limited else False
-        stats = state.stats.update(good, in_window, e, u, saturated)
-        obs_max = state.observer_error_max
-        if est:
-            obs_max = (jnp.where(in_window, jnp.maximum(obs_max[0], jnp.abs(est[0] - e)),
-                                 obs_max[0]),)
-        rip_max = jnp.where(in_window, jnp.maximum(state.ripple_max, ripple), state.ripple_max)
-        n_settle = jnp.where(good & (kk == settle), cnt, state.n_settle)
-        new = TimeDrivenState(x=x, n=n, cnt=cnt, age=age, control=ctrl, du=du, du_prev=du_prev,
-                              estimate=est, status=status, failed_at=failed_at, sample=kk,
-                              stats=stats, observer_error_max=obs_max, n_settle=n_settle,
-                              ripple_max=rip_max)
+        new, (x, n, cnt, age, du, est, e, u) = advance(
+            state, kk, good, status, failed_at, x_n, n_n, cnt_n, age_n, ctrl_n, du_n, aux, cmd,
+            ripple)
         out = None
         if trace:
             out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age, got & good, n)
@@ -852,33 +873,16 @@ def time_driven(sc: Scenario, loop: TimeDriven, n_samples: int, settle_samples: 
             delay_sum=tm.delay_sum + jnp.where(with_output, delay_k, 0.0),
             delay_max=jnp.where(with_output, jnp.maximum(tm.delay_max, delay_k), tm.delay_max),
             n_delay=tm.n_delay + with_output.astype(jnp.int32))
-        keep = lambda new, old: freeze(good, new, old)  # noqa: E731
-        du_prev = keep(state.du, state.du_prev)
-        x = keep(x_n, x)
-        n, cnt, age = keep(n_n, state.n), keep(cnt_n, state.cnt), keep(age_n, state.age)
-        ctrl, du = keep(ctrl_n, state.control), keep(du_n, state.du)
-        est = keep(tuple(aux[k] for k in _ESTIMATES if k in aux), state.estimate)
-        tm = keep(tm_n, tm)
-        e = x[0]
-        u = uff + du
-        saturated = (produce & (cmd.u_applied_V != cmd.u_command_V)) if limited else False
-        stats = state.stats.update(good, in_window, e, u, saturated)
-        obs_max = state.observer_error_max
-        if est:
-            obs_max = (jnp.where(in_window, jnp.maximum(obs_max[0], jnp.abs(est[0] - e)),
-                                 obs_max[0]),)
-        rip_max = jnp.where(in_window, jnp.maximum(state.ripple_max, ripple), state.ripple_max)
-        n_settle = jnp.where(good & (kk == settle), cnt, state.n_settle)
-        new = TimeDrivenState(x=x, n=n, cnt=cnt, age=age, control=ctrl, du=du, du_prev=du_prev,
-                              estimate=est, status=status, failed_at=failed_at, sample=kk,
-                              stats=stats, observer_error_max=obs_max, n_settle=n_settle,
-                              ripple_max=rip_max, timed=tm)
+        new, (x, n, cnt, age, du, est, e, u) = advance(
+            state, kk, good, status, failed_at, x_n, n_n, cnt_n, age_n, ctrl_n, du_n, aux, cmd,
+            ripple, timed=(tm_n, in_window, produce))
+        tm = new.timed
         out = None
         if trace:
             # the encoder reading as the software sees it: its age includes lost wraps
             age_seen = age + tm.events.loss if wrapping else age
             out = (e, x[1], u, cmd.u_command_V, current(x, du), est, cnt, age_seen, got & good,
-                   n, jnp.where(good, delay_k, 0.0), good & over)
+                   n, jnp.where(good & produce, delay_k, jnp.nan), good & over)
         return new, out
 
     settle = settle_samples

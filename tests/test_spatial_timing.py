@@ -123,13 +123,20 @@ def test_overrun_counts_on_a_constructed_sequence(overrun, skipped, max_delay_pe
     assert int(s.skipped_updates) == skipped
     assert int(np.sum(np.asarray(res.trace.overrun))) == 50
     np.testing.assert_allclose(float(s.max_delay_s), max_delay_periods * PERIOD, rtol=1e-9)
+    # docs/timing.md §4: the flag is on the row of the update that overran, j = 2, 6, …
+    # (found at release j + 1, placed on row j), as in the time-driven loop.
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(res.trace.overrun)),
+                                  np.arange(1, 200, 4))
     d = np.asarray(res.trace.delay_s)
     if overrun == "abort":
-        assert np.all(d[1::4] == 0.0)  # rows of the killed updates j = 2, 6, …: no output
+        assert np.all(np.isnan(d[1::4]))  # rows of the killed updates j = 2, 6, …: no output
     else:
         np.testing.assert_allclose(d[1::4], 1.5 * PERIOD, rtol=1e-12)
     if overrun == "skip":
-        assert np.all(d[2::4] == 0.0)  # the skipped updates j = 3, 7, …
+        assert np.all(np.isnan(d[2::4]))  # the skipped updates j = 3, 7, …: no output
+    # NaN only where no output was produced; the summary stays finite
+    assert int(np.isnan(d).sum()) == skipped
+    assert np.isfinite(float(s.mean_delay_s)) and np.isfinite(float(s.max_delay_s))
     if overrun == "queue":
         # the queued update waits 1.5 T − T_interval and then runs 0.2 T: 0.7 T after its release
         np.testing.assert_allclose(d[2::4], 0.7 * PERIOD, rtol=2e-3)  # rows: update j = 3, 7, …
@@ -158,7 +165,7 @@ def test_late_outputs_count_only_outputs_that_happen_under_fixed_and_abort():
     assert int(s.status) == 0
     assert (int(s.overruns), int(s.skipped_updates), int(s.late_outputs)) == (50, 50, 50)
     d = np.asarray(res.trace.delay_s)
-    assert np.all(d[1::4] == 0.0)  # the killed updates: no output
+    assert np.all(np.isnan(d[1::4]))  # the killed updates: no output (NaN)
     np.testing.assert_allclose(d[2::4], 0.7 * PERIOD, rtol=1e-12)  # the late ones that act
     np.testing.assert_allclose(d[0::4], 0.5 * PERIOD, rtol=1e-12)  # on time: at t_j + D
 
@@ -353,7 +360,7 @@ def test_queue_loses_a_release_that_finds_one_running_and_one_waiting():
     d = np.asarray(res.trace.delay_s)
     np.testing.assert_allclose(d[0::4], 2.5 * PERIOD, rtol=1e-12)
     np.testing.assert_allclose(d[1::4], 1.6 * PERIOD, rtol=2e-3)  # waits 1.5 T, runs 0.1 T
-    assert np.all(d[2::4] == 0.0)
+    assert np.all(np.isnan(d[2::4]))  # lost: no output (NaN)
 
 
 def test_first_update_beyond_the_period_under_skip():
@@ -365,7 +372,10 @@ def test_first_update_beyond_the_period_under_skip():
     assert (int(res.summary.overruns), int(res.summary.skipped_updates)) == (50, 50)
     d = np.asarray(res.trace.delay_s)
     np.testing.assert_allclose(d[0::4], 1.5 * PERIOD, rtol=1e-12)
-    assert np.all(d[1::4] == 0.0)
+    assert np.all(np.isnan(d[1::4]))  # skipped: no output (NaN)
+    # the overrun is flagged on the update that overran (1, 5, …), not on the skipped one
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(res.trace.overrun)),
+                                  np.arange(0, 200, 4))
     # the window's outputs: updates 101 … 200, the last one's acting after the run included
     np.testing.assert_allclose(float(res.summary.mean_delay_s),
                                np.mean(d[100:][d[100:] > 0]), rtol=1e-12)
@@ -387,3 +397,16 @@ def test_gradients_with_respect_to_the_fixed_delay_and_a_task_execution_time_are
 
     g = jax.grad(deviation, argnums=(0, 1))(jnp.asarray(4e-3), jnp.asarray(2e-3))
     assert all(np.isfinite(float(x)) for x in g) and float(g[0]) != 0.0
+
+
+@pytest.mark.parametrize("key", ["missed_pulses", "spurious_pulses"])
+def test_pulse_fault_indices_beyond_the_run_are_refused(key):
+    # docs/timing.md §6: the window has pulses 1 … 200; a listed fault that the run never
+    # reaches is an input mistake (one line naming the key), refused before compiling.
+    sc = Scenario.build(speed_rad_s=SPEED, disturbance=DIST)
+    n = 200  # WINDOW: 100 settling + 100 printed pulses
+    last = n if key == "missed_pulses" else n - 1  # the last index the run reaches
+    edcjax.simulate(_with(sc, faults=PulseFaults(**{key: (last,)})), EventDriven(substeps=4), WINDOW)
+    with pytest.raises(ValueError, match=f"encoder.faults.{key}: pulse 100000 is beyond"):
+        edcjax.simulate(_with(sc, faults=PulseFaults(**{key: (5, 100000)})),
+                        EventDriven(substeps=4), WINDOW)

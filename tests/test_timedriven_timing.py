@@ -144,13 +144,13 @@ def _overruns_by_hand(C, T, policy):
         else:
             run, s = not (s_last > t), (f_last if running else t)
         if not run:
-            out.append((False, False, 0.0))
+            out.append((False, False, np.nan))  # no output: the trace's delay is NaN
             continue
         f = s + c
         over = f > t + T
         aborted = over and policy == "abort"
         f_last, s_last = (t + T if aborted else f), s
-        out.append((over, not aborted, 0.0 if aborted else f - t))
+        out.append((over, not aborted, np.nan if aborted else f - t))
     return out
 
 
@@ -165,6 +165,9 @@ def test_overrun_counts_and_delays_match_a_hand_count(policy, values):
     np.testing.assert_array_equal(np.asarray(res.trace.overrun), over)
     # delays: exact sums of the sequence's values (1e-15 s: rounding of k T_s)
     np.testing.assert_allclose(np.asarray(res.trace.delay_s), delay, rtol=0, atol=1e-15)
+    # NaN exactly at the rows without an output; the summary's delays stay finite
+    np.testing.assert_array_equal(np.isnan(np.asarray(res.trace.delay_s)), ~produced)
+    assert np.isfinite(float(res.summary.mean_delay_s)) and np.isfinite(float(res.summary.max_delay_s))
     assert int(res.summary.overruns) == over.sum() > 0
     assert int(res.summary.skipped_updates) == (~produced).sum()
     if values == [1.4, 0.4]:
@@ -366,3 +369,14 @@ def test_random_faults_are_the_documented_draws():
     last = int(res.trace.pulse_count[-1]) - n_spur
     # the interval after the last pulse may or may not have reached its spurious event
     assert 0 < int(np.sum(np.asarray(spur)[:last])) <= n_spur <= int(np.sum(np.asarray(spur)[:last + 1]))
+
+
+@pytest.mark.parametrize("key", ["missed_pulses", "spurious_pulses"])
+def test_pulse_fault_indices_beyond_the_run_are_refused(key):
+    # docs/timing.md §6: 200 samples of 4 ms at most 3 ω_r (max_speed_fraction) reach
+    # ceil(201·T_s·3·ω_r·PPR/2π) = 1788 pulses; pulse 100000 can never happen.
+    sc = _sc(faults=PulseFaults(**{key: (5, 100000)}))
+    with pytest.raises(ValueError, match=f"encoder.faults.{key}: pulse 100000 is beyond the 1788 "):
+        _run(sc)
+    res = _run(_sc(faults=PulseFaults(**{key: (5,)})), trace=False)  # reachable: it runs
+    assert int(res.summary.status) == 0
