@@ -309,7 +309,10 @@ def _case(spec: dict, controller: str, *, seq=None, policy="asap", fixed_delay_s
         act = dataclasses.replace(act, timing=UpdateTiming(
             execution=ExecutionTime(distribution="sequence", values_s=jnp.asarray(seq, float)),
             interference=None if not tasks else Interference.from_tasks([Task(*t) for t in tasks], priority),
-            policy=policy, fixed_delay_s=fixed_delay_s, overrun=overrun))
+            policy=policy, fixed_delay_s=fixed_delay_s, overrun=overrun,
+            # The cases with D beyond the update period are deliberate (the references take
+            # any D): simulate() refuses them unless permitted, as a config must say so too.
+            allow_beyond_period=True))
     faults = None
     if missed or spurious or window is not None:
         faults = PulseFaults(missed_pulses=tuple(missed), spurious_pulses=tuple(spurious),
@@ -383,7 +386,9 @@ def test_event_driven_run_statistics_count_the_updates_released_in_the_run():
     seq = _random_fractions(SEEDS[0], ED_SPEC["simulation"]["n_pulses"]) * T_PULSE
     _compare_ed(*_case(ED_SPEC, "edc", seq=seq), delay_summary=True)
     seq = _random_fractions(47, 120, hi=1.6) * T_PULSE
-    seq[0] = 0.5 * T_PULSE
+    # C_1 < T_e (see the first-update test), and not equal to D: C_1 = D is a tie that the
+    # reference's compensated time sums and the loop's plain ones may round either way.
+    seq[0] = 0.45 * T_PULSE
     _compare_ed(*_case(ED_SPEC, "edc", seq=seq, policy="fixed", fixed_delay_s=0.5 * T_PULSE, overrun="queue"),
                 counts=("late_outputs",))
 
