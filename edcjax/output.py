@@ -220,12 +220,13 @@ class Output:
         self.front.append(markdown.rstrip() + "\n")
 
     def table(self, name: str, frame, caption: str, *, floatfmt: str = ".6g",
-              inline: bool | int | None = None) -> Path:
+              inline: bool | int | None = None, display=None) -> Path:
         """Write ``tables/NAME.csv`` and ``tables/NAME.md`` and link them in the report.
 
         The table is shown in report.md too if it has at most ``inline`` rows (``None``:
         :data:`INLINE_MAX_ROWS`; ``True``: always; ``False``: never); a longer one is only
-        linked, with its row count.
+        linked, with its row count. ``display``: the frame the report shows instead (the same
+        rows in other units, e.g. milliseconds); the files keep ``frame``.
         """
         csv_path = self.root / "tables" / f"{name}.csv"
         atomic_write_text(csv_path, frame.to_csv(index=False))
@@ -234,8 +235,9 @@ class Output:
         limit = INLINE_MAX_ROWS if inline is None else inline
         show = limit if isinstance(limit, bool) else len(frame) <= int(limit)
         if show:
+            shown = md if display is None else _frame_to_markdown(display, floatfmt)
             self.sections.append(
-                f"**Table `{name}`** ([csv](tables/{name}.csv)). {caption}\n\n{md}"
+                f"**Table `{name}`** ([csv](tables/{name}.csv)). {caption}\n\n{shown}"
             )
         else:
             self.sections.append(

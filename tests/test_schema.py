@@ -112,7 +112,9 @@ needs_old = pytest.mark.skipif(OLD is None, reason=f"git or commit {OLD_COMMIT} 
 # which the old validate_scenario_spec never saw: their tables were under [montecarlo]).
 SCENARIO_CONFIGS = sorted(p.name for p in EXP.glob("*.toml")
                           if "reference" in load_toml(p)
-                          and load_toml(p).get("kind") not in ("pwm", "montecarlo", "tune", "worstcase"))
+                          and load_toml(p).get("kind") not in ("pwm", "montecarlo", "tune", "worstcase",
+                                                               # 0.4's timing tables postdate the old checker
+                                                               "timing"))
 
 
 @needs_old

@@ -288,7 +288,11 @@ def test_report_tables_mark_infeasible_points_and_use_one_spread_definition(fast
     f = _table(out, "pulse_faults")
     assert ((f["fault_time_s"] > 0) & (f["fault_time_s"] < job.FAST_PRINT_S)).all()
     assert (f.loc[~f["recovered"], "recovery_s"].isna()).all()
-    assert "| task_set" not in report and "Table `task_set` in milliseconds" in report
+    # The report shows the task set in milliseconds; its files keep seconds.
+    ts = _table(out, "task_set")
+    assert "period_s" in ts.columns and "period_ms" not in ts.columns
+    section = report.split("**Table `task_set`**", 1)[1].split("**Table", 1)[0]
+    assert "times in ms" in section and "period_ms" in section and "period_s " not in section
 
 
 def test_monte_carlo_check_points_agree_with_the_jump_linear_analysis(fast_run):

@@ -559,9 +559,9 @@ def _table(out, name: str, frame, caption: str, *, ms: bool = False, **kw) -> No
         out.table(name, frame, caption, **kw)
         _parquet(out, name, frame)
         return
-    out.table(name, frame, caption, inline=False)
+    out.table(name, frame, caption + " Shown here with times in ms (`*_ms`); the files keep seconds.",
+              display=_in_ms(frame), floatfmt=".4g", **kw)
     _parquet(out, name, frame)
-    out.text(f"Table `{name}` in milliseconds:\n\n" + _md(_in_ms(frame)))
 
 
 def _in_ms(frame):
@@ -572,12 +572,6 @@ def _in_ms(frame):
             f[col] = f[col] * 1e3
             f = f.rename(columns={col: col[:-2] + "_ms"})
     return f
-
-
-def _md(frame) -> str:
-    from ..output import _frame_to_markdown
-
-    return _frame_to_markdown(frame, ".4g")
 
 
 def _task_set(cfg, st, ctrls, speeds):
