@@ -26,6 +26,7 @@ _LAZY = {
     "Plant": "scenario",
     "Scenario": "scenario",
     "stack": "scenario",
+    "SpeedProfile": "profiles",
     "Controller": "controllers",
     "DiscreteTF": "controllers",
     "GainTablePD": "controllers",

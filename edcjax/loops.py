@@ -97,7 +97,10 @@ class Window(eqx.Module):
 
     :meth:`from_seconds` gives the window in seconds instead; it is turned into updates
     for the loop and the scenario (:meth:`updates`) at the reference speed (the fastest
-    of a batch, so that every scenario is covered for at least ``print_s``).
+    of a batch, so that every scenario is covered for at least ``print_s``). With a
+    :class:`~edcjax.profiles.SpeedProfile` the pulses are counted along the profile: up to
+    θ_r(settle_s + print_s) = ``angle_at(settle_s + print_s)`` (docs/startup.md §1), the
+    settling ones up to θ_r(settle_s), the largest of a batch.
 
     Example:
         >>> Window(print_updates=50, settle_updates=150).updates(EventDriven())
@@ -145,12 +148,16 @@ class Window(eqx.Module):
         """(n_updates, settle_updates) for ``loop`` (and ``scenario``, for seconds)."""
         if self.print_updates is not None:
             return self.settle_updates + self.print_updates, self.settle_updates
-        if isinstance(loop, TimeDriven):
+        if isinstance(loop, TimeDriven) or getattr(loop, "update", None) == "sample":
             T = float(loop.sample_period_s)
             settle = _ceil(self.settle_s / T)
             return settle + _ceil(self.print_s / T), settle
         if scenario is None:
             raise ValueError("Window.from_seconds with EventDriven needs the scenario (its speed)")
+        from .profiles import SpeedProfile  # lazy: edcjax.loops imports no JAX module at load
+
+        if isinstance(scenario.reference, SpeedProfile):
+            return _profile_pulses(scenario, self.settle_s, self.print_s)
         try:
             speed = float(np.max(np.asarray(scenario.reference.speed_rad_s, dtype=float)))
         except Exception as err:  # a tracer
@@ -159,3 +166,24 @@ class Window(eqx.Module):
         rate = speed * scenario.encoder.ppr / (2 * math.pi)
         settle = _ceil(self.settle_s * rate)
         return settle + _ceil(self.print_s * rate), settle
+
+
+def _profile_pulses(scenario, settle_s: float, print_s: float) -> tuple[int, int]:
+    """(n_pulses, settle_pulses) along a speed profile: the pulses up to the angles the
+    reference reaches at settle_s + print_s and at settle_s (host-side; the largest of a
+    batch, whose leaves have leading batch axes: angle_at broadcasts over them)."""
+    import jax
+    import jax.numpy as jnp
+
+    profile = scenario.reference
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(profile)):
+        raise ValueError("Window.from_seconds needs concrete speeds; resolve it outside "
+                         "jit with Window.of(*window.updates(loop, scenario))")
+    batch = scenario.batch_shape
+    t = jnp.asarray([settle_s, settle_s + print_s], dtype=jnp.result_type(profile.speeds_rad_s))
+    # (2, *batch): angle_at broadcasts over the batch axes of the leaves.
+    t = jnp.broadcast_to(t.reshape((2,) + (1,) * len(batch)), (2,) + batch)
+    theta = np.asarray(jax.device_get(profile.angle_at(t)), dtype=float).reshape(2, -1).max(axis=1)
+    per_rad = scenario.encoder.ppr / (2 * math.pi)
+    settle, total = _ceil(theta[0] * per_rad), _ceil(theta[1] * per_rad)
+    return max(total, settle + 1), settle

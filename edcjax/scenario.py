@@ -9,7 +9,7 @@ A :class:`Scenario` is an equinox Module of six parts, each a Module of its own:
              actuator=Actuator(...),      # voltage limit, PWM drive, computational delay or
                                           #   the update timing (edcjax.timing.UpdateTiming)
              disturbance=Disturbance.build(...),
-             reference=ConstantSpeed(388.0))
+             reference=ConstantSpeed(388.0))   # or a SpeedProfile (docs/startup.md §1)
 
 Every float is a leaf: ``jax.vmap`` runs a batch (leaves with a leading axis, e.g. from
 :func:`stack`), ``jax.grad`` differentiates with respect to any of them, and a Monte Carlo
@@ -43,6 +43,7 @@ from .controllers import Controller, hc2
 from .disturbances import Disturbance
 from .drive import PWMDrive
 from .motor import MotorParams
+from .profiles import SpeedProfile
 from .timing import PulseFaults, UpdateTiming
 # One host-side "concrete or traced" test for the whole package (the timing modules' checks).
 from .timing._checks import concrete as _concrete
@@ -281,6 +282,14 @@ class Scenario(eqx.Module):
     own k + BR/k and ``plant.initial_speed_rad_s`` to ω_r; both are filled in here, so
     that every leaf of a built scenario is a number.
 
+    The reference is a :class:`ConstantSpeed` (the 0.4 paths) or a
+    :class:`~edcjax.profiles.SpeedProfile` (docs/startup.md §1). For a profile the initial
+    speed defaults to ω_r(0) = ω_0 (0 for a start-up from standstill: filled in without
+    the plant's positivity check, which stays for a speed given explicitly; the spatial loop
+    refuses ω_0 = 0), the acceleration gain K_a (``None``) to the plant's R J / k, the batch
+    shape is that of ``speeds_rad_s[..., 0]``, and the timer-wrap check is made at the
+    profile's slowest speed (the longest pulse interval).
+
     Example:
         >>> sc = Scenario.build(speed_rad_s=388.0, delay_s=1e-4, voltage_limit_V=24.0)
         >>> sc.encoder.ppr, float(sc.actuator.delay_s), sc.plant.third_order
@@ -292,11 +301,14 @@ class Scenario(eqx.Module):
     controller: Controller
     actuator: Actuator
     disturbance: Disturbance
-    reference: ConstantSpeed
+    reference: ConstantSpeed | SpeedProfile
 
     def __init__(self, *, plant: Plant | None = None, encoder: Encoder | None = None,
                  controller: Controller | None = None, actuator: Actuator | None = None,
-                 disturbance=None, reference: ConstantSpeed):
+                 disturbance=None, reference: ConstantSpeed | SpeedProfile):
+        if not isinstance(reference, ConstantSpeed | SpeedProfile):
+            raise ValueError("scenario.reference must be a ConstantSpeed or a SpeedProfile, got "
+                             f"{type(reference).__name__}")
         plant = Plant() if plant is None else plant
         controller = hc2() if controller is None else controller
         if not isinstance(controller, Controller):
@@ -307,22 +319,36 @@ class Scenario(eqx.Module):
                 lambda c: c.feedforward_gain_V_s_per_rad, controller,
                 jnp.asarray(plant.motor.feedforward_gain_V_s_per_rad),
                 is_leaf=lambda x: x is None)
+        profile = isinstance(reference, SpeedProfile)
         if plant.initial_speed_rad_s is None:
+            # eqx.tree_at does not rerun Plant's checks: ω_0 = 0 (standstill) is allowed here.
+            initial = reference.speeds_rad_s[..., 0] if profile else reference.speed_rad_s
             plant = eqx.tree_at(lambda p: p.initial_speed_rad_s, plant,
-                                jnp.asarray(reference.speed_rad_s) + 0.0,
+                                jnp.asarray(initial) + 0.0,
                                 is_leaf=lambda x: x is None)
+        if profile and reference.acceleration_gain_V_s2_per_rad is None:
+            m = plant.motor  # K_a = R J / k (docs/startup.md §1): the voltage per rad/s² of J dω/dt
+            reference = eqx.tree_at(
+                lambda r: r.acceleration_gain_V_s2_per_rad, reference,
+                jnp.asarray(m.resistance_ohm) * m.inertia_kgm2 / m.torque_constant_Nm_per_A,
+                is_leaf=lambda x: x is None)
         self.plant = plant
         self.encoder = Encoder() if encoder is None else encoder
         self.controller = controller
         self.actuator = Actuator() if actuator is None else actuator
         self.disturbance = Disturbance.build() if disturbance is None else disturbance
         self.reference = reference
-        wrap, speed = _concrete(self.encoder.timer_wrap_s), _concrete(reference.speed_rad_s)
+        speeds = _concrete(reference.speeds_rad_s if profile else reference.speed_rad_s)
+        speed = None if speeds is None else (np.min(speeds, axis=-1) if profile else speeds)
+        wrap = _concrete(self.encoder.timer_wrap_s)
         if wrap is not None and speed is not None:
-            interval = 2.0 * math.pi / (self.encoder.ppr * speed)
+            with np.errstate(divide="ignore"):  # a profile from standstill: an infinite interval
+                interval = 2.0 * math.pi / (self.encoder.ppr * speed)
+            at = " at the profile's slowest speed" if profile else ""
             _require(bool(np.all(wrap > interval)),
                      f"encoder.timer_wrap_s ({float(np.min(wrap)):g} s) must exceed the pulse interval "
-                     f"2π/(PPR·ω_r) = {float(np.max(interval)):g} s, or the unwrapped time loses whole wraps")
+                     f"2π/(PPR·ω_r) = {float(np.max(interval)):g} s{at}, or the unwrapped time loses "
+                     "whole wraps")
 
     # --- conveniences ------------------------------------------------------------------
     @property
@@ -339,18 +365,28 @@ class Scenario(eqx.Module):
 
     @property
     def speed_rad_s(self):
+        """The reference speed (a profile's final speed ω_m)."""
         return self.reference.speed_rad_s
 
     @property
+    def has_profile(self) -> bool:
+        """True when the reference is a :class:`~edcjax.profiles.SpeedProfile`."""
+        return isinstance(self.reference, SpeedProfile)
+
+    @property
     def batch_shape(self) -> tuple[int, ...]:
-        """() for one scenario, (n,) for a batch of n (the reference speed's shape)."""
+        """() for one scenario, (n,) for a batch of n (the reference speed's shape; for a
+        profile that of ``speeds_rad_s[..., 0]``)."""
+        if isinstance(self.reference, SpeedProfile):
+            return tuple(jnp.shape(self.reference.speeds_rad_s)[:-1])
         return tuple(jnp.shape(self.reference.speed_rad_s))
 
     @classmethod
     def build(
         cls,
         *,
-        speed_rad_s: float,
+        speed_rad_s: float | None = None,
+        profile: SpeedProfile | None = None,
         motor: MotorParams | None = None,
         controller: Controller | None = None,
         disturbance: Disturbance | None = None,
@@ -375,7 +411,12 @@ class Scenario(eqx.Module):
         1 PPR, no delay, no limit). ``delay_s = 0``, ``timer_resolution_s = 0`` and
         ``clock_drift_ppm = 0`` (concrete) mean none (``None``), so that the fast paths are
         taken. ``timing`` (an :class:`~edcjax.timing.UpdateTiming`) and ``delay_s`` are
-        exclusive; ``faults`` is a :class:`~edcjax.timing.PulseFaults`."""
+        exclusive; ``faults`` is a :class:`~edcjax.timing.PulseFaults`. The reference is
+        ``speed_rad_s`` (a :class:`ConstantSpeed`) or ``profile`` (a
+        :class:`~edcjax.profiles.SpeedProfile`, docs/startup.md §1), exactly one."""
+        if (speed_rad_s is None) == (profile is None):
+            raise ValueError("Scenario.build needs exactly one of speed_rad_s (a constant speed) "
+                             "and profile (a SpeedProfile)")
         motor = MotorParams() if motor is None else motor
         controller = hc2() if controller is None else controller
         # Numeric leaves may be traced (built under vmap or grad): no float() on them.
@@ -407,7 +448,7 @@ class Scenario(eqx.Module):
                               delay_s=None if _is_concrete_zero(delay_s) else _leaf(delay_s),
                               drive=drive, timing=timing),
             disturbance=Disturbance.build() if disturbance is None else disturbance,
-            reference=ConstantSpeed(_num(speed_rad_s)),
+            reference=ConstantSpeed(_num(speed_rad_s)) if profile is None else profile,
         )
 
     def replace(self, **parts) -> Scenario:
