@@ -183,7 +183,20 @@ def _profile_pulses(scenario, settle_s: float, print_s: float) -> tuple[int, int
     t = jnp.asarray([settle_s, settle_s + print_s], dtype=jnp.result_type(profile.speeds_rad_s))
     # (2, *batch): angle_at broadcasts over the batch axes of the leaves.
     t = jnp.broadcast_to(t.reshape((2,) + (1,) * len(batch)), (2,) + batch)
-    theta = np.asarray(jax.device_get(profile.angle_at(t)), dtype=float).reshape(2, -1).max(axis=1)
+    theta = np.asarray(jax.device_get(_angle_at_jit()(profile, t)), dtype=float)
+    theta = theta.reshape(2, -1).max(axis=1)
     per_rad = scenario.encoder.ppr / (2 * math.pi)
     settle, total = _ceil(theta[0] * per_rad), _ceil(theta[1] * per_rad)
     return max(total, settle + 1), settle
+
+
+_ANGLE_AT = []
+
+
+def _angle_at_jit():
+    """angle_at compiled once per profile structure (eagerly, its ops compile one by one: 5 s)."""
+    if not _ANGLE_AT:
+        import jax
+
+        _ANGLE_AT.append(jax.jit(lambda profile, t: profile.angle_at(t)))
+    return _ANGLE_AT[0]

@@ -405,9 +405,13 @@ class SpeedProfile(eqx.Module):
         a0 = 0.5 * dw2 * self._dS(x0) / Th
         s = jnp.clip(w0 * loc_r + 0.5 * a0 * loc_r * loc_r, lo, hi)
         if self.shape == "s_curve":
-            for _ in range(newton_steps):
+            def newton(_, s):
                 g = self._ramp_time(x0, s, panels) - loc_r
-                s = jnp.clip(s - g * self._ramp_speed(x0 + s / Th, w_lo, w_hi), lo, hi)
+                return jnp.clip(s - g * self._ramp_speed(x0 + s / Th, w_lo, w_hi), lo, hi)
+
+            # A fixed-length loop (a scan: reverse-differentiable), not unrolled: the compile
+            # time stays that of one step.
+            s = jax.lax.fori_loop(0, newton_steps, newton, s)
         return jnp.sum(s_hold, -1) + jnp.sum(s, -1)
 
     def angle_at(self, time_s):
