@@ -96,9 +96,11 @@ class _Part(eqx.Module):
 class ConstantSpeed(_Part):
     """Constant reference speed ω_r: t_r(θ) = θ / ω_r.
 
-    The loops only ask the reference for ``speed_rad_s`` and for the reference time
-    advance over a pulse distance, ``time_advance_s``, so a speed profile ω_r(θ) can be
-    added as another class with the same methods.
+    The 0.4 loops only ask the reference for ``speed_rad_s`` and for the reference time
+    advance over a pulse distance, ``time_advance_s``. A speed profile ω_r(θ) is
+    :class:`~edcjax.profiles.SpeedProfile` (docs/startup.md §1); this class has the same
+    methods (``angle_at``, ``angle_advance_rad``, ``acceleration_at`` = 0, …) for code that
+    takes either, and stays the 0.4 path bit for bit.
     """
 
     speed_rad_s: jnp.ndarray
@@ -116,6 +118,36 @@ class ConstantSpeed(_Part):
     def time_advance_s(self, theta_from_rad, theta_to_rad):
         """t_r(θ_to) − t_r(θ_from), computed without forming large absolute times."""
         return (jnp.asarray(theta_to_rad) - theta_from_rad) / self.speed_rad_s
+
+    # The rest of the SpeedProfile interface (docs/startup.md §1), for code that takes either
+    # reference (the time-domain loop, the start-up); the 0.4 loops do not call these.
+    def angle_at(self, time_s):
+        """θ_r(t) = ω_r t."""
+        return self.speed_rad_s * jnp.asarray(time_s)
+
+    def angle_advance_rad(self, theta_rad, dt_s):
+        """θ_r(t_r(θ) + δt) − θ = ω_r δt."""
+        return jnp.broadcast_to(self.speed_rad_s * jnp.asarray(dt_s),
+                                jnp.broadcast_shapes(jnp.shape(theta_rad), jnp.shape(dt_s)))
+
+    def acceleration_at(self, theta_rad):
+        """a_r = 0."""
+        return jnp.zeros_like(self.speed_at(theta_rad))
+
+    def dspeed_dtheta_at(self, theta_rad):
+        """dω_r/dθ = 0."""
+        return jnp.zeros_like(self.speed_at(theta_rad))
+
+    def feedforward_V(self, theta_rad, kff):
+        """u_ff = K_ff ω_r (eq. 6; no acceleration term)."""
+        return kff * self.speed_at(theta_rad)
+
+    @property
+    def final_speed_rad_s(self):
+        """ω_r (host-side numpy), as :attr:`SpeedProfile.final_speed_rad_s`."""
+        return np.asarray(self.speed_rad_s, dtype=float)
+
+    min_speed_rad_s = max_speed_rad_s = final_speed_rad_s
 
 
 class Plant(_Part):

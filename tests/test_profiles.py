@@ -422,3 +422,15 @@ def test_stack_and_window_with_profiles():
     nb, sb = w.updates(EventDriven(), b)
     assert (nb, sb) == tuple(max(x) for x in zip(*(w.updates(EventDriven(), sc) for sc in scs)))
     assert w.updates(TimeDriven(), b) == (175, 75)  # samples: unchanged by a profile
+
+
+def test_constant_speed_has_the_profile_interface():
+    """ConstantSpeed answers the SpeedProfile methods that take either reference."""
+    c, p = ConstantSpeed(jnp.asarray(388.0)), SpeedProfile.constant(388.0, acceleration_gain_V_s2_per_rad=1.0)
+    th = jnp.asarray([0.0, 10.0, 1e3])
+    for name, args in [("angle_at", (th,)), ("angle_advance_rad", (th, 1e-4)),
+                       ("acceleration_at", (th,)), ("dspeed_dtheta_at", (th,)),
+                       ("feedforward_V", (th, 0.029))]:
+        np.testing.assert_allclose(getattr(c, name)(*args), getattr(p, name)(*args), rtol=1e-15,
+                                   atol=1e-15, err_msg=name)
+    assert c.final_speed_rad_s == c.min_speed_rad_s == c.max_speed_rad_s == 388.0
