@@ -434,3 +434,20 @@ def test_constant_speed_has_the_profile_interface():
         np.testing.assert_allclose(getattr(c, name)(*args), getattr(p, name)(*args), rtol=1e-15,
                                    atol=1e-15, err_msg=name)
     assert c.final_speed_rad_s == c.min_speed_rad_s == c.max_speed_rad_s == 388.0
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_print_modes_differentiable_in_seconds(shape):
+    """At an angle θ* in the last hold, t_r(θ*) = Σ hold + Σ ramp + (θ* − e_m)/ω_m, and a
+    longer hold i (ramp i) moves e_m by ω_i (by the ramp's mean speed Θ_i/T_i):
+    ∂t/∂hold_i = 1 − ω_(i)/ω_m, ∂t/∂T_i = 1 − (Θ_i/T_i)/ω_m."""
+    speeds, hold, ramp = jnp.asarray([200.0, 388.0, 250.0]), jnp.asarray([0.2, 0.1]), jnp.asarray([0.1, 0.3])
+
+    def t_star(h, r):
+        return SpeedProfile.print_modes(speeds, hold_s=h, ramp_s=r, shape=shape).time_at(1000.0)
+
+    gh, gr = jax.jit(jax.grad(t_star, argnums=(0, 1)))(hold, ramp)
+    p = SpeedProfile.print_modes(speeds, hold_s=hold, ramp_s=ramp, shape=shape)
+    mean = np.asarray(p.ramp_length_rad) / np.asarray(ramp)
+    np.testing.assert_allclose(gh, 1 - np.asarray(speeds[:-1]) / 250.0, rtol=1e-12)
+    np.testing.assert_allclose(gr, 1 - mean / 250.0, rtol=1e-12)
