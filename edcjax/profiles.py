@@ -252,6 +252,14 @@ class SpeedProfile(eqx.Module):
         code that reads ``reference.speed_rad_s`` (the final speed)."""
         return self.speeds_rad_s[..., -1]
 
+    @property
+    def ramp_accelerations_rad_s2(self):
+        """α_i = (ω_i² − ω_(i−1)²)/(2Θ_i), shape (..., m), traced: the trapezoid's constant
+        acceleration in time, the S-curve's mean over the ramp's angle (its peak is 1.5 α_i).
+        The start-up's "ramp" strategy tracks the largest (docs/startup.md §4)."""
+        w = self.speeds_rad_s
+        return (w[..., 1:] ** 2 - w[..., :-1] ** 2) / (2.0 * self.ramp_length_rad)
+
     # --- the pieces ---------------------------------------------------------------------
     def _dtype(self, *args):
         return jnp.result_type(self.speeds_rad_s, self.ramp_start_rad, self.ramp_length_rad,

@@ -177,6 +177,8 @@ def test_trapezoid_acceleration_is_constant_in_time():
     alpha = (388.0**2 - 200.0**2) / (2 * (e[0] - a[0]))
     np.testing.assert_allclose(J.acceleration_at(p, th), alpha, rtol=1e-13)
     assert alpha == pytest.approx((388.0 - 200.0) / 0.1, rel=1e-12)  # Δω / T of the ramp
+    np.testing.assert_allclose(p.ramp_accelerations_rad_s2, [alpha, (500.0 - 388.0) / 0.15],
+                               rtol=1e-12)
 
 
 def test_s_curve_acceleration_is_continuous():
