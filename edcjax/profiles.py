@@ -364,8 +364,9 @@ class SpeedProfile(eqx.Module):
         """t_r(θ_to) − t_r(θ_from) [s], exact and without drift (docs/startup.md §1): the
         sum over the pieces of the integral over their intersection with [θ_from, θ_to];
         a hold L/ω, a linear ramp 2(s₂ − s₁)/(w₁ + w₂), an S-curve ramp Gauss–Legendre
-        (8 nodes × ``panels``, static: 1 for pulse-length pieces). Signed (θ_to < θ_from
-        gives a negative advance)."""
+        (8 nodes × ``panels``, static: 1 for pulse-length pieces; over a whole S-curve ramp
+        200 → 500 rad/s one panel errs by 2.5e-8 relative, 16 panels (:meth:`time_at`) by
+        1e-16). Signed (θ_to < θ_from gives a negative advance)."""
         hold, ramp = self._piece_times(theta_from_rad, theta_to_rad, panels)
         return jnp.sum(hold, -1) + jnp.sum(ramp, -1)
 
