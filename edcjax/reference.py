@@ -73,18 +73,22 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import quad, solve_ivp
+from scipy.optimize import brentq
 
 __all__ = [
     "STATUS_NONFINITE",
     "STATUS_OK",
     "STATUS_STALLED",
+    "ReferenceProfile",
     "ReferenceResult",
     "build_disturbance",
     "controller_coefficients",
     "edge_ramp",
     "feedforward_gain",
+    "reference_profile",
     "simulate_reference",
+    "uses_profile",
 ]
 
 STATUS_OK = 0
@@ -188,7 +192,20 @@ def _motor(spec: dict) -> dict[str, float]:
 
 
 def _reference_speed(spec: dict) -> float:
-    omega_r = float(_table(spec, "reference").get("speed_rad_s", _DEFAULT_SPEED))
+    """ω_r of a constant reference; with a profile (``reference.speeds_rad_s``) its final
+    speed ω_m (what the sheets' pitch and the default H_c2 schedule then use)."""
+    ref = _table(spec, "reference")
+    if "speeds_rad_s" in ref:
+        if "speed_rad_s" in ref:
+            raise ValueError("reference.speed_rad_s and reference.speeds_rad_s are exclusive")
+        speeds = np.atleast_1d(np.asarray(ref["speeds_rad_s"], dtype=float)).reshape(-1)
+        if speeds.size == 0:
+            raise ValueError("reference.speeds_rad_s must not be empty")
+        omega_r = float(speeds[-1])
+        if not (omega_r > 0 and math.isfinite(omega_r)):
+            raise ValueError(f"reference.speeds_rad_s[-1] must be finite and > 0, got {omega_r}")
+        return omega_r
+    omega_r = float(ref.get("speed_rad_s", _DEFAULT_SPEED))
     if not (omega_r > 0 and math.isfinite(omega_r)):
         raise ValueError(f"reference.speed_rad_s must be finite and > 0, got {omega_r}")
     return omega_r
@@ -208,11 +225,13 @@ def feedforward_gain(spec: dict) -> float:
     return k + B * R / k
 
 
-def controller_coefficients(spec: dict) -> tuple[np.ndarray, np.ndarray]:
+def controller_coefficients(spec: dict, speed_rad_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Direct-form coefficients (b, a) of H(ẑ) in powers of ẑ⁻¹, with a[0] == 1.
 
     * ``"Hc1"`` (eq. 8): H = ((Kp + Kd) ẑ − Kd) / ẑ.
-    * ``"Hc2"`` (eq. 9): H = w² ((Kp + Kd w) ẑ − Kd w) / ẑ, w = ω_r / schedule_speed_unit_rad_s.
+    * ``"Hc2"`` (eq. 9): H = w² ((Kp + Kd w) ẑ − Kd w) / ẑ, w = ω_e / schedule_speed_unit_rad_s,
+      ω_e = ``speed_rad_s`` (the scheduling speed of docs/startup.md §2) or, by default, the
+      reference speed ω_r.
     * ``"tf"``: ``num`` / ``den`` in descending powers of ẑ (scipy.signal convention).
 
     The numerator is left-padded with zeros to the length of the denominator;
@@ -228,7 +247,8 @@ def controller_coefficients(spec: dict) -> tuple[np.ndarray, np.ndarray]:
     if kind == "Hc1":
         num, den = [kp + kd, -kd], [1.0, 0.0]
     elif kind == "Hc2":
-        w = _reference_speed(spec) / float(ctrl["schedule_speed_unit_rad_s"])
+        w_e = _reference_speed(spec) if speed_rad_s is None else float(speed_rad_s)
+        w = w_e / float(ctrl["schedule_speed_unit_rad_s"])
         w2 = w * w
         num, den = [w2 * (kp + kd * w), -w2 * kd * w], [1.0, 0.0]
     elif kind == "tf":
@@ -367,6 +387,280 @@ def build_disturbance(spec: dict) -> tuple[Callable[[float], float], float]:
 
 
 # ----------------------------------------------------------------------------------
+# speed profiles ω_r(θ) (docs/startup.md §1), written here without the JAX code
+# ----------------------------------------------------------------------------------
+_SHAPES = ("linear", "s_curve")
+_QUAD_EPSREL = 1e-13  # quad's relative tolerance on the S-curve's ∫ dθ/ω_r (its floor is 50 eps)
+
+
+def _shape_value(x: float, shape: str) -> float:
+    """S(x) on the clipped ramp coordinate: x (trapezoid) or 3x² − 2x³ (S-curve)."""
+    x = min(max(x, 0.0), 1.0)
+    return x if shape == "linear" else x * x * (3.0 - 2.0 * x)
+
+
+def _shape_slope(x: float, shape: str) -> float:
+    """S'(x) inside the ramp, 0 outside. The linear ramp's slope is taken on [0, 1)
+    (right-continuous: a pulse exactly at the ramp's start sees its acceleration, one exactly
+    at its end sees the hold's 0); the S-curve's 6x(1 − x) is 0 at both ends anyway."""
+    if shape == "linear":
+        return 1.0 if 0.0 <= x < 1.0 else 0.0
+    return 6.0 * x * (1.0 - x) if 0.0 <= x <= 1.0 else 0.0
+
+
+class ReferenceProfile:
+    """ω_r(θ) of docs/startup.md §1, with t_r, θ_r and the feed-forward, in plain floats.
+
+    ω_r(θ)² = ω_0² + Σ_i (ω_i² − ω_(i−1)²) S(x_i(θ)), x_i = clip((θ − a_i)/Θ_i, 0, 1).
+
+    The reference time of an angle interval is a sum over the pieces (holds, ramps) of
+    their intersection with it: a hold gives length/ω, a linear ramp 2 (s2 − s1)/(w1 + w2)
+    (ω² is linear in θ there, so this is the exact integral of 1/ω, finite from
+    standstill), an S-curve ramp ``scipy.integrate.quad`` of 1/ω_r (relative 1e-13). The
+    inverse θ_r(t) and the angle advance over a time δt are ``brentq`` roots of it. An
+    independent implementation: it shares no code with :mod:`edcjax.profiles`.
+
+    Attributes:
+        speeds: ω_0 … ω_m [rad/s]; starts: a_1 … a_m [rad]; lengths: Θ_1 … Θ_m [rad];
+        shape: "linear" | "s_curve"; ka: K_a [V·s²/rad] of the feed-forward (eq. 6 with
+        the acceleration term, docs/startup.md §1).
+    """
+
+    def __init__(self, speeds, starts=(), lengths=(), shape: str = "linear", ka: float = 0.0):
+        self.speeds = [float(w) for w in speeds]
+        self.starts = [float(a) for a in starts]
+        self.lengths = [float(L) for L in lengths]
+        self.shape = str(shape)
+        self.ka = float(ka)
+        m = len(self.speeds) - 1
+        if m < 0:
+            raise ValueError("reference.speeds_rad_s must not be empty")
+        if len(self.starts) != m or len(self.lengths) != m:
+            raise ValueError(f"reference: {m} ramps need {m} ramp starts and {m} ramp lengths")
+        if self.shape not in _SHAPES:
+            raise ValueError(f'reference.shape must be "linear" or "s_curve", got {self.shape!r}')
+        if not all(math.isfinite(w) for w in self.speeds) or self.speeds[0] < 0.0:
+            raise ValueError(f"reference.speeds_rad_s must be finite, ω_0 >= 0, got {self.speeds}")
+        if any(w <= 0.0 for w in self.speeds[1:]):
+            raise ValueError(f"reference.speeds_rad_s[1:] must be > 0, got {self.speeds}")
+        if any(not (math.isfinite(L) and L > 0.0) for L in self.lengths):
+            raise ValueError(f"reference.ramp_rad: ramp lengths must be > 0, got {self.lengths}")
+        if m and not (self.starts[0] >= 0.0 and math.isfinite(self.starts[0])):
+            raise ValueError(f"reference.ramp_start_rad[0] must be >= 0, got {self.starts[0]}")
+        for i in range(m - 1):
+            if self.starts[i] + self.lengths[i] > self.starts[i + 1]:
+                raise ValueError(f"reference.ramp_start_rad: ramp {i + 2} starts before ramp {i + 1} ends")
+        if self.speeds[0] == 0.0 and m and self.starts[0] > 0.0:
+            raise ValueError("reference: from standstill (ω_0 = 0) the first ramp must start at θ = 0")
+        if self.shape == "s_curve" and self.speeds[0] == 0.0:
+            # ω_r ≈ √3 ω_1 x near x = 0: ∫ dθ/ω_r diverges (log), the reference never leaves θ = 0.
+            raise ValueError("reference.shape \"s_curve\" cannot start from standstill (t_r(θ) is infinite)")
+        # pieces (lo, hi, ramp index or None, speed of a hold) in increasing θ
+        pieces: list[tuple[float, float, int | None, float]] = []
+        edge = -math.inf
+        for i in range(m):
+            a, L = self.starts[i], self.lengths[i]
+            if a > edge:
+                pieces.append((edge, a, None, self.speeds[i]))
+            pieces.append((a, a + L, i, math.nan))
+            edge = a + L
+        pieces.append((edge, math.inf, None, self.speeds[m]))
+        self._pieces = pieces
+
+    # ---- pointwise -------------------------------------------------------------------
+    def speed_squared(self, theta: float) -> float:
+        w = self.speeds
+        total = w[0] * w[0]
+        for i, (a, L) in enumerate(zip(self.starts, self.lengths)):
+            total += (w[i + 1] ** 2 - w[i] ** 2) * _shape_value((theta - a) / L, self.shape)
+        return total
+
+    def speed(self, theta: float) -> float:
+        """ω_r(θ) [rad/s]."""
+        return math.sqrt(max(self.speed_squared(theta), 0.0))
+
+    def acceleration(self, theta: float) -> float:
+        """a_r(θ) = ω_r dω_r/dθ = ½ d(ω_r²)/dθ [rad/s²] (finite from standstill)."""
+        w = self.speeds
+        total = 0.0
+        for i, (a, L) in enumerate(zip(self.starts, self.lengths)):
+            total += (w[i + 1] ** 2 - w[i] ** 2) * _shape_slope((theta - a) / L, self.shape) / L
+        return 0.5 * total
+
+    def dspeed_dtheta(self, theta: float) -> float:
+        """dω_r/dθ = a_r/ω_r [1/s] (inf at standstill on a ramp)."""
+        acc = self.acceleration(theta)
+        if acc == 0.0:
+            return 0.0
+        w = self.speed(theta)
+        return acc / w if w > 0.0 else math.inf
+
+    def feedforward(self, theta: float, kff: float) -> float:
+        """u_ff = K_ff ω_r(θ) + K_a a_r(θ) [V] (eq. 6 with the acceleration term, §1)."""
+        return kff * self.speed(theta) + self.ka * self.acceleration(theta)
+
+    @property
+    def min_speed(self) -> float:
+        return min(self.speeds)
+
+    @property
+    def max_speed(self) -> float:
+        return max(self.speeds)
+
+    @property
+    def final_speed(self) -> float:
+        return self.speeds[-1]
+
+    # ---- time ------------------------------------------------------------------------
+    def _advance(self, theta: float, s: float) -> float:
+        """t_r(θ + s) − t_r(θ) for s ≥ 0, in coordinates relative to θ: a hold that holds
+        [θ, θ + s] gives s/ω with s as given (no θ + s − θ rounding), so a small advance from
+        a large angle keeps its digits."""
+        total = 0.0
+        for lo, hi, i, w_hold in self._pieces:
+            r1, r2 = max(lo - theta, 0.0), min(hi - theta, s)
+            if not r2 > r1:
+                continue
+            if i is None:
+                total += (r2 - r1) / w_hold
+            elif self.shape == "linear":
+                # ω² is linear in θ on the ramp: ∫ dθ/ω = 2 (r2 − r1)/(w1 + w2), exact
+                total += 2.0 * (r2 - r1) / (self.speed(theta + r1) + self.speed(theta + r2))
+            else:
+                val, _ = quad(lambda r: 1.0 / self.speed(theta + r), r1, r2, epsabs=0.0,
+                              epsrel=_QUAD_EPSREL, limit=200)
+                total += val
+        return total
+
+    def time_advance(self, theta_from: float, theta_to: float) -> float:
+        """t_r(θ_to) − t_r(θ_from) [s]: the pieces' integrals over their intersection."""
+        if theta_to < theta_from:
+            return -self._advance(theta_to, theta_from - theta_to)
+        return self._advance(theta_from, theta_to - theta_from)
+
+    def time_at(self, theta: float) -> float:
+        """t_r(θ) = ∫₀^θ dφ/ω_r(φ) [s]."""
+        return self.time_advance(0.0, theta)
+
+    def angle_advance(self, theta: float, dt: float) -> float:
+        """s with t_r(θ + s) − t_r(θ) = dt [rad] (a brentq root; dt < 0 gives s < 0)."""
+        if dt == 0.0:
+            return 0.0
+        g = lambda s: (self._advance(theta, s) if s >= 0.0 else -self._advance(theta + s, -s)) - dt
+        reach = 2.0 * self.max_speed * abs(dt)
+        lo, hi = (0.0, reach) if dt > 0 else (-reach, 0.0)
+        return brentq(g, lo, hi, xtol=1e-300, rtol=4.0 * np.finfo(float).eps, maxiter=400)
+
+    def angle_at(self, t: float) -> float:
+        """θ_r(t) [rad], the inverse of t_r (brentq)."""
+        if t <= 0.0:
+            return 0.0
+        hi = max(self.max_speed * t * 2.0, 1e-12)
+        while self.time_at(hi) < t:
+            hi *= 2.0
+        return brentq(lambda th: self.time_at(th) - t, 0.0, hi, xtol=1e-300,
+                      rtol=4.0 * np.finfo(float).eps, maxiter=400)
+
+
+def _ramp_duration_angle(w_from: float, w_to: float, duration_s: float, shape: str) -> float:
+    """Θ of a ramp given by its duration T: (w_from + w_to) T/2 (linear), T / ∫₀¹ dx/ω_r(x)
+    (S-curve, the integral by quad; scale-free in Θ) — docs/startup.md §1."""
+    if shape == "linear":
+        return 0.5 * (w_from + w_to) * duration_s
+    inv, _ = quad(lambda x: 1.0 / math.sqrt(w_from**2 + (w_to**2 - w_from**2) * _shape_value(x, shape)),
+                  0.0, 1.0, epsabs=0.0, epsrel=_QUAD_EPSREL, limit=200)
+    return duration_s / inv
+
+
+def _float_list(value, where: str) -> list[float]:
+    try:
+        out = [float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)]
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a list of numbers, got {value!r}") from None
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{where} must be finite, got {out}")
+    return out
+
+
+def uses_profile(spec: dict) -> bool:
+    """Whether ``spec`` takes the profile path: ``reference.speeds_rad_s`` or
+    ``controller.schedule_on = "measured"`` (docs/startup.md §2)."""
+    return ("speeds_rad_s" in _table(spec, "reference")
+            or _schedule_on(spec) == "measured")
+
+
+def _schedule_on(spec: dict) -> str:
+    value = str(_table(spec, "controller").get("schedule_on", "reference"))
+    if value not in ("reference", "measured"):
+        raise ValueError(f'controller.schedule_on must be "reference" or "measured", got {value!r}')
+    return value
+
+
+def reference_profile(spec: dict, *, allow_standstill: bool = False) -> ReferenceProfile:
+    """The :class:`ReferenceProfile` of ``spec["reference"]`` (docs/startup.md §1, §5).
+
+    Keys: ``speed_rad_s`` (a constant speed) or ``speeds_rad_s`` (ω_0 … ω_m), exclusive;
+    ``hold_s`` (time at ω_(i−1) before ramp i, default zeros) or ``ramp_start_rad`` (a_i);
+    ``ramp_s`` (durations) or ``ramp_rad`` (Θ_i), one of them with m ≥ 1; ``shape``
+    ("linear" | "s_curve"); ``acceleration_gain_V_s2_per_rad`` (K_a; absent: R J / k of
+    the motor). A hold given in seconds is the angle ω_(i−1)·hold; at standstill
+    (ω_0 = 0, only with ``allow_standstill``, the start-up) hold_s[0] must be 0: a wait at
+    rest has no angle, so the spatial reference cannot hold it.
+    """
+    ref = _table(spec, "reference")
+    if "speeds_rad_s" in ref and "speed_rad_s" in ref:
+        raise ValueError("reference.speed_rad_s and reference.speeds_rad_s are exclusive")
+    m_tab = _motor(spec)
+    ka = ref.get("acceleration_gain_V_s2_per_rad")
+    ka = (m_tab["resistance_ohm"] * m_tab["inertia_kgm2"] / m_tab["torque_constant_Nm_per_A"]
+          if ka is None else float(ka))
+    if not math.isfinite(ka):
+        raise ValueError(f"reference.acceleration_gain_V_s2_per_rad must be finite, got {ka}")
+    if "speeds_rad_s" not in ref:
+        return ReferenceProfile([_reference_speed(spec)], ka=ka)
+    speeds = _float_list(ref["speeds_rad_s"], "reference.speeds_rad_s")
+    if not speeds:
+        raise ValueError("reference.speeds_rad_s must not be empty")
+    if speeds[0] == 0.0 and not allow_standstill:
+        raise ValueError("reference.speeds_rad_s[0] must be > 0 (standstill only for the start-up, "
+                         "edcjax.reference_startup)")
+    m = len(speeds) - 1
+    shape = str(ref.get("shape", "linear"))
+    if shape not in _SHAPES:
+        raise ValueError(f'reference.shape must be "linear" or "s_curve", got {shape!r}')
+    for a_key, b_key in (("hold_s", "ramp_start_rad"), ("ramp_s", "ramp_rad")):
+        if a_key in ref and b_key in ref:
+            raise ValueError(f"reference.{a_key} and reference.{b_key} are exclusive")
+    for key in ("hold_s", "ramp_start_rad", "ramp_s", "ramp_rad"):
+        if key in ref and len(_float_list(ref[key], f"reference.{key}")) != m:
+            raise ValueError(f"reference.{key} must have {m} values (one per ramp)")
+    if m and "ramp_s" not in ref and "ramp_rad" not in ref:
+        raise ValueError("reference.ramp_s or reference.ramp_rad is required with more than one speed")
+    if "ramp_rad" in ref:
+        lengths = _float_list(ref["ramp_rad"], "reference.ramp_rad")
+    else:
+        durations = _float_list(ref.get("ramp_s", []), "reference.ramp_s")
+        if any(T <= 0.0 for T in durations):
+            raise ValueError(f"reference.ramp_s must be > 0, got {durations}")
+        if shape == "s_curve" and speeds[0] == 0.0:
+            raise ValueError("reference.shape \"s_curve\" cannot start from standstill (t_r(θ) is infinite)")
+        lengths = [_ramp_duration_angle(speeds[i], speeds[i + 1], durations[i], shape) for i in range(m)]
+    if "ramp_start_rad" in ref:
+        starts = _float_list(ref["ramp_start_rad"], "reference.ramp_start_rad")
+    else:
+        holds = _float_list(ref.get("hold_s", [0.0] * m), "reference.hold_s")
+        if any(h < 0.0 for h in holds):
+            raise ValueError(f"reference.hold_s must be >= 0, got {holds}")
+        if m and speeds[0] == 0.0 and holds[0] > 0.0:
+            raise ValueError("reference.hold_s[0] must be 0 from standstill (a wait at rest has no angle)")
+        starts, edge = [], 0.0
+        for i in range(m):
+            starts.append(edge + speeds[i] * holds[i])
+            edge = starts[-1] + lengths[i]
+    return ReferenceProfile(speeds, starts, lengths, shape, ka)
+
+
+# ----------------------------------------------------------------------------------
 # simulation
 # ----------------------------------------------------------------------------------
 def _two_sum(a: float, b: float) -> tuple[float, float]:
@@ -410,9 +704,16 @@ def simulate_reference(
     policy) or the encoder's clock, timer and fault keys, the loop of :func:`_simulate_timed`
     runs instead (docs/timing.md §1–§6, issue 20); without them this plain loop, unchanged.
 
+    With a speed profile (``reference.speeds_rad_s``) or ``controller.schedule_on =
+    "measured"`` the loop of :func:`_simulate_profile` runs (docs/startup.md §1–§2: e_t =
+    t_r(θ_k) − t_k, u_k = K_ff ω_r(θ_k) + K_a a_r(θ_k) + sign·H e_t with H_c2 at the
+    scheduling speed, e_θ = θ_r(t_k) − θ_k; delay, limit, inductance, timer resolution).
+
     Returns:
         A :class:`ReferenceResult`.
     """
+    if uses_profile(spec):
+        return _simulate_profile(spec, rtol=rtol, atol=atol, method=method, max_step=max_step)
     if _uses_timing(spec):
         return _simulate_timed(spec, rtol=rtol, atol=atol, method=method, max_step=max_step)
     m = _motor(spec)
@@ -647,6 +948,223 @@ def simulate_reference(
         status_message=message,
         n_rhs_evals=nfev,
         extras={"u_ff_V": u_ff, "dtheta_rad": dtheta, "b": b, "a": a},
+    )
+
+
+# ----------------------------------------------------------------------------------
+# a speed profile, or H_c2 scheduled on the measured speed (docs/startup.md §2)
+# ----------------------------------------------------------------------------------
+_PROFILE_REFUSED_ENCODER = ("clock_drift_ppm", "timer_wrap_s", "timer_bits", "missed_pulses",
+                            "spurious_pulses", "pulse_check_window", "slot_errors_rad",
+                            "missed_pulse_probability", "missed_slots")
+
+
+def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
+                      max_step: float | None) -> ReferenceResult:
+    """The event-driven loop tracking a speed profile ω_r(θ) (docs/startup.md §1–§2).
+
+    The plant is integrated in time as in :func:`simulate_reference` (local variables,
+    terminal pulse event, compensated pulse times, a delay as two solve_ivp segments). At
+    pulse k (θ_k = k Δθ, true time t_k, stamp c_k = t_k or res·round(t_k/res) with
+    ``encoder.timer_resolution_s``):
+
+    * e_t = t_r(θ_k) − c_k (eq. 4 with the profile's reference time, §2);
+    * the scheduling speed ω_e,k = ω_r(θ_k) (``controller.schedule_on = "reference"``) or
+      Δθ/(c_k − c_(k−1)) (``"measured"``, the "period" estimate of §4; at pulse 0, where
+      no interval exists, the initial speed: it multiplies e_0 = 0 only);
+    * u_k = K_ff ω_r(θ_k) + K_a a_r(θ_k) + sign · H(ẑ; ω_e,k) e_t, H in direct form with its
+      past errors and outputs carried over from pulse to pulse (only the coefficients change
+      with ω_e); clipped to ``controller.voltage_limit_V`` with anti-windup as today;
+    * the reported position error e_θ,k = θ_r(t_k) − θ_k (true t_k; eq. 5 generalised),
+      the root of t_r(θ_k + e_θ) − t_r(θ_k) = t_k − t_r(θ_k).
+
+    Pulse 0 is θ = 0, t = 0 with ω = ``simulation.initial_speed_rad_s`` (default ω_r(0))
+    and u_0 = u_ff,0 (e_0 = 0). The stall threshold is min_speed_fraction · min_k ω_i (the
+    profile's lowest speed). Refused (one-line ValueError): ``controller.timing``, clock
+    drift, timer wrap, pulse faults, slot errors (§2: not modelled with a profile).
+    """
+    ctrl_tab = _table(spec, "controller")
+    if ctrl_tab.get("timing") is not None:
+        raise ValueError("controller.timing is not modelled with a speed profile or schedule_on = \"measured\"")
+    enc = _table(spec, "encoder")
+    for key in _PROFILE_REFUSED_ENCODER:
+        if enc.get(key) not in (None, [], (), 0, 0.0):
+            raise ValueError(f"encoder.{key} is not modelled with a speed profile or schedule_on = \"measured\"")
+    m = _motor(spec)
+    J, k, R, B = (m["inertia_kgm2"], m["torque_constant_Nm_per_A"], m["resistance_ohm"],
+                  m["damping_Nms_per_rad"])
+    prof = reference_profile(spec)
+    schedule_on = _schedule_on(spec)
+    ppr = int(enc.get("ppr", _DEFAULT_PPR))
+    if ppr < 1:
+        raise ValueError(f"encoder.ppr must be >= 1, got {ppr}")
+    dtheta = 2.0 * math.pi / ppr
+    res = _float(enc.get("timer_resolution_s", 0.0) or 0.0, "encoder.timer_resolution_s", lo=0.0)
+
+    ctrl = {**_CONTROLLER_DEFAULTS, **ctrl_tab}
+    err_unit = float(ctrl["error_time_unit_s"])
+    sign = float(ctrl["sign"])
+    kff = feedforward_gain(spec)
+    _, a0 = controller_coefficients(spec, prof.speed(0.0))
+    order = len(a0)
+
+    sim = {**_SIM_DEFAULTS, **_table(spec, "simulation")}
+    n_pulses = int(sim["n_pulses"])
+    settle = int(sim["settle_pulses"])
+    omega_min = float(sim["min_speed_fraction"]) * prof.min_speed
+    omega0 = sim.get("initial_speed_rad_s")
+    omega0 = prof.speed(0.0) if omega0 is None else float(omega0)
+
+    d, min_feature = build_disturbance(spec)
+    if max_step is None:
+        max_step = 0.5 * min_feature / prof.max_speed if math.isfinite(min_feature) else math.inf
+    horizon = dtheta / max(omega_min, 1e-3 * prof.min_speed) * 1.5
+    damp, gain = (k * k / R + B) / J, (k / R) / J
+
+    e_hist, v_hist = [0.0] * order, [0.0] * order
+
+    def controller_step(e: float, b, a) -> float:
+        e_hist.insert(0, e)
+        e_hist.pop()
+        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(a[j] * v_hist[j - 1] for j in range(1, order))
+        v_hist.insert(0, v)
+        v_hist.pop()
+        return v
+
+    v_limit = ctrl.get("voltage_limit_V")
+    anti_windup = bool(ctrl.get("anti_windup", True))
+
+    def clip(u: float, u_ff: float) -> float:
+        if v_limit is None:
+            return u
+        applied = min(max(u, -float(v_limit)), float(v_limit))
+        if anti_windup and applied != u:
+            v_hist[0] = sign * (applied - u_ff)
+        return applied
+
+    def schedule_speed(theta: float, interval: float) -> float:
+        return prof.speed(theta) if schedule_on == "reference" else dtheta / interval
+
+    u_ff = prof.feedforward(0.0, kff)
+    b, a = controller_coefficients(spec, prof.speed(0.0) if schedule_on == "reference" else omega0)
+    u = clip(u_ff + sign * controller_step(0.0, b, a), u_ff)
+    u_old = u
+    delay = float(ctrl.get("delay_s", 0.0) or 0.0)
+    if not (math.isfinite(delay) and delay >= 0.0):
+        raise ValueError(f"controller.delay_s must be >= 0, got {delay}")
+    inductance = _table(spec, "motor").get("inductance_H")
+    current = None if inductance is None else (u - k * omega0) / R
+
+    def make_rhs(u_v: float, theta0: float):
+        accel_u = gain * u_v
+        if inductance is None:
+            return lambda _tau, y: [y[1], accel_u - damp * y[1] - d(theta0 + y[0]) / J]
+        L_H = float(inductance)
+        return lambda _tau, y: [y[1], (k * y[2] - B * y[1] - d(theta0 + y[0])) / J,
+                                (u_v - R * y[2] - k * y[1]) / L_H]
+
+    def stall_event(_tau, y):
+        return y[1] - omega_min
+
+    stall_event.terminal, stall_event.direction = True, -1.0
+
+    rows: list[tuple] = []
+    status, message, nfev = STATUS_OK, "ok", 0
+    t_hi, t_lo = 0.0, 0.0
+    c_prev = (0.0, 0.0)
+    omega = omega0
+    for n in range(1, n_pulses + 1):
+        if not (math.isfinite(omega) and math.isfinite(u)):
+            status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
+            break
+        if omega < omega_min:
+            status, message = STATUS_STALLED, f"speed {omega:.6g} rad/s below minimum before pulse {n}"
+            break
+        theta_n = (n - 1) * dtheta
+        length_n = n * dtheta - theta_n  # as simulate_reference forms it (not Δθ to the last bit)
+
+        def pulse_event(_tau, y, length_n=length_n):
+            return y[0] - length_n
+
+        pulse_event.terminal, pulse_event.direction = True, 1.0
+        y0 = [0.0, omega] + ([current] if inductance is not None else [])
+        if delay > 0.0:
+            first = solve_ivp(make_rhs(u_old, theta_n), (0.0, delay), y0, method=method, rtol=rtol,
+                              atol=atol, max_step=max_step, events=(pulse_event, stall_event))
+            nfev += int(first.nfev)
+            if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
+                status, message = (STATUS_STALLED if len(first.t_events[1]) else STATUS_NONFINITE,
+                                   f"the delay did not end before pulse {n} (or the motor stalled)")
+                break
+            y_start, tau_offset = [float(v) for v in first.y[:, -1]], delay
+        else:
+            y_start, tau_offset = y0, 0.0
+        sol = solve_ivp(make_rhs(u, theta_n), (0.0, horizon), y_start, method=method, rtol=rtol,
+                        atol=atol, max_step=max_step, events=(pulse_event, stall_event))
+        nfev += int(sol.nfev)
+        if sol.status == -1:
+            status, message = STATUS_NONFINITE, f"solver failed before pulse {n}: {sol.message}"
+            break
+        if len(sol.t_events[1]) and (not len(sol.t_events[0]) or sol.t_events[1][0] <= sol.t_events[0][0]):
+            status, message = STATUS_STALLED, f"speed fell below {omega_min:.6g} rad/s before pulse {n}"
+            break
+        if not len(sol.t_events[0]):
+            if not np.all(np.isfinite(sol.y[:, -1])):
+                status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
+            else:
+                status, message = STATUS_STALLED, f"pulse {n} not reached within {horizon:.6g} s"
+            break
+        tau = float(sol.t_events[0][0])
+        omega = float(sol.y_events[0][0][1])
+        if inductance is not None:
+            current = float(sol.y_events[0][0][2])
+        tau, tau_err = _two_sum(tau_offset, tau)
+        if not (math.isfinite(tau) and math.isfinite(omega)):
+            status, message = STATUS_NONFINITE, f"non-finite state at pulse {n}"
+            break
+        t_hi, err = _two_sum(t_hi, tau)
+        t_lo += err + tau_err
+        t_hi, t_lo = _two_sum(t_hi, t_lo)
+
+        theta = n * dtheta
+        t_ref = prof.time_at(theta)
+        e_true = (t_ref - t_hi) - t_lo  # eq. (4) at the true pulse time
+        c = (res * round((t_hi + t_lo) / res), 0.0) if res > 0.0 else (t_hi, t_lo)
+        e_t = (t_ref - c[0]) - c[1]  # what the controller sees (the stamp)
+        interval = (c[0] - c_prev[0]) + (c[1] - c_prev[1])
+        c_prev = c
+        w_ref = prof.speed(theta)
+        w_e = schedule_speed(theta, interval)
+        u_ff = prof.feedforward(theta, kff)
+        b, a = controller_coefficients(spec, w_e)
+        u_old = u
+        u = clip(u_ff + sign * controller_step(e_t / err_unit, b, a), u_ff)
+        e_theta = prof.angle_advance(theta, -e_true)  # θ_r(t_k) − θ_k
+        rows.append((n, theta, t_hi + t_lo, omega, u, e_true, e_theta, w_ref, w_e, u_ff))
+
+    arr = np.array(rows, dtype=float).reshape(-1, 10)
+    pulse = arr[:, 0].astype(int)
+    e_theta = arr[:, 6].copy()
+    if not np.all(np.isfinite(arr)) and status == STATUS_OK:
+        status, message = STATUS_NONFINITE, "non-finite values in the trace"
+    deviation = mean_err = rate = math.nan
+    if status == STATUS_OK:
+        window = pulse > settle
+        if window.any():
+            ew = e_theta[window]
+            mean_err = float(np.mean(ew))
+            deviation = float(np.max(np.abs(ew - mean_err)))
+            tw = arr[window, 2]
+            if len(tw) >= 2 and tw[-1] > tw[0]:
+                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+    return ReferenceResult(
+        pulse=pulse, theta_rad=arr[:, 1].copy(), t_s=arr[:, 2].copy(), omega_rad_s=arr[:, 3].copy(),
+        u_V=arr[:, 4].copy(), time_error_s=arr[:, 5].copy(), position_error_rad=e_theta,
+        deviation_rad=deviation, mean_position_error_rad=mean_err, update_rate_Hz=rate,
+        status=status, status_message=message, n_rhs_evals=nfev,
+        extras={"dtheta_rad": dtheta, "profile": prof, "schedule_on": schedule_on,
+                "reference_speed_rad_s": arr[:, 7].copy(), "schedule_speed_rad_s": arr[:, 8].copy(),
+                "u_ff_V": arr[:, 9].copy(), "acceleration_gain_V_s2_per_rad": prof.ka},
     )
 
 
