@@ -222,6 +222,12 @@ class StartupProfile:
                               epsrel=_QUAD_EPSREL, limit=200)[0]
         return total
 
+    def time_advance(self, theta_from: float, theta_to: float) -> float:
+        """t_r(θ_to) − t_r(θ_from) [s]."""
+        if theta_to < theta_from:
+            return -self.advance(theta_to, theta_from - theta_to)
+        return self.advance(theta_from, theta_to - theta_from)
+
     def time_at(self, theta: float) -> float:
         return self.advance(0.0, theta)
 
@@ -609,9 +615,8 @@ def simulate_startup(
         T_s = float(bl["sample_period_s"])
         model = _motor({"motor": bl.get("model", _table(spec, "motor"))})
         gains = _observer_gains(model, T_s)
-        for name in gains:
-            if bl.get(name) is not None:
-                gains[name] = float(bl[name])
+        gains = {name: float(bl[name]) if bl.get(name) is not None else float(value)
+                 for name, value in gains.items()}
         Jm, km, Rm, Bm = model
         am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
         M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T_s)
@@ -624,6 +629,7 @@ def simulate_startup(
     theta, omega = 0.0, 0.0
     current = 0.0  # third order: i(0) = 0; second order: (u − kω)/R, computed when needed
     next_k = 1
+    t_last_pulse = 0.0
     rows: list[dict] = []
     outputs: list[tuple] = []
     samples: list[tuple] = []
@@ -702,7 +708,8 @@ def simulate_startup(
             u_new = clip(u_cmd)
         else:
             u_new = u_at(t_j)  # the open-loop ramp's value at the sample (the observer's model)
-        pred = M @ np.array([th_hat, w_hat, u_new])
+        with np.errstate(all="ignore"):  # a diverging observer is data: the loop stops with status 2
+            pred = M @ np.array([th_hat, w_hat, u_new])
         obs["th"], obs["w"] = float(pred[0]), float(pred[1])
         i_b = i_now(u_at(tsum(t)))
         i_a = i_b
@@ -726,6 +733,13 @@ def simulate_startup(
 
     while True:
         if next_k > n_pulses or tsum(t) >= t_end:
+            break
+        if not (math.isfinite(omega) and math.isfinite(u_at(tsum(t)))
+                and (update == "pulse" or (math.isfinite(obs["th"]) and math.isfinite(obs["w"])))):
+            status, message = STATUS_NONFINITE, f"non-finite state before pulse {next_k}"
+            break
+        if tsum(t) - t_last_pulse > max_segment_s:  # also with sample instants in between
+            status, message = STATUS_STALLED, f"pulse {next_k} not reached within {max_segment_s} s"
             break
         t_sched = min(queue[0][0] if queue else math.inf, t_end)
         if t_sched <= tsum(t):  # a scheduled instant now
@@ -754,11 +768,22 @@ def simulate_startup(
             status, message = STATUS_NONFINITE, f"solver failed before pulse {next_k}"
             break
         if len(sol.t_events[0]):
+            tau_e = float(sol.t_events[0][0])
             yy = sol.y_events[0][0]
-            t = _pair_add(t, float(sol.t_events[0][0]))
+            if len(sol.t) >= 2 and sol.t[-2] < tau_e:
+                # The event state comes from the dense output, less accurate than a step (the
+                # current of the third-order plant: 4e-8 A against 2e-11 A at rtol 1e-12); so
+                # step again from the last accepted point to the event time.
+                fin = solve_ivp(rhs_for(theta, tsum(t)), (float(sol.t[-2]), tau_e), sol.y[:, -2], method=method,
+                                rtol=rtol, atol=atol, max_step=max_step)
+                nfev += int(fin.nfev)
+                if fin.status == 0 and np.all(np.isfinite(fin.y[:, -1])):
+                    yy = fin.y[:, -1]
+            t = _pair_add(t, tau_e)
             theta, omega = pulse_angle(next_k), float(yy[1])
             current = float(yy[2]) if L_H is not None else current
             on_pulse(next_k)
+            t_last_pulse = tsum(t)
             next_k += 1
             continue
         if span < t_sched - tsum(t):
