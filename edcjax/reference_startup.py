@@ -62,6 +62,12 @@ the linear ramp from ω̂_N (the stamps' estimate, ``startup.speed_estimate``) t
 anchored at pulse N's stamp and angle, as the event-driven "ramp". Rows of the pulses have
 phase 1 once the PD acts.
 
+Keys of ``[startup]`` read here: strategy, first_pulse_fraction, speed_estimate,
+ramp_V_per_s, open_loop_pulses; ``handover_fraction`` and ``settle_s`` are not (the whole
+window runs in time; the metrics are the caller's). A constant ``reference.speed_rad_s`` is
+refused: "edc" needs ω_0 = 0, "ramp" the profile's acceleration α. An S-curve cannot start
+from standstill (ω_r ∝ x near x = 0, so t_r = ∫ dθ/ω_r diverges): refused.
+
 Output: :func:`simulate_startup` returns a dict of numpy arrays, one row per pulse (and,
 for the baseline, the ``sample_*`` arrays per sample); docs/startup.md §4.
 """

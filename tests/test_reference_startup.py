@@ -274,6 +274,9 @@ def test_two_tolerances_agree(case):
         assert np.max(np.abs(fine[key] - coarse[key])) < 1e-6
     # the start-up reaches the target speed (a run that does nothing would also "agree")
     assert abs(fine["omega_rad_s"][-1] - 388.0) < 0.05 * 388.0
+    if case == "baseline":  # "edc": the PD acts from t = 0, where the error is 0: u = K_a a_r(0)
+        assert fine["sample_t_s"][0] == 0.0 and fine["sample_phase"][0] == 1
+        assert fine["sample_u_V"][0] == pytest.approx(min(KA * 388.0 / 0.3, 24.0), rel=1e-14)
 
 
 def test_baseline_open_loop_matches_pulse_loop():
