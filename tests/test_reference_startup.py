@@ -302,3 +302,21 @@ def test_startup_spec_errors():
         simulate_startup({**START, "startup": {"strategy": "kick"}}, n_pulses=3)
     with pytest.raises(ValueError, match="first_pulse_fraction"):
         simulate_startup({**START, "startup": {"first_pulse_fraction": 0.0}}, n_pulses=3)
+
+
+def test_references_import_nothing_from_edcjax_or_jax():
+    """The references are independent (docs/startup.md §6): their own imports are numpy,
+    scipy and the standard library only (read from the source, so a lazy import counts too)."""
+    import ast
+    import importlib
+
+    for name in ("edcjax.reference", "edcjax.reference_startup"):
+        tree = ast.parse(open(importlib.import_module(name).__file__, encoding="utf-8").read())
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                imported.add("." if node.level else node.module.split(".")[0])
+        assert imported <= {"__future__", "math", "heapq", "collections", "dataclasses", "typing", "numpy",
+                            "scipy"}, (name, imported)
