@@ -173,6 +173,22 @@ def test_profile_loop_semantics():
     assert not np.allclose(res_m.position_error_rad, res.position_error_rad, atol=1e-6)
 
 
+def test_profile_loop_all_effects_converged():
+    """Every effect §2 keeps with a profile at once (S-curve, measured schedule, delay, supply
+    limit acting, inductance, timer resolution): rtol 1e-12 and 1e-10 agree to 1e-9 rad, far
+    below the 1e-6 rad the spatial loop is held to (docs/startup.md §6)."""
+    spec = {"reference": {**PRINT_MODES, "shape": "s_curve"},
+            "controller": {"schedule_on": "measured", "delay_s": 3e-3, "voltage_limit_V": 17.0},
+            "motor": {"inductance_H": 5e-4}, "encoder": {"timer_resolution_s": 1e-6},
+            "disturbance": {"load_Nm": 0.003}, "simulation": {"n_pulses": 100, "settle_pulses": 0}}
+    fine = simulate_reference(spec, rtol=1e-12, atol=1e-14)
+    coarse = simulate_reference(spec, rtol=1e-10, atol=1e-12)
+    assert fine.status == coarse.status == 0, fine.status_message
+    assert 0 < np.sum(fine.u_V == 17.0) < 30  # the limit acts (13 pulses, on the ramps), not throughout
+    assert np.max(np.abs(fine.position_error_rad - coarse.position_error_rad)) < 1e-9
+    assert np.max(np.abs(fine.t_s - coarse.t_s)) < 1e-11
+
+
 def test_acceleration_feedforward_reduces_ramp_error():
     """K_a a_r supplies the torque J dω_r/dt (§1): with it the ramp's error is far smaller
     than with K_a = 0 (the loop alone must then make the acceleration torque)."""
