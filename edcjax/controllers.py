@@ -56,11 +56,18 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["Command", "Controller", "ControlLaw", "DiscreteTF", "GainTablePD", "Measurement",
-           "OperatingPoint", "ScheduledPD", "TransferFunctionLaw", "hc1", "hc2", "REALISATIONS"]
+           "OperatingPoint", "ScheduledPD", "TransferFunctionLaw", "hc1", "hc2", "REALISATIONS",
+           "SCHEDULES"]
 
 REALISATIONS = ("direct", "state_space")
 """How a controller is realised in code: the difference equation in its natural order
 (lecture 6.3.2) or the output-first state-space form (lecture 6.3.5)."""
+
+SCHEDULES = ("reference", "measured")
+"""Where a ẑ-domain controller's scheduling speed ω_e comes from (docs/startup.md §2):
+``"reference"``, the reference speed ω_r(θ_k) at the pulse (what a drive does with a speed
+set-point; with a constant reference the 0.4 behaviour), or ``"measured"``, the speed
+estimate Δθ/T_k from the pulse stamps (it follows the motor, not the plan; noisier)."""
 
 
 class Measurement(NamedTuple):
@@ -145,9 +152,21 @@ class Controller(eqx.Module):
 
 
 class _Convention(Controller):
+    """The ẑ-domain controllers' unit and sign convention (module docstring) and where
+    their scheduling speed comes from: ``schedule_on`` (static, :data:`SCHEDULES`;
+    docs/startup.md §2). ``"measured"`` is solved by the profile loop
+    (:mod:`edcjax.spatial_profile`); ``"reference"`` with a constant reference is the
+    0.4 loop, unchanged."""
+
     error_time_unit_s: float = eqx.field(static=True, default=1e-3, kw_only=True)
     schedule_speed_unit_rad_s: float = eqx.field(static=True, default=1000.0, kw_only=True)
     sign: float = eqx.field(static=True, default=-1.0, kw_only=True)
+    schedule_on: str = eqx.field(static=True, default="reference", kw_only=True)
+
+    def __check_init__(self):
+        if self.schedule_on not in SCHEDULES:
+            raise ValueError(f"controller.schedule_on must be one of {SCHEDULES}, "
+                             f"got {self.schedule_on!r}")
 
     @property
     @abc.abstractmethod
@@ -367,7 +386,8 @@ class GainTablePD(_ScheduledPDFamily):
                    gain_exponent=jnp.asarray(pd.gain_exponent, float),
                    kd_exponent=jnp.asarray(pd.kd_exponent, float), speed_knots_rad_s=knots,
                    error_time_unit_s=pd.error_time_unit_s,
-                   schedule_speed_unit_rad_s=pd.schedule_speed_unit_rad_s, sign=pd.sign)
+                   schedule_speed_unit_rad_s=pd.schedule_speed_unit_rad_s, sign=pd.sign,
+                   schedule_on=pd.schedule_on)
 
     def kd_at(self, speed_rad_s):
         s = jnp.asarray(speed_rad_s)

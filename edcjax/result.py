@@ -112,6 +112,10 @@ class Trace(eqx.Module):
             loop learns it only at that release and puts it back on row k after the scan.
             Event-driven: a spurious event's update has no row, so its overrun is counted
             in ``Summary.overruns`` but not flagged in the trace.
+        reference_speed_rad_s: ω_r(θ_k), the reference speed at the pulse (a speed
+            profile, docs/startup.md §2).
+        phase: the start-up's phase of the row: 0 open loop, 1 time-domain closed loop,
+            2 spatial (docs/startup.md §4); ``None`` outside a start-up.
     """
 
     update: jnp.ndarray
@@ -130,6 +134,8 @@ class Trace(eqx.Module):
     current_A: jnp.ndarray | None = None
     delay_s: jnp.ndarray | None = None
     overrun: jnp.ndarray | None = None
+    reference_speed_rad_s: jnp.ndarray | None = None
+    phase: jnp.ndarray | None = None
 
 
 def _columns(module) -> dict[str, np.ndarray]:

@@ -2,7 +2,7 @@
 
 What varies is data (the :class:`~edcjax.scenario.Scenario`, a pytree); how it is solved
 is an argument (the loop, :mod:`edcjax.loops`); what is kept is ``saveat``. The same
-scenario runs through both loops::
+scenario runs through both loops (and the diffrax time-domain loop, docs/startup.md §3)::
 
     result = simulate(scenario, EventDriven(substeps=4), Window.from_seconds(print_s=5, settle_s=2))
     result = simulate(scenario, TimeDriven(sample_period_s=4e-3), window)
@@ -28,18 +28,90 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import loops as _loops
 from .adjoint import ADJOINTS
 from .loops import EventDriven, TimeDriven, Window
 from .observer import ObserverPD
 from .result import Result, SaveAt
-from .scenario import Scenario, _concrete
+from .scenario import ConstantSpeed, Scenario, _concrete
 from .sharding import cpu_block_size, shard_batch
 from .spatial import event_driven
+from .spatial_profile import event_driven_profile, uses_profile_loop
 from .timedriven import time_driven
 
 __all__ = ["simulate", "simulate_batch", "check_scenario"]
 
 Loop = EventDriven | TimeDriven
+
+
+def _is_time_domain(loop) -> bool:
+    """``loop`` is an :class:`edcjax.loops.TimeDomain` (docs/startup.md §3; the class is
+    looked up at call time, so this module does not need it to exist)."""
+    cls = getattr(_loops, "TimeDomain", None)
+    return cls is not None and isinstance(loop, cls)
+
+
+def _check_profile(scenario: Scenario, loop: EventDriven) -> EventDriven:
+    """The event-driven loop with a speed profile or ``schedule_on="measured"``
+    (:mod:`edcjax.spatial_profile`, docs/startup.md §2): what it does not model is refused,
+    one line, before anything is compiled."""
+    enc, act, plant = scenario.encoder, scenario.actuator, scenario.plant
+    why = ("is not modelled by the event-driven loop with a speed profile or "
+           "schedule_on = 'measured' (docs/startup.md §2)")
+    for name, value in (("actuator.timing", getattr(act, "timing", None)),
+                        ("encoder.faults", getattr(enc, "faults", None)),
+                        ("encoder.clock_drift_ppm", getattr(enc, "clock_drift_ppm", None)),
+                        ("encoder.timer_wrap_s", getattr(enc, "timer_wrap_s", None)),
+                        ("encoder.slot_errors_rad", enc.slot_errors_rad)):
+        if value is not None:
+            raise ValueError(f"{name} {why}")
+    ref = scenario.reference
+    speeds = _concrete(ref.speed_rad_s if isinstance(ref, ConstantSpeed) else ref.speeds_rad_s)
+    dth = 2.0 * math.pi / enc.ppr
+    if speeds is not None:
+        if not float(np.min(speeds)) > 0.0:
+            raise ValueError(
+                "reference.speeds_rad_s: a speed of 0 (standstill) is modelled by the start-up "
+                "only (edcjax.startup): the spatial loop divides by ω_r")
+        delay = _max(act.delay_s)
+        period = dth / float(np.max(speeds))
+        if delay is not None and delay >= period:
+            raise ValueError(
+                f"actuator.delay_s = {delay:g} s is not shorter than the shortest pulse period "
+                f"{period:g} s (at the profile's highest speed); delays beyond one pulse period "
+                "are not modelled by the EventDriven loop")
+        L, R = _min(plant.inductance_H), _max(plant.motor.resistance_ohm)
+        if L is not None and R is not None:
+            stiff = (dth / loop.substeps) * R / (L * 0.5 * float(np.min(speeds)))
+            if stiff > 2.5:
+                need = int(np.ceil(loop.substeps * stiff / 2.5))
+                raise ValueError(
+                    f"substeps = {loop.substeps} is too few for the electrical time constant "
+                    f"L/R at the profile's lowest speed: explicit RK4 needs h·R/(L·ω) ≤ 2.5; "
+                    f"use substeps >= {need}")
+    return loop
+
+
+def _check_time_domain(scenario: Scenario, loop):
+    """What the diffrax time-domain loop does not model (docs/startup.md §3)."""
+    enc, act = scenario.encoder, scenario.actuator
+    why = "is not modelled by the TimeDomain loop (docs/startup.md §3)"
+    for name, value in (("actuator.drive (the PWM amplifier)", act.drive),
+                        ("actuator.timing", getattr(act, "timing", None)),
+                        ("encoder.faults", getattr(enc, "faults", None)),
+                        ("encoder.clock_drift_ppm", getattr(enc, "clock_drift_ppm", None)),
+                        ("encoder.timer_wrap_s", getattr(enc, "timer_wrap_s", None)),
+                        ("encoder.slot_errors_rad", enc.slot_errors_rad)):
+        if value is not None:
+            raise ValueError(f"{name} {why}")
+    if enc.counts_missed_pulses:
+        raise ValueError(f"encoder missed pulses {why}")
+    ref = scenario.reference
+    speeds = _concrete(ref.speed_rad_s if isinstance(ref, ConstantSpeed) else ref.speeds_rad_s)
+    if speeds is not None and not float(np.min(speeds)) > 0.0:
+        raise ValueError("reference.speeds_rad_s: a speed of 0 (standstill) is the start-up's "
+                         "(edcjax.startup.startup), not simulate's")
+    return loop
 
 
 def _max(x) -> float | None:
@@ -62,12 +134,24 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
     ppr = enc.ppr
     dth = 2.0 * math.pi / ppr
     w_max = _max(scenario.reference.speed_rad_s)
+    if _is_time_domain(loop):
+        return _check_time_domain(scenario, loop)
+    if isinstance(loop, TimeDriven) and not isinstance(scenario.reference, ConstantSpeed):
+        raise ValueError("reference: a speed profile is not modelled by the TimeDriven loop; "
+                         "use TimeDomain(update='sample') (the baseline in the time-domain loop, "
+                         "docs/startup.md §3)")
+    if isinstance(loop, TimeDriven) and getattr(scenario.controller, "schedule_on",
+                                                "reference") == "measured":
+        raise ValueError("controller.schedule_on = 'measured' is not modelled by the TimeDriven "
+                         "loop; use EventDriven or TimeDomain (docs/startup.md §2)")
     if isinstance(loop, EventDriven):
         if act.drive is not None:
             raise ValueError("actuator.drive (the PWM amplifier) is modelled by the TimeDriven "
                              "loop only; use voltage_limit_V for the supply limit")
         if enc.counts_missed_pulses:
             raise ValueError("encoder missed pulses are modelled by the TimeDriven loop only")
+        if uses_profile_loop(scenario):
+            return _check_profile(scenario, loop)
         w = _concrete(scenario.reference.speed_rad_s)
         _check_timing(scenario, None if w is None else float(np.min(2.0 * np.pi / (ppr * w))),
                       "the pulse period 2π/(PPR·ω_r) at the highest speed", "pulse periods")
@@ -97,7 +181,8 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
                     f"L/R: explicit RK4 needs h·R/(L·ω) ≤ 2.5; use substeps >= {need}")
         return loop
     if not isinstance(loop, TimeDriven):
-        raise ValueError(f"loop must be EventDriven(...) or TimeDriven(...), got {loop!r}")
+        raise ValueError(f"loop must be EventDriven(...), TimeDriven(...) or TimeDomain(...), "
+                         f"got {loop!r}")
     T = float(loop.sample_period_s)
     c = scenario.controller
     if isinstance(c, ObserverPD) and not math.isclose(c.sample_period_s, T, rel_tol=1e-9):
@@ -250,7 +335,17 @@ def _check_batch_axes(scenario: Scenario, shape: tuple[int, ...]) -> None:
 
 @functools.partial(jax.jit, static_argnames=("loop", "n", "settle", "trace", "adjoint", "batched"))
 def _solve(scenario, *, loop, n, settle, trace, adjoint, batched):
-    if isinstance(loop, EventDriven):
+    if _is_time_domain(loop):
+        from .timedomain import time_domain  # lazy: diffrax is imported only when used
+
+        fn = functools.partial(time_domain, loop=loop, n_updates=n, settle_updates=settle,
+                               trace=trace)
+    elif isinstance(loop, EventDriven) and uses_profile_loop(scenario):
+        # docs/startup.md §2: a speed profile, or H_c2 scheduled on the measured speed; the
+        # 0.4 path below is not touched.
+        fn = functools.partial(event_driven_profile, loop=loop, n_pulses=n, settle_pulses=settle,
+                               trace=trace, adjoint=adjoint)
+    elif isinstance(loop, EventDriven):
         fn = functools.partial(event_driven, loop=loop, n_pulses=n, settle_pulses=settle,
                                trace=trace, adjoint=adjoint)
     else:
@@ -274,8 +369,13 @@ def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None
             then reports overruns, skipped updates, late outputs, the delays and the fault
             counts (:class:`~edcjax.result.Summary`).
         loop: :class:`~edcjax.loops.EventDriven` (default; updates at every pulse, solved in
-            the spatial domain, eqs. 3–9) or :class:`~edcjax.loops.TimeDriven` (updates every
-            T_s, solved in time with every pulse located, paper section 4).
+            the spatial domain, eqs. 3–9; with a :class:`~edcjax.profiles.SpeedProfile`
+            reference or ``controller.schedule_on="measured"`` by
+            :func:`edcjax.spatial_profile.event_driven_profile`, docs/startup.md §2),
+            :class:`~edcjax.loops.TimeDriven` (updates every T_s, solved in time with every
+            pulse located, paper section 4; constant references only) or
+            ``edcjax.loops.TimeDomain`` (diffrax, adaptive steps and pulse events,
+            :func:`edcjax.timedomain.time_domain`, docs/startup.md §3).
         window: :class:`~edcjax.loops.Window`: the settling and printing updates (or
             seconds, :meth:`~edcjax.loops.Window.from_seconds`).
         saveat: :class:`~edcjax.result.SaveAt`: keep the per-update trace (default,
@@ -310,7 +410,11 @@ def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None
     if adjoint not in ADJOINTS:
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
     loop = check_scenario(scenario, loop)
-    n, settle = window.updates(loop, scenario)
+    if _is_time_domain(loop) and loop.update == "sample":
+        # the baseline's updates are samples at T_s, counted as the TimeDriven loop's
+        n, settle = window.updates(TimeDriven(sample_period_s=loop.sample_period_s), scenario)
+    else:
+        n, settle = window.updates(loop, scenario)
     _check_pulse_indices(scenario, loop, int(n))
     shape = scenario.batch_shape
     if len(shape) > 1:
