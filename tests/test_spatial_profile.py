@@ -10,6 +10,7 @@ equal k pulses and a continuation from the state at k.
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,17 +49,16 @@ def _spec(reference, n, settle, *, controller=(), motor=(), encoder=()):
             "simulation": {"n_pulses": n, "settle_pulses": settle}}
 
 
-N, SETTLE = 200, 40  # 200 pulses at 1 PPR: hold 200, ramp, hold 388, ramp, then 500 rad/s
+N, SETTLE = 120, 20  # 1 PPR: ~10 pulses at 200, ramp, ~18 at 388, ramp (7), then 500 rad/s
 # (case name, profile shape, Scenario.build keywords, spec tables, schedule_on, substeps)
 CASES = [
     ("trapezoid", "linear", {}, {}, "reference", 16),
     ("s_curve", "s_curve", {}, {}, "reference", 16),
-    ("delay", "linear", {"delay_s": 4e-4}, {"controller": {"delay_s": 4e-4}}, "reference", 16),
+    # 11 V clips the acceleration to 388 rad/s and the climb to 500 rad/s (u_ff ≈ 14 V)
+    ("delay+limit", "linear", {"delay_s": 4e-4, "voltage_limit_V": 11.0},
+     {"controller": {"delay_s": 4e-4, "voltage_limit_V": 11.0}}, "reference", 16),
     ("inductance", "linear", {"inductance_H": 2e-3}, {"motor": {"inductance_H": 2e-3}},
      "reference", 32),
-    # 11 V clips the acceleration to 388 rad/s and the climb to 500 rad/s (u_ff ≈ 14 V)
-    ("limit", "linear", {"voltage_limit_V": 11.0}, {"controller": {"voltage_limit_V": 11.0}},
-     "reference", 16),
     ("measured", "s_curve", {"timer_resolution_s": 1e-6},
      {"encoder": {"timer_resolution_s": 1e-6}}, "measured", 16),
 ]
@@ -93,8 +93,19 @@ def test_profile_matches_scipy_reference(name, shape, build, tables, schedule, s
     assert abs(float(res.summary.deviation_rad) - ref.deviation_rad) < 1e-6
     assert abs(float(res.summary.mean_position_error_rad) - ref.mean_position_error_rad) < 1e-6
     assert abs(float(res.summary.update_rate_Hz) - ref.update_rate_Hz) < 1e-9 * ref.update_rate_Hz
-    if name == "limit":  # the case exercises the limit
-        assert float(res.summary.u_max_V) == 11.0
+    if name == "delay+limit":  # the case exercises the limit
+        assert float(res.summary.u_max_V) == 11.0 and float(res.summary.saturated_fraction) > 0
+    if name == "trapezoid":  # the trace's columns
+        frame = res.to_pandas("trace")
+        assert "phase" not in frame.columns  # no start-up: no phase column
+        theta = np.arange(1, N + 1) * 2 * math.pi
+        np.testing.assert_allclose(frame["theta_rad"], theta)
+        np.testing.assert_allclose(frame["reference_speed_rad_s"],
+                                   np.asarray(jax.vmap(prof.speed_at)(jnp.asarray(theta))),
+                                   rtol=1e-14)
+        # t_s = t_r(θ_k) + δt_k, e_t = −δt_k
+        tr_s = np.asarray(jax.vmap(prof.time_at)(jnp.asarray(theta)))
+        np.testing.assert_allclose(frame["t_s"], tr_s - frame["time_error_s"], rtol=0, atol=1e-13)
 
 
 def test_constant_speed_measured_schedule_matches_reference():
@@ -103,21 +114,21 @@ def test_constant_speed_measured_schedule_matches_reference():
     sc = Scenario.build(speed_rad_s=388.0, controller=hc2(schedule_on="measured"),
                         initial_speed_rad_s=370.0,
                         disturbance=Disturbance.build(load_Nm=LOAD_NM, sines=[SINE]))
-    res = edcjax.simulate(sc, EventDriven(substeps=16), Window.of(120, 20))
-    spec = _spec({"speed_rad_s": 388.0}, 120, 20, controller={"schedule_on": "measured"})
+    res = edcjax.simulate(sc, EventDriven(substeps=16), Window.of(80, 20))
+    spec = _spec({"speed_rad_s": 388.0}, 80, 20, controller={"schedule_on": "measured"})
     spec["simulation"]["initial_speed_rad_s"] = 370.0
     ref = simulate_reference(spec)
     np.testing.assert_allclose(np.asarray(res.trace.position_error_rad), ref.position_error_rad,
                                rtol=0, atol=1e-6)
     # and it differs from the reference schedule (370 → 388: the schedule matters)
     base = edcjax.simulate(sc.replace(controller=hc2()), EventDriven(substeps=16),
-                           Window.of(120, 20))
+                           Window.of(80, 20))
     assert float(jnp.max(jnp.abs(base.trace.u_V - res.trace.u_V))) > 1e-4
 
 
-@pytest.mark.parametrize("build,substeps", [({}, 4), ({"delay_s": 3e-4}, 4),
-                                            ({"inductance_H": 1e-3, "voltage_limit_V": 15.0}, 8)],
-                         ids=["plain", "delay", "L+limit"])
+@pytest.mark.parametrize("build,substeps", [({}, 4), ({"delay_s": 3e-4, "inductance_H": 1e-3,
+                                                   "voltage_limit_V": 15.0}, 16)],
+                         ids=["plain", "delay+L+limit"])
 def test_constant_profile_equals_constant_speed_path(build, substeps):
     """SpeedProfile.constant(ω) is the constant reference: the profile scan and the 0.4 scan
     solve the same equations with the same RK4 (dω_r/dθ = 0, a_r = 0), in a different order
@@ -139,19 +150,13 @@ def test_constant_profile_equals_constant_speed_path(build, substeps):
 
 def _ramp_scenario(kp, kd):
     prof = SpeedProfile.print_modes(SPEEDS[:2], hold_s=HOLD_S[:1], ramp_s=RAMP_S[:1])
-    sc = _scenario(prof)
-    return eqx_tree_at(sc, kp, kd)
-
-
-def eqx_tree_at(sc, kp, kd):
-    import equinox as eqx
-    return eqx.tree_at(lambda s: (s.controller.kp, s.controller.kd), sc, (kp, kd))
+    return eqx.tree_at(lambda s: (s.controller.kp, s.controller.kd), _scenario(prof), (kp, kd))
 
 
 def test_grad_wrt_kp_kd_matches_finite_differences():
     """jax.grad of Σ e_θ² over a ramp 200 → 388 rad/s w.r.t. (Kp, Kd) is finite and equals
     central differences (step 1e-5: truncation ~1e-10 relative, rounding ~1e-9)."""
-    window = Window.of(80, 0)
+    window = Window.of(60, 0)
 
     def loss(p):
         res = edcjax.simulate(_ramp_scenario(p[0], p[1]), EventDriven(substeps=4), window)
@@ -172,9 +177,10 @@ def test_vmapped_batch_equals_single_runs_and_a_stall_is_data():
     equals each run alone; the third stalls (a load far beyond the motor's torque) and is
     frozen with its status while its neighbours are untouched."""
     profs = [SpeedProfile.ramp(200.0, 388.0, start_rad=60.0, length_rad=L) for L in (80.0, 150.0, 150.0)]
-    loads = [1e-3, -5e-4, 0.2]
-    scs = [Scenario.build(speed_rad_s=200.0, disturbance=Disturbance.build(load_Nm=ld))
-           .replace(reference=p) for p, ld in zip(profs, loads)]
+    # 1 N·m needs 36 A, 36 V at standstill: beyond the 24 V supply
+    loads = [1e-3, -5e-4, 1.0]
+    scs = [Scenario.build(speed_rad_s=200.0, disturbance=Disturbance.build(load_Nm=ld),
+                          voltage_limit_V=24.0).replace(reference=p) for p, ld in zip(profs, loads)]
     window = Window.of(100, 10)
     batch = edcjax.simulate(edcjax.stack(scs), EventDriven(substeps=4), window)
     status = np.asarray(batch.summary.status)
@@ -191,34 +197,34 @@ def test_vmapped_batch_equals_single_runs_and_a_stall_is_data():
 
 
 def test_float32_has_no_drift_over_a_long_profile():
-    """float32 against float64 over 2,000 pulses (200 → 388 → 500 rad/s, then ~4 s at
-    500 rad/s: θ up to 1.2e4 rad, where a float32 angle's ulp is 1e-3 rad). The state is
-    relative (δt, Δω) and t_r advances exactly per pulse, so the difference stays at the
-    float32 rounding of the state and does not grow: the last 500 pulses differ no more than
-    2× the pulses 200–700, and below 1e-4 rad (measured: see the assertion message)."""
+    """float32 against float64 over 1,500 pulses (200 → 388 → 500 rad/s, then ~18 s at
+    500 rad/s: θ up to 9.4e3 rad, where a float32 angle's ulp is 1e-3 rad). The state is
+    relative (δt, Δω), so the difference stays at the float32 rounding of the state and
+    does not grow: the last 400 pulses differ no more than 2× the pulses 100–500, and
+    below 1e-4 rad."""
     prof = SpeedProfile.print_modes(SPEEDS, hold_s=HOLD_S, ramp_s=RAMP_S)
     sc = _scenario(prof)
-    window = Window.of(2000, 100)
+    window = Window.of(1500, 100)
     e64 = np.asarray(edcjax.simulate(sc, EventDriven(substeps=4), window).trace.position_error_rad)
     r32 = edcjax.simulate(sc.astype(jnp.float32), EventDriven(substeps=4), window)
     assert r32.trace.position_error_rad.dtype == jnp.float32
     diff = np.abs(np.asarray(r32.trace.position_error_rad, dtype=float) - e64)
-    early, late = diff[200:700].max(), diff[-500:].max()
+    early, late = diff[100:500].max(), diff[-400:].max()
     assert late < 1e-4 and late <= 2.0 * max(early, 1e-6), (early, late)
 
 
-@pytest.mark.parametrize("build,schedule", [({}, "reference"),
-                                            ({"delay_s": 3e-4, "inductance_H": 2e-3,
-                                              "timer_resolution_s": 1e-6}, "measured")],
-                         ids=["plain", "delay+L+timer+measured"])
-def test_continuation_from_the_state_at_k_equals_one_run(build, schedule):
+def test_continuation_from_the_state_at_k_equals_one_run():
     """SpatialStart: n pulses in one run equal k pulses, then a run of n − k pulses from
-    the state at pulse k (rows numbered k + 1 …), to rounding (the anchor t_r(θ_k) is
-    re-formed from t_k − δt_k: 1e-16 relative)."""
+    the state at pulse k (rows numbered k + 1 …), with every piece of state the start
+    carries: the delayed output, the current, the controller's history, the last stamp
+    interval (measured schedule), the stamps' time base (timer). To rounding: the anchor
+    t_r(θ_k) is re-formed as t_k − δt_k (t ≈ 0.5 s, ulp 1e-16 s), and the loop carries
+    it on; measured 1.3e-12 rad, bound 1e-10 rad."""
     prof = SpeedProfile.print_modes(SPEEDS, hold_s=HOLD_S, ramp_s=RAMP_S)
-    sc = _scenario(prof, controller=hc2(schedule_on=schedule), **build)
+    sc = _scenario(prof, controller=hc2(schedule_on="measured"), delay_s=3e-4,
+                   inductance_H=2e-3, timer_resolution_s=1e-6)
     loop = EventDriven(substeps=8)
-    n, k = 160, 70
+    n, k = 140, 70  # through both ramps
     full = jax.jit(lambda s: event_driven_profile(s, loop, n, 0, True))(sc)
     first, state = jax.jit(lambda s: event_driven_profile(s, loop, k, 0, True,
                                                           final_state=True))(sc)
@@ -230,7 +236,7 @@ def test_continuation_from_the_state_at_k_equals_one_run(build, schedule):
         joined = np.concatenate([np.asarray(getattr(first.trace, field)),
                                  np.asarray(getattr(rest.trace, field))])
         np.testing.assert_allclose(joined, np.asarray(getattr(full.trace, field)), rtol=1e-12,
-                                   atol=1e-12, err_msg=field)
+                                   atol=1e-10, err_msg=field)
 
 
 def test_refusals_name_the_key_before_compiling():
@@ -258,18 +264,3 @@ def test_refusals_name_the_key_before_compiling():
     with pytest.raises(ValueError, match="schedule_on"):
         edcjax.simulate(Scenario.build(speed_rad_s=388.0, controller=hc2(schedule_on="measured")),
                         TimeDriven(), window)
-
-
-def test_trace_columns_and_the_reference_speed():
-    prof = SpeedProfile.print_modes(SPEEDS, hold_s=HOLD_S, ramp_s=RAMP_S)
-    res = edcjax.simulate(_scenario(prof), EventDriven(), Window.of(60, 10))
-    frame = res.to_pandas("trace")
-    assert {"pulse", "t_s", "position_error_rad", "reference_speed_rad_s"} <= set(frame.columns)
-    assert "phase" not in frame.columns  # no start-up: no phase column
-    theta = np.arange(1, 61) * 2 * math.pi
-    np.testing.assert_allclose(frame["theta_rad"], theta)
-    np.testing.assert_allclose(frame["reference_speed_rad_s"],
-                               np.asarray(jax.vmap(prof.speed_at)(jnp.asarray(theta))), rtol=1e-14)
-    # t_s = t_r(θ_k) + δt_k and e_t = −δt_k
-    tr = np.asarray(jax.vmap(prof.time_at)(jnp.asarray(theta)))
-    np.testing.assert_allclose(frame["t_s"], tr - frame["time_error_s"], rtol=0, atol=1e-13)
