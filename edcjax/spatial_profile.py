@@ -157,9 +157,13 @@ class ProfileState(NamedTuple):
         u: the voltage computed at this pulse (acting from it, or from t_k + τ).
         u_prev: (the previous pulse's u, acting until t_k + τ,) with a delay; else ().
         dt_seen: δt of the pulse's (quantised) stamp, t_m − t_r(θ_k).
+        tr: (t_r(θ_k),) with a timer resolution (the stamp needs absolute time): the run's
+            anchor plus the per-pulse advances, summed (no long integral per pulse); else ().
         interval: T_k, the last stamp interval (the measured schedule's Δθ / T_k).
         status, failed_at: :class:`~edcjax.status.Status` and the pulse it failed at (-1).
         j: pulses since the start.
+        j_good: the last good pulse (since the start): where a failed scenario's state is
+            frozen.
         stats: :class:`~edcjax.loop_state.WindowStats`.
         dt_first, theta_first: δt and θ at the window's first pulse (the update rate).
         observer_error_max: (max |ê − e_θ|,) for controllers with an observer, else ().
@@ -172,10 +176,12 @@ class ProfileState(NamedTuple):
     u: jnp.ndarray
     u_prev: tuple
     dt_seen: jnp.ndarray
+    tr: tuple
     interval: jnp.ndarray
     status: jnp.ndarray
     failed_at: jnp.ndarray
     j: jnp.ndarray
+    j_good: jnp.ndarray
     stats: WindowStats
     dt_first: jnp.ndarray
     theta_first: jnp.ndarray
@@ -406,22 +412,26 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
         theta_start = zero
         t_anchor = zero  # t_r(θ_start): t_r(θ) = t_anchor + time_advance_s(θ_start, θ)
     else:
+        if len(start.current) != (1 if sc.plant.inductance_H is not None else 0):
+            raise ValueError("SpatialStart.current must be (i,) for the third-order plant "
+                             "(plant.inductance_H) and () for the second-order one")
         start = _cast(start, dtype)
         k0 = jnp.asarray(start.pulse_index, jnp.int32)
         theta_start = jnp.asarray(start.theta_rad, dtype)
         t_anchor = jnp.asarray(start.time_s, dtype) - jnp.asarray(start.dt_s, dtype)
 
     def t_ref(theta):
-        return t_anchor + ref.time_advance_s(theta_start, theta)
+        """t_r(θ) of the run (anchored at its start); a long span: 16 Gauss–Legendre panels
+        per S-curve ramp (what ``SpeedProfile.time_at`` uses)."""
+        return t_anchor + ref.time_advance_s(theta_start, theta, panels=16)
 
-    def stamp(theta, dt):
-        """δt of the timer's stamp t_m = res · round(t / res), t = t_r(θ) + δt (res = 0:
-        exact; eq. 4's t_m)."""
+    def stamp(tr, dt):
+        """δt of the timer's stamp t_m = res · round(t / res), t = t_r(θ) + δt, given
+        ``tr`` = (t_r(θ),) (res = 0: exact; eq. 4's t_m)."""
         if res is None:
             return dt
-        tr = t_ref(theta)
-        t_m = res * jnp.round((tr + dt) / jnp.where(res > 0, res, 1.0))
-        return jnp.where(res > 0, t_m - tr, dt)
+        t_m = res * jnp.round((tr[0] + dt) / jnp.where(res > 0, res, 1.0))
+        return jnp.where(res > 0, t_m - tr[0], dt)
 
     def control(theta, dt_seen, interval_s, ctrl):
         """The update at a pulse at θ: the law realised at (ω_e, u_ff) and stepped."""
@@ -455,11 +465,15 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
         # one law step to learn the aux keys (the observer's); its values are discarded
         _, _, aux0 = control(theta_start, dt0, interval0, ctrl0)
     has_observer = "estimated_position_error_rad" in aux0
-    dt_seen0 = stamp(theta_start, dt0)
+    tr0 = (t_anchor,) if res is not None else ()
+    dt_seen0 = stamp(tr0, dt0)
 
     w_max = jnp.max(ref.speeds_rad_s)
     status0 = initial_status(sc, dth_ / w_max)
-    status0 = jnp.where(jnp.min(ref.speeds_rad_s) > 0, status0, Status.INVALID).astype(jnp.int32)
+    # The spatial form divides by ω_r: the loop needs ω_r > 0 from its first angle on. A
+    # profile from standstill (the start-up's, ω_0 = 0 at θ = 0 only) is fine from a
+    # SpatialStart at θ > 0; simulate refuses ω_0 = 0 on the host.
+    status0 = jnp.where(wr_start > 0, status0, Status.INVALID).astype(jnp.int32)
 
     def step(state: ProfileState, _):
         j = state.j + 1
@@ -474,16 +488,23 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
         good, new_status = check_update(state.status, finite, wr + dw_n > min_frac * wr,
                                         wr + dw_n <= max_frac * wr)
         failed_at = jnp.where((state.status == Status.OK) & ~good, k0 + j, state.failed_at)
-        dt_seen = stamp(theta, dt_n)
-        interval_s = ref.time_advance_s(theta0, theta) + (dt_seen - state.dt_seen)
-        interval_s = jnp.where(interval_s > 0, interval_s, state.interval)
+        if measured or res is not None:
+            advance = ref.time_advance_s(theta0, theta)  # t_r(θ_k) − t_r(θ_(k−1)), exact
+        tr = tuple(t + advance for t in state.tr)
+        dt_seen = stamp(tr, dt_n)
+        if measured:
+            interval_s = advance + (dt_seen - state.dt_seen)
+            interval_s = jnp.where(interval_s > 0, interval_s, state.interval)
+        else:
+            interval_s = state.interval
         cmd, ctrl_n, aux = control(theta, dt_seen, interval_s, state.control)
         u_prev = (state.u,) if delay is not None else ()
-        dt, dw, cur, ctrl, u, u_prev, dt_seen, interval_s = freeze(
-            good, (dt_n, dw_n, cur_n, ctrl_n, cmd.u_applied_V, u_prev, dt_seen, interval_s),
+        dt, dw, cur, ctrl, u, u_prev, dt_seen, tr, interval_s = freeze(
+            good, (dt_n, dw_n, cur_n, ctrl_n, cmd.u_applied_V, u_prev, dt_seen, tr, interval_s),
             (state.dt, state.dw, state.current, state.control, state.u, state.u_prev,
-             state.dt_seen, state.interval))
-        theta_last = jnp.where(good, theta, theta0)  # the pulse the frozen state is at
+             state.dt_seen, state.tr, state.interval))
+        j_good = jnp.where(good, j, state.j_good)
+        theta_last = theta_start + j_good.astype(dtype) * dth_  # where the state is (frozen)
         e_theta = ref.angle_advance_rad(theta_last, dt)  # true e_θ = θ_r(t_k) − θ_k (eq. 5)
         in_window = good & (j > settle_pulses)
         saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
@@ -496,8 +517,8 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
             eh = aux["estimated_position_error_rad"]
             obs = (jnp.where(in_window, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
         new = ProfileState(dt=dt, dw=dw, current=cur, control=ctrl, u=u, u_prev=u_prev,
-                           dt_seen=dt_seen, interval=interval_s, status=new_status,
-                           failed_at=failed_at, j=j, stats=stats, dt_first=dt_first,
+                           dt_seen=dt_seen, tr=tr, interval=interval_s, status=new_status,
+                           failed_at=failed_at, j=j, j_good=j_good, stats=stats, dt_first=dt_first,
                            theta_first=theta_first, observer_error_max=obs)
         out = None
         if trace:
@@ -508,9 +529,9 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     state0 = ProfileState(
         dt=dt0, dw=dw0, current=cur0, control=ctrl0, u=u0,
         u_prev=(u_act0,) if delay is not None else (),
-        dt_seen=dt_seen0, interval=interval0, status=status0,
+        dt_seen=dt_seen0, tr=tr0, interval=interval0, status=status0,
         failed_at=jnp.where(status0 == Status.OK, -1, k0).astype(jnp.int32),
-        j=jnp.asarray(0, jnp.int32), stats=WindowStats.start(u_act0, dtype),
+        j=jnp.asarray(0, jnp.int32), j_good=jnp.asarray(0, jnp.int32), stats=WindowStats.start(u_act0, dtype),
         dt_first=zero, theta_first=theta_start,
         observer_error_max=(zero,) if has_observer else ())
     # Rematerialise each pulse under jax.grad instead of storing every stage (as spatial.py).
@@ -521,7 +542,8 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     count = stats.count
     mean, deviation = stats.mean_and_deviation()
     theta_lastw = final.theta_first + (count - 1).astype(dtype) * dth_
-    span_s = ref.time_advance_s(final.theta_first, theta_lastw) + (final.dt - final.dt_first)
+    span_s = (ref.time_advance_s(final.theta_first, theta_lastw, panels=16)
+              + (final.dt - final.dt_first))
     rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0), zero)
     summary = Summary(
         deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
@@ -552,10 +574,10 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     result = Result(summary=summary, trace=tr, loop="event_driven")
     if not final_state:
         return result
-    theta_end = theta_start + final.j.astype(dtype) * dth_
-    # the state is frozen at the last good pulse; continuing a failed run is not meaningful
+    # the last good pulse (after a failure the state is frozen there)
+    theta_end = theta_start + final.j_good.astype(dtype) * dth_
     end = SpatialStart(
-        pulse_index=k0 + final.j, theta_rad=theta_end, time_s=t_ref(theta_end) + final.dt,
+        pulse_index=k0 + final.j_good, theta_rad=theta_end, time_s=t_ref(theta_end) + final.dt,
         dt_s=final.dt, dw_rad_s=final.dw, current=final.current, control=final.control,
         u_V=final.u_prev[0] if delay is not None else final.u, last_interval_s=final.interval,
         reference=ref, u_next_V=final.u if delay is not None else None)

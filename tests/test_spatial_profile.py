@@ -159,7 +159,7 @@ def test_grad_wrt_kp_kd_matches_finite_differences():
     window = Window.of(60, 0)
 
     def loss(p):
-        res = edcjax.simulate(_ramp_scenario(p[0], p[1]), EventDriven(substeps=4), window)
+        res = edcjax.simulate(_ramp_scenario(p[0], p[1]), EventDriven(substeps=2), window)
         return jnp.sum(res.trace.position_error_rad ** 2)
 
     p0 = jnp.asarray([1.0, 12.0])
