@@ -17,7 +17,7 @@ import math
 import equinox as eqx
 import numpy as np
 
-__all__ = ["EventDriven", "TimeDriven", "Window"]
+__all__ = ["EventDriven", "TIME_DOMAIN_SOLVERS", "TimeDomain", "TimeDriven", "Window"]
 
 
 def _check_fractions(name, lo, hi):
@@ -159,3 +159,60 @@ class Window(eqx.Module):
         rate = speed * scenario.encoder.ppr / (2 * math.pi)
         settle = _ceil(self.settle_s * rate)
         return settle + _ceil(self.print_s * rate), settle
+
+
+TIME_DOMAIN_SOLVERS = ("tsit5", "dopri5", "kvaerno5")
+"""The diffrax solvers :class:`TimeDomain` offers (docs/startup.md §3)."""
+
+
+class TimeDomain(eqx.Module):
+    """Eq. (1) integrated in *time* by ``diffrax.diffeqsolve`` with an adaptive step and an
+    event at every encoder pulse (docs/startup.md §3; solved by :mod:`edcjax.timedomain`).
+
+    y = (θ, ω) or (θ, ω, i), absolute, so that it also starts from standstill (§4), where
+    the spatial form (eq. 3) divides by ω = 0. One loop iteration is one ``diffeqsolve``
+    from the current instant to the earliest of the next pulse (a ``diffrax.Event`` on
+    θ − θ_next, root-found with optimistix Newton) and the next scheduled instant.
+
+    Attributes:
+        update: ``"pulse"``: the event-driven controller at every pulse (§2's law);
+            ``"sample"``: the time-driven baseline, stepping every ``sample_period_s``.
+        sample_period_s: T_s of ``update="sample"`` (default 4 ms, the paper's 250 Hz).
+        solver: ``"tsit5"`` (explicit 5th order, the default), ``"dopri5"`` or
+            ``"kvaerno5"`` (implicit, L-stable: the third-order plant with L/R far below a
+            pulse period is stiff).
+        rtol, atol: the PID step-size controller's tolerances (per segment).
+        max_steps: the most solver steps of one segment (between two events).
+        min_speed_fraction, max_speed_fraction: stall and over-speed thresholds, as for
+            :class:`EventDriven` (a segment that reaches no pulse within
+            Δθ / (min_speed_fraction · ω_r) is a stall).
+    """
+
+    update: str = eqx.field(static=True, default="pulse")
+    sample_period_s: float = eqx.field(static=True, default=4e-3)
+    solver: str = eqx.field(static=True, default="tsit5")
+    rtol: float = eqx.field(static=True, default=1e-10)
+    atol: float = eqx.field(static=True, default=1e-12)
+    max_steps: int = eqx.field(static=True, default=4096)
+    min_speed_fraction: float = eqx.field(static=True, default=0.1)
+    max_speed_fraction: float = eqx.field(static=True, default=3.0)
+
+    def __check_init__(self):
+        if self.update not in ("pulse", "sample"):
+            raise ValueError(f"time_domain.update must be 'pulse' or 'sample', got {self.update!r}")
+        if self.solver not in TIME_DOMAIN_SOLVERS:
+            raise ValueError(f"time_domain.solver must be one of {TIME_DOMAIN_SOLVERS}, got "
+                             f"{self.solver!r}")
+        T = float(self.sample_period_s)
+        if not (math.isfinite(T) and T > 0):
+            raise ValueError(f"time_domain.sample_period_s must be > 0, got {self.sample_period_s}")
+        for name in ("rtol", "atol"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"time_domain.{name} must be > 0, got {v}")
+        if not (isinstance(self.max_steps, int | np.integer) and self.max_steps >= 16):
+            raise ValueError(f"time_domain.max_steps must be an integer >= 16, got "
+                             f"{self.max_steps!r}")
+        _check_fractions("time_domain", self.min_speed_fraction, self.max_speed_fraction)
+
+    name = "time_domain"

@@ -1,0 +1,612 @@
+"""The time-domain loop (:class:`~edcjax.loops.TimeDomain`): eq. (1) integrated by
+``diffrax.diffeqsolve`` with an event at every encoder pulse (docs/startup.md §3).
+
+The spatial scan (:mod:`edcjax.spatial`, eq. 3) divides by ω and so cannot start from
+standstill; this loop integrates eq. (1) in *time*, y = (θ, ω) or (θ, ω, i), **absolute**::
+
+    dθ/dt = ω
+    dω/dt = (k u/R − (k²/R + B) ω − d(θ)) / J                       (second order, eq. 1)
+    dω/dt = (k i − B ω − d(θ)) / J,   di/dt = (u − R i − k ω) / L     (third order)
+
+with u held between updates (zero-order hold) and d(θ) at the state's angle.
+
+**One iteration, one solve.** Each iteration of a ``jax.lax.scan`` is one
+``diffrax.diffeqsolve`` (``loop.solver``: Tsit5, Dopri5 or Kvaerno5; a
+``diffrax.PIDController(rtol, atol)``; ``diffrax.Event`` with the condition θ − θ_next,
+root-found by ``optimistix.Newton``) from the current instant to the earliest of the next
+pulse (the event) and the next scheduled instant (a sample instant for
+``update="sample"``, the output instant t_k + τ of a computational delay); then what
+happens there is applied: a pulse is stamped (true time, or quantised by
+``encoder.timer_resolution_s``) and, for ``update="pulse"``, the controller steps; an output
+instant switches the held voltage; a sample instant runs the baseline's update. The scan
+has a fixed length (at least the window's pulses and scheduled instants); a scenario whose
+window is complete masks the remaining iterations (a zero-length solve, state unchanged),
+so that a batch with different event counts runs under one ``jax.vmap``.
+
+**update="pulse"** (§2's law at each pulse event): e_t = t_r(θ_k) − t_k (eq. 4), the law
+steps with ``Measurement(e_t, e_θ seen, 0)``. With a :class:`~edcjax.scenario.ConstantSpeed`
+the law is realised once at ω_r (as the spatial scan does); with a speed profile (§1) it is
+realised at every pulse at the scheduling speed ω_e,k (``controller.schedule_on``:
+"reference": ω_r(θ_k); "measured": the period estimate Δθ/T_k from the stamps) with
+u_ff,k = K_ff ω_r(θ_k) + K_a a_r(θ_k) (eq. 6 with the acceleration term, §1), as
+:mod:`edcjax.spatial_profile` does. The reported position error is the true
+e_θ,k = θ_r(t_k) − θ_k (eq. 5), ``angle_advance_rad(θ_k, δt_k)`` for a profile.
+
+**update="sample"** (the time-driven baseline, as :mod:`edcjax.timedriven`): the controller
+(e.g. :class:`~edcjax.observer.ObserverPD`) steps at t_j = j T_s with the newest pulse's
+count n and stamp t_n (floored by a free-running timer of ``timer_resolution_s``):
+``Measurement(age − (θ_r(t_j) − nΔθ)/ω_r, θ_r(t_j) − nΔθ, age)``, age = t_j − t_n; the
+pulses are events in between (several per sample). θ_r(t) = ω_r t (a ConstantSpeed; the
+baseline with a profile is not modelled here, refused).
+
+**Independent check.** Both loops integrate the same physics; the spatial scan with RK4
+and the adaptive time-domain solver agree on e_θ at every pulse to the solvers' accuracy,
+and ``jax.grad`` through ``diffeqsolve`` and its events (implicit differentiation of the
+event time) agrees with the gradient of the spatial scan (tests/test_timedomain.py).
+
+**Failure as data.** A pulse segment that reaches no pulse within
+Δθ / (``min_speed_fraction`` · ω_r) (a stall or a reversal: the mean speed over the
+interval would be below the threshold), a pulse or sample with ω below
+``min_speed_fraction`` · ω_r or above ``max_speed_fraction`` · ω_r, a solver that fails
+(``max_steps``) or a non-finite state give the scenario a :class:`~edcjax.status.Status`
+code; its state is frozen at the last good update and its remaining iterations are masked.
+The trace rows after a failure repeat the last good row (as the scans' frozen rows do).
+
+**Not modelled** (refused with one line, before compiling, by :func:`check_time_domain`):
+encoder slot errors, missed pulses, the PWM drive model (``actuator.drive``), issue 20's
+update timing, pulse faults, clock drift and timer wrap (docs/startup.md §3).
+
+The start-up from standstill (§4) is :func:`time_domain_startup` below.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from .controllers import Measurement, OperatingPoint
+from .loop_state import WindowStats, check_update, freeze, initial_status
+from .loops import TimeDomain
+from .result import Result, Summary, Trace
+from .scenario import ConstantSpeed, Scenario
+from .status import Status
+
+__all__ = ["check_time_domain", "time_domain", "time_domain_startup", "TimeDomainStartup"]
+
+
+# ------------------------------------------------------------------------------ checks
+def check_time_domain(sc: Scenario, loop: TimeDomain) -> None:
+    """Refuse what the time-domain loop does not model (docs/startup.md §3): one-line
+    ``ValueError`` naming the key. Only the scenario's structure is read, so it runs before
+    anything is compiled, also on a traced scenario."""
+    if not isinstance(loop, TimeDomain):
+        raise ValueError(f"loop must be TimeDomain(...), got {loop!r}")
+    enc, act = sc.encoder, sc.actuator
+    refused = (
+        (enc.slot_errors_rad is not None, "encoder.slot_errors_rad"),
+        (enc.counts_missed_pulses, "encoder.missed_pulse_probability / missed_slots"),
+        (getattr(enc, "faults", None) is not None, "encoder.faults"),
+        (getattr(enc, "clock_drift_ppm", None) is not None, "encoder.clock_drift_ppm"),
+        (getattr(enc, "timer_wrap_s", None) is not None, "encoder.timer_wrap_s"),
+        (act.drive is not None, "actuator.drive (the PWM drive model)"),
+        (getattr(act, "timing", None) is not None, "actuator.timing (update timing)"),
+    )
+    for bad, key in refused:
+        if bad:
+            raise ValueError(f"{key} is not modelled by the TimeDomain loop (docs/startup.md §3)")
+    if loop.update == "sample" and not isinstance(sc.reference, ConstantSpeed):
+        raise ValueError("reference: a speed profile with TimeDomain(update='sample') (the "
+                         "time-driven baseline) is not modelled; use update='pulse'")
+
+
+def _solver(name: str):
+    return {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5,
+            "kvaerno5": diffrax.Kvaerno5}[name]()
+
+
+def _okay(result):
+    return (result == diffrax.RESULTS.successful) | (result == diffrax.RESULTS.event_occurred)
+
+
+class _Plant:
+    """Eq. (1) of one scenario and the segment solve of the loop (module docstring)."""
+
+    def __init__(self, sc: Scenario, loop: TimeDomain, dtype):
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        m = sc.motor
+        self.dtype = dtype
+        self.J = f(m.inertia_kgm2)
+        self.k = f(m.torque_constant_Nm_per_A)
+        self.R = f(m.resistance_ohm)
+        self.B = f(m.damping_Nms_per_rad)
+        self.third = sc.plant.inductance_H is not None
+        self.L = f(sc.plant.inductance_H) if self.third else None
+        self.dist = sc.disturbance
+        self.solver = _solver(loop.solver)
+        self.controller = diffrax.PIDController(rtol=loop.rtol, atol=loop.atol)
+        self.max_steps = loop.max_steps
+        # The event's root is a time: Newton to the step controller's tolerances (it
+        # converges quadratically, so its last step bounds the error far above it), but
+        # not below what φ ≤ Δθ can resolve in this dtype (a tighter one never converges).
+        eps = float(jnp.finfo(dtype).eps)
+        self.root = optx.Newton(rtol=max(loop.rtol, 16 * eps),
+                                atol=max(loop.atol, 16 * eps * 2.0 * math.pi / sc.ppr))
+        self.term = diffrax.ODETerm(self.field)
+        self.event = diffrax.Event(self._cond, root_finder=self.root)
+
+    def field(self, t, y, args):
+        """Eq. (1); y = (φ, ω[, i]) with θ = θ_base + φ (args: u, gap, θ_base)."""
+        u, _, base = args
+        th, w = base + y[0], y[1]
+        d = jnp.asarray(self.dist.torque_Nm(th), self.dtype)
+        if self.third:
+            i = y[2]
+            return (w, (self.k * i - self.B * w - d) / self.J,
+                    (u - self.R * i - self.k * w) / self.L)
+        return (w, ((self.k / self.R) * u - (self.k * self.k / self.R + self.B) * w - d) / self.J)
+
+    @staticmethod
+    def _cond(t, y, args, **kwargs):
+        return y[0] - args[1]  # φ − (θ_next − θ_base): zero at the next pulse
+
+    def current(self, y, u):
+        """The armature current: the state, or (u − k ω)/R for the second-order plant."""
+        return y[2] if self.third else (u - self.k * y[1]) / self.R
+
+    def solve(self, t0, y0, t1, u, gap, base):
+        """[t0, t1] with u held from y0 = (φ, ω[, i]) (θ = base + φ), stopped where φ
+        reaches ``gap`` (the next pulse). Returns (t, y, hit, ok, steps)."""
+        sol = diffrax.diffeqsolve(
+            self.term, self.solver, t0, t1, None, y0, (u, gap, base),
+            saveat=diffrax.SaveAt(t1=True), stepsize_controller=self.controller,
+            event=self.event, max_steps=self.max_steps, throw=False)
+        t = sol.ts[-1]
+        y = tuple(c[-1] for c in sol.ys)
+        hit = jnp.asarray(sol.event_mask)
+        okay = _okay(sol.result)
+        return t, y, hit & okay, okay, sol.stats["num_steps"]
+
+
+class _Reference:
+    """ω_r(θ), t_r(θ), a_r(θ), e_θ from δt for a ConstantSpeed or a SpeedProfile (§1)."""
+
+    def __init__(self, ref, dtype):
+        self.ref = ref
+        self.constant = isinstance(ref, ConstantSpeed)
+        self.dtype = dtype
+        if self.constant:
+            self.wr = jnp.asarray(ref.speed_rad_s, dtype)
+
+    def speed_at(self, theta):
+        if self.constant:
+            return self.wr
+        return jnp.asarray(self.ref.speed_at(theta), self.dtype)
+
+    def time_at(self, theta):
+        if self.constant:
+            return theta / self.wr
+        return jnp.asarray(self.ref.time_at(theta), self.dtype)
+
+    def position_error(self, theta, dt):
+        """θ_r(t) − θ for t = t_r(θ) + dt (eq. 5): ω_r δt, or the profile's exact advance."""
+        if self.constant:
+            return self.wr * dt
+        return jnp.asarray(self.ref.angle_advance_rad(theta, dt), self.dtype)
+
+    def feedforward(self, theta, kff):
+        """u_ff = K_ff ω_r(θ) + K_a a_r(θ) (eq. 6 with the acceleration term, §1)."""
+        if self.constant:
+            return kff * self.wr
+        return jnp.asarray(self.ref.feedforward_V(theta, kff), self.dtype)
+
+
+class _Common:
+    """What both update kinds read off the scenario (module docstring)."""
+
+    def __init__(self, sc: Scenario, loop: TimeDomain):
+        check_time_domain(sc, loop)
+        self.dtype = dtype = jnp.result_type(sc.plant.initial_speed_rad_s)
+        self.f = f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        self.plant = _Plant(sc, loop, dtype)
+        self.ref = _Reference(sc.reference, dtype)
+        self.dth = f(2.0 * math.pi / sc.ppr)
+        kff = sc.controller.feedforward_gain_V_s_per_rad
+        if kff is None:  # a controller swapped in with eqx.tree_at: the plant's k + BR/k
+            kff = sc.motor.feedforward_gain_V_s_per_rad
+        self.kff = f(kff)
+        lim = sc.actuator.limit_V()
+        self.limit = None
+        if lim is not None:
+            lim_V = f(lim)
+
+            def limit(u):
+                return jnp.clip(u, -lim_V, lim_V)
+
+            self.limit = limit
+        self.delayed = sc.actuator.delay_s is not None
+        self.tau = f(sc.actuator.delay_s) if self.delayed else None
+        res = sc.encoder.timer_resolution_s
+        self.res = None if res is None else f(res)
+        self.schedule_on = getattr(sc.controller, "schedule_on", "reference")
+        self.zero = jnp.zeros((), dtype)
+        self.i0 = jnp.zeros((), jnp.int32)
+
+    def stamp_round(self, t):
+        """The event-driven loop's timer: t_m = res · round(t / res) (res = 0: exact)."""
+        res = self.res
+        if res is None:
+            return t
+        return jnp.where(res > 0, res * jnp.round(t / jnp.where(res > 0, res, 1.0)), t)
+
+    def stamp_floor(self, t):
+        """The time-driven loop's free-running timer: floor(t / res) · res."""
+        res = self.res
+        if res is None:
+            return t
+        return jnp.where(res > 0, res * jnp.floor(t / jnp.where(res > 0, res, 1.0)), t)
+
+
+class _PulseCarry(NamedTuple):
+    t: jnp.ndarray
+    y: tuple                # (φ, ω[, i]), θ = k Δθ + φ
+    u: jnp.ndarray          # the acting voltage
+    pend: tuple             # (t_out, u_out, valid) with a delay, else ()
+    ctrl: tuple             # the law's state
+    k: jnp.ndarray          # pulses so far
+    stamp: jnp.ndarray      # t_m of the newest pulse
+    interval: jnp.ndarray   # the last pulse interval of the stamps (period estimate)
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    t_first: jnp.ndarray
+    t_last: jnp.ndarray
+    obs_max: tuple
+    steps: jnp.ndarray      # solver steps (whole run)
+
+
+def _scatter_rows(values, rows, n):
+    """Rows 1 … n of the trace from per-iteration values with their row (0: none); rows
+    never written (after a failure) repeat the last written one."""
+    idx = jnp.where(rows > 0, rows - 1, n)
+    written = jnp.zeros((n,), bool).at[idx].set(True, mode="drop")
+    src = jax.lax.cummax(jnp.where(written, jnp.arange(n), -1))
+    src = jnp.clip(src, 0, n - 1)
+
+    def one(v):
+        out = jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop")
+        return out[src]
+
+    return jax.tree.map(one, values)
+
+
+def time_domain(sc: Scenario, loop: TimeDomain, n_updates: int, settle_updates: int,
+                trace: bool) -> Result:
+    """The time-domain loop of one scenario (module docstring, docs/startup.md §3).
+
+    ``n_updates`` pulses (``update="pulse"``) or samples (``"sample"``), the first
+    ``settle_updates`` of them settling; ``trace``: keep one row per update. Returns the
+    :class:`~edcjax.result.Result` of the other loops, ``loop="time_domain"`` (pulse
+    updates, rows are pulses) or ``"time_domain_sample"`` (rows are samples).
+    :func:`edcjax.simulate` vmaps and jits it.
+    """
+    cm = _Common(sc, loop)
+    if loop.update == "sample":
+        return _sample_loop(sc, loop, cm, n_updates, settle_updates, trace)
+    return _pulse_loop(sc, loop, cm, n_updates, settle_updates, trace)
+
+
+def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Result:
+    """update="pulse": one scan iteration per pulse (two with a delay: the output instant)."""
+    dtype, f, plant, ref, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.ref, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    n_iter = n_updates * (2 if delayed else 1)
+    scheduled = not (ref.constant and cm.schedule_on == "reference")
+
+    def law_at(theta, interval):
+        """The law at the pulse angle θ: ω_e per ``schedule_on``, u_ff,k of §1."""
+        w_r = ref.speed_at(theta)
+        uff = ref.feedforward(theta, cm.kff)
+        w_e = w_r
+        if cm.schedule_on == "measured":  # the period estimate Δθ/T_k (§4), ω_r before one
+            w_e = jnp.where(interval > 0, dth / jnp.where(interval > 0, interval, 1.0), w_r)
+        return sc.controller.law(OperatingPoint(speed_rad_s=w_e, feedforward_V=uff), dtype)
+
+    law0 = law_at(zero, zero)  # ConstantSpeed: realised once at ω_r, as the spatial scan
+    # Pulse 0 at θ = 0, t = 0 (as the spatial scan): the law steps with e_t = 0.
+    cmd0, ctrl0, aux0 = law0.step(
+        law0.init(), Measurement(time_error_s=zero, reference_minus_pulse_rad=zero,
+                                 pulse_age_s=zero), limit)
+    u0 = cmd0.u_applied_V
+    has_observer = "estimated_position_error_rad" in aux0
+    w0 = f(sc.plant.initial_speed_rad_s)
+    # The third-order plant starts with the current the second-order one has (as both scans).
+    y0 = (zero, w0) + (((u0 - plant.k * w0) / plant.R,) if plant.third else ())
+    status0 = initial_status(sc, dth / ref.speed_at(zero))
+    carry0 = _PulseCarry(
+        t=zero, y=y0, u=u0, pend=(zero, u0, jnp.asarray(False)) if delayed else (),
+        ctrl=ctrl0, k=i0, stamp=zero, interval=zero, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u0, dtype), t_first=zero, t_last=zero,
+        obs_max=(zero,) if has_observer else (), steps=i0)
+    never = f(jnp.finfo(dtype).max / 4)
+
+    def body(c: _PulseCarry, _):
+        ok = c.status == Status.OK
+        done = ~ok | (c.k >= n_updates)
+        base = c.k.astype(dtype) * dth  # the last pulse's angle: θ = base + φ
+        t_sched = jnp.where(c.pend[2], c.pend[0], never) if delayed else never
+        # No pulse within Δθ/(min_speed_fraction · ω_r): a stall (module docstring).
+        horizon = c.t + dth / (loop.min_speed_fraction * ref.speed_at(base))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, horizon))
+        t1, y1, hit, solved, steps = plant.solve(c.t, c.y, t_end, c.u, dth, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        # at a pulse, φ is measured from the new pulse's angle on (φ − Δθ ≈ 0)
+        y1 = (jnp.where(hit, y1[0] - dth, y1[0]),) + tuple(y1[1:])
+        w1 = y1[1]
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u_act, pend = c.u, c.pend
+        if delayed:  # an output instant of the computational delay: the pending u acts
+            is_out = at_sched & c.pend[2]
+            u_act = jnp.where(is_out, c.pend[1], u_act)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+
+        # --- the pulse: stamp, e_t = t_r(θ_k) − t_m (eq. 4), the law's step
+        k1 = c.k + 1
+        theta_k = k1.astype(dtype) * dth
+        t_ref = ref.time_at(theta_k)
+        t_m = cm.stamp_round(t1)
+        interval = t_m - c.stamp
+        law = law_at(theta_k, interval) if scheduled else law0
+        dt_seen = t_m - t_ref
+        meas = Measurement(time_error_s=-dt_seen,
+                           reference_minus_pulse_rad=ref.position_error(theta_k, dt_seen),
+                           pulse_age_s=zero)
+        cmd, ctrl_n, aux = law.step(c.ctrl, meas, limit)
+        w_r = ref.speed_at(theta_k)
+        stall = ~done & ~hit & ~at_sched
+        good, status = check_update(
+            c.status, finite & jnp.where(hit, jnp.isfinite(cmd.u_applied_V), True),
+            ~stall & jnp.where(hit, w1 > loop.min_speed_fraction * w_r, True),
+            jnp.where(hit, w1 <= loop.max_speed_fraction * w_r, True))
+        status = jnp.where(done, c.status, status)
+        failed_at = jnp.where(ok & ~done & ~good, k1, c.failed_at)
+        upd = hit & good
+        dt_true = t1 - t_ref
+        e_theta = ref.position_error(theta_k, dt_true)  # the true e_θ (eq. 5)
+        u_app = cmd.u_applied_V
+        if delayed:  # u_k acts from t_k + τ
+            pend = (jnp.where(upd, t1 + tau, pend[0]), jnp.where(upd, u_app, pend[1]),
+                    pend[2] | upd)
+        else:
+            u_act = jnp.where(upd, u_app, u_act)
+        in_win = upd & (k1 > settle_updates)
+        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
+        stats = c.stats.update(upd, in_win, e_theta, u_app, saturated)
+        obs = c.obs_max
+        if has_observer:
+            eh = aux["estimated_position_error_rad"]
+            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        # a failed scenario keeps its last good state (the failing solve's end is dropped)
+        adv = ~done & (status == Status.OK)
+        new = _PulseCarry(
+            t=jnp.where(adv, t1, c.t), y=freeze(adv, y1, c.y), u=u_act, pend=pend,
+            ctrl=freeze(upd, ctrl_n, c.ctrl), k=jnp.where(upd, k1, c.k),
+            stamp=jnp.where(upd, t_m, c.stamp), interval=jnp.where(upd, interval, c.interval),
+            status=status, failed_at=failed_at, stats=stats,
+            t_first=jnp.where(in_win & (c.stats.count == 0), t1, c.t_first),
+            t_last=jnp.where(in_win, t1, c.t_last), obs_max=obs,
+            steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
+        out = None
+        if trace:
+            out = (jnp.where(upd, k1, 0),
+                   (t1, e_theta, w1, u_app, cmd.u_command_V, -dt_true,
+                    plant.current(y1, u_act), w_r,
+                    aux.get("estimated_position_error_rad", zero),
+                    aux.get("estimated_speed_error_rad_s", zero)))
+        return new, out
+
+    final, ys = jax.lax.scan(body, carry0, None, length=n_iter)
+
+    stats = final.stats
+    count = stats.count
+    mean, deviation = stats.mean_and_deviation()
+    span = final.t_last - final.t_first
+    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span, 1.0), zero)
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
+        status=final.status, failed_at_update=final.failed_at, n_window_updates=count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        max_observer_error_rad=final.obs_max[0] if has_observer else None)
+    tr = None
+    if trace:
+        rows, vals = ys
+        t_s, e, w, u, ucmd, et, cur, wref, eh, dwh = _scatter_rows(vals, rows, n_updates)
+        upd = jnp.arange(1, n_updates + 1, dtype=jnp.int32)
+        fields = dict(
+            update=upd, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+            theta_rad=upd.astype(dtype) * dth, time_error_s=et,
+            u_command_V=ucmd if limit is not None else None, current_A=cur,
+            estimated_position_error_rad=eh if has_observer else None,
+            estimated_omega_rad_s=wref + dwh if has_observer else None)
+        if not ref.constant and "reference_speed_rad_s" in Trace.__dataclass_fields__:
+            fields["reference_speed_rad_s"] = wref
+        tr = Trace(**fields)
+    return Result(summary=summary, trace=tr, loop="time_domain")
+
+
+class _Interval(NamedTuple):
+    """The inner loop's state over one sample interval (update="sample")."""
+
+    t: jnp.ndarray
+    y: tuple
+    k: jnp.ndarray
+    stamp: jnp.ndarray
+    got: jnp.ndarray
+    u: jnp.ndarray
+    pend: tuple
+    w_min: jnp.ndarray
+    ok: jnp.ndarray
+    steps: jnp.ndarray
+    count: jnp.ndarray
+
+
+class _SampleCarry(NamedTuple):
+    iv: _Interval
+    ctrl: tuple
+    j: jnp.ndarray
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    n_settle: jnp.ndarray
+    obs_max: tuple
+
+
+def _sample_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Result:
+    """update="sample": a scan over samples; within each sample interval a while loop of
+    solves stopped at every pulse (stamped) and at the output instant of a delay.
+
+    The scan over samples has the fixed length n_updates; the pulses within a sample are an
+    ``equinox.internal.while_loop`` (checkpointed, so reverse-mode works) bounded by
+    ``loop.max_steps`` events per sample, because their number depends on the (possibly
+    traced) speed.
+    """
+    import equinox.internal as eqxi
+
+    dtype, f, plant, ref, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.ref, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    T = f(loop.sample_period_s)
+    wr = ref.wr
+    kff = cm.kff
+    law = sc.controller.law(OperatingPoint(speed_rad_s=wr, feedforward_V=kff * wr), dtype)
+
+    def control(ctrl, k, stamp, t_j):
+        # the newest pulse k with its stamp, read at t_j (as edcjax.timedriven)
+        age = t_j - stamp
+        ref_minus_pulse = wr * t_j - k.astype(dtype) * dth
+        meas = Measurement(time_error_s=age - ref_minus_pulse / wr,
+                           reference_minus_pulse_rad=ref_minus_pulse, pulse_age_s=age)
+        return law.step(ctrl, meas, limit)
+
+    # t_0 = 0: θ = 0 is pulse 0, stamped at 0; the controller steps there (as timedriven).
+    cmd0, ctrl0, aux0 = control(law.init(), i0, zero, zero)
+    u0 = cmd0.u_applied_V
+    has_observer = "estimated_position_error_rad" in aux0
+    w0 = f(sc.plant.initial_speed_rad_s)
+    y0 = (zero, w0) + (((u0 - plant.k * w0) / plant.R,) if plant.third else ())
+    status0 = initial_status(sc, T)
+    iv0 = _Interval(t=zero, y=y0, k=i0, stamp=zero, got=jnp.asarray(False), u=u0,
+                    pend=(zero, u0, jnp.asarray(False)) if delayed else (), w_min=w0,
+                    ok=jnp.asarray(True), steps=i0, count=i0)
+    carry0 = _SampleCarry(
+        iv=iv0, ctrl=ctrl0, j=i0, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u0, dtype), n_settle=i0, obs_max=(zero,) if has_observer else ())
+
+    def interval(iv: _Interval, t_j):
+        """[t, t_j]: solves stopped at each pulse and at the pending output."""
+
+        def cond(v):
+            return v.ok & (v.t < t_j)
+
+        def one(v: _Interval):
+            t_end = t_j
+            if delayed:
+                t_end = jnp.where(v.pend[2], jnp.minimum(v.pend[0], t_j), t_j)
+            base = v.k.astype(dtype) * dth
+            t1, y1, hit, solved, steps = plant.solve(v.t, v.y, t_end, v.u, dth, base)
+            y1 = (jnp.where(hit, y1[0] - dth, y1[0]),) + tuple(y1[1:])
+            ok = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+            u, pend = v.u, v.pend
+            if delayed:
+                is_out = ~hit & v.pend[2] & (t_end == v.pend[0])
+                u = jnp.where(is_out, v.pend[1], u)
+                pend = (pend[0], pend[1], pend[2] & ~is_out)
+            # the reached end is exactly t_j (diffrax stops at t1), so the loop ends there
+            t1 = jnp.where(~hit & (t_end == t_j), t_j, t1)
+            return _Interval(
+                t=t1, y=y1, k=jnp.where(hit, v.k + 1, v.k),
+                stamp=jnp.where(hit, cm.stamp_floor(t1), v.stamp), got=v.got | hit, u=u,
+                pend=pend, w_min=jnp.minimum(v.w_min, y1[1]), ok=ok,
+                steps=v.steps + steps.astype(jnp.int32), count=v.count + 1)
+
+        return eqxi.while_loop(cond, one, iv, max_steps=loop.max_steps, kind="checkpointed")
+
+    def body(c: _SampleCarry, _):
+        ok = c.status == Status.OK
+        j1 = c.j + 1
+        t_j = j1.astype(dtype) * T
+        iv = c.iv._replace(got=jnp.asarray(False), w_min=c.iv.y[1], ok=jnp.asarray(True))
+        # a failed scenario solves nothing more (a zero-length interval)
+        iv = interval(iv, jnp.where(ok, t_j, c.iv.t))
+        cmd, ctrl_n, aux = control(c.ctrl, iv.k, iv.stamp, t_j)
+        w1 = iv.y[1]
+        finite = iv.ok & (iv.t == t_j) & jnp.isfinite(cmd.u_applied_V)
+        good, status = check_update(c.status, finite, iv.w_min > loop.min_speed_fraction * wr,
+                                    w1 <= loop.max_speed_fraction * wr)
+        failed_at = jnp.where(ok & ~good, j1, c.failed_at)
+        u_app = cmd.u_applied_V
+        if delayed:  # u_j acts from t_j + τ
+            iv_n = iv._replace(pend=(t_j + tau, u_app, jnp.asarray(True)))
+        else:
+            iv_n = iv._replace(u=u_app)
+        e_theta = wr * t_j - (iv.k.astype(dtype) * dth + iv.y[0])  # θ_r − θ (eq. 5)
+        in_win = good & (j1 > settle_updates)
+        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
+        stats = c.stats.update(good, in_win, e_theta, u_app, saturated)
+        obs = c.obs_max
+        if has_observer:
+            eh = aux["estimated_position_error_rad"]
+            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        new = _SampleCarry(
+            iv=freeze(good, iv_n, c.iv), ctrl=freeze(good, ctrl_n, c.ctrl),
+            j=jnp.where(good, j1, c.j), status=status, failed_at=failed_at, stats=stats,
+            n_settle=jnp.where(good & (j1 == settle_updates), iv.k, c.n_settle), obs_max=obs)
+        out = None
+        if trace:
+            out = (good, (t_j, e_theta, w1, u_app, cmd.u_command_V, plant.current(iv.y, u_app),
+                          iv.k, iv.stamp, iv.got, aux.get("estimated_position_error_rad", zero),
+                          aux.get("estimated_speed_error_rad_s", zero)))
+        return new, out
+
+    final, ys = jax.lax.scan(body, carry0, None, length=n_updates)
+
+    stats = final.stats
+    count = stats.count
+    cnt_f = count.astype(dtype)
+    mean, deviation = stats.mean_and_deviation()
+    has = count > 0
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean,
+        update_rate_Hz=jnp.where(has, 1.0 / T, zero), status=final.status,
+        failed_at_update=final.failed_at, n_window_updates=count, u_min_V=stats.u_min,
+        u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        pulse_rate_Hz=jnp.where(has, (final.iv.k - final.n_settle).astype(dtype)
+                                / (jnp.maximum(cnt_f, 1.0) * T), zero),
+        max_observer_error_rad=final.obs_max[0] if has_observer else None, missed_pulses=i0)
+    tr = None
+    if trace:
+        good, vals = ys
+        rows = jnp.where(good, jnp.arange(1, n_updates + 1, dtype=jnp.int32), 0)
+        t_s, e, w, u, ucmd, cur, cnt, stamp, got, eh, dwh = _scatter_rows(vals, rows, n_updates)
+        upd = jnp.arange(1, n_updates + 1, dtype=jnp.int32)
+        tr = Trace(
+            update=upd, t_s=upd.astype(dtype) * T, position_error_rad=e, omega_rad_s=w, u_V=u,
+            pulse_count=cnt, last_pulse_time_s=stamp, new_pulse=got, u_command_V=ucmd,
+            current_A=cur, estimated_position_error_rad=eh if has_observer else None,
+            estimated_omega_rad_s=wr + dwh if has_observer else None)
+    return Result(summary=summary, trace=tr, loop="time_domain_sample")
+
+
+# ------------------------------------------------------------------ start-up (§4)
+class TimeDomainStartup(NamedTuple):
+    """Placeholder (filled in below)."""
+
+
+def time_domain_startup(*args, **kwargs):  # pragma: no cover - defined below
+    raise NotImplementedError("time_domain_startup: not yet implemented")
