@@ -198,11 +198,12 @@ class _Reference:
             return self.wr * dt
         return jnp.asarray(self.ref.angle_advance_rad(theta, dt), self.dtype)
 
-    def feedforward(self, theta, kff):
+    def feedforward(self, theta, kff, ka):
         """u_ff = K_ff ω_r(θ) + K_a a_r(θ) (eq. 6 with the acceleration term, §1)."""
         if self.constant:
             return kff * self.wr
-        return jnp.asarray(self.ref.feedforward_V(theta, kff), self.dtype)
+        return kff * self.speed_at(theta) + ka * jnp.asarray(self.ref.acceleration_at(theta),
+                                                            self.dtype)
 
 
 class _Common:
@@ -219,6 +220,10 @@ class _Common:
         if kff is None:  # a controller swapped in with eqx.tree_at: the plant's k + BR/k
             kff = sc.motor.feedforward_gain_V_s_per_rad
         self.kff = f(kff)
+        ka = getattr(sc.reference, "acceleration_gain_V_s2_per_rad", None)
+        if ka is None:  # docs/startup.md §1: the plant's own R J / k
+            ka = sc.motor.resistance_ohm * sc.motor.inertia_kgm2 / sc.motor.torque_constant_Nm_per_A
+        self.ka = f(ka)
         lim = sc.actuator.limit_V()
         self.limit = None
         if lim is not None:
@@ -308,15 +313,17 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Resu
     scheduled = not (ref.constant and cm.schedule_on == "reference")
 
     def law_at(theta, interval):
-        """The law at the pulse angle θ: ω_e per ``schedule_on``, u_ff,k of §1."""
-        w_r = ref.speed_at(theta)
-        uff = ref.feedforward(theta, cm.kff)
-        w_e = w_r
-        if cm.schedule_on == "measured":  # the period estimate Δθ/T_k (§4), ω_r before one
-            w_e = jnp.where(interval > 0, dth / jnp.where(interval > 0, interval, 1.0), w_r)
+        """The law at the pulse angle θ: ω_e per ``schedule_on`` ("measured": the period
+        estimate Δθ/T_k of the stamps, §4), u_ff,k of §1."""
+        w_e = dth / interval if cm.schedule_on == "measured" else ref.speed_at(theta)
+        uff = ref.feedforward(theta, cm.kff, cm.ka)
         return sc.controller.law(OperatingPoint(speed_rad_s=w_e, feedforward_V=uff), dtype)
 
-    law0 = law_at(zero, zero)  # ConstantSpeed: realised once at ω_r, as the spatial scan
+    # As edcjax.spatial_profile: before a pulse interval has been measured the "last
+    # interval" is Δθ/ω_r(θ_0) (so pulse 0's law is realised at ω_r(θ_0)); a stamp interval
+    # of zero (a timer coarser than the pulse period) keeps the previous one.
+    interval0 = dth / ref.speed_at(zero)
+    law0 = law_at(zero, interval0)  # ConstantSpeed: realised once at ω_r, as the spatial scan
     # Pulse 0 at θ = 0, t = 0 (as the spatial scan): the law steps with e_t = 0.
     cmd0, ctrl0, aux0 = law0.step(
         law0.init(), Measurement(time_error_s=zero, reference_minus_pulse_rad=zero,
@@ -327,9 +334,12 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Resu
     # The third-order plant starts with the current the second-order one has (as both scans).
     y0 = (zero, w0) + (((u0 - plant.k * w0) / plant.R,) if plant.third else ())
     status0 = initial_status(sc, dth / ref.speed_at(zero))
+    if not ref.constant:  # a profile through standstill is the start-up's (§1)
+        status0 = jnp.where(jnp.min(sc.reference.speeds_rad_s) > 0, status0,
+                            Status.INVALID).astype(jnp.int32)
     carry0 = _PulseCarry(
         t=zero, y=y0, u=u0, pend=(zero, u0, jnp.asarray(False)) if delayed else (),
-        ctrl=ctrl0, k=i0, stamp=zero, interval=zero, status=status0,
+        ctrl=ctrl0, k=i0, stamp=zero, interval=interval0, status=status0,
         failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
         stats=WindowStats.start(u0, dtype), t_first=zero, t_last=zero,
         obs_max=(zero,) if has_observer else (), steps=i0)
@@ -362,6 +372,7 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Resu
         t_ref = ref.time_at(theta_k)
         t_m = cm.stamp_round(t1)
         interval = t_m - c.stamp
+        interval = jnp.where(interval > 0, interval, c.interval)
         law = law_at(theta_k, interval) if scheduled else law0
         dt_seen = t_m - t_ref
         meas = Measurement(time_error_s=-dt_seen,
@@ -434,7 +445,7 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Resu
             u_command_V=ucmd if limit is not None else None, current_A=cur,
             estimated_position_error_rad=eh if has_observer else None,
             estimated_omega_rad_s=wref + dwh if has_observer else None)
-        if not ref.constant and "reference_speed_rad_s" in Trace.__dataclass_fields__:
+        if not ref.constant:
             fields["reference_speed_rad_s"] = wref
         tr = Trace(**fields)
     return Result(summary=summary, trace=tr, loop="time_domain")
