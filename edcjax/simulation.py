@@ -93,19 +93,12 @@ def _check_profile(scenario: Scenario, loop: EventDriven) -> EventDriven:
 
 
 def _check_time_domain(scenario: Scenario, loop):
-    """What the diffrax time-domain loop does not model (docs/startup.md §3)."""
-    enc, act = scenario.encoder, scenario.actuator
-    why = "is not modelled by the TimeDomain loop (docs/startup.md §3)"
-    for name, value in (("actuator.drive (the PWM amplifier)", act.drive),
-                        ("actuator.timing", getattr(act, "timing", None)),
-                        ("encoder.faults", getattr(enc, "faults", None)),
-                        ("encoder.clock_drift_ppm", getattr(enc, "clock_drift_ppm", None)),
-                        ("encoder.timer_wrap_s", getattr(enc, "timer_wrap_s", None)),
-                        ("encoder.slot_errors_rad", enc.slot_errors_rad)):
-        if value is not None:
-            raise ValueError(f"{name} {why}")
-    if enc.counts_missed_pulses:
-        raise ValueError(f"encoder missed pulses {why}")
+    """What the diffrax time-domain loop does not model (docs/startup.md §3):
+    :func:`edcjax.timedomain.check_time_domain`'s refusals, and standstill (simulate runs
+    from a moving state; the start-up from rest is :func:`edcjax.startup.startup`)."""
+    from .timedomain import check_time_domain  # lazy: diffrax is imported only when used
+
+    check_time_domain(scenario, loop)
     ref = scenario.reference
     speeds = _concrete(ref.speed_rad_s if isinstance(ref, ConstantSpeed) else ref.speeds_rad_s)
     if speeds is not None and not float(np.min(speeds)) > 0.0:
@@ -138,8 +131,7 @@ def check_scenario(scenario: Scenario, loop: Loop) -> Loop:
         return _check_time_domain(scenario, loop)
     if isinstance(loop, TimeDriven) and not isinstance(scenario.reference, ConstantSpeed):
         raise ValueError("reference: a speed profile is not modelled by the TimeDriven loop; "
-                         "use TimeDomain(update='sample') (the baseline in the time-domain loop, "
-                         "docs/startup.md §3)")
+                         "use the TimeDomain loop (edcjax.TimeDomain, docs/startup.md §3)")
     if isinstance(loop, TimeDriven) and getattr(scenario.controller, "schedule_on",
                                                 "reference") == "measured":
         raise ValueError("controller.schedule_on = 'measured' is not modelled by the TimeDriven "

@@ -19,7 +19,7 @@ import pytest
 import edcjax
 from edcjax import Disturbance, EventDriven, Scenario, Window
 from edcjax.controllers import hc2
-from edcjax.loops import TimeDriven
+from edcjax.loops import TimeDomain, TimeDriven
 from edcjax.profiles import SpeedProfile
 from edcjax.reference import simulate_reference
 from edcjax.spatial import event_driven
@@ -248,6 +248,10 @@ def test_refusals_name_the_key_before_compiling():
     with pytest.raises(ValueError, match="encoder.slot_errors_rad"):
         edcjax.simulate(sc.replace(encoder=sc.encoder.replace(
             slot_errors_rad=jnp.asarray([0.0]))), EventDriven(), window)
+    # simulate's dispatch to the diffrax loop checks before compiling too (docs/startup.md §3)
+    with pytest.raises(ValueError, match="encoder.slot_errors_rad.*TimeDomain"):
+        edcjax.simulate(sc.replace(encoder=sc.encoder.replace(
+            slot_errors_rad=jnp.asarray([0.0]))), TimeDomain(), window)
     with pytest.raises(ValueError, match="encoder.clock_drift_ppm"):
         edcjax.simulate(sc.replace(encoder=sc.encoder.replace(
             clock_drift_ppm=jnp.asarray(50.0))), EventDriven(), window)
