@@ -377,7 +377,8 @@ def simulate(scenario: Scenario, loop: Loop | None = None, window: Window | None
             forward mode works too. ``"discrete"``: the hand-written discrete adjoint of each
             pulse's RK4 map (:mod:`edcjax.adjoint`), the faster reverse mode, but ``jax.jvp``
             raises. The forward values are identical. The third-order plant, the delayed
-            loop and the time-driven loop always use ``"checkpoint"``.
+            loop, the profile loop (:mod:`edcjax.spatial_profile`) and the time-driven loop
+            always use ``"checkpoint"``.
 
     Returns:
         :class:`~edcjax.result.Result` (``summary``, ``trace``, ``to_pandas()``).
