@@ -140,8 +140,11 @@ class _Plant:
         self.event = diffrax.Event(self._cond, root_finder=self.root)
 
     def field(self, t, y, args):
-        """Eq. (1); y = (φ, ω[, i]) with θ = θ_base + φ (args: u, gap, θ_base)."""
-        u, _, base = args
+        """Eq. (1); y = (φ, ω[, i]) with θ = θ_base + φ (args: u, gap, θ_base[, slope]);
+        u(t) = u + slope · t (the start-up's open-loop ramp) when a slope is given."""
+        u, _, base = args[:3]
+        if len(args) > 3:
+            u = u + args[3] * t
         th, w = base + y[0], y[1]
         d = jnp.asarray(self.dist.torque_Nm(th), self.dtype)
         if self.third:
@@ -170,6 +173,17 @@ class _Plant:
         hit = jnp.asarray(sol.event_mask)
         okay = _okay(sol.result)
         return t, y, hit & okay, okay, sol.stats["num_steps"]
+
+
+    def solve_affine(self, t0, y0, t1, u0, slope, gap, base):
+        """:meth:`solve` with u(t) = u0 + slope · t (the open-loop voltage ramp of §4)."""
+        sol = diffrax.diffeqsolve(
+            self.term, self.solver, t0, t1, None, y0, (u0, gap, base, slope),
+            saveat=diffrax.SaveAt(t1=True), stepsize_controller=self.controller,
+            event=self.event, max_steps=self.max_steps, throw=False)
+        okay = _okay(sol.result)
+        return (sol.ts[-1], tuple(c[-1] for c in sol.ys), jnp.asarray(sol.event_mask) & okay,
+                okay, sol.stats["num_steps"])
 
 
 class _Reference:
@@ -615,9 +629,307 @@ def _sample_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Res
 
 
 # ------------------------------------------------------------------ start-up (§4)
+STALL_S = 5.0
+"""A start-up segment with no pulse for this long [s] is a stall (as edcjax.reference_startup's
+default ``max_segment_s``): from rest the pulse intervals are long, so no speed threshold
+relative to ω_r applies (docs/startup.md §4)."""
+
+
 class TimeDomainStartup(NamedTuple):
-    """Placeholder (filled in below)."""
+    """What :func:`time_domain_startup` returns.
+
+    Attributes:
+        result: a :class:`~edcjax.result.Result` (``loop="time_domain"``) whose trace has one
+            row per pulse in pulse order, ``n_iterations`` rows: row j is pulse j + 1 where
+            ``update`` ≥ 1; rows the run did not reach (or after the hand-over) have
+            ``update`` = 0. Columns: ``update`` (k), ``t_s`` (true t_k), ``theta_rad`` (the true
+            pulse angle (k − 1 + f) Δθ), ``omega_rad_s``, ``u_V`` (acting from pulse k: the
+            open-loop ramp's value at t_k in the open loop; the update's output, after the
+            limit, in the closed loop, also with a delay, where it acts from t_k + τ),
+            ``u_command_V``, ``current_A`` (third order: i(t_k); second order: (u_V − k ω)/R),
+            ``time_error_s`` (e_t of the stamps, 0 in the open loop), ``position_error_rad``
+            (e_θ = θ_r(t_k) − θ_k, true; 0 in the open loop), ``reference_speed_rad_s`` (ω_r(θ_k),
+            NaN in the open loop), ``phase`` (0 open loop, 1 time-domain closed loop). The
+            summary's statistics cover the closed-loop pulses.
+        start: the :class:`~edcjax.spatial_profile.SpatialStart` at the hand-over pulse (with
+            ``handover=False``, or if no hand-over happened: the state at the last pulse).
+        handover_pulse: k of the hand-over (int32), −1 if none.
+        speed_estimate_rad_s: ω̂ at each row's pulse (NaN where no row).
+        steps: the solver's steps over the run (int32).
+    """
+
+    result: Result
+    start: object
+    handover_pulse: jnp.ndarray
+    speed_estimate_rad_s: jnp.ndarray
+    steps: jnp.ndarray
 
 
-def time_domain_startup(*args, **kwargs):  # pragma: no cover - defined below
-    raise NotImplementedError("time_domain_startup: not yet implemented")
+class _StartCarry(NamedTuple):
+    t: jnp.ndarray
+    y: tuple                # (φ, ω[, i]), θ = θ_k + φ (θ_0 = 0: the rest)
+    u0: jnp.ndarray         # acting u = u0 + slope · t (the open-loop ramp: slope > 0)
+    slope: jnp.ndarray
+    pend: tuple             # (t_out, u_out, valid) with a delay, else ()
+    ctrl: tuple
+    k: jnp.ndarray
+    closed: jnp.ndarray     # the controller acts (from pulse 1 "edc", N "ramp")
+    handed: jnp.ndarray
+    est: tuple              # (stamp, θ, v, T) of the last pulse (the rest: zeros)
+    w_hat: jnp.ndarray
+    interval: jnp.ndarray   # the last stamp interval T_k
+    anchor: tuple           # (ω̂_N, θ_N, t_r(θ_N)) of the "ramp" reference
+    t_ref: jnp.ndarray      # t_r(θ_k) at the last pulse (accumulated per pulse, no drift)
+    u_out: jnp.ndarray
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    steps: jnp.ndarray
+
+
+def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: int,
+                        handover: bool) -> TimeDomainStartup:
+    """The start-up from standstill in the time domain (docs/startup.md §4), the engine of
+    :func:`edcjax.startup.startup`; pure, vmappable (one scenario).
+
+    Args:
+        sc: the scenario; its reference a :class:`~edcjax.profiles.SpeedProfile` (ω_* its
+            final speed; ``"edc"``: from ω_0 = 0), ``actuator.voltage_limit_V`` set.
+        startup: :class:`edcjax.startup.StartUp` (strategy, first_pulse_fraction,
+            speed_estimate, ramp_V_per_s, open_loop_pulses, handover_fraction).
+        loop: :class:`~edcjax.loops.TimeDomain` with ``update="pulse"`` (the event-driven
+            controller; ``"sample"`` is not implemented here: a ValueError).
+        n_iterations: the scan length (static): at least the pulses to run, plus one output
+            instant per pulse with a delay, plus 2 (the end of the open-loop ramp).
+        handover: stop at the hand-over pulse (static); False: run all iterations.
+
+    At t = 0: θ = 0, ω = 0, i = 0. Pulse k at (k − 1 + f) Δθ, stamped (true, or
+    res · round(t/res)). Speed estimate ω̂_k (``speed_estimate``): "period" Δθ_k/T_k;
+    "accel" v_2 + (v_2 − v_1) T_k/(T_(k−1) + T_k), the rest state as pulse 0 (v_1 = 0,
+    T_0 = 0, so ω̂_1 = 2θ_1/t_1). "edc": u = clip(K_a a_r(0)) before pulse 1, t_r(θ) of the
+    profile; "ramp": u(t) = min(r t, limit) until pulse N = open_loop_pulses (a scheduled
+    stop where the ramp reaches the limit), then the controller on the linear ramp from
+    ω̂_N to ω_* at α (the profile's largest (ω_i² − ω_(i−1)²)/(2Θ_i)), anchored at pulse
+    N's stamp: t_r(θ) = c_N + time_advance_s(θ_N, θ), held at ω_* after it (decelerating
+    at α if ω̂_N > ω_*). At a closed-loop pulse the law is realised at ω_e = ω̂_k
+    (``schedule_on="measured"``) or ω_r(θ_k) with u_ff,k = K_ff ω_r + K_a a_r (§1), stepped
+    with e_t = t_r(θ_k) − c_k; its first step is the first closed-loop pulse (zero history).
+    Hand-over: at the first closed-loop pulse k ≥ 3 with true ω ≥ handover_fraction · ω_*
+    (after the update there) the run stops; ``start`` holds the state (δt = t_k − t_r(θ_k),
+    Δω = ω − ω_r(θ_k), i, the law's state, the acting u and, with a delay, the pending one,
+    T_k, the anchored reference).
+
+    Failure as data: no pulse for :data:`STALL_S` (STALLED), ω above
+    ``max_speed_fraction`` · ω_* (OVERSPEED), a solver failure or a non-finite state
+    (NONFINITE): frozen, the rest of the iterations masked.
+    """
+    from .profiles import SpeedProfile
+    from .spatial_profile import SpatialStart
+
+    if loop.update != "pulse":
+        raise ValueError("time_domain_startup: TimeDomain(update='sample') (the baseline's "
+                         "start-up) is not implemented in this engine yet; use update='pulse'")
+    if not isinstance(sc.reference, SpeedProfile):
+        raise ValueError("reference: a start-up needs a SpeedProfile (docs/startup.md §4)")
+    if sc.actuator.limit_V() is None:
+        raise ValueError("actuator.voltage_limit_V is required for a start-up (docs/startup.md §4)")
+    cm = _Common(sc, loop)
+    dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    lim = f(sc.actuator.limit_V())
+    prof = sc.reference
+    speeds = f(prof.speeds_rad_s)
+    w_star = speeds[-1]
+    frac = float(startup.first_pulse_fraction)
+    strategy = startup.strategy
+    estimate = startup.speed_estimate
+    n_open = int(startup.open_loop_pulses) if strategy == "ramp" else 1
+    h_speed = float(startup.handover_fraction) * w_star if handover else None
+    ka = cm.ka
+    alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2) / (2.0 * f(prof.ramp_length_rad)))
+    measured = cm.schedule_on == "measured"
+
+    def pulse_angle(k):  # pulse k ≥ 1 at (k − 1 + f) Δθ, the rest (k = 0) at 0
+        return jnp.where(k >= 1, (k.astype(dtype) - 1.0 + frac) * dth, zero)
+
+    def ramp_profile(anchor):
+        w_hat, theta_n, _ = anchor
+        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * alpha), 1e-9 * dth)
+        return SpeedProfile(jnp.stack([w_hat, w_star]), theta_n[None], length[None],
+                            ka, "linear")
+
+    def reference(anchor):
+        return prof if strategy == "edc" else ramp_profile(anchor)
+
+    # before pulse 1: "edc" the planned acceleration's voltage; "ramp" u = r t
+    if strategy == "edc":
+        u_start = jnp.clip(cm.kff * f(prof.speed_at(zero)) + ka * f(prof.acceleration_at(zero)),
+                           -lim, lim)
+        slope0 = zero
+    else:
+        u_start = zero
+        slope0 = f(startup.ramp_V_per_s)
+    t_cap = lim / slope0 if strategy == "ramp" else None  # where the ramp reaches the limit
+    law_template = sc.controller.law(OperatingPoint(speed_rad_s=w_star,
+                                                    feedforward_V=cm.kff * w_star), dtype)
+    ctrl0 = law_template.init()
+    _, _, aux0 = law_template.step(ctrl0, Measurement(zero, zero, zero), limit)
+    y0 = (zero, zero) + ((zero,) if plant.third else ())
+    status0 = initial_status(sc, dth / w_star)
+    carry0 = _StartCarry(
+        t=zero, y=y0, u0=u_start, slope=slope0,
+        pend=(zero, zero, jnp.asarray(False)) if delayed else (), ctrl=ctrl0, k=i0,
+        closed=jnp.asarray(False), handed=jnp.asarray(False), est=(zero, zero, zero, zero),
+        w_hat=zero, interval=zero, anchor=(0.5 * w_star, zero, zero), t_ref=zero,
+        u_out=u_start, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u_start, dtype), steps=i0)
+    never = f(jnp.finfo(dtype).max / 4)
+
+    def solve(c, t_end, gap, base):
+        # u(t) = u0 + slope · t over the segment (slope > 0 only on the open-loop ramp)
+        return plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope, gap, base)
+
+    def body(c: _StartCarry, _):
+        ok = c.status == Status.OK
+        done = ~ok | c.handed
+        base = pulse_angle(c.k)
+        gap = pulse_angle(c.k + 1) - base
+        t_sched = never
+        if delayed:
+            t_sched = jnp.where(c.pend[2], c.pend[0], t_sched)
+        if strategy == "ramp":
+            ramping = c.slope > 0
+            t_sched = jnp.minimum(t_sched, jnp.where(ramping & (c.t < t_cap), t_cap, never))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
+        t1, y1, hit, solved, steps = solve(c, t_end, gap, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
+        w1 = y1[1]
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u0, slope, pend = c.u0, c.slope, c.pend
+        if strategy == "ramp":  # the ramp reaches the limit: u = limit from here
+            capped = at_sched & ramping & (t1 >= t_cap)
+            u0 = jnp.where(capped, lim, u0)
+            slope = jnp.where(capped, zero, slope)
+        if delayed:
+            is_out = at_sched & pend[2] & (t_end == pend[0])
+            u0 = jnp.where(is_out, pend[1], u0)
+            slope = jnp.where(is_out, zero, slope)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+
+        # --- pulse k1: stamp, speed estimate
+        k1 = c.k + 1
+        theta_k = pulse_angle(k1)
+        c_k = cm.stamp_round(t1)
+        c_prev, th_prev, v_prev, T_prev = c.est
+        T_k = c_k - c_prev
+        v2 = (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0)
+        v2 = jnp.where(T_k > 0, v2, jnp.inf)
+        if estimate == "period":
+            w_hat = v2
+        else:
+            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        # the "ramp" strategy's reference starts at pulse N, anchored at its stamp
+        starts_here = hit & ~c.closed & (k1 >= n_open)
+        w_anchor = jnp.where(jnp.isfinite(w_hat), w_hat, w_star)
+        anchor = jax.tree.map(lambda a, b: jnp.where(starts_here, a, b),
+                              (w_anchor, theta_k, c_k), c.anchor)
+        closed = c.closed | starts_here
+        ref = reference(anchor)
+        # t_r(θ_k): accumulated per pulse ("edc" from t_r(0) = 0; "ramp" from c_N at θ_N)
+        adv = jnp.asarray(ref.time_advance_s(base, theta_k), dtype)
+        t_ref = jnp.where(starts_here & (strategy == "ramp"), c_k, c.t_ref + adv)
+        w_r = jnp.asarray(ref.speed_at(theta_k), dtype)
+        uff = cm.kff * w_r + ka * jnp.asarray(ref.acceleration_at(theta_k), dtype)
+        w_e = jnp.where(jnp.isfinite(w_hat) & (w_hat > 0), w_hat, w_r) if measured else w_r
+        law = sc.controller.law(OperatingPoint(speed_rad_s=w_e, feedforward_V=uff), dtype)
+        dt_seen = c_k - t_ref
+        meas = Measurement(time_error_s=-dt_seen,
+                           reference_minus_pulse_rad=jnp.asarray(
+                               ref.angle_advance_rad(theta_k, dt_seen), dtype),
+                           pulse_age_s=zero)
+        cmd, ctrl_n, aux = law.step(c.ctrl, meas, limit)
+        act = hit & closed
+        stall = ~done & ~hit & ~at_sched
+        good, status = check_update(
+            c.status, finite & jnp.where(act, jnp.isfinite(cmd.u_applied_V), True), ~stall,
+            jnp.where(hit, w1 <= loop.max_speed_fraction * w_star, True))
+        status = jnp.where(done, c.status, status)
+        failed_at = jnp.where(ok & ~done & ~good, k1, c.failed_at)
+        upd = act & good
+        pulse_ok = hit & good
+        u_app = cmd.u_applied_V
+        if delayed:
+            pend = (jnp.where(upd, t1 + tau, pend[0]), jnp.where(upd, u_app, pend[1]),
+                    pend[2] | upd)
+        else:
+            u0 = jnp.where(upd, u_app, u0)
+            slope = jnp.where(upd, zero, slope)
+        u_acting = u0 + slope * t1  # what acts from pulse k (open loop: the ramp's value)
+        u_row = jnp.where(act, u_app, u_acting)
+        e_theta = jnp.where(act, jnp.asarray(ref.angle_advance_rad(theta_k, t1 - t_ref), dtype),
+                            zero)
+        stats = c.stats.update(pulse_ok, upd, e_theta, u_row,
+                               (cmd.u_applied_V != cmd.u_command_V) & upd)
+        handed = c.handed
+        if handover:
+            handed = handed | (upd & (k1 >= 3) & (w1 >= h_speed))
+        adv_ok = ~done & (status == Status.OK)
+        keep = lambda new, old: jnp.where(pulse_ok, new, old)  # noqa: E731
+        new = _StartCarry(
+            t=jnp.where(adv_ok, t1, c.t), y=freeze(adv_ok, y1, c.y),
+            u0=jnp.where(adv_ok, u0, c.u0), slope=jnp.where(adv_ok, slope, c.slope),
+            pend=freeze(adv_ok, pend, c.pend), ctrl=freeze(upd, ctrl_n, c.ctrl),
+            k=keep(k1, c.k), closed=keep(closed, c.closed), handed=handed,
+            est=jax.tree.map(keep, (c_k, theta_k, jnp.where(jnp.isfinite(v2), v2, zero), T_k),
+                             c.est),
+            w_hat=keep(w_hat, c.w_hat), interval=keep(T_k, c.interval),
+            anchor=jax.tree.map(keep, anchor, c.anchor), t_ref=keep(t_ref, c.t_ref),
+            u_out=jnp.where(upd, u_app, c.u_out), status=status, failed_at=failed_at,
+            stats=stats, steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
+        cur = plant.current(y1, u_row)
+        row = (jnp.where(pulse_ok, k1, 0),
+               (t1, theta_k, w1, u_row, jnp.where(act, cmd.u_command_V, u_row),
+                cur, jnp.where(act, -dt_seen, zero), e_theta,
+                jnp.where(act, w_r, jnp.nan), jnp.where(act, 1, 0).astype(jnp.int32), w_hat))
+        return new, row
+
+    final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
+    n = n_iterations
+    idx = jnp.where(rows > 0, rows - 1, n)
+    t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
+        jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
+    upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
+    wref = jnp.where(upd_col > 0, wref, jnp.nan)
+    what = jnp.where(upd_col > 0, what, jnp.nan)
+    stats = final.stats
+    mean, deviation = stats.mean_and_deviation()
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=zero,
+        status=final.status, failed_at_update=final.failed_at, n_window_updates=stats.count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction())
+    trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+                  theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
+                  reference_speed_rad_s=wref, phase=phase)
+    result = Result(summary=summary, trace=trace, loop="time_domain")
+
+    # --- the state at the hand-over pulse (or the last pulse) as a SpatialStart
+    ref = reference(final.anchor)
+    theta_k = pulse_angle(final.k)
+    w_r = jnp.asarray(ref.speed_at(theta_k), dtype)
+    dt_s = final.t - final.t_ref
+    if delayed:
+        u_V, u_next = final.u0, final.pend[1]
+    else:
+        u_V, u_next = final.u0, None
+    start = SpatialStart(
+        pulse_index=final.k, theta_rad=theta_k, time_s=final.t, dt_s=dt_s,
+        dw_rad_s=final.y[1] - w_r, current=(final.y[2],) if plant.third else (),
+        control=final.ctrl, u_V=u_V, last_interval_s=final.interval, reference=ref,
+        u_next_V=u_next)
+    k_h = jnp.where(final.handed, final.k, -1).astype(jnp.int32)
+    del aux0
+    return TimeDomainStartup(result=result, start=start, handover_pulse=k_h,
+                             speed_estimate_rad_s=what, steps=final.steps)
