@@ -12,13 +12,17 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["StartUp", "StartupMetrics", "StartupTrace", "startup_metrics", "profile_metrics"]
+__all__ = ["StartUp", "StartupMetrics", "StartupResult", "StartupTrace", "profile_metrics",
+           "startup", "startup_metrics"]
 
 BAND_FRACTION = 0.01
 """§4: the speed band, ±1 % of ω_*."""
@@ -310,3 +314,416 @@ def profile_metrics(result, profile):
                              steady_error_rad=steady, settling_pulses=n_settle,
                              settling_time_s=t_settle))
     return pd.DataFrame(rows)
+
+
+# --- the result ---------------------------------------------------------------------------
+
+
+class StartupResult(eqx.Module):
+    """What :func:`startup` returns (one scenario, or a batch: a leading axis on every leaf).
+
+    Attributes:
+        trace: the whole run, :class:`StartupTrace` (rows: pulses; padded, ``valid``).
+        metrics: :class:`StartupMetrics` (docs/startup.md §4).
+        handover_pulse: the pulse at which the spatial loop took over (-1: none, the whole
+            window in the time domain).
+        status: :class:`~edcjax.status.Status` of the spatial part (0 ok; a stall or an
+            over-speed there freezes its rows, as in the spatial loop).
+        window_covered: the rows reached the end of the window (t_end = t_print + print_s);
+            False means the host-side pulse estimate was too small (then the metrics cover
+            a shorter run: a bug to report, not a result).
+        end_s: t_end, the end of the window.
+    """
+
+    trace: StartupTrace
+    metrics: StartupMetrics
+    handover_pulse: jnp.ndarray
+    status: jnp.ndarray
+    window_covered: jnp.ndarray
+    end_s: jnp.ndarray
+
+    def trace_frame(self, scenario: int | None = None):
+        """The valid rows as a DataFrame (units in the column names); for a batch, one
+        scenario (``scenario=i``) or all with a ``scenario`` column (``None``)."""
+        import pandas as pd
+
+        cols = {name: np.asarray(getattr(self.trace, name)) for name in
+                self.trace.__dataclass_fields__}
+        valid = cols.pop("valid").astype(bool)
+        if valid.ndim == 1:
+            return pd.DataFrame({k: v[valid] for k, v in cols.items()})
+        if scenario is not None:
+            return pd.DataFrame({k: v[scenario][valid[scenario]] for k, v in cols.items()})
+        frames = []
+        for s in range(valid.shape[0]):
+            frame = pd.DataFrame({k: v[s][valid[s]] for k, v in cols.items()})
+            frame.insert(0, "scenario", s)
+            frames.append(frame)
+        return pd.concat(frames, ignore_index=True)
+
+    def metrics_frame(self):
+        """The metrics, one row per scenario (with the hand-over pulse and the status)."""
+        import pandas as pd
+
+        from .status import status_message
+
+        cols = {name: np.atleast_1d(np.asarray(getattr(self.metrics, name)))
+                for name in self.metrics.__dataclass_fields__}
+        cols["handover_pulse"] = np.atleast_1d(np.asarray(self.handover_pulse))
+        cols["end_s"] = np.atleast_1d(np.asarray(self.end_s))
+        cols["window_covered"] = np.atleast_1d(np.asarray(self.window_covered))
+        cols["status"] = np.atleast_1d(np.asarray(self.status))
+        frame = pd.DataFrame(cols)
+        frame["status_message"] = status_message(frame["status"].to_numpy())
+        frame.index.name = "scenario"
+        return frame
+
+    def to_pandas(self, which: str = "metrics", scenario: int | None = None):
+        """``"metrics"`` (one row per scenario) or ``"trace"`` (one row per pulse)."""
+        if which == "metrics":
+            return self.metrics_frame()
+        if which == "trace":
+            return self.trace_frame(scenario)
+        raise ValueError(f"to_pandas: which must be 'metrics' or 'trace', got {which!r}")
+
+
+# --- host-side plan: how many rows the fixed-length parts need -------------------------------
+
+_PULSE_MARGIN = 1.05
+"""The motor's angle at t_end differs from the reference's by its position error (a few
+tenths of a radian after the start; more in an overshoot): 5 % of the angle plus
+:data:`_EXTRA_PULSES` covers it; :attr:`StartupResult.window_covered` checks it."""
+_EXTRA_PULSES = 4
+
+
+def _np(x):
+    return np.asarray(x, dtype=float)
+
+
+def _ramp_acceleration(speeds, starts, lengths):
+    """α of the "ramp" strategy (docs/startup.md §4): the largest of the profile's ramps'
+    accelerations (ω_i² − ω_(i−1)²)/(2Θ_i) (exact for a linear ramp; for an S-curve its
+    mean, the trapezoid's of the same ramp: the choice written here). Works on numpy and
+    jnp arrays alike, ramps on the last axis."""
+    xp = jnp if isinstance(speeds, jnp.ndarray) or isinstance(starts, jnp.ndarray) else np
+    acc = (speeds[..., 1:] ** 2 - speeds[..., :-1] ** 2) / (2.0 * lengths)
+    return xp.max(acc, axis=-1)
+
+
+def _open_loop_estimate(sc, su):
+    """(t, ω) at pulse ``open_loop_pulses`` under the open-loop ramp u = min(r t, U), for
+    the host-side window (closed form of eq. 1, second order, no load; bisection on θ)."""
+    m = sc.plant.motor
+    J, k, R, B = (_np(getattr(m, n)) for n in ("inertia_kgm2", "torque_constant_Nm_per_A",
+                                                "resistance_ohm", "damping_Nms_per_rad"))
+    U = _np(sc.actuator.voltage_limit_V)
+    r = float(su.ramp_V_per_s)
+    a = k / (R * J)
+    b = (k * k / R + B) / J
+    tc = U / r
+    target = (su.open_loop_pulses - 1 + su.first_pulse_fraction) * sc.encoder.pulse_distance_rad
+
+    def ramp(t):
+        e = -np.expm1(-b * t)
+        return a * r * (t / b - e / b ** 2), a * r * (t * t / (2 * b) - t / b ** 2 + e / b ** 3)
+
+    def state(t):
+        wr, th = ramp(np.minimum(t, tc))
+        wc, thc = ramp(tc)
+        tau = np.maximum(t - tc, 0.0)
+        w_inf = a * U / b
+        e = -np.expm1(-b * tau)
+        w = np.where(t <= tc, wr, w_inf + (wc - w_inf) * (1.0 - e))
+        th = np.where(t <= tc, th, thc + w_inf * tau + (wc - w_inf) * e / b)
+        return w, th
+
+    lo, hi = np.zeros_like(b), np.ones_like(b)
+    for _ in range(60):  # the angle reached is unbounded in t (w_inf > 0): grow, then bisect
+        hi = np.where(state(hi)[1] < target, 2.0 * hi, hi)
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        below = state(mid)[1] < target
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    return hi, state(hi)[0]
+
+
+def _np_speed(speeds, starts, lengths, shape, theta):
+    """ω_r(θ) of docs/startup.md §1 in numpy (host-side sizing only): speeds (..., m+1),
+    ramps (..., m), θ (n,) → (..., n)."""
+    x = np.clip((theta[..., None] - starts[..., None, :]) / lengths[..., None, :], 0.0, 1.0)
+    s = x if shape == "linear" else x * x * (3.0 - 2.0 * x)
+    jumps = speeds[..., 1:] ** 2 - speeds[..., :-1] ** 2
+    w2 = speeds[..., :1] ** 2 + np.sum(jumps[..., None, :] * s, axis=-1)
+    return np.sqrt(np.maximum(w2, 0.0))
+
+
+class _Plan(NamedTuple):
+    n_iterations: int   # the time-domain scan's length
+    n_spatial: int      # the spatial scan's pulses (0: no hand-over)
+    n_total: int        # pulses of the window (the largest of the batch, with margin)
+
+
+def _plan(sc, su, loop, print_s) -> _Plan:
+    """Host-side sizes from the concrete leaves (the largest of a batch)."""
+    ref = sc.reference
+    dth = sc.encoder.pulse_distance_rad
+    f = float(su.first_pulse_fraction)
+    speeds, starts, lengths = _np(ref.speeds_rad_s), _np(ref.ramp_start_rad), _np(ref.ramp_length_rad)
+    w_star = speeds[..., -1]
+    if su.strategy == "edc":
+        ramp_end = starts[..., -1] + lengths[..., -1]
+        t_reach, theta_reach = _np(ref.time_at(jnp.asarray(ramp_end))), ramp_end
+        alpha = theta_ol = w_ol = None
+    else:
+        alpha = _ramp_acceleration(speeds, starts, lengths)
+        t_ol, w_ol = _open_loop_estimate(sc, su)
+        theta_ol = (su.open_loop_pulses - 1 + f) * dth
+        gain = np.maximum(w_star - w_ol, 0.0)
+        t_reach = t_ol + gain / alpha
+        theta_reach = theta_ol + np.maximum(w_star ** 2 - w_ol ** 2, 0.0) / (2.0 * alpha)
+    hold_s = float(su.settle_s) + float(print_s)
+    theta_end = theta_reach + w_star * hold_s
+    t_end = float(np.max(t_reach + hold_s))
+
+    def pulses_to(theta):  # pulse k at (k − 1 + f) Δθ
+        return int(np.max(np.ceil(_PULSE_MARGIN * np.asarray(theta) / dth + 1.0 - f))) + _EXTRA_PULSES
+
+    n_total = pulses_to(theta_end)
+    hands_over = su.hands_over and loop.update == "pulse"
+    if not hands_over:
+        n_td, n_sp = n_total, 0
+    else:
+        h = float(su.handover_fraction) * w_star
+        if su.strategy == "edc":
+            k = np.arange(1, n_total + 1)
+            w_r = _np_speed(speeds, starts, lengths, ref.shape, (k - 1 + f) * dth)
+            reach = np.atleast_2d(w_r >= np.asarray(h)[..., None])
+            k_h = np.where(reach.any(-1), np.argmax(reach, -1) + 1, n_total)
+            theta_h = (k_h - 1 + f) * dth
+        else:
+            theta_h = theta_ol + np.maximum(h ** 2 - w_ol ** 2, 0.0) / (2.0 * alpha)
+        # the motor lags the reference in speed while accelerating: half as many pulses again
+        n_td = min(n_total, max(3 + _EXTRA_PULSES, int(np.ceil(1.5 * pulses_to(theta_h)))))
+        n_sp = max(1, n_total - 3)  # the hand-over is at pulse 3 at the earliest
+    n_iter = n_td
+    if sc.actuator.delay_s is not None:
+        n_iter += n_td  # an output instant t_k + τ per pulse
+    if loop.update == "sample":
+        n_iter += int(math.ceil(t_end / float(loop.sample_period_s))) + 2
+    n_iter += 2 + _EXTRA_PULSES  # the end of the open-loop ramp (u reaches the limit), slack
+    return _Plan(n_iterations=int(n_iter), n_spatial=int(n_sp), n_total=int(n_total))
+
+
+# --- the start-up ---------------------------------------------------------------------------
+
+
+def _profile_parts(ref, dtype):
+    speeds = jnp.asarray(ref.speeds_rad_s, dtype)
+    starts = jnp.asarray(ref.ramp_start_rad, dtype)
+    lengths = jnp.asarray(ref.ramp_length_rad, dtype)
+    return speeds, starts, lengths
+
+
+def _speed_estimate(t, theta, k, kind):
+    """ω̂ at pulse k from the stamps (docs/startup.md §4), t and θ the pulse times and true
+    angles with the rest state (t = 0, θ = 0) as pulse 0 (index 0 of the arrays)."""
+    T2 = t[k] - t[k - 1]
+    v2 = (theta[k] - theta[k - 1]) / T2
+    if kind == "period":
+        return v2
+    T1 = t[k - 1] - t[k - 2]
+    v1 = (theta[k - 1] - theta[k - 2]) / T1
+    return v2 + (v2 - v1) * T2 / (T1 + T2)
+
+
+def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before):
+    """(StartupTrace fields without ``valid``) from a loop's :class:`~edcjax.result.Trace`.
+
+    u before pulse k is the previous row's output (the first row's: ``u_first_before``);
+    the current: third order, the state i(t_k) (continuous: before = after); second order
+    i = (u − k ω)/R with u before and after the update (eq. 1). With a delay the update's
+    output acts from t_k + τ, so the current does not jump at the pulse (before = after;
+    the jump at t_k + τ is not a row: a documented limit of the peak current).
+    """
+    k = jnp.asarray(tr.update, jnp.int32)
+    w = tr.omega_rad_s
+    u = tr.u_V
+    u_before = jnp.concatenate([jnp.reshape(u_first_before, (1,)).astype(u.dtype), u[:-1]])
+    if has_L and tr.current_A is not None:
+        i_before = i_after = tr.current_A
+    else:
+        i_before = (u_before - k_t * w) / R
+        i_after = i_before if delayed else (u - k_t * w) / R
+    phase = tr.phase if getattr(tr, "phase", None) is not None else jnp.full(k.shape, phase_default,
+                                                                             jnp.int32)
+    wref = getattr(tr, "reference_speed_rad_s", None)
+    return dict(pulse=k, phase=jnp.asarray(phase, jnp.int32), t_s=tr.t_s,
+                theta_rad=(k.astype(w.dtype) - 1.0 + f) * dth, omega_rad_s=w,
+                current_before_A=i_before, current_after_A=i_after, u_before_V=u_before, u_V=u,
+                position_error_rad=tr.position_error_rad,
+                reference_speed_rad_s=jnp.full(w.shape, jnp.nan, w.dtype) if wref is None else wref)
+
+
+def _compact(rows: dict, valid):
+    """The valid rows first, in their order (a stable sort on ~valid): row j is then pulse
+    j + 1 in every scenario of a batch."""
+    order = jnp.argsort(~valid, stable=True)
+    out = {name: x[order] for name, x in rows.items()}
+    return StartupTrace(valid=valid[order], **out)
+
+
+def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Plan):
+    """One scenario's start-up (docs/startup.md §4); :func:`startup` jits and vmaps it."""
+    from .timedomain import time_domain_startup
+
+    dtype = jnp.result_type(sc.plant.initial_speed_rad_s)
+    dth = 2.0 * math.pi / sc.ppr
+    f = float(su.first_pulse_fraction)
+    m = sc.plant.motor
+    k_t = jnp.asarray(m.torque_constant_Nm_per_A, dtype)
+    R = jnp.asarray(m.resistance_ohm, dtype)
+    J = jnp.asarray(m.inertia_kgm2, dtype)
+    lim = jnp.asarray(sc.actuator.voltage_limit_V, dtype)
+    delayed = sc.actuator.delay_s is not None
+    has_L = sc.plant.inductance_H is not None
+    ref = sc.reference
+    speeds, starts, lengths = _profile_parts(ref, dtype)
+    w_star = speeds[-1]
+    hands_over = plan.n_spatial > 0
+
+    td = time_domain_startup(sc, su, loop, plan.n_iterations, hands_over)
+    tr_td = td.result.trace
+    k_h = jnp.asarray(td.handover_pulse, jnp.int32) if hands_over else jnp.asarray(-1, jnp.int32)
+    if su.strategy == "edc":
+        ka = getattr(ref, "acceleration_gain_V_s2_per_rad", None)
+        ka = R * J / k_t if ka is None else jnp.asarray(ka, dtype)
+        u_first = jnp.clip(ka * ref.acceleration_at(jnp.zeros((), dtype)), -lim, lim)
+    else:
+        u_first = jnp.minimum(su.ramp_V_per_s * tr_td.t_s[0], lim)
+    rows = _rows_from_trace(tr_td, phase_default=1, f=f, dth=dth, k_t=k_t, R=R, delayed=delayed,
+                            has_L=has_L, u_first_before=u_first)
+    if su.strategy == "ramp":
+        # open-loop rows: u is the ramp's value at the pulse, before as after; the
+        # controller's first update is at pulse open_loop_pulses (it acts after it)
+        ramp_u = jnp.minimum(su.ramp_V_per_s * rows["t_s"], lim)
+        open_rows = rows["pulse"] <= su.open_loop_pulses
+        rows["u_before_V"] = jnp.where(open_rows, ramp_u, rows["u_before_V"])
+        if not has_L:
+            rows["current_before_A"] = jnp.where(open_rows, (ramp_u - k_t * rows["omega_rad_s"]) / R,
+                                                 rows["current_before_A"])
+    valid_td = rows["pulse"] >= 1
+    if hands_over:
+        valid_td = valid_td & ((k_h < 0) | (rows["pulse"] <= k_h))
+
+    # the time the reference reaches ω_* (printing starts settle_s later)
+    if su.strategy == "edc":
+        t_reach = ref.time_at(starts[-1] + lengths[-1])
+    else:
+        n = su.open_loop_pulses
+        t_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["t_s"][:n]])
+        th_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["theta_rad"][:n]])
+        w_hat = _speed_estimate(t_p, th_p, n, su.speed_estimate)
+        alpha = _ramp_acceleration(speeds, starts, lengths)
+        t_reach = t_p[n] + jnp.maximum(w_star - w_hat, 0.0) / alpha
+    t_print = t_reach + su.settle_s
+    t_end = t_print + print_s
+
+    status = jnp.asarray(td.result.summary.status, jnp.int32)
+    if hands_over:
+        from .spatial_profile import event_driven_profile
+
+        res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=td.start)
+        sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
+                              delayed=delayed, has_L=has_L, u_first_before=td.start.u_V)
+        valid_sp = jnp.broadcast_to(k_h >= 1, sp["pulse"].shape)
+        status = jnp.where(k_h >= 1, jnp.maximum(status, res.summary.status), status)
+        rows = {name: jnp.concatenate([rows[name], sp[name]]) for name in rows}
+        valid = jnp.concatenate([valid_td, valid_sp])
+    else:
+        valid = valid_td
+    # the window ends at t_end; the last row must lie beyond it, or the plan was short
+    covered = jnp.any(valid & (rows["t_s"] > t_end))
+    valid = valid & (rows["t_s"] <= t_end)
+    trace = _compact(rows, valid)
+    metrics = trace_metrics(trace, target_speed_rad_s=w_star, print_start_s=t_print)
+    return StartupResult(trace=trace, metrics=metrics, handover_pulse=k_h, status=status,
+                         window_covered=covered, end_s=t_end)
+
+
+def _check(sc, su, loop, print_s, spatial_loop):
+    """The one-line ValueErrors of :func:`startup`, before anything is compiled."""
+    from .loops import EventDriven, TimeDomain
+    from .profiles import SpeedProfile
+    from .scenario import Scenario, _concrete
+
+    if not isinstance(sc, Scenario):
+        raise ValueError(f"startup: scenario must be a Scenario, got {type(sc).__name__}")
+    if not isinstance(su, StartUp):
+        raise ValueError(f"startup: startup must be a StartUp, got {type(su).__name__}")
+    if not isinstance(loop, TimeDomain):
+        raise ValueError(f"startup: loop must be a TimeDomain (the diffrax loop), got "
+                         f"{type(loop).__name__}")
+    if spatial_loop is not None and not isinstance(spatial_loop, EventDriven):
+        raise ValueError(f"startup: spatial_loop must be an EventDriven or None, got "
+                         f"{type(spatial_loop).__name__}")
+    if isinstance(print_s, bool) or not isinstance(print_s, int | float | np.integer | np.floating) \
+            or not (math.isfinite(float(print_s)) and float(print_s) > 0):
+        raise ValueError(f"startup.print_s must be a finite number > 0, got {print_s!r}")
+    if sc.actuator.voltage_limit_V is None:
+        raise ValueError("actuator.voltage_limit_V is required for a start-up (docs/startup.md §4: "
+                         "every strategy runs under the supply's limit)")
+    ref = sc.reference
+    if not isinstance(ref, SpeedProfile) or ref.n_ramps < 1:
+        raise ValueError("reference: a start-up needs a SpeedProfile with at least one ramp "
+                         "(reference.speeds_rad_s = [0.0, ω_*] and ramp_s or ramp_rad)")
+    w0 = _concrete(ref.speeds_rad_s)
+    if su.strategy == "edc" and w0 is not None and np.any(w0[..., 0] != 0):
+        raise ValueError("reference.speeds_rad_s[0] must be 0 for startup.strategy = 'edc' (the "
+                         "controller tracks the profile from standstill)")
+    for leaf in (ref.speeds_rad_s, ref.ramp_start_rad, ref.ramp_length_rad,
+                 sc.actuator.voltage_limit_V, sc.plant.motor.inertia_kgm2):
+        if _concrete(leaf) is None:
+            raise ValueError("startup: the profile, the voltage limit and the motor must be "
+                             "concrete (the window's pulse count is sized on the host)")
+
+
+@functools.partial(jax.jit, static_argnames=("su", "loop", "spatial_loop", "print_s", "plan",
+                                             "batched"))
+def _solve(sc, *, su, loop, spatial_loop, print_s, plan, batched):
+    fn = functools.partial(_one_startup, su=su, loop=loop, spatial_loop=spatial_loop,
+                           print_s=print_s, plan=plan)
+    return jax.vmap(fn)(sc) if batched else fn(sc)
+
+
+def startup(sc, startup: StartUp, loop, *, print_s: float, spatial_loop=None,
+            saveat=None) -> StartupResult:
+    """The start-up of ``sc`` from standstill (docs/startup.md §4): ``loop`` (a
+    :class:`~edcjax.loops.TimeDomain`, diffrax) from rest until the hand-over pulse, then
+    ``spatial_loop`` (an :class:`~edcjax.loops.EventDriven`, the spatial scan of §2; default
+    ``EventDriven()``) from that pulse's state, until ``print_s`` after the start of
+    printing (t_print = the time the reference reaches ω_*, plus ``startup.settle_s``).
+
+    ``sc`` may be a batch (every leaf with a leading axis): it is vmapped, each scenario
+    with its own pulse count and hand-over pulse. The time-domain part is a fixed-length
+    scan, masked after each scenario's hand-over; the spatial part starts from each
+    scenario's own state; the two are joined into one table and compacted so that the
+    valid rows come first (:class:`StartupTrace`). ``startup.handover_fraction = inf``
+    (and ``loop.update = "sample"``, the baseline) runs the whole window in time.
+
+    ``saveat`` is accepted for the signature of :func:`edcjax.simulate`; the trace is
+    always kept (the metrics are computed from it; a start-up has few pulses).
+
+    Returns:
+        :class:`StartupResult` (``trace``, ``metrics``, ``to_pandas()``).
+    """
+    del saveat
+    _check(sc, startup, loop, print_s, spatial_loop)
+    from .loops import EventDriven
+
+    spatial_loop = EventDriven() if spatial_loop is None else spatial_loop
+    plan = _plan(sc, startup, loop, float(print_s))
+    shape = sc.batch_shape
+    if len(shape) > 1:
+        raise ValueError(f"startup: a batch has one leading axis, got shape {shape}")
+    return _solve(sc, su=startup, loop=loop, spatial_loop=spatial_loop, print_s=float(print_s),
+                  plan=plan, batched=bool(shape))
