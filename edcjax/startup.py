@@ -254,7 +254,7 @@ def _ramp_rows(theta, t, e, a, length, prev_end, next_start):
     # first row from which every later row of the following hold is inside
     outside = np.flatnonzero(~inside)
     first = 0 if outside.size == 0 else int(outside[-1]) + 1
-    if first >= follow.size:
+    if first >= follow.size - tail.size:  # settles only inside the tail that defines "steady"
         return hold_mean, dev, peak, steady, nan, nan
     j = follow[first]
     return hold_mean, dev, peak, steady, float(first), float(t[j] - t[follow[0]])
@@ -278,7 +278,8 @@ def profile_metrics(result, profile):
       hold's pulses (b_i, a_(i+1)).
     - ``settling_pulses``, ``settling_time_s``: counted from the first pulse after b_i to the
       first pulse from which |e_θ − e_θ,steady| ≤ 10 % of max |e_θ − e_θ,steady| over
-      [a_i, a_(i+1)) at every later pulse of the hold; NaN if it never settles.
+      [a_i, a_(i+1)) at every later pulse of the hold; NaN if it does not settle before the
+      last quarter (the tail that defines e_θ,steady: a hold too short to tell).
 
     Pulse angles are the trace's ``theta_rad`` (the nominal k Δθ of the spatial loop).
     """
