@@ -76,7 +76,8 @@ from .result import Result, Summary, Trace
 from .scenario import ConstantSpeed, Scenario
 from .status import Status
 
-__all__ = ["check_time_domain", "time_domain", "time_domain_startup", "TimeDomainStartup"]
+__all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_domain_startup",
+           "TimeDomainStartup"]
 
 
 # ------------------------------------------------------------------------------ checks
@@ -319,8 +320,10 @@ def time_domain(sc: Scenario, loop: TimeDomain, n_updates: int, settle_updates: 
     return _pulse_loop(sc, loop, cm, n_updates, settle_updates, trace)
 
 
-def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Result:
-    """update="pulse": one scan iteration per pulse (two with a delay: the output instant)."""
+def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace,
+                with_steps: bool = False):
+    """update="pulse": one scan iteration per pulse (two with a delay: the output instant).
+    ``with_steps``: return (Result, the solver's steps over the run) (the benchmark's)."""
     dtype, f, plant, ref, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.ref, cm.dth, cm.zero, cm.i0
     limit, delayed, tau = cm.limit, cm.delayed, cm.tau
     n_iter = n_updates * (2 if delayed else 1)
@@ -462,7 +465,14 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Resu
         if not ref.constant:
             fields["reference_speed_rad_s"] = wref
         tr = Trace(**fields)
-    return Result(summary=summary, trace=tr, loop="time_domain")
+    result = Result(summary=summary, trace=tr, loop="time_domain")
+    return (result, final.steps) if with_steps else result
+
+
+def pulse_loop_with_steps(sc: Scenario, loop: TimeDomain, n_pulses: int):
+    """(e_θ per pulse, status, solver steps) of the pulse loop (benchmarks/timedomain_solvers.py)."""
+    res, steps = _pulse_loop(sc, loop, _Common(sc, loop), n_pulses, 0, True, with_steps=True)
+    return res.trace.position_error_rad, res.summary.status, steps
 
 
 class _Interval(NamedTuple):
