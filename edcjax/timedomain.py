@@ -1,0 +1,945 @@
+"""The time-domain loop (:class:`~edcjax.loops.TimeDomain`): eq. (1) integrated by
+``diffrax.diffeqsolve`` with an event at every encoder pulse (docs/startup.md §3).
+
+The spatial scan (:mod:`edcjax.spatial`, eq. 3) divides by ω and so cannot start from
+standstill; this loop integrates eq. (1) in *time*, y = (θ, ω) or (θ, ω, i), **absolute**::
+
+    dθ/dt = ω
+    dω/dt = (k u/R − (k²/R + B) ω − d(θ)) / J                       (second order, eq. 1)
+    dω/dt = (k i − B ω − d(θ)) / J,   di/dt = (u − R i − k ω) / L     (third order)
+
+with u held between updates (zero-order hold) and d(θ) at the state's angle.
+
+**One iteration, one solve.** Each iteration of a ``jax.lax.scan`` is one
+``diffrax.diffeqsolve`` (``loop.solver``: Tsit5, Dopri5 or Kvaerno5; a
+``diffrax.PIDController(rtol, atol)``; ``diffrax.Event`` with the condition θ − θ_next,
+root-found by ``optimistix.Newton``) from the current instant to the earliest of the next
+pulse (the event) and the next scheduled instant (a sample instant for
+``update="sample"``, the output instant t_k + τ of a computational delay); then what
+happens there is applied: a pulse is stamped (true time, or quantised by
+``encoder.timer_resolution_s``) and, for ``update="pulse"``, the controller steps; an output
+instant switches the held voltage; a sample instant runs the baseline's update. The scan
+has a fixed length (at least the window's pulses and scheduled instants); a scenario whose
+window is complete masks the remaining iterations (a zero-length solve, state unchanged),
+so that a batch with different event counts runs under one ``jax.vmap``.
+
+**update="pulse"** (§2's law at each pulse event): e_t = t_r(θ_k) − t_k (eq. 4), the law
+steps with ``Measurement(e_t, e_θ seen, 0)``. With a :class:`~edcjax.scenario.ConstantSpeed`
+the law is realised once at ω_r (as the spatial scan does); with a speed profile (§1) it is
+realised at every pulse at the scheduling speed ω_e,k (``controller.schedule_on``:
+"reference": ω_r(θ_k); "measured": the period estimate Δθ/T_k from the stamps) with
+u_ff,k = K_ff ω_r(θ_k) + K_a a_r(θ_k) (eq. 6 with the acceleration term, §1), as
+:mod:`edcjax.spatial_profile` does. The reported position error is the true
+e_θ,k = θ_r(t_k) − θ_k (eq. 5), ``angle_advance_rad(θ_k, δt_k)`` for a profile.
+
+**update="sample"** (the time-driven baseline, as :mod:`edcjax.timedriven`): the controller
+(e.g. :class:`~edcjax.observer.ObserverPD`) steps at t_j = j T_s with the newest pulse's
+count n and stamp t_n (floored by a free-running timer of ``timer_resolution_s``):
+``Measurement(age − (θ_r(t_j) − nΔθ)/ω_r, θ_r(t_j) − nΔθ, age)``, age = t_j − t_n; the
+pulses are events in between (several per sample). θ_r(t) = ω_r t (a ConstantSpeed; the
+baseline with a profile is not modelled here, refused).
+
+**Independent check.** Both loops integrate the same physics; the spatial scan with RK4
+and the adaptive time-domain solver agree on e_θ at every pulse to the solvers' accuracy,
+and ``jax.grad`` through ``diffeqsolve`` and its events (implicit differentiation of the
+event time) agrees with the gradient of the spatial scan (tests/test_timedomain.py).
+
+**Failure as data.** A pulse segment that reaches no pulse within
+Δθ / (``min_speed_fraction`` · ω_r) (a stall or a reversal: the mean speed over the
+interval would be below the threshold), a pulse or sample with ω below
+``min_speed_fraction`` · ω_r or above ``max_speed_fraction`` · ω_r, a solver that fails
+(``max_steps``) or a non-finite state give the scenario a :class:`~edcjax.status.Status`
+code; its state is frozen at the last good update and its remaining iterations are masked.
+The trace rows after a failure repeat the last good row (as the scans' frozen rows do).
+
+**Not modelled** (refused with one line, before compiling, by :func:`check_time_domain`):
+encoder slot errors, missed pulses, the PWM drive model (``actuator.drive``), issue 20's
+update timing, pulse faults, clock drift and timer wrap (docs/startup.md §3).
+
+The start-up from standstill (§4) is :func:`time_domain_startup` below.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from .controllers import Measurement, OperatingPoint
+from .loop_state import WindowStats, check_update, freeze, initial_status
+from .loops import TimeDomain
+from .result import Result, Summary, Trace
+from .scenario import ConstantSpeed, Scenario
+from .status import Status
+
+__all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_domain_startup",
+           "TimeDomainStartup"]
+
+
+# ------------------------------------------------------------------------------ checks
+def check_time_domain(sc: Scenario, loop: TimeDomain) -> None:
+    """Refuse what the time-domain loop does not model (docs/startup.md §3): one-line
+    ``ValueError`` naming the key. Only the scenario's structure is read, so it runs before
+    anything is compiled, also on a traced scenario."""
+    if not isinstance(loop, TimeDomain):
+        raise ValueError(f"loop must be TimeDomain(...), got {loop!r}")
+    enc, act = sc.encoder, sc.actuator
+    refused = (
+        (enc.slot_errors_rad is not None, "encoder.slot_errors_rad"),
+        (enc.counts_missed_pulses, "encoder.missed_pulse_probability / missed_slots"),
+        (getattr(enc, "faults", None) is not None, "encoder.faults"),
+        (getattr(enc, "clock_drift_ppm", None) is not None, "encoder.clock_drift_ppm"),
+        (getattr(enc, "timer_wrap_s", None) is not None, "encoder.timer_wrap_s"),
+        (act.drive is not None, "actuator.drive (the PWM drive model)"),
+        (getattr(act, "timing", None) is not None, "actuator.timing (update timing)"),
+    )
+    for bad, key in refused:
+        if bad:
+            raise ValueError(f"{key} is not modelled by the TimeDomain loop (docs/startup.md §3)")
+    if loop.update == "sample" and not isinstance(sc.reference, ConstantSpeed):
+        raise ValueError("reference: a speed profile with TimeDomain(update='sample') (the "
+                         "time-driven baseline) is not modelled; use update='pulse'")
+
+
+def _solver(name: str):
+    return {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5,
+            "kvaerno5": diffrax.Kvaerno5}[name]()
+
+
+def _okay(result):
+    return (result == diffrax.RESULTS.successful) | (result == diffrax.RESULTS.event_occurred)
+
+
+class _Plant:
+    """Eq. (1) of one scenario and the segment solve of the loop (module docstring)."""
+
+    def __init__(self, sc: Scenario, loop: TimeDomain, dtype):
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        m = sc.motor
+        self.dtype = dtype
+        self.J = f(m.inertia_kgm2)
+        self.k = f(m.torque_constant_Nm_per_A)
+        self.R = f(m.resistance_ohm)
+        self.B = f(m.damping_Nms_per_rad)
+        self.third = sc.plant.inductance_H is not None
+        self.L = f(sc.plant.inductance_H) if self.third else None
+        self.dist = sc.disturbance
+        self.solver = _solver(loop.solver)
+        self.controller = diffrax.PIDController(rtol=loop.rtol, atol=loop.atol)
+        self.max_steps = loop.max_steps
+        # The event's root is a time: Newton to the step controller's tolerances (it
+        # converges quadratically, so its last step bounds the error far above it), but
+        # not below what φ ≤ Δθ can resolve in this dtype (a tighter one never converges).
+        eps = float(jnp.finfo(dtype).eps)
+        self.root = optx.Newton(rtol=max(loop.rtol, 16 * eps),
+                                atol=max(loop.atol, 16 * eps * 2.0 * math.pi / sc.ppr))
+        self.term = diffrax.ODETerm(self.field)
+        self.event = diffrax.Event(self._cond, root_finder=self.root)
+
+    def field(self, t, y, args):
+        """Eq. (1); y = (φ, ω[, i]) with θ = θ_base + φ (args: u, gap, θ_base[, slope]);
+        u(t) = u + slope · t (the start-up's open-loop ramp) when a slope is given."""
+        u, _, base = args[:3]
+        if len(args) > 3:
+            u = u + args[3] * t
+        th, w = base + y[0], y[1]
+        d = jnp.asarray(self.dist.torque_Nm(th), self.dtype)
+        if self.third:
+            i = y[2]
+            return (w, (self.k * i - self.B * w - d) / self.J,
+                    (u - self.R * i - self.k * w) / self.L)
+        return (w, ((self.k / self.R) * u - (self.k * self.k / self.R + self.B) * w - d) / self.J)
+
+    @staticmethod
+    def _cond(t, y, args, **kwargs):
+        return y[0] - args[1]  # φ − (θ_next − θ_base): zero at the next pulse
+
+    def current(self, y, u):
+        """The armature current: the state, or (u − k ω)/R for the second-order plant."""
+        return y[2] if self.third else (u - self.k * y[1]) / self.R
+
+    def solve(self, t0, y0, t1, u, gap, base):
+        """[t0, t1] with u held from y0 = (φ, ω[, i]) (θ = base + φ), stopped where φ
+        reaches ``gap`` (the next pulse). Returns (t, y, hit, ok, steps)."""
+        sol = diffrax.diffeqsolve(
+            self.term, self.solver, t0, t1, None, y0, (u, gap, base),
+            saveat=diffrax.SaveAt(t1=True), stepsize_controller=self.controller,
+            event=self.event, max_steps=self.max_steps, throw=False)
+        t = sol.ts[-1]
+        y = tuple(c[-1] for c in sol.ys)
+        hit = jnp.asarray(sol.event_mask)
+        okay = _okay(sol.result)
+        return t, y, hit & okay, okay, sol.stats["num_steps"]
+
+
+    def solve_affine(self, t0, y0, t1, u0, slope, gap, base):
+        """:meth:`solve` with u(t) = u0 + slope · t (the open-loop voltage ramp of §4)."""
+        sol = diffrax.diffeqsolve(
+            self.term, self.solver, t0, t1, None, y0, (u0, gap, base, slope),
+            saveat=diffrax.SaveAt(t1=True), stepsize_controller=self.controller,
+            event=self.event, max_steps=self.max_steps, throw=False)
+        okay = _okay(sol.result)
+        return (sol.ts[-1], tuple(c[-1] for c in sol.ys), jnp.asarray(sol.event_mask) & okay,
+                okay, sol.stats["num_steps"])
+
+
+class _Reference:
+    """ω_r(θ), t_r(θ), a_r(θ), e_θ from δt for a ConstantSpeed or a SpeedProfile (§1)."""
+
+    def __init__(self, ref, dtype):
+        self.ref = ref
+        self.constant = isinstance(ref, ConstantSpeed)
+        self.dtype = dtype
+        if self.constant:
+            self.wr = jnp.asarray(ref.speed_rad_s, dtype)
+
+    def speed_at(self, theta):
+        if self.constant:
+            return self.wr
+        return jnp.asarray(self.ref.speed_at(theta), self.dtype)
+
+    def time_at(self, theta):
+        if self.constant:
+            return theta / self.wr
+        return jnp.asarray(self.ref.time_at(theta), self.dtype)
+
+    def position_error(self, theta, dt):
+        """θ_r(t) − θ for t = t_r(θ) + dt (eq. 5): ω_r δt, or the profile's exact advance."""
+        if self.constant:
+            return self.wr * dt
+        return jnp.asarray(self.ref.angle_advance_rad(theta, dt), self.dtype)
+
+    def feedforward(self, theta, kff, ka):
+        """u_ff = K_ff ω_r(θ) + K_a a_r(θ) (eq. 6 with the acceleration term, §1)."""
+        if self.constant:
+            return kff * self.wr
+        return kff * self.speed_at(theta) + ka * jnp.asarray(self.ref.acceleration_at(theta),
+                                                            self.dtype)
+
+
+class _Common:
+    """What both update kinds read off the scenario (module docstring)."""
+
+    def __init__(self, sc: Scenario, loop: TimeDomain):
+        check_time_domain(sc, loop)
+        self.dtype = dtype = jnp.result_type(sc.plant.initial_speed_rad_s)
+        self.f = f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        self.plant = _Plant(sc, loop, dtype)
+        self.ref = _Reference(sc.reference, dtype)
+        self.dth = f(2.0 * math.pi / sc.ppr)
+        kff = sc.controller.feedforward_gain_V_s_per_rad
+        if kff is None:  # a controller swapped in with eqx.tree_at: the plant's k + BR/k
+            kff = sc.motor.feedforward_gain_V_s_per_rad
+        self.kff = f(kff)
+        ka = getattr(sc.reference, "acceleration_gain_V_s2_per_rad", None)
+        if ka is None:  # docs/startup.md §1: the plant's own R J / k
+            ka = sc.motor.resistance_ohm * sc.motor.inertia_kgm2 / sc.motor.torque_constant_Nm_per_A
+        self.ka = f(ka)
+        lim = sc.actuator.limit_V()
+        self.limit = None
+        if lim is not None:
+            lim_V = f(lim)
+
+            def limit(u):
+                return jnp.clip(u, -lim_V, lim_V)
+
+            self.limit = limit
+        self.delayed = sc.actuator.delay_s is not None
+        self.tau = f(sc.actuator.delay_s) if self.delayed else None
+        res = sc.encoder.timer_resolution_s
+        self.res = None if res is None else f(res)
+        self.schedule_on = getattr(sc.controller, "schedule_on", "reference")
+        self.zero = jnp.zeros((), dtype)
+        self.i0 = jnp.zeros((), jnp.int32)
+
+    def stamp_round(self, t):
+        """The event-driven loop's timer: t_m = res · round(t / res) (res = 0: exact)."""
+        res = self.res
+        if res is None:
+            return t
+        return jnp.where(res > 0, res * jnp.round(t / jnp.where(res > 0, res, 1.0)), t)
+
+    def stamp_floor(self, t):
+        """The time-driven loop's free-running timer: floor(t / res) · res."""
+        res = self.res
+        if res is None:
+            return t
+        return jnp.where(res > 0, res * jnp.floor(t / jnp.where(res > 0, res, 1.0)), t)
+
+
+class _PulseCarry(NamedTuple):
+    t: jnp.ndarray
+    y: tuple                # (φ, ω[, i]), θ = k Δθ + φ
+    u: jnp.ndarray          # the acting voltage
+    pend: tuple             # (t_out, u_out, valid) with a delay, else ()
+    ctrl: tuple             # the law's state
+    k: jnp.ndarray          # pulses so far
+    stamp: jnp.ndarray      # t_m of the newest pulse
+    interval: jnp.ndarray   # the last pulse interval of the stamps (period estimate)
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    t_first: jnp.ndarray
+    t_last: jnp.ndarray
+    obs_max: tuple
+    steps: jnp.ndarray      # solver steps (whole run)
+
+
+def _scatter_rows(values, rows, n):
+    """Rows 1 … n of the trace from per-iteration values with their row (0: none); rows
+    never written (after a failure) repeat the last written one."""
+    idx = jnp.where(rows > 0, rows - 1, n)
+    written = jnp.zeros((n,), bool).at[idx].set(True, mode="drop")
+    src = jax.lax.cummax(jnp.where(written, jnp.arange(n), -1))
+    src = jnp.clip(src, 0, n - 1)
+
+    def one(v):
+        out = jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop")
+        return out[src]
+
+    return jax.tree.map(one, values)
+
+
+def time_domain(sc: Scenario, loop: TimeDomain, n_updates: int, settle_updates: int,
+                trace: bool) -> Result:
+    """The time-domain loop of one scenario (module docstring, docs/startup.md §3).
+
+    ``n_updates`` pulses (``update="pulse"``) or samples (``"sample"``), the first
+    ``settle_updates`` of them settling; ``trace``: keep one row per update. Returns the
+    :class:`~edcjax.result.Result` of the other loops, ``loop="time_domain"`` (pulse
+    updates, rows are pulses) or ``"time_domain_sample"`` (rows are samples).
+    :func:`edcjax.simulate` vmaps and jits it.
+    """
+    cm = _Common(sc, loop)
+    if loop.update == "sample":
+        return _sample_loop(sc, loop, cm, n_updates, settle_updates, trace)
+    return _pulse_loop(sc, loop, cm, n_updates, settle_updates, trace)
+
+
+def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace,
+                with_steps: bool = False):
+    """update="pulse": one scan iteration per pulse (two with a delay: the output instant).
+    ``with_steps``: return (Result, the solver's steps over the run) (the benchmark's)."""
+    dtype, f, plant, ref, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.ref, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    n_iter = n_updates * (2 if delayed else 1)
+    scheduled = not (ref.constant and cm.schedule_on == "reference")
+
+    def law_at(theta, interval):
+        """The law at the pulse angle θ: ω_e per ``schedule_on`` ("measured": the period
+        estimate Δθ/T_k of the stamps, §4), u_ff,k of §1."""
+        w_e = dth / interval if cm.schedule_on == "measured" else ref.speed_at(theta)
+        uff = ref.feedforward(theta, cm.kff, cm.ka)
+        return sc.controller.law(OperatingPoint(speed_rad_s=w_e, feedforward_V=uff), dtype)
+
+    # As edcjax.spatial_profile: before a pulse interval has been measured the "last
+    # interval" is Δθ/ω_r(θ_0) (so pulse 0's law is realised at ω_r(θ_0)); a stamp interval
+    # of zero (a timer coarser than the pulse period) keeps the previous one.
+    interval0 = dth / ref.speed_at(zero)
+    law0 = law_at(zero, interval0)  # ConstantSpeed: realised once at ω_r, as the spatial scan
+    # Pulse 0 at θ = 0, t = 0 (as the spatial scan): the law steps with e_t = 0.
+    cmd0, ctrl0, aux0 = law0.step(
+        law0.init(), Measurement(time_error_s=zero, reference_minus_pulse_rad=zero,
+                                 pulse_age_s=zero), limit)
+    u0 = cmd0.u_applied_V
+    has_observer = "estimated_position_error_rad" in aux0
+    w0 = f(sc.plant.initial_speed_rad_s)
+    # The third-order plant starts with the current the second-order one has (as both scans).
+    y0 = (zero, w0) + (((u0 - plant.k * w0) / plant.R,) if plant.third else ())
+    status0 = initial_status(sc, dth / ref.speed_at(zero))
+    if not ref.constant:  # a profile through standstill is the start-up's (§1)
+        status0 = jnp.where(jnp.min(sc.reference.speeds_rad_s) > 0, status0,
+                            Status.INVALID).astype(jnp.int32)
+    carry0 = _PulseCarry(
+        t=zero, y=y0, u=u0, pend=(zero, u0, jnp.asarray(False)) if delayed else (),
+        ctrl=ctrl0, k=i0, stamp=zero, interval=interval0, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u0, dtype), t_first=zero, t_last=zero,
+        obs_max=(zero,) if has_observer else (), steps=i0)
+    never = f(jnp.finfo(dtype).max / 4)
+
+    def body(c: _PulseCarry, _):
+        ok = c.status == Status.OK
+        done = ~ok | (c.k >= n_updates)
+        base = c.k.astype(dtype) * dth  # the last pulse's angle: θ = base + φ
+        t_sched = jnp.where(c.pend[2], c.pend[0], never) if delayed else never
+        # No pulse within Δθ/(min_speed_fraction · ω_r): a stall (module docstring).
+        horizon = c.t + dth / (loop.min_speed_fraction * ref.speed_at(base))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, horizon))
+        t1, y1, hit, solved, steps = plant.solve(c.t, c.y, t_end, c.u, dth, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        # at a pulse, φ is measured from the new pulse's angle on (φ − Δθ ≈ 0)
+        y1 = (jnp.where(hit, y1[0] - dth, y1[0]),) + tuple(y1[1:])
+        w1 = y1[1]
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u_act, pend = c.u, c.pend
+        if delayed:  # an output instant of the computational delay: the pending u acts
+            is_out = at_sched & c.pend[2]
+            u_act = jnp.where(is_out, c.pend[1], u_act)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+
+        # --- the pulse: stamp, e_t = t_r(θ_k) − t_m (eq. 4), the law's step
+        k1 = c.k + 1
+        theta_k = k1.astype(dtype) * dth
+        t_ref = ref.time_at(theta_k)
+        t_m = cm.stamp_round(t1)
+        interval = t_m - c.stamp
+        interval = jnp.where(interval > 0, interval, c.interval)
+        law = law_at(theta_k, interval) if scheduled else law0
+        dt_seen = t_m - t_ref
+        meas = Measurement(time_error_s=-dt_seen,
+                           reference_minus_pulse_rad=ref.position_error(theta_k, dt_seen),
+                           pulse_age_s=zero)
+        cmd, ctrl_n, aux = law.step(c.ctrl, meas, limit)
+        w_r = ref.speed_at(theta_k)
+        stall = ~done & ~hit & ~at_sched
+        good, status = check_update(
+            c.status, finite & jnp.where(hit, jnp.isfinite(cmd.u_applied_V), True),
+            ~stall & jnp.where(hit, w1 > loop.min_speed_fraction * w_r, True),
+            jnp.where(hit, w1 <= loop.max_speed_fraction * w_r, True))
+        status = jnp.where(done, c.status, status)
+        failed_at = jnp.where(ok & ~done & ~good, k1, c.failed_at)
+        upd = hit & good
+        dt_true = t1 - t_ref
+        e_theta = ref.position_error(theta_k, dt_true)  # the true e_θ (eq. 5)
+        u_app = cmd.u_applied_V
+        if delayed:  # u_k acts from t_k + τ
+            pend = (jnp.where(upd, t1 + tau, pend[0]), jnp.where(upd, u_app, pend[1]),
+                    pend[2] | upd)
+        else:
+            u_act = jnp.where(upd, u_app, u_act)
+        in_win = upd & (k1 > settle_updates)
+        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
+        stats = c.stats.update(upd, in_win, e_theta, u_app, saturated)
+        obs = c.obs_max
+        if has_observer:
+            eh = aux["estimated_position_error_rad"]
+            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        # a failed scenario keeps its last good state (the failing solve's end is dropped)
+        adv = ~done & (status == Status.OK)
+        new = _PulseCarry(
+            t=jnp.where(adv, t1, c.t), y=freeze(adv, y1, c.y), u=u_act, pend=pend,
+            ctrl=freeze(upd, ctrl_n, c.ctrl), k=jnp.where(upd, k1, c.k),
+            stamp=jnp.where(upd, t_m, c.stamp), interval=jnp.where(upd, interval, c.interval),
+            status=status, failed_at=failed_at, stats=stats,
+            t_first=jnp.where(in_win & (c.stats.count == 0), t1, c.t_first),
+            t_last=jnp.where(in_win, t1, c.t_last), obs_max=obs,
+            steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
+        out = None
+        if trace:
+            out = (jnp.where(upd, k1, 0),
+                   (t1, e_theta, w1, u_app, cmd.u_command_V, -dt_true,
+                    plant.current(y1, u_act), w_r,
+                    aux.get("estimated_position_error_rad", zero),
+                    aux.get("estimated_speed_error_rad_s", zero)))
+        return new, out
+
+    final, ys = jax.lax.scan(body, carry0, None, length=n_iter)
+
+    stats = final.stats
+    count = stats.count
+    mean, deviation = stats.mean_and_deviation()
+    span = final.t_last - final.t_first
+    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span, 1.0), zero)
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
+        status=final.status, failed_at_update=final.failed_at, n_window_updates=count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        max_observer_error_rad=final.obs_max[0] if has_observer else None)
+    tr = None
+    if trace:
+        rows, vals = ys
+        t_s, e, w, u, ucmd, et, cur, wref, eh, dwh = _scatter_rows(vals, rows, n_updates)
+        upd = jnp.arange(1, n_updates + 1, dtype=jnp.int32)
+        fields = dict(
+            update=upd, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+            theta_rad=upd.astype(dtype) * dth, time_error_s=et,
+            u_command_V=ucmd if limit is not None else None, current_A=cur,
+            estimated_position_error_rad=eh if has_observer else None,
+            estimated_omega_rad_s=wref + dwh if has_observer else None)
+        if not ref.constant:
+            fields["reference_speed_rad_s"] = wref
+        tr = Trace(**fields)
+    result = Result(summary=summary, trace=tr, loop="time_domain")
+    return (result, final.steps) if with_steps else result
+
+
+def pulse_loop_with_steps(sc: Scenario, loop: TimeDomain, n_pulses: int):
+    """(e_θ per pulse, status, solver steps) of the pulse loop (benchmarks/timedomain_solvers.py)."""
+    res, steps = _pulse_loop(sc, loop, _Common(sc, loop), n_pulses, 0, True, with_steps=True)
+    return res.trace.position_error_rad, res.summary.status, steps
+
+
+class _Interval(NamedTuple):
+    """The inner loop's state over one sample interval (update="sample")."""
+
+    t: jnp.ndarray
+    y: tuple
+    k: jnp.ndarray
+    stamp: jnp.ndarray
+    got: jnp.ndarray
+    u: jnp.ndarray
+    pend: tuple
+    w_min: jnp.ndarray
+    ok: jnp.ndarray
+    steps: jnp.ndarray
+    count: jnp.ndarray
+
+
+class _SampleCarry(NamedTuple):
+    iv: _Interval
+    ctrl: tuple
+    j: jnp.ndarray
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    n_settle: jnp.ndarray
+    obs_max: tuple
+
+
+def _sample_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Result:
+    """update="sample": a scan over samples; within each sample interval a while loop of
+    solves stopped at every pulse (stamped) and at the output instant of a delay.
+
+    The scan over samples has the fixed length n_updates; the pulses within a sample are an
+    ``equinox.internal.while_loop`` (checkpointed, so reverse-mode works) bounded by
+    ``loop.max_steps`` events per sample, because their number depends on the (possibly
+    traced) speed.
+    """
+    import equinox.internal as eqxi
+
+    dtype, f, plant, ref, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.ref, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    T = f(loop.sample_period_s)
+    wr = ref.wr
+    kff = cm.kff
+    law = sc.controller.law(OperatingPoint(speed_rad_s=wr, feedforward_V=kff * wr), dtype)
+
+    def control(ctrl, k, stamp, t_j):
+        # the newest pulse k with its stamp, read at t_j (as edcjax.timedriven)
+        age = t_j - stamp
+        ref_minus_pulse = wr * t_j - k.astype(dtype) * dth
+        meas = Measurement(time_error_s=age - ref_minus_pulse / wr,
+                           reference_minus_pulse_rad=ref_minus_pulse, pulse_age_s=age)
+        return law.step(ctrl, meas, limit)
+
+    # t_0 = 0: θ = 0 is pulse 0, stamped at 0; the controller steps there (as timedriven).
+    cmd0, ctrl0, aux0 = control(law.init(), i0, zero, zero)
+    u0 = cmd0.u_applied_V
+    has_observer = "estimated_position_error_rad" in aux0
+    w0 = f(sc.plant.initial_speed_rad_s)
+    y0 = (zero, w0) + (((u0 - plant.k * w0) / plant.R,) if plant.third else ())
+    status0 = initial_status(sc, T)
+    iv0 = _Interval(t=zero, y=y0, k=i0, stamp=zero, got=jnp.asarray(False), u=u0,
+                    pend=(zero, u0, jnp.asarray(False)) if delayed else (), w_min=w0,
+                    ok=jnp.asarray(True), steps=i0, count=i0)
+    carry0 = _SampleCarry(
+        iv=iv0, ctrl=ctrl0, j=i0, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u0, dtype), n_settle=i0, obs_max=(zero,) if has_observer else ())
+
+    def interval(iv: _Interval, t_j):
+        """[t, t_j]: solves stopped at each pulse and at the pending output."""
+
+        def cond(v):
+            return v.ok & (v.t < t_j)
+
+        def one(v: _Interval):
+            t_end = t_j
+            if delayed:
+                t_end = jnp.where(v.pend[2], jnp.minimum(v.pend[0], t_j), t_j)
+            base = v.k.astype(dtype) * dth
+            t1, y1, hit, solved, steps = plant.solve(v.t, v.y, t_end, v.u, dth, base)
+            y1 = (jnp.where(hit, y1[0] - dth, y1[0]),) + tuple(y1[1:])
+            ok = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+            u, pend = v.u, v.pend
+            if delayed:
+                is_out = ~hit & v.pend[2] & (t_end == v.pend[0])
+                u = jnp.where(is_out, v.pend[1], u)
+                pend = (pend[0], pend[1], pend[2] & ~is_out)
+            # the reached end is exactly t_j (diffrax stops at t1), so the loop ends there
+            t1 = jnp.where(~hit & (t_end == t_j), t_j, t1)
+            return _Interval(
+                t=t1, y=y1, k=jnp.where(hit, v.k + 1, v.k),
+                stamp=jnp.where(hit, cm.stamp_floor(t1), v.stamp), got=v.got | hit, u=u,
+                pend=pend, w_min=jnp.minimum(v.w_min, y1[1]), ok=ok,
+                steps=v.steps + steps.astype(jnp.int32), count=v.count + 1)
+
+        return eqxi.while_loop(cond, one, iv, max_steps=loop.max_steps, kind="checkpointed")
+
+    def body(c: _SampleCarry, _):
+        ok = c.status == Status.OK
+        j1 = c.j + 1
+        t_j = j1.astype(dtype) * T
+        iv = c.iv._replace(got=jnp.asarray(False), w_min=c.iv.y[1], ok=jnp.asarray(True))
+        # a failed scenario solves nothing more (a zero-length interval)
+        iv = interval(iv, jnp.where(ok, t_j, c.iv.t))
+        cmd, ctrl_n, aux = control(c.ctrl, iv.k, iv.stamp, t_j)
+        w1 = iv.y[1]
+        finite = iv.ok & (iv.t == t_j) & jnp.isfinite(cmd.u_applied_V)
+        good, status = check_update(c.status, finite, iv.w_min > loop.min_speed_fraction * wr,
+                                    w1 <= loop.max_speed_fraction * wr)
+        failed_at = jnp.where(ok & ~good, j1, c.failed_at)
+        u_app = cmd.u_applied_V
+        if delayed:  # u_j acts from t_j + τ
+            iv_n = iv._replace(pend=(t_j + tau, u_app, jnp.asarray(True)))
+        else:
+            iv_n = iv._replace(u=u_app)
+        e_theta = wr * t_j - (iv.k.astype(dtype) * dth + iv.y[0])  # θ_r − θ (eq. 5)
+        in_win = good & (j1 > settle_updates)
+        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
+        stats = c.stats.update(good, in_win, e_theta, u_app, saturated)
+        obs = c.obs_max
+        if has_observer:
+            eh = aux["estimated_position_error_rad"]
+            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        new = _SampleCarry(
+            iv=freeze(good, iv_n, c.iv), ctrl=freeze(good, ctrl_n, c.ctrl),
+            j=jnp.where(good, j1, c.j), status=status, failed_at=failed_at, stats=stats,
+            n_settle=jnp.where(good & (j1 == settle_updates), iv.k, c.n_settle), obs_max=obs)
+        out = None
+        if trace:
+            out = (good, (t_j, e_theta, w1, u_app, cmd.u_command_V, plant.current(iv.y, u_app),
+                          iv.k, iv.stamp, iv.got, aux.get("estimated_position_error_rad", zero),
+                          aux.get("estimated_speed_error_rad_s", zero)))
+        return new, out
+
+    final, ys = jax.lax.scan(body, carry0, None, length=n_updates)
+
+    stats = final.stats
+    count = stats.count
+    cnt_f = count.astype(dtype)
+    mean, deviation = stats.mean_and_deviation()
+    has = count > 0
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean,
+        update_rate_Hz=jnp.where(has, 1.0 / T, zero), status=final.status,
+        failed_at_update=final.failed_at, n_window_updates=count, u_min_V=stats.u_min,
+        u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        pulse_rate_Hz=jnp.where(has, (final.iv.k - final.n_settle).astype(dtype)
+                                / (jnp.maximum(cnt_f, 1.0) * T), zero),
+        max_observer_error_rad=final.obs_max[0] if has_observer else None, missed_pulses=i0)
+    tr = None
+    if trace:
+        good, vals = ys
+        rows = jnp.where(good, jnp.arange(1, n_updates + 1, dtype=jnp.int32), 0)
+        t_s, e, w, u, ucmd, cur, cnt, stamp, got, eh, dwh = _scatter_rows(vals, rows, n_updates)
+        upd = jnp.arange(1, n_updates + 1, dtype=jnp.int32)
+        tr = Trace(
+            update=upd, t_s=upd.astype(dtype) * T, position_error_rad=e, omega_rad_s=w, u_V=u,
+            pulse_count=cnt, last_pulse_time_s=stamp, new_pulse=got, u_command_V=ucmd,
+            current_A=cur, estimated_position_error_rad=eh if has_observer else None,
+            estimated_omega_rad_s=wr + dwh if has_observer else None)
+    return Result(summary=summary, trace=tr, loop="time_domain_sample")
+
+
+# ------------------------------------------------------------------ start-up (§4)
+STALL_S = 5.0
+"""A start-up segment with no pulse for this long [s] is a stall (as edcjax.reference_startup's
+default ``max_segment_s``): from rest the pulse intervals are long, so no speed threshold
+relative to ω_r applies (docs/startup.md §4)."""
+
+
+class TimeDomainStartup(NamedTuple):
+    """What :func:`time_domain_startup` returns.
+
+    Attributes:
+        result: a :class:`~edcjax.result.Result` (``loop="time_domain"``) whose trace has one
+            row per pulse in pulse order, ``n_iterations`` rows: row j is pulse j + 1 where
+            ``update`` ≥ 1; rows the run did not reach (or after the hand-over) have
+            ``update`` = 0. Columns: ``update`` (k), ``t_s`` (true t_k), ``theta_rad`` (the true
+            pulse angle (k − 1 + f) Δθ), ``omega_rad_s``, ``u_V`` (acting from pulse k: the
+            open-loop ramp's value at t_k in the open loop; the update's output, after the
+            limit, in the closed loop, also with a delay, where it acts from t_k + τ),
+            ``u_command_V``, ``current_A`` (third order: i(t_k); second order: (u_V − k ω)/R),
+            ``time_error_s`` (e_t of the stamps, 0 in the open loop), ``position_error_rad``
+            (e_θ = θ_r(t_k) − θ_k, true; 0 in the open loop), ``reference_speed_rad_s`` (ω_r(θ_k),
+            NaN in the open loop), ``phase`` (0 open loop, 1 time-domain closed loop). The
+            summary's statistics cover the closed-loop pulses.
+        start: the :class:`~edcjax.spatial_profile.SpatialStart` at the hand-over pulse (with
+            ``handover=False``, or if no hand-over happened: the state at the last pulse).
+        handover_pulse: k of the hand-over (int32), −1 if none.
+        speed_estimate_rad_s: ω̂ at each row's pulse (NaN where no row).
+        steps: the solver's steps over the run (int32).
+    """
+
+    result: Result
+    start: object
+    handover_pulse: jnp.ndarray
+    speed_estimate_rad_s: jnp.ndarray
+    steps: jnp.ndarray
+
+
+class _StartCarry(NamedTuple):
+    t: jnp.ndarray
+    y: tuple                # (φ, ω[, i]), θ = θ_k + φ (θ_0 = 0: the rest)
+    u0: jnp.ndarray         # acting u = u0 + slope · t (the open-loop ramp: slope > 0)
+    slope: jnp.ndarray
+    pend: tuple             # (t_out, u_out, valid) with a delay, else ()
+    ctrl: tuple
+    k: jnp.ndarray
+    closed: jnp.ndarray     # the controller acts (from pulse 1 "edc", N "ramp")
+    handed: jnp.ndarray
+    est: tuple              # (stamp, θ, v, T) of the last pulse (the rest: zeros)
+    w_hat: jnp.ndarray
+    interval: jnp.ndarray   # the last stamp interval T_k
+    anchor: tuple           # (ω̂_N, θ_N, t_r(θ_N)) of the "ramp" reference
+    t_ref: jnp.ndarray      # t_r(θ_k) at the last pulse (accumulated per pulse, no drift)
+    u_out: jnp.ndarray
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    stats: WindowStats
+    steps: jnp.ndarray
+
+
+def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: int,
+                        handover: bool) -> TimeDomainStartup:
+    """The start-up from standstill in the time domain (docs/startup.md §4), the engine of
+    :func:`edcjax.startup.startup`; pure, vmappable (one scenario).
+
+    Args:
+        sc: the scenario; its reference a :class:`~edcjax.profiles.SpeedProfile` (ω_* its
+            final speed; ``"edc"``: from ω_0 = 0), ``actuator.voltage_limit_V`` set.
+        startup: :class:`edcjax.startup.StartUp` (strategy, first_pulse_fraction,
+            speed_estimate, ramp_V_per_s, open_loop_pulses, handover_fraction).
+        loop: :class:`~edcjax.loops.TimeDomain` with ``update="pulse"`` (the event-driven
+            controller; ``"sample"`` is not implemented here: a ValueError).
+        n_iterations: the scan length (static): at least the pulses to run, plus one output
+            instant per pulse with a delay, plus 2 (the end of the open-loop ramp).
+        handover: stop at the hand-over pulse (static); False: run all iterations.
+
+    At t = 0: θ = 0, ω = 0, i = 0. Pulse k at (k − 1 + f) Δθ, stamped (true, or
+    res · round(t/res)). Speed estimate ω̂_k (``speed_estimate``): "period" Δθ_k/T_k;
+    "accel" v_2 + (v_2 − v_1) T_k/(T_(k−1) + T_k), the rest state as pulse 0 (v_1 = 0,
+    T_0 = 0, so ω̂_1 = 2θ_1/t_1). "edc": u = clip(K_a a_r(0)) before pulse 1, t_r(θ) of the
+    profile; "ramp": u(t) = min(r t, limit) until pulse N = open_loop_pulses (a scheduled
+    stop where the ramp reaches the limit), then the controller on the linear ramp from
+    ω̂_N to ω_* at α (the profile's largest (ω_i² − ω_(i−1)²)/(2Θ_i)), anchored at pulse
+    N's stamp: t_r(θ) = c_N + time_advance_s(θ_N, θ), held at ω_* after it (decelerating
+    at α if ω̂_N > ω_*). At a closed-loop pulse the law is realised at ω_e = ω̂_k
+    (``schedule_on="measured"``) or ω_r(θ_k) with u_ff,k = K_ff ω_r + K_a a_r (§1), stepped
+    with e_t = t_r(θ_k) − c_k; its first step is the first closed-loop pulse (zero history).
+    Hand-over: at the first closed-loop pulse k ≥ 3 with true ω ≥ handover_fraction · ω_*
+    (after the update there) the run stops; ``start`` holds the state (δt = t_k − t_r(θ_k),
+    Δω = ω − ω_r(θ_k), i, the law's state, the acting u and, with a delay, the pending one,
+    T_k, the anchored reference).
+
+    Failure as data: no pulse for :data:`STALL_S` (STALLED), ω above
+    ``max_speed_fraction`` · ω_* (OVERSPEED), a solver failure or a non-finite state
+    (NONFINITE): frozen, the rest of the iterations masked.
+    """
+    from .profiles import SpeedProfile
+    from .spatial_profile import SpatialStart
+
+    if loop.update != "pulse":
+        raise ValueError("time_domain_startup: TimeDomain(update='sample') (the baseline's "
+                         "start-up) is not implemented in this engine yet; use update='pulse'")
+    if not isinstance(sc.reference, SpeedProfile):
+        raise ValueError("reference: a start-up needs a SpeedProfile (docs/startup.md §4)")
+    if sc.actuator.limit_V() is None:
+        raise ValueError("actuator.voltage_limit_V is required for a start-up (docs/startup.md §4)")
+    cm = _Common(sc, loop)
+    dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
+    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
+    lim = f(sc.actuator.limit_V())
+    prof = sc.reference
+    speeds = f(prof.speeds_rad_s)
+    w_star = speeds[-1]
+    frac = float(startup.first_pulse_fraction)
+    strategy = startup.strategy
+    estimate = startup.speed_estimate
+    n_open = int(startup.open_loop_pulses) if strategy == "ramp" else 1
+    h_speed = float(startup.handover_fraction) * w_star if handover else None
+    ka = cm.ka
+    alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2) / (2.0 * f(prof.ramp_length_rad)))
+    measured = cm.schedule_on == "measured"
+
+    def pulse_angle(k):  # pulse k ≥ 1 at (k − 1 + f) Δθ, the rest (k = 0) at 0
+        return jnp.where(k >= 1, (k.astype(dtype) - 1.0 + frac) * dth, zero)
+
+    def ramp_profile(anchor):
+        w_hat, theta_n, _ = anchor
+        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * alpha), 1e-9 * dth)
+        return SpeedProfile(jnp.stack([w_hat, w_star]), theta_n[None], length[None],
+                            ka, "linear")
+
+    def reference(anchor):
+        return prof if strategy == "edc" else ramp_profile(anchor)
+
+    # before pulse 1: "edc" the planned acceleration's voltage; "ramp" u = r t
+    if strategy == "edc":
+        u_start = jnp.clip(cm.kff * f(prof.speed_at(zero)) + ka * f(prof.acceleration_at(zero)),
+                           -lim, lim)
+        slope0 = zero
+    else:
+        u_start = zero
+        slope0 = f(startup.ramp_V_per_s)
+    t_cap = lim / slope0 if strategy == "ramp" else None  # where the ramp reaches the limit
+    law_template = sc.controller.law(OperatingPoint(speed_rad_s=w_star,
+                                                    feedforward_V=cm.kff * w_star), dtype)
+    ctrl0 = law_template.init()
+    _, _, aux0 = law_template.step(ctrl0, Measurement(zero, zero, zero), limit)
+    y0 = (zero, zero) + ((zero,) if plant.third else ())
+    status0 = initial_status(sc, dth / w_star)
+    carry0 = _StartCarry(
+        t=zero, y=y0, u0=u_start, slope=slope0,
+        pend=(zero, zero, jnp.asarray(False)) if delayed else (), ctrl=ctrl0, k=i0,
+        closed=jnp.asarray(False), handed=jnp.asarray(False), est=(zero, zero, zero, zero),
+        w_hat=zero, interval=zero, anchor=(0.5 * w_star, zero, zero), t_ref=zero,
+        u_out=u_start, status=status0,
+        failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        stats=WindowStats.start(u_start, dtype), steps=i0)
+    never = f(jnp.finfo(dtype).max / 4)
+
+    def solve(c, t_end, gap, base):
+        # u(t) = u0 + slope · t over the segment (slope > 0 only on the open-loop ramp)
+        return plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope, gap, base)
+
+    def body(c: _StartCarry, _):
+        ok = c.status == Status.OK
+        done = ~ok | c.handed
+        base = pulse_angle(c.k)
+        gap = pulse_angle(c.k + 1) - base
+        t_sched = never
+        if delayed:
+            t_sched = jnp.where(c.pend[2], c.pend[0], t_sched)
+        if strategy == "ramp":
+            ramping = c.slope > 0
+            t_sched = jnp.minimum(t_sched, jnp.where(ramping & (c.t < t_cap), t_cap, never))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
+        t1, y1, hit, solved, steps = solve(c, t_end, gap, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
+        w1 = y1[1]
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u0, slope, pend = c.u0, c.slope, c.pend
+        if strategy == "ramp":  # the ramp reaches the limit: u = limit from here
+            capped = at_sched & ramping & (t1 >= t_cap)
+            u0 = jnp.where(capped, lim, u0)
+            slope = jnp.where(capped, zero, slope)
+        if delayed:
+            is_out = at_sched & pend[2] & (t_end == pend[0])
+            u0 = jnp.where(is_out, pend[1], u0)
+            slope = jnp.where(is_out, zero, slope)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+
+        # --- pulse k1: stamp, speed estimate
+        k1 = c.k + 1
+        theta_k = pulse_angle(k1)
+        c_k = cm.stamp_round(t1)
+        c_prev, th_prev, v_prev, T_prev = c.est
+        T_k = c_k - c_prev
+        v2 = (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0)
+        v2 = jnp.where(T_k > 0, v2, jnp.inf)
+        if estimate == "period":
+            w_hat = v2
+        else:
+            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        # the "ramp" strategy's reference starts at pulse N, anchored at its stamp
+        starts_here = hit & ~c.closed & (k1 >= n_open)
+        w_anchor = jnp.where(jnp.isfinite(w_hat), w_hat, w_star)
+        anchor = jax.tree.map(lambda a, b: jnp.where(starts_here, a, b),
+                              (w_anchor, theta_k, c_k), c.anchor)
+        closed = c.closed | starts_here
+        ref = reference(anchor)
+        # t_r(θ_k): accumulated per pulse ("edc" from t_r(0) = 0; "ramp" from c_N at θ_N)
+        adv = jnp.asarray(ref.time_advance_s(base, theta_k), dtype)
+        t_ref = jnp.where(starts_here & (strategy == "ramp"), c_k, c.t_ref + adv)
+        w_r = jnp.asarray(ref.speed_at(theta_k), dtype)
+        uff = cm.kff * w_r + ka * jnp.asarray(ref.acceleration_at(theta_k), dtype)
+        w_e = jnp.where(jnp.isfinite(w_hat) & (w_hat > 0), w_hat, w_r) if measured else w_r
+        law = sc.controller.law(OperatingPoint(speed_rad_s=w_e, feedforward_V=uff), dtype)
+        dt_seen = c_k - t_ref
+        meas = Measurement(time_error_s=-dt_seen,
+                           reference_minus_pulse_rad=jnp.asarray(
+                               ref.angle_advance_rad(theta_k, dt_seen), dtype),
+                           pulse_age_s=zero)
+        cmd, ctrl_n, aux = law.step(c.ctrl, meas, limit)
+        act = hit & closed
+        stall = ~done & ~hit & ~at_sched
+        good, status = check_update(
+            c.status, finite & jnp.where(act, jnp.isfinite(cmd.u_applied_V), True), ~stall,
+            jnp.where(hit, w1 <= loop.max_speed_fraction * w_star, True))
+        status = jnp.where(done, c.status, status)
+        failed_at = jnp.where(ok & ~done & ~good, k1, c.failed_at)
+        upd = act & good
+        pulse_ok = hit & good
+        u_app = cmd.u_applied_V
+        if delayed:
+            pend = (jnp.where(upd, t1 + tau, pend[0]), jnp.where(upd, u_app, pend[1]),
+                    pend[2] | upd)
+        else:
+            u0 = jnp.where(upd, u_app, u0)
+            slope = jnp.where(upd, zero, slope)
+        u_acting = u0 + slope * t1  # what acts from pulse k (open loop: the ramp's value)
+        u_row = jnp.where(act, u_app, u_acting)
+        e_theta = jnp.where(act, jnp.asarray(ref.angle_advance_rad(theta_k, t1 - t_ref), dtype),
+                            zero)
+        stats = c.stats.update(pulse_ok, upd, e_theta, u_row,
+                               (cmd.u_applied_V != cmd.u_command_V) & upd)
+        handed = c.handed
+        if handover:
+            handed = handed | (upd & (k1 >= 3) & (w1 >= h_speed))
+        adv_ok = ~done & (status == Status.OK)
+        keep = lambda new, old: jnp.where(pulse_ok, new, old)  # noqa: E731
+        new = _StartCarry(
+            t=jnp.where(adv_ok, t1, c.t), y=freeze(adv_ok, y1, c.y),
+            u0=jnp.where(adv_ok, u0, c.u0), slope=jnp.where(adv_ok, slope, c.slope),
+            pend=freeze(adv_ok, pend, c.pend), ctrl=freeze(upd, ctrl_n, c.ctrl),
+            k=keep(k1, c.k), closed=keep(closed, c.closed), handed=handed,
+            est=jax.tree.map(keep, (c_k, theta_k, jnp.where(jnp.isfinite(v2), v2, zero), T_k),
+                             c.est),
+            w_hat=keep(w_hat, c.w_hat), interval=keep(T_k, c.interval),
+            anchor=jax.tree.map(keep, anchor, c.anchor), t_ref=keep(t_ref, c.t_ref),
+            u_out=jnp.where(upd, u_app, c.u_out), status=status, failed_at=failed_at,
+            stats=stats, steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
+        cur = plant.current(y1, u_row)
+        row = (jnp.where(pulse_ok, k1, 0),
+               (t1, theta_k, w1, u_row, jnp.where(act, cmd.u_command_V, u_row),
+                cur, jnp.where(act, -dt_seen, zero), e_theta,
+                jnp.where(act, w_r, jnp.nan), jnp.where(act, 1, 0).astype(jnp.int32), w_hat))
+        return new, row
+
+    final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
+    n = n_iterations
+    idx = jnp.where(rows > 0, rows - 1, n)
+    t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
+        jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
+    upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
+    wref = jnp.where(upd_col > 0, wref, jnp.nan)
+    what = jnp.where(upd_col > 0, what, jnp.nan)
+    stats = final.stats
+    mean, deviation = stats.mean_and_deviation()
+    summary = Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=zero,
+        status=final.status, failed_at_update=final.failed_at, n_window_updates=stats.count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction())
+    trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+                  theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
+                  reference_speed_rad_s=wref, phase=phase)
+    result = Result(summary=summary, trace=trace, loop="time_domain")
+
+    # --- the state at the hand-over pulse (or the last pulse) as a SpatialStart
+    ref = reference(final.anchor)
+    theta_k = pulse_angle(final.k)
+    w_r = jnp.asarray(ref.speed_at(theta_k), dtype)
+    dt_s = final.t - final.t_ref
+    if delayed:
+        u_V, u_next = final.u0, final.pend[1]
+    else:
+        u_V, u_next = final.u0, None
+    start = SpatialStart(
+        pulse_index=final.k, theta_rad=theta_k, time_s=final.t, dt_s=dt_s,
+        dw_rad_s=final.y[1] - w_r, current=(final.y[2],) if plant.third else (),
+        control=final.ctrl, u_V=u_V, last_interval_s=final.interval, reference=ref,
+        u_next_V=u_next)
+    k_h = jnp.where(final.handed, final.k, -1).astype(jnp.int32)
+    del aux0
+    return TimeDomainStartup(result=result, start=start, handover_pulse=k_h,
+                             speed_estimate_rad_s=what, steps=final.steps)
