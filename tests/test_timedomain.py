@@ -199,3 +199,82 @@ def test_measured_schedule_on_a_profile_agrees_with_the_spatial_scan():
     td = simulate(sc, TimeDomain(), Window.of(n, settle))
     np.testing.assert_allclose(np.asarray(td.trace.position_error_rad),
                                np.asarray(sp.trace.position_error_rad), rtol=0, atol=E_TOL_RAD)
+
+
+# ------------------------------------------------------------------ start-up engine (§4)
+def _startup_scenario(**kw):
+    from edcjax.controllers import hc2 as _hc2
+
+    prof = SpeedProfile.ramp(0.0, 388.0, duration_s=0.3)
+    kw.setdefault("controller", _hc2())
+    return Scenario.build(profile=prof, voltage_limit_V=24.0, **kw)
+
+
+def _startup_spec(strategy, estimate, schedule_on, **ctrl):
+    return {"motor": {}, "encoder": {"ppr": 1},
+            "reference": {"speeds_rad_s": [0.0, 388.0], "ramp_s": [0.3]},
+            "controller": {"type": "Hc2", "kp": 1.0, "kd": 12.0, "voltage_limit_V": 24.0,
+                           "schedule_on": schedule_on, **ctrl},
+            "startup": {"strategy": strategy, "speed_estimate": estimate}}
+
+
+@pytest.mark.parametrize("strategy, estimate, schedule_on", [
+    ("edc", "accel", "reference"), ("ramp", "period", "measured")])
+def test_startup_engine_agrees_with_reference_startup(strategy, estimate, schedule_on):
+    # docs/startup.md §6 acceptance: pulse times within 1e-9 s, the current within 1e-6 A
+    # (measured here: ≤ 3e-12 s and ≤ 4e-10 A; the scipy reference runs DOP853 at rtol 1e-12).
+    from edcjax.reference_startup import simulate_startup
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    sc = _startup_scenario(controller=hc2(schedule_on=schedule_on))
+    su = StartUp(strategy=strategy, speed_estimate=estimate, handover_fraction=float("inf"))
+    n = 30
+    out = jax.jit(lambda s: time_domain_startup(s, su, TimeDomain(), n + 3, False))(sc)
+    ref = simulate_startup(_startup_spec(strategy, estimate, schedule_on), n_pulses=n)
+    assert int(out.result.summary.status) == Status.OK and int(ref["status"]) == 0
+    tr = out.result.trace
+    np.testing.assert_array_equal(np.asarray(tr.update)[:n], ref["pulse"])
+    np.testing.assert_allclose(np.asarray(tr.t_s)[:n], ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.current_A)[:n], ref["current_after_A"], rtol=0,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.u_V)[:n], ref["u_V"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tr.phase)[:n], ref["phase"])
+    np.testing.assert_allclose(np.asarray(out.speed_estimate_rad_s)[:n],
+                               ref["speed_estimate_rad_s"], rtol=1e-8)
+    closed = ref["phase"] == 1
+    np.testing.assert_allclose(np.asarray(tr.position_error_rad)[:n][closed],
+                               ref["position_error_rad"][closed], rtol=0, atol=1e-7)
+
+
+def test_startup_engine_hands_over_a_consistent_state_and_vmaps():
+    # A batch over the inertia (0.55×, 1×, 2.2×): each scenario hands over at its own pulse (the
+    # event counts differ under one vmap); the SpatialStart is the state at that pulse.
+    from edcjax import stack
+    from edcjax.motor import MotorParams
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    scs = [_startup_scenario(motor=MotorParams(inertia_kgm2=J)) for J in (1.0e-4, 1.83e-4, 4.0e-4)]
+    su = StartUp(handover_fraction=0.8)
+    n_iter = 24
+    fn = jax.jit(jax.vmap(lambda s: time_domain_startup(s, su, TimeDomain(), n_iter, True)))
+    out = fn(stack(scs))
+    k_h = np.asarray(out.handover_pulse)
+    assert np.all(k_h >= 3) and len(set(k_h.tolist())) > 1
+    tr = out.result.trace
+    for i, k in enumerate(k_h):
+        rows = np.asarray(tr.update[i])
+        assert rows[k - 1] == k and np.all(rows[k:] == 0)  # nothing after the hand-over
+        w = np.asarray(tr.omega_rad_s[i])[k - 1]
+        assert w >= 0.8 * 388.0 and np.asarray(tr.omega_rad_s[i])[k - 2] < 0.8 * 388.0
+        st = jax.tree.map(lambda x, i=i: x[i], out.start)
+        assert int(st.pulse_index) == k
+        np.testing.assert_allclose(float(st.time_s), np.asarray(tr.t_s[i])[k - 1], rtol=0,
+                                   atol=0)
+        w_r = float(st.reference.speed_at(st.theta_rad))
+        np.testing.assert_allclose(float(st.dw_rad_s) + w_r, w, rtol=1e-12)
+        # e_θ = θ_r(t_k) − θ_k from the handed-over δt, as the spatial loop will read it
+        np.testing.assert_allclose(float(st.reference.angle_advance_rad(st.theta_rad, st.dt_s)),
+                                   np.asarray(tr.position_error_rad[i])[k - 1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(float(st.u_V), np.asarray(tr.u_V[i])[k - 1], rtol=0, atol=0)
