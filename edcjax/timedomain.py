@@ -81,7 +81,7 @@ __all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_do
 
 
 # ------------------------------------------------------------------------------ checks
-def check_time_domain(sc: Scenario, loop: TimeDomain) -> None:
+def check_time_domain(sc: Scenario, loop: TimeDomain, *, startup: bool = False) -> None:
     """Refuse what the time-domain loop does not model (docs/startup.md §3): one-line
     ``ValueError`` naming the key. Only the scenario's structure is read, so it runs before
     anything is compiled, also on a traced scenario."""
@@ -100,7 +100,7 @@ def check_time_domain(sc: Scenario, loop: TimeDomain) -> None:
     for bad, key in refused:
         if bad:
             raise ValueError(f"{key} is not modelled by the TimeDomain loop (docs/startup.md §3)")
-    if loop.update == "sample" and not isinstance(sc.reference, ConstantSpeed):
+    if loop.update == "sample" and not startup and not isinstance(sc.reference, ConstantSpeed):
         raise ValueError("reference: a speed profile with TimeDomain(update='sample') (the "
                          "time-driven baseline) is not modelled; use update='pulse'")
 
@@ -224,8 +224,8 @@ class _Reference:
 class _Common:
     """What both update kinds read off the scenario (module docstring)."""
 
-    def __init__(self, sc: Scenario, loop: TimeDomain):
-        check_time_domain(sc, loop)
+    def __init__(self, sc: Scenario, loop: TimeDomain, startup: bool = False):
+        check_time_domain(sc, loop, startup=startup)
         self.dtype = dtype = jnp.result_type(sc.plant.initial_speed_rad_s)
         self.f = f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
         self.plant = _Plant(sc, loop, dtype)
@@ -736,14 +736,13 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     from .profiles import SpeedProfile
     from .spatial_profile import SpatialStart
 
-    if loop.update != "pulse":
-        raise ValueError("time_domain_startup: TimeDomain(update='sample') (the baseline's "
-                         "start-up) is not implemented in this engine yet; use update='pulse'")
     if not isinstance(sc.reference, SpeedProfile):
         raise ValueError("reference: a start-up needs a SpeedProfile (docs/startup.md §4)")
     if sc.actuator.limit_V() is None:
         raise ValueError("actuator.voltage_limit_V is required for a start-up (docs/startup.md §4)")
-    cm = _Common(sc, loop)
+    if loop.update == "sample":
+        return _startup_sample(sc, startup, loop, n_iterations)
+    cm = _Common(sc, loop, startup=True)
     dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
     limit, delayed, tau = cm.limit, cm.delayed, cm.tau
     lim = f(sc.actuator.limit_V())
@@ -942,4 +941,236 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     k_h = jnp.where(final.handed, final.k, -1).astype(jnp.int32)
     del aux0
     return TimeDomainStartup(result=result, start=start, handover_pulse=k_h,
+                             speed_estimate_rad_s=what, steps=final.steps)
+
+
+class _SampleStartCarry(NamedTuple):
+    t: jnp.ndarray
+    y: tuple
+    u0: jnp.ndarray
+    slope: jnp.ndarray
+    pend: tuple
+    obs: tuple              # the observer's absolute prediction (θ̂⁻, ω̂⁻) for the next sample
+    j: jnp.ndarray          # the next sample's index (t_j = j T_s)
+    k: jnp.ndarray
+    stamp: jnp.ndarray      # the newest pulse's stamp (floored)
+    est: tuple
+    w_hat: jnp.ndarray
+    anchored: jnp.ndarray   # "ramp": pulse N has come (the reference exists)
+    closed: jnp.ndarray     # the PD acts (from the first sample with a reference)
+    anchor: tuple
+    status: jnp.ndarray
+    failed_at: jnp.ndarray
+    steps: jnp.ndarray
+
+
+def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
+    """The baseline's start-up (``update="sample"``, docs/startup.md §4), as
+    :mod:`edcjax.reference_startup` models it: the observer + PD steps at every sample
+    t_j = j T_s from t = 0 with the newest pulse's count and (floored) stamp, the pulse at
+    (n − 1 + f) Δθ; the observer starts at rest (θ̂⁻ = ω̂⁻ = 0). "edc": the PD acts from the
+    sample at t = 0 on the profile (θ_r(t) = ``angle_at(t)``, u_ff = K_ff ω_r + K_a a_r at
+    θ_r(t_j)); "ramp": the open-loop ramp acts until pulse N (the observer runs, predicting
+    with the ramp's value at the sample), the PD from the first sample after pulse N on the
+    linear ramp from ω̂_N to ω_* anchored at pulse N's stamp. The law is realised at every
+    sample at (ω_r(θ_r(t_j)), u_ff) and its deviation state is carried as the absolute
+    prediction (θ̂⁻, ω̂⁻) (the ObserverPD's ê⁻ = θ_r − θ̂⁻ refers to a reference moving at
+    the realised ω_r; re-referred every sample), so only the ``"direct"`` realisation is
+    accepted. No hand-over (§4: the baseline runs the whole window in the time domain).
+    One scan iteration per pulse, sample, output instant and ramp end."""
+    from .observer import ObserverPD
+    from .profiles import SpeedProfile
+    from .spatial_profile import SpatialStart
+
+    ctrl = sc.controller
+    if not isinstance(ctrl, ObserverPD) or ctrl.realisation != "direct":
+        raise ValueError("controller: the baseline's start-up (TimeDomain(update='sample')) "
+                         "needs an ObserverPD with realisation = 'direct'")
+    if abs(float(ctrl.sample_period_s) - float(loop.sample_period_s)) > 1e-12:
+        raise ValueError("controller.sample_period_s must equal the loop's sample_period_s")
+    cm = _Common(sc, loop, startup=True)
+    dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
+    delayed, tau = cm.delayed, cm.tau
+    lim = f(sc.actuator.limit_V())
+    T = f(loop.sample_period_s)
+    prof = sc.reference
+    speeds = f(prof.speeds_rad_s)
+    w_star = speeds[-1]
+    frac = float(startup.first_pulse_fraction)
+    strategy = startup.strategy
+    estimate = startup.speed_estimate
+    n_open = int(startup.open_loop_pulses)
+    ka = cm.ka
+    alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2) / (2.0 * f(prof.ramp_length_rad)))
+
+    def clip(u):
+        return jnp.clip(u, -lim, lim)
+
+    def pulse_angle(k):
+        return jnp.where(k >= 1, (k.astype(dtype) - 1.0 + frac) * dth, zero)
+
+    def rel_ramp(anchor):  # the "ramp" reference relative to its anchor (θ − θ_N, t − c_N)
+        w_hat = anchor[0]
+        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * alpha), 1e-9 * dth)
+        return SpeedProfile(jnp.stack([w_hat, w_star]), jnp.zeros((1,), dtype), length[None],
+                            ka, "linear")
+
+    def reference_at(t, anchor):
+        """(θ_r(t), ω_r, a_r) of the tracked reference."""
+        if strategy == "edc":
+            th = jnp.asarray(prof.angle_at(t), dtype)
+            return th, f(prof.speed_at(th)), f(prof.acceleration_at(th))
+        p = rel_ramp(anchor)
+        x = jnp.asarray(p.angle_at(jnp.maximum(t - anchor[2], 0.0)), dtype)
+        return anchor[1] + x, f(p.speed_at(x)), f(p.acceleration_at(x))
+
+    def sample_update(c, t_j, anchor, closed):
+        """The observer + PD at t_j: (applied u, new absolute prediction)."""
+        th_r, w_r, a_r = reference_at(t_j, anchor)
+        th_r = jnp.where(closed, th_r, zero)  # open loop: any reference (re-referred below)
+        w_r = jnp.where(closed, w_r, zero)
+        uff = jnp.where(closed, cm.kff * w_r + ka * a_r, zero)
+        law = ctrl.law(OperatingPoint(speed_rad_s=w_r, feedforward_V=uff), dtype)
+        state = (th_r - c.obs[0], c.obs[1] - w_r, zero)
+        age = t_j - c.stamp
+        rmp = th_r - pulse_angle(c.k)
+        meas = Measurement(time_error_s=zero, reference_minus_pulse_rad=rmp, pulse_age_s=age)
+        u_open = c.u0 + c.slope * t_j
+
+        def limit(u):
+            return jnp.where(closed, clip(u), u_open)
+
+        cmd, (eh_n, dw_n, _), _ = law.step(state, meas, limit)
+        obs = (th_r + w_r * T - eh_n, w_r + dw_n)
+        return cmd, obs
+
+    if strategy == "edc":
+        u_start, slope0 = zero, zero
+    else:
+        u_start, slope0 = zero, f(startup.ramp_V_per_s)
+    t_cap = lim / slope0 if strategy == "ramp" else None
+    y0 = (zero, zero) + ((zero,) if plant.third else ())
+    status0 = initial_status(sc, T)
+    never = f(jnp.finfo(dtype).max / 4)
+    anchor0 = (0.5 * w_star, zero, zero)
+    carry0 = _SampleStartCarry(
+        t=zero, y=y0, u0=u_start, slope=slope0,
+        pend=(zero, zero, jnp.asarray(False)) if delayed else (), obs=(zero, zero), j=i0,
+        k=i0, stamp=zero, est=(zero, zero, zero, zero), w_hat=zero,
+        anchored=jnp.asarray(strategy == "edc"), closed=jnp.asarray(False), anchor=anchor0,
+        status=status0, failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
+        steps=i0)
+
+    def body(c: _SampleStartCarry, _):
+        ok = c.status == Status.OK
+        done = ~ok
+        base = pulse_angle(c.k)
+        gap = pulse_angle(c.k + 1) - base
+        t_j = c.j.astype(dtype) * T
+        t_sched = t_j
+        if delayed:
+            t_sched = jnp.minimum(t_sched, jnp.where(c.pend[2], c.pend[0], never))
+        if strategy == "ramp":
+            t_sched = jnp.minimum(t_sched, jnp.where((c.slope > 0) & (c.t < t_cap), t_cap, never))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
+        # the sample at t = 0 (and any instant already reached) runs without integrating
+        t1, y1, hit, solved, steps = plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope, gap, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u0, slope, pend = c.u0, c.slope, c.pend
+        if strategy == "ramp":
+            capped = at_sched & (c.slope > 0) & (t1 >= t_cap)
+            u0 = jnp.where(capped, lim, u0)
+            slope = jnp.where(capped, zero, slope)
+        if delayed:
+            is_out = at_sched & pend[2] & (t_end == pend[0]) & (t_end < t_j)
+            u0 = jnp.where(is_out, pend[1], u0)
+            slope = jnp.where(is_out, zero, slope)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+        # --- a pulse: stamp (floored), the estimate; "ramp": the reference at pulse N
+        k1 = c.k + 1
+        theta_k = pulse_angle(k1)
+        stamp = cm.stamp_floor(t1)
+        c_prev, th_prev, v_prev, T_prev = c.est
+        T_k = stamp - c_prev
+        v2 = jnp.where(T_k > 0, (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0), jnp.inf)
+        if estimate == "period":
+            w_hat = v2
+        else:
+            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        starts_here = hit & ~c.anchored & (k1 == n_open)
+        anchor = jax.tree.map(lambda a, b: jnp.where(starts_here, a, b),
+                              (jnp.where(jnp.isfinite(w_hat), w_hat, w_star), theta_k, stamp),
+                              c.anchor)
+        anchored = c.anchored | starts_here
+        # --- a sample instant: the observer + PD
+        is_sample = at_sched & (t_end == t_j)
+        closed_now = anchored  # from the first sample with a reference
+        c_for = c._replace(k=jnp.where(hit, k1, c.k), stamp=jnp.where(hit, stamp, c.stamp),
+                           u0=u0, slope=slope)
+        cmd, obs_n = sample_update(c_for, t_j, anchor, closed_now)
+        u_app = cmd.u_applied_V
+        act = is_sample & closed_now
+        if delayed:
+            pend = (jnp.where(act, t_j + tau, pend[0]), jnp.where(act, u_app, pend[1]),
+                    pend[2] | act)
+        else:
+            u0 = jnp.where(act, u_app, u0)
+            slope = jnp.where(act, zero, slope)
+        stall = ~done & ~hit & ~at_sched
+        good, status = check_update(c.status, finite & jnp.isfinite(u_app), ~stall,
+                                    jnp.where(hit, y1[1] <= loop.max_speed_fraction * w_star,
+                                              True))
+        status = jnp.where(done, c.status, status)
+        failed_at = jnp.where(ok & ~done & ~good, k1, c.failed_at)
+        pulse_ok = hit & good
+        adv = ~done & (status == Status.OK)
+        keep = lambda new, old: jnp.where(pulse_ok, new, old)  # noqa: E731
+        samp = is_sample & good
+        new = _SampleStartCarry(
+            t=jnp.where(adv, t1, c.t), y=freeze(adv, y1, c.y),
+            u0=jnp.where(adv, u0, c.u0), slope=jnp.where(adv, slope, c.slope),
+            pend=freeze(adv, pend, c.pend),
+            obs=jax.tree.map(lambda a, b: jnp.where(samp, a, b), obs_n, c.obs),
+            j=jnp.where(samp, c.j + 1, c.j), k=keep(k1, c.k), stamp=keep(stamp, c.stamp),
+            est=jax.tree.map(keep, (stamp, theta_k, jnp.where(jnp.isfinite(v2), v2, zero), T_k),
+                             c.est),
+            w_hat=keep(w_hat, c.w_hat), anchored=keep(anchored, c.anchored),
+            closed=c.closed | (samp & closed_now), anchor=jax.tree.map(keep, anchor, c.anchor),
+            status=status, failed_at=failed_at,
+            steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
+        # the pulse row: u acting at t_k, e_θ = θ_r(t_k) − θ_k once the PD acts
+        u_row = u0 + slope * t1
+        th_r, w_r, _ = reference_at(t1, anchor)
+        e_theta = jnp.where(c.closed, th_r - theta_k, zero)
+        row = (jnp.where(pulse_ok, k1, 0),
+               (t1, theta_k, y1[1], u_row, u_row, plant.current(y1, u_row), zero, e_theta,
+                jnp.where(c.closed, w_r, jnp.nan), c.closed.astype(jnp.int32), w_hat))
+        return new, row
+
+    final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
+    n = n_iterations
+    idx = jnp.where(rows > 0, rows - 1, n)
+    t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
+        jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
+    upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
+    wref = jnp.where(upd_col > 0, wref, jnp.nan)
+    what = jnp.where(upd_col > 0, what, jnp.nan)
+    summary = Summary(
+        deviation_rad=zero, mean_position_error_rad=zero, update_rate_Hz=1.0 / T,
+        status=final.status, failed_at_update=final.failed_at, n_window_updates=i0,
+        u_min_V=zero, u_max_V=zero, saturated_fraction=zero)
+    trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+                  theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
+                  reference_speed_rad_s=wref, phase=phase)
+    result = Result(summary=summary, trace=trace, loop="time_domain_sample")
+    theta_k = pulse_angle(final.k)
+    start = SpatialStart(
+        pulse_index=final.k, theta_rad=theta_k, time_s=final.t, dt_s=zero, dw_rad_s=zero,
+        current=(final.y[2],) if plant.third else (), control=(zero, zero, zero),
+        u_V=final.u0, last_interval_s=final.est[3], reference=prof, u_next_V=None)
+    return TimeDomainStartup(result=result, start=start,
+                             handover_pulse=jnp.asarray(-1, jnp.int32),
                              speed_estimate_rad_s=what, steps=final.steps)

@@ -278,3 +278,31 @@ def test_startup_engine_hands_over_a_consistent_state_and_vmaps():
         np.testing.assert_allclose(float(st.reference.angle_advance_rad(st.theta_rad, st.dt_s)),
                                    np.asarray(tr.position_error_rad[i])[k - 1], rtol=0, atol=1e-12)
         np.testing.assert_allclose(float(st.u_V), np.asarray(tr.u_V[i])[k - 1], rtol=0, atol=0)
+
+
+def test_baseline_startup_agrees_with_reference_startup():
+    # The observer baseline (update="sample", 12 PPR, 250 Hz) from rest: open-loop ramp to
+    # pulse 2, then the PD on the re-anchored ramp, a 1 ms delay; pulses, samples and output
+    # instants are events/stops of one scan. Tolerances as the pulse-update start-up's.
+    from edcjax.reference_startup import simulate_startup
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    prof = SpeedProfile.ramp(0.0, 388.0, duration_s=0.3)
+    sc = Scenario.build(profile=prof, controller=ObserverPD.design(), ppr=12,
+                        voltage_limit_V=24.0, delay_s=1e-3)
+    su = StartUp(strategy="ramp", speed_estimate="accel", handover_fraction=float("inf"))
+    n = 40
+    out = jax.jit(lambda s: time_domain_startup(s, su, TimeDomain(update="sample"), 170,
+                                                False))(sc)
+    spec = {"motor": {}, "reference": {"speeds_rad_s": [0.0, 388.0], "ramp_s": [0.3]},
+            "baseline": {"ppr": 12, "voltage_limit_V": 24.0, "delay_s": 1e-3},
+            "startup": {"strategy": "ramp", "speed_estimate": "accel"}}
+    ref = simulate_startup(spec, n_pulses=n, update="sample")
+    tr = out.result.trace
+    assert int(out.result.summary.status) == Status.OK and int(np.sum(np.asarray(tr.update) > 0)) > n
+    np.testing.assert_array_equal(np.asarray(tr.phase)[:n], ref["phase"])
+    np.testing.assert_allclose(np.asarray(tr.t_s)[:n], ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.current_A)[:n], ref["current_after_A"], rtol=0,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.u_V)[:n], ref["u_V"], rtol=0, atol=1e-6)
