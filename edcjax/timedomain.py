@@ -56,7 +56,35 @@ The trace rows after a failure repeat the last good row (as the scans' frozen ro
 encoder slot errors, missed pulses, the PWM drive model (``actuator.drive``), issue 20's
 update timing, pulse faults, clock drift and timer wrap (docs/startup.md §3).
 
-The start-up from standstill (§4) is :func:`time_domain_startup` below.
+**Start-up** (§4): :func:`time_domain_startup` ``(sc, startup, loop, n_iterations,
+handover) -> TimeDomainStartup(result, start, handover_pulse, speed_estimate_rad_s, steps)``
+runs the same segments from rest (θ = ω = i = 0; pulses at (k − 1 + f) Δθ), with the
+strategies "edc"/"ramp", the estimates "period"/"accel", the open-loop ramp (its kink at
+the limit a scheduled stop) and the re-anchored ramp reference, and stops at the hand-over
+pulse, returning the state as a :class:`~edcjax.spatial_profile.SpatialStart` for
+:func:`~edcjax.spatial_profile.event_driven_profile`. :func:`edcjax.startup.startup`
+calls it. ``update="sample"``: the baseline's start-up (no hand-over).
+
+**Choices** (the spec leaves them open): θ is integrated as φ = θ − θ_k from the last
+pulse's angle (still the absolute time-domain form, but the step controller's rtol then
+refers to φ ≤ Δθ, not to a θ that grows without bound: with absolute θ ≈ 100 rad, rtol
+1e-10 allowed 1e-8 rad per step, and a tighter rtol made the root find fail); the event's
+Newton tolerances are the loop's, floored at 16 ulps of Δθ. With a computational delay one
+output is in flight at a time (a pulse before the pending output replaces it: delays must
+stay below the pulse period, as in the spatial loop). Sample updates: the pulses of a sample
+interval are an inner ``equinox.internal.while_loop`` (at most ``max_steps`` events per
+sample), because their count depends on the possibly traced speed.
+
+**Measured** (2 shared CPU cores, float64; tests/test_timedomain.py,
+benchmarks/timedomain_solvers.py): against the spatial scan e_θ agrees to ≤ 3e-8 rad at the
+default rtol 1e-10 (constant speed and a 200 → 388 rad/s ramp), the gradients of the
+deviation wrt Kp and Kd to ≤ 2e-7 relative; against the time-driven scan (sample updates)
+to 5e-9 rad with equal pulse counts; the start-up against edcjax.reference_startup: pulse
+times ≤ 3e-12 s, currents ≤ 1.3e-9 A. Third order, L/R = 10 µs (1600× below the 16 ms
+pulse period): Tsit5 is stability-bound, ~600 steps per pulse at any rtol, and accurate to
+1e-13 rad; Kvaerno5 needs 17–52 steps per pulse, but its e_θ error stays above ~7e-7 rad
+(the event is located on its third-order Hermite interpolant) and at rtol 1e-11 its stage
+solve failed; so Kvaerno5 is the cheaper one only at a loose accuracy.
 """
 
 from __future__ import annotations
