@@ -40,6 +40,7 @@ _LAZY = {
     "PWMDrive": "drive",
     "EventDriven": "loops",
     "TimeDriven": "loops",
+    "TimeDomain": "loops",
     "Window": "loops",
     "Result": "result",
     "SaveAt": "result",
