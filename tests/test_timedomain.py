@@ -73,12 +73,12 @@ def test_pulse_updates_agree_with_the_spatial_scan(make):
     assert td.loop == "time_domain"
 
 
-@pytest.mark.parametrize("make", [pytest.param(_constant, marks=pytest.mark.slow), _profile],
+@pytest.mark.parametrize("make", [_constant, pytest.param(_profile, marks=pytest.mark.slow)],
                          ids=["constant", "profile"])
 def test_gradients_wrt_kp_kd_agree_with_the_spatial_scan(make):
-    # The profile case (the law re-realised at every pulse) runs by default; the constant
-    # one (the same events and adjoint, one realisation) is slow-marked: ~20–30 s of
-    # compiling jax.grad through diffeqsolve each.
+    # The constant case runs by default (~17 s on an idle core, most of it compiling
+    # jax.grad through diffeqsolve and its events); the profile case (the same events and
+    # adjoint, the law re-realised at every pulse) is slow-marked: ~50 s on 2 shared cores.
     sc = make()
     n, settle = 24, 6
     g0 = jnp.array([1.0, 12.0])
@@ -136,13 +136,13 @@ def test_vmapped_batch_with_different_event_counts():
 
     c = ObserverPD.design()
 
-    def make(w, load):
+    def make(w, load):  # the structure of the sample-update test above: its program is reused
         return Scenario.build(speed_rad_s=w, controller=c, ppr=12, initial_speed_rad_s=w - 2.0,
                               disturbance=Disturbance.build(load_Nm=load, sines=DIST_SINES),
-                              voltage_limit_V=24.0)
+                              delay_s=1e-3, timer_resolution_s=1e-6, voltage_limit_V=24.0)
 
     scs = [make(200.0, 1e-3), make(388.0, 1e-3), make(388.0, 1.0)]
-    loop, win = TimeDomain(update="sample"), Window.of(30, 5)
+    loop, win = TimeDomain(update="sample"), Window.of(60, 10)
     batch = simulate(stack(scs), loop, win)
     assert list(np.asarray(batch.summary.status)) == [Status.OK, Status.OK, Status.STALLED]
     for i, s in enumerate(scs[:2]):
@@ -152,7 +152,7 @@ def test_vmapped_batch_with_different_event_counts():
     counts = np.asarray(batch.trace.pulse_count[:, -1])
     assert counts[1] > 1.8 * counts[0]
     failed = int(batch.summary.failed_at_update[2])
-    assert 1 <= failed <= 30
+    assert 1 <= failed <= 60
     rows = np.asarray(batch.trace.position_error_rad[2])
     assert np.all(np.isfinite(rows)) and np.all(rows[failed - 1:] == rows[failed - 2])
 
