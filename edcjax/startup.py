@@ -573,6 +573,27 @@ def _compact(rows: dict, valid):
     return StartupTrace(valid=valid[order], **out)
 
 
+def _before_failure(pulse, failed_at):
+    """Rows up to the last good pulse (a failed scan's later rows repeat the frozen state)."""
+    return (failed_at < 0) | (pulse < failed_at)
+
+
+def _without_standstill(ref):
+    """The anchored profile with ω_0 = 0 replaced by the dtype's smallest normal number.
+
+    The spatial loop refuses a profile with a zero speed anywhere (it divides by ω_r,
+    docs/startup.md §2), also when it starts after the hand-over, beyond every angle where
+    ω_r = 0. ``tiny``² underflows to exactly 0, so ω_r² = ω_0² + Σ … (§1) and every time
+    advance from the hand-over angle on are bit for bit those of ω_0 = 0; only the hold at
+    ω_0 before the first ramp (never reached again) changes. A workaround until the spatial
+    loop checks ω_r over the angles it runs (reported to i21-spatial).
+    """
+    w = jnp.asarray(ref.speeds_rad_s)
+    tiny = jnp.finfo(w.dtype).tiny
+    w = w.at[..., 0].set(jnp.where(w[..., 0] > 0, w[..., 0], tiny))
+    return eqx.tree_at(lambda p: p.speeds_rad_s, ref, w)
+
+
 def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Plan):
     """One scenario's start-up (docs/startup.md §4); :func:`startup` jits and vmaps it."""
     from .timedomain import time_domain_startup
@@ -612,7 +633,7 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
         if not has_L:
             rows["current_before_A"] = jnp.where(open_rows, (ramp_u - k_t * rows["omega_rad_s"]) / R,
                                                  rows["current_before_A"])
-    valid_td = rows["pulse"] >= 1
+    valid_td = (rows["pulse"] >= 1) & _before_failure(rows["pulse"], td.result.summary.failed_at_update)
     if hands_over:
         valid_td = valid_td & ((k_h < 0) | (rows["pulse"] <= k_h))
 
@@ -633,10 +654,11 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     if hands_over:
         from .spatial_profile import event_driven_profile
 
-        res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=td.start)
+        start = eqx.tree_at(lambda st: st.reference, td.start, _without_standstill(td.start.reference))
+        res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=start)
         sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
                               delayed=delayed, has_L=has_L, u_first_before=td.start.u_V)
-        valid_sp = jnp.broadcast_to(k_h >= 1, sp["pulse"].shape)
+        valid_sp = (k_h >= 1) & _before_failure(sp["pulse"], res.summary.failed_at_update)
         status = jnp.where(k_h >= 1, jnp.maximum(status, res.summary.status), status)
         rows = {name: jnp.concatenate([rows[name], sp[name]]) for name in rows}
         valid = jnp.concatenate([valid_td, valid_sp])
