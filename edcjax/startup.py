@@ -525,18 +525,6 @@ def _profile_parts(ref, dtype):
     return speeds, starts, lengths
 
 
-def _speed_estimate(t, theta, k, kind):
-    """ω̂ at pulse k from the stamps (docs/startup.md §4), t and θ the pulse times and true
-    angles with the rest state (t = 0, θ = 0) as pulse 0 (index 0 of the arrays)."""
-    T2 = t[k] - t[k - 1]
-    v2 = (theta[k] - theta[k - 1]) / T2
-    if kind == "period":
-        return v2
-    T1 = t[k - 1] - t[k - 2]
-    v1 = (theta[k - 1] - theta[k - 2]) / T1
-    return v2 + (v2 - v1) * T2 / (T1 + T2)
-
-
 def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before):
     """(StartupTrace fields without ``valid``) from a loop's :class:`~edcjax.result.Trace`.
 
@@ -641,12 +629,11 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     if su.strategy == "edc":
         t_reach = ref.time_at(starts[-1] + lengths[-1])
     else:
+        # the re-anchored ramp (§4): from ω̂_N at pulse N = open_loop_pulses to ω_* at α
         n = su.open_loop_pulses
-        t_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["t_s"][:n]])
-        th_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["theta_rad"][:n]])
-        w_hat = _speed_estimate(t_p, th_p, n, su.speed_estimate)
+        w_hat = td.speed_estimate_rad_s[n - 1]
         alpha = _ramp_acceleration(speeds, starts, lengths)
-        t_reach = t_p[n] + jnp.maximum(w_star - w_hat, 0.0) / alpha
+        t_reach = rows["t_s"][n - 1] + jnp.abs(w_star - w_hat) / alpha
     t_print = t_reach + su.settle_s
     t_end = t_print + print_s
 

@@ -142,3 +142,150 @@ def test_profile_metrics_on_a_hand_made_trace():
     assert r2.ramp_deviation_rad == pytest.approx(0.1 + hold2, rel=1e-14)
     assert r2.peak_error_rad == 0.2 and r2.steady_error_rad == 0.0
     assert r2.settling_pulses == 1                                  # 0.05 > 10 % of 0.2
+
+
+# --- the start-up runs (time domain → spatial) ---------------------------------------------
+# H_c2 at 1 PPR, 0 → 388 rad/s, 24 V (docs/startup.md §4; experiments/startup.toml's case).
+# The ramp takes 0.2 s (α = 1940 rad/s²; the motor's 24 V standstill acceleration is
+# k·24/(R J) = 3672 rad/s², so it can follow but saturates near the end of the ramp).
+
+from edcjax.loops import EventDriven, TimeDomain  # noqa: E402
+from edcjax.motor import MotorParams  # noqa: E402
+from edcjax.profiles import SpeedProfile  # noqa: E402
+from edcjax.reference_startup import simulate_startup  # noqa: E402
+from edcjax.scenario import Scenario, stack  # noqa: E402
+from edcjax.startup import startup  # noqa: E402
+
+RAMP_S, TARGET, PRINT_S = 0.2, 388.0, 0.3
+TD = TimeDomain()  # Tsit5, rtol 1e-10, atol 1e-12 (the §5 defaults)
+# 16 RK4 sub-steps per pulse after the hand-over: the spatial scan's truncation error at
+# 1 PPR is then ~6e-10 rad (measured: 2e-7 rad at 4 sub-steps, 16^-4 · 4^4 = 1/256 of it),
+# below the time-domain solver's, so the comparisons below measure the hand-over.
+SPATIAL = EventDriven(substeps=16)
+
+
+def _scenario(motor=None):
+    sc = Scenario.build(speed_rad_s=TARGET, voltage_limit_V=24.0, motor=motor)
+    return sc.replace(reference=SpeedProfile.ramp(0.0, TARGET, duration_s=RAMP_S))
+
+
+def _spec(strategy):
+    return {"encoder": {"ppr": 1},
+            "reference": {"speeds_rad_s": [0.0, TARGET], "ramp_s": [RAMP_S]},
+            "controller": {"type": "Hc2", "voltage_limit_V": 24.0},
+            "startup": {"strategy": strategy}}
+
+
+def _rows(result, scenario=None):
+    return result.to_pandas("trace", scenario=scenario)
+
+
+@pytest.fixture(scope="module")
+def edc_runs():
+    sc = _scenario()
+    handed = startup(sc, StartUp(), TD, print_s=PRINT_S, spatial_loop=SPATIAL)
+    whole = startup(sc, StartUp(handover_fraction=math.inf), TD, print_s=PRINT_S)
+    return handed, whole
+
+
+def test_handover_is_continuous(edc_runs):
+    handed, whole = edc_runs
+    a, b = _rows(handed), _rows(whole)
+    k_h = int(handed.handover_pulse)
+    # §4: the first pulse ≥ 3 with ω ≥ ω_*/2 (207 rad/s at pulse 2, but pulse 3 at the earliest)
+    assert k_h == 3 and int(whole.handover_pulse) == -1
+    assert bool(handed.window_covered) and bool(whole.window_covered)
+    assert int(handed.status) == int(whole.status) == 0
+    assert list(a.pulse) == list(b.pulse) == list(range(1, len(a) + 1))
+    np.testing.assert_array_equal(a.phase, np.where(a.pulse <= k_h, 1, 2))
+    assert set(b.phase) == {1}
+    later = a.pulse >= k_h
+    # The same physics in both: the difference is the two integrators' error. The time
+    # domain holds rtol 1e-10 on θ (≤ 250 rad here: 2.5e-8 rad per step allowed); the
+    # spatial scan's RK4 at 16 sub-steps ~6e-10 rad. Measured: 6e-10 rad, 1.5e-12 s. The
+    # bound, 1e-7 rad (and 1e-7 rad / ω ≥ 194 rad/s after the hand-over: 1e-9 s), is 4× the
+    # solver's per-step allowance: a jump at the switch (a lost interval, a wrong anchor,
+    # the law's state not carried: ≥ 1e-4 rad) fails it.
+    np.testing.assert_allclose(a.position_error_rad[later], b.position_error_rad[later], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(a.t_s[later], b.t_s[later], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.omega_rad_s[later], b.omega_rad_s[later], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.u_V[later], b.u_V[later], rtol=0, atol=1e-6)
+    for name in ("time_to_band_s", "overshoot_pct", "peak_current_A", "peak_voltage_V",
+                 "print_position_error_rad", "print_deviation_rad"):
+        assert float(getattr(handed.metrics, name)) == pytest.approx(
+            float(getattr(whole.metrics, name)), rel=1e-6, abs=1e-7), name
+
+
+def _check_against_reference(result, strategy):
+    a = _rows(result)
+    ref = simulate_startup(_spec(strategy), n_pulses=len(a))
+    assert ref["status"] == 0 and len(ref["t_s"]) == len(a)
+    np.testing.assert_array_equal(a.pulse, ref["pulse"])
+    np.testing.assert_array_equal(a.phase > 0, ref["phase"] > 0)
+    # docs/startup.md §6: pulse times within 1e-9 s, the current within 1e-6 A
+    np.testing.assert_allclose(a.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.current_after_A, ref["current_after_A"], rtol=0, atol=1e-6)
+    closed = ref["phase"] > 0  # the reference's e_θ is NaN in the open loop
+    np.testing.assert_allclose(a.position_error_rad[closed], ref["position_error_rad"][closed],
+                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.omega_rad_s, ref["omega_rad_s"], rtol=0, atol=1e-6)
+    return a, ref
+
+
+def test_edc_startup_matches_scipy_reference(edc_runs):
+    for result in edc_runs:
+        _check_against_reference(result, "edc")
+    m = edc_runs[0].metrics
+    # what a user reads off (values of this run, for the record; the reference fixes them)
+    assert 0.4 < float(m.time_to_band_s) < 0.7 and float(m.peak_voltage_V) == 24.0
+    assert float(m.print_start_s) == pytest.approx(RAMP_S + 0.2, rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def ramp_run():
+    return startup(_scenario(), StartUp(strategy="ramp"), TD, print_s=PRINT_S, spatial_loop=SPATIAL)
+
+
+def test_ramp_startup_matches_scipy_reference(ramp_run):
+    res = ramp_run
+    a, ref = _check_against_reference(res, "ramp")
+    assert list(a.phase[:3]) == [0, 1, 1]  # open loop until pulse 2, where the controller starts
+    # t_print: the re-anchored ramp reaches ω_* at t_2 + (ω_* − ω̂_2)/α, α = 388²/(2·38.8)
+    alpha = TARGET ** 2 / (TARGET * RAMP_S)
+    t_reach = ref["t_s"][1] + (TARGET - ref["speed_estimate_rad_s"][1]) / alpha
+    assert float(res.metrics.print_start_s) == pytest.approx(t_reach + 0.2, abs=1e-9)
+
+
+def test_vmapped_batch_over_motor_tolerances(ramp_run):
+    # ±20 % on J, k, R; the "ramp" strategy, whose open loop (and so the window's end, t_print
+    # + print_s) depends on the motor: 8 start-ups with 36 or 37 pulses, in one call
+    rng = np.random.default_rng(21)
+    scale = rng.uniform(0.8, 1.2, size=(8, 3))
+    scale[0] = 1.0  # scenario 0: the nominal motor, compared with the single run
+    motors = [MotorParams(inertia_kgm2=1.83e-4 * s[0], torque_constant_Nm_per_A=0.028 * s[1],
+                          resistance_ohm=1.0 * s[2]) for s in scale]
+    batch = stack([_scenario(m) for m in motors])
+    res = startup(batch, StartUp(strategy="ramp"), TD, print_s=PRINT_S, spatial_loop=SPATIAL)
+    assert np.asarray(res.handover_pulse).shape == (8,)
+    assert np.all(np.asarray(res.status) == 0) and np.all(np.asarray(res.window_covered))
+    counts = np.asarray(res.metrics.n_pulses)
+    assert len(set(counts.tolist())) > 1, counts  # each scenario's own event count
+    # scenario 0 of the batch is the single run (the batch's longer scans are masked)
+    one, single = _rows(res, 0), _rows(ramp_run)
+    assert len(one) == len(single)
+    np.testing.assert_allclose(one.t_s, single.t_s, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(one.position_error_rad, single.position_error_rad, rtol=0, atol=1e-10)
+    # and scenario 3 its own reference run (the tolerance of the single runs)
+    m = motors[3]
+    spec = _spec("ramp")
+    spec["motor"] = {n: float(getattr(m, n)) for n in ("inertia_kgm2", "torque_constant_Nm_per_A",
+                                                       "resistance_ohm", "damping_Nms_per_rad")}
+    three = _rows(res, 3)
+    ref = simulate_startup(spec, n_pulses=len(three))
+    np.testing.assert_allclose(three.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(three.current_after_A, ref["current_after_A"], rtol=0, atol=1e-6)
+    frame = res.to_pandas()
+    assert len(frame) == 8 and {"time_to_band_s", "peak_current_A", "handover_pulse"} <= set(frame)
+    long = res.to_pandas("trace")
+    assert len(long) == counts.sum() and set(long.scenario) == set(range(8))
