@@ -644,7 +644,10 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
         start = eqx.tree_at(lambda st: st.reference, td.start, _without_standstill(td.start.reference))
         res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=start)
         sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
-                              delayed=delayed, has_L=has_L, u_first_before=td.start.u_V)
+                              delayed=delayed, has_L=has_L,
+                              # just before pulse k_h + 1 acts the output of pulse k_h (with a
+                              # delay from t_(k_h) + τ: the start's pending u_next_V)
+                              u_first_before=start.u_V if start.u_next_V is None else start.u_next_V)
         valid_sp = (k_h >= 1) & _before_failure(sp["pulse"], res.summary.failed_at_update)
         status = jnp.where(k_h >= 1, jnp.maximum(status, res.summary.status), status)
         rows = {name: jnp.concatenate([rows[name], sp[name]]) for name in rows}

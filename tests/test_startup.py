@@ -289,3 +289,39 @@ def test_vmapped_batch_over_motor_tolerances(ramp_run):
     assert len(frame) == 8 and {"time_to_band_s", "peak_current_A", "handover_pulse"} <= set(frame)
     long = res.to_pandas("trace")
     assert len(long) == counts.sum() and set(long.scenario) == set(range(8))
+
+
+def test_delayed_startup_matches_scipy_reference():
+    # a 1 ms computational delay: u_k acts from t_k + τ, the hand-over carries the pending
+    # output (the first spatial pulse sees pulse k_h's output, not the one before it)
+    sc = _scenario().replace(actuator=_scenario().actuator.replace(delay_s=jnp.asarray(1e-3)))
+    res = startup(sc, StartUp(), TD, print_s=PRINT_S, spatial_loop=SPATIAL)
+    a = _rows(res)
+    spec = _spec("edc")
+    spec["controller"]["delay_s"] = 1e-3
+    ref = simulate_startup(spec, n_pulses=len(a))
+    np.testing.assert_allclose(a.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.u_before_V, np.r_[a.u_before_V[0], ref["u_V"][:-1]], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("change, key", [
+    (dict(actuator=None), "actuator.voltage_limit_V"),
+    (dict(reference="constant"), "reference"),
+    (dict(reference="moving"), r"reference.speeds_rad_s\[0\]"),
+    (dict(print_s=0.0), "startup.print_s"),
+    (dict(loop=EventDriven()), "TimeDomain"),
+])
+def test_startup_refuses_in_one_line_before_compiling(change, key):
+    from edcjax.scenario import Actuator, ConstantSpeed
+
+    sc = _scenario()
+    if "actuator" in change:
+        sc = sc.replace(actuator=Actuator())
+    if change.get("reference") == "constant":
+        sc = sc.replace(reference=ConstantSpeed(jnp.asarray(TARGET)))
+    if change.get("reference") == "moving":
+        sc = sc.replace(reference=SpeedProfile.ramp(100.0, TARGET, duration_s=RAMP_S))
+    with pytest.raises(ValueError, match=key) as err:
+        startup(sc, StartUp(), change.get("loop", TD), print_s=change.get("print_s", PRINT_S))
+    assert "\n" not in str(err.value)
