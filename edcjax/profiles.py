@@ -252,6 +252,14 @@ class SpeedProfile(eqx.Module):
         code that reads ``reference.speed_rad_s`` (the final speed)."""
         return self.speeds_rad_s[..., -1]
 
+    @property
+    def ramp_accelerations_rad_s2(self):
+        """α_i = (ω_i² − ω_(i−1)²)/(2Θ_i), shape (..., m), traced: the trapezoid's constant
+        acceleration in time, the S-curve's mean over the ramp's angle (its peak is 1.5 α_i).
+        The start-up's "ramp" strategy tracks the largest (docs/startup.md §4)."""
+        w = self.speeds_rad_s
+        return (w[..., 1:] ** 2 - w[..., :-1] ** 2) / (2.0 * self.ramp_length_rad)
+
     # --- the pieces ---------------------------------------------------------------------
     def _dtype(self, *args):
         return jnp.result_type(self.speeds_rad_s, self.ramp_start_rad, self.ramp_length_rad,
@@ -356,8 +364,9 @@ class SpeedProfile(eqx.Module):
         """t_r(θ_to) − t_r(θ_from) [s], exact and without drift (docs/startup.md §1): the
         sum over the pieces of the integral over their intersection with [θ_from, θ_to];
         a hold L/ω, a linear ramp 2(s₂ − s₁)/(w₁ + w₂), an S-curve ramp Gauss–Legendre
-        (8 nodes × ``panels``, static: 1 for pulse-length pieces). Signed (θ_to < θ_from
-        gives a negative advance)."""
+        (8 nodes × ``panels``, static: 1 for pulse-length pieces; over a whole S-curve ramp
+        200 → 500 rad/s one panel errs by 2.5e-8 relative, 16 panels (:meth:`time_at`) by
+        1e-16). Signed (θ_to < θ_from gives a negative advance)."""
         hold, ramp = self._piece_times(theta_from_rad, theta_to_rad, panels)
         return jnp.sum(hold, -1) + jnp.sum(ramp, -1)
 
@@ -405,9 +414,13 @@ class SpeedProfile(eqx.Module):
         a0 = 0.5 * dw2 * self._dS(x0) / Th
         s = jnp.clip(w0 * loc_r + 0.5 * a0 * loc_r * loc_r, lo, hi)
         if self.shape == "s_curve":
-            for _ in range(newton_steps):
+            def newton(_, s):
                 g = self._ramp_time(x0, s, panels) - loc_r
-                s = jnp.clip(s - g * self._ramp_speed(x0 + s / Th, w_lo, w_hi), lo, hi)
+                return jnp.clip(s - g * self._ramp_speed(x0 + s / Th, w_lo, w_hi), lo, hi)
+
+            # A fixed-length loop (a scan: reverse-differentiable), not unrolled: the compile
+            # time stays that of one step.
+            s = jax.lax.fori_loop(0, newton_steps, newton, s)
         return jnp.sum(s_hold, -1) + jnp.sum(s, -1)
 
     def angle_at(self, time_s):
