@@ -95,6 +95,7 @@ from typing import NamedTuple
 import diffrax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from .controllers import Measurement, OperatingPoint
@@ -128,6 +129,22 @@ def check_time_domain(sc: Scenario, loop: TimeDomain, *, startup: bool = False) 
     for bad, key in refused:
         if bad:
             raise ValueError(f"{key} is not modelled by the TimeDomain loop (docs/startup.md §3)")
+    # One output is in flight at a time (module docstring): the delay must end before the
+    # next update. Checked where the values are concrete (a traced scenario skips it).
+    from .scenario import _concrete
+
+    delay = _concrete(act.delay_s)
+    if delay is not None:
+        if loop.update == "sample":
+            period, what = float(loop.sample_period_s), "the sample period"
+        else:
+            ref = sc.reference
+            w = _concrete(ref.speed_rad_s if isinstance(ref, ConstantSpeed) else ref.speeds_rad_s)
+            period = None if w is None else 2.0 * math.pi / (sc.ppr * float(np.max(w)))
+            what = "the pulse period at the highest reference speed"
+        if period is not None and float(np.max(delay)) >= period:
+            raise ValueError(f"actuator.delay_s = {float(np.max(delay)):g} s is not shorter than "
+                             f"{what} ({period:g} s); not modelled by the TimeDomain loop")
     if loop.update == "sample" and not startup and not isinstance(sc.reference, ConstantSpeed):
         raise ValueError("reference: a speed profile with TimeDomain(update='sample') (the "
                          "time-driven baseline) is not modelled; use update='pulse'")

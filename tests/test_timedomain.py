@@ -306,3 +306,12 @@ def test_baseline_startup_agrees_with_reference_startup():
     np.testing.assert_allclose(np.asarray(tr.current_A)[:n], ref["current_after_A"], rtol=0,
                                atol=1e-6)
     np.testing.assert_allclose(np.asarray(tr.u_V)[:n], ref["u_V"], rtol=0, atol=1e-6)
+
+
+def test_refuses_a_delay_beyond_the_update_period():
+    # one output in flight at a time: τ must end before the next pulse (16.2 ms at 388 rad/s)
+    with pytest.raises(ValueError, match=r"actuator\.delay_s"):
+        check_time_domain(_constant(delay_s=0.02), TimeDomain())
+    with pytest.raises(ValueError, match=r"actuator\.delay_s"):
+        check_time_domain(_constant(delay_s=5e-3), TimeDomain(update="sample"))
+    check_time_domain(_constant(delay_s=5e-3), TimeDomain())  # below the pulse period: fine
