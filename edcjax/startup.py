@@ -525,18 +525,6 @@ def _profile_parts(ref, dtype):
     return speeds, starts, lengths
 
 
-def _speed_estimate(t, theta, k, kind):
-    """ω̂ at pulse k from the stamps (docs/startup.md §4), t and θ the pulse times and true
-    angles with the rest state (t = 0, θ = 0) as pulse 0 (index 0 of the arrays)."""
-    T2 = t[k] - t[k - 1]
-    v2 = (theta[k] - theta[k - 1]) / T2
-    if kind == "period":
-        return v2
-    T1 = t[k - 1] - t[k - 2]
-    v1 = (theta[k - 1] - theta[k - 2]) / T1
-    return v2 + (v2 - v1) * T2 / (T1 + T2)
-
-
 def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before):
     """(StartupTrace fields without ``valid``) from a loop's :class:`~edcjax.result.Trace`.
 
@@ -571,6 +559,27 @@ def _compact(rows: dict, valid):
     order = jnp.argsort(~valid, stable=True)
     out = {name: x[order] for name, x in rows.items()}
     return StartupTrace(valid=valid[order], **out)
+
+
+def _before_failure(pulse, failed_at):
+    """Rows up to the last good pulse (a failed scan's later rows repeat the frozen state)."""
+    return (failed_at < 0) | (pulse < failed_at)
+
+
+def _without_standstill(ref):
+    """The anchored profile with ω_0 = 0 replaced by the dtype's smallest normal number.
+
+    The spatial loop refuses a profile with a zero speed anywhere (it divides by ω_r,
+    docs/startup.md §2), also when it starts after the hand-over, beyond every angle where
+    ω_r = 0. ``tiny``² underflows to exactly 0, so ω_r² = ω_0² + Σ … (§1) and every time
+    advance from the hand-over angle on are bit for bit those of ω_0 = 0; only the hold at
+    ω_0 before the first ramp (never reached again) changes. A workaround until the spatial
+    loop checks ω_r over the angles it runs (reported to i21-spatial).
+    """
+    w = jnp.asarray(ref.speeds_rad_s)
+    tiny = jnp.finfo(w.dtype).tiny
+    w = w.at[..., 0].set(jnp.where(w[..., 0] > 0, w[..., 0], tiny))
+    return eqx.tree_at(lambda p: p.speeds_rad_s, ref, w)
 
 
 def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Plan):
@@ -612,7 +621,7 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
         if not has_L:
             rows["current_before_A"] = jnp.where(open_rows, (ramp_u - k_t * rows["omega_rad_s"]) / R,
                                                  rows["current_before_A"])
-    valid_td = rows["pulse"] >= 1
+    valid_td = (rows["pulse"] >= 1) & _before_failure(rows["pulse"], td.result.summary.failed_at_update)
     if hands_over:
         valid_td = valid_td & ((k_h < 0) | (rows["pulse"] <= k_h))
 
@@ -620,12 +629,11 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     if su.strategy == "edc":
         t_reach = ref.time_at(starts[-1] + lengths[-1])
     else:
+        # the re-anchored ramp (§4): from ω̂_N at pulse N = open_loop_pulses to ω_* at α
         n = su.open_loop_pulses
-        t_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["t_s"][:n]])
-        th_p = jnp.concatenate([jnp.zeros((1,), dtype), rows["theta_rad"][:n]])
-        w_hat = _speed_estimate(t_p, th_p, n, su.speed_estimate)
+        w_hat = td.speed_estimate_rad_s[n - 1]
         alpha = _ramp_acceleration(speeds, starts, lengths)
-        t_reach = t_p[n] + jnp.maximum(w_star - w_hat, 0.0) / alpha
+        t_reach = rows["t_s"][n - 1] + jnp.abs(w_star - w_hat) / alpha
     t_print = t_reach + su.settle_s
     t_end = t_print + print_s
 
@@ -633,10 +641,14 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     if hands_over:
         from .spatial_profile import event_driven_profile
 
-        res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=td.start)
+        start = eqx.tree_at(lambda st: st.reference, td.start, _without_standstill(td.start.reference))
+        res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=start)
         sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
-                              delayed=delayed, has_L=has_L, u_first_before=td.start.u_V)
-        valid_sp = jnp.broadcast_to(k_h >= 1, sp["pulse"].shape)
+                              delayed=delayed, has_L=has_L,
+                              # just before pulse k_h + 1 acts the output of pulse k_h (with a
+                              # delay from t_(k_h) + τ: the start's pending u_next_V)
+                              u_first_before=start.u_V if start.u_next_V is None else start.u_next_V)
+        valid_sp = (k_h >= 1) & _before_failure(sp["pulse"], res.summary.failed_at_update)
         status = jnp.where(k_h >= 1, jnp.maximum(status, res.summary.status), status)
         rows = {name: jnp.concatenate([rows[name], sp[name]]) for name in rows}
         valid = jnp.concatenate([valid_td, valid_sp])

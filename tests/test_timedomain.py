@@ -73,12 +73,12 @@ def test_pulse_updates_agree_with_the_spatial_scan(make):
     assert td.loop == "time_domain"
 
 
-@pytest.mark.parametrize("make", [pytest.param(_constant, marks=pytest.mark.slow), _profile],
+@pytest.mark.parametrize("make", [_constant, pytest.param(_profile, marks=pytest.mark.slow)],
                          ids=["constant", "profile"])
 def test_gradients_wrt_kp_kd_agree_with_the_spatial_scan(make):
-    # The profile case (the law re-realised at every pulse) runs by default; the constant
-    # one (the same events and adjoint, one realisation) is slow-marked: ~20–30 s of
-    # compiling jax.grad through diffeqsolve each.
+    # The constant case runs by default (~17 s on an idle core, most of it compiling
+    # jax.grad through diffeqsolve and its events); the profile case (the same events and
+    # adjoint, the law re-realised at every pulse) is slow-marked: ~50 s on 2 shared cores.
     sc = make()
     n, settle = 24, 6
     g0 = jnp.array([1.0, 12.0])
@@ -136,13 +136,13 @@ def test_vmapped_batch_with_different_event_counts():
 
     c = ObserverPD.design()
 
-    def make(w, load):
+    def make(w, load):  # the structure of the sample-update test above: its program is reused
         return Scenario.build(speed_rad_s=w, controller=c, ppr=12, initial_speed_rad_s=w - 2.0,
                               disturbance=Disturbance.build(load_Nm=load, sines=DIST_SINES),
-                              voltage_limit_V=24.0)
+                              delay_s=1e-3, timer_resolution_s=1e-6, voltage_limit_V=24.0)
 
     scs = [make(200.0, 1e-3), make(388.0, 1e-3), make(388.0, 1.0)]
-    loop, win = TimeDomain(update="sample"), Window.of(30, 5)
+    loop, win = TimeDomain(update="sample"), Window.of(60, 10)
     batch = simulate(stack(scs), loop, win)
     assert list(np.asarray(batch.summary.status)) == [Status.OK, Status.OK, Status.STALLED]
     for i, s in enumerate(scs[:2]):
@@ -152,7 +152,7 @@ def test_vmapped_batch_with_different_event_counts():
     counts = np.asarray(batch.trace.pulse_count[:, -1])
     assert counts[1] > 1.8 * counts[0]
     failed = int(batch.summary.failed_at_update[2])
-    assert 1 <= failed <= 30
+    assert 1 <= failed <= 60
     rows = np.asarray(batch.trace.position_error_rad[2])
     assert np.all(np.isfinite(rows)) and np.all(rows[failed - 1:] == rows[failed - 2])
 
@@ -199,3 +199,119 @@ def test_measured_schedule_on_a_profile_agrees_with_the_spatial_scan():
     td = simulate(sc, TimeDomain(), Window.of(n, settle))
     np.testing.assert_allclose(np.asarray(td.trace.position_error_rad),
                                np.asarray(sp.trace.position_error_rad), rtol=0, atol=E_TOL_RAD)
+
+
+# ------------------------------------------------------------------ start-up engine (§4)
+def _startup_scenario(**kw):
+    from edcjax.controllers import hc2 as _hc2
+
+    prof = SpeedProfile.ramp(0.0, 388.0, duration_s=0.3)
+    kw.setdefault("controller", _hc2())
+    return Scenario.build(profile=prof, voltage_limit_V=24.0, **kw)
+
+
+def _startup_spec(strategy, estimate, schedule_on, **ctrl):
+    return {"motor": {}, "encoder": {"ppr": 1},
+            "reference": {"speeds_rad_s": [0.0, 388.0], "ramp_s": [0.3]},
+            "controller": {"type": "Hc2", "kp": 1.0, "kd": 12.0, "voltage_limit_V": 24.0,
+                           "schedule_on": schedule_on, **ctrl},
+            "startup": {"strategy": strategy, "speed_estimate": estimate}}
+
+
+@pytest.mark.parametrize("strategy, estimate, schedule_on", [
+    ("edc", "accel", "reference"), ("ramp", "period", "measured")])
+def test_startup_engine_agrees_with_reference_startup(strategy, estimate, schedule_on):
+    # docs/startup.md §6 acceptance: pulse times within 1e-9 s, the current within 1e-6 A
+    # (measured here: ≤ 3e-12 s and ≤ 4e-10 A; the scipy reference runs DOP853 at rtol 1e-12).
+    from edcjax.reference_startup import simulate_startup
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    sc = _startup_scenario(controller=hc2(schedule_on=schedule_on))
+    su = StartUp(strategy=strategy, speed_estimate=estimate, handover_fraction=float("inf"))
+    n = 30
+    out = jax.jit(lambda s: time_domain_startup(s, su, TimeDomain(), n + 3, False))(sc)
+    ref = simulate_startup(_startup_spec(strategy, estimate, schedule_on), n_pulses=n)
+    assert int(out.result.summary.status) == Status.OK and int(ref["status"]) == 0
+    tr = out.result.trace
+    np.testing.assert_array_equal(np.asarray(tr.update)[:n], ref["pulse"])
+    np.testing.assert_allclose(np.asarray(tr.t_s)[:n], ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.current_A)[:n], ref["current_after_A"], rtol=0,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.u_V)[:n], ref["u_V"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tr.phase)[:n], ref["phase"])
+    np.testing.assert_allclose(np.asarray(out.speed_estimate_rad_s)[:n],
+                               ref["speed_estimate_rad_s"], rtol=1e-8)
+    closed = ref["phase"] == 1
+    np.testing.assert_allclose(np.asarray(tr.position_error_rad)[:n][closed],
+                               ref["position_error_rad"][closed], rtol=0, atol=1e-7)
+
+
+def test_startup_engine_hands_over_a_consistent_state_and_vmaps():
+    # A batch over the inertia (0.55×, 1×, 2.2×): each scenario hands over at its own pulse (the
+    # event counts differ under one vmap); the SpatialStart is the state at that pulse.
+    from edcjax import stack
+    from edcjax.motor import MotorParams
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    scs = [_startup_scenario(motor=MotorParams(inertia_kgm2=J)) for J in (1.0e-4, 1.83e-4, 4.0e-4)]
+    su = StartUp(handover_fraction=0.8)
+    n_iter = 24
+    fn = jax.jit(jax.vmap(lambda s: time_domain_startup(s, su, TimeDomain(), n_iter, True)))
+    out = fn(stack(scs))
+    k_h = np.asarray(out.handover_pulse)
+    assert np.all(k_h >= 3) and len(set(k_h.tolist())) > 1
+    tr = out.result.trace
+    for i, k in enumerate(k_h):
+        rows = np.asarray(tr.update[i])
+        assert rows[k - 1] == k and np.all(rows[k:] == 0)  # nothing after the hand-over
+        w = np.asarray(tr.omega_rad_s[i])[k - 1]
+        assert w >= 0.8 * 388.0 and np.asarray(tr.omega_rad_s[i])[k - 2] < 0.8 * 388.0
+        st = jax.tree.map(lambda x, i=i: x[i], out.start)
+        assert int(st.pulse_index) == k
+        np.testing.assert_allclose(float(st.time_s), np.asarray(tr.t_s[i])[k - 1], rtol=0,
+                                   atol=0)
+        w_r = float(st.reference.speed_at(st.theta_rad))
+        np.testing.assert_allclose(float(st.dw_rad_s) + w_r, w, rtol=1e-12)
+        # e_θ = θ_r(t_k) − θ_k from the handed-over δt, as the spatial loop will read it
+        np.testing.assert_allclose(float(st.reference.angle_advance_rad(st.theta_rad, st.dt_s)),
+                                   np.asarray(tr.position_error_rad[i])[k - 1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(float(st.u_V), np.asarray(tr.u_V[i])[k - 1], rtol=0, atol=0)
+
+
+def test_baseline_startup_agrees_with_reference_startup():
+    # The observer baseline (update="sample", 12 PPR, 250 Hz) from rest: open-loop ramp to
+    # pulse 2, then the PD on the re-anchored ramp, a 1 ms delay; pulses, samples and output
+    # instants are events/stops of one scan. Tolerances as the pulse-update start-up's.
+    from edcjax.reference_startup import simulate_startup
+    from edcjax.startup import StartUp
+    from edcjax.timedomain import time_domain_startup
+
+    prof = SpeedProfile.ramp(0.0, 388.0, duration_s=0.3)
+    sc = Scenario.build(profile=prof, controller=ObserverPD.design(), ppr=12,
+                        voltage_limit_V=24.0, delay_s=1e-3)
+    su = StartUp(strategy="ramp", speed_estimate="accel", handover_fraction=float("inf"))
+    n = 40
+    out = jax.jit(lambda s: time_domain_startup(s, su, TimeDomain(update="sample"), 170,
+                                                False))(sc)
+    spec = {"motor": {}, "reference": {"speeds_rad_s": [0.0, 388.0], "ramp_s": [0.3]},
+            "baseline": {"ppr": 12, "voltage_limit_V": 24.0, "delay_s": 1e-3},
+            "startup": {"strategy": "ramp", "speed_estimate": "accel"}}
+    ref = simulate_startup(spec, n_pulses=n, update="sample")
+    tr = out.result.trace
+    assert int(out.result.summary.status) == Status.OK and int(np.sum(np.asarray(tr.update) > 0)) > n
+    np.testing.assert_array_equal(np.asarray(tr.phase)[:n], ref["phase"])
+    np.testing.assert_allclose(np.asarray(tr.t_s)[:n], ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.current_A)[:n], ref["current_after_A"], rtol=0,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tr.u_V)[:n], ref["u_V"], rtol=0, atol=1e-6)
+
+
+def test_refuses_a_delay_beyond_the_update_period():
+    # one output in flight at a time: τ must end before the next pulse (16.2 ms at 388 rad/s)
+    with pytest.raises(ValueError, match=r"actuator\.delay_s"):
+        check_time_domain(_constant(delay_s=0.02), TimeDomain())
+    with pytest.raises(ValueError, match=r"actuator\.delay_s"):
+        check_time_domain(_constant(delay_s=5e-3), TimeDomain(update="sample"))
+    check_time_domain(_constant(delay_s=5e-3), TimeDomain())  # below the pulse period: fine
