@@ -28,9 +28,11 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from .schema import profile as _profile
 from .schema.base import validate
-from .schema.scenario import (EDGE_SHAPES, FAULT_KEYS, MAX_SPEED_RAD_S, MIN_SAMPLE_PERIOD_S, SCENARIO_TABLES,
-                              Baseline, Limits, ScenarioConfig, Simulation, TopLevel)
+from .schema.scenario import (EDGE_SHAPES, FAULT_KEYS, MAX_SPEED_RAD_S, MIN_SAMPLE_PERIOD_S, PROFILE_KEYS,
+                              SCENARIO_TABLES, Baseline, Limits, ScenarioConfig, Simulation, TopLevel,
+                              standstill_allowed)
 
 __all__ = [
     "BASELINE_EXPERIMENT_TABLES",
@@ -39,6 +41,8 @@ __all__ = [
     "FREQ_UNITS",
     "MAX_SPEED_RAD_S",
     "MIN_SAMPLE_PERIOD_S",
+    "PROFILE_KEYS",
+    "PROFILE_UNMODELLED_KINDS",
     "SCENARIO_TABLES",
     "TOP_SCENARIO_TABLES",
     "ConfigError",
@@ -55,6 +59,8 @@ __all__ = [
     "parse_override",
     "apply_overrides",
     "pulse_period_s",
+    "reference_speed_rad_s",
+    "refuse_profile",
     "refuse_unmodelled",
     "scenario_config",
     "validate_baseline",
@@ -288,6 +294,8 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
             raise ConfigError("kind", "is required")
         if top.kind != kind:
             raise ConfigError("kind", f"must be one of {[kind]}, got {top.kind!r}")
+        if kind in PROFILE_UNMODELLED_KINDS:
+            refuse_profile(config, kind)
     return {"kind": top.kind, "title": title_default if top.title is None else top.title,
             "seed": top.seed}
 
@@ -323,9 +331,34 @@ CLOCK_AND_FAULT_KEYS = ("timer_bits", "clock_drift_ppm", *FAULT_KEYS, "fault_see
 wrap-around and the pulse faults (docs/timing.md §5, §6)."""
 
 
+PROFILE_UNMODELLED_KINDS = ("linear", "delay-sweep", "pwm", "encoder-errors", "compare", "cpu-load", "timing")
+"""The kinds that do not model a speed profile (docs/startup.md §1): their analyses and loops
+are at one constant speed (the linear model, the time-driven baseline's kinds, the timing
+study). They refuse ``reference.speeds_rad_s`` (:func:`refuse_profile`, called by
+:func:`validate_top_level` and :func:`refuse_unmodelled`)."""
+
+PROFILE_KINDS = "kind 'simulate', 'speed-profile', 'startup', 'montecarlo', 'tune' or 'worstcase'"
+"""The kinds that do, as the refusal names them."""
+
+
+def refuse_profile(config: dict, kind: str, *, use: str = PROFILE_KINDS) -> None:
+    """Refuse the speed-profile keys of ``[reference]`` (:data:`PROFILE_KEYS`, the first one
+    given) for a ``kind`` that does not model profiles: one line naming the key and the kinds
+    that do."""
+    ref = config.get("reference") if isinstance(config, dict) else None
+    if not isinstance(ref, dict):
+        return
+    given = [k for k in PROFILE_KEYS if ref.get(k) is not None]
+    if given:
+        raise ConfigError(f"reference.{given[0]}", f"kind {kind!r} does not model a speed profile (it runs at "
+                                                   f"one constant speed, reference.speed_rad_s); use {use}")
+
+
 def refuse_unmodelled(config: dict, kind: str, *, timing: Iterable[str] = (), encoders: Iterable[str] = (),
-                      use: str = "kind 'timing' or 'montecarlo'") -> None:
-    """Refuse the timing keys of docs/timing.md §9 that ``kind`` would accept but not use.
+                      use: str = "kind 'timing' or 'montecarlo'", profile: bool = False) -> None:
+    """Refuse the timing keys of docs/timing.md §9 that ``kind`` would accept but not use,
+    and (unless ``profile``: the kind models speed profiles) the speed-profile keys of
+    ``[reference]`` (:func:`refuse_profile`, docs/startup.md §1).
 
     ``timing``: the tables (``"controller"``, ``"baseline"``) whose ``timing`` sub-table the kind
     does not model; when every timed table the config could have is refused, so are
@@ -335,6 +368,8 @@ def refuse_unmodelled(config: dict, kind: str, *, timing: Iterable[str] = (), en
     naming the key and the kinds that do model it; a kind that builds its scenarios through
     :func:`edcjax.builder.scenario_from_spec` keeps them (there they act).
     """
+    if not profile:
+        refuse_profile(config, kind)
     timing = tuple(timing)
     for t in timing:
         table = config.get(t)
@@ -414,15 +449,29 @@ def check_budget(key: str, *, steps: float, batch: float = 1, substeps: float = 
 # Declared once in edcjax.schema.scenario; the functions below return the normalised dicts
 # that edcjax.builder.scenario_from_spec and the scipy references read.
 
-def scenario_config(config: dict) -> ScenarioConfig:
+def scenario_config(config: dict, *, standstill: bool = False) -> ScenarioConfig:
     """The validated :class:`~edcjax.schema.scenario.ScenarioConfig` of a config's scenario
-    tables (:data:`SCENARIO_TABLES`; other top-level keys are not looked at)."""
+    tables (:data:`SCENARIO_TABLES`; other top-level keys are not looked at).
+
+    ``standstill``: accept a speed profile that starts at ω_0 = 0 (the ``startup`` kind,
+    docs/startup.md §4); the spatial loop divides by ω_r, so every other kind refuses it."""
     raw = {name: config[name] for name in SCENARIO_TABLES if config.get(name) is not None}
     raw.setdefault("reference", {})  # so that a missing table names reference.speed_rad_s
-    return validate(ScenarioConfig, raw)
+    with standstill_allowed(standstill):
+        return validate(ScenarioConfig, raw)
 
 
-def validate_scenario_spec(config: dict) -> dict:
+def reference_speed_rad_s(reference: dict, which: str = "final") -> float:
+    """A speed of a ``reference`` spec table [rad/s]: the constant ω_r, or a profile's
+    ``"final"`` (ω_m, held to the end; what ``SpeedProfile.speed_rad_s`` returns), ``"max"``
+    (the shortest pulse period: delays, timer resolution, update rates, CPU load) or
+    ``"min"`` (the longest pulse interval; 0 from standstill)."""
+    if which not in ("final", "max", "min"):
+        raise ValueError(f"which must be 'final', 'max' or 'min', got {which!r}")
+    return {"final": _profile.final_speed, "max": _profile.max_speed, "min": _profile.min_speed}[which](reference)
+
+
+def validate_scenario_spec(config: dict, *, standstill: bool = False) -> dict:
     """Validate the scenario tables and return a normalised spec dict (defaults filled).
 
     The returned dict is what :func:`edcjax.builder.scenario_from_spec` and
@@ -438,8 +487,14 @@ def validate_scenario_spec(config: dict) -> dict:
     ``processor`` (its costs with the preset filled in and ``tasks``, only when the config
     gives ``[processor]``) and the encoder's ``clock_drift_ppm``, ``timer_bits`` and fault keys
     when given (``fault_seed`` with a fault).
+
+    Issue 21 (docs/startup.md §1, §5): a speed profile's ``reference`` is
+    :meth:`edcjax.schema.scenario.Reference.spec` (``speeds_rad_s``, ``shape``, ``hold_s`` or
+    ``ramp_start_rad``, ``ramp_s`` or ``ramp_rad``, ``acceleration_gain_V_s2_per_rad`` if
+    given; no ``speed_rad_s``: :func:`reference_speed_rad_s` says which speed a use needs);
+    ``controller.schedule_on`` when given. ``standstill``: see :func:`scenario_config`.
     """
-    return scenario_config(config).spec()
+    return scenario_config(config, standstill=standstill).spec()
 
 
 def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool = True) -> dict:
@@ -452,17 +507,23 @@ def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool
     """
     s = validate(Simulation, config.get("simulation"), "simulation")
     ppr = spec["encoder"]["ppr"]
-    speed = spec["reference"]["speed_rad_s"]
-    pulses_per_s = speed * ppr / (2 * math.pi)
+    ref = spec["reference"]
     if s.seconds_form():
         if s.print_s is None:
             raise ConfigError("simulation.print_s", "is required")
         settle_s = 0.0 if s.settle_s is None else s.settle_s
-        settle = int(math.ceil(settle_s * pulses_per_s))
-        n = settle + int(math.ceil(s.print_s * pulses_per_s))
+        if _profile.is_profile(ref):
+            # A profile: the pulses up to the angle the reference covers in settle_s, then in
+            # settle_s + print_s (docs/startup.md §1; Window.from_seconds does the same).
+            n, settle = window_sizes(ref, print_s=s.print_s, settle_s=settle_s, ppr=ppr, exact=True)
+            what = f"settle_s + print_s of the speed profile, {n / (settle_s + s.print_s):.4g} pulses/s on average"
+        else:
+            pulses_per_s = ref["speed_rad_s"] * ppr / (2 * math.pi)
+            settle = int(math.ceil(settle_s * pulses_per_s))
+            n = settle + int(math.ceil(s.print_s * pulses_per_s))
+            what = f"settle_s + print_s at {pulses_per_s:.4g} pulses/s"
         # The window came from seconds: blame the longer of the two.
         key = "simulation.settle_s" if settle_s > s.print_s else "simulation.print_s"
-        what = f"settle_s + print_s at {pulses_per_s:.4g} pulses/s"
     else:
         if s.n_pulses is None:
             raise ConfigError("simulation.n_pulses", "is required")
@@ -486,14 +547,27 @@ def pulse_period_s(speed_rad_s: float, ppr: int = 1) -> float:
     return 2.0 * math.pi / (int(ppr) * float(speed_rad_s))
 
 
-def window_sizes(speed_rad_s: float, *, print_s: float, settle_s: float, ppr: int,
-                 sample_period_s: float | None = None) -> tuple[int, int]:
+def window_sizes(speed_rad_s: float | dict, *, print_s: float, settle_s: float, ppr: int,
+                 sample_period_s: float | None = None, exact: bool = False) -> tuple[int, int]:
     """(n, settle) updates of a window of ``settle_s`` then ``print_s`` seconds: pulses of
-    the event-driven loop (f_p = ω · PPR / 2π), or samples if T_s is given."""
+    the event-driven loop (f_p = ω · PPR / 2π), or samples if T_s is given.
+
+    ``speed_rad_s`` may be a ``reference`` spec table: a constant speed, or a speed profile,
+    whose window is the pulses up to the angles θ_r(settle_s) and θ_r(settle_s + print_s) the
+    reference covers (docs/startup.md §1), n = ⌈θ_r(settle_s + print_s)/Δθ⌉. ``exact``: round
+    up exactly (``math.ceil``, as :func:`validate_simulation` always did) instead of with the
+    1e-9 slack that makes 5.0/0.004 give 1250."""
 
     def ceil(x):  # 5.0 / 0.004 must give 1250, not 1251
-        return math.ceil(x - 1e-9)
+        return math.ceil(x) if exact else math.ceil(x - 1e-9)
 
+    if isinstance(speed_rad_s, dict):
+        if _profile.is_profile(speed_rad_s) and sample_period_s is None:
+            dtheta = 2 * math.pi / int(ppr)
+            settle = ceil(_profile.angle_at(speed_rad_s, settle_s) / dtheta)
+            return max(settle + 1, ceil(_profile.angle_at(speed_rad_s, settle_s + print_s) / dtheta)), settle
+        speed_rad_s = _profile.final_speed(speed_rad_s) if _profile.is_profile(speed_rad_s) else \
+            float(speed_rad_s["speed_rad_s"])
     if sample_period_s is None:
         rate = speed_rad_s * ppr / (2 * math.pi)
         settle = ceil(settle_s * rate)
@@ -513,8 +587,11 @@ def validate_baseline(config: dict, spec: dict) -> dict:
     then also ``delay_s``), ``voltage_limit_V``, ``feedforward_gain_V_s_per_rad``,
     ``realisation`` and ``pwm_substeps`` are in the result when given.
     """
+    # Its timer wrap must exceed the LONGEST pulse interval: at a profile's lowest speed (none
+    # from standstill, where the interval is unbounded; the start-up kind stamps no wrap).
+    slowest = _profile.min_speed(spec["reference"])
     return validate(Baseline, config.get("baseline"), "baseline").resolve(
-        spec["motor"], processor=spec.get("processor"), speed_rad_s=spec["reference"]["speed_rad_s"])
+        spec["motor"], processor=spec.get("processor"), speed_rad_s=slowest if slowest > 0 else None)
 
 
 def baseline_budget(baseline: dict, *, print_s: float, settle_s: float, batch: int,

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import reference_speed_rad_s
 from ..status import Status
 
 __all__ = [
@@ -378,7 +379,7 @@ def delay_frame_for_space(space, table):
     ts = float(spec["baseline"]["sample_period_s"])
     frame = delay_frame(table, sample_period_s=ts,
                         controller=edc[0] if edc else "", nominal_ppr=int(spec["encoder"]["ppr"]),
-                        nominal_speed_rad_s=float(spec["reference"]["speed_rad_s"]))
+                        nominal_speed_rad_s=reference_speed_rad_s(spec["reference"], "final"))
     frame.attrs["support"] = delay_support(space, frame, controller=edc[0] if edc else "")
     return frame
 
@@ -408,8 +409,8 @@ def delay_support(space, frame, *, controller: str, baseline: str = BASELINE) ->
     edc = _variable_support(space, "controller.delay_fraction")
     if edc is not None:
         speed = _variable_support(space, "reference.speed_rad_s")
-        if speed is None:
-            w = float(space.nominal_spec["reference"]["speed_rad_s"])
+        if speed is None:  # a profile's speed column is its final speed (SPEED)
+            w = reference_speed_rad_s(space.nominal_spec["reference"], "final")
             speed = (w, w)
         part = frame[frame["controller"] == controller]
         for p in sorted({int(v) for v in part["ppr"].unique()}):

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from ..config import ConfigError, parse_key_path
 from ..schema.base import Table, option, quantity, validate
+from ..schema.profile import is_profile
 from ..schema.scenario import STRUCTURAL_LEAVES
 from ..schema.variables import (
     SLOT_ERROR_TRUNCATE_SIGMA, SPECTRUM_SHAPES, SlotErrors, frequency_grid, is_random, parse_rv,
@@ -37,7 +38,7 @@ from ..schema.variables import (
 )
 
 __all__ = [
-    "CONTROLLERS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S", "MOTOR_KEYS",
+    "CONTROLLERS", "FAST_LIMITS", "LANE_PAD", "MAX_SCENARIOS", "MAX_SPEED_RAD_S", "MOTOR_KEYS", "PROFILE_LEAVES",
     "MonteCarloTable", "QUANTILE_SENTINEL", "SCENARIO_TABLES", "SLOT_ERROR_TRUNCATE_SIGMA",
     "SPECTRUM_SHAPES", "SPEC_DEVIATION_RAD", "STRUCTURAL", "Group", "SpaceDerivation", "Variable",
     "derive", "frequency_grid", "psd_Nm2_per_rad_per_rad", "spectrum_amplitudes_Nm",
@@ -103,9 +104,14 @@ scenario gets its own, drawn from its key on the stream of that name with the co
 folded in (:func:`edcjax.montecarlo.sampling._draw_one`): scenarios differ, and each is
 reproducible by id."""
 
+PROFILE_LEAVES = ("reference.speeds_rad_s", "reference.hold_s", "reference.ramp_start_rad", "reference.ramp_s",
+                  "reference.ramp_rad")
+"""The lists of a speed profile (docs/startup.md §1, §5): each entry is a leaf of the
+``SpeedProfile`` (``reference.speeds_rad_s[1]``, ``reference.ramp_s[0]`` may be drawn)."""
+
 ELEMENT_LEAVES = ("encoder.pulse_check_window", "baseline.pulse_check_window",
                   "controller.timing.execution_values_s", "baseline.timing.execution_values_s",
-                  "controller.timing.execution_weights", "baseline.timing.execution_weights")
+                  "controller.timing.execution_weights", "baseline.timing.execution_weights", *PROFILE_LEAVES)
 """Lists of numbers whose entries are leaves (``encoder.pulse_check_window[0]`` may be a random
 variable, each entry drawn on its own stream)."""
 
@@ -333,7 +339,10 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
         raise ConfigError("controller.type", "the loop kinds of a sweep are montecarlo.controllers "
                                              '(e.g. ["Hc2", "Hc1", "baseline"]), each its own '
                                              "compiled program: list them there")
-    tables.setdefault("reference", {}).setdefault("speed_rad_s", copy.deepcopy(_DEFAULT_SPEED))
+    if not isinstance(tables.get("reference"), dict) or tables["reference"].get("speeds_rad_s") is None:
+        tables.setdefault("reference", {}).setdefault("speed_rad_s", copy.deepcopy(_DEFAULT_SPEED))
+    else:
+        _check_profile_space(tables, mcd)
     if isinstance(tables.get("simulation"), dict) and "window_speed_rad_s" in tables["simulation"]:
         raise ConfigError("simulation.window_speed_rad_s", "unknown key (the sweep's window speed is "
                                                            "montecarlo.window_speed_rad_s)")
@@ -497,7 +506,12 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
 
     # The sweep's window, speed and controllers.
     speed = next((v for v in variables if v.path == "reference.speed_rad_s"), None)
-    top_speed = speed.support[1] if speed is not None else float(specs[0]["reference"]["speed_rad_s"])
+    if is_profile(specs[0]["reference"]):
+        # A profile's window is its nominal angle in settle_s + print_s (windows()); this
+        # speed is only the scale of the budget's blame: the highest speed it can reach.
+        top_speed = _speed_support(variables, specs[0])[1]
+    else:
+        top_speed = speed.support[1] if speed is not None else float(specs[0]["reference"]["speed_rad_s"])
     sim_out = {"settle_s": float(sim["settle_s"]), "print_s": float(sim["print_s"]),
                "window_speed_rad_s": float(mcd["window_speed_rad_s"] or top_speed),
                "dtype": specs[0]["simulation"]["dtype"],
@@ -514,6 +528,7 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
             raise ConfigError("disturbance.sheets", "a Monte Carlo space takes at most one sheet train")
     _check_slot_errors(d)
     _check_timing_corner(d, tables, found, rvs)
+    _check_profile_corner(d, tables, found, rvs)
     _check_stiffness(d)
     _check_budgets(d, explicit_window_speed=mcd["window_speed_rad_s"] is not None)
     return d
@@ -610,7 +625,7 @@ def _check_stiffness(d: SpaceDerivation) -> None:
         if L is None or R is None or L[0] <= 0:
             continue
         if any(c != "baseline" for c in ctrls):
-            w = _support(d, "reference.speed_rad_s", spec)
+            w = _speed_support(d.variables, spec)  # the lowest speed: the stiffest step
             substeps = int(spec["simulation"]["substeps"])
             dth = 2 * math.pi / int(spec["encoder"]["ppr"])
             # h_t = Δθ / (substeps · ω) with ω down to half the reference (start-up, dips).
@@ -634,8 +649,72 @@ def _check_stiffness(d: SpaceDerivation) -> None:
 
 
 def _speed_max(d: SpaceDerivation) -> float:
-    v = next((v for v in d.variables if v.path == "reference.speed_rad_s"), None)
-    return v.support[1] if v is not None else float(d.specs[0]["reference"]["speed_rad_s"])
+    return _speed_support(d.variables, d.specs[0])[1]
+
+
+def _speed_support(variables, spec: dict) -> tuple[float, float]:
+    """(lowest, highest) reference speed over the space [rad/s]: the constant speed's support,
+    or over a profile's speeds ω_0 … ω_m, each at its support's ends where it is drawn (a
+    profile's ω_r is monotone on every ramp: its extremes are among the ω_i)."""
+    ref = spec["reference"]
+    by_path = {v.path: v for v in variables if v.support is not None}
+    if not is_profile(ref):
+        v = by_path.get("reference.speed_rad_s")
+        w = float(ref["speed_rad_s"])
+        return (float(v.support[0]), float(v.support[1])) if v is not None else (w, w)
+    lo, hi = math.inf, -math.inf
+    for i, w in enumerate(ref["speeds_rad_s"]):
+        v = by_path.get(f"reference.speeds_rad_s[{i}]")
+        a, b = (float(v.support[0]), float(v.support[1])) if v is not None else (float(w), float(w))
+        lo, hi = min(lo, a), max(hi, b)
+    return lo, hi
+
+
+def _check_profile_space(tables: dict, mcd: dict) -> None:
+    """What a space with a speed profile (docs/startup.md §1) refuses, before anything is
+    derived: the time-driven baseline (its loop, edcjax.timedriven, does not model a profile;
+    the start-up and speed-profile kinds run it in the TimeDomain loop) and the window speed
+    (a profile's window is its nominal angle in settle_s + print_s, :func:`windows`)."""
+    if "baseline" in mcd["controllers"]:
+        raise ConfigError("montecarlo.controllers",
+                          "'baseline' with a speed profile (reference.speeds_rad_s): the time-driven loop does not "
+                          'model a profile; list the event-driven controllers only, e.g. controllers = ["Hc2"] '
+                          "(the baseline's start-up and profiles: kinds 'startup' and 'speed-profile')")
+    if mcd.get("window_speed_rad_s") is not None:
+        raise ConfigError("montecarlo.window_speed_rad_s",
+                          "not used with a speed profile (reference.speeds_rad_s): the window is the pulses of the "
+                          "nominal profile's angle in simulation.settle_s + print_s")
+    if isinstance(tables.get("encoder"), dict) and tables["encoder"].get("slot_errors") is not None:
+        raise ConfigError("encoder.slot_errors", "slot errors are not modelled with a speed profile "
+                                                 "(reference.speeds_rad_s, docs/startup.md §2)")
+
+
+def _check_profile_corner(d: SpaceDerivation, tables: dict, found: list, rvs: dict) -> None:
+    """Ramps given by their start angles must not overlap in any scenario: ramp i ends at
+    a_i + Θ_i, with Θ_i growing with its duration and its speeds, so the corner with every
+    drawn speed and ramp length (or duration) at the top, a_i at the top and a_(i+1) at the
+    bottom bounds every draw; the support ends of one leaf at a time (:func:`derive`) do not."""
+    ref = d.specs[0]["reference"]
+    if not is_profile(ref) or "ramp_start_rad" not in ref:
+        return
+    paths = [p for p, _ in found]
+    grow = [p for p in paths if p.startswith(("reference.speeds_rad_s[", "reference.ramp_s[", "reference.ramp_rad["))]
+    m = len(ref["speeds_rad_s"]) - 1
+    for i in range(1, m):
+        a0, a1 = f"reference.ramp_start_rad[{i - 1}]", f"reference.ramp_start_rad[{i}]"
+        corner = grow + [p for p in (a0, a1) if p in paths]
+        if len(corner) < 2:
+            continue  # one leaf alone: its ends are checked already
+        for group in d.groups:
+            trial = _nominal_tables(tables, found, group.values, rvs)
+            for p in corner:
+                _set(trial, p, rvs[p].support[0] if p == a1 else rvs[p].support[1])
+            try:
+                _validate_nominal(trial)
+            except ConfigError as exc:
+                msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
+                raise ConfigError(exc.key, f"{msg} (with {', '.join(corner)} at the ends of their distributions "
+                                           "that bring the ramps closest, together)") from None
 
 
 def _ceil(x: float) -> int:
@@ -646,15 +725,22 @@ def windows(sim: dict, spec: dict) -> tuple[tuple[int, int], tuple[int, int]]:
     """((n_pulses, settle_pulses), (n_samples, settle_samples)) of one group.
 
     The event-driven window is a fixed angle: the pulses that pass in ``settle_s`` and
-    ``print_s`` at ``window_speed_rad_s``; the baseline's is ``settle_s`` and ``print_s``
-    of time at its sample period.
+    ``print_s`` at ``window_speed_rad_s``; with a speed profile, the pulses up to the angles
+    the NOMINAL profile covers in ``settle_s`` and ``settle_s + print_s``
+    (:func:`edcjax.config.window_sizes`; a drawn profile covers the same angle in its own
+    time). The baseline's is ``settle_s`` and ``print_s`` of time at its sample period.
     """
-    f_p = sim["window_speed_rad_s"] * spec["encoder"]["ppr"] / (2 * math.pi)
-    settle = _ceil(sim["settle_s"] * f_p)
     T = spec["baseline"]["sample_period_s"]
     settle_b = _ceil(sim["settle_s"] / T)
-    return ((settle + max(1, _ceil(sim["print_s"] * f_p)), settle),
-            (settle_b + max(1, _ceil(sim["print_s"] / T)), settle_b))
+    base = (settle_b + max(1, _ceil(sim["print_s"] / T)), settle_b)
+    if is_profile(spec["reference"]):
+        from ..config import window_sizes
+
+        return window_sizes(spec["reference"], print_s=sim["print_s"], settle_s=sim["settle_s"],
+                            ppr=spec["encoder"]["ppr"]), base
+    f_p = sim["window_speed_rad_s"] * spec["encoder"]["ppr"] / (2 * math.pi)
+    settle = _ceil(sim["settle_s"] * f_p)
+    return (settle + max(1, _ceil(sim["print_s"] * f_p)), settle), base
 
 
 _REF = {"n_scenarios": 10_000, "time_s": 7.0, "window_speed_rad_s": 500.0, "ppr": 1,

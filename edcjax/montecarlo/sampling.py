@@ -46,7 +46,7 @@ from ..config import parse_key_path
 from ..disturbances import GridSpectrumDisturbance
 from ..schema.scenario import MAX_SEED
 from .config import CONTROLLERS, LANE_PAD, PER_SCENARIO_SEEDS, SLOT_ERROR_TRUNCATE_SIGMA, _get, _has
-from .space import SPEED, MonteCarloSpace
+from .space import MAX_SPEED, SPEED, MonteCarloSpace, profile_columns
 
 __all__ = ["GridSpectrumDisturbance", "sample_parameters", "scenario", "scenario_spec", "scenarios",
            "scenarios_from_values"]
@@ -135,7 +135,16 @@ def _draw_one(space: MonteCarloSpace, group: int, i, dtype, base_key):
             derived[prefix + "eccentricity_phase_rad"] = phase
             continue
         leaves[v.path] = _draw(v.rv, k(v.stream), i, dtype)
-    for path in (SPEED, _LOAD):
+    if space.is_profile:
+        # Every entry of the profile is a leaf (drawn, or the nominal's); the speed column is
+        # the final speed and MAX_SPEED the highest (derived: the spec has neither key).
+        for path in profile_columns(spec["reference"]):
+            if path not in leaves:
+                leaves[path] = jnp.asarray(_get(spec, path), dtype)
+        speeds = [leaves[f"reference.speeds_rad_s[{j}]"] for j in range(len(spec["reference"]["speeds_rad_s"]))]
+        derived[SPEED] = speeds[-1]
+        derived[MAX_SPEED] = jnp.max(jnp.stack(speeds))
+    for path in ((_LOAD,) if space.is_profile else (SPEED, _LOAD)):
         if path not in leaves:
             leaves[path] = jnp.asarray(_get(spec, path), dtype)
     for path in PER_SCENARIO_SEEDS:
@@ -177,7 +186,7 @@ def _build_one(space: MonteCarloSpace, controller: str, group: int, leaves: dict
     if controller != "baseline":
         spec["controller"]["type"] = controller
     for path, value in leaves.items():
-        if path not in (_LEVEL, _PHASE, _AMPLITUDE):
+        if path not in (_LEVEL, _PHASE, _AMPLITUDE) and not (space.is_profile and path == SPEED):
             _set(spec, path, value)
     sp = spec["disturbance"]["spectrum"]
     if _AMPLITUDE in leaves:
@@ -372,6 +381,8 @@ def scenario_spec(space: MonteCarloSpace, i: int, controller: str = "Hc2", group
     if controller != "baseline":
         spec["controller"]["type"] = controller
     for path, v in p.items():
+        if space.is_profile and path == SPEED:
+            continue  # derived (the final speed): the profile's entries are the spec's keys
         if "." in path and path not in (_LEVEL, _PHASE) and not path.endswith("slot_errors_rad"):
             x = np.asarray(v)[0]
             _set(spec, path, int(x) if np.issubdtype(x.dtype, np.integer) else float(x))

@@ -23,12 +23,19 @@ from pathlib import Path
 import numpy as np
 
 from ..output import config_hash
+from ..schema.profile import is_profile
 from .config import _NOT_HASHED, MOTOR_KEYS, READS, Group, Variable, derive, spectrum_amplitudes_Nm, windows
 
-__all__ = ["SLOT_ERROR_COLUMNS", "SPEED", "MonteCarloSpace", "load_space"]
+__all__ = ["MAX_SPEED", "SLOT_ERROR_COLUMNS", "SPEED", "MonteCarloSpace", "load_space", "profile_columns"]
 
 SPEED = "reference.speed_rad_s"
-"""The speed column of the per-scenario table (and the aggregation's bins)."""
+"""The speed column of the per-scenario table (and the aggregation's bins). With a speed
+profile it is the profile's FINAL speed ω_m (the print speed, what ``SpeedProfile.speed_rad_s``
+returns), a derived column: the spec has no such key."""
+
+MAX_SPEED = "max_speed_rad_s"
+"""With a speed profile: the derived column of each scenario's highest speed (its CPU load is
+the load there, the highest update rate)."""
 
 SLOT_ERROR_COLUMNS = {"encoder": ("slot_error_rms_rad", "slot_error_max_abs_rad", "eccentricity_phase_rad"),
                       "baseline": ("baseline_slot_error_rms_rad", "baseline_slot_error_max_abs_rad",
@@ -37,6 +44,22 @@ SLOT_ERROR_COLUMNS = {"encoder": ("slot_error_rms_rad", "slot_error_max_abs_rad"
 the realised rms and max |ε| of each scenario's draw and the eccentricity phase. The ε
 themselves are reproducible by id (:func:`sample_parameters`: ``encoder.slot_errors_rad``,
 ``baseline.slot_errors_rad``)."""
+
+
+def profile_columns(reference: dict) -> tuple[str, ...]:
+    """The per-scenario columns of a speed profile's entries (docs/startup.md §1), by their
+    dotted paths: ``reference.speeds_rad_s[i]``, then the start form given
+    (``reference.hold_s[i]`` or ``reference.ramp_start_rad[i]``), the length form
+    (``reference.ramp_s[i]`` or ``reference.ramp_rad[i]``) and K_a if given; () for a
+    constant speed."""
+    if not is_profile(reference):
+        return ()
+    cols = []
+    for name in ("speeds_rad_s", "hold_s", "ramp_start_rad", "ramp_s", "ramp_rad"):
+        cols += [f"reference.{name}[{i}]" for i in range(len(reference.get(name) or ()))]
+    if reference.get("acceleration_gain_V_s2_per_rad") is not None:
+        cols.append("reference.acceleration_gain_V_s2_per_rad")
+    return tuple(cols)
 
 
 def _loop_kind(controller: str) -> str:
@@ -78,6 +101,7 @@ class MonteCarloSpace:
         self.specs: tuple[dict, ...] = tuple(self._design_spec(s, sp) for s, sp in zip(d.specs, d.spectra,
                                                                                        strict=True))
         self.nominal_spec: dict = self.specs[0]
+        self.is_profile: bool = is_profile(self.nominal_spec["reference"])
         self.spectra = d.spectra
         self.slot_error_generators: dict = d.slot_errors
         self.axes: tuple[str, ...] = tuple(v.path for v in self.variables if v.structural)
@@ -186,6 +210,8 @@ class MonteCarloSpace:
         dotted path (and always the speed and the mean load), ``spectrum_rms_Nm`` with a
         spectrum, ``injected``, then the slot-error columns with slot errors."""
         cols = [SPEED, "disturbance.load_Nm"]
+        if self.is_profile:  # every entry of the profile, drawn or not, and its top speed
+            cols += [*profile_columns(self.nominal_spec["reference"]), MAX_SPEED]
         for v in self.variables:
             if v.structural or v.path.endswith("slot_errors") or v.path in cols:
                 continue
@@ -203,9 +229,11 @@ class MonteCarloSpace:
         c = self.config
         if c["speed_bin_edges_rad_s"] is not None:
             return np.asarray(c["speed_bin_edges_rad_s"], float)
-        v = self.variable(SPEED)
+        ref = self.nominal_spec["reference"]
+        # A profile's speed column is its final speed ω_m: binned by that entry's draws.
+        v = self.variable(f"reference.speeds_rad_s[{len(ref['speeds_rad_s']) - 1}]" if self.is_profile else SPEED)
         rv = v.rv if v is not None else {"distribution": "fixed",
-                                         "value": self.nominal_spec["reference"]["speed_rad_s"]}
+                                         "value": ref["speeds_rad_s"][-1] if self.is_profile else ref["speed_rad_s"]}
         if rv["distribution"] in ("grid", "choice", "fixed") and "delta" not in rv:
             vals = np.unique(rv["values"] if "values" in rv else [rv["value"]])
             if vals.size == 1:

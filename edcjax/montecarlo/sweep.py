@@ -43,7 +43,7 @@ from .chunks import _chunk_path, _verify_chunk, _write_chunk, chunk_ids, chunks_
 from .sampling import (
     _check_controller, _check_group, _check_ids, _device_ids, _generator, _pad_ids, _padded_size,
 )
-from .space import SPEED, MonteCarloSpace
+from .space import MAX_SPEED, SPEED, MonteCarloSpace
 
 __all__ = ["SweepResult", "rerun", "run_sweep"]
 
@@ -228,8 +228,11 @@ def _rows(space: MonteCarloSpace, ids: np.ndarray, params: dict, results: dict):
     cols["status"] = per_row(lambda key: summaries[key].status).astype(np.int32)
     cols["failed_at_update"] = per_row(lambda key: summaries[key].failed_at_update).astype(np.int32)
     cols["n_window_updates"] = per_row(lambda key: summaries[key].n_window_updates).astype(np.int32)
+    # The load at the reference speed; with a profile at its highest speed (the highest
+    # update rate: the load the processor must carry).
+    speed_col = MAX_SPEED if space.is_profile else SPEED
     cols["cpu_load_pct"] = per_row(
-        lambda key: space.cpu_load_pct(key[0], np.asarray(params[key[1]][SPEED])[:n], key[1]))
+        lambda key: space.cpu_load_pct(key[0], np.asarray(params[key[1]][speed_col])[:n], key[1]))
     for k in _timing_columns(summaries, _has_faults(space)):
         absent = np.nan if k in TIMING_DELAY_COLUMNS else 0.0
 

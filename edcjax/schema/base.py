@@ -52,18 +52,24 @@ class Table(BaseModel):
 
 def quantity(default: Any = ..., *, unit: str, description: str, gt: float | None = None,
              ge: float | None = None, lt: float | None = None, le: float | None = None,
-             toml_type: str | None = None, **kwargs) -> Any:
+             toml_type: str | None = None, default_text: str | None = None, **kwargs) -> Any:
     """A numeric field: its unit (``"rad/s"``, ``"1"`` for dimensionless), default, bounds and
     a one-line description. ``default=...``: required; ``None``: optional (absent).
     ``toml_type``: the type as the reference writes it, where a field takes more than its
-    annotation says (``number or "cpuload"``)."""
-    extra = {"unit": unit, **({"toml_type": toml_type} if toml_type else {})}
+    annotation says (``number or "cpuload"``). ``default_text``: the default as the reference
+    writes it, where the declared one does not say it (``"required"`` for a key that is
+    required unless another is given)."""
+    extra = {"unit": unit, **({"toml_type": toml_type} if toml_type else {}),
+             **({"default_text": default_text} if default_text else {})}
     return Field(default, description=description, gt=gt, ge=ge, lt=lt, le=le,
                  json_schema_extra=extra, **kwargs)
 
 
-def option(default: Any = ..., *, description: str, **kwargs) -> Any:
-    """A non-numeric field (a name, a flag, a list, a sub-table): default and description."""
+def option(default: Any = ..., *, description: str, default_text: str | None = None, **kwargs) -> Any:
+    """A non-numeric field (a name, a flag, a list, a sub-table): default and description
+    (``default_text``: as in :func:`quantity`)."""
+    if default_text:
+        kwargs["json_schema_extra"] = {**(kwargs.get("json_schema_extra") or {}), "default_text": default_text}
     return Field(default, description=description, **kwargs)
 
 

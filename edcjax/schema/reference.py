@@ -67,6 +67,17 @@ together), at most 1; the periods' hyperperiod on a 1 µs grid at most 10⁶ rel
 encoder's `pulse_check_window = [lo, hi]` needs 0 < lo < hi, `timer_bits` a
 `timer_resolution_s` and a wrap 2^bits·resolution beyond the pulse interval.
 
+A speed profile (`[reference]` `speeds_rad_s` instead of `speed_rad_s`, docs/startup.md §1, §5):
+m + 1 speeds and m entries in each of `hold_s` (or `ramp_start_rad`) and `ramp_s` (or
+`ramp_rad`); speeds > 0 (ω_0 = 0, standstill, for kind `startup` only, with a `"linear"` first
+ramp starting at 0); ramps ordered and not overlapping. With a profile the pulse-period checks
+(a delay, the timer resolution) are at its highest speed, the sheet pitch at its final speed, and
+a window in seconds is the pulses up to the angle the reference covers in `settle_s` + `print_s`.
+Not modelled with a profile, and refused: `[controller.timing]`, the encoder's clock, wrap and
+fault keys, `controller.delay_fraction` (give `delay_s`), the kinds `linear`, `delay-sweep`,
+`pwm`, `encoder-errors`, `compare`, `cpu-load` and `timing`, and the time-driven baseline in
+`montecarlo`, `tune` and `worstcase`.
+
 **Limits.** Before anything is compiled, every kind estimates the integration sub-steps of the
 whole run and the memory of the per-step arrays it keeps; over a limit the run exits 2 with one
 line naming the key that made it large, the estimate and the limit (`[limits]`, below; in a
@@ -169,6 +180,9 @@ def _type(annotation: Any) -> str:
 
 
 def _default(info: FieldInfo) -> str:
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    if extra.get("default_text"):
+        return str(extra["default_text"])
     if info.is_required():
         return "required"
     if info.default_factory is not None:

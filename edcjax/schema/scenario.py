@@ -19,6 +19,8 @@ Pure Python (pydantic and, for the baseline's pole placement, numpy): no JAX.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import math
 import re
@@ -30,11 +32,11 @@ from pydantic import PrivateAttr, field_validator, model_validator
 from .base import Table, key, option, quantity
 
 __all__ = ["EDGE_SHAPES", "EXECUTION_DISTRIBUTIONS", "FAULT_KEYS", "MAX_CLOCK_DRIFT_PPM", "MAX_SEED",
-           "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "SCENARIO_TABLES", "Baseline", "Controller",
+           "MAX_SPEED_RAD_S", "MIN_SAMPLE_PERIOD_S", "PROFILE_KEYS", "SCENARIO_TABLES", "Baseline", "Controller",
            "Disturbance", "Encoder", "EncoderFaults", "Limits", "Motor", "Processor", "Reference",
            "ScenarioConfig", "Leaf", "STRUCTURAL_LEAVES", "Sheet", "Simulation", "Sine", "TABLES", "Task",
            "Timing", "TopLevel", "config_error", "cpuload_execution_s", "execution_max_s", "execution_mean_s",
-           "leaf", "releases_per_hyperperiod", "validate_processor"]
+           "leaf", "releases_per_hyperperiod", "standstill_allowed", "validate_processor"]
 
 MAX_SPEED_RAD_S = 1.0e5
 """Largest reference speed accepted [rad/s] (about 955,000 rpm: beyond any printer motor)."""
@@ -205,11 +207,169 @@ class Encoder(EncoderFaults, _EncoderCore):
         return out
 
 
-class Reference(Table):
-    """The constant speed reference."""
+PROFILE_KEYS = ("speeds_rad_s", "hold_s", "ramp_start_rad", "ramp_s", "ramp_rad", "shape",
+                "acceleration_gain_V_s2_per_rad")
+"""The keys of ``[reference]`` that make a speed profile (docs/startup.md §1, §5)."""
 
-    speed_rad_s: float = quantity(..., unit="rad/s", gt=0, le=MAX_SPEED_RAD_S,
-                                  description="ω_r, constant reference speed")
+_STANDSTILL: contextvars.ContextVar[bool] = contextvars.ContextVar("edcjax_schema_standstill", default=False)
+"""Whether the kind being validated starts from standstill (the ``startup`` kind): only then is a
+profile's ω_0 = 0 accepted (:func:`edcjax.config.scenario_config`'s ``standstill``)."""
+
+
+@contextlib.contextmanager
+def standstill_allowed(allowed: bool = True):
+    """Within the block, a profile may start at ω_0 = 0 (the start-up, docs/startup.md §4)."""
+    token = _STANDSTILL.set(bool(allowed))
+    try:
+        yield
+    finally:
+        _STANDSTILL.reset(token)
+
+
+class Reference(Table):
+    """The speed reference: a constant speed ``speed_rad_s`` (as in 0.4), or a speed profile
+    ω_r(θ) (docs/startup.md §1): the speeds ``speeds_rad_s`` ω_0 … ω_m, and for each of the m
+    ramps its start (``hold_s``: the time at ω_(i−1) before it; or ``ramp_start_rad``) and its
+    length (``ramp_s``: its duration; or ``ramp_rad``), all of one ``shape``."""
+
+    speed_rad_s: float | None = quantity(
+        None, unit="rad/s", gt=0, le=MAX_SPEED_RAD_S, default_text="required",
+        description="ω_r, constant reference speed (required unless speeds_rad_s gives a profile; exclusive with it)")
+    speeds_rad_s: list[float] | None = quantity(
+        None, unit="rad/s", min_length=1,
+        description="a speed profile's ω_0 … ω_m (ω_i > 0; ω_0 = 0, standstill, for kind startup only)")
+    hold_s: list[float] | None = quantity(
+        None, unit="s",
+        description="m times at ω_(i−1) before ramp i (≥ 0; default zeros); exclusive with ramp_start_rad")
+    ramp_start_rad: list[float] | None = quantity(
+        None, unit="rad",
+        description="m angles a_i where ramp i starts (≥ 0, ramps not overlapping); exclusive with hold_s")
+    ramp_s: list[float] | None = quantity(
+        None, unit="s", description="m ramp durations T_i (> 0); exclusive with ramp_rad; one of them is required")
+    ramp_rad: list[float] | None = quantity(
+        None, unit="rad", description="m ramp lengths Θ_i (> 0); exclusive with ramp_s")
+    shape: Literal["linear", "s_curve"] | None = option(
+        None, default_text='`"linear"`',
+        description='"linear": the trapezoid (constant acceleration on a ramp); '
+                    '"s_curve": jerk-limited, S(x) = 3x² − 2x³')
+    acceleration_gain_V_s2_per_rad: float | None = quantity(
+        None, unit="V·s²/rad", ge=0,
+        description="K_a of the feed-forward u_ff = K_ff ω_r + K_a a_r (a profile only); "
+                    "absent: R J / k of [motor]; 0: off")
+
+    # --- the form, one speed or a profile --------------------------------------------------
+    def is_profile(self) -> bool:
+        return self.speeds_rad_s is not None
+
+    def speeds(self) -> list[float]:
+        """ω_0 … ω_m (a constant speed: [ω_r])."""
+        return list(self.speeds_rad_s) if self.is_profile() else [self.speed_rad_s]
+
+    def final_speed_rad_s(self) -> float:
+        """The speed held to the end (a profile's ω_m; ``SpeedProfile.speed_rad_s``)."""
+        return self.speeds()[-1]
+
+    def max_speed_rad_s(self) -> float:
+        return max(self.speeds())
+
+    def min_speed_rad_s(self) -> float:
+        return min(self.speeds())
+
+    def check(self, prefix: str) -> None:
+        if not self.is_profile():
+            if self.speed_rad_s is None:
+                raise config_error(key(prefix, "speed_rad_s"),
+                                   f"is required (or {key(prefix, 'speeds_rad_s')}, a speed profile)")
+            stray = [k for k in PROFILE_KEYS if self.given(k)]
+            if stray:
+                raise config_error(key(prefix, stray[0]),
+                                   f"is a key of a speed profile: give {key(prefix, 'speeds_rad_s')} "
+                                   f"(instead of speed_rad_s)")
+            return
+        if self.given("speed_rad_s"):
+            raise config_error(key(prefix, "speeds_rad_s"),
+                               "give either speed_rad_s (a constant speed) or speeds_rad_s (a profile), not both")
+        w = self.speeds_rad_s
+        m = len(w) - 1
+        where = key(prefix, "speeds_rad_s")
+        for i, v in enumerate(w):
+            if v > MAX_SPEED_RAD_S:
+                raise config_error(key(where, i), f"must be <= {MAX_SPEED_RAD_S:g}, got {v!r}")
+            if i > 0 and not v > 0:
+                raise config_error(key(where, i), f"must be > 0, got {v!r} (only ω_0 may be 0, a start from "
+                                                  "standstill)")
+        if not w[0] >= 0:
+            raise config_error(key(where, 0), f"must be >= 0, got {w[0]!r}")
+        if w[0] == 0 and not _STANDSTILL.get():
+            raise config_error(key(where, 0), "must be > 0: the spatial loop divides by ω_r (ω_0 = 0, a start "
+                                              "from standstill, is for kind 'startup', docs/startup.md §4)")
+        if m == 0 and not w[0] > 0:
+            raise config_error(key(where, 0), "a profile of one speed is a constant speed: it must be > 0")
+        for a, b in (("hold_s", "ramp_start_rad"), ("ramp_s", "ramp_rad")):
+            if self.given(a) and self.given(b) and getattr(self, a) is not None and getattr(self, b) is not None:
+                raise config_error(key(prefix, b), f"give either {a} or {b}, not both")
+        for name in ("hold_s", "ramp_start_rad", "ramp_s", "ramp_rad"):
+            v = getattr(self, name)
+            if v is not None and len(v) != m:
+                raise config_error(key(prefix, name),
+                                   f"has {len(v)} entr{'y' if len(v) == 1 else 'ies'} for the {m} ramp"
+                                   f"{'' if m == 1 else 's'} of speeds_rad_s ({m + 1} speeds: one entry per ramp)")
+        if m and self.ramp_s is None and self.ramp_rad is None:
+            raise config_error(key(prefix, "ramp_s"),
+                               f"is required: the {m} ramp{'' if m == 1 else 's'} of speeds_rad_s need durations "
+                               f"(ramp_s) or lengths (ramp_rad)")
+        for name, strict in (("hold_s", False), ("ramp_start_rad", False), ("ramp_s", True), ("ramp_rad", True)):
+            for i, v in enumerate(getattr(self, name) or ()):
+                if not (v > 0 if strict else v >= 0):
+                    raise config_error(key(key(prefix, name), i), f"must be {'>' if strict else '>='} 0, got {v!r}")
+        shape = self.shape or "linear"
+        if w[0] == 0 and m:
+            if self.hold_s is not None and self.hold_s[0] > 0:
+                raise config_error(key(key(prefix, "hold_s"), 0),
+                                   "a hold at ω_0 = 0 (standstill) never moves: it must be 0")
+            if self.ramp_start_rad is not None and self.ramp_start_rad[0] > 0:
+                raise config_error(key(key(prefix, "ramp_start_rad"), 0),
+                                   "the first ramp must start at 0 rad when ω_0 = 0 (standstill never reaches "
+                                   f"{self.ramp_start_rad[0]:g} rad)")
+            if shape == "s_curve":
+                raise config_error(key(prefix, "shape"),
+                                   '"s_curve" cannot start from standstill: ω_r ∝ θ − a_1 near its start, so '
+                                   't_r = ∫ dθ/ω_r diverges; use "linear" for the first ramp from ω_0 = 0')
+        if self.ramp_start_rad is not None:
+            from .profile import geometry
+
+            _, starts, lengths, _ = geometry(self.spec())
+            for i in range(1, m):
+                if starts[i] < starts[i - 1] + lengths[i - 1] * (1.0 - 1e-12):
+                    raise config_error(key(key(prefix, "ramp_start_rad"), i),
+                                       f"ramp {i + 1} starts at {starts[i]:g} rad, before ramp {i} ends at "
+                                       f"{starts[i - 1] + lengths[i - 1]:g} rad (ramps are ordered and do not "
+                                       "overlap: a_i + Θ_i ≤ a_(i+1))")
+
+    def spec(self) -> dict:
+        """The normalised table: ``{"speed_rad_s"}`` for a constant speed (as in 0.4); for a
+        profile ``speeds_rad_s``, ``shape``, the start form given (``hold_s``, zeros if
+        neither, or ``ramp_start_rad``), the length form given (``ramp_s`` or ``ramp_rad``;
+        neither with one speed) and ``acceleration_gain_V_s2_per_rad`` if given. The keys
+        keep the config's form, so that a drawn ``reference.ramp_s[0]`` is a leaf of the
+        spec and a spec written back as a config is the same profile."""
+        if not self.is_profile():
+            return {"speed_rad_s": self.speed_rad_s}
+        m = len(self.speeds_rad_s) - 1
+        out: dict[str, Any] = {"speeds_rad_s": list(self.speeds_rad_s), "shape": self.shape or "linear"}
+        if self.ramp_start_rad is not None:
+            out["ramp_start_rad"] = list(self.ramp_start_rad)
+        else:
+            out["hold_s"] = list(self.hold_s) if self.hold_s is not None else [0.0] * m
+        if self.ramp_rad is not None:
+            out["ramp_rad"] = list(self.ramp_rad)
+        elif self.ramp_s is not None:
+            out["ramp_s"] = list(self.ramp_s)
+        else:
+            out["ramp_s"] = []
+        if self.acceleration_gain_V_s2_per_rad is not None:
+            out["acceleration_gain_V_s2_per_rad"] = self.acceleration_gain_V_s2_per_rad
+        return out
 
 
 # --- the processor and the controllers' update timing (issue 20) ------------------------
@@ -594,6 +754,10 @@ class Controller(Table):
                                         description="unit of the time error e_t at the controller input")
     schedule_speed_unit_rad_s: float = quantity(1000.0, unit="rad/s", gt=0,
                                                 description="unit of ω_e in the schedule of H_c2")
+    schedule_on: Literal["reference", "measured"] = option(
+        "reference", description='the scheduling speed ω_e of H_c2 at a pulse: "reference", the profile\'s '
+                                 'ω_r(θ_k); "measured", the speed estimated from the pulse stamps '
+                                 "(docs/startup.md §2)")
     sign: float = quantity(-1.0, unit="1", description="±1: u = u_ff + sign · H(ẑ) · e_t")
     delay_s: float = quantity(
         0.0, unit="s", ge=0, description="computational delay τ (< pulse period); exclusive with delay_fraction")
@@ -662,6 +826,8 @@ class Controller(Table):
         out: dict[str, Any] = {"type": self.type, "error_time_unit_s": self.error_time_unit_s,
                                "schedule_speed_unit_rad_s": self.schedule_speed_unit_rad_s,
                                "sign": self.sign}
+        if self.given("schedule_on"):  # absent: the spec (and a sweep's hash) as in 0.4
+            out["schedule_on"] = self.schedule_on
         if self.type == "tf":
             out["num"], out["den"] = self.polynomials()
         else:
@@ -712,6 +878,10 @@ class _BaselineCore(Table):
     pwm_substeps: int | None = quantity(
         None, unit="1", ge=1, le=100_000,
         description="RK4 sub-steps per piece of a PWM period (switched drive); absent: from L/R")
+    schedule_on: Literal["reference", "measured"] | None = option(
+        None, default_text='`"reference"`',
+        description='the speed its gains and feed-forward are scheduled on with a profile: "reference" '
+                    '(ω_r) or "measured" (the estimate); docs/startup.md §2, §5')
 
     def check(self, prefix: str) -> None:
         T = self.sample_period_s
@@ -747,7 +917,7 @@ class _BaselineCore(Table):
             out["delay_s"] = self.delay_fraction * T
             out["delay_fraction"] = self.delay_fraction
         for name in ("delay_s", "voltage_limit_V", "feedforward_gain_V_s_per_rad", "realisation",
-                     "pwm_substeps"):
+                     "pwm_substeps", "schedule_on"):
             if getattr(self, name) is not None:
                 out[name] = getattr(self, name)
         rho_o, rho_c = spectral_radii(out, motor, T)
@@ -1022,22 +1192,52 @@ class ScenarioConfig(Table):
                                   description="the controller's processor: cycle costs and competing tasks")
 
     def pulse_period_s(self) -> float:
-        """T_p = 2π/(PPR·ω_r) [s]."""
-        return 2 * math.pi / (self.encoder.ppr * self.reference.speed_rad_s)
+        """T_p = 2π/(PPR·ω_r) [s]; with a profile at its HIGHEST speed, the shortest pulse
+        period: what a delay and the timer resolution must stay below at every pulse."""
+        return 2 * math.pi / (self.encoder.ppr * self.reference.max_speed_rad_s())
+
+    def check_profile(self, prefix: str) -> None:
+        """What the spatial loop with a profile does not model (docs/startup.md §2), refused
+        with one line: issue 20's update timing, the controller's clock, the timer wrap and
+        the pulse faults; and ``controller.delay_fraction`` (a fraction of which pulse period,
+        when the speed changes? The loop's delay is a time: ``controller.delay_s``)."""
+        if not self.reference.is_profile():
+            return
+        why = "not modelled with a speed profile (reference.speeds_rad_s, docs/startup.md §2)"
+        if self.controller.timing is not None:
+            raise config_error(key(prefix, "controller.timing"), f"update timing is {why}")
+        for name in ("timer_bits", "clock_drift_ppm", *FAULT_KEYS):
+            if getattr(self.encoder, name) is not None:
+                raise config_error(key(prefix, f"encoder.{name}"),
+                                   f"the controller's clock, timer wrap and pulse faults are {why}")
+        if self.controller.delay_fraction is not None:
+            raise config_error(key(prefix, "controller.delay_fraction"),
+                               "a fraction of the pulse period is ambiguous when the speed changes: give the "
+                               "delay in seconds, controller.delay_s (the loop's delay is a time)")
 
     def check(self, prefix: str) -> None:
+        # The reference's own checks first (parents are checked before children, and every
+        # check below reads its speeds).
+        self.reference.check(key(prefix, "reference"))
+        self.check_profile(prefix)
         period = self.pulse_period_s()
         self.controller.check(key(prefix, "controller"))  # its own checks first (parents run first)
         self.controller.check_delay(key(prefix, "controller"), period)
         res = self.encoder.timer_resolution_s
-        self.encoder.check_wrap(key(prefix, "encoder"), res, self.encoder.ppr, self.reference.speed_rad_s)
+        # The wrap must exceed the LONGEST pulse interval (the lowest speed; refused with a
+        # profile above, so this is the constant speed).
+        self.encoder.check_wrap(key(prefix, "encoder"), res, self.encoder.ppr, self.reference.min_speed_rad_s())
         if res is not None and not res < period:
             raise config_error(key(prefix, "encoder.timer_resolution_s"),
-                               f"must be shorter than the pulse period 2π/(ppr·speed) = {period:.6g} s, got {res}")
+                               f"must be shorter than the pulse period 2π/(ppr·speed) = {period:.6g} s, got {res}"
+                               + (f" (at the profile's highest speed {self.reference.max_speed_rad_s():g} rad/s)"
+                                  if self.reference.is_profile() else ""))
         for i, sheet in enumerate(self.disturbance.sheets):
             where = key(key(prefix, "disturbance.sheets"), i)
             sheet.check(where)
-            sheet.check_pitch(where, self.reference.speed_rad_s)
+            # The sheets are fixed in angle (d(θ)); pages_per_min is their rate at the FINAL
+            # speed of a profile (the print speed; the builder's pitch uses the same speed).
+            sheet.check_pitch(where, self.reference.final_speed_rad_s())
         t = self.controller.timing
         if t is not None:
             where = key(prefix, "controller.timing")
@@ -1046,7 +1246,7 @@ class ScenarioConfig(Table):
             self.processor.check(key(prefix, "processor"))
             t.check_period(where, period, "2π/(ppr·speed)")
             t.check_processor(where, self.processor, period,
-                              f"the pulse period at reference.speed_rad_s = {self.reference.speed_rad_s:g} rad/s",
+                              f"the pulse period at reference.speed_rad_s = {self.reference.max_speed_rad_s():g} rad/s",
                               self._cpuload_s())
 
     def _cpuload_s(self) -> float | None:
@@ -1058,7 +1258,9 @@ class ScenarioConfig(Table):
                                '"cpuload" counts the operations of H_c1 (eq. 8) or H_c2 (eq. 9), not type = "tf"')
         c = {"ppr": self.encoder.ppr, "type": self.controller.type, "kp": self.controller.kp,
              "kd": self.controller.kd, "realisation": self.controller.realisation}
-        return cpuload_execution_s(self.processor, controller=c, speed_rad_s=self.reference.speed_rad_s)
+        # The highest speed: the update rate, and so the load, is largest there (timing is
+        # refused with a profile, so this is the constant speed).
+        return cpuload_execution_s(self.processor, controller=c, speed_rad_s=self.reference.max_speed_rad_s())
 
     def spec(self) -> dict:
         """The normalised spec dict (:func:`edcjax.config.validate_scenario_spec`)."""
@@ -1069,7 +1271,7 @@ class ScenarioConfig(Table):
             controller.pop("delay_s", None)
             controller["timing"] = self.controller.timing.spec(self.pulse_period_s(), self._cpuload_s())
         out = {"motor": motor, "encoder": self.encoder.spec(),
-               "reference": {"speed_rad_s": self.reference.speed_rad_s},
+               "reference": self.reference.spec(),
                "controller": controller,
                "disturbance": self.disturbance.spec("disturbance")}
         if self.given("processor"):  # absent: the spec (and a sweep's hash) as before issue 20
@@ -1142,5 +1344,7 @@ def leaf(path: str) -> Leaf:
               if getattr(m, op, None) is not None}
     extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
     return Leaf(path=path, table=model, name=name, unit=str(extra.get("unit", "")),
-                default=... if info.is_required() else info.default, bounds=bounds,
+                # "required" unless another key is given (reference.speed_rad_s): no default either.
+                default=... if info.is_required() or extra.get("default_text") == "required" else info.default,
+                bounds=bounds,
                 integer=kinds[0] is int)
