@@ -44,6 +44,7 @@ __all__ = [
     "PROFILE_KEYS",
     "PROFILE_UNMODELLED_KINDS",
     "SCENARIO_TABLES",
+    "STANDSTILL_KINDS",
     "TOP_SCENARIO_TABLES",
     "ConfigError",
     "DEFAULT_LIMITS",
@@ -449,12 +450,19 @@ def check_budget(key: str, *, steps: float, batch: float = 1, substeps: float = 
 # Declared once in edcjax.schema.scenario; the functions below return the normalised dicts
 # that edcjax.builder.scenario_from_spec and the scipy references read.
 
-def scenario_config(config: dict, *, standstill: bool = False) -> ScenarioConfig:
-    """The validated :class:`~edcjax.schema.scenario.ScenarioConfig` of a config's scenario
-    tables (:data:`SCENARIO_TABLES`; other top-level keys are not looked at).
+STANDSTILL_KINDS = ("startup",)
+"""The kinds whose speed profile may start at ω_0 = 0 (docs/startup.md §4)."""
 
-    ``standstill``: accept a speed profile that starts at ω_0 = 0 (the ``startup`` kind,
-    docs/startup.md §4); the spatial loop divides by ω_r, so every other kind refuses it."""
+
+def scenario_config(config: dict, *, standstill: bool | None = None) -> ScenarioConfig:
+    """The validated :class:`~edcjax.schema.scenario.ScenarioConfig` of a config's scenario
+    tables (:data:`SCENARIO_TABLES`; other top-level keys are not looked at, but ``kind``).
+
+    ``standstill``: accept a speed profile that starts at ω_0 = 0 (the start-up, docs/startup.md
+    §4); the spatial loop divides by ω_r, so every other kind refuses it. ``None``: when the
+    config's ``kind`` is one of :data:`STANDSTILL_KINDS`."""
+    if standstill is None:
+        standstill = config.get("kind") in STANDSTILL_KINDS
     raw = {name: config[name] for name in SCENARIO_TABLES if config.get(name) is not None}
     raw.setdefault("reference", {})  # so that a missing table names reference.speed_rad_s
     with standstill_allowed(standstill):
@@ -471,7 +479,7 @@ def reference_speed_rad_s(reference: dict, which: str = "final") -> float:
     return {"final": _profile.final_speed, "max": _profile.max_speed, "min": _profile.min_speed}[which](reference)
 
 
-def validate_scenario_spec(config: dict, *, standstill: bool = False) -> dict:
+def validate_scenario_spec(config: dict, *, standstill: bool | None = None) -> dict:
     """Validate the scenario tables and return a normalised spec dict (defaults filled).
 
     The returned dict is what :func:`edcjax.builder.scenario_from_spec` and
