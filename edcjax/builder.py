@@ -17,6 +17,14 @@ fixed delay, the overrun policy, the seed); the encoder's (or baseline's) fault 
 ``timer_bits`` the encoder's clock drift and timer wrap 2^bits·timer_resolution_s. Without
 them every one of these is ``None`` and the scenario is the one built before issue 20 (the
 fast paths).
+
+Speed profiles (issue 21, docs/startup.md §1, §5): a ``reference`` table with ``speeds_rad_s``
+becomes a :class:`~edcjax.profiles.SpeedProfile` (:func:`profile_from_table`; every entry a
+leaf, traced where the Monte Carlo space draws it), and ``controller.schedule_on`` the
+controller's static ``schedule_on``. Where the builder needs ONE speed of a profile (the sheet
+pitch, a drawn spectrum's grid), it takes the final speed ω_m (``SpeedProfile.speed_rad_s``,
+the print speed; the schema checks the pitch at the same speed). A constant ``speed_rad_s``
+builds the 0.4 scenario, bit for bit.
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ from .observer import ObserverPD
 from .scenario import Scenario
 
 __all__ = ["controller_from_spec", "faults_from_table", "loop_from_spec", "motor_from_table",
-           "scenario_from_spec", "timing_from_table", "window_from_spec"]
+           "profile_from_table", "scenario_from_spec", "timing_from_table", "window_from_spec"]
 
 _MOTOR_KEYS = ("inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "damping_Nms_per_rad")
 
@@ -162,13 +170,66 @@ def faults_from_table(table: dict, *, where: str = "encoder"):
         seed=_int_leaf(table.get("fault_seed", 0)), where=where)
 
 
+def _vector(values) -> jnp.ndarray:
+    """A list of leaves (numbers, arrays or tracers: a Monte Carlo space sets drawn entries
+    one by one) as one array, the entries on the last axis."""
+    values = list(values)
+    if not values:
+        return jnp.zeros((0,))
+    return jnp.stack([jnp.asarray(_num(v)) for v in values], axis=-1)
+
+
+def profile_from_table(reference: dict):
+    """The :class:`~edcjax.profiles.SpeedProfile` of a profile's ``reference`` spec table
+    (:meth:`edcjax.schema.scenario.Reference.spec`; docs/startup.md §1, §5).
+
+    ``hold_s`` and ``ramp_s`` (the print modes in seconds): :meth:`SpeedProfile.print_modes`.
+    Angles: ``ramp_start_rad`` a_i and ``ramp_rad`` Θ_i as given; a duration T_i becomes
+    Θ_i as :meth:`SpeedProfile.ramp` makes it, a hold h_i the angle ω_(i−1)·h_i after the
+    previous ramp. One speed: :meth:`SpeedProfile.constant`. ``acceleration_gain_V_s2_per_rad``
+    absent: ``None``, K_a = R J / k filled in by the Scenario."""
+    from .profiles import SpeedProfile
+
+    w = _vector(reference["speeds_rad_s"])
+    shape = str(reference.get("shape", "linear"))
+    ka = reference.get("acceleration_gain_V_s2_per_rad")
+    ka = None if ka is None else _num(ka)
+    m = len(reference["speeds_rad_s"]) - 1
+    if m == 0:
+        return SpeedProfile.constant(w[..., 0], acceleration_gain_V_s2_per_rad=ka)
+    starts, lengths = reference.get("ramp_start_rad"), reference.get("ramp_rad")
+    if starts is None and lengths is None:
+        hold = reference.get("hold_s")
+        return SpeedProfile.print_modes(w, hold_s=_vector(hold if hold is not None else [0.0] * m),
+                                        ramp_s=_vector(reference["ramp_s"]), shape=shape,
+                                        acceleration_gain_V_s2_per_rad=ka)
+    if lengths is not None:
+        length = _vector(lengths)
+    else:
+        length = jnp.stack([SpeedProfile.ramp(w[..., i], w[..., i + 1], duration_s=_num(reference["ramp_s"][i]),
+                                              shape=shape).ramp_length_rad[..., 0] for i in range(m)], axis=-1)
+    if starts is not None:
+        start = _vector(starts)
+    else:
+        # a_i = Σ_{j<i} (ω_j h_j + Θ_j) + ω_i h_i (ramp i starts after hold i at ω_(i−1)).
+        hold_rad = w[..., :-1] * _vector(reference.get("hold_s") or [0.0] * m)
+        start = jnp.cumsum(hold_rad + length, axis=-1) - length
+    return SpeedProfile(w, start, length, ka, shape)
+
+
 def controller_from_spec(spec: dict, controller: str = "edc"):
     """The controller of ``spec``: the ``controller`` table (``"edc"``: H_c1, H_c2 or a ẑ
     transfer function) or the ``baseline`` table (``"baseline"``: an ObserverPD)."""
     if controller == "baseline":
         bl = dict(spec.get("baseline", {}))
         default = ObserverPD()
-        return ObserverPD(
+        on = bl.get("schedule_on", "reference")
+        if on != "reference" and "schedule_on" not in getattr(ObserverPD, "__dataclass_fields__", {}):
+            # The observer-based PD has fixed gains; its feed-forward follows the reference.
+            raise ValueError(f'baseline.schedule_on = {on!r}: the observer-based PD is not scheduled on a speed '
+                             '(its gains are fixed, its feed-forward is the reference\'s); use "reference"')
+        extra = {"schedule_on": str(on)} if "schedule_on" in getattr(ObserverPD, "__dataclass_fields__", {}) else {}
+        return ObserverPD(**extra,
             **{name: _num(bl.get(name, getattr(default, name)))
                for name in default.tuning_parameters()},
             model=motor_from_table(bl.get("model", spec.get("motor", {}))),
@@ -185,6 +246,10 @@ def controller_from_spec(spec: dict, controller: str = "edc"):
         "realisation": str(c.get("realisation", "direct")),
         "anti_windup": bool(c.get("anti_windup", True)),
     }
+    if c.get("schedule_on", "reference") != "reference":
+        # Passed only when not the default, so that a 0.4 spec builds the 0.4 controller (and
+        # this builder works before the field exists: then the controller refuses the key).
+        conv["schedule_on"] = str(c["schedule_on"])
     kind = c.get("type", "Hc2")
     if kind in ("Hc1", "Hc2"):
         ctrl = (hc1 if kind == "Hc1" else hc2)(_num(c.get("kp", 1.0)), _num(c.get("kd", 12.0)), **conv)
@@ -219,7 +284,11 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         dtype: cast every floating leaf (e.g. ``jnp.float32``); default: as built (float64
             with x64 on).
     """
-    speed = _num(spec["reference"]["speed_rad_s"])
+    ref = spec["reference"]
+    profile = profile_from_table(ref) if ref.get("speeds_rad_s") is not None else None
+    # One speed where the scenario needs one: the constant ω_r, or a profile's final speed
+    # (the sheet pitch and a drawn spectrum's grid; the schema checks the pitch there too).
+    speed = _num(ref["speed_rad_s"]) if profile is None else profile.speed_rad_s
     ctrl = controller_from_spec(spec, controller)
     d = spec.get("disturbance", {})
     if disturbance is None and "spectrum" in d:
@@ -239,6 +308,8 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         table = dict(spec.get("controller", {}))
         encoder = dict(spec.get("encoder", {}))
         ppr = int(encoder.get("ppr", 1))
+        # The pulse period (a delay_fraction's or a fixed delay's base; both refused with a
+        # profile by the schema, so this is the constant speed's).
         period = lambda: (2.0 * math.pi / ppr) / jnp.asarray(speed)  # noqa: E731
     where = "baseline" if controller == "baseline" else "encoder"
     timing = None
@@ -255,7 +326,7 @@ def scenario_from_spec(spec: dict, controller: str = "edc", *, disturbance=None,
         delay = None if not isinstance(f, jax.core.Tracer) and not np.any(np.asarray(f)) else (
             jnp.asarray(f) * period())
     sc = Scenario.build(
-        speed_rad_s=speed,
+        **({"speed_rad_s": speed} if profile is None else {"profile": profile}),
         motor=motor_from_table(motor_table),
         controller=ctrl,
         disturbance=disturbance,

@@ -523,7 +523,7 @@ def validate_simulation(config: dict, spec: dict, *, batch: int = 1, trace: bool
         if _profile.is_profile(ref):
             # A profile: the pulses up to the angle the reference covers in settle_s, then in
             # settle_s + print_s (docs/startup.md §1; Window.from_seconds does the same).
-            n, settle = window_sizes(ref, print_s=s.print_s, settle_s=settle_s, ppr=ppr, exact=True)
+            n, settle = window_sizes(ref, print_s=s.print_s, settle_s=settle_s, ppr=ppr)
             what = f"settle_s + print_s of the speed profile, {n / (settle_s + s.print_s):.4g} pulses/s on average"
         else:
             pulses_per_s = ref["speed_rad_s"] * ppr / (2 * math.pi)
