@@ -41,6 +41,11 @@ schema bounds), ``none``. H_c2's exponents ``controller.gain_exponent`` /
 ``controller.kd_exponent`` are leaves of the controller object (the config fixes them by
 ``controller.type``), tunable too.
 
+Speed profiles (docs/startup.md §1, §5): the space's ``[reference]`` may be a profile
+(``speeds_rad_s``, its entries drawn like any leaf), e.g. to tune ``controller.kd`` for the
+deviation through a speed change, robust over motor tolerances; the ``baseline`` family is
+then refused (the time-driven loop does not model a profile).
+
 Timing (docs/timing.md §9): ``[controller.timing]``, ``[baseline.timing]``,
 ``[[processor.tasks]]`` and the clock and fault keys of ``[encoder]`` and ``[baseline]`` act
 (drawn or not): the space's scenarios are the builder's
@@ -196,6 +201,7 @@ def space_summary(config: dict, kind_table: str) -> tuple[str | None, dict, dict
     edc, base = windows(d.simulation, d.specs[0])
     spec = d.specs[0]
     return title, space, {"n_scenarios": d.montecarlo["n_scenarios"], "variables": variables,
+                          "profile": spec["reference"].get("speeds_rad_s") is not None,
                           "edc_window": edc, "baseline_window": base,
                           "edc_substeps": spec["simulation"]["substeps"],
                           "baseline_substeps": spec["baseline"]["substeps"]}
@@ -210,6 +216,12 @@ def validate(config: dict) -> dict:
     t = validate_table(Tuning, config.get(KIND_TABLE), KIND_TABLE)
     tcfg = t.model_dump()
     tcfg["variables"] = {fam: [v.__dict__ for v in vs] for fam, vs in t.resolved().items()}
+    if space["profile"] and "baseline" in tcfg["variables"]:
+        # The time-driven loop (edcjax.timedriven) does not model a speed profile.
+        raise ConfigError("tuning.variables" + (".baseline" if t.variables is not None else ""),
+                          "the time-driven baseline does not model a speed profile (reference.speeds_rad_s): "
+                          'tune the event-driven families only, e.g. [tuning.variables] Hc2 = ["controller.kd"]'
+                          + ("" if t.variables is not None else " (the default tunes the baseline too)"))
     drawn = {v["path"] for v in space["variables"]}
     for fam, vs in tcfg["variables"].items():
         for i, v in enumerate(vs):

@@ -22,6 +22,9 @@ writes a table per start, the ascent history and the worst scenario as a re-runn
     max_saturated_fraction = 1.0  # < 1: a scenario the supply cannot drive is no worst case
     search = ["controller.delay_fraction", "controller.voltage_limit_V", "disturbance.spectrum.phase_rad"]
 
+Speed profiles (docs/startup.md §1, §5): the space's ``[reference]`` may be a profile (its
+entries drawn, not searched); the worst scenario's file carries the profile's keys.
+
 Timing (docs/timing.md §9): the timing tables and the encoder's clock and fault keys act
 (the space's scenarios are the builder's, :func:`edcjax.builder.scenario_from_spec`); the
 worst scenario's file carries them (:func:`edcjax.tuning.spec_to_toml`).
@@ -98,6 +101,11 @@ def validate(config: dict) -> dict:
                                                   f"{sorted(drawn)}")
         elif drawn[s]["structural"]:
             raise ConfigError("worstcase.search", f"{s!r} is structural (a grid axis), not continuous")
+        elif s.startswith("reference.") and s.endswith("]"):
+            # The worst scenario's file is written leaf by scalar leaf
+            # (edcjax.tuning.worst_spec); a profile's list entries are not ascended.
+            raise ConfigError("worstcase.search", f"{s!r}: a speed profile's entries are not searched (they are "
+                                                  "drawn; the ascent moves scalar leaves only)")
         else:
             # What the ascent can move (edcjax.tuning._searchable, checked here without JAX):
             # a continuous distribution with a bounded support, or a phase over its turn.

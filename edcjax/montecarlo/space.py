@@ -137,6 +137,11 @@ class MonteCarloSpace:
         spec["controller"].setdefault("feedforward_gain_V_s_per_rad", kff)
         spec["baseline"].setdefault("feedforward_gain_V_s_per_rad", kff)
         spec["baseline"].setdefault("model", {name: m[name] for name in MOTOR_KEYS})
+        if is_profile(spec["reference"]):
+            # K_a of the acceleration feed-forward (docs/startup.md §1) is the design's too:
+            # R J / k of the NOMINAL motor, not of each drawn one (the controller knows no other).
+            spec["reference"].setdefault("acceleration_gain_V_s2_per_rad",
+                                         r * m["inertia_kgm2"] / k)
         if spectrum is not None:
             nu, amp = spectrum_amplitudes_Nm(spectrum)
             scale = spectrum["level_scale"]["nominal"]
