@@ -276,6 +276,9 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
     if not isinstance(config, dict):
         raise ConfigError("", f"a config must be a table, got {type(config).__name__}")
     allowed = {"kind", "title", *(("seed",) if seed else ()), *scenario_tables, *extra_tables}
+    if kind in PROFILE_UNMODELLED_KINDS:
+        # Before the unknown keys: a kind that reads no [reference] (linear) still says why.
+        refuse_profile(config, kind)
     unknown = sorted(str(k) for k in config if k not in allowed)
     if unknown:
         raise ConfigError(unknown[0], "unknown key" + _suggest(unknown[0], allowed, ""))
@@ -295,8 +298,6 @@ def validate_top_level(config: dict, kind: str | None, extra_tables: Iterable[st
             raise ConfigError("kind", "is required")
         if top.kind != kind:
             raise ConfigError("kind", f"must be one of {[kind]}, got {top.kind!r}")
-        if kind in PROFILE_UNMODELLED_KINDS:
-            refuse_profile(config, kind)
     return {"kind": top.kind, "title": title_default if top.title is None else top.title,
             "seed": top.seed}
 
