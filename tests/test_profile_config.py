@@ -93,7 +93,6 @@ def test_schema_geometry_matches_the_jax_profile():
     ramp lengths, t_r and θ_r of the linear and the S-curve forms. Tolerance 1e-9 relative:
     both are exact to rounding on the trapezoid; on the S-curve the two Gauss–Legendre rules
     (16 nodes here) agree far below it on a smooth integrand."""
-    jax.config.update("jax_enable_x64", True)
     for shape in ("linear", "s_curve"):
         ref = validate_scenario_spec({"reference": {**PRINT_MODES, "shape": shape}})["reference"]
         prof = scenario_from_spec({"reference": ref, "simulation": {"n_pulses": 10}}).reference
@@ -326,7 +325,6 @@ def test_space_draws_profile_entries():
     from edcjax import montecarlo as mc
     from edcjax.montecarlo.space import MAX_SPEED, SPEED
 
-    jax.config.update("jax_enable_x64", True)
     space = mc.MonteCarloSpace({k: v for k, v in MC.items() if k != "kind"})
     assert {v.path for v in space.variables} == {"motor.inertia_kgm2", "reference.speeds_rad_s[1]",
                                                   "reference.ramp_s[0]"}
@@ -408,7 +406,6 @@ def _tune_loss():
     from edcjax.jobs import tune
     from edcjax.parameters import DecisionVariable
 
-    jax.config.update("jax_enable_x64", True)
     cfg = tune.validate(copy.deepcopy(TUNE))
     space = mc.MonteCarloSpace(cfg["space"])
     variables = [DecisionVariable(**v) for v in cfg["tuning"]["variables"]["Hc2"]]

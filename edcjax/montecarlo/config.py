@@ -766,7 +766,8 @@ def _check_budgets(d: SpaceDerivation, *, explicit_window_speed: bool) -> None:
     traced = 1 if rerun else mc["worst_k"]
     time_s = sim["settle_s"] + sim["print_s"]
     window_key = "simulation." + ("print_s" if sim["print_s"] >= sim["settle_s"] else "settle_s")
-    speed_key = "montecarlo.window_speed_rad_s" if explicit_window_speed else "reference.speed_rad_s"
+    speed_key = "montecarlo.window_speed_rad_s" if explicit_window_speed else (
+        "reference.speeds_rad_s" if is_profile(d.specs[0]["reference"]) else "reference.speed_rad_s")
     ref = _REF
     window = [(window_key, time_s / ref["time_s"])]
     batch_key = ("montecarlo.n_scenarios", n / ref["n_scenarios"])

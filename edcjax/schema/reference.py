@@ -129,7 +129,11 @@ per-scenario table, named by its dotted path. The timing keys are leaves like an
 costs and periods); the seeds of the per-update and per-pulse draws (`controller.timing.seed`,
 `baseline.timing.seed`, `encoder.fault_seed`, `baseline.fault_seed`) are drawn per scenario
 from its key on the stream of that name, the config's seed folded in, so that every scenario
-has its own execution times and faults.
+has its own execution times and faults. A speed profile's entries are leaves too
+(`reference.speeds_rad_s[1]`, `reference.ramp_s[0]`, …; each a column, with every entry of the
+profile, and the speed column `reference.speed_rad_s` its final speed); its event-driven window
+is the pulses of the angle the nominal profile covers in `settle_s` + `print_s`; K_a is the
+nominal motor's R J / k unless given; `montecarlo.controllers` takes no `baseline` with it.
 
 """
 
