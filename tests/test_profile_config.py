@@ -201,19 +201,24 @@ def test_bad_profile_keys_exit_2_with_one_line(case, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_baseline_schedule_on_is_validated_and_the_observer_refuses_measured():
-    spec = _spec(PRINT_MODES, baseline={"schedule_on": "measured"})
+def test_baseline_schedule_on_is_validated_and_measured_refused():
+    """[baseline] schedule_on: "reference" is the observer-based PD's (fixed gains, the
+    reference's operating point); "measured" is not modelled, refused in one line."""
     from edcjax.config import validate_baseline
 
-    bl = validate_baseline({"baseline": {"schedule_on": "measured"}}, spec)
-    assert bl["schedule_on"] == "measured"
+    spec = _spec(PRINT_MODES)
+    bl = validate_baseline({"baseline": {"schedule_on": "reference"}}, spec)
+    assert bl["schedule_on"] == "reference"
+    assert "schedule_on" not in validate_baseline({}, spec)
+    with pytest.raises(ConfigError, match=r'^baseline\.schedule_on: "measured" is not modelled'):
+        validate_baseline({"baseline": {"schedule_on": "measured"}}, spec)
     with pytest.raises(ConfigError, match=r"^baseline\.schedule_on: must be one of"):
         validate_baseline({"baseline": {"schedule_on": "both"}}, spec)
-    with pytest.raises(ValueError, match=r"baseline\.schedule_on = 'measured'"):
-        scenario_from_spec({**spec, "baseline": bl}, "baseline")
-    # "reference" (the default) builds the baseline on the profile.
-    sc = scenario_from_spec({**spec, "baseline": {**bl, "schedule_on": "reference"}}, "baseline")
+    # The builder makes the baseline's scenario on the profile (the TimeDomain "sample" loop's).
+    sc = scenario_from_spec({**spec, "baseline": bl}, "baseline")
     assert isinstance(sc.reference, SpeedProfile)
+    with pytest.raises(ValueError, match=r"baseline\.schedule_on = 'measured'"):
+        scenario_from_spec({**spec, "baseline": {**bl, "schedule_on": "measured"}}, "baseline")
 
 
 def test_standstill_is_accepted_for_a_startup_config_only():

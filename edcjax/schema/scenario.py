@@ -880,11 +880,17 @@ class _BaselineCore(Table):
         description="RK4 sub-steps per piece of a PWM period (switched drive); absent: from L/R")
     schedule_on: Literal["reference", "measured"] | None = option(
         None, default_text='`"reference"`',
-        description='the speed its gains and feed-forward are scheduled on with a profile: "reference" '
-                    '(ω_r) or "measured" (the estimate); docs/startup.md §2, §5')
+        description='the speed its operating point (feed-forward, observer model) follows: "reference", ω_r '
+                    '(the only one modelled: its gains are fixed; "measured" is refused); docs/startup.md §5')
 
     def check(self, prefix: str) -> None:
         T = self.sample_period_s
+        if self.schedule_on == "measured":
+            # The observer-based PD has fixed gains and its operating point is the
+            # reference's (edcjax.observer): a measured schedule is not modelled.
+            raise config_error(key(prefix, "schedule_on"),
+                               '"measured" is not modelled for the observer-based PD (its gains are fixed, its '
+                               'feed-forward follows the reference speed): use "reference"')
         if not self.timer_resolution_s < T:
             raise config_error(key(prefix, "timer_resolution_s"), f"must be < {T}, got {self.timer_resolution_s}")
         if self.given("delay_s") and self.given("delay_fraction"):
@@ -1117,7 +1123,8 @@ class Disturbance(Table):
 class Simulation(Table):
     """The simulated window and the loop's numerics. The window is given in pulses
     (``n_pulses``, ``settle_pulses``) or in seconds (``print_s``, ``settle_s``; converted at
-    ω_r, or for the time-driven baseline at T_s); the kinds say which they take."""
+    ω_r, along a speed profile (the pulses of the angle it covers), or for the time-driven
+    baseline at T_s); the kinds say which they take."""
 
     n_pulses: int | None = quantity(None, unit="pulses", ge=1, le=100_000_000,
                                     description="pulses to simulate (or print_s/settle_s)")
@@ -1134,7 +1141,7 @@ class Simulation(Table):
                                          description="over-speed threshold, multiple of ω_r")
     dtype: Literal["float64", "float32"] = option("float64", description='"float64" or "float32"')
     initial_speed_rad_s: float | None = quantity(None, unit="rad/s", gt=0,
-                                                 description="speed at θ = 0; absent: ω_r")
+                                                 description="speed at θ = 0; absent: ω_r (a profile's ω_0)")
 
     def seconds_form(self) -> bool:
         return self.given("print_s") or self.given("settle_s")
