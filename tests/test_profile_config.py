@@ -105,6 +105,21 @@ def test_schema_geometry_matches_the_jax_profile():
         np.testing.assert_allclose([P.angle_at(ref, x) for x in t], np.asarray(prof.angle_at(t)), rtol=1e-9)
 
 
+@pytest.mark.parametrize("shape", ["linear", "s_curve"])
+def test_the_scipy_reference_reads_the_same_spec(shape):
+    """edcjax.reference (scipy, its own code) reads the normalised profile spec to the same
+    ramps as the builder (1e-9 relative: quad vs Gauss–Legendre on the S-curve's ∫ dx/ω)."""
+    from edcjax.reference import reference_profile
+
+    for ref in ({**PRINT_MODES, "shape": shape}, {"speeds_rad_s": [200.0, 388.0, 500.0], "shape": shape,
+                                                 "ramp_start_rad": [100.0, 400.0], "ramp_s": [0.1, 0.1]}):
+        spec = _spec(ref)
+        rp, prof = reference_profile(spec), scenario_from_spec(spec).reference
+        np.testing.assert_allclose(rp.starts, np.asarray(prof.ramp_start_rad), rtol=1e-9)
+        np.testing.assert_allclose(rp.lengths, np.asarray(prof.ramp_length_rad), rtol=1e-9)
+        assert rp.shape == prof.shape
+
+
 def test_window_in_seconds_follows_the_profile():
     """validate_simulation's pulses (no JAX) are Window.from_seconds' (along the profile)."""
     cfg = {"reference": PRINT_MODES, "encoder": {"ppr": 2}, "simulation": {"settle_s": 0.6, "print_s": 1.0}}
@@ -315,6 +330,8 @@ def test_space_refusals_with_a_profile():
         "montecarlo.controllers: 'baseline' with a speed profile")
     assert _space_error(montecarlo={"window_speed_rad_s": 400.0}).startswith(
         "montecarlo.window_speed_rad_s: not used with a speed profile")
+    assert _space_error(reference={"hold_s": {"distribution": "uniform", "min": 0.0, "max": 0.1}}).startswith(
+        "reference.hold_s: draw its entries (reference.hold_s[0] = {distribution = ...}")
     assert _space_error(reference={"ramp_s": [{"distribution": "uniform", "min": -0.1, "max": 0.3}]}) == (
         "reference.ramp_s[0]: the distribution reaches -0.1, must be > 0")
     # Ramps given by angles: the corner that brings them closest (Θ_1 at its top, a_2 at its

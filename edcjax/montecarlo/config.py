@@ -401,6 +401,9 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
             raise ConfigError(path, "cannot be drawn: of [processor] only processor.tasks[i].execution_time_s is "
                                     "a scenario leaf (periods, offsets and priorities make the static release "
                                     "table; the cycle costs are resolved before the draws)")
+        if path in PROFILE_LEAVES:
+            raise ConfigError(path, f"draw its entries ({path}[0] = {{distribution = ...}}, …), not the whole list: "
+                                    "each entry of a speed profile is a leaf of its own")
         if path in STRUCTURAL_LEAVES:
             raise ConfigError(path, "is structural (compiled into the program): it is not drawn; give a "
                                     "list of values instead, each a group of its own (e.g. ppr = [1, 2, 4])")
