@@ -67,6 +67,17 @@ together), at most 1; the periods' hyperperiod on a 1 µs grid at most 10⁶ rel
 encoder's `pulse_check_window = [lo, hi]` needs 0 < lo < hi, `timer_bits` a
 `timer_resolution_s` and a wrap 2^bits·resolution beyond the pulse interval.
 
+A speed profile (`[reference]` `speeds_rad_s` instead of `speed_rad_s`, docs/startup.md §1, §5):
+m + 1 speeds and m entries in each of `hold_s` (or `ramp_start_rad`) and `ramp_s` (or
+`ramp_rad`); speeds > 0 (ω_0 = 0, standstill, for kind `startup` only, with a `"linear"` first
+ramp starting at 0); ramps ordered and not overlapping. With a profile the pulse-period checks
+(a delay, the timer resolution) are at its highest speed, the sheet pitch at its final speed, and
+a window in seconds is the pulses up to the angle the reference covers in `settle_s` + `print_s`.
+Not modelled with a profile, and refused: `[controller.timing]`, the encoder's clock, wrap and
+fault keys, `controller.delay_fraction` (give `delay_s`), the kinds `linear`, `delay-sweep`,
+`pwm`, `encoder-errors`, `compare`, `cpu-load` and `timing`, and the time-driven baseline in
+`montecarlo`, `tune` and `worstcase`.
+
 **Limits.** Before anything is compiled, every kind estimates the integration sub-steps of the
 whole run and the memory of the per-step arrays it keeps; over a limit the run exits 2 with one
 line naming the key that made it large, the estimate and the limit (`[limits]`, below; in a
@@ -118,7 +129,11 @@ per-scenario table, named by its dotted path. The timing keys are leaves like an
 costs and periods); the seeds of the per-update and per-pulse draws (`controller.timing.seed`,
 `baseline.timing.seed`, `encoder.fault_seed`, `baseline.fault_seed`) are drawn per scenario
 from its key on the stream of that name, the config's seed folded in, so that every scenario
-has its own execution times and faults.
+has its own execution times and faults. A speed profile's entries are leaves too
+(`reference.speeds_rad_s[1]`, `reference.ramp_s[0]`, …; each a column, with every entry of the
+profile, and the speed column `reference.speed_rad_s` its final speed); its event-driven window
+is the pulses of the angle the nominal profile covers in `settle_s` + `print_s`; K_a is the
+nominal motor's R J / k unless given; `montecarlo.controllers` takes no `baseline` with it.
 
 """
 
@@ -169,6 +184,9 @@ def _type(annotation: Any) -> str:
 
 
 def _default(info: FieldInfo) -> str:
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    if extra.get("default_text"):
+        return str(extra["default_text"])
     if info.is_required():
         return "required"
     if info.default_factory is not None:
