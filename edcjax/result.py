@@ -154,7 +154,9 @@ class Result(eqx.Module):
     @property
     def update_name(self) -> str:
         """What an update is: ``"pulse"`` or ``"sample"``."""
-        return "pulse" if self.loop == "event_driven" else "sample"
+        # TimeDomain's Result names its loop "time_domain" (pulse updates) or
+        # "time_domain_sample" (the baseline's samples).
+        return "sample" if self.loop in ("time_driven", "time_domain_sample") else "pulse"
 
     def summary_frame(self):
         """The summary as a pandas DataFrame, one row per scenario."""

@@ -250,6 +250,7 @@ class Problem:
                                 error_time_unit_s=c.error_time_unit_s,
                                 schedule_speed_unit_rad_s=c.schedule_speed_unit_rad_s,
                                 sign=c.sign, realisation=c.realisation, anti_windup=c.anti_windup,
+                                schedule_on=c.schedule_on,
                                 feedforward_gain_V_s_per_rad=c.feedforward_gain_V_s_per_rad)
             rest = [p for p in obj_paths if p not in TABLE_ONLY]
             if rest:

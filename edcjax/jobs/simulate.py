@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import math
 
-from ..config import validate_scenario_spec, validate_simulation, validate_top_level
+from ..config import (reference_speed_rad_s, validate_scenario_spec, validate_simulation,
+                      validate_top_level)
 from ..output import Output, atomic_write_text
 
 TRACE_COLUMNS = ("pulse", "theta_rad", "t_s", "omega_rad_s", "u_V", "time_error_s",
@@ -98,7 +99,7 @@ def run(cfg: dict, out: Output, *, fast: bool = False) -> None:
     atomic_write_text(out.root / "trace.csv", trace.to_csv(index=False))
     s = res.summary
     status = int(s.status)
-    speed = cfg["reference"]["speed_rad_s"]
+    speed = reference_speed_rad_s(cfg["reference"], "final")  # a profile's held print speed
     summary = {
         "deviation_rad": float(s.deviation_rad),
         "mean_position_error_rad": float(s.mean_position_error_rad),
