@@ -525,7 +525,8 @@ def _profile_parts(ref, dtype):
     return speeds, starts, lengths
 
 
-def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before):
+def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before,
+                     at_pulse=False):
     """(StartupTrace fields without ``valid``) from a loop's :class:`~edcjax.result.Trace`.
 
     u before pulse k is the previous row's output (the first row's: ``u_first_before``);
@@ -533,16 +534,21 @@ def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_fir
     i = (u − k ω)/R with u before and after the update (eq. 1). With a delay the update's
     output acts from t_k + τ, so the current does not jump at the pulse (before = after;
     the jump at t_k + τ is not a row: a documented limit of the peak current).
+    ``at_pulse``: no update at the pulses (the baseline steps at its samples): ``u_V`` is
+    the voltage acting at t_k, before as after (the samples' switches are not rows).
     """
     k = jnp.asarray(tr.update, jnp.int32)
     w = tr.omega_rad_s
     u = tr.u_V
-    u_before = jnp.concatenate([jnp.reshape(u_first_before, (1,)).astype(u.dtype), u[:-1]])
+    if at_pulse:
+        u_before = u
+    else:
+        u_before = jnp.concatenate([jnp.reshape(u_first_before, (1,)).astype(u.dtype), u[:-1]])
     if has_L and tr.current_A is not None:
         i_before = i_after = tr.current_A
     else:
         i_before = (u_before - k_t * w) / R
-        i_after = i_before if delayed else (u - k_t * w) / R
+        i_after = i_before if (delayed or at_pulse) else (u - k_t * w) / R
     phase = tr.phase if getattr(tr, "phase", None) is not None else jnp.full(k.shape, phase_default,
                                                                              jnp.int32)
     wref = getattr(tr, "reference_speed_rad_s", None)
@@ -564,22 +570,6 @@ def _compact(rows: dict, valid):
 def _before_failure(pulse, failed_at):
     """Rows up to the last good pulse (a failed scan's later rows repeat the frozen state)."""
     return (failed_at < 0) | (pulse < failed_at)
-
-
-def _without_standstill(ref):
-    """The anchored profile with ω_0 = 0 replaced by the dtype's smallest normal number.
-
-    The spatial loop refuses a profile with a zero speed anywhere (it divides by ω_r,
-    docs/startup.md §2), also when it starts after the hand-over, beyond every angle where
-    ω_r = 0. ``tiny``² underflows to exactly 0, so ω_r² = ω_0² + Σ … (§1) and every time
-    advance from the hand-over angle on are bit for bit those of ω_0 = 0; only the hold at
-    ω_0 before the first ramp (never reached again) changes. A workaround until the spatial
-    loop checks ω_r over the angles it runs (reported to i21-spatial).
-    """
-    w = jnp.asarray(ref.speeds_rad_s)
-    tiny = jnp.finfo(w.dtype).tiny
-    w = w.at[..., 0].set(jnp.where(w[..., 0] > 0, w[..., 0], tiny))
-    return eqx.tree_at(lambda p: p.speeds_rad_s, ref, w)
 
 
 def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Plan):
@@ -610,9 +600,10 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
         u_first = jnp.clip(ka * ref.acceleration_at(jnp.zeros((), dtype)), -lim, lim)
     else:
         u_first = jnp.minimum(su.ramp_V_per_s * tr_td.t_s[0], lim)
+    sample = loop.update == "sample"
     rows = _rows_from_trace(tr_td, phase_default=1, f=f, dth=dth, k_t=k_t, R=R, delayed=delayed,
-                            has_L=has_L, u_first_before=u_first)
-    if su.strategy == "ramp":
+                            has_L=has_L, u_first_before=u_first, at_pulse=sample)
+    if su.strategy == "ramp" and not sample:
         # open-loop rows: u is the ramp's value at the pulse, before as after; the
         # controller's first update is at pulse open_loop_pulses (it acts after it)
         ramp_u = jnp.minimum(su.ramp_V_per_s * rows["t_s"], lim)
@@ -641,7 +632,7 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     if hands_over:
         from .spatial_profile import event_driven_profile
 
-        start = eqx.tree_at(lambda st: st.reference, td.start, _without_standstill(td.start.reference))
+        start = td.start
         res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=start)
         sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
                               delayed=delayed, has_L=has_L,

@@ -325,3 +325,22 @@ def test_startup_refuses_in_one_line_before_compiling(change, key):
     with pytest.raises(ValueError, match=key) as err:
         startup(sc, StartUp(), change.get("loop", TD), print_s=change.get("print_s", PRINT_S))
     assert "\n" not in str(err.value)
+
+
+def test_baseline_startup_matches_scipy_reference():
+    # the observer baseline (update="sample", 12 PPR, 250 Hz): the whole window in time
+    # (§4), its rows the pulses, u at a pulse the voltage acting there (before = after)
+    from edcjax.observer import ObserverPD
+
+    prof = SpeedProfile.ramp(0.0, TARGET, duration_s=RAMP_S)
+    sc = Scenario.build(profile=prof, controller=ObserverPD.design(), ppr=12, voltage_limit_V=24.0)
+    res = startup(sc, StartUp(strategy="ramp"), TimeDomain(update="sample"), print_s=0.1)
+    a = _rows(res)
+    assert int(res.handover_pulse) == -1 and bool(res.window_covered) and int(res.status) == 0
+    spec = {"reference": {"speeds_rad_s": [0.0, TARGET], "ramp_s": [RAMP_S]},
+            "baseline": {"ppr": 12, "voltage_limit_V": 24.0}, "startup": {"strategy": "ramp"}}
+    ref = simulate_startup(spec, n_pulses=len(a), update="sample")
+    np.testing.assert_allclose(a.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.current_after_A, ref["current_after_A"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(a.phase, ref["phase"])
