@@ -8,6 +8,32 @@
 - :class:`StartupMetrics` and :func:`startup_metrics`: what a user reads off (§4), a pure
   function of a trace (traceable, vmappable).
 - :func:`profile_metrics`: per speed change of a profile, from a spatial-loop result (§4).
+- :func:`startup`: the run itself: :func:`edcjax.timedomain.time_domain_startup` (diffrax,
+  §3) from rest to the hand-over pulse, then
+  :func:`edcjax.spatial_profile.event_driven_profile` from its
+  :class:`~edcjax.spatial_profile.SpatialStart` (§2) to the end of the window.
+
+Choices where docs/startup.md leaves room (reported with the issue):
+
+- The window ends ``print_s`` after t_print (t_print = the time the reference reaches ω_*
+  plus ``settle_s``): for ``"edc"`` t_r at the end of the profile's last ramp; for
+  ``"ramp"`` t_N + |ω_* − ω̂_N|/α (the re-anchored linear ramp, pulse N =
+  ``open_loop_pulses``, ω̂_N the engine's estimate). Rows after t_end are not valid.
+- The pulse counts of the fixed-length scans are sized on the host from the concrete
+  leaves (the largest of a batch, +5 % and 4 pulses; ``StartupResult.window_covered``
+  checks that the rows reached t_end), so :func:`startup` vmaps a batch itself and is not
+  traceable under an outer ``jax.vmap``/``jit`` (the leaves must be concrete).
+- The spatial part runs ``n_total − 3`` pulses (the hand-over is at pulse 3 at the
+  earliest), masked by t_end; the time-domain part 1.5× the pulses the reference needs to
+  reach handover_fraction · ω_*, so a scenario that has not handed over by then (a motor
+  far slower than its reference) continues in the spatial loop from its last pulse.
+- Currents at a pulse, just before and after the update: second order i = (u − kω)/R
+  with u before/after; third order the state i(t_k); with a computational delay (or for
+  the baseline, which updates at samples) the voltage does not switch at the pulse, so
+  before = after and the switches at t_k + τ (or at the samples) are not rows: the peak
+  current and voltage are over the pulses.
+- The ``"ramp"`` strategy's α is the largest (ω_i² − ω_(i−1)²)/(2Θ_i) of the profile's
+  ramps (for an S-curve its mean acceleration; the engine and the scipy reference agree).
 """
 
 from __future__ import annotations
