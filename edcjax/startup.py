@@ -353,7 +353,8 @@ class StartupResult(eqx.Module):
         trace: the whole run, :class:`StartupTrace` (rows: pulses; padded, ``valid``).
         metrics: :class:`StartupMetrics` (docs/startup.md §4).
         handover_pulse: the pulse at which the spatial loop took over (-1: none, the whole
-            window in the time domain).
+            window in the time domain, or the time domain failed). The first pulse ≥ 3 with
+            ω ≥ handover_fraction · ω_*, or the time-domain scan's last pulse if it has none.
         status: :class:`~edcjax.status.Status` of the spatial part (0 ok; a stall or an
             over-speed there freezes its rows, as in the spatial loop).
         window_covered: the rows reached the end of the window (t_end = t_print + print_s);
@@ -619,7 +620,15 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
 
     td = time_domain_startup(sc, su, loop, plan.n_iterations, hands_over)
     tr_td = td.result.trace
-    k_h = jnp.asarray(td.handover_pulse, jnp.int32) if hands_over else jnp.asarray(-1, jnp.int32)
+    status = jnp.asarray(td.result.summary.status, jnp.int32)
+    if hands_over:
+        # the hand-over pulse; a scenario that did not reach handover_fraction · ω_* within
+        # the time-domain scan switches at its last pulse (the engine's start is there)
+        k_h = jnp.asarray(td.handover_pulse, jnp.int32)
+        k_h = jnp.where(k_h >= 1, k_h, jnp.asarray(td.start.pulse_index, jnp.int32))
+        k_h = jnp.where(status == 0, k_h, -1)  # a failed time domain hands nothing over
+    else:
+        k_h = jnp.asarray(-1, jnp.int32)
     if su.strategy == "edc":
         ka = getattr(ref, "acceleration_gain_V_s2_per_rad", None)
         ka = R * J / k_t if ka is None else jnp.asarray(ka, dtype)
@@ -640,7 +649,7 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
                                                  rows["current_before_A"])
     valid_td = (rows["pulse"] >= 1) & _before_failure(rows["pulse"], td.result.summary.failed_at_update)
     if hands_over:
-        valid_td = valid_td & ((k_h < 0) | (rows["pulse"] <= k_h))
+        valid_td = valid_td & ((status != 0) | (rows["pulse"] <= k_h))
 
     # the time the reference reaches ω_* (printing starts settle_s later)
     if su.strategy == "edc":
@@ -654,7 +663,6 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     t_print = t_reach + su.settle_s
     t_end = t_print + print_s
 
-    status = jnp.asarray(td.result.summary.status, jnp.int32)
     if hands_over:
         from .spatial_profile import event_driven_profile
 
