@@ -344,3 +344,29 @@ def test_baseline_startup_matches_scipy_reference():
     np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(a.current_after_A, ref["current_after_A"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(a.phase, ref["phase"])
+
+
+def test_profile_metrics_of_a_spatial_run():
+    # print modes 200 → 388 → 500 rad/s (0.5 s holds, 0.1 s ramps) through the spatial loop,
+    # a batch of two derivative gains: one row per (scenario, ramp)
+    import edcjax
+    from edcjax.controllers import hc2
+    from edcjax.loops import Window
+
+    prof = SpeedProfile.print_modes([200.0, TARGET, 500.0], hold_s=[0.5, 0.5], ramp_s=[0.1, 0.1])
+    scs = [Scenario.build(profile=prof, controller=hc2(kd=kd), voltage_limit_V=24.0) for kd in (12.0, 8.0)]
+    res = edcjax.simulate(stack(scs), EventDriven(), Window(print_updates=150, settle_updates=0))
+    df = profile_metrics(res, prof)
+    assert list(df.scenario) == [0, 0, 1, 1] and list(df.ramp) == [1, 2, 1, 2]
+    first = df[df.ramp == 1]
+    # the loop starts on the reference at 200 rad/s without load: no error before ramp 1
+    assert np.all(np.abs(first.hold_error_rad) < 1e-12)
+    th = np.asarray(res.trace.theta_rad)[0]
+    e = np.asarray(res.trace.position_error_rad)[0]
+    on_ramp = (th >= 100.0 - 1e-9) & (th <= prof.ramp_start_rad[0] + prof.ramp_length_rad[0])
+    assert first.ramp_deviation_rad.iloc[0] == pytest.approx(np.max(np.abs(e[on_ramp])), abs=1e-12)
+    assert np.all(df.peak_error_rad >= df.ramp_deviation_rad - np.abs(df.hold_error_rad) - 1e-12)
+    nominal = df[df.scenario == 0]  # kd = 12 settles within each 0.5 s hold
+    assert np.all(np.isfinite(nominal.settling_time_s)) and np.all(nominal.settling_time_s > 0)
+    # kd = 8 rings longer: where it does not settle before the hold's last quarter, NaN
+    np.testing.assert_array_equal(np.isnan(df.settling_time_s), np.isnan(df.settling_pulses))
