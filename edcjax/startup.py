@@ -8,6 +8,32 @@
 - :class:`StartupMetrics` and :func:`startup_metrics`: what a user reads off (§4), a pure
   function of a trace (traceable, vmappable).
 - :func:`profile_metrics`: per speed change of a profile, from a spatial-loop result (§4).
+- :func:`startup`: the run itself: :func:`edcjax.timedomain.time_domain_startup` (diffrax,
+  §3) from rest to the hand-over pulse, then
+  :func:`edcjax.spatial_profile.event_driven_profile` from its
+  :class:`~edcjax.spatial_profile.SpatialStart` (§2) to the end of the window.
+
+Choices where docs/startup.md leaves room (reported with the issue):
+
+- The window ends ``print_s`` after t_print (t_print = the time the reference reaches ω_*
+  plus ``settle_s``): for ``"edc"`` t_r at the end of the profile's last ramp; for
+  ``"ramp"`` t_N + |ω_* − ω̂_N|/α (the re-anchored linear ramp, pulse N =
+  ``open_loop_pulses``, ω̂_N the engine's estimate). Rows after t_end are not valid.
+- The pulse counts of the fixed-length scans are sized on the host from the concrete
+  leaves (the largest of a batch, +5 % and 4 pulses; ``StartupResult.window_covered``
+  checks that the rows reached t_end), so :func:`startup` vmaps a batch itself and is not
+  traceable under an outer ``jax.vmap``/``jit`` (the leaves must be concrete).
+- The spatial part runs ``n_total − 3`` pulses (the hand-over is at pulse 3 at the
+  earliest), masked by t_end; the time-domain part 1.5× the pulses the reference needs to
+  reach handover_fraction · ω_*, so a scenario that has not handed over by then (a motor
+  far slower than its reference) continues in the spatial loop from its last pulse.
+- Currents at a pulse, just before and after the update: second order i = (u − kω)/R
+  with u before/after; third order the state i(t_k); with a computational delay (or for
+  the baseline, which updates at samples) the voltage does not switch at the pulse, so
+  before = after and the switches at t_k + τ (or at the samples) are not rows: the peak
+  current and voltage are over the pulses.
+- The ``"ramp"`` strategy's α is the largest (ω_i² − ω_(i−1)²)/(2Θ_i) of the profile's
+  ramps (for an S-curve its mean acceleration; the engine and the scipy reference agree).
 """
 
 from __future__ import annotations
@@ -327,7 +353,8 @@ class StartupResult(eqx.Module):
         trace: the whole run, :class:`StartupTrace` (rows: pulses; padded, ``valid``).
         metrics: :class:`StartupMetrics` (docs/startup.md §4).
         handover_pulse: the pulse at which the spatial loop took over (-1: none, the whole
-            window in the time domain).
+            window in the time domain, or the time domain failed). The first pulse ≥ 3 with
+            ω ≥ handover_fraction · ω_*, or the time-domain scan's last pulse if it has none.
         status: :class:`~edcjax.status.Status` of the spatial part (0 ok; a stall or an
             over-speed there freezes its rows, as in the spatial loop).
         window_covered: the rows reached the end of the window (t_end = t_print + print_s);
@@ -525,7 +552,8 @@ def _profile_parts(ref, dtype):
     return speeds, starts, lengths
 
 
-def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before):
+def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_first_before,
+                     at_pulse=False):
     """(StartupTrace fields without ``valid``) from a loop's :class:`~edcjax.result.Trace`.
 
     u before pulse k is the previous row's output (the first row's: ``u_first_before``);
@@ -533,16 +561,21 @@ def _rows_from_trace(tr, *, phase_default, f, dth, k_t, R, delayed, has_L, u_fir
     i = (u − k ω)/R with u before and after the update (eq. 1). With a delay the update's
     output acts from t_k + τ, so the current does not jump at the pulse (before = after;
     the jump at t_k + τ is not a row: a documented limit of the peak current).
+    ``at_pulse``: no update at the pulses (the baseline steps at its samples): ``u_V`` is
+    the voltage acting at t_k, before as after (the samples' switches are not rows).
     """
     k = jnp.asarray(tr.update, jnp.int32)
     w = tr.omega_rad_s
     u = tr.u_V
-    u_before = jnp.concatenate([jnp.reshape(u_first_before, (1,)).astype(u.dtype), u[:-1]])
+    if at_pulse:
+        u_before = u
+    else:
+        u_before = jnp.concatenate([jnp.reshape(u_first_before, (1,)).astype(u.dtype), u[:-1]])
     if has_L and tr.current_A is not None:
         i_before = i_after = tr.current_A
     else:
         i_before = (u_before - k_t * w) / R
-        i_after = i_before if delayed else (u - k_t * w) / R
+        i_after = i_before if (delayed or at_pulse) else (u - k_t * w) / R
     phase = tr.phase if getattr(tr, "phase", None) is not None else jnp.full(k.shape, phase_default,
                                                                              jnp.int32)
     wref = getattr(tr, "reference_speed_rad_s", None)
@@ -566,22 +599,6 @@ def _before_failure(pulse, failed_at):
     return (failed_at < 0) | (pulse < failed_at)
 
 
-def _without_standstill(ref):
-    """The anchored profile with ω_0 = 0 replaced by the dtype's smallest normal number.
-
-    The spatial loop refuses a profile with a zero speed anywhere (it divides by ω_r,
-    docs/startup.md §2), also when it starts after the hand-over, beyond every angle where
-    ω_r = 0. ``tiny``² underflows to exactly 0, so ω_r² = ω_0² + Σ … (§1) and every time
-    advance from the hand-over angle on are bit for bit those of ω_0 = 0; only the hold at
-    ω_0 before the first ramp (never reached again) changes. A workaround until the spatial
-    loop checks ω_r over the angles it runs (reported to i21-spatial).
-    """
-    w = jnp.asarray(ref.speeds_rad_s)
-    tiny = jnp.finfo(w.dtype).tiny
-    w = w.at[..., 0].set(jnp.where(w[..., 0] > 0, w[..., 0], tiny))
-    return eqx.tree_at(lambda p: p.speeds_rad_s, ref, w)
-
-
 def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Plan):
     """One scenario's start-up (docs/startup.md §4); :func:`startup` jits and vmaps it."""
     from .timedomain import time_domain_startup
@@ -603,16 +620,25 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
 
     td = time_domain_startup(sc, su, loop, plan.n_iterations, hands_over)
     tr_td = td.result.trace
-    k_h = jnp.asarray(td.handover_pulse, jnp.int32) if hands_over else jnp.asarray(-1, jnp.int32)
+    status = jnp.asarray(td.result.summary.status, jnp.int32)
+    if hands_over:
+        # the hand-over pulse; a scenario that did not reach handover_fraction · ω_* within
+        # the time-domain scan switches at its last pulse (the engine's start is there)
+        k_h = jnp.asarray(td.handover_pulse, jnp.int32)
+        k_h = jnp.where(k_h >= 1, k_h, jnp.asarray(td.start.pulse_index, jnp.int32))
+        k_h = jnp.where(status == 0, k_h, -1)  # a failed time domain hands nothing over
+    else:
+        k_h = jnp.asarray(-1, jnp.int32)
     if su.strategy == "edc":
         ka = getattr(ref, "acceleration_gain_V_s2_per_rad", None)
         ka = R * J / k_t if ka is None else jnp.asarray(ka, dtype)
         u_first = jnp.clip(ka * ref.acceleration_at(jnp.zeros((), dtype)), -lim, lim)
     else:
         u_first = jnp.minimum(su.ramp_V_per_s * tr_td.t_s[0], lim)
+    sample = loop.update == "sample"
     rows = _rows_from_trace(tr_td, phase_default=1, f=f, dth=dth, k_t=k_t, R=R, delayed=delayed,
-                            has_L=has_L, u_first_before=u_first)
-    if su.strategy == "ramp":
+                            has_L=has_L, u_first_before=u_first, at_pulse=sample)
+    if su.strategy == "ramp" and not sample:
         # open-loop rows: u is the ramp's value at the pulse, before as after; the
         # controller's first update is at pulse open_loop_pulses (it acts after it)
         ramp_u = jnp.minimum(su.ramp_V_per_s * rows["t_s"], lim)
@@ -623,7 +649,7 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
                                                  rows["current_before_A"])
     valid_td = (rows["pulse"] >= 1) & _before_failure(rows["pulse"], td.result.summary.failed_at_update)
     if hands_over:
-        valid_td = valid_td & ((k_h < 0) | (rows["pulse"] <= k_h))
+        valid_td = valid_td & ((status != 0) | (rows["pulse"] <= k_h))
 
     # the time the reference reaches ω_* (printing starts settle_s later)
     if su.strategy == "edc":
@@ -637,11 +663,10 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     t_print = t_reach + su.settle_s
     t_end = t_print + print_s
 
-    status = jnp.asarray(td.result.summary.status, jnp.int32)
     if hands_over:
         from .spatial_profile import event_driven_profile
 
-        start = eqx.tree_at(lambda st: st.reference, td.start, _without_standstill(td.start.reference))
+        start = td.start
         res = event_driven_profile(sc, spatial_loop, plan.n_spatial, 0, True, start=start)
         sp = _rows_from_trace(res.trace, phase_default=2, f=f, dth=dth, k_t=k_t, R=R,
                               delayed=delayed, has_L=has_L,
