@@ -13,7 +13,11 @@ The architecture, in the shape of ``diffrax.diffeqsolve``::
                       Window.from_seconds(print_s=5, settle_s=2))
     result.to_pandas()                                         # edcjax.result
 
-``TimeDriven(sample_period_s=4e-3)`` runs the same scenario as the sampled baseline.
+``TimeDriven(sample_period_s=4e-3)`` runs the same scenario as the sampled baseline;
+``TimeDomain()`` solves it in time with ``diffrax`` and an event at every pulse (the
+independent check of the spatial scan inside JAX, and the engine of :func:`simulate_startup`, the
+start-up from standstill, docs/startup.md). A ``SpeedProfile`` reference ω_r(θ) gives ramps,
+S-curves and print modes.
 """
 
 # The public names are imported lazily (PEP 562): ``edcjax.config`` and the CLI's
@@ -42,6 +46,11 @@ _LAZY = {
     "TimeDriven": "loops",
     "TimeDomain": "loops",
     "Window": "loops",
+    "StartUp": "startup",
+    "StartupResult": "startup",
+    # not "startup": that is the submodule's name, and importing edcjax.startup would
+    # replace the function on the package
+    "simulate_startup": "startup:startup",
     "Result": "result",
     "SaveAt": "result",
     "Summary": "result",
@@ -59,7 +68,8 @@ def __getattr__(name: str):
         raise AttributeError(f"module 'edcjax' has no attribute {name!r}")
     import importlib
 
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    module, _, attr = module.partition(":")  # "module:attr" exports attr under another name
+    value = getattr(importlib.import_module(f".{module}", __name__), attr or name)
     globals()[name] = value  # cache: the next access is a plain attribute
     return value
 
@@ -68,6 +78,6 @@ def __dir__():
     return sorted(set(globals()) | set(_LAZY))
 
 
-__version__ = "0.4.0"
+__version__ = "0.5.0"
 
 __all__ = sorted(_LAZY)
