@@ -26,6 +26,8 @@ KINDS = {
     "pwm": "edcjax.jobs.pwm",
     "encoder-errors": "edcjax.jobs.encoder_errors",
     "timing": "edcjax.jobs.timing",
+    "startup": "edcjax.jobs.startup",
+    "speed-profile": "edcjax.jobs.speed_profile",
 }
 
 

@@ -48,7 +48,7 @@ from ..schema import key as dotted_key
 from ..schema import validate as validate_table
 
 SECTION_KINDS = ("linear", "compare", "cpu-load", "delay-sweep", "simulate", "pwm", "encoder-errors",
-                 "montecarlo", "tune", "worstcase", "timing")
+                 "montecarlo", "tune", "worstcase", "timing", "startup", "speed-profile")
 
 VERDICTS = {
     "yes": "reproduced: the computed value meets the claim (within the band in the claim or the note)",

@@ -270,6 +270,8 @@ _KIND_TABLES = (
     ("edcjax.jobs.encoder_errors", "EncoderErrorsTable", "[encoder_errors]", "encoder-errors"),
     ("edcjax.jobs.pwm", "PwmTable", "[pwm]", "pwm"),
     ("edcjax.jobs.timing", "TimingTable", "[timing]", "timing"),
+    ("edcjax.jobs.startup", "StartupTable", "[startup]", "startup"),
+    ("edcjax.jobs.speed_profile", "SpeedProfileTable", "[speed_profile]", "speed-profile"),
     ("edcjax.jobs.paper", "ScenarioTable", "[scenario] (paper)", "paper"),
     ("edcjax.jobs.paper", "SectionTable", "[[section]]", "paper"),
 )
