@@ -21,9 +21,9 @@ controller from the first pulse, tracking the profile from standstill; ``"ramp"`
 open-loop voltage ramp (``ramp_V_per_s``) until pulse ``open_loop_pulses``, then the
 controller on a ramp re-anchored there. The job writes:
 
-1. **Metrics** (table ``metrics``): per controller and strategy the StartupMetrics of
-   docs/startup.md §4: the time to ±1 % of ω_* (``time_to_band_s``: the first pulse after which
-   every later pulse is inside the band), the overshoot, the peak current and voltage, the
+1. **Metrics** (table ``metrics``; the traces in ``tables/traces.parquet``): per controller and
+   strategy the StartupMetrics of docs/startup.md §4: the time to ±1 % of ω_*
+   (``time_to_band_s``: the first pulse after which every later pulse is inside the band), the overshoot, the peak current and voltage, the
    position error e_θ (eq. 5) at the start of printing (t_print = the time the reference
    reaches ω_*, plus ``settle_s``) and the deviation max |e_θ − mean| over the printing
    window (``print_s`` long) after it; the hand-over pulse and time (H_c2), the pulses
@@ -507,6 +507,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               f"over the printing window (spec {SPEC_DEVIATION_RAD:g} rad); the hand-over to the spatial scan "
               "(H_c2; NaN: none); n_pulses = trace rows (pulses for H_c2, samples for the baseline); wall_s "
               "includes compilation.")
+    _parquet(out, "traces", pd.concat([fr.assign(controller=c, strategy=s) for (c, s), fr in traces.items()],
+                                      ignore_index=True))
     out.figure("startup_speed_error", ps.speed_error_plot(traces, CONTROLLER_LABEL, w_star, SPEC_DEVIATION_RAD,
                                                           metrics),
                "Start-up in the style of the paper's figs 6–7, per strategy (columns): the speed ω and the "
