@@ -23,11 +23,11 @@ controller on a ramp re-anchored there. The job writes:
 
 1. **Metrics** (table ``metrics``; the traces in ``tables/traces.parquet``): per controller and
    strategy the StartupMetrics of docs/startup.md §4: the time to ±1 % of ω_*
-   (``time_to_band_s``: the first pulse after which every later pulse is inside the band), the overshoot, the peak current and voltage, the
-   position error e_θ (eq. 5) at the start of printing (t_print = the time the reference
-   reaches ω_*, plus ``settle_s``) and the deviation max |e_θ − mean| over the printing
-   window (``print_s`` long) after it; the hand-over pulse and time (H_c2), the pulses
-   simulated, the status and the wall time.
+   (``time_to_band_s``: the first pulse after which every later pulse is inside the band),
+   the overshoot, the peak current and voltage, the position error e_θ (eq. 5) at the start
+   of printing (t_print = the time the reference reaches ω_*, plus ``settle_s``) and the
+   deviation max |e_θ − mean| over the printing window (``print_s`` long) after it; the
+   hand-over pulse and time (H_c2), the pulses simulated, the status and the wall time.
 2. **Traces** (figures ``startup_speed_error``, style of the paper's figs 6–7; ``startup_drive``):
    the speed ω and the reference ω_r, the position error e_θ over the whole run and over
    the printing window (± the 0.25 rad spec about its mean), voltage and current, against
