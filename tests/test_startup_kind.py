@@ -95,7 +95,7 @@ def test_startup_obeys_the_supply_and_the_full_voltage_bound(startup_run):
     w_inf, tau = k * U / (k * k + R * B), J * R / (k * k + R * B)
     t_min = -tau * math.log(1 - 0.99 * w_star / w_inf)
     assert 0.13 < t_min < 0.15
-    assert (m["status"] == 0).all()
+    assert (m["status"] == 0).all() and m["window_covered"].all()
     assert (m["peak_voltage_V"] <= U + 1e-9).all()
     assert np.isfinite(m["time_to_band_s"]).all()
     assert (m["time_to_band_s"] >= t_min).all()

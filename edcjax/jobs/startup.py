@@ -404,6 +404,12 @@ def _status(res, i: int | None = None) -> int:
     return int(s[0 if i is None else i])
 
 
+def _covered(res, i: int | None = None) -> bool:
+    """The run's rows reached the end of its window (StartupResult.window_covered)."""
+    v = getattr(res, "window_covered", None)
+    return True if v is None else bool(np.asarray(v).reshape(-1)[0 if i is None else i])
+
+
 def _quantiles(frame, cols):
     import pandas as pd
 
@@ -448,7 +454,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         t_h, k_h = _handover(fr)
         row = {"controller": c, "strategy": s, **_metrics_row(res.metrics),
                "print_start_s": _print_start_s(res, fr, s, cfg), "handover_time_s": t_h,
-               "handover_pulse": k_h, "n_pulses": int(len(fr)), "status": _status(res), "wall_s": wall}
+               "handover_pulse": k_h, "n_pulses": int(len(fr)), "status": _status(res), "window_covered": _covered(res),
+               "wall_s": wall}
         rows.append(row)
         traces[(c, s)] = fr
     metrics = pd.DataFrame(rows)
@@ -468,7 +475,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             scen_rows.append({"controller": c, "strategy": s, "scenario": i,
                               **{k: float(v[i]) for k, v in motors.items()}, **_metrics_row(res.metrics, i),
                               "handover_time_s": t_h, "handover_pulse": k_h, "n_pulses": len(fr),
-                              "status": _status(res, i)})
+                              "status": _status(res, i), "window_covered": _covered(res, i)})
         ev_rows.append({"controller": c, "strategy": s, "batch": runs.batch, "pulses_min": int(min(n_pulses)),
                         "pulses_max": int(max(n_pulses)), "pulses_mean": float(np.mean(n_pulses)),
                         "first_call_s": wall_first, "compiled_call_s": wall_second,
@@ -505,8 +512,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "peak_current_A / peak_voltage_V = max |i| and |u| over the run; print_position_error_rad = e_θ "
               "at the first pulse at or after the start of printing; print_deviation_rad = max |e_θ − mean| "
               f"over the printing window (spec {SPEC_DEVIATION_RAD:g} rad); the hand-over to the spatial scan "
-              "(H_c2; NaN: none); n_pulses = trace rows (pulses for H_c2, samples for the baseline); wall_s "
-              "includes compilation.")
+              "(H_c2; NaN: none); n_pulses = trace rows (encoder pulses: 1 PPR for H_c2, 12 PPR for the baseline); "
+              "window_covered: the rows reach the end of the printing window; wall_s includes compilation.")
     _parquet(out, "traces", pd.concat([fr.assign(controller=c, strategy=s) for (c, s), fr in traces.items()],
                                       ignore_index=True))
     out.figure("startup_speed_error", ps.speed_error_plot(traces, CONTROLLER_LABEL, w_star, SPEC_DEVIATION_RAD,
