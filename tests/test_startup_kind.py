@@ -133,7 +133,9 @@ def test_startup_tolerance_batch_varies_with_the_motor(startup_run):
     out, _ = startup_run
     scen = pd.read_parquet(out / "tables" / "tolerance_scenarios.parquet")
     t = CONFIG["startup"]
-    assert len(scen) == t["fast_tolerance_batch"] * len(t["strategies"])
+    # the nominal motor (scenario 0, the metrics table's run) and the drawn ones, per strategy
+    assert len(scen) == (t["fast_tolerance_batch"] + 1) * len(t["strategies"])
+    assert scen["nominal"].sum() == len(t["strategies"])
     for name, tol in job.TOLERANCE_FIELDS.items():
         nominal = CONFIG["motor"][name]
         assert (np.abs(scen[name] / nominal - 1) <= t[tol] / 100 + 1e-12).all(), name

@@ -39,6 +39,8 @@ controller on a ramp re-anchored there. The job writes:
    ``tolerance_seed``), each controller of ``tolerance_controllers`` and strategy as ONE
    vmapped :func:`~edcjax.startup.startup` call over the batch (every scenario has its own
    pulse count; the loop's fixed-length scan masks the iterations after each one's end).
+   The batch's scenario 0 is the nominal motor: its row is the nominal run of item 1 (one
+   compilation for both) and is left out of the distribution.
    The controller stays the nominal one: K_ff and the acceleration gain K_a = R J / k of the
    feed-forward (docs/startup.md §1) are the data sheet's, the plant is the drawn motor.
    The metrics' distribution (quantiles), the per-scenario pulse counts and the measured
@@ -314,16 +316,19 @@ class _Runs:
         return res, time.perf_counter() - t0
 
     def batch_scenario(self, which: str):
-        """The nominal scenario stacked ``batch`` times with the drawn motors as the plant's
-        (the controller's K_ff and K_a stay nominal: module docstring, item 3)."""
+        """The nominal scenario stacked ``batch + 1`` times, the plant's motor the nominal one
+        (scenario 0) and then the ``batch`` drawn ones (the controller's K_ff and K_a stay
+        nominal: module docstring, item 3); (the batch, {parameter: values (batch + 1,)})."""
         import equinox as eqx
         import jax.numpy as jnp
 
         from ..scenario import stack
 
         sc = self.scenario(which)
-        motors = draw_motors(self.cfg["spec"]["motor"], self.t, self.batch, self.t["tolerance_seed"])
-        big = stack([sc] * self.batch)
+        nominal = self.cfg["spec"]["motor"]
+        drawn = draw_motors(nominal, self.t, self.batch, self.t["tolerance_seed"])
+        motors = {k: np.concatenate([[float(nominal[k])], v]) for k, v in drawn.items()}
+        big = stack([sc] * (self.batch + 1))
         dtype = jnp.asarray(sc.plant.motor.inertia_kgm2).dtype
         big = eqx.tree_at(lambda s: (s.plant.motor.inertia_kgm2, s.plant.motor.torque_constant_Nm_per_A,
                                      s.plant.motor.resistance_ohm), big,
@@ -378,7 +383,7 @@ def _handover(frame) -> tuple[float, int]:
     return float(frame["t_s"].iloc[k]), int(frame["pulse"].iloc[k]) if "pulse" in frame else k
 
 
-def _print_start_s(res, frame, strategy: str, cfg: dict) -> float:
+def _print_start_s(res, frame, strategy: str, cfg: dict, i: int | None = None) -> float:
     """t_print of docs/startup.md §4 (the time the reference reaches ω_*, plus settle_s): the
     metrics' own if they carry it, else read off the trace's reference speed, else (strategy
     "edc", the profile unanchored) the profile's ramp end plus settle_s."""
@@ -386,7 +391,7 @@ def _print_start_s(res, frame, strategy: str, cfg: dict) -> float:
 
     own = getattr(res.metrics, "print_start_s", None)
     if own is not None:
-        return float(np.asarray(own, dtype=float).reshape(-1)[0])
+        return float(np.asarray(own, dtype=float).reshape(-1)[0 if i is None else i])
     settle = float(cfg["startup"]["settle_s"])
     v = print_start_s(frame, cfg["target_speed_rad_s"], settle)
     if math.isnan(v) and strategy == "edc":
@@ -445,43 +450,49 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     spec = cfg["spec"]
     limit = spec["controller"].get("voltage_limit_V")
 
-    # 1. the nominal runs, both controllers and strategies
+    # 1. the nominal runs, both controllers and strategies; 2. the batch over motor
+    # tolerances, one vmapped call per controller and strategy of tolerance_controllers,
+    # with the nominal motor as its scenario 0 (one compilation serves both; row 0 is the
+    # nominal run, excluded from the distribution).
     rows, traces = [], {}
-    for c, s in track([(c, s) for c in ctrls for s in strategies], "startup: nominal runs", unit="run",
+    scen_rows, ev_rows = [], []
+    for c, s in track([(c, s) for c in ctrls for s in strategies], "startup: runs", unit="run",
                       label=lambda cs: f"{cs[0]} {cs[1]}"):
-        res, wall = runs.run(c, s)
-        fr = trace_frame(res)
+        if c in t["tolerance_controllers"]:
+            big, motors = runs.batch_scenario(c)
+            res, wall = runs.run(c, s, big)
+            res2, wall_second = runs.run(c, s, big)  # compiled: the throughput
+            del res2
+            n_pulses = []
+            for i in range(runs.batch + 1):
+                fr = trace_frame(res, i)
+                t_h, k_h = _handover(fr)
+                n_pulses.append(len(fr))
+                scen_rows.append({"controller": c, "strategy": s, "scenario": i, "nominal": i == 0,
+                                  **{k: float(v[i]) for k, v in motors.items()}, **_metrics_row(res.metrics, i),
+                                  "handover_time_s": t_h, "handover_pulse": k_h, "n_pulses": len(fr),
+                                  "status": _status(res, i), "window_covered": _covered(res, i)})
+            ev_rows.append({"controller": c, "strategy": s, "batch": runs.batch + 1,
+                            "pulses_min": int(min(n_pulses)), "pulses_max": int(max(n_pulses)),
+                            "pulses_mean": float(np.mean(n_pulses)), "first_call_s": wall,
+                            "compiled_call_s": wall_second,
+                            "throughput_scenarios_per_s": (runs.batch + 1) / wall_second})
+            idx = 0
+        else:
+            res, wall = runs.run(c, s)
+            idx = None
+        fr = trace_frame(res, idx)
         t_h, k_h = _handover(fr)
-        row = {"controller": c, "strategy": s, **_metrics_row(res.metrics),
-               "print_start_s": _print_start_s(res, fr, s, cfg), "handover_time_s": t_h,
-               "handover_pulse": k_h, "n_pulses": int(len(fr)), "status": _status(res), "window_covered": _covered(res),
-               "wall_s": wall}
-        rows.append(row)
+        rows.append({"controller": c, "strategy": s, **_metrics_row(res.metrics, idx),
+                     "print_start_s": _print_start_s(res, fr, s, cfg, idx), "handover_time_s": t_h,
+                     "handover_pulse": k_h, "n_pulses": int(len(fr)), "status": _status(res, idx),
+                     "window_covered": _covered(res, idx), "wall_s": wall})
         traces[(c, s)] = fr
     metrics = pd.DataFrame(rows)
-
-    # 2. the batch over motor tolerances: one vmapped call per controller and strategy
-    tol_rows, scen_rows, ev_rows = [], [], []
-    for c, s in track([(c, s) for c in t["tolerance_controllers"] for s in strategies],
-                      "startup: motor tolerances", unit="batch", label=lambda cs: f"{cs[0]} {cs[1]}"):
-        big, motors = runs.batch_scenario(c)
-        res, wall_first = runs.run(c, s, big)
-        res, wall_second = runs.run(c, s, big)  # compiled: the throughput
-        n_pulses = []
-        for i in range(runs.batch):
-            fr = trace_frame(res, i)
-            t_h, k_h = _handover(fr)
-            n_pulses.append(len(fr))
-            scen_rows.append({"controller": c, "strategy": s, "scenario": i,
-                              **{k: float(v[i]) for k, v in motors.items()}, **_metrics_row(res.metrics, i),
-                              "handover_time_s": t_h, "handover_pulse": k_h, "n_pulses": len(fr),
-                              "status": _status(res, i), "window_covered": _covered(res, i)})
-        ev_rows.append({"controller": c, "strategy": s, "batch": runs.batch, "pulses_min": int(min(n_pulses)),
-                        "pulses_max": int(max(n_pulses)), "pulses_mean": float(np.mean(n_pulses)),
-                        "first_call_s": wall_first, "compiled_call_s": wall_second,
-                        "throughput_scenarios_per_s": runs.batch / wall_second})
+    tol_rows = []
     scen = pd.DataFrame(scen_rows)
-    for (c, s), g in (scen.groupby(["controller", "strategy"]) if len(scen) else []):
+    drawn = scen[~scen["nominal"]] if len(scen) else scen
+    for (c, s), g in (drawn.groupby(["controller", "strategy"]) if len(drawn) else []):
         q = _quantiles(g, METRICS + ("handover_time_s",))
         q.insert(0, "strategy", s)
         q.insert(0, "controller", c)
@@ -540,7 +551,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                   "handled under vmap by masking), the wall time of the first call (with compilation) and "
                   "of a second (compiled) call, and the throughput of the compiled call.")
         _parquet(out, "tolerance_scenarios", scen)
-        out.figure("tolerance_distribution", ps.tolerance_plot(scen, METRICS, CONTROLLER_LABEL, SPEC_DEVIATION_RAD),
+        out.figure("tolerance_distribution", ps.tolerance_plot(drawn, METRICS, CONTROLLER_LABEL, SPEC_DEVIATION_RAD),
                    "Start-up metrics over the motor tolerances: one histogram per metric, per controller and "
                    "strategy.")
     for _, r in metrics.iterrows():
