@@ -171,17 +171,12 @@ def startup_kwargs(table: dict, strategy: str, *, handover: bool = True) -> dict
 
 def _profile_times(ref: dict) -> tuple[float, float]:
     """(ω_*, the time the reference reaches ω_*) of a normalised profile ``[reference]``
-    (the holds and ramps in seconds, docs/startup.md §1, §5)."""
-    speeds = [float(v) for v in ref["speeds_rad_s"]]
-    t = 0.0
-    holds = ref.get("hold_s") or [0.0] * (len(speeds) - 1)
-    ramps = ref.get("ramp_s")
-    if ramps is None:  # ramps given in radians: linear ramps' duration 2Θ/(ω_a + ω_b)
-        ramps = [2.0 * float(L) / (a + b) for L, a, b in zip(ref.get("ramp_rad") or [], speeds, speeds[1:],
-                                                             strict=False)]
-    for h, r in zip(holds, ramps, strict=False):
-        t += float(h) + float(r)
-    return speeds[-1], t
+    (the end of its last ramp, by the schema's exact t_r(θ): docs/startup.md §1)."""
+    from ..schema import profile
+
+    speeds, starts, lengths, _ = profile.geometry(ref)
+    end = float(starts[-1]) + float(lengths[-1]) if len(starts) else 0.0
+    return float(speeds[-1]), float(profile.time_at(ref, end))
 
 
 def validate(config: dict) -> dict:
@@ -196,7 +191,7 @@ def validate(config: dict) -> dict:
         if name in sim:
             raise ConfigError(f"simulation.{name}", "unknown key for kind 'startup' (the window is "
                                                     "startup.settle_s and startup.print_s; the start is standstill)")
-    spec = validate_scenario_spec(config)
+    spec = validate_scenario_spec(config, standstill=True)
     ref = spec["reference"]
     speeds = ref.get("speeds_rad_s")
     if speeds is None:
