@@ -17,7 +17,7 @@ import math
 import equinox as eqx
 import numpy as np
 
-__all__ = ["EventDriven", "TimeDriven", "Window"]
+__all__ = ["EventDriven", "TIME_DOMAIN_SOLVERS", "TimeDomain", "TimeDriven", "Window"]
 
 
 def _check_fractions(name, lo, hi):
@@ -97,7 +97,10 @@ class Window(eqx.Module):
 
     :meth:`from_seconds` gives the window in seconds instead; it is turned into updates
     for the loop and the scenario (:meth:`updates`) at the reference speed (the fastest
-    of a batch, so that every scenario is covered for at least ``print_s``).
+    of a batch, so that every scenario is covered for at least ``print_s``). With a
+    :class:`~edcjax.profiles.SpeedProfile` the pulses are counted along the profile: up to
+    θ_r(settle_s + print_s) = ``angle_at(settle_s + print_s)`` (docs/startup.md §1), the
+    settling ones up to θ_r(settle_s), the largest of a batch.
 
     Example:
         >>> Window(print_updates=50, settle_updates=150).updates(EventDriven())
@@ -145,12 +148,16 @@ class Window(eqx.Module):
         """(n_updates, settle_updates) for ``loop`` (and ``scenario``, for seconds)."""
         if self.print_updates is not None:
             return self.settle_updates + self.print_updates, self.settle_updates
-        if isinstance(loop, TimeDriven):
+        if isinstance(loop, TimeDriven) or getattr(loop, "update", None) == "sample":
             T = float(loop.sample_period_s)
             settle = _ceil(self.settle_s / T)
             return settle + _ceil(self.print_s / T), settle
         if scenario is None:
             raise ValueError("Window.from_seconds with EventDriven needs the scenario (its speed)")
+        from .profiles import SpeedProfile  # lazy: edcjax.loops imports no JAX module at load
+
+        if isinstance(scenario.reference, SpeedProfile):
+            return _profile_pulses(scenario, self.settle_s, self.print_s)
         try:
             speed = float(np.max(np.asarray(scenario.reference.speed_rad_s, dtype=float)))
         except Exception as err:  # a tracer
@@ -159,3 +166,81 @@ class Window(eqx.Module):
         rate = speed * scenario.encoder.ppr / (2 * math.pi)
         settle = _ceil(self.settle_s * rate)
         return settle + _ceil(self.print_s * rate), settle
+
+
+def _profile_pulses(scenario, settle_s: float, print_s: float) -> tuple[int, int]:
+    """(n_pulses, settle_pulses) along a speed profile: the pulses up to the angles the
+    reference reaches at settle_s + print_s and at settle_s (host-side; the largest of a
+    batch, whose leaves have leading batch axes: angle_at broadcasts over them)."""
+    import jax
+    import jax.numpy as jnp
+
+    profile = scenario.reference
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(profile)):
+        raise ValueError("Window.from_seconds needs concrete speeds; resolve it outside "
+                         "jit with Window.of(*window.updates(loop, scenario))")
+    batch = scenario.batch_shape
+    t = jnp.asarray([settle_s, settle_s + print_s], dtype=jnp.result_type(profile.speeds_rad_s))
+    # (2, *batch): angle_at broadcasts over the batch axes of the leaves.
+    t = jnp.broadcast_to(t.reshape((2,) + (1,) * len(batch)), (2,) + batch)
+    theta = np.asarray(jax.device_get(profile.angle_at(t)), dtype=float).reshape(2, -1).max(axis=1)
+    per_rad = scenario.encoder.ppr / (2 * math.pi)
+    settle, total = _ceil(theta[0] * per_rad), _ceil(theta[1] * per_rad)
+    return max(total, settle + 1), settle
+
+
+TIME_DOMAIN_SOLVERS = ("tsit5", "dopri5", "kvaerno5")
+"""The diffrax solvers :class:`TimeDomain` offers (docs/startup.md §3)."""
+
+
+class TimeDomain(eqx.Module):
+    """Eq. (1) integrated in *time* by ``diffrax.diffeqsolve`` with an adaptive step and an
+    event at every encoder pulse (docs/startup.md §3; solved by :mod:`edcjax.timedomain`).
+
+    y = (θ, ω) or (θ, ω, i), absolute, so that it also starts from standstill (§4), where
+    the spatial form (eq. 3) divides by ω = 0. One loop iteration is one ``diffeqsolve``
+    from the current instant to the earliest of the next pulse (a ``diffrax.Event`` on
+    θ − θ_next, root-found with optimistix Newton) and the next scheduled instant.
+
+    Attributes:
+        update: ``"pulse"``: the event-driven controller at every pulse (§2's law);
+            ``"sample"``: the time-driven baseline, stepping every ``sample_period_s``.
+        sample_period_s: T_s of ``update="sample"`` (default 4 ms, the paper's 250 Hz).
+        solver: ``"tsit5"`` (explicit 5th order, the default), ``"dopri5"`` or
+            ``"kvaerno5"`` (implicit, L-stable: the third-order plant with L/R far below a
+            pulse period is stiff).
+        rtol, atol: the PID step-size controller's tolerances (per segment).
+        max_steps: the most solver steps of one segment (between two events).
+        min_speed_fraction, max_speed_fraction: stall and over-speed thresholds, as for
+            :class:`EventDriven` (a segment that reaches no pulse within
+            Δθ / (min_speed_fraction · ω_r) is a stall).
+    """
+
+    update: str = eqx.field(static=True, default="pulse")
+    sample_period_s: float = eqx.field(static=True, default=4e-3)
+    solver: str = eqx.field(static=True, default="tsit5")
+    rtol: float = eqx.field(static=True, default=1e-10)
+    atol: float = eqx.field(static=True, default=1e-12)
+    max_steps: int = eqx.field(static=True, default=4096)
+    min_speed_fraction: float = eqx.field(static=True, default=0.1)
+    max_speed_fraction: float = eqx.field(static=True, default=3.0)
+
+    def __check_init__(self):
+        if self.update not in ("pulse", "sample"):
+            raise ValueError(f"time_domain.update must be 'pulse' or 'sample', got {self.update!r}")
+        if self.solver not in TIME_DOMAIN_SOLVERS:
+            raise ValueError(f"time_domain.solver must be one of {TIME_DOMAIN_SOLVERS}, got "
+                             f"{self.solver!r}")
+        T = float(self.sample_period_s)
+        if not (math.isfinite(T) and T > 0):
+            raise ValueError(f"time_domain.sample_period_s must be > 0, got {self.sample_period_s}")
+        for name in ("rtol", "atol"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"time_domain.{name} must be > 0, got {v}")
+        if not (isinstance(self.max_steps, int | np.integer) and self.max_steps >= 16):
+            raise ValueError(f"time_domain.max_steps must be an integer >= 16, got "
+                             f"{self.max_steps!r}")
+        _check_fractions("time_domain", self.min_speed_fraction, self.max_speed_fraction)
+
+    name = "time_domain"
