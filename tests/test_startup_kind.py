@@ -212,6 +212,9 @@ def test_bad_startup_config_is_one_line_config_error(case):
     (STARTUP, "startup.rtol=2.0", "startup.rtol"),
     (PROFILE, "speed_profile.bogus=1", "speed_profile.bogus: unknown key"),
     (PROFILE, "speed_profile.schedule_on=[]", "speed_profile.schedule_on"),
+    (PROFILE, 'speed_profile.controllers=["Hc2", "baseline"]', "speed_profile.controllers: 'baseline' is not "
+                                                               "modelled"),
+    (PROFILE, "reference.speeds_rad_s=[0.0, 388.0]", "reference.speeds_rad_s"),
 ])
 def test_bad_key_exits_2_with_one_line(capsys, config, override, expected):
     code = main(["run", str(config), "--fast", "--set", override])

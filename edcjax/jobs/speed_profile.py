@@ -11,10 +11,11 @@ acceleration term K_a a_r of the feed-forward (eq. 6 extended, §1). The job run
   per entry of ``speed_profile.schedule_on``: ``"reference"`` (H_c2 realised at the
   profile's speed ω_r(θ_k)) and ``"measured"`` (at the speed estimate from the pulse
   stamps; docs/startup.md §2);
-- **the observer-based baseline** (paper §4: 12 PPR, 250 Hz; if ``"baseline"`` is in
-  ``speed_profile.controllers``) in the diffrax time-domain loop
-  (:class:`edcjax.loops.TimeDomain`, ``update = "sample"``, docs/startup.md §3): the
-  time-driven RK4 loop does not model a profile.
+- **not the observer-based baseline** (paper §4: 12 PPR, 250 Hz): the time-driven RK4 loop
+  does not model a profile, and the diffrax time-domain loop (:class:`edcjax.loops.TimeDomain`,
+  docs/startup.md §3) models one with ``update = "pulse"`` only (its ``update = "sample"``
+  takes a constant speed, :func:`edcjax.timedomain.check_time_domain`); ``"baseline"`` in
+  ``speed_profile.controllers`` is refused (one line) until it does.
 
 Per run and per speed change (table ``speed_changes``, :func:`edcjax.startup.profile_metrics`,
 docs/startup.md §4): the deviation during the ramp (max |e_θ − mean e_θ of the preceding
@@ -29,12 +30,12 @@ speed change).
 Config (the scenario tables as for ``kind = "compare"``; unknown keys are rejected)::
 
     kind = "speed-profile"
-    [motor] [encoder] [controller] [disturbance] [baseline]
+    [motor] [encoder] [controller] [disturbance]
     [reference]      # speeds_rad_s = [200.0, 388.0, 500.0], hold_s, ramp_s, shape
     [simulation]     # settle_s, print_s (the window, in seconds), substeps
     [speed_profile]  # SpeedProfileTable below
 
-``--fast`` cuts every hold to ``fast_hold_s`` (the ramps kept) and runs H_c2 only.
+``--fast`` cuts every hold to ``fast_hold_s`` (the ramps kept).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import ConfigError, check_budget, validate_baseline, validate_scenario_spec, validate_top_level
+from ..config import ConfigError, check_budget, validate_scenario_spec, validate_top_level
 from ..schema import Table, key, option, quantity
 from ..schema import validate as validate_table
 from .common import check_nonempty
@@ -60,14 +61,12 @@ class SpeedProfileTable(Table):
     """``[speed_profile]``: the runs of the print-mode study (module docstring)."""
 
     controllers: list[Literal["Hc2", "baseline"]] = option(
-        default_factory=lambda: ["Hc2", "baseline"],
-        description='"Hc2" (spatial scan) and/or "baseline" (the observer PD in the diffrax time-domain loop)')
+        default_factory=lambda: ["Hc2"],
+        description='"Hc2" (spatial scan); "baseline" (the observer PD in the diffrax time-domain loop) is refused '
+                    'while that loop\'s sample updates model a constant speed only')
     schedule_on: list[Literal["reference", "measured"]] = option(
         default_factory=lambda: ["reference", "measured"],
         description="H_c2 scheduled on the reference speed and/or on the measured one (docs/startup.md §2)")
-    solver: Literal["tsit5", "dopri5", "kvaerno5"] = option("tsit5", description="diffrax solver (baseline)")
-    rtol: float = quantity(1e-8, unit="1", gt=0, lt=1, description="the baseline's adaptive step, relative")
-    atol: float = quantity(1e-10, unit="1", gt=0, description="the baseline's adaptive step, absolute")
     spec_deviation_rad: float = quantity(0.25, unit="rad", gt=0, description="the deviation spec (paper §2)")
     fast_hold_s: float = quantity(0.25, unit="s", gt=0, description="every hold under --fast (ramps kept)")
 
@@ -100,7 +99,11 @@ def validate(config: dict) -> dict:
         raise ConfigError("controller.schedule_on", "is set per run by speed_profile.schedule_on; leave it out")
     baseline = None
     if "baseline" in t.controllers:
-        baseline = validate_baseline(config, spec)
+        # edcjax.timedomain.check_time_domain refuses a profile with update="sample" (the
+        # time-driven baseline), and the time-driven RK4 loop does not model one either.
+        raise ConfigError("speed_profile.controllers", "'baseline' is not modelled with a speed profile: the "
+                                                       "time-domain loop's sample updates (and the time-driven "
+                                                       "loop) take a constant speed only; run [\"Hc2\"]")
     elif config.get("baseline") is not None:
         raise ConfigError("baseline", "given, but speed_profile.controllers has no 'baseline'")
     from ..schema.scenario import Simulation
@@ -169,7 +172,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         jax.config.update("jax_enable_x64", True)
     from .. import plots_startup as ps
     from ..builder import scenario_from_spec
-    from ..loops import EventDriven, TimeDomain, Window
+    from ..loops import EventDriven, Window
     from ..progress import track
     from ..simulation import simulate
     from ..startup import profile_metrics
@@ -181,34 +184,21 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     settle_s, print_s = _window(cfg, spec, fast, t["fast_hold_s"])
     window = Window.from_seconds(print_s, settle_s)
     dtype = "float32" if sim["dtype"] == "float32" else None
-    todo = [("Hc2", on) for on in t["schedule_on"]] if "Hc2" in t["controllers"] else []
-    if "baseline" in t["controllers"] and not fast:
-        todo.append(("baseline", None))
+    todo = [("Hc2", on) for on in t["schedule_on"]]
     rows, changes, traces = [], [], {}
-    for c, on in track(todo, "speed-profile: runs", unit="run", label=lambda x: f"{x[0]} {x[1] or ''}"):
+    fractions = {"min_speed_fraction": sim["min_speed_fraction"], "max_speed_fraction": sim["max_speed_fraction"]}
+    for c, on in track(todo, "speed-profile: runs", unit="run", label=lambda x: f"{x[0]} {x[1]}"):
         sp = copy.deepcopy(spec)
-        fractions = {"min_speed_fraction": sim["min_speed_fraction"], "max_speed_fraction": sim["max_speed_fraction"]}
-        if c == "Hc2":
-            sp["controller"] = {**sp["controller"], "schedule_on": on}
-            sc = scenario_from_spec(sp, "edc", dtype=dtype)
-            loop = EventDriven(substeps=int(sim["substeps"]), **fractions)
-            name = f"Hc2, schedule_on = {on}"
-        else:
-            bl = dict(cfg["baseline"])
-            kff = sp["controller"].get("feedforward_gain_V_s_per_rad")
-            if kff is not None:
-                bl["feedforward_gain_V_s_per_rad"] = kff
-            sp["baseline"] = bl
-            sc = scenario_from_spec(sp, "baseline", dtype=dtype)
-            loop = TimeDomain(update="sample", sample_period_s=float(bl["sample_period_s"]), solver=t["solver"],
-                              rtol=float(t["rtol"]), atol=float(t["atol"]), **fractions)
-            name = "baseline (time domain, sample updates)"
+        sp["controller"] = {**sp["controller"], "schedule_on": on}
+        sc = scenario_from_spec(sp, "edc", dtype=dtype)
+        loop = EventDriven(substeps=int(sim["substeps"]), **fractions)
+        name = f"Hc2, schedule_on = {on}"
         w0 = time.perf_counter()
         res = simulate(sc, loop, window)
         jax.block_until_ready(jax.tree.leaves(res))
         wall = time.perf_counter() - w0
         s = res.summary
-        rows.append({"run": name, "controller": c, "schedule_on": on or "", "deviation_rad": float(s.deviation_rad),
+        rows.append({"run": name, "controller": c, "schedule_on": on, "deviation_rad": float(s.deviation_rad),
                      "mean_position_error_rad": float(s.mean_position_error_rad), "status": int(s.status),
                      "u_min_V": float(s.u_min_V), "u_max_V": float(s.u_max_V), "wall_s": wall})
         pm = profile_metrics(res, sc.reference)
@@ -229,9 +219,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         f"(holds {ref.get('hold_s')} s, {ref.get('shape', 'linear')} ramps {ref.get('ramp_s')} s"
         f"{', holds shortened by --fast' if fast else ''}), with the acceleration term K_a a_r in the "
         f"feed-forward. Window: {settle_s:g} s of settling, then {print_s:g} s of printing (the whole profile). "
-        "H_c2 runs in the spatial scan scheduled on the reference speed and/or on the measured one; the "
-        "baseline (if run) in the diffrax time-domain loop with sample updates"
-        + (" (not under --fast)." if fast else "."))
+        "H_c2 runs in the spatial scan scheduled on the reference speed and/or on the measured one. The "
+        "observer-based baseline is not run: neither the time-driven loop nor the time-domain loop's sample "
+        "updates model a speed profile.")
     out.table("runs", runs, "Per run: deviation max |e_θ − mean e_θ| over the printing window (spec "
                             f"{t['spec_deviation_rad']:g} rad), mean e_θ, status (0 ok), the voltage range, the wall "
                             "time (with compilation).")
