@@ -231,7 +231,7 @@ def profile_plot(traces: dict, labels: dict, changes=None, spec_rad: float = 0.2
 
 def change_zoom_plot(traces: dict, changes):
     """One panel per speed change: e_θ − the preceding hold's mean against the time since the
-    ramp's start (from half a ramp before to the next ramp or two ramp lengths after), one
+    ramp's start (from half a ramp before to the next ramp, at most 0.6 s or four ramp lengths after), one
     line per run; the ramp shaded."""
     ramps = sorted(set(int(r) for r in changes["ramp"])) if changes is not None and len(changes) else []
     fig, axes = plt.subplots(1, max(1, len(ramps)), figsize=(5.0 * max(1, len(ramps)), 3.6), squeeze=False)
@@ -247,7 +247,7 @@ def change_zoom_plot(traces: dict, changes):
             t_a, t_b = float(r["ramp_start_s"]), float(r["ramp_end_s"])
             t_next = float(nxt[nxt["run"] == name]["ramp_start_s"].iloc[0]) if len(nxt[nxt["run"] == name]) \
                 else math.inf
-            lo, hi = t_a - 0.5 * (t_b - t_a) - 0.05, min(t_next, t_b + max(0.3, 2 * (t_b - t_a)))
+            lo, hi = t_a - 0.5 * (t_b - t_a) - 0.05, min(t_next, t_b + max(0.6, 4 * (t_b - t_a)))
             tt = _col(fr, "t_s")
             m = (tt >= lo) & (tt <= hi)
             ax.plot(tt[m] - t_a, _col(fr, "position_error_rad")[m] - float(r["hold_error_rad"]), color=f"C{i}",
