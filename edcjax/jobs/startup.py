@@ -519,7 +519,9 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
               "at the first pulse at or after the start of printing; print_deviation_rad = max |e_θ − mean| "
               f"over the printing window (spec {SPEC_DEVIATION_RAD:g} rad); the hand-over to the spatial scan "
               "(H_c2; NaN: none); n_pulses = trace rows (encoder pulses: 1 PPR for H_c2, 12 PPR for the baseline); "
-              "window_covered: the rows reach the end of the printing window; wall_s includes compilation.")
+              "window_covered: the rows reach the end of the printing window; wall_s includes compilation (and, "
+              "for a controller of the tolerance batch, the batch: its run is the batch's scenario 0). Each "
+              "controller's e_θ is read at its own encoder's pulses.")
     _parquet(out, "traces", pd.concat([fr.assign(controller=c, strategy=s) for (c, s), fr in traces.items()],
                                       ignore_index=True))
     out.figure("startup_speed_error", ps.speed_error_plot(traces, CONTROLLER_LABEL, w_star, SPEC_DEVIATION_RAD,
