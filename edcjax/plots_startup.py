@@ -49,6 +49,20 @@ def _handover_s(frame) -> float:
     return float(frame["t_s"].iloc[int(idx[0])]) if len(idx) else math.nan
 
 
+def _with_rest(frame):
+    """The trace with the rest state of docs/startup.md §4 (t = 0, θ = 0, ω = 0, u = 0, i = 0,
+    e_θ = 0) as its first row, the initial condition the first pulse row starts from."""
+    import pandas as pd
+
+    if not len(frame) or float(frame["t_s"].iloc[0]) <= 0.0:
+        return frame
+    rest = {c: 0.0 for c in ("t_s", "omega_rad_s", "position_error_rad", "u_V", "u_before_V", "current_before_A",
+                             "current_after_A", "theta_rad") if c in frame}
+    if "reference_speed_rad_s" in frame:
+        rest["reference_speed_rad_s"] = np.nan
+    return pd.concat([pd.DataFrame([rest]), frame], ignore_index=True)
+
+
 def speed_error_plot(traces: dict, labels: dict, target_rad_s: float, spec_rad: float, metrics=None):
     """Rows: ω and ω_r; e_θ over the whole run; e_θ over the printing window (± spec about
     its mean). Columns: the strategies. One line per controller (``traces[(ctrl, strategy)]``).
@@ -66,6 +80,7 @@ def speed_error_plot(traces: dict, labels: dict, target_rad_s: float, spec_rad: 
             fr = traces.get((c, s))
             if fr is None or not len(fr):
                 continue
+            fr = _with_rest(fr)
             col = _CTRL_COLOUR.get(c, "C2")
             tt = _col(fr, "t_s")
             a_w.plot(tt, _col(fr, "omega_rad_s"), color=col, lw=1.1, label=labels.get(c, c))
@@ -132,6 +147,7 @@ def drive_plot(traces: dict, labels: dict, limit_V: float | None):
         for (c, s2), fr in traces.items():
             if s2 != s or not len(fr):
                 continue
+            fr = _with_rest(fr)
             col = _CTRL_COLOUR.get(c, "C2")
             tt = _col(fr, "t_s")
             a_u.step(tt, _col(fr, "u_V"), where="post", color=col, lw=0.9, label=labels.get(c, c))

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STARTUP = ROOT / "experiments" / "startup.toml"
 PROFILE = ROOT / "experiments" / "speed_profile.toml"
 CONFIG = tomllib.loads(STARTUP.read_text())
+FAST_STRATEGIES = CONFIG["startup"].get("fast_strategies") or CONFIG["startup"]["strategies"][:1]
 PROFILE_CONFIG = tomllib.loads(PROFILE.read_text())
 
 STARTUP_TABLES = ("metrics", "tolerance_metrics", "tolerance_events")
@@ -72,8 +73,8 @@ def test_startup_fast_run_writes_every_table_and_figure(startup_run):
     report = _check_outputs(out, STARTUP_TABLES, STARTUP_FIGURES)
     assert "Headline numbers" in report
     m = _table(out, "metrics")
-    assert set(m["controller"]) == {"Hc2", "baseline"} and set(m["strategy"]) == {"edc", "ramp"}
-    assert len(m) == 4
+    assert set(m["controller"]) == {"Hc2", "baseline"} and set(m["strategy"]) == set(FAST_STRATEGIES)
+    assert len(m) == 2 * len(FAST_STRATEGIES)
     summary = json.loads((out / "summary.json").read_text())
     row = m[(m["controller"] == "Hc2") & (m["strategy"] == "edc")].iloc[0]
     assert summary["Hc2.edc.peak_voltage_V"] == pytest.approx(float(row["peak_voltage_V"]))
@@ -104,6 +105,7 @@ def test_startup_obeys_the_supply_and_the_full_voltage_bound(startup_run):
     assert (m["overshoot_pct"] >= 0).all()
     # printing starts after the reference reached ω_* (the edc strategy's plan: 0.3 s) + 0.2 s
     edc = m[m["strategy"] == "edc"]
+    assert len(edc) or "edc" not in FAST_STRATEGIES
     assert np.allclose(edc["print_start_s"], 0.3 + CONFIG["startup"]["settle_s"], atol=1e-9)
     # H_c2 hands over to the spatial scan; the baseline does not (docs/startup.md §4)
     assert np.isfinite(m[m["controller"] == "Hc2"]["handover_time_s"]).all()
@@ -134,8 +136,8 @@ def test_startup_tolerance_batch_varies_with_the_motor(startup_run):
     scen = pd.read_parquet(out / "tables" / "tolerance_scenarios.parquet")
     t = CONFIG["startup"]
     # the nominal motor (scenario 0, the metrics table's run) and the drawn ones, per strategy
-    assert len(scen) == (t["fast_tolerance_batch"] + 1) * len(t["strategies"])
-    assert scen["nominal"].sum() == len(t["strategies"])
+    assert len(scen) == (t["fast_tolerance_batch"] + 1) * len(FAST_STRATEGIES)
+    assert scen["nominal"].sum() == len(FAST_STRATEGIES)
     for name, tol in job.TOLERANCE_FIELDS.items():
         nominal = CONFIG["motor"][name]
         assert (np.abs(scen[name] / nominal - 1) <= t[tol] / 100 + 1e-12).all(), name

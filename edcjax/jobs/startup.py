@@ -54,7 +54,10 @@ Config (the scenario tables as for ``kind = "compare"``; unknown keys are reject
     [simulation]     # substeps, dtype (the spatial scan after the hand-over); no window keys
     [startup]        # StartupTable below: docs/startup.md §5 plus the kind's own keys
 
-``--fast`` runs ``fast_print_s`` of printing and ``fast_tolerance_batch`` motors.
+``--fast`` runs ``fast_print_s`` of printing, ``fast_tolerance_batch`` motors and the strategies
+of ``fast_strategies`` (default the first of ``strategies``): every controller and strategy is
+one compilation of the start-up (tens of seconds on a loaded 2-core CPU), the runs themselves
+take milliseconds.
 """
 
 from __future__ import annotations
@@ -131,16 +134,23 @@ class StartupTable(Table):
     tolerance_resistance_pct: float = quantity(10.0, unit="%", ge=0, lt=100, description="± tolerance of R (uniform)")
     fast_print_s: float = quantity(0.3, unit="s", gt=0, description="printing window under --fast")
     fast_tolerance_batch: int = quantity(8, unit="1", ge=2, description="motors drawn under --fast")
+    fast_strategies: list[Literal["edc", "ramp"]] | None = option(
+        None, description="strategies under --fast (default: the first of strategies; each is a compilation)")
 
     def check(self, prefix: str) -> None:
         if self.strategy is not None and self.strategies is not None:
             raise ConfigError(key(prefix, "strategies"), "give strategy (one) or strategies (a list), not both")
         check_nonempty(self.strategies, prefix, "strategies")
         check_nonempty(self.controllers, prefix, "controllers")
-        for name in ("strategies", "controllers", "tolerance_controllers"):
+        check_nonempty(self.fast_strategies, prefix, "fast_strategies")
+        for name in ("strategies", "controllers", "tolerance_controllers", "fast_strategies"):
             values = getattr(self, name) or []
             if len(set(values)) != len(values):
                 raise ConfigError(key(prefix, name), f"must not repeat an entry, got {values!r}")
+        for v in self.fast_strategies or []:
+            if v not in self.strategy_list():
+                raise ConfigError(key(prefix, "fast_strategies"), f"{v!r} is not in startup.strategies "
+                                                                  f"{self.strategy_list()!r}")
         for c in self.tolerance_controllers:
             if c not in self.controllers:
                 raise ConfigError(key(prefix, "tolerance_controllers"),
@@ -441,6 +451,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     runs = _Runs(cfg, fast)
     t = cfg["startup"]
     ctrls, strategies = list(t["controllers"]), list(t["strategies"])
+    if fast:
+        strategies = list(t["fast_strategies"] or strategies[:1])
     w_star = cfg["target_speed_rad_s"]
     spec = cfg["spec"]
     limit = spec["controller"].get("voltage_limit_V")
@@ -529,7 +541,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "Start-up in the style of the paper's figs 6–7, per strategy (columns): the speed ω and the "
                "reference ω_r (dashed) against time; the position error e_θ = θ_r − θ (eq. 5) over the whole "
                "run; and over the printing window with the ± spec band about its mean. Dotted: the hand-over "
-               "to the spatial scan (H_c2); dash-dot: the start of printing.")
+               "to the spatial scan (H_c2); dash-dot: the start of printing. The first point of each line is the rest "
+               "state at t = 0, the others are the encoder's pulses.")
     out.figure("startup_drive", ps.drive_plot(traces, CONTROLLER_LABEL, limit),
                "Voltage u and armature current i against time during the start-up, per strategy; dashed: the "
                "supply limit.")
