@@ -139,8 +139,9 @@ def test_startup_tolerance_batch_varies_with_the_motor(startup_run):
     scen = pd.read_parquet(out / "tables" / "tolerance_scenarios.parquet")
     t = validate(job.StartupTable, CONFIG["startup"], "startup").model_dump()
     # the nominal motor (scenario 0, the metrics table's run) and the drawn ones, per strategy
-    assert len(scen) == (t["fast_tolerance_batch"] + 1) * len(FAST_STRATEGIES)
-    assert scen["nominal"].sum() == len(FAST_STRATEGIES)
+    n_batches = len(FAST_STRATEGIES) * len(t["tolerance_controllers"])
+    assert len(scen) == (t["fast_tolerance_batch"] + 1) * n_batches
+    assert scen["nominal"].sum() == n_batches
     for name, tol in job.TOLERANCE_FIELDS.items():
         nominal = CONFIG["motor"][name]
         assert (np.abs(scen[name] / nominal - 1) <= t[tol] / 100 + 1e-12).all(), name
@@ -148,7 +149,12 @@ def test_startup_tolerance_batch_varies_with_the_motor(startup_run):
     assert scen["peak_current_A"].std() > 0
     ev = _table(out, "tolerance_events")
     assert (ev["throughput_scenarios_per_s"] > 0).all()
-    assert (ev["pulses_min"] <= ev["pulses_max"]).all()
+    assert len(ev) == n_batches and (ev["pulses_min"] <= ev["pulses_max"]).all()
+    # the motors reach the end of the window with different pulse counts, in one vmapped call
+    assert (ev["pulses_min"] < ev["pulses_max"]).any()
+    for (c, s), g in scen.groupby(["controller", "strategy"]):
+        e = ev[(ev["controller"] == c) & (ev["strategy"] == s)].iloc[0]
+        assert g["n_pulses"].min() == e["pulses_min"] and g["n_pulses"].max() == e["pulses_max"]
 
 
 def test_speed_profile_fast_run_writes_every_table_and_figure(profile_run):
