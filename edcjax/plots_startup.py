@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = ["change_zoom_plot", "current_path", "drive_plot", "print_start_s", "profile_plot", "speed_error_plot",
-           "tolerance_plot"]
+           "tolerance_plot", "voltage_path"]
 
 _CTRL_COLOUR = {"Hc2": "C0", "baseline": "C1"}
 _STRATEGY_STYLE = {"edc": "-", "ramp": "--"}
@@ -137,8 +137,24 @@ def current_path(frame):
     return (t, cur) if cur is not None else (None, None)
 
 
+def voltage_path(frame, strategy: str):
+    """(t, u) to draw: from t = 0 the voltage before the first pulse (docs/startup.md §4:
+    constant K_a a_r(0) for ``"edc"``, the open-loop ramp from 0 V for ``"ramp"``, drawn as a
+    line to its value at pulse 1: exact unless the ramp reaches the limit before it), then at
+    each pulse the voltage just before and just after the update (``u_before_V``, ``u_V``),
+    joined by lines (constant between updates of H_c2; the baseline also steps at its
+    samples between the pulses)."""
+    t, ub, ua = _col(frame, "t_s"), _col(frame, "u_before_V"), _col(frame, "u_V")
+    if ub is None:
+        return t, ua
+    u0 = 0.0 if strategy == "ramp" else float(ub[0])
+    return (np.concatenate([[0.0], np.repeat(t, 2)]),
+            np.concatenate([[u0], np.column_stack([ub, ua]).reshape(-1)]))
+
+
 def drive_plot(traces: dict, labels: dict, limit_V: float | None):
-    """Voltage u (top) and current i (bottom, where the trace has it) against time, per strategy."""
+    """Voltage u (top, :func:`voltage_path`) and current i (bottom, :func:`current_path`, from
+    the first pulse) against time, per strategy."""
     strategies = list(dict.fromkeys(s for _, s in traces))
     fig, axes = plt.subplots(2, max(1, len(strategies)), figsize=(5.6 * max(1, len(strategies)), 5.4),
                              squeeze=False)
@@ -147,10 +163,8 @@ def drive_plot(traces: dict, labels: dict, limit_V: float | None):
         for (c, s2), fr in traces.items():
             if s2 != s or not len(fr):
                 continue
-            fr = _with_rest(fr)
             col = _CTRL_COLOUR.get(c, "C2")
-            tt = _col(fr, "t_s")
-            a_u.step(tt, _col(fr, "u_V"), where="post", color=col, lw=0.9, label=labels.get(c, c))
+            a_u.plot(*voltage_path(fr, s), color=col, lw=0.9, label=labels.get(c, c))
             t_i, cur = current_path(fr)
             if cur is not None:
                 a_i.plot(t_i, cur, color=col, lw=0.9, label=labels.get(c, c))

@@ -262,6 +262,9 @@ def test_plots_on_a_hand_made_trace():
     assert ps.print_start_s(fr, 388.0, 0.2) == pytest.approx(float(t[np.argmax(w >= 388.0)]) + 0.2)
     tt, ii = ps.current_path(fr)
     assert len(tt) == 2 * len(t) and ii[0] == 1 and ii[1] == 2
+    tu, uu = ps.voltage_path(fr, "edc")  # before pulse 1: the constant K_a a_r(0), i.e. u_before at pulse 1
+    assert tu[0] == 0 and uu[0] == uu[1] == fr["u_before_V"].iloc[0] and len(tu) == 2 * len(t) + 1
+    assert ps.voltage_path(fr, "ramp")[1][0] == 0.0  # the open-loop ramp starts at 0 V
     traces = {("Hc2", "edc"): fr, ("baseline", "edc"): fr.drop(columns="phase")}
     metrics = pd.DataFrame([{"controller": c, "strategy": s, "print_start_s": 0.5} for c, s in traces])
     for fig in (ps.speed_error_plot(traces, job.CONTROLLER_LABEL, 388.0, 0.25, metrics),

@@ -544,8 +544,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "to the spatial scan (H_c2); dash-dot: the start of printing. The first point of each line is the rest "
                "state at t = 0, the others are the encoder's pulses.")
     out.figure("startup_drive", ps.drive_plot(traces, CONTROLLER_LABEL, limit),
-               "Voltage u and armature current i against time during the start-up, per strategy; dashed: the "
-               "supply limit.")
+               "Voltage u and armature current i against time during the start-up, per strategy: at every pulse "
+               "the value just before and just after the update, joined by lines (the current evolves between "
+               "the pulses; its extremes are at them, docs/startup.md §4); before the first pulse the voltage "
+               "is the feed-forward K_a a_r(0) (edc) or the open-loop ramp; dashed: the supply limit.")
     if len(scen):
         out.text(f"### Motor tolerances\n\n{runs.batch} motors drawn uniformly within ±"
                  f"{t['tolerance_inertia_pct']:g} % (J), ±{t['tolerance_torque_constant_pct']:g} % (k), "
