@@ -289,3 +289,84 @@ def test_vmapped_batch_over_motor_tolerances(ramp_run):
     assert len(frame) == 8 and {"time_to_band_s", "peak_current_A", "handover_pulse"} <= set(frame)
     long = res.to_pandas("trace")
     assert len(long) == counts.sum() and set(long.scenario) == set(range(8))
+
+
+def test_delayed_startup_matches_scipy_reference():
+    # a 1 ms computational delay: u_k acts from t_k + τ, the hand-over carries the pending
+    # output (the first spatial pulse sees pulse k_h's output, not the one before it)
+    sc = _scenario().replace(actuator=_scenario().actuator.replace(delay_s=jnp.asarray(1e-3)))
+    res = startup(sc, StartUp(), TD, print_s=PRINT_S, spatial_loop=SPATIAL)
+    a = _rows(res)
+    spec = _spec("edc")
+    spec["controller"]["delay_s"] = 1e-3
+    ref = simulate_startup(spec, n_pulses=len(a))
+    np.testing.assert_allclose(a.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.u_before_V, np.r_[a.u_before_V[0], ref["u_V"][:-1]], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("change, key", [
+    (dict(actuator=None), "actuator.voltage_limit_V"),
+    (dict(reference="constant"), "reference"),
+    (dict(reference="moving"), r"reference.speeds_rad_s\[0\]"),
+    (dict(print_s=0.0), "startup.print_s"),
+    (dict(loop=EventDriven()), "TimeDomain"),
+])
+def test_startup_refuses_in_one_line_before_compiling(change, key):
+    from edcjax.scenario import Actuator, ConstantSpeed
+
+    sc = _scenario()
+    if "actuator" in change:
+        sc = sc.replace(actuator=Actuator())
+    if change.get("reference") == "constant":
+        sc = sc.replace(reference=ConstantSpeed(jnp.asarray(TARGET)))
+    if change.get("reference") == "moving":
+        sc = sc.replace(reference=SpeedProfile.ramp(100.0, TARGET, duration_s=RAMP_S))
+    with pytest.raises(ValueError, match=key) as err:
+        startup(sc, StartUp(), change.get("loop", TD), print_s=change.get("print_s", PRINT_S))
+    assert "\n" not in str(err.value)
+
+
+def test_baseline_startup_matches_scipy_reference():
+    # the observer baseline (update="sample", 12 PPR, 250 Hz): the whole window in time
+    # (§4), its rows the pulses, u at a pulse the voltage acting there (before = after)
+    from edcjax.observer import ObserverPD
+
+    prof = SpeedProfile.ramp(0.0, TARGET, duration_s=RAMP_S)
+    sc = Scenario.build(profile=prof, controller=ObserverPD.design(), ppr=12, voltage_limit_V=24.0)
+    res = startup(sc, StartUp(strategy="ramp"), TimeDomain(update="sample"), print_s=0.1)
+    a = _rows(res)
+    assert int(res.handover_pulse) == -1 and bool(res.window_covered) and int(res.status) == 0
+    spec = {"reference": {"speeds_rad_s": [0.0, TARGET], "ramp_s": [RAMP_S]},
+            "baseline": {"ppr": 12, "voltage_limit_V": 24.0}, "startup": {"strategy": "ramp"}}
+    ref = simulate_startup(spec, n_pulses=len(a), update="sample")
+    np.testing.assert_allclose(a.t_s, ref["t_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.current_before_A, ref["current_before_A"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.current_after_A, ref["current_after_A"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(a.phase, ref["phase"])
+
+
+def test_profile_metrics_of_a_spatial_run():
+    # print modes 200 → 388 → 500 rad/s (0.5 s holds, 0.1 s ramps) through the spatial loop,
+    # a batch of two derivative gains: one row per (scenario, ramp)
+    import edcjax
+    from edcjax.controllers import hc2
+    from edcjax.loops import Window
+
+    prof = SpeedProfile.print_modes([200.0, TARGET, 500.0], hold_s=[0.5, 0.5], ramp_s=[0.1, 0.1])
+    scs = [Scenario.build(profile=prof, controller=hc2(kd=kd), voltage_limit_V=24.0) for kd in (12.0, 8.0)]
+    res = edcjax.simulate(stack(scs), EventDriven(), Window(print_updates=150, settle_updates=0))
+    df = profile_metrics(res, prof)
+    assert list(df.scenario) == [0, 0, 1, 1] and list(df.ramp) == [1, 2, 1, 2]
+    first = df[df.ramp == 1]
+    # the loop starts on the reference at 200 rad/s without load: no error before ramp 1
+    assert np.all(np.abs(first.hold_error_rad) < 1e-12)
+    th = np.asarray(res.trace.theta_rad)[0]
+    e = np.asarray(res.trace.position_error_rad)[0]
+    on_ramp = (th >= 100.0 - 1e-9) & (th <= prof.ramp_start_rad[0] + prof.ramp_length_rad[0])
+    assert first.ramp_deviation_rad.iloc[0] == pytest.approx(np.max(np.abs(e[on_ramp])), abs=1e-12)
+    assert np.all(df.peak_error_rad >= df.ramp_deviation_rad - np.abs(df.hold_error_rad) - 1e-12)
+    nominal = df[df.scenario == 0]  # kd = 12 settles within each 0.5 s hold
+    assert np.all(np.isfinite(nominal.settling_time_s)) and np.all(nominal.settling_time_s > 0)
+    # kd = 8 rings longer: where it does not settle before the hold's last quarter, NaN
+    np.testing.assert_array_equal(np.isnan(df.settling_time_s), np.isnan(df.settling_pulses))
