@@ -93,7 +93,6 @@ def test_schema_geometry_matches_the_jax_profile():
     ramp lengths, t_r and θ_r of the linear and the S-curve forms. Tolerance 1e-9 relative:
     both are exact to rounding on the trapezoid; on the S-curve the two Gauss–Legendre rules
     (16 nodes here) agree far below it on a smooth integrand."""
-    jax.config.update("jax_enable_x64", True)
     for shape in ("linear", "s_curve"):
         ref = validate_scenario_spec({"reference": {**PRINT_MODES, "shape": shape}})["reference"]
         prof = scenario_from_spec({"reference": ref, "simulation": {"n_pulses": 10}}).reference
@@ -104,6 +103,21 @@ def test_schema_geometry_matches_the_jax_profile():
         np.testing.assert_allclose([P.time_at(ref, x) for x in theta], np.asarray(prof.time_at(theta)), rtol=1e-9)
         t = np.array([0.3, 0.55, 1.2, 3.0])
         np.testing.assert_allclose([P.angle_at(ref, x) for x in t], np.asarray(prof.angle_at(t)), rtol=1e-9)
+
+
+@pytest.mark.parametrize("shape", ["linear", "s_curve"])
+def test_the_scipy_reference_reads_the_same_spec(shape):
+    """edcjax.reference (scipy, its own code) reads the normalised profile spec to the same
+    ramps as the builder (1e-9 relative: quad vs Gauss–Legendre on the S-curve's ∫ dx/ω)."""
+    from edcjax.reference import reference_profile
+
+    for ref in ({**PRINT_MODES, "shape": shape}, {"speeds_rad_s": [200.0, 388.0, 500.0], "shape": shape,
+                                                 "ramp_start_rad": [100.0, 400.0], "ramp_s": [0.1, 0.1]}):
+        spec = _spec(ref)
+        rp, prof = reference_profile(spec), scenario_from_spec(spec).reference
+        np.testing.assert_allclose(rp.starts, np.asarray(prof.ramp_start_rad), rtol=1e-9)
+        np.testing.assert_allclose(rp.lengths, np.asarray(prof.ramp_length_rad), rtol=1e-9)
+        assert rp.shape == prof.shape
 
 
 def test_window_in_seconds_follows_the_profile():
@@ -202,19 +216,24 @@ def test_bad_profile_keys_exit_2_with_one_line(case, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_baseline_schedule_on_is_validated_and_the_observer_refuses_measured():
-    spec = _spec(PRINT_MODES, baseline={"schedule_on": "measured"})
+def test_baseline_schedule_on_is_validated_and_measured_refused():
+    """[baseline] schedule_on: "reference" is the observer-based PD's (fixed gains, the
+    reference's operating point); "measured" is not modelled, refused in one line."""
     from edcjax.config import validate_baseline
 
-    bl = validate_baseline({"baseline": {"schedule_on": "measured"}}, spec)
-    assert bl["schedule_on"] == "measured"
+    spec = _spec(PRINT_MODES)
+    bl = validate_baseline({"baseline": {"schedule_on": "reference"}}, spec)
+    assert bl["schedule_on"] == "reference"
+    assert "schedule_on" not in validate_baseline({}, spec)
+    with pytest.raises(ConfigError, match=r'^baseline\.schedule_on: "measured" is not modelled'):
+        validate_baseline({"baseline": {"schedule_on": "measured"}}, spec)
     with pytest.raises(ConfigError, match=r"^baseline\.schedule_on: must be one of"):
         validate_baseline({"baseline": {"schedule_on": "both"}}, spec)
-    with pytest.raises(ValueError, match=r"baseline\.schedule_on = 'measured'"):
-        scenario_from_spec({**spec, "baseline": bl}, "baseline")
-    # "reference" (the default) builds the baseline on the profile.
-    sc = scenario_from_spec({**spec, "baseline": {**bl, "schedule_on": "reference"}}, "baseline")
+    # The builder makes the baseline's scenario on the profile (the TimeDomain "sample" loop's).
+    sc = scenario_from_spec({**spec, "baseline": bl}, "baseline")
     assert isinstance(sc.reference, SpeedProfile)
+    with pytest.raises(ValueError, match=r"baseline\.schedule_on = 'measured'"):
+        scenario_from_spec({**spec, "baseline": {**bl, "schedule_on": "measured"}}, "baseline")
 
 
 def test_standstill_is_accepted_for_a_startup_config_only():
@@ -311,6 +330,8 @@ def test_space_refusals_with_a_profile():
         "montecarlo.controllers: 'baseline' with a speed profile")
     assert _space_error(montecarlo={"window_speed_rad_s": 400.0}).startswith(
         "montecarlo.window_speed_rad_s: not used with a speed profile")
+    assert _space_error(reference={"hold_s": {"distribution": "uniform", "min": 0.0, "max": 0.1}}).startswith(
+        "reference.hold_s: draw its entries (reference.hold_s[0] = {distribution = ...}")
     assert _space_error(reference={"ramp_s": [{"distribution": "uniform", "min": -0.1, "max": 0.3}]}) == (
         "reference.ramp_s[0]: the distribution reaches -0.1, must be > 0")
     # Ramps given by angles: the corner that brings them closest (Θ_1 at its top, a_2 at its
@@ -326,7 +347,6 @@ def test_space_draws_profile_entries():
     from edcjax import montecarlo as mc
     from edcjax.montecarlo.space import MAX_SPEED, SPEED
 
-    jax.config.update("jax_enable_x64", True)
     space = mc.MonteCarloSpace({k: v for k, v in MC.items() if k != "kind"})
     assert {v.path for v in space.variables} == {"motor.inertia_kgm2", "reference.speeds_rad_s[1]",
                                                   "reference.ramp_s[0]"}
@@ -408,7 +428,6 @@ def _tune_loss():
     from edcjax.jobs import tune
     from edcjax.parameters import DecisionVariable
 
-    jax.config.update("jax_enable_x64", True)
     cfg = tune.validate(copy.deepcopy(TUNE))
     space = mc.MonteCarloSpace(cfg["space"])
     variables = [DecisionVariable(**v) for v in cfg["tuning"]["variables"]["Hc2"]]

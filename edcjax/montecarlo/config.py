@@ -401,6 +401,9 @@ def derive(config: dict, *, fast: bool = False) -> SpaceDerivation:
             raise ConfigError(path, "cannot be drawn: of [processor] only processor.tasks[i].execution_time_s is "
                                     "a scenario leaf (periods, offsets and priorities make the static release "
                                     "table; the cycle costs are resolved before the draws)")
+        if path in PROFILE_LEAVES:
+            raise ConfigError(path, f"draw its entries ({path}[0] = {{distribution = ...}}, …), not the whole list: "
+                                    "each entry of a speed profile is a leaf of its own")
         if path in STRUCTURAL_LEAVES:
             raise ConfigError(path, "is structural (compiled into the program): it is not drawn; give a "
                                     "list of values instead, each a group of its own (e.g. ppr = [1, 2, 4])")
@@ -766,7 +769,8 @@ def _check_budgets(d: SpaceDerivation, *, explicit_window_speed: bool) -> None:
     traced = 1 if rerun else mc["worst_k"]
     time_s = sim["settle_s"] + sim["print_s"]
     window_key = "simulation." + ("print_s" if sim["print_s"] >= sim["settle_s"] else "settle_s")
-    speed_key = "montecarlo.window_speed_rad_s" if explicit_window_speed else "reference.speed_rad_s"
+    speed_key = "montecarlo.window_speed_rad_s" if explicit_window_speed else (
+        "reference.speeds_rad_s" if is_profile(d.specs[0]["reference"]) else "reference.speed_rad_s")
     ref = _REF
     window = [(window_key, time_s / ref["time_s"])]
     batch_key = ("montecarlo.n_scenarios", n / ref["n_scenarios"])
