@@ -169,6 +169,17 @@ if (EXP / "timing.toml").exists():  # kind "timing" (issue 20), where its branch
          "controller.timing.execution_spread_s: must be >= 0"),
     ]
 
+if (EXP / "startup.toml").exists():  # kinds "startup" and "speed-profile" (issue 21)
+    SET_CASES += [
+        ("startup unknown key", "startup.toml", ["startup.bogus=1"], "startup.bogus: unknown key"),
+        ("startup not from standstill", "startup.toml", ["reference.speeds_rad_s=[100.0, 388.0]"],
+         "reference.speeds_rad_s"),
+        ("speed-profile unknown key", "speed_profile.toml", ["speed_profile.bogus=1"],
+         "speed_profile.bogus: unknown key"),
+        ("speed-profile from standstill", "speed_profile.toml", ["reference.speeds_rad_s=[0.0, 388.0, 500.0]"],
+         "reference.speeds_rad_s"),
+    ]
+
 # (case id, file name, file bytes, extra CLI arguments, expected text). "{tmp}" is the case's folder.
 FILE_CASES = [
     ("file not UTF-8", "cfg.toml", b'kind = "simulate"\ntitle = "caf\xe9"\n', [], "not valid UTF-8"),
