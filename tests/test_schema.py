@@ -114,7 +114,9 @@ SCENARIO_CONFIGS = sorted(p.name for p in EXP.glob("*.toml")
                           if "reference" in load_toml(p)
                           and load_toml(p).get("kind") not in ("pwm", "montecarlo", "tune", "worstcase",
                                                                # 0.4's timing tables postdate the old checker
-                                                               "timing"))
+                                                               "timing",
+                                                               # and 0.5's speed profiles (issue 21)
+                                                               "startup", "speed-profile"))
 
 
 @needs_old
