@@ -511,6 +511,14 @@ class ReferenceProfile:
     def final_speed(self) -> float:
         return self.speeds[-1]
 
+    @property
+    def max_acceleration(self) -> float:
+        """max_i |ω_i² − ω_(i−1)²|/(2Θ_i) [rad/s²]: the largest ramp's constant-torque
+        acceleration (the "ramp" start-up's α, docs/startup.md §4); 0 without a ramp."""
+        w = self.speeds
+        return max((abs(w[i + 1] ** 2 - w[i] ** 2) / (2 * L) for i, L in enumerate(self.lengths)),
+                   default=0.0)
+
     # ---- time ------------------------------------------------------------------------
     def _advance(self, theta: float, s: float) -> float:
         """t_r(θ + s) − t_r(θ) for s ≥ 0, in coordinates relative to θ: a hold that holds
@@ -542,12 +550,24 @@ class ReferenceProfile:
         """t_r(θ) = ∫₀^θ dφ/ω_r(φ) [s]."""
         return self.time_advance(0.0, theta)
 
-    def angle_advance(self, theta: float, dt: float) -> float:
-        """s with t_r(θ + s) − t_r(θ) = dt [rad] (a brentq root; dt < 0 gives s < 0)."""
+    def angle_advance(self, theta: float, dt: float, *, lowest_rad: float | None = None) -> float:
+        """s with t_r(θ + s) − t_r(θ) = dt [rad] (a brentq root; dt < 0 gives s < 0).
+
+        Backwards (dt < 0) the reference reaches no further than ``lowest_rad``: where
+        t_r(θ) − t_r(lowest) < −dt the answer is lowest − θ (the reference had not started
+        yet). By default it is unbounded (a hold at ω_0 extends below θ = 0), except from
+        standstill (ω_0 = 0), where t_r starts at θ = 0 and ``lowest_rad`` is 0.
+        """
         if dt == 0.0:
             return 0.0
         g = lambda s: (self._advance(theta, s) if s >= 0.0 else -self._advance(theta + s, -s)) - dt
         reach = 2.0 * self.max_speed * abs(dt)
+        if lowest_rad is None and self.speeds[0] == 0.0:
+            lowest_rad = 0.0
+        if dt < 0 and lowest_rad is not None:
+            reach = min(reach, theta - lowest_rad)
+            if g(-reach) > 0:
+                return -reach
         lo, hi = (0.0, reach) if dt > 0 else (-reach, 0.0)
         return brentq(g, lo, hi, xtol=1e-300, rtol=4.0 * np.finfo(float).eps, maxiter=400)
 

@@ -1,10 +1,14 @@
 """Independent scipy reference of the start-up from standstill (numpy + scipy only).
 
 An oracle for :mod:`edcjax.startup` / :mod:`edcjax.timedomain` (docs/startup.md §3–§4, §6):
-it imports nothing from ``edcjax`` or ``jax`` and shares no code with the JAX path. Its
-speed profile, disturbance, controller coefficients and observer are its own copies
-(written after :mod:`edcjax.reference` and :mod:`edcjax.reference_timedriven`, which are
-references too), so the module stands alone.
+it imports nothing from ``jax`` nor from the JAX path of ``edcjax``, and shares no code
+with it. From the other scipy references (which are oracles too, and import nothing from
+the JAX path either) it takes, rather than copies: the speed profile
+(:class:`edcjax.reference.ReferenceProfile`, :func:`edcjax.reference.reference_profile`
+with standstill allowed), the disturbance (:func:`edcjax.reference.build_disturbance`, the
+sheets' pitch at the profile's final speed ω_*), the controller coefficients
+(:func:`edcjax.reference.controller_coefficients` at the scheduling speed) and the
+baseline's default pole placement (:mod:`edcjax.reference_timedriven`).
 
 Plant
 -----
@@ -75,247 +79,57 @@ for the baseline, the ``sample_*`` arrays per sample); docs/startup.md §4.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
-from scipy.integrate import quad, solve_ivp
+from scipy.integrate import solve_ivp
 from scipy.linalg import expm
-from scipy.optimize import brentq
+
+from edcjax.reference import (
+    _CONTROLLER_DEFAULTS,
+    _MOTOR_DEFAULTS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_STALLED,
+    ReferenceProfile,
+    _pair_add,
+    _table,
+    build_disturbance,
+    controller_coefficients,
+    reference_profile,
+)
+from edcjax.reference import _motor as _motor_table
+from edcjax.reference_timedriven import _design_gains
 
 __all__ = ["StartupProfile", "simulate_startup", "startup_profile"]
 
-STATUS_OK, STATUS_STALLED, STATUS_NONFINITE = 0, 1, 2
-_MOTOR = {"inertia_kgm2": 1.83e-4, "torque_constant_Nm_per_A": 0.028, "resistance_ohm": 1.0,
-          "damping_Nms_per_rad": 3.0e-5}
-_CONTROLLER = {"type": "Hc2", "kp": 1.0, "kd": 12.0, "error_time_unit_s": 1e-3,
-               "schedule_speed_unit_rad_s": 1000.0, "sign": -1.0}
 _STARTUP = {"strategy": "edc", "first_pulse_fraction": 1.0, "speed_estimate": "accel",
             "ramp_V_per_s": 200.0, "open_loop_pulses": 2}
-_QUAD_EPSREL = 1e-13  # quad's floor is 50 machine epsilons
 
-
-def _table(spec: dict, name: str) -> dict:
-    value = spec.get(name)
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise TypeError(f"spec[{name!r}] must be a table/dict, got {type(value).__name__}")
-    return value
-
-
-def _floats(value, where: str) -> list[float]:
-    try:
-        out = [float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)]
-    except (TypeError, ValueError):
-        raise ValueError(f"{where} must be a list of numbers, got {value!r}") from None
-    if not all(math.isfinite(v) for v in out):
-        raise ValueError(f"{where} must be finite, got {out}")
-    return out
+StartupProfile = ReferenceProfile
+"""The start-up's profile is :class:`edcjax.reference.ReferenceProfile` (ω_0 = 0 allowed)."""
 
 
 def _motor(spec: dict) -> tuple[float, float, float, float]:
-    m = {**_MOTOR, **_table(spec, "motor")}
-    J, k, R, B = (float(m[key]) for key in _MOTOR)
-    if not (J > 0 and k > 0 and R > 0 and B >= 0):
-        raise ValueError("motor: inertia, torque constant and resistance must be > 0, damping >= 0")
-    return J, k, R, B
+    """(J, k, R, B) of ``spec["motor"]``, checked by :func:`edcjax.reference._motor`."""
+    m = _motor_table(spec)
+    return tuple(m[key] for key in _MOTOR_DEFAULTS)
 
 
-# ----------------------------------------------------------------------------------
-# the speed profile (docs/startup.md §1), its own copy
-# ----------------------------------------------------------------------------------
-def _s(x: float, shape: str) -> float:
-    x = min(max(x, 0.0), 1.0)
-    return x if shape == "linear" else x * x * (3.0 - 2.0 * x)
-
-
-def _ds(x: float, shape: str) -> float:
-    """S'(x); the linear ramp's on [0, 1) (a pulse at the ramp's start sees its acceleration)."""
-    if shape == "linear":
-        return 1.0 if 0.0 <= x < 1.0 else 0.0
-    return 6.0 * x * (1.0 - x) if 0.0 <= x <= 1.0 else 0.0
-
-
-class StartupProfile:
-    """ω_r(θ) (docs/startup.md §1) with ω_0 ≥ 0: ω_r² = ω_0² + Σ (ω_i² − ω_(i−1)²) S(x_i).
-
-    t_r by pieces (hold: length/ω; linear ramp: 2 Δs/(w1 + w2), exact and finite from
-    standstill; S-curve: quad), θ_r(t) and the angle advance by brentq.
-    """
-
-    def __init__(self, speeds, starts=(), lengths=(), shape="linear", ka=0.0):
-        self.speeds = [float(w) for w in speeds]
-        self.starts = [float(a) for a in starts]
-        self.lengths = [float(L) for L in lengths]
-        self.shape, self.ka = str(shape), float(ka)
-        m = len(self.speeds) - 1
-        if m < 0 or len(self.starts) != m or len(self.lengths) != m:
-            raise ValueError("reference: m + 1 speeds need m ramp starts and m ramp lengths")
-        if self.shape not in ("linear", "s_curve"):
-            raise ValueError(f'reference.shape must be "linear" or "s_curve", got {self.shape!r}')
-        if self.speeds[0] < 0 or any(w <= 0 for w in self.speeds[1:]):
-            raise ValueError(f"reference.speeds_rad_s: ω_0 >= 0 and ω_i > 0, got {self.speeds}")
-        if any(not L > 0 for L in self.lengths):
-            raise ValueError(f"reference.ramp_rad must be > 0, got {self.lengths}")
-        if m and self.starts[0] < 0:
-            raise ValueError("reference.ramp_start_rad[0] must be >= 0")
-        for i in range(m - 1):
-            if self.starts[i] + self.lengths[i] > self.starts[i + 1]:
-                raise ValueError("reference.ramp_start_rad: ramps overlap")
-        if self.speeds[0] == 0.0 and m and self.starts[0] > 0:
-            raise ValueError("reference: from standstill the first ramp must start at θ = 0")
-        if self.speeds[0] == 0.0 and self.shape == "s_curve":
-            raise ValueError('reference.shape "s_curve" cannot start from standstill (t_r is infinite)')
-        self.pieces = []
-        edge = -math.inf
-        for i in range(m):
-            if self.starts[i] > edge:
-                self.pieces.append((edge, self.starts[i], None, self.speeds[i]))
-            self.pieces.append((self.starts[i], self.starts[i] + self.lengths[i], i, math.nan))
-            edge = self.starts[i] + self.lengths[i]
-        self.pieces.append((edge, math.inf, None, self.speeds[m]))
-
-    def speed(self, theta: float) -> float:
-        w = self.speeds
-        sq = w[0] ** 2 + sum((w[i + 1] ** 2 - w[i] ** 2) * _s((theta - a) / L, self.shape)
-                             for i, (a, L) in enumerate(zip(self.starts, self.lengths)))
-        return math.sqrt(max(sq, 0.0))
-
-    def acceleration(self, theta: float) -> float:
-        """a_r = ω_r dω_r/dθ = ½ d(ω_r²)/dθ [rad/s²]."""
-        w = self.speeds
-        return 0.5 * sum((w[i + 1] ** 2 - w[i] ** 2) * _ds((theta - a) / L, self.shape) / L
-                         for i, (a, L) in enumerate(zip(self.starts, self.lengths)))
-
-    def dspeed_dtheta(self, theta: float) -> float:
-        acc = self.acceleration(theta)
-        if acc == 0.0:
-            return 0.0
-        w = self.speed(theta)
-        return acc / w if w > 0 else math.inf
-
-    def feedforward(self, theta: float, kff: float) -> float:
-        return kff * self.speed(theta) + self.ka * self.acceleration(theta)
-
-    @property
-    def max_speed(self) -> float:
-        return max(self.speeds)
-
-    @property
-    def final_speed(self) -> float:
-        return self.speeds[-1]
-
-    @property
-    def max_acceleration(self) -> float:
-        """max_i (ω_i² − ω_(i−1)²)/(2Θ_i): the largest ramp's constant-torque acceleration."""
-        w = self.speeds
-        return max((abs(w[i + 1] ** 2 - w[i] ** 2) / (2 * L) for i, L in enumerate(self.lengths)),
-                   default=0.0)
-
-    def advance(self, theta: float, s: float) -> float:
-        """t_r(θ + s) − t_r(θ), s ≥ 0, relative to θ (no θ + s − θ rounding on a hold)."""
-        total = 0.0
-        for lo, hi, i, w_hold in self.pieces:
-            r1, r2 = max(lo - theta, 0.0), min(hi - theta, s)
-            if not r2 > r1:
-                continue
-            if i is None:
-                total += (r2 - r1) / w_hold
-            elif self.shape == "linear":
-                total += 2.0 * (r2 - r1) / (self.speed(theta + r1) + self.speed(theta + r2))
-            else:
-                total += quad(lambda r: 1.0 / self.speed(theta + r), r1, r2, epsabs=0.0,
-                              epsrel=_QUAD_EPSREL, limit=200)[0]
-        return total
-
-    def time_advance(self, theta_from: float, theta_to: float) -> float:
-        """t_r(θ_to) − t_r(θ_from) [s]."""
-        if theta_to < theta_from:
-            return -self.advance(theta_to, theta_from - theta_to)
-        return self.advance(theta_from, theta_to - theta_from)
-
-    def time_at(self, theta: float) -> float:
-        return self.advance(0.0, theta)
-
-    def angle_advance(self, theta: float, dt: float) -> float:
-        """s with t_r(θ + s) − t_r(θ) = dt (brentq)."""
-        if dt == 0.0:
-            return 0.0
-        g = lambda s: (self.advance(theta, s) if s >= 0 else -self.advance(theta + s, -s)) - dt
-        reach = 2.0 * self.max_speed * abs(dt)
-        if dt < 0:  # from near standstill the reach backwards is bounded by θ itself
-            reach = min(reach, theta)
-            if g(-reach) > 0:
-                return -reach
-        lo, hi = (0.0, reach) if dt > 0 else (-reach, 0.0)
-        return brentq(g, lo, hi, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=400)
-
-    def angle_at(self, t: float) -> float:
-        """θ_r(t) (brentq of t_r(θ) = t)."""
-        if t <= 0.0:
-            return 0.0
-        return self.angle_advance(0.0, t)
-
-
-def _ramp_angle(w0: float, w1: float, duration: float, shape: str) -> float:
-    if shape == "linear":
-        return 0.5 * (w0 + w1) * duration
-    inv = quad(lambda x: 1.0 / math.sqrt(w0**2 + (w1**2 - w0**2) * _s(x, shape)), 0.0, 1.0,
-               epsabs=0.0, epsrel=_QUAD_EPSREL, limit=200)[0]
-    return duration / inv
-
-
-def startup_profile(spec: dict) -> StartupProfile:
-    """The profile of ``spec["reference"]`` (docs/startup.md §5 keys), standstill allowed."""
-    ref = _table(spec, "reference")
-    J, k, R, _ = _motor(spec)
-    ka = ref.get("acceleration_gain_V_s2_per_rad")
-    ka = R * J / k if ka is None else float(ka)
-    if "speeds_rad_s" in ref and "speed_rad_s" in ref:
-        raise ValueError("reference.speed_rad_s and reference.speeds_rad_s are exclusive")
-    if "speeds_rad_s" not in ref:
-        return StartupProfile([float(ref.get("speed_rad_s", 388.0))], ka=ka)
-    speeds = _floats(ref["speeds_rad_s"], "reference.speeds_rad_s")
-    m, shape = len(speeds) - 1, str(ref.get("shape", "linear"))
-    for a_key, b_key in (("hold_s", "ramp_start_rad"), ("ramp_s", "ramp_rad")):
-        if a_key in ref and b_key in ref:
-            raise ValueError(f"reference.{a_key} and reference.{b_key} are exclusive")
-    for key in ("hold_s", "ramp_start_rad", "ramp_s", "ramp_rad"):
-        if key in ref and len(_floats(ref[key], f"reference.{key}")) != m:
-            raise ValueError(f"reference.{key} must have {m} values (one per ramp)")
-    if m and "ramp_s" not in ref and "ramp_rad" not in ref:
-        raise ValueError("reference.ramp_s or reference.ramp_rad is required with more than one speed")
-    if "ramp_rad" in ref:
-        lengths = _floats(ref["ramp_rad"], "reference.ramp_rad")
-    else:
-        dur = _floats(ref.get("ramp_s", []), "reference.ramp_s")
-        if any(T <= 0 for T in dur):
-            raise ValueError("reference.ramp_s must be > 0")
-        if shape == "s_curve" and speeds and speeds[0] == 0.0:
-            raise ValueError('reference.shape "s_curve" cannot start from standstill (t_r is infinite)')
-        lengths = [_ramp_angle(speeds[i], speeds[i + 1], dur[i], shape) for i in range(m)]
-    if "ramp_start_rad" in ref:
-        starts = _floats(ref["ramp_start_rad"], "reference.ramp_start_rad")
-    else:
-        holds = _floats(ref.get("hold_s", [0.0] * m), "reference.hold_s")
-        if m and speeds[0] == 0.0 and holds[0] > 0:
-            raise ValueError("reference.hold_s[0] must be 0 from standstill (a wait at rest has no angle)")
-        starts, edge = [], 0.0
-        for i in range(m):
-            starts.append(edge + speeds[i] * holds[i])
-            edge = starts[-1] + lengths[i]
-    return StartupProfile(speeds, starts, lengths, shape, ka)
+def startup_profile(spec: dict) -> ReferenceProfile:
+    """The profile of ``spec["reference"]`` (docs/startup.md §5 keys), standstill allowed:
+    :func:`edcjax.reference.reference_profile` with ``allow_standstill``."""
+    return reference_profile(spec, allow_standstill=True)
 
 
 class _Anchored:
     """A reference anchored at (θ_a, t_a): t_r(θ) = t_a + ∫_(θ_a)^θ dφ/ω_p(φ − θ_a)."""
 
-    def __init__(self, prof: StartupProfile, theta_a: float = 0.0, t_a: float = 0.0):
+    def __init__(self, prof: ReferenceProfile, theta_a: float = 0.0, t_a: float = 0.0):
         self.prof, self.theta_a, self.t_a = prof, theta_a, t_a
 
     def time_error(self, theta: float, t: tuple[float, float]) -> float:
         """t_r(θ) − t (t a compensated pair)."""
-        return ((self.t_a + self.prof.advance(0.0, theta - self.theta_a)) - t[0]) - t[1]
+        return ((self.t_a + self.prof.time_advance(0.0, theta - self.theta_a)) - t[0]) - t[1]
 
     def angle(self, t: float) -> float:
         return self.theta_a + self.prof.angle_advance(0.0, t - self.t_a) if t > self.t_a else self.theta_a
@@ -325,115 +139,6 @@ class _Anchored:
 
     def feedforward(self, theta: float, kff: float) -> float:
         return self.prof.feedforward(theta - self.theta_a, kff)
-
-
-# ----------------------------------------------------------------------------------
-# disturbance d(θ) (docs/modelling.md §6), its own copy; the sheets' pitch at ω_*
-# ----------------------------------------------------------------------------------
-def _edge(x: float, shape: str) -> float:
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    if shape == "quintic":
-        return x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
-    if shape == "cosine":
-        return 0.5 - 0.5 * math.cos(math.pi * x)
-    if shape == "linear":
-        return x
-    raise ValueError(f"disturbance: unknown edge_shape {shape!r}")
-
-
-def _step(y: float, width: float, shape: str) -> float:
-    return _edge(y / width, shape) if width > 0 else (1.0 if y > 0 else 0.0)
-
-
-def _disturbance(spec: dict, speed: float) -> tuple[Callable[[float], float], float]:
-    dist = _table(spec, "disturbance")
-    load = float(dist.get("load_Nm", 0.0))
-    sines = []
-    for s in dist.get("sine", []) or []:
-        nu = float(s["freq_rad_per_rad"]) if "freq_rad_per_rad" in s else 2 * math.pi * float(s["freq_cycles_per_rad"])
-        sines.append((float(s["amplitude_Nm"]), nu, float(s.get("phase_rad", 0.0))))
-    sheets, narrow = [], math.inf
-    for s in dist.get("sheets", []) or []:
-        w_in, w_out, nip = float(s["entry_width_rad"]), float(s["exit_width_rad"]), float(s["nip_length_rad"])
-        sheets.append((float(s["torque_Nm"]), speed * 60.0 / float(s["pages_per_min"]),
-                       float(s.get("first_sheet_rad", 0.0)), nip, w_in, w_out, s.get("edge_shape", "quintic")))
-        narrow = min([narrow] + [w for w in (w_in, w_out, nip) if w > 0])
-
-    def d(theta: float) -> float:
-        total = load
-        for amp, nu, ph in sines:
-            total += amp * math.sin(nu * theta + ph)
-        for tq, pitch, first, nip, w_in, w_out, shape in sheets:
-            j = math.floor((theta - first + 0.5 * w_in) / pitch)
-            if j < 0:
-                continue
-            x = theta - (first + j * pitch)
-            total += tq * _step(x + 0.5 * w_in, w_in, shape) * (1.0 - _step(x - nip + 0.5 * w_out, w_out, shape))
-        return total
-
-    return d, narrow
-
-
-# ----------------------------------------------------------------------------------
-# controllers
-# ----------------------------------------------------------------------------------
-def _coefficients(ctrl: dict, speed: float) -> tuple[list[float], list[float]]:
-    """(b, a) of H(ẑ) in powers of ẑ⁻¹, a[0] = 1, at the scheduling speed (eqs. 8, 9)."""
-    kind = str(ctrl["type"])
-    kp, kd = float(ctrl["kp"]), float(ctrl["kd"])
-    if kind == "Hc1":
-        num, den = [kp + kd, -kd], [1.0, 0.0]
-    elif kind == "Hc2":
-        w = speed / float(ctrl["schedule_speed_unit_rad_s"])
-        num, den = [w * w * (kp + kd * w), -w * w * kd * w], [1.0, 0.0]
-    elif kind == "tf":
-        num, den = _floats(ctrl["num"], "controller.num"), _floats(ctrl["den"], "controller.den")
-        if len(num) > len(den) or not den or den[0] == 0.0:
-            raise ValueError("controller: improper tf or zero leading den coefficient")
-    else:
-        raise ValueError(f'controller.type must be "Hc1", "Hc2" or "tf", got {kind!r}')
-    num = [0.0] * (len(den) - len(num)) + num
-    return [c / den[0] for c in num], [c / den[0] for c in den]
-
-
-def _pair_add(p: tuple[float, float], x: float) -> tuple[float, float]:
-    s = p[0] + x
-    bb = s - p[0]
-    err = (p[0] - (s - bb)) + (x - bb)
-    lo = p[1] + err
-    hi = s + lo
-    return hi, lo - (hi - s)
-
-
-def _observer_gains(model, T: float) -> dict:
-    """The baseline's default pole placement (controller ω_n 8 rad/s, observer 60 rad/s, ζ 0.7),
-    by characteristic-polynomial matching (as edcjax.reference_timedriven)."""
-    J, k, R, B = model
-    a, b = (k * k / R + B) / J, k / (R * J)
-    E = math.exp(-a * T)
-    p1 = (1 - E) / a
-    Phi = np.array([[1.0, p1], [0.0, E]])
-    G = b * np.array([(T - p1) / a, p1])
-
-    def target(wn, zeta):
-        r = math.exp(-zeta * wn * T)
-        return -2 * r * math.cos(wn * math.sqrt(1 - zeta * zeta) * T), r * r
-
-    def charpoly(M):
-        return -np.trace(M), np.linalg.det(M)
-
-    def solve(build, c):
-        base = np.array(charpoly(build(0.0, 0.0)))
-        cols = [np.array(charpoly(build(1.0, 0.0))) - base, np.array(charpoly(build(0.0, 1.0))) - base]
-        return np.linalg.solve(np.column_stack(cols), np.array(c) - base)
-
-    kp, kd = solve(lambda x, y: Phi - np.outer(G, [x, y]), target(8.0, 0.7))
-    l1, l2 = solve(lambda x, y: (np.eye(2) - np.outer([x, y], [1.0, 0.0])) @ Phi, target(60.0, 0.7))
-    return {"kp_V_per_rad": kp, "kd_V_s_per_rad": kd, "observer_position_gain": l1,
-            "observer_velocity_gain_per_s": l2}
 
 
 # ----------------------------------------------------------------------------------
@@ -512,7 +217,7 @@ def simulate_startup(
 
     if update == "pulse":
         tab = _table(spec, "controller")
-        ctrl = {**_CONTROLLER, **tab}
+        ctrl = {**_CONTROLLER_DEFAULTS, **tab}
         schedule_on = str(ctrl.get("schedule_on", "reference"))
         if schedule_on not in ("reference", "measured"):
             raise ValueError(f'controller.schedule_on must be "reference" or "measured", got {schedule_on!r}')
@@ -547,7 +252,7 @@ def simulate_startup(
         raise ValueError("simulate_startup needs n_pulses (or simulation.n_pulses) or t_end_s")
     n_pulses = math.inf if n_pulses is None else int(n_pulses)
     t_end = math.inf if t_end_s is None else float(t_end_s)
-    d, narrow = _disturbance(spec, w_star)
+    d, narrow = build_disturbance(spec)  # the sheets' pitch at ω_* (the profile's final speed)
     max_step = 0.5 * narrow / w_star if math.isfinite(narrow) else math.inf
     damp, gain = (k * k / R + B) / J, (k / R) / J
 
@@ -575,14 +280,14 @@ def simulate_startup(
         schedule(vlim / ramp_rate, "kink")  # the ramp reaches the limit: the RHS kinks
 
     # ---- the event-driven controller -----------------------------------------------------
-    order_h = len(_coefficients({**_CONTROLLER, **ctrl}, 1.0)[1]) if update == "pulse" else 0
+    order_h = len(controller_coefficients(spec, 1.0)[1]) if update == "pulse" else 0
     hist = {"e": [0.0] * order_h, "v": [0.0] * order_h}
     err_unit = float(ctrl.get("error_time_unit_s", 1e-3))
     sign = float(ctrl.get("sign", -1.0))
     anti_windup = bool(ctrl.get("anti_windup", True))
 
     def law(e: float, w_e: float, u_ff: float) -> float:
-        b, a = _coefficients(ctrl, w_e)
+        b, a = controller_coefficients(spec, w_e)
         hist["e"].insert(0, e)
         hist["e"].pop()
         v = sum(b[i] * hist["e"][i] for i in range(order_h)) - sum(
@@ -609,10 +314,10 @@ def simulate_startup(
     def ramp_reference(w_hat: float, theta_a: float, t_a: float) -> _Anchored:
         alpha = prof.max_acceleration
         if w_hat == w_star:
-            p = StartupProfile([w_star], ka=prof.ka)
+            p = ReferenceProfile([w_star], ka=prof.ka)
         else:
-            p = StartupProfile([w_hat, w_star], [0.0], [abs(w_star**2 - w_hat**2) / (2 * alpha)], "linear",
-                               prof.ka)
+            p = ReferenceProfile([w_hat, w_star], [0.0], [abs(w_star**2 - w_hat**2) / (2 * alpha)], "linear",
+                                 prof.ka)
         return _Anchored(p, theta_a, t_a)
 
     # ---- the baseline (ObserverPD, as edcjax.reference_timedriven) ------------------------
@@ -620,7 +325,7 @@ def simulate_startup(
         bl = {"sample_period_s": 0.004, **tab}
         T_s = float(bl["sample_period_s"])
         model = _motor({"motor": bl.get("model", _table(spec, "motor"))})
-        gains = _observer_gains(model, T_s)
+        gains = _design_gains(model, T_s)
         gains = {name: float(bl[name]) if bl.get(name) is not None else float(value)
                  for name, value in gains.items()}
         Jm, km, Rm, Bm = model
@@ -819,7 +524,8 @@ def simulate_startup(
             e_theta.append(math.nan)
         elif update == "pulse":
             e_theta.append(ref_final.prof.angle_advance(r["theta_rad"] - ref_final.theta_a,
-                                                        -(r["time_error_s"] + (r["stamp_s"] - r["t_s"]))))
+                                                        -(r["time_error_s"] + (r["stamp_s"] - r["t_s"])),
+                                                        lowest_rad=0.0))  # not before the anchor
         else:
             e_theta.append(ref_final.angle(r["t_s"]) - r["theta_rad"])
     out["position_error_rad"] = np.array(e_theta, dtype=float)

@@ -321,18 +321,22 @@ def test_startup_spec_errors():
 
 
 def test_references_import_nothing_from_edcjax_or_jax():
-    """The references are independent (docs/startup.md §6): their own imports are numpy,
-    scipy and the standard library only (read from the source, so a lazy import counts too)."""
+    """The references are independent of the JAX path (docs/startup.md §6): their own imports
+    are numpy, scipy, the standard library and each other (the scipy references
+    edcjax.reference*, which share their profile, disturbance, controller and observer
+    design rather than copy them), read from the source, so a lazy import counts too."""
     import ast
     import importlib
 
-    for name in ("edcjax.reference", "edcjax.reference_startup"):
+    references = {"edcjax.reference", "edcjax.reference_timedriven", "edcjax.reference_startup"}
+    for name in sorted(references):
         tree = ast.parse(open(importlib.import_module(name).__file__, encoding="utf-8").read())
         imported = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
-                imported |= {a.name.split(".")[0] for a in node.names}
+                imported |= {a.name if a.name in references else a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom):
-                imported.add("." if node.level else node.module.split(".")[0])
+                module = "." if node.level else node.module
+                imported.add(module if module in references else module.split(".")[0])
         assert imported <= {"__future__", "math", "heapq", "collections", "dataclasses", "typing", "numpy",
-                            "scipy"}, (name, imported)
+                            "scipy"} | references, (name, imported)
