@@ -691,6 +691,109 @@ def _two_sum(a: float, b: float) -> tuple[float, float]:
     return s, err
 
 
+def _plant_rhs(u_v: float, theta0: float, d: Callable[[float], float], J: float, k: float, R: float,
+               B: float, inductance) -> Callable:
+    """Eq. (1) from the pulse at θ0 in local variables y = (φ, ω[, i]), φ = θ − θ0, with the
+    voltage u_v held; with ``inductance`` L the third-order motor (torque k i,
+    di/dt = (u − R i − k ω)/L)."""
+    if inductance is None:
+        damp, accel_u = (k * k / R + B) / J, ((k / R) / J) * u_v  # 1/s, rad/s²
+        return lambda _tau, y: [y[1], accel_u - damp * y[1] - d(theta0 + y[0]) / J]
+    L_H = float(inductance)
+    return lambda _tau, y: [y[1], (k * y[2] - B * y[1] - d(theta0 + y[0])) / J,
+                            (u_v - R * y[2] - k * y[1]) / L_H]
+
+
+def _pulse_interval(n: int, t: tuple[float, float], omega: float, current: float | None, u: float,
+                    u_old: float, theta_n: float, length_n: float, rhs: Callable[[float, float], Callable], *,
+                    delay: float,
+                    horizon: float, omega_min: float, solver: dict) -> tuple[int, str, int, tuple]:
+    """Integrate from pulse n − 1 to pulse n (the loop of :func:`simulate_reference`, shared
+    by :func:`_simulate_profile`).
+
+    ``rhs(u, θ_(n−1))`` is the plant with u held from pulse n − 1 at θ_(n−1) = ``theta_n``
+    (:func:`_plant_rhs`); the pulse is the
+    terminal event φ = ``length_n`` (direction +1), a stall the event ω = ``omega_min``
+    (direction −1), within ``horizon`` seconds. With a computational ``delay`` the previous
+    ``u_old`` acts for the first ``delay`` seconds (lecture 6.2: two solve_ivp segments, the
+    pulse may not come before the delay ends). ``t`` is the compensated (hi, lo) time of
+    pulse n − 1. ``solver``: solve_ivp's method, rtol, atol, max_step.
+
+    Returns:
+        (status, message, rhs evaluations, (t_hi, t_lo, ω, i) at pulse n); on a stall or a
+        non-finite state the status says so and the state is that of pulse n − 1.
+    """
+    state = (t[0], t[1], omega, current)
+    if not (math.isfinite(omega) and math.isfinite(u)):
+        return STATUS_NONFINITE, f"non-finite state before pulse {n}", 0, state
+    if omega < omega_min:
+        return STATUS_STALLED, f"speed {omega:.6g} rad/s below minimum before pulse {n}", 0, state
+
+    def pulse_event(_tau, y):
+        return y[0] - length_n
+
+    pulse_event.terminal, pulse_event.direction = True, 1.0
+
+    def stall_event(_tau, y):
+        return y[1] - omega_min
+
+    stall_event.terminal, stall_event.direction = True, -1.0
+    events = (pulse_event, stall_event)
+
+    nfev = 0
+    y0 = [0.0, omega] if current is None else [0.0, omega, current]
+    if delay > 0.0:
+        first = solve_ivp(rhs(u_old, theta_n), (0.0, delay), y0, events=events, **solver)
+        nfev += int(first.nfev)
+        if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
+            return (STATUS_STALLED if len(first.t_events[1]) else STATUS_NONFINITE,
+                    f"the delay did not end before pulse {n} (or the motor stalled)", nfev, state)
+        y_start, tau_offset = [float(v) for v in first.y[:, -1]], delay
+    else:
+        y_start, tau_offset = y0, 0.0
+    sol = solve_ivp(rhs(u, theta_n), (0.0, horizon), y_start, events=events, **solver)
+    nfev += int(sol.nfev)
+    if sol.status == -1:
+        return STATUS_NONFINITE, f"solver failed before pulse {n}: {sol.message}", nfev, state
+    if len(sol.t_events[1]) and (not len(sol.t_events[0]) or sol.t_events[1][0] <= sol.t_events[0][0]):
+        return STATUS_STALLED, f"speed fell below {omega_min:.6g} rad/s before pulse {n}", nfev, state
+    if not len(sol.t_events[0]):
+        if not np.all(np.isfinite(sol.y[:, -1])):
+            return STATUS_NONFINITE, f"non-finite state before pulse {n}", nfev, state
+        return STATUS_STALLED, f"pulse {n} not reached within {horizon:.6g} s", nfev, state
+
+    tau = float(sol.t_events[0][0])
+    omega = float(sol.y_events[0][0][1])
+    if current is not None:
+        current = float(sol.y_events[0][0][2])
+    # compensated sum of the two parts of the interval
+    tau, tau_err = _two_sum(tau_offset, tau)
+    if not (math.isfinite(tau) and math.isfinite(omega)):
+        return STATUS_NONFINITE, f"non-finite state at pulse {n}", nfev, state
+    # compensated accumulation of the pulse time t_n = Σ τ
+    t_hi, err = _two_sum(t[0], tau)
+    t_lo = t[1] + (err + tau_err)
+    t_hi, t_lo = _two_sum(t_hi, t_lo)
+    return STATUS_OK, "ok", nfev, (t_hi, t_lo, omega, current)
+
+
+def _window_summary(status: int, pulse: np.ndarray, e_theta: np.ndarray, t_s: np.ndarray,
+                    settle: int) -> tuple[float, float, float]:
+    """(deviation, mean e_θ, update rate) over the pulses n > settle of a finished run
+    (NaN otherwise): max |e_θ − mean|, the mean, (pulses − 1)/(time they span)."""
+    deviation = mean_err = rate = math.nan
+    if status == STATUS_OK:
+        window = pulse > settle
+        if window.any():
+            ew = e_theta[window]
+            mean_err = float(np.mean(ew))
+            deviation = float(np.max(np.abs(ew - mean_err)))
+            tw = t_s[window]
+            if len(tw) >= 2 and tw[-1] > tw[0]:
+                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+    return deviation, mean_err, rate
+
+
 def simulate_reference(
     spec: dict,
     *,
@@ -779,9 +882,6 @@ def simulate_reference(
     # Horizon for one interval: if ω stays ≥ ω_min the pulse comes within Δθ / ω_min.
     horizon = dtheta / max(omega_min, 1e-3 * omega_r) * 1.5
 
-    damp = (k * k / R + B) / J  # 1/s
-    gain = (k / R) / J  # (rad/s²)/V
-
     # controller history (most recent first), zero initial history
     order = len(a)
     e_hist = [0.0] * order  # e_n, e_{n-1}, ...
@@ -825,107 +925,19 @@ def simulate_reference(
     inductance = _table(spec, "motor").get("inductance_H")
     current = None if inductance is None else (u - k * omega0) / R  # electrical steady state
 
+    def rhs(u_v: float, theta0: float):
+        return _plant_rhs(u_v, theta0, d, J, k, R, B, inductance)
+
+    solver = {"method": method, "rtol": rtol, "atol": atol, "max_step": max_step}
     for n in range(1, n_pulses + 1):
-        if not (math.isfinite(omega) and math.isfinite(u)):
-            status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
-            break
-        if omega < omega_min:
-            status, message = (
-                STATUS_STALLED,
-                f"speed {omega:.6g} rad/s below minimum before pulse {n}",
-            )
-            break
         theta_n = true_angle(n - 1)
         length_n = true_angle(n) - theta_n  # Δθ, or the true pulse distance with slot errors
-        accel_u = gain * u
-
-        def rhs(_tau, y, theta_n=theta_n, accel_u=accel_u, u_n=u):
-            if inductance is None:
-                return [y[1], accel_u - damp * y[1] - d(theta_n + y[0]) / J]
-            # third-order motor: torque k·i, di/dt = (u − R i − k ω) / L
-            return [y[1], (k * y[2] - B * y[1] - d(theta_n + y[0])) / J,
-                    (u_n - R * y[2] - k * y[1]) / float(inductance)]
-
-        def pulse_event(_tau, y, length_n=length_n):
-            return y[0] - length_n
-
-        pulse_event.terminal = True
-        pulse_event.direction = 1.0
-
-        def stall_event(_tau, y):
-            return y[1] - omega_min
-
-        stall_event.terminal = True
-        stall_event.direction = -1.0
-
-        if delay > 0.0:
-            # Computational delay: the u computed at the last pulse acts only `delay`
-            # seconds after it; until then the previous u still acts (lecture 6.2).
-            accel_old = gain * u_old
-
-            def rhs_old(_tau, y, theta_n=theta_n, accel_old=accel_old, u_o=u_old):
-                if inductance is None:
-                    return [y[1], accel_old - damp * y[1] - d(theta_n + y[0]) / J]
-                return [y[1], (k * y[2] - B * y[1] - d(theta_n + y[0])) / J,
-                        (u_o - R * y[2] - k * y[1]) / float(inductance)]
-
-            y0 = [0.0, omega] if inductance is None else [0.0, omega, current]
-            first = solve_ivp(rhs_old, (0.0, delay), y0, method=method, rtol=rtol,
-                              atol=atol, max_step=max_step, events=(pulse_event, stall_event))
-            nfev += int(first.nfev)
-            if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
-                status, message = (
-                    STATUS_STALLED if len(first.t_events[1]) else STATUS_NONFINITE,
-                    f"the delay did not end before pulse {n} (or the motor stalled)",
-                )
-                break
-            y_start, tau_offset = [float(v) for v in first.y[:, -1]], delay
-        else:
-            y_start, tau_offset = [0.0, omega], 0.0
-            if inductance is not None:
-                y_start = [0.0, omega, current]
-        sol = solve_ivp(
-            rhs,
-            (0.0, horizon),
-            y_start,
-            method=method,
-            rtol=rtol,
-            atol=atol,
-            max_step=max_step,
-            events=(pulse_event, stall_event),
-        )
-        nfev += int(sol.nfev)
-        if sol.status == -1:
-            status, message = STATUS_NONFINITE, f"solver failed before pulse {n}: {sol.message}"
+        status, message, evals, (t_hi, t_lo, omega, current) = _pulse_interval(
+            n, (t_hi, t_lo), omega, current, u, u_old, theta_n, length_n, rhs, delay=delay, horizon=horizon,
+            omega_min=omega_min, solver=solver)
+        nfev += evals
+        if status != STATUS_OK:
             break
-        if len(sol.t_events[1]) > 0 and (
-            len(sol.t_events[0]) == 0 or sol.t_events[1][0] <= sol.t_events[0][0]
-        ):
-            status, message = (
-                STATUS_STALLED,
-                f"speed fell below {omega_min:.6g} rad/s before pulse {n}",
-            )
-            break
-        if len(sol.t_events[0]) == 0:
-            if not np.all(np.isfinite(sol.y[:, -1])):
-                status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
-            else:
-                status, message = STATUS_STALLED, f"pulse {n} not reached within {horizon:.6g} s"
-            break
-
-        tau = float(sol.t_events[0][0])
-        omega = float(sol.y_events[0][0][1])
-        if inductance is not None:
-            current = float(sol.y_events[0][0][2])
-        # compensated sum of the two parts of the interval
-        tau, tau_err = _two_sum(tau_offset, tau)
-        if not (math.isfinite(tau) and math.isfinite(omega)):
-            status, message = STATUS_NONFINITE, f"non-finite state at pulse {n}"
-            break
-        # compensated accumulation of the pulse time t_n = Σ τ
-        t_hi, err = _two_sum(t_hi, tau)
-        t_lo += err + tau_err
-        t_hi, t_lo = _two_sum(t_hi, t_lo)
 
         theta = n * dtheta
         t_ref = theta / omega_r
@@ -942,16 +954,7 @@ def simulate_reference(
     if not all(math.isfinite(x) for x in arr.ravel()) and status == STATUS_OK:
         status, message = STATUS_NONFINITE, "non-finite values in the trace"
 
-    deviation = mean_err = rate = math.nan
-    if status == STATUS_OK:
-        window = pulse > settle
-        if window.any():
-            ew = e_theta[window]
-            mean_err = float(np.mean(ew))
-            deviation = float(np.max(np.abs(ew - mean_err)))
-            tw = arr[window, 2]
-            if len(tw) >= 2 and tw[-1] > tw[0]:
-                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+    deviation, mean_err, rate = _window_summary(status, pulse, e_theta, arr[:, 2], settle)
 
     return ReferenceResult(
         pulse=pulse,
@@ -1039,7 +1042,6 @@ def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
     if max_step is None:
         max_step = 0.5 * min_feature / prof.max_speed if math.isfinite(min_feature) else math.inf
     horizon = dtheta / max(omega_min, 1e-3 * prof.min_speed) * 1.5
-    damp, gain = (k * k / R + B) / J, (k / R) / J
 
     e_hist, v_hist = [0.0] * order, [0.0] * order
 
@@ -1075,76 +1077,24 @@ def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
     inductance = _table(spec, "motor").get("inductance_H")
     current = None if inductance is None else (u - k * omega0) / R
 
-    def make_rhs(u_v: float, theta0: float):
-        accel_u = gain * u_v
-        if inductance is None:
-            return lambda _tau, y: [y[1], accel_u - damp * y[1] - d(theta0 + y[0]) / J]
-        L_H = float(inductance)
-        return lambda _tau, y: [y[1], (k * y[2] - B * y[1] - d(theta0 + y[0])) / J,
-                                (u_v - R * y[2] - k * y[1]) / L_H]
+    def rhs(u_v: float, theta0: float):
+        return _plant_rhs(u_v, theta0, d, J, k, R, B, inductance)
 
-    def stall_event(_tau, y):
-        return y[1] - omega_min
-
-    stall_event.terminal, stall_event.direction = True, -1.0
-
+    solver = {"method": method, "rtol": rtol, "atol": atol, "max_step": max_step}
     rows: list[tuple] = []
     status, message, nfev = STATUS_OK, "ok", 0
     t_hi, t_lo = 0.0, 0.0
     c_prev = (0.0, 0.0)
     omega = omega0
     for n in range(1, n_pulses + 1):
-        if not (math.isfinite(omega) and math.isfinite(u)):
-            status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
-            break
-        if omega < omega_min:
-            status, message = STATUS_STALLED, f"speed {omega:.6g} rad/s below minimum before pulse {n}"
-            break
         theta_n = (n - 1) * dtheta
         length_n = n * dtheta - theta_n  # as simulate_reference forms it (not Δθ to the last bit)
-
-        def pulse_event(_tau, y, length_n=length_n):
-            return y[0] - length_n
-
-        pulse_event.terminal, pulse_event.direction = True, 1.0
-        y0 = [0.0, omega] + ([current] if inductance is not None else [])
-        if delay > 0.0:
-            first = solve_ivp(make_rhs(u_old, theta_n), (0.0, delay), y0, method=method, rtol=rtol,
-                              atol=atol, max_step=max_step, events=(pulse_event, stall_event))
-            nfev += int(first.nfev)
-            if len(first.t_events[0]) or len(first.t_events[1]) or first.status != 0:
-                status, message = (STATUS_STALLED if len(first.t_events[1]) else STATUS_NONFINITE,
-                                   f"the delay did not end before pulse {n} (or the motor stalled)")
-                break
-            y_start, tau_offset = [float(v) for v in first.y[:, -1]], delay
-        else:
-            y_start, tau_offset = y0, 0.0
-        sol = solve_ivp(make_rhs(u, theta_n), (0.0, horizon), y_start, method=method, rtol=rtol,
-                        atol=atol, max_step=max_step, events=(pulse_event, stall_event))
-        nfev += int(sol.nfev)
-        if sol.status == -1:
-            status, message = STATUS_NONFINITE, f"solver failed before pulse {n}: {sol.message}"
+        status, message, evals, (t_hi, t_lo, omega, current) = _pulse_interval(
+            n, (t_hi, t_lo), omega, current, u, u_old, theta_n, length_n, rhs, delay=delay, horizon=horizon,
+            omega_min=omega_min, solver=solver)
+        nfev += evals
+        if status != STATUS_OK:
             break
-        if len(sol.t_events[1]) and (not len(sol.t_events[0]) or sol.t_events[1][0] <= sol.t_events[0][0]):
-            status, message = STATUS_STALLED, f"speed fell below {omega_min:.6g} rad/s before pulse {n}"
-            break
-        if not len(sol.t_events[0]):
-            if not np.all(np.isfinite(sol.y[:, -1])):
-                status, message = STATUS_NONFINITE, f"non-finite state before pulse {n}"
-            else:
-                status, message = STATUS_STALLED, f"pulse {n} not reached within {horizon:.6g} s"
-            break
-        tau = float(sol.t_events[0][0])
-        omega = float(sol.y_events[0][0][1])
-        if inductance is not None:
-            current = float(sol.y_events[0][0][2])
-        tau, tau_err = _two_sum(tau_offset, tau)
-        if not (math.isfinite(tau) and math.isfinite(omega)):
-            status, message = STATUS_NONFINITE, f"non-finite state at pulse {n}"
-            break
-        t_hi, err = _two_sum(t_hi, tau)
-        t_lo += err + tau_err
-        t_hi, t_lo = _two_sum(t_hi, t_lo)
 
         theta = n * dtheta
         t_ref = prof.time_at(theta)
@@ -1167,16 +1117,7 @@ def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
     e_theta = arr[:, 6].copy()
     if not np.all(np.isfinite(arr)) and status == STATUS_OK:
         status, message = STATUS_NONFINITE, "non-finite values in the trace"
-    deviation = mean_err = rate = math.nan
-    if status == STATUS_OK:
-        window = pulse > settle
-        if window.any():
-            ew = e_theta[window]
-            mean_err = float(np.mean(ew))
-            deviation = float(np.max(np.abs(ew - mean_err)))
-            tw = arr[window, 2]
-            if len(tw) >= 2 and tw[-1] > tw[0]:
-                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+    deviation, mean_err, rate = _window_summary(status, pulse, e_theta, arr[:, 2], settle)
     return ReferenceResult(
         pulse=pulse, theta_rad=arr[:, 1].copy(), t_s=arr[:, 2].copy(), omega_rad_s=arr[:, 3].copy(),
         u_V=arr[:, 4].copy(), time_error_s=arr[:, 5].copy(), position_error_rad=e_theta,
@@ -1463,7 +1404,6 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
     if max_step is None:
         max_step = 0.5 * min_feature / omega_r if math.isfinite(min_feature) else math.inf
     horizon = dtheta / max(omega_min, 1e-3 * omega_r) * 1.5
-    damp, gain = (k_t * k_t / R + B) / J, (k_t / R) / J
     inductance = _table(spec, "motor").get("inductance_H")
 
     order = len(a)
@@ -1608,12 +1548,7 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
                  "t_m": t_m[0] + t_m[1], "fate": "running", "s": None, "f": None, "a": None})
 
     def make_rhs(u_v: float, theta0: float):
-        if inductance is None:
-            accel_u = gain * u_v
-            return lambda _tau, y: [y[1], accel_u - damp * y[1] - d(theta0 + y[0]) / J]
-        L = float(inductance)
-        return lambda _tau, y: [y[1], (k_t * y[2] - B * y[1] - d(theta0 + y[0])) / J,
-                                (u_v - R * y[2] - k_t * y[1]) / L]
+        return _plant_rhs(u_v, theta0, d, J, k_t, R, B, inductance)
 
     def stall_event(_tau, y):
         return y[1] - omega_min
@@ -1714,16 +1649,7 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
     pulse = arr[:, 0].astype(int)
     e_t = arr[:, 5]
     e_theta = -omega_r * e_t
-    deviation = mean_err = rate = math.nan
-    if status == STATUS_OK:
-        win = pulse > settle
-        if win.any():
-            ew = e_theta[win]
-            mean_err = float(np.mean(ew))
-            deviation = float(np.max(np.abs(ew - mean_err)))
-            tw = arr[win, 2]
-            if len(tw) >= 2 and tw[-1] > tw[0]:
-                rate = (len(tw) - 1) / float(tw[-1] - tw[0])
+    deviation, mean_err, rate = _window_summary(status, pulse, e_theta, arr[:, 2], settle)
 
     def col(fn):
         return np.array([fn(job) for job in releases], dtype=float)
