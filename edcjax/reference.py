@@ -691,6 +691,35 @@ def _two_sum(a: float, b: float) -> tuple[float, float]:
     return s, err
 
 
+class _DirectForm:
+    """H(ẑ) = N(ẑ)/D(ẑ) as a direct-form difference equation in powers of ẑ⁻¹ (histories most
+    recent first, zero initially) and the output stage u = u_ff + sign · v, clipped to
+    ±``v_limit`` (None: unlimited); with ``anti_windup`` the newest output v_n is replaced by
+    the one that was applied, sign · (u_applied − u_ff). The coefficients (b, a) are given at
+    every step: H_c2 scheduled on a changing speed (docs/startup.md §2) keeps its past errors
+    and outputs, only its coefficients change."""
+
+    def __init__(self, order: int, sign: float, v_limit: float | None, anti_windup: bool):
+        self.e_hist, self.v_hist = [0.0] * order, [0.0] * order  # e_n, e_(n−1), …; v_n, v_(n−1), …
+        self.order, self.sign, self.v_limit, self.anti_windup = order, sign, v_limit, anti_windup
+
+    def law(self, e: float, b, a, u_ff: float) -> float:
+        """The voltage for the input e (the time error in error_time_unit_s)."""
+        e_hist, v_hist, order = self.e_hist, self.v_hist, self.order
+        e_hist.insert(0, e)
+        e_hist.pop()
+        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(a[j] * v_hist[j - 1] for j in range(1, order))
+        v_hist.insert(0, v)
+        v_hist.pop()
+        u = u_ff + self.sign * v
+        if self.v_limit is None:
+            return u
+        applied = min(max(u, -float(self.v_limit)), float(self.v_limit))
+        if self.anti_windup and applied != u:
+            v_hist[0] = self.sign * (applied - u_ff)
+        return applied
+
+
 def _plant_rhs(u_v: float, theta0: float, d: Callable[[float], float], J: float, k: float, R: float,
                B: float, inductance) -> Callable:
     """Eq. (1) from the pulse at θ0 in local variables y = (φ, ω[, i]), φ = θ − θ0, with the
@@ -882,42 +911,15 @@ def simulate_reference(
     # Horizon for one interval: if ω stays ≥ ω_min the pulse comes within Δθ / ω_min.
     horizon = dtheta / max(omega_min, 1e-3 * omega_r) * 1.5
 
-    # controller history (most recent first), zero initial history
-    order = len(a)
-    e_hist = [0.0] * order  # e_n, e_{n-1}, ...
-    v_hist = [0.0] * order  # v_n, v_{n-1}, ...
-
-    def controller_step(e: float) -> float:
-        e_hist.insert(0, e)
-        e_hist.pop()
-        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(
-            a[j] * v_hist[j - 1] for j in range(1, order)
-        )
-        v_hist.insert(0, v)
-        v_hist.pop()
-        return v
-
     rows: list[tuple[int, float, float, float, float, float]] = []
     status, message, nfev = STATUS_OK, "ok", 0
 
     # pulse 0: t = 0, θ = 0, e_t = 0
     t_hi, t_lo = 0.0, 0.0
     omega = omega0
-    v_limit = ctrl.get("voltage_limit_V")
-
-    anti_windup = bool(ctrl.get("anti_windup", True))
-
-    def clip(u):
-        """The applied voltage; with anti-windup the controller's newest output v_n is
-        replaced by the one that was applied, sign · (u_applied − u_ff)."""
-        if v_limit is None:
-            return u
-        applied = min(max(u, -float(v_limit)), float(v_limit))
-        if anti_windup and applied != u:
-            v_hist[0] = sign * (applied - u_ff)
-        return applied
-
-    u = clip(u_ff + sign * controller_step(0.0))
+    # H(ẑ) with zero initial history, the voltage limit and anti-windup
+    h = _DirectForm(len(a), sign, ctrl.get("voltage_limit_V"), bool(ctrl.get("anti_windup", True)))
+    u = h.law(0.0, b, a, u_ff)
     u_old = u  # the voltage acting before pulse 0 (relevant with a delay)
     delay = float(ctrl.get("delay_s", 0.0))
     if not (math.isfinite(delay) and delay >= 0.0):
@@ -943,7 +945,7 @@ def simulate_reference(
         t_ref = theta / omega_r
         e_t = (t_ref - t_hi) - t_lo  # eq. (4)
         u_old = u
-        u = clip(u_ff + sign * controller_step(e_t / err_unit))
+        u = h.law(e_t / err_unit, b, a, u_ff)
         rows.append((n, theta, t_hi + t_lo, omega, u, e_t))
 
     arr = np.array(rows, dtype=float).reshape(-1, 6)
@@ -1043,33 +1045,14 @@ def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
         max_step = 0.5 * min_feature / prof.max_speed if math.isfinite(min_feature) else math.inf
     horizon = dtheta / max(omega_min, 1e-3 * prof.min_speed) * 1.5
 
-    e_hist, v_hist = [0.0] * order, [0.0] * order
-
-    def controller_step(e: float, b, a) -> float:
-        e_hist.insert(0, e)
-        e_hist.pop()
-        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(a[j] * v_hist[j - 1] for j in range(1, order))
-        v_hist.insert(0, v)
-        v_hist.pop()
-        return v
-
-    v_limit = ctrl.get("voltage_limit_V")
-    anti_windup = bool(ctrl.get("anti_windup", True))
-
-    def clip(u: float, u_ff: float) -> float:
-        if v_limit is None:
-            return u
-        applied = min(max(u, -float(v_limit)), float(v_limit))
-        if anti_windup and applied != u:
-            v_hist[0] = sign * (applied - u_ff)
-        return applied
+    h = _DirectForm(order, sign, ctrl.get("voltage_limit_V"), bool(ctrl.get("anti_windup", True)))
 
     def schedule_speed(theta: float, interval: float) -> float:
         return prof.speed(theta) if schedule_on == "reference" else dtheta / interval
 
     u_ff = prof.feedforward(0.0, kff)
     b, a = controller_coefficients(spec, prof.speed(0.0) if schedule_on == "reference" else omega0)
-    u = clip(u_ff + sign * controller_step(0.0, b, a), u_ff)
+    u = h.law(0.0, b, a, u_ff)
     u_old = u
     delay = float(ctrl.get("delay_s", 0.0) or 0.0)
     if not (math.isfinite(delay) and delay >= 0.0):
@@ -1108,7 +1091,7 @@ def _simulate_profile(spec: dict, *, rtol: float, atol: float, method: str,
         u_ff = prof.feedforward(theta, kff)
         b, a = controller_coefficients(spec, w_e)
         u_old = u
-        u = clip(u_ff + sign * controller_step(e_t / err_unit, b, a), u_ff)
+        u = h.law(e_t / err_unit, b, a, u_ff)
         e_theta = prof.angle_advance(theta, -e_true)  # θ_r(t_k) − θ_k
         rows.append((n, theta, t_hi + t_lo, omega, u, e_true, e_theta, w_ref, w_e, u_ff))
 
@@ -1406,25 +1389,11 @@ def _simulate_timed(spec: dict, *, rtol: float, atol: float, method: str,
     horizon = dtheta / max(omega_min, 1e-3 * omega_r) * 1.5
     inductance = _table(spec, "motor").get("inductance_H")
 
-    order = len(a)
-    e_hist, v_hist = [0.0] * order, [0.0] * order
-    v_limit = ctrl.get("voltage_limit_V")
-    anti_windup = bool(ctrl.get("anti_windup", True))
+    h = _DirectForm(len(a), sign, ctrl.get("voltage_limit_V"), bool(ctrl.get("anti_windup", True)))
 
     def law(e: float) -> float:
         """One step of H(ẑ) and the voltage limit (as simulate_reference)."""
-        e_hist.insert(0, e)
-        e_hist.pop()
-        v = sum(b[i] * e_hist[i] for i in range(order)) - sum(a[j] * v_hist[j - 1] for j in range(1, order))
-        v_hist.insert(0, v)
-        v_hist.pop()
-        u = u_ff + sign * v
-        if v_limit is None:
-            return u
-        applied = min(max(u, -float(v_limit)), float(v_limit))
-        if anti_windup and applied != u:
-            v_hist[0] = sign * (applied - u_ff)
-        return applied
+        return h.law(e, b, a, u_ff)
 
     # Angle events in order: (absolute true angle, kind, true pulse index k).
     angles: list[tuple[float, str, int]] = []

@@ -91,6 +91,7 @@ from edcjax.reference import (
     STATUS_OK,
     STATUS_STALLED,
     ReferenceProfile,
+    _DirectForm,
     _pair_add,
     _table,
     build_disturbance,
@@ -281,24 +282,14 @@ def simulate_startup(
 
     # ---- the event-driven controller -----------------------------------------------------
     order_h = len(controller_coefficients(spec, 1.0)[1]) if update == "pulse" else 0
-    hist = {"e": [0.0] * order_h, "v": [0.0] * order_h}
     err_unit = float(ctrl.get("error_time_unit_s", 1e-3))
     sign = float(ctrl.get("sign", -1.0))
-    anti_windup = bool(ctrl.get("anti_windup", True))
+    # H(ẑ) with zero history (its first step is the first closed-loop pulse), limit, anti-windup
+    h = _DirectForm(order_h, sign, vlim, bool(ctrl.get("anti_windup", True)))
 
     def law(e: float, w_e: float, u_ff: float) -> float:
         b, a = controller_coefficients(spec, w_e)
-        hist["e"].insert(0, e)
-        hist["e"].pop()
-        v = sum(b[i] * hist["e"][i] for i in range(order_h)) - sum(
-            a[j] * hist["v"][j - 1] for j in range(1, order_h))
-        hist["v"].insert(0, v)
-        hist["v"].pop()
-        u = u_ff + sign * v
-        applied = clip(u)
-        if anti_windup and applied != u:
-            hist["v"][0] = sign * (applied - u_ff)
-        return applied
+        return h.law(e, b, a, u_ff)
 
     est = {"c": (0.0, 0.0), "theta": 0.0, "v": 0.0, "T": 0.0}  # the rest state as pulse 0
 
