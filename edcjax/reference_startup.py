@@ -82,7 +82,6 @@ import math
 
 import numpy as np
 from scipy.integrate import solve_ivp
-from scipy.linalg import expm
 
 from edcjax.reference import (
     _CONTROLLER_DEFAULTS,
@@ -99,7 +98,7 @@ from edcjax.reference import (
     reference_profile,
 )
 from edcjax.reference import _motor as _motor_table
-from edcjax.reference_timedriven import _design_gains
+from edcjax.reference_timedriven import _observer_design
 
 __all__ = ["StartupProfile", "simulate_startup", "startup_profile"]
 
@@ -316,12 +315,8 @@ def simulate_startup(
         bl = {"sample_period_s": 0.004, **tab}
         T_s = float(bl["sample_period_s"])
         model = _motor({"motor": bl.get("model", _table(spec, "motor"))})
-        gains = _design_gains(model, T_s)
-        gains = {name: float(bl[name]) if bl.get(name) is not None else float(value)
-                 for name, value in gains.items()}
-        Jm, km, Rm, Bm = model
-        am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
-        M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T_s)
+        gains, M = _observer_design(bl, model, T_s)
+        gains = {name: float(value) for name, value in gains.items()}  # plain floats
         obs = {"th": 0.0, "w": 0.0}  # the prediction for the next sample: at rest
         cap = {"n": 0, "stamp": 0.0}
         schedule(0.0, "sample", 0)

@@ -202,6 +202,24 @@ def _design_gains(model, T: float) -> dict:
             "observer_position_gain": l1, "observer_velocity_gain_per_s": l2}
 
 
+def _observer_design(bl: dict, model, T: float) -> tuple[dict, np.ndarray]:
+    """The baseline's gains and the observer's prediction over one sample period.
+
+    Gains: the pole placement of :func:`_design_gains` for ``model`` (J, k, R, B) at the
+    sample period T, each replaced by the ``bl`` (baseline table) value where one is given.
+    Prediction: M = expm(A_c T) on (θ, ω, u) with u held, A_c the model's dθ/dt = ω,
+    dω/dt = −a ω + b u, a = (k²/R + B)/J, b = k/(R J).
+    """
+    gains = _design_gains(model, T)
+    for name in gains:
+        if bl.get(name) is not None:
+            gains[name] = float(bl[name])
+    Jm, km, Rm, Bm = model
+    am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
+    M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
+    return gains, M
+
+
 def simulate_timedriven_reference(
     spec: dict,
     *,
@@ -235,10 +253,7 @@ def simulate_timedriven_reference(
     res_t = float(bl["timer_resolution_s"])
     ppr = int(bl["ppr"])
     dth = 2 * math.pi / ppr
-    gains = _design_gains(model, T)
-    for name in gains:
-        if bl.get(name) is not None:
-            gains[name] = float(bl[name])
+    gains, M = _observer_design(bl, model, T)
     l1, l2 = gains["observer_position_gain"], gains["observer_velocity_gain_per_s"]
     kp, kd = gains["kp_V_per_rad"], gains["kd_V_s_per_rad"]
     kff = bl.get("feedforward_gain_V_s_per_rad")
@@ -254,10 +269,6 @@ def simulate_timedriven_reference(
 
     dist, narrowest = disturbance_function(spec)
     max_step = 0.25 * narrowest / speed if math.isfinite(narrowest) else math.inf
-
-    Jm, km, Rm, Bm = model
-    am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
-    M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
 
     damp, gain = (k * k / R + B) / J, (k / R) / J
     motor_tab = spec.get("motor", {}) or {}
@@ -551,10 +562,7 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
     ppr = int(bl["ppr"])
     dth = 2 * math.pi / ppr
     t_e = dth / speed
-    gains = _design_gains(model, T)
-    for name in gains:
-        if bl.get(name) is not None:
-            gains[name] = float(bl[name])
+    gains, M = _observer_design(bl, model, T)
     l1, l2 = gains["observer_position_gain"], gains["observer_velocity_gain_per_s"]
     kp, kd = gains["kp_V_per_rad"], gains["kd_V_s_per_rad"]
     kff = bl.get("feedforward_gain_V_s_per_rad")
@@ -568,9 +576,6 @@ def _simulate_timed_baseline(spec: dict, *, rtol: float, atol: float, method: st
     w0 = speed if w0 is None else float(w0)
     dist, narrowest = disturbance_function(spec)
     max_step = 0.25 * narrowest / speed if math.isfinite(narrowest) else math.inf
-    Jm, km, Rm, Bm = model
-    am, bm = (km * km / Rm + Bm) / Jm, km / (Rm * Jm)
-    M = expm(np.array([[0.0, 1.0, 0.0], [0.0, -am, bm], [0.0, 0.0, 0.0]]) * T)
     damp, gain = (k * k / R + B) / J, (k / R) / J
     L_H = (spec.get("motor", {}) or {}).get("inductance_H")
     L_H = None if L_H is None else float(L_H)
