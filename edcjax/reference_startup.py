@@ -92,6 +92,7 @@ from edcjax.reference import (
     ReferenceProfile,
     _DirectForm,
     _pair_add,
+    _schedule_on,
     _table,
     build_disturbance,
     controller_coefficients,
@@ -218,9 +219,7 @@ def simulate_startup(
     if update == "pulse":
         tab = _table(spec, "controller")
         ctrl = {**_CONTROLLER_DEFAULTS, **tab}
-        schedule_on = str(ctrl.get("schedule_on", "reference"))
-        if schedule_on not in ("reference", "measured"):
-            raise ValueError(f'controller.schedule_on must be "reference" or "measured", got {schedule_on!r}')
+        schedule_on = _schedule_on(spec)
         enc = _table(spec, "encoder")
         ppr = int(enc.get("ppr", 1))
         res = float(enc.get("timer_resolution_s", 0.0) or 0.0)

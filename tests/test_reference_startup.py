@@ -26,7 +26,8 @@ PRINT_MODES = {"speeds_rad_s": [200.0, 388.0, 500.0], "hold_s": [0.3, 0.2], "ram
 
 
 def _both(ref_table: dict, *, standstill=False):
-    """The profile of both references (reference.py's and reference_startup.py's copies)."""
+    """The profile through both entry points (reference.py's reference_profile and
+    reference_startup.py's startup_profile, which is reference_profile with standstill allowed)."""
     spec = {"reference": ref_table}
     return [reference_profile(spec, allow_standstill=standstill), startup_profile(spec)]
 
