@@ -34,7 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .timing._checks import check_nonneg as _check_nonneg
 from .timing._checks import concrete as _concrete
+from .timing._checks import require as _req
 
 __all__ = ["SpeedProfile"]
 
@@ -140,7 +142,7 @@ class SpeedProfile(eqx.Module):
                                  f"{float(np.min(w[..., 0])):g}")
         a, L = _concrete(self.ramp_start_rad), _concrete(self.ramp_length_rad)
         if L is not None:
-            _check_pos("reference.ramp_length_rad", L)
+            _check_nonneg("reference.ramp_length_rad", L, positive=True)
         if a is not None:
             _req(bool(np.all(np.isfinite(a))), "reference.ramp_start_rad must be finite")
             if m >= 1 and not np.all(a[..., 0] >= 0):
@@ -186,7 +188,7 @@ class SpeedProfile(eqx.Module):
         wa, wb = _arr(speed_from_rad_s), _arr(speed_to_rad_s)
         speeds = jnp.stack(jnp.broadcast_arrays(wa, wb), axis=-1)
         if duration_s is not None:
-            _check_pos("reference.ramp_s", duration_s)
+            _check_nonneg("reference.ramp_s", duration_s, positive=True)
             length = _arr(duration_s)[..., None] / _unit_ramp_time(speeds[..., :1], speeds[..., 1:],
                                                                    shape)
         else:
@@ -208,8 +210,8 @@ class SpeedProfile(eqx.Module):
         _req(jnp.shape(hold)[-1:] == (m,) and jnp.shape(ramp)[-1:] == (m,),
              f"reference.hold_s and reference.ramp_s must have {m} entries each (len(speeds_rad_s) "
              f"- 1), got {jnp.shape(hold)} and {jnp.shape(ramp)}")
-        _check_pos("reference.hold_s", hold, allow_zero=True)
-        _check_pos("reference.ramp_s", ramp)
+        _check_nonneg("reference.hold_s", hold)
+        _check_nonneg("reference.ramp_s", ramp, positive=True)
         w, h = _concrete(speeds), _concrete(hold)
         if w is not None and h is not None and m >= 1:
             _req(bool(np.all(h[..., 0][w[..., 0] == 0] == 0)),
@@ -438,11 +440,6 @@ class SpeedProfile(eqx.Module):
 
 
 # --- helpers --------------------------------------------------------------------------------
-def _req(cond, message):
-    if not cond:
-        raise ValueError(message)
-
-
 def _arr(x):
     """A leaf as a JAX array (tracers as they are, Python numbers and lists via jnp.asarray)."""
     if isinstance(x, jax.core.Tracer):
@@ -454,16 +451,6 @@ def _arr(x):
     if isinstance(x, (int, float)):
         return jnp.asarray(float(x))
     return jnp.asarray(x)
-
-
-def _check_pos(name, x, *, allow_zero=False):
-    v = _concrete(x)
-    if v is None:
-        return
-    ok = np.isfinite(v) & ((v >= 0) if allow_zero else (v > 0))
-    if not np.all(ok):
-        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, "
-                         f"got {v.ravel()[~ok.ravel()][0]:g}")
 
 
 def _unit_ramp_time(w_lo, w_hi, shape):

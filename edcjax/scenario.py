@@ -46,24 +46,17 @@ from .motor import MotorParams
 from .profiles import SpeedProfile
 from .timing import PulseFaults, UpdateTiming
 # One host-side "concrete or traced" test for the whole package (the timing modules' checks).
+from .timing._checks import check_nonneg as _check_nonneg
 from .timing._checks import concrete as _concrete
+from .timing._checks import require as _require
 
 __all__ = ["Actuator", "ConstantSpeed", "Encoder", "Plant", "Scenario", "stack"]
 
 
-def _require(cond, message):
-    if not cond:
-        raise ValueError(message)
-
-
 def _check_positive(name, x, *, allow_zero=False):
-    v = _concrete(x)
-    if v is None:
-        return
-    ok = np.isfinite(v) & ((v >= 0) if allow_zero else (v > 0))
-    if not np.all(ok):
-        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, "
-                         f"got {v.ravel()[~ok.ravel()][0]:g}")
+    """``x`` finite and > 0 (>= 0 with ``allow_zero``); silent when traced. The package's one
+    check (:func:`edcjax.timing._checks.check_nonneg`, also :mod:`edcjax.profiles`')."""
+    _check_nonneg(name, x, positive=not allow_zero)
 
 
 def _leaf(x):
