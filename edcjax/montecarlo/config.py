@@ -593,16 +593,24 @@ def _check_timing_corner(d: SpaceDerivation, tables: dict, found: list, rvs: dic
     corner = paths + speed
     if len(corner) < 2:
         return  # one leaf alone: its ends are checked already
+    _validate_corner(d, tables, found, rvs, corner, lambda p: rvs[p].support[1],
+                     "at the top of their distributions, together")
+
+
+def _validate_corner(d: SpaceDerivation, tables: dict, found: list, rvs: dict, corner: list,
+                     end, where: str) -> None:
+    """The nominal tables of every group with each leaf p of ``corner`` set to ``end(p)`` (an
+    end of its support) validated together; a refusal names the key, the corner and
+    ``where`` (which ends)."""
     for group in d.groups:
         trial = _nominal_tables(tables, found, group.values, rvs)
         for p in corner:
-            _set(trial, p, rvs[p].support[1])
+            _set(trial, p, end(p))
         try:
             _validate_nominal(trial)
         except ConfigError as exc:
             msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
-            raise ConfigError(exc.key, f"{msg} (with {', '.join(corner)} at the top of their "
-                                       "distributions, together)") from None
+            raise ConfigError(exc.key, f"{msg} (with {', '.join(corner)} {where})") from None
 
 
 def _support(d: SpaceDerivation, path: str, spec: dict) -> tuple[float, float] | None:
@@ -708,16 +716,9 @@ def _check_profile_corner(d: SpaceDerivation, tables: dict, found: list, rvs: di
         corner = grow + [p for p in (a0, a1) if p in paths]
         if len(corner) < 2:
             continue  # one leaf alone: its ends are checked already
-        for group in d.groups:
-            trial = _nominal_tables(tables, found, group.values, rvs)
-            for p in corner:
-                _set(trial, p, rvs[p].support[0] if p == a1 else rvs[p].support[1])
-            try:
-                _validate_nominal(trial)
-            except ConfigError as exc:
-                msg = str(exc)[len(exc.key) + 2:] if exc.key else str(exc)
-                raise ConfigError(exc.key, f"{msg} (with {', '.join(corner)} at the ends of their distributions "
-                                           "that bring the ramps closest, together)") from None
+        _validate_corner(d, tables, found, rvs, corner,
+                         lambda p, a1=a1: rvs[p].support[0] if p == a1 else rvs[p].support[1],
+                         "at the ends of their distributions that bring the ramps closest, together")
 
 
 def _ceil(x: float) -> int:
