@@ -188,6 +188,28 @@ class ProfileState(NamedTuple):
     observer_error_max: tuple
 
 
+def window_summary(stats: WindowStats, span_s, status, failed_at,
+                   observer_error_max: tuple = ()) -> Summary:
+    """The :class:`~edcjax.result.Summary` of a window of pulse updates (this loop's and
+    :mod:`edcjax.timedomain`'s): mean and deviation of e_θ (eq. 5) over the window, the
+    average update rate (count − 1)/``span_s`` over its count − 1 pulse intervals (0 with
+    fewer than two updates, or with ``span_s=None``: no rate), the voltages, the saturated
+    fraction; ``observer_error_max``: (max |ê_θ − e_θ|,) with an observer, else ()."""
+    count = stats.count
+    dtype = stats.total.dtype
+    zero = jnp.zeros((), dtype)
+    mean, deviation = stats.mean_and_deviation()
+    rate = zero
+    if span_s is not None:
+        rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0),
+                         zero)
+    return Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
+        status=status, failed_at_update=failed_at, n_window_updates=count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        max_observer_error_rad=observer_error_max[0] if observer_error_max else None)
+
+
 def _cast(tree, dtype):
     def cast(x):
         if x is None:
@@ -538,18 +560,12 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     final, ys = jax.lax.scan(jax.checkpoint(step, prevent_cse=False), state0, None,
                              length=n_pulses)
 
-    stats = final.stats
-    count = stats.count
-    mean, deviation = stats.mean_and_deviation()
+    count = final.stats.count
     theta_lastw = final.theta_first + (count - 1).astype(dtype) * dth_
     span_s = (ref.time_advance_s(final.theta_first, theta_lastw, panels=16)
               + (final.dt - final.dt_first))
-    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0), zero)
-    summary = Summary(
-        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
-        status=final.status, failed_at_update=final.failed_at, n_window_updates=count,
-        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
-        max_observer_error_rad=final.observer_error_max[0] if has_observer else None)
+    summary = window_summary(final.stats, span_s, final.status, final.failed_at,
+                             final.observer_error_max)
     tr = None
     if trace:
         dts, dws, us, ucs, ets, ths, curs, ehs, dwhs = ys

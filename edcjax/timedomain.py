@@ -103,6 +103,7 @@ from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import TimeDomain
 from .result import Result, Summary, Trace
 from .scenario import ConstantSpeed, Scenario
+from .spatial_profile import SpatialStart, window_summary
 from .status import Status
 
 __all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_domain_startup",
@@ -486,16 +487,8 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace,
 
     final, ys = jax.lax.scan(body, carry0, None, length=n_iter)
 
-    stats = final.stats
-    count = stats.count
-    mean, deviation = stats.mean_and_deviation()
-    span = final.t_last - final.t_first
-    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span, 1.0), zero)
-    summary = Summary(
-        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
-        status=final.status, failed_at_update=final.failed_at, n_window_updates=count,
-        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
-        max_observer_error_rad=final.obs_max[0] if has_observer else None)
+    summary = window_summary(final.stats, final.t_last - final.t_first, final.status,
+                             final.failed_at, final.obs_max)
     tr = None
     if trace:
         rows, vals = ys
@@ -779,7 +772,6 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     (NONFINITE): frozen, the rest of the iterations masked.
     """
     from .profiles import SpeedProfile
-    from .spatial_profile import SpatialStart
 
     if not isinstance(sc.reference, SpeedProfile):
         raise ValueError("reference: a start-up needs a SpeedProfile (docs/startup.md §4)")
@@ -958,12 +950,7 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
     wref = jnp.where(upd_col > 0, wref, jnp.nan)
     what = jnp.where(upd_col > 0, what, jnp.nan)
-    stats = final.stats
-    mean, deviation = stats.mean_and_deviation()
-    summary = Summary(
-        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=zero,
-        status=final.status, failed_at_update=final.failed_at, n_window_updates=stats.count,
-        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction())
+    summary = window_summary(final.stats, None, final.status, final.failed_at)
     trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
                   theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
                   reference_speed_rad_s=wref, phase=phase)
@@ -1025,7 +1012,6 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
     One scan iteration per pulse, sample, output instant and ramp end."""
     from .observer import ObserverPD
     from .profiles import SpeedProfile
-    from .spatial_profile import SpatialStart
 
     ctrl = sc.controller
     if not isinstance(ctrl, ObserverPD) or ctrl.realisation != "direct":
