@@ -188,6 +188,37 @@ class ProfileState(NamedTuple):
     observer_error_max: tuple
 
 
+def feedforward_gains(sc: Scenario, reference, dtype):
+    """(K_ff, K_a) of eq. 6 with the acceleration term (docs/startup.md §1) as ``dtype``
+    arrays: the controller's K_ff, or the plant's own k + BR/k for a controller swapped in
+    with ``eqx.tree_at`` (K_ff None); the reference's K_a, or the plant's own R J / k (None,
+    and for a :class:`~edcjax.scenario.ConstantSpeed`). This loop's and
+    :mod:`edcjax.timedomain`'s."""
+    m = sc.motor
+    kff = sc.controller.feedforward_gain_V_s_per_rad
+    if kff is None:
+        kff = m.feedforward_gain_V_s_per_rad
+    ka = getattr(reference, "acceleration_gain_V_s2_per_rad", None)
+    if ka is None:
+        ka = m.resistance_ohm * m.inertia_kgm2 / m.torque_constant_Nm_per_A
+    return jnp.asarray(kff, dtype), jnp.asarray(ka, dtype)
+
+
+def voltage_limit(sc: Scenario, dtype):
+    """u ↦ clip(u, −U, U) for the supply's ``actuator.limit_V()`` U (as ``dtype``), or None
+    without a limit. This loop's and :mod:`edcjax.timedomain`'s (:mod:`edcjax.spatial` keeps
+    its own: the 0.4 path stays as it is)."""
+    lim_V = sc.actuator.limit_V()
+    if lim_V is None:
+        return None
+    lim = jnp.asarray(lim_V, dtype)
+
+    def limit(u):
+        return jnp.clip(u, -lim, lim)
+
+    return limit
+
+
 def window_summary(stats: WindowStats, span_s, status, failed_at,
                    observer_error_max: tuple = ()) -> Summary:
     """The :class:`~edcjax.result.Summary` of a window of pulse updates (this loop's and
@@ -256,14 +287,7 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     c_volt = (m.voltage_to_torque_Nm_per_V / J).astype(dtype)
     k_t = jnp.asarray(m.torque_constant_Nm_per_A, dtype)
     R_ = jnp.asarray(m.resistance_ohm, dtype)
-    kff = sc.controller.feedforward_gain_V_s_per_rad
-    if kff is None:  # a controller swapped in with eqx.tree_at: the plant's own k + BR/k
-        kff = m.feedforward_gain_V_s_per_rad
-    kff = jnp.asarray(kff, dtype)
-    ka = getattr(ref, "acceleration_gain_V_s2_per_rad", None)
-    if ka is None:  # docs/startup.md §1: the plant's own R J / k
-        ka = m.resistance_ohm * J / m.torque_constant_Nm_per_A
-    ka = jnp.asarray(ka, dtype)
+    kff, ka = feedforward_gains(sc, ref, dtype)
     measured = getattr(sc.controller, "schedule_on", "reference") == "measured"
     has_L = sc.plant.inductance_H is not None
     if has_L:
@@ -273,14 +297,7 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     delay = None if sc.actuator.delay_s is None else jnp.asarray(sc.actuator.delay_s, dtype)
     res = sc.encoder.timer_resolution_s
     res = None if res is None else jnp.asarray(res, dtype)
-    lim_V = sc.actuator.limit_V()
-    if lim_V is not None:
-        lim = jnp.asarray(lim_V, dtype)
-
-        def limit(u):
-            return jnp.clip(u, -lim, lim)
-    else:
-        limit = None
+    limit = voltage_limit(sc, dtype)
     zero = jnp.zeros((), dtype)
 
     speed_v = jax.vmap(ref.speed_at)

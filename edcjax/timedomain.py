@@ -103,7 +103,7 @@ from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import TimeDomain
 from .result import Result, Summary, Trace
 from .scenario import ConstantSpeed, Scenario
-from .spatial_profile import SpatialStart, window_summary
+from .spatial_profile import SpatialStart, feedforward_gains, voltage_limit, window_summary
 from .status import Status
 
 __all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_domain_startup",
@@ -277,23 +277,8 @@ class _Common:
         self.plant = _Plant(sc, loop, dtype)
         self.ref = _Reference(sc.reference, dtype)
         self.dth = f(2.0 * math.pi / sc.ppr)
-        kff = sc.controller.feedforward_gain_V_s_per_rad
-        if kff is None:  # a controller swapped in with eqx.tree_at: the plant's k + BR/k
-            kff = sc.motor.feedforward_gain_V_s_per_rad
-        self.kff = f(kff)
-        ka = getattr(sc.reference, "acceleration_gain_V_s2_per_rad", None)
-        if ka is None:  # docs/startup.md §1: the plant's own R J / k
-            ka = sc.motor.resistance_ohm * sc.motor.inertia_kgm2 / sc.motor.torque_constant_Nm_per_A
-        self.ka = f(ka)
-        lim = sc.actuator.limit_V()
-        self.limit = None
-        if lim is not None:
-            lim_V = f(lim)
-
-            def limit(u):
-                return jnp.clip(u, -lim_V, lim_V)
-
-            self.limit = limit
+        self.kff, self.ka = feedforward_gains(sc, sc.reference, dtype)
+        self.limit = voltage_limit(sc, dtype)
         self.delayed = sc.actuator.delay_s is not None
         self.tau = f(sc.actuator.delay_s) if self.delayed else None
         res = sc.encoder.timer_resolution_s
