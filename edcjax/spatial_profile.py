@@ -219,6 +219,22 @@ def voltage_limit(sc: Scenario, dtype):
     return limit
 
 
+def window_update(stats: WindowStats, observer_error_max: tuple, good, in_window, e_theta, u,
+                  cmd, limited: bool, aux):
+    """One update's share of the window's statistics (this loop's and
+    :mod:`edcjax.timedomain`'s): :meth:`WindowStats.update` with e_θ (eq. 5), the applied u
+    and whether the limit cut it (``limited``: a supply limit exists), and the observer's
+    max |ê_θ − e_θ| in the window (``observer_error_max`` (max,) with an observer, else ()).
+    Returns (stats, observer_error_max)."""
+    saturated = (cmd.u_applied_V != cmd.u_command_V) if limited else False
+    stats = stats.update(good, in_window, e_theta, u, saturated)
+    obs = observer_error_max
+    if obs:
+        eh = aux["estimated_position_error_rad"]
+        obs = (jnp.where(in_window, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+    return stats, obs
+
+
 def window_summary(stats: WindowStats, span_s, status, failed_at,
                    observer_error_max: tuple = ()) -> Summary:
     """The :class:`~edcjax.result.Summary` of a window of pulse updates (this loop's and
@@ -546,15 +562,11 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
         theta_last = theta_start + j_good.astype(dtype) * dth_  # where the state is (frozen)
         e_theta = ref.angle_advance_rad(theta_last, dt)  # true e_θ = θ_r(t_k) − θ_k (eq. 5)
         in_window = good & (j > settle_pulses)
-        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
         first = in_window & (state.stats.count == 0)
         dt_first = jnp.where(first, dt, state.dt_first)
         theta_first = jnp.where(first, theta, state.theta_first)
-        stats = state.stats.update(good, in_window, e_theta, u, saturated)
-        obs = state.observer_error_max
-        if has_observer:
-            eh = aux["estimated_position_error_rad"]
-            obs = (jnp.where(in_window, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        stats, obs = window_update(state.stats, state.observer_error_max, good, in_window,
+                                   e_theta, u, cmd, limit is not None, aux)
         new = ProfileState(dt=dt, dw=dw, current=cur, control=ctrl, u=u, u_prev=u_prev,
                            dt_seen=dt_seen, tr=tr, interval=interval_s, status=new_status,
                            failed_at=failed_at, j=j, j_good=j_good, stats=stats, dt_first=dt_first,

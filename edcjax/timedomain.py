@@ -101,9 +101,11 @@ import optimistix as optx
 from .controllers import Measurement, OperatingPoint
 from .loop_state import WindowStats, check_update, freeze, initial_status
 from .loops import TimeDomain
+from .profiles import SpeedProfile
 from .result import Result, Summary, Trace
 from .scenario import ConstantSpeed, Scenario
-from .spatial_profile import SpatialStart, feedforward_gains, voltage_limit, window_summary
+from .spatial_profile import (SpatialStart, feedforward_gains, voltage_limit, window_summary,
+                              window_update)
 from .status import Status
 
 __all__ = ["check_time_domain", "pulse_loop_with_steps", "time_domain", "time_domain_startup",
@@ -445,12 +447,8 @@ def _pulse_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace,
         else:
             u_act = jnp.where(upd, u_app, u_act)
         in_win = upd & (k1 > settle_updates)
-        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
-        stats = c.stats.update(upd, in_win, e_theta, u_app, saturated)
-        obs = c.obs_max
-        if has_observer:
-            eh = aux["estimated_position_error_rad"]
-            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        stats, obs = window_update(c.stats, c.obs_max, upd, in_win, e_theta, u_app, cmd,
+                                   limit is not None, aux)
         # a failed scenario keeps its last good state (the failing solve's end is dropped)
         adv = ~done & (status == Status.OK)
         new = _PulseCarry(
@@ -615,12 +613,8 @@ def _sample_loop(sc, loop, cm: _Common, n_updates, settle_updates, trace) -> Res
             iv_n = iv._replace(u=u_app)
         e_theta = wr * t_j - (iv.k.astype(dtype) * dth + iv.y[0])  # θ_r − θ (eq. 5)
         in_win = good & (j1 > settle_updates)
-        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
-        stats = c.stats.update(good, in_win, e_theta, u_app, saturated)
-        obs = c.obs_max
-        if has_observer:
-            eh = aux["estimated_position_error_rad"]
-            obs = (jnp.where(in_win, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        stats, obs = window_update(c.stats, c.obs_max, good, in_win, e_theta, u_app, cmd,
+                                   limit is not None, aux)
         new = _SampleCarry(
             iv=freeze(good, iv_n, c.iv), ctrl=freeze(good, ctrl_n, c.ctrl),
             j=jnp.where(good, j1, c.j), status=status, failed_at=failed_at, stats=stats,
@@ -698,6 +692,133 @@ class TimeDomainStartup(NamedTuple):
     steps: jnp.ndarray
 
 
+class _Start:
+    """What both start-up engines (:func:`time_domain_startup`, ``update="pulse"``, and
+    :func:`_startup_sample`, ``"sample"``) share (docs/startup.md §4): the settings read off
+    the scenario and the :class:`~edcjax.startup.StartUp`, the pulse angles, the segment to
+    the next pulse or scheduled instant with the open-loop ramp's and the delay's switches,
+    the speed estimate from the stamps, the "ramp" strategy's anchor and re-anchored ramp,
+    issuing an update's output, and the trace of the pulse rows. Their carries have the
+    fields t, y, u0, slope, pend, k, est, anchor that these read."""
+
+    def __init__(self, sc: Scenario, startup, cm: _Common):
+        f, dtype = cm.f, cm.dtype
+        self.cm = cm
+        self.lim = f(sc.actuator.limit_V())
+        self.prof = sc.reference
+        speeds = f(self.prof.speeds_rad_s)
+        self.w_star = speeds[-1]
+        self.frac = float(startup.first_pulse_fraction)
+        self.strategy = startup.strategy
+        self.estimate = startup.speed_estimate
+        # α of the re-anchored ramp: the profile's largest (ω_i² − ω_(i−1)²)/(2Θ_i) (§4)
+        self.alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2)
+                             / (2.0 * f(self.prof.ramp_length_rad)))
+        # the open-loop ramp u(t) = r t ("ramp"; "edc": no ramp) and where it reaches the limit
+        self.slope0 = f(startup.ramp_V_per_s) if self.strategy == "ramp" else cm.zero
+        self.t_cap = self.lim / self.slope0 if self.strategy == "ramp" else None
+        self.never = f(jnp.finfo(dtype).max / 4)
+        z = cm.zero
+        self.y0 = (z, z) + ((z,) if cm.plant.third else ())  # at rest: θ = ω = (i =) 0
+
+    def pulse_angle(self, k):
+        """Pulse k ≥ 1 at (k − 1 + f) Δθ, the rest (k = 0) at 0."""
+        cm = self.cm
+        return jnp.where(k >= 1, (k.astype(cm.dtype) - 1.0 + self.frac) * cm.dth, cm.zero)
+
+    def ramp(self, w_hat, start_rad):
+        """The "ramp" strategy's reference: linear from ω̂_N to ω_* at α from ``start_rad``,
+        then held at ω_* (a floor of 1e-9 Δθ on its length for ω̂_N = ω_*)."""
+        w_star = self.w_star
+        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * self.alpha),
+                             1e-9 * self.cm.dth)
+        return SpeedProfile(jnp.stack([w_hat, w_star]), start_rad[None], length[None],
+                            self.cm.ka, "linear")
+
+    def segment(self, c, done, t_first=None):
+        """Integrate from c.t to the earliest of the next pulse (the event), ``t_first``
+        (the next sample; None: none), the pending output of a delay, the open-loop ramp's
+        end at the limit and c.t + :data:`STALL_S`; then the switches at a scheduled
+        instant (the ramp capped at the limit; the pending output acting, before
+        ``t_first`` only). Returns (t1, y1 with φ from the new pulse's angle at a hit, hit,
+        at_sched, t_end, finite, steps, (u0, slope, pend))."""
+        cm, never = self.cm, self.never
+        base = self.pulse_angle(c.k)
+        gap = self.pulse_angle(c.k + 1) - base
+        t_sched = never if t_first is None else t_first
+        if cm.delayed:
+            t_sched = jnp.minimum(t_sched, jnp.where(c.pend[2], c.pend[0], never))
+        ramping = c.slope > 0
+        if self.strategy == "ramp":
+            t_sched = jnp.minimum(t_sched, jnp.where(ramping & (c.t < self.t_cap), self.t_cap,
+                                                     never))
+        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
+        # u(t) = u0 + slope · t over the segment (slope > 0 only on the open-loop ramp); an
+        # instant already reached (the sample at t = 0) runs without integrating
+        t1, y1, hit, solved, steps = cm.plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope,
+                                                           gap, base)
+        hit = hit & ~done
+        at_sched = ~hit & ~done & solved & (t_end == t_sched)
+        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
+        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
+        u0, slope, pend = c.u0, c.slope, c.pend
+        if self.strategy == "ramp":  # the ramp reaches the limit: u = limit from here
+            capped = at_sched & ramping & (t1 >= self.t_cap)
+            u0 = jnp.where(capped, self.lim, u0)
+            slope = jnp.where(capped, cm.zero, slope)
+        if cm.delayed:  # an output instant: the pending u acts
+            is_out = at_sched & pend[2] & (t_end == pend[0])
+            if t_first is not None:
+                is_out = is_out & (t_end < t_first)
+            u0 = jnp.where(is_out, pend[1], u0)
+            slope = jnp.where(is_out, cm.zero, slope)
+            pend = (pend[0], pend[1], pend[2] & ~is_out)
+        return t1, y1, hit, at_sched, t_end, finite, steps, (u0, slope, pend)
+
+    def speed_estimate(self, est, theta_k, stamp):
+        """ω̂_k from the stamps (§4; the rest state counts as pulse 0): "period" v_2 =
+        Δθ_k/T_k (inf for T_k = 0), "accel" v_2 + (v_2 − v_1) T_k/(T_(k−1) + T_k). Returns
+        (T_k, ω̂_k, the estimator's new (stamp, θ, v, T))."""
+        c_prev, th_prev, v_prev, T_prev = est
+        T_k = stamp - c_prev
+        v2 = jnp.where(T_k > 0, (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0), jnp.inf)
+        if self.estimate == "period":
+            w_hat = v2
+        else:
+            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        return T_k, w_hat, (stamp, theta_k, jnp.where(jnp.isfinite(v2), v2, self.cm.zero), T_k)
+
+    def anchor(self, starts_here, w_hat, theta_k, stamp, old):
+        """The "ramp" reference's anchor (ω̂_N, θ_N, c_N) set at pulse N (ω_* for a
+        non-finite ω̂_N)."""
+        new = (jnp.where(jnp.isfinite(w_hat), w_hat, self.w_star), theta_k, stamp)
+        return jax.tree.map(lambda a, b: jnp.where(starts_here, a, b), new, old)
+
+    def issue(self, when, t_now, u_app, u0, slope, pend):
+        """An update's output at t_now: acting at once (the ramp's slope gone), or from
+        t_now + τ with a delay. Returns (u0, slope, pend)."""
+        cm = self.cm
+        if cm.delayed:
+            return u0, slope, (jnp.where(when, t_now + cm.tau, pend[0]),
+                               jnp.where(when, u_app, pend[1]), pend[2] | when)
+        return jnp.where(when, u_app, u0), jnp.where(when, cm.zero, slope), pend
+
+    @staticmethod
+    def trace(rows, vals, n):
+        """The pulse rows (row j: pulse j + 1 where ``update`` ≥ 1, else zeros) from the
+        scan's (row, values) and ω̂ per row (NaN where no row)."""
+        idx = jnp.where(rows > 0, rows - 1, n)
+        t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
+            jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
+        upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
+        wref = jnp.where(upd_col > 0, wref, jnp.nan)
+        what = jnp.where(upd_col > 0, what, jnp.nan)
+        trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
+                      theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
+                      reference_speed_rad_s=wref, phase=phase)
+        return trace, what
+
+
 class _StartCarry(NamedTuple):
     t: jnp.ndarray
     y: tuple                # (φ, ω[, i]), θ = θ_k + φ (θ_0 = 0: the rest)
@@ -756,8 +877,6 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     ``max_speed_fraction`` · ω_* (OVERSPEED), a solver failure or a non-finite state
     (NONFINITE): frozen, the rest of the iterations masked.
     """
-    from .profiles import SpeedProfile
-
     if not isinstance(sc.reference, SpeedProfile):
         raise ValueError("reference: a start-up needs a SpeedProfile (docs/startup.md §4)")
     if sc.actuator.limit_V() is None:
@@ -765,108 +884,54 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     if loop.update == "sample":
         return _startup_sample(sc, startup, loop, n_iterations)
     cm = _Common(sc, loop, startup=True)
+    st = _Start(sc, startup, cm)
     dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
-    limit, delayed, tau = cm.limit, cm.delayed, cm.tau
-    lim = f(sc.actuator.limit_V())
-    prof = sc.reference
-    speeds = f(prof.speeds_rad_s)
-    w_star = speeds[-1]
-    frac = float(startup.first_pulse_fraction)
-    strategy = startup.strategy
-    estimate = startup.speed_estimate
+    limit, delayed = cm.limit, cm.delayed
+    prof, w_star, lim, strategy = st.prof, st.w_star, st.lim, st.strategy
+    pulse_angle = st.pulse_angle
     n_open = int(startup.open_loop_pulses) if strategy == "ramp" else 1
     h_speed = float(startup.handover_fraction) * w_star if handover else None
     ka = cm.ka
-    alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2) / (2.0 * f(prof.ramp_length_rad)))
     measured = cm.schedule_on == "measured"
 
-    def pulse_angle(k):  # pulse k ≥ 1 at (k − 1 + f) Δθ, the rest (k = 0) at 0
-        return jnp.where(k >= 1, (k.astype(dtype) - 1.0 + frac) * dth, zero)
-
-    def ramp_profile(anchor):
-        w_hat, theta_n, _ = anchor
-        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * alpha), 1e-9 * dth)
-        return SpeedProfile(jnp.stack([w_hat, w_star]), theta_n[None], length[None],
-                            ka, "linear")
-
     def reference(anchor):
-        return prof if strategy == "edc" else ramp_profile(anchor)
+        return prof if strategy == "edc" else st.ramp(anchor[0], anchor[1])
 
     # before pulse 1: "edc" the planned acceleration's voltage; "ramp" u = r t
     if strategy == "edc":
         u_start = jnp.clip(cm.kff * f(prof.speed_at(zero)) + ka * f(prof.acceleration_at(zero)),
                            -lim, lim)
-        slope0 = zero
     else:
         u_start = zero
-        slope0 = f(startup.ramp_V_per_s)
-    t_cap = lim / slope0 if strategy == "ramp" else None  # where the ramp reaches the limit
     law_template = sc.controller.law(OperatingPoint(speed_rad_s=w_star,
                                                     feedforward_V=cm.kff * w_star), dtype)
     ctrl0 = law_template.init()
     _, _, aux0 = law_template.step(ctrl0, Measurement(zero, zero, zero), limit)
-    y0 = (zero, zero) + ((zero,) if plant.third else ())
     status0 = initial_status(sc, dth / w_star)
     carry0 = _StartCarry(
-        t=zero, y=y0, u0=u_start, slope=slope0,
+        t=zero, y=st.y0, u0=u_start, slope=st.slope0,
         pend=(zero, zero, jnp.asarray(False)) if delayed else (), ctrl=ctrl0, k=i0,
         closed=jnp.asarray(False), handed=jnp.asarray(False), est=(zero, zero, zero, zero),
         w_hat=zero, interval=zero, anchor=(0.5 * w_star, zero, zero), t_ref=zero,
         u_out=u_start, status=status0,
         failed_at=jnp.where(status0 == Status.OK, -1, 0).astype(jnp.int32),
         stats=WindowStats.start(u_start, dtype), steps=i0)
-    never = f(jnp.finfo(dtype).max / 4)
-
-    def solve(c, t_end, gap, base):
-        # u(t) = u0 + slope · t over the segment (slope > 0 only on the open-loop ramp)
-        return plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope, gap, base)
 
     def body(c: _StartCarry, _):
         ok = c.status == Status.OK
         done = ~ok | c.handed
         base = pulse_angle(c.k)
-        gap = pulse_angle(c.k + 1) - base
-        t_sched = never
-        if delayed:
-            t_sched = jnp.where(c.pend[2], c.pend[0], t_sched)
-        if strategy == "ramp":
-            ramping = c.slope > 0
-            t_sched = jnp.minimum(t_sched, jnp.where(ramping & (c.t < t_cap), t_cap, never))
-        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
-        t1, y1, hit, solved, steps = solve(c, t_end, gap, base)
-        hit = hit & ~done
-        at_sched = ~hit & ~done & solved & (t_end == t_sched)
-        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
+        t1, y1, hit, at_sched, _, finite, steps, (u0, slope, pend) = st.segment(c, done)
         w1 = y1[1]
-        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
-        u0, slope, pend = c.u0, c.slope, c.pend
-        if strategy == "ramp":  # the ramp reaches the limit: u = limit from here
-            capped = at_sched & ramping & (t1 >= t_cap)
-            u0 = jnp.where(capped, lim, u0)
-            slope = jnp.where(capped, zero, slope)
-        if delayed:
-            is_out = at_sched & pend[2] & (t_end == pend[0])
-            u0 = jnp.where(is_out, pend[1], u0)
-            slope = jnp.where(is_out, zero, slope)
-            pend = (pend[0], pend[1], pend[2] & ~is_out)
 
         # --- pulse k1: stamp, speed estimate
         k1 = c.k + 1
         theta_k = pulse_angle(k1)
         c_k = cm.stamp_round(t1)
-        c_prev, th_prev, v_prev, T_prev = c.est
-        T_k = c_k - c_prev
-        v2 = (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0)
-        v2 = jnp.where(T_k > 0, v2, jnp.inf)
-        if estimate == "period":
-            w_hat = v2
-        else:
-            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        T_k, w_hat, est = st.speed_estimate(c.est, theta_k, c_k)
         # the "ramp" strategy's reference starts at pulse N, anchored at its stamp
         starts_here = hit & ~c.closed & (k1 >= n_open)
-        w_anchor = jnp.where(jnp.isfinite(w_hat), w_hat, w_star)
-        anchor = jax.tree.map(lambda a, b: jnp.where(starts_here, a, b),
-                              (w_anchor, theta_k, c_k), c.anchor)
+        anchor = st.anchor(starts_here, w_hat, theta_k, c_k, c.anchor)
         closed = c.closed | starts_here
         ref = reference(anchor)
         # t_r(θ_k): accumulated per pulse ("edc" from t_r(0) = 0; "ramp" from c_N at θ_N)
@@ -892,12 +957,7 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
         upd = act & good
         pulse_ok = hit & good
         u_app = cmd.u_applied_V
-        if delayed:
-            pend = (jnp.where(upd, t1 + tau, pend[0]), jnp.where(upd, u_app, pend[1]),
-                    pend[2] | upd)
-        else:
-            u0 = jnp.where(upd, u_app, u0)
-            slope = jnp.where(upd, zero, slope)
+        u0, slope, pend = st.issue(upd, t1, u_app, u0, slope, pend)
         u_acting = u0 + slope * t1  # what acts from pulse k (open loop: the ramp's value)
         u_row = jnp.where(act, u_app, u_acting)
         e_theta = jnp.where(act, jnp.asarray(ref.angle_advance_rad(theta_k, t1 - t_ref), dtype),
@@ -914,8 +974,7 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
             u0=jnp.where(adv_ok, u0, c.u0), slope=jnp.where(adv_ok, slope, c.slope),
             pend=freeze(adv_ok, pend, c.pend), ctrl=freeze(upd, ctrl_n, c.ctrl),
             k=keep(k1, c.k), closed=keep(closed, c.closed), handed=handed,
-            est=jax.tree.map(keep, (c_k, theta_k, jnp.where(jnp.isfinite(v2), v2, zero), T_k),
-                             c.est),
+            est=jax.tree.map(keep, est, c.est),
             w_hat=keep(w_hat, c.w_hat), interval=keep(T_k, c.interval),
             anchor=jax.tree.map(keep, anchor, c.anchor), t_ref=keep(t_ref, c.t_ref),
             u_out=jnp.where(upd, u_app, c.u_out), status=status, failed_at=failed_at,
@@ -928,17 +987,8 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
         return new, row
 
     final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
-    n = n_iterations
-    idx = jnp.where(rows > 0, rows - 1, n)
-    t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
-        jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
-    upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
-    wref = jnp.where(upd_col > 0, wref, jnp.nan)
-    what = jnp.where(upd_col > 0, what, jnp.nan)
+    trace, what = st.trace(rows, vals, n_iterations)
     summary = window_summary(final.stats, None, final.status, final.failed_at)
-    trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
-                  theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
-                  reference_speed_rad_s=wref, phase=phase)
     result = Result(summary=summary, trace=trace, loop="time_domain")
 
     # --- the state at the hand-over pulse (or the last pulse) as a SpatialStart
@@ -996,8 +1046,6 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
     accepted. No hand-over (§4: the baseline runs the whole window in the time domain).
     One scan iteration per pulse, sample, output instant and ramp end."""
     from .observer import ObserverPD
-    from .profiles import SpeedProfile
-
     ctrl = sc.controller
     if not isinstance(ctrl, ObserverPD) or ctrl.realisation != "direct":
         raise ValueError("controller: the baseline's start-up (TimeDomain(update='sample')) "
@@ -1005,38 +1053,23 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
     if abs(float(ctrl.sample_period_s) - float(loop.sample_period_s)) > 1e-12:
         raise ValueError("controller.sample_period_s must equal the loop's sample_period_s")
     cm = _Common(sc, loop, startup=True)
-    dtype, f, plant, dth, zero, i0 = cm.dtype, cm.f, cm.plant, cm.dth, cm.zero, cm.i0
-    delayed, tau = cm.delayed, cm.tau
-    lim = f(sc.actuator.limit_V())
+    st = _Start(sc, startup, cm)
+    dtype, f, plant, zero, i0 = cm.dtype, cm.f, cm.plant, cm.zero, cm.i0
+    delayed = cm.delayed
     T = f(loop.sample_period_s)
-    prof = sc.reference
-    speeds = f(prof.speeds_rad_s)
-    w_star = speeds[-1]
-    frac = float(startup.first_pulse_fraction)
-    strategy = startup.strategy
-    estimate = startup.speed_estimate
+    prof, w_star, strategy = st.prof, st.w_star, st.strategy
+    pulse_angle = st.pulse_angle
     n_open = int(startup.open_loop_pulses)
     ka = cm.ka
-    alpha = jnp.max((speeds[1:] ** 2 - speeds[:-1] ** 2) / (2.0 * f(prof.ramp_length_rad)))
-
-    def clip(u):
-        return jnp.clip(u, -lim, lim)
-
-    def pulse_angle(k):
-        return jnp.where(k >= 1, (k.astype(dtype) - 1.0 + frac) * dth, zero)
-
-    def rel_ramp(anchor):  # the "ramp" reference relative to its anchor (θ − θ_N, t − c_N)
-        w_hat = anchor[0]
-        length = jnp.maximum(jnp.abs(w_star ** 2 - w_hat ** 2) / (2.0 * alpha), 1e-9 * dth)
-        return SpeedProfile(jnp.stack([w_hat, w_star]), jnp.zeros((1,), dtype), length[None],
-                            ka, "linear")
+    clip = cm.limit
 
     def reference_at(t, anchor):
-        """(θ_r(t), ω_r, a_r) of the tracked reference."""
+        """(θ_r(t), ω_r, a_r) of the tracked reference; "ramp": relative to its anchor
+        (θ − θ_N, t − c_N)."""
         if strategy == "edc":
             th = jnp.asarray(prof.angle_at(t), dtype)
             return th, f(prof.speed_at(th)), f(prof.acceleration_at(th))
-        p = rel_ramp(anchor)
+        p = st.ramp(anchor[0], zero)
         x = jnp.asarray(p.angle_at(jnp.maximum(t - anchor[2], 0.0)), dtype)
         return anchor[1] + x, f(p.speed_at(x)), f(p.acceleration_at(x))
 
@@ -1060,17 +1093,10 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
         obs = (th_r + w_r * T - eh_n, w_r + dw_n)
         return cmd, obs
 
-    if strategy == "edc":
-        u_start, slope0 = zero, zero
-    else:
-        u_start, slope0 = zero, f(startup.ramp_V_per_s)
-    t_cap = lim / slope0 if strategy == "ramp" else None
-    y0 = (zero, zero) + ((zero,) if plant.third else ())
     status0 = initial_status(sc, T)
-    never = f(jnp.finfo(dtype).max / 4)
     anchor0 = (0.5 * w_star, zero, zero)
     carry0 = _SampleStartCarry(
-        t=zero, y=y0, u0=u_start, slope=slope0,
+        t=zero, y=st.y0, u0=zero, slope=st.slope0,
         pend=(zero, zero, jnp.asarray(False)) if delayed else (), obs=(zero, zero), j=i0,
         k=i0, stamp=zero, est=(zero, zero, zero, zero), w_hat=zero,
         anchored=jnp.asarray(strategy == "edc"), closed=jnp.asarray(False), anchor=anchor0,
@@ -1080,46 +1106,15 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
     def body(c: _SampleStartCarry, _):
         ok = c.status == Status.OK
         done = ~ok
-        base = pulse_angle(c.k)
-        gap = pulse_angle(c.k + 1) - base
         t_j = c.j.astype(dtype) * T
-        t_sched = t_j
-        if delayed:
-            t_sched = jnp.minimum(t_sched, jnp.where(c.pend[2], c.pend[0], never))
-        if strategy == "ramp":
-            t_sched = jnp.minimum(t_sched, jnp.where((c.slope > 0) & (c.t < t_cap), t_cap, never))
-        t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
-        # the sample at t = 0 (and any instant already reached) runs without integrating
-        t1, y1, hit, solved, steps = plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope, gap, base)
-        hit = hit & ~done
-        at_sched = ~hit & ~done & solved & (t_end == t_sched)
-        y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
-        finite = solved & jnp.all(jnp.isfinite(jnp.stack([t1, *y1])))
-        u0, slope, pend = c.u0, c.slope, c.pend
-        if strategy == "ramp":
-            capped = at_sched & (c.slope > 0) & (t1 >= t_cap)
-            u0 = jnp.where(capped, lim, u0)
-            slope = jnp.where(capped, zero, slope)
-        if delayed:
-            is_out = at_sched & pend[2] & (t_end == pend[0]) & (t_end < t_j)
-            u0 = jnp.where(is_out, pend[1], u0)
-            slope = jnp.where(is_out, zero, slope)
-            pend = (pend[0], pend[1], pend[2] & ~is_out)
+        t1, y1, hit, at_sched, t_end, finite, steps, (u0, slope, pend) = st.segment(c, done, t_j)
         # --- a pulse: stamp (floored), the estimate; "ramp": the reference at pulse N
         k1 = c.k + 1
         theta_k = pulse_angle(k1)
         stamp = cm.stamp_floor(t1)
-        c_prev, th_prev, v_prev, T_prev = c.est
-        T_k = stamp - c_prev
-        v2 = jnp.where(T_k > 0, (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0), jnp.inf)
-        if estimate == "period":
-            w_hat = v2
-        else:
-            w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
+        _, w_hat, est = st.speed_estimate(c.est, theta_k, stamp)
         starts_here = hit & ~c.anchored & (k1 == n_open)
-        anchor = jax.tree.map(lambda a, b: jnp.where(starts_here, a, b),
-                              (jnp.where(jnp.isfinite(w_hat), w_hat, w_star), theta_k, stamp),
-                              c.anchor)
+        anchor = st.anchor(starts_here, w_hat, theta_k, stamp, c.anchor)
         anchored = c.anchored | starts_here
         # --- a sample instant: the observer + PD
         is_sample = at_sched & (t_end == t_j)
@@ -1129,12 +1124,7 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
         cmd, obs_n = sample_update(c_for, t_j, anchor, closed_now)
         u_app = cmd.u_applied_V
         act = is_sample & closed_now
-        if delayed:
-            pend = (jnp.where(act, t_j + tau, pend[0]), jnp.where(act, u_app, pend[1]),
-                    pend[2] | act)
-        else:
-            u0 = jnp.where(act, u_app, u0)
-            slope = jnp.where(act, zero, slope)
+        u0, slope, pend = st.issue(act, t_j, u_app, u0, slope, pend)
         stall = ~done & ~hit & ~at_sched
         good, status = check_update(c.status, finite & jnp.isfinite(u_app), ~stall,
                                     jnp.where(hit, y1[1] <= loop.max_speed_fraction * w_star,
@@ -1151,8 +1141,7 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
             pend=freeze(adv, pend, c.pend),
             obs=jax.tree.map(lambda a, b: jnp.where(samp, a, b), obs_n, c.obs),
             j=jnp.where(samp, c.j + 1, c.j), k=keep(k1, c.k), stamp=keep(stamp, c.stamp),
-            est=jax.tree.map(keep, (stamp, theta_k, jnp.where(jnp.isfinite(v2), v2, zero), T_k),
-                             c.est),
+            est=jax.tree.map(keep, est, c.est),
             w_hat=keep(w_hat, c.w_hat), anchored=keep(anchored, c.anchored),
             closed=c.closed | (samp & closed_now), anchor=jax.tree.map(keep, anchor, c.anchor),
             status=status, failed_at=failed_at,
@@ -1167,20 +1156,11 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
         return new, row
 
     final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
-    n = n_iterations
-    idx = jnp.where(rows > 0, rows - 1, n)
-    t_s, th, w, u, ucmd, cur, et, e, wref, phase, what = (
-        jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(v, mode="drop") for v in vals)
-    upd_col = jnp.zeros((n,), jnp.int32).at[idx].set(rows, mode="drop")
-    wref = jnp.where(upd_col > 0, wref, jnp.nan)
-    what = jnp.where(upd_col > 0, what, jnp.nan)
+    trace, what = st.trace(rows, vals, n_iterations)
     summary = Summary(
         deviation_rad=zero, mean_position_error_rad=zero, update_rate_Hz=1.0 / T,
         status=final.status, failed_at_update=final.failed_at, n_window_updates=i0,
         u_min_V=zero, u_max_V=zero, saturated_fraction=zero)
-    trace = Trace(update=upd_col, t_s=t_s, position_error_rad=e, omega_rad_s=w, u_V=u,
-                  theta_rad=th, time_error_s=et, u_command_V=ucmd, current_A=cur,
-                  reference_speed_rad_s=wref, phase=phase)
     result = Result(summary=summary, trace=trace, loop="time_domain_sample")
     theta_k = pulse_angle(final.k)
     start = SpatialStart(
