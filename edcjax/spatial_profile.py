@@ -188,6 +188,75 @@ class ProfileState(NamedTuple):
     observer_error_max: tuple
 
 
+def feedforward_gains(sc: Scenario, reference, dtype):
+    """(K_ff, K_a) of eq. 6 with the acceleration term (docs/startup.md §1) as ``dtype``
+    arrays: the controller's K_ff, or the plant's own k + BR/k for a controller swapped in
+    with ``eqx.tree_at`` (K_ff None); the reference's K_a, or the plant's own R J / k (None,
+    and for a :class:`~edcjax.scenario.ConstantSpeed`). This loop's and
+    :mod:`edcjax.timedomain`'s."""
+    m = sc.motor
+    kff = sc.controller.feedforward_gain_V_s_per_rad
+    if kff is None:
+        kff = m.feedforward_gain_V_s_per_rad
+    ka = getattr(reference, "acceleration_gain_V_s2_per_rad", None)
+    if ka is None:
+        ka = m.resistance_ohm * m.inertia_kgm2 / m.torque_constant_Nm_per_A
+    return jnp.asarray(kff, dtype), jnp.asarray(ka, dtype)
+
+
+def voltage_limit(sc: Scenario, dtype):
+    """u ↦ clip(u, −U, U) for the supply's ``actuator.limit_V()`` U (as ``dtype``), or None
+    without a limit. This loop's and :mod:`edcjax.timedomain`'s (:mod:`edcjax.spatial` keeps
+    its own: the 0.4 path stays as it is)."""
+    lim_V = sc.actuator.limit_V()
+    if lim_V is None:
+        return None
+    lim = jnp.asarray(lim_V, dtype)
+
+    def limit(u):
+        return jnp.clip(u, -lim, lim)
+
+    return limit
+
+
+def window_update(stats: WindowStats, observer_error_max: tuple, good, in_window, e_theta, u,
+                  cmd, limited: bool, aux):
+    """One update's share of the window's statistics (this loop's and
+    :mod:`edcjax.timedomain`'s): :meth:`WindowStats.update` with e_θ (eq. 5), the applied u
+    and whether the limit cut it (``limited``: a supply limit exists), and the observer's
+    max |ê_θ − e_θ| in the window (``observer_error_max`` (max,) with an observer, else ()).
+    Returns (stats, observer_error_max)."""
+    saturated = (cmd.u_applied_V != cmd.u_command_V) if limited else False
+    stats = stats.update(good, in_window, e_theta, u, saturated)
+    obs = observer_error_max
+    if obs:
+        eh = aux["estimated_position_error_rad"]
+        obs = (jnp.where(in_window, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+    return stats, obs
+
+
+def window_summary(stats: WindowStats, span_s, status, failed_at,
+                   observer_error_max: tuple = ()) -> Summary:
+    """The :class:`~edcjax.result.Summary` of a window of pulse updates (this loop's and
+    :mod:`edcjax.timedomain`'s): mean and deviation of e_θ (eq. 5) over the window, the
+    average update rate (count − 1)/``span_s`` over its count − 1 pulse intervals (0 with
+    fewer than two updates, or with ``span_s=None``: no rate), the voltages, the saturated
+    fraction; ``observer_error_max``: (max |ê_θ − e_θ|,) with an observer, else ()."""
+    count = stats.count
+    dtype = stats.total.dtype
+    zero = jnp.zeros((), dtype)
+    mean, deviation = stats.mean_and_deviation()
+    rate = zero
+    if span_s is not None:
+        rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0),
+                         zero)
+    return Summary(
+        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
+        status=status, failed_at_update=failed_at, n_window_updates=count,
+        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
+        max_observer_error_rad=observer_error_max[0] if observer_error_max else None)
+
+
 def _cast(tree, dtype):
     def cast(x):
         if x is None:
@@ -234,14 +303,7 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     c_volt = (m.voltage_to_torque_Nm_per_V / J).astype(dtype)
     k_t = jnp.asarray(m.torque_constant_Nm_per_A, dtype)
     R_ = jnp.asarray(m.resistance_ohm, dtype)
-    kff = sc.controller.feedforward_gain_V_s_per_rad
-    if kff is None:  # a controller swapped in with eqx.tree_at: the plant's own k + BR/k
-        kff = m.feedforward_gain_V_s_per_rad
-    kff = jnp.asarray(kff, dtype)
-    ka = getattr(ref, "acceleration_gain_V_s2_per_rad", None)
-    if ka is None:  # docs/startup.md §1: the plant's own R J / k
-        ka = m.resistance_ohm * J / m.torque_constant_Nm_per_A
-    ka = jnp.asarray(ka, dtype)
+    kff, ka = feedforward_gains(sc, ref, dtype)
     measured = getattr(sc.controller, "schedule_on", "reference") == "measured"
     has_L = sc.plant.inductance_H is not None
     if has_L:
@@ -251,14 +313,7 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     delay = None if sc.actuator.delay_s is None else jnp.asarray(sc.actuator.delay_s, dtype)
     res = sc.encoder.timer_resolution_s
     res = None if res is None else jnp.asarray(res, dtype)
-    lim_V = sc.actuator.limit_V()
-    if lim_V is not None:
-        lim = jnp.asarray(lim_V, dtype)
-
-        def limit(u):
-            return jnp.clip(u, -lim, lim)
-    else:
-        limit = None
+    limit = voltage_limit(sc, dtype)
     zero = jnp.zeros((), dtype)
 
     speed_v = jax.vmap(ref.speed_at)
@@ -507,15 +562,11 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
         theta_last = theta_start + j_good.astype(dtype) * dth_  # where the state is (frozen)
         e_theta = ref.angle_advance_rad(theta_last, dt)  # true e_θ = θ_r(t_k) − θ_k (eq. 5)
         in_window = good & (j > settle_pulses)
-        saturated = (cmd.u_applied_V != cmd.u_command_V) if limit is not None else False
         first = in_window & (state.stats.count == 0)
         dt_first = jnp.where(first, dt, state.dt_first)
         theta_first = jnp.where(first, theta, state.theta_first)
-        stats = state.stats.update(good, in_window, e_theta, u, saturated)
-        obs = state.observer_error_max
-        if has_observer:
-            eh = aux["estimated_position_error_rad"]
-            obs = (jnp.where(in_window, jnp.maximum(obs[0], jnp.abs(eh - e_theta)), obs[0]),)
+        stats, obs = window_update(state.stats, state.observer_error_max, good, in_window,
+                                   e_theta, u, cmd, limit is not None, aux)
         new = ProfileState(dt=dt, dw=dw, current=cur, control=ctrl, u=u, u_prev=u_prev,
                            dt_seen=dt_seen, tr=tr, interval=interval_s, status=new_status,
                            failed_at=failed_at, j=j, j_good=j_good, stats=stats, dt_first=dt_first,
@@ -538,18 +589,12 @@ def event_driven_profile(sc: Scenario, loop: EventDriven, n_pulses: int, settle_
     final, ys = jax.lax.scan(jax.checkpoint(step, prevent_cse=False), state0, None,
                              length=n_pulses)
 
-    stats = final.stats
-    count = stats.count
-    mean, deviation = stats.mean_and_deviation()
+    count = final.stats.count
     theta_lastw = final.theta_first + (count - 1).astype(dtype) * dth_
     span_s = (ref.time_advance_s(final.theta_first, theta_lastw, panels=16)
               + (final.dt - final.dt_first))
-    rate = jnp.where(count > 1, (count - 1).astype(dtype) / jnp.where(count > 1, span_s, 1.0), zero)
-    summary = Summary(
-        deviation_rad=deviation, mean_position_error_rad=mean, update_rate_Hz=rate,
-        status=final.status, failed_at_update=final.failed_at, n_window_updates=count,
-        u_min_V=stats.u_min, u_max_V=stats.u_max, saturated_fraction=stats.saturated_fraction(),
-        max_observer_error_rad=final.observer_error_max[0] if has_observer else None)
+    summary = window_summary(final.stats, span_s, final.status, final.failed_at,
+                             final.observer_error_max)
     tr = None
     if trace:
         dts, dws, us, ucs, ets, ths, curs, ehs, dwhs = ys
