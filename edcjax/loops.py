@@ -4,8 +4,14 @@
   the spatial domain (eq. 3) as a fixed-step scan over pulses (:mod:`edcjax.spatial`).
 - :class:`TimeDriven`: the industrial baseline's sampling, updated every T_s, solved in
   the time domain with every pulse located and time-stamped (:mod:`edcjax.timedriven`).
+- :class:`TimeDomain`: eq. (1) integrated in time with ``diffrax.diffeqsolve`` (adaptive
+  step, a ``diffrax.Event`` root-found at every encoder pulse), the event-driven controller
+  at the pulses (``update="pulse"``) or the baseline at its samples (``update="sample"``);
+  it starts at rest, so it runs the start-up (:mod:`edcjax.timedomain`, docs/startup.md §3,
+  §4). With ``update="sample"`` a speed profile is refused: the baseline runs the start-up
+  from standstill, not print modes.
 
-Both take the same :class:`~edcjax.scenario.Scenario` and every controller of
+All take the same :class:`~edcjax.scenario.Scenario` and every controller of
 :mod:`edcjax.controllers` (the controller contract). A :class:`Window` says how many updates
 to run and which of them enter the summary statistics.
 """

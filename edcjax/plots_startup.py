@@ -42,11 +42,13 @@ def print_start_s(frame, target_rad_s: float, settle_s: float) -> float:
 
 
 def _handover_s(frame) -> float:
+    """The hand-over time as the kind's table gives it (StartupResult.handover_pulse, the last
+    time-domain pulse): the row just before the first spatial-phase (2) row; NaN without one."""
     ph = _col(frame, "phase")
     if ph is None:
         return math.nan
     idx = np.nonzero(ph == 2)[0]
-    return float(frame["t_s"].iloc[int(idx[0])]) if len(idx) else math.nan
+    return float(frame["t_s"].iloc[int(idx[0]) - 1]) if len(idx) and idx[0] >= 1 else math.nan
 
 
 def _with_rest(frame):

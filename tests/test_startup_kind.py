@@ -113,6 +113,39 @@ def test_startup_obeys_the_supply_and_the_full_voltage_bound(startup_run):
     assert np.isnan(m[m["controller"] == "baseline"]["handover_time_s"]).all()  # (empty: not run)
 
 
+def test_startup_handover_is_the_last_time_domain_pulse(startup_run):
+    """One definition of the hand-over (review bug 5): the table's handover_pulse is
+    StartupResult.handover_pulse, the LAST pulse of the time-domain loop (phase 1), the spatial
+    rows (phase 2) start at the next pulse, and handover_time_s is that pulse's time; exact
+    equality, both are copied from the same trace row."""
+    out, _ = startup_run
+    m = _table(out, "metrics")
+    tr = pd.read_parquet(out / "tables" / "traces.parquet")
+    hc2 = m[m["controller"] == "Hc2"]
+    assert len(hc2)
+    for _, r in hc2.iterrows():
+        g = tr[(tr["controller"] == "Hc2") & (tr["strategy"] == r["strategy"])].sort_values("pulse")
+        k = int(r["handover_pulse"])
+        at = g[g["pulse"] == k].iloc[0]
+        assert int(at["phase"]) == 1 and float(at["t_s"]) == float(r["handover_time_s"])
+        assert int(g[g["phase"] == 2]["pulse"].min()) == k + 1
+        assert int(g[g["phase"] == 1]["pulse"].max()) == k
+
+
+def test_handover_reads_the_result_not_the_first_spatial_row():
+    """_handover takes StartupResult.handover_pulse (and -1 means none), whatever the trace's
+    phase column says."""
+    from types import SimpleNamespace
+
+    fr = pd.DataFrame({"pulse": [1, 2, 3, 4, 5], "t_s": [0.1, 0.15, 0.18, 0.21, 0.23],
+                       "phase": [1, 1, 1, 2, 2]})
+    assert job._handover(SimpleNamespace(handover_pulse=np.int32(3)), fr) == (0.18, 3)
+    t, k = job._handover(SimpleNamespace(handover_pulse=np.array([-1, 3])), fr, 0)
+    assert math.isnan(t) and k == -1
+    assert job._handover(SimpleNamespace(handover_pulse=np.array([-1, 3])), fr, 1) == (0.18, 3)
+    assert job._handover(SimpleNamespace(), fr) == (0.18, 3)  # no attribute: from the trace
+
+
 def test_startup_metrics_table_matches_its_saved_traces(startup_run):
     """The overshoot and the peak voltage of the metrics table, recomputed from the trace the
     job saved (tables/traces.parquet): the job's plumbing, not the metric functions (those are

@@ -377,15 +377,30 @@ def trace_frame(res, i: int | None = None):
     return frame.reset_index(drop=True)
 
 
-def _handover(frame) -> tuple[float, int]:
-    """(time, row) of the first row in the spatial phase (2), or (NaN, -1)."""
+def _handover(res, frame, i: int | None = None) -> tuple[float, int]:
+    """(time, pulse) of the hand-over, one definition with :attr:`StartupResult.handover_pulse`
+    (docs/startup.md §4): the pulse k_h at which the spatial loop took over, i.e. the LAST
+    time-domain pulse (the spatial rows are k_h + 1, …), and its time t_(k_h); (NaN, -1)
+    without a hand-over (``handover_pulse < 1``: none, or the time domain failed).
+
+    A result without ``handover_pulse`` (not a StartupResult) falls back on the trace: the
+    last row before the first spatial-phase (2) row."""
+    k_h = getattr(res, "handover_pulse", None)
+    if k_h is not None:
+        k = int(np.asarray(k_h).reshape(-1)[0 if i is None else i])
+        if k < 1:
+            return math.nan, -1
+        if "pulse" in frame:
+            at = np.nonzero(frame["pulse"].to_numpy() == k)[0]
+            return (float(frame["t_s"].iloc[int(at[0])]) if len(at) else math.nan), k
+        return math.nan, k
     if "phase" not in frame:
         return math.nan, -1
     idx = np.nonzero(frame["phase"].to_numpy() == 2)[0]
-    if not len(idx):
+    if not len(idx) or idx[0] < 1:
         return math.nan, -1
-    k = int(idx[0])
-    return float(frame["t_s"].iloc[k]), int(frame["pulse"].iloc[k]) if "pulse" in frame else k
+    j = int(idx[0]) - 1
+    return float(frame["t_s"].iloc[j]), int(frame["pulse"].iloc[j]) if "pulse" in frame else j
 
 
 def _print_start_s(res, frame, strategy: str, cfg: dict, i: int | None = None) -> float:
@@ -473,7 +488,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             n_pulses = []
             for i in range(runs.batch + 1):
                 fr = trace_frame(res, i)
-                t_h, k_h = _handover(fr)
+                t_h, k_h = _handover(res, fr, i)
                 n_pulses.append(len(fr))
                 scen_rows.append({"controller": c, "strategy": s, "scenario": i, "nominal": i == 0,
                                   **{k: float(v[i]) for k, v in motors.items()}, **_metrics_row(res.metrics, i),
@@ -489,7 +504,7 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
             res, wall = runs.run(c, s)
             idx = None
         fr = trace_frame(res, idx)
-        t_h, k_h = _handover(fr)
+        t_h, k_h = _handover(res, fr, idx)
         rows.append({"controller": c, "strategy": s, **_metrics_row(res.metrics, idx),
                      "print_start_s": _print_start_s(res, fr, s, cfg, idx), "handover_time_s": t_h,
                      "handover_pulse": k_h, "n_pulses": int(len(fr)), "status": _status(res, idx),
@@ -526,11 +541,15 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
         "pulse distance).")
     out.table("metrics", metrics,
               "Start-up metrics (docs/startup.md §4): time_to_band_s = the first pulse time after which "
-              "|ω − ω_*| ≤ 1 % ω_* at every later pulse (NaN: never); overshoot_pct = 100 (max ω − ω_*)/ω_*; "
+              "|ω − ω_*| ≤ 1 % ω_* at every later pulse of the run (NaN: never); it depends on the window: "
+              "the run ends with the printing window, ω may still drift at its end, and a longer print_s can "
+              "move it later (or to NaN); overshoot_pct = 100 (max ω − ω_*)/ω_*; "
               "peak_current_A / peak_voltage_V = max |i| and |u| over the run; print_position_error_rad = e_θ "
               "at the first pulse at or after the start of printing; print_deviation_rad = max |e_θ − mean| "
-              f"over the printing window (spec {SPEC_DEVIATION_RAD:g} rad); the hand-over to the spatial scan "
-              "(H_c2; NaN: none); n_pulses = trace rows (encoder pulses: 1 PPR for H_c2, 12 PPR for the baseline); "
+              f"over the printing window (spec {SPEC_DEVIATION_RAD:g} rad); handover_pulse = "
+              "StartupResult.handover_pulse, the last pulse of the time-domain loop (the spatial scan's rows "
+              "start at the next pulse), handover_time_s = that pulse's time (H_c2; -1 / NaN: no hand-over); "
+              "n_pulses = trace rows (encoder pulses: 1 PPR for H_c2, 12 PPR for the baseline); "
               "window_covered: the rows reach the end of the printing window; wall_s includes compilation (and, "
               "for a controller of the tolerance batch, the batch: its run is the batch's scenario 0). Each "
               "controller's e_θ is read at its own encoder's pulses.")
@@ -541,7 +560,8 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
                "Start-up in the style of the paper's figs 6–7, per strategy (columns): the speed ω and the "
                "reference ω_r (dashed) against time; the position error e_θ = θ_r − θ (eq. 5) over the whole "
                "run; and over the printing window with the ± spec band about its mean. Dotted: the hand-over "
-               "to the spatial scan (H_c2); dash-dot: the start of printing. The first point of each line is the rest "
+               "to the spatial scan (H_c2; at handover_time_s, the last time-domain pulse); "
+               "dash-dot: the start of printing. The first point of each line is the rest "
                "state at t = 0, the others are the encoder's pulses.")
     out.figure("startup_drive", ps.drive_plot(traces, CONTROLLER_LABEL, limit),
                "Voltage u and armature current i against time during the start-up, per strategy: at every pulse "
