@@ -27,7 +27,10 @@ controller on a ramp re-anchored there. The job writes:
    the overshoot, the peak current and voltage, the position error e_θ (eq. 5) at the start
    of printing (t_print = the time the reference reaches ω_*, plus ``settle_s``) and the
    deviation max |e_θ − mean| over the printing window (``print_s`` long) after it; the
-   hand-over pulse and time (H_c2), the pulses simulated, the status and the wall time.
+   hand-over pulse (``StartupResult.handover_pulse``, the last time-domain pulse; the spatial
+   rows start at the next) and its time (H_c2), the pulses simulated, the status and the
+   wall time. ``time_to_band_s`` depends on the window: the run ends with it, and ω may still
+   drift at its end.
 2. **Traces** (figures ``startup_speed_error``, style of the paper's figs 6–7; ``startup_drive``):
    the speed ω and the reference ω_r, the position error e_θ over the whole run and over
    the printing window (± the 0.25 rad spec about its mean), voltage and current, against
