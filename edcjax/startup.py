@@ -189,6 +189,10 @@ class StartupMetrics(eqx.Module):
             printing window, as ``Summary.deviation_rad``); NaN if there are none.
         print_start_s: t_print itself.
         n_pulses: the valid rows (pulses) of the run.
+        saturated_fraction: the fraction of the closed-loop rows (phase ≥ 1: an update at
+            the pulse, or for the baseline the voltage its last sample set) at which the
+            supply limit clipped the output, |u_V| ≥ limit (to 1e-9 relative); NaN if the
+            run has no closed-loop row or no limit was given to :func:`startup_metrics`.
     """
 
     time_to_band_s: jnp.ndarray
@@ -199,17 +203,20 @@ class StartupMetrics(eqx.Module):
     print_deviation_rad: jnp.ndarray
     print_start_s: jnp.ndarray
     n_pulses: jnp.ndarray
+    saturated_fraction: jnp.ndarray
 
 
 def startup_metrics(t_s, omega_rad_s, current_before_A, current_after_A, u_before_V, u_V,
                     position_error_rad, valid, *, target_speed_rad_s,
-                    print_start_s) -> StartupMetrics:
+                    print_start_s, phase=None, voltage_limit_V=None) -> StartupMetrics:
     """The §4 metrics of one start-up from its per-pulse arrays (shape (n,), last axis the
     pulses in order); pure jnp, so ``jax.vmap`` gives a batch's.
 
     ``valid`` masks padded rows (they are ignored wherever they sit). ``target_speed_rad_s``
     is ω_*, ``print_start_s`` t_print (docs/startup.md §4). NaN, not an error, where a
     metric has no pulse to read (never in the band, no pulse after t_print).
+    ``phase`` (the trace's, None: every row closed loop) and ``voltage_limit_V`` give
+    ``saturated_fraction`` (NaN without a limit).
     """
     t = jnp.asarray(t_s)
     w = jnp.asarray(omega_rad_s)
@@ -241,20 +248,31 @@ def startup_metrics(t_s, omega_rad_s, current_before_A, current_after_A, u_befor
     n_print = jnp.sum(printing)
     mean = jnp.sum(jnp.where(printing, e, 0.0)) / jnp.maximum(n_print, 1)
     dev = jnp.max(jnp.where(printing, jnp.abs(e - mean), 0.0))
+    closed = valid if phase is None else valid & (jnp.asarray(phase) >= 1)
+    n_closed = jnp.sum(closed)
+    if voltage_limit_V is None:
+        saturated = nan
+    else:
+        lim = jnp.asarray(voltage_limit_V, t.dtype)
+        # the limit clips to exactly ±lim; 1e-9 relative absorbs the rounding of a clip
+        clipped = closed & (jnp.abs(jnp.asarray(u_V)) >= lim * (1.0 - 1e-9))
+        saturated = jnp.where(n_closed > 0, jnp.sum(clipped) / jnp.maximum(n_closed, 1), nan)
     return StartupMetrics(
         time_to_band_s=time_to_band, overshoot_pct=overshoot, peak_current_A=peak_current,
         peak_voltage_V=peak_voltage, print_position_error_rad=e_print,
         print_deviation_rad=jnp.where(any_print, dev, nan), print_start_s=t_print,
-        n_pulses=jnp.sum(valid))
+        n_pulses=jnp.sum(valid), saturated_fraction=jnp.asarray(saturated, t.dtype))
 
 
-def trace_metrics(trace: StartupTrace, *, target_speed_rad_s, print_start_s) -> StartupMetrics:
+def trace_metrics(trace: StartupTrace, *, target_speed_rad_s, print_start_s,
+                  voltage_limit_V=None) -> StartupMetrics:
     """:func:`startup_metrics` of a :class:`StartupTrace` (one scenario, or batched under
     ``jax.vmap``)."""
     return startup_metrics(trace.t_s, trace.omega_rad_s, trace.current_before_A,
                            trace.current_after_A, trace.u_before_V, trace.u_V,
                            trace.position_error_rad, trace.valid,
-                           target_speed_rad_s=target_speed_rad_s, print_start_s=print_start_s)
+                           target_speed_rad_s=target_speed_rad_s, print_start_s=print_start_s,
+                           phase=trace.phase, voltage_limit_V=voltage_limit_V)
 
 
 # --- per speed change of a profile (§4, the speed-profile kind) ------------------------------
@@ -352,20 +370,32 @@ class StartupResult(eqx.Module):
     Attributes:
         trace: the whole run, :class:`StartupTrace` (rows: pulses; padded, ``valid``).
         metrics: :class:`StartupMetrics` (docs/startup.md §4).
-        handover_pulse: the pulse at which the spatial loop took over (-1: none, the whole
-            window in the time domain, or the time domain failed). The first pulse ≥ 3 with
-            ω ≥ handover_fraction · ω_*, or the time-domain scan's last pulse if it has none.
-        status: :class:`~edcjax.status.Status` of the spatial part (0 ok; a stall or an
-            over-speed there freezes its rows, as in the spatial loop).
+        handover_pulse: the **last time-domain pulse** k_h: the pulse whose state (after
+            the controller's update there) is the spatial loop's
+            :class:`~edcjax.spatial_profile.SpatialStart`; the trace's rows up to k_h are
+            phase 0/1, the first spatial row (phase 2) is pulse k_h + 1. It is the first
+            pulse ≥ 3 with ω ≥ handover_fraction · ω_*, or the time-domain scan's last pulse
+            if it has none. -1 when there was no hand-over within the run: the whole window
+            in the time domain, the time domain failed, or k_h lies past the window's end
+            (never a pulse beyond the valid rows).
+        handover_time_s: t_(k_h), the true time of that pulse (NaN where handover_pulse is
+            -1).
+        status: :class:`~edcjax.status.Status` of the run: a failure of either loop (a
+            stall or an over-speed freezes the rows there, as in the spatial loop); else
+            ``STALLED`` if the run has no pulse, ``NOT_REACHED`` if ω never reached
+            (1 − 1 %) ω_* at a pulse, the run has no pulse in the printing window or its rows
+            stop short of t_end (``window_covered`` False); 0 ``OK`` only for a complete
+            start-up.
         window_covered: the rows reached the end of the window (t_end = t_print + print_s);
             False means the host-side pulse estimate was too small (then the metrics cover
             a shorter run: a bug to report, not a result).
         end_s: t_end, the end of the window.
     """
 
-    trace: StartupTrace
+    trace: StartupTrace | None
     metrics: StartupMetrics
     handover_pulse: jnp.ndarray
+    handover_time_s: jnp.ndarray
     status: jnp.ndarray
     window_covered: jnp.ndarray
     end_s: jnp.ndarray
@@ -375,6 +405,8 @@ class StartupResult(eqx.Module):
         scenario (``scenario=i``) or all with a ``scenario`` column (``None``)."""
         import pandas as pd
 
+        if self.trace is None:
+            raise ValueError("to_pandas('trace'): the run kept no trace (saveat=SaveAt(trace=False))")
         cols = {name: np.asarray(getattr(self.trace, name)) for name in
                 self.trace.__dataclass_fields__}
         valid = cols.pop("valid").astype(bool)
@@ -398,6 +430,7 @@ class StartupResult(eqx.Module):
         cols = {name: np.atleast_1d(np.asarray(getattr(self.metrics, name)))
                 for name in self.metrics.__dataclass_fields__}
         cols["handover_pulse"] = np.atleast_1d(np.asarray(self.handover_pulse))
+        cols["handover_time_s"] = np.atleast_1d(np.asarray(self.handover_time_s))
         cols["end_s"] = np.atleast_1d(np.asarray(self.end_s))
         cols["window_covered"] = np.atleast_1d(np.asarray(self.window_covered))
         cols["status"] = np.atleast_1d(np.asarray(self.status))
@@ -407,12 +440,15 @@ class StartupResult(eqx.Module):
         return frame
 
     def to_pandas(self, which: str = "metrics", scenario: int | None = None):
-        """``"metrics"`` (one row per scenario) or ``"trace"`` (one row per pulse)."""
-        if which == "metrics":
+        """``"metrics"`` (default; one row per scenario, the start-up's counterpart of
+        :meth:`edcjax.result.Result.to_pandas`'s default ``"summary"``, which is accepted as
+        an alias) or ``"trace"`` (one row per pulse)."""
+        if which in ("metrics", "summary"):
             return self.metrics_frame()
         if which == "trace":
             return self.trace_frame(scenario)
-        raise ValueError(f"to_pandas: which must be 'metrics' or 'trace', got {which!r}")
+        raise ValueError(f"to_pandas: which must be 'metrics' (alias 'summary') or 'trace', "
+                         f"got {which!r}")
 
 
 # --- host-side plan: how many rows the fixed-length parts need -------------------------------
@@ -683,9 +719,35 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     covered = jnp.any(valid & (rows["t_s"] > t_end))
     valid = valid & (rows["t_s"] <= t_end)
     trace = _compact(rows, valid)
-    metrics = trace_metrics(trace, target_speed_rad_s=w_star, print_start_s=t_print)
-    return StartupResult(trace=trace, metrics=metrics, handover_pulse=k_h, status=status,
-                         window_covered=covered, end_s=t_end)
+    metrics = trace_metrics(trace, target_speed_rad_s=w_star, print_start_s=t_print,
+                            voltage_limit_V=lim)
+    # the hand-over is reported only where its pulse is a row of the run (within the window)
+    if hands_over:
+        in_run = (k_h >= 1) & jnp.any(trace.valid & (trace.pulse == k_h))
+        k_h = jnp.where(in_run, k_h, -1)
+        t_h = jnp.where(in_run, jnp.asarray(td.start.time_s, dtype), jnp.nan)
+    else:
+        t_h = jnp.asarray(jnp.nan, dtype)
+    status = _outcome(status, trace, metrics, covered, w_star)
+    return StartupResult(trace=trace, metrics=metrics, handover_pulse=k_h, handover_time_s=t_h,
+                         status=status, window_covered=covered, end_s=t_end)
+
+
+def _outcome(status, trace, metrics, covered, w_star):
+    """The run's status (docs/startup.md §4): a failure of the loops stands; otherwise a run
+    with no pulse is ``STALLED`` (the motor never turned one pulse distance) and one whose
+    speed never reached the band's lower edge (1 − 1 %) ω_* at a pulse, that has no pulse in
+    the printing window, or whose rows stop before t_end is ``NOT_REACHED``; ``OK`` only for
+    a complete start-up. (A run that reached ω_* but oscillates out of the band at its end
+    is OK with ``time_to_band_s`` NaN: the band is a metric, reaching ω_* the outcome.)"""
+    from .status import Status
+
+    w_max = jnp.max(jnp.where(trace.valid, trace.omega_rad_s, -jnp.inf))
+    reached = w_max >= (1.0 - BAND_FRACTION) * w_star
+    incomplete = ~reached | jnp.isnan(metrics.print_position_error_rad) | ~covered
+    outcome = jnp.where(metrics.n_pulses == 0, Status.STALLED,
+                        jnp.where(incomplete, Status.NOT_REACHED, Status.OK))
+    return jnp.where(status == Status.OK, outcome, status).astype(jnp.int32)
 
 
 def _check(sc, su, loop, print_s, spatial_loop):
@@ -725,6 +787,66 @@ def _check(sc, su, loop, print_s, spatial_loop):
                              "concrete (the window's pulse count is sized on the host)")
 
 
+def _spatial_substeps(sc, su, loop, spatial_loop):
+    """The spatial part's loop, with enough RK4 sub-steps for the inductance.
+
+    The spatial loop's explicit RK4 is stable for the third-order plant only with
+    h·R/(L·ω) ≤ 2.5 (h = Δθ/substeps), the check of :func:`edcjax.simulate`
+    (``edcjax.simulation._check_profile``, reused here, not copied). After the hand-over the
+    motor runs at ≥ ``handover_fraction`` · ω_*, so the check is made for a profile from
+    that speed (or the profile's lowest non-zero speed, if lower) to its highest.
+    ``spatial_loop=None``: ``EventDriven()`` with its default 4 sub-steps, or the fewest
+    sub-steps that pass the check if 4 are too few (doubling, then bisection; host side).
+    An explicit ``spatial_loop`` with too few sub-steps is refused in one line (the check's
+    message names the sub-steps needed). No check without a hand-over (nothing spatial).
+    """
+    import dataclasses
+
+    from .loops import EventDriven
+    from .profiles import SpeedProfile
+    from .simulation import _check_profile
+
+    chosen = EventDriven() if spatial_loop is None else spatial_loop
+    if not (su.hands_over and loop.update == "pulse") or sc.plant.inductance_H is None:
+        return chosen
+    speeds = _np(sc.reference.speeds_rad_s)
+    w_star = speeds[..., -1]
+    w_lo = float(np.min(np.minimum(float(su.handover_fraction) * w_star,
+                                   np.min(speeds[..., 1:], axis=-1))))
+    w_hi = float(np.max(speeds))
+    ref = SpeedProfile.ramp(w_lo, w_hi, length_rad=1.0) if w_hi > w_lo \
+        else SpeedProfile.constant(w_lo)
+    probe = eqx.tree_at(lambda s: s.reference, sc, ref)
+
+    def passes(n):
+        try:
+            _check_profile(probe, dataclasses.replace(chosen, substeps=n))
+        except ValueError as err:
+            if "substeps" not in str(err):
+                raise
+            return False
+        return True
+
+    if spatial_loop is not None:
+        try:
+            _check_profile(probe, spatial_loop)
+        except ValueError as err:
+            if "substeps" in str(err):
+                raise ValueError(f"startup: spatial_loop.{err} (after the hand-over at "
+                                 f">= {w_lo:g} rad/s)") from None
+        return spatial_loop
+    n = chosen.substeps
+    if passes(n):
+        return chosen
+    lo, hi = n, 2 * n
+    while not passes(hi):
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if passes(mid) else (mid, hi)
+    return dataclasses.replace(chosen, substeps=hi)
+
+
 @functools.partial(jax.jit, static_argnames=("su", "loop", "spatial_loop", "print_s", "plan",
                                              "batched"))
 def _solve(sc, *, su, loop, spatial_loop, print_s, plan, batched):
@@ -748,20 +870,32 @@ def startup(sc, startup: StartUp, loop, *, print_s: float, spatial_loop=None,
     valid rows come first (:class:`StartupTrace`). ``startup.handover_fraction = inf``
     (and ``loop.update = "sample"``, the baseline) runs the whole window in time.
 
-    ``saveat`` is accepted for the signature of :func:`edcjax.simulate`; the trace is
-    always kept (the metrics are computed from it; a start-up has few pulses).
+    ``spatial_loop=None``: ``EventDriven()`` (4 RK4 sub-steps), raised to the fewest
+    sub-steps the inductance needs after the hand-over (:func:`_spatial_substeps`); an
+    explicit ``spatial_loop`` with too few is refused in one line naming the sub-steps
+    needed.
+
+    ``saveat`` (:class:`~edcjax.result.SaveAt`, or None: keep the trace):
+    ``SaveAt(trace=False)`` returns the metrics only (``trace`` is None; the metrics are
+    still computed from the whole run inside the compiled function).
 
     Returns:
         :class:`StartupResult` (``trace``, ``metrics``, ``to_pandas()``).
     """
-    del saveat
-    _check(sc, startup, loop, print_s, spatial_loop)
-    from .loops import EventDriven
+    from .result import SaveAt
 
-    spatial_loop = EventDriven() if spatial_loop is None else spatial_loop
+    if saveat is not None and not isinstance(saveat, SaveAt):
+        raise ValueError(f"startup: saveat must be an edcjax.SaveAt or None, got "
+                         f"{type(saveat).__name__}")
+    keep_trace = saveat is None or bool(saveat.trace)
+    _check(sc, startup, loop, print_s, spatial_loop)
+
+    spatial_loop = _spatial_substeps(sc, startup, loop, spatial_loop)
     plan = _plan(sc, startup, loop, float(print_s))
     shape = sc.batch_shape
     if len(shape) > 1:
         raise ValueError(f"startup: a batch has one leading axis, got shape {shape}")
-    return _solve(sc, su=startup, loop=loop, spatial_loop=spatial_loop, print_s=float(print_s),
-                  plan=plan, batched=bool(shape))
+    res = _solve(sc, su=startup, loop=loop, spatial_loop=spatial_loop, print_s=float(print_s),
+                 plan=plan, batched=bool(shape))
+    return res if keep_trace else eqx.tree_at(lambda r: r.trace, res, None,
+                                              is_leaf=lambda x: x is None)

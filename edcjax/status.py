@@ -19,6 +19,7 @@ class Status(enum.IntEnum):
     NONFINITE = 2
     OVERSPEED = 3
     INVALID = 4
+    NOT_REACHED = 5
 
     @property
     def message(self) -> str:
@@ -39,6 +40,12 @@ _MESSAGES = {
     Status.INVALID: (
         "invalid scenario: a leaf traced under jit/grad (delay, voltage limit, inductance, "
         "timer resolution, speed) is outside its valid range; nothing was simulated"
+    ),
+    Status.NOT_REACHED: (
+        "start-up incomplete: the motor's speed never reached the target band (within 1 % of "
+        "ω_*), or the run has no pulse in the printing window (e.g. the supply "
+        "limit is too low for the target speed); the metrics cover the run as it went "
+        "(docs/startup.md §4)"
     ),
 }
 

@@ -781,12 +781,18 @@ class _Start:
         (T_k, ω̂_k, the estimator's new (stamp, θ, v, T))."""
         c_prev, th_prev, v_prev, T_prev = est
         T_k = stamp - c_prev
-        v2 = jnp.where(T_k > 0, (theta_k - th_prev) / jnp.where(T_k > 0, T_k, 1.0), jnp.inf)
+        # Double where: the arithmetic sees only finite values (T = 1 where T_k = 0, which
+        # every iteration without a new pulse has), the inf is selected last. An inf inside
+        # the product (v2 − v_prev) · T_k would give 0 · inf = NaN in the reverse pass even
+        # where the forward value is masked (jax.grad through the "ramp" anchor).
+        moved = T_k > 0
+        v2 = (theta_k - th_prev) / jnp.where(moved, T_k, 1.0)
         if self.estimate == "period":
             w_hat = v2
         else:
             w_hat = v2 + (v2 - v_prev) * T_k / jnp.where(T_prev + T_k > 0, T_prev + T_k, 1.0)
-        return T_k, w_hat, (stamp, theta_k, jnp.where(jnp.isfinite(v2), v2, self.cm.zero), T_k)
+        w_hat = jnp.where(moved, w_hat, jnp.inf)
+        return T_k, w_hat, (stamp, theta_k, jnp.where(moved, v2, self.cm.zero), T_k)
 
     def anchor(self, starts_here, w_hat, theta_k, stamp, old):
         """The "ramp" reference's anchor (ω̂_N, θ_N, c_N) set at pulse N (ω_* for a
