@@ -721,6 +721,14 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
     trace = _compact(rows, valid)
     metrics = trace_metrics(trace, target_speed_rad_s=w_star, print_start_s=t_print,
                             voltage_limit_V=lim)
+    # the peaks between the pulses (docs/startup.md §4): every time-domain segment that
+    # starts before t_end (t = 0+, the ramp's cap, delayed outputs, samples, dense interior)
+    if td.peak_current_A is not None:
+        seg = td.peak_start_s < t_end
+        metrics = eqx.tree_at(
+            lambda m: (m.peak_current_A, m.peak_voltage_V), metrics,
+            (jnp.maximum(metrics.peak_current_A, jnp.max(jnp.where(seg, td.peak_current_A, 0.0))),
+             jnp.maximum(metrics.peak_voltage_V, jnp.max(jnp.where(seg, td.peak_voltage_V, 0.0)))))
     # the hand-over is reported only where its pulse is a row of the run (within the window)
     if hands_over:
         in_run = (k_h >= 1) & jnp.any(trace.valid & (trace.pulse == k_h))

@@ -225,14 +225,25 @@ class _Plant:
 
 
     def solve_affine(self, t0, y0, t1, u0, slope, gap, base):
-        """:meth:`solve` with u(t) = u0 + slope · t (the open-loop voltage ramp of §4)."""
+        """:meth:`solve` with u(t) = u0 + slope · t (the open-loop voltage ramp of §4).
+        Returns (t, y, hit, ok, steps, (max |i|, max |u|) at :data:`PEAK_POINTS` interior
+        points of the segment, from the solver's dense output)."""
         sol = diffrax.diffeqsolve(
             self.term, self.solver, t0, t1, None, y0, (u0, gap, base, slope),
-            saveat=diffrax.SaveAt(t1=True), stepsize_controller=self.controller,
+            saveat=diffrax.SaveAt(t1=True, dense=True), stepsize_controller=self.controller,
             event=self.event, max_steps=self.max_steps, throw=False)
         okay = _okay(sol.result)
-        return (sol.ts[-1], tuple(c[-1] for c in sol.ys), jnp.asarray(sol.event_mask) & okay,
-                okay, sol.stats["num_steps"])
+        t_hit = sol.ts[-1]
+        # interior points of [t0, t_hit] (the ends are the caller's: the switches there)
+        frac = jnp.arange(1, PEAK_POINTS + 1, dtype=t_hit.dtype) / (PEAK_POINTS + 1)
+        span = jnp.where(okay & (t_hit > t0), t_hit - t0, 0.0)
+        ts = t0 + span * frac
+        ys = jax.vmap(sol.evaluate)(ts)
+        us = u0 + slope * ts
+        cur = jnp.abs(self.current(ys, us))
+        peaks = (jnp.max(jnp.where(jnp.isfinite(cur), cur, 0.0)), jnp.max(jnp.abs(us)))
+        return (t_hit, tuple(c[-1] for c in sol.ys), jnp.asarray(sol.event_mask) & okay,
+                okay, sol.stats["num_steps"], peaks)
 
 
 class _Reference:
@@ -662,6 +673,15 @@ default ``max_segment_s``): from rest the pulse intervals are long, so no speed 
 relative to ω_r applies (docs/startup.md §4)."""
 
 
+PEAK_POINTS = 16
+"""Interior points per start-up segment at which the dense output (the solver's own
+interpolant, of the method's order) is read for the peak current and voltage (docs/startup.md
+§4). A segment is at most a pulse interval or a sample period; an interior maximum of |i| is
+found to within the interpolant's error plus the curvature between points: for a smooth
+maximum of height I and width w ≳ the segment, (π/17)²/2 ≈ 2 % of its rise at worst, far
+less in the cases measured (the peaks of the start-up lie at the switches)."""
+
+
 class TimeDomainStartup(NamedTuple):
     """What :func:`time_domain_startup` returns.
 
@@ -683,6 +703,12 @@ class TimeDomainStartup(NamedTuple):
         handover_pulse: k of the hand-over (int32), −1 if none.
         speed_estimate_rad_s: ω̂ at each row's pulse (NaN where no row).
         steps: the solver's steps over the run (int32).
+        peak_current_A, peak_voltage_V: per scan iteration (segment), max |i| and |u| over
+            it: the segment's start, :data:`PEAK_POINTS` interior points of the dense output,
+            its end before and after the switches there (the ramp capped at the limit, a
+            delayed output acting, the update's output); 0 where the iteration did not run
+            (after the hand-over, a failure).
+        peak_start_s: the start time of each segment (to mask them by the window's end).
     """
 
     result: Result
@@ -690,6 +716,9 @@ class TimeDomainStartup(NamedTuple):
     handover_pulse: jnp.ndarray
     speed_estimate_rad_s: jnp.ndarray
     steps: jnp.ndarray
+    peak_current_A: jnp.ndarray = None
+    peak_voltage_V: jnp.ndarray = None
+    peak_start_s: jnp.ndarray = None
 
 
 class _Start:
@@ -755,8 +784,8 @@ class _Start:
         t_end = jnp.where(done, c.t, jnp.minimum(t_sched, c.t + STALL_S))
         # u(t) = u0 + slope · t over the segment (slope > 0 only on the open-loop ramp); an
         # instant already reached (the sample at t = 0) runs without integrating
-        t1, y1, hit, solved, steps = cm.plant.solve_affine(c.t, c.y, t_end, c.u0, c.slope,
-                                                           gap, base)
+        t1, y1, hit, solved, steps, inner = cm.plant.solve_affine(c.t, c.y, t_end, c.u0,
+                                                                  c.slope, gap, base)
         hit = hit & ~done
         at_sched = ~hit & ~done & solved & (t_end == t_sched)
         y1 = (jnp.where(hit, y1[0] - gap, y1[0]),) + tuple(y1[1:])
@@ -773,7 +802,26 @@ class _Start:
             u0 = jnp.where(is_out, pend[1], u0)
             slope = jnp.where(is_out, cm.zero, slope)
             pend = (pend[0], pend[1], pend[2] & ~is_out)
+        # the segment's extremes (docs/startup.md §4): start, interior (dense output), end
+        # with the voltage acting before and after the switches there
+        plant = cm.plant
+        u_start, u_pre, u_post = c.u0 + c.slope * c.t, c.u0 + c.slope * t1, u0 + slope * t1
+        i_ends = jnp.stack([plant.current(c.y, u_start), plant.current(y1, u_pre),
+                            plant.current(y1, u_post)])
+        peak_i = jnp.maximum(inner[0], jnp.max(jnp.abs(i_ends)))
+        peak_u = jnp.maximum(inner[1], jnp.max(jnp.abs(jnp.stack([u_start, u_pre, u_post]))))
+        self.last_peaks = (peak_i, peak_u)
         return t1, y1, hit, at_sched, t_end, finite, steps, (u0, slope, pend)
+
+    def peaks_after(self, run, t0, y1, t1, u0, slope):
+        """(t0, max |i|, max |u|) of an iteration: the segment's (:meth:`segment`) and the
+        update's output acting at its end; zeros where the iteration did not run."""
+        u = u0 + slope * t1
+        i = jnp.abs(self.cm.plant.current(y1, u))
+        peak_i = jnp.maximum(self.last_peaks[0], i)
+        peak_u = jnp.maximum(self.last_peaks[1], jnp.abs(u))
+        ok = run & jnp.isfinite(peak_i) & jnp.isfinite(peak_u)
+        return (t0, jnp.where(ok, peak_i, 0.0), jnp.where(ok, peak_u, 0.0))
 
     def speed_estimate(self, est, theta_k, stamp):
         """ω̂_k from the stamps (§4; the rest state counts as pulse 0): "period" v_2 =
@@ -986,13 +1034,15 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
             u_out=jnp.where(upd, u_app, c.u_out), status=status, failed_at=failed_at,
             stats=stats, steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
         cur = plant.current(y1, u_row)
+        peaks = st.peaks_after(~done & good, c.t, y1, t1, u0, slope)
         row = (jnp.where(pulse_ok, k1, 0),
                (t1, theta_k, w1, u_row, jnp.where(act, cmd.u_command_V, u_row),
                 cur, jnp.where(act, -dt_seen, zero), e_theta,
-                jnp.where(act, w_r, jnp.nan), jnp.where(act, 1, 0).astype(jnp.int32), w_hat))
+                jnp.where(act, w_r, jnp.nan), jnp.where(act, 1, 0).astype(jnp.int32), w_hat),
+               peaks)
         return new, row
 
-    final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
+    final, (rows, vals, peaks) = jax.lax.scan(body, carry0, None, length=n_iterations)
     trace, what = st.trace(rows, vals, n_iterations)
     summary = window_summary(final.stats, None, final.status, final.failed_at)
     result = Result(summary=summary, trace=trace, loop="time_domain")
@@ -1014,7 +1064,9 @@ def time_domain_startup(sc: Scenario, startup, loop: TimeDomain, n_iterations: i
     k_h = jnp.where(final.handed, final.k, -1).astype(jnp.int32)
     del aux0
     return TimeDomainStartup(result=result, start=start, handover_pulse=k_h,
-                             speed_estimate_rad_s=what, steps=final.steps)
+                             speed_estimate_rad_s=what, steps=final.steps,
+                             peak_start_s=peaks[0], peak_current_A=peaks[1],
+                             peak_voltage_V=peaks[2])
 
 
 class _SampleStartCarry(NamedTuple):
@@ -1154,14 +1206,15 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
             steps=c.steps + jnp.where(done, 0, steps).astype(jnp.int32))
         # the pulse row: u acting at t_k, e_θ = θ_r(t_k) − θ_k once the PD acts
         u_row = u0 + slope * t1
+        peaks = st.peaks_after(~done & good, c.t, y1, t1, u0, slope)
         th_r, w_r, _ = reference_at(t1, anchor)
         e_theta = jnp.where(c.closed, th_r - theta_k, zero)
         row = (jnp.where(pulse_ok, k1, 0),
                (t1, theta_k, y1[1], u_row, u_row, plant.current(y1, u_row), zero, e_theta,
-                jnp.where(c.closed, w_r, jnp.nan), c.closed.astype(jnp.int32), w_hat))
+                jnp.where(c.closed, w_r, jnp.nan), c.closed.astype(jnp.int32), w_hat), peaks)
         return new, row
 
-    final, (rows, vals) = jax.lax.scan(body, carry0, None, length=n_iterations)
+    final, (rows, vals, peaks) = jax.lax.scan(body, carry0, None, length=n_iterations)
     trace, what = st.trace(rows, vals, n_iterations)
     summary = Summary(
         deviation_rad=zero, mean_position_error_rad=zero, update_rate_Hz=1.0 / T,
@@ -1175,4 +1228,6 @@ def _startup_sample(sc: Scenario, startup, loop: TimeDomain, n_iterations: int):
         u_V=final.u0, last_interval_s=final.est[3], reference=prof, u_next_V=None)
     return TimeDomainStartup(result=result, start=start,
                              handover_pulse=jnp.asarray(-1, jnp.int32),
-                             speed_estimate_rad_s=what, steps=final.steps)
+                             speed_estimate_rad_s=what, steps=final.steps,
+                             peak_start_s=peaks[0], peak_current_A=peaks[1],
+                             peak_voltage_V=peaks[2])

@@ -370,3 +370,180 @@ def test_profile_metrics_of_a_spatial_run():
     assert np.all(np.isfinite(nominal.settling_time_s)) and np.all(nominal.settling_time_s > 0)
     # kd = 8 rings longer: where it does not settle before the hold's last quarter, NaN
     np.testing.assert_array_equal(np.isnan(df.settling_time_s), np.isnan(df.settling_pulses))
+
+
+# --- review 21: the engine's fixes (bugs 1, 3, 4, 6; saveat, to_pandas) ----------------------
+
+
+def test_saturated_fraction_on_a_hand_made_trace():
+    phase = np.array([0, 1, 1, 1, 1, 1, 1, 1])
+    m = startup_metrics(T, OMEGA, I_BEFORE, I_AFTER, U_BEFORE, U, E, VALID,
+                        target_speed_rad_s=W_STAR, print_start_s=0.45, phase=phase,
+                        voltage_limit_V=24.0)
+    # closed-loop valid rows: pulses 2..6 (5 rows), at the limit only pulse 2 (|−24| = 24 V);
+    # pulse 1 (12 V) is open loop, the padded rows (99 V, above the limit) are masked: 1/5
+    assert float(m.saturated_fraction) == pytest.approx(0.2, abs=1e-15)
+    assert np.isnan(float(_metrics().saturated_fraction))  # no limit given: NaN, not 0
+
+
+def test_outcome_status_of_incomplete_startups():
+    from edcjax.startup import _outcome
+    from edcjax.status import Status, status_message
+
+    def outcome(w, valid, e_print=0.1, covered=True, status=0):
+        tr = SimpleNamespace(valid=jnp.asarray(valid), omega_rad_s=jnp.asarray(w, float))
+        m = SimpleNamespace(n_pulses=jnp.sum(jnp.asarray(valid)),
+                            print_position_error_rad=jnp.asarray(e_print, float))
+        return int(_outcome(jnp.asarray(status), tr, m, jnp.asarray(covered), 100.0))
+
+    w, v = [50.0, 99.0, 101.0, 300.0], [True, True, True, False]
+    assert outcome(w, v) == Status.OK  # 99 ≥ (1 − 1 %) · 100 at a valid pulse
+    assert outcome([50.0, 98.9, 80.0, 300.0], v) == Status.NOT_REACHED  # 300 is padding
+    assert outcome(w, [False] * 4) == Status.STALLED  # no pulse at all (bug 4)
+    assert outcome(w, v, e_print=math.nan) == Status.NOT_REACHED  # no printing pulse
+    assert outcome(w, v, covered=False) == Status.NOT_REACHED
+    assert outcome(w, v, status=Status.OVERSPEED) == Status.OVERSPEED  # a failure stands
+    assert "target band" in status_message(Status.NOT_REACHED)
+
+
+def test_speed_estimate_gradient_finite_without_a_new_pulse():
+    # Bug 1: every scan iteration computes ω̂; one without a new pulse (T_k = 0: after the
+    # hand-over, a scheduled instant) gave ω̂ = inf inside (v2 − v1) · T_k, and 0 · inf = NaN
+    # in the reverse pass although the forward value was masked by a where.
+    from edcjax.timedomain import _Common, _Start
+
+    sc = _scenario()
+    su = StartUp(strategy="ramp")
+    st = _Start(sc, su, _Common(sc, TD, startup=True))
+
+    def masked(c):  # the stamp equals the last one: no interval; the estimate is discarded
+        est = (c, 1.0, 50.0, 0.01)
+        _, w_hat, new = st.speed_estimate(est, 2.0 + c, c)
+        return jnp.where(jnp.isfinite(w_hat), w_hat, 0.0) + sum(new)
+
+    g = jax.grad(masked)(0.02)
+    assert bool(jnp.isfinite(g))
+    assert float(jax.grad(lambda c: st.speed_estimate((0.0, 0.0, 0.0, 0.0), 1.0, c)[1])(0.02)) \
+        == pytest.approx(-2.0 / 0.02 ** 2, rel=1e-12)  # ω̂_1 = 2 θ_1 / t_1 (§4), d/dt_1
+
+
+def test_spatial_substeps_chosen_or_refused_for_the_inductance():
+    # Bug 3: after the hand-over (ω ≥ ω_*/2 = 194 rad/s) the spatial RK4 needs
+    # h·R/(L·ω/2) ≤ 2.5 (edcjax.simulate's check, reused): L = 1 mH needs 26 sub-steps.
+    from edcjax.simulation import _check_profile
+    from edcjax.startup import _spatial_substeps
+
+    sc = _scenario().replace(plant=_scenario().plant.replace(inductance_H=1e-3))
+    chosen = _spatial_substeps(sc, StartUp(), TD, None)
+    assert chosen.substeps == 26
+    probe = sc.replace(reference=SpeedProfile.constant(TARGET / 2))
+    _check_profile(probe, chosen)  # passes at 26 …
+    with pytest.raises(ValueError, match="substeps >= 26"):
+        _check_profile(probe, EventDriven(substeps=25))  # … and 25 is too few
+    with pytest.raises(ValueError, match=r"startup: spatial_loop\.substeps = 4 .* >= 26") as err:
+        startup(sc, StartUp(), TD, print_s=PRINT_S, spatial_loop=EventDriven(substeps=4))
+    assert "\n" not in str(err.value)
+    # no inductance, or no hand-over: the loop as given
+    assert _spatial_substeps(_scenario(), StartUp(), TD, None).substeps == 4
+    assert _spatial_substeps(sc, StartUp(handover_fraction=math.inf), TD, None).substeps == 4
+
+
+def test_unreachable_target_is_not_ok():
+    # Bug 6: at 5 V the motor's no-load speed (~166 rad/s here) is below ω_* = 388 rad/s
+    from edcjax.status import Status
+
+    sc = _scenario().replace(actuator=_scenario().actuator.replace(voltage_limit_V=5.0))
+    res = startup(sc, StartUp(), TD, print_s=0.1)
+    m = res.metrics
+    n = int(m.n_pulses)
+    assert int(res.status) == Status.NOT_REACHED and n > 0
+    # the hand-over pulse is never past the valid rows (here: none within the window)
+    k_h = int(res.handover_pulse)
+    assert k_h == -1 and math.isnan(float(res.handover_time_s)) or 1 <= k_h <= n
+    assert float(m.saturated_fraction) > 0.9  # the limit clips (nearly) every update
+    assert float(np.max(res.to_pandas("trace").omega_rad_s)) < 0.5 * TARGET
+    # bug 2b: the peak current is i(0+) = u(0)/R, the limit applied from rest (omega = 0)
+    R = float(sc.plant.motor.resistance_ohm)
+    assert float(m.peak_current_A) == pytest.approx(5.0 / R, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_ramp_handover_gradient_matches_central_differences():
+    # Bug 1 on the whole path (the fast test above pins the op); ~2 min, so marked slow.
+    # rel 1e-3: central differences with h = 1e-3 have a truncation error ~h^2 f'''/6, far
+    # below 1e-6 relative here; the adaptive steps move smoothly with kd (measured: 1e-8
+    # relative at h = 1e-4). A NaN, a dropped dependence or a wrong sign fails it.
+    from edcjax.controllers import hc2
+
+    prof = SpeedProfile.ramp(0.0, TARGET, duration_s=0.3)  # the review's case
+
+    def m(kd):
+        sc = Scenario.build(speed_rad_s=TARGET, voltage_limit_V=24.0, controller=hc2(kd=kd))
+        sc = sc.replace(reference=prof)
+        return startup(sc, StartUp(strategy="ramp"), TD, print_s=0.1).metrics.print_position_error_rad
+
+    g = float(jax.grad(m)(12.0))
+    h = 1e-3
+    fd = (float(m(12.0 + h)) - float(m(12.0 - h))) / (2 * h)
+    assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-3)
+
+
+def test_saveat_and_to_pandas_alias(edc_runs):
+    from edcjax.result import SaveAt
+
+    handed, _ = edc_runs
+    assert handed.to_pandas("summary").equals(handed.to_pandas())  # the alias of "metrics"
+    k_h = int(handed.handover_pulse)
+    row = handed.to_pandas("trace").set_index("pulse").loc[k_h]
+    assert float(handed.handover_time_s) == float(row.t_s)  # the last time-domain pulse
+    assert int(row.phase) == 1
+    sc = _scenario()
+    lean = startup(sc, StartUp(), TD, print_s=PRINT_S, spatial_loop=SPATIAL,
+                   saveat=SaveAt(trace=False))  # the same compiled run: a cache hit
+    assert lean.trace is None
+    assert float(lean.metrics.print_deviation_rad) == float(handed.metrics.print_deviation_rad)
+    with pytest.raises(ValueError, match="saveat"):
+        startup(sc, StartUp(), TD, print_s=PRINT_S, saveat=True)
+
+
+def test_ramp_peak_current_between_pulses_vs_scipy_dense(ramp_run):
+    # Bug 2: the open-loop ramp u = min(200 t, 24 V) drives i = (u − k ω)/R up to its peak at
+    # t = 0.12 s, where u reaches the limit, between pulses 1 and 2: no pulse row sees it.
+    # Independent: solve_ivp (DOP853, rtol 1e-12) of eq. (1) from rest, its dense output on a
+    # 1 µs grid over [0, t_2] (pulse 2 at θ = 4π); the run's peak is the larger of that and
+    # the closed-loop rows (from pulse 2 on, where u switches at the pulses).
+    from scipy.integrate import solve_ivp
+
+    sc = _scenario()
+    m = sc.plant.motor
+    J, k, R, B = (float(getattr(m, n)) for n in ("inertia_kgm2", "torque_constant_Nm_per_A",
+                                                   "resistance_ohm", "damping_Nms_per_rad"))
+    assert float(sc.disturbance.load_Nm) == 0.0  # the test's plant has no load
+
+    def u(t):
+        return min(200.0 * t, 24.0)
+
+    def rhs(t, y):
+        return [y[1], (k * (u(t) - k * y[1]) / R - B * y[1]) / J]
+
+    pulse2 = lambda t, y: y[0] - 4.0 * math.pi  # noqa: E731
+    pulse2.terminal = True
+    # max_step 1 ms: the kink of u at 0.12 s is not stepped over blindly
+    sol = solve_ivp(rhs, (0.0, 1.0), [0.0, 0.0], method="DOP853", rtol=1e-12, atol=1e-12,
+                    dense_output=True, events=pulse2, max_step=1e-3)
+    # a 1 µs grid and the kink itself (i has its corner at 0.12 s: a grid point beside it
+    # would miss ~slope · 1 µs ≈ 1e-4 A; elsewhere i is smooth, its grid error ≪ 1e-6 A)
+    ts = np.union1d(np.linspace(0.0, sol.t[-1], 200001), [0.12])
+    i_open = (np.minimum(200.0 * ts, 24.0) - k * sol.sol(ts)[1]) / R
+    rows = ramp_run.to_pandas("trace")
+    closed = rows[rows.pulse >= 2]
+    true_peak = max(float(np.max(np.abs(i_open))),
+                    float(np.max(np.abs(closed[["current_before_A", "current_after_A"]].to_numpy()))))
+    t_peak = float(ts[np.argmax(i_open)])
+    assert t_peak == pytest.approx(0.12, abs=1e-12)  # the ramp reaches 24 V there
+    # the engine's dense output at 16 points per segment plus the segment ends (t_cap is a
+    # scheduled instant): the true peak to the solvers' accuracy (1e-6 A)
+    assert float(ramp_run.metrics.peak_current_A) == pytest.approx(true_peak, abs=1e-6)
+    assert float(ramp_run.metrics.peak_current_A) > float(np.max(np.abs(
+        rows[["current_before_A", "current_after_A"]].to_numpy()))) + 0.5  # rows miss it
+    assert float(ramp_run.metrics.peak_voltage_V) == 24.0
