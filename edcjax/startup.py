@@ -30,8 +30,10 @@ Choices where docs/startup.md leaves room (reported with the issue):
 - Currents at a pulse, just before and after the update: second order i = (u − kω)/R
   with u before/after; third order the state i(t_k); with a computational delay (or for
   the baseline, which updates at samples) the voltage does not switch at the pulse, so
-  before = after and the switches at t_k + τ (or at the samples) are not rows: the peak
-  current and voltage are over the pulses.
+  before = after and the switches at t_k + τ (or at the samples) are not rows. The peak
+  current and voltage are not read off the rows alone: the time-domain engine reports each
+  segment's extremes (t = 0+, the switches at the scheduled instants, 16 dense-output
+  points inside, :data:`edcjax.timedomain.PEAK_POINTS`), the spatial part adds its pulses.
 - The ``"ramp"`` strategy's α is the largest (ω_i² − ω_(i−1)²)/(2Θ_i) of the profile's
   ramps (for an S-curve its mean acceleration; the engine and the scipy reference agree).
 """
@@ -181,8 +183,12 @@ class StartupMetrics(eqx.Module):
         time_to_band_s: the first pulse time from which |ω − ω_*| ≤ 1 % ω_* at that pulse
             and every later pulse of the run; NaN if the last pulse is outside the band.
         overshoot_pct: 100 (max ω − ω_*)/ω_* over the run, clipped at 0.
-        peak_current_A: max |i| over the run (just before and just after every update).
-        peak_voltage_V: max |u| over the run (just before and just after every update).
+        peak_current_A: max |i| over the run (docs/startup.md §4): the rows (just before and
+            just after every update) and, in the time-domain part, every segment's start
+            (t = 0+ included), end before and after its switch, and its dense-output
+            interior (:func:`startup` adds these; :func:`startup_metrics` alone sees the
+            rows).
+        peak_voltage_V: max |u| over the run, the same instants.
         print_position_error_rad: e_θ at the first pulse at or after t_print (the time the
             reference reaches ω_* plus settle_s); NaN if the run has none.
         print_deviation_rad: max |e_θ − mean e_θ| over the pulses from that one on (the
