@@ -160,6 +160,10 @@ class StartupTrace(eqx.Module):
         position_error_rad: e_θ,k = θ_r(t_k) − θ_k (true, eq. 5); 0 in the open loop, where
             no reference is tracked yet.
         reference_speed_rad_s: ω_r at the pulse (NaN where no reference is tracked yet).
+        planned_speed_rad_s: the plan's speed at the pulse's *time*, ω_r(θ_r(t_k)):
+            ``"edc"`` ``speed_at(angle_at(t_k))`` of the profile; ``"ramp"`` the re-anchored
+            linear ramp min(ω̂_N + α (t_k − t_N), ω_*) (NaN before pulse N). For plots of
+            speed against time; no gradient flows through it.
     """
 
     pulse: jnp.ndarray
@@ -174,6 +178,7 @@ class StartupTrace(eqx.Module):
     u_V: jnp.ndarray
     position_error_rad: jnp.ndarray
     reference_speed_rad_s: jnp.ndarray
+    planned_speed_rad_s: jnp.ndarray
 
 
 class StartupMetrics(eqx.Module):
@@ -721,6 +726,21 @@ def _one_startup(sc, su: StartUp, loop, spatial_loop, print_s: float, plan: _Pla
         valid = jnp.concatenate([valid_td, valid_sp])
     else:
         valid = valid_td
+    # the plan's ω_r at each row's time (a display column: no gradient flows through it,
+    # so the reference's √ at standstill cannot put 0 · inf into the pulse times' cotangent)
+    t_rows = jax.lax.stop_gradient(rows["t_s"])
+    if su.strategy == "edc":
+        planned = jnp.asarray(ref.speed_at(ref.angle_at(jnp.maximum(t_rows, 0.0))), dtype)
+    else:
+        n = su.open_loop_pulses
+        t_n = jax.lax.stop_gradient(tr_td.t_s[n - 1])
+        w_n = jax.lax.stop_gradient(td.speed_estimate_rad_s[n - 1])
+        a_n = jax.lax.stop_gradient(_ramp_acceleration(speeds, starts, lengths))
+        tau = t_rows - t_n
+        up = jnp.minimum(w_n + a_n * tau, w_star)
+        down = jnp.maximum(w_n - a_n * tau, w_star)
+        planned = jnp.where(tau >= 0, jnp.where(w_n <= w_star, up, down), jnp.nan)
+    rows["planned_speed_rad_s"] = jax.lax.stop_gradient(planned)
     # the window ends at t_end; the last row must lie beyond it, or the plan was short
     covered = jnp.any(valid & (rows["t_s"] > t_end))
     valid = valid & (rows["t_s"] <= t_end)

@@ -547,3 +547,12 @@ def test_ramp_peak_current_between_pulses_vs_scipy_dense(ramp_run):
     assert float(ramp_run.metrics.peak_current_A) > float(np.max(np.abs(
         rows[["current_before_A", "current_after_A"]].to_numpy()))) + 0.5  # rows miss it
     assert float(ramp_run.metrics.peak_voltage_V) == 24.0
+
+
+def test_planned_speed_column_is_the_plan_in_time(edc_runs):
+    handed, _ = edc_runs
+    rows = handed.to_pandas("trace")
+    # "edc" on ramp(0, 388, 0.2 s), linear in ω²(θ): constant α = 388/0.2 rad/s², so the
+    # plan in time is ω = α t up to 0.2 s, then 388 (closed form, rounding only)
+    expected = np.minimum(TARGET / RAMP_S * rows.t_s.to_numpy(), TARGET)
+    np.testing.assert_allclose(rows.planned_speed_rad_s, expected, rtol=1e-12, atol=1e-9)
