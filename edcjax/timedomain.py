@@ -76,8 +76,10 @@ interval are an inner ``equinox.internal.while_loop`` (at most ``max_steps`` eve
 sample), because their count depends on the possibly traced speed.
 
 **Measured** (2 shared CPU cores, float64; tests/test_timedomain.py,
-benchmarks/timedomain_solvers.py): against the spatial scan e_θ agrees to ≤ 3e-8 rad at the
-default rtol 1e-10 (constant speed and a 200 → 388 rad/s ramp), the gradients of the
+benchmarks/timedomain_solvers.py): against the spatial scan run with 16 RK4 sub-steps per
+pulse (``EventDriven(substeps=16)``) e_θ agrees to ≤ 3e-8 rad at the default rtol 1e-10
+(constant speed and a 200 → 388 rad/s ramp; with the default 4 sub-steps the spatial scan's
+own RK4 error dominates: 9.4e-7 rad, the review's figure), the gradients of the
 deviation wrt Kp and Kd to ≤ 2e-7 relative; against the time-driven scan (sample updates)
 to 5e-9 rad with equal pulse counts; the start-up against edcjax.reference_startup: pulse
 times ≤ 3e-12 s, currents ≤ 1.3e-9 A. Third order, L/R = 10 µs (1600× below the 16 ms
