@@ -72,7 +72,7 @@ def _check_profile(scenario: Scenario, loop: EventDriven) -> EventDriven:
         if not float(np.min(speeds)) > 0.0:
             raise ValueError(
                 "reference.speeds_rad_s: a speed of 0 (standstill) is modelled by the start-up "
-                "only (edcjax.startup): the spatial loop divides by ω_r")
+                "only (edcjax.simulate_startup): the spatial loop divides by ω_r")
         delay = _max(act.delay_s)
         period = dth / float(np.max(speeds))
         if delay is not None and delay >= period:
@@ -103,7 +103,7 @@ def _check_time_domain(scenario: Scenario, loop):
     speeds = _concrete(ref.speed_rad_s if isinstance(ref, ConstantSpeed) else ref.speeds_rad_s)
     if speeds is not None and not float(np.min(speeds)) > 0.0:
         raise ValueError("reference.speeds_rad_s: a speed of 0 (standstill) is the start-up's "
-                         "(edcjax.startup.startup), not simulate's")
+                         "(edcjax.simulate_startup), not simulate's")
     return loop
 
 
