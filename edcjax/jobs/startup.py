@@ -569,8 +569,10 @@ def run(cfg: dict, out, *, fast: bool = False) -> None:
     out.figure("startup_drive", ps.drive_plot(traces, CONTROLLER_LABEL, limit),
                "Voltage u and armature current i against time during the start-up, per strategy: at every pulse "
                "the value just before and just after the update, joined by lines (the current evolves between "
-               "the pulses; its extremes are at them, docs/startup.md §4); before the first pulse the voltage "
-               "is the feed-forward K_a a_r(0) (edc) or the open-loop ramp; dashed: the supply limit.")
+               "the pulses, and the table's peak_current_A is taken over every solver segment, its dense output "
+               "included, docs/startup.md §4, so it can lie above the plotted points); before the first "
+               "pulse the voltage is the feed-forward K_a a_r(0) (edc) or the open-loop ramp; dashed: the "
+               "supply limit.")
     if len(scen):
         out.text(f"### Motor tolerances\n\n{runs.batch} motors drawn uniformly within ±"
                  f"{t['tolerance_inertia_pct']:g} % (J), ±{t['tolerance_torque_constant_pct']:g} % (k), "
